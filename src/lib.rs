@@ -1,0 +1,9 @@
+//! magcal: calibration workbench for the magnetometer array of a magnetic capsule tracker.
+//!
+//! The core (everything but `gui`) never touches the GUI toolkit; see `docs/ARCHITECTURE.md`.
+
+pub mod captures;
+pub mod model;
+pub mod physics;
+pub mod protocol;
+pub mod rig;

@@ -1,0 +1,108 @@
+//! The measurement model shared by calibration, localization and the simulator:
+//! per sensor, raw counts = offset + G · B_world(position), G in counts per tesla.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::physics::{self, MagnetPose};
+use crate::rig::Rig;
+
+/// One sensor as the model sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SensorModel {
+    pub id: u32,
+    pub position_m: Vector3<f64>,
+    /// Counts along the sensor's own axes per tesla of world field (rows: sensor x, y, z).
+    pub gain_counts_per_tesla: Matrix3<f64>,
+    /// Counts with the magnet removed (ADC offset plus the Earth's field).
+    pub offset_counts: Vector3<f64>,
+}
+
+/// The whole array plus the magnet's moment: everything needed to predict a frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArrayModel {
+    pub sensors: Vec<SensorModel>,
+    pub moment_am2: f64,
+    /// Channels (3 · sensor index + axis) to ignore, e.g. a dead axis.
+    pub excluded_channels: Vec<usize>,
+}
+
+impl ArrayModel {
+    /// The technician's nominal array: nominal positions, axes × nominal gain, zero-field offsets.
+    pub fn nominal(rig: &Rig) -> ArrayModel {
+        let zero = rig.adc.zero_field_counts();
+        ArrayModel {
+            sensors: rig
+                .sensors
+                .iter()
+                .enumerate()
+                .map(|(i, s)| SensorModel {
+                    id: s.id,
+                    position_m: s.position_m,
+                    gain_counts_per_tesla: rig.nominal_gain_counts_per_tesla(i),
+                    offset_counts: Vector3::repeat(zero),
+                })
+                .collect(),
+            moment_am2: rig.magnet.moment_am2,
+            excluded_channels: Vec::new(),
+        }
+    }
+
+    pub fn strength_tm3(&self) -> f64 {
+        physics::dipole_strength_tm3(self.moment_am2)
+    }
+
+    pub fn channel_count(&self) -> usize {
+        self.sensors.len() * 3
+    }
+
+    pub fn is_channel_used(&self, channel: usize) -> bool {
+        !self.excluded_channels.contains(&channel)
+    }
+
+    /// Magnet-only counts (offset removed) predicted for every channel.
+    pub fn predict_signal_counts(&self, pose: &MagnetPose) -> Vec<f64> {
+        let strength = self.strength_tm3();
+        let mut out = Vec::with_capacity(self.channel_count());
+        for s in &self.sensors {
+            let b = physics::field_t(strength, pose, &s.position_m);
+            out.extend((s.gain_counts_per_tesla * b).iter());
+        }
+        out
+    }
+
+    /// Raw counts predicted (offset included); `None` pose means the magnet is removed.
+    pub fn predict_raw_counts(&self, pose: Option<&MagnetPose>) -> Vec<f64> {
+        let signal = match pose {
+            Some(p) => self.predict_signal_counts(p),
+            None => vec![0.0; self.channel_count()],
+        };
+        self.sensors
+            .iter()
+            .flat_map(|s| s.offset_counts.iter().copied())
+            .zip(signal)
+            .map(|(o, v)| o + v)
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nominal_model_predicts_spec_scale() {
+        let rig = Rig::default_rig();
+        let model = ArrayModel::nominal(&rig);
+        // Magnet at the centre pointing at sensor 1: its z axis points inward, so the
+        // field along z is negative (field points away from the magnet on its axis).
+        let s = &rig.sensors[0];
+        let toward = Vector3::new(s.position_m.x, 0.0, s.position_m.z).normalize();
+        let pose = MagnetPose::new(Vector3::new(0.0, s.position_m.y, 0.0), toward);
+        let counts = model.predict_signal_counts(&pose);
+        let r = s.position_m.xz().norm();
+        let expected = -2.0 * model.strength_tm3() / r.powi(3) * rig.adc.counts_per_tesla();
+        assert!((counts[2] - expected).abs() < 1e-6 * expected.abs(), "{} vs {expected}", counts[2]);
+        let raw = model.predict_raw_counts(None);
+        assert!(raw.iter().all(|&c| (c - rig.adc.zero_field_counts()).abs() < 1e-9));
+    }
+}
