@@ -2,7 +2,9 @@
 //!
 //! The core (everything but `gui`) never touches the GUI toolkit; see `docs/ARCHITECTURE.md`.
 
+pub mod acquisition;
 pub mod captures;
+pub mod cli;
 pub mod model;
 pub mod physics;
 pub mod protocol;

@@ -1,3 +1,3 @@
-fn main() {
-    println!("magcal: work in progress");
+fn main() -> std::process::ExitCode {
+    magcal::cli::main()
 }

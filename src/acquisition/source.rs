@@ -1,0 +1,70 @@
+//! The one interface every frame source implements: serial port, simulator, replay.
+//!
+//! A source owns a named reader thread that pushes frames into a bounded channel. When the
+//! consumer falls behind the source drops frames (and counts them) rather than blocking the
+//! reader. Dropping the source stops and joins its thread.
+
+use crossbeam_channel::Receiver;
+
+use crate::acquisition::frame::Frame;
+use crate::physics::MagnetPose;
+
+/// Capacity of every source's frame channel: 2 s at the firmware's 100 frames/s... with room.
+pub const FRAME_CHANNEL_CAPACITY: usize = 1024;
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LinkState {
+    Connecting,
+    Streaming,
+    /// Connected but no frame for a while (1 s on the serial port).
+    Stalled,
+    Disconnected,
+    /// Something went wrong; the message names what and where.
+    Error(String),
+    /// A replay reached the end of its recording.
+    Finished,
+}
+
+/// Counters a source keeps; decoder counters stay zero for sources without a byte stream.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SourceStats {
+    pub frames: u64,
+    /// Frames dropped because the consumer's channel was full.
+    pub dropped_frames: u64,
+    pub bytes: u64,
+    pub crc_errors: u64,
+    pub resyncs: u64,
+    pub discarded_bytes: u64,
+    /// Frames missing from the sequence numbers.
+    pub lost_frames: u64,
+    /// Frames per second over the last second or so.
+    pub frame_rate_hz: f64,
+    pub reconnects: u64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SourceStatus {
+    pub state: LinkState,
+    pub stats: SourceStats,
+    /// Human-readable description ("simulator seed 1", "/dev/ttyUSB0 @ 921600", …).
+    pub description: String,
+}
+
+/// What a consumer can ask of a source. Sources ignore requests that do not apply to them.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SourceRequest {
+    /// Simulator only: put the virtual magnet at this nominal pose (with placement error), or
+    /// remove it (`None`).
+    PlaceMagnet(Option<MagnetPose>),
+}
+
+pub trait FrameSource: Send {
+    /// The channel frames arrive on.
+    fn frames(&self) -> &Receiver<Frame>;
+    /// Current state and counters.
+    fn status(&self) -> SourceStatus;
+    /// Ask something of the source; returns immediately.
+    fn request(&self, request: SourceRequest);
+    /// Number of sensors per frame this source delivers.
+    fn sensor_count(&self) -> usize;
+}

@@ -1,0 +1,33 @@
+//! The command line. Each subcommand lives in its own file with an `Args` struct and a `run`.
+//! Without a subcommand the workbench GUI opens.
+
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(name = "magcal", version, about = "Calibration workbench for a magnetic capsule tracker's magnetometer array", long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {}
+
+/// Entry point used by `main.rs`; returns the process exit code.
+pub fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result: anyhow::Result<()> = match cli.command {
+        None => {
+            use clap::CommandFactory;
+            Cli::command().print_help().map_err(anyhow::Error::from)
+        }
+        Some(command) => match command {},
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("magcal: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
