@@ -119,12 +119,16 @@ pub fn format_row(capture: &Capture, with_std: bool) -> String {
 
 impl CaptureSet {
     pub fn baselines(&self) -> impl Iterator<Item = &Capture> {
-        self.captures.iter().filter(|c| c.kind == StepKind::Baseline)
+        self.captures
+            .iter()
+            .filter(|c| c.kind == StepKind::Baseline)
     }
 
     /// The non-baseline captures in file order (the indexing health reports use).
     pub fn poses(&self) -> impl Iterator<Item = &Capture> {
-        self.captures.iter().filter(|c| c.kind != StepKind::Baseline)
+        self.captures
+            .iter()
+            .filter(|c| c.kind != StepKind::Baseline)
     }
 
     /// Mean of all baseline captures, per channel; `None` when there is none.
@@ -177,6 +181,23 @@ impl CaptureSet {
 
     /// Parses a captures CSV. Columns are found by name, so their order is free.
     pub fn read_csv<R: BufRead>(reader: R, origin: &str) -> Result<CaptureSet, CapturesError> {
+        Self::read_csv_inner(reader, origin, false)
+    }
+
+    /// Like [`CaptureSet::read_csv`] but a header without rows is a valid, empty set
+    /// (a session that has not captured anything yet).
+    pub fn read_csv_allow_empty<R: BufRead>(
+        reader: R,
+        origin: &str,
+    ) -> Result<CaptureSet, CapturesError> {
+        Self::read_csv_inner(reader, origin, true)
+    }
+
+    fn read_csv_inner<R: BufRead>(
+        reader: R,
+        origin: &str,
+        allow_empty: bool,
+    ) -> Result<CaptureSet, CapturesError> {
         let header_err = |message: String| CapturesError::Header {
             origin: origin.to_string(),
             message,
@@ -224,7 +245,11 @@ impl CaptureSet {
         for (col, n) in names.iter().enumerate() {
             if let Some((id, axis, is_std)) = parse_sensor_column(n) {
                 let slot = 3 * (id - 1) + axis;
-                let target = if is_std { &mut std_cols } else { &mut mean_cols };
+                let target = if is_std {
+                    &mut std_cols
+                } else {
+                    &mut mean_cols
+                };
                 if target[slot] != usize::MAX {
                     return Err(header_err(format!("column `{n}` appears twice")));
                 }
@@ -321,9 +346,10 @@ impl CaptureSet {
             };
             let mut mean_counts = Vec::with_capacity(mean_cols.len());
             for &col in &mean_cols {
-                mean_counts.push(number(col)?.ok_or_else(|| {
-                    row_err(format!("column `{}` is empty", names[col]))
-                })?);
+                mean_counts.push(
+                    number(col)?
+                        .ok_or_else(|| row_err(format!("column `{}` is empty", names[col])))?,
+                );
             }
             let std_counts = if has_std {
                 let mut stds = Vec::with_capacity(std_cols.len());
@@ -352,7 +378,7 @@ impl CaptureSet {
                 std_counts,
             });
         }
-        if captures.is_empty() {
+        if captures.is_empty() && !allow_empty {
             return Err(CapturesError::Content {
                 origin: origin.to_string(),
                 message: "no capture rows after the header".into(),
@@ -374,7 +400,7 @@ pub fn channel_name(channel: usize) -> String {
 fn parse_sensor_column(name: &str) -> Option<(usize, usize, bool)> {
     let rest = name.strip_prefix('s')?;
     let (id, rest) = rest.split_once('_')?;
-    let id: usize = id.parse().ok().filter(|&i| i >= 1 && i <= 999)?;
+    let id: usize = id.parse().ok().filter(|i| (1..=999).contains(i))?;
     let (axis, is_std) = match rest {
         "x" => (0, false),
         "y" => (1, false),
@@ -446,7 +472,10 @@ mod tests {
 
         let bad = good.replacen("36000.0000", "abc", 1);
         let e = error_for(&bad);
-        assert!(e.contains("caps.csv") && e.contains("row 3") && e.contains("s01_x"), "{e}");
+        assert!(
+            e.contains("caps.csv") && e.contains("row 3") && e.contains("s01_x"),
+            "{e}"
+        );
 
         let bad = good.replacen("36000.0000", "NaN", 1);
         assert!(error_for(&bad).contains("not finite"));

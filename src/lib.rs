@@ -9,3 +9,5 @@ pub mod model;
 pub mod physics;
 pub mod protocol;
 pub mod rig;
+pub mod session;
+pub mod simulator;

@@ -100,9 +100,20 @@ mod tests {
         let pose = MagnetPose::new(Vector3::new(0.0, s.position_m.y, 0.0), toward);
         let counts = model.predict_signal_counts(&pose);
         let r = s.position_m.xz().norm();
-        let expected = -2.0 * model.strength_tm3() / r.powi(3) * rig.adc.counts_per_tesla();
-        assert!((counts[2] - expected).abs() < 1e-6 * expected.abs(), "{} vs {expected}", counts[2]);
+        let z_axis = s.axes.row(2).transpose();
+        let expected = 2.0 * model.strength_tm3() / r.powi(3)
+            * toward.dot(&z_axis)
+            * rig.adc.counts_per_tesla();
+        assert!(expected < 0.0);
+        assert!(
+            (counts[2] - expected).abs() < 1e-6 * expected.abs(),
+            "{} vs {expected}",
+            counts[2]
+        );
         let raw = model.predict_raw_counts(None);
-        assert!(raw.iter().all(|&c| (c - rig.adc.zero_field_counts()).abs() < 1e-9));
+        assert!(
+            raw.iter()
+                .all(|&c| (c - rig.adc.zero_field_counts()).abs() < 1e-9)
+        );
     }
 }

@@ -157,11 +157,17 @@ impl Protocol {
             message,
         };
         if file.frames_per_pose == 0 {
-            return Err(invalid("frames_per_pose".into(), "must be at least 1".into()));
+            return Err(invalid(
+                "frames_per_pose".into(),
+                "must be at least 1".into(),
+            ));
         }
         let baseline_frames = file.baseline_frames.unwrap_or(file.frames_per_pose);
         if baseline_frames == 0 {
-            return Err(invalid("baseline_frames".into(), "must be at least 1".into()));
+            return Err(invalid(
+                "baseline_frames".into(),
+                "must be at least 1".into(),
+            ));
         }
         for (i, h) in file.heights_m.iter().enumerate() {
             if !h.is_finite() {
@@ -184,8 +190,9 @@ impl Protocol {
             }
             directions.push(v.normalize());
         }
-        let grid = !file.heights_m.is_empty() || !file.points_xz_m.is_empty();
-        if grid && (file.heights_m.is_empty() || file.points_xz_m.is_empty() || directions.is_empty())
+        let grid = !file.points_xz_m.is_empty() || !file.directions.is_empty();
+        if grid
+            && (file.heights_m.is_empty() || file.points_xz_m.is_empty() || directions.is_empty())
         {
             return Err(invalid(
                 "heights_m/points_xz_m/directions".into(),
@@ -200,7 +207,8 @@ impl Protocol {
             height_index: None,
             label: "Baseline (magnet removed)".into(),
         }];
-        for (hi, &y) in file.heights_m.iter().enumerate() {
+        let grid_heights: &[f64] = if grid { &file.heights_m } else { &[] };
+        for (hi, &y) in grid_heights.iter().enumerate() {
             for (pi, p) in file.points_xz_m.iter().enumerate() {
                 for d in &directions {
                     let position = Vector3::new(p[0], y, p[1]);
@@ -225,7 +233,10 @@ impl Protocol {
         for (i, p) in file.poses.iter().enumerate() {
             let position = Vector3::from(p.position_m);
             let direction = Vector3::from(p.direction);
-            if !position.iter().chain(direction.iter()).all(|v| v.is_finite())
+            if !position
+                .iter()
+                .chain(direction.iter())
+                .all(|v| v.is_finite())
                 || direction.norm() < 1e-9
             {
                 return Err(invalid(
@@ -280,9 +291,42 @@ impl Protocol {
         })
     }
 
+    /// The protocol as an explicit list of poses, loadable by [`Protocol::from_toml_str`]
+    /// (sessions keep this copy so they stay readable when the original file changes).
+    pub fn to_toml_string(&self) -> String {
+        let mut out = String::new();
+        out.push_str(&format!("name = {:?}\n", self.name));
+        out.push_str(&format!("frames_per_pose = {}\n", self.frames_per_pose));
+        out.push_str(&format!("baseline_frames = {}\n", self.baseline_frames));
+        let final_baseline =
+            self.steps.len() > 1 && self.steps.last().map(|s| s.kind) == Some(StepKind::Baseline);
+        out.push_str(&format!("final_baseline = {final_baseline}\n"));
+        let heights: Vec<String> = self.heights_m.iter().map(|h| format!("{h:?}")).collect();
+        out.push_str(&format!("heights_m = [{}]\n", heights.join(", ")));
+        for step in &self.steps {
+            if let Some(p) = &step.pose {
+                out.push_str(&format!(
+                    "\n[[poses]]\nkind = \"{}\"\nposition_m = [{:?}, {:?}, {:?}]\ndirection = [{:?}, {:?}, {:?}]\nframes = {}\n",
+                    step.kind.as_str(),
+                    p.position_m.x,
+                    p.position_m.y,
+                    p.position_m.z,
+                    p.direction.x,
+                    p.direction.y,
+                    p.direction.z,
+                    step.frames
+                ));
+            }
+        }
+        out
+    }
+
     /// Number of non-baseline steps.
     pub fn pose_count(&self) -> usize {
-        self.steps.iter().filter(|s| s.kind != StepKind::Baseline).count()
+        self.steps
+            .iter()
+            .filter(|s| s.kind != StepKind::Baseline)
+            .count()
     }
 }
 
@@ -302,11 +346,22 @@ mod tests {
             .filter_map(|s| s.pose.map(|q| q.position_m.y))
             .collect();
         for h in [0.10, 0.18, 0.25] {
-            assert_eq!(heights.iter().filter(|&&y| (y - h).abs() < 1e-12).count(), 33);
+            assert_eq!(
+                heights.iter().filter(|&&y| (y - h).abs() < 1e-12).count(),
+                33
+            );
         }
         let first = p.steps[1].pose.unwrap();
         assert_eq!(first.position_m, Vector3::new(-0.12, 0.10, 0.0));
         assert_eq!(first.direction, Vector3::x());
+        let back = Protocol::from_toml_str(&p.to_toml_string(), "explicit").unwrap();
+        assert_eq!(back.steps.len(), p.steps.len());
+        for (a, b) in back.steps.iter().zip(&p.steps) {
+            assert_eq!(
+                (a.kind, a.pose, a.frames, a.height_index),
+                (b.kind, b.pose, b.frames, b.height_index)
+            );
+        }
     }
 
     #[test]
@@ -323,6 +378,8 @@ position_m = [0.01, 0.1, 0.0]
 direction = [1.0, 0.0, 0.0]
 "#;
         let p = Protocol::from_toml_str(text, "two.toml").unwrap();
+        let back = Protocol::from_toml_str(&p.to_toml_string(), "again").unwrap();
+        assert_eq!(back.steps, p.steps);
         assert_eq!(p.steps.len(), 3);
         assert_eq!(p.steps[2].kind, StepKind::Test);
         assert_eq!(p.steps[1].pose.unwrap().direction, Vector3::y());
@@ -330,7 +387,10 @@ direction = [1.0, 0.0, 0.0]
         let err = Protocol::from_toml_str("name = \"x\"\nframes_per_pose = 0\n", "bad.toml")
             .unwrap_err()
             .to_string();
-        assert!(err.contains("bad.toml") && err.contains("frames_per_pose"), "{err}");
+        assert!(
+            err.contains("bad.toml") && err.contains("frames_per_pose"),
+            "{err}"
+        );
         let err = Protocol::from_toml_str("name = \"x\"\nframes_per_pose = 3\n", "none.toml")
             .unwrap_err()
             .to_string();

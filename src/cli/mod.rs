@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod simulate;
+
 #[derive(Debug, Parser)]
 #[command(name = "magcal", version, about = "Calibration workbench for a magnetic capsule tracker's magnetometer array", long_about = None)]
 pub struct Cli {
@@ -11,7 +13,9 @@ pub struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-pub enum Command {}
+pub enum Command {
+    Simulate(simulate::Args),
+}
 
 /// Entry point used by `main.rs`; returns the process exit code.
 pub fn main() -> std::process::ExitCode {
@@ -21,7 +25,9 @@ pub fn main() -> std::process::ExitCode {
             use clap::CommandFactory;
             Cli::command().print_help().map_err(anyhow::Error::from)
         }
-        Some(command) => match command {},
+        Some(command) => match command {
+            Command::Simulate(args) => simulate::run(args),
+        },
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

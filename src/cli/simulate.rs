@@ -1,0 +1,99 @@
+//! `magcal simulate`: a complete session recorded on the virtual rig, plus its truth.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use crate::protocol::{Protocol, StepKind};
+use crate::rig::Rig;
+use crate::session::{Session, SessionMeta};
+use crate::simulator::{SimConfig, simulate_session};
+
+/// Simulate a whole calibration session (baseline, every protocol pose, held-out tests).
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Rig file (default: the built-in wearable-32).
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    /// Protocol file (default: the built-in paper protocol, 99 poses).
+    #[arg(long)]
+    pub protocol: Option<PathBuf>,
+    /// Seed of the simulated truth and noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Inject the standard faults: a dead channel (sensor 5 y), a noisy sensor (12), a
+    /// saturated sensor (20) and one pose misplaced by 2 cm (pose index 40).
+    #[arg(long)]
+    pub faults: bool,
+    /// Held-out `test` captures at random poses in the working volume.
+    #[arg(long, default_value_t = 33)]
+    pub test_poses: usize,
+    /// Frames averaged per capture (default: the protocol's).
+    #[arg(long)]
+    pub frames: Option<u32>,
+    /// Output session folder (created; must not hold a session already).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let rig = Rig::load_or_default(args.rig.as_deref())?;
+    let protocol = Protocol::load_or_default(args.protocol.as_deref())?;
+    let mut config = SimConfig {
+        seed: args.seed,
+        test_poses: args.test_poses,
+        frames_per_step: args.frames,
+        ..SimConfig::default()
+    };
+    if args.faults {
+        config = config.with_standard_faults();
+    }
+    let simulated = simulate_session(&rig, &protocol, &config);
+    let meta = SessionMeta {
+        name: args
+            .out
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "simulated".into()),
+        operator: "magcal simulate".into(),
+        notes: format!(
+            "Simulated with seed {}{}; {} held-out test poses carry the true pose.",
+            args.seed,
+            if args.faults {
+                " and the standard faults"
+            } else {
+                ""
+            },
+            args.test_poses
+        ),
+        source: format!("simulator seed {}", args.seed),
+        ..SessionMeta::default()
+    };
+    let mut session = Session::create(&args.out, meta, &rig, &protocol)?;
+    let step_count = protocol.steps.len();
+    for (i, capture) in simulated.captures.captures.into_iter().enumerate() {
+        let step = (i < step_count).then_some(i);
+        session.append_capture(step, capture)?;
+    }
+    let truth_path = args.out.join("truth.toml");
+    std::fs::write(&truth_path, simulated.truth.to_toml_string())
+        .with_context(|| format!("writing {}", truth_path.display()))?;
+    let sim_path = args.out.join("simulator.toml");
+    std::fs::write(
+        &sim_path,
+        toml::to_string_pretty(&config).context("serialising the simulator settings")?,
+    )
+    .with_context(|| format!("writing {}", sim_path.display()))?;
+    let poses = protocol
+        .steps
+        .iter()
+        .filter(|s| s.kind != StepKind::Baseline)
+        .count();
+    println!(
+        "wrote session {} ({} baselines, {poses} poses, {} test poses) and truth.toml",
+        args.out.display(),
+        step_count - poses,
+        args.test_poses
+    );
+    Ok(())
+}
