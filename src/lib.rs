@@ -5,6 +5,7 @@
 pub mod acquisition;
 pub mod captures;
 pub mod cli;
+pub mod health;
 pub mod model;
 pub mod physics;
 pub mod protocol;

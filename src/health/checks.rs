@@ -1,0 +1,404 @@
+//! Checks that need only the captures and the nominal rig: noise, stuck, dead, saturation,
+//! offset.
+
+use super::{
+    Axis, ChannelMetrics, Finding, FindingKind, HealthReport, PoseHealth, SensorHealth, Severity,
+    Thresholds, channel_label, median,
+};
+use crate::captures::{Capture, CaptureSet};
+use crate::model::ArrayModel;
+use crate::rig::Rig;
+
+/// Per-channel statistics over the captures, gathered once.
+struct ChannelStats {
+    noise_counts: Option<f64>,
+    /// Spreads were recorded (over more than one frame) and every one is exactly zero.
+    zero_spread: bool,
+    /// At least three captures and every mean is the same.
+    identical_means: bool,
+    first_mean: f64,
+    baseline_counts: Option<f64>,
+    signal_range_counts: Option<f64>,
+    predicted_range_counts: Option<f64>,
+    headroom_counts: Option<f64>,
+    clipped_captures: usize,
+}
+
+fn is_clipped(mean: f64, std: Option<f64>, max_counts: f64, margin: f64) -> bool {
+    let m = margin.max(3.0 * std.unwrap_or(0.0));
+    mean <= m || mean >= max_counts - m
+}
+
+fn channel_stats(
+    channel: usize,
+    captures: &CaptureSet,
+    baseline: Option<&[f64]>,
+    predicted: &[Option<Vec<f64>>],
+    max_counts: f64,
+    thresholds: &Thresholds,
+) -> ChannelStats {
+    let all = &captures.captures;
+    let std_of = |c: &Capture| c.std_counts.as_ref().map(|s| s[channel]);
+    let baseline_std: Vec<f64> = captures.baselines().filter_map(std_of).collect();
+    let noise_counts = if baseline_std.is_empty() {
+        let mut stds: Vec<f64> = all.iter().filter_map(std_of).collect();
+        median(&mut stds)
+    } else {
+        Some(baseline_std.iter().sum::<f64>() / baseline_std.len() as f64)
+    };
+    let spreads: Vec<f64> = all
+        .iter()
+        .filter(|c| c.n_frames > 1)
+        .filter_map(std_of)
+        .collect();
+    let zero_spread = !spreads.is_empty() && spreads.iter().all(|&s| s <= 1e-9);
+    let means = all.iter().map(|c| c.mean_counts[channel]);
+    let lo = means.clone().fold(f64::INFINITY, f64::min);
+    let hi = means.clone().fold(f64::NEG_INFINITY, f64::max);
+    let identical_means = all.len() >= 3 && hi - lo <= 1e-9;
+
+    // Response: range over the captures with a magnet pose, measured and nominal.
+    let mut measured = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut nominal = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut n_posed = 0usize;
+    for (c, p) in all.iter().zip(predicted) {
+        if let Some(p) = p {
+            let m = c.mean_counts[channel];
+            measured = (measured.0.min(m), measured.1.max(m));
+            nominal = (nominal.0.min(p[channel]), nominal.1.max(p[channel]));
+            n_posed += 1;
+        }
+    }
+    let (signal_range_counts, predicted_range_counts) = if n_posed >= 2 {
+        (Some(measured.1 - measured.0), Some(nominal.1 - nominal.0))
+    } else {
+        (None, None)
+    };
+    let headroom_counts = all
+        .iter()
+        .map(|c| {
+            let m = c.mean_counts[channel];
+            m.min(max_counts - m)
+        })
+        .reduce(f64::min);
+    let clipped_captures = all
+        .iter()
+        .filter(|c| {
+            is_clipped(
+                c.mean_counts[channel],
+                std_of(c),
+                max_counts,
+                thresholds.rail_margin_counts,
+            )
+        })
+        .count();
+    ChannelStats {
+        noise_counts,
+        zero_spread,
+        identical_means,
+        first_mean: all.first().map(|c| c.mean_counts[channel]).unwrap_or(0.0),
+        baseline_counts: baseline.map(|b| b[channel]),
+        signal_range_counts,
+        predicted_range_counts,
+        headroom_counts,
+        clipped_captures,
+    }
+}
+
+fn grade(value: f64, warn: f64, fail: f64) -> Severity {
+    if value > fail {
+        Severity::Fail
+    } else if value > warn {
+        Severity::Warn
+    } else {
+        Severity::Ok
+    }
+}
+
+/// The capture-based part of the report; poses are listed but not yet checked.
+pub(super) fn capture_report(
+    rig: &Rig,
+    captures: &CaptureSet,
+    thresholds: &Thresholds,
+) -> HealthReport {
+    let t = thresholds;
+    let max_counts = rig.adc.max_counts();
+    let zero = rig.adc.zero_field_counts();
+    let nominal = ArrayModel::nominal(rig);
+    let predicted: Vec<Option<Vec<f64>>> = captures
+        .captures
+        .iter()
+        .map(|c| {
+            c.pose
+                .filter(|_| c.kind != crate::protocol::StepKind::Baseline)
+                .map(|p| nominal.predict_signal_counts(&p))
+        })
+        .collect();
+    let baseline = captures.baseline_counts();
+    let mut notes = Vec::new();
+    if baseline.is_none() {
+        notes.push(
+            "No baseline capture: the offset check was skipped, and a fit needs one.".to_string(),
+        );
+    }
+    if !captures.has_std() {
+        notes.push(
+            "The captures carry no per-channel spread (sNN_a_std columns): the noise check and \
+             the zero-spread part of the stuck check were skipped."
+                .to_string(),
+        );
+    }
+    if predicted.iter().filter(|p| p.is_some()).count() < 2 {
+        notes.push(
+            "Fewer than two captures with a magnet pose: the dead-channel check was skipped."
+                .to_string(),
+        );
+    }
+
+    let mut sensors = Vec::with_capacity(rig.sensor_count());
+    for (i, sensor) in rig.sensors.iter().enumerate() {
+        let id = sensor.id;
+        let mut findings = Vec::new();
+        let mut channels = [ChannelMetrics::default(); 3];
+        let mut noise_findings: Vec<Finding> = Vec::new();
+        for axis in Axis::ALL {
+            let a = axis.index();
+            let st = channel_stats(
+                3 * i + a,
+                captures,
+                baseline.as_deref(),
+                &predicted,
+                max_counts,
+                t,
+            );
+            let name = channel_label(id, axis);
+            let response_ratio = match (st.signal_range_counts, st.predicted_range_counts) {
+                (Some(m), Some(p)) if p >= t.min_predicted_range_counts => Some(m / p),
+                _ => None,
+            };
+            channels[a] = ChannelMetrics {
+                noise_counts: st.noise_counts,
+                baseline_counts: st.baseline_counts,
+                offset_counts: st.baseline_counts.map(|b| b - zero),
+                signal_range_counts: st.signal_range_counts,
+                predicted_range_counts: st.predicted_range_counts,
+                response_ratio,
+                headroom_counts: st.headroom_counts,
+                clipped_captures: st.clipped_captures,
+                gain_ratio: None,
+                axis_error_deg: None,
+            };
+            let stuck = st.zero_spread || st.identical_means;
+            if stuck {
+                let why = match (st.zero_spread, st.identical_means) {
+                    (true, true) => "with no spread in any capture",
+                    (true, false) => "with no frame-to-frame spread at all",
+                    _ => "identically in every capture",
+                };
+                findings.push(Finding {
+                    kind: FindingKind::Stuck,
+                    axis: Some(axis),
+                    severity: Severity::Fail,
+                    value: Some(st.first_mean),
+                    message: format!(
+                        "{name} reads {:.0} counts {why}: the channel is stuck (a multiplexer, \
+                         ADC input or wiring fault). Exclude it and check its connection.",
+                        st.first_mean
+                    ),
+                });
+            }
+            if let Some(noise) = st.noise_counts
+                && !stuck
+            {
+                let severity = grade(noise, t.noise_warn_counts, t.noise_fail_counts);
+                if severity > Severity::Ok {
+                    let what = if severity == Severity::Fail {
+                        "Check its cable, connector and solder joints; exclude it until fixed."
+                    } else {
+                        "Watch it; check the cable and the supply if it grows."
+                    };
+                    noise_findings.push(Finding {
+                        kind: FindingKind::Noisy,
+                        axis: Some(axis),
+                        severity,
+                        value: Some(noise),
+                        message: format!(
+                            "{name} is noisy: {noise:.1} counts rms at rest where a healthy \
+                             channel shows 1–2. {what}"
+                        ),
+                    });
+                }
+            }
+            if let (Some(ratio), Some(range), Some(expected)) = (
+                response_ratio,
+                st.signal_range_counts,
+                st.predicted_range_counts,
+            ) && !stuck
+            {
+                let severity = if ratio < t.response_fail_ratio {
+                    Severity::Fail
+                } else if ratio < t.response_warn_ratio {
+                    Severity::Warn
+                } else {
+                    Severity::Ok
+                };
+                if severity > Severity::Ok {
+                    let (what, todo) = if severity == Severity::Fail {
+                        (
+                            "does not respond to the magnet",
+                            "The axis is dead (bridge, set/reset or amplifier); exclude it.",
+                        )
+                    } else {
+                        (
+                            "responds much less than expected",
+                            "Check the bridge supply and the amplifier gain of this axis.",
+                        )
+                    };
+                    findings.push(Finding {
+                        kind: FindingKind::Dead,
+                        axis: Some(axis),
+                        severity,
+                        value: Some(ratio),
+                        message: format!(
+                            "{name} {what}: its reading spans {range:.0} counts across the poses \
+                             where the nominal model expects {expected:.0}. {todo}"
+                        ),
+                    });
+                }
+            }
+            if let Some(headroom) = st.headroom_counts {
+                let n = captures.captures.len();
+                if st.clipped_captures > 0 {
+                    findings.push(Finding {
+                        kind: FindingKind::Saturated,
+                        axis: Some(axis),
+                        severity: Severity::Fail,
+                        value: Some(headroom),
+                        message: format!(
+                            "{name} reaches an ADC rail in {} of {n} captures, so those readings \
+                             are clipped. Fix its offset (it should sit near {zero:.0} counts) \
+                             or exclude it.",
+                            st.clipped_captures
+                        ),
+                    });
+                } else if headroom < t.headroom_warn_counts {
+                    findings.push(Finding {
+                        kind: FindingKind::Saturated,
+                        axis: Some(axis),
+                        severity: Severity::Warn,
+                        value: Some(headroom),
+                        message: format!(
+                            "{name} comes within {headroom:.0} counts of an ADC rail: a magnet \
+                             close by will clip it. Check its offset."
+                        ),
+                    });
+                }
+            }
+            if let Some(base) = st.baseline_counts {
+                let offset = base - zero;
+                let severity = grade(offset.abs(), t.offset_warn_counts, t.offset_fail_counts);
+                if severity > Severity::Ok {
+                    let micro_tesla = offset / rig.adc.counts_per_tesla() * 1e6;
+                    let todo = if severity == Severity::Fail {
+                        "more than any background field explains: check its reference voltage \
+                         and amplifier, and exclude it until fixed."
+                    } else {
+                        "more than the Earth's field explains: look for magnetised steel nearby \
+                         or a drifting reference."
+                    };
+                    findings.push(Finding {
+                        kind: FindingKind::Offset,
+                        axis: Some(axis),
+                        severity,
+                        value: Some(offset),
+                        message: format!(
+                            "{name} rests at {base:.0} counts, {offset:+.0} from the zero-field \
+                             {zero:.0} (≈ {micro_tesla:+.0} µT), {todo}"
+                        ),
+                    });
+                }
+            }
+        }
+        // A noisy sensor is one finding, not three.
+        let same = noise_findings.len() == 3
+            && noise_findings
+                .iter()
+                .all(|f| f.severity == noise_findings[0].severity);
+        if same {
+            let severity = noise_findings[0].severity;
+            let values: Vec<f64> = noise_findings.iter().filter_map(|f| f.value).collect();
+            let mean = values.iter().sum::<f64>() / values.len() as f64;
+            let what = if severity == Severity::Fail {
+                "Check its cable, connector and supply; exclude it until fixed."
+            } else {
+                "Watch it; check the cable and the supply if it grows."
+            };
+            findings.push(Finding {
+                kind: FindingKind::Noisy,
+                axis: None,
+                severity,
+                value: Some(mean),
+                message: format!(
+                    "Sensor {id} is noisy on every axis: {mean:.1} counts rms at rest where a \
+                     healthy sensor shows 1–2. {what}"
+                ),
+            });
+        } else {
+            findings.extend(noise_findings);
+        }
+        sensors.push(SensorHealth {
+            id,
+            index: i,
+            status: Severity::Ok,
+            findings,
+            channels,
+            fit: None,
+        });
+    }
+
+    let poses = captures
+        .captures
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.kind != crate::protocol::StepKind::Baseline)
+        .enumerate()
+        .map(|(index, (capture_index, c))| PoseHealth {
+            index,
+            capture_index,
+            capture_kind: c.kind,
+            pose: c.pose,
+            status: Severity::Ok,
+            kind: "outlier",
+            value: None,
+            residual_rms_counts: None,
+            apparent_shift_mm: None,
+            apparent_tilt_deg: None,
+            recapture: false,
+            message: String::new(),
+        })
+        .collect();
+
+    HealthReport {
+        sensors,
+        poses,
+        fit: None,
+        notes,
+        thresholds: *thresholds,
+    }
+}
+
+/// Whether the reading of `channel` in `capture` is clipped (used by the fit checks to leave
+/// clipped readings out of residuals).
+pub(super) fn reading_clipped(
+    capture: &Capture,
+    channel: usize,
+    max_counts: f64,
+    thresholds: &Thresholds,
+) -> bool {
+    is_clipped(
+        capture.mean_counts[channel],
+        capture.std_counts.as_ref().map(|s| s[channel]),
+        max_counts,
+        thresholds.rail_margin_counts,
+    )
+}

@@ -1,0 +1,479 @@
+//! Checks that need a fitted array: gain, axes, calibration residual, pose outliers.
+
+use nalgebra::{Matrix5, RowVector3, Vector3, Vector5};
+
+use super::checks::reading_clipped;
+use super::{
+    Axis, Finding, FindingKind, Fit, FitSummary, HealthReport, Severity, Thresholds,
+    channel_label, median,
+};
+use crate::captures::{Capture, CaptureSet};
+use crate::model::ArrayModel;
+use crate::physics::{self, MagnetPose};
+use crate::protocol::StepKind;
+use crate::rig::Rig;
+
+/// Which readings may enter residuals: channels the model uses, of fitted sensors, without a
+/// failed capture finding.
+fn usable_channels(report: &HealthReport, fit: &Fit) -> Vec<bool> {
+    let mut usable = vec![true; 3 * report.sensors.len()];
+    for s in &report.sensors {
+        let unfitted = fit.unfitted_sensors.contains(&s.id);
+        for axis in Axis::ALL {
+            let c = 3 * s.index + axis.index();
+            let failed = s.findings.iter().any(|f| {
+                f.severity == Severity::Fail
+                    && !f.kind.is_fit_based()
+                    && (f.axis.is_none() || f.axis == Some(axis))
+            });
+            usable[c] = !unfitted && !failed && fit.model.is_channel_used(c);
+        }
+    }
+    usable
+}
+
+/// Baseline-subtracted measured signal of every channel.
+fn signal(capture: &Capture, baseline: &[f64]) -> Vec<f64> {
+    capture
+        .mean_counts
+        .iter()
+        .zip(baseline)
+        .map(|(m, b)| m - b)
+        .collect()
+}
+
+/// Expected variance of each channel's residual at `pose` when only noise and the platform
+/// tolerance are at work: noise of the capture and of the baseline, plus the signal change of a
+/// placement error of σ in position and angle.
+fn expected_variance(
+    model: &ArrayModel,
+    pose: &MagnetPose,
+    noise_counts: &[f64],
+    frames: f64,
+    baseline_frames: Option<f64>,
+    thresholds: &Thresholds,
+) -> Vec<f64> {
+    let strength = model.strength_tm3();
+    let (e1, e2) = tangent_basis(&pose.direction);
+    let mut out = Vec::with_capacity(model.channel_count());
+    for (i, s) in model.sensors.iter().enumerate() {
+        let j = physics::field_with_jacobians(strength, pose, &s.position_m);
+        let d_pos = s.gain_counts_per_tesla * j.d_field_d_magnet_position();
+        let d_dir = s.gain_counts_per_tesla * j.d_field_d_direction;
+        for a in 0..3 {
+            let noise = noise_counts[3 * i + a];
+            let noise_var =
+                noise * noise * (1.0 / frames + baseline_frames.map(|b| 1.0 / b).unwrap_or(0.0));
+            let row_pos = d_pos.row(a);
+            let row_dir = d_dir.row(a);
+            let pos_var = thresholds.placement_sigma_m.powi(2) * row_pos.norm_squared();
+            // A tilt of RMS angle σ splits evenly over the two directions across the axis.
+            let dir_var = 0.5
+                * thresholds.placement_sigma_rad.powi(2)
+                * (row_dir.dot(&e1.transpose()).powi(2) + row_dir.dot(&e2.transpose()).powi(2));
+            out.push(noise_var + pos_var + dir_var);
+        }
+    }
+    out
+}
+
+fn tangent_basis(h: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let helper = if h.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let e1 = h.cross(&helper).normalize();
+    let e2 = h.cross(&e1);
+    (e1, e2)
+}
+
+/// Sum of squared residuals (model − measured) over the usable channels.
+fn cost(model: &ArrayModel, pose: &MagnetPose, measured: &[f64], usable: &[bool]) -> f64 {
+    model
+        .predict_signal_counts(pose)
+        .iter()
+        .zip(measured)
+        .zip(usable)
+        .filter(|(_, u)| **u)
+        .map(|((p, m), _)| (p - m).powi(2))
+        .sum()
+}
+
+/// Where the magnet best explains the reading, starting at the nominal pose (a small
+/// Levenberg–Marquardt over position and the two tilt angles).
+fn relocate(
+    model: &ArrayModel,
+    start: &MagnetPose,
+    measured: &[f64],
+    usable: &[bool],
+) -> MagnetPose {
+    let strength = model.strength_tm3();
+    let mut pose = *start;
+    let mut current = cost(model, &pose, measured, usable);
+    let mut lambda = 1e-3;
+    for _ in 0..30 {
+        let (e1, e2) = tangent_basis(&pose.direction);
+        let mut jtj = Matrix5::<f64>::zeros();
+        let mut jtr = Vector5::<f64>::zeros();
+        for (i, s) in model.sensors.iter().enumerate() {
+            let j = physics::field_with_jacobians(strength, &pose, &s.position_m);
+            let d_pos = s.gain_counts_per_tesla * j.d_field_d_magnet_position();
+            let d_dir = s.gain_counts_per_tesla * j.d_field_d_direction;
+            let predicted = s.gain_counts_per_tesla * j.field_t;
+            for a in 0..3 {
+                let c = 3 * i + a;
+                if !usable[c] {
+                    continue;
+                }
+                let row_dir: RowVector3<f64> = d_dir.row(a).into();
+                let row = Vector5::new(
+                    d_pos[(a, 0)],
+                    d_pos[(a, 1)],
+                    d_pos[(a, 2)],
+                    row_dir.dot(&e1.transpose()),
+                    row_dir.dot(&e2.transpose()),
+                );
+                let r = predicted[a] - measured[c];
+                jtj += row * row.transpose();
+                jtr += row * r;
+            }
+        }
+        let mut improved = false;
+        for _ in 0..10 {
+            let mut damped = jtj;
+            for k in 0..5 {
+                damped[(k, k)] += lambda * jtj[(k, k)].max(1e-12);
+            }
+            let Some(step) = damped.lu().solve(&(-jtr)) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let trial = MagnetPose::new(
+                pose.position_m + Vector3::new(step[0], step[1], step[2]),
+                pose.direction + step[3] * e1 + step[4] * e2,
+            );
+            let c = cost(model, &trial, measured, usable);
+            if c < current {
+                let gain = (current - c) / current.max(f64::MIN_POSITIVE);
+                pose = trial;
+                current = c;
+                lambda = (lambda * 0.3).max(1e-9);
+                improved = gain > 1e-10;
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    pose
+}
+
+pub(super) fn add_fit_findings(
+    report: &mut HealthReport,
+    rig: &Rig,
+    captures: &CaptureSet,
+    fit: &Fit,
+    thresholds: &Thresholds,
+) {
+    let t = thresholds;
+    let model = &fit.model;
+    let counts_per_tesla = rig.adc.counts_per_tesla();
+    let max_counts = rig.adc.max_counts();
+
+    // Gain and axes, per fitted axis.
+    for s in &mut report.sensors {
+        let i = s.index;
+        let fitted = !fit.unfitted_sensors.contains(&s.id);
+        let nominal = &rig.sensors[i];
+        let sm = &model.sensors[i];
+        s.fit = Some(super::SensorFitMetrics {
+            fitted,
+            residual_rms_counts: None,
+            residual_ratio: None,
+            position_shift_mm: fitted.then(|| (sm.position_m - nominal.position_m).norm() * 1e3),
+        });
+        if !fitted {
+            continue;
+        }
+        let mut axes_findings = Vec::new();
+        for axis in Axis::ALL {
+            let a = axis.index();
+            if !model.is_channel_used(3 * i + a) {
+                continue;
+            }
+            let g = sm.gain_counts_per_tesla.row(a).transpose();
+            let ratio = g.norm() / counts_per_tesla;
+            let nominal_axis = nominal.axes.row(a).transpose();
+            let name = channel_label(s.id, axis);
+            s.channels[a].gain_ratio = Some(ratio);
+            let deviation = (ratio - 1.0).abs();
+            let severity = if deviation > t.gain_fail_fraction {
+                Severity::Fail
+            } else if deviation > t.gain_warn_fraction {
+                Severity::Warn
+            } else {
+                Severity::Ok
+            };
+            if severity > Severity::Ok {
+                let direction = if ratio < 1.0 { "below" } else { "above" };
+                let todo = if severity == Severity::Fail {
+                    "The bridge or its amplifier is faulty; exclude the axis and repair it."
+                } else {
+                    "Check the bridge supply and the amplifier gain of this axis."
+                };
+                s.findings.push(Finding {
+                    kind: FindingKind::Gain,
+                    axis: Some(axis),
+                    severity,
+                    value: Some(ratio),
+                    message: format!(
+                        "{name}'s fitted gain is {:.0} % {direction} nominal ({ratio:.2} × {:.1} \
+                         counts/µT). {todo}",
+                        100.0 * deviation,
+                        counts_per_tesla * 1e-6
+                    ),
+                });
+            }
+            // The direction of a near-zero gain row is noise, not a mounting error.
+            if ratio < 1.0 - t.gain_fail_fraction {
+                continue;
+            }
+            let angle_deg = physics::angle_between(&g, &nominal_axis).to_degrees();
+            s.channels[a].axis_error_deg = Some(angle_deg);
+            let severity = grade(angle_deg, t.axis_warn_deg, t.axis_fail_deg);
+            if severity > Severity::Ok {
+                axes_findings.push((axis, angle_deg, severity));
+            }
+        }
+        let reversed: Vec<Axis> = axes_findings
+            .iter()
+            .filter(|(_, angle, _)| *angle > 150.0)
+            .map(|(axis, _, _)| *axis)
+            .collect();
+        let backwards = reversed == [Axis::X, Axis::Z];
+        for (axis, angle_deg, severity) in axes_findings {
+            let name = channel_label(s.id, axis);
+            let meaning = if backwards && reversed.contains(&axis) {
+                "its x and z axes are both reversed, so the sensor is mounted turned 180° about \
+                 the vertical. Turn it round or correct the rig file; exclude it until then."
+            } else if angle_deg > 150.0 {
+                "the axis is reversed (sensor mounted the wrong way or its bridge wired \
+                 backwards). Fix the mount or the rig file; exclude it until then."
+            } else if severity == Severity::Fail {
+                "the sensor is mounted wrongly (axes swapped or turned). Check the mount against \
+                 the rig file; exclude it until then."
+            } else {
+                "the mount is bent or tilted. Check it; the calibration corrects it, the nominal \
+                 rig file does not."
+            };
+            s.findings.push(Finding {
+                kind: FindingKind::Axes,
+                axis: Some(axis),
+                severity,
+                value: Some(angle_deg),
+                message: format!("{name}'s fitted axis is {angle_deg:.0}° from nominal: {meaning}"),
+            });
+        }
+    }
+
+    let usable_channel = usable_channels(report, fit);
+    let baseline = captures.baseline_counts().unwrap_or_else(|| {
+        model
+            .sensors
+            .iter()
+            .flat_map(|s| s.offset_counts.iter().copied())
+            .collect()
+    });
+    let baseline_frames = {
+        let frames: u32 = captures.baselines().map(|b| b.n_frames).sum();
+        (frames > 0).then_some(frames as f64)
+    };
+    let noise: Vec<f64> = report
+        .sensors
+        .iter()
+        .flat_map(|s| {
+            s.channels
+                .iter()
+                .map(|c| c.noise_counts.filter(|n| *n > 0.0).unwrap_or(1.5))
+        })
+        .collect();
+
+    // Per pose: residual normalised by what noise and the platform tolerance explain.
+    struct PoseResidual {
+        z: f64,
+        rms: f64,
+        shift_mm: f64,
+        tilt_deg: f64,
+        /// Per channel (model − measured)² / expected variance; `None` for unusable channels.
+        normalised_sq: Vec<Option<f64>>,
+        residual_sq: Vec<Option<f64>>,
+    }
+    let mut pose_residuals: Vec<Option<PoseResidual>> = Vec::with_capacity(report.poses.len());
+    for p in &report.poses {
+        let capture = &captures.captures[p.capture_index];
+        let Some(pose) = p.pose else {
+            pose_residuals.push(None);
+            continue;
+        };
+        let usable: Vec<bool> = (0..usable_channel.len())
+            .map(|c| usable_channel[c] && !reading_clipped(capture, c, max_counts, t))
+            .collect();
+        let measured = signal(capture, &baseline);
+        let predicted = model.predict_signal_counts(&pose);
+        let var = expected_variance(
+            model,
+            &pose,
+            &noise,
+            capture.n_frames.max(1) as f64,
+            baseline_frames,
+            t,
+        );
+        let residual_sq: Vec<Option<f64>> = (0..usable.len())
+            .map(|c| usable[c].then(|| (predicted[c] - measured[c]).powi(2)))
+            .collect();
+        let normalised_sq: Vec<Option<f64>> = residual_sq
+            .iter()
+            .zip(&var)
+            .map(|(r, v)| r.map(|r| r / v))
+            .collect();
+        let n = residual_sq.iter().flatten().count();
+        if n < 6 {
+            pose_residuals.push(None);
+            continue;
+        }
+        let apparent = relocate(model, &pose, &measured, &usable);
+        pose_residuals.push(Some(PoseResidual {
+            z: (normalised_sq.iter().flatten().sum::<f64>() / n as f64).sqrt(),
+            rms: (residual_sq.iter().flatten().sum::<f64>() / n as f64).sqrt(),
+            shift_mm: (apparent.position_m - pose.position_m).norm() * 1e3,
+            tilt_deg: physics::angle_between(&apparent.direction, &pose.direction).to_degrees(),
+            normalised_sq,
+            residual_sq,
+        }));
+    }
+    // The median over calibration poses (held-out `test` rows may carry reference poses and so
+    // sit lower); over all poses when there is no calibration pose.
+    let mut zs: Vec<f64> = report
+        .poses
+        .iter()
+        .zip(&pose_residuals)
+        .filter(|(p, _)| p.capture_kind == StepKind::Pose)
+        .filter_map(|(_, r)| r.as_ref().map(|r| r.z))
+        .collect();
+    if zs.is_empty() {
+        zs = pose_residuals.iter().flatten().map(|r| r.z).collect();
+    }
+    let median_z = median(&mut zs).filter(|m| *m > 0.0);
+    for (p, r) in report.poses.iter_mut().zip(&pose_residuals) {
+        let (Some(r), Some(median_z)) = (r, median_z) else {
+            p.message = if p.pose.is_none() {
+                "Not checked: the capture has no magnet pose.".into()
+            } else {
+                "Not checked: too few usable channels.".into()
+            };
+            continue;
+        };
+        let ratio = r.z / median_z;
+        p.value = Some(ratio);
+        p.residual_rms_counts = Some(r.rms);
+        p.apparent_shift_mm = Some(r.shift_mm);
+        p.apparent_tilt_deg = Some(r.tilt_deg);
+        p.status = grade(ratio, t.pose_warn_ratio, t.pose_fail_ratio);
+        p.recapture = p.status > Severity::Ok;
+        let what = format!(
+            "Pose {} ({}) fits {ratio:.1}× worse than the median pose; the readings match the \
+             magnet {:.1} mm and {:.1}° away from the nominal pose",
+            p.index,
+            p.capture_kind.as_str(),
+            r.shift_mm,
+            r.tilt_deg
+        );
+        p.message = match p.status {
+            Severity::Ok => format!("Pose {} fits as well as the others.", p.index),
+            Severity::Warn => format!(
+                "{what}. The magnet may have been disturbed; consider recapturing this pose."
+            ),
+            Severity::Fail => format!(
+                "{what}. The magnet was misplaced (wrong hole, rod or orientation): recapture \
+                 this pose, or exclude it."
+            ),
+        };
+    }
+
+    // Per sensor, over the calibration poses that are not outliers: the residual rms, and the
+    // residual normalised like the poses' (so sensors close to the poses, which see the
+    // platform tolerance most, are not penalised for it).
+    let n_sensors = report.sensors.len();
+    let mut sums = vec![(0.0f64, 0.0f64, 0usize); n_sensors];
+    for (p, r) in report.poses.iter().zip(&pose_residuals) {
+        let Some(r) = r else { continue };
+        if p.capture_kind != StepKind::Pose || p.status == Severity::Fail {
+            continue;
+        }
+        for (c, (sq, z)) in r.residual_sq.iter().zip(&r.normalised_sq).enumerate() {
+            if let (Some(sq), Some(z)) = (sq, z) {
+                let sum = &mut sums[c / 3];
+                sum.0 += sq;
+                sum.1 += z;
+                sum.2 += 1;
+            }
+        }
+    }
+    let per_sensor: Vec<Option<(f64, f64)>> = sums
+        .iter()
+        .map(|&(sq, z, n)| (n > 0).then(|| ((sq / n as f64).sqrt(), (z / n as f64).sqrt())))
+        .collect();
+    let mut all_rms: Vec<f64> = per_sensor.iter().flatten().map(|r| r.0).collect();
+    let median_rms = median(&mut all_rms).filter(|m| *m > 0.0);
+    let mut all_z: Vec<f64> = per_sensor.iter().flatten().map(|r| r.1).collect();
+    let median_sensor_z = median(&mut all_z).filter(|m| *m > 0.0);
+    for (s, r) in report.sensors.iter_mut().zip(&per_sensor) {
+        let (Some((rms, z)), Some(median_rms), Some(median_z), Some(metrics)) =
+            (*r, median_rms, median_sensor_z, s.fit.as_mut())
+        else {
+            continue;
+        };
+        let ratio = z / median_z;
+        metrics.residual_rms_counts = Some(rms);
+        metrics.residual_ratio = Some(ratio);
+        let severity = grade(ratio, t.residual_warn_ratio, t.residual_fail_ratio);
+        if severity > Severity::Ok {
+            let todo = if severity == Severity::Fail {
+                "The model does not describe this sensor (loose mount, intermittent channel, a \
+                 fault the other checks missed): inspect it and exclude it until fixed."
+            } else {
+                "The sensor fits worse than the others: check its mount and cable."
+            };
+            s.findings.push(Finding {
+                kind: FindingKind::Residual,
+                axis: None,
+                severity,
+                value: Some(ratio),
+                message: format!(
+                    "Sensor {}'s calibration residual is {rms:.1} counts rms, {ratio:.1}× the \
+                     array median once the platform tolerance is allowed for (median sensor: \
+                     {median_rms:.1} counts rms). {todo}",
+                    s.id
+                ),
+            });
+        }
+    }
+
+    report.fit = Some(FitSummary {
+        source: fit.source.clone(),
+        median_residual_rms_counts: median_rms,
+    });
+}
+
+fn grade(value: f64, warn: f64, fail: f64) -> Severity {
+    if value > fail {
+        Severity::Fail
+    } else if value > warn {
+        Severity::Warn
+    } else {
+        Severity::Ok
+    }
+}

@@ -1,0 +1,736 @@
+//! Sensor health (issue 5): find broken, noisy or wrongly mounted sensors, and misplaced
+//! poses, before trusting a calibration.
+//!
+//! [`assess`] builds a [`HealthReport`] from a capture set and, optionally, a fitted array
+//! ([`Fit`]). Capture-based checks need only the captures and the nominal rig; fit-based
+//! checks (gain, axes, residual, pose outliers) need a fitted [`ArrayModel`].
+//!
+//! Every [`Finding`] has a [`Severity`] and one plain sentence saying what it means and what to
+//! do. The thresholds are in [`Thresholds`], each documented with the reason for its value.
+//! [`HealthReport::suggested_exclusions`] turns the failed findings into what to leave out of
+//! the fit and of localization.
+//!
+//! Pose indices count from 0 over the non-baseline captures in file order (as
+//! [`CaptureSet::poses`] yields them), so `test` captures are indexed too.
+
+mod checks;
+mod fit;
+
+use serde::Serialize;
+
+use crate::captures::CaptureSet;
+use crate::model::ArrayModel;
+use crate::physics::MagnetPose;
+use crate::protocol::StepKind;
+use crate::rig::Rig;
+
+#[derive(Debug, thiserror::Error)]
+pub enum HealthError {
+    #[error("the captures have {captures} sensors but the rig {rig_name} has {rig}")]
+    SensorCountMismatch {
+        rig_name: String,
+        rig: usize,
+        captures: usize,
+    },
+    #[error("capture {index} (0-based, baselines included) has {got} {what} values, expected {expected}")]
+    CaptureLength {
+        index: usize,
+        what: &'static str,
+        got: usize,
+        expected: usize,
+    },
+    #[error("the fitted array has {got} sensors, the rig {expected}")]
+    FitSensorCount { got: usize, expected: usize },
+}
+
+/// How bad a finding is; ordered, so the worst of several is their maximum.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Severity {
+    Ok,
+    Warn,
+    Fail,
+}
+
+impl Severity {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Severity::Ok => "ok",
+            Severity::Warn => "warn",
+            Severity::Fail => "fail",
+        }
+    }
+}
+
+/// What a sensor finding is about (the JSON `kind`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FindingKind {
+    /// No response to the magnet across the poses.
+    Dead,
+    /// A constant reading (zero spread, identical means).
+    Stuck,
+    /// More noise at rest than a healthy sensor's 1–2 counts.
+    Noisy,
+    /// Readings at or near an ADC rail.
+    Saturated,
+    /// Baseline far from the nominal zero-field counts.
+    Offset,
+    /// Fitted gain far from nominal.
+    Gain,
+    /// Fitted axis direction far from nominal.
+    Axes,
+    /// Calibration residual far above the array's median.
+    Residual,
+}
+
+impl FindingKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FindingKind::Dead => "dead",
+            FindingKind::Stuck => "stuck",
+            FindingKind::Noisy => "noisy",
+            FindingKind::Saturated => "saturated",
+            FindingKind::Offset => "offset",
+            FindingKind::Gain => "gain",
+            FindingKind::Axes => "axes",
+            FindingKind::Residual => "residual",
+        }
+    }
+
+    /// Whether the finding comes from the fit (as opposed to the captures alone).
+    pub fn is_fit_based(self) -> bool {
+        matches!(
+            self,
+            FindingKind::Gain | FindingKind::Axes | FindingKind::Residual
+        )
+    }
+}
+
+/// A sensor axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Axis {
+    X,
+    Y,
+    Z,
+}
+
+impl Axis {
+    pub const ALL: [Axis; 3] = [Axis::X, Axis::Y, Axis::Z];
+
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    pub fn from_index(i: usize) -> Option<Axis> {
+        Axis::ALL.get(i).copied()
+    }
+
+    pub fn as_str(self) -> &'static str {
+        ["x", "y", "z"][self.index()]
+    }
+}
+
+/// One thing found about a sensor or one of its axes.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Finding {
+    pub kind: FindingKind,
+    /// The axis concerned; `None` for the whole sensor.
+    pub axis: Option<Axis>,
+    pub severity: Severity,
+    /// The measured quantity behind the finding; its unit depends on `kind`:
+    /// noisy: counts rms; stuck: the constant counts; dead: measured / nominal signal range;
+    /// saturated: smallest distance of a capture mean to a rail, counts; offset: baseline −
+    /// zero-field counts; gain: fitted / nominal gain; axes: degrees from nominal;
+    /// residual: the sensor's normalised residual / the array median.
+    pub value: Option<f64>,
+    pub message: String,
+}
+
+/// Per-axis numbers behind the capture and fit checks (`None`: not measurable here).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct ChannelMetrics {
+    /// Standard deviation over frames at rest (baseline if recorded, else the median over
+    /// captures), counts.
+    pub noise_counts: Option<f64>,
+    /// Mean baseline reading, counts.
+    pub baseline_counts: Option<f64>,
+    /// Baseline − nominal zero-field counts.
+    pub offset_counts: Option<f64>,
+    /// Max − min of the capture means over the captures with a magnet pose, counts.
+    pub signal_range_counts: Option<f64>,
+    /// The same range predicted by the nominal model at the nominal poses, counts.
+    pub predicted_range_counts: Option<f64>,
+    /// `signal_range_counts / predicted_range_counts` (1 = responds as designed).
+    pub response_ratio: Option<f64>,
+    /// Smallest distance of any capture mean to an ADC rail, counts.
+    pub headroom_counts: Option<f64>,
+    /// Captures whose reading touches a rail (clipped frames).
+    pub clipped_captures: usize,
+    /// Fitted gain along this axis / nominal counts per tesla.
+    pub gain_ratio: Option<f64>,
+    /// Angle between the fitted and the nominal axis direction, degrees.
+    pub axis_error_deg: Option<f64>,
+}
+
+/// Whole-sensor numbers from the fit.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct SensorFitMetrics {
+    /// Whether the fit estimated this sensor (false: excluded, nominal values kept).
+    pub fitted: bool,
+    /// RMS of (measured − predicted) signal over the used calibration poses and axes, counts.
+    pub residual_rms_counts: Option<f64>,
+    /// The residual normalised by what noise and the platform tolerance explain, over the
+    /// median of the same over fitted sensors (1 = typical).
+    pub residual_ratio: Option<f64>,
+    /// Distance of the fitted from the nominal position, mm.
+    pub position_shift_mm: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SensorHealth {
+    pub id: u32,
+    /// Index in the rig (and in the captures' channel order: channels 3·index … 3·index+2).
+    #[serde(skip)]
+    pub index: usize,
+    /// The worst severity of the findings; `Ok` without findings.
+    pub status: Severity,
+    pub findings: Vec<Finding>,
+    pub channels: [ChannelMetrics; 3],
+    pub fit: Option<SensorFitMetrics>,
+}
+
+impl SensorHealth {
+    /// The findings about one axis (not those about the whole sensor).
+    pub fn axis_findings(&self, axis: Axis) -> impl Iterator<Item = &Finding> {
+        self.findings.iter().filter(move |f| f.axis == Some(axis))
+    }
+
+    pub fn has(&self, kind: FindingKind, axis: Option<Axis>, severity: Severity) -> bool {
+        self.findings
+            .iter()
+            .any(|f| f.kind == kind && f.axis == axis && f.severity >= severity)
+    }
+
+    /// The worst severity of the findings of `kind`, if any.
+    pub fn worst(&self, kind: FindingKind) -> Option<Severity> {
+        self.findings
+            .iter()
+            .filter(|f| f.kind == kind)
+            .map(|f| f.severity)
+            .max()
+    }
+
+    /// One number per sensor for a sortable table (see [`Metric`]).
+    pub fn metric(&self, metric: Metric) -> Option<f64> {
+        let over = |f: &dyn Fn(&ChannelMetrics) -> Option<f64>, max: bool| {
+            let vals = self.channels.iter().filter_map(f);
+            if max {
+                vals.reduce(f64::max)
+            } else {
+                vals.reduce(f64::min)
+            }
+        };
+        match metric {
+            Metric::Status => Some(self.status as u8 as f64),
+            Metric::NoiseCounts => over(&|c| c.noise_counts, true),
+            Metric::OffsetCounts => over(&|c| c.offset_counts.map(f64::abs), true),
+            Metric::ResponseRatio => over(&|c| c.response_ratio, false),
+            Metric::HeadroomCounts => over(&|c| c.headroom_counts, false),
+            Metric::GainErrorPercent => over(&|c| c.gain_ratio.map(|g| 100.0 * (g - 1.0).abs()), true),
+            Metric::AxisErrorDeg => over(&|c| c.axis_error_deg, true),
+            Metric::ResidualRmsCounts => self.fit.and_then(|f| f.residual_rms_counts),
+            Metric::ResidualRatio => self.fit.and_then(|f| f.residual_ratio),
+            Metric::PositionShiftMm => self.fit.and_then(|f| f.position_shift_mm),
+        }
+    }
+}
+
+/// Per-sensor numbers a table can sort by. Each is the worst over the sensor's axes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Metric {
+    /// 0 ok, 1 warn, 2 fail.
+    Status,
+    /// Largest noise of the three axes.
+    NoiseCounts,
+    /// Largest |baseline − zero-field| of the three axes.
+    OffsetCounts,
+    /// Smallest response ratio of the three axes.
+    ResponseRatio,
+    /// Smallest headroom to a rail of the three axes.
+    HeadroomCounts,
+    /// Largest |fitted / nominal gain − 1| of the three axes, in percent.
+    GainErrorPercent,
+    /// Largest fitted-axis error of the three axes.
+    AxisErrorDeg,
+    ResidualRmsCounts,
+    ResidualRatio,
+    PositionShiftMm,
+}
+
+impl Metric {
+    pub const ALL: [Metric; 10] = [
+        Metric::Status,
+        Metric::NoiseCounts,
+        Metric::OffsetCounts,
+        Metric::ResponseRatio,
+        Metric::HeadroomCounts,
+        Metric::GainErrorPercent,
+        Metric::AxisErrorDeg,
+        Metric::ResidualRmsCounts,
+        Metric::ResidualRatio,
+        Metric::PositionShiftMm,
+    ];
+
+    /// Column title, with the unit.
+    pub fn label(self) -> &'static str {
+        match self {
+            Metric::Status => "status",
+            Metric::NoiseCounts => "noise (counts)",
+            Metric::OffsetCounts => "|offset| (counts)",
+            Metric::ResponseRatio => "response (× nominal)",
+            Metric::HeadroomCounts => "headroom (counts)",
+            Metric::GainErrorPercent => "gain error (%)",
+            Metric::AxisErrorDeg => "axis error (°)",
+            Metric::ResidualRmsCounts => "residual (counts rms)",
+            Metric::ResidualRatio => "residual (× median)",
+            Metric::PositionShiftMm => "position shift (mm)",
+        }
+    }
+}
+
+/// The check of one non-baseline capture.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PoseHealth {
+    /// Index over the non-baseline captures in file order, from 0.
+    pub index: usize,
+    /// Index into `CaptureSet::captures` (baselines counted).
+    #[serde(skip)]
+    pub capture_index: usize,
+    /// `pose` (calibration) or `test` (held out).
+    #[serde(rename = "capture")]
+    pub capture_kind: StepKind,
+    #[serde(skip)]
+    pub pose: Option<MagnetPose>,
+    pub status: Severity,
+    /// Always `"outlier"`: the pose check is whether its residual stands out.
+    pub kind: &'static str,
+    /// The pose's normalised residual / the median over poses (`None`: not checked).
+    pub value: Option<f64>,
+    /// RMS of (measured − predicted) signal over the used channels, counts.
+    pub residual_rms_counts: Option<f64>,
+    /// Where the magnet seems to have been, relative to the nominal pose, mm.
+    pub apparent_shift_mm: Option<f64>,
+    /// The angle between the apparent and the nominal magnet direction, degrees.
+    pub apparent_tilt_deg: Option<f64>,
+    /// Whether recapturing this pose is advised.
+    pub recapture: bool,
+    pub message: String,
+}
+
+/// A fitted array to check the captures against.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fit {
+    pub model: ArrayModel,
+    /// Sensor ids the fit did not estimate (they keep nominal values).
+    pub unfitted_sensors: Vec<u32>,
+    /// Where the fit comes from, for the report ("default fit (joint)", "bundle x.toml").
+    pub source: String,
+}
+
+/// The numbers that decide warn and fail. Defaults and why:
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Thresholds {
+    /// Noise above which a channel is flagged: a healthy HMC1043 chain shows 1–2 counts rms
+    /// (SPEC §1), so 3 is unusual and 6 (3–6× healthy) degrades every fix near the sensor.
+    pub noise_warn_counts: f64,
+    pub noise_fail_counts: f64,
+    /// Measured / nominal signal range across poses below which a channel is flagged as not
+    /// responding. Healthy channels stay within ~0.6–1.6 (gains ±25 %, positions ±6 mm, axes
+    /// a few degrees); a dead axis shows only noise (≪ 0.05).
+    pub response_warn_ratio: f64,
+    pub response_fail_ratio: f64,
+    /// Below this predicted range (counts) the dead check cannot tell (magnet too far).
+    pub min_predicted_range_counts: f64,
+    /// A capture mean this close to a rail (counts; widened to 3 σ of the capture's spread)
+    /// means clipped frames.
+    pub rail_margin_counts: f64,
+    /// Headroom (counts) under which a channel is warned about: 600 counts ≈ 10 µT, less than
+    /// the field of the magnet at 15 cm.
+    pub headroom_warn_counts: f64,
+    /// |baseline − zero-field| above which the offset is flagged. The Earth's field alone is
+    /// up to ±50 µT × 60.8 counts/µT ≈ 3040 counts on one axis, plus tens of counts of ADC
+    /// offset and a few µT of local distortion, so 4000 (≈ 66 µT) is more than a healthy
+    /// channel shows and 8000 (≈ 130 µT) cannot be the background.
+    pub offset_warn_counts: f64,
+    pub offset_fail_counts: f64,
+    /// |fitted / nominal gain − 1| above which a gain is flagged. Units vary ±10 % (SPEC §1);
+    /// beyond 30 % (issue 5) something is wrong; beyond 60 % the bridge or amplifier is broken.
+    pub gain_warn_fraction: f64,
+    pub gain_fail_fraction: f64,
+    /// Fitted-axis angle from nominal above which an axis is flagged: mounting errors are a few
+    /// degrees, 10° (issue 5) is a bent mount, 30° is a wrong mount (backwards, swapped axes).
+    pub axis_warn_deg: f64,
+    pub axis_fail_deg: f64,
+    /// A sensor's residual rms above this multiple of the array median is flagged.
+    pub residual_warn_ratio: f64,
+    pub residual_fail_ratio: f64,
+    /// A pose's normalised residual above this multiple of the median over poses is flagged
+    /// (and recapture advised).
+    pub pose_warn_ratio: f64,
+    pub pose_fail_ratio: f64,
+    /// Platform tolerance used to normalise pose residuals (SPEC §5: ~0.5 mm, 0.5°).
+    pub placement_sigma_m: f64,
+    pub placement_sigma_rad: f64,
+}
+
+impl Default for Thresholds {
+    fn default() -> Self {
+        Self {
+            noise_warn_counts: 3.0,
+            noise_fail_counts: 6.0,
+            response_warn_ratio: 0.3,
+            response_fail_ratio: 0.1,
+            min_predicted_range_counts: 50.0,
+            rail_margin_counts: 10.0,
+            headroom_warn_counts: 600.0,
+            offset_warn_counts: 4000.0,
+            offset_fail_counts: 8000.0,
+            gain_warn_fraction: 0.30,
+            gain_fail_fraction: 0.60,
+            axis_warn_deg: 10.0,
+            axis_fail_deg: 30.0,
+            residual_warn_ratio: 3.0,
+            residual_fail_ratio: 6.0,
+            pose_warn_ratio: 3.0,
+            pose_fail_ratio: 6.0,
+            placement_sigma_m: 0.0005,
+            placement_sigma_rad: 0.5f64.to_radians(),
+        }
+    }
+}
+
+/// What a fit of the report used.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FitSummary {
+    pub source: String,
+    /// Median sensor residual rms over fitted sensors, counts.
+    pub median_residual_rms_counts: Option<f64>,
+}
+
+/// The health of a whole array and session.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct HealthReport {
+    pub sensors: Vec<SensorHealth>,
+    pub poses: Vec<PoseHealth>,
+    /// The fit the fit-based findings come from; `None`: capture checks only.
+    pub fit: Option<FitSummary>,
+    /// Things the reader should know (checks skipped and why, what the fit excluded).
+    pub notes: Vec<String>,
+    #[serde(skip)]
+    pub thresholds: Thresholds,
+}
+
+/// Something to leave out of the fit and of localization.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[serde(tag = "type", rename_all = "lowercase")]
+pub enum ExclusionTarget {
+    Sensor {
+        id: u32,
+    },
+    /// Channel index, 3 · sensor index + axis.
+    Channel {
+        index: usize,
+    },
+    /// Pose index as in the report (non-baseline captures in file order).
+    Pose {
+        index: usize,
+    },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SuggestedExclusion {
+    pub target: ExclusionTarget,
+    pub reason: String,
+}
+
+/// Exclusions derived from failed findings, each with its reason.
+#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+pub struct SuggestedExclusions {
+    pub items: Vec<SuggestedExclusion>,
+}
+
+impl SuggestedExclusions {
+    pub fn is_empty(&self) -> bool {
+        self.items.is_empty()
+    }
+
+    pub fn sensor_ids(&self) -> Vec<u32> {
+        self.items
+            .iter()
+            .filter_map(|e| match e.target {
+                ExclusionTarget::Sensor { id } => Some(id),
+                _ => None,
+            })
+            .collect()
+    }
+
+    pub fn channels(&self) -> Vec<usize> {
+        self.items
+            .iter()
+            .filter_map(|e| match e.target {
+                ExclusionTarget::Channel { index } => Some(index),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Pose indices as in the report.
+    pub fn pose_indices(&self) -> Vec<usize> {
+        self.items
+            .iter()
+            .filter_map(|e| match e.target {
+                ExclusionTarget::Pose { index } => Some(index),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// The excluded poses as indices among the `pose`-kind captures only (what a calibration
+    /// input counts); excluded `test` captures have no such index and are dropped.
+    pub fn calibration_pose_indices(&self, captures: &CaptureSet) -> Vec<usize> {
+        let map = calibration_pose_index_map(captures);
+        self.pose_indices()
+            .into_iter()
+            .filter_map(|i| map.get(i).copied().flatten())
+            .collect()
+    }
+
+    /// Channels a localization must ignore: the excluded channels plus every channel of an
+    /// excluded sensor, given the rig's sensor order.
+    pub fn all_channels(&self, rig: &Rig) -> Vec<usize> {
+        let mut out = self.channels();
+        for id in self.sensor_ids() {
+            if let Some(i) = rig.sensor_index(id) {
+                out.extend(3 * i..3 * i + 3);
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+}
+
+/// For each report pose index, its index among the `pose`-kind captures (None for `test`).
+pub fn calibration_pose_index_map(captures: &CaptureSet) -> Vec<Option<usize>> {
+    let mut next = 0usize;
+    captures
+        .poses()
+        .map(|c| {
+            (c.kind == StepKind::Pose).then(|| {
+                next += 1;
+                next - 1
+            })
+        })
+        .collect()
+}
+
+impl HealthReport {
+    /// The worst status over sensors and poses.
+    pub fn status(&self) -> Severity {
+        self.sensors
+            .iter()
+            .map(|s| s.status)
+            .chain(self.poses.iter().map(|p| p.status))
+            .max()
+            .unwrap_or(Severity::Ok)
+    }
+
+    pub fn sensor(&self, id: u32) -> Option<&SensorHealth> {
+        self.sensors.iter().find(|s| s.id == id)
+    }
+
+    pub fn pose(&self, index: usize) -> Option<&PoseHealth> {
+        self.poses.get(index)
+    }
+
+    /// Number of sensors and poses at each severity: (ok, warn, fail).
+    pub fn counts(&self) -> ((usize, usize, usize), (usize, usize, usize)) {
+        let count = |it: &mut dyn Iterator<Item = Severity>| {
+            let mut c = (0, 0, 0);
+            for s in it {
+                match s {
+                    Severity::Ok => c.0 += 1,
+                    Severity::Warn => c.1 += 1,
+                    Severity::Fail => c.2 += 1,
+                }
+            }
+            c
+        };
+        (
+            count(&mut self.sensors.iter().map(|s| s.status)),
+            count(&mut self.poses.iter().map(|p| p.status)),
+        )
+    }
+
+    /// What to exclude from the fit and localization: every sensor with a failed finding about
+    /// the whole sensor or about two or more axes; otherwise every failed axis as a channel;
+    /// every failed pose. The reason is the finding's sentence.
+    pub fn suggested_exclusions(&self) -> SuggestedExclusions {
+        let mut items = Vec::new();
+        for s in &self.sensors {
+            let fails: Vec<&Finding> = s
+                .findings
+                .iter()
+                .filter(|f| f.severity == Severity::Fail)
+                .collect();
+            if fails.is_empty() {
+                continue;
+            }
+            let mut axes: Vec<Axis> = fails.iter().filter_map(|f| f.axis).collect();
+            axes.sort_unstable();
+            axes.dedup();
+            let whole = fails.iter().any(|f| f.axis.is_none()) || axes.len() >= 2;
+            if whole {
+                let reason = fails
+                    .iter()
+                    .map(|f| f.message.as_str())
+                    .collect::<Vec<_>>()
+                    .join(" ");
+                items.push(SuggestedExclusion {
+                    target: ExclusionTarget::Sensor { id: s.id },
+                    reason,
+                });
+            } else {
+                for axis in axes {
+                    let reason = fails
+                        .iter()
+                        .filter(|f| f.axis == Some(axis))
+                        .map(|f| f.message.as_str())
+                        .collect::<Vec<_>>()
+                        .join(" ");
+                    items.push(SuggestedExclusion {
+                        target: ExclusionTarget::Channel {
+                            index: 3 * s.index + axis.index(),
+                        },
+                        reason,
+                    });
+                }
+            }
+        }
+        for p in &self.poses {
+            if p.status == Severity::Fail {
+                items.push(SuggestedExclusion {
+                    target: ExclusionTarget::Pose { index: p.index },
+                    reason: p.message.clone(),
+                });
+            }
+        }
+        SuggestedExclusions { items }
+    }
+
+    /// The JSON document of `magcal health --json` (issue 5's schema, plus metrics, notes and
+    /// the suggested exclusions).
+    pub fn to_json(&self) -> serde_json::Value {
+        let mut value = serde_json::to_value(self).unwrap_or(serde_json::Value::Null);
+        if let serde_json::Value::Object(map) = &mut value {
+            map.insert(
+                "status".into(),
+                serde_json::Value::String(self.status().as_str().into()),
+            );
+            map.insert(
+                "exclusions".into(),
+                serde_json::to_value(self.suggested_exclusions().items)
+                    .unwrap_or(serde_json::Value::Null),
+            );
+        }
+        value
+    }
+}
+
+/// Checks the captures (and the fit, when given) of an array described by `rig`.
+pub fn assess(
+    rig: &Rig,
+    captures: &CaptureSet,
+    fit: Option<&Fit>,
+    thresholds: &Thresholds,
+) -> Result<HealthReport, HealthError> {
+    validate(rig, captures)?;
+    let mut report = checks::capture_report(rig, captures, thresholds);
+    if let Some(fit) = fit {
+        if fit.model.sensors.len() != rig.sensor_count() {
+            return Err(HealthError::FitSensorCount {
+                got: fit.model.sensors.len(),
+                expected: rig.sensor_count(),
+            });
+        }
+        fit::add_fit_findings(&mut report, rig, captures, fit, thresholds);
+    } else {
+        for p in &mut report.poses {
+            p.message = "Not checked: the pose check needs a fitted array.".into();
+        }
+        report
+            .notes
+            .push("No fit: gain, axes, residual and pose checks were not run.".into());
+    }
+    for s in &mut report.sensors {
+        s.status = s
+            .findings
+            .iter()
+            .map(|f| f.severity)
+            .max()
+            .unwrap_or(Severity::Ok);
+    }
+    Ok(report)
+}
+
+fn validate(rig: &Rig, captures: &CaptureSet) -> Result<(), HealthError> {
+    let n = rig.sensor_count();
+    if captures.sensor_count != n {
+        return Err(HealthError::SensorCountMismatch {
+            rig_name: rig.name.clone(),
+            rig: n,
+            captures: captures.sensor_count,
+        });
+    }
+    for (index, c) in captures.captures.iter().enumerate() {
+        if c.mean_counts.len() != 3 * n {
+            return Err(HealthError::CaptureLength {
+                index,
+                what: "mean",
+                got: c.mean_counts.len(),
+                expected: 3 * n,
+            });
+        }
+        if let Some(s) = &c.std_counts
+            && s.len() != 3 * n
+        {
+            return Err(HealthError::CaptureLength {
+                index,
+                what: "std",
+                got: s.len(),
+                expected: 3 * n,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// `s05 y` style name of a channel of a sensor id.
+pub(crate) fn channel_label(id: u32, axis: Axis) -> String {
+    format!("Sensor {id} {}", axis.as_str())
+}
+
+pub(crate) fn median(values: &mut [f64]) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    Some(if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    })
+}
