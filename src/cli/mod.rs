@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod input;
 pub mod simulate;
 
 #[derive(Debug, Parser)]

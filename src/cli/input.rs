@@ -1,0 +1,69 @@
+//! Resolving a command's INPUT: a session folder or a captures CSV written by another tool.
+
+use std::path::Path;
+
+use anyhow::{Context, bail};
+
+use crate::captures::CaptureSet;
+use crate::rig::Rig;
+use crate::session::Session;
+
+/// What a command works on: the rig and the captures.
+pub struct Input {
+    pub rig: Rig,
+    pub captures: CaptureSet,
+    /// Set when INPUT was a session folder.
+    pub session: Option<Session>,
+    /// What INPUT was, for messages.
+    pub description: String,
+}
+
+/// Loads a session folder (its own rig unless `--rig` overrides it, its effective captures:
+/// the latest capture of every step) or a captures CSV (with `--rig` or the built-in rig).
+pub fn load(input: &Path, rig_override: Option<&Path>) -> anyhow::Result<Input> {
+    if input.is_dir() {
+        let session = Session::open(input)
+            .with_context(|| format!("opening session {}", input.display()))?;
+        for w in &session.warnings {
+            eprintln!("magcal: warning: {w}");
+        }
+        let rig = match rig_override {
+            Some(p) => Rig::load_or_default(Some(p))?,
+            None => session.rig.clone(),
+        };
+        let captures = session.effective_captures();
+        check_sensor_count(&rig, &captures, input)?;
+        Ok(Input {
+            rig,
+            captures,
+            description: format!("session {}", input.display()),
+            session: Some(session),
+        })
+    } else {
+        if !input.exists() {
+            bail!("{}: no such file or folder", input.display());
+        }
+        let captures = CaptureSet::load_csv(input)?;
+        let rig = Rig::load_or_default(rig_override)?;
+        check_sensor_count(&rig, &captures, input)?;
+        Ok(Input {
+            rig,
+            captures,
+            description: format!("captures {}", input.display()),
+            session: None,
+        })
+    }
+}
+
+fn check_sensor_count(rig: &Rig, captures: &CaptureSet, input: &Path) -> anyhow::Result<()> {
+    if captures.sensor_count != rig.sensor_count() {
+        bail!(
+            "{}: {} sensors in the captures but rig `{}` has {} (pass the matching --rig)",
+            input.display(),
+            captures.sensor_count,
+            rig.name,
+            rig.sensor_count()
+        );
+    }
+    Ok(())
+}
