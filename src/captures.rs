@@ -374,7 +374,7 @@ pub fn channel_name(channel: usize) -> String {
 fn parse_sensor_column(name: &str) -> Option<(usize, usize, bool)> {
     let rest = name.strip_prefix('s')?;
     let (id, rest) = rest.split_once('_')?;
-    let id: usize = id.parse().ok().filter(|&i| i >= 1 && i <= 999)?;
+    let id: usize = id.parse().ok().filter(|i| (1..=999).contains(i))?;
     let (axis, is_std) = match rest {
         "x" => (0, false),
         "y" => (1, false),

@@ -157,7 +157,7 @@ mod tests {
         let d = direction_from_angles(0.3, 1.2);
         assert!((d.norm() - 1.0).abs() < 1e-12);
         assert!((direction_from_angles(0.0, 0.7) - Vector3::y()).norm() < 1e-12);
-        let tiny = 1e-6;
+        let tiny: f64 = 1e-6;
         let a = Vector3::x();
         let b = Vector3::new(tiny.cos(), tiny.sin(), 0.0);
         assert!((angle_between(&a, &b) - tiny).abs() < 1e-12);

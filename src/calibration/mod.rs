@@ -1,0 +1,721 @@
+//! Calibration of the array from baseline-subtracted captures at known magnet poses.
+//!
+//! # Model
+//!
+//! Per sensor, raw counts (sensor axes) = `offset + G · B_world(position)`, with `G` the
+//! effective gain matrix in counts per tesla and `offset` the baseline capture (ADC offset plus
+//! the Earth's field). The magnet's moment is fixed to the rig's (`moment_am2`): the data only
+//! fix the product of the moment and the gains, so a different moment would just rescale `G`.
+//!
+//! # Normalisation (k and M)
+//!
+//! The paper writes `B = M · diag(1/k) · V` with `V` the counts rotated into world axes by the
+//! nominal axes `A` (rows: sensor axes in world), i.e. `V = Aᵀ · V'`. Hence the world-frame gain
+//! `W = Aᵀ · G = diag(k) · M⁻¹`. That product has 9 degrees of freedom, not 12, so we fix the
+//! rows of `M⁻¹` to unit length: `k_i = |row_i(W)|` and `M = (diag(1/k) · W)⁻¹`. The nominal rig
+//! gives `k = counts_per_tesla` on every axis and `M = I`. `G` is the unambiguous quantity;
+//! `k` and `M` are reported for comparison with the paper's figures 12–16.
+//!
+//! # Methods
+//!
+//! - [`Method::Joint`] (default): per sensor, one Levenberg–Marquardt fit over position (3) and
+//!   the full `G` (9), started at the nominal values ([`joint`]).
+//! - [`Method::Paper`]: the alternating scheme of SPEC §6 — `k` in closed form, position by LM,
+//!   `M` by linear least squares — for a fixed number of iterations ([`paper`]).
+//!
+//! Excluded sensors are not fitted (they keep their nominal values and all three channels are
+//! marked excluded in the resulting [`ArrayModel`]); excluded channels are left out of every
+//! residual; excluded poses are not used.
+//!
+//! Costs are sums of squared residuals in counts², residual = model − measured signal.
+
+pub mod joint;
+pub mod paper;
+
+use std::ops::ControlFlow;
+
+use nalgebra::{Matrix3, Vector3};
+use sha2::{Digest, Sha256};
+
+use crate::captures::CaptureSet;
+use crate::model::{ArrayModel, SensorModel};
+use crate::physics::{self, MagnetPose};
+use crate::protocol::StepKind;
+use crate::rig::Rig;
+
+/// Fewest usable poses for a fit (12 unknowns per sensor, 3 residuals per pose).
+pub const MIN_POSES: usize = 5;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrationError {
+    #[error("no baseline capture (a capture with the magnet removed is required)")]
+    NoBaseline,
+    #[error("the captures have {captures} sensors but the rig {rig_name} has {rig}")]
+    SensorCountMismatch {
+        rig_name: String,
+        rig: usize,
+        captures: usize,
+    },
+    #[error("pose capture {index} (0-based among pose rows) has no magnet pose")]
+    PoseMissing { index: usize },
+    #[error("{field}: {message}")]
+    Invalid { field: String, message: String },
+    #[error("only {got} usable calibration poses; at least {needed} are needed")]
+    NotEnoughPoses { got: usize, needed: usize },
+    #[error("excluded sensor id {0} is not in the rig")]
+    UnknownSensor(u32),
+    #[error("calibration cancelled")]
+    Cancelled,
+}
+
+/// One calibration pose: the nominal magnet pose and the raw mean counts captured there.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseObservation {
+    pub pose: MagnetPose,
+    /// Raw mean counts, 3 per sensor in SPEC order (not baseline-subtracted).
+    pub raw_counts: Vec<f64>,
+    /// Per-channel standard deviation over the captured frames, when recorded.
+    pub std_counts: Option<Vec<f64>>,
+}
+
+/// Everything a calibration needs, independent of where it came from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationInput {
+    pub nominal: Rig,
+    pub moment_am2: f64,
+    /// Raw counts with the magnet removed, 3 per sensor.
+    pub baseline_counts: Vec<f64>,
+    pub poses: Vec<PoseObservation>,
+    /// Channels (3 · sensor index + axis) to leave out of every residual.
+    pub excluded_channels: Vec<usize>,
+    /// Sensor ids not to fit.
+    pub excluded_sensors: Vec<u32>,
+    /// Indices into `poses` not to use.
+    pub excluded_poses: Vec<usize>,
+}
+
+impl CalibrationInput {
+    /// Builds the input from a capture set: the mean baseline, and the `pose` rows (the `test`
+    /// rows are held out for evaluation and ignored here).
+    pub fn from_captures(rig: &Rig, captures: &CaptureSet) -> Result<Self, CalibrationError> {
+        if captures.sensor_count != rig.sensor_count() {
+            return Err(CalibrationError::SensorCountMismatch {
+                rig_name: rig.name.clone(),
+                rig: rig.sensor_count(),
+                captures: captures.sensor_count,
+            });
+        }
+        let baseline_counts = captures
+            .baseline_counts()
+            .ok_or(CalibrationError::NoBaseline)?;
+        let mut poses = Vec::new();
+        for (index, c) in captures
+            .captures
+            .iter()
+            .filter(|c| c.kind == StepKind::Pose)
+            .enumerate()
+        {
+            let pose = c.pose.ok_or(CalibrationError::PoseMissing { index })?;
+            poses.push(PoseObservation {
+                pose,
+                raw_counts: c.mean_counts.clone(),
+                std_counts: c.std_counts.clone(),
+            });
+        }
+        let input = CalibrationInput {
+            nominal: rig.clone(),
+            moment_am2: rig.magnet.moment_am2,
+            baseline_counts,
+            poses,
+            excluded_channels: Vec::new(),
+            excluded_sensors: Vec::new(),
+            excluded_poses: Vec::new(),
+        };
+        input.validate()?;
+        Ok(input)
+    }
+
+    pub fn channel_count(&self) -> usize {
+        self.nominal.channel_count()
+    }
+
+    /// Checks shapes, finiteness and the exclusion lists.
+    pub fn validate(&self) -> Result<(), CalibrationError> {
+        let n = self.channel_count();
+        let invalid = |field: String, message: String| CalibrationError::Invalid { field, message };
+        if !self.moment_am2.is_finite() || self.moment_am2 <= 0.0 {
+            return Err(invalid(
+                "moment_am2".into(),
+                format!("must be a positive number, got {}", self.moment_am2),
+            ));
+        }
+        check_counts("baseline_counts", &self.baseline_counts, n)?;
+        for (i, p) in self.poses.iter().enumerate() {
+            check_counts(&format!("poses[{i}].raw_counts"), &p.raw_counts, n)?;
+            if let Some(s) = &p.std_counts {
+                check_counts(&format!("poses[{i}].std_counts"), s, n)?;
+            }
+            let finite = p.pose.position_m.iter().all(|v| v.is_finite())
+                && p.pose.direction.iter().all(|v| v.is_finite());
+            if !finite || (p.pose.direction.norm() - 1.0).abs() > 1e-6 {
+                return Err(invalid(
+                    format!("poses[{i}].pose"),
+                    "position must be finite and direction a unit vector".into(),
+                ));
+            }
+        }
+        if let Some(&c) = self.excluded_channels.iter().find(|&&c| c >= n) {
+            return Err(invalid(
+                "excluded_channels".into(),
+                format!("channel {c} is out of range (the rig has {n} channels)"),
+            ));
+        }
+        if let Some(&p) = self.excluded_poses.iter().find(|&&p| p >= self.poses.len()) {
+            return Err(invalid(
+                "excluded_poses".into(),
+                format!("pose {p} is out of range ({} poses)", self.poses.len()),
+            ));
+        }
+        for &id in &self.excluded_sensors {
+            if self.nominal.sensor_index(id).is_none() {
+                return Err(CalibrationError::UnknownSensor(id));
+            }
+        }
+        let usable = self.used_pose_indices().len();
+        if usable < MIN_POSES {
+            return Err(CalibrationError::NotEnoughPoses {
+                got: usable,
+                needed: MIN_POSES,
+            });
+        }
+        Ok(())
+    }
+
+    /// Indices of the poses the fit uses.
+    pub fn used_pose_indices(&self) -> Vec<usize> {
+        (0..self.poses.len())
+            .filter(|i| !self.excluded_poses.contains(i))
+            .collect()
+    }
+
+    pub fn is_sensor_excluded(&self, index: usize) -> bool {
+        self.excluded_sensors
+            .contains(&self.nominal.sensors[index].id)
+    }
+
+    /// SHA-256 (hex) of the data a fit depends on: moment, baseline, poses, counts, exclusions.
+    pub fn digest_hex(&self) -> String {
+        let mut h = Sha256::new();
+        h.update(b"magcal-calibration-input-v1");
+        h.update(self.nominal.name.as_bytes());
+        for s in &self.nominal.sensors {
+            h.update(s.id.to_le_bytes());
+            for v in s.position_m.iter().chain(s.axes.iter()) {
+                h.update(v.to_le_bytes());
+            }
+        }
+        h.update(self.moment_am2.to_le_bytes());
+        for v in &self.baseline_counts {
+            h.update(v.to_le_bytes());
+        }
+        for p in &self.poses {
+            for v in p.pose.position_m.iter().chain(p.pose.direction.iter()) {
+                h.update(v.to_le_bytes());
+            }
+            for v in &p.raw_counts {
+                h.update(v.to_le_bytes());
+            }
+        }
+        for c in &self.excluded_channels {
+            h.update((*c as u64).to_le_bytes());
+        }
+        for s in &self.excluded_sensors {
+            h.update(s.to_le_bytes());
+        }
+        for p in &self.excluded_poses {
+            h.update((*p as u64).to_le_bytes());
+        }
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// The per-sensor data the solvers work on (excluded sensors left out).
+    pub(crate) fn sensor_problems(&self) -> Vec<SensorProblem> {
+        let used_poses = self.used_pose_indices();
+        let poses: Vec<MagnetPose> = used_poses.iter().map(|&p| self.poses[p].pose).collect();
+        self.nominal
+            .sensors
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| !self.is_sensor_excluded(*i))
+            .map(|(i, s)| {
+                let used = [0, 1, 2].map(|a| !self.excluded_channels.contains(&(3 * i + a)));
+                let signal_counts = used_poses
+                    .iter()
+                    .map(|&p| {
+                        let raw = &self.poses[p].raw_counts;
+                        Vector3::from_fn(|a, _| raw[3 * i + a] - self.baseline_counts[3 * i + a])
+                    })
+                    .collect();
+                SensorProblem {
+                    index: i,
+                    nominal_position_m: s.position_m,
+                    axes: s.axes,
+                    used,
+                    poses: poses.clone(),
+                    signal_counts,
+                }
+            })
+            .collect()
+    }
+}
+
+fn check_counts(field: &str, values: &[f64], n: usize) -> Result<(), CalibrationError> {
+    if values.len() != n {
+        return Err(CalibrationError::Invalid {
+            field: field.to_string(),
+            message: format!("has {} values, expected {n}", values.len()),
+        });
+    }
+    if let Some(c) = values.iter().position(|v| !v.is_finite()) {
+        return Err(CalibrationError::Invalid {
+            field: field.to_string(),
+            message: format!("channel {} is not finite", crate::captures::channel_name(c)),
+        });
+    }
+    Ok(())
+}
+
+/// One sensor's share of the data: its signal at every used pose.
+#[derive(Debug, Clone)]
+pub(crate) struct SensorProblem {
+    /// Index of the sensor in the rig.
+    pub index: usize,
+    pub nominal_position_m: Vector3<f64>,
+    /// Nominal axes (rows: sensor axes in world).
+    pub axes: Matrix3<f64>,
+    /// Which of the three channels enter the residuals.
+    pub used: [bool; 3],
+    pub poses: Vec<MagnetPose>,
+    /// Baseline-subtracted counts (sensor axes), one per entry of `poses`.
+    pub signal_counts: Vec<Vector3<f64>>,
+}
+
+impl SensorProblem {
+    pub fn used_channel_count(&self) -> usize {
+        self.used.iter().filter(|&&u| u).count()
+    }
+
+    pub fn residual_count(&self) -> usize {
+        self.used_channel_count() * self.poses.len()
+    }
+
+    /// Sum of squared residuals (counts²) over the used channels.
+    pub fn cost(&self, strength_tm3: f64, position_m: &Vector3<f64>, gain: &Matrix3<f64>) -> f64 {
+        self.poses
+            .iter()
+            .zip(&self.signal_counts)
+            .map(|(pose, v)| {
+                let r = gain * physics::field_t(strength_tm3, pose, position_m) - v;
+                (0..3)
+                    .filter(|&a| self.used[a])
+                    .map(|a| r[a] * r[a])
+                    .sum::<f64>()
+            })
+            .sum()
+    }
+}
+
+/// Which solver to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Method {
+    /// Per sensor one LM over position and the full gain matrix.
+    #[default]
+    Joint,
+    /// The paper's alternating scheme (SPEC §6).
+    Paper,
+}
+
+impl Method {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Method::Joint => "joint",
+            Method::Paper => "paper",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Method> {
+        match s {
+            "joint" => Some(Method::Joint),
+            "paper" => Some(Method::Paper),
+            _ => None,
+        }
+    }
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitOptions {
+    pub method: Method,
+    /// Iterations of the paper's scheme.
+    pub iterations: usize,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        Self {
+            method: Method::default(),
+            iterations: 200,
+        }
+    }
+}
+
+impl FitOptions {
+    pub fn with_method(method: Method) -> Self {
+        Self {
+            method,
+            ..Self::default()
+        }
+    }
+}
+
+/// A progress report; `Copy` so a worker can forward it over a channel cheaply.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitProgress {
+    pub method: Method,
+    /// Steps done so far (paper: iterations; joint: sensors fitted).
+    pub iteration: usize,
+    /// Steps in all.
+    pub total: usize,
+    /// Total cost (counts²) of the current estimate over the sensors fitted so far.
+    pub cost: f64,
+    /// RMS residual (counts) matching `cost`.
+    pub rms_counts: f64,
+}
+
+impl FitProgress {
+    pub fn fraction(&self) -> f64 {
+        if self.total == 0 {
+            1.0
+        } else {
+            self.iteration as f64 / self.total as f64
+        }
+    }
+}
+
+/// The paper's parameters of one sensor at one point of the fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SensorParams {
+    /// Sensitivities along the corrected world axes, counts per tesla.
+    pub k: Vector3<f64>,
+    pub position_m: Vector3<f64>,
+    /// Direction/misalignment matrix (paper eq. 9).
+    pub m: Matrix3<f64>,
+}
+
+impl SensorParams {
+    /// Decomposes a gain matrix under the module's normalisation.
+    pub fn from_gain(axes: &Matrix3<f64>, position_m: Vector3<f64>, gain: &Matrix3<f64>) -> Self {
+        let (k, m) = decompose_gain(axes, gain);
+        SensorParams { k, position_m, m }
+    }
+}
+
+/// One snapshot of the fit (the data behind the paper's figs. 12–16).
+#[derive(Debug, Clone, PartialEq)]
+pub struct IterationRecord {
+    pub iteration: usize,
+    /// Total cost (counts²) over all fitted sensors.
+    pub total_cost: f64,
+    /// One entry per fitted sensor, in the order of [`CalibrationResult::sensors`] that have
+    /// `fitted == true`.
+    pub sensors: Vec<SensorParams>,
+}
+
+/// The calibrated parameters of one sensor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SensorCalibration {
+    pub id: u32,
+    pub position_m: Vector3<f64>,
+    /// Sensitivities (counts per tesla) under the module's normalisation.
+    pub k: Vector3<f64>,
+    pub m: Matrix3<f64>,
+    /// counts = offset + G · B_world (rows: sensor axes).
+    pub gain_counts_per_tesla: Matrix3<f64>,
+    pub offset_counts: Vector3<f64>,
+    /// RMS of the used residuals at the solution (counts); 0 when not fitted.
+    pub residual_rms_counts: f64,
+    /// False for excluded sensors, which keep their nominal values.
+    pub fitted: bool,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationResult {
+    pub method: Method,
+    pub moment_am2: f64,
+    /// Every sensor of the rig, in rig order.
+    pub sensors: Vec<SensorCalibration>,
+    /// Channels the model must ignore (input exclusions and all channels of excluded sensors).
+    pub excluded_channels: Vec<usize>,
+    pub history: Vec<IterationRecord>,
+    /// Final total cost (counts²).
+    pub total_cost: f64,
+    /// Number of residuals behind `total_cost`.
+    pub residual_count: usize,
+}
+
+impl CalibrationResult {
+    /// RMS over all used residuals (counts).
+    pub fn rms_counts(&self) -> f64 {
+        rms(self.total_cost, self.residual_count)
+    }
+
+    /// The calibrated array as the localization and the simulator consume it.
+    pub fn array_model(&self) -> ArrayModel {
+        ArrayModel {
+            sensors: self
+                .sensors
+                .iter()
+                .map(|s| SensorModel {
+                    id: s.id,
+                    position_m: s.position_m,
+                    gain_counts_per_tesla: s.gain_counts_per_tesla,
+                    offset_counts: s.offset_counts,
+                })
+                .collect(),
+            moment_am2: self.moment_am2,
+            excluded_channels: self.excluded_channels.clone(),
+        }
+    }
+}
+
+pub(crate) fn rms(cost: f64, count: usize) -> f64 {
+    if count == 0 {
+        0.0
+    } else {
+        (cost / count as f64).sqrt()
+    }
+}
+
+/// `(k, M)` from a gain matrix `G` and the nominal axes `A`: `W = Aᵀ G = diag(k) M⁻¹`, rows of
+/// `M⁻¹` unit length. A singular `W` (a dead sensor) gives `M = I`.
+pub fn decompose_gain(axes: &Matrix3<f64>, gain: &Matrix3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
+    let w = axes.transpose() * gain;
+    let k = Vector3::from_fn(|i, _| w.row(i).norm());
+    let mut n = w;
+    for i in 0..3 {
+        if k[i] > 0.0 {
+            let row = w.row(i) / k[i];
+            n.set_row(i, &row);
+        }
+    }
+    let m = n.try_inverse().unwrap_or_else(Matrix3::identity);
+    (k, m)
+}
+
+/// `G = A · diag(k) · M⁻¹`, the inverse of [`decompose_gain`].
+pub fn compose_gain(axes: &Matrix3<f64>, k: &Vector3<f64>, m: &Matrix3<f64>) -> Matrix3<f64> {
+    let n = m.try_inverse().unwrap_or_else(Matrix3::identity);
+    axes * Matrix3::from_diagonal(k) * n
+}
+
+/// What a solver returns per fitted sensor.
+#[derive(Debug, Clone)]
+pub(crate) struct SensorFit {
+    pub index: usize,
+    pub position_m: Vector3<f64>,
+    pub gain: Matrix3<f64>,
+    pub cost: f64,
+    pub residual_count: usize,
+}
+
+/// Runs the chosen method. `progress` is called after every step; returning
+/// `ControlFlow::Break(())` cancels the fit with [`CalibrationError::Cancelled`].
+pub fn calibrate(
+    input: &CalibrationInput,
+    options: &FitOptions,
+    progress: &mut dyn FnMut(&FitProgress) -> ControlFlow<()>,
+) -> Result<CalibrationResult, CalibrationError> {
+    input.validate()?;
+    let problems = input.sensor_problems();
+    let strength = physics::dipole_strength_tm3(input.moment_am2);
+    let counts_per_tesla = input.nominal.adc.counts_per_tesla();
+    let (fits, history) = match options.method {
+        Method::Joint => joint::fit(&problems, strength, counts_per_tesla, progress)?,
+        Method::Paper => paper::fit(
+            &problems,
+            strength,
+            counts_per_tesla,
+            options.iterations,
+            progress,
+        )?,
+    };
+    Ok(assemble(input, options.method, &fits, history))
+}
+
+pub(crate) fn assemble(
+    input: &CalibrationInput,
+    method: Method,
+    fits: &[SensorFit],
+    history: Vec<IterationRecord>,
+) -> CalibrationResult {
+    let rig = &input.nominal;
+    let mut excluded_channels = input.excluded_channels.clone();
+    let sensors = rig
+        .sensors
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let offset_counts = Vector3::from_fn(|a, _| input.baseline_counts[3 * i + a]);
+            let fit = fits.iter().find(|f| f.index == i);
+            let (position_m, gain, rms_counts) = match fit {
+                Some(f) => (f.position_m, f.gain, rms(f.cost, f.residual_count)),
+                None => {
+                    excluded_channels.extend(3 * i..3 * i + 3);
+                    (s.position_m, rig.nominal_gain_counts_per_tesla(i), 0.0)
+                }
+            };
+            let (k, m) = decompose_gain(&s.axes, &gain);
+            SensorCalibration {
+                id: s.id,
+                position_m,
+                k,
+                m,
+                gain_counts_per_tesla: gain,
+                offset_counts,
+                residual_rms_counts: rms_counts,
+                fitted: fit.is_some(),
+            }
+        })
+        .collect();
+    excluded_channels.sort_unstable();
+    excluded_channels.dedup();
+    CalibrationResult {
+        method,
+        moment_am2: input.moment_am2,
+        sensors,
+        excluded_channels,
+        history,
+        total_cost: fits.iter().map(|f| f.cost).sum(),
+        residual_count: fits.iter().map(|f| f.residual_count).sum(),
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod test_support;
+
+#[cfg(test)]
+mod tests {
+    use super::test_support::*;
+    use super::*;
+
+    #[test]
+    fn decomposition_of_nominal_gain_is_k_c_and_identity() {
+        let rig = Rig::default_rig();
+        let c = rig.adc.counts_per_tesla();
+        for i in 0..rig.sensor_count() {
+            let (k, m) =
+                decompose_gain(&rig.sensors[i].axes, &rig.nominal_gain_counts_per_tesla(i));
+            assert!((k - Vector3::repeat(c)).norm() < 1e-6 * c);
+            assert!((m - Matrix3::identity()).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn compose_inverts_decompose() {
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 3);
+        for (s, t) in rig.sensors.iter().zip(&truth.sensors) {
+            let (k, m) = decompose_gain(&s.axes, &t.gain_counts_per_tesla);
+            let back = compose_gain(&s.axes, &k, &m);
+            assert!((back - t.gain_counts_per_tesla).norm() < 1e-9 * back.norm());
+            let minv = m.try_inverse().unwrap();
+            for r in 0..3 {
+                assert!((minv.row(r).norm() - 1.0).abs() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn from_captures_requires_baseline_and_matching_sensor_count() {
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 1);
+        let mut set = synthetic_captures(&rig, &truth, 1.5, 0.0, 7);
+        let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        assert_eq!(input.poses.len(), 99);
+        assert_eq!(input.baseline_counts.len(), 96);
+
+        let mut wrong = set.clone();
+        wrong.sensor_count = 31;
+        let err = CalibrationInput::from_captures(&rig, &wrong).unwrap_err();
+        assert!(err.to_string().contains("31"), "{err}");
+
+        set.captures.retain(|c| c.kind != StepKind::Baseline);
+        let err = CalibrationInput::from_captures(&rig, &set).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "no baseline capture (a capture with the magnet removed is required)"
+        );
+    }
+
+    #[test]
+    fn from_captures_ignores_test_rows_and_needs_poses() {
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 1);
+        let mut set = synthetic_captures(&rig, &truth, 1.5, 0.0, 7);
+        for c in set.captures.iter_mut().skip(1).take(9) {
+            c.kind = StepKind::Test;
+        }
+        let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        assert_eq!(input.poses.len(), 90);
+
+        set.captures[20].pose = None;
+        let err = CalibrationInput::from_captures(&rig, &set).unwrap_err();
+        assert!(
+            matches!(err, CalibrationError::PoseMissing { index: 10 }),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 1);
+        let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 7);
+        let mut input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        input.poses[4].raw_counts[5] = f64::NAN;
+        let err = input.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("poses[4].raw_counts") && err.contains("s02_z"),
+            "{err}"
+        );
+
+        let mut input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        input.excluded_sensors.push(77);
+        assert!(input.validate().unwrap_err().to_string().contains("77"));
+
+        let mut input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        input.excluded_poses = (0..96).collect();
+        assert!(matches!(
+            input.validate().unwrap_err(),
+            CalibrationError::NotEnoughPoses { got: 3, .. }
+        ));
+    }
+
+    #[test]
+    fn digest_changes_with_the_data() {
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 1);
+        let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 7);
+        let a = CalibrationInput::from_captures(&rig, &set).unwrap();
+        let mut b = a.clone();
+        assert_eq!(a.digest_hex(), b.digest_hex());
+        assert_eq!(a.digest_hex().len(), 64);
+        b.poses[3].raw_counts[0] += 0.001;
+        assert_ne!(a.digest_hex(), b.digest_hex());
+    }
+}
