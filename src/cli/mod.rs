@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod health;
 pub mod input;
 pub mod simulate;
 
@@ -16,6 +17,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     Simulate(simulate::Args),
+    Health(health::Args),
 }
 
 /// Entry point used by `main.rs`; returns the process exit code.
@@ -28,6 +30,7 @@ pub fn main() -> std::process::ExitCode {
         }
         Some(command) => match command {
             Command::Simulate(args) => simulate::run(args),
+            Command::Health(args) => health::run(args),
         },
     };
     match result {

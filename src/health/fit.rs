@@ -4,8 +4,8 @@ use nalgebra::{Matrix5, RowVector3, Vector3, Vector5};
 
 use super::checks::reading_clipped;
 use super::{
-    Axis, Finding, FindingKind, Fit, FitSummary, HealthReport, Severity, Thresholds,
-    channel_label, median,
+    Axis, Finding, FindingKind, Fit, FitSummary, HealthReport, Severity, Thresholds, channel_label,
+    median,
 };
 use crate::captures::{Capture, CaptureSet};
 use crate::model::ArrayModel;

@@ -16,8 +16,13 @@
 mod checks;
 mod fit;
 
+use std::ops::ControlFlow;
+
 use serde::Serialize;
 
+use crate::calibration::{
+    self, CalibrationError, CalibrationInput, CalibrationResult, FitOptions, FitProgress,
+};
 use crate::captures::CaptureSet;
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
@@ -32,7 +37,9 @@ pub enum HealthError {
         rig: usize,
         captures: usize,
     },
-    #[error("capture {index} (0-based, baselines included) has {got} {what} values, expected {expected}")]
+    #[error(
+        "capture {index} (0-based, baselines included) has {got} {what} values, expected {expected}"
+    )]
     CaptureLength {
         index: usize,
         what: &'static str,
@@ -41,6 +48,8 @@ pub enum HealthError {
     },
     #[error("the fitted array has {got} sensors, the rig {expected}")]
     FitSensorCount { got: usize, expected: usize },
+    #[error("the default fit failed: {0}")]
+    Calibration(#[from] CalibrationError),
 }
 
 /// How bad a finding is; ordered, so the worst of several is their maximum.
@@ -238,7 +247,9 @@ impl SensorHealth {
             Metric::OffsetCounts => over(&|c| c.offset_counts.map(f64::abs), true),
             Metric::ResponseRatio => over(&|c| c.response_ratio, false),
             Metric::HeadroomCounts => over(&|c| c.headroom_counts, false),
-            Metric::GainErrorPercent => over(&|c| c.gain_ratio.map(|g| 100.0 * (g - 1.0).abs()), true),
+            Metric::GainErrorPercent => {
+                over(&|c| c.gain_ratio.map(|g| 100.0 * (g - 1.0).abs()), true)
+            }
             Metric::AxisErrorDeg => over(&|c| c.axis_error_deg, true),
             Metric::ResidualRmsCounts => self.fit.and_then(|f| f.residual_rms_counts),
             Metric::ResidualRatio => self.fit.and_then(|f| f.residual_ratio),
@@ -339,6 +350,22 @@ pub struct Fit {
     pub source: String,
 }
 
+impl Fit {
+    /// The fit of a calibration result.
+    pub fn from_calibration(result: &CalibrationResult, source: impl Into<String>) -> Fit {
+        Fit {
+            model: result.array_model(),
+            unfitted_sensors: result
+                .sensors
+                .iter()
+                .filter(|s| !s.fitted)
+                .map(|s| s.id)
+                .collect(),
+            source: source.into(),
+        }
+    }
+}
+
 /// The numbers that decide warn and fail. Defaults and why:
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Thresholds {
@@ -380,6 +407,10 @@ pub struct Thresholds {
     /// (and recapture advised).
     pub pose_warn_ratio: f64,
     pub pose_fail_ratio: f64,
+    /// [`assess_with_default_fit`] refits without the calibration poses above this ratio to
+    /// see whether they are outliers the first fit partly absorbed (healthy poses stay under
+    /// ~2).
+    pub pose_suspect_ratio: f64,
     /// Platform tolerance used to normalise pose residuals (SPEC §5: ~0.5 mm, 0.5°).
     pub placement_sigma_m: f64,
     pub placement_sigma_rad: f64,
@@ -405,6 +436,7 @@ impl Default for Thresholds {
             residual_fail_ratio: 6.0,
             pose_warn_ratio: 3.0,
             pose_fail_ratio: 6.0,
+            pose_suspect_ratio: 2.5,
             placement_sigma_m: 0.0005,
             placement_sigma_rad: 0.5f64.to_radians(),
         }
@@ -522,6 +554,33 @@ impl SuggestedExclusions {
     }
 }
 
+impl SuggestedExclusions {
+    /// Adds these exclusions to a calibration input built from `captures` (pose indices are
+    /// mapped to the input's `pose`-only indexing; channels of excluded sensors are left to the
+    /// sensor exclusion).
+    pub fn apply_to(&self, input: &mut CalibrationInput, captures: &CaptureSet) {
+        let sensors = self.sensor_ids();
+        input.excluded_sensors.extend(&sensors);
+        let rig = &input.nominal;
+        input
+            .excluded_channels
+            .extend(self.channels().into_iter().filter(|&c| {
+                rig.sensors
+                    .get(c / 3)
+                    .is_some_and(|s| !sensors.contains(&s.id))
+            }));
+        input
+            .excluded_poses
+            .extend(self.calibration_pose_indices(captures));
+        for list in [&mut input.excluded_channels, &mut input.excluded_poses] {
+            list.sort_unstable();
+            list.dedup();
+        }
+        input.excluded_sensors.sort_unstable();
+        input.excluded_sensors.dedup();
+    }
+}
+
 /// For each report pose index, its index among the `pose`-kind captures (None for `test`).
 pub fn calibration_pose_index_map(captures: &CaptureSet) -> Vec<Option<usize>> {
     let mut next = 0usize;
@@ -593,11 +652,32 @@ impl HealthReport {
             axes.dedup();
             let whole = fails.iter().any(|f| f.axis.is_none()) || axes.len() >= 2;
             if whole {
-                let reason = fails
-                    .iter()
-                    .map(|f| f.message.as_str())
-                    .collect::<Vec<_>>()
-                    .join(" ");
+                // One line naming every failed check, then the first check's sentence.
+                let mut kinds: Vec<String> = Vec::new();
+                for f in &fails {
+                    let name = f.kind.as_str();
+                    let axes: String = fails
+                        .iter()
+                        .filter(|g| g.kind == f.kind)
+                        .filter_map(|g| g.axis.map(Axis::as_str))
+                        .collect::<Vec<_>>()
+                        .join(" ");
+                    let entry = if axes.is_empty() {
+                        name.to_string()
+                    } else {
+                        format!("{name} ({axes})")
+                    };
+                    if !kinds.contains(&entry) {
+                        kinds.push(entry);
+                    }
+                }
+                let reason = format!(
+                    "Sensor {} failed the {} check{}. {}",
+                    s.id,
+                    kinds.join(", "),
+                    if kinds.len() > 1 { "s" } else { "" },
+                    fails[0].message
+                );
                 items.push(SuggestedExclusion {
                     target: ExclusionTarget::Sensor { id: s.id },
                     reason,
@@ -685,6 +765,119 @@ pub fn assess(
     Ok(report)
 }
 
+/// What [`assess_with_default_fit`] returns: the report, and the fit behind its fit-based
+/// findings with the input it was run on (exclusions applied).
+#[derive(Debug, Clone)]
+pub struct DefaultFitAssessment {
+    pub report: HealthReport,
+    pub input: CalibrationInput,
+    pub calibration: CalibrationResult,
+}
+
+/// Checks the captures, then fits the array the default way and checks the fit:
+/// 1. the capture checks; their failed sensors and channels are left out of the fit;
+/// 2. a fit with `options`, and the fit checks on it;
+/// 3. when calibration poses look suspicious (normalised residual above
+///    [`Thresholds::pose_suspect_ratio`] × the median), a second fit without them; those that
+///    then fail are the outliers, and the report comes from a fit without exactly those (so a
+///    misplaced pose neither bends the sensors near it nor hides its own residual).
+///
+/// `progress` sees every step of both fits and can cancel them.
+pub fn assess_with_default_fit(
+    rig: &Rig,
+    captures: &CaptureSet,
+    thresholds: &Thresholds,
+    options: &FitOptions,
+    progress: &mut dyn FnMut(&FitProgress) -> ControlFlow<()>,
+) -> Result<DefaultFitAssessment, HealthError> {
+    let pre = assess(rig, captures, None, thresholds)?;
+    let capture_exclusions = pre.suggested_exclusions();
+    let mut input = CalibrationInput::from_captures(rig, captures)?;
+    capture_exclusions.apply_to(&mut input, captures);
+    let source = format!("the default fit ({}) of these captures", options.method);
+    let mut fit_and_check = |input: &CalibrationInput| -> Result<_, HealthError> {
+        let calibration = calibration::calibrate(input, options, progress)?;
+        let fit = Fit::from_calibration(&calibration, source.clone());
+        let report = assess(rig, captures, Some(&fit), thresholds)?;
+        Ok((calibration, report))
+    };
+    let (mut calibration, mut report) = fit_and_check(&input)?;
+    // A misplaced pose bends the sensors near it towards itself, which hides part of its
+    // residual; so suspicious poses are confirmed by a fit without them.
+    let suspects = |report: &HealthReport, above: f64| -> Vec<usize> {
+        report
+            .poses
+            .iter()
+            .filter(|p| p.capture_kind == StepKind::Pose && p.value.is_some_and(|v| v > above))
+            .map(|p| p.index)
+            .collect()
+    };
+    let candidates = suspects(&report, thresholds.pose_suspect_ratio);
+    let mut refit_without = Vec::new();
+    if !candidates.is_empty() {
+        let without = |poses: &[usize]| {
+            let mut trial = input.clone();
+            trial.excluded_poses.extend(poses.iter().filter_map(|&i| {
+                calibration_pose_index_map(captures)
+                    .get(i)
+                    .copied()
+                    .flatten()
+            }));
+            trial.excluded_poses.sort_unstable();
+            trial.excluded_poses.dedup();
+            trial
+        };
+        let trial = without(&candidates);
+        // Too few poses left: keep the first fit.
+        if let Ok((cal_b, report_b)) = fit_and_check(&trial) {
+            let confirmed = suspects(&report_b, thresholds.pose_fail_ratio);
+            if confirmed == candidates {
+                (calibration, report, input) = (cal_b, report_b, trial);
+                refit_without = confirmed;
+            } else if !confirmed.is_empty() {
+                let trial = without(&confirmed);
+                if let Ok((cal_c, report_c)) = fit_and_check(&trial) {
+                    (calibration, report, input) = (cal_c, report_c, trial);
+                    refit_without = confirmed;
+                }
+            }
+        }
+    }
+    let mut left_out: Vec<String> = capture_exclusions
+        .items
+        .iter()
+        .filter(|e| !matches!(e.target, ExclusionTarget::Pose { .. }))
+        .map(|e| describe_target(&e.target, rig))
+        .collect();
+    left_out.extend(refit_without.iter().map(|i| format!("pose {i}")));
+    report.notes.push(if left_out.is_empty() {
+        format!("Gain, axes, residual and pose checks come from {source}.")
+    } else {
+        format!(
+            "Gain, axes, residual and pose checks come from {source}, which left out {} \
+             (failed checks).",
+            left_out.join(", ")
+        )
+    });
+    Ok(DefaultFitAssessment {
+        report,
+        input,
+        calibration,
+    })
+}
+
+/// "sensor 12", "sensor 5 y", "pose 40".
+pub fn describe_target(target: &ExclusionTarget, rig: &Rig) -> String {
+    match *target {
+        ExclusionTarget::Sensor { id } => format!("sensor {id}"),
+        ExclusionTarget::Channel { index } => match rig.sensors.get(index / 3) {
+            Some(s) => format!("sensor {} {}", s.id, ["x", "y", "z"][index % 3]),
+            None => format!("channel {index}"),
+        },
+        ExclusionTarget::Pose { index } => format!("pose {index}"),
+    }
+}
+
 fn validate(rig: &Rig, captures: &CaptureSet) -> Result<(), HealthError> {
     let n = rig.sensor_count();
     if captures.sensor_count != n {
@@ -733,4 +926,100 @@ pub(crate) fn median(values: &mut [f64]) -> Option<f64> {
     } else {
         0.5 * (values[n / 2 - 1] + values[n / 2])
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn finding(kind: FindingKind, axis: Option<Axis>, severity: Severity) -> Finding {
+        Finding {
+            kind,
+            axis,
+            severity,
+            value: Some(1.0),
+            message: format!("{} {:?}", kind.as_str(), axis),
+        }
+    }
+
+    fn sensor(id: u32, index: usize, findings: Vec<Finding>) -> SensorHealth {
+        SensorHealth {
+            id,
+            index,
+            status: findings
+                .iter()
+                .map(|f| f.severity)
+                .max()
+                .unwrap_or(Severity::Ok),
+            findings,
+            channels: [ChannelMetrics::default(); 3],
+            fit: None,
+        }
+    }
+
+    #[test]
+    fn exclusions_follow_the_failed_findings() {
+        let report = HealthReport {
+            sensors: vec![
+                // One failed axis: the channel.
+                sensor(
+                    1,
+                    0,
+                    vec![
+                        finding(FindingKind::Dead, Some(Axis::Y), Severity::Fail),
+                        finding(FindingKind::Offset, Some(Axis::X), Severity::Warn),
+                    ],
+                ),
+                // Two failed axes: the sensor.
+                sensor(
+                    2,
+                    1,
+                    vec![
+                        finding(FindingKind::Saturated, Some(Axis::X), Severity::Fail),
+                        finding(FindingKind::Offset, Some(Axis::Z), Severity::Fail),
+                    ],
+                ),
+                // A whole-sensor failure: the sensor.
+                sensor(
+                    3,
+                    2,
+                    vec![finding(FindingKind::Noisy, None, Severity::Fail)],
+                ),
+                // Warnings only: nothing.
+                sensor(
+                    4,
+                    3,
+                    vec![finding(FindingKind::Gain, Some(Axis::Z), Severity::Warn)],
+                ),
+            ],
+            poses: Vec::new(),
+            fit: None,
+            notes: Vec::new(),
+            thresholds: Thresholds::default(),
+        };
+        let ex = report.suggested_exclusions();
+        assert_eq!(ex.channels(), vec![1]);
+        assert_eq!(ex.sensor_ids(), vec![2, 3]);
+        assert!(
+            ex.items[1]
+                .reason
+                .starts_with("Sensor 2 failed the saturated (x), offset (z) checks.")
+        );
+        assert_eq!(report.status(), Severity::Fail);
+        assert_eq!(report.counts().0, (0, 1, 3));
+        assert_eq!(report.sensors[0].metric(Metric::Status), Some(2.0));
+        assert_eq!(report.sensors[0].metric(Metric::NoiseCounts), None);
+    }
+
+    #[test]
+    fn severities_order_and_median() {
+        assert!(Severity::Ok < Severity::Warn && Severity::Warn < Severity::Fail);
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(median(&mut [4.0, 1.0, 2.0, 3.0]), Some(2.5));
+        assert_eq!(median(&mut []), None);
+        let json = serde_json::to_value(finding(FindingKind::Noisy, None, Severity::Warn)).unwrap();
+        assert_eq!(json["kind"], "noisy");
+        assert_eq!(json["axis"], serde_json::Value::Null);
+        assert_eq!(json["severity"], "warn");
+    }
 }

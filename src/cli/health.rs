@@ -1,0 +1,196 @@
+//! `magcal health`: find broken, noisy or wrongly mounted sensors and misplaced poses.
+
+use std::fmt::Write as _;
+use std::ops::ControlFlow;
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use crate::calibration::FitOptions;
+use crate::health::{
+    self, Axis, HealthError, HealthReport, Metric, SensorHealth, Severity, Thresholds,
+};
+
+/// Check sensor health: noise, dead or stuck channels, saturation, offsets, and after a fit
+/// gains, axes, residuals and misplaced poses.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// A session folder or a captures CSV.
+    pub input: PathBuf,
+    /// Rig file (default: the session's rig, or the built-in wearable-32 for a CSV).
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    /// Print one JSON document on stdout instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let input = super::input::load(&args.input, args.rig.as_deref())?;
+    let thresholds = Thresholds::default();
+    let report = default_fit_report(&input.rig, &input.captures, &thresholds)?;
+    if args.json {
+        let text = serde_json::to_string_pretty(&report.to_json())
+            .context("serialising the health report")?;
+        println!("{text}");
+    } else {
+        print!("{}", table(&report, &input.rig, &input.description));
+    }
+    Ok(())
+}
+
+/// Runs the default fit so the fit-based checks appear; when the fit cannot run (no baseline,
+/// too few poses), falls back to the capture checks and says why.
+fn default_fit_report(
+    rig: &crate::rig::Rig,
+    captures: &crate::captures::CaptureSet,
+    thresholds: &Thresholds,
+) -> anyhow::Result<HealthReport> {
+    eprintln!("magcal: no bundle given: running the default fit for the fit-based checks");
+    let options = FitOptions::default();
+    match health::assess_with_default_fit(rig, captures, thresholds, &options, &mut |_| {
+        ControlFlow::Continue(())
+    }) {
+        Ok(a) => Ok(a.report),
+        Err(HealthError::Calibration(e)) => {
+            let mut report = health::assess(rig, captures, None, thresholds)?;
+            report.notes.push(format!(
+                "The default fit could not run ({e}), so only the capture checks were made."
+            ));
+            Ok(report)
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+fn cell(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(v) => format!("{v:.digits$}"),
+        None => "–".into(),
+    }
+}
+
+fn tag(s: Severity) -> &'static str {
+    match s {
+        Severity::Ok => "ok",
+        Severity::Warn => "WARN",
+        Severity::Fail => "FAIL",
+    }
+}
+
+fn where_(s: &SensorHealth, axis: Option<Axis>) -> String {
+    match axis {
+        Some(a) => format!("sensor {} {}", s.id, a.as_str()),
+        None => format!("sensor {}", s.id),
+    }
+}
+
+/// The human-readable report.
+pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) -> String {
+    let mut out = String::new();
+    let ((s_ok, s_warn, s_fail), (p_ok, p_warn, p_fail)) = report.counts();
+    let _ = writeln!(out, "Health of {description} (rig {})", rig.name);
+    let _ = writeln!(
+        out,
+        "Overall: {}. Sensors: {s_ok} ok, {s_warn} warn, {s_fail} fail. Poses: {p_ok} ok, \
+         {p_warn} warn, {p_fail} fail.",
+        report.status().as_str()
+    );
+    match &report.fit {
+        Some(f) => {
+            let _ = writeln!(out, "Fit: {}.", f.source);
+        }
+        None => {
+            let _ = writeln!(out, "Fit: none (capture checks only).");
+        }
+    }
+    let _ = writeln!(out);
+    // (metric, decimals, title): titles fit the 10-character columns.
+    let columns = [
+        (Metric::NoiseCounts, 1, "noise"),
+        (Metric::OffsetCounts, 0, "|offset|"),
+        (Metric::ResponseRatio, 2, "response"),
+        (Metric::HeadroomCounts, 0, "headroom"),
+        (Metric::GainErrorPercent, 1, "gain err %"),
+        (Metric::AxisErrorDeg, 1, "axis err °"),
+        (Metric::ResidualRmsCounts, 1, "resid"),
+        (Metric::ResidualRatio, 2, "resid ×med"),
+    ];
+    let _ = write!(out, "{:>6}  {:<6}", "sensor", "status");
+    for (_, _, title) in &columns {
+        let _ = write!(out, " {title:>10}");
+    }
+    let _ = writeln!(out);
+    for s in &report.sensors {
+        let _ = write!(out, "{:>6}  {:<6}", s.id, tag(s.status));
+        for (metric, digits, _) in &columns {
+            let _ = write!(out, " {:>10}", cell(s.metric(*metric), *digits));
+        }
+        let _ = writeln!(out);
+    }
+    let _ = writeln!(
+        out,
+        "(noise, |offset|, headroom, resid in counts; each column is the worst of the three axes)"
+    );
+    let flagged: Vec<(&SensorHealth, &health::Finding)> = report
+        .sensors
+        .iter()
+        .flat_map(|s| s.findings.iter().map(move |f| (s, f)))
+        .filter(|(_, f)| f.severity > Severity::Ok)
+        .collect();
+    let _ = writeln!(out);
+    if flagged.is_empty() {
+        let _ = writeln!(out, "Sensor findings: none.");
+    } else {
+        let _ = writeln!(out, "Sensor findings:");
+        for (s, f) in flagged {
+            let _ = writeln!(
+                out,
+                "  {:<4} {:<12} {:<9} {}",
+                tag(f.severity),
+                where_(s, f.axis),
+                f.kind.as_str(),
+                f.message
+            );
+        }
+    }
+    let poses: Vec<_> = report
+        .poses
+        .iter()
+        .filter(|p| p.status > Severity::Ok)
+        .collect();
+    if poses.is_empty() {
+        let checked = report.poses.iter().filter(|p| p.value.is_some()).count();
+        let _ = writeln!(
+            out,
+            "Pose findings: none ({checked} of {} poses checked).",
+            report.poses.len()
+        );
+    } else {
+        let _ = writeln!(out, "Pose findings:");
+        for p in poses {
+            let _ = writeln!(
+                out,
+                "  {:<4} pose {:<6} {}{}",
+                tag(p.status),
+                p.index,
+                p.message,
+                if p.recapture { " [recapture]" } else { "" }
+            );
+        }
+    }
+    let exclusions = report.suggested_exclusions();
+    if !exclusions.is_empty() {
+        let _ = writeln!(out, "Suggested exclusions (from the failed checks):");
+        for e in &exclusions.items {
+            let _ = writeln!(out, "  {}", health::describe_target(&e.target, rig));
+        }
+    }
+    if !report.notes.is_empty() {
+        let _ = writeln!(out, "Notes:");
+        for n in &report.notes {
+            let _ = writeln!(out, "  {n}");
+        }
+    }
+    out
+}

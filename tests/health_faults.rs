@@ -1,0 +1,388 @@
+//! Sensor health on simulated sessions with injected faults: each fault is found at the right
+//! sensor, axis or pose, and healthy arrays report no failure.
+
+use std::ops::ControlFlow;
+
+use magcal::calibration::{CalibrationInput, FitOptions};
+use magcal::captures::CaptureSet;
+use magcal::health::{
+    self, Axis, DefaultFitAssessment, ExclusionTarget, FindingKind, HealthReport, Severity,
+    Thresholds,
+};
+use magcal::protocol::Protocol;
+use magcal::rig::Rig;
+use magcal::simulator::{Fault, MisplacedPose, SimConfig, simulate_session};
+
+fn session(config: SimConfig) -> (Rig, CaptureSet) {
+    let rig = Rig::default_rig();
+    let protocol = Protocol::default_protocol();
+    let config = SimConfig {
+        frames_per_step: Some(20),
+        ..config
+    };
+    let sim = simulate_session(&rig, &protocol, &config);
+    (rig, sim.captures)
+}
+
+fn with_faults(seed: u64, faults: Vec<Fault>) -> SimConfig {
+    SimConfig {
+        seed,
+        faults,
+        ..SimConfig::default()
+    }
+}
+
+fn captures_only(rig: &Rig, captures: &CaptureSet) -> HealthReport {
+    health::assess(rig, captures, None, &Thresholds::default()).unwrap()
+}
+
+fn with_default_fit(rig: &Rig, captures: &CaptureSet) -> DefaultFitAssessment {
+    health::assess_with_default_fit(
+        rig,
+        captures,
+        &Thresholds::default(),
+        &FitOptions::default(),
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .unwrap()
+}
+
+/// (sensor id, kind, axis) of every finding at or above `severity`.
+fn flagged(report: &HealthReport, severity: Severity) -> Vec<(u32, FindingKind, Option<Axis>)> {
+    report
+        .sensors
+        .iter()
+        .flat_map(|s| {
+            s.findings
+                .iter()
+                .filter(move |f| f.severity >= severity)
+                .map(move |f| (s.id, f.kind, f.axis))
+        })
+        .collect()
+}
+
+fn failed_poses(report: &HealthReport) -> Vec<usize> {
+    report
+        .poses
+        .iter()
+        .filter(|p| p.status == Severity::Fail)
+        .map(|p| p.index)
+        .collect()
+}
+
+#[test]
+fn healthy_arrays_report_no_failure() {
+    for seed in [1, 2, 3, 7] {
+        let (rig, captures) = session(SimConfig {
+            seed,
+            test_poses: 10,
+            ..SimConfig::default()
+        });
+        let a = with_default_fit(&rig, &captures);
+        let r = &a.report;
+        assert!(r.fit.is_some(), "seed {seed}: the default fit ran");
+        assert_eq!(
+            flagged(r, Severity::Fail),
+            vec![],
+            "seed {seed}: no sensor fails"
+        );
+        assert_eq!(failed_poses(r), Vec::<usize>::new(), "seed {seed}");
+        assert!(r.suggested_exclusions().is_empty(), "seed {seed}");
+        // Every pose was checked, and every fitted sensor has its metrics.
+        assert!(r.poses.iter().all(|p| p.value.is_some()), "seed {seed}");
+        assert_eq!(r.poses.len(), 99 + 10);
+        for s in &r.sensors {
+            let fit = s.fit.expect("fit metrics");
+            assert!(
+                fit.fitted && fit.residual_rms_counts.is_some(),
+                "seed {seed}"
+            );
+            for c in &s.channels {
+                let noise = c.noise_counts.unwrap();
+                assert!((0.5..3.0).contains(&noise), "seed {seed}: noise {noise}");
+                assert!(c.gain_ratio.is_some() && c.axis_error_deg.is_some());
+            }
+        }
+    }
+}
+
+#[test]
+fn dead_channel_is_found_at_its_sensor_and_axis() {
+    let (rig, captures) = session(with_faults(
+        3,
+        vec![Fault::DeadChannel {
+            sensor_id: 17,
+            axis: 2,
+        }],
+    ));
+    let r = captures_only(&rig, &captures);
+    assert_eq!(
+        flagged(&r, Severity::Warn),
+        vec![(17, FindingKind::Dead, Some(Axis::Z))]
+    );
+    let s = r.sensor(17).unwrap();
+    assert_eq!(s.status, Severity::Fail);
+    assert!(s.channels[2].response_ratio.unwrap() < 0.02);
+    assert!(s.findings[0].message.contains("Sensor 17 z"));
+    let ex = r.suggested_exclusions();
+    assert_eq!(ex.channels(), vec![3 * 16 + 2]);
+    assert!(ex.sensor_ids().is_empty());
+    // The default fit leaves the channel out, and nothing else fails.
+    let a = with_default_fit(&rig, &captures);
+    assert_eq!(a.input.excluded_channels, vec![3 * 16 + 2]);
+    assert_eq!(
+        flagged(&a.report, Severity::Fail),
+        vec![(17, FindingKind::Dead, Some(Axis::Z))]
+    );
+}
+
+#[test]
+fn stuck_channel_is_found_even_without_spreads() {
+    let (rig, mut captures) = session(with_faults(
+        4,
+        vec![Fault::StuckChannel {
+            sensor_id: 7,
+            axis: 0,
+            counts: 36000,
+        }],
+    ));
+    let r = captures_only(&rig, &captures);
+    // Stuck near the zero-field value: only the stuck check can tell.
+    assert_eq!(
+        flagged(&r, Severity::Warn),
+        vec![(7, FindingKind::Stuck, Some(Axis::X))]
+    );
+    assert_eq!(r.sensor(7).unwrap().findings[0].value, Some(36000.0));
+    assert_eq!(r.suggested_exclusions().channels(), vec![18]);
+    // A captures CSV from another tool may have no spreads: identical means still show it.
+    for c in &mut captures.captures {
+        c.std_counts = None;
+    }
+    let r = captures_only(&rig, &captures);
+    assert_eq!(
+        flagged(&r, Severity::Warn),
+        vec![(7, FindingKind::Stuck, Some(Axis::X))]
+    );
+    assert!(r.notes.iter().any(|n| n.contains("no per-channel spread")));
+}
+
+#[test]
+fn noisy_sensor_is_one_sensor_finding() {
+    let (rig, captures) = session(with_faults(
+        5,
+        vec![
+            Fault::NoisySensor {
+                sensor_id: 12,
+                noise_counts: 12.0,
+            },
+            Fault::NoisySensor {
+                sensor_id: 30,
+                noise_counts: 4.0,
+            },
+        ],
+    ));
+    let r = captures_only(&rig, &captures);
+    assert_eq!(
+        flagged(&r, Severity::Warn),
+        vec![
+            (12, FindingKind::Noisy, None),
+            (30, FindingKind::Noisy, None)
+        ]
+    );
+    let loud = r.sensor(12).unwrap();
+    assert_eq!(loud.status, Severity::Fail);
+    let v = loud.findings[0].value.unwrap();
+    assert!((10.0..14.0).contains(&v), "{v}");
+    assert_eq!(r.sensor(30).unwrap().status, Severity::Warn);
+    // Only the failed one is excluded, as a whole sensor.
+    let ex = r.suggested_exclusions();
+    assert_eq!(ex.sensor_ids(), vec![12]);
+    assert!(ex.channels().is_empty());
+}
+
+#[test]
+fn saturated_sensor_is_found_and_excluded() {
+    let (rig, captures) = session(with_faults(
+        6,
+        vec![Fault::SaturatedSensor { sensor_id: 20 }],
+    ));
+    let r = captures_only(&rig, &captures);
+    let s = r.sensor(20).unwrap();
+    assert!(
+        s.has(FindingKind::Saturated, Some(Axis::X), Severity::Fail)
+            || s.has(FindingKind::Saturated, Some(Axis::Y), Severity::Fail)
+            || s.has(FindingKind::Saturated, Some(Axis::Z), Severity::Fail)
+    );
+    for axis in Axis::ALL {
+        assert!(s.has(FindingKind::Offset, Some(axis), Severity::Fail));
+    }
+    assert!(s.channels.iter().any(|c| c.clipped_captures > 0));
+    // Nothing else is flagged.
+    assert!(flagged(&r, Severity::Warn).iter().all(|f| f.0 == 20));
+    assert_eq!(r.suggested_exclusions().sensor_ids(), vec![20]);
+    let a = with_default_fit(&rig, &captures);
+    assert_eq!(a.input.excluded_sensors, vec![20]);
+    let fitted = a.report.sensor(20).unwrap().fit.unwrap();
+    assert!(!fitted.fitted);
+}
+
+#[test]
+fn backwards_sensor_shows_in_the_fitted_axes() {
+    let (rig, captures) = session(with_faults(
+        8,
+        vec![Fault::BackwardsSensor { sensor_id: 9 }],
+    ));
+    // Nothing in the captures alone gives it away.
+    assert_eq!(
+        flagged(&captures_only(&rig, &captures), Severity::Fail),
+        vec![]
+    );
+    let a = with_default_fit(&rig, &captures);
+    let fails = flagged(&a.report, Severity::Fail);
+    assert_eq!(
+        fails,
+        vec![
+            (9, FindingKind::Axes, Some(Axis::X)),
+            (9, FindingKind::Axes, Some(Axis::Z))
+        ]
+    );
+    let s = a.report.sensor(9).unwrap();
+    assert!(s.findings[0].message.contains("turned 180°"));
+    assert!(s.channels[0].axis_error_deg.unwrap() > 170.0);
+    assert!(s.channels[1].axis_error_deg.unwrap() < 10.0);
+    assert_eq!(a.report.suggested_exclusions().sensor_ids(), vec![9]);
+}
+
+#[test]
+fn misplaced_pose_is_an_outlier_to_recapture() {
+    let (rig, captures) = session(SimConfig {
+        seed: 9,
+        test_poses: 5,
+        misplaced_pose: Some(MisplacedPose {
+            pose_index: 17,
+            offset_m: [0.0, 0.0, -0.02],
+        }),
+        ..SimConfig::default()
+    });
+    let a = with_default_fit(&rig, &captures);
+    let r = &a.report;
+    assert_eq!(failed_poses(r), vec![17]);
+    let p = r.pose(17).unwrap();
+    assert!(p.recapture);
+    let shift = p.apparent_shift_mm.unwrap();
+    assert!((15.0..25.0).contains(&shift), "apparent shift {shift} mm");
+    assert!(r.poses.iter().filter(|p| p.recapture).count() == 1);
+    // The refit left the pose out, and no sensor suffers from it.
+    assert_eq!(a.input.excluded_poses, vec![17]);
+    assert_eq!(flagged(r, Severity::Fail), vec![]);
+    assert_eq!(
+        r.suggested_exclusions().pose_indices(),
+        vec![17],
+        "the pose is suggested for exclusion"
+    );
+}
+
+#[test]
+fn standard_faults_are_all_found() {
+    let (rig, captures) = session(SimConfig::default().with_standard_faults());
+    let a = with_default_fit(&rig, &captures);
+    let r = &a.report;
+    assert!(
+        r.sensor(5)
+            .unwrap()
+            .has(FindingKind::Dead, Some(Axis::Y), Severity::Fail)
+    );
+    assert!(
+        r.sensor(12)
+            .unwrap()
+            .has(FindingKind::Noisy, None, Severity::Fail)
+    );
+    assert_eq!(
+        r.sensor(20).unwrap().worst(FindingKind::Saturated),
+        Some(Severity::Fail)
+    );
+    assert_eq!(failed_poses(r), vec![40]);
+    let failing: Vec<u32> = r
+        .sensors
+        .iter()
+        .filter(|s| s.status == Severity::Fail)
+        .map(|s| s.id)
+        .collect();
+    assert_eq!(failing, vec![5, 12, 20]);
+    let ex = r.suggested_exclusions();
+    assert_eq!(ex.sensor_ids(), vec![12, 20]);
+    assert_eq!(ex.channels(), vec![13]);
+    assert_eq!(ex.pose_indices(), vec![40]);
+    assert_eq!(ex.all_channels(&rig).len(), 1 + 3 + 3);
+    for e in &ex.items {
+        assert!(!e.reason.is_empty());
+    }
+    // Applying the suggestions to a calibration input.
+    let mut input = CalibrationInput::from_captures(&rig, &captures).unwrap();
+    ex.apply_to(&mut input, &captures);
+    assert_eq!(input.excluded_sensors, vec![12, 20]);
+    assert_eq!(input.excluded_channels, vec![13]);
+    assert_eq!(input.excluded_poses, vec![40]);
+    assert_eq!(
+        ex.items
+            .iter()
+            .map(|e| health::describe_target(&e.target, &rig))
+            .collect::<Vec<_>>(),
+        ["sensor 5 y", "sensor 12", "sensor 20", "pose 40"]
+    );
+    assert!(matches!(
+        ex.items[0].target,
+        ExclusionTarget::Channel { index: 13 }
+    ));
+}
+
+#[test]
+fn pose_indices_skip_baselines_and_map_to_calibration_poses() {
+    let (rig, mut captures) = session(SimConfig {
+        seed: 2,
+        test_poses: 3,
+        misplaced_pose: Some(MisplacedPose {
+            pose_index: 50,
+            offset_m: [0.02, 0.0, 0.0],
+        }),
+        ..SimConfig::default()
+    });
+    // Move the test rows to the front (after the first baseline): the report's pose indices
+    // count them, a calibration input does not.
+    let n = captures.captures.len();
+    let tests: Vec<_> = captures.captures.drain(n - 3..).collect();
+    for (k, t) in tests.into_iter().enumerate() {
+        captures.captures.insert(1 + k, t);
+    }
+    let a = with_default_fit(&rig, &captures);
+    assert_eq!(failed_poses(&a.report), vec![53]);
+    assert_eq!(a.report.poses[53].capture_index, 54);
+    let ex = a.report.suggested_exclusions();
+    assert_eq!(ex.pose_indices(), vec![53]);
+    assert_eq!(ex.calibration_pose_indices(&captures), vec![50]);
+    assert_eq!(a.input.excluded_poses, vec![50]);
+}
+
+#[test]
+fn without_a_baseline_the_offset_check_is_skipped_and_said() {
+    let (rig, mut captures) = session(SimConfig::default());
+    captures
+        .captures
+        .retain(|c| c.kind != magcal::protocol::StepKind::Baseline);
+    let r = captures_only(&rig, &captures);
+    assert!(r.notes.iter().any(|n| n.contains("No baseline")));
+    assert!(
+        r.sensors
+            .iter()
+            .all(|s| s.channels[0].offset_counts.is_none())
+    );
+    // The default fit cannot run without a baseline.
+    let err = health::assess_with_default_fit(
+        &rig,
+        &captures,
+        &Thresholds::default(),
+        &FitOptions::default(),
+        &mut |_| ControlFlow::Continue(()),
+    );
+    assert!(matches!(err, Err(health::HealthError::Calibration(_))));
+}
