@@ -3,6 +3,7 @@
 //! The core (everything but `gui`) never touches the GUI toolkit; see `docs/ARCHITECTURE.md`.
 
 pub mod acquisition;
+pub mod bundle;
 pub mod calibration;
 pub mod captures;
 pub mod cli;

@@ -11,8 +11,8 @@ use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{DMatrix, DVector, Dyn, Matrix3, Owned, Vector3};
 
 use super::{
-    CalibrationError, FitProgress, IterationRecord, Method, SensorFit, SensorParams, SensorProblem,
-    rms,
+    CalibrationError, FitProgress, IterationRecord, Method, ParameterStd, SensorFit, SensorParams,
+    SensorProblem, rms,
 };
 use crate::physics;
 
@@ -119,6 +119,12 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for JointProblem<'_> {
     fn jacobian(&self) -> Option<DMatrix<f64>> {
         // LM asks for the Jacobian once per accepted step: that is the iteration history.
         self.snapshots.borrow_mut().push(self.snapshot());
+        Some(self.build_jacobian())
+    }
+}
+
+impl JointProblem<'_> {
+    fn build_jacobian(&self) -> DMatrix<f64> {
         let nc = self.channels.len();
         let mut j = DMatrix::zeros(nc * self.fields.len(), 3 + 3 * nc);
         for (p, (b, db_dp)) in self.fields.iter().enumerate() {
@@ -131,7 +137,26 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for JointProblem<'_> {
                 }
             }
         }
-        Some(j)
+        j
+    }
+
+    /// 1-σ uncertainties from `σ̂² (JᵀJ)⁻¹`, σ̂² the residual variance.
+    fn parameter_std(&self) -> Option<ParameterStd> {
+        let j = self.build_jacobian();
+        let dof = j.nrows().checked_sub(j.ncols()).filter(|&d| d > 0)?;
+        let sigma2 = self.cost() / dof as f64;
+        let cov = (j.transpose() * &j).try_inverse()?;
+        let sd = |i: usize| (cov[(i, i)].max(0.0) * sigma2).sqrt();
+        let mut gain = Matrix3::zeros();
+        for (c, &a) in self.channels.iter().enumerate() {
+            for col in 0..3 {
+                gain[(a, col)] = sd(3 + 3 * c + col);
+            }
+        }
+        Some(ParameterStd {
+            position_m: Vector3::new(sd(0), sd(1), sd(2)),
+            gain_counts_per_tesla: gain,
+        })
     }
 }
 
@@ -148,6 +173,7 @@ fn fit_sensor(
     let start = JointProblem::new(problem, strength_tm3, gain);
     let (solved, _report) = lm.minimize(start);
     let last = solved.snapshot();
+    let std = solved.parameter_std();
     let mut snapshots = solved.snapshots.take();
     if snapshots
         .last()
@@ -162,6 +188,7 @@ fn fit_sensor(
             gain: last.gain,
             cost: last.cost,
             residual_count: problem.residual_count(),
+            std,
         },
         snapshots,
     )
@@ -261,6 +288,19 @@ mod tests {
         let last = result.history.last().unwrap();
         assert!(last.total_cost < 1e-2 * first.total_cost);
         assert!((last.total_cost - result.total_cost).abs() < 1e-9 * result.total_cost);
+        // The reported uncertainties match the actual errors in size.
+        let mut z2 = 0.0;
+        for (s, t) in result.sensors.iter().zip(&truth.sensors) {
+            let sd = s.std.expect("joint gives uncertainties");
+            z2 += (s.position_m - t.position_m)
+                .component_div(&sd.position_m)
+                .norm_squared();
+        }
+        let z_rms = (z2 / 96.0).sqrt();
+        assert!(
+            z_rms > 0.5 && z_rms < 2.0,
+            "normalised position error rms {z_rms}"
+        );
         // The history starts at the nominal values.
         let c = rig.adc.counts_per_tesla();
         assert!((first.sensors[0].k - Vector3::repeat(c)).norm() < 1e-6 * c);

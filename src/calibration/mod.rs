@@ -451,6 +451,38 @@ pub struct SensorCalibration {
     pub residual_rms_counts: f64,
     /// False for excluded sensors, which keep their nominal values.
     pub fitted: bool,
+    /// 1-σ parameter uncertainties from the fit's covariance, when the method gives them.
+    pub std: Option<ParameterStd>,
+}
+
+/// 1-σ standard deviations of a sensor's parameters (from `σ² (JᵀJ)⁻¹`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ParameterStd {
+    pub position_m: Vector3<f64>,
+    /// Entry-wise, rows as in `gain_counts_per_tesla`; 0 for rows of excluded channels.
+    pub gain_counts_per_tesla: Matrix3<f64>,
+}
+
+/// Something left out of a fit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExcludedItem {
+    Sensor {
+        id: u32,
+    },
+    /// Channel index, 3 · sensor index + axis.
+    Channel {
+        index: usize,
+    },
+    /// Index into [`CalibrationInput::poses`].
+    Pose {
+        index: usize,
+    },
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Exclusion {
+    pub item: ExcludedItem,
+    pub reason: String,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -461,6 +493,8 @@ pub struct CalibrationResult {
     pub sensors: Vec<SensorCalibration>,
     /// Channels the model must ignore (input exclusions and all channels of excluded sensors).
     pub excluded_channels: Vec<usize>,
+    /// What was left out and why.
+    pub exclusions: Vec<Exclusion>,
     pub history: Vec<IterationRecord>,
     /// Final total cost (counts²).
     pub total_cost: f64,
@@ -531,6 +565,7 @@ pub(crate) struct SensorFit {
     pub gain: Matrix3<f64>,
     pub cost: f64,
     pub residual_count: usize,
+    pub std: Option<ParameterStd>,
 }
 
 /// Runs the chosen method. `progress` is called after every step; returning
@@ -589,16 +624,39 @@ pub(crate) fn assemble(
                 offset_counts,
                 residual_rms_counts: rms_counts,
                 fitted: fit.is_some(),
+                std: fit.and_then(|f| f.std),
             }
         })
         .collect();
     excluded_channels.sort_unstable();
     excluded_channels.dedup();
+    let given = |item| Exclusion {
+        item,
+        reason: "excluded in the input".to_string(),
+    };
+    let exclusions = input
+        .excluded_sensors
+        .iter()
+        .map(|&id| given(ExcludedItem::Sensor { id }))
+        .chain(
+            input
+                .excluded_channels
+                .iter()
+                .map(|&index| given(ExcludedItem::Channel { index })),
+        )
+        .chain(
+            input
+                .excluded_poses
+                .iter()
+                .map(|&index| given(ExcludedItem::Pose { index })),
+        )
+        .collect();
     CalibrationResult {
         method,
         moment_am2: input.moment_am2,
         sensors,
         excluded_channels,
+        exclusions,
         history,
         total_cost: fits.iter().map(|f| f.cost).sum(),
         residual_count: fits.iter().map(|f| f.residual_count).sum(),

@@ -248,6 +248,7 @@ pub(crate) fn fit(
             gain: s.gain(&p.axes),
             cost,
             residual_count: p.residual_count(),
+            std: None,
         })
         .collect();
     Ok((fits, history))

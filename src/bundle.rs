@@ -1,0 +1,713 @@
+//! The calibration bundle: a TOML file holding a calibrated array, what it came from, and how
+//! good it is. Localization and evaluation load it; `magcal fit` and the GUI write it.
+//!
+//! ```toml
+//! schema_version = 1
+//! rig = "wearable-32"
+//! method = "joint"
+//! created = "2026-12-12T11:00:00+00:00"   # RFC 3339
+//! input_digest = "…"                      # SHA-256 hex of the fit's input data
+//! moment_am2 = 0.297
+//! [units]                                 # what every number means
+//! [[excluded]]                            # what = "sensor" (id) | "channel" | "pose" (index)
+//! [[downweighted]]                        # robust fits: what, index/id, weight
+//! [[sensors]]                             # in rig order; channel c = 3 · list index + axis
+//! id = 1
+//! position_m = [x, y, z]
+//! k = [kx, ky, kz]
+//! m = [[…], […], […]]
+//! gain_counts_per_tesla = [[…], […], […]] # counts = offset + G · B_world, rows = sensor axes
+//! offset_counts = [ox, oy, oz]
+//! residual_rms_counts = 0.15
+//! fitted = true
+//! position_std_m = [sx, sy, sz]            # optional, 1 σ
+//! gain_std_counts_per_tesla = [[…], …]     # optional, 1 σ
+//! ```
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::calibration::{
+    CalibrationInput, CalibrationResult, ExcludedItem, Exclusion, ParameterStd,
+};
+use crate::model::{ArrayModel, SensorModel};
+use crate::rig::Rig;
+
+pub const SCHEMA_VERSION: u32 = 1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BundleError {
+    #[error("cannot read bundle {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("cannot write bundle {path}: {source}")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("bundle {origin}: not valid TOML: {message}")]
+    Parse { origin: String, message: String },
+    #[error("bundle {origin}: {field}: {message}")]
+    Invalid {
+        origin: String,
+        field: String,
+        message: String,
+    },
+    #[error("bundle {origin} does not fit rig {rig}: {message}")]
+    RigMismatch {
+        origin: String,
+        rig: String,
+        message: String,
+    },
+}
+
+/// One calibrated sensor as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BundleSensor {
+    pub id: u32,
+    pub position_m: Vector3<f64>,
+    pub k: Vector3<f64>,
+    pub m: Matrix3<f64>,
+    pub gain_counts_per_tesla: Matrix3<f64>,
+    pub offset_counts: Vector3<f64>,
+    pub residual_rms_counts: f64,
+    pub fitted: bool,
+    pub std: Option<ParameterStd>,
+}
+
+/// A pose or channel the robust loss trusted less (weight in 0…1).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Downweighted {
+    pub item: ExcludedItem,
+    pub weight: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationBundle {
+    pub rig_name: String,
+    /// The method's name (`joint`, `paper`, …).
+    pub method: String,
+    /// RFC 3339.
+    pub created: String,
+    pub input_digest: String,
+    pub moment_am2: f64,
+    pub excluded: Vec<Exclusion>,
+    pub downweighted: Vec<Downweighted>,
+    /// In rig order.
+    pub sensors: Vec<BundleSensor>,
+}
+
+// ---- on-disk layout (loose types so that validation can name the field) ----
+
+#[derive(Debug, Serialize, Deserialize)]
+struct BundleFile {
+    schema_version: u32,
+    #[serde(default)]
+    units: BTreeMap<String, String>,
+    rig: String,
+    method: String,
+    created: String,
+    input_digest: String,
+    moment_am2: f64,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    excluded: Vec<ItemFile>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    downweighted: Vec<ItemFile>,
+    sensors: Vec<SensorFile>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ItemFile {
+    what: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    id: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    index: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    reason: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    weight: Option<f64>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SensorFile {
+    id: u32,
+    position_m: Vec<f64>,
+    k: Vec<f64>,
+    m: Vec<Vec<f64>>,
+    gain_counts_per_tesla: Vec<Vec<f64>>,
+    offset_counts: Vec<f64>,
+    residual_rms_counts: f64,
+    #[serde(default = "yes")]
+    fitted: bool,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    position_std_m: Option<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    gain_std_counts_per_tesla: Option<Vec<Vec<f64>>>,
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn units_table() -> BTreeMap<String, String> {
+    [
+        ("position_m", "metres, world frame (y up, origin at the frame's base centre)"),
+        ("moment_am2", "magnet moment, A·m² (held fixed by the fit)"),
+        (
+            "gain_counts_per_tesla",
+            "ADC counts per tesla, 3×3 row-major; counts = offset + G · B_world, rows = sensor x, y, z",
+        ),
+        ("offset_counts", "ADC counts with the magnet removed (baseline)"),
+        (
+            "k",
+            "counts per tesla along corrected world axes: W = Aᵀ·G = diag(k)·M⁻¹, A = nominal axes",
+        ),
+        ("m", "dimensionless 3×3 row-major, rows of M⁻¹ of unit length"),
+        ("residual_rms_counts", "ADC counts, RMS over the fit's used residuals"),
+        ("position_std_m", "metres, 1 σ"),
+        ("gain_std_counts_per_tesla", "counts per tesla, 1 σ, entry-wise"),
+        ("channel index", "3 · (sensor position in [[sensors]]) + axis (0 x, 1 y, 2 z)"),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v.to_string()))
+    .collect()
+}
+
+fn vec3(v: &Vector3<f64>) -> Vec<f64> {
+    v.iter().copied().collect()
+}
+
+fn mat3(m: &Matrix3<f64>) -> Vec<Vec<f64>> {
+    (0..3)
+        .map(|r| (0..3).map(|c| m[(r, c)]).collect())
+        .collect()
+}
+
+fn item_what(item: &ExcludedItem) -> (&'static str, Option<u32>, Option<usize>) {
+    match *item {
+        ExcludedItem::Sensor { id } => ("sensor", Some(id), None),
+        ExcludedItem::Channel { index } => ("channel", None, Some(index)),
+        ExcludedItem::Pose { index } => ("pose", None, Some(index)),
+    }
+}
+
+impl CalibrationBundle {
+    /// A bundle for `result`, fitted on `input`, stamped with the current time.
+    pub fn from_result(result: &CalibrationResult, input: &CalibrationInput) -> Self {
+        CalibrationBundle {
+            rig_name: input.nominal.name.clone(),
+            method: result.method.as_str().to_string(),
+            created: chrono::Utc::now().to_rfc3339(),
+            input_digest: input.digest_hex(),
+            moment_am2: result.moment_am2,
+            excluded: result.exclusions.clone(),
+            downweighted: Vec::new(),
+            sensors: result
+                .sensors
+                .iter()
+                .map(|s| BundleSensor {
+                    id: s.id,
+                    position_m: s.position_m,
+                    k: s.k,
+                    m: s.m,
+                    gain_counts_per_tesla: s.gain_counts_per_tesla,
+                    offset_counts: s.offset_counts,
+                    residual_rms_counts: s.residual_rms_counts,
+                    fitted: s.fitted,
+                    std: s.std,
+                })
+                .collect(),
+        }
+    }
+
+    /// Channels the model must ignore: excluded channels and all channels of excluded sensors.
+    pub fn excluded_channels(&self) -> Vec<usize> {
+        let mut out = Vec::new();
+        for e in &self.excluded {
+            match e.item {
+                ExcludedItem::Channel { index } => out.push(index),
+                ExcludedItem::Sensor { id } => {
+                    if let Some(i) = self.sensors.iter().position(|s| s.id == id) {
+                        out.extend(3 * i..3 * i + 3);
+                    }
+                }
+                ExcludedItem::Pose { .. } => {}
+            }
+        }
+        for (i, s) in self.sensors.iter().enumerate() {
+            if !s.fitted {
+                out.extend(3 * i..3 * i + 3);
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+
+    pub fn to_array_model(&self) -> ArrayModel {
+        ArrayModel {
+            sensors: self
+                .sensors
+                .iter()
+                .map(|s| SensorModel {
+                    id: s.id,
+                    position_m: s.position_m,
+                    gain_counts_per_tesla: s.gain_counts_per_tesla,
+                    offset_counts: s.offset_counts,
+                })
+                .collect(),
+            moment_am2: self.moment_am2,
+            excluded_channels: self.excluded_channels(),
+        }
+    }
+
+    /// Checks that the bundle describes this rig's sensors (same count and ids, same order).
+    pub fn check_rig(&self, rig: &Rig, origin: &str) -> Result<(), BundleError> {
+        let mismatch = |message: String| BundleError::RigMismatch {
+            origin: origin.to_string(),
+            rig: rig.name.clone(),
+            message,
+        };
+        if self.sensors.len() != rig.sensor_count() {
+            return Err(mismatch(format!(
+                "{} sensors in the bundle, {} in the rig",
+                self.sensors.len(),
+                rig.sensor_count()
+            )));
+        }
+        for (i, (b, r)) in self.sensors.iter().zip(&rig.sensors).enumerate() {
+            if b.id != r.id {
+                return Err(mismatch(format!(
+                    "sensors[{i}] has id {} in the bundle but {} in the rig",
+                    b.id, r.id
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn to_toml_string(&self) -> String {
+        let item = |e: &ExcludedItem, reason: Option<String>, weight: Option<f64>| {
+            let (what, id, index) = item_what(e);
+            ItemFile {
+                what: what.to_string(),
+                id,
+                index,
+                reason,
+                weight,
+            }
+        };
+        let file = BundleFile {
+            schema_version: SCHEMA_VERSION,
+            units: units_table(),
+            rig: self.rig_name.clone(),
+            method: self.method.clone(),
+            created: self.created.clone(),
+            input_digest: self.input_digest.clone(),
+            moment_am2: self.moment_am2,
+            excluded: self
+                .excluded
+                .iter()
+                .map(|e| item(&e.item, Some(e.reason.clone()), None))
+                .collect(),
+            downweighted: self
+                .downweighted
+                .iter()
+                .map(|d| item(&d.item, None, Some(d.weight)))
+                .collect(),
+            sensors: self
+                .sensors
+                .iter()
+                .map(|s| SensorFile {
+                    id: s.id,
+                    position_m: vec3(&s.position_m),
+                    k: vec3(&s.k),
+                    m: mat3(&s.m),
+                    gain_counts_per_tesla: mat3(&s.gain_counts_per_tesla),
+                    offset_counts: vec3(&s.offset_counts),
+                    residual_rms_counts: s.residual_rms_counts,
+                    fitted: s.fitted,
+                    position_std_m: s.std.map(|d| vec3(&d.position_m)),
+                    gain_std_counts_per_tesla: s.std.map(|d| mat3(&d.gain_counts_per_tesla)),
+                })
+                .collect(),
+        };
+        // Serialising plain data to TOML cannot fail; an empty string would fail to load.
+        toml::to_string_pretty(&file).unwrap_or_default()
+    }
+
+    pub fn save(&self, path: &Path) -> Result<(), BundleError> {
+        std::fs::write(path, self.to_toml_string()).map_err(|source| BundleError::Write {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+
+    pub fn load(path: &Path) -> Result<CalibrationBundle, BundleError> {
+        let text = std::fs::read_to_string(path).map_err(|source| BundleError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates a bundle; `origin` names it in errors (a path).
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<CalibrationBundle, BundleError> {
+        // Check the schema version before the rest so that a future format says so clearly.
+        let value: toml::Table = toml::from_str(text).map_err(|e| BundleError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        let invalid = |field: &str, message: String| BundleError::Invalid {
+            origin: origin.to_string(),
+            field: field.to_string(),
+            message,
+        };
+        match value
+            .get("schema_version")
+            .and_then(toml::Value::as_integer)
+        {
+            Some(v) if v == i64::from(SCHEMA_VERSION) => {}
+            Some(v) => {
+                return Err(invalid(
+                    "schema_version",
+                    format!("version {v} is not supported (this program reads {SCHEMA_VERSION})"),
+                ));
+            }
+            None => {
+                return Err(invalid(
+                    "schema_version",
+                    "missing or not an integer".into(),
+                ));
+            }
+        }
+        let file: BundleFile = toml::from_str(text).map_err(|e| BundleError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        Validator { origin }.bundle(file)
+    }
+}
+
+struct Validator<'a> {
+    origin: &'a str,
+}
+
+impl Validator<'_> {
+    fn err(&self, field: &str, message: impl Into<String>) -> BundleError {
+        BundleError::Invalid {
+            origin: self.origin.to_string(),
+            field: field.to_string(),
+            message: message.into(),
+        }
+    }
+
+    fn finite(&self, field: &str, v: f64) -> Result<f64, BundleError> {
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(self.err(field, format!("not a finite number ({v})")))
+        }
+    }
+
+    fn vec3(&self, field: &str, v: &[f64]) -> Result<Vector3<f64>, BundleError> {
+        if v.len() != 3 {
+            return Err(self.err(field, format!("expected 3 numbers, got {}", v.len())));
+        }
+        for (i, x) in v.iter().enumerate() {
+            self.finite(&format!("{field}[{i}]"), *x)?;
+        }
+        Ok(Vector3::new(v[0], v[1], v[2]))
+    }
+
+    fn mat3(&self, field: &str, rows: &[Vec<f64>]) -> Result<Matrix3<f64>, BundleError> {
+        if rows.len() != 3 || rows.iter().any(|r| r.len() != 3) {
+            let shape: Vec<usize> = rows.iter().map(Vec::len).collect();
+            return Err(self.err(
+                field,
+                format!("expected 3 rows of 3 numbers, got rows of lengths {shape:?}"),
+            ));
+        }
+        let mut m = Matrix3::zeros();
+        for (r, row) in rows.iter().enumerate() {
+            for (c, x) in row.iter().enumerate() {
+                m[(r, c)] = self.finite(&format!("{field}[{r}][{c}]"), *x)?;
+            }
+        }
+        Ok(m)
+    }
+
+    fn item(&self, field: &str, f: &ItemFile) -> Result<ExcludedItem, BundleError> {
+        let need_index = || {
+            f.index
+                .ok_or_else(|| self.err(field, format!("`what = \"{}\"` needs an `index`", f.what)))
+        };
+        match f.what.as_str() {
+            "sensor" => {
+                f.id.map(|id| ExcludedItem::Sensor { id })
+                    .ok_or_else(|| self.err(field, "`what = \"sensor\"` needs an `id`"))
+            }
+            "channel" => Ok(ExcludedItem::Channel {
+                index: need_index()?,
+            }),
+            "pose" => Ok(ExcludedItem::Pose {
+                index: need_index()?,
+            }),
+            other => Err(self.err(
+                &format!("{field}.what"),
+                format!("`{other}` is not one of sensor, channel, pose"),
+            )),
+        }
+    }
+
+    fn bundle(&self, file: BundleFile) -> Result<CalibrationBundle, BundleError> {
+        if file.rig.trim().is_empty() {
+            return Err(self.err("rig", "empty rig name"));
+        }
+        if chrono::DateTime::parse_from_rfc3339(&file.created).is_err() {
+            return Err(self.err(
+                "created",
+                format!("`{}` is not an RFC 3339 time", file.created),
+            ));
+        }
+        let moment = self.finite("moment_am2", file.moment_am2)?;
+        if moment <= 0.0 {
+            return Err(self.err("moment_am2", format!("must be positive, got {moment}")));
+        }
+        if file.sensors.is_empty() {
+            return Err(self.err("sensors", "no sensors"));
+        }
+        let mut sensors = Vec::with_capacity(file.sensors.len());
+        let mut ids = std::collections::BTreeSet::new();
+        for (i, s) in file.sensors.iter().enumerate() {
+            let f = |name: &str| format!("sensors[{i}].{name}");
+            if !ids.insert(s.id) {
+                return Err(self.err(&f("id"), format!("duplicate sensor id {}", s.id)));
+            }
+            let gain = self.mat3(&f("gain_counts_per_tesla"), &s.gain_counts_per_tesla)?;
+            // Relative to the matrix's scale: a singular G would make localization meaningless.
+            let scale = gain.norm();
+            if s.fitted && (scale == 0.0 || gain.determinant().abs() < 1e-9 * scale.powi(3)) {
+                return Err(self.err(&f("gain_counts_per_tesla"), "is singular"));
+            }
+            let rms = self.finite(&f("residual_rms_counts"), s.residual_rms_counts)?;
+            if rms < 0.0 {
+                return Err(self.err(&f("residual_rms_counts"), "is negative"));
+            }
+            let std = match (&s.position_std_m, &s.gain_std_counts_per_tesla) {
+                (Some(p), Some(g)) => Some(ParameterStd {
+                    position_m: self.vec3(&f("position_std_m"), p)?,
+                    gain_counts_per_tesla: self.mat3(&f("gain_std_counts_per_tesla"), g)?,
+                }),
+                (None, None) => None,
+                _ => {
+                    return Err(self.err(
+                        &f("position_std_m"),
+                        "position_std_m and gain_std_counts_per_tesla go together",
+                    ));
+                }
+            };
+            sensors.push(BundleSensor {
+                id: s.id,
+                position_m: self.vec3(&f("position_m"), &s.position_m)?,
+                k: self.vec3(&f("k"), &s.k)?,
+                m: self.mat3(&f("m"), &s.m)?,
+                gain_counts_per_tesla: gain,
+                offset_counts: self.vec3(&f("offset_counts"), &s.offset_counts)?,
+                residual_rms_counts: rms,
+                fitted: s.fitted,
+                std,
+            });
+        }
+        let channels = 3 * sensors.len();
+        let mut excluded = Vec::new();
+        for (i, e) in file.excluded.iter().enumerate() {
+            let field = format!("excluded[{i}]");
+            let item = self.item(&field, e)?;
+            match item {
+                ExcludedItem::Sensor { id } if !ids.contains(&id) => {
+                    return Err(self.err(&format!("{field}.id"), format!("no sensor with id {id}")));
+                }
+                ExcludedItem::Channel { index } if index >= channels => {
+                    return Err(self.err(
+                        &format!("{field}.index"),
+                        format!("channel {index} is out of range ({channels} channels)"),
+                    ));
+                }
+                _ => {}
+            }
+            excluded.push(Exclusion {
+                item,
+                reason: e.reason.clone().unwrap_or_default(),
+            });
+        }
+        let mut downweighted = Vec::new();
+        for (i, d) in file.downweighted.iter().enumerate() {
+            let field = format!("downweighted[{i}]");
+            let item = self.item(&field, d)?;
+            let weight = d
+                .weight
+                .ok_or_else(|| self.err(&format!("{field}.weight"), "missing"))?;
+            if !(0.0..=1.0).contains(&weight) {
+                return Err(self.err(
+                    &format!("{field}.weight"),
+                    format!("{weight} is not in 0…1"),
+                ));
+            }
+            downweighted.push(Downweighted { item, weight });
+        }
+        Ok(CalibrationBundle {
+            rig_name: file.rig,
+            method: file.method,
+            created: file.created,
+            input_digest: file.input_digest,
+            moment_am2: moment,
+            excluded,
+            downweighted,
+            sensors,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::ops::ControlFlow;
+
+    use super::*;
+    use crate::calibration::test_support::*;
+    use crate::calibration::{FitOptions, calibrate};
+
+    fn sample() -> (CalibrationBundle, CalibrationResult) {
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 4);
+        let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 5);
+        let mut input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        input.excluded_channels = vec![10];
+        input.excluded_sensors = vec![32];
+        let result = calibrate(&input, &FitOptions::default(), &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+        (CalibrationBundle::from_result(&result, &input), result)
+    }
+
+    #[test]
+    fn round_trips_through_a_file() {
+        let (bundle, result) = sample();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bundle.toml");
+        bundle.save(&path).unwrap();
+        let back = CalibrationBundle::load(&path).unwrap();
+        assert_eq!(back, bundle);
+        assert_eq!(back.to_array_model(), result.array_model());
+        assert_eq!(
+            back.to_array_model().excluded_channels,
+            vec![10, 93, 94, 95]
+        );
+        back.check_rig(&Rig::default_rig(), "b").unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains("schema_version = 1") && text.contains("[units]"));
+        assert!(text.contains("what = \"sensor\"") && text.contains("position_std_m"));
+    }
+
+    fn load_err(text: &str) -> String {
+        CalibrationBundle::from_toml_str(text, "b.toml")
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn corrupt_bundles_are_rejected_naming_the_field() {
+        let (bundle, _) = sample();
+        let good = bundle.to_toml_string();
+
+        let truncated = &good[..good.len() / 2];
+        let err = load_err(truncated);
+        assert!(err.contains("b.toml"), "{err}");
+
+        let err = load_err(&good.replacen("schema_version = 1", "schema_version = 7", 1));
+        assert!(err.contains("schema_version") && err.contains('7'), "{err}");
+
+        let nan = {
+            let mut b = bundle.clone();
+            b.sensors[3].gain_counts_per_tesla[(1, 2)] = f64::NAN;
+            b.to_toml_string()
+        };
+        let err = load_err(&nan);
+        assert!(
+            err.contains("sensors[3].gain_counts_per_tesla[1][2]"),
+            "{err}"
+        );
+
+        let bad_shape = {
+            let mut b = bundle.clone();
+            b.sensors[2].gain_counts_per_tesla = Matrix3::zeros();
+            b.to_toml_string()
+        };
+        let err = load_err(&bad_shape);
+        assert!(
+            err.contains("sensors[2].gain_counts_per_tesla: is singular"),
+            "{err}"
+        );
+
+        let dup = {
+            let mut b = bundle.clone();
+            b.sensors[5].id = 1;
+            b.to_toml_string()
+        };
+        let err = load_err(&dup);
+        assert!(
+            err.contains("sensors[5].id") && err.contains("duplicate"),
+            "{err}"
+        );
+
+        let inf = {
+            let mut b = bundle.clone();
+            b.sensors[0].position_m.y = f64::INFINITY;
+            b.to_toml_string()
+        };
+        let err = load_err(&inf);
+        assert!(err.contains("sensors[0].position_m[1]"), "{err}");
+
+        let err = load_err(&good.replacen("what = \"channel\"", "what = \"axle\"", 1));
+        assert!(err.contains("excluded[1].what"), "{err}");
+
+        let err = CalibrationBundle::load(Path::new("/nonexistent/b.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("/nonexistent/b.toml"), "{err}");
+    }
+
+    #[test]
+    fn shape_errors_name_the_field() {
+        let (bundle, _) = sample();
+        let mut file: toml::Table = toml::from_str(&bundle.to_toml_string()).unwrap();
+        let sensors = file.get_mut("sensors").unwrap().as_array_mut().unwrap();
+        let s = sensors[3].as_table_mut().unwrap();
+        s.insert(
+            "m".into(),
+            toml::Value::Array(vec![toml::Value::Array(vec![1.0.into(), 0.0.into()])]),
+        );
+        let err = load_err(&toml::to_string(&file).unwrap());
+        assert!(err.contains("sensors[3].m: expected 3 rows"), "{err}");
+    }
+
+    #[test]
+    fn rig_mismatch_is_reported() {
+        let (mut bundle, _) = sample();
+        bundle.sensors.pop();
+        let err = bundle
+            .check_rig(&Rig::default_rig(), "b.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("31 sensors"), "{err}");
+    }
+}
