@@ -2,19 +2,26 @@
 //! used channels (3 each), started at the nominal values.
 //!
 //! Sensors are independent once the poses are given, so each fit is small (≤ 12 parameters,
-//! ≤ 3 residuals per pose). The gain enters linearly, so LM converges in a few steps.
+//! ≤ 3 residuals per pose). The gain enters linearly, so LM converges in a few steps. The LM
+//! works on the 12×12 normal equations (Marquardt's diagonal scaling), which is several times
+//! faster than a QR of the 297×12 Jacobian and just as accurate at this conditioning once the
+//! columns are scaled. Rows of excluded channels keep their start value.
 
-use std::cell::RefCell;
 use std::ops::ControlFlow;
 
-use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
-use nalgebra::{DMatrix, DVector, Dyn, Matrix3, Owned, Vector3};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use super::{
     CalibrationError, FitProgress, IterationRecord, Method, ParameterStd, SensorFit, SensorParams,
     SensorProblem, rms,
 };
 use crate::physics;
+
+type Params = SVector<f64, 12>;
+type Normal = SMatrix<f64, 12, 12>;
+
+/// Iteration cap per sensor; a sensor converges in well under ten accepted steps.
+const MAX_ITERATIONS: usize = 100;
 
 /// One accepted LM iterate of one sensor.
 #[derive(Debug, Clone, Copy)]
@@ -24,171 +31,145 @@ struct Snapshot {
     cost: f64,
 }
 
-struct JointProblem<'a> {
-    problem: &'a SensorProblem,
+/// Parameters: position (3), then the gain's rows (3 × 3).
+fn pack(position_m: &Vector3<f64>, gain: &Matrix3<f64>) -> Params {
+    Params::from_fn(|i, _| {
+        if i < 3 {
+            position_m[i]
+        } else {
+            gain[((i - 3) / 3, (i - 3) % 3)]
+        }
+    })
+}
+
+fn unpack(x: &Params) -> (Vector3<f64>, Matrix3<f64>) {
+    (
+        Vector3::new(x[0], x[1], x[2]),
+        Matrix3::from_fn(|r, c| x[3 + 3 * r + c]),
+    )
+}
+
+/// Gauss–Newton normal equations `JᵀJ`, `Jᵀr` and the cost at `x` (residual = model − data).
+fn normal_equations(
+    problem: &SensorProblem,
     strength_tm3: f64,
-    /// Used channels, in order.
-    channels: Vec<usize>,
-    position_m: Vector3<f64>,
-    gain: Matrix3<f64>,
-    /// Field and ∂B/∂P at every pose for the current position.
-    fields: Vec<(Vector3<f64>, Matrix3<f64>)>,
-    residuals: DVector<f64>,
-    snapshots: RefCell<Vec<Snapshot>>,
+    x: &Params,
+) -> (Normal, Params, f64) {
+    let (position_m, gain) = unpack(x);
+    let mut jtj = Normal::zeros();
+    let mut jtr = Params::zeros();
+    let mut cost = 0.0;
+    for (pose, v) in problem.poses.iter().zip(&problem.signal_counts) {
+        let fj = physics::field_with_jacobians(strength_tm3, pose, &position_m);
+        let predicted = gain * fj.field_t;
+        let d_position = gain * fj.d_field_d_point;
+        for a in (0..3).filter(|&a| problem.used[a]) {
+            let r = predicted[a] - v[a];
+            let mut j = Params::zeros();
+            for k in 0..3 {
+                j[k] = d_position[(a, k)];
+                j[3 + 3 * a + k] = fj.field_t[k];
+            }
+            jtj.syger(1.0, &j, &j, 1.0);
+            jtr.axpy(r, &j, 1.0);
+            cost += r * r;
+        }
+    }
+    // syger fills the lower triangle only.
+    jtj.fill_upper_triangle_with_lower_triangle();
+    (jtj, jtr, cost)
 }
 
-impl<'a> JointProblem<'a> {
-    fn new(problem: &'a SensorProblem, strength_tm3: f64, gain: Matrix3<f64>) -> Self {
-        let channels: Vec<usize> = (0..3).filter(|&a| problem.used[a]).collect();
-        let mut p = JointProblem {
-            problem,
-            strength_tm3,
-            residuals: DVector::zeros(channels.len() * problem.poses.len()),
-            channels,
-            position_m: problem.nominal_position_m,
-            gain,
-            fields: Vec::with_capacity(problem.poses.len()),
-            snapshots: RefCell::new(Vec::new()),
-        };
-        p.update();
-        p
+/// Solves `(JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀr` in Jacobi-scaled form; parameters without any data
+/// (rows of excluded channels) get δ = 0.
+fn damped_step(jtj: &Normal, jtr: &Params, lambda: f64) -> Option<Params> {
+    let d = Params::from_fn(|i, _| {
+        let v = jtj[(i, i)];
+        if v > 0.0 { 1.0 / v.sqrt() } else { 0.0 }
+    });
+    let mut a = Normal::from_fn(|r, c| jtj[(r, c)] * d[r] * d[c]);
+    for i in 0..12 {
+        a[(i, i)] = if d[i] > 0.0 { 1.0 + lambda } else { 1.0 };
     }
-
-    fn update(&mut self) {
-        self.fields.clear();
-        let nc = self.channels.len();
-        for (j, (pose, v)) in self
-            .problem
-            .poses
-            .iter()
-            .zip(&self.problem.signal_counts)
-            .enumerate()
-        {
-            let fj = physics::field_with_jacobians(self.strength_tm3, pose, &self.position_m);
-            let predicted = self.gain * fj.field_t;
-            for (c, &a) in self.channels.iter().enumerate() {
-                self.residuals[j * nc + c] = predicted[a] - v[a];
-            }
-            self.fields.push((fj.field_t, fj.d_field_d_point));
-        }
-    }
-
-    fn cost(&self) -> f64 {
-        self.residuals.norm_squared()
-    }
-
-    fn snapshot(&self) -> Snapshot {
-        Snapshot {
-            position_m: self.position_m,
-            gain: self.gain,
-            cost: self.cost(),
-        }
-    }
+    let b = -jtr.component_mul(&d);
+    let y = a.cholesky()?.solve(&b);
+    Some(y.component_mul(&d))
 }
 
-impl LeastSquaresProblem<f64, Dyn, Dyn> for JointProblem<'_> {
-    type ResidualStorage = Owned<f64, Dyn>;
-    type JacobianStorage = Owned<f64, Dyn, Dyn>;
-    type ParameterStorage = Owned<f64, Dyn>;
-
-    fn set_params(&mut self, x: &DVector<f64>) {
-        self.position_m = Vector3::new(x[0], x[1], x[2]);
-        for (c, &a) in self.channels.iter().enumerate() {
-            for col in 0..3 {
-                self.gain[(a, col)] = x[3 + 3 * c + col];
-            }
-        }
-        self.update();
+/// 1-σ uncertainties from `σ̂² (JᵀJ)⁻¹`, σ̂² the residual variance.
+fn parameter_std(
+    jtj: &Normal,
+    cost: f64,
+    residual_count: usize,
+    used: [bool; 3],
+) -> Option<ParameterStd> {
+    let free: Vec<usize> = (0..12).filter(|&i| i < 3 || used[(i - 3) / 3]).collect();
+    let dof = residual_count.checked_sub(free.len()).filter(|&d| d > 0)?;
+    let sigma2 = cost / dof as f64;
+    let sub = nalgebra::DMatrix::from_fn(free.len(), free.len(), |r, c| jtj[(free[r], free[c])]);
+    let cov = sub.try_inverse()?;
+    let mut sd = Params::zeros();
+    for (k, &i) in free.iter().enumerate() {
+        sd[i] = (cov[(k, k)].max(0.0) * sigma2).sqrt();
     }
-
-    fn params(&self) -> DVector<f64> {
-        let mut x = DVector::zeros(3 + 3 * self.channels.len());
-        x.fixed_rows_mut::<3>(0).copy_from(&self.position_m);
-        for (c, &a) in self.channels.iter().enumerate() {
-            for col in 0..3 {
-                x[3 + 3 * c + col] = self.gain[(a, col)];
-            }
-        }
-        x
-    }
-
-    fn residuals(&self) -> Option<DVector<f64>> {
-        Some(self.residuals.clone())
-    }
-
-    fn jacobian(&self) -> Option<DMatrix<f64>> {
-        // LM asks for the Jacobian once per accepted step: that is the iteration history.
-        self.snapshots.borrow_mut().push(self.snapshot());
-        Some(self.build_jacobian())
-    }
+    let (position_m, gain_counts_per_tesla) = unpack(&sd);
+    Some(ParameterStd {
+        position_m,
+        gain_counts_per_tesla,
+    })
 }
 
-impl JointProblem<'_> {
-    fn build_jacobian(&self) -> DMatrix<f64> {
-        let nc = self.channels.len();
-        let mut j = DMatrix::zeros(nc * self.fields.len(), 3 + 3 * nc);
-        for (p, (b, db_dp)) in self.fields.iter().enumerate() {
-            let d_pos = self.gain * db_dp;
-            for (c, &a) in self.channels.iter().enumerate() {
-                let row = p * nc + c;
-                for k in 0..3 {
-                    j[(row, k)] = d_pos[(a, k)];
-                    j[(row, 3 + 3 * c + k)] = b[k];
-                }
-            }
-        }
-        j
-    }
-
-    /// 1-σ uncertainties from `σ̂² (JᵀJ)⁻¹`, σ̂² the residual variance.
-    fn parameter_std(&self) -> Option<ParameterStd> {
-        let j = self.build_jacobian();
-        let dof = j.nrows().checked_sub(j.ncols()).filter(|&d| d > 0)?;
-        let sigma2 = self.cost() / dof as f64;
-        let cov = (j.transpose() * &j).try_inverse()?;
-        let sd = |i: usize| (cov[(i, i)].max(0.0) * sigma2).sqrt();
-        let mut gain = Matrix3::zeros();
-        for (c, &a) in self.channels.iter().enumerate() {
-            for col in 0..3 {
-                gain[(a, col)] = sd(3 + 3 * c + col);
-            }
-        }
-        Some(ParameterStd {
-            position_m: Vector3::new(sd(0), sd(1), sd(2)),
-            gain_counts_per_tesla: gain,
-        })
-    }
-}
-
-/// Fits one sensor from `gain` (and its nominal position); returns the fit and its iterates.
+/// Fits one sensor by LM from `gain` and its nominal position; returns the fit and its iterates.
 fn fit_sensor(
     problem: &SensorProblem,
     strength_tm3: f64,
     gain: Matrix3<f64>,
 ) -> (SensorFit, Vec<Snapshot>) {
-    let lm = LevenbergMarquardt::new()
-        .with_ftol(1e-12)
-        .with_xtol(1e-12)
-        .with_patience(50);
-    let start = JointProblem::new(problem, strength_tm3, gain);
-    let (solved, _report) = lm.minimize(start);
-    let last = solved.snapshot();
-    let std = solved.parameter_std();
-    let mut snapshots = solved.snapshots.take();
-    if snapshots
-        .last()
-        .is_none_or(|s| s.position_m != last.position_m || s.gain != last.gain)
-    {
-        snapshots.push(last);
+    let mut x = pack(&problem.nominal_position_m, &gain);
+    let (mut jtj, mut jtr, mut cost) = normal_equations(problem, strength_tm3, &x);
+    let snapshot = |x: &Params, cost: f64| {
+        let (position_m, gain) = unpack(x);
+        Snapshot {
+            position_m,
+            gain,
+            cost,
+        }
+    };
+    let mut snapshots = vec![snapshot(&x, cost)];
+    let mut lambda = 1e-3;
+    for _ in 0..MAX_ITERATIONS {
+        let Some(step) = damped_step(&jtj, &jtr, lambda) else {
+            lambda *= 10.0;
+            continue;
+        };
+        let trial = x + step;
+        let (t_jtj, t_jtr, t_cost) = normal_equations(problem, strength_tm3, &trial);
+        if t_cost.is_finite() && t_cost <= cost {
+            let decrease = cost - t_cost;
+            x = trial;
+            (jtj, jtr, cost) = (t_jtj, t_jtr, t_cost);
+            snapshots.push(snapshot(&x, cost));
+            lambda = (lambda * 0.1).max(1e-12);
+            if decrease <= 1e-12 * cost.max(f64::MIN_POSITIVE) {
+                break;
+            }
+        } else {
+            lambda *= 10.0;
+            if lambda > 1e12 {
+                break;
+            }
+        }
     }
+    let (position_m, gain) = unpack(&x);
+    let residual_count = problem.residual_count();
     (
         SensorFit {
             index: problem.index,
-            position_m: last.position_m,
-            gain: last.gain,
-            cost: last.cost,
-            residual_count: problem.residual_count(),
-            std,
+            position_m,
+            gain,
+            cost,
+            residual_count,
+            std: parameter_std(&jtj, cost, residual_count, problem.used),
         },
         snapshots,
     )

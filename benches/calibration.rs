@@ -1,0 +1,85 @@
+//! Calibration speed: the joint fit and the paper's method (200 iterations) on 32 sensors × 99
+//! poses of synthetic data (`cargo bench --bench calibration`).
+
+use std::hint::black_box;
+use std::ops::ControlFlow;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use magcal::calibration::{CalibrationInput, FitOptions, Method, PoseObservation, calibrate};
+use magcal::model::ArrayModel;
+use magcal::protocol::{Protocol, StepKind};
+use magcal::rig::Rig;
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+/// The default rig perturbed (positions σ 6 mm, axes σ 4°, gains σ 10 %) and its 99 poses.
+fn input() -> CalibrationInput {
+    let rig = Rig::default_rig();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut g = |sigma: f64| Normal::new(0.0, sigma).map_or(0.0, |n| n.sample(&mut rng));
+    let mut truth = ArrayModel::nominal(&rig);
+    for s in &mut truth.sensors {
+        s.position_m += Vector3::new(g(0.006), g(0.006), g(0.006));
+        let rot = Rotation3::new(Vector3::new(g(0.07), g(0.07), g(0.07)));
+        let gains = Vector3::new(1.0 + g(0.1), 1.0 + g(0.1), 1.0 + g(0.1));
+        s.gain_counts_per_tesla =
+            Matrix3::from_diagonal(&gains) * s.gain_counts_per_tesla * rot.into_inner();
+    }
+    let noise = 0.15;
+    let baseline_counts: Vec<f64> = truth
+        .predict_raw_counts(None)
+        .into_iter()
+        .map(|c| c + g(noise))
+        .collect();
+    let poses = Protocol::default_protocol()
+        .steps
+        .iter()
+        .filter(|s| s.kind == StepKind::Pose)
+        .filter_map(|s| s.pose)
+        .map(|pose| PoseObservation {
+            pose,
+            raw_counts: truth
+                .predict_raw_counts(Some(&pose))
+                .into_iter()
+                .map(|c| c + g(noise))
+                .collect(),
+            std_counts: None,
+        })
+        .collect();
+    CalibrationInput {
+        nominal: rig.clone(),
+        moment_am2: rig.magnet.moment_am2,
+        baseline_counts,
+        poses,
+        excluded_channels: Vec::new(),
+        excluded_sensors: Vec::new(),
+        excluded_poses: Vec::new(),
+    }
+}
+
+fn bench(c: &mut Criterion) {
+    let input = input();
+    assert_eq!(input.poses.len(), 99);
+    let mut group = c.benchmark_group("calibration");
+    group.sample_size(20);
+    for (name, method) in [
+        ("joint_32x99", Method::Joint),
+        ("paper_200_iterations_32x99", Method::Paper),
+    ] {
+        let options = FitOptions::with_method(method);
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                calibrate(black_box(&input), &options, &mut |_| {
+                    ControlFlow::Continue(())
+                })
+                .map(|r| r.total_cost)
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
