@@ -1,0 +1,990 @@
+//! Magnet localization (SPEC §7): position and direction (5 DOF, |h| = 1) from one frame of
+//! baseline-subtracted counts, by Levenberg–Marquardt with the analytic Jacobian.
+//!
+//! - **Direction chart.** The direction is moved in the tangent plane of a centre direction c:
+//!   h(a, b) = (c + a e₁ + b e₂) / |c + a e₁ + b e₂|. The chart has no pole; when a run ends far
+//!   from its centre the chart is re-centred on the result and LM runs again, so the last run
+//!   always ends near a = b = 0, where (a, b) are radians along e₁, e₂.
+//! - **Cold start.** The field is linear in the moment vector, so at every node of a coarse grid
+//!   over the working volume the best moment is solved linearly (normal matrices precomputed per
+//!   node by [`Locator::new`]); the best distinct nodes seed LM in turn until one explains the
+//!   signal to a few per cent, and the lowest cost wins.
+//! - **Convergence.** A fix is `converged` when LM stopped on a tolerance, everything is finite,
+//!   and the residual RMS is at most `max_relative_residual` × the signal RMS (the model
+//!   explains the signal). Garbage, a removed magnet or a wrong model fail the last test.
+//! - **Uncertainty.** Covariance σ² (JᵀJ)⁻¹ at the solution, σ = the given noise or the residual
+//!   standard deviation (SSR / (m − 5)). [`cramer_rao`] gives the same bound for a known pose.
+
+use std::cell::Cell;
+
+use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
+use nalgebra::storage::Owned;
+use nalgebra::{DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, U5, Vector2, Vector3, Vector5};
+
+use crate::captures::channel_name;
+use crate::model::ArrayModel;
+use crate::physics::{self, MagnetPose};
+use crate::rig::MIN_SENSORS;
+
+/// Vertical margin of the derived working volume below the lowest and above the highest
+/// sensor: half the default rig's layer spacing.
+const VERTICAL_MARGIN_M: f64 = 0.04;
+/// Re-centre the direction chart when a run ends farther than this from its centre (rad).
+const RECENTRE_RAD: f64 = 0.2;
+/// At most this many chart runs per refinement (each a full LM).
+const MAX_CHART_RUNS: usize = 4;
+/// Finest grid allowed, so a typo cannot ask for millions of nodes.
+const MIN_GRID_SPACING_M: f64 = 0.005;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LocateError {
+    #[error("expected {expected} counts (3 per sensor), got {got}")]
+    WrongLength { expected: usize, got: usize },
+    #[error("channel {} (index {channel}) is not a finite number ({value})", channel_name(*channel))]
+    NonFinite { channel: usize, value: f64 },
+    #[error("only {used} sensors have a usable channel; localization needs at least {required}")]
+    TooFewSensors { used: usize, required: usize },
+    #[error("model: {0}")]
+    InvalidModel(String),
+    #[error("guess: {0}")]
+    InvalidGuess(String),
+    #[error("options: {0}")]
+    InvalidOptions(String),
+}
+
+/// The region the magnet is searched in from a cold start: an elliptic cylinder with a
+/// vertical axis (world y).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WorkingVolume {
+    /// Centre of the ellipse in the x–z plane (x, z).
+    pub centre_xz_m: Vector2<f64>,
+    pub semi_axis_x_m: f64,
+    pub semi_axis_z_m: f64,
+    pub y_min_m: f64,
+    pub y_max_m: f64,
+}
+
+impl WorkingVolume {
+    /// The ellipse through the sensors (least squares on x²/a² + z²/b² = 1 about their
+    /// centroid) and their height range widened by 4 cm each way. For the default rig:
+    /// 0.22 × 0.17 m, y ∈ [0, 0.32] m.
+    pub fn from_model(model: &ArrayModel) -> WorkingVolume {
+        let n = model.sensors.len().max(1) as f64;
+        let centre = model.sensors.iter().fold(Vector2::zeros(), |acc, s| {
+            acc + Vector2::new(s.position_m.x, s.position_m.z)
+        }) / n;
+        // Normal equations of min Σ (u x² + v z² − 1)², u = 1/a², v = 1/b².
+        let (mut sxx, mut sxz, mut szz, mut sx, mut sz) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let (mut max_x, mut max_z) = (0.0f64, 0.0f64);
+        let (mut y_min, mut y_max) = (f64::INFINITY, f64::NEG_INFINITY);
+        for s in &model.sensors {
+            let x2 = (s.position_m.x - centre.x).powi(2);
+            let z2 = (s.position_m.z - centre.y).powi(2);
+            sxx += x2 * x2;
+            sxz += x2 * z2;
+            szz += z2 * z2;
+            sx += x2;
+            sz += z2;
+            max_x = max_x.max(x2.sqrt());
+            max_z = max_z.max(z2.sqrt());
+            y_min = y_min.min(s.position_m.y);
+            y_max = y_max.max(s.position_m.y);
+        }
+        let det = sxx * szz - sxz * sxz;
+        let (mut a, mut b) = (max_x, max_z);
+        if det.abs() > 1e-30 {
+            let u = (sx * szz - sz * sxz) / det;
+            let v = (sz * sxx - sx * sxz) / det;
+            if u > 0.0 && v > 0.0 {
+                a = 1.0 / u.sqrt();
+                b = 1.0 / v.sqrt();
+            }
+        }
+        if !y_min.is_finite() {
+            (y_min, y_max) = (0.0, 0.0);
+        }
+        WorkingVolume {
+            centre_xz_m: centre,
+            semi_axis_x_m: a,
+            semi_axis_z_m: b,
+            y_min_m: y_min - VERTICAL_MARGIN_M,
+            y_max_m: y_max + VERTICAL_MARGIN_M,
+        }
+    }
+
+    /// Inside the ellipse shrunk by `margin_m` and within the height range.
+    pub fn contains(&self, point_m: &Vector3<f64>, margin_m: f64) -> bool {
+        let a = self.semi_axis_x_m - margin_m;
+        let b = self.semi_axis_z_m - margin_m;
+        if a <= 0.0 || b <= 0.0 {
+            return false;
+        }
+        let dx = (point_m.x - self.centre_xz_m.x) / a;
+        let dz = (point_m.z - self.centre_xz_m.y) / b;
+        dx * dx + dz * dz <= 1.0 + 1e-12
+            && point_m.y >= self.y_min_m - 1e-12
+            && point_m.y <= self.y_max_m + 1e-12
+    }
+
+    /// Nodes of a cubic lattice with spacing `spacing_m` (centred on the volume) that lie inside
+    /// the ellipse shrunk by `clearance_m` and at least `clearance_m` from every sensor.
+    pub fn grid(
+        &self,
+        spacing_m: f64,
+        clearance_m: f64,
+        sensors_m: &[Vector3<f64>],
+    ) -> Vec<Vector3<f64>> {
+        let mut out = Vec::new();
+        if !(spacing_m.is_finite() && spacing_m > 0.0) {
+            return out;
+        }
+        let half_steps = |extent: f64| (extent.max(0.0) / spacing_m).floor() as i64;
+        let nx = half_steps(self.semi_axis_x_m);
+        let nz = half_steps(self.semi_axis_z_m);
+        let height = self.y_max_m - self.y_min_m;
+        let ny = half_steps(height);
+        let y0 = self.y_min_m + 0.5 * (height - ny as f64 * spacing_m);
+        let clearance2 = clearance_m * clearance_m;
+        for iy in 0..=ny {
+            for ix in -nx..=nx {
+                for iz in -nz..=nz {
+                    let p = Vector3::new(
+                        self.centre_xz_m.x + ix as f64 * spacing_m,
+                        y0 + iy as f64 * spacing_m,
+                        self.centre_xz_m.y + iz as f64 * spacing_m,
+                    );
+                    if self.contains(&p, clearance_m)
+                        && sensors_m
+                            .iter()
+                            .all(|s| (s - p).norm_squared() >= clearance2)
+                    {
+                        out.push(p);
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocateOptions {
+    /// Noise per channel for the uncertainties; `None` estimates it from the residuals.
+    pub noise_counts: Option<f64>,
+    /// Cold-start search region; `None` derives it from the model ([`WorkingVolume::from_model`]).
+    pub working_volume: Option<WorkingVolume>,
+    /// Spacing of the cold-start grid.
+    pub grid_spacing_m: f64,
+    /// Grid nodes keep this far inside the ellipse and from every sensor.
+    pub sensor_clearance_m: f64,
+    /// At most this many distinct grid minima seed LM on a cold start, best first; the search
+    /// stops at the first fix whose residual RMS is below `early_accept_relative_residual` ×
+    /// the signal RMS.
+    pub cold_candidates: usize,
+    pub early_accept_relative_residual: f64,
+    /// `converged` requires residual RMS ≤ this × signal RMS.
+    pub max_relative_residual: f64,
+    /// When a warm start does not converge, try a cold start and keep the better fix.
+    pub fallback_to_cold: bool,
+}
+
+impl Default for LocateOptions {
+    fn default() -> Self {
+        Self {
+            noise_counts: None,
+            working_volume: None,
+            grid_spacing_m: 0.04,
+            sensor_clearance_m: 0.02,
+            cold_candidates: 2,
+            early_accept_relative_residual: 0.05,
+            max_relative_residual: 0.5,
+            fallback_to_cold: true,
+        }
+    }
+}
+
+/// How the returned fix was started.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StartKind {
+    Warm,
+    Cold,
+    /// The warm start did not converge; the fix comes from the cold start that followed.
+    ColdAfterWarm,
+}
+
+/// One localization result.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fix {
+    pub pose: MagnetPose,
+    /// RMS of (model − measured) over the used channels.
+    pub residual_rms_counts: f64,
+    /// RMS of the measured signal over the used channels (what the fit had to explain).
+    pub signal_rms_counts: f64,
+    pub converged: bool,
+    /// LM iterations (Jacobian evaluations) of the refinement that produced the pose.
+    pub iterations: usize,
+    pub start: StartKind,
+    /// Number of channels fitted.
+    pub channels_used: usize,
+    /// The per-channel σ behind the uncertainties (given or estimated).
+    pub noise_counts: f64,
+    /// 1-σ of x, y, z; infinite when the information matrix is singular.
+    pub sigma_position_m: Vector3<f64>,
+    /// 1-σ of the direction's angular error: √(trace of the 2 × 2 tangent covariance).
+    pub sigma_direction_rad: f64,
+    /// 1-σ of the direction's world components hx, hy, hz.
+    pub sigma_direction_components: Vector3<f64>,
+    /// Covariance of (x, y, z [m], a, b [rad]) with a, b along `direction_tangent_basis`;
+    /// `None` when JᵀJ is singular.
+    pub covariance: Option<Matrix5<f64>>,
+    /// Unit vectors e₁, e₂ ⊥ the fitted direction that define a and b.
+    pub direction_tangent_basis: [Vector3<f64>; 2],
+}
+
+impl Fix {
+    pub fn relative_residual(&self) -> f64 {
+        self.residual_rms_counts / self.signal_rms_counts
+    }
+}
+
+/// One sensor as the solver uses it.
+#[derive(Debug, Clone)]
+struct SensorData {
+    position_m: Vector3<f64>,
+    gain: Matrix3<f64>,
+    used: [bool; 3],
+    /// Gᵀ E G, E masking excluded axes: the sensor's share of the moment normal matrix.
+    gram: Matrix3<f64>,
+}
+
+/// The validated sensors of a model.
+#[derive(Debug, Clone)]
+struct SensorSet {
+    sensors: Vec<SensorData>,
+    strength_tm3: f64,
+    channel_count: usize,
+    used_channels: Vec<usize>,
+}
+
+impl SensorSet {
+    fn new(model: &ArrayModel) -> Result<SensorSet, LocateError> {
+        if !(model.moment_am2.is_finite() && model.moment_am2 > 0.0) {
+            return Err(LocateError::InvalidModel(format!(
+                "magnet moment {} A·m² must be a positive number",
+                model.moment_am2
+            )));
+        }
+        let channel_count = model.channel_count();
+        if let Some(&bad) = model
+            .excluded_channels
+            .iter()
+            .find(|&&c| c >= channel_count)
+        {
+            return Err(LocateError::InvalidModel(format!(
+                "excluded channel {bad} does not exist ({channel_count} channels)"
+            )));
+        }
+        let mut sensors = Vec::with_capacity(model.sensors.len());
+        let mut used_channels = Vec::with_capacity(channel_count);
+        let mut used_sensors = 0;
+        for (i, s) in model.sensors.iter().enumerate() {
+            if !s.position_m.iter().all(|v| v.is_finite()) {
+                return Err(LocateError::InvalidModel(format!(
+                    "sensor {}: position_m is not finite",
+                    s.id
+                )));
+            }
+            if !s.gain_counts_per_tesla.iter().all(|v| v.is_finite()) {
+                return Err(LocateError::InvalidModel(format!(
+                    "sensor {}: gain_counts_per_tesla is not finite",
+                    s.id
+                )));
+            }
+            let mut used = [false; 3];
+            let mut masked = Matrix3::zeros();
+            for (axis, u) in used.iter_mut().enumerate() {
+                let channel = 3 * i + axis;
+                *u = model.is_channel_used(channel);
+                if *u {
+                    used_channels.push(channel);
+                    masked.set_row(axis, &s.gain_counts_per_tesla.row(axis));
+                }
+            }
+            if used.iter().any(|&u| u) {
+                used_sensors += 1;
+            }
+            sensors.push(SensorData {
+                position_m: s.position_m,
+                gain: s.gain_counts_per_tesla,
+                used,
+                gram: masked.transpose() * masked,
+            });
+        }
+        if used_sensors < MIN_SENSORS {
+            return Err(LocateError::TooFewSensors {
+                used: used_sensors,
+                required: MIN_SENSORS,
+            });
+        }
+        Ok(SensorSet {
+            sensors,
+            strength_tm3: model.strength_tm3(),
+            channel_count,
+            used_channels,
+        })
+    }
+
+    /// Predicted minus measured, over the used channels; `measured` is already compacted.
+    fn residuals(&self, pose: &MagnetPose, measured: &[f64]) -> DVector<f64> {
+        let mut out = DVector::zeros(measured.len());
+        let mut row = 0;
+        for s in &self.sensors {
+            if !s.used.iter().any(|&u| u) {
+                continue;
+            }
+            let counts = s.gain * physics::field_t(self.strength_tm3, pose, &s.position_m);
+            for axis in 0..3 {
+                if s.used[axis] {
+                    out[row] = counts[axis] - measured[row];
+                    row += 1;
+                }
+            }
+        }
+        out
+    }
+
+    /// ∂(counts)/∂(x, y, z, a, b) over the used channels, `tangent` = ∂h/∂(a, b).
+    fn jacobian(&self, pose: &MagnetPose, tangent: &Matrix3x2<f64>) -> OMatrix<f64, Dyn, U5> {
+        let mut out = OMatrix::<f64, Dyn, U5>::zeros(self.used_channels.len());
+        let mut row = 0;
+        for s in &self.sensors {
+            if !s.used.iter().any(|&u| u) {
+                continue;
+            }
+            let fj = physics::field_with_jacobians(self.strength_tm3, pose, &s.position_m);
+            let d_position = s.gain * fj.d_field_d_magnet_position();
+            let d_chart = s.gain * (fj.d_field_d_direction * tangent);
+            for axis in 0..3 {
+                if s.used[axis] {
+                    for k in 0..3 {
+                        out[(row, k)] = d_position[(axis, k)];
+                    }
+                    out[(row, 3)] = d_chart[(axis, 0)];
+                    out[(row, 4)] = d_chart[(axis, 1)];
+                    row += 1;
+                }
+            }
+        }
+        out
+    }
+
+    /// Checks the length and finiteness of the counts and keeps the used channels.
+    fn compact(&self, signal_counts: &[f64]) -> Result<Vec<f64>, LocateError> {
+        if signal_counts.len() != self.channel_count {
+            return Err(LocateError::WrongLength {
+                expected: self.channel_count,
+                got: signal_counts.len(),
+            });
+        }
+        self.used_channels
+            .iter()
+            .map(|&c| {
+                let value = signal_counts[c];
+                if value.is_finite() {
+                    Ok(value)
+                } else {
+                    Err(LocateError::NonFinite { channel: c, value })
+                }
+            })
+            .collect()
+    }
+}
+
+/// Tangent-plane chart around a centre direction.
+#[derive(Debug, Clone, Copy)]
+struct DirectionChart {
+    centre: Vector3<f64>,
+    e1: Vector3<f64>,
+    e2: Vector3<f64>,
+}
+
+impl DirectionChart {
+    fn new(centre: &Vector3<f64>) -> DirectionChart {
+        let c = centre.normalize();
+        // The world axis least aligned with c gives a well-conditioned e₁.
+        let abs = c.abs();
+        let axis = if abs.x <= abs.y && abs.x <= abs.z {
+            Vector3::x()
+        } else if abs.y <= abs.z {
+            Vector3::y()
+        } else {
+            Vector3::z()
+        };
+        let e1 = (axis - c * c.dot(&axis)).normalize();
+        let e2 = c.cross(&e1);
+        DirectionChart { centre: c, e1, e2 }
+    }
+
+    /// Direction at chart coordinates (a, b) and ∂h/∂(a, b).
+    fn direction(&self, a: f64, b: f64) -> (Vector3<f64>, Matrix3x2<f64>) {
+        let v = self.centre + a * self.e1 + b * self.e2;
+        let n = v.norm();
+        let h = v / n;
+        let t1 = (self.e1 - h * h.dot(&self.e1)) / n;
+        let t2 = (self.e2 - h * h.dot(&self.e2)) / n;
+        (h, Matrix3x2::from_columns(&[t1, t2]))
+    }
+}
+
+struct PoseProblem<'a> {
+    set: &'a SensorSet,
+    measured: &'a [f64],
+    chart: DirectionChart,
+    params: Vector5<f64>,
+    jacobian_evaluations: Cell<usize>,
+}
+
+impl PoseProblem<'_> {
+    fn pose(&self) -> (MagnetPose, Matrix3x2<f64>) {
+        let (h, tangent) = self.chart.direction(self.params[3], self.params[4]);
+        let position = Vector3::new(self.params[0], self.params[1], self.params[2]);
+        (
+            MagnetPose {
+                position_m: position,
+                direction: h,
+            },
+            tangent,
+        )
+    }
+}
+
+impl LeastSquaresProblem<f64, Dyn, U5> for PoseProblem<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, U5>;
+    type ParameterStorage = Owned<f64, U5>;
+
+    fn set_params(&mut self, x: &Vector5<f64>) {
+        self.params = *x;
+    }
+
+    fn params(&self) -> Vector5<f64> {
+        self.params
+    }
+
+    fn residuals(&self) -> Option<DVector<f64>> {
+        let (pose, _) = self.pose();
+        Some(self.set.residuals(&pose, self.measured))
+    }
+
+    fn jacobian(&self) -> Option<OMatrix<f64, Dyn, U5>> {
+        self.jacobian_evaluations
+            .set(self.jacobian_evaluations.get() + 1);
+        let (pose, tangent) = self.pose();
+        Some(self.set.jacobian(&pose, &tangent))
+    }
+}
+
+/// Outcome of LM from one start.
+#[derive(Debug, Clone, Copy)]
+struct Refined {
+    pose: MagnetPose,
+    /// Sum of squared residuals.
+    cost: f64,
+    iterations: usize,
+    success: bool,
+}
+
+fn is_finite_pose(pose: &MagnetPose) -> bool {
+    pose.position_m
+        .iter()
+        .chain(pose.direction.iter())
+        .all(|v| v.is_finite())
+}
+
+fn refine(set: &SensorSet, measured: &[f64], start: &MagnetPose) -> Refined {
+    let solver = LevenbergMarquardt::new()
+        .with_ftol(1e-12)
+        .with_xtol(1e-12)
+        .with_gtol(1e-12)
+        .with_patience(40);
+    let mut pose = *start;
+    let mut iterations = 0;
+    let mut success = false;
+    for _ in 0..MAX_CHART_RUNS {
+        let problem = PoseProblem {
+            set,
+            measured,
+            chart: DirectionChart::new(&pose.direction),
+            params: Vector5::new(
+                pose.position_m.x,
+                pose.position_m.y,
+                pose.position_m.z,
+                0.0,
+                0.0,
+            ),
+            jacobian_evaluations: Cell::new(0),
+        };
+        let (problem, report) = solver.minimize(problem);
+        iterations += problem.jacobian_evaluations.get();
+        let (next, _) = problem.pose();
+        if !is_finite_pose(&next) {
+            success = false;
+            break;
+        }
+        pose = next;
+        success = report.termination.was_successful();
+        let chart_step = problem.params[3].hypot(problem.params[4]);
+        if !success || chart_step < RECENTRE_RAD {
+            break;
+        }
+    }
+    let cost = set.residuals(&pose, measured).norm_squared();
+    Refined {
+        pose,
+        cost: if cost.is_finite() {
+            cost
+        } else {
+            f64::INFINITY
+        },
+        iterations,
+        success,
+    }
+}
+
+/// Uncertainties at `pose` for per-channel noise `noise_counts`.
+struct Uncertainty {
+    sigma_position_m: Vector3<f64>,
+    sigma_direction_rad: f64,
+    sigma_direction_components: Vector3<f64>,
+    covariance: Option<Matrix5<f64>>,
+    basis: [Vector3<f64>; 2],
+}
+
+fn uncertainty(set: &SensorSet, pose: &MagnetPose, noise_counts: f64) -> Uncertainty {
+    let chart = DirectionChart::new(&pose.direction);
+    let (h, tangent) = chart.direction(0.0, 0.0);
+    let centred = MagnetPose {
+        position_m: pose.position_m,
+        direction: h,
+    };
+    let j = set.jacobian(&centred, &tangent);
+    let information = j.tr_mul(&j);
+    let covariance = information
+        .cholesky()
+        .map(|c| c.inverse() * (noise_counts * noise_counts))
+        .filter(|c| c.iter().all(|v| v.is_finite()));
+    let basis = [chart.e1, chart.e2];
+    match covariance {
+        Some(c) => {
+            let t = Matrix3x2::from_columns(&basis);
+            let c_dir = c.fixed_view::<2, 2>(3, 3).into_owned();
+            let c_h = t * c_dir * t.transpose();
+            Uncertainty {
+                sigma_position_m: Vector3::new(c[(0, 0)], c[(1, 1)], c[(2, 2)]).map(f64::sqrt),
+                sigma_direction_rad: (c[(3, 3)] + c[(4, 4)]).sqrt(),
+                sigma_direction_components: Vector3::new(c_h[(0, 0)], c_h[(1, 1)], c_h[(2, 2)])
+                    .map(|v| v.max(0.0).sqrt()),
+                covariance: Some(c),
+                basis,
+            }
+        }
+        None => Uncertainty {
+            sigma_position_m: Vector3::repeat(f64::INFINITY),
+            sigma_direction_rad: f64::INFINITY,
+            sigma_direction_components: Vector3::repeat(f64::INFINITY),
+            covariance: None,
+            basis,
+        },
+    }
+}
+
+/// A cold-start grid node: where it is and the inverse of its moment normal matrix AᵀA.
+#[derive(Debug, Clone, Copy)]
+struct GridNode {
+    position_m: Vector3<f64>,
+    normal_inverse: Matrix3<f64>,
+}
+
+/// Upper triangle (xx, xy, xz, yy, yz, zz) of a symmetric 3 × 3 matrix.
+type Symmetric3 = [f64; 6];
+
+fn symmetric_entries(m: &Matrix3<f64>) -> Symmetric3 {
+    [
+        m[(0, 0)],
+        m[(0, 1)],
+        m[(0, 2)],
+        m[(1, 1)],
+        m[(1, 2)],
+        m[(2, 2)],
+    ]
+}
+
+/// A model prepared for repeated localization (the cold-start grid is built once).
+#[derive(Debug, Clone)]
+pub struct Locator {
+    set: SensorSet,
+    volume: WorkingVolume,
+    grid: Vec<GridNode>,
+    /// Indices of the sensors with a used channel (the only ones the grid search visits).
+    grid_sensors: Vec<usize>,
+    /// Kᵢ = ∂B/∂h at node n for the k-th grid sensor, at `n · grid_sensors.len() + k`.
+    grid_moment_maps: Vec<Symmetric3>,
+    options: LocateOptions,
+}
+
+impl Locator {
+    pub fn new(model: &ArrayModel, options: &LocateOptions) -> Result<Locator, LocateError> {
+        validate_options(options)?;
+        let set = SensorSet::new(model)?;
+        let volume = options
+            .working_volume
+            .unwrap_or_else(|| WorkingVolume::from_model(model));
+        let sensor_positions: Vec<Vector3<f64>> =
+            set.sensors.iter().map(|s| s.position_m).collect();
+        let nodes = volume.grid(
+            options.grid_spacing_m,
+            options.sensor_clearance_m,
+            &sensor_positions,
+        );
+        let grid_sensors: Vec<usize> = (0..set.sensors.len())
+            .filter(|&i| set.sensors[i].used.iter().any(|&u| u))
+            .collect();
+        let mut grid = Vec::with_capacity(nodes.len());
+        let mut grid_moment_maps = Vec::with_capacity(nodes.len() * grid_sensors.len());
+        let mut maps = Vec::with_capacity(grid_sensors.len());
+        for p in nodes {
+            // AᵀA = Σ Kᵢ Gᵢᵀ Eᵢ Gᵢ Kᵢ with Kᵢ = ∂B/∂h (symmetric) at sensor i.
+            maps.clear();
+            let mut normal = Matrix3::zeros();
+            for &i in &grid_sensors {
+                let s = &set.sensors[i];
+                let k = moment_map(set.strength_tm3, &(s.position_m - p));
+                normal += k * s.gram * k;
+                maps.push(symmetric_entries(&k));
+            }
+            let inverse = normal
+                .try_inverse()
+                .filter(|m| m.iter().all(|v| v.is_finite()));
+            if let Some(normal_inverse) = inverse
+                && maps.iter().flatten().all(|v| v.is_finite())
+            {
+                grid.push(GridNode {
+                    position_m: p,
+                    normal_inverse,
+                });
+                grid_moment_maps.extend_from_slice(&maps);
+            }
+        }
+        if grid.is_empty() {
+            return Err(LocateError::InvalidOptions(format!(
+                "the working volume {volume:?} has no grid node {} m from the sensors at spacing {} m",
+                options.sensor_clearance_m, options.grid_spacing_m
+            )));
+        }
+        Ok(Locator {
+            set,
+            volume,
+            grid,
+            grid_sensors,
+            grid_moment_maps,
+            options: *options,
+        })
+    }
+
+    pub fn options(&self) -> &LocateOptions {
+        &self.options
+    }
+
+    pub fn working_volume(&self) -> &WorkingVolume {
+        &self.volume
+    }
+
+    /// Number of cold-start grid nodes.
+    pub fn grid_len(&self) -> usize {
+        self.grid.len()
+    }
+
+    /// Channels in the model (the length `signal_counts` must have).
+    pub fn channel_count(&self) -> usize {
+        self.set.channel_count
+    }
+
+    /// Locates the magnet from baseline-subtracted counts (3 per sensor, excluded channels
+    /// ignored), warm from `guess` or cold from the grid when `guess` is `None`.
+    pub fn locate(
+        &self,
+        signal_counts: &[f64],
+        guess: Option<&MagnetPose>,
+    ) -> Result<Fix, LocateError> {
+        let measured = self.set.compact(signal_counts)?;
+        let signal_rms =
+            (measured.iter().map(|v| v * v).sum::<f64>() / measured.len() as f64).sqrt();
+        let (refined, start) = match guess {
+            Some(g) => {
+                let norm = g.direction.norm();
+                if !is_finite_pose(g) || !norm.is_finite() || norm < 1e-9 {
+                    return Err(LocateError::InvalidGuess(format!(
+                        "pose {:?} / direction {:?} must be finite with a non-zero direction",
+                        g.position_m.as_slice(),
+                        g.direction.as_slice()
+                    )));
+                }
+                let start = MagnetPose {
+                    position_m: g.position_m,
+                    direction: g.direction / norm,
+                };
+                let warm = refine(&self.set, &measured, &start);
+                if self.accepts(&warm, signal_rms, measured.len()) || !self.options.fallback_to_cold
+                {
+                    (warm, StartKind::Warm)
+                } else {
+                    let cold = self.cold(&measured);
+                    if cold.cost < warm.cost {
+                        (cold, StartKind::ColdAfterWarm)
+                    } else {
+                        (warm, StartKind::Warm)
+                    }
+                }
+            }
+            None => (self.cold(&measured), StartKind::Cold),
+        };
+        Ok(self.make_fix(&refined, start, signal_rms, measured.len()))
+    }
+
+    fn accepts(&self, r: &Refined, signal_rms: f64, m: usize) -> bool {
+        let residual_rms = (r.cost / m as f64).sqrt();
+        r.success
+            && r.cost.is_finite()
+            && signal_rms > 0.0
+            && residual_rms <= self.options.max_relative_residual * signal_rms
+    }
+
+    /// Grid search with the moment solved linearly, then LM from the best distinct nodes.
+    fn cold(&self, measured: &[f64]) -> Refined {
+        // uᵢ = Gᵢᵀ Eᵢ sᵢ, so Aᵀs = Σ Kᵢ uᵢ at every node without forming A.
+        let mut back_projected = vec![Vector3::zeros(); self.set.sensors.len()];
+        let mut row = 0;
+        for (s, u) in self.set.sensors.iter().zip(back_projected.iter_mut()) {
+            let mut masked = Vector3::zeros();
+            for axis in 0..3 {
+                if s.used[axis] {
+                    masked[axis] = measured[row];
+                    row += 1;
+                }
+            }
+            *u = s.gain.transpose() * masked;
+        }
+        let u: Vec<Vector3<f64>> = self
+            .grid_sensors
+            .iter()
+            .map(|&i| back_projected[i])
+            .collect();
+        let signal2: f64 = measured.iter().map(|v| v * v).sum();
+        let mut scored: Vec<(f64, usize, Vector3<f64>)> = self
+            .grid
+            .iter()
+            .zip(self.grid_moment_maps.chunks_exact(u.len()))
+            .enumerate()
+            .map(|(index, (node, maps))| {
+                let (mut bx, mut by, mut bz) = (0.0, 0.0, 0.0);
+                for (k, u) in maps.iter().zip(&u) {
+                    bx += k[0] * u.x + k[1] * u.y + k[2] * u.z;
+                    by += k[1] * u.x + k[3] * u.y + k[4] * u.z;
+                    bz += k[2] * u.x + k[4] * u.y + k[5] * u.z;
+                }
+                let atb = Vector3::new(bx, by, bz);
+                let moment = node.normal_inverse * atb;
+                let score = signal2 - atb.dot(&moment);
+                (
+                    if score.is_finite() {
+                        score
+                    } else {
+                        f64::INFINITY
+                    },
+                    index,
+                    moment,
+                )
+            })
+            .collect();
+        scored.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+
+        // Distinct seeds: skip nodes next to an already chosen one (same basin).
+        let min_separation2 = (2.0 * self.options.grid_spacing_m).powi(2);
+        let mut seeds: Vec<MagnetPose> = Vec::with_capacity(self.options.cold_candidates);
+        for (_, index, moment) in &scored {
+            if seeds.len() >= self.options.cold_candidates {
+                break;
+            }
+            let p = self.grid[*index].position_m;
+            if seeds
+                .iter()
+                .any(|s| (s.position_m - p).norm_squared() < min_separation2)
+            {
+                continue;
+            }
+            let norm = moment.norm();
+            let direction = if norm.is_finite() && norm > 0.0 {
+                moment / norm
+            } else {
+                Vector3::y()
+            };
+            seeds.push(MagnetPose {
+                position_m: p,
+                direction,
+            });
+        }
+        let mut best: Option<Refined> = None;
+        let m = measured.len() as f64;
+        let signal_rms = (signal2 / m).sqrt();
+        for seed in &seeds {
+            if let Some(b) = &best
+                && b.success
+                && (b.cost / m).sqrt() <= self.options.early_accept_relative_residual * signal_rms
+            {
+                // The fit explains the signal to a few per cent: no other basin can do much better.
+                break;
+            }
+            let r = refine(&self.set, measured, seed);
+            let better = match &best {
+                None => true,
+                Some(b) => (r.success && !b.success) || (r.success == b.success && r.cost < b.cost),
+            };
+            if better {
+                best = Some(r);
+            }
+        }
+        best.unwrap_or(Refined {
+            pose: MagnetPose {
+                position_m: Vector3::repeat(f64::NAN),
+                direction: Vector3::y(),
+            },
+            cost: f64::INFINITY,
+            iterations: 0,
+            success: false,
+        })
+    }
+
+    fn make_fix(&self, r: &Refined, start: StartKind, signal_rms: f64, m: usize) -> Fix {
+        let residual_rms = (r.cost / m as f64).sqrt();
+        let noise = match self.options.noise_counts {
+            Some(n) => n,
+            None => (r.cost / (m.saturating_sub(5).max(1)) as f64).sqrt(),
+        };
+        let u = uncertainty(&self.set, &r.pose, noise);
+        Fix {
+            pose: r.pose,
+            residual_rms_counts: residual_rms,
+            signal_rms_counts: signal_rms,
+            converged: self.accepts(r, signal_rms, m),
+            iterations: r.iterations,
+            start,
+            channels_used: m,
+            noise_counts: noise,
+            sigma_position_m: u.sigma_position_m,
+            sigma_direction_rad: u.sigma_direction_rad,
+            sigma_direction_components: u.sigma_direction_components,
+            covariance: u.covariance,
+            direction_tangent_basis: u.basis,
+        }
+    }
+}
+
+/// Kᵢ = ∂B/∂h for offset r = sensor − magnet: B_T (3 r rᵀ / R⁵ − I / R³).
+fn moment_map(strength_tm3: f64, r: &Vector3<f64>) -> Matrix3<f64> {
+    let r2 = r.norm_squared();
+    let inv_r3 = 1.0 / (r2 * r2.sqrt());
+    strength_tm3 * (3.0 * inv_r3 / r2 * (r * r.transpose()) - inv_r3 * Matrix3::identity())
+}
+
+fn validate_options(o: &LocateOptions) -> Result<(), LocateError> {
+    let bad = |m: String| Err(LocateError::InvalidOptions(m));
+    if let Some(n) = o.noise_counts
+        && !(n.is_finite() && n > 0.0)
+    {
+        return bad(format!("noise_counts {n} must be a positive number"));
+    }
+    if !(o.grid_spacing_m.is_finite() && o.grid_spacing_m >= MIN_GRID_SPACING_M) {
+        return bad(format!(
+            "grid_spacing_m {} must be at least {MIN_GRID_SPACING_M} m",
+            o.grid_spacing_m
+        ));
+    }
+    if !(o.sensor_clearance_m.is_finite() && o.sensor_clearance_m >= 0.0) {
+        return bad(format!(
+            "sensor_clearance_m {} must be ≥ 0",
+            o.sensor_clearance_m
+        ));
+    }
+    if o.cold_candidates == 0 {
+        return bad("cold_candidates must be at least 1".into());
+    }
+    if !(o.early_accept_relative_residual.is_finite() && o.early_accept_relative_residual >= 0.0) {
+        return bad(format!(
+            "early_accept_relative_residual {} must be ≥ 0",
+            o.early_accept_relative_residual
+        ));
+    }
+    if !(o.max_relative_residual.is_finite() && o.max_relative_residual > 0.0) {
+        return bad(format!(
+            "max_relative_residual {} must be a positive number",
+            o.max_relative_residual
+        ));
+    }
+    if let Some(v) = &o.working_volume {
+        let values = [
+            v.centre_xz_m.x,
+            v.centre_xz_m.y,
+            v.semi_axis_x_m,
+            v.semi_axis_z_m,
+            v.y_min_m,
+            v.y_max_m,
+        ];
+        if !values.iter().all(|x| x.is_finite())
+            || v.semi_axis_x_m <= 0.0
+            || v.semi_axis_z_m <= 0.0
+            || v.y_max_m < v.y_min_m
+        {
+            return bad(format!(
+                "working_volume {v:?} must be finite with positive semi-axes and y_min ≤ y_max"
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// One-shot localization: builds a [`Locator`] (the cold-start grid) and locates once. For a
+/// stream of frames build the `Locator` once instead.
+pub fn locate(
+    model: &ArrayModel,
+    signal_counts: &[f64],
+    guess: Option<&MagnetPose>,
+    options: &LocateOptions,
+) -> Result<Fix, LocateError> {
+    Locator::new(model, options)?.locate(signal_counts, guess)
+}
+
+/// Cramér–Rao bound at a known pose: 1-σ position (m) and angular direction error (rad,
+/// √trace of the tangent covariance) for per-channel noise `noise_counts`. Infinite when the
+/// pose is unobservable.
+pub fn cramer_rao(
+    model: &ArrayModel,
+    pose: &MagnetPose,
+    noise_counts: f64,
+) -> Result<(Vector3<f64>, f64), LocateError> {
+    if !(noise_counts.is_finite() && noise_counts > 0.0) {
+        return Err(LocateError::InvalidOptions(format!(
+            "noise_counts {noise_counts} must be a positive number"
+        )));
+    }
+    let norm = pose.direction.norm();
+    if !(is_finite_pose(pose) && norm.is_finite() && norm > 1e-9) {
+        return Err(LocateError::InvalidGuess(format!(
+            "pose {:?} / direction {:?} must be finite with a non-zero direction",
+            pose.position_m.as_slice(),
+            pose.direction.as_slice()
+        )));
+    }
+    let set = SensorSet::new(model)?;
+    let u = uncertainty(&set, pose, noise_counts);
+    Ok((u.sigma_position_m, u.sigma_direction_rad))
+}
