@@ -119,12 +119,16 @@ pub fn format_row(capture: &Capture, with_std: bool) -> String {
 
 impl CaptureSet {
     pub fn baselines(&self) -> impl Iterator<Item = &Capture> {
-        self.captures.iter().filter(|c| c.kind == StepKind::Baseline)
+        self.captures
+            .iter()
+            .filter(|c| c.kind == StepKind::Baseline)
     }
 
     /// The non-baseline captures in file order (the indexing health reports use).
     pub fn poses(&self) -> impl Iterator<Item = &Capture> {
-        self.captures.iter().filter(|c| c.kind != StepKind::Baseline)
+        self.captures
+            .iter()
+            .filter(|c| c.kind != StepKind::Baseline)
     }
 
     /// Mean of all baseline captures, per channel; `None` when there is none.
@@ -224,7 +228,11 @@ impl CaptureSet {
         for (col, n) in names.iter().enumerate() {
             if let Some((id, axis, is_std)) = parse_sensor_column(n) {
                 let slot = 3 * (id - 1) + axis;
-                let target = if is_std { &mut std_cols } else { &mut mean_cols };
+                let target = if is_std {
+                    &mut std_cols
+                } else {
+                    &mut mean_cols
+                };
                 if target[slot] != usize::MAX {
                     return Err(header_err(format!("column `{n}` appears twice")));
                 }
@@ -321,9 +329,10 @@ impl CaptureSet {
             };
             let mut mean_counts = Vec::with_capacity(mean_cols.len());
             for &col in &mean_cols {
-                mean_counts.push(number(col)?.ok_or_else(|| {
-                    row_err(format!("column `{}` is empty", names[col]))
-                })?);
+                mean_counts.push(
+                    number(col)?
+                        .ok_or_else(|| row_err(format!("column `{}` is empty", names[col])))?,
+                );
             }
             let std_counts = if has_std {
                 let mut stds = Vec::with_capacity(std_cols.len());
@@ -446,7 +455,10 @@ mod tests {
 
         let bad = good.replacen("36000.0000", "abc", 1);
         let e = error_for(&bad);
-        assert!(e.contains("caps.csv") && e.contains("row 3") && e.contains("s01_x"), "{e}");
+        assert!(
+            e.contains("caps.csv") && e.contains("row 3") && e.contains("s01_x"),
+            "{e}"
+        );
 
         let bad = good.replacen("36000.0000", "NaN", 1);
         assert!(error_for(&bad).contains("not finite"));

@@ -101,8 +101,15 @@ mod tests {
         let counts = model.predict_signal_counts(&pose);
         let r = s.position_m.xz().norm();
         let expected = -2.0 * model.strength_tm3() / r.powi(3) * rig.adc.counts_per_tesla();
-        assert!((counts[2] - expected).abs() < 1e-6 * expected.abs(), "{} vs {expected}", counts[2]);
+        assert!(
+            (counts[2] - expected).abs() < 1e-6 * expected.abs(),
+            "{} vs {expected}",
+            counts[2]
+        );
         let raw = model.predict_raw_counts(None);
-        assert!(raw.iter().all(|&c| (c - rig.adc.zero_field_counts()).abs() < 1e-9));
+        assert!(
+            raw.iter()
+                .all(|&c| (c - rig.adc.zero_field_counts()).abs() < 1e-9)
+        );
     }
 }

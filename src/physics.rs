@@ -83,7 +83,11 @@ pub fn field_with_jacobians(
 
 /// Unit vector from spherical angles: polar `theta` from +y (the vertical), azimuth `phi` in x–z.
 pub fn direction_from_angles(theta: f64, phi: f64) -> Vector3<f64> {
-    Vector3::new(theta.sin() * phi.cos(), theta.cos(), theta.sin() * phi.sin())
+    Vector3::new(
+        theta.sin() * phi.cos(),
+        theta.cos(),
+        theta.sin() * phi.sin(),
+    )
 }
 
 /// Angle in radians between two directions.
@@ -132,24 +136,47 @@ mod tests {
 
     #[test]
     fn jacobians_match_finite_differences() {
-        let pose = MagnetPose::new(Vector3::new(0.02, 0.15, -0.03), Vector3::new(0.3, -0.5, 0.8));
+        let pose = MagnetPose::new(
+            Vector3::new(0.02, 0.15, -0.03),
+            Vector3::new(0.3, -0.5, 0.8),
+        );
         let point = Vector3::new(0.2, 0.12, 0.07);
         let j = field_with_jacobians(STRENGTH, &pose, &point);
         assert!((j.field_t - field_t(STRENGTH, &pose, &point)).norm() < 1e-20);
 
         let by_point = numeric(|p| field_t(STRENGTH, &pose, p), &point);
         let by_magnet = numeric(
-            |d| field_t(STRENGTH, &MagnetPose { position_m: *d, direction: pose.direction }, &point),
+            |d| {
+                field_t(
+                    STRENGTH,
+                    &MagnetPose {
+                        position_m: *d,
+                        direction: pose.direction,
+                    },
+                    &point,
+                )
+            },
             &pose.position_m,
         );
         let by_direction = numeric(
-            |h| field_t(STRENGTH, &MagnetPose { position_m: pose.position_m, direction: *h }, &point),
+            |h| {
+                field_t(
+                    STRENGTH,
+                    &MagnetPose {
+                        position_m: pose.position_m,
+                        direction: *h,
+                    },
+                    &point,
+                )
+            },
             &pose.direction,
         );
         let scale = j.d_field_d_point.norm();
         assert!((j.d_field_d_point - by_point).norm() < 1e-6 * scale);
         assert!((j.d_field_d_magnet_position() - by_magnet).norm() < 1e-6 * scale);
-        assert!((j.d_field_d_direction - by_direction).norm() < 1e-6 * j.d_field_d_direction.norm());
+        assert!(
+            (j.d_field_d_direction - by_direction).norm() < 1e-6 * j.d_field_d_direction.norm()
+        );
     }
 
     #[test]
@@ -157,7 +184,7 @@ mod tests {
         let d = direction_from_angles(0.3, 1.2);
         assert!((d.norm() - 1.0).abs() < 1e-12);
         assert!((direction_from_angles(0.0, 0.7) - Vector3::y()).norm() < 1e-12);
-        let tiny = 1e-6;
+        let tiny: f64 = 1e-6;
         let a = Vector3::x();
         let b = Vector3::new(tiny.cos(), tiny.sin(), 0.0);
         assert!((angle_between(&a, &b) - tiny).abs() < 1e-12);

@@ -157,11 +157,17 @@ impl Protocol {
             message,
         };
         if file.frames_per_pose == 0 {
-            return Err(invalid("frames_per_pose".into(), "must be at least 1".into()));
+            return Err(invalid(
+                "frames_per_pose".into(),
+                "must be at least 1".into(),
+            ));
         }
         let baseline_frames = file.baseline_frames.unwrap_or(file.frames_per_pose);
         if baseline_frames == 0 {
-            return Err(invalid("baseline_frames".into(), "must be at least 1".into()));
+            return Err(invalid(
+                "baseline_frames".into(),
+                "must be at least 1".into(),
+            ));
         }
         for (i, h) in file.heights_m.iter().enumerate() {
             if !h.is_finite() {
@@ -185,7 +191,8 @@ impl Protocol {
             directions.push(v.normalize());
         }
         let grid = !file.heights_m.is_empty() || !file.points_xz_m.is_empty();
-        if grid && (file.heights_m.is_empty() || file.points_xz_m.is_empty() || directions.is_empty())
+        if grid
+            && (file.heights_m.is_empty() || file.points_xz_m.is_empty() || directions.is_empty())
         {
             return Err(invalid(
                 "heights_m/points_xz_m/directions".into(),
@@ -225,7 +232,10 @@ impl Protocol {
         for (i, p) in file.poses.iter().enumerate() {
             let position = Vector3::from(p.position_m);
             let direction = Vector3::from(p.direction);
-            if !position.iter().chain(direction.iter()).all(|v| v.is_finite())
+            if !position
+                .iter()
+                .chain(direction.iter())
+                .all(|v| v.is_finite())
                 || direction.norm() < 1e-9
             {
                 return Err(invalid(
@@ -282,7 +292,10 @@ impl Protocol {
 
     /// Number of non-baseline steps.
     pub fn pose_count(&self) -> usize {
-        self.steps.iter().filter(|s| s.kind != StepKind::Baseline).count()
+        self.steps
+            .iter()
+            .filter(|s| s.kind != StepKind::Baseline)
+            .count()
     }
 }
 
@@ -302,7 +315,10 @@ mod tests {
             .filter_map(|s| s.pose.map(|q| q.position_m.y))
             .collect();
         for h in [0.10, 0.18, 0.25] {
-            assert_eq!(heights.iter().filter(|&&y| (y - h).abs() < 1e-12).count(), 33);
+            assert_eq!(
+                heights.iter().filter(|&&y| (y - h).abs() < 1e-12).count(),
+                33
+            );
         }
         let first = p.steps[1].pose.unwrap();
         assert_eq!(first.position_m, Vector3::new(-0.12, 0.10, 0.0));
@@ -330,7 +346,10 @@ direction = [1.0, 0.0, 0.0]
         let err = Protocol::from_toml_str("name = \"x\"\nframes_per_pose = 0\n", "bad.toml")
             .unwrap_err()
             .to_string();
-        assert!(err.contains("bad.toml") && err.contains("frames_per_pose"), "{err}");
+        assert!(
+            err.contains("bad.toml") && err.contains("frames_per_pose"),
+            "{err}"
+        );
         let err = Protocol::from_toml_str("name = \"x\"\nframes_per_pose = 3\n", "none.toml")
             .unwrap_err()
             .to_string();

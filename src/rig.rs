@@ -55,7 +55,8 @@ impl AdcChain {
 
     /// Nominal counts per tesla: bridge sensitivity × supply × amplifier gain → volts → counts.
     pub fn counts_per_tesla(&self) -> f64 {
-        let volts_per_gauss = self.sensitivity_mv_per_v_per_gauss * 1e-3 * self.bridge_v * self.gain;
+        let volts_per_gauss =
+            self.sensitivity_mv_per_v_per_gauss * 1e-3 * self.bridge_v * self.gain;
         let volts_per_tesla = volts_per_gauss * 1e4;
         volts_per_tesla / self.vref_v * self.max_counts()
     }
@@ -221,10 +222,7 @@ impl Rig {
         for (index, s) in file.sensors.iter().enumerate() {
             let label = format!("sensors[{index}] (id {})", s.id);
             if !seen.insert(s.id) {
-                return Err(invalid(
-                    format!("{label}.id"),
-                    "duplicate sensor id".into(),
-                ));
+                return Err(invalid(format!("{label}.id"), "duplicate sensor id".into()));
             }
             if s.position_m.iter().any(|v| !v.is_finite()) {
                 return Err(invalid(
@@ -327,14 +325,19 @@ mod tests {
         assert_eq!(rig.layer_y_values(), vec![0.04, 0.12, 0.20, 0.28]);
         let s1 = &rig.sensors[0];
         let phi = 22.5f64.to_radians();
-        assert!((s1.position_m - Vector3::new(0.22 * phi.cos(), 0.04, 0.17 * phi.sin())).norm() < 1e-9);
+        assert!(
+            (s1.position_m - Vector3::new(0.22 * phi.cos(), 0.04, 0.17 * phi.sin())).norm() < 1e-9
+        );
         // z axis points radially inward, y is up, x = y × z.
         let z = s1.axes.row(2).transpose();
         assert!((z + Vector3::new(phi.cos(), 0.0, phi.sin())).norm() < 1e-9);
         let x = s1.axes.row(0).transpose();
         let y = s1.axes.row(1).transpose();
         assert!((y.cross(&z) - x).norm() < 1e-9);
-        assert_eq!(rig.sensors.iter().map(|s| s.id).collect::<Vec<_>>(), (1..=32).collect::<Vec<_>>());
+        assert_eq!(
+            rig.sensors.iter().map(|s| s.id).collect::<Vec<_>>(),
+            (1..=32).collect::<Vec<_>>()
+        );
     }
 
     #[test]
@@ -348,18 +351,26 @@ mod tests {
     #[test]
     fn validation_names_sensor_and_field() {
         let bad = DEFAULT_RIG_TOML.replacen("position_m = [0.203253497152", "position_m = [nan", 1);
-        let err = Rig::from_toml_str(&bad, "test.toml").unwrap_err().to_string();
+        let err = Rig::from_toml_str(&bad, "test.toml")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("id 1") && err.contains("position_m"), "{err}");
 
         let dup = DEFAULT_RIG_TOML.replacen("id = 2\n", "id = 1\n", 1);
-        let err = Rig::from_toml_str(&dup, "test.toml").unwrap_err().to_string();
+        let err = Rig::from_toml_str(&dup, "test.toml")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("duplicate"), "{err}");
 
         let skew = DEFAULT_RIG_TOML.replacen("[0.0, 1.0, 0.0]", "[0.0, 1.0, 0.2]", 1);
-        let err = Rig::from_toml_str(&skew, "test.toml").unwrap_err().to_string();
+        let err = Rig::from_toml_str(&skew, "test.toml")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("axes"), "{err}");
 
-        let err = Rig::from_toml_str("name = 3", "x.toml").unwrap_err().to_string();
+        let err = Rig::from_toml_str("name = 3", "x.toml")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("x.toml"), "{err}");
     }
 

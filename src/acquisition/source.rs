@@ -4,6 +4,8 @@
 //! consumer falls behind the source drops frames (and counts them) rather than blocking the
 //! reader. Dropping the source stops and joins its thread.
 
+use std::path::PathBuf;
+
 use crossbeam_channel::Receiver;
 
 use crate::acquisition::frame::Frame;
@@ -40,6 +42,27 @@ pub struct SourceStats {
     /// Frames per second over the last second or so.
     pub frame_rate_hz: f64,
     pub reconnects: u64,
+    /// Good frames dropped because their sequence number had already been seen.
+    pub duplicate_frames: u64,
+    /// Sync bytes followed by a protocol version other than 1.
+    pub version_errors: u64,
+    /// Sync and version followed by a sensor count the decoder does not accept.
+    pub size_errors: u64,
+    /// Sequence numbers that jumped far back: the device restarted.
+    pub sequence_restarts: u64,
+    /// CPU time the reader thread has used so far, seconds (0 where the OS cannot tell).
+    pub reader_cpu_s: f64,
+    /// The raw recording in progress (or the error that stopped it).
+    pub raw_log: Option<RawLogStatus>,
+}
+
+/// A raw recording of the v1 bytes a source received ([`SourceRequest::RecordRaw`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawLogStatus {
+    pub path: PathBuf,
+    pub bytes: u64,
+    /// Set when writing failed; the recording stopped there.
+    pub error: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -56,6 +79,11 @@ pub enum SourceRequest {
     /// Simulator only: put the virtual magnet at this nominal pose (with placement error), or
     /// remove it (`None`).
     PlaceMagnet(Option<MagnetPose>),
+    /// Append every byte received from now on, exactly as it arrived (v1 frames, including
+    /// damage), to this file, replacing it; `None` stops recording. Sources without a byte
+    /// stream (the simulator) record the v1 encoding of each frame they produce. A replay of
+    /// the file reproduces the session.
+    RecordRaw(Option<PathBuf>),
 }
 
 pub trait FrameSource: Send {

@@ -1,0 +1,437 @@
+//! The pieces of a virtual device that stands in for the array's firmware: frame numbering
+//! and the device clock, byte damage on the link, and an operator walking the protocol.
+
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Geometric};
+
+use crate::acquisition::frame::Frame;
+use crate::physics::MagnetPose;
+use crate::protocol::{Protocol, StepKind};
+
+/// Numbers frames and stamps them with the device clock, as the firmware does.
+#[derive(Debug, Clone)]
+pub struct Firmware {
+    rate_hz: f64,
+    next_seq: u32,
+    time_origin_us: u32,
+    frames_made: u64,
+}
+
+impl Firmware {
+    /// Starts at sequence 0 and device time 0. `rate_hz` must be positive and finite.
+    pub fn new(rate_hz: f64) -> Firmware {
+        Firmware {
+            rate_hz,
+            next_seq: 0,
+            time_origin_us: 0,
+            frames_made: 0,
+        }
+    }
+
+    /// Starts elsewhere, e.g. just before the u32 wrap.
+    pub fn starting_at(mut self, seq: u32, device_time_us: u32) -> Firmware {
+        self.next_seq = seq;
+        self.time_origin_us = device_time_us;
+        self
+    }
+
+    pub fn rate_hz(&self) -> f64 {
+        self.rate_hz
+    }
+
+    pub fn frames_made(&self) -> u64 {
+        self.frames_made
+    }
+
+    /// Wraps one sample of all channels into the next frame.
+    pub fn next_frame(&mut self, counts: Vec<u16>) -> Frame {
+        let elapsed_us = (self.frames_made as f64 * 1e6 / self.rate_hz).round() as u64;
+        // The device clock is a free-running u32: truncation is the wrap.
+        let device_time_us = self.time_origin_us.wrapping_add(elapsed_us as u32);
+        let frame = Frame {
+            seq: self.next_seq,
+            device_time_us,
+            counts,
+        };
+        self.next_seq = self.next_seq.wrapping_add(1);
+        self.frames_made += 1;
+        frame
+    }
+
+    /// Skips a frame as if it were sampled and lost before the UART (the host sees a gap).
+    pub fn skip_frame(&mut self) {
+        self.next_seq = self.next_seq.wrapping_add(1);
+        self.frames_made += 1;
+    }
+}
+
+/// What [`LinkDamage`] did so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DamageStats {
+    pub bytes_in: u64,
+    pub flipped: u64,
+    pub dropped: u64,
+    pub duplicated: u64,
+    pub inserted: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("corruption probability {0} is not between 0 and 1")]
+pub struct BadProbability(pub f64);
+
+/// Damages each byte with probability `p`: a flipped bit, a dropped byte, a duplicated byte or
+/// an inserted random byte (equally likely), as a noisy serial line does.
+#[derive(Debug, Clone)]
+pub struct LinkDamage {
+    gap: Option<Geometric>,
+    rng: ChaCha8Rng,
+    /// Clean bytes left before the next damaged one.
+    clean_left: u64,
+    stats: DamageStats,
+}
+
+impl LinkDamage {
+    pub fn new(probability: f64, seed: u64) -> Result<LinkDamage, BadProbability> {
+        if !(0.0..=1.0).contains(&probability) {
+            return Err(BadProbability(probability));
+        }
+        let gap = if probability > 0.0 {
+            Some(Geometric::new(probability).map_err(|_| BadProbability(probability))?)
+        } else {
+            None
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let clean_left = gap.as_ref().map_or(u64::MAX, |g| g.sample(&mut rng));
+        Ok(LinkDamage {
+            gap,
+            rng,
+            clean_left,
+            stats: DamageStats::default(),
+        })
+    }
+
+    pub fn stats(&self) -> DamageStats {
+        self.stats
+    }
+
+    /// Appends `bytes`, damaged, to `out`.
+    pub fn apply(&mut self, bytes: &[u8], out: &mut Vec<u8>) {
+        self.stats.bytes_in += bytes.len() as u64;
+        let Some(gap) = self.gap else {
+            out.extend_from_slice(bytes);
+            return;
+        };
+        let mut rest = bytes;
+        while !rest.is_empty() {
+            let clean = usize::try_from(self.clean_left)
+                .unwrap_or(usize::MAX)
+                .min(rest.len());
+            out.extend_from_slice(&rest[..clean]);
+            self.clean_left -= clean as u64;
+            rest = &rest[clean..];
+            let Some((&b, tail)) = rest.split_first() else {
+                break;
+            };
+            match self.rng.random_range(0..4u8) {
+                0 => {
+                    out.push(b ^ (1 << self.rng.random_range(0..8u8)));
+                    self.stats.flipped += 1;
+                }
+                1 => self.stats.dropped += 1,
+                2 => {
+                    out.extend_from_slice(&[b, b]);
+                    self.stats.duplicated += 1;
+                }
+                _ => {
+                    out.push(self.rng.random());
+                    out.push(b);
+                    self.stats.inserted += 1;
+                }
+            }
+            rest = tail;
+            self.clean_left = gap.sample(&mut self.rng);
+        }
+    }
+}
+
+/// How long a simulated operator takes for each part of a step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OperatorTiming {
+    /// After setting the magnet down, before capture should start (hand off, wobble gone).
+    pub settle_s: f64,
+    /// Extra time on each step beyond settle and the step's frames.
+    pub margin_s: f64,
+    /// Carrying the magnet from one pose to the next.
+    pub move_s: f64,
+    /// How high the magnet is lifted on the way.
+    pub lift_m: f64,
+}
+
+impl Default for OperatorTiming {
+    fn default() -> Self {
+        OperatorTiming {
+            settle_s: 1.0,
+            margin_s: 1.0,
+            move_s: 2.0,
+            lift_m: 0.05,
+        }
+    }
+}
+
+/// Where the magnet waits while it is "removed": far enough that its field (≈ 0.06 µT) is
+/// below the noise.
+pub const PARKED_POSITION_M: [f64; 3] = [0.0, 1.0, 0.0];
+
+/// Where the walk is at one moment.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WalkPhase {
+    /// The magnet sits at protocol step `step` (or is removed, for a baseline).
+    Dwell { step: usize },
+    /// The magnet is in the operator's hand on the way to step `to_step`.
+    Moving { to_step: usize },
+    /// Every step done; the magnet stays where the last step left it.
+    Done,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct WalkPoint {
+    pub phase: WalkPhase,
+    /// Nominal pose while dwelling (`None` = removed); the in-hand pose while moving.
+    pub pose: Option<MagnetPose>,
+}
+
+#[derive(Debug, Clone)]
+struct WalkStep {
+    pose: Option<MagnetPose>,
+    label: String,
+    kind: StepKind,
+    start_s: f64,
+    dwell_s: f64,
+}
+
+/// An operator walking a protocol: dwell on each step long enough to settle and capture its
+/// frames at `rate_hz`, then carry the magnet to the next step.
+#[derive(Debug, Clone)]
+pub struct ProtocolWalk {
+    steps: Vec<WalkStep>,
+    timing: OperatorTiming,
+}
+
+impl ProtocolWalk {
+    pub fn new(protocol: &Protocol, rate_hz: f64, timing: OperatorTiming) -> ProtocolWalk {
+        let mut t = 0.0;
+        let mut steps = Vec::with_capacity(protocol.steps.len());
+        for (i, s) in protocol.steps.iter().enumerate() {
+            if i > 0 {
+                t += timing.move_s;
+            }
+            let dwell_s = timing.settle_s + f64::from(s.frames) / rate_hz + timing.margin_s;
+            steps.push(WalkStep {
+                pose: s.pose,
+                label: s.label.clone(),
+                kind: s.kind,
+                start_s: t,
+                dwell_s,
+            });
+            t += dwell_s;
+        }
+        ProtocolWalk { steps, timing }
+    }
+
+    pub fn step_count(&self) -> usize {
+        self.steps.len()
+    }
+
+    pub fn step_label(&self, step: usize) -> Option<&str> {
+        self.steps.get(step).map(|s| s.label.as_str())
+    }
+
+    pub fn step_kind(&self, step: usize) -> Option<StepKind> {
+        self.steps.get(step).map(|s| s.kind)
+    }
+
+    /// Nominal pose of a step (`None` for a baseline or past the end).
+    pub fn step_pose(&self, step: usize) -> Option<MagnetPose> {
+        self.steps.get(step).and_then(|s| s.pose)
+    }
+
+    /// Seconds from the start of the walk until the last step's dwell ends.
+    pub fn duration_s(&self) -> f64 {
+        self.steps.last().map_or(0.0, |s| s.start_s + s.dwell_s)
+    }
+
+    pub fn at(&self, t_s: f64) -> WalkPoint {
+        for (i, s) in self.steps.iter().enumerate() {
+            if t_s < s.start_s {
+                // Between the previous step's dwell and this one: moving.
+                let prev = &self.steps[i - 1];
+                let u = 1.0 - (s.start_s - t_s) / self.timing.move_s;
+                return WalkPoint {
+                    phase: WalkPhase::Moving { to_step: i },
+                    pose: Some(carry(
+                        prev.pose,
+                        s.pose,
+                        u.clamp(0.0, 1.0),
+                        self.timing.lift_m,
+                    )),
+                };
+            }
+            if t_s < s.start_s + s.dwell_s {
+                return WalkPoint {
+                    phase: WalkPhase::Dwell { step: i },
+                    pose: s.pose,
+                };
+            }
+        }
+        WalkPoint {
+            phase: WalkPhase::Done,
+            pose: self.steps.last().and_then(|s| s.pose),
+        }
+    }
+}
+
+/// The magnet in hand, a fraction `u` of the way from `from` to `to` (`None` = parked).
+fn carry(from: Option<MagnetPose>, to: Option<MagnetPose>, u: f64, lift_m: f64) -> MagnetPose {
+    let parked = MagnetPose::new(Vector3::from(PARKED_POSITION_M), Vector3::y());
+    let a = from.unwrap_or(parked);
+    let b = to.unwrap_or(parked);
+    // Smooth start and stop, lifted in the middle.
+    let s = u * u * (3.0 - 2.0 * u);
+    let mut position = a.position_m.lerp(&b.position_m, s);
+    position.y += lift_m * (std::f64::consts::PI * u).sin();
+    let blended = a.direction.lerp(&b.direction, s);
+    let direction = if blended.norm() > 1e-6 {
+        blended
+    } else {
+        // Opposite directions: turn through a perpendicular axis instead of through zero.
+        let perpendicular = a.direction.cross(&Vector3::x());
+        if perpendicular.norm() > 1e-6 {
+            perpendicular
+        } else {
+            a.direction.cross(&Vector3::y())
+        }
+    };
+    MagnetPose::new(position, direction)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::acquisition::codec::{Decoder, encode_frame};
+
+    #[test]
+    fn firmware_numbers_frames_and_wraps_its_clock() {
+        let mut fw = Firmware::new(100.0).starting_at(u32::MAX, u32::MAX - 5_000);
+        let a = fw.next_frame(vec![1, 2, 3]);
+        let b = fw.next_frame(vec![1, 2, 3]);
+        assert_eq!((a.seq, a.device_time_us), (u32::MAX, u32::MAX - 5_000));
+        assert_eq!((b.seq, b.device_time_us), (0, 4_999));
+        fw.skip_frame();
+        assert_eq!(fw.next_frame(vec![0; 3]).seq, 2);
+        assert_eq!(fw.frames_made(), 4);
+    }
+
+    #[test]
+    fn damage_at_zero_probability_is_a_copy_and_at_some_probability_roughly_p() {
+        let bytes: Vec<u8> = (0..100_000u32).map(|i| (i * 7) as u8).collect();
+        let mut none = LinkDamage::new(0.0, 1).unwrap();
+        let mut out = Vec::new();
+        none.apply(&bytes, &mut out);
+        assert_eq!(out, bytes);
+        let mut some = LinkDamage::new(0.01, 1).unwrap();
+        let mut out = Vec::new();
+        for chunk in bytes.chunks(206) {
+            some.apply(chunk, &mut out);
+        }
+        let s = some.stats();
+        let damaged = s.flipped + s.dropped + s.duplicated + s.inserted;
+        // 1000 expected; a binomial's σ is about 31.
+        assert!((850..1150).contains(&damaged), "{s:?}");
+        assert_eq!(
+            out.len() as i64,
+            bytes.len() as i64 - s.dropped as i64 + s.duplicated as i64 + s.inserted as i64
+        );
+        assert!(LinkDamage::new(1.5, 0).is_err());
+        assert!(LinkDamage::new(f64::NAN, 0).is_err());
+    }
+
+    #[test]
+    fn damaged_stream_still_decodes_most_frames() {
+        let mut fw = Firmware::new(100.0);
+        let mut damage = LinkDamage::new(0.001, 7).unwrap();
+        let mut wire = Vec::new();
+        let mut clean = Vec::new();
+        for i in 0..1000u16 {
+            clean.clear();
+            encode_frame(&fw.next_frame(vec![30_000 + i; 96]), &mut clean).unwrap();
+            damage.apply(&clean, &mut wire);
+        }
+        let mut d = Decoder::with_sensor_count(32);
+        let frames = d.feed_collect(&wire);
+        // About 0.2 damaged bytes per frame: roughly 80 % of frames get through.
+        assert!(
+            frames.len() > 700,
+            "{} frames, {:?}",
+            frames.len(),
+            d.stats()
+        );
+        assert_eq!(d.stats().frames as usize, frames.len());
+        assert!(d.stats().lost_frames > 0);
+    }
+
+    #[test]
+    fn walk_dwells_on_every_step_and_moves_between() {
+        let protocol = Protocol::default_protocol();
+        let timing = OperatorTiming::default();
+        let walk = ProtocolWalk::new(&protocol, 100.0, timing);
+        assert_eq!(walk.step_count(), protocol.steps.len());
+        // Baseline first: removed.
+        let p0 = walk.at(0.5);
+        assert_eq!(p0.phase, WalkPhase::Dwell { step: 0 });
+        assert_eq!(p0.pose, None);
+        let baseline_dwell = 1.0 + 200.0 / 100.0 + 1.0;
+        let moving = walk.at(baseline_dwell + 1.0);
+        assert_eq!(moving.phase, WalkPhase::Moving { to_step: 1 });
+        let carried = moving.pose.unwrap();
+        assert!(
+            carried.position_m.y > 0.3,
+            "halfway from parked: {carried:?}"
+        );
+        let first = walk.at(baseline_dwell + 2.0 + 0.1);
+        assert_eq!(first.phase, WalkPhase::Dwell { step: 1 });
+        assert_eq!(first.pose, protocol.steps[1].pose);
+        // Every pose step is dwelt on for at least settle + its frames.
+        let mut dwelt = vec![0usize; walk.step_count()];
+        let dt = 0.01;
+        let n = (walk.duration_s() / dt).ceil() as usize + 10;
+        for k in 0..n {
+            if let WalkPhase::Dwell { step } = walk.at(k as f64 * dt).phase {
+                dwelt[step] += 1;
+            }
+        }
+        for (i, s) in protocol.steps.iter().enumerate() {
+            let needed = ((timing.settle_s + f64::from(s.frames) / 100.0) / dt) as usize;
+            assert!(dwelt[i] >= needed, "step {i}: {} < {needed}", dwelt[i]);
+        }
+        assert_eq!(walk.at(walk.duration_s() + 1.0).phase, WalkPhase::Done);
+        // 99 poses at ≈ 5 s each plus two 4 s baselines and the moves.
+        assert!(
+            (500.0..560.0).contains(&walk.duration_s()),
+            "{}",
+            walk.duration_s()
+        );
+    }
+
+    #[test]
+    fn carrying_between_opposite_directions_stays_a_unit_vector() {
+        let a = MagnetPose::new(Vector3::new(0.0, 0.1, 0.0), Vector3::x());
+        let b = MagnetPose::new(Vector3::new(0.06, 0.1, 0.0), -Vector3::x());
+        for i in 0..=10 {
+            let p = carry(Some(a), Some(b), f64::from(i) / 10.0, 0.05);
+            assert!((p.direction.norm() - 1.0).abs() < 1e-12);
+            assert!(p.position_m.iter().all(|v| v.is_finite()));
+        }
+    }
+}

@@ -1,0 +1,145 @@
+//! Raw logs: the v1 bytes of a session exactly as they arrived, so that a replay of the file
+//! reproduces what the session saw (frames, damage and all counters).
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use crate::acquisition::codec::{self, EncodeError};
+use crate::acquisition::frame::Frame;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RawLogError {
+    #[error("cannot create raw log {path}: {source}")]
+    Create {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("cannot write raw log {path}: {source}")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("raw log {path}: {source}")]
+    Encode { path: PathBuf, source: EncodeError },
+}
+
+/// Appends bytes to a raw log, flushing at least every [`RawRecorder::FLUSH_INTERVAL`] so a
+/// crash loses little; dropping it flushes the rest.
+pub struct RawRecorder {
+    path: PathBuf,
+    out: BufWriter<File>,
+    bytes: u64,
+    last_flush: Instant,
+    scratch: Vec<u8>,
+}
+
+impl RawRecorder {
+    pub const FLUSH_INTERVAL: Duration = Duration::from_millis(100);
+
+    /// Creates (or truncates) the log at `path`.
+    pub fn create(path: &Path) -> Result<RawRecorder, RawLogError> {
+        let file = File::create(path).map_err(|source| RawLogError::Create {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(RawRecorder {
+            path: path.to_path_buf(),
+            out: BufWriter::with_capacity(64 * 1024, file),
+            bytes: 0,
+            last_flush: Instant::now(),
+            scratch: Vec::new(),
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn bytes_written(&self) -> u64 {
+        self.bytes
+    }
+
+    /// Appends bytes as received.
+    pub fn write_bytes(&mut self, bytes: &[u8]) -> Result<(), RawLogError> {
+        self.out
+            .write_all(bytes)
+            .map_err(|source| RawLogError::Write {
+                path: self.path.clone(),
+                source,
+            })?;
+        self.bytes += bytes.len() as u64;
+        if self.last_flush.elapsed() >= Self::FLUSH_INTERVAL {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Appends the v1 encoding of a frame (for sources that produce frames, not bytes).
+    pub fn write_frame(&mut self, frame: &Frame) -> Result<(), RawLogError> {
+        let mut scratch = std::mem::take(&mut self.scratch);
+        scratch.clear();
+        let encoded = codec::encode_frame(frame, &mut scratch);
+        let result = match encoded {
+            Ok(()) => self.write_bytes(&scratch),
+            Err(source) => Err(RawLogError::Encode {
+                path: self.path.clone(),
+                source,
+            }),
+        };
+        self.scratch = scratch;
+        result
+    }
+
+    pub fn flush(&mut self) -> Result<(), RawLogError> {
+        self.last_flush = Instant::now();
+        self.out.flush().map_err(|source| RawLogError::Write {
+            path: self.path.clone(),
+            source,
+        })
+    }
+}
+
+impl Drop for RawRecorder {
+    fn drop(&mut self) {
+        // Errors were reported by the writes that preceded; nothing left to tell anyone.
+        let _ = self.out.flush();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::acquisition::codec::Decoder;
+
+    #[test]
+    fn recorded_bytes_and_frames_read_back_exactly() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("session.raw");
+        let frame = Frame {
+            seq: 7,
+            device_time_us: 70_000,
+            counts: vec![1, 2, 3, 4, 5, 6],
+        };
+        {
+            let mut r = RawRecorder::create(&path).unwrap();
+            r.write_bytes(&[0xde, 0xad]).unwrap();
+            r.write_frame(&frame).unwrap();
+            assert_eq!(r.bytes_written(), 2 + 26);
+        }
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(&bytes[..2], &[0xde, 0xad]);
+        let mut d = Decoder::new();
+        assert_eq!(d.feed_collect(&bytes), vec![frame]);
+        assert_eq!(d.stats().discarded_bytes, 2);
+    }
+
+    #[test]
+    fn creating_in_a_missing_directory_names_the_path() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("no/such/dir/x.raw");
+        let err = RawRecorder::create(&path).err().unwrap().to_string();
+        assert!(err.contains("no/such/dir/x.raw"), "{err}");
+    }
+}
