@@ -48,7 +48,9 @@ fn decode(c: &mut Criterion) {
 
     let mut group = c.benchmark_group("encoder");
     group.throughput(Throughput::Bytes(clean.len() as u64));
-    group.bench_function("encode_5000", |b| b.iter(|| std::hint::black_box(stream(5000).len())));
+    group.bench_function("encode_5000", |b| {
+        b.iter(|| std::hint::black_box(stream(5000).len()))
+    });
     group.finish();
 }
 

@@ -390,7 +390,11 @@ mod tests {
     fn sliced_crc_matches_the_bitwise_definition_at_every_length() {
         let data: Vec<u8> = (0..300u32).map(|i| (i * 151 + 7) as u8).collect();
         for len in 0..data.len() {
-            assert_eq!(crc16_ccitt_false(&data[..len]), crc16_bitwise(&data[..len]), "{len}");
+            assert_eq!(
+                crc16_ccitt_false(&data[..len]),
+                crc16_bitwise(&data[..len]),
+                "{len}"
+            );
         }
     }
 
