@@ -181,6 +181,23 @@ impl CaptureSet {
 
     /// Parses a captures CSV. Columns are found by name, so their order is free.
     pub fn read_csv<R: BufRead>(reader: R, origin: &str) -> Result<CaptureSet, CapturesError> {
+        Self::read_csv_inner(reader, origin, false)
+    }
+
+    /// Like [`CaptureSet::read_csv`] but a header without rows is a valid, empty set
+    /// (a session that has not captured anything yet).
+    pub fn read_csv_allow_empty<R: BufRead>(
+        reader: R,
+        origin: &str,
+    ) -> Result<CaptureSet, CapturesError> {
+        Self::read_csv_inner(reader, origin, true)
+    }
+
+    fn read_csv_inner<R: BufRead>(
+        reader: R,
+        origin: &str,
+        allow_empty: bool,
+    ) -> Result<CaptureSet, CapturesError> {
         let header_err = |message: String| CapturesError::Header {
             origin: origin.to_string(),
             message,
@@ -361,7 +378,7 @@ impl CaptureSet {
                 std_counts,
             });
         }
-        if captures.is_empty() {
+        if captures.is_empty() && !allow_empty {
             return Err(CapturesError::Content {
                 origin: origin.to_string(),
                 message: "no capture rows after the header".into(),
@@ -383,7 +400,7 @@ pub fn channel_name(channel: usize) -> String {
 fn parse_sensor_column(name: &str) -> Option<(usize, usize, bool)> {
     let rest = name.strip_prefix('s')?;
     let (id, rest) = rest.split_once('_')?;
-    let id: usize = id.parse().ok().filter(|&i| i >= 1 && i <= 999)?;
+    let id: usize = id.parse().ok().filter(|i| (1..=999).contains(i))?;
     let (axis, is_std) = match rest {
         "x" => (0, false),
         "y" => (1, false),

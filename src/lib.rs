@@ -3,9 +3,12 @@
 //! The core (everything but `gui`) never touches the GUI toolkit; see `docs/ARCHITECTURE.md`.
 
 pub mod acquisition;
+pub mod calibration;
 pub mod captures;
 pub mod cli;
 pub mod model;
 pub mod physics;
 pub mod protocol;
 pub mod rig;
+pub mod session;
+pub mod simulator;
