@@ -197,3 +197,92 @@ fn healthy_session_table_and_errors() {
     let err = String::from_utf8(o.stderr).unwrap();
     assert!(err.contains("nowhere"), "{err}");
 }
+
+#[test]
+fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
+    use magcal::bundle::CalibrationBundle;
+    use magcal::calibration::{ExcludedItem, FitOptions};
+    use magcal::health::{self, Thresholds};
+    use magcal::session::Session;
+
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("faulty");
+    simulate(&dir, true);
+    let session = Session::open(&dir).unwrap();
+    let captures = session.effective_captures();
+    // Report pose 40 is the 41st pose step of the protocol (step 0 is the baseline).
+    let steps = health::pose_steps(&session);
+    assert_eq!(steps.len(), 99);
+    assert_eq!(steps[40], Some(41));
+    assert_eq!(
+        session.protocol.steps[41].pose,
+        captures.poses().nth(40).unwrap().pose
+    );
+    let a = health::assess_with_default_fit(
+        &session.rig,
+        &captures,
+        &Thresholds::default(),
+        &FitOptions::default(),
+        &mut |_| std::ops::ControlFlow::Continue(()),
+    )
+    .unwrap();
+    let bundle = CalibrationBundle::from_result(&a.calibration, &a.input);
+    let path = tmp.path().join("bundle.toml");
+    bundle.save(&path).unwrap();
+    let back = CalibrationBundle::load(&path).unwrap();
+    let items: Vec<ExcludedItem> = back.excluded.iter().map(|e| e.item).collect();
+    for expected in [
+        ExcludedItem::Sensor { id: 12 },
+        ExcludedItem::Sensor { id: 20 },
+        ExcludedItem::Channel { index: 13 },
+        ExcludedItem::Pose { index: 40 },
+    ] {
+        assert!(items.contains(&expected), "{expected:?} in {items:?}");
+    }
+    let reasons: Vec<&str> = back.excluded.iter().map(|e| e.reason.as_str()).collect();
+    assert!(
+        reasons.iter().any(|r| r.contains("Sensor 12 is noisy")),
+        "{reasons:?}"
+    );
+    assert!(
+        reasons.iter().any(|r| r.starts_with("Pose 40 ")),
+        "{reasons:?}"
+    );
+
+    let doc = health_json(&[
+        "health",
+        dir.to_str().unwrap(),
+        "--bundle",
+        path.to_str().unwrap(),
+        "--json",
+    ]);
+    let found = check_schema(&doc, 99);
+    assert!(
+        doc["fit"]["source"]
+            .as_str()
+            .unwrap()
+            .starts_with("bundle ")
+    );
+    assert!(
+        found
+            .iter()
+            .any(|f| f.0 == 12 && f.1 == "noisy" && f.3 == "fail")
+    );
+    assert_eq!(doc["poses"][40]["status"], "fail");
+    // The bundle's excluded sensors were not fitted: no fit metrics to compare.
+    assert_eq!(doc["sensors"][11]["fit"]["fitted"], false);
+
+    // A bundle for another rig is refused with a message naming it.
+    let text = std::fs::read_to_string(&path).unwrap();
+    let other = tmp.path().join("other.toml");
+    std::fs::write(&other, text.replacen("id = 32", "id = 33", 1)).unwrap();
+    let o = magcal(&[
+        "health",
+        dir.to_str().unwrap(),
+        "--bundle",
+        other.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8(o.stderr).unwrap();
+    assert!(err.contains("other.toml"), "{err}");
+}

@@ -6,9 +6,10 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
+use crate::bundle::CalibrationBundle;
 use crate::calibration::FitOptions;
 use crate::health::{
-    self, Axis, HealthError, HealthReport, Metric, SensorHealth, Severity, Thresholds,
+    self, Axis, Fit, HealthError, HealthReport, Metric, SensorHealth, Severity, Thresholds,
 };
 
 /// Check sensor health: noise, dead or stuck channels, saturation, offsets, and after a fit
@@ -20,6 +21,10 @@ pub struct Args {
     /// Rig file (default: the session's rig, or the built-in wearable-32 for a CSV).
     #[arg(long)]
     pub rig: Option<PathBuf>,
+    /// Calibration bundle to check the captures against (default: fit them first, the default
+    /// way, so the fit-based checks can run).
+    #[arg(long)]
+    pub bundle: Option<PathBuf>,
     /// Print one JSON document on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -28,7 +33,15 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let input = super::input::load(&args.input, args.rig.as_deref())?;
     let thresholds = Thresholds::default();
-    let report = default_fit_report(&input.rig, &input.captures, &thresholds)?;
+    let report = match &args.bundle {
+        Some(path) => {
+            let bundle = CalibrationBundle::load(path)?;
+            bundle.check_rig(&input.rig, &path.display().to_string())?;
+            let fit = Fit::from_bundle(&bundle, format!("bundle {}", path.display()));
+            health::assess(&input.rig, &input.captures, Some(&fit), &thresholds)?
+        }
+        None => default_fit_report(&input.rig, &input.captures, &thresholds)?,
+    };
     if args.json {
         let text = serde_json::to_string_pretty(&report.to_json())
             .context("serialising the health report")?;

@@ -20,14 +20,17 @@ use std::ops::ControlFlow;
 
 use serde::Serialize;
 
+use crate::bundle::CalibrationBundle;
 use crate::calibration::{
-    self, CalibrationError, CalibrationInput, CalibrationResult, FitOptions, FitProgress,
+    self, CalibrationError, CalibrationInput, CalibrationResult, ExcludedItem, Exclusion,
+    FitOptions, FitProgress,
 };
 use crate::captures::CaptureSet;
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
 use crate::rig::Rig;
+use crate::session::{Session, StepState};
 
 #[derive(Debug, thiserror::Error)]
 pub enum HealthError {
@@ -364,6 +367,21 @@ impl Fit {
             source: source.into(),
         }
     }
+
+    /// The fit stored in a calibration bundle (checked against the rig by the caller with
+    /// [`CalibrationBundle::check_rig`]).
+    pub fn from_bundle(bundle: &CalibrationBundle, source: impl Into<String>) -> Fit {
+        Fit {
+            model: bundle.to_array_model(),
+            unfitted_sensors: bundle
+                .sensors
+                .iter()
+                .filter(|s| !s.fitted)
+                .map(|s| s.id)
+                .collect(),
+            source: source.into(),
+        }
+    }
 }
 
 /// The numbers that decide warn and fail. Defaults and why:
@@ -581,6 +599,41 @@ impl SuggestedExclusions {
     }
 }
 
+impl SuggestedExclusions {
+    /// The exclusions as a calibration result and a bundle record them, with the reasons.
+    /// Poses are mapped to the calibration input's `pose`-only indexing; `test` poses, which a
+    /// fit does not use, are dropped.
+    pub fn to_calibration_exclusions(&self, captures: &CaptureSet) -> Vec<Exclusion> {
+        let map = calibration_pose_index_map(captures);
+        self.items
+            .iter()
+            .filter_map(|e| {
+                let item = match e.target {
+                    ExclusionTarget::Sensor { id } => ExcludedItem::Sensor { id },
+                    ExclusionTarget::Channel { index } => ExcludedItem::Channel { index },
+                    ExclusionTarget::Pose { index } => ExcludedItem::Pose {
+                        index: map.get(index).copied().flatten()?,
+                    },
+                };
+                Some(Exclusion {
+                    item,
+                    reason: e.reason.clone(),
+                })
+            })
+            .collect()
+    }
+
+    /// Puts these reasons on the matching exclusions of a calibration result (so a bundle
+    /// written from it says why each item was left out); other exclusions keep theirs.
+    pub fn record_reasons(&self, result: &mut CalibrationResult, captures: &CaptureSet) {
+        for ours in self.to_calibration_exclusions(captures) {
+            for theirs in result.exclusions.iter_mut().filter(|e| e.item == ours.item) {
+                theirs.reason = ours.reason.clone();
+            }
+        }
+    }
+}
+
 /// For each report pose index, its index among the `pose`-kind captures (None for `test`).
 pub fn calibration_pose_index_map(captures: &CaptureSet) -> Vec<Option<usize>> {
     let mut next = 0usize;
@@ -766,7 +819,9 @@ pub fn assess(
 }
 
 /// What [`assess_with_default_fit`] returns: the report, and the fit behind its fit-based
-/// findings with the input it was run on (exclusions applied).
+/// findings with the input it was run on (exclusions applied). The calibration's
+/// `exclusions` carry the health reasons, so `CalibrationBundle::from_result(&calibration,
+/// &input)` records what was excluded and why.
 #[derive(Debug, Clone)]
 pub struct DefaultFitAssessment {
     pub report: HealthReport,
@@ -843,6 +898,21 @@ pub fn assess_with_default_fit(
             }
         }
     }
+    // The bundle written from this fit should say why each item was left out.
+    let mut used = capture_exclusions.clone();
+    used.items
+        .retain(|e| !matches!(e.target, ExclusionTarget::Pose { .. }));
+    used.items.extend(
+        report
+            .poses
+            .iter()
+            .filter(|p| refit_without.contains(&p.index))
+            .map(|p| SuggestedExclusion {
+                target: ExclusionTarget::Pose { index: p.index },
+                reason: p.message.clone(),
+            }),
+    );
+    used.record_reasons(&mut calibration, captures);
     let mut left_out: Vec<String> = capture_exclusions
         .items
         .iter()
@@ -864,6 +934,33 @@ pub fn assess_with_default_fit(
         input,
         calibration,
     })
+}
+
+/// For each pose index of a report on `session.effective_captures()`, the protocol step the
+/// capture belongs to (`None` for an extra `test` capture outside the protocol): what a
+/// "recapture" button re-runs.
+pub fn pose_steps(session: &Session) -> Vec<Option<usize>> {
+    let rows = &session.all_rows().captures;
+    // Same order as `Session::effective_captures`: captured steps, then the extra test rows.
+    let mut out: Vec<Option<usize>> = session
+        .step_states()
+        .iter()
+        .enumerate()
+        .filter_map(|(step, state)| match *state {
+            StepState::Captured { row } => rows
+                .get(row)
+                .filter(|c| c.kind != StepKind::Baseline)
+                .map(|_| Some(step)),
+            _ => None,
+        })
+        .collect();
+    let extras = session
+        .effective_captures()
+        .poses()
+        .count()
+        .saturating_sub(out.len());
+    out.extend(std::iter::repeat_n(None, extras));
+    out
 }
 
 /// "sensor 12", "sensor 5 y", "pose 40".
