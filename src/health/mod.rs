@@ -570,9 +570,7 @@ impl SuggestedExclusions {
         out.dedup();
         out
     }
-}
 
-impl SuggestedExclusions {
     /// Adds these exclusions to a calibration input built from `captures` (pose indices are
     /// mapped to the input's `pose`-only indexing; channels of excluded sensors are left to the
     /// sensor exclusion).
@@ -597,9 +595,7 @@ impl SuggestedExclusions {
         input.excluded_sensors.sort_unstable();
         input.excluded_sensors.dedup();
     }
-}
 
-impl SuggestedExclusions {
     /// The exclusions as a calibration result and a bundle record them, with the reasons.
     /// Poses are mapped to the calibration input's `pose`-only indexing; `test` poses, which a
     /// fit does not use, are dropped.
