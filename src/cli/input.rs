@@ -22,8 +22,8 @@ pub struct Input {
 /// the latest capture of every step) or a captures CSV (with `--rig` or the built-in rig).
 pub fn load(input: &Path, rig_override: Option<&Path>) -> anyhow::Result<Input> {
     if input.is_dir() {
-        let session = Session::open(input)
-            .with_context(|| format!("opening session {}", input.display()))?;
+        let session =
+            Session::open(input).with_context(|| format!("opening session {}", input.display()))?;
         for w in &session.warnings {
             eprintln!("magcal: warning: {w}");
         }

@@ -3,7 +3,9 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod fit;
 pub mod input;
+pub mod locate;
 pub mod simulate;
 
 #[derive(Debug, Parser)]
@@ -16,6 +18,8 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     Simulate(simulate::Args),
+    Fit(fit::Args),
+    Locate(locate::Args),
 }
 
 /// Entry point used by `main.rs`; returns the process exit code.
@@ -28,6 +32,8 @@ pub fn main() -> std::process::ExitCode {
         }
         Some(command) => match command {
             Command::Simulate(args) => simulate::run(args),
+            Command::Fit(args) => fit::run(args),
+            Command::Locate(args) => locate::run(args),
         },
     };
     match result {

@@ -1,0 +1,115 @@
+//! `magcal fit`: calibrate the array from a session or a captures CSV and write a bundle.
+
+use std::io::Write;
+use std::ops::ControlFlow;
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+
+use crate::bundle::CalibrationBundle;
+use crate::calibration::{self, CalibrationInput, FitOptions, FitProgress, Method};
+use crate::cli::input;
+
+/// Fit every sensor's position, gains and axes; write the calibration bundle.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// A session folder or a captures CSV (SPEC §10) written by another tool.
+    pub input: PathBuf,
+    /// Rig file for a CSV input (default: the built-in wearable-32; a session uses its own).
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    /// Calibration method: joint (default) or paper.
+    #[arg(long, default_value = "joint")]
+    pub method: String,
+    /// Iterations of the paper's alternating scheme.
+    #[arg(long, default_value_t = 200)]
+    pub iterations: usize,
+    /// Where to write the bundle (TOML).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let Some(method) = Method::parse(&args.method) else {
+        bail!(
+            "--method {}: not a method (use joint or paper)",
+            args.method
+        );
+    };
+    if args.iterations == 0 {
+        bail!("--iterations must be at least 1");
+    }
+    let input = input::load(&args.input, args.rig.as_deref())?;
+    let calibration_input = CalibrationInput::from_captures(&input.rig, &input.captures)
+        .with_context(|| format!("preparing the fit of {}", input.description))?;
+    let mut options = FitOptions::with_method(method);
+    options.iterations = args.iterations;
+    let mut stderr = std::io::stderr();
+    let mut last_percent = usize::MAX;
+    let mut report = |p: &FitProgress| {
+        let percent = (p.fraction() * 100.0).round() as usize;
+        if percent / 5 != last_percent / 5 || p.iteration == p.total {
+            last_percent = percent;
+            let _ = write!(
+                stderr,
+                "\r{}: {:>3}% ({}/{}), rms {:.3} counts   ",
+                p.method, percent, p.iteration, p.total, p.rms_counts
+            );
+        }
+        ControlFlow::Continue(())
+    };
+    let result = calibration::calibrate(&calibration_input, &options, &mut report)
+        .with_context(|| format!("fitting {}", input.description))?;
+    eprintln!();
+    let bundle = CalibrationBundle::from_result(&result, &calibration_input);
+    bundle.save(&args.out)?;
+
+    let fitted: Vec<_> = result.sensors.iter().filter(|s| s.fitted).collect();
+    let worst = fitted
+        .iter()
+        .max_by(|a, b| a.residual_rms_counts.total_cmp(&b.residual_rms_counts));
+    let shifts_mm: Vec<f64> = result
+        .sensors
+        .iter()
+        .zip(&input.rig.sensors)
+        .filter(|(s, _)| s.fitted)
+        .map(|(s, n)| (s.position_m - n.position_m).norm() * 1e3)
+        .collect();
+    let nominal_k = input.rig.adc.counts_per_tesla();
+    let (k_min, k_max) = fitted
+        .iter()
+        .flat_map(|s| s.k.iter())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &k| {
+            (lo.min(k / nominal_k), hi.max(k / nominal_k))
+        });
+    println!("input       {}", input.description);
+    println!(
+        "method      {} ({} poses, {} sensors fitted of {})",
+        result.method,
+        calibration_input.used_pose_indices().len(),
+        fitted.len(),
+        result.sensors.len()
+    );
+    println!("residual    {:.3} counts rms overall", result.rms_counts());
+    if let Some(w) = worst {
+        println!(
+            "worst       sensor {} at {:.3} counts rms",
+            w.id, w.residual_rms_counts
+        );
+    }
+    if !shifts_mm.is_empty() {
+        let mean = shifts_mm.iter().sum::<f64>() / shifts_mm.len() as f64;
+        let max = shifts_mm.iter().cloned().fold(0.0, f64::max);
+        println!("positions   moved {mean:.2} mm on average from nominal, {max:.2} mm at most");
+        println!(
+            "gains       k from {:.1} % to {:.1} % of nominal",
+            k_min * 100.0,
+            k_max * 100.0
+        );
+    }
+    for e in &result.exclusions {
+        println!("excluded    {:?}: {}", e.item, e.reason);
+    }
+    println!("bundle      {}", args.out.display());
+    Ok(())
+}

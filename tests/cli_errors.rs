@@ -1,0 +1,213 @@
+//! Every malformed input makes the CLI exit non-zero with a message that names the file and
+//! the row or field, and never panics.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn magcal(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_magcal"))
+        .args(args)
+        .output()
+        .expect("run magcal");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// A small simulated session (few frames) and its bundle, shared by the tests in this file.
+fn fixture() -> &'static (tempfile::TempDir, PathBuf, PathBuf) {
+    static FIXTURE: std::sync::OnceLock<(tempfile::TempDir, PathBuf, PathBuf)> =
+        std::sync::OnceLock::new();
+    FIXTURE.get_or_init(|| {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let session = tmp.path().join("s");
+        let (ok, _, err) = magcal(&[
+            "simulate",
+            "--frames",
+            "10",
+            "--test-poses",
+            "3",
+            "--out",
+            session.to_str().unwrap(),
+        ]);
+        assert!(ok, "{err}");
+        let bundle = tmp.path().join("b.toml");
+        let (ok, _, err) = magcal(&[
+            "fit",
+            session.to_str().unwrap(),
+            "--out",
+            bundle.to_str().unwrap(),
+        ]);
+        assert!(ok, "{err}");
+        (tmp, session, bundle)
+    })
+}
+
+fn captures_text() -> String {
+    std::fs::read_to_string(fixture().1.join("captures.csv")).unwrap()
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Runs `fit` and `locate` on a damaged captures file; both must fail cleanly, naming it.
+fn assert_rejected(name: &str, text: &str, expect: &[&str]) {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = write(tmp.path(), name, text);
+    let p = path.to_str().unwrap();
+    let out = tmp.path().join("out.toml");
+    let bundle = fixture().2.to_str().unwrap();
+    for args in [
+        vec!["fit", p, "--out", out.to_str().unwrap()],
+        vec!["locate", "--bundle", bundle, "--frames", p],
+    ] {
+        let (ok, _, err) = magcal(&args);
+        assert!(!ok, "{args:?} accepted {name}");
+        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
+        assert!(
+            err.contains(name),
+            "{args:?}: message does not name the file: {err}"
+        );
+        for e in expect {
+            assert!(err.contains(e), "{args:?}: message lacks `{e}`: {err}");
+        }
+    }
+}
+
+#[test]
+fn truncated_file_names_the_row() {
+    let text = captures_text();
+    let cut = &text[..text.len() / 2];
+    assert_rejected("truncated.csv", cut, &["row", "cells"]);
+}
+
+#[test]
+fn non_numeric_cell_names_row_and_column() {
+    let text = captures_text();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let mut cells: Vec<String> = lines[3].split(',').map(String::from).collect();
+    cells[10] = "abc".into();
+    lines[3] = cells.join(",");
+    assert_rejected(
+        "nonnumeric.csv",
+        &lines.join("\n"),
+        &["row 4", "s01_z", "abc"],
+    );
+}
+
+#[test]
+fn wrong_column_count_names_the_row() {
+    let text = captures_text();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    lines[5].push_str(",1.0");
+    assert_rejected("columns.csv", &lines.join("\n"), &["row 6", "cells"]);
+}
+
+#[test]
+fn nan_and_infinite_numbers_are_rejected() {
+    for bad in ["NaN", "inf", "-inf"] {
+        let text = captures_text();
+        let mut lines: Vec<String> = text.lines().map(String::from).collect();
+        let mut cells: Vec<String> = lines[2].split(',').map(String::from).collect();
+        cells[20] = bad.into();
+        lines[2] = cells.join(",");
+        assert_rejected("nan.csv", &lines.join("\n"), &["row 3", "not finite"]);
+    }
+}
+
+#[test]
+fn missing_baseline_is_named_by_fit() {
+    let text = captures_text();
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| !l.starts_with("baseline"))
+        .collect();
+    let tmp = tempfile::tempdir().unwrap();
+    let path = write(tmp.path(), "nobaseline.csv", &kept.join("\n"));
+    let out = tmp.path().join("b.toml");
+    let (ok, _, err) = magcal(&[
+        "fit",
+        path.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(
+        err.contains("nobaseline.csv") && err.contains("baseline"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"));
+}
+
+#[test]
+fn missing_files_are_named() {
+    let (ok, _, err) = magcal(&["fit", "/nonexistent/caps.csv", "--out", "/tmp/x.toml"]);
+    assert!(!ok && err.contains("/nonexistent/caps.csv"), "{err}");
+    let (ok, _, err) = magcal(&[
+        "locate",
+        "--bundle",
+        "/nonexistent/b.toml",
+        "--frames",
+        "/nonexistent/f.csv",
+    ]);
+    assert!(!ok && err.contains("/nonexistent/b.toml"), "{err}");
+    let (ok, _, err) = magcal(&[
+        "fit",
+        "x.csv",
+        "--rig",
+        "/nonexistent/rig.toml",
+        "--out",
+        "y",
+    ]);
+    assert!(!ok && !err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn corrupt_bundles_name_file_and_field() {
+    let bundle_text = std::fs::read_to_string(&fixture().2).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let frames = fixture().1.join("captures.csv");
+    let cases: Vec<(&str, String)> = vec![
+        (
+            "truncated.toml",
+            bundle_text[..bundle_text.len() / 3].to_string(),
+        ),
+        ("garbage.toml", "this is = = not toml".to_string()),
+        (
+            "schema.toml",
+            bundle_text.replacen("schema_version = 1", "schema_version = 99", 1),
+        ),
+        ("empty.toml", String::new()),
+    ];
+    for (name, text) in cases {
+        let path = write(tmp.path(), name, &text);
+        let (ok, _, err) = magcal(&[
+            "locate",
+            "--bundle",
+            path.to_str().unwrap(),
+            "--frames",
+            frames.to_str().unwrap(),
+        ]);
+        assert!(!ok, "{name} accepted");
+        assert!(err.contains(name), "{name}: {err}");
+        assert!(!err.contains("panicked"), "{name}: {err}");
+    }
+}
+
+#[test]
+fn bad_method_and_arguments_are_explained() {
+    let (ok, _, err) = magcal(&[
+        "fit",
+        fixture().1.to_str().unwrap(),
+        "--method",
+        "magic",
+        "--out",
+        "/tmp/never.toml",
+    ]);
+    assert!(!ok && err.contains("magic"), "{err}");
+}
