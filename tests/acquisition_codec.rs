@@ -211,6 +211,7 @@ proptest! {
                 // them has been given up.
                 let mut resyncs = 0;
                 let mut in_run = false;
+                #[allow(clippy::needless_range_loop)] // i also feeds sent(i)
                 for i in first + 1..=last {
                     if sent(i) > 0 && !in_run {
                         resyncs += 1;
