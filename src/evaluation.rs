@@ -1,0 +1,679 @@
+//! Evaluation of a calibration (SPEC §8): locate captured poses from a cold start with the
+//! nominal parameters (before) and the calibrated ones (after) and compare with the nominal
+//! poses; leave-one-height-out cross-validation; a Cramér–Rao map of the working volume.
+//!
+//! - **Which captures.** The `test` rows when the file has any (held-out poses, the honest
+//!   test), else the calibration `pose` rows (optimistic: the fit has seen them). Rows without
+//!   a nominal pose are skipped. [`Evaluation::set`] says which.
+//! - **Offsets.** [`OffsetPolicy::FileBaselineWhenPresent`] (the `locate` semantics) subtracts
+//!   the file's baseline (mean of its baseline rows) when there is one, else the model's own
+//!   offsets; [`OffsetPolicy::ModelOffsets`] always uses the model's.
+//! - **Errors.** Position error = fix − nominal, per axis in mm. Direction error = the angle
+//!   between the fitted and nominal directions; the per-axis direction error on axis k is
+//!   asin(|ĥₖ − hₖ|) in degrees (the component difference of the two unit vectors read as an
+//!   angle: for a small tilt it is the tilt's share seen along that axis, and it is defined for
+//!   every direction, unlike the angle of a projection).
+//! - **Summary.** Mean absolute error per axis (the paper's table), mean and max 3-D error, over
+//!   every located point; points whose fix did not converge are included and counted.
+
+use std::ops::ControlFlow;
+
+use nalgebra::Vector3;
+
+use crate::calibration::{self, CalibrationError, CalibrationInput, FitOptions, FitProgress};
+use crate::captures::{Capture, CaptureSet};
+use crate::localization::{self, Fix, LocateError, LocateOptions, Locator, WorkingVolume};
+use crate::model::ArrayModel;
+use crate::physics::{MagnetPose, angle_between};
+use crate::protocol::StepKind;
+use crate::rig::Rig;
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvaluationError {
+    #[error("the {which} model has {model} sensors but the captures have {captures}")]
+    SensorCountMismatch {
+        which: String,
+        model: usize,
+        captures: usize,
+    },
+    #[error("no test or pose capture with a nominal magnet pose to evaluate on")]
+    NoPoses,
+    #[error("the file's baseline has {got} values, expected {expected}")]
+    BaselineLength { expected: usize, got: usize },
+    #[error("{which} model: {source}")]
+    Locate { which: String, source: LocateError },
+    #[error("cross-validation: at least 2 calibration heights are needed, found {0}")]
+    TooFewHeights(usize),
+    #[error("cross-validation, fold without height {height_m} m: {source}")]
+    Calibration {
+        height_m: f64,
+        source: CalibrationError,
+    },
+}
+
+/// Which captures were evaluated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EvaluationSet {
+    /// The `test` rows: poses the calibration has not seen.
+    HeldOut,
+    /// The calibration `pose` rows (no `test` rows in the file): optimistic.
+    CalibrationPoses,
+}
+
+impl EvaluationSet {
+    pub fn describe(self) -> &'static str {
+        match self {
+            EvaluationSet::HeldOut => "held-out test poses",
+            EvaluationSet::CalibrationPoses => {
+                "calibration poses (no test rows; optimistic, the fit has seen them)"
+            }
+        }
+    }
+}
+
+/// Where the offsets subtracted from raw counts come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OffsetPolicy {
+    /// The file's baseline when it has one, else the model's offsets (`magcal locate`).
+    #[default]
+    FileBaselineWhenPresent,
+    /// Always the model's offsets.
+    ModelOffsets,
+}
+
+/// The offsets actually used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OffsetSource {
+    FileBaseline,
+    Model,
+}
+
+impl OffsetSource {
+    pub fn describe(self) -> &'static str {
+        match self {
+            OffsetSource::FileBaseline => "offsets from the file's baseline",
+            OffsetSource::Model => "offsets from the model",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EvaluateOptions {
+    pub offsets: OffsetPolicy,
+    pub locate: LocateOptions,
+}
+
+/// The offsets to subtract from raw counts of `captures` for `model` under `policy`.
+pub fn offsets_for(
+    model: &ArrayModel,
+    captures: &CaptureSet,
+    policy: OffsetPolicy,
+) -> Result<(Vec<f64>, OffsetSource), EvaluationError> {
+    let expected = model.channel_count();
+    if policy == OffsetPolicy::FileBaselineWhenPresent
+        && let Some(baseline) = captures.baseline_counts()
+    {
+        if baseline.len() != expected {
+            return Err(EvaluationError::BaselineLength {
+                expected,
+                got: baseline.len(),
+            });
+        }
+        return Ok((baseline, OffsetSource::FileBaseline));
+    }
+    let offsets = model
+        .sensors
+        .iter()
+        .flat_map(|s| s.offset_counts.iter().copied())
+        .collect();
+    Ok((offsets, OffsetSource::Model))
+}
+
+/// Raw counts minus offsets (baseline-subtracted counts, what the localization takes).
+pub fn signal_counts(raw_counts: &[f64], offsets: &[f64]) -> Result<Vec<f64>, LocateError> {
+    if raw_counts.len() != offsets.len() {
+        return Err(LocateError::WrongLength {
+            expected: offsets.len(),
+            got: raw_counts.len(),
+        });
+    }
+    Ok(raw_counts.iter().zip(offsets).map(|(r, o)| r - o).collect())
+}
+
+/// The captures to evaluate on: indices into `captures.captures`.
+pub fn select_captures(captures: &CaptureSet) -> (EvaluationSet, Vec<usize>) {
+    let with_pose = |kind: StepKind| -> Vec<usize> {
+        captures
+            .captures
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.kind == kind && c.pose.is_some())
+            .map(|(i, _)| i)
+            .collect()
+    };
+    let test = with_pose(StepKind::Test);
+    if test.is_empty() {
+        (EvaluationSet::CalibrationPoses, with_pose(StepKind::Pose))
+    } else {
+        (EvaluationSet::HeldOut, test)
+    }
+}
+
+/// One located capture compared with its nominal pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PointError {
+    /// Index into `CaptureSet::captures`.
+    pub capture_index: usize,
+    pub nominal: MagnetPose,
+    pub fix: Fix,
+    /// Fix − nominal, mm.
+    pub position_error_mm: Vector3<f64>,
+    pub position_error_3d_mm: f64,
+    /// Angle between fitted and nominal direction, degrees.
+    pub direction_error_deg: f64,
+    /// asin(|ĥₖ − hₖ|) per world axis, degrees.
+    pub direction_axis_error_deg: Vector3<f64>,
+}
+
+impl PointError {
+    pub fn new(capture_index: usize, nominal: MagnetPose, fix: Fix) -> PointError {
+        let position_error_mm = (fix.pose.position_m - nominal.position_m) * 1e3;
+        let d = fix.pose.direction - nominal.direction;
+        PointError {
+            capture_index,
+            nominal,
+            position_error_3d_mm: position_error_mm.norm(),
+            position_error_mm,
+            direction_error_deg: angle_between(&fix.pose.direction, &nominal.direction)
+                .to_degrees(),
+            direction_axis_error_deg: d.map(|v| v.abs().min(1.0).asin().to_degrees()),
+            fix,
+        }
+    }
+}
+
+/// A capture that could not be located at all (bad numbers in it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PointFailure {
+    pub capture_index: usize,
+    pub message: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ErrorSummary {
+    pub points: usize,
+    pub converged: usize,
+    pub mean_abs_position_mm: Vector3<f64>,
+    pub mean_position_3d_mm: f64,
+    pub max_position_3d_mm: f64,
+    pub mean_abs_direction_deg: Vector3<f64>,
+    pub mean_direction_deg: f64,
+    pub max_direction_deg: f64,
+}
+
+impl ErrorSummary {
+    pub fn of(points: &[PointError]) -> ErrorSummary {
+        let n = points.len().max(1) as f64;
+        let mut s = ErrorSummary {
+            points: points.len(),
+            converged: points.iter().filter(|p| p.fix.converged).count(),
+            mean_abs_position_mm: Vector3::zeros(),
+            mean_position_3d_mm: 0.0,
+            max_position_3d_mm: 0.0,
+            mean_abs_direction_deg: Vector3::zeros(),
+            mean_direction_deg: 0.0,
+            max_direction_deg: 0.0,
+        };
+        for p in points {
+            s.mean_abs_position_mm += p.position_error_mm.abs() / n;
+            s.mean_position_3d_mm += p.position_error_3d_mm / n;
+            s.max_position_3d_mm = s.max_position_3d_mm.max(p.position_error_3d_mm);
+            s.mean_abs_direction_deg += p.direction_axis_error_deg / n;
+            s.mean_direction_deg += p.direction_error_deg / n;
+            s.max_direction_deg = s.max_direction_deg.max(p.direction_error_deg);
+        }
+        s
+    }
+}
+
+/// One model's results on the selected captures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelEvaluation {
+    pub offsets: OffsetSource,
+    pub points: Vec<PointError>,
+    pub failures: Vec<PointFailure>,
+    pub summary: ErrorSummary,
+}
+
+/// The paper's table: the same captures located before and after calibration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evaluation {
+    pub set: EvaluationSet,
+    pub before: ModelEvaluation,
+    pub after: ModelEvaluation,
+}
+
+fn check_sensor_count(
+    which: &str,
+    model: &ArrayModel,
+    captures: &CaptureSet,
+) -> Result<(), EvaluationError> {
+    if model.sensors.len() != captures.sensor_count {
+        return Err(EvaluationError::SensorCountMismatch {
+            which: which.to_string(),
+            model: model.sensors.len(),
+            captures: captures.sensor_count,
+        });
+    }
+    Ok(())
+}
+
+/// Locates the captures at `indices` with `model` from a cold start. `which` names the model
+/// in errors ("before", "after", …).
+pub fn evaluate_model(
+    which: &str,
+    model: &ArrayModel,
+    captures: &CaptureSet,
+    indices: &[usize],
+    options: &EvaluateOptions,
+) -> Result<ModelEvaluation, EvaluationError> {
+    check_sensor_count(which, model, captures)?;
+    let locator =
+        Locator::new(model, &options.locate).map_err(|source| EvaluationError::Locate {
+            which: which.to_string(),
+            source,
+        })?;
+    let (offsets, source) = offsets_for(model, captures, options.offsets)?;
+    let mut points = Vec::with_capacity(indices.len());
+    let mut failures = Vec::new();
+    for &index in indices {
+        let Some(capture) = captures.captures.get(index) else {
+            continue;
+        };
+        let Some(nominal) = capture.pose else {
+            continue;
+        };
+        match locate_capture(&locator, capture, &offsets) {
+            Ok(fix) => points.push(PointError::new(index, nominal, fix)),
+            Err(e) => failures.push(PointFailure {
+                capture_index: index,
+                message: e.to_string(),
+            }),
+        }
+    }
+    let summary = ErrorSummary::of(&points);
+    Ok(ModelEvaluation {
+        offsets: source,
+        points,
+        failures,
+        summary,
+    })
+}
+
+fn locate_capture(
+    locator: &Locator,
+    capture: &Capture,
+    offsets: &[f64],
+) -> Result<Fix, LocateError> {
+    locator.locate(&signal_counts(&capture.mean_counts, offsets)?, None)
+}
+
+/// The paper's evaluation: every selected capture located with `before` and with `after`.
+pub fn evaluate(
+    before: &ArrayModel,
+    after: &ArrayModel,
+    captures: &CaptureSet,
+    options: &EvaluateOptions,
+) -> Result<Evaluation, EvaluationError> {
+    check_sensor_count("before", before, captures)?;
+    check_sensor_count("after", after, captures)?;
+    let (set, indices) = select_captures(captures);
+    if indices.is_empty() {
+        return Err(EvaluationError::NoPoses);
+    }
+    Ok(Evaluation {
+        set,
+        before: evaluate_model("before", before, captures, &indices, options)?,
+        after: evaluate_model("after", after, captures, &indices, options)?,
+    })
+}
+
+fn table_rows(out: &mut String, label: &str, e: &ModelEvaluation) {
+    let s = &e.summary;
+    let p = s.mean_abs_position_mm;
+    let d = s.mean_abs_direction_deg;
+    out.push_str(&format!(
+        "position {label:<6} mm  {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
+        p.x, p.y, p.z, s.mean_position_3d_mm, s.max_position_3d_mm
+    ));
+    out.push_str(&format!(
+        "direction {label:<6} °  {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
+        d.x, d.y, d.z, s.mean_direction_deg, s.max_direction_deg
+    ));
+}
+
+fn table_notes(out: &mut String, label: &str, e: &ModelEvaluation) {
+    out.push_str(&format!(
+        "{label}: {}/{} converged, {}",
+        e.summary.converged,
+        e.summary.points,
+        e.offsets.describe()
+    ));
+    if !e.failures.is_empty() {
+        out.push_str(&format!(", {} not located", e.failures.len()));
+    }
+    out.push('\n');
+    for f in &e.failures {
+        out.push_str(&format!(
+            "  capture {}: {}\n",
+            f.capture_index + 1,
+            f.message
+        ));
+    }
+}
+
+/// The paper's table (SPEC §8): mean absolute error per axis before and after, plus the mean
+/// and maximum 3-D error (mm) and angle (°).
+pub fn format_table(e: &Evaluation) -> String {
+    let mut out = format!(
+        "Evaluation on {} {}, cold start, errors against the nominal poses\n",
+        e.before.summary.points.max(e.after.summary.points),
+        e.set.describe()
+    );
+    out.push_str("mean absolute error          x        y        z   3-D mean  3-D max\n");
+    table_rows(&mut out, "before", &e.before);
+    table_rows(&mut out, "after", &e.after);
+    out.push_str("(direction per axis: asin |Δh|; 3-D: angle between directions)\n");
+    table_notes(&mut out, "before", &e.before);
+    table_notes(&mut out, "after", &e.after);
+    out
+}
+
+/// One fold of the leave-one-height-out cross-validation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeightFold {
+    pub height_m: f64,
+    /// Calibration poses used by the fold's fit.
+    pub poses_fitted: usize,
+    /// The held-out height's poses located with the fold's calibration.
+    pub evaluation: ModelEvaluation,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct CrossValidation {
+    pub folds: Vec<HeightFold>,
+    /// Over the points of every fold together.
+    pub summary: ErrorSummary,
+}
+
+/// Heights (nominal y, to the millimetre) of the calibration poses, ascending.
+pub fn calibration_heights(captures: &CaptureSet) -> Vec<f64> {
+    let mut keys: Vec<i64> = captures
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Pose)
+        .filter_map(|c| c.pose.map(|p| height_key(p.position_m.y)))
+        .collect();
+    keys.sort_unstable();
+    keys.dedup();
+    keys.into_iter().map(|k| k as f64 * 1e-3).collect()
+}
+
+fn height_key(y_m: f64) -> i64 {
+    (y_m * 1e3).round() as i64
+}
+
+/// Leave-one-height-out: for every calibration height, fit on the other heights' poses and
+/// locate the held-out height's poses with that fit. `progress` is forwarded to every fit
+/// (returning `Break` cancels).
+pub fn cross_validate_by_height(
+    rig: &Rig,
+    captures: &CaptureSet,
+    fit: &FitOptions,
+    options: &EvaluateOptions,
+    progress: &mut dyn FnMut(&FitProgress) -> ControlFlow<()>,
+) -> Result<CrossValidation, EvaluationError> {
+    let heights = calibration_heights(captures);
+    if heights.len() < 2 {
+        return Err(EvaluationError::TooFewHeights(heights.len()));
+    }
+    let first_height = heights[0];
+    let full = CalibrationInput::from_captures(rig, captures).map_err(|source| {
+        EvaluationError::Calibration {
+            height_m: first_height,
+            source,
+        }
+    })?;
+    // `full.poses` are the pose rows in file order; map them back to capture indices.
+    let pose_rows: Vec<usize> = captures
+        .captures
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.kind == StepKind::Pose)
+        .map(|(i, _)| i)
+        .collect();
+    let mut folds = Vec::with_capacity(heights.len());
+    for &height_m in &heights {
+        let key = height_key(height_m);
+        let held_out: Vec<usize> = (0..full.poses.len())
+            .filter(|&p| height_key(full.poses[p].pose.position_m.y) == key)
+            .collect();
+        let mut input = full.clone();
+        input.excluded_poses.extend(held_out.iter().copied());
+        input.excluded_poses.sort_unstable();
+        input.excluded_poses.dedup();
+        let result = calibration::calibrate(&input, fit, progress)
+            .map_err(|source| EvaluationError::Calibration { height_m, source })?;
+        let model = result.array_model();
+        let indices: Vec<usize> = held_out
+            .iter()
+            .filter_map(|&p| pose_rows.get(p).copied())
+            .collect();
+        let evaluation = evaluate_model(
+            &format!("fold without {height_m} m"),
+            &model,
+            captures,
+            &indices,
+            options,
+        )?;
+        folds.push(HeightFold {
+            height_m,
+            poses_fitted: input.used_pose_indices().len(),
+            evaluation,
+        });
+    }
+    let all: Vec<PointError> = folds
+        .iter()
+        .flat_map(|f| f.evaluation.points.iter().cloned())
+        .collect();
+    Ok(CrossValidation {
+        summary: ErrorSummary::of(&all),
+        folds,
+    })
+}
+
+pub fn format_cross_validation(cv: &CrossValidation) -> String {
+    let mut out = String::from(
+        "Leave-one-height-out cross-validation (fit without one height, locate that height)\n",
+    );
+    out.push_str("held-out height   poses  fitted   pos x    pos y    pos z  mm   dir x    dir y    dir z  °\n");
+    let line = |out: &mut String,
+                label: String,
+                points: usize,
+                fitted: String,
+                s: &ErrorSummary| {
+        let p = s.mean_abs_position_mm;
+        let d = s.mean_abs_direction_deg;
+        out.push_str(&format!(
+            "{label:<16} {points:>6} {fitted:>7} {:>8.3} {:>8.3} {:>8.3}    {:>8.3} {:>8.3} {:>8.3}\n",
+            p.x, p.y, p.z, d.x, d.y, d.z
+        ));
+    };
+    for f in &cv.folds {
+        line(
+            &mut out,
+            format!("y = {:.3} m", f.height_m),
+            f.evaluation.summary.points,
+            f.poses_fitted.to_string(),
+            &f.evaluation.summary,
+        );
+    }
+    line(
+        &mut out,
+        "all".into(),
+        cv.summary.points,
+        String::new(),
+        &cv.summary,
+    );
+    out
+}
+
+/// Per-channel noise of single frames measured in the captures: the RMS of the recorded
+/// per-channel standard deviations (baseline rows when they have them, else every row).
+pub fn measured_noise_counts(captures: &CaptureSet) -> Option<f64> {
+    let rms = |rows: &mut dyn Iterator<Item = &Capture>| -> Option<f64> {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for c in rows {
+            if let Some(s) = &c.std_counts {
+                for v in s.iter().filter(|v| v.is_finite()) {
+                    sum += v * v;
+                    n += 1;
+                }
+            }
+        }
+        (n > 0 && sum > 0.0).then(|| (sum / n as f64).sqrt())
+    };
+    rms(&mut captures.baselines()).or_else(|| rms(&mut captures.captures.iter()))
+}
+
+/// Expected 1-σ localization error at one point of the working volume.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CramerRaoPoint {
+    pub position_m: Vector3<f64>,
+    /// Per axis, RMS over the magnet pointing along x, y and z.
+    pub sigma_position_m: Vector3<f64>,
+    /// √(σx² + σy² + σz²).
+    pub sigma_position_3d_m: f64,
+    /// Angular 1-σ, RMS over the three directions.
+    pub sigma_direction_rad: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct CramerRaoMap {
+    pub noise_counts: f64,
+    pub spacing_m: f64,
+    pub points: Vec<CramerRaoPoint>,
+}
+
+impl CramerRaoMap {
+    /// Median and maximum of the 3-D position σ (m) and of the direction σ (rad).
+    pub fn median_and_max(&self) -> ((f64, f64), (f64, f64)) {
+        let stats = |mut v: Vec<f64>| -> (f64, f64) {
+            if v.is_empty() {
+                return (f64::NAN, f64::NAN);
+            }
+            v.sort_unstable_by(f64::total_cmp);
+            (v[v.len() / 2], v[v.len() - 1])
+        };
+        (
+            stats(self.points.iter().map(|p| p.sigma_position_3d_m).collect()),
+            stats(self.points.iter().map(|p| p.sigma_direction_rad).collect()),
+        )
+    }
+}
+
+/// The Cramér–Rao bound over a grid of the working volume for one frame at `noise_counts`
+/// per channel. `volume` `None` derives it from the model; nodes keep `clearance_m` from the
+/// frame and the sensors.
+pub fn cramer_rao_map(
+    model: &ArrayModel,
+    volume: Option<&WorkingVolume>,
+    spacing_m: f64,
+    clearance_m: f64,
+    noise_counts: f64,
+) -> Result<CramerRaoMap, LocateError> {
+    if !(spacing_m.is_finite() && spacing_m >= 0.005) {
+        return Err(LocateError::InvalidOptions(format!(
+            "map spacing {spacing_m} m must be at least 0.005 m"
+        )));
+    }
+    let volume = volume
+        .copied()
+        .unwrap_or_else(|| WorkingVolume::from_model(model));
+    let sensors: Vec<Vector3<f64>> = model.sensors.iter().map(|s| s.position_m).collect();
+    let nodes = volume.grid(spacing_m, clearance_m, &sensors);
+    let mut points = Vec::with_capacity(nodes.len());
+    for p in nodes {
+        let mut var_position = Vector3::zeros();
+        let mut var_direction = 0.0;
+        for direction in [Vector3::x(), Vector3::y(), Vector3::z()] {
+            let (sp, sd) =
+                localization::cramer_rao(model, &MagnetPose::new(p, direction), noise_counts)?;
+            var_position += sp.component_mul(&sp) / 3.0;
+            var_direction += sd * sd / 3.0;
+        }
+        let sigma_position_m = var_position.map(f64::sqrt);
+        points.push(CramerRaoPoint {
+            position_m: p,
+            sigma_position_m,
+            sigma_position_3d_m: sigma_position_m.norm(),
+            sigma_direction_rad: var_direction.sqrt(),
+        });
+    }
+    Ok(CramerRaoMap {
+        noise_counts,
+        spacing_m,
+        points,
+    })
+}
+
+/// A per-height summary of the map: median and max σ per layer of nodes.
+pub fn format_cramer_rao(map: &CramerRaoMap) -> String {
+    let mut out = format!(
+        "Cramér–Rao bound, one frame at {:.2} counts noise, {} points at {:.0} mm spacing\n",
+        map.noise_counts,
+        map.points.len(),
+        map.spacing_m * 1e3
+    );
+    out.push_str("height m   points   σ3D median mm   σ3D max mm   σdir median °   σdir max °\n");
+    let mut keys: Vec<i64> = map
+        .points
+        .iter()
+        .map(|p| height_key(p.position_m.y))
+        .collect();
+    keys.sort_unstable();
+    keys.dedup();
+    for key in keys {
+        let layer = CramerRaoMap {
+            noise_counts: map.noise_counts,
+            spacing_m: map.spacing_m,
+            points: map
+                .points
+                .iter()
+                .filter(|p| height_key(p.position_m.y) == key)
+                .copied()
+                .collect(),
+        };
+        let ((pm, px), (dm, dx)) = layer.median_and_max();
+        out.push_str(&format!(
+            "{:>8.3} {:>8} {:>15.4} {:>12.4} {:>15.4} {:>12.4}\n",
+            key as f64 * 1e-3,
+            layer.points.len(),
+            pm * 1e3,
+            px * 1e3,
+            dm.to_degrees(),
+            dx.to_degrees()
+        ));
+    }
+    let ((pm, px), (dm, dx)) = map.median_and_max();
+    out.push_str(&format!(
+        "{:>8} {:>8} {:>15.4} {:>12.4} {:>15.4} {:>12.4}\n",
+        "all",
+        map.points.len(),
+        pm * 1e3,
+        px * 1e3,
+        dm.to_degrees(),
+        dx.to_degrees()
+    ));
+    out
+}
