@@ -600,6 +600,12 @@ pub fn cramer_rao_map(
     let volume = volume
         .copied()
         .unwrap_or_else(|| WorkingVolume::from_model(model));
+    if !localization::lattice_fits(volume.lattice_size(spacing_m)) {
+        return Err(LocateError::InvalidOptions(format!(
+            "map spacing {spacing_m} m over {volume:?} needs more than {} lattice nodes",
+            localization::MAX_LATTICE_NODES
+        )));
+    }
     let sensors: Vec<Vector3<f64>> = model.sensors.iter().map(|s| s.position_m).collect();
     let nodes = volume.grid(spacing_m, clearance_m, &sensors);
     let mut points = Vec::with_capacity(nodes.len());

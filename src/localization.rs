@@ -35,6 +35,13 @@ const RECENTRE_RAD: f64 = 0.2;
 const MAX_CHART_RUNS: usize = 4;
 /// Finest grid allowed, so a typo cannot ask for millions of nodes.
 const MIN_GRID_SPACING_M: f64 = 0.005;
+/// Largest lattice a grid over the working volume may test.
+pub const MAX_LATTICE_NODES: f64 = 1e6;
+
+/// A lattice of `size` nodes is small enough to build (false for NaN).
+pub fn lattice_fits(size: f64) -> bool {
+    size.is_finite() && size <= MAX_LATTICE_NODES
+}
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LocateError {
@@ -126,8 +133,17 @@ impl WorkingVolume {
             && point_m.y <= self.y_max_m + 1e-12
     }
 
+    /// Nodes of the lattice box that [`WorkingVolume::grid`] would test at `spacing_m`.
+    pub fn lattice_size(&self, spacing_m: f64) -> f64 {
+        let steps = |extent: f64| (extent.max(0.0) / spacing_m).floor();
+        (2.0 * steps(self.semi_axis_x_m) + 1.0)
+            * (2.0 * steps(self.semi_axis_z_m) + 1.0)
+            * (steps(self.y_max_m - self.y_min_m) + 1.0)
+    }
+
     /// Nodes of a cubic lattice with spacing `spacing_m` (centred on the volume) that lie inside
-    /// the ellipse shrunk by `clearance_m` and at least `clearance_m` from every sensor.
+    /// the ellipse shrunk by `clearance_m` and at least `clearance_m` from every sensor. Empty
+    /// when the lattice would exceed [`MAX_LATTICE_NODES`].
     pub fn grid(
         &self,
         spacing_m: f64,
@@ -135,7 +151,8 @@ impl WorkingVolume {
         sensors_m: &[Vector3<f64>],
     ) -> Vec<Vector3<f64>> {
         let mut out = Vec::new();
-        if !(spacing_m.is_finite() && spacing_m > 0.0) {
+        let size = self.lattice_size(spacing_m);
+        if !(spacing_m.is_finite() && spacing_m > 0.0 && lattice_fits(size)) {
             return out;
         }
         let half_steps = |extent: f64| (extent.max(0.0) / spacing_m).floor() as i64;
@@ -639,6 +656,12 @@ impl Locator {
         let volume = options
             .working_volume
             .unwrap_or_else(|| WorkingVolume::from_model(model));
+        if !lattice_fits(volume.lattice_size(options.grid_spacing_m)) {
+            return Err(LocateError::InvalidOptions(format!(
+                "working volume {volume:?} at grid_spacing_m {} needs more than {MAX_LATTICE_NODES} lattice nodes",
+                options.grid_spacing_m
+            )));
+        }
         let sensor_positions: Vec<Vector3<f64>> =
             set.sensors.iter().map(|s| s.position_m).collect();
         let nodes = volume.grid(

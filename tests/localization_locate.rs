@@ -405,3 +405,62 @@ fn free_function_matches_locator() {
     assert!(position_error_m(&fix, &truth) < 1e-9);
     assert!(fix.iterations > 0);
 }
+
+#[test]
+fn oversized_working_volumes_are_rejected() {
+    let huge = WorkingVolume {
+        centre_xz_m: nalgebra::Vector2::zeros(),
+        semi_axis_x_m: 1e6,
+        semi_axis_z_m: 1e6,
+        y_min_m: 0.0,
+        y_max_m: 1.0,
+    };
+    let options = LocateOptions {
+        working_volume: Some(huge),
+        ..Default::default()
+    };
+    let err = Locator::new(&nominal(), &options).unwrap_err();
+    assert!(err.to_string().contains("lattice nodes"), "{err}");
+    assert!(huge.grid(0.04, 0.02, &[]).is_empty());
+}
+
+mod no_panic {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn any_value() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            4 => -5000.0..5000.0f64,
+            1 => proptest::num::f64::ANY,
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        /// Any counts and any guess give a fix or an error, never a panic.
+        #[test]
+        fn locate_never_panics(
+            signal in prop_oneof![
+                9 => proptest::collection::vec(any_value(), 96),
+                1 => proptest::collection::vec(any_value(), 0..200),
+            ],
+            guess in proptest::option::of(proptest::array::uniform6(any_value())),
+        ) {
+            let locator = Locator::new(&nominal(), &LocateOptions::default()).unwrap();
+            let guess = guess.map(|g| MagnetPose {
+                position_m: Vector3::new(g[0], g[1], g[2]) * 1e-4,
+                direction: Vector3::new(g[3], g[4], g[5]),
+            });
+            match locator.locate(&signal, guess.as_ref()) {
+                Ok(fix) => {
+                    prop_assert_eq!(signal.len(), 96);
+                    if fix.converged {
+                        prop_assert!(fix.residual_rms_counts.is_finite());
+                    }
+                }
+                Err(e) => prop_assert!(!e.to_string().is_empty()),
+            }
+        }
+    }
+}
