@@ -7,6 +7,7 @@ pub mod bundle;
 pub mod calibration;
 pub mod captures;
 pub mod cli;
+pub mod evaluation;
 pub mod localization;
 pub mod model;
 pub mod physics;
