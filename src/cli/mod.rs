@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 
 pub mod fit;
+pub mod health;
 pub mod input;
 pub mod locate;
 pub mod simulate;
@@ -20,6 +21,7 @@ pub enum Command {
     Simulate(simulate::Args),
     Fit(fit::Args),
     Locate(locate::Args),
+    Health(health::Args),
 }
 
 /// Entry point used by `main.rs`; returns the process exit code.
@@ -34,6 +36,7 @@ pub fn main() -> std::process::ExitCode {
             Command::Simulate(args) => simulate::run(args),
             Command::Fit(args) => fit::run(args),
             Command::Locate(args) => locate::run(args),
+            Command::Health(args) => health::run(args),
         },
     };
     match result {
