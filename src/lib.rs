@@ -6,6 +6,7 @@ pub mod acquisition;
 pub mod calibration;
 pub mod captures;
 pub mod cli;
+pub mod gui;
 pub mod model;
 pub mod physics;
 pub mod protocol;

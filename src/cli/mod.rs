@@ -22,10 +22,7 @@ pub enum Command {
 pub fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
-        None => {
-            use clap::CommandFactory;
-            Cli::command().print_help().map_err(anyhow::Error::from)
-        }
+        None => crate::gui::run(),
         Some(command) => match command {
             Command::Simulate(args) => simulate::run(args),
         },

@@ -1,0 +1,925 @@
+//! The workbench: owns the state, draws the frame around the views and applies the commands
+//! they push. [`Workbench`] is toolkit-host agnostic (eframe in `run`, kittest in tests);
+//! [`MagcalApp`] adapts it to `eframe::App`.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use egui::{Key, KeyboardShortcut, Modifiers, RichText, Ui};
+
+use crate::acquisition::source::{FrameSource, SourceRequest};
+use crate::calibration::{CalibrationInput, FitOptions};
+use crate::gui::acquire::{AcquireEvent, Acquisition, CaptureRun};
+use crate::gui::command::{Command, Commands};
+use crate::gui::dialog::{DialogAnswer, DialogProvider, DialogPurpose, DialogRequest, Dialogs};
+use crate::gui::fit_job::{FitJob, FitOutcome};
+use crate::gui::state::{
+    ActiveSession, AppState, NewSessionForm, Persisted, STORAGE_KEY, Severity, SourceChoice, View,
+    folder_name_for,
+};
+use crate::gui::views;
+use crate::gui::widgets::colors;
+use crate::protocol::Protocol;
+use crate::rig::Rig;
+use crate::session::{Session, SessionMeta};
+
+/// Per-view ephemeral widget state (selections…), never persisted.
+#[derive(Default)]
+pub struct ViewStates {
+    pub live: views::live::LiveViewState,
+    pub fit: views::fit::FitViewState,
+}
+
+/// The whole workbench, independent of how it is hosted.
+pub struct Workbench {
+    pub state: AppState,
+    pub views: ViewStates,
+    pub dialogs: Dialogs,
+    commands: Commands,
+    /// Set once the first frame has applied the theme and restored the last session.
+    started: bool,
+    /// When the virtual magnet was last moved: frames before `+ settle` are stale.
+    last_move_at: Option<Instant>,
+    /// Mean raw counts of the last capture, to arm auto-capture once the signal changes.
+    last_capture_mean: Option<Vec<f64>>,
+    /// Opens a frame source for a choice; replaceable so tests can inject their own.
+    pub source_opener: SourceOpener,
+}
+
+/// Opens the source a [`SourceChoice`] describes, for the given rig.
+pub type SourceOpener = Box<dyn Fn(&SourceChoice, &Rig) -> anyhow::Result<Box<dyn FrameSource>>>;
+
+/// Frames that arrive this soon after the virtual magnet moved may predate the move.
+pub const SETTLE_AFTER_MOVE: Duration = Duration::from_millis(60);
+
+/// Auto-capture arms once some channel differs from the last capture by this much (counts,
+/// ≈ 0.5 µT): the operator has moved the magnet.
+pub const AUTO_ARM_CHANGE_COUNTS: f64 = 30.0;
+
+impl Workbench {
+    pub fn new(persisted: Persisted, dialogs: DialogProvider) -> Self {
+        Self {
+            state: AppState::new(persisted),
+            views: ViewStates::default(),
+            dialogs: Dialogs::new(dialogs),
+            commands: Commands::default(),
+            started: false,
+            last_move_at: None,
+            last_capture_mean: None,
+            source_opener: Box::new(crate::gui::sources::open_source),
+        }
+    }
+
+    /// Uses `source` as the frame source (tests inject their own this way).
+    pub fn attach_source(&mut self, choice: SourceChoice, source: Box<dyn FrameSource>) {
+        let rig = self
+            .state
+            .session
+            .as_ref()
+            .map(|a| a.session.rig.clone())
+            .unwrap_or_else(Rig::default_rig);
+        let mut acq = Acquisition::new(choice, source, &rig);
+        acq.history_seconds = self.state.persisted.settings.strip_chart_seconds;
+        if acq.sensor_count() != rig.sensor_count() {
+            self.state.messages.warn(format!(
+                "the source delivers {} sensors, the rig has {}",
+                acq.sensor_count(),
+                rig.sensor_count()
+            ));
+        }
+        acq.baseline_counts = self
+            .state
+            .session
+            .as_ref()
+            .and_then(|a| a.baseline_counts());
+        self.state
+            .messages
+            .info(format!("connected: {}", acq.choice.describe()));
+        self.state.source = Some(acq);
+        if let Some(step) = self.state.session.as_ref().map(|a| a.current_step) {
+            self.goto_step(step);
+        }
+    }
+
+    /// One frame: background work, shortcuts, drawing, then the commands the views pushed.
+    pub fn frame(&mut self, ui: &mut Ui) {
+        let ctx = ui.ctx().clone();
+        self.logic(&ctx);
+        self.ui(ui);
+        self.apply_all(&ctx);
+    }
+
+    /// Non-drawing work: first-frame setup, dialog answers, shortcuts.
+    pub fn logic(&mut self, ctx: &egui::Context) {
+        if !self.started {
+            self.started = true;
+            ctx.set_theme(if self.state.persisted.settings.dark_mode {
+                egui::Theme::Dark
+            } else {
+                egui::Theme::Light
+            });
+            if let Some(dir) = self.state.persisted.last_session.clone()
+                && Session::is_session_dir(&dir)
+            {
+                self.commands.push(Command::OpenSession(dir));
+            }
+        }
+        for answer in self.dialogs.poll() {
+            self.commands.push(Command::DialogAnswered(answer));
+        }
+        self.poll_source();
+        self.poll_fit();
+        self.auto_capture();
+        self.shortcuts(ctx);
+        if self.state.source.is_some() || self.state.fit.is_some() {
+            // Live data: keep drawing while frames arrive.
+            ctx.request_repaint_after(Duration::from_millis(33));
+        }
+    }
+
+    fn poll_source(&mut self) {
+        let now = Instant::now();
+        let Some(acq) = &mut self.state.source else {
+            return;
+        };
+        for event in acq.poll(now) {
+            match event {
+                AcquireEvent::CaptureDone(run) => self.capture_done(run),
+                AcquireEvent::CaptureFailed(e) => {
+                    self.state.messages.error(format!("capture failed: {e}"))
+                }
+            }
+        }
+    }
+
+    fn capture_done(&mut self, run: CaptureRun) {
+        let capture = run.to_capture();
+        let Some(active) = &mut self.state.session else {
+            self.state
+                .messages
+                .warn("a capture finished but no session is open; it was not saved");
+            return;
+        };
+        let mean = capture.mean_counts.clone();
+        match active.session.append_capture(run.step, capture) {
+            Ok(row) => {
+                active.refresh();
+                let label = run
+                    .step
+                    .and_then(|i| active.session.protocol.steps.get(i))
+                    .map(|s| s.label.clone())
+                    .unwrap_or_else(|| "extra capture".into());
+                self.state.messages.info(format!(
+                    "captured {label}: {} frames, saved as row {} of {}",
+                    run.frames_done(),
+                    row + 1,
+                    active
+                        .session
+                        .dir()
+                        .join(crate::session::CAPTURES_FILE)
+                        .display()
+                ));
+                if let Some(flags) = run.step.and_then(|i| active.flags.get(i)) {
+                    for f in flags {
+                        self.state
+                            .messages
+                            .warn(format!("{label}: {}", f.message()));
+                    }
+                }
+                let baseline = active.baseline_counts();
+                let next = run
+                    .step
+                    .and_then(|i| next_pending_after(active, i))
+                    .or_else(|| active.session.next_missing_step());
+                if let Some(acq) = &mut self.state.source {
+                    acq.baseline_counts = baseline;
+                }
+                self.last_capture_mean = Some(mean);
+                self.state.auto_armed = false;
+                match next {
+                    Some(n) => self.goto_step(n),
+                    None => self.state.messages.info(
+                        "every step is captured or skipped: run the fit (Ctrl+4)".to_string(),
+                    ),
+                }
+            }
+            Err(e) => self.state.messages.error(format!("capture not saved: {e}")),
+        }
+    }
+
+    /// Starts a capture by itself when the signal changed since the last capture and is stable.
+    fn auto_capture(&mut self) {
+        if !self.state.persisted.settings.auto_capture {
+            return;
+        }
+        let (Some(active), Some(acq)) = (&self.state.session, &self.state.source) else {
+            return;
+        };
+        if acq.run.is_some() {
+            return;
+        }
+        if active.step_states.get(active.current_step) != Some(&crate::session::StepState::Pending)
+        {
+            return;
+        }
+        if self
+            .last_move_at
+            .is_some_and(|t| t.elapsed() < SETTLE_AFTER_MOVE)
+        {
+            return;
+        }
+        let (Some(stability), Some(mean)) = (acq.stability.stability(), acq.stability.mean())
+        else {
+            return;
+        };
+        if !self.state.auto_armed {
+            self.state.auto_armed = match &self.last_capture_mean {
+                None => true,
+                Some(last) => last
+                    .iter()
+                    .zip(&mean)
+                    .any(|(a, b)| (a - b).abs() > AUTO_ARM_CHANGE_COUNTS),
+            };
+        }
+        if self.state.auto_armed && stability.stable {
+            self.start_capture();
+        }
+    }
+
+    fn start_fit(&mut self, ctx: &egui::Context) {
+        let s = &mut self.state;
+        if s.fit.is_some() {
+            return;
+        }
+        let Some(active) = &s.session else {
+            s.messages.warn("open a session before fitting");
+            return;
+        };
+        let captures = active.session.effective_captures();
+        let input = match CalibrationInput::from_captures(&active.session.rig, &captures) {
+            Ok(input) => input,
+            Err(e) => {
+                s.messages.error(format!("cannot fit: {e}"));
+                return;
+            }
+        };
+        let options = FitOptions {
+            method: s.persisted.settings.fit_method(),
+            iterations: s.persisted.settings.fit_iterations,
+        };
+        s.messages.info(format!(
+            "fit started: {} on {} poses",
+            options.method,
+            input.poses.len()
+        ));
+        let repaint_ctx = ctx.clone();
+        match FitJob::start(input, options, move || repaint_ctx.request_repaint()) {
+            Ok(job) => s.fit = Some(job),
+            Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn poll_fit(&mut self) {
+        let s = &mut self.state;
+        let Some(job) = &mut s.fit else {
+            return;
+        };
+        let Some(outcome) = job.poll() else {
+            return;
+        };
+        let seconds = job.started.elapsed().as_secs_f64();
+        let method = job.options.method;
+        s.fit = None;
+        match outcome {
+            FitOutcome::Done(result) => {
+                let line = format!(
+                    "{method} fit done in {seconds:.1} s: rms residual {:.2} counts",
+                    result.rms_counts()
+                );
+                s.messages.info(line.clone());
+                s.fit_summary = Some(line);
+                s.calibration = Some(*result);
+            }
+            FitOutcome::Cancelled => {
+                let line = format!(
+                    "{method} fit cancelled after {seconds:.1} s; the previous result is kept"
+                );
+                s.messages.info(line.clone());
+                s.fit_summary = Some(line);
+            }
+            FitOutcome::Failed(e) => {
+                s.messages.error(format!("fit failed: {e}"));
+                s.fit_summary = Some(format!("{method} fit failed: {e}"));
+            }
+        }
+    }
+
+    /// Makes `step` current; with the simulator the virtual magnet moves there.
+    fn goto_step(&mut self, step: usize) {
+        let Some(active) = &mut self.state.session else {
+            return;
+        };
+        let Some(pose) = active.session.protocol.steps.get(step).map(|s| s.pose) else {
+            return;
+        };
+        active.current_step = step;
+        self.state.scroll_to_current = true;
+        if let Some(acq) = &mut self.state.source {
+            if matches!(acq.choice, SourceChoice::Simulator { .. }) {
+                acq.request(SourceRequest::PlaceMagnet(pose));
+                self.last_move_at = Some(Instant::now());
+            }
+            acq.stability.reset();
+        }
+    }
+
+    fn start_capture(&mut self) {
+        let (Some(active), Some(acq)) = (&self.state.session, &mut self.state.source) else {
+            self.state
+                .messages
+                .warn("open a session and connect a frame source before capturing");
+            return;
+        };
+        if acq.run.is_some() {
+            return;
+        }
+        let i = active.current_step;
+        let Some(step) = active.session.protocol.steps.get(i) else {
+            return;
+        };
+        let settle_until = self
+            .last_move_at
+            .map(|t| t + SETTLE_AFTER_MOVE)
+            .unwrap_or_else(Instant::now);
+        acq.run = Some(CaptureRun::new(
+            Some(i),
+            step.kind,
+            step.pose,
+            step.frames,
+            settle_until,
+        ));
+    }
+
+    fn shortcuts(&mut self, ctx: &egui::Context) {
+        let ctrl = |key| KeyboardShortcut::new(Modifiers::COMMAND, key);
+        ctx.input_mut(|input| {
+            if input.consume_key(Modifiers::NONE, Key::F1) {
+                self.commands.push(Command::ToggleHelp);
+            }
+            if input.consume_shortcut(&ctrl(Key::L)) {
+                self.commands.push(Command::ToggleLog);
+            }
+            if input.consume_shortcut(&ctrl(Key::N)) {
+                self.commands.push(Command::Navigate(View::Start));
+            }
+            if input.consume_shortcut(&ctrl(Key::O)) {
+                self.commands.push(open_session_dialog(&self.state));
+            }
+            let digits = [
+                Key::Num1,
+                Key::Num2,
+                Key::Num3,
+                Key::Num4,
+                Key::Num5,
+                Key::Num6,
+                Key::Num7,
+            ];
+            for (key, view) in digits.into_iter().zip(View::ALL) {
+                if input.consume_shortcut(&ctrl(key)) {
+                    self.commands.push(Command::Navigate(view));
+                }
+            }
+        });
+        if ctx.egui_wants_keyboard_input() {
+            return;
+        }
+        let protocol = self.state.view == View::Protocol && self.state.session.is_some();
+        let capturing = self.state.source.as_ref().is_some_and(|a| a.run.is_some());
+        ctx.input_mut(|input| {
+            let mut key = |k| input.consume_key(Modifiers::NONE, k);
+            if key(Key::Escape) {
+                self.commands.push(if capturing {
+                    Command::CancelCapture
+                } else {
+                    Command::DismissBanner
+                });
+            }
+            if !protocol {
+                return;
+            }
+            if key(Key::Space) && !capturing {
+                self.commands.push(Command::StartCapture);
+            }
+            if (key(Key::ArrowRight) || key(Key::N)) && !capturing {
+                self.commands.push(Command::SkipStep);
+            }
+            if (key(Key::ArrowLeft) || key(Key::B)) && !capturing {
+                self.commands.push(Command::PreviousStep);
+            }
+            if key(Key::R) && !capturing {
+                self.commands.push(Command::StartCapture);
+            }
+            if key(Key::A) {
+                let auto = !self.state.persisted.settings.auto_capture;
+                self.commands.push(Command::SetAutoCapture(auto));
+            }
+        });
+    }
+
+    /// Draws the top bar, banner, status bar, side panels and the current view.
+    pub fn ui(&mut self, ui: &mut Ui) {
+        self.draw(ui);
+        self.state.scroll_to_current = false;
+    }
+
+    fn draw(&mut self, ui: &mut Ui) {
+        let commands = &mut self.commands;
+        let state = &self.state;
+        let view_states = &mut self.views;
+        egui::Panel::top("top-bar").show(ui, |ui| top_bar(ui, state, commands));
+        if let Some(banner) = &state.messages.banner {
+            egui::Panel::top("banner")
+                .frame(
+                    egui::Frame::new()
+                        .fill(banner_fill(banner.severity))
+                        .inner_margin(6.0),
+                )
+                .show(ui, |ui| {
+                    ui.horizontal(|ui| {
+                        ui.label(
+                            RichText::new(&banner.message)
+                                .color(egui::Color32::WHITE)
+                                .strong(),
+                        );
+                        ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
+                            if ui
+                                .button("Dismiss")
+                                .on_hover_text("Hide this message (it stays in the log, Ctrl+L)")
+                                .clicked()
+                            {
+                                commands.push(Command::DismissBanner);
+                            }
+                        });
+                    });
+                });
+        }
+        egui::Panel::bottom("status-bar").show(ui, |ui| status_bar(ui, state, commands));
+        if state.persisted.settings.show_log {
+            egui::Panel::bottom("log-panel")
+                .resizable(true)
+                .default_size(140.0)
+                .show(ui, |ui| log_panel(ui, state));
+        }
+        if state.persisted.settings.show_help {
+            egui::Panel::right("help-panel")
+                .resizable(true)
+                .default_size(340.0)
+                .show(ui, |ui| {
+                    egui::ScrollArea::vertical().show(ui, views::help::show);
+                });
+        }
+        egui::CentralPanel::default().show(ui, |ui| match state.view {
+            View::Start => views::start::show(ui, state, commands),
+            View::Protocol => views::protocol::show(ui, state, commands),
+            View::Live => views::live::show(ui, state, &mut view_states.live, commands),
+            View::Fit => views::fit::show(ui, state, &mut view_states.fit, commands),
+            other => {
+                ui.heading(other.title());
+                ui.label(other.tooltip());
+            }
+        });
+    }
+
+    fn apply_all(&mut self, ctx: &egui::Context) {
+        // Commands may push more commands (a dialog answer opens a session…); bound the loop.
+        for _ in 0..8 {
+            let batch = self.commands.take();
+            if batch.is_empty() {
+                break;
+            }
+            for command in batch {
+                self.apply(ctx, command);
+            }
+        }
+    }
+
+    /// Applies one command. Failures go to the banner and log; nothing here panics.
+    pub fn apply(&mut self, ctx: &egui::Context, command: Command) {
+        let s = &mut self.state;
+        match command {
+            Command::Navigate(view) => {
+                s.view = view;
+                s.persisted.last_view = view;
+            }
+            Command::ToggleHelp => s.persisted.settings.show_help ^= true,
+            Command::ToggleLog => s.persisted.settings.show_log ^= true,
+            Command::SetDarkMode(dark) => {
+                s.persisted.settings.dark_mode = dark;
+                ctx.set_theme(if dark {
+                    egui::Theme::Dark
+                } else {
+                    egui::Theme::Light
+                });
+            }
+            Command::DismissBanner => s.messages.banner = None,
+            Command::UpdateNewSessionForm(form) => s.persisted.new_session = form,
+            Command::CreateSession(form) => {
+                s.persisted.new_session = form.clone();
+                match create_session(&s.persisted.settings.sessions_dir, &form) {
+                    Ok(session) => {
+                        let dir = session.dir().to_path_buf();
+                        s.messages
+                            .info(format!("created session {}", dir.display()));
+                        s.persisted.remember_session(&dir);
+                        s.session = Some(ActiveSession::new(session));
+                        // A fresh name for the next session, so Create twice does not collide.
+                        s.persisted.new_session.name = crate::gui::state::default_session_name();
+                        s.view = View::Protocol;
+                        self.commands.push(Command::Connect(form.source));
+                    }
+                    Err(e) => s
+                        .messages
+                        .error(format!("cannot create the session: {e:#}")),
+                }
+            }
+            Command::OpenSession(dir) => match Session::open(&dir) {
+                Ok(session) => {
+                    for w in &session.warnings {
+                        s.messages.warn(format!("{}: {w}", dir.display()));
+                    }
+                    let active = ActiveSession::new(session);
+                    s.messages.info(format!(
+                        "opened {} ({} of {} steps captured)",
+                        dir.display(),
+                        active.captured_count(),
+                        active.step_count()
+                    ));
+                    s.persisted.remember_session(&dir);
+                    s.session = Some(active);
+                    if s.view == View::Start {
+                        s.view = View::Protocol;
+                    }
+                }
+                Err(e) => s.messages.error(format!("cannot open the session: {e}")),
+            },
+            Command::CloseSession => {
+                s.session = None;
+                s.persisted.last_session = None;
+                s.view = View::Start;
+            }
+            Command::ForgetRecent(dir) => {
+                s.persisted.recent_sessions.retain(|p| *p != dir);
+                if s.persisted.last_session.as_ref() == Some(&dir) {
+                    s.persisted.last_session = None;
+                }
+            }
+            Command::OpenDialog(request) => {
+                let repaint_ctx = ctx.clone();
+                if let Err(e) = self
+                    .dialogs
+                    .request(request, move || repaint_ctx.request_repaint())
+                {
+                    self.state.messages.error(e);
+                }
+            }
+            Command::DialogAnswered(answer) => self.dialog_answered(answer),
+            Command::Connect(choice) => {
+                // Drop (and join) the old source first: a serial port cannot be opened twice.
+                s.source = None;
+                let rig = s
+                    .session
+                    .as_ref()
+                    .map(|a| a.session.rig.clone())
+                    .unwrap_or_else(Rig::default_rig);
+                match (self.source_opener)(&choice, &rig) {
+                    Ok(source) => self.attach_source(choice, source),
+                    Err(e) => self
+                        .state
+                        .messages
+                        .error(format!("cannot connect to {}: {e:#}", choice.describe())),
+                }
+            }
+            Command::Disconnect => {
+                if let Some(acq) = s.source.take() {
+                    s.messages
+                        .info(format!("disconnected from {}", acq.choice.describe()));
+                }
+            }
+            Command::RefreshPorts => {
+                s.ports = list_ports(&mut s.messages);
+            }
+            Command::GotoStep(i) => self.goto_step(i),
+            Command::PreviousStep => {
+                if let Some(i) = s.session.as_ref().map(|a| a.current_step) {
+                    self.goto_step(i.saturating_sub(1));
+                }
+            }
+            Command::SkipStep => {
+                if let Some(active) = &mut s.session {
+                    let i = active.current_step;
+                    let pending =
+                        active.step_states.get(i) == Some(&crate::session::StepState::Pending);
+                    if pending {
+                        if let Err(e) = active.session.skip_step(i) {
+                            s.messages.error(format!("cannot record the skip: {e}"));
+                            return;
+                        }
+                        active.refresh();
+                    }
+                    let next = next_pending_after(active, i)
+                        .unwrap_or((i + 1).min(active.step_count().saturating_sub(1)));
+                    self.goto_step(next);
+                }
+            }
+            Command::StartCapture => self.start_capture(),
+            Command::CancelCapture => {
+                if let Some(acq) = &mut s.source
+                    && acq.run.take().is_some()
+                {
+                    s.messages.info("capture cancelled; nothing saved");
+                }
+            }
+            Command::SetAutoCapture(on) => {
+                s.persisted.settings.auto_capture = on;
+                s.auto_armed = false;
+            }
+            Command::SetFitOptions { method, iterations } => {
+                s.persisted.settings.fit_method = method.as_str().into();
+                s.persisted.settings.fit_iterations = iterations.max(1);
+            }
+            Command::StartFit => self.start_fit(ctx),
+            Command::CancelFit => {
+                if let Some(job) = &s.fit {
+                    job.cancel();
+                    s.messages.info("cancelling the fit…");
+                }
+            }
+        }
+    }
+
+    fn dialog_answered(&mut self, answer: DialogAnswer) {
+        let Some(path) = answer.path else {
+            return;
+        };
+        let s = &mut self.state;
+        let path_text = path.display().to_string();
+        match answer.purpose {
+            DialogPurpose::OpenSession => self.commands.push(Command::OpenSession(path)),
+            DialogPurpose::SessionsDir => s.persisted.settings.sessions_dir = path,
+            DialogPurpose::RigFile => match Rig::load(&path) {
+                Ok(rig) => {
+                    s.messages.info(format!(
+                        "rig {} ({} sensors) from {path_text}",
+                        rig.name,
+                        rig.sensor_count()
+                    ));
+                    s.persisted.new_session.rig_path = path_text;
+                }
+                Err(e) => s.messages.error(e.to_string()),
+            },
+            DialogPurpose::ProtocolFile => match Protocol::load(&path) {
+                Ok(protocol) => {
+                    s.messages.info(format!(
+                        "protocol {} ({} steps) from {path_text}",
+                        protocol.name,
+                        protocol.steps.len()
+                    ));
+                    s.persisted.new_session.protocol_path = path_text;
+                }
+                Err(e) => s.messages.error(e.to_string()),
+            },
+            DialogPurpose::ReplayFile => {
+                s.persisted.new_session.source = SourceChoice::Replay { path };
+            }
+            DialogPurpose::OpenBundle | DialogPurpose::SaveBundle | DialogPurpose::ReportDir => {
+                s.messages
+                    .info(format!("{}: {path_text}", answer.purpose.title()));
+            }
+        }
+    }
+}
+
+/// The first pending step after `i`, wrapping around to the start.
+fn next_pending_after(active: &ActiveSession, i: usize) -> Option<usize> {
+    let n = active.step_count();
+    (1..=n)
+        .map(|k| (i + k) % n)
+        .find(|&j| active.step_states.get(j) == Some(&crate::session::StepState::Pending))
+}
+
+fn open_session_dialog(state: &AppState) -> Command {
+    Command::OpenDialog(DialogRequest {
+        purpose: DialogPurpose::OpenSession,
+        directory: Some(state.persisted.settings.sessions_dir.clone()),
+        file_name: None,
+    })
+}
+
+/// Creates `sessions_dir/<name>` from the form.
+pub fn create_session(sessions_dir: &Path, form: &NewSessionForm) -> anyhow::Result<Session> {
+    let rig_path = (!form.rig_path.trim().is_empty()).then(|| PathBuf::from(form.rig_path.trim()));
+    let rig = Rig::load_or_default(rig_path.as_deref())?;
+    let protocol_path =
+        (!form.protocol_path.trim().is_empty()).then(|| PathBuf::from(form.protocol_path.trim()));
+    let protocol = Protocol::load_or_default(protocol_path.as_deref())?;
+    let dir = sessions_dir.join(folder_name_for(&form.name));
+    let meta = SessionMeta {
+        name: form.name.trim().to_string(),
+        operator: form.operator.trim().to_string(),
+        notes: form.notes.clone(),
+        created: String::new(),
+        source: form.source.describe(),
+    };
+    Ok(Session::create(&dir, meta, &rig, &protocol)?)
+}
+
+/// Serial ports on this computer; a failure is logged and gives an empty list.
+fn list_ports(messages: &mut crate::gui::state::Messages) -> Vec<String> {
+    match serialport::available_ports() {
+        Ok(ports) => ports.into_iter().map(|p| p.port_name).collect(),
+        Err(e) => {
+            messages.warn(format!("cannot list serial ports: {e}"));
+            Vec::new()
+        }
+    }
+}
+
+fn banner_fill(severity: Severity) -> egui::Color32 {
+    match severity {
+        Severity::Info => colors::ACCENT,
+        Severity::Warning => colors::WARN.gamma_multiply(0.9),
+        Severity::Error => colors::FAIL,
+    }
+}
+
+fn top_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    ui.horizontal(|ui| {
+        ui.label(
+            RichText::new("magcal")
+                .size(18.0)
+                .strong()
+                .color(colors::ACCENT),
+        );
+        ui.separator();
+        for view in View::ALL {
+            let tip = format!("{} (Ctrl+{})", view.tooltip(), view.shortcut_digit());
+            if ui
+                .selectable_label(state.view == view, RichText::new(view.title()).size(15.0))
+                .on_hover_text(tip)
+                .clicked()
+            {
+                commands.push(Command::Navigate(view));
+            }
+        }
+        ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
+            if ui
+                .selectable_label(state.persisted.settings.show_help, "Help")
+                .on_hover_text("Shortcuts and a walk-through (F1)")
+                .clicked()
+            {
+                commands.push(Command::ToggleHelp);
+            }
+            if ui
+                .selectable_label(state.persisted.settings.show_log, "Log")
+                .on_hover_text("Every message of this run (Ctrl+L)")
+                .clicked()
+            {
+                commands.push(Command::ToggleLog);
+            }
+            let dark = state.persisted.settings.dark_mode;
+            if ui
+                .button(if dark { "Light" } else { "Dark" })
+                .on_hover_text(if dark { "Light theme" } else { "Dark theme" })
+                .clicked()
+            {
+                commands.push(Command::SetDarkMode(!dark));
+            }
+        });
+    });
+}
+
+fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    ui.horizontal(|ui| {
+        match &state.session {
+            Some(active) => {
+                ui.label(format!(
+                    "Session {} — {} / {} steps captured",
+                    active.session.meta.name,
+                    active.captured_count(),
+                    active.step_count()
+                ))
+                .on_hover_text(active.session.dir().display().to_string());
+            }
+            None => {
+                ui.label(RichText::new("No session").color(colors::MUTED));
+            }
+        }
+        ui.separator();
+        match &state.source {
+            Some(acq) => {
+                let link = acq.link_state(Instant::now());
+                crate::gui::widgets::status_chip(
+                    ui,
+                    views::live::link_color(&link),
+                    format!(
+                        "{} — {} — {:.0} frames/s",
+                        acq.choice.kind_name(),
+                        views::live::link_text(&link),
+                        acq.status.stats.frame_rate_hz
+                    ),
+                );
+                if !acq.live.saturated_channels.is_empty() {
+                    ui.label(
+                        RichText::new(format!("▲ {} saturated", acq.live.saturated_channels.len()))
+                            .color(colors::WARN),
+                    );
+                }
+            }
+            None => {
+                ui.label(RichText::new("No source").color(colors::MUTED));
+            }
+        }
+        if let Some(p) = state.capture_progress() {
+            ui.separator();
+            ui.add(
+                egui::ProgressBar::new(p.fraction())
+                    .desired_width(160.0)
+                    .text(format!("capturing {}/{}", p.frames_done, p.frames_needed)),
+            );
+        }
+        ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
+            let errors = state
+                .messages
+                .log
+                .iter()
+                .filter(|e| e.severity == Severity::Error)
+                .count();
+            let text = format!("{} messages, {errors} errors", state.messages.log.len());
+            if ui
+                .add(egui::Label::new(text).sense(egui::Sense::click()))
+                .on_hover_text("Show the log (Ctrl+L)")
+                .clicked()
+            {
+                commands.push(Command::ToggleLog);
+            }
+        });
+    });
+}
+
+fn log_panel(ui: &mut Ui, state: &AppState) {
+    egui::ScrollArea::vertical()
+        .stick_to_bottom(true)
+        .auto_shrink([false, false])
+        .show(ui, |ui| {
+            for entry in &state.messages.log {
+                let color = match entry.severity {
+                    Severity::Info => ui.visuals().text_color(),
+                    Severity::Warning => colors::WARN,
+                    Severity::Error => colors::FAIL,
+                };
+                ui.label(
+                    RichText::new(format!(
+                        "{}  {}",
+                        entry.at.format("%H:%M:%S"),
+                        entry.message
+                    ))
+                    .monospace()
+                    .color(color),
+                );
+            }
+        });
+}
+
+/// Adapts [`Workbench`] to eframe: persistence through eframe storage.
+pub struct MagcalApp {
+    pub workbench: Workbench,
+}
+
+impl MagcalApp {
+    pub fn new(cc: &eframe::CreationContext<'_>) -> Self {
+        crate::gui::setup_context(&cc.egui_ctx);
+        let persisted: Persisted = cc
+            .storage
+            .and_then(|s| eframe::get_value(s, STORAGE_KEY))
+            .unwrap_or_default();
+        Self {
+            workbench: Workbench::new(persisted, DialogProvider::Native),
+        }
+    }
+}
+
+impl eframe::App for MagcalApp {
+    fn logic(&mut self, ctx: &egui::Context, _frame: &mut eframe::Frame) {
+        self.workbench.logic(ctx);
+    }
+
+    fn ui(&mut self, ui: &mut Ui, _frame: &mut eframe::Frame) {
+        let ctx = ui.ctx().clone();
+        self.workbench.ui(ui);
+        self.workbench.apply_all(&ctx);
+    }
+
+    fn save(&mut self, storage: &mut dyn eframe::Storage) {
+        eframe::set_value(storage, STORAGE_KEY, &self.workbench.state.persisted);
+    }
+}

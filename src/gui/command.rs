@@ -1,0 +1,68 @@
+//! What views ask the app to do. Views never mutate [`crate::gui::state`] themselves: they
+//! push a [`Command`], and `app.rs` applies the queue once per frame.
+
+use std::path::PathBuf;
+
+use crate::calibration::Method;
+use crate::gui::dialog::{DialogAnswer, DialogRequest};
+use crate::gui::state::{NewSessionForm, SourceChoice, View};
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Command {
+    Navigate(View),
+    ToggleHelp,
+    ToggleLog,
+    SetDarkMode(bool),
+    DismissBanner,
+
+    /// Remember edits to the new-session form (so they persist).
+    UpdateNewSessionForm(NewSessionForm),
+    CreateSession(NewSessionForm),
+    OpenSession(PathBuf),
+    CloseSession,
+    ForgetRecent(PathBuf),
+
+    OpenDialog(DialogRequest),
+    DialogAnswered(DialogAnswer),
+
+    Connect(SourceChoice),
+    Disconnect,
+    RefreshPorts,
+
+    /// Protocol: make this step the current one (and place the virtual magnet there).
+    GotoStep(usize),
+    PreviousStep,
+    /// Mark the current step skipped and go to the next pending one.
+    SkipStep,
+    /// Average the current step's frames and save the capture (also redo).
+    StartCapture,
+    CancelCapture,
+    SetAutoCapture(bool),
+
+    SetFitOptions {
+        method: Method,
+        iterations: usize,
+    },
+    StartFit,
+    CancelFit,
+}
+
+/// The queue views push into.
+#[derive(Debug, Default)]
+pub struct Commands {
+    queue: Vec<Command>,
+}
+
+impl Commands {
+    pub fn push(&mut self, command: Command) {
+        self.queue.push(command);
+    }
+
+    pub fn take(&mut self) -> Vec<Command> {
+        std::mem::take(&mut self.queue)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.queue.is_empty()
+    }
+}

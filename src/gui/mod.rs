@@ -1,0 +1,45 @@
+//! The workbench GUI (egui/eframe). A thin layer over the core: views read the state and push
+//! commands; `app.rs` applies them; long work runs on named threads.
+
+pub mod acquire;
+pub mod app;
+pub mod command;
+pub mod dialog;
+pub mod fit_job;
+pub mod geometry;
+pub mod sources;
+pub mod state;
+pub mod views;
+pub mod widgets;
+
+/// Smallest window the layout is designed for.
+pub const MIN_WINDOW_SIZE: [f32; 2] = [1280.0, 800.0];
+
+/// Fonts and style every host (window, tests, screenshots) installs before the first frame:
+/// the bundled monospace font (Hack) as a fallback of the proportional one, for the arrows and
+/// geometric symbols the views use, so nothing depends on system fonts.
+pub fn setup_context(ctx: &egui::Context) {
+    let mut fonts = egui::FontDefinitions::default();
+    if let Some(family) = fonts.families.get_mut(&egui::FontFamily::Proportional) {
+        family.push("Hack".to_owned());
+    }
+    ctx.set_fonts(fonts);
+}
+
+/// Opens the workbench window and runs until it is closed.
+pub fn run() -> anyhow::Result<()> {
+    let options = eframe::NativeOptions {
+        viewport: egui::ViewportBuilder::default()
+            .with_title("magcal — magnetometer array calibration")
+            .with_inner_size(MIN_WINDOW_SIZE)
+            .with_min_inner_size([960.0, 640.0]),
+        persist_window: true,
+        ..Default::default()
+    };
+    eframe::run_native(
+        "magcal",
+        options,
+        Box::new(|cc| Ok(Box::new(app::MagcalApp::new(cc)))),
+    )
+    .map_err(|e| anyhow::anyhow!("cannot open the workbench window: {e}"))
+}

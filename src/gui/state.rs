@@ -1,0 +1,551 @@
+//! Everything the workbench remembers: the persisted part (eframe storage) and the runtime part.
+//!
+//! Views read [`AppState`] and push [`crate::gui::command::Command`]s; only `app.rs` mutates it.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::calibration::{CalibrationResult, Method};
+use crate::gui::acquire::{Acquisition, Stability};
+use crate::gui::fit_job::FitJob;
+use crate::session::{Session, StepState};
+
+/// Key under which [`Persisted`] lives in eframe storage.
+pub const STORAGE_KEY: &str = "magcal.workbench";
+
+/// How many recent sessions the start screen lists.
+pub const MAX_RECENT: usize = 10;
+
+/// How many log lines are kept in memory.
+pub const MAX_LOG: usize = 500;
+
+/// The screens of the workbench, in the order of the top bar.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+pub enum View {
+    #[default]
+    Start,
+    Protocol,
+    Live,
+    Fit,
+    ErrorMaps,
+    Track,
+    Export,
+}
+
+impl View {
+    pub const ALL: [View; 7] = [
+        View::Start,
+        View::Protocol,
+        View::Live,
+        View::Fit,
+        View::ErrorMaps,
+        View::Track,
+        View::Export,
+    ];
+
+    pub fn title(self) -> &'static str {
+        match self {
+            View::Start => "Start",
+            View::Protocol => "Protocol",
+            View::Live => "Live",
+            View::Fit => "Fit",
+            View::ErrorMaps => "Error maps",
+            View::Track => "Track",
+            View::Export => "Export",
+        }
+    }
+
+    /// Keyboard shortcut digit (Ctrl + digit) for the view.
+    pub fn shortcut_digit(self) -> usize {
+        View::ALL.iter().position(|v| *v == self).unwrap_or(0) + 1
+    }
+
+    pub fn tooltip(self) -> &'static str {
+        match self {
+            View::Start => "Create, open or resume a session and choose the frame source",
+            View::Protocol => "Guided capture: place the magnet at each step and capture it",
+            View::Live => "All 96 channels live, baseline-subtracted, in µT",
+            View::Fit => "Run the calibration and watch it converge",
+            View::ErrorMaps => "Localization error before and after calibration",
+            View::Track => "Live localization with the calibrated bundle",
+            View::Export => "Save the calibration bundle and a report",
+        }
+    }
+}
+
+/// Where frames come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum SourceChoice {
+    /// The built-in virtual rig: seeded perturbations, frames at `rate_hz`.
+    Simulator { seed: u64, rate_hz: f64 },
+    /// The array on a serial port.
+    Serial { port: String, baud: u32 },
+    /// A recorded byte stream or frame file.
+    Replay { path: PathBuf },
+}
+
+impl Default for SourceChoice {
+    fn default() -> Self {
+        SourceChoice::Simulator {
+            seed: 1,
+            rate_hz: 100.0,
+        }
+    }
+}
+
+impl SourceChoice {
+    pub fn kind_name(&self) -> &'static str {
+        match self {
+            SourceChoice::Simulator { .. } => "Simulator",
+            SourceChoice::Serial { .. } => "Serial port",
+            SourceChoice::Replay { .. } => "Replay",
+        }
+    }
+
+    pub fn describe(&self) -> String {
+        match self {
+            SourceChoice::Simulator { seed, rate_hz } => {
+                format!("simulator (seed {seed}, {rate_hz:.0} frames/s)")
+            }
+            SourceChoice::Serial { port, baud } => format!("{port} @ {baud} baud"),
+            SourceChoice::Replay { path } => format!("replay of {}", path.display()),
+        }
+    }
+}
+
+/// The new-session form; persisted so the operator's name and choices are remembered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct NewSessionForm {
+    pub name: String,
+    /// Empty means the built-in wearable-32 rig.
+    pub rig_path: String,
+    /// Empty means the built-in paper protocol.
+    pub protocol_path: String,
+    pub operator: String,
+    pub notes: String,
+    pub source: SourceChoice,
+}
+
+impl Default for NewSessionForm {
+    fn default() -> Self {
+        Self {
+            name: default_session_name(),
+            rig_path: String::new(),
+            protocol_path: String::new(),
+            operator: String::new(),
+            notes: String::new(),
+            source: SourceChoice::default(),
+        }
+    }
+}
+
+/// A name like `session-2026-12-12-1124` that sorts by time.
+pub fn default_session_name() -> String {
+    chrono::Local::now()
+        .format("session-%Y-%m-%d-%H%M")
+        .to_string()
+}
+
+/// Turns a free-text session name into a folder name.
+pub fn folder_name_for(name: &str) -> String {
+    let cleaned: String = name
+        .trim()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let cleaned = cleaned.trim_matches('.').to_string();
+    if cleaned.is_empty() {
+        "session".to_string()
+    } else {
+        cleaned
+    }
+}
+
+/// Operator preferences.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Settings {
+    /// Folder new sessions are created in.
+    pub sessions_dir: PathBuf,
+    pub dark_mode: bool,
+    /// Capture automatically once the signal is stable.
+    pub auto_capture: bool,
+    /// Seconds of history in the live strip chart.
+    pub strip_chart_seconds: f64,
+    /// Show the help side panel.
+    pub show_help: bool,
+    /// Show the log panel.
+    pub show_log: bool,
+    /// "joint" or "paper".
+    pub fit_method: String,
+    /// Iterations of the paper's scheme.
+    pub fit_iterations: usize,
+}
+
+impl Settings {
+    pub fn fit_method(&self) -> Method {
+        Method::parse(&self.fit_method).unwrap_or_default()
+    }
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            sessions_dir: PathBuf::from("sessions"),
+            dark_mode: true,
+            auto_capture: false,
+            strip_chart_seconds: 10.0,
+            show_help: false,
+            show_log: false,
+            fit_method: Method::Joint.as_str().into(),
+            fit_iterations: 200,
+        }
+    }
+}
+
+/// What survives a restart (eframe storage, key [`STORAGE_KEY`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default)]
+pub struct Persisted {
+    pub settings: Settings,
+    /// Most recent first.
+    pub recent_sessions: Vec<PathBuf>,
+    /// The session that was open when the workbench last closed.
+    pub last_session: Option<PathBuf>,
+    pub last_view: View,
+    pub new_session: NewSessionForm,
+}
+
+impl Persisted {
+    /// Moves `dir` to the front of the recent list.
+    pub fn remember_session(&mut self, dir: &Path) {
+        self.recent_sessions.retain(|p| p != dir);
+        self.recent_sessions.insert(0, dir.to_path_buf());
+        self.recent_sessions.truncate(MAX_RECENT);
+        self.last_session = Some(dir.to_path_buf());
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Severity {
+    Info,
+    Warning,
+    Error,
+}
+
+/// One line of the log; errors and warnings also show as a banner until dismissed.
+#[derive(Debug, Clone)]
+pub struct LogEntry {
+    pub at: chrono::DateTime<chrono::Local>,
+    pub severity: Severity,
+    pub message: String,
+}
+
+/// The banner strip under the top bar: the latest unacknowledged warning or error.
+#[derive(Debug, Clone)]
+pub struct Banner {
+    pub severity: Severity,
+    pub message: String,
+    pub since: Instant,
+}
+
+/// Log plus banner.
+#[derive(Debug, Default)]
+pub struct Messages {
+    pub log: VecDeque<LogEntry>,
+    pub banner: Option<Banner>,
+}
+
+impl Messages {
+    pub fn push(&mut self, severity: Severity, message: impl Into<String>) {
+        let message = message.into();
+        if severity != Severity::Info {
+            self.banner = Some(Banner {
+                severity,
+                message: message.clone(),
+                since: Instant::now(),
+            });
+        }
+        self.log.push_back(LogEntry {
+            at: chrono::Local::now(),
+            severity,
+            message,
+        });
+        while self.log.len() > MAX_LOG {
+            self.log.pop_front();
+        }
+    }
+
+    pub fn info(&mut self, message: impl Into<String>) {
+        self.push(Severity::Info, message);
+    }
+
+    pub fn warn(&mut self, message: impl Into<String>) {
+        self.push(Severity::Warning, message);
+    }
+
+    pub fn error(&mut self, message: impl Into<String>) {
+        self.push(Severity::Error, message);
+    }
+
+    pub fn last_error(&self) -> Option<&LogEntry> {
+        self.log
+            .iter()
+            .rev()
+            .find(|e| e.severity == Severity::Error)
+    }
+}
+
+/// The open session plus where the operator is in its protocol.
+pub struct ActiveSession {
+    pub session: Session,
+    /// State of every protocol step, refreshed after each change.
+    pub step_states: Vec<StepState>,
+    /// Problems noticed in each step's capture (empty when fine).
+    pub flags: Vec<Vec<StepFlag>>,
+    /// The step shown large in the protocol view.
+    pub current_step: usize,
+}
+
+/// Per-channel spread above this during a capture means the magnet moved while averaging.
+pub const UNSTEADY_STD_COUNTS: f64 = 8.0;
+
+/// Why a captured step is flagged for the operator's attention.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StepFlag {
+    /// Channels whose mean sits at an ADC rail: the field is outside the sensor's range.
+    Saturated { channels: Vec<usize> },
+    /// The signal moved while it was being averaged.
+    Unsteady { max_std_counts: f64, channel: usize },
+}
+
+impl StepFlag {
+    pub fn message(&self) -> String {
+        match self {
+            StepFlag::Saturated { channels } => {
+                let names: Vec<String> = channels
+                    .iter()
+                    .take(4)
+                    .map(|&c| crate::captures::channel_name(c))
+                    .collect();
+                let more = if channels.len() > 4 {
+                    format!(" and {} more", channels.len() - 4)
+                } else {
+                    String::new()
+                };
+                format!("saturated: {}{more}", names.join(", "))
+            }
+            StepFlag::Unsteady {
+                max_std_counts,
+                channel,
+            } => format!(
+                "signal moved during the capture ({} spread {max_std_counts:.1} counts)",
+                crate::captures::channel_name(*channel)
+            ),
+        }
+    }
+}
+
+fn step_flags(session: &Session, states: &[StepState]) -> Vec<Vec<StepFlag>> {
+    let rows = &session.all_rows().captures;
+    let max = session.rig.adc.max_counts();
+    let margin = crate::gui::acquire::SATURATION_MARGIN_COUNTS;
+    states
+        .iter()
+        .map(|state| {
+            let StepState::Captured { row } = state else {
+                return Vec::new();
+            };
+            let Some(capture) = rows.get(*row) else {
+                return Vec::new();
+            };
+            let mut flags = Vec::new();
+            let saturated: Vec<usize> = capture
+                .mean_counts
+                .iter()
+                .enumerate()
+                .filter(|(_, m)| **m <= margin || **m >= max - margin)
+                .map(|(i, _)| i)
+                .collect();
+            if !saturated.is_empty() {
+                flags.push(StepFlag::Saturated {
+                    channels: saturated,
+                });
+            }
+            if let Some(std) = &capture.std_counts
+                && let Some((channel, &worst)) =
+                    std.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1))
+                && worst > UNSTEADY_STD_COUNTS
+            {
+                flags.push(StepFlag::Unsteady {
+                    max_std_counts: worst,
+                    channel,
+                });
+            }
+            flags
+        })
+        .collect()
+}
+
+impl ActiveSession {
+    pub fn new(session: Session) -> Self {
+        let step_states = session.step_states();
+        let flags = step_flags(&session, &step_states);
+        let current_step = session.next_missing_step().unwrap_or(0);
+        Self {
+            session,
+            step_states,
+            flags,
+            current_step,
+        }
+    }
+
+    pub fn refresh(&mut self) {
+        self.step_states = self.session.step_states();
+        self.flags = step_flags(&self.session, &self.step_states);
+    }
+
+    pub fn captured_count(&self) -> usize {
+        self.step_states
+            .iter()
+            .filter(|s| matches!(s, StepState::Captured { .. }))
+            .count()
+    }
+
+    pub fn step_count(&self) -> usize {
+        self.step_states.len()
+    }
+
+    /// Baseline counts from the latest captured baseline step, if any.
+    pub fn baseline_counts(&self) -> Option<Vec<f64>> {
+        self.session.effective_captures().baseline_counts()
+    }
+}
+
+/// The whole state of the running workbench. Only `app.rs` mutates it.
+#[derive(Default)]
+pub struct AppState {
+    pub persisted: Persisted,
+    pub view: View,
+    pub messages: Messages,
+    /// Serial ports found at the last refresh.
+    pub ports: Vec<String>,
+    pub session: Option<ActiveSession>,
+    /// The connected frame source, if any.
+    pub source: Option<Acquisition>,
+    /// Ask the step list to scroll the current step into view (after it changed).
+    pub scroll_to_current: bool,
+    /// Auto-capture is armed once the signal differs from the last capture.
+    pub auto_armed: bool,
+    /// The calibration running now.
+    pub fit: Option<FitJob>,
+    /// The latest finished calibration of this session.
+    pub calibration: Option<CalibrationResult>,
+    /// One line about the last fit (how it ended, how long it took).
+    pub fit_summary: Option<String>,
+}
+
+/// The capture in progress as the views show it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CaptureProgress {
+    pub step: Option<usize>,
+    pub frames_done: u32,
+    pub frames_needed: u32,
+    pub settling: bool,
+}
+
+impl CaptureProgress {
+    pub fn fraction(&self) -> f32 {
+        self.frames_done as f32 / self.frames_needed.max(1) as f32
+    }
+}
+
+impl AppState {
+    pub fn capture_progress(&self) -> Option<CaptureProgress> {
+        let run = self.source.as_ref()?.run.as_ref()?;
+        Some(CaptureProgress {
+            step: run.step,
+            frames_done: run.frames_done(),
+            frames_needed: run.frames_needed,
+            settling: run.is_settling(Instant::now()),
+        })
+    }
+
+    pub fn stability(&self) -> Option<Stability> {
+        self.source.as_ref()?.stability.stability()
+    }
+}
+
+impl AppState {
+    pub fn new(persisted: Persisted) -> Self {
+        Self {
+            view: persisted.last_view,
+            persisted,
+            ..Default::default()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn folder_names_are_safe() {
+        assert_eq!(folder_name_for("  run 1/2 "), "run_1_2");
+        assert_eq!(folder_name_for("../.."), "_");
+        assert_eq!(folder_name_for(".."), "session");
+        assert_eq!(folder_name_for(""), "session");
+        assert_eq!(folder_name_for("ok-name_1"), "ok-name_1");
+    }
+
+    #[test]
+    fn recent_sessions_are_most_recent_first_and_bounded() {
+        let mut p = Persisted::default();
+        for i in 0..15 {
+            p.remember_session(Path::new(&format!("s{i}")));
+        }
+        p.remember_session(Path::new("s3"));
+        assert_eq!(p.recent_sessions.len(), MAX_RECENT);
+        assert_eq!(p.recent_sessions[0], PathBuf::from("s3"));
+        assert_eq!(p.recent_sessions[1], PathBuf::from("s14"));
+        assert_eq!(p.last_session, Some(PathBuf::from("s3")));
+    }
+
+    #[test]
+    fn persisted_round_trips_and_tolerates_missing_fields() {
+        let mut p = Persisted::default();
+        p.new_session.operator = "Ada".into();
+        p.new_session.source = SourceChoice::Serial {
+            port: "/dev/ttyUSB0".into(),
+            baud: 921_600,
+        };
+        let text = serde_json::to_string(&p).unwrap();
+        let back: Persisted = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, p);
+        let partial: Persisted = serde_json::from_str(r#"{"last_view":"Fit"}"#).unwrap();
+        assert_eq!(partial.last_view, View::Fit);
+        assert_eq!(partial.settings, Settings::default());
+    }
+
+    #[test]
+    fn errors_raise_a_banner_but_info_does_not() {
+        let mut m = Messages::default();
+        m.info("hello");
+        assert!(m.banner.is_none());
+        m.error("port /dev/ttyUSB0: permission denied");
+        assert_eq!(m.banner.as_ref().map(|b| b.severity), Some(Severity::Error));
+        assert_eq!(m.log.len(), 2);
+        assert!(m.last_error().is_some());
+    }
+}

@@ -1,0 +1,307 @@
+//! Fit: method and iterations, a worker-thread run with progress and Cancel, and convergence
+//! plots per sensor (k, position, M, total cost against the iteration, paper figs. 12–16).
+
+use egui::{RichText, Ui};
+use egui_plot::{Legend, Line, Plot, PlotPoints};
+
+use crate::calibration::{CalibrationResult, Method};
+use crate::gui::command::{Command, Commands};
+use crate::gui::geometry::MM_PER_M;
+use crate::gui::state::AppState;
+use crate::gui::widgets::{self, colors};
+
+/// The fit view's own widget state.
+#[derive(Debug, Clone, Default)]
+pub struct FitViewState {
+    /// Index into the result's fitted sensors whose convergence is drawn.
+    pub sensor: usize,
+}
+
+pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &mut Commands) {
+    let settings = &state.persisted.settings;
+    let running = state.fit.is_some();
+    ui.horizontal(|ui| {
+        let mut method = settings.fit_method();
+        ui.label("Method");
+        egui::ComboBox::from_id_salt("fit-method")
+            .selected_text(method_title(method))
+            .show_ui(ui, |ui| {
+                for m in [Method::Joint, Method::Paper] {
+                    if ui
+                        .selectable_value(&mut method, m, method_title(m))
+                        .on_hover_text(method_tooltip(m))
+                        .clicked()
+                    {
+                        commands.push(Command::SetFitOptions {
+                            method: m,
+                            iterations: settings.fit_iterations,
+                        });
+                    }
+                }
+            })
+            .response
+            .on_hover_text(method_tooltip(method));
+        let l = ui.label("Iterations");
+        let mut iterations = settings.fit_iterations;
+        if ui
+            .add_enabled(
+                method == Method::Paper,
+                egui::DragValue::new(&mut iterations).range(1..=5000),
+            )
+            .labelled_by(l.id)
+            .on_hover_text("Alternations of the paper's scheme (the paper uses 200)")
+            .on_disabled_hover_text("The joint method converges by itself")
+            .changed()
+        {
+            commands.push(Command::SetFitOptions { method, iterations });
+        }
+        ui.separator();
+        let input_ready = state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.captured_count() > 1);
+        if ui
+            .add_enabled(
+                !running && input_ready,
+                egui::Button::new(RichText::new("Run fit").strong())
+                    .min_size(egui::vec2(110.0, 30.0)),
+            )
+            .on_hover_text("Calibrate from this session's captures on a worker thread")
+            .on_disabled_hover_text(if running {
+                "A fit is running"
+            } else {
+                "Open a session with a baseline and poses captured"
+            })
+            .clicked()
+        {
+            commands.push(Command::StartFit);
+        }
+        if running
+            && ui
+                .add(egui::Button::new("Cancel fit").min_size(egui::vec2(100.0, 30.0)))
+                .on_hover_text("Stop the worker; the previous result is kept")
+                .clicked()
+        {
+            commands.push(Command::CancelFit);
+        }
+    });
+
+    if let Some(job) = &state.fit {
+        let (fraction, text) = match job.latest() {
+            Some(p) => (
+                p.fraction() as f32,
+                format!(
+                    "{} {}/{} — cost {:.4e} counts², rms {:.2} counts — {:.1} s",
+                    p.method,
+                    p.iteration,
+                    p.total,
+                    p.cost,
+                    p.rms_counts,
+                    job.started.elapsed().as_secs_f64()
+                ),
+            ),
+            None => (0.0, "starting…".to_string()),
+        };
+        let text = if job.is_cancelling() {
+            format!("cancelling… {text}")
+        } else {
+            text
+        };
+        ui.add(egui::ProgressBar::new(fraction).text(text).animate(true));
+    }
+
+    if let Some(summary) = &state.fit_summary {
+        ui.label(RichText::new(summary).color(colors::MUTED));
+    }
+    ui.add_space(4.0);
+
+    match &state.calibration {
+        Some(result) => result_view(ui, state, result, view),
+        None => {
+            if let Some(job) = &state.fit {
+                live_cost(ui, job);
+            } else {
+                ui.add_space(20.0);
+                ui.label("No calibration yet. Capture the protocol, then run the fit.");
+            }
+        }
+    }
+}
+
+fn method_title(m: Method) -> &'static str {
+    match m {
+        Method::Joint => "Joint (LM on position + gain)",
+        Method::Paper => "Paper (alternating k / position / M)",
+    }
+}
+
+fn method_tooltip(m: Method) -> &'static str {
+    match m {
+        Method::Joint => {
+            "Per sensor one Levenberg–Marquardt fit over position and the full gain matrix; reaches the optimum directly"
+        }
+        Method::Paper => {
+            "The paper's alternating scheme: sensitivities in closed form, position by LM, M by least squares"
+        }
+    }
+}
+
+fn live_cost(ui: &mut Ui, job: &crate::gui::fit_job::FitJob) {
+    let pts: Vec<[f64; 2]> = job
+        .progress
+        .iter()
+        .filter(|p| p.cost > 0.0)
+        .map(|p| [p.iteration as f64, p.cost.log10()])
+        .collect();
+    widgets::section_heading(ui, "Total cost so far");
+    Plot::new("fit-live-cost")
+        .height(ui.available_height().max(200.0))
+        .x_axis_label("iteration")
+        .y_axis_label("log₁₀ cost (counts²)")
+        .show(ui, |plot_ui| {
+            plot_ui.line(Line::new("cost", PlotPoints::new(pts)).color(colors::ACCENT));
+        });
+}
+
+fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: &mut FitViewState) {
+    let fitted: Vec<usize> = result
+        .sensors
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.fitted)
+        .map(|(i, _)| i)
+        .collect();
+    ui.horizontal(|ui| {
+        ui.label(
+            RichText::new(format!(
+                "{} fit: {} sensors, rms residual {:.2} counts over {} residuals",
+                result.method,
+                fitted.len(),
+                result.rms_counts(),
+                result.residual_count
+            ))
+            .strong(),
+        );
+    });
+    if fitted.is_empty() {
+        ui.label("No sensor was fitted.");
+        return;
+    }
+    view.sensor = view.sensor.min(fitted.len() - 1);
+    let sensor_index = fitted[view.sensor];
+    let sensor = &result.sensors[sensor_index];
+    ui.horizontal(|ui| {
+        ui.label("Sensor");
+        if ui.button("◀ Previous").on_hover_text("Previous fitted sensor").clicked() {
+            view.sensor = (view.sensor + fitted.len() - 1) % fitted.len();
+        }
+        egui::ComboBox::from_id_salt("fit-sensor")
+            .selected_text(format!("Sensor {}", sensor.id))
+            .show_ui(ui, |ui| {
+                for (k, &i) in fitted.iter().enumerate() {
+                    ui.selectable_value(&mut view.sensor, k, format!("Sensor {}", result.sensors[i].id));
+                }
+            })
+            .response
+            .on_hover_text("Which sensor's convergence to draw");
+        if ui.button("Next ▶").on_hover_text("Next fitted sensor").clicked() {
+            view.sensor = (view.sensor + 1) % fitted.len();
+        }
+        ui.separator();
+        let nominal = state
+            .session
+            .as_ref()
+            .and_then(|a| a.session.rig.sensors.get(sensor_index));
+        let moved = nominal
+            .map(|n| (sensor.position_m - n.position_m).norm() * MM_PER_M)
+            .unwrap_or(0.0);
+        ui.label(format!(
+            "residual {:.2} counts rms · moved {:.1} mm from nominal · k = ({:.3}, {:.3}, {:.3}) counts/µT",
+            sensor.residual_rms_counts,
+            moved,
+            sensor.k.x * 1e-6,
+            sensor.k.y * 1e-6,
+            sensor.k.z * 1e-6
+        ));
+    });
+
+    // Curves per iteration for the chosen sensor (its position among the fitted sensors).
+    let k = view.sensor;
+    let iters: Vec<f64> = result.history.iter().map(|r| r.iteration as f64).collect();
+    let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| -> Vec<[f64; 2]> {
+        result
+            .history
+            .iter()
+            .zip(&iters)
+            .filter_map(|(r, &x)| r.sensors.get(k).map(|p| [x, f(p)]))
+            .collect()
+    };
+    let plot_height = ((ui.available_height() - 40.0) / 2.0).max(160.0);
+    let axis_names = ["x", "y", "z"];
+    ui.columns(2, |cols| {
+        cols[0].label(RichText::new("Sensitivity k (counts/µT)").strong());
+        Plot::new("fit-k")
+            .height(plot_height)
+            .legend(Legend::default())
+            .x_axis_label("iteration")
+            .show(&mut cols[0], |plot_ui| {
+                for (a, name) in axis_names.iter().enumerate() {
+                    plot_ui.line(
+                        Line::new(
+                            format!("k{name}"),
+                            PlotPoints::new(series(&|p| p.k[a] * 1e-6)),
+                        )
+                        .color(colors::AXES[a]),
+                    );
+                }
+            });
+        cols[1].label(RichText::new("Position (mm)").strong());
+        Plot::new("fit-position")
+            .height(plot_height)
+            .legend(Legend::default())
+            .x_axis_label("iteration")
+            .show(&mut cols[1], |plot_ui| {
+                for (a, name) in axis_names.iter().enumerate() {
+                    plot_ui.line(
+                        Line::new(
+                            *name,
+                            PlotPoints::new(series(&|p| p.position_m[a] * MM_PER_M)),
+                        )
+                        .color(colors::AXES[a]),
+                    );
+                }
+            });
+        cols[0].label(RichText::new("Direction matrix M").strong());
+        Plot::new("fit-m")
+            .height(plot_height)
+            .legend(Legend::default())
+            .x_axis_label("iteration")
+            .show(&mut cols[0], |plot_ui| {
+                for r in 0..3 {
+                    for c in 0..3 {
+                        let shade = 1.0 - 0.3 * c as f32;
+                        plot_ui.line(
+                            Line::new(
+                                format!("M{}{}", r + 1, c + 1),
+                                PlotPoints::new(series(&|p| p.m[(r, c)])),
+                            )
+                            .color(colors::AXES[r].gamma_multiply(shade)),
+                        );
+                    }
+                }
+            });
+        cols[1].label(RichText::new("Total cost (log₁₀ counts²)").strong());
+        let cost: Vec<[f64; 2]> = result
+            .history
+            .iter()
+            .filter(|r| r.total_cost > 0.0)
+            .map(|r| [r.iteration as f64, r.total_cost.log10()])
+            .collect();
+        Plot::new("fit-cost")
+            .height(plot_height)
+            .x_axis_label("iteration")
+            .show(&mut cols[1], |plot_ui| {
+                plot_ui.line(Line::new("total cost", PlotPoints::new(cost)).color(colors::ACCENT));
+            });
+    });
+}

@@ -1,0 +1,350 @@
+//! Live view: all channels as bars (µT, baseline-subtracted), a strip chart of chosen sensors,
+//! the link's rate, state and counters, and warnings for saturation and stalls.
+
+use std::collections::BTreeSet;
+use std::time::Instant;
+
+use egui::{RichText, Ui};
+use egui_plot::{Bar, BarChart, Legend, Line, Plot, PlotPoints};
+
+use crate::acquisition::source::LinkState;
+use crate::gui::acquire::Acquisition;
+use crate::gui::command::{Command, Commands};
+use crate::gui::state::AppState;
+use crate::gui::widgets::{self, colors};
+
+/// The live view's own widget state.
+#[derive(Debug, Clone)]
+pub struct LiveViewState {
+    /// Sensor indices (0-based) drawn in the strip chart.
+    pub chosen: BTreeSet<usize>,
+}
+
+impl Default for LiveViewState {
+    fn default() -> Self {
+        Self {
+            chosen: BTreeSet::from([0]),
+        }
+    }
+}
+
+const AXIS_NAMES: [&str; 3] = ["x", "y", "z"];
+
+pub fn show(ui: &mut Ui, state: &AppState, view: &mut LiveViewState, commands: &mut Commands) {
+    let now = Instant::now();
+    connection_row(ui, state, commands);
+    let Some(acq) = &state.source else {
+        ui.add_space(20.0);
+        ui.label("No frame source is connected. Choose one above or on the Start screen.");
+        return;
+    };
+    ui.add_space(4.0);
+    status_row(ui, acq, now);
+    warnings(ui, acq, now);
+    ui.add_space(4.0);
+    let baseline_text = if acq.baseline_counts.is_some() {
+        "baseline: the session's captured baseline"
+    } else {
+        "baseline: nominal zero-field counts (capture the baseline step for a true zero)"
+    };
+    ui.label(RichText::new(baseline_text).color(colors::MUTED));
+
+    let sensor_count = acq.sensor_count();
+    let full = ui.available_height();
+    widgets::section_heading(ui, "All channels (µT, sensor axes)");
+    channel_bars(ui, acq, sensor_count, (full * 0.42).max(180.0));
+    ui.horizontal(|ui| {
+        widgets::section_heading(ui, "Strip chart");
+        ui.label("Sensors:");
+        let mut label = view
+            .chosen
+            .iter()
+            .map(|i| (i + 1).to_string())
+            .collect::<Vec<_>>()
+            .join(", ");
+        if label.is_empty() {
+            label = "none".into();
+        }
+        egui::ComboBox::from_id_salt("strip-sensors")
+            .selected_text(label)
+            .show_ui(ui, |ui| {
+                for i in 0..sensor_count {
+                    let mut on = view.chosen.contains(&i);
+                    if ui.checkbox(&mut on, format!("Sensor {}", i + 1)).changed() {
+                        if on {
+                            view.chosen.insert(i);
+                        } else {
+                            view.chosen.remove(&i);
+                        }
+                    }
+                }
+            })
+            .response
+            .on_hover_text("Choose which sensors the strip chart draws");
+        if ui
+            .small_button("◀")
+            .on_hover_text("Previous sensor")
+            .clicked()
+        {
+            let first = view.chosen.iter().next().copied().unwrap_or(0);
+            view.chosen = BTreeSet::from([(first + sensor_count.max(1) - 1) % sensor_count.max(1)]);
+        }
+        if ui.small_button("▶").on_hover_text("Next sensor").clicked() {
+            let first = view.chosen.iter().next().copied().unwrap_or(0);
+            view.chosen = BTreeSet::from([(first + 1) % sensor_count.max(1)]);
+        }
+    });
+    strip_chart(ui, acq, &view.chosen, now);
+}
+
+fn connection_row(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    ui.horizontal(|ui| {
+        let choice = &state.persisted.new_session.source;
+        match &state.source {
+            Some(acq) => {
+                ui.label(RichText::new(acq.choice.describe()).strong());
+                if ui
+                    .button("Disconnect")
+                    .on_hover_text("Close the source (its reader thread stops)")
+                    .clicked()
+                {
+                    commands.push(Command::Disconnect);
+                }
+                if ui
+                    .button("Reconnect")
+                    .on_hover_text("Close and open the same source again")
+                    .clicked()
+                {
+                    commands.push(Command::Connect(acq.choice.clone()));
+                }
+            }
+            None => {
+                ui.label(format!("Source: {}", choice.describe()));
+                if ui
+                    .button("Connect")
+                    .on_hover_text("Open the source chosen on the Start screen")
+                    .clicked()
+                {
+                    commands.push(Command::Connect(choice.clone()));
+                }
+                if ui
+                    .button("Change…")
+                    .on_hover_text("Choose the source on the Start screen")
+                    .clicked()
+                {
+                    commands.push(Command::Navigate(crate::gui::state::View::Start));
+                }
+            }
+        }
+    });
+}
+
+pub fn link_color(state: &LinkState) -> egui::Color32 {
+    match state {
+        LinkState::Streaming => colors::OK,
+        LinkState::Connecting | LinkState::Finished => colors::ACCENT,
+        LinkState::Stalled => colors::WARN,
+        LinkState::Disconnected | LinkState::Error(_) => colors::FAIL,
+    }
+}
+
+pub fn link_text(state: &LinkState) -> String {
+    match state {
+        LinkState::Streaming => "streaming".into(),
+        LinkState::Connecting => "connecting".into(),
+        LinkState::Stalled => "stalled".into(),
+        LinkState::Disconnected => "disconnected".into(),
+        LinkState::Error(e) => format!("error: {e}"),
+        LinkState::Finished => "replay finished".into(),
+    }
+}
+
+fn status_row(ui: &mut Ui, acq: &Acquisition, now: Instant) {
+    let link = acq.link_state(now);
+    let stats = &acq.status.stats;
+    ui.horizontal_wrapped(|ui| {
+        widgets::status_chip(ui, link_color(&link), link_text(&link));
+        ui.separator();
+        ui.label(RichText::new(format!("{:.1} frames/s", stats.frame_rate_hz)).strong())
+            .on_hover_text("Frames per second over the last second");
+        ui.separator();
+        for (name, value, tip) in [
+            ("frames", stats.frames, "Frames decoded by the source"),
+            (
+                "shown",
+                acq.live.frames_received,
+                "Frames received by this window",
+            ),
+            (
+                "dropped",
+                stats.dropped_frames,
+                "Frames dropped because the window fell behind",
+            ),
+            (
+                "lost",
+                stats.lost_frames,
+                "Frames missing from the sequence numbers",
+            ),
+            (
+                "CRC errors",
+                stats.crc_errors,
+                "Frames whose checksum did not match",
+            ),
+            (
+                "resyncs",
+                stats.resyncs,
+                "Times the decoder searched for the sync bytes again",
+            ),
+            (
+                "discarded bytes",
+                stats.discarded_bytes,
+                "Bytes skipped while resynchronising",
+            ),
+            (
+                "reconnects",
+                stats.reconnects,
+                "Times the port was reopened",
+            ),
+        ] {
+            let warn = matches!(name, "dropped" | "lost" | "CRC errors") && value > 0;
+            let text = RichText::new(format!("{name} {value}"));
+            ui.label(if warn { text.color(colors::WARN) } else { text })
+                .on_hover_text(tip);
+        }
+    });
+}
+
+fn warnings(ui: &mut Ui, acq: &Acquisition, now: Instant) {
+    let link = acq.link_state(now);
+    if link == LinkState::Stalled {
+        let since = acq
+            .live
+            .last_frame_at
+            .map(|t| format!(" for {:.1} s", now.duration_since(t).as_secs_f64()))
+            .unwrap_or_default();
+        warning_box(
+            ui,
+            &format!(
+                "▲ The link has stalled: no frames{since}. Check the cable and the array's power."
+            ),
+        );
+    }
+    if let LinkState::Error(e) = &link {
+        warning_box(ui, &format!("▲ Source error: {e}"));
+    }
+    if !acq.live.saturated_channels.is_empty() {
+        let names: Vec<String> = acq
+            .live
+            .saturated_channels
+            .iter()
+            .take(8)
+            .map(|&c| crate::captures::channel_name(c))
+            .collect();
+        let more = acq.live.saturated_channels.len().saturating_sub(8);
+        let more = if more > 0 {
+            format!(" and {more} more")
+        } else {
+            String::new()
+        };
+        warning_box(
+            ui,
+            &format!(
+                "▲ Saturated: {}{more} at the ADC rail. The field there is outside the sensor's range (magnet too close?).",
+                names.join(", ")
+            ),
+        );
+    }
+}
+
+fn warning_box(ui: &mut Ui, text: &str) {
+    egui::Frame::new()
+        .fill(colors::WARN.gamma_multiply(0.25))
+        .stroke(egui::Stroke::new(1.0, colors::WARN))
+        .inner_margin(6.0)
+        .corner_radius(4.0)
+        .show(ui, |ui| {
+            ui.label(RichText::new(text).strong());
+        });
+}
+
+fn channel_bars(ui: &mut Ui, acq: &Acquisition, sensor_count: usize, height: f32) {
+    let Some(field) = acq.live.latest_field_ut() else {
+        ui.label("Waiting for the first frame…");
+        return;
+    };
+    let saturated: BTreeSet<usize> = acq.live.saturated_channels.iter().copied().collect();
+    let charts: Vec<BarChart> = (0..3)
+        .map(|axis| {
+            let bars: Vec<Bar> = (0..sensor_count)
+                .filter_map(|s| {
+                    let c = 3 * s + axis;
+                    let v = f64::from(*field.get(c)?);
+                    let mut bar = Bar::new(s as f64 + 1.0 + (axis as f64 - 1.0) * 0.27, v)
+                        .width(0.25)
+                        .name(format!("sensor {} {}", s + 1, AXIS_NAMES[axis]));
+                    if saturated.contains(&c) {
+                        bar = bar.fill(colors::FAIL);
+                    }
+                    Some(bar)
+                })
+                .collect();
+            BarChart::new(format!("{} axis", AXIS_NAMES[axis]), bars).color(colors::AXES[axis])
+        })
+        .collect();
+    Plot::new("live-bars")
+        .height(height)
+        .legend(Legend::default())
+        .x_axis_label("sensor")
+        .y_axis_label("µT")
+        .include_y(-5.0)
+        .include_y(5.0)
+        .allow_scroll(false)
+        .allow_drag(false)
+        .show(ui, |plot_ui| {
+            for chart in charts {
+                plot_ui.bar_chart(chart);
+            }
+        });
+}
+
+fn strip_chart(ui: &mut Ui, acq: &Acquisition, chosen: &BTreeSet<usize>, now: Instant) {
+    let t_now = acq.seconds_since_connect(now);
+    let history = &acq.live.history;
+    // Draw at most ~1500 points per line so a long window stays cheap.
+    let stride = (history.len() / 1500).max(1);
+    let mut lines = Vec::new();
+    for &s in chosen {
+        for (axis, axis_name) in AXIS_NAMES.iter().enumerate() {
+            let c = 3 * s + axis;
+            let pts: Vec<[f64; 2]> = history
+                .iter()
+                .step_by(stride)
+                .filter_map(|(t, v)| Some([t - t_now, f64::from(*v.get(c)?)]))
+                .collect();
+            let color = if chosen.len() == 1 {
+                colors::AXES[axis]
+            } else {
+                // Several sensors: vary the shade per sensor, keep the axis hue.
+                colors::AXES[axis].gamma_multiply(1.0 - 0.5 * (s % 4) as f32 / 4.0)
+            };
+            lines.push(
+                Line::new(format!("s{:02} {axis_name}", s + 1), PlotPoints::new(pts))
+                    .color(color)
+                    .width(1.5),
+            );
+        }
+    }
+    Plot::new("live-strip")
+        .height(ui.available_height().max(160.0))
+        .legend(Legend::default())
+        .x_axis_label("seconds")
+        .y_axis_label("µT")
+        .include_x(-acq.history_seconds)
+        .include_x(0.0)
+        .allow_scroll(false)
+        .show(ui, |plot_ui| {
+            for line in lines {
+                plot_ui.line(line);
+            }
+        });
+}

@@ -1,0 +1,8 @@
+//! One file per screen. Each `show` reads the state, keeps its own widget state, and pushes
+//! commands.
+
+pub mod fit;
+pub mod help;
+pub mod live;
+pub mod protocol;
+pub mod start;

@@ -1,0 +1,487 @@
+//! Guided capture: the step list grouped by height, the current step in large type with top
+//! and side views of the platform, and the capture controls.
+
+use egui::{Color32, RichText, Ui};
+use egui_plot::{MarkerShape, PlotPoints, Points};
+
+use crate::gui::command::{Command, Commands};
+use crate::gui::geometry::{self, MM_PER_M, Projection};
+use crate::gui::state::{ActiveSession, AppState};
+use crate::gui::widgets::{self, colors};
+use crate::protocol::{Step, StepKind};
+use crate::session::StepState;
+
+/// What the list shows for a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepDisplay {
+    Pending,
+    Captured,
+    Flagged,
+    Skipped,
+}
+
+impl StepDisplay {
+    pub fn of(active: &ActiveSession, step: usize) -> StepDisplay {
+        match active.step_states.get(step) {
+            Some(StepState::Captured { .. }) => {
+                if active.flags.get(step).is_some_and(|f| !f.is_empty()) {
+                    StepDisplay::Flagged
+                } else {
+                    StepDisplay::Captured
+                }
+            }
+            Some(StepState::Skipped) => StepDisplay::Skipped,
+            _ => StepDisplay::Pending,
+        }
+    }
+
+    fn icon(self) -> (&'static str, Color32) {
+        match self {
+            StepDisplay::Pending => ("○", colors::MUTED),
+            StepDisplay::Captured => ("●", colors::OK),
+            StepDisplay::Flagged => ("▲", colors::WARN),
+            StepDisplay::Skipped => ("⊘", colors::MUTED),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            StepDisplay::Pending => "pending",
+            StepDisplay::Captured => "captured",
+            StepDisplay::Flagged => "flagged",
+            StepDisplay::Skipped => "skipped",
+        }
+    }
+}
+
+pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    let Some(active) = &state.session else {
+        ui.vertical_centered(|ui| {
+            ui.add_space(40.0);
+            ui.label(RichText::new("No session is open.").size(18.0));
+            if ui.button("Go to Start").clicked() {
+                commands.push(Command::Navigate(crate::gui::state::View::Start));
+            }
+        });
+        return;
+    };
+    egui::Panel::left("step-list")
+        .resizable(true)
+        .default_size(300.0)
+        .show(ui, |ui| step_list(ui, active, state, commands));
+    egui::CentralPanel::default().show(ui, |ui| {
+        egui::ScrollArea::vertical()
+            .auto_shrink([false, false])
+            .show(ui, |ui| current_step(ui, active, state, commands));
+    });
+}
+
+fn step_list(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands: &mut Commands) {
+    let protocol = &active.session.protocol;
+    ui.label(
+        RichText::new(format!(
+            "{} — {} steps",
+            protocol.name,
+            protocol.steps.len()
+        ))
+        .strong(),
+    );
+    let done = active.captured_count();
+    ui.add(
+        egui::ProgressBar::new(done as f32 / protocol.steps.len().max(1) as f32)
+            .text(format!("{done} / {} captured", protocol.steps.len())),
+    );
+    ui.add_space(4.0);
+    let busy = state.source.as_ref().is_some_and(|a| a.run.is_some());
+    egui::ScrollArea::vertical()
+        .auto_shrink([false, false])
+        .show(ui, |ui| {
+            for group in step_groups(&protocol.steps, &protocol.heights_m) {
+                let captured = group
+                    .steps
+                    .iter()
+                    .filter(|&&i| StepDisplay::of(active, i) != StepDisplay::Pending)
+                    .count();
+                let title = format!("{} ({captured}/{})", group.title, group.steps.len());
+                let open = group.steps.contains(&active.current_step);
+                egui::CollapsingHeader::new(title)
+                    .id_salt(&group.title)
+                    .open(open.then_some(true))
+                    .default_open(open)
+                    .show(ui, |ui| {
+                        for &i in &group.steps {
+                            let display = StepDisplay::of(active, i);
+                            let (icon, color) = display.icon();
+                            ui.horizontal(|ui| {
+                                ui.label(RichText::new(icon).color(color));
+                                let selected = i == active.current_step;
+                                let text = format!("{:>3}  {}", i + 1, protocol.steps[i].label);
+                                let r = ui
+                                    .add_enabled(
+                                        !busy,
+                                        egui::Button::selectable(
+                                            selected,
+                                            RichText::new(text).monospace(),
+                                        ),
+                                    )
+                                    .on_hover_text(step_tooltip(active, i, display));
+                                if selected && state.scroll_to_current {
+                                    r.scroll_to_me(Some(egui::Align::Center));
+                                }
+                                if r.clicked() {
+                                    commands.push(Command::GotoStep(i));
+                                }
+                            });
+                        }
+                    });
+            }
+        });
+}
+
+fn step_tooltip(active: &ActiveSession, step: usize, display: StepDisplay) -> String {
+    let mut text = format!("Step {} is {}", step + 1, display.name());
+    if let Some(flags) = active.flags.get(step) {
+        for f in flags {
+            text.push_str(&format!("\n▲ {}", f.message()));
+        }
+    }
+    text
+}
+
+/// Steps grouped for the list: baselines, then one group per height, then others.
+pub struct StepGroup {
+    pub title: String,
+    pub steps: Vec<usize>,
+}
+
+pub fn step_groups(steps: &[Step], heights_m: &[f64]) -> Vec<StepGroup> {
+    let mut baselines = Vec::new();
+    let mut by_height: Vec<Vec<usize>> = vec![Vec::new(); heights_m.len()];
+    let mut others = Vec::new();
+    let mut tests = Vec::new();
+    for (i, s) in steps.iter().enumerate() {
+        match (s.kind, s.height_index) {
+            (StepKind::Baseline, _) => baselines.push(i),
+            (_, Some(h)) if h < by_height.len() => by_height[h].push(i),
+            (StepKind::Test, _) => tests.push(i),
+            _ => others.push(i),
+        }
+    }
+    let mut groups = Vec::new();
+    if !baselines.is_empty() {
+        groups.push(StepGroup {
+            title: "Baseline".into(),
+            steps: baselines,
+        });
+    }
+    for (h, steps) in by_height.into_iter().enumerate() {
+        if !steps.is_empty() {
+            groups.push(StepGroup {
+                title: format!("Height {} — y = {:.0} mm", h + 1, heights_m[h] * MM_PER_M),
+                steps,
+            });
+        }
+    }
+    for (title, steps) in [("Other poses", others), ("Test poses", tests)] {
+        if !steps.is_empty() {
+            groups.push(StepGroup {
+                title: title.into(),
+                steps,
+            });
+        }
+    }
+    groups
+}
+
+fn direction_name(d: &nalgebra::Vector3<f64>) -> String {
+    for (v, name) in [
+        (nalgebra::Vector3::x(), "+x"),
+        (nalgebra::Vector3::y(), "+y (up)"),
+        (nalgebra::Vector3::z(), "+z"),
+        (-nalgebra::Vector3::x(), "−x"),
+        (-nalgebra::Vector3::y(), "−y (down)"),
+        (-nalgebra::Vector3::z(), "−z"),
+    ] {
+        if (d - v).norm() < 1e-6 {
+            return name.to_string();
+        }
+    }
+    format!("({:.2}, {:.2}, {:.2})", d.x, d.y, d.z)
+}
+
+fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands: &mut Commands) {
+    let protocol = &active.session.protocol;
+    let i = active
+        .current_step
+        .min(protocol.steps.len().saturating_sub(1));
+    let Some(step) = protocol.steps.get(i) else {
+        ui.label("This protocol has no steps.");
+        return;
+    };
+    let display = StepDisplay::of(active, i);
+
+    ui.horizontal(|ui| {
+        ui.label(
+            RichText::new(format!("Step {} of {}", i + 1, protocol.steps.len()))
+                .size(16.0)
+                .color(colors::MUTED),
+        );
+        let (icon, color) = display.icon();
+        ui.label(
+            RichText::new(format!("{icon} {}", display.name()))
+                .size(16.0)
+                .color(color),
+        );
+    });
+    let headline = match (&step.pose, step.kind) {
+        (None, _) => "Remove the magnet — baseline".to_string(),
+        (Some(p), kind) => format!(
+            "{}x {:+.0}  z {:+.0}  at height {:.0} mm, pointing {}",
+            if kind == StepKind::Test {
+                "Test pose: "
+            } else {
+                ""
+            },
+            p.position_m.x * MM_PER_M,
+            p.position_m.z * MM_PER_M,
+            p.position_m.y * MM_PER_M,
+            direction_name(&p.direction)
+        ),
+    };
+    ui.label(RichText::new(headline).size(26.0).strong());
+    ui.label(RichText::new(&step.label).color(colors::MUTED));
+    if let Some(flags) = active.flags.get(i) {
+        for f in flags {
+            ui.label(
+                RichText::new(format!(
+                    "▲ {} — redo this step (R) if it was not intended.",
+                    f.message()
+                ))
+                .color(colors::WARN),
+            );
+        }
+    }
+    ui.add_space(6.0);
+
+    capture_controls(ui, active, state, step, i, commands);
+    ui.add_space(8.0);
+
+    // Top view of this height's points and side view of the heights.
+    let same_height: Vec<[f64; 2]> = protocol
+        .steps
+        .iter()
+        .filter(|s| s.height_index.is_some() && s.height_index == step.height_index)
+        .filter_map(|s| s.pose.as_ref())
+        .map(|p| Projection::Top.project(&p.position_m))
+        .collect();
+    let rig = &active.session.rig;
+    let available = ui.available_width();
+    let view_height = 320.0f32.min(available * 0.45);
+    ui.columns(2, |cols| {
+        cols[0].label(RichText::new("Top view (from above)").strong());
+        geometry::rig_view(
+            &mut cols[0],
+            "protocol-top",
+            rig,
+            Projection::Top,
+            view_height,
+            |plot| {
+                plot.points(
+                    Points::new("platform holes", PlotPoints::new(same_height))
+                        .shape(MarkerShape::Circle)
+                        .filled(false)
+                        .radius(4.0)
+                        .color(colors::MUTED),
+                );
+                if let Some(p) = &step.pose {
+                    let at = Projection::Top.project(&p.position_m);
+                    plot.points(
+                        Points::new("magnet", PlotPoints::new(vec![at]))
+                            .radius(7.0)
+                            .color(colors::ACCENT),
+                    );
+                    geometry::direction_marker(
+                        plot,
+                        "direction",
+                        Projection::Top,
+                        at,
+                        &p.direction,
+                        40.0,
+                        colors::ACCENT,
+                    );
+                }
+            },
+        );
+        cols[1].label(RichText::new("Side view (height)").strong());
+        geometry::rig_view(
+            &mut cols[1],
+            "protocol-side",
+            rig,
+            Projection::Side,
+            view_height,
+            |plot| {
+                for (h, y) in protocol.heights_m.iter().enumerate() {
+                    let current = step.height_index == Some(h);
+                    plot.hline(
+                        egui_plot::HLine::new(format!("height {}", h + 1), y * MM_PER_M)
+                            .color(if current {
+                                colors::ACCENT
+                            } else {
+                                colors::MUTED.gamma_multiply(0.5)
+                            })
+                            .width(if current { 2.0 } else { 1.0 }),
+                    );
+                }
+                if let Some(p) = &step.pose {
+                    let at = Projection::Side.project(&p.position_m);
+                    plot.points(
+                        Points::new("magnet", PlotPoints::new(vec![at]))
+                            .radius(7.0)
+                            .color(colors::ACCENT),
+                    );
+                    geometry::direction_marker(
+                        plot,
+                        "direction",
+                        Projection::Side,
+                        at,
+                        &p.direction,
+                        40.0,
+                        colors::ACCENT,
+                    );
+                }
+            },
+        );
+    });
+}
+
+fn capture_controls(
+    ui: &mut Ui,
+    active: &ActiveSession,
+    state: &AppState,
+    step: &Step,
+    i: usize,
+    commands: &mut Commands,
+) {
+    let connected = state.source.is_some();
+    let busy = state.source.as_ref().is_some_and(|a| a.run.is_some());
+    ui.horizontal(|ui| {
+        let label = if matches!(active.step_states.get(i), Some(StepState::Captured { .. })) {
+            "Capture again"
+        } else {
+            "Capture"
+        };
+        let capture = ui
+            .add_enabled(
+                connected && !busy,
+                egui::Button::new(RichText::new(label).size(20.0).strong()).min_size(egui::vec2(180.0, 44.0)),
+            )
+            .on_hover_text(format!("Average {} frames at this step and save them at once (Space)", step.frames))
+            .on_disabled_hover_text(if connected {
+                "A capture is running"
+            } else {
+                "Connect a frame source first (Start screen or Live)"
+            });
+        if capture.clicked() {
+            commands.push(Command::StartCapture);
+        }
+        if busy
+            && ui
+                .add(egui::Button::new("Cancel").min_size(egui::vec2(80.0, 44.0)))
+                .on_hover_text("Stop averaging; nothing is saved (Esc)")
+                .clicked()
+        {
+            commands.push(Command::CancelCapture);
+        }
+        ui.add_space(12.0);
+        ui.vertical(|ui| {
+            ui.horizontal(|ui| {
+                if ui
+                    .add_enabled(!busy && i > 0, egui::Button::new("◀ Back"))
+                    .on_hover_text("Previous step (← or B)")
+                    .clicked()
+                {
+                    commands.push(Command::PreviousStep);
+                }
+                if ui
+                    .add_enabled(!busy, egui::Button::new("Skip ▶"))
+                    .on_hover_text("Leave this step out and go to the next (→ or N)")
+                    .clicked()
+                {
+                    commands.push(Command::SkipStep);
+                }
+                if ui
+                    .add_enabled(
+                        !busy && connected && StepDisplay::of(active, i) != StepDisplay::Pending,
+                        egui::Button::new("↺ Redo"),
+                    )
+                    .on_hover_text("Capture this step again; the new capture replaces the old one (R)")
+                    .clicked()
+                {
+                    commands.push(Command::StartCapture);
+                }
+            });
+            let mut auto = state.persisted.settings.auto_capture;
+            if ui
+                .checkbox(&mut auto, "Auto-capture when stable")
+                .on_hover_text("Start the capture by itself once the signal has changed and then held still (A)")
+                .changed()
+            {
+                commands.push(Command::SetAutoCapture(auto));
+            }
+        });
+    });
+    match state.capture_progress() {
+        Some(progress) => {
+            let text = if progress.settling {
+                "waiting for the signal to settle…".to_string()
+            } else {
+                format!(
+                    "averaging {} / {} frames",
+                    progress.frames_done, progress.frames_needed
+                )
+            };
+            ui.add(
+                egui::ProgressBar::new(progress.fraction())
+                    .text(text)
+                    .desired_width(480.0),
+            );
+        }
+        None => {
+            let (color, text) = match (state.stability(), connected) {
+                (_, false) => (colors::MUTED, "No frame source connected".to_string()),
+                (Some(s), true) if s.stable => (
+                    colors::OK,
+                    format!("Signal stable (spread {:.1} counts)", s.spread_counts),
+                ),
+                (Some(s), true) => (
+                    colors::WARN,
+                    format!("Signal moving (spread {:.1} counts)", s.spread_counts),
+                ),
+                (None, true) => (colors::MUTED, "Waiting for frames".to_string()),
+            };
+            widgets::status_chip(ui, color, text);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::protocol::Protocol;
+
+    #[test]
+    fn paper_protocol_groups_by_height() {
+        let p = Protocol::default_protocol();
+        let groups = step_groups(&p.steps, &p.heights_m);
+        let sizes: Vec<usize> = groups.iter().map(|g| g.steps.len()).collect();
+        let baselines = p
+            .steps
+            .iter()
+            .filter(|s| s.kind == StepKind::Baseline)
+            .count();
+        assert_eq!(sizes[0], baselines);
+        assert_eq!(&sizes[1..4], &[33, 33, 33]);
+        assert_eq!(sizes.iter().sum::<usize>(), p.steps.len());
+        assert!(groups[1].title.contains("100 mm"), "{}", groups[1].title);
+    }
+}

@@ -1,0 +1,363 @@
+//! Start screen: new session, open/resume, recent sessions, frame source.
+
+use egui::{RichText, Ui};
+
+use crate::gui::command::{Command, Commands};
+use crate::gui::dialog::{DialogPurpose, DialogRequest};
+use crate::gui::state::{AppState, NewSessionForm, SourceChoice};
+use crate::gui::widgets::{self, colors};
+
+/// Baud rates offered in the picker; any other can be typed.
+pub const COMMON_BAUDS: [u32; 5] = [115_200, 230_400, 460_800, 921_600, 1_000_000];
+
+pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    egui::ScrollArea::vertical()
+        .auto_shrink([false, false])
+        .show(ui, |ui| {
+            ui.columns(2, |columns| {
+                new_session_column(&mut columns[0], state, commands);
+                open_column(&mut columns[1], state, commands);
+            });
+        });
+}
+
+fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    widgets::section_heading(ui, "New session");
+    let mut form = state.persisted.new_session.clone();
+    let mut changed = false;
+    egui::Grid::new("new-session-grid")
+        .num_columns(2)
+        .spacing([12.0, 8.0])
+        .show(ui, |ui| {
+            changed |= widgets::labelled_text(
+                ui,
+                "Session name",
+                &mut form.name,
+                "session-2026-01-01",
+                "Names the session folder inside the sessions folder",
+            );
+            ui.end_row();
+            changed |= widgets::labelled_text(
+                ui,
+                "Operator",
+                &mut form.operator,
+                "your name",
+                "Recorded in session.toml and in the bundle",
+            );
+            ui.end_row();
+            ui.label("Rig");
+            ui.horizontal(|ui| {
+                let text = if form.rig_path.is_empty() {
+                    "built-in wearable-32".to_string()
+                } else {
+                    form.rig_path.clone()
+                };
+                ui.label(RichText::new(text).monospace());
+                if ui
+                    .button("Choose…")
+                    .on_hover_text("Pick a rig TOML (nominal sensor positions and axes)")
+                    .clicked()
+                {
+                    commands.push(Command::OpenDialog(DialogRequest {
+                        purpose: DialogPurpose::RigFile,
+                        directory: Some("assets/rigs".into()),
+                        file_name: None,
+                    }));
+                }
+                if !form.rig_path.is_empty()
+                    && ui
+                        .button("Built-in")
+                        .on_hover_text("Use the compiled-in wearable-32 rig")
+                        .clicked()
+                {
+                    form.rig_path.clear();
+                    changed = true;
+                }
+            });
+            ui.end_row();
+            ui.label("Protocol");
+            ui.horizontal(|ui| {
+                let text = if form.protocol_path.is_empty() {
+                    "built-in paper protocol (baseline + 99 poses)".to_string()
+                } else {
+                    form.protocol_path.clone()
+                };
+                ui.label(RichText::new(text).monospace());
+                if ui
+                    .button("Choose…")
+                    .on_hover_text("Pick a protocol TOML (heights, points, directions)")
+                    .clicked()
+                {
+                    commands.push(Command::OpenDialog(DialogRequest {
+                        purpose: DialogPurpose::ProtocolFile,
+                        directory: Some("assets/protocols".into()),
+                        file_name: None,
+                    }));
+                }
+                if !form.protocol_path.is_empty()
+                    && ui
+                        .button("Built-in")
+                        .on_hover_text("Use the compiled-in paper protocol")
+                        .clicked()
+                {
+                    form.protocol_path.clear();
+                    changed = true;
+                }
+            });
+            ui.end_row();
+            changed |= widgets::labelled_multiline(
+                ui,
+                "Notes",
+                &mut form.notes,
+                "room, rig serial number, anything unusual",
+                "Free text stored with the session",
+            );
+            ui.end_row();
+        });
+
+    ui.add_space(8.0);
+    widgets::section_heading(ui, "Frame source");
+    changed |= source_picker(ui, state, &mut form, commands);
+
+    ui.add_space(12.0);
+    let folder = state
+        .persisted
+        .settings
+        .sessions_dir
+        .join(crate::gui::state::folder_name_for(&form.name));
+    ui.horizontal(|ui| {
+        ui.label("Folder:");
+        ui.label(RichText::new(folder.display().to_string()).monospace());
+        if ui
+            .small_button("Change…")
+            .on_hover_text("Choose the folder new sessions are created in")
+            .clicked()
+        {
+            commands.push(Command::OpenDialog(DialogRequest {
+                purpose: DialogPurpose::SessionsDir,
+                directory: Some(state.persisted.settings.sessions_dir.clone()),
+                file_name: None,
+            }));
+        }
+    });
+    let create_enabled = !form.name.trim().is_empty();
+    let create = ui
+        .add_enabled(
+            create_enabled,
+            egui::Button::new(RichText::new("Create session").size(16.0))
+                .min_size(egui::vec2(160.0, 32.0)),
+        )
+        .on_hover_text(
+            "Create the session folder, connect the source and go to the guided protocol (Ctrl+N)",
+        )
+        .on_disabled_hover_text("Give the session a name first");
+    if create.clicked() {
+        commands.push(Command::CreateSession(form.clone()));
+    }
+    if changed {
+        commands.push(Command::UpdateNewSessionForm(form));
+    }
+}
+
+/// Radio buttons for the source kind plus the kind's own settings; returns whether it changed.
+fn source_picker(
+    ui: &mut Ui,
+    state: &AppState,
+    form: &mut NewSessionForm,
+    commands: &mut Commands,
+) -> bool {
+    let mut changed = false;
+    let current = form.source.kind_name();
+    ui.horizontal(|ui| {
+        for (name, default) in [
+            ("Simulator", SourceChoice::default()),
+            (
+                "Serial port",
+                SourceChoice::Serial {
+                    port: state
+                        .ports
+                        .first()
+                        .cloned()
+                        .unwrap_or_else(|| "/dev/ttyUSB0".into()),
+                    baud: 921_600,
+                },
+            ),
+            (
+                "Replay",
+                SourceChoice::Replay {
+                    path: std::path::PathBuf::new(),
+                },
+            ),
+        ] {
+            let tip = match name {
+                "Simulator" => "The built-in virtual rig: no hardware needed",
+                "Serial port" => "The array's USB/UART link (wire protocol v1)",
+                _ => "Play back a recorded byte stream",
+            };
+            if ui.radio(current == name, name).on_hover_text(tip).clicked() && current != name {
+                form.source = default;
+                changed = true;
+                if name == "Serial port" {
+                    commands.push(Command::RefreshPorts);
+                }
+            }
+        }
+    });
+    egui::Grid::new("source-grid")
+        .num_columns(2)
+        .spacing([12.0, 8.0])
+        .show(ui, |ui| match &mut form.source {
+            SourceChoice::Simulator { seed, rate_hz } => {
+                let l = ui.label("Seed");
+                changed |= ui
+                    .add(egui::DragValue::new(seed).range(0..=u32::MAX as u64))
+                    .labelled_by(l.id)
+                    .on_hover_text("Seeds the virtual rig's perturbations and noise")
+                    .changed();
+                ui.end_row();
+                let l = ui.label("Frame rate");
+                changed |= ui
+                    .add(
+                        egui::DragValue::new(rate_hz)
+                            .range(1.0..=1000.0)
+                            .suffix(" frames/s"),
+                    )
+                    .labelled_by(l.id)
+                    .on_hover_text("The firmware sends 100 frames/s")
+                    .changed();
+                ui.end_row();
+            }
+            SourceChoice::Serial { port, baud } => {
+                ui.label("Port");
+                ui.horizontal(|ui| {
+                    egui::ComboBox::from_id_salt("port-picker")
+                        .selected_text(if state.ports.is_empty() {
+                            "no ports found".to_string()
+                        } else {
+                            "detected ports".to_string()
+                        })
+                        .show_ui(ui, |ui| {
+                            for p in &state.ports {
+                                if ui.selectable_label(p == port, p).clicked() {
+                                    *port = p.clone();
+                                    changed = true;
+                                }
+                            }
+                        })
+                        .response
+                        .on_hover_text("Serial ports found on this computer");
+                    if ui
+                        .button("↻")
+                        .on_hover_text("Look for serial ports again")
+                        .clicked()
+                    {
+                        commands.push(Command::RefreshPorts);
+                    }
+                });
+                ui.end_row();
+                changed |= widgets::labelled_text(
+                    ui,
+                    "Port path",
+                    port,
+                    "/dev/ttyUSB0 or COM3",
+                    "Type any device path if it is not in the list",
+                );
+                ui.end_row();
+                let l = ui.label("Baud");
+                ui.horizontal(|ui| {
+                    changed |= ui
+                        .add(egui::DragValue::new(baud).range(1200..=4_000_000))
+                        .labelled_by(l.id)
+                        .on_hover_text("Default link: 921600 baud 8N1")
+                        .changed();
+                    for b in COMMON_BAUDS {
+                        if ui.selectable_label(*baud == b, b.to_string()).clicked() {
+                            *baud = b;
+                            changed = true;
+                        }
+                    }
+                });
+                ui.end_row();
+            }
+            SourceChoice::Replay { path } => {
+                ui.label("Recording");
+                ui.horizontal(|ui| {
+                    let text = if path.as_os_str().is_empty() {
+                        "none chosen".to_string()
+                    } else {
+                        path.display().to_string()
+                    };
+                    ui.label(RichText::new(text).monospace());
+                    if ui
+                        .button("Choose…")
+                        .on_hover_text("Pick a recording of the serial byte stream")
+                        .clicked()
+                    {
+                        commands.push(Command::OpenDialog(DialogRequest {
+                            purpose: DialogPurpose::ReplayFile,
+                            directory: None,
+                            file_name: None,
+                        }));
+                    }
+                });
+                ui.end_row();
+            }
+        });
+    changed
+}
+
+fn open_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    widgets::section_heading(ui, "Open or resume");
+    if ui
+        .add(egui::Button::new("Open session folder…").min_size(egui::vec2(160.0, 28.0)))
+        .on_hover_text("Open any session folder (one with a session.toml); resumes at the first missing step (Ctrl+O)")
+        .clicked()
+    {
+        commands.push(Command::OpenDialog(DialogRequest {
+            purpose: DialogPurpose::OpenSession,
+            directory: Some(state.persisted.settings.sessions_dir.clone()),
+            file_name: None,
+        }));
+    }
+    ui.add_space(8.0);
+    ui.label(RichText::new("Recent sessions").strong());
+    if state.persisted.recent_sessions.is_empty() {
+        ui.label(RichText::new("None yet.").color(colors::MUTED));
+    }
+    egui::Grid::new("recent-grid")
+        .num_columns(3)
+        .striped(true)
+        .spacing([12.0, 6.0])
+        .show(ui, |ui| {
+            for dir in &state.persisted.recent_sessions {
+                let exists = dir.join("session.toml").is_file();
+                let name = dir
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_else(|| dir.display().to_string());
+                let text = RichText::new(&name).monospace();
+                ui.label(if exists {
+                    text
+                } else {
+                    text.color(colors::MUTED)
+                })
+                .on_hover_text(dir.display().to_string());
+                if ui
+                    .add_enabled(exists, egui::Button::new(format!("Open {name}")))
+                    .on_hover_text("Open this session and resume at its first missing step")
+                    .on_disabled_hover_text("The folder or its session.toml is gone")
+                    .clicked()
+                {
+                    commands.push(Command::OpenSession(dir.clone()));
+                }
+                if ui
+                    .small_button("×")
+                    .on_hover_text("Remove from this list (the folder is kept)")
+                    .clicked()
+                {
+                    commands.push(Command::ForgetRecent(dir.clone()));
+                }
+                ui.end_row();
+            }
+        });
+}

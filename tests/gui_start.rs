@@ -1,0 +1,86 @@
+//! Start screen: fill in a new session and create it; reopen it from the recent list.
+
+mod gui_support;
+
+use std::time::Duration;
+
+use egui_kittest::kittest::Queryable;
+use gui_support::{harness, persisted_in, step_until, use_test_source};
+use magcal::gui::state::View;
+
+#[test]
+fn create_a_session_from_the_start_screen_and_reopen_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(persisted_in(dir.path()));
+    use_test_source(h.state_mut());
+    h.run_steps(2);
+    assert_eq!(h.state().state.view, View::Start);
+
+    let name = h.get_by_label("Session name");
+    name.focus();
+    name.type_text("-bench");
+    h.run_steps(2);
+    let operator = h.get_by_label("Operator");
+    operator.focus();
+    operator.type_text("Ada");
+    h.run_steps(2);
+    h.get_by_label("Create session").click();
+    h.run_steps(3);
+
+    let wb = h.state();
+    assert_eq!(
+        wb.state.view,
+        View::Protocol,
+        "log: {:?}",
+        wb.state.messages.log
+    );
+    let active = wb.state.session.as_ref().expect("a session is open");
+    assert!(
+        active.session.meta.name.contains("-bench"),
+        "{}",
+        active.session.meta.name
+    );
+    assert_eq!(active.session.meta.operator, "Ada");
+    assert!(active.session.dir().join("session.toml").is_file());
+    assert_eq!(active.current_step, 0);
+    assert_eq!(wb.state.persisted.recent_sessions.len(), 1);
+    assert!(wb.state.source.is_some(), "the simulator is connected");
+
+    // Frames flow into the live view.
+    assert!(step_until(&mut h, Duration::from_secs(5), |wb| wb
+        .state
+        .source
+        .as_ref()
+        .is_some_and(|a| a.live.frames_received > 10)));
+
+    // Back to Start: the new session is in the recent list and opens again.
+    let session_dir = h.state().state.persisted.recent_sessions[0].clone();
+    h.get_by_label("Start").click();
+    h.run_steps(2);
+    h.get_by_label("Recent sessions").hover();
+    h.run_steps(2);
+    let folder = session_dir
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .into_owned();
+    let open_label = format!("Open {folder}");
+    let open = h.get_by_label(&open_label);
+    eprintln!("open button at {:?}", open.rect());
+    open.click();
+    h.run_steps(3);
+    assert_eq!(
+        h.state().state.view,
+        View::Protocol,
+        "{:?}",
+        h.state().state.messages.log
+    );
+    assert_eq!(
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .map(|a| a.session.dir().to_path_buf()),
+        Some(session_dir)
+    );
+}
