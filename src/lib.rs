@@ -8,6 +8,7 @@ pub mod calibration;
 pub mod captures;
 pub mod cli;
 pub mod evaluation;
+pub mod gui;
 pub mod health;
 pub mod localization;
 pub mod model;
