@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod evaluate;
 pub mod fit;
 pub mod health;
 pub mod input;
@@ -21,6 +22,7 @@ pub enum Command {
     Simulate(simulate::Args),
     Fit(fit::Args),
     Locate(locate::Args),
+    Evaluate(evaluate::Args),
     Health(health::Args),
 }
 
@@ -33,6 +35,7 @@ pub fn main() -> std::process::ExitCode {
             Command::Simulate(args) => simulate::run(args),
             Command::Fit(args) => fit::run(args),
             Command::Locate(args) => locate::run(args),
+            Command::Evaluate(args) => evaluate::run(args),
             Command::Health(args) => health::run(args),
         },
     };

@@ -1,5 +1,6 @@
-//! Every malformed input makes the CLI exit non-zero with a message that names the file and
-//! the row or field, and never panics.
+//! The command line end to end: simulate → fit → locate → evaluate on a small session, and every
+//! malformed input makes it exit non-zero with a message that names the file and the row or
+//! field, never a panic.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -210,4 +211,67 @@ fn bad_method_and_arguments_are_explained() {
         "/tmp/never.toml",
     ]);
     assert!(!ok && err.contains("magic"), "{err}");
+}
+
+#[test]
+fn evaluate_prints_the_held_out_table_cross_validation_and_bound() {
+    let (_, session, bundle) = fixture();
+    let (ok, out, err) = magcal(&[
+        "evaluate",
+        "--bundle",
+        bundle.to_str().unwrap(),
+        session.to_str().unwrap(),
+        "--map-spacing-m",
+        "0.06",
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("3 held-out test poses"), "{out}");
+    assert!(out.contains("position after"), "{out}");
+    assert!(out.contains("cross-validation"), "{out}");
+    assert!(out.contains("Cramér–Rao"), "{out}");
+}
+
+#[test]
+fn locate_writes_one_row_per_non_baseline_row_in_order() {
+    let (tmp, session, bundle) = fixture();
+    let out = tmp.path().join("fixes.csv");
+    let captures = session.join("captures.csv");
+    let (ok, _, err) = magcal(&[
+        "locate",
+        "--bundle",
+        bundle.to_str().unwrap(),
+        "--frames",
+        captures.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let text = std::fs::read_to_string(&out).unwrap();
+    let mut lines = text.lines();
+    assert!(
+        lines
+            .next()
+            .unwrap()
+            .starts_with("x_m,y_m,z_m,hx,hy,hz,residual_rms_counts,converged")
+    );
+    let fixes: Vec<Vec<String>> = lines
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    let input = std::fs::read_to_string(&captures).unwrap();
+    let poses: Vec<Vec<String>> = input
+        .lines()
+        .skip(1)
+        .filter(|l| !l.starts_with("baseline"))
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    assert_eq!(fixes.len(), poses.len());
+    // Every fix lands within a few millimetres of its row's nominal pose, in order.
+    for (fix, pose) in fixes.iter().zip(&poses) {
+        for k in 0..3 {
+            let a: f64 = fix[k].parse().unwrap();
+            let b: f64 = pose[1 + k].parse().unwrap();
+            assert!((a - b).abs() < 0.005, "{a} vs {b}");
+        }
+        assert_eq!(fix[7], "true");
+    }
 }

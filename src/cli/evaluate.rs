@@ -1,0 +1,75 @@
+//! `magcal evaluate`: the paper's before/after table, cross-validation and the Cramér–Rao map.
+
+use std::ops::ControlFlow;
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use crate::bundle::CalibrationBundle;
+use crate::calibration::{FitOptions, Method};
+use crate::cli::input;
+use crate::evaluation::{self, EvaluateOptions};
+use crate::model::ArrayModel;
+
+/// Localization error before (nominal rig) and after (bundle) calibration.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The calibration bundle to evaluate.
+    #[arg(long)]
+    pub bundle: PathBuf,
+    /// A session folder or a captures CSV; `test` rows are used when present.
+    pub input: PathBuf,
+    /// Rig file for a CSV input (default: the built-in wearable-32; a session uses its own).
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    /// Skip the leave-one-height-out cross-validation (it refits once per height).
+    #[arg(long)]
+    pub no_cross_validation: bool,
+    /// Skip the Cramér–Rao map of the working volume.
+    #[arg(long)]
+    pub no_cramer_rao: bool,
+    /// Grid spacing of the Cramér–Rao map, metres.
+    #[arg(long, default_value_t = 0.03)]
+    pub map_spacing_m: f64,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let input = input::load(&args.input, args.rig.as_deref())?;
+    let bundle = CalibrationBundle::load(&args.bundle)?;
+    bundle.check_rig(&input.rig, &args.bundle.display().to_string())?;
+    let before = ArrayModel::nominal(&input.rig);
+    let after = bundle.to_array_model();
+    let options = EvaluateOptions::default();
+    let evaluation = evaluation::evaluate(&before, &after, &input.captures, &options)
+        .with_context(|| format!("evaluating {}", input.description))?;
+    println!("{}", input.description);
+    println!(
+        "bundle {} (method {})\n",
+        args.bundle.display(),
+        bundle.method
+    );
+    print!("{}", evaluation::format_table(&evaluation));
+
+    if !args.no_cross_validation {
+        // Refit with the bundle's own method so the folds measure what the bundle did.
+        let method = Method::parse(&bundle.method).unwrap_or_default();
+        let fit = FitOptions::with_method(method);
+        match evaluation::cross_validate_by_height(
+            &input.rig,
+            &input.captures,
+            &fit,
+            &options,
+            &mut |_| ControlFlow::Continue(()),
+        ) {
+            Ok(cv) => print!("\n{}", evaluation::format_cross_validation(&cv)),
+            Err(e) => println!("\ncross-validation skipped: {e}"),
+        }
+    }
+    if !args.no_cramer_rao {
+        let noise = evaluation::measured_noise_counts(&input.captures).unwrap_or(1.5);
+        let map = evaluation::cramer_rao_map(&after, None, args.map_spacing_m, 0.02, noise)
+            .context("computing the Cramér–Rao map")?;
+        print!("\n{}", evaluation::format_cramer_rao(&map));
+    }
+    Ok(())
+}
