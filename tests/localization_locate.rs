@@ -364,27 +364,34 @@ fn fisher_sigma_matches_monte_carlo_scatter() {
         let angle_scatter = (angle2 / n as f64).sqrt();
         reported /= n as f64;
         reported_direction /= n as f64;
+        println!(
+            "scatter/CRB {:?}, reported/CRB {:?}, direction scatter/CRB {:.3}, reported/CRB {:.3}",
+            scatter.component_div(&crb_position).as_slice(),
+            reported.component_div(&crb_position).as_slice(),
+            angle_scatter / crb_direction,
+            reported_direction / crb_direction
+        );
         for k in 0..3 {
             let ratio = scatter[k] / crb_position[k];
             assert!(
-                (ratio - 1.0).abs() < 0.3,
+                (ratio - 1.0).abs() < 0.15,
                 "axis {k}: scatter {} vs CRB {}",
                 scatter[k],
                 crb_position[k]
             );
             let ratio = reported[k] / crb_position[k];
             assert!(
-                (ratio - 1.0).abs() < 0.3,
+                (ratio - 1.0).abs() < 0.15,
                 "axis {k}: reported {} vs CRB {}",
                 reported[k],
                 crb_position[k]
             );
         }
         assert!(
-            (angle_scatter / crb_direction - 1.0).abs() < 0.3,
+            (angle_scatter / crb_direction - 1.0).abs() < 0.15,
             "{angle_scatter} vs {crb_direction}"
         );
-        assert!((reported_direction / crb_direction - 1.0).abs() < 0.3);
+        assert!((reported_direction / crb_direction - 1.0).abs() < 0.15);
     }
 }
 
