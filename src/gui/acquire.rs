@@ -4,9 +4,9 @@
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
+use crate::acquisition::capture::{PoseCapture, Stability, StabilityConfig, StabilityDetector};
 use crate::acquisition::frame::Frame;
 use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
-use crate::captures::Capture;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
 use crate::rig::Rig;
@@ -41,18 +41,14 @@ impl LiveData {
     }
 }
 
-/// Averaging one step's frames: running mean and variance per channel (Welford).
+/// One step being captured: the core's [`PoseCapture`] plus which step it belongs to and the
+/// settling time after the virtual magnet moved.
 #[derive(Debug, Clone)]
 pub struct CaptureRun {
     pub step: Option<usize>,
-    pub kind: StepKind,
-    pub pose: Option<MagnetPose>,
-    pub frames_needed: u32,
     /// Frames arriving before this instant are discarded (the magnet was just moved).
     pub settle_until: Instant,
-    count: u32,
-    mean: Vec<f64>,
-    m2: Vec<f64>,
+    pub capture: PoseCapture,
 }
 
 impl CaptureRun {
@@ -61,150 +57,26 @@ impl CaptureRun {
         kind: StepKind,
         pose: Option<MagnetPose>,
         frames_needed: u32,
+        sensor_count: usize,
         settle_until: Instant,
     ) -> Self {
         Self {
             step,
-            kind,
-            pose,
-            frames_needed: frames_needed.max(1),
             settle_until,
-            count: 0,
-            mean: Vec::new(),
-            m2: Vec::new(),
+            capture: PoseCapture::new(kind, pose, frames_needed, sensor_count),
         }
     }
 
     pub fn frames_done(&self) -> u32 {
-        self.count
+        self.capture.frames_captured()
+    }
+
+    pub fn frames_needed(&self) -> u32 {
+        self.capture.target_frames()
     }
 
     pub fn is_settling(&self, now: Instant) -> bool {
         now < self.settle_until
-    }
-
-    /// Adds a frame; returns an error when its channel count differs from the first one's.
-    pub fn add(&mut self, counts: &[u16]) -> Result<(), String> {
-        if self.count == 0 {
-            self.mean = vec![0.0; counts.len()];
-            self.m2 = vec![0.0; counts.len()];
-        } else if counts.len() != self.mean.len() {
-            return Err(format!(
-                "frame with {} channels during a capture of {}",
-                counts.len(),
-                self.mean.len()
-            ));
-        }
-        self.count += 1;
-        let n = self.count as f64;
-        for (i, &c) in counts.iter().enumerate() {
-            let x = c as f64;
-            let delta = x - self.mean[i];
-            self.mean[i] += delta / n;
-            self.m2[i] += delta * (x - self.mean[i]);
-        }
-        Ok(())
-    }
-
-    pub fn is_complete(&self) -> bool {
-        self.count >= self.frames_needed
-    }
-
-    /// The capture so far (sample standard deviation per channel).
-    pub fn to_capture(&self) -> Capture {
-        let std = self
-            .m2
-            .iter()
-            .map(|m2| {
-                if self.count > 1 {
-                    (m2 / (self.count as f64 - 1.0)).max(0.0).sqrt()
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        Capture {
-            kind: self.kind,
-            pose: self.pose,
-            n_frames: self.count,
-            mean_counts: self.mean.clone(),
-            std_counts: Some(std),
-        }
-    }
-}
-
-/// Whether the signal holds still: over a short window, the largest per-channel range.
-#[derive(Debug, Clone)]
-pub struct StabilityTracker {
-    window: VecDeque<Vec<u16>>,
-    window_frames: usize,
-    /// Largest per-channel max−min (counts) over the window still called stable.
-    threshold_counts: f64,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Stability {
-    pub stable: bool,
-    /// Largest per-channel range over the window, counts.
-    pub spread_counts: f64,
-}
-
-impl StabilityTracker {
-    pub fn new(window_frames: usize, threshold_counts: f64) -> Self {
-        Self {
-            window: VecDeque::new(),
-            window_frames: window_frames.max(2),
-            threshold_counts,
-        }
-    }
-
-    pub fn reset(&mut self) {
-        self.window.clear();
-    }
-
-    pub fn push(&mut self, counts: &[u16]) {
-        if self.window.front().is_some_and(|f| f.len() != counts.len()) {
-            self.window.clear();
-        }
-        self.window.push_back(counts.to_vec());
-        while self.window.len() > self.window_frames {
-            self.window.pop_front();
-        }
-    }
-
-    /// `None` until the window is full.
-    pub fn stability(&self) -> Option<Stability> {
-        if self.window.len() < self.window_frames {
-            return None;
-        }
-        let channels = self.window.front().map_or(0, Vec::len);
-        let mut spread = 0.0f64;
-        for c in 0..channels {
-            let (lo, hi) = self
-                .window
-                .iter()
-                .fold((u16::MAX, u16::MIN), |(lo, hi), f| {
-                    (lo.min(f[c]), hi.max(f[c]))
-                });
-            spread = spread.max(f64::from(hi) - f64::from(lo));
-        }
-        Some(Stability {
-            stable: spread <= self.threshold_counts,
-            spread_counts: spread,
-        })
-    }
-
-    /// Mean of the window per channel, for comparing against the last capture.
-    pub fn mean(&self) -> Option<Vec<f64>> {
-        let n = self.window.len();
-        let first = self.window.front()?;
-        let mut mean = vec![0.0; first.len()];
-        for f in &self.window {
-            for (m, &c) in mean.iter_mut().zip(f) {
-                *m += f64::from(c) / n as f64;
-            }
-        }
-        Some(mean)
     }
 }
 
@@ -222,7 +94,7 @@ pub struct Acquisition {
     pub status: SourceStatus,
     pub live: LiveData,
     pub run: Option<CaptureRun>,
-    pub stability: StabilityTracker,
+    pub stability: StabilityDetector,
     connected_at: Instant,
     /// Counts per tesla per channel (nominal) and zero-field counts, for the µT display.
     counts_per_ut: f64,
@@ -242,9 +114,7 @@ impl Acquisition {
             status,
             live: LiveData::default(),
             run: None,
-            // 0.3 s at 100 frames/s; 12 counts ≈ 0.2 µT, far above 1–2 counts of noise and far
-            // below what moving the magnet does.
-            stability: StabilityTracker::new(30, 12.0),
+            stability: StabilityDetector::new(StabilityConfig::default()),
             connected_at: Instant::now(),
             counts_per_ut: rig.adc.counts_per_tesla() * 1e-6,
             zero_field_counts: rig.adc.zero_field_counts(),
@@ -299,20 +169,20 @@ impl Acquisition {
                 })
                 .collect();
             self.live.history.push_back((t, field));
-            self.stability.push(&frame.counts);
+            self.stability.push(&frame);
             if let Some(run) = &mut self.run
                 && !run.is_settling(now)
             {
-                match run.add(&frame.counts) {
-                    Ok(()) if run.is_complete() => {
+                match run.capture.push(&frame) {
+                    Ok(true) => {
                         if let Some(done) = self.run.take() {
                             events.push(AcquireEvent::CaptureDone(done));
                         }
                     }
-                    Ok(()) => {}
+                    Ok(false) => {}
                     Err(e) => {
                         self.run = None;
-                        events.push(AcquireEvent::CaptureFailed(e));
+                        events.push(AcquireEvent::CaptureFailed(e.to_string()));
                     }
                 }
             }
@@ -347,45 +217,16 @@ impl Acquisition {
     pub fn counts_per_ut(&self) -> f64 {
         self.counts_per_ut
     }
-}
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn capture_run_mean_and_std_match_direct_formulas() {
-        let mut run = CaptureRun::new(Some(3), StepKind::Pose, None, 4, Instant::now());
-        for v in [[10u16, 100], [12, 100], [14, 100], [16, 100]] {
-            run.add(&v).unwrap();
-        }
-        assert!(run.is_complete());
-        let c = run.to_capture();
-        assert_eq!(c.n_frames, 4);
-        assert!((c.mean_counts[0] - 13.0).abs() < 1e-12);
-        let std = c.std_counts.unwrap();
-        // sample std of 10, 12, 14, 16 = sqrt(20/3)
-        assert!((std[0] - (20.0f64 / 3.0).sqrt()).abs() < 1e-12);
-        assert_eq!(std[1], 0.0);
-        assert!(run.add(&[1, 2, 3]).is_err());
+    /// Stability after the latest frame.
+    pub fn stability(&self) -> Stability {
+        self.stability.stability()
     }
 
-    #[test]
-    fn stability_needs_a_full_window_and_a_small_spread() {
-        let mut s = StabilityTracker::new(3, 5.0);
-        s.push(&[100, 200]);
-        s.push(&[101, 200]);
-        assert_eq!(s.stability(), None);
-        s.push(&[102, 201]);
-        assert_eq!(
-            s.stability(),
-            Some(Stability {
-                stable: true,
-                spread_counts: 2.0
-            })
-        );
-        s.push(&[140, 201]);
-        let st = s.stability().unwrap();
-        assert!(!st.stable && (st.spread_counts - 39.0).abs() < 1e-12);
+    /// Uses a baseline capture's per-channel spread as each channel's noise, so one noisy
+    /// channel does not keep the signal from ever counting as still.
+    pub fn set_channel_noise(&mut self, noise_counts: Vec<f64>) {
+        self.stability =
+            StabilityDetector::new(StabilityConfig::default()).with_channel_noise(noise_counts);
     }
 }

@@ -153,7 +153,13 @@ impl Workbench {
     }
 
     fn capture_done(&mut self, run: CaptureRun) {
-        let capture = run.to_capture();
+        let capture = match run.capture.finish() {
+            Ok(c) => c,
+            Err(e) => {
+                self.state.messages.error(format!("capture failed: {e}"));
+                return;
+            }
+        };
         let Some(active) = &mut self.state.session else {
             self.state
                 .messages
@@ -191,8 +197,14 @@ impl Workbench {
                     .step
                     .and_then(|i| next_pending_after(active, i))
                     .or_else(|| active.session.next_missing_step());
+                let baseline_noise = (run.capture.finish().ok())
+                    .filter(|c| c.kind == crate::protocol::StepKind::Baseline)
+                    .and_then(|c| c.std_counts);
                 if let Some(acq) = &mut self.state.source {
                     acq.baseline_counts = baseline;
+                    if let Some(noise) = baseline_noise {
+                        acq.set_channel_noise(noise);
+                    }
                 }
                 self.last_capture_mean = Some(mean);
                 self.state.auto_armed = false;
@@ -228,8 +240,7 @@ impl Workbench {
         {
             return;
         }
-        let (Some(stability), Some(mean)) = (acq.stability.stability(), acq.stability.mean())
-        else {
+        let Some(latest) = &acq.live.latest else {
             return;
         };
         if !self.state.auto_armed {
@@ -237,11 +248,11 @@ impl Workbench {
                 None => true,
                 Some(last) => last
                     .iter()
-                    .zip(&mean)
-                    .any(|(a, b)| (a - b).abs() > AUTO_ARM_CHANGE_COUNTS),
+                    .zip(&latest.counts)
+                    .any(|(a, &b)| (a - f64::from(b)).abs() > AUTO_ARM_CHANGE_COUNTS),
             };
         }
-        if self.state.auto_armed && stability.stable {
+        if self.state.auto_armed && acq.stability().still {
             self.start_capture();
         }
     }
@@ -356,6 +367,7 @@ impl Workbench {
             step.kind,
             step.pose,
             step.frames,
+            active.session.rig.sensor_count(),
             settle_until,
         ));
     }
@@ -733,10 +745,10 @@ pub fn create_session(sessions_dir: &Path, form: &NewSessionForm) -> anyhow::Res
     Ok(Session::create(&dir, meta, &rig, &protocol)?)
 }
 
-/// Serial ports on this computer; a failure is logged and gives an empty list.
-fn list_ports(messages: &mut crate::gui::state::Messages) -> Vec<String> {
-    match serialport::available_ports() {
-        Ok(ports) => ports.into_iter().map(|p| p.port_name).collect(),
+/// Serial ports on this computer (path, label); a failure is logged and gives an empty list.
+fn list_ports(messages: &mut crate::gui::state::Messages) -> Vec<(String, String)> {
+    match crate::gui::sources::list_ports() {
+        Ok(ports) => ports,
         Err(e) => {
             messages.warn(format!("cannot list serial ports: {e}"));
             Vec::new()

@@ -1,10 +1,52 @@
-//! Opens the frame source a [`SourceChoice`] names.
+//! Opens the frame source a [`SourceChoice`] names, and lists serial ports for the picker.
 
+use crate::acquisition::replay::{ReplayConfig, ReplaySource, ReplaySpeed};
+use crate::acquisition::serial::{SerialConfig, SerialSource};
 use crate::acquisition::source::FrameSource;
 use crate::gui::state::SourceChoice;
 use crate::rig::Rig;
+use crate::simulator::SimConfig;
 
+/// Opens `choice` for `rig`; errors name the port or file.
 pub fn open_source(choice: &SourceChoice, rig: &Rig) -> anyhow::Result<Box<dyn FrameSource>> {
-    let _ = rig;
-    anyhow::bail!("{} sources are not available yet", choice.kind_name())
+    Ok(match choice {
+        SourceChoice::Simulator { seed, rate_hz } => {
+            let config = SimConfig {
+                seed: *seed,
+                ..SimConfig::default()
+            };
+            let _ = (config, rate_hz);
+            anyhow::bail!("the simulated frame source is not part of this build yet")
+        }
+        SourceChoice::Serial { port, baud } => {
+            let port = port.trim();
+            if port.is_empty() {
+                anyhow::bail!("no serial port given: pick one or type its path");
+            }
+            let mut config = SerialConfig::new(port);
+            config.baud_rate = *baud;
+            config.sensor_count = Some(rig.sensor_count());
+            Box::new(SerialSource::open(config)?)
+        }
+        SourceChoice::Replay { path } => {
+            if path.as_os_str().is_empty() {
+                anyhow::bail!("no recording chosen");
+            }
+            let mut config = ReplayConfig::new(path.clone(), ReplaySpeed::Recorded);
+            config.sensor_count = Some(rig.sensor_count());
+            Box::new(ReplaySource::open(config)?)
+        }
+    })
+}
+
+/// Port paths with a description each, USB bridges first.
+pub fn list_ports() -> Result<Vec<(String, String)>, String> {
+    crate::acquisition::serial::list_ports()
+        .map(|ports| {
+            ports
+                .into_iter()
+                .map(|p| (p.path.clone(), p.label()))
+                .collect()
+        })
+        .map_err(|e| e.to_string())
 }

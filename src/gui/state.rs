@@ -8,8 +8,9 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
+use crate::acquisition::capture::Stability;
 use crate::calibration::{CalibrationResult, Method};
-use crate::gui::acquire::{Acquisition, Stability};
+use crate::gui::acquire::Acquisition;
 use crate::gui::fit_job::FitJob;
 use crate::session::{Session, StepState};
 
@@ -438,8 +439,8 @@ pub struct AppState {
     pub persisted: Persisted,
     pub view: View,
     pub messages: Messages,
-    /// Serial ports found at the last refresh.
-    pub ports: Vec<String>,
+    /// Serial ports found at the last refresh: (path, description).
+    pub ports: Vec<(String, String)>,
     pub session: Option<ActiveSession>,
     /// The connected frame source, if any.
     pub source: Option<Acquisition>,
@@ -476,13 +477,13 @@ impl AppState {
         Some(CaptureProgress {
             step: run.step,
             frames_done: run.frames_done(),
-            frames_needed: run.frames_needed,
+            frames_needed: run.frames_needed(),
             settling: run.is_settling(Instant::now()),
         })
     }
 
     pub fn stability(&self) -> Option<Stability> {
-        self.source.as_ref()?.stability.stability()
+        Some(self.source.as_ref()?.stability())
     }
 }
 

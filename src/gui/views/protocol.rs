@@ -449,15 +449,21 @@ fn capture_controls(
         None => {
             let (color, text) = match (state.stability(), connected) {
                 (_, false) => (colors::MUTED, "No frame source connected".to_string()),
-                (Some(s), true) if s.stable => (
+                (Some(s), true) if s.still => (
                     colors::OK,
-                    format!("Signal stable (spread {:.1} counts)", s.spread_counts),
+                    format!("Magnet still (spread {:.1}× noise)", s.spread_ratio),
                 ),
-                (Some(s), true) => (
+                (Some(s), true) if s.window_full => (
                     colors::WARN,
-                    format!("Signal moving (spread {:.1} counts)", s.spread_counts),
+                    format!(
+                        "Signal moving (spread {:.0}× noise{})",
+                        s.spread_ratio,
+                        s.worst_channel
+                            .map(|c| format!(" on {}", crate::captures::channel_name(c)))
+                            .unwrap_or_default()
+                    ),
                 ),
-                (None, true) => (colors::MUTED, "Waiting for frames".to_string()),
+                _ => (colors::MUTED, "Waiting for frames".to_string()),
             };
             widgets::status_chip(ui, color, text);
         }

@@ -177,7 +177,7 @@ fn source_picker(
                     port: state
                         .ports
                         .first()
-                        .cloned()
+                        .map(|(path, _)| path.clone())
                         .unwrap_or_else(|| "/dev/ttyUSB0".into()),
                     baud: 921_600,
                 },
@@ -237,9 +237,9 @@ fn source_picker(
                             "detected ports".to_string()
                         })
                         .show_ui(ui, |ui| {
-                            for p in &state.ports {
-                                if ui.selectable_label(p == port, p).clicked() {
-                                    *port = p.clone();
+                            for (path, label) in &state.ports {
+                                if ui.selectable_label(path == port, label).clicked() {
+                                    *port = path.clone();
                                     changed = true;
                                 }
                             }

@@ -1,0 +1,165 @@
+//! A whole simulated session through the UI: create, capture every step (button and Space),
+//! resume after a restart, fit, cancel a fit.
+
+mod gui_support;
+
+use std::time::Duration;
+
+use egui_kittest::kittest::Queryable;
+use gui_support::{harness, persisted_in, step_until, use_test_source, write_fast_protocol};
+use magcal::gui::dialog::DialogPurpose;
+use magcal::gui::state::View;
+use magcal::session::{Session, StepState};
+
+/// Creates a session with the fast protocol through the start screen.
+fn start_session(
+    h: &mut egui_kittest::Harness<'static, magcal::gui::app::Workbench>,
+    dir: &std::path::Path,
+) {
+    let protocol = write_fast_protocol(dir, 4);
+    h.state_mut()
+        .dialogs
+        .provider
+        .set_answer(DialogPurpose::ProtocolFile, protocol);
+    h.run_steps(2);
+    // The protocol "Choose…" button is the second of its name on the form (rig is first).
+    let buttons = h.get_all_by_label("Choose…").collect::<Vec<_>>();
+    assert!(buttons.len() >= 2);
+    buttons[1].click();
+    h.run_steps(3);
+    assert!(
+        !h.state()
+            .state
+            .persisted
+            .new_session
+            .protocol_path
+            .is_empty(),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    h.get_by_label("Create session").click();
+    h.run_steps(3);
+    assert_eq!(h.state().state.view, View::Protocol);
+}
+
+fn captured(wb: &magcal::gui::app::Workbench) -> usize {
+    wb.state.session.as_ref().map_or(0, |a| a.captured_count())
+}
+
+#[test]
+fn capture_every_step_resume_fit_and_cancel() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(persisted_in(dir.path()));
+    use_test_source(h.state_mut());
+    start_session(&mut h, dir.path());
+    let steps = h.state().state.session.as_ref().unwrap().step_count();
+    assert_eq!(steps, 101, "baseline, 99 poses, final baseline");
+
+    // The first steps with the Capture button, the next ones with Space.
+    for k in 0..3 {
+        h.get_by_label("Capture").click();
+        assert!(
+            step_until(&mut h, Duration::from_secs(10), |wb| captured(wb) == k + 1),
+            "capture {k}: {:?}",
+            h.state().state.messages.log
+        );
+    }
+    for k in 3..10 {
+        h.key_press(egui::Key::Space);
+        assert!(step_until(&mut h, Duration::from_secs(10), |wb| captured(
+            wb
+        ) == k + 1));
+    }
+    let session_dir = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .session
+        .dir()
+        .to_path_buf();
+    assert_eq!(h.state().state.session.as_ref().unwrap().current_step, 10);
+
+    // Restart: a new workbench with the persisted state resumes at the first missing step.
+    let persisted = h.state().state.persisted.clone();
+    drop(h);
+    assert_eq!(
+        Session::open(&session_dir).unwrap().next_missing_step(),
+        Some(10)
+    );
+    let mut h = harness(persisted);
+    use_test_source(h.state_mut());
+    h.run_steps(3);
+    {
+        let active = h
+            .state()
+            .state
+            .session
+            .as_ref()
+            .expect("last session reopened");
+        assert_eq!(active.session.dir(), session_dir);
+        assert_eq!(active.current_step, 10);
+        assert_eq!(active.captured_count(), 10);
+    }
+    // Reopening does not reconnect by itself; connect from the live view.
+    h.get_by_label("Live").click();
+    h.run_steps(2);
+    h.get_by_label("Connect").click();
+    h.run_steps(2);
+    assert!(h.state().state.source.is_some());
+    h.get_by_label("Protocol").click();
+    h.run_steps(2);
+
+    // Skip one step, then capture the rest with auto-capture.
+    h.get_by_label("Skip ▶").click();
+    h.run_steps(2);
+    assert_eq!(
+        h.state().state.session.as_ref().unwrap().step_states[10],
+        StepState::Skipped
+    );
+    h.get_by_label("Auto-capture when stable").click();
+    h.run_steps(2);
+    assert!(h.state().state.persisted.settings.auto_capture);
+    assert!(
+        step_until(&mut h, Duration::from_secs(60), |wb| captured(wb)
+            == steps - 1),
+        "auto-capture stalled at {} of {}: {:?}",
+        captured(h.state()),
+        steps - 1,
+        h.state().state.messages.log
+    );
+    let reopened = Session::open(&session_dir).unwrap();
+    assert_eq!(reopened.next_missing_step(), None);
+    assert_eq!(reopened.effective_captures().captures.len(), steps - 1);
+
+    // Fit (joint), then a paper fit cancelled while it runs.
+    h.get_by_label("Fit").click();
+    h.run_steps(2);
+    h.get_by_label("Run fit").click();
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .calibration
+        .is_some()));
+    let rms = h.state().state.calibration.as_ref().unwrap().rms_counts();
+    assert!(rms < 5.0, "rms residual {rms} counts");
+
+    h.state_mut().state.persisted.settings.fit_method = "paper".into();
+    h.state_mut().state.persisted.settings.fit_iterations = 5000;
+    h.run_steps(1);
+    h.get_by_label("Run fit").click();
+    h.run_steps(2);
+    assert!(h.state().state.fit.is_some(), "the paper fit runs");
+    h.get_by_label("Cancel fit").click();
+    assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
+        .state
+        .fit
+        .is_none()));
+    let summary = h.state().state.fit_summary.clone().unwrap_or_default();
+    assert!(summary.contains("cancelled"), "{summary}");
+    // The earlier joint result is kept.
+    assert_eq!(
+        h.state().state.calibration.as_ref().map(|c| c.method),
+        Some(magcal::calibration::Method::Joint)
+    );
+}
