@@ -3,8 +3,11 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod evaluate;
+pub mod fit;
 pub mod health;
 pub mod input;
+pub mod locate;
 pub mod simulate;
 
 #[derive(Debug, Parser)]
@@ -17,6 +20,9 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     Simulate(simulate::Args),
+    Fit(fit::Args),
+    Locate(locate::Args),
+    Evaluate(evaluate::Args),
     Health(health::Args),
 }
 
@@ -24,12 +30,12 @@ pub enum Command {
 pub fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
-        None => {
-            use clap::CommandFactory;
-            Cli::command().print_help().map_err(anyhow::Error::from)
-        }
+        None => crate::gui::run(),
         Some(command) => match command {
             Command::Simulate(args) => simulate::run(args),
+            Command::Fit(args) => fit::run(args),
+            Command::Locate(args) => locate::run(args),
+            Command::Evaluate(args) => evaluate::run(args),
             Command::Health(args) => health::run(args),
         },
     };

@@ -1,0 +1,232 @@
+//! The connected frame source as the GUI sees it: frames drained each UI frame into the live
+//! buffers, the capture in progress, and the stability indicator used by auto-capture.
+
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+use crate::acquisition::capture::{PoseCapture, Stability, StabilityConfig, StabilityDetector};
+use crate::acquisition::frame::Frame;
+use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
+use crate::physics::MagnetPose;
+use crate::protocol::StepKind;
+use crate::rig::Rig;
+
+use crate::gui::state::SourceChoice;
+
+/// Counts this close to either ADC rail count as saturated.
+pub const SATURATION_MARGIN_COUNTS: f64 = 16.0;
+
+/// Frames kept for the live view's strip chart (at most; also bounded by time).
+pub const HISTORY_FRAMES: usize = 4000;
+
+/// No frame for this long while "streaming" shows as a stall.
+pub const STALL_AFTER: Duration = Duration::from_secs(1);
+
+/// The live picture: latest frame and a history of baseline-subtracted field per channel.
+#[derive(Debug, Default)]
+pub struct LiveData {
+    pub latest: Option<Frame>,
+    pub last_frame_at: Option<Instant>,
+    /// (seconds since connect, µT per channel in sensor axes, baseline-subtracted).
+    pub history: VecDeque<(f64, Vec<f32>)>,
+    pub frames_received: u64,
+    /// Channels at or near an ADC rail in the latest frame.
+    pub saturated_channels: Vec<usize>,
+}
+
+impl LiveData {
+    /// Baseline-subtracted field in µT of the latest frame, per channel (sensor axes).
+    pub fn latest_field_ut(&self) -> Option<&[f32]> {
+        self.history.back().map(|(_, v)| v.as_slice())
+    }
+}
+
+/// One step being captured: the core's [`PoseCapture`] plus which step it belongs to and the
+/// settling time after the virtual magnet moved.
+#[derive(Debug, Clone)]
+pub struct CaptureRun {
+    pub step: Option<usize>,
+    /// Frames arriving before this instant are discarded (the magnet was just moved).
+    pub settle_until: Instant,
+    pub capture: PoseCapture,
+}
+
+impl CaptureRun {
+    pub fn new(
+        step: Option<usize>,
+        kind: StepKind,
+        pose: Option<MagnetPose>,
+        frames_needed: u32,
+        sensor_count: usize,
+        settle_until: Instant,
+    ) -> Self {
+        Self {
+            step,
+            settle_until,
+            capture: PoseCapture::new(kind, pose, frames_needed, sensor_count),
+        }
+    }
+
+    pub fn frames_done(&self) -> u32 {
+        self.capture.frames_captured()
+    }
+
+    pub fn frames_needed(&self) -> u32 {
+        self.capture.target_frames()
+    }
+
+    pub fn is_settling(&self, now: Instant) -> bool {
+        now < self.settle_until
+    }
+}
+
+/// What happened while draining frames.
+#[derive(Debug)]
+pub enum AcquireEvent {
+    CaptureDone(CaptureRun),
+    CaptureFailed(String),
+}
+
+/// A connected source and everything derived from its frames.
+pub struct Acquisition {
+    pub choice: SourceChoice,
+    source: Box<dyn FrameSource>,
+    pub status: SourceStatus,
+    pub live: LiveData,
+    pub run: Option<CaptureRun>,
+    pub stability: StabilityDetector,
+    connected_at: Instant,
+    /// Counts per tesla per channel (nominal) and zero-field counts, for the µT display.
+    counts_per_ut: f64,
+    zero_field_counts: f64,
+    max_counts: f64,
+    /// Baseline (mean raw counts) subtracted in the live view; nominal zero-field if `None`.
+    pub baseline_counts: Option<Vec<f64>>,
+    pub history_seconds: f64,
+}
+
+impl Acquisition {
+    pub fn new(choice: SourceChoice, source: Box<dyn FrameSource>, rig: &Rig) -> Self {
+        let status = source.status();
+        Self {
+            choice,
+            source,
+            status,
+            live: LiveData::default(),
+            run: None,
+            stability: StabilityDetector::new(StabilityConfig::default()),
+            connected_at: Instant::now(),
+            counts_per_ut: rig.adc.counts_per_tesla() * 1e-6,
+            zero_field_counts: rig.adc.zero_field_counts(),
+            max_counts: rig.adc.max_counts(),
+            baseline_counts: None,
+            history_seconds: 10.0,
+        }
+    }
+
+    pub fn request(&self, request: SourceRequest) {
+        self.source.request(request);
+    }
+
+    pub fn sensor_count(&self) -> usize {
+        self.source.sensor_count()
+    }
+
+    /// The link state, with a stall shown when frames stopped arriving.
+    pub fn link_state(&self, now: Instant) -> LinkState {
+        match &self.status.state {
+            LinkState::Streaming => match self.live.last_frame_at {
+                Some(t) if now.duration_since(t) > STALL_AFTER => LinkState::Stalled,
+                None if now.duration_since(self.connected_at) > STALL_AFTER * 3 => {
+                    LinkState::Stalled
+                }
+                _ => LinkState::Streaming,
+            },
+            other => other.clone(),
+        }
+    }
+
+    /// Drains every waiting frame into the live data, the stability window and the capture.
+    pub fn poll(&mut self, now: Instant) -> Vec<AcquireEvent> {
+        self.status = self.source.status();
+        let mut events = Vec::new();
+        let frames: Vec<Frame> = self.source.frames().try_iter().collect();
+        for frame in frames {
+            self.live.frames_received += 1;
+            self.live.last_frame_at = Some(now);
+            let t = now.duration_since(self.connected_at).as_secs_f64();
+            let field: Vec<f32> = frame
+                .counts
+                .iter()
+                .enumerate()
+                .map(|(i, &c)| {
+                    let base = self
+                        .baseline_counts
+                        .as_ref()
+                        .and_then(|b| b.get(i).copied())
+                        .unwrap_or(self.zero_field_counts);
+                    ((f64::from(c) - base) / self.counts_per_ut) as f32
+                })
+                .collect();
+            self.live.history.push_back((t, field));
+            self.stability.push(&frame);
+            if let Some(run) = &mut self.run
+                && !run.is_settling(now)
+            {
+                match run.capture.push(&frame) {
+                    Ok(true) => {
+                        if let Some(done) = self.run.take() {
+                            events.push(AcquireEvent::CaptureDone(done));
+                        }
+                    }
+                    Ok(false) => {}
+                    Err(e) => {
+                        self.run = None;
+                        events.push(AcquireEvent::CaptureFailed(e.to_string()));
+                    }
+                }
+            }
+            self.live.latest = Some(frame);
+        }
+        if let Some(latest) = &self.live.latest {
+            self.live.saturated_channels = latest
+                .counts
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| {
+                    let c = f64::from(**c);
+                    c <= SATURATION_MARGIN_COUNTS || c >= self.max_counts - SATURATION_MARGIN_COUNTS
+                })
+                .map(|(i, _)| i)
+                .collect();
+        }
+        let oldest = now.duration_since(self.connected_at).as_secs_f64() - self.history_seconds;
+        while self.live.history.len() > HISTORY_FRAMES
+            || self.live.history.front().is_some_and(|(t, _)| *t < oldest)
+        {
+            self.live.history.pop_front();
+        }
+        events
+    }
+
+    /// Seconds since connecting, on the same clock as the history.
+    pub fn seconds_since_connect(&self, now: Instant) -> f64 {
+        now.duration_since(self.connected_at).as_secs_f64()
+    }
+
+    pub fn counts_per_ut(&self) -> f64 {
+        self.counts_per_ut
+    }
+
+    /// Stability after the latest frame.
+    pub fn stability(&self) -> Stability {
+        self.stability.stability()
+    }
+
+    /// Uses a baseline capture's per-channel spread as each channel's noise, so one noisy
+    /// channel does not keep the signal from ever counting as still.
+    pub fn set_channel_noise(&mut self, noise_counts: Vec<f64>) {
+        self.stability =
+            StabilityDetector::new(StabilityConfig::default()).with_channel_noise(noise_counts);
+    }
+}
