@@ -211,11 +211,11 @@ proptest! {
                 // them has been given up.
                 let mut resyncs = 0;
                 let mut in_run = false;
-                for i in first + 1..=last {
+                for (i, ok) in intact.iter().enumerate().take(last + 1).skip(first + 1) {
                     if sent(i) > 0 && !in_run {
                         resyncs += 1;
                     }
-                    in_run = !intact[i] && (in_run || sent(i) > 0);
+                    in_run = !ok && (in_run || sent(i) > 0);
                 }
                 let trailing: u64 = (last + 1..frames.len()).map(sent).sum();
                 let before_last = damaged_bytes - trailing;

@@ -206,18 +206,21 @@ fn stream_frames(
     rate_hz: f64,
     stop: Arc<AtomicBool>,
 ) -> std::thread::JoinHandle<(TTYPort, Firmware)> {
-    std::thread::spawn(move || {
-        let period = Duration::from_secs_f64(1.0 / rate_hz);
-        let mut bytes = Vec::new();
-        while !stop.load(Ordering::Relaxed) {
-            bytes.clear();
-            let i = fw.frames_made() as u32;
-            encode_frame(&fw.next_frame(counts(i)), &mut bytes).unwrap();
-            master.write_all(&bytes).unwrap();
-            std::thread::sleep(period);
-        }
-        (master, fw)
-    })
+    std::thread::Builder::new()
+        .name("test-device".into())
+        .spawn(move || {
+            let period = Duration::from_secs_f64(1.0 / rate_hz);
+            let mut bytes = Vec::new();
+            while !stop.load(Ordering::Relaxed) {
+                bytes.clear();
+                let i = fw.frames_made() as u32;
+                encode_frame(&fw.next_frame(counts(i)), &mut bytes).unwrap();
+                master.write_all(&bytes).unwrap();
+                std::thread::sleep(period);
+            }
+            (master, fw)
+        })
+        .expect("spawn the device thread")
 }
 
 #[test]

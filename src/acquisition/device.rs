@@ -1,14 +1,20 @@
 //! The pieces of a virtual device that stands in for the array's firmware: frame numbering
 //! and the device clock, byte damage on the link, and an operator walking the protocol.
 
+use std::io::Write;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Geometric};
 
+use crate::acquisition::codec::{self, EncodeError};
 use crate::acquisition::frame::Frame;
 use crate::physics::MagnetPose;
 use crate::protocol::{Protocol, StepKind};
+use crate::simulator::VirtualRig;
 
 /// Numbers frames and stamps them with the device clock, as the firmware does.
 #[derive(Debug, Clone)]
@@ -252,6 +258,17 @@ impl ProtocolWalk {
         self.steps.get(step).map(|s| s.kind)
     }
 
+    /// Index of a step among the non-baseline steps (`None` for a baseline).
+    pub fn pose_index(&self, step: usize) -> Option<usize> {
+        let s = self.steps.get(step)?;
+        (s.kind != StepKind::Baseline).then(|| {
+            self.steps[..step]
+                .iter()
+                .filter(|s| s.kind != StepKind::Baseline)
+                .count()
+        })
+    }
+
     /// Nominal pose of a step (`None` for a baseline or past the end).
     pub fn step_pose(&self, step: usize) -> Option<MagnetPose> {
         self.steps.get(step).and_then(|s| s.pose)
@@ -290,6 +307,262 @@ impl ProtocolWalk {
             pose: self.steps.last().and_then(|s| s.pose),
         }
     }
+}
+
+/// What moves the virtual device's magnet.
+#[derive(Debug, Clone)]
+pub enum MagnetScript {
+    /// The magnet is placed once (with the platform's placement error) and stays.
+    Hold(Option<MagnetPose>),
+    /// An operator walks the protocol.
+    Walk(ProtocolWalk),
+}
+
+/// Something the virtual operator did, for the device's log.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DeviceEvent {
+    /// The magnet was set down for a step (or removed, for a baseline); `true_pose` is where it
+    /// really is after the placement error.
+    Placed {
+        step: usize,
+        label: String,
+        true_pose: Option<MagnetPose>,
+    },
+    /// The operator picked the magnet up and carries it to `to_step`.
+    Moving { to_step: usize },
+    /// The walk is over; the magnet stays as the last step left it.
+    Finished,
+}
+
+/// The virtual rig as firmware: it samples the rig, frames the counts, and damages bytes on
+/// the way out if asked, while its script moves the magnet.
+pub struct VirtualDevice {
+    rig: VirtualRig,
+    firmware: Firmware,
+    damage: Option<LinkDamage>,
+    script: MagnetScript,
+    phase: Option<WalkPhase>,
+    clean: Vec<u8>,
+}
+
+impl VirtualDevice {
+    pub fn new(rig: VirtualRig, rate_hz: f64, script: MagnetScript) -> VirtualDevice {
+        VirtualDevice {
+            rig,
+            firmware: Firmware::new(rate_hz),
+            damage: None,
+            script,
+            phase: None,
+            clean: Vec::with_capacity(1024),
+        }
+    }
+
+    pub fn with_damage(mut self, damage: LinkDamage) -> VirtualDevice {
+        self.damage = Some(damage);
+        self
+    }
+
+    pub fn rate_hz(&self) -> f64 {
+        self.firmware.rate_hz()
+    }
+
+    pub fn sensor_count(&self) -> usize {
+        self.rig.sensor_count()
+    }
+
+    pub fn frames_made(&self) -> u64 {
+        self.firmware.frames_made()
+    }
+
+    pub fn damage_stats(&self) -> Option<DamageStats> {
+        self.damage.as_ref().map(|d| d.stats())
+    }
+
+    pub fn rig(&self) -> &VirtualRig {
+        &self.rig
+    }
+
+    /// Seconds of device time the script needs (0 for a held pose).
+    pub fn script_duration_s(&self) -> f64 {
+        match &self.script {
+            MagnetScript::Hold(_) => 0.0,
+            MagnetScript::Walk(w) => w.duration_s(),
+        }
+    }
+
+    /// Moves the magnet to where the script has it at the next frame's time; returns what the
+    /// operator started doing, if anything changed.
+    fn advance_script(&mut self) -> Option<DeviceEvent> {
+        let t_s = self.firmware.frames_made() as f64 / self.firmware.rate_hz();
+        match &self.script {
+            MagnetScript::Hold(pose) => {
+                if self.phase.is_some() {
+                    return None;
+                }
+                self.phase = Some(WalkPhase::Dwell { step: 0 });
+                let true_pose = self.rig.place_magnet(*pose);
+                Some(DeviceEvent::Placed {
+                    step: 0,
+                    label: "held pose".into(),
+                    true_pose,
+                })
+            }
+            MagnetScript::Walk(walk) => {
+                let point = walk.at(t_s);
+                let changed = self.phase.as_ref() != Some(&point.phase);
+                let event = match (&point.phase, changed) {
+                    (WalkPhase::Moving { to_step }, _) => {
+                        self.rig.set_true_pose(point.pose);
+                        changed.then_some(DeviceEvent::Moving { to_step: *to_step })
+                    }
+                    (WalkPhase::Dwell { step }, true) => {
+                        let mut true_pose = self.rig.place_magnet(point.pose);
+                        // The simulator's misplaced pose (`--faults`), as in a simulated session.
+                        if let (Some(m), Some(p)) =
+                            (self.rig.config().misplaced_pose, true_pose.as_mut())
+                            && walk.pose_index(*step) == Some(m.pose_index)
+                        {
+                            p.position_m += Vector3::from(m.offset_m);
+                            self.rig.set_true_pose(Some(*p));
+                        }
+                        Some(DeviceEvent::Placed {
+                            step: *step,
+                            label: walk.step_label(*step).unwrap_or_default().to_string(),
+                            true_pose,
+                        })
+                    }
+                    (WalkPhase::Done, true) => Some(DeviceEvent::Finished),
+                    _ => None,
+                };
+                self.phase = Some(point.phase);
+                event
+            }
+        }
+    }
+
+    /// Appends the next frame's bytes, as they leave the device (damaged if configured).
+    pub fn next_bytes(&mut self, out: &mut Vec<u8>) -> Result<Option<DeviceEvent>, EncodeError> {
+        let event = self.advance_script();
+        let frame = self.firmware.next_frame(self.rig.frame_counts());
+        match &mut self.damage {
+            None => codec::encode_frame(&frame, out)?,
+            Some(damage) => {
+                self.clean.clear();
+                codec::encode_frame(&frame, &mut self.clean)?;
+                damage.apply(&self.clean, out);
+            }
+        }
+        Ok(event)
+    }
+
+    /// Samples a frame that never leaves the device (it fell behind): the host sees a gap.
+    pub fn skip_frame(&mut self) {
+        let _ = self.advance_script();
+        let _ = self.rig.frame_counts();
+        self.firmware.skip_frame();
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DeviceError {
+    #[error("frame encoding: {0}")]
+    Encode(#[from] EncodeError),
+    #[error("writing to {port}: {source}")]
+    Write {
+        port: String,
+        source: std::io::Error,
+    },
+}
+
+/// What [`run_device`] did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DeviceRunStats {
+    pub frames: u64,
+    pub bytes_written: u64,
+    /// Bytes the port would not take in time (nobody reading): gone, as on a real UART.
+    pub bytes_not_written: u64,
+    /// Frames sampled but never sent because the device fell more than a second behind.
+    pub frames_skipped: u64,
+}
+
+/// When to stop [`run_device`].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RunLimits {
+    pub max_frames: Option<u64>,
+    pub max_duration: Option<Duration>,
+}
+
+/// Streams the device's frames to `port` at its rate until `stop` is set or a limit is hit.
+/// A write that times out (the reader is gone or slow) loses the rest of that frame, as a
+/// real UART would; any other write error ends the run.
+pub fn run_device(
+    device: &mut VirtualDevice,
+    port: &mut dyn Write,
+    port_name: &str,
+    stop: &AtomicBool,
+    limits: RunLimits,
+    on_event: &mut dyn FnMut(&DeviceEvent),
+) -> Result<DeviceRunStats, DeviceError> {
+    let rate_hz = device.rate_hz();
+    let start = Instant::now();
+    let max_backlog = rate_hz.ceil() as u64;
+    let mut stats = DeviceRunStats::default();
+    let mut bytes = Vec::with_capacity(4096);
+    let mut produced: u64 = 0;
+    while !stop.load(Ordering::Relaxed) {
+        if limits.max_frames.is_some_and(|n| produced >= n)
+            || limits.max_duration.is_some_and(|d| start.elapsed() >= d)
+        {
+            break;
+        }
+        let due = start + Duration::from_secs_f64(produced as f64 / rate_hz);
+        let now = Instant::now();
+        if due > now {
+            std::thread::sleep((due - now).min(Duration::from_millis(50)));
+            continue;
+        }
+        let behind = ((now - due).as_secs_f64() * rate_hz) as u64;
+        if behind > max_backlog {
+            for _ in 0..behind {
+                device.skip_frame();
+            }
+            produced += behind;
+            stats.frames_skipped += behind;
+            continue;
+        }
+        bytes.clear();
+        if let Some(event) = device.next_bytes(&mut bytes)? {
+            on_event(&event);
+        }
+        produced += 1;
+        stats.frames += 1;
+        let mut written = 0;
+        while written < bytes.len() {
+            match port.write(&bytes[written..]) {
+                Ok(0) => break,
+                Ok(k) => written += k,
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
+                    ) =>
+                {
+                    break;
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(source) => {
+                    return Err(DeviceError::Write {
+                        port: port_name.to_string(),
+                        source,
+                    });
+                }
+            }
+        }
+        stats.bytes_written += written as u64;
+        stats.bytes_not_written += (bytes.len() - written) as u64;
+    }
+    let _ = port.flush();
+    Ok(stats)
 }
 
 /// The magnet in hand, a fraction `u` of the way from `from` to `to` (`None` = parked).
@@ -422,6 +695,95 @@ mod tests {
             "{}",
             walk.duration_s()
         );
+    }
+
+    #[test]
+    fn virtual_device_walks_the_protocol_and_its_frames_decode() {
+        use crate::rig::Rig;
+        use crate::simulator::SimConfig;
+        let protocol = Protocol::default_protocol();
+        let rate = 100.0;
+        let walk = ProtocolWalk::new(&protocol, rate, OperatorTiming::default());
+        let rig = VirtualRig::new(Rig::default_rig(), SimConfig::default());
+        let mut dev = VirtualDevice::new(rig, rate, MagnetScript::Walk(walk));
+        let mut wire = Vec::new();
+        let mut events = Vec::new();
+        // The first 12 s: baseline (4 s), a move (2 s), pose 1 (3 s), a move, pose 2.
+        for _ in 0..1200 {
+            if let Some(e) = dev.next_bytes(&mut wire).unwrap() {
+                events.push(e);
+            }
+        }
+        assert!(matches!(
+            &events[0],
+            DeviceEvent::Placed {
+                step: 0,
+                true_pose: None,
+                ..
+            }
+        ));
+        assert_eq!(events[1], DeviceEvent::Moving { to_step: 1 });
+        match &events[2] {
+            DeviceEvent::Placed {
+                step: 1,
+                true_pose: Some(p),
+                ..
+            } => {
+                let nominal = protocol.steps[1].pose.unwrap();
+                let off_mm = (p.position_m - nominal.position_m).norm() * 1e3;
+                assert!(off_mm < 3.0, "placement error {off_mm} mm");
+            }
+            other => panic!("expected pose 1 placed, got {other:?}"),
+        }
+        assert_eq!(events[3], DeviceEvent::Moving { to_step: 2 });
+        let mut d = codec::Decoder::with_sensor_count(32);
+        let frames = d.feed_collect(&wire);
+        assert_eq!(frames.len(), 1200);
+        assert_eq!(d.stats().lost_frames, 0);
+        // Magnet removed vs placed at 10 cm: the counts differ by far more than the noise.
+        let diff: f64 = frames[300]
+            .counts
+            .iter()
+            .zip(&frames[700].counts)
+            .map(|(a, b)| (f64::from(*a) - f64::from(*b)).abs())
+            .fold(0.0, f64::max);
+        assert!(diff > 500.0, "{diff}");
+    }
+
+    #[test]
+    fn run_device_paces_frames_and_survives_a_port_that_will_not_take_them() {
+        use crate::rig::Rig;
+        use crate::simulator::SimConfig;
+        struct Full;
+        impl Write for Full {
+            fn write(&mut self, _: &[u8]) -> std::io::Result<usize> {
+                Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "full"))
+            }
+            fn flush(&mut self) -> std::io::Result<()> {
+                Ok(())
+            }
+        }
+        let rig = VirtualRig::new(Rig::default_rig(), SimConfig::default());
+        let mut dev = VirtualDevice::new(rig, 1000.0, MagnetScript::Hold(None));
+        let stop = AtomicBool::new(false);
+        let limits = RunLimits {
+            max_frames: Some(50),
+            max_duration: Some(Duration::from_secs(10)),
+        };
+        let mut events = 0;
+        let stats = run_device(&mut dev, &mut Full, "full", &stop, limits, &mut |_| {
+            events += 1
+        })
+        .unwrap();
+        assert_eq!(stats.frames, 50);
+        assert_eq!(stats.bytes_written, 0);
+        assert_eq!(stats.bytes_not_written, 50 * 206);
+        assert_eq!(events, 1);
+        let mut sink = Vec::new();
+        let stats = run_device(&mut dev, &mut sink, "vec", &stop, limits, &mut |_| {}).unwrap();
+        assert_eq!(stats.bytes_written, 50 * 206);
+        let frames = codec::Decoder::new().feed_collect(&sink);
+        assert_eq!(frames.first().map(|f| f.seq), Some(50));
     }
 
     #[test]

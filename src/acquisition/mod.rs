@@ -8,6 +8,7 @@ pub mod frame;
 pub mod raw;
 pub mod replay;
 pub mod serial;
+pub mod simulated;
 pub mod source;
 mod worker;
 

@@ -52,7 +52,7 @@ pub struct SourceStats {
     pub sequence_restarts: u64,
     /// CPU time the reader thread has used so far, seconds (0 where the OS cannot tell).
     pub reader_cpu_s: f64,
-    /// The raw recording in progress (or the error that stopped it).
+    /// The raw recording in progress, or the last one (how far it got, what stopped it).
     pub raw_log: Option<RawLogStatus>,
 }
 
@@ -61,6 +61,8 @@ pub struct SourceStats {
 pub struct RawLogStatus {
     pub path: PathBuf,
     pub bytes: u64,
+    /// Still recording; false once stopped (by request, by the source ending, or an error).
+    pub recording: bool,
     /// Set when writing failed; the recording stopped there.
     pub error: Option<String>,
 }

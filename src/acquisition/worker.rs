@@ -1,6 +1,7 @@
 //! The plumbing every frame source shares: the named reader thread, the bounded frame
 //! channel, the status the owner reads, requests, raw recording and stop-and-join on drop.
 
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
@@ -218,19 +219,14 @@ impl SourceContext {
 
     fn refresh_slow_stats(&mut self) {
         let cpu = thread_cpu_time_s().unwrap_or(0.0);
-        let raw = self.raw_log_status();
-        self.update_stats(|s| {
-            s.reader_cpu_s = cpu;
-            if raw.is_some() {
-                s.raw_log = raw;
-            }
-        });
+        self.update_stats(|s| s.reader_cpu_s = cpu);
     }
 
     fn raw_log_status(&self) -> Option<RawLogStatus> {
         self.recorder.as_ref().map(|r| RawLogStatus {
             path: r.path().to_path_buf(),
             bytes: r.bytes_written(),
+            recording: true,
             error: None,
         })
     }
@@ -245,7 +241,7 @@ impl SourceContext {
                 let raw = self.raw_log_status();
                 self.update_stats(|s| s.raw_log = raw);
             }
-            Err(e) => self.raw_log_failed(path, e.to_string()),
+            Err(e) => self.raw_log_failed(path.to_path_buf(), 0, e.to_string()),
         }
     }
 
@@ -255,34 +251,54 @@ impl SourceContext {
             let bytes = r.bytes_written();
             let error = r.flush().err().map(|e| e.to_string());
             self.update_stats(|s| {
-                s.raw_log = error.map(|error| RawLogStatus {
+                s.raw_log = Some(RawLogStatus {
                     path,
                     bytes,
-                    error: Some(error),
+                    recording: false,
+                    error,
                 })
             });
         }
     }
 
-    fn raw_log_failed(&mut self, path: &std::path::Path, message: String) {
-        let bytes = self.recorder.as_ref().map_or(0, |r| r.bytes_written());
+    fn raw_log_failed(&mut self, path: PathBuf, bytes: u64, message: String) {
         self.recorder = None;
         self.update_stats(|s| {
             s.raw_log = Some(RawLogStatus {
-                path: path.to_path_buf(),
+                path,
                 bytes,
+                recording: false,
                 error: Some(message),
             })
         });
     }
 
+    fn after_raw_write(&mut self, result: Result<(), crate::acquisition::raw::RawLogError>) {
+        let Some(r) = &self.recorder else { return };
+        let (path, bytes) = (r.path().to_path_buf(), r.bytes_written());
+        match result {
+            Ok(()) => self.update_stats(|s| {
+                if let Some(raw) = &mut s.raw_log {
+                    raw.bytes = bytes;
+                }
+            }),
+            Err(e) => self.raw_log_failed(path, bytes, e.to_string()),
+        }
+    }
+
     /// Appends bytes exactly as they arrived to the raw log, if one is open.
     pub(crate) fn record_bytes(&mut self, bytes: &[u8]) {
-        if let Some(r) = &mut self.recorder
-            && let Err(e) = r.write_bytes(bytes)
-        {
-            let path = r.path().to_path_buf();
-            self.raw_log_failed(&path, e.to_string());
+        if let Some(r) = &mut self.recorder {
+            let result = r.write_bytes(bytes);
+            self.after_raw_write(result);
+        }
+    }
+
+    /// Appends the v1 encoding of a frame to the raw log (sources without a byte stream).
+    pub(crate) fn record_frame(&mut self, frame: &Frame) {
+        if let Some(r) = &mut self.recorder {
+            let result = r.write_frame(frame);
+            self.after_raw_write(result);
         }
     }
 

@@ -3,7 +3,9 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod device;
 pub mod input;
+pub mod record;
 pub mod simulate;
 
 #[derive(Debug, Parser)]
@@ -16,6 +18,8 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     Simulate(simulate::Args),
+    Device(device::Args),
+    Record(record::Args),
 }
 
 /// Entry point used by `main.rs`; returns the process exit code.
@@ -28,6 +32,8 @@ pub fn main() -> std::process::ExitCode {
         }
         Some(command) => match command {
             Command::Simulate(args) => simulate::run(args),
+            Command::Device(args) => device::run(args),
+            Command::Record(args) => record::run(args),
         },
     };
     match result {

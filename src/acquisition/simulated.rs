@@ -1,0 +1,166 @@
+//! The in-process simulator as a [`FrameSource`]: the virtual rig sampled at a steady rate,
+//! with the magnet wherever the app puts it ([`SourceRequest::PlaceMagnet`]).
+
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::Receiver;
+
+use crate::acquisition::SourceError;
+use crate::acquisition::device::Firmware;
+use crate::acquisition::frame::Frame;
+use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
+use crate::acquisition::worker::{SourceContext, SourceHandle};
+use crate::rig::Rig;
+use crate::simulator::{SimConfig, VirtualRig};
+
+/// The firmware's normal rate (SPEC §9).
+pub const DEFAULT_RATE_HZ: f64 = 100.0;
+/// Falling further behind than this many frames (a suspended laptop) restarts the schedule
+/// instead of producing a burst.
+const MAX_LAG_FRAMES: u32 = 10;
+
+pub struct SimulatedSource {
+    handle: SourceHandle,
+}
+
+impl SimulatedSource {
+    /// A virtual rig built from `rig` and `config`, sampled at `rate_hz` (0 < rate ≤ 10 kHz).
+    pub fn new(rig: Rig, config: SimConfig, rate_hz: f64) -> Result<SimulatedSource, SourceError> {
+        Self::from_virtual_rig(VirtualRig::new(rig, config), rate_hz)
+    }
+
+    /// Wraps a virtual rig that already exists (e.g. with the magnet placed).
+    pub fn from_virtual_rig(rig: VirtualRig, rate_hz: f64) -> Result<SimulatedSource, SourceError> {
+        if !(rate_hz > 0.0 && rate_hz <= 10_000.0) {
+            return Err(SourceError::Config(format!(
+                "simulator rate {rate_hz} Hz is outside 0 … 10000 Hz"
+            )));
+        }
+        let description = format!(
+            "simulator seed {}, {} Hz",
+            rig.config().seed,
+            format_rate(rate_hz)
+        );
+        let sensor_count = rig.sensor_count();
+        let handle =
+            SourceHandle::spawn("simulator-source", description, sensor_count, move |ctx| {
+                run(ctx, rig, rate_hz)
+            })
+            .map_err(|source| SourceError::Spawn {
+                name: "simulator-source".into(),
+                source,
+            })?;
+        Ok(SimulatedSource { handle })
+    }
+}
+
+fn format_rate(rate_hz: f64) -> String {
+    if rate_hz.fract() == 0.0 {
+        format!("{rate_hz:.0}")
+    } else {
+        format!("{rate_hz}")
+    }
+}
+
+impl FrameSource for SimulatedSource {
+    fn frames(&self) -> &Receiver<Frame> {
+        self.handle.frames()
+    }
+    fn status(&self) -> SourceStatus {
+        self.handle.status()
+    }
+    fn request(&self, request: SourceRequest) {
+        self.handle.request(request)
+    }
+    fn sensor_count(&self) -> usize {
+        self.handle.sensor_count()
+    }
+}
+
+fn run(mut ctx: SourceContext, mut rig: VirtualRig, rate_hz: f64) {
+    let period = Duration::from_secs_f64(1.0 / rate_hz);
+    let mut firmware = Firmware::new(rate_hz);
+    let mut start = Instant::now();
+    let mut k: u32 = 0;
+    ctx.set_state(LinkState::Streaming);
+    while !ctx.stopping() {
+        let due = start + period * k;
+        let now = Instant::now();
+        let requests = if due > now {
+            ctx.sleep(due - now)
+        } else {
+            if now - due > period * MAX_LAG_FRAMES {
+                start = now;
+                k = 0;
+            }
+            ctx.handle_requests()
+        };
+        for r in requests {
+            if let SourceRequest::PlaceMagnet(pose) = r {
+                rig.place_magnet(pose);
+            }
+        }
+        if ctx.stopping() || Instant::now() < start + period * k {
+            continue;
+        }
+        let frame = firmware.next_frame(rig.frame_counts());
+        ctx.record_frame(&frame);
+        ctx.deliver(frame);
+        k = k.wrapping_add(1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::physics::MagnetPose;
+    use nalgebra::Vector3;
+
+    fn mean_abs_change(a: &Frame, b: &Frame) -> f64 {
+        a.counts
+            .iter()
+            .zip(&b.counts)
+            .map(|(x, y)| (f64::from(*x) - f64::from(*y)).abs())
+            .sum::<f64>()
+            / a.counts.len() as f64
+    }
+
+    #[test]
+    fn streams_at_its_rate_and_moves_the_magnet_on_request() {
+        let source = SimulatedSource::new(Rig::default_rig(), SimConfig::default(), 200.0).unwrap();
+        assert_eq!(source.sensor_count(), 32);
+        let rx = source.frames();
+        let first = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        assert_eq!(first.counts.len(), 96);
+        let removed = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        // Noise only between two frames without a magnet.
+        assert!(mean_abs_change(&first, &removed) < 5.0);
+        let pose = MagnetPose::new(Vector3::new(0.0, 0.1, 0.0), Vector3::x());
+        source.request(SourceRequest::PlaceMagnet(Some(pose)));
+        let deadline = Instant::now() + Duration::from_secs(5);
+        let mut moved = false;
+        while Instant::now() < deadline {
+            let f = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+            if mean_abs_change(&removed, &f) > 50.0 {
+                moved = true;
+                break;
+            }
+        }
+        assert!(moved, "placing the magnet changes the counts");
+        let status = source.status();
+        assert_eq!(status.state, LinkState::Streaming);
+        assert!(status.description.contains("seed 1"));
+        // Sequence numbers are consecutive.
+        let a = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        let b = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        assert_eq!(b.seq, a.seq.wrapping_add(1));
+        assert_eq!(b.device_time_us - a.device_time_us, 5_000);
+    }
+
+    #[test]
+    fn a_bad_rate_is_refused() {
+        for rate in [0.0, -1.0, f64::NAN, 1e6] {
+            assert!(SimulatedSource::new(Rig::default_rig(), SimConfig::default(), rate).is_err());
+        }
+    }
+}

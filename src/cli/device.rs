@@ -1,0 +1,270 @@
+//! `magcal device`: the simulator as the array's firmware, on a pseudo-terminal or a port.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use nalgebra::Vector3;
+
+use crate::acquisition::device::{
+    DeviceEvent, LinkDamage, MagnetScript, OperatorTiming, ProtocolWalk, RunLimits, VirtualDevice,
+    run_device,
+};
+use crate::acquisition::serial::{DEFAULT_BAUD_RATE, open_port};
+use crate::physics::MagnetPose;
+use crate::protocol::Protocol;
+use crate::rig::Rig;
+use crate::simulator::{SimConfig, VirtualRig};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Script {
+    /// Walk the baseline and every protocol pose, dwelling and moving like an operator.
+    Protocol,
+}
+
+/// Run the virtual array as firmware: stream protocol v1 frames to a pseudo-terminal (whose
+/// path is printed) or to a serial port.
+#[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("link").required(true).args(["pty", "port"])))]
+pub struct Args {
+    /// Rig file (default: the built-in wearable-32).
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    /// Seed of the simulated truth and noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Frames per second (the firmware sends 100; the 921600-baud link carries about 447).
+    #[arg(long, default_value_t = 100.0)]
+    pub rate: f64,
+    /// Inject the standard faults: a dead channel (sensor 5 y), a noisy sensor (12), a
+    /// saturated sensor (20), and with --script protocol one pose misplaced by 2 cm (index 40).
+    #[arg(long)]
+    pub faults: bool,
+    /// Damage each byte with this probability (flip, drop, duplicate or insert).
+    #[arg(long, default_value_t = 0.0)]
+    pub corrupt: f64,
+    /// Open a pseudo-terminal and print the path to connect to.
+    #[arg(long)]
+    pub pty: bool,
+    /// Write to this serial port instead (e.g. one end of a null-modem pair).
+    #[arg(long)]
+    pub port: Option<String>,
+    /// Baud rate for --port.
+    #[arg(long, default_value_t = DEFAULT_BAUD_RATE)]
+    pub baud: u32,
+    /// Move the magnet through the protocol as an operator would.
+    #[arg(long, value_enum, conflicts_with = "pose")]
+    pub script: Option<Script>,
+    /// Protocol file for --script protocol (default: the built-in paper protocol).
+    #[arg(long, requires = "script")]
+    pub protocol: Option<PathBuf>,
+    /// Hold the magnet at x,y,z (metres), hx,hy,hz (direction). Without --pose or --script
+    /// the magnet is removed.
+    #[arg(long, allow_hyphen_values = true)]
+    pub pose: Option<String>,
+    /// Stop after this many frames.
+    #[arg(long)]
+    pub frames: Option<u64>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    pub seconds: Option<f64>,
+}
+
+/// Parses `x,y,z,hx,hy,hz`.
+pub fn parse_pose(text: &str) -> anyhow::Result<MagnetPose> {
+    let names = ["x", "y", "z", "hx", "hy", "hz"];
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    if parts.len() != 6 {
+        bail!(
+            "--pose {text:?}: expected 6 comma-separated numbers x,y,z,hx,hy,hz, got {}",
+            parts.len()
+        );
+    }
+    let mut v = [0.0; 6];
+    for (i, p) in parts.iter().enumerate() {
+        v[i] = p
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .with_context(|| format!("--pose: {} = {p:?} is not a finite number", names[i]))?;
+    }
+    let direction = Vector3::new(v[3], v[4], v[5]);
+    if direction.norm() < 1e-9 {
+        bail!("--pose: the direction hx,hy,hz must not be zero");
+    }
+    Ok(MagnetPose::new(Vector3::new(v[0], v[1], v[2]), direction))
+}
+
+/// Prints a line to stdout and flushes it at once (scripts wait for the port's path). Whoever
+/// started the device may stop reading its output; the device keeps streaming regardless.
+fn say(line: &str) {
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{line}");
+    let _ = out.flush();
+}
+
+/// The operator's log on stderr, ignoring a closed stderr for the same reason.
+fn note(line: &str) {
+    let _ = writeln!(std::io::stderr().lock(), "{line}");
+}
+
+fn describe(event: &DeviceEvent) -> String {
+    match event {
+        DeviceEvent::Placed {
+            step,
+            label,
+            true_pose,
+        } => match true_pose {
+            Some(p) => format!(
+                "step {step}: {label}: magnet at ({:.1}, {:.1}, {:.1}) mm",
+                p.position_m.x * 1e3,
+                p.position_m.y * 1e3,
+                p.position_m.z * 1e3
+            ),
+            None => format!("step {step}: {label}: magnet removed"),
+        },
+        DeviceEvent::Moving { to_step } => format!("moving the magnet to step {to_step}"),
+        DeviceEvent::Finished => "protocol walk finished; streaming continues".into(),
+    }
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    if !(args.rate > 0.0 && args.rate <= 10_000.0) {
+        bail!("--rate {}: must be above 0 and at most 10000 Hz", args.rate);
+    }
+    if let Some(s) = args.seconds
+        && !(s.is_finite() && s >= 0.0)
+    {
+        bail!("--seconds {s}: must be a non-negative number");
+    }
+    let rig = Rig::load_or_default(args.rig.as_deref())?;
+    let mut config = SimConfig {
+        seed: args.seed,
+        ..SimConfig::default()
+    };
+    if args.faults {
+        config = config.with_standard_faults();
+    }
+    let script = match (args.script, &args.pose) {
+        (Some(Script::Protocol), _) => {
+            let protocol = Protocol::load_or_default(args.protocol.as_deref())?;
+            MagnetScript::Walk(ProtocolWalk::new(
+                &protocol,
+                args.rate,
+                OperatorTiming::default(),
+            ))
+        }
+        (None, Some(text)) => MagnetScript::Hold(Some(parse_pose(text)?)),
+        (None, None) => MagnetScript::Hold(None),
+    };
+    let mut device = VirtualDevice::new(VirtualRig::new(rig, config), args.rate, script);
+    if args.corrupt > 0.0 {
+        let damage = LinkDamage::new(args.corrupt, args.seed ^ 0x0C04_40F7)
+            .map_err(|e| anyhow::anyhow!("--corrupt: {e}"))?;
+        device = device.with_damage(damage);
+    } else if args.corrupt < 0.0 || args.corrupt.is_nan() {
+        bail!("--corrupt {}: must be between 0 and 1", args.corrupt);
+    }
+    let limits = RunLimits {
+        max_frames: args.frames,
+        max_duration: args.seconds.map(Duration::from_secs_f64),
+    };
+    let stop = AtomicBool::new(false);
+    let mut log = |e: &DeviceEvent| note(&format!("magcal device: {}", describe(e)));
+    let what = format!(
+        "{} sensors, seed {}, {} Hz{}{}",
+        device.sensor_count(),
+        args.seed,
+        args.rate,
+        if args.faults { ", faults" } else { "" },
+        if args.corrupt > 0.0 {
+            format!(", corrupting bytes with p = {}", args.corrupt)
+        } else {
+            String::new()
+        }
+    );
+    let stats = if args.pty {
+        run_on_pty(&mut device, &stop, limits, &what, &mut log)?
+    } else {
+        let path = args.port.clone().unwrap_or_default();
+        let mut port = open_port(&path, args.baud)?;
+        say(&format!(
+            "magcal device: streaming on {path} @ {} baud ({what})",
+            args.baud
+        ));
+        run_device(&mut device, &mut port, &path, &stop, limits, &mut log)?
+    };
+    note(&format!(
+        "magcal device: sent {} frames ({} bytes; {} bytes not taken by the port, {} frames \
+         skipped while behind)",
+        stats.frames, stats.bytes_written, stats.bytes_not_written, stats.frames_skipped
+    ));
+    if let Some(d) = device.damage_stats() {
+        note(&format!(
+            "magcal device: damaged bytes: {} flipped, {} dropped, {} duplicated, {} inserted",
+            d.flipped, d.dropped, d.duplicated, d.inserted
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(unix)]
+fn run_on_pty(
+    device: &mut VirtualDevice,
+    stop: &AtomicBool,
+    limits: RunLimits,
+    what: &str,
+    log: &mut dyn FnMut(&DeviceEvent),
+) -> anyhow::Result<crate::acquisition::device::DeviceRunStats> {
+    use serialport::SerialPort;
+    let (mut master, slave) =
+        serialport::TTYPort::pair().context("cannot open a pseudo-terminal pair")?;
+    // Short write timeout: with nobody reading, frames are lost as on a real UART instead of
+    // stalling the device.
+    master
+        .set_timeout(Duration::from_millis(20))
+        .context("configuring the pseudo-terminal")?;
+    let path = slave
+        .name()
+        .context("the pseudo-terminal has no path to connect to")?;
+    say(&format!("magcal device: streaming on {path} ({what})"));
+    say(&format!(
+        "magcal device: connect with e.g. `magcal record --port {path} --seconds 10 --out \
+         frames.csv`"
+    ));
+    // The slave stays open for the whole run so that readers can come and go by path.
+    let stats = run_device(device, &mut master, &path, stop, limits, log)?;
+    drop(slave);
+    Ok(stats)
+}
+
+#[cfg(not(unix))]
+fn run_on_pty(
+    _device: &mut VirtualDevice,
+    _stop: &AtomicBool,
+    _limits: RunLimits,
+    _what: &str,
+    _log: &mut dyn FnMut(&DeviceEvent),
+) -> anyhow::Result<crate::acquisition::device::DeviceRunStats> {
+    bail!("--pty needs a Unix system; use --port with a virtual COM-port pair instead")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn poses_parse_and_bad_ones_name_the_field() {
+        let p = parse_pose("0.01, 0.1, -0.02, 0, 2, 0").unwrap();
+        assert_eq!(p.position_m, Vector3::new(0.01, 0.1, -0.02));
+        assert_eq!(p.direction, Vector3::y());
+        let e = parse_pose("0,0,0,1,0").unwrap_err().to_string();
+        assert!(e.contains("expected 6"), "{e}");
+        let e = format!("{:#}", parse_pose("0,0,zz,1,0,0").unwrap_err());
+        assert!(e.contains("z = \"zz\""), "{e}");
+        let e = parse_pose("0,0,0,0,0,0").unwrap_err().to_string();
+        assert!(e.contains("direction"), "{e}");
+    }
+}
