@@ -456,10 +456,12 @@ impl VirtualDevice {
     }
 
     /// Samples a frame that never leaves the device (it fell behind): the host sees a gap.
-    pub fn skip_frame(&mut self) {
-        let _ = self.advance_script();
+    /// The script goes on meanwhile; returns what the operator started doing, if anything.
+    pub fn skip_frame(&mut self) -> Option<DeviceEvent> {
+        let event = self.advance_script();
         let _ = self.rig.frame_counts();
         self.firmware.skip_frame();
+        event
     }
 }
 
@@ -524,7 +526,9 @@ pub fn run_device(
         let behind = ((now - due).as_secs_f64() * rate_hz) as u64;
         if behind > max_backlog {
             for _ in 0..behind {
-                device.skip_frame();
+                if let Some(event) = device.skip_frame() {
+                    on_event(&event);
+                }
             }
             produced += behind;
             stats.frames_skipped += behind;
