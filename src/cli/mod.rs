@@ -4,7 +4,11 @@
 use clap::{Parser, Subcommand};
 
 pub mod device;
+pub mod evaluate;
+pub mod fit;
+pub mod health;
 pub mod input;
+pub mod locate;
 pub mod record;
 pub mod simulate;
 
@@ -18,6 +22,10 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     Simulate(simulate::Args),
+    Fit(fit::Args),
+    Locate(locate::Args),
+    Evaluate(evaluate::Args),
+    Health(health::Args),
     Device(device::Args),
     Record(record::Args),
 }
@@ -26,12 +34,13 @@ pub enum Command {
 pub fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
-        None => {
-            use clap::CommandFactory;
-            Cli::command().print_help().map_err(anyhow::Error::from)
-        }
+        None => crate::gui::run(),
         Some(command) => match command {
             Command::Simulate(args) => simulate::run(args),
+            Command::Fit(args) => fit::run(args),
+            Command::Locate(args) => locate::run(args),
+            Command::Evaluate(args) => evaluate::run(args),
+            Command::Health(args) => health::run(args),
             Command::Device(args) => device::run(args),
             Command::Record(args) => record::run(args),
         },
