@@ -3,11 +3,13 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod device;
 pub mod evaluate;
 pub mod fit;
 pub mod health;
 pub mod input;
 pub mod locate;
+pub mod record;
 pub mod simulate;
 
 #[derive(Debug, Parser)]
@@ -24,6 +26,8 @@ pub enum Command {
     Locate(locate::Args),
     Evaluate(evaluate::Args),
     Health(health::Args),
+    Device(device::Args),
+    Record(record::Args),
 }
 
 /// Entry point used by `main.rs`; returns the process exit code.
@@ -37,6 +41,8 @@ pub fn main() -> std::process::ExitCode {
             Command::Locate(args) => locate::run(args),
             Command::Evaluate(args) => evaluate::run(args),
             Command::Health(args) => health::run(args),
+            Command::Device(args) => device::run(args),
+            Command::Record(args) => record::run(args),
         },
     };
     match result {
