@@ -2,6 +2,7 @@
 
 use crate::acquisition::replay::{ReplayConfig, ReplaySource, ReplaySpeed};
 use crate::acquisition::serial::{SerialConfig, SerialSource};
+use crate::acquisition::simulated::SimulatedSource;
 use crate::acquisition::source::FrameSource;
 use crate::gui::state::SourceChoice;
 use crate::rig::Rig;
@@ -15,8 +16,7 @@ pub fn open_source(choice: &SourceChoice, rig: &Rig) -> anyhow::Result<Box<dyn F
                 seed: *seed,
                 ..SimConfig::default()
             };
-            let _ = (config, rate_hz);
-            anyhow::bail!("the simulated frame source is not part of this build yet")
+            Box::new(SimulatedSource::new(rig.clone(), config, *rate_hz)?)
         }
         SourceChoice::Serial { port, baud } => {
             let port = port.trim();
