@@ -1,5 +1,5 @@
-//! Calibration speed: the joint fit and the paper's method (200 iterations) on 32 sensors × 99
-//! poses of synthetic data (`cargo bench --bench calibration`).
+//! Calibration speed: the joint fit, the paper's method (200 iterations) and the bundle
+//! adjustment on 32 sensors × 99 poses of synthetic data (`cargo bench --bench calibration`).
 
 use std::hint::black_box;
 use std::ops::ControlFlow;
@@ -7,6 +7,7 @@ use std::ops::ControlFlow;
 use criterion::{Criterion, criterion_group, criterion_main};
 use magcal::calibration::{CalibrationInput, FitOptions, Method, PoseObservation, calibrate};
 use magcal::model::ArrayModel;
+use magcal::physics::MagnetPose;
 use magcal::protocol::{Protocol, StepKind};
 use magcal::rig::Rig;
 use nalgebra::{Matrix3, Rotation3, Vector3};
@@ -14,7 +15,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-/// The default rig perturbed (positions σ 6 mm, axes σ 4°, gains σ 10 %) and its 99 poses.
+/// The default rig perturbed (positions σ 6 mm, axes σ 4°, gains σ 10 %) and its 99 poses,
+/// placed with the platform's error (0.5 mm, 0.5°).
 fn input() -> CalibrationInput {
     let rig = Rig::default_rig();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -38,10 +40,19 @@ fn input() -> CalibrationInput {
         .iter()
         .filter(|s| s.kind == StepKind::Pose)
         .filter_map(|s| s.pose)
-        .map(|pose| PoseObservation {
+        .map(|pose| {
+            let placed = MagnetPose::new(
+                pose.position_m + Vector3::new(g(0.0005), g(0.0005), g(0.0005)),
+                pose.direction + Vector3::new(g(0.0087), g(0.0087), g(0.0087)),
+            );
+            (pose, placed)
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .map(|(pose, placed)| PoseObservation {
             pose,
             raw_counts: truth
-                .predict_raw_counts(Some(&pose))
+                .predict_raw_counts(Some(&placed))
                 .into_iter()
                 .map(|c| c + g(noise))
                 .collect(),
@@ -67,6 +78,7 @@ fn bench(c: &mut Criterion) {
     for (name, method) in [
         ("joint_32x99", Method::Joint),
         ("paper_200_iterations_32x99", Method::Paper),
+        ("bundle_32x99", Method::Bundle),
     ] {
         let options = FitOptions::with_method(method);
         group.bench_function(name, |b| {

@@ -59,11 +59,12 @@ fn normal_equations(
     let mut jtj = Normal::zeros();
     let mut jtr = Params::zeros();
     let mut cost = 0.0;
-    for (pose, v) in problem.poses.iter().zip(&problem.signal_counts) {
+    let readings = problem.poses.iter().zip(&problem.signal_counts);
+    for ((pose, v), valid) in readings.zip(&problem.valid) {
         let fj = physics::field_with_jacobians(strength_tm3, pose, &position_m);
         let predicted = gain * fj.field_t;
         let d_position = gain * fj.d_field_d_point;
-        for a in (0..3).filter(|&a| problem.used[a]) {
+        for a in (0..3).filter(|&a| valid[a]) {
             let r = predicted[a] - v[a];
             let mut j = Params::zeros();
             for k in 0..3 {

@@ -25,12 +25,18 @@
 //!
 //! Excluded sensors are not fitted (they keep their nominal values and all three channels are
 //! marked excluded in the resulting [`ArrayModel`]); excluded channels are left out of every
-//! residual; excluded poses are not used.
+//! residual; excluded poses are not used. Readings within [`SATURATION_MARGIN_COUNTS`] of an
+//! ADC rail (in the pose or in the baseline) are clipped and also left out.
 //!
 //! Costs are sums of squared residuals in counts², residual = model − measured signal.
 
+pub mod bundle_adjustment;
 pub mod joint;
 pub mod paper;
+pub mod robust;
+
+pub use bundle_adjustment::{BundleOptions, RefinedPose, RobustReport};
+pub use robust::RobustLoss;
 
 use std::ops::ControlFlow;
 
@@ -42,6 +48,9 @@ use crate::model::{ArrayModel, SensorModel};
 use crate::physics::{self, MagnetPose};
 use crate::protocol::StepKind;
 use crate::rig::Rig;
+
+/// Readings this close to an ADC rail (0 or full scale) are clipped and left out.
+pub const SATURATION_MARGIN_COUNTS: f64 = 10.0;
 
 /// Fewest usable poses for a fit (12 unknowns per sensor, 3 residuals per pose).
 pub const MIN_POSES: usize = 5;
@@ -241,6 +250,8 @@ impl CalibrationInput {
     /// The per-sensor data the solvers work on (excluded sensors left out).
     pub(crate) fn sensor_problems(&self) -> Vec<SensorProblem> {
         let used_poses = self.used_pose_indices();
+        let top = self.nominal.adc.max_counts() - SATURATION_MARGIN_COUNTS;
+        let at_rail = |raw: f64| raw >= top || raw <= SATURATION_MARGIN_COUNTS;
         let poses: Vec<MagnetPose> = used_poses.iter().map(|&p| self.poses[p].pose).collect();
         self.nominal
             .sensors
@@ -256,13 +267,24 @@ impl CalibrationInput {
                         Vector3::from_fn(|a, _| raw[3 * i + a] - self.baseline_counts[3 * i + a])
                     })
                     .collect();
+                let baseline_at_rail = [0, 1, 2].map(|a| at_rail(self.baseline_counts[3 * i + a]));
+                let valid = used_poses
+                    .iter()
+                    .map(|&p| {
+                        let raw = &self.poses[p].raw_counts;
+                        [0, 1, 2]
+                            .map(|a| used[a] && !baseline_at_rail[a] && !at_rail(raw[3 * i + a]))
+                    })
+                    .collect();
                 SensorProblem {
                     index: i,
+                    id: s.id,
                     nominal_position_m: s.position_m,
                     axes: s.axes,
                     used,
                     poses: poses.clone(),
                     signal_counts,
+                    valid,
                 }
             })
             .collect()
@@ -290,6 +312,7 @@ fn check_counts(field: &str, values: &[f64], n: usize) -> Result<(), Calibration
 pub(crate) struct SensorProblem {
     /// Index of the sensor in the rig.
     pub index: usize,
+    pub id: u32,
     pub nominal_position_m: Vector3<f64>,
     /// Nominal axes (rows: sensor axes in world).
     pub axes: Matrix3<f64>,
@@ -298,15 +321,13 @@ pub(crate) struct SensorProblem {
     pub poses: Vec<MagnetPose>,
     /// Baseline-subtracted counts (sensor axes), one per entry of `poses`.
     pub signal_counts: Vec<Vector3<f64>>,
+    /// Which readings enter the residuals: used channels, not clipped at an ADC rail.
+    pub valid: Vec<[bool; 3]>,
 }
 
 impl SensorProblem {
-    pub fn used_channel_count(&self) -> usize {
-        self.used.iter().filter(|&&u| u).count()
-    }
-
     pub fn residual_count(&self) -> usize {
-        self.used_channel_count() * self.poses.len()
+        self.valid.iter().flatten().filter(|&&v| v).count()
     }
 
     /// Sum of squared residuals (counts²) over the used channels.
@@ -333,6 +354,8 @@ pub enum Method {
     Joint,
     /// The paper's alternating scheme (SPEC §6).
     Paper,
+    /// Sensors and magnet poses refined together, robustly (see [`bundle_adjustment`]).
+    Bundle,
 }
 
 impl Method {
@@ -340,6 +363,7 @@ impl Method {
         match self {
             Method::Joint => "joint",
             Method::Paper => "paper",
+            Method::Bundle => "bundle",
         }
     }
 
@@ -347,6 +371,7 @@ impl Method {
         match s {
             "joint" => Some(Method::Joint),
             "paper" => Some(Method::Paper),
+            "bundle" => Some(Method::Bundle),
             _ => None,
         }
     }
@@ -363,6 +388,8 @@ pub struct FitOptions {
     pub method: Method,
     /// Iterations of the paper's scheme.
     pub iterations: usize,
+    /// Settings of [`Method::Bundle`].
+    pub bundle: BundleOptions,
 }
 
 impl Default for FitOptions {
@@ -370,6 +397,7 @@ impl Default for FitOptions {
         Self {
             method: Method::default(),
             iterations: 200,
+            bundle: BundleOptions::default(),
         }
     }
 }
@@ -387,7 +415,8 @@ impl FitOptions {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FitProgress {
     pub method: Method,
-    /// Steps done so far (paper: iterations; joint: sensors fitted).
+    /// Steps done so far (paper: iterations; joint: sensors fitted; bundle: LM iterations, after
+    /// the joint start has reported as `Method::Joint`).
     pub iteration: usize,
     /// Steps in all.
     pub total: usize,
@@ -500,6 +529,10 @@ pub struct CalibrationResult {
     pub total_cost: f64,
     /// Number of residuals behind `total_cost`.
     pub residual_count: usize,
+    /// The calibration poses as refined by the bundle adjustment (empty for other methods).
+    pub refined_poses: Vec<RefinedPose>,
+    /// What the robust bundle adjustment trusted less (`None` for other methods).
+    pub robust: Option<RobustReport>,
 }
 
 impl CalibrationResult {
@@ -588,18 +621,45 @@ pub fn calibrate(
             options.iterations,
             progress,
         )?,
+        Method::Bundle => {
+            let outcome = bundle_adjustment::fit(
+                input,
+                &problems,
+                strength,
+                counts_per_tesla,
+                &options.bundle,
+                progress,
+            )?;
+            let mut result = assemble(
+                input,
+                Method::Bundle,
+                &outcome.fits,
+                outcome.history,
+                outcome.exclusions,
+            );
+            result.moment_am2 = outcome.moment_am2;
+            result.refined_poses = outcome.poses;
+            result.robust = Some(outcome.report);
+            return Ok(result);
+        }
     };
-    Ok(assemble(input, options.method, &fits, history))
+    Ok(assemble(input, options.method, &fits, history, Vec::new()))
 }
 
+/// Builds the result; `found` are exclusions the method made itself (e.g. dead channels).
 pub(crate) fn assemble(
     input: &CalibrationInput,
     method: Method,
     fits: &[SensorFit],
     history: Vec<IterationRecord>,
+    found: Vec<Exclusion>,
 ) -> CalibrationResult {
     let rig = &input.nominal;
     let mut excluded_channels = input.excluded_channels.clone();
+    excluded_channels.extend(found.iter().filter_map(|e| match e.item {
+        ExcludedItem::Channel { index } => Some(index),
+        _ => None,
+    }));
     let sensors = rig
         .sensors
         .iter()
@@ -650,6 +710,7 @@ pub(crate) fn assemble(
                 .iter()
                 .map(|&index| given(ExcludedItem::Pose { index })),
         )
+        .chain(found)
         .collect();
     CalibrationResult {
         method,
@@ -660,6 +721,8 @@ pub(crate) fn assemble(
         history,
         total_cost: fits.iter().map(|f| f.cost).sum(),
         residual_count: fits.iter().map(|f| f.residual_count).sum(),
+        refined_poses: Vec::new(),
+        robust: None,
     }
 }
 

@@ -82,16 +82,13 @@ impl LeastSquaresProblem<f64, Dyn, U3> for PositionProblem<'_> {
     fn residuals(&self) -> Option<DVector<f64>> {
         let nc = self.channels.len();
         let mut r = DVector::zeros(nc * self.problem.poses.len());
-        for (p, (pose, v)) in self
-            .problem
-            .poses
-            .iter()
-            .zip(&self.problem.signal_counts)
-            .enumerate()
-        {
+        let readings = self.problem.poses.iter().zip(&self.problem.signal_counts);
+        for (p, ((pose, v), valid)) in readings.zip(&self.problem.valid).enumerate() {
             let predicted = self.gain * physics::field_t(self.strength_tm3, pose, &self.position_m);
             for (c, &a) in self.channels.iter().enumerate() {
-                r[p * nc + c] = predicted[a] - v[a];
+                if valid[a] {
+                    r[p * nc + c] = predicted[a] - v[a];
+                }
             }
         }
         Some(r)
@@ -103,7 +100,8 @@ impl LeastSquaresProblem<f64, Dyn, U3> for PositionProblem<'_> {
         for (p, pose) in self.problem.poses.iter().enumerate() {
             let fj = physics::field_with_jacobians(self.strength_tm3, pose, &self.position_m);
             let d = self.gain * fj.d_field_d_point;
-            for (c, &a) in self.channels.iter().enumerate() {
+            let valid = &self.problem.valid[p];
+            for (c, &a) in self.channels.iter().enumerate().filter(|(_, a)| valid[**a]) {
                 for k in 0..3 {
                     j[(p * nc + c, k)] = d[(a, k)];
                 }
@@ -127,11 +125,12 @@ fn iterate(
         .poses
         .iter()
         .zip(&problem.signal_counts)
-        .map(|(pose, v)| {
+        .zip(&problem.valid)
+        .map(|((pose, v), valid)| {
             let mut v = *v;
-            if problem.used.contains(&false) {
+            if valid.contains(&false) {
                 let predicted = gain * physics::field_t(strength_tm3, pose, &state.position_m);
-                for a in (0..3).filter(|&a| !problem.used[a]) {
+                for a in (0..3).filter(|&a| !valid[a]) {
                     v[a] = predicted[a];
                 }
             }
@@ -304,6 +303,7 @@ mod tests {
         let options = FitOptions {
             method: Method::Paper,
             iterations: 60,
+            ..FitOptions::default()
         };
         let result = calibrate(&input, &options, &mut |_| ControlFlow::Continue(())).unwrap();
         assert!(result.sensors.iter().all(|s| s.residual_rms_counts < 5.0));

@@ -100,6 +100,18 @@ pub fn synthetic_captures(
     placement_m: f64,
     seed: u64,
 ) -> CaptureSet {
+    synthetic_captures_with_truth(rig, truth, noise_counts, placement_m, seed).0
+}
+
+/// [`synthetic_captures`] and the true pose of every pose capture.
+pub fn synthetic_captures_with_truth(
+    rig: &Rig,
+    truth: &ArrayModel,
+    noise_counts: f64,
+    placement_m: f64,
+    seed: u64,
+) -> (CaptureSet, Vec<MagnetPose>) {
+    let mut actual_poses = Vec::new();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let protocol = Protocol::default_protocol();
     let placement_rad = (placement_m * 1000.0).to_radians();
@@ -118,6 +130,7 @@ pub fn synthetic_captures(
     for step in protocol.steps.iter().filter(|s| s.kind == StepKind::Pose) {
         let Some(nominal) = step.pose else { continue };
         let actual = misplace(&mut rng, &nominal, placement_m, placement_rad);
+        actual_poses.push(actual);
         captures.push(Capture {
             kind: StepKind::Pose,
             pose: Some(nominal),
@@ -130,10 +143,13 @@ pub fn synthetic_captures(
             std_counts: Some(vec![noise_counts; truth.channel_count()]),
         });
     }
-    CaptureSet {
-        sensor_count: rig.sensor_count(),
-        captures,
-    }
+    (
+        CaptureSet {
+            sensor_count: rig.sensor_count(),
+            captures,
+        },
+        actual_poses,
+    )
 }
 
 /// Largest position error (m) and relative gain error over the fitted sensors.
@@ -151,4 +167,88 @@ pub fn worst_errors(result: &super::CalibrationResult, truth: &ArrayModel) -> (f
         gain = gain.max((s.gain_counts_per_tesla - g).norm() / g.norm());
     }
     (pos, gain)
+}
+
+/// Gauss–Newton 5-DOF localization from `start` (test helper; the real one is `localization`).
+pub fn locate_from(model: &ArrayModel, signal: &[f64], start: &MagnetPose) -> MagnetPose {
+    use nalgebra::{SMatrix, SVector};
+    let strength = model.strength_tm3();
+    let mut pose = *start;
+    for _ in 0..30 {
+        let t1 = pose
+            .direction
+            .cross(&if pose.direction.x.abs() < 0.9 {
+                Vector3::x()
+            } else {
+                Vector3::y()
+            })
+            .normalize();
+        let t2 = pose.direction.cross(&t1);
+        let mut jtj = SMatrix::<f64, 5, 5>::zeros();
+        let mut jtr = SVector::<f64, 5>::zeros();
+        for (i, s) in model.sensors.iter().enumerate() {
+            let fj = crate::physics::field_with_jacobians(strength, &pose, &s.position_m);
+            let g = s.gain_counts_per_tesla;
+            let r = g * fj.field_t;
+            let dd = -(g * fj.d_field_d_point);
+            let dh = g * fj.d_field_d_direction;
+            for a in 0..3 {
+                if !model.is_channel_used(3 * i + a) {
+                    continue;
+                }
+                let j = SVector::<f64, 5>::new(
+                    dd[(a, 0)],
+                    dd[(a, 1)],
+                    dd[(a, 2)],
+                    (dh.row(a) * t1)[0],
+                    (dh.row(a) * t2)[0],
+                );
+                let res = r[a] - signal[3 * i + a];
+                jtj += j * j.transpose();
+                jtr += res * j;
+            }
+        }
+        let Some(step) = jtj.cholesky().map(|c| c.solve(&-jtr)) else {
+            break;
+        };
+        pose.position_m += step.fixed_rows::<3>(0);
+        pose.direction = (pose.direction + t1 * step[3] + t2 * step[4]).normalize();
+        if step.fixed_rows::<3>(0).norm() < 1e-10 {
+            break;
+        }
+    }
+    pose
+}
+
+/// Mean absolute position error per axis (m) and mean direction error (rad) of `model` over
+/// `n` random held-out poses seen by `truth` with capture-mean noise `noise_counts`.
+pub fn held_out_errors(
+    model: &ArrayModel,
+    truth: &ArrayModel,
+    n: usize,
+    noise_counts: f64,
+    seed: u64,
+) -> (Vector3<f64>, f64) {
+    use rand::Rng;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut pos = Vector3::zeros();
+    let mut ang = 0.0;
+    for _ in 0..n {
+        let p = Vector3::new(
+            rng.random_range(-0.1..0.1),
+            rng.random_range(0.09..0.26),
+            rng.random_range(-0.07..0.07),
+        );
+        let h = Vector3::new(
+            gauss(&mut rng, 1.0),
+            gauss(&mut rng, 1.0),
+            gauss(&mut rng, 1.0),
+        );
+        let actual = MagnetPose::new(p, h);
+        let signal = noisy(&mut rng, truth.predict_signal_counts(&actual), noise_counts);
+        let found = locate_from(model, &signal, &actual);
+        pos += (found.position_m - actual.position_m).abs();
+        ang += crate::physics::angle_between(&found.direction, &actual.direction);
+    }
+    (pos / n as f64, ang / n as f64)
 }

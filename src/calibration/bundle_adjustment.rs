@@ -1,0 +1,964 @@
+//! Bundle adjustment: the sensors (position and full gain, 12 each) and the magnet poses
+//! (position and direction, 5 each) refined together.
+//!
+//! The poses are held near their nominal values by a prior from the platform's tolerance
+//! (default σ 0.5 mm per axis and 0.5°), which also fixes the global frame (a rigid motion or a
+//! common scaling of the whole array and all poses leaves the readings unchanged). Every
+//! residual touches one sensor and one pose, so the Gauss–Newton system is solved by the Schur
+//! complement: the 5×5 pose blocks are eliminated, leaving a dense `12·n_sensors` system.
+//!
+//! Robustness, all reported in [`RobustReport`]:
+//! - readings clipped at an ADC rail are left out (see `SATURATION_MARGIN_COUNTS`);
+//! - a channel whose signal hardly varies across the poses while the nominal model predicts a
+//!   large one is dead or stuck and is excluded;
+//! - each sensor's noise scale is estimated from its residuals (median absolute deviation), so
+//!   a noisy sensor counts for less;
+//! - a robust loss (Huber by default, or Cauchy) on the normalised readings and on the prior
+//!   bounds the pull of a bad reading or of a pose far off its nominal place. It is applied by
+//!   iteratively reweighted least squares: noise scales and weights are re-estimated after each
+//!   of the first few accepted steps, then held so that the last steps converge quadratically.
+//!
+//! The fit starts from the joint fit at the nominal poses (whose progress it reports first).
+//! Parameter standard deviations come from the Schur complement's inverse, i.e. the sensor
+//! marginals with the poses' uncertainty included.
+//!
+//! The data fix only the product of the magnet's moment and the gains. With
+//! `estimate_moment`, the common scale is split by assuming the chain's nominal sensitivity is
+//! right on average: the geometric mean of all `k` is set to the nominal counts per tesla and
+//! the moment takes the rest. The readings predicted are the same either way.
+
+// Block-matrix code reads best with explicit sensor and pose indices.
+#![allow(clippy::needless_range_loop)]
+
+use std::ops::ControlFlow;
+
+use nalgebra::{DMatrix, DVector, Matrix3, Matrix3x2, SMatrix, SVector, Vector3};
+
+use super::robust::{RobustLoss, mad_scale};
+use super::{
+    CalibrationError, CalibrationInput, ExcludedItem, Exclusion, FitProgress, IterationRecord,
+    Method, ParameterStd, SensorFit, SensorParams, SensorProblem, joint, rms,
+};
+use crate::physics::{self, MagnetPose};
+
+type V12 = SVector<f64, 12>;
+type M12 = SMatrix<f64, 12, 12>;
+type V5 = SVector<f64, 5>;
+type M5 = SMatrix<f64, 5, 5>;
+type M12x5 = SMatrix<f64, 12, 5>;
+
+/// A channel whose measured signal RMS is below this fraction of the nominal model's is dead.
+const DEAD_SIGNAL_RATIO: f64 = 0.05;
+/// Accepted steps during which the sensors' noise scales are re-estimated.
+const RESCALE_STEPS: usize = 3;
+/// Floor of a sensor's noise scale (counts), so a perfect sensor does not dominate.
+const MIN_NOISE_COUNTS: f64 = 0.01;
+/// A channel or pose is reported as down-weighted below this mean weight of its readings.
+const REPORT_WEIGHT: f64 = 0.5;
+/// A pose is reported as off its nominal place when a prior term's weight falls below this
+/// (Huber: beyond about 5 σ of the tolerance; normal placement error rarely gets there).
+const REPORT_PRIOR_WEIGHT: f64 = 0.25;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BundleOptions {
+    /// Prior σ of each coordinate of a placed magnet about its nominal position (m).
+    pub prior_position_m: f64,
+    /// Prior σ of a placed magnet's direction about its nominal one (rad).
+    pub prior_angle_rad: f64,
+    pub loss: RobustLoss,
+    /// Split the moment × gain scale by the chain's nominal sensitivity (see module docs).
+    pub estimate_moment: bool,
+    /// Cap on LM iterations of the bundle stage.
+    pub max_iterations: usize,
+    /// Compute per-sensor parameter standard deviations (one extra dense inverse).
+    pub covariance: bool,
+}
+
+impl Default for BundleOptions {
+    fn default() -> Self {
+        Self {
+            prior_position_m: 0.5e-3,
+            prior_angle_rad: 0.5f64.to_radians(),
+            loss: RobustLoss::default(),
+            estimate_moment: false,
+            max_iterations: 30,
+            covariance: true,
+        }
+    }
+}
+
+/// One calibration pose after the fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefinedPose {
+    /// Index into [`CalibrationInput::poses`].
+    pub index: usize,
+    pub nominal: MagnetPose,
+    pub pose: MagnetPose,
+    /// Distance from the nominal position (m).
+    pub shift_m: f64,
+    /// Angle from the nominal direction (rad).
+    pub angle_rad: f64,
+    /// Smallest robust weight of the pose's prior terms (below 1: far outside the tolerance).
+    pub prior_weight: f64,
+    /// Mean robust weight of the pose's readings.
+    pub data_weight: f64,
+}
+
+/// What the robust fit trusted less, and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobustReport {
+    pub loss: RobustLoss,
+    /// (sensor id, estimated noise of its capture means, counts) for every fitted sensor.
+    pub sensor_noise_counts: Vec<(u32, f64)>,
+    /// (channel, weight 0…1): a noisy sensor's channels (weight relative to the median
+    /// sensor's) or channels whose readings the loss down-weighted on average.
+    pub downweighted_channels: Vec<(usize, f64)>,
+    /// (pose index, weight 0…1): poses whose readings or prior the loss down-weighted.
+    pub downweighted_poses: Vec<(usize, f64)>,
+    /// (channel, readings left out as clipped at an ADC rail).
+    pub clipped_readings: Vec<(usize, usize)>,
+}
+
+/// What the bundle stage hands back to `calibrate`.
+pub(crate) struct BundleOutcome {
+    pub fits: Vec<SensorFit>,
+    pub history: Vec<IterationRecord>,
+    pub poses: Vec<RefinedPose>,
+    pub report: RobustReport,
+    pub exclusions: Vec<Exclusion>,
+    pub moment_am2: f64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct SensorState {
+    position_m: Vector3<f64>,
+    gain: Matrix3<f64>,
+    /// Noise scale of the sensor's readings (counts).
+    sigma: f64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct PoseState {
+    position_m: Vector3<f64>,
+    direction: Vector3<f64>,
+}
+
+/// Two unit vectors spanning the plane orthogonal to `h`.
+fn tangent_basis(h: &Vector3<f64>) -> Matrix3x2<f64> {
+    let helper = if h.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let t1 = h.cross(&helper).normalize();
+    let t2 = h.cross(&t1);
+    Matrix3x2::from_columns(&[t1, t2])
+}
+
+struct Problem<'a> {
+    problems: &'a [SensorProblem],
+    nominal: Vec<MagnetPose>,
+    nominal_tangent: Vec<Matrix3x2<f64>>,
+    strength_tm3: f64,
+    options: BundleOptions,
+}
+
+/// Normal equations at one point, in blocks.
+struct Linearization {
+    u: Vec<M12>,
+    g_s: Vec<V12>,
+    v: Vec<M5>,
+    g_p: Vec<V5>,
+    /// Sensor–pose coupling, index `s * n_poses + p`.
+    w: Vec<M12x5>,
+}
+
+/// IRLS weights, held fixed between re-weightings so that LM sees one objective.
+struct Weights {
+    /// Per reading, index `s * n_poses + p`; 0 for readings left out.
+    data: Vec<[f64; 3]>,
+    prior: Vec<[f64; 5]>,
+}
+
+struct Step {
+    sensors: Vec<V12>,
+    poses: Vec<V5>,
+}
+
+impl Problem<'_> {
+    fn n_poses(&self) -> usize {
+        self.nominal.len()
+    }
+
+    fn pose(&self, p: &PoseState) -> MagnetPose {
+        MagnetPose {
+            position_m: p.position_m,
+            direction: p.direction,
+        }
+    }
+
+    /// Prior residuals of one pose, already divided by their σ: position (3), direction (2).
+    fn prior_residuals(&self, p: usize, pose: &PoseState) -> [f64; 5] {
+        let dp = (pose.position_m - self.nominal[p].position_m) / self.options.prior_position_m;
+        let dh =
+            self.nominal_tangent[p].transpose() * pose.direction / self.options.prior_angle_rad;
+        [dp.x, dp.y, dp.z, dh.x, dh.y]
+    }
+
+    /// IRLS weights at the current point: robust weight / σ² per reading, robust weight per
+    /// prior term.
+    fn weights(&self, sensors: &[SensorState], poses: &[PoseState]) -> Weights {
+        let loss = self.options.loss;
+        let np = poses.len();
+        let mut data = vec![[0.0; 3]; sensors.len() * np];
+        for (si, (problem, s)) in self.problems.iter().zip(sensors).enumerate() {
+            let inv_sigma2 = 1.0 / (s.sigma * s.sigma);
+            for (p, pose) in poses.iter().enumerate() {
+                let b = physics::field_t(self.strength_tm3, &self.pose(pose), &s.position_m);
+                let r = s.gain * b - problem.signal_counts[p];
+                for a in (0..3).filter(|&a| problem.valid[p][a]) {
+                    data[si * np + p][a] = loss.weight(r[a] * r[a] * inv_sigma2) * inv_sigma2;
+                }
+            }
+        }
+        let prior = poses
+            .iter()
+            .enumerate()
+            .map(|(p, pose)| self.prior_residuals(p, pose).map(|z| loss.weight(z * z)))
+            .collect();
+        Weights { data, prior }
+    }
+
+    /// Weighted sum of squares with the weights held fixed (data plus prior).
+    fn cost(&self, sensors: &[SensorState], poses: &[PoseState], weights: &Weights) -> f64 {
+        let np = poses.len();
+        let mut cost = 0.0;
+        for (si, (problem, s)) in self.problems.iter().zip(sensors).enumerate() {
+            for (p, pose) in poses.iter().enumerate() {
+                let b = physics::field_t(self.strength_tm3, &self.pose(pose), &s.position_m);
+                let r = s.gain * b - problem.signal_counts[p];
+                let w = &weights.data[si * np + p];
+                for a in 0..3 {
+                    cost += w[a] * r[a] * r[a];
+                }
+            }
+        }
+        for (p, pose) in poses.iter().enumerate() {
+            for (z, w) in self.prior_residuals(p, pose).iter().zip(&weights.prior[p]) {
+                cost += w * z * z;
+            }
+        }
+        cost
+    }
+
+    /// Plain sums of squared residuals (counts²) per sensor.
+    fn sensor_sse(&self, sensors: &[SensorState], poses: &[PoseState]) -> Vec<f64> {
+        let posed: Vec<MagnetPose> = poses.iter().map(|p| self.pose(p)).collect();
+        self.problems
+            .iter()
+            .zip(sensors)
+            .map(|(problem, s)| {
+                let mut sse = 0.0;
+                for (p, pose) in posed.iter().enumerate() {
+                    let r = s.gain * physics::field_t(self.strength_tm3, pose, &s.position_m)
+                        - problem.signal_counts[p];
+                    for a in (0..3).filter(|&a| problem.valid[p][a]) {
+                        sse += r[a] * r[a];
+                    }
+                }
+                sse
+            })
+            .collect()
+    }
+
+    /// Robust noise scale of each sensor from its current residuals.
+    fn noise_scales(&self, sensors: &[SensorState], poses: &[PoseState]) -> Vec<f64> {
+        let posed: Vec<MagnetPose> = poses.iter().map(|p| self.pose(p)).collect();
+        self.problems
+            .iter()
+            .zip(sensors)
+            .map(|(problem, s)| {
+                let mut residuals = Vec::with_capacity(3 * posed.len());
+                for (p, pose) in posed.iter().enumerate() {
+                    let r = s.gain * physics::field_t(self.strength_tm3, pose, &s.position_m)
+                        - problem.signal_counts[p];
+                    residuals.extend((0..3).filter(|&a| problem.valid[p][a]).map(|a| r[a]));
+                }
+                mad_scale(&mut residuals).map_or(1.0, |v| v.max(MIN_NOISE_COUNTS))
+            })
+            .collect()
+    }
+
+    fn linearize(
+        &self,
+        sensors: &[SensorState],
+        poses: &[PoseState],
+        weights: &Weights,
+    ) -> Linearization {
+        let np = self.n_poses();
+        let ns = sensors.len();
+        let mut lin = Linearization {
+            u: vec![M12::zeros(); ns],
+            g_s: vec![V12::zeros(); ns],
+            v: vec![M5::zeros(); np],
+            g_p: vec![V5::zeros(); np],
+            w: vec![M12x5::zeros(); ns * np],
+        };
+        let tangents: Vec<Matrix3x2<f64>> =
+            poses.iter().map(|p| tangent_basis(&p.direction)).collect();
+        for (si, (problem, s)) in self.problems.iter().zip(sensors).enumerate() {
+            for (p, pose) in poses.iter().enumerate() {
+                let valid = problem.valid[p];
+                if !valid.contains(&true) {
+                    continue;
+                }
+                let fj = physics::field_with_jacobians(
+                    self.strength_tm3,
+                    &self.pose(pose),
+                    &s.position_m,
+                );
+                let g_dp = s.gain * fj.d_field_d_point;
+                let g_dh = s.gain * fj.d_field_d_direction * tangents[p];
+                let r = s.gain * fj.field_t - problem.signal_counts[p];
+                let mut u = M12::zeros();
+                let mut vv = M5::zeros();
+                let mut w = M12x5::zeros();
+                let mut gs = V12::zeros();
+                let mut gp = V5::zeros();
+                for a in (0..3).filter(|&a| valid[a]) {
+                    let weight = weights.data[si * np + p][a];
+                    let mut js = V12::zeros();
+                    let mut jp = V5::zeros();
+                    for k in 0..3 {
+                        js[k] = g_dp[(a, k)];
+                        js[3 + 3 * a + k] = fj.field_t[k];
+                        jp[k] = -g_dp[(a, k)];
+                    }
+                    jp[3] = g_dh[(a, 0)];
+                    jp[4] = g_dh[(a, 1)];
+                    u.syger(weight, &js, &js, 1.0);
+                    vv.syger(weight, &jp, &jp, 1.0);
+                    w.ger(weight, &js, &jp, 1.0);
+                    gs.axpy(weight * r[a], &js, 1.0);
+                    gp.axpy(weight * r[a], &jp, 1.0);
+                }
+                lin.u[si] += u;
+                lin.v[p] += vv;
+                lin.w[si * np + p] = w;
+                lin.g_s[si] += gs;
+                lin.g_p[p] += gp;
+            }
+        }
+        for u in &mut lin.u {
+            u.fill_upper_triangle_with_lower_triangle();
+        }
+        for v in &mut lin.v {
+            v.fill_upper_triangle_with_lower_triangle();
+        }
+        // The prior.
+        let sp = self.options.prior_position_m;
+        let sa = self.options.prior_angle_rad;
+        for (p, pose) in poses.iter().enumerate() {
+            let z = self.prior_residuals(p, pose);
+            let d_dir = self.nominal_tangent[p].transpose() * tangents[p] / sa;
+            for (c, &zc) in z.iter().enumerate() {
+                let weight = weights.prior[p][c];
+                let mut j = V5::zeros();
+                if c < 3 {
+                    j[c] = 1.0 / sp;
+                } else {
+                    j[3] = d_dir[(c - 3, 0)];
+                    j[4] = d_dir[(c - 3, 1)];
+                }
+                lin.v[p] += weight * j * j.transpose();
+                lin.g_p[p] += weight * zc * j;
+            }
+        }
+        lin
+    }
+
+    /// Jacobi scales: 1/√diag, 0 for parameters without data (rows of excluded channels).
+    fn scales(lin: &Linearization) -> (Vec<V12>, Vec<V5>) {
+        let inv_sqrt = |v: f64| if v > 0.0 { 1.0 / v.sqrt() } else { 0.0 };
+        (
+            lin.u
+                .iter()
+                .map(|u| V12::from_fn(|i, _| inv_sqrt(u[(i, i)])))
+                .collect(),
+            lin.v
+                .iter()
+                .map(|v| V5::from_fn(|i, _| inv_sqrt(v[(i, i)])))
+                .collect(),
+        )
+    }
+
+    /// The LM step for damping `lambda` (Marquardt: relative to the diagonal), by the Schur
+    /// complement on the sensors. Also returns the factor of the undamped reduced system when
+    /// `lambda == 0`, for the covariance.
+    fn solve(&self, lin: &Linearization, lambda: f64) -> Option<(Step, DMatrix<f64>)> {
+        let ns = lin.u.len();
+        let np = self.n_poses();
+        let (ds, dp) = Self::scales(lin);
+        // Scaled, damped pose blocks, their Cholesky factors.
+        let mut pose_factors = Vec::with_capacity(np);
+        for p in 0..np {
+            let mut v = M5::from_fn(|r, c| lin.v[p][(r, c)] * dp[p][r] * dp[p][c]);
+            for i in 0..5 {
+                v[(i, i)] += lambda;
+            }
+            pose_factors.push(v.cholesky()?);
+        }
+        // Y (12 ns × 5 np) with blocks W̃_sp L_p⁻ᵀ, and z_p = L_p⁻¹ g̃_p.
+        let mut y = DMatrix::<f64>::zeros(12 * ns, 5 * np);
+        let mut z = DVector::<f64>::zeros(5 * np);
+        for p in 0..np {
+            let l = pose_factors[p].l();
+            let gp = lin.g_p[p].component_mul(&dp[p]);
+            let zp = l.solve_lower_triangular(&gp)?;
+            z.fixed_rows_mut::<5>(5 * p).copy_from(&zp);
+            for s in 0..ns {
+                let w = &lin.w[s * np + p];
+                let wt = SMatrix::<f64, 5, 12>::from_fn(|r, c| w[(c, r)] * ds[s][c] * dp[p][r]);
+                let block = l.solve_lower_triangular(&wt)?;
+                y.view_mut((12 * s, 5 * p), (12, 5))
+                    .copy_from(&block.transpose());
+            }
+        }
+        let mut reduced = -(&y * y.transpose());
+        let mut rhs = &y * &z;
+        for s in 0..ns {
+            let u = &lin.u[s];
+            for r in 0..12 {
+                for c in 0..12 {
+                    reduced[(12 * s + r, 12 * s + c)] += u[(r, c)] * ds[s][r] * ds[s][c];
+                }
+                let i = 12 * s + r;
+                // Parameters without data: pin them with a unit diagonal.
+                reduced[(i, i)] += if ds[s][r] > 0.0 { lambda } else { 1.0 };
+                rhs[i] -= lin.g_s[s][r] * ds[s][r];
+            }
+        }
+        let chol = reduced.cholesky()?;
+        let delta_s = chol.solve(&rhs);
+        let mut sensors = Vec::with_capacity(ns);
+        for s in 0..ns {
+            sensors.push(V12::from_fn(|r, _| delta_s[12 * s + r] * ds[s][r]));
+        }
+        let mut poses = Vec::with_capacity(np);
+        for p in 0..np {
+            let mut b = -lin.g_p[p].component_mul(&dp[p]);
+            for s in 0..ns {
+                let w = &lin.w[s * np + p];
+                let scaled = V12::from_fn(|r, _| delta_s[12 * s + r]);
+                for c in 0..5 {
+                    let mut acc = 0.0;
+                    for r in 0..12 {
+                        acc += w[(r, c)] * ds[s][r] * scaled[r];
+                    }
+                    b[c] -= acc * dp[p][c];
+                }
+            }
+            let step = pose_factors[p].solve(&b);
+            poses.push(step.component_mul(&dp[p]));
+        }
+        let inverse = if lambda == 0.0 {
+            chol.inverse()
+        } else {
+            DMatrix::zeros(0, 0)
+        };
+        Some((Step { sensors, poses }, inverse))
+    }
+}
+
+/// True when no position moves by more than 10 nm and no gain entry by more than 1e-7 of the
+/// nominal scale (about 6 counts per tesla).
+fn step_is_tiny(step: &Step) -> bool {
+    let sensors = step
+        .sensors
+        .iter()
+        .all(|d| d.fixed_rows::<3>(0).amax() < 1e-8 && d.rows(3, 9).amax() < 6.0);
+    sensors
+        && step
+            .poses
+            .iter()
+            .all(|d| d.fixed_rows::<3>(0).amax() < 1e-8 && d.fixed_rows::<2>(3).amax() < 1e-7)
+}
+
+fn apply(
+    sensors: &[SensorState],
+    poses: &[PoseState],
+    step: &Step,
+) -> (Vec<SensorState>, Vec<PoseState>) {
+    let sensors = sensors
+        .iter()
+        .zip(&step.sensors)
+        .map(|(s, d)| SensorState {
+            position_m: s.position_m + d.fixed_rows::<3>(0),
+            gain: s.gain + Matrix3::from_fn(|r, c| d[3 + 3 * r + c]),
+            sigma: s.sigma,
+        })
+        .collect();
+    let poses = poses
+        .iter()
+        .zip(&step.poses)
+        .map(|(p, d)| {
+            let t = tangent_basis(&p.direction);
+            PoseState {
+                position_m: p.position_m + d.fixed_rows::<3>(0),
+                direction: (p.direction + t * d.fixed_rows::<2>(3)).normalize(),
+            }
+        })
+        .collect();
+    (sensors, poses)
+}
+
+/// Channels whose signal is far below what the nominal model predicts: dead or stuck.
+fn dead_channels(
+    problems: &[SensorProblem],
+    strength_tm3: f64,
+    counts_per_tesla: f64,
+) -> Vec<(usize, f64, f64)> {
+    let mut out = Vec::new();
+    for problem in problems {
+        let gain = problem.axes * counts_per_tesla;
+        for a in (0..3).filter(|&a| problem.used[a]) {
+            let mut measured = 0.0;
+            let mut predicted = 0.0;
+            let mut n = 0usize;
+            for (p, pose) in problem.poses.iter().enumerate() {
+                if problem.valid[p][a] {
+                    let b = physics::field_t(strength_tm3, pose, &problem.nominal_position_m);
+                    measured += problem.signal_counts[p][a].powi(2);
+                    predicted += (gain.row(a) * b)[0].powi(2);
+                    n += 1;
+                }
+            }
+            if n > 0 {
+                let (m, p) = ((measured / n as f64).sqrt(), (predicted / n as f64).sqrt());
+                if m < DEAD_SIGNAL_RATIO * p {
+                    out.push((3 * problem.index + a, m, p));
+                }
+            }
+        }
+    }
+    out
+}
+
+pub(crate) fn fit(
+    input: &CalibrationInput,
+    problems: &[SensorProblem],
+    strength_tm3: f64,
+    counts_per_tesla: f64,
+    options: &BundleOptions,
+    progress: &mut dyn FnMut(&FitProgress) -> ControlFlow<()>,
+) -> Result<BundleOutcome, CalibrationError> {
+    let invalid = |field: &str, message: String| CalibrationError::Invalid {
+        field: field.to_string(),
+        message,
+    };
+    if !(options.prior_position_m.is_finite() && options.prior_position_m > 0.0) {
+        return Err(invalid(
+            "bundle.prior_position_m",
+            "must be positive".into(),
+        ));
+    }
+    if !(options.prior_angle_rad.is_finite() && options.prior_angle_rad > 0.0) {
+        return Err(invalid("bundle.prior_angle_rad", "must be positive".into()));
+    }
+
+    // Leave out dead channels before anything else.
+    let mut problems = problems.to_vec();
+    let mut exclusions = Vec::new();
+    for (channel, measured, predicted) in dead_channels(&problems, strength_tm3, counts_per_tesla) {
+        exclusions.push(Exclusion {
+            item: ExcludedItem::Channel { index: channel },
+            reason: format!(
+                "dead or stuck: signal RMS {measured:.2} counts where about {predicted:.0} is expected"
+            ),
+        });
+        for problem in problems.iter_mut().filter(|p| p.index == channel / 3) {
+            problem.used[channel % 3] = false;
+            for v in &mut problem.valid {
+                v[channel % 3] = false;
+            }
+        }
+    }
+    let clipped_readings: Vec<(usize, usize)> = problems
+        .iter()
+        .flat_map(|p| {
+            (0..3).filter(|&a| p.used[a]).filter_map(move |a| {
+                let n = p.valid.iter().filter(|v| !v[a]).count();
+                (n > 0).then_some((3 * p.index + a, n))
+            })
+        })
+        .collect();
+    problems.retain(|p| p.residual_count() > 0);
+
+    // Start: the joint fit at the nominal poses.
+    let (start, mut history) = joint::fit(&problems, strength_tm3, counts_per_tesla, progress)?;
+    let used_poses = input.used_pose_indices();
+    let nominal: Vec<MagnetPose> = used_poses.iter().map(|&i| input.poses[i].pose).collect();
+    let problem = Problem {
+        problems: &problems,
+        nominal_tangent: nominal
+            .iter()
+            .map(|p| tangent_basis(&p.direction))
+            .collect(),
+        nominal: nominal.clone(),
+        strength_tm3,
+        options: *options,
+    };
+    let mut poses: Vec<PoseState> = nominal
+        .iter()
+        .map(|p| PoseState {
+            position_m: p.position_m,
+            direction: p.direction,
+        })
+        .collect();
+    let mut sensors: Vec<SensorState> = start
+        .iter()
+        .map(|f| SensorState {
+            position_m: f.position_m,
+            gain: f.gain,
+            sigma: 1.0,
+        })
+        .collect();
+    let rescale = |sensors: &mut Vec<SensorState>, poses: &[PoseState]| {
+        let sigmas = problem.noise_scales(sensors, poses);
+        for (s, sigma) in sensors.iter_mut().zip(sigmas) {
+            s.sigma = sigma;
+        }
+    };
+    rescale(&mut sensors, &poses);
+
+    let residual_count: usize = problems.iter().map(SensorProblem::residual_count).sum();
+    let record = |iteration: usize, sensors: &[SensorState], sse: &[f64]| IterationRecord {
+        iteration,
+        total_cost: sse.iter().sum(),
+        sensors: problems
+            .iter()
+            .zip(sensors)
+            .map(|(p, s)| SensorParams::from_gain(&p.axes, s.position_m, &s.gain))
+            .collect(),
+    };
+    let first_iteration = history.len();
+    let mut weights = problem.weights(&sensors, &poses);
+    let mut cost = problem.cost(&sensors, &poses, &weights);
+    let mut lin = problem.linearize(&sensors, &poses, &weights);
+    let mut lambda = 1e-4;
+    let mut accepted = 0;
+    for iteration in 0..options.max_iterations {
+        let Some((step, _)) = problem.solve(&lin, lambda) else {
+            lambda *= 10.0;
+            continue;
+        };
+        let (trial_sensors, trial_poses) = apply(&sensors, &poses, &step);
+        let trial_cost = problem.cost(&trial_sensors, &trial_poses, &weights);
+        if trial_cost.is_finite() && trial_cost < cost {
+            let decrease = (cost - trial_cost) / cost;
+            sensors = trial_sensors;
+            poses = trial_poses;
+            accepted += 1;
+            // Re-weight (noise scales and robust weights) during the first steps, then hold the
+            // weights so the last steps are plain Gauss–Newton and converge fast.
+            if accepted <= RESCALE_STEPS {
+                rescale(&mut sensors, &poses);
+                weights = problem.weights(&sensors, &poses);
+                cost = problem.cost(&sensors, &poses, &weights);
+            } else {
+                cost = trial_cost;
+            }
+            lin = problem.linearize(&sensors, &poses, &weights);
+            lambda = (lambda * 0.1).max(1e-9);
+            let sse = problem.sensor_sse(&sensors, &poses);
+            let rec = record(first_iteration + accepted - 1, &sensors, &sse);
+            let report = FitProgress {
+                method: Method::Bundle,
+                iteration: iteration + 1,
+                total: options.max_iterations,
+                cost: rec.total_cost,
+                rms_counts: rms(rec.total_cost, residual_count),
+            };
+            history.push(rec);
+            if progress(&report).is_break() {
+                return Err(CalibrationError::Cancelled);
+            }
+            if accepted > RESCALE_STEPS && (decrease < 1e-10 || step_is_tiny(&step)) {
+                break;
+            }
+        } else {
+            lambda *= 10.0;
+            if lambda > 1e10 {
+                break;
+            }
+        }
+    }
+
+    // Covariance of the sensors' parameters (poses marginalised), in real units since the
+    // readings are weighted by 1/σ².
+    let stds: Vec<Option<ParameterStd>> = if options.covariance {
+        let lin = problem.linearize(&sensors, &poses, &weights);
+        let (ds, _) = Problem::scales(&lin);
+        match problem.solve(&lin, 0.0) {
+            Some((_, inverse)) if inverse.nrows() == 12 * sensors.len() => (0..sensors.len())
+                .map(|s| {
+                    let sd = V12::from_fn(|r, _| {
+                        (inverse[(12 * s + r, 12 * s + r)].max(0.0)).sqrt() * ds[s][r]
+                    });
+                    Some(ParameterStd {
+                        position_m: Vector3::new(sd[0], sd[1], sd[2]),
+                        gain_counts_per_tesla: Matrix3::from_fn(|r, c| sd[3 + 3 * r + c]),
+                    })
+                })
+                .collect(),
+            _ => vec![None; sensors.len()],
+        }
+    } else {
+        vec![None; sensors.len()]
+    };
+
+    let mut moment_am2 = input.moment_am2;
+    if options.estimate_moment {
+        let mut log_sum = 0.0;
+        let mut n = 0usize;
+        for (p, s) in problems.iter().zip(&sensors) {
+            let (k, _) = super::decompose_gain(&p.axes, &s.gain);
+            for v in k.iter().filter(|v| **v > 0.0) {
+                log_sum += v.ln();
+                n += 1;
+            }
+        }
+        if n > 0 {
+            let alpha = (log_sum / n as f64).exp() / counts_per_tesla;
+            moment_am2 *= alpha;
+            for s in &mut sensors {
+                s.gain /= alpha;
+            }
+        }
+    }
+
+    let sse = problem.sensor_sse(&sensors, &poses);
+    let fits = problems
+        .iter()
+        .zip(&sensors)
+        .zip(sse.iter().zip(stds))
+        .map(|((p, s), (&cost, std))| SensorFit {
+            index: p.index,
+            position_m: s.position_m,
+            gain: s.gain,
+            cost,
+            residual_count: p.residual_count(),
+            std,
+        })
+        .collect();
+    let report = robust_report(&problem, &sensors, &poses, &used_poses, clipped_readings);
+    let refined = refined_poses(&problem, &sensors, &poses, &used_poses);
+    Ok(BundleOutcome {
+        fits,
+        history,
+        poses: refined,
+        report,
+        exclusions,
+        moment_am2,
+    })
+}
+
+/// Mean robust weight per (sensor, channel) and per pose at the solution.
+fn reading_weights(
+    problem: &Problem,
+    sensors: &[SensorState],
+    poses: &[PoseState],
+) -> (Vec<[f64; 3]>, Vec<f64>) {
+    let loss = problem.options.loss;
+    let np = poses.len();
+    let mut per_channel = vec![[0.0; 3]; sensors.len()];
+    let mut per_pose = vec![(0.0, 0usize); np];
+    for (si, (sp, s)) in problem.problems.iter().zip(sensors).enumerate() {
+        let mut count = [0usize; 3];
+        for (p, pose) in poses.iter().enumerate() {
+            let r = s.gain
+                * physics::field_t(problem.strength_tm3, &problem.pose(pose), &s.position_m)
+                - sp.signal_counts[p];
+            for a in (0..3).filter(|&a| sp.valid[p][a]) {
+                let w = loss.weight((r[a] / s.sigma).powi(2));
+                per_channel[si][a] += w;
+                count[a] += 1;
+                per_pose[p].0 += w;
+                per_pose[p].1 += 1;
+            }
+        }
+        for a in 0..3 {
+            per_channel[si][a] = if count[a] > 0 {
+                per_channel[si][a] / count[a] as f64
+            } else {
+                1.0
+            };
+        }
+    }
+    let per_pose = per_pose
+        .into_iter()
+        .map(|(w, n)| if n > 0 { w / n as f64 } else { 1.0 })
+        .collect();
+    (per_channel, per_pose)
+}
+
+fn refined_poses(
+    problem: &Problem,
+    sensors: &[SensorState],
+    poses: &[PoseState],
+    used: &[usize],
+) -> Vec<RefinedPose> {
+    let (_, data_weights) = reading_weights(problem, sensors, poses);
+    poses
+        .iter()
+        .enumerate()
+        .map(|(p, pose)| {
+            let nominal = problem.nominal[p];
+            let prior_weight = problem
+                .prior_residuals(p, pose)
+                .iter()
+                .map(|z| problem.options.loss.weight(z * z))
+                .fold(1.0, f64::min);
+            RefinedPose {
+                index: used[p],
+                nominal,
+                pose: problem.pose(pose),
+                shift_m: (pose.position_m - nominal.position_m).norm(),
+                angle_rad: physics::angle_between(&pose.direction, &nominal.direction),
+                prior_weight,
+                data_weight: data_weights[p],
+            }
+        })
+        .collect()
+}
+
+fn robust_report(
+    problem: &Problem,
+    sensors: &[SensorState],
+    poses: &[PoseState],
+    used: &[usize],
+    clipped_readings: Vec<(usize, usize)>,
+) -> RobustReport {
+    let (per_channel, per_pose) = reading_weights(problem, sensors, poses);
+    let mut sigmas: Vec<f64> = sensors.iter().map(|s| s.sigma).collect();
+    sigmas.sort_by(f64::total_cmp);
+    let median_sigma = sigmas.get(sigmas.len() / 2).copied().unwrap_or(1.0);
+    let mut downweighted_channels = Vec::new();
+    for ((sp, s), w) in problem.problems.iter().zip(sensors).zip(&per_channel) {
+        let relative = (median_sigma / s.sigma).powi(2).min(1.0);
+        for a in (0..3).filter(|&a| sp.used[a]) {
+            let weight = relative * w[a];
+            if weight < REPORT_WEIGHT {
+                downweighted_channels.push((3 * sp.index + a, weight));
+            }
+        }
+    }
+    let mut downweighted_poses = Vec::new();
+    for (p, pose) in poses.iter().enumerate() {
+        let prior = problem
+            .prior_residuals(p, pose)
+            .iter()
+            .map(|z| problem.options.loss.weight(z * z))
+            .fold(1.0, f64::min);
+        if prior < REPORT_PRIOR_WEIGHT || per_pose[p] < REPORT_WEIGHT {
+            downweighted_poses.push((used[p], prior.min(per_pose[p])));
+        }
+    }
+    RobustReport {
+        loss: problem.options.loss,
+        sensor_noise_counts: problem
+            .problems
+            .iter()
+            .zip(sensors)
+            .map(|(sp, s)| (sp.id, s.sigma))
+            .collect(),
+        downweighted_channels,
+        downweighted_poses,
+        clipped_readings,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::test_support::*;
+    use super::super::*;
+    use crate::rig::Rig;
+
+    fn run(input: &CalibrationInput, options: &FitOptions) -> CalibrationResult {
+        calibrate(input, options, &mut |_| ControlFlow::Continue(())).unwrap()
+    }
+
+    /// With the platform's placement error, the bundle beats the joint fit on held-out poses and
+    /// comes down to the frame's own uncertainty: the mean placement error of the 99 poses,
+    /// which no calibration can see (it moves the whole array with the platform).
+    #[test]
+    fn bundle_beats_joint_with_placement_error() {
+        let rig = Rig::default_rig();
+        for seed in [31u64, 41, 51] {
+            let truth = perturbed_truth(&rig, seed);
+            let (set, actual) = synthetic_captures_with_truth(&rig, &truth, 1.5, 0.5e-3, seed + 1);
+            let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+            let joint = run(&input, &FitOptions::with_method(Method::Joint));
+            let mut progress_calls = 0;
+            let bundle = calibrate(&input, &FitOptions::with_method(Method::Bundle), &mut |p| {
+                if p.method == Method::Bundle {
+                    progress_calls += 1;
+                }
+                ControlFlow::Continue(())
+            })
+            .unwrap();
+            assert!(progress_calls > 0);
+            let frame_error = actual
+                .iter()
+                .zip(&input.poses)
+                .map(|(a, n)| a.position_m - n.pose.position_m)
+                .sum::<Vector3<f64>>()
+                / 99.0;
+            let (j_pos, j_ang) = held_out_errors(&joint.array_model(), &truth, 200, 0.15, 33);
+            let (b_pos, b_ang) = held_out_errors(&bundle.array_model(), &truth, 200, 0.15, 33);
+            println!(
+                "seed {seed}: frame error {:.3?} mm; held-out joint {:.3?} mm {:.3}°, bundle {:.3?} mm {:.3}°",
+                frame_error * 1e3,
+                j_pos * 1e3,
+                j_ang.to_degrees(),
+                b_pos * 1e3,
+                b_ang.to_degrees()
+            );
+            assert!(b_pos.max() < j_pos.max() && b_ang < j_ang);
+            for a in 0..3 {
+                assert!(
+                    b_pos[a] < frame_error[a].abs() + 0.08e-3,
+                    "axis {a}: {b_pos:?}"
+                );
+            }
+            assert!(b_ang.to_degrees() < 0.12);
+            // Refined poses are much closer to the truth than the nominal ones were (what is
+            // left is mostly the frame's translation and rotation).
+            let mean_error = |poses: &mut dyn Iterator<Item = (usize, Vector3<f64>)>| {
+                poses
+                    .map(|(i, p)| (p - actual[i].position_m).norm())
+                    .sum::<f64>()
+                    / 99.0
+            };
+            let refined = mean_error(
+                &mut bundle
+                    .refined_poses
+                    .iter()
+                    .map(|r| (r.index, r.pose.position_m)),
+            );
+            let nominal = mean_error(
+                &mut input
+                    .poses
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| (i, p.pose.position_m)),
+            );
+            assert!(
+                refined < 0.3 * nominal,
+                "refined {refined} nominal {nominal}"
+            );
+            let sd = bundle.sensors[0].std.expect("bundle gives uncertainties");
+            assert!(sd.position_m.iter().all(|v| *v > 0.0 && *v < 1e-3));
+        }
+    }
+}
