@@ -3,6 +3,13 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod evaluate;
+pub mod fit;
+pub mod health;
+pub mod input;
+pub mod locate;
+pub mod simulate;
+
 #[derive(Debug, Parser)]
 #[command(name = "magcal", version, about = "Calibration workbench for a magnetic capsule tracker's magnetometer array", long_about = None)]
 pub struct Cli {
@@ -11,17 +18,26 @@ pub struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-pub enum Command {}
+pub enum Command {
+    Simulate(simulate::Args),
+    Fit(fit::Args),
+    Locate(locate::Args),
+    Evaluate(evaluate::Args),
+    Health(health::Args),
+}
 
 /// Entry point used by `main.rs`; returns the process exit code.
 pub fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
-        None => {
-            use clap::CommandFactory;
-            Cli::command().print_help().map_err(anyhow::Error::from)
-        }
-        Some(command) => match command {},
+        None => crate::gui::run(),
+        Some(command) => match command {
+            Command::Simulate(args) => simulate::run(args),
+            Command::Fit(args) => fit::run(args),
+            Command::Locate(args) => locate::run(args),
+            Command::Evaluate(args) => evaluate::run(args),
+            Command::Health(args) => health::run(args),
+        },
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
