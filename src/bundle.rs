@@ -209,7 +209,27 @@ impl CalibrationBundle {
             input_digest: input.digest_hex(),
             moment_am2: result.moment_am2,
             excluded: result.exclusions.clone(),
-            downweighted: Vec::new(),
+            downweighted: result
+                .robust
+                .as_ref()
+                .map(|r| {
+                    let channels =
+                        r.downweighted_channels
+                            .iter()
+                            .map(|&(index, weight)| Downweighted {
+                                item: ExcludedItem::Channel { index },
+                                weight,
+                            });
+                    let poses = r
+                        .downweighted_poses
+                        .iter()
+                        .map(|&(index, weight)| Downweighted {
+                            item: ExcludedItem::Pose { index },
+                            weight,
+                        });
+                    channels.chain(poses).collect()
+                })
+                .unwrap_or_default(),
             sensors: result
                 .sensors
                 .iter()

@@ -252,7 +252,7 @@ mod tests {
         let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 12);
         let input = CalibrationInput::from_captures(&rig, &set).unwrap();
         let mut calls = 0;
-        let result = calibrate(&input, &FitOptions::default(), &mut |p| {
+        let result = calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |p| {
             calls += 1;
             assert!(p.iteration <= p.total && p.cost.is_finite());
             ControlFlow::Continue(())
@@ -295,7 +295,7 @@ mod tests {
         let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 3);
         let input = CalibrationInput::from_captures(&rig, &set).unwrap();
         let mut calls = 0;
-        let err = calibrate(&input, &FitOptions::default(), &mut |_| {
+        let err = calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |_| {
             calls += 1;
             if calls == 3 {
                 ControlFlow::Break(())
@@ -320,7 +320,7 @@ mod tests {
         let mut input = CalibrationInput::from_captures(&rig, &set).unwrap();
         input.excluded_channels = vec![7];
         input.excluded_sensors = vec![10];
-        let result = calibrate(&input, &FitOptions::default(), &mut |_| {
+        let result = calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |_| {
             ControlFlow::Continue(())
         })
         .unwrap();

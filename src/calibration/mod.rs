@@ -18,10 +18,14 @@
 //!
 //! # Methods
 //!
-//! - [`Method::Joint`] (default): per sensor, one Levenberg–Marquardt fit over position (3) and
-//!   the full `G` (9), started at the nominal values ([`joint`]).
+//! - [`Method::Joint`]: per sensor, one Levenberg–Marquardt fit over position (3) and the full
+//!   `G` (9), started at the nominal values ([`joint`]).
 //! - [`Method::Paper`]: the alternating scheme of SPEC §6 — `k` in closed form, position by LM,
 //!   `M` by linear least squares — for a fixed number of iterations ([`paper`]).
+//! - [`Method::Bundle`] (default): the sensors and the magnet poses refined together under a
+//!   prior from the platform's tolerance, with a robust loss ([`bundle_adjustment`]). It starts
+//!   from the joint fit. It beats `Joint` on held-out poses because the joint fit takes the
+//!   platform's placement error (0.5 mm, 0.5°) as exact.
 //!
 //! Excluded sensors are not fitted (they keep their nominal values and all three channels are
 //! marked excluded in the resulting [`ArrayModel`]); excluded channels are left out of every
@@ -350,11 +354,12 @@ impl SensorProblem {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Method {
     /// Per sensor one LM over position and the full gain matrix.
-    #[default]
     Joint,
     /// The paper's alternating scheme (SPEC §6).
     Paper,
-    /// Sensors and magnet poses refined together, robustly (see [`bundle_adjustment`]).
+    /// Sensors and magnet poses refined together, robustly (see [`bundle_adjustment`]). The
+    /// default: it beats `Joint` on held-out poses (tests/calibration_simulated.rs).
+    #[default]
     Bundle,
 }
 

@@ -274,7 +274,7 @@ mod tests {
         .unwrap();
         assert_eq!(calls, 200);
         assert_eq!(paper.history.len(), 201);
-        let joint = calibrate(&input, &FitOptions::default(), &mut |_| {
+        let joint = calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |_| {
             ControlFlow::Continue(())
         })
         .unwrap();

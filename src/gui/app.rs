@@ -277,6 +277,7 @@ impl Workbench {
         let options = FitOptions {
             method: s.persisted.settings.fit_method(),
             iterations: s.persisted.settings.fit_iterations,
+            ..FitOptions::default()
         };
         s.messages.info(format!(
             "fit started: {} on {} poses",

@@ -26,7 +26,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
         egui::ComboBox::from_id_salt("fit-method")
             .selected_text(method_title(method))
             .show_ui(ui, |ui| {
-                for m in [Method::Joint, Method::Paper] {
+                for m in [Method::Joint, Method::Paper, Method::Bundle] {
                     if ui
                         .selectable_value(&mut method, m, method_title(m))
                         .on_hover_text(method_tooltip(m))
@@ -132,6 +132,7 @@ fn method_title(m: Method) -> &'static str {
     match m {
         Method::Joint => "Joint (LM on position + gain)",
         Method::Paper => "Paper (alternating k / position / M)",
+        Method::Bundle => "Bundle (sensors + poses, robust)",
     }
 }
 
@@ -142,6 +143,9 @@ fn method_tooltip(m: Method) -> &'static str {
         }
         Method::Paper => {
             "The paper's alternating scheme: sensitivities in closed form, position by LM, M by least squares"
+        }
+        Method::Bundle => {
+            "Bundle adjustment: sensors and the 99 magnet poses refined together under the platform's tolerance, with a robust loss"
         }
     }
 }

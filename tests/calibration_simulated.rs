@@ -1,0 +1,141 @@
+//! End to end on the simulator: calibrate the virtual rig, then locate held-out `test` poses
+//! (true poses, random in the working volume) from a cold start with the calibrated model
+//! (issue 2's and issue 6's figures).
+
+use std::ops::ControlFlow;
+
+use magcal::calibration::{
+    CalibrationInput, CalibrationResult, ExcludedItem, FitOptions, Method, calibrate,
+};
+use magcal::evaluation::{self, ErrorSummary, EvaluateOptions};
+use magcal::model::ArrayModel;
+use magcal::protocol::Protocol;
+use magcal::rig::Rig;
+use magcal::simulator::{SimConfig, SimulatedSession, simulate_session};
+
+fn session(seed: u64, faults: bool) -> (Rig, SimulatedSession) {
+    let rig = Rig::default_rig();
+    let mut config = SimConfig {
+        seed,
+        test_poses: 60,
+        ..SimConfig::default()
+    };
+    if faults {
+        config = config.with_standard_faults();
+    }
+    let s = simulate_session(&rig, &Protocol::default_protocol(), &config);
+    (rig, s)
+}
+
+fn fit(rig: &Rig, s: &SimulatedSession, method: Method) -> CalibrationResult {
+    let input = CalibrationInput::from_captures(rig, &s.captures).expect("valid input");
+    calibrate(&input, &FitOptions::with_method(method), &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("fit")
+}
+
+fn held_out(label: &str, model: &ArrayModel, s: &SimulatedSession) -> ErrorSummary {
+    let (set, indices) = evaluation::select_captures(&s.captures);
+    assert_eq!(set, evaluation::EvaluationSet::HeldOut);
+    let e = evaluation::evaluate_model(
+        "after",
+        model,
+        &s.captures,
+        &indices,
+        &EvaluateOptions::default(),
+    )
+    .expect("evaluate")
+    .summary;
+    println!(
+        "{label}: position {:.3?} mm, direction {:.3?} deg (mean angle {:.3}°), {}/{} converged",
+        e.mean_abs_position_mm.as_slice(),
+        e.mean_abs_direction_deg.as_slice(),
+        e.mean_direction_deg,
+        e.converged,
+        e.points
+    );
+    assert_eq!(e.converged, e.points);
+    e
+}
+
+#[test]
+fn joint_and_paper_meet_issue_2_figures() {
+    let (rig, s) = session(1, false);
+    let joint = held_out("joint", &fit(&rig, &s, Method::Joint).array_model(), &s);
+    assert!(joint.mean_abs_position_mm.max() <= 0.3);
+    assert!(joint.mean_abs_direction_deg.max() <= 0.3);
+    let paper = held_out("paper", &fit(&rig, &s, Method::Paper).array_model(), &s);
+    assert!(paper.mean_abs_position_mm.max() <= 1.2 * joint.mean_abs_position_mm.max());
+}
+
+#[test]
+fn bundle_meets_issue_6_figures_and_beats_joint() {
+    for seed in [1, 2] {
+        let (rig, s) = session(seed, false);
+        let joint = held_out(
+            &format!("seed {seed} joint"),
+            &fit(&rig, &s, Method::Joint).array_model(),
+            &s,
+        );
+        let bundle = held_out(
+            &format!("seed {seed} bundle"),
+            &fit(&rig, &s, Method::Bundle).array_model(),
+            &s,
+        );
+        assert!(bundle.mean_abs_position_mm.max() <= 0.12);
+        assert!(bundle.mean_abs_direction_deg.max() <= 0.12);
+        assert!(bundle.mean_position_3d_mm < joint.mean_position_3d_mm);
+        assert!(bundle.mean_direction_deg < joint.mean_direction_deg);
+    }
+}
+
+#[test]
+fn bundle_with_faults_meets_issue_6_figures_and_reports_them() {
+    for seed in [1, 2] {
+        let (rig, s) = session(seed, true);
+        let result = fit(&rig, &s, Method::Bundle);
+        let e = held_out(
+            &format!("seed {seed} faults bundle"),
+            &result.array_model(),
+            &s,
+        );
+        assert!(e.mean_abs_position_mm.max() <= 0.2);
+        assert!(e.mean_abs_direction_deg.max() <= 0.2);
+        // The standard faults: sensor 5's y axis dead, sensor 12 noisy, sensor 20 saturating,
+        // pose 40 misplaced by 2 cm.
+        let dead = 3 * 4 + 1;
+        assert!(
+            result
+                .exclusions
+                .iter()
+                .any(|x| x.item == ExcludedItem::Channel { index: dead }
+                    && x.reason.contains("dead")),
+            "{:?}",
+            result.exclusions
+        );
+        assert!(result.excluded_channels.contains(&dead));
+        let report = result.robust.as_ref().expect("bundle reports");
+        let noisy: Vec<usize> = report.downweighted_channels.iter().map(|c| c.0).collect();
+        assert_eq!(noisy, vec![33, 34, 35]);
+        let poses: Vec<usize> = report.downweighted_poses.iter().map(|p| p.0).collect();
+        assert_eq!(poses, vec![40]);
+        assert!(
+            report
+                .clipped_readings
+                .iter()
+                .all(|(c, _)| (57..60).contains(c))
+        );
+        assert!(!report.clipped_readings.is_empty());
+        let moved = result
+            .refined_poses
+            .iter()
+            .find(|p| p.index == 40)
+            .expect("pose 40");
+        assert!(
+            (moved.shift_m - 0.02).abs() < 0.002,
+            "pose 40 moved {} m",
+            moved.shift_m
+        );
+    }
+}
