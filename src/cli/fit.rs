@@ -7,7 +7,9 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 
 use crate::bundle::CalibrationBundle;
-use crate::calibration::{self, CalibrationInput, FitOptions, FitProgress, Method};
+use crate::calibration::{
+    self, CalibrationInput, ExcludedItem, FitOptions, FitProgress, Method, RobustLoss,
+};
 use crate::cli::input;
 
 /// Fit every sensor's position, gains and axes; write the calibration bundle.
@@ -18,12 +20,25 @@ pub struct Args {
     /// Rig file for a CSV input (default: the built-in wearable-32; a session uses its own).
     #[arg(long)]
     pub rig: Option<PathBuf>,
-    /// Calibration method: joint (default) or paper.
-    #[arg(long, default_value = "joint")]
+    /// Calibration method: bundle (default: sensors and the magnet poses together, robust),
+    /// joint (per sensor, poses taken as placed) or paper (the paper's alternating scheme).
+    #[arg(long, default_value = "bundle")]
     pub method: String,
     /// Iterations of the paper's alternating scheme.
     #[arg(long, default_value_t = 200)]
     pub iterations: usize,
+    /// Bundle method: robust loss, huber (default), cauchy or squared.
+    #[arg(long, default_value = "huber")]
+    pub loss: String,
+    /// Bundle method: platform tolerance of a placed magnet's position (per axis, mm).
+    #[arg(long, default_value_t = 0.5)]
+    pub prior_position_mm: f64,
+    /// Bundle method: platform tolerance of a placed magnet's direction (degrees).
+    #[arg(long, default_value_t = 0.5)]
+    pub prior_angle_deg: f64,
+    /// Bundle method: also estimate the magnet's moment (see the calibration docs).
+    #[arg(long)]
+    pub estimate_moment: bool,
     /// Where to write the bundle (TOML).
     #[arg(long)]
     pub out: PathBuf,
@@ -32,10 +47,24 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let Some(method) = Method::parse(&args.method) else {
         bail!(
-            "--method {}: not a method (use joint or paper)",
+            "--method {}: not a method (use bundle, joint or paper)",
             args.method
         );
     };
+    let loss = match args.loss.as_str() {
+        "huber" => RobustLoss::Huber { k: 1.345 },
+        "cauchy" => RobustLoss::Cauchy { c: 2.385 },
+        "squared" => RobustLoss::Squared,
+        other => bail!("--loss {other}: not a loss (use huber, cauchy or squared)"),
+    };
+    for (name, v) in [
+        ("--prior-position-mm", args.prior_position_mm),
+        ("--prior-angle-deg", args.prior_angle_deg),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            bail!("{name} must be a positive number, got {v}");
+        }
+    }
     if args.iterations == 0 {
         bail!("--iterations must be at least 1");
     }
@@ -44,6 +73,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .with_context(|| format!("preparing the fit of {}", input.description))?;
     let mut options = FitOptions::with_method(method);
     options.iterations = args.iterations;
+    options.bundle.loss = loss;
+    options.bundle.prior_position_m = args.prior_position_mm * 1e-3;
+    options.bundle.prior_angle_rad = args.prior_angle_deg.to_radians();
+    options.bundle.estimate_moment = args.estimate_moment;
     let mut stderr = std::io::stderr();
     let mut last_percent = usize::MAX;
     let mut report = |p: &FitProgress| {
@@ -108,7 +141,45 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     for e in &result.exclusions {
-        println!("excluded    {:?}: {}", e.item, e.reason);
+        let what = match e.item {
+            ExcludedItem::Sensor { id } => format!("sensor {id}"),
+            ExcludedItem::Channel { index } => {
+                format!("channel {}", crate::captures::channel_name(index))
+            }
+            ExcludedItem::Pose { index } => format!("pose {index}"),
+        };
+        println!("excluded    {what}: {}", e.reason);
+    }
+    if !result.refined_poses.is_empty() {
+        let n = result.refined_poses.len() as f64;
+        let mean_shift_mm = result.refined_poses.iter().map(|p| p.shift_m).sum::<f64>() / n * 1e3;
+        let worst = result
+            .refined_poses
+            .iter()
+            .max_by(|a, b| a.shift_m.total_cmp(&b.shift_m));
+        print!("poses       refined {mean_shift_mm:.2} mm from nominal on average");
+        if let Some(w) = worst {
+            print!(", pose {} moved most ({:.2} mm)", w.index, w.shift_m * 1e3);
+        }
+        println!();
+    }
+    if let Some(robust) = &result.robust {
+        for (channel, weight) in &robust.downweighted_channels {
+            println!(
+                "down-weighted channel {} ({}) to {weight:.2}",
+                channel,
+                crate::captures::channel_name(*channel)
+            );
+        }
+        for (pose, weight) in &robust.downweighted_poses {
+            println!("down-weighted pose {pose} to {weight:.2}");
+        }
+        for (channel, readings) in &robust.clipped_readings {
+            println!(
+                "left out   {readings} clipped readings of {}",
+                crate::captures::channel_name(*channel)
+            );
+        }
     }
     println!("bundle      {}", args.out.display());
     Ok(())
