@@ -275,3 +275,40 @@ fn locate_writes_one_row_per_non_baseline_row_in_order() {
         assert_eq!(fix[7], "true");
     }
 }
+
+#[test]
+fn every_method_writes_a_bundle_and_bad_options_are_named() {
+    let (tmp, session, _) = fixture();
+    for (method, extra) in [("joint", vec![]), ("paper", vec!["--iterations", "20"])] {
+        let out = tmp.path().join(format!("{method}.toml"));
+        let mut args = vec!["fit", session.to_str().unwrap(), "--method", method];
+        args.extend(extra);
+        args.extend(["--out", out.to_str().unwrap()]);
+        let (ok, stdout, err) = magcal(&args);
+        assert!(ok, "{method}: {err}");
+        assert!(
+            stdout.contains(&format!("method      {method}")),
+            "{stdout}"
+        );
+        let text = std::fs::read_to_string(&out).unwrap();
+        assert!(text.contains(&format!("method = \"{method}\"")), "{text}");
+    }
+    let (ok, _, err) = magcal(&[
+        "fit",
+        session.to_str().unwrap(),
+        "--loss",
+        "bogus",
+        "--out",
+        "/tmp/never.toml",
+    ]);
+    assert!(!ok && err.contains("--loss bogus"), "{err}");
+    let (ok, _, err) = magcal(&[
+        "fit",
+        session.to_str().unwrap(),
+        "--prior-position-mm",
+        "-1",
+        "--out",
+        "/tmp/never.toml",
+    ]);
+    assert!(!ok && err.contains("--prior-position-mm"), "{err}");
+}
