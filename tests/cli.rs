@@ -305,8 +305,7 @@ fn every_method_writes_a_bundle_and_bad_options_are_named() {
     let (ok, _, err) = magcal(&[
         "fit",
         session.to_str().unwrap(),
-        "--prior-position-mm",
-        "-1",
+        "--prior-position-mm=-1",
         "--out",
         "/tmp/never.toml",
     ]);
