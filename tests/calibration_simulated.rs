@@ -139,3 +139,66 @@ fn bundle_with_faults_meets_issue_6_figures_and_reports_them() {
         );
     }
 }
+
+#[test]
+fn cauchy_loss_also_handles_the_faults() {
+    let (rig, s) = session(1, true);
+    let input = CalibrationInput::from_captures(&rig, &s.captures).expect("valid input");
+    let mut options = FitOptions::with_method(Method::Bundle);
+    options.bundle.loss = magcal::calibration::RobustLoss::Cauchy { c: 2.385 };
+    let result = calibrate(&input, &options, &mut |_| ControlFlow::Continue(())).expect("fit");
+    assert_eq!(
+        result.robust.as_ref().map(|r| r.loss),
+        Some(options.bundle.loss)
+    );
+    let e = held_out("seed 1 faults bundle cauchy", &result.array_model(), &s);
+    assert!(e.mean_abs_position_mm.max() <= 0.2);
+    assert!(e.mean_abs_direction_deg.max() <= 0.2);
+}
+
+#[test]
+fn moment_estimate_splits_the_scale_by_the_nominal_chain() {
+    // The true magnet is 5 % stronger than the rig says; the gains are the sensors' own.
+    let rig = Rig::default_rig();
+    let config = SimConfig {
+        seed: 3,
+        moment_am2: Some(rig.magnet.moment_am2 * 1.05),
+        ..SimConfig::default()
+    };
+    let s = simulate_session(&rig, &Protocol::default_protocol(), &config);
+    let input = CalibrationInput::from_captures(&rig, &s.captures).expect("valid input");
+    let mut options = FitOptions::with_method(Method::Bundle);
+    let fixed = calibrate(&input, &options, &mut |_| ControlFlow::Continue(())).expect("fit");
+    options.bundle.estimate_moment = true;
+    let estimated = calibrate(&input, &options, &mut |_| ControlFlow::Continue(())).expect("fit");
+    let ratio = estimated.moment_am2 / rig.magnet.moment_am2;
+    println!("estimated moment ratio {ratio:.4}");
+    // The sensitivities scatter by 10 % per axis, so their mean over 96 axes is ~1 % off.
+    assert!((ratio - 1.05).abs() < 0.03, "ratio {ratio}");
+    assert_eq!(fixed.moment_am2, rig.magnet.moment_am2);
+    // Both describe the same readings.
+    let pose = input.poses[10].pose;
+    let a = fixed.array_model().predict_signal_counts(&pose);
+    let b = estimated.array_model().predict_signal_counts(&pose);
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x - y).abs() < 1e-6 * x.abs().max(1.0), "{x} vs {y}");
+    }
+}
+
+#[test]
+fn bundle_uncertainties_match_the_actual_errors() {
+    let (rig, s) = session(1, false);
+    let result = fit(&rig, &s, Method::Bundle);
+    let truth = s.truth.array_model();
+    let mut z2 = 0.0;
+    let mut n = 0.0;
+    for (c, t) in result.sensors.iter().zip(&truth.sensors) {
+        let sd = c.std.expect("bundle reports standard deviations");
+        let z = (c.position_m - t.position_m).component_div(&sd.position_m);
+        z2 += z.norm_squared();
+        n += 3.0;
+    }
+    let z_rms = (z2 / n).sqrt();
+    println!("normalised sensor position error RMS {z_rms:.2}");
+    assert!(z_rms > 0.3 && z_rms < 3.0, "{z_rms}");
+}
