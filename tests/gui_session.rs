@@ -144,6 +144,40 @@ fn capture_every_step_resume_fit_and_cancel() {
     let rms = h.state().state.calibration.as_ref().unwrap().rms_counts();
     assert!(rms < 5.0, "rms residual {rms} counts");
 
+    // The evaluation runs after the fit; the error maps show the paper's table.
+    assert!(
+        step_until(&mut h, Duration::from_secs(120), |wb| wb
+            .state
+            .evaluation
+            .is_some()),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    h.get_by_label("Error maps").click();
+    h.run_steps(3);
+    h.get_by_label("position after, mm");
+    h.get_by_label("direction before, °");
+    let e = h.state().state.evaluation.as_ref().unwrap();
+    let (before, after) = (e.before.summary, e.after.summary);
+    eprintln!("{}", magcal::evaluation::format_table(e));
+    assert_eq!(
+        after.points,
+        steps - 3,
+        "every pose located (baselines and the skip aside)"
+    );
+    assert!(
+        after.mean_position_3d_mm < before.mean_position_3d_mm,
+        "calibration helps: {} mm after vs {} mm before",
+        after.mean_position_3d_mm,
+        before.mean_position_3d_mm
+    );
+    // The height tabs switch the map.
+    h.get_by_label("y = 180 mm").click();
+    h.run_steps(2);
+    assert_eq!(h.state().views.error_maps.group, 1);
+    h.get_by_label("Fit").click();
+    h.run_steps(2);
+
     h.state_mut().state.persisted.settings.fit_method = "paper".into();
     h.state_mut().state.persisted.settings.fit_iterations = 5000;
     h.run_steps(1);

@@ -9,10 +9,12 @@ use egui::{Key, KeyboardShortcut, Modifiers, RichText, Ui};
 
 use crate::acquisition::source::{FrameSource, SourceRequest};
 use crate::calibration::{CalibrationInput, FitOptions};
+use crate::evaluation::EvaluateOptions;
 use crate::gui::acquire::{AcquireEvent, Acquisition, CaptureRun};
 use crate::gui::command::{Command, Commands};
 use crate::gui::dialog::{DialogAnswer, DialogProvider, DialogPurpose, DialogRequest, Dialogs};
 use crate::gui::fit_job::{FitJob, FitOutcome};
+use crate::gui::jobs::Job;
 use crate::gui::state::{
     ActiveSession, AppState, NewSessionForm, Persisted, STORAGE_KEY, Severity, SourceChoice, View,
     folder_name_for,
@@ -28,6 +30,7 @@ use crate::session::{Session, SessionMeta};
 pub struct ViewStates {
     pub live: views::live::LiveViewState,
     pub fit: views::fit::FitViewState,
+    pub error_maps: views::error_maps::ErrorMapsViewState,
 }
 
 /// The whole workbench, independent of how it is hosted.
@@ -129,9 +132,13 @@ impl Workbench {
         }
         self.poll_source();
         self.poll_fit();
+        self.poll_evaluation();
         self.auto_capture();
         self.shortcuts(ctx);
-        if self.state.source.is_some() || self.state.fit.is_some() {
+        if self.state.source.is_some()
+            || self.state.fit.is_some()
+            || self.state.evaluation_job.is_some()
+        {
             // Live data: keep drawing while frames arrive.
             ctx.request_repaint_after(Duration::from_millis(33));
         }
@@ -300,7 +307,9 @@ impl Workbench {
         };
         let seconds = job.started.elapsed().as_secs_f64();
         let method = job.options.method;
-        s.fit = None;
+        let Some(job) = s.fit.take() else {
+            return;
+        };
         match outcome {
             FitOutcome::Done(result) => {
                 let line = format!(
@@ -310,6 +319,9 @@ impl Workbench {
                 s.messages.info(line.clone());
                 s.fit_summary = Some(line);
                 s.calibration = Some(*result);
+                s.calibration_input = Some(job.input.clone());
+                s.evaluation = None;
+                self.commands.push(Command::Evaluate);
             }
             FitOutcome::Cancelled => {
                 let line = format!(
@@ -322,6 +334,52 @@ impl Workbench {
                 s.messages.error(format!("fit failed: {e}"));
                 s.fit_summary = Some(format!("{method} fit failed: {e}"));
             }
+        }
+    }
+
+    fn start_evaluation(&mut self, ctx: &egui::Context) {
+        let s = &mut self.state;
+        if s.evaluation_job.is_some() {
+            return;
+        }
+        let (Some(active), Some(result)) = (&s.session, &s.calibration) else {
+            s.messages.warn("fit the session before evaluating");
+            return;
+        };
+        let before = crate::model::ArrayModel::nominal(&active.session.rig);
+        let after = result.array_model();
+        let captures = active.session.effective_captures();
+        let repaint_ctx = ctx.clone();
+        let work = move || {
+            crate::evaluation::evaluate(&before, &after, &captures, &EvaluateOptions::default())
+                .map_err(|e| e.to_string())
+        };
+        match Job::spawn("evaluation", work, move || repaint_ctx.request_repaint()) {
+            Ok(job) => s.evaluation_job = Some(job),
+            Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn poll_evaluation(&mut self) {
+        let s = &mut self.state;
+        let Some(job) = &mut s.evaluation_job else {
+            return;
+        };
+        let Some(outcome) = job.poll() else {
+            return;
+        };
+        let seconds = job.started.elapsed().as_secs_f64();
+        s.evaluation_job = None;
+        match outcome.and_then(|r| r) {
+            Ok(e) => {
+                let (b, a) = (&e.before.summary, &e.after.summary);
+                s.messages.info(format!(
+                    "evaluated {} points in {seconds:.1} s: mean 3-D error {:.2} mm before, {:.2} mm after",
+                    a.points, b.mean_position_3d_mm, a.mean_position_3d_mm
+                ));
+                s.evaluation = Some(e);
+            }
+            Err(e) => s.messages.error(format!("evaluation failed: {e}")),
         }
     }
 
@@ -495,6 +553,9 @@ impl Workbench {
             View::Protocol => views::protocol::show(ui, state, commands),
             View::Live => views::live::show(ui, state, &mut view_states.live, commands),
             View::Fit => views::fit::show(ui, state, &mut view_states.fit, commands),
+            View::ErrorMaps => {
+                views::error_maps::show(ui, state, &mut view_states.error_maps, commands)
+            }
             other => {
                 ui.heading(other.title());
                 ui.label(other.tooltip());
@@ -543,6 +604,7 @@ impl Workbench {
                         s.messages
                             .info(format!("created session {}", dir.display()));
                         s.persisted.remember_session(&dir);
+                        clear_results(s);
                         s.session = Some(ActiveSession::new(session));
                         // A fresh name for the next session, so Create twice does not collide.
                         s.persisted.new_session.name = crate::gui::state::default_session_name();
@@ -567,6 +629,7 @@ impl Workbench {
                         active.step_count()
                     ));
                     s.persisted.remember_session(&dir);
+                    clear_results(s);
                     s.session = Some(active);
                     if s.view == View::Start {
                         s.view = View::Protocol;
@@ -575,6 +638,7 @@ impl Workbench {
                 Err(e) => s.messages.error(format!("cannot open the session: {e}")),
             },
             Command::CloseSession => {
+                clear_results(s);
                 s.session = None;
                 s.persisted.last_session = None;
                 s.view = View::Start;
@@ -660,6 +724,7 @@ impl Workbench {
                 s.persisted.settings.fit_iterations = iterations.max(1);
             }
             Command::StartFit => self.start_fit(ctx),
+            Command::Evaluate => self.start_evaluation(ctx),
             Command::CancelFit => {
                 if let Some(job) = &s.fit {
                     job.cancel();
@@ -709,6 +774,16 @@ impl Workbench {
             }
         }
     }
+}
+
+/// Forgets everything computed from the previous session (a running fit is cancelled).
+fn clear_results(s: &mut AppState) {
+    s.fit = None;
+    s.calibration = None;
+    s.calibration_input = None;
+    s.fit_summary = None;
+    s.evaluation = None;
+    s.evaluation_job = None;
 }
 
 /// The first pending step after `i`, wrapping around to the start.

@@ -45,6 +45,8 @@ pub enum Command {
     },
     StartFit,
     CancelFit,
+    /// Locate the evaluated captures before and after calibration (error maps).
+    Evaluate,
 }
 
 /// The queue views push into.

@@ -23,6 +23,8 @@ pub enum FitOutcome {
 
 pub struct FitJob {
     pub options: FitOptions,
+    /// What the fit runs on (kept for the bundle).
+    pub input: CalibrationInput,
     pub started: Instant,
     /// Every progress report received so far (the live cost curve).
     pub progress: Vec<FitProgress>,
@@ -45,6 +47,7 @@ impl FitJob {
         let (result_tx, result_rx) = crossbeam_channel::bounded(1);
         let worker_cancel = Arc::clone(&cancel);
         let worker_options = options.clone();
+        let kept_input = input.clone();
         let handle = std::thread::Builder::new()
             .name("fit-worker".into())
             .spawn(move || {
@@ -68,6 +71,7 @@ impl FitJob {
             .map_err(|e| format!("cannot start the fit worker: {e}"))?;
         Ok(FitJob {
             options,
+            input: kept_input,
             started: Instant::now(),
             progress: Vec::new(),
             cancel,

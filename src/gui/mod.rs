@@ -7,6 +7,7 @@ pub mod command;
 pub mod dialog;
 pub mod fit_job;
 pub mod geometry;
+pub mod jobs;
 pub mod sources;
 pub mod state;
 pub mod views;

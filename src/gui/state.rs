@@ -9,9 +9,11 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::acquisition::capture::Stability;
-use crate::calibration::{CalibrationResult, Method};
+use crate::calibration::{CalibrationInput, CalibrationResult, Method};
+use crate::evaluation::Evaluation;
 use crate::gui::acquire::Acquisition;
 use crate::gui::fit_job::FitJob;
+use crate::gui::jobs::Job;
 use crate::session::{Session, StepState};
 
 /// Key under which [`Persisted`] lives in eframe storage.
@@ -454,6 +456,11 @@ pub struct AppState {
     pub calibration: Option<CalibrationResult>,
     /// One line about the last fit (how it ended, how long it took).
     pub fit_summary: Option<String>,
+    /// The input of the latest finished calibration (the bundle records it).
+    pub calibration_input: Option<CalibrationInput>,
+    /// Localization before/after of the latest calibration.
+    pub evaluation: Option<Evaluation>,
+    pub evaluation_job: Option<Job<Result<Evaluation, String>>>,
 }
 
 /// The capture in progress as the views show it.

@@ -1,6 +1,7 @@
 //! One file per screen. Each `show` reads the state, keeps its own widget state, and pushes
 //! commands.
 
+pub mod error_maps;
 pub mod fit;
 pub mod help;
 pub mod live;

@@ -1,0 +1,368 @@
+//! Error maps: localization error before and after calibration at each evaluated point, per
+//! height — a top view coloured by error with the error vectors, bars per point, and the
+//! paper's summary table.
+
+use egui::{Color32, RichText, Ui};
+use egui_plot::{Arrows, Bar, BarChart, Legend, MarkerShape, Plot, PlotPoints, Points};
+
+use crate::evaluation::{Evaluation, ModelEvaluation, PointError};
+use crate::gui::command::{Command, Commands};
+use crate::gui::geometry::{self, MM_PER_M, Projection};
+use crate::gui::state::AppState;
+use crate::gui::widgets::{self, colors};
+
+/// The paper's figures (SPEC §8): mean absolute error per axis.
+pub const PAPER_POSITION_BEFORE_MM: [f64; 3] = [4.14, 3.31, 4.29];
+pub const PAPER_POSITION_AFTER_MM: [f64; 3] = [1.76, 1.42, 1.52];
+pub const PAPER_DIRECTION_BEFORE_DEG: [f64; 3] = [2.99, 2.73, 3.18];
+pub const PAPER_DIRECTION_AFTER_DEG: [f64; 3] = [1.74, 1.48, 1.89];
+
+#[derive(Debug, Clone)]
+pub struct ErrorMapsViewState {
+    /// Show the calibrated model's errors (else the nominal's).
+    pub after: bool,
+    /// Which group of points (a height, or all test poses).
+    pub group: usize,
+    /// Error vectors are drawn this many times their length.
+    pub arrow_scale: f64,
+}
+
+impl Default for ErrorMapsViewState {
+    fn default() -> Self {
+        Self {
+            after: true,
+            group: 0,
+            arrow_scale: 5.0,
+        }
+    }
+}
+
+/// Points that share a platform height (within 1 mm), in evaluation order.
+pub struct PointGroup {
+    pub title: String,
+    /// Indices into `ModelEvaluation::points` (the same in before and after when both located
+    /// the same captures).
+    pub capture_indices: Vec<usize>,
+}
+
+pub fn point_groups(e: &Evaluation, heights_m: &[f64]) -> Vec<PointGroup> {
+    let mut groups: Vec<PointGroup> = heights_m
+        .iter()
+        .map(|h| PointGroup {
+            title: format!("y = {:.0} mm", h * MM_PER_M),
+            capture_indices: Vec::new(),
+        })
+        .collect();
+    let mut other = PointGroup {
+        title: "other heights".into(),
+        capture_indices: Vec::new(),
+    };
+    let mut seen = std::collections::BTreeSet::new();
+    for p in e.after.points.iter().chain(&e.before.points) {
+        if !seen.insert(p.capture_index) {
+            continue;
+        }
+        let y = p.nominal.position_m.y;
+        match heights_m.iter().position(|h| (h - y).abs() < 1e-3) {
+            Some(g) => groups[g].capture_indices.push(p.capture_index),
+            None => other.capture_indices.push(p.capture_index),
+        }
+    }
+    groups.retain(|g| !g.capture_indices.is_empty());
+    if !other.capture_indices.is_empty() {
+        if groups.is_empty() {
+            other.title = "all evaluated points".into();
+        }
+        groups.push(other);
+    }
+    groups
+}
+
+fn point(m: &ModelEvaluation, capture_index: usize) -> Option<&PointError> {
+    m.points.iter().find(|p| p.capture_index == capture_index)
+}
+
+/// Green below 1 mm, through yellow, to red at `max_mm` and above.
+pub fn error_color(error_mm: f64, max_mm: f64) -> Color32 {
+    let t = ((error_mm / max_mm.max(1e-6)) as f32).clamp(0.0, 1.0);
+    let lerp = |a: Color32, b: Color32, t: f32| {
+        Color32::from_rgb(
+            (a.r() as f32 + (b.r() as f32 - a.r() as f32) * t) as u8,
+            (a.g() as f32 + (b.g() as f32 - a.g() as f32) * t) as u8,
+            (a.b() as f32 + (b.b() as f32 - a.b() as f32) * t) as u8,
+        )
+    };
+    if t < 0.5 {
+        lerp(colors::OK, colors::WARN, t * 2.0)
+    } else {
+        lerp(colors::WARN, colors::FAIL, (t - 0.5) * 2.0)
+    }
+}
+
+pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, commands: &mut Commands) {
+    ui.horizontal(|ui| {
+        let can = state.calibration.is_some() && state.evaluation_job.is_none();
+        if ui
+            .add_enabled(can, egui::Button::new("Evaluate"))
+            .on_hover_text("Locate every evaluated capture with the nominal and the calibrated parameters (cold start)")
+            .on_disabled_hover_text(if state.evaluation_job.is_some() {
+                "Evaluating…"
+            } else {
+                "Run the fit first"
+            })
+            .clicked()
+        {
+            commands.push(Command::Evaluate);
+        }
+        if let Some(job) = &state.evaluation_job {
+            ui.spinner();
+            ui.label(format!("locating… {:.1} s", job.started.elapsed().as_secs_f64()));
+        }
+    });
+    let Some(e) = &state.evaluation else {
+        ui.add_space(20.0);
+        ui.label("No evaluation yet: fit the session; the evaluation runs after each fit.");
+        return;
+    };
+    ui.label(RichText::new(format!("Evaluated on {}", e.set.describe())).color(colors::MUTED));
+    summary_table(ui, e);
+    for (label, m) in [("before", &e.before), ("after", &e.after)] {
+        let mut text = format!(
+            "{label}: {}/{} converged, {}",
+            m.summary.converged,
+            m.summary.points,
+            m.offsets.describe()
+        );
+        if !m.failures.is_empty() {
+            text.push_str(&format!(", {} not located", m.failures.len()));
+        }
+        ui.label(RichText::new(text).color(colors::MUTED));
+    }
+    ui.add_space(4.0);
+
+    let heights = state
+        .session
+        .as_ref()
+        .map(|a| a.session.protocol.heights_m.clone())
+        .unwrap_or_default();
+    let groups = point_groups(e, &heights);
+    if groups.is_empty() {
+        ui.label("No point was located.");
+        return;
+    }
+    view.group = view.group.min(groups.len() - 1);
+    ui.horizontal(|ui| {
+        ui.label("Show");
+        ui.selectable_value(&mut view.after, false, "Before (nominal)")
+            .on_hover_text("Errors with the technician's nominal parameters");
+        ui.selectable_value(&mut view.after, true, "After (calibrated)")
+            .on_hover_text("Errors with the calibrated parameters");
+        ui.separator();
+        ui.label("Height");
+        for (i, g) in groups.iter().enumerate() {
+            ui.selectable_value(&mut view.group, i, &g.title)
+                .on_hover_text(format!("{} points", g.capture_indices.len()));
+        }
+        ui.separator();
+        let l = ui.label("Vector scale");
+        ui.add(
+            egui::Slider::new(&mut view.arrow_scale, 1.0..=50.0)
+                .logarithmic(true)
+                .suffix("×"),
+        )
+        .labelled_by(l.id)
+        .on_hover_text("Error vectors are drawn this many times longer than they are");
+    });
+
+    let group = &groups[view.group];
+    let model = if view.after { &e.after } else { &e.before };
+    let max_mm = group
+        .capture_indices
+        .iter()
+        .flat_map(|&i| [point(&e.before, i), point(&e.after, i)])
+        .flatten()
+        .map(|p| p.position_error_3d_mm)
+        .fold(1.0, f64::max);
+    let Some(active) = &state.session else {
+        return;
+    };
+    let rig = &active.session.rig;
+    let height = (ui.available_height() * 0.55).max(220.0);
+    ui.columns(2, |cols| {
+        cols[0].label(
+            RichText::new(format!(
+                "Top view, {} — colour: 3-D error 0 … {max_mm:.1} mm; vectors ×{:.0}",
+                group.title, view.arrow_scale
+            ))
+            .strong(),
+        );
+        geometry::rig_view(
+            &mut cols[0],
+            "error-map-top",
+            rig,
+            Projection::Top,
+            height,
+            |plot| {
+                let mut origins = Vec::new();
+                let mut tips = Vec::new();
+                for &i in &group.capture_indices {
+                    let Some(p) = point(model, i) else {
+                        continue;
+                    };
+                    let at = Projection::Top.project(&p.nominal.position_m);
+                    plot.points(
+                        Points::new(format!("capture {}", i + 1), PlotPoints::new(vec![at]))
+                            .radius(6.0)
+                            .shape(MarkerShape::Circle)
+                            .color(error_color(p.position_error_3d_mm, max_mm)),
+                    );
+                    let d = p.position_error_mm;
+                    origins.push(at);
+                    tips.push([
+                        at[0] + d.x * view.arrow_scale,
+                        at[1] + d.z * view.arrow_scale,
+                    ]);
+                }
+                plot.arrows(
+                    Arrows::new(
+                        "error vectors",
+                        PlotPoints::new(origins),
+                        PlotPoints::new(tips),
+                    )
+                    .color(colors::ACCENT)
+                    .tip_length(6.0),
+                );
+            },
+        );
+        cols[1].label(RichText::new("3-D position error per point (mm)").strong());
+        let mut before_bars = Vec::new();
+        let mut after_bars = Vec::new();
+        for (k, &i) in group.capture_indices.iter().enumerate() {
+            let x = k as f64 + 1.0;
+            if let Some(p) = point(&e.before, i) {
+                before_bars.push(
+                    Bar::new(x - 0.2, p.position_error_3d_mm)
+                        .width(0.38)
+                        .name(format!("capture {} before", i + 1)),
+                );
+            }
+            if let Some(p) = point(&e.after, i) {
+                after_bars.push(
+                    Bar::new(x + 0.2, p.position_error_3d_mm)
+                        .width(0.38)
+                        .name(format!("capture {} after", i + 1)),
+                );
+            }
+        }
+        Plot::new("error-bars")
+            .height(height)
+            .legend(Legend::default())
+            .x_axis_label("point")
+            .y_axis_label("mm")
+            .include_y(0.0)
+            .allow_scroll(false)
+            .show(&mut cols[1], |plot| {
+                plot.bar_chart(BarChart::new("before", before_bars).color(colors::MUTED));
+                plot.bar_chart(BarChart::new("after", after_bars).color(colors::ACCENT));
+            });
+    });
+}
+
+/// The paper's table: mean absolute error per axis, before and after, with 3-D mean and max.
+pub fn summary_table(ui: &mut Ui, e: &Evaluation) {
+    widgets::section_heading(ui, "Mean absolute error");
+    egui::Grid::new("error-summary")
+        .num_columns(6)
+        .striped(true)
+        .spacing([18.0, 4.0])
+        .show(ui, |ui| {
+            for h in ["", "x", "y", "z", "3-D mean", "3-D max"] {
+                ui.label(RichText::new(h).strong());
+            }
+            ui.end_row();
+            let row = |ui: &mut Ui,
+                       label: &str,
+                       v: [f64; 3],
+                       mean: Option<f64>,
+                       max: Option<f64>,
+                       muted: bool| {
+                let text = |s: String| {
+                    let t = RichText::new(s).monospace();
+                    if muted { t.color(colors::MUTED) } else { t }
+                };
+                ui.label(text(label.to_string()));
+                for x in v {
+                    ui.label(text(format!("{x:.2}")));
+                }
+                ui.label(text(mean.map(|m| format!("{m:.2}")).unwrap_or_default()));
+                ui.label(text(max.map(|m| format!("{m:.2}")).unwrap_or_default()));
+                ui.end_row();
+            };
+            let b = &e.before.summary;
+            let a = &e.after.summary;
+            row(
+                ui,
+                "position before, mm",
+                b.mean_abs_position_mm.into(),
+                Some(b.mean_position_3d_mm),
+                Some(b.max_position_3d_mm),
+                false,
+            );
+            row(
+                ui,
+                "position after, mm",
+                a.mean_abs_position_mm.into(),
+                Some(a.mean_position_3d_mm),
+                Some(a.max_position_3d_mm),
+                false,
+            );
+            row(
+                ui,
+                "direction before, °",
+                b.mean_abs_direction_deg.into(),
+                Some(b.mean_direction_deg),
+                Some(b.max_direction_deg),
+                false,
+            );
+            row(
+                ui,
+                "direction after, °",
+                a.mean_abs_direction_deg.into(),
+                Some(a.mean_direction_deg),
+                Some(a.max_direction_deg),
+                false,
+            );
+            row(
+                ui,
+                "paper: position before",
+                PAPER_POSITION_BEFORE_MM,
+                None,
+                None,
+                true,
+            );
+            row(
+                ui,
+                "paper: position after",
+                PAPER_POSITION_AFTER_MM,
+                None,
+                None,
+                true,
+            );
+            row(
+                ui,
+                "paper: direction before",
+                PAPER_DIRECTION_BEFORE_DEG,
+                None,
+                None,
+                true,
+            );
+            row(
+                ui,
+                "paper: direction after",
+                PAPER_DIRECTION_AFTER_DEG,
+                None,
+                None,
+                true,
+            );
+        });
+}
