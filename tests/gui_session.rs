@@ -175,6 +175,100 @@ fn capture_every_step_resume_fit_and_cancel() {
     h.get_by_label("y = 180 mm").click();
     h.run_steps(2);
     assert_eq!(h.state().views.error_maps.group, 1);
+
+    // Export with the dialogs stubbed to a temp folder.
+    let out = dir.path().join("export");
+    let bundle_path = out.join("bundle.toml");
+    let report_dir = out.join("report");
+    {
+        let provider = &mut h.state_mut().dialogs.provider;
+        provider.set_answer(DialogPurpose::SaveBundle, bundle_path.clone());
+        provider.set_answer(DialogPurpose::ReportDir, report_dir.clone());
+    }
+    std::fs::create_dir_all(&out).unwrap();
+    h.get_by_label("Export").click();
+    h.run_steps(2);
+    h.get_by_label("Save bundle…").click();
+    h.run_steps(3);
+    let bundle = magcal::bundle::CalibrationBundle::load(&bundle_path).expect("bundle written");
+    assert_eq!(bundle.sensors.len(), 32);
+    h.get_by_label("Write report…").click();
+    assert!(
+        step_until(&mut h, Duration::from_secs(120), |wb| wb
+            .state
+            .report_job
+            .is_none()
+            && wb.state.exported.len() > 1),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    for name in [
+        "summary.txt",
+        "summary.csv",
+        "points.csv",
+        "sensors.csv",
+        "convergence.csv",
+    ] {
+        assert!(report_dir.join(name).is_file(), "{name} missing");
+    }
+    let summary = std::fs::read_to_string(report_dir.join("summary.txt")).unwrap();
+    assert!(summary.contains("position after"), "{summary}");
+    let figures = std::fs::read_dir(&report_dir)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "png"))
+        })
+        .count();
+    eprintln!("report: {figures} figures");
+    let figure_warning = h
+        .state()
+        .state
+        .messages
+        .log
+        .iter()
+        .any(|e| e.message.contains("figures not drawn"));
+    assert!(
+        figures > 0 || figure_warning,
+        "no figures and no reason given"
+    );
+    // The written files are listed.
+    h.get_by_label(&bundle_path.display().to_string());
+
+    // Track with the calibration: fixes arrive for the live frames.
+    h.get_by_label("Track").click();
+    h.run_steps(2);
+    h.get_by_label("Track with this calibration").click();
+    h.run_steps(2);
+    // The last step was the final baseline (magnet removed): put the magnet back.
+    h.get_by_label("Move the virtual magnet").click();
+    h.run_steps(2);
+    let placed = {
+        let a = h.state().state.session.as_ref().unwrap();
+        a.session.protocol.steps[a.current_step]
+            .pose
+            .expect("a pose step")
+    };
+    std::thread::sleep(Duration::from_millis(100));
+    h.state_mut().state.tracker.as_mut().unwrap().trail.clear();
+    assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
+        .state
+        .tracker
+        .as_ref()
+        .is_some_and(|t| t.fixes > 20)));
+    {
+        let t = h.state().state.tracker.as_ref().unwrap();
+        let fix = t.latest.as_ref().unwrap();
+        assert!(fix.converged, "{fix:?}");
+        let error_mm = (fix.pose.position_m - placed.position_m).norm() * 1e3;
+        assert!(
+            error_mm < 5.0,
+            "tracked {error_mm:.2} mm from the placed pose"
+        );
+    }
+    h.get_by_label("Stop tracking").click();
+    h.run_steps(2);
+    assert!(h.state().state.tracker.is_none());
     h.get_by_label("Fit").click();
     h.run_steps(2);
 

@@ -103,6 +103,8 @@ pub struct Acquisition {
     /// Baseline (mean raw counts) subtracted in the live view; nominal zero-field if `None`.
     pub baseline_counts: Option<Vec<f64>>,
     pub history_seconds: f64,
+    /// The frames drained by the latest poll (the tracker localizes each of them).
+    pub last_batch: Vec<Frame>,
 }
 
 impl Acquisition {
@@ -121,6 +123,7 @@ impl Acquisition {
             max_counts: rig.adc.max_counts(),
             baseline_counts: None,
             history_seconds: 10.0,
+            last_batch: Vec::new(),
         }
     }
 
@@ -151,7 +154,7 @@ impl Acquisition {
         self.status = self.source.status();
         let mut events = Vec::new();
         let frames: Vec<Frame> = self.source.frames().try_iter().collect();
-        for frame in frames {
+        for frame in &frames {
             self.live.frames_received += 1;
             self.live.last_frame_at = Some(now);
             let t = now.duration_since(self.connected_at).as_secs_f64();
@@ -169,11 +172,11 @@ impl Acquisition {
                 })
                 .collect();
             self.live.history.push_back((t, field));
-            self.stability.push(&frame);
+            self.stability.push(frame);
             if let Some(run) = &mut self.run
                 && !run.is_settling(now)
             {
-                match run.capture.push(&frame) {
+                match run.capture.push(frame) {
                     Ok(true) => {
                         if let Some(done) = self.run.take() {
                             events.push(AcquireEvent::CaptureDone(done));
@@ -186,8 +189,11 @@ impl Acquisition {
                     }
                 }
             }
-            self.live.latest = Some(frame);
         }
+        if let Some(last) = frames.last() {
+            self.live.latest = Some(last.clone());
+        }
+        self.last_batch = frames;
         if let Some(latest) = &self.live.latest {
             self.live.saturated_channels = latest
                 .counts

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use egui::{Key, KeyboardShortcut, Modifiers, RichText, Ui};
 
 use crate::acquisition::source::{FrameSource, SourceRequest};
+use crate::bundle::CalibrationBundle;
 use crate::calibration::{CalibrationInput, FitOptions};
 use crate::evaluation::EvaluateOptions;
 use crate::gui::acquire::{AcquireEvent, Acquisition, CaptureRun};
@@ -15,10 +16,12 @@ use crate::gui::command::{Command, Commands};
 use crate::gui::dialog::{DialogAnswer, DialogProvider, DialogPurpose, DialogRequest, Dialogs};
 use crate::gui::fit_job::{FitJob, FitOutcome};
 use crate::gui::jobs::Job;
+use crate::gui::report::{ReportInput, write_report};
 use crate::gui::state::{
     ActiveSession, AppState, NewSessionForm, Persisted, STORAGE_KEY, Severity, SourceChoice, View,
     folder_name_for,
 };
+use crate::gui::tracker::Tracker;
 use crate::gui::views;
 use crate::gui::widgets::colors;
 use crate::protocol::Protocol;
@@ -47,6 +50,8 @@ pub struct Workbench {
     last_capture_mean: Option<Vec<f64>>,
     /// Opens a frame source for a choice; replaceable so tests can inject their own.
     pub source_opener: SourceOpener,
+    /// For waking the UI from worker threads.
+    repaint_ctx: Option<egui::Context>,
 }
 
 /// Opens the source a [`SourceChoice`] describes, for the given rig.
@@ -70,6 +75,7 @@ impl Workbench {
             last_move_at: None,
             last_capture_mean: None,
             source_opener: Box::new(crate::gui::sources::open_source),
+            repaint_ctx: None,
         }
     }
 
@@ -114,6 +120,9 @@ impl Workbench {
 
     /// Non-drawing work: first-frame setup, dialog answers, shortcuts.
     pub fn logic(&mut self, ctx: &egui::Context) {
+        if self.repaint_ctx.is_none() {
+            self.repaint_ctx = Some(ctx.clone());
+        }
         if !self.started {
             self.started = true;
             ctx.set_theme(if self.state.persisted.settings.dark_mode {
@@ -133,11 +142,14 @@ impl Workbench {
         self.poll_source();
         self.poll_fit();
         self.poll_evaluation();
+        self.poll_tracker();
+        self.poll_report();
         self.auto_capture();
         self.shortcuts(ctx);
         if self.state.source.is_some()
             || self.state.fit.is_some()
             || self.state.evaluation_job.is_some()
+            || self.state.report_job.is_some()
         {
             // Live data: keep drawing while frames arrive.
             ctx.request_repaint_after(Duration::from_millis(33));
@@ -556,10 +568,8 @@ impl Workbench {
             View::ErrorMaps => {
                 views::error_maps::show(ui, state, &mut view_states.error_maps, commands)
             }
-            other => {
-                ui.heading(other.title());
-                ui.label(other.tooltip());
-            }
+            View::Track => views::track::show(ui, state, commands),
+            View::Export => views::export::show(ui, state, commands),
         });
     }
 
@@ -725,12 +735,178 @@ impl Workbench {
             }
             Command::StartFit => self.start_fit(ctx),
             Command::Evaluate => self.start_evaluation(ctx),
+            Command::TrackWithCalibration => {
+                let Some(result) = &s.calibration else {
+                    s.messages.warn("fit the session before tracking");
+                    return;
+                };
+                let label = match &s.session {
+                    Some(a) => format!("{} fit of session {}", result.method, a.session.meta.name),
+                    None => format!("{} fit", result.method),
+                };
+                let model = result.array_model();
+                self.start_tracker(ctx, label, &model);
+            }
+            Command::StopTracking => {
+                if s.tracker.take().is_some() {
+                    s.messages.info("tracking stopped");
+                }
+            }
             Command::CancelFit => {
                 if let Some(job) = &s.fit {
                     job.cancel();
                     s.messages.info("cancelling the fit…");
                 }
             }
+        }
+    }
+
+    fn start_tracker(
+        &mut self,
+        ctx: &egui::Context,
+        label: String,
+        model: &crate::model::ArrayModel,
+    ) {
+        let s = &mut self.state;
+        let repaint_ctx = ctx.clone();
+        s.tracker = None;
+        match Tracker::start(label.clone(), model, move || repaint_ctx.request_repaint()) {
+            Ok(t) => {
+                s.messages.info(format!("tracking with {label}"));
+                s.tracker = Some(t);
+                s.view = View::Track;
+                if s.source.is_none() {
+                    self.commands
+                        .push(Command::Connect(s.persisted.new_session.source.clone()));
+                }
+            }
+            Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn poll_tracker(&mut self) {
+        let s = &mut self.state;
+        let Some(tracker) = &mut s.tracker else {
+            return;
+        };
+        if let Some(acq) = &s.source {
+            for frame in &acq.last_batch {
+                tracker.offer(&frame.counts);
+            }
+        }
+        tracker.poll(Instant::now());
+    }
+
+    fn save_bundle(&mut self, path: &Path) {
+        let s = &mut self.state;
+        let (Some(result), Some(input)) = (&s.calibration, &s.calibration_input) else {
+            s.messages.warn("no calibration to save: run the fit first");
+            return;
+        };
+        let bundle = CalibrationBundle::from_result(result, input);
+        match bundle.save(path) {
+            Ok(()) => {
+                s.messages
+                    .info(format!("bundle saved to {}", path.display()));
+                s.exported
+                    .push(("calibration bundle".into(), path.to_path_buf()));
+            }
+            Err(e) => s.messages.error(e.to_string()),
+        }
+    }
+
+    fn load_bundle(&mut self, path: &Path) {
+        let loaded = CalibrationBundle::load(path).and_then(|b| {
+            if let Some(a) = &self.state.session {
+                b.check_rig(&a.session.rig, &path.display().to_string())?;
+            }
+            Ok(b)
+        });
+        match loaded {
+            Ok(bundle) => {
+                let model = bundle.to_array_model();
+                let ctx = self.repaint_ctx.clone();
+                match ctx {
+                    Some(ctx) => {
+                        self.start_tracker(&ctx, format!("bundle {}", path.display()), &model)
+                    }
+                    None => self.state.messages.error("no window to track in"),
+                }
+            }
+            Err(e) => self.state.messages.error(e.to_string()),
+        }
+    }
+
+    fn start_report(&mut self, dir: &Path) {
+        let s = &mut self.state;
+        if s.report_job.is_some() {
+            return;
+        }
+        let Some(result) = &s.calibration else {
+            s.messages
+                .warn("no calibration to report: run the fit first");
+            return;
+        };
+        let input = ReportInput {
+            session_name: s
+                .session
+                .as_ref()
+                .map(|a| a.session.meta.name.clone())
+                .unwrap_or_default(),
+            rig: s
+                .session
+                .as_ref()
+                .map(|a| a.session.rig.clone())
+                .unwrap_or_else(Rig::default_rig),
+            heights_m: s
+                .session
+                .as_ref()
+                .map(|a| a.session.protocol.heights_m.clone())
+                .unwrap_or_default(),
+            calibration: result.clone(),
+            evaluation: s.evaluation.clone(),
+        };
+        let dir = dir.to_path_buf();
+        let repaint = self.repaint_ctx.clone();
+        let work = move || write_report(&dir, &input).map_err(|e| format!("{e:#}"));
+        match Job::spawn("report-writer", work, move || {
+            if let Some(c) = &repaint {
+                c.request_repaint();
+            }
+        }) {
+            Ok(job) => s.report_job = Some(job),
+            Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn poll_report(&mut self) {
+        let s = &mut self.state;
+        let Some(job) = &mut s.report_job else {
+            return;
+        };
+        let Some(outcome) = job.poll() else {
+            return;
+        };
+        let seconds = job.started.elapsed().as_secs_f64();
+        s.report_job = None;
+        match outcome.and_then(|r| r) {
+            Ok((files, figure_error)) => {
+                s.messages.info(format!(
+                    "report: {} files written in {seconds:.1} s",
+                    files.len()
+                ));
+                if let Some(e) = figure_error {
+                    s.messages.warn(format!("report: {e}"));
+                }
+                for f in files {
+                    let what = f
+                        .extension()
+                        .map(|e| format!("report {}", e.to_string_lossy()))
+                        .unwrap_or_else(|| "report".into());
+                    s.exported.push((what, f));
+                }
+            }
+            Err(e) => s.messages.error(format!("report not written: {e}")),
         }
     }
 
@@ -768,10 +944,9 @@ impl Workbench {
             DialogPurpose::ReplayFile => {
                 s.persisted.new_session.source = SourceChoice::Replay { path };
             }
-            DialogPurpose::OpenBundle | DialogPurpose::SaveBundle | DialogPurpose::ReportDir => {
-                s.messages
-                    .info(format!("{}: {path_text}", answer.purpose.title()));
-            }
+            DialogPurpose::SaveBundle => self.save_bundle(&path),
+            DialogPurpose::ReportDir => self.start_report(&path),
+            DialogPurpose::OpenBundle => self.load_bundle(&path),
         }
     }
 }
@@ -784,6 +959,7 @@ fn clear_results(s: &mut AppState) {
     s.fit_summary = None;
     s.evaluation = None;
     s.evaluation_job = None;
+    s.tracker = None;
 }
 
 /// The first pending step after `i`, wrapping around to the start.

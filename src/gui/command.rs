@@ -47,6 +47,10 @@ pub enum Command {
     CancelFit,
     /// Locate the evaluated captures before and after calibration (error maps).
     Evaluate,
+
+    /// Track with the session's latest calibration.
+    TrackWithCalibration,
+    StopTracking,
 }
 
 /// The queue views push into.

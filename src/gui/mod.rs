@@ -8,8 +8,11 @@ pub mod dialog;
 pub mod fit_job;
 pub mod geometry;
 pub mod jobs;
+pub mod offscreen;
+pub mod report;
 pub mod sources;
 pub mod state;
+pub mod tracker;
 pub mod views;
 pub mod widgets;
 

@@ -14,6 +14,7 @@ use crate::evaluation::Evaluation;
 use crate::gui::acquire::Acquisition;
 use crate::gui::fit_job::FitJob;
 use crate::gui::jobs::Job;
+use crate::gui::tracker::Tracker;
 use crate::session::{Session, StepState};
 
 /// Key under which [`Persisted`] lives in eframe storage.
@@ -461,7 +462,16 @@ pub struct AppState {
     /// Localization before/after of the latest calibration.
     pub evaluation: Option<Evaluation>,
     pub evaluation_job: Option<Job<Result<Evaluation, String>>>,
+    /// Live localization, when running.
+    pub tracker: Option<Tracker>,
+    /// The report being written: files written and, if figures failed, why.
+    pub report_job: Option<Job<Result<ReportOutcome, String>>>,
+    /// What the export screen wrote, and where.
+    pub exported: Vec<(String, PathBuf)>,
 }
+
+/// Files a report wrote, plus why the figures are missing if they are.
+pub type ReportOutcome = (Vec<PathBuf>, Option<String>);
 
 /// The capture in progress as the views show it.
 #[derive(Debug, Clone, Copy, PartialEq)]

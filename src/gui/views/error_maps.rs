@@ -174,8 +174,32 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, comman
         .on_hover_text("Error vectors are drawn this many times longer than they are");
     });
 
-    let group = &groups[view.group];
-    let model = if view.after { &e.after } else { &e.before };
+    let Some(active) = &state.session else {
+        return;
+    };
+    let height = (ui.available_height() * 0.55).max(220.0);
+    draw_group(
+        ui,
+        &active.session.rig,
+        e,
+        &groups[view.group],
+        view.after,
+        view.arrow_scale,
+        height,
+    );
+}
+
+/// The top view and the bars of one group of points.
+pub fn draw_group(
+    ui: &mut Ui,
+    rig: &crate::rig::Rig,
+    e: &Evaluation,
+    group: &PointGroup,
+    after: bool,
+    arrow_scale: f64,
+    height: f32,
+) {
+    let model = if after { &e.after } else { &e.before };
     let max_mm = group
         .capture_indices
         .iter()
@@ -183,16 +207,13 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, comman
         .flatten()
         .map(|p| p.position_error_3d_mm)
         .fold(1.0, f64::max);
-    let Some(active) = &state.session else {
-        return;
-    };
-    let rig = &active.session.rig;
-    let height = (ui.available_height() * 0.55).max(220.0);
     ui.columns(2, |cols| {
         cols[0].label(
             RichText::new(format!(
-                "Top view, {} — colour: 3-D error 0 … {max_mm:.1} mm; vectors ×{:.0}",
-                group.title, view.arrow_scale
+                "Top view, {} {} — colour: 3-D error 0 … {max_mm:.1} mm; vectors ×{:.0}",
+                group.title,
+                if after { "after" } else { "before" },
+                arrow_scale
             ))
             .strong(),
         );
@@ -218,10 +239,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, comman
                     );
                     let d = p.position_error_mm;
                     origins.push(at);
-                    tips.push([
-                        at[0] + d.x * view.arrow_scale,
-                        at[1] + d.z * view.arrow_scale,
-                    ]);
+                    tips.push([at[0] + d.x * arrow_scale, at[1] + d.z * arrow_scale]);
                 }
                 plot.arrows(
                     Arrows::new(

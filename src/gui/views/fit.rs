@@ -225,8 +225,13 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
         ));
     });
 
+    let plot_height = ((ui.available_height() - 40.0) / 2.0).max(160.0);
+    convergence_plots(ui, result, view.sensor, plot_height);
+}
+
+/// k, position, M and total cost against the iteration for the `k`-th fitted sensor.
+pub fn convergence_plots(ui: &mut Ui, result: &CalibrationResult, k: usize, plot_height: f32) {
     // Curves per iteration for the chosen sensor (its position among the fitted sensors).
-    let k = view.sensor;
     let iters: Vec<f64> = result.history.iter().map(|r| r.iteration as f64).collect();
     let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| -> Vec<[f64; 2]> {
         result
@@ -236,7 +241,6 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
             .filter_map(|(r, &x)| r.sensors.get(k).map(|p| [x, f(p)]))
             .collect()
     };
-    let plot_height = ((ui.available_height() - 40.0) / 2.0).max(160.0);
     let axis_names = ["x", "y", "z"];
     ui.columns(2, |cols| {
         cols[0].label(RichText::new("Sensitivity k (counts/µT)").strong());

@@ -2,8 +2,10 @@
 //! commands.
 
 pub mod error_maps;
+pub mod export;
 pub mod fit;
 pub mod help;
 pub mod live;
 pub mod protocol;
 pub mod start;
+pub mod track;

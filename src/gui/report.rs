@@ -1,0 +1,251 @@
+//! The report: the paper's summary table, per-point errors, per-sensor results and the
+//! convergence history as CSV/text, and the error maps and convergence plots as PNG.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context as _;
+
+use crate::calibration::CalibrationResult;
+use crate::evaluation::{Evaluation, ModelEvaluation};
+use crate::gui::geometry::MM_PER_M;
+use crate::gui::offscreen;
+use crate::gui::views::{error_maps, fit};
+use crate::rig::Rig;
+
+/// Everything the report is made of (owned, so it can go to a worker thread).
+#[derive(Clone)]
+pub struct ReportInput {
+    pub session_name: String,
+    pub rig: Rig,
+    pub heights_m: Vec<f64>,
+    pub calibration: CalibrationResult,
+    pub evaluation: Option<Evaluation>,
+}
+
+/// Size of each figure, logical pixels.
+pub const FIGURE_SIZE: [f32; 2] = [1200.0, 600.0];
+
+/// Writes the report into `dir`; returns the files written. Figures need a renderer: when
+/// none is available the CSV and text files are still written and the error says so.
+pub fn write_report(
+    dir: &Path,
+    input: &ReportInput,
+) -> anyhow::Result<(Vec<PathBuf>, Option<String>)> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut written = Vec::new();
+    let mut write = |name: &str, text: String| -> anyhow::Result<()> {
+        let path = dir.join(name);
+        std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))?;
+        written.push(path);
+        Ok(())
+    };
+    write("summary.txt", summary_text(input))?;
+    if let Some(e) = &input.evaluation {
+        write("summary.csv", summary_csv(e))?;
+        write("points.csv", points_csv(e))?;
+    }
+    write("sensors.csv", sensors_csv(input))?;
+    write("convergence.csv", convergence_csv(&input.calibration))?;
+
+    let figures = write_figures(dir, input);
+    let figure_error = match figures {
+        Ok(paths) => {
+            written.extend(paths);
+            None
+        }
+        Err(e) => Some(format!("figures not drawn: {e:#}")),
+    };
+    Ok((written, figure_error))
+}
+
+fn write_figures(dir: &Path, input: &ReportInput) -> anyhow::Result<Vec<PathBuf>> {
+    let mut paths = Vec::new();
+    let groups = input
+        .evaluation
+        .as_ref()
+        .map(|e| error_maps::point_groups(e, &input.heights_m))
+        .unwrap_or_default();
+    let mut canvas = offscreen::Canvas::new()?;
+    if let Some(e) = &input.evaluation {
+        for (i, group) in groups.iter().enumerate() {
+            for after in [false, true] {
+                let path = dir.join(format!(
+                    "error_map_{}_{}.png",
+                    i + 1,
+                    if after { "after" } else { "before" }
+                ));
+                canvas.draw_png(&path, FIGURE_SIZE, move |ui| {
+                    error_maps::draw_group(
+                        ui,
+                        &input.rig,
+                        e,
+                        group,
+                        after,
+                        5.0,
+                        FIGURE_SIZE[1] - 60.0,
+                    );
+                })?;
+                paths.push(path);
+            }
+        }
+    }
+    let fitted = input
+        .calibration
+        .sensors
+        .iter()
+        .filter(|s| s.fitted)
+        .count();
+    for k in 0..fitted.min(input.rig.sensor_count()) {
+        let id = input
+            .calibration
+            .sensors
+            .iter()
+            .filter(|s| s.fitted)
+            .nth(k)
+            .map_or(0, |s| s.id);
+        let path = dir.join(format!("convergence_sensor_{id:02}.png"));
+        canvas.draw_png(&path, [FIGURE_SIZE[0], 800.0], move |ui| {
+            ui.heading(format!(
+                "Sensor {id}: convergence ({})",
+                input.calibration.method
+            ));
+            fit::convergence_plots(ui, &input.calibration, k, 340.0);
+        })?;
+        paths.push(path);
+    }
+    Ok(paths)
+}
+
+pub fn summary_text(input: &ReportInput) -> String {
+    let c = &input.calibration;
+    let mut out = format!(
+        "magcal calibration report — session {}\nrig {} ({} sensors), method {}, rms residual {:.3} counts over {} residuals\n\n",
+        input.session_name,
+        input.rig.name,
+        input.rig.sensor_count(),
+        c.method,
+        c.rms_counts(),
+        c.residual_count
+    );
+    match &input.evaluation {
+        Some(e) => out.push_str(&crate::evaluation::format_table(e)),
+        None => out.push_str("No evaluation.\n"),
+    }
+    out
+}
+
+fn summary_csv(e: &Evaluation) -> String {
+    let mut out = String::from("quantity,model,x,y,z,mean_3d,max_3d\n");
+    for (label, m) in [("before", &e.before), ("after", &e.after)] {
+        let s = &m.summary;
+        let p = s.mean_abs_position_mm;
+        let d = s.mean_abs_direction_deg;
+        let _ = writeln!(
+            out,
+            "position_mm,{label},{:.4},{:.4},{:.4},{:.4},{:.4}",
+            p.x, p.y, p.z, s.mean_position_3d_mm, s.max_position_3d_mm
+        );
+        let _ = writeln!(
+            out,
+            "direction_deg,{label},{:.4},{:.4},{:.4},{:.4},{:.4}",
+            d.x, d.y, d.z, s.mean_direction_deg, s.max_direction_deg
+        );
+    }
+    out
+}
+
+fn points_csv(e: &Evaluation) -> String {
+    let mut out = String::from(
+        "capture,x_m,y_m,z_m,hx,hy,hz,model,ex_mm,ey_mm,ez_mm,e3d_mm,direction_deg,residual_rms_counts,converged\n",
+    );
+    let mut rows = |label: &str, m: &ModelEvaluation| {
+        for p in &m.points {
+            let n = &p.nominal;
+            let _ = writeln!(
+                out,
+                "{},{},{},{},{},{},{},{label},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{}",
+                p.capture_index + 1,
+                n.position_m.x,
+                n.position_m.y,
+                n.position_m.z,
+                n.direction.x,
+                n.direction.y,
+                n.direction.z,
+                p.position_error_mm.x,
+                p.position_error_mm.y,
+                p.position_error_mm.z,
+                p.position_error_3d_mm,
+                p.direction_error_deg,
+                p.fix.residual_rms_counts,
+                p.fix.converged
+            );
+        }
+    };
+    rows("before", &e.before);
+    rows("after", &e.after);
+    out
+}
+
+fn sensors_csv(input: &ReportInput) -> String {
+    let mut out = String::from(
+        "id,fitted,x_m,y_m,z_m,moved_mm,kx_counts_per_ut,ky_counts_per_ut,kz_counts_per_ut,residual_rms_counts\n",
+    );
+    for s in &input.calibration.sensors {
+        let moved_mm = input
+            .rig
+            .sensor_index(s.id)
+            .map(|i| (s.position_m - input.rig.sensors[i].position_m).norm() * MM_PER_M)
+            .unwrap_or(f64::NAN);
+        let _ = writeln!(
+            out,
+            "{},{},{},{},{},{:.3},{:.4},{:.4},{:.4},{:.4}",
+            s.id,
+            s.fitted,
+            s.position_m.x,
+            s.position_m.y,
+            s.position_m.z,
+            moved_mm,
+            s.k.x * 1e-6,
+            s.k.y * 1e-6,
+            s.k.z * 1e-6,
+            s.residual_rms_counts
+        );
+    }
+    out
+}
+
+fn convergence_csv(c: &CalibrationResult) -> String {
+    let mut out = String::from(
+        "iteration,total_cost_counts2,sensor_id,kx,ky,kz,x_m,y_m,z_m,m11,m12,m13,m21,m22,m23,m31,m32,m33\n",
+    );
+    let ids: Vec<u32> = c
+        .sensors
+        .iter()
+        .filter(|s| s.fitted)
+        .map(|s| s.id)
+        .collect();
+    for r in &c.history {
+        for (p, id) in r.sensors.iter().zip(&ids) {
+            let _ = write!(
+                out,
+                "{},{},{id},{},{},{},{},{},{}",
+                r.iteration,
+                r.total_cost,
+                p.k.x,
+                p.k.y,
+                p.k.z,
+                p.position_m.x,
+                p.position_m.y,
+                p.position_m.z
+            );
+            for row in 0..3 {
+                for col in 0..3 {
+                    let _ = write!(out, ",{}", p.m[(row, col)]);
+                }
+            }
+            out.push('\n');
+        }
+    }
+    out
+}

@@ -1,0 +1,165 @@
+//! Live localization on a named worker thread: signal vectors in (bounded; frames that arrive
+//! while it is busy are skipped and counted), fixes out. Each fix starts from the previous
+//! converged one. Dropping the tracker stops and joins the thread.
+
+use std::collections::VecDeque;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
+
+use crate::localization::{Fix, LocateOptions, Locator};
+use crate::model::ArrayModel;
+use crate::physics::MagnetPose;
+
+/// Positions kept for the trail in the track view.
+pub const TRAIL_LEN: usize = 300;
+
+pub struct TrackResult {
+    pub fix: Result<Fix, String>,
+    pub compute_s: f64,
+}
+
+pub struct Tracker {
+    /// What the model is ("calibration of session X", a bundle path…).
+    pub label: String,
+    /// Offsets (counts with the magnet removed) subtracted from raw frames.
+    pub offsets_counts: Vec<f64>,
+    tx: Option<Sender<Vec<f64>>>,
+    rx: Receiver<TrackResult>,
+    handle: Option<JoinHandle<()>>,
+    pub latest: Option<Fix>,
+    pub last_error: Option<String>,
+    pub trail: VecDeque<MagnetPose>,
+    pub fixes: u64,
+    pub skipped_frames: u64,
+    pub last_compute_s: f64,
+    fix_times: VecDeque<Instant>,
+}
+
+impl Tracker {
+    pub fn start(
+        label: String,
+        model: &ArrayModel,
+        repaint: impl Fn() + Send + 'static,
+    ) -> Result<Tracker, String> {
+        let locator = Locator::new(model, &LocateOptions::default())
+            .map_err(|e| format!("cannot track with {label}: {e}"))?;
+        let offsets_counts = model
+            .sensors
+            .iter()
+            .flat_map(|s| s.offset_counts.iter().copied())
+            .collect();
+        let (tx, work_rx) = crossbeam_channel::bounded::<Vec<f64>>(2);
+        let (result_tx, rx) = crossbeam_channel::bounded(64);
+        let handle = std::thread::Builder::new()
+            .name("tracker".into())
+            .spawn(move || {
+                let mut guess: Option<MagnetPose> = None;
+                loop {
+                    let signal = match work_rx.recv_timeout(Duration::from_millis(200)) {
+                        Ok(s) => s,
+                        Err(RecvTimeoutError::Timeout) => continue,
+                        Err(RecvTimeoutError::Disconnected) => break,
+                    };
+                    let t0 = Instant::now();
+                    let fix = locator
+                        .locate(&signal, guess.as_ref())
+                        .map_err(|e| e.to_string());
+                    if let Ok(f) = &fix {
+                        guess = f.converged.then_some(f.pose);
+                    }
+                    let result = TrackResult {
+                        fix,
+                        compute_s: t0.elapsed().as_secs_f64(),
+                    };
+                    if result_tx.try_send(result).is_ok() {
+                        repaint();
+                    }
+                }
+            })
+            .map_err(|e| format!("cannot start the tracker thread: {e}"))?;
+        Ok(Tracker {
+            label,
+            offsets_counts,
+            tx: Some(tx),
+            rx,
+            handle: Some(handle),
+            latest: None,
+            last_error: None,
+            trail: VecDeque::new(),
+            fixes: 0,
+            skipped_frames: 0,
+            last_compute_s: 0.0,
+            fix_times: VecDeque::new(),
+        })
+    }
+
+    /// Offers one raw frame; skipped (and counted) while the worker is busy.
+    pub fn offer(&mut self, raw_counts: &[u16]) {
+        if raw_counts.len() != self.offsets_counts.len() {
+            self.last_error = Some(format!(
+                "frame has {} channels, the model {}",
+                raw_counts.len(),
+                self.offsets_counts.len()
+            ));
+            return;
+        }
+        let signal: Vec<f64> = raw_counts
+            .iter()
+            .zip(&self.offsets_counts)
+            .map(|(&c, o)| f64::from(c) - o)
+            .collect();
+        if let Some(tx) = &self.tx {
+            match tx.try_send(signal) {
+                Ok(()) => {}
+                Err(TrySendError::Full(_)) => self.skipped_frames += 1,
+                Err(TrySendError::Disconnected(_)) => {
+                    self.last_error = Some("the tracker thread stopped".into());
+                }
+            }
+        }
+    }
+
+    /// Collects the fixes computed since the last call.
+    pub fn poll(&mut self, now: Instant) {
+        for r in self.rx.try_iter() {
+            self.last_compute_s = r.compute_s;
+            match r.fix {
+                Ok(fix) => {
+                    self.fixes += 1;
+                    self.fix_times.push_back(now);
+                    self.trail.push_back(fix.pose);
+                    while self.trail.len() > TRAIL_LEN {
+                        self.trail.pop_front();
+                    }
+                    self.last_error = None;
+                    self.latest = Some(fix);
+                }
+                Err(e) => self.last_error = Some(e),
+            }
+        }
+        while self
+            .fix_times
+            .front()
+            .is_some_and(|t| now.duration_since(*t) > Duration::from_secs(1))
+        {
+            self.fix_times.pop_front();
+        }
+    }
+
+    /// Fixes in the last second.
+    pub fn fix_rate_hz(&self) -> f64 {
+        self.fix_times.len() as f64
+    }
+}
+
+impl Drop for Tracker {
+    fn drop(&mut self) {
+        // Closing the channel ends the worker's loop.
+        self.tx = None;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
