@@ -207,7 +207,7 @@ fn stream_frames(
     stop: Arc<AtomicBool>,
 ) -> std::thread::JoinHandle<(TTYPort, Firmware)> {
     std::thread::Builder::new()
-        .name("test-firmware".into())
+        .name("test-device".into())
         .spawn(move || {
             let period = Duration::from_secs_f64(1.0 / rate_hz);
             let mut bytes = Vec::new();
@@ -220,7 +220,7 @@ fn stream_frames(
             }
             (master, fw)
         })
-        .expect("spawn the test firmware thread")
+        .expect("spawn the device thread")
 }
 
 #[test]

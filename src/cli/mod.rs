@@ -3,10 +3,13 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod device;
+pub mod evaluate;
 pub mod fit;
 pub mod health;
 pub mod input;
 pub mod locate;
+pub mod record;
 pub mod simulate;
 
 #[derive(Debug, Parser)]
@@ -21,7 +24,10 @@ pub enum Command {
     Simulate(simulate::Args),
     Fit(fit::Args),
     Locate(locate::Args),
+    Evaluate(evaluate::Args),
     Health(health::Args),
+    Device(device::Args),
+    Record(record::Args),
 }
 
 /// Entry point used by `main.rs`; returns the process exit code.
@@ -33,7 +39,10 @@ pub fn main() -> std::process::ExitCode {
             Command::Simulate(args) => simulate::run(args),
             Command::Fit(args) => fit::run(args),
             Command::Locate(args) => locate::run(args),
+            Command::Evaluate(args) => evaluate::run(args),
             Command::Health(args) => health::run(args),
+            Command::Device(args) => device::run(args),
+            Command::Record(args) => record::run(args),
         },
     };
     match result {
