@@ -45,6 +45,12 @@ pub enum Command {
     },
     StartFit,
     CancelFit,
+    /// Locate the evaluated captures before and after calibration (error maps).
+    Evaluate,
+
+    /// Track with the session's latest calibration.
+    TrackWithCalibration,
+    StopTracking,
 }
 
 /// The queue views push into.
