@@ -2,6 +2,7 @@
 //! commands.
 
 pub mod fit;
+pub mod health;
 pub mod help;
 pub mod live;
 pub mod protocol;
