@@ -4,6 +4,7 @@
 pub mod error_maps;
 pub mod export;
 pub mod fit;
+pub mod health;
 pub mod help;
 pub mod live;
 pub mod protocol;
