@@ -961,4 +961,34 @@ mod tests {
             assert!(sd.position_m.iter().all(|v| *v > 0.0 && *v < 1e-3));
         }
     }
+
+    #[test]
+    fn bundle_respects_exclusions_and_cancels() {
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 7);
+        let set = synthetic_captures(&rig, &truth, 1.5, 0.5e-3, 8);
+        let mut input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        input.excluded_sensors = vec![10];
+        input.excluded_poses = vec![5];
+        input.excluded_channels = vec![0];
+        let result = run(&input, &FitOptions::with_method(Method::Bundle));
+        assert!(!result.sensors[9].fitted);
+        assert_eq!(result.refined_poses.len(), 98);
+        assert!(result.refined_poses.iter().all(|p| p.index != 5));
+        assert!(result.excluded_channels.starts_with(&[0, 27, 28, 29]));
+        let (pos, _) = worst_errors(&result, &truth);
+        assert!(pos < 1e-3, "worst position error {pos}");
+
+        let mut bundle_steps = 0;
+        let err = calibrate(&input, &FitOptions::with_method(Method::Bundle), &mut |p| {
+            if p.method == Method::Bundle {
+                bundle_steps += 1;
+                return ControlFlow::Break(());
+            }
+            ControlFlow::Continue(())
+        })
+        .unwrap_err();
+        assert!(matches!(err, CalibrationError::Cancelled));
+        assert_eq!(bundle_steps, 1);
+    }
 }
