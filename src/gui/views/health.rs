@@ -169,7 +169,7 @@ pub fn show(
     let rig_height = (ui.available_height() * 0.45).clamp(180.0, 380.0);
     ui.columns(2, |cols| {
         cols[0].label(RichText::new("Top view").strong())
-            .on_hover_text("Seen from above (x–z). Sensors stacked in layers are fanned out along the radius, lowest layer innermost.");
+            .on_hover_text("Seen from above (x–z). Sensors stacked in layers are fanned out along the radius: the top layer on the spot, lower layers stepping inwards.");
         top_view(&mut cols[0], state, report, rig, extras, rig_height, &mut actions);
         cols[1].label(RichText::new("Side view, unrolled").strong())
             .on_hover_text("The frame cut open and laid flat: angle around the frame against height, so every sensor shows.");
@@ -320,7 +320,7 @@ fn sensor_dot(
         Align2::RIGHT_CENTER
     };
     painter.text(
-        pos + label_dir * (r + 3.0),
+        pos + label_dir * (r + 6.0),
         anchor,
         sensor.id.to_string(),
         FontId::proportional(11.0),
@@ -380,12 +380,13 @@ fn top_view(
         };
         let tangent = Vec2::new(-radial.y, radial.x);
         let tangent = if tangent.x < 0.0 { -tangent } else { tangent };
-        let mid = (members.len() as f32 - 1.0) / 2.0;
+        // The top layer sits on the spot, lower ones step inwards (so none leaves the plot).
+        let top = members.len() as f32 - 1.0;
         for (k, &index) in members.iter().enumerate() {
             let Some(sensor) = report.sensors.iter().find(|s| s.index == index) else {
                 continue;
             };
-            let pos = at + radial * ((k as f32 - mid) * FAN_SPACING);
+            let pos = at - radial * ((top - k as f32) * FAN_SPACING);
             let excluded = extras.is_sensor_excluded(sensor.id);
             sensor_dot(
                 ui, clip, "top", pos, tangent, sensor, state, excluded, actions,
@@ -858,7 +859,7 @@ fn signal_plot(
                     // Named like the measured line so one legend entry toggles both.
                     plot_ui.line(
                         Line::new(Axis::ALL[a].as_str(), PlotPoints::new(series))
-                            .color(colors::AXES[a].gamma_multiply(0.7))
+                            .color(colors::AXES[a])
                             .style(LineStyle::dashed_dense())
                             .width(1.0),
                     );
