@@ -59,11 +59,12 @@ fn normal_equations(
     let mut jtj = Normal::zeros();
     let mut jtr = Params::zeros();
     let mut cost = 0.0;
-    for (pose, v) in problem.poses.iter().zip(&problem.signal_counts) {
+    let readings = problem.poses.iter().zip(&problem.signal_counts);
+    for ((pose, v), valid) in readings.zip(&problem.valid) {
         let fj = physics::field_with_jacobians(strength_tm3, pose, &position_m);
         let predicted = gain * fj.field_t;
         let d_position = gain * fj.d_field_d_point;
-        for a in (0..3).filter(|&a| problem.used[a]) {
+        for a in (0..3).filter(|&a| valid[a]) {
             let r = predicted[a] - v[a];
             let mut j = Params::zeros();
             for k in 0..3 {
@@ -251,7 +252,7 @@ mod tests {
         let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 12);
         let input = CalibrationInput::from_captures(&rig, &set).unwrap();
         let mut calls = 0;
-        let result = calibrate(&input, &FitOptions::default(), &mut |p| {
+        let result = calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |p| {
             calls += 1;
             assert!(p.iteration <= p.total && p.cost.is_finite());
             ControlFlow::Continue(())
@@ -294,7 +295,7 @@ mod tests {
         let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 3);
         let input = CalibrationInput::from_captures(&rig, &set).unwrap();
         let mut calls = 0;
-        let err = calibrate(&input, &FitOptions::default(), &mut |_| {
+        let err = calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |_| {
             calls += 1;
             if calls == 3 {
                 ControlFlow::Break(())
@@ -319,7 +320,7 @@ mod tests {
         let mut input = CalibrationInput::from_captures(&rig, &set).unwrap();
         input.excluded_channels = vec![7];
         input.excluded_sensors = vec![10];
-        let result = calibrate(&input, &FitOptions::default(), &mut |_| {
+        let result = calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |_| {
             ControlFlow::Continue(())
         })
         .unwrap();

@@ -8,15 +8,20 @@ use std::time::{Duration, Instant};
 use egui::{Key, KeyboardShortcut, Modifiers, RichText, Ui};
 
 use crate::acquisition::source::{FrameSource, SourceRequest};
+use crate::bundle::CalibrationBundle;
 use crate::calibration::{CalibrationInput, FitOptions};
+use crate::evaluation::EvaluateOptions;
 use crate::gui::acquire::{AcquireEvent, Acquisition, CaptureRun};
 use crate::gui::command::{Command, Commands};
 use crate::gui::dialog::{DialogAnswer, DialogProvider, DialogPurpose, DialogRequest, Dialogs};
 use crate::gui::fit_job::{FitJob, FitOutcome};
+use crate::gui::jobs::Job;
+use crate::gui::report::{ReportInput, write_report};
 use crate::gui::state::{
     ActiveSession, AppState, NewSessionForm, Persisted, STORAGE_KEY, Severity, SourceChoice, View,
     folder_name_for,
 };
+use crate::gui::tracker::Tracker;
 use crate::gui::views;
 use crate::gui::widgets::colors;
 use crate::protocol::Protocol;
@@ -28,6 +33,7 @@ use crate::session::{Session, SessionMeta};
 pub struct ViewStates {
     pub live: views::live::LiveViewState,
     pub fit: views::fit::FitViewState,
+    pub error_maps: views::error_maps::ErrorMapsViewState,
 }
 
 /// The whole workbench, independent of how it is hosted.
@@ -44,6 +50,8 @@ pub struct Workbench {
     last_capture_mean: Option<Vec<f64>>,
     /// Opens a frame source for a choice; replaceable so tests can inject their own.
     pub source_opener: SourceOpener,
+    /// For waking the UI from worker threads.
+    repaint_ctx: Option<egui::Context>,
 }
 
 /// Opens the source a [`SourceChoice`] describes, for the given rig.
@@ -67,6 +75,7 @@ impl Workbench {
             last_move_at: None,
             last_capture_mean: None,
             source_opener: Box::new(crate::gui::sources::open_source),
+            repaint_ctx: None,
         }
     }
 
@@ -111,6 +120,9 @@ impl Workbench {
 
     /// Non-drawing work: first-frame setup, dialog answers, shortcuts.
     pub fn logic(&mut self, ctx: &egui::Context) {
+        if self.repaint_ctx.is_none() {
+            self.repaint_ctx = Some(ctx.clone());
+        }
         if !self.started {
             self.started = true;
             ctx.set_theme(if self.state.persisted.settings.dark_mode {
@@ -129,9 +141,16 @@ impl Workbench {
         }
         self.poll_source();
         self.poll_fit();
+        self.poll_evaluation();
+        self.poll_tracker();
+        self.poll_report();
         self.auto_capture();
         self.shortcuts(ctx);
-        if self.state.source.is_some() || self.state.fit.is_some() {
+        if self.state.source.is_some()
+            || self.state.fit.is_some()
+            || self.state.evaluation_job.is_some()
+            || self.state.report_job.is_some()
+        {
             // Live data: keep drawing while frames arrive.
             ctx.request_repaint_after(Duration::from_millis(33));
         }
@@ -153,7 +172,13 @@ impl Workbench {
     }
 
     fn capture_done(&mut self, run: CaptureRun) {
-        let capture = run.to_capture();
+        let capture = match run.capture.finish() {
+            Ok(c) => c,
+            Err(e) => {
+                self.state.messages.error(format!("capture failed: {e}"));
+                return;
+            }
+        };
         let Some(active) = &mut self.state.session else {
             self.state
                 .messages
@@ -191,8 +216,14 @@ impl Workbench {
                     .step
                     .and_then(|i| next_pending_after(active, i))
                     .or_else(|| active.session.next_missing_step());
+                let baseline_noise = (run.capture.finish().ok())
+                    .filter(|c| c.kind == crate::protocol::StepKind::Baseline)
+                    .and_then(|c| c.std_counts);
                 if let Some(acq) = &mut self.state.source {
                     acq.baseline_counts = baseline;
+                    if let Some(noise) = baseline_noise {
+                        acq.set_channel_noise(noise);
+                    }
                 }
                 self.last_capture_mean = Some(mean);
                 self.state.auto_armed = false;
@@ -228,8 +259,7 @@ impl Workbench {
         {
             return;
         }
-        let (Some(stability), Some(mean)) = (acq.stability.stability(), acq.stability.mean())
-        else {
+        let Some(latest) = &acq.live.latest else {
             return;
         };
         if !self.state.auto_armed {
@@ -237,11 +267,11 @@ impl Workbench {
                 None => true,
                 Some(last) => last
                     .iter()
-                    .zip(&mean)
-                    .any(|(a, b)| (a - b).abs() > AUTO_ARM_CHANGE_COUNTS),
+                    .zip(&latest.counts)
+                    .any(|(a, &b)| (a - f64::from(b)).abs() > AUTO_ARM_CHANGE_COUNTS),
             };
         }
-        if self.state.auto_armed && stability.stable {
+        if self.state.auto_armed && acq.stability().still {
             self.start_capture();
         }
     }
@@ -266,6 +296,7 @@ impl Workbench {
         let options = FitOptions {
             method: s.persisted.settings.fit_method(),
             iterations: s.persisted.settings.fit_iterations,
+            ..FitOptions::default()
         };
         s.messages.info(format!(
             "fit started: {} on {} poses",
@@ -289,7 +320,9 @@ impl Workbench {
         };
         let seconds = job.started.elapsed().as_secs_f64();
         let method = job.options.method;
-        s.fit = None;
+        let Some(job) = s.fit.take() else {
+            return;
+        };
         match outcome {
             FitOutcome::Done(result) => {
                 let line = format!(
@@ -299,6 +332,9 @@ impl Workbench {
                 s.messages.info(line.clone());
                 s.fit_summary = Some(line);
                 s.calibration = Some(*result);
+                s.calibration_input = Some(job.input.clone());
+                s.evaluation = None;
+                self.commands.push(Command::Evaluate);
             }
             FitOutcome::Cancelled => {
                 let line = format!(
@@ -311,6 +347,52 @@ impl Workbench {
                 s.messages.error(format!("fit failed: {e}"));
                 s.fit_summary = Some(format!("{method} fit failed: {e}"));
             }
+        }
+    }
+
+    fn start_evaluation(&mut self, ctx: &egui::Context) {
+        let s = &mut self.state;
+        if s.evaluation_job.is_some() {
+            return;
+        }
+        let (Some(active), Some(result)) = (&s.session, &s.calibration) else {
+            s.messages.warn("fit the session before evaluating");
+            return;
+        };
+        let before = crate::model::ArrayModel::nominal(&active.session.rig);
+        let after = result.array_model();
+        let captures = active.session.effective_captures();
+        let repaint_ctx = ctx.clone();
+        let work = move || {
+            crate::evaluation::evaluate(&before, &after, &captures, &EvaluateOptions::default())
+                .map_err(|e| e.to_string())
+        };
+        match Job::spawn("evaluation", work, move || repaint_ctx.request_repaint()) {
+            Ok(job) => s.evaluation_job = Some(job),
+            Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn poll_evaluation(&mut self) {
+        let s = &mut self.state;
+        let Some(job) = &mut s.evaluation_job else {
+            return;
+        };
+        let Some(outcome) = job.poll() else {
+            return;
+        };
+        let seconds = job.started.elapsed().as_secs_f64();
+        s.evaluation_job = None;
+        match outcome.and_then(|r| r) {
+            Ok(e) => {
+                let (b, a) = (&e.before.summary, &e.after.summary);
+                s.messages.info(format!(
+                    "evaluated {} points in {seconds:.1} s: mean 3-D error {:.2} mm before, {:.2} mm after",
+                    a.points, b.mean_position_3d_mm, a.mean_position_3d_mm
+                ));
+                s.evaluation = Some(e);
+            }
+            Err(e) => s.messages.error(format!("evaluation failed: {e}")),
         }
     }
 
@@ -356,6 +438,7 @@ impl Workbench {
             step.kind,
             step.pose,
             step.frames,
+            active.session.rig.sensor_count(),
             settle_until,
         ));
     }
@@ -483,10 +566,11 @@ impl Workbench {
             View::Protocol => views::protocol::show(ui, state, commands),
             View::Live => views::live::show(ui, state, &mut view_states.live, commands),
             View::Fit => views::fit::show(ui, state, &mut view_states.fit, commands),
-            other => {
-                ui.heading(other.title());
-                ui.label(other.tooltip());
+            View::ErrorMaps => {
+                views::error_maps::show(ui, state, &mut view_states.error_maps, commands)
             }
+            View::Track => views::track::show(ui, state, commands),
+            View::Export => views::export::show(ui, state, commands),
         });
     }
 
@@ -531,6 +615,7 @@ impl Workbench {
                         s.messages
                             .info(format!("created session {}", dir.display()));
                         s.persisted.remember_session(&dir);
+                        clear_results(s);
                         s.session = Some(ActiveSession::new(session));
                         // A fresh name for the next session, so Create twice does not collide.
                         s.persisted.new_session.name = crate::gui::state::default_session_name();
@@ -555,6 +640,7 @@ impl Workbench {
                         active.step_count()
                     ));
                     s.persisted.remember_session(&dir);
+                    clear_results(s);
                     s.session = Some(active);
                     if s.view == View::Start {
                         s.view = View::Protocol;
@@ -563,6 +649,7 @@ impl Workbench {
                 Err(e) => s.messages.error(format!("cannot open the session: {e}")),
             },
             Command::CloseSession => {
+                clear_results(s);
                 s.session = None;
                 s.persisted.last_session = None;
                 s.view = View::Start;
@@ -648,12 +735,179 @@ impl Workbench {
                 s.persisted.settings.fit_iterations = iterations.max(1);
             }
             Command::StartFit => self.start_fit(ctx),
+            Command::Evaluate => self.start_evaluation(ctx),
+            Command::TrackWithCalibration => {
+                let Some(result) = &s.calibration else {
+                    s.messages.warn("fit the session before tracking");
+                    return;
+                };
+                let label = match &s.session {
+                    Some(a) => format!("{} fit of session {}", result.method, a.session.meta.name),
+                    None => format!("{} fit", result.method),
+                };
+                let model = result.array_model();
+                self.start_tracker(ctx, label, &model);
+            }
+            Command::StopTracking => {
+                if s.tracker.take().is_some() {
+                    s.messages.info("tracking stopped");
+                }
+            }
             Command::CancelFit => {
                 if let Some(job) = &s.fit {
                     job.cancel();
                     s.messages.info("cancelling the fit…");
                 }
             }
+        }
+    }
+
+    fn start_tracker(
+        &mut self,
+        ctx: &egui::Context,
+        label: String,
+        model: &crate::model::ArrayModel,
+    ) {
+        let s = &mut self.state;
+        let repaint_ctx = ctx.clone();
+        s.tracker = None;
+        match Tracker::start(label.clone(), model, move || repaint_ctx.request_repaint()) {
+            Ok(t) => {
+                s.messages.info(format!("tracking with {label}"));
+                s.tracker = Some(t);
+                s.view = View::Track;
+                if s.source.is_none() {
+                    self.commands
+                        .push(Command::Connect(s.persisted.new_session.source.clone()));
+                }
+            }
+            Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn poll_tracker(&mut self) {
+        let s = &mut self.state;
+        let Some(tracker) = &mut s.tracker else {
+            return;
+        };
+        if let Some(acq) = &s.source {
+            for frame in &acq.last_batch {
+                tracker.offer(&frame.counts);
+            }
+        }
+        tracker.poll(Instant::now());
+    }
+
+    fn save_bundle(&mut self, path: &Path) {
+        let s = &mut self.state;
+        let (Some(result), Some(input)) = (&s.calibration, &s.calibration_input) else {
+            s.messages.warn("no calibration to save: run the fit first");
+            return;
+        };
+        let bundle = CalibrationBundle::from_result(result, input);
+        match bundle.save(path) {
+            Ok(()) => {
+                s.messages
+                    .info(format!("bundle saved to {}", path.display()));
+                s.exported
+                    .push(("calibration bundle".into(), path.to_path_buf()));
+            }
+            Err(e) => s.messages.error(e.to_string()),
+        }
+    }
+
+    fn load_bundle(&mut self, path: &Path) {
+        let loaded = CalibrationBundle::load(path).and_then(|b| {
+            if let Some(a) = &self.state.session {
+                b.check_rig(&a.session.rig, &path.display().to_string())?;
+            }
+            Ok(b)
+        });
+        match loaded {
+            Ok(bundle) => {
+                let model = bundle.to_array_model();
+                let ctx = self.repaint_ctx.clone();
+                match ctx {
+                    Some(ctx) => {
+                        self.start_tracker(&ctx, format!("bundle {}", path.display()), &model)
+                    }
+                    None => self.state.messages.error("no window to track in"),
+                }
+            }
+            Err(e) => self.state.messages.error(e.to_string()),
+        }
+    }
+
+    fn start_report(&mut self, dir: &Path) {
+        let s = &mut self.state;
+        if s.report_job.is_some() {
+            return;
+        }
+        let Some(result) = &s.calibration else {
+            s.messages
+                .warn("no calibration to report: run the fit first");
+            return;
+        };
+        let input = ReportInput {
+            session_name: s
+                .session
+                .as_ref()
+                .map(|a| a.session.meta.name.clone())
+                .unwrap_or_default(),
+            rig: s
+                .session
+                .as_ref()
+                .map(|a| a.session.rig.clone())
+                .unwrap_or_else(Rig::default_rig),
+            heights_m: s
+                .session
+                .as_ref()
+                .map(|a| a.session.protocol.heights_m.clone())
+                .unwrap_or_default(),
+            calibration: result.clone(),
+            evaluation: s.evaluation.clone(),
+        };
+        let dir = dir.to_path_buf();
+        let repaint = self.repaint_ctx.clone();
+        let work = move || write_report(&dir, &input).map_err(|e| format!("{e:#}"));
+        match Job::spawn("report-writer", work, move || {
+            if let Some(c) = &repaint {
+                c.request_repaint();
+            }
+        }) {
+            Ok(job) => s.report_job = Some(job),
+            Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn poll_report(&mut self) {
+        let s = &mut self.state;
+        let Some(job) = &mut s.report_job else {
+            return;
+        };
+        let Some(outcome) = job.poll() else {
+            return;
+        };
+        let seconds = job.started.elapsed().as_secs_f64();
+        s.report_job = None;
+        match outcome.and_then(|r| r) {
+            Ok((files, figure_error)) => {
+                s.messages.info(format!(
+                    "report: {} files written in {seconds:.1} s",
+                    files.len()
+                ));
+                if let Some(e) = figure_error {
+                    s.messages.warn(format!("report: {e}"));
+                }
+                for f in files {
+                    let what = f
+                        .extension()
+                        .map(|e| format!("report {}", e.to_string_lossy()))
+                        .unwrap_or_else(|| "report".into());
+                    s.exported.push((what, f));
+                }
+            }
+            Err(e) => s.messages.error(format!("report not written: {e}")),
         }
     }
 
@@ -691,12 +945,22 @@ impl Workbench {
             DialogPurpose::ReplayFile => {
                 s.persisted.new_session.source = SourceChoice::Replay { path };
             }
-            DialogPurpose::OpenBundle | DialogPurpose::SaveBundle | DialogPurpose::ReportDir => {
-                s.messages
-                    .info(format!("{}: {path_text}", answer.purpose.title()));
-            }
+            DialogPurpose::SaveBundle => self.save_bundle(&path),
+            DialogPurpose::ReportDir => self.start_report(&path),
+            DialogPurpose::OpenBundle => self.load_bundle(&path),
         }
     }
+}
+
+/// Forgets everything computed from the previous session (a running fit is cancelled).
+fn clear_results(s: &mut AppState) {
+    s.fit = None;
+    s.calibration = None;
+    s.calibration_input = None;
+    s.fit_summary = None;
+    s.evaluation = None;
+    s.evaluation_job = None;
+    s.tracker = None;
 }
 
 /// The first pending step after `i`, wrapping around to the start.
@@ -733,10 +997,10 @@ pub fn create_session(sessions_dir: &Path, form: &NewSessionForm) -> anyhow::Res
     Ok(Session::create(&dir, meta, &rig, &protocol)?)
 }
 
-/// Serial ports on this computer; a failure is logged and gives an empty list.
-fn list_ports(messages: &mut crate::gui::state::Messages) -> Vec<String> {
-    match serialport::available_ports() {
-        Ok(ports) => ports.into_iter().map(|p| p.port_name).collect(),
+/// Serial ports on this computer (path, label); a failure is logged and gives an empty list.
+fn list_ports(messages: &mut crate::gui::state::Messages) -> Vec<(String, String)> {
+    match crate::gui::sources::list_ports() {
+        Ok(ports) => ports,
         Err(e) => {
             messages.warn(format!("cannot list serial ports: {e}"));
             Vec::new()

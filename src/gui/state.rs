@@ -8,9 +8,13 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::calibration::{CalibrationResult, Method};
-use crate::gui::acquire::{Acquisition, Stability};
+use crate::acquisition::capture::Stability;
+use crate::calibration::{CalibrationInput, CalibrationResult, Method};
+use crate::evaluation::Evaluation;
+use crate::gui::acquire::Acquisition;
 use crate::gui::fit_job::FitJob;
+use crate::gui::jobs::Job;
+use crate::gui::tracker::Tracker;
 use crate::session::{Session, StepState};
 
 /// Key under which [`Persisted`] lives in eframe storage.
@@ -438,8 +442,8 @@ pub struct AppState {
     pub persisted: Persisted,
     pub view: View,
     pub messages: Messages,
-    /// Serial ports found at the last refresh.
-    pub ports: Vec<String>,
+    /// Serial ports found at the last refresh: (path, description).
+    pub ports: Vec<(String, String)>,
     pub session: Option<ActiveSession>,
     /// The connected frame source, if any.
     pub source: Option<Acquisition>,
@@ -453,7 +457,21 @@ pub struct AppState {
     pub calibration: Option<CalibrationResult>,
     /// One line about the last fit (how it ended, how long it took).
     pub fit_summary: Option<String>,
+    /// The input of the latest finished calibration (the bundle records it).
+    pub calibration_input: Option<CalibrationInput>,
+    /// Localization before/after of the latest calibration.
+    pub evaluation: Option<Evaluation>,
+    pub evaluation_job: Option<Job<Result<Evaluation, String>>>,
+    /// Live localization, when running.
+    pub tracker: Option<Tracker>,
+    /// The report being written: files written and, if figures failed, why.
+    pub report_job: Option<Job<Result<ReportOutcome, String>>>,
+    /// What the export screen wrote, and where.
+    pub exported: Vec<(String, PathBuf)>,
 }
+
+/// Files a report wrote, plus why the figures are missing if they are.
+pub type ReportOutcome = (Vec<PathBuf>, Option<String>);
 
 /// The capture in progress as the views show it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -476,13 +494,13 @@ impl AppState {
         Some(CaptureProgress {
             step: run.step,
             frames_done: run.frames_done(),
-            frames_needed: run.frames_needed,
+            frames_needed: run.frames_needed(),
             settling: run.is_settling(Instant::now()),
         })
     }
 
     pub fn stability(&self) -> Option<Stability> {
-        self.source.as_ref()?.stability.stability()
+        Some(self.source.as_ref()?.stability())
     }
 }
 

@@ -26,7 +26,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
         egui::ComboBox::from_id_salt("fit-method")
             .selected_text(method_title(method))
             .show_ui(ui, |ui| {
-                for m in [Method::Joint, Method::Paper] {
+                for m in [Method::Joint, Method::Paper, Method::Bundle] {
                     if ui
                         .selectable_value(&mut method, m, method_title(m))
                         .on_hover_text(method_tooltip(m))
@@ -132,6 +132,7 @@ fn method_title(m: Method) -> &'static str {
     match m {
         Method::Joint => "Joint (LM on position + gain)",
         Method::Paper => "Paper (alternating k / position / M)",
+        Method::Bundle => "Bundle (sensors + poses, robust)",
     }
 }
 
@@ -142,6 +143,9 @@ fn method_tooltip(m: Method) -> &'static str {
         }
         Method::Paper => {
             "The paper's alternating scheme: sensitivities in closed form, position by LM, M by least squares"
+        }
+        Method::Bundle => {
+            "Bundle adjustment: sensors and the 99 magnet poses refined together under the platform's tolerance, with a robust loss"
         }
     }
 }
@@ -225,8 +229,13 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
         ));
     });
 
+    let plot_height = ((ui.available_height() - 40.0) / 2.0).max(160.0);
+    convergence_plots(ui, result, view.sensor, plot_height);
+}
+
+/// k, position, M and total cost against the iteration for the `k`-th fitted sensor.
+pub fn convergence_plots(ui: &mut Ui, result: &CalibrationResult, k: usize, plot_height: f32) {
     // Curves per iteration for the chosen sensor (its position among the fitted sensors).
-    let k = view.sensor;
     let iters: Vec<f64> = result.history.iter().map(|r| r.iteration as f64).collect();
     let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| -> Vec<[f64; 2]> {
         result
@@ -236,7 +245,6 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
             .filter_map(|(r, &x)| r.sensors.get(k).map(|p| [x, f(p)]))
             .collect()
     };
-    let plot_height = ((ui.available_height() - 40.0) / 2.0).max(160.0);
     let axis_names = ["x", "y", "z"];
     ui.columns(2, |cols| {
         cols[0].label(RichText::new("Sensitivity k (counts/µT)").strong());

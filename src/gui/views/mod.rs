@@ -1,9 +1,12 @@
 //! One file per screen. Each `show` reads the state, keeps its own widget state, and pushes
 //! commands.
 
+pub mod error_maps;
+pub mod export;
 pub mod fit;
 pub mod health;
 pub mod help;
 pub mod live;
 pub mod protocol;
 pub mod start;
+pub mod track;

@@ -1,0 +1,293 @@
+//! A whole simulated session through the UI: create, capture every step (button and Space),
+//! resume after a restart, fit, cancel a fit.
+
+mod gui_support;
+
+use std::time::Duration;
+
+use egui_kittest::kittest::Queryable;
+use gui_support::{harness, persisted_in, step_until, use_test_source, write_fast_protocol};
+use magcal::gui::dialog::DialogPurpose;
+use magcal::gui::state::View;
+use magcal::session::{Session, StepState};
+
+/// Creates a session with the fast protocol through the start screen.
+fn start_session(
+    h: &mut egui_kittest::Harness<'static, magcal::gui::app::Workbench>,
+    dir: &std::path::Path,
+) {
+    let protocol = write_fast_protocol(dir, 4);
+    h.state_mut()
+        .dialogs
+        .provider
+        .set_answer(DialogPurpose::ProtocolFile, protocol);
+    h.run_steps(2);
+    // The protocol "Choose…" button is the second of its name on the form (rig is first).
+    let buttons = h.get_all_by_label("Choose…").collect::<Vec<_>>();
+    assert!(buttons.len() >= 2);
+    buttons[1].click();
+    h.run_steps(3);
+    assert!(
+        !h.state()
+            .state
+            .persisted
+            .new_session
+            .protocol_path
+            .is_empty(),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    h.get_by_label("Create session").click();
+    h.run_steps(3);
+    assert_eq!(h.state().state.view, View::Protocol);
+}
+
+fn captured(wb: &magcal::gui::app::Workbench) -> usize {
+    wb.state.session.as_ref().map_or(0, |a| a.captured_count())
+}
+
+#[test]
+fn capture_every_step_resume_fit_and_cancel() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(persisted_in(dir.path()));
+    use_test_source(h.state_mut());
+    start_session(&mut h, dir.path());
+    let steps = h.state().state.session.as_ref().unwrap().step_count();
+    assert_eq!(steps, 101, "baseline, 99 poses, final baseline");
+
+    // The first steps with the Capture button, the next ones with Space.
+    for k in 0..3 {
+        h.get_by_label("Capture").click();
+        assert!(
+            step_until(&mut h, Duration::from_secs(10), |wb| captured(wb) == k + 1),
+            "capture {k}: {:?}",
+            h.state().state.messages.log
+        );
+    }
+    for k in 3..10 {
+        h.key_press(egui::Key::Space);
+        assert!(step_until(&mut h, Duration::from_secs(10), |wb| captured(
+            wb
+        ) == k + 1));
+    }
+    let session_dir = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .session
+        .dir()
+        .to_path_buf();
+    assert_eq!(h.state().state.session.as_ref().unwrap().current_step, 10);
+
+    // Restart: a new workbench with the persisted state resumes at the first missing step.
+    let persisted = h.state().state.persisted.clone();
+    drop(h);
+    assert_eq!(
+        Session::open(&session_dir).unwrap().next_missing_step(),
+        Some(10)
+    );
+    let mut h = harness(persisted);
+    use_test_source(h.state_mut());
+    h.run_steps(3);
+    {
+        let active = h
+            .state()
+            .state
+            .session
+            .as_ref()
+            .expect("last session reopened");
+        assert_eq!(active.session.dir(), session_dir);
+        assert_eq!(active.current_step, 10);
+        assert_eq!(active.captured_count(), 10);
+    }
+    // Reopening does not reconnect by itself; connect from the live view.
+    h.get_by_label("Live").click();
+    h.run_steps(2);
+    h.get_by_label("Connect").click();
+    h.run_steps(2);
+    assert!(h.state().state.source.is_some());
+    h.get_by_label("Protocol").click();
+    h.run_steps(2);
+
+    // Skip one step, then capture the rest with auto-capture.
+    h.get_by_label("Skip ▶").click();
+    h.run_steps(2);
+    assert_eq!(
+        h.state().state.session.as_ref().unwrap().step_states[10],
+        StepState::Skipped
+    );
+    h.get_by_label("Auto-capture when stable").click();
+    h.run_steps(2);
+    assert!(h.state().state.persisted.settings.auto_capture);
+    assert!(
+        step_until(&mut h, Duration::from_secs(60), |wb| captured(wb)
+            == steps - 1),
+        "auto-capture stalled at {} of {}: {:?}",
+        captured(h.state()),
+        steps - 1,
+        h.state().state.messages.log
+    );
+    let reopened = Session::open(&session_dir).unwrap();
+    assert_eq!(reopened.next_missing_step(), None);
+    assert_eq!(reopened.effective_captures().captures.len(), steps - 1);
+
+    // Fit (joint), then a paper fit cancelled while it runs.
+    h.get_by_label("Fit").click();
+    h.run_steps(2);
+    h.get_by_label("Run fit").click();
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .calibration
+        .is_some()));
+    let rms = h.state().state.calibration.as_ref().unwrap().rms_counts();
+    assert!(rms < 5.0, "rms residual {rms} counts");
+
+    // The evaluation runs after the fit; the error maps show the paper's table.
+    assert!(
+        step_until(&mut h, Duration::from_secs(120), |wb| wb
+            .state
+            .evaluation
+            .is_some()),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    h.get_by_label("Error maps").click();
+    h.run_steps(3);
+    h.get_by_label("position after, mm");
+    h.get_by_label("direction before, °");
+    let e = h.state().state.evaluation.as_ref().unwrap();
+    let (before, after) = (e.before.summary, e.after.summary);
+    eprintln!("{}", magcal::evaluation::format_table(e));
+    assert_eq!(
+        after.points,
+        steps - 3,
+        "every pose located (baselines and the skip aside)"
+    );
+    assert!(
+        after.mean_position_3d_mm < before.mean_position_3d_mm,
+        "calibration helps: {} mm after vs {} mm before",
+        after.mean_position_3d_mm,
+        before.mean_position_3d_mm
+    );
+    // The height tabs switch the map.
+    h.get_by_label("y = 180 mm").click();
+    h.run_steps(2);
+    assert_eq!(h.state().views.error_maps.group, 1);
+
+    // Export with the dialogs stubbed to a temp folder.
+    let out = dir.path().join("export");
+    let bundle_path = out.join("bundle.toml");
+    let report_dir = out.join("report");
+    {
+        let provider = &mut h.state_mut().dialogs.provider;
+        provider.set_answer(DialogPurpose::SaveBundle, bundle_path.clone());
+        provider.set_answer(DialogPurpose::ReportDir, report_dir.clone());
+    }
+    std::fs::create_dir_all(&out).unwrap();
+    h.get_by_label("Export").click();
+    h.run_steps(2);
+    h.get_by_label("Save bundle…").click();
+    h.run_steps(3);
+    let bundle = magcal::bundle::CalibrationBundle::load(&bundle_path).expect("bundle written");
+    assert_eq!(bundle.sensors.len(), 32);
+    h.get_by_label("Write report…").click();
+    assert!(
+        step_until(&mut h, Duration::from_secs(120), |wb| wb
+            .state
+            .report_job
+            .is_none()
+            && wb.state.exported.len() > 1),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    for name in [
+        "summary.txt",
+        "summary.csv",
+        "points.csv",
+        "sensors.csv",
+        "convergence.csv",
+    ] {
+        assert!(report_dir.join(name).is_file(), "{name} missing");
+    }
+    let summary = std::fs::read_to_string(report_dir.join("summary.txt")).unwrap();
+    assert!(summary.contains("position after"), "{summary}");
+    let figures = std::fs::read_dir(&report_dir)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "png"))
+        })
+        .count();
+    eprintln!("report: {figures} figures");
+    let figure_warning = h
+        .state()
+        .state
+        .messages
+        .log
+        .iter()
+        .any(|e| e.message.contains("figures not drawn"));
+    assert!(
+        figures > 0 || figure_warning,
+        "no figures and no reason given"
+    );
+    // The written files are listed.
+    h.get_by_label(&bundle_path.display().to_string());
+
+    // Track with the calibration: fixes arrive for the live frames.
+    h.get_by_label("Track").click();
+    h.run_steps(2);
+    h.get_by_label("Track with this calibration").click();
+    h.run_steps(2);
+    // The last step was the final baseline (magnet removed): put the magnet back.
+    h.get_by_label("Move the virtual magnet").click();
+    h.run_steps(2);
+    let placed = {
+        let a = h.state().state.session.as_ref().unwrap();
+        a.session.protocol.steps[a.current_step]
+            .pose
+            .expect("a pose step")
+    };
+    std::thread::sleep(Duration::from_millis(100));
+    h.state_mut().state.tracker.as_mut().unwrap().trail.clear();
+    assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
+        .state
+        .tracker
+        .as_ref()
+        .is_some_and(|t| t.fixes > 20)));
+    {
+        let t = h.state().state.tracker.as_ref().unwrap();
+        let fix = t.latest.as_ref().unwrap();
+        assert!(fix.converged, "{fix:?}");
+        let error_mm = (fix.pose.position_m - placed.position_m).norm() * 1e3;
+        assert!(
+            error_mm < 5.0,
+            "tracked {error_mm:.2} mm from the placed pose"
+        );
+    }
+    h.get_by_label("Stop tracking").click();
+    h.run_steps(2);
+    assert!(h.state().state.tracker.is_none());
+    h.get_by_label("Fit").click();
+    h.run_steps(2);
+
+    h.state_mut().state.persisted.settings.fit_method = "paper".into();
+    h.state_mut().state.persisted.settings.fit_iterations = 5000;
+    h.run_steps(1);
+    h.get_by_label("Run fit").click();
+    h.run_steps(2);
+    assert!(h.state().state.fit.is_some(), "the paper fit runs");
+    h.get_by_label("Cancel fit").click();
+    assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
+        .state
+        .fit
+        .is_none()));
+    let summary = h.state().state.fit_summary.clone().unwrap_or_default();
+    assert!(summary.contains("cancelled"), "{summary}");
+    // The earlier joint result is kept.
+    assert_eq!(
+        h.state().state.calibration.as_ref().map(|c| c.method),
+        Some(magcal::calibration::Method::Joint)
+    );
+}
