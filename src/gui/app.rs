@@ -34,6 +34,7 @@ pub struct ViewStates {
     pub live: views::live::LiveViewState,
     pub fit: views::fit::FitViewState,
     pub error_maps: views::error_maps::ErrorMapsViewState,
+    pub health: views::health::HealthViewState,
 }
 
 /// The whole workbench, independent of how it is hosted.
@@ -142,6 +143,7 @@ impl Workbench {
         self.poll_source();
         self.poll_fit();
         self.poll_evaluation();
+        self.poll_health();
         self.poll_tracker();
         self.poll_report();
         self.auto_capture();
@@ -287,7 +289,10 @@ impl Workbench {
         };
         let captures = active.session.effective_captures();
         let input = match CalibrationInput::from_captures(&active.session.rig, &captures) {
-            Ok(input) => input,
+            Ok(mut input) => {
+                s.health_exclusions.apply_to(&mut input, &captures);
+                input
+            }
             Err(e) => {
                 s.messages.error(format!("cannot fit: {e}"));
                 return;
@@ -370,6 +375,59 @@ impl Workbench {
         match Job::spawn("evaluation", work, move || repaint_ctx.request_repaint()) {
             Ok(job) => s.evaluation_job = Some(job),
             Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn start_health(&mut self, ctx: &egui::Context) {
+        let s = &mut self.state;
+        if s.health_job.is_some() {
+            return;
+        }
+        let Some(active) = &s.session else {
+            s.messages.warn("open a session before checking its health");
+            return;
+        };
+        let rig = active.session.rig.clone();
+        let captures = active.session.effective_captures();
+        let fit = s
+            .calibration
+            .as_ref()
+            .map(|c| crate::health::Fit::from_calibration(c, "the latest fit of this session"));
+        let repaint_ctx = ctx.clone();
+        let work = move || {
+            crate::health::assess(
+                &rig,
+                &captures,
+                fit.as_ref(),
+                &crate::health::Thresholds::default(),
+            )
+            .map_err(|e| e.to_string())
+        };
+        match Job::spawn("health-check", work, move || repaint_ctx.request_repaint()) {
+            Ok(job) => s.health_job = Some(job),
+            Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn poll_health(&mut self) {
+        let s = &mut self.state;
+        let Some(job) = &mut s.health_job else {
+            return;
+        };
+        let Some(outcome) = job.poll() else {
+            return;
+        };
+        s.health_job = None;
+        match outcome.and_then(|r| r) {
+            Ok(report) => {
+                let ((ok, warn, fail), (_, pose_warn, pose_fail)) = report.counts();
+                s.messages.info(format!(
+                    "health: {ok} sensors ok, {warn} warn, {fail} fail; {} poses flagged",
+                    pose_warn + pose_fail
+                ));
+                s.health = Some(report);
+            }
+            Err(e) => s.messages.error(format!("health check failed: {e}")),
         }
     }
 
@@ -571,6 +629,9 @@ impl Workbench {
             }
             View::Track => views::track::show(ui, state, commands),
             View::Export => views::export::show(ui, state, commands),
+            View::Health => {
+                views::health_screen::show(ui, state, &mut view_states.health, commands)
+            }
         });
     }
 
@@ -752,6 +813,44 @@ impl Workbench {
                 if s.tracker.take().is_some() {
                     s.messages.info("tracking stopped");
                 }
+            }
+            Command::RunHealthCheck => self.start_health(ctx),
+            Command::RecapturePose(pose_index) => {
+                let step = s
+                    .session
+                    .as_ref()
+                    .and_then(|a| {
+                        crate::health::pose_steps(&a.session)
+                            .get(pose_index)
+                            .copied()
+                    })
+                    .flatten();
+                match step {
+                    Some(step) => {
+                        s.view = View::Protocol;
+                        self.goto_step(step);
+                    }
+                    None => s.messages.warn(format!(
+                        "pose {pose_index} is not a protocol step of this session; nothing to recapture"
+                    )),
+                }
+            }
+            Command::Exclude { target, reason } => {
+                let list = &mut s.health_exclusions.items;
+                if !list.iter().any(|e| e.target == target) {
+                    let what = match &s.session {
+                        Some(a) => crate::health::describe_target(&target, &a.session.rig),
+                        None => format!("{target:?}"),
+                    };
+                    s.messages
+                        .info(format!("{what} will be left out of the next fit: {reason}"));
+                    list.push(crate::health::SuggestedExclusion { target, reason });
+                }
+            }
+            Command::ClearExclusions => {
+                s.health_exclusions.items.clear();
+                s.messages
+                    .info("exclusions cleared: the next fit uses everything");
             }
             Command::CancelFit => {
                 if let Some(job) = &s.fit {

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use crate::calibration::Method;
 use crate::gui::dialog::{DialogAnswer, DialogRequest};
 use crate::gui::state::{NewSessionForm, SourceChoice, View};
+use crate::health::ExclusionTarget;
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum Command {
@@ -51,6 +52,17 @@ pub enum Command {
     /// Track with the session's latest calibration.
     TrackWithCalibration,
     StopTracking,
+
+    /// Run the sensor health check on the session's captures (and the latest fit).
+    RunHealthCheck,
+    /// Go to the protocol step of this health-report pose index to capture it again.
+    RecapturePose(usize),
+    /// Leave this sensor, channel or pose out of the next fit (and of localization).
+    Exclude {
+        target: ExclusionTarget,
+        reason: String,
+    },
+    ClearExclusions,
 }
 
 /// The queue views push into.

@@ -37,10 +37,11 @@ pub enum View {
     ErrorMaps,
     Track,
     Export,
+    Health,
 }
 
 impl View {
-    pub const ALL: [View; 7] = [
+    pub const ALL: [View; 8] = [
         View::Start,
         View::Protocol,
         View::Live,
@@ -48,6 +49,7 @@ impl View {
         View::ErrorMaps,
         View::Track,
         View::Export,
+        View::Health,
     ];
 
     pub fn title(self) -> &'static str {
@@ -59,6 +61,7 @@ impl View {
             View::ErrorMaps => "Error maps",
             View::Track => "Track",
             View::Export => "Export",
+            View::Health => "Health",
         }
     }
 
@@ -76,6 +79,9 @@ impl View {
             View::ErrorMaps => "Localization error before and after calibration",
             View::Track => "Live localization with the calibrated bundle",
             View::Export => "Save the calibration bundle and a report",
+            View::Health => {
+                "Sensor health: dead, stuck, noisy, saturated or mismounted sensors and misplaced poses"
+            }
         }
     }
 }
@@ -468,6 +474,11 @@ pub struct AppState {
     pub report_job: Option<Job<Result<ReportOutcome, String>>>,
     /// What the export screen wrote, and where.
     pub exported: Vec<(String, PathBuf)>,
+    /// The latest sensor health report, and the check running now.
+    pub health: Option<crate::health::HealthReport>,
+    pub health_job: Option<Job<Result<crate::health::HealthReport, String>>>,
+    /// What the operator chose to leave out of the next fit, with reasons.
+    pub health_exclusions: crate::health::SuggestedExclusions,
 }
 
 /// Files a report wrote, plus why the figures are missing if they are.

@@ -9,7 +9,7 @@ pub const SHORTCUTS: &[(&str, &str)] = &[
     ("F1", "Show or hide this help"),
     (
         "Ctrl+1 … Ctrl+7",
-        "Switch screen (Start, Protocol, Live, Fit, Error maps, Track, Export)",
+        "Switch screen (Start, Protocol, Live, Fit, Error maps, Track, Export, Health)",
     ),
     ("Ctrl+N", "New session (Start screen)"),
     ("Ctrl+O", "Open a session folder"),

@@ -5,6 +5,7 @@ pub mod error_maps;
 pub mod export;
 pub mod fit;
 pub mod health;
+pub mod health_screen;
 pub mod help;
 pub mod live;
 pub mod protocol;

@@ -1,0 +1,98 @@
+//! The Health screen: runs the sensor health check off the UI thread and shows
+//! [`super::health`]'s view over its report, turning the view's actions into commands.
+
+use crate::gui::command::{Command, Commands};
+use crate::gui::state::AppState;
+use crate::gui::views::health::{self, HealthAction, HealthExtras, HealthViewState};
+use crate::health::ExclusionTarget;
+
+pub fn show(
+    ui: &mut egui::Ui,
+    state: &AppState,
+    view_state: &mut HealthViewState,
+    commands: &mut Commands,
+) {
+    let Some(active) = &state.session else {
+        ui.label("Open or create a session first: the health check reads its captures.");
+        return;
+    };
+    ui.horizontal(|ui| {
+        let running = state.health_job.is_some();
+        let label = if state.calibration.is_some() {
+            "Check health (captures and the latest fit)"
+        } else {
+            "Check health (captures only; fit for gain, axes and residual checks)"
+        };
+        if ui
+            .add_enabled(!running, egui::Button::new(label))
+            .on_hover_text("Look for dead, stuck, noisy, saturated or wrongly mounted sensors and misplaced poses")
+            .clicked()
+        {
+            commands.push(Command::RunHealthCheck);
+        }
+        if running {
+            ui.spinner();
+            ui.label("checking…");
+        }
+        if !state.health_exclusions.is_empty() {
+            ui.separator();
+            ui.label(format!(
+                "{} exclusion(s) will apply to the next fit",
+                state.health_exclusions.items.len()
+            ));
+            if ui
+                .button("Clear exclusions")
+                .on_hover_text("Fit with every sensor, channel and pose again")
+                .clicked()
+            {
+                commands.push(Command::ClearExclusions);
+            }
+        }
+    });
+    ui.separator();
+    let Some(report) = &state.health else {
+        ui.label("No health report yet: press Check health.");
+        return;
+    };
+    let excluded: Vec<ExclusionTarget> = state
+        .health_exclusions
+        .items
+        .iter()
+        .map(|e| e.target)
+        .collect();
+    let captures = active.session.effective_captures();
+    let extras = HealthExtras {
+        captures: Some(&captures),
+        calibration: state.calibration.as_ref(),
+        excluded: &excluded,
+        recapture_unavailable: None,
+    };
+    for action in health::show(ui, view_state, report, &active.session.rig, &extras) {
+        match action {
+            HealthAction::SelectSensor(_) | HealthAction::ShowPose { .. } => {}
+            HealthAction::Recapture { pose_index } => {
+                commands.push(Command::RecapturePose(pose_index))
+            }
+            HealthAction::ExcludeSensor { id, reason } => commands.push(Command::Exclude {
+                target: ExclusionTarget::Sensor { id },
+                reason,
+            }),
+            HealthAction::ExcludeChannel { channel, reason } => commands.push(Command::Exclude {
+                target: ExclusionTarget::Channel { index: channel },
+                reason,
+            }),
+            HealthAction::ExcludePose { pose_index, reason } => commands.push(Command::Exclude {
+                target: ExclusionTarget::Pose { index: pose_index },
+                reason,
+            }),
+            HealthAction::ApplySuggestedExclusions => {
+                for item in report.suggested_exclusions().items {
+                    commands.push(Command::Exclude {
+                        target: item.target,
+                        reason: item.reason,
+                    });
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,95 @@
+//! The Health screen inside the workbench: check a faulty session, see the failed sensors,
+//! exclude what the check suggests, and the next fit leaves it out.
+
+mod gui_support;
+
+use std::time::Duration;
+
+use egui_kittest::kittest::Queryable;
+use gui_support::{harness, persisted_in, step_until};
+use magcal::gui::command::Command;
+use magcal::gui::state::View;
+use magcal::protocol::Protocol;
+use magcal::rig::Rig;
+use magcal::session::{Session, SessionMeta};
+use magcal::simulator::{SimConfig, simulate_session};
+
+#[test]
+fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rig = Rig::default_rig();
+    let protocol = Protocol::default_protocol();
+    let config = SimConfig {
+        frames_per_step: Some(20),
+        ..SimConfig::default().with_standard_faults()
+    };
+    let simulated = simulate_session(&rig, &protocol, &config);
+    let dir = tmp.path().join("faulty");
+    let meta = SessionMeta {
+        name: "faulty".into(),
+        ..SessionMeta::default()
+    };
+    let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
+    for (i, capture) in simulated.captures.captures.into_iter().enumerate() {
+        session.append_capture(Some(i), capture).unwrap();
+    }
+    drop(session);
+
+    let mut h = harness(persisted_in(tmp.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(dir.clone()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Health));
+    h.run_steps(2);
+    h.get_by_label("Check health (captures only; fit for gain, axes and residual checks)")
+        .click();
+    assert!(
+        step_until(&mut h, Duration::from_secs(60), |wb| wb
+            .state
+            .health
+            .is_some()),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    h.run_steps(2);
+    let report = h.state().state.health.clone().unwrap();
+    let failed: Vec<u32> = report
+        .sensors
+        .iter()
+        .filter(|s| s.status == magcal::health::Severity::Fail)
+        .map(|s| s.id)
+        .collect();
+    assert_eq!(
+        failed,
+        vec![5, 12, 20],
+        "capture checks alone find the three faulty sensors"
+    );
+    assert!(h.query_by_label("Sensor 12").is_some());
+
+    h.get_by_label("Apply all").click();
+    h.run_steps(2);
+    let excluded = &h.state().state.health_exclusions;
+    assert_eq!(
+        excluded.items.len(),
+        report.suggested_exclusions().items.len()
+    );
+    assert!(!excluded.is_empty());
+
+    // The next fit leaves the suggested sensors out.
+    h.state_mut().apply(&ctx, Command::StartFit);
+    assert!(
+        step_until(&mut h, Duration::from_secs(120), |wb| wb
+            .state
+            .calibration
+            .is_some()
+            && wb.state.fit.is_none()),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    let result = h.state().state.calibration.clone().unwrap();
+    for id in report.suggested_exclusions().sensor_ids() {
+        let s = result.sensors.iter().find(|s| s.id == id).unwrap();
+        assert!(!s.fitted, "sensor {id} was fitted despite its exclusion");
+    }
+    assert!(!result.exclusions.is_empty());
+}
