@@ -10,6 +10,7 @@ pub mod health;
 pub mod input;
 pub mod locate;
 pub mod record;
+pub mod screenshots;
 pub mod simulate;
 
 #[derive(Debug, Parser)]
@@ -28,6 +29,7 @@ pub enum Command {
     Health(health::Args),
     Device(device::Args),
     Record(record::Args),
+    Screenshots(screenshots::Args),
 }
 
 /// Entry point used by `main.rs`; returns the process exit code.
@@ -43,6 +45,7 @@ pub fn main() -> std::process::ExitCode {
             Command::Health(args) => health::run(args),
             Command::Device(args) => device::run(args),
             Command::Record(args) => record::run(args),
+            Command::Screenshots(args) => screenshots::run(args),
         },
     };
     match result {

@@ -19,6 +19,9 @@ pub const SATURATION_MARGIN_COUNTS: f64 = 16.0;
 /// Frames kept for the live view's strip chart (at most; also bounded by time).
 pub const HISTORY_FRAMES: usize = 4000;
 
+/// Device-clock steps above this between frames resynchronise the history's clock.
+pub const MAX_DEVICE_STEP_S: f64 = 2.0;
+
 /// No frame for this long while "streaming" shows as a stall.
 pub const STALL_AFTER: Duration = Duration::from_secs(1);
 
@@ -96,6 +99,9 @@ pub struct Acquisition {
     pub run: Option<CaptureRun>,
     pub stability: StabilityDetector,
     connected_at: Instant,
+    /// Last frame's device time and its time on the history's clock (seconds since connect):
+    /// frames are placed by the device's clock, so a batch drained at once is not bunched.
+    device_clock: Option<(u32, f64)>,
     /// Counts per tesla per channel (nominal) and zero-field counts, for the µT display.
     counts_per_ut: f64,
     zero_field_counts: f64,
@@ -118,6 +124,7 @@ impl Acquisition {
             run: None,
             stability: StabilityDetector::new(StabilityConfig::default()),
             connected_at: Instant::now(),
+            device_clock: None,
             counts_per_ut: rig.adc.counts_per_tesla() * 1e-6,
             zero_field_counts: rig.adc.zero_field_counts(),
             max_counts: rig.adc.max_counts(),
@@ -157,7 +164,20 @@ impl Acquisition {
         for frame in &frames {
             self.live.frames_received += 1;
             self.live.last_frame_at = Some(now);
-            let t = now.duration_since(self.connected_at).as_secs_f64();
+            let arrival_s = now.duration_since(self.connected_at).as_secs_f64();
+            let t = match self.device_clock {
+                Some((last_us, last_s)) => {
+                    let step_s = f64::from(frame.device_time_us.wrapping_sub(last_us)) * 1e-6;
+                    // A jump (device restart, long gap) resynchronises to the arrival time.
+                    if step_s <= MAX_DEVICE_STEP_S {
+                        last_s + step_s
+                    } else {
+                        arrival_s
+                    }
+                }
+                None => arrival_s,
+            };
+            self.device_clock = Some((frame.device_time_us, t));
             let field: Vec<f32> = frame
                 .counts
                 .iter()
@@ -206,7 +226,7 @@ impl Acquisition {
                 .map(|(i, _)| i)
                 .collect();
         }
-        let oldest = now.duration_since(self.connected_at).as_secs_f64() - self.history_seconds;
+        let oldest = self.latest_time_s() - self.history_seconds;
         while self.live.history.len() > HISTORY_FRAMES
             || self.live.history.front().is_some_and(|(t, _)| *t < oldest)
         {
@@ -215,9 +235,9 @@ impl Acquisition {
         events
     }
 
-    /// Seconds since connecting, on the same clock as the history.
-    pub fn seconds_since_connect(&self, now: Instant) -> f64 {
-        now.duration_since(self.connected_at).as_secs_f64()
+    /// Time of the newest frame on the history's clock (seconds since connect).
+    pub fn latest_time_s(&self) -> f64 {
+        self.device_clock.map_or(0.0, |(_, t)| t)
     }
 
     pub fn counts_per_ut(&self) -> f64 {

@@ -79,6 +79,11 @@ impl Workbench {
         }
     }
 
+    /// Queues a command, applied at the end of the next frame (as if a view had pushed it).
+    pub fn push(&mut self, command: Command) {
+        self.commands.push(command);
+    }
+
     /// Uses `source` as the frame source (tests inject their own this way).
     pub fn attach_source(&mut self, choice: SourceChoice, source: Box<dyn FrameSource>) {
         let rig = self

@@ -10,6 +10,7 @@ pub mod geometry;
 pub mod jobs;
 pub mod offscreen;
 pub mod report;
+pub mod screenshots;
 pub mod sources;
 pub mod state;
 pub mod tracker;

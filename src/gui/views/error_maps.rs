@@ -177,7 +177,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, comman
     let Some(active) = &state.session else {
         return;
     };
-    let height = (ui.available_height() * 0.55).max(220.0);
+    let height = (ui.available_height() - 30.0).max(220.0);
     draw_group(
         ui,
         &active.session.rig,

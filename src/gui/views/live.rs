@@ -94,7 +94,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut LiveViewState, commands: &
             view.chosen = BTreeSet::from([(first + 1) % sensor_count.max(1)]);
         }
     });
-    strip_chart(ui, acq, &view.chosen, now);
+    strip_chart(ui, acq, &view.chosen);
 }
 
 fn connection_row(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
@@ -307,8 +307,8 @@ fn channel_bars(ui: &mut Ui, acq: &Acquisition, sensor_count: usize, height: f32
         });
 }
 
-fn strip_chart(ui: &mut Ui, acq: &Acquisition, chosen: &BTreeSet<usize>, now: Instant) {
-    let t_now = acq.seconds_since_connect(now);
+fn strip_chart(ui: &mut Ui, acq: &Acquisition, chosen: &BTreeSet<usize>) {
+    let t_now = acq.latest_time_s();
     let history = &acq.live.history;
     // Draw at most ~1500 points per line so a long window stays cheap.
     let stride = (history.len() / 1500).max(1);

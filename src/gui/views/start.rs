@@ -142,15 +142,18 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     });
     let create_enabled = !form.name.trim().is_empty();
     let create = ui
-        .add_enabled(
-            create_enabled,
-            egui::Button::new(RichText::new("Create session").size(16.0))
-                .min_size(egui::vec2(160.0, 32.0)),
-        )
-        .on_hover_text(
-            "Create the session folder, connect the source and go to the guided protocol (Ctrl+N)",
-        )
-        .on_disabled_hover_text("Give the session a name first");
+        .horizontal(|ui| {
+            ui.add_enabled(
+                create_enabled,
+                egui::Button::new(RichText::new("Create session").size(16.0))
+                    .min_size(egui::vec2(160.0, 32.0)),
+            )
+            .on_hover_text(
+                "Create the session folder, connect the source and go to the guided protocol",
+            )
+            .on_disabled_hover_text("Give the session a name first")
+        })
+        .inner;
     if create.clicked() {
         commands.push(Command::CreateSession(form.clone()));
     }
@@ -307,12 +310,48 @@ fn source_picker(
 }
 
 fn open_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    if let Some(active) = &state.session {
+        widgets::section_heading(ui, "Current session");
+        ui.label(
+            RichText::new(format!(
+                "{} — {} of {} steps captured",
+                active.session.meta.name,
+                active.captured_count(),
+                active.step_count()
+            ))
+            .strong(),
+        );
+        ui.label(
+            RichText::new(active.session.dir().display().to_string())
+                .monospace()
+                .color(colors::MUTED),
+        );
+        ui.horizontal(|ui| {
+            if ui
+                .button("Continue")
+                .on_hover_text("Back to the guided protocol at the current step")
+                .clicked()
+            {
+                commands.push(Command::Navigate(crate::gui::state::View::Protocol));
+            }
+            if ui
+                .button("Close session")
+                .on_hover_text("Close it (everything captured is already on disk)")
+                .clicked()
+            {
+                commands.push(Command::CloseSession);
+            }
+        });
+        ui.add_space(12.0);
+    }
     widgets::section_heading(ui, "Open or resume");
-    if ui
-        .add(egui::Button::new("Open session folder…").min_size(egui::vec2(160.0, 28.0)))
-        .on_hover_text("Open any session folder (one with a session.toml); resumes at the first missing step (Ctrl+O)")
-        .clicked()
-    {
+    let open = ui
+        .horizontal(|ui| {
+            ui.add(egui::Button::new("Open session folder…").min_size(egui::vec2(160.0, 28.0)))
+                .on_hover_text("Open any session folder (one with a session.toml); resumes at the first missing step (Ctrl+O)")
+        })
+        .inner;
+    if open.clicked() {
         commands.push(Command::OpenDialog(DialogRequest {
             purpose: DialogPurpose::OpenSession,
             directory: Some(state.persisted.settings.sessions_dir.clone()),

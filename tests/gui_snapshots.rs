@@ -1,0 +1,35 @@
+//! Image snapshots of the main screens, rendered on the CPU (wgpu on Mesa; `WGPU_BACKEND=gl`).
+//! A demo session with every step captured is fitted; no live source is connected, so every
+//! pixel is deterministic. Update with `UPDATE_SNAPSHOTS=1 cargo test --test gui_snapshots`.
+
+use egui_kittest::SnapshotOptions;
+use magcal::gui::app::Workbench;
+use magcal::gui::command::Command;
+use magcal::gui::dialog::DialogProvider;
+use magcal::gui::screenshots::{SCREEN_SIZE, demo_session, fitted_demo};
+use magcal::gui::state::View;
+
+#[test]
+fn main_screens_match_their_snapshots() {
+    let dir = tempfile::tempdir().unwrap();
+    let persisted = demo_session(dir.path(), 10).unwrap();
+    let wb = Workbench::new(persisted, DialogProvider::stub());
+    let mut h = magcal::gui::offscreen::harness(SCREEN_SIZE, wb, |ui, wb: &mut Workbench| {
+        wb.frame(ui)
+    })
+    .expect("a wgpu adapter (install Mesa: libgl1-mesa-dri libegl1; WGPU_BACKEND=gl)");
+    fitted_demo(&mut h).unwrap();
+    // Small differences between software rasterisers are tolerated, layout changes are not.
+    let options = SnapshotOptions::new().threshold(1.0).max_failed_pixels(200);
+    for (view, name) in [
+        (View::Start, "start"),
+        (View::Protocol, "protocol"),
+        (View::Fit, "fit"),
+        (View::ErrorMaps, "error_maps"),
+        (View::Export, "export"),
+    ] {
+        h.state_mut().push(Command::Navigate(view));
+        h.run_steps(4);
+        h.snapshot_options(name, &options);
+    }
+}
