@@ -14,10 +14,9 @@ fn main_screens_match_their_snapshots() {
     let dir = tempfile::tempdir().unwrap();
     let persisted = demo_session(dir.path(), 10).unwrap();
     let wb = Workbench::new(persisted, DialogProvider::stub());
-    let mut h = magcal::gui::offscreen::harness(SCREEN_SIZE, wb, |ui, wb: &mut Workbench| {
-        wb.frame(ui)
-    })
-    .expect("a wgpu adapter (install Mesa: libgl1-mesa-dri libegl1; WGPU_BACKEND=gl)");
+    let mut h =
+        magcal::gui::offscreen::harness(SCREEN_SIZE, wb, |ui, wb: &mut Workbench| wb.frame(ui))
+            .expect("a wgpu adapter (install Mesa: libgl1-mesa-dri libegl1; WGPU_BACKEND=gl)");
     fitted_demo(&mut h).unwrap();
     // Small differences between software rasterisers are tolerated, layout changes are not.
     let options = SnapshotOptions::new().threshold(1.0).max_failed_pixels(200);
