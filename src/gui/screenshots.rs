@@ -132,6 +132,12 @@ fn render_screens(work: &Path, out_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     shoot(&mut h, "error_maps")?;
     h.state_mut().push(Command::Navigate(View::Export));
     shoot(&mut h, "export")?;
+    h.state_mut().push(Command::Navigate(View::Health));
+    h.state_mut().push(Command::RunHealthCheck);
+    step_until(&mut h, Duration::from_secs(30), |wb| {
+        wb.state.health.is_some() && wb.state.health_job.is_none()
+    });
+    shoot(&mut h, "health")?;
 
     // Live screens: connect the simulator and let a few seconds of frames arrive.
     h.state_mut()

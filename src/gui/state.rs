@@ -217,7 +217,7 @@ impl Default for Settings {
             strip_chart_seconds: 10.0,
             show_help: false,
             show_log: false,
-            fit_method: Method::Joint.as_str().into(),
+            fit_method: Method::default().as_str().into(),
             fit_iterations: 200,
         }
     }
