@@ -41,6 +41,9 @@ pub fn harness<'a, S>(
         .with_size(egui::vec2(size[0], size[1]))
         .with_pixels_per_point(1.0)
         .with_max_steps(100_000)
+        // Product code (reports, screenshots) must never panic on a user's text; the kittest
+        // tests keep the panicking policy to catch missing glyphs in the views.
+        .allow_missing_glyphs()
         .with_context_setup(crate::gui::setup_context)
         .renderer(renderer()?)
         .build_ui_state(draw, state))
