@@ -6,7 +6,7 @@ mod gui_support;
 use std::time::Duration;
 
 use egui_kittest::kittest::Queryable;
-use gui_support::{harness, persisted_in, step_until, use_test_source, write_fast_protocol};
+use gui_support::{harness, persisted_in, step_until, write_fast_protocol};
 use magcal::gui::dialog::DialogPurpose;
 use magcal::gui::state::View;
 use magcal::session::{Session, StepState};
@@ -50,7 +50,6 @@ fn captured(wb: &magcal::gui::app::Workbench) -> usize {
 fn capture_every_step_resume_fit_and_cancel() {
     let dir = tempfile::tempdir().unwrap();
     let mut h = harness(persisted_in(dir.path()));
-    use_test_source(h.state_mut());
     start_session(&mut h, dir.path());
     let steps = h.state().state.session.as_ref().unwrap().step_count();
     assert_eq!(steps, 101, "baseline, 99 poses, final baseline");
@@ -89,7 +88,6 @@ fn capture_every_step_resume_fit_and_cancel() {
         Some(10)
     );
     let mut h = harness(persisted);
-    use_test_source(h.state_mut());
     h.run_steps(3);
     {
         let active = h

@@ -5,14 +5,13 @@ mod gui_support;
 use std::time::Duration;
 
 use egui_kittest::kittest::Queryable;
-use gui_support::{harness, persisted_in, step_until, use_test_source};
+use gui_support::{harness, persisted_in, step_until};
 use magcal::gui::state::View;
 
 #[test]
 fn create_a_session_from_the_start_screen_and_reopen_it() {
     let dir = tempfile::tempdir().unwrap();
     let mut h = harness(persisted_in(dir.path()));
-    use_test_source(h.state_mut());
     h.run_steps(2);
     assert_eq!(h.state().state.view, View::Start);
 
