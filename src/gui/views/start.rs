@@ -321,11 +321,8 @@ fn open_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             ))
             .strong(),
         );
-        ui.label(
-            RichText::new(active.session.dir().display().to_string())
-                .monospace()
-                .color(colors::MUTED),
-        );
+        ui.label(RichText::new("folder (hover for the path)").color(colors::MUTED))
+            .on_hover_text(active.session.dir().display().to_string());
         ui.horizontal(|ui| {
             if ui
                 .button("Continue")
