@@ -92,4 +92,26 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
         assert!(!s.fitted, "sensor {id} was fitted despite its exclusion");
     }
     assert!(!result.exclusions.is_empty());
+    // With a fit, the check also finds the misplaced pose (protocol pose 40, step 41 after
+    // the baseline) and flags it in the protocol list, where Redo captures it again.
+    h.state_mut().apply(&ctx, Command::RunHealthCheck);
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .health_job
+        .is_none()));
+    let active = h.state().state.session.as_ref().unwrap();
+    let flagged: Vec<usize> = active
+        .flags
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| {
+            f.iter()
+                .any(|f| matches!(f, magcal::gui::state::StepFlag::HealthOutlier { .. }))
+        })
+        .map(|(i, _)| i)
+        .collect();
+    assert_eq!(flagged, vec![41]);
+    h.state_mut().apply(&ctx, Command::RecapturePose(40));
+    assert_eq!(h.state().state.view, View::Protocol);
+    assert_eq!(h.state().state.session.as_ref().unwrap().current_step, 41);
 }

@@ -430,6 +430,27 @@ impl Workbench {
                     "health: {ok} sensors ok, {warn} warn, {fail} fail; {} poses flagged",
                     pose_warn + pose_fail
                 ));
+                // Mark flagged poses in the protocol list; recapturing the step clears the mark.
+                if let Some(active) = &mut s.session {
+                    let steps = crate::health::pose_steps(&active.session);
+                    for pose in report
+                        .poses
+                        .iter()
+                        .filter(|p| p.status != crate::health::Severity::Ok)
+                    {
+                        let Some(Some(step)) = steps.get(pose.index).copied() else {
+                            continue;
+                        };
+                        if let Some(flags) = active.flags.get_mut(step) {
+                            flags.retain(|f| {
+                                !matches!(f, crate::gui::state::StepFlag::HealthOutlier { .. })
+                            });
+                            flags.push(crate::gui::state::StepFlag::HealthOutlier {
+                                message: pose.message.clone(),
+                            });
+                        }
+                    }
+                }
                 s.health = Some(report);
             }
             Err(e) => s.messages.error(format!("health check failed: {e}")),

@@ -337,6 +337,8 @@ pub enum StepFlag {
     Saturated { channels: Vec<usize> },
     /// The signal moved while it was being averaged.
     Unsteady { max_std_counts: f64, channel: usize },
+    /// The health check found this pose's residual standing out (magnet misplaced?).
+    HealthOutlier { message: String },
 }
 
 impl StepFlag {
@@ -362,6 +364,7 @@ impl StepFlag {
                 "signal moved during the capture ({} spread {max_std_counts:.1} counts)",
                 crate::captures::channel_name(*channel)
             ),
+            StepFlag::HealthOutlier { message } => format!("health check: {message}"),
         }
     }
 }
