@@ -52,8 +52,23 @@ fn create_a_session_from_the_start_screen_and_reopen_it() {
         .as_ref()
         .is_some_and(|a| a.live.frames_received > 10)));
 
-    // Back to Start: the new session is in the recent list and opens again.
+    // Every received frame is also in the session's raw log, readable as v1 frames.
     let session_dir = h.state().state.persisted.recent_sessions[0].clone();
+    let raw_dir = session_dir.join("raw");
+    assert!(
+        step_until(&mut h, Duration::from_secs(5), |_| {
+            std::fs::read_dir(&raw_dir)
+                .ok()
+                .and_then(|mut d| d.next())
+                .and_then(|e| e.ok())
+                .and_then(|e| magcal::acquisition::replay::read_raw_log(&e.path()).ok())
+                .is_some_and(|(frames, stats)| frames.len() > 5 && stats.crc_errors == 0)
+        }),
+        "no raw log in {}",
+        raw_dir.display()
+    );
+
+    // Back to Start: the new session is in the recent list and opens again.
     h.get_by_label("Start").click();
     h.run_steps(2);
     h.get_by_label("Recent sessions").hover();

@@ -110,6 +110,25 @@ impl Workbench {
         self.state
             .messages
             .info(format!("connected: {}", acq.choice.describe()));
+        // Every frame a session receives goes to a raw log of the v1 bytes, one file per
+        // connection, so a replay reproduces the session.
+        if let Some(active) = &self.state.session {
+            let dir = active.session.dir().join("raw");
+            match std::fs::create_dir_all(&dir) {
+                Ok(()) => {
+                    let name = chrono::Local::now().format("frames-%Y%m%d-%H%M%S.v1");
+                    let path = dir.join(name.to_string());
+                    acq.request(SourceRequest::RecordRaw(Some(path.clone())));
+                    self.state
+                        .messages
+                        .info(format!("recording raw frames to {}", path.display()));
+                }
+                Err(e) => self.state.messages.warn(format!(
+                    "cannot create {}: {e}; frames are not logged",
+                    dir.display()
+                )),
+            }
+        }
         self.state.source = Some(acq);
         if let Some(step) = self.state.session.as_ref().map(|a| a.current_step) {
             self.goto_step(step);
