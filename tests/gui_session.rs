@@ -283,9 +283,9 @@ fn capture_every_step_resume_fit_and_cancel() {
         .is_none()));
     let summary = h.state().state.fit_summary.clone().unwrap_or_default();
     assert!(summary.contains("cancelled"), "{summary}");
-    // The earlier joint result is kept.
+    // The earlier result (the default method's) is kept.
     assert_eq!(
         h.state().state.calibration.as_ref().map(|c| c.method),
-        Some(magcal::calibration::Method::Joint)
+        Some(magcal::calibration::Method::default())
     );
 }
