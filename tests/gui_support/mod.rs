@@ -3,7 +3,6 @@
 #![allow(dead_code)]
 
 use std::path::Path;
-use std::time::{Duration, Instant};
 
 use egui_kittest::Harness;
 use magcal::gui::app::Workbench;
@@ -33,22 +32,8 @@ pub fn persisted_in(dir: &Path) -> Persisted {
     p
 }
 
-/// Steps the UI in real time until `done` holds or `timeout` passes; returns whether it held.
-pub fn step_until(
-    harness: &mut Harness<'static, Workbench>,
-    timeout: Duration,
-    mut done: impl FnMut(&Workbench) -> bool,
-) -> bool {
-    let start = Instant::now();
-    while start.elapsed() < timeout {
-        harness.step();
-        if done(harness.state()) {
-            return true;
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    false
-}
+/// Steps the UI in real time until a condition holds (shared with `magcal screenshots`).
+pub use magcal::gui::screenshots::step_until;
 
 /// A protocol like the paper's but with few frames per step, so a session runs in seconds.
 pub fn write_fast_protocol(dir: &Path, frames: u32) -> std::path::PathBuf {
