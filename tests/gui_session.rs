@@ -276,6 +276,34 @@ fn capture_every_step_resume_fit_and_cancel() {
     h.get_by_label("Run fit").click();
     h.run_steps(2);
     assert!(h.state().state.fit.is_some(), "the paper fit runs");
+    // While it runs the convergence plots follow the worker's history, not the old result.
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .fit
+        .as_ref()
+        .is_some_and(|job| job.history.len() > 3)));
+    h.run_steps(1);
+    h.get_by_label_contains("paper fit running:");
+    h.get_by_label("Position (mm)");
+    {
+        let wb = h.state();
+        let job = wb.state.fit.as_ref().unwrap();
+        let sensor = wb.views.fit.sensor;
+        let x_mm: Vec<f64> = job
+            .history
+            .iter()
+            .filter_map(|r| r.params_of(sensor).map(|p| p.position_m.x * 1e3))
+            .collect();
+        assert_eq!(
+            x_mm.len(),
+            job.history.len(),
+            "every record has the drawn sensor"
+        );
+        assert!(
+            x_mm.windows(2).any(|w| w[0] != w[1]),
+            "the live position curve moves: {x_mm:?}"
+        );
+    }
     h.get_by_label("Cancel fit").click();
     assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
         .state

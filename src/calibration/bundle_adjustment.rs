@@ -550,7 +550,7 @@ pub(crate) fn fit(
     strength_tm3: f64,
     counts_per_tesla: f64,
     options: &BundleOptions,
-    progress: &mut dyn FnMut(&FitProgress) -> ControlFlow<()>,
+    progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
 ) -> Result<BundleOutcome, CalibrationError> {
     let invalid = |field: &str, message: String| CalibrationError::Invalid {
         field: field.to_string(),
@@ -640,6 +640,7 @@ pub(crate) fn fit(
             .zip(sensors)
             .map(|(p, s)| SensorParams::from_gain(&p.axes, s.position_m, &s.gain))
             .collect(),
+        sensor_indices: problems.iter().map(|p| p.index).collect(),
     };
     let first_iteration = history.len();
     let mut weights = problem.weights(&sensors, &poses);
@@ -671,15 +672,16 @@ pub(crate) fn fit(
             lin = problem.linearize(&sensors, &poses, &weights);
             lambda = (lambda * 0.1).max(1e-9);
             let sse = problem.sensor_sse(&sensors, &poses);
-            let rec = record(first_iteration + accepted - 1, &sensors, &sse);
+            history.push(record(first_iteration + accepted - 1, &sensors, &sse));
+            let new_records = &history[history.len() - 1..];
             let report = FitProgress {
                 method: Method::Bundle,
                 iteration: iteration + 1,
                 total: options.max_iterations,
-                cost: rec.total_cost,
-                rms_counts: rms(rec.total_cost, residual_count),
+                cost: new_records[0].total_cost,
+                rms_counts: rms(new_records[0].total_cost, residual_count),
+                new_records,
             };
-            history.push(rec);
             if progress(&report).is_break() {
                 return Err(CalibrationError::Cancelled);
             }

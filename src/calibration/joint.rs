@@ -185,12 +185,13 @@ pub(crate) fn fit(
     problems: &[SensorProblem],
     strength_tm3: f64,
     counts_per_tesla: f64,
-    progress: &mut dyn FnMut(&FitProgress) -> ControlFlow<()>,
+    progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
 ) -> Result<(Vec<SensorFit>, Vec<IterationRecord>), CalibrationError> {
     let mut fits = Vec::with_capacity(problems.len());
     let mut iterates = Vec::with_capacity(problems.len());
     let mut cost = 0.0;
     let mut count = 0;
+    let mut records = Vec::new();
     for (done, problem) in problems.iter().enumerate() {
         let (fit, snapshots) = fit_sensor(
             problem,
@@ -201,18 +202,22 @@ pub(crate) fn fit(
         count += fit.residual_count;
         fits.push(fit);
         iterates.push(snapshots);
+        if done + 1 == problems.len() {
+            records = history(problems, &iterates);
+        }
         let report = FitProgress {
             method: Method::Joint,
             iteration: done + 1,
             total: problems.len(),
             cost,
             rms_counts: rms(cost, count),
+            new_records: &records,
         };
         if progress(&report).is_break() {
             return Err(CalibrationError::Cancelled);
         }
     }
-    Ok((fits, history(problems, &iterates)))
+    Ok((fits, records))
 }
 
 /// Aligns the per-sensor iterates: record `i` holds every sensor's `i`-th iterate (or its last).
@@ -234,6 +239,7 @@ fn history(problems: &[SensorProblem], iterates: &[Vec<Snapshot>]) -> Vec<Iterat
                 iteration: i,
                 total_cost,
                 sensors,
+                sensor_indices: problems.iter().map(|p| p.index).collect(),
             }
         })
         .collect()

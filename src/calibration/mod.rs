@@ -416,9 +416,10 @@ impl FitOptions {
     }
 }
 
-/// A progress report; `Copy` so a worker can forward it over a channel cheaply.
+/// A progress report; `Copy` so a worker can forward it cheaply. `new_records` borrows the
+/// solver's history, so a GUI can draw the convergence curves while the fit runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FitProgress {
+pub struct FitProgress<'a> {
     pub method: Method,
     /// Steps done so far (paper: iterations; joint: sensors fitted; bundle: LM iterations, after
     /// the joint start has reported as `Method::Joint`).
@@ -429,9 +430,25 @@ pub struct FitProgress {
     pub cost: f64,
     /// RMS residual (counts) matching `cost`.
     pub rms_counts: f64,
+    /// History records completed since the previous report (paper and bundle: one per step;
+    /// joint: all of them with its last report, since its per-sensor iterates are aligned only
+    /// once every sensor is done).
+    pub new_records: &'a [IterationRecord],
 }
 
-impl FitProgress {
+impl FitProgress<'_> {
+    /// The report without its records, to keep beyond the callback.
+    pub fn summary(&self) -> FitProgress<'static> {
+        FitProgress {
+            method: self.method,
+            iteration: self.iteration,
+            total: self.total,
+            cost: self.cost,
+            rms_counts: self.rms_counts,
+            new_records: &[],
+        }
+    }
+
     pub fn fraction(&self) -> f64 {
         if self.total == 0 {
             1.0
@@ -468,6 +485,19 @@ pub struct IterationRecord {
     /// One entry per fitted sensor, in the order of [`CalibrationResult::sensors`] that have
     /// `fitted == true`.
     pub sensors: Vec<SensorParams>,
+    /// The array index (into the rig's sensors) of each entry of `sensors`.
+    pub sensor_indices: Vec<usize>,
+}
+
+impl IterationRecord {
+    /// The parameters of the sensor at array index `sensor_index`, if it was fitted.
+    pub fn params_of(&self, sensor_index: usize) -> Option<&SensorParams> {
+        let k = self
+            .sensor_indices
+            .iter()
+            .position(|&i| i == sensor_index)?;
+        self.sensors.get(k)
+    }
 }
 
 /// The calibrated parameters of one sensor.
@@ -611,7 +641,7 @@ pub(crate) struct SensorFit {
 pub fn calibrate(
     input: &CalibrationInput,
     options: &FitOptions,
-    progress: &mut dyn FnMut(&FitProgress) -> ControlFlow<()>,
+    progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
 ) -> Result<CalibrationResult, CalibrationError> {
     input.validate()?;
     let problems = input.sensor_problems();

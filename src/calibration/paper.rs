@@ -188,7 +188,7 @@ pub(crate) fn fit(
     strength_tm3: f64,
     counts_per_tesla: f64,
     iterations: usize,
-    progress: &mut dyn FnMut(&FitProgress) -> ControlFlow<()>,
+    progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
 ) -> Result<(Vec<SensorFit>, Vec<IterationRecord>), CalibrationError> {
     // Each outer iteration only nudges the position: a short LM is enough.
     let lm = LevenbergMarquardt::new()
@@ -215,6 +215,7 @@ pub(crate) fn fit(
         iteration,
         total_cost: costs.iter().sum(),
         sensors: states.iter().map(State::params).collect(),
+        sensor_indices: problems.iter().map(|p| p.index).collect(),
     };
     let mut costs = cost_of(&states);
     let mut history = Vec::with_capacity(iterations + 1);
@@ -224,15 +225,18 @@ pub(crate) fn fit(
             iterate(problem, strength_tm3, state, &lm);
         }
         costs = cost_of(&states);
-        let rec = record(iteration, &states, &costs);
+        let total_cost = costs.iter().sum::<f64>();
+        history.push(record(iteration, &states, &costs));
+        // The first report also carries the starting point (record 0).
+        let new_records = &history[if iteration == 1 { 0 } else { iteration }..];
         let report = FitProgress {
             method: Method::Paper,
             iteration,
             total: iterations,
-            cost: rec.total_cost,
-            rms_counts: rms(rec.total_cost, residual_count),
+            cost: total_cost,
+            rms_counts: rms(total_cost, residual_count),
+            new_records,
         };
-        history.push(rec);
         if progress(&report).is_break() {
             return Err(CalibrationError::Cancelled);
         }

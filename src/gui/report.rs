@@ -94,23 +94,17 @@ fn write_figures(dir: &Path, input: &ReportInput) -> anyhow::Result<Vec<PathBuf>
         .calibration
         .sensors
         .iter()
-        .filter(|s| s.fitted)
-        .count();
-    for k in 0..fitted.min(input.rig.sensor_count()) {
-        let id = input
-            .calibration
-            .sensors
-            .iter()
-            .filter(|s| s.fitted)
-            .nth(k)
-            .map_or(0, |s| s.id);
+        .enumerate()
+        .filter(|(_, s)| s.fitted)
+        .map(|(i, s)| (i, s.id));
+    for (sensor_index, id) in fitted {
         let path = dir.join(format!("convergence_sensor_{id:02}.png"));
         canvas.draw_png(&path, [FIGURE_SIZE[0], 800.0], move |ui| {
             ui.heading(format!(
                 "Sensor {id}: convergence ({})",
                 input.calibration.method
             ));
-            fit::convergence_plots(ui, &input.calibration, k, 340.0);
+            fit::convergence_plots(ui, &input.calibration.history, sensor_index, 340.0);
         })?;
         paths.push(path);
     }
@@ -219,14 +213,9 @@ fn convergence_csv(c: &CalibrationResult) -> String {
     let mut out = String::from(
         "iteration,total_cost_counts2,sensor_id,kx,ky,kz,x_m,y_m,z_m,m11,m12,m13,m21,m22,m23,m31,m32,m33\n",
     );
-    let ids: Vec<u32> = c
-        .sensors
-        .iter()
-        .filter(|s| s.fitted)
-        .map(|s| s.id)
-        .collect();
     for r in &c.history {
-        for (p, id) in r.sensors.iter().zip(&ids) {
+        for (p, &index) in r.sensors.iter().zip(&r.sensor_indices) {
+            let id = c.sensors.get(index).map_or(index as u32, |s| s.id);
             let _ = write!(
                 out,
                 "{},{},{id},{},{},{},{},{},{}",

@@ -4,7 +4,7 @@
 use egui::{RichText, Ui};
 use egui_plot::{Legend, Line, Plot, PlotPoints};
 
-use crate::calibration::{CalibrationResult, Method};
+use crate::calibration::{CalibrationResult, IterationRecord, Method};
 use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::MM_PER_M;
 use crate::gui::state::AppState;
@@ -13,7 +13,7 @@ use crate::gui::widgets::{self, colors};
 /// The fit view's own widget state.
 #[derive(Debug, Clone, Default)]
 pub struct FitViewState {
-    /// Index into the result's fitted sensors whose convergence is drawn.
+    /// Array index of the sensor whose convergence is drawn.
     pub sensor: usize,
 }
 
@@ -115,15 +115,25 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
     }
     ui.add_space(4.0);
 
-    match &state.calibration {
-        Some(result) => result_view(ui, state, result, view),
-        None => {
-            if let Some(job) = &state.fit {
-                live_cost(ui, job);
-            } else {
-                ui.add_space(20.0);
-                ui.label("No calibration yet. Capture the protocol, then run the fit.");
-            }
+    // While a fit runs its live history is drawn (not the previous result's).
+    match (&state.fit, &state.calibration) {
+        (Some(job), _) if !job.history.is_empty() => {
+            let sensors = job.history[job.history.len() - 1].sensor_indices.clone();
+            ui.label(
+                RichText::new(format!(
+                    "{} fit running: {} iterations recorded so far",
+                    job.options.method,
+                    job.history.len()
+                ))
+                .strong(),
+            );
+            convergence_view(ui, state, &job.history, &sensors, view, None);
+        }
+        (Some(job), _) => live_cost(ui, job),
+        (None, Some(result)) => result_view(ui, state, result, view),
+        (None, None) => {
+            ui.add_space(20.0);
+            ui.label("No calibration yet. Capture the protocol, then run the fit.");
         }
     }
 }
@@ -175,74 +185,97 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
         .filter(|(_, s)| s.fitted)
         .map(|(i, _)| i)
         .collect();
-    ui.horizontal(|ui| {
-        ui.label(
-            RichText::new(format!(
-                "{} fit: {} sensors, rms residual {:.2} counts over {} residuals",
-                result.method,
-                fitted.len(),
-                result.rms_counts(),
-                result.residual_count
-            ))
-            .strong(),
-        );
-    });
-    if fitted.is_empty() {
+    ui.label(
+        RichText::new(format!(
+            "{} fit: {} sensors, rms residual {:.2} counts over {} residuals",
+            result.method,
+            fitted.len(),
+            result.rms_counts(),
+            result.residual_count
+        ))
+        .strong(),
+    );
+    convergence_view(ui, state, &result.history, &fitted, view, Some(result));
+}
+
+/// The sensor picker and the four convergence plots over `history`; `sensors` are the array
+/// indices that can be picked.
+fn convergence_view(
+    ui: &mut Ui,
+    state: &AppState,
+    history: &[IterationRecord],
+    sensors: &[usize],
+    view: &mut FitViewState,
+    result: Option<&CalibrationResult>,
+) {
+    if sensors.is_empty() {
         ui.label("No sensor was fitted.");
         return;
     }
-    view.sensor = view.sensor.min(fitted.len() - 1);
-    let sensor_index = fitted[view.sensor];
-    let sensor = &result.sensors[sensor_index];
+    let rig = state.session.as_ref().map(|a| &a.session.rig);
+    let id_of = |i: usize| {
+        rig.and_then(|r| r.sensors.get(i))
+            .map_or(i as u32, |s| s.id)
+    };
+    // Keep the chosen sensor if it can be picked, else the nearest that can.
+    let pos = sensors
+        .iter()
+        .position(|&i| i >= view.sensor)
+        .unwrap_or(sensors.len() - 1);
+    view.sensor = sensors[pos];
     ui.horizontal(|ui| {
         ui.label("Sensor");
         if ui.button("◀ Previous").on_hover_text("Previous fitted sensor").clicked() {
-            view.sensor = (view.sensor + fitted.len() - 1) % fitted.len();
+            view.sensor = sensors[(pos + sensors.len() - 1) % sensors.len()];
         }
         egui::ComboBox::from_id_salt("fit-sensor")
-            .selected_text(format!("Sensor {}", sensor.id))
+            .selected_text(format!("Sensor {}", id_of(view.sensor)))
             .show_ui(ui, |ui| {
-                for (k, &i) in fitted.iter().enumerate() {
-                    ui.selectable_value(&mut view.sensor, k, format!("Sensor {}", result.sensors[i].id));
+                for &i in sensors {
+                    ui.selectable_value(&mut view.sensor, i, format!("Sensor {}", id_of(i)));
                 }
             })
             .response
             .on_hover_text("Which sensor's convergence to draw");
         if ui.button("Next ▶").on_hover_text("Next fitted sensor").clicked() {
-            view.sensor = (view.sensor + 1) % fitted.len();
+            view.sensor = sensors[(pos + 1) % sensors.len()];
         }
-        ui.separator();
-        let nominal = state
-            .session
-            .as_ref()
-            .and_then(|a| a.session.rig.sensors.get(sensor_index));
-        let moved = nominal
-            .map(|n| (sensor.position_m - n.position_m).norm() * MM_PER_M)
-            .unwrap_or(0.0);
-        ui.label(format!(
-            "residual {:.2} counts rms · moved {:.1} mm from nominal · k = ({:.3}, {:.3}, {:.3}) counts/µT",
-            sensor.residual_rms_counts,
-            moved,
-            sensor.k.x * 1e-6,
-            sensor.k.y * 1e-6,
-            sensor.k.z * 1e-6
-        ));
+        if let Some(sensor) = result.and_then(|r| r.sensors.get(view.sensor)) {
+            ui.separator();
+            let moved = rig
+                .and_then(|r| r.sensors.get(view.sensor))
+                .map(|n| (sensor.position_m - n.position_m).norm() * MM_PER_M)
+                .unwrap_or(0.0);
+            ui.label(format!(
+                "residual {:.2} counts rms · moved {:.1} mm from nominal · k = ({:.3}, {:.3}, {:.3}) counts/µT",
+                sensor.residual_rms_counts,
+                moved,
+                sensor.k.x * 1e-6,
+                sensor.k.y * 1e-6,
+                sensor.k.z * 1e-6
+            ));
+        }
     });
 
     let plot_height = ((ui.available_height() - 40.0) / 2.0).max(160.0);
-    convergence_plots(ui, result, view.sensor, plot_height);
+    convergence_plots(ui, history, view.sensor, plot_height);
 }
 
-/// k, position, M and total cost against the iteration for the `k`-th fitted sensor.
-pub fn convergence_plots(ui: &mut Ui, result: &CalibrationResult, k: usize, plot_height: f32) {
-    // Curves per iteration for the chosen sensor (its position among the fitted sensors).
-    let iters: Vec<f64> = result.history.iter().map(|r| r.iteration as f64).collect();
+/// k, position, M and total cost against the iteration for the sensor at array index
+/// `sensor_index`.
+pub fn convergence_plots(
+    ui: &mut Ui,
+    history: &[IterationRecord],
+    sensor_index: usize,
+    plot_height: f32,
+) {
     let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| -> Vec<[f64; 2]> {
-        result
-            .history
+        history
             .iter()
-            .zip(&iters)
-            .filter_map(|(r, &x)| r.sensors.get(k).map(|p| [x, f(p)]))
+            .filter_map(|r| {
+                r.params_of(sensor_index)
+                    .map(|p| [r.iteration as f64, f(p)])
+            })
             .collect()
     };
     let axis_names = ["x", "y", "z"];
@@ -299,8 +332,7 @@ pub fn convergence_plots(ui: &mut Ui, result: &CalibrationResult, k: usize, plot
                 }
             });
         cols[1].label(RichText::new("Total cost (log₁₀ counts²)").strong());
-        let cost: Vec<[f64; 2]> = result
-            .history
+        let cost: Vec<[f64; 2]> = history
             .iter()
             .filter(|r| r.total_cost > 0.0)
             .map(|r| [r.iteration as f64, r.total_cost.log10()])

@@ -885,16 +885,14 @@ fn convergence(ui: &mut Ui, sensor: &SensorHealth, rig: &Rig, extras: &HealthExt
         ui.label("Not fitted (left out of the fit).");
         return;
     }
-    // History entries list only fitted sensors, in rig order.
-    let k = cal.sensors[..sensor.index]
-        .iter()
-        .filter(|s| s.fitted)
-        .count();
     let nominal = rig.sensors[sensor.index].position_m;
     let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| -> Vec<[f64; 2]> {
         cal.history
             .iter()
-            .filter_map(|r| r.sensors.get(k).map(|p| [r.iteration as f64, f(p)]))
+            .filter_map(|r| {
+                r.params_of(sensor.index)
+                    .map(|p| [r.iteration as f64, f(p)])
+            })
             .collect()
     };
     if cal.history.len() < 2 {
