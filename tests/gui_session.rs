@@ -100,14 +100,15 @@ fn capture_every_step_resume_fit_and_cancel() {
         assert_eq!(active.current_step, 10);
         assert_eq!(active.captured_count(), 10);
     }
-    // Reopening does not reconnect by itself; connect from the live view.
-    h.get_by_label("Live").click();
-    h.run_steps(2);
-    h.get_by_label("Connect").click();
-    h.run_steps(2);
-    assert!(h.state().state.source.is_some());
-    h.get_by_label("Protocol").click();
-    h.run_steps(2);
+    // Reopening reconnects the source the session last used (the test's fast simulator).
+    assert_eq!(
+        h.state().state.source.as_ref().map(|a| a.choice.clone()),
+        Some(persisted_in(dir.path()).new_session.source),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    let raw_logs = std::fs::read_dir(session_dir.join("raw")).unwrap().count();
+    assert!(raw_logs >= 2, "one raw log per connection, got {raw_logs}");
 
     // Skip one step, then capture the rest with auto-capture.
     h.get_by_label("Skip ▶").click();

@@ -116,7 +116,8 @@ impl Workbench {
             let dir = active.session.dir().join("raw");
             match std::fs::create_dir_all(&dir) {
                 Ok(()) => {
-                    let name = chrono::Local::now().format("frames-%Y%m%d-%H%M%S.v1");
+                    // Milliseconds: a reconnect within the same second must not reuse the file.
+                    let name = chrono::Local::now().format("frames-%Y%m%d-%H%M%S-%3f.v1");
                     let path = dir.join(name.to_string());
                     acq.request(SourceRequest::RecordRaw(Some(path.clone())));
                     self.state
@@ -751,6 +752,16 @@ impl Workbench {
                     if s.view == View::Start {
                         s.view = View::Protocol;
                     }
+                    // Reconnect what the session last used; a source already connected is
+                    // reattached so its raw log goes to this session's folder.
+                    let choice = s
+                        .persisted
+                        .source_for(&dir)
+                        .cloned()
+                        .or_else(|| s.source.as_ref().map(|a| a.choice.clone()));
+                    if let Some(choice) = choice {
+                        self.commands.push(Command::Connect(choice));
+                    }
                 }
                 Err(e) => s.messages.error(format!("cannot open the session: {e}")),
             },
@@ -785,7 +796,13 @@ impl Workbench {
                     .map(|a| a.session.rig.clone())
                     .unwrap_or_else(Rig::default_rig);
                 match (self.source_opener)(&choice, &rig) {
-                    Ok(source) => self.attach_source(choice, source),
+                    Ok(source) => {
+                        if let Some(active) = &s.session {
+                            let dir = active.session.dir().to_path_buf();
+                            s.persisted.remember_source(&dir, &choice);
+                        }
+                        self.attach_source(choice, source)
+                    }
                     Err(e) => self
                         .state
                         .messages

@@ -234,9 +234,27 @@ pub struct Persisted {
     pub last_session: Option<PathBuf>,
     pub last_view: View,
     pub new_session: NewSessionForm,
+    /// The source each recent session was last connected to, so reopening reconnects it.
+    pub session_sources: Vec<(PathBuf, SourceChoice)>,
 }
 
 impl Persisted {
+    /// Records that the session in `dir` is connected to `choice`.
+    pub fn remember_source(&mut self, dir: &Path, choice: &SourceChoice) {
+        self.session_sources.retain(|(d, _)| d != dir);
+        self.session_sources
+            .insert(0, (dir.to_path_buf(), choice.clone()));
+        self.session_sources.truncate(MAX_RECENT);
+    }
+
+    /// The source the session in `dir` was last connected to.
+    pub fn source_for(&self, dir: &Path) -> Option<&SourceChoice> {
+        self.session_sources
+            .iter()
+            .find(|(d, _)| d == dir)
+            .map(|(_, c)| c)
+    }
+
     /// Moves `dir` to the front of the recent list.
     pub fn remember_session(&mut self, dir: &Path) {
         self.recent_sessions.retain(|p| p != dir);
@@ -531,6 +549,33 @@ impl AppState {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_session_remembers_its_last_source() {
+        let mut p = Persisted::default();
+        let serial = SourceChoice::Serial {
+            port: "/dev/ttyUSB0".into(),
+            baud: 921_600,
+        };
+        p.remember_source(Path::new("a"), &SourceChoice::default());
+        p.remember_source(Path::new("b"), &serial);
+        p.remember_source(Path::new("a"), &serial);
+        assert_eq!(p.source_for(Path::new("a")), Some(&serial));
+        assert_eq!(p.source_for(Path::new("b")), Some(&serial));
+        assert_eq!(p.source_for(Path::new("c")), None);
+        for i in 0..2 * MAX_RECENT {
+            p.remember_source(Path::new(&format!("s{i}")), &serial);
+        }
+        assert_eq!(p.session_sources.len(), MAX_RECENT);
+        assert_eq!(
+            p.source_for(Path::new("a")),
+            None,
+            "the oldest are forgotten"
+        );
+        // It survives eframe storage (serde).
+        let text = serde_json::to_string(&p).unwrap();
+        assert_eq!(serde_json::from_str::<Persisted>(&text).unwrap(), p);
+    }
 
     #[test]
     fn folder_names_are_safe() {
