@@ -12,6 +12,19 @@ use crate::physics::MagnetPose;
 
 /// The paper's protocol, compiled in.
 pub const DEFAULT_PROTOCOL_TOML: &str = include_str!("../assets/protocols/paper.toml");
+/// The paper's protocol followed by a held-out pass of 33 `test` poses, compiled in.
+pub const PAPER_WITH_TEST_PROTOCOL_TOML: &str =
+    include_str!("../assets/protocols/paper-with-test.toml");
+
+/// The compiled-in protocols: the name that selects each (wherever a protocol path is taken)
+/// and what it is.
+pub const BUILTIN_PROTOCOLS: [(&str, &str); 2] = [
+    ("paper", "built-in paper protocol (baseline + 99 poses)"),
+    (
+        "paper-with-test",
+        "built-in paper protocol + held-out test pass (99 + 33 poses)",
+    ),
+];
 
 #[derive(Debug, thiserror::Error)]
 pub enum ProtocolError {
@@ -136,11 +149,16 @@ impl Protocol {
     }
 
     /// Resolves a `--protocol` argument: a path, or the built-in paper protocol when absent.
+    /// A protocol file, or a built-in one by name (see [`BUILTIN_PROTOCOLS`]; "default" is the
+    /// paper's), or the paper's when `path` is `None`.
     pub fn load_or_default(path: Option<&Path>) -> Result<Protocol, ProtocolError> {
         match path {
             None => Ok(Protocol::default_protocol()),
             Some(p) if p.as_os_str() == "paper" || p.as_os_str() == "default" => {
                 Ok(Protocol::default_protocol())
+            }
+            Some(p) if p.as_os_str() == "paper-with-test" => {
+                Protocol::from_toml_str(PAPER_WITH_TEST_PROTOCOL_TOML, "built-in paper-with-test")
             }
             Some(p) => Protocol::load(p),
         }
@@ -360,6 +378,34 @@ mod tests {
             assert_eq!(
                 (a.kind, a.pose, a.frames, a.height_index),
                 (b.kind, b.pose, b.frames, b.height_index)
+            );
+        }
+    }
+
+    #[test]
+    fn built_in_test_pass_follows_the_calibration_poses() {
+        let p = Protocol::load_or_default(Some(Path::new("paper-with-test"))).unwrap();
+        let paper = Protocol::default_protocol();
+        let kinds = |p: &Protocol, k: StepKind| p.steps.iter().filter(|s| s.kind == k).count();
+        assert_eq!(kinds(&p, StepKind::Pose), 99);
+        assert_eq!(kinds(&p, StepKind::Test), 33);
+        assert_eq!(p.steps.len(), paper.steps.len() + 33);
+        // Same calibration poses, then the test pass, then the drift baseline.
+        assert_eq!(p.steps[..100], paper.steps[..100]);
+        assert!(p.steps[100..133].iter().all(|s| s.kind == StepKind::Test));
+        assert_eq!(p.steps[133].kind, StepKind::Baseline);
+        // The test poses are other poses than the calibration ones.
+        for t in &p.steps[100..133] {
+            let t = t.pose.unwrap();
+            assert!(paper.steps.iter().filter_map(|s| s.pose).all(|c| {
+                (c.position_m - t.position_m).norm() > 1e-3
+                    || crate::physics::angle_between(&c.direction, &t.direction) > 0.1
+            }));
+        }
+        for (name, _) in BUILTIN_PROTOCOLS {
+            assert!(
+                Protocol::load_or_default(Some(Path::new(name))).is_ok(),
+                "{name}"
             );
         }
     }

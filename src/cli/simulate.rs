@@ -84,16 +84,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         toml::to_string_pretty(&config).context("serialising the simulator settings")?,
     )
     .with_context(|| format!("writing {}", sim_path.display()))?;
-    let poses = protocol
-        .steps
-        .iter()
-        .filter(|s| s.kind != StepKind::Baseline)
-        .count();
+    let count = |kind: StepKind| protocol.steps.iter().filter(|s| s.kind == kind).count();
+    let protocol_tests = count(StepKind::Test);
+    let tests = if protocol_tests > 0 {
+        format!(
+            "{protocol_tests} test poses of the protocol (nominal pose), {} at random (true pose)",
+            args.test_poses
+        )
+    } else {
+        format!("{} test poses", args.test_poses)
+    };
     println!(
-        "wrote session {} ({} baselines, {poses} poses, {} test poses) and truth.toml",
+        "wrote session {} ({} baselines, {} poses, {tests}) and truth.toml",
         args.out.display(),
-        step_count - poses,
-        args.test_poses
+        count(StepKind::Baseline),
+        count(StepKind::Pose),
     );
     Ok(())
 }

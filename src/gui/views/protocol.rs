@@ -162,8 +162,9 @@ pub fn step_groups(steps: &[Step], heights_m: &[f64]) -> Vec<StepGroup> {
     for (i, s) in steps.iter().enumerate() {
         match (s.kind, s.height_index) {
             (StepKind::Baseline, _) => baselines.push(i),
-            (_, Some(h)) if h < by_height.len() => by_height[h].push(i),
+            // The held-out pass is its own group even at the platform's heights.
             (StepKind::Test, _) => tests.push(i),
+            (_, Some(h)) if h < by_height.len() => by_height[h].push(i),
             _ => others.push(i),
         }
     }

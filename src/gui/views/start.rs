@@ -6,6 +6,7 @@ use crate::gui::command::{Command, Commands};
 use crate::gui::dialog::{DialogPurpose, DialogRequest};
 use crate::gui::state::{AppState, NewSessionForm, SourceChoice};
 use crate::gui::widgets::{self, colors};
+use crate::protocol::BUILTIN_PROTOCOLS;
 
 /// Baud rates offered in the picker; any other can be typed.
 pub const COMMON_BAUDS: [u32; 5] = [115_200, 230_400, 460_800, 921_600, 1_000_000];
@@ -77,15 +78,39 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             ui.end_row();
             ui.label("Protocol");
             ui.horizontal(|ui| {
-                let text = if form.protocol_path.is_empty() {
-                    "built-in paper protocol (baseline + 99 poses)".to_string()
-                } else {
-                    form.protocol_path.clone()
-                };
-                ui.label(RichText::new(text).monospace());
+                let builtin = BUILTIN_PROTOCOLS
+                    .iter()
+                    .find(|(name, _)| form.protocol_path == *name)
+                    .or_else(|| {
+                        form.protocol_path
+                            .is_empty()
+                            .then_some(&BUILTIN_PROTOCOLS[0])
+                    });
+                let text = builtin.map_or(form.protocol_path.as_str(), |(_, title)| title);
+                egui::ComboBox::from_id_salt("protocol-builtin")
+                    .selected_text(text)
+                    .width(440.0)
+                    .show_ui(ui, |ui| {
+                        for (name, title) in BUILTIN_PROTOCOLS {
+                            let selected = builtin.is_some_and(|(n, _)| *n == name);
+                            if ui.selectable_label(selected, title).clicked() && !selected {
+                                form.protocol_path = if name == BUILTIN_PROTOCOLS[0].0 {
+                                    String::new()
+                                } else {
+                                    name.to_string()
+                                };
+                                changed = true;
+                            }
+                        }
+                    })
+                    .response
+                    .on_hover_text(
+                        "The compiled-in protocols; the test pass adds 33 held-out poses that the \
+                         error maps evaluate but the fit never uses",
+                    );
                 if ui
                     .button("Choose…")
-                    .on_hover_text("Pick a protocol TOML (heights, points, directions)")
+                    .on_hover_text("Pick a protocol TOML (heights, points, directions, test poses)")
                     .clicked()
                 {
                     commands.push(Command::OpenDialog(DialogRequest {
@@ -93,15 +118,6 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                         directory: Some("assets/protocols".into()),
                         file_name: None,
                     }));
-                }
-                if !form.protocol_path.is_empty()
-                    && ui
-                        .button("Built-in")
-                        .on_hover_text("Use the compiled-in paper protocol")
-                        .clicked()
-                {
-                    form.protocol_path.clear();
-                    changed = true;
                 }
             });
             ui.end_row();
