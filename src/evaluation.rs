@@ -44,6 +44,10 @@ pub enum EvaluationError {
     Locate { which: String, source: LocateError },
     #[error("cross-validation: at least 2 calibration heights are needed, found {0}")]
     TooFewHeights(usize),
+    #[error(
+        "cross-validation: the calibration input has {input} poses but the captures have {captures} pose rows"
+    )]
+    InputMismatch { input: usize, captures: usize },
     #[error("cross-validation, fold without height {height_m} m: {source}")]
     Calibration {
         height_m: f64,
@@ -423,6 +427,25 @@ fn height_key(y_m: f64) -> i64 {
     (y_m * 1e3).round() as i64
 }
 
+/// Where a cross-validation is: which fold, and that fold's fit progress.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FoldProgress {
+    /// 0-based index of the fold being fitted.
+    pub fold: usize,
+    pub folds: usize,
+    /// The height this fold leaves out.
+    pub height_m: f64,
+    pub fit: FitProgress,
+}
+
+impl FoldProgress {
+    /// Fraction of the whole cross-validation done, 0 … 1.
+    pub fn fraction(&self) -> f64 {
+        let within = self.fit.iteration as f64 / self.fit.total.max(1) as f64;
+        ((self.fold as f64 + within.clamp(0.0, 1.0)) / self.folds.max(1) as f64).clamp(0.0, 1.0)
+    }
+}
+
 /// Leave-one-height-out: for every calibration height, fit on the other heights' poses and
 /// locate the held-out height's poses with that fit. `progress` is forwarded to every fit
 /// (returning `Break` cancels).
@@ -437,13 +460,30 @@ pub fn cross_validate_by_height(
     if heights.len() < 2 {
         return Err(EvaluationError::TooFewHeights(heights.len()));
     }
-    let first_height = heights[0];
     let full = CalibrationInput::from_captures(rig, captures).map_err(|source| {
         EvaluationError::Calibration {
-            height_m: first_height,
+            height_m: heights[0],
             source,
         }
     })?;
+    cross_validate_input(&full, captures, fit, options, &mut |p| progress(&p.fit))
+}
+
+/// [`cross_validate_by_height`] on a prepared input, so a caller's exclusions (sensors,
+/// channels, poses) apply to every fold. `full.poses` must be the `pose` rows of `captures` in
+/// file order, as [`CalibrationInput::from_captures`] builds them. Poses `full` already
+/// excludes are neither fitted nor evaluated.
+pub fn cross_validate_input(
+    full: &CalibrationInput,
+    captures: &CaptureSet,
+    fit: &FitOptions,
+    options: &EvaluateOptions,
+    progress: &mut dyn FnMut(&FoldProgress) -> ControlFlow<()>,
+) -> Result<CrossValidation, EvaluationError> {
+    let heights = calibration_heights(captures);
+    if heights.len() < 2 {
+        return Err(EvaluationError::TooFewHeights(heights.len()));
+    }
     // `full.poses` are the pose rows in file order; map them back to capture indices.
     let pose_rows: Vec<usize> = captures
         .captures
@@ -452,8 +492,15 @@ pub fn cross_validate_by_height(
         .filter(|(_, c)| c.kind == StepKind::Pose)
         .map(|(i, _)| i)
         .collect();
-    let mut folds = Vec::with_capacity(heights.len());
-    for &height_m in &heights {
+    if pose_rows.len() != full.poses.len() {
+        return Err(EvaluationError::InputMismatch {
+            input: full.poses.len(),
+            captures: pose_rows.len(),
+        });
+    }
+    let folds_total = heights.len();
+    let mut folds = Vec::with_capacity(folds_total);
+    for (fold, &height_m) in heights.iter().enumerate() {
         let key = height_key(height_m);
         let held_out: Vec<usize> = (0..full.poses.len())
             .filter(|&p| height_key(full.poses[p].pose.position_m.y) == key)
@@ -462,11 +509,20 @@ pub fn cross_validate_by_height(
         input.excluded_poses.extend(held_out.iter().copied());
         input.excluded_poses.sort_unstable();
         input.excluded_poses.dedup();
-        let result = calibration::calibrate(&input, fit, progress)
+        let mut on_fit = |p: &FitProgress| {
+            progress(&FoldProgress {
+                fold,
+                folds: folds_total,
+                height_m,
+                fit: *p,
+            })
+        };
+        let result = calibration::calibrate(&input, fit, &mut on_fit)
             .map_err(|source| EvaluationError::Calibration { height_m, source })?;
         let model = result.array_model();
         let indices: Vec<usize> = held_out
             .iter()
+            .filter(|p| !full.excluded_poses.contains(p))
             .filter_map(|&p| pose_rows.get(p).copied())
             .collect();
         let evaluation = evaluate_model(
@@ -682,4 +738,79 @@ pub fn format_cramer_rao(map: &CramerRaoMap) -> String {
         dx.to_degrees()
     ));
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calibration::Method;
+    use crate::protocol::Protocol;
+    use crate::simulator::{SimConfig, simulate_session};
+
+    #[test]
+    fn cross_validation_on_an_input_keeps_its_exclusions_and_reports_folds() {
+        let rig = Rig::default_rig();
+        let config = SimConfig {
+            seed: 5,
+            frames_per_step: Some(10),
+            ..SimConfig::default()
+        };
+        let captures = simulate_session(&rig, &Protocol::default_protocol(), &config).captures;
+        let mut input = CalibrationInput::from_captures(&rig, &captures).unwrap();
+        // Leave out the first pose (at the first height) as an operator exclusion would.
+        input.excluded_poses = vec![0];
+        let fit = FitOptions::with_method(Method::Joint);
+        let mut seen_folds = Vec::new();
+        let cv = cross_validate_input(
+            &input,
+            &captures,
+            &fit,
+            &EvaluateOptions::default(),
+            &mut |p| {
+                assert!((0.0..=1.0).contains(&p.fraction()));
+                if seen_folds.last() != Some(&p.fold) {
+                    seen_folds.push(p.fold);
+                }
+                ControlFlow::Continue(())
+            },
+        )
+        .unwrap();
+        assert_eq!(seen_folds, vec![0, 1, 2]);
+        assert_eq!(cv.folds.len(), 3);
+        let excluded_row = captures
+            .captures
+            .iter()
+            .position(|c| c.kind == StepKind::Pose)
+            .unwrap();
+        // The excluded pose is neither evaluated in its own fold nor fitted in the others.
+        assert_eq!(cv.folds[0].evaluation.summary.points, 32);
+        assert!(
+            cv.folds[0]
+                .evaluation
+                .points
+                .iter()
+                .all(|p| p.capture_index != excluded_row)
+        );
+        assert_eq!(cv.folds[0].poses_fitted, 66);
+        assert_eq!(cv.folds[1].poses_fitted, 65);
+        assert_eq!(cv.folds[2].poses_fitted, 65);
+        assert_eq!(cv.summary.points, 98);
+
+        let mut short = input.clone();
+        short.poses.pop();
+        short.excluded_poses.clear();
+        assert!(matches!(
+            cross_validate_input(
+                &short,
+                &captures,
+                &fit,
+                &EvaluateOptions::default(),
+                &mut |_| { ControlFlow::Continue(()) }
+            ),
+            Err(EvaluationError::InputMismatch {
+                input: 98,
+                captures: 99
+            })
+        ));
+    }
 }

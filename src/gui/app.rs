@@ -9,7 +9,6 @@ use egui::{Key, KeyboardShortcut, Modifiers, RichText, Ui};
 
 use crate::acquisition::source::{FrameSource, SourceRequest};
 use crate::bundle::CalibrationBundle;
-use crate::calibration::{CalibrationInput, FitOptions};
 use crate::evaluation::EvaluateOptions;
 use crate::gui::acquire::{AcquireEvent, Acquisition, CaptureRun};
 use crate::gui::command::{Command, Commands};
@@ -167,6 +166,8 @@ impl Workbench {
         self.poll_source();
         self.poll_fit();
         self.poll_evaluation();
+        self.poll_cross_validation();
+        self.poll_cramer_rao();
         self.poll_health();
         self.poll_tracker();
         self.poll_report();
@@ -175,6 +176,8 @@ impl Workbench {
         if self.state.source.is_some()
             || self.state.fit.is_some()
             || self.state.evaluation_job.is_some()
+            || self.state.cross_validation_job.is_some()
+            || self.state.cramer_rao_job.is_some()
             || self.state.report_job.is_some()
         {
             // Live data: keep drawing while frames arrive.
@@ -307,26 +310,18 @@ impl Workbench {
         if s.fit.is_some() {
             return;
         }
-        let Some(active) = &s.session else {
+        if s.session.is_none() {
             s.messages.warn("open a session before fitting");
             return;
-        };
-        let captures = active.session.effective_captures();
-        let input = match CalibrationInput::from_captures(&active.session.rig, &captures) {
-            Ok(mut input) => {
-                s.health_exclusions.apply_to(&mut input, &captures);
-                input
-            }
+        }
+        let input = match s.fit_input() {
+            Ok((input, _)) => input,
             Err(e) => {
                 s.messages.error(format!("cannot fit: {e}"));
                 return;
             }
         };
-        let options = FitOptions {
-            method: s.persisted.settings.fit_method(),
-            iterations: s.persisted.settings.fit_iterations,
-            ..FitOptions::default()
-        };
+        let options = s.persisted.settings.fit_options();
         s.messages.info(format!(
             "fit started: {} on {} poses",
             options.method,
@@ -362,8 +357,13 @@ impl Workbench {
                 s.fit_summary = Some(line);
                 s.calibration = Some(*result);
                 s.calibration_input = Some(job.input.clone());
+                s.calibration_options = Some(job.options.clone());
                 s.evaluation = None;
+                clear_validation(s);
                 self.commands.push(Command::Evaluate);
+                self.commands.push(Command::ComputeCramerRao {
+                    spacing_m: crate::gui::validation::DEFAULT_MAP_SPACING_M,
+                });
             }
             FitOutcome::Cancelled => {
                 let line = format!(
@@ -496,6 +496,133 @@ impl Workbench {
                 s.evaluation = Some(e);
             }
             Err(e) => s.messages.error(format!("evaluation failed: {e}")),
+        }
+    }
+
+    fn start_cross_validation(&mut self, ctx: &egui::Context) {
+        let s = &mut self.state;
+        if s.cross_validation_job.is_some() {
+            return;
+        }
+        let (Some(_), Some(options)) = (&s.calibration, &s.calibration_options) else {
+            s.messages
+                .warn("fit the session before cross-validating the calibration");
+            return;
+        };
+        let options = options.clone();
+        // The kept fit's input, rebuilt from the session the same way the fit builds it.
+        let (input, captures) = match s.fit_input() {
+            Ok(v) => v,
+            Err(e) => {
+                s.messages.error(format!("cannot cross-validate: {e}"));
+                return;
+            }
+        };
+        let data_changed = s
+            .calibration_input
+            .as_ref()
+            .is_none_or(|kept| kept.digest_hex() != input.digest_hex());
+        let repaint_ctx = ctx.clone();
+        match crate::gui::validation::CrossValidationRun::start(
+            input,
+            captures,
+            options,
+            data_changed,
+            move || repaint_ctx.request_repaint(),
+        ) {
+            Ok(run) => {
+                s.messages.info(format!(
+                    "cross-validation started: {} refits, one per height left out",
+                    run.method
+                ));
+                s.cross_validation_job = Some(run);
+            }
+            Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn poll_cross_validation(&mut self) {
+        use crate::gui::validation::CrossValidationEnd;
+        let s = &mut self.state;
+        let Some(run) = &mut s.cross_validation_job else {
+            return;
+        };
+        let Some(end) = run.poll() else {
+            return;
+        };
+        let seconds = run.started.elapsed().as_secs_f64();
+        s.cross_validation_job = None;
+        match end {
+            CrossValidationEnd::Done(outcome) => {
+                let sum = &outcome.result.summary;
+                s.messages.info(format!(
+                    "cross-validation done in {seconds:.1} s: {} folds, mean 3-D error {:.3} mm on held-out heights",
+                    outcome.result.folds.len(),
+                    sum.mean_position_3d_mm
+                ));
+                if outcome.data_changed {
+                    s.messages.warn(
+                        "the session's captures or exclusions changed since the fit: the cross-validation used the current ones",
+                    );
+                }
+                s.cross_validation = Some(*outcome);
+            }
+            CrossValidationEnd::Cancelled => s
+                .messages
+                .info(format!("cross-validation cancelled after {seconds:.1} s")),
+            CrossValidationEnd::Failed(e) => {
+                s.messages.error(format!("cross-validation failed: {e}"))
+            }
+        }
+    }
+
+    fn start_cramer_rao(&mut self, ctx: &egui::Context, spacing_m: f64) {
+        let s = &mut self.state;
+        if s.cramer_rao_job.is_some() {
+            return;
+        }
+        let (Some(active), Some(result)) = (&s.session, &s.calibration) else {
+            s.messages
+                .warn("fit the session before mapping its Cramér–Rao bound");
+            return;
+        };
+        let repaint_ctx = ctx.clone();
+        match crate::gui::validation::start_cramer_rao(
+            result.array_model(),
+            active.session.effective_captures(),
+            spacing_m,
+            format!("{} fit", result.method),
+            move || repaint_ctx.request_repaint(),
+        ) {
+            Ok(job) => s.cramer_rao_job = Some(job),
+            Err(e) => s.messages.error(e),
+        }
+    }
+
+    fn poll_cramer_rao(&mut self) {
+        let s = &mut self.state;
+        let Some(job) = &mut s.cramer_rao_job else {
+            return;
+        };
+        let Some(outcome) = job.poll() else {
+            return;
+        };
+        s.cramer_rao_job = None;
+        match outcome.and_then(|r| r) {
+            Ok(out) => {
+                let ((median_m, max_m), _) = out.map.median_and_max();
+                s.messages.info(format!(
+                    "Cramér–Rao map: {} points at {:.0} mm spacing in {:.0} ms; σ3D median {:.4} mm, max {:.4} mm at {:.2} counts noise",
+                    out.map.points.len(),
+                    out.map.spacing_m * 1e3,
+                    out.seconds * 1e3,
+                    median_m * 1e3,
+                    max_m * 1e3,
+                    out.map.noise_counts
+                ));
+                s.cramer_rao = Some(out);
+            }
+            Err(e) => s.messages.error(e),
         }
     }
 
@@ -842,6 +969,14 @@ impl Workbench {
             }
             Command::StartFit => self.start_fit(ctx),
             Command::Evaluate => self.start_evaluation(ctx),
+            Command::RunCrossValidation => self.start_cross_validation(ctx),
+            Command::CancelCrossValidation => {
+                if let Some(run) = &s.cross_validation_job {
+                    run.cancel();
+                    s.messages.info("cancelling the cross-validation…");
+                }
+            }
+            Command::ComputeCramerRao { spacing_m } => self.start_cramer_rao(ctx, spacing_m),
             Command::TrackWithCalibration => {
                 let Some(result) = &s.calibration else {
                     s.messages.warn("fit the session before tracking");
@@ -1105,6 +1240,17 @@ fn clear_results(s: &mut AppState) {
     s.evaluation = None;
     s.evaluation_job = None;
     s.tracker = None;
+    s.calibration_options = None;
+    clear_validation(s);
+}
+
+/// Forgets the cross-validation and Cramér–Rao map of the previous calibration (a running
+/// cross-validation is cancelled and joined).
+fn clear_validation(s: &mut AppState) {
+    s.cross_validation = None;
+    s.cross_validation_job = None;
+    s.cramer_rao = None;
+    s.cramer_rao_job = None;
 }
 
 /// The first pending step after `i`, wrapping around to the start.

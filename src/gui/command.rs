@@ -48,6 +48,13 @@ pub enum Command {
     CancelFit,
     /// Locate the evaluated captures before and after calibration (error maps).
     Evaluate,
+    /// Leave-one-height-out cross-validation of the latest calibration (one refit per height).
+    RunCrossValidation,
+    CancelCrossValidation,
+    /// The Cramér–Rao map of the latest calibration over the working volume.
+    ComputeCramerRao {
+        spacing_m: f64,
+    },
 
     /// Track with the session's latest calibration.
     TrackWithCalibration,

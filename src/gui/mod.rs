@@ -14,6 +14,7 @@ pub mod screenshots;
 pub mod sources;
 pub mod state;
 pub mod tracker;
+pub mod validation;
 pub mod views;
 pub mod widgets;
 

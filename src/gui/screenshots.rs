@@ -73,7 +73,7 @@ pub fn step_until(
     false
 }
 
-/// Opens the demo session, fits it and waits for the evaluation.
+/// Opens the demo session, fits it and waits for the evaluation and the Cramér–Rao map.
 pub fn fitted_demo(harness: &mut Harness<'_, Workbench>) -> anyhow::Result<()> {
     harness.run_steps(3);
     if harness.state().state.session.is_none() {
@@ -84,7 +84,8 @@ pub fn fitted_demo(harness: &mut Harness<'_, Workbench>) -> anyhow::Result<()> {
     }
     harness.state_mut().push(Command::StartFit);
     if !step_until(harness, Duration::from_secs(300), |wb| {
-        wb.state.evaluation.is_some() || wb.state.messages.last_error().is_some()
+        (wb.state.evaluation.is_some() && wb.state.cramer_rao_job.is_none())
+            || wb.state.messages.last_error().is_some()
     }) {
         anyhow::bail!("the demo fit did not finish in time");
     }

@@ -9,7 +9,8 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::acquisition::capture::Stability;
-use crate::calibration::{CalibrationInput, CalibrationResult, Method};
+use crate::calibration::{CalibrationInput, CalibrationResult, FitOptions, Method};
+use crate::captures::CaptureSet;
 use crate::evaluation::Evaluation;
 use crate::gui::acquire::Acquisition;
 use crate::gui::fit_job::FitJob;
@@ -205,6 +206,15 @@ pub struct Settings {
 impl Settings {
     pub fn fit_method(&self) -> Method {
         Method::parse(&self.fit_method).unwrap_or_default()
+    }
+
+    /// The options the next fit runs with.
+    pub fn fit_options(&self) -> FitOptions {
+        FitOptions {
+            method: self.fit_method(),
+            iterations: self.fit_iterations,
+            ..FitOptions::default()
+        }
     }
 }
 
@@ -482,6 +492,14 @@ pub struct AppState {
     pub health_job: Option<Job<Result<crate::health::HealthReport, String>>>,
     /// What the operator chose to leave out of the next fit, with reasons.
     pub health_exclusions: crate::health::SuggestedExclusions,
+    /// The options of the latest finished calibration (cross-validation refits with them).
+    pub calibration_options: Option<FitOptions>,
+    /// Leave-one-height-out cross-validation of the latest calibration, and the one running.
+    pub cross_validation: Option<crate::gui::validation::CrossValidationOutcome>,
+    pub cross_validation_job: Option<crate::gui::validation::CrossValidationRun>,
+    /// The Cramér–Rao map of the latest calibration, and the one being computed.
+    pub cramer_rao: Option<crate::gui::validation::CramerRaoOutcome>,
+    pub cramer_rao_job: Option<Job<Result<crate::gui::validation::CramerRaoOutcome, String>>>,
 }
 
 /// Files a report wrote, plus why the figures are missing if they are.
@@ -519,6 +537,20 @@ impl AppState {
 }
 
 impl AppState {
+    /// What a fit of the open session runs on: its effective captures, with the operator's
+    /// exclusions applied. Shared by the fit and its cross-validation.
+    pub fn fit_input(&self) -> Result<(CalibrationInput, CaptureSet), String> {
+        let active = self
+            .session
+            .as_ref()
+            .ok_or_else(|| "open a session first".to_string())?;
+        let captures = active.session.effective_captures();
+        let mut input = CalibrationInput::from_captures(&active.session.rig, &captures)
+            .map_err(|e| e.to_string())?;
+        self.health_exclusions.apply_to(&mut input, &captures);
+        Ok((input, captures))
+    }
+
     pub fn new(persisted: Persisted) -> Self {
         Self {
             view: persisted.last_view,

@@ -1,11 +1,12 @@
 //! Error maps: localization error before and after calibration at each evaluated point, per
 //! height — a top view coloured by error with the error vectors, bars per point, and the
-//! paper's summary table.
+//! paper's summary table. Two more tabs validate the calibration: leave-one-height-out
+//! cross-validation ([`super::validation`]) and the Cramér–Rao map ([`super::cramer_rao`]).
 
 use egui::{Color32, RichText, Ui};
 use egui_plot::{Arrows, Bar, BarChart, Legend, MarkerShape, Plot, PlotPoints, Points};
 
-use crate::evaluation::{Evaluation, ModelEvaluation, PointError};
+use crate::evaluation::{ErrorSummary, Evaluation, EvaluationSet, ModelEvaluation, PointError};
 use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::{self, MM_PER_M, Projection};
 use crate::gui::state::AppState;
@@ -17,19 +18,65 @@ pub const PAPER_POSITION_AFTER_MM: [f64; 3] = [1.76, 1.42, 1.52];
 pub const PAPER_DIRECTION_BEFORE_DEG: [f64; 3] = [2.99, 2.73, 3.18];
 pub const PAPER_DIRECTION_AFTER_DEG: [f64; 3] = [1.74, 1.48, 1.89];
 
+/// The tabs of the error-maps screen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ErrorMapsTab {
+    /// The paper's before/after maps and table.
+    #[default]
+    BeforeAfter,
+    /// Leave-one-height-out cross-validation.
+    CrossValidation,
+    /// The Cramér–Rao map of the working volume.
+    CramerRao,
+}
+
+impl ErrorMapsTab {
+    pub const ALL: [ErrorMapsTab; 3] = [
+        ErrorMapsTab::BeforeAfter,
+        ErrorMapsTab::CrossValidation,
+        ErrorMapsTab::CramerRao,
+    ];
+
+    pub fn title(self) -> &'static str {
+        match self {
+            ErrorMapsTab::BeforeAfter => "Before / after",
+            ErrorMapsTab::CrossValidation => "Cross-validation",
+            ErrorMapsTab::CramerRao => "Cramér–Rao map",
+        }
+    }
+
+    pub fn tooltip(self) -> &'static str {
+        match self {
+            ErrorMapsTab::BeforeAfter => {
+                "Localization error at each evaluated point with the nominal and the calibrated parameters"
+            }
+            ErrorMapsTab::CrossValidation => {
+                "Leave-one-height-out: refit without one height and locate that height's poses"
+            }
+            ErrorMapsTab::CramerRao => {
+                "Expected 1-σ localization error over the working volume for the calibrated array at the measured noise"
+            }
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct ErrorMapsViewState {
+    pub tab: ErrorMapsTab,
     /// Show the calibrated model's errors (else the nominal's).
     pub after: bool,
     /// Which group of points (a height, or all test poses).
     pub group: usize,
     /// Error vectors are drawn this many times their length.
     pub arrow_scale: f64,
+    pub cramer_rao: super::cramer_rao::CramerRaoViewState,
 }
 
 impl Default for ErrorMapsViewState {
     fn default() -> Self {
         Self {
+            tab: ErrorMapsTab::default(),
+            cramer_rao: super::cramer_rao::CramerRaoViewState::default(),
             after: true,
             group: 0,
             arrow_scale: 5.0,
@@ -45,16 +92,27 @@ pub struct PointGroup {
     pub capture_indices: Vec<usize>,
 }
 
+/// Groups the evaluated points by protocol height; `test` captures (held out from the fit) are
+/// titled as such.
 pub fn point_groups(e: &Evaluation, heights_m: &[f64]) -> Vec<PointGroup> {
+    let held_out = e.set == EvaluationSet::HeldOut;
     let mut groups: Vec<PointGroup> = heights_m
         .iter()
         .map(|h| PointGroup {
-            title: format!("y = {:.0} mm", h * MM_PER_M),
+            title: if held_out {
+                format!("held-out test, y = {:.0} mm", h * MM_PER_M)
+            } else {
+                format!("y = {:.0} mm", h * MM_PER_M)
+            },
             capture_indices: Vec::new(),
         })
         .collect();
     let mut other = PointGroup {
-        title: "other heights".into(),
+        title: if held_out {
+            "held-out test, other heights".into()
+        } else {
+            "other heights".into()
+        },
         capture_indices: Vec::new(),
     };
     let mut seen = std::collections::BTreeSet::new();
@@ -71,7 +129,11 @@ pub fn point_groups(e: &Evaluation, heights_m: &[f64]) -> Vec<PointGroup> {
     groups.retain(|g| !g.capture_indices.is_empty());
     if !other.capture_indices.is_empty() {
         if groups.is_empty() {
-            other.title = "all evaluated points".into();
+            other.title = if held_out {
+                "held-out test poses".into()
+            } else {
+                "all evaluated points".into()
+            };
         }
         groups.push(other);
     }
@@ -101,6 +163,42 @@ pub fn error_color(error_mm: f64, max_mm: f64) -> Color32 {
 
 pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, commands: &mut Commands) {
     ui.horizontal(|ui| {
+        for tab in ErrorMapsTab::ALL {
+            ui.selectable_value(&mut view.tab, tab, RichText::new(tab.title()).size(15.0))
+                .on_hover_text(tab.tooltip());
+        }
+    });
+    ui.separator();
+    match view.tab {
+        ErrorMapsTab::BeforeAfter => before_after(ui, state, view, commands),
+        ErrorMapsTab::CrossValidation => super::validation::show(ui, state, commands),
+        ErrorMapsTab::CramerRao => {
+            super::cramer_rao::show(ui, state, &mut view.cramer_rao, commands)
+        }
+    }
+}
+
+/// Where the evaluated points come from, in words an operator reads at a glance.
+pub fn set_heading(set: EvaluationSet) -> (&'static str, &'static str) {
+    match set {
+        EvaluationSet::HeldOut => (
+            "Held-out test captures",
+            "test poses captured in a second pass; the fit has not seen them",
+        ),
+        EvaluationSet::CalibrationPoses => (
+            "Calibration poses",
+            "optimistic: the fit has seen these poses (see Cross-validation for held-out heights)",
+        ),
+    }
+}
+
+fn before_after(
+    ui: &mut Ui,
+    state: &AppState,
+    view: &mut ErrorMapsViewState,
+    commands: &mut Commands,
+) {
+    ui.horizontal(|ui| {
         let can = state.calibration.is_some() && state.evaluation_job.is_none();
         if ui
             .add_enabled(can, egui::Button::new("Evaluate"))
@@ -124,8 +222,21 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, comman
         ui.label("No evaluation yet: fit the session; the evaluation runs after each fit.");
         return;
     };
-    ui.label(RichText::new(format!("Evaluated on {}", e.set.describe())).color(colors::MUTED));
-    summary_table(ui, e);
+    let (title, detail) = set_heading(e.set);
+    ui.horizontal(|ui| {
+        let color = match e.set {
+            EvaluationSet::HeldOut => colors::OK,
+            EvaluationSet::CalibrationPoses => colors::WARN,
+        };
+        ui.label(
+            RichText::new(format!("Evaluated on: {title}"))
+                .strong()
+                .color(color),
+        );
+        ui.label(RichText::new(format!("— {detail}")).color(colors::MUTED));
+    });
+    let cv = state.cross_validation.as_ref().map(|c| &c.result.summary);
+    summary_table(ui, e, cv);
     for (label, m) in [("before", &e.before), ("after", &e.after)] {
         let mut text = format!(
             "{label}: {}/{} converged, {}",
@@ -286,8 +397,9 @@ pub fn draw_group(
     });
 }
 
-/// The paper's table: mean absolute error per axis, before and after, with 3-D mean and max.
-pub fn summary_table(ui: &mut Ui, e: &Evaluation) {
+/// The paper's table: mean absolute error per axis, before and after, with 3-D mean and max;
+/// with `cv`, the cross-validation's figures (held-out heights) under the "after" rows.
+pub fn summary_table(ui: &mut Ui, e: &Evaluation, cv: Option<&ErrorSummary>) {
     widgets::section_heading(ui, "Mean absolute error");
     egui::Grid::new("error-summary")
         .num_columns(6)
@@ -318,6 +430,13 @@ pub fn summary_table(ui: &mut Ui, e: &Evaluation) {
             };
             let b = &e.before.summary;
             let a = &e.after.summary;
+            let (after_position, after_direction) = match e.set {
+                EvaluationSet::HeldOut => (
+                    "position after, mm (held out)",
+                    "direction after, ° (held out)",
+                ),
+                EvaluationSet::CalibrationPoses => ("position after, mm", "direction after, °"),
+            };
             row(
                 ui,
                 "position before, mm",
@@ -328,12 +447,22 @@ pub fn summary_table(ui: &mut Ui, e: &Evaluation) {
             );
             row(
                 ui,
-                "position after, mm",
+                after_position,
                 a.mean_abs_position_mm.into(),
                 Some(a.mean_position_3d_mm),
                 Some(a.max_position_3d_mm),
                 false,
             );
+            if let Some(c) = cv {
+                row(
+                    ui,
+                    "position, cross-validated, mm",
+                    c.mean_abs_position_mm.into(),
+                    Some(c.mean_position_3d_mm),
+                    Some(c.max_position_3d_mm),
+                    false,
+                );
+            }
             row(
                 ui,
                 "direction before, °",
@@ -344,12 +473,22 @@ pub fn summary_table(ui: &mut Ui, e: &Evaluation) {
             );
             row(
                 ui,
-                "direction after, °",
+                after_direction,
                 a.mean_abs_direction_deg.into(),
                 Some(a.mean_direction_deg),
                 Some(a.max_direction_deg),
                 false,
             );
+            if let Some(c) = cv {
+                row(
+                    ui,
+                    "direction, cross-validated, °",
+                    c.mean_abs_direction_deg.into(),
+                    Some(c.mean_direction_deg),
+                    Some(c.max_direction_deg),
+                    false,
+                );
+            }
             row(
                 ui,
                 "paper: position before",

@@ -1,6 +1,7 @@
 //! One file per screen. Each `show` reads the state, keeps its own widget state, and pushes
 //! commands.
 
+pub mod cramer_rao;
 pub mod error_maps;
 pub mod export;
 pub mod fit;
@@ -11,3 +12,4 @@ pub mod live;
 pub mod protocol;
 pub mod start;
 pub mod track;
+pub mod validation;

@@ -1,0 +1,208 @@
+//! The cross-validation tab of the error maps: leave-one-height-out refits of the kept
+//! calibration, the per-fold table and the overall figures next to the after-calibration ones.
+
+use egui::{RichText, Ui};
+
+use crate::evaluation::ErrorSummary;
+use crate::gui::command::{Command, Commands};
+use crate::gui::geometry::MM_PER_M;
+use crate::gui::state::AppState;
+use crate::gui::widgets::{self, colors};
+
+pub const RUN_LABEL: &str = "Run cross-validation";
+pub const CANCEL_LABEL: &str = "Cancel cross-validation";
+
+/// Row label of a fold, "y = 100 mm".
+pub fn fold_label(height_m: f64) -> String {
+    format!("y = {:.0} mm", height_m * MM_PER_M)
+}
+
+/// How the table prints a millimetre or degree figure (tests compare against it).
+pub fn figure(v: f64) -> String {
+    format!("{v:.3}")
+}
+
+pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    widgets::section_heading(ui, "Leave-one-height-out cross-validation");
+    let heights = state
+        .session
+        .as_ref()
+        .map_or(0, |a| a.session.protocol.heights_m.len());
+    ui.label(
+        RichText::new(format!(
+            "Each fold refits the calibration without the poses of one platform height and locates \
+             that height's poses with the fold's fit: the error to expect at poses the calibration \
+             has not seen. {heights} heights: {heights} fits with the kept fit's method and exclusions."
+        ))
+        .color(colors::MUTED),
+    );
+    ui.add_space(4.0);
+    ui.horizontal(|ui| {
+        let running = state.cross_validation_job.as_ref();
+        let can = state.calibration.is_some() && running.is_none();
+        let tip = format!(
+            "Leave-one-height-out: {heights} fits, each leaves one height out and is evaluated \
+             on it (cold-start localization of the left-out poses against their nominal poses)"
+        );
+        if ui
+            .add_enabled(can, egui::Button::new(RUN_LABEL))
+            .on_hover_text(tip)
+            .on_disabled_hover_text(if running.is_some() {
+                "Cross-validating…"
+            } else {
+                "Run the fit first"
+            })
+            .clicked()
+        {
+            commands.push(Command::RunCrossValidation);
+        }
+        if let Some(run) = running {
+            ui.spinner();
+            let (fraction, text) = match &run.progress {
+                Some(p) => (
+                    p.fraction() as f32,
+                    format!(
+                        "fold {}/{}: without {} — {} {}/{}",
+                        p.fold + 1,
+                        p.folds,
+                        fold_label(p.height_m),
+                        p.fit.method,
+                        p.fit.iteration,
+                        p.fit.total
+                    ),
+                ),
+                None => (0.0, "starting…".into()),
+            };
+            ui.add(
+                egui::ProgressBar::new(fraction)
+                    .desired_width(360.0)
+                    .text(text),
+            );
+            ui.label(format!("{:.1} s", run.started.elapsed().as_secs_f64()));
+            if ui
+                .add_enabled(!run.is_cancelling(), egui::Button::new(CANCEL_LABEL))
+                .on_hover_text("Stop the running fold; nothing is kept")
+                .clicked()
+            {
+                commands.push(Command::CancelCrossValidation);
+            }
+        }
+    });
+
+    let Some(cv) = &state.cross_validation else {
+        ui.add_space(12.0);
+        ui.label(if state.calibration.is_some() {
+            "Not run yet for this calibration."
+        } else {
+            "No calibration yet: fit the session first."
+        });
+        return;
+    };
+    ui.label(
+        RichText::new(format!(
+            "{} method, {} folds, {:.1} s",
+            cv.method,
+            cv.result.folds.len(),
+            cv.seconds
+        ))
+        .color(colors::MUTED),
+    );
+    if cv.data_changed {
+        ui.label(
+            RichText::new(
+                "The session's captures or exclusions changed after the kept fit: the folds used \
+                 the current ones.",
+            )
+            .color(colors::WARN),
+        );
+    }
+    ui.add_space(4.0);
+    egui::Grid::new("cross-validation-folds")
+        .num_columns(10)
+        .striped(true)
+        .spacing([18.0, 4.0])
+        .show(ui, |ui| {
+            for h in [
+                "held-out height",
+                "poses fitted",
+                "located",
+                "|x| mm",
+                "|y| mm",
+                "|z| mm",
+                "3-D mean mm",
+                "3-D max mm",
+                "direction °",
+                "direction max °",
+            ] {
+                ui.label(RichText::new(h).strong());
+            }
+            ui.end_row();
+            for f in &cv.result.folds {
+                summary_row(
+                    ui,
+                    &fold_label(f.height_m),
+                    &f.poses_fitted.to_string(),
+                    &f.evaluation.summary,
+                    false,
+                );
+            }
+            summary_row(ui, "all heights", "", &cv.result.summary, false);
+            if let Some(e) = &state.evaluation {
+                let (title, _) = super::error_maps::set_heading(e.set);
+                let fitted = state
+                    .calibration_input
+                    .as_ref()
+                    .map(|i| i.used_pose_indices().len().to_string())
+                    .unwrap_or_default();
+                summary_row(
+                    ui,
+                    &format!("after calibration ({})", title.to_lowercase()),
+                    &fitted,
+                    &e.after.summary,
+                    true,
+                );
+            }
+        });
+    let failures: usize = cv
+        .result
+        .folds
+        .iter()
+        .map(|f| f.evaluation.failures.len())
+        .sum();
+    let s = &cv.result.summary;
+    let mut note = format!(
+        "{}/{} held-out points converged from a cold start",
+        s.converged, s.points
+    );
+    if failures > 0 {
+        note.push_str(&format!(", {failures} could not be located"));
+    }
+    note.push_str(
+        ". Errors are against the nominal poses; an outer height is extrapolated by its fold, so \
+         expect it to be the worst.",
+    );
+    ui.label(RichText::new(note).color(colors::MUTED));
+}
+
+fn summary_row(ui: &mut Ui, label: &str, fitted: &str, s: &ErrorSummary, muted: bool) {
+    let text = |t: String| {
+        let t = RichText::new(t).monospace();
+        if muted { t.color(colors::MUTED) } else { t }
+    };
+    ui.label(text(label.to_string()));
+    ui.label(text(fitted.to_string()));
+    ui.label(text(s.points.to_string()));
+    let p = s.mean_abs_position_mm;
+    for v in [
+        p.x,
+        p.y,
+        p.z,
+        s.mean_position_3d_mm,
+        s.max_position_3d_mm,
+        s.mean_direction_deg,
+        s.max_direction_deg,
+    ] {
+        ui.label(text(figure(v)));
+    }
+    ui.end_row();
+}
