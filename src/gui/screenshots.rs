@@ -12,6 +12,7 @@ use crate::gui::command::Command;
 use crate::gui::dialog::DialogProvider;
 use crate::gui::offscreen;
 use crate::gui::state::{Persisted, SourceChoice, View};
+use crate::gui::views::error_maps::ErrorMapsTab;
 use crate::protocol::Protocol;
 use crate::rig::Rig;
 use crate::session::{Session, SessionMeta};
@@ -131,6 +132,16 @@ fn render_screens(work: &Path, out_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     shoot(&mut h, "fit")?;
     h.state_mut().push(Command::Navigate(View::ErrorMaps));
     shoot(&mut h, "error_maps")?;
+    h.state_mut().views.error_maps.tab = ErrorMapsTab::CrossValidation;
+    h.state_mut().push(Command::RunCrossValidation);
+    step_until(&mut h, Duration::from_secs(300), |wb| {
+        wb.state.cross_validation_job.is_none() && wb.state.cross_validation.is_some()
+            || wb.state.messages.last_error().is_some()
+    });
+    shoot(&mut h, "error_maps_cross_validation")?;
+    h.state_mut().views.error_maps.tab = ErrorMapsTab::CramerRao;
+    shoot(&mut h, "error_maps_cramer_rao")?;
+    h.state_mut().views.error_maps.tab = ErrorMapsTab::BeforeAfter;
     h.state_mut().push(Command::Navigate(View::Export));
     shoot(&mut h, "export")?;
     h.state_mut().push(Command::Navigate(View::Health));

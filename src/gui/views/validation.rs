@@ -2,11 +2,13 @@
 //! calibration, the per-fold table and the overall figures next to the after-calibration ones.
 
 use egui::{RichText, Ui};
+use egui_plot::{Bar, BarChart, Legend, Plot};
 
 use crate::evaluation::ErrorSummary;
 use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::MM_PER_M;
 use crate::gui::state::AppState;
+use crate::gui::validation::CrossValidationOutcome;
 use crate::gui::widgets::{self, colors};
 
 pub const RUN_LABEL: &str = "Run cross-validation";
@@ -100,10 +102,14 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     };
     ui.label(
         RichText::new(format!(
-            "{} method, {} folds, {:.1} s",
+            "{} method, {} folds, {}",
             cv.method,
             cv.result.folds.len(),
-            cv.seconds
+            if cv.seconds < 1.0 {
+                format!("{:.0} ms", cv.seconds * 1e3)
+            } else {
+                format!("{:.1} s", cv.seconds)
+            }
         ))
         .color(colors::MUTED),
     );
@@ -182,6 +188,74 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
          expect it to be the worst.",
     );
     ui.label(RichText::new(note).color(colors::MUTED));
+    ui.add_space(6.0);
+    per_height_chart(ui, state, cv, (ui.available_height() - 10.0).max(200.0));
+}
+
+/// Mean 3-D error per height: each fold on its left-out height against the kept calibration
+/// on the same poses (which it was fitted on).
+fn per_height_chart(ui: &mut Ui, state: &AppState, cv: &CrossValidationOutcome, height: f32) {
+    ui.label(
+        RichText::new("Mean 3-D position error per height (mm): left out of the fit vs fitted")
+            .strong(),
+    );
+    let mut held_out = Vec::new();
+    let mut fitted = Vec::new();
+    for (k, f) in cv.result.folds.iter().enumerate() {
+        let x = k as f64 + 1.0;
+        held_out.push(
+            Bar::new(x - 0.2, f.evaluation.summary.mean_position_3d_mm)
+                .width(0.38)
+                .name(format!("{} left out", fold_label(f.height_m))),
+        );
+        if let Some(e) = &state.evaluation {
+            let at_height: Vec<_> = e
+                .after
+                .points
+                .iter()
+                .filter(|p| (p.nominal.position_m.y - f.height_m).abs() < 1e-3)
+                .cloned()
+                .collect();
+            if !at_height.is_empty() {
+                fitted.push(
+                    Bar::new(x + 0.2, ErrorSummary::of(&at_height).mean_position_3d_mm)
+                        .width(0.38)
+                        .name(format!("{} fitted", fold_label(f.height_m))),
+                );
+            }
+        }
+    }
+    let labels: Vec<String> = cv
+        .result
+        .folds
+        .iter()
+        .map(|f| fold_label(f.height_m))
+        .collect();
+    Plot::new("cross-validation-bars")
+        .height(height)
+        .legend(Legend::default())
+        .y_axis_label("mm")
+        .include_y(0.0)
+        .allow_scroll(false)
+        .allow_drag(false)
+        .allow_zoom(false)
+        .x_grid_spacer(egui_plot::uniform_grid_spacer(|_| [1.0, 1.0, 1.0]))
+        .x_axis_formatter(move |mark, _| {
+            let k = mark.value.round();
+            if (mark.value - k).abs() < 1e-6 && k >= 1.0 {
+                labels.get(k as usize - 1).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
+        .show(ui, |plot| {
+            plot.bar_chart(
+                BarChart::new("left out (cross-validated)", held_out).color(colors::ACCENT),
+            );
+            plot.bar_chart(
+                BarChart::new("fitted (after calibration)", fitted).color(colors::MUTED),
+            );
+        });
 }
 
 fn summary_row(ui: &mut Ui, label: &str, fitted: &str, s: &ErrorSummary, muted: bool) {
