@@ -12,6 +12,7 @@ use crate::gui::command::Command;
 use crate::gui::dialog::DialogProvider;
 use crate::gui::offscreen;
 use crate::gui::state::{Persisted, SourceChoice, View};
+use crate::gui::views::error_maps::ErrorMapsTab;
 use crate::protocol::Protocol;
 use crate::rig::Rig;
 use crate::session::{Session, SessionMeta};
@@ -73,7 +74,7 @@ pub fn step_until(
     false
 }
 
-/// Opens the demo session, fits it and waits for the evaluation.
+/// Opens the demo session, fits it and waits for the evaluation and the Cramér–Rao map.
 pub fn fitted_demo(harness: &mut Harness<'_, Workbench>) -> anyhow::Result<()> {
     harness.run_steps(3);
     if harness.state().state.session.is_none() {
@@ -84,7 +85,8 @@ pub fn fitted_demo(harness: &mut Harness<'_, Workbench>) -> anyhow::Result<()> {
     }
     harness.state_mut().push(Command::StartFit);
     if !step_until(harness, Duration::from_secs(300), |wb| {
-        wb.state.evaluation.is_some() || wb.state.messages.last_error().is_some()
+        (wb.state.evaluation.is_some() && wb.state.cramer_rao_job.is_none())
+            || wb.state.messages.last_error().is_some()
     }) {
         anyhow::bail!("the demo fit did not finish in time");
     }
@@ -130,6 +132,16 @@ fn render_screens(work: &Path, out_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     shoot(&mut h, "fit")?;
     h.state_mut().push(Command::Navigate(View::ErrorMaps));
     shoot(&mut h, "error_maps")?;
+    h.state_mut().views.error_maps.tab = ErrorMapsTab::CrossValidation;
+    h.state_mut().push(Command::RunCrossValidation);
+    step_until(&mut h, Duration::from_secs(300), |wb| {
+        wb.state.cross_validation_job.is_none() && wb.state.cross_validation.is_some()
+            || wb.state.messages.last_error().is_some()
+    });
+    shoot(&mut h, "error_maps_cross_validation")?;
+    h.state_mut().views.error_maps.tab = ErrorMapsTab::CramerRao;
+    shoot(&mut h, "error_maps_cramer_rao")?;
+    h.state_mut().views.error_maps.tab = ErrorMapsTab::BeforeAfter;
     h.state_mut().push(Command::Navigate(View::Export));
     shoot(&mut h, "export")?;
     h.state_mut().push(Command::Navigate(View::Health));

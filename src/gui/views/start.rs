@@ -89,7 +89,7 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 let text = builtin.map_or(form.protocol_path.as_str(), |(_, title)| title);
                 egui::ComboBox::from_id_salt("protocol-builtin")
                     .selected_text(text)
-                    .width(440.0)
+                    .width(360.0)
                     .show_ui(ui, |ui| {
                         for (name, title) in BUILTIN_PROTOCOLS {
                             let selected = builtin.is_some_and(|(n, _)| *n == name);
