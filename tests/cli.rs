@@ -311,3 +311,14 @@ fn every_method_writes_a_bundle_and_bad_options_are_named() {
     ]);
     assert!(!ok && err.contains("--prior-position-mm"), "{err}");
 }
+
+#[test]
+fn gui_refuses_a_folder_that_is_not_a_session() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ok, _, err) = magcal(&["gui", tmp.path().to_str().unwrap()]);
+    assert!(!ok);
+    assert!(
+        err.contains("is not a session folder") && err.contains(&*tmp.path().to_string_lossy()),
+        "{err}"
+    );
+}

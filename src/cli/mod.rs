@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 pub mod device;
 pub mod evaluate;
 pub mod fit;
+pub mod gui;
 pub mod health;
 pub mod input;
 pub mod locate;
@@ -30,13 +31,14 @@ pub enum Command {
     Device(device::Args),
     Record(record::Args),
     Screenshots(screenshots::Args),
+    Gui(gui::Args),
 }
 
 /// Entry point used by `main.rs`; returns the process exit code.
 pub fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
-        None => crate::gui::run(),
+        None => crate::gui::run(None),
         Some(command) => match command {
             Command::Simulate(args) => simulate::run(args),
             Command::Fit(args) => fit::run(args),
@@ -46,6 +48,7 @@ pub fn main() -> std::process::ExitCode {
             Command::Device(args) => device::run(args),
             Command::Record(args) => record::run(args),
             Command::Screenshots(args) => screenshots::run(args),
+            Command::Gui(args) => gui::run(args),
         },
     };
     match result {

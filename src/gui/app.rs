@@ -145,6 +145,7 @@ impl Workbench {
 
     /// Non-drawing work: first-frame setup, dialog answers, shortcuts.
     pub fn logic(&mut self, ctx: &egui::Context) {
+        self.state.frame_rate.record(ctx.input(|i| i.time));
         if self.repaint_ctx.is_none() {
             self.repaint_ctx = Some(ctx.clone());
         }
@@ -1467,12 +1468,16 @@ pub struct MagcalApp {
 }
 
 impl MagcalApp {
-    pub fn new(cc: &eframe::CreationContext<'_>) -> Self {
+    /// `session`, when given, is opened instead of the last session.
+    pub fn new(cc: &eframe::CreationContext<'_>, session: Option<PathBuf>) -> Self {
         crate::gui::setup_context(&cc.egui_ctx);
-        let persisted: Persisted = cc
+        let mut persisted: Persisted = cc
             .storage
             .and_then(|s| eframe::get_value(s, STORAGE_KEY))
             .unwrap_or_default();
+        if session.is_some() {
+            persisted.last_session = session;
+        }
         Self {
             workbench: Workbench::new(persisted, DialogProvider::Native),
         }

@@ -32,8 +32,9 @@ pub fn setup_context(ctx: &egui::Context) {
     ctx.set_fonts(fonts);
 }
 
-/// Opens the workbench window and runs until it is closed.
-pub fn run() -> anyhow::Result<()> {
+/// Opens the workbench window and runs until it is closed; `session` (a session folder) is
+/// opened instead of the last one.
+pub fn run(session: Option<std::path::PathBuf>) -> anyhow::Result<()> {
     let options = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default()
             .with_title("magcal — magnetometer array calibration")
@@ -45,7 +46,7 @@ pub fn run() -> anyhow::Result<()> {
     eframe::run_native(
         "magcal",
         options,
-        Box::new(|cc| Ok(Box::new(app::MagcalApp::new(cc)))),
+        Box::new(|cc| Ok(Box::new(app::MagcalApp::new(cc, session)))),
     )
     .map_err(|e| anyhow::anyhow!("cannot open the workbench window: {e}"))
 }

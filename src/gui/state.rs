@@ -473,10 +473,34 @@ impl ActiveSession {
     }
 }
 
+/// The UI's own frame rate: the times of the frames drawn in the last second.
+#[derive(Debug, Default)]
+pub struct FrameRate {
+    times_s: std::collections::VecDeque<f64>,
+}
+
+impl FrameRate {
+    /// Records a frame drawn at `now_s` (egui's input time, seconds).
+    pub fn record(&mut self, now_s: f64) {
+        self.times_s.push_back(now_s);
+        while self.times_s.front().is_some_and(|&t| t < now_s - 1.0) {
+            self.times_s.pop_front();
+        }
+    }
+
+    /// Frames per second over the last second; `None` until two frames are known.
+    pub fn per_second(&self) -> Option<f64> {
+        let (first, last) = (self.times_s.front()?, self.times_s.back()?);
+        (last > first).then(|| (self.times_s.len() - 1) as f64 / (last - first))
+    }
+}
+
 /// The whole state of the running workbench. Only `app.rs` mutates it.
 #[derive(Default)]
 pub struct AppState {
     pub persisted: Persisted,
+    /// How fast the UI is drawing (shown while a fit runs).
+    pub frame_rate: FrameRate,
     pub view: View,
     pub messages: Messages,
     /// Serial ports found at the last refresh: (path, description).
@@ -581,6 +605,20 @@ impl AppState {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn frame_rate_counts_the_last_second() {
+        let mut rate = FrameRate::default();
+        assert_eq!(rate.per_second(), None);
+        for i in 0..=120 {
+            rate.record(i as f64 / 60.0);
+        }
+        // Frames older than a second are forgotten: 60 intervals in the last second.
+        assert!((rate.per_second().unwrap() - 60.0).abs() < 1e-9);
+        rate.record(2.0 + 1.0 / 30.0);
+        rate.record(2.0 + 2.0 / 30.0);
+        assert!(rate.per_second().unwrap() < 60.0);
+    }
 
     #[test]
     fn each_session_remembers_its_last_source() {

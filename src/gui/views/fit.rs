@@ -91,13 +91,17 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
             Some(p) => (
                 p.fraction() as f32,
                 format!(
-                    "{} {}/{} — cost {:.4e} counts², rms {:.2} counts — {:.1} s",
+                    "{} {}/{} — cost {:.4e} counts², rms {:.2} counts — {:.1} s{}",
                     p.method,
                     p.iteration,
                     p.total,
                     p.cost,
                     p.rms_counts,
-                    job.started.elapsed().as_secs_f64()
+                    job.started.elapsed().as_secs_f64(),
+                    state
+                        .frame_rate
+                        .per_second()
+                        .map_or(String::new(), |fps| format!(" — UI {fps:.0} frames/s"))
                 ),
             ),
             None => (0.0, "starting…".to_string()),
@@ -167,6 +171,7 @@ fn live_cost(ui: &mut Ui, job: &crate::gui::fit_job::FitJob) {
         .filter(|p| p.cost > 0.0)
         .map(|p| [p.iteration as f64, p.cost.log10()])
         .collect();
+    let pts = widgets::decimate_min_max(pts, widgets::PLOT_BUCKETS);
     widgets::section_heading(ui, "Total cost so far");
     Plot::new("fit-live-cost")
         .height(ui.available_height().max(200.0))
@@ -276,7 +281,10 @@ pub fn convergence_plots(
                 r.params_of(sensor_index)
                     .map(|p| [r.iteration as f64, f(p)])
             })
-            .collect()
+            .collect::<Vec<_>>()
+    };
+    let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| {
+        widgets::decimate_min_max(series(f), widgets::PLOT_BUCKETS)
     };
     let axis_names = ["x", "y", "z"];
     ui.columns(2, |cols| {
@@ -337,6 +345,7 @@ pub fn convergence_plots(
             .filter(|r| r.total_cost > 0.0)
             .map(|r| [r.iteration as f64, r.total_cost.log10()])
             .collect();
+        let cost = widgets::decimate_min_max(cost, widgets::PLOT_BUCKETS);
         Plot::new("fit-cost")
             .height(plot_height)
             .x_axis_label("iteration")

@@ -893,7 +893,10 @@ fn convergence(ui: &mut Ui, sensor: &SensorHealth, rig: &Rig, extras: &HealthExt
                 r.params_of(sensor.index)
                     .map(|p| [r.iteration as f64, f(p)])
             })
-            .collect()
+            .collect::<Vec<_>>()
+    };
+    let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| {
+        widgets::decimate_min_max(series(f), widgets::PLOT_BUCKETS)
     };
     if cal.history.len() < 2 {
         ui.label(RichText::new("The fit recorded no iterations.").color(colors::MUTED));
