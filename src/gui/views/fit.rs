@@ -274,14 +274,13 @@ pub fn convergence_plots(
     sensor_index: usize,
     plot_height: f32,
 ) {
+    // The sensor's parameters in every record, looked up once (not once per curve).
+    let params: Vec<(f64, &crate::calibration::SensorParams)> = history
+        .iter()
+        .filter_map(|r| r.params_of(sensor_index).map(|p| (r.iteration as f64, p)))
+        .collect();
     let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| -> Vec<[f64; 2]> {
-        history
-            .iter()
-            .filter_map(|r| {
-                r.params_of(sensor_index)
-                    .map(|p| [r.iteration as f64, f(p)])
-            })
-            .collect::<Vec<_>>()
+        params.iter().map(|&(x, p)| [x, f(p)]).collect()
     };
     let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| {
         widgets::decimate_min_max(series(f), widgets::PLOT_BUCKETS)
