@@ -137,6 +137,19 @@ fn bundle_with_faults_meets_issue_6_figures_and_reports_them() {
             "pose 40 moved {} m",
             moved.shift_m
         );
+        // The summary the CLI prints and the GUI lists names each of them.
+        let lines = result.robustness_lines();
+        let has = |needle: &str| lines.iter().any(|l| l.contains(needle));
+        assert!(has("excluded channel s05_y: dead"), "{lines:#?}");
+        for channel in ["s12_x", "s12_y", "s12_z"] {
+            assert!(
+                has(&format!("down-weighted channel {channel} to")),
+                "{lines:#?}"
+            );
+        }
+        assert!(has("down-weighted pose 40 (nominal"), "{lines:#?}");
+        assert!(has("clipped readings of s20_"), "{lines:#?}");
+        assert!(has("poses refined"), "{lines:#?}");
     }
 }
 

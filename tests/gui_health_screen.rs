@@ -92,6 +92,19 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
         assert!(!s.fitted, "sensor {id} was fitted despite its exclusion");
     }
     assert!(!result.exclusions.is_empty());
+    // The fit screen lists what the fit left out, the same lines the CLI prints.
+    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
+    h.run_steps(2);
+    let lines = result.robustness_lines();
+    h.get_by_label(&format!(
+        "What the fit left out or down-weighted ({})",
+        lines.len()
+    ))
+    .click();
+    h.run_steps(3);
+    for line in &lines {
+        h.get_by_label(line);
+    }
     // With a fit, the check also finds the misplaced pose (protocol pose 40, step 41 after
     // the baseline) and flags it in the protocol list, where Redo captures it again.
     h.state_mut().apply(&ctx, Command::RunHealthCheck);

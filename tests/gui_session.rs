@@ -191,6 +191,11 @@ fn capture_every_step_resume_fit_and_cancel() {
     h.run_steps(3);
     let bundle = magcal::bundle::CalibrationBundle::load(&bundle_path).expect("bundle written");
     assert_eq!(bundle.sensors.len(), 32);
+    // The Cramér–Rao map is computed after every fit; the report includes it.
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .cramer_rao
+        .is_some()));
     h.get_by_label("Write report…").click();
     assert!(
         step_until(&mut h, Duration::from_secs(120), |wb| wb
@@ -212,6 +217,13 @@ fn capture_every_step_resume_fit_and_cancel() {
     }
     let summary = std::fs::read_to_string(report_dir.join("summary.txt")).unwrap();
     assert!(summary.contains("position after"), "{summary}");
+    assert!(summary.contains("Cramér–Rao"), "{summary}");
+    // The bundle fit moved the poses; the report says how far.
+    assert!(
+        summary.contains("What the fit left out or down-weighted"),
+        "{summary}"
+    );
+    assert!(summary.contains("- poses refined"), "{summary}");
     let figures = std::fs::read_dir(&report_dir)
         .unwrap()
         .filter(|e| {

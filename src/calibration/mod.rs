@@ -572,6 +572,74 @@ pub struct CalibrationResult {
 
 impl CalibrationResult {
     /// RMS over all used residuals (counts).
+    /// What the fit left out or trusted less, one line each: exclusions with their reasons,
+    /// how far the poses were refined, down-weighted channels and poses, clipped readings. The
+    /// CLI prints these, the GUI lists them, the report includes them.
+    pub fn robustness_lines(&self) -> Vec<String> {
+        let mut lines = Vec::new();
+        for e in &self.exclusions {
+            let what = match e.item {
+                ExcludedItem::Sensor { id } => format!("sensor {id}"),
+                ExcludedItem::Channel { index } => {
+                    format!("channel {}", crate::captures::channel_name(index))
+                }
+                ExcludedItem::Pose { index } => format!("pose {index}"),
+            };
+            lines.push(format!("excluded {what}: {}", e.reason));
+        }
+        if !self.refined_poses.is_empty() {
+            let n = self.refined_poses.len() as f64;
+            let mean_mm = self.refined_poses.iter().map(|p| p.shift_m).sum::<f64>() / n * 1e3;
+            let mut line = format!("poses refined {mean_mm:.2} mm from nominal on average");
+            if let Some(w) = self
+                .refined_poses
+                .iter()
+                .max_by(|a, b| a.shift_m.total_cmp(&b.shift_m))
+            {
+                line.push_str(&format!(
+                    ", pose {} moved most ({:.2} mm, {:.2}°)",
+                    w.index,
+                    w.shift_m * 1e3,
+                    w.angle_rad.to_degrees()
+                ));
+            }
+            lines.push(line);
+        }
+        if let Some(robust) = &self.robust {
+            for (channel, weight) in &robust.downweighted_channels {
+                lines.push(format!(
+                    "down-weighted channel {} to {weight:.2}",
+                    crate::captures::channel_name(*channel)
+                ));
+            }
+            for (pose, weight) in &robust.downweighted_poses {
+                let at = self
+                    .refined_poses
+                    .iter()
+                    .find(|p| p.index == *pose)
+                    .map(|p| {
+                        let n = p.nominal.position_m * 1e3;
+                        format!(
+                            " (nominal x {:+.0}, y {:.0}, z {:+.0} mm; refined {:.1} mm away)",
+                            n.x,
+                            n.y,
+                            n.z,
+                            p.shift_m * 1e3
+                        )
+                    })
+                    .unwrap_or_default();
+                lines.push(format!("down-weighted pose {pose}{at} to {weight:.2}"));
+            }
+            for (channel, readings) in &robust.clipped_readings {
+                lines.push(format!(
+                    "left out {readings} clipped readings of {}",
+                    crate::captures::channel_name(*channel)
+                ));
+            }
+        }
+        lines
+    }
+
     pub fn rms_counts(&self) -> f64 {
         rms(self.total_cost, self.residual_count)
     }

@@ -7,9 +7,7 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 
 use crate::bundle::CalibrationBundle;
-use crate::calibration::{
-    self, CalibrationInput, ExcludedItem, FitOptions, FitProgress, Method, RobustLoss,
-};
+use crate::calibration::{self, CalibrationInput, FitOptions, FitProgress, Method, RobustLoss};
 use crate::cli::input;
 
 /// Fit every sensor's position, gains and axes; write the calibration bundle.
@@ -140,46 +138,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             k_max * 100.0
         );
     }
-    for e in &result.exclusions {
-        let what = match e.item {
-            ExcludedItem::Sensor { id } => format!("sensor {id}"),
-            ExcludedItem::Channel { index } => {
-                format!("channel {}", crate::captures::channel_name(index))
-            }
-            ExcludedItem::Pose { index } => format!("pose {index}"),
-        };
-        println!("excluded    {what}: {}", e.reason);
-    }
-    if !result.refined_poses.is_empty() {
-        let n = result.refined_poses.len() as f64;
-        let mean_shift_mm = result.refined_poses.iter().map(|p| p.shift_m).sum::<f64>() / n * 1e3;
-        let worst = result
-            .refined_poses
-            .iter()
-            .max_by(|a, b| a.shift_m.total_cmp(&b.shift_m));
-        print!("poses       refined {mean_shift_mm:.2} mm from nominal on average");
-        if let Some(w) = worst {
-            print!(", pose {} moved most ({:.2} mm)", w.index, w.shift_m * 1e3);
-        }
-        println!();
-    }
-    if let Some(robust) = &result.robust {
-        for (channel, weight) in &robust.downweighted_channels {
-            println!(
-                "down-weighted channel {} ({}) to {weight:.2}",
-                channel,
-                crate::captures::channel_name(*channel)
-            );
-        }
-        for (pose, weight) in &robust.downweighted_poses {
-            println!("down-weighted pose {pose} to {weight:.2}");
-        }
-        for (channel, readings) in &robust.clipped_readings {
-            println!(
-                "left out   {readings} clipped readings of {}",
-                crate::captures::channel_name(*channel)
-            );
-        }
+    for line in result.robustness_lines() {
+        println!("robust      {line}");
     }
     println!("bundle      {}", args.out.display());
     Ok(())

@@ -1163,6 +1163,8 @@ impl Workbench {
                 .unwrap_or_default(),
             calibration: result.clone(),
             evaluation: s.evaluation.clone(),
+            cross_validation: s.cross_validation.as_ref().map(|o| o.result.clone()),
+            cramer_rao: s.cramer_rao.as_ref().map(|o| o.map.clone()),
         };
         let dir = dir.to_path_buf();
         let repaint = self.repaint_ctx.clone();

@@ -21,6 +21,10 @@ pub struct ReportInput {
     pub heights_m: Vec<f64>,
     pub calibration: CalibrationResult,
     pub evaluation: Option<Evaluation>,
+    /// Leave-one-height-out cross-validation, when it was run.
+    pub cross_validation: Option<crate::evaluation::CrossValidation>,
+    /// The Cramér–Rao map of the calibrated array, when it was computed.
+    pub cramer_rao: Option<crate::evaluation::CramerRaoMap>,
 }
 
 /// Size of each figure, logical pixels.
@@ -125,6 +129,21 @@ pub fn summary_text(input: &ReportInput) -> String {
     match &input.evaluation {
         Some(e) => out.push_str(&crate::evaluation::format_table(e)),
         None => out.push_str("No evaluation.\n"),
+    }
+    if let Some(cv) = &input.cross_validation {
+        out.push('\n');
+        out.push_str(&crate::evaluation::format_cross_validation(cv));
+    }
+    if let Some(map) = &input.cramer_rao {
+        out.push('\n');
+        out.push_str(&crate::evaluation::format_cramer_rao(map));
+    }
+    let robustness = c.robustness_lines();
+    if !robustness.is_empty() {
+        out.push_str("\nWhat the fit left out or down-weighted\n");
+        for line in robustness {
+            let _ = writeln!(out, "- {line}");
+        }
     }
     out
 }

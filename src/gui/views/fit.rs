@@ -200,6 +200,24 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
         ))
         .strong(),
     );
+    let robustness = result.robustness_lines();
+    if !robustness.is_empty() {
+        egui::CollapsingHeader::new(format!(
+            "What the fit left out or down-weighted ({})",
+            robustness.len()
+        ))
+        .id_salt("fit-robustness")
+        .show(ui, |ui| {
+            for line in &robustness {
+                ui.label(line);
+            }
+        })
+        .header_response
+        .on_hover_text(
+            "Dead channels excluded, noisy channels and outlying poses down-weighted by the robust \
+             loss, clipped readings left out, and how far the bundle moved the poses",
+        );
+    }
     convergence_view(ui, state, &result.history, &fitted, view, Some(result));
 }
 
