@@ -648,6 +648,34 @@ pub fn cramer_rao_map(
     clearance_m: f64,
     noise_counts: f64,
 ) -> Result<CramerRaoMap, LocateError> {
+    let never = || false;
+    Ok(build_cramer_rao_map(model, volume, spacing_m, clearance_m, noise_counts, &never)?.0)
+}
+
+/// [`cramer_rao_map`] that checks `stop` at every node and gives up (`None`) when it returns
+/// true, so a background job can be cancelled.
+pub fn cramer_rao_map_until(
+    model: &ArrayModel,
+    volume: Option<&WorkingVolume>,
+    spacing_m: f64,
+    clearance_m: f64,
+    noise_counts: f64,
+    stop: &dyn Fn() -> bool,
+) -> Result<Option<CramerRaoMap>, LocateError> {
+    let (map, complete) =
+        build_cramer_rao_map(model, volume, spacing_m, clearance_m, noise_counts, stop)?;
+    Ok(complete.then_some(map))
+}
+
+/// The map and whether every node was computed (false when `stop` cut it short).
+fn build_cramer_rao_map(
+    model: &ArrayModel,
+    volume: Option<&WorkingVolume>,
+    spacing_m: f64,
+    clearance_m: f64,
+    noise_counts: f64,
+    stop: &dyn Fn() -> bool,
+) -> Result<(CramerRaoMap, bool), LocateError> {
     if !(spacing_m.is_finite() && spacing_m >= 0.005) {
         return Err(LocateError::InvalidOptions(format!(
             "map spacing {spacing_m} m must be at least 0.005 m"
@@ -665,7 +693,12 @@ pub fn cramer_rao_map(
     let sensors: Vec<Vector3<f64>> = model.sensors.iter().map(|s| s.position_m).collect();
     let nodes = volume.grid(spacing_m, clearance_m, &sensors);
     let mut points = Vec::with_capacity(nodes.len());
+    let mut complete = true;
     for p in nodes {
+        if stop() {
+            complete = false;
+            break;
+        }
         let mut var_position = Vector3::zeros();
         let mut var_direction = 0.0;
         for direction in [Vector3::x(), Vector3::y(), Vector3::z()] {
@@ -682,11 +715,14 @@ pub fn cramer_rao_map(
             sigma_direction_rad: var_direction.sqrt(),
         });
     }
-    Ok(CramerRaoMap {
-        noise_counts,
-        spacing_m,
-        points,
-    })
+    Ok((
+        CramerRaoMap {
+            noise_counts,
+            spacing_m,
+            points,
+        },
+        complete,
+    ))
 }
 
 /// A per-height summary of the map: median and max σ per layer of nodes.

@@ -310,6 +310,27 @@ fn cramer_rao_map_scales_with_noise_and_matches_the_point_bound() {
     assert!(text.contains("all"));
     assert!(cramer_rao_map(&model, None, 0.0, 0.02, 1.5).is_err());
     assert!(cramer_rao_map(&model, None, 0.04, 0.02, -1.0).is_err());
+
+    // The cancellable form gives the same map, or nothing once told to stop.
+    let never = || false;
+    assert_eq!(
+        cramer_rao_map_until(&model, None, 0.04, 0.02, 1.5, &never).unwrap(),
+        Some(map.clone())
+    );
+    let checks = std::cell::Cell::new(0);
+    let after_ten = || {
+        checks.set(checks.get() + 1);
+        checks.get() > 10
+    };
+    assert_eq!(
+        cramer_rao_map_until(&model, None, 0.04, 0.02, 1.5, &after_ten).unwrap(),
+        None
+    );
+    assert_eq!(
+        checks.get(),
+        11,
+        "it stops at the first node after the flag"
+    );
 }
 
 #[test]

@@ -189,10 +189,29 @@ pub fn compute_cramer_rao(
     spacing_m: f64,
     model_label: String,
 ) -> Result<CramerRaoOutcome, String> {
+    compute_cramer_rao_until(model, captures, spacing_m, model_label, &|| false)
+}
+
+/// [`compute_cramer_rao`] that gives up when `stop` returns true.
+fn compute_cramer_rao_until(
+    model: &ArrayModel,
+    captures: &CaptureSet,
+    spacing_m: f64,
+    model_label: String,
+    stop: &dyn Fn() -> bool,
+) -> Result<CramerRaoOutcome, String> {
     let started = Instant::now();
     let (noise_counts, noise) = map_noise_counts(captures);
-    let map = evaluation::cramer_rao_map(model, None, spacing_m, MAP_CLEARANCE_M, noise_counts)
-        .map_err(|e| format!("Cramér–Rao map: {e}"))?;
+    let map = evaluation::cramer_rao_map_until(
+        model,
+        None,
+        spacing_m,
+        MAP_CLEARANCE_M,
+        noise_counts,
+        stop,
+    )
+    .map_err(|e| format!("Cramér–Rao map: {e}"))?
+    .ok_or_else(|| "Cramér–Rao map cancelled".to_string())?;
     Ok(CramerRaoOutcome {
         map,
         noise,
@@ -201,7 +220,8 @@ pub fn compute_cramer_rao(
     })
 }
 
-/// Starts [`compute_cramer_rao`] on a thread called `cramer-rao-map`.
+/// Starts [`compute_cramer_rao`] on a thread called `cramer-rao-map`; dropping the job stops
+/// it at the next node.
 pub fn start_cramer_rao(
     model: ArrayModel,
     captures: CaptureSet,
@@ -209,9 +229,12 @@ pub fn start_cramer_rao(
     model_label: String,
     repaint: impl Fn() + Send + 'static,
 ) -> Result<Job<Result<CramerRaoOutcome, String>>, String> {
-    Job::spawn(
+    Job::spawn_cancellable(
         "cramer-rao-map",
-        move || compute_cramer_rao(&model, &captures, spacing_m, model_label),
+        move |cancel| {
+            let stop = || cancel.load(Ordering::Relaxed);
+            compute_cramer_rao_until(&model, &captures, spacing_m, model_label, &stop)
+        },
         repaint,
     )
 }
