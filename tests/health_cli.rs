@@ -162,6 +162,16 @@ fn json_report_follows_the_schema_and_finds_the_standard_faults() {
         "--json",
     ]);
     assert_eq!(check_schema(&from_csv, 99), found);
+
+    // --strict turns the failures into a failing exit status for scripts, naming them.
+    let o = magcal(&["health", dir.to_str().unwrap(), "--strict"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8(o.stderr).unwrap();
+    assert!(
+        err.contains("sensors [5, 12, 20]") && err.contains("poses [40]"),
+        "{err}"
+    );
+    assert!(!o.stdout.is_empty(), "the report is still printed");
 }
 
 #[test]
@@ -174,8 +184,8 @@ fn healthy_session_table_and_errors() {
     assert!(found.iter().all(|f| f.3 != "fail"), "{found:?}");
     assert_ne!(doc["status"], "fail");
 
-    let o = magcal(&["health", dir.to_str().unwrap()]);
-    assert!(o.status.success());
+    let o = magcal(&["health", dir.to_str().unwrap(), "--strict"]);
+    assert!(o.status.success(), "a healthy session passes --strict");
     let text = String::from_utf8(o.stdout).unwrap();
     assert!(text.contains(" 0 fail. Poses: "), "{text}");
     assert!(

@@ -28,6 +28,10 @@ pub struct Args {
     /// Print one JSON document on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// Exit with a failure status when any sensor or pose fails a check (for scripts and CI);
+    /// the report is printed either way.
+    #[arg(long)]
+    pub strict: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -48,6 +52,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{text}");
     } else {
         print!("{}", table(&report, &input.rig, &input.description));
+    }
+    if args.strict {
+        let sensors: Vec<String> = report
+            .sensors
+            .iter()
+            .filter(|s| s.status == Severity::Fail)
+            .map(|s| s.id.to_string())
+            .collect();
+        let poses: Vec<String> = report
+            .poses
+            .iter()
+            .filter(|p| p.status == Severity::Fail)
+            .map(|p| p.index.to_string())
+            .collect();
+        if !sensors.is_empty() || !poses.is_empty() {
+            anyhow::bail!(
+                "health check failed (--strict): sensors [{}], poses [{}] fail",
+                sensors.join(", "),
+                poses.join(", ")
+            );
+        }
     }
     Ok(())
 }
