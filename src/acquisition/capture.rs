@@ -220,6 +220,44 @@ impl StabilityDetector {
         self.last
     }
 
+    /// The noise (counts rms) assumed for channel `channel`: its own figure, else the
+    /// configured one, never below [`Self::NOISE_FLOOR_COUNTS`].
+    pub fn channel_noise(&self, channel: usize) -> f64 {
+        self.channel_noise_counts
+            .as_ref()
+            .and_then(|n| n.get(channel).copied())
+            .filter(|n| n.is_finite())
+            .unwrap_or(self.config.noise_counts)
+            .max(Self::NOISE_FLOOR_COUNTS)
+    }
+
+    /// Mean counts per channel over the window once it is full: a steadier picture of the
+    /// field than one frame, whose noise would otherwise look like movement.
+    pub fn window_mean(&self) -> Option<Vec<f64>> {
+        let w = self.window.len();
+        (w == self.config.window_frames && w > 0)
+            .then(|| self.sum.iter().map(|&s| s as f64 / w as f64).collect())
+    }
+
+    /// Whether the field moved away from `reference` (e.g. the last capture's mean counts):
+    /// some channel's window mean differs from it by more than `min_change_counts` and by more
+    /// than `sigmas` times that mean's noise (its channel noise / √window). `None` until the
+    /// window is full. One frame is not enough: a noisy channel's single readings cross any
+    /// modest threshold every few seconds.
+    pub fn moved_from(
+        &self,
+        reference: &[f64],
+        min_change_counts: f64,
+        sigmas: f64,
+    ) -> Option<bool> {
+        let mean = self.window_mean()?;
+        let frames = self.config.window_frames as f64;
+        Some(reference.iter().zip(&mean).enumerate().any(|(c, (r, m))| {
+            let mean_noise = self.channel_noise(c) / frames.sqrt();
+            (r - m).abs() > min_change_counts.max(sigmas * mean_noise)
+        }))
+    }
+
     pub fn push(&mut self, frame: &Frame) -> Stability {
         if frame.counts.len() != self.sum.len() {
             self.reset();
@@ -259,13 +297,7 @@ impl StabilityDetector {
             // Sample variance = (w Σx² − (Σx)²) / (w (w − 1)), exact in integers.
             let numerator = w * u128::from(q) - u128::from(s) * u128::from(s);
             let variance = numerator as f64 / (w * (w - 1)) as f64;
-            let noise = self
-                .channel_noise_counts
-                .as_ref()
-                .and_then(|n| n.get(ch).copied())
-                .filter(|n| n.is_finite())
-                .unwrap_or(self.config.noise_counts)
-                .max(Self::NOISE_FLOOR_COUNTS);
+            let noise = self.channel_noise(ch);
             let ratio = variance.sqrt() / noise;
             if worst.1.is_none() || ratio > worst.0 {
                 worst = (ratio, Some(ch));
@@ -306,6 +338,56 @@ mod tests {
             device_time_us: seq * 10_000,
             counts,
         }
+    }
+
+    #[test]
+    fn a_noisy_channel_does_not_look_like_a_moved_magnet() {
+        // 96 channels at 1.5 counts of noise, sensor 12's three at 12 counts (the simulator's
+        // noisy-sensor fault); the magnet does not move.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let level = 30_000.0;
+        let sigma = |c: usize| if (33..36).contains(&c) { 12.0 } else { 1.5 };
+        let mut frame = |shift: f64, seq: u32| Frame {
+            seq,
+            device_time_us: seq * 10_000,
+            counts: (0..96)
+                .map(|c| {
+                    let n = Normal::new(0.0, sigma(c)).unwrap().sample(&mut rng);
+                    (level + if c == 50 { shift } else { 0.0 } + n).round() as u16
+                })
+                .collect(),
+        };
+        let noise: Vec<f64> = (0..96).map(sigma).collect();
+        let mut detector =
+            StabilityDetector::new(StabilityConfig::default()).with_channel_noise(noise);
+        let reference = vec![level; 96];
+        let (mut single_frame_alarms, mut window_alarms) = (0, 0);
+        for seq in 0..3000 {
+            let f = frame(0.0, seq);
+            // What comparing one frame with a 30-count threshold would say.
+            if f.counts
+                .iter()
+                .any(|&c| (f64::from(c) - level).abs() > 30.0)
+            {
+                single_frame_alarms += 1;
+            }
+            detector.push(&f);
+            if detector.moved_from(&reference, 30.0, 8.0) == Some(true) {
+                window_alarms += 1;
+            }
+        }
+        assert!(
+            single_frame_alarms > 10,
+            "the single-frame test would fire: {single_frame_alarms}"
+        );
+        assert_eq!(window_alarms, 0);
+        // A real change of 40 counts on one quiet channel is seen once the window has it.
+        for seq in 0..25 {
+            detector.push(&frame(40.0, 3000 + seq));
+        }
+        assert_eq!(detector.moved_from(&reference, 30.0, 8.0), Some(true));
+        detector.reset();
+        assert_eq!(detector.moved_from(&reference, 30.0, 8.0), None);
     }
 
     #[test]

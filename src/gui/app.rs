@@ -60,9 +60,11 @@ pub type SourceOpener = Box<dyn Fn(&SourceChoice, &Rig) -> anyhow::Result<Box<dy
 /// Frames that arrive this soon after the virtual magnet moved may predate the move.
 pub const SETTLE_AFTER_MOVE: Duration = Duration::from_millis(60);
 
-/// Auto-capture arms once some channel differs from the last capture by this much (counts,
-/// ≈ 0.5 µT): the operator has moved the magnet.
+/// Auto-capture arms once some channel's mean over the stability window differs from the last
+/// capture by this much (counts, ≈ 0.5 µT) and by [`AUTO_ARM_NOISE_SIGMAS`] of that mean's
+/// noise: the operator has moved the magnet, not the noise.
 pub const AUTO_ARM_CHANGE_COUNTS: f64 = 30.0;
+pub const AUTO_ARM_NOISE_SIGMAS: f64 = 8.0;
 
 impl Workbench {
     pub fn new(persisted: Persisted, dialogs: DialogProvider) -> Self {
@@ -290,16 +292,13 @@ impl Workbench {
         {
             return;
         }
-        let Some(latest) = &acq.live.latest else {
-            return;
-        };
         if !self.state.auto_armed {
             self.state.auto_armed = match &self.last_capture_mean {
                 None => true,
-                Some(last) => last
-                    .iter()
-                    .zip(&latest.counts)
-                    .any(|(a, &b)| (a - f64::from(b)).abs() > AUTO_ARM_CHANGE_COUNTS),
+                Some(last) => acq
+                    .stability
+                    .moved_from(last, AUTO_ARM_CHANGE_COUNTS, AUTO_ARM_NOISE_SIGMAS)
+                    .unwrap_or(false),
             };
         }
         if self.state.auto_armed && acq.stability().still {

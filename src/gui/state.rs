@@ -355,8 +355,11 @@ pub struct ActiveSession {
     pub current_step: usize,
 }
 
-/// Per-channel spread above this during a capture means the magnet moved while averaging.
+/// A channel's spread during a capture above this (counts) and above
+/// [`UNSTEADY_NOISE_RATIO`] times its spread in the baseline means the magnet moved while
+/// averaging. Relative to the baseline so a noisy sensor does not flag every step.
 pub const UNSTEADY_STD_COUNTS: f64 = 8.0;
+pub const UNSTEADY_NOISE_RATIO: f64 = 4.0;
 
 /// Why a captured step is flagged for the operator's attention.
 #[derive(Debug, Clone, PartialEq)]
@@ -401,6 +404,22 @@ fn step_flags(session: &Session, states: &[StepState]) -> Vec<Vec<StepFlag>> {
     let rows = &session.all_rows().captures;
     let max = session.rig.adc.max_counts();
     let margin = crate::gui::acquire::SATURATION_MARGIN_COUNTS;
+    // Each channel's own noise, from the first captured baseline (the magnet is away).
+    let baseline_std: Option<&Vec<f64>> = states.iter().find_map(|state| match state {
+        StepState::Captured { row } => rows
+            .get(*row)
+            .filter(|c| c.kind == crate::protocol::StepKind::Baseline)
+            .and_then(|c| c.std_counts.as_ref()),
+        _ => None,
+    });
+    let unsteady_limit = |channel: usize| {
+        let own = baseline_std
+            .and_then(|s| s.get(channel))
+            .copied()
+            .filter(|s| s.is_finite())
+            .unwrap_or(0.0);
+        UNSTEADY_STD_COUNTS.max(UNSTEADY_NOISE_RATIO * own)
+    };
     states
         .iter()
         .map(|state| {
@@ -423,10 +442,15 @@ fn step_flags(session: &Session, states: &[StepState]) -> Vec<Vec<StepFlag>> {
                     channels: saturated,
                 });
             }
+            // The channel furthest over its own limit.
             if let Some(std) = &capture.std_counts
-                && let Some((channel, &worst)) =
-                    std.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1))
-                && worst > UNSTEADY_STD_COUNTS
+                && let Some((channel, &worst)) = std
+                    .iter()
+                    .enumerate()
+                    .filter(|&(c, s)| *s > unsteady_limit(c))
+                    .max_by(|a, b| {
+                        (a.1 / unsteady_limit(a.0)).total_cmp(&(b.1 / unsteady_limit(b.0)))
+                    })
             {
                 flags.push(StepFlag::Unsteady {
                     max_std_counts: worst,
@@ -605,6 +629,62 @@ impl AppState {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_noisy_sensor_does_not_flag_every_step_as_unsteady() {
+        use crate::captures::Capture;
+        use crate::protocol::{Protocol, StepKind};
+        use crate::rig::Rig;
+        use crate::session::SessionMeta;
+        let dir = tempfile::tempdir().unwrap();
+        let rig = Rig::default_rig();
+        let protocol = Protocol::default_protocol();
+        let meta = SessionMeta {
+            name: "flags".into(),
+            operator: String::new(),
+            notes: String::new(),
+            created: String::new(),
+            source: "test".into(),
+        };
+        let mut session = Session::create(&dir.path().join("s"), meta, &rig, &protocol).unwrap();
+        // Sensor 12 (channels 33–35) is noisy at 12 counts; the others at 1.5.
+        let std = |c: usize, moved: bool| {
+            if moved && c == 5 {
+                20.0
+            } else if (33..36).contains(&c) {
+                12.0
+            } else {
+                1.5
+            }
+        };
+        let capture = |kind: StepKind, step: usize, moved: bool| Capture {
+            kind,
+            pose: protocol.steps[step].pose,
+            n_frames: 100,
+            mean_counts: vec![30_000.0; 96],
+            std_counts: Some((0..96).map(|c| std(c, moved)).collect()),
+        };
+        session
+            .append_capture(Some(0), capture(StepKind::Baseline, 0, false))
+            .unwrap();
+        session
+            .append_capture(Some(1), capture(StepKind::Pose, 1, false))
+            .unwrap();
+        session
+            .append_capture(Some(2), capture(StepKind::Pose, 2, true))
+            .unwrap();
+        let active = ActiveSession::new(session);
+        assert!(active.flags[0].is_empty(), "{:?}", active.flags[0]);
+        assert!(active.flags[1].is_empty(), "{:?}", active.flags[1]);
+        assert!(
+            matches!(
+                active.flags[2].as_slice(),
+                [StepFlag::Unsteady { channel: 5, .. }]
+            ),
+            "{:?}",
+            active.flags[2]
+        );
+    }
 
     #[test]
     fn frame_rate_counts_the_last_second() {
