@@ -127,4 +127,11 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
     h.state_mut().apply(&ctx, Command::RecapturePose(40));
     assert_eq!(h.state().state.view, View::Protocol);
     assert_eq!(h.state().state.session.as_ref().unwrap().current_step, 41);
+
+    // Findings and exclusions belong to this session: closing it forgets them, so another
+    // session's pose 40 is not left out of its fit.
+    assert!(h.state().state.health.is_some());
+    h.state_mut().apply(&ctx, Command::CloseSession);
+    assert!(h.state().state.health.is_none());
+    assert!(h.state().state.health_exclusions.is_empty());
 }

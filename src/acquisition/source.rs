@@ -27,6 +27,13 @@ pub enum LinkState {
     Finished,
 }
 
+impl LinkState {
+    /// Whether a capture can start: frames are arriving or about to (a fresh connection).
+    pub fn can_capture(&self) -> bool {
+        matches!(self, LinkState::Streaming | LinkState::Connecting)
+    }
+}
+
 /// Counters a source keeps; decoder counters stay zero for sources without a byte stream.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SourceStats {

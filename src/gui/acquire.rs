@@ -111,6 +111,8 @@ pub struct Acquisition {
     pub history_seconds: f64,
     /// The frames drained by the latest poll (the tracker localizes each of them).
     pub last_batch: Vec<Frame>,
+    /// The link state last reported to the operator (changes go to the log and banner).
+    pub reported_link: Option<LinkState>,
 }
 
 impl Acquisition {
@@ -131,6 +133,7 @@ impl Acquisition {
             baseline_counts: None,
             history_seconds: 10.0,
             last_batch: Vec::new(),
+            reported_link: None,
         }
     }
 

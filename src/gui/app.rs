@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use egui::{Key, KeyboardShortcut, Modifiers, RichText, Ui};
 
-use crate::acquisition::source::{FrameSource, SourceRequest};
+use crate::acquisition::source::{FrameSource, LinkState, SourceRequest};
 use crate::bundle::CalibrationBundle;
 use crate::evaluation::EvaluateOptions;
 use crate::gui::acquire::{AcquireEvent, Acquisition, CaptureRun};
@@ -103,35 +103,47 @@ impl Workbench {
                 rig.sensor_count()
             ));
         }
+        self.state
+            .messages
+            .info(format!("connected: {}", acq.choice.describe()));
+        self.state.source = Some(acq);
+        self.bind_source_to_session();
+    }
+
+    /// Ties the connected source to the open session: its baseline (for the live view), a raw
+    /// log of every frame in the session's folder (one file per connection or session, so a
+    /// replay reproduces the session), and the virtual magnet at the current step.
+    fn bind_source_to_session(&mut self) {
+        let Some(acq) = &mut self.state.source else {
+            return;
+        };
         acq.baseline_counts = self
             .state
             .session
             .as_ref()
             .and_then(|a| a.baseline_counts());
-        self.state
-            .messages
-            .info(format!("connected: {}", acq.choice.describe()));
-        // Every frame a session receives goes to a raw log of the v1 bytes, one file per
-        // connection, so a replay reproduces the session.
-        if let Some(active) = &self.state.session {
-            let dir = active.session.dir().join("raw");
-            match std::fs::create_dir_all(&dir) {
-                Ok(()) => {
-                    // Milliseconds: a reconnect within the same second must not reuse the file.
-                    let name = chrono::Local::now().format("frames-%Y%m%d-%H%M%S-%3f.v1");
-                    let path = dir.join(name.to_string());
-                    acq.request(SourceRequest::RecordRaw(Some(path.clone())));
-                    self.state
-                        .messages
-                        .info(format!("recording raw frames to {}", path.display()));
+        match &self.state.session {
+            Some(active) => {
+                let dir = active.session.dir().join("raw");
+                match std::fs::create_dir_all(&dir) {
+                    Ok(()) => {
+                        // Milliseconds: a reconnect within the same second must not reuse
+                        // the file.
+                        let name = chrono::Local::now().format("frames-%Y%m%d-%H%M%S-%3f.v1");
+                        let path = dir.join(name.to_string());
+                        acq.request(SourceRequest::RecordRaw(Some(path.clone())));
+                        self.state
+                            .messages
+                            .info(format!("recording raw frames to {}", path.display()));
+                    }
+                    Err(e) => self.state.messages.warn(format!(
+                        "cannot create {}: {e}; frames are not logged",
+                        dir.display()
+                    )),
                 }
-                Err(e) => self.state.messages.warn(format!(
-                    "cannot create {}: {e}; frames are not logged",
-                    dir.display()
-                )),
             }
+            None => acq.request(SourceRequest::RecordRaw(None)),
         }
-        self.state.source = Some(acq);
         if let Some(step) = self.state.session.as_ref().map(|a| a.current_step) {
             self.goto_step(step);
         }
@@ -194,7 +206,29 @@ impl Workbench {
         let Some(acq) = &mut self.state.source else {
             return;
         };
-        for event in acq.poll(now) {
+        let events = acq.poll(now);
+        let link = acq.link_state(now);
+        if acq.reported_link.as_ref() != Some(&link) {
+            let previous = acq.reported_link.replace(link.clone());
+            let what = acq.choice.describe();
+            let m = &mut self.state.messages;
+            match &link {
+                LinkState::Streaming
+                    if matches!(
+                        previous,
+                        Some(LinkState::Stalled | LinkState::Disconnected | LinkState::Error(_))
+                    ) =>
+                {
+                    m.info(format!("{what}: frames arriving again"))
+                }
+                LinkState::Stalled => m.warn(format!("{what}: no frames for over a second (link stalled); captures wait until frames arrive")),
+                LinkState::Disconnected => m.warn(format!("{what}: disconnected; reconnecting when the device comes back")),
+                LinkState::Error(e) => m.error(format!("{what}: {e}")),
+                LinkState::Finished => m.info(format!("{what}: the recording has ended")),
+                LinkState::Streaming | LinkState::Connecting => {}
+            }
+        }
+        for event in events {
             match event {
                 AcquireEvent::CaptureDone(run) => self.capture_done(run),
                 AcquireEvent::CaptureFailed(e) => {
@@ -656,6 +690,14 @@ impl Workbench {
         if acq.run.is_some() {
             return;
         }
+        let link = acq.link_state(Instant::now());
+        if !link.can_capture() {
+            self.state.messages.warn(format!(
+                "not capturing: the link is {} (no frames arriving)",
+                crate::gui::views::live::link_text(&link)
+            ));
+            return;
+        }
         let i = active.current_step;
         let Some(step) = active.session.protocol.steps.get(i) else {
             return;
@@ -879,15 +921,11 @@ impl Workbench {
                     if s.view == View::Start {
                         s.view = View::Protocol;
                     }
-                    // Reconnect what the session last used; a source already connected is
-                    // reattached so its raw log goes to this session's folder.
-                    let choice = s
-                        .persisted
-                        .source_for(&dir)
-                        .cloned()
-                        .or_else(|| s.source.as_ref().map(|a| a.choice.clone()));
-                    if let Some(choice) = choice {
-                        self.commands.push(Command::Connect(choice));
+                    // Reconnect what the session last used; else a source already connected
+                    // stays and now logs into this session's folder.
+                    match s.persisted.source_for(&dir).cloned() {
+                        Some(choice) => self.commands.push(Command::Connect(choice)),
+                        None => self.bind_source_to_session(),
                     }
                 }
                 Err(e) => s.messages.error(format!("cannot open the session: {e}")),
@@ -897,6 +935,8 @@ impl Workbench {
                 s.session = None;
                 s.persisted.last_session = None;
                 s.view = View::Start;
+                // Frames no longer belong to a session: stop logging them into its folder.
+                self.bind_source_to_session();
             }
             Command::ForgetRecent(dir) => {
                 s.persisted.recent_sessions.retain(|p| *p != dir);
@@ -1251,7 +1291,15 @@ impl Workbench {
 }
 
 /// Forgets everything computed from the previous session (a running fit is cancelled).
+/// Forgets everything derived from the open session (on opening, creating or closing one):
+/// fits, evaluations, health findings and exclusions (indices into this session's poses and
+/// channels), exports.
 fn clear_results(s: &mut AppState) {
+    s.health = None;
+    s.health_job = None;
+    s.health_exclusions = Default::default();
+    s.report_job = None;
+    s.exported.clear();
     s.fit = None;
     s.calibration = None;
     s.calibration_input = None;

@@ -1,6 +1,7 @@
 //! Guided capture: the step list grouped by height, the current step in large type with top
 //! and side views of the platform, and the capture controls.
 
+use crate::acquisition::source::LinkState;
 use egui::{Color32, RichText, Ui};
 use egui_plot::{MarkerShape, PlotPoints, Points};
 
@@ -363,7 +364,13 @@ fn capture_controls(
     i: usize,
     commands: &mut Commands,
 ) {
-    let connected = state.source.is_some();
+    // Capturing needs frames arriving, not just a source object: a stalled or unplugged link
+    // shows its state here instead of a stale "still".
+    let link = state
+        .source
+        .as_ref()
+        .map(|a| a.link_state(std::time::Instant::now()));
+    let connected = link.as_ref().is_some_and(LinkState::can_capture);
     let busy = state.source.as_ref().is_some_and(|a| a.run.is_some());
     ui.horizontal(|ui| {
         let label = if matches!(active.step_states.get(i), Some(StepState::Captured { .. })) {
@@ -379,6 +386,8 @@ fn capture_controls(
             .on_hover_text(format!("Average {} frames at this step and save them at once (Space)", step.frames))
             .on_disabled_hover_text(if connected {
                 "A capture is running"
+            } else if link.is_some() {
+                "No frames are arriving: see the link state below and on the Live screen"
             } else {
                 "Connect a frame source first (Start screen or Live)"
             });
@@ -449,7 +458,16 @@ fn capture_controls(
         }
         None => {
             let (color, text) = match (state.stability(), connected) {
-                (_, false) => (colors::MUTED, "No frame source connected".to_string()),
+                (_, false) => match &link {
+                    Some(l) => (
+                        crate::gui::views::live::link_color(l),
+                        format!(
+                            "Link {}: no frames to capture",
+                            crate::gui::views::live::link_text(l)
+                        ),
+                    ),
+                    None => (colors::MUTED, "No frame source connected".to_string()),
+                },
                 (Some(s), true) if s.still => (
                     colors::OK,
                     format!("Magnet still (spread {:.1}× noise)", s.spread_ratio),

@@ -1,0 +1,133 @@
+//! A link that goes away while a session is open: the operator is told (log and banner), the
+//! protocol screen shows the link state instead of a stale "still", and capturing is refused
+//! until frames arrive again.
+
+mod gui_support;
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use crossbeam_channel::{Receiver, Sender};
+use egui_kittest::kittest::Queryable;
+use gui_support::{harness, persisted_in, step_until};
+use magcal::acquisition::frame::Frame;
+use magcal::acquisition::source::{
+    FrameSource, LinkState, SourceRequest, SourceStats, SourceStatus,
+};
+use magcal::gui::command::Command;
+use magcal::gui::state::{SourceChoice, View};
+
+/// A source whose frames and link state the test drives.
+struct ScriptedSource {
+    frames: Receiver<Frame>,
+    state: Arc<Mutex<LinkState>>,
+}
+
+impl FrameSource for ScriptedSource {
+    fn frames(&self) -> &Receiver<Frame> {
+        &self.frames
+    }
+    fn status(&self) -> SourceStatus {
+        SourceStatus {
+            state: self.state.lock().unwrap().clone(),
+            stats: SourceStats::default(),
+            description: "scripted".into(),
+        }
+    }
+    fn request(&self, _: SourceRequest) {}
+    fn sensor_count(&self) -> usize {
+        32
+    }
+}
+
+fn send(tx: &Sender<Frame>, seq: u32) {
+    let _ = tx.try_send(Frame {
+        seq,
+        device_time_us: seq * 10_000,
+        counts: vec![32_768; 96],
+    });
+}
+
+#[test]
+fn a_lost_link_is_reported_and_blocks_capture() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    h.get_by_label("Create session").click();
+    h.run_steps(3);
+    assert_eq!(h.state().state.view, View::Protocol);
+
+    let (tx, rx) = crossbeam_channel::bounded(1024);
+    let state = Arc::new(Mutex::new(LinkState::Streaming));
+    h.state_mut().attach_source(
+        SourceChoice::Serial {
+            port: "/dev/scripted".into(),
+            baud: 921_600,
+        },
+        Box::new(ScriptedSource {
+            frames: rx,
+            state: Arc::clone(&state),
+        }),
+    );
+    for seq in 0..50 {
+        send(&tx, seq);
+    }
+    h.run_steps(3);
+    h.get_by_label_contains("Capture");
+    assert!(h.query_by_label_contains("no frames to capture").is_none());
+
+    // Unplugged.
+    *state.lock().unwrap() = LinkState::Disconnected;
+    h.run_steps(3);
+    let log = &h.state().state.messages.log;
+    assert!(
+        log.iter().any(|e| e.message.contains("disconnected")),
+        "{log:?}"
+    );
+    h.get_by_label_contains("Link disconnected: no frames to capture");
+    let before = h.state().state.session.as_ref().unwrap().captured_count();
+    h.state_mut().push(Command::StartCapture);
+    h.run_steps(2);
+    assert!(h.state().state.source.as_ref().unwrap().run.is_none());
+    assert!(
+        h.state()
+            .state
+            .messages
+            .log
+            .iter()
+            .any(|e| e.message.contains("not capturing")),
+    );
+
+    // Back: frames arrive again and a capture goes through.
+    *state.lock().unwrap() = LinkState::Streaming;
+    let sender = std::thread::Builder::new()
+        .name("scripted-frames".into())
+        .spawn(move || {
+            for seq in 50..2_000 {
+                send(&tx, seq);
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        })
+        .unwrap();
+    h.run_steps(3);
+    assert!(
+        h.state()
+            .state
+            .messages
+            .log
+            .iter()
+            .any(|e| e.message.contains("frames arriving again"))
+    );
+    h.state_mut().push(Command::StartCapture);
+    assert!(
+        step_until(&mut h, Duration::from_secs(20), |wb| wb
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.captured_count() == before + 1)),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    drop(h);
+    sender.join().unwrap();
+}
