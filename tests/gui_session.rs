@@ -245,6 +245,21 @@ fn capture_every_step_resume_fit_and_cancel() {
     );
     // The written files are listed.
     h.get_by_label(&bundle_path.display().to_string());
+    // Without a dialog: into the session folder, never over an earlier bundle.
+    for _ in 0..2 {
+        h.get_by_label("Save into the session folder").click();
+        h.run_steps(3);
+    }
+    let bundles: Vec<String> = std::fs::read_dir(&session_dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("bundle") && n.ends_with(".toml"))
+        .collect();
+    assert_eq!(bundles.len(), 2, "{bundles:?}");
+    for name in &bundles {
+        magcal::bundle::CalibrationBundle::load(&session_dir.join(name)).expect("a bundle");
+    }
 
     // Track with the calibration: fixes arrive for the live frames.
     h.get_by_label("Track").click();

@@ -1251,6 +1251,11 @@ impl Workbench {
 
     fn dialog_answered(&mut self, answer: DialogAnswer) {
         let Some(path) = answer.path else {
+            // Cancelled, or no dialog could open (no portal or zenity): say so either way.
+            self.state.messages.info(format!(
+                "no file chosen ({}): cancelled, or no file dialog could open",
+                answer.purpose.title().to_lowercase()
+            ));
             return;
         };
         let s = &mut self.state;
@@ -1290,7 +1295,6 @@ impl Workbench {
     }
 }
 
-/// Forgets everything computed from the previous session (a running fit is cancelled).
 /// Forgets everything derived from the open session (on opening, creating or closing one):
 /// fits, evaluations, health findings and exclusions (indices into this session's poses and
 /// channels), exports.

@@ -3,7 +3,7 @@
 use egui::{RichText, Ui};
 
 use crate::gui::command::{Command, Commands};
-use crate::gui::dialog::{DialogPurpose, DialogRequest};
+use crate::gui::dialog::{DialogAnswer, DialogPurpose, DialogRequest};
 use crate::gui::state::AppState;
 use crate::gui::widgets::{self, colors};
 
@@ -26,21 +26,41 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             ui.label(RichText::new("No calibration yet: run the fit first.").color(colors::MUTED));
         }
     }
-    if ui
-        .add_enabled(
-            state.calibration.is_some(),
-            egui::Button::new("Save bundle…").min_size(egui::vec2(140.0, 28.0)),
-        )
-        .on_hover_text("Write the calibrated array (TOML) that localization and tracking load")
-        .on_disabled_hover_text("Run the fit first")
-        .clicked()
-    {
-        commands.push(Command::OpenDialog(DialogRequest {
-            purpose: DialogPurpose::SaveBundle,
-            directory: session_dir.clone(),
-            file_name: Some("bundle.toml".into()),
-        }));
-    }
+    ui.horizontal(|ui| {
+        if ui
+            .add_enabled(
+                state.calibration.is_some(),
+                egui::Button::new("Save bundle…").min_size(egui::vec2(140.0, 28.0)),
+            )
+            .on_hover_text("Write the calibrated array (TOML) that localization and tracking load")
+            .on_disabled_hover_text("Run the fit first")
+            .clicked()
+        {
+            commands.push(Command::OpenDialog(DialogRequest {
+                purpose: DialogPurpose::SaveBundle,
+                directory: session_dir.clone(),
+                file_name: Some("bundle.toml".into()),
+            }));
+        }
+        // No dialog needed (and works where no file dialog can open, e.g. a bare X server).
+        if let Some(dir) = &session_dir
+            && ui
+                .add_enabled(
+                    state.calibration.is_some(),
+                    egui::Button::new("Save into the session folder"),
+                )
+                .on_hover_text(
+                    "Write bundle.toml into the session folder (a timestamped name if one exists)",
+                )
+                .on_disabled_hover_text("Run the fit first")
+                .clicked()
+        {
+            commands.push(Command::DialogAnswered(DialogAnswer {
+                purpose: DialogPurpose::SaveBundle,
+                path: Some(free_name(dir, "bundle", ".toml")),
+            }));
+        }
+    });
 
     ui.add_space(12.0);
     widgets::section_heading(ui, "Report");
@@ -66,6 +86,23 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 purpose: DialogPurpose::ReportDir,
                 directory: session_dir.clone(),
                 file_name: Some("report".into()),
+            }));
+        }
+        if let Some(dir) = &session_dir
+            && ui
+                .add_enabled(
+                    state.calibration.is_some() && state.report_job.is_none(),
+                    egui::Button::new("Write into the session folder"),
+                )
+                .on_hover_text(
+                    "Write the report into report/ in the session folder (a timestamped name if it exists)",
+                )
+                .on_disabled_hover_text("Run the fit first")
+                .clicked()
+        {
+            commands.push(Command::DialogAnswered(DialogAnswer {
+                purpose: DialogPurpose::ReportDir,
+                path: Some(free_name(dir, "report", "")),
             }));
         }
         if let Some(job) = &state.report_job {
@@ -97,4 +134,14 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     }
                 });
         });
+}
+
+/// `dir/{stem}{ext}`, or with a timestamp when that exists, so nothing earlier is overwritten.
+fn free_name(dir: &std::path::Path, stem: &str, ext: &str) -> std::path::PathBuf {
+    let plain = dir.join(format!("{stem}{ext}"));
+    if !plain.exists() {
+        return plain;
+    }
+    let stamp = chrono::Local::now().format("%Y%m%d-%H%M%S");
+    dir.join(format!("{stem}-{stamp}{ext}"))
 }
