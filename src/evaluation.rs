@@ -2,9 +2,11 @@
 //! nominal parameters (before) and the calibrated ones (after) and compare with the nominal
 //! poses; leave-one-height-out cross-validation; a Cramér–Rao map of the working volume.
 //!
-//! - **Which captures.** The `test` rows when the file has any (held-out poses, the honest
-//!   test), else the calibration `pose` rows (optimistic: the fit has seen them). Rows without
-//!   a nominal pose are skipped. [`Evaluation::set`] says which.
+//! - **Which captures.** Two sets ([`EvaluationSet`]): the `test` rows (held-out poses, the
+//!   honest test) and the calibration `pose` rows (optimistic: the fit has seen them).
+//!   [`evaluate_set`] evaluates one, [`evaluate_sets`] every set the file has, and [`evaluate`]
+//!   the headline set: held out when the file has `test` rows, else the calibration poses.
+//!   Rows without a nominal pose are skipped. [`Evaluation::set`] says which.
 //! - **Offsets.** [`OffsetPolicy::FileBaselineWhenPresent`] (the `locate` semantics) subtracts
 //!   the file's baseline (mean of its baseline rows) when there is one, else the model's own
 //!   offsets; [`OffsetPolicy::ModelOffsets`] always uses the model's.
@@ -38,6 +40,8 @@ pub enum EvaluationError {
     },
     #[error("no test or pose capture with a nominal magnet pose to evaluate on")]
     NoPoses,
+    #[error("no {0} with a nominal magnet pose to evaluate on")]
+    EmptySet(EvaluationSet),
     #[error("the file's baseline has {got} values, expected {expected}")]
     BaselineLength { expected: usize, got: usize },
     #[error("{which} model: {source}")]
@@ -56,22 +60,42 @@ pub enum EvaluationError {
 }
 
 /// Which captures were evaluated.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum EvaluationSet {
+    /// The calibration `pose` rows: optimistic, the fit has seen them.
+    CalibrationPoses,
     /// The `test` rows: poses the calibration has not seen.
     HeldOut,
-    /// The calibration `pose` rows (no `test` rows in the file): optimistic.
-    CalibrationPoses,
 }
 
 impl EvaluationSet {
+    pub const ALL: [EvaluationSet; 2] = [EvaluationSet::CalibrationPoses, EvaluationSet::HeldOut];
+
+    /// The capture kind the set is made of.
+    pub fn kind(self) -> StepKind {
+        match self {
+            EvaluationSet::CalibrationPoses => StepKind::Pose,
+            EvaluationSet::HeldOut => StepKind::Test,
+        }
+    }
+
+    /// The set with its caveat, as the table's heading says it.
     pub fn describe(self) -> &'static str {
         match self {
             EvaluationSet::HeldOut => "held-out test poses",
             EvaluationSet::CalibrationPoses => {
-                "calibration poses (no test rows; optimistic, the fit has seen them)"
+                "calibration poses (optimistic, the fit has seen them)"
             }
         }
+    }
+}
+
+impl std::fmt::Display for EvaluationSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            EvaluationSet::CalibrationPoses => "calibration pose",
+            EvaluationSet::HeldOut => "held-out test capture",
+        })
     }
 }
 
@@ -144,20 +168,27 @@ pub fn signal_counts(raw_counts: &[f64], offsets: &[f64]) -> Result<Vec<f64>, Lo
     Ok(raw_counts.iter().zip(offsets).map(|(r, o)| r - o).collect())
 }
 
-/// The captures to evaluate on: indices into `captures.captures`.
+/// The captures of `set` that carry a nominal pose: indices into `captures.captures`, in file
+/// order.
+pub fn set_captures(captures: &CaptureSet, set: EvaluationSet) -> Vec<usize> {
+    captures
+        .captures
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.kind == set.kind() && c.pose.is_some())
+        .map(|(i, _)| i)
+        .collect()
+}
+
+/// The headline set and its captures: the `test` rows when the file has any, else the
+/// calibration `pose` rows.
 pub fn select_captures(captures: &CaptureSet) -> (EvaluationSet, Vec<usize>) {
-    let with_pose = |kind: StepKind| -> Vec<usize> {
-        captures
-            .captures
-            .iter()
-            .enumerate()
-            .filter(|(_, c)| c.kind == kind && c.pose.is_some())
-            .map(|(i, _)| i)
-            .collect()
-    };
-    let test = with_pose(StepKind::Test);
+    let test = set_captures(captures, EvaluationSet::HeldOut);
     if test.is_empty() {
-        (EvaluationSet::CalibrationPoses, with_pose(StepKind::Pose))
+        (
+            EvaluationSet::CalibrationPoses,
+            set_captures(captures, EvaluationSet::CalibrationPoses),
+        )
     } else {
         (EvaluationSet::HeldOut, test)
     }
@@ -281,6 +312,35 @@ pub fn evaluate_model(
     indices: &[usize],
     options: &EvaluateOptions,
 ) -> Result<ModelEvaluation, EvaluationError> {
+    let never = || false;
+    let (evaluation, _) = build_model_evaluation(which, model, captures, indices, options, &never)?;
+    Ok(evaluation)
+}
+
+/// [`evaluate_model`] that checks `stop` before every capture and gives up (`None`) when it
+/// returns true, so a background job can be cancelled.
+pub fn evaluate_model_until(
+    which: &str,
+    model: &ArrayModel,
+    captures: &CaptureSet,
+    indices: &[usize],
+    options: &EvaluateOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<Option<ModelEvaluation>, EvaluationError> {
+    let (evaluation, complete) =
+        build_model_evaluation(which, model, captures, indices, options, stop)?;
+    Ok(complete.then_some(evaluation))
+}
+
+/// The evaluation and whether every capture was located (false when `stop` cut it short).
+fn build_model_evaluation(
+    which: &str,
+    model: &ArrayModel,
+    captures: &CaptureSet,
+    indices: &[usize],
+    options: &EvaluateOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<(ModelEvaluation, bool), EvaluationError> {
     check_sensor_count(which, model, captures)?;
     let locator =
         Locator::new(model, &options.locate).map_err(|source| EvaluationError::Locate {
@@ -290,7 +350,12 @@ pub fn evaluate_model(
     let (offsets, source) = offsets_for(model, captures, options.offsets)?;
     let mut points = Vec::with_capacity(indices.len());
     let mut failures = Vec::new();
+    let mut complete = true;
     for &index in indices {
+        if stop() {
+            complete = false;
+            break;
+        }
         let Some(capture) = captures.captures.get(index) else {
             continue;
         };
@@ -306,12 +371,15 @@ pub fn evaluate_model(
         }
     }
     let summary = ErrorSummary::of(&points);
-    Ok(ModelEvaluation {
-        offsets: source,
-        points,
-        failures,
-        summary,
-    })
+    Ok((
+        ModelEvaluation {
+            offsets: source,
+            points,
+            failures,
+            summary,
+        },
+        complete,
+    ))
 }
 
 fn locate_capture(
@@ -322,7 +390,8 @@ fn locate_capture(
     locator.locate(&signal_counts(&capture.mean_counts, offsets)?, None)
 }
 
-/// The paper's evaluation: every selected capture located with `before` and with `after`.
+/// The paper's evaluation on the headline set ([`select_captures`]): every capture located
+/// with `before` and with `after`.
 pub fn evaluate(
     before: &ArrayModel,
     after: &ArrayModel,
@@ -335,11 +404,138 @@ pub fn evaluate(
     if indices.is_empty() {
         return Err(EvaluationError::NoPoses);
     }
-    Ok(Evaluation {
-        set,
-        before: evaluate_model("before", before, captures, &indices, options)?,
-        after: evaluate_model("after", after, captures, &indices, options)?,
-    })
+    let never = || false;
+    let evaluation = evaluate_indices(before, after, captures, set, &indices, options, &never)?;
+    evaluation.ok_or(EvaluationError::NoPoses)
+}
+
+/// The paper's evaluation on one chosen set; [`EvaluationError::EmptySet`] when the file has
+/// no capture of that set with a nominal pose.
+pub fn evaluate_set(
+    before: &ArrayModel,
+    after: &ArrayModel,
+    captures: &CaptureSet,
+    set: EvaluationSet,
+    options: &EvaluateOptions,
+) -> Result<Evaluation, EvaluationError> {
+    let never = || false;
+    evaluate_set_until(before, after, captures, set, options, &never)?
+        .ok_or(EvaluationError::EmptySet(set))
+}
+
+/// [`evaluate_set`] that checks `stop` before every capture and gives up (`Ok(None)`) when it
+/// returns true.
+pub fn evaluate_set_until(
+    before: &ArrayModel,
+    after: &ArrayModel,
+    captures: &CaptureSet,
+    set: EvaluationSet,
+    options: &EvaluateOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<Option<Evaluation>, EvaluationError> {
+    check_sensor_count("before", before, captures)?;
+    check_sensor_count("after", after, captures)?;
+    let indices = set_captures(captures, set);
+    if indices.is_empty() {
+        return Err(EvaluationError::EmptySet(set));
+    }
+    evaluate_indices(before, after, captures, set, &indices, options, stop)
+}
+
+fn evaluate_indices(
+    before: &ArrayModel,
+    after: &ArrayModel,
+    captures: &CaptureSet,
+    set: EvaluationSet,
+    indices: &[usize],
+    options: &EvaluateOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<Option<Evaluation>, EvaluationError> {
+    let Some(before) = evaluate_model_until("before", before, captures, indices, options, stop)?
+    else {
+        return Ok(None);
+    };
+    let Some(after) = evaluate_model_until("after", after, captures, indices, options, stop)?
+    else {
+        return Ok(None);
+    };
+    Ok(Some(Evaluation { set, before, after }))
+}
+
+/// Every set a file has, evaluated separately: the calibration poses (optimistic) and the
+/// held-out test captures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evaluations {
+    /// The calibration `pose` rows, when the file has any with a nominal pose.
+    pub calibration_poses: Option<Evaluation>,
+    /// The `test` rows, when the file has any with a nominal pose.
+    pub held_out: Option<Evaluation>,
+}
+
+impl Evaluations {
+    pub fn get(&self, set: EvaluationSet) -> Option<&Evaluation> {
+        match set {
+            EvaluationSet::CalibrationPoses => self.calibration_poses.as_ref(),
+            EvaluationSet::HeldOut => self.held_out.as_ref(),
+        }
+    }
+
+    /// The honest figure: the held-out evaluation when there is one, else the calibration
+    /// poses' (what [`evaluate`] returns).
+    pub fn headline(&self) -> Option<&Evaluation> {
+        self.held_out.as_ref().or(self.calibration_poses.as_ref())
+    }
+
+    /// The evaluated sets, calibration poses first.
+    pub fn iter(&self) -> impl Iterator<Item = &Evaluation> {
+        self.calibration_poses.iter().chain(self.held_out.iter())
+    }
+}
+
+/// [`evaluate_set`] on every set the file has; [`EvaluationError::NoPoses`] when it has none.
+/// `stop` is checked before every capture; `Ok(None)` when it cut the work short.
+pub fn evaluate_sets_until(
+    before: &ArrayModel,
+    after: &ArrayModel,
+    captures: &CaptureSet,
+    options: &EvaluateOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<Option<Evaluations>, EvaluationError> {
+    check_sensor_count("before", before, captures)?;
+    check_sensor_count("after", after, captures)?;
+    let mut out = Evaluations {
+        calibration_poses: None,
+        held_out: None,
+    };
+    for set in EvaluationSet::ALL {
+        let indices = set_captures(captures, set);
+        if indices.is_empty() {
+            continue;
+        }
+        let Some(e) = evaluate_indices(before, after, captures, set, &indices, options, stop)?
+        else {
+            return Ok(None);
+        };
+        match set {
+            EvaluationSet::CalibrationPoses => out.calibration_poses = Some(e),
+            EvaluationSet::HeldOut => out.held_out = Some(e),
+        }
+    }
+    if out.headline().is_none() {
+        return Err(EvaluationError::NoPoses);
+    }
+    Ok(Some(out))
+}
+
+/// [`evaluate_sets_until`] without a stop.
+pub fn evaluate_sets(
+    before: &ArrayModel,
+    after: &ArrayModel,
+    captures: &CaptureSet,
+    options: &EvaluateOptions,
+) -> Result<Evaluations, EvaluationError> {
+    let never = || false;
+    evaluate_sets_until(before, after, captures, options, &never)?.ok_or(EvaluationError::NoPoses)
 }
 
 fn table_rows(out: &mut String, label: &str, e: &ModelEvaluation) {
@@ -782,6 +978,97 @@ mod tests {
     use crate::calibration::Method;
     use crate::protocol::Protocol;
     use crate::simulator::{SimConfig, simulate_session};
+
+    /// A short file: the baselines, every 12th pose row and 4 test rows.
+    fn short_session(test_poses: usize) -> (CaptureSet, ArrayModel, ArrayModel) {
+        let rig = Rig::default_rig();
+        let config = SimConfig {
+            seed: 8,
+            frames_per_step: Some(10),
+            test_poses,
+            ..SimConfig::default()
+        };
+        let s = simulate_session(&rig, &Protocol::default_protocol(), &config);
+        let mut captures = s.captures.clone();
+        let mut pose = 0;
+        captures.captures.retain(|c| match c.kind {
+            StepKind::Pose => {
+                pose += 1;
+                pose % 12 == 1
+            }
+            _ => true,
+        });
+        (captures, ArrayModel::nominal(&rig), s.truth.array_model())
+    }
+
+    #[test]
+    fn each_set_is_evaluated_on_its_own_rows() {
+        let (captures, before, after) = short_session(4);
+        let options = EvaluateOptions::default();
+        let kind_of = |i: usize| captures.captures[i].kind;
+        let poses = set_captures(&captures, EvaluationSet::CalibrationPoses);
+        let tests = set_captures(&captures, EvaluationSet::HeldOut);
+        assert_eq!((poses.len(), tests.len()), (9, 4));
+        assert!(poses.iter().all(|&i| kind_of(i) == StepKind::Pose));
+        assert!(tests.iter().all(|&i| kind_of(i) == StepKind::Test));
+
+        let all = evaluate_sets(&before, &after, &captures, &options).unwrap();
+        for set in EvaluationSet::ALL {
+            let one = evaluate_set(&before, &after, &captures, set, &options).unwrap();
+            assert_eq!(one.set, set);
+            assert_eq!(all.get(set), Some(&one));
+            let located: Vec<usize> = one.after.points.iter().map(|p| p.capture_index).collect();
+            assert_eq!(located, set_captures(&captures, set), "{set:?}");
+        }
+        // The headline is the held-out set, as `evaluate` (and `magcal evaluate`) reports it.
+        let headline = evaluate(&before, &after, &captures, &options).unwrap();
+        assert_eq!(headline.set, EvaluationSet::HeldOut);
+        assert_eq!(all.headline(), Some(&headline));
+        let order: Vec<EvaluationSet> = all.iter().map(|e| e.set).collect();
+        assert_eq!(order, EvaluationSet::ALL.to_vec());
+
+        // Without test rows only the calibration poses are there, and asking for the held-out
+        // set says so.
+        let (no_tests, before, after) = short_session(0);
+        let all = evaluate_sets(&before, &after, &no_tests, &options).unwrap();
+        assert!(all.held_out.is_none());
+        assert_eq!(
+            all.headline().map(|e| e.set),
+            Some(EvaluationSet::CalibrationPoses)
+        );
+        let err =
+            evaluate_set(&before, &after, &no_tests, EvaluationSet::HeldOut, &options).unwrap_err();
+        assert!(matches!(
+            err,
+            EvaluationError::EmptySet(EvaluationSet::HeldOut)
+        ));
+        assert_eq!(
+            err.to_string(),
+            "no held-out test capture with a nominal magnet pose to evaluate on"
+        );
+    }
+
+    #[test]
+    fn a_stop_ends_the_evaluation_between_captures() {
+        let (captures, before, after) = short_session(4);
+        let options = EvaluateOptions::default();
+        let checks = std::cell::Cell::new(0usize);
+        // Stop after three captures have been located.
+        let stop = || {
+            checks.set(checks.get() + 1);
+            checks.get() > 3
+        };
+        assert_eq!(
+            evaluate_sets_until(&before, &after, &captures, &options, &stop).unwrap(),
+            None
+        );
+        assert_eq!(checks.get(), 4);
+        let never = || false;
+        assert_eq!(
+            evaluate_sets_until(&before, &after, &captures, &options, &never).unwrap(),
+            Some(evaluate_sets(&before, &after, &captures, &options).unwrap())
+        );
+    }
 
     #[test]
     fn cross_validation_on_an_input_keeps_its_exclusions_and_reports_folds() {

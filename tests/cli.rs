@@ -227,6 +227,14 @@ fn evaluate_prints_the_held_out_table_cross_validation_and_bound() {
     assert!(ok, "{err}");
     assert!(out.contains("3 held-out test poses"), "{out}");
     assert!(out.contains("position after"), "{out}");
+    // The held-out table comes first; the calibration poses' follows, labelled optimistic.
+    let held_out = out.find("Evaluation on 3 held-out test poses");
+    let poses = out.find("Evaluation on 99 calibration poses (optimistic, the fit has seen them)");
+    assert!(
+        matches!((held_out, poses), (Some(h), Some(p)) if h < p),
+        "{out}"
+    );
+    assert_eq!(out.matches("position after").count(), 2, "{out}");
     assert!(out.contains("cross-validation"), "{out}");
     assert!(out.contains("Cramér–Rao"), "{out}");
 }

@@ -17,7 +17,8 @@ pub struct Args {
     /// The calibration bundle to evaluate.
     #[arg(long)]
     pub bundle: PathBuf,
-    /// A session folder or a captures CSV; `test` rows are used when present.
+    /// A session folder or a captures CSV: its `test` rows (held out) and its calibration
+    /// `pose` rows are evaluated separately.
     pub input: PathBuf,
     /// Rig file for a CSV input (default: the built-in wearable-32; a session uses its own).
     #[arg(long)]
@@ -40,7 +41,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let before = ArrayModel::nominal(&input.rig);
     let after = bundle.to_array_model();
     let options = EvaluateOptions::default();
-    let evaluation = evaluation::evaluate(&before, &after, &input.captures, &options)
+    let evaluations = evaluation::evaluate_sets(&before, &after, &input.captures, &options)
         .with_context(|| format!("evaluating {}", input.description))?;
     println!("{}", input.description);
     println!(
@@ -48,7 +49,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.bundle.display(),
         bundle.method
     );
-    print!("{}", evaluation::format_table(&evaluation));
+    // The honest table first: the held-out poses when there are any; the calibration poses'
+    // table follows, labelled optimistic.
+    let mut tables: Vec<_> = evaluations.iter().collect();
+    tables.reverse();
+    for (i, e) in tables.into_iter().enumerate() {
+        if i > 0 {
+            println!();
+        }
+        print!("{}", evaluation::format_table(e));
+    }
 
     if !args.no_cross_validation {
         // Refit with the bundle's own method so the folds measure what the bundle did.
