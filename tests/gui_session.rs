@@ -156,7 +156,9 @@ fn capture_every_step_resume_fit_and_cancel() {
     h.run_steps(3);
     h.get_by_label("position after, mm");
     h.get_by_label("direction before, °");
-    let e = h.state().state.evaluation.as_ref().unwrap();
+    let all = h.state().state.evaluation.as_ref().unwrap();
+    let e = all.calibration_poses.as_ref().unwrap();
+    assert!(all.held_out.is_none(), "the session has no test captures");
     let (before, after) = (e.before.summary, e.after.summary);
     eprintln!("{}", magcal::evaluation::format_table(e));
     assert_eq!(

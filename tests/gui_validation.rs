@@ -129,7 +129,9 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
         expected_cells("", &direct.summary)
     );
     // Next to them, the after-calibration figures on the poses the fit has seen.
-    let after = &h.state().state.evaluation.as_ref().unwrap().after.summary;
+    let all = h.state().state.evaluation.as_ref().unwrap();
+    assert!(all.held_out.is_none());
+    let after = &all.calibration_poses.as_ref().unwrap().after.summary;
     assert_eq!(
         row_after(&texts, "after calibration (calibration poses)", 9),
         expected_cells("99", after)
@@ -270,8 +272,66 @@ fn session_with_test_captures(dir: &Path) -> PathBuf {
     session_dir
 }
 
+/// The paper's table as the before/after tab shows it: row label → x, y, z, 3-D mean, max.
+fn expected_table(e: &evaluation::Evaluation) -> Vec<(String, Vec<String>)> {
+    let held_out = if e.set == evaluation::EvaluationSet::HeldOut {
+        " (held out)"
+    } else {
+        ""
+    };
+    let cells = |v: nalgebra::Vector3<f64>, mean: f64, max: f64| {
+        [v.x, v.y, v.z, mean, max]
+            .iter()
+            .map(|x| format!("{x:.2}"))
+            .collect::<Vec<_>>()
+    };
+    let (b, a) = (&e.before.summary, &e.after.summary);
+    vec![
+        (
+            "position before, mm".into(),
+            cells(
+                b.mean_abs_position_mm,
+                b.mean_position_3d_mm,
+                b.max_position_3d_mm,
+            ),
+        ),
+        (
+            format!("position after, mm{held_out}"),
+            cells(
+                a.mean_abs_position_mm,
+                a.mean_position_3d_mm,
+                a.max_position_3d_mm,
+            ),
+        ),
+        (
+            "direction before, °".into(),
+            cells(
+                b.mean_abs_direction_deg,
+                b.mean_direction_deg,
+                b.max_direction_deg,
+            ),
+        ),
+        (
+            format!("direction after, °{held_out}"),
+            cells(
+                a.mean_abs_direction_deg,
+                a.mean_direction_deg,
+                a.max_direction_deg,
+            ),
+        ),
+    ]
+}
+
+fn assert_table_shows(h: &Harness<'_, Workbench>, e: &evaluation::Evaluation) {
+    let texts = label_texts(h);
+    for (label, cells) in expected_table(e) {
+        assert_eq!(row_after(&texts, &label, 5), cells, "{:?}: {label}", e.set);
+    }
+}
+
 #[test]
 fn held_out_test_captures_are_labelled_as_held_out() {
+    use evaluation::EvaluationSet::{CalibrationPoses, HeldOut};
     let dir = tempfile::tempdir().unwrap();
     let session_dir = session_with_test_captures(dir.path());
     let mut persisted = Persisted::default();
@@ -282,20 +342,78 @@ fn held_out_test_captures_are_labelled_as_held_out() {
     fitted_demo(&mut h).unwrap();
     h.get_by_label("Error maps").click();
     h.run_steps(3);
-    let e = h.state().state.evaluation.clone().unwrap();
-    assert_eq!(e.set, evaluation::EvaluationSet::HeldOut);
-    assert_eq!(e.after.summary.points, 12);
+
+    // Both sets were evaluated, each on its own rows, as the core evaluates them.
+    let wb = h.state();
+    let all = wb.state.evaluation.clone().unwrap();
+    let active = wb.state.session.as_ref().unwrap();
+    let captures = active.session.effective_captures();
+    let before = magcal::model::ArrayModel::nominal(&active.session.rig);
+    let after = wb.state.calibration.as_ref().unwrap().array_model();
+    let heights = active.session.protocol.heights_m.clone();
+    let options = EvaluateOptions::default();
+    let held_out = evaluation::evaluate_set(&before, &after, &captures, HeldOut, &options).unwrap();
+    let poses =
+        evaluation::evaluate_set(&before, &after, &captures, CalibrationPoses, &options).unwrap();
+    assert_eq!(all.held_out.as_ref(), Some(&held_out));
+    assert_eq!(all.calibration_poses.as_ref(), Some(&poses));
+    assert_eq!(held_out.after.summary.points, 12);
+    assert_eq!(poses.after.summary.points, 99);
+
+    // Shown first: the held-out captures, one group (they sit at random heights), their table.
     h.get_by_label("Evaluated on: Held-out test captures");
-    // The test poses sit at random heights: one group, titled as held out.
     h.get_by_label("held-out test poses");
+    let first_height = format!("y = {:.0} mm", heights[0] * 1e3);
+    assert!(h.query_by_label(&first_height).is_none());
+    assert_table_shows(&h, &held_out);
+
+    // The selector switches to the calibration poses: one group per protocol height, their
+    // own table, labelled optimistic.
+    h.get_by_label("Calibration poses").click();
+    h.run_steps(3);
+    h.get_by_label("Evaluated on: Calibration poses");
+    assert!(h.query_by_label("held-out test poses").is_none());
+    let groups = magcal::gui::views::error_maps::point_groups(&poses, &heights);
+    assert_eq!(groups.len(), heights.len());
+    for (g, height_m) in groups.iter().zip(&heights) {
+        assert_eq!(g.title, format!("y = {:.0} mm", height_m * 1e3));
+        assert_eq!(g.capture_indices.len(), 33);
+        h.get_by_label(&g.title).click();
+        h.run_steps(2);
+        assert!(
+            h.query_by_label_contains(&format!("Top view, {} after", g.title))
+                .is_some(),
+            "{}",
+            g.title
+        );
+    }
+    assert_table_shows(&h, &poses);
+
+    // And back.
+    h.get_by_label("Held-out test captures").click();
+    h.run_steps(3);
+    h.get_by_label("Evaluated on: Held-out test captures");
+    assert_table_shows(&h, &held_out);
+
+    // The cross-validation table sets the kept calibration on each set next to the folds.
+    h.get_by_label("Cross-validation").click();
+    h.run_steps(2);
+    h.get_by_label("Run cross-validation").click();
+    assert!(
+        step_until(&mut h, Duration::from_secs(300), |wb| {
+            wb.state.cross_validation.is_some() || !no_error(wb)
+        }),
+        "cross-validation did not finish"
+    );
+    assert!(no_error(h.state()), "{:?}", h.state().state.messages.log);
+    h.run_steps(2);
     let texts = label_texts(&h);
-    let a = e.after.summary.mean_abs_position_mm;
     assert_eq!(
-        row_after(&texts, "position after, mm (held out)", 3),
-        vec![
-            format!("{:.2}", a.x),
-            format!("{:.2}", a.y),
-            format!("{:.2}", a.z)
-        ]
+        row_after(&texts, "after calibration (calibration poses)", 9),
+        expected_cells("99", &poses.after.summary)
+    );
+    assert_eq!(
+        row_after(&texts, "after calibration (held-out test captures)", 9),
+        expected_cells("99", &held_out.after.summary)
     );
 }

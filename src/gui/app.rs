@@ -394,11 +394,19 @@ impl Workbench {
         let after = result.array_model();
         let captures = active.session.effective_captures();
         let repaint_ctx = ctx.clone();
-        let work = move || {
-            crate::evaluation::evaluate(&before, &after, &captures, &EvaluateOptions::default())
-                .map_err(|e| e.to_string())
+        // Dropping the job (a new fit, another session) stops it at the next capture.
+        let work = move |cancel: &std::sync::atomic::AtomicBool| {
+            let stop = || cancel.load(std::sync::atomic::Ordering::Relaxed);
+            crate::evaluation::evaluate_sets_until(
+                &before,
+                &after,
+                &captures,
+                &EvaluateOptions::default(),
+                &stop,
+            )
+            .map_err(|e| e.to_string())
         };
-        match Job::spawn("evaluation", work, move || repaint_ctx.request_repaint()) {
+        match Job::spawn_cancellable("evaluation", work, move || repaint_ctx.request_repaint()) {
             Ok(job) => s.evaluation_job = Some(job),
             Err(e) => s.messages.error(e),
         }
@@ -489,14 +497,22 @@ impl Workbench {
         let seconds = job.started.elapsed().as_secs_f64();
         s.evaluation_job = None;
         match outcome.and_then(|r| r) {
-            Ok(e) => {
-                let (b, a) = (&e.before.summary, &e.after.summary);
-                s.messages.info(format!(
-                    "evaluated {} points in {seconds:.1} s: mean 3-D error {:.2} mm before, {:.2} mm after",
-                    a.points, b.mean_position_3d_mm, a.mean_position_3d_mm
-                ));
+            Ok(Some(e)) => {
+                let sets: Vec<String> = e
+                    .iter()
+                    .map(|e| {
+                        let (b, a) = (&e.before.summary, &e.after.summary);
+                        format!(
+                            "{} {}s: mean 3-D error {:.2} mm before, {:.2} mm after",
+                            a.points, e.set, b.mean_position_3d_mm, a.mean_position_3d_mm
+                        )
+                    })
+                    .collect();
+                s.messages
+                    .info(format!("evaluated in {seconds:.1} s: {}", sets.join("; ")));
                 s.evaluation = Some(e);
             }
+            Ok(None) => s.messages.info("evaluation cancelled"),
             Err(e) => s.messages.error(format!("evaluation failed: {e}")),
         }
     }

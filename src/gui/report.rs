@@ -1,5 +1,7 @@
 //! The report: the paper's summary table, per-point errors, per-sensor results and the
-//! convergence history as CSV/text, and the error maps and convergence plots as PNG.
+//! convergence history as CSV/text, and the error maps and convergence plots as PNG. Each
+//! evaluation set (calibration poses, held-out test captures) gets its own table, its own rows
+//! in the CSVs (column `set`) and its own error-map figures (`error_map_<set>_<group>_…`).
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -7,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context as _;
 
 use crate::calibration::CalibrationResult;
-use crate::evaluation::{Evaluation, ModelEvaluation};
+use crate::evaluation::{EvaluationSet, Evaluations, ModelEvaluation};
 use crate::gui::geometry::MM_PER_M;
 use crate::gui::offscreen;
 use crate::gui::views::{error_maps, fit};
@@ -20,7 +22,8 @@ pub struct ReportInput {
     pub rig: Rig,
     pub heights_m: Vec<f64>,
     pub calibration: CalibrationResult,
-    pub evaluation: Option<Evaluation>,
+    /// The calibration poses' evaluation and, when the session has test captures, theirs.
+    pub evaluation: Option<Evaluations>,
     /// Leave-one-height-out cross-validation, when it was run.
     pub cross_validation: Option<crate::evaluation::CrossValidation>,
     /// The Cramér–Rao map of the calibrated array, when it was computed.
@@ -45,9 +48,9 @@ pub fn write_report(
         Ok(())
     };
     write("summary.txt", summary_text(input))?;
-    if let Some(e) = &input.evaluation {
-        write("summary.csv", summary_csv(e))?;
-        write("points.csv", points_csv(e))?;
+    if let Some(all) = &input.evaluation {
+        write("summary.csv", summary_csv(all))?;
+        write("points.csv", points_csv(all))?;
     }
     write("sensors.csv", sensors_csv(input))?;
     write("convergence.csv", convergence_csv(&input.calibration))?;
@@ -63,23 +66,36 @@ pub fn write_report(
     Ok((written, figure_error))
 }
 
+/// How a set is named in file names and CSV cells.
+pub fn set_key(set: EvaluationSet) -> &'static str {
+    match set {
+        EvaluationSet::CalibrationPoses => "calibration_poses",
+        EvaluationSet::HeldOut => "held_out",
+    }
+}
+
 fn write_figures(dir: &Path, input: &ReportInput) -> anyhow::Result<Vec<PathBuf>> {
     let mut paths = Vec::new();
-    let groups = input
+    // Computed before the canvas, which keeps the drawing closures (and what they borrow).
+    let sets: Vec<_> = input
         .evaluation
-        .as_ref()
-        .map(|e| error_maps::point_groups(e, &input.heights_m))
-        .unwrap_or_default();
+        .iter()
+        .flat_map(|all| all.iter())
+        .map(|e| (e, error_maps::point_groups(e, &input.heights_m)))
+        .collect();
     let mut canvas = offscreen::Canvas::new()?;
-    if let Some(e) = &input.evaluation {
+    for (e, groups) in &sets {
+        let e = *e;
         for (i, group) in groups.iter().enumerate() {
             for after in [false, true] {
                 let path = dir.join(format!(
-                    "error_map_{}_{}.png",
+                    "error_map_{}_{}_{}.png",
+                    set_key(e.set),
                     i + 1,
                     if after { "after" } else { "before" }
                 ));
                 canvas.draw_png(&path, FIGURE_SIZE, move |ui| {
+                    ui.heading(error_maps::set_heading(e.set).0);
                     error_maps::draw_group(
                         ui,
                         &input.rig,
@@ -87,7 +103,7 @@ fn write_figures(dir: &Path, input: &ReportInput) -> anyhow::Result<Vec<PathBuf>
                         group,
                         after,
                         5.0,
-                        FIGURE_SIZE[1] - 60.0,
+                        FIGURE_SIZE[1] - 90.0,
                     );
                 })?;
                 paths.push(path);
@@ -127,7 +143,17 @@ pub fn summary_text(input: &ReportInput) -> String {
         c.residual_count
     );
     match &input.evaluation {
-        Some(e) => out.push_str(&crate::evaluation::format_table(e)),
+        Some(all) => {
+            // The honest table first (held out), then the calibration poses' (optimistic).
+            let mut tables: Vec<_> = all.iter().collect();
+            tables.reverse();
+            for (i, e) in tables.into_iter().enumerate() {
+                if i > 0 {
+                    out.push('\n');
+                }
+                out.push_str(&crate::evaluation::format_table(e));
+            }
+        }
         None => out.push_str("No evaluation.\n"),
     }
     if let Some(cv) = &input.cross_validation {
@@ -148,36 +174,39 @@ pub fn summary_text(input: &ReportInput) -> String {
     out
 }
 
-fn summary_csv(e: &Evaluation) -> String {
-    let mut out = String::from("quantity,model,x,y,z,mean_3d,max_3d\n");
-    for (label, m) in [("before", &e.before), ("after", &e.after)] {
-        let s = &m.summary;
-        let p = s.mean_abs_position_mm;
-        let d = s.mean_abs_direction_deg;
-        let _ = writeln!(
-            out,
-            "position_mm,{label},{:.4},{:.4},{:.4},{:.4},{:.4}",
-            p.x, p.y, p.z, s.mean_position_3d_mm, s.max_position_3d_mm
-        );
-        let _ = writeln!(
-            out,
-            "direction_deg,{label},{:.4},{:.4},{:.4},{:.4},{:.4}",
-            d.x, d.y, d.z, s.mean_direction_deg, s.max_direction_deg
-        );
+fn summary_csv(all: &Evaluations) -> String {
+    let mut out = String::from("set,quantity,model,x,y,z,mean_3d,max_3d\n");
+    for e in all.iter() {
+        let set = set_key(e.set);
+        for (label, m) in [("before", &e.before), ("after", &e.after)] {
+            let s = &m.summary;
+            let p = s.mean_abs_position_mm;
+            let d = s.mean_abs_direction_deg;
+            let _ = writeln!(
+                out,
+                "{set},position_mm,{label},{:.4},{:.4},{:.4},{:.4},{:.4}",
+                p.x, p.y, p.z, s.mean_position_3d_mm, s.max_position_3d_mm
+            );
+            let _ = writeln!(
+                out,
+                "{set},direction_deg,{label},{:.4},{:.4},{:.4},{:.4},{:.4}",
+                d.x, d.y, d.z, s.mean_direction_deg, s.max_direction_deg
+            );
+        }
     }
     out
 }
 
-fn points_csv(e: &Evaluation) -> String {
+fn points_csv(all: &Evaluations) -> String {
     let mut out = String::from(
-        "capture,x_m,y_m,z_m,hx,hy,hz,model,ex_mm,ey_mm,ez_mm,e3d_mm,direction_deg,residual_rms_counts,converged\n",
+        "set,capture,x_m,y_m,z_m,hx,hy,hz,model,ex_mm,ey_mm,ez_mm,e3d_mm,direction_deg,residual_rms_counts,converged\n",
     );
-    let mut rows = |label: &str, m: &ModelEvaluation| {
+    let mut rows = |set: &str, label: &str, m: &ModelEvaluation| {
         for p in &m.points {
             let n = &p.nominal;
             let _ = writeln!(
                 out,
-                "{},{},{},{},{},{},{},{label},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{}",
+                "{set},{},{},{},{},{},{},{},{label},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{}",
                 p.capture_index + 1,
                 n.position_m.x,
                 n.position_m.y,
@@ -195,8 +224,10 @@ fn points_csv(e: &Evaluation) -> String {
             );
         }
     };
-    rows("before", &e.before);
-    rows("after", &e.after);
+    for e in all.iter() {
+        rows(set_key(e.set), "before", &e.before);
+        rows(set_key(e.set), "after", &e.after);
+    }
     out
 }
 

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::acquisition::capture::Stability;
 use crate::calibration::{CalibrationInput, CalibrationResult, FitOptions, Method};
 use crate::captures::CaptureSet;
-use crate::evaluation::Evaluation;
+use crate::evaluation::Evaluations;
 use crate::gui::acquire::Acquisition;
 use crate::gui::fit_job::FitJob;
 use crate::gui::jobs::Job;
@@ -520,9 +520,11 @@ pub struct AppState {
     pub fit_summary: Option<String>,
     /// The input of the latest finished calibration (the bundle records it).
     pub calibration_input: Option<CalibrationInput>,
-    /// Localization before/after of the latest calibration.
-    pub evaluation: Option<Evaluation>,
-    pub evaluation_job: Option<Job<Result<Evaluation, String>>>,
+    /// Localization before/after of the latest calibration: on the calibration poses and, when
+    /// the session has `test` captures, on those (held out) separately.
+    pub evaluation: Option<Evaluations>,
+    /// `Ok(None)`: the job was cancelled.
+    pub evaluation_job: Option<Job<Result<Option<Evaluations>, String>>>,
     /// Live localization, when running.
     pub tracker: Option<Tracker>,
     /// The report being written: files written and, if figures failed, why.

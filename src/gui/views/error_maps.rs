@@ -1,12 +1,16 @@
 //! Error maps: localization error before and after calibration at each evaluated point, per
 //! height — a top view coloured by error with the error vectors, bars per point, and the
-//! paper's summary table. Two more tabs validate the calibration: leave-one-height-out
+//! paper's summary table. A session with `test` captures has two evaluations, picked with the
+//! "Evaluation set" selector: the calibration poses (per height; optimistic, the fit has seen
+//! them) and the held-out test captures, each with its own table. Two more tabs validate the calibration: leave-one-height-out
 //! cross-validation ([`super::validation`]) and the Cramér–Rao map ([`super::cramer_rao`]).
 
 use egui::{Color32, RichText, Ui};
 use egui_plot::{Arrows, Bar, BarChart, Legend, MarkerShape, Plot, PlotPoints, Points};
 
-use crate::evaluation::{ErrorSummary, Evaluation, EvaluationSet, ModelEvaluation, PointError};
+use crate::evaluation::{
+    ErrorSummary, Evaluation, EvaluationSet, Evaluations, ModelEvaluation, PointError,
+};
 use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::{self, MM_PER_M, Projection};
 use crate::gui::state::AppState;
@@ -63,6 +67,8 @@ impl ErrorMapsTab {
 #[derive(Debug, Clone)]
 pub struct ErrorMapsViewState {
     pub tab: ErrorMapsTab,
+    /// Which evaluation to show when the session has both (else the one it has).
+    pub set: EvaluationSet,
     /// Show the calibrated model's errors (else the nominal's).
     pub after: bool,
     /// Which group of points (a height, or all test poses).
@@ -77,6 +83,7 @@ impl Default for ErrorMapsViewState {
         Self {
             tab: ErrorMapsTab::default(),
             cramer_rao: super::cramer_rao::CramerRaoViewState::default(),
+            set: EvaluationSet::HeldOut,
             after: true,
             group: 0,
             arrow_scale: 5.0,
@@ -178,6 +185,12 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, comman
     }
 }
 
+/// The evaluation the before/after tab shows: the chosen set when it was evaluated, else the
+/// headline one.
+pub fn shown_evaluation(all: &Evaluations, chosen: EvaluationSet) -> Option<&Evaluation> {
+    all.get(chosen).or_else(|| all.headline())
+}
+
 /// Where the evaluated points come from, in words an operator reads at a glance.
 pub fn set_heading(set: EvaluationSet) -> (&'static str, &'static str) {
     match set {
@@ -217,11 +230,32 @@ fn before_after(
             ui.label(format!("locating… {:.1} s", job.started.elapsed().as_secs_f64()));
         }
     });
-    let Some(e) = &state.evaluation else {
+    let Some(e) = state
+        .evaluation
+        .as_ref()
+        .and_then(|all| shown_evaluation(all, view.set))
+    else {
         ui.add_space(20.0);
         ui.label("No evaluation yet: fit the session; the evaluation runs after each fit.");
         return;
     };
+    if let Some(all) = &state.evaluation
+        && all.iter().count() > 1
+    {
+        ui.horizontal(|ui| {
+            ui.label("Evaluation set");
+            for set in all.iter() {
+                let (title, detail) = set_heading(set.set);
+                let r = ui
+                    .selectable_label(e.set == set.set, title)
+                    .on_hover_text(format!("{} points: {detail}", set.after.summary.points));
+                if r.clicked() && view.set != set.set {
+                    view.set = set.set;
+                    view.group = 0;
+                }
+            }
+        });
+    }
     let (title, detail) = set_heading(e.set);
     ui.horizontal(|ui| {
         let color = match e.set {

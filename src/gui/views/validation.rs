@@ -4,7 +4,7 @@
 use egui::{RichText, Ui};
 use egui_plot::{Bar, BarChart, Legend, Plot};
 
-use crate::evaluation::ErrorSummary;
+use crate::evaluation::{ErrorSummary, EvaluationSet};
 use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::MM_PER_M;
 use crate::gui::state::AppState;
@@ -17,6 +17,15 @@ pub const CANCEL_LABEL: &str = "Cancel cross-validation";
 /// Row label of a fold, "y = 100 mm".
 pub fn fold_label(height_m: f64) -> String {
     format!("y = {:.0} mm", height_m * MM_PER_M)
+}
+
+/// Row label of the kept calibration's figures on one evaluation set, "after calibration
+/// (calibration poses)".
+pub fn after_row_label(set: EvaluationSet) -> String {
+    format!(
+        "after calibration ({})",
+        super::error_maps::set_heading(set).0.to_lowercase()
+    )
 }
 
 /// How the table prints a millimetre or degree figure (tests compare against it).
@@ -153,20 +162,15 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 );
             }
             summary_row(ui, "all heights", "", &cv.result.summary, false);
-            if let Some(e) = &state.evaluation {
-                let (title, _) = super::error_maps::set_heading(e.set);
-                let fitted = state
-                    .calibration_input
-                    .as_ref()
-                    .map(|i| i.used_pose_indices().len().to_string())
-                    .unwrap_or_default();
-                summary_row(
-                    ui,
-                    &format!("after calibration ({})", title.to_lowercase()),
-                    &fitted,
-                    &e.after.summary,
-                    true,
-                );
+            // Next to them, the kept calibration on the poses it was fitted on and, when the
+            // session has them, on the held-out test captures.
+            let fitted = state
+                .calibration_input
+                .as_ref()
+                .map(|i| i.used_pose_indices().len().to_string())
+                .unwrap_or_default();
+            for e in state.evaluation.iter().flat_map(|all| all.iter()) {
+                summary_row(ui, &after_row_label(e.set), &fitted, &e.after.summary, true);
             }
         });
     let failures: usize = cv
@@ -193,8 +197,13 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
 }
 
 /// Mean 3-D error per height: each fold on its left-out height against the kept calibration
-/// on the same poses (which it was fitted on).
+/// on the same poses (which it was fitted on: the calibration-pose evaluation, also when the
+/// session has held-out test captures).
 fn per_height_chart(ui: &mut Ui, state: &AppState, cv: &CrossValidationOutcome, height: f32) {
+    let fitted_evaluation = state
+        .evaluation
+        .as_ref()
+        .and_then(|all| all.calibration_poses.as_ref());
     ui.label(
         RichText::new("Mean 3-D position error per height (mm): left out of the fit vs fitted")
             .strong(),
@@ -208,7 +217,7 @@ fn per_height_chart(ui: &mut Ui, state: &AppState, cv: &CrossValidationOutcome, 
                 .width(0.38)
                 .name(format!("{} left out", fold_label(f.height_m))),
         );
-        if let Some(e) = &state.evaluation {
+        if let Some(e) = fitted_evaluation {
             let at_height: Vec<_> = e
                 .after
                 .points
