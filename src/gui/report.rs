@@ -95,7 +95,8 @@ fn write_figures(dir: &Path, input: &ReportInput) -> anyhow::Result<Vec<PathBuf>
                     if after { "after" } else { "before" }
                 ));
                 canvas.draw_png(&path, FIGURE_SIZE, move |ui| {
-                    ui.heading(error_maps::set_heading(e.set).0);
+                    let (title, detail) = error_maps::set_heading(e.set);
+                    ui.heading(format!("{title} — {detail}"));
                     error_maps::draw_group(
                         ui,
                         &input.rig,
@@ -287,4 +288,120 @@ fn convergence_csv(c: &CalibrationResult) -> String {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use std::ops::ControlFlow;
+
+    use super::*;
+    use crate::calibration::{self, CalibrationInput, FitOptions, Method};
+    use crate::evaluation::{self, EvaluateOptions};
+    use crate::model::ArrayModel;
+    use crate::protocol::Protocol;
+    use crate::simulator::{SimConfig, simulate_session};
+
+    #[test]
+    fn every_evaluation_set_gets_its_table_rows_and_figures() {
+        let rig = Rig::default_rig();
+        let protocol = Protocol::default_protocol();
+        let config = SimConfig {
+            seed: 6,
+            frames_per_step: Some(10),
+            test_poses: 4,
+            ..SimConfig::default()
+        };
+        let captures = simulate_session(&rig, &protocol, &config).captures;
+        let input = CalibrationInput::from_captures(&rig, &captures).unwrap();
+        let calibration =
+            calibration::calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |_| {
+                ControlFlow::Continue(())
+            })
+            .unwrap();
+        let all = evaluation::evaluate_sets(
+            &ArrayModel::nominal(&rig),
+            &calibration.array_model(),
+            &captures,
+            &EvaluateOptions::default(),
+        )
+        .unwrap();
+        let report = ReportInput {
+            session_name: "sets".into(),
+            rig: rig.clone(),
+            heights_m: protocol.heights_m.clone(),
+            calibration,
+            evaluation: Some(all.clone()),
+            cross_validation: None,
+            cramer_rao: None,
+        };
+
+        // The held-out table first, then the calibration poses', labelled optimistic.
+        let text = summary_text(&report);
+        let held_out = text.find("Evaluation on 4 held-out test poses");
+        let poses = text.find("Evaluation on 99 calibration poses (optimistic");
+        assert!(
+            matches!((held_out, poses), (Some(h), Some(p)) if h < p),
+            "{text}"
+        );
+
+        let csv = summary_csv(&all);
+        let sets: Vec<&str> = csv
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').next().unwrap())
+            .collect();
+        assert_eq!(
+            sets,
+            [["calibration_poses"; 4], ["held_out"; 4]].concat(),
+            "{csv}"
+        );
+        let held_out = all.held_out.as_ref().unwrap();
+        let s = &held_out.after.summary;
+        assert!(csv.contains(&format!(
+            "held_out,position_mm,after,{:.4},{:.4},{:.4},{:.4},{:.4}",
+            s.mean_abs_position_mm.x,
+            s.mean_abs_position_mm.y,
+            s.mean_abs_position_mm.z,
+            s.mean_position_3d_mm,
+            s.max_position_3d_mm
+        )));
+
+        // One row per located point, model and set; the test rows' captures are the test rows.
+        let points = points_csv(&all);
+        let count = |prefix: &str| points.lines().filter(|l| l.starts_with(prefix)).count();
+        assert_eq!(count("calibration_poses,"), 2 * 99);
+        assert_eq!(count("held_out,"), 2 * 4);
+        for line in points.lines().filter(|l| l.starts_with("held_out,")) {
+            let capture: usize = line.split(',').nth(1).unwrap().parse().unwrap();
+            assert_eq!(
+                captures.captures[capture - 1].kind,
+                crate::protocol::StepKind::Test
+            );
+        }
+
+        // Figures need a renderer; when there is one, each set has its maps, named by set.
+        let dir = tempfile::tempdir().unwrap();
+        let (written, figure_error) = write_report(dir.path(), &report).unwrap();
+        if let Some(e) = &figure_error {
+            eprintln!("{e}");
+        } else {
+            let names: Vec<String> = written
+                .iter()
+                .filter_map(|p| p.file_name()?.to_str().map(str::to_string))
+                .filter(|n| n.starts_with("error_map_"))
+                .collect();
+            let mut expected = Vec::new();
+            for (set, groups) in [
+                ("calibration_poses", protocol.heights_m.len()),
+                ("held_out", 1),
+            ] {
+                for g in 1..=groups {
+                    for model in ["before", "after"] {
+                        expected.push(format!("error_map_{set}_{g}_{model}.png"));
+                    }
+                }
+            }
+            assert_eq!(names, expected);
+        }
+    }
 }
