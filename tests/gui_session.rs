@@ -135,6 +135,12 @@ fn capture_every_step_resume_fit_and_cancel() {
     // Fit (joint), then a paper fit cancelled while it runs.
     h.get_by_label("Fit").click();
     h.run_steps(2);
+    // The bundle method's loss and pose tolerance are set on the screen.
+    h.get_by_value("huber").click();
+    h.run_steps(2);
+    h.get_by_label("cauchy").click();
+    h.run_steps(2);
+    assert_eq!(h.state().state.persisted.settings.robust_loss, "cauchy");
     h.get_by_label("Run fit").click();
     assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
         .state
@@ -142,6 +148,8 @@ fn capture_every_step_resume_fit_and_cancel() {
         .is_some()));
     let rms = h.state().state.calibration.as_ref().unwrap().rms_counts();
     assert!(rms < 5.0, "rms residual {rms} counts");
+    let robust = h.state().state.calibration.as_ref().unwrap().robust.clone();
+    assert_eq!(robust.map(|r| r.loss.name()), Some("cauchy"));
 
     // The evaluation runs after the fit; the error maps show the paper's table.
     assert!(

@@ -1040,6 +1040,16 @@ impl Workbench {
                 s.persisted.settings.fit_method = method.as_str().into();
                 s.persisted.settings.fit_iterations = iterations.max(1);
             }
+            Command::SetBundleOptions {
+                loss,
+                prior_position_mm,
+                prior_angle_deg,
+            } => {
+                let settings = &mut s.persisted.settings;
+                settings.robust_loss = loss;
+                settings.prior_position_mm = prior_position_mm;
+                settings.prior_angle_deg = prior_angle_deg;
+            }
             Command::StartFit => self.start_fit(ctx),
             Command::Evaluate => self.start_evaluation(ctx),
             Command::RunCrossValidation => self.start_cross_validation(ctx),

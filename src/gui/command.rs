@@ -44,6 +44,12 @@ pub enum Command {
         method: Method,
         iterations: usize,
     },
+    /// The bundle method's robust loss (`huber`, `cauchy`, `none`) and pose prior.
+    SetBundleOptions {
+        loss: String,
+        prior_position_mm: f64,
+        prior_angle_deg: f64,
+    },
     StartFit,
     CancelFit,
     /// Locate the evaluated captures before and after calibration (error maps).

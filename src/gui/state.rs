@@ -201,6 +201,12 @@ pub struct Settings {
     pub fit_method: String,
     /// Iterations of the paper's scheme.
     pub fit_iterations: usize,
+    /// Bundle method: robust loss name (`huber`, `cauchy`, `none`).
+    pub robust_loss: String,
+    /// Bundle method: the platform's placement tolerance, 1 σ per coordinate (mm) and in
+    /// direction (degrees).
+    pub prior_position_mm: f64,
+    pub prior_angle_deg: f64,
 }
 
 impl Settings {
@@ -210,10 +216,30 @@ impl Settings {
 
     /// The options the next fit runs with.
     pub fn fit_options(&self) -> FitOptions {
+        let defaults = FitOptions::default();
+        let positive = |v: f64, fallback: f64| {
+            if v.is_finite() && v > 0.0 {
+                v
+            } else {
+                fallback
+            }
+        };
         FitOptions {
             method: self.fit_method(),
             iterations: self.fit_iterations,
-            ..FitOptions::default()
+            bundle: crate::calibration::BundleOptions {
+                loss: crate::calibration::RobustLoss::parse(&self.robust_loss)
+                    .unwrap_or(defaults.bundle.loss),
+                prior_position_m: positive(
+                    self.prior_position_mm * 1e-3,
+                    defaults.bundle.prior_position_m,
+                ),
+                prior_angle_rad: positive(
+                    self.prior_angle_deg.to_radians(),
+                    defaults.bundle.prior_angle_rad,
+                ),
+                ..defaults.bundle
+            },
         }
     }
 }
@@ -229,6 +255,9 @@ impl Default for Settings {
             show_log: false,
             fit_method: Method::default().as_str().into(),
             fit_iterations: 200,
+            robust_loss: crate::calibration::RobustLoss::default().name().into(),
+            prior_position_mm: FitOptions::default().bundle.prior_position_m * 1e3,
+            prior_angle_deg: FitOptions::default().bundle.prior_angle_rad.to_degrees(),
         }
     }
 }
@@ -686,6 +715,25 @@ mod tests {
             "{:?}",
             active.flags[2]
         );
+    }
+
+    #[test]
+    fn bundle_settings_reach_the_fit_options() {
+        let mut settings = Settings::default();
+        let defaults = FitOptions::default();
+        assert_eq!(settings.fit_options(), defaults);
+        settings.robust_loss = "cauchy".into();
+        settings.prior_position_mm = 2.0;
+        settings.prior_angle_deg = 1.0;
+        let options = settings.fit_options();
+        assert_eq!(options.bundle.loss.name(), "cauchy");
+        assert!((options.bundle.prior_position_m - 2e-3).abs() < 1e-15);
+        assert!((options.bundle.prior_angle_rad - 1f64.to_radians()).abs() < 1e-15);
+        // Nonsense falls back to the defaults rather than failing the fit.
+        settings.robust_loss = "bogus".into();
+        settings.prior_position_mm = -1.0;
+        settings.prior_angle_deg = f64::NAN;
+        assert_eq!(settings.fit_options().bundle, defaults.bundle);
     }
 
     #[test]

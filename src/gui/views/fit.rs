@@ -86,6 +86,10 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
         }
     });
 
+    if settings.fit_method() == Method::Bundle {
+        bundle_options(ui, settings, running, commands);
+    }
+
     if let Some(job) = &state.fit {
         let (fraction, text) = match job.latest() {
             Some(p) => (
@@ -139,6 +143,68 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
             ui.add_space(20.0);
             ui.label("No calibration yet. Capture the protocol, then run the fit.");
         }
+    }
+}
+
+/// The bundle method's robust loss and the platform tolerance its pose prior uses.
+fn bundle_options(
+    ui: &mut Ui,
+    settings: &crate::gui::state::Settings,
+    running: bool,
+    commands: &mut Commands,
+) {
+    let mut loss = settings.robust_loss.clone();
+    let mut position_mm = settings.prior_position_mm;
+    let mut angle_deg = settings.prior_angle_deg;
+    let mut changed = false;
+    ui.add_enabled_ui(!running, |ui| {
+        ui.horizontal(|ui| {
+            ui.label("Robust loss");
+            egui::ComboBox::from_id_salt("fit-loss")
+                .selected_text(loss.as_str())
+                .show_ui(ui, |ui| {
+                    for (name, tip) in [
+                        ("huber", "Quadratic near zero, linear beyond 1.345 σ: a bad channel or pose weighs in linearly"),
+                        ("cauchy", "Gross outliers lose almost all influence (c = 2.385 σ)"),
+                        ("none", "Plain least squares: every reading counts fully"),
+                    ] {
+                        changed |= ui
+                            .selectable_value(&mut loss, name.to_string(), name)
+                            .on_hover_text(tip)
+                            .changed();
+                    }
+                })
+                .response
+                .on_hover_text("How readings that do not fit (bad channels, a misplaced pose) are down-weighted");
+            ui.separator();
+            let l = ui.label("Pose tolerance ±");
+            changed |= ui
+                .add(
+                    egui::DragValue::new(&mut position_mm)
+                        .range(0.01..=50.0)
+                        .speed(0.05)
+                        .suffix(" mm"),
+                )
+                .labelled_by(l.id)
+                .on_hover_text("1 σ of the platform's placement per coordinate: how far the bundle may move a pose")
+                .changed();
+            changed |= ui
+                .add(
+                    egui::DragValue::new(&mut angle_deg)
+                        .range(0.01..=20.0)
+                        .speed(0.05)
+                        .suffix(" °"),
+                )
+                .on_hover_text("1 σ of the platform's placement in direction")
+                .changed();
+        });
+    });
+    if changed {
+        commands.push(Command::SetBundleOptions {
+            loss,
+            prior_position_mm: position_mm,
+            prior_angle_deg: angle_deg,
+        });
     }
 }
 
