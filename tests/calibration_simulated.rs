@@ -148,7 +148,7 @@ fn bundle_with_faults_meets_issue_6_figures_and_reports_them() {
             );
         }
         assert!(has("down-weighted pose 40 (nominal"), "{lines:#?}");
-        assert!(has("clipped readings of s20_"), "{lines:#?}");
+        assert!(has("clipped reading") && has(" of s20_"), "{lines:#?}");
         assert!(has("poses refined"), "{lines:#?}");
     }
 }

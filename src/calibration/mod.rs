@@ -632,7 +632,8 @@ impl CalibrationResult {
             }
             for (channel, readings) in &robust.clipped_readings {
                 lines.push(format!(
-                    "left out {readings} clipped readings of {}",
+                    "left out {readings} clipped reading{} of {}",
+                    if *readings == 1 { "" } else { "s" },
                     crate::captures::channel_name(*channel)
                 ));
             }

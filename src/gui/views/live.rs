@@ -56,10 +56,18 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut LiveViewState, commands: &
     ui.horizontal(|ui| {
         widgets::section_heading(ui, "Strip chart");
         ui.label("Sensors:");
+        // Sensors by their rig id (index + 1 when no session's rig is known).
+        let id_of = |i: usize| {
+            state
+                .session
+                .as_ref()
+                .and_then(|a| a.session.rig.sensors.get(i))
+                .map_or(i as u32 + 1, |s| s.id)
+        };
         let mut label = view
             .chosen
             .iter()
-            .map(|i| (i + 1).to_string())
+            .map(|&i| id_of(i).to_string())
             .collect::<Vec<_>>()
             .join(", ");
         if label.is_empty() {
@@ -70,7 +78,10 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut LiveViewState, commands: &
             .show_ui(ui, |ui| {
                 for i in 0..sensor_count {
                     let mut on = view.chosen.contains(&i);
-                    if ui.checkbox(&mut on, format!("Sensor {}", i + 1)).changed() {
+                    if ui
+                        .checkbox(&mut on, format!("Sensor {}", id_of(i)))
+                        .changed()
+                    {
                         if on {
                             view.chosen.insert(i);
                         } else {

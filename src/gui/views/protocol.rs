@@ -60,7 +60,11 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         ui.vertical_centered(|ui| {
             ui.add_space(40.0);
             ui.label(RichText::new("No session is open.").size(18.0));
-            if ui.button("Go to Start").clicked() {
+            if ui
+                .button("Go to Start")
+                .on_hover_text("Create a new session or open one")
+                .clicked()
+            {
                 commands.push(Command::Navigate(crate::gui::state::View::Start));
             }
         });
