@@ -24,6 +24,8 @@ pub const CAPTURES_FILE: &str = "captures.csv";
 pub const JOURNAL_FILE: &str = "journal.csv";
 pub const RIG_FILE: &str = "rig.toml";
 pub const PROTOCOL_FILE: &str = "protocol.toml";
+/// Sensors, channels and poses the operator left out of this session's fits.
+pub const EXCLUSIONS_FILE: &str = "exclusions.toml";
 
 #[derive(Debug, thiserror::Error)]
 pub enum SessionError {

@@ -131,7 +131,40 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
     // Findings and exclusions belong to this session: closing it forgets them, so another
     // session's pose 40 is not left out of its fit.
     assert!(h.state().state.health.is_some());
+    let session_dir = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .session
+        .dir()
+        .to_path_buf();
+    let kept = h.state().state.health_exclusions.clone();
+    let file = session_dir.join(magcal::session::EXCLUSIONS_FILE);
+    let text = std::fs::read_to_string(&file).expect("exclusions saved with the session");
+    assert_eq!(
+        magcal::health::SuggestedExclusions::from_toml_str(&text, "exclusions.toml").unwrap(),
+        kept
+    );
     h.state_mut().apply(&ctx, Command::CloseSession);
     assert!(h.state().state.health.is_none());
     assert!(h.state().state.health_exclusions.is_empty());
+    // Reopening the session brings its exclusions back (they also survive a restart).
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    assert_eq!(h.state().state.health_exclusions, kept);
+    h.state_mut().apply(&ctx, Command::ClearExclusions);
+    assert!(!file.exists(), "no exclusions, no file");
+    // A damaged file is reported by name and ignored.
+    std::fs::write(&file, "items = 3\n").unwrap();
+    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
+    assert!(h.state().state.health_exclusions.is_empty());
+    let log = &h.state().state.messages.log;
+    assert!(
+        log.iter()
+            .any(|e| e.message.contains("exclusions ignored")
+                && e.message.contains("exclusions.toml")),
+        "{log:?}"
+    );
 }

@@ -934,6 +934,7 @@ impl Workbench {
                     s.persisted.remember_session(&dir);
                     clear_results(s);
                     s.session = Some(active);
+                    load_exclusions(s);
                     if s.view == View::Start {
                         s.view = View::Protocol;
                     }
@@ -1108,12 +1109,14 @@ impl Workbench {
                     s.messages
                         .info(format!("{what} will be left out of the next fit: {reason}"));
                     list.push(crate::health::SuggestedExclusion { target, reason });
+                    save_exclusions(s);
                 }
             }
             Command::ClearExclusions => {
                 s.health_exclusions.items.clear();
                 s.messages
                     .info("exclusions cleared: the next fit uses everything");
+                save_exclusions(s);
             }
             Command::CancelFit => {
                 if let Some(job) = &s.fit {
@@ -1318,6 +1321,62 @@ impl Workbench {
             DialogPurpose::ReportDir => self.start_report(&path),
             DialogPurpose::OpenBundle => self.load_bundle(&path),
         }
+    }
+}
+
+/// Writes the operator's exclusions into the open session's folder (removes the file when
+/// there are none), so they survive a restart and stay with the session.
+fn save_exclusions(s: &mut AppState) {
+    let Some(active) = &s.session else {
+        return;
+    };
+    let path = active.session.dir().join(crate::session::EXCLUSIONS_FILE);
+    let result = if s.health_exclusions.is_empty() {
+        match std::fs::remove_file(&path) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
+            _ => Ok(()),
+        }
+    } else {
+        // Write then rename: a crash mid-write leaves the previous file, not half of one.
+        let tmp = path.with_extension("toml.tmp");
+        std::fs::write(&tmp, s.health_exclusions.to_toml_string())
+            .and_then(|()| std::fs::rename(&tmp, &path))
+    };
+    if let Err(e) = result {
+        s.messages.error(format!(
+            "cannot save the exclusions to {}: {e}",
+            path.display()
+        ));
+    }
+}
+
+/// Reads the open session's `exclusions.toml`, if it has one.
+fn load_exclusions(s: &mut AppState) {
+    let Some(active) = &s.session else {
+        return;
+    };
+    let path = active.session.dir().join(crate::session::EXCLUSIONS_FILE);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return,
+        Err(e) => {
+            s.messages
+                .warn(format!("cannot read {}: {e}", path.display()));
+            return;
+        }
+    };
+    match crate::health::SuggestedExclusions::from_toml_str(&text, &path.display().to_string()) {
+        Ok(exclusions) => {
+            if !exclusions.is_empty() {
+                s.messages.info(format!(
+                    "{} exclusions from {} apply to the next fit",
+                    exclusions.items.len(),
+                    path.display()
+                ));
+            }
+            s.health_exclusions = exclusions;
+        }
+        Err(e) => s.messages.warn(format!("exclusions ignored: {e}")),
     }
 }
 

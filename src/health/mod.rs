@@ -18,7 +18,7 @@ mod fit;
 
 use std::ops::ControlFlow;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::bundle::CalibrationBundle;
 use crate::calibration::{
@@ -53,6 +53,8 @@ pub enum HealthError {
     FitSensorCount { got: usize, expected: usize },
     #[error("the default fit failed: {0}")]
     Calibration(#[from] CalibrationError),
+    #[error("{origin}: {message}")]
+    Exclusions { origin: String, message: String },
 }
 
 /// How bad a finding is; ordered, so the worst of several is their maximum.
@@ -483,7 +485,7 @@ pub struct HealthReport {
 }
 
 /// Something to leave out of the fit and of localization.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "lowercase")]
 pub enum ExclusionTarget {
     Sensor {
@@ -499,19 +501,36 @@ pub enum ExclusionTarget {
     },
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SuggestedExclusion {
     pub target: ExclusionTarget,
     pub reason: String,
 }
 
 /// Exclusions derived from failed findings, each with its reason.
-#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct SuggestedExclusions {
     pub items: Vec<SuggestedExclusion>,
 }
 
 impl SuggestedExclusions {
+    /// The exclusions as a session's `exclusions.toml`.
+    pub fn to_toml_string(&self) -> String {
+        let body = toml::to_string_pretty(self).unwrap_or_default();
+        format!(
+            "# What the operator chose to leave out of this session's fits (magcal health).\n\
+             # Poses are counted over the non-baseline captures in file order, from 0.\n{body}"
+        )
+    }
+
+    /// Parses an `exclusions.toml`; `origin` names the file in the error.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, HealthError> {
+        toml::from_str(text).map_err(|e| HealthError::Exclusions {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })
+    }
+
     pub fn is_empty(&self) -> bool {
         self.items.is_empty()
     }
