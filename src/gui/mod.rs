@@ -32,6 +32,16 @@ pub fn setup_context(ctx: &egui::Context) {
     ctx.set_fonts(fonts);
 }
 
+/// The window's renderer: OpenGL through glow unless `MAGCAL_RENDERER=wgpu`. On a display
+/// without a GPU (a VM, remote desktop, Mesa's llvmpipe) glow draws the fit screen during a fit
+/// at 27–29 frames/s where wgpu's GL path managed 5–7 (measured under Xvfb on 2 cores).
+fn renderer() -> eframe::Renderer {
+    match std::env::var("MAGCAL_RENDERER").as_deref() {
+        Ok("wgpu") => eframe::Renderer::Wgpu,
+        _ => eframe::Renderer::Glow,
+    }
+}
+
 /// Opens the workbench window and runs until it is closed; `session` (a session folder) is
 /// opened instead of the last one.
 pub fn run(session: Option<std::path::PathBuf>) -> anyhow::Result<()> {
@@ -41,6 +51,7 @@ pub fn run(session: Option<std::path::PathBuf>) -> anyhow::Result<()> {
             .with_inner_size(MIN_WINDOW_SIZE)
             .with_min_inner_size([960.0, 640.0]),
         persist_window: true,
+        renderer: renderer(),
         ..Default::default()
     };
     eframe::run_native(
