@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use crossbeam_channel::{Receiver, Sender};
 use egui_kittest::kittest::Queryable;
-use gui_support::{harness, persisted_in, step_until};
+use gui_support::{harness, logged, persisted_in, step_until};
 use magcal::acquisition::frame::Frame;
 use magcal::acquisition::source::{
     FrameSource, LinkState, SourceRequest, SourceStats, SourceStatus,
@@ -79,24 +79,17 @@ fn a_lost_link_is_reported_and_blocks_capture() {
     // Unplugged.
     *state.lock().unwrap() = LinkState::Disconnected;
     h.run_steps(3);
-    let log = &h.state().state.messages.log;
     assert!(
-        log.iter().any(|e| e.message.contains("disconnected")),
-        "{log:?}"
+        logged(h.state(), "disconnected"),
+        "{:?}",
+        h.state().state.messages.log
     );
     h.get_by_label_contains("Link disconnected: no frames to capture");
     let before = h.state().state.session.as_ref().unwrap().captured_count();
     h.state_mut().push(Command::StartCapture);
     h.run_steps(2);
     assert!(h.state().state.source.as_ref().unwrap().run.is_none());
-    assert!(
-        h.state()
-            .state
-            .messages
-            .log
-            .iter()
-            .any(|e| e.message.contains("not capturing")),
-    );
+    assert!(logged(h.state(), "not capturing"));
 
     // Back: frames arrive again and a capture goes through.
     *state.lock().unwrap() = LinkState::Streaming;
@@ -110,14 +103,7 @@ fn a_lost_link_is_reported_and_blocks_capture() {
         })
         .unwrap();
     h.run_steps(3);
-    assert!(
-        h.state()
-            .state
-            .messages
-            .log
-            .iter()
-            .any(|e| e.message.contains("frames arriving again"))
-    );
+    assert!(logged(h.state(), "frames arriving again"));
     h.state_mut().push(Command::StartCapture);
     assert!(
         step_until(&mut h, Duration::from_secs(20), |wb| wb

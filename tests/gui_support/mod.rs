@@ -50,3 +50,12 @@ pub fn write_fast_protocol(dir: &Path, frames: u32) -> std::path::PathBuf {
     std::fs::write(&path, text).expect("write the test protocol");
     path
 }
+
+/// Whether any log entry so far contains `needle`.
+pub fn logged(wb: &Workbench, needle: &str) -> bool {
+    wb.state
+        .messages
+        .log
+        .iter()
+        .any(|e| e.message.contains(needle))
+}

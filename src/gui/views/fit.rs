@@ -4,7 +4,7 @@
 use egui::{RichText, Ui};
 use egui_plot::{Legend, Line, Plot, PlotPoints};
 
-use crate::calibration::{CalibrationResult, IterationRecord, Method};
+use crate::calibration::{CalibrationResult, IterationRecord, Method, SensorParams};
 use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::MM_PER_M;
 use crate::gui::state::AppState;
@@ -350,6 +350,24 @@ fn convergence_view(
     convergence_plots(ui, history, view.sensor, plot_height);
 }
 
+/// One sensor's parameters at every record of a fit's history, with the iteration (looked up
+/// once, then shared by all the curves drawn from them).
+pub fn sensor_iterates(
+    history: &[IterationRecord],
+    sensor_index: usize,
+) -> Vec<(f64, &SensorParams)> {
+    history
+        .iter()
+        .filter_map(|r| r.params_of(sensor_index).map(|p| (r.iteration as f64, p)))
+        .collect()
+}
+
+/// One plotted curve of `f` over the iterates, decimated to plot resolution.
+pub fn curve(iterates: &[(f64, &SensorParams)], f: &dyn Fn(&SensorParams) -> f64) -> Vec<[f64; 2]> {
+    let points = iterates.iter().map(|&(x, p)| [x, f(p)]).collect();
+    widgets::decimate_min_max(points, widgets::PLOT_BUCKETS)
+}
+
 /// k, position, M and total cost against the iteration for the sensor at array index
 /// `sensor_index`.
 pub fn convergence_plots(
@@ -358,17 +376,8 @@ pub fn convergence_plots(
     sensor_index: usize,
     plot_height: f32,
 ) {
-    // The sensor's parameters in every record, looked up once (not once per curve).
-    let params: Vec<(f64, &crate::calibration::SensorParams)> = history
-        .iter()
-        .filter_map(|r| r.params_of(sensor_index).map(|p| (r.iteration as f64, p)))
-        .collect();
-    let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| -> Vec<[f64; 2]> {
-        params.iter().map(|&(x, p)| [x, f(p)]).collect()
-    };
-    let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| {
-        widgets::decimate_min_max(series(f), widgets::PLOT_BUCKETS)
-    };
+    let params = sensor_iterates(history, sensor_index);
+    let series = |f: &dyn Fn(&SensorParams) -> f64| curve(&params, f);
     let axis_names = ["x", "y", "z"];
     ui.columns(2, |cols| {
         cols[0].label(RichText::new("Sensitivity k (counts/µT)").strong());

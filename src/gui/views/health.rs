@@ -886,17 +886,9 @@ fn convergence(ui: &mut Ui, sensor: &SensorHealth, rig: &Rig, extras: &HealthExt
         return;
     }
     let nominal = rig.sensors[sensor.index].position_m;
-    let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| -> Vec<[f64; 2]> {
-        cal.history
-            .iter()
-            .filter_map(|r| {
-                r.params_of(sensor.index)
-                    .map(|p| [r.iteration as f64, f(p)])
-            })
-            .collect::<Vec<_>>()
-    };
+    let iterates = crate::gui::views::fit::sensor_iterates(&cal.history, sensor.index);
     let series = |f: &dyn Fn(&crate::calibration::SensorParams) -> f64| {
-        widgets::decimate_min_max(series(f), widgets::PLOT_BUCKETS)
+        crate::gui::views::fit::curve(&iterates, f)
     };
     if cal.history.len() < 2 {
         ui.label(RichText::new("The fit recorded no iterations.").color(colors::MUTED));
