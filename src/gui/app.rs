@@ -159,7 +159,11 @@ impl Workbench {
 
     /// Non-drawing work: first-frame setup, dialog answers, shortcuts.
     pub fn logic(&mut self, ctx: &egui::Context) {
-        self.state.frame_rate.record(ctx.input(|i| i.time));
+        let now_s = ctx.input(|i| i.time);
+        self.state.frame_rate.record(now_s);
+        if let Some(job) = &mut self.state.fit {
+            job.ui_frames.record(now_s, &self.state.frame_rate);
+        }
         if self.repaint_ctx.is_none() {
             self.repaint_ctx = Some(ctx.clone());
         }
@@ -385,8 +389,9 @@ impl Workbench {
         match outcome {
             FitOutcome::Done(result) => {
                 let line = format!(
-                    "{method} fit done in {seconds:.1} s: rms residual {:.2} counts",
-                    result.rms_counts()
+                    "{method} fit done in {seconds:.1} s: rms residual {:.2} counts{}",
+                    result.rms_counts(),
+                    job.ui_frames.describe()
                 );
                 s.messages.info(line.clone());
                 s.fit_summary = Some(line);
@@ -402,7 +407,8 @@ impl Workbench {
             }
             FitOutcome::Cancelled => {
                 let line = format!(
-                    "{method} fit cancelled after {seconds:.1} s; the previous result is kept"
+                    "{method} fit cancelled after {seconds:.1} s; the previous result is kept{}",
+                    job.ui_frames.describe()
                 );
                 s.messages.info(line.clone());
                 s.fit_summary = Some(line);
@@ -1616,9 +1622,9 @@ impl MagcalApp {
         if session.is_some() {
             persisted.last_session = session;
         }
-        Self {
-            workbench: Workbench::new(persisted, DialogProvider::Native),
-        }
+        let mut workbench = Workbench::new(persisted, DialogProvider::Native);
+        workbench.state.messages.echo_to_stderr = true;
+        Self { workbench }
     }
 }
 

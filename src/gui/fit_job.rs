@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, TryRecvError, TrySendError};
 
+use super::state::FitFrameStats;
 use crate::calibration::{
     self, CalibrationError, CalibrationInput, CalibrationResult, FitOptions, FitProgress,
     IterationRecord,
@@ -38,6 +39,8 @@ pub struct FitJob {
     pub progress: Vec<FitProgress<'static>>,
     /// The convergence history so far (the live k / position / M curves), in iteration order.
     pub history: Vec<IterationRecord>,
+    /// How fast the UI drew while this fit ran (reported when it ends).
+    pub ui_frames: FitFrameStats,
     cancel: Arc<AtomicBool>,
     updates_rx: Receiver<FitUpdate>,
     result_rx: Receiver<Result<CalibrationResult, CalibrationError>>,
@@ -62,6 +65,8 @@ impl FitJob {
         let handle = std::thread::Builder::new()
             .name("fit-worker".into())
             .spawn(move || {
+                // The UI and its renderer come first (see `priority`).
+                super::priority::lower_this_thread();
                 let mut last_repaint = Instant::now();
                 let mut pending: Vec<IterationRecord> = Vec::new();
                 let mut on_progress = |p: &FitProgress<'_>| {
@@ -94,6 +99,7 @@ impl FitJob {
             started: Instant::now(),
             progress: Vec::new(),
             history: Vec::new(),
+            ui_frames: FitFrameStats::default(),
             cancel,
             updates_rx,
             result_rx,

@@ -1,7 +1,7 @@
 //! One-shot background work (evaluation, report writing, the Cramér–Rao map) on a named
-//! thread: the result comes back on a channel the app polls each frame. Dropping the job sets
-//! its cancel flag (work started with [`Job::spawn_cancellable`] watches it) and joins its
-//! thread.
+//! thread at background priority (see [`super::priority`]): the result comes back on a channel
+//! the app polls each frame. Dropping the job sets its cancel flag (work started with
+//! [`Job::spawn_cancellable`] watches it) and joins its thread.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -41,6 +41,7 @@ impl<T: Send + 'static> Job<T> {
         let handle = std::thread::Builder::new()
             .name(name.to_string())
             .spawn(move || {
+                super::priority::lower_this_thread();
                 let _ = tx.send(work(&worker_cancel));
                 repaint();
             })

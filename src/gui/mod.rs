@@ -9,6 +9,7 @@ pub mod fit_job;
 pub mod geometry;
 pub mod jobs;
 pub mod offscreen;
+pub mod priority;
 pub mod report;
 pub mod screenshots;
 pub mod sources;

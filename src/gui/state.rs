@@ -331,6 +331,9 @@ pub struct Banner {
 pub struct Messages {
     pub log: VecDeque<LogEntry>,
     pub banner: Option<Banner>,
+    /// Also print each line to stderr (the window does; tests and screenshots do not), so a
+    /// terminal or a service log keeps what the session did.
+    pub echo_to_stderr: bool,
 }
 
 impl Messages {
@@ -343,8 +346,12 @@ impl Messages {
                 since: Instant::now(),
             });
         }
+        let at = chrono::Local::now();
+        if self.echo_to_stderr {
+            eprintln!("{} {severity:?}: {message}", at.format("%H:%M:%S"));
+        }
         self.log.push_back(LogEntry {
-            at: chrono::Local::now(),
+            at,
             severity,
             message,
         });
@@ -548,6 +555,52 @@ impl FrameRate {
     }
 }
 
+/// How fast the UI drew while a fit ran: frames counted over the fit, and the slowest
+/// one-second window once a full second has passed.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct FitFrameStats {
+    first_s: Option<f64>,
+    last_s: f64,
+    frames: u64,
+    slowest_per_second: Option<f64>,
+}
+
+impl FitFrameStats {
+    /// Records a frame drawn at `now_s` with the UI's current `rate` over the last second.
+    pub fn record(&mut self, now_s: f64, rate: &FrameRate) {
+        let first = *self.first_s.get_or_insert(now_s);
+        self.last_s = now_s;
+        self.frames += 1;
+        // Only windows that lie wholly inside the fit count.
+        if now_s - first >= 1.0
+            && let Some(fps) = rate.per_second()
+        {
+            self.slowest_per_second = Some(self.slowest_per_second.map_or(fps, |s| s.min(fps)));
+        }
+    }
+
+    /// Mean frames per second over the fit; `None` until two frames are known.
+    pub fn mean_per_second(&self) -> Option<f64> {
+        let span = self.last_s - self.first_s?;
+        (span > 0.0 && self.frames > 1).then(|| (self.frames - 1) as f64 / span)
+    }
+
+    pub fn slowest_per_second(&self) -> Option<f64> {
+        self.slowest_per_second
+    }
+
+    /// " — the UI drew 41 frames/s (slowest second 36)", or nothing for a fit too short to say.
+    pub fn describe(&self) -> String {
+        match (self.mean_per_second(), self.slowest_per_second) {
+            (Some(mean), Some(slowest)) => {
+                format!(" — the UI drew {mean:.0} frames/s (slowest second {slowest:.0})")
+            }
+            (Some(mean), None) => format!(" — the UI drew {mean:.0} frames/s"),
+            _ => String::new(),
+        }
+    }
+}
+
 /// The whole state of the running workbench. Only `app.rs` mutates it.
 #[derive(Default)]
 pub struct AppState {
@@ -734,6 +787,28 @@ mod tests {
         settings.prior_position_mm = -1.0;
         settings.prior_angle_deg = f64::NAN;
         assert_eq!(settings.fit_options().bundle, defaults.bundle);
+    }
+
+    #[test]
+    fn fit_frame_stats_give_the_mean_and_the_slowest_full_second() {
+        let mut rate = FrameRate::default();
+        let mut stats = FitFrameStats::default();
+        assert_eq!(stats.describe(), "");
+        // 2 s at 50 frames/s, then 1 s at 20 frames/s.
+        let mut times: Vec<f64> = (0..100).map(|i| f64::from(i) * 0.02).collect();
+        times.extend((0..=20).map(|i| 2.0 + f64::from(i) * 0.05));
+        for &t in &times {
+            rate.record(t);
+            stats.record(t, &rate);
+        }
+        let mean = stats.mean_per_second().unwrap();
+        assert!((mean - 120.0 / 3.0).abs() < 1e-9, "{mean}");
+        let slowest = stats.slowest_per_second().unwrap();
+        assert!((slowest - 20.0).abs() < 1e-9, "{slowest}");
+        assert_eq!(
+            stats.describe(),
+            " — the UI drew 40 frames/s (slowest second 20)"
+        );
     }
 
     #[test]
