@@ -57,6 +57,9 @@ pub struct Workbench {
 /// Opens the source a [`SourceChoice`] describes, for the given rig.
 pub type SourceOpener = Box<dyn Fn(&SourceChoice, &Rig) -> anyhow::Result<Box<dyn FrameSource>>>;
 
+/// How often the window redraws while live data arrives or background work runs (60 frames/s).
+pub const LIVE_FRAME_INTERVAL: Duration = Duration::from_millis(16);
+
 /// Frames that arrive this soon after the virtual magnet moved may predate the move.
 pub const SETTLE_AFTER_MOVE: Duration = Duration::from_millis(60);
 
@@ -200,8 +203,9 @@ impl Workbench {
             || self.state.cramer_rao_job.is_some()
             || self.state.report_job.is_some()
         {
-            // Live data: keep drawing while frames arrive.
-            ctx.request_repaint_after(Duration::from_millis(33));
+            // Live data: keep drawing while frames arrive or work runs. Aim at 60 frames/s so
+            // that a loaded machine still draws at least 30.
+            ctx.request_repaint_after(LIVE_FRAME_INTERVAL);
         }
     }
 

@@ -5,7 +5,7 @@ use std::ops::ControlFlow;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use crossbeam_channel::{Receiver, TryRecvError, TrySendError};
 
@@ -78,7 +78,7 @@ impl FitJob {
                     if let Err(TrySendError::Full(update)) = updates_tx.try_send(update) {
                         pending = update.records;
                     }
-                    if last_repaint.elapsed() > Duration::from_millis(30) {
+                    if last_repaint.elapsed() > super::app::LIVE_FRAME_INTERVAL {
                         repaint();
                         last_repaint = Instant::now();
                     }
@@ -158,6 +158,8 @@ impl Drop for FitJob {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::time::Duration;
+
     use crate::calibration::Method;
     use crate::calibration::test_support::{perturbed_truth, synthetic_captures};
     use crate::rig::Rig;
