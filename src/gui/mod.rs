@@ -7,6 +7,7 @@ pub mod command;
 pub mod dialog;
 pub mod fit_job;
 pub mod geometry;
+pub mod heap;
 pub mod jobs;
 pub mod offscreen;
 pub mod priority;
@@ -46,6 +47,7 @@ fn renderer() -> eframe::Renderer {
 /// Opens the workbench window and runs until it is closed; `session` (a session folder) is
 /// opened instead of the last one.
 pub fn run(session: Option<std::path::PathBuf>) -> anyhow::Result<()> {
+    heap::keep_freed_memory();
     let options = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default()
             .with_title("magcal — magnetometer array calibration")
