@@ -35,8 +35,9 @@ pub fn setup_context(ctx: &egui::Context) {
 }
 
 /// The window's renderer: OpenGL through glow unless `MAGCAL_RENDERER=wgpu`. On a display
-/// without a GPU (a VM, remote desktop, Mesa's llvmpipe) glow draws the fit screen during a fit
-/// at 27–29 frames/s where wgpu's GL path managed 5–7 (measured under Xvfb on 2 cores).
+/// without a GPU (a VM, remote desktop, Mesa's llvmpipe) glow drew the fit screen during a fit
+/// at 27–29 frames/s where wgpu's GL path managed 5–7 (measured under Xvfb on 2 cores, before
+/// the heap and curve changes that brought glow to 41–51).
 fn renderer() -> eframe::Renderer {
     match std::env::var("MAGCAL_RENDERER").as_deref() {
         Ok("wgpu") => eframe::Renderer::Wgpu,
