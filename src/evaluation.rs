@@ -24,11 +24,11 @@ use nalgebra::Vector3;
 
 use crate::calibration::{self, CalibrationError, CalibrationInput, FitOptions, FitProgress};
 use crate::captures::{Capture, CaptureSet};
-use crate::localization::{self, Fix, LocateError, LocateOptions, Locator, WorkingVolume};
+use crate::localization::{self, Fix, LocateError, LocateOptions, RawLocator, WorkingVolume};
 use crate::model::ArrayModel;
 use crate::physics::{MagnetPose, angle_between};
 use crate::protocol::StepKind;
-use crate::rig::Rig;
+use crate::rig::{AdcChain, Rig};
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvaluationError {
@@ -129,6 +129,19 @@ impl OffsetSource {
 pub struct EvaluateOptions {
     pub offsets: OffsetPolicy,
     pub locate: LocateOptions,
+    /// The captures' ADC: readings at its rails are left out of each fix (see
+    /// [`RawLocator`]); `None` uses every reading.
+    pub adc: Option<AdcChain>,
+}
+
+impl EvaluateOptions {
+    /// The defaults, with the rails of `rig`'s ADC.
+    pub fn for_rig(rig: &Rig) -> EvaluateOptions {
+        EvaluateOptions {
+            adc: Some(rig.adc),
+            ..EvaluateOptions::default()
+        }
+    }
 }
 
 /// The offsets to subtract from raw counts of `captures` for `model` under `policy`.
@@ -208,6 +221,8 @@ pub struct PointError {
     pub direction_error_deg: f64,
     /// asin(|ĥₖ − hₖ|) per world axis, degrees.
     pub direction_axis_error_deg: Vector3<f64>,
+    /// Channels left out of the fix because their reading was clipped at an ADC rail.
+    pub clipped_channels: Vec<usize>,
 }
 
 impl PointError {
@@ -223,6 +238,7 @@ impl PointError {
                 .to_degrees(),
             direction_axis_error_deg: d.map(|v| v.abs().min(1.0).asin().to_degrees()),
             fix,
+            clipped_channels: Vec::new(),
         }
     }
 }
@@ -342,11 +358,12 @@ fn build_model_evaluation(
     stop: &dyn Fn() -> bool,
 ) -> Result<(ModelEvaluation, bool), EvaluationError> {
     check_sensor_count(which, model, captures)?;
-    let locator =
-        Locator::new(model, &options.locate).map_err(|source| EvaluationError::Locate {
+    let mut locator = RawLocator::new(model, &options.locate, options.adc).map_err(|source| {
+        EvaluationError::Locate {
             which: which.to_string(),
             source,
-        })?;
+        }
+    })?;
     let (offsets, source) = offsets_for(model, captures, options.offsets)?;
     let mut points = Vec::with_capacity(indices.len());
     let mut failures = Vec::new();
@@ -362,8 +379,11 @@ fn build_model_evaluation(
         let Some(nominal) = capture.pose else {
             continue;
         };
-        match locate_capture(&locator, capture, &offsets) {
-            Ok(fix) => points.push(PointError::new(index, nominal, fix)),
+        match locator.locate(&capture.mean_counts, &offsets, None) {
+            Ok(raw) => points.push(PointError {
+                clipped_channels: raw.clipped_channels,
+                ..PointError::new(index, nominal, raw.fix)
+            }),
             Err(e) => failures.push(PointFailure {
                 capture_index: index,
                 message: e.to_string(),
@@ -380,14 +400,6 @@ fn build_model_evaluation(
         },
         complete,
     ))
-}
-
-fn locate_capture(
-    locator: &Locator,
-    capture: &Capture,
-    offsets: &[f64],
-) -> Result<Fix, LocateError> {
-    locator.locate(&signal_counts(&capture.mean_counts, offsets)?, None)
 }
 
 /// The paper's evaluation on the headline set ([`select_captures`]): every capture located
@@ -563,6 +575,18 @@ fn table_notes(out: &mut String, label: &str, e: &ModelEvaluation) {
         out.push_str(&format!(", {} not located", e.failures.len()));
     }
     out.push('\n');
+    for p in e.points.iter().filter(|p| !p.clipped_channels.is_empty()) {
+        let names: Vec<String> = p
+            .clipped_channels
+            .iter()
+            .map(|&c| crate::captures::channel_name(c))
+            .collect();
+        out.push_str(&format!(
+            "  capture {}: left out clipped {}\n",
+            p.capture_index + 1,
+            names.join(", ")
+        ));
+    }
     for f in &e.failures {
         out.push_str(&format!(
             "  capture {}: {}\n",

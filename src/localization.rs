@@ -24,7 +24,7 @@ use nalgebra::{DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, U5, Vector2, 
 use crate::captures::channel_name;
 use crate::model::ArrayModel;
 use crate::physics::{self, MagnetPose};
-use crate::rig::MIN_SENSORS;
+use crate::rig::{AdcChain, MIN_SENSORS};
 
 /// Vertical margin of the derived working volume below the lowest and above the highest
 /// sensor: half the default rig's layer spacing.
@@ -909,6 +909,96 @@ impl Locator {
             covariance: u.covariance,
             direction_tangent_basis: u.basis,
         }
+    }
+}
+
+/// A fix from raw counts, and the channels left out of it because they were clipped.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawFix {
+    pub fix: Fix,
+    /// Used channels of the model whose reading lay at an ADC rail, ascending.
+    pub clipped_channels: Vec<usize>,
+}
+
+/// Localization from raw counts that leaves out readings clipped at the ADC rails. A clipped
+/// reading only says that the field is beyond the range; fitted as a measurement it pulls the
+/// fix by millimetres (a magnet near one sensor saturates it). A frame with clipped channels is
+/// located with a [`Locator`] for the model without them, built on first use and kept while the
+/// same channels stay clipped (a magnet resting near a sensor clips it frame after frame).
+#[derive(Debug, Clone)]
+pub struct RawLocator {
+    model: ArrayModel,
+    adc: Option<AdcChain>,
+    full: Locator,
+    reduced: Option<(Vec<usize>, Locator)>,
+}
+
+impl RawLocator {
+    /// `adc` gives the rails; `None` (an unknown ADC) uses every reading as it is.
+    pub fn new(
+        model: &ArrayModel,
+        options: &LocateOptions,
+        adc: Option<AdcChain>,
+    ) -> Result<RawLocator, LocateError> {
+        Ok(RawLocator {
+            model: model.clone(),
+            adc,
+            full: Locator::new(model, options)?,
+            reduced: None,
+        })
+    }
+
+    /// The locator for frames without clipped readings.
+    pub fn locator(&self) -> &Locator {
+        &self.full
+    }
+
+    /// Locates the magnet from raw counts minus `offsets_counts` (both 3 per sensor), warm from
+    /// `guess` or cold; fails like [`Locator::locate`], or when too few sensors are left once
+    /// the clipped readings are out.
+    pub fn locate(
+        &mut self,
+        raw_counts: &[f64],
+        offsets_counts: &[f64],
+        guess: Option<&MagnetPose>,
+    ) -> Result<RawFix, LocateError> {
+        let expected = self.full.channel_count();
+        for len in [raw_counts.len(), offsets_counts.len()] {
+            if len != expected {
+                return Err(LocateError::WrongLength { expected, got: len });
+            }
+        }
+        let signal: Vec<f64> = raw_counts
+            .iter()
+            .zip(offsets_counts)
+            .map(|(r, o)| r - o)
+            .collect();
+        let clipped: Vec<usize> = match &self.adc {
+            Some(adc) => (0..expected)
+                .filter(|&c| self.model.is_channel_used(c) && adc.is_at_rail(raw_counts[c]))
+                .collect(),
+            None => Vec::new(),
+        };
+        if clipped.is_empty() {
+            let fix = self.full.locate(&signal, guess)?;
+            return Ok(RawFix {
+                fix,
+                clipped_channels: clipped,
+            });
+        }
+        let locator = match &mut self.reduced {
+            Some((channels, locator)) if *channels == clipped => locator,
+            slot => {
+                let mut model = self.model.clone();
+                model.excluded_channels.extend(&clipped);
+                let locator = Locator::new(&model, self.full.options())?;
+                &mut slot.insert((clipped.clone(), locator)).1
+            }
+        };
+        Ok(RawFix {
+            fix: locator.locate(&signal, guess)?,
+            clipped_channels: clipped,
+        })
     }
 }
 

@@ -31,6 +31,9 @@ pub enum RigError {
     },
 }
 
+/// Readings this close to an ADC rail count as clipped ([`AdcChain::is_at_rail`]).
+pub const RAIL_MARGIN_COUNTS: f64 = 10.0;
+
 /// How raw ADC counts relate to the field along one sensor axis (SPEC §1).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AdcChain {
@@ -46,6 +49,12 @@ impl AdcChain {
     /// Largest count value the ADC can output.
     pub fn max_counts(&self) -> f64 {
         (2f64.powi(self.bits as i32)) - 1.0
+    }
+
+    /// A reading (or a mean of readings) within [`RAIL_MARGIN_COUNTS`] of either rail: the
+    /// field was beyond the range, so the value is a bound, not a measurement.
+    pub fn is_at_rail(&self, raw_counts: f64) -> bool {
+        raw_counts >= self.max_counts() - RAIL_MARGIN_COUNTS || raw_counts <= RAIL_MARGIN_COUNTS
     }
 
     /// Counts at zero field (the reference voltage shifted into the ADC range).

@@ -215,3 +215,75 @@ fn bundle_uncertainties_match_the_actual_errors() {
     println!("normalised sensor position error RMS {z_rms:.2}");
     assert!(z_rms > 0.3 && z_rms < 3.0, "{z_rms}");
 }
+
+/// A held-out capture in which the saturating sensor 20 clips (seed 1, 20 frames a capture,
+/// as `magcal simulate --faults --frames 20`): fitted as measurements, the clipped readings
+/// pull that fix by millimetres; left out, it is as good as the rest.
+#[test]
+fn clipped_readings_in_held_out_captures_are_left_out() {
+    let rig = Rig::default_rig();
+    let config = SimConfig {
+        seed: 1,
+        test_poses: 33,
+        frames_per_step: Some(20),
+        ..SimConfig::default()
+    }
+    .with_standard_faults();
+    let s = simulate_session(&rig, &Protocol::default_protocol(), &config);
+    let model = fit(&rig, &s, Method::Bundle).array_model();
+    let (_, indices) = evaluation::select_captures(&s.captures);
+    let evaluate = |options: &EvaluateOptions| {
+        evaluation::evaluate_model("after", &model, &s.captures, &indices, options)
+            .expect("evaluate")
+    };
+    let aware = evaluate(&EvaluateOptions::for_rig(&rig));
+    let blind = evaluate(&EvaluateOptions::default());
+    let clipped: Vec<_> = aware
+        .points
+        .iter()
+        .filter(|p| !p.clipped_channels.is_empty())
+        .collect();
+    assert!(!clipped.is_empty(), "no held-out capture clips");
+    for p in &clipped {
+        assert!(
+            p.clipped_channels.iter().all(|c| (57..60).contains(c)),
+            "{:?}",
+            p.clipped_channels
+        );
+        let blind_point = blind
+            .points
+            .iter()
+            .find(|b| b.capture_index == p.capture_index)
+            .expect("same capture");
+        println!(
+            "capture {}: clipped {:?}, 3-D error {:.3} mm left out, {:.3} mm fitted",
+            p.capture_index,
+            p.clipped_channels,
+            p.position_error_3d_mm,
+            blind_point.position_error_3d_mm
+        );
+    }
+    let worst = |e: &evaluation::ModelEvaluation| {
+        e.points
+            .iter()
+            .map(|p| p.position_error_3d_mm)
+            .fold(0.0, f64::max)
+    };
+    println!(
+        "worst 3-D error: {:.3} mm left out, {:.3} mm fitted; mean |error| {:.3?} mm vs {:.3?} mm",
+        worst(&aware),
+        worst(&blind),
+        aware.summary.mean_abs_position_mm.as_slice(),
+        blind.summary.mean_abs_position_mm.as_slice()
+    );
+    assert!(worst(&blind) > 2.0, "the clipped capture should matter");
+    assert!(worst(&aware) < 0.6, "worst {:.3} mm", worst(&aware));
+    assert!(aware.summary.mean_abs_position_mm.max() <= 0.2);
+    assert!(aware.summary.mean_abs_direction_deg.max() <= 0.2);
+    let table = evaluation::format_table(&evaluation::Evaluation {
+        set: evaluation::EvaluationSet::HeldOut,
+        before: aware.clone(),
+        after: aware.clone(),
+    });
+    assert!(table.contains("left out clipped s20_"), "{table}");
+}

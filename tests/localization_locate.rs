@@ -206,6 +206,87 @@ fn excluded_channels_are_ignored() {
     ));
 }
 
+/// Readings at an ADC rail are left out of the fix: a sensor clipped by a magnet nearby would
+/// otherwise pull the fix by millimetres.
+#[test]
+fn clipped_readings_are_left_out_of_raw_fixes() {
+    let model = perturbed(47);
+    let adc = magcal::rig::Rig::default_rig().adc;
+    let offsets: Vec<f64> = model
+        .sensors
+        .iter()
+        .flat_map(|s| s.offset_counts.iter().copied())
+        .collect();
+    let mut aware = RawLocator::new(&model, &LocateOptions::default(), Some(adc)).unwrap();
+    let mut blind = RawLocator::new(&model, &LocateOptions::default(), None).unwrap();
+    let mut rng = rng(48);
+    let (mut aware_mm, mut blind_mm) = (0.0f64, 0.0f64);
+    for round in 0..10 {
+        let truth = random_pose(&mut rng);
+        let signal = noisy_signal(&model, &truth, NOISE, &mut rng);
+        let mut raw: Vec<f64> = signal.iter().zip(&offsets).map(|(s, o)| s + o).collect();
+        // The sensor nearest the magnet saturates on two axes: one at each rail.
+        let nearest = (0..model.sensors.len())
+            .min_by(|&a, &b| {
+                let d = |i: usize| (model.sensors[i].position_m - truth.position_m).norm();
+                d(a).total_cmp(&d(b))
+            })
+            .unwrap();
+        raw[3 * nearest] = adc.max_counts();
+        raw[3 * nearest + 2] = 0.0;
+        let fix = aware.locate(&raw, &offsets, None).unwrap();
+        assert_eq!(
+            fix.clipped_channels,
+            vec![3 * nearest, 3 * nearest + 2],
+            "round {round}"
+        );
+        assert_eq!(fix.fix.channels_used, 94);
+        assert_found(&fix.fix, &truth);
+        // The same clipped set again (the locator built for it is kept) gives the same fix.
+        assert_eq!(aware.locate(&raw, &offsets, None).unwrap(), fix);
+        aware_mm = aware_mm.max(position_error_m(&fix.fix, &truth) * 1e3);
+        let plain = blind.locate(&raw, &offsets, None).unwrap();
+        assert!(plain.clipped_channels.is_empty());
+        blind_mm = blind_mm.max(position_error_m(&plain.fix, &truth) * 1e3);
+        // Without clipping both agree with the plain locator.
+        let clean: Vec<f64> = signal.iter().zip(&offsets).map(|(s, o)| s + o).collect();
+        let a = aware.locate(&clean, &offsets, None).unwrap();
+        assert!(a.clipped_channels.is_empty());
+        assert_eq!(
+            a.fix,
+            aware
+                .locator()
+                .locate(&signal_of(&clean, &offsets), None)
+                .unwrap()
+        );
+    }
+    assert!(
+        blind_mm > 10.0 * aware_mm,
+        "worst error: {blind_mm:.3} mm fitting the clipped readings, {aware_mm:.3} mm without"
+    );
+    let err = aware.locate(&offsets[..90], &offsets, None).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            LocateError::WrongLength {
+                expected: 96,
+                got: 90
+            }
+        ),
+        "{err}"
+    );
+    // Clipped everywhere: too few sensors left, an error rather than a wild fix.
+    let saturated = vec![adc.max_counts(); 96];
+    assert!(matches!(
+        aware.locate(&saturated, &offsets, None),
+        Err(LocateError::TooFewSensors { .. })
+    ));
+}
+
+fn signal_of(raw: &[f64], offsets: &[f64]) -> Vec<f64> {
+    raw.iter().zip(offsets).map(|(r, o)| r - o).collect()
+}
+
 #[test]
 fn garbage_does_not_converge_and_bad_input_is_an_error() {
     let model = nominal();

@@ -54,7 +54,7 @@ use crate::protocol::StepKind;
 use crate::rig::Rig;
 
 /// Readings this close to an ADC rail (0 or full scale) are clipped and left out.
-pub const SATURATION_MARGIN_COUNTS: f64 = 10.0;
+pub const SATURATION_MARGIN_COUNTS: f64 = crate::rig::RAIL_MARGIN_COUNTS;
 
 /// Fewest usable poses for a fit (12 unknowns per sensor, 3 residuals per pose).
 pub const MIN_POSES: usize = 5;
@@ -254,8 +254,7 @@ impl CalibrationInput {
     /// The per-sensor data the solvers work on (excluded sensors left out).
     pub(crate) fn sensor_problems(&self) -> Vec<SensorProblem> {
         let used_poses = self.used_pose_indices();
-        let top = self.nominal.adc.max_counts() - SATURATION_MARGIN_COUNTS;
-        let at_rail = |raw: f64| raw >= top || raw <= SATURATION_MARGIN_COUNTS;
+        let at_rail = |raw: f64| self.nominal.adc.is_at_rail(raw);
         let poses: Vec<MagnetPose> = used_poses.iter().map(|&p| self.poses[p].pose).collect();
         self.nominal
             .sensors

@@ -40,7 +40,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     bundle.check_rig(&input.rig, &args.bundle.display().to_string())?;
     let before = ArrayModel::nominal(&input.rig);
     let after = bundle.to_array_model();
-    let options = EvaluateOptions::default();
+    let options = EvaluateOptions::for_rig(&input.rig);
     let evaluations = evaluation::evaluate_sets(&before, &after, &input.captures, &options)
         .with_context(|| format!("evaluating {}", input.description))?;
     println!("{}", input.description);

@@ -7,13 +7,15 @@ use anyhow::{Context, bail};
 
 use crate::bundle::CalibrationBundle;
 use crate::captures::CaptureSet;
-use crate::localization::{Fix, LocateOptions, Locator};
+use crate::localization::{Fix, LocateOptions, RawLocator};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
-use crate::rig::Rig;
+use crate::rig::{AdcChain, Rig};
 
-/// Locate the magnet (position and direction) in every frame of a file.
+/// Locate the magnet (position and direction) in every frame of a file. Readings at the rails
+/// of the rig's ADC (clipped) are left out of each fix; with a bundle, the default rig's ADC is
+/// assumed when the bundle's sensors match it.
 #[derive(Debug, clap::Args)]
 #[command(group(clap::ArgGroup::new("array").required(true).args(["bundle", "rig"])))]
 pub struct Args {
@@ -118,13 +120,17 @@ fn read_recording(text: &str, origin: &str) -> anyhow::Result<FrameRows> {
     })
 }
 
-fn load_model(args: &Args) -> anyhow::Result<ArrayModel> {
+/// The array to locate with, and the ADC whose rails mark clipped readings (`None` when the
+/// bundle's sensors are not the default rig's, so the rails are unknown).
+fn load_model(args: &Args) -> anyhow::Result<(ArrayModel, Option<AdcChain>)> {
     if let Some(path) = &args.bundle {
         let bundle = CalibrationBundle::load(path)?;
-        Ok(bundle.to_array_model())
+        let rig = Rig::default_rig();
+        let adc = bundle.check_rig(&rig, "").is_ok().then_some(rig.adc);
+        Ok((bundle.to_array_model(), adc))
     } else {
         let rig = Rig::load_or_default(args.rig.as_deref())?;
-        Ok(ArrayModel::nominal(&rig))
+        Ok((ArrayModel::nominal(&rig), Some(rig.adc)))
     }
 }
 
@@ -148,7 +154,7 @@ pub fn format_fix(fix: &Fix) -> String {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let model = load_model(&args)?;
+    let (model, adc) = load_model(&args)?;
     let frames = read_frames(&args.frames)?;
     if frames.sensor_count != model.sensors.len() {
         bail!(
@@ -167,7 +173,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .flat_map(|s| s.offset_counts.iter().copied())
             .collect(),
     };
-    let locator = Locator::new(&model, &LocateOptions::default())?;
+    let mut locator = RawLocator::new(&model, &LocateOptions::default(), adc)?;
     let mut out: Box<dyn Write> = match &args.out {
         Some(p) => Box::new(std::io::BufWriter::new(
             std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))?,
@@ -177,12 +183,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     writeln!(out, "{OUTPUT_HEADER}")?;
     let mut previous: Option<MagnetPose> = None;
     let mut converged = 0usize;
+    let mut rows_clipped = 0usize;
     for (i, raw) in frames.rows.iter().enumerate() {
-        let signal: Vec<f64> = raw.iter().zip(&offsets).map(|(r, o)| r - o).collect();
         let guess = if args.warm { previous.as_ref() } else { None };
-        let fix = locator
-            .locate(&signal, guess)
+        let located = locator
+            .locate(raw, &offsets, guess)
             .with_context(|| format!("{}: row {}", args.frames.display(), i + 1))?;
+        if !located.clipped_channels.is_empty() {
+            rows_clipped += 1;
+        }
+        let fix = located.fix;
         if fix.converged {
             converged += 1;
             previous = Some(fix.pose);
@@ -191,7 +201,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     out.flush()?;
     eprintln!(
-        "located {} rows ({converged} converged); offsets from {}",
+        "located {} rows ({converged} converged; {rows_clipped} with clipped readings left out); offsets from {}",
         frames.rows.len(),
         if frames.baseline.is_some() {
             "the file's baseline"

@@ -436,18 +436,13 @@ impl Workbench {
         let before = crate::model::ArrayModel::nominal(&active.session.rig);
         let after = result.array_model();
         let captures = active.session.effective_captures();
+        let options = EvaluateOptions::for_rig(&active.session.rig);
         let repaint_ctx = ctx.clone();
         // Dropping the job (a new fit, another session) stops it at the next capture.
         let work = move |cancel: &std::sync::atomic::AtomicBool| {
             let stop = || cancel.load(std::sync::atomic::Ordering::Relaxed);
-            crate::evaluation::evaluate_sets_until(
-                &before,
-                &after,
-                &captures,
-                &EvaluateOptions::default(),
-                &stop,
-            )
-            .map_err(|e| e.to_string())
+            crate::evaluation::evaluate_sets_until(&before, &after, &captures, &options, &stop)
+                .map_err(|e| e.to_string())
         };
         match Job::spawn_cancellable("evaluation", work, move || repaint_ctx.request_repaint()) {
             Ok(job) => s.evaluation_job = Some(job),
@@ -1146,7 +1141,14 @@ impl Workbench {
         let s = &mut self.state;
         let repaint_ctx = ctx.clone();
         s.tracker = None;
-        match Tracker::start(label.clone(), model, move || repaint_ctx.request_repaint()) {
+        // The rails of the ADC the frames come from: the session's rig, else the default one.
+        let adc = s
+            .session
+            .as_ref()
+            .map_or_else(|| crate::rig::Rig::default_rig().adc, |a| a.session.rig.adc);
+        match Tracker::start(label.clone(), model, Some(adc), move || {
+            repaint_ctx.request_repaint()
+        }) {
             Ok(t) => {
                 s.messages.info(format!("tracking with {label}"));
                 s.tracker = Some(t);

@@ -1,6 +1,7 @@
-//! Live localization on a named worker thread: signal vectors in (bounded; frames that arrive
+//! Live localization on a named worker thread: raw frames in (bounded; frames that arrive
 //! while it is busy are skipped and counted), fixes out. Each fix starts from the previous
-//! converged one. Dropping the tracker stops and joins the thread.
+//! converged one; readings clipped at the ADC rails are left out of it. Dropping the tracker
+//! stops and joins the thread.
 
 use std::collections::VecDeque;
 use std::thread::JoinHandle;
@@ -8,15 +9,16 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
 
-use crate::localization::{Fix, LocateOptions, Locator};
+use crate::localization::{Fix, LocateOptions, RawFix, RawLocator};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
+use crate::rig::AdcChain;
 
 /// Positions kept for the trail in the track view.
 pub const TRAIL_LEN: usize = 300;
 
 pub struct TrackResult {
-    pub fix: Result<Fix, String>,
+    pub fix: Result<RawFix, String>,
     pub compute_s: f64,
 }
 
@@ -26,6 +28,8 @@ pub struct Tracker {
     /// Offsets (counts with the magnet removed) subtracted from raw frames.
     pub offsets_counts: Vec<f64>,
     tx: Option<Sender<Vec<f64>>>,
+    /// Channels left out of the latest fix because they were clipped (a magnet too close).
+    pub clipped_channels: Vec<usize>,
     rx: Receiver<TrackResult>,
     handle: Option<JoinHandle<()>>,
     pub latest: Option<Fix>,
@@ -38,18 +42,21 @@ pub struct Tracker {
 }
 
 impl Tracker {
+    /// `adc` gives the rails of the frames' ADC (`None`: every reading is used).
     pub fn start(
         label: String,
         model: &ArrayModel,
+        adc: Option<AdcChain>,
         repaint: impl Fn() + Send + 'static,
     ) -> Result<Tracker, String> {
-        let locator = Locator::new(model, &LocateOptions::default())
+        let mut locator = RawLocator::new(model, &LocateOptions::default(), adc)
             .map_err(|e| format!("cannot track with {label}: {e}"))?;
-        let offsets_counts = model
+        let offsets_counts: Vec<f64> = model
             .sensors
             .iter()
             .flat_map(|s| s.offset_counts.iter().copied())
             .collect();
+        let worker_offsets = offsets_counts.clone();
         let (tx, work_rx) = crossbeam_channel::bounded::<Vec<f64>>(2);
         let (result_tx, rx) = crossbeam_channel::bounded(64);
         let handle = std::thread::Builder::new()
@@ -57,17 +64,17 @@ impl Tracker {
             .spawn(move || {
                 let mut guess: Option<MagnetPose> = None;
                 loop {
-                    let signal = match work_rx.recv_timeout(Duration::from_millis(200)) {
-                        Ok(s) => s,
+                    let raw = match work_rx.recv_timeout(Duration::from_millis(200)) {
+                        Ok(raw) => raw,
                         Err(RecvTimeoutError::Timeout) => continue,
                         Err(RecvTimeoutError::Disconnected) => break,
                     };
                     let t0 = Instant::now();
                     let fix = locator
-                        .locate(&signal, guess.as_ref())
+                        .locate(&raw, &worker_offsets, guess.as_ref())
                         .map_err(|e| e.to_string());
                     if let Ok(f) = &fix {
-                        guess = f.converged.then_some(f.pose);
+                        guess = f.fix.converged.then_some(f.fix.pose);
                     }
                     let result = TrackResult {
                         fix,
@@ -83,6 +90,7 @@ impl Tracker {
             label,
             offsets_counts,
             tx: Some(tx),
+            clipped_channels: Vec::new(),
             rx,
             handle: Some(handle),
             latest: None,
@@ -105,13 +113,9 @@ impl Tracker {
             ));
             return;
         }
-        let signal: Vec<f64> = raw_counts
-            .iter()
-            .zip(&self.offsets_counts)
-            .map(|(&c, o)| f64::from(c) - o)
-            .collect();
+        let raw: Vec<f64> = raw_counts.iter().map(|&c| f64::from(c)).collect();
         if let Some(tx) = &self.tx {
-            match tx.try_send(signal) {
+            match tx.try_send(raw) {
                 Ok(()) => {}
                 Err(TrySendError::Full(_)) => self.skipped_frames += 1,
                 Err(TrySendError::Disconnected(_)) => {
@@ -126,7 +130,11 @@ impl Tracker {
         for r in self.rx.try_iter() {
             self.last_compute_s = r.compute_s;
             match r.fix {
-                Ok(fix) => {
+                Ok(RawFix {
+                    fix,
+                    clipped_channels,
+                }) => {
+                    self.clipped_channels = clipped_channels;
                     self.fixes += 1;
                     self.fix_times.push_back(now);
                     self.trail.push_back(fix.pose);
@@ -161,5 +169,56 @@ impl Drop for Tracker {
         if let Some(h) = self.handle.take() {
             let _ = h.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::Vector3;
+
+    use super::*;
+    use crate::rig::Rig;
+
+    /// Offers `frame` until a fix comes back (the worker may be busy with an earlier one).
+    fn fix_of(tracker: &mut Tracker, frame: &[u16]) -> Fix {
+        let start = Instant::now();
+        let before = tracker.fixes;
+        while tracker.fixes == before {
+            assert!(start.elapsed() < Duration::from_secs(30), "no fix");
+            tracker.offer(frame);
+            std::thread::sleep(Duration::from_millis(5));
+            tracker.poll(Instant::now());
+        }
+        tracker.latest.clone().expect("a fix")
+    }
+
+    #[test]
+    fn clipped_channels_are_left_out_and_reported() {
+        let rig = Rig::default_rig();
+        let model = ArrayModel::nominal(&rig);
+        let mut tracker = Tracker::start("test".into(), &model, Some(rig.adc), || {}).unwrap();
+        let pose = MagnetPose::new(Vector3::new(0.03, 0.12, -0.02), Vector3::x());
+        let frame: Vec<u16> = model
+            .predict_raw_counts(Some(&pose))
+            .iter()
+            .map(|&c| c.round().clamp(0.0, rig.adc.max_counts()) as u16)
+            .collect();
+        let fix = fix_of(&mut tracker, &frame);
+        assert!(tracker.clipped_channels.is_empty());
+        assert!(
+            (fix.pose.position_m - pose.position_m).norm() < 1e-4,
+            "{fix:?}"
+        );
+
+        // Sensor 7 pinned at the top rail: left out, and said so.
+        let mut clipped = frame.clone();
+        clipped[18..21].fill(u16::MAX);
+        let fix = fix_of(&mut tracker, &clipped);
+        assert_eq!(tracker.clipped_channels, vec![18, 19, 20]);
+        assert_eq!(fix.channels_used, 93);
+        assert!(
+            (fix.pose.position_m - pose.position_m).norm() < 1e-4,
+            "{fix:?}"
+        );
     }
 }

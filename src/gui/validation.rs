@@ -92,7 +92,7 @@ impl CrossValidationRun {
                 &input,
                 &captures,
                 &options,
-                &EvaluateOptions::default(),
+                &EvaluateOptions::for_rig(&input.nominal),
                 &mut on_progress,
             );
             match result {

@@ -137,6 +137,20 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     if let Some(e) = &tracker.last_error {
         ui.label(RichText::new(format!("▲ {e}")).color(colors::WARN));
     }
+    if !tracker.clipped_channels.is_empty() {
+        let names: Vec<String> = tracker
+            .clipped_channels
+            .iter()
+            .map(|&c| crate::captures::channel_name(c))
+            .collect();
+        ui.label(
+            RichText::new(format!(
+                "▲ clipped, left out of the fix: {} (the magnet is too close to a sensor)",
+                names.join(", ")
+            ))
+            .color(colors::WARN),
+        );
+    }
 
     let Some(rig) = state
         .session
