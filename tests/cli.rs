@@ -330,3 +330,62 @@ fn gui_refuses_a_folder_that_is_not_a_session() {
         "{err}"
     );
 }
+
+/// A row whose sensor 7 is pinned at the ADC rails is still located near its pose: `locate`
+/// leaves the clipped readings out and counts the row.
+#[test]
+fn locate_leaves_clipped_readings_out() {
+    let (tmp, _, bundle) = fixture();
+    let text = captures_text();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let header: Vec<&str> = lines[0].split(',').collect();
+    let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let clipped = [
+        (column("s07_x"), "65535"),
+        (column("s07_y"), "65535"),
+        (column("s07_z"), "0"),
+    ];
+    let row = lines
+        .iter()
+        .position(|l| l.starts_with("pose,"))
+        .expect("a pose row");
+    let mut cells: Vec<String> = lines[row].split(',').map(String::from).collect();
+    for (c, v) in clipped {
+        cells[c] = v.to_string();
+    }
+    let nominal: Vec<f64> = (1..4).map(|k| cells[k].parse().unwrap()).collect();
+    lines[row] = cells.join(",");
+    let damaged = write(tmp.path(), "clipped.csv", &(lines.join("\n") + "\n"));
+    let out = tmp.path().join("clipped-fixes.csv");
+    let (ok, _, err) = magcal(&[
+        "locate",
+        "--bundle",
+        bundle.to_str().unwrap(),
+        "--frames",
+        damaged.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(err.contains("1 with clipped readings left out"), "{err}");
+    let fixes = std::fs::read_to_string(&out).unwrap();
+    // Rows in file order without the baseline: the damaged row is the first pose row.
+    let baselines_before = lines[1..row]
+        .iter()
+        .filter(|l| l.starts_with("baseline"))
+        .count();
+    let fix: Vec<f64> = fixes
+        .lines()
+        .nth(row - baselines_before)
+        .unwrap()
+        .split(',')
+        .take(3)
+        .map(|v| v.parse().unwrap())
+        .collect();
+    for k in 0..3 {
+        assert!(
+            (fix[k] - nominal[k]).abs() < 0.005,
+            "{fix:?} vs {nominal:?}"
+        );
+    }
+}
