@@ -179,12 +179,12 @@ mod tests {
     use super::*;
     use crate::rig::Rig;
 
-    /// Offers `frame` until a fix comes back (the worker may be busy with an earlier one).
-    fn fix_of(tracker: &mut Tracker, frame: &[u16]) -> Fix {
+    /// Offers `frame` until the tracker's state satisfies `done` (frames offered before may
+    /// still be in the queue, so the first fix to arrive need not be this frame's).
+    fn fix_until(tracker: &mut Tracker, frame: &[u16], done: impl Fn(&Tracker) -> bool) -> Fix {
         let start = Instant::now();
-        let before = tracker.fixes;
-        while tracker.fixes == before {
-            assert!(start.elapsed() < Duration::from_secs(30), "no fix");
+        while !done(tracker) {
+            assert!(start.elapsed() < Duration::from_secs(30), "no such fix");
             tracker.offer(frame);
             std::thread::sleep(Duration::from_millis(5));
             tracker.poll(Instant::now());
@@ -203,7 +203,7 @@ mod tests {
             .iter()
             .map(|&c| c.round().clamp(0.0, rig.adc.max_counts()) as u16)
             .collect();
-        let fix = fix_of(&mut tracker, &frame);
+        let fix = fix_until(&mut tracker, &frame, |t| t.latest.is_some());
         assert!(tracker.clipped_channels.is_empty());
         assert!(
             (fix.pose.position_m - pose.position_m).norm() < 1e-4,
@@ -213,8 +213,9 @@ mod tests {
         // Sensor 7 pinned at the top rail: left out, and said so.
         let mut clipped = frame.clone();
         clipped[18..21].fill(u16::MAX);
-        let fix = fix_of(&mut tracker, &clipped);
-        assert_eq!(tracker.clipped_channels, vec![18, 19, 20]);
+        let fix = fix_until(&mut tracker, &clipped, |t| {
+            t.clipped_channels == [18, 19, 20]
+        });
         assert_eq!(fix.channels_used, 93);
         assert!(
             (fix.pose.position_m - pose.position_m).norm() < 1e-4,
