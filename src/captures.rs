@@ -396,6 +396,21 @@ pub fn channel_name(channel: usize) -> String {
     format!("s{:02}_{}", channel / 3 + 1, ["x", "y", "z"][channel % 3])
 }
 
+/// `s01_x, s05_y and 3 more`: the names of the first `at_most` channels, then how many more.
+pub fn channel_list(channels: &[usize], at_most: usize) -> String {
+    let names: Vec<String> = channels
+        .iter()
+        .take(at_most)
+        .map(|&c| channel_name(c))
+        .collect();
+    let more = channels.len().saturating_sub(at_most);
+    if more > 0 {
+        format!("{} and {more} more", names.join(", "))
+    } else {
+        names.join(", ")
+    }
+}
+
 /// Parses `sNN_a` or `sNN_a_std` into (sensor id from 1, axis 0..3, is_std).
 fn parse_sensor_column(name: &str) -> Option<(usize, usize, bool)> {
     let rest = name.strip_prefix('s')?;
@@ -416,6 +431,14 @@ fn parse_sensor_column(name: &str) -> Option<(usize, usize, bool)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn channel_lists_name_the_first_few_and_count_the_rest() {
+        assert_eq!(channel_list(&[13], 4), "s05_y");
+        assert_eq!(channel_list(&[0, 58, 59], 3), "s01_x, s20_y, s20_z");
+        assert_eq!(channel_list(&[0, 1, 2, 3, 4], 2), "s01_x, s01_y and 3 more");
+        assert_eq!(channel_list(&[], 4), "");
+    }
 
     fn sample(with_std: bool) -> CaptureSet {
         let n = 5;

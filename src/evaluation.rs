@@ -170,16 +170,7 @@ pub fn offsets_for(
     Ok((offsets, OffsetSource::Model))
 }
 
-/// Raw counts minus offsets (baseline-subtracted counts, what the localization takes).
-pub fn signal_counts(raw_counts: &[f64], offsets: &[f64]) -> Result<Vec<f64>, LocateError> {
-    if raw_counts.len() != offsets.len() {
-        return Err(LocateError::WrongLength {
-            expected: offsets.len(),
-            got: raw_counts.len(),
-        });
-    }
-    Ok(raw_counts.iter().zip(offsets).map(|(r, o)| r - o).collect())
-}
+pub use crate::localization::signal_counts;
 
 /// The captures of `set` that carry a nominal pose: indices into `captures.captures`, in file
 /// order.
@@ -576,15 +567,10 @@ fn table_notes(out: &mut String, label: &str, e: &ModelEvaluation) {
     }
     out.push('\n');
     for p in e.points.iter().filter(|p| !p.clipped_channels.is_empty()) {
-        let names: Vec<String> = p
-            .clipped_channels
-            .iter()
-            .map(|&c| crate::captures::channel_name(c))
-            .collect();
         out.push_str(&format!(
             "  capture {}: left out clipped {}\n",
             p.capture_index + 1,
-            names.join(", ")
+            crate::captures::channel_list(&p.clipped_channels, p.clipped_channels.len())
         ));
     }
     for f in &e.failures {

@@ -912,6 +912,17 @@ impl Locator {
     }
 }
 
+/// Raw counts minus offsets (baseline-subtracted counts, what [`Locator::locate`] takes).
+pub fn signal_counts(raw_counts: &[f64], offsets: &[f64]) -> Result<Vec<f64>, LocateError> {
+    if raw_counts.len() != offsets.len() {
+        return Err(LocateError::WrongLength {
+            expected: offsets.len(),
+            got: raw_counts.len(),
+        });
+    }
+    Ok(raw_counts.iter().zip(offsets).map(|(r, o)| r - o).collect())
+}
+
 /// A fix from raw counts, and the channels left out of it because they were clipped.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RawFix {
@@ -963,16 +974,13 @@ impl RawLocator {
         guess: Option<&MagnetPose>,
     ) -> Result<RawFix, LocateError> {
         let expected = self.full.channel_count();
-        for len in [raw_counts.len(), offsets_counts.len()] {
-            if len != expected {
-                return Err(LocateError::WrongLength { expected, got: len });
-            }
+        if offsets_counts.len() != expected {
+            return Err(LocateError::WrongLength {
+                expected,
+                got: offsets_counts.len(),
+            });
         }
-        let signal: Vec<f64> = raw_counts
-            .iter()
-            .zip(offsets_counts)
-            .map(|(r, o)| r - o)
-            .collect();
+        let signal = signal_counts(raw_counts, offsets_counts)?;
         let clipped: Vec<usize> = match &self.adc {
             Some(adc) => (0..expected)
                 .filter(|&c| self.model.is_channel_used(c) && adc.is_at_rail(raw_counts[c]))

@@ -4,7 +4,7 @@
 //! A frame of the fit screen allocates and frees several megabytes (meshes, vertex buffers,
 //! the software renderer's copies), so every frame gave those pages back and faulted them in
 //! again: under Xvfb with llvmpipe a perf profile put a third of the UI thread's time in page
-//! faults and `brk`, and strace counted about 56 `brk` calls per frame. With a high trim
+//! faults and `brk`, and strace counted 2821 `brk` calls in 2 s (about 50 a frame). With a high trim
 //! threshold the pages stay mapped and are reused.
 
 /// Free memory at the top of the heap is returned to the kernel only beyond this.

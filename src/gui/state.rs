@@ -412,17 +412,7 @@ impl StepFlag {
     pub fn message(&self) -> String {
         match self {
             StepFlag::Saturated { channels } => {
-                let names: Vec<String> = channels
-                    .iter()
-                    .take(4)
-                    .map(|&c| crate::captures::channel_name(c))
-                    .collect();
-                let more = if channels.len() > 4 {
-                    format!(" and {} more", channels.len() - 4)
-                } else {
-                    String::new()
-                };
-                format!("saturated: {}{more}", names.join(", "))
+                format!("saturated: {}", crate::captures::channel_list(channels, 4))
             }
             StepFlag::Unsteady {
                 max_std_counts,

@@ -244,24 +244,11 @@ fn warnings(ui: &mut Ui, acq: &Acquisition, now: Instant) {
         warning_box(ui, &format!("▲ Source error: {e}"));
     }
     if !acq.live.saturated_channels.is_empty() {
-        let names: Vec<String> = acq
-            .live
-            .saturated_channels
-            .iter()
-            .take(8)
-            .map(|&c| crate::captures::channel_name(c))
-            .collect();
-        let more = acq.live.saturated_channels.len().saturating_sub(8);
-        let more = if more > 0 {
-            format!(" and {more} more")
-        } else {
-            String::new()
-        };
         warning_box(
             ui,
             &format!(
-                "▲ Saturated: {}{more} at the ADC rail. The field there is outside the sensor's range (magnet too close?).",
-                names.join(", ")
+                "▲ Saturated: {} at the ADC rail. The field there is outside the sensor's range (magnet too close?).",
+                crate::captures::channel_list(&acq.live.saturated_channels, 8)
             ),
         );
     }

@@ -138,15 +138,10 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         ui.label(RichText::new(format!("▲ {e}")).color(colors::WARN));
     }
     if !tracker.clipped_channels.is_empty() {
-        let names: Vec<String> = tracker
-            .clipped_channels
-            .iter()
-            .map(|&c| crate::captures::channel_name(c))
-            .collect();
         ui.label(
             RichText::new(format!(
                 "▲ clipped, left out of the fix: {} (the magnet is too close to a sensor)",
-                names.join(", ")
+                crate::captures::channel_list(&tracker.clipped_channels, 8)
             ))
             .color(colors::WARN),
         );
