@@ -1,19 +1,14 @@
 //! magcal: calibration workbench for the magnetometer array of a magnetic capsule tracker.
 //!
-//! The core (everything but `gui`) never touches the GUI toolkit; see `docs/ARCHITECTURE.md`.
+//! This crate is the command line (`cli`) and the workbench (`gui`). Everything they share
+//! with tracking software lives in the GUI-free `magcal-core` crate; its modules are
+//! re-exported here so `magcal::rig`, `magcal::session`, … name the same items.
+//! See `docs/ARCHITECTURE.md`.
 
-pub mod acquisition;
-pub mod bundle;
-pub mod calibration;
-pub mod captures;
+pub use magcal_core::{
+    acquisition, atomic_file, bundle, calibration, captures, evaluation, health, localization,
+    model, physics, protocol, rig, session, simulator,
+};
+
 pub mod cli;
-pub mod evaluation;
 pub mod gui;
-pub mod health;
-pub mod localization;
-pub mod model;
-pub mod physics;
-pub mod protocol;
-pub mod rig;
-pub mod session;
-pub mod simulator;

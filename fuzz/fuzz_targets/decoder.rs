@@ -3,7 +3,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use magcal::acquisition::codec::{Decoder, frame_len};
+use magcal_core::acquisition::codec::{Decoder, frame_len};
 
 fuzz_target!(|data: &[u8]| {
     // The first byte picks the decoder and the chunk size, the rest is the stream.

@@ -11,10 +11,10 @@ use serde::{Deserialize, Serialize};
 use crate::physics::MagnetPose;
 
 /// The paper's protocol, compiled in.
-pub const DEFAULT_PROTOCOL_TOML: &str = include_str!("../assets/protocols/paper.toml");
+pub const DEFAULT_PROTOCOL_TOML: &str = include_str!("../../../assets/protocols/paper.toml");
 /// The paper's protocol followed by a held-out pass of 33 `test` poses, compiled in.
 pub const PAPER_WITH_TEST_PROTOCOL_TOML: &str =
-    include_str!("../assets/protocols/paper-with-test.toml");
+    include_str!("../../../assets/protocols/paper-with-test.toml");
 
 /// The compiled-in protocols: the name that selects each (wherever a protocol path is taken)
 /// and what it is.

@@ -1,12 +1,10 @@
 //! A session on the built-in protocol with a held-out test pass: chosen on the start screen,
 //! its 33 test poses are listed as their own group and captured as `test` rows.
 
-mod gui_support;
-
 use std::time::Duration;
 
+use super::support::{harness, persisted_in, step_until};
 use egui_kittest::kittest::Queryable;
-use gui_support::{harness, persisted_in, step_until};
 use magcal::gui::command::Command;
 use magcal::protocol::{BUILTIN_PROTOCOLS, StepKind};
 use magcal::session::Session;

@@ -4,10 +4,10 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use magcal::localization::{LocateOptions, Locator, locate};
-use magcal::model::ArrayModel;
-use magcal::physics::MagnetPose;
-use magcal::rig::Rig;
+use magcal_core::localization::{LocateOptions, Locator, locate};
+use magcal_core::model::ArrayModel;
+use magcal_core::physics::MagnetPose;
+use magcal_core::rig::Rig;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

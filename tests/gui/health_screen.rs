@@ -1,12 +1,10 @@
 //! The Health screen inside the workbench: check a faulty session, see the failed sensors,
 //! exclude what the check suggests, and the next fit leaves it out.
 
-mod gui_support;
-
 use std::time::Duration;
 
+use super::support::{harness, persisted_in, step_until};
 use egui_kittest::kittest::Queryable;
-use gui_support::{harness, persisted_in, step_until};
 use magcal::gui::command::Command;
 use magcal::gui::state::View;
 use magcal::protocol::Protocol;

@@ -1,8 +1,8 @@
 //! Decoder throughput on a 32-sensor stream (target ≥ 200 MB/s), clean and damaged.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use magcal::acquisition::codec::{Decoder, encode_frame};
-use magcal::acquisition::device::{Firmware, LinkDamage};
+use magcal_core::acquisition::codec::{Decoder, encode_frame};
+use magcal_core::acquisition::device::{Firmware, LinkDamage};
 
 /// About 1 MB of 32-sensor frames with counts that vary like a real array's.
 fn stream(frames: u32) -> Vec<u8> {

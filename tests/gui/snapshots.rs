@@ -1,6 +1,6 @@
 //! Image snapshots of the main screens, rendered on the CPU (wgpu on Mesa; `WGPU_BACKEND=gl`).
 //! A demo session with every step captured is fitted; no live source is connected, so every
-//! pixel is deterministic. Update with `UPDATE_SNAPSHOTS=1 cargo test --test gui_snapshots`.
+//! pixel is deterministic. Update with `UPDATE_SNAPSHOTS=1 cargo test --test gui snapshots`.
 
 use egui_kittest::SnapshotOptions;
 use magcal::gui::app::Workbench;

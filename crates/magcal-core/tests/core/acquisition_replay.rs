@@ -3,12 +3,12 @@
 use std::io::Write;
 use std::time::{Duration, Instant};
 
-use magcal::acquisition::SourceError;
-use magcal::acquisition::codec::{Decoder, encode_frame};
-use magcal::acquisition::device::{Firmware, LinkDamage};
-use magcal::acquisition::frame::Frame;
-use magcal::acquisition::replay::{ReplayConfig, ReplaySource, ReplaySpeed};
-use magcal::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
+use magcal_core::acquisition::SourceError;
+use magcal_core::acquisition::codec::{Decoder, encode_frame};
+use magcal_core::acquisition::device::{Firmware, LinkDamage};
+use magcal_core::acquisition::frame::Frame;
+use magcal_core::acquisition::replay::{ReplayConfig, ReplaySource, ReplaySpeed};
+use magcal_core::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
 
 fn damaged_stream(frames: u32, rate_hz: f64, p: f64) -> Vec<u8> {
     let mut fw = Firmware::new(rate_hz);

@@ -1,12 +1,10 @@
 //! A whole simulated session through the UI: create, capture every step (button and Space),
 //! resume after a restart, fit, cancel a fit.
 
-mod gui_support;
-
 use std::time::Duration;
 
+use super::support::{harness, persisted_in, step_until, write_fast_protocol};
 use egui_kittest::kittest::Queryable;
-use gui_support::{harness, persisted_in, step_until, write_fast_protocol};
 use magcal::gui::dialog::DialogPurpose;
 use magcal::gui::state::View;
 use magcal::session::{Session, StepState};

@@ -6,12 +6,12 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use magcal::acquisition::codec::{encode_frame, frame_len};
-use magcal::acquisition::device::Firmware;
-use magcal::acquisition::frame::Frame;
-use magcal::acquisition::replay::{ReplayConfig, ReplaySource, ReplaySpeed};
-use magcal::acquisition::serial::{SerialConfig, SerialSource};
-use magcal::acquisition::source::{FrameSource, LinkState, SourceStatus};
+use magcal_core::acquisition::codec::{encode_frame, frame_len};
+use magcal_core::acquisition::device::Firmware;
+use magcal_core::acquisition::frame::Frame;
+use magcal_core::acquisition::replay::{ReplayConfig, ReplaySource, ReplaySpeed};
+use magcal_core::acquisition::serial::{SerialConfig, SerialSource};
+use magcal_core::acquisition::source::{FrameSource, LinkState, SourceStatus};
 use serialport::{SerialPort, TTYPort};
 
 /// Polls `cond` every 5 ms for up to `timeout`, draining frames into `frames`.

@@ -2,16 +2,14 @@
 //! leave-one-height-out cross-validation (run, table, cancel, invalidated by a new fit), the
 //! Cramér–Rao map, and held-out `test` captures labelled as such.
 
-mod gui_support;
-
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use super::support::{harness, step_until};
 use egui::accesskit::Role;
 use egui_kittest::Harness;
 use egui_kittest::kittest::{NodeT, Queryable, by};
-use gui_support::{harness, step_until};
 use magcal::calibration::{FitOptions, Method};
 use magcal::evaluation::{self, ErrorSummary, EvaluateOptions};
 use magcal::gui::app::Workbench;

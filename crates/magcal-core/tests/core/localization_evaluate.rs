@@ -3,15 +3,15 @@
 
 use std::ops::ControlFlow;
 
-use magcal::calibration::{self, CalibrationInput, FitOptions};
-use magcal::captures::CaptureSet;
-use magcal::evaluation::*;
-use magcal::localization::{self, LocateOptions};
-use magcal::model::ArrayModel;
-use magcal::physics::MagnetPose;
-use magcal::protocol::{Protocol, StepKind};
-use magcal::rig::Rig;
-use magcal::simulator::{SimConfig, SimulatedSession, simulate_session};
+use magcal_core::calibration::{self, CalibrationInput, FitOptions};
+use magcal_core::captures::CaptureSet;
+use magcal_core::evaluation::*;
+use magcal_core::localization::{self, LocateOptions};
+use magcal_core::model::ArrayModel;
+use magcal_core::physics::MagnetPose;
+use magcal_core::protocol::{Protocol, StepKind};
+use magcal_core::rig::Rig;
+use magcal_core::simulator::{SimConfig, SimulatedSession, simulate_session};
 use nalgebra::Vector3;
 
 fn session(seed: u64, test_poses: usize) -> SimulatedSession {

@@ -1,10 +1,8 @@
 //! Localization on synthetic data from `ArrayModel` plus seeded noise.
 
-mod localization_common;
-
-use localization_common::*;
-use magcal::localization::*;
-use magcal::physics::{MagnetPose, angle_between};
+use super::localization_common::*;
+use magcal_core::localization::*;
+use magcal_core::physics::{MagnetPose, angle_between};
 use nalgebra::Vector3;
 use rand_distr::{Distribution, Normal};
 
@@ -211,7 +209,7 @@ fn excluded_channels_are_ignored() {
 #[test]
 fn clipped_readings_are_left_out_of_raw_fixes() {
     let model = perturbed(47);
-    let adc = magcal::rig::Rig::default_rig().adc;
+    let adc = magcal_core::rig::Rig::default_rig().adc;
     let offsets: Vec<f64> = model
         .sensors
         .iter()

@@ -4,14 +4,14 @@
 
 use std::ops::ControlFlow;
 
-use magcal::calibration::{
+use magcal_core::calibration::{
     CalibrationInput, CalibrationResult, ExcludedItem, FitOptions, Method, calibrate,
 };
-use magcal::evaluation::{self, ErrorSummary, EvaluateOptions};
-use magcal::model::ArrayModel;
-use magcal::protocol::Protocol;
-use magcal::rig::Rig;
-use magcal::simulator::{SimConfig, SimulatedSession, simulate_session};
+use magcal_core::evaluation::{self, ErrorSummary, EvaluateOptions};
+use magcal_core::model::ArrayModel;
+use magcal_core::protocol::Protocol;
+use magcal_core::rig::Rig;
+use magcal_core::simulator::{SimConfig, SimulatedSession, simulate_session};
 
 fn session(seed: u64, faults: bool) -> (Rig, SimulatedSession) {
     let rig = Rig::default_rig();
@@ -158,7 +158,7 @@ fn cauchy_loss_also_handles_the_faults() {
     let (rig, s) = session(1, true);
     let input = CalibrationInput::from_captures(&rig, &s.captures).expect("valid input");
     let mut options = FitOptions::with_method(Method::Bundle);
-    options.bundle.loss = magcal::calibration::RobustLoss::Cauchy { c: 2.385 };
+    options.bundle.loss = magcal_core::calibration::RobustLoss::Cauchy { c: 2.385 };
     let result = calibrate(&input, &options, &mut |_| ControlFlow::Continue(())).expect("fit");
     assert_eq!(
         result.robust.as_ref().map(|r| r.loss),

@@ -5,9 +5,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use magcal::model::ArrayModel;
-use magcal::physics::MagnetPose;
-use magcal::rig::Rig;
+use magcal_core::model::ArrayModel;
+use magcal_core::physics::MagnetPose;
+use magcal_core::rig::Rig;
 
 pub fn rng(seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed)

@@ -5,11 +5,11 @@ use std::hint::black_box;
 use std::ops::ControlFlow;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use magcal::calibration::{CalibrationInput, FitOptions, Method, PoseObservation, calibrate};
-use magcal::model::ArrayModel;
-use magcal::physics::MagnetPose;
-use magcal::protocol::{Protocol, StepKind};
-use magcal::rig::Rig;
+use magcal_core::calibration::{CalibrationInput, FitOptions, Method, PoseObservation, calibrate};
+use magcal_core::model::ArrayModel;
+use magcal_core::physics::MagnetPose;
+use magcal_core::protocol::{Protocol, StepKind};
+use magcal_core::rig::Rig;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

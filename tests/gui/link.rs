@@ -2,14 +2,12 @@
 //! protocol screen shows the link state instead of a stale "still", and capturing is refused
 //! until frames arrive again.
 
-mod gui_support;
-
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use super::support::{harness, logged, persisted_in, step_until};
 use crossbeam_channel::{Receiver, Sender};
 use egui_kittest::kittest::Queryable;
-use gui_support::{harness, logged, persisted_in, step_until};
 use magcal::acquisition::frame::Frame;
 use magcal::acquisition::source::{
     FrameSource, LinkState, SourceRequest, SourceStats, SourceStatus,

@@ -3,15 +3,15 @@
 
 use std::ops::ControlFlow;
 
-use magcal::calibration::{CalibrationInput, FitOptions};
-use magcal::captures::CaptureSet;
-use magcal::health::{
+use magcal_core::calibration::{CalibrationInput, FitOptions};
+use magcal_core::captures::CaptureSet;
+use magcal_core::health::{
     self, Axis, DefaultFitAssessment, ExclusionTarget, FindingKind, HealthReport, Severity,
     Thresholds,
 };
-use magcal::protocol::Protocol;
-use magcal::rig::Rig;
-use magcal::simulator::{Fault, MisplacedPose, SimConfig, simulate_session};
+use magcal_core::protocol::Protocol;
+use magcal_core::rig::Rig;
+use magcal_core::simulator::{Fault, MisplacedPose, SimConfig, simulate_session};
 
 fn session(config: SimConfig) -> (Rig, CaptureSet) {
     let rig = Rig::default_rig();
@@ -368,7 +368,7 @@ fn without_a_baseline_the_offset_check_is_skipped_and_said() {
     let (rig, mut captures) = session(SimConfig::default());
     captures
         .captures
-        .retain(|c| c.kind != magcal::protocol::StepKind::Baseline);
+        .retain(|c| c.kind != magcal_core::protocol::StepKind::Baseline);
     let r = captures_only(&rig, &captures);
     assert!(r.notes.iter().any(|n| n.contains("No baseline")));
     assert!(

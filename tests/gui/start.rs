@@ -1,11 +1,9 @@
 //! Start screen: fill in a new session and create it; reopen it from the recent list.
 
-mod gui_support;
-
 use std::time::Duration;
 
+use super::support::{harness, persisted_in, step_until};
 use egui_kittest::kittest::Queryable;
-use gui_support::{harness, persisted_in, step_until};
 use magcal::gui::state::View;
 
 #[test]

@@ -2,13 +2,13 @@
 
 use std::ops::ControlFlow;
 
-use magcal::calibration::{self, CalibrationInput, FitOptions, Method};
-use magcal::localization::{LocateOptions, Locator};
-use magcal::model::ArrayModel;
-use magcal::physics::angle_between;
-use magcal::protocol::{Protocol, StepKind};
-use magcal::rig::Rig;
-use magcal::simulator::{SimConfig, simulate_session};
+use magcal_core::calibration::{self, CalibrationInput, FitOptions, Method};
+use magcal_core::localization::{LocateOptions, Locator};
+use magcal_core::model::ArrayModel;
+use magcal_core::physics::angle_between;
+use magcal_core::protocol::{Protocol, StepKind};
+use magcal_core::rig::Rig;
+use magcal_core::simulator::{SimConfig, simulate_session};
 
 struct Errors {
     position_mm: [f64; 3],
@@ -16,7 +16,7 @@ struct Errors {
 }
 
 /// Mean absolute error per axis over the `test` captures, cold start, baseline subtracted.
-fn held_out_errors(model: &ArrayModel, captures: &magcal::captures::CaptureSet) -> Errors {
+fn held_out_errors(model: &ArrayModel, captures: &magcal_core::captures::CaptureSet) -> Errors {
     let baseline = captures.baseline_counts().expect("baseline");
     let locator = Locator::new(model, &LocateOptions::default()).expect("locator");
     let mut sum = [0.0; 3];

@@ -829,8 +829,11 @@ pub(crate) fn assemble(
     }
 }
 
-#[cfg(test)]
-pub(crate) mod test_support;
+/// Synthetic truth and captures for tests, here and in the workbench crate's tests; shipped
+/// only with the `testing` feature.
+#[cfg(any(test, feature = "testing"))]
+#[doc(hidden)]
+pub mod test_support;
 
 #[cfg(test)]
 mod tests {

@@ -1,7 +1,7 @@
 //! Property tests of the v1 codec: round trip in arbitrary chunks, and arbitrary damage.
 
-use magcal::acquisition::codec::{Decoder, encode_frame, frame_len};
-use magcal::acquisition::frame::Frame;
+use magcal_core::acquisition::codec::{Decoder, encode_frame, frame_len};
+use magcal_core::acquisition::frame::Frame;
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed};
 

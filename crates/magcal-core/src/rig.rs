@@ -9,7 +9,7 @@ use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// The default wearable array of SPEC §4, compiled in.
-pub const DEFAULT_RIG_TOML: &str = include_str!("../assets/rigs/wearable32.toml");
+pub const DEFAULT_RIG_TOML: &str = include_str!("../../../assets/rigs/wearable32.toml");
 
 /// Fewest sensors a 5-DOF localization can work with (the paper's bound).
 pub const MIN_SENSORS: usize = 5;

@@ -2,7 +2,7 @@
 //! through a pseudo-terminal for 60 s. No frame may be lost by the host; prints the reader
 //! thread's CPU use.
 //!
-//!     cargo test --release --test acquisition_fullrate -- --ignored --nocapture
+//!     cargo test --release -p magcal-core --test core acquisition_fullrate -- --ignored --nocapture
 //!
 //! `MAGCAL_FULLRATE_SECONDS` shortens or lengthens the run.
 #![cfg(unix)]
@@ -11,12 +11,12 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
-use magcal::acquisition::device::{MagnetScript, RunLimits, VirtualDevice, run_device};
-use magcal::acquisition::serial::{SerialConfig, SerialSource};
-use magcal::acquisition::source::{FrameSource, LinkState};
-use magcal::physics::MagnetPose;
-use magcal::rig::Rig;
-use magcal::simulator::{SimConfig, VirtualRig};
+use magcal_core::acquisition::device::{MagnetScript, RunLimits, VirtualDevice, run_device};
+use magcal_core::acquisition::serial::{SerialConfig, SerialSource};
+use magcal_core::acquisition::source::{FrameSource, LinkState};
+use magcal_core::physics::MagnetPose;
+use magcal_core::rig::Rig;
+use magcal_core::simulator::{SimConfig, VirtualRig};
 use nalgebra::Vector3;
 use serialport::{SerialPort, TTYPort};
 

@@ -1,0 +1,19 @@
+//! magcal-core: the GUI-free core of magcal, usable on its own by tracking software (load a
+//! calibration bundle, locate the magnet) and by the magcal command line and workbench.
+//!
+//! One concept per module; see `docs/ARCHITECTURE.md`.
+
+pub mod acquisition;
+pub mod atomic_file;
+pub mod bundle;
+pub mod calibration;
+pub mod captures;
+pub mod evaluation;
+pub mod health;
+pub mod localization;
+pub mod model;
+pub mod physics;
+pub mod protocol;
+pub mod rig;
+pub mod session;
+pub mod simulator;

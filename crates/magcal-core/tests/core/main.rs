@@ -1,0 +1,14 @@
+//! The core's end-to-end tests, one binary (one link) for all of them: acquisition through real
+//! pseudo-terminals, simulate → fit → locate, localization, health fault injection. Nothing here
+//! links the GUI.
+
+mod acquisition_codec;
+mod acquisition_fullrate;
+mod acquisition_replay;
+mod acquisition_serial;
+mod calibration_simulated;
+mod end_to_end;
+mod health_faults;
+mod localization_common;
+mod localization_evaluate;
+mod localization_locate;

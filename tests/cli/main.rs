@@ -1,0 +1,6 @@
+//! The `magcal` binary end to end, one test binary: the commands on simulated sessions and
+//! malformed inputs, the device/record pair through a pseudo-terminal, and `magcal health`.
+
+mod acquisition;
+mod commands;
+mod health;
