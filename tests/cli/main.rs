@@ -3,4 +3,6 @@
 
 mod acquisition;
 mod commands;
+mod files;
 mod health;
+mod results;

@@ -1,0 +1,1 @@
+//! Results and inputs: unusable results exit non-zero, sensors matched by id, bounded arguments, short messages.
