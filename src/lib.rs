@@ -6,8 +6,8 @@
 //! See `docs/ARCHITECTURE.md`.
 
 pub use magcal_core::{
-    acquisition, atomic_file, bundle, calibration, captures, evaluation, health, localization,
-    model, physics, protocol, rig, session, simulator,
+    acquisition, atomic_file, bundle, calibration, captures, evaluation, fit_history, health,
+    localization, model, physics, protocol, rig, session, simulator,
 };
 
 pub mod cli;

@@ -9,6 +9,7 @@ pub mod bundle;
 pub mod calibration;
 pub mod captures;
 pub mod evaluation;
+pub mod fit_history;
 pub mod health;
 pub mod localization;
 pub mod model;

@@ -112,6 +112,10 @@ struct PoseFile {
     direction: [f64; 3],
     #[serde(default)]
     frames: Option<u32>,
+    /// What the operator sees for this step; a session's copy keeps the grid's labels
+    /// ("h1 p01 +x …") this way. Absent: made from the kind, index and pose.
+    #[serde(default)]
+    label: Option<String>,
 }
 
 fn default_kind() -> StepKind {
@@ -277,15 +281,17 @@ impl Protocol {
                     .heights_m
                     .iter()
                     .position(|h| (h - position.y).abs() < 1e-9),
-                label: format!(
-                    "{} {} {}  (x {:+.0}, y {:.0}, z {:+.0} mm)",
-                    p.kind.as_str(),
-                    i + 1,
-                    axis_name(&direction),
-                    position.x * 1e3,
-                    position.y * 1e3,
-                    position.z * 1e3
-                ),
+                label: p.label.clone().unwrap_or_else(|| {
+                    format!(
+                        "{} {} {}  (x {:+.0}, y {:.0}, z {:+.0} mm)",
+                        p.kind.as_str(),
+                        i + 1,
+                        axis_name(&direction),
+                        position.x * 1e3,
+                        position.y * 1e3,
+                        position.z * 1e3
+                    )
+                }),
             });
         }
         if steps.len() == 1 {
@@ -324,8 +330,9 @@ impl Protocol {
         for step in &self.steps {
             if let Some(p) = &step.pose {
                 out.push_str(&format!(
-                    "\n[[poses]]\nkind = \"{}\"\nposition_m = [{:?}, {:?}, {:?}]\ndirection = [{:?}, {:?}, {:?}]\nframes = {}\n",
+                    "\n[[poses]]\nkind = \"{}\"\nlabel = {}\nposition_m = [{:?}, {:?}, {:?}]\ndirection = [{:?}, {:?}, {:?}]\nframes = {}\n",
                     step.kind.as_str(),
+                    toml::Value::String(step.label.clone()),
                     p.position_m.x,
                     p.position_m.y,
                     p.position_m.z,
@@ -372,14 +379,20 @@ mod tests {
         let first = p.steps[1].pose.unwrap();
         assert_eq!(first.position_m, Vector3::new(-0.12, 0.10, 0.0));
         assert_eq!(first.direction, Vector3::x());
+        // A session's copy (explicit poses) keeps everything, the grid's step labels included:
+        // "h1 p01 +x", not "pose 1 +x".
         let back = Protocol::from_toml_str(&p.to_toml_string(), "explicit").unwrap();
-        assert_eq!(back.steps.len(), p.steps.len());
-        for (a, b) in back.steps.iter().zip(&p.steps) {
-            assert_eq!(
-                (a.kind, a.pose, a.frames, a.height_index),
-                (b.kind, b.pose, b.frames, b.height_index)
-            );
-        }
+        assert_eq!(back.steps, p.steps);
+        assert!(
+            back.steps[1].label.starts_with("h1 p01 +x"),
+            "{}",
+            back.steps[1].label
+        );
+        assert!(
+            back.steps[3].label.starts_with("h1 p01 +z"),
+            "{}",
+            back.steps[3].label
+        );
     }
 
     #[test]

@@ -3,7 +3,16 @@
 //! - `rig.toml`, `protocol.toml`: copies, so the session stays readable if the originals change;
 //! - `captures.csv`: SPEC §10 rows, appended and flushed to disk one row per capture;
 //! - `journal.csv`: which protocol step each row belongs to (`row,step,action,time`), so a redo
-//!   supersedes the earlier row and a reopened session resumes at the first missing step.
+//!   supersedes the earlier row and a reopened session resumes at the first missing step;
+//! - `exclusions.toml`: what the operator left out of the fits ([`Session::exclusions`],
+//!   [`Session::set_exclusions`], saved atomically; a damaged file is reported and ignored);
+//! - `fits/`: every fit made in the session as a bundle, one active ([`Session::fits`],
+//!   [`Session::save_fit`], [`Session::set_active_fit`], [`Session::active_fit`]; see
+//!   `fit_history.rs`), restored on reopening.
+//!
+//! What a session means is decided here, once: [`Session::fit_input`] is the input of every fit
+//! of the session (its effective captures with the exclusions applied), for the GUI and every
+//! command alike.
 //!
 //! Nothing captured is ever rewritten: every capture is an append followed by `sync_data`, so a
 //! crash loses at most the pose in progress. A torn last line (a crash mid-write) is dropped
@@ -15,7 +24,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::bundle::CalibrationBundle;
+use crate::calibration::{CalibrationError, CalibrationInput};
 use crate::captures::{self, Capture, CaptureSet, CapturesError};
+use crate::fit_history::{FitHistory, FitHistoryError, FitRecord};
+use crate::health::SuggestedExclusions;
 use crate::protocol::{Protocol, ProtocolError, StepKind};
 use crate::rig::{Rig, RigError};
 
@@ -46,6 +59,15 @@ pub enum SessionError {
     Protocol(#[from] ProtocolError),
     #[error(transparent)]
     Captures(#[from] CapturesError),
+    #[error(transparent)]
+    Fits(#[from] FitHistoryError),
+    #[error(transparent)]
+    Write(#[from] crate::atomic_file::WriteError),
+    #[error("{}: {source}", path.display())]
+    Calibration {
+        path: PathBuf,
+        source: CalibrationError,
+    },
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SessionError + '_ {
@@ -116,6 +138,10 @@ pub struct Session {
     journal: Vec<JournalEntry>,
     /// Problems found while opening that did not stop it (a torn last line, …).
     pub warnings: Vec<String>,
+    /// What the operator left out of this session's fits (`exclusions.toml`).
+    exclusions: SuggestedExclusions,
+    /// Every fit made in this session, one active (`fits/`).
+    fits: FitHistory,
 }
 
 impl Session {
@@ -166,6 +192,8 @@ impl Session {
             },
             journal: Vec::new(),
             warnings: Vec::new(),
+            exclusions: SuggestedExclusions::default(),
+            fits: FitHistory::default(),
         })
     }
 
@@ -221,6 +249,8 @@ impl Session {
         } else {
             Vec::new()
         };
+        let exclusions = load_exclusions(dir, &mut warnings);
+        let fits = FitHistory::load(dir, &mut warnings);
         Ok(Session {
             dir: dir.to_path_buf(),
             meta: file.meta,
@@ -229,6 +259,8 @@ impl Session {
             rows,
             journal,
             warnings,
+            exclusions,
+            fits,
         })
     }
 
@@ -386,6 +418,128 @@ impl Session {
         CaptureSet {
             sensor_count: self.rows.sensor_count,
             captures,
+        }
+    }
+}
+
+/// What a fit of a session runs on: its effective captures and the calibration input made
+/// from them, with the operator's exclusions applied unless asked not to. The GUI, its
+/// cross-validation and `magcal fit`/`evaluate`/`health` all get their input here.
+#[derive(Debug, Clone)]
+pub struct FitInput {
+    pub input: CalibrationInput,
+    pub captures: CaptureSet,
+    /// The exclusions applied (empty when ignored or none).
+    pub applied: SuggestedExclusions,
+}
+
+/// The operator's exclusions and the session's fits.
+impl Session {
+    /// What the operator chose to leave out of this session's fits.
+    pub fn exclusions(&self) -> &SuggestedExclusions {
+        &self.exclusions
+    }
+
+    /// Replaces the exclusions and saves them (atomically; the file is removed when there are
+    /// none), so they survive a restart and every command sees them.
+    pub fn set_exclusions(&mut self, exclusions: SuggestedExclusions) -> Result<(), SessionError> {
+        let path = self.dir.join(EXCLUSIONS_FILE);
+        if exclusions.is_empty() {
+            match std::fs::remove_file(&path) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(SessionError::Io { path, source: e });
+                }
+                _ => {}
+            }
+        } else {
+            crate::atomic_file::write_atomic_str(&path, &exclusions.to_toml_string())?;
+        }
+        self.exclusions = exclusions;
+        Ok(())
+    }
+
+    /// The input of a fit of this session (see [`FitInput`]).
+    pub fn fit_input(&self, apply_exclusions: bool) -> Result<FitInput, SessionError> {
+        let captures = self.effective_captures();
+        let mut input =
+            CalibrationInput::from_captures(&self.rig, &captures).map_err(|source| {
+                SessionError::Calibration {
+                    path: self.dir.clone(),
+                    source,
+                }
+            })?;
+        let applied = if apply_exclusions {
+            self.exclusions.clone()
+        } else {
+            SuggestedExclusions::default()
+        };
+        applied.apply_to(&mut input, &captures);
+        Ok(FitInput {
+            input,
+            captures,
+            applied,
+        })
+    }
+
+    /// Every fit made in this session.
+    pub fn fits(&self) -> &FitHistory {
+        &self.fits
+    }
+
+    /// Saves `bundle` as a new fit of this session and makes it the active one.
+    pub fn save_fit(
+        &mut self,
+        bundle: &CalibrationBundle,
+        origin: &str,
+    ) -> Result<FitRecord, SessionError> {
+        Ok(self.fits.add(&self.dir, bundle, origin)?)
+    }
+
+    /// Makes fit `id` the active one (the one views and exports use).
+    pub fn set_active_fit(&mut self, id: u32) -> Result<(), SessionError> {
+        Ok(self.fits.set_active(&self.dir, id)?)
+    }
+
+    /// The active fit and its bundle, if the session has a fit.
+    pub fn active_fit(&self) -> Result<Option<(FitRecord, CalibrationBundle)>, SessionError> {
+        let Some(record) = self.fits.active().cloned() else {
+            return Ok(None);
+        };
+        let bundle = self.fits.load_bundle(&self.dir, record.id)?;
+        Ok(Some((record, bundle)))
+    }
+
+    /// Records fit `id`'s held-out error (mean 3-D, mm) once it has been evaluated.
+    pub fn set_fit_held_out_error(&mut self, id: u32, error_mm: f64) -> Result<(), SessionError> {
+        Ok(self.fits.set_held_out_error(&self.dir, id, error_mm)?)
+    }
+
+    /// Whether fit `id` was made on the session's current captures and exclusions (its input
+    /// digest matches); `None` when the current input cannot be built.
+    pub fn fit_is_current(&self, id: u32) -> Option<bool> {
+        let record = self.fits.get(id)?;
+        let now = self.fit_input(true).ok()?;
+        Some(now.input.digest_hex() == record.input_digest)
+    }
+}
+
+/// Reads `exclusions.toml` of the session in `dir`; a damaged file is reported by name and
+/// ignored (the fit then uses everything, and says so).
+fn load_exclusions(dir: &Path, warnings: &mut Vec<String>) -> SuggestedExclusions {
+    let path = dir.join(EXCLUSIONS_FILE);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Default::default(),
+        Err(e) => {
+            warnings.push(format!("{}: {e}; no exclusions applied", path.display()));
+            return Default::default();
+        }
+    };
+    match SuggestedExclusions::from_toml_str(&text, &path.display().to_string()) {
+        Ok(exclusions) => exclusions,
+        Err(e) => {
+            warnings.push(format!("{e}; no exclusions applied"));
+            Default::default()
         }
     }
 }

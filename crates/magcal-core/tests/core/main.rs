@@ -12,3 +12,4 @@ mod health_faults;
 mod localization_common;
 mod localization_evaluate;
 mod localization_locate;
+mod session_truth;
