@@ -38,8 +38,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let input = input::load(&args.input, args.rig.as_deref())?;
     let bundle = CalibrationBundle::load(&args.bundle)?;
     bundle.check_rig(&input.rig, &args.bundle.display().to_string())?;
-    let before = ArrayModel::nominal(&input.rig);
-    let after = bundle.to_array_model();
+    let mut before = ArrayModel::nominal(&input.rig);
+    let mut after = bundle.to_array_model();
+    // The operator's exclusions hold for localization too: what the fit was told to ignore is
+    // ignored before and after alike.
+    if let Some(session) = input.session.as_ref().filter(|_| args.rig.is_none())
+        && !session.exclusions().is_empty()
+    {
+        session.exclude_from_model(&mut before);
+        session.exclude_from_model(&mut after);
+        eprintln!(
+            "magcal: the {} exclusions of {} apply to localization",
+            session.exclusions().items.len(),
+            session
+                .dir()
+                .join(crate::session::EXCLUSIONS_FILE)
+                .display()
+        );
+    }
     let options = EvaluateOptions::for_rig(&input.rig);
     let evaluations = evaluation::evaluate_sets(&before, &after, &input.captures, &options)
         .with_context(|| format!("evaluating {}", input.description))?;
@@ -64,13 +80,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         // Refit with the bundle's own method so the folds measure what the bundle did.
         let method = Method::parse(&bundle.method).unwrap_or_default();
         let fit = FitOptions::with_method(method);
-        match evaluation::cross_validate_by_height(
-            &input.rig,
-            &input.captures,
-            &fit,
-            &options,
-            &mut |_| ControlFlow::Continue(()),
-        ) {
+        // A session's folds refit its fit input (exclusions applied), as the workbench does.
+        let session_input = match input.session.as_ref().filter(|_| args.rig.is_none()) {
+            Some(session) => Some(session.fit_input(true)?),
+            None => None,
+        };
+        let folds = match &session_input {
+            Some(fi) => evaluation::cross_validate_input(
+                &fi.input,
+                &fi.captures,
+                &fit,
+                &options,
+                &mut |_| ControlFlow::Continue(()),
+            ),
+            None => evaluation::cross_validate_by_height(
+                &input.rig,
+                &input.captures,
+                &fit,
+                &options,
+                &mut |_| ControlFlow::Continue(()),
+            ),
+        };
+        match folds {
             Ok(cv) => print!("\n{}", evaluation::format_cross_validation(&cv)),
             Err(e) => println!("\ncross-validation skipped: {e}"),
         }

@@ -6,7 +6,6 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 
-use crate::bundle::CalibrationBundle;
 use crate::calibration::{self, CalibrationInput, FitOptions, FitProgress, Method, RobustLoss};
 use crate::cli::input;
 
@@ -37,7 +36,12 @@ pub struct Args {
     /// Bundle method: also estimate the magnet's moment (see the calibration docs).
     #[arg(long)]
     pub estimate_moment: bool,
-    /// Where to write the bundle (TOML).
+    /// A session's fit applies the operator's exclusions (`exclusions.toml`, set in the
+    /// Health screen); this fits everything instead.
+    #[arg(long)]
+    pub ignore_exclusions: bool,
+    /// Where to write the bundle (TOML). A session also keeps the fit in its `fits/` folder
+    /// and makes it the active one.
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -66,9 +70,40 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.iterations == 0 {
         bail!("--iterations must be at least 1");
     }
-    let input = input::load(&args.input, args.rig.as_deref())?;
-    let calibration_input = CalibrationInput::from_captures(&input.rig, &input.captures)
-        .with_context(|| format!("preparing the fit of {}", input.description))?;
+    let mut input = input::load(&args.input, args.rig.as_deref())?;
+    // A session's fit input is the session's rule (its effective captures and the operator's
+    // exclusions), the same as the workbench's; a CSV has no exclusions.
+    let fit_input = match &input.session {
+        Some(session) if args.rig.is_none() => {
+            let fit_input = session
+                .fit_input(!args.ignore_exclusions)
+                .with_context(|| format!("preparing the fit of {}", input.description))?;
+            let file = session.dir().join(crate::session::EXCLUSIONS_FILE);
+            if let Some(line) = fit_input.describe_applied() {
+                eprintln!(
+                    "magcal: {line} (from {}; --ignore-exclusions to fit everything)",
+                    file.display()
+                );
+            } else if args.ignore_exclusions && !session.exclusions().is_empty() {
+                eprintln!(
+                    "magcal: --ignore-exclusions: the {} exclusions of {} are not applied",
+                    session.exclusions().items.len(),
+                    file.display()
+                );
+            }
+            fit_input
+        }
+        _ => {
+            let calibration_input = CalibrationInput::from_captures(&input.rig, &input.captures)
+                .with_context(|| format!("preparing the fit of {}", input.description))?;
+            crate::session::FitInput {
+                input: calibration_input,
+                captures: input.captures.clone(),
+                applied: Default::default(),
+            }
+        }
+    };
+    let calibration_input = &fit_input.input;
     let mut options = FitOptions::with_method(method);
     options.iterations = args.iterations;
     options.bundle.loss = loss;
@@ -89,11 +124,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         ControlFlow::Continue(())
     };
-    let result = calibration::calibrate(&calibration_input, &options, &mut report)
+    let result = calibration::calibrate(calibration_input, &options, &mut report)
         .with_context(|| format!("fitting {}", input.description))?;
     eprintln!();
-    let bundle = CalibrationBundle::from_result(&result, &calibration_input);
+    let bundle = fit_input.bundle(&result);
     bundle.save(&args.out)?;
+    let saved = match input.session.as_mut() {
+        Some(session) if args.rig.is_none() => Some(
+            session
+                .save_fit(&bundle, "magcal fit")
+                .with_context(|| format!("keeping the fit in {}", input.description))?,
+        ),
+        _ => None,
+    };
 
     let fitted: Vec<_> = result.sensors.iter().filter(|s| s.fitted).collect();
     let worst = fitted
@@ -142,5 +185,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("robust      {line}");
     }
     println!("bundle      {}", args.out.display());
+    if let (Some(record), Some(session)) = (saved, &input.session) {
+        println!(
+            "session     kept as fit {} in {} (active)",
+            record.id,
+            session.dir().join(&record.file).display()
+        );
+    }
     Ok(())
 }

@@ -44,8 +44,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let fit = Fit::from_bundle(&bundle, format!("bundle {}", path.display()));
             health::assess(&input.rig, &input.captures, Some(&fit), &thresholds)?
         }
-        None => default_fit_report(&input.rig, &input.captures, &thresholds)?,
+        None => match session_fit(&input, args.rig.is_some())? {
+            Some(fit) => health::assess(&input.rig, &input.captures, Some(&fit), &thresholds)?,
+            None => default_fit_report(&input.rig, &input.captures, &thresholds)?,
+        },
     };
+    let mut report = report;
+    if let Some(session) = input.session.as_ref().filter(|_| args.rig.is_none())
+        && !session.exclusions().is_empty()
+    {
+        report.notes.push(format!(
+            "The operator excluded {} item(s) from this session's fits ({}).",
+            session.exclusions().items.len(),
+            session
+                .dir()
+                .join(crate::session::EXCLUSIONS_FILE)
+                .display()
+        ));
+    }
     if args.json {
         let text = serde_json::to_string_pretty(&report.to_json())
             .context("serialising the health report")?;
@@ -75,6 +91,33 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// A session's active fit, which the checks then use (as the workbench's Health screen does);
+/// `None` for a CSV, a `--rig` override, or a session without a fit.
+fn session_fit(input: &super::input::Input, rig_override: bool) -> anyhow::Result<Option<Fit>> {
+    let Some(session) = input.session.as_ref().filter(|_| !rig_override) else {
+        return Ok(None);
+    };
+    let Some((record, bundle)) = session
+        .active_fit()
+        .with_context(|| format!("loading the active fit of {}", input.description))?
+    else {
+        return Ok(None);
+    };
+    let stale = if session.fit_is_current(record.id) == Some(false) {
+        " (stale: the captures or exclusions changed since)"
+    } else {
+        ""
+    };
+    eprintln!(
+        "magcal: checking against the session's active fit: {}{stale}",
+        record.summary()
+    );
+    Ok(Some(Fit::from_bundle(
+        &bundle,
+        format!("the session's {}{stale}", record.summary()),
+    )))
 }
 
 /// Runs the default fit so the fit-based checks appear; when the fit cannot run (no baseline,

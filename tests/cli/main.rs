@@ -6,3 +6,4 @@ mod commands;
 mod files;
 mod health;
 mod results;
+mod session;

@@ -25,10 +25,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::bundle::CalibrationBundle;
-use crate::calibration::{CalibrationError, CalibrationInput};
+use crate::calibration::{CalibrationError, CalibrationInput, CalibrationResult};
 use crate::captures::{self, Capture, CaptureSet, CapturesError};
 use crate::fit_history::{FitHistory, FitHistoryError, FitRecord};
-use crate::health::SuggestedExclusions;
+use crate::health::{ExclusionTarget, SuggestedExclusions};
 use crate::protocol::{Protocol, ProtocolError, StepKind};
 use crate::rig::{Rig, RigError};
 
@@ -433,8 +433,59 @@ pub struct FitInput {
     pub applied: SuggestedExclusions,
 }
 
+impl FitInput {
+    /// The bundle of a fit of this input: the applied exclusions keep the operator's reasons.
+    pub fn bundle(&self, result: &CalibrationResult) -> CalibrationBundle {
+        let mut result = result.clone();
+        self.applied.record_reasons(&mut result, &self.captures);
+        CalibrationBundle::from_result(&result, &self.input)
+    }
+
+    /// One line about the exclusions applied, for logs and stderr; `None` when none were.
+    pub fn describe_applied(&self) -> Option<String> {
+        if self.applied.is_empty() {
+            return None;
+        }
+        let items: Vec<String> = self
+            .applied
+            .items
+            .iter()
+            .map(|e| {
+                let what = match e.target {
+                    ExclusionTarget::Sensor { id } => format!("sensor {id}"),
+                    ExclusionTarget::Channel { index } => captures::channel_name(index),
+                    ExclusionTarget::Pose { index } => format!("pose {index}"),
+                };
+                format!("{what} ({})", e.reason)
+            })
+            .collect();
+        let shown = items.iter().take(6).cloned().collect::<Vec<_>>().join(", ");
+        let more = items.len().saturating_sub(6);
+        Some(format!(
+            "{} operator exclusion{} applied: {shown}{}",
+            items.len(),
+            if items.len() == 1 { "" } else { "s" },
+            if more > 0 {
+                format!(" and {more} more")
+            } else {
+                String::new()
+            }
+        ))
+    }
+}
+
 /// The operator's exclusions and the session's fits.
 impl Session {
+    /// `model` with the channels of the operator's excluded sensors and channels left out, so
+    /// localization (evaluation, tracking) ignores what the fit was told to ignore.
+    pub fn exclude_from_model(&self, model: &mut crate::model::ArrayModel) {
+        model
+            .excluded_channels
+            .extend(self.exclusions.all_channels(&self.rig));
+        model.excluded_channels.sort_unstable();
+        model.excluded_channels.dedup();
+    }
+
     /// What the operator chose to leave out of this session's fits.
     pub fn exclusions(&self) -> &SuggestedExclusions {
         &self.exclusions
