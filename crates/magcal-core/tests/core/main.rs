@@ -8,6 +8,7 @@ mod acquisition_replay;
 mod acquisition_serial;
 mod calibration_simulated;
 mod end_to_end;
+mod firmware_header;
 mod health_faults;
 mod localization_common;
 mod localization_evaluate;
