@@ -27,62 +27,17 @@ pub const fn frame_len(sensor_count: usize) -> usize {
     HEADER_LEN + 6 * sensor_count + CRC_LEN
 }
 
-/// `CRC_TABLES[k][b]`: the CRC register after byte `b` followed by `k` zero bytes, starting
-/// from zero. Table 0 is the classic byte-at-a-time table; eight tables let the CRC consume
-/// eight bytes per step (slicing-by-8), which is what keeps the decoder well above 200 MB/s.
-const CRC_TABLES: [[u16; 256]; 8] = crc_tables();
-
-const fn crc_tables() -> [[u16; 256]; 8] {
-    let mut tables = [[0u16; 256]; 8];
-    let mut i = 0;
-    while i < 256 {
-        let mut crc = (i as u16) << 8;
-        let mut bit = 0;
-        while bit < 8 {
-            crc = if crc & 0x8000 != 0 {
-                (crc << 1) ^ 0x1021
-            } else {
-                crc << 1
-            };
-            bit += 1;
-        }
-        tables[0][i] = crc;
-        i += 1;
-    }
-    let mut k = 1;
-    while k < 8 {
-        let mut i = 0;
-        while i < 256 {
-            let prev = tables[k - 1][i];
-            tables[k][i] = (prev << 8) ^ tables[0][(prev >> 8) as usize];
-            i += 1;
-        }
-        k += 1;
-    }
-    tables
-}
+/// CRC-16/CCITT-FALSE (`crc`'s CRC_16_IBM_3740: poly 0x1021, init 0xFFFF, no reflection,
+/// xorout 0) with the `crc` crate's slice-by-16 tables. `cargo bench -p magcal-core --bench
+/// codec -- crc16` compares it with the slicing-by-8 tables this module had (kept in the
+/// bench): on one frame's 202 bytes 137–259 ns against 303–345 ns, on 1 MB 0.96–1.15 ms
+/// against 1.56 ms (two runs on a loaded 2-core machine), so the crate's is kept.
+const CRC16: crc::Crc<u16, crc::Table<16>> =
+    crc::Crc::<u16, crc::Table<16>>::new(&crc::CRC_16_IBM_3740);
 
 /// CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, xorout 0.
 pub fn crc16_ccitt_false(data: &[u8]) -> u16 {
-    let t = &CRC_TABLES;
-    let mut crc: u16 = 0xFFFF;
-    let mut chunks = data.chunks_exact(8);
-    for c in &mut chunks {
-        // The register's two bytes meet the first two data bytes; the rest start from zero.
-        let [hi, lo] = crc.to_be_bytes();
-        crc = t[7][usize::from(c[0] ^ hi)]
-            ^ t[6][usize::from(c[1] ^ lo)]
-            ^ t[5][usize::from(c[2])]
-            ^ t[4][usize::from(c[3])]
-            ^ t[3][usize::from(c[4])]
-            ^ t[2][usize::from(c[5])]
-            ^ t[1][usize::from(c[6])]
-            ^ t[0][usize::from(c[7])];
-    }
-    for &b in chunks.remainder() {
-        crc = (crc << 8) ^ t[0][usize::from((crc >> 8) as u8 ^ b)];
-    }
-    crc
+    CRC16.checksum(data)
 }
 
 /// Bit-at-a-time reference, for tests of the table version.
@@ -387,7 +342,7 @@ mod tests {
     }
 
     #[test]
-    fn sliced_crc_matches_the_bitwise_definition_at_every_length() {
+    fn table_crc_matches_the_bitwise_definition_at_every_length() {
         let data: Vec<u8> = (0..300u32).map(|i| (i * 151 + 7) as u8).collect();
         for len in 0..data.len() {
             assert_eq!(
