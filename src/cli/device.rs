@@ -13,6 +13,7 @@ use crate::acquisition::device::{
     run_device,
 };
 use crate::acquisition::serial::{DEFAULT_BAUD_RATE, open_port};
+use crate::cli::bounds;
 use crate::physics::MagnetPose;
 use crate::protocol::Protocol;
 use crate::rig::Rig;
@@ -35,15 +36,16 @@ pub struct Args {
     /// Seed of the simulated truth and noise.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Frames per second (the firmware sends 100; the 921600-baud link carries about 447).
-    #[arg(long, default_value_t = 100.0)]
+    /// Frames per second, 0.1 … 10000 (the firmware sends 100; the 921600-baud link carries
+    /// about 447).
+    #[arg(long, default_value_t = 100.0, value_parser = bounds::rate_hz)]
     pub rate: f64,
     /// Inject the standard faults: a dead channel (sensor 5 y), a noisy sensor (12), a
     /// saturated sensor (20), and with --script protocol one pose misplaced by 2 cm (index 40).
     #[arg(long)]
     pub faults: bool,
-    /// Damage each byte with this probability (flip, drop, duplicate or insert).
-    #[arg(long, default_value_t = 0.0)]
+    /// Damage each byte with this probability, 0 … 1 (flip, drop, duplicate or insert).
+    #[arg(long, default_value_t = 0.0, value_parser = bounds::probability)]
     pub corrupt: f64,
     /// Open a pseudo-terminal and print the path to connect to.
     #[arg(long)]
@@ -51,8 +53,9 @@ pub struct Args {
     /// Write to this serial port instead (e.g. one end of a null-modem pair).
     #[arg(long)]
     pub port: Option<String>,
-    /// Baud rate for --port.
-    #[arg(long, default_value_t = DEFAULT_BAUD_RATE)]
+    /// Baud rate for --port (50 … 12000000).
+    #[arg(long, default_value_t = DEFAULT_BAUD_RATE,
+          value_parser = clap::value_parser!(u32).range(bounds::MIN_BAUD..=bounds::MAX_BAUD))]
     pub baud: u32,
     /// Move the magnet through the protocol as an operator would.
     #[arg(long, value_enum, conflicts_with = "pose")]
@@ -65,10 +68,10 @@ pub struct Args {
     #[arg(long, allow_hyphen_values = true)]
     pub pose: Option<String>,
     /// Stop after this many frames.
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=bounds::MAX_FRAMES))]
     pub frames: Option<u64>,
-    /// Stop after this many seconds.
-    #[arg(long)]
+    /// Stop after this many seconds (at most a week).
+    #[arg(long, value_parser = bounds::seconds)]
     pub seconds: Option<f64>,
 }
 
@@ -131,14 +134,6 @@ fn describe(event: &DeviceEvent) -> String {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if !(args.rate > 0.0 && args.rate <= 10_000.0) {
-        bail!("--rate {}: must be above 0 and at most 10000 Hz", args.rate);
-    }
-    if let Some(s) = args.seconds
-        && !(s.is_finite() && s >= 0.0)
-    {
-        bail!("--seconds {s}: must be a non-negative number");
-    }
     let rig = Rig::load_or_default(args.rig.as_deref())?;
     let mut config = SimConfig {
         seed: args.seed,
@@ -164,8 +159,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let damage = LinkDamage::new(args.corrupt, args.seed ^ 0x0C04_40F7)
             .map_err(|e| anyhow::anyhow!("--corrupt: {e}"))?;
         device = device.with_damage(damage);
-    } else if args.corrupt < 0.0 || args.corrupt.is_nan() {
-        bail!("--corrupt {}: must be between 0 and 1", args.corrupt);
     }
     let limits = RunLimits {
         max_frames: args.frames,

@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod bounds;
 pub mod device;
 pub mod evaluate;
 pub mod fit;

@@ -1,209 +1,432 @@
 //! `magcal record`: frames from a serial port to a CSV (and optionally the raw bytes).
+//!
+//! Nothing is created or replaced before the port has opened, existing files are kept unless
+//! `--force`, and both files are written beside their targets (`NAME.partial-PID`) and
+//! renamed over them at the end, also after a failure mid-recording (what was recorded is
+//! kept). The exit status is 0 only when everything asked for was recorded; the `--json`
+//! summary is printed on every exit path, with an `error` field when the recording failed.
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, bail};
+use anyhow::{Context, anyhow, bail};
 
 use crate::acquisition::frame::Frame;
-use crate::acquisition::serial::{DEFAULT_BAUD_RATE, SerialConfig, SerialSource};
-use crate::acquisition::source::{FrameSource, LinkState, SourceStats};
+use crate::acquisition::serial::{
+    DEFAULT_BAUD_RATE, SerialConfig, SerialError, SerialSource, open_port,
+};
+use crate::acquisition::source::{FrameSource, LinkState, SourceStats, SourceStatus};
+use crate::atomic_file::{PartialFile, commit_partial, refuse_existing};
+use crate::cli::bounds;
 
 /// Record frames from the array's serial port: one CSV row per good frame
 /// (`seq,t_us,` then the 3n counts in SPEC order), and a summary of the link's health.
+///
+/// Exits 0 only when it recorded what was asked (--frames frames, or frames for --seconds
+/// seconds without a gap of --timeout). Frames whose sensor count differs from the first
+/// frame's are counted and skipped.
 #[derive(Debug, clap::Args)]
 #[command(group(clap::ArgGroup::new("amount").required(true).args(["frames", "seconds"])))]
 pub struct Args {
     /// Serial port to read (e.g. /dev/ttyUSB0, or the path `magcal device --pty` printed).
     #[arg(long)]
     pub port: String,
-    #[arg(long, default_value_t = DEFAULT_BAUD_RATE)]
+    /// Baud rate (50 … 12000000).
+    #[arg(long, default_value_t = DEFAULT_BAUD_RATE,
+          value_parser = clap::value_parser!(u32).range(bounds::MIN_BAUD..=bounds::MAX_BAUD))]
     pub baud: u32,
     /// Stop after this many good frames.
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=bounds::MAX_FRAMES))]
     pub frames: Option<u64>,
-    /// Stop after this many seconds.
-    #[arg(long)]
+    /// Stop after this many seconds (at most a week).
+    #[arg(long, value_parser = bounds::seconds)]
     pub seconds: Option<f64>,
-    /// The CSV to write.
+    /// The CSV to write (refused if it exists, unless --force).
     #[arg(long)]
     pub out: PathBuf,
-    /// Also keep the raw bytes exactly as they arrived (replayable).
+    /// Also keep the raw bytes exactly as they arrived (replayable; refused if it exists,
+    /// unless --force).
     #[arg(long)]
     pub raw: Option<PathBuf>,
+    /// Replace existing --out and --raw files (only once something was recorded).
+    #[arg(long)]
+    pub force: bool,
     /// Print the counters as one JSON object on the last line of stdout.
     #[arg(long)]
     pub json: bool,
-    /// Give up when no frame has arrived for this many seconds.
-    #[arg(long, default_value_t = 5.0)]
+    /// Give up when no frame has arrived for this many seconds (at most a week).
+    #[arg(long, default_value_t = 5.0, value_parser = bounds::seconds)]
     pub timeout: f64,
 }
 
-/// The `--json` line. Field order is part of the interface.
+/// The `--json` line. Field order is part of the interface; `other_size` and `error` appear
+/// only when not zero / when the recording failed.
 #[derive(Debug, serde::Serialize)]
-struct JsonSummary {
+struct JsonSummary<'a> {
     frames: u64,
     crc_errors: u64,
     lost: u64,
     resyncs: u64,
     discarded_bytes: u64,
+    /// Frames skipped because their sensor count differed from the first frame's.
+    #[serde(skip_serializing_if = "is_zero")]
+    other_size: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    error: Option<&'a str>,
 }
 
-struct CsvOut {
-    path: PathBuf,
-    out: BufWriter<File>,
-    channels: Option<usize>,
+fn is_zero(n: &u64) -> bool {
+    *n == 0
+}
+
+/// What a recording got, however it ended.
+#[derive(Default)]
+struct Outcome {
+    /// The port opened: the link summary means something.
+    started: bool,
     rows: u64,
+    elapsed_s: f64,
+    stats: SourceStats,
+    /// Sensor count of the frames written.
+    sensors: Option<usize>,
+    /// Frames skipped, by sensor count.
+    other_size: BTreeMap<usize, u64>,
+    /// Files written (renamed into place).
+    written: Vec<(PathBuf, String)>,
+    /// Size of the raw log as written.
+    raw_bytes: u64,
+}
+
+impl Outcome {
+    fn other_size_total(&self) -> u64 {
+        self.other_size.values().sum()
+    }
+}
+
+/// The CSV being recorded.
+struct CsvOut {
+    file: PartialFile,
     line: String,
 }
 
 impl CsvOut {
-    fn write(&mut self, frame: &Frame) -> anyhow::Result<()> {
-        let channels = frame.counts.len();
-        match self.channels {
+    fn write(&mut self, frame: &Frame, outcome: &mut Outcome) -> anyhow::Result<()> {
+        use std::fmt::Write as _;
+        let sensors = frame.counts.len() / 3;
+        match outcome.sensors {
             None => {
                 let mut header = String::from("seq,t_us");
-                for s in 1..=channels / 3 {
+                for s in 1..=sensors {
                     for a in ["x", "y", "z"] {
-                        header.push_str(&format!(",s{s:02}_{a}"));
+                        let _ = write!(header, ",s{s:02}_{a}");
                     }
                 }
-                writeln!(self.out, "{header}")
-                    .with_context(|| format!("writing {}", self.path.display()))?;
-                self.channels = Some(channels);
+                header.push('\n');
+                self.file.write_all(header.as_bytes())?;
+                outcome.sensors = Some(sensors);
             }
-            Some(n) if n != channels => bail!(
-                "frame seq {} has {} sensors but earlier frames had {}; stopping",
-                frame.seq,
-                channels / 3,
-                n / 3
-            ),
+            Some(n) if n != sensors => {
+                *outcome.other_size.entry(sensors).or_default() += 1;
+                return Ok(());
+            }
             Some(_) => {}
         }
-        use std::fmt::Write as _;
         self.line.clear();
         let _ = write!(self.line, "{},{}", frame.seq, frame.device_time_us);
         for c in &frame.counts {
             let _ = write!(self.line, ",{c}");
         }
-        writeln!(self.out, "{}", self.line)
-            .with_context(|| format!("writing {}", self.path.display()))?;
-        self.rows += 1;
+        self.line.push('\n');
+        self.file.write_all(self.line.as_bytes())?;
+        outcome.rows += 1;
         Ok(())
     }
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if let Some(s) = args.seconds
-        && !(s.is_finite() && s > 0.0)
-    {
-        bail!("--seconds {s}: must be a positive number");
+    let mut outcome = Outcome::default();
+    let result = record(&args, &mut outcome);
+    let error = result.as_ref().err().map(|e| format!("{e:#}"));
+    print_summary(&args, &outcome, error.as_deref());
+    result
+}
+
+fn record(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
+    // Refuse before touching anything: existing outputs, one file given twice.
+    refuse_existing(&args.out, args.force)?;
+    if let Some(raw) = &args.raw {
+        refuse_existing(raw, args.force)?;
+        if same_file(raw, &args.out) {
+            bail!(
+                "--out and --raw are the same file ({}); give two different files",
+                args.out.display()
+            );
+        }
     }
-    if args.frames == Some(0) {
-        bail!("--frames 0: nothing to record");
-    }
-    if !(args.timeout.is_finite() && args.timeout > 0.0) {
-        bail!(
-            "--timeout {}: must be a positive number of seconds",
-            args.timeout
-        );
-    }
-    let file =
-        File::create(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    // The port opens before anything is created. The reader thread opens it again.
+    drop(open_port(&args.port, args.baud).map_err(|e| open_error(&args.port, e))?);
+    outcome.started = true;
+
     let mut csv = CsvOut {
-        path: args.out.clone(),
-        out: BufWriter::new(file),
-        channels: None,
-        rows: 0,
+        file: PartialFile::create(&args.out)?,
         line: String::new(),
+    };
+    let raw_partial = match &args.raw {
+        Some(raw) => match create_raw_partial(raw) {
+            Ok(p) => Some(p),
+            Err(e) => {
+                let _ = csv.file.discard();
+                return Err(e);
+            }
+        },
+        None => None,
     };
     let mut config = SerialConfig::new(&args.port);
     config.baud_rate = args.baud;
-    config.raw_log = args.raw.clone();
-    let source = SerialSource::open(config)?;
+    config.raw_log = raw_partial.clone();
+    let source = SerialSource::open(config);
+    let recorded = match &source {
+        Ok(source) => receive(args, source, &mut csv, outcome),
+        Err(e) => Err(anyhow!("{e}")),
+    };
+    let status = source.as_ref().ok().map(FrameSource::status);
+    // Dropping the source stops its thread and flushes (and syncs) the raw log.
+    drop(source);
+    if let Some(status) = status {
+        outcome.stats = status.stats;
+    }
 
+    // Keep what was recorded, whatever happened; leave existing files alone otherwise.
+    let mut errors: Vec<anyhow::Error> = recorded.err().into_iter().collect();
+    if outcome.rows > 0 {
+        match csv.file.commit() {
+            Ok(()) => outcome
+                .written
+                .push((args.out.clone(), format!("{} frames", outcome.rows))),
+            Err(e) => errors.push(e.into()),
+        }
+    } else if let Err(e) = csv.file.discard() {
+        errors.push(e.into());
+    }
+    if let (Some(raw), Some(partial)) = (&args.raw, &raw_partial) {
+        let bytes = std::fs::metadata(partial).map_or(0, |m| m.len());
+        outcome.raw_bytes = bytes;
+        if bytes > 0 {
+            match commit_partial(partial, raw) {
+                Ok(()) => outcome
+                    .written
+                    .push((raw.clone(), format!("{bytes} raw bytes"))),
+                Err(e) => errors.push(e.into()),
+            }
+        } else {
+            let _ = std::fs::remove_file(partial);
+        }
+        if let Some(e) = outcome.stats.raw_log.as_ref().and_then(|r| r.error.clone()) {
+            errors.push(anyhow!("raw log {}: {e}", raw.display()));
+        }
+    }
+    if errors.is_empty() {
+        return Ok(());
+    }
+    let mut message: Vec<String> = errors.iter().map(|e| format!("{e:#}")).collect();
+    if !outcome.written.is_empty() {
+        let files: Vec<String> = outcome
+            .written
+            .iter()
+            .map(|(p, what)| format!("{what} in {}", p.display()))
+            .collect();
+        message.push(format!("kept what was recorded: {}", files.join(", ")));
+    }
+    Err(anyhow!("{}", message.join("; ")))
+}
+
+/// Reads frames until the amount asked for is recorded, or fails.
+fn receive(
+    args: &Args,
+    source: &SerialSource,
+    csv: &mut CsvOut,
+    outcome: &mut Outcome,
+) -> anyhow::Result<()> {
     let start = Instant::now();
     let deadline = args.seconds.map(|s| start + Duration::from_secs_f64(s));
     let timeout = Duration::from_secs_f64(args.timeout);
     let mut last_frame = start;
-    'recording: loop {
+    // The counters when the last good frame arrived: what came after it is what went wrong.
+    let mut at_last_frame: Option<SourceStats> = None;
+    let result = loop {
         if deadline.is_some_and(|d| Instant::now() >= d) {
-            break;
+            if outcome.rows == 0 {
+                break Err(anyhow!(
+                    "no frame recorded in {} s: {}",
+                    args.seconds.unwrap_or_default(),
+                    why_no_frames(&args.port, &source.status(), at_last_frame.as_ref())
+                ));
+            }
+            break Ok(());
         }
-        match source.frames().recv_timeout(Duration::from_millis(100)) {
+        match source.frames().recv_timeout(Duration::from_millis(50)) {
             Ok(frame) => {
-                last_frame = Instant::now();
-                csv.write(&frame)?;
-                if args.frames.is_some_and(|n| csv.rows >= n) {
-                    break 'recording;
+                let rows_before = outcome.rows;
+                if let Err(e) = csv.write(&frame, outcome) {
+                    break Err(e);
+                }
+                if outcome.rows > rows_before {
+                    last_frame = Instant::now();
+                    at_last_frame = Some(source.status().stats);
+                }
+                if args.frames.is_some_and(|n| outcome.rows >= n) {
+                    break Ok(());
                 }
             }
             Err(crossbeam_channel::RecvTimeoutError::Timeout) => {}
             Err(crossbeam_channel::RecvTimeoutError::Disconnected) => {
-                bail!("{}: the reader stopped unexpectedly", args.port)
+                break Err(anyhow!("{}: the reader stopped unexpectedly", args.port));
             }
         }
         if last_frame.elapsed() >= timeout {
-            let status = source.status();
-            let why = match status.state {
-                LinkState::Error(m) => m,
-                LinkState::Disconnected => format!("{}: disconnected", args.port),
-                LinkState::Stalled => format!("{}: connected but no frames arrive", args.port),
-                other => format!("{}: {other:?}", args.port),
-            };
-            bail!(
-                "no frame for {:.1} s after {} rows: {why}",
+            break Err(anyhow!(
+                "no frame for {} s after {} frames: {}",
                 args.timeout,
-                csv.rows
+                outcome.rows,
+                why_no_frames(&args.port, &source.status(), at_last_frame.as_ref())
+            ));
+        }
+    };
+    outcome.elapsed_s = start.elapsed().as_secs_f64();
+    result
+}
+
+/// What the link showed since the last good frame (or since it opened), in words.
+fn why_no_frames(port: &str, status: &SourceStatus, at_last_frame: Option<&SourceStats>) -> String {
+    let now = &status.stats;
+    let zero = SourceStats::default();
+    let before = at_last_frame.unwrap_or(&zero);
+    let bytes = now.bytes.saturating_sub(before.bytes);
+    if bytes > 0 {
+        let crc = now.crc_errors.saturating_sub(before.crc_errors);
+        let version = now.version_errors.saturating_sub(before.version_errors);
+        let size = now.size_errors.saturating_sub(before.size_errors);
+        let discarded = now.discarded_bytes.saturating_sub(before.discarded_bytes);
+        let mut text = format!(
+            "{port}: {bytes} bytes received but no valid frame ({crc} checksum failures, \
+             {version} wrong protocol versions, {size} unusable sensor counts, {discarded} bytes \
+             discarded)"
+        );
+        if crc + version + size > 0 {
+            text.push_str(
+                "; frames arrive but damaged: a noisy or corrupting link (cable, connector, \
+                 grounding) or a device speaking another protocol",
+            );
+        } else if at_last_frame.is_none() {
+            text.push_str(
+                "; nothing looked like the start of a v1 frame: wrong baud rate (the firmware \
+                 sends at 921600) or not the array's port?",
+            );
+        }
+        return text;
+    }
+    match &status.state {
+        LinkState::Error(message) => message.clone(),
+        LinkState::Disconnected => format!("{port}: disconnected"),
+        _ => format!("{port}: connected but no bytes arrive"),
+    }
+}
+
+/// The reason a port cannot be opened; says so when the path is not a serial port at all.
+fn open_error(port: &str, e: SerialError) -> anyhow::Error {
+    if let SerialError::Io { .. } = &e {
+        match std::fs::metadata(port) {
+            Ok(m) if m.is_file() => return anyhow!("{port}: a regular file, not a serial port"),
+            Ok(m) if m.is_dir() => return anyhow!("{port}: a folder, not a serial port"),
+            Ok(_) => {
+                let is_terminal = std::fs::File::open(port).is_ok_and(|f| f.is_terminal());
+                if !is_terminal {
+                    return anyhow!("{port}: not a serial port (a device that is not a terminal)");
+                }
+            }
+            Err(_) => {}
+        }
+    }
+    e.into()
+}
+
+/// Creates the raw log's partial file up front, so that a bad --raw path fails before the
+/// recording starts (the reader thread then appends to it).
+fn create_raw_partial(raw: &Path) -> anyhow::Result<PathBuf> {
+    let partial = PartialFile::partial_path(raw);
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&partial)
+        .with_context(|| format!("cannot create {}", partial.display()))?;
+    Ok(partial)
+}
+
+/// Whether two paths name the same file (also when neither exists yet).
+fn same_file(a: &Path, b: &Path) -> bool {
+    let canonical = |p: &Path| {
+        p.canonicalize().ok().or_else(|| {
+            let parent = match p.parent() {
+                Some(d) if !d.as_os_str().is_empty() => d,
+                _ => Path::new("."),
+            };
+            Some(parent.canonicalize().ok()?.join(p.file_name()?))
+        })
+    };
+    match (canonical(a), canonical(b)) {
+        (Some(x), Some(y)) => x == y,
+        _ => a == b,
+    }
+}
+
+fn print_summary(args: &Args, outcome: &Outcome, error: Option<&str>) {
+    let s = &outcome.stats;
+    if outcome.started {
+        println!(
+            "recorded {} frames in {:.2} s ({:.1} frames/s) to {}",
+            outcome.rows,
+            outcome.elapsed_s,
+            outcome.rows as f64 / outcome.elapsed_s.max(1e-9),
+            args.out.display()
+        );
+        if let Some(raw) = &args.raw {
+            println!("raw bytes: {} to {}", outcome.raw_bytes, raw.display());
+        }
+        println!(
+            "link: {} bytes, {} CRC errors, {} version errors, {} size errors, {} resyncs, {} \
+             discarded bytes",
+            s.bytes, s.crc_errors, s.version_errors, s.size_errors, s.resyncs, s.discarded_bytes
+        );
+        println!(
+            "frames: {} lost (sequence gaps), {} duplicates, {} dropped by the host, {} \
+             reconnects",
+            s.lost_frames, s.duplicate_frames, s.dropped_frames, s.reconnects
+        );
+        if !outcome.other_size.is_empty() {
+            let sizes: Vec<String> = outcome
+                .other_size
+                .iter()
+                .map(|(n, count)| format!("{count} with {n} sensors"))
+                .collect();
+            println!(
+                "skipped {} frames of another size ({}; the recording has {} sensors)",
+                outcome.other_size_total(),
+                sizes.join(", "),
+                outcome.sensors.unwrap_or(0)
             );
         }
     }
-    let elapsed = start.elapsed().as_secs_f64();
-    let mut status = source.status();
-    // Dropping the source stops its thread and flushes the raw log: take its size after.
-    drop(source);
-    if let Some(raw) = &mut status.stats.raw_log {
-        raw.bytes = std::fs::metadata(&raw.path).map_or(raw.bytes, |m| m.len());
-    }
-    csv.out
-        .flush()
-        .with_context(|| format!("writing {}", args.out.display()))?;
-    print_summary(&args, csv.rows, elapsed, &status.stats);
-    if let Some(raw) = &status.stats.raw_log
-        && let Some(e) = &raw.error
-    {
-        bail!("raw log {}: {e}", raw.path.display());
-    }
-    Ok(())
-}
-
-fn print_summary(args: &Args, rows: u64, elapsed_s: f64, s: &SourceStats) {
-    println!(
-        "recorded {rows} frames in {elapsed_s:.2} s ({:.1} frames/s) to {}",
-        rows as f64 / elapsed_s.max(1e-9),
-        args.out.display()
-    );
-    if let Some(raw) = &s.raw_log {
-        println!("raw bytes: {} to {}", raw.bytes, raw.path.display());
-    }
-    println!(
-        "link: {} bytes, {} CRC errors, {} version errors, {} size errors, {} resyncs, {} \
-         discarded bytes",
-        s.bytes, s.crc_errors, s.version_errors, s.size_errors, s.resyncs, s.discarded_bytes
-    );
-    println!(
-        "frames: {} lost (sequence gaps), {} duplicates, {} dropped by the host, {} reconnects",
-        s.lost_frames, s.duplicate_frames, s.dropped_frames, s.reconnects
-    );
     if args.json {
         let summary = JsonSummary {
-            frames: rows,
+            frames: outcome.rows,
             crc_errors: s.crc_errors,
             lost: s.lost_frames,
             resyncs: s.resyncs,
             discarded_bytes: s.discarded_bytes,
+            other_size: outcome.other_size_total(),
+            error,
         };
         match serde_json::to_string(&summary) {
             Ok(line) => println!("{line}"),

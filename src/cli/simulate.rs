@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
+use crate::atomic_file::write_atomic_str;
 use crate::protocol::{Protocol, StepKind};
 use crate::rig::Rig;
 use crate::session::{Session, SessionMeta};
@@ -25,13 +26,15 @@ pub struct Args {
     /// saturated sensor (20) and one pose misplaced by 2 cm (pose index 40).
     #[arg(long)]
     pub faults: bool,
-    /// Held-out `test` captures at random poses in the working volume.
-    #[arg(long, default_value_t = 33)]
+    /// Held-out `test` captures at random poses in the working volume (0 … 10000).
+    #[arg(long, default_value_t = 33,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(0..=10_000))]
     pub test_poses: usize,
-    /// Frames averaged per capture (default: the protocol's).
-    #[arg(long)]
+    /// Frames averaged per capture, 1 … 100000 (default: the protocol's).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     pub frames: Option<u32>,
-    /// Output session folder (created; must not hold a session already).
+    /// Output session folder (created; must not hold a session or any of its files, e.g.
+    /// captures.csv, journal.csv or truth.toml, already).
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -75,15 +78,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let step = (i < step_count).then_some(i);
         session.append_capture(step, capture)?;
     }
-    let truth_path = args.out.join("truth.toml");
-    std::fs::write(&truth_path, simulated.truth.to_toml_string())
-        .with_context(|| format!("writing {}", truth_path.display()))?;
-    let sim_path = args.out.join("simulator.toml");
-    std::fs::write(
-        &sim_path,
-        toml::to_string_pretty(&config).context("serialising the simulator settings")?,
-    )
-    .with_context(|| format!("writing {}", sim_path.display()))?;
+    // The error messages name the file and carry the OS error once.
+    write_atomic_str(
+        &args.out.join("truth.toml"),
+        &simulated.truth.to_toml_string(),
+    )?;
+    write_atomic_str(
+        &args.out.join("simulator.toml"),
+        &toml::to_string_pretty(&config).context("serialising the simulator settings")?,
+    )?;
     let count = |kind: StepKind| protocol.steps.iter().filter(|s| s.kind == kind).count();
     let protocol_tests = count(StepKind::Test);
     let tests = if protocol_tests > 0 {

@@ -139,3 +139,358 @@ fn device_refuses_bad_arguments() {
     let out = Command::new(BIN).args(["device"]).output().unwrap();
     assert!(!out.status.success());
 }
+
+/// Starts `magcal device --pty` with `args` and returns it with the port path it printed.
+fn start_device(args: &[&str]) -> (std::process::Child, String) {
+    let mut device = Command::new(BIN)
+        .args(["device", "--pty"])
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut first_line = String::new();
+    BufReader::new(device.stdout.take().unwrap())
+        .read_line(&mut first_line)
+        .unwrap();
+    let path = first_line
+        .split_whitespace()
+        .find(|w| w.starts_with("/dev/"))
+        .unwrap_or_else(|| panic!("no port in {first_line:?}"))
+        .to_string();
+    (device, path)
+}
+
+fn stop(mut device: std::process::Child) {
+    let _ = device.kill();
+    let _ = device.wait();
+}
+
+/// The `--json` line of a record run (the last line of stdout).
+fn json_of(out: &std::process::Output) -> serde_json::Value {
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let last = stdout.lines().last().unwrap_or_default();
+    serde_json::from_str(last).unwrap_or_else(|e| panic!("{e}: {stdout:?}"))
+}
+
+/// Names in `dir` (to see that no partial file was left behind).
+fn names(dir: &std::path::Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn record_keeps_existing_files_and_touches_nothing_before_the_port_opens() {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("keep.csv");
+    let raw = dir.path().join("keep.raw");
+    std::fs::write(&csv, "old csv\n").unwrap();
+    std::fs::write(&raw, "old raw").unwrap();
+    let run = |extra: &[&str]| {
+        Command::new(BIN)
+            .args(["record", "--port", "/dev/does-not-exist", "--seconds", "10"])
+            .args(["--json", "--out"])
+            .arg(&csv)
+            .arg("--raw")
+            .arg(&raw)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = run(&[]);
+    assert!(!out.status.success());
+    let json = json_of(&out);
+    assert_eq!(json["frames"], 0);
+    let error = json["error"].as_str().unwrap();
+    assert!(
+        error.contains("keep.csv: already exists") && error.contains("--force"),
+        "{error}"
+    );
+    // With --force the port is still opened first: it is missing, nothing is replaced.
+    let out = run(&["--force"]);
+    assert!(!out.status.success());
+    let error = json_of(&out)["error"].as_str().unwrap().to_string();
+    assert!(
+        error.contains("/dev/does-not-exist: no such port"),
+        "{error}"
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(stderr.matches("no such port").count(), 1, "{stderr}");
+    assert_eq!(std::fs::read_to_string(&csv).unwrap(), "old csv\n");
+    assert_eq!(std::fs::read_to_string(&raw).unwrap(), "old raw");
+    assert_eq!(names(dir.path()), ["keep.csv", "keep.raw"]);
+}
+
+#[test]
+fn record_from_something_that_is_not_a_port_fails_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let regular = dir.path().join("regular-file");
+    std::fs::write(&regular, "not a port").unwrap();
+    let folder = dir.path().join("a-folder");
+    std::fs::create_dir(&folder).unwrap();
+    let out_csv = dir.path().join("x.csv");
+    for (port, expect) in [
+        ("/dev/null", "/dev/null: not a serial port"),
+        (
+            regular.to_str().unwrap(),
+            "regular-file: a regular file, not a serial port",
+        ),
+        (
+            folder.to_str().unwrap(),
+            "a-folder: a folder, not a serial port",
+        ),
+    ] {
+        let started = std::time::Instant::now();
+        // --seconds shorter than --timeout: it used to wait out the seconds and exit 0.
+        let out = Command::new(BIN)
+            .args([
+                "record",
+                "--port",
+                port,
+                "--seconds",
+                "1",
+                "--timeout",
+                "5",
+                "--json",
+            ])
+            .arg("--out")
+            .arg(&out_csv)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{port}");
+        assert!(
+            started.elapsed().as_secs_f64() < 1.0,
+            "{port}: took {:?}",
+            started.elapsed()
+        );
+        let json = json_of(&out);
+        assert_eq!(json["frames"], 0);
+        let error = json["error"].as_str().unwrap();
+        assert!(error.contains(expect), "{port}: {error}");
+        assert!(String::from_utf8_lossy(&out.stderr).contains(expect));
+        assert!(!out_csv.exists(), "{port}: created the CSV");
+    }
+    assert_eq!(names(dir.path()), ["a-folder", "regular-file"]);
+}
+
+#[test]
+fn record_from_a_busy_port_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let (device, path) = start_device(&["--seconds", "10"]);
+    // Held open (exclusively) by someone else.
+    let held = magcal::acquisition::serial::open_port(&path, 921_600).unwrap();
+    let out = Command::new(BIN)
+        .args([
+            "record",
+            "--port",
+            &path,
+            "--seconds",
+            "1",
+            "--json",
+            "--out",
+        ])
+        .arg(dir.path().join("x.csv"))
+        .output()
+        .unwrap();
+    drop(held);
+    stop(device);
+    assert!(!out.status.success());
+    let error = json_of(&out)["error"].as_str().unwrap().to_string();
+    assert!(error.contains("busy"), "{error}");
+    assert!(names(dir.path()).is_empty());
+}
+
+#[test]
+fn record_on_a_corrupt_link_says_what_it_saw_and_keeps_the_raw_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (device, path) = start_device(&["--rate", "400", "--seconds", "10", "--corrupt", "0.5"]);
+    let csv = dir.path().join("x.csv");
+    let raw = dir.path().join("x.raw");
+    let out = Command::new(BIN)
+        .args([
+            "record",
+            "--port",
+            &path,
+            "--seconds",
+            "0.7",
+            "--json",
+            "--out",
+        ])
+        .arg(&csv)
+        .arg("--raw")
+        .arg(&raw)
+        .output()
+        .unwrap();
+    stop(device);
+    assert!(!out.status.success());
+    let json = json_of(&out);
+    assert_eq!(json["frames"], 0);
+    let error = json["error"].as_str().unwrap();
+    assert!(
+        error.contains("bytes received but no valid frame"),
+        "{error}"
+    );
+    assert!(error.contains("checksum failures"), "{error}");
+    assert!(!error.contains("baud"), "blames the baud rate: {error}");
+    // No frame, so no CSV; the raw bytes are the evidence and are kept.
+    assert!(!csv.exists());
+    assert!(std::fs::metadata(&raw).unwrap().len() > 0);
+    assert_eq!(names(dir.path()), ["x.raw"]);
+}
+
+#[test]
+fn record_interrupted_mid_way_keeps_what_it_recorded_and_fails() {
+    let dir = tempfile::tempdir().unwrap();
+    // The device sends 60 frames and goes away.
+    let (device, path) = start_device(&["--rate", "200", "--frames", "60"]);
+    let csv = dir.path().join("part.csv");
+    let out = Command::new(BIN)
+        .args([
+            "record",
+            "--port",
+            &path,
+            "--seconds",
+            "20",
+            "--timeout",
+            "0.8",
+        ])
+        .args(["--json", "--out"])
+        .arg(&csv)
+        .output()
+        .unwrap();
+    stop(device);
+    assert!(!out.status.success());
+    let json = json_of(&out);
+    let frames = json["frames"].as_u64().unwrap();
+    assert!(frames > 0 && frames <= 60, "{json}");
+    let error = json["error"].as_str().unwrap();
+    assert!(error.contains("no frame for 0.8 s"), "{error}");
+    assert!(error.contains("kept what was recorded"), "{error}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().count() as u64, frames + 1);
+    assert_eq!(names(dir.path()), ["part.csv"]);
+}
+
+#[test]
+fn record_skips_frames_of_another_size_and_goes_on() {
+    use magcal::acquisition::codec::encode_frame;
+    use magcal::acquisition::frame::Frame;
+    use serialport::SerialPort;
+    use std::io::Write;
+
+    let dir = tempfile::tempdir().unwrap();
+    let (mut master, slave) = serialport::TTYPort::pair().unwrap();
+    let path = slave.name().unwrap();
+    let writer = std::thread::Builder::new()
+        .name("frame-writer".into())
+        .spawn(move || {
+            let mut bytes = Vec::new();
+            for seq in 0..400u32 {
+                // Every fifth frame has 3 sensors instead of 2.
+                let sensors = if seq % 5 == 4 { 3 } else { 2 };
+                let frame = Frame {
+                    seq,
+                    device_time_us: seq * 1000,
+                    counts: (0..3 * sensors as u16).collect(),
+                };
+                bytes.clear();
+                encode_frame(&frame, &mut bytes).unwrap();
+                if master.write_all(&bytes).is_err() {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+            drop(slave);
+        })
+        .unwrap();
+    let csv = dir.path().join("mixed.csv");
+    let out = Command::new(BIN)
+        .args([
+            "record", "--port", &path, "--frames", "40", "--json", "--out",
+        ])
+        .arg(&csv)
+        .output()
+        .unwrap();
+    let _ = writer.join();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json = json_of(&out);
+    assert_eq!(json["frames"], 40);
+    assert!(json["other_size"].as_u64().unwrap() >= 9, "{json}");
+    assert!(stdout.contains("with 3 sensors"), "{stdout}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().count(), 41);
+    assert!(text.lines().all(|l| l.split(',').count() == 2 + 6));
+}
+
+#[test]
+fn record_and_device_bound_their_numbers_at_parse_time() {
+    for args in [
+        &[
+            "record",
+            "--port",
+            "/dev/null",
+            "--seconds",
+            "1e300",
+            "--out",
+            "x.csv",
+        ][..],
+        &[
+            "record",
+            "--port",
+            "/dev/null",
+            "--seconds",
+            "1",
+            "--timeout",
+            "1e300",
+            "--out",
+            "x.csv",
+        ],
+        &[
+            "record",
+            "--port",
+            "/dev/null",
+            "--frames",
+            "0",
+            "--out",
+            "x.csv",
+        ],
+        &[
+            "record",
+            "--port",
+            "/dev/null",
+            "--seconds",
+            "1",
+            "--baud",
+            "0",
+            "--out",
+            "x.csv",
+        ],
+        &["device", "--pty", "--seconds", "1e300"],
+        &["device", "--pty", "--rate", "1e-300"],
+        &["device", "--pty", "--corrupt", "1.5"],
+    ] {
+        let out = Command::new(BIN)
+            .current_dir(std::env::temp_dir())
+            .args(args)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+        assert!(
+            ["604800", "0.1 … 10000", "1..=", "50..=", "between 0 and 1"]
+                .iter()
+                .any(|limit| stderr.contains(limit)),
+            "{args:?}: the limit is named: {stderr}"
+        );
+    }
+}

@@ -3,7 +3,12 @@
 //! a file-size limit leaves either the old file or the new one, never half of either.
 //!
 //! Files that grow by appends (captures, journal, raw frame logs) are not written here: they
-//! are appended and synced per record by their owners.
+//! are appended and synced per record by their owners. A long write whose partial content is
+//! worth keeping (a recording) goes to a [`PartialFile`] beside the target, renamed over it
+//! at the end by [`PartialFile::commit`] or [`commit_partial`].
+//!
+//! Error messages include the OS error text and do not chain it as a `source` as well, so
+//! `anyhow`'s `{:#}` prints it once.
 
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, Write};
@@ -12,8 +17,8 @@ use std::path::{Path, PathBuf};
 /// Why a file could not be written; names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum WriteError {
-    #[error("cannot write {}: {source}", path.display())]
-    Io { path: PathBuf, source: io::Error },
+    #[error("cannot write {}: {error}", path.display())]
+    Io { path: PathBuf, error: io::Error },
     #[error("{}: refusing to write an output over one of the inputs ({})", path.display(), what)]
     OutputIsInput { path: PathBuf, what: String },
     #[error("{}: already exists (pass --force to replace it)", path.display())]
@@ -22,14 +27,11 @@ pub enum WriteError {
 
 /// Writes `bytes` to `path` atomically: temp file beside it, `sync_all`, rename, folder sync.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
-    let io = |source| WriteError::Io {
+    let io = |error| WriteError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     };
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
+    let dir = parent_dir(path);
     let name = path.file_name().ok_or_else(|| {
         io(io::Error::new(
             io::ErrorKind::InvalidInput,
@@ -97,19 +99,23 @@ pub fn refuse_overwriting_inputs(out: &Path, inputs: &[(&Path, &str)]) -> Result
     Ok(())
 }
 
-/// Files a session folder owns (captures, journal, rig, protocol, its own metadata).
+/// Files (and the raw-log folder) a session folder owns: captures, journal, rig, protocol, its
+/// own metadata, and what `magcal simulate` writes beside them. Creating a session refuses a
+/// folder that holds any of them.
+pub const SESSION_FILES: &[&str] = &[
+    "session.toml",
+    "captures.csv",
+    "journal.csv",
+    "rig.toml",
+    "protocol.toml",
+    "exclusions.toml",
+    "truth.toml",
+    "simulator.toml",
+    "raw",
+];
+
 fn is_session_owned(name: &str) -> bool {
-    matches!(
-        name,
-        "session.toml"
-            | "captures.csv"
-            | "journal.csv"
-            | "rig.toml"
-            | "protocol.toml"
-            | "exclusions.toml"
-            | "truth.toml"
-            | "simulator.toml"
-    )
+    SESSION_FILES.contains(&name)
 }
 
 /// The canonical path of `p`, or of its folder joined with its name when `p` does not exist yet.
@@ -135,6 +141,102 @@ pub fn refuse_existing(path: &Path, force: bool) -> Result<(), WriteError> {
         });
     }
     Ok(())
+}
+
+/// The folder holding `path` ("." for a bare file name).
+fn parent_dir(path: &Path) -> PathBuf {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
+}
+
+/// Renames a finished partial file over `target`: syncs it, renames, syncs the folder.
+pub fn commit_partial(partial: &Path, target: &Path) -> Result<(), WriteError> {
+    let io = |error| WriteError::Io {
+        path: target.to_path_buf(),
+        error,
+    };
+    File::open(partial).and_then(|f| f.sync_all()).map_err(io)?;
+    fs::rename(partial, target).map_err(io)?;
+    if let Ok(d) = File::open(parent_dir(target)) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// A file written over a long time (a recording): the bytes go to `NAME.partial-PID` beside
+/// the target, which stays untouched until [`PartialFile::commit`] renames the partial file
+/// over it. Dropping it without committing leaves the partial file on disk (after a crash it
+/// holds what was recorded); [`PartialFile::discard`] removes it.
+pub struct PartialFile {
+    target: PathBuf,
+    partial: PathBuf,
+    out: io::BufWriter<File>,
+}
+
+impl PartialFile {
+    /// The partial file's name for `target`.
+    pub fn partial_path(target: &Path) -> PathBuf {
+        let name = target
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        parent_dir(target).join(format!("{name}.partial-{}", std::process::id()))
+    }
+
+    /// Creates the partial file (refusing to replace one that exists).
+    pub fn create(target: &Path) -> Result<PartialFile, WriteError> {
+        let partial = Self::partial_path(target);
+        let file = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&partial)
+            .map_err(|error| WriteError::Io {
+                path: partial.clone(),
+                error,
+            })?;
+        Ok(PartialFile {
+            target: target.to_path_buf(),
+            partial,
+            out: io::BufWriter::with_capacity(64 * 1024, file),
+        })
+    }
+
+    pub fn target(&self) -> &Path {
+        &self.target
+    }
+
+    pub fn partial(&self) -> &Path {
+        &self.partial
+    }
+
+    /// Appends bytes; an error names the partial file.
+    pub fn write_all(&mut self, bytes: &[u8]) -> Result<(), WriteError> {
+        self.out.write_all(bytes).map_err(|error| WriteError::Io {
+            path: self.partial.clone(),
+            error,
+        })
+    }
+
+    /// Flushes, syncs and renames the partial file over the target.
+    pub fn commit(mut self) -> Result<(), WriteError> {
+        self.out.flush().map_err(|error| WriteError::Io {
+            path: self.partial.clone(),
+            error,
+        })?;
+        commit_partial(&self.partial, &self.target)
+    }
+
+    /// Removes the partial file; the target stays as it was.
+    pub fn discard(self) -> Result<(), WriteError> {
+        let PartialFile { partial, out, .. } = self;
+        drop(out.into_parts().0);
+        fs::remove_file(&partial).map_err(|error| WriteError::Io {
+            path: partial.clone(),
+            error,
+        })
+    }
 }
 
 #[cfg(test)]
@@ -186,5 +288,39 @@ mod tests {
         // A bundle beside the captures is fine.
         let bundle = session.join("bundle.toml");
         refuse_overwriting_inputs(&bundle, &[(&session, "the session")]).unwrap();
+    }
+
+    #[test]
+    fn partial_file_leaves_the_target_until_committed() {
+        let tmp = tempfile::tempdir().unwrap();
+        let target = tmp.path().join("frames.csv");
+        fs::write(&target, "old").unwrap();
+        let mut p = PartialFile::create(&target).unwrap();
+        p.write_all(b"new rows\n").unwrap();
+        assert_eq!(fs::read_to_string(&target).unwrap(), "old");
+        let partial = p.partial().to_path_buf();
+        assert!(
+            PartialFile::create(&target).is_err(),
+            "a second partial file"
+        );
+        p.commit().unwrap();
+        assert_eq!(fs::read_to_string(&target).unwrap(), "new rows\n");
+        assert!(!partial.exists());
+
+        let mut p = PartialFile::create(&target).unwrap();
+        p.write_all(b"discarded").unwrap();
+        p.discard().unwrap();
+        assert_eq!(fs::read_to_string(&target).unwrap(), "new rows\n");
+        assert_eq!(fs::read_dir(tmp.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn io_errors_print_the_os_text_once() {
+        let tmp = tempfile::tempdir().unwrap();
+        let e = write_atomic_str(&tmp.path().join("no/such/x.toml"), "x").unwrap_err();
+        assert!(std::error::Error::source(&e).is_none());
+        let text = e.to_string();
+        assert!(text.contains("no/such/x.toml"), "{text}");
+        assert_eq!(text.matches("os error").count(), 1, "{text}");
     }
 }

@@ -364,10 +364,18 @@ impl CalibrationBundle {
         toml::to_string_pretty(&file).unwrap_or_default()
     }
 
+    /// Writes the bundle through the atomic path ([`crate::atomic_file::write_atomic`]): a
+    /// failure (full disk, size limit, crash) leaves the previous file at `path` intact.
     pub fn save(&self, path: &Path) -> Result<(), BundleError> {
-        std::fs::write(path, self.to_toml_string()).map_err(|source| BundleError::Write {
-            path: path.to_path_buf(),
-            source,
+        crate::atomic_file::write_atomic_str(path, &self.to_toml_string()).map_err(|e| {
+            let source = match e {
+                crate::atomic_file::WriteError::Io { error, .. } => error,
+                other => std::io::Error::other(other.to_string()),
+            };
+            BundleError::Write {
+                path: path.to_path_buf(),
+                source,
+            }
         })
     }
 

@@ -6,15 +6,24 @@
 //!   supersedes the earlier row and a reopened session resumes at the first missing step.
 //!
 //! Nothing captured is ever rewritten: every capture is an append followed by `sync_data`, so a
-//! crash loses at most the pose in progress. A torn last line (a crash mid-write) is dropped
-//! when the session is reopened.
+//! crash loses at most the pose in progress. Whole files (the session's initial files, a
+//! repair) go through [`crate::atomic_file`].
+//!
+//! Opening a session never writes. A last line without a newline that still parses as a
+//! complete row (or journal entry) is kept, and the next append writes the missing newline
+//! first. A last line that does not parse (torn by a crash mid-write) is left out in memory,
+//! recorded in [`Session::torn`] and reported in [`Session::warnings`]; the file stays as it
+//! is. Appending to such a session is refused until [`Session::repair`] rewrites the file
+//! without the torn line (keeping a backup): a user interface offers that repair when it
+//! reopens a session whose `torn` is not empty.
 
-use std::fs::{File, OpenOptions};
+use std::fs::OpenOptions;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::atomic_file::{self, WriteError};
 use crate::captures::{self, Capture, CaptureSet, CapturesError};
 use crate::protocol::{Protocol, ProtocolError, StepKind};
 use crate::rig::{Rig, RigError};
@@ -29,15 +38,34 @@ pub const EXCLUSIONS_FILE: &str = "exclusions.toml";
 
 #[derive(Debug, thiserror::Error)]
 pub enum SessionError {
-    #[error("{path}: {source}")]
+    /// The OS error is part of the message (and not chained as a source as well, so that
+    /// `anyhow`'s `{:#}` prints it once).
+    #[error("{path}: {error}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{path}: not a session folder (no {SESSION_FILE})")]
     NotASession { path: PathBuf },
     #[error("{path}: a session already exists there")]
     AlreadyExists { path: PathBuf },
+    /// Creating a session in a folder that already holds one of its files.
+    #[error(
+        "{path}: already exists; refusing to create a session over it (pick a new or empty \
+         folder)"
+    )]
+    WouldOverwrite { path: PathBuf },
+    /// Appending to a file whose last line is torn (see [`Session::repair`]).
+    #[error(
+        "{path}: line {line} is an incomplete last line (cut off mid-write); repair the session \
+         first (the repair keeps a backup), then capture again"
+    )]
+    TornLine { path: PathBuf, line: usize },
+    /// The file changed on disk since the session was opened; reopen it before repairing.
+    #[error("{path}: changed on disk since the session was opened; reopen the session first")]
+    Changed { path: PathBuf },
+    #[error(transparent)]
+    Write(#[from] WriteError),
     #[error("{path}: {message}")]
     Invalid { path: PathBuf, message: String },
     #[error(transparent)]
@@ -49,9 +77,37 @@ pub enum SessionError {
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SessionError + '_ {
-    move |source| SessionError::Io {
+    move |error| SessionError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
+    }
+}
+
+/// A last line without a newline that does not parse: most likely cut off by a crash while it
+/// was being appended. It is left out of the session in memory; the file keeps it until
+/// [`Session::repair`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TornLine {
+    pub path: PathBuf,
+    /// 1-based line number in the file.
+    pub line: usize,
+    /// Its length in bytes.
+    pub bytes: usize,
+    /// Where it starts: the file's length once it is removed.
+    pub offset: u64,
+}
+
+impl TornLine {
+    /// The warning the session reports for it.
+    pub fn warning(&self) -> String {
+        format!(
+            "{}: line {}: incomplete last line ({} bytes, no newline at the end), probably cut \
+             off by a crash mid-write; left out (the file is not changed; repairing the session \
+             removes it and keeps a backup)",
+            self.path.display(),
+            self.line,
+            self.bytes
+        )
     }
 }
 
@@ -116,6 +172,12 @@ pub struct Session {
     journal: Vec<JournalEntry>,
     /// Problems found while opening that did not stop it (a torn last line, …).
     pub warnings: Vec<String>,
+    /// Torn last lines left out while opening (at most one per file): appends are refused
+    /// until [`Session::repair`] removes them.
+    pub torn: Vec<TornLine>,
+    /// The file's last line has no newline (but is complete): the next append writes one first.
+    captures_unterminated: bool,
+    journal_unterminated: bool,
 }
 
 impl Session {
@@ -129,6 +191,15 @@ impl Session {
         if dir.join(SESSION_FILE).exists() {
             return Err(SessionError::AlreadyExists {
                 path: dir.to_path_buf(),
+            });
+        }
+        // Not over the files of another (half-written, or copied) session either.
+        if let Some(name) = atomic_file::SESSION_FILES
+            .iter()
+            .find(|name| dir.join(name).symlink_metadata().is_ok())
+        {
+            return Err(SessionError::WouldOverwrite {
+                path: dir.join(name),
             });
         }
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
@@ -152,7 +223,7 @@ impl Session {
             &dir.join(CAPTURES_FILE),
             &format!("{}\n", captures::header_for(rig.sensor_count(), true)),
         )?;
-        write_new(&dir.join(JOURNAL_FILE), "row,step,action,time\n")?;
+        write_new(&dir.join(JOURNAL_FILE), JOURNAL_HEADER)?;
         // session.toml last: its presence marks a complete session folder.
         write_new(&dir.join(SESSION_FILE), &text)?;
         Ok(Session {
@@ -166,6 +237,9 @@ impl Session {
             },
             journal: Vec::new(),
             warnings: Vec::new(),
+            torn: Vec::new(),
+            captures_unterminated: false,
+            journal_unterminated: false,
         })
     }
 
@@ -197,13 +271,30 @@ impl Session {
         let rig = Rig::load(&dir.join(&file.rig_file))?;
         let protocol = Protocol::load(&dir.join(&file.protocol_file))?;
         let mut warnings = Vec::new();
+        let mut torn = Vec::new();
 
         let captures_path = dir.join(CAPTURES_FILE);
-        let text = read_repairing(&captures_path, &mut warnings)?;
-        let rows = CaptureSet::read_csv_allow_empty(
-            text.as_bytes(),
-            &captures_path.display().to_string(),
-        )?;
+        let captures_file = AppendedFile::read(&captures_path)?;
+        let origin = captures_path.display().to_string();
+        let parse = |text: &str| CaptureSet::read_csv_allow_empty(text.as_bytes(), &origin);
+        let mut captures_unterminated = false;
+        let rows = match &captures_file.tail {
+            None => parse(&captures_file.text)?,
+            Some(tail) => match parse(&captures_file.text) {
+                Ok(rows) => {
+                    captures_unterminated = true;
+                    rows
+                }
+                // The last line does not parse: torn if everything before it is fine.
+                Err(full_error) => match parse(captures_file.head()) {
+                    Ok(rows) => {
+                        torn.push(tail.torn(&captures_path));
+                        rows
+                    }
+                    Err(_) => return Err(full_error.into()),
+                },
+            },
+        };
         if rows.sensor_count != rig.sensor_count() {
             return Err(SessionError::Invalid {
                 path: captures_path,
@@ -215,12 +306,39 @@ impl Session {
             });
         }
         let journal_path = dir.join(JOURNAL_FILE);
+        let mut journal_unterminated = false;
         let journal = if journal_path.exists() {
-            let text = read_repairing(&journal_path, &mut warnings)?;
-            parse_journal(&text, &journal_path, rows.captures.len(), &mut warnings)
+            let journal_file = AppendedFile::read(&journal_path)?;
+            let row_count = rows.captures.len();
+            let mut journal =
+                parse_journal(journal_file.head(), &journal_path, row_count, &mut warnings);
+            if let Some(tail) = &journal_file.tail {
+                let complete = if tail.line == 1 {
+                    // The header itself.
+                    tail.text.trim() == JOURNAL_HEADER.trim_end()
+                } else {
+                    // A complete entry ends with its RFC 3339 time; a cut one does not parse.
+                    match parse_journal_line(&tail.text, row_count) {
+                        Some(entry)
+                            if chrono::DateTime::parse_from_rfc3339(entry.time.trim()).is_ok() =>
+                        {
+                            journal.push(entry);
+                            true
+                        }
+                        _ => tail.text.trim().is_empty(),
+                    }
+                };
+                if complete {
+                    journal_unterminated = true;
+                } else {
+                    torn.push(tail.torn(&journal_path));
+                }
+            }
+            journal
         } else {
             Vec::new()
         };
+        warnings.extend(torn.iter().map(TornLine::warning));
         Ok(Session {
             dir: dir.to_path_buf(),
             meta: file.meta,
@@ -229,7 +347,44 @@ impl Session {
             rows,
             journal,
             warnings,
+            torn,
+            captures_unterminated,
+            journal_unterminated,
         })
+    }
+
+    /// Rewrites every file with a torn last line ([`Session::torn`]) without it, through the
+    /// atomic write path, after copying the file as it was to `NAME.bak-YYYYMMDDTHHMMSS`
+    /// beside it. Returns the backups written (none when nothing was torn). Refuses a file
+    /// that changed on disk since the session was opened.
+    pub fn repair(&mut self) -> Result<Vec<PathBuf>, SessionError> {
+        let mut backups = Vec::new();
+        while let Some(torn) = self.torn.first().cloned() {
+            let bytes = std::fs::read(&torn.path).map_err(io_err(&torn.path))?;
+            let offset = usize::try_from(torn.offset).unwrap_or(usize::MAX);
+            if bytes.len() != offset.saturating_add(torn.bytes) || bytes.last() == Some(&b'\n') {
+                return Err(SessionError::Changed { path: torn.path });
+            }
+            let backup = backup_path(&torn.path);
+            atomic_file::write_atomic(&backup, &bytes)?;
+            atomic_file::write_atomic(&torn.path, &bytes[..offset])?;
+            backups.push(backup);
+            let warning = torn.warning();
+            self.warnings.retain(|w| *w != warning);
+            self.torn.remove(0);
+        }
+        Ok(backups)
+    }
+
+    /// Refuses to append to `path` while its torn last line is unrepaired.
+    fn refuse_torn(&self, path: &Path) -> Result<(), SessionError> {
+        match self.torn.iter().find(|t| t.path == path) {
+            Some(t) => Err(SessionError::TornLine {
+                path: t.path.clone(),
+                line: t.line,
+            }),
+            None => Ok(()),
+        }
     }
 
     pub fn dir(&self) -> &Path {
@@ -263,8 +418,10 @@ impl Session {
                 ),
             });
         }
+        self.refuse_torn(&path)?;
+        self.refuse_torn(&self.dir.join(JOURNAL_FILE))?;
         let line = format!("{}\n", captures::format_row(&capture, true));
-        append_synced(&path, &line)?;
+        append_synced(&path, &line, &mut self.captures_unterminated)?;
         let row = self.rows.captures.len();
         self.rows.captures.push(capture);
         if let Some(step) = step {
@@ -290,6 +447,7 @@ impl Session {
 
     fn journal_append(&mut self, entry: JournalEntry) -> Result<(), SessionError> {
         let path = self.dir.join(JOURNAL_FILE);
+        self.refuse_torn(&path)?;
         let line = format!(
             "{},{},{},{}\n",
             entry.row.map(|r| r.to_string()).unwrap_or_default(),
@@ -300,7 +458,7 @@ impl Session {
             },
             entry.time
         );
-        append_synced(&path, &line)?;
+        append_synced(&path, &line, &mut self.journal_unterminated)?;
         self.journal.push(entry);
         Ok(())
     }
@@ -390,40 +548,149 @@ impl Session {
     }
 }
 
+const JOURNAL_HEADER: &str = "row,step,action,time\n";
+
+/// Writes one of a new session's files (the caller has checked that none exists).
 fn write_new(path: &Path, text: &str) -> Result<(), SessionError> {
-    let mut f = File::create(path).map_err(io_err(path))?;
-    f.write_all(text.as_bytes()).map_err(io_err(path))?;
-    f.sync_all().map_err(io_err(path))
+    Ok(atomic_file::write_atomic_str(path, text)?)
 }
 
-fn append_synced(path: &Path, line: &str) -> Result<(), SessionError> {
+/// Appends one line and syncs it. When the file's last line had no newline, writes one first
+/// (in the same write) and clears `unterminated`.
+fn append_synced(path: &Path, line: &str, unterminated: &mut bool) -> Result<(), SessionError> {
     let mut f = OpenOptions::new()
         .append(true)
         .open(path)
         .map_err(io_err(path))?;
-    f.write_all(line.as_bytes()).map_err(io_err(path))?;
-    f.sync_data().map_err(io_err(path))
+    let text = if *unterminated {
+        format!("\n{line}")
+    } else {
+        line.to_string()
+    };
+    f.write_all(text.as_bytes()).map_err(io_err(path))?;
+    f.sync_data().map_err(io_err(path))?;
+    *unterminated = false;
+    Ok(())
 }
 
-/// Reads a file written by appends; a torn last line (no newline) is cut off the file and
-/// reported, so later appends start on a fresh line.
-fn read_repairing(path: &Path, warnings: &mut Vec<String>) -> Result<String, SessionError> {
-    let mut text = std::fs::read_to_string(path).map_err(io_err(path))?;
-    if !text.is_empty() && !text.ends_with('\n') {
-        let keep = text.rfind('\n').map(|i| i + 1).unwrap_or(0);
-        warnings.push(format!(
-            "{}: dropped an incomplete last line ({} bytes), probably from a crash mid-write",
-            path.display(),
-            text.len() - keep
-        ));
-        text.truncate(keep);
-        let f = OpenOptions::new()
-            .write(true)
-            .open(path)
-            .map_err(io_err(path))?;
-        f.set_len(keep as u64).map_err(io_err(path))?;
+/// `NAME.bak-YYYYMMDDTHHMMSS` beside `path`, with `-2`, `-3` … if that exists.
+fn backup_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let stamp = chrono::Local::now().format("%Y%m%dT%H%M%S");
+    let base = path.with_file_name(format!("{name}.bak-{stamp}"));
+    let mut candidate = base.clone();
+    let mut n = 2;
+    while candidate.symlink_metadata().is_ok() {
+        candidate = PathBuf::from(format!("{}-{n}", base.display()));
+        n += 1;
     }
-    Ok(text)
+    candidate
+}
+
+/// A file written by appends, as read: its text and, when it does not end with a newline,
+/// its last line.
+struct AppendedFile {
+    text: String,
+    tail: Option<Tail>,
+}
+
+struct Tail {
+    text: String,
+    /// 1-based line number.
+    line: usize,
+    /// Byte offset where it starts.
+    offset: usize,
+    bytes: usize,
+}
+
+impl Tail {
+    fn torn(&self, path: &Path) -> TornLine {
+        TornLine {
+            path: path.to_path_buf(),
+            line: self.line,
+            bytes: self.bytes,
+            offset: self.offset as u64,
+        }
+    }
+}
+
+impl AppendedFile {
+    /// Reads `path` without changing it. The complete lines must be UTF-8; a last line
+    /// without a newline may be anything (it is torn if it is not text).
+    fn read(path: &Path) -> Result<AppendedFile, SessionError> {
+        let bytes = std::fs::read(path).map_err(io_err(path))?;
+        let head_len = match bytes.last() {
+            None | Some(b'\n') => bytes.len(),
+            Some(_) => bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1),
+        };
+        let head = std::str::from_utf8(&bytes[..head_len]).map_err(|e| {
+            let line = bytes[..e.valid_up_to()]
+                .iter()
+                .filter(|&&b| b == b'\n')
+                .count()
+                + 1;
+            SessionError::Invalid {
+                path: path.to_path_buf(),
+                message: format!("line {line}: not UTF-8 text"),
+            }
+        })?;
+        let mut text = head.to_string();
+        let tail = (head_len < bytes.len()).then(|| {
+            let tail_bytes = &bytes[head_len..];
+            let tail_text = std::str::from_utf8(tail_bytes)
+                .map(str::to_string)
+                // Not text: certainly not a complete line; keep it torn.
+                .unwrap_or_else(|_| "\u{fffd}".into());
+            text.push_str(&tail_text);
+            Tail {
+                text: tail_text,
+                line: head.matches('\n').count() + 1,
+                offset: head_len,
+                bytes: tail_bytes.len(),
+            }
+        });
+        Ok(AppendedFile { text, tail })
+    }
+
+    /// The complete (newline-terminated) lines.
+    fn head(&self) -> &str {
+        match &self.tail {
+            Some(t) => &self.text[..t.offset],
+            None => &self.text,
+        }
+    }
+}
+
+/// One journal line (`row,step,action,time`), or `None` if it does not parse or names a row
+/// the captures do not have.
+fn parse_journal_line(line: &str, row_count: usize) -> Option<JournalEntry> {
+    let cells: Vec<&str> = line.splitn(4, ',').collect();
+    if cells.len() != 4 {
+        return None;
+    }
+    let row = if cells[0].is_empty() {
+        None
+    } else {
+        Some(cells[0].parse::<usize>().ok()?)
+    };
+    let step = cells[1].parse::<usize>().ok()?;
+    let action = match cells[2] {
+        "capture" => JournalAction::Capture,
+        "skip" => JournalAction::Skip,
+        _ => return None,
+    };
+    if action == JournalAction::Capture && row.is_none_or(|r| r >= row_count) {
+        return None;
+    }
+    Some(JournalEntry {
+        row,
+        step,
+        action,
+        time: cells[3].to_string(),
+    })
 }
 
 fn parse_journal(
@@ -437,33 +704,7 @@ fn parse_journal(
         if line.trim().is_empty() {
             continue;
         }
-        let cells: Vec<&str> = line.splitn(4, ',').collect();
-        let parsed = (|| {
-            if cells.len() != 4 {
-                return None;
-            }
-            let row = if cells[0].is_empty() {
-                None
-            } else {
-                Some(cells[0].parse::<usize>().ok()?)
-            };
-            let step = cells[1].parse::<usize>().ok()?;
-            let action = match cells[2] {
-                "capture" => JournalAction::Capture,
-                "skip" => JournalAction::Skip,
-                _ => return None,
-            };
-            if action == JournalAction::Capture && row.is_none_or(|r| r >= row_count) {
-                return None;
-            }
-            Some(JournalEntry {
-                row,
-                step,
-                action,
-                time: cells[3].to_string(),
-            })
-        })();
-        match parsed {
+        match parse_journal_line(line, row_count) {
             Some(e) => out.push(e),
             None => warnings.push(format!(
                 "{}: line {}: ignored unreadable journal entry `{line}`",
@@ -528,31 +769,181 @@ mod tests {
         }
     }
 
-    #[test]
-    fn torn_last_line_is_dropped_and_appends_continue() {
-        let (tmp, rig, protocol, mut vr) = setup();
-        let dir = tmp.path().join("torn");
+    fn append_bytes(path: &Path, bytes: &[u8]) {
+        let mut f = OpenOptions::new().append(true).open(path).unwrap();
+        f.write_all(bytes).unwrap();
+    }
+
+    /// A session with one baseline capture (step 0), closed.
+    fn one_capture(tmp: &tempfile::TempDir, name: &str) -> (PathBuf, Protocol, VirtualRig) {
+        let (_, rig, protocol, mut vr) = setup();
+        let dir = tmp.path().join(name);
         let mut s = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
         s.append_capture(Some(0), vr.capture(StepKind::Baseline, None, 2))
             .unwrap();
-        drop(s);
-        let mut f = OpenOptions::new()
-            .append(true)
-            .open(dir.join(CAPTURES_FILE))
-            .unwrap();
-        f.write_all(b"pose,0.1,0.2,0.3,1,0,0,5,35000.1,3500")
-            .unwrap();
-        drop(f);
+        (dir, protocol, vr)
+    }
+
+    #[test]
+    fn torn_last_line_is_left_in_the_file_and_appends_wait_for_a_repair() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, protocol, mut vr) = one_capture(&tmp, "torn");
+        let captures = dir.join(CAPTURES_FILE);
+        append_bytes(&captures, b"pose,0.1,0.2,0.3,1,0,0,5,35000.1,3500");
+        let before = std::fs::read(&captures).unwrap();
+
         let mut s = Session::open(&dir).unwrap();
-        assert_eq!(s.warnings.len(), 1, "{:?}", s.warnings);
+        assert_eq!(std::fs::read(&captures).unwrap(), before, "open wrote");
         assert_eq!(s.all_rows().captures.len(), 1);
+        assert_eq!(s.torn.len(), 1, "{:?}", s.torn);
+        let torn = &s.torn[0];
+        assert_eq!((torn.path.as_path(), torn.line), (captures.as_path(), 3));
+        assert_eq!(torn.bytes, 37);
+        assert_eq!(torn.offset as usize + torn.bytes, before.len());
+        assert_eq!(s.warnings.len(), 1, "{:?}", s.warnings);
+        assert!(
+            s.warnings[0].contains("captures.csv: line 3"),
+            "{}",
+            s.warnings[0]
+        );
+
+        let st = &protocol.steps[1];
+        vr.place_magnet(st.pose);
+        let capture = vr.capture(st.kind, st.pose, 2);
+        let err = s.append_capture(Some(1), capture.clone()).unwrap_err();
+        assert!(
+            matches!(err, SessionError::TornLine { line: 3, .. }),
+            "{err}"
+        );
+        assert!(err.to_string().contains("repair"), "{err}");
+        assert!(s.skip_step(1).is_ok(), "the journal is not torn");
+        assert_eq!(std::fs::read(&captures).unwrap(), before);
+
+        let backups = s.repair().unwrap();
+        assert_eq!(backups.len(), 1);
+        let backup_name = backups[0]
+            .file_name()
+            .unwrap()
+            .to_string_lossy()
+            .into_owned();
+        assert!(
+            backup_name.starts_with("captures.csv.bak-"),
+            "{backup_name}"
+        );
+        assert_eq!(std::fs::read(&backups[0]).unwrap(), before);
+        assert_eq!(
+            std::fs::read(&captures).unwrap(),
+            &before[..torn_offset(&before)]
+        );
+        assert!(s.torn.is_empty() && s.warnings.is_empty());
+        assert!(s.repair().unwrap().is_empty(), "nothing left to repair");
+        s.append_capture(Some(1), capture).unwrap();
+        let s = Session::open(&dir).unwrap();
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+        assert_eq!(s.all_rows().captures.len(), 2);
+        assert_eq!(s.next_missing_step(), Some(2));
+    }
+
+    fn torn_offset(bytes: &[u8]) -> usize {
+        bytes.iter().rposition(|&b| b == b'\n').unwrap() + 1
+    }
+
+    #[test]
+    fn complete_last_lines_without_newline_are_kept_and_the_next_append_ends_them() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, protocol, mut vr) = one_capture(&tmp, "unterminated");
+        let mut originals = Vec::new();
+        for name in [CAPTURES_FILE, JOURNAL_FILE] {
+            let path = dir.join(name);
+            let mut bytes = std::fs::read(&path).unwrap();
+            assert_eq!(bytes.pop(), Some(b'\n'));
+            std::fs::write(&path, &bytes).unwrap();
+            originals.push((path, bytes));
+        }
+        let mut s = Session::open(&dir).unwrap();
+        for (path, bytes) in &originals {
+            assert_eq!(&std::fs::read(path).unwrap(), bytes, "open wrote {path:?}");
+        }
+        assert!(
+            s.warnings.is_empty() && s.torn.is_empty(),
+            "{:?}",
+            s.warnings
+        );
+        assert_eq!(s.all_rows().captures.len(), 1);
+        assert_eq!(s.journal().len(), 1);
+        assert_eq!(s.next_missing_step(), Some(1));
+
         let st = &protocol.steps[1];
         vr.place_magnet(st.pose);
         s.append_capture(Some(1), vr.capture(st.kind, st.pose, 2))
             .unwrap();
+        for (path, bytes) in &originals {
+            let now = std::fs::read(path).unwrap();
+            assert_eq!(&now[..bytes.len()], &bytes[..]);
+            assert_eq!(now[bytes.len()], b'\n', "{path:?}: newline written first");
+            assert!(now.ends_with(b"\n"));
+        }
         let s = Session::open(&dir).unwrap();
-        assert!(s.warnings.is_empty());
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+        assert_eq!(s.all_rows().captures.len(), 2);
+        assert_eq!(s.journal().len(), 2);
         assert_eq!(s.next_missing_step(), Some(2));
+    }
+
+    #[test]
+    fn torn_journal_entry_is_reported_and_repaired() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, _, mut vr) = one_capture(&tmp, "journal");
+        let journal = dir.join(JOURNAL_FILE);
+        // Cut inside the time: the entry's fields parse but its time does not.
+        append_bytes(&journal, b"0,0,capture,2026-12-16T08:21:33.1");
+        let before = std::fs::read(&journal).unwrap();
+        let mut s = Session::open(&dir).unwrap();
+        assert_eq!(std::fs::read(&journal).unwrap(), before);
+        assert_eq!(s.torn.len(), 1);
+        assert_eq!(s.torn[0].line, 3);
+        assert!(
+            s.warnings[0].contains("journal.csv: line 3"),
+            "{:?}",
+            s.warnings
+        );
+        assert_eq!(s.journal().len(), 1);
+        let capture = vr.capture(StepKind::Baseline, None, 2);
+        let err = s.append_capture(None, capture.clone()).unwrap_err();
+        assert!(err.to_string().contains("journal.csv: line 3"), "{err}");
+        // The file changed since: the repair refuses rather than cut someone else's line.
+        append_bytes(&journal, b"\n");
+        assert!(matches!(s.repair(), Err(SessionError::Changed { .. })));
+        std::fs::write(&journal, &before).unwrap();
+        s.repair().unwrap();
+        s.append_capture(None, capture).unwrap();
+        let s = Session::open(&dir).unwrap();
+        assert!(
+            s.warnings.is_empty() && s.torn.is_empty(),
+            "{:?}",
+            s.warnings
+        );
+        assert_eq!(s.all_rows().captures.len(), 2);
+    }
+
+    #[test]
+    fn create_refuses_a_folder_holding_session_files() {
+        let (tmp, rig, protocol, _) = setup();
+        for name in [CAPTURES_FILE, JOURNAL_FILE, "truth.toml", "raw"] {
+            let dir = tmp.path().join(format!("with-{name}"));
+            std::fs::create_dir(&dir).unwrap();
+            std::fs::write(dir.join(name), "keep me").unwrap();
+            let err = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap_err();
+            assert!(matches!(err, SessionError::WouldOverwrite { .. }), "{err}");
+            assert!(err.to_string().contains(name), "{err}");
+            assert_eq!(std::fs::read_to_string(dir.join(name)).unwrap(), "keep me");
+            assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1, "{name}");
+        }
+        // Unrelated files are fine.
+        let dir = tmp.path().join("notes");
+        std::fs::create_dir(&dir).unwrap();
+        std::fs::write(dir.join("README.txt"), "x").unwrap();
+        Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
     }
 
     #[test]

@@ -1,5 +1,9 @@
 //! Raw logs: the v1 bytes of a session exactly as they arrived, so that a replay of the file
 //! reproduces what the session saw (frames, damage and all counters).
+//!
+//! A raw log grows by appends: flushed at least every [`RawRecorder::FLUSH_INTERVAL`] and
+//! synced to disk at least every [`RawRecorder::SYNC_INTERVAL`] and when it is dropped.
+//! Error messages carry the OS error text themselves (it is not chained as a source too).
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -11,15 +15,15 @@ use crate::acquisition::frame::Frame;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RawLogError {
-    #[error("cannot create raw log {path}: {source}")]
+    #[error("cannot create raw log {path}: {error}")]
     Create {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
-    #[error("cannot write raw log {path}: {source}")]
+    #[error("cannot write raw log {path}: {error}")]
     Write {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("raw log {path}: {source}")]
     Encode { path: PathBuf, source: EncodeError },
@@ -32,23 +36,26 @@ pub struct RawRecorder {
     out: BufWriter<File>,
     bytes: u64,
     last_flush: Instant,
+    last_sync: Instant,
     scratch: Vec<u8>,
 }
 
 impl RawRecorder {
     pub const FLUSH_INTERVAL: Duration = Duration::from_millis(100);
+    pub const SYNC_INTERVAL: Duration = Duration::from_secs(1);
 
     /// Creates (or truncates) the log at `path`.
     pub fn create(path: &Path) -> Result<RawRecorder, RawLogError> {
-        let file = File::create(path).map_err(|source| RawLogError::Create {
+        let file = File::create(path).map_err(|error| RawLogError::Create {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         Ok(RawRecorder {
             path: path.to_path_buf(),
             out: BufWriter::with_capacity(64 * 1024, file),
             bytes: 0,
             last_flush: Instant::now(),
+            last_sync: Instant::now(),
             scratch: Vec::new(),
         })
     }
@@ -65,9 +72,9 @@ impl RawRecorder {
     pub fn write_bytes(&mut self, bytes: &[u8]) -> Result<(), RawLogError> {
         self.out
             .write_all(bytes)
-            .map_err(|source| RawLogError::Write {
+            .map_err(|error| RawLogError::Write {
                 path: self.path.clone(),
-                source,
+                error,
             })?;
         self.bytes += bytes.len() as u64;
         if self.last_flush.elapsed() >= Self::FLUSH_INTERVAL {
@@ -92,12 +99,31 @@ impl RawRecorder {
         result
     }
 
+    /// Hands the buffered bytes to the OS, and syncs them to disk if the last sync was
+    /// [`RawRecorder::SYNC_INTERVAL`] ago.
     pub fn flush(&mut self) -> Result<(), RawLogError> {
         self.last_flush = Instant::now();
-        self.out.flush().map_err(|source| RawLogError::Write {
+        let write_err = |error| RawLogError::Write {
             path: self.path.clone(),
-            source,
-        })
+            error,
+        };
+        self.out.flush().map_err(write_err)?;
+        if self.last_sync.elapsed() >= Self::SYNC_INTERVAL {
+            self.sync()?;
+        }
+        Ok(())
+    }
+
+    /// Flushes and forces everything written so far to disk.
+    pub fn sync(&mut self) -> Result<(), RawLogError> {
+        let write_err = |error| RawLogError::Write {
+            path: self.path.clone(),
+            error,
+        };
+        self.out.flush().map_err(write_err)?;
+        self.out.get_ref().sync_data().map_err(write_err)?;
+        self.last_sync = Instant::now();
+        Ok(())
     }
 }
 
@@ -105,6 +131,9 @@ impl Drop for RawRecorder {
     fn drop(&mut self) {
         // Errors were reported by the writes that preceded; nothing left to tell anyone.
         let _ = self.out.flush();
+        if self.bytes > 0 {
+            let _ = self.out.get_ref().sync_data();
+        }
     }
 }
 
