@@ -3,12 +3,15 @@
 //! Nothing is created or replaced before the port has opened, existing files are kept unless
 //! `--force`, and both files are written beside their targets (`NAME.partial-PID`) and
 //! renamed over them at the end, also after a failure mid-recording (what was recorded is
-//! kept). The exit status is 0 only when everything asked for was recorded; the `--json`
-//! summary is printed on every exit path, with an `error` field when the recording failed.
+//! kept; Ctrl-C counts as such a failure). The exit status is 0 only when everything asked
+//! for was recorded; the `--json` summary is printed on every exit path, with an `error` field
+//! when the recording failed. After a crash, `NAME.partial-PID` holds what was recorded up to
+//! about a second before.
 
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow, bail};
@@ -167,7 +170,6 @@ fn record(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     }
     // The port opens before anything is created. The reader thread opens it again.
     drop(open_port(&args.port, args.baud).map_err(|e| open_error(&args.port, e))?);
-    outcome.started = true;
 
     let mut csv = CsvOut {
         file: PartialFile::create(&args.out)?,
@@ -187,6 +189,7 @@ fn record(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     config.baud_rate = args.baud;
     config.raw_log = raw_partial.clone();
     let source = SerialSource::open(config);
+    outcome.started = source.is_ok();
     let recorded = match &source {
         Ok(source) => receive(args, source, &mut csv, outcome),
         Err(e) => Err(anyhow!("{e}")),
@@ -242,6 +245,29 @@ fn record(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     Err(anyhow!("{}", message.join("; ")))
 }
 
+/// Set by SIGINT / SIGTERM while recording: stop, keep what was recorded, exit non-zero.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+#[cfg(unix)]
+extern "C" fn on_signal(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::Relaxed);
+}
+
+/// Ctrl-C (and a plain `kill`) end the recording through the normal path, so the files are
+/// renamed into place and the summary printed.
+fn catch_interrupts() {
+    #[cfg(unix)]
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+        libc::signal(libc::SIGINT, handler);
+        libc::signal(libc::SIGTERM, handler);
+    }
+}
+
+/// How often the CSV's buffered rows are handed to the OS (what a crash can lose).
+const CSV_FLUSH_INTERVAL: Duration = Duration::from_secs(1);
+
 /// Reads frames until the amount asked for is recorded, or fails.
 fn receive(
     args: &Args,
@@ -255,7 +281,18 @@ fn receive(
     let mut last_frame = start;
     // The counters when the last good frame arrived: what came after it is what went wrong.
     let mut at_last_frame: Option<SourceStats> = None;
+    let mut last_flush = start;
+    catch_interrupts();
     let result = loop {
+        if INTERRUPTED.load(Ordering::Relaxed) {
+            break Err(anyhow!("interrupted after {} frames", outcome.rows));
+        }
+        if last_flush.elapsed() >= CSV_FLUSH_INTERVAL {
+            last_flush = Instant::now();
+            if let Err(e) = csv.file.flush() {
+                break Err(e.into());
+            }
+        }
         if deadline.is_some_and(|d| Instant::now() >= d) {
             if outcome.rows == 0 {
                 break Err(anyhow!(
@@ -360,7 +397,7 @@ fn create_raw_partial(raw: &Path) -> anyhow::Result<PathBuf> {
         .write(true)
         .create_new(true)
         .open(&partial)
-        .with_context(|| format!("cannot create {}", partial.display()))?;
+        .with_context(|| format!("cannot create {}", raw.display()))?;
     Ok(partial)
 }
 

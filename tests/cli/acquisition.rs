@@ -223,6 +223,48 @@ fn record_keeps_existing_files_and_touches_nothing_before_the_port_opens() {
     assert_eq!(std::fs::read_to_string(&csv).unwrap(), "old csv\n");
     assert_eq!(std::fs::read_to_string(&raw).unwrap(), "old raw");
     assert_eq!(names(dir.path()), ["keep.csv", "keep.raw"]);
+
+    let out = Command::new(BIN)
+        .args([
+            "record",
+            "--port",
+            "/dev/does-not-exist",
+            "--frames",
+            "5",
+            "--out",
+        ])
+        .arg(dir.path().join("new.csv"))
+        .arg("--raw")
+        .arg(dir.path().join(".").join("new.csv"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("--out and --raw are the same file"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn record_into_a_missing_folder_names_it_and_prints_the_os_error_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (device, path) = start_device(&["--seconds", "10"]);
+    let out = Command::new(BIN)
+        .args([
+            "record", "--port", &path, "--frames", "5", "--json", "--out",
+        ])
+        .arg(dir.path().join("no-such-folder/x.csv"))
+        .output()
+        .unwrap();
+    stop(device);
+    assert!(!out.status.success());
+    let error = json_of(&out)["error"].as_str().unwrap().to_string();
+    assert!(error.contains("no-such-folder/x.csv:"), "{error}");
+    assert_eq!(error.matches("os error").count(), 1, "{error}");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(stderr.matches("os error").count(), 1, "{stderr}");
+    assert!(names(dir.path()).is_empty());
 }
 
 #[test]
@@ -493,4 +535,45 @@ fn record_and_device_bound_their_numbers_at_parse_time() {
             "{args:?}: the limit is named: {stderr}"
         );
     }
+}
+
+#[test]
+fn record_stopped_by_ctrl_c_keeps_what_it_recorded_and_fails() {
+    let dir = tempfile::tempdir().unwrap();
+    let (device, path) = start_device(&["--rate", "200", "--seconds", "20"]);
+    let csv = dir.path().join("stopped.csv");
+    let raw = dir.path().join("stopped.raw");
+    let record = Command::new(BIN)
+        .args([
+            "record",
+            "--port",
+            &path,
+            "--seconds",
+            "20",
+            "--json",
+            "--out",
+        ])
+        .arg(&csv)
+        .arg("--raw")
+        .arg(&raw)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(800));
+    let pid = libc::pid_t::try_from(record.id()).unwrap();
+    // SAFETY: kill takes no pointers; the pid is our own child.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGINT) }, 0);
+    let out = record.wait_with_output().unwrap();
+    stop(device);
+    assert!(!out.status.success());
+    let json = json_of(&out);
+    let frames = json["frames"].as_u64().unwrap();
+    assert!(frames > 0, "{json}");
+    let error = json["error"].as_str().unwrap();
+    assert!(error.contains("interrupted after"), "{error}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().count() as u64, frames + 1);
+    assert!(std::fs::metadata(&raw).unwrap().len() >= frames * 206);
+    assert_eq!(names(dir.path()), ["stopped.csv", "stopped.raw"]);
 }

@@ -215,3 +215,16 @@ fn simulate_bounds_its_counts_at_parse_time() {
         assert!(err.contains(limit), "{flag}: {err}");
     }
 }
+
+#[test]
+fn write_errors_name_the_file_and_print_the_os_error_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    // A folder inside a regular file cannot be created.
+    let o = magcal(&["simulate", "--frames", "2", "--out", s(&file.join("s"))]);
+    assert!(!o.status.success());
+    let err = text(&o.stderr);
+    assert!(err.contains("a-file"), "{err}");
+    assert_eq!(err.matches("os error").count(), 1, "{err}");
+}

@@ -193,7 +193,7 @@ impl PartialFile {
             .create_new(true)
             .open(&partial)
             .map_err(|error| WriteError::Io {
-                path: partial.clone(),
+                path: target.to_path_buf(),
                 error,
             })?;
         Ok(PartialFile {
@@ -214,6 +214,14 @@ impl PartialFile {
     /// Appends bytes; an error names the partial file.
     pub fn write_all(&mut self, bytes: &[u8]) -> Result<(), WriteError> {
         self.out.write_all(bytes).map_err(|error| WriteError::Io {
+            path: self.partial.clone(),
+            error,
+        })
+    }
+
+    /// Hands the buffered bytes to the OS (the partial file then holds them after a crash).
+    pub fn flush(&mut self) -> Result<(), WriteError> {
+        self.out.flush().map_err(|error| WriteError::Io {
             path: self.partial.clone(),
             error,
         })

@@ -961,6 +961,18 @@ mod tests {
     }
 
     #[test]
+    fn io_errors_name_the_file_and_carry_the_os_text_once() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, _, _) = one_capture(&tmp, "missing");
+        std::fs::remove_file(dir.join(CAPTURES_FILE)).unwrap();
+        let err = Session::open(&dir).unwrap_err();
+        assert!(std::error::Error::source(&err).is_none(), "{err:?}");
+        let text = err.to_string();
+        assert!(text.contains("captures.csv"), "{text}");
+        assert_eq!(text.matches("os error").count(), 1, "{text}");
+    }
+
+    #[test]
     fn opening_a_non_session_names_the_folder() {
         let tmp = tempfile::tempdir().unwrap();
         let err = Session::open(tmp.path()).unwrap_err().to_string();
