@@ -29,7 +29,8 @@ use crate::cli::bounds;
 ///
 /// Exits 0 only when it recorded what was asked (--frames frames, or frames for --seconds
 /// seconds without a gap of --timeout). Frames whose sensor count differs from the first
-/// frame's are counted and skipped.
+/// frame's are counted and skipped. Ctrl-C stops early: what was recorded is kept, and the
+/// exit status is non-zero.
 #[derive(Debug, clap::Args)]
 #[command(group(clap::ArgGroup::new("amount").required(true).args(["frames", "seconds"])))]
 pub struct Args {
@@ -168,6 +169,7 @@ fn record(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
             );
         }
     }
+    catch_interrupts();
     // The port opens before anything is created. The reader thread opens it again.
     drop(open_port(&args.port, args.baud).map_err(|e| open_error(&args.port, e))?);
 
@@ -282,7 +284,6 @@ fn receive(
     // The counters when the last good frame arrived: what came after it is what went wrong.
     let mut at_last_frame: Option<SourceStats> = None;
     let mut last_flush = start;
-    catch_interrupts();
     let result = loop {
         if INTERRUPTED.load(Ordering::Relaxed) {
             break Err(anyhow!("interrupted after {} frames", outcome.rows));

@@ -367,7 +367,13 @@ impl Session {
             }
             let backup = backup_path(&torn.path);
             atomic_file::write_atomic(&backup, &bytes)?;
-            atomic_file::write_atomic(&torn.path, &bytes[..offset])?;
+            let journal_header_torn = offset == 0 && torn.path == self.dir.join(JOURNAL_FILE);
+            let kept = if journal_header_torn {
+                JOURNAL_HEADER.as_bytes()
+            } else {
+                &bytes[..offset]
+            };
+            atomic_file::write_atomic(&torn.path, kept)?;
             backups.push(backup);
             let warning = torn.warning();
             self.warnings.retain(|w| *w != warning);
@@ -924,6 +930,25 @@ mod tests {
             s.warnings
         );
         assert_eq!(s.all_rows().captures.len(), 2);
+    }
+
+    #[test]
+    fn a_torn_journal_header_is_repaired_to_the_header() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, _, mut vr) = one_capture(&tmp, "header");
+        let journal = dir.join(JOURNAL_FILE);
+        std::fs::write(&journal, "row,st").unwrap();
+        let mut s = Session::open(&dir).unwrap();
+        assert_eq!(s.torn.len(), 1);
+        assert_eq!((s.torn[0].line, s.torn[0].offset), (1, 0));
+        s.repair().unwrap();
+        assert_eq!(std::fs::read_to_string(&journal).unwrap(), JOURNAL_HEADER);
+        s.append_capture(Some(0), vr.capture(StepKind::Baseline, None, 2))
+            .unwrap();
+        let s = Session::open(&dir).unwrap();
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+        assert_eq!(s.journal().len(), 1);
+        assert_eq!(s.step_states()[0], StepState::Captured { row: 1 });
     }
 
     #[test]
