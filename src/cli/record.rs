@@ -21,8 +21,9 @@ use crate::acquisition::serial::{
     DEFAULT_BAUD_RATE, SerialConfig, SerialError, SerialSource, open_port,
 };
 use crate::acquisition::source::{FrameSource, LinkState, SourceStats, SourceStatus};
-use crate::atomic_file::{PartialFile, commit_partial, refuse_existing};
+use crate::atomic_file::{PartialFile, commit_partial, refuse_existing, refuse_overwriting_inputs};
 use crate::cli::bounds;
+use crate::session::Session;
 
 /// Record frames from the array's serial port: one CSV row per good frame
 /// (`seq,t_us,` then the 3n counts in SPEC order), and a summary of the link's health.
@@ -158,10 +159,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn record(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
-    // Refuse before touching anything: existing outputs, one file given twice.
+    // Refuse before touching anything: existing outputs, a session's own files (even with
+    // --force), one file given twice.
     refuse_existing(&args.out, args.force)?;
+    refuse_session_file(&args.out)?;
     if let Some(raw) = &args.raw {
         refuse_existing(raw, args.force)?;
+        refuse_session_file(raw)?;
         if same_file(raw, &args.out) {
             bail!(
                 "--out and --raw are the same file ({}); give two different files",
@@ -400,6 +404,18 @@ fn create_raw_partial(raw: &Path) -> anyhow::Result<PathBuf> {
         .open(&partial)
         .with_context(|| format!("cannot create {}", raw.display()))?;
     Ok(partial)
+}
+
+/// Refuses a file that a session folder owns (`SESSION/captures.csv`, …).
+fn refuse_session_file(path: &Path) -> anyhow::Result<()> {
+    let folder = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    if Session::is_session_dir(folder) {
+        refuse_overwriting_inputs(path, &[(folder, "a file of the session there")])?;
+    }
+    Ok(())
 }
 
 /// Whether two paths name the same file (also when neither exists yet).

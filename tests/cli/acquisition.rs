@@ -244,6 +244,33 @@ fn record_keeps_existing_files_and_touches_nothing_before_the_port_opens() {
         stderr.contains("--out and --raw are the same file"),
         "{stderr}"
     );
+
+    // Not over a session's own files, --force or not.
+    let session = dir.path().join("s");
+    std::fs::create_dir(&session).unwrap();
+    for name in ["session.toml", "captures.csv"] {
+        std::fs::write(session.join(name), "keep").unwrap();
+    }
+    let out = Command::new(BIN)
+        .args([
+            "record",
+            "--port",
+            "/dev/does-not-exist",
+            "--frames",
+            "5",
+            "--force",
+        ])
+        .arg("--out")
+        .arg(session.join("captures.csv"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("a file of the session there"), "{stderr}");
+    assert_eq!(
+        std::fs::read_to_string(session.join("captures.csv")).unwrap(),
+        "keep"
+    );
 }
 
 #[test]
