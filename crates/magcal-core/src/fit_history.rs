@@ -25,10 +25,11 @@ pub const LEGACY_BUNDLE_FILE: &str = "bundle.toml";
 
 #[derive(Debug, thiserror::Error)]
 pub enum FitHistoryError {
-    #[error("{}: {source}", path.display())]
+    /// The OS error is part of the message, not chained (printed once).
+    #[error("{}: {error}", path.display())]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error(transparent)]
     Write(#[from] atomic_file::WriteError),
@@ -233,9 +234,9 @@ impl FitHistory {
         origin: &str,
     ) -> Result<FitRecord, FitHistoryError> {
         let fits_dir = dir.join(FITS_DIR);
-        std::fs::create_dir_all(&fits_dir).map_err(|source| FitHistoryError::Io {
+        std::fs::create_dir_all(&fits_dir).map_err(|error| FitHistoryError::Io {
             path: fits_dir.clone(),
-            source,
+            error,
         })?;
         let id = self.next_id();
         let file = format!("{FITS_DIR}/fit-{id:03}-{}.toml", bundle.method);
