@@ -124,13 +124,17 @@ fn a_replay_can_itself_be_recorded_byte_for_byte() {
     drop(source);
     let copied = std::fs::read(&copy).unwrap();
     // Recording starts with the chunk after the request; everything from there on is exact.
+    // How many chunks the replay paced out before the request arrived depends on scheduling
+    // (on a loaded machine this thread may wait tens of ms after `open`): at 100 frames/s the
+    // 1 s replay keeps more than half unless the request waits half a second.
+    assert!(wire.ends_with(&copied), "the copy is not the wire's tail");
+    assert_eq!((wire.len() - copied.len()) % 256, 0, "starts at a chunk boundary");
     assert!(
-        copied.len() + 1024 >= wire.len(),
+        2 * copied.len() >= wire.len(),
         "{} of {}",
         copied.len(),
         wire.len()
     );
-    assert!(wire.ends_with(&copied));
 }
 
 #[test]
