@@ -29,9 +29,13 @@ pub struct Args {
     /// Skip the Cramér–Rao map of the working volume.
     #[arg(long)]
     pub no_cramer_rao: bool,
-    /// Grid spacing of the Cramér–Rao map, metres.
-    #[arg(long, default_value_t = 0.03)]
+    /// Grid spacing of the Cramér–Rao map, metres (0.01 to 0.1).
+    #[arg(long, default_value_t = 0.03, value_parser = map_spacing_m)]
     pub map_spacing_m: f64,
+}
+
+fn map_spacing_m(text: &str) -> Result<f64, String> {
+    input::number_in(text, 0.01, 0.1)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {

@@ -4,7 +4,7 @@ use std::io::Write;
 use std::ops::ControlFlow;
 use std::path::PathBuf;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 
 use crate::bundle::CalibrationBundle;
 use crate::calibration::{self, CalibrationInput, FitOptions, FitProgress, Method, RobustLoss};
@@ -20,19 +20,21 @@ pub struct Args {
     pub rig: Option<PathBuf>,
     /// Calibration method: bundle (default: sensors and the magnet poses together, robust),
     /// joint (per sensor, poses taken as placed) or paper (the paper's alternating scheme).
-    #[arg(long, default_value = "bundle")]
-    pub method: String,
-    /// Iterations of the paper's alternating scheme.
-    #[arg(long, default_value_t = 200)]
-    pub iterations: usize,
-    /// Bundle method: robust loss, huber (default), cauchy or squared.
-    #[arg(long, default_value = "huber")]
-    pub loss: String,
-    /// Bundle method: platform tolerance of a placed magnet's position (per axis, mm).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, value_enum, default_value_t = MethodArg::Bundle)]
+    pub method: MethodArg,
+    /// Iterations of the paper's alternating scheme (1 to 100000).
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u32).range(1..=MAX_ITERATIONS))]
+    pub iterations: u32,
+    /// Bundle method: robust loss.
+    #[arg(long, value_enum, default_value_t = LossArg::Huber)]
+    pub loss: LossArg,
+    /// Bundle method: platform tolerance of a placed magnet's position (per axis, mm; more
+    /// than 0, at most 100).
+    #[arg(long, default_value_t = 0.5, value_parser = prior_position_mm)]
     pub prior_position_mm: f64,
-    /// Bundle method: platform tolerance of a placed magnet's direction (degrees).
-    #[arg(long, default_value_t = 0.5)]
+    /// Bundle method: platform tolerance of a placed magnet's direction (degrees; more than 0,
+    /// at most 90).
+    #[arg(long, default_value_t = 0.5, value_parser = prior_angle_deg)]
     pub prior_angle_deg: f64,
     /// Bundle method: also estimate the magnet's moment (see the calibration docs).
     #[arg(long)]
@@ -42,35 +44,64 @@ pub struct Args {
     pub out: PathBuf,
 }
 
-pub fn run(args: Args) -> anyhow::Result<()> {
-    let Some(method) = Method::parse(&args.method) else {
-        bail!(
-            "--method {}: not a method (use bundle, joint or paper)",
-            args.method
-        );
-    };
-    let loss = match args.loss.as_str() {
-        "huber" => RobustLoss::Huber { k: 1.345 },
-        "cauchy" => RobustLoss::Cauchy { c: 2.385 },
-        "squared" => RobustLoss::Squared,
-        other => bail!("--loss {other}: not a loss (use huber, cauchy or squared)"),
-    };
-    for (name, v) in [
-        ("--prior-position-mm", args.prior_position_mm),
-        ("--prior-angle-deg", args.prior_angle_deg),
-    ] {
-        if !(v.is_finite() && v > 0.0) {
-            bail!("{name} must be a positive number, got {v}");
+/// Most iterations `--iterations` accepts.
+pub const MAX_ITERATIONS: i64 = 100_000;
+
+/// `--method`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    Bundle,
+    Joint,
+    Paper,
+}
+
+impl From<MethodArg> for Method {
+    fn from(m: MethodArg) -> Method {
+        match m {
+            MethodArg::Bundle => Method::Bundle,
+            MethodArg::Joint => Method::Joint,
+            MethodArg::Paper => Method::Paper,
         }
     }
-    if args.iterations == 0 {
-        bail!("--iterations must be at least 1");
+}
+
+/// `--loss`: the bundle method's robust loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LossArg {
+    /// Huber, k = 1.345 (the default).
+    Huber,
+    /// Cauchy, c = 2.385.
+    Cauchy,
+    /// Plain least squares.
+    Squared,
+}
+
+impl From<LossArg> for RobustLoss {
+    fn from(l: LossArg) -> RobustLoss {
+        match l {
+            LossArg::Huber => RobustLoss::Huber { k: 1.345 },
+            LossArg::Cauchy => RobustLoss::Cauchy { c: 2.385 },
+            LossArg::Squared => RobustLoss::Squared,
+        }
     }
+}
+
+fn prior_position_mm(text: &str) -> Result<f64, String> {
+    input::positive_up_to(text, 100.0)
+}
+
+fn prior_angle_deg(text: &str) -> Result<f64, String> {
+    input::positive_up_to(text, 90.0)
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let method = Method::from(args.method);
+    let loss = RobustLoss::from(args.loss);
     let input = input::load(&args.input, args.rig.as_deref())?;
     let calibration_input = CalibrationInput::from_captures(&input.rig, &input.captures)
         .with_context(|| format!("preparing the fit of {}", input.description))?;
     let mut options = FitOptions::with_method(method);
-    options.iterations = args.iterations;
+    options.iterations = args.iterations as usize;
     options.bundle.loss = loss;
     options.bundle.prior_position_m = args.prior_position_mm * 1e-3;
     options.bundle.prior_angle_rad = args.prior_angle_deg.to_radians();
@@ -92,7 +123,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let result = calibration::calibrate(&calibration_input, &options, &mut report)
         .with_context(|| format!("fitting {}", input.description))?;
     eprintln!();
-    let bundle = CalibrationBundle::from_result(&result, &calibration_input);
+    let bundle = CalibrationBundle::from_result(&result, &calibration_input)
+        .with_context(|| format!("fitting {}: no bundle written", input.description))?;
     bundle.save(&args.out)?;
 
     let fitted: Vec<_> = result.sensors.iter().filter(|s| s.fitted).collect();

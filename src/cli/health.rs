@@ -54,24 +54,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         print!("{}", table(&report, &input.rig, &input.description));
     }
     if args.strict {
-        let sensors: Vec<String> = report
-            .sensors
-            .iter()
-            .filter(|s| s.status == Severity::Fail)
-            .map(|s| s.id.to_string())
-            .collect();
-        let poses: Vec<String> = report
-            .poses
-            .iter()
-            .filter(|p| p.status == Severity::Fail)
-            .map(|p| p.index.to_string())
-            .collect();
-        if !sensors.is_empty() || !poses.is_empty() {
-            anyhow::bail!(
-                "health check failed (--strict): sensors [{}], poses [{}] fail",
-                sensors.join(", "),
-                poses.join(", ")
-            );
+        let failures = report.strict_failures();
+        if !failures.is_empty() {
+            anyhow::bail!("health check failed (--strict): {}", failures.join("; "));
         }
     }
     Ok(())

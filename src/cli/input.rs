@@ -31,6 +31,19 @@ pub fn load(input: &Path, rig_override: Option<&Path>) -> anyhow::Result<Input> 
             Some(p) => Rig::load_or_default(Some(p))?,
             None => session.rig.clone(),
         };
+        // The session's captures are in its own rig's order: another rig must list the same
+        // sensor ids in the same order.
+        let session_ids = session.rig.sensor_ids();
+        if rig.sensor_ids() != session_ids {
+            bail!(
+                "{}: rig `{}` does not list the session's sensors (ids {}) in the session's order \
+                 (it lists {})",
+                input.display(),
+                rig.name,
+                ids_text(&session_ids),
+                ids_text(&rig.sensor_ids())
+            );
+        }
         let captures = session.effective_captures();
         check_sensor_count(&rig, &captures, input)?;
         Ok(Input {
@@ -45,13 +58,27 @@ pub fn load(input: &Path, rig_override: Option<&Path>) -> anyhow::Result<Input> 
         }
         let captures = CaptureSet::load_csv(input)?;
         let rig = Rig::load_or_default(rig_override)?;
-        check_sensor_count(&rig, &captures, input)?;
+        // Columns `sNN_a` are sensor NN: put them in the rig's order, by id.
+        let captures = captures
+            .for_sensor_ids(&rig.sensor_ids(), &input.display().to_string())
+            .with_context(|| format!("matching the captures' sensors to rig `{}`", rig.name))?;
         Ok(Input {
             rig,
             captures,
             description: format!("captures {}", input.display()),
             session: None,
         })
+    }
+}
+
+/// `1, 2, 3 … (32 ids)` for long lists.
+pub fn ids_text(ids: &[u32]) -> String {
+    const AT_MOST: usize = 8;
+    let shown: Vec<String> = ids.iter().take(AT_MOST).map(u32::to_string).collect();
+    if ids.len() > AT_MOST {
+        format!("{} … ({} ids)", shown.join(", "), ids.len())
+    } else {
+        shown.join(", ")
     }
 }
 
@@ -66,4 +93,29 @@ fn check_sensor_count(rig: &Rig, captures: &CaptureSet, input: &Path) -> anyhow:
         );
     }
     Ok(())
+}
+
+/// Parses a finite number within `min ..= max` for a command-line option (clap value
+/// parsers), saying the limits when it is not.
+pub fn number_in(text: &str, min: f64, max: f64) -> Result<f64, String> {
+    let v: f64 = text
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{text}` is not a number"))?;
+    if !v.is_finite() || v < min || v > max {
+        return Err(format!("{v} is not in {min} … {max}"));
+    }
+    Ok(v)
+}
+
+/// Like [`number_in`] with the lower limit excluded (`min < v ≤ max`).
+pub fn positive_up_to(text: &str, max: f64) -> Result<f64, String> {
+    let v = number_in(text, 0.0, max)
+        .map_err(|_| format!("`{text}` is not a number greater than 0 and at most {max}"))?;
+    if v == 0.0 {
+        return Err(format!(
+            "`{text}` is not a number greater than 0 and at most {max}"
+        ));
+    }
+    Ok(v)
 }

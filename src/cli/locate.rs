@@ -6,23 +6,25 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 
 use crate::bundle::CalibrationBundle;
-use crate::captures::CaptureSet;
+use crate::captures::{CaptureSet, MAX_QUOTED_CHARS, channel_map_by_id};
 use crate::localization::{Fix, LocateOptions, RawLocator};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
 use crate::rig::{AdcChain, Rig};
+use magcal_core::toml_error::truncate_chars;
 
 /// Locate the magnet (position and direction) in every frame of a file. Readings at the rails
 /// of the rig's ADC (clipped) are left out of each fix; with a bundle, the default rig's ADC is
 /// assumed when the bundle's sensors match it.
 #[derive(Debug, clap::Args)]
-#[command(group(clap::ArgGroup::new("array").required(true).args(["bundle", "rig"])))]
+#[command(group(clap::ArgGroup::new("array").required(true).multiple(true).args(["bundle", "rig"])))]
 pub struct Args {
     /// A calibration bundle (the calibrated array).
     #[arg(long)]
     pub bundle: Option<PathBuf>,
-    /// A rig file, or `default`, to locate with the nominal (uncalibrated) array.
+    /// A rig file, or `default`, to locate with the nominal (uncalibrated) array; with
+    /// `--bundle`, the rig the bundle must match (its ADC marks clipped readings).
     #[arg(long)]
     pub rig: Option<PathBuf>,
     /// A captures CSV (SPEC §10) or a `magcal record` CSV (`seq,t_us,…`).
@@ -38,11 +40,21 @@ pub struct Args {
 
 pub const OUTPUT_HEADER: &str = "x_m,y_m,z_m,hx,hy,hz,residual_rms_counts,converged,sigma_x_m,sigma_y_m,sigma_z_m,sigma_direction_rad";
 
-/// Rows to locate: raw counts per row, and the baseline to subtract if the file has one.
+/// Rows to locate: raw counts per row (in the file's sensor order, sensor 1 first) or why the
+/// row cannot be used, each with its line in the file, and the baseline to subtract if the
+/// file has one.
 struct FrameRows {
-    rows: Vec<Vec<f64>>,
+    rows: Vec<FrameRow>,
     baseline: Option<Vec<f64>>,
     sensor_count: usize,
+    /// Baseline rows that could not be read (the reason names the line).
+    bad_baselines: Vec<String>,
+}
+
+struct FrameRow {
+    /// 1-based line number in the file.
+    line: usize,
+    counts: Result<Vec<f64>, String>,
 }
 
 fn read_frames(path: &Path) -> anyhow::Result<FrameRows> {
@@ -52,18 +64,35 @@ fn read_frames(path: &Path) -> anyhow::Result<FrameRows> {
     if text.trim_start().starts_with("seq,") {
         return read_recording(&text, &origin);
     }
-    let set = CaptureSet::read_csv(text.as_bytes(), &origin)?;
-    let baseline = set.baseline_counts();
-    let rows = set
-        .captures
-        .iter()
-        .filter(|c| c.kind != StepKind::Baseline)
-        .map(|c| c.mean_counts.clone())
-        .collect();
+    let csv = CaptureSet::read_csv_rows(text.as_bytes(), &origin)?;
+    let mut baselines = CaptureSet {
+        sensor_count: csv.sensor_count,
+        captures: Vec::new(),
+    };
+    let mut rows = Vec::new();
+    let mut bad_baselines = Vec::new();
+    for row in csv.rows {
+        match (row.kind, row.capture) {
+            (_, Ok(c)) if c.kind == StepKind::Baseline => baselines.captures.push(c),
+            (_, Ok(c)) => rows.push(FrameRow {
+                line: row.line,
+                counts: Ok(c.mean_counts),
+            }),
+            (Some(StepKind::Baseline), Err(e)) => bad_baselines.push(e.to_string()),
+            (_, Err(e)) => rows.push(FrameRow {
+                line: row.line,
+                counts: Err(e.to_string()),
+            }),
+        }
+    }
+    if rows.is_empty() {
+        bail!("{origin}: no rows to locate (only baselines, or nothing after the header)");
+    }
     Ok(FrameRows {
         rows,
-        baseline,
-        sensor_count: set.sensor_count,
+        baseline: baselines.baseline_counts(),
+        sensor_count: csv.sensor_count,
+        bad_baselines,
     })
 }
 
@@ -80,36 +109,33 @@ fn read_recording(text: &str, origin: &str) -> anyhow::Result<FrameRows> {
     if columns < 5 || (columns - 2) % 3 != 0 {
         bail!("{origin}: header: {columns} columns; expected seq,t_us and 3 per sensor");
     }
-    let mut rows = Vec::new();
-    for (i, line) in lines {
+    let quote = |cell: &str| truncate_chars(cell, MAX_QUOTED_CHARS);
+    let parse_row = |line: &str| -> Result<Vec<f64>, String> {
         let cells: Vec<&str> = line.split(',').map(str::trim).collect();
         if cells.len() != columns {
-            bail!(
-                "{origin}: row {}: {} cells, the header has {columns} columns",
-                i + 1,
+            return Err(format!(
+                "{} cells, the header has {columns} columns",
                 cells.len()
-            );
+            ));
         }
         let mut counts = Vec::with_capacity(columns - 2);
         for (c, cell) in cells[2..].iter().enumerate() {
-            let v: f64 = cell.parse().map_err(|_| {
-                anyhow::anyhow!(
-                    "{origin}: row {}: column {}: `{cell}` is not a number",
-                    i + 1,
-                    c + 3
-                )
-            })?;
+            let v: f64 = cell
+                .parse()
+                .map_err(|_| format!("column {}: `{}` is not a number", c + 3, quote(cell)))?;
             if !v.is_finite() {
-                bail!(
-                    "{origin}: row {}: column {}: `{cell}` is not finite",
-                    i + 1,
-                    c + 3
-                );
+                return Err(format!("column {}: `{}` is not finite", c + 3, quote(cell)));
             }
             counts.push(v);
         }
-        rows.push(counts);
-    }
+        Ok(counts)
+    };
+    let rows: Vec<FrameRow> = lines
+        .map(|(i, line)| FrameRow {
+            line: i + 1,
+            counts: parse_row(line).map_err(|m| format!("{origin}: line {}: {m}", i + 1)),
+        })
+        .collect();
     if rows.is_empty() {
         bail!("{origin}: no frames after the header");
     }
@@ -117,20 +143,41 @@ fn read_recording(text: &str, origin: &str) -> anyhow::Result<FrameRows> {
         rows,
         baseline: None,
         sensor_count: (columns - 2) / 3,
+        bad_baselines: Vec::new(),
     })
 }
 
 /// The array to locate with, and the ADC whose rails mark clipped readings (`None` when the
-/// bundle's sensors are not the default rig's, so the rails are unknown).
+/// rig behind a bundle is unknown, so the rails are unknown). A bundle is checked against the
+/// rig it is used with (`--rig`, or the built-in rig when the bundle names it) and refused,
+/// naming the ids, when its sensors are not that rig's.
 fn load_model(args: &Args) -> anyhow::Result<(ArrayModel, Option<AdcChain>)> {
-    if let Some(path) = &args.bundle {
-        let bundle = CalibrationBundle::load(path)?;
-        let rig = Rig::default_rig();
-        let adc = bundle.check_rig(&rig, "").is_ok().then_some(rig.adc);
-        Ok((bundle.to_array_model(), adc))
-    } else {
-        let rig = Rig::load_or_default(args.rig.as_deref())?;
-        Ok((ArrayModel::nominal(&rig), Some(rig.adc)))
+    match (&args.bundle, &args.rig) {
+        (Some(path), rig) => {
+            let bundle = CalibrationBundle::load(path)?;
+            let origin = path.display().to_string();
+            let adc = match rig {
+                Some(rig) => {
+                    let rig = Rig::load_or_default(Some(rig))?;
+                    bundle.check_rig(&rig, &origin)?;
+                    Some(rig.adc)
+                }
+                None => {
+                    let rig = Rig::default_rig();
+                    if bundle.rig_name == rig.name {
+                        bundle.check_rig(&rig, &origin)?;
+                        Some(rig.adc)
+                    } else {
+                        bundle.check_rig(&rig, &origin).is_ok().then_some(rig.adc)
+                    }
+                }
+            };
+            Ok((bundle.to_array_model(), adc))
+        }
+        (None, rig) => {
+            let rig = Rig::load_or_default(rig.as_deref())?;
+            Ok((ArrayModel::nominal(&rig), Some(rig.adc)))
+        }
     }
 }
 
@@ -153,20 +200,28 @@ pub fn format_fix(fix: &Fix) -> String {
     )
 }
 
+/// The output row for a row that could not be used: no numbers, `converged = false`.
+pub const UNUSABLE_ROW: &str = ",,,,,,,false,,,,";
+
+/// At most this many unusable rows are described on stderr (the rest are counted).
+const MAX_ROW_MESSAGES: usize = 20;
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (model, adc) = load_model(&args)?;
     let frames = read_frames(&args.frames)?;
-    if frames.sensor_count != model.sensors.len() {
-        bail!(
-            "{}: {} sensors per row but the array has {}",
-            args.frames.display(),
-            frames.sensor_count,
-            model.sensors.len()
-        );
+    let file = args.frames.display().to_string();
+    // Sensor NN of the file (column sNN, or the NNth sensor of a recording) goes to the
+    // array's sensor with id NN, wherever it is in the array's list.
+    let ids: Vec<u32> = model.sensors.iter().map(|s| s.id).collect();
+    let map = channel_map_by_id(frames.sensor_count, &ids)
+        .map_err(|m| anyhow::anyhow!("{file}: the file's sensors do not match the array: {m}"))?;
+    let reorder = |counts: &[f64]| -> Vec<f64> { map.iter().map(|&c| counts[c]).collect() };
+    for b in &frames.bad_baselines {
+        eprintln!("magcal: warning: {b}; baseline row left out");
     }
     // The file's own baseline is the better offset: it was taken with this setup.
     let offsets: Vec<f64> = match &frames.baseline {
-        Some(b) => b.clone(),
+        Some(b) => reorder(b),
         None => model
             .sensors
             .iter()
@@ -184,11 +239,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut previous: Option<MagnetPose> = None;
     let mut converged = 0usize;
     let mut rows_clipped = 0usize;
-    for (i, raw) in frames.rows.iter().enumerate() {
-        let guess = if args.warm { previous.as_ref() } else { None };
-        let located = locator
-            .locate(raw, &offsets, guess)
-            .with_context(|| format!("{}: row {}", args.frames.display(), i + 1))?;
+    let mut unusable = 0usize;
+    for row in &frames.rows {
+        let located = row.counts.clone().and_then(|raw| {
+            let guess = if args.warm { previous.as_ref() } else { None };
+            locator
+                .locate(&reorder(&raw), &offsets, guess)
+                .map_err(|e| format!("{file}: line {}: {e}", row.line))
+        });
+        let located = match located {
+            Ok(l) => l,
+            Err(reason) => {
+                unusable += 1;
+                if unusable <= MAX_ROW_MESSAGES {
+                    eprintln!("magcal: {reason}; written as not converged");
+                }
+                writeln!(out, "{UNUSABLE_ROW}")?;
+                continue;
+            }
+        };
         if !located.clipped_channels.is_empty() {
             rows_clipped += 1;
         }
@@ -200,8 +269,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         writeln!(out, "{}", format_fix(&fix))?;
     }
     out.flush()?;
+    if unusable > MAX_ROW_MESSAGES {
+        eprintln!(
+            "magcal: … and {} more unusable rows",
+            unusable - MAX_ROW_MESSAGES
+        );
+    }
     eprintln!(
-        "located {} rows ({converged} converged; {rows_clipped} with clipped readings left out); offsets from {}",
+        "located {} rows ({converged} converged; {rows_clipped} with clipped readings left out; \
+         {unusable} unusable); offsets from {}",
         frames.rows.len(),
         if frames.baseline.is_some() {
             "the file's baseline"
@@ -209,5 +285,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "the array model"
         }
     );
+    if unusable == frames.rows.len() {
+        bail!("{file}: no row could be located ({unusable} unusable rows)");
+    }
     Ok(())
 }

@@ -1181,8 +1181,7 @@ impl Workbench {
             s.messages.warn("no calibration to save: run the fit first");
             return;
         };
-        let bundle = CalibrationBundle::from_result(result, input);
-        match bundle.save(path) {
+        match CalibrationBundle::from_result(result, input).and_then(|b| b.save(path)) {
             Ok(()) => {
                 s.messages
                     .info(format!("bundle saved to {}", path.display()));

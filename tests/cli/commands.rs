@@ -56,19 +56,16 @@ fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     p
 }
 
-/// Runs `fit` and `locate` on a damaged captures file; both must fail cleanly, naming it.
+/// Runs `fit` and `locate` on a captures file with one damaged row: `fit` must fail cleanly,
+/// naming the file and the row's line; `locate` goes on, writes that row as not converged and
+/// names its line on stderr.
 fn assert_rejected(name: &str, text: &str, expect: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let path = write(tmp.path(), name, text);
     let p = path.to_str().unwrap();
     let out = tmp.path().join("out.toml");
     let bundle = fixture().2.to_str().unwrap();
-    for args in [
-        vec!["fit", p, "--out", out.to_str().unwrap()],
-        vec!["locate", "--bundle", bundle, "--frames", p],
-    ] {
-        let (ok, _, err) = magcal(&args);
-        assert!(!ok, "{args:?} accepted {name}");
+    let check_message = |args: &[&str], err: &str| {
         assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
         assert!(
             err.contains(name),
@@ -77,14 +74,51 @@ fn assert_rejected(name: &str, text: &str, expect: &[&str]) {
         for e in expect {
             assert!(err.contains(e), "{args:?}: message lacks `{e}`: {err}");
         }
-    }
+    };
+    let args = ["fit", p, "--out", out.to_str().unwrap()];
+    let (ok, _, err) = magcal(&args);
+    assert!(!ok, "{args:?} accepted {name}");
+    check_message(&args, &err);
+    assert!(!out.exists(), "fit wrote a bundle from {name}");
+
+    let fixes = tmp.path().join("fixes.csv");
+    let args = [
+        "locate",
+        "--bundle",
+        bundle,
+        "--frames",
+        p,
+        "--out",
+        fixes.to_str().unwrap(),
+    ];
+    let (ok, _, err) = magcal(&args);
+    assert!(ok, "{args:?} stopped at the bad row: {err}");
+    check_message(&args, &err);
+    assert!(err.contains("written as not converged"), "{err}");
+    let written = std::fs::read_to_string(&fixes).unwrap();
+    let rows: Vec<&str> = written.lines().skip(1).collect();
+    let poses = text
+        .lines()
+        .skip(1)
+        .filter(|l| !l.trim().is_empty() && !l.starts_with("baseline"))
+        .count();
+    assert_eq!(rows.len(), poses, "one output row per input row");
+    assert_eq!(
+        rows.iter().filter(|r| **r == ",,,,,,,false,,,,").count(),
+        1,
+        "{written}"
+    );
+    assert!(
+        rows.iter().filter(|r| r.contains(",true,")).count() >= poses - 1,
+        "{written}"
+    );
 }
 
 #[test]
 fn truncated_file_names_the_row() {
     let text = captures_text();
     let cut = &text[..text.len() / 2];
-    assert_rejected("truncated.csv", cut, &["row", "cells"]);
+    assert_rejected("truncated.csv", cut, &["line", "cells"]);
 }
 
 #[test]
@@ -97,7 +131,7 @@ fn non_numeric_cell_names_row_and_column() {
     assert_rejected(
         "nonnumeric.csv",
         &lines.join("\n"),
-        &["row 4", "s01_z", "abc"],
+        &["line 4", "s01_z", "abc"],
     );
 }
 
@@ -106,7 +140,7 @@ fn wrong_column_count_names_the_row() {
     let text = captures_text();
     let mut lines: Vec<String> = text.lines().map(String::from).collect();
     lines[5].push_str(",1.0");
-    assert_rejected("columns.csv", &lines.join("\n"), &["row 6", "cells"]);
+    assert_rejected("columns.csv", &lines.join("\n"), &["line 6", "cells"]);
 }
 
 #[test]
@@ -117,7 +151,7 @@ fn nan_and_infinite_numbers_are_rejected() {
         let mut cells: Vec<String> = lines[2].split(',').map(String::from).collect();
         cells[20] = bad.into();
         lines[2] = cells.join(",");
-        assert_rejected("nan.csv", &lines.join("\n"), &["row 3", "not finite"]);
+        assert_rejected("nan.csv", &lines.join("\n"), &["line 3", "not finite"]);
     }
 }
 
@@ -309,7 +343,10 @@ fn every_method_writes_a_bundle_and_bad_options_are_named() {
         "--out",
         "/tmp/never.toml",
     ]);
-    assert!(!ok && err.contains("--loss bogus"), "{err}");
+    assert!(
+        !ok && err.contains("bogus") && err.contains("--loss"),
+        "{err}"
+    );
     let (ok, _, err) = magcal(&[
         "fit",
         session.to_str().unwrap(),

@@ -236,7 +236,7 @@ fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
         &mut |_| std::ops::ControlFlow::Continue(()),
     )
     .unwrap();
-    let bundle = CalibrationBundle::from_result(&a.calibration, &a.input);
+    let bundle = CalibrationBundle::from_result(&a.calibration, &a.input).unwrap();
     let path = tmp.path().join("bundle.toml");
     bundle.save(&path).unwrap();
     let back = CalibrationBundle::load(&path).unwrap();

@@ -50,7 +50,7 @@ pub enum BundleError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("bundle {origin}: not valid TOML: {message}")]
+    #[error("bundle {origin}: {message}")]
     Parse { origin: String, message: String },
     #[error("bundle {origin}: {field}: {message}")]
     Invalid {
@@ -200,8 +200,60 @@ fn item_what(item: &ExcludedItem) -> (&'static str, Option<u32>, Option<usize>) 
 }
 
 impl CalibrationBundle {
-    /// A bundle for `result`, fitted on `input`, stamped with the current time.
-    pub fn from_result(result: &CalibrationResult, input: &CalibrationInput) -> Self {
+    /// A bundle for `result`, fitted on `input`, stamped with the current time; refused (with
+    /// the field named) when it would not load back: a non-finite number, no fitted sensor.
+    pub fn from_result(
+        result: &CalibrationResult,
+        input: &CalibrationInput,
+    ) -> Result<Self, BundleError> {
+        let bundle = Self::from_result_unchecked(result, input);
+        bundle.validate("the fit's result")?;
+        Ok(bundle)
+    }
+
+    /// Checks what loading checks of the numbers: every number finite, the moment positive,
+    /// at least one sensor fitted, no fitted sensor with a singular gain. `origin` names the
+    /// bundle in the error. Run it before writing a bundle.
+    pub fn validate(&self, origin: &str) -> Result<(), BundleError> {
+        let v = Validator { origin };
+        v.finite("moment_am2", self.moment_am2)?;
+        if self.moment_am2 <= 0.0 {
+            return Err(v.err(
+                "moment_am2",
+                format!("must be positive, got {}", self.moment_am2),
+            ));
+        }
+        for (i, s) in self.sensors.iter().enumerate() {
+            let f = |name: &str| format!("sensors[{i}] (id {}).{name}", s.id);
+            v.vec3(&f("position_m"), &vec3(&s.position_m))?;
+            v.vec3(&f("k"), &vec3(&s.k))?;
+            v.mat3(&f("m"), &mat3(&s.m))?;
+            let gain = v.mat3(&f("gain_counts_per_tesla"), &mat3(&s.gain_counts_per_tesla))?;
+            if s.fitted && is_singular(&gain) {
+                return Err(v.err(&f("gain_counts_per_tesla"), "is singular"));
+            }
+            v.vec3(&f("offset_counts"), &vec3(&s.offset_counts))?;
+            v.finite(&f("residual_rms_counts"), s.residual_rms_counts)?;
+            if let Some(std) = &s.std {
+                v.vec3(&f("position_std_m"), &vec3(&std.position_m))?;
+                v.mat3(
+                    &f("gain_std_counts_per_tesla"),
+                    &mat3(&std.gain_counts_per_tesla),
+                )?;
+            }
+        }
+        for (i, d) in self.downweighted.iter().enumerate() {
+            if !(0.0..=1.0).contains(&d.weight) {
+                return Err(v.err(
+                    &format!("downweighted[{i}].weight"),
+                    format!("{} is not in 0…1", d.weight),
+                ));
+            }
+        }
+        v.some_fitted(self.sensors.iter().map(|s| s.fitted))
+    }
+
+    fn from_result_unchecked(result: &CalibrationResult, input: &CalibrationInput) -> Self {
         CalibrationBundle {
             rig_name: input.nominal.name.clone(),
             method: result.method.as_str().to_string(),
@@ -289,29 +341,63 @@ impl CalibrationBundle {
         }
     }
 
-    /// Checks that the bundle describes this rig's sensors (same count and ids, same order).
+    /// The sensor ids, in the bundle's order (which is its channels' order).
+    pub fn sensor_ids(&self) -> Vec<u32> {
+        self.sensors.iter().map(|s| s.id).collect()
+    }
+
+    /// Checks that the bundle describes this rig's sensors: the same ids (those missing on
+    /// either side are named), in the same order (channel indices follow the order).
     pub fn check_rig(&self, rig: &Rig, origin: &str) -> Result<(), BundleError> {
         let mismatch = |message: String| BundleError::RigMismatch {
             origin: origin.to_string(),
             rig: rig.name.clone(),
             message,
         };
-        if self.sensors.len() != rig.sensor_count() {
-            return Err(mismatch(format!(
+        let ours = self.sensor_ids();
+        let theirs: Vec<u32> = rig.sensors.iter().map(|s| s.id).collect();
+        let not_in = |a: &[u32], b: &[u32]| -> Vec<u32> {
+            a.iter().copied().filter(|id| !b.contains(id)).collect()
+        };
+        let only_bundle = not_in(&ours, &theirs);
+        let only_rig = not_in(&theirs, &ours);
+        let mut problems = Vec::new();
+        if ours.len() != theirs.len() {
+            problems.push(format!(
                 "{} sensors in the bundle, {} in the rig",
-                self.sensors.len(),
-                rig.sensor_count()
-            )));
+                ours.len(),
+                theirs.len()
+            ));
         }
-        for (i, (b, r)) in self.sensors.iter().zip(&rig.sensors).enumerate() {
-            if b.id != r.id {
-                return Err(mismatch(format!(
-                    "sensors[{i}] has id {} in the bundle but {} in the rig",
-                    b.id, r.id
-                )));
-            }
+        if !only_bundle.is_empty() {
+            problems.push(format!(
+                "sensor ids {} are in the bundle but not in the rig",
+                ids_text(&only_bundle)
+            ));
         }
-        Ok(())
+        if !only_rig.is_empty() {
+            problems.push(format!(
+                "sensor ids {} are in the rig but not in the bundle",
+                ids_text(&only_rig)
+            ));
+        }
+        if problems.is_empty()
+            && let Some(i) = ours.iter().zip(&theirs).position(|(a, b)| a != b)
+        {
+            problems.push(format!(
+                "the sensors are in another order: sensors[{i}] is id {} in the bundle but {} \
+                 in the rig (bundle order {}; rig order {})",
+                ours[i],
+                theirs[i],
+                ids_text(&ours),
+                ids_text(&theirs)
+            ));
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(mismatch(problems.join("; ")))
+        }
     }
 
     pub fn to_toml_string(&self) -> String {
@@ -384,7 +470,7 @@ impl CalibrationBundle {
         // Check the schema version before the rest so that a future format says so clearly.
         let value: toml::Table = toml::from_str(text).map_err(|e| BundleError::Parse {
             origin: origin.to_string(),
-            message: e.to_string(),
+            message: crate::toml_error::describe(&e, text),
         })?;
         let invalid = |field: &str, message: String| BundleError::Invalid {
             origin: origin.to_string(),
@@ -411,10 +497,27 @@ impl CalibrationBundle {
         }
         let file: BundleFile = toml::from_str(text).map_err(|e| BundleError::Parse {
             origin: origin.to_string(),
-            message: e.to_string(),
+            message: crate::toml_error::describe(&e, text),
         })?;
         Validator { origin }.bundle(file)
     }
+}
+
+/// `1, 2, 3 … (32 ids)` for long lists.
+fn ids_text(ids: &[u32]) -> String {
+    const AT_MOST: usize = 8;
+    let shown: Vec<String> = ids.iter().take(AT_MOST).map(u32::to_string).collect();
+    if ids.len() > AT_MOST {
+        format!("{} … ({} ids)", shown.join(", "), ids.len())
+    } else {
+        shown.join(", ")
+    }
+}
+
+/// Singular relative to the matrix's scale: localization with it would be meaningless.
+fn is_singular(gain: &Matrix3<f64>) -> bool {
+    let scale = gain.norm();
+    scale == 0.0 || gain.determinant().abs() < 1e-9 * scale.powi(3)
 }
 
 struct Validator<'a> {
@@ -465,6 +568,21 @@ impl Validator<'_> {
         Ok(m)
     }
 
+    fn some_fitted(&self, fitted: impl Iterator<Item = bool>) -> Result<(), BundleError> {
+        let (mut n, mut yes) = (0usize, 0usize);
+        for f in fitted {
+            n += 1;
+            yes += usize::from(f);
+        }
+        if yes == 0 {
+            return Err(self.err(
+                "sensors",
+                format!("no sensor is fitted (fitted = false for all {n}): nothing calibrated"),
+            ));
+        }
+        Ok(())
+    }
+
     fn item(&self, field: &str, f: &ItemFile) -> Result<ExcludedItem, BundleError> {
         let need_index = || {
             f.index
@@ -513,9 +631,7 @@ impl Validator<'_> {
                 return Err(self.err(&f("id"), format!("duplicate sensor id {}", s.id)));
             }
             let gain = self.mat3(&f("gain_counts_per_tesla"), &s.gain_counts_per_tesla)?;
-            // Relative to the matrix's scale: a singular G would make localization meaningless.
-            let scale = gain.norm();
-            if s.fitted && (scale == 0.0 || gain.determinant().abs() < 1e-9 * scale.powi(3)) {
+            if s.fitted && is_singular(&gain) {
                 return Err(self.err(&f("gain_counts_per_tesla"), "is singular"));
             }
             let rms = self.finite(&f("residual_rms_counts"), s.residual_rms_counts)?;
@@ -547,6 +663,7 @@ impl Validator<'_> {
                 std,
             });
         }
+        self.some_fitted(sensors.iter().map(|s| s.fitted))?;
         let channels = 3 * sensors.len();
         let mut excluded = Vec::new();
         for (i, e) in file.excluded.iter().enumerate() {
@@ -616,7 +733,10 @@ mod tests {
             ControlFlow::Continue(())
         })
         .unwrap();
-        (CalibrationBundle::from_result(&result, &input), result)
+        (
+            CalibrationBundle::from_result(&result, &input).unwrap(),
+            result,
+        )
     }
 
     #[test]

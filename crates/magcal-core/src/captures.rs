@@ -20,7 +20,7 @@ pub enum CapturesError {
     },
     #[error("{origin}: header: {message}")]
     Header { origin: String, message: String },
-    #[error("{origin}: row {row}: {message}")]
+    #[error("{origin}: line {row}: {message}")]
     Row {
         origin: String,
         /// 1-based line number in the file (the header is line 1).
@@ -198,6 +198,27 @@ impl CaptureSet {
         origin: &str,
         allow_empty: bool,
     ) -> Result<CaptureSet, CapturesError> {
+        let rows = Self::read_csv_rows(reader, origin)?;
+        let mut captures = Vec::with_capacity(rows.rows.len());
+        for row in rows.rows {
+            captures.push(row.capture?);
+        }
+        if captures.is_empty() && !allow_empty {
+            return Err(CapturesError::Content {
+                origin: origin.to_string(),
+                message: "no capture rows after the header".into(),
+            });
+        }
+        Ok(CaptureSet {
+            sensor_count: rows.sensor_count,
+            captures,
+        })
+    }
+
+    /// Parses a captures CSV row by row: a bad header fails the whole file, a bad row only
+    /// itself (for tools that go on past an unusable row, such as `magcal locate`). Every row
+    /// comes with its 1-based line number in the file.
+    pub fn read_csv_rows<R: BufRead>(reader: R, origin: &str) -> Result<CsvRows, CapturesError> {
         let header_err = |message: String| CapturesError::Header {
             origin: origin.to_string(),
             message,
@@ -211,182 +232,369 @@ impl CaptureSet {
                 Some((_, Ok(l))) => break l,
             }
         };
+        let header = Header::parse(&header).map_err(header_err)?;
+        let mut rows = Vec::new();
+        for (line_index, line) in lines {
+            let line_number = line_index + 1;
+            let (kind, capture) = match line {
+                Err(e) => (None, Err(format!("unreadable: {e}"))),
+                Ok(l) if l.trim().is_empty() => continue,
+                Ok(l) => header.row(&l),
+            };
+            rows.push(CsvRow {
+                line: line_number,
+                kind,
+                capture: capture.map_err(|message| CapturesError::Row {
+                    origin: origin.to_string(),
+                    row: line_number,
+                    message,
+                }),
+            });
+        }
+        Ok(CsvRows {
+            sensor_count: header.sensor_count,
+            rows,
+        })
+    }
+
+    /// The same captures with their counts in the order of `ids` (a rig's or a bundle's
+    /// sensor list) instead of the file's `s01 … sNN` order: columns are looked up by sensor
+    /// id, not by position. Fails naming the ids that are in one list but not the other.
+    pub fn for_sensor_ids(&self, ids: &[u32], origin: &str) -> Result<CaptureSet, CapturesError> {
+        let map = channel_map_by_id(self.sensor_count, ids).map_err(|message| {
+            CapturesError::Content {
+                origin: origin.to_string(),
+                message,
+            }
+        })?;
+        let pick = |v: &Vec<f64>| map.iter().map(|&c| v[c]).collect::<Vec<f64>>();
+        Ok(CaptureSet {
+            sensor_count: ids.len(),
+            captures: self
+                .captures
+                .iter()
+                .map(|c| Capture {
+                    mean_counts: pick(&c.mean_counts),
+                    std_counts: c.std_counts.as_ref().map(pick),
+                    ..c.clone()
+                })
+                .collect(),
+        })
+    }
+}
+
+/// The rows of a captures CSV, each with its 1-based line number in the file.
+#[derive(Debug)]
+pub struct CsvRows {
+    pub sensor_count: usize,
+    pub rows: Vec<CsvRow>,
+}
+
+/// One row of a captures CSV.
+#[derive(Debug)]
+pub struct CsvRow {
+    /// 1-based line number in the file (the header is line 1 unless blank lines precede it).
+    pub line: usize,
+    /// The row's `kind`, when that cell could be read (also for a row that failed later).
+    pub kind: Option<StepKind>,
+    pub capture: Result<Capture, CapturesError>,
+}
+
+/// Largest |coordinate| of a magnet position a captures file may give, metres: the platform
+/// is well within it, and a far larger number (1e308) would overflow the field model.
+pub const MAX_POSITION_M: f64 = 10.0;
+
+/// At most this many characters of a file's content are quoted in a message.
+pub const MAX_QUOTED_CHARS: usize = crate::toml_error::MAX_QUOTED_CHARS;
+
+fn quote(text: &str) -> String {
+    crate::toml_error::truncate_chars(text, MAX_QUOTED_CHARS)
+}
+
+/// For data whose sensors are `1 ..= sensor_count` in order (a captures CSV's `sNN` columns,
+/// a frame's sensors, SPEC §9–10), the channel holding each channel of the sensors `ids`, in
+/// their order: `3 · list index + axis` → `3 · (id − 1) + axis`. Fails naming the ids that
+/// are missing from the data or from the list.
+pub fn channel_map_by_id(sensor_count: usize, ids: &[u32]) -> Result<Vec<usize>, String> {
+    let missing: Vec<u32> = ids
+        .iter()
+        .copied()
+        .filter(|&id| id == 0 || id as usize > sensor_count)
+        .collect();
+    let mut listed = vec![false; sensor_count];
+    let mut duplicate = Vec::new();
+    for &id in ids {
+        if let Some(seen) = (id as usize).checked_sub(1).and_then(|i| listed.get_mut(i)) {
+            if *seen {
+                duplicate.push(id);
+            }
+            *seen = true;
+        }
+    }
+    let unlisted: Vec<usize> = (1..=sensor_count).filter(|&id| !listed[id - 1]).collect();
+    let name = |ids: &[String]| id_list(ids);
+    let mut problems = Vec::new();
+    if !missing.is_empty() {
+        problems.push(format!(
+            "sensor id{} {} {} no columns in the data (it has sensors 1 to {sensor_count})",
+            if missing.len() == 1 { "" } else { "s" },
+            name(&missing.iter().map(u32::to_string).collect::<Vec<_>>()),
+            if missing.len() == 1 { "has" } else { "have" },
+        ));
+    }
+    if !duplicate.is_empty() {
+        problems.push(format!(
+            "sensor ids listed twice: {}",
+            name(&duplicate.iter().map(u32::to_string).collect::<Vec<_>>())
+        ));
+    }
+    if !unlisted.is_empty() {
+        problems.push(format!(
+            "the data's sensor{} {} {} not in the array",
+            if unlisted.len() == 1 { "" } else { "s" },
+            name(&unlisted.iter().map(usize::to_string).collect::<Vec<_>>()),
+            if unlisted.len() == 1 { "is" } else { "are" },
+        ));
+    }
+    if !problems.is_empty() {
+        return Err(problems.join("; "));
+    }
+    Ok(ids
+        .iter()
+        .flat_map(|&id| {
+            let base = 3 * (id as usize - 1);
+            [base, base + 1, base + 2]
+        })
+        .collect())
+}
+
+/// `1, 2, 3 and 5 more`: at most eight ids.
+fn id_list(ids: &[String]) -> String {
+    const AT_MOST: usize = 8;
+    let shown = ids[..ids.len().min(AT_MOST)].join(", ");
+    if ids.len() > AT_MOST {
+        format!("{shown} and {} more", ids.len() - AT_MOST)
+    } else {
+        shown
+    }
+}
+
+/// The columns of a captures CSV.
+struct Header {
+    names: Vec<String>,
+    kind_col: usize,
+    pose_cols: [usize; 7],
+    sensor_count: usize,
+    mean_cols: Vec<usize>,
+    std_cols: Option<Vec<usize>>,
+}
+
+impl Header {
+    fn parse(header: &str) -> Result<Header, String> {
         let names: Vec<String> = header
             .trim_start_matches('\u{feff}')
             .split(',')
             .map(|s| s.trim().to_string())
             .collect();
         let find = |name: &str| names.iter().position(|n| n == name);
-        let kind_col = find("kind").ok_or_else(|| header_err("no `kind` column".into()))?;
+        let kind_col = find("kind").ok_or("no `kind` column")?;
         let mut pose_cols = [0usize; 7];
         for (slot, name) in pose_cols
             .iter_mut()
             .zip(["x_m", "y_m", "z_m", "hx", "hy", "hz", "n_frames"])
         {
-            *slot = find(name).ok_or_else(|| header_err(format!("no `{name}` column")))?;
+            *slot = find(name).ok_or_else(|| format!("no `{name}` column"))?;
         }
-        // Sensor columns: sNN_a and sNN_a_std.
-        let mut sensor_count = 0usize;
-        for n in &names {
-            if let Some((id, _axis, _std)) = parse_sensor_column(n) {
-                sensor_count = sensor_count.max(id);
+        // Sensor columns: sNN_a and sNN_a_std, any id from 1.
+        let mut mean = std::collections::BTreeMap::new();
+        let mut std = std::collections::BTreeMap::new();
+        for (col, n) in names.iter().enumerate() {
+            if let Some((id, axis, is_std)) = parse_sensor_column(n) {
+                let target = if is_std { &mut std } else { &mut mean };
+                if target.insert((id, axis), col).is_some() {
+                    return Err(format!("column `{}` appears twice", quote(n)));
+                }
             } else if !matches!(
                 n.as_str(),
                 "kind" | "x_m" | "y_m" | "z_m" | "hx" | "hy" | "hz" | "n_frames"
             ) {
-                return Err(header_err(format!("unknown column `{n}`")));
+                return Err(format!("unknown column `{}`", quote(n)));
             }
         }
+        let sensor_count = mean
+            .keys()
+            .chain(std.keys())
+            .map(|&(id, _)| id)
+            .max()
+            .unwrap_or(0);
         if sensor_count == 0 {
-            return Err(header_err("no sensor columns (s01_x …)".into()));
+            return Err("no sensor columns (s01_x …)".into());
         }
-        let mut mean_cols = vec![usize::MAX; sensor_count * 3];
-        let mut std_cols = vec![usize::MAX; sensor_count * 3];
-        for (col, n) in names.iter().enumerate() {
-            if let Some((id, axis, is_std)) = parse_sensor_column(n) {
-                let slot = 3 * (id - 1) + axis;
-                let target = if is_std {
-                    &mut std_cols
-                } else {
-                    &mut mean_cols
-                };
-                if target[slot] != usize::MAX {
-                    return Err(header_err(format!("column `{n}` appears twice")));
+        // Every channel of sensors 1 ..= the highest id, without allocating by the id: a
+        // header naming s4000000000_x has a missing column long before that.
+        let channel_cols = |map: &std::collections::BTreeMap<(usize, usize), usize>| {
+            let mut cols = Vec::with_capacity(map.len());
+            for (i, (&(id, axis), &col)) in map.iter().enumerate() {
+                if (id - 1) * 3 + axis != i {
+                    return Err(i);
                 }
-                target[slot] = col;
+                cols.push(col);
             }
-        }
-        if let Some(missing) = mean_cols.iter().position(|&c| c == usize::MAX) {
-            return Err(header_err(format!(
-                "missing column `{}` ({} sensors implied by the header)",
-                channel_name(missing),
-                sensor_count
-            )));
-        }
-        let has_std = std_cols.iter().any(|&c| c != usize::MAX);
-        if has_std && let Some(missing) = std_cols.iter().position(|&c| c == usize::MAX) {
-            return Err(header_err(format!(
-                "missing column `{}_std` (other _std columns are present)",
+            if cols.len() != 3 * sensor_count {
+                return Err(cols.len());
+            }
+            Ok(cols)
+        };
+        let mean_cols = channel_cols(&mean).map_err(|missing| {
+            format!(
+                "missing column `{}` ({sensor_count} sensors implied by the header)",
                 channel_name(missing)
-            )));
-        }
+            )
+        })?;
+        let std_cols = if std.is_empty() {
+            None
+        } else {
+            Some(channel_cols(&std).map_err(|missing| {
+                format!(
+                    "missing column `{}_std` (other _std columns are present)",
+                    channel_name(missing)
+                )
+            })?)
+        };
+        Ok(Header {
+            names,
+            kind_col,
+            pose_cols,
+            sensor_count,
+            mean_cols,
+            std_cols,
+        })
+    }
 
-        let mut captures = Vec::new();
-        for (line_index, line) in lines {
-            let row = line_index + 1;
-            let row_err = |message: String| CapturesError::Row {
-                origin: origin.to_string(),
-                row,
-                message,
-            };
-            let line = line.map_err(|e| row_err(format!("unreadable: {e}")))?;
-            if line.trim().is_empty() {
-                continue;
-            }
-            let cells: Vec<&str> = line.split(',').map(str::trim).collect();
-            if cells.len() != names.len() {
-                return Err(row_err(format!(
-                    "{} cells, the header has {} columns",
-                    cells.len(),
-                    names.len()
-                )));
-            }
-            let kind = match cells[kind_col] {
-                "baseline" => StepKind::Baseline,
-                "pose" => StepKind::Pose,
-                "test" => StepKind::Test,
-                other => {
-                    return Err(row_err(format!(
-                        "kind `{other}` is not baseline, pose or test"
-                    )));
-                }
-            };
-            let number = |col: usize| -> Result<Option<f64>, CapturesError> {
-                let cell = cells[col];
-                if cell.is_empty() {
-                    return Ok(None);
-                }
-                let v: f64 = cell.parse().map_err(|_| {
-                    row_err(format!("column `{}`: `{cell}` is not a number", names[col]))
-                })?;
-                if !v.is_finite() {
-                    return Err(row_err(format!(
-                        "column `{}`: `{cell}` is not finite",
-                        names[col]
-                    )));
-                }
-                Ok(Some(v))
-            };
-            let mut pose_values = [None; 6];
-            for (v, &col) in pose_values.iter_mut().zip(&pose_cols[..6]) {
-                *v = number(col)?;
-            }
-            let pose = if pose_values.iter().all(Option::is_some) {
-                let p = pose_values.map(|v| v.unwrap_or(0.0));
-                let direction = Vector3::new(p[3], p[4], p[5]);
-                if direction.norm() < 1e-9 {
-                    return Err(row_err("direction hx, hy, hz is zero".into()));
-                }
-                Some(MagnetPose::new(Vector3::new(p[0], p[1], p[2]), direction))
-            } else if pose_values.iter().any(Option::is_some) {
-                return Err(row_err(
-                    "pose columns x_m … hz are partly empty (give all six or none)".into(),
+    /// The row's kind (when readable) and the capture or what is wrong with the row.
+    fn row(&self, line: &str) -> (Option<StepKind>, Result<Capture, String>) {
+        let kind = self.kind_of(line);
+        (kind, self.capture(line))
+    }
+
+    fn kind_of(&self, line: &str) -> Option<StepKind> {
+        match line.split(',').nth(self.kind_col).map(str::trim)? {
+            "baseline" => Some(StepKind::Baseline),
+            "pose" => Some(StepKind::Pose),
+            "test" => Some(StepKind::Test),
+            _ => None,
+        }
+    }
+
+    fn capture(&self, line: &str) -> Result<Capture, String> {
+        let names = &self.names;
+        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+        if cells.len() != names.len() {
+            return Err(format!(
+                "{} cells, the header has {} columns",
+                cells.len(),
+                names.len()
+            ));
+        }
+        let kind = match cells[self.kind_col] {
+            "baseline" => StepKind::Baseline,
+            "pose" => StepKind::Pose,
+            "test" => StepKind::Test,
+            other => {
+                return Err(format!(
+                    "kind `{}` is not baseline, pose or test",
+                    quote(other)
                 ));
-            } else {
-                None
-            };
-            let n_frames = match number(pose_cols[6])? {
-                None => 1,
-                Some(v) if v >= 1.0 && v.fract() == 0.0 && v <= u32::MAX as f64 => v as u32,
-                Some(v) => {
-                    return Err(row_err(format!(
-                        "column `n_frames`: {v} is not a positive whole number"
-                    )));
-                }
-            };
-            let mut mean_counts = Vec::with_capacity(mean_cols.len());
-            for &col in &mean_cols {
-                mean_counts.push(
-                    number(col)?
-                        .ok_or_else(|| row_err(format!("column `{}` is empty", names[col])))?,
-                );
             }
-            let std_counts = if has_std {
+        };
+        let number = |col: usize| -> Result<Option<f64>, String> {
+            let cell = cells[col];
+            if cell.is_empty() {
+                return Ok(None);
+            }
+            let v: f64 = cell.parse().map_err(|_| {
+                format!("column `{}`: `{}` is not a number", names[col], quote(cell))
+            })?;
+            if !v.is_finite() {
+                return Err(format!(
+                    "column `{}`: `{}` is not finite",
+                    names[col],
+                    quote(cell)
+                ));
+            }
+            Ok(Some(v))
+        };
+        let mut pose_values = [None; 6];
+        for (v, &col) in pose_values.iter_mut().zip(&self.pose_cols[..6]) {
+            *v = number(col)?;
+        }
+        for (v, &col) in pose_values.iter().zip(&self.pose_cols[..3]) {
+            if let Some(v) = v
+                && v.abs() > MAX_POSITION_M
+            {
+                return Err(format!(
+                    "column `{}`: {v} m is not a magnet position (beyond ±{MAX_POSITION_M} m)",
+                    names[col]
+                ));
+            }
+        }
+        let pose = if let [Some(x), Some(y), Some(z), Some(hx), Some(hy), Some(hz)] = pose_values {
+            let direction = Vector3::new(hx, hy, hz);
+            let norm = direction.norm();
+            if norm < 1e-9 {
+                return Err("direction hx, hy, hz is zero".into());
+            }
+            if norm > 1e9 {
+                return Err(format!(
+                    "direction hx, hy, hz has length {norm:e}, too long to be a direction"
+                ));
+            }
+            Some(MagnetPose::new(Vector3::new(x, y, z), direction))
+        } else if pose_values.iter().any(Option::is_some) {
+            return Err("pose columns x_m … hz are partly empty (give all six or none)".into());
+        } else {
+            None
+        };
+        let n_frames = match number(self.pose_cols[6])? {
+            None => 1,
+            Some(v) if v >= 1.0 && v.fract() == 0.0 && v <= u32::MAX as f64 => v as u32,
+            Some(v) => {
+                return Err(format!(
+                    "column `n_frames`: {v} is not a positive whole number"
+                ));
+            }
+        };
+        let mut mean_counts = Vec::with_capacity(self.mean_cols.len());
+        for &col in &self.mean_cols {
+            mean_counts
+                .push(number(col)?.ok_or_else(|| format!("column `{}` is empty", names[col]))?);
+        }
+        let std_counts = match &self.std_cols {
+            Some(std_cols) => {
                 let mut stds = Vec::with_capacity(std_cols.len());
                 let mut any_empty = false;
-                for &col in &std_cols {
+                for &col in std_cols {
                     match number(col)? {
                         Some(v) if v < 0.0 => {
-                            return Err(row_err(format!(
+                            return Err(format!(
                                 "column `{}`: standard deviation {v} is negative",
                                 names[col]
-                            )));
+                            ));
                         }
                         Some(v) => stds.push(v),
                         None => any_empty = true,
                     }
                 }
                 if any_empty { None } else { Some(stds) }
-            } else {
-                None
-            };
-            captures.push(Capture {
-                kind,
-                pose,
-                n_frames,
-                mean_counts,
-                std_counts,
-            });
-        }
-        if captures.is_empty() && !allow_empty {
-            return Err(CapturesError::Content {
-                origin: origin.to_string(),
-                message: "no capture rows after the header".into(),
-            });
-        }
-        Ok(CaptureSet {
-            sensor_count,
-            captures,
+            }
+            None => None,
+        };
+        Ok(Capture {
+            kind,
+            pose,
+            n_frames,
+            mean_counts,
+            std_counts,
         })
     }
 }
@@ -415,7 +623,11 @@ pub fn channel_list(channels: &[usize], at_most: usize) -> String {
 fn parse_sensor_column(name: &str) -> Option<(usize, usize, bool)> {
     let rest = name.strip_prefix('s')?;
     let (id, rest) = rest.split_once('_')?;
-    let id: usize = id.parse().ok().filter(|i| (1..=999).contains(i))?;
+    // Any id from 1 (`s1000_x` as `header_for` writes it); ids are u32 like the rig's.
+    if id.is_empty() || !id.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    let id: usize = id.parse::<u32>().ok().filter(|&i| i >= 1)? as usize;
     let (axis, is_std) = match rest {
         "x" => (0, false),
         "y" => (1, false),
@@ -496,7 +708,7 @@ mod tests {
         let bad = good.replacen("36000.0000", "abc", 1);
         let e = error_for(&bad);
         assert!(
-            e.contains("caps.csv") && e.contains("row 3") && e.contains("s01_x"),
+            e.contains("caps.csv") && e.contains("line 3") && e.contains("s01_x"),
             "{e}"
         );
 
@@ -507,7 +719,7 @@ mod tests {
 
         let truncated = &good[..good.len() - 20];
         let e = error_for(truncated);
-        assert!(e.contains("row 3") && e.contains("cells"), "{e}");
+        assert!(e.contains("line 3") && e.contains("cells"), "{e}");
 
         assert!(error_for("").contains("empty"));
         assert!(error_for("kind,x_m\n").contains("no `y_m`"));

@@ -46,6 +46,16 @@ pub enum EvaluationError {
     BaselineLength { expected: usize, got: usize },
     #[error("{which} model: {source}")]
     Locate { which: String, source: LocateError },
+    #[error(
+        "no pose located: none of the {captures} captures could be located with either model \
+         (first: capture {first_capture}: {first_message})"
+    )]
+    NothingLocated {
+        captures: usize,
+        /// 1-based index into `CaptureSet::captures`.
+        first_capture: usize,
+        first_message: String,
+    },
     #[error("cross-validation: at least 2 calibration heights are needed, found {0}")]
     TooFewHeights(usize),
     #[error(
@@ -408,8 +418,35 @@ pub fn evaluate(
         return Err(EvaluationError::NoPoses);
     }
     let never = || false;
-    let evaluation = evaluate_indices(before, after, captures, set, &indices, options, &never)?;
-    evaluation.ok_or(EvaluationError::NoPoses)
+    let evaluation = evaluate_indices(before, after, captures, set, &indices, options, &never)?
+        .ok_or(EvaluationError::NoPoses)?;
+    check_something_located([&evaluation])?;
+    Ok(evaluation)
+}
+
+/// [`EvaluationError::NothingLocated`] when neither model located a single capture of any of
+/// `evaluations`: a table of zeros would read as a perfect result.
+fn check_something_located<'a>(
+    evaluations: impl IntoIterator<Item = &'a Evaluation>,
+) -> Result<(), EvaluationError> {
+    let mut captures = 0;
+    let mut first: Option<&PointFailure> = None;
+    for e in evaluations {
+        for m in [&e.before, &e.after] {
+            if !m.points.is_empty() {
+                return Ok(());
+            }
+            captures = captures.max(m.failures.len());
+            if first.is_none() {
+                first = m.failures.first();
+            }
+        }
+    }
+    Err(EvaluationError::NothingLocated {
+        captures,
+        first_capture: first.map_or(0, |f| f.capture_index + 1),
+        first_message: first.map_or_else(|| "no capture".to_string(), |f| f.message.clone()),
+    })
 }
 
 /// The paper's evaluation on one chosen set; [`EvaluationError::EmptySet`] when the file has
@@ -527,6 +564,7 @@ pub fn evaluate_sets_until(
     if out.headline().is_none() {
         return Err(EvaluationError::NoPoses);
     }
+    check_something_located(out.iter())?;
     Ok(Some(out))
 }
 
@@ -543,6 +581,18 @@ pub fn evaluate_sets(
 
 fn table_rows(out: &mut String, label: &str, e: &ModelEvaluation) {
     let s = &e.summary;
+    if s.points == 0 {
+        // Means over nothing are not errors of 0.000.
+        out.push_str(&format!(
+            "position {label:<6} mm  no pose located
+"
+        ));
+        out.push_str(&format!(
+            "direction {label:<6} °  no pose located
+"
+        ));
+        return;
+    }
     let p = s.mean_abs_position_mm;
     let d = s.mean_abs_direction_deg;
     out.push_str(&format!(

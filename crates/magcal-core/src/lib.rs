@@ -17,3 +17,4 @@ pub mod protocol;
 pub mod rig;
 pub mod session;
 pub mod simulator;
+pub mod toml_error;

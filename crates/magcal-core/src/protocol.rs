@@ -33,7 +33,7 @@ pub enum ProtocolError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("protocol {origin}: not valid TOML: {message}")]
+    #[error("protocol {origin}: {message}")]
     Parse { origin: String, message: String },
     #[error("protocol {origin}: {field}: {message}")]
     Invalid {
@@ -167,7 +167,7 @@ impl Protocol {
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Protocol, ProtocolError> {
         let file: ProtocolFile = toml::from_str(text).map_err(|e| ProtocolError::Parse {
             origin: origin.to_string(),
-            message: e.to_string(),
+            message: crate::toml_error::describe(&e, text),
         })?;
         let invalid = |field: String, message: String| ProtocolError::Invalid {
             origin: origin.to_string(),

@@ -21,7 +21,7 @@ pub enum RigError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("rig {origin}: not valid TOML: {message}")]
+    #[error("rig {origin}: {message}")]
     Parse { origin: String, message: String },
     #[error("rig {origin}: {field}: {message}")]
     Invalid {
@@ -171,7 +171,7 @@ impl Rig {
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Rig, RigError> {
         let file: RigFile = toml::from_str(text).map_err(|e| RigError::Parse {
             origin: origin.to_string(),
-            message: e.to_string(),
+            message: crate::toml_error::describe(&e, text),
         })?;
         let invalid = |field: String, message: String| RigError::Invalid {
             origin: origin.to_string(),
@@ -230,6 +230,12 @@ impl Rig {
         let mut seen = std::collections::BTreeSet::new();
         for (index, s) in file.sensors.iter().enumerate() {
             let label = format!("sensors[{index}] (id {})", s.id);
+            if s.id == 0 {
+                return Err(invalid(
+                    format!("{label}.id"),
+                    "sensor ids start at 1 (id NN is column sNN of a captures file)".into(),
+                ));
+            }
             if !seen.insert(s.id) {
                 return Err(invalid(format!("{label}.id"), "duplicate sensor id".into()));
             }
@@ -301,6 +307,11 @@ impl Rig {
                 .collect(),
         };
         toml::to_string_pretty(&file).unwrap_or_default()
+    }
+
+    /// The sensor ids in the rig's order.
+    pub fn sensor_ids(&self) -> Vec<u32> {
+        self.sensors.iter().map(|s| s.id).collect()
     }
 
     /// Index of the sensor with this id.

@@ -47,7 +47,7 @@ use std::ops::ControlFlow;
 use nalgebra::{Matrix3, Vector3};
 use sha2::{Digest, Sha256};
 
-use crate::captures::CaptureSet;
+use crate::captures::{CaptureSet, MAX_POSITION_M};
 use crate::model::{ArrayModel, SensorModel};
 use crate::physics::{self, MagnetPose};
 use crate::protocol::StepKind;
@@ -58,6 +58,13 @@ pub const SATURATION_MARGIN_COUNTS: f64 = crate::rig::RAIL_MARGIN_COUNTS;
 
 /// Fewest usable poses for a fit (12 unknowns per sensor, 3 residuals per pose).
 pub const MIN_POSES: usize = 5;
+
+/// Fewest distinct magnet positions among the used poses: at one position, the field at the
+/// sensors changes only with the direction, which cannot fix where a sensor is.
+pub const MIN_POSITIONS: usize = 2;
+
+/// Poses closer than this (metres, and in direction) count as one.
+const SAME_POSE_TOLERANCE: f64 = 1e-9;
 
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationError {
@@ -77,6 +84,26 @@ pub enum CalibrationError {
     NotEnoughPoses { got: usize, needed: usize },
     #[error("excluded sensor id {0} is not in the rig")]
     UnknownSensor(u32),
+    /// A capture that cannot enter a fit; `row` counts the captures from 1, baselines included
+    /// (in a captures CSV without blank lines, file line `row + 1`).
+    #[error("capture row {row} ({kind}): {message}")]
+    CaptureRow {
+        row: usize,
+        kind: &'static str,
+        message: String,
+    },
+    #[error(
+        "the poses cannot determine a calibration: {message} (a fit needs at least {MIN_POSES} \
+         distinct poses at {MIN_POSITIONS} or more positions)"
+    )]
+    Degenerate { message: String },
+    #[error(
+        "no usable readings: every reading of the {poses} used poses is at an ADC rail (within \
+         {SATURATION_MARGIN_COUNTS} counts of 0 or full scale) in the pose or in the baseline"
+    )]
+    NoUsableReadings { poses: usize },
+    #[error("the fit is unusable: {0}")]
+    Unusable(String),
     #[error("calibration cancelled")]
     Cancelled,
 }
@@ -121,6 +148,23 @@ impl CalibrationInput {
         let baseline_counts = captures
             .baseline_counts()
             .ok_or(CalibrationError::NoBaseline)?;
+        let n = rig.channel_count();
+        for (i, c) in captures.captures.iter().enumerate() {
+            if c.kind == StepKind::Test {
+                continue;
+            }
+            let row_err = |message: String| CalibrationError::CaptureRow {
+                row: i + 1,
+                kind: c.kind.as_str(),
+                message,
+            };
+            check_counts("counts", &c.mean_counts, n).map_err(|e| row_err(e.to_string()))?;
+            if let Some(p) = &c.pose
+                && let Err(message) = check_pose(p)
+            {
+                return Err(row_err(message));
+            }
+        }
         let mut poses = Vec::new();
         for (index, c) in captures
             .captures
@@ -168,13 +212,8 @@ impl CalibrationInput {
             if let Some(s) = &p.std_counts {
                 check_counts(&format!("poses[{i}].std_counts"), s, n)?;
             }
-            let finite = p.pose.position_m.iter().all(|v| v.is_finite())
-                && p.pose.direction.iter().all(|v| v.is_finite());
-            if !finite || (p.pose.direction.norm() - 1.0).abs() > 1e-6 {
-                return Err(invalid(
-                    format!("poses[{i}].pose"),
-                    "position must be finite and direction a unit vector".into(),
-                ));
+            if let Err(message) = check_pose(&p.pose) {
+                return Err(invalid(format!("poses[{i}].pose"), message));
             }
         }
         if let Some(&c) = self.excluded_channels.iter().find(|&&c| c >= n) {
@@ -194,11 +233,53 @@ impl CalibrationInput {
                 return Err(CalibrationError::UnknownSensor(id));
             }
         }
-        let usable = self.used_pose_indices().len();
-        if usable < MIN_POSES {
+        let used = self.used_pose_indices();
+        if used.len() < MIN_POSES {
             return Err(CalibrationError::NotEnoughPoses {
-                got: usable,
+                got: used.len(),
                 needed: MIN_POSES,
+            });
+        }
+        self.check_pose_spread(&used)
+    }
+
+    /// Refuses used poses that cannot determine a calibration: fewer than [`MIN_POSES`]
+    /// distinct poses, or all at fewer than [`MIN_POSITIONS`] positions.
+    fn check_pose_spread(&self, used: &[usize]) -> Result<(), CalibrationError> {
+        let same = |a: &Vector3<f64>, b: &Vector3<f64>| (a - b).norm() <= SAME_POSE_TOLERANCE;
+        let mut positions: Vec<Vector3<f64>> = Vec::new();
+        let mut distinct: Vec<MagnetPose> = Vec::new();
+        for &i in used {
+            let p = &self.poses[i].pose;
+            if !positions.iter().any(|q| same(q, &p.position_m)) {
+                positions.push(p.position_m);
+            }
+            if !distinct
+                .iter()
+                .any(|q| same(&q.position_m, &p.position_m) && same(&q.direction, &p.direction))
+            {
+                distinct.push(*p);
+            }
+        }
+        if positions.len() < MIN_POSITIONS {
+            let at = positions.first().map(|p| p * 1e3).unwrap_or_default();
+            return Err(CalibrationError::Degenerate {
+                message: format!(
+                    "all {} used poses are at one position (x {:.1}, y {:.1}, z {:.1} mm)",
+                    used.len(),
+                    at.x,
+                    at.y,
+                    at.z
+                ),
+            });
+        }
+        if distinct.len() < MIN_POSES {
+            return Err(CalibrationError::Degenerate {
+                message: format!(
+                    "the {} used poses are only {} distinct poses",
+                    used.len(),
+                    distinct.len()
+                ),
             });
         }
         Ok(())
@@ -292,6 +373,32 @@ impl CalibrationInput {
             })
             .collect()
     }
+}
+
+/// A magnet pose a fit can use: finite, within [`MAX_POSITION_M`] of the origin on every
+/// axis, with a unit direction.
+fn check_pose(pose: &MagnetPose) -> Result<(), String> {
+    let p = &pose.position_m;
+    if p.iter().any(|v| !v.is_finite()) || pose.direction.iter().any(|v| !v.is_finite()) {
+        return Err(format!(
+            "the magnet pose is not finite (position {:?}, direction {:?})",
+            p.as_slice(),
+            pose.direction.as_slice()
+        ));
+    }
+    if let Some((axis, v)) = ["x", "y", "z"]
+        .iter()
+        .zip(p.iter())
+        .find(|(_, v)| v.abs() > MAX_POSITION_M)
+    {
+        return Err(format!(
+            "magnet position {axis} = {v} m is beyond ±{MAX_POSITION_M} m"
+        ));
+    }
+    if (pose.direction.norm() - 1.0).abs() > 1e-6 {
+        return Err("the magnet direction is not a unit vector".into());
+    }
+    Ok(())
 }
 
 fn check_counts(field: &str, values: &[f64], n: usize) -> Result<(), CalibrationError> {
@@ -644,6 +751,58 @@ impl CalibrationResult {
         rms(self.total_cost, self.residual_count)
     }
 
+    /// Fails unless the result can be used: at least one sensor fitted, and every number of
+    /// every fitted sensor (and the moment and total cost) finite. [`calibrate`] checks this
+    /// before returning, so a result from it is usable.
+    pub fn check_usable(&self) -> Result<(), CalibrationError> {
+        let unusable = |m: String| Err(CalibrationError::Unusable(m));
+        let fitted = self.sensors.iter().filter(|s| s.fitted).count();
+        if fitted == 0 {
+            let excluded = self
+                .exclusions
+                .iter()
+                .filter(|e| matches!(e.item, ExcludedItem::Sensor { .. }))
+                .count();
+            return unusable(format!(
+                "no sensor was fitted (0 of {}; {excluded} excluded, the others had no usable \
+                 readings)",
+                self.sensors.len()
+            ));
+        }
+        if !self.moment_am2.is_finite() || self.moment_am2 <= 0.0 {
+            return unusable(format!("the magnet moment is {} A·m²", self.moment_am2));
+        }
+        if !self.total_cost.is_finite() {
+            return unusable(format!("the total cost is {}", self.total_cost));
+        }
+        for s in self.sensors.iter().filter(|s| s.fitted) {
+            let mut fields: Vec<(&str, Vec<f64>)> = vec![
+                ("position_m", s.position_m.iter().copied().collect()),
+                ("k", s.k.iter().copied().collect()),
+                ("m", s.m.iter().copied().collect()),
+                (
+                    "gain_counts_per_tesla",
+                    s.gain_counts_per_tesla.iter().copied().collect(),
+                ),
+                ("offset_counts", s.offset_counts.iter().copied().collect()),
+                ("residual_rms_counts", vec![s.residual_rms_counts]),
+            ];
+            if let Some(std) = &s.std {
+                fields.push(("position_std_m", std.position_m.iter().copied().collect()));
+                fields.push((
+                    "gain_std_counts_per_tesla",
+                    std.gain_counts_per_tesla.iter().copied().collect(),
+                ));
+            }
+            for (name, values) in fields {
+                if let Some(v) = values.iter().find(|v| !v.is_finite()) {
+                    return unusable(format!("sensor {}: {name} is not finite ({v})", s.id));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The calibrated array as the localization and the simulator consume it.
     pub fn array_model(&self) -> ArrayModel {
         ArrayModel {
@@ -713,12 +872,28 @@ pub fn calibrate(
 ) -> Result<CalibrationResult, CalibrationError> {
     input.validate()?;
     let problems = input.sensor_problems();
+    if problems.iter().all(|p| p.residual_count() == 0) {
+        return Err(CalibrationError::NoUsableReadings {
+            poses: input.used_pose_indices().len(),
+        });
+    }
+    let result = fit_problems(input, &problems, options, progress)?;
+    result.check_usable()?;
+    Ok(result)
+}
+
+fn fit_problems(
+    input: &CalibrationInput,
+    problems: &[SensorProblem],
+    options: &FitOptions,
+    progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
+) -> Result<CalibrationResult, CalibrationError> {
     let strength = physics::dipole_strength_tm3(input.moment_am2);
     let counts_per_tesla = input.nominal.adc.counts_per_tesla();
     let (fits, history) = match options.method {
-        Method::Joint => joint::fit(&problems, strength, counts_per_tesla, progress)?,
+        Method::Joint => joint::fit(problems, strength, counts_per_tesla, progress)?,
         Method::Paper => paper::fit(
-            &problems,
+            problems,
             strength,
             counts_per_tesla,
             options.iterations,
@@ -727,7 +902,7 @@ pub fn calibrate(
         Method::Bundle => {
             let outcome = bundle_adjustment::fit(
                 input,
-                &problems,
+                problems,
                 strength,
                 counts_per_tesla,
                 &options.bundle,

@@ -218,7 +218,8 @@ pub(crate) fn fit(
         sensor_indices: problems.iter().map(|p| p.index).collect(),
     };
     let mut costs = cost_of(&states);
-    let mut history = Vec::with_capacity(iterations + 1);
+    // Grown as the iterations run: `iterations` comes from the user (no allocation from it).
+    let mut history = Vec::new();
     history.push(record(0, &states, &costs));
     for iteration in 1..=iterations {
         for (problem, state) in problems.iter().zip(states.iter_mut()) {

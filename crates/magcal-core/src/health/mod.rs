@@ -55,6 +55,8 @@ pub enum HealthError {
     Calibration(#[from] CalibrationError),
     #[error("{origin}: {message}")]
     Exclusions { origin: String, message: String },
+    #[error("{fit}: no sensor is fitted (0 of {sensors}), so nothing can be checked against it")]
+    NothingFitted { fit: String, sensors: usize },
 }
 
 /// How bad a finding is; ordered, so the worst of several is their maximum.
@@ -527,7 +529,7 @@ impl SuggestedExclusions {
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, HealthError> {
         toml::from_str(text).map_err(|e| HealthError::Exclusions {
             origin: origin.to_string(),
-            message: e.to_string(),
+            message: crate::toml_error::describe(&e, text),
         })
     }
 
@@ -674,6 +676,45 @@ impl HealthReport {
             .unwrap_or(Severity::Ok)
     }
 
+    /// Why this report does not pass a strict check (`magcal health --strict`), one reason
+    /// each; empty when it passes. A report passes only when the fit-based checks ran and
+    /// checked the poses, and no sensor or pose fails: "ok" must not mean "not checked".
+    pub fn strict_failures(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        let failed_sensors: Vec<String> = self
+            .sensors
+            .iter()
+            .filter(|s| s.status == Severity::Fail)
+            .map(|s| s.id.to_string())
+            .collect();
+        if !failed_sensors.is_empty() {
+            out.push(format!("sensors [{}] fail", failed_sensors.join(", ")));
+        }
+        let failed_poses: Vec<String> = self
+            .poses
+            .iter()
+            .filter(|p| p.status == Severity::Fail)
+            .map(|p| p.index.to_string())
+            .collect();
+        if !failed_poses.is_empty() {
+            out.push(format!("poses [{}] fail", failed_poses.join(", ")));
+        }
+        match &self.fit {
+            None => out.push("no fit: the gain, axis, residual and pose checks did not run".into()),
+            Some(fit) => {
+                let checked = self.poses.iter().filter(|p| p.value.is_some()).count();
+                if checked == 0 && !self.poses.is_empty() {
+                    out.push(format!(
+                        "0 of {} poses checked against the fit ({})",
+                        self.poses.len(),
+                        fit.source
+                    ));
+                }
+            }
+        }
+        out
+    }
+
     pub fn sensor(&self, id: u32) -> Option<&SensorHealth> {
         self.sensors.iter().find(|s| s.id == id)
     }
@@ -811,6 +852,17 @@ pub fn assess(
             return Err(HealthError::FitSensorCount {
                 got: fit.model.sensors.len(),
                 expected: rig.sensor_count(),
+            });
+        }
+        if fit
+            .model
+            .sensors
+            .iter()
+            .all(|s| fit.unfitted_sensors.contains(&s.id))
+        {
+            return Err(HealthError::NothingFitted {
+                fit: fit.source.clone(),
+                sensors: fit.model.sensors.len(),
             });
         }
         fit::add_fit_findings(&mut report, rig, captures, fit, thresholds);
