@@ -369,16 +369,23 @@ impl CalibrationBundle {
                 theirs.len()
             ));
         }
+        let are = |ids: &[u32]| {
+            if ids.len() == 1 {
+                format!("sensor id {} is", ids[0])
+            } else {
+                format!("sensor ids {} are", ids_text(ids))
+            }
+        };
         if !only_bundle.is_empty() {
             problems.push(format!(
-                "sensor ids {} are in the bundle but not in the rig",
-                ids_text(&only_bundle)
+                "{} in the bundle but not in the rig",
+                are(&only_bundle)
             ));
         }
         if !only_rig.is_empty() {
             problems.push(format!(
-                "sensor ids {} are in the rig but not in the bundle",
-                ids_text(&only_rig)
+                "{} in the rig but not in the bundle",
+                are(&only_rig)
             ));
         }
         if problems.is_empty()
@@ -838,6 +845,66 @@ mod tests {
         );
         let err = load_err(&toml::to_string(&file).unwrap());
         assert!(err.contains("sensors[3].m: expected 3 rows"), "{err}");
+    }
+
+    #[test]
+    fn a_bundle_that_would_not_load_back_is_not_made() {
+        let (bundle, result) = sample();
+        bundle.validate("b").unwrap();
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 4);
+        let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 5);
+        let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+
+        let mut nan = result.clone();
+        nan.sensors[2].position_m.z = f64::NAN;
+        let err = CalibrationBundle::from_result(&nan, &input)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("sensors[2] (id 3).position_m[2]"), "{err}");
+
+        let mut none = bundle.clone();
+        none.sensors.iter_mut().for_each(|s| s.fitted = false);
+        let err = none.validate("b").unwrap_err().to_string();
+        assert!(err.contains("no sensor is fitted"), "{err}");
+        let err = load_err(&none.to_toml_string());
+        assert!(
+            err.contains("b.toml") && err.contains("no sensor is fitted"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn toml_errors_are_short_and_say_where() {
+        let err = load_err("schema_version = 1\n");
+        assert!(err.contains("missing field `rig`"), "{err}");
+        assert!(!err.contains("line 1, column 1"), "{err}");
+        let mut long = String::from("schema_version = 1\nrig = [");
+        long.push_str(&"1, ".repeat(100_000));
+        long.push_str("x]");
+        let err = load_err(&long);
+        assert!(err.len() < 400 && err.contains("line 2"), "{err}");
+    }
+
+    #[test]
+    fn rig_ids_are_checked_by_id_and_named() {
+        let (bundle, _) = sample();
+        let rig = Rig::default_rig();
+        let mut reversed = bundle.clone();
+        reversed.sensors.reverse();
+        let err = reversed.check_rig(&rig, "b").unwrap_err().to_string();
+        assert!(
+            err.contains("another order") && err.contains("id 32 in the bundle but 1"),
+            "{err}"
+        );
+        let mut id99 = bundle.clone();
+        id99.sensors[31].id = 99;
+        let err = id99.check_rig(&rig, "b").unwrap_err().to_string();
+        assert!(
+            err.contains("sensor id 99 is in the bundle but not in the rig")
+                && err.contains("sensor id 32 is in the rig but not in the bundle"),
+            "{err}"
+        );
     }
 
     #[test]

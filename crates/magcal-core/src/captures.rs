@@ -533,7 +533,7 @@ impl Header {
                 && v.abs() > MAX_POSITION_M
             {
                 return Err(format!(
-                    "column `{}`: {v} m is not a magnet position (beyond ±{MAX_POSITION_M} m)",
+                    "column `{}`: {v:e} m is not a magnet position (beyond ±{MAX_POSITION_M} m)",
                     names[col]
                 ));
             }
@@ -683,6 +683,102 @@ mod tests {
             let back = CaptureSet::read_csv(buf.as_slice(), "mem").unwrap();
             assert_eq!(back, set);
         }
+    }
+
+    #[test]
+    fn sensor_ids_past_999_round_trip() {
+        let n = 1000;
+        let set = CaptureSet {
+            sensor_count: n,
+            captures: vec![Capture {
+                kind: StepKind::Pose,
+                pose: Some(MagnetPose::new(Vector3::new(0.0, 0.1, 0.0), Vector3::y())),
+                n_frames: 2,
+                mean_counts: (0..3 * n).map(|i| i as f64).collect(),
+                std_counts: Some(vec![0.5; 3 * n]),
+            }],
+        };
+        let mut buf = Vec::new();
+        set.write_csv(&mut buf).unwrap();
+        let text = String::from_utf8(buf).unwrap();
+        assert!(text.lines().next().unwrap().ends_with("s1000_z_std"));
+        assert_eq!(CaptureSet::read_csv(text.as_bytes(), "mem").unwrap(), set);
+    }
+
+    #[test]
+    fn a_huge_sensor_id_in_a_header_is_a_missing_column_not_an_allocation() {
+        let e = error_for("kind,x_m,y_m,z_m,hx,hy,hz,n_frames,s4000000000_x\npose,,,,,,,1,3\n");
+        assert!(e.contains("missing column `s01_x`"), "{e}");
+        let e = error_for("kind,x_m,y_m,z_m,hx,hy,hz,n_frames,s01_x,s1_x\n");
+        assert!(e.contains("appears twice"), "{e}");
+    }
+
+    #[test]
+    fn columns_are_matched_to_a_list_of_sensors_by_id() {
+        let set = sample(true);
+        // Sensors listed 5 … 1: the first sensor's counts are column s05's.
+        let reversed = set.for_sensor_ids(&[5, 4, 3, 2, 1], "mem").unwrap();
+        let (a, b) = (&set.captures[1], &reversed.captures[1]);
+        assert_eq!(b.mean_counts[0..3], a.mean_counts[12..15]);
+        assert_eq!(b.mean_counts[12..15], a.mean_counts[0..3]);
+        assert_eq!(
+            b.std_counts.as_ref().unwrap().len(),
+            a.std_counts.as_ref().unwrap().len()
+        );
+        assert_eq!(set.for_sensor_ids(&[1, 2, 3, 4, 5], "mem").unwrap(), set);
+
+        let e = set
+            .for_sensor_ids(&[1, 2, 3, 4, 99], "mem")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("mem")
+                && e.contains("sensor id 99 has no columns")
+                && e.contains("sensor 5 is not"),
+            "{e}"
+        );
+        let e = channel_map_by_id(3, &[1, 1, 2]).unwrap_err();
+        assert!(
+            e.contains("listed twice: 1") && e.contains("sensor 3"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_long_cell_is_quoted_briefly_and_rows_are_file_lines() {
+        let mut buf = Vec::new();
+        sample(false).write_csv(&mut buf).unwrap();
+        let good = String::from_utf8(buf).unwrap();
+        let long = "y".repeat(100_000);
+        let bad = good
+            .replacen("36000.0000", &long, 1)
+            .replacen('\n', "\n\n", 1);
+        let e = error_for(&bad);
+        assert!(e.len() < 400, "{} bytes", e.len());
+        assert!(e.contains("line 4") && e.contains("s01_x"), "{e}");
+
+        let bad = good.replacen("-0.12", "1e308", 1);
+        let e = error_for(&bad);
+        assert!(
+            e.contains("line 3") && e.contains("x_m") && e.contains("1e308"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn rows_can_be_read_one_by_one() {
+        let mut buf = Vec::new();
+        sample(false).write_csv(&mut buf).unwrap();
+        let text = String::from_utf8(buf)
+            .unwrap()
+            .replacen("36000.0000", "abc", 1);
+        let rows = CaptureSet::read_csv_rows(text.as_bytes(), "mem").unwrap();
+        assert_eq!(rows.rows.len(), 2);
+        assert!(rows.rows[0].capture.is_ok());
+        assert_eq!(rows.rows[1].line, 3);
+        assert_eq!(rows.rows[1].kind, Some(StepKind::Pose));
+        let e = rows.rows[1].capture.as_ref().unwrap_err().to_string();
+        assert!(e.contains("line 3") && e.contains("abc"), "{e}");
     }
 
     #[test]

@@ -392,6 +392,17 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("x.toml"), "{err}");
+
+        let err = Rig::from_toml_str("name = \"x\"", "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(err, "rig x.toml: missing field `magnet`");
+
+        let zero = DEFAULT_RIG_TOML.replacen("id = 1\n", "id = 0\n", 1);
+        let err = Rig::from_toml_str(&zero, "test.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("id 0") && err.contains("start at 1"), "{err}");
     }
 
     #[test]

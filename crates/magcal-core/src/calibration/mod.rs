@@ -1109,6 +1109,92 @@ mod tests {
     }
 
     #[test]
+    fn inputs_that_cannot_determine_a_calibration_are_refused_naming_the_row() {
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 1);
+        let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 7);
+
+        let mut far = set.clone();
+        if let Some(p) = far.captures[5].pose.as_mut() {
+            p.position_m.x = 1e308;
+        }
+        let err = CalibrationInput::from_captures(&rig, &far).unwrap_err();
+        assert!(
+            matches!(err, CalibrationError::CaptureRow { row: 6, .. }),
+            "{err}"
+        );
+        assert!(err.to_string().contains("beyond ±10 m"), "{err}");
+
+        let mut nan = set.clone();
+        nan.captures[7].mean_counts[4] = f64::NAN;
+        let err = CalibrationInput::from_captures(&rig, &nan)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("capture row 8") && err.contains("s02_y"),
+            "{err}"
+        );
+
+        let mut one_place = set.clone();
+        for c in &mut one_place.captures {
+            if let Some(p) = c.pose.as_mut() {
+                p.position_m = Vector3::new(0.0, 0.1, 0.0);
+            }
+        }
+        let err = CalibrationInput::from_captures(&rig, &one_place).unwrap_err();
+        assert!(matches!(err, CalibrationError::Degenerate { .. }), "{err}");
+        assert!(err.to_string().contains("one position"), "{err}");
+
+        let mut repeated = set.clone();
+        let first: Vec<MagnetPose> = set.poses().take(3).filter_map(|c| c.pose).collect();
+        let shifted = MagnetPose::new(first[0].position_m + Vector3::x() * 0.01, Vector3::x());
+        for (i, c) in repeated.captures.iter_mut().skip(1).enumerate() {
+            if c.pose.is_some() {
+                c.pose = Some(if i % 4 == 3 { shifted } else { first[i % 4] });
+            }
+        }
+        let err = CalibrationInput::from_captures(&rig, &repeated)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("only 4 distinct poses"), "{err}");
+    }
+
+    #[test]
+    fn a_fit_without_usable_readings_or_with_a_non_finite_result_fails() {
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 1);
+        let mut set = synthetic_captures(&rig, &truth, 1.5, 0.0, 7);
+        for c in &mut set.captures {
+            c.mean_counts.iter_mut().for_each(|v| *v = 0.0);
+        }
+        let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        let err = calibrate(&input, &FitOptions::default(), &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap_err();
+        assert!(
+            matches!(err, CalibrationError::NoUsableReadings { poses: 99 }),
+            "{err}"
+        );
+
+        let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 7);
+        let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        let good = calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+        good.check_usable().unwrap();
+        let mut bad = good.clone();
+        bad.sensors[4].residual_rms_counts = f64::NAN;
+        let err = bad.check_usable().unwrap_err().to_string();
+        assert!(err.contains("sensor 5: residual_rms_counts"), "{err}");
+        let mut none = good.clone();
+        none.sensors.iter_mut().for_each(|s| s.fitted = false);
+        let err = none.check_usable().unwrap_err().to_string();
+        assert!(err.contains("no sensor was fitted (0 of 32"), "{err}");
+    }
+
+    #[test]
     fn digest_changes_with_the_data() {
         let rig = Rig::default_rig();
         let truth = perturbed_truth(&rig, 1);

@@ -1176,6 +1176,71 @@ mod tests {
     }
 
     #[test]
+    fn strict_needs_a_fit_that_checked_something_and_no_failure() {
+        let mut report = HealthReport {
+            sensors: vec![
+                sensor(
+                    1,
+                    0,
+                    vec![finding(FindingKind::Dead, Some(Axis::Y), Severity::Fail)],
+                ),
+                sensor(2, 1, Vec::new()),
+            ],
+            poses: Vec::new(),
+            fit: None,
+            notes: Vec::new(),
+            thresholds: Thresholds::default(),
+        };
+        let failures = report.strict_failures();
+        assert_eq!(failures.len(), 2, "{failures:?}");
+        assert_eq!(failures[0], "sensors [1] fail");
+        assert!(failures[1].starts_with("no fit"), "{failures:?}");
+        report.sensors.remove(0);
+        report.fit = Some(FitSummary {
+            source: "bundle b.toml".into(),
+            median_residual_rms_counts: Some(1.0),
+        });
+        assert_eq!(report.strict_failures(), Vec::<String>::new());
+    }
+
+    #[test]
+    fn a_fit_with_no_fitted_sensor_is_refused() {
+        use crate::calibration::test_support::*;
+        use crate::calibration::{FitOptions, Method, calibrate};
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 2);
+        let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 3);
+        let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        let result = calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |_| {
+            std::ops::ControlFlow::Continue(())
+        })
+        .unwrap();
+        let mut fit = Fit::from_calibration(&result, "bundle b.toml");
+        assess(&rig, &set, Some(&fit), &Thresholds::default()).unwrap();
+        fit.unfitted_sensors = rig.sensor_ids();
+        let err = assess(&rig, &set, Some(&fit), &Thresholds::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("bundle b.toml: no sensor is fitted (0 of 32)"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn exclusion_file_errors_are_short() {
+        let err = SuggestedExclusions::from_toml_str("items = [[", "exclusions.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("exclusions.toml: line 1, column "), "{err}");
+        let long = format!("items = \"{}", "x".repeat(100_000));
+        let err = SuggestedExclusions::from_toml_str(&long, "exclusions.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.len() < 400, "{} bytes", err.len());
+    }
+
+    #[test]
     fn severities_order_and_median() {
         assert!(Severity::Ok < Severity::Warn && Severity::Warn < Severity::Fail);
         assert_eq!(median(&mut [3.0, 1.0, 2.0]), Some(2.0));
