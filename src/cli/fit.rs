@@ -44,8 +44,8 @@ pub struct Args {
     pub out: PathBuf,
 }
 
-/// Most iterations `--iterations` accepts.
-pub const MAX_ITERATIONS: i64 = 100_000;
+/// Most iterations `--iterations` accepts (the core's limit).
+pub const MAX_ITERATIONS: i64 = calibration::MAX_ITERATIONS as i64;
 
 /// `--method`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

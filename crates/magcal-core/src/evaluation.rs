@@ -1109,6 +1109,40 @@ mod tests {
     }
 
     #[test]
+    fn nothing_located_is_an_error_and_no_table_of_zeros() {
+        let (mut captures, before, after) = short_session(4);
+        for c in captures.captures.iter_mut() {
+            if c.kind != StepKind::Baseline {
+                c.mean_counts.iter_mut().for_each(|v| *v = 0.0);
+            }
+        }
+        let options = EvaluateOptions::for_rig(&Rig::default_rig());
+        let err = evaluate_sets(&before, &after, &captures, &options).unwrap_err();
+        assert!(
+            matches!(err, EvaluationError::NothingLocated { .. }),
+            "{err}"
+        );
+        assert!(err.to_string().starts_with("no pose located"), "{err}");
+        // One model locating nothing: its rows say so instead of 0.000.
+        let mut e = evaluate_set(
+            &before,
+            &after,
+            &short_session(4).0,
+            EvaluationSet::HeldOut,
+            &options,
+        )
+        .unwrap();
+        e.before.points.clear();
+        e.before.summary = ErrorSummary::of(&[]);
+        let table = format_table(&e);
+        assert!(
+            table.contains("position before mm  no pose located"),
+            "{table}"
+        );
+        assert!(table.contains("position after"), "{table}");
+    }
+
+    #[test]
     fn a_stop_ends_the_evaluation_between_captures() {
         let (captures, before, after) = short_session(4);
         let options = EvaluateOptions::default();

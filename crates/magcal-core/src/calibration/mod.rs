@@ -59,6 +59,9 @@ pub const SATURATION_MARGIN_COUNTS: f64 = crate::rig::RAIL_MARGIN_COUNTS;
 /// Fewest usable poses for a fit (12 unknowns per sensor, 3 residuals per pose).
 pub const MIN_POSES: usize = 5;
 
+/// Most iterations of the paper's scheme a fit accepts ([`FitOptions::iterations`]).
+pub const MAX_ITERATIONS: usize = 100_000;
+
 /// Fewest distinct magnet positions among the used poses: at one position, the field at the
 /// sensors changes only with the direction, which cannot fix where a sensor is.
 pub const MIN_POSITIONS: usize = 2;
@@ -520,6 +523,42 @@ impl FitOptions {
             ..Self::default()
         }
     }
+
+    /// Checks the settings a user can set: iterations in 1 ..= [`MAX_ITERATIONS`], the bundle
+    /// method's priors positive and finite.
+    pub fn validate(&self) -> Result<(), CalibrationError> {
+        let invalid = |field: &str, message: String| CalibrationError::Invalid {
+            field: field.to_string(),
+            message,
+        };
+        if !(1..=MAX_ITERATIONS).contains(&self.iterations) {
+            return Err(invalid(
+                "iterations",
+                format!("{} is not in 1 … {MAX_ITERATIONS}", self.iterations),
+            ));
+        }
+        for (field, v) in [
+            ("bundle.prior_position_m", self.bundle.prior_position_m),
+            ("bundle.prior_angle_rad", self.bundle.prior_angle_rad),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(invalid(
+                    field,
+                    format!("must be a positive number, got {v}"),
+                ));
+            }
+        }
+        if !(1..=MAX_ITERATIONS).contains(&self.bundle.max_iterations) {
+            return Err(invalid(
+                "bundle.max_iterations",
+                format!(
+                    "{} is not in 1 … {MAX_ITERATIONS}",
+                    self.bundle.max_iterations
+                ),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// A progress report; `Copy` so a worker can forward it cheaply. `new_records` borrows the
@@ -870,6 +909,7 @@ pub fn calibrate(
     options: &FitOptions,
     progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
 ) -> Result<CalibrationResult, CalibrationError> {
+    options.validate()?;
     input.validate()?;
     let problems = input.sensor_problems();
     if problems.iter().all(|p| p.residual_count() == 0) {
