@@ -361,6 +361,26 @@ fn locate_refuses_a_bundle_whose_ids_do_not_match() {
         "{}",
         r.stderr
     );
+    // With --rig the bundle is checked against that rig (here: another order) …
+    let rig = reversed_rig(tmp.path());
+    let b = bundle.to_str().unwrap();
+    let r = magcal(&[
+        "locate",
+        "--bundle",
+        b,
+        "--rig",
+        rig.to_str().unwrap(),
+        "--frames",
+        f,
+    ]);
+    assert!(!r.ok, "{}", r.stdout);
+    assert!(
+        r.stderr.contains("id 1 in the bundle but 32 in the rig"),
+        "{}",
+        r.stderr
+    );
+    let r = magcal(&["locate", "--bundle", b, "--rig", "default", "--frames", f]);
+    assert!(r.ok, "{}", r.stderr);
     // … and against the frames when the bundle's rig is not known.
     let other = id99.replace("rig = \"wearable-32\"", "rig = \"other\"");
     let path = write(tmp.path(), "id99-other.toml", &other);
