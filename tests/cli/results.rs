@@ -436,18 +436,27 @@ fn a_session_of_a_1000_sensor_rig_can_be_reopened() {
         "{}",
         &header[header.len() - 40..]
     );
-    // Its captures CSV reads back (it failed with "unknown column `s1000_x`").
+    // The session reopens (it failed with "unknown column `s1000_x`") and fits.
+    let bundle = tmp.path().join("ring-bundle.toml");
     let r = magcal(&[
-        "locate",
-        "--rig",
-        rig.to_str().unwrap(),
-        "--frames",
-        session.join("captures.csv").to_str().unwrap(),
+        "fit",
+        session.to_str().unwrap(),
+        "--method",
+        "paper",
+        "--iterations",
+        "1",
         "--out",
-        tmp.path().join("fixes.csv").to_str().unwrap(),
+        bundle.to_str().unwrap(),
     ]);
     assert!(!r.stderr.contains("unknown column"), "{}", r.stderr);
     assert!(r.ok, "{}", r.stderr);
+    assert!(
+        r.stdout.contains("1000 sensors fitted of 1000"),
+        "{}",
+        r.stdout
+    );
+    let text = std::fs::read_to_string(&bundle).unwrap();
+    assert!(text.contains("id = 1000\n"));
 }
 
 fn captures_header(session: &Path) -> String {

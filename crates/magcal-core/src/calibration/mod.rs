@@ -139,7 +139,11 @@ pub struct CalibrationInput {
 
 impl CalibrationInput {
     /// Builds the input from a capture set: the mean baseline, and the `pose` rows (the `test`
-    /// rows are held out for evaluation and ignored here).
+    /// rows are held out for evaluation and ignored here). The counts must be in the rig's
+    /// sensor order: a captures CSV read from another tool is put there by sensor id with
+    /// [`CaptureSet::for_sensor_ids`]. Rows that cannot enter a fit (non-finite counts, a pose
+    /// off the platform) are refused naming the row, and so are poses that cannot determine
+    /// a calibration ([`MIN_POSES`] distinct poses at [`MIN_POSITIONS`] positions).
     pub fn from_captures(rig: &Rig, captures: &CaptureSet) -> Result<Self, CalibrationError> {
         if captures.sensor_count != rig.sensor_count() {
             return Err(CalibrationError::SensorCountMismatch {
