@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 
 use crate::bundle::CalibrationBundle;
-use crate::captures::{CaptureSet, MAX_QUOTED_CHARS, channel_map_by_id};
-use crate::localization::{Fix, LocateOptions, RawLocator};
+use crate::captures::{CaptureSet, MAX_QUOTED_CHARS};
+use crate::localization::{Fix, LocateOptions, RawLocator, channel_map_by_id};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
@@ -212,9 +212,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let file = args.frames.display().to_string();
     // Sensor NN of the file (column sNN, or the NNth sensor of a recording) goes to the
     // array's sensor with id NN, wherever it is in the array's list.
-    let ids: Vec<u32> = model.sensors.iter().map(|s| s.id).collect();
-    let map = channel_map_by_id(frames.sensor_count, &ids)
-        .map_err(|m| anyhow::anyhow!("{file}: the file's sensors do not match the array: {m}"))?;
+    let map = channel_map_by_id(&model, frames.sensor_count).with_context(|| file.clone())?;
     let reorder = |counts: &[f64]| -> Vec<f64> { map.iter().map(|&c| counts[c]).collect() };
     for b in &frames.bad_baselines {
         eprintln!("magcal: warning: {b}; baseline row left out");

@@ -57,6 +57,20 @@ pub enum LocateError {
     InvalidGuess(String),
     #[error("options: {0}")]
     InvalidOptions(String),
+    #[error("the data's sensors do not match the array's: {0}")]
+    SensorIds(String),
+}
+
+/// For data whose sensors come as sensor 1, 2, … `sensor_count` (a frame, SPEC §9; the
+/// columns of a captures CSV, §10), the data channel behind each of `model`'s channels: its
+/// sensors are matched by id, wherever they are in its list. Fails naming the ids that are
+/// on one side only. Feed `raw[map[c]]` for model channel `c` to [`RawLocator::locate`].
+pub fn channel_map_by_id(
+    model: &ArrayModel,
+    sensor_count: usize,
+) -> Result<Vec<usize>, LocateError> {
+    let ids: Vec<u32> = model.sensors.iter().map(|s| s.id).collect();
+    crate::captures::channel_map_by_id(sensor_count, &ids).map_err(LocateError::SensorIds)
 }
 
 /// The region the magnet is searched in from a cold start: an elliptic cylinder with a
@@ -1108,4 +1122,30 @@ pub fn cramer_rao(
     let set = SensorSet::new(model)?;
     let u = uncertainty(&set, pose, noise_counts);
     Ok((u.sigma_position_m, u.sigma_direction_rad))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rig::Rig;
+
+    #[test]
+    fn data_channels_are_matched_to_the_model_by_id() {
+        let rig = Rig::default_rig();
+        let mut model = ArrayModel::nominal(&rig);
+        assert_eq!(
+            channel_map_by_id(&model, 32).unwrap(),
+            (0..96).collect::<Vec<_>>()
+        );
+        model.sensors.swap(0, 31);
+        let map = channel_map_by_id(&model, 32).unwrap();
+        assert_eq!(map[0..3], [93, 94, 95]);
+        assert_eq!(map[93..96], [0, 1, 2]);
+        model.sensors[5].id = 99;
+        let err = channel_map_by_id(&model, 32).unwrap_err().to_string();
+        assert!(
+            err.contains("sensor id 99") && err.contains("sensor 6 is not"),
+            "{err}"
+        );
+    }
 }

@@ -1201,6 +1201,32 @@ mod tests {
             median_residual_rms_counts: Some(1.0),
         });
         assert_eq!(report.strict_failures(), Vec::<String>::new());
+        // A fit that checked none of the poses (NaN residuals) is not a pass either.
+        let unchecked = PoseHealth {
+            index: 0,
+            capture_index: 1,
+            capture_kind: StepKind::Pose,
+            pose: None,
+            status: Severity::Ok,
+            kind: "outlier",
+            value: None,
+            residual_rms_counts: None,
+            apparent_shift_mm: None,
+            apparent_tilt_deg: None,
+            recapture: false,
+            message: "Not checked.".into(),
+        };
+        report.poses = vec![
+            unchecked.clone(),
+            PoseHealth {
+                index: 1,
+                ..unchecked
+            },
+        ];
+        assert_eq!(
+            report.strict_failures(),
+            vec!["0 of 2 poses checked against the fit (bundle b.toml)".to_string()]
+        );
     }
 
     #[test]
