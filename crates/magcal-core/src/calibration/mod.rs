@@ -916,6 +916,13 @@ pub fn calibrate(
     options.validate()?;
     input.validate()?;
     let problems = input.sensor_problems();
+    if problems.is_empty() {
+        return Err(CalibrationError::Unusable(format!(
+            "every sensor is excluded ({} of {}): nothing to fit",
+            input.excluded_sensors.len(),
+            input.nominal.sensor_count()
+        )));
+    }
     if problems.iter().all(|p| p.residual_count() == 0) {
         return Err(CalibrationError::NoUsableReadings {
             poses: input.used_pose_indices().len(),
@@ -1228,6 +1235,14 @@ mod tests {
         })
         .unwrap();
         good.check_usable().unwrap();
+        let mut all_out = input.clone();
+        all_out.excluded_sensors = rig.sensor_ids();
+        let err = calibrate(&all_out, &FitOptions::default(), &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("every sensor is excluded (32 of 32)"), "{err}");
         let mut bad = good.clone();
         bad.sensors[4].residual_rms_counts = f64::NAN;
         let err = bad.check_usable().unwrap_err().to_string();
