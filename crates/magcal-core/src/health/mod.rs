@@ -55,6 +55,8 @@ pub enum HealthError {
     Calibration(#[from] CalibrationError),
     #[error("{origin}: {message}")]
     Exclusions { origin: String, message: String },
+    #[error("{fit}: no sensor is fitted (0 of {sensors}), so nothing can be checked against it")]
+    NothingFitted { fit: String, sensors: usize },
 }
 
 /// How bad a finding is; ordered, so the worst of several is their maximum.
@@ -527,7 +529,7 @@ impl SuggestedExclusions {
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, HealthError> {
         toml::from_str(text).map_err(|e| HealthError::Exclusions {
             origin: origin.to_string(),
-            message: e.to_string(),
+            message: crate::toml_error::describe(&e, text),
         })
     }
 
@@ -674,6 +676,45 @@ impl HealthReport {
             .unwrap_or(Severity::Ok)
     }
 
+    /// Why this report does not pass a strict check (`magcal health --strict`), one reason
+    /// each; empty when it passes. A report passes only when the fit-based checks ran and
+    /// checked the poses, and no sensor or pose fails: "ok" must not mean "not checked".
+    pub fn strict_failures(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        let failed_sensors: Vec<String> = self
+            .sensors
+            .iter()
+            .filter(|s| s.status == Severity::Fail)
+            .map(|s| s.id.to_string())
+            .collect();
+        if !failed_sensors.is_empty() {
+            out.push(format!("sensors [{}] fail", failed_sensors.join(", ")));
+        }
+        let failed_poses: Vec<String> = self
+            .poses
+            .iter()
+            .filter(|p| p.status == Severity::Fail)
+            .map(|p| p.index.to_string())
+            .collect();
+        if !failed_poses.is_empty() {
+            out.push(format!("poses [{}] fail", failed_poses.join(", ")));
+        }
+        match &self.fit {
+            None => out.push("no fit: the gain, axis, residual and pose checks did not run".into()),
+            Some(fit) => {
+                let checked = self.poses.iter().filter(|p| p.value.is_some()).count();
+                if checked == 0 && !self.poses.is_empty() {
+                    out.push(format!(
+                        "0 of {} poses checked against the fit ({})",
+                        self.poses.len(),
+                        fit.source
+                    ));
+                }
+            }
+        }
+        out
+    }
+
     pub fn sensor(&self, id: u32) -> Option<&SensorHealth> {
         self.sensors.iter().find(|s| s.id == id)
     }
@@ -811,6 +852,17 @@ pub fn assess(
             return Err(HealthError::FitSensorCount {
                 got: fit.model.sensors.len(),
                 expected: rig.sensor_count(),
+            });
+        }
+        if fit
+            .model
+            .sensors
+            .iter()
+            .all(|s| fit.unfitted_sensors.contains(&s.id))
+        {
+            return Err(HealthError::NothingFitted {
+                fit: fit.source.clone(),
+                sensors: fit.model.sensors.len(),
             });
         }
         fit::add_fit_findings(&mut report, rig, captures, fit, thresholds);
@@ -1121,6 +1173,97 @@ mod tests {
         assert_eq!(report.counts().0, (0, 1, 3));
         assert_eq!(report.sensors[0].metric(Metric::Status), Some(2.0));
         assert_eq!(report.sensors[0].metric(Metric::NoiseCounts), None);
+    }
+
+    #[test]
+    fn strict_needs_a_fit_that_checked_something_and_no_failure() {
+        let mut report = HealthReport {
+            sensors: vec![
+                sensor(
+                    1,
+                    0,
+                    vec![finding(FindingKind::Dead, Some(Axis::Y), Severity::Fail)],
+                ),
+                sensor(2, 1, Vec::new()),
+            ],
+            poses: Vec::new(),
+            fit: None,
+            notes: Vec::new(),
+            thresholds: Thresholds::default(),
+        };
+        let failures = report.strict_failures();
+        assert_eq!(failures.len(), 2, "{failures:?}");
+        assert_eq!(failures[0], "sensors [1] fail");
+        assert!(failures[1].starts_with("no fit"), "{failures:?}");
+        report.sensors.remove(0);
+        report.fit = Some(FitSummary {
+            source: "bundle b.toml".into(),
+            median_residual_rms_counts: Some(1.0),
+        });
+        assert_eq!(report.strict_failures(), Vec::<String>::new());
+        // A fit that checked none of the poses (NaN residuals) is not a pass either.
+        let unchecked = PoseHealth {
+            index: 0,
+            capture_index: 1,
+            capture_kind: StepKind::Pose,
+            pose: None,
+            status: Severity::Ok,
+            kind: "outlier",
+            value: None,
+            residual_rms_counts: None,
+            apparent_shift_mm: None,
+            apparent_tilt_deg: None,
+            recapture: false,
+            message: "Not checked.".into(),
+        };
+        report.poses = vec![
+            unchecked.clone(),
+            PoseHealth {
+                index: 1,
+                ..unchecked
+            },
+        ];
+        assert_eq!(
+            report.strict_failures(),
+            vec!["0 of 2 poses checked against the fit (bundle b.toml)".to_string()]
+        );
+    }
+
+    #[test]
+    fn a_fit_with_no_fitted_sensor_is_refused() {
+        use crate::calibration::test_support::*;
+        use crate::calibration::{FitOptions, Method, calibrate};
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 2);
+        let set = synthetic_captures(&rig, &truth, 1.5, 0.0, 3);
+        let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        let result = calibrate(&input, &FitOptions::with_method(Method::Joint), &mut |_| {
+            std::ops::ControlFlow::Continue(())
+        })
+        .unwrap();
+        let mut fit = Fit::from_calibration(&result, "bundle b.toml");
+        assess(&rig, &set, Some(&fit), &Thresholds::default()).unwrap();
+        fit.unfitted_sensors = rig.sensor_ids();
+        let err = assess(&rig, &set, Some(&fit), &Thresholds::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("bundle b.toml: no sensor is fitted (0 of 32)"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn exclusion_file_errors_are_short() {
+        let err = SuggestedExclusions::from_toml_str("items = [[", "exclusions.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("exclusions.toml: line 1, column "), "{err}");
+        let long = format!("items = \"{}", "x".repeat(100_000));
+        let err = SuggestedExclusions::from_toml_str(&long, "exclusions.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.len() < 400, "{} bytes", err.len());
     }
 
     #[test]
