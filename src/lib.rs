@@ -12,3 +12,4 @@ pub use magcal_core::{
 
 pub mod cli;
 pub mod gui;
+pub mod report;

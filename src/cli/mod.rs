@@ -11,6 +11,7 @@ pub mod health;
 pub mod input;
 pub mod locate;
 pub mod record;
+pub mod report;
 pub mod screenshots;
 pub mod simulate;
 
@@ -30,6 +31,7 @@ pub enum Command {
     Health(health::Args),
     Device(device::Args),
     Record(record::Args),
+    Report(report::Args),
     Screenshots(screenshots::Args),
     Gui(gui::Args),
 }
@@ -47,6 +49,7 @@ pub fn main() -> std::process::ExitCode {
             Command::Health(args) => health::run(args),
             Command::Device(args) => device::run(args),
             Command::Record(args) => record::run(args),
+            Command::Report(args) => report::run(args),
             Command::Screenshots(args) => screenshots::run(args),
             Command::Gui(args) => gui::run(args),
         },

@@ -5,5 +5,6 @@ mod acquisition;
 mod commands;
 mod files;
 mod health;
+mod report;
 mod results;
 mod session;

@@ -1,0 +1,463 @@
+//! The calibration report: one self-contained HTML file (`report.html`) with the session, the
+//! rig, the fit, what it left out, the before/after tables per evaluation set, the error maps,
+//! the cross-validation, the Cramér–Rao map, the per-sensor results and the convergence. Tables
+//! and SVG figures are inline; nothing else is loaded, no script runs, no renderer is involved.
+//!
+//! Three steps, so a caller can put the slow one on a worker thread:
+//! 1. [`ReportSource::new`] takes what the report reads from a session and a bundle (an owned
+//!    snapshot: cheap, on the caller's thread);
+//! 2. [`ReportData::compute_until`] evaluates, cross-validates and maps the calibration with
+//!    the core's functions, the same ones `magcal evaluate` uses (slow, cancellable);
+//! 3. [`html::render`] writes the page.
+//!
+//! [`write_html`] and [`write_html_until`] do all three and write the file atomically.
+
+pub mod html;
+pub mod svg;
+
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context as _;
+use nalgebra::Vector3;
+
+use crate::atomic_file;
+use crate::bundle::CalibrationBundle;
+use crate::calibration::{ExcludedItem, FitOptions, IterationRecord, Method};
+use crate::captures::{self, CaptureSet};
+use crate::evaluation::{self, CramerRaoMap, CrossValidation, EvaluateOptions, Evaluations};
+use crate::model::ArrayModel;
+use crate::protocol::StepKind;
+use crate::rig::Rig;
+use crate::session::{FitInput, Session, SessionMeta};
+
+/// Millimetres per metre.
+pub const MM_PER_M: f64 = 1000.0;
+
+/// What goes into the report beyond the session and the bundle.
+#[derive(Debug, Clone)]
+pub struct ReportOptions {
+    /// Leave-one-height-out cross-validation (refits once per height: the slow part).
+    pub cross_validation: bool,
+    /// The Cramér–Rao map of the working volume.
+    pub cramer_rao: bool,
+    /// Grid spacing of the Cramér–Rao map, metres.
+    pub map_spacing_m: f64,
+    /// The fit's settings, when the caller knows them (the workbench does; a bundle does not
+    /// record them). Cross-validation refits with these, else with the method's defaults.
+    pub fit_options: Option<FitOptions>,
+    /// The fit's iteration history, when the caller has it (bundles do not keep it); drawn in
+    /// the convergence section.
+    pub history: Vec<IterationRecord>,
+    /// Where the history came from, said under the convergence figures ("this fit", "a refit
+    /// of the session with the bundle's method").
+    pub history_note: String,
+}
+
+impl Default for ReportOptions {
+    fn default() -> Self {
+        ReportOptions {
+            cross_validation: true,
+            cramer_rao: true,
+            map_spacing_m: 0.03,
+            fit_options: None,
+            history: Vec::new(),
+            history_note: String::new(),
+        }
+    }
+}
+
+/// What was written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReportSummary {
+    pub path: PathBuf,
+    pub bytes: usize,
+    /// Sections whose content could not be computed (with why), e.g. a cross-validation that
+    /// failed; the report says the same in those sections.
+    pub notes: Vec<String>,
+}
+
+/// What the report reads from a session and a bundle: an owned snapshot, so the computation
+/// can run on another thread while the session stays with its owner.
+#[derive(Debug, Clone)]
+pub struct ReportSource {
+    pub session_dir: PathBuf,
+    pub meta: SessionMeta,
+    /// Problems found when the session was opened.
+    pub session_warnings: Vec<String>,
+    pub rig: Rig,
+    pub protocol_name: String,
+    pub heights_m: Vec<f64>,
+    /// The session's effective captures (latest row of every step, extra test captures).
+    pub captures: CaptureSet,
+    /// The session's fit input with the operator's exclusions (what its fits run on).
+    pub fit_input: Result<FitInput, String>,
+    /// Channels the operator excluded (sensors and channels), left out of localization before
+    /// and after alike, as `magcal evaluate` does.
+    pub excluded_channels: Vec<usize>,
+    pub bundle: CalibrationBundle,
+    /// Which bundle this is, for the heading ("fit 2 of the session (active), fits/…").
+    pub bundle_label: String,
+}
+
+impl ReportSource {
+    /// The snapshot for `bundle` on `session`; an error when the bundle does not fit the
+    /// session's rig.
+    pub fn new(
+        session: &Session,
+        bundle: &CalibrationBundle,
+        bundle_label: &str,
+    ) -> anyhow::Result<ReportSource> {
+        bundle
+            .check_rig(&session.rig, bundle_label)
+            .context("the bundle does not belong to this session's rig")?;
+        Ok(ReportSource {
+            session_dir: session.dir().to_path_buf(),
+            meta: session.meta.clone(),
+            session_warnings: session.warnings.clone(),
+            rig: session.rig.clone(),
+            protocol_name: session.protocol.name.clone(),
+            heights_m: session.protocol.heights_m.clone(),
+            captures: session.effective_captures(),
+            fit_input: session.fit_input(true).map_err(|e| e.to_string()),
+            excluded_channels: session.exclusions().all_channels(&session.rig),
+            bundle: bundle.clone(),
+            bundle_label: bundle_label.to_string(),
+        })
+    }
+}
+
+/// A part of the report that was computed, not asked for, or could not be computed.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome<T> {
+    Done(T),
+    Skipped(String),
+    Failed(String),
+}
+
+impl<T> Outcome<T> {
+    pub fn done(&self) -> Option<&T> {
+        match self {
+            Outcome::Done(t) => Some(t),
+            _ => None,
+        }
+    }
+}
+
+/// One sensor's results, in the workbench's units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SensorRow {
+    pub id: u32,
+    pub fitted: bool,
+    /// Nominal position, mm.
+    pub nominal_mm: Vector3<f64>,
+    /// Calibrated − nominal position, mm.
+    pub shift_mm: Vector3<f64>,
+    pub shift_3d_mm: f64,
+    /// Sensitivities k, counts/µT.
+    pub k_counts_per_ut: Vector3<f64>,
+    pub residual_rms_counts: f64,
+    /// 1-σ position, mm, when the fit gave it.
+    pub position_std_mm: Option<Vector3<f64>>,
+    /// Largest 1-σ gain entry, counts/µT, when the fit gave it.
+    pub gain_std_max_counts_per_ut: Option<f64>,
+}
+
+/// Something the fit left out or trusted less, in words.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ItemRow {
+    /// "sensor 7", "channel s03_y", "pose 12 (h1 p13 +x)".
+    pub what: String,
+    /// The reason, or the weight for down-weighted items.
+    pub detail: String,
+}
+
+/// Everything the page shows.
+#[derive(Debug, Clone)]
+pub struct ReportData {
+    pub source: ReportSource,
+    pub options: ReportOptions,
+    /// RFC 3339 time the report was made.
+    pub generated: String,
+    /// Whether the bundle was fitted on the session's current captures and exclusions.
+    pub fit_is_current: Option<bool>,
+    pub baselines: usize,
+    pub poses: usize,
+    pub tests: usize,
+    pub noise_counts: f64,
+    pub excluded: Vec<ItemRow>,
+    pub downweighted: Vec<ItemRow>,
+    pub sensors: Vec<SensorRow>,
+    pub evaluation: Outcome<Evaluations>,
+    pub cross_validation: Outcome<CrossValidation>,
+    pub cramer_rao: Outcome<CramerRaoMap>,
+}
+
+/// Fallback noise (counts per channel, one frame) when the captures carry no spreads, as in
+/// `magcal evaluate`.
+pub const DEFAULT_NOISE_COUNTS: f64 = 1.5;
+
+impl ReportData {
+    /// [`ReportData::compute_until`] without a stop.
+    pub fn compute(source: ReportSource, options: ReportOptions) -> anyhow::Result<ReportData> {
+        let never = || false;
+        Self::compute_until(source, options, &never)?.context("the report was cancelled")
+    }
+
+    /// Evaluates the bundle on the session's captures (before: nominal rig, after: bundle; the
+    /// operator's excluded channels left out of both), cross-validates the session's fit input
+    /// by height with the bundle's method and maps the Cramér–Rao bound, as `magcal evaluate`
+    /// does. `stop` is checked between captures, fit steps and map nodes; `Ok(None)` when it
+    /// cut the work short. A part that cannot be computed is reported in its section, not as
+    /// an error.
+    pub fn compute_until(
+        source: ReportSource,
+        options: ReportOptions,
+        stop: &dyn Fn() -> bool,
+    ) -> anyhow::Result<Option<ReportData>> {
+        let captures = &source.captures;
+        let count = |kind: StepKind| captures.captures.iter().filter(|c| c.kind == kind).count();
+        let (baselines, poses, tests) = (
+            count(StepKind::Baseline),
+            count(StepKind::Pose),
+            count(StepKind::Test),
+        );
+        let bundle = &source.bundle;
+        let fit_is_current = source
+            .fit_input
+            .as_ref()
+            .ok()
+            .map(|fi| fi.input.digest_hex() == bundle.input_digest);
+
+        let mut before = ArrayModel::nominal(&source.rig);
+        let mut after = bundle.to_array_model();
+        for model in [&mut before, &mut after] {
+            model
+                .excluded_channels
+                .extend(source.excluded_channels.iter().copied());
+            model.excluded_channels.sort_unstable();
+            model.excluded_channels.dedup();
+        }
+        let eval_options = EvaluateOptions::for_rig(&source.rig);
+        let evaluation =
+            match evaluation::evaluate_sets_until(&before, &after, captures, &eval_options, stop) {
+                Ok(Some(e)) => Outcome::Done(e),
+                Ok(None) => return Ok(None),
+                Err(e) => Outcome::Failed(e.to_string()),
+            };
+
+        let cross_validation = if !options.cross_validation {
+            Outcome::Skipped("not run for this report (--no-cross-validation)".into())
+        } else {
+            match &source.fit_input {
+                Err(e) => Outcome::Failed(format!("the session's fit input: {e}")),
+                Ok(fi) => {
+                    let fit = options.fit_options.clone().unwrap_or_else(|| {
+                        FitOptions::with_method(Method::parse(&bundle.method).unwrap_or_default())
+                    });
+                    let result = evaluation::cross_validate_input(
+                        &fi.input,
+                        &fi.captures,
+                        &fit,
+                        &eval_options,
+                        &mut |_| {
+                            if stop() {
+                                ControlFlow::Break(())
+                            } else {
+                                ControlFlow::Continue(())
+                            }
+                        },
+                    );
+                    if stop() {
+                        return Ok(None);
+                    }
+                    match result {
+                        Ok(cv) => Outcome::Done(cv),
+                        Err(e) => Outcome::Failed(e.to_string()),
+                    }
+                }
+            }
+        };
+
+        let noise_counts =
+            evaluation::measured_noise_counts(captures).unwrap_or(DEFAULT_NOISE_COUNTS);
+        let cramer_rao = if !options.cramer_rao {
+            Outcome::Skipped("not computed for this report".into())
+        } else {
+            match evaluation::cramer_rao_map_until(
+                &after,
+                None,
+                options.map_spacing_m,
+                0.02,
+                noise_counts,
+                stop,
+            ) {
+                Ok(Some(map)) => Outcome::Done(map),
+                Ok(None) => return Ok(None),
+                Err(e) => Outcome::Failed(e.to_string()),
+            }
+        };
+
+        let pose_label = |index: usize| -> String {
+            let nominal = source
+                .fit_input
+                .as_ref()
+                .ok()
+                .and_then(|fi| fi.input.poses.get(index))
+                .map(|p| p.pose.position_m * MM_PER_M);
+            match nominal {
+                Some(p) => format!(
+                    "pose {index} (x {:+.0}, y {:.0}, z {:+.0} mm)",
+                    p.x, p.y, p.z
+                ),
+                None => format!("pose {index}"),
+            }
+        };
+        let what = |item: &ExcludedItem| match *item {
+            ExcludedItem::Sensor { id } => format!("sensor {id}"),
+            ExcludedItem::Channel { index } => {
+                format!("channel {}", captures::channel_name(index))
+            }
+            ExcludedItem::Pose { index } => pose_label(index),
+        };
+        let excluded = bundle
+            .excluded
+            .iter()
+            .map(|e| ItemRow {
+                what: what(&e.item),
+                detail: e.reason.clone(),
+            })
+            .collect();
+        let downweighted = bundle
+            .downweighted
+            .iter()
+            .map(|d| ItemRow {
+                what: what(&d.item),
+                detail: format!("weight {:.2}", d.weight),
+            })
+            .collect();
+
+        let sensors = bundle
+            .sensors
+            .iter()
+            .zip(&source.rig.sensors)
+            .map(|(s, nominal)| {
+                let shift_m = s.position_m - nominal.position_m;
+                SensorRow {
+                    id: s.id,
+                    fitted: s.fitted,
+                    nominal_mm: nominal.position_m * MM_PER_M,
+                    shift_mm: shift_m * MM_PER_M,
+                    shift_3d_mm: shift_m.norm() * MM_PER_M,
+                    k_counts_per_ut: s.k * 1e-6,
+                    residual_rms_counts: s.residual_rms_counts,
+                    position_std_mm: s.std.map(|d| d.position_m * MM_PER_M),
+                    gain_std_max_counts_per_ut: s
+                        .std
+                        .map(|d| d.gain_counts_per_tesla.abs().max() * 1e-6),
+                }
+            })
+            .collect();
+
+        Ok(Some(ReportData {
+            generated: chrono::Local::now().to_rfc3339(),
+            fit_is_current,
+            baselines,
+            poses,
+            tests,
+            noise_counts,
+            excluded,
+            downweighted,
+            sensors,
+            evaluation,
+            cross_validation,
+            cramer_rao,
+            options,
+            source,
+        }))
+    }
+
+    /// Why parts of the report are missing, one line each.
+    pub fn notes(&self) -> Vec<String> {
+        let mut notes = Vec::new();
+        for (name, failed) in [
+            ("evaluation", failed(&self.evaluation)),
+            ("cross-validation", failed(&self.cross_validation)),
+            ("Cramér–Rao map", failed(&self.cramer_rao)),
+        ] {
+            if let Some(why) = failed {
+                notes.push(format!("{name}: {why}"));
+            }
+        }
+        notes
+    }
+}
+
+fn failed<T>(o: &Outcome<T>) -> Option<&str> {
+    match o {
+        Outcome::Failed(why) => Some(why),
+        _ => None,
+    }
+}
+
+/// Writes the report for `bundle` on `session` to `out` (atomically). Runs the evaluation and,
+/// as `options` say, the cross-validation and the Cramér–Rao map.
+pub fn write_html(
+    session: &Session,
+    bundle: &CalibrationBundle,
+    options: &ReportOptions,
+    out: &Path,
+) -> anyhow::Result<ReportSummary> {
+    let never = || false;
+    write_html_until(session, bundle, options, out, &never)?.context("the report was cancelled")
+}
+
+/// [`write_html`] that gives up (`Ok(None)`, nothing written) when `stop` returns true.
+pub fn write_html_until(
+    session: &Session,
+    bundle: &CalibrationBundle,
+    options: &ReportOptions,
+    out: &Path,
+    stop: &dyn Fn() -> bool,
+) -> anyhow::Result<Option<ReportSummary>> {
+    let label = bundle_label(session, bundle);
+    let source = ReportSource::new(session, bundle, &label)?;
+    let Some(data) = ReportData::compute_until(source, options.clone(), stop)? else {
+        return Ok(None);
+    };
+    write_data(&data, out).map(Some)
+}
+
+/// Renders `data` and writes it to `out` atomically.
+pub fn write_data(data: &ReportData, out: &Path) -> anyhow::Result<ReportSummary> {
+    let page = html::render(data);
+    atomic_file::write_atomic_str(out, &page)?;
+    Ok(ReportSummary {
+        path: out.to_path_buf(),
+        bytes: page.len(),
+        notes: data.notes(),
+    })
+}
+
+/// How the report names `bundle`: the session's fit it is, when it is one.
+pub fn bundle_label(session: &Session, bundle: &CalibrationBundle) -> String {
+    let active = session.fits().active.map(|id| id.to_string());
+    session
+        .fits()
+        .fits
+        .iter()
+        .find(|f| f.created == bundle.created && f.input_digest == bundle.input_digest)
+        .map(|f| {
+            format!(
+                "fit {} of the session{} ({})",
+                f.id,
+                if active.as_deref() == Some(f.id.to_string().as_str()) {
+                    ", active"
+                } else {
+                    ""
+                },
+                f.file
+            )
+        })
+        .unwrap_or_else(|| format!("{} bundle made {}", bundle.method, bundle.created))
+}

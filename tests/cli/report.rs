@@ -1,0 +1,339 @@
+//! `magcal report`: one self-contained HTML file with every section, inline SVG figures and the
+//! workbench's units; the operator's text escaped; a clean error without a fit; outputs over
+//! the session's files refused; the session left byte-identical.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn magcal(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_magcal"))
+        .args(args)
+        .output()
+        .expect("run magcal");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn simulate(dir: &Path) {
+    let (ok, _, err) = magcal(&[
+        "simulate",
+        "--frames",
+        "8",
+        "--test-poses",
+        "3",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+}
+
+fn fit(session: &Path, bundle: &Path) {
+    let (ok, _, err) = magcal(&[
+        "fit",
+        session.to_str().unwrap(),
+        "--method",
+        "joint",
+        "--out",
+        bundle.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+}
+
+/// Every file under `dir` (relative path → contents).
+fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<PathBuf, Vec<u8>>) {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                walk(root, &path, out);
+            } else {
+                let rel = path.strip_prefix(root).unwrap().to_path_buf();
+                out.insert(rel, std::fs::read(&path).unwrap());
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+struct Fixture {
+    _tmp: tempfile::TempDir,
+    session: PathBuf,
+    bundle: PathBuf,
+    report: String,
+    before: BTreeMap<PathBuf, Vec<u8>>,
+    after: BTreeMap<PathBuf, Vec<u8>>,
+    stdout: String,
+}
+
+/// A small simulated session fitted with `joint`, and its report (active fit, with
+/// cross-validation), with snapshots of the session folder before and after the report.
+fn fixture() -> &'static Fixture {
+    static FIXTURE: std::sync::OnceLock<Fixture> = std::sync::OnceLock::new();
+    FIXTURE.get_or_init(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let session = tmp.path().join("S");
+        let bundle = tmp.path().join("B.toml");
+        simulate(&session);
+        fit(&session, &bundle);
+        let before = snapshot(&session);
+        let out = tmp.path().join("R.html");
+        let (ok, stdout, err) = magcal(&[
+            "report",
+            session.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(ok, "{err}");
+        let after = snapshot(&session);
+        let report = std::fs::read_to_string(&out).unwrap();
+        Fixture {
+            _tmp: tmp,
+            session,
+            bundle,
+            report,
+            before,
+            after,
+            stdout,
+        }
+    })
+}
+
+#[test]
+fn the_report_is_one_file_with_every_section_and_inline_figures() {
+    let fx = fixture();
+    let html = &fx.report;
+    assert!(fx.stdout.contains("R.html"), "{}", fx.stdout);
+    assert!(html.starts_with("<!DOCTYPE html>"));
+    assert!(html.trim_end().ends_with("</html>"));
+    for heading in [
+        "Session",
+        "Rig",
+        "Fit method and settings",
+        "Left out or down-weighted",
+        "Localization before and after calibration",
+        "Error maps per height",
+        "Cross-validation (leave one height out)",
+        "Cramér–Rao map",
+        "Per-sensor results",
+        "Convergence",
+    ] {
+        assert!(
+            html.contains(&format!("<h2>{heading}</h2>")),
+            "no section `{heading}`"
+        );
+    }
+    // Error maps: 3 calibration heights + the held-out poses, before and after; the
+    // Cramér–Rao map has one figure per layer of the grid.
+    let figures = html
+        .matches("<svg xmlns=\"http://www.w3.org/2000/svg\"")
+        .count();
+    assert!(figures >= 8 + 3, "{figures} figures");
+    assert_eq!(html.matches("<svg").count(), html.matches("</svg>").count());
+    assert!(html.contains("held-out test poses — after"));
+    assert!(html.contains("y = 180 mm — before"));
+    assert!(html.contains("Cramér–Rao σ3-D at y ="));
+    assert!(html.contains("<g class=\"legend\">"));
+    // Self-contained: nothing loaded, no script; links only within the page.
+    assert!(!html.contains("src="), "external source in the report");
+    assert!(!html.contains("<script"), "script in the report");
+    assert!(!html.contains("url("), "external style resource");
+    for part in html.split("href=\"").skip(1) {
+        assert!(
+            part.starts_with('#'),
+            "link out of the page: {}",
+            &part[..40]
+        );
+    }
+    assert!(!html.contains("NaN"), "NaN written into the report");
+    // Printing: sections start on a new page, figures are kept whole.
+    assert!(html.contains("@media print") && html.contains("break-before: page"));
+    assert!(html.contains("break-inside: avoid"));
+}
+
+#[test]
+fn the_report_uses_the_workbench_units_and_the_evaluate_numbers() {
+    let fx = fixture();
+    let html = &fx.report;
+    for unit in [
+        "counts/µT",
+        "shift x mm",
+        "residual counts rms",
+        "position (mm)",
+        "direction (°)",
+        "3-D error, mm",
+    ] {
+        assert!(html.contains(unit), "no `{unit}`");
+    }
+    // The session and the fit.
+    assert!(html.contains("<td>magcal simulate</td>"));
+    assert!(html.contains("<b>joint</b>"));
+    assert!(html.contains("fit 1 of the session, active"));
+    assert!(html.contains("made on the session's current captures and exclusions"));
+    // Held-out first, calibration poses labelled optimistic.
+    let held_out = html.find("Held-out test captures<span class=\"badge honest\">");
+    let poses = html.find("Calibration poses<span class=\"badge optimistic\">optimistic");
+    assert!(
+        matches!((held_out, poses), (Some(h), Some(p)) if h < p),
+        "set order"
+    );
+    // The same numbers as `magcal evaluate`: its held-out table's "after" position row.
+    let (ok, text, err) = magcal(&[
+        "evaluate",
+        "--bundle",
+        fx.bundle.to_str().unwrap(),
+        fx.session.to_str().unwrap(),
+        "--no-cross-validation",
+        "--no-cramer-rao",
+    ]);
+    assert!(ok, "{err}");
+    let row = text
+        .lines()
+        .find(|l| l.starts_with("position after"))
+        .expect("an after row");
+    let numbers: Vec<&str> = row.split_whitespace().skip(3).collect();
+    assert_eq!(numbers.len(), 5, "{row}");
+    let cells: String = numbers.iter().map(|n| format!("<td>{n}</td>")).collect();
+    assert!(html.contains(&cells), "{row} not in the report");
+    // Every sensor has its row, with its shift and k.
+    let table = &html[html.find("<h2>Per-sensor results</h2>").unwrap()..];
+    assert_eq!(
+        table[..table.find("</table>").unwrap()]
+            .matches("<td>yes</td>")
+            .count(),
+        32
+    );
+    // Cross-validation ran: three folds and the total.
+    assert!(html.contains("<td class=\"l\">y = 100 mm</td><td>33</td><td>66</td>"));
+    assert!(html.contains("<td class=\"l\">all heights</td><td>99</td>"));
+}
+
+#[test]
+fn the_report_leaves_the_session_byte_identical() {
+    let fx = fixture();
+    assert!(fx.before.keys().any(|p| p.starts_with("fits")));
+    assert_eq!(
+        fx.before.keys().collect::<Vec<_>>(),
+        fx.after.keys().collect::<Vec<_>>()
+    );
+    for (path, bytes) in &fx.before {
+        assert!(
+            fx.after.get(path) == Some(bytes),
+            "{} changed",
+            path.display()
+        );
+    }
+}
+
+#[test]
+fn the_operators_text_is_escaped() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("S");
+    simulate(&session);
+    let toml_path = session.join("session.toml");
+    let text = std::fs::read_to_string(&toml_path).unwrap();
+    let notes_line = text.lines().find(|l| l.starts_with("notes")).unwrap();
+    let text = text.replace(
+        notes_line,
+        r#"notes = "<script>alert('x')</script> & <b>bold</b>""#,
+    );
+    let text = text.replace(
+        "operator = \"magcal simulate\"",
+        "operator = \"A <img src=x onerror=alert(1)>\"",
+    );
+    std::fs::write(&toml_path, text).unwrap();
+    let bundle = tmp.path().join("B.toml");
+    fit(&session, &bundle);
+    let out = tmp.path().join("R.html");
+    let (ok, _, err) = magcal(&[
+        "report",
+        session.to_str().unwrap(),
+        "--bundle",
+        bundle.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-cross-validation",
+        "--no-cramer-rao",
+    ]);
+    assert!(ok, "{err}");
+    let html = std::fs::read_to_string(&out).unwrap();
+    assert!(!html.contains("<script"), "script not escaped");
+    assert!(!html.contains("<img"), "tag not escaped");
+    assert!(!html.contains("<b>bold</b>"));
+    assert!(
+        html.contains(
+            "&lt;script&gt;alert(&#39;x&#39;)&lt;/script&gt; &amp; &lt;b&gt;bold&lt;/b&gt;"
+        )
+    );
+    assert!(html.contains("A &lt;img src=x onerror=alert(1)&gt;"));
+    // What was not computed says so.
+    assert!(html.contains("Skipped: not run for this report (--no-cross-validation)."));
+    assert!(html.contains("Skipped: not computed for this report."));
+}
+
+#[test]
+fn a_session_without_a_fit_is_a_clean_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("S");
+    simulate(&session);
+    let out = tmp.path().join("R.html");
+    let (ok, _, err) = magcal(&[
+        "report",
+        session.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(err.contains("the session has no fit yet"), "{err}");
+    assert!(err.contains("magcal fit"), "{err}");
+    assert!(!out.exists());
+
+    // Not a session at all.
+    let (ok, _, err) = magcal(&[
+        "report",
+        tmp.path().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(err.contains("not a session folder"), "{err}");
+}
+
+#[test]
+fn outputs_over_the_inputs_are_refused() {
+    let fx = fixture();
+    let captures = fx.session.join("captures.csv");
+    let active = fx.session.join("fits").join("fit-001-joint.toml");
+    for (out, bundle) in [
+        (captures.clone(), None),
+        (fx.session.join("session.toml"), None),
+        (active.clone(), None),
+        (fx.bundle.clone(), Some(fx.bundle.clone())),
+    ] {
+        let before = std::fs::read(&out).unwrap();
+        let mut args = vec![
+            "report".to_string(),
+            fx.session.display().to_string(),
+            "--out".into(),
+            out.display().to_string(),
+            "--no-cross-validation".into(),
+        ];
+        if let Some(b) = &bundle {
+            args.extend(["--bundle".into(), b.display().to_string()]);
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let (ok, _, err) = magcal(&args);
+        assert!(!ok, "{} accepted", out.display());
+        assert!(
+            err.contains("refusing to write an output over one of the inputs"),
+            "{err}"
+        );
+        assert_eq!(std::fs::read(&out).unwrap(), before);
+    }
+}
