@@ -157,7 +157,7 @@ pub fn ramp(t: f64) -> String {
 /// Colours for many series (one per sensor): hues around the wheel.
 pub fn palette(i: usize, n: usize) -> String {
     let h = (i as f64 / n.max(1) as f64) * 360.0;
-    let (s, l) = (0.65, if i % 2 == 0 { 0.42 } else { 0.55 });
+    let (s, l) = (0.65, if i.is_multiple_of(2) { 0.42 } else { 0.55 });
     let c = (1.0 - (2.0 * l - 1.0f64).abs()) * s;
     let x = c * (1.0 - ((h / 60.0) % 2.0 - 1.0).abs());
     let m = l - c / 2.0;

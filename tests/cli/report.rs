@@ -337,3 +337,55 @@ fn outputs_over_the_inputs_are_refused() {
         assert_eq!(std::fs::read(&out).unwrap(), before);
     }
 }
+
+#[test]
+fn convergence_is_drawn_from_a_refit_when_asked() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("S");
+    simulate(&session);
+    let bundle = tmp.path().join("P.toml");
+    let (ok, _, err) = magcal(&[
+        "fit",
+        session.to_str().unwrap(),
+        "--method",
+        "paper",
+        "--iterations",
+        "200",
+        "--out",
+        bundle.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let report = |extra: &[&str]| {
+        let out = tmp.path().join("R.html");
+        let mut args = vec![
+            "report",
+            session.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--no-cross-validation",
+            "--no-cramer-rao",
+        ];
+        args.extend_from_slice(extra);
+        let (ok, _, err) = magcal(&args);
+        assert!(ok, "{err}");
+        let html = std::fs::read_to_string(&out).unwrap();
+        html[html.find("<h2>Convergence</h2>").unwrap()..].to_string()
+    };
+    let without = report(&[]);
+    assert!(without.contains("No iteration history"), "{without}");
+    assert!(!without.contains("<svg"));
+    let with = report(&["--convergence"]);
+    assert!(with.contains("a refit of the session&#39;s fit input with the bundle&#39;s method (paper, default settings); the input is the bundle&#39;s"), "{with}");
+    assert_eq!(with.matches("<svg").count(), 3);
+    for title in [
+        "Total cost",
+        "Mean sensitivity k per sensor",
+        "Position shift from nominal per sensor",
+    ] {
+        assert!(with.contains(&format!("<title>{title}</title>")), "{title}");
+    }
+    assert!(with.contains("counts/µT") && with.contains("log₁₀ counts²"));
+    // Iteration 0 (the nominal start) and the 200 iterations.
+    assert!(with.contains("201 iterations recorded"), "{with}");
+    assert!(!with.contains("NaN"));
+}
