@@ -461,3 +461,136 @@ pub fn bundle_label(session: &Session, bundle: &CalibrationBundle) -> String {
         })
         .unwrap_or_else(|| format!("{} bundle made {}", bundle.method, bundle.created))
 }
+
+#[cfg(test)]
+mod tests {
+    use std::cell::Cell;
+
+    use super::*;
+    use crate::calibration::{self, CalibrationResult};
+    use crate::protocol::Protocol;
+    use crate::simulator::{SimConfig, simulate_session};
+
+    /// A simulated session on disk (few frames, 2 test poses), fitted with `joint`.
+    fn fitted_session() -> (
+        tempfile::TempDir,
+        Session,
+        CalibrationBundle,
+        CalibrationResult,
+    ) {
+        let tmp = tempfile::tempdir().unwrap();
+        let rig = Rig::default_rig();
+        let protocol = Protocol::default_protocol();
+        let config = SimConfig {
+            seed: 4,
+            frames_per_step: Some(5),
+            test_poses: 2,
+            ..SimConfig::default()
+        };
+        let simulated = simulate_session(&rig, &protocol, &config);
+        let meta = SessionMeta {
+            name: "unit <b>".into(),
+            operator: "tester".into(),
+            ..SessionMeta::default()
+        };
+        let dir = tmp.path().join("s");
+        let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
+        let steps = protocol.steps.len();
+        for (i, capture) in simulated.captures.captures.into_iter().enumerate() {
+            session
+                .append_capture((i < steps).then_some(i), capture)
+                .unwrap();
+        }
+        let fit_input = session.fit_input(true).unwrap();
+        let result = calibration::calibrate(
+            &fit_input.input,
+            &FitOptions::with_method(Method::Joint),
+            &mut |_| ControlFlow::Continue(()),
+        )
+        .unwrap();
+        let bundle = fit_input.bundle(&result);
+        (tmp, session, bundle, result)
+    }
+
+    #[test]
+    fn the_data_is_what_evaluate_computes_in_the_workbench_units() {
+        let (_tmp, session, bundle, result) = fitted_session();
+        let source = ReportSource::new(&session, &bundle, "in memory").unwrap();
+        let options = ReportOptions {
+            cross_validation: false,
+            map_spacing_m: 0.06,
+            fit_options: Some(FitOptions::with_method(Method::Joint)),
+            history: result.history.clone(),
+            history_note: "this fit".into(),
+            ..ReportOptions::default()
+        };
+        let data = ReportData::compute(source, options).unwrap();
+        assert_eq!((data.baselines, data.poses, data.tests), (2, 99, 2));
+        assert_eq!(data.fit_is_current, Some(true));
+        // The same evaluation as `magcal evaluate` (nominal before, the bundle after).
+        let all = data.evaluation.done().unwrap();
+        let expected = evaluation::evaluate_sets(
+            &ArrayModel::nominal(&session.rig),
+            &bundle.to_array_model(),
+            &session.effective_captures(),
+            &EvaluateOptions::for_rig(&session.rig),
+        )
+        .unwrap();
+        assert_eq!(all, &expected);
+        assert!(matches!(data.cross_validation, Outcome::Skipped(_)));
+        assert!(data.cramer_rao.done().is_some_and(|m| !m.points.is_empty()));
+        // Per-sensor rows in mm and counts/µT.
+        assert_eq!(data.sensors.len(), 32);
+        let (row, fitted) = (&data.sensors[3], &result.sensors[3]);
+        let nominal = session.rig.sensors[3].position_m;
+        assert!((row.shift_mm - (fitted.position_m - nominal) * 1e3).norm() < 1e-9);
+        assert!((row.k_counts_per_ut - fitted.k * 1e-6).norm() < 1e-12);
+        assert!(row.k_counts_per_ut.x > 10.0 && row.k_counts_per_ut.x < 200.0);
+
+        let page = html::render(&data);
+        assert!(page.contains("Calibration report — unit &lt;b&gt;"));
+        assert!(!page.contains("unit <b>"));
+        // The convergence of this fit, and the settings it was given.
+        let convergence = &page[page.find("<h2>Convergence</h2>").unwrap()..];
+        assert_eq!(convergence.matches("<svg").count(), 3);
+        assert!(convergence.contains("this fit"));
+        assert!(page.contains("Levenberg–Marquardt per sensor from the nominal values"));
+        assert!(!page.contains("not recorded in the bundle"));
+    }
+
+    #[test]
+    fn a_stop_writes_nothing() {
+        let (tmp, session, bundle, _) = fitted_session();
+        let out = tmp.path().join("r.html");
+        let options = ReportOptions::default();
+        let stop_now = || true;
+        assert_eq!(
+            write_html_until(&session, &bundle, &options, &out, &stop_now).unwrap(),
+            None
+        );
+        assert!(!out.exists());
+        // A stop during the cross-validation (after the evaluation's captures were located).
+        let checks = Cell::new(0usize);
+        let stop_later = || {
+            checks.set(checks.get() + 1);
+            checks.get() > 250
+        };
+        assert_eq!(
+            write_html_until(&session, &bundle, &options, &out, &stop_later).unwrap(),
+            None
+        );
+        assert!(checks.get() > 250);
+        assert!(!out.exists());
+    }
+
+    #[test]
+    fn a_bundle_of_another_rig_is_refused() {
+        let (_tmp, session, mut bundle, _) = fitted_session();
+        bundle.sensors.pop();
+        let err = ReportSource::new(&session, &bundle, "short.toml").unwrap_err();
+        assert!(
+            format!("{err:#}").contains("31 sensors in the bundle, 32 in the rig"),
+            "{err:#}"
+        );
+    }
+}
