@@ -389,3 +389,30 @@ fn convergence_is_drawn_from_a_refit_when_asked() {
     assert!(with.contains("201 iterations recorded"), "{with}");
     assert!(!with.contains("NaN"));
 }
+
+#[test]
+fn a_torn_session_is_refused_not_repaired() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("S");
+    simulate(&session);
+    fit(&session, &tmp.path().join("B.toml"));
+    let captures = session.join("captures.csv");
+    let mut text = std::fs::read(&captures).unwrap();
+    text.extend_from_slice(b"pose,0.1,0.2");
+    std::fs::write(&captures, &text).unwrap();
+    let before = snapshot(&session);
+    let out = tmp.path().join("R.html");
+    let (ok, _, err) = magcal(&[
+        "report",
+        session.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(
+        err.contains("captures.csv: ends in an incomplete line"),
+        "{err}"
+    );
+    assert_eq!(snapshot(&session), before);
+    assert!(!out.exists());
+}
