@@ -416,3 +416,42 @@ fn a_torn_session_is_refused_not_repaired() {
     assert_eq!(snapshot(&session), before);
     assert!(!out.exists());
 }
+
+#[test]
+fn what_the_fit_left_out_is_listed_with_its_reason() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("S");
+    simulate(&session);
+    std::fs::write(
+        session.join("exclusions.toml"),
+        "[[items]]\nreason = \"cracked <solder> joint\"\n\n[items.target]\ntype = \"sensor\"\nid = 7\n",
+    )
+    .unwrap();
+    fit(&session, &tmp.path().join("B.toml"));
+    let out = tmp.path().join("R.html");
+    let (ok, _, err) = magcal(&[
+        "report",
+        session.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-cross-validation",
+        "--no-cramer-rao",
+    ]);
+    assert!(ok, "{err}");
+    let html = std::fs::read_to_string(&out).unwrap();
+    let left_out = &html[html.find("<h2>Left out or down-weighted</h2>").unwrap()..];
+    let left_out = &left_out[..left_out.find("</section>").unwrap()];
+    assert!(left_out.contains("<h3>Excluded (1)</h3>"), "{left_out}");
+    assert!(
+        left_out.contains(
+            "<td class=\"l\">sensor 7</td><td class=\"l\">cracked &lt;solder&gt; joint</td>"
+        ),
+        "{left_out}"
+    );
+    assert!(left_out.contains("(3 channels) are also left out of localization"));
+    // Sensor 7 is not fitted: it keeps its nominal values, no residual.
+    assert!(html.contains(
+        "<tr><td>7</td><td class=\"no\">no</td><td>0.00</td><td>0.00</td><td>0.00</td><td>0.00</td>"
+    ));
+    assert!(html.contains("<td>31 of 32</td>"));
+}
