@@ -101,6 +101,12 @@ fn prior_angle_deg(text: &str) -> Result<f64, String> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let method = Method::from(args.method);
     let loss = RobustLoss::from(args.loss);
+    // The bundle never replaces an input (`--out s1/captures.csv`, the rig file).
+    let mut inputs: Vec<(&std::path::Path, &str)> = vec![(args.input.as_path(), "the input")];
+    if let Some(rig) = &args.rig {
+        inputs.push((rig.as_path(), "the --rig file"));
+    }
+    crate::atomic_file::refuse_overwriting_inputs(&args.out, &inputs)?;
     let mut input = input::load(&args.input, args.rig.as_deref())?;
     // A session's fit input is the session's rule (its effective captures and the operator's
     // exclusions), the same as the workbench's; a CSV has no exclusions.

@@ -207,6 +207,15 @@ pub const UNUSABLE_ROW: &str = ",,,,,,,false,,,,";
 const MAX_ROW_MESSAGES: usize = 20;
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(out) = &args.out {
+        let mut inputs: Vec<(&std::path::Path, &str)> = vec![(args.frames.as_path(), "--frames")];
+        for (p, what) in [(&args.bundle, "--bundle"), (&args.rig, "--rig")] {
+            if let Some(p) = p {
+                inputs.push((p.as_path(), what));
+            }
+        }
+        crate::atomic_file::refuse_overwriting_inputs(out, &inputs)?;
+    }
     let (model, adc) = load_model(&args)?;
     let frames = read_frames(&args.frames)?;
     let file = args.frames.display().to_string();
@@ -227,11 +236,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .collect(),
     };
     let mut locator = RawLocator::new(&model, &LocateOptions::default(), adc)?;
-    let mut out: Box<dyn Write> = match &args.out {
-        Some(p) => Box::new(std::io::BufWriter::new(
-            std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))?,
-        )),
-        None => Box::new(std::io::stdout().lock()),
+    // `--out` is written whole at the end through the atomic path (a few kB per hundred rows):
+    // a failure leaves the previous file, never half of one.
+    let mut buffer: Vec<u8> = Vec::new();
+    let mut stdout = std::io::stdout().lock();
+    let out: &mut dyn Write = match &args.out {
+        Some(_) => &mut buffer,
+        None => &mut stdout,
     };
     writeln!(out, "{OUTPUT_HEADER}")?;
     let mut previous: Option<MagnetPose> = None;
@@ -284,7 +295,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     );
     if unusable == frames.rows.len() {
-        bail!("{file}: no row could be located ({unusable} unusable rows)");
+        bail!("{file}: no row could be located ({unusable} unusable rows); nothing written");
+    }
+    if let Some(path) = &args.out {
+        crate::atomic_file::write_atomic(path, &buffer)?;
     }
     Ok(())
 }

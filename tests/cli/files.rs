@@ -230,3 +230,82 @@ fn write_errors_name_the_file_and_print_the_os_error_once() {
     assert!(err.contains("a-file"), "{err}");
     assert_eq!(err.matches("os error").count(), 1, "{err}");
 }
+
+#[test]
+fn an_output_that_names_an_input_is_refused_and_the_input_kept() {
+    let (_tmp, session, bundle) = fixture();
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path().join("t");
+    copy_session(&t);
+    let before = snapshot(&t);
+    let o = magcal(&["fit", s(&t), "--out", s(&t.join("captures.csv"))]);
+    assert!(!o.status.success());
+    assert!(text(&o.stderr).contains("refusing to write an output over one of the inputs"));
+    assert!(snapshot(&t) == before, "captures.csv kept");
+    // locate --out over its own frames or bundle.
+    let frames = t.join("captures.csv");
+    for out in [&frames, bundle] {
+        let o = magcal(&[
+            "locate",
+            "--bundle",
+            s(bundle),
+            "--frames",
+            s(&frames),
+            "--out",
+            s(out),
+        ]);
+        assert!(!o.status.success(), "locate --out {out:?}");
+        assert!(text(&o.stderr).contains("refusing"), "{}", text(&o.stderr));
+    }
+    assert!(snapshot(&t) == before);
+    assert!(CalibrationBundle::load(bundle).is_ok());
+    let _ = session;
+}
+
+#[test]
+fn locate_writes_its_output_whole_or_not_at_all() {
+    let (_tmp, session, bundle) = fixture();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("fixes.csv");
+    std::fs::write(&out, "previous\n").unwrap();
+    // Nothing locatable (every row unusable): the previous file stays.
+    let bad = tmp.path().join("bad.csv");
+    let header = std::fs::read_to_string(session.join("captures.csv"))
+        .unwrap()
+        .lines()
+        .next()
+        .unwrap()
+        .to_string();
+    let cells = header.split(',').count();
+    let row = format!("pose,0.0,0.1,0.0,0,1,0,5{}", ",nan".repeat(cells - 8));
+    std::fs::write(&bad, format!("{header}\n{row}\n")).unwrap();
+    let o = magcal(&[
+        "locate",
+        "--bundle",
+        s(bundle),
+        "--frames",
+        s(&bad),
+        "--out",
+        s(&out),
+    ]);
+    assert!(!o.status.success(), "{}", text(&o.stderr));
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), "previous\n");
+    // A good run replaces it whole.
+    let o = magcal(&[
+        "locate",
+        "--bundle",
+        s(bundle),
+        "--frames",
+        s(&session.join("captures.csv")),
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let written = std::fs::read_to_string(&out).unwrap();
+    assert!(written.starts_with("x_m,y_m,z_m"), "{written}");
+    let names: Vec<_> = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(names.iter().all(|n| !n.contains(".tmp")), "{names:?}");
+}

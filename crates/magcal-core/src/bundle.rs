@@ -40,15 +40,16 @@ pub const SCHEMA_VERSION: u32 = 1;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BundleError {
-    #[error("cannot read bundle {path}: {source}")]
+    /// The OS error is part of the message, not chained as a source too (printed once).
+    #[error("cannot read bundle {path}: {error}")]
     Read {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
-    #[error("cannot write bundle {path}: {source}")]
+    #[error("cannot write bundle {path}: {error}")]
     Write {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("bundle {origin}: {message}")]
     Parse { origin: String, message: String },
@@ -458,24 +459,27 @@ impl CalibrationBundle {
     }
 
     /// Writes the bundle through the atomic path ([`crate::atomic_file::write_atomic`]): a
-    /// failure (full disk, size limit, crash) leaves the previous file at `path` intact.
+    /// failure (full disk, size limit, crash) leaves the previous file at `path` intact. The
+    /// bundle is checked first (no non-finite number, a fitted sensor): a bundle that would
+    /// not load is never written.
     pub fn save(&self, path: &Path) -> Result<(), BundleError> {
+        self.validate(&path.display().to_string())?;
         crate::atomic_file::write_atomic_str(path, &self.to_toml_string()).map_err(|e| {
-            let source = match e {
+            let error = match e {
                 crate::atomic_file::WriteError::Io { error, .. } => error,
                 other => std::io::Error::other(other.to_string()),
             };
             BundleError::Write {
                 path: path.to_path_buf(),
-                source,
+                error,
             }
         })
     }
 
     pub fn load(path: &Path) -> Result<CalibrationBundle, BundleError> {
-        let text = std::fs::read_to_string(path).map_err(|source| BundleError::Read {
+        let text = std::fs::read_to_string(path).map_err(|error| BundleError::Read {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }

@@ -13,10 +13,16 @@ use crate::protocol::StepKind;
 
 #[derive(Debug, thiserror::Error)]
 pub enum CapturesError {
-    #[error("cannot read {path}: {source}")]
+    /// The OS error is part of the message, not chained as a source too (printed once).
+    #[error("cannot read {path}: {error}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
+    },
+    #[error("cannot write {path}: {error}")]
+    Write {
+        path: PathBuf,
+        error: std::io::Error,
     },
     #[error("{origin}: header: {message}")]
     Header { origin: String, message: String },
@@ -161,20 +167,22 @@ impl CaptureSet {
     }
 
     pub fn save_csv(&self, path: &Path) -> Result<(), CapturesError> {
-        let io = |source| CapturesError::Io {
+        let io = |error| CapturesError::Write {
             path: path.to_path_buf(),
-            source,
+            error,
         };
-        let file = std::fs::File::create(path).map_err(io)?;
-        let mut w = std::io::BufWriter::new(file);
-        self.write_csv(&mut w).map_err(io)?;
-        w.flush().map_err(io)
+        let mut bytes = Vec::new();
+        self.write_csv(&mut bytes).map_err(io)?;
+        crate::atomic_file::write_atomic(path, &bytes).map_err(|e| match e {
+            crate::atomic_file::WriteError::Io { error, .. } => io(error),
+            other => io(std::io::Error::other(other.to_string())),
+        })
     }
 
     pub fn load_csv(path: &Path) -> Result<CaptureSet, CapturesError> {
-        let file = std::fs::File::open(path).map_err(|source| CapturesError::Io {
+        let file = std::fs::File::open(path).map_err(|error| CapturesError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         CaptureSet::read_csv(std::io::BufReader::new(file), &path.display().to_string())
     }
