@@ -1,5 +1,6 @@
-//! Pose capture: the mean and spread of every channel over N frames (one SPEC §10 row), and
-//! the stability detector the GUI's auto-capture uses to know when the magnet is still.
+//! Pose capture: the mean and spread of every channel over N frames (one SPEC §10 row), the
+//! checks of a finished capture (clipped at a rail, moved while averaging) and the stability
+//! detector the GUI's auto-capture uses to know when the magnet is still.
 
 use std::collections::VecDeque;
 
@@ -7,6 +8,7 @@ use crate::acquisition::frame::Frame;
 use crate::captures::Capture;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
+use crate::rig::AdcChain;
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum CaptureError {
@@ -124,6 +126,62 @@ pub fn capture_from_frames(
         capture.push(f)?;
     }
     capture.finish()
+}
+
+/// A channel's spread during a capture above this (counts) and above
+/// [`UNSTEADY_NOISE_RATIO`] times its spread in the baseline means the magnet moved while
+/// averaging. Relative to the baseline so a noisy sensor does not flag every step.
+pub const UNSTEADY_STD_COUNTS: f64 = 8.0;
+pub const UNSTEADY_NOISE_RATIO: f64 = 4.0;
+
+/// The channels whose reading (or mean) sits at an ADC rail, by the one rails rule
+/// ([`AdcChain::is_at_rail`]): the field was beyond the sensor's range there. The live view
+/// passes a frame's counts, the protocol list a capture's means.
+pub fn clipped_channels(counts: impl IntoIterator<Item = f64>, adc: &AdcChain) -> Vec<usize> {
+    counts
+        .into_iter()
+        .enumerate()
+        .filter(|&(_, c)| adc.is_at_rail(c))
+        .map(|(i, _)| i)
+        .collect()
+}
+
+/// The channel of a capture that moved most while it was averaged, if any did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Unsteady {
+    /// 3 · sensor index + axis.
+    pub channel: usize,
+    /// Its spread over the capture (counts).
+    pub std_counts: f64,
+}
+
+/// The spread above which channel `channel` counts as moved: [`UNSTEADY_STD_COUNTS`], or
+/// [`UNSTEADY_NOISE_RATIO`] times the channel's own spread in a baseline (magnet away).
+pub fn unsteady_limit(channel: usize, baseline_std_counts: Option<&[f64]>) -> f64 {
+    let own = baseline_std_counts
+        .and_then(|s| s.get(channel))
+        .copied()
+        .filter(|s| s.is_finite())
+        .unwrap_or(0.0);
+    UNSTEADY_STD_COUNTS.max(UNSTEADY_NOISE_RATIO * own)
+}
+
+/// Whether a capture with per-channel spreads `std_counts` was taken while the signal moved:
+/// the channel furthest over its own [`unsteady_limit`], if any is over it.
+pub fn unsteady_channel(
+    std_counts: &[f64],
+    baseline_std_counts: Option<&[f64]>,
+) -> Option<Unsteady> {
+    let limit = |c: usize| unsteady_limit(c, baseline_std_counts);
+    std_counts
+        .iter()
+        .enumerate()
+        .filter(|&(c, s)| *s > limit(c))
+        .max_by(|a, b| (a.1 / limit(a.0)).total_cmp(&(b.1 / limit(b.0))))
+        .map(|(channel, &std_counts)| Unsteady {
+            channel,
+            std_counts,
+        })
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -338,6 +396,50 @@ mod tests {
             device_time_us: seq * 10_000,
             counts,
         }
+    }
+
+    #[test]
+    fn clipped_channels_use_the_rails_rule() {
+        let adc = Rig::default_rig().adc;
+        let max = adc.max_counts();
+        let margin = crate::rig::RAIL_MARGIN_COUNTS;
+        let counts = [
+            30_000.0,
+            margin,             // at the bottom rail's margin: clipped
+            margin + 1.0,       // just inside: a measurement
+            max - margin,       // at the top rail's margin: clipped
+            max - margin - 1.0, // just inside
+            max - 16.0,         // 16 counts from the rail: inside the range
+        ];
+        assert_eq!(clipped_channels(counts, &adc), vec![1, 3]);
+        for (i, c) in counts.iter().enumerate() {
+            assert_eq!(
+                clipped_channels([*c], &adc).len() == 1,
+                adc.is_at_rail(*c),
+                "{i}"
+            );
+        }
+    }
+
+    #[test]
+    fn unsteady_is_relative_to_the_baseline_noise() {
+        // Channel 3 is a noisy one (12 counts in the baseline), channel 5 moved.
+        let baseline: Vec<f64> = (0..6).map(|c| if c == 3 { 12.0 } else { 1.5 }).collect();
+        let quiet: Vec<f64> = baseline.clone();
+        assert_eq!(unsteady_channel(&quiet, Some(&baseline)), None);
+        let mut moved = baseline.clone();
+        moved[5] = 20.0;
+        assert_eq!(
+            unsteady_channel(&moved, Some(&baseline)),
+            Some(Unsteady {
+                channel: 5,
+                std_counts: 20.0
+            })
+        );
+        // Without a baseline the noisy channel's 12 counts are over the 8-count floor.
+        assert_eq!(unsteady_channel(&quiet, None).map(|u| u.channel), Some(3));
+        assert_eq!(unsteady_limit(3, Some(&baseline)), 48.0);
+        assert_eq!(unsteady_limit(0, Some(&[f64::NAN])), UNSTEADY_STD_COUNTS);
     }
 
     #[test]
