@@ -27,7 +27,7 @@ fn workbench(dir: &std::path::Path) -> Harness<'static, Workbench> {
         .build_ui_state(|ui, wb: &mut Workbench| wb.frame(ui), wb);
     fitted_demo(&mut h).expect("fit the demo session");
     let settings = &mut h.state_mut().state.persisted.settings;
-    settings.fit_method = "paper".into();
+    settings.fit_method = magcal::calibration::Method::Paper;
     settings.fit_iterations = MAX_ITERATIONS;
     h.state_mut().push(Command::Navigate(View::Fit));
     h.run_steps(3);
@@ -55,7 +55,7 @@ fn bench_frames(c: &mut Criterion) {
         b.iter_custom(|iters| {
             let mut total = Duration::ZERO;
             for _ in 0..iters {
-                if h.state().state.fit.is_none() {
+                if h.state().state.tasks().is_none_or(|t| t.fit.is_none()) {
                     h.state_mut().push(Command::StartFit);
                     h.step();
                 }
@@ -68,15 +68,14 @@ fn bench_frames(c: &mut Criterion) {
     });
 
     // The result of a full MAX_ITERATIONS paper fit: the longest curves the screen draws.
-    if h.state().state.fit.is_none() {
+    if h.state().state.tasks().is_none_or(|t| t.fit.is_none()) {
         h.state_mut().push(Command::StartFit);
     }
     let finished = step_until(&mut h, Duration::from_secs(600), |wb| {
-        wb.state.fit.is_none()
+        wb.state.tasks().is_none_or(|t| t.fit.is_none())
             && wb
                 .state
-                .calibration
-                .as_ref()
+                .calibration()
                 .is_some_and(|c| c.history.len() > MAX_ITERATIONS)
     });
     assert!(

@@ -4,17 +4,16 @@
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-use crate::acquisition::capture::{PoseCapture, Stability, StabilityConfig, StabilityDetector};
+use crate::acquisition::capture::{
+    PoseCapture, Stability, StabilityConfig, StabilityDetector, clipped_channels,
+};
 use crate::acquisition::frame::Frame;
 use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
-use crate::rig::Rig;
+use crate::rig::{AdcChain, Rig};
 
 use crate::gui::state::SourceChoice;
-
-/// Counts this close to either ADC rail count as saturated.
-pub const SATURATION_MARGIN_COUNTS: f64 = 16.0;
 
 /// Frames kept for the live view's strip chart (at most; also bounded by time).
 pub const HISTORY_FRAMES: usize = 4000;
@@ -33,7 +32,7 @@ pub struct LiveData {
     /// (seconds since connect, µT per channel in sensor axes, baseline-subtracted).
     pub history: VecDeque<(f64, Vec<f32>)>,
     pub frames_received: u64,
-    /// Channels at or near an ADC rail in the latest frame.
+    /// Channels at an ADC rail in the latest frame ([`AdcChain::is_at_rail`]).
     pub saturated_channels: Vec<usize>,
 }
 
@@ -105,7 +104,8 @@ pub struct Acquisition {
     /// Counts per tesla per channel (nominal) and zero-field counts, for the µT display.
     counts_per_ut: f64,
     zero_field_counts: f64,
-    max_counts: f64,
+    /// The rig's ADC: its rails decide which readings are saturated (the core's rule).
+    adc: AdcChain,
     /// Baseline (mean raw counts) subtracted in the live view; nominal zero-field if `None`.
     pub baseline_counts: Option<Vec<f64>>,
     pub history_seconds: f64,
@@ -129,7 +129,7 @@ impl Acquisition {
             device_clock: None,
             counts_per_ut: rig.adc.counts_per_tesla() * 1e-6,
             zero_field_counts: rig.adc.zero_field_counts(),
-            max_counts: rig.adc.max_counts(),
+            adc: rig.adc,
             baseline_counts: None,
             history_seconds: 10.0,
             last_batch: Vec::new(),
@@ -218,16 +218,8 @@ impl Acquisition {
         }
         self.last_batch = frames;
         if let Some(latest) = &self.live.latest {
-            self.live.saturated_channels = latest
-                .counts
-                .iter()
-                .enumerate()
-                .filter(|(_, c)| {
-                    let c = f64::from(**c);
-                    c <= SATURATION_MARGIN_COUNTS || c >= self.max_counts - SATURATION_MARGIN_COUNTS
-                })
-                .map(|(i, _)| i)
-                .collect();
+            self.live.saturated_channels =
+                clipped_channels(latest.counts.iter().map(|&c| f64::from(c)), &self.adc);
         }
         let oldest = self.latest_time_s() - self.history_seconds;
         while self.live.history.len() > HISTORY_FRAMES

@@ -1,9 +1,10 @@
 //! What views ask the app to do. Views never mutate [`crate::gui::state`] themselves: they
-//! push a [`Command`], and `app.rs` applies the queue once per frame.
+//! push a [`Command`], and `app/` applies the queue once per frame (each area's commands in
+//! its own file). Keys and their labels are in [`crate::gui::ui_command`].
 
 use std::path::PathBuf;
 
-use crate::calibration::Method;
+use crate::calibration::{Method, RobustLoss};
 use crate::gui::dialog::{DialogAnswer, DialogRequest};
 use crate::gui::state::{NewSessionForm, SourceChoice, View};
 use crate::health::ExclusionTarget;
@@ -38,20 +39,23 @@ pub enum Command {
     /// Average the current step's frames and save the capture (also redo).
     StartCapture,
     CancelCapture,
+    /// Auto-capture of the open session (never persisted; off whenever a session opens).
     SetAutoCapture(bool),
 
     SetFitOptions {
         method: Method,
         iterations: usize,
     },
-    /// The bundle method's robust loss (`huber`, `cauchy`, `none`) and pose prior.
+    /// The bundle method's robust loss and pose prior.
     SetBundleOptions {
-        loss: String,
+        loss: RobustLoss,
         prior_position_mm: f64,
         prior_angle_deg: f64,
     },
     StartFit,
     CancelFit,
+    /// Make an earlier fit of this session (index into `Results::earlier_fits`) the active one.
+    ActivateFit(usize),
     /// Locate the evaluated captures before and after calibration (error maps).
     Evaluate,
     /// Leave-one-height-out cross-validation of the latest calibration (one refit per height).

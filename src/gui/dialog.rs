@@ -144,7 +144,7 @@ impl Dialogs {
         &mut self,
         request: DialogRequest,
         repaint: impl Fn() + Send + 'static,
-    ) -> Result<(), String> {
+    ) -> anyhow::Result<()> {
         match &mut self.provider {
             DialogProvider::Stub { answers, requests } => {
                 let path = answers.get(&request.purpose).cloned();
@@ -152,11 +152,11 @@ impl Dialogs {
                 requests.push(request);
                 self.tx
                     .try_send(DialogAnswer { purpose, path })
-                    .map_err(|e| format!("stub dialog: {e}"))
+                    .map_err(|e| anyhow::anyhow!("stub dialog: {e}"))
             }
             DialogProvider::Native => {
                 if self.open > 0 {
-                    return Err("a file dialog is already open".into());
+                    anyhow::bail!("a file dialog is already open");
                 }
                 let tx = self.tx.clone();
                 let spawned = std::thread::Builder::new()
@@ -177,7 +177,7 @@ impl Dialogs {
                         self.open += 1;
                         Ok(())
                     }
-                    Err(e) => Err(format!("cannot start the file dialog: {e}")),
+                    Err(e) => Err(anyhow::Error::new(e).context("cannot start the file dialog")),
                 }
             }
         }

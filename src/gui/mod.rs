@@ -1,21 +1,24 @@
 //! The workbench GUI (egui/eframe). A thin layer over the core: views read the state and push
-//! commands; `app.rs` applies them; long work runs on named threads.
+//! commands; `app/` applies them; long work runs as tasks (`tasks/`) whose results go stale by
+//! stage (`results.rs`). See `docs/ARCHITECTURE.md`.
 
 pub mod acquire;
 pub mod app;
 pub mod command;
 pub mod dialog;
-pub mod fit_job;
 pub mod geometry;
 pub mod heap;
-pub mod jobs;
 pub mod offscreen;
 pub mod priority;
 pub mod report;
+pub mod results;
 pub mod screenshots;
+pub mod settings;
 pub mod sources;
 pub mod state;
+pub mod tasks;
 pub mod tracker;
+pub mod ui_command;
 pub mod validation;
 pub mod views;
 pub mod widgets;

@@ -16,6 +16,9 @@ use crate::gui::views::{error_maps, fit};
 use crate::rig::Rig;
 
 /// Everything the report is made of (owned, so it can go to a worker thread).
+/// Files a report wrote, plus why the figures are missing if they are.
+pub type ReportOutcome = (Vec<PathBuf>, Option<String>);
+
 #[derive(Clone)]
 pub struct ReportInput {
     pub session_name: String,
@@ -35,10 +38,7 @@ pub const FIGURE_SIZE: [f32; 2] = [1200.0, 600.0];
 
 /// Writes the report into `dir`; returns the files written. Figures need a renderer: when
 /// none is available the CSV and text files are still written and the error says so.
-pub fn write_report(
-    dir: &Path,
-    input: &ReportInput,
-) -> anyhow::Result<(Vec<PathBuf>, Option<String>)> {
+pub fn write_report(dir: &Path, input: &ReportInput) -> anyhow::Result<ReportOutcome> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut written = Vec::new();
     let mut write = |name: &str, text: String| -> anyhow::Result<()> {
@@ -125,7 +125,12 @@ fn write_figures(dir: &Path, input: &ReportInput) -> anyhow::Result<Vec<PathBuf>
                 "Sensor {id}: convergence ({})",
                 input.calibration.method
             ));
-            fit::convergence_plots(ui, &input.calibration.history, sensor_index, 340.0);
+            crate::gui::views::convergence::convergence_plots(
+                ui,
+                &input.calibration.history,
+                sensor_index,
+                &fit::fit_style(340.0),
+            );
         })?;
         paths.push(path);
     }

@@ -53,7 +53,7 @@ pub fn demo_session(dir: &Path, frames: u32) -> anyhow::Result<Persisted> {
     persisted.recent_sessions = vec![session_dir];
     persisted.new_session.name = "session-demo".into();
     persisted.new_session.operator = "demo".into();
-    persisted.settings.fit_method = crate::calibration::Method::Joint.as_str().into();
+    persisted.settings.fit_method = crate::calibration::Method::Joint;
     Ok(persisted)
 }
 
@@ -85,8 +85,9 @@ pub fn fitted_demo(harness: &mut Harness<'_, Workbench>) -> anyhow::Result<()> {
     }
     harness.state_mut().push(Command::StartFit);
     if !step_until(harness, Duration::from_secs(300), |wb| {
-        (wb.state.evaluation.is_some() && wb.state.cramer_rao_job.is_none())
-            || wb.state.messages.last_error().is_some()
+        wb.state.session.as_ref().is_some_and(|a| {
+            a.results.evaluation.is_some() && a.results.cramer_rao.is_some() && !a.tasks.is_busy()
+        }) || wb.state.messages.last_error().is_some()
     }) {
         anyhow::bail!("the demo fit did not finish in time");
     }
@@ -95,7 +96,9 @@ pub fn fitted_demo(harness: &mut Harness<'_, Workbench>) -> anyhow::Result<()> {
     }
     harness.state_mut().push(Command::DismissBanner);
     // "done in 1.1 s" varies from run to run; the rest of the screen does not.
-    harness.state_mut().state.fit_summary = None;
+    if let Some(active) = &mut harness.state_mut().state.session {
+        active.results.fit_summary = None;
+    }
     harness.run_steps(2);
     Ok(())
 }
@@ -135,8 +138,9 @@ fn render_screens(work: &Path, out_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     h.state_mut().views.error_maps.tab = ErrorMapsTab::CrossValidation;
     h.state_mut().push(Command::RunCrossValidation);
     step_until(&mut h, Duration::from_secs(300), |wb| {
-        wb.state.cross_validation_job.is_none() && wb.state.cross_validation.is_some()
-            || wb.state.messages.last_error().is_some()
+        wb.state.session.as_ref().is_some_and(|a| {
+            a.tasks.cross_validation.is_none() && a.results.cross_validation.is_some()
+        }) || wb.state.messages.last_error().is_some()
     });
     shoot(&mut h, "error_maps_cross_validation")?;
     h.state_mut().views.error_maps.tab = ErrorMapsTab::CramerRao;
@@ -147,7 +151,10 @@ fn render_screens(work: &Path, out_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     h.state_mut().push(Command::Navigate(View::Health));
     h.state_mut().push(Command::RunHealthCheck);
     step_until(&mut h, Duration::from_secs(30), |wb| {
-        wb.state.health.is_some() && wb.state.health_job.is_none()
+        wb.state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.results.health.is_some() && a.tasks.health.is_none())
     });
     shoot(&mut h, "health")?;
 

@@ -40,7 +40,7 @@ pub fn open_source(choice: &SourceChoice, rig: &Rig) -> anyhow::Result<Box<dyn F
 }
 
 /// Port paths with a description each, USB bridges first.
-pub fn list_ports() -> Result<Vec<(String, String)>, String> {
+pub fn list_ports() -> anyhow::Result<Vec<(String, String)>> {
     crate::acquisition::serial::list_ports()
         .map(|ports| {
             ports
@@ -48,5 +48,5 @@ pub fn list_ports() -> Result<Vec<(String, String)>, String> {
                 .map(|p| (p.path.clone(), p.label()))
                 .collect()
         })
-        .map_err(|e| e.to_string())
+        .map_err(|e| anyhow::Error::new(e).context("cannot list serial ports"))
 }

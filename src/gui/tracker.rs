@@ -1,12 +1,13 @@
 //! Live localization on a named worker thread: raw frames in (bounded; frames that arrive
 //! while it is busy are skipped and counted), fixes out. Each fix starts from the previous
 //! converged one; readings clipped at the ADC rails are left out of it. Dropping the tracker
-//! stops and joins the thread.
+//! closes its channel, which ends the thread (detached, not joined).
 
 use std::collections::VecDeque;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use anyhow::Context as _;
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
 
 use crate::localization::{Fix, LocateOptions, RawFix, RawLocator};
@@ -48,9 +49,9 @@ impl Tracker {
         model: &ArrayModel,
         adc: Option<AdcChain>,
         repaint: impl Fn() + Send + 'static,
-    ) -> Result<Tracker, String> {
+    ) -> anyhow::Result<Tracker> {
         let mut locator = RawLocator::new(model, &LocateOptions::default(), adc)
-            .map_err(|e| format!("cannot track with {label}: {e}"))?;
+            .with_context(|| format!("cannot track with {label}"))?;
         let offsets_counts: Vec<f64> = model
             .sensors
             .iter()
@@ -85,7 +86,7 @@ impl Tracker {
                     }
                 }
             })
-            .map_err(|e| format!("cannot start the tracker thread: {e}"))?;
+            .context("cannot start the tracker thread")?;
         Ok(Tracker {
             label,
             offsets_counts,
@@ -164,11 +165,10 @@ impl Tracker {
 
 impl Drop for Tracker {
     fn drop(&mut self) {
-        // Closing the channel ends the worker's loop.
+        // Closing the channel ends the worker's loop within one receive timeout; the thread is
+        // detached rather than joined, so stopping never waits on the UI thread.
         self.tx = None;
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
+        self.handle.take();
     }
 }
 

@@ -1,18 +1,16 @@
-//! Validation work for the error-maps screen, each on a named thread: the leave-one-height-out
-//! cross-validation (three refits; progress and cancel) and the Cramér–Rao map of the working
-//! volume for the calibrated array.
+//! Validation work for the error-maps screen, run as [`crate::gui::tasks`]: the
+//! leave-one-height-out cross-validation (three refits; progress and cancel) and the
+//! Cramér–Rao map of the working volume for the calibrated array.
 
 use std::ops::ControlFlow;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::Receiver;
+use anyhow::Context as _;
 
 use crate::calibration::{CalibrationInput, FitOptions, Method};
 use crate::captures::CaptureSet;
 use crate::evaluation::{self, CramerRaoMap, CrossValidation, EvaluateOptions, FoldProgress};
-use crate::gui::jobs::Job;
+use crate::gui::tasks::TaskCtx;
 use crate::model::ArrayModel;
 
 /// Noise assumed for the Cramér–Rao map when the captures carry no spreads (as `magcal
@@ -36,111 +34,47 @@ pub struct CrossValidationOutcome {
     pub data_changed: bool,
 }
 
-/// How a cross-validation job ended.
-#[derive(Debug)]
-pub enum CrossValidationEnd {
-    Done(Box<CrossValidationOutcome>),
-    Cancelled,
-    Failed(String),
-}
-
-/// The cross-validation running on its thread. Dropping it cancels the running fold and joins.
-pub struct CrossValidationRun {
-    pub method: Method,
-    pub started: Instant,
-    /// The latest progress report.
-    pub progress: Option<FoldProgress>,
-    cancel: Arc<AtomicBool>,
-    progress_rx: Receiver<FoldProgress>,
-    // Declared last: dropped (joined) after `Drop::drop` has raised the cancel flag.
-    job: Job<CrossValidationEnd>,
-}
-
-impl CrossValidationRun {
-    /// Starts the folds on `input` (the kept fit's input rebuilt from the session, with its
-    /// exclusions) with the kept fit's `options`. `repaint` is called when there is news.
-    pub fn start(
-        input: CalibrationInput,
-        captures: CaptureSet,
-        options: FitOptions,
-        data_changed: bool,
-        repaint: impl Fn() + Send + Sync + 'static,
-    ) -> Result<CrossValidationRun, String> {
-        let cancel = Arc::new(AtomicBool::new(false));
-        // Bounded: the UI only shows the latest report, so dropping some is fine.
-        let (progress_tx, progress_rx) = crossbeam_channel::bounded(64);
-        let method = options.method;
-        let worker_cancel = Arc::clone(&cancel);
-        let repaint = Arc::new(repaint);
-        let worker_repaint = Arc::clone(&repaint);
-        let work = move || {
-            let started = Instant::now();
-            let mut last_repaint = Instant::now();
-            let mut on_progress = |p: &FoldProgress| {
-                let _ = progress_tx.try_send(*p);
-                if last_repaint.elapsed() > Duration::from_millis(50) {
-                    worker_repaint();
-                    last_repaint = Instant::now();
-                }
-                if worker_cancel.load(Ordering::Relaxed) {
-                    ControlFlow::Break(())
-                } else {
-                    ControlFlow::Continue(())
-                }
-            };
-            let result = evaluation::cross_validate_input(
-                &input,
-                &captures,
-                &options,
-                &EvaluateOptions::for_rig(&input.nominal),
-                &mut on_progress,
-            );
-            match result {
-                Ok(result) => CrossValidationEnd::Done(Box::new(CrossValidationOutcome {
-                    result,
-                    method,
-                    seconds: started.elapsed().as_secs_f64(),
-                    data_changed,
-                })),
-                Err(_) if worker_cancel.load(Ordering::Relaxed) => CrossValidationEnd::Cancelled,
-                Err(e) => CrossValidationEnd::Failed(e.to_string()),
-            }
-        };
-        let job = Job::spawn("cross-validation", work, move || repaint())?;
-        Ok(CrossValidationRun {
-            method,
-            started: Instant::now(),
-            progress: None,
-            cancel,
-            progress_rx,
-            job,
-        })
-    }
-
-    pub fn cancel(&self) {
-        self.cancel.store(true, Ordering::Relaxed);
-    }
-
-    pub fn is_cancelling(&self) -> bool {
-        self.cancel.load(Ordering::Relaxed)
-    }
-
-    /// Collects progress; the end once the thread has finished.
-    pub fn poll(&mut self) -> Option<CrossValidationEnd> {
-        if let Some(p) = self.progress_rx.try_iter().last() {
-            self.progress = Some(p);
+/// The leave-one-height-out cross-validation as a task's work: the folds on `input` (the
+/// kept fit's input rebuilt from the session, with its exclusions) with the kept fit's
+/// `options`, each fold's progress reported; `Ok(None)` once cancelled.
+pub fn cross_validate(
+    ctx: &TaskCtx<FoldProgress>,
+    input: &CalibrationInput,
+    captures: &CaptureSet,
+    options: &FitOptions,
+    data_changed: bool,
+) -> anyhow::Result<Option<CrossValidationOutcome>> {
+    let started = Instant::now();
+    let mut last_wake = Instant::now();
+    let mut on_progress = |p: &FoldProgress| {
+        // Only the latest report is shown, so dropping some is fine.
+        let _ = ctx.report(*p);
+        if last_wake.elapsed() > Duration::from_millis(50) {
+            ctx.wake();
+            last_wake = Instant::now();
         }
-        Some(match self.job.poll()? {
-            Ok(end) => end,
-            Err(e) => CrossValidationEnd::Failed(e),
-        })
-    }
-}
-
-impl Drop for CrossValidationRun {
-    fn drop(&mut self) {
-        // The fold's fit sees the flag at its next progress report; `job` then joins.
-        self.cancel();
+        if ctx.is_cancelled() {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    };
+    let result = evaluation::cross_validate_input(
+        input,
+        captures,
+        options,
+        &EvaluateOptions::for_rig(&input.nominal),
+        &mut on_progress,
+    );
+    match result {
+        Ok(result) => Ok(Some(CrossValidationOutcome {
+            result,
+            method: options.method,
+            seconds: started.elapsed().as_secs_f64(),
+            data_changed,
+        })),
+        Err(_) if ctx.is_cancelled() => Ok(None),
+        Err(e) => Err(anyhow::Error::new(e).context("cross-validation")),
     }
 }
 
@@ -188,18 +122,19 @@ pub fn compute_cramer_rao(
     captures: &CaptureSet,
     spacing_m: f64,
     model_label: String,
-) -> Result<CramerRaoOutcome, String> {
-    compute_cramer_rao_until(model, captures, spacing_m, model_label, &|| false)
+) -> anyhow::Result<CramerRaoOutcome> {
+    compute_cramer_rao_until(model, captures, spacing_m, model_label, &|| false)?
+        .context("Cramér–Rao map cancelled")
 }
 
-/// [`compute_cramer_rao`] that gives up when `stop` returns true.
-fn compute_cramer_rao_until(
+/// [`compute_cramer_rao`] that gives up (`Ok(None)`) when `stop` returns true.
+pub fn compute_cramer_rao_until(
     model: &ArrayModel,
     captures: &CaptureSet,
     spacing_m: f64,
     model_label: String,
     stop: &dyn Fn() -> bool,
-) -> Result<CramerRaoOutcome, String> {
+) -> anyhow::Result<Option<CramerRaoOutcome>> {
     let started = Instant::now();
     let (noise_counts, noise) = map_noise_counts(captures);
     let map = evaluation::cramer_rao_map_until(
@@ -210,33 +145,13 @@ fn compute_cramer_rao_until(
         noise_counts,
         stop,
     )
-    .map_err(|e| format!("Cramér–Rao map: {e}"))?
-    .ok_or_else(|| "Cramér–Rao map cancelled".to_string())?;
-    Ok(CramerRaoOutcome {
+    .context("Cramér–Rao map")?;
+    Ok(map.map(|map| CramerRaoOutcome {
         map,
         noise,
         model_label,
         seconds: started.elapsed().as_secs_f64(),
-    })
-}
-
-/// Starts [`compute_cramer_rao`] on a thread called `cramer-rao-map`; dropping the job stops
-/// it at the next node.
-pub fn start_cramer_rao(
-    model: ArrayModel,
-    captures: CaptureSet,
-    spacing_m: f64,
-    model_label: String,
-    repaint: impl Fn() + Send + 'static,
-) -> Result<Job<Result<CramerRaoOutcome, String>>, String> {
-    Job::spawn_cancellable(
-        "cramer-rao-map",
-        move |cancel| {
-            let stop = || cancel.load(Ordering::Relaxed);
-            compute_cramer_rao_until(&model, &captures, spacing_m, model_label, &stop)
-        },
-        repaint,
-    )
+    }))
 }
 
 /// One horizontal layer (a grid height) of the map.

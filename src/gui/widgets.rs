@@ -142,6 +142,26 @@ pub fn status_chip(ui: &mut Ui, color: Color32, text: impl Into<String>) {
 }
 
 /// A large section heading.
+/// "stale: made before the latest fit — rerun" in the warning colour, when `stage`'s result
+/// is stale; returns whether it was.
+pub fn stale_note(
+    ui: &mut Ui,
+    results: Option<&crate::gui::results::Results>,
+    stage: crate::gui::results::Stage,
+) -> bool {
+    match results.and_then(|r| r.staleness(stage)) {
+        Some(reason) => {
+            ui.label(
+                RichText::new(format!("▲ {reason}"))
+                    .strong()
+                    .color(colors::WARN),
+            );
+            true
+        }
+        None => false,
+    }
+}
+
 pub fn section_heading(ui: &mut Ui, text: &str) {
     ui.add_space(4.0);
     ui.label(RichText::new(text).size(18.0).strong());

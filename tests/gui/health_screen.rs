@@ -44,13 +44,19 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
     assert!(
         step_until(&mut h, Duration::from_secs(60), |wb| wb
             .state
-            .health
-            .is_some()),
+            .results()
+            .is_some_and(|r| r.health.is_some())),
         "{:?}",
         h.state().state.messages.log
     );
     h.run_steps(2);
-    let report = h.state().state.health.clone().unwrap();
+    let report = h
+        .state()
+        .state
+        .results()
+        .and_then(|r| r.health_report())
+        .cloned()
+        .unwrap();
     let failed: Vec<u32> = report
         .sensors
         .iter()
@@ -66,7 +72,7 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
 
     h.get_by_label("Apply all").click();
     h.run_steps(2);
-    let excluded = &h.state().state.health_exclusions;
+    let excluded = &h.state().state.session.as_ref().unwrap().exclusions;
     assert_eq!(
         excluded.items.len(),
         report.suggested_exclusions().items.len()
@@ -78,13 +84,13 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
     assert!(
         step_until(&mut h, Duration::from_secs(120), |wb| wb
             .state
-            .calibration
+            .calibration()
             .is_some()
-            && wb.state.fit.is_none()),
+            && wb.state.tasks().is_none_or(|t| t.fit.is_none())),
         "{:?}",
         h.state().state.messages.log
     );
-    let result = h.state().state.calibration.clone().unwrap();
+    let result = h.state().state.calibration().cloned().unwrap();
     for id in report.suggested_exclusions().sensor_ids() {
         let s = result.sensors.iter().find(|s| s.id == id).unwrap();
         assert!(!s.fitted, "sensor {id} was fitted despite its exclusion");
@@ -108,8 +114,8 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
     h.state_mut().apply(&ctx, Command::RunHealthCheck);
     assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
         .state
-        .health_job
-        .is_none()));
+        .tasks()
+        .is_none_or(|t| t.health.is_none())));
     let active = h.state().state.session.as_ref().unwrap();
     let flagged: Vec<usize> = active
         .flags
@@ -128,7 +134,12 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
 
     // Findings and exclusions belong to this session: closing it forgets them, so another
     // session's pose 40 is not left out of its fit.
-    assert!(h.state().state.health.is_some());
+    assert!(
+        h.state()
+            .state
+            .results()
+            .is_some_and(|r| r.health.is_some())
+    );
     let session_dir = h
         .state()
         .state
@@ -138,7 +149,7 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
         .session
         .dir()
         .to_path_buf();
-    let kept = h.state().state.health_exclusions.clone();
+    let kept = h.state().state.session.as_ref().unwrap().exclusions.clone();
     let file = session_dir.join(magcal::session::EXCLUSIONS_FILE);
     let text = std::fs::read_to_string(&file).expect("exclusions saved with the session");
     assert_eq!(
@@ -146,18 +157,30 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
         kept
     );
     h.state_mut().apply(&ctx, Command::CloseSession);
-    assert!(h.state().state.health.is_none());
-    assert!(h.state().state.health_exclusions.is_empty());
+    assert!(h.state().state.results().is_none_or(|r| r.health.is_none()));
+    assert!(
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .is_none_or(|a| a.exclusions.is_empty())
+    );
     // Reopening the session brings its exclusions back (they also survive a restart).
     h.state_mut()
         .apply(&ctx, Command::OpenSession(session_dir.clone()));
-    assert_eq!(h.state().state.health_exclusions, kept);
+    assert_eq!(h.state().state.session.as_ref().unwrap().exclusions, kept);
     h.state_mut().apply(&ctx, Command::ClearExclusions);
     assert!(!file.exists(), "no exclusions, no file");
     // A damaged file is reported by name and ignored.
     std::fs::write(&file, "items = 3\n").unwrap();
     h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
-    assert!(h.state().state.health_exclusions.is_empty());
+    assert!(
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .is_none_or(|a| a.exclusions.is_empty())
+    );
     let log = &h.state().state.messages.log;
     assert!(
         log.iter()

@@ -1,9 +1,11 @@
 //! The workbench driven with egui_kittest, one test binary: every screen, a whole session,
-//! links that go away, health, validation, and the snapshot images.
+//! links that go away, health, validation, one session's one truth (auto-capture, stale
+//! results, the command table, the rails rule), and the snapshot images.
 
 mod health;
 mod health_screen;
 mod link;
+mod one_truth;
 mod session;
 mod snapshots;
 mod start;

@@ -117,7 +117,7 @@ fn capture_every_step_resume_fit_and_cancel() {
     );
     h.get_by_label("Auto-capture when stable").click();
     h.run_steps(2);
-    assert!(h.state().state.persisted.settings.auto_capture);
+    assert!(h.state().state.auto_capture());
     assert!(
         step_until(&mut h, Duration::from_secs(60), |wb| captured(wb)
             == steps - 1),
@@ -138,23 +138,26 @@ fn capture_every_step_resume_fit_and_cancel() {
     h.run_steps(2);
     h.get_by_label("cauchy").click();
     h.run_steps(2);
-    assert_eq!(h.state().state.persisted.settings.robust_loss, "cauchy");
+    assert_eq!(
+        h.state().state.persisted.settings.robust_loss.name(),
+        "cauchy"
+    );
     h.get_by_label("Run fit").click();
     assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
         .state
-        .calibration
+        .calibration()
         .is_some()));
-    let rms = h.state().state.calibration.as_ref().unwrap().rms_counts();
+    let rms = h.state().state.calibration().unwrap().rms_counts();
     assert!(rms < 5.0, "rms residual {rms} counts");
-    let robust = h.state().state.calibration.as_ref().unwrap().robust.clone();
+    let robust = h.state().state.calibration().unwrap().robust.clone();
     assert_eq!(robust.map(|r| r.loss.name()), Some("cauchy"));
 
     // The evaluation runs after the fit; the error maps show the paper's table.
     assert!(
         step_until(&mut h, Duration::from_secs(120), |wb| wb
             .state
-            .evaluation
-            .is_some()),
+            .results()
+            .is_some_and(|r| r.current_evaluation().is_some())),
         "{:?}",
         h.state().state.messages.log
     );
@@ -162,7 +165,12 @@ fn capture_every_step_resume_fit_and_cancel() {
     h.run_steps(3);
     h.get_by_label("position after, mm");
     h.get_by_label("direction before, °");
-    let all = h.state().state.evaluation.as_ref().unwrap();
+    let all = h
+        .state()
+        .state
+        .results()
+        .and_then(|r| r.current_evaluation())
+        .unwrap();
     let e = all.calibration_poses.as_ref().unwrap();
     assert!(all.held_out.is_none(), "the session has no test captures");
     let (before, after) = (e.before.summary, e.after.summary);
@@ -202,15 +210,15 @@ fn capture_every_step_resume_fit_and_cancel() {
     // The Cramér–Rao map is computed after every fit; the report includes it.
     assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
         .state
-        .cramer_rao
-        .is_some()));
+        .results()
+        .is_some_and(|r| r.current_cramer_rao().is_some())));
     h.get_by_label("Write report…").click();
     assert!(
         step_until(&mut h, Duration::from_secs(120), |wb| wb
             .state
-            .report_job
-            .is_none()
-            && wb.state.exported.len() > 1),
+            .tasks()
+            .is_none_or(|t| t.report.is_none())
+            && wb.state.results().map_or(0, |r| r.exported.len()) > 1),
         "{:?}",
         h.state().state.messages.log
     );
@@ -306,24 +314,27 @@ fn capture_every_step_resume_fit_and_cancel() {
     h.get_by_label("Fit").click();
     h.run_steps(2);
 
-    h.state_mut().state.persisted.settings.fit_method = "paper".into();
+    h.state_mut().state.persisted.settings.fit_method = magcal::calibration::Method::Paper;
     h.state_mut().state.persisted.settings.fit_iterations = 5000;
     h.run_steps(1);
     h.get_by_label("Run fit").click();
     h.run_steps(2);
-    assert!(h.state().state.fit.is_some(), "the paper fit runs");
+    assert!(
+        h.state().state.tasks().is_some_and(|t| t.fit.is_some()),
+        "the paper fit runs"
+    );
     // While it runs the convergence plots follow the worker's history, not the old result.
     assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
         .state
-        .fit
-        .as_ref()
+        .tasks()
+        .and_then(|t| t.fit.as_ref())
         .is_some_and(|job| job.history.len() > 3)));
     h.run_steps(1);
     h.get_by_label_contains("paper fit running:");
     h.get_by_label("Position (mm)");
     {
         let wb = h.state();
-        let job = wb.state.fit.as_ref().unwrap();
+        let job = wb.state.tasks().and_then(|t| t.fit.as_ref()).unwrap();
         let sensor = wb.views.fit.sensor;
         let x_mm: Vec<f64> = job
             .history
@@ -343,13 +354,18 @@ fn capture_every_step_resume_fit_and_cancel() {
     h.get_by_label("Cancel fit").click();
     assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
         .state
-        .fit
-        .is_none()));
-    let summary = h.state().state.fit_summary.clone().unwrap_or_default();
+        .tasks()
+        .is_none_or(|t| t.fit.is_none())));
+    let summary = h
+        .state()
+        .state
+        .results()
+        .and_then(|r| r.fit_summary.clone())
+        .unwrap_or_default();
     assert!(summary.contains("cancelled"), "{summary}");
     // The earlier result (the default method's) is kept.
     assert_eq!(
-        h.state().state.calibration.as_ref().map(|c| c.method),
+        h.state().state.calibration().map(|c| c.method),
         Some(magcal::calibration::Method::default())
     );
 }

@@ -14,6 +14,7 @@ use magcal::calibration::{FitOptions, Method};
 use magcal::evaluation::{self, ErrorSummary, EvaluateOptions};
 use magcal::gui::app::Workbench;
 use magcal::gui::command::Command;
+use magcal::gui::results::Stage;
 use magcal::gui::screenshots::{demo_session, fitted_demo};
 use magcal::gui::state::Persisted;
 use magcal::protocol::Protocol;
@@ -58,6 +59,12 @@ fn expected_cells(fitted: &str, s: &ErrorSummary) -> Vec<String> {
     cells
 }
 
+/// The options the active fit records (cross-validation refits with them).
+fn set_fit_options(h: &mut egui_kittest::Harness<'static, Workbench>, options: FitOptions) {
+    let active = h.state_mut().state.session.as_mut().unwrap();
+    active.results.fit.as_mut().unwrap().value.options = options;
+}
+
 fn no_error(wb: &Workbench) -> bool {
     wb.state.messages.last_error().is_none()
 }
@@ -78,10 +85,18 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
 
     h.get_by_label("Run cross-validation").click();
     h.run_steps(1);
-    assert!(h.state().state.cross_validation_job.is_some());
+    assert!(
+        h.state()
+            .state
+            .tasks()
+            .is_some_and(|t| t.cross_validation.is_some())
+    );
     assert!(
         step_until(&mut h, Duration::from_secs(300), |wb| {
-            wb.state.cross_validation.is_some() || !no_error(wb)
+            wb.state
+                .results()
+                .is_some_and(|r| r.current_cross_validation().is_some())
+                || !no_error(wb)
         }),
         "cross-validation did not finish"
     );
@@ -92,7 +107,13 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
     // iterations and no exclusions.
     let wb = h.state();
     let fit = FitOptions::with_method(Method::Joint);
-    assert_eq!(wb.state.calibration_options.as_ref(), Some(&fit));
+    assert_eq!(
+        wb.state
+            .results()
+            .and_then(|r| r.fit.as_ref())
+            .map(|f| &f.value.options),
+        Some(&fit)
+    );
     let active = wb.state.session.as_ref().unwrap();
     let captures = active.session.effective_captures();
     let direct = evaluation::cross_validate_by_height(
@@ -103,7 +124,11 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
         &mut |_| ControlFlow::Continue(()),
     )
     .unwrap();
-    let shown = wb.state.cross_validation.as_ref().unwrap();
+    let shown = wb
+        .state
+        .results()
+        .and_then(|r| r.current_cross_validation())
+        .unwrap();
     assert!(!shown.data_changed);
     assert_eq!(shown.result, direct);
     let heights: Vec<f64> = direct.folds.iter().map(|f| f.height_m).collect();
@@ -127,7 +152,12 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
         expected_cells("", &direct.summary)
     );
     // Next to them, the after-calibration figures on the poses the fit has seen.
-    let all = h.state().state.evaluation.as_ref().unwrap();
+    let all = h
+        .state()
+        .state
+        .results()
+        .and_then(|r| r.current_evaluation())
+        .unwrap();
     assert!(all.held_out.is_none());
     let after = &all.calibration_poses.as_ref().unwrap().after.summary;
     assert_eq!(
@@ -157,24 +187,31 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
     // milliseconds, so this run refits with a long paper scheme that is sure to be cancelled.
     h.get_by_label("Cross-validation").click();
     h.run_steps(2);
-    h.state_mut().state.calibration_options = Some(FitOptions {
-        method: Method::Paper,
-        iterations: 100_000,
-        ..FitOptions::default()
-    });
+    set_fit_options(
+        &mut h,
+        FitOptions {
+            method: Method::Paper,
+            iterations: 100_000,
+            ..FitOptions::default()
+        },
+    );
     h.get_by_label("Run cross-validation").click();
     assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
         .state
-        .cross_validation_job
-        .as_ref()
+        .tasks()
+        .and_then(|t| t.cross_validation.as_ref())
         .is_some_and(|r| r.progress.is_some())));
     h.get_by_label("Cancel cross-validation").click();
     assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
         .state
-        .cross_validation_job
-        .is_none()));
+        .tasks()
+        .is_none_or(|t| t.cross_validation.is_none())));
     assert_eq!(
-        h.state().state.cross_validation.as_ref().map(|c| &c.result),
+        h.state()
+            .state
+            .results()
+            .and_then(|r| r.current_cross_validation())
+            .map(|c| &c.result),
         Some(&direct)
     );
     assert!(
@@ -185,20 +222,28 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
             .iter()
             .any(|e| e.message.starts_with("cross-validation cancelled"))
     );
-    h.state_mut().state.calibration_options = Some(fit.clone());
+    set_fit_options(&mut h, fit.clone());
 
     // The Cramér–Rao map is computed after the fit; the tab shows its median.
     h.get_by_label("Cramér–Rao map").click();
     assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
         .state
-        .cramer_rao
-        .is_some()));
+        .results()
+        .is_some_and(|r| r.current_cramer_rao().is_some())));
     h.run_steps(2);
-    let model = h.state().state.calibration.as_ref().unwrap().array_model();
+    let model = h.state().state.calibration().unwrap().array_model();
     let noise = evaluation::measured_noise_counts(&captures).unwrap();
     let map = evaluation::cramer_rao_map(&model, None, 0.03, 0.02, noise).unwrap();
     let ((median_m, max_m), _) = map.median_and_max();
-    assert_eq!(h.state().state.cramer_rao.as_ref().unwrap().map, map);
+    assert_eq!(
+        h.state()
+            .state
+            .results()
+            .and_then(|r| r.current_cramer_rao())
+            .unwrap()
+            .map,
+        map
+    );
     h.get_by_label(&format!("median σ3D {:.4} mm", median_m * 1e3));
     h.get_by_label(&format!("max σ3D {:.4} mm", max_m * 1e3));
     assert!(
@@ -217,8 +262,8 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
     h.get_by_label("40 mm").click();
     assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
         .state
-        .cramer_rao
-        .as_ref()
+        .results()
+        .and_then(|r| r.current_cramer_rao())
         .is_some_and(|c| (c.map.spacing_m - 0.04).abs() < 1e-12)));
     let coarse = evaluation::cramer_rao_map(&model, None, 0.04, 0.02, noise).unwrap();
     h.run_steps(2);
@@ -232,14 +277,26 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
     h.run_steps(1);
     assert!(step_until(&mut h, Duration::from_secs(300), |wb| wb
         .state
-        .fit
-        .is_none()));
-    assert!(h.state().state.cross_validation.is_none());
+        .tasks()
+        .is_none_or(|t| t.fit.is_none())));
+    // A new fit makes the old cross-validation stale: kept, marked, not current.
+    let results = h.state().state.results().unwrap();
+    assert!(results.is_stale(Stage::CrossValidation));
+    assert!(results.current_cross_validation().is_none());
+    assert_eq!(results.earlier_fits.len(), 1);
     assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
         .state
-        .cramer_rao
-        .is_some()));
-    assert_eq!(h.state().state.cramer_rao.as_ref().unwrap().map, map);
+        .results()
+        .is_some_and(|r| r.current_cramer_rao().is_some())));
+    assert_eq!(
+        h.state()
+            .state
+            .results()
+            .and_then(|r| r.current_cramer_rao())
+            .unwrap()
+            .map,
+        map
+    );
     assert!(no_error(h.state()), "{:?}", h.state().state.messages.log);
 }
 
@@ -335,7 +392,7 @@ fn held_out_test_captures_are_labelled_as_held_out() {
     let mut persisted = Persisted::default();
     persisted.settings.sessions_dir = dir.path().to_path_buf();
     persisted.last_session = Some(session_dir);
-    persisted.settings.fit_method = Method::Joint.as_str().into();
+    persisted.settings.fit_method = Method::Joint;
     let mut h = harness(persisted);
     fitted_demo(&mut h).unwrap();
     h.get_by_label("Error maps").click();
@@ -343,11 +400,16 @@ fn held_out_test_captures_are_labelled_as_held_out() {
 
     // Both sets were evaluated, each on its own rows, as the core evaluates them.
     let wb = h.state();
-    let all = wb.state.evaluation.clone().unwrap();
+    let all = wb
+        .state
+        .results()
+        .and_then(|r| r.current_evaluation())
+        .cloned()
+        .unwrap();
     let active = wb.state.session.as_ref().unwrap();
     let captures = active.session.effective_captures();
     let before = magcal::model::ArrayModel::nominal(&active.session.rig);
-    let after = wb.state.calibration.as_ref().unwrap().array_model();
+    let after = wb.state.calibration().unwrap().array_model();
     let heights = active.session.protocol.heights_m.clone();
     let options = EvaluateOptions::default();
     let held_out = evaluation::evaluate_set(&before, &after, &captures, HeldOut, &options).unwrap();
@@ -399,7 +461,10 @@ fn held_out_test_captures_are_labelled_as_held_out() {
     h.get_by_label("Run cross-validation").click();
     assert!(
         step_until(&mut h, Duration::from_secs(300), |wb| {
-            wb.state.cross_validation.is_some() || !no_error(wb)
+            wb.state
+                .results()
+                .is_some_and(|r| r.current_cross_validation().is_some())
+                || !no_error(wb)
         }),
         "cross-validation did not finish"
     );

@@ -7,6 +7,7 @@ use egui_plot::{MarkerShape, PlotPoints, Points};
 
 use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::{self, MM_PER_M, Projection};
+use crate::gui::results::Stage;
 use crate::gui::state::AppState;
 use crate::gui::validation::{self, MAP_SPACINGS_M};
 use crate::gui::widgets::{self, colors};
@@ -43,9 +44,14 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut CramerRaoViewState, comman
         .color(colors::MUTED),
     );
     ui.add_space(4.0);
-    let current_spacing = state.cramer_rao.as_ref().map(|c| c.map.spacing_m);
+    let outcome = state
+        .results()
+        .and_then(|r| r.cramer_rao.as_ref())
+        .map(|c| &c.value);
+    let task = state.tasks().and_then(|t| t.cramer_rao.as_ref());
+    let current_spacing = outcome.map(|c| c.map.spacing_m);
     ui.horizontal(|ui| {
-        let can = state.calibration.is_some() && state.cramer_rao_job.is_none();
+        let can = state.calibration().is_some() && task.is_none();
         ui.label("Grid spacing");
         for spacing_m in MAP_SPACINGS_M {
             let selected = current_spacing.is_some_and(|s| (s - spacing_m).abs() < 1e-9);
@@ -60,14 +66,15 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut CramerRaoViewState, comman
                 commands.push(Command::ComputeCramerRao { spacing_m });
             }
         }
-        if state.cramer_rao_job.is_some() {
+        if task.is_some() {
             ui.spinner();
             ui.label("computing…");
         }
     });
-    let Some(out) = &state.cramer_rao else {
+    widgets::stale_note(ui, state.results(), Stage::CramerRao);
+    let Some(out) = outcome else {
         ui.add_space(12.0);
-        ui.label(if state.calibration.is_some() {
+        ui.label(if state.calibration().is_some() {
             "No map yet: choose a grid spacing to compute it."
         } else {
             "No calibration yet: fit the session first (the map is computed after each fit)."

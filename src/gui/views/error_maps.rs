@@ -13,6 +13,7 @@ use crate::evaluation::{
 };
 use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::{self, MM_PER_M, Projection};
+use crate::gui::results::Stage;
 use crate::gui::state::AppState;
 use crate::gui::widgets::{self, colors};
 
@@ -212,11 +213,12 @@ fn before_after(
     commands: &mut Commands,
 ) {
     ui.horizontal(|ui| {
-        let can = state.calibration.is_some() && state.evaluation_job.is_none();
+        let task = state.tasks().and_then(|t| t.evaluation.as_ref());
+        let can = state.calibration().is_some() && task.is_none();
         if ui
             .add_enabled(can, egui::Button::new("Evaluate"))
             .on_hover_text("Locate every evaluated capture with the nominal and the calibrated parameters (cold start)")
-            .on_disabled_hover_text(if state.evaluation_job.is_some() {
+            .on_disabled_hover_text(if task.is_some() {
                 "Evaluating…"
             } else {
                 "Run the fit first"
@@ -225,21 +227,22 @@ fn before_after(
         {
             commands.push(Command::Evaluate);
         }
-        if let Some(job) = &state.evaluation_job {
+        if let Some(job) = task {
             ui.spinner();
-            ui.label(format!("locating… {:.1} s", job.started.elapsed().as_secs_f64()));
+            ui.label(format!("locating… {:.1} s", job.task.seconds()));
         }
     });
-    let Some(e) = state
-        .evaluation
-        .as_ref()
-        .and_then(|all| shown_evaluation(all, view.set))
-    else {
+    let evaluation = state
+        .results()
+        .and_then(|r| r.evaluation.as_ref())
+        .map(|e| &e.value);
+    widgets::stale_note(ui, state.results(), Stage::Evaluation);
+    let Some(e) = evaluation.and_then(|all| shown_evaluation(all, view.set)) else {
         ui.add_space(20.0);
         ui.label("No evaluation yet: fit the session; the evaluation runs after each fit.");
         return;
     };
-    if let Some(all) = &state.evaluation
+    if let Some(all) = evaluation
         && all.iter().count() > 1
     {
         ui.horizontal(|ui| {
@@ -269,7 +272,12 @@ fn before_after(
         );
         ui.label(RichText::new(format!("— {detail}")).color(colors::MUTED));
     });
-    let cv = state.cross_validation.as_ref().map(|c| &c.result.summary);
+    // Cross-validated rows only when they are of the same fit as the table.
+    let cv = state
+        .results()
+        .filter(|r| !r.is_stale(Stage::Evaluation))
+        .and_then(|r| r.current_cross_validation())
+        .map(|c| &c.result.summary);
     summary_table(ui, e, cv);
     for (label, m) in [("before", &e.before), ("after", &e.after)] {
         let mut text = format!(

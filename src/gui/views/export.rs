@@ -4,6 +4,7 @@ use egui::{RichText, Ui};
 
 use crate::gui::command::{Command, Commands};
 use crate::gui::dialog::{DialogAnswer, DialogPurpose, DialogRequest};
+use crate::gui::results::Stage;
 use crate::gui::state::AppState;
 use crate::gui::widgets::{self, colors};
 
@@ -12,8 +13,11 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         .session
         .as_ref()
         .map(|a| a.session.dir().to_path_buf());
+    let has_fit = state.calibration().is_some();
+    let report_task = state.tasks().and_then(|t| t.report.as_ref());
     widgets::section_heading(ui, "Calibration bundle");
-    match &state.calibration {
+    widgets::stale_note(ui, state.results(), Stage::Fit);
+    match state.calibration() {
         Some(c) => {
             ui.label(format!(
                 "{} fit of {} sensors, rms residual {:.2} counts",
@@ -29,7 +33,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     ui.horizontal(|ui| {
         if ui
             .add_enabled(
-                state.calibration.is_some(),
+                has_fit,
                 egui::Button::new("Save bundle…").min_size(egui::vec2(140.0, 28.0)),
             )
             .on_hover_text("Write the calibrated array (TOML) that localization and tracking load")
@@ -45,10 +49,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         // No dialog needed (and works where no file dialog can open, e.g. a bare X server).
         if let Some(dir) = &session_dir
             && ui
-                .add_enabled(
-                    state.calibration.is_some(),
-                    egui::Button::new("Save into the session folder"),
-                )
+                .add_enabled(has_fit, egui::Button::new("Save into the session folder"))
                 .on_hover_text(
                     "Write bundle.toml into the session folder (a timestamped name if one exists)",
                 )
@@ -71,11 +72,11 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     ui.horizontal(|ui| {
         if ui
             .add_enabled(
-                state.calibration.is_some() && state.report_job.is_none(),
+                has_fit && report_task.is_none(),
                 egui::Button::new("Write report…").min_size(egui::vec2(140.0, 28.0)),
             )
             .on_hover_text("Choose a folder; the files are written on a worker thread")
-            .on_disabled_hover_text(if state.report_job.is_some() {
+            .on_disabled_hover_text(if report_task.is_some() {
                 "A report is being written"
             } else {
                 "Run the fit first"
@@ -91,7 +92,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         if let Some(dir) = &session_dir
             && ui
                 .add_enabled(
-                    state.calibration.is_some() && state.report_job.is_none(),
+                    has_fit && report_task.is_none(),
                     egui::Button::new("Write into the session folder"),
                 )
                 .on_hover_text(
@@ -105,18 +106,17 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 path: Some(free_name(dir, "report", "")),
             }));
         }
-        if let Some(job) = &state.report_job {
+        if let Some(job) = report_task {
             ui.spinner();
-            ui.label(format!(
-                "writing… {:.1} s",
-                job.started.elapsed().as_secs_f64()
-            ));
+            ui.label(format!("writing… {:.1} s", job.task.seconds()));
         }
     });
 
     ui.add_space(12.0);
     widgets::section_heading(ui, "Written");
-    if state.exported.is_empty() {
+    let exported = state.results().map_or(&[][..], |r| r.exported.as_slice());
+    widgets::stale_note(ui, state.results(), Stage::Export);
+    if exported.is_empty() {
         ui.label(RichText::new("Nothing yet.").color(colors::MUTED));
     }
     egui::ScrollArea::vertical()
@@ -127,7 +127,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 .striped(true)
                 .spacing([12.0, 4.0])
                 .show(ui, |ui| {
-                    for (what, path) in &state.exported {
+                    for (what, path) in exported.iter().map(|e| &e.value) {
                         ui.label(what);
                         ui.label(RichText::new(path.display().to_string()).monospace());
                         ui.end_row();

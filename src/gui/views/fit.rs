@@ -2,13 +2,29 @@
 //! plots per sensor (k, position, M, total cost against the iteration, paper figs. 12–16).
 
 use egui::{RichText, Ui};
-use egui_plot::{Legend, Line, Plot, PlotPoints};
+use egui_plot::{Line, Plot, PlotPoints};
 
-use crate::calibration::{CalibrationResult, IterationRecord, Method, SensorParams};
+use crate::calibration::{CalibrationResult, IterationRecord, Method, RobustLoss};
 use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::MM_PER_M;
+use crate::gui::results::Stage;
 use crate::gui::state::AppState;
+use crate::gui::tasks::FitRun;
+use crate::gui::views::convergence::{ConvergenceStyle, convergence_plots};
 use crate::gui::widgets::{self, colors};
+
+/// The plots of the Fit screen: all four, bold titles.
+pub fn fit_style(plot_height: f32) -> ConvergenceStyle<'static> {
+    ConvergenceStyle {
+        id: "fit",
+        id_part: 0,
+        plot_height,
+        position_from: None,
+        full: true,
+        strong_titles: true,
+        allow_scroll: true,
+    }
+}
 
 /// The fit view's own widget state.
 #[derive(Debug, Clone, Default)]
@@ -19,9 +35,10 @@ pub struct FitViewState {
 
 pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &mut Commands) {
     let settings = &state.persisted.settings;
-    let running = state.fit.is_some();
+    let fit_run = state.tasks().and_then(|t| t.fit.as_ref());
+    let running = fit_run.is_some();
     ui.horizontal(|ui| {
-        let mut method = settings.fit_method();
+        let mut method = settings.fit_method;
         ui.label("Method");
         egui::ComboBox::from_id_salt("fit-method")
             .selected_text(method_title(method))
@@ -86,11 +103,11 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
         }
     });
 
-    if settings.fit_method() == Method::Bundle {
+    if settings.fit_method == Method::Bundle {
         bundle_options(ui, settings, running, commands);
     }
 
-    if let Some(job) = &state.fit {
+    if let Some(job) = fit_run {
         let (fraction, text) = match job.latest() {
             Some(p) => (
                 p.fraction() as f32,
@@ -101,7 +118,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
                     p.total,
                     p.cost,
                     p.rms_counts,
-                    job.started.elapsed().as_secs_f64(),
+                    job.task.seconds(),
                     state
                         .frame_rate
                         .per_second()
@@ -110,7 +127,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
             ),
             None => (0.0, "starting…".to_string()),
         };
-        let text = if job.is_cancelling() {
+        let text = if job.task.is_cancelling() {
             format!("cancelling… {text}")
         } else {
             text
@@ -118,13 +135,15 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
         ui.add(egui::ProgressBar::new(fraction).text(text).animate(true));
     }
 
-    if let Some(summary) = &state.fit_summary {
+    if let Some(summary) = state.results().and_then(|r| r.fit_summary.as_ref()) {
         ui.label(RichText::new(summary).color(colors::MUTED));
     }
+    widgets::stale_note(ui, state.results(), Stage::Fit);
+    earlier_fits(ui, state, running, commands);
     ui.add_space(4.0);
 
     // While a fit runs its live history is drawn (not the previous result's).
-    match (&state.fit, &state.calibration) {
+    match (fit_run, state.calibration()) {
         (Some(job), _) if !job.history.is_empty() => {
             let sensors = job.history[job.history.len() - 1].sensor_indices.clone();
             ui.label(
@@ -153,7 +172,7 @@ fn bundle_options(
     running: bool,
     commands: &mut Commands,
 ) {
-    let mut loss = settings.robust_loss.clone();
+    let mut loss = settings.robust_loss;
     let mut position_mm = settings.prior_position_mm;
     let mut angle_deg = settings.prior_angle_deg;
     let mut changed = false;
@@ -161,15 +180,16 @@ fn bundle_options(
         ui.horizontal(|ui| {
             ui.label("Robust loss");
             egui::ComboBox::from_id_salt("fit-loss")
-                .selected_text(loss.as_str())
+                .selected_text(loss.name())
                 .show_ui(ui, |ui| {
                     for (name, tip) in [
                         ("huber", "Quadratic near zero, linear beyond 1.345 σ: a bad channel or pose weighs in linearly"),
                         ("cauchy", "Gross outliers lose almost all influence (c = 2.385 σ)"),
                         ("none", "Plain least squares: every reading counts fully"),
                     ] {
+                        let choice = RobustLoss::parse(name).unwrap_or_default();
                         changed |= ui
-                            .selectable_value(&mut loss, name.to_string(), name)
+                            .selectable_value(&mut loss, choice, name)
                             .on_hover_text(tip)
                             .changed();
                     }
@@ -230,7 +250,40 @@ fn method_tooltip(m: Method) -> &'static str {
     }
 }
 
-fn live_cost(ui: &mut Ui, job: &crate::gui::fit_job::FitJob) {
+/// The earlier fits of this session, any of which can be made active again (when there are).
+fn earlier_fits(ui: &mut Ui, state: &AppState, running: bool, commands: &mut Commands) {
+    let Some(results) = state.results().filter(|r| !r.earlier_fits.is_empty()) else {
+        return;
+    };
+    ui.horizontal(|ui| {
+        ui.label(format!(
+            "Earlier fits of this session ({})",
+            results.earlier_fits.len()
+        ));
+        egui::ComboBox::from_id_salt("fit-earlier")
+            .selected_text("Make active…")
+            .show_ui(ui, |ui| {
+                for (i, fit) in results.earlier_fits.iter().enumerate() {
+                    if ui
+                        .add_enabled(
+                            !running,
+                            egui::Button::selectable(false, &fit.value.summary),
+                        )
+                        .clicked()
+                    {
+                        commands.push(Command::ActivateFit(i));
+                    }
+                }
+            })
+            .response
+            .on_hover_text(
+                "Make an earlier fit active again: its bundle, evaluation and health check are \
+                 then the ones shown (results of the current fit go stale)",
+            );
+    });
+}
+
+fn live_cost(ui: &mut Ui, job: &FitRun) {
     let pts: Vec<[f64; 2]> = job
         .progress
         .iter()
@@ -347,102 +400,5 @@ fn convergence_view(
     });
 
     let plot_height = ((ui.available_height() - 40.0) / 2.0).max(160.0);
-    convergence_plots(ui, history, view.sensor, plot_height);
-}
-
-/// One sensor's parameters at every record of a fit's history, with the iteration (looked up
-/// once, then shared by all the curves drawn from them).
-pub fn sensor_iterates(
-    history: &[IterationRecord],
-    sensor_index: usize,
-) -> Vec<(f64, &SensorParams)> {
-    history
-        .iter()
-        .filter_map(|r| r.params_of(sensor_index).map(|p| (r.iteration as f64, p)))
-        .collect()
-}
-
-/// One plotted curve of `f` over the iterates, decimated to plot resolution.
-pub fn curve(iterates: &[(f64, &SensorParams)], f: &dyn Fn(&SensorParams) -> f64) -> Vec<[f64; 2]> {
-    let points = iterates.iter().map(|&(x, p)| [x, f(p)]).collect();
-    widgets::decimate_min_max(points, widgets::PLOT_BUCKETS)
-}
-
-/// k, position, M and total cost against the iteration for the sensor at array index
-/// `sensor_index`.
-pub fn convergence_plots(
-    ui: &mut Ui,
-    history: &[IterationRecord],
-    sensor_index: usize,
-    plot_height: f32,
-) {
-    let params = sensor_iterates(history, sensor_index);
-    let series = |f: &dyn Fn(&SensorParams) -> f64| curve(&params, f);
-    let axis_names = ["x", "y", "z"];
-    ui.columns(2, |cols| {
-        cols[0].label(RichText::new("Sensitivity k (counts/µT)").strong());
-        Plot::new("fit-k")
-            .height(plot_height)
-            .legend(Legend::default())
-            .x_axis_label("iteration")
-            .show(&mut cols[0], |plot_ui| {
-                for (a, name) in axis_names.iter().enumerate() {
-                    plot_ui.line(
-                        Line::new(
-                            format!("k{name}"),
-                            PlotPoints::new(series(&|p| p.k[a] * 1e-6)),
-                        )
-                        .color(colors::AXES[a]),
-                    );
-                }
-            });
-        cols[1].label(RichText::new("Position (mm)").strong());
-        Plot::new("fit-position")
-            .height(plot_height)
-            .legend(Legend::default())
-            .x_axis_label("iteration")
-            .show(&mut cols[1], |plot_ui| {
-                for (a, name) in axis_names.iter().enumerate() {
-                    plot_ui.line(
-                        Line::new(
-                            *name,
-                            PlotPoints::new(series(&|p| p.position_m[a] * MM_PER_M)),
-                        )
-                        .color(colors::AXES[a]),
-                    );
-                }
-            });
-        cols[0].label(RichText::new("Direction matrix M").strong());
-        Plot::new("fit-m")
-            .height(plot_height)
-            .legend(Legend::default())
-            .x_axis_label("iteration")
-            .show(&mut cols[0], |plot_ui| {
-                for r in 0..3 {
-                    for c in 0..3 {
-                        let shade = 1.0 - 0.3 * c as f32;
-                        plot_ui.line(
-                            Line::new(
-                                format!("M{}{}", r + 1, c + 1),
-                                PlotPoints::new(series(&|p| p.m[(r, c)])),
-                            )
-                            .color(colors::AXES[r].gamma_multiply(shade)),
-                        );
-                    }
-                }
-            });
-        cols[1].label(RichText::new("Total cost (log₁₀ counts²)").strong());
-        let cost: Vec<[f64; 2]> = history
-            .iter()
-            .filter(|r| r.total_cost > 0.0)
-            .map(|r| [r.iteration as f64, r.total_cost.log10()])
-            .collect();
-        let cost = widgets::decimate_min_max(cost, widgets::PLOT_BUCKETS);
-        Plot::new("fit-cost")
-            .height(plot_height)
-            .x_axis_label("iteration")
-            .show(&mut cols[1], |plot_ui| {
-                plot_ui.line(Line::new("total cost", PlotPoints::new(cost)).color(colors::ACCENT));
-            });
-    });
+    convergence_plots(ui, history, view.sensor, &fit_style(plot_height));
 }

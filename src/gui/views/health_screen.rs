@@ -2,6 +2,7 @@
 //! [`super::health`]'s view over its report, turning the view's actions into commands.
 
 use crate::gui::command::{Command, Commands};
+use crate::gui::results::Stage;
 use crate::gui::state::AppState;
 use crate::gui::views::health::{self, HealthAction, HealthExtras, HealthViewState};
 use crate::health::ExclusionTarget;
@@ -17,8 +18,8 @@ pub fn show(
         return;
     };
     ui.horizontal(|ui| {
-        let running = state.health_job.is_some();
-        let label = if state.calibration.is_some() {
+        let running = active.tasks.health.is_some();
+        let label = if state.calibration().is_some() {
             "Check health (captures and the latest fit)"
         } else {
             "Check health (captures only; fit for gain, axes and residual checks)"
@@ -34,11 +35,11 @@ pub fn show(
             ui.spinner();
             ui.label("checking…");
         }
-        if !state.health_exclusions.is_empty() {
+        if !active.exclusions.is_empty() {
             ui.separator();
             ui.label(format!(
                 "{} exclusion(s) will apply to the next fit",
-                state.health_exclusions.items.len()
+                active.exclusions.items.len()
             ));
             if ui
                 .button("Clear exclusions")
@@ -50,20 +51,19 @@ pub fn show(
         }
     });
     ui.separator();
-    let Some(report) = &state.health else {
+    let Some(record) = active.results.health.as_ref().map(|h| &h.value) else {
         ui.label("No health report yet: press Check health.");
         return;
     };
-    let excluded: Vec<ExclusionTarget> = state
-        .health_exclusions
-        .items
-        .iter()
-        .map(|e| e.target)
-        .collect();
+    // A report of an earlier fit or captures stays readable, marked; it is drawn with the fit
+    // it was checked against, never with a later one.
+    crate::gui::widgets::stale_note(ui, Some(&active.results), Stage::Health);
+    let report = &record.report;
+    let excluded: Vec<ExclusionTarget> = active.exclusions.items.iter().map(|e| e.target).collect();
     let captures = active.session.effective_captures();
     let extras = HealthExtras {
         captures: Some(&captures),
-        calibration: state.calibration.as_ref(),
+        calibration: record.calibration.as_deref(),
         excluded: &excluded,
         recapture_unavailable: None,
     };

@@ -1,29 +1,10 @@
-//! Help side panel: what each screen is for and every keyboard shortcut.
+//! Help side panel: what each screen is for and every keyboard shortcut, read from the one
+//! command table ([`UiCommand::all`]) the key handling also uses.
 
 use egui::{RichText, Ui};
 
 use crate::gui::state::View;
-
-/// Every shortcut the workbench handles (`app.rs` reads the same keys).
-pub const SHORTCUTS: &[(&str, &str)] = &[
-    ("F1", "Show or hide this help"),
-    (
-        "Ctrl+1 … Ctrl+7",
-        "Switch screen (Start, Protocol, Live, Fit, Error maps, Track, Export, Health)",
-    ),
-    ("Ctrl+N", "New session (Start screen)"),
-    ("Ctrl+O", "Open a session folder"),
-    ("Ctrl+L", "Show or hide the log"),
-    ("Space", "Protocol: capture the current step"),
-    (
-        "Esc",
-        "Protocol: cancel a running capture; otherwise dismiss the banner",
-    ),
-    ("→ / N", "Protocol: next step (skip)"),
-    ("← / B", "Protocol: previous step"),
-    ("R", "Protocol: redo the current step"),
-    ("A", "Protocol: toggle auto-capture"),
-];
+use crate::gui::ui_command::UiCommand;
 
 pub fn show(ui: &mut Ui) {
     ui.heading("Help");
@@ -34,9 +15,9 @@ pub fn show(ui: &mut Ui) {
         .striped(true)
         .spacing([10.0, 4.0])
         .show(ui, |ui| {
-            for (keys, what) in SHORTCUTS {
-                ui.label(RichText::new(*keys).monospace());
-                ui.label(*what);
+            for command in UiCommand::all() {
+                ui.label(RichText::new(command.keys_text()).monospace());
+                ui.label(command.label());
                 ui.end_row();
             }
         });
@@ -53,6 +34,7 @@ pub fn show(ui: &mut Ui) {
         "3. Fit: run the calibration; watch k, position and M converge.",
         "4. Error maps: compare localization error before and after.",
         "5. Export: save the bundle and a report; Track: check it live.",
+        "Results made before the latest captures or fit are marked stale until rerun.",
     ] {
         ui.label(line);
     }

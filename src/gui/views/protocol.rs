@@ -260,8 +260,9 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
         for f in flags {
             ui.label(
                 RichText::new(format!(
-                    "▲ {} — redo this step (R) if it was not intended.",
-                    f.message()
+                    "▲ {} — redo this step ({}) if it was not intended.",
+                    f.message(),
+                    crate::gui::ui_command::UiCommand::RedoStep.keys_text()
                 ))
                 .color(colors::WARN),
             );
@@ -387,7 +388,7 @@ fn capture_controls(
                 connected && !busy,
                 egui::Button::new(RichText::new(label).size(20.0).strong()).min_size(egui::vec2(180.0, 44.0)),
             )
-            .on_hover_text(format!("Average {} frames at this step and save them at once (Space)", step.frames))
+            .on_hover_text(format!("Average {} frames at this step and save them at once ({})", step.frames, crate::gui::ui_command::UiCommand::Capture.keys_text()))
             .on_disabled_hover_text(if connected {
                 "A capture is running"
             } else if link.is_some() {
@@ -401,7 +402,7 @@ fn capture_controls(
         if busy
             && ui
                 .add(egui::Button::new("Cancel").min_size(egui::vec2(80.0, 44.0)))
-                .on_hover_text("Stop averaging; nothing is saved (Esc)")
+                .on_hover_text(format!("Stop averaging; nothing is saved ({})", crate::gui::ui_command::UiCommand::CancelOrDismiss.keys_text()))
                 .clicked()
         {
             commands.push(Command::CancelCapture);
@@ -411,14 +412,14 @@ fn capture_controls(
             ui.horizontal(|ui| {
                 if ui
                     .add_enabled(!busy && i > 0, egui::Button::new("◀ Back"))
-                    .on_hover_text("Previous step (← or B)")
+                    .on_hover_text(format!("Previous step ({})", crate::gui::ui_command::UiCommand::PreviousStep.keys_text()))
                     .clicked()
                 {
                     commands.push(Command::PreviousStep);
                 }
                 if ui
                     .add_enabled(!busy, egui::Button::new("Skip ▶"))
-                    .on_hover_text("Leave this step out and go to the next (→ or N)")
+                    .on_hover_text(format!("Leave this step out and go to the next ({})", crate::gui::ui_command::UiCommand::SkipStep.keys_text()))
                     .clicked()
                 {
                     commands.push(Command::SkipStep);
@@ -428,16 +429,16 @@ fn capture_controls(
                         !busy && connected && StepDisplay::of(active, i) != StepDisplay::Pending,
                         egui::Button::new("↺ Redo"),
                     )
-                    .on_hover_text("Capture this step again; the new capture replaces the old one (R)")
+                    .on_hover_text(format!("Capture this step again; the new capture replaces the old one ({})", crate::gui::ui_command::UiCommand::RedoStep.keys_text()))
                     .clicked()
                 {
                     commands.push(Command::StartCapture);
                 }
             });
-            let mut auto = state.persisted.settings.auto_capture;
+            let mut auto = state.auto_capture();
             if ui
                 .checkbox(&mut auto, "Auto-capture when stable")
-                .on_hover_text("Start the capture by itself once the signal has changed and then held still (A)")
+                .on_hover_text(format!("Start the capture by itself once the signal has changed and then held still; for this session only, off whenever a session opens ({})", crate::gui::ui_command::UiCommand::ToggleAutoCapture.keys_text()))
                 .changed()
             {
                 commands.push(Command::SetAutoCapture(auto));

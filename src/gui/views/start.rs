@@ -361,7 +361,7 @@ fn open_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     let open = ui
         .horizontal(|ui| {
             ui.add(egui::Button::new("Open session folder…").min_size(egui::vec2(160.0, 28.0)))
-                .on_hover_text("Open any session folder (one with a session.toml); resumes at the first missing step (Ctrl+O)")
+                .on_hover_text(format!("Open any session folder (one with a session.toml); resumes at the first missing step ({})", crate::gui::ui_command::UiCommand::OpenSession.keys_text()))
         })
         .inner;
     if open.clicked() {

@@ -7,6 +7,7 @@ use egui_plot::{Bar, BarChart, Legend, Plot};
 use crate::evaluation::{ErrorSummary, EvaluationSet};
 use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::MM_PER_M;
+use crate::gui::results::Stage;
 use crate::gui::state::AppState;
 use crate::gui::validation::CrossValidationOutcome;
 use crate::gui::widgets::{self, colors};
@@ -49,8 +50,8 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     );
     ui.add_space(4.0);
     ui.horizontal(|ui| {
-        let running = state.cross_validation_job.as_ref();
-        let can = state.calibration.is_some() && running.is_none();
+        let running = state.tasks().and_then(|t| t.cross_validation.as_ref());
+        let can = state.calibration().is_some() && running.is_none();
         let tip = format!(
             "Leave-one-height-out: {heights} fits, each leaves one height out and is evaluated \
              on it (cold-start localization of the left-out poses against their nominal poses)"
@@ -89,9 +90,12 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     .desired_width(360.0)
                     .text(text),
             );
-            ui.label(format!("{:.1} s", run.started.elapsed().as_secs_f64()));
+            ui.label(format!("{:.1} s", run.run.task.seconds()));
             if ui
-                .add_enabled(!run.is_cancelling(), egui::Button::new(CANCEL_LABEL))
+                .add_enabled(
+                    !run.run.task.is_cancelling(),
+                    egui::Button::new(CANCEL_LABEL),
+                )
                 .on_hover_text("Stop the running fold; nothing is kept")
                 .clicked()
             {
@@ -100,9 +104,14 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         }
     });
 
-    let Some(cv) = &state.cross_validation else {
+    widgets::stale_note(ui, state.results(), Stage::CrossValidation);
+    let Some(cv) = state
+        .results()
+        .and_then(|r| r.cross_validation.as_ref())
+        .map(|c| &c.value)
+    else {
         ui.add_space(12.0);
-        ui.label(if state.calibration.is_some() {
+        ui.label(if state.calibration().is_some() {
             "Not run yet for this calibration."
         } else {
             "No calibration yet: fit the session first."
@@ -164,12 +173,13 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             summary_row(ui, "all heights", "", &cv.result.summary, false);
             // Next to them, the kept calibration on the poses it was fitted on and, when the
             // session has them, on the held-out test captures.
-            let fitted = state
-                .calibration_input
-                .as_ref()
-                .map(|i| i.used_pose_indices().len().to_string())
+            let results = state.results();
+            let fitted = results
+                .and_then(|r| r.fit.as_ref())
+                .map(|f| f.value.input.used_pose_indices().len().to_string())
                 .unwrap_or_default();
-            for e in state.evaluation.iter().flat_map(|all| all.iter()) {
+            let evaluation = results.and_then(|r| r.current_evaluation());
+            for e in evaluation.iter().flat_map(|all| all.iter()) {
                 summary_row(ui, &after_row_label(e.set), &fitted, &e.after.summary, true);
             }
         });
@@ -201,8 +211,8 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
 /// session has held-out test captures).
 fn per_height_chart(ui: &mut Ui, state: &AppState, cv: &CrossValidationOutcome, height: f32) {
     let fitted_evaluation = state
-        .evaluation
-        .as_ref()
+        .results()
+        .and_then(|r| r.current_evaluation())
         .and_then(|all| all.calibration_poses.as_ref());
     ui.label(
         RichText::new("Mean 3-D position error per height (mm): left out of the fit vs fitted")

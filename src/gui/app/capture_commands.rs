@@ -1,0 +1,230 @@
+//! The protocol: moving between steps, capturing, skipping, and auto-capture (which belongs
+//! to the open session and starts off whenever a session is opened).
+
+use std::time::Instant;
+
+use super::{AUTO_ARM_CHANGE_COUNTS, AUTO_ARM_NOISE_SIGMAS, SETTLE_AFTER_MOVE, Workbench};
+use crate::acquisition::source::SourceRequest;
+use crate::gui::acquire::CaptureRun;
+use crate::gui::state::{ActiveSession, SourceChoice};
+use crate::gui::ui_command::UiCommand;
+use crate::gui::views::live::link_text;
+use crate::session::StepState;
+
+impl Workbench {
+    /// Makes `step` current; with the simulator the virtual magnet moves there.
+    pub(super) fn goto_step(&mut self, step: usize) {
+        let Some(active) = &mut self.state.session else {
+            return;
+        };
+        let Some(pose) = active.session.protocol.steps.get(step).map(|s| s.pose) else {
+            return;
+        };
+        active.current_step = step;
+        self.state.scroll_to_current = true;
+        if let Some(acq) = &mut self.state.source {
+            if matches!(acq.choice, SourceChoice::Simulator { .. }) {
+                acq.request(SourceRequest::PlaceMagnet(pose));
+                self.last_move_at = Some(Instant::now());
+            }
+            acq.stability.reset();
+        }
+    }
+
+    pub(super) fn previous_step(&mut self) {
+        if let Some(i) = self.state.session.as_ref().map(|a| a.current_step) {
+            self.goto_step(i.saturating_sub(1));
+        }
+    }
+
+    /// Marks the current step skipped (if pending) and goes to the next pending one.
+    pub(super) fn skip_step(&mut self) {
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            return;
+        };
+        let i = active.current_step;
+        if active.step_states.get(i) == Some(&StepState::Pending) {
+            if let Err(e) = active.session.skip_step(i) {
+                let e = anyhow::Error::new(e);
+                s.messages.error(format!("cannot record the skip: {e:#}"));
+                return;
+            }
+            active.refresh();
+        }
+        let next = next_pending_after(active, i)
+            .unwrap_or((i + 1).min(active.step_count().saturating_sub(1)));
+        self.goto_step(next);
+    }
+
+    pub(super) fn start_capture(&mut self) {
+        let (Some(active), Some(acq)) = (&self.state.session, &mut self.state.source) else {
+            self.state
+                .messages
+                .warn("open a session and connect a frame source before capturing");
+            return;
+        };
+        if acq.run.is_some() {
+            return;
+        }
+        let link = acq.link_state(Instant::now());
+        if !link.can_capture() {
+            self.state.messages.warn(format!(
+                "not capturing: the link is {} (no frames arriving)",
+                link_text(&link)
+            ));
+            return;
+        }
+        let i = active.current_step;
+        let Some(step) = active.session.protocol.steps.get(i) else {
+            return;
+        };
+        let settle_until = self
+            .last_move_at
+            .map(|t| t + SETTLE_AFTER_MOVE)
+            .unwrap_or_else(Instant::now);
+        acq.run = Some(CaptureRun::new(
+            Some(i),
+            step.kind,
+            step.pose,
+            step.frames,
+            active.session.rig.sensor_count(),
+            settle_until,
+        ));
+    }
+
+    pub(super) fn cancel_capture(&mut self) {
+        let s = &mut self.state;
+        if let Some(acq) = &mut s.source
+            && acq.run.take().is_some()
+        {
+            s.messages.info("capture cancelled; nothing saved");
+        }
+    }
+
+    pub(super) fn set_auto_capture(&mut self, on: bool) {
+        match &mut self.state.session {
+            Some(active) => {
+                active.auto_capture.on = on;
+                active.auto_capture.armed = false;
+            }
+            None => self
+                .state
+                .messages
+                .warn("open a session before turning auto-capture on"),
+        }
+    }
+
+    /// A capture finished: save it into the session and move on to the next pending step.
+    pub(super) fn capture_done(&mut self, run: CaptureRun) {
+        let capture = match run.capture.finish() {
+            Ok(c) => c,
+            Err(e) => {
+                self.state.messages.error(format!("capture failed: {e}"));
+                return;
+            }
+        };
+        let Some(active) = &mut self.state.session else {
+            self.state
+                .messages
+                .warn("a capture finished but no session is open; it was not saved");
+            return;
+        };
+        let mean = capture.mean_counts.clone();
+        let baseline_noise = (capture.kind == crate::protocol::StepKind::Baseline)
+            .then(|| capture.std_counts.clone())
+            .flatten();
+        let row = match active.session.append_capture(run.step, capture) {
+            Ok(row) => row,
+            Err(e) => {
+                let e = anyhow::Error::new(e);
+                self.state
+                    .messages
+                    .error(format!("capture not saved: {e:#}"));
+                return;
+            }
+        };
+        active.refresh();
+        let label = run
+            .step
+            .and_then(|i| active.session.protocol.steps.get(i))
+            .map(|s| s.label.clone())
+            .unwrap_or_else(|| "extra capture".into());
+        let m = &mut self.state.messages;
+        m.info(format!(
+            "captured {label}: {} frames, saved as row {} of {}",
+            run.frames_done(),
+            row + 1,
+            active
+                .session
+                .dir()
+                .join(crate::session::CAPTURES_FILE)
+                .display()
+        ));
+        if let Some(flags) = run.step.and_then(|i| active.flags.get(i)) {
+            for f in flags {
+                m.warn(format!("{label}: {}", f.message()));
+            }
+        }
+        let baseline = active.baseline_counts();
+        let next = run
+            .step
+            .and_then(|i| next_pending_after(active, i))
+            .or_else(|| active.session.next_missing_step());
+        active.auto_capture.armed = false;
+        if let Some(acq) = &mut self.state.source {
+            acq.baseline_counts = baseline;
+            if let Some(noise) = baseline_noise {
+                acq.set_channel_noise(noise);
+            }
+        }
+        self.last_capture_mean = Some(mean);
+        match next {
+            Some(n) => self.goto_step(n),
+            None => self.state.messages.info(format!(
+                "every step is captured or skipped: run the fit ({})",
+                UiCommand::Show(crate::gui::state::View::Fit).keys_text()
+            )),
+        }
+    }
+
+    /// Starts a capture by itself when the session has auto-capture on and the signal
+    /// changed since the last capture and is stable.
+    pub(super) fn auto_capture(&mut self) {
+        let (Some(active), Some(acq)) = (&mut self.state.session, &self.state.source) else {
+            return;
+        };
+        if !active.auto_capture.on || acq.run.is_some() {
+            return;
+        }
+        if active.step_states.get(active.current_step) != Some(&StepState::Pending) {
+            return;
+        }
+        if self
+            .last_move_at
+            .is_some_and(|t| t.elapsed() < SETTLE_AFTER_MOVE)
+        {
+            return;
+        }
+        if !active.auto_capture.armed {
+            active.auto_capture.armed = match &self.last_capture_mean {
+                None => true,
+                Some(last) => acq
+                    .stability
+                    .moved_from(last, AUTO_ARM_CHANGE_COUNTS, AUTO_ARM_NOISE_SIGMAS)
+                    .unwrap_or(false),
+            };
+        }
+        if active.auto_capture.armed && acq.stability().still {
+            self.start_capture();
+        }
+    }
+}
+
+/// The first pending step after `i`, wrapping around to the start.
+fn next_pending_after(active: &ActiveSession, i: usize) -> Option<usize> {
+    let n = active.step_count();
+    (1..=n)
+        .map(|k| (i + k) % n)
+        .find(|&j| active.step_states.get(j) == Some(&StepState::Pending))
+}

@@ -1,0 +1,231 @@
+//! The frame around the views: top bar (screens, help, log, theme), banner, status bar
+//! (session, source, running tasks, capture), log panel and help panel.
+
+use std::time::Instant;
+
+use egui::{RichText, Ui};
+
+use super::ViewStates;
+use crate::gui::command::{Command, Commands};
+use crate::gui::state::{AppState, Severity, View};
+use crate::gui::ui_command::UiCommand;
+use crate::gui::views;
+use crate::gui::widgets::colors;
+
+/// The frame around the current view, and the view.
+pub(super) fn draw(
+    ui: &mut Ui,
+    state: &AppState,
+    view_states: &mut ViewStates,
+    commands: &mut Commands,
+) {
+    egui::Panel::top("top-bar").show(ui, |ui| top_bar(ui, state, commands));
+    if let Some(banner) = &state.messages.banner {
+        egui::Panel::top("banner")
+            .frame(
+                egui::Frame::new()
+                    .fill(banner_fill(banner.severity))
+                    .inner_margin(6.0),
+            )
+            .show(ui, |ui| {
+                ui.horizontal(|ui| {
+                    ui.label(
+                        RichText::new(&banner.message)
+                            .color(egui::Color32::WHITE)
+                            .strong(),
+                    );
+                    ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
+                        if ui
+                            .button("Dismiss")
+                            .on_hover_text(format!(
+                                "Hide this message (it stays in the log, {})",
+                                UiCommand::ToggleLog.keys_text()
+                            ))
+                            .clicked()
+                        {
+                            commands.push(Command::DismissBanner);
+                        }
+                    });
+                });
+            });
+    }
+    egui::Panel::bottom("status-bar").show(ui, |ui| status_bar(ui, state, commands));
+    if state.persisted.settings.show_log {
+        egui::Panel::bottom("log-panel")
+            .resizable(true)
+            .default_size(140.0)
+            .show(ui, |ui| log_panel(ui, state));
+    }
+    if state.persisted.settings.show_help {
+        egui::Panel::right("help-panel")
+            .resizable(true)
+            .default_size(340.0)
+            .show(ui, |ui| {
+                egui::ScrollArea::vertical().show(ui, views::help::show);
+            });
+    }
+    egui::CentralPanel::default().show(ui, |ui| match state.view {
+        View::Start => views::start::show(ui, state, commands),
+        View::Protocol => views::protocol::show(ui, state, commands),
+        View::Live => views::live::show(ui, state, &mut view_states.live, commands),
+        View::Fit => views::fit::show(ui, state, &mut view_states.fit, commands),
+        View::ErrorMaps => {
+            views::error_maps::show(ui, state, &mut view_states.error_maps, commands)
+        }
+        View::Track => views::track::show(ui, state, commands),
+        View::Export => views::export::show(ui, state, commands),
+        View::Health => views::health_screen::show(ui, state, &mut view_states.health, commands),
+    });
+}
+
+fn banner_fill(severity: Severity) -> egui::Color32 {
+    match severity {
+        Severity::Info => colors::ACCENT,
+        Severity::Warning => colors::WARN.gamma_multiply(0.9),
+        Severity::Error => colors::FAIL,
+    }
+}
+
+fn top_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    ui.horizontal(|ui| {
+        ui.label(
+            RichText::new("magcal")
+                .size(18.0)
+                .strong()
+                .color(colors::ACCENT),
+        );
+        ui.separator();
+        for view in View::ALL {
+            let tip = UiCommand::Show(view).tooltip();
+            if ui
+                .selectable_label(state.view == view, RichText::new(view.title()).size(15.0))
+                .on_hover_text(tip)
+                .clicked()
+            {
+                commands.push(Command::Navigate(view));
+            }
+        }
+        ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
+            if ui
+                .selectable_label(state.persisted.settings.show_help, "Help")
+                .on_hover_text(UiCommand::ToggleHelp.tooltip())
+                .clicked()
+            {
+                commands.push(Command::ToggleHelp);
+            }
+            if ui
+                .selectable_label(state.persisted.settings.show_log, "Log")
+                .on_hover_text(UiCommand::ToggleLog.tooltip())
+                .clicked()
+            {
+                commands.push(Command::ToggleLog);
+            }
+            let dark = state.persisted.settings.dark_mode;
+            if ui
+                .button(if dark { "Light" } else { "Dark" })
+                .on_hover_text(if dark { "Light theme" } else { "Dark theme" })
+                .clicked()
+            {
+                commands.push(Command::SetDarkMode(!dark));
+            }
+        });
+    });
+}
+
+fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    ui.horizontal(|ui| {
+        match &state.session {
+            Some(active) => {
+                ui.label(format!(
+                    "Session {} — {} / {} steps captured",
+                    active.session.meta.name,
+                    active.captured_count(),
+                    active.step_count()
+                ))
+                .on_hover_text(active.session.dir().display().to_string());
+            }
+            None => {
+                ui.label(RichText::new("No session").color(colors::MUTED));
+            }
+        }
+        ui.separator();
+        match &state.source {
+            Some(acq) => {
+                let link = acq.link_state(Instant::now());
+                crate::gui::widgets::status_chip(
+                    ui,
+                    views::live::link_color(&link),
+                    format!(
+                        "{} — {} — {:.0} frames/s",
+                        acq.choice.kind_name(),
+                        views::live::link_text(&link),
+                        acq.status.stats.frame_rate_hz
+                    ),
+                );
+                if !acq.live.saturated_channels.is_empty() {
+                    ui.label(
+                        RichText::new(format!("▲ {} saturated", acq.live.saturated_channels.len()))
+                            .color(colors::WARN),
+                    );
+                }
+            }
+            None => {
+                ui.label(RichText::new("No source").color(colors::MUTED));
+            }
+        }
+        if let Some(running) = state.tasks().map(|t| t.running()).filter(|r| !r.is_empty()) {
+            ui.separator();
+            ui.spinner();
+            ui.label(RichText::new(format!("running: {}", running.join(", "))).color(colors::MUTED))
+                .on_hover_text("Background tasks of this session (each can be cancelled or is dropped with the session)");
+        }
+        if let Some(p) = state.capture_progress() {
+            ui.separator();
+            ui.add(
+                egui::ProgressBar::new(p.fraction())
+                    .desired_width(160.0)
+                    .text(format!("capturing {}/{}", p.frames_done, p.frames_needed)),
+            );
+        }
+        ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
+            let errors = state
+                .messages
+                .log
+                .iter()
+                .filter(|e| e.severity == Severity::Error)
+                .count();
+            let text = format!("{} messages, {errors} errors", state.messages.log.len());
+            if ui
+                .add(egui::Label::new(text).sense(egui::Sense::click()))
+                .on_hover_text(format!("Show the log ({})", UiCommand::ToggleLog.keys_text()))
+                .clicked()
+            {
+                commands.push(Command::ToggleLog);
+            }
+        });
+    });
+}
+
+fn log_panel(ui: &mut Ui, state: &AppState) {
+    egui::ScrollArea::vertical()
+        .stick_to_bottom(true)
+        .auto_shrink([false, false])
+        .show(ui, |ui| {
+            for entry in &state.messages.log {
+                let color = match entry.severity {
+                    Severity::Info => ui.visuals().text_color(),
+                    Severity::Warning => colors::WARN,
+                    Severity::Error => colors::FAIL,
+                };
+                ui.label(
+                    RichText::new(format!(
+                        "{}  {}",
+                        entry.at.format("%H:%M:%S"),
+                        entry.message
+                    ))
+                    .monospace()
+                    .color(color),
+                );
+            }
+        });
+}

@@ -1,0 +1,193 @@
+//! Export and tracking: the bundle of the active fit, the report (a task, made from the
+//! results that are current), and live localization with the fit or a loaded bundle.
+
+use std::path::Path;
+use std::time::Instant;
+
+use super::Workbench;
+use crate::bundle::CalibrationBundle;
+use crate::gui::command::Command;
+use crate::gui::report::{ReportInput, ReportOutcome, write_report};
+use crate::gui::results::{Basis, Stamped};
+use crate::gui::state::View;
+use crate::gui::tasks::{Running, Task};
+use crate::gui::tracker::Tracker;
+
+impl Workbench {
+    pub(super) fn save_bundle(&mut self, path: &Path) {
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            s.messages
+                .warn("no calibration to save: open a session and fit it");
+            return;
+        };
+        let Some(fit) = &active.results.fit else {
+            s.messages.warn("no calibration to save: run the fit first");
+            return;
+        };
+        let bundle = CalibrationBundle::from_result(&fit.value.result, &fit.value.input);
+        match bundle.save(path) {
+            Ok(()) => {
+                s.messages
+                    .info(format!("bundle saved to {}", path.display()));
+                let basis = active.results.basis();
+                active.results.exported.push(Stamped {
+                    value: ("calibration bundle".into(), path.to_path_buf()),
+                    basis,
+                });
+            }
+            Err(e) => s.messages.error(format!("{:#}", anyhow::Error::new(e))),
+        }
+    }
+
+    pub(super) fn start_report(&mut self, dir: &Path) {
+        let wake = self.wake();
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            s.messages
+                .warn("no calibration to report: open a session and fit it");
+            return;
+        };
+        if active.tasks.report.is_some() {
+            return;
+        }
+        let results = &active.results;
+        let Some(fit) = &results.fit else {
+            s.messages
+                .warn("no calibration to report: run the fit first");
+            return;
+        };
+        // Only what belongs to the active fit goes into its report.
+        let input = ReportInput {
+            session_name: active.session.meta.name.clone(),
+            rig: active.session.rig.clone(),
+            heights_m: active.session.protocol.heights_m.clone(),
+            calibration: (*fit.value.result).clone(),
+            evaluation: results.current_evaluation().cloned(),
+            cross_validation: results.current_cross_validation().map(|o| o.result.clone()),
+            cramer_rao: results.current_cramer_rao().map(|o| o.map.clone()),
+        };
+        let basis = results.basis();
+        let dir = dir.to_path_buf();
+        let work = move |_: &crate::gui::tasks::TaskCtx<()>| write_report(&dir, &input);
+        match Task::spawn("report-writer", 1, wake, work) {
+            Ok(task) => active.tasks.report = Some(Running { task, basis }),
+            Err(e) => s.messages.error(format!("{e:#}")),
+        }
+    }
+
+    pub(super) fn report_finished(
+        &mut self,
+        result: anyhow::Result<ReportOutcome>,
+        basis: Basis,
+        seconds: f64,
+    ) {
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            return;
+        };
+        match result {
+            Ok((files, figure_error)) => {
+                s.messages.info(format!(
+                    "report: {} files written in {seconds:.1} s",
+                    files.len()
+                ));
+                if let Some(e) = figure_error {
+                    s.messages.warn(format!("report: {e}"));
+                }
+                for f in files {
+                    let what = f
+                        .extension()
+                        .map(|e| format!("report {}", e.to_string_lossy()))
+                        .unwrap_or_else(|| "report".into());
+                    active.results.exported.push(Stamped {
+                        value: (what, f),
+                        basis,
+                    });
+                }
+            }
+            Err(e) => s.messages.error(format!("report not written: {e:#}")),
+        }
+    }
+
+    pub(super) fn track_with_calibration(&mut self) {
+        let s = &self.state;
+        let Some(active) = &s.session else {
+            self.state
+                .messages
+                .warn("open a session and fit it before tracking");
+            return;
+        };
+        let Some(result) = active.results.calibration() else {
+            self.state.messages.warn("fit the session before tracking");
+            return;
+        };
+        let label = format!(
+            "{} fit of session {}",
+            result.method, active.session.meta.name
+        );
+        let model = result.array_model();
+        self.start_tracker(label, &model);
+    }
+
+    pub(super) fn stop_tracking(&mut self) {
+        if self.state.tracker.take().is_some() {
+            self.state.messages.info("tracking stopped");
+        }
+    }
+
+    fn start_tracker(&mut self, label: String, model: &crate::model::ArrayModel) {
+        let wake = self.wake();
+        let s = &mut self.state;
+        s.tracker = None;
+        // The rails of the ADC the frames come from: the session's rig, else the default one.
+        let adc = s
+            .session
+            .as_ref()
+            .map_or_else(|| crate::rig::Rig::default_rig().adc, |a| a.session.rig.adc);
+        match Tracker::start(label.clone(), model, Some(adc), move || wake()) {
+            Ok(t) => {
+                s.messages.info(format!("tracking with {label}"));
+                s.tracker = Some(t);
+                s.view = View::Track;
+                if s.source.is_none() {
+                    self.commands
+                        .push(Command::Connect(s.persisted.new_session.source.clone()));
+                }
+            }
+            Err(e) => s.messages.error(format!("{e:#}")),
+        }
+    }
+
+    pub(super) fn poll_tracker(&mut self) {
+        let s = &mut self.state;
+        let Some(tracker) = &mut s.tracker else {
+            return;
+        };
+        if let Some(acq) = &s.source {
+            for frame in &acq.last_batch {
+                tracker.offer(&frame.counts);
+            }
+        }
+        tracker.poll(Instant::now());
+    }
+
+    pub(super) fn load_bundle(&mut self, path: &Path) {
+        let loaded = CalibrationBundle::load(path).and_then(|b| {
+            if let Some(a) = &self.state.session {
+                b.check_rig(&a.session.rig, &path.display().to_string())?;
+            }
+            Ok(b)
+        });
+        match loaded {
+            Ok(bundle) => {
+                let model = bundle.to_array_model();
+                self.start_tracker(format!("bundle {}", path.display()), &model);
+            }
+            Err(e) => self
+                .state
+                .messages
+                .error(format!("{:#}", anyhow::Error::new(e))),
+        }
+    }
+}

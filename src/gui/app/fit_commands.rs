@@ -1,0 +1,124 @@
+//! The fit: starting and cancelling it, and what its completion changes. A new fit (or an
+//! earlier one made active again) becomes the active fit of [`crate::gui::results`]; what was
+//! made from the previous one (evaluation, validation, health, exports) is then stale, and the
+//! evaluation and Cramér–Rao map of the new one start by themselves.
+
+use std::sync::Arc;
+
+use super::Workbench;
+use crate::gui::command::Command;
+use crate::gui::results::FitRecord;
+use crate::gui::tasks::{FitOutcome, FitRun};
+
+impl Workbench {
+    pub(super) fn start_fit(&mut self) {
+        let wake = self.wake();
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            s.messages.warn("open a session before fitting");
+            return;
+        };
+        if active.tasks.fit.is_some() {
+            return;
+        }
+        let input = match active.fit_input() {
+            Ok((input, _)) => input,
+            Err(e) => {
+                s.messages.error(format!("cannot fit: {e:#}"));
+                return;
+            }
+        };
+        let options = s.persisted.settings.fit_options();
+        s.messages.info(format!(
+            "fit started: {} on {} poses",
+            options.method,
+            input.poses.len()
+        ));
+        match FitRun::start(input, options, active.results.basis(), wake) {
+            Ok(run) => active.tasks.fit = Some(run),
+            Err(e) => s.messages.error(format!("{e:#}")),
+        }
+    }
+
+    pub(super) fn cancel_fit(&mut self) {
+        let s = &mut self.state;
+        if let Some(run) = s.session.as_ref().and_then(|a| a.tasks.fit.as_ref()) {
+            run.task.cancel();
+            s.messages.info("cancelling the fit…");
+        }
+    }
+
+    pub(super) fn fit_finished(&mut self, run: FitRun, outcome: FitOutcome) {
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            return;
+        };
+        let seconds = run.task.seconds();
+        let method = run.options.method;
+        match outcome {
+            FitOutcome::Done(result) => {
+                let summary = format!(
+                    "{method} fit done in {seconds:.1} s: rms residual {:.2} counts{}",
+                    result.rms_counts(),
+                    run.ui_frames.describe()
+                );
+                s.messages.info(summary.clone());
+                let record = FitRecord {
+                    result: Arc::new(*result),
+                    input: run.input,
+                    options: run.options,
+                    summary,
+                };
+                active.results.set_fit(record, run.basis);
+                self.new_active_fit();
+            }
+            FitOutcome::Cancelled => {
+                let line = format!(
+                    "{method} fit cancelled after {seconds:.1} s; the previous result is kept{}",
+                    run.ui_frames.describe()
+                );
+                s.messages.info(line.clone());
+                active.results.fit_summary = Some(line);
+            }
+            FitOutcome::Failed(e) => {
+                s.messages.error(format!("fit failed: {e:#}"));
+                active.results.fit_summary = Some(format!("{method} fit failed: {e:#}"));
+            }
+        }
+    }
+
+    /// Makes an earlier fit of this session the active one again.
+    pub(super) fn activate_fit(&mut self, index: usize) {
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            return;
+        };
+        if active.tasks.fit.is_some() {
+            s.messages
+                .warn("a fit is running: cancel it before choosing an earlier one");
+            return;
+        }
+        match active.results.activate_earlier_fit(index) {
+            Some(record) => {
+                s.messages
+                    .info(format!("active fit again: {}", record.summary));
+                active.results.fit_summary = Some(record.summary.clone());
+                self.new_active_fit();
+            }
+            None => s.messages.warn(format!("there is no earlier fit {index}")),
+        }
+    }
+
+    /// The active fit changed: drop the work made from the previous one and derive what every
+    /// fit gets (its evaluation and Cramér–Rao map).
+    fn new_active_fit(&mut self) {
+        if let Some(active) = &mut self.state.session {
+            active.tasks.drop_fit_dependents();
+        }
+        // A tracker started from the previous fit keeps its label, so the operator sees which.
+        self.commands.push(Command::Evaluate);
+        self.commands.push(Command::ComputeCramerRao {
+            spacing_m: crate::gui::validation::DEFAULT_MAP_SPACING_M,
+        });
+    }
+}

@@ -1,0 +1,151 @@
+//! The sensor health check and what the operator does with it: recapture a pose, leave a
+//! sensor, channel or pose out of the next fit. The report keeps the fit it was checked
+//! against, so a later fit marks it stale instead of being plotted with it.
+
+use std::sync::Arc;
+
+use super::Workbench;
+use super::session_commands::save_exclusions;
+use crate::gui::results::{Basis, HealthRecord, Stamped};
+use crate::gui::state::{StepFlag, View};
+use crate::gui::tasks::{Running, Task};
+use crate::health::{ExclusionTarget, SuggestedExclusion};
+
+impl Workbench {
+    pub(super) fn start_health(&mut self) {
+        let wake = self.wake();
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            s.messages.warn("open a session before checking its health");
+            return;
+        };
+        if active.tasks.health.is_some() {
+            return;
+        }
+        let rig = active.session.rig.clone();
+        let captures = active.session.effective_captures();
+        let calibration = active
+            .results
+            .fit
+            .as_ref()
+            .map(|f| Arc::clone(&f.value.result));
+        let basis = active.results.basis();
+        // The check itself cannot be stopped part-way; a dropped task's result is discarded.
+        let work = move |_: &crate::gui::tasks::TaskCtx<()>| {
+            let fit = calibration
+                .as_deref()
+                .map(|c| crate::health::Fit::from_calibration(c, "the latest fit of this session"));
+            let report = crate::health::assess(
+                &rig,
+                &captures,
+                fit.as_ref(),
+                &crate::health::Thresholds::default(),
+            )
+            .map_err(|e| anyhow::Error::new(e).context("health check"))?;
+            Ok(HealthRecord {
+                report,
+                calibration,
+            })
+        };
+        match Task::spawn("health-check", 1, wake, work) {
+            Ok(task) => active.tasks.health = Some(Running { task, basis }),
+            Err(e) => s.messages.error(format!("{e:#}")),
+        }
+    }
+
+    pub(super) fn health_finished(&mut self, result: anyhow::Result<HealthRecord>, basis: Basis) {
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            return;
+        };
+        let record = match result {
+            Ok(record) => record,
+            Err(e) => {
+                s.messages.error(format!("health check failed: {e:#}"));
+                return;
+            }
+        };
+        let report = &record.report;
+        let ((ok, warn, fail), (_, pose_warn, pose_fail)) = report.counts();
+        s.messages.info(format!(
+            "health: {ok} sensors ok, {warn} warn, {fail} fail; {} poses flagged",
+            pose_warn + pose_fail
+        ));
+        // Mark flagged poses in the protocol list; recapturing the step clears the mark.
+        let steps = crate::health::pose_steps(&active.session);
+        for pose in report
+            .poses
+            .iter()
+            .filter(|p| p.status != crate::health::Severity::Ok)
+        {
+            let Some(Some(step)) = steps.get(pose.index).copied() else {
+                continue;
+            };
+            if let Some(flags) = active.flags.get_mut(step) {
+                flags.retain(|f| !matches!(f, StepFlag::HealthOutlier { .. }));
+                flags.push(StepFlag::HealthOutlier {
+                    message: pose.message.clone(),
+                });
+            }
+        }
+        active.results.health = Some(Stamped {
+            value: record,
+            basis,
+        });
+    }
+
+    /// Goes to the protocol step of health-report pose `pose_index` to capture it again.
+    pub(super) fn recapture_pose(&mut self, pose_index: usize) {
+        let s = &mut self.state;
+        let step = s
+            .session
+            .as_ref()
+            .and_then(|a| {
+                crate::health::pose_steps(&a.session)
+                    .get(pose_index)
+                    .copied()
+            })
+            .flatten();
+        match step {
+            Some(step) => {
+                s.view = View::Protocol;
+                self.goto_step(step);
+            }
+            None => s.messages.warn(format!(
+                "pose {pose_index} is not a protocol step of this session; nothing to recapture"
+            )),
+        }
+    }
+
+    /// Leaves `target` out of the next fit (and of localization); the fit is then stale.
+    pub(super) fn exclude(&mut self, target: ExclusionTarget, reason: String) {
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            return;
+        };
+        if active.exclusions.items.iter().any(|e| e.target == target) {
+            return;
+        }
+        let what = crate::health::describe_target(&target, &active.session.rig);
+        s.messages
+            .info(format!("{what} will be left out of the next fit: {reason}"));
+        active
+            .exclusions
+            .items
+            .push(SuggestedExclusion { target, reason });
+        active.results.captures_changed();
+        save_exclusions(&active.session, &active.exclusions, &mut s.messages);
+    }
+
+    pub(super) fn clear_exclusions(&mut self) {
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            return;
+        };
+        active.exclusions.items.clear();
+        active.results.captures_changed();
+        s.messages
+            .info("exclusions cleared: the next fit uses everything");
+        save_exclusions(&active.session, &active.exclusions, &mut s.messages);
+    }
+}

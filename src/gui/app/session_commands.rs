@@ -1,0 +1,167 @@
+//! Creating, opening and closing sessions, and the session's exclusions on disk.
+//!
+//! Opening or creating a session builds a fresh [`ActiveSession`]: its tasks, results,
+//! exclusions and auto-capture (off) come with it, and whatever the previous session had is
+//! dropped with it (its running tasks are cancelled and detached).
+
+use std::path::{Path, PathBuf};
+
+use super::Workbench;
+use crate::gui::command::Command;
+use crate::gui::state::{ActiveSession, Messages, NewSessionForm, View, folder_name_for};
+use crate::health::SuggestedExclusions;
+use crate::protocol::Protocol;
+use crate::rig::Rig;
+use crate::session::{Session, SessionMeta};
+
+impl Workbench {
+    pub(super) fn create_session_from(&mut self, form: NewSessionForm) {
+        let s = &mut self.state;
+        s.persisted.new_session = form.clone();
+        match create_session(&s.persisted.settings.sessions_dir, &form) {
+            Ok(session) => {
+                let dir = session.dir().to_path_buf();
+                s.messages
+                    .info(format!("created session {}", dir.display()));
+                s.persisted.remember_session(&dir);
+                s.session = Some(ActiveSession::new(session));
+                s.tracker = None;
+                // A fresh name for the next session, so Create twice does not collide.
+                s.persisted.new_session.name = crate::gui::state::default_session_name();
+                s.view = View::Protocol;
+                self.commands.push(Command::Connect(form.source));
+            }
+            Err(e) => s
+                .messages
+                .error(format!("cannot create the session: {e:#}")),
+        }
+    }
+
+    pub(super) fn open_session(&mut self, dir: PathBuf) {
+        let s = &mut self.state;
+        let session = match Session::open(&dir) {
+            Ok(session) => session,
+            Err(e) => {
+                let e = anyhow::Error::new(e).context(format!("cannot open {}", dir.display()));
+                s.messages.error(format!("cannot open the session: {e:#}"));
+                return;
+            }
+        };
+        for w in &session.warnings {
+            s.messages.warn(format!("{}: {w}", dir.display()));
+        }
+        let mut active = ActiveSession::new(session);
+        s.messages.info(format!(
+            "opened {} ({} of {} steps captured)",
+            dir.display(),
+            active.captured_count(),
+            active.step_count()
+        ));
+        s.persisted.remember_session(&dir);
+        active.exclusions = load_exclusions(&active.session, &mut s.messages);
+        s.session = Some(active);
+        s.tracker = None;
+        if s.view == View::Start {
+            s.view = View::Protocol;
+        }
+        // Reconnect what the session last used; else a source already connected stays and
+        // now logs into this session's folder.
+        match s.persisted.source_for(&dir).cloned() {
+            Some(choice) => self.commands.push(Command::Connect(choice)),
+            None => self.bind_source_to_session(),
+        }
+    }
+
+    pub(super) fn close_session(&mut self) {
+        let s = &mut self.state;
+        s.session = None;
+        // A tracker of this session's fit goes with it.
+        s.tracker = None;
+        s.persisted.last_session = None;
+        s.view = View::Start;
+        // Frames no longer belong to a session: stop logging them into its folder.
+        self.bind_source_to_session();
+    }
+
+    pub(super) fn forget_recent(&mut self, dir: &Path) {
+        let p = &mut self.state.persisted;
+        p.recent_sessions.retain(|d| d != dir);
+        if p.last_session.as_deref() == Some(dir) {
+            p.last_session = None;
+        }
+    }
+}
+
+/// Reads `session`'s `exclusions.toml`, if it has one (problems are logged, and give none).
+pub(super) fn load_exclusions(session: &Session, messages: &mut Messages) -> SuggestedExclusions {
+    let path = session.dir().join(crate::session::EXCLUSIONS_FILE);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Default::default(),
+        Err(e) => {
+            messages.warn(format!("cannot read {}: {e}", path.display()));
+            return Default::default();
+        }
+    };
+    match SuggestedExclusions::from_toml_str(&text, &path.display().to_string()) {
+        Ok(exclusions) => {
+            if !exclusions.is_empty() {
+                messages.info(format!(
+                    "{} exclusions from {} apply to the next fit",
+                    exclusions.items.len(),
+                    path.display()
+                ));
+            }
+            exclusions
+        }
+        Err(e) => {
+            messages.warn(format!("exclusions ignored: {:#}", anyhow::Error::new(e)));
+            Default::default()
+        }
+    }
+}
+
+/// Writes the operator's exclusions into `session`'s folder (removes the file when there are
+/// none), so they survive a restart and stay with the session.
+pub(super) fn save_exclusions(
+    session: &Session,
+    exclusions: &SuggestedExclusions,
+    messages: &mut Messages,
+) {
+    let path = session.dir().join(crate::session::EXCLUSIONS_FILE);
+    let result = if exclusions.is_empty() {
+        match std::fs::remove_file(&path) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
+            _ => Ok(()),
+        }
+    } else {
+        // Write then rename: a crash mid-write leaves the previous file, not half of one.
+        let tmp = path.with_extension("toml.tmp");
+        std::fs::write(&tmp, exclusions.to_toml_string())
+            .and_then(|()| std::fs::rename(&tmp, &path))
+    };
+    if let Err(e) = result {
+        messages.error(format!(
+            "cannot save the exclusions to {}: {e}",
+            path.display()
+        ));
+    }
+}
+
+/// Creates `sessions_dir/<name>` from the form.
+pub fn create_session(sessions_dir: &Path, form: &NewSessionForm) -> anyhow::Result<Session> {
+    let rig_path = (!form.rig_path.trim().is_empty()).then(|| PathBuf::from(form.rig_path.trim()));
+    let rig = Rig::load_or_default(rig_path.as_deref())?;
+    let protocol_path =
+        (!form.protocol_path.trim().is_empty()).then(|| PathBuf::from(form.protocol_path.trim()));
+    let protocol = Protocol::load_or_default(protocol_path.as_deref())?;
+    let dir = sessions_dir.join(folder_name_for(&form.name));
+    let meta = SessionMeta {
+        name: form.name.trim().to_string(),
+        operator: form.operator.trim().to_string(),
+        notes: form.notes.clone(),
+        created: String::new(),
+        source: form.source.describe(),
+    };
+    Ok(Session::create(&dir, meta, &rig, &protocol)?)
+}

@@ -1,0 +1,410 @@
+//! The selected sensor: its metrics, findings and exclusion buttons, its signal across poses
+//! and its convergence (the shared plots of [`crate::gui::views::convergence`]).
+
+use egui::{RichText, Ui};
+use egui_plot::{Legend, Line, LineStyle, Plot, PlotPoints, VLine};
+
+use super::*;
+// ---------------------------------------------------------------------------------------------
+// The selected sensor
+
+pub(super) fn sensor_details(
+    ui: &mut Ui,
+    state: &mut HealthViewState,
+    report: &HealthReport,
+    rig: &Rig,
+    extras: &HealthExtras,
+    actions: &mut Vec<HealthAction>,
+) {
+    let Some(sensor) = state.selected.and_then(|id| report.sensor(id)) else {
+        widgets::section_heading(ui, "Sensor details");
+        ui.label("Click a sensor in the rig views or the table for its metrics, findings, raw signal and convergence.");
+        return;
+    };
+    let excluded = extras.is_sensor_excluded(sensor.id);
+    ui.horizontal(|ui| {
+        ui.label(
+            RichText::new(format!("Sensor {} · {}", sensor.id, sensor.status.as_str()))
+                .size(18.0)
+                .strong()
+                .color(severity_color(sensor.status)),
+        );
+        if excluded {
+            ui.label(RichText::new("excluded").color(colors::MUTED))
+                .on_hover_text("Left out of the fit and of localization");
+        }
+    });
+    if let Some(nominal) = rig.sensors.get(sensor.index) {
+        let p = nominal.position_m * MM_PER_M;
+        ui.label(
+            RichText::new(format!(
+                "Nominal position ({:.0}, {:.0}, {:.0}) mm · channels {}–{}",
+                p.x,
+                p.y,
+                p.z,
+                3 * sensor.index,
+                3 * sensor.index + 2
+            ))
+            .color(colors::MUTED),
+        );
+    }
+    exclusion_buttons(ui, sensor, rig, extras, excluded, actions);
+
+    ui.add_space(4.0);
+    ui.label(RichText::new("Findings").strong());
+    if sensor.findings.is_empty() {
+        ui.label("No findings: this sensor looks healthy.");
+    }
+    for f in &sensor.findings {
+        ui.horizontal(|ui| {
+            widgets::status_chip(
+                ui,
+                severity_color(f.severity),
+                format!(
+                    "{} · {}",
+                    f.severity.as_str(),
+                    finding_title(f.kind, f.axis)
+                ),
+            );
+        });
+        ui.add(egui::Label::new(f.message.as_str()).wrap());
+    }
+
+    ui.add_space(4.0);
+    ui.label(RichText::new("Metrics").strong());
+    metrics_grid(ui, sensor);
+
+    ui.add_space(6.0);
+    ui.label(RichText::new("Signal across poses (counts, baseline subtracted)").strong())
+        .on_hover_text("Mean of each capture minus the baseline, per axis; dashed: what the fit predicts; vertical lines: flagged poses");
+    signal_plot(ui, sensor, report, rig, extras);
+
+    ui.add_space(6.0);
+    ui.label(RichText::new("Convergence").strong())
+        .on_hover_text("The fit's estimate of this sensor at each iteration");
+    convergence(ui, sensor, rig, extras);
+}
+
+pub(super) fn exclusion_buttons(
+    ui: &mut Ui,
+    sensor: &SensorHealth,
+    rig: &Rig,
+    extras: &HealthExtras,
+    excluded: bool,
+    actions: &mut Vec<HealthAction>,
+) {
+    if excluded {
+        return;
+    }
+    ui.horizontal_wrapped(|ui| {
+        let reason = sensor_reason(sensor);
+        if ui
+            .button(format!("Exclude sensor {}", sensor.id))
+            .on_hover_text(
+                "Leave this sensor out of the fit and of localization; the bundle records why",
+            )
+            .clicked()
+        {
+            actions.push(HealthAction::ExcludeSensor {
+                id: sensor.id,
+                reason,
+            });
+        }
+        for axis in Axis::ALL {
+            let fails: Vec<&str> = sensor
+                .axis_findings(axis)
+                .filter(|f| f.severity == Severity::Fail)
+                .map(|f| f.message.as_str())
+                .collect();
+            let channel = 3 * sensor.index + axis.index();
+            if fails.is_empty()
+                || extras.is_excluded(&ExclusionTarget::Channel { index: channel }, rig)
+            {
+                continue;
+            }
+            if ui
+                .button(format!("Exclude {} {}", sensor.id, axis.as_str()))
+                .on_hover_text(
+                    "Leave only this axis out of the fit and of localization; the other two stay",
+                )
+                .clicked()
+            {
+                actions.push(HealthAction::ExcludeChannel {
+                    channel,
+                    reason: fails.join(" "),
+                });
+            }
+        }
+    });
+}
+
+/// Why a sensor is excluded by hand: its flagged findings, or that it was a choice.
+pub(super) fn sensor_reason(sensor: &SensorHealth) -> String {
+    let flagged: Vec<&str> = sensor
+        .findings
+        .iter()
+        .filter(|f| f.severity > Severity::Ok)
+        .map(|f| f.message.as_str())
+        .collect();
+    if flagged.is_empty() {
+        format!("Sensor {} excluded by hand in the health view.", sensor.id)
+    } else {
+        flagged.join(" ")
+    }
+}
+
+pub(super) fn fmt(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(v) if v.is_finite() => format!("{v:.digits$}"),
+        _ => "–".into(),
+    }
+}
+
+pub(super) fn metrics_grid(ui: &mut Ui, sensor: &SensorHealth) {
+    type Row = (
+        &'static str,
+        usize,
+        fn(&health::ChannelMetrics) -> Option<f64>,
+        &'static str,
+    );
+    let rows: [Row; 9] = [
+        (
+            "noise (counts rms)",
+            2,
+            |c| c.noise_counts,
+            "Spread over frames at rest; a healthy channel shows 1–2 counts",
+        ),
+        (
+            "baseline (counts)",
+            0,
+            |c| c.baseline_counts,
+            "Mean reading without the magnet",
+        ),
+        (
+            "offset (counts)",
+            0,
+            |c| c.offset_counts,
+            "Baseline minus the nominal zero-field counts",
+        ),
+        (
+            "signal range (counts)",
+            0,
+            |c| c.signal_range_counts,
+            "Max − min of the capture means over the magnet poses",
+        ),
+        (
+            "response (× nominal)",
+            2,
+            |c| c.response_ratio,
+            "Measured over predicted signal range; 1 responds as designed",
+        ),
+        (
+            "headroom (counts)",
+            0,
+            |c| c.headroom_counts,
+            "Smallest distance of a capture mean to an ADC rail",
+        ),
+        (
+            "clipped captures",
+            0,
+            |c| Some(c.clipped_captures as f64),
+            "Captures whose reading touches a rail",
+        ),
+        (
+            "gain (× nominal)",
+            3,
+            |c| c.gain_ratio,
+            "Fitted gain along this axis over the nominal counts per tesla",
+        ),
+        (
+            "axis error (°)",
+            1,
+            |c| c.axis_error_deg,
+            "Angle between the fitted and the nominal axis",
+        ),
+    ];
+    egui::Grid::new(("health-metrics", sensor.id))
+        .striped(true)
+        .num_columns(4)
+        .min_col_width(60.0)
+        .show(ui, |ui| {
+            ui.label("");
+            for a in Axis::ALL {
+                ui.label(
+                    RichText::new(a.as_str())
+                        .strong()
+                        .color(colors::AXES[a.index()]),
+                );
+            }
+            ui.end_row();
+            for (name, digits, get, tip) in rows {
+                ui.label(name).on_hover_text(tip);
+                for c in &sensor.channels {
+                    ui.label(fmt(get(c), digits));
+                }
+                ui.end_row();
+            }
+        });
+    match sensor.fit {
+        Some(fit) if fit.fitted => {
+            ui.label(format!(
+                "Residual {} counts rms ({} × the array median) · moved {} mm from nominal",
+                fmt(fit.residual_rms_counts, 2),
+                fmt(fit.residual_ratio, 2),
+                fmt(fit.position_shift_mm, 1)
+            ));
+        }
+        Some(_) => {
+            ui.label("Not fitted (left out of the fit): nominal values kept.");
+        }
+        None => {
+            ui.label(
+                RichText::new("No fit: gain, axis and residual need a fitted array.")
+                    .color(colors::MUTED),
+            );
+        }
+    }
+}
+
+/// Per-axis (pose index, counts) of the sensor's baseline-subtracted capture means, and the
+/// fit's prediction at the nominal poses when a calibration is given. `None` when the captures
+/// do not match the sensor.
+#[allow(clippy::type_complexity)]
+pub fn signal_series(
+    sensor_index: usize,
+    rig: &Rig,
+    captures: &CaptureSet,
+    calibration: Option<&CalibrationResult>,
+) -> Option<([Vec<[f64; 2]>; 3], Option<[Vec<[f64; 2]>; 3]>)> {
+    if captures.sensor_count != rig.sensor_count() || sensor_index >= rig.sensor_count() {
+        return None;
+    }
+    let base = 3 * sensor_index;
+    let baseline: [f64; 3] = match captures.baseline_counts() {
+        Some(b) => [*b.get(base)?, *b.get(base + 1)?, *b.get(base + 2)?],
+        None => [rig.adc.zero_field_counts(); 3],
+    };
+    let mut measured: [Vec<[f64; 2]>; 3] = Default::default();
+    for (i, c) in captures.poses().enumerate() {
+        for (a, series) in measured.iter_mut().enumerate() {
+            if let Some(v) = c.mean_counts.get(base + a) {
+                series.push([i as f64, v - baseline[a]]);
+            }
+        }
+    }
+    let predicted = calibration.and_then(|cal| {
+        let s = cal.sensors.get(sensor_index)?;
+        if cal.sensors.len() != rig.sensor_count() || s.id != rig.sensors[sensor_index].id {
+            return None;
+        }
+        let strength = physics::dipole_strength_tm3(cal.moment_am2);
+        let mut out: [Vec<[f64; 2]>; 3] = Default::default();
+        for (i, c) in captures.poses().enumerate() {
+            let Some(pose) = &c.pose else { continue };
+            let counts = s.gain_counts_per_tesla * physics::field_t(strength, pose, &s.position_m);
+            for (a, series) in out.iter_mut().enumerate() {
+                series.push([i as f64, counts[a]]);
+            }
+        }
+        Some(out)
+    });
+    Some((measured, predicted))
+}
+
+pub(super) fn signal_plot(
+    ui: &mut Ui,
+    sensor: &SensorHealth,
+    report: &HealthReport,
+    rig: &Rig,
+    extras: &HealthExtras,
+) {
+    let Some(captures) = extras.captures else {
+        ui.label(RichText::new("Not shown: the view was given no captures.").color(colors::MUTED));
+        return;
+    };
+    let Some((measured, predicted)) =
+        signal_series(sensor.index, rig, captures, extras.calibration)
+    else {
+        ui.label(
+            RichText::new("Not shown: the captures do not match this rig.").color(colors::MUTED),
+        );
+        return;
+    };
+    if captures.baseline_counts().is_none() {
+        ui.label(
+            RichText::new("No baseline captured: the nominal zero-field counts are subtracted.")
+                .color(colors::MUTED),
+        );
+    }
+    let flagged: Vec<&PoseHealth> = report
+        .poses
+        .iter()
+        .filter(|p| p.status > Severity::Ok)
+        .collect();
+    Plot::new(("health-signal", sensor.id))
+        .height(180.0)
+        .legend(Legend::default())
+        .x_axis_label("pose")
+        .y_axis_label("counts")
+        .allow_scroll(false)
+        .show(ui, |plot_ui| {
+            for p in &flagged {
+                plot_ui.vline(
+                    VLine::new("", p.index as f64)
+                        .color(severity_color(p.status).gamma_multiply(0.6))
+                        .width(1.0),
+                );
+            }
+            for (a, series) in measured.into_iter().enumerate() {
+                plot_ui.line(
+                    Line::new(Axis::ALL[a].as_str(), PlotPoints::new(series))
+                        .color(colors::AXES[a])
+                        .width(1.5),
+                );
+            }
+            if let Some(predicted) = predicted {
+                for (a, series) in predicted.into_iter().enumerate() {
+                    // Named like the measured line so one legend entry toggles both.
+                    plot_ui.line(
+                        Line::new(Axis::ALL[a].as_str(), PlotPoints::new(series))
+                            .color(colors::AXES[a])
+                            .style(LineStyle::dashed_dense())
+                            .width(1.0),
+                    );
+                }
+            }
+        });
+}
+
+pub(super) fn convergence(ui: &mut Ui, sensor: &SensorHealth, rig: &Rig, extras: &HealthExtras) {
+    let Some(cal) = extras.calibration else {
+        ui.label(RichText::new("Not shown: the view was given no fit.").color(colors::MUTED));
+        return;
+    };
+    let Some(cal_sensor) = cal
+        .sensors
+        .get(sensor.index)
+        .filter(|s| s.id == sensor.id && cal.sensors.len() == rig.sensor_count())
+    else {
+        ui.label(RichText::new("Not shown: the fit does not match this rig.").color(colors::MUTED));
+        return;
+    };
+    if !cal_sensor.fitted {
+        ui.label("Not fitted (left out of the fit).");
+        return;
+    }
+    if cal.history.len() < 2 {
+        ui.label(RichText::new("The fit recorded no iterations.").color(colors::MUTED));
+        return;
+    }
+    let style = crate::gui::views::convergence::ConvergenceStyle {
+        id: "health",
+        id_part: sensor.id,
+        plot_height: 150.0,
+        position_from: Some(rig.sensors[sensor.index].position_m),
+        full: false,
+        strong_titles: false,
+        allow_scroll: false,
+    };
+    crate::gui::views::convergence::convergence_plots(ui, &cal.history, sensor.index, &style);
+}

@@ -1,0 +1,366 @@
+//! Sensor health (issue 5): the array from above and unrolled from the side with every sensor
+//! coloured by its status, the selected sensor's metrics, findings, raw signal across poses and
+//! convergence, a table of all sensors sortable by any metric, and the flagged poses and the
+//! suggested exclusions with one-click actions.
+//!
+//! Self-contained: [`show`] reads a [`HealthReport`] (and whatever [`HealthExtras`] it gets),
+//! keeps its widget state in [`HealthViewState`], and returns what it asks the app to do as
+//! [`HealthAction`]s; it never changes the session itself. The parts: `array` (top and side
+//! views), `detail` (the selected sensor: metrics, signal, convergence), `table` (the sensor
+//! table, flagged poses, exclusions).
+
+mod array;
+mod detail;
+mod table;
+
+use egui::{Color32, Response, RichText, Role, Ui};
+
+use crate::calibration::CalibrationResult;
+use crate::captures::CaptureSet;
+use crate::gui::geometry::{self, MM_PER_M, Projection};
+use crate::gui::widgets::{self, colors};
+use crate::health::{
+    self, Axis, ExclusionTarget, FindingKind, HealthReport, Metric, PoseHealth, SensorHealth,
+    Severity,
+};
+use crate::physics;
+use crate::rig::Rig;
+use array::*;
+pub use detail::signal_series;
+use detail::*;
+pub use table::table_order;
+use table::*;
+
+/// What the sensor table is sorted by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SortKey {
+    Id,
+    Metric(Metric),
+}
+
+impl SortKey {
+    /// The direction a first click sorts in: worst first (small is bad for the response and
+    /// the headroom, large for the rest); ids ascend.
+    pub fn worst_first_descending(self) -> bool {
+        !matches!(
+            self,
+            SortKey::Id | SortKey::Metric(Metric::ResponseRatio | Metric::HeadroomCounts)
+        )
+    }
+
+    pub fn label(self) -> &'static str {
+        match self {
+            SortKey::Id => "sensor",
+            SortKey::Metric(m) => m.label(),
+        }
+    }
+}
+
+/// The health view's own widget state (not persisted).
+#[derive(Debug, Clone, PartialEq)]
+pub struct HealthViewState {
+    /// The sensor whose details are shown.
+    pub selected: Option<u32>,
+    pub sort: SortKey,
+    pub descending: bool,
+    /// Whitespace-separated words; a sensor is listed when every word is its id, its status or
+    /// part of one of its finding kinds ("12", "fail", "dead").
+    pub filter: String,
+    /// List only sensors with a warning or a failure.
+    pub flagged_only: bool,
+}
+
+impl Default for HealthViewState {
+    fn default() -> Self {
+        Self {
+            selected: None,
+            sort: SortKey::Metric(Metric::Status),
+            descending: true,
+            filter: String::new(),
+            flagged_only: false,
+        }
+    }
+}
+
+impl HealthViewState {
+    /// Sorts by `key`: a new column sorts worst first, the current one reverses.
+    pub fn sort_by(&mut self, key: SortKey) {
+        if self.sort == key {
+            self.descending = !self.descending;
+        } else {
+            self.sort = key;
+            self.descending = key.worst_first_descending();
+        }
+    }
+}
+
+/// What the view asks the app to do. Pose indices are the report's (non-baseline captures in
+/// file order, see [`PoseHealth::index`]; [`PoseHealth::capture_index`] maps to the captures).
+#[derive(Debug, Clone, PartialEq)]
+pub enum HealthAction {
+    /// The user picked a sensor (the view already shows it; other views may follow).
+    SelectSensor(u32),
+    /// Capture this pose again.
+    Recapture { pose_index: usize },
+    /// Show this pose's step in the protocol.
+    ShowPose { pose_index: usize },
+    /// Leave the sensor out of the fit and of localization.
+    ExcludeSensor { id: u32, reason: String },
+    /// Leave the channel (3 · sensor index + axis) out of the fit and of localization.
+    ExcludeChannel { channel: usize, reason: String },
+    /// Leave the pose out of the fit.
+    ExcludePose { pose_index: usize, reason: String },
+    /// Apply every item of [`HealthReport::suggested_exclusions`].
+    ApplySuggestedExclusions,
+}
+
+/// Optional data that makes the view richer; [`HealthExtras::default`] shows the report alone.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct HealthExtras<'a> {
+    /// The captures the report was made from: the selected sensor's per-pose means, baseline
+    /// subtracted, are drawn per axis (pose `i` of the plot is the report's pose `i`).
+    pub captures: Option<&'a CaptureSet>,
+    /// The fit behind the report's fit-based findings: its prediction is drawn over the signal
+    /// and its history gives the convergence of the selected sensor.
+    pub calibration: Option<&'a CalibrationResult>,
+    /// What is already excluded (shown as such instead of offering to exclude it again).
+    pub excluded: &'a [ExclusionTarget],
+    /// When set, the Recapture buttons are disabled and this says why ("connect a source").
+    pub recapture_unavailable: Option<&'a str>,
+}
+
+impl HealthExtras<'_> {
+    fn is_sensor_excluded(&self, id: u32) -> bool {
+        self.excluded.contains(&ExclusionTarget::Sensor { id })
+    }
+
+    fn is_excluded(&self, target: &ExclusionTarget, rig: &Rig) -> bool {
+        match *target {
+            ExclusionTarget::Sensor { id } => self.is_sensor_excluded(id),
+            ExclusionTarget::Channel { index } => {
+                self.excluded.contains(target)
+                    || rig
+                        .sensors
+                        .get(index / 3)
+                        .is_some_and(|s| self.is_sensor_excluded(s.id))
+            }
+            ExclusionTarget::Pose { .. } => self.excluded.contains(target),
+        }
+    }
+}
+
+/// Draws the view; returns what the user asked for this frame.
+pub fn show(
+    ui: &mut Ui,
+    state: &mut HealthViewState,
+    report: &HealthReport,
+    rig: &Rig,
+    extras: &HealthExtras,
+) -> Vec<HealthAction> {
+    let mut actions = Vec::new();
+    if state.selected.is_some_and(|id| report.sensor(id).is_none()) {
+        state.selected = None;
+    }
+    summary(ui, report);
+    ui.add_space(2.0);
+    egui::Panel::right("health-details")
+        .resizable(true)
+        .default_size(440.0)
+        .size_range(320.0..=760.0)
+        .show(ui, |ui| {
+            egui::ScrollArea::vertical()
+                .id_salt("health-details-scroll")
+                .auto_shrink(false)
+                .show(ui, |ui| {
+                    sensor_details(ui, state, report, rig, extras, &mut actions);
+                });
+        });
+    let rig_height = (ui.available_height() * 0.45).clamp(180.0, 380.0);
+    ui.columns(2, |cols| {
+        cols[0].label(RichText::new("Top view").strong())
+            .on_hover_text("Seen from above (x–z). Sensors stacked in layers are fanned out along the radius: the top layer on the spot, lower layers stepping inwards.");
+        top_view(&mut cols[0], state, report, rig, extras, rig_height, &mut actions);
+        cols[1].label(RichText::new("Side view, unrolled").strong())
+            .on_hover_text("The frame cut open and laid flat: angle around the frame against height, so every sensor shows.");
+        side_view(&mut cols[1], state, report, rig, extras, rig_height, &mut actions);
+    });
+    ui.add_space(4.0);
+    egui::Panel::right("health-actions")
+        .resizable(true)
+        .default_size(330.0)
+        .size_range(240.0..=600.0)
+        .show(ui, |ui| {
+            egui::ScrollArea::vertical()
+                .id_salt("health-actions-scroll")
+                .auto_shrink(false)
+                .show(ui, |ui| {
+                    flagged_poses(ui, report, extras, &mut actions);
+                    ui.add_space(8.0);
+                    exclusions(ui, report, rig, extras, &mut actions);
+                });
+        });
+    sensor_table(ui, state, report, extras, &mut actions);
+    actions
+}
+
+pub fn severity_color(s: Severity) -> Color32 {
+    match s {
+        Severity::Ok => colors::OK,
+        Severity::Warn => colors::WARN,
+        Severity::Fail => colors::FAIL,
+    }
+}
+
+/// Gives a widget the accessible label `label` (screen readers, tests) in place of its text.
+fn accessible(response: Response, label: &str, selected: Option<bool>) -> Response {
+    let enabled = response.enabled();
+    response.widget_info(|| match selected {
+        Some(s) => egui::WidgetInfo::selected(Role::Button, enabled, s, label),
+        None => egui::WidgetInfo::labeled(Role::Button, enabled, label),
+    });
+    response
+}
+
+fn summary(ui: &mut Ui, report: &HealthReport) {
+    let ((s_ok, s_warn, s_fail), (p_ok, p_warn, p_fail)) = report.counts();
+    ui.horizontal_wrapped(|ui| {
+        let status = report.status();
+        widgets::status_chip(
+            ui,
+            severity_color(status),
+            format!("Health: {}", status.as_str()),
+        );
+        ui.separator();
+        ui.label(format!("Sensors: {s_ok} ok, {s_warn} warn, {s_fail} fail"));
+        ui.separator();
+        ui.label(format!("Poses: {p_ok} ok, {p_warn} warn, {p_fail} fail"));
+        ui.separator();
+        match &report.fit {
+            Some(f) => ui
+                .label(RichText::new(format!("Fit: {}", f.source)).color(colors::MUTED))
+                .on_hover_text(match f.median_residual_rms_counts {
+                    Some(m) => format!("Median sensor residual {m:.2} counts rms"),
+                    None => "No sensor residual".into(),
+                }),
+            None => ui
+                .label(RichText::new("No fit: capture checks only").color(colors::MUTED))
+                .on_hover_text("Gain, axes, residual and pose checks need a fitted array"),
+        };
+    });
+    if !report.notes.is_empty() {
+        egui::CollapsingHeader::new(format!("Notes ({})", report.notes.len()))
+            .id_salt("health-notes")
+            .show(ui, |ui| {
+                for n in &report.notes {
+                    ui.add(egui::Label::new(n.as_str()).wrap());
+                }
+            });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::health::{ChannelMetrics, Finding, Thresholds};
+
+    fn sensor(id: u32, noise: f64, status: Severity) -> SensorHealth {
+        let c = ChannelMetrics {
+            noise_counts: Some(noise),
+            ..ChannelMetrics::default()
+        };
+        SensorHealth {
+            id,
+            index: id as usize - 1,
+            status,
+            findings: if status > Severity::Ok {
+                vec![Finding {
+                    kind: FindingKind::Noisy,
+                    axis: None,
+                    severity: status,
+                    value: Some(noise),
+                    message: format!("Sensor {id} is noisy."),
+                }]
+            } else {
+                Vec::new()
+            },
+            channels: [c; 3],
+            fit: None,
+        }
+    }
+
+    fn report() -> HealthReport {
+        HealthReport {
+            sensors: vec![
+                sensor(1, 1.5, Severity::Ok),
+                sensor(2, 12.0, Severity::Fail),
+                sensor(3, 4.0, Severity::Warn),
+                sensor(4, 1.0, Severity::Ok),
+            ],
+            poses: Vec::new(),
+            fit: None,
+            notes: Vec::new(),
+            thresholds: Thresholds::default(),
+        }
+    }
+
+    fn ids(report: &HealthReport, state: &HealthViewState) -> Vec<u32> {
+        table_order(report, state)
+            .into_iter()
+            .map(|i| report.sensors[i].id)
+            .collect()
+    }
+
+    #[test]
+    fn table_sorts_worst_first_and_reverses() {
+        let r = report();
+        let mut state = HealthViewState::default();
+        assert_eq!(ids(&r, &state), [2, 3, 1, 4]);
+        state.sort_by(SortKey::Metric(Metric::NoiseCounts));
+        assert!(state.descending);
+        assert_eq!(ids(&r, &state), [2, 3, 1, 4]);
+        state.sort_by(SortKey::Metric(Metric::NoiseCounts));
+        assert_eq!(ids(&r, &state), [4, 1, 3, 2]);
+        state.sort_by(SortKey::Id);
+        assert_eq!(ids(&r, &state), [1, 2, 3, 4]);
+        // No fit: the residual is missing everywhere, so the id order stays.
+        state.sort_by(SortKey::Metric(Metric::ResidualRatio));
+        assert_eq!(ids(&r, &state), [1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn filter_matches_id_status_and_finding() {
+        let r = report();
+        let mut state = HealthViewState {
+            filter: "noisy".into(),
+            ..HealthViewState::default()
+        };
+        assert_eq!(ids(&r, &state), [2, 3]);
+        state.filter = "fail".into();
+        assert_eq!(ids(&r, &state), [2]);
+        state.filter = "4".into();
+        assert_eq!(ids(&r, &state), [4]);
+        state.filter.clear();
+        state.flagged_only = true;
+        assert_eq!(ids(&r, &state), [2, 3]);
+    }
+
+    #[test]
+    fn stacked_sensors_share_a_top_view_spot() {
+        let rig = Rig::default_rig();
+        let projected: Vec<[f64; 2]> = rig
+            .sensors
+            .iter()
+            .map(|s| Projection::Top.project(&s.position_m))
+            .collect();
+        let stacks = stacks(&rig, &projected);
+        assert_eq!(stacks.len(), 8);
+        for (_, members) in &stacks {
+            assert_eq!(members.len(), 4);
+            let ys: Vec<f64> = members
+                .iter()
+                .map(|&i| rig.sensors[i].position_m.y)
+                .collect();
+            assert!(ys.windows(2).all(|w| w[0] < w[1]), "{ys:?}");
+        }
+    }
+}

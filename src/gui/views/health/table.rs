@@ -1,0 +1,349 @@
+//! The sensor table (sortable by any metric, filtered), the flagged poses and the suggested
+//! exclusions.
+
+use egui::{RichText, Ui};
+
+use super::*;
+// ---------------------------------------------------------------------------------------------
+// The sensor table
+
+/// The finding kinds a metric column stands for (to colour its cells).
+pub(super) fn metric_kinds(metric: Metric) -> &'static [FindingKind] {
+    match metric {
+        Metric::Status | Metric::PositionShiftMm => &[],
+        Metric::NoiseCounts => &[FindingKind::Noisy],
+        Metric::OffsetCounts => &[FindingKind::Offset],
+        Metric::ResponseRatio => &[FindingKind::Dead, FindingKind::Stuck],
+        Metric::HeadroomCounts => &[FindingKind::Saturated],
+        Metric::GainErrorPercent => &[FindingKind::Gain],
+        Metric::AxisErrorDeg => &[FindingKind::Axes],
+        Metric::ResidualRmsCounts | Metric::ResidualRatio => &[FindingKind::Residual],
+    }
+}
+
+pub(super) fn metric_digits(metric: Metric) -> usize {
+    match metric {
+        Metric::Status => 0,
+        Metric::OffsetCounts | Metric::HeadroomCounts => 0,
+        Metric::ResponseRatio | Metric::ResidualRatio => 2,
+        _ => 1,
+    }
+}
+
+pub(super) fn matches_filter(sensor: &SensorHealth, state: &HealthViewState) -> bool {
+    if state.flagged_only && sensor.status == Severity::Ok {
+        return false;
+    }
+    state.filter.split_whitespace().all(|word| {
+        let word = word.to_lowercase();
+        word == sensor.id.to_string()
+            || word == sensor.status.as_str()
+            || sensor
+                .findings
+                .iter()
+                .filter(|f| f.severity > Severity::Ok)
+                .any(|f| f.kind.as_str().contains(&word))
+    })
+}
+
+/// The rows of the table: indices into `report.sensors`, filtered and sorted as `state` says.
+/// Sensors without the metric come last in either direction; ties keep the id order.
+pub fn table_order(report: &HealthReport, state: &HealthViewState) -> Vec<usize> {
+    let mut rows: Vec<usize> = (0..report.sensors.len())
+        .filter(|&i| matches_filter(&report.sensors[i], state))
+        .collect();
+    let key = |i: usize| -> Option<f64> {
+        let s = &report.sensors[i];
+        match state.sort {
+            SortKey::Id => Some(f64::from(s.id)),
+            SortKey::Metric(m) => s.metric(m).filter(|v| v.is_finite()),
+        }
+    };
+    rows.sort_by(|&a, &b| {
+        let ord = match (key(a), key(b)) {
+            (Some(x), Some(y)) => {
+                if state.descending {
+                    y.total_cmp(&x)
+                } else {
+                    x.total_cmp(&y)
+                }
+            }
+            (Some(_), None) => std::cmp::Ordering::Less,
+            (None, Some(_)) => std::cmp::Ordering::Greater,
+            (None, None) => std::cmp::Ordering::Equal,
+        };
+        ord.then(report.sensors[a].id.cmp(&report.sensors[b].id))
+    });
+    rows
+}
+
+pub(super) fn sensor_table(
+    ui: &mut Ui,
+    state: &mut HealthViewState,
+    report: &HealthReport,
+    extras: &HealthExtras,
+    actions: &mut Vec<HealthAction>,
+) {
+    let rows = table_order(report, state);
+    ui.horizontal(|ui| {
+        ui.label(RichText::new("Sensors").strong());
+        let l = ui.label("Filter");
+        ui.add(
+            egui::TextEdit::singleline(&mut state.filter)
+                .hint_text("id, status or finding")
+                .desired_width(150.0),
+        )
+        .labelled_by(l.id)
+        .on_hover_text("Words a listed sensor must match: its id (12), status (fail) or a finding (dead, noisy)");
+        ui.checkbox(&mut state.flagged_only, "Flagged only")
+            .on_hover_text("List only sensors with a warning or a failure");
+        ui.label(
+            RichText::new(format!("{} of {} shown", rows.len(), report.sensors.len()))
+                .color(colors::MUTED),
+        );
+    });
+    let columns: Vec<SortKey> = std::iter::once(SortKey::Id)
+        .chain(Metric::ALL.iter().map(|&m| SortKey::Metric(m)))
+        .collect();
+    egui::ScrollArea::both()
+        .id_salt("health-table-scroll")
+        .auto_shrink(false)
+        .show(ui, |ui| {
+            egui::Grid::new("health-table")
+                .striped(true)
+                .num_columns(columns.len() + 1)
+                .min_col_width(40.0)
+                .show(ui, |ui| {
+                    for &key in &columns {
+                        let sorted = state.sort == key;
+                        let arrow = match (sorted, state.descending) {
+                            (false, _) => "",
+                            (true, true) => " ▼",
+                            (true, false) => " ▲",
+                        };
+                        let response =
+                            ui.selectable_label(sorted, format!("{}{arrow}", key.label()));
+                        let response =
+                            accessible(response, &format!("Sort by {}", key.label()), Some(sorted))
+                                .on_hover_text(
+                                    "Sort by this column (worst first); click again to reverse",
+                                );
+                        if response.clicked() {
+                            state.sort_by(key);
+                        }
+                    }
+                    ui.label(RichText::new("findings").strong());
+                    ui.end_row();
+                    for &i in &rows {
+                        let s = &report.sensors[i];
+                        let selected = state.selected == Some(s.id);
+                        let response = ui.selectable_label(selected, s.id.to_string());
+                        let response =
+                            accessible(response, &format!("Sensor {}", s.id), Some(selected))
+                                .on_hover_text("Show this sensor's metrics, findings and signal");
+                        if response.clicked() {
+                            select(state, s.id, actions);
+                        }
+                        for &m in &Metric::ALL {
+                            if m == Metric::Status {
+                                let text = if extras.is_sensor_excluded(s.id) {
+                                    format!("{} (excl.)", s.status.as_str())
+                                } else {
+                                    s.status.as_str().to_string()
+                                };
+                                ui.label(RichText::new(text).color(severity_color(s.status)));
+                                continue;
+                            }
+                            let worst = metric_kinds(m)
+                                .iter()
+                                .filter_map(|&k| s.worst(k))
+                                .max()
+                                .unwrap_or(Severity::Ok);
+                            let text = RichText::new(fmt(s.metric(m), metric_digits(m)));
+                            ui.label(if worst > Severity::Ok {
+                                text.color(severity_color(worst)).strong()
+                            } else {
+                                text
+                            });
+                        }
+                        let flagged: Vec<&health::Finding> = s
+                            .findings
+                            .iter()
+                            .filter(|f| f.severity > Severity::Ok)
+                            .collect();
+                        let summary = flagged
+                            .iter()
+                            .map(|f| finding_title(f.kind, f.axis))
+                            .collect::<Vec<_>>()
+                            .join(", ");
+                        let response = ui.label(if summary.is_empty() {
+                            "–".to_string()
+                        } else {
+                            summary
+                        });
+                        if !flagged.is_empty() {
+                            let messages = flagged
+                                .iter()
+                                .map(|f| f.message.as_str())
+                                .collect::<Vec<_>>()
+                                .join("\n");
+                            response.on_hover_text(messages);
+                        }
+                        ui.end_row();
+                    }
+                });
+        });
+}
+
+// ---------------------------------------------------------------------------------------------
+// Poses and exclusions
+
+pub(super) fn flagged_poses(
+    ui: &mut Ui,
+    report: &HealthReport,
+    extras: &HealthExtras,
+    actions: &mut Vec<HealthAction>,
+) {
+    widgets::section_heading(ui, "Flagged poses");
+    let checked = report.poses.iter().filter(|p| p.value.is_some()).count();
+    let flagged: Vec<&PoseHealth> = report
+        .poses
+        .iter()
+        .filter(|p| p.status > Severity::Ok)
+        .collect();
+    if flagged.is_empty() {
+        if checked == 0 {
+            ui.label("Poses not checked: the pose check needs a fitted array.");
+        } else {
+            ui.label(format!(
+                "No pose stands out ({checked} of {} checked).",
+                report.poses.len()
+            ));
+        }
+        return;
+    }
+    for p in flagged {
+        ui.horizontal_wrapped(|ui| {
+            widgets::status_chip(
+                ui,
+                severity_color(p.status),
+                format!("Pose {} ({})", p.index, p.capture_kind.as_str()),
+            );
+            let button = egui::Button::new(if p.recapture {
+                RichText::new("Recapture").strong()
+            } else {
+                RichText::new("Recapture")
+            });
+            let response = ui.add_enabled(extras.recapture_unavailable.is_none(), button);
+            let response = accessible(response, &format!("Recapture pose {}", p.index), None)
+                .on_hover_text("Go to this pose's step and capture it again (the magnet was probably misplaced)")
+                .on_disabled_hover_text(extras.recapture_unavailable.unwrap_or(""));
+            if response.clicked() {
+                actions.push(HealthAction::Recapture {
+                    pose_index: p.index,
+                });
+            }
+            let response = ui.button("Show");
+            if accessible(response, &format!("Show pose {}", p.index), None)
+                .on_hover_text("Show this pose's step in the protocol")
+                .clicked()
+            {
+                actions.push(HealthAction::ShowPose {
+                    pose_index: p.index,
+                });
+            }
+            let target = ExclusionTarget::Pose { index: p.index };
+            if extras.excluded.contains(&target) {
+                ui.label(RichText::new("excluded").color(colors::MUTED));
+            } else {
+                let response = ui.button("Exclude");
+                if accessible(response, &format!("Exclude pose {}", p.index), None)
+                    .on_hover_text("Leave this pose out of the fit; the bundle records why")
+                    .clicked()
+                {
+                    actions.push(HealthAction::ExcludePose {
+                        pose_index: p.index,
+                        reason: p.message.clone(),
+                    });
+                }
+            }
+        });
+        ui.add(egui::Label::new(p.message.as_str()).wrap());
+        let mut numbers = Vec::new();
+        if let Some(v) = p.apparent_shift_mm {
+            numbers.push(format!("apparent shift {v:.1} mm"));
+        }
+        if let Some(v) = p.apparent_tilt_deg {
+            numbers.push(format!("tilt {v:.1}°"));
+        }
+        if let Some(v) = p.residual_rms_counts {
+            numbers.push(format!("residual {v:.1} counts rms"));
+        }
+        if let Some(v) = p.value {
+            numbers.push(format!("{v:.1} × the median"));
+        }
+        if !numbers.is_empty() {
+            ui.label(RichText::new(numbers.join(" · ")).color(colors::MUTED));
+        }
+        ui.add_space(4.0);
+    }
+}
+
+pub(super) fn exclusions(
+    ui: &mut Ui,
+    report: &HealthReport,
+    rig: &Rig,
+    extras: &HealthExtras,
+    actions: &mut Vec<HealthAction>,
+) {
+    widgets::section_heading(ui, "Suggested exclusions");
+    let suggested = report.suggested_exclusions();
+    if suggested.is_empty() {
+        ui.label("None: no check failed.");
+        return;
+    }
+    let pending = suggested
+        .items
+        .iter()
+        .filter(|e| !extras.is_excluded(&e.target, rig))
+        .count();
+    if ui
+        .add_enabled(pending > 0, egui::Button::new(RichText::new("Apply all").strong()))
+        .on_hover_text("Leave all of these out of the fit and of localization; the bundle records each with its reason")
+        .on_disabled_hover_text("All of them are excluded already")
+        .clicked()
+    {
+        actions.push(HealthAction::ApplySuggestedExclusions);
+    }
+    for e in &suggested.items {
+        let name = health::describe_target(&e.target, rig);
+        ui.horizontal(|ui| {
+            ui.label(RichText::new(&name).strong());
+            if extras.is_excluded(&e.target, rig) {
+                ui.label(RichText::new("excluded").color(colors::MUTED));
+            } else {
+                let response = ui.button("Apply");
+                if accessible(response, &format!("Apply exclusion of {name}"), None)
+                    .on_hover_text("Leave this out of the fit and of localization")
+                    .clicked()
+                {
+                    let reason = e.reason.clone();
+                    actions.push(match e.target {
+                        ExclusionTarget::Sensor { id } => {
+                            HealthAction::ExcludeSensor { id, reason }
+                        }
+                        ExclusionTarget::Channel { index } => HealthAction::ExcludeChannel {
+                            channel: index,
+                            reason,
+                        },
+                        ExclusionTarget::Pose { index } => HealthAction::ExcludePose {
+                            pose_index: index,
+                            reason,
+                        },
+                    });
+                }
+            }
+        });
+        ui.add(egui::Label::new(RichText::new(&e.reason).color(colors::MUTED)).wrap());
+    }
+}
