@@ -5,7 +5,7 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use crate::acquisition::capture::{
-    PoseCapture, Stability, StabilityConfig, StabilityDetector, clipped_channels,
+    CaptureError, PoseCapture, Stability, StabilityConfig, StabilityDetector, clipped_channels,
 };
 use crate::acquisition::frame::Frame;
 use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
@@ -86,7 +86,7 @@ impl CaptureRun {
 #[derive(Debug)]
 pub enum AcquireEvent {
     CaptureDone(CaptureRun),
-    CaptureFailed(String),
+    CaptureFailed(CaptureError),
 }
 
 /// A connected source and everything derived from its frames.
@@ -208,7 +208,7 @@ impl Acquisition {
                     Ok(false) => {}
                     Err(e) => {
                         self.run = None;
-                        events.push(AcquireEvent::CaptureFailed(e.to_string()));
+                        events.push(AcquireEvent::CaptureFailed(e));
                     }
                 }
             }

@@ -73,7 +73,8 @@ impl Tracker {
                     let t0 = Instant::now();
                     let fix = locator
                         .locate(&raw, &worker_offsets, guess.as_ref())
-                        .map_err(|e| e.to_string());
+                        // The whole cause chain, as the Track screen shows it.
+                        .map_err(|e| format!("{:#}", anyhow::Error::new(e)));
                     if let Ok(f) = &fix {
                         guess = f.fix.converged.then_some(f.fix.pose);
                     }

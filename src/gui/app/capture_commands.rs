@@ -120,7 +120,8 @@ impl Workbench {
         let capture = match run.capture.finish() {
             Ok(c) => c,
             Err(e) => {
-                self.state.messages.error(format!("capture failed: {e}"));
+                let e = anyhow::Error::new(e);
+                self.state.messages.error(format!("capture failed: {e:#}"));
                 return;
             }
         };

@@ -152,7 +152,8 @@ impl Workbench {
             match event {
                 AcquireEvent::CaptureDone(run) => self.capture_done(run),
                 AcquireEvent::CaptureFailed(e) => {
-                    self.state.messages.error(format!("capture failed: {e}"))
+                    let e = anyhow::Error::new(e);
+                    self.state.messages.error(format!("capture failed: {e:#}"))
                 }
             }
         }
