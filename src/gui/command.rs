@@ -54,8 +54,8 @@ pub enum Command {
     },
     StartFit,
     CancelFit,
-    /// Make an earlier fit of this session (index into `Results::earlier_fits`) the active one.
-    ActivateFit(usize),
+    /// Make fit `id` of the session's fit history (`fits/`) the active one again.
+    ActivateFit(u32),
     /// Locate the evaluated captures before and after calibration (error maps).
     Evaluate,
     /// Leave-one-height-out cross-validation of the latest calibration (one refit per height).

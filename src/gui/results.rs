@@ -17,10 +17,12 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use crate::bundle::CalibrationBundle;
 use crate::calibration::{CalibrationInput, CalibrationResult, FitOptions};
 use crate::evaluation::Evaluations;
 use crate::gui::validation::{CramerRaoOutcome, CrossValidationOutcome};
 use crate::health::HealthReport;
+use crate::model::ArrayModel;
 
 /// The state of the inputs a result was computed from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -49,14 +51,43 @@ pub enum Stage {
     Export,
 }
 
-/// A finished calibration and what it was made from (the bundle records the input).
+/// A calibration of the session: its bundle always (what exports, tracking, evaluation and
+/// health use), and the full result when the fit ran in this window (the convergence history
+/// and robustness lines; a fit restored from the session's `fits/` has its bundle only).
 #[derive(Debug, Clone)]
 pub struct FitRecord {
-    pub result: Arc<CalibrationResult>,
-    pub input: CalibrationInput,
+    /// The fit's id in the session's fit history (`fits/`), once saved there.
+    pub id: Option<u32>,
+    pub bundle: Arc<CalibrationBundle>,
+    pub result: Option<Arc<CalibrationResult>>,
+    /// What it was fitted on, when known (a fit of this window).
+    pub input: Option<CalibrationInput>,
+    /// The options it ran with (a restored fit: its method with the default options).
     pub options: FitOptions,
     /// One line about how it ended and how long it took.
     pub summary: String,
+}
+
+impl FitRecord {
+    /// The calibrated array: the result's model, else the bundle's.
+    pub fn array_model(&self) -> ArrayModel {
+        match &self.result {
+            Some(r) => r.array_model(),
+            None => self.bundle.to_array_model(),
+        }
+    }
+
+    pub fn method_name(&self) -> &str {
+        &self.bundle.method
+    }
+
+    /// For the health check: the fit its fit-based findings are checked against.
+    pub fn health_fit(&self, source: &str) -> crate::health::Fit {
+        match &self.result {
+            Some(r) => crate::health::Fit::from_calibration(r, source),
+            None => crate::health::Fit::from_bundle(&self.bundle, source),
+        }
+    }
 }
 
 /// A health report and the fit it was checked against (plotted with it, not with a later one).
@@ -72,8 +103,9 @@ pub struct Results {
     now: Basis,
     /// The active fit.
     pub fit: Option<Stamped<FitRecord>>,
-    /// Earlier fits of this session, newest first; any can be made active again.
-    pub earlier_fits: Vec<Stamped<FitRecord>>,
+    /// Fits of this window that are no longer active, by session fit id, so making one active
+    /// again keeps its full result (the session's `fits/` keeps only bundles).
+    pub earlier_fits: Vec<FitRecord>,
     /// One line about the last fit attempt (also a cancelled or failed one).
     pub fit_summary: Option<String>,
     pub evaluation: Option<Stamped<Evaluations>>,
@@ -84,7 +116,7 @@ pub struct Results {
     pub exported: Vec<Stamped<(String, PathBuf)>>,
 }
 
-/// How many earlier fits are kept for re-activation.
+/// How many earlier fits of this window keep their full result for re-activation.
 pub const MAX_EARLIER_FITS: usize = 8;
 
 impl Results {
@@ -98,36 +130,44 @@ impl Results {
         self.now.captures += 1;
     }
 
-    /// A new fit becomes the active one; the previous one is kept as an earlier fit.
+    /// A new fit becomes the active one, made from the inputs at `basis`.
     pub fn set_fit(&mut self, record: FitRecord, basis: Basis) {
+        self.fit_summary = Some(record.summary.clone());
+        let captures = basis.captures;
+        self.activate(record, captures);
+    }
+
+    /// Makes `record` (restored from the session, or an earlier fit) the active fit; `current`
+    /// says whether it was fitted on the session's present captures and exclusions.
+    pub fn set_restored_fit(&mut self, record: FitRecord, current: bool) {
+        // A basis no capture counter reaches marks it made from other captures.
+        let captures = if current { self.now.captures } else { u64::MAX };
+        self.activate(record, captures);
+    }
+
+    fn activate(&mut self, record: FitRecord, captures: u64) {
         self.now.fit += 1;
-        if let Some(previous) = self.fit.take() {
+        if let Some(previous) = self.fit.take().map(|f| f.value)
+            && previous.result.is_some()
+        {
+            self.earlier_fits
+                .retain(|f| f.id != previous.id || f.id.is_none());
             self.earlier_fits.insert(0, previous);
             self.earlier_fits.truncate(MAX_EARLIER_FITS);
         }
-        self.fit_summary = Some(record.summary.clone());
         self.fit = Some(Stamped {
             value: record,
             basis: Basis {
+                captures,
                 fit: self.now.fit,
-                ..basis
             },
         });
     }
 
-    /// Makes earlier fit `index` the active one again (results of the other one go stale).
-    pub fn activate_earlier_fit(&mut self, index: usize) -> Option<&FitRecord> {
-        if index >= self.earlier_fits.len() {
-            return None;
-        }
-        let mut chosen = self.earlier_fits.remove(index);
-        self.now.fit += 1;
-        chosen.basis.fit = self.now.fit;
-        if let Some(previous) = self.fit.take() {
-            self.earlier_fits.insert(0, previous);
-        }
-        self.fit = Some(chosen);
-        self.fit.as_ref().map(|f| &f.value)
+    /// Takes this window's earlier fit with session id `id`, if it is kept.
+    pub fn take_earlier_fit(&mut self, id: u32) -> Option<FitRecord> {
+        let i = self.earlier_fits.iter().position(|f| f.id == Some(id))?;
+        Some(self.earlier_fits.remove(i))
     }
 
     /// Why `stage`'s result is stale (the text its view shows), or `None` while it is current
@@ -155,9 +195,13 @@ impl Results {
         self.staleness(stage).is_some()
     }
 
-    /// The active calibration, current or not.
+    /// The active fit's full result (current or not; `None` for a fit restored from disk).
     pub fn calibration(&self) -> Option<&CalibrationResult> {
-        self.fit.as_ref().map(|f| f.value.result.as_ref())
+        self.fit.as_ref().and_then(|f| f.value.result.as_deref())
+    }
+
+    pub fn has_fit(&self) -> bool {
+        self.fit.is_some()
     }
 
     /// The evaluation, if it is of the active fit.
@@ -194,7 +238,7 @@ mod tests {
     use super::*;
     use crate::calibration::Method;
 
-    fn record() -> (FitRecord, HealthReport) {
+    fn record(id: u32) -> (FitRecord, HealthReport) {
         use crate::calibration::test_support::{perturbed_truth, synthetic_captures};
         let rig = crate::rig::Rig::default_rig();
         let truth = perturbed_truth(&rig, 1);
@@ -209,10 +253,12 @@ mod tests {
             crate::health::assess(&rig, &captures, None, &crate::health::Thresholds::default())
                 .unwrap();
         let record = FitRecord {
-            result: Arc::new(result),
-            input,
+            id: Some(id),
+            bundle: Arc::new(CalibrationBundle::from_result(&result, &input)),
+            result: Some(Arc::new(result)),
+            input: Some(input),
             options,
-            summary: "joint".into(),
+            summary: format!("fit {id}"),
         };
         (record, report)
     }
@@ -225,7 +271,7 @@ mod tests {
     fn results_go_stale_by_stage() {
         let mut r = Results::default();
         assert_eq!(r.staleness(Stage::Fit), None, "nothing, so nothing stale");
-        let (fit, report) = record();
+        let (fit, report) = record(1);
         r.set_fit(fit.clone(), r.basis());
         assert_eq!(r.staleness(Stage::Fit), None);
         let after_fit = r.basis();
@@ -236,7 +282,7 @@ mod tests {
         r.health = stamped(
             HealthRecord {
                 report,
-                calibration: Some(Arc::clone(&fit.result)),
+                calibration: fit.result.clone(),
             },
             after_fit,
         );
@@ -249,20 +295,35 @@ mod tests {
         assert_eq!(r.staleness(Stage::Health), Some(STALE_AFTER_CAPTURES));
         assert_eq!(r.staleness(Stage::Export), None);
 
-        // A new fit: everything made from the previous one is stale.
-        r.set_fit(fit.clone(), r.basis());
+        // A new fit: everything made from the previous one is stale; the previous one is
+        // kept (with its full result) for re-activation.
+        let second = FitRecord {
+            id: Some(2),
+            ..fit.clone()
+        };
+        r.set_fit(second, r.basis());
         assert_eq!(r.staleness(Stage::Fit), None);
         assert_eq!(r.staleness(Stage::Health), Some(STALE_AFTER_FIT));
         assert_eq!(r.staleness(Stage::Export), Some(STALE_AFTER_FIT));
         assert_eq!(r.earlier_fits.len(), 1);
 
-        // Re-activating the earlier fit is a change of fit too, and the current fit is kept.
+        // Re-activating the earlier fit is a change of fit too; it was made before the new
+        // captures.
         r.exported[0].basis = r.basis();
-        assert!(r.activate_earlier_fit(0).is_some());
+        let earlier = r.take_earlier_fit(1).unwrap();
+        assert!(earlier.result.is_some());
+        r.set_restored_fit(earlier, false);
         assert_eq!(r.staleness(Stage::Export), Some(STALE_AFTER_FIT));
-        assert_eq!(r.earlier_fits.len(), 1);
-        // The re-activated fit was made before the new captures.
         assert_eq!(r.staleness(Stage::Fit), Some(STALE_AFTER_CAPTURES_REFIT));
-        assert!(r.activate_earlier_fit(5).is_none());
+        assert_eq!(r.earlier_fits.len(), 1, "fit 2 is kept in its place");
+        assert!(r.take_earlier_fit(7).is_none());
+        // A fit restored from disk whose input digest matches the session's is current.
+        let restored = FitRecord {
+            result: None,
+            ..fit
+        };
+        r.set_restored_fit(restored, true);
+        assert_eq!(r.staleness(Stage::Fit), None);
+        assert!(r.calibration().is_none() && r.has_fit());
     }
 }

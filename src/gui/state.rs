@@ -6,16 +6,13 @@
 use std::collections::VecDeque;
 use std::time::Instant;
 
-use anyhow::Context as _;
-
 use crate::acquisition::capture::Stability;
-use crate::calibration::{CalibrationInput, CalibrationResult};
-use crate::captures::CaptureSet;
+use crate::calibration::CalibrationResult;
 use crate::gui::acquire::Acquisition;
 use crate::gui::results::Results;
 use crate::gui::tasks::Tasks;
 use crate::gui::tracker::Tracker;
-use crate::session::{Session, StepState};
+use crate::session::{FitInput, Session, StepState};
 
 pub use crate::gui::settings::{
     MAX_RECENT, NewSessionForm, Persisted, STORAGE_KEY, Settings, SourceChoice, View,
@@ -113,8 +110,6 @@ pub struct ActiveSession {
     pub flags: Vec<Vec<StepFlag>>,
     /// The step shown large in the protocol view.
     pub current_step: usize,
-    /// What the operator chose to leave out of the next fit, with reasons.
-    pub exclusions: crate::health::SuggestedExclusions,
     /// Auto-capture of this session: off whenever a session is opened.
     pub auto_capture: AutoCapture,
     /// The background work of this session.
@@ -215,7 +210,6 @@ impl ActiveSession {
             step_states,
             flags,
             current_step,
-            exclusions: Default::default(),
             auto_capture: AutoCapture::default(),
             tasks: Tasks::default(),
             results: Results::default(),
@@ -245,14 +239,38 @@ impl ActiveSession {
         self.session.effective_captures().baseline_counts()
     }
 
-    /// What a fit of this session runs on: its effective captures, with the operator's
-    /// exclusions applied. Shared by the fit and its cross-validation.
-    pub fn fit_input(&self) -> anyhow::Result<(CalibrationInput, CaptureSet)> {
-        let captures = self.session.effective_captures();
-        let mut input = CalibrationInput::from_captures(&self.session.rig, &captures)
-            .context("the captures cannot be fitted")?;
-        self.exclusions.apply_to(&mut input, &captures);
-        Ok((input, captures))
+    /// What a fit of this session runs on ([`Session::fit_input`]: its effective captures,
+    /// with the operator's exclusions applied). Shared by the fit and its cross-validation.
+    pub fn fit_input(&self) -> anyhow::Result<FitInput> {
+        Ok(self.session.fit_input(true)?)
+    }
+
+    /// Makes the session's active fit (its `fits/`) the active fit of the results, as it was
+    /// when the session was last used; it is stale if the captures or exclusions changed
+    /// since. Returns what was restored, for the log.
+    pub fn restore_active_fit(&mut self) -> anyhow::Result<Option<String>> {
+        let Some((record, bundle)) = self.session.active_fit()? else {
+            return Ok(None);
+        };
+        let current = self
+            .session
+            .fit_input(true)
+            .is_ok_and(|f| f.input.digest_hex() == record.input_digest);
+        let method = crate::calibration::Method::parse(&record.method).unwrap_or_default();
+        let summary = format!("{} (restored from the session)", record.summary());
+        self.results.set_restored_fit(
+            crate::gui::results::FitRecord {
+                id: Some(record.id),
+                bundle: std::sync::Arc::new(bundle),
+                result: None,
+                input: None,
+                options: crate::calibration::FitOptions::with_method(method),
+                summary: summary.clone(),
+            },
+            current,
+        );
+        self.results.fit_summary = Some(summary.clone());
+        Ok(Some(summary))
     }
 }
 
@@ -392,9 +410,15 @@ impl AppState {
         self.session.as_ref().map(|a| &a.tasks)
     }
 
-    /// The open session's active calibration (current or stale).
+    /// The open session's active calibration's full result (current or stale; `None` for a
+    /// fit restored from the session's `fits/`, which has its bundle only).
     pub fn calibration(&self) -> Option<&CalibrationResult> {
         self.results()?.calibration()
+    }
+
+    /// Whether the open session has an active fit (made now or restored).
+    pub fn has_fit(&self) -> bool {
+        self.results().is_some_and(|r| r.has_fit())
     }
 
     /// Whether auto-capture is on for the open session.

@@ -72,7 +72,14 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
 
     h.get_by_label("Apply all").click();
     h.run_steps(2);
-    let excluded = &h.state().state.session.as_ref().unwrap().exclusions;
+    let excluded = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .session
+        .exclusions();
     assert_eq!(
         excluded.items.len(),
         report.suggested_exclusions().items.len()
@@ -149,7 +156,15 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
         .session
         .dir()
         .to_path_buf();
-    let kept = h.state().state.session.as_ref().unwrap().exclusions.clone();
+    let kept = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .session
+        .exclusions()
+        .clone();
     let file = session_dir.join(magcal::session::EXCLUSIONS_FILE);
     let text = std::fs::read_to_string(&file).expect("exclusions saved with the session");
     assert_eq!(
@@ -163,12 +178,21 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
             .state
             .session
             .as_ref()
-            .is_none_or(|a| a.exclusions.is_empty())
+            .is_none_or(|a| a.session.exclusions().is_empty())
     );
     // Reopening the session brings its exclusions back (they also survive a restart).
     h.state_mut()
         .apply(&ctx, Command::OpenSession(session_dir.clone()));
-    assert_eq!(h.state().state.session.as_ref().unwrap().exclusions, kept);
+    assert_eq!(
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .unwrap()
+            .session
+            .exclusions(),
+        &kept
+    );
     h.state_mut().apply(&ctx, Command::ClearExclusions);
     assert!(!file.exists(), "no exclusions, no file");
     // A damaged file is reported by name and ignored.
@@ -179,12 +203,12 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
             .state
             .session
             .as_ref()
-            .is_none_or(|a| a.exclusions.is_empty())
+            .is_none_or(|a| a.session.exclusions().is_empty())
     );
     let log = &h.state().state.messages.log;
     assert!(
         log.iter()
-            .any(|e| e.message.contains("exclusions ignored")
+            .any(|e| e.message.contains("no exclusions applied")
                 && e.message.contains("exclusions.toml")),
         "{log:?}"
     );

@@ -127,7 +127,9 @@ fn a_new_fit_marks_health_and_evaluation_stale_visibly() {
             .as_ref()
             .unwrap()
             .value
-            .result,
+            .result
+            .clone()
+            .unwrap(),
     );
 
     // A new fit: the health report (checked against the first fit) and the evaluation are
@@ -154,7 +156,7 @@ fn a_new_fit_marks_health_and_evaluation_stale_visibly() {
     let record = &results.health.as_ref().unwrap().value;
     let checked_with = record.calibration.as_ref().unwrap();
     assert!(Arc::ptr_eq(checked_with, &first_fit));
-    let active_fit = &results.fit.as_ref().unwrap().value.result;
+    let active_fit = results.fit.as_ref().unwrap().value.result.as_ref().unwrap();
     assert!(!Arc::ptr_eq(checked_with, active_fit));
 
     h.run_steps(2);
@@ -179,6 +181,47 @@ fn a_new_fit_marks_health_and_evaluation_stale_visibly() {
     h.state_mut().push(Command::Navigate(View::Health));
     h.run_steps(3);
     assert!(h.query_by_label(&stale_label).is_none());
+
+    // Both fits are kept in the session; the first made active again is a change of fit.
+    let active = h.state().state.session.as_ref().unwrap();
+    let fits = active.session.fits();
+    assert_eq!(fits.fits.len(), 2);
+    assert_eq!(fits.active, Some(2));
+    h.state_mut().apply(&ctx, Command::ActivateFit(1));
+    let results = h.state().state.results().unwrap();
+    assert_eq!(results.fit.as_ref().unwrap().value.id, Some(1));
+    assert!(
+        results.calibration().is_some(),
+        "this window's fit keeps its result"
+    );
+    assert_eq!(results.staleness(Stage::Health), Some(STALE_AFTER_FIT));
+    assert_eq!(results.staleness(Stage::Fit), None, "same captures");
+
+    // Reopening the session restores its active fit (as its bundle), current.
+    let dir = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .session
+        .dir()
+        .to_path_buf();
+    h.state_mut().apply(&ctx, Command::CloseSession);
+    assert!(!h.state().state.has_fit());
+    h.state_mut().apply(&ctx, Command::OpenSession(dir));
+    let results = h.state().state.results().unwrap();
+    let restored = &results.fit.as_ref().unwrap().value;
+    assert_eq!(restored.id, Some(1));
+    assert!(restored.result.is_none());
+    assert_eq!(results.staleness(Stage::Fit), None);
+    assert!(results.fit_summary.as_ref().unwrap().contains("restored"));
+    // Work that needs only the bundle runs on it.
+    h.state_mut().apply(&ctx, Command::Evaluate);
+    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
+        .state
+        .results()
+        .is_some_and(|r| r.current_evaluation().is_some())));
     assert!(
         h.state().state.messages.last_error().is_none(),
         "{:?}",

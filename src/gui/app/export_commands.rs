@@ -25,8 +25,7 @@ impl Workbench {
             s.messages.warn("no calibration to save: run the fit first");
             return;
         };
-        let bundle = CalibrationBundle::from_result(&fit.value.result, &fit.value.input);
-        match bundle.save(path) {
+        match fit.value.bundle.save(path) {
             Ok(()) => {
                 s.messages
                     .info(format!("bundle saved to {}", path.display()));
@@ -57,12 +56,19 @@ impl Workbench {
                 .warn("no calibration to report: run the fit first");
             return;
         };
+        let Some(result) = &fit.value.result else {
+            s.messages.warn(
+                "the active fit was restored from the session without its convergence history: \
+                 refit to write a report",
+            );
+            return;
+        };
         // Only what belongs to the active fit goes into its report.
         let input = ReportInput {
             session_name: active.session.meta.name.clone(),
             rig: active.session.rig.clone(),
             heights_m: active.session.protocol.heights_m.clone(),
-            calibration: (*fit.value.result).clone(),
+            calibration: (**result).clone(),
             evaluation: results.current_evaluation().cloned(),
             cross_validation: results.current_cross_validation().map(|o| o.result.clone()),
             cramer_rao: results.current_cramer_rao().map(|o| o.map.clone()),
@@ -118,15 +124,16 @@ impl Workbench {
                 .warn("open a session and fit it before tracking");
             return;
         };
-        let Some(result) = active.results.calibration() else {
+        let Some(fit) = &active.results.fit else {
             self.state.messages.warn("fit the session before tracking");
             return;
         };
         let label = format!(
             "{} fit of session {}",
-            result.method, active.session.meta.name
+            fit.value.method_name(),
+            active.session.meta.name
         );
-        let model = result.array_model();
+        let model = fit.value.array_model();
         self.start_tracker(label, &model);
     }
 

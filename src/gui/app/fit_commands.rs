@@ -22,7 +22,7 @@ impl Workbench {
             return;
         }
         let input = match active.fit_input() {
-            Ok((input, _)) => input,
+            Ok(input) => input,
             Err(e) => {
                 s.messages.error(format!("cannot fit: {e:#}"));
                 return;
@@ -32,7 +32,7 @@ impl Workbench {
         s.messages.info(format!(
             "fit started: {} on {} poses",
             options.method,
-            input.poses.len()
+            input.input.poses.len()
         ));
         match FitRun::start(input, options, active.results.basis(), wake) {
             Ok(run) => active.tasks.fit = Some(run),
@@ -63,9 +63,22 @@ impl Workbench {
                     run.ui_frames.describe()
                 );
                 s.messages.info(summary.clone());
+                // Kept in the session's fits/ as its active fit, so reopening restores it.
+                let bundle = run.fit_input.bundle(&result);
+                let id = match active.session.save_fit(&bundle, "workbench") {
+                    Ok(saved) => Some(saved.id),
+                    Err(e) => {
+                        let e = anyhow::Error::new(e);
+                        s.messages
+                            .error(format!("the fit is not kept in the session: {e:#}"));
+                        None
+                    }
+                };
                 let record = FitRecord {
-                    result: Arc::new(*result),
-                    input: run.input,
+                    id,
+                    bundle: Arc::new(bundle),
+                    result: Some(Arc::new(*result)),
+                    input: Some(run.fit_input.input),
                     options: run.options,
                     summary,
                 };
@@ -87,8 +100,8 @@ impl Workbench {
         }
     }
 
-    /// Makes an earlier fit of this session the active one again.
-    pub(super) fn activate_fit(&mut self, index: usize) {
+    /// Makes fit `id` of the session's fit history the active one again (on disk too).
+    pub(super) fn activate_fit(&mut self, id: u32) {
         let s = &mut self.state;
         let Some(active) = &mut s.session else {
             return;
@@ -98,14 +111,32 @@ impl Workbench {
                 .warn("a fit is running: cancel it before choosing an earlier one");
             return;
         }
-        match active.results.activate_earlier_fit(index) {
+        if let Err(e) = active.session.set_active_fit(id) {
+            let e = anyhow::Error::new(e);
+            s.messages
+                .error(format!("cannot make fit {id} active: {e:#}"));
+            return;
+        }
+        // A fit of this window keeps its full result; an older one comes back as its bundle.
+        let restored = match active.results.take_earlier_fit(id) {
             Some(record) => {
-                s.messages
-                    .info(format!("active fit again: {}", record.summary));
-                active.results.fit_summary = Some(record.summary.clone());
+                let current = active
+                    .fit_input()
+                    .is_ok_and(|f| f.input.digest_hex() == record.bundle.input_digest);
+                let summary = record.summary.clone();
+                active.results.set_restored_fit(record, current);
+                active.results.fit_summary = Some(summary.clone());
+                Ok(Some(summary))
+            }
+            None => active.restore_active_fit(),
+        };
+        match restored {
+            Ok(Some(summary)) => {
+                s.messages.info(format!("active fit again: {summary}"));
                 self.new_active_fit();
             }
-            None => s.messages.warn(format!("there is no earlier fit {index}")),
+            Ok(None) => s.messages.warn(format!("there is no fit {id}")),
+            Err(e) => s.messages.error(format!("cannot load fit {id}: {e:#}")),
         }
     }
 

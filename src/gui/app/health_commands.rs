@@ -5,7 +5,6 @@
 use std::sync::Arc;
 
 use super::Workbench;
-use super::session_commands::save_exclusions;
 use crate::gui::results::{Basis, HealthRecord, Stamped};
 use crate::gui::state::{StepFlag, View};
 use crate::gui::tasks::{Running, Task};
@@ -24,27 +23,23 @@ impl Workbench {
         }
         let rig = active.session.rig.clone();
         let captures = active.session.effective_captures();
-        let calibration = active
-            .results
-            .fit
-            .as_ref()
-            .map(|f| Arc::clone(&f.value.result));
+        let fit = active.results.fit.as_ref().map(|f| f.value.clone());
         let basis = active.results.basis();
         // The check itself cannot be stopped part-way; a dropped task's result is discarded.
         let work = move |_: &crate::gui::tasks::TaskCtx<()>| {
-            let fit = calibration
-                .as_deref()
-                .map(|c| crate::health::Fit::from_calibration(c, "the latest fit of this session"));
+            let checked = fit
+                .as_ref()
+                .map(|f| f.health_fit("the active fit of this session"));
             let report = crate::health::assess(
                 &rig,
                 &captures,
-                fit.as_ref(),
+                checked.as_ref(),
                 &crate::health::Thresholds::default(),
             )
             .map_err(|e| anyhow::Error::new(e).context("health check"))?;
             Ok(HealthRecord {
                 report,
-                calibration,
+                calibration: fit.and_then(|f| f.result.as_ref().map(Arc::clone)),
             })
         };
         match Task::spawn("health-check", 1, wake, work) {
@@ -123,18 +118,15 @@ impl Workbench {
         let Some(active) = &mut s.session else {
             return;
         };
-        if active.exclusions.items.iter().any(|e| e.target == target) {
+        let mut exclusions = active.session.exclusions().clone();
+        if exclusions.items.iter().any(|e| e.target == target) {
             return;
         }
         let what = crate::health::describe_target(&target, &active.session.rig);
         s.messages
             .info(format!("{what} will be left out of the next fit: {reason}"));
-        active
-            .exclusions
-            .items
-            .push(SuggestedExclusion { target, reason });
-        active.results.captures_changed();
-        save_exclusions(&active.session, &active.exclusions, &mut s.messages);
+        exclusions.items.push(SuggestedExclusion { target, reason });
+        set_exclusions(active, exclusions, &mut s.messages);
     }
 
     pub(super) fn clear_exclusions(&mut self) {
@@ -142,10 +134,21 @@ impl Workbench {
         let Some(active) = &mut s.session else {
             return;
         };
-        active.exclusions.items.clear();
-        active.results.captures_changed();
         s.messages
             .info("exclusions cleared: the next fit uses everything");
-        save_exclusions(&active.session, &active.exclusions, &mut s.messages);
+        set_exclusions(active, Default::default(), &mut s.messages);
     }
+}
+
+/// The session keeps (and saves) its exclusions; the fit is stale once they change.
+fn set_exclusions(
+    active: &mut crate::gui::state::ActiveSession,
+    exclusions: crate::health::SuggestedExclusions,
+    messages: &mut crate::gui::state::Messages,
+) {
+    if let Err(e) = active.session.set_exclusions(exclusions) {
+        let e = anyhow::Error::new(e);
+        messages.error(format!("cannot save the exclusions: {e:#}"));
+    }
+    active.results.captures_changed();
 }

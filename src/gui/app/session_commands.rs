@@ -1,15 +1,15 @@
-//! Creating, opening and closing sessions, and the session's exclusions on disk.
+//! Creating, opening and closing sessions.
 //!
-//! Opening or creating a session builds a fresh [`ActiveSession`]: its tasks, results,
-//! exclusions and auto-capture (off) come with it, and whatever the previous session had is
-//! dropped with it (its running tasks are cancelled and detached).
+//! Opening or creating a session builds a fresh [`ActiveSession`]: its tasks, results and
+//! auto-capture (off) come with it, and whatever the previous session had is dropped with it
+//! (its running tasks are cancelled and detached). The session itself (the core's `Session`)
+//! keeps its exclusions and its fit history on disk; opening it restores its active fit.
 
 use std::path::{Path, PathBuf};
 
 use super::Workbench;
 use crate::gui::command::Command;
-use crate::gui::state::{ActiveSession, Messages, NewSessionForm, View, folder_name_for};
-use crate::health::SuggestedExclusions;
+use crate::gui::state::{ActiveSession, NewSessionForm, View, folder_name_for};
 use crate::protocol::Protocol;
 use crate::rig::Rig;
 use crate::session::{Session, SessionMeta};
@@ -58,7 +58,21 @@ impl Workbench {
             active.step_count()
         ));
         s.persisted.remember_session(&dir);
-        active.exclusions = load_exclusions(&active.session, &mut s.messages);
+        // Its exclusions came with it (`Session::exclusions`); its active fit comes back too.
+        if !active.session.exclusions().is_empty() {
+            s.messages.info(format!(
+                "{} exclusions from {} apply to the next fit",
+                active.session.exclusions().items.len(),
+                dir.join(crate::session::EXCLUSIONS_FILE).display()
+            ));
+        }
+        match active.restore_active_fit() {
+            Ok(Some(summary)) => s.messages.info(format!("active fit: {summary}")),
+            Ok(None) => {}
+            Err(e) => s
+                .messages
+                .warn(format!("the session's active fit is not restored: {e:#}")),
+        }
         s.session = Some(active);
         s.tracker = None;
         if s.view == View::Start {
@@ -89,62 +103,6 @@ impl Workbench {
         if p.last_session.as_deref() == Some(dir) {
             p.last_session = None;
         }
-    }
-}
-
-/// Reads `session`'s `exclusions.toml`, if it has one (problems are logged, and give none).
-pub(super) fn load_exclusions(session: &Session, messages: &mut Messages) -> SuggestedExclusions {
-    let path = session.dir().join(crate::session::EXCLUSIONS_FILE);
-    let text = match std::fs::read_to_string(&path) {
-        Ok(text) => text,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Default::default(),
-        Err(e) => {
-            messages.warn(format!("cannot read {}: {e}", path.display()));
-            return Default::default();
-        }
-    };
-    match SuggestedExclusions::from_toml_str(&text, &path.display().to_string()) {
-        Ok(exclusions) => {
-            if !exclusions.is_empty() {
-                messages.info(format!(
-                    "{} exclusions from {} apply to the next fit",
-                    exclusions.items.len(),
-                    path.display()
-                ));
-            }
-            exclusions
-        }
-        Err(e) => {
-            messages.warn(format!("exclusions ignored: {:#}", anyhow::Error::new(e)));
-            Default::default()
-        }
-    }
-}
-
-/// Writes the operator's exclusions into `session`'s folder (removes the file when there are
-/// none), so they survive a restart and stay with the session.
-pub(super) fn save_exclusions(
-    session: &Session,
-    exclusions: &SuggestedExclusions,
-    messages: &mut Messages,
-) {
-    let path = session.dir().join(crate::session::EXCLUSIONS_FILE);
-    let result = if exclusions.is_empty() {
-        match std::fs::remove_file(&path) {
-            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
-            _ => Ok(()),
-        }
-    } else {
-        // Write then rename: a crash mid-write leaves the previous file, not half of one.
-        let tmp = path.with_extension("toml.tmp");
-        std::fs::write(&tmp, exclusions.to_toml_string())
-            .and_then(|()| std::fs::rename(&tmp, &path))
-    };
-    if let Err(e) = result {
-        messages.error(format!(
-            "cannot save the exclusions to {}: {e}",
-            path.display()
-        ));
     }
 }
 

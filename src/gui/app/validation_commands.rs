@@ -28,7 +28,7 @@ impl Workbench {
             return;
         };
         let before = crate::model::ArrayModel::nominal(&active.session.rig);
-        let after = fit.value.result.array_model();
+        let after = fit.value.array_model();
         let captures = active.session.effective_captures();
         let options = EvaluateOptions::for_rig(&active.session.rig);
         let basis = active.results.basis();
@@ -91,9 +91,11 @@ impl Workbench {
             return;
         };
         let options = fit.value.options.clone();
-        let kept_digest = fit.value.input.digest_hex();
+        let kept_digest = fit.value.bundle.input_digest.clone();
         // The kept fit's input, rebuilt from the session the same way the fit builds it.
-        let (input, captures) = match active.fit_input() {
+        let crate::session::FitInput {
+            input, captures, ..
+        } = match active.fit_input() {
             Ok(v) => v,
             Err(e) => {
                 s.messages.error(format!("cannot cross-validate: {e:#}"));
@@ -182,8 +184,8 @@ impl Workbench {
                 .warn("fit the session before mapping its Cramér–Rao bound");
             return;
         };
-        let model = fit.value.result.array_model();
-        let label = format!("{} fit", fit.value.result.method);
+        let model = fit.value.array_model();
+        let label = format!("{} fit", fit.value.method_name());
         let captures = active.session.effective_captures();
         let basis = active.results.basis();
         let work = move |ctx: &crate::gui::tasks::TaskCtx<()>| {

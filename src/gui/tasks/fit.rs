@@ -7,11 +7,11 @@ use std::time::Instant;
 
 use super::{Task, Wake};
 use crate::calibration::{
-    self, CalibrationError, CalibrationInput, CalibrationResult, FitOptions, FitProgress,
-    IterationRecord,
+    self, CalibrationError, CalibrationResult, FitOptions, FitProgress, IterationRecord,
 };
 use crate::gui::results::Basis;
 use crate::gui::state::FitFrameStats;
+use crate::session::FitInput;
 
 /// One message from the worker: its latest report and the history records completed since the
 /// previous message that got through.
@@ -32,8 +32,8 @@ pub enum FitOutcome {
 pub struct FitRun {
     pub task: Task<Result<CalibrationResult, CalibrationError>, FitUpdate>,
     pub options: FitOptions,
-    /// What the fit runs on (kept for the bundle).
-    pub input: CalibrationInput,
+    /// What the fit runs on (kept for the bundle, which records the exclusions' reasons).
+    pub fit_input: FitInput,
     /// The captures and exclusions it was started from.
     pub basis: Basis,
     /// Every progress report received so far (the live cost curve).
@@ -47,12 +47,12 @@ pub struct FitRun {
 impl FitRun {
     /// Starts the fit on a thread called `fit-worker`.
     pub fn start(
-        input: CalibrationInput,
+        fit_input: FitInput,
         options: FitOptions,
         basis: Basis,
         wake: Wake,
     ) -> anyhow::Result<FitRun> {
-        let worker_input = input.clone();
+        let worker_input = fit_input.input.clone();
         let worker_options = options.clone();
         // Bounded: when the UI lags, reports are dropped (records are kept and sent with the
         // next message that fits), so the worker never waits on the UI.
@@ -83,7 +83,7 @@ impl FitRun {
         Ok(FitRun {
             task,
             options,
-            input,
+            fit_input,
             basis,
             progress: Vec::new(),
             history: Vec::new(),
@@ -131,7 +131,12 @@ mod tests {
         let rig = Rig::default_rig();
         let truth = perturbed_truth(&rig, 3);
         let captures = synthetic_captures(&rig, &truth, 1.5, 0.5e-3, 3);
-        let input = CalibrationInput::from_captures(&rig, &captures).unwrap();
+        let input = crate::calibration::CalibrationInput::from_captures(&rig, &captures).unwrap();
+        let input = FitInput {
+            input,
+            captures,
+            applied: Default::default(),
+        };
         let options = FitOptions {
             method,
             iterations: 30,

@@ -51,7 +51,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut CramerRaoViewState, comman
     let task = state.tasks().and_then(|t| t.cramer_rao.as_ref());
     let current_spacing = outcome.map(|c| c.map.spacing_m);
     ui.horizontal(|ui| {
-        let can = state.calibration().is_some() && task.is_none();
+        let can = state.has_fit() && task.is_none();
         ui.label("Grid spacing");
         for spacing_m in MAP_SPACINGS_M {
             let selected = current_spacing.is_some_and(|s| (s - spacing_m).abs() < 1e-9);
@@ -74,7 +74,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut CramerRaoViewState, comman
     widgets::stale_note(ui, state.results(), Stage::CramerRao);
     let Some(out) = outcome else {
         ui.add_space(12.0);
-        ui.label(if state.calibration().is_some() {
+        ui.label(if state.has_fit() {
             "No map yet: choose a grid spacing to compute it."
         } else {
             "No calibration yet: fit the session first (the map is computed after each fit)."

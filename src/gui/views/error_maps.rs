@@ -214,7 +214,7 @@ fn before_after(
 ) {
     ui.horizontal(|ui| {
         let task = state.tasks().and_then(|t| t.evaluation.as_ref());
-        let can = state.calibration().is_some() && task.is_none();
+        let can = state.has_fit() && task.is_none();
         if ui
             .add_enabled(can, egui::Button::new("Evaluate"))
             .on_hover_text("Locate every evaluated capture with the nominal and the calibrated parameters (cold start)")

@@ -13,7 +13,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         .session
         .as_ref()
         .map(|a| a.session.dir().to_path_buf());
-    let has_fit = state.calibration().is_some();
+    let has_fit = state.has_fit();
     let report_task = state.tasks().and_then(|t| t.report.as_ref());
     widgets::section_heading(ui, "Calibration bundle");
     widgets::stale_note(ui, state.results(), Stage::Fit);
@@ -26,9 +26,17 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 c.rms_counts()
             ));
         }
-        None => {
-            ui.label(RichText::new("No calibration yet: run the fit first.").color(colors::MUTED));
-        }
+        None => match state.results().and_then(|r| r.fit.as_ref()) {
+            // Restored from the session: its bundle, without the convergence history.
+            Some(fit) => {
+                ui.label(&fit.value.summary);
+            }
+            None => {
+                ui.label(
+                    RichText::new("No calibration yet: run the fit first.").color(colors::MUTED),
+                );
+            }
+        },
     }
     ui.horizontal(|ui| {
         if ui

@@ -158,6 +158,13 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
         }
         (Some(job), _) => live_cost(ui, job),
         (None, Some(result)) => result_view(ui, state, result, view),
+        (None, None) if state.has_fit() => {
+            ui.add_space(20.0);
+            ui.label(
+                "The active fit was restored from the session as its bundle: its convergence \
+                 history is not kept. Run the fit again to see it.",
+            );
+        }
         (None, None) => {
             ui.add_space(20.0);
             ui.label("No calibration yet. Capture the protocol, then run the fit.");
@@ -250,35 +257,39 @@ fn method_tooltip(m: Method) -> &'static str {
     }
 }
 
-/// The earlier fits of this session, any of which can be made active again (when there are).
+/// The session's fits (its `fits/`, also those of earlier runs), any of which can be made
+/// active again; shown once there is more than one.
 fn earlier_fits(ui: &mut Ui, state: &AppState, running: bool, commands: &mut Commands) {
-    let Some(results) = state.results().filter(|r| !r.earlier_fits.is_empty()) else {
+    let Some(active) = &state.session else {
         return;
     };
+    let history = active.session.fits();
+    if history.fits.len() < 2 {
+        return;
+    }
     ui.horizontal(|ui| {
-        ui.label(format!(
-            "Earlier fits of this session ({})",
-            results.earlier_fits.len()
-        ));
-        egui::ComboBox::from_id_salt("fit-earlier")
-            .selected_text("Make active…")
+        ui.label(format!("Fits of this session ({})", history.fits.len()));
+        let shown = history
+            .active()
+            .map_or_else(|| "none active".to_string(), |f| f.summary());
+        egui::ComboBox::from_id_salt("fit-history")
+            .selected_text(shown)
             .show_ui(ui, |ui| {
-                for (i, fit) in results.earlier_fits.iter().enumerate() {
+                for fit in history.fits.iter().rev() {
+                    let is_active = history.active == Some(fit.id);
                     if ui
-                        .add_enabled(
-                            !running,
-                            egui::Button::selectable(false, &fit.value.summary),
-                        )
+                        .add_enabled(!running, egui::Button::selectable(is_active, fit.summary()))
                         .clicked()
+                        && !is_active
                     {
-                        commands.push(Command::ActivateFit(i));
+                        commands.push(Command::ActivateFit(fit.id));
                     }
                 }
             })
             .response
             .on_hover_text(
-                "Make an earlier fit active again: its bundle, evaluation and health check are \
-                 then the ones shown (results of the current fit go stale)",
+                "Make an earlier fit active again (tracking, export, health and the error maps \
+                 then use it; what was made from the current one goes stale)",
             );
     });
 }

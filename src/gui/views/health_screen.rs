@@ -19,7 +19,7 @@ pub fn show(
     };
     ui.horizontal(|ui| {
         let running = active.tasks.health.is_some();
-        let label = if state.calibration().is_some() {
+        let label = if state.has_fit() {
             "Check health (captures and the latest fit)"
         } else {
             "Check health (captures only; fit for gain, axes and residual checks)"
@@ -35,11 +35,11 @@ pub fn show(
             ui.spinner();
             ui.label("checking…");
         }
-        if !active.exclusions.is_empty() {
+        if !active.session.exclusions().is_empty() {
             ui.separator();
             ui.label(format!(
                 "{} exclusion(s) will apply to the next fit",
-                active.exclusions.items.len()
+                active.session.exclusions().items.len()
             ));
             if ui
                 .button("Clear exclusions")
@@ -59,7 +59,13 @@ pub fn show(
     // it was checked against, never with a later one.
     crate::gui::widgets::stale_note(ui, Some(&active.results), Stage::Health);
     let report = &record.report;
-    let excluded: Vec<ExclusionTarget> = active.exclusions.items.iter().map(|e| e.target).collect();
+    let excluded: Vec<ExclusionTarget> = active
+        .session
+        .exclusions()
+        .items
+        .iter()
+        .map(|e| e.target)
+        .collect();
     let captures = active.session.effective_captures();
     let extras = HealthExtras {
         captures: Some(&captures),

@@ -16,7 +16,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         if !tracking {
             if ui
                 .add_enabled(
-                    state.calibration().is_some(),
+                    state.has_fit(),
                     egui::Button::new("Track with this calibration"),
                 )
                 .on_hover_text("Localize every frame with the session's latest fit")

@@ -51,7 +51,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     ui.add_space(4.0);
     ui.horizontal(|ui| {
         let running = state.tasks().and_then(|t| t.cross_validation.as_ref());
-        let can = state.calibration().is_some() && running.is_none();
+        let can = state.has_fit() && running.is_none();
         let tip = format!(
             "Leave-one-height-out: {heights} fits, each leaves one height out and is evaluated \
              on it (cold-start localization of the left-out poses against their nominal poses)"
@@ -111,7 +111,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         .map(|c| &c.value)
     else {
         ui.add_space(12.0);
-        ui.label(if state.calibration().is_some() {
+        ui.label(if state.has_fit() {
             "Not run yet for this calibration."
         } else {
             "No calibration yet: fit the session first."
@@ -176,7 +176,8 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             let results = state.results();
             let fitted = results
                 .and_then(|r| r.fit.as_ref())
-                .map(|f| f.value.input.used_pose_indices().len().to_string())
+                .and_then(|f| f.value.input.as_ref())
+                .map(|i| i.used_pose_indices().len().to_string())
                 .unwrap_or_default();
             let evaluation = results.and_then(|r| r.current_evaluation());
             for e in evaluation.iter().flat_map(|all| all.iter()) {
