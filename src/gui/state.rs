@@ -216,11 +216,10 @@ impl ActiveSession {
         }
     }
 
-    /// Re-reads the step states after a capture, redo or skip; the fits are now stale.
+    /// Re-reads the step states after a capture, redo or skip.
     pub fn refresh(&mut self) {
         self.step_states = self.session.step_states();
         self.flags = step_flags(&self.session, &self.step_states);
-        self.results.captures_changed();
     }
 
     pub fn captured_count(&self) -> usize {

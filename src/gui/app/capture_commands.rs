@@ -146,6 +146,8 @@ impl Workbench {
             }
         };
         active.refresh();
+        // A new or redone capture: the fits (and what was made from them) are stale.
+        active.results.captures_changed();
         let label = run
             .step
             .and_then(|i| active.session.protocol.steps.get(i))

@@ -68,6 +68,18 @@ impl Workbench {
                     .collect();
                 s.messages
                     .info(format!("evaluated in {seconds:.1} s: {}", sets.join("; ")));
+                // The session's fit history records what the active fit does on held-out poses.
+                let fit_id = active.results.fit.as_ref().and_then(|f| f.value.id);
+                if basis.fit == active.results.basis().fit
+                    && let (Some(id), Some(held_out)) = (fit_id, &e.held_out)
+                    && let Err(err) = active
+                        .session
+                        .set_fit_held_out_error(id, held_out.after.summary.mean_position_3d_mm)
+                {
+                    let err = anyhow::Error::new(err);
+                    s.messages
+                        .warn(format!("the held-out error is not recorded: {err:#}"));
+                }
                 active.results.evaluation = Some(Stamped { value: e, basis });
             }
             Ok(None) => s.messages.info("evaluation cancelled"),

@@ -11,6 +11,8 @@ use crate::gui::state::{AppState, SourceChoice};
 use crate::gui::widgets::{self, colors};
 
 pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    // The session's fit, when it predates the latest captures (a bundle's tracker is its own).
+    widgets::stale_note(ui, state.results(), crate::gui::results::Stage::Fit);
     ui.horizontal(|ui| {
         let tracking = state.tracker.is_some();
         if !tracking {
