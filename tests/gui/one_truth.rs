@@ -358,3 +358,35 @@ fn saturation_uses_the_core_rails_rule() {
         "the step flag"
     );
 }
+
+#[test]
+fn closing_a_session_does_not_wait_for_its_tasks() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut persisted = demo_session(dir.path(), 10).unwrap();
+    // A fit that runs for minutes unless cancelled.
+    persisted.settings.fit_method = magcal::calibration::Method::Paper;
+    persisted.settings.fit_iterations = 100_000;
+    let mut h = harness(persisted);
+    h.run_steps(3);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::StartFit);
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .tasks()
+        .and_then(|t| t.fit.as_ref())
+        .is_some_and(|f| !f.history.is_empty())));
+    h.state_mut().apply(&ctx, Command::RunHealthCheck);
+    assert_eq!(
+        h.state().state.tasks().unwrap().running(),
+        vec!["fit-worker", "health-check"]
+    );
+    // The health check cannot be stopped part-way and the fit is mid-iteration: dropping them
+    // with the session detaches their threads instead of joining them on the UI thread.
+    let start = std::time::Instant::now();
+    h.state_mut().apply(&ctx, Command::CloseSession);
+    let took = start.elapsed();
+    assert!(took < Duration::from_millis(250), "closing took {took:?}");
+    assert!(h.state().state.session.is_none());
+    h.run_steps(3);
+    assert!(h.state().state.messages.last_error().is_none());
+}
