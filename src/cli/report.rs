@@ -45,7 +45,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             crate::session::SESSION_FILE
         );
     }
-    refuse_torn_files(&args.session)?;
     let session = Session::open(&args.session)
         .with_context(|| format!("opening session {}", args.session.display()))?;
     for w in &session.warnings {
@@ -124,23 +123,5 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         summary.bytes,
         started.elapsed().as_secs_f64()
     );
-    Ok(())
-}
-
-/// Opening a session cuts a torn last line (a crash mid-write) off its appended files; the
-/// report never writes into the session, so it refuses such a session instead.
-fn refuse_torn_files(dir: &std::path::Path) -> anyhow::Result<()> {
-    for name in [crate::session::CAPTURES_FILE, crate::session::JOURNAL_FILE] {
-        let path = dir.join(name);
-        let Ok(bytes) = std::fs::read(&path) else {
-            continue;
-        };
-        if bytes.last().is_some_and(|&b| b != b'\n') {
-            bail!(
-                "{}: ends in an incomplete line (a crash mid-write); the report does not write into the session, so open it with `magcal gui` or `magcal fit` first, which repair it",
-                path.display()
-            );
-        }
-    }
     Ok(())
 }

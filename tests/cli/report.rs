@@ -391,7 +391,7 @@ fn convergence_is_drawn_from_a_refit_when_asked() {
 }
 
 #[test]
-fn a_torn_session_is_refused_not_repaired() {
+fn a_torn_session_is_reported_and_left_alone() {
     let tmp = tempfile::tempdir().unwrap();
     let session = tmp.path().join("S");
     simulate(&session);
@@ -408,13 +408,18 @@ fn a_torn_session_is_refused_not_repaired() {
         "--out",
         out.to_str().unwrap(),
     ]);
-    assert!(!ok);
+    // Opening never writes: the torn line is left out, named on stderr and in the report.
+    assert!(ok, "{err}");
     assert!(
-        err.contains("captures.csv: ends in an incomplete line"),
+        err.contains("captures.csv") && err.contains("incomplete last line"),
         "{err}"
     );
     assert_eq!(snapshot(&session), before);
-    assert!(!out.exists());
+    let html = std::fs::read_to_string(&out).unwrap();
+    assert!(
+        html.contains("incomplete last line"),
+        "the report lists the warning"
+    );
 }
 
 #[test]
