@@ -12,6 +12,7 @@ pub mod health;
 pub mod input;
 pub mod locate;
 pub mod record;
+pub mod report;
 pub mod screenshots;
 pub mod simulate;
 
@@ -31,6 +32,7 @@ pub enum Command {
     Health(health::Args),
     Device(device::Args),
     Record(record::Args),
+    Report(report::Args),
     Screenshots(screenshots::Args),
     Gui(gui::Args),
 }
@@ -48,6 +50,7 @@ pub fn main() -> std::process::ExitCode {
             Command::Health(args) => health::run(args),
             Command::Device(args) => device::run(args),
             Command::Record(args) => record::run(args),
+            Command::Report(args) => report::run(args),
             Command::Screenshots(args) => screenshots::run(args),
             Command::Gui(args) => gui::run(args),
         },

@@ -254,7 +254,7 @@ mod tests {
                 .unwrap();
         let record = FitRecord {
             id: Some(id),
-            bundle: Arc::new(CalibrationBundle::from_result(&result, &input)),
+            bundle: Arc::new(CalibrationBundle::from_result(&result, &input).unwrap()),
             result: Some(Arc::new(result)),
             input: Some(input),
             options,

@@ -598,7 +598,10 @@ pub struct FitInput {
 
 impl FitInput {
     /// The bundle of a fit of this input: the applied exclusions keep the operator's reasons.
-    pub fn bundle(&self, result: &CalibrationResult) -> CalibrationBundle {
+    pub fn bundle(
+        &self,
+        result: &CalibrationResult,
+    ) -> Result<CalibrationBundle, crate::bundle::BundleError> {
         let mut result = result.clone();
         self.applied.record_reasons(&mut result, &self.captures);
         CalibrationBundle::from_result(&result, &self.input)

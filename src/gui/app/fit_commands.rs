@@ -62,9 +62,20 @@ impl Workbench {
                     result.rms_counts(),
                     run.ui_frames.describe()
                 );
+                // A result that would not load back as a bundle (a non-finite number, no
+                // fitted sensor) is not a calibration: it does not become the active fit.
+                let bundle = match run.fit_input.bundle(&result) {
+                    Ok(bundle) => bundle,
+                    Err(e) => {
+                        let e = anyhow::Error::new(e);
+                        s.messages.error(format!("{method} fit unusable: {e:#}"));
+                        active.results.fit_summary =
+                            Some(format!("{method} fit unusable: {e:#}"));
+                        return;
+                    }
+                };
                 s.messages.info(summary.clone());
                 // Kept in the session's fits/ as its active fit, so reopening restores it.
-                let bundle = run.fit_input.bundle(&result);
                 let id = match active.session.save_fit(&bundle, "workbench") {
                     Ok(saved) => Some(saved.id),
                     Err(e) => {

@@ -128,7 +128,11 @@ fn a_replay_can_itself_be_recorded_byte_for_byte() {
     // (on a loaded machine this thread may wait tens of ms after `open`): at 100 frames/s the
     // 1 s replay keeps more than half unless the request waits half a second.
     assert!(wire.ends_with(&copied), "the copy is not the wire's tail");
-    assert_eq!((wire.len() - copied.len()) % 256, 0, "starts at a chunk boundary");
+    assert_eq!(
+        (wire.len() - copied.len()) % 256,
+        0,
+        "starts at a chunk boundary"
+    );
     assert!(
         2 * copied.len() >= wire.len(),
         "{} of {}",

@@ -40,7 +40,7 @@ fn fit(session: &Session, method: Method) -> CalibrationBundle {
         ControlFlow::Continue(())
     })
     .unwrap();
-    CalibrationBundle::from_result(&result, &fit_input.input)
+    fit_input.bundle(&result).unwrap()
 }
 
 fn sensor_7() -> SuggestedExclusions {
