@@ -508,7 +508,7 @@ mod tests {
             &mut |_| ControlFlow::Continue(()),
         )
         .unwrap();
-        let bundle = fit_input.bundle(&result);
+        let bundle = fit_input.bundle(&result).unwrap();
         (tmp, session, bundle, result)
     }
 
