@@ -69,8 +69,7 @@ impl Workbench {
                     Err(e) => {
                         let e = anyhow::Error::new(e);
                         s.messages.error(format!("{method} fit unusable: {e:#}"));
-                        active.results.fit_summary =
-                            Some(format!("{method} fit unusable: {e:#}"));
+                        active.results.fit_summary = Some(format!("{method} fit unusable: {e:#}"));
                         return;
                     }
                 };
