@@ -11,12 +11,14 @@ use crate::gui::state::{AppState, SourceChoice};
 use crate::gui::widgets::{self, colors};
 
 pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    // The session's fit, when it predates the latest captures (a bundle's tracker is its own).
+    widgets::stale_note(ui, state.results(), crate::gui::results::Stage::Fit);
     ui.horizontal(|ui| {
         let tracking = state.tracker.is_some();
         if !tracking {
             if ui
                 .add_enabled(
-                    state.calibration.is_some(),
+                    state.has_fit(),
                     egui::Button::new("Track with this calibration"),
                 )
                 .on_hover_text("Localize every frame with the session's latest fit")
