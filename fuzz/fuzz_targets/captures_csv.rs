@@ -21,13 +21,13 @@ const ORIGIN: &str = "fuzz.csv";
 /// written and read back differs in the last digit (artifacts/captures_csv/
 /// direction-renormalised.repro; see fuzz/README.md, "Findings"). Off so the target explores
 /// past that finding: directions are then compared within a few ulps.
-const CHECK_EXACT_DIRECTION: bool = false;
+const CHECK_EXACT_DIRECTION: bool = true;
 
 /// Whether to assert that every accepted pose has a unit direction. The reader checks the
 /// direction's length before normalising it, and a length that overflows (`hx = 1e200`)
 /// passes the check and normalises to zero (artifacts/captures_csv/huge-direction.repro).
 /// Off so the target explores past that finding: sets with such a pose are then skipped.
-const CHECK_OVERFLOWING_DIRECTION: bool = false;
+const CHECK_OVERFLOWING_DIRECTION: bool = true;
 
 /// A pose direction of the known overflow case: all zero or NaN.
 fn overflowed(d: &[f64]) -> bool {

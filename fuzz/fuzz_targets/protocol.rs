@@ -14,18 +14,18 @@ const ORIGIN: &str = "fuzz-protocol.toml";
 /// `baseline_frames` are checked, an explicit pose's own `frames = 0` is not (see
 /// fuzz/README.md, "Findings"; artifacts/protocol/zero-frames.repro). Off so the target
 /// explores past that finding.
-const CHECK_STEP_FRAMES: bool = false;
+const CHECK_STEP_FRAMES: bool = true;
 
 /// Whether to assert that a protocol name survives `to_toml_string`. The name is written with
 /// Rust's `{:?}`, whose escapes (`\0`, `\u{1b}`, …) are not TOML's (see fuzz/README.md,
 /// "Findings"; artifacts/protocol/name-escape.repro). Off so the target explores past that
 /// finding: protocols whose name Rust escapes differently are then not written back.
-const CHECK_NAME_ESCAPES: bool = false;
+const CHECK_NAME_ESCAPES: bool = true;
 
 /// Whether to assert that a grid pose keeps its `height_index` through the explicit copy:
 /// the copy looks the height up by value, so repeated heights regroup (see fuzz/README.md;
 /// artifacts/protocol/repeated-heights.repro). Off so the target explores past that finding.
-const CHECK_HEIGHT_INDEX: bool = false;
+const CHECK_HEIGHT_INDEX: bool = true;
 
 /// Grids are heights × points × directions steps; a few kilobytes of lists make millions
 /// of steps. Inputs whose grid exceeds this are skipped when `CHECK_GRID_SIZE` is off.
@@ -33,13 +33,13 @@ const MAX_GRID_STEPS: usize = 100_000;
 /// Whether to let large grids through (libFuzzer then reports the memory or time they take:
 /// artifacts/protocol/grid-memory.repro, 3.6 KB, needs more than 3 GB). Off so the target
 /// explores past that finding.
-const CHECK_GRID_SIZE: bool = false;
+const CHECK_GRID_SIZE: bool = true;
 
 /// Whether to assert that every accepted pose has a unit direction. The loader checks a
 /// direction's length before normalising it, and a length that overflows (`1e200`) passes the
 /// check and normalises to NaN (artifacts/protocol/huge-direction.repro). Off so the target
 /// explores past that finding: protocols with such a pose are then skipped.
-const CHECK_OVERFLOWING_DIRECTION: bool = false;
+const CHECK_OVERFLOWING_DIRECTION: bool = true;
 
 fn grid_steps(text: &str) -> Option<usize> {
     let table: toml::Table = text.parse().ok()?;

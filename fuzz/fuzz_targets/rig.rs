@@ -13,7 +13,7 @@ const ORIGIN: &str = "fuzz-rig.toml";
 /// (`counts_per_tesla`). The validation checks each factor, not their product, so factors
 /// near `f64::MAX` overflow (see fuzz/README.md, "Findings"). Off so the target explores
 /// past that finding; turn it on when the loader bounds the product.
-const CHECK_FINITE_GAIN: bool = false;
+const CHECK_FINITE_GAIN: bool = true;
 
 fn check_rig(rig: &Rig) {
     assert!(rig.sensor_count() >= MIN_SENSORS);

@@ -8,7 +8,7 @@ pub const MAX_MESSAGE_BYTES: usize = 2000;
 /// parsers' messages lands: today a message quotes the offending cell, value or TOML line in
 /// full (see fuzz/README.md, "Findings"), so the targets would stop at the first long input
 /// instead of exploring further. Turn it on after that fix.
-pub const CHECK_MESSAGE_LENGTH: bool = false;
+pub const CHECK_MESSAGE_LENGTH: bool = true;
 
 /// An error a parser returned for `origin`: it names the file and says something, and (once
 /// [`CHECK_MESSAGE_LENGTH`] is on) stays short.

@@ -632,7 +632,13 @@ impl Validator<'_> {
         if chrono::DateTime::parse_from_rfc3339(&file.created).is_err() {
             return Err(self.err(
                 "created",
-                format!("`{}` is not an RFC 3339 time", file.created),
+                format!(
+                    "`{}` is not an RFC 3339 time",
+                    crate::toml_error::truncate_chars(
+                        &file.created,
+                        crate::toml_error::MAX_QUOTED_CHARS
+                    )
+                ),
             ));
         }
         let moment = self.finite("moment_am2", file.moment_am2)?;

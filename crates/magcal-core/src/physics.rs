@@ -23,8 +23,19 @@ impl MagnetPose {
     pub fn new(position_m: Vector3<f64>, direction: Vector3<f64>) -> Self {
         Self {
             position_m,
-            direction: direction.normalize(),
+            direction: unit_direction(direction),
         }
+    }
+}
+
+/// `v` scaled to unit length; a vector that is already unit (to rounding) is kept as given:
+/// normalising it again can move it by an ulp, so a pose written and read back would drift.
+pub fn unit_direction(v: Vector3<f64>) -> Vector3<f64> {
+    let norm = v.norm();
+    if (norm - 1.0).abs() <= 4.0 * f64::EPSILON {
+        v
+    } else {
+        v / norm
     }
 }
 

@@ -26,6 +26,10 @@ pub const BUILTIN_PROTOCOLS: [(&str, &str); 2] = [
     ),
 ];
 
+/// Most steps a protocol may have (the paper's has 101): a bigger grid is a typo, and would
+/// take gigabytes to expand.
+pub const MAX_STEPS: usize = 100_000;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ProtocolError {
     #[error("cannot read protocol file {path}: {source}")]
@@ -191,9 +195,28 @@ impl Protocol {
                 "must be at least 1".into(),
             ));
         }
+        let grid_steps = file
+            .heights_m
+            .len()
+            .saturating_mul(file.points_xz_m.len())
+            .saturating_mul(file.directions.len().max(1));
+        let steps_total = grid_steps.saturating_add(file.poses.len());
+        if steps_total > MAX_STEPS {
+            return Err(invalid(
+                "heights_m/points_xz_m/directions/poses".into(),
+                format!("{steps_total} steps; a protocol has at most {MAX_STEPS}"),
+            ));
+        }
         for (i, h) in file.heights_m.iter().enumerate() {
             if !h.is_finite() {
                 return Err(invalid(format!("heights_m[{i}]"), "not finite".into()));
+            }
+            // A pose's height index is found by value, so two equal heights would regroup.
+            if file.heights_m[..i].contains(h) {
+                return Err(invalid(
+                    format!("heights_m[{i}]"),
+                    format!("{h} m is listed twice"),
+                ));
             }
         }
         for (i, p) in file.points_xz_m.iter().enumerate() {
@@ -204,13 +227,13 @@ impl Protocol {
         let mut directions = Vec::new();
         for (i, d) in file.directions.iter().enumerate() {
             let v = Vector3::from(*d);
-            if !v.iter().all(|x| x.is_finite()) || v.norm() < 1e-9 {
+            if !v.iter().all(|x| x.is_finite()) || !(1e-9..1e9).contains(&v.norm()) {
                 return Err(invalid(
                     format!("directions[{i}]"),
                     "must be a finite non-zero vector".into(),
                 ));
             }
-            directions.push(v.normalize());
+            directions.push(crate::physics::unit_direction(v));
         }
         let grid = !file.points_xz_m.is_empty() || !file.directions.is_empty();
         if grid
@@ -259,11 +282,11 @@ impl Protocol {
                 .iter()
                 .chain(direction.iter())
                 .all(|v| v.is_finite())
-                || direction.norm() < 1e-9
+                || !(1e-9..1e9).contains(&direction.norm())
             {
                 return Err(invalid(
                     format!("poses[{i}]"),
-                    "position and direction must be finite, direction non-zero".into(),
+                    "position and direction must be finite, direction non-zero (and shorter than 1e9)".into(),
                 ));
             }
             if p.kind == StepKind::Baseline {
@@ -272,7 +295,13 @@ impl Protocol {
                     "baselines are added automatically".into(),
                 ));
             }
-            let direction = direction.normalize();
+            if p.frames == Some(0) {
+                return Err(invalid(
+                    format!("poses[{i}].frames"),
+                    "must be at least 1".into(),
+                ));
+            }
+            let direction = crate::physics::unit_direction(direction);
             steps.push(Step {
                 kind: p.kind,
                 pose: Some(MagnetPose::new(position, direction)),
@@ -319,7 +348,10 @@ impl Protocol {
     /// (sessions keep this copy so they stay readable when the original file changes).
     pub fn to_toml_string(&self) -> String {
         let mut out = String::new();
-        out.push_str(&format!("name = {:?}\n", self.name));
+        out.push_str(&format!(
+            "name = {}\n",
+            toml::Value::String(self.name.clone())
+        ));
         out.push_str(&format!("frames_per_pose = {}\n", self.frames_per_pose));
         out.push_str(&format!("baseline_frames = {}\n", self.baseline_frames));
         let final_baseline =

@@ -202,6 +202,14 @@ impl Rig {
                 ));
             }
         }
+        // Each factor may be sane and their product still overflow (fuzzing found 1e300 V).
+        let per_tesla = adc.counts_per_tesla();
+        if !(per_tesla.is_finite() && per_tesla > 0.0 && per_tesla < 1e15) {
+            return Err(invalid(
+                "adc".into(),
+                format!("the chain's gain, {per_tesla:e} counts/T, is not a usable number"),
+            ));
+        }
         if adc.bits == 0 || adc.bits > 24 {
             return Err(invalid(
                 "adc.bits".into(),

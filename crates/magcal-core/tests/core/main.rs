@@ -9,6 +9,7 @@ mod acquisition_serial;
 mod calibration_simulated;
 mod end_to_end;
 mod firmware_header;
+mod fuzz_findings;
 mod health_faults;
 mod localization_common;
 mod localization_evaluate;
