@@ -23,6 +23,8 @@ pub enum Command {
     OpenSession(PathBuf),
     CloseSession,
     ForgetRecent(PathBuf),
+    /// Remove the torn last lines of the open session's files (a backup of each is kept).
+    RepairSession,
 
     OpenDialog(DialogRequest),
     DialogAnswered(DialogAnswer),

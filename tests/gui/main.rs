@@ -6,6 +6,7 @@ mod health;
 mod health_screen;
 mod link;
 mod one_truth;
+mod repair;
 mod session;
 mod snapshots;
 mod start;

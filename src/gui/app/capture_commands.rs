@@ -67,6 +67,12 @@ impl Workbench {
         if acq.run.is_some() {
             return;
         }
+        if !active.session.torn.is_empty() {
+            self.state.messages.warn(
+                "not capturing: the session ends in an incomplete line; repair it first (Repair, above)",
+            );
+            return;
+        }
         let link = acq.link_state(Instant::now());
         if !link.can_capture() {
             self.state.messages.warn(format!(

@@ -49,6 +49,17 @@ pub(super) fn draw(
                 });
             });
     }
+    if let Some(active) = &state.session
+        && !active.session.torn.is_empty()
+    {
+        egui::Panel::top("repair")
+            .frame(
+                egui::Frame::new()
+                    .fill(banner_fill(Severity::Warning))
+                    .inner_margin(6.0),
+            )
+            .show(ui, |ui| repair_strip(ui, &active.session.torn, commands));
+    }
     egui::Panel::bottom("status-bar").show(ui, |ui| status_bar(ui, state, commands));
     if state.persisted.settings.show_log {
         egui::Panel::bottom("log-panel")
@@ -75,6 +86,44 @@ pub(super) fn draw(
         View::Track => views::track::show(ui, state, commands),
         View::Export => views::export::show(ui, state, commands),
         View::Health => views::health_screen::show(ui, state, &mut view_states.health, commands),
+    });
+}
+
+/// Asks the operator to repair a session whose captures or journal end in a torn line (a
+/// crash mid-write): opening never writes, so the file stays as it is until they say so, and
+/// capturing waits for it.
+fn repair_strip(ui: &mut Ui, torn: &[crate::session::TornLine], commands: &mut Commands) {
+    ui.horizontal_wrapped(|ui| {
+        let files: Vec<String> = torn
+            .iter()
+            .map(|t| {
+                let name = t
+                    .path
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                format!("{name} line {} ({} bytes)", t.line, t.bytes)
+            })
+            .collect();
+        ui.label(
+            RichText::new(format!(
+                "This session ends in an incomplete line, probably from a crash mid-write: {}. \
+                 It is left out; capturing waits until the session is repaired.",
+                files.join(", ")
+            ))
+            .color(egui::Color32::WHITE)
+            .strong(),
+        );
+        if ui
+            .button("Repair (keeps a backup)")
+            .on_hover_text(
+                "Copy each file to NAME.bak-TIME beside it, then rewrite it without the \
+                 incomplete line",
+            )
+            .clicked()
+        {
+            commands.push(Command::RepairSession);
+        }
     });
 }
 

@@ -287,6 +287,7 @@ impl Workbench {
                 });
             }
             Command::DismissBanner => s.messages.banner = None,
+            Command::RepairSession => self.repair_session(),
             Command::OpenDialog(request) => {
                 if let Err(e) = self.dialogs.request(request, {
                     let wake = self.wake();

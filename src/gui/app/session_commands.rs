@@ -86,6 +86,27 @@ impl Workbench {
         }
     }
 
+    /// Repairs the open session's torn files (the operator asked: opening never writes).
+    pub(super) fn repair_session(&mut self) {
+        let s = &mut self.state;
+        let Some(active) = s.session.as_mut() else {
+            return;
+        };
+        match active.session.repair() {
+            Ok(backups) => {
+                for b in &backups {
+                    s.messages
+                        .info(format!("repaired: the original is kept as {}", b.display()));
+                }
+                s.messages.banner = None;
+            }
+            Err(e) => {
+                let e = anyhow::Error::new(e).context("cannot repair the session");
+                s.messages.error(format!("{e:#}"));
+            }
+        }
+    }
+
     pub(super) fn close_session(&mut self) {
         let s = &mut self.state;
         s.session = None;
