@@ -25,8 +25,8 @@ pub enum DialogPurpose {
     OpenBundle,
     /// Where to save the calibration bundle.
     SaveBundle,
-    /// A folder to write the report into.
-    ReportDir,
+    /// Where to write the report (one HTML file).
+    SaveReport,
 }
 
 impl DialogPurpose {
@@ -39,19 +39,19 @@ impl DialogPurpose {
             DialogPurpose::ReplayFile => "Recording to replay",
             DialogPurpose::OpenBundle => "Calibration bundle",
             DialogPurpose::SaveBundle => "Save calibration bundle",
-            DialogPurpose::ReportDir => "Folder for the report",
+            DialogPurpose::SaveReport => "Save the report",
         }
     }
 
     fn is_folder(self) -> bool {
         matches!(
             self,
-            DialogPurpose::OpenSession | DialogPurpose::SessionsDir | DialogPurpose::ReportDir
+            DialogPurpose::OpenSession | DialogPurpose::SessionsDir
         )
     }
 
     fn is_save(self) -> bool {
-        matches!(self, DialogPurpose::SaveBundle)
+        matches!(self, DialogPurpose::SaveBundle | DialogPurpose::SaveReport)
     }
 
     fn filter(self) -> Option<(&'static str, &'static [&'static str])> {
@@ -61,6 +61,7 @@ impl DialogPurpose {
             DialogPurpose::OpenBundle | DialogPurpose::SaveBundle => {
                 Some(("Calibration bundle", &["toml", "json"]))
             }
+            DialogPurpose::SaveReport => Some(("Report", &["html"])),
             _ => None,
         }
     }
@@ -99,14 +100,16 @@ impl DialogProvider {
         }
     }
 
-    /// Stub only: answer `purpose` with `path` from now on.
+    /// Stub only: answer `purpose` with `path` from now on (tests; `testing` feature).
+    #[cfg(any(test, feature = "testing"))]
     pub fn set_answer(&mut self, purpose: DialogPurpose, path: PathBuf) {
         if let DialogProvider::Stub { answers, .. } = self {
             answers.insert(purpose, path);
         }
     }
 
-    /// Stub only: the requests made so far.
+    /// Stub only: the requests made so far (tests; `testing` feature).
+    #[cfg(any(test, feature = "testing"))]
     pub fn requests(&self) -> &[DialogRequest] {
         match self {
             DialogProvider::Stub { requests, .. } => requests,

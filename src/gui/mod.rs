@@ -10,7 +10,6 @@ pub mod geometry;
 pub mod heap;
 pub mod offscreen;
 pub mod priority;
-pub mod report;
 pub mod results;
 pub mod screenshots;
 pub mod settings;

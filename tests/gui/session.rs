@@ -198,7 +198,7 @@ fn capture_every_step_resume_fit_and_cancel() {
     {
         let provider = &mut h.state_mut().dialogs.provider;
         provider.set_answer(DialogPurpose::SaveBundle, bundle_path.clone());
-        provider.set_answer(DialogPurpose::ReportDir, report_dir.clone());
+        provider.set_answer(DialogPurpose::SaveReport, report_dir.clone());
     }
     std::fs::create_dir_all(&out).unwrap();
     h.get_by_label("Export").click();
@@ -222,43 +222,25 @@ fn capture_every_step_resume_fit_and_cancel() {
         "{:?}",
         h.state().state.messages.log
     );
-    for name in [
-        "summary.txt",
-        "summary.csv",
-        "points.csv",
-        "sensors.csv",
-        "convergence.csv",
-    ] {
-        assert!(report_dir.join(name).is_file(), "{name} missing");
+    // One self-contained HTML file, the same report `magcal report` writes.
+    let report = report_dir.with_extension("html");
+    let html = std::fs::read_to_string(&report).expect("report.html written");
+    for (_, heading) in magcal::report::html::SECTIONS {
+        assert!(html.contains(heading), "no `{heading}` section");
     }
-    let summary = std::fs::read_to_string(report_dir.join("summary.txt")).unwrap();
-    assert!(summary.contains("position after"), "{summary}");
-    assert!(summary.contains("Cramér–Rao"), "{summary}");
-    // The bundle fit moved the poses; the report says how far.
+    // The workbench has this fit's history: the convergence section draws it.
     assert!(
-        summary.contains("What the fit left out or down-weighted"),
-        "{summary}"
+        html.contains("this fit, as it ran in the workbench"),
+        "convergence from the fit"
     );
-    assert!(summary.contains("- poses refined"), "{summary}");
-    let figures = std::fs::read_dir(&report_dir)
-        .unwrap()
-        .filter(|e| {
-            e.as_ref()
-                .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "png"))
-        })
-        .count();
-    eprintln!("report: {figures} figures");
-    let figure_warning = h
-        .state()
-        .state
-        .messages
-        .log
-        .iter()
-        .any(|e| e.message.contains("figures not drawn"));
+    assert!(html.contains("<svg"), "figures inline");
+    assert!(!html.contains(" src=\""), "nothing loaded from outside");
+    // The bundle fit moved the poses; the report says what it left out or down-weighted.
     assert!(
-        figures > 0 || figure_warning,
-        "no figures and no reason given"
+        html.contains("Left out or down-weighted"),
+        "robustness section"
     );
+    assert!(!html.contains("NaN"));
     // The written files are listed.
     h.get_by_label(&bundle_path.display().to_string());
     // Without a dialog: into the session folder, never over an earlier bundle.

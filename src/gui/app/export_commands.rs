@@ -7,11 +7,11 @@ use std::time::Instant;
 use super::Workbench;
 use crate::bundle::CalibrationBundle;
 use crate::gui::command::Command;
-use crate::gui::report::{ReportInput, ReportOutcome, write_report};
 use crate::gui::results::{Basis, Stamped};
 use crate::gui::state::View;
-use crate::gui::tasks::{Running, Task};
+use crate::gui::tasks::{ReportOutcome, Running, Task};
 use crate::gui::tracker::Tracker;
+use crate::report::{ReportData, ReportOptions, ReportSource, write_data};
 
 impl Workbench {
     pub(super) fn save_bundle(&mut self, path: &Path) {
@@ -39,7 +39,10 @@ impl Workbench {
         }
     }
 
-    pub(super) fn start_report(&mut self, dir: &Path) {
+    /// Writes the report of the active fit, one self-contained HTML file (`crate::report`, as
+    /// `magcal report` does), on a task: the evaluation, cross-validation and Cramér–Rao map
+    /// are computed there for this fit, so the report never mixes in stale results.
+    pub(super) fn start_report(&mut self, path: &Path) {
         let wake = self.wake();
         let s = &mut self.state;
         let Some(active) = &mut s.session else {
@@ -56,26 +59,37 @@ impl Workbench {
                 .warn("no calibration to report: run the fit first");
             return;
         };
-        let Some(result) = &fit.value.result else {
-            s.messages.warn(
-                "the active fit was restored from the session without its convergence history: \
-                 refit to write a report",
-            );
-            return;
+        let out = if path.extension().is_some_and(|e| e == "html") {
+            path.to_path_buf()
+        } else {
+            path.with_extension("html")
         };
-        // Only what belongs to the active fit goes into its report.
-        let input = ReportInput {
-            session_name: active.session.meta.name.clone(),
-            rig: active.session.rig.clone(),
-            heights_m: active.session.protocol.heights_m.clone(),
-            calibration: (**result).clone(),
-            evaluation: results.current_evaluation().cloned(),
-            cross_validation: results.current_cross_validation().map(|o| o.result.clone()),
-            cramer_rao: results.current_cramer_rao().map(|o| o.map.clone()),
+        let label = crate::report::bundle_label(&active.session, &fit.value.bundle);
+        let source = match ReportSource::new(&active.session, &fit.value.bundle, &label) {
+            Ok(source) => source,
+            Err(e) => {
+                s.messages.error(format!("report not written: {e:#}"));
+                return;
+            }
         };
+        let mut options = ReportOptions {
+            fit_options: Some(fit.value.options.clone()),
+            ..ReportOptions::default()
+        };
+        if let Some(result) = &fit.value.result {
+            options.history = result.history.clone();
+            options.history_note = "this fit, as it ran in the workbench".into();
+        }
         let basis = results.basis();
-        let dir = dir.to_path_buf();
-        let work = move |_: &crate::gui::tasks::TaskCtx<()>| write_report(&dir, &input);
+        let work = move |ctx: &crate::gui::tasks::TaskCtx<()>| -> anyhow::Result<ReportOutcome> {
+            let stop = || ctx.is_cancelled();
+            let Some(data) = ReportData::compute_until(source, options, &stop)? else {
+                anyhow::bail!("cancelled");
+            };
+            let summary = write_data(&data, &out)?;
+            let notes = (!summary.notes.is_empty()).then(|| summary.notes.join("; "));
+            Ok((vec![summary.path], notes))
+        };
         match Task::spawn("report-writer", 1, wake, work) {
             Ok(task) => active.tasks.report = Some(Running { task, basis }),
             Err(e) => s.messages.error(format!("{e:#}")),
@@ -94,10 +108,12 @@ impl Workbench {
         };
         match result {
             Ok((files, figure_error)) => {
-                s.messages.info(format!(
-                    "report: {} files written in {seconds:.1} s",
-                    files.len()
-                ));
+                for f in &files {
+                    s.messages.info(format!(
+                        "report written to {} in {seconds:.1} s",
+                        f.display()
+                    ));
+                }
                 if let Some(e) = figure_error {
                     s.messages.warn(format!("report: {e}"));
                 }

@@ -388,7 +388,7 @@ impl Workbench {
                 s.persisted.new_session.source = SourceChoice::Replay { path };
             }
             DialogPurpose::SaveBundle => self.save_bundle(&path),
-            DialogPurpose::ReportDir => self.start_report(&path),
+            DialogPurpose::SaveReport => self.start_report(&path),
             DialogPurpose::OpenBundle => self.load_bundle(&path),
         }
     }

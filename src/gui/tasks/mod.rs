@@ -19,7 +19,6 @@ use anyhow::anyhow;
 use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError};
 
 use crate::evaluation::{Evaluations, FoldProgress};
-use crate::gui::report::ReportOutcome;
 use crate::gui::results::{Basis, HealthRecord};
 use crate::gui::validation::{CramerRaoOutcome, CrossValidationOutcome};
 
@@ -166,6 +165,8 @@ pub struct CrossValidationRun {
 pub type EvaluationTask = Running<anyhow::Result<Option<Evaluations>>>;
 pub type HealthTask = Running<anyhow::Result<HealthRecord>>;
 pub type CramerRaoTask = Running<anyhow::Result<Option<CramerRaoOutcome>>>;
+/// Files a report wrote, and notes on sections it could not compute.
+pub type ReportOutcome = (Vec<std::path::PathBuf>, Option<String>);
 pub type ReportTask = Running<anyhow::Result<ReportOutcome>>;
 
 /// A finished task, typed by what it computed. `Ok(None)`: it was cancelled.

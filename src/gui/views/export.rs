@@ -74,8 +74,10 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     ui.add_space(12.0);
     widgets::section_heading(ui, "Report");
     ui.label(
-        "The summary table (text and CSV), every point's error (CSV), per-sensor results and the \
-         convergence history (CSV), error maps per height and convergence plots per sensor (PNG).",
+        "One self-contained HTML file (report.html: tables and figures inline, printable to PDF): \
+         the session, rig, fit and its settings, what was left out, before/after tables, error \
+         maps per height, cross-validation, the Cramér–Rao map, per-sensor results, convergence. \
+         Written for the active fit, as `magcal report` writes it.",
     );
     ui.horizontal(|ui| {
         if ui
@@ -83,7 +85,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 has_fit && report_task.is_none(),
                 egui::Button::new("Write report…").min_size(egui::vec2(140.0, 28.0)),
             )
-            .on_hover_text("Choose a folder; the files are written on a worker thread")
+            .on_hover_text("Choose where to save report.html; it is written on a worker thread")
             .on_disabled_hover_text(if report_task.is_some() {
                 "A report is being written"
             } else {
@@ -92,9 +94,9 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             .clicked()
         {
             commands.push(Command::OpenDialog(DialogRequest {
-                purpose: DialogPurpose::ReportDir,
+                purpose: DialogPurpose::SaveReport,
                 directory: session_dir.clone(),
-                file_name: Some("report".into()),
+                file_name: Some("report.html".into()),
             }));
         }
         if let Some(dir) = &session_dir
@@ -104,14 +106,14 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     egui::Button::new("Write into the session folder"),
                 )
                 .on_hover_text(
-                    "Write the report into report/ in the session folder (a timestamped name if it exists)",
+                    "Write report.html into the session folder (a timestamped name if it exists)",
                 )
                 .on_disabled_hover_text("Run the fit first")
                 .clicked()
         {
             commands.push(Command::DialogAnswered(DialogAnswer {
-                purpose: DialogPurpose::ReportDir,
-                path: Some(free_name(dir, "report", "")),
+                purpose: DialogPurpose::SaveReport,
+                path: Some(free_name(dir, "report", ".html")),
             }));
         }
         if let Some(job) = report_task {
