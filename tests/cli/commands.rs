@@ -3,19 +3,8 @@
 //! field, never a panic.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-fn magcal(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_magcal"))
-        .args(args)
-        .output()
-        .expect("run magcal");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+use super::support::magcal;
 
 /// A small simulated session (few frames) and its bundle, shared by the tests in this file.
 fn fixture() -> &'static (tempfile::TempDir, PathBuf, PathBuf) {

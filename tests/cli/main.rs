@@ -8,3 +8,4 @@ mod health;
 mod report;
 mod results;
 mod session;
+mod support;

@@ -3,19 +3,8 @@
 //! exclusions file is named, and every fit is kept in the session, the newest active.
 
 use std::path::Path;
-use std::process::Command;
 
-fn magcal(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_magcal"))
-        .args(args)
-        .output()
-        .expect("run magcal");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+use super::support::magcal;
 
 fn simulate(dir: &Path) {
     let (ok, _, err) = magcal(&[
