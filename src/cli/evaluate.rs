@@ -35,22 +35,23 @@ pub struct Args {
 }
 
 fn map_spacing_m(text: &str) -> Result<f64, String> {
-    input::number_in(text, 0.01, 0.1)
+    super::bounds::number_in(text, 0.01, 0.1)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let input = input::load(&args.input, args.rig.as_deref())?;
     let bundle = CalibrationBundle::load(&args.bundle)?;
     bundle.check_rig(&input.rig, &args.bundle.display().to_string())?;
-    let mut before = ArrayModel::nominal(&input.rig);
-    let mut after = bundle.to_array_model();
-    // The operator's exclusions hold for localization too: what the fit was told to ignore is
-    // ignored before and after alike.
-    if let Some(session) = input.session.as_ref().filter(|_| args.rig.is_none())
+    // A session's rule (`Session::evaluation_models`): the operator's exclusions hold for
+    // localization too, before and after alike.
+    let session = input.session.as_ref().filter(|_| args.rig.is_none());
+    let (before, after) = match session {
+        Some(session) => session.evaluation_models(bundle.to_array_model()),
+        None => (ArrayModel::nominal(&input.rig), bundle.to_array_model()),
+    };
+    if let Some(session) = session
         && !session.exclusions().is_empty()
     {
-        session.exclude_from_model(&mut before);
-        session.exclude_from_model(&mut after);
         eprintln!(
             "magcal: the {} exclusions of {} apply to localization",
             session.exclusions().items.len(),

@@ -91,11 +91,11 @@ impl From<LossArg> for RobustLoss {
 }
 
 fn prior_position_mm(text: &str) -> Result<f64, String> {
-    input::positive_up_to(text, 100.0)
+    super::bounds::positive_up_to(text, 100.0)
 }
 
 fn prior_angle_deg(text: &str) -> Result<f64, String> {
-    input::positive_up_to(text, 90.0)
+    super::bounds::positive_up_to(text, 90.0)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {

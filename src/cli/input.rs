@@ -94,28 +94,3 @@ fn check_sensor_count(rig: &Rig, captures: &CaptureSet, input: &Path) -> anyhow:
     }
     Ok(())
 }
-
-/// Parses a finite number within `min ..= max` for a command-line option (clap value
-/// parsers), saying the limits when it is not.
-pub fn number_in(text: &str, min: f64, max: f64) -> Result<f64, String> {
-    let v: f64 = text
-        .trim()
-        .parse()
-        .map_err(|_| format!("`{text}` is not a number"))?;
-    if !v.is_finite() || v < min || v > max {
-        return Err(format!("{v} is not in {min} … {max}"));
-    }
-    Ok(v)
-}
-
-/// Like [`number_in`] with the lower limit excluded (`min < v ≤ max`).
-pub fn positive_up_to(text: &str, max: f64) -> Result<f64, String> {
-    let v = number_in(text, 0.0, max)
-        .map_err(|_| format!("`{text}` is not a number greater than 0 and at most {max}"))?;
-    if v == 0.0 {
-        return Err(format!(
-            "`{text}` is not a number greater than 0 and at most {max}"
-        ));
-    }
-    Ok(v)
-}

@@ -37,7 +37,7 @@ use crate::bundle::CalibrationBundle;
 use crate::calibration::{CalibrationError, CalibrationInput, CalibrationResult};
 use crate::captures::{self, Capture, CaptureSet, CapturesError};
 use crate::fit_history::{FitHistory, FitHistoryError, FitRecord};
-use crate::health::{ExclusionTarget, SuggestedExclusions};
+use crate::health::SuggestedExclusions;
 use crate::protocol::{Protocol, ProtocolError, StepKind};
 use crate::rig::{Rig, RigError};
 
@@ -617,11 +617,7 @@ impl FitInput {
             .items
             .iter()
             .map(|e| {
-                let what = match e.target {
-                    ExclusionTarget::Sensor { id } => format!("sensor {id}"),
-                    ExclusionTarget::Channel { index } => captures::channel_name(index),
-                    ExclusionTarget::Pose { index } => format!("pose {index}"),
-                };
+                let what = crate::health::describe_target(&e.target, &self.input.nominal);
                 format!("{what} ({})", e.reason)
             })
             .collect();
@@ -642,6 +638,20 @@ impl FitInput {
 
 /// The operator's exclusions and the session's fits.
 impl Session {
+    /// The models every evaluation of this session compares: the nominal rig (before) and
+    /// `calibrated` (after), both with the operator's exclusions left out. The workbench's
+    /// error maps and `magcal evaluate` both take them from here.
+    pub fn evaluation_models(
+        &self,
+        calibrated: crate::model::ArrayModel,
+    ) -> (crate::model::ArrayModel, crate::model::ArrayModel) {
+        let mut before = crate::model::ArrayModel::nominal(&self.rig);
+        let mut after = calibrated;
+        self.exclude_from_model(&mut before);
+        self.exclude_from_model(&mut after);
+        (before, after)
+    }
+
     /// `model` with the channels of the operator's excluded sensors and channels left out, so
     /// localization (evaluation, tracking) ignores what the fit was told to ignore.
     pub fn exclude_from_model(&self, model: &mut crate::model::ArrayModel) {

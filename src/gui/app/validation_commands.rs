@@ -27,8 +27,8 @@ impl Workbench {
             s.messages.warn("fit the session before evaluating");
             return;
         };
-        let before = crate::model::ArrayModel::nominal(&active.session.rig);
-        let after = fit.value.array_model();
+        // The session's rule: the operator's exclusions are left out before and after alike.
+        let (before, after) = active.session.evaluation_models(fit.value.array_model());
         let captures = active.session.effective_captures();
         let options = EvaluateOptions::for_rig(&active.session.rig);
         let basis = active.results.basis();
