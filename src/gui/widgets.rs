@@ -162,6 +162,28 @@ pub fn stale_note(
     }
 }
 
+/// The one line every result screen (Error maps, Track, Health, Export) shows about which
+/// calibration it uses: the session's active fit from its history, or "no fit yet".
+pub fn active_fit_text(active: &crate::gui::state::ActiveSession) -> String {
+    let Some(fit) = active.results.fit.as_ref() else {
+        return "No calibration yet: run a fit on the Fit screen.".into();
+    };
+    let record = fit.value.id.and_then(|id| active.session.fits().get(id));
+    match record {
+        Some(record) => format!("Showing {}", record.summary()),
+        None => format!(
+            "Showing the {} fit of this window (not saved)",
+            fit.value.method_name()
+        ),
+    }
+}
+
+/// [`active_fit_text`] as a label, with a hint that the Fit screen chooses the active fit.
+pub fn active_fit_line(ui: &mut Ui, active: &crate::gui::state::ActiveSession) {
+    ui.label(RichText::new(active_fit_text(active)).weak())
+        .on_hover_text("The session's active fit. Choose another in the Fit screen's history.");
+}
+
 pub fn section_heading(ui: &mut Ui, text: &str) {
     ui.add_space(4.0);
     ui.label(RichText::new(text).size(18.0).strong());
