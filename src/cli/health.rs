@@ -13,8 +13,9 @@ use crate::health::{
 };
 
 /// Check sensor health: noise, dead or stuck channels, saturation, offsets, and after a fit
-/// gains, axes, residuals and misplaced poses.
+/// gains, axes, residuals, moved sensors and misplaced poses.
 #[derive(Debug, clap::Args)]
+#[command(after_help = after_help())]
 pub struct Args {
     /// A session folder or a captures CSV.
     pub input: PathBuf,
@@ -32,11 +33,45 @@ pub struct Args {
     /// the report is printed either way.
     #[arg(long)]
     pub strict: bool,
+    /// Mounting tolerance of a sensor's position, mm: a fitted position farther than this from
+    /// nominal is a "moved" warning (a failure beyond twice it).
+    #[arg(long, value_name = "MM", default_value_t = Thresholds::default().mount_tolerance_mm,
+          value_parser = mount_tolerance_mm)]
+    pub mount_tolerance_mm: f64,
+    /// Mounting tolerance of a sensor's axes, degrees: a fitted axis farther than this from
+    /// nominal is an "axes" warning (a failure beyond 30°, a wrong mount).
+    #[arg(long, value_name = "DEG", default_value_t = Thresholds::default().mount_tolerance_deg,
+          value_parser = mount_tolerance_deg)]
+    pub mount_tolerance_deg: f64,
+}
+
+/// What the numbers mean, under `--help` (the same sentences the table prints).
+fn after_help() -> String {
+    format!(
+        "{}\n{}\n{}",
+        health::RESIDUAL_DEFINITION,
+        health::GAIN_DEFINITION,
+        Metric::SpanRatio.description()
+    )
+}
+
+/// Up to 200 mm: beyond that the sensor is not on the frame at all.
+fn mount_tolerance_mm(text: &str) -> Result<f64, String> {
+    super::bounds::positive_up_to(text, 200.0)
+}
+
+/// Up to the 30° of a wrong mount, so the warning comes before the failure.
+fn mount_tolerance_deg(text: &str) -> Result<f64, String> {
+    super::bounds::positive_up_to(text, Thresholds::default().axis_fail_deg)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let input = super::input::load(&args.input, args.rig.as_deref())?;
-    let thresholds = Thresholds::default();
+    let thresholds = Thresholds {
+        mount_tolerance_mm: args.mount_tolerance_mm,
+        mount_tolerance_deg: args.mount_tolerance_deg,
+        ..Thresholds::default()
+    };
     let report = match &args.bundle {
         Some(path) => {
             let bundle = CalibrationBundle::load(path)?;
@@ -175,11 +210,12 @@ pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) ->
     let columns = [
         (Metric::NoiseCounts, 1, "noise"),
         (Metric::OffsetCounts, 0, "|offset|"),
-        (Metric::ResponseRatio, 2, "response"),
+        (Metric::SpanRatio, 2, "span ratio"),
         (Metric::HeadroomCounts, 0, "headroom"),
-        (Metric::GainErrorPercent, 1, "gain err %"),
+        (Metric::GainRatio, 3, "gain ×nom"),
         (Metric::AxisErrorDeg, 1, "axis err °"),
-        (Metric::ResidualRmsCounts, 1, "resid"),
+        (Metric::PositionShiftMm, 1, "moved mm"),
+        (Metric::ResidualRmsCounts, 1, "residual"),
         (Metric::ResidualRatio, 2, "resid ×med"),
     ];
     let _ = write!(out, "{:>6}  {:<6}", "sensor", "status");
@@ -196,7 +232,15 @@ pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) ->
     }
     let _ = writeln!(
         out,
-        "(noise, |offset|, headroom, resid in counts; each column is the worst of the three axes)"
+        "(noise, |offset|, headroom, residual in counts; per-axis columns show the worst axis)"
+    );
+    let _ = writeln!(out, "{}", health::RESIDUAL_DEFINITION);
+    let _ = writeln!(out, "{}", health::GAIN_DEFINITION);
+    let _ = writeln!(out, "{}", Metric::SpanRatio.description());
+    let _ = writeln!(
+        out,
+        "Mounting tolerance: {} mm, {}°.",
+        report.thresholds.mount_tolerance_mm, report.thresholds.mount_tolerance_deg
     );
     let flagged: Vec<(&SensorHealth, &health::Finding)> = report
         .sensors

@@ -337,7 +337,7 @@ fn fit(out: &mut String, data: &ReportData) {
         .filter(|s| s.fitted)
         .map(|s| s.residual_rms_counts)
         .collect();
-    let rms = if fitted.is_empty() {
+    let misfit = if fitted.is_empty() {
         f64::NAN
     } else {
         (fitted.iter().map(|r| r * r).sum::<f64>() / fitted.len() as f64).sqrt()
@@ -362,7 +362,19 @@ fn fit(out: &mut String, data: &ReportData) {
     kv(
         out,
         "Residual",
-        &format!("{} counts rms over the fitted sensors", f(rms, 3)),
+        &match (data.median_residual_rms_counts, &data.residual_failed) {
+            (Some(m), _) => format!("median {} counts rms over the fitted sensors", f(m, 3)),
+            (None, Some(why)) => format!("not computed: {}", escape(why)),
+            (None, None) => "not computed".into(),
+        },
+    );
+    kv(
+        out,
+        "Solver misfit",
+        &format!(
+            "{} counts rms over the fitted sensors (the solver's own, at its solution)",
+            f(misfit, 3)
+        ),
     );
     kv(
         out,
@@ -837,11 +849,16 @@ fn sensors(out: &mut String, data: &ReportData) {
     let nominal_k = data.source.rig.adc.counts_per_tesla() * 1e-6;
     let _ = write!(
         out,
-        "<p class=\"note\">Position shift = calibrated − nominal position (mm, world axes); k = sensitivity along the corrected world axes (counts/µT; nominal {} counts/µT); residual = RMS of the sensor's used residuals (counts); σ = 1-σ uncertainties from the fit, when the method gives them. Sensors not fitted keep their nominal values.</p>",
-        f(nominal_k, 3)
+        "<p class=\"note\">Position shift = calibrated − nominal position (mm, world axes); k = the paper's sensitivity along the corrected world axes (counts/µT; nominal {} counts/µT). {} It is the number the Health screen and <code>magcal health</code> show. Solver misfit = the fit's own RMS misfit at its solution, as the bundle records it (for bundle adjustment at the poses it refined, so it can sit far below the residual): how well the fit converged, not how well the calibration explains the captures. σ = 1-σ uncertainties from the fit, when the method gives them. Sensors not fitted keep their nominal values.{}</p>",
+        f(nominal_k, 3),
+        escape(crate::health::RESIDUAL_DEFINITION),
+        match &data.residual_failed {
+            Some(why) => format!(" The residuals could not be computed: {}.", escape(why)),
+            None => String::new(),
+        }
     );
     let any_std = data.sensors.iter().any(|s| s.position_std_mm.is_some());
-    out.push_str("<div class=\"table-wrap\"><table><thead><tr><th>sensor</th><th>fitted</th><th>shift x mm</th><th>shift y mm</th><th>shift z mm</th><th>|shift| mm</th><th>k<sub>x</sub> counts/µT</th><th>k<sub>y</sub> counts/µT</th><th>k<sub>z</sub> counts/µT</th><th>residual counts rms</th>");
+    out.push_str("<div class=\"table-wrap\"><table><thead><tr><th>sensor</th><th>fitted</th><th>shift x mm</th><th>shift y mm</th><th>shift z mm</th><th>|shift| mm</th><th>k<sub>x</sub> counts/µT</th><th>k<sub>y</sub> counts/µT</th><th>k<sub>z</sub> counts/µT</th><th>residual counts rms</th><th>solver misfit counts rms</th>");
     if any_std {
         out.push_str("<th>σ x mm</th><th>σ y mm</th><th>σ z mm</th><th>max σ gain counts/µT</th>");
     }
@@ -849,7 +866,7 @@ fn sensors(out: &mut String, data: &ReportData) {
     for s in &data.sensors {
         let _ = write!(
             out,
-            "<tr><td>{}</td><td{}>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>",
+            "<tr><td>{}</td><td{}>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>",
             s.id,
             if s.fitted { "" } else { " class=\"no\"" },
             if s.fitted { "yes" } else { "no" },
@@ -860,8 +877,12 @@ fn sensors(out: &mut String, data: &ReportData) {
             f(s.k_counts_per_ut.x, 3),
             f(s.k_counts_per_ut.y, 3),
             f(s.k_counts_per_ut.z, 3),
+            match s.residual_rms_counts {
+                Some(r) if s.fitted => f(r, 3),
+                _ => "—".into(),
+            },
             if s.fitted {
-                f(s.residual_rms_counts, 3)
+                f(s.solver_misfit_rms_counts, 3)
             } else {
                 "—".into()
             }

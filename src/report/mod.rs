@@ -26,6 +26,7 @@ use crate::bundle::CalibrationBundle;
 use crate::calibration::{ExcludedItem, FitOptions, IterationRecord, Method};
 use crate::captures::{self, CaptureSet};
 use crate::evaluation::{self, CramerRaoMap, CrossValidation, EvaluateOptions, Evaluations};
+use crate::health;
 use crate::model::ArrayModel;
 use crate::protocol::StepKind;
 use crate::rig::Rig;
@@ -156,7 +157,13 @@ pub struct SensorRow {
     pub shift_3d_mm: f64,
     /// Sensitivities k, counts/µT.
     pub k_counts_per_ut: Vector3<f64>,
-    pub residual_rms_counts: f64,
+    /// The residual of [`crate::health::RESIDUAL_DEFINITION`], the number the Health screen and
+    /// `magcal health` show (`None`: not fitted, or the check could not run).
+    pub residual_rms_counts: Option<f64>,
+    /// The solver's own RMS misfit at its solution, as the bundle records it (for bundle
+    /// adjustment at the poses it refined, so it can sit far below the residual): how well the
+    /// fit converged, not how well the calibration explains the captures.
+    pub solver_misfit_rms_counts: f64,
     /// 1-σ position, mm, when the fit gave it.
     pub position_std_mm: Option<Vector3<f64>>,
     /// Largest 1-σ gain entry, counts/µT, when the fit gave it.
@@ -188,6 +195,10 @@ pub struct ReportData {
     pub excluded: Vec<ItemRow>,
     pub downweighted: Vec<ItemRow>,
     pub sensors: Vec<SensorRow>,
+    /// Median residual over the fitted sensors (as the Health screen's summary), counts rms.
+    pub median_residual_rms_counts: Option<f64>,
+    /// Why the residuals are missing, when the health check behind them could not run.
+    pub residual_failed: Option<String>,
     pub evaluation: Outcome<Evaluations>,
     pub cross_validation: Outcome<CrossValidation>,
     pub cramer_rao: Outcome<CramerRaoMap>,
@@ -337,6 +348,29 @@ impl ReportData {
             })
             .collect();
 
+        // The residual is the health check's (one definition): the same function on the same
+        // captures and fit as the Health screen.
+        let health_fit = health::Fit::from_bundle(bundle, source.bundle_label.clone());
+        let (health_report, residual_failed) = match health::assess(
+            &source.rig,
+            captures,
+            Some(&health_fit),
+            &health::Thresholds::default(),
+        ) {
+            Ok(r) => (Some(r), None),
+            Err(e) => (None, Some(e.to_string())),
+        };
+        let residual_of = |id: u32| {
+            health_report
+                .as_ref()
+                .and_then(|r| r.sensor(id))
+                .and_then(|s| s.fit)
+                .and_then(|f| f.residual_rms_counts)
+        };
+        let median_residual_rms_counts = health_report
+            .as_ref()
+            .and_then(|r| r.fit.as_ref())
+            .and_then(|f| f.median_residual_rms_counts);
         let sensors = bundle
             .sensors
             .iter()
@@ -350,7 +384,8 @@ impl ReportData {
                     shift_mm: shift_m * MM_PER_M,
                     shift_3d_mm: shift_m.norm() * MM_PER_M,
                     k_counts_per_ut: s.k * 1e-6,
-                    residual_rms_counts: s.residual_rms_counts,
+                    residual_rms_counts: residual_of(s.id).filter(|_| s.fitted),
+                    solver_misfit_rms_counts: s.residual_rms_counts,
                     position_std_mm: s.std.map(|d| d.position_m * MM_PER_M),
                     gain_std_max_counts_per_ut: s
                         .std
@@ -369,6 +404,8 @@ impl ReportData {
             excluded,
             downweighted,
             sensors,
+            median_residual_rms_counts,
+            residual_failed,
             evaluation,
             cross_validation,
             cramer_rao,

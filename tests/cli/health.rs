@@ -40,7 +40,7 @@ fn health_json(args: &[&str]) -> Value {
 }
 
 const STATUSES: [&str; 3] = ["ok", "warn", "fail"];
-const KINDS: [&str; 8] = [
+const KINDS: [&str; 9] = [
     "dead",
     "stuck",
     "noisy",
@@ -49,6 +49,7 @@ const KINDS: [&str; 8] = [
     "gain",
     "axes",
     "residual",
+    "moved",
 ];
 
 /// Checks the document against issue 5's schema and returns (sensor id, kind, axis, severity)
@@ -295,4 +296,167 @@ fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
     assert!(!o.status.success());
     let err = String::from_utf8(o.stderr).unwrap();
     assert!(err.contains("other.toml"), "{err}");
+}
+
+#[test]
+fn the_mounting_tolerance_is_an_option_and_a_moved_sensor_a_finding() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("healthy");
+    simulate(&dir, false);
+    let session = dir.to_str().unwrap();
+    let moved = |doc: &Value| -> Vec<(u64, f64, String)> {
+        doc["sensors"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|s| {
+                let id = s["id"].as_u64().unwrap();
+                s["findings"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .filter(|f| f["kind"] == "moved")
+                    .map(move |f| {
+                        (
+                            id,
+                            f["value"].as_f64().unwrap(),
+                            f["message"].as_str().unwrap().to_string(),
+                        )
+                    })
+            })
+            .collect()
+    };
+    let shift = |doc: &Value, id: u64| {
+        doc["sensors"][id as usize - 1]["fit"]["position_shift_mm"]
+            .as_f64()
+            .unwrap()
+    };
+    // The default tolerance (20 mm) against a tighter one: every sensor fitted farther than
+    // 8 mm from nominal is named with its distance and the tolerance, no other.
+    let default = health_json(&["health", session, "--json"]);
+    let tight = health_json(&["health", session, "--json", "--mount-tolerance-mm", "8"]);
+    let found = moved(&tight);
+    assert!(!found.is_empty(), "the simulator mounts sensors ~10 mm off");
+    for (id, value, message) in &found {
+        assert!(*value > 8.0, "sensor {id}: {value}");
+        assert!((shift(&tight, *id) - value).abs() < 1e-9);
+        assert!(
+            message.contains(&format!("Sensor {id} sits {value:.1} mm"))
+                && message.contains("tolerance of 8 mm"),
+            "{message}"
+        );
+    }
+    let beyond_8: Vec<u64> = (1..=32).filter(|&id| shift(&tight, id) > 8.0).collect();
+    assert_eq!(found.iter().map(|f| f.0).collect::<Vec<_>>(), beyond_8);
+    for (id, value, _) in moved(&default) {
+        assert!(value > 20.0, "sensor {id} flagged at {value} mm");
+    }
+    assert!(moved(&default).len() < found.len());
+
+    // The table states the definitions and the tolerance it used.
+    let o = magcal(&[
+        "health",
+        session,
+        "--mount-tolerance-mm",
+        "8",
+        "--mount-tolerance-deg",
+        "5",
+    ]);
+    assert!(o.status.success());
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.contains(magcal::health::RESIDUAL_DEFINITION), "{text}");
+    assert!(text.contains(magcal::health::GAIN_DEFINITION), "{text}");
+    assert!(text.contains("Mounting tolerance: 8 mm, 5°."), "{text}");
+    assert!(
+        text.contains("moved mm") && text.contains("gain ×nom"),
+        "{text}"
+    );
+    assert!(!text.contains("response"), "{text}");
+
+    // Out-of-range tolerances are refused while parsing, naming the limit.
+    for (flag, bad, limit) in [
+        ("--mount-tolerance-mm", "0", "200"),
+        ("--mount-tolerance-mm", "1e9", "200"),
+        ("--mount-tolerance-mm", "nan", "200"),
+        ("--mount-tolerance-deg", "45", "30"),
+        ("--mount-tolerance-deg", "-1", "30"),
+    ] {
+        let o = magcal(&["health", session, &format!("{flag}={bad}")]);
+        assert!(!o.status.success(), "{flag} {bad}");
+        let err = String::from_utf8(o.stderr).unwrap();
+        assert!(
+            err.contains(flag) && err.contains(limit),
+            "{flag} {bad}: {err}"
+        );
+    }
+    // --help states what the residual and the gain are.
+    let o = magcal(&["health", "--help"]);
+    let help = String::from_utf8(o.stdout).unwrap();
+    assert!(help.contains(magcal::health::RESIDUAL_DEFINITION), "{help}");
+    assert!(
+        help.contains("--mount-tolerance-mm") && help.contains("[default: 20]"),
+        "{help}"
+    );
+}
+
+#[test]
+fn the_report_shows_the_residual_magcal_health_shows() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    simulate(&dir, false);
+    let bundle = tmp.path().join("b.toml");
+    let o = magcal(&[
+        "fit",
+        dir.to_str().unwrap(),
+        "--method",
+        "bundle",
+        "--out",
+        bundle.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("r.html");
+    let o = magcal(&[
+        "report",
+        dir.to_str().unwrap(),
+        "--bundle",
+        bundle.to_str().unwrap(),
+        "--no-cross-validation",
+        "--no-cramer-rao",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let html = std::fs::read_to_string(&out).unwrap();
+    let doc = health_json(&[
+        "health",
+        dir.to_str().unwrap(),
+        "--bundle",
+        bundle.to_str().unwrap(),
+        "--json",
+    ]);
+    let section = &html[html.find("<h2>Per-sensor results</h2>").unwrap()..];
+    // The same sentence, HTML-escaped.
+    let definition = magcal::health::RESIDUAL_DEFINITION.replace('\'', "&#39;");
+    assert!(section.contains(&definition), "{section}");
+    let text = std::fs::read_to_string(&bundle).unwrap();
+    let back = magcal::bundle::CalibrationBundle::load(&bundle).unwrap();
+    assert!(text.contains("method = \"bundle\""));
+    for (i, s) in doc["sensors"].as_array().unwrap().iter().enumerate() {
+        let id = i + 1;
+        let residual = s["fit"]["residual_rms_counts"].as_f64().unwrap();
+        let misfit = back.sensors[i].residual_rms_counts;
+        // Row: id, fitted, 4 shifts, 3 k, residual, solver misfit.
+        let row = format!("<tr><td>{id}</td><td>yes</td>");
+        let start = section.find(&row).unwrap_or_else(|| panic!("row {id}"));
+        let cells: Vec<&str> = section[start..]
+            .split("<td>")
+            .skip(1)
+            .take(11)
+            .map(|c| c.split("</td>").next().unwrap())
+            .collect();
+        assert_eq!(cells[9], format!("{residual:.3}"), "sensor {id}");
+        assert_eq!(cells[10], format!("{misfit:.3}"), "sensor {id}");
+        // Bundle adjustment refines the poses, so its own misfit is not the residual.
+        assert!(misfit < residual, "sensor {id}: {misfit} vs {residual}");
+    }
 }

@@ -231,10 +231,10 @@ fn clicking_a_sort_header_reorders_the_table() {
         expected_order(&f.report, Metric::NoiseCounts, false)
     );
 
-    // The response ratio sorts smallest (worst) first: the dead channel's sensor leads.
-    h.get_by_label("Sort by response (× nominal)").click();
+    // The signal span ratio sorts smallest (worst) first: the dead channel's sensor leads.
+    h.get_by_label("Sort by signal span ratio").click();
     h.run();
-    let response_asc = expected_order(&f.report, Metric::ResponseRatio, false);
+    let response_asc = expected_order(&f.report, Metric::SpanRatio, false);
     assert_eq!(response_asc[0], 5);
     assert_eq!(table_ids(&h), response_asc);
 

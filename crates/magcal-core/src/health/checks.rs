@@ -182,7 +182,7 @@ pub(super) fn capture_report(
                 offset_counts: st.baseline_counts.map(|b| b - zero),
                 signal_range_counts: st.signal_range_counts,
                 predicted_range_counts: st.predicted_range_counts,
-                response_ratio,
+                span_ratio: response_ratio,
                 headroom_counts: st.headroom_counts,
                 clipped_captures: st.clipped_captures,
                 gain_ratio: None,

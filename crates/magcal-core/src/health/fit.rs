@@ -198,6 +198,32 @@ pub(super) fn add_fit_findings(
         if !fitted {
             continue;
         }
+        let moved_mm = (sm.position_m - nominal.position_m).norm() * 1e3;
+        let severity = grade(
+            moved_mm,
+            t.mount_tolerance_mm,
+            super::MOVED_FAIL_FACTOR * t.mount_tolerance_mm,
+        );
+        if severity > Severity::Ok {
+            let todo = if severity == Severity::Fail {
+                "It is not where the rig file says (wrong slot, swapped id or a board that came \
+                 loose): check it against the rig file; exclude it until then."
+            } else {
+                "The mount has moved or is loose: check it. The calibration uses the fitted \
+                 position, so tracking stays right only while the sensor stays there."
+            };
+            s.findings.push(Finding {
+                kind: FindingKind::Moved,
+                axis: None,
+                severity,
+                value: Some(moved_mm),
+                message: format!(
+                    "Sensor {} sits {moved_mm:.1} mm from its nominal position, beyond the \
+                     mounting tolerance of {:.0} mm. {todo}",
+                    s.id, t.mount_tolerance_mm
+                ),
+            });
+        }
         let mut axes_findings = Vec::new();
         for axis in Axis::ALL {
             let a = axis.index();
@@ -243,7 +269,7 @@ pub(super) fn add_fit_findings(
             }
             let angle_deg = physics::angle_between(&g, &nominal_axis).to_degrees();
             s.channels[a].axis_error_deg = Some(angle_deg);
-            let severity = grade(angle_deg, t.axis_warn_deg, t.axis_fail_deg);
+            let severity = grade(angle_deg, t.mount_tolerance_deg, t.axis_fail_deg);
             if severity > Severity::Ok {
                 axes_findings.push((axis, angle_deg, severity));
             }

@@ -98,6 +98,8 @@ pub enum FindingKind {
     Axes,
     /// Calibration residual far above the array's median.
     Residual,
+    /// Fitted position farther from nominal than the mounting tolerance.
+    Moved,
 }
 
 impl FindingKind {
@@ -111,6 +113,7 @@ impl FindingKind {
             FindingKind::Gain => "gain",
             FindingKind::Axes => "axes",
             FindingKind::Residual => "residual",
+            FindingKind::Moved => "moved",
         }
     }
 
@@ -118,7 +121,7 @@ impl FindingKind {
     pub fn is_fit_based(self) -> bool {
         matches!(
             self,
-            FindingKind::Gain | FindingKind::Axes | FindingKind::Residual
+            FindingKind::Gain | FindingKind::Axes | FindingKind::Residual | FindingKind::Moved
         )
     }
 }
@@ -156,10 +159,11 @@ pub struct Finding {
     pub axis: Option<Axis>,
     pub severity: Severity,
     /// The measured quantity behind the finding; its unit depends on `kind`:
-    /// noisy: counts rms; stuck: the constant counts; dead: measured / nominal signal range;
-    /// saturated: smallest distance of a capture mean to a rail, counts; offset: baseline −
-    /// zero-field counts; gain: fitted / nominal gain; axes: degrees from nominal;
-    /// residual: the sensor's normalised residual / the array median.
+    /// noisy: counts rms; stuck: the constant counts; dead: the signal span ratio (measured /
+    /// nominal-model span); saturated: smallest distance of a capture mean to a rail, counts;
+    /// offset: baseline − zero-field counts; gain: gain × nominal; axes: degrees from nominal;
+    /// residual: the sensor's normalised residual / the array median; moved: mm from the
+    /// nominal position.
     pub value: Option<f64>,
     pub message: String,
 }
@@ -178,13 +182,16 @@ pub struct ChannelMetrics {
     pub signal_range_counts: Option<f64>,
     /// The same range predicted by the nominal model at the nominal poses, counts.
     pub predicted_range_counts: Option<f64>,
-    /// `signal_range_counts / predicted_range_counts` (1 = responds as designed).
-    pub response_ratio: Option<f64>,
+    /// The signal span ratio, `signal_range_counts / predicted_range_counts` (1 = the axis
+    /// swings as much as the nominal model says; the dead-channel check). Not a gain: it also
+    /// moves with the sensor's true position and axes. See [`Metric::SpanRatio`].
+    pub span_ratio: Option<f64>,
     /// Smallest distance of any capture mean to an ADC rail, counts.
     pub headroom_counts: Option<f64>,
     /// Captures whose reading touches a rail (clipped frames).
     pub clipped_captures: usize,
-    /// Fitted gain along this axis / nominal counts per tesla.
+    /// Gain × nominal: the fitted counts per tesla along this axis (norm of the gain row) over
+    /// the rig's nominal counts per tesla. See [`Metric::GainRatio`].
     pub gain_ratio: Option<f64>,
     /// Angle between the fitted and the nominal axis direction, degrees.
     pub axis_error_deg: Option<f64>,
@@ -195,7 +202,8 @@ pub struct ChannelMetrics {
 pub struct SensorFitMetrics {
     /// Whether the fit estimated this sensor (false: excluded, nominal values kept).
     pub fitted: bool,
-    /// RMS of (measured − predicted) signal over the used calibration poses and axes, counts.
+    /// The residual, as [`RESIDUAL_DEFINITION`] states (the one definition the Health screen,
+    /// `magcal health` and the report show), counts rms.
     pub residual_rms_counts: Option<f64>,
     /// The residual normalised by what noise and the platform tolerance explain, over the
     /// median of the same over fitted sensors (1 = typical).
@@ -252,11 +260,14 @@ impl SensorHealth {
             Metric::Status => Some(self.status as u8 as f64),
             Metric::NoiseCounts => over(&|c| c.noise_counts, true),
             Metric::OffsetCounts => over(&|c| c.offset_counts.map(f64::abs), true),
-            Metric::ResponseRatio => over(&|c| c.response_ratio, false),
+            Metric::SpanRatio => over(&|c| c.span_ratio, false),
             Metric::HeadroomCounts => over(&|c| c.headroom_counts, false),
-            Metric::GainErrorPercent => {
-                over(&|c| c.gain_ratio.map(|g| 100.0 * (g - 1.0).abs()), true)
-            }
+            // The axis farthest from nominal, either way.
+            Metric::GainRatio => self
+                .channels
+                .iter()
+                .filter_map(|c| c.gain_ratio)
+                .max_by(|a, b| (a - 1.0).abs().total_cmp(&(b - 1.0).abs())),
             Metric::AxisErrorDeg => over(&|c| c.axis_error_deg, true),
             Metric::ResidualRmsCounts => self.fit.and_then(|f| f.residual_rms_counts),
             Metric::ResidualRatio => self.fit.and_then(|f| f.residual_ratio),
@@ -274,12 +285,12 @@ pub enum Metric {
     NoiseCounts,
     /// Largest |baseline − zero-field| of the three axes.
     OffsetCounts,
-    /// Smallest response ratio of the three axes.
-    ResponseRatio,
+    /// Smallest signal span ratio of the three axes.
+    SpanRatio,
     /// Smallest headroom to a rail of the three axes.
     HeadroomCounts,
-    /// Largest |fitted / nominal gain − 1| of the three axes, in percent.
-    GainErrorPercent,
+    /// The gain × nominal of the axis farthest from 1.
+    GainRatio,
     /// Largest fitted-axis error of the three axes.
     AxisErrorDeg,
     ResidualRmsCounts,
@@ -292,9 +303,9 @@ impl Metric {
         Metric::Status,
         Metric::NoiseCounts,
         Metric::OffsetCounts,
-        Metric::ResponseRatio,
+        Metric::SpanRatio,
         Metric::HeadroomCounts,
-        Metric::GainErrorPercent,
+        Metric::GainRatio,
         Metric::AxisErrorDeg,
         Metric::ResidualRmsCounts,
         Metric::ResidualRatio,
@@ -307,16 +318,61 @@ impl Metric {
             Metric::Status => "status",
             Metric::NoiseCounts => "noise (counts)",
             Metric::OffsetCounts => "|offset| (counts)",
-            Metric::ResponseRatio => "response (× nominal)",
+            Metric::SpanRatio => "signal span ratio",
             Metric::HeadroomCounts => "headroom (counts)",
-            Metric::GainErrorPercent => "gain error (%)",
+            Metric::GainRatio => "gain (× nominal)",
             Metric::AxisErrorDeg => "axis error (°)",
             Metric::ResidualRmsCounts => "residual (counts rms)",
             Metric::ResidualRatio => "residual (× median)",
-            Metric::PositionShiftMm => "position shift (mm)",
+            Metric::PositionShiftMm => "moved (mm)",
+        }
+    }
+
+    /// What the number is, in one line: the tooltip of the Health screen's column and the
+    /// sentence of `magcal health` and the report (one wording everywhere).
+    pub const fn description(self) -> &'static str {
+        match self {
+            Metric::Status => "The worst finding of the sensor: ok, warn or fail.",
+            Metric::NoiseCounts => {
+                "Spread over frames at rest, counts rms (worst axis); a healthy channel shows 1–2."
+            }
+            Metric::OffsetCounts => {
+                "|Baseline − nominal zero-field counts| (worst axis): ADC offset plus background field."
+            }
+            Metric::SpanRatio => {
+                "Signal span ratio: max − min of the capture means across the poses over the same \
+                 span predicted by the nominal model (smallest axis); the dead-channel check, not a \
+                 gain (it also moves with the true position and axes)."
+            }
+            Metric::HeadroomCounts => {
+                "Smallest distance of a capture mean to an ADC rail, counts (worst axis)."
+            }
+            Metric::GainRatio => GAIN_DEFINITION,
+            Metric::AxisErrorDeg => {
+                "Angle between the fitted and the nominal axis direction, degrees (worst axis)."
+            }
+            Metric::ResidualRmsCounts => RESIDUAL_DEFINITION,
+            Metric::ResidualRatio => {
+                "The residual normalised by what noise and the platform tolerance explain, over \
+                 the median of the same over the fitted sensors (1 = typical)."
+            }
+            Metric::PositionShiftMm => {
+                "Distance of the fitted from the nominal position, mm (the mounting tolerance \
+                 is checked on it)."
+            }
         }
     }
 }
+
+/// The one definition of a sensor's residual, stated wherever it is shown.
+pub const RESIDUAL_DEFINITION: &str = "Residual: RMS over the sensor's used channels and the \
+     calibration poses (outlier poses left out) of measured − predicted counts, baseline \
+     subtracted, with the calibrated model at the poses as placed.";
+
+/// The one gain metric, stated wherever it is shown.
+pub const GAIN_DEFINITION: &str = "Gain × nominal: the fitted counts per tesla along the axis \
+     (norm of its gain row) over the rig's nominal counts per tesla; 1 = as designed, units \
+     vary ±10 % (the axis farthest from 1 in a sensor's row).";
 
 /// The check of one non-baseline capture.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -418,10 +474,21 @@ pub struct Thresholds {
     /// beyond 30 % (issue 5) something is wrong; beyond 60 % the bridge or amplifier is broken.
     pub gain_warn_fraction: f64,
     pub gain_fail_fraction: f64,
-    /// Fitted-axis angle from nominal above which an axis is flagged: mounting errors are a few
-    /// degrees, 10° (issue 5) is a bent mount, 30° is a wrong mount (backwards, swapped axes).
-    pub axis_warn_deg: f64,
+    /// The angular mounting tolerance: a fitted axis farther than this from nominal is
+    /// flagged (warn). SPEC §4 puts true axes "a few degrees" off nominal, so 10° (issue 5) is
+    /// a bent mount, not the spread of a good one (`magcal health --mount-tolerance-deg`).
+    pub mount_tolerance_deg: f64,
+    /// Beyond this the axis is a wrong mount (backwards, swapped axes): fail.
     pub axis_fail_deg: f64,
+    /// The positional mounting tolerance, mm: a sensor whose fitted position is farther than
+    /// this from nominal has moved (warn; fail beyond [`MOVED_FAIL_FACTOR`] × it). SPEC §4
+    /// puts true positions "several millimetres" off nominal; the simulator draws them with
+    /// 6 mm rms per axis, so a good mount is typically 10 mm off in 3-D and 99 % of good
+    /// mounts stay within 20 mm (the 3-D offset follows a χ distribution with 3 degrees of
+    /// freedom: 3.37 σ at 99 %). Beyond 20 mm the sensor is more likely moved than mounted
+    /// so; a tighter default would flag a third of a healthy array
+    /// (`magcal health --mount-tolerance-mm`).
+    pub mount_tolerance_mm: f64,
     /// A sensor's residual rms above this multiple of the array median is flagged.
     pub residual_warn_ratio: f64,
     pub residual_fail_ratio: f64,
@@ -452,8 +519,9 @@ impl Default for Thresholds {
             offset_fail_counts: 8000.0,
             gain_warn_fraction: 0.30,
             gain_fail_fraction: 0.60,
-            axis_warn_deg: 10.0,
+            mount_tolerance_deg: 10.0,
             axis_fail_deg: 30.0,
+            mount_tolerance_mm: 20.0,
             residual_warn_ratio: 3.0,
             residual_fail_ratio: 6.0,
             pose_warn_ratio: 3.0,
@@ -464,6 +532,11 @@ impl Default for Thresholds {
         }
     }
 }
+
+/// A sensor farther than this many mounting tolerances from nominal fails the moved check:
+/// at 2 × 20 mm it is not where the rig file says (wrong slot, swapped id), whatever the fit
+/// made of it.
+pub const MOVED_FAIL_FACTOR: f64 = 2.0;
 
 /// What a fit of the report used.
 #[derive(Debug, Clone, PartialEq, Serialize)]

@@ -122,7 +122,7 @@ fn dead_channel_is_found_at_its_sensor_and_axis() {
     );
     let s = r.sensor(17).unwrap();
     assert_eq!(s.status, Severity::Fail);
-    assert!(s.channels[2].response_ratio.unwrap() < 0.02);
+    assert!(s.channels[2].span_ratio.unwrap() < 0.02);
     assert!(s.findings[0].message.contains("Sensor 17 z"));
     let ex = r.suggested_exclusions();
     assert_eq!(ex.channels(), vec![3 * 16 + 2]);
@@ -385,4 +385,98 @@ fn without_a_baseline_the_offset_check_is_skipped_and_said() {
         &mut |_| ControlFlow::Continue(()),
     );
     assert!(matches!(err, Err(health::HealthError::Calibration(_))));
+}
+
+/// Distance of each sensor's true position from the rig's nominal one, mm.
+fn true_offsets_mm(rig: &Rig, truth: &magcal_core::simulator::Truth) -> Vec<(u32, f64)> {
+    rig.sensors
+        .iter()
+        .zip(&truth.sensors)
+        .map(|(nominal, t)| {
+            let p = nalgebra::Vector3::from(t.position_m);
+            (t.id, (p - nominal.position_m).norm() * 1e3)
+        })
+        .collect()
+}
+
+fn moved(report: &HealthReport) -> Vec<u32> {
+    report
+        .sensors
+        .iter()
+        .filter(|s| s.worst(FindingKind::Moved).is_some())
+        .map(|s| s.id)
+        .collect()
+}
+
+#[test]
+fn a_sensor_moved_beyond_the_mounting_tolerance_is_a_finding() {
+    let rig = Rig::default_rig();
+    let config = SimConfig {
+        seed: 4,
+        frames_per_step: Some(20),
+        ..SimConfig::default()
+    };
+    let sim = simulate_session(&rig, &Protocol::default_protocol(), &config);
+    let tolerance_mm = Thresholds::default().mount_tolerance_mm;
+
+    // As mounted: a moved finding exactly for the sensors whose true position is beyond the
+    // tolerance (the fit recovers positions to a fraction of a millimetre; sensors within 1 mm
+    // of the tolerance could go either way and are not asserted).
+    let offsets = true_offsets_mm(&rig, &sim.truth);
+    let healthy = with_default_fit(&rig, &sim.captures);
+    let flagged = moved(&healthy.report);
+    for &(id, offset) in &offsets {
+        if offset < tolerance_mm - 1.0 {
+            assert!(!flagged.contains(&id), "sensor {id} at {offset:.1} mm");
+        } else if offset > tolerance_mm + 1.0 {
+            assert!(flagged.contains(&id), "sensor {id} at {offset:.1} mm");
+        }
+    }
+
+    // Sensor 14 moved 20 mm further out along its own offset: its nominal position (the rig
+    // file) is now more than 20 mm from where it sits.
+    let (id, offset) = offsets[13];
+    let mut moved_rig = rig.clone();
+    let s = &mut moved_rig.sensors[13];
+    let away =
+        (nalgebra::Vector3::from(sim.truth.sensors[13].position_m) - s.position_m).normalize();
+    s.position_m -= 0.020 * away;
+    let a = with_default_fit(&moved_rig, &sim.captures);
+    assert!(moved(&a.report).contains(&id), "{:?}", moved(&a.report));
+    let sensor = a.report.sensor(id).unwrap();
+    let finding = sensor
+        .findings
+        .iter()
+        .find(|f| f.kind == FindingKind::Moved)
+        .unwrap();
+    let expected_mm = offset + 20.0;
+    let value = finding.value.unwrap();
+    assert!(
+        (value - expected_mm).abs() < 1.0,
+        "{value} vs {expected_mm}"
+    );
+    assert!(finding.severity >= Severity::Warn);
+    assert!(
+        finding
+            .message
+            .contains(&format!("Sensor {id} sits {value:.1} mm"))
+            && finding.message.contains("tolerance of 20 mm"),
+        "{}",
+        finding.message
+    );
+    assert_eq!(
+        sensor.fit.unwrap().position_shift_mm.map(|m| m.round()),
+        Some(value.round())
+    );
+    // A tighter tolerance given as an option flags it as a failure (beyond twice it).
+    let tight = Thresholds {
+        mount_tolerance_mm: 10.0,
+        ..Thresholds::default()
+    };
+    let fit = health::Fit::from_calibration(&a.calibration, "the fit");
+    let r = health::assess(&moved_rig, &sim.captures, Some(&fit), &tight).unwrap();
+    assert_eq!(
+        r.sensor(id).unwrap().worst(FindingKind::Moved),
+        Some(Severity::Fail)
+    );
 }

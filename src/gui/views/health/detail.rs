@@ -193,10 +193,10 @@ pub(super) fn metrics_grid(ui: &mut Ui, sensor: &SensorHealth) {
             "Max − min of the capture means over the magnet poses",
         ),
         (
-            "response (× nominal)",
+            "signal span ratio",
             2,
-            |c| c.response_ratio,
-            "Measured over predicted signal range; 1 responds as designed",
+            |c| c.span_ratio,
+            Metric::SpanRatio.description(),
         ),
         (
             "headroom (counts)",
@@ -214,7 +214,7 @@ pub(super) fn metrics_grid(ui: &mut Ui, sensor: &SensorHealth) {
             "gain (× nominal)",
             3,
             |c| c.gain_ratio,
-            "Fitted gain along this axis over the nominal counts per tesla",
+            health::GAIN_DEFINITION,
         ),
         (
             "axis error (°)",

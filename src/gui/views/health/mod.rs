@@ -39,12 +39,12 @@ pub enum SortKey {
 }
 
 impl SortKey {
-    /// The direction a first click sorts in: worst first (small is bad for the response and
-    /// the headroom, large for the rest); ids ascend.
+    /// The direction a first click sorts in: worst first (small is bad for the span ratio and
+    /// the headroom, large for the rest, the gain by its distance from 1); ids ascend.
     pub fn worst_first_descending(self) -> bool {
         !matches!(
             self,
-            SortKey::Id | SortKey::Metric(Metric::ResponseRatio | Metric::HeadroomCounts)
+            SortKey::Id | SortKey::Metric(Metric::SpanRatio | Metric::HeadroomCounts)
         )
     }
 

@@ -10,12 +10,13 @@ use super::*;
 /// The finding kinds a metric column stands for (to colour its cells).
 pub(super) fn metric_kinds(metric: Metric) -> &'static [FindingKind] {
     match metric {
-        Metric::Status | Metric::PositionShiftMm => &[],
+        Metric::Status => &[],
+        Metric::PositionShiftMm => &[FindingKind::Moved],
         Metric::NoiseCounts => &[FindingKind::Noisy],
         Metric::OffsetCounts => &[FindingKind::Offset],
-        Metric::ResponseRatio => &[FindingKind::Dead, FindingKind::Stuck],
+        Metric::SpanRatio => &[FindingKind::Dead, FindingKind::Stuck],
         Metric::HeadroomCounts => &[FindingKind::Saturated],
-        Metric::GainErrorPercent => &[FindingKind::Gain],
+        Metric::GainRatio => &[FindingKind::Gain],
         Metric::AxisErrorDeg => &[FindingKind::Axes],
         Metric::ResidualRmsCounts | Metric::ResidualRatio => &[FindingKind::Residual],
     }
@@ -25,7 +26,8 @@ pub(super) fn metric_digits(metric: Metric) -> usize {
     match metric {
         Metric::Status => 0,
         Metric::OffsetCounts | Metric::HeadroomCounts => 0,
-        Metric::ResponseRatio | Metric::ResidualRatio => 2,
+        Metric::SpanRatio | Metric::ResidualRatio => 2,
+        Metric::GainRatio => 3,
         _ => 1,
     }
 }
@@ -56,6 +58,11 @@ pub fn table_order(report: &HealthReport, state: &HealthViewState) -> Vec<usize>
         let s = &report.sensors[i];
         match state.sort {
             SortKey::Id => Some(f64::from(s.id)),
+            // A gain is as bad below nominal as above it.
+            SortKey::Metric(Metric::GainRatio) => s
+                .metric(Metric::GainRatio)
+                .filter(|v| v.is_finite())
+                .map(|g| (g - 1.0).abs()),
             SortKey::Metric(m) => s.metric(m).filter(|v| v.is_finite()),
         }
     };
@@ -125,9 +132,13 @@ pub(super) fn sensor_table(
                             ui.selectable_label(sorted, format!("{}{arrow}", key.label()));
                         let response =
                             accessible(response, &format!("Sort by {}", key.label()), Some(sorted))
-                                .on_hover_text(
-                                    "Sort by this column (worst first); click again to reverse",
-                                );
+                                .on_hover_text(match key {
+                                    SortKey::Id => "Sort by sensor id".to_string(),
+                                    SortKey::Metric(m) => format!(
+                                        "{}\nClick to sort by it (worst first); again to reverse.",
+                                        m.description()
+                                    ),
+                                });
                         if response.clicked() {
                             state.sort_by(key);
                         }
