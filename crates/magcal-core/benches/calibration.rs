@@ -1,5 +1,6 @@
 //! Calibration speed: the joint fit, the paper's method (200 iterations) and the bundle
-//! adjustment on 32 sensors × 99 poses of synthetic data (`cargo bench --bench calibration`).
+//! adjustment on 32 sensors × 99 poses of synthetic data, and the bundle adjustment's growth
+//! with the array: 32, 64, 128 and 256 sensors × 99 poses (`cargo bench --bench calibration`).
 
 use std::hint::black_box;
 use std::ops::ControlFlow;
@@ -15,10 +16,36 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-/// The default rig perturbed (positions σ 6 mm, axes σ 4°, gains σ 10 %) and its 99 poses,
-/// placed with the platform's error (0.5 mm, 0.5°).
-fn input() -> CalibrationInput {
-    let rig = Rig::default_rig();
+/// The default rig's frame (SPEC §4: the ellipse 0.22 × 0.17 m, layers from y = 0.04 to
+/// 0.28 m, sensors facing the vertical axis) with `layers × per_layer` sensors.
+fn ring_rig(layers: usize, per_layer: usize) -> Rig {
+    let mut rig = Rig::default_rig();
+    rig.name = format!("ring-{}", layers * per_layer);
+    rig.sensors = (0..layers)
+        .flat_map(|layer| (0..per_layer).map(move |j| (layer, j)))
+        .enumerate()
+        .map(|(i, (layer, j))| {
+            let y = 0.04 + 0.24 * layer as f64 / (layers - 1) as f64;
+            let step = std::f64::consts::TAU / per_layer as f64;
+            let phi = step / 2.0 + step * j as f64;
+            let (sin, cos) = phi.sin_cos();
+            magcal_core::rig::Sensor {
+                id: i as u32 + 1,
+                position_m: Vector3::new(0.22 * cos, y, 0.17 * sin),
+                axes: Matrix3::from_rows(&[
+                    Vector3::new(-sin, 0.0, cos).transpose(),
+                    Vector3::y().transpose(),
+                    Vector3::new(-cos, 0.0, -sin).transpose(),
+                ]),
+            }
+        })
+        .collect();
+    rig
+}
+
+/// `rig` perturbed (positions σ 6 mm, axes σ 4°, gains σ 10 %) and its 99 poses, placed with
+/// the platform's error (0.5 mm, 0.5°).
+fn input_for(rig: Rig) -> CalibrationInput {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut g = |sigma: f64| Normal::new(0.0, sigma).map_or(0.0, |n| n.sample(&mut rng));
     let mut truth = ArrayModel::nominal(&rig);
@@ -71,7 +98,7 @@ fn input() -> CalibrationInput {
 }
 
 fn bench(c: &mut Criterion) {
-    let input = input();
+    let input = input_for(Rig::default_rig());
     assert_eq!(input.poses.len(), 99);
     let mut group = c.benchmark_group("calibration");
     group.sample_size(20);
@@ -93,5 +120,26 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench);
+/// The bundle adjustment's cost against the number of sensors: the Schur complement onto the
+/// poses keeps it linear (the target: 256 sensors in at most 10× the time of 32).
+fn scaling(c: &mut Criterion) {
+    let mut group = c.benchmark_group("bundle_scaling");
+    group.sample_size(10);
+    let options = FitOptions::with_method(Method::Bundle);
+    for (layers, per_layer) in [(4, 8), (8, 8), (8, 16), (16, 16)] {
+        let input = input_for(ring_rig(layers, per_layer));
+        let name = format!("{}x99", layers * per_layer);
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                calibrate(black_box(&input), &options, &mut |_| {
+                    ControlFlow::Continue(())
+                })
+                .map(|r| r.total_cost)
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench, scaling);
 criterion_main!(benches);

@@ -5,7 +5,9 @@
 //! (default σ 0.5 mm per axis and 0.5°), which also fixes the global frame (a rigid motion or a
 //! common scaling of the whole array and all poses leaves the readings unchanged). Every
 //! residual touches one sensor and one pose, so the Gauss–Newton system is solved by the Schur
-//! complement: the 5×5 pose blocks are eliminated, leaving a dense `12·n_sensors` system.
+//! complement: the 12×12 sensor blocks are eliminated (given the poses the sensors are
+//! independent), leaving a dense `5·n_poses` system whose size does not grow with the array:
+//! the cost is linear in the number of sensors.
 //!
 //! Robustness, all reported in [`RobustReport`]:
 //! - readings clipped at an ADC rail are left out (see `SATURATION_MARGIN_COUNTS`);
@@ -19,8 +21,8 @@
 //!   of the first few accepted steps, then held so that the last steps converge quadratically.
 //!
 //! The fit starts from the joint fit at the nominal poses (whose progress it reports first).
-//! Parameter standard deviations come from the Schur complement's inverse, i.e. the sensor
-//! marginals with the poses' uncertainty included.
+//! Parameter standard deviations are the sensor marginals of the inverse normal matrix (the
+//! poses' uncertainty included), computed per sensor from the reduced system's factor.
 //!
 //! The data fix only the product of the magnet's moment and the gains. With
 //! `estimate_moment`, the common scale is split by assuming the chain's nominal sensitivity is
@@ -393,80 +395,94 @@ impl Problem<'_> {
     }
 
     /// The LM step for damping `lambda` (Marquardt: relative to the diagonal), by the Schur
-    /// complement on the sensors. Also returns the factor of the undamped reduced system when
-    /// `lambda == 0`, for the covariance.
-    fn solve(&self, lin: &Linearization, lambda: f64) -> Option<(Step, DMatrix<f64>)> {
+    /// complement onto the poses: given the poses the sensors are independent, so each
+    /// sensor's 12×12 block is eliminated on its own and the reduced system is the dense
+    /// `5·n_poses` pose system. Its cost grows linearly with the number of sensors (the dense
+    /// solve depends on the poses only), as in Ceres' Schur solvers for bundle adjustment.
+    /// With `lambda == 0` it also returns each sensor's marginal covariance block (the poses'
+    /// uncertainty included), in the Jacobi-scaled parameters.
+    fn solve(&self, lin: &Linearization, lambda: f64) -> Option<(Step, Vec<M12>)> {
         let ns = lin.u.len();
         let np = self.n_poses();
         let (ds, dp) = Self::scales(lin);
-        // Scaled, damped pose blocks, their Cholesky factors.
-        let mut pose_factors = Vec::with_capacity(np);
+        let n_reduced = 5 * np;
+        // The reduced system starts as the scaled, damped pose blocks.
+        let mut reduced = DMatrix::<f64>::zeros(n_reduced, n_reduced);
+        let mut rhs = DVector::<f64>::zeros(n_reduced);
         for p in 0..np {
-            let mut v = M5::from_fn(|r, c| lin.v[p][(r, c)] * dp[p][r] * dp[p][c]);
-            for i in 0..5 {
-                v[(i, i)] += lambda;
-            }
-            pose_factors.push(v.cholesky()?);
-        }
-        // Y (12 ns × 5 np) with blocks W̃_sp L_p⁻ᵀ, and z_p = L_p⁻¹ g̃_p.
-        let mut y = DMatrix::<f64>::zeros(12 * ns, 5 * np);
-        let mut z = DVector::<f64>::zeros(5 * np);
-        for p in 0..np {
-            let l = pose_factors[p].l();
-            let gp = lin.g_p[p].component_mul(&dp[p]);
-            let zp = l.solve_lower_triangular(&gp)?;
-            z.fixed_rows_mut::<5>(5 * p).copy_from(&zp);
-            for s in 0..ns {
-                let w = &lin.w[s * np + p];
-                let wt = SMatrix::<f64, 5, 12>::from_fn(|r, c| w[(c, r)] * ds[s][c] * dp[p][r]);
-                let block = l.solve_lower_triangular(&wt)?;
-                y.view_mut((12 * s, 5 * p), (12, 5))
-                    .copy_from(&block.transpose());
-            }
-        }
-        let mut reduced = -(&y * y.transpose());
-        let mut rhs = &y * &z;
-        for s in 0..ns {
-            let u = &lin.u[s];
-            for r in 0..12 {
-                for c in 0..12 {
-                    reduced[(12 * s + r, 12 * s + c)] += u[(r, c)] * ds[s][r] * ds[s][c];
+            for r in 0..5 {
+                for c in 0..5 {
+                    reduced[(5 * p + r, 5 * p + c)] = lin.v[p][(r, c)] * dp[p][r] * dp[p][c];
                 }
-                let i = 12 * s + r;
-                // Parameters without data: pin them with a unit diagonal.
-                reduced[(i, i)] += if ds[s][r] > 0.0 { lambda } else { 1.0 };
-                rhs[i] -= lin.g_s[s][r] * ds[s][r];
+                reduced[(5 * p + r, 5 * p + r)] += lambda;
+                rhs[5 * p + r] = -lin.g_p[p][r] * dp[p][r];
             }
         }
-        let chol = reduced.cholesky()?;
-        let delta_s = chol.solve(&rhs);
+        // Per sensor: U_s = L Lᵀ, Z_s = L⁻¹ W̃_s (12 × 5np), y_s = L⁻¹ g̃_s; then
+        // S −= Σ Z_sᵀ Z_s and rhs += Σ Z_sᵀ y_s (from δs = U⁻¹(−g_s − W δp)). The Z_s are
+        // stacked so that the sum is one matrix product (far faster than ns thin ones).
+        let mut sensor_factors = Vec::with_capacity(ns);
+        let mut z = DMatrix::<f64>::zeros(12 * ns, n_reduced);
+        let mut y = DVector::<f64>::zeros(12 * ns);
+        for s in 0..ns {
+            let mut u = M12::from_fn(|r, c| lin.u[s][(r, c)] * ds[s][r] * ds[s][c]);
+            for i in 0..12 {
+                // Parameters without data: pin them with a unit diagonal.
+                u[(i, i)] += if ds[s][i] > 0.0 { lambda } else { 1.0 };
+            }
+            let chol = u.cholesky()?;
+            let l = chol.l();
+            let mut zs = z.rows_mut(12 * s, 12);
+            for p in 0..np {
+                let w = &lin.w[s * np + p];
+                for r in 0..12 {
+                    for c in 0..5 {
+                        zs[(r, 5 * p + c)] = w[(r, c)] * ds[s][r] * dp[p][c];
+                    }
+                }
+            }
+            if !l.solve_lower_triangular_mut(&mut zs) {
+                return None;
+            }
+            let gs = V12::from_fn(|r, _| lin.g_s[s][r] * ds[s][r]);
+            y.rows_mut(12 * s, 12)
+                .copy_from(&l.solve_lower_triangular(&gs)?);
+            sensor_factors.push(chol);
+        }
+        reduced.gemm_tr(-1.0, &z, &z, 1.0);
+        rhs.gemv_tr(1.0, &z, &y, 1.0);
+        let reduced_chol = reduced.cholesky()?;
+        let delta_p = reduced_chol.solve(&rhs);
+        let poses = (0..np)
+            .map(|p| V5::from_fn(|r, _| delta_p[5 * p + r] * dp[p][r]))
+            .collect();
         let mut sensors = Vec::with_capacity(ns);
         for s in 0..ns {
-            sensors.push(V12::from_fn(|r, _| delta_s[12 * s + r] * ds[s][r]));
+            // δs̃ = L⁻ᵀ (−y_s − Z_s δp̃).
+            let zd = z.rows(12 * s, 12) * &delta_p;
+            let t = V12::from_fn(|r, _| -y[12 * s + r] - zd[r]);
+            let delta = sensor_factors[s].l().tr_solve_lower_triangular(&t)?;
+            sensors.push(V12::from_fn(|r, _| delta[r] * ds[s][r]));
         }
-        let mut poses = Vec::with_capacity(np);
-        for p in 0..np {
-            let mut b = -lin.g_p[p].component_mul(&dp[p]);
+        let covariances = if lambda == 0.0 {
+            // Marginal block of sensor s in the full inverse (Woodbury):
+            // U⁻¹ + U⁻¹ W S⁻¹ Wᵀ U⁻¹ = L⁻ᵀ (I + Z S⁻¹ Zᵀ) L⁻¹, with Q = L_S⁻¹ Zᵀ.
+            let l_reduced = reduced_chol.l();
+            let mut blocks = Vec::with_capacity(ns);
             for s in 0..ns {
-                let w = &lin.w[s * np + p];
-                let scaled = V12::from_fn(|r, _| delta_s[12 * s + r]);
-                for c in 0..5 {
-                    let mut acc = 0.0;
-                    for r in 0..12 {
-                        acc += w[(r, c)] * ds[s][r] * scaled[r];
-                    }
-                    b[c] -= acc * dp[p][c];
+                let mut q = z.rows(12 * s, 12).transpose();
+                if !l_reduced.solve_lower_triangular_mut(&mut q) {
+                    return None;
                 }
+                let inner = M12::identity() + M12::from_fn(|r, c| q.column(r).dot(&q.column(c)));
+                let l_inv = sensor_factors[s].l().try_inverse()?;
+                blocks.push(l_inv.transpose() * inner * l_inv);
             }
-            let step = pose_factors[p].solve(&b);
-            poses.push(step.component_mul(&dp[p]));
-        }
-        let inverse = if lambda == 0.0 {
-            chol.inverse()
+            blocks
         } else {
-            DMatrix::zeros(0, 0)
+            Vec::new()
         };
-        Some((Step { sensors, poses }, inverse))
+        Some((Step { sensors, poses }, covariances))
     }
 }
 
@@ -702,11 +718,9 @@ pub(crate) fn fit(
         let lin = problem.linearize(&sensors, &poses, &weights);
         let (ds, _) = Problem::scales(&lin);
         match problem.solve(&lin, 0.0) {
-            Some((_, inverse)) if inverse.nrows() == 12 * sensors.len() => (0..sensors.len())
+            Some((_, blocks)) if blocks.len() == sensors.len() => (0..sensors.len())
                 .map(|s| {
-                    let sd = V12::from_fn(|r, _| {
-                        (inverse[(12 * s + r, 12 * s + r)].max(0.0)).sqrt() * ds[s][r]
-                    });
+                    let sd = V12::from_fn(|r, _| (blocks[s][(r, r)].max(0.0)).sqrt() * ds[s][r]);
                     Some(ParameterStd {
                         position_m: Vector3::new(sd[0], sd[1], sd[2]),
                         gain_counts_per_tesla: Matrix3::from_fn(|r, c| sd[3 + 3 * r + c]),
@@ -884,7 +898,9 @@ fn robust_report(
 mod tests {
     use super::super::test_support::*;
     use super::super::*;
+    use super::{BundleOptions, Linearization, M5, M12, M12x5, Problem, V5, V12, tangent_basis};
     use crate::rig::Rig;
+    use nalgebra::{DMatrix, DVector, SMatrix, SVector};
 
     fn run(input: &CalibrationInput, options: &FitOptions) -> CalibrationResult {
         calibrate(input, options, &mut |_| ControlFlow::Continue(())).unwrap()
@@ -961,6 +977,120 @@ mod tests {
             );
             let sd = bundle.sensors[0].std.expect("bundle gives uncertainties");
             assert!(sd.position_m.iter().all(|v| *v > 0.0 && *v < 1e-3));
+        }
+    }
+
+    /// The Schur step and covariance equal a dense solve of the whole damped, scaled system.
+    #[test]
+    fn schur_solve_matches_a_dense_solve() {
+        let (ns, np) = (4, 6);
+        let mut seed = 12345u64;
+        let mut rnd = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        };
+        let mut lin = Linearization {
+            u: vec![M12::zeros(); ns],
+            g_s: vec![V12::zeros(); ns],
+            v: vec![M5::identity() * 0.5; np],
+            g_p: vec![V5::zeros(); np],
+            w: vec![M12x5::zeros(); ns * np],
+        };
+        for s in 0..ns {
+            for p in 0..np {
+                let js = SMatrix::<f64, 3, 12>::from_fn(|_, _| rnd());
+                let jp = SMatrix::<f64, 3, 5>::from_fn(|_, _| rnd());
+                let r = SVector::<f64, 3>::from_fn(|_, _| rnd());
+                lin.u[s] += js.transpose() * js;
+                lin.v[p] += jp.transpose() * jp;
+                lin.w[s * np + p] = js.transpose() * jp;
+                lin.g_s[s] += js.transpose() * r;
+                lin.g_p[p] += jp.transpose() * r;
+            }
+        }
+        // Sensor 2's last parameter has no data (an excluded channel).
+        for i in 0..12 {
+            lin.u[2][(11, i)] = 0.0;
+            lin.u[2][(i, 11)] = 0.0;
+        }
+        lin.g_s[2][11] = 0.0;
+        for p in 0..np {
+            for c in 0..5 {
+                lin.w[2 * np + p][(11, c)] = 0.0;
+            }
+        }
+        let pose = MagnetPose::new(Vector3::new(0.0, 0.1, 0.0), Vector3::x());
+        let problem = Problem {
+            problems: &[],
+            nominal: vec![pose; np],
+            nominal_tangent: vec![tangent_basis(&pose.direction); np],
+            strength_tm3: 1e-7,
+            options: BundleOptions::default(),
+        };
+        let n = 12 * ns + 5 * np;
+        let mut h = DMatrix::<f64>::zeros(n, n);
+        let mut g = DVector::<f64>::zeros(n);
+        for s in 0..ns {
+            h.view_mut((12 * s, 12 * s), (12, 12)).copy_from(&lin.u[s]);
+            g.rows_mut(12 * s, 12).copy_from(&lin.g_s[s]);
+            for p in 0..np {
+                let w = &lin.w[s * np + p];
+                h.view_mut((12 * s, 12 * ns + 5 * p), (12, 5)).copy_from(w);
+                h.view_mut((12 * ns + 5 * p, 12 * s), (5, 12))
+                    .copy_from(&w.transpose());
+            }
+        }
+        for p in 0..np {
+            h.view_mut((12 * ns + 5 * p, 12 * ns + 5 * p), (5, 5))
+                .copy_from(&lin.v[p]);
+            g.rows_mut(12 * ns + 5 * p, 5).copy_from(&lin.g_p[p]);
+        }
+        let d = DVector::from_fn(n, |i, _| {
+            if h[(i, i)] > 0.0 {
+                1.0 / h[(i, i)].sqrt()
+            } else {
+                0.0
+            }
+        });
+        for lambda in [0.0, 1e-3] {
+            let mut scaled = DMatrix::from_fn(n, n, |r, c| h[(r, c)] * d[r] * d[c]);
+            for i in 0..n {
+                scaled[(i, i)] += if d[i] > 0.0 { lambda } else { 1.0 };
+            }
+            let inverse = scaled.clone().try_inverse().unwrap();
+            let dense = -(&inverse * g.component_mul(&d)).component_mul(&d);
+            let (step, blocks) = problem.solve(&lin, lambda).unwrap();
+            for s in 0..ns {
+                for r in 0..12 {
+                    let want = dense[12 * s + r];
+                    assert!((step.sensors[s][r] - want).abs() < 1e-9 * (1.0 + want.abs()));
+                }
+            }
+            for p in 0..np {
+                for r in 0..5 {
+                    let want = dense[12 * ns + 5 * p + r];
+                    assert!((step.poses[p][r] - want).abs() < 1e-9 * (1.0 + want.abs()));
+                }
+            }
+            if lambda == 0.0 {
+                assert_eq!(blocks.len(), ns);
+                for s in 0..ns {
+                    for r in 0..12 {
+                        for c in 0..12 {
+                            let want = inverse[(12 * s + r, 12 * s + c)];
+                            let got = blocks[s][(r, c)];
+                            assert!(
+                                (got - want).abs() < 1e-8 * (1.0 + want.abs()),
+                                "{got} {want}"
+                            );
+                        }
+                    }
+                }
+            } else {
+                assert!(blocks.is_empty());
+            }
         }
     }
 
