@@ -213,3 +213,198 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
         "{log:?}"
     );
 }
+
+/// Pairs of parts that overlap by more than a hairline.
+fn overlaps(parts: &[(&str, egui::Rect)]) -> Vec<String> {
+    let mut out = Vec::new();
+    for (i, (a, ra)) in parts.iter().enumerate() {
+        for (b, rb) in &parts[i + 1..] {
+            let both = ra.intersect(*rb);
+            if both.is_positive() && both.width() > 1.0 && both.height() > 1.0 {
+                out.push(format!("{a} {ra:?} and {b} {rb:?}"));
+            }
+        }
+    }
+    out
+}
+
+/// The Health screen of a faulty, fitted session at 1024×700 and 1280×800, with the Help panel
+/// open and closed: no part draws over another or under the Help panel, the array views keep
+/// a usable size, headings stay horizontal, and the screen names the fit it was checked
+/// against. `MAGCAL_HEALTH_PNG=dir` also writes each layout as a PNG to look at.
+#[test]
+fn the_health_screen_holds_at_small_windows_and_with_help_open() {
+    use magcal::gui::app::Workbench;
+    use magcal::gui::dialog::DialogProvider;
+    use magcal::gui::views::health::{Arrangement, COLUMN_MIN_WIDTH, MIN_VIEW_SIZE};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let rig = Rig::default_rig();
+    let protocol = Protocol::default_protocol();
+    let config = SimConfig {
+        frames_per_step: Some(20),
+        ..SimConfig::default().with_standard_faults()
+    };
+    let simulated = simulate_session(&rig, &protocol, &config);
+    let dir = tmp.path().join("faulty");
+    let mut session = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
+    for (i, capture) in simulated.captures.captures.into_iter().enumerate() {
+        session.append_capture(Some(i), capture).unwrap();
+    }
+    drop(session);
+    let wb = Workbench::new(persisted_in(tmp.path()), DialogProvider::stub());
+    let mut h =
+        magcal::gui::offscreen::harness([1024.0, 700.0], wb, |ui, wb: &mut Workbench| wb.frame(ui))
+            .expect("a wgpu adapter (install Mesa: libgl1-mesa-dri libegl1; WGPU_BACKEND=gl)");
+    h.run_steps(2);
+    h.state_mut().push(Command::OpenSession(dir));
+    h.state_mut().push(Command::StartFit);
+    assert!(
+        step_until(&mut h, Duration::from_secs(120), |wb| wb
+            .state
+            .calibration()
+            .is_some()
+            && wb.state.tasks().is_none_or(|t| t.fit.is_none())),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    h.state_mut().push(Command::Navigate(View::Health));
+    h.state_mut().push(Command::RunHealthCheck);
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .results()
+        .is_some_and(|r| r.health.is_some())
+        && wb.state.tasks().is_none_or(|t| t.health.is_none())));
+    // A sensor with findings selected, so the details show metrics, signal and convergence.
+    h.state_mut().views.health.selected = Some(5);
+    h.run_steps(3);
+    let report = h
+        .state()
+        .state
+        .results()
+        .unwrap()
+        .health_report()
+        .unwrap()
+        .clone();
+    let checked = report.fit.as_ref().unwrap().source.clone();
+    assert!(checked.starts_with("fit 1 ("), "{checked}");
+    h.get_by_label(&format!("Checked against {checked}"));
+    assert!(h.query_by_label_contains("Showing fit 1 ").is_some());
+    assert!(h.query_by_label_contains("an earlier fit").is_none());
+
+    let png_dir = std::env::var_os("MAGCAL_HEALTH_PNG").map(std::path::PathBuf::from);
+    for (size, help) in [
+        ([1024.0, 700.0], false),
+        ([1024.0, 700.0], true),
+        ([1280.0, 800.0], true),
+        ([1280.0, 800.0], false),
+    ] {
+        if h.state().state.persisted.settings.show_help != help {
+            h.state_mut().push(Command::ToggleHelp);
+        }
+        h.set_size(egui::vec2(size[0], size[1]));
+        h.run_steps(4);
+        let case = format!(
+            "{}x{} help {}",
+            size[0],
+            size[1],
+            if help { "open" } else { "closed" }
+        );
+        let l = h.state().views.health.layout;
+        let parts = [
+            ("top view", l.top_view),
+            ("side view", l.side_view),
+            ("details", l.details),
+            ("flagged poses", l.actions),
+            ("sensor table", l.table),
+        ];
+        for (name, rect) in parts {
+            assert!(rect.is_positive(), "{case}: {name} not drawn ({rect:?})");
+            assert!(rect.left() >= 0.0, "{case}: {name} {rect:?}");
+        }
+        assert_eq!(overlaps(&parts), Vec::<String>::new(), "{case}");
+        for (name, rect) in &parts[..2] {
+            assert!(
+                rect.width() >= MIN_VIEW_SIZE[0] && rect.height() >= MIN_VIEW_SIZE[1],
+                "{case}: {name} squashed to {rect:?}"
+            );
+        }
+        assert!(l.table.width() >= 300.0, "{case}: table {:?}", l.table);
+        // Nothing under the Help panel (or off the window).
+        let right_edge = if help {
+            h.get_by_label("Keyboard shortcuts").rect().left()
+        } else {
+            size[0]
+        };
+        for (name, rect) in parts {
+            assert!(
+                rect.right() <= right_edge,
+                "{case}: {name} {rect:?} past {right_edge}"
+            );
+        }
+        // Too narrow for side by side: the parts are stacked in a scrolling column (with the
+        // details beside it while they fit).
+        let wide = size[0] >= 1280.0 && !help;
+        assert_eq!(
+            l.arrangement == Arrangement::Wide,
+            wide,
+            "{case}: {:?}",
+            l.arrangement
+        );
+        if l.arrangement != Arrangement::Stacked {
+            assert!(
+                l.details.width() >= 300.0,
+                "{case}: details {:?}",
+                l.details
+            );
+            assert!(
+                l.top_view.width() >= COLUMN_MIN_WIDTH / 2.0 - 20.0,
+                "{case}"
+            );
+        }
+        // Headings are laid out on one line, not wrapped a letter per line.
+        for heading in [
+            "Top view",
+            "Side view, unrolled",
+            "Flagged poses",
+            "Findings",
+            "Metrics",
+        ] {
+            let r = h.get_by_label(heading).rect();
+            assert!(r.width() > 2.0 * r.height(), "{case}: `{heading}` {r:?}");
+        }
+        if help {
+            for line in ["Keyboard shortcuts", "Screens"] {
+                let r = h.get_by_label(line).rect();
+                assert!(r.width() > 2.0 * r.height(), "{case}: `{line}` {r:?}");
+            }
+        }
+        if let Some(dir) = &png_dir {
+            let name = format!(
+                "health-{}x{}-help-{}.png",
+                size[0],
+                size[1],
+                if help { "open" } else { "closed" }
+            );
+            magcal::gui::offscreen::save_png(&mut h, &dir.join(name)).unwrap();
+        }
+    }
+
+    // A later fit: the report says it was checked against the earlier one.
+    h.state_mut().push(Command::StartFit);
+    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
+        .state
+        .tasks()
+        .is_none_or(|t| t.fit.is_none())
+        && wb.state.session.as_ref().is_some_and(|a| a
+            .session
+            .fits()
+            .get(2)
+            .is_some())));
+    h.run_steps(3);
+    assert!(h.query_by_label_contains("Showing fit 2 ").is_some());
+    assert!(
+        h.query_by_label_contains(&format!("checked against {checked}, an earlier fit"))
+            .is_some()
+    );
+}

@@ -24,12 +24,12 @@ impl Workbench {
         let rig = active.session.rig.clone();
         let captures = active.session.effective_captures();
         let fit = active.results.fit.as_ref().map(|f| f.value.clone());
+        // The report names the fit, so the screen can tell when a later fit became active.
+        let fit_name = crate::gui::views::health_screen::fit_name(active).unwrap_or_default();
         let basis = active.results.basis();
         // The check itself cannot be stopped part-way; a dropped task's result is discarded.
         let work = move |_: &crate::gui::tasks::TaskCtx<()>| {
-            let checked = fit
-                .as_ref()
-                .map(|f| f.health_fit("the active fit of this session"));
+            let checked = fit.as_ref().map(|f| f.health_fit(&fit_name));
             let report = crate::health::assess(
                 &rig,
                 &captures,

@@ -1,11 +1,52 @@
 //! The Health screen: runs the sensor health check off the UI thread and shows
 //! [`super::health`]'s view over its report, turning the view's actions into commands.
 
+use egui::RichText;
+
 use crate::gui::command::{Command, Commands};
 use crate::gui::results::Stage;
-use crate::gui::state::AppState;
+use crate::gui::state::{ActiveSession, AppState};
 use crate::gui::views::health::{self, HealthAction, HealthExtras, HealthViewState};
+use crate::gui::widgets::colors;
 use crate::health::ExclusionTarget;
+
+/// The name a health report gives the active fit it was checked against ("fit 3 (joint)").
+pub fn fit_name(active: &ActiveSession) -> Option<String> {
+    let fit = active.results.fit.as_ref()?;
+    Some(
+        match fit.value.id.and_then(|id| active.session.fits().get(id)) {
+            Some(record) => format!("fit {} ({})", record.id, record.method),
+            None => format!(
+                "the {} fit of this window (not saved)",
+                fit.value.method_name()
+            ),
+        },
+    )
+}
+
+/// Says so when the report was checked against another fit than the active one (or none).
+pub fn checked_fit_note(
+    report: &crate::health::HealthReport,
+    active: &ActiveSession,
+) -> Option<String> {
+    let current = fit_name(active);
+    match (&report.fit, current) {
+        (Some(checked), Some(current)) if checked.source != current => Some(format!(
+            "This report was checked against {}, an earlier fit, not the active {current}: \
+             check again for findings of the active fit.",
+            checked.source
+        )),
+        (Some(checked), None) => Some(format!(
+            "This report was checked against {}, which is no longer active.",
+            checked.source
+        )),
+        (None, Some(current)) => Some(format!(
+            "This report has the capture checks only: it was made before {current}. Check \
+             again for the gain, axes, residual and moved checks."
+        )),
+        _ => None,
+    }
+}
 
 pub fn show(
     ui: &mut egui::Ui,
@@ -50,6 +91,7 @@ pub fn show(
             }
         }
     });
+    crate::gui::widgets::active_fit_line(ui, active);
     ui.separator();
     let Some(record) = active.results.health.as_ref().map(|h| &h.value) else {
         ui.label("No health report yet: press Check health.");
@@ -59,6 +101,9 @@ pub fn show(
     // it was checked against, never with a later one.
     crate::gui::widgets::stale_note(ui, Some(&active.results), Stage::Health);
     let report = &record.report;
+    if let Some(note) = checked_fit_note(report, active) {
+        ui.add(egui::Label::new(RichText::new(note).strong().color(colors::WARN)).wrap());
+    }
     let excluded: Vec<ExclusionTarget> = active
         .session
         .exclusions()

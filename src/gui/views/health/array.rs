@@ -112,8 +112,9 @@ pub(super) fn top_view(
     extras: &HealthExtras,
     height: f32,
     actions: &mut Vec<HealthAction>,
-) {
+) -> Rect {
     let response = geometry::rig_view(ui, "health-top", rig, Projection::Top, height, |_| {});
+    let drawn = response.response.rect;
     let transform = response.transform;
     let clip = transform.frame().intersect(ui.clip_rect());
     let projected: Vec<[f64; 2]> = rig
@@ -150,6 +151,7 @@ pub(super) fn top_view(
             );
         }
     }
+    drawn
 }
 
 /// Sensors that share a spot of the top view (within 1 mm), each list ordered by height.
@@ -192,7 +194,7 @@ pub(super) fn side_view(
     extras: &HealthExtras,
     height: f32,
     actions: &mut Vec<HealthAction>,
-) {
+) -> Rect {
     let layers: Vec<f64> = rig.layer_y_values().iter().map(|y| y * MM_PER_M).collect();
     let (y_min, y_max) = layers
         .iter()
@@ -204,12 +206,14 @@ pub(super) fn side_view(
     } else {
         (0.0, 100.0)
     };
+    // The angle runs once round the frame, −180° … 180°, marked every 45°.
     let response = Plot::new("health-side")
         .height(height)
-        .x_axis_label("angle around the frame (°, from +x towards +z)")
-        .y_axis_label("y (mm)")
-        .include_x(-190.0)
-        .include_x(190.0)
+        .x_axis_label("angle around the frame (°; 0° = +x, 90° = +z)")
+        .y_axis_label("height y (mm)")
+        .default_x_bounds(-180.0, 180.0)
+        .x_grid_spacer(egui_plot::uniform_grid_spacer(|_| [15.0, 45.0, 90.0]))
+        .x_axis_formatter(|mark, _| format!("{:.0}°", mark.value))
         .include_y(y_min - 20.0)
         .include_y(y_max + 20.0)
         .allow_scroll(false)
@@ -240,16 +244,15 @@ pub(super) fn side_view(
         ];
         let pos = to_screen(&transform, p);
         let excluded = extras.is_sensor_excluded(sensor.id);
+        // Labels point inwards near the ends, so the plot's edge does not cut them.
+        let label_dir = if p[0] > 120.0 {
+            Vec2::new(-0.7, -0.7)
+        } else {
+            Vec2::new(0.7, -0.7)
+        };
         sensor_dot(
-            ui,
-            clip,
-            "side",
-            pos,
-            Vec2::new(0.7, -0.7),
-            sensor,
-            state,
-            excluded,
-            actions,
+            ui, clip, "side", pos, label_dir, sensor, state, excluded, actions,
         );
     }
+    response.response.rect
 }

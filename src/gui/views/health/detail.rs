@@ -72,7 +72,7 @@ pub(super) fn sensor_details(
 
     ui.add_space(4.0);
     ui.label(RichText::new("Metrics").strong());
-    metrics_grid(ui, sensor);
+    metrics_grid(ui, sensor, &report.thresholds);
 
     ui.add_space(6.0);
     ui.label(RichText::new("Signal across poses (counts, baseline subtracted)").strong())
@@ -160,7 +160,7 @@ pub(super) fn fmt(v: Option<f64>, digits: usize) -> String {
     }
 }
 
-pub(super) fn metrics_grid(ui: &mut Ui, sensor: &SensorHealth) {
+pub(super) fn metrics_grid(ui: &mut Ui, sensor: &SensorHealth, thresholds: &health::Thresholds) {
     type Row = (
         &'static str,
         usize,
@@ -247,12 +247,28 @@ pub(super) fn metrics_grid(ui: &mut Ui, sensor: &SensorHealth) {
         });
     match sensor.fit {
         Some(fit) if fit.fitted => {
-            ui.label(format!(
-                "Residual {} counts rms ({} × the array median) · moved {} mm from nominal",
-                fmt(fit.residual_rms_counts, 2),
-                fmt(fit.residual_ratio, 2),
-                fmt(fit.position_shift_mm, 1)
+            ui.add(
+                egui::Label::new(format!(
+                    "Residual {} counts rms ({} × the array median)",
+                    fmt(fit.residual_rms_counts, 2),
+                    fmt(fit.residual_ratio, 2),
+                ))
+                .wrap(),
+            )
+            .on_hover_text(format!(
+                "{}\n{}",
+                health::RESIDUAL_DEFINITION,
+                Metric::ResidualRatio.description()
             ));
+            ui.add(
+                egui::Label::new(format!(
+                    "Moved {} mm from nominal (mounting tolerance {:.0} mm)",
+                    fmt(fit.position_shift_mm, 1),
+                    thresholds.mount_tolerance_mm
+                ))
+                .wrap(),
+            )
+            .on_hover_text(Metric::PositionShiftMm.description());
         }
         Some(_) => {
             ui.label("Not fitted (left out of the fit): nominal values kept.");

@@ -13,7 +13,7 @@ mod array;
 mod detail;
 mod table;
 
-use egui::{Color32, Response, RichText, Role, Ui};
+use egui::{Color32, Rect, Response, RichText, Role, Ui};
 
 use crate::calibration::CalibrationResult;
 use crate::captures::CaptureSet;
@@ -68,6 +68,8 @@ pub struct HealthViewState {
     pub filter: String,
     /// List only sensors with a warning or a failure.
     pub flagged_only: bool,
+    /// Where the parts were drawn in the last frame.
+    pub layout: HealthLayout,
 }
 
 impl Default for HealthViewState {
@@ -78,6 +80,7 @@ impl Default for HealthViewState {
             descending: true,
             filter: String::new(),
             flagged_only: false,
+            layout: HealthLayout::default(),
         }
     }
 }
@@ -149,6 +152,52 @@ impl HealthExtras<'_> {
     }
 }
 
+/// Where the parts of the view were drawn in the last frame (screen points), for tests and for
+/// whoever needs to know; `Rect::NOTHING` for a part not drawn.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HealthLayout {
+    pub arrangement: Arrangement,
+    pub top_view: Rect,
+    pub side_view: Rect,
+    pub details: Rect,
+    /// The flagged poses and the suggested exclusions.
+    pub actions: Rect,
+    pub table: Rect,
+}
+
+impl Default for HealthLayout {
+    fn default() -> Self {
+        Self {
+            arrangement: Arrangement::Wide,
+            top_view: Rect::NOTHING,
+            side_view: Rect::NOTHING,
+            details: Rect::NOTHING,
+            actions: Rect::NOTHING,
+            table: Rect::NOTHING,
+        }
+    }
+}
+
+/// How the view arranges its parts for the width it gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Arrangement {
+    /// Details on the right; the two array views above the table and the flagged poses.
+    Wide,
+    /// Details on the right; everything else stacked in one scrolling column.
+    Column,
+    /// Everything stacked in one scrolling column, details after the views.
+    Stacked,
+}
+
+/// Below this width the parts no longer fit side by side (the table needs ~560 points, the
+/// flagged poses ~260, the details ~340).
+pub const WIDE_MIN_WIDTH: f32 = 1180.0;
+/// Below this the details no longer fit beside a readable array view.
+pub const COLUMN_MIN_WIDTH: f32 = 640.0;
+/// The smallest width and height an array view is drawn at.
+pub const MIN_VIEW_SIZE: [f32; 2] = [240.0, 180.0];
+const GAP: f32 = 8.0;
+
 /// Draws the view; returns what the user asked for this frame.
 pub fn show(
     ui: &mut Ui,
@@ -163,44 +212,166 @@ pub fn show(
     }
     summary(ui, report);
     ui.add_space(2.0);
-    egui::Panel::right("health-details")
-        .resizable(true)
-        .default_size(440.0)
-        .size_range(320.0..=760.0)
-        .show(ui, |ui| {
-            egui::ScrollArea::vertical()
+    let full = ui.available_rect_before_wrap();
+    let arrangement = if full.width() >= WIDE_MIN_WIDTH && full.height() >= 460.0 {
+        Arrangement::Wide
+    } else if full.width() >= COLUMN_MIN_WIDTH {
+        Arrangement::Column
+    } else {
+        Arrangement::Stacked
+    };
+    let mut layout = HealthLayout {
+        arrangement,
+        ..HealthLayout::default()
+    };
+    // Every part gets its own rectangle, so none can draw over another whatever the window.
+    let details_w = (full.width() * 0.36).clamp(320.0, 520.0);
+    let (main, details) = match arrangement {
+        Arrangement::Stacked => (full, None),
+        _ => {
+            let details =
+                Rect::from_min_max(egui::pos2(full.right() - details_w, full.top()), full.max);
+            let main =
+                Rect::from_min_max(full.min, egui::pos2(details.left() - GAP, full.bottom()));
+            (main, Some(details))
+        }
+    };
+    if let Some(rect) = details {
+        in_rect(ui, rect, |ui| {
+            let out = egui::ScrollArea::vertical()
                 .id_salt("health-details-scroll")
                 .auto_shrink(false)
                 .show(ui, |ui| {
                     sensor_details(ui, state, report, rig, extras, &mut actions);
                 });
+            layout.details = out.inner_rect;
         });
-    let rig_height = (ui.available_height() * 0.45).clamp(180.0, 380.0);
-    ui.columns(2, |cols| {
-        cols[0].label(RichText::new("Top view").strong())
-            .on_hover_text("Seen from above (x–z). Sensors stacked in layers are fanned out along the radius: the top layer on the spot, lower layers stepping inwards.");
-        top_view(&mut cols[0], state, report, rig, extras, rig_height, &mut actions);
-        cols[1].label(RichText::new("Side view, unrolled").strong())
-            .on_hover_text("The frame cut open and laid flat: angle around the frame against height, so every sensor shows.");
-        side_view(&mut cols[1], state, report, rig, extras, rig_height, &mut actions);
-    });
-    ui.add_space(4.0);
-    egui::Panel::right("health-actions")
-        .resizable(true)
-        .default_size(330.0)
-        .size_range(240.0..=600.0)
-        .show(ui, |ui| {
-            egui::ScrollArea::vertical()
-                .id_salt("health-actions-scroll")
-                .auto_shrink(false)
-                .show(ui, |ui| {
-                    flagged_poses(ui, report, extras, &mut actions);
-                    ui.add_space(8.0);
-                    exclusions(ui, report, rig, extras, &mut actions);
-                });
-        });
-    sensor_table(ui, state, report, extras, &mut actions);
+        separator_line(ui, rect.left() - GAP / 2.0, rect.y_range());
+    }
+    match arrangement {
+        Arrangement::Wide => {
+            let views_h = (main.height() * 0.45).clamp(MIN_VIEW_SIZE[1], 380.0) + 22.0;
+            let half = (main.width() - GAP) / 2.0;
+            let top = Rect::from_min_size(main.min, egui::vec2(half, views_h));
+            let side = Rect::from_min_size(
+                egui::pos2(main.left() + half + GAP, main.top()),
+                egui::vec2(half, views_h),
+            );
+            in_rect(ui, top, |ui| {
+                layout.top_view =
+                    top_view_titled(ui, state, report, rig, extras, views_h - 22.0, &mut actions);
+            });
+            in_rect(ui, side, |ui| {
+                layout.side_view =
+                    side_view_titled(ui, state, report, rig, extras, views_h - 22.0, &mut actions);
+            });
+            let bottom = Rect::from_min_max(egui::pos2(main.left(), top.bottom() + GAP), main.max);
+            let actions_w = (bottom.width() * 0.36).clamp(260.0, 380.0);
+            let poses = Rect::from_min_max(
+                egui::pos2(bottom.right() - actions_w, bottom.top()),
+                bottom.max,
+            );
+            let table =
+                Rect::from_min_max(bottom.min, egui::pos2(poses.left() - GAP, bottom.bottom()));
+            in_rect(ui, poses, |ui| {
+                let out = egui::ScrollArea::vertical()
+                    .id_salt("health-actions-scroll")
+                    .auto_shrink(false)
+                    .show(ui, |ui| {
+                        flagged_poses(ui, report, extras, &mut actions);
+                        ui.add_space(8.0);
+                        exclusions(ui, report, rig, extras, &mut actions);
+                    });
+                layout.actions = out.inner_rect;
+            });
+            separator_line(ui, poses.left() - GAP / 2.0, poses.y_range());
+            in_rect(ui, table, |ui| {
+                layout.table = sensor_table(ui, state, report, extras, true, &mut actions);
+            });
+        }
+        Arrangement::Column | Arrangement::Stacked => {
+            in_rect(ui, main, |ui| {
+                egui::ScrollArea::vertical()
+                    .id_salt("health-column-scroll")
+                    .auto_shrink(false)
+                    .show(ui, |ui| {
+                        let height = 240.0;
+                        layout.top_view =
+                            top_view_titled(ui, state, report, rig, extras, height, &mut actions);
+                        ui.add_space(GAP);
+                        layout.side_view =
+                            side_view_titled(ui, state, report, rig, extras, height, &mut actions);
+                        ui.add_space(GAP);
+                        if arrangement == Arrangement::Stacked {
+                            let top = ui.cursor().top();
+                            sensor_details(ui, state, report, rig, extras, &mut actions);
+                            layout.details = Rect::from_min_max(
+                                egui::pos2(main.left(), top),
+                                egui::pos2(main.right(), ui.min_rect().bottom()),
+                            );
+                            ui.add_space(GAP);
+                        }
+                        let top = ui.cursor().top();
+                        flagged_poses(ui, report, extras, &mut actions);
+                        ui.add_space(8.0);
+                        exclusions(ui, report, rig, extras, &mut actions);
+                        layout.actions = Rect::from_min_max(
+                            egui::pos2(ui.min_rect().left(), top),
+                            egui::pos2(ui.min_rect().right(), ui.min_rect().bottom()),
+                        );
+                        ui.add_space(GAP);
+                        layout.table = sensor_table(ui, state, report, extras, false, &mut actions);
+                    });
+            });
+        }
+    }
+    ui.allocate_rect(full, egui::Sense::hover());
+    state.layout = layout;
     actions
+}
+
+/// Runs `add` in a child ui confined (and clipped) to `rect`.
+fn in_rect<R>(ui: &mut Ui, rect: Rect, add: impl FnOnce(&mut Ui) -> R) -> R {
+    ui.scope_builder(egui::UiBuilder::new().max_rect(rect), |ui| {
+        ui.set_clip_rect(rect.intersect(ui.clip_rect()));
+        add(ui)
+    })
+    .inner
+}
+
+fn separator_line(ui: &Ui, x: f32, y: egui::Rangef) {
+    ui.painter()
+        .vline(x, y, ui.visuals().widgets.noninteractive.bg_stroke);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn top_view_titled(
+    ui: &mut Ui,
+    state: &mut HealthViewState,
+    report: &HealthReport,
+    rig: &Rig,
+    extras: &HealthExtras,
+    height: f32,
+    actions: &mut Vec<HealthAction>,
+) -> Rect {
+    ui.label(RichText::new("Top view").strong())
+        .on_hover_text("Seen from above (x–z, mm). Sensors stacked in layers are fanned out along the radius: the top layer on the spot, lower layers stepping inwards.");
+    top_view(ui, state, report, rig, extras, height, actions)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn side_view_titled(
+    ui: &mut Ui,
+    state: &mut HealthViewState,
+    report: &HealthReport,
+    rig: &Rig,
+    extras: &HealthExtras,
+    height: f32,
+    actions: &mut Vec<HealthAction>,
+) -> Rect {
+    ui.label(RichText::new("Side view, unrolled").strong())
+        .on_hover_text("The frame cut open and laid flat: the angle around the frame's vertical axis (degrees, −180° to 180°) against height, so every sensor shows.");
+    side_view(ui, state, report, rig, extras, height, actions)
 }
 
 pub fn severity_color(s: Severity) -> Color32 {
@@ -237,9 +408,12 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
         ui.separator();
         match &report.fit {
             Some(f) => ui
-                .label(RichText::new(format!("Fit: {}", f.source)).color(colors::MUTED))
+                .label(RichText::new(format!("Checked against {}", f.source)).color(colors::MUTED))
                 .on_hover_text(match f.median_residual_rms_counts {
-                    Some(m) => format!("Median sensor residual {m:.2} counts rms"),
+                    Some(m) => format!(
+                        "Median sensor residual {m:.2} counts rms.\n{}",
+                        health::RESIDUAL_DEFINITION
+                    ),
                     None => "No sensor residual".into(),
                 }),
             None => ui

@@ -89,9 +89,11 @@ pub(super) fn sensor_table(
     state: &mut HealthViewState,
     report: &HealthReport,
     extras: &HealthExtras,
+    scroll_vertically: bool,
     actions: &mut Vec<HealthAction>,
-) {
+) -> egui::Rect {
     let rows = table_order(report, state);
+    let top = ui.cursor().top();
     ui.horizontal(|ui| {
         ui.label(RichText::new("Sensors").strong());
         let l = ui.label("Filter");
@@ -112,7 +114,8 @@ pub(super) fn sensor_table(
     let columns: Vec<SortKey> = std::iter::once(SortKey::Id)
         .chain(Metric::ALL.iter().map(|&m| SortKey::Metric(m)))
         .collect();
-    egui::ScrollArea::both()
+    // In a scrolling column the table scrolls only sideways; the column scrolls it down.
+    let out = egui::ScrollArea::new([true, scroll_vertically])
         .id_salt("health-table-scroll")
         .auto_shrink(false)
         .show(ui, |ui| {
@@ -204,6 +207,7 @@ pub(super) fn sensor_table(
                     }
                 });
         });
+    egui::Rect::from_min_max(egui::pos2(out.inner_rect.left(), top), out.inner_rect.max)
 }
 
 // ---------------------------------------------------------------------------------------------
