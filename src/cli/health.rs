@@ -134,9 +134,10 @@ fn session_fit(input: &super::input::Input, rig_override: bool) -> anyhow::Resul
         "magcal: checking against the session's active fit: {}{stale}",
         record.summary()
     );
+    // Named without the solver's misfit, which is not the residual the table shows.
     Ok(Some(Fit::from_bundle(
         &bundle,
-        format!("the session's {}{stale}", record.summary()),
+        format!("the session's fit {} ({}){stale}", record.id, record.method),
     )))
 }
 
@@ -199,7 +200,7 @@ pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) ->
     );
     match &report.fit {
         Some(f) => {
-            let _ = writeln!(out, "Fit: {}.", f.source);
+            let _ = writeln!(out, "Checked against: {}.", f.source);
         }
         None => {
             let _ = writeln!(out, "Fit: none (capture checks only).");

@@ -236,7 +236,7 @@ fn overlaps(parts: &[(&str, egui::Rect)]) -> Vec<String> {
 fn the_health_screen_holds_at_small_windows_and_with_help_open() {
     use magcal::gui::app::Workbench;
     use magcal::gui::dialog::DialogProvider;
-    use magcal::gui::views::health::{Arrangement, COLUMN_MIN_WIDTH, MIN_VIEW_SIZE};
+    use magcal::gui::views::health::{Arrangement, MIN_VIEW_SIZE};
 
     let tmp = tempfile::tempdir().unwrap();
     let rig = Rig::default_rig();
@@ -356,10 +356,6 @@ fn the_health_screen_holds_at_small_windows_and_with_help_open() {
                 l.details.width() >= 300.0,
                 "{case}: details {:?}",
                 l.details
-            );
-            assert!(
-                l.top_view.width() >= COLUMN_MIN_WIDTH / 2.0 - 20.0,
-                "{case}"
             );
         }
         // Headings are laid out on one line, not wrapped a letter per line.

@@ -17,14 +17,15 @@ pub fn show(ui: &mut Ui) {
         .show(ui, |ui| {
             for command in UiCommand::all() {
                 ui.label(RichText::new(command.keys_text()).monospace());
-                ui.label(command.label());
+                // Wrapped, so a long line does not widen the panel over the screen it helps with.
+                ui.add(egui::Label::new(command.label()).wrap());
                 ui.end_row();
             }
         });
     ui.add_space(8.0);
     ui.label(RichText::new("Screens").strong());
     for view in View::ALL {
-        ui.label(format!("{} — {}", view.title(), view.tooltip()));
+        ui.add(egui::Label::new(format!("{} — {}", view.title(), view.tooltip())).wrap());
     }
     ui.add_space(8.0);
     ui.label(RichText::new("A calibration, step by step").strong());
@@ -36,6 +37,6 @@ pub fn show(ui: &mut Ui) {
         "5. Export: save the bundle and a report; Track: check it live.",
         "Results made before the latest captures or fit are marked stale until rerun.",
     ] {
-        ui.label(line);
+        ui.add(egui::Label::new(line).wrap());
     }
 }
