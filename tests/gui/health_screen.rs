@@ -382,7 +382,12 @@ fn the_health_screen_holds_at_small_windows_and_with_help_open() {
                 size[1],
                 if help { "open" } else { "closed" }
             );
-            magcal::gui::offscreen::save_png(&mut h, &dir.join(name)).unwrap();
+            magcal::gui::offscreen::save_png(&mut h, &dir.join(&name)).unwrap();
+            // And the whole scrolling column, in a window as tall as it.
+            h.set_size(egui::vec2(size[0], 1700.0));
+            h.run_steps(4);
+            let tall = name.replace(".png", "-tall.png");
+            magcal::gui::offscreen::save_png(&mut h, &dir.join(tall)).unwrap();
         }
     }
 

@@ -94,7 +94,7 @@ pub(super) fn sensor_table(
 ) -> egui::Rect {
     let rows = table_order(report, state);
     let top = ui.cursor().top();
-    ui.horizontal(|ui| {
+    ui.horizontal_wrapped(|ui| {
         ui.label(RichText::new("Sensors").strong());
         let l = ui.label("Filter");
         ui.add(
@@ -292,7 +292,9 @@ pub(super) fn flagged_poses(
             numbers.push(format!("tilt {v:.1}°"));
         }
         if let Some(v) = p.residual_rms_counts {
-            numbers.push(format!("residual {v:.1} counts rms"));
+            numbers.push(format!(
+                "pose residual {v:.1} counts rms (all its used channels)"
+            ));
         }
         if let Some(v) = p.value {
             numbers.push(format!("{v:.1} × the median"));
