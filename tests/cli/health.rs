@@ -337,6 +337,12 @@ fn the_mounting_tolerance_is_an_option_and_a_moved_sensor_a_finding() {
     let tight = health_json(&["health", session, "--json", "--mount-tolerance-mm", "8"]);
     let found = moved(&tight);
     assert!(!found.is_empty(), "the simulator mounts sensors ~10 mm off");
+    assert_eq!(tight["mount_tolerance_mm"], 8.0);
+    assert_eq!(default["mount_tolerance_mm"], 20.0);
+    assert_eq!(
+        default["residual_definition"],
+        magcal::health::RESIDUAL_DEFINITION
+    );
     for (id, value, message) in &found {
         assert!(*value > 8.0, "sensor {id}: {value}");
         assert!((shift(&tight, *id) - value).abs() < 1e-9);

@@ -906,6 +906,17 @@ impl HealthReport {
                 serde_json::to_value(self.suggested_exclusions().items)
                     .unwrap_or(serde_json::Value::Null),
             );
+            // What the numbers mean and the tolerances they were checked with.
+            map.insert("residual_definition".into(), RESIDUAL_DEFINITION.into());
+            map.insert("gain_definition".into(), GAIN_DEFINITION.into());
+            map.insert(
+                "mount_tolerance_mm".into(),
+                self.thresholds.mount_tolerance_mm.into(),
+            );
+            map.insert(
+                "mount_tolerance_deg".into(),
+                self.thresholds.mount_tolerance_deg.into(),
+            );
         }
         value
     }
@@ -1337,6 +1348,18 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.len() < 400, "{} bytes", err.len());
+    }
+
+    #[test]
+    fn the_gain_metric_is_the_axis_farthest_from_nominal_either_way() {
+        let mut s = sensor(1, 0, Vec::new());
+        for (c, g) in s.channels.iter_mut().zip([1.05, 0.8, 1.1]) {
+            c.gain_ratio = Some(g);
+        }
+        assert_eq!(s.metric(Metric::GainRatio), Some(0.8));
+        s.channels[2].gain_ratio = Some(1.3);
+        assert_eq!(s.metric(Metric::GainRatio), Some(1.3));
+        assert_eq!(sensor(2, 1, Vec::new()).metric(Metric::GainRatio), None);
     }
 
     #[test]

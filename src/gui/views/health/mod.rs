@@ -502,6 +502,21 @@ mod tests {
     }
 
     #[test]
+    fn gain_sorts_by_its_distance_from_nominal() {
+        let mut r = report();
+        for (s, g) in r.sensors.iter_mut().zip([1.02, 0.7, 1.2, 0.95]) {
+            s.channels = [ChannelMetrics {
+                gain_ratio: Some(g),
+                ..ChannelMetrics::default()
+            }; 3];
+        }
+        let mut state = HealthViewState::default();
+        state.sort_by(SortKey::Metric(Metric::GainRatio));
+        assert!(state.descending);
+        assert_eq!(ids(&r, &state), [2, 3, 4, 1]);
+    }
+
+    #[test]
     fn filter_matches_id_status_and_finding() {
         let r = report();
         let mut state = HealthViewState {
