@@ -27,14 +27,15 @@ pub struct Args {
     /// Bundle method: robust loss.
     #[arg(long, value_enum, default_value_t = LossArg::Huber)]
     pub loss: LossArg,
-    /// Bundle method: platform tolerance of a placed magnet's position (per axis, mm; more
-    /// than 0, at most 100).
-    #[arg(long, default_value_t = 0.5, value_parser = prior_position_mm)]
-    pub prior_position_mm: f64,
-    /// Bundle method: platform tolerance of a placed magnet's direction (degrees; more than 0,
-    /// at most 90).
-    #[arg(long, default_value_t = 0.5, value_parser = prior_angle_deg)]
-    pub prior_angle_deg: f64,
+    /// Bundle method: the fixture's placement tolerance of the magnet's position (1 σ per
+    /// axis, mm; more than 0, at most 100). By default it is estimated from the poses; giving
+    /// this (or --prior-angle-deg) sets the prior instead (the other at its default, 0.5).
+    #[arg(long, value_parser = prior_position_mm)]
+    pub prior_position_mm: Option<f64>,
+    /// Bundle method: the fixture's placement tolerance of the magnet's direction (1 σ,
+    /// degrees; more than 0, at most 90). Estimated from the poses unless given.
+    #[arg(long, value_parser = prior_angle_deg)]
+    pub prior_angle_deg: Option<f64>,
     /// Bundle method: also estimate the magnet's moment (see the calibration docs).
     #[arg(long)]
     pub estimate_moment: bool,
@@ -144,8 +145,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut options = FitOptions::with_method(method);
     options.iterations = args.iterations as usize;
     options.bundle.loss = loss;
-    options.bundle.prior_position_m = args.prior_position_mm * 1e-3;
-    options.bundle.prior_angle_rad = args.prior_angle_deg.to_radians();
+    if args.prior_position_mm.is_some() || args.prior_angle_deg.is_some() {
+        // The operator knows the fixture: an override, not a starting point.
+        options.bundle.estimate_placement = false;
+    }
+    if let Some(mm) = args.prior_position_mm {
+        options.bundle.prior_position_m = mm * 1e-3;
+    }
+    if let Some(deg) = args.prior_angle_deg {
+        options.bundle.prior_angle_rad = deg.to_radians();
+    }
     options.bundle.estimate_moment = args.estimate_moment;
     let mut stderr = std::io::stderr();
     let mut last_percent = usize::MAX;

@@ -191,6 +191,9 @@ pub struct Settings {
     /// direction (degrees).
     pub prior_position_mm: f64,
     pub prior_angle_deg: f64,
+    /// Bundle method: estimate the placement tolerance from the poses (the two values above
+    /// are then only where it starts); off, they are used as set.
+    pub estimate_placement: bool,
 }
 
 impl Settings {
@@ -217,6 +220,7 @@ impl Settings {
                     self.prior_angle_deg.to_radians(),
                     defaults.bundle.prior_angle_rad,
                 ),
+                estimate_placement: self.estimate_placement,
                 ..defaults.bundle
             },
         }
@@ -236,6 +240,7 @@ impl Default for Settings {
             robust_loss: RobustLoss::default(),
             prior_position_mm: FitOptions::default().bundle.prior_position_m * 1e3,
             prior_angle_deg: FitOptions::default().bundle.prior_angle_rad.to_degrees(),
+            estimate_placement: FitOptions::default().bundle.estimate_placement,
         }
     }
 }

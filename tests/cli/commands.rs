@@ -415,3 +415,33 @@ fn locate_leaves_clipped_readings_out() {
         );
     }
 }
+
+/// The bundle fit estimates the fixture's placement scatter from the poses and says so; the
+/// prior flags are overrides, and the fit then says the prior was set, not estimated.
+#[test]
+fn fit_estimates_the_placement_tolerance_unless_it_is_given() {
+    let (_, session, _) = fixture();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("b.toml");
+    let session = session.to_str().unwrap();
+    let (ok, stdout, err) = magcal(&["fit", session, "--out", out.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains("the fixture placed the magnet within")
+            && stdout.contains("estimated from the poses"),
+        "{stdout}"
+    );
+    let (ok, stdout, err) = magcal(&[
+        "fit",
+        session,
+        "--prior-position-mm",
+        "0.8",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains("within 0.80 mm and 0.50°") && stdout.contains("as set, not estimated"),
+        "{stdout}"
+    );
+}

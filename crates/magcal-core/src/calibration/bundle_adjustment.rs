@@ -74,6 +74,10 @@ pub struct BundleOptions {
     pub max_iterations: usize,
     /// Compute per-sensor parameter standard deviations (one extra dense inverse).
     pub covariance: bool,
+    /// Estimate the fixture's placement scatter from the poses themselves and use it as the
+    /// prior (the two `prior_*` values are then only the starting point); off, the `prior_*`
+    /// values are used as given (an operator's override).
+    pub estimate_placement: bool,
 }
 
 impl Default for BundleOptions {
@@ -85,6 +89,7 @@ impl Default for BundleOptions {
             estimate_moment: false,
             max_iterations: 30,
             covariance: true,
+            estimate_placement: true,
         }
     }
 }
@@ -119,7 +124,46 @@ pub struct RobustReport {
     pub downweighted_poses: Vec<(usize, f64)>,
     /// (channel, readings left out as clipped at an ADC rail).
     pub clipped_readings: Vec<(usize, usize)>,
+    /// The placement prior the fit ended with: estimated from the poses, or as given.
+    pub placement: PlacementTolerance,
 }
+
+/// How far the fixture places the magnet from its nominal pose, 1 σ: per position coordinate
+/// and per direction component.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlacementTolerance {
+    pub position_m: f64,
+    pub angle_rad: f64,
+    /// Estimated from the data (empirical Bayes on the pose priors), else the option's value.
+    pub estimated: bool,
+    /// Re-estimation rounds run (0 when not estimated).
+    pub rounds: usize,
+}
+
+impl PlacementTolerance {
+    /// "the fixture placed the magnet within 0.91 mm and 1.07°, 1 σ (estimated from the poses)".
+    pub fn describe(&self) -> String {
+        format!(
+            "the fixture placed the magnet within {:.2} mm and {:.2}°, 1 σ ({})",
+            self.position_m * 1e3,
+            self.angle_rad.to_degrees(),
+            if self.estimated {
+                "estimated from the poses and used as the prior"
+            } else {
+                "as set, not estimated"
+            }
+        )
+    }
+}
+
+/// Re-estimation rounds of the placement prior at most; each refits from the last point.
+const MAX_PLACEMENT_ROUNDS: usize = 12;
+/// The placement estimate has converged when neither σ moves by more than this fraction.
+const PLACEMENT_TOLERANCE_CHANGE: f64 = 0.01;
+/// Bounds of an estimated placement σ: a prior this tight or loose says more about the model
+/// than about the fixture.
+const PLACEMENT_POSITION_RANGE_M: (f64, f64) = (1e-6, 0.02);
+const PLACEMENT_ANGLE_RANGE_RAD: (f64, f64) = (1e-5, 0.35);
 
 /// What the bundle stage hands back to `calibrate`.
 pub(crate) struct BundleOutcome {
@@ -185,6 +229,12 @@ struct Weights {
 struct Step {
     sensors: Vec<V12>,
     poses: Vec<V5>,
+}
+
+/// Marginal covariance blocks of the undamped system, in the Jacobi-scaled parameters.
+struct Covariance {
+    sensors: Vec<M12>,
+    poses: Vec<M5>,
 }
 
 impl Problem<'_> {
@@ -399,9 +449,9 @@ impl Problem<'_> {
     /// sensor's 12×12 block is eliminated on its own and the reduced system is the dense
     /// `5·n_poses` pose system. Its cost grows linearly with the number of sensors (the dense
     /// solve depends on the poses only), as in Ceres' Schur solvers for bundle adjustment.
-    /// With `lambda == 0` it also returns each sensor's marginal covariance block (the poses'
-    /// uncertainty included), in the Jacobi-scaled parameters.
-    fn solve(&self, lin: &Linearization, lambda: f64) -> Option<(Step, Vec<M12>)> {
+    /// With `lambda == 0` it also returns each sensor's and each pose's marginal covariance
+    /// block (the other unknowns' uncertainty included), in the Jacobi-scaled parameters.
+    fn solve(&self, lin: &Linearization, lambda: f64) -> Option<(Step, Option<Covariance>)> {
         let ns = lin.u.len();
         let np = self.n_poses();
         let (ds, dp) = Self::scales(lin);
@@ -464,11 +514,12 @@ impl Problem<'_> {
             let delta = sensor_factors[s].l().tr_solve_lower_triangular(&t)?;
             sensors.push(V12::from_fn(|r, _| delta[r] * ds[s][r]));
         }
-        let covariances = if lambda == 0.0 {
+        let covariance = if lambda == 0.0 {
             // Marginal block of sensor s in the full inverse (Woodbury):
-            // U⁻¹ + U⁻¹ W S⁻¹ Wᵀ U⁻¹ = L⁻ᵀ (I + Z S⁻¹ Zᵀ) L⁻¹, with Q = L_S⁻¹ Zᵀ.
+            // U⁻¹ + U⁻¹ W S⁻¹ Wᵀ U⁻¹ = L⁻ᵀ (I + Z S⁻¹ Zᵀ) L⁻¹, with Q = L_S⁻¹ Zᵀ. A pose's
+            // block is the one of S⁻¹.
             let l_reduced = reduced_chol.l();
-            let mut blocks = Vec::with_capacity(ns);
+            let mut sensor_blocks = Vec::with_capacity(ns);
             for s in 0..ns {
                 let mut q = z.rows(12 * s, 12).transpose();
                 if !l_reduced.solve_lower_triangular_mut(&mut q) {
@@ -476,13 +527,20 @@ impl Problem<'_> {
                 }
                 let inner = M12::identity() + M12::from_fn(|r, c| q.column(r).dot(&q.column(c)));
                 let l_inv = sensor_factors[s].l().try_inverse()?;
-                blocks.push(l_inv.transpose() * inner * l_inv);
+                sensor_blocks.push(l_inv.transpose() * inner * l_inv);
             }
-            blocks
+            let reduced_inverse = reduced_chol.inverse();
+            let pose_blocks = (0..np)
+                .map(|p| M5::from_fn(|r, c| reduced_inverse[(5 * p + r, 5 * p + c)]))
+                .collect();
+            Some(Covariance {
+                sensors: sensor_blocks,
+                poses: pose_blocks,
+            })
         } else {
-            Vec::new()
+            None
         };
-        Some((Step { sensors, poses }, covariances))
+        Some((Step { sensors, poses }, covariance))
     }
 }
 
@@ -614,7 +672,7 @@ pub(crate) fn fit(
     let (start, mut history) = joint::fit(&problems, strength_tm3, counts_per_tesla, progress)?;
     let used_poses = input.used_pose_indices();
     let nominal: Vec<MagnetPose> = used_poses.iter().map(|&i| input.poses[i].pose).collect();
-    let problem = Problem {
+    let mut problem = Problem {
         problems: &problems,
         nominal_tangent: nominal
             .iter()
@@ -639,13 +697,13 @@ pub(crate) fn fit(
             sigma: 1.0,
         })
         .collect();
-    let rescale = |sensors: &mut Vec<SensorState>, poses: &[PoseState]| {
+    let rescale = |problem: &Problem, sensors: &mut Vec<SensorState>, poses: &[PoseState]| {
         let sigmas = problem.noise_scales(sensors, poses);
         for (s, sigma) in sensors.iter_mut().zip(sigmas) {
             s.sigma = sigma;
         }
     };
-    rescale(&mut sensors, &poses);
+    rescale(&problem, &mut sensors, &poses);
 
     let residual_count: usize = problems.iter().map(SensorProblem::residual_count).sum();
     let record = |iteration: usize, sensors: &[SensorState], sse: &[f64]| IterationRecord {
@@ -664,51 +722,94 @@ pub(crate) fn fit(
     let mut lin = problem.linearize(&sensors, &poses, &weights);
     let mut lambda = 1e-4;
     let mut accepted = 0;
-    for iteration in 0..options.max_iterations {
-        let Some((step, _)) = problem.solve(&lin, lambda) else {
-            lambda *= 10.0;
-            continue;
-        };
-        let (trial_sensors, trial_poses) = apply(&sensors, &poses, &step);
-        let trial_cost = problem.cost(&trial_sensors, &trial_poses, &weights);
-        if trial_cost.is_finite() && trial_cost < cost {
-            let decrease = (cost - trial_cost) / cost;
-            sensors = trial_sensors;
-            poses = trial_poses;
-            accepted += 1;
-            // Re-weight (noise scales and robust weights) during the first steps, then hold the
-            // weights so the last steps are plain Gauss–Newton and converge fast.
-            if accepted <= RESCALE_STEPS {
-                rescale(&mut sensors, &poses);
-                weights = problem.weights(&sensors, &poses);
-                cost = problem.cost(&sensors, &poses, &weights);
-            } else {
-                cost = trial_cost;
-            }
-            lin = problem.linearize(&sensors, &poses, &weights);
-            lambda = (lambda * 0.1).max(1e-9);
-            let sse = problem.sensor_sse(&sensors, &poses);
-            history.push(record(first_iteration + accepted - 1, &sensors, &sse));
-            let new_records = &history[history.len() - 1..];
-            let report = FitProgress {
-                method: Method::Bundle,
-                iteration: iteration + 1,
-                total: options.max_iterations,
-                cost: new_records[0].total_cost,
-                rms_counts: rms(new_records[0].total_cost, residual_count),
-                new_records,
+    let mut iteration = 0;
+    let mut placement = PlacementTolerance {
+        position_m: options.prior_position_m,
+        angle_rad: options.prior_angle_rad,
+        estimated: false,
+        rounds: 0,
+    };
+    for round in 0..=MAX_PLACEMENT_ROUNDS {
+        for _ in 0..options.max_iterations {
+            iteration += 1;
+            let Some((step, _)) = problem.solve(&lin, lambda) else {
+                lambda *= 10.0;
+                continue;
             };
-            if progress(&report).is_break() {
-                return Err(CalibrationError::Cancelled);
+            let (trial_sensors, trial_poses) = apply(&sensors, &poses, &step);
+            let trial_cost = problem.cost(&trial_sensors, &trial_poses, &weights);
+            if trial_cost.is_finite() && trial_cost < cost {
+                let decrease = (cost - trial_cost) / cost;
+                sensors = trial_sensors;
+                poses = trial_poses;
+                accepted += 1;
+                // Re-weight (noise scales and robust weights) during the first steps, then hold
+                // the weights so the last steps are plain Gauss–Newton and converge fast.
+                if accepted <= RESCALE_STEPS {
+                    rescale(&problem, &mut sensors, &poses);
+                    weights = problem.weights(&sensors, &poses);
+                    cost = problem.cost(&sensors, &poses, &weights);
+                } else {
+                    cost = trial_cost;
+                }
+                lin = problem.linearize(&sensors, &poses, &weights);
+                lambda = (lambda * 0.1).max(1e-9);
+                let sse = problem.sensor_sse(&sensors, &poses);
+                history.push(record(first_iteration + accepted - 1, &sensors, &sse));
+                let new_records = &history[history.len() - 1..];
+                let report = FitProgress {
+                    method: Method::Bundle,
+                    iteration,
+                    // Re-estimating the placement prior runs more rounds than one budget.
+                    total: options.max_iterations.max(iteration),
+                    cost: new_records[0].total_cost,
+                    rms_counts: rms(new_records[0].total_cost, residual_count),
+                    new_records,
+                };
+                if progress(&report).is_break() {
+                    return Err(CalibrationError::Cancelled);
+                }
+                if accepted > RESCALE_STEPS && (decrease < 1e-10 || step_is_tiny(&step)) {
+                    break;
+                }
+            } else {
+                lambda *= 10.0;
+                if lambda > 1e10 {
+                    break;
+                }
             }
-            if accepted > RESCALE_STEPS && (decrease < 1e-10 || step_is_tiny(&step)) {
-                break;
-            }
-        } else {
-            lambda *= 10.0;
-            if lambda > 1e10 {
-                break;
-            }
+        }
+        if !options.estimate_placement || round == MAX_PLACEMENT_ROUNDS {
+            break;
+        }
+        // Empirical Bayes: the placement σ that makes the poses' deviations from nominal
+        // (with their posterior uncertainty) most likely; then refit with it as the prior.
+        let undamped = problem.linearize(&sensors, &poses, &weights);
+        let Some((_, Some(covariance))) = problem.solve(&undamped, 0.0) else {
+            break;
+        };
+        let Some((position_m, angle_rad)) =
+            placement_estimate(&problem, &poses, &weights, &undamped, &covariance)
+        else {
+            break;
+        };
+        let change = (position_m / problem.options.prior_position_m - 1.0)
+            .abs()
+            .max((angle_rad / problem.options.prior_angle_rad - 1.0).abs());
+        problem.options.prior_position_m = position_m;
+        problem.options.prior_angle_rad = angle_rad;
+        placement = PlacementTolerance {
+            position_m,
+            angle_rad,
+            estimated: true,
+            rounds: round + 1,
+        };
+        weights = problem.weights(&sensors, &poses);
+        cost = problem.cost(&sensors, &poses, &weights);
+        lin = problem.linearize(&sensors, &poses, &weights);
+        lambda = 1e-4;
+        if change < PLACEMENT_TOLERANCE_CHANGE {
+            break;
         }
     }
 
@@ -718,9 +819,12 @@ pub(crate) fn fit(
         let lin = problem.linearize(&sensors, &poses, &weights);
         let (ds, _) = Problem::scales(&lin);
         match problem.solve(&lin, 0.0) {
-            Some((_, blocks)) if blocks.len() == sensors.len() => (0..sensors.len())
+            Some((_, Some(covariance))) if covariance.sensors.len() == sensors.len() => (0
+                ..sensors.len())
                 .map(|s| {
-                    let sd = V12::from_fn(|r, _| (blocks[s][(r, r)].max(0.0)).sqrt() * ds[s][r]);
+                    let sd = V12::from_fn(|r, _| {
+                        (covariance.sensors[s][(r, r)].max(0.0)).sqrt() * ds[s][r]
+                    });
                     Some(ParameterStd {
                         position_m: Vector3::new(sd[0], sd[1], sd[2]),
                         gain_counts_per_tesla: Matrix3::from_fn(|r, c| sd[3 + 3 * r + c]),
@@ -767,7 +871,14 @@ pub(crate) fn fit(
             std,
         })
         .collect();
-    let report = robust_report(&problem, &sensors, &poses, &used_poses, clipped_readings);
+    let report = robust_report(
+        &problem,
+        &sensors,
+        &poses,
+        &used_poses,
+        clipped_readings,
+        placement,
+    );
     let refined = refined_poses(&problem, &sensors, &poses, &used_poses);
     Ok(BundleOutcome {
         fits,
@@ -777,6 +888,47 @@ pub(crate) fn fit(
         exclusions,
         moment_am2,
     })
+}
+
+/// One EM step of the placement σ (empirical Bayes on the pose priors): the mean over the
+/// poses of each squared deviation from nominal plus its posterior variance, per position
+/// coordinate and per direction component. Poses whose prior the robust loss down-weighted
+/// (misplaced, not scattered) are left out. `None` when no pose is left.
+fn placement_estimate(
+    problem: &Problem,
+    poses: &[PoseState],
+    weights: &Weights,
+    lin: &Linearization,
+    covariance: &Covariance,
+) -> Option<(f64, f64)> {
+    let (_, dp) = Problem::scales(lin);
+    let (mut position_sum, mut angle_sum, mut n) = (0.0, 0.0, 0usize);
+    for (p, pose) in poses.iter().enumerate() {
+        let trusted = weights.prior[p].iter().all(|&w| w >= REPORT_PRIOR_WEIGHT);
+        if !trusted {
+            continue;
+        }
+        let deviation = pose.position_m - problem.nominal[p].position_m;
+        let turn = problem.nominal_tangent[p].transpose() * pose.direction;
+        let block = &covariance.poses[p];
+        let variance = |r: usize| block[(r, r)].max(0.0) * dp[p][r] * dp[p][r];
+        position_sum += deviation.norm_squared() + (0..3).map(variance).sum::<f64>();
+        angle_sum += turn.norm_squared() + (3..5).map(variance).sum::<f64>();
+        n += 1;
+    }
+    if n == 0 {
+        return None;
+    }
+    let clamp = |v: f64, (lo, hi): (f64, f64)| v.clamp(lo, hi);
+    let position_m = clamp(
+        (position_sum / (3 * n) as f64).sqrt(),
+        PLACEMENT_POSITION_RANGE_M,
+    );
+    let angle_rad = clamp(
+        (angle_sum / (2 * n) as f64).sqrt(),
+        PLACEMENT_ANGLE_RANGE_RAD,
+    );
+    (position_m.is_finite() && angle_rad.is_finite()).then_some((position_m, angle_rad))
 }
 
 /// Mean robust weight per (sensor, channel) and per pose at the solution.
@@ -854,6 +1006,7 @@ fn robust_report(
     poses: &[PoseState],
     used: &[usize],
     clipped_readings: Vec<(usize, usize)>,
+    placement: PlacementTolerance,
 ) -> RobustReport {
     let (per_channel, per_pose) = reading_weights(problem, sensors, poses);
     let mut sigmas: Vec<f64> = sensors.iter().map(|s| s.sigma).collect();
@@ -891,6 +1044,7 @@ fn robust_report(
         downweighted_channels,
         downweighted_poses,
         clipped_readings,
+        placement,
     }
 }
 
@@ -977,6 +1131,40 @@ mod tests {
             );
             let sd = bundle.sensors[0].std.expect("bundle gives uncertainties");
             assert!(sd.position_m.iter().all(|v| *v > 0.0 && *v < 1e-3));
+        }
+    }
+
+    /// The fixture's scatter is estimated from the poses: a placement of 1 mm / 1° and one of
+    /// 0.5 mm / 0.5° (per coordinate, 1 σ) are found within 30 % whatever the starting prior,
+    /// and fixing the prior (the operator's override) reports it as set.
+    #[test]
+    fn placement_scatter_is_estimated_from_the_poses() {
+        let rig = Rig::default_rig();
+        for (seed, placement_m) in [(61u64, 1e-3), (71, 0.5e-3)] {
+            let truth = perturbed_truth(&rig, seed);
+            let set = synthetic_captures(&rig, &truth, 1.5, placement_m, seed + 1);
+            let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+            for start_m in [0.3e-3, 2e-3] {
+                let mut options = FitOptions::with_method(Method::Bundle);
+                options.bundle.prior_position_m = start_m;
+                options.bundle.prior_angle_rad = (start_m * 1e3).to_radians();
+                let result = run(&input, &options);
+                let placement = result.robust.as_ref().unwrap().placement;
+                println!(
+                    "placement {placement_m} from {start_m}: {}",
+                    placement.describe()
+                );
+                assert!(placement.estimated && placement.rounds > 0);
+                let position_ratio = placement.position_m / placement_m;
+                let angle_ratio = placement.angle_rad / (placement_m * 1e3).to_radians();
+                assert!((0.7..1.3).contains(&position_ratio), "{position_ratio}");
+                assert!((0.7..1.3).contains(&angle_ratio), "{angle_ratio}");
+            }
+            let mut fixed = FitOptions::with_method(Method::Bundle);
+            fixed.bundle.estimate_placement = false;
+            let placement = run(&input, &fixed).robust.unwrap().placement;
+            assert!(!placement.estimated && placement.rounds == 0);
+            assert_eq!(placement.position_m, fixed.bundle.prior_position_m);
         }
     }
 
@@ -1075,12 +1263,26 @@ mod tests {
                 }
             }
             if lambda == 0.0 {
-                assert_eq!(blocks.len(), ns);
+                let blocks = blocks.unwrap();
+                assert_eq!(blocks.sensors.len(), ns);
+                for p in 0..np {
+                    for r in 0..5 {
+                        for c in 0..5 {
+                            let at = 12 * ns + 5 * p;
+                            let want = inverse[(at + r, at + c)];
+                            let got = blocks.poses[p][(r, c)];
+                            assert!(
+                                (got - want).abs() < 1e-8 * (1.0 + want.abs()),
+                                "{got} {want}"
+                            );
+                        }
+                    }
+                }
                 for s in 0..ns {
                     for r in 0..12 {
                         for c in 0..12 {
                             let want = inverse[(12 * s + r, 12 * s + c)];
-                            let got = blocks[s][(r, c)];
+                            let got = blocks.sensors[s][(r, c)];
                             assert!(
                                 (got - want).abs() < 1e-8 * (1.0 + want.abs()),
                                 "{got} {want}"
@@ -1089,7 +1291,7 @@ mod tests {
                     }
                 }
             } else {
-                assert!(blocks.is_empty());
+                assert!(blocks.is_none());
             }
         }
     }

@@ -39,7 +39,7 @@ pub mod joint;
 pub mod paper;
 pub mod robust;
 
-pub use bundle_adjustment::{BundleOptions, RefinedPose, RobustReport};
+pub use bundle_adjustment::{BundleOptions, PlacementTolerance, RefinedPose, RobustReport};
 pub use robust::RobustLoss;
 
 use std::ops::ControlFlow;
@@ -755,6 +755,7 @@ impl CalibrationResult {
             lines.push(line);
         }
         if let Some(robust) = &self.robust {
+            lines.push(robust.placement.describe());
             for (channel, weight) in &robust.downweighted_channels {
                 lines.push(format!(
                     "down-weighted channel {} to {weight:.2}",
