@@ -20,18 +20,21 @@ fn check_rig(rig: &Rig) {
     assert_eq!(rig.channel_count(), 3 * rig.sensor_count());
     let m = rig.magnet.moment_am2;
     assert!(m.is_finite() && m > 0.0, "moment {m}");
-    let adc = rig.adc;
-    assert!((1..=24).contains(&adc.bits), "bits {}", adc.bits);
-    for v in [
-        adc.vref_v,
-        adc.zero_v,
-        adc.gain,
-        adc.bridge_v,
-        adc.sensitivity_mv_per_v_per_gauss,
-    ] {
-        assert!(v.is_finite() && v > 0.0, "adc value {v}");
+    let readout = rig.readout;
+    if let Some(adc) = readout.adc() {
+        assert!((1..=24).contains(&adc.bits), "bits {}", adc.bits);
+        for v in [
+            adc.vref_v,
+            adc.zero_v,
+            adc.gain,
+            adc.bridge_v,
+            adc.sensitivity_mv_per_v_per_gauss,
+        ] {
+            assert!(v.is_finite() && v > 0.0, "adc value {v}");
+        }
+        assert!(adc.zero_v < adc.vref_v);
     }
-    assert!(adc.zero_v < adc.vref_v);
+    let adc = readout;
     let zero = adc.zero_field_counts();
     assert!(
         zero.is_finite() && zero >= 0.0 && zero <= adc.max_counts(),

@@ -188,7 +188,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .filter(|(s, _)| s.fitted)
         .map(|(s, n)| (s.position_m - n.position_m).norm() * 1e3)
         .collect();
-    let nominal_k = input.rig.adc.counts_per_tesla();
+    let nominal_k = input.rig.readout.counts_per_tesla();
     let (k_min, k_max) = fitted
         .iter()
         .flat_map(|s| s.k.iter())

@@ -11,7 +11,7 @@ use crate::localization::{Fix, LocateOptions, RawLocator, channel_map_by_id};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
-use crate::rig::{AdcChain, Rig};
+use crate::rig::{Readout, Rig};
 use magcal_core::toml_error::truncate_chars;
 
 /// Locate the magnet (position and direction) in every frame of a file. Readings at the rails
@@ -151,7 +151,7 @@ fn read_recording(text: &str, origin: &str) -> anyhow::Result<FrameRows> {
 /// rig behind a bundle is unknown, so the rails are unknown). A bundle is checked against the
 /// rig it is used with (`--rig`, or the built-in rig when the bundle names it) and refused,
 /// naming the ids, when its sensors are not that rig's.
-fn load_model(args: &Args) -> anyhow::Result<(ArrayModel, Option<AdcChain>)> {
+fn load_model(args: &Args) -> anyhow::Result<(ArrayModel, Option<Readout>)> {
     match (&args.bundle, &args.rig) {
         (Some(path), rig) => {
             let bundle = CalibrationBundle::load(path)?;
@@ -160,15 +160,18 @@ fn load_model(args: &Args) -> anyhow::Result<(ArrayModel, Option<AdcChain>)> {
                 Some(rig) => {
                     let rig = Rig::load_or_default(Some(rig))?;
                     bundle.check_rig(&rig, &origin)?;
-                    Some(rig.adc)
+                    Some(rig.readout)
                 }
                 None => {
                     let rig = Rig::default_rig();
                     if bundle.rig_name == rig.name {
                         bundle.check_rig(&rig, &origin)?;
-                        Some(rig.adc)
+                        Some(rig.readout)
                     } else {
-                        bundle.check_rig(&rig, &origin).is_ok().then_some(rig.adc)
+                        bundle
+                            .check_rig(&rig, &origin)
+                            .is_ok()
+                            .then_some(rig.readout)
                     }
                 }
             };
@@ -176,7 +179,7 @@ fn load_model(args: &Args) -> anyhow::Result<(ArrayModel, Option<AdcChain>)> {
         }
         (None, rig) => {
             let rig = Rig::load_or_default(rig.as_deref())?;
-            Ok((ArrayModel::nominal(&rig), Some(rig.adc)))
+            Ok((ArrayModel::nominal(&rig), Some(rig.readout)))
         }
     }
 }

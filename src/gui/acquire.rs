@@ -11,7 +11,7 @@ use crate::acquisition::frame::Frame;
 use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
-use crate::rig::{AdcChain, Rig};
+use crate::rig::{Readout, Rig};
 
 use crate::gui::state::SourceChoice;
 
@@ -32,7 +32,7 @@ pub struct LiveData {
     /// (seconds since connect, µT per channel in sensor axes, baseline-subtracted).
     pub history: VecDeque<(f64, Vec<f32>)>,
     pub frames_received: u64,
-    /// Channels at an ADC rail in the latest frame ([`AdcChain::is_at_rail`]).
+    /// Channels at an ADC rail in the latest frame ([`Readout::is_at_rail`]).
     pub saturated_channels: Vec<usize>,
 }
 
@@ -105,7 +105,7 @@ pub struct Acquisition {
     counts_per_ut: f64,
     zero_field_counts: f64,
     /// The rig's ADC: its rails decide which readings are saturated (the core's rule).
-    adc: AdcChain,
+    readout: Readout,
     /// Baseline (mean raw counts) subtracted in the live view; nominal zero-field if `None`.
     pub baseline_counts: Option<Vec<f64>>,
     pub history_seconds: f64,
@@ -127,9 +127,9 @@ impl Acquisition {
             stability: StabilityDetector::new(StabilityConfig::default()),
             connected_at: Instant::now(),
             device_clock: None,
-            counts_per_ut: rig.adc.counts_per_tesla() * 1e-6,
-            zero_field_counts: rig.adc.zero_field_counts(),
-            adc: rig.adc,
+            counts_per_ut: rig.readout.counts_per_tesla() * 1e-6,
+            zero_field_counts: rig.readout.zero_field_counts(),
+            readout: rig.readout,
             baseline_counts: None,
             history_seconds: 10.0,
             last_batch: Vec::new(),
@@ -219,7 +219,7 @@ impl Acquisition {
         self.last_batch = frames;
         if let Some(latest) = &self.live.latest {
             self.live.saturated_channels =
-                clipped_channels(latest.counts.iter().map(|&c| f64::from(c)), &self.adc);
+                clipped_channels(latest.counts.iter().map(|&c| f64::from(c)), &self.readout);
         }
         let oldest = self.latest_time_s() - self.history_seconds;
         while self.live.history.len() > HISTORY_FRAMES

@@ -178,7 +178,8 @@ fn step_flags(session: &Session, states: &[StepState]) -> Vec<Vec<StepFlag>> {
                 return Vec::new();
             };
             let mut flags = Vec::new();
-            let saturated = clipped_channels(capture.mean_counts.iter().copied(), &session.rig.adc);
+            let saturated =
+                clipped_channels(capture.mean_counts.iter().copied(), &session.rig.readout);
             if !saturated.is_empty() {
                 flags.push(StepFlag::Saturated {
                     channels: saturated,

@@ -13,7 +13,7 @@ use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
 use crate::localization::{Fix, LocateOptions, RawFix, RawLocator};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
-use crate::rig::AdcChain;
+use crate::rig::Readout;
 
 /// Positions kept for the trail in the track view.
 pub const TRAIL_LEN: usize = 300;
@@ -43,14 +43,14 @@ pub struct Tracker {
 }
 
 impl Tracker {
-    /// `adc` gives the rails of the frames' ADC (`None`: every reading is used).
+    /// `readout` gives the rails of the frames (`None`: every reading is used).
     pub fn start(
         label: String,
         model: &ArrayModel,
-        adc: Option<AdcChain>,
+        readout: Option<Readout>,
         repaint: impl Fn() + Send + 'static,
     ) -> anyhow::Result<Tracker> {
-        let mut locator = RawLocator::new(model, &LocateOptions::default(), adc)
+        let mut locator = RawLocator::new(model, &LocateOptions::default(), readout)
             .with_context(|| format!("cannot track with {label}"))?;
         let offsets_counts: Vec<f64> = model
             .sensors
@@ -197,12 +197,12 @@ mod tests {
     fn clipped_channels_are_left_out_and_reported() {
         let rig = Rig::default_rig();
         let model = ArrayModel::nominal(&rig);
-        let mut tracker = Tracker::start("test".into(), &model, Some(rig.adc), || {}).unwrap();
+        let mut tracker = Tracker::start("test".into(), &model, Some(rig.readout), || {}).unwrap();
         let pose = MagnetPose::new(Vector3::new(0.03, 0.12, -0.02), Vector3::x());
         let frame: Vec<u16> = model
             .predict_raw_counts(Some(&pose))
             .iter()
-            .map(|&c| c.round().clamp(0.0, rig.adc.max_counts()) as u16)
+            .map(|&c| c.round().clamp(0.0, rig.readout.max_counts()) as u16)
             .collect();
         let fix = fix_until(&mut tracker, &frame, |t| t.latest.is_some());
         assert!(tracker.clipped_channels.is_empty());

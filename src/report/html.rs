@@ -10,6 +10,7 @@ use crate::calibration::{FitOptions, Method, RobustLoss};
 use crate::evaluation::{
     CramerRaoMap, CrossValidation, ErrorSummary, Evaluation, EvaluationSet, ModelEvaluation,
 };
+use crate::rig::Readout;
 
 /// The section headings, in page order (each is an `<h2>` with the id beside it).
 pub const SECTIONS: [(&str, &str); 10] = [
@@ -236,23 +237,27 @@ fn rig(out: &mut String, data: &ReportData) {
             f(data.source.bundle.moment_am2, 4)
         ),
     );
-    kv(
-        out,
-        "ADC chain",
-        &format!(
-            "{} bits, V<sub>ref</sub> {} V, zero {} V, amplifier gain {}, bridge {} V, {} mV/V/G",
-            rig.adc.bits,
-            f(rig.adc.vref_v, 2),
-            f(rig.adc.zero_v, 2),
-            f(rig.adc.gain, 1),
-            f(rig.adc.bridge_v, 2),
-            f(rig.adc.sensitivity_mv_per_v_per_gauss, 3)
+    let readout = match &rig.readout {
+        Readout::Adc(adc) => format!(
+            "ADC: {} bits, V<sub>ref</sub> {} V, zero {} V, amplifier gain {}, bridge {} V, {} mV/V/G",
+            adc.bits,
+            f(adc.vref_v, 2),
+            f(adc.zero_v, 2),
+            f(adc.gain, 1),
+            f(adc.bridge_v, 2),
+            f(adc.sensitivity_mv_per_v_per_gauss, 3)
         ),
-    );
+        Readout::Microtesla { ut_per_count } => format!(
+            "sensors report µT, carried as {} µT per count around {} counts",
+            f(*ut_per_count, 4),
+            crate::rig::MICROTESLA_ZERO_COUNTS
+        ),
+    };
+    kv(out, "Readout", &readout);
     kv(
         out,
         "Nominal gain k",
-        &format!("{} counts/µT", f(rig.adc.counts_per_tesla() * 1e-6, 3)),
+        &format!("{} counts/µT", f(rig.readout.counts_per_tesla() * 1e-6, 3)),
     );
     kv(
         out,
@@ -834,7 +839,7 @@ fn cramer_rao(out: &mut String, data: &ReportData) {
 
 fn sensors(out: &mut String, data: &ReportData) {
     section_open(out, 8);
-    let nominal_k = data.source.rig.adc.counts_per_tesla() * 1e-6;
+    let nominal_k = data.source.rig.readout.counts_per_tesla() * 1e-6;
     let _ = write!(
         out,
         "<p class=\"note\">Position shift = calibrated − nominal position (mm, world axes); k = sensitivity along the corrected world axes (counts/µT; nominal {} counts/µT); residual = RMS of the sensor's used residuals (counts); σ = 1-σ uncertainties from the fit, when the method gives them. Sensors not fitted keep their nominal values.</p>",

@@ -296,7 +296,7 @@ impl FrameSource for FixedSource {
 
 #[test]
 fn saturation_uses_the_core_rails_rule() {
-    let adc = Rig::default_rig().adc;
+    let adc = Rig::default_rig().readout;
     let max = adc.max_counts();
     // Channel 0: 12 counts below the top rail (the GUI used to flag it at 16, the core at 10),
     // channel 1: at the core's margin, channel 2: 12 above the bottom rail, 3: at the bottom.

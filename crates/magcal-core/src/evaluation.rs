@@ -28,7 +28,7 @@ use crate::localization::{self, Fix, LocateError, LocateOptions, RawLocator, Wor
 use crate::model::ArrayModel;
 use crate::physics::{MagnetPose, angle_between};
 use crate::protocol::StepKind;
-use crate::rig::{AdcChain, Rig};
+use crate::rig::{Readout, Rig};
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvaluationError {
@@ -141,14 +141,14 @@ pub struct EvaluateOptions {
     pub locate: LocateOptions,
     /// The captures' ADC: readings at its rails are left out of each fix (see
     /// [`RawLocator`]); `None` uses every reading.
-    pub adc: Option<AdcChain>,
+    pub readout: Option<Readout>,
 }
 
 impl EvaluateOptions {
     /// The defaults, with the rails of `rig`'s ADC.
     pub fn for_rig(rig: &Rig) -> EvaluateOptions {
         EvaluateOptions {
-            adc: Some(rig.adc),
+            readout: Some(rig.readout),
             ..EvaluateOptions::default()
         }
     }
@@ -359,12 +359,13 @@ fn build_model_evaluation(
     stop: &dyn Fn() -> bool,
 ) -> Result<(ModelEvaluation, bool), EvaluationError> {
     check_sensor_count(which, model, captures)?;
-    let mut locator = RawLocator::new(model, &options.locate, options.adc).map_err(|source| {
-        EvaluationError::Locate {
-            which: which.to_string(),
-            source,
-        }
-    })?;
+    let mut locator =
+        RawLocator::new(model, &options.locate, options.readout).map_err(|source| {
+            EvaluationError::Locate {
+                which: which.to_string(),
+                source,
+            }
+        })?;
     let (offsets, source) = offsets_for(model, captures, options.offsets)?;
     let mut points = Vec::with_capacity(indices.len());
     let mut failures = Vec::new();

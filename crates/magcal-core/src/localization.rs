@@ -24,7 +24,7 @@ use nalgebra::{DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, U5, Vector2, 
 use crate::captures::channel_name;
 use crate::model::ArrayModel;
 use crate::physics::{self, MagnetPose};
-use crate::rig::{AdcChain, MIN_SENSORS};
+use crate::rig::{MIN_SENSORS, Readout};
 
 /// Vertical margin of the derived working volume below the lowest and above the highest
 /// sensor: half the default rig's layer spacing.
@@ -953,21 +953,21 @@ pub struct RawFix {
 #[derive(Debug, Clone)]
 pub struct RawLocator {
     model: ArrayModel,
-    adc: Option<AdcChain>,
+    readout: Option<Readout>,
     full: Locator,
     reduced: Option<(Vec<usize>, Locator)>,
 }
 
 impl RawLocator {
-    /// `adc` gives the rails; `None` (an unknown ADC) uses every reading as it is.
+    /// `readout` gives the rails; `None` (an unknown readout) uses every reading as it is.
     pub fn new(
         model: &ArrayModel,
         options: &LocateOptions,
-        adc: Option<AdcChain>,
+        readout: Option<Readout>,
     ) -> Result<RawLocator, LocateError> {
         Ok(RawLocator {
             model: model.clone(),
-            adc,
+            readout,
             full: Locator::new(model, options)?,
             reduced: None,
         })
@@ -995,9 +995,9 @@ impl RawLocator {
             });
         }
         let signal = signal_counts(raw_counts, offsets_counts)?;
-        let clipped: Vec<usize> = match &self.adc {
-            Some(adc) => (0..expected)
-                .filter(|&c| self.model.is_channel_used(c) && adc.is_at_rail(raw_counts[c]))
+        let clipped: Vec<usize> = match &self.readout {
+            Some(readout) => (0..expected)
+                .filter(|&c| self.model.is_channel_used(c) && readout.is_at_rail(raw_counts[c]))
                 .collect(),
             None => Vec::new(),
         };

@@ -29,7 +29,7 @@ pub struct ArrayModel {
 impl ArrayModel {
     /// The technician's nominal array: nominal positions, axes × nominal gain, zero-field offsets.
     pub fn nominal(rig: &Rig) -> ArrayModel {
-        let zero = rig.adc.zero_field_counts();
+        let zero = rig.readout.zero_field_counts();
         ArrayModel {
             sensors: rig
                 .sensors
@@ -103,7 +103,7 @@ mod tests {
         let z_axis = s.axes.row(2).transpose();
         let expected = 2.0 * model.strength_tm3() / r.powi(3)
             * toward.dot(&z_axis)
-            * rig.adc.counts_per_tesla();
+            * rig.readout.counts_per_tesla();
         assert!(expected < 0.0);
         assert!(
             (counts[2] - expected).abs() < 1e-6 * expected.abs(),
@@ -113,7 +113,7 @@ mod tests {
         let raw = model.predict_raw_counts(None);
         assert!(
             raw.iter()
-                .all(|&c| (c - rig.adc.zero_field_counts()).abs() < 1e-9)
+                .all(|&c| (c - rig.readout.zero_field_counts()).abs() < 1e-9)
         );
     }
 }

@@ -1,4 +1,6 @@
-//! The sensor array: nominal geometry of every sensor and the analogue signal chain.
+//! The sensor array: nominal geometry of every sensor, how its readings become counts (the
+//! [`Readout`]: an analogue ADC chain or sensors that report µT) and the serial link it
+//! streams over ([`LinkConfig`], SPEC §11).
 //!
 //! A rig file (`assets/rigs/*.toml`) is what a technician writes down; the calibration
 //! corrects it. The default rig is compiled in so the program runs from any directory.
@@ -31,7 +33,7 @@ pub enum RigError {
     },
 }
 
-/// Readings this close to an ADC rail count as clipped ([`AdcChain::is_at_rail`]).
+/// Readings this close to an ADC rail count as clipped ([`Readout::is_at_rail`]).
 pub const RAIL_MARGIN_COUNTS: f64 = 10.0;
 
 /// How raw ADC counts relate to the field along one sensor axis (SPEC §1).
@@ -68,6 +70,141 @@ impl AdcChain {
             self.sensitivity_mv_per_v_per_gauss * 1e-3 * self.bridge_v * self.gain;
         let volts_per_tesla = volts_per_gauss * 1e4;
         volts_per_tesla / self.vref_v * self.max_counts()
+    }
+}
+
+/// Zero field of a µT link's fixed-point counts (SPEC §11): the middle of the u16 range.
+pub const MICROTESLA_ZERO_COUNTS: f64 = 32768.0;
+/// Default resolution of a µT link: 0.02 µT per count, so ±655 µT fits in a u16.
+pub const DEFAULT_UT_PER_COUNT: f64 = 0.02;
+
+/// How a reading becomes counts: every consumer asks the readout, never the chain's parts,
+/// so a rig of digital sensors (µT) works wherever a rig of analogue ones does.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Readout {
+    /// Analogue bridges through an amplifier and ADC (`[adc]`, SPEC §1).
+    Adc(AdcChain),
+    /// Digital sensors reporting µT, carried as fixed-point counts:
+    /// counts = [`MICROTESLA_ZERO_COUNTS`] + µT / `ut_per_count` (SPEC §11).
+    Microtesla { ut_per_count: f64 },
+}
+
+impl Readout {
+    /// Largest count value a reading can have.
+    pub fn max_counts(&self) -> f64 {
+        match self {
+            Readout::Adc(adc) => adc.max_counts(),
+            Readout::Microtesla { .. } => f64::from(u16::MAX),
+        }
+    }
+
+    /// A reading (or a mean of readings) within [`RAIL_MARGIN_COUNTS`] of either rail: the
+    /// field was beyond the range, so the value is a bound, not a measurement.
+    pub fn is_at_rail(&self, raw_counts: f64) -> bool {
+        raw_counts >= self.max_counts() - RAIL_MARGIN_COUNTS || raw_counts <= RAIL_MARGIN_COUNTS
+    }
+
+    /// Counts at zero field.
+    pub fn zero_field_counts(&self) -> f64 {
+        match self {
+            Readout::Adc(adc) => adc.zero_field_counts(),
+            Readout::Microtesla { .. } => MICROTESLA_ZERO_COUNTS,
+        }
+    }
+
+    /// Nominal counts per tesla.
+    pub fn counts_per_tesla(&self) -> f64 {
+        match self {
+            Readout::Adc(adc) => adc.counts_per_tesla(),
+            Readout::Microtesla { ut_per_count } => 1e6 / ut_per_count,
+        }
+    }
+
+    /// The ADC chain, for a rig that has one.
+    pub fn adc(&self) -> Option<&AdcChain> {
+        match self {
+            Readout::Adc(adc) => Some(adc),
+            Readout::Microtesla { .. } => None,
+        }
+    }
+}
+
+/// What the serial link carries (`[link] format`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LinkFormat {
+    /// The binary frames of SPEC §9.
+    #[default]
+    V1,
+    /// One line of integers per sample (SPEC §11).
+    Text,
+}
+
+/// How the values of a text line are separated (`[link] separator`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Separator {
+    #[serde(rename = ",")]
+    Comma,
+    #[serde(rename = " ")]
+    Space,
+    #[serde(rename = "\t")]
+    Tab,
+    /// Any run of commas, semicolons, spaces and tabs.
+    #[default]
+    #[serde(rename = "auto")]
+    Auto,
+}
+
+/// In which order a text line lists the 3n values (`[link] order`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ValueOrder {
+    /// s01_x, s01_y, s01_z, s02_x, … (the v1 frame's order).
+    #[default]
+    SensorMajor,
+    /// All x, then all y, then all z.
+    AxisMajor,
+}
+
+/// What a text line's numbers are (`[link] unit`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum LinkUnit {
+    /// Raw counts, through the rig's `[adc]` chain.
+    #[default]
+    #[serde(rename = "counts")]
+    Counts,
+    /// Microtesla (digital magnetometers), mapped to fixed-point counts.
+    #[serde(rename = "uT")]
+    Microtesla,
+}
+
+/// The rig's serial link (`[link]`, SPEC §11); the v1 defaults when the section is absent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkConfig {
+    pub format: LinkFormat,
+    pub baud: u32,
+    /// Text only: only lines starting with this are frames (the prefix is cut off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prefix: Option<String>,
+    pub separator: Separator,
+    pub order: ValueOrder,
+    pub unit: LinkUnit,
+    /// µT per fixed-point count for a `unit = "uT"` link.
+    pub ut_per_count: f64,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        LinkConfig {
+            format: LinkFormat::V1,
+            baud: 921_600,
+            prefix: None,
+            separator: Separator::Auto,
+            order: ValueOrder::SensorMajor,
+            unit: LinkUnit::Counts,
+            ut_per_count: DEFAULT_UT_PER_COUNT,
+        }
     }
 }
 
@@ -110,7 +247,8 @@ impl Sensor {
 pub struct Rig {
     pub name: String,
     pub magnet: MagnetSpec,
-    pub adc: AdcChain,
+    pub readout: Readout,
+    pub link: LinkConfig,
     pub sensors: Vec<Sensor>,
 }
 
@@ -120,7 +258,10 @@ pub struct Rig {
 struct RigFile {
     name: String,
     magnet: MagnetSpec,
-    adc: AdcChain,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    adc: Option<AdcChain>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    link: Option<LinkConfig>,
     sensors: Vec<SensorFile>,
 }
 
@@ -184,45 +325,56 @@ impl Rig {
                 format!("must be a positive number, got {}", file.magnet.moment_am2),
             ));
         }
-        let adc = file.adc;
-        for (name, v) in [
-            ("vref_v", adc.vref_v),
-            ("zero_v", adc.zero_v),
-            ("gain", adc.gain),
-            ("bridge_v", adc.bridge_v),
-            (
-                "sensitivity_mv_per_v_per_gauss",
-                adc.sensitivity_mv_per_v_per_gauss,
-            ),
-        ] {
-            if !v.is_finite() || v <= 0.0 {
+        let link = file.link.clone().unwrap_or_default();
+        let readout = match (file.adc, link.unit) {
+            (Some(adc), LinkUnit::Counts) => Readout::Adc(validate_adc(adc, &invalid)?),
+            (None, LinkUnit::Counts) => {
                 return Err(invalid(
-                    format!("adc.{name}"),
-                    format!("must be a positive number, got {v}"),
+                    "adc".into(),
+                    "missing: a rig reads counts through an [adc] chain unless its [link] has \
+                     unit = \"uT\""
+                        .into(),
+                ));
+            }
+            (Some(_), LinkUnit::Microtesla) => {
+                return Err(invalid(
+                    "adc".into(),
+                    "a [link] with unit = \"uT\" has no ADC chain: remove [adc]".into(),
+                ));
+            }
+            (None, LinkUnit::Microtesla) => {
+                let u = link.ut_per_count;
+                // 1e-6 µT/count would put ±0.03 µT in the u16 range: nothing real is that fine.
+                if !(u.is_finite() && (1e-6..=100.0).contains(&u)) {
+                    return Err(invalid(
+                        "link.ut_per_count".into(),
+                        format!("must be a number in 1e-6…100 µT per count, got {u}"),
+                    ));
+                }
+                Readout::Microtesla { ut_per_count: u }
+            }
+        };
+        if link.baud == 0 {
+            return Err(invalid("link.baud".into(), "must be positive".into()));
+        }
+        if let Some(prefix) = &link.prefix {
+            if link.format != LinkFormat::Text {
+                return Err(invalid(
+                    "link.prefix".into(),
+                    "applies to format = \"text\" only".into(),
+                ));
+            }
+            if prefix.len() > 64 || prefix.contains(['\n', '\r']) {
+                return Err(invalid(
+                    "link.prefix".into(),
+                    "must be one line of at most 64 bytes".into(),
                 ));
             }
         }
-        // Each factor may be sane and their product still overflow (fuzzing found 1e300 V).
-        let per_tesla = adc.counts_per_tesla();
-        if !(per_tesla.is_finite() && per_tesla > 0.0 && per_tesla < 1e15) {
+        if link.format == LinkFormat::V1 && link.unit == LinkUnit::Microtesla {
             return Err(invalid(
-                "adc".into(),
-                format!("the chain's gain, {per_tesla:e} counts/T, is not a usable number"),
-            ));
-        }
-        if adc.bits == 0 || adc.bits > 24 {
-            return Err(invalid(
-                "adc.bits".into(),
-                format!("must be 1..=24, got {}", adc.bits),
-            ));
-        }
-        if adc.zero_v >= adc.vref_v {
-            return Err(invalid(
-                "adc.zero_v".into(),
-                format!(
-                    "{} V is not below the reference {} V",
-                    adc.zero_v, adc.vref_v
-                ),
+                "link.unit".into(),
+                "v1 frames carry counts; unit = \"uT\" needs format = \"text\"".into(),
             ));
         }
         if file.sensors.len() < MIN_SENSORS {
@@ -294,7 +446,8 @@ impl Rig {
         Ok(Rig {
             name: file.name,
             magnet: file.magnet,
-            adc,
+            readout,
+            link,
             sensors,
         })
     }
@@ -303,7 +456,9 @@ impl Rig {
         let file = RigFile {
             name: self.name.clone(),
             magnet: self.magnet,
-            adc: self.adc,
+            adc: self.readout.adc().copied(),
+            // A v1 link at the defaults is written as no section, as rigs were before [link].
+            link: (self.link != LinkConfig::default()).then(|| self.link.clone()),
             sensors: self
                 .sensors
                 .iter()
@@ -329,7 +484,7 @@ impl Rig {
 
     /// Nominal gain matrix of one sensor: counts (sensor axes) per tesla (world).
     pub fn nominal_gain_counts_per_tesla(&self, index: usize) -> Matrix3<f64> {
-        self.sensors[index].axes * self.adc.counts_per_tesla()
+        self.sensors[index].axes * self.readout.counts_per_tesla()
     }
 
     /// The distinct layer heights, ascending.
@@ -339,6 +494,54 @@ impl Rig {
         ys.dedup_by(|a, b| (*a - *b).abs() < 1e-6);
         ys
     }
+}
+
+/// The `[adc]` checks: every factor positive, the product usable, zero below the reference.
+fn validate_adc(
+    adc: AdcChain,
+    invalid: &dyn Fn(String, String) -> RigError,
+) -> Result<AdcChain, RigError> {
+    for (name, v) in [
+        ("vref_v", adc.vref_v),
+        ("zero_v", adc.zero_v),
+        ("gain", adc.gain),
+        ("bridge_v", adc.bridge_v),
+        (
+            "sensitivity_mv_per_v_per_gauss",
+            adc.sensitivity_mv_per_v_per_gauss,
+        ),
+    ] {
+        if !v.is_finite() || v <= 0.0 {
+            return Err(invalid(
+                format!("adc.{name}"),
+                format!("must be a positive number, got {v}"),
+            ));
+        }
+    }
+    // Each factor may be sane and their product still overflow (fuzzing found 1e300 V).
+    let per_tesla = adc.counts_per_tesla();
+    if !(per_tesla.is_finite() && per_tesla > 0.0 && per_tesla < 1e15) {
+        return Err(invalid(
+            "adc".into(),
+            format!("the chain's gain, {per_tesla:e} counts/T, is not a usable number"),
+        ));
+    }
+    if adc.bits == 0 || adc.bits > 24 {
+        return Err(invalid(
+            "adc.bits".into(),
+            format!("must be 1..=24, got {}", adc.bits),
+        ));
+    }
+    if adc.zero_v >= adc.vref_v {
+        return Err(invalid(
+            "adc.zero_v".into(),
+            format!(
+                "{} V is not below the reference {} V",
+                adc.zero_v, adc.vref_v
+            ),
+        ));
+    }
+    Ok(adc)
 }
 
 #[cfg(test)]
@@ -418,5 +621,77 @@ mod tests {
         let rig = Rig::default_rig();
         let back = Rig::from_toml_str(&rig.to_toml_string(), "round trip").unwrap();
         assert_eq!(rig, back);
+    }
+
+    fn without_adc(extra: &str) -> String {
+        let start = DEFAULT_RIG_TOML.find("[adc]").unwrap();
+        let end = DEFAULT_RIG_TOML.find("[[sensors]]").unwrap();
+        format!(
+            "{}{extra}\n{}",
+            &DEFAULT_RIG_TOML[..start],
+            &DEFAULT_RIG_TOML[end..]
+        )
+    }
+
+    #[test]
+    fn a_microtesla_rig_needs_no_adc_and_maps_to_fixed_point() {
+        let text = without_adc("[link]\nformat = \"text\"\nunit = \"uT\"\nut_per_count = 0.05\n");
+        let rig = Rig::from_toml_str(&text, "ut.toml").unwrap();
+        assert_eq!(rig.readout, Readout::Microtesla { ut_per_count: 0.05 });
+        assert_eq!(rig.readout.zero_field_counts(), 32768.0);
+        // 20 counts per µT.
+        assert!((rig.readout.counts_per_tesla() * 1e-6 - 20.0).abs() < 1e-9);
+        assert!(rig.readout.is_at_rail(65535.0) && !rig.readout.is_at_rail(32768.0));
+        let back = Rig::from_toml_str(&rig.to_toml_string(), "round trip").unwrap();
+        assert_eq!(rig, back);
+    }
+
+    #[test]
+    fn a_rig_without_adc_or_with_both_is_refused_by_name() {
+        let err = Rig::from_toml_str(&without_adc(""), "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("adc") && err.contains("uT"), "{err}");
+        let both = DEFAULT_RIG_TOML.replacen(
+            "[adc]",
+            "[link]\nformat = \"text\"\nunit = \"uT\"\n\n[adc]",
+            1,
+        );
+        let err = Rig::from_toml_str(&both, "x.toml").unwrap_err().to_string();
+        assert!(err.contains("remove [adc]"), "{err}");
+        let v1_ut = without_adc("[link]\nunit = \"uT\"\n");
+        let err = Rig::from_toml_str(&v1_ut, "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("link.unit"), "{err}");
+    }
+
+    #[test]
+    fn a_text_link_section_parses_every_field() {
+        let text = DEFAULT_RIG_TOML.replacen(
+            "[adc]",
+            "[link]\nformat = \"text\"\nbaud = 115200\nprefix = \"Raw:\"\nseparator = \"\\t\"\norder = \"axis-major\"\nunit = \"counts\"\n\n[adc]",
+            1,
+        );
+        let rig = Rig::from_toml_str(&text, "text.toml").unwrap();
+        assert_eq!(
+            rig.link,
+            LinkConfig {
+                format: LinkFormat::Text,
+                baud: 115_200,
+                prefix: Some("Raw:".into()),
+                separator: Separator::Tab,
+                order: ValueOrder::AxisMajor,
+                unit: LinkUnit::Counts,
+                ut_per_count: DEFAULT_UT_PER_COUNT,
+            }
+        );
+        assert!(matches!(rig.readout, Readout::Adc(_)));
+        assert_eq!(
+            Rig::from_toml_str(&rig.to_toml_string(), "rt").unwrap(),
+            rig
+        );
+        assert_eq!(Rig::default_rig().link, LinkConfig::default());
+        assert!(!Rig::default_rig().to_toml_string().contains("[link]"));
     }
 }

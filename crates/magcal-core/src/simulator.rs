@@ -223,7 +223,7 @@ pub struct VirtualRig {
 impl VirtualRig {
     pub fn new(nominal: Rig, config: SimConfig) -> VirtualRig {
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-        let adc = nominal.adc;
+        let adc = nominal.readout;
         let counts_per_tesla = adc.counts_per_tesla();
         let earth = Vector3::from(config.earth_field_t);
         let moment_am2 = config.moment_am2.unwrap_or(nominal.magnet.moment_am2);

@@ -164,10 +164,10 @@ impl Workbench {
         let s = &mut self.state;
         s.tracker = None;
         // The rails of the ADC the frames come from: the session's rig, else the default one.
-        let adc = s
-            .session
-            .as_ref()
-            .map_or_else(|| crate::rig::Rig::default_rig().adc, |a| a.session.rig.adc);
+        let adc = s.session.as_ref().map_or_else(
+            || crate::rig::Rig::default_rig().readout,
+            |a| a.session.rig.readout,
+        );
         match Tracker::start(label.clone(), model, Some(adc), move || wake()) {
             Ok(t) => {
                 s.messages.info(format!("tracking with {label}"));

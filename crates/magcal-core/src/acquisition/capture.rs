@@ -8,7 +8,7 @@ use crate::acquisition::frame::Frame;
 use crate::captures::Capture;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
-use crate::rig::AdcChain;
+use crate::rig::Readout;
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum CaptureError {
@@ -135,13 +135,13 @@ pub const UNSTEADY_STD_COUNTS: f64 = 8.0;
 pub const UNSTEADY_NOISE_RATIO: f64 = 4.0;
 
 /// The channels whose reading (or mean) sits at an ADC rail, by the one rails rule
-/// ([`AdcChain::is_at_rail`]): the field was beyond the sensor's range there. The live view
+/// ([`Readout::is_at_rail`]): the field was beyond the sensor's range there. The live view
 /// passes a frame's counts, the protocol list a capture's means.
-pub fn clipped_channels(counts: impl IntoIterator<Item = f64>, adc: &AdcChain) -> Vec<usize> {
+pub fn clipped_channels(counts: impl IntoIterator<Item = f64>, readout: &Readout) -> Vec<usize> {
     counts
         .into_iter()
         .enumerate()
-        .filter(|&(_, c)| adc.is_at_rail(c))
+        .filter(|&(_, c)| readout.is_at_rail(c))
         .map(|(i, _)| i)
         .collect()
 }
@@ -400,7 +400,7 @@ mod tests {
 
     #[test]
     fn clipped_channels_use_the_rails_rule() {
-        let adc = Rig::default_rig().adc;
+        let adc = Rig::default_rig().readout;
         let max = adc.max_counts();
         let margin = crate::rig::RAIL_MARGIN_COUNTS;
         let counts = [

@@ -290,7 +290,7 @@ mod tests {
             "normalised position error rms {z_rms}"
         );
         // The history starts at the nominal values.
-        let c = rig.adc.counts_per_tesla();
+        let c = rig.readout.counts_per_tesla();
         assert!((first.sensors[0].k - Vector3::repeat(c)).norm() < 1e-6 * c);
     }
 

@@ -342,7 +342,7 @@ impl CalibrationInput {
     /// The per-sensor data the solvers work on (excluded sensors left out).
     pub(crate) fn sensor_problems(&self) -> Vec<SensorProblem> {
         let used_poses = self.used_pose_indices();
-        let at_rail = |raw: f64| self.nominal.adc.is_at_rail(raw);
+        let at_rail = |raw: f64| self.nominal.readout.is_at_rail(raw);
         let poses: Vec<MagnetPose> = used_poses.iter().map(|&p| self.poses[p].pose).collect();
         self.nominal
             .sensors
@@ -940,7 +940,7 @@ fn fit_problems(
     progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
 ) -> Result<CalibrationResult, CalibrationError> {
     let strength = physics::dipole_strength_tm3(input.moment_am2);
-    let counts_per_tesla = input.nominal.adc.counts_per_tesla();
+    let counts_per_tesla = input.nominal.readout.counts_per_tesla();
     let (fits, history) = match options.method {
         Method::Joint => joint::fit(problems, strength, counts_per_tesla, progress)?,
         Method::Paper => paper::fit(
@@ -1069,7 +1069,7 @@ mod tests {
     #[test]
     fn decomposition_of_nominal_gain_is_k_c_and_identity() {
         let rig = Rig::default_rig();
-        let c = rig.adc.counts_per_tesla();
+        let c = rig.readout.counts_per_tesla();
         for i in 0..rig.sensor_count() {
             let (k, m) =
                 decompose_gain(&rig.sensors[i].axes, &rig.nominal_gain_counts_per_tesla(i));

@@ -31,7 +31,7 @@ fn small_rotation(rng: &mut ChaCha8Rng, sigma_rad: f64) -> Matrix3<f64> {
 pub fn perturbed_truth(rig: &Rig, seed: u64) -> ArrayModel {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut model = ArrayModel::nominal(rig);
-    let c = rig.adc.counts_per_tesla();
+    let c = rig.readout.counts_per_tesla();
     let earth_t = Vector3::new(20e-6, -40e-6, 15e-6);
     for (s, nominal) in model.sensors.iter_mut().zip(&rig.sensors) {
         s.position_m += Vector3::new(

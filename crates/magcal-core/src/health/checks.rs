@@ -122,8 +122,8 @@ pub(super) fn capture_report(
     thresholds: &Thresholds,
 ) -> HealthReport {
     let t = thresholds;
-    let max_counts = rig.adc.max_counts();
-    let zero = rig.adc.zero_field_counts();
+    let max_counts = rig.readout.max_counts();
+    let zero = rig.readout.zero_field_counts();
     let nominal = ArrayModel::nominal(rig);
     let predicted: Vec<Option<Vec<f64>>> = captures
         .captures
@@ -298,7 +298,7 @@ pub(super) fn capture_report(
                 let offset = base - zero;
                 let severity = grade(offset.abs(), t.offset_warn_counts, t.offset_fail_counts);
                 if severity > Severity::Ok {
-                    let micro_tesla = offset / rig.adc.counts_per_tesla() * 1e6;
+                    let micro_tesla = offset / rig.readout.counts_per_tesla() * 1e6;
                     let todo = if severity == Severity::Fail {
                         "more than any background field explains: check its reference voltage \
                          and amplifier, and exclude it until fixed."

@@ -180,8 +180,8 @@ pub(super) fn add_fit_findings(
 ) {
     let t = thresholds;
     let model = &fit.model;
-    let counts_per_tesla = rig.adc.counts_per_tesla();
-    let max_counts = rig.adc.max_counts();
+    let counts_per_tesla = rig.readout.counts_per_tesla();
+    let max_counts = rig.readout.max_counts();
 
     // Gain and axes, per fitted axis.
     for s in &mut report.sensors {

@@ -209,7 +209,7 @@ fn excluded_channels_are_ignored() {
 #[test]
 fn clipped_readings_are_left_out_of_raw_fixes() {
     let model = perturbed(47);
-    let adc = magcal_core::rig::Rig::default_rig().adc;
+    let adc = magcal_core::rig::Rig::default_rig().readout;
     let offsets: Vec<f64> = model
         .sensors
         .iter()

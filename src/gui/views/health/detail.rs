@@ -282,7 +282,7 @@ pub fn signal_series(
     let base = 3 * sensor_index;
     let baseline: [f64; 3] = match captures.baseline_counts() {
         Some(b) => [*b.get(base)?, *b.get(base + 1)?, *b.get(base + 2)?],
-        None => [rig.adc.zero_field_counts(); 3],
+        None => [rig.readout.zero_field_counts(); 3],
     };
     let mut measured: [Vec<[f64; 2]>; 3] = Default::default();
     for (i, c) in captures.poses().enumerate() {
