@@ -219,7 +219,7 @@ pub(super) fn add_fit_findings(
                 value: Some(moved_mm),
                 message: format!(
                     "Sensor {} sits {moved_mm:.1} mm from its nominal position, beyond the \
-                     mounting tolerance of {:.0} mm. {todo}",
+                     mounting tolerance of {} mm. {todo}",
                     s.id, t.mount_tolerance_mm
                 ),
             });
@@ -300,7 +300,11 @@ pub(super) fn add_fit_findings(
                 axis: Some(axis),
                 severity,
                 value: Some(angle_deg),
-                message: format!("{name}'s fitted axis is {angle_deg:.0}° from nominal: {meaning}"),
+                message: format!(
+                    "{name}'s fitted axis is {angle_deg:.0}° from nominal (mounting tolerance \
+                     {}°): {meaning}",
+                    t.mount_tolerance_deg
+                ),
             });
         }
     }

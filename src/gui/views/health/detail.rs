@@ -262,7 +262,7 @@ pub(super) fn metrics_grid(ui: &mut Ui, sensor: &SensorHealth, thresholds: &heal
             ));
             ui.add(
                 egui::Label::new(format!(
-                    "Moved {} mm from nominal (mounting tolerance {:.0} mm)",
+                    "Moved {} mm from nominal (mounting tolerance {} mm)",
                     fmt(fit.position_shift_mm, 1),
                     thresholds.mount_tolerance_mm
                 ))
