@@ -11,6 +11,7 @@ pub mod captures;
 pub mod evaluation;
 pub mod fit_history;
 pub mod health;
+pub mod holder;
 pub mod localization;
 pub mod model;
 pub mod physics;

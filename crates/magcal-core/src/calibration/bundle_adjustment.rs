@@ -41,6 +41,7 @@ use super::{
     CalibrationError, CalibrationInput, ExcludedItem, Exclusion, FitProgress, IterationRecord,
     Method, ParameterStd, SensorFit, SensorParams, SensorProblem, joint, rms,
 };
+use crate::holder::MagnetAxis;
 use crate::physics::{self, MagnetPose};
 
 type V12 = SVector<f64, 12>;
@@ -48,6 +49,9 @@ type M12 = SMatrix<f64, 12, 12>;
 type V5 = SVector<f64, 5>;
 type M5 = SMatrix<f64, 5, 5>;
 type M12x5 = SMatrix<f64, 12, 5>;
+type V2 = nalgebra::Vector2<f64>;
+type M2 = nalgebra::Matrix2<f64>;
+type M5x2 = SMatrix<f64, 5, 2>;
 
 /// A channel whose measured signal RMS is below this fraction of the nominal model's is dead.
 const DEAD_SIGNAL_RATIO: f64 = 0.05;
@@ -78,6 +82,9 @@ pub struct BundleOptions {
     /// prior (the two `prior_*` values are then only the starting point); off, the `prior_*`
     /// values are used as given (an operator's override).
     pub estimate_placement: bool,
+    /// Estimate how far the magnet's magnetisation is off its geometric axis in the holder
+    /// ([`crate::holder`]), a rotation common to every pose; off, it is taken as aligned.
+    pub estimate_magnet_axis: bool,
 }
 
 impl Default for BundleOptions {
@@ -90,6 +97,7 @@ impl Default for BundleOptions {
             max_iterations: 30,
             covariance: true,
             estimate_placement: true,
+            estimate_magnet_axis: true,
         }
     }
 }
@@ -126,6 +134,29 @@ pub struct RobustReport {
     pub clipped_readings: Vec<(usize, usize)>,
     /// The placement prior the fit ended with: estimated from the poses, or as given.
     pub placement: PlacementTolerance,
+    /// The magnet's magnetisation axis in its holder, when estimated.
+    pub magnet_axis: Option<MagnetAxisEstimate>,
+}
+
+/// The magnetisation axis found by the fit, with its 1-σ uncertainty per tilt component.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MagnetAxisEstimate {
+    pub axis: MagnetAxis,
+    pub std_rad: Option<nalgebra::Vector2<f64>>,
+}
+
+impl MagnetAxisEstimate {
+    /// "the magnet's magnetisation is 2.03° off its geometric axis (± 0.04°)".
+    pub fn describe(&self) -> String {
+        let mut line = format!(
+            "the magnet's magnetisation is {:.2}° off its geometric axis in the holder",
+            self.axis.offset_rad().to_degrees()
+        );
+        if let Some(sd) = self.std_rad {
+            line.push_str(&format!(" (± {:.2}°, 1 σ)", sd.norm().to_degrees()));
+        }
+        line
+    }
 }
 
 /// How far the fixture places the magnet from its nominal pose, 1 σ: per position coordinate
@@ -217,6 +248,15 @@ struct Linearization {
     g_p: Vec<V5>,
     /// Sensor–pose coupling, index `s * n_poses + p`.
     w: Vec<M12x5>,
+    /// The magnet axis's blocks, when it is estimated (it couples to the poses' priors only).
+    axis: Option<AxisBlocks>,
+}
+
+struct AxisBlocks {
+    v: M2,
+    g: V2,
+    /// Pose–axis coupling, per pose.
+    w: Vec<M5x2>,
 }
 
 /// IRLS weights, held fixed between re-weightings so that LM sees one objective.
@@ -229,12 +269,15 @@ struct Weights {
 struct Step {
     sensors: Vec<V12>,
     poses: Vec<V5>,
+    axis: V2,
 }
 
 /// Marginal covariance blocks of the undamped system, in the Jacobi-scaled parameters.
 struct Covariance {
     sensors: Vec<M12>,
     poses: Vec<M5>,
+    /// The magnet axis's tilt, when estimated.
+    axis: Option<M2>,
 }
 
 impl Problem<'_> {
@@ -250,16 +293,18 @@ impl Problem<'_> {
     }
 
     /// Prior residuals of one pose, already divided by their σ: position (3), direction (2).
-    fn prior_residuals(&self, p: usize, pose: &PoseState) -> [f64; 5] {
+    /// The direction is expected along the magnetisation axis `axis` turned with the holder.
+    fn prior_residuals(&self, p: usize, pose: &PoseState, axis: &MagnetAxis) -> [f64; 5] {
         let dp = (pose.position_m - self.nominal[p].position_m) / self.options.prior_position_m;
-        let dh =
-            self.nominal_tangent[p].transpose() * pose.direction / self.options.prior_angle_rad;
+        let expected = axis.direction(&self.nominal[p].direction);
+        let dh = self.nominal_tangent[p].transpose() * (pose.direction - expected)
+            / self.options.prior_angle_rad;
         [dp.x, dp.y, dp.z, dh.x, dh.y]
     }
 
     /// IRLS weights at the current point: robust weight / σ² per reading, robust weight per
     /// prior term.
-    fn weights(&self, sensors: &[SensorState], poses: &[PoseState]) -> Weights {
+    fn weights(&self, sensors: &[SensorState], poses: &[PoseState], axis: &MagnetAxis) -> Weights {
         let loss = self.options.loss;
         let np = poses.len();
         let mut data = vec![[0.0; 3]; sensors.len() * np];
@@ -276,13 +321,22 @@ impl Problem<'_> {
         let prior = poses
             .iter()
             .enumerate()
-            .map(|(p, pose)| self.prior_residuals(p, pose).map(|z| loss.weight(z * z)))
+            .map(|(p, pose)| {
+                self.prior_residuals(p, pose, axis)
+                    .map(|z| loss.weight(z * z))
+            })
             .collect();
         Weights { data, prior }
     }
 
     /// Weighted sum of squares with the weights held fixed (data plus prior).
-    fn cost(&self, sensors: &[SensorState], poses: &[PoseState], weights: &Weights) -> f64 {
+    fn cost(
+        &self,
+        sensors: &[SensorState],
+        poses: &[PoseState],
+        axis: &MagnetAxis,
+        weights: &Weights,
+    ) -> f64 {
         let np = poses.len();
         let mut cost = 0.0;
         for (si, (problem, s)) in self.problems.iter().zip(sensors).enumerate() {
@@ -296,7 +350,11 @@ impl Problem<'_> {
             }
         }
         for (p, pose) in poses.iter().enumerate() {
-            for (z, w) in self.prior_residuals(p, pose).iter().zip(&weights.prior[p]) {
+            for (z, w) in self
+                .prior_residuals(p, pose, axis)
+                .iter()
+                .zip(&weights.prior[p])
+            {
                 cost += w * z * z;
             }
         }
@@ -345,6 +403,7 @@ impl Problem<'_> {
         &self,
         sensors: &[SensorState],
         poses: &[PoseState],
+        axis: &MagnetAxis,
         weights: &Weights,
     ) -> Linearization {
         let np = self.n_poses();
@@ -355,6 +414,11 @@ impl Problem<'_> {
             v: vec![M5::zeros(); np],
             g_p: vec![V5::zeros(); np],
             w: vec![M12x5::zeros(); ns * np],
+            axis: self.options.estimate_magnet_axis.then(|| AxisBlocks {
+                v: M2::zeros(),
+                g: V2::zeros(),
+                w: vec![M5x2::zeros(); np],
+            }),
         };
         let tangents: Vec<Matrix3x2<f64>> =
             poses.iter().map(|p| tangent_basis(&p.direction)).collect();
@@ -411,8 +475,12 @@ impl Problem<'_> {
         let sp = self.options.prior_position_m;
         let sa = self.options.prior_angle_rad;
         for (p, pose) in poses.iter().enumerate() {
-            let z = self.prior_residuals(p, pose);
+            let z = self.prior_residuals(p, pose, axis);
             let d_dir = self.nominal_tangent[p].transpose() * tangents[p] / sa;
+            // The expected direction moves with the magnet axis: d residual / d tilt.
+            let d_axis = -self.nominal_tangent[p].transpose()
+                * axis.direction_jacobian(&self.nominal[p].direction)
+                / sa;
             for (c, &zc) in z.iter().enumerate() {
                 let weight = weights.prior[p][c];
                 let mut j = V5::zeros();
@@ -421,6 +489,12 @@ impl Problem<'_> {
                 } else {
                     j[3] = d_dir[(c - 3, 0)];
                     j[4] = d_dir[(c - 3, 1)];
+                    if let Some(blocks) = &mut lin.axis {
+                        let jg = V2::new(d_axis[(c - 3, 0)], d_axis[(c - 3, 1)]);
+                        blocks.v += weight * jg * jg.transpose();
+                        blocks.g += weight * zc * jg;
+                        blocks.w[p] += weight * j * jg.transpose();
+                    }
                 }
                 lin.v[p] += weight * j * j.transpose();
                 lin.g_p[p] += weight * zc * j;
@@ -455,8 +529,11 @@ impl Problem<'_> {
         let ns = lin.u.len();
         let np = self.n_poses();
         let (ds, dp) = Self::scales(lin);
-        let n_reduced = 5 * np;
-        // The reduced system starts as the scaled, damped pose blocks.
+        // The reduced unknowns: the poses, then the magnet axis's tilt when it is estimated.
+        let n_axis = if lin.axis.is_some() { 2 } else { 0 };
+        let n_reduced = 5 * np + n_axis;
+        let at_axis = 5 * np;
+        // The reduced system starts as the scaled, damped pose (and axis) blocks.
         let mut reduced = DMatrix::<f64>::zeros(n_reduced, n_reduced);
         let mut rhs = DVector::<f64>::zeros(n_reduced);
         for p in 0..np {
@@ -466,6 +543,31 @@ impl Problem<'_> {
                 }
                 reduced[(5 * p + r, 5 * p + r)] += lambda;
                 rhs[5 * p + r] = -lin.g_p[p][r] * dp[p][r];
+            }
+        }
+        let da = lin.axis.as_ref().map(|a| {
+            V2::from_fn(|i, _| {
+                if a.v[(i, i)] > 0.0 {
+                    1.0 / a.v[(i, i)].sqrt()
+                } else {
+                    0.0
+                }
+            })
+        });
+        if let (Some(blocks), Some(da)) = (&lin.axis, &da) {
+            for r in 0..2 {
+                for c in 0..2 {
+                    reduced[(at_axis + r, at_axis + c)] = blocks.v[(r, c)] * da[r] * da[c];
+                }
+                reduced[(at_axis + r, at_axis + r)] += if da[r] > 0.0 { lambda } else { 1.0 };
+                rhs[at_axis + r] = -blocks.g[r] * da[r];
+                for p in 0..np {
+                    for k in 0..5 {
+                        let coupling = blocks.w[p][(k, r)] * dp[p][k] * da[r];
+                        reduced[(5 * p + k, at_axis + r)] = coupling;
+                        reduced[(at_axis + r, 5 * p + k)] = coupling;
+                    }
+                }
             }
         }
         // Per sensor: U_s = L Lᵀ, Z_s = L⁻¹ W̃_s (12 × 5np), y_s = L⁻¹ g̃_s; then
@@ -506,6 +608,9 @@ impl Problem<'_> {
         let poses = (0..np)
             .map(|p| V5::from_fn(|r, _| delta_p[5 * p + r] * dp[p][r]))
             .collect();
+        let axis = da.map_or_else(V2::zeros, |da| {
+            V2::from_fn(|r, _| delta_p[at_axis + r] * da[r])
+        });
         let mut sensors = Vec::with_capacity(ns);
         for s in 0..ns {
             // δs̃ = L⁻ᵀ (−y_s − Z_s δp̃).
@@ -533,14 +638,26 @@ impl Problem<'_> {
             let pose_blocks = (0..np)
                 .map(|p| M5::from_fn(|r, c| reduced_inverse[(5 * p + r, 5 * p + c)]))
                 .collect();
+            // The axis's block, back in radians of tilt.
+            let axis = da.map(|da| {
+                M2::from_fn(|r, c| reduced_inverse[(at_axis + r, at_axis + c)] * da[r] * da[c])
+            });
             Some(Covariance {
                 sensors: sensor_blocks,
                 poses: pose_blocks,
+                axis,
             })
         } else {
             None
         };
-        Some((Step { sensors, poses }, covariance))
+        Some((
+            Step {
+                sensors,
+                poses,
+                axis,
+            },
+            covariance,
+        ))
     }
 }
 
@@ -561,8 +678,9 @@ fn step_is_tiny(step: &Step) -> bool {
 fn apply(
     sensors: &[SensorState],
     poses: &[PoseState],
+    axis: &MagnetAxis,
     step: &Step,
-) -> (Vec<SensorState>, Vec<PoseState>) {
+) -> (Vec<SensorState>, Vec<PoseState>, MagnetAxis) {
     let sensors = sensors
         .iter()
         .zip(&step.sensors)
@@ -583,7 +701,10 @@ fn apply(
             }
         })
         .collect();
-    (sensors, poses)
+    let axis = MagnetAxis {
+        tilt: axis.tilt + step.axis,
+    };
+    (sensors, poses, axis)
 }
 
 /// Channels whose signal is far below what the nominal model predicts: dead or stuck.
@@ -717,9 +838,10 @@ pub(crate) fn fit(
         sensor_indices: problems.iter().map(|p| p.index).collect(),
     };
     let first_iteration = history.len();
-    let mut weights = problem.weights(&sensors, &poses);
-    let mut cost = problem.cost(&sensors, &poses, &weights);
-    let mut lin = problem.linearize(&sensors, &poses, &weights);
+    let mut axis = MagnetAxis::default();
+    let mut weights = problem.weights(&sensors, &poses, &axis);
+    let mut cost = problem.cost(&sensors, &poses, &axis, &weights);
+    let mut lin = problem.linearize(&sensors, &poses, &axis, &weights);
     let mut lambda = 1e-4;
     let mut accepted = 0;
     let mut iteration = 0;
@@ -736,23 +858,24 @@ pub(crate) fn fit(
                 lambda *= 10.0;
                 continue;
             };
-            let (trial_sensors, trial_poses) = apply(&sensors, &poses, &step);
-            let trial_cost = problem.cost(&trial_sensors, &trial_poses, &weights);
+            let (trial_sensors, trial_poses, trial_axis) = apply(&sensors, &poses, &axis, &step);
+            let trial_cost = problem.cost(&trial_sensors, &trial_poses, &trial_axis, &weights);
             if trial_cost.is_finite() && trial_cost < cost {
                 let decrease = (cost - trial_cost) / cost;
                 sensors = trial_sensors;
                 poses = trial_poses;
+                axis = trial_axis;
                 accepted += 1;
                 // Re-weight (noise scales and robust weights) during the first steps, then hold
                 // the weights so the last steps are plain Gauss–Newton and converge fast.
                 if accepted <= RESCALE_STEPS {
                     rescale(&problem, &mut sensors, &poses);
-                    weights = problem.weights(&sensors, &poses);
-                    cost = problem.cost(&sensors, &poses, &weights);
+                    weights = problem.weights(&sensors, &poses, &axis);
+                    cost = problem.cost(&sensors, &poses, &axis, &weights);
                 } else {
                     cost = trial_cost;
                 }
-                lin = problem.linearize(&sensors, &poses, &weights);
+                lin = problem.linearize(&sensors, &poses, &axis, &weights);
                 lambda = (lambda * 0.1).max(1e-9);
                 let sse = problem.sensor_sse(&sensors, &poses);
                 history.push(record(first_iteration + accepted - 1, &sensors, &sse));
@@ -784,12 +907,12 @@ pub(crate) fn fit(
         }
         // Empirical Bayes: the placement σ that makes the poses' deviations from nominal
         // (with their posterior uncertainty) most likely; then refit with it as the prior.
-        let undamped = problem.linearize(&sensors, &poses, &weights);
+        let undamped = problem.linearize(&sensors, &poses, &axis, &weights);
         let Some((_, Some(covariance))) = problem.solve(&undamped, 0.0) else {
             break;
         };
         let Some((position_m, angle_rad)) =
-            placement_estimate(&problem, &poses, &weights, &undamped, &covariance)
+            placement_estimate(&problem, &poses, &axis, &weights, &undamped, &covariance)
         else {
             break;
         };
@@ -804,23 +927,27 @@ pub(crate) fn fit(
             estimated: true,
             rounds: round + 1,
         };
-        weights = problem.weights(&sensors, &poses);
-        cost = problem.cost(&sensors, &poses, &weights);
-        lin = problem.linearize(&sensors, &poses, &weights);
+        weights = problem.weights(&sensors, &poses, &axis);
+        cost = problem.cost(&sensors, &poses, &axis, &weights);
+        lin = problem.linearize(&sensors, &poses, &axis, &weights);
         lambda = 1e-4;
         if change < PLACEMENT_TOLERANCE_CHANGE {
             break;
         }
     }
 
-    // Covariance of the sensors' parameters (poses marginalised), in real units since the
-    // readings are weighted by 1/σ².
-    let stds: Vec<Option<ParameterStd>> = if options.covariance {
-        let lin = problem.linearize(&sensors, &poses, &weights);
-        let (ds, _) = Problem::scales(&lin);
-        match problem.solve(&lin, 0.0) {
-            Some((_, Some(covariance))) if covariance.sensors.len() == sensors.len() => (0
-                ..sensors.len())
+    // Covariances (the sensors' with the poses marginalised, the magnet axis's), in real
+    // units since the readings are weighted by 1/σ².
+    let final_lin = problem.linearize(&sensors, &poses, &axis, &weights);
+    let covariance = if options.covariance || options.estimate_magnet_axis {
+        problem.solve(&final_lin, 0.0).and_then(|(_, c)| c)
+    } else {
+        None
+    };
+    let stds: Vec<Option<ParameterStd>> = match &covariance {
+        Some(covariance) if options.covariance && covariance.sensors.len() == sensors.len() => {
+            let (ds, _) = Problem::scales(&final_lin);
+            (0..sensors.len())
                 .map(|s| {
                     let sd = V12::from_fn(|r, _| {
                         (covariance.sensors[s][(r, r)].max(0.0)).sqrt() * ds[s][r]
@@ -830,12 +957,17 @@ pub(crate) fn fit(
                         gain_counts_per_tesla: Matrix3::from_fn(|r, c| sd[3 + 3 * r + c]),
                     })
                 })
-                .collect(),
-            _ => vec![None; sensors.len()],
+                .collect()
         }
-    } else {
-        vec![None; sensors.len()]
+        _ => vec![None; sensors.len()],
     };
+    let magnet_axis = options.estimate_magnet_axis.then(|| MagnetAxisEstimate {
+        axis,
+        std_rad: covariance
+            .as_ref()
+            .and_then(|c| c.axis)
+            .map(|c| V2::new(c[(0, 0)].max(0.0).sqrt(), c[(1, 1)].max(0.0).sqrt())),
+    });
 
     let mut moment_am2 = input.moment_am2;
     if options.estimate_moment {
@@ -873,13 +1005,13 @@ pub(crate) fn fit(
         .collect();
     let report = robust_report(
         &problem,
-        &sensors,
-        &poses,
+        (&sensors, &poses, &axis),
         &used_poses,
         clipped_readings,
         placement,
+        magnet_axis,
     );
-    let refined = refined_poses(&problem, &sensors, &poses, &used_poses);
+    let refined = refined_poses(&problem, &sensors, &poses, &axis, &used_poses);
     Ok(BundleOutcome {
         fits,
         history,
@@ -897,6 +1029,7 @@ pub(crate) fn fit(
 fn placement_estimate(
     problem: &Problem,
     poses: &[PoseState],
+    axis: &MagnetAxis,
     weights: &Weights,
     lin: &Linearization,
     covariance: &Covariance,
@@ -909,7 +1042,8 @@ fn placement_estimate(
             continue;
         }
         let deviation = pose.position_m - problem.nominal[p].position_m;
-        let turn = problem.nominal_tangent[p].transpose() * pose.direction;
+        let expected = axis.direction(&problem.nominal[p].direction);
+        let turn = problem.nominal_tangent[p].transpose() * (pose.direction - expected);
         let block = &covariance.poses[p];
         let variance = |r: usize| block[(r, r)].max(0.0) * dp[p][r] * dp[p][r];
         position_sum += deviation.norm_squared() + (0..3).map(variance).sum::<f64>();
@@ -974,6 +1108,7 @@ fn refined_poses(
     problem: &Problem,
     sensors: &[SensorState],
     poses: &[PoseState],
+    axis: &MagnetAxis,
     used: &[usize],
 ) -> Vec<RefinedPose> {
     let (_, data_weights) = reading_weights(problem, sensors, poses);
@@ -983,7 +1118,7 @@ fn refined_poses(
         .map(|(p, pose)| {
             let nominal = problem.nominal[p];
             let prior_weight = problem
-                .prior_residuals(p, pose)
+                .prior_residuals(p, pose, axis)
                 .iter()
                 .map(|z| problem.options.loss.weight(z * z))
                 .fold(1.0, f64::min);
@@ -1002,11 +1137,11 @@ fn refined_poses(
 
 fn robust_report(
     problem: &Problem,
-    sensors: &[SensorState],
-    poses: &[PoseState],
+    (sensors, poses, axis): (&[SensorState], &[PoseState], &MagnetAxis),
     used: &[usize],
     clipped_readings: Vec<(usize, usize)>,
     placement: PlacementTolerance,
+    magnet_axis: Option<MagnetAxisEstimate>,
 ) -> RobustReport {
     let (per_channel, per_pose) = reading_weights(problem, sensors, poses);
     let mut sigmas: Vec<f64> = sensors.iter().map(|s| s.sigma).collect();
@@ -1025,7 +1160,7 @@ fn robust_report(
     let mut downweighted_poses = Vec::new();
     for (p, pose) in poses.iter().enumerate() {
         let prior = problem
-            .prior_residuals(p, pose)
+            .prior_residuals(p, pose, axis)
             .iter()
             .map(|z| problem.options.loss.weight(z * z))
             .fold(1.0, f64::min);
@@ -1045,6 +1180,7 @@ fn robust_report(
         downweighted_poses,
         clipped_readings,
         placement,
+        magnet_axis,
     }
 }
 
@@ -1052,7 +1188,10 @@ fn robust_report(
 mod tests {
     use super::super::test_support::*;
     use super::super::*;
-    use super::{BundleOptions, Linearization, M5, M12, M12x5, Problem, V5, V12, tangent_basis};
+    use super::{
+        AxisBlocks, BundleOptions, Linearization, M2, M5, M5x2, M12, M12x5, Problem, V2, V5, V12,
+        tangent_basis,
+    };
     use crate::rig::Rig;
     use nalgebra::{DMatrix, DVector, SMatrix, SVector};
 
@@ -1168,9 +1307,69 @@ mod tests {
         }
     }
 
+    /// A magnet whose magnetisation is 2° off its geometric axis: the fit finds the offset
+    /// (within 0.15°) and still meets the aligned magnet's figures; held out, the located
+    /// direction is the magnetisation's. An aligned magnet is found aligned.
+    #[test]
+    fn the_magnetisation_axis_is_estimated() {
+        use crate::holder::MagnetAxis;
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 81);
+        for tilt in [
+            nalgebra::Vector2::new(0.03, -0.02),
+            nalgebra::Vector2::zeros(),
+        ] {
+            let magnet_axis = MagnetAxis { tilt };
+            let bench = Bench {
+                noise_counts: 1.5,
+                placement_m: 0.5e-3,
+                placement_rad: 0.5f64.to_radians(),
+                magnet_axis,
+            };
+            let (set, _) = synthetic_bench(&rig, &truth, &bench, 82);
+            let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+            let result = run(&input, &FitOptions::with_method(Method::Bundle));
+            let found = result.robust.as_ref().unwrap().magnet_axis.unwrap();
+            println!(
+                "true {:.3}°: {}",
+                magnet_axis.offset_rad().to_degrees(),
+                found.describe()
+            );
+            let error = (found.axis.in_holder() - magnet_axis.in_holder()).norm();
+            assert!(
+                error.to_degrees() < 0.15,
+                "axis off by {:.3}°",
+                error.to_degrees()
+            );
+            assert!(found.std_rad.is_some_and(|sd| sd.norm().to_degrees() < 0.2));
+            let (pos, ang) = held_out_errors(&result.array_model(), &truth, 200, 0.15, 83);
+            assert!(
+                pos.max() < 0.15e-3 && ang.to_degrees() < 0.12,
+                "{pos:?} {ang}"
+            );
+            if tilt != nalgebra::Vector2::zeros() {
+                let mut aligned = FitOptions::with_method(Method::Bundle);
+                aligned.bundle.estimate_magnet_axis = false;
+                let without = run(&input, &aligned);
+                assert!(without.robust.as_ref().unwrap().magnet_axis.is_none());
+                println!(
+                    "held out with the axis {:.3?} mm, without {:.3?} mm",
+                    pos * 1e3,
+                    held_out_errors(&without.array_model(), &truth, 200, 0.15, 83).0 * 1e3
+                );
+            }
+        }
+    }
+
     /// The Schur step and covariance equal a dense solve of the whole damped, scaled system.
     #[test]
     fn schur_solve_matches_a_dense_solve() {
+        for with_axis in [false, true] {
+            check_schur_solve(with_axis);
+        }
+    }
+
+    fn check_schur_solve(with_axis: bool) {
         let (ns, np) = (4, 6);
         let mut seed = 12345u64;
         let mut rnd = move || {
@@ -1185,6 +1384,7 @@ mod tests {
             v: vec![M5::identity() * 0.5; np],
             g_p: vec![V5::zeros(); np],
             w: vec![M12x5::zeros(); ns * np],
+            axis: None,
         };
         for s in 0..ns {
             for p in 0..np {
@@ -1197,6 +1397,24 @@ mod tests {
                 lin.g_s[s] += js.transpose() * r;
                 lin.g_p[p] += jp.transpose() * r;
             }
+        }
+        if with_axis {
+            let mut blocks = AxisBlocks {
+                v: M2::identity() * 0.1,
+                g: V2::zeros(),
+                w: vec![M5x2::zeros(); np],
+            };
+            for p in 0..np {
+                let jp = SMatrix::<f64, 2, 5>::from_fn(|_, _| rnd());
+                let jg = SMatrix::<f64, 2, 2>::from_fn(|_, _| rnd());
+                let r = V2::from_fn(|_, _| rnd());
+                lin.v[p] += jp.transpose() * jp;
+                lin.g_p[p] += jp.transpose() * r;
+                blocks.v += jg.transpose() * jg;
+                blocks.w[p] += jp.transpose() * jg;
+                blocks.g += jg.transpose() * r;
+            }
+            lin.axis = Some(blocks);
         }
         // Sensor 2's last parameter has no data (an excluded channel).
         for i in 0..12 {
@@ -1217,7 +1435,8 @@ mod tests {
             strength_tm3: 1e-7,
             options: BundleOptions::default(),
         };
-        let n = 12 * ns + 5 * np;
+        let n_axis = if with_axis { 2 } else { 0 };
+        let n = 12 * ns + 5 * np + n_axis;
         let mut h = DMatrix::<f64>::zeros(n, n);
         let mut g = DVector::<f64>::zeros(n);
         for s in 0..ns {
@@ -1234,6 +1453,17 @@ mod tests {
             h.view_mut((12 * ns + 5 * p, 12 * ns + 5 * p), (5, 5))
                 .copy_from(&lin.v[p]);
             g.rows_mut(12 * ns + 5 * p, 5).copy_from(&lin.g_p[p]);
+        }
+        if let Some(blocks) = &lin.axis {
+            let at = 12 * ns + 5 * np;
+            h.view_mut((at, at), (2, 2)).copy_from(&blocks.v);
+            g.rows_mut(at, 2).copy_from(&blocks.g);
+            for p in 0..np {
+                let row = 12 * ns + 5 * p;
+                h.view_mut((row, at), (5, 2)).copy_from(&blocks.w[p]);
+                h.view_mut((at, row), (2, 5))
+                    .copy_from(&blocks.w[p].transpose());
+            }
         }
         let d = DVector::from_fn(n, |i, _| {
             if h[(i, i)] > 0.0 {
@@ -1262,8 +1492,23 @@ mod tests {
                     assert!((step.poses[p][r] - want).abs() < 1e-9 * (1.0 + want.abs()));
                 }
             }
+            if with_axis {
+                let at = 12 * ns + 5 * np;
+                for r in 0..2 {
+                    let want = dense[at + r];
+                    assert!((step.axis[r] - want).abs() < 1e-9 * (1.0 + want.abs()));
+                }
+            }
             if lambda == 0.0 {
                 let blocks = blocks.unwrap();
+                if with_axis {
+                    let at = 12 * ns + 5 * np;
+                    let axis = blocks.axis.unwrap();
+                    for r in 0..2 {
+                        let want = inverse[(at + r, at + r)] * d[at + r] * d[at + r];
+                        assert!((axis[(r, r)] - want).abs() < 1e-8 * (1.0 + want.abs()));
+                    }
+                }
                 assert_eq!(blocks.sensors.len(), ns);
                 for p in 0..np {
                     for r in 0..5 {

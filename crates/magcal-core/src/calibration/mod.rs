@@ -39,7 +39,9 @@ pub mod joint;
 pub mod paper;
 pub mod robust;
 
-pub use bundle_adjustment::{BundleOptions, PlacementTolerance, RefinedPose, RobustReport};
+pub use bundle_adjustment::{
+    BundleOptions, MagnetAxisEstimate, PlacementTolerance, RefinedPose, RobustReport,
+};
 pub use robust::RobustLoss;
 
 use std::ops::ControlFlow;
@@ -756,6 +758,9 @@ impl CalibrationResult {
         }
         if let Some(robust) = &self.robust {
             lines.push(robust.placement.describe());
+            if let Some(axis) = &robust.magnet_axis {
+                lines.push(axis.describe());
+            }
             for (channel, weight) in &robust.downweighted_channels {
                 lines.push(format!(
                     "down-weighted channel {} to {weight:.2}",

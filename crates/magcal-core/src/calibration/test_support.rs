@@ -111,10 +111,43 @@ pub fn synthetic_captures_with_truth(
     placement_m: f64,
     seed: u64,
 ) -> (CaptureSet, Vec<MagnetPose>) {
+    synthetic_bench(
+        rig,
+        truth,
+        &Bench {
+            noise_counts,
+            placement_m,
+            placement_rad: (placement_m * 1000.0).to_radians(),
+            magnet_axis: crate::holder::MagnetAxis::default(),
+        },
+        seed,
+    )
+}
+
+/// What the synthetic bench adds to the truth.
+#[derive(Debug, Clone, Copy)]
+pub struct Bench {
+    /// Noise of one frame, counts.
+    pub noise_counts: f64,
+    /// Placement scatter, 1 σ per coordinate (m) and per direction component (rad).
+    pub placement_m: f64,
+    pub placement_rad: f64,
+    /// The magnet's magnetisation axis in its holder.
+    pub magnet_axis: crate::holder::MagnetAxis,
+}
+
+/// The default protocol captured on a bench with these effects, and the true pose of every
+/// pose capture (its direction: the magnetisation's).
+pub fn synthetic_bench(
+    rig: &Rig,
+    truth: &ArrayModel,
+    bench: &Bench,
+    seed: u64,
+) -> (CaptureSet, Vec<MagnetPose>) {
+    let noise_counts = bench.noise_counts;
     let mut actual_poses = Vec::new();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let protocol = Protocol::default_protocol();
-    let placement_rad = (placement_m * 1000.0).to_radians();
     let mut captures = Vec::new();
     captures.push(Capture {
         kind: StepKind::Baseline,
@@ -129,7 +162,16 @@ pub fn synthetic_captures_with_truth(
     });
     for step in protocol.steps.iter().filter(|s| s.kind == StepKind::Pose) {
         let Some(nominal) = step.pose else { continue };
-        let actual = misplace(&mut rng, &nominal, placement_m, placement_rad);
+        let magnetised = MagnetPose::new(
+            nominal.position_m,
+            bench.magnet_axis.direction(&nominal.direction),
+        );
+        let actual = misplace(
+            &mut rng,
+            &magnetised,
+            bench.placement_m,
+            bench.placement_rad,
+        );
         actual_poses.push(actual);
         captures.push(Capture {
             kind: StepKind::Pose,
