@@ -9,10 +9,10 @@ use anyhow::{Context, bail};
 use nalgebra::Vector3;
 
 use crate::acquisition::device::{
-    DeviceEvent, LinkDamage, MagnetScript, OperatorTiming, ProtocolWalk, RunLimits, VirtualDevice,
-    run_device,
+    BadLines, DeviceEvent, LinkDamage, MagnetScript, OperatorTiming, ProtocolWalk, RunLimits,
+    VirtualDevice, run_device,
 };
-use crate::acquisition::serial::{DEFAULT_BAUD_RATE, open_port};
+use crate::acquisition::serial::open_port;
 use crate::cli::bounds;
 use crate::physics::MagnetPose;
 use crate::protocol::Protocol;
@@ -25,12 +25,13 @@ pub enum Script {
     Protocol,
 }
 
-/// Run the virtual array as firmware: stream protocol v1 frames to a pseudo-terminal (whose
-/// path is printed) or to a serial port.
+/// Run the virtual array as firmware: stream what the rig's [link] says (protocol v1 frames by
+/// default, or text lines) to a pseudo-terminal (whose path is printed) or to a serial port.
 #[derive(Debug, clap::Args)]
 #[command(group(clap::ArgGroup::new("link").required(true).args(["pty", "port"])))]
 pub struct Args {
-    /// Rig file (default: the built-in wearable-32).
+    /// Rig file (default: the built-in wearable-32). Its [link] decides what is sent: v1
+    /// frames, or text lines in its format and unit.
     #[arg(long)]
     pub rig: Option<PathBuf>,
     /// Seed of the simulated truth and noise.
@@ -53,10 +54,13 @@ pub struct Args {
     /// Write to this serial port instead (e.g. one end of a null-modem pair).
     #[arg(long)]
     pub port: Option<String>,
-    /// Baud rate for --port (50 … 12000000).
-    #[arg(long, default_value_t = DEFAULT_BAUD_RATE,
-          value_parser = clap::value_parser!(u32).range(bounds::MIN_BAUD..=bounds::MAX_BAUD))]
-    pub baud: u32,
+    /// Baud rate for --port (50 … 12000000; default: the rig's [link] baud).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(bounds::MIN_BAUD..=bounds::MAX_BAUD))]
+    pub baud: Option<u32>,
+    /// Text link only: spoil every Nth line, in turn with binary garbage, a partial line (cut
+    /// in half, running into the next), a missing value and a word for a number.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=bounds::MAX_FRAMES))]
+    pub bad_lines: Option<u64>,
     /// Move the magnet through the protocol as an operator would.
     #[arg(long, value_enum, conflicts_with = "pose")]
     pub script: Option<Script>,
@@ -154,7 +158,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         (None, Some(text)) => MagnetScript::Hold(Some(parse_pose(text)?)),
         (None, None) => MagnetScript::Hold(None),
     };
+    let baud = args.baud.unwrap_or(rig.link.baud);
     let mut device = VirtualDevice::new(VirtualRig::new(rig, config), args.rate, script);
+    if let Some(every) = args.bad_lines {
+        if !device.is_text() {
+            bail!(
+                "--bad-lines needs a rig whose [link] has format = \"text\" (use --corrupt for v1)"
+            );
+        }
+        device = device.with_bad_lines(BadLines::new(every));
+    }
     if args.corrupt > 0.0 {
         let damage = LinkDamage::new(args.corrupt, args.seed ^ 0x0C04_40F7)
             .map_err(|e| anyhow::anyhow!("--corrupt: {e}"))?;
@@ -167,8 +180,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let stop = AtomicBool::new(false);
     let mut log = |e: &DeviceEvent| note(&format!("magcal device: {}", describe(e)));
     let what = format!(
-        "{} sensors, seed {}, {} Hz{}{}",
+        "{} sensors, {}, seed {}, {} Hz{}{}",
         device.sensor_count(),
+        if device.is_text() {
+            "text lines"
+        } else {
+            "v1 frames"
+        },
         args.seed,
         args.rate,
         if args.faults { ", faults" } else { "" },
@@ -179,13 +197,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     );
     let stats = if args.pty {
-        run_on_pty(&mut device, &stop, limits, &what, &mut log)?
+        let rig_arg = args
+            .rig
+            .as_ref()
+            .map(|r| format!(" --rig {}", r.display()))
+            .unwrap_or_default();
+        run_on_pty(&mut device, &stop, limits, &what, &rig_arg, &mut log)?
     } else {
         let path = args.port.clone().unwrap_or_default();
-        let mut port = open_port(&path, args.baud)?;
+        let mut port = open_port(&path, baud)?;
         say(&format!(
-            "magcal device: streaming on {path} @ {} baud ({what})",
-            args.baud
+            "magcal device: streaming on {path} @ {baud} baud ({what})"
         ));
         run_device(&mut device, &mut port, &path, &stop, limits, &mut log)?
     };
@@ -194,6 +216,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
          skipped while behind)",
         stats.frames, stats.bytes_written, stats.bytes_not_written, stats.frames_skipped
     ));
+    if let Some(b) = device.bad_line_stats() {
+        note(&format!(
+            "magcal device: bad lines: {} garbage, {} partial, {} wrong length, {} not a number",
+            b.garbage, b.partial, b.wrong_length, b.not_a_number
+        ));
+    }
     if let Some(d) = device.damage_stats() {
         note(&format!(
             "magcal device: damaged bytes: {} flipped, {} dropped, {} duplicated, {} inserted",
@@ -209,6 +237,7 @@ fn run_on_pty(
     stop: &AtomicBool,
     limits: RunLimits,
     what: &str,
+    rig_arg: &str,
     log: &mut dyn FnMut(&DeviceEvent),
 ) -> anyhow::Result<crate::acquisition::device::DeviceRunStats> {
     use serialport::SerialPort;
@@ -224,8 +253,8 @@ fn run_on_pty(
         .context("the pseudo-terminal has no path to connect to")?;
     say(&format!("magcal device: streaming on {path} ({what})"));
     say(&format!(
-        "magcal device: connect with e.g. `magcal record --port {path} --seconds 10 --out \
-         frames.csv`"
+        "magcal device: connect with e.g. `magcal record --port {path}{rig_arg} --seconds 10 \
+         --out frames.csv`"
     ));
     // The slave stays open for the whole run so that readers can come and go by path.
     let stats = run_device(device, &mut master, &path, stop, limits, log)?;
@@ -239,6 +268,7 @@ fn run_on_pty(
     _stop: &AtomicBool,
     _limits: RunLimits,
     _what: &str,
+    _rig_arg: &str,
     _log: &mut dyn FnMut(&DeviceEvent),
 ) -> anyhow::Result<crate::acquisition::device::DeviceRunStats> {
     bail!("--pty needs a Unix system; use --port with a virtual COM-port pair instead")

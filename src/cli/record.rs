@@ -17,16 +17,18 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, anyhow, bail};
 
 use crate::acquisition::frame::Frame;
-use crate::acquisition::serial::{
-    DEFAULT_BAUD_RATE, SerialConfig, SerialError, SerialSource, open_port,
-};
+use crate::acquisition::serial::{SerialConfig, SerialError, SerialSource, open_port};
 use crate::acquisition::source::{FrameSource, LinkState, SourceStats, SourceStatus};
 use crate::atomic_file::{PartialFile, commit_partial, refuse_existing, refuse_overwriting_inputs};
 use crate::cli::bounds;
+use crate::rig::{LinkFormat, Rig};
 use crate::session::Session;
 
 /// Record frames from the array's serial port: one CSV row per good frame
 /// (`seq,t_us,` then the 3n counts in SPEC order), and a summary of the link's health.
+///
+/// With --rig, the port is read as the rig's [link] says (v1 frames or text lines; a text
+/// line's frame is numbered by arrival and stamped with its arrival time).
 ///
 /// Exits 0 only when it recorded what was asked (--frames frames, or frames for --seconds
 /// seconds without a gap of --timeout). Frames whose sensor count differs from the first
@@ -38,10 +40,13 @@ pub struct Args {
     /// Serial port to read (e.g. /dev/ttyUSB0, or the path `magcal device --pty` printed).
     #[arg(long)]
     pub port: String,
-    /// Baud rate (50 … 12000000).
-    #[arg(long, default_value_t = DEFAULT_BAUD_RATE,
-          value_parser = clap::value_parser!(u32).range(bounds::MIN_BAUD..=bounds::MAX_BAUD))]
-    pub baud: u32,
+    /// Rig file whose [link] says what the port sends (default: the built-in rig, v1 frames
+    /// of any size).
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    /// Baud rate (50 … 12000000; default: the rig's [link] baud, 921600 without --rig).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(bounds::MIN_BAUD..=bounds::MAX_BAUD))]
+    pub baud: Option<u32>,
     /// Stop after this many good frames.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..=bounds::MAX_FRAMES))]
     pub frames: Option<u64>,
@@ -67,7 +72,7 @@ pub struct Args {
 }
 
 /// The `--json` line. Field order is part of the interface; `other_size` and `error` appear
-/// only when not zero / when the recording failed.
+/// only when not zero / when the recording failed, `discarded_lines` only for a text link.
 #[derive(Debug, serde::Serialize)]
 struct JsonSummary<'a> {
     frames: u64,
@@ -75,6 +80,9 @@ struct JsonSummary<'a> {
     lost: u64,
     resyncs: u64,
     discarded_bytes: u64,
+    /// Text link: lines that were not frames (garbage, partial, wrong count, …).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    discarded_lines: Option<u64>,
     /// Frames skipped because their sensor count differed from the first frame's.
     #[serde(skip_serializing_if = "is_zero")]
     other_size: u64,
@@ -102,6 +110,8 @@ struct Outcome {
     written: Vec<(PathBuf, String)>,
     /// Size of the raw log as written.
     raw_bytes: u64,
+    /// The rig's link is text: lines are counted, not frames' bytes.
+    text_link: bool,
 }
 
 impl Outcome {
@@ -152,13 +162,25 @@ impl CsvOut {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let mut outcome = Outcome::default();
-    let result = record(&args, &mut outcome);
+    let result = load_rig(&args).and_then(|rig| {
+        outcome.text_link = rig
+            .as_ref()
+            .is_some_and(|r| r.link.format == LinkFormat::Text);
+        record(&args, rig.as_ref(), &mut outcome)
+    });
     let error = result.as_ref().err().map(|e| format!("{e:#}"));
     print_summary(&args, &outcome, error.as_deref());
     result
 }
 
-fn record(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
+fn load_rig(args: &Args) -> anyhow::Result<Option<Rig>> {
+    args.rig
+        .as_deref()
+        .map(|p| Rig::load_or_default(Some(p)).context("--rig"))
+        .transpose()
+}
+
+fn record(args: &Args, rig: Option<&Rig>, outcome: &mut Outcome) -> anyhow::Result<()> {
     // Refuse before touching anything: existing outputs, a session's own files (even with
     // --force), one file given twice.
     refuse_existing(&args.out, args.force)?;
@@ -174,8 +196,15 @@ fn record(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
         }
     }
     catch_interrupts();
+    let mut config = match rig {
+        Some(rig) => SerialConfig::for_rig(&args.port, rig),
+        None => SerialConfig::new(&args.port),
+    };
+    if let Some(baud) = args.baud {
+        config.baud_rate = baud;
+    }
     // The port opens before anything is created. The reader thread opens it again.
-    drop(open_port(&args.port, args.baud).map_err(|e| open_error(&args.port, e))?);
+    drop(open_port(&args.port, config.baud_rate).map_err(|e| open_error(&args.port, e))?);
 
     let mut csv = CsvOut {
         file: PartialFile::create(&args.out)?,
@@ -191,8 +220,6 @@ fn record(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
         },
         None => None,
     };
-    let mut config = SerialConfig::new(&args.port);
-    config.baud_rate = args.baud;
     config.raw_log = raw_partial.clone();
     let source = SerialSource::open(config);
     outcome.started = source.is_ok();
@@ -303,7 +330,12 @@ fn receive(
                 break Err(anyhow!(
                     "no frame recorded in {} s: {}",
                     args.seconds.unwrap_or_default(),
-                    why_no_frames(&args.port, &source.status(), at_last_frame.as_ref())
+                    why_no_frames(
+                        &args.port,
+                        outcome.text_link,
+                        &source.status(),
+                        at_last_frame.as_ref()
+                    )
                 ));
             }
             break Ok(());
@@ -332,7 +364,12 @@ fn receive(
                 "no frame for {} s after {} frames: {}",
                 args.timeout,
                 outcome.rows,
-                why_no_frames(&args.port, &source.status(), at_last_frame.as_ref())
+                why_no_frames(
+                    &args.port,
+                    outcome.text_link,
+                    &source.status(),
+                    at_last_frame.as_ref()
+                )
             ));
         }
     };
@@ -341,11 +378,25 @@ fn receive(
 }
 
 /// What the link showed since the last good frame (or since it opened), in words.
-fn why_no_frames(port: &str, status: &SourceStatus, at_last_frame: Option<&SourceStats>) -> String {
+fn why_no_frames(
+    port: &str,
+    text_link: bool,
+    status: &SourceStatus,
+    at_last_frame: Option<&SourceStats>,
+) -> String {
     let now = &status.stats;
     let zero = SourceStats::default();
     let before = at_last_frame.unwrap_or(&zero);
     let bytes = now.bytes.saturating_sub(before.bytes);
+    if bytes > 0 && text_link {
+        let lines = now.discarded_lines.saturating_sub(before.discarded_lines);
+        return format!(
+            "{port}: {bytes} bytes received but no line the rig's [link] accepts ({lines} lines \
+             discarded: {}); check the baud rate, prefix, separator and sensor count against \
+             the first lines the port sends (the workbench's Start screen shows them)",
+            now.discarded_by_reason.describe()
+        );
+    }
     if bytes > 0 {
         let crc = now.crc_errors.saturating_sub(before.crc_errors);
         let version = now.version_errors.saturating_sub(before.version_errors);
@@ -453,6 +504,14 @@ fn print_summary(args: &Args, outcome: &Outcome, error: Option<&str>) {
              discarded bytes",
             s.bytes, s.crc_errors, s.version_errors, s.size_errors, s.resyncs, s.discarded_bytes
         );
+        if outcome.text_link {
+            println!(
+                "lines: {} discarded ({}), {} values beyond the µT range put at the rail",
+                s.discarded_lines,
+                s.discarded_by_reason.describe(),
+                s.values_at_rail
+            );
+        }
         println!(
             "frames: {} lost (sequence gaps), {} duplicates, {} dropped by the host, {} \
              reconnects",
@@ -479,6 +538,7 @@ fn print_summary(args: &Args, outcome: &Outcome, error: Option<&str>) {
             lost: s.lost_frames,
             resyncs: s.resyncs,
             discarded_bytes: s.discarded_bytes,
+            discarded_lines: outcome.text_link.then_some(s.discarded_lines),
             other_size: outcome.other_size_total(),
             error,
         };

@@ -1,5 +1,6 @@
 //! The pieces of a virtual device that stands in for the array's firmware: frame numbering
-//! and the device clock, byte damage on the link, and an operator walking the protocol.
+//! and the device clock, v1 frames or text lines as the rig's `[link]` says, byte and line
+//! damage on the link, and an operator walking the protocol.
 
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -12,8 +13,10 @@ use rand_distr::{Distribution, Geometric};
 
 use crate::acquisition::codec::{self, EncodeError};
 use crate::acquisition::frame::Frame;
+use crate::acquisition::text::{TextFormat, encode_line};
 use crate::physics::MagnetPose;
 use crate::protocol::{Protocol, StepKind};
+use crate::rig::LinkFormat;
 use crate::simulator::VirtualRig;
 
 /// Numbers frames and stamps them with the device clock, as the firmware does.
@@ -158,6 +161,94 @@ impl LinkDamage {
             }
             rest = tail;
             self.clean_left = gap.sample(&mut self.rng);
+        }
+    }
+}
+
+/// The kinds of bad line [`BadLines`] sends, in turn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BadLine {
+    /// Binary noise ending in a newline, instead of the sample's line.
+    Garbage,
+    /// The first half of the line without its newline: it runs into the next line, so the
+    /// host sees one bad line where two samples were sent.
+    Partial,
+    /// The line without its last value.
+    WrongLength,
+    /// One value replaced by a word.
+    NotANumber,
+}
+
+const BAD_LINE_CYCLE: [BadLine; 4] = [
+    BadLine::Garbage,
+    BadLine::Partial,
+    BadLine::WrongLength,
+    BadLine::NotANumber,
+];
+
+/// What [`BadLines`] did so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BadLineStats {
+    pub garbage: u64,
+    pub partial: u64,
+    pub wrong_length: u64,
+    pub not_a_number: u64,
+}
+
+/// Spoils every `every`-th text line, cycling through [`BadLine`]'s kinds: the damage a lab's
+/// firmware really produces (debug prints, a reset mid-line, a sensor missing from a line).
+#[derive(Debug, Clone)]
+pub struct BadLines {
+    every: u64,
+    lines: u64,
+    stats: BadLineStats,
+}
+
+impl BadLines {
+    /// `every` ≥ 1: 1 spoils every line.
+    pub fn new(every: u64) -> BadLines {
+        BadLines {
+            every: every.max(1),
+            lines: 0,
+            stats: BadLineStats::default(),
+        }
+    }
+
+    pub fn stats(&self) -> BadLineStats {
+        self.stats
+    }
+
+    /// Spoils `line` (one encoded line with its newline) if its turn has come.
+    pub fn apply(&mut self, line: &mut Vec<u8>) {
+        self.lines += 1;
+        if !self.lines.is_multiple_of(self.every) {
+            return;
+        }
+        let kind = BAD_LINE_CYCLE[((self.lines / self.every - 1) % 4) as usize];
+        match kind {
+            BadLine::Garbage => {
+                line.clear();
+                line.extend_from_slice(&[0x00, 0x13, 0xfe, 0x80, 0xa5, 0x5a, 0x01, b'\n']);
+                self.stats.garbage += 1;
+            }
+            BadLine::Partial => {
+                line.truncate(line.len() / 2);
+                self.stats.partial += 1;
+            }
+            BadLine::WrongLength => {
+                let body_end = line.len().saturating_sub(2);
+                let last_sep = line[..body_end]
+                    .iter()
+                    .rposition(|&b| matches!(b, b',' | b' ' | b'\t'))
+                    .unwrap_or(0);
+                line.drain(last_sep..body_end);
+                self.stats.wrong_length += 1;
+            }
+            BadLine::NotANumber => {
+                let first_digit = line.iter().position(u8::is_ascii_digit).unwrap_or(0);
+                line.splice(first_digit..first_digit, *b"x");
+                self.stats.not_a_number += 1;
+            }
         }
     }
 }
@@ -343,11 +434,19 @@ pub struct VirtualDevice {
     script: MagnetScript,
     phase: Option<WalkPhase>,
     clean: Vec<u8>,
+    /// The rig's text format, when its `[link]` is text; v1 frames otherwise.
+    text: Option<TextFormat>,
+    bad_lines: Option<BadLines>,
 }
 
 impl VirtualDevice {
     pub fn new(rig: VirtualRig, rate_hz: f64, script: MagnetScript) -> VirtualDevice {
+        let nominal = rig.nominal_rig();
+        let text = (nominal.link.format == LinkFormat::Text)
+            .then(|| TextFormat::new(&nominal.link, nominal.sensor_count()));
         VirtualDevice {
+            text,
+            bad_lines: None,
             rig,
             firmware: Firmware::new(rate_hz),
             damage: None,
@@ -360,6 +459,21 @@ impl VirtualDevice {
     pub fn with_damage(mut self, damage: LinkDamage) -> VirtualDevice {
         self.damage = Some(damage);
         self
+    }
+
+    /// Spoils text lines (see [`BadLines`]); no effect on a v1 link.
+    pub fn with_bad_lines(mut self, bad: BadLines) -> VirtualDevice {
+        self.bad_lines = Some(bad);
+        self
+    }
+
+    /// Whether the device prints text lines (the rig's `[link]` is text).
+    pub fn is_text(&self) -> bool {
+        self.text.is_some()
+    }
+
+    pub fn bad_line_stats(&self) -> Option<BadLineStats> {
+        self.bad_lines.as_ref().map(|b| b.stats())
     }
 
     pub fn rate_hz(&self) -> f64 {
@@ -444,13 +558,19 @@ impl VirtualDevice {
     pub fn next_bytes(&mut self, out: &mut Vec<u8>) -> Result<Option<DeviceEvent>, EncodeError> {
         let event = self.advance_script();
         let frame = self.firmware.next_frame(self.rig.frame_counts());
-        match &mut self.damage {
-            None => codec::encode_frame(&frame, out)?,
-            Some(damage) => {
-                self.clean.clear();
-                codec::encode_frame(&frame, &mut self.clean)?;
-                damage.apply(&self.clean, out);
+        self.clean.clear();
+        match &self.text {
+            None => codec::encode_frame(&frame, &mut self.clean)?,
+            Some(format) => {
+                encode_line(format, &frame.counts, &mut self.clean);
+                if let Some(bad) = &mut self.bad_lines {
+                    bad.apply(&mut self.clean);
+                }
             }
+        }
+        match &mut self.damage {
+            None => out.extend_from_slice(&self.clean),
+            Some(damage) => damage.apply(&self.clean, out),
         }
         Ok(event)
     }

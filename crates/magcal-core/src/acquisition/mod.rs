@@ -1,15 +1,19 @@
-//! Acquisition: frames from the array's serial link, the simulator or a recording, all behind
-//! one [`source::FrameSource`] interface.
+//! Acquisition: frames from the array's serial link (v1 frames or text lines, as the rig's
+//! `[link]` says), the simulator or a recording, all behind one [`source::FrameSource`]
+//! interface.
 
 pub mod capture;
 pub mod codec;
 pub mod device;
 pub mod frame;
+pub mod link_decoder;
+pub mod link_probe;
 pub mod raw;
 pub mod replay;
 pub mod serial;
 pub mod simulated;
 pub mod source;
+pub mod text;
 mod worker;
 
 pub use worker::thread_cpu_time_s;

@@ -4,6 +4,11 @@
 //! frames and counters. At recorded speed frames are paced by their device time; as fast as
 //! possible, the reader waits for the consumer instead of dropping frames (nothing is lost by
 //! waiting on a file).
+//!
+//! A raw log holds the bytes as received and nothing else, so the replay takes the link from
+//! the rig ([`ReplayConfig::for_rig`]): a text link's recording replays through the text
+//! decoder. Text lines have no device clock; at recorded speed they are paced at
+//! [`TEXT_REPLAY_RATE_HZ`].
 
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
@@ -15,8 +20,14 @@ use crossbeam_channel::Receiver;
 use crate::acquisition::SourceError;
 use crate::acquisition::codec::{Decoder, MAX_SENSORS_PER_FRAME};
 use crate::acquisition::frame::Frame;
+use crate::acquisition::link_decoder::LinkDecoder;
 use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
 use crate::acquisition::worker::{SourceContext, SourceHandle};
+use crate::rig::{LinkConfig, Rig};
+
+/// Pace of a text link's replay at recorded speed (its lines carry no time): the firmware's
+/// usual rate.
+pub const TEXT_REPLAY_RATE_HZ: f64 = 100.0;
 
 /// How far into a file to look for the first frame when opening it.
 const PROBE_BYTES: usize = 1 << 20;
@@ -37,8 +48,10 @@ pub enum ReplaySpeed {
 pub struct ReplayConfig {
     pub path: PathBuf,
     pub speed: ReplaySpeed,
-    /// Accept only frames with this many sensors; `None` accepts any.
+    /// Accept only frames with this many sensors; `None` accepts any (v1 only).
     pub sensor_count: Option<usize>,
+    /// The link the bytes were received on.
+    pub link: LinkConfig,
 }
 
 impl ReplayConfig {
@@ -47,6 +60,16 @@ impl ReplayConfig {
             path: path.into(),
             speed,
             sensor_count: None,
+            link: LinkConfig::default(),
+        }
+    }
+
+    /// A recording made on `rig`'s link.
+    pub fn for_rig(path: impl Into<PathBuf>, speed: ReplaySpeed, rig: &Rig) -> ReplayConfig {
+        ReplayConfig {
+            sensor_count: Some(rig.sensor_count()),
+            link: rig.link.clone(),
+            ..ReplayConfig::new(path, speed)
         }
     }
 }
@@ -108,11 +131,11 @@ impl FrameSource for ReplaySource {
     }
 }
 
-fn decoder_for(config: &ReplayConfig) -> Decoder {
-    match config.sensor_count {
-        Some(n) => Decoder::with_sensor_count(n),
-        None => Decoder::new(),
-    }
+fn decoder_for(config: &ReplayConfig) -> Result<LinkDecoder, SourceError> {
+    LinkDecoder::new(&config.link, config.sensor_count).map_err(|e| SourceError::Content {
+        path: config.path.clone(),
+        message: e.to_string(),
+    })
 }
 
 fn probe_sensor_count(file: &mut File, config: &ReplayConfig) -> Result<usize, SourceError> {
@@ -123,7 +146,7 @@ fn probe_sensor_count(file: &mut File, config: &ReplayConfig) -> Result<usize, S
             path: config.path.clone(),
             source,
         })?;
-    let mut decoder = decoder_for(config);
+    let mut decoder = decoder_for(config)?;
     let mut first: Option<usize> = None;
     decoder.feed(&probe, |f| {
         first.get_or_insert(f.sensor_count());
@@ -131,7 +154,8 @@ fn probe_sensor_count(file: &mut File, config: &ReplayConfig) -> Result<usize, S
     first.ok_or_else(|| SourceError::Content {
         path: config.path.clone(),
         message: format!(
-            "no valid v1 frame in its first {} bytes (not a raw log of the array?)",
+            "no valid {} in its first {} bytes (not a raw log of this rig's link?)",
+            decoder.unit_name(),
             probe.len()
         ),
     })
@@ -164,7 +188,12 @@ impl DeviceClock {
 
 fn run(mut ctx: SourceContext, file: File, config: ReplayConfig) {
     let mut reader = BufReader::with_capacity(64 * 1024, file);
-    let mut decoder = decoder_for(&config);
+    let Ok(mut decoder) = decoder_for(&config) else {
+        // `open` built the same decoder; this cannot fail, but must not panic.
+        ctx.set_state(LinkState::Error("invalid replay settings".into()));
+        return;
+    };
+    let text_frame_us = (1e6 / TEXT_REPLAY_RATE_HZ) as u32;
     let mut clock = DeviceClock::new();
     let mut start: Option<Instant> = None;
     let mut buf = vec![0u8; FEED_CHUNK];
@@ -190,8 +219,11 @@ fn run(mut ctx: SourceContext, file: File, config: ReplayConfig) {
         let bytes = &buf[..k];
         ctx.record_bytes(bytes);
         decoder.feed(bytes, |f| frames.push(f));
-        ctx.publish_decoder_stats(decoder.stats());
-        for frame in frames.drain(..) {
+        ctx.publish_link_stats(&decoder);
+        for mut frame in frames.drain(..) {
+            if matches!(decoder, LinkDecoder::Text(_)) {
+                frame.device_time_us = frame.seq.wrapping_mul(text_frame_us);
+            }
             match config.speed {
                 ReplaySpeed::Recorded => {
                     let offset = clock.offset(frame.device_time_us);
@@ -215,7 +247,7 @@ fn run(mut ctx: SourceContext, file: File, config: ReplayConfig) {
         }
         ctx.tick();
     }
-    ctx.publish_decoder_stats(decoder.stats());
+    ctx.publish_link_stats(&decoder);
     ctx.tick();
     ctx.set_state(LinkState::Finished);
 }
@@ -231,6 +263,26 @@ pub fn read_raw_log(
     let mut decoder = Decoder::new();
     let frames = decoder.feed_collect(&bytes);
     Ok((frames, decoder.stats().clone()))
+}
+
+/// Decodes a whole raw log of `link` at once (for tools and tests); the decoder keeps the
+/// counters.
+pub fn decode_raw_log(
+    path: &Path,
+    link: &LinkConfig,
+    sensor_count: Option<usize>,
+) -> Result<(Vec<Frame>, LinkDecoder), SourceError> {
+    let bytes = std::fs::read(path).map_err(|source| SourceError::Open {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut decoder = LinkDecoder::new(link, sensor_count).map_err(|e| SourceError::Content {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let mut frames = Vec::new();
+    decoder.feed(&bytes, |f| frames.push(f));
+    Ok((frames, decoder))
 }
 
 #[cfg(test)]

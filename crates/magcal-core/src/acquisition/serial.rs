@@ -14,10 +14,12 @@ use crossbeam_channel::Receiver;
 use serialport::SerialPort;
 
 use crate::acquisition::SourceError;
-use crate::acquisition::codec::{Decoder, MAX_SENSORS_PER_FRAME};
+use crate::acquisition::codec::MAX_SENSORS_PER_FRAME;
 use crate::acquisition::frame::Frame;
+use crate::acquisition::link_decoder::LinkDecoder;
 use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
 use crate::acquisition::worker::{SourceContext, SourceHandle};
+use crate::rig::{LinkConfig, LinkFormat, Rig};
 
 /// The firmware's default link speed (SPEC §9).
 pub const DEFAULT_BAUD_RATE: u32 = 921_600;
@@ -50,6 +52,17 @@ pub enum SerialError {
         path: String,
         baud_rate: u32,
         bytes: u64,
+    },
+    #[error(
+        "{path}: {bytes} bytes arrived at {baud_rate} baud but no line matched the rig's [link] \
+         ({discarded}): wrong baud rate, prefix or sensor count? The Start screen shows the \
+         first lines and proposes a [link]"
+    )]
+    NoGoodLine {
+        path: String,
+        baud_rate: u32,
+        bytes: u64,
+        discarded: String,
     },
     #[error("{path}: the port rejected the settings: {message}")]
     InvalidSettings { path: String, message: String },
@@ -184,8 +197,10 @@ pub struct SerialConfig {
     /// First delay before reopening after an unplug, failure or stall; doubles each time.
     pub reconnect_min: Duration,
     pub reconnect_max: Duration,
-    /// Record the raw bytes from the start to this file.
+    /// Record the raw bytes to this file from the moment the port opens (no file before).
     pub raw_log: Option<PathBuf>,
+    /// What the bytes are (v1 frames or text lines); a text link needs `sensor_count`.
+    pub link: LinkConfig,
 }
 
 impl SerialConfig {
@@ -199,6 +214,17 @@ impl SerialConfig {
             reconnect_min: Duration::from_millis(100),
             reconnect_max: Duration::from_secs(5),
             raw_log: None,
+            link: LinkConfig::default(),
+        }
+    }
+
+    /// The port as the rig's `[link]` says: its baud rate, format and sensor count.
+    pub fn for_rig(path: impl Into<String>, rig: &Rig) -> SerialConfig {
+        SerialConfig {
+            baud_rate: rig.link.baud,
+            sensor_count: Some(rig.sensor_count()),
+            link: rig.link.clone(),
+            ..SerialConfig::new(path)
         }
     }
 }
@@ -225,7 +251,13 @@ impl SerialSource {
                 config.path
             )));
         }
-        let description = format!("{} @ {} baud", config.path, config.baud_rate);
+        // Checked here so a bad setting is refused before any thread or file exists.
+        LinkDecoder::new(&config.link, config.sensor_count)
+            .map_err(|e| SourceError::Config(format!("{}: {e}", config.path)))?;
+        let description = match config.link.format {
+            LinkFormat::V1 => format!("{} @ {} baud", config.path, config.baud_rate),
+            LinkFormat::Text => format!("{} @ {} baud, text lines", config.path, config.baud_rate),
+        };
         let handle = SourceHandle::spawn(
             "serial-reader",
             description,
@@ -264,13 +296,15 @@ enum SessionEnd {
 }
 
 fn run(mut ctx: SourceContext, config: SerialConfig) {
-    let mut decoder = match config.sensor_count {
-        Some(n) => Decoder::with_sensor_count(n),
-        None => Decoder::new(),
+    let mut decoder = match LinkDecoder::new(&config.link, config.sensor_count) {
+        Ok(d) => d,
+        Err(e) => {
+            // `open` checked the same settings; this cannot happen, but must not panic.
+            ctx.set_state(LinkState::Error(e.to_string()));
+            return;
+        }
     };
-    if let Some(path) = &config.raw_log {
-        ctx.start_raw_log(Some(path));
-    }
+    let mut raw_log_pending = config.raw_log.clone();
     let mut backoff = config.reconnect_min;
     let mut ever_connected = false;
     while !ctx.stopping() {
@@ -294,6 +328,12 @@ fn run(mut ctx: SourceContext, config: SerialConfig) {
             ctx.update_stats(|s| s.reconnects += 1);
         }
         ever_connected = true;
+        // The recording starts when there is something to record: a port that never opens
+        // leaves no file behind.
+        if let Some(path) = raw_log_pending.take() {
+            ctx.start_raw_log(Some(&path));
+        }
+        ctx.clear_first_bytes();
         decoder.reset_link();
         let (end, got_frames) = read_session(&mut ctx, port, &mut decoder, &config);
         if got_frames {
@@ -312,7 +352,7 @@ fn run(mut ctx: SourceContext, config: SerialConfig) {
 fn read_session(
     ctx: &mut SourceContext,
     mut port: Box<dyn SerialPort>,
-    decoder: &mut Decoder,
+    decoder: &mut LinkDecoder,
     config: &SerialConfig,
 ) -> (SessionEnd, bool) {
     if ctx.state() != LinkState::Stalled {
@@ -337,6 +377,7 @@ fn read_session(
                 let now = Instant::now();
                 last_byte = Some(now);
                 ctx.record_bytes(bytes);
+                ctx.keep_first_bytes(bytes);
                 decoder.feed(bytes, |f| frames.push(f));
                 if frames.is_empty() {
                     bytes_without_frame += k as u64;
@@ -349,7 +390,7 @@ fn read_session(
                     }
                     ctx.set_state(LinkState::Streaming);
                 }
-                ctx.publish_decoder_stats(decoder.stats());
+                ctx.publish_link_stats(decoder);
                 for f in frames.drain(..) {
                     ctx.deliver(f);
                 }
@@ -373,15 +414,21 @@ fn read_session(
         let bytes_still_arriving =
             last_byte.is_some_and(|t| now.saturating_duration_since(t) < config.stall_timeout);
         if bytes_still_arriving && bytes_without_frame >= WRONG_BAUD_MIN_BYTES {
-            // The link is alive but speaks no v1: reopening would not help.
-            ctx.set_state(LinkState::Error(
-                SerialError::WrongBaud {
+            // The link is alive but speaks nothing the rig expects: reopening would not help.
+            let error = match decoder {
+                LinkDecoder::V1(_) => SerialError::WrongBaud {
                     path: config.path.clone(),
                     baud_rate: config.baud_rate,
                     bytes: bytes_without_frame,
-                }
-                .to_string(),
-            ));
+                },
+                LinkDecoder::Text(d) => SerialError::NoGoodLine {
+                    path: config.path.clone(),
+                    baud_rate: config.baud_rate,
+                    bytes: bytes_without_frame,
+                    discarded: d.stats().discarded.describe(),
+                },
+            };
+            ctx.set_state(LinkState::Error(error.to_string()));
         } else {
             ctx.set_state(LinkState::Stalled);
             if quiet >= config.stall_timeout * 2 {

@@ -9,6 +9,8 @@ use std::path::PathBuf;
 use crossbeam_channel::Receiver;
 
 use crate::acquisition::frame::Frame;
+pub use crate::acquisition::link_probe::FIRST_BYTES_MAX;
+pub use crate::acquisition::text::DiscardedLines;
 use crate::physics::MagnetPose;
 
 /// Capacity of every source's frame channel: 2 s at the firmware's 100 frames/s... with room.
@@ -61,9 +63,17 @@ pub struct SourceStats {
     pub reader_cpu_s: f64,
     /// The raw recording in progress, or the last one (how far it got, what stopped it).
     pub raw_log: Option<RawLogStatus>,
+    /// Text link: lines that were not frames (the sum of `discarded_by_reason`).
+    pub discarded_lines: u64,
+    pub discarded_by_reason: DiscardedLines,
+    /// Text link in µT: values beyond the fixed-point range, put at the rail.
+    pub values_at_rail: u64,
+    /// The first bytes of the current connection (at most [`FIRST_BYTES_MAX`]), for the
+    /// link probe and the Start screen.
+    pub first_bytes: Vec<u8>,
 }
 
-/// A raw recording of the v1 bytes a source received ([`SourceRequest::RecordRaw`]).
+/// A raw recording of the bytes a source received ([`SourceRequest::RecordRaw`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct RawLogStatus {
     pub path: PathBuf,
@@ -88,10 +98,10 @@ pub enum SourceRequest {
     /// Simulator only: put the virtual magnet at this nominal pose (with placement error), or
     /// remove it (`None`).
     PlaceMagnet(Option<MagnetPose>),
-    /// Append every byte received from now on, exactly as it arrived (v1 frames, including
-    /// damage), to this file, replacing it; `None` stops recording. Sources without a byte
-    /// stream (the simulator) record the v1 encoding of each frame they produce. A replay of
-    /// the file reproduces the session.
+    /// Append every byte received from now on, exactly as it arrived (v1 frames or text
+    /// lines, including damage), to this file, replacing it; `None` stops recording. Sources
+    /// without a byte stream (the simulator) record the v1 encoding of each frame they
+    /// produce. A replay of the file with the same rig's link reproduces the session.
     RecordRaw(Option<PathBuf>),
 }
 

@@ -11,10 +11,13 @@ use crossbeam_channel::{Receiver, RecvTimeoutError, SendTimeoutError, Sender, Tr
 
 use crate::acquisition::codec::DecoderStats;
 use crate::acquisition::frame::Frame;
+use crate::acquisition::link_decoder::LinkDecoder;
+use crate::acquisition::link_probe::FIRST_BYTES_MAX;
 use crate::acquisition::raw::RawRecorder;
 use crate::acquisition::source::{
     FRAME_CHANNEL_CAPACITY, LinkState, RawLogStatus, SourceRequest, SourceStats, SourceStatus,
 };
+use crate::acquisition::text::TextStats;
 
 /// State shared between a source's owner and its thread.
 pub(crate) struct Shared {
@@ -155,6 +158,38 @@ impl SourceContext {
             s.duplicate_frames = d.duplicate_frames;
             s.sequence_restarts = d.sequence_restarts;
         });
+    }
+
+    /// Copies the text decoder's counters into the status (frames are counted on delivery).
+    pub(crate) fn publish_text_stats(&self, t: &TextStats) {
+        self.update_stats(|s| {
+            s.bytes = t.bytes;
+            s.discarded_bytes = t.discarded_bytes;
+            s.discarded_lines = t.discarded.total();
+            s.discarded_by_reason = t.discarded;
+            s.values_at_rail = t.values_at_rail;
+        });
+    }
+
+    /// Copies whichever decoder's counters into the status.
+    pub(crate) fn publish_link_stats(&self, decoder: &LinkDecoder) {
+        match decoder {
+            LinkDecoder::V1(d) => self.publish_decoder_stats(d.stats()),
+            LinkDecoder::Text(d) => self.publish_text_stats(d.stats()),
+        }
+    }
+
+    /// Keeps the start of a connection's bytes (bounded) for the link probe.
+    pub(crate) fn keep_first_bytes(&self, bytes: &[u8]) {
+        let mut status = self.shared.lock();
+        let kept = &mut status.stats.first_bytes;
+        let room = FIRST_BYTES_MAX.saturating_sub(kept.len());
+        kept.extend_from_slice(&bytes[..room.min(bytes.len())]);
+    }
+
+    /// A new connection: the probe looks at its bytes afresh.
+    pub(crate) fn clear_first_bytes(&self) {
+        self.update_stats(|s| s.first_bytes.clear());
     }
 
     /// Hands a frame to the consumer without ever blocking; a full channel drops it.

@@ -6,6 +6,8 @@ mod acquisition_codec;
 mod acquisition_fullrate;
 mod acquisition_replay;
 mod acquisition_serial;
+mod acquisition_text;
+mod calibration_microtesla;
 mod calibration_simulated;
 mod end_to_end;
 mod firmware_header;
