@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Builds one fuzz target with sanitizer coverage on stable Rust and fuzzes it.
 #   ./run.sh TARGET SECONDS [extra libFuzzer flags…]
-# TARGET: decoder, captures_csv, rig, protocol, bundle, exclusions.
+# TARGET: decoder, text_decoder, captures_csv, rig, protocol, bundle, exclusions.
 # The corpus grows in corpus/TARGET (only the seed files there are in git), crashes land in
 # artifacts/TARGET/. One process, one job: the machines have two cores.
 # Environment: CARGO_TARGET_DIR (default: fuzz/target), MAX_LEN (default per target),
@@ -35,7 +35,7 @@ cargo build --release --target "$triple" --bin "$target"
 bin=$CARGO_TARGET_DIR/$triple/release/$target
 
 case $target in
-    decoder | captures_csv | rig | protocol | bundle) default_len=8192 ;;
+    decoder | text_decoder | captures_csv | rig | protocol | bundle) default_len=8192 ;;
     *) default_len=4096 ;;
 esac
 max_len=${MAX_LEN:-$default_len}

@@ -23,17 +23,17 @@ pub fn open_source(choice: &SourceChoice, rig: &Rig) -> anyhow::Result<Box<dyn F
             if port.is_empty() {
                 anyhow::bail!("no serial port given: pick one or type its path");
             }
-            let mut config = SerialConfig::new(port);
+            // The rig's [link] says what the port sends; the baud typed on Start wins.
+            let mut config = SerialConfig::for_rig(port, rig);
             config.baud_rate = *baud;
-            config.sensor_count = Some(rig.sensor_count());
             Box::new(SerialSource::open(config)?)
         }
         SourceChoice::Replay { path } => {
             if path.as_os_str().is_empty() {
                 anyhow::bail!("no recording chosen");
             }
-            let mut config = ReplayConfig::new(path.clone(), ReplaySpeed::Recorded);
-            config.sensor_count = Some(rig.sensor_count());
+            // A raw log does not say its link: it is the rig's (SPEC §11).
+            let config = ReplayConfig::for_rig(path.clone(), ReplaySpeed::Recorded, rig);
             Box::new(ReplaySource::open(config)?)
         }
     })

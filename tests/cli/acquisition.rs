@@ -604,3 +604,87 @@ fn record_stopped_by_ctrl_c_keeps_what_it_recorded_and_fails() {
     assert!(std::fs::metadata(&raw).unwrap().len() >= frames * 206);
     assert_eq!(names(dir.path()), ["stopped.csv", "stopped.raw"]);
 }
+
+/// A text-link rig's device and recorder: the recording holds exactly the lines that are
+/// good by the rig's [link], in order, and the discarded ones are counted in `--json`.
+#[test]
+fn record_from_a_text_link_keeps_exactly_the_good_lines_and_counts_the_rest() {
+    let rig = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/rigs/wearable32-text.toml"
+    );
+    let (device, path) = start_device(&[
+        "--rig",
+        rig,
+        "--rate",
+        "200",
+        "--seconds",
+        "30",
+        "--bad-lines",
+        "7",
+    ]);
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("frames.csv");
+    let raw = dir.path().join("frames.raw");
+    let out = Command::new(BIN)
+        .args(["record", "--port", &path, "--rig", rig, "--frames", "120"])
+        .args(["--json", "--out"])
+        .arg(&csv)
+        .arg("--raw")
+        .arg(&raw)
+        .output()
+        .unwrap();
+    stop(device);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json = json_of(&out);
+    assert_eq!(json["frames"], 120, "{json}");
+    assert!(stdout.contains("lines:"), "{stdout}");
+
+    // The test's own reading of the raw bytes: a good line is "Raw: " and 96 counts.
+    let bytes = std::fs::read(&raw).unwrap();
+    let mut good: Vec<Vec<u16>> = Vec::new();
+    let mut bad_before_last_good = 0u64;
+    let mut bad_total = 0u64;
+    let complete = bytes.split(|&b| b == b'\n').collect::<Vec<_>>();
+    for line in &complete[..complete.len() - 1] {
+        let parsed = std::str::from_utf8(line).ok().and_then(|l| {
+            let values: Vec<u16> = l
+                .trim_end_matches('\r')
+                .strip_prefix("Raw: ")?
+                .split(',')
+                .map(|v| v.parse().ok())
+                .collect::<Option<_>>()?;
+            (values.len() == 96).then_some(values)
+        });
+        match parsed {
+            Some(values) => good.push(values),
+            None => {
+                bad_total += 1;
+                if good.len() < 120 {
+                    bad_before_last_good += 1;
+                }
+            }
+        }
+    }
+    let recorded: Vec<Vec<u16>> = std::fs::read_to_string(&csv)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|row| row.split(',').skip(2).map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(recorded.len(), 120);
+    assert_eq!(recorded[..], good[..120]);
+    // Every seventh line is spoiled, so 120 good lines come with at least 15 bad ones.
+    let discarded = json["discarded_lines"].as_u64().unwrap();
+    assert!(bad_before_last_good >= 15, "{bad_before_last_good}");
+    assert!(
+        (bad_before_last_good..=bad_total).contains(&discarded),
+        "{discarded} discarded; {bad_before_last_good} bad lines before the 120th good one, \
+         {bad_total} in all"
+    );
+}

@@ -115,3 +115,114 @@ fn a_lost_link_is_reported_and_blocks_capture() {
     drop(h);
     sender.join().unwrap();
 }
+
+/// A serial source that has sent some bytes, in a given link state.
+struct PortWithBytes {
+    frames: Receiver<Frame>,
+    state: Arc<Mutex<LinkState>>,
+    first_bytes: Vec<u8>,
+}
+
+impl FrameSource for PortWithBytes {
+    fn frames(&self) -> &Receiver<Frame> {
+        &self.frames
+    }
+    fn status(&self) -> SourceStatus {
+        SourceStatus {
+            state: self.state.lock().unwrap().clone(),
+            stats: SourceStats {
+                first_bytes: self.first_bytes.clone(),
+                ..SourceStats::default()
+            },
+            description: "port".into(),
+        }
+    }
+    fn request(&self, _: SourceRequest) {}
+    fn sensor_count(&self) -> usize {
+        32
+    }
+}
+
+#[test]
+fn start_shows_the_first_lines_and_proposes_a_link_and_says_connected_only_once_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    assert_eq!(h.state().state.view, View::Start);
+    let values: Vec<String> = (0..96).map(|i| (30_000 + i).to_string()).collect();
+    let line = format!("Raw: {}\r\n", values.join(","));
+    let first_bytes = format!("00,30001\r\nboot v2\r\n{line}{line}{line}").into_bytes();
+    let (_tx, rx) = crossbeam_channel::bounded(16);
+    let state = Arc::new(Mutex::new(LinkState::Connecting));
+    h.state_mut().attach_source(
+        SourceChoice::Serial {
+            port: "/dev/text-array".into(),
+            baud: 115_200,
+        },
+        Box::new(PortWithBytes {
+            frames: rx,
+            state: Arc::clone(&state),
+            first_bytes,
+        }),
+    );
+    h.run_steps(3);
+    // The port is not open yet: no "connected" in the log.
+    assert!(
+        !logged(h.state(), "connected:"),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    assert!(logged(h.state(), "opening /dev/text-array"));
+    h.get_by_label("First lines from the port");
+    h.get_by_label("boot v2");
+    h.get_by_label_contains("96 values per line = 32 sensors × 3 after \"Raw:\"");
+    // The built-in rig is v1: the Start screen proposes the text link it saw.
+    h.get_by_label("Proposed [link] for the rig file:");
+    h.get_by_label_contains("format = \"text\"");
+    h.get_by_label_contains("prefix = \"Raw:\"");
+
+    *state.lock().unwrap() = LinkState::Streaming;
+    h.run_steps(3);
+    let connected = h
+        .state()
+        .state
+        .messages
+        .log
+        .iter()
+        .filter(|l| l.message.contains("connected: /dev/text-array"))
+        .count();
+    assert_eq!(connected, 1, "{:?}", h.state().state.messages.log);
+}
+
+#[test]
+fn a_second_session_gets_a_name_of_its_own() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    h.get_by_label("Create session").click();
+    h.run_steps(3);
+    let first = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .session
+        .dir()
+        .to_path_buf();
+    h.state_mut().push(Command::CloseSession);
+    h.state_mut().push(Command::Navigate(View::Start));
+    h.run_steps(3);
+    h.get_by_label("Create session").click();
+    h.run_steps(3);
+    let wb = h.state();
+    let second = wb
+        .state
+        .session
+        .as_ref()
+        .expect("a second session")
+        .session
+        .dir();
+    assert_ne!(first, second, "{:?}", wb.state.messages.log);
+    assert!(!logged(wb, "already exists"), "{:?}", wb.state.messages.log);
+}

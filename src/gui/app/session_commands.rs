@@ -26,8 +26,10 @@ impl Workbench {
                 s.persisted.remember_session(&dir);
                 s.session = Some(ActiveSession::new(session));
                 s.tracker = None;
-                // A fresh name for the next session, so Create twice does not collide.
-                s.persisted.new_session.name = crate::gui::state::default_session_name();
+                // A fresh name for the next session, so Create twice does not collide (the
+                // default name changes once a minute; a folder of that name may exist).
+                s.persisted.new_session.name =
+                    unique_session_name(&s.persisted.settings.sessions_dir);
                 s.view = View::Protocol;
                 self.commands.push(Command::Connect(form.source));
             }
@@ -128,6 +130,19 @@ impl Workbench {
 }
 
 /// Creates `sessions_dir/<name>` from the form.
+/// The default session name, with `-2`, `-3`, … added while a folder of that name exists.
+pub fn unique_session_name(sessions_dir: &Path) -> String {
+    let base = crate::gui::state::default_session_name();
+    let taken = |name: &str| sessions_dir.join(folder_name_for(name)).exists();
+    if !taken(&base) {
+        return base;
+    }
+    (2..)
+        .map(|k| format!("{base}-{k}"))
+        .find(|name| !taken(name))
+        .unwrap_or(base)
+}
+
 pub fn create_session(sessions_dir: &Path, form: &NewSessionForm) -> anyhow::Result<Session> {
     let rig_path = (!form.rig_path.trim().is_empty()).then(|| PathBuf::from(form.rig_path.trim()));
     let rig = Rig::load_or_default(rig_path.as_deref())?;

@@ -22,9 +22,12 @@ impl Workbench {
                 rig.sensor_count()
             ));
         }
-        self.state
-            .messages
-            .info(format!("connected: {}", acq.choice.describe()));
+        // A port opens on the reader thread: "connected" waits for its first frames.
+        let message = match &acq.choice {
+            SourceChoice::Serial { .. } => format!("opening {}…", acq.choice.describe()),
+            _ => format!("connected: {}", acq.choice.describe()),
+        };
+        self.state.messages.info(message);
         self.state.source = Some(acq);
         self.bind_source_to_session();
     }
@@ -136,6 +139,9 @@ impl Workbench {
                     ) =>
                 {
                     m.info(format!("{what}: frames arriving again"))
+                }
+                LinkState::Streaming if matches!(acq.choice, SourceChoice::Serial { .. }) => {
+                    m.info(format!("connected: {what}"))
                 }
                 LinkState::Stalled => m.warn(format!(
                     "{what}: no frames for over a second (link stalled); captures wait until frames arrive"

@@ -2,11 +2,13 @@
 
 use egui::{RichText, Ui};
 
+use crate::acquisition::link_probe::{self, LinkGuess};
 use crate::gui::command::{Command, Commands};
 use crate::gui::dialog::{DialogPurpose, DialogRequest};
 use crate::gui::state::{AppState, NewSessionForm, SourceChoice};
 use crate::gui::widgets::{self, colors};
 use crate::protocol::BUILTIN_PROTOCOLS;
+use crate::rig::{LinkConfig, LinkFormat, LinkUnit, Rig, ValueOrder};
 
 /// Baud rates offered in the picker; any other can be typed.
 pub const COMMON_BAUDS: [u32; 5] = [115_200, 230_400, 460_800, 921_600, 1_000_000];
@@ -134,6 +136,7 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     ui.add_space(8.0);
     widgets::section_heading(ui, "Frame source");
     changed |= source_picker(ui, state, &mut form, commands);
+    link_panel(ui, state);
 
     ui.add_space(12.0);
     let folder = state
@@ -210,7 +213,9 @@ fn source_picker(
         ] {
             let tip = match name {
                 "Simulator" => "The built-in virtual rig: no hardware needed",
-                "Serial port" => "The array's USB/UART link (wire protocol v1)",
+                "Serial port" => {
+                    "The array's USB/UART link: v1 frames or text lines, as the rig's [link] says"
+                }
                 _ => "Play back a recorded byte stream",
             };
             if ui.radio(current == name, name).on_hover_text(tip).clicked() && current != name {
@@ -323,6 +328,110 @@ fn source_picker(
             }
         });
     changed
+}
+
+/// The rig's link and, once a serial port sends something, its first lines with what they
+/// look like: the mapping a rig file's `[link]` needs (SPEC §11).
+fn link_panel(ui: &mut Ui, state: &AppState) {
+    let rig = state
+        .session
+        .as_ref()
+        .map(|a| a.session.rig.clone())
+        .unwrap_or_else(Rig::default_rig);
+    ui.label(
+        RichText::new(format!(
+            "Link (rig {}): {}",
+            rig.name,
+            describe_link(&rig.link)
+        ))
+        .color(colors::MUTED),
+    )
+    .on_hover_text("The rig file's [link] section says what the port sends (SPEC §11)");
+    let Some(acq) = &state.source else { return };
+    if !matches!(acq.choice, SourceChoice::Serial { .. }) {
+        return;
+    }
+    let bytes = &acq.status.stats.first_bytes;
+    ui.add_space(6.0);
+    ui.label(RichText::new("First lines from the port").strong());
+    let proposal = link_probe::propose(bytes, &rig);
+    let lines = link_probe::first_lines(bytes);
+    egui::ScrollArea::vertical()
+        .id_salt("first-lines")
+        .max_height(120.0)
+        .show(ui, |ui| {
+            if lines.is_empty() {
+                ui.label(RichText::new("nothing received yet").color(colors::MUTED));
+            }
+            for line in &lines {
+                ui.label(RichText::new(line).monospace().size(11.0));
+            }
+        });
+    let color = if proposal.matches_rig {
+        colors::MUTED
+    } else {
+        colors::WARN
+    };
+    ui.label(RichText::new(&proposal.summary).color(color));
+    if !proposal.matches_rig
+        && matches!(
+            proposal.guess,
+            LinkGuess::V1 { .. } | LinkGuess::Text { .. }
+        )
+    {
+        ui.label("Proposed [link] for the rig file:");
+        let toml = link_toml(&proposal.link);
+        ui.label(RichText::new(&toml).monospace().size(11.0));
+        if ui
+            .small_button("Copy")
+            .on_hover_text("Copy the proposed [link] section")
+            .clicked()
+        {
+            ui.ctx().copy_text(toml);
+        }
+    }
+    let s = &acq.status.stats;
+    if s.discarded_lines > 0 {
+        ui.label(
+            RichText::new(format!(
+                "{} lines discarded: {}",
+                s.discarded_lines,
+                s.discarded_by_reason.describe()
+            ))
+            .color(colors::MUTED),
+        );
+    }
+}
+
+fn describe_link(link: &LinkConfig) -> String {
+    match link.format {
+        LinkFormat::V1 => format!("v1 frames @ {} baud", link.baud),
+        LinkFormat::Text => format!(
+            "text lines @ {} baud{}, {}{}",
+            link.baud,
+            link.prefix
+                .as_ref()
+                .map(|p| format!(" after {p:?}"))
+                .unwrap_or_default(),
+            match link.order {
+                ValueOrder::SensorMajor => "sensor-major",
+                ValueOrder::AxisMajor => "axis-major",
+            },
+            match link.unit {
+                LinkUnit::Counts => ", counts".to_string(),
+                LinkUnit::Microtesla => format!(", µT ({} µT per count)", link.ut_per_count),
+            }
+        ),
+    }
+}
+
+/// The `[link]` section as it would go into a rig file.
+fn link_toml(link: &LinkConfig) -> String {
+    #[derive(serde::Serialize)]
+    struct Section<'a> {
+        link: &'a LinkConfig,
+    }
+    toml::to_string(&Section { link }).unwrap_or_default()
 }
 
 fn open_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {

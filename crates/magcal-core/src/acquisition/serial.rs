@@ -304,7 +304,11 @@ fn run(mut ctx: SourceContext, config: SerialConfig) {
             return;
         }
     };
-    let mut raw_log_pending = config.raw_log.clone();
+    // Until the port opens, no recording file is made (a missing port leaves none behind).
+    ctx.hold_raw_log();
+    if let Some(path) = &config.raw_log {
+        ctx.request_held_raw_log(path.clone());
+    }
     let mut backoff = config.reconnect_min;
     let mut ever_connected = false;
     while !ctx.stopping() {
@@ -330,9 +334,7 @@ fn run(mut ctx: SourceContext, config: SerialConfig) {
         ever_connected = true;
         // The recording starts when there is something to record: a port that never opens
         // leaves no file behind.
-        if let Some(path) = raw_log_pending.take() {
-            ctx.start_raw_log(Some(&path));
-        }
+        ctx.release_raw_log();
         ctx.clear_first_bytes();
         decoder.reset_link();
         let (end, got_frames) = read_session(&mut ctx, port, &mut decoder, &config);

@@ -67,6 +67,7 @@ impl SourceHandle {
             rate: RateMeter::new(Instant::now()),
             recorder: None,
             requests_closed: false,
+            held_raw_log: None,
         };
         let thread = std::thread::Builder::new()
             .name(thread_name.to_string())
@@ -119,6 +120,9 @@ pub(crate) struct SourceContext {
     rate: RateMeter,
     recorder: Option<RawRecorder>,
     requests_closed: bool,
+    /// Set by a source whose byte stream is not open yet (a serial port): a raw log asked
+    /// for meanwhile starts when it opens, so a port that never opens leaves no file.
+    held_raw_log: Option<Option<PathBuf>>,
 }
 
 impl SourceContext {
@@ -346,8 +350,28 @@ impl SourceContext {
         rest
     }
 
+    /// Raw-log requests wait (the latest one wins) until [`SourceContext::release_raw_log`].
+    pub(crate) fn hold_raw_log(&mut self) {
+        self.held_raw_log.get_or_insert(None);
+    }
+
+    /// Asks for a raw log that starts when the stream opens (after [`Self::hold_raw_log`]).
+    pub(crate) fn request_held_raw_log(&mut self, path: PathBuf) {
+        self.held_raw_log = Some(Some(path));
+    }
+
+    /// The byte stream is open: start the raw log asked for while it was held, if any.
+    pub(crate) fn release_raw_log(&mut self) {
+        if let Some(Some(path)) = self.held_raw_log.take() {
+            self.start_raw_log(Some(&path));
+        }
+    }
+
     fn handle_one(&mut self, request: SourceRequest, rest: &mut Vec<SourceRequest>) {
         match request {
+            SourceRequest::RecordRaw(path) if self.held_raw_log.is_some() => {
+                self.held_raw_log = Some(path)
+            }
             SourceRequest::RecordRaw(path) => self.start_raw_log(path.as_deref()),
             other => rest.push(other),
         }

@@ -228,3 +228,29 @@ fn a_microtesla_device_round_trips_through_the_text_decoder() {
         }
     }
 }
+
+/// A port that does not exist: one error state, and no recording file, neither the one in the
+/// settings nor one asked for while the port is missing.
+#[test]
+fn a_missing_port_leaves_no_recording_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = SerialConfig::for_rig("/dev/magcal-no-such-port", &text_rig());
+    config.raw_log = Some(dir.path().join("settings.raw"));
+    config.reconnect_min = Duration::from_millis(10);
+    config.reconnect_max = Duration::from_millis(20);
+    let source = SerialSource::open(config).unwrap();
+    source.request(magcal_core::acquisition::source::SourceRequest::RecordRaw(
+        Some(dir.path().join("asked.raw")),
+    ));
+    let mut frames = Vec::new();
+    let status = wait_for(&source, &mut frames, Duration::from_secs(5), |s, _| {
+        matches!(s.state, LinkState::Error(_))
+    });
+    std::thread::sleep(Duration::from_millis(200));
+    let LinkState::Error(message) = &status.state else {
+        panic!("{status:?}")
+    };
+    assert!(message.contains("no such port"), "{message}");
+    drop(source);
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
