@@ -97,6 +97,25 @@ fn input_for(rig: Rig) -> CalibrationInput {
     }
 }
 
+/// One benchmark: `calibrate` on `input` with `options`, to the end.
+fn bench_fit(
+    group: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
+    name: &str,
+    input: &CalibrationInput,
+    options: &FitOptions,
+) {
+    group.bench_function(name, |b| {
+        b.iter(|| {
+            calibrate(
+                black_box(input),
+                options,
+                &mut |_| ControlFlow::Continue(()),
+            )
+            .map(|r| r.total_cost)
+        })
+    });
+}
+
 fn bench(c: &mut Criterion) {
     let input = input_for(Rig::default_rig());
     assert_eq!(input.poses.len(), 99);
@@ -108,14 +127,7 @@ fn bench(c: &mut Criterion) {
         ("bundle_32x99", Method::Bundle),
     ] {
         let options = FitOptions::with_method(method);
-        group.bench_function(name, |b| {
-            b.iter(|| {
-                calibrate(black_box(&input), &options, &mut |_| {
-                    ControlFlow::Continue(())
-                })
-                .map(|r| r.total_cost)
-            })
-        });
+        bench_fit(&mut group, name, &input, &options);
     }
     group.finish();
 }
@@ -129,14 +141,7 @@ fn scaling(c: &mut Criterion) {
     for (layers, per_layer) in [(4, 8), (8, 8), (8, 16), (16, 16)] {
         let input = input_for(ring_rig(layers, per_layer));
         let name = format!("{}x99", layers * per_layer);
-        group.bench_function(name, |b| {
-            b.iter(|| {
-                calibrate(black_box(&input), &options, &mut |_| {
-                    ControlFlow::Continue(())
-                })
-                .map(|r| r.total_cost)
-            })
-        });
+        bench_fit(&mut group, &name, &input, &options);
     }
     group.finish();
 }
