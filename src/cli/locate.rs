@@ -16,7 +16,8 @@ use magcal_core::toml_error::truncate_chars;
 
 /// Locate the magnet (position and direction) in every frame of a file. Readings at the rails
 /// of the rig's ADC (clipped) are left out of each fix; with a bundle, the default rig's ADC is
-/// assumed when the bundle's sensors match it.
+/// assumed when the bundle's sensors match it, and each channel is weighted by the bundle's
+/// noise when it has one.
 #[derive(Debug, clap::Args)]
 #[command(group(clap::ArgGroup::new("array").required(true).multiple(true).args(["bundle", "rig"])))]
 pub struct Args {
@@ -147,12 +148,21 @@ fn read_recording(text: &str, origin: &str) -> anyhow::Result<FrameRows> {
     })
 }
 
-/// The array to locate with, and the ADC whose rails mark clipped readings (`None` when the
-/// rig behind a bundle is unknown, so the rails are unknown). A bundle is checked against the
-/// rig it is used with (`--rig`, or the built-in rig when the bundle names it) and refused,
-/// naming the ids, when its sensors are not that rig's.
-fn load_model(args: &Args) -> anyhow::Result<(ArrayModel, Option<AdcChain>)> {
-    match (&args.bundle, &args.rig) {
+/// The array to locate with, as `magcal locate` and `magcal track` load it.
+pub struct LoadedArray {
+    pub model: ArrayModel,
+    /// The ADC whose rails mark clipped readings (`None` when the rig behind a bundle is
+    /// unknown, so the rails are unknown).
+    pub adc: Option<AdcChain>,
+    /// The bundle's noise per channel (model order), when it has one.
+    pub channel_noise_counts: Option<Vec<f64>>,
+}
+
+/// The array of `--bundle` and/or `--rig`. A bundle is checked against the rig it is used
+/// with (`--rig`, or the built-in rig when the bundle names it) and refused, naming the ids,
+/// when its sensors are not that rig's.
+pub fn load_array(bundle: Option<&Path>, rig: Option<&Path>) -> anyhow::Result<LoadedArray> {
+    match (bundle, rig) {
         (Some(path), rig) => {
             let bundle = CalibrationBundle::load(path)?;
             let origin = path.display().to_string();
@@ -172,11 +182,19 @@ fn load_model(args: &Args) -> anyhow::Result<(ArrayModel, Option<AdcChain>)> {
                     }
                 }
             };
-            Ok((bundle.to_array_model(), adc))
+            Ok(LoadedArray {
+                model: bundle.to_array_model(),
+                adc,
+                channel_noise_counts: bundle.channel_noise_counts(),
+            })
         }
         (None, rig) => {
-            let rig = Rig::load_or_default(rig.as_deref())?;
-            Ok((ArrayModel::nominal(&rig), Some(rig.adc)))
+            let rig = Rig::load_or_default(rig)?;
+            Ok(LoadedArray {
+                model: ArrayModel::nominal(&rig),
+                adc: Some(rig.adc),
+                channel_noise_counts: None,
+            })
         }
     }
 }
@@ -216,7 +234,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         crate::atomic_file::refuse_overwriting_inputs(out, &inputs)?;
     }
-    let (model, adc) = load_model(&args)?;
+    let LoadedArray {
+        model,
+        adc,
+        channel_noise_counts: noise,
+    } = load_array(args.bundle.as_deref(), args.rig.as_deref())?;
     let frames = read_frames(&args.frames)?;
     let file = args.frames.display().to_string();
     // Sensor NN of the file (column sNN, or the NNth sensor of a recording) goes to the
@@ -235,7 +257,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .flat_map(|s| s.offset_counts.iter().copied())
             .collect(),
     };
-    let mut locator = RawLocator::new(&model, &LocateOptions::default(), adc)?;
+    let mut locator =
+        RawLocator::with_channel_noise(&model, &LocateOptions::default(), adc, noise)?;
     // `--out` is written whole at the end through the atomic path (a few kB per hundred rows):
     // a failure leaves the previous file, never half of one.
     let mut buffer: Vec<u8> = Vec::new();

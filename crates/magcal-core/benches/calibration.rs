@@ -63,6 +63,7 @@ fn input() -> CalibrationInput {
         nominal: rig.clone(),
         moment_am2: rig.magnet.moment_am2,
         baseline_counts,
+        baseline_noise_counts: None,
         poses,
         excluded_channels: Vec::new(),
         excluded_sensors: Vec::new(),

@@ -8,6 +8,9 @@
 //! created = "2026-12-12T11:00:00+00:00"   # RFC 3339
 //! input_digest = "…"                      # SHA-256 hex of the fit's input data
 //! moment_am2 = 0.297
+//! moment_source = "rig"                   # optional: "rig" (nominal) | "calibrated"
+//! adc_max_counts = 65535                  # optional: the readout's top rail
+//! rail_margin_counts = 10                 # optional: readings this close to a rail are clipped
 //! [units]                                 # what every number means
 //! [[excluded]]                            # what = "sensor" (id) | "channel" | "pose" (index)
 //! [[downweighted]]                        # robust fits: what, index/id, weight
@@ -22,7 +25,28 @@
 //! fitted = true
 //! position_std_m = [sx, sy, sz]            # optional, 1 σ
 //! gain_std_counts_per_tesla = [[…], …]     # optional, 1 σ
+//! noise_counts = [nx, ny, nz]              # optional: rms noise of one frame (baselines)
 //! ```
+//!
+//! ## What a tracker that is not magcal needs to reproduce `magcal locate`
+//!
+//! For a frame of raw counts r (SPEC §9, sensor i's axis a at channel c = 3 i + a, sensors
+//! in `[[sensors]]` order):
+//! 1. leave out the channels of `[[excluded]]` (`what = "channel"`, `index` = c; `what =
+//!    "sensor"`, all three of that id) and every channel of a sensor with `fitted = false`;
+//! 2. leave out readings at a rail: r ≤ `rail_margin_counts` or r ≥ `adc_max_counts` −
+//!    `rail_margin_counts` (both absent in bundles made before they were recorded: then use
+//!    the rig's ADC);
+//! 3. signal s = r − `offset_counts`;
+//! 4. model: s ≈ G · B(position_m of the sensor; magnet at p with unit direction h and moment
+//!    `moment_am2`), G = `gain_counts_per_tesla`, B the point dipole of SPEC §3;
+//! 5. weight each residual by σ_ref / σ_c, σ_c = `noise_counts` (floored at 1/√12 counts),
+//!    σ_ref = their RMS over the used channels; without `noise_counts` every weight is 1;
+//! 6. minimise the weighted squares over (p, h), |h| = 1, by Levenberg–Marquardt
+//!    (`localization.rs` for the start and convergence rules).
+//!
+//! `moment_source` says where `moment_am2` came from: `rig` (the rig's nominal magnet, which
+//! the fit holds fixed) or `calibrated` (estimated for this magnet).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -79,6 +103,22 @@ pub struct BundleSensor {
     pub residual_rms_counts: f64,
     pub fitted: bool,
     pub std: Option<ParameterStd>,
+    /// RMS noise of one frame per axis, from the baselines' spread; `None` when the captures
+    /// did not record it.
+    pub noise_counts: Option<Vector3<f64>>,
+}
+
+/// Where the bundle's magnet moment came from.
+pub const MOMENT_FROM_RIG: &str = "rig";
+/// The moment was estimated for this magnet.
+pub const MOMENT_CALIBRATED: &str = "calibrated";
+
+/// The readout's range as localization uses it: readings within `rail_margin_counts` of 0 or
+/// of `max_counts` are clipped and left out.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BundleReadout {
+    pub max_counts: f64,
+    pub rail_margin_counts: f64,
 }
 
 /// A pose or channel the robust loss trusted less (weight in 0…1).
@@ -97,6 +137,10 @@ pub struct CalibrationBundle {
     pub created: String,
     pub input_digest: String,
     pub moment_am2: f64,
+    /// [`MOMENT_FROM_RIG`] or [`MOMENT_CALIBRATED`].
+    pub moment_source: String,
+    /// `None` in bundles made before the range was recorded.
+    pub readout: Option<BundleReadout>,
     pub excluded: Vec<Exclusion>,
     pub downweighted: Vec<Downweighted>,
     /// In rig order.
@@ -115,6 +159,12 @@ struct BundleFile {
     created: String,
     input_digest: String,
     moment_am2: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    moment_source: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    adc_max_counts: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    rail_margin_counts: Option<f64>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     excluded: Vec<ItemFile>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -152,6 +202,8 @@ struct SensorFile {
     position_std_m: Option<Vec<f64>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     gain_std_counts_per_tesla: Option<Vec<Vec<f64>>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    noise_counts: Option<Vec<f64>>,
 }
 
 fn yes() -> bool {
@@ -175,6 +227,16 @@ fn units_table() -> BTreeMap<String, String> {
         ("residual_rms_counts", "ADC counts, RMS over the fit's used residuals"),
         ("position_std_m", "metres, 1 σ"),
         ("gain_std_counts_per_tesla", "counts per tesla, 1 σ, entry-wise"),
+        (
+            "noise_counts",
+            "ADC counts, RMS noise of one frame per axis (baselines); localization weights by 1/noise",
+        ),
+        ("moment_source", "rig: the rig's nominal magnet; calibrated: estimated"),
+        ("adc_max_counts", "ADC counts, the top rail (the bottom is 0)"),
+        (
+            "rail_margin_counts",
+            "ADC counts; a reading this close to a rail is clipped and left out",
+        ),
         ("channel index", "3 · (sensor position in [[sensors]]) + axis (0 x, 1 y, 2 z)"),
     ]
     .into_iter()
@@ -242,6 +304,12 @@ impl CalibrationBundle {
                     &mat3(&std.gain_counts_per_tesla),
                 )?;
             }
+            if let Some(noise) = &s.noise_counts {
+                v.noise(&f("noise_counts"), &vec3(noise))?;
+            }
+        }
+        if let Some(r) = &self.readout {
+            v.readout(r.max_counts, r.rail_margin_counts)?;
         }
         for (i, d) in self.downweighted.iter().enumerate() {
             if !(0.0..=1.0).contains(&d.weight) {
@@ -261,6 +329,11 @@ impl CalibrationBundle {
             created: chrono::Utc::now().to_rfc3339(),
             input_digest: input.digest_hex(),
             moment_am2: result.moment_am2,
+            moment_source: MOMENT_FROM_RIG.to_string(),
+            readout: Some(BundleReadout {
+                max_counts: input.nominal.adc.max_counts(),
+                rail_margin_counts: crate::rig::RAIL_MARGIN_COUNTS,
+            }),
             excluded: result.exclusions.clone(),
             downweighted: result
                 .robust
@@ -286,7 +359,8 @@ impl CalibrationBundle {
             sensors: result
                 .sensors
                 .iter()
-                .map(|s| BundleSensor {
+                .enumerate()
+                .map(|(i, s)| BundleSensor {
                     id: s.id,
                     position_m: s.position_m,
                     k: s.k,
@@ -296,9 +370,26 @@ impl CalibrationBundle {
                     residual_rms_counts: s.residual_rms_counts,
                     fitted: s.fitted,
                     std: s.std,
+                    // A spread that is not a number ≥ 0 (a foreign CSV) is no noise estimate.
+                    noise_counts: input
+                        .baseline_noise_counts
+                        .as_ref()
+                        .and_then(|n| n.get(3 * i..3 * i + 3))
+                        .map(|n| Vector3::new(n[0], n[1], n[2]))
+                        .filter(|n| n.iter().all(|v| v.is_finite() && *v >= 0.0)),
                 })
                 .collect(),
         }
+    }
+
+    /// Noise per channel (3 per sensor, bundle order) when every sensor has it, for
+    /// [`crate::localization::Locator::with_channel_noise`].
+    pub fn channel_noise_counts(&self) -> Option<Vec<f64>> {
+        self.sensors
+            .iter()
+            .map(|s| s.noise_counts.map(|n| [n.x, n.y, n.z]))
+            .collect::<Option<Vec<[f64; 3]>>>()
+            .map(|v| v.concat())
     }
 
     /// Channels the model must ignore: excluded channels and all channels of excluded sensors.
@@ -427,6 +518,9 @@ impl CalibrationBundle {
             created: self.created.clone(),
             input_digest: self.input_digest.clone(),
             moment_am2: self.moment_am2,
+            moment_source: Some(self.moment_source.clone()),
+            adc_max_counts: self.readout.map(|r| r.max_counts),
+            rail_margin_counts: self.readout.map(|r| r.rail_margin_counts),
             excluded: self
                 .excluded
                 .iter()
@@ -451,6 +545,7 @@ impl CalibrationBundle {
                     fitted: s.fitted,
                     position_std_m: s.std.map(|d| vec3(&d.position_m)),
                     gain_std_counts_per_tesla: s.std.map(|d| mat3(&d.gain_counts_per_tesla)),
+                    noise_counts: s.noise_counts.map(|n| vec3(&n)),
                 })
                 .collect(),
         };
@@ -550,6 +645,31 @@ impl Validator<'_> {
             field: field.to_string(),
             message: message.into(),
         }
+    }
+
+    /// Three noise values, each a finite number ≥ 0.
+    fn noise(&self, field: &str, v: &[f64]) -> Result<Vector3<f64>, BundleError> {
+        let n = self.vec3(field, v)?;
+        if let Some(bad) = n.iter().find(|x| **x < 0.0) {
+            return Err(self.err(field, format!("{bad} is negative")));
+        }
+        Ok(n)
+    }
+
+    /// A positive top rail and a margin in 0 … half of it.
+    fn readout(&self, max_counts: f64, margin: f64) -> Result<(), BundleError> {
+        let max = self.finite("adc_max_counts", max_counts)?;
+        if max <= 0.0 {
+            return Err(self.err("adc_max_counts", format!("must be positive, got {max}")));
+        }
+        let margin = self.finite("rail_margin_counts", margin)?;
+        if !(0.0..max / 2.0).contains(&margin) {
+            return Err(self.err(
+                "rail_margin_counts",
+                format!("{margin} is not in 0 … {}", max / 2.0),
+            ));
+        }
+        Ok(())
     }
 
     fn finite(&self, field: &str, v: f64) -> Result<f64, BundleError> {
@@ -676,7 +796,12 @@ impl Validator<'_> {
                     ));
                 }
             };
+            let noise_counts = match &s.noise_counts {
+                Some(n) => Some(self.noise(&f("noise_counts"), n)?),
+                None => None,
+            };
             sensors.push(BundleSensor {
+                noise_counts,
                 id: s.id,
                 position_m: self.vec3(&f("position_m"), &s.position_m)?,
                 k: self.vec3(&f("k"), &s.k)?,
@@ -726,12 +851,45 @@ impl Validator<'_> {
             }
             downweighted.push(Downweighted { item, weight });
         }
+        let moment_source = file
+            .moment_source
+            .unwrap_or_else(|| MOMENT_FROM_RIG.to_string());
+        if moment_source != MOMENT_FROM_RIG && moment_source != MOMENT_CALIBRATED {
+            return Err(self.err(
+                "moment_source",
+                format!(
+                    "`{}` is neither `{MOMENT_FROM_RIG}` nor `{MOMENT_CALIBRATED}`",
+                    crate::toml_error::truncate_chars(
+                        &moment_source,
+                        crate::toml_error::MAX_QUOTED_CHARS
+                    )
+                ),
+            ));
+        }
+        let readout = match (file.adc_max_counts, file.rail_margin_counts) {
+            (Some(max_counts), Some(rail_margin_counts)) => {
+                self.readout(max_counts, rail_margin_counts)?;
+                Some(BundleReadout {
+                    max_counts,
+                    rail_margin_counts,
+                })
+            }
+            (None, None) => None,
+            _ => {
+                return Err(self.err(
+                    "adc_max_counts",
+                    "adc_max_counts and rail_margin_counts go together",
+                ));
+            }
+        };
         Ok(CalibrationBundle {
             rig_name: file.rig,
             method: file.method,
             created: file.created,
             input_digest: file.input_digest,
             moment_am2: moment,
+            moment_source,
+            readout,
             excluded,
             downweighted,
             sensors,

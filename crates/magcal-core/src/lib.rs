@@ -19,3 +19,4 @@ pub mod rig;
 pub mod session;
 pub mod simulator;
 pub mod toml_error;
+pub mod tracking;

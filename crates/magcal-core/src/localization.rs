@@ -14,6 +14,14 @@
 //!   explains the signal). Garbage, a removed magnet or a wrong model fail the last test.
 //! - **Uncertainty.** Covariance σ² (JᵀJ)⁻¹ at the solution, σ = the given noise or the residual
 //!   standard deviation (SSR / (m − 5)). [`cramer_rao`] gives the same bound for a known pose.
+//! - **Noise weighting.** With a noise per channel σ_c ([`Locator::with_channel_noise`], from
+//!   the bundle's baselines) every residual, every Jacobian row and the cold start's linear
+//!   solve are weighted by σ_ref / σ_c, σ_ref = the RMS of σ_c over the used channels, so a
+//!   noisy channel counts less and the weighted numbers stay in counts of a typical channel.
+//!   σ_c is floored at [`MIN_CHANNEL_NOISE_COUNTS`] (a channel that never moved over the
+//!   baseline would otherwise weigh infinitely). Residual and signal RMS, the convergence test
+//!   and the uncertainties (with σ = σ_ref unless a noise is given) are then the weighted ones,
+//!   which makes JᵀJ / σ_ref² the exact Fisher information.
 
 use std::cell::Cell;
 
@@ -35,6 +43,8 @@ const RECENTRE_RAD: f64 = 0.2;
 const MAX_CHART_RUNS: usize = 4;
 /// Finest grid allowed, so a typo cannot ask for millions of nodes.
 const MIN_GRID_SPACING_M: f64 = 0.005;
+/// Smallest per-channel noise a weight is made from: the ADC's quantisation noise, 1/√12 counts.
+pub const MIN_CHANNEL_NOISE_COUNTS: f64 = 0.288_675_134_594_812_9;
 /// Largest lattice a grid over the working volume may test.
 pub const MAX_LATTICE_NODES: f64 = 1e6;
 
@@ -295,10 +305,21 @@ struct SensorSet {
     strength_tm3: f64,
     channel_count: usize,
     used_channels: Vec<usize>,
+    /// σ_ref / σ_c per channel (all channels, 1 without noise information).
+    weights: Vec<f64>,
+    /// σ_ref: the RMS noise over the used channels, when the noise per channel is known.
+    reference_noise_counts: Option<f64>,
 }
 
 impl SensorSet {
     fn new(model: &ArrayModel) -> Result<SensorSet, LocateError> {
+        SensorSet::weighted(model, None)
+    }
+
+    fn weighted(
+        model: &ArrayModel,
+        channel_noise_counts: Option<&[f64]>,
+    ) -> Result<SensorSet, LocateError> {
         if !(model.moment_am2.is_finite() && model.moment_am2 > 0.0) {
             return Err(LocateError::InvalidModel(format!(
                 "magnet moment {} A·m² must be a positive number",
@@ -306,6 +327,10 @@ impl SensorSet {
             )));
         }
         let channel_count = model.channel_count();
+        let (weights, reference_noise_counts) = match channel_noise_counts {
+            None => (vec![1.0; channel_count], None),
+            Some(noise) => channel_weights(model, noise)?,
+        };
         if let Some(&bad) = model
             .excluded_channels
             .iter()
@@ -338,15 +363,20 @@ impl SensorSet {
                 *u = model.is_channel_used(channel);
                 if *u {
                     used_channels.push(channel);
-                    masked.set_row(axis, &s.gain_counts_per_tesla.row(axis));
+                    masked.set_row(
+                        axis,
+                        &(s.gain_counts_per_tesla.row(axis) * weights[channel]),
+                    );
                 }
             }
             if used.iter().any(|&u| u) {
                 used_sensors += 1;
             }
+            // Rows weighted: residuals, Jacobian and the grid's moment solve all see W·G.
+            let w = Vector3::new(weights[3 * i], weights[3 * i + 1], weights[3 * i + 2]);
             sensors.push(SensorData {
                 position_m: s.position_m,
-                gain: s.gain_counts_per_tesla,
+                gain: Matrix3::from_diagonal(&w) * s.gain_counts_per_tesla,
                 used,
                 gram: masked.transpose() * masked,
             });
@@ -362,6 +392,8 @@ impl SensorSet {
             strength_tm3: model.strength_tm3(),
             channel_count,
             used_channels,
+            weights,
+            reference_noise_counts,
         })
     }
 
@@ -409,7 +441,7 @@ impl SensorSet {
         out
     }
 
-    /// Checks the length and finiteness of the counts and keeps the used channels.
+    /// Checks the length and finiteness of the counts and keeps the used channels, weighted.
     fn compact(&self, signal_counts: &[f64]) -> Result<Vec<f64>, LocateError> {
         if signal_counts.len() != self.channel_count {
             return Err(LocateError::WrongLength {
@@ -422,7 +454,7 @@ impl SensorSet {
             .map(|&c| {
                 let value = signal_counts[c];
                 if value.is_finite() {
-                    Ok(value)
+                    Ok(value * self.weights[c])
                 } else {
                     Err(LocateError::NonFinite { channel: c, value })
                 }
@@ -665,8 +697,19 @@ pub struct Locator {
 
 impl Locator {
     pub fn new(model: &ArrayModel, options: &LocateOptions) -> Result<Locator, LocateError> {
+        Locator::with_channel_noise(model, options, None)
+    }
+
+    /// A locator that weights each channel by its noise (3 per sensor, counts; see the module
+    /// docs), e.g. the bundle's [`crate::bundle::CalibrationBundle::channel_noise_counts`];
+    /// `None` weighs every channel alike.
+    pub fn with_channel_noise(
+        model: &ArrayModel,
+        options: &LocateOptions,
+        channel_noise_counts: Option<&[f64]>,
+    ) -> Result<Locator, LocateError> {
         validate_options(options)?;
-        let set = SensorSet::new(model)?;
+        let set = SensorSet::weighted(model, channel_noise_counts)?;
         let volume = options
             .working_volume
             .unwrap_or_else(|| WorkingVolume::from_model(model));
@@ -809,6 +852,7 @@ impl Locator {
                     row += 1;
                 }
             }
+            // `gain` and `measured` are both weighted: uᵢ = (WG)ᵀ E (W s).
             *u = s.gain.transpose() * masked;
         }
         let u: Vec<Vector3<f64>> = self
@@ -903,9 +947,9 @@ impl Locator {
 
     fn make_fix(&self, r: &Refined, start: StartKind, signal_rms: f64, m: usize) -> Fix {
         let residual_rms = (r.cost / m as f64).sqrt();
-        let noise = match self.options.noise_counts {
-            Some(n) => n,
-            None => (r.cost / (m.saturating_sub(5).max(1)) as f64).sqrt(),
+        let noise = match (self.options.noise_counts, self.set.reference_noise_counts) {
+            (Some(n), _) | (None, Some(n)) => n,
+            (None, None) => (r.cost / (m.saturating_sub(5).max(1)) as f64).sqrt(),
         };
         let u = uncertainty(&self.set, &r.pose, noise);
         Fix {
@@ -954,6 +998,7 @@ pub struct RawFix {
 pub struct RawLocator {
     model: ArrayModel,
     adc: Option<AdcChain>,
+    channel_noise_counts: Option<Vec<f64>>,
     full: Locator,
     reduced: Option<(Vec<usize>, Locator)>,
 }
@@ -965,12 +1010,29 @@ impl RawLocator {
         options: &LocateOptions,
         adc: Option<AdcChain>,
     ) -> Result<RawLocator, LocateError> {
+        RawLocator::with_channel_noise(model, options, adc, None)
+    }
+
+    /// Like [`RawLocator::new`], weighting each channel by its noise
+    /// ([`Locator::with_channel_noise`]).
+    pub fn with_channel_noise(
+        model: &ArrayModel,
+        options: &LocateOptions,
+        adc: Option<AdcChain>,
+        channel_noise_counts: Option<Vec<f64>>,
+    ) -> Result<RawLocator, LocateError> {
         Ok(RawLocator {
             model: model.clone(),
             adc,
-            full: Locator::new(model, options)?,
+            full: Locator::with_channel_noise(model, options, channel_noise_counts.as_deref())?,
+            channel_noise_counts,
             reduced: None,
         })
+    }
+
+    /// The ADC whose rails mark clipped readings (`None`: unknown, nothing is clipped).
+    pub fn adc(&self) -> Option<&AdcChain> {
+        self.adc.as_ref()
     }
 
     /// The locator for frames without clipped readings.
@@ -1013,7 +1075,11 @@ impl RawLocator {
             slot => {
                 let mut model = self.model.clone();
                 model.excluded_channels.extend(&clipped);
-                let locator = Locator::new(&model, self.full.options())?;
+                let locator = Locator::with_channel_noise(
+                    &model,
+                    self.full.options(),
+                    self.channel_noise_counts.as_deref(),
+                )?;
                 &mut slot.insert((clipped.clone(), locator)).1
             }
         };
@@ -1022,6 +1088,58 @@ impl RawLocator {
             clipped_channels: clipped,
         })
     }
+}
+
+/// σ_ref / σ_c per channel and σ_ref (RMS over the used channels), σ_c floored at
+/// [`MIN_CHANNEL_NOISE_COUNTS`]; the noise of a used channel must be a finite number ≥ 0.
+fn channel_weights(
+    model: &ArrayModel,
+    noise: &[f64],
+) -> Result<(Vec<f64>, Option<f64>), LocateError> {
+    let n = model.channel_count();
+    if noise.len() != n {
+        return Err(LocateError::InvalidOptions(format!(
+            "noise per channel: {} values for {n} channels",
+            noise.len()
+        )));
+    }
+    let mut sum2 = 0.0;
+    let mut used = 0usize;
+    let floored: Vec<f64> = noise
+        .iter()
+        .enumerate()
+        .map(|(c, &v)| {
+            if !model.is_channel_used(c) {
+                return Ok(1.0);
+            }
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(LocateError::InvalidOptions(format!(
+                    "noise of channel {} is {v}; it must be a finite number ≥ 0",
+                    channel_name(c)
+                )));
+            }
+            let v = v.max(MIN_CHANNEL_NOISE_COUNTS);
+            sum2 += v * v;
+            used += 1;
+            Ok(v)
+        })
+        .collect::<Result<_, _>>()?;
+    if used == 0 {
+        return Ok((vec![1.0; n], None));
+    }
+    let reference = (sum2 / used as f64).sqrt();
+    let weights = floored
+        .iter()
+        .enumerate()
+        .map(|(c, v)| {
+            if model.is_channel_used(c) {
+                reference / v
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    Ok((weights, Some(reference)))
 }
 
 /// Kᵢ = ∂B/∂h for offset r = sensor − magnet: B_T (3 r rᵀ / R⁵ − I / R³).

@@ -128,6 +128,9 @@ pub struct CalibrationInput {
     pub moment_am2: f64,
     /// Raw counts with the magnet removed, 3 per sensor.
     pub baseline_counts: Vec<f64>,
+    /// Noise per channel over the baseline frames (RMS of the baselines' `_std` columns), when
+    /// the captures recorded it; the bundle carries it for localization's weights.
+    pub baseline_noise_counts: Option<Vec<f64>>,
     pub poses: Vec<PoseObservation>,
     /// Channels (3 · sensor index + axis) to leave out of every residual.
     pub excluded_channels: Vec<usize>,
@@ -186,10 +189,24 @@ impl CalibrationInput {
                 std_counts: c.std_counts.clone(),
             });
         }
+        // RMS over the baselines that recorded a spread (a frame's noise, not the mean's).
+        let spreads: Vec<&Vec<f64>> = captures
+            .baselines()
+            .filter_map(|c| c.std_counts.as_ref())
+            .filter(|s| s.len() == n)
+            .collect();
+        let baseline_noise_counts = (!spreads.is_empty()).then(|| {
+            (0..n)
+                .map(|c| {
+                    (spreads.iter().map(|s| s[c] * s[c]).sum::<f64>() / spreads.len() as f64).sqrt()
+                })
+                .collect()
+        });
         let input = CalibrationInput {
             nominal: rig.clone(),
             moment_am2: rig.magnet.moment_am2,
             baseline_counts,
+            baseline_noise_counts,
             poses,
             excluded_channels: Vec::new(),
             excluded_sensors: Vec::new(),

@@ -15,3 +15,4 @@ mod localization_common;
 mod localization_evaluate;
 mod localization_locate;
 mod session_truth;
+mod tracking;
