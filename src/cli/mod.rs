@@ -15,6 +15,7 @@ pub mod record;
 pub mod report;
 pub mod screenshots;
 pub mod simulate;
+pub mod track;
 
 #[derive(Debug, Parser)]
 #[command(name = "magcal", version, about = "Calibration workbench for a magnetic capsule tracker's magnetometer array", long_about = None)]
@@ -32,6 +33,7 @@ pub enum Command {
     Health(health::Args),
     Device(device::Args),
     Record(record::Args),
+    Track(track::Args),
     Report(report::Args),
     Screenshots(screenshots::Args),
     Gui(gui::Args),
@@ -50,6 +52,7 @@ pub fn main() -> std::process::ExitCode {
             Command::Health(args) => health::run(args),
             Command::Device(args) => device::run(args),
             Command::Record(args) => record::run(args),
+            Command::Track(args) => track::run(args),
             Command::Report(args) => report::run(args),
             Command::Screenshots(args) => screenshots::run(args),
             Command::Gui(args) => gui::run(args),

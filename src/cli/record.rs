@@ -252,7 +252,7 @@ fn record(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
 }
 
 /// Set by SIGINT / SIGTERM while recording: stop, keep what was recorded, exit non-zero.
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+pub(crate) static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 #[cfg(unix)]
 extern "C" fn on_signal(_: libc::c_int) {
@@ -261,7 +261,7 @@ extern "C" fn on_signal(_: libc::c_int) {
 
 /// Ctrl-C (and a plain `kill`) end the recording through the normal path, so the files are
 /// renamed into place and the summary printed.
-fn catch_interrupts() {
+pub(crate) fn catch_interrupts() {
     #[cfg(unix)]
     // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
     unsafe {

@@ -9,3 +9,4 @@ mod report;
 mod results;
 mod session;
 mod support;
+mod track;

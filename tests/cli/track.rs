@@ -1,0 +1,251 @@
+//! `magcal track` end to end: `magcal device --pty` streams the simulated array at 100 frames/s
+//! and `magcal track` locates every frame with a bundle fitted on the same virtual rig.
+#![cfg(unix)]
+
+use std::io::{BufRead, BufReader};
+use std::net::UdpSocket;
+use std::path::PathBuf;
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use nalgebra::Vector3;
+
+use super::support::magcal;
+
+const BIN: &str = env!("CARGO_BIN_EXE_magcal");
+/// The device's seed: the bundle is fitted on a session simulated with the same one.
+const SEED: &str = "5";
+const POSE: &str = "0.02,0.14,-0.03,0,0.6,0.8";
+
+/// A bundle fitted on a simulated session of seed [`SEED`].
+fn bundle() -> &'static PathBuf {
+    static FIXTURE: std::sync::OnceLock<(tempfile::TempDir, PathBuf)> = std::sync::OnceLock::new();
+    &FIXTURE
+        .get_or_init(|| {
+            let tmp = tempfile::tempdir().expect("tempdir");
+            let session = tmp.path().join("s");
+            let session = session.to_str().unwrap();
+            let (ok, _, err) = magcal(&[
+                "simulate",
+                "--seed",
+                SEED,
+                "--frames",
+                "40",
+                "--test-poses",
+                "0",
+                "--out",
+                session,
+            ]);
+            assert!(ok, "{err}");
+            let bundle = tmp.path().join("b.toml");
+            let (ok, _, err) = magcal(&["fit", session, "--out", bundle.to_str().unwrap()]);
+            assert!(ok, "{err}");
+            (tmp, bundle)
+        })
+        .1
+}
+
+/// Starts `magcal device --pty` at 100 frames/s; returns it and the port's path.
+fn device(seconds: f64, pose: Option<&str>) -> (Child, String) {
+    let mut cmd = Command::new(BIN);
+    cmd.args(["device", "--pty", "--rate", "100", "--seed", SEED])
+        .args(["--seconds", &seconds.to_string()]);
+    if let Some(p) = pose {
+        cmd.args(["--pose", p]);
+    }
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut first_line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut first_line)
+        .unwrap();
+    let path = first_line
+        .split_whitespace()
+        .find(|w| w.starts_with("/dev/"))
+        .unwrap_or_else(|| panic!("no port in {first_line:?}"))
+        .to_string();
+    (child, path)
+}
+
+fn track(port: &str, extra: &[&str]) -> Output {
+    Command::new(BIN)
+        .args(["track", "--port", port, "--bundle"])
+        .arg(bundle())
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+/// The count after `label` in the summary ("dropped 0 (…", "lost 0 (…").
+fn summary_count(stderr: &str, label: &str) -> u64 {
+    let at = stderr
+        .find(&format!("{label} "))
+        .unwrap_or_else(|| panic!("no {label} in {stderr}"));
+    stderr[at + label.len() + 1..]
+        .split(|c: char| !c.is_ascii_digit())
+        .next()
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count after {label} in {stderr}"))
+}
+
+/// Every frame of `seconds` at 100 frames/s gives one fix, in sequence, near the truth.
+fn one_fix_per_frame(seconds: f64) {
+    bundle();
+    let (mut dev, port) = device(seconds + 4.0, Some(POSE));
+    let out = track(&port, &["--seconds", &seconds.to_string()]);
+    let _ = dev.kill();
+    let _ = dev.wait();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let truth = Vector3::new(0.02, 0.14, -0.03);
+    let mut seqs = Vec::new();
+    for line in stdout.lines() {
+        let fix: serde_json::Value =
+            serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"));
+        assert_eq!(fix["state"], "fix", "{line}");
+        assert_eq!(fix["converged"], true, "{line}");
+        let p: Vec<f64> = fix["position_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        // Placement error of the simulated platform (≈ 0.5 mm) plus the calibration's.
+        let error_m = (Vector3::new(p[0], p[1], p[2]) - truth).norm();
+        assert!(error_m < 3e-3, "{error_m} m off: {line}");
+        seqs.push(fix["seq"].as_u64().unwrap());
+    }
+    let expected = (seconds * 100.0) as usize;
+    assert!(
+        seqs.len() + 10 >= expected && seqs.len() <= expected + 10,
+        "{} fixes in {seconds} s at 100 frames/s; {stderr}",
+        seqs.len()
+    );
+    // One fix per frame: consecutive sequence numbers, nothing dropped or lost.
+    let gaps: Vec<(u64, u64)> = seqs
+        .windows(2)
+        .filter(|w| w[1] != w[0] + 1)
+        .map(|w| (w[0], w[1]))
+        .collect();
+    assert!(gaps.is_empty(), "gaps {gaps:?}; {stderr}");
+    assert_eq!(summary_count(&stderr, "dropped"), 0, "{stderr}");
+    assert_eq!(summary_count(&stderr, "lost"), 0, "{stderr}");
+    assert_eq!(
+        summary_count(&stderr, "magcal track:"),
+        seqs.len() as u64,
+        "{stderr}"
+    );
+    assert!(stderr.contains("latency arrival→fix p50"), "{stderr}");
+}
+
+#[test]
+fn track_emits_one_fix_per_frame_for_10_s_at_100_frames_per_s() {
+    one_fix_per_frame(10.0);
+}
+
+#[test]
+#[ignore = "60 s: the issue's acceptance run; cargo test --test cli track -- --ignored"]
+fn track_emits_one_fix_per_frame_for_60_s_at_100_frames_per_s() {
+    one_fix_per_frame(60.0);
+}
+
+#[test]
+fn track_sends_one_datagram_per_fix() {
+    bundle();
+    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let addr = socket.local_addr().unwrap().to_string();
+    let (mut dev, port) = device(8.0, Some(POSE));
+    let receiver = std::thread::Builder::new()
+        .name("udp-receiver".into())
+        .spawn(move || {
+            let mut got = Vec::new();
+            let mut buf = [0u8; 2048];
+            let start = Instant::now();
+            let mut last = Instant::now();
+            while start.elapsed() < Duration::from_secs(20) {
+                match socket.recv(&mut buf) {
+                    Ok(n) => {
+                        got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+                        last = Instant::now();
+                    }
+                    Err(_) if !got.is_empty() && last.elapsed() > Duration::from_secs(1) => break,
+                    Err(_) => {}
+                }
+            }
+            got
+        })
+        .unwrap();
+    let out = track(&port, &["--seconds", "3", "--udp", &addr]);
+    let _ = dev.kill();
+    let _ = dev.wait();
+    let datagrams = receiver.join().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(out.stdout.is_empty(), "fixes went to stdout too");
+    assert!(
+        datagrams.len() >= 280 && datagrams.len() <= 310,
+        "{} datagrams in 3 s; {stderr}",
+        datagrams.len()
+    );
+    for d in &datagrams {
+        let fix: serde_json::Value = serde_json::from_str(d).unwrap_or_else(|e| panic!("{e}: {d}"));
+        assert_eq!(fix["state"], "fix", "{d}");
+    }
+    assert_eq!(
+        datagrams.len() as u64,
+        summary_count(&stderr, "magcal track:"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn without_a_magnet_track_says_no_magnet_in_csv() {
+    bundle();
+    let (mut dev, port) = device(6.0, None);
+    let out = track(&port, &["--seconds", "2", "--format", "csv"]);
+    let _ = dev.kill();
+    let _ = dev.wait();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let mut lines = stdout.lines();
+    assert_eq!(lines.next(), Some(magcal::tracking::CSV_HEADER));
+    let rows: Vec<&str> = lines.collect();
+    assert!(rows.len() >= 150, "{} rows; {stderr}", rows.len());
+    for row in &rows {
+        let cells: Vec<&str> = row.split(',').collect();
+        assert_eq!(cells.len(), magcal::tracking::CSV_HEADER.split(',').count());
+        assert_eq!(cells[2], "no_magnet", "{row}");
+        assert_eq!(cells[3], "", "a position without a magnet: {row}");
+    }
+}
+
+#[test]
+fn track_from_a_missing_port_fails_naming_it() {
+    let out = track("/dev/magcal-missing", &["--seconds", "2"]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("/dev/magcal-missing: no such port"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_port_that_vanishes_is_an_error() {
+    bundle();
+    let (mut dev, port) = device(2.0, Some(POSE));
+    let out = track(&port, &["--seconds", "30", "--timeout", "1"]);
+    let _ = dev.kill();
+    let _ = dev.wait();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("no frame for 1 s after"), "{stderr}");
+}
