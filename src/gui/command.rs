@@ -71,6 +71,8 @@ pub enum Command {
     /// Track with the session's latest calibration.
     TrackWithCalibration,
     StopTracking,
+    /// Publish every fix as a UDP datagram to this `IP:port`, or stop (`None`).
+    PublishFixes(Option<String>),
 
     /// Run the sensor health check on the session's captures (and the latest fit).
     RunHealthCheck,

@@ -12,4 +12,5 @@ mod snapshots;
 mod start;
 mod support;
 mod test_pass;
+mod track;
 mod validation;

@@ -150,7 +150,8 @@ impl Workbench {
             active.session.meta.name
         );
         let model = fit.value.array_model();
-        self.start_tracker(label, &model);
+        let noise = fit.value.bundle.channel_noise_counts();
+        self.start_tracker(label, &model, noise);
     }
 
     pub(super) fn stop_tracking(&mut self) {
@@ -159,7 +160,39 @@ impl Workbench {
         }
     }
 
-    fn start_tracker(&mut self, label: String, model: &crate::model::ArrayModel) {
+    /// Publishes the tracker's fixes as UDP datagrams to `address` (`IP:port`), or stops.
+    pub(super) fn publish_fixes(&mut self, address: Option<&str>) {
+        let s = &mut self.state;
+        let Some(tracker) = &mut s.tracker else {
+            s.messages.warn("start tracking before publishing fixes");
+            return;
+        };
+        let Some(text) = address else {
+            tracker.publish(None);
+            s.messages.info("stopped publishing fixes");
+            return;
+        };
+        // An IP address only: resolving a host name could block the UI thread.
+        match text.trim().parse::<std::net::SocketAddr>() {
+            Ok(to) => {
+                tracker.publish(Some(to));
+                s.messages.info(format!(
+                    "publishing every fix as a JSON-line UDP datagram to {to}"
+                ));
+            }
+            Err(_) => s.messages.warn(format!(
+                "publish: `{}` is not an address to send to (IP:port, e.g. 127.0.0.1:9870)",
+                magcal_core::toml_error::truncate_chars(text, 80)
+            )),
+        }
+    }
+
+    fn start_tracker(
+        &mut self,
+        label: String,
+        model: &crate::model::ArrayModel,
+        channel_noise_counts: Option<Vec<f64>>,
+    ) {
         let wake = self.wake();
         let s = &mut self.state;
         s.tracker = None;
@@ -168,7 +201,13 @@ impl Workbench {
             .session
             .as_ref()
             .map_or_else(|| crate::rig::Rig::default_rig().adc, |a| a.session.rig.adc);
-        match Tracker::start(label.clone(), model, Some(adc), move || wake()) {
+        match Tracker::start(
+            label.clone(),
+            model,
+            Some(adc),
+            channel_noise_counts,
+            move || wake(),
+        ) {
             Ok(t) => {
                 s.messages.info(format!("tracking with {label}"));
                 s.tracker = Some(t);
@@ -187,12 +226,13 @@ impl Workbench {
         let Some(tracker) = &mut s.tracker else {
             return;
         };
+        let now = Instant::now();
         if let Some(acq) = &s.source {
             for frame in &acq.last_batch {
-                tracker.offer(&frame.counts);
+                tracker.offer(frame, now);
             }
         }
-        tracker.poll(Instant::now());
+        tracker.poll(now);
     }
 
     pub(super) fn load_bundle(&mut self, path: &Path) {
@@ -205,7 +245,8 @@ impl Workbench {
         match loaded {
             Ok(bundle) => {
                 let model = bundle.to_array_model();
-                self.start_tracker(format!("bundle {}", path.display()), &model);
+                let noise = bundle.channel_noise_counts();
+                self.start_tracker(format!("bundle {}", path.display()), &model, noise);
             }
             Err(e) => self
                 .state

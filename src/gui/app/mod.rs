@@ -340,6 +340,7 @@ impl Workbench {
 
             Command::TrackWithCalibration => self.track_with_calibration(),
             Command::StopTracking => self.stop_tracking(),
+            Command::PublishFixes(address) => self.publish_fixes(address.as_deref()),
 
             Command::RunHealthCheck => self.start_health(),
             Command::RecapturePose(pose_index) => self.recapture_pose(pose_index),

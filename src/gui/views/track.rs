@@ -1,5 +1,7 @@
 //! Track: live localization of every frame with the calibrated model — position (top and side
-//! views with its uncertainty), direction, fix rate and residual.
+//! views with its uncertainty), direction, fix rate and residual; "no magnet" when the signal
+//! is at the noise level; only converged fixes drawn, on axes that stay on the array; the
+//! fixes published as UDP datagrams on request.
 
 use egui::{RichText, Ui};
 use egui_plot::{Line, MarkerShape, PlotPoints, Points, Polygon};
@@ -9,10 +11,22 @@ use crate::gui::dialog::{DialogPurpose, DialogRequest};
 use crate::gui::geometry::{self, MM_PER_M, Projection};
 use crate::gui::state::{AppState, SourceChoice};
 use crate::gui::widgets::{self, colors};
+use crate::tracking::{FixState, NO_MAGNET_REDUCED_CHI2};
+
+/// The Publish address the operator typed (kept in egui's memory, not persisted).
+fn publish_address_id() -> egui::Id {
+    egui::Id::unique("track-publish-address")
+}
+
+/// Default address a fix stream is published to.
+const DEFAULT_PUBLISH_ADDRESS: &str = "127.0.0.1:9870";
 
 pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     // The session's fit, when it predates the latest captures (a bundle's tracker is its own).
     widgets::stale_note(ui, state.results(), crate::gui::results::Stage::Fit);
+    if let Some(active) = &state.session {
+        widgets::active_fit_line(ui, active);
+    }
     ui.horizontal(|ui| {
         let tracking = state.tracker.is_some();
         if !tracking {
@@ -21,7 +35,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     state.has_fit(),
                     egui::Button::new("Track with this calibration"),
                 )
-                .on_hover_text("Localize every frame with the session's latest fit")
+                .on_hover_text("Localize every frame with the session's active fit")
                 .on_disabled_hover_text("Fit the session first, or load a bundle")
                 .clicked()
             {
@@ -58,15 +72,30 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         }
         if let (Some(acq), Some(active)) = (&state.source, &state.session)
             && matches!(acq.choice, SourceChoice::Simulator { .. })
-            && ui
-                .button("Move the virtual magnet")
-                .on_hover_text(
-                    "Simulator: put the magnet at the next protocol pose (with placement error)",
-                )
-                .clicked()
         {
+            let steps = &active.session.protocol.steps;
             let next = next_pose_step(active, active.current_step);
-            commands.push(Command::GotoStep(next));
+            let to = steps.get(next).map_or(String::new(), |s| s.label.clone());
+            if ui
+                .button("Move the virtual magnet")
+                .on_hover_text(format!(
+                    "Simulator: steps the magnet through the protocol's poses, one per click \
+                     (with placement error); next: step {} of {}, {to}",
+                    next + 1,
+                    steps.len()
+                ))
+                .clicked()
+            {
+                commands.push(Command::GotoStep(next));
+            }
+            ui.label(
+                RichText::new(format!(
+                    "steps through the protocol poses (next: step {} of {})",
+                    next + 1,
+                    steps.len()
+                ))
+                .color(colors::MUTED),
+            );
         }
     });
     let Some(tracker) = &state.tracker else {
@@ -75,57 +104,82 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         return;
     };
     ui.label(RichText::new(format!("Model: {}", tracker.label)).color(colors::MUTED));
+    publish_row(ui, tracker, commands);
 
-    let fix = tracker.latest.as_ref();
-    ui.horizontal_wrapped(|ui| match fix {
-        Some(f) => {
-            let p = f.pose.position_m * MM_PER_M;
-            let s = f.sigma_position_m * MM_PER_M;
-            let d = f.pose.direction;
-            widgets::status_chip(
-                ui,
-                if f.converged {
-                    colors::OK
-                } else {
-                    colors::WARN
-                },
-                if f.converged {
-                    "converged"
-                } else {
-                    "not converged"
-                },
-            );
+    let live = tracker.latest_live.as_ref();
+    // Only a converged fix is drawn and given as a position.
+    let fix = live.and_then(|l| l.fix.as_ref().filter(|_| l.converged()));
+    ui.horizontal_wrapped(|ui| match live {
+        Some(l) if l.state == FixState::NoMagnet => {
+            widgets::status_chip(ui, colors::MUTED, "no magnet");
             ui.label(
                 RichText::new(format!(
-                    "position ({:+.1}, {:+.1}, {:+.1}) mm  ± ({:.2}, {:.2}, {:.2})",
-                    p.x, p.y, p.z, s.x, s.y, s.z
+                    "the signal is at the noise level (χ²/n = {:.1}, a magnet gives ≥ {:.0}): \
+                     place the magnet in the array",
+                    l.reduced_chi2, NO_MAGNET_REDUCED_CHI2
                 ))
-                .monospace()
-                .size(16.0),
-            );
-            ui.label(
-                RichText::new(format!(
-                    "direction ({:+.3}, {:+.3}, {:+.3}) ± {:.2}°",
-                    d.x,
-                    d.y,
-                    d.z,
-                    f.sigma_direction_rad.to_degrees()
-                ))
-                .monospace()
                 .size(16.0),
             );
         }
+        Some(l) if l.state == FixState::NotConverged => {
+            widgets::status_chip(ui, colors::WARN, "not converged");
+            ui.label(
+                RichText::new(
+                    "the model does not explain this frame; the fix is not drawn \
+                     (magnet outside the working volume, moving fast, or another array?)",
+                )
+                .size(16.0),
+            );
+        }
+        Some(_) => {
+            if let Some(f) = fix {
+                widgets::status_chip(ui, colors::OK, "converged");
+                let p = f.pose.position_m * MM_PER_M;
+                let s = f.sigma_position_m * MM_PER_M;
+                let d = f.pose.direction;
+                ui.label(
+                    RichText::new(format!(
+                        "position ({:+.1}, {:+.1}, {:+.1}) mm  ± ({:.2}, {:.2}, {:.2})",
+                        p.x, p.y, p.z, s.x, s.y, s.z
+                    ))
+                    .monospace()
+                    .size(16.0),
+                );
+                ui.label(
+                    RichText::new(format!(
+                        "direction ({:+.3}, {:+.3}, {:+.3}) ± {:.2}°",
+                        d.x,
+                        d.y,
+                        d.z,
+                        f.sigma_direction_rad.to_degrees()
+                    ))
+                    .monospace()
+                    .size(16.0),
+                );
+            }
+        }
         None => {
-            ui.label("Waiting for the first fix…");
+            ui.label("Waiting for the first frame…");
         }
     });
     ui.horizontal_wrapped(|ui| {
-        ui.label(format!("{:.0} fixes/s", tracker.fix_rate_hz()));
+        ui.label(format!(
+            "{:.0} fixes/s of {:.0} frames/s",
+            tracker.fix_rate_hz(),
+            tracker.frame_rate_hz()
+        ));
         ui.separator();
-        ui.label(format!("{} fixes, {} frames skipped while busy", tracker.fixes, tracker.skipped_frames));
+        ui.label(format!(
+            "{} frames located ({} no magnet, {} not converged), {} skipped",
+            tracker.fixes, tracker.no_magnet, tracker.not_converged, tracker.skipped_frames
+        ));
         ui.separator();
-        ui.label(format!("{:.1} ms per fix", tracker.last_compute_s * 1e3));
-        if let Some(f) = fix {
+        ui.label(format!(
+            "{:.2} ms per fix (slowest {:.2} ms)",
+            tracker.last_compute_s * 1e3,
+            tracker.slowest_compute_s * 1e3
+        ));
+        if let Some(f) = live.and_then(|l| l.fix.as_ref()) {
             ui.separator();
             ui.label(format!(
                 "residual {:.2} counts rms ({:.1} % of the signal), {} channels",
@@ -133,9 +187,12 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 100.0 * f.relative_residual(),
                 f.channels_used
             ))
-            .on_hover_text("Model − measured over the used channels; far above the noise means the model does not explain the frame");
+            .on_hover_text("Model − measured over the used channels, weighted by each channel's noise; far above the noise means the model does not explain the frame");
         }
     });
+    if let Some(why) = tracker.falling_behind() {
+        ui.label(RichText::new(format!("▲ {why}")).color(colors::WARN));
+    }
     if let Some(e) = &tracker.last_error {
         ui.label(RichText::new(format!("▲ {e}")).color(colors::WARN));
     }
@@ -164,6 +221,10 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             .get(a.current_step)
             .and_then(|s| s.pose)
     });
+    // Only positions in the working volume (widened a little) are drawn, so the axes stay on
+    // the array however wrong a frame is.
+    let volume = tracker.working_volume;
+    let shown = |p: &nalgebra::Vector3<f64>| volume.contains(p, -DRAW_MARGIN_M);
     let height = (ui.available_height() - 30.0).max(240.0);
     ui.columns(2, |cols| {
         for (col, projection, title) in [
@@ -176,6 +237,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 let trail: Vec<[f64; 2]> = tracker
                     .trail
                     .iter()
+                    .filter(|p| shown(&p.position_m))
                     .map(|p| projection.project(&p.position_m))
                     .collect();
                 plot.line(
@@ -194,7 +256,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                         .color(colors::MUTED),
                     );
                 }
-                if let Some(f) = fix {
+                if let Some(f) = fix.filter(|f| shown(&f.pose.position_m)) {
                     let at = projection.project(&f.pose.position_m);
                     let s = f.sigma_position_m * MM_PER_M;
                     let (sa, sb) = match projection {
@@ -230,6 +292,53 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     );
                 }
             });
+        }
+    });
+}
+
+/// How far outside the working volume a position is still drawn.
+const DRAW_MARGIN_M: f64 = 0.02;
+
+/// "Publish" toggle and its address: every fix as a JSON-line UDP datagram (what `magcal
+/// track --udp` sends).
+fn publish_row(ui: &mut Ui, tracker: &crate::gui::tracker::Tracker, commands: &mut Commands) {
+    ui.horizontal(|ui| {
+        let id = publish_address_id();
+        let mut address = ui.data(|d| d.get_temp::<String>(id)).unwrap_or_default();
+        let mut on = tracker.publishing.is_some();
+        if ui
+            .checkbox(&mut on, "Publish")
+            .on_hover_text(
+                "Send every fix as one UDP datagram (a JSON line, as `magcal track --udp`) to \
+                 the address",
+            )
+            .changed()
+        {
+            let to = if address.trim().is_empty() {
+                DEFAULT_PUBLISH_ADDRESS.to_string()
+            } else {
+                address.clone()
+            };
+            commands.push(Command::PublishFixes(on.then_some(to)));
+        }
+        let label = ui.label("to");
+        let edit = ui
+            .add_enabled(
+                !on,
+                egui::TextEdit::singleline(&mut address)
+                    .desired_width(160.0)
+                    .hint_text(DEFAULT_PUBLISH_ADDRESS),
+            )
+            .labelled_by(label.id);
+        if edit.changed() {
+            ui.data_mut(|d| d.insert_temp(id, address.clone()));
+        }
+        edit.on_hover_text("IP address and UDP port to send the fixes to");
+        if let Some(to) = tracker.publishing {
+            ui.label(format!("{} fixes sent to {to}", tracker.published));
+        }
+        if let Some(e) = &tracker.publish_error {
+            ui.label(RichText::new(format!("▲ {e}")).color(colors::WARN));
         }
     });
 }
