@@ -2,9 +2,10 @@
 //! ([`crate::tracking::LiveTracker`], the rule the workbench's Track screen uses too) and one
 //! fix per frame goes to stdout (JSON lines or CSV) or, with `--udp`, one per datagram.
 //!
-//! Frames are read by the serial source's reader thread and located here as they come; a
-//! frame the host could not take in time is dropped by the source and counted, and sequence
-//! gaps are counted as lost: the summary on stderr says how many, never silently.
+//! Frames are read by the serial source's reader thread, stamped as they leave it (the
+//! latency's start) and located here in order; a frame the host could not take in time is
+//! dropped by the source and counted, and sequence gaps are counted as lost: the summary on
+//! stderr says how many, never silently.
 
 use std::io::Write;
 use std::net::{SocketAddr, UdpSocket};
@@ -14,8 +15,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow, bail};
 
+use crate::acquisition::frame::Frame;
 use crate::acquisition::serial::{DEFAULT_BAUD_RATE, SerialConfig, SerialSource, open_port};
-use crate::acquisition::source::{FrameSource, LinkState, SourceStats};
+use crate::acquisition::source::{FRAME_CHANNEL_CAPACITY, FrameSource, LinkState, SourceStats};
 use crate::cli::bounds;
 use crate::cli::locate::load_array;
 use crate::cli::record::{INTERRUPTED, catch_interrupts};
@@ -214,6 +216,34 @@ impl Sink {
     }
 }
 
+/// Frames with the moment they left the serial reader: a thread that only waits on the
+/// source's channel stamps each as it arrives, so the latency includes any wait in the queue.
+/// It ends when either channel closes.
+fn stamp_arrivals(
+    frames: crossbeam_channel::Receiver<Frame>,
+) -> anyhow::Result<crossbeam_channel::Receiver<(Frame, Instant)>> {
+    let (tx, rx) = crossbeam_channel::bounded(FRAME_CHANNEL_CAPACITY);
+    std::thread::Builder::new()
+        .name("track-arrivals".into())
+        .spawn(move || {
+            loop {
+                match frames.recv_timeout(Duration::from_millis(100)) {
+                    // Blocks when the locator is behind: the source's own channel then fills,
+                    // and the source drops and counts frames.
+                    Ok(frame) => {
+                        if tx.send((frame, Instant::now())).is_err() {
+                            break;
+                        }
+                    }
+                    Err(crossbeam_channel::RecvTimeoutError::Timeout) => {}
+                    Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
+                }
+            }
+        })
+        .context("cannot start the arrival thread")?;
+    Ok(rx)
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let mut outcome = Outcome::new();
     let result = track(&args, &mut outcome);
@@ -256,6 +286,7 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     config.baud_rate = args.baud;
     config.sensor_count = Some(sensors);
     let source = SerialSource::open(config).map_err(|e| anyhow!("{e}"))?;
+    let arrivals = stamp_arrivals(source.frames().clone())?;
     if args.udp.is_none() && args.format == Format::Csv {
         sink.send(CSV_HEADER, outcome)?;
     }
@@ -267,8 +298,8 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
         if INTERRUPTED.load(Ordering::Relaxed) || deadline.is_some_and(|d| Instant::now() >= d) {
             break Ok(());
         }
-        let frame = match source.frames().recv_timeout(Duration::from_millis(50)) {
-            Ok(frame) => frame,
+        let (frame, arrived) = match arrivals.recv_timeout(Duration::from_millis(50)) {
+            Ok(stamped) => stamped,
             Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
                 if last_frame.elapsed() >= timeout {
                     let status = source.status();
@@ -289,10 +320,11 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
                 break Err(anyhow!("{}: the reader stopped unexpectedly", args.port));
             }
         };
-        let arrived = Instant::now();
-        last_frame = arrived;
+        last_frame = Instant::now();
         outcome.frames += 1;
-        outcome.max_queued = outcome.max_queued.max(source.frames().len());
+        outcome.max_queued = outcome
+            .max_queued
+            .max(arrivals.len() + source.frames().len());
         let t_s = arrived.duration_since(start).as_secs_f64();
         let fix = match tracker.locate_frame(&frame, t_s) {
             Ok(fix) => fix,

@@ -941,6 +941,53 @@ mod tests {
         assert!(text.contains("what = \"sensor\"") && text.contains("position_std_m"));
     }
 
+    #[test]
+    fn tracker_fields_are_checked_naming_the_field() {
+        let (mut bundle, _) = sample();
+        bundle.sensors[2].noise_counts = Some(Vector3::new(1.0, 1.5, 2.0));
+        let good = bundle.to_toml_string();
+        let back = CalibrationBundle::from_toml_str(&good, "b.toml").unwrap();
+        assert_eq!(back.sensors[2].noise_counts, bundle.sensors[2].noise_counts);
+        assert_eq!(
+            back.readout,
+            Some(BundleReadout {
+                max_counts: 65535.0,
+                rail_margin_counts: crate::rig::RAIL_MARGIN_COUNTS
+            })
+        );
+        let cases = [
+            (
+                good.replacen(
+                    "noise_counts = [\n    1.0,",
+                    "noise_counts = [\n    -1.0,",
+                    1,
+                ),
+                "sensors[2].noise_counts",
+            ),
+            (
+                good.replacen("moment_source = \"rig\"", "moment_source = \"guess\"", 1),
+                "moment_source",
+            ),
+            (
+                good.replacen("rail_margin_counts = 10.0\n", "", 1),
+                "go together",
+            ),
+            (
+                good.replacen(
+                    "rail_margin_counts = 10.0",
+                    "rail_margin_counts = 40000.0",
+                    1,
+                ),
+                "rail_margin_counts",
+            ),
+        ];
+        for (text, needle) in cases {
+            assert_ne!(text, good, "{needle}: the edit did not apply");
+            let err = load_err(&text);
+            assert!(err.contains(needle), "{needle}: {err}");
+        }
+    }
+
     fn load_err(text: &str) -> String {
         CalibrationBundle::from_toml_str(text, "b.toml")
             .unwrap_err()
