@@ -11,7 +11,7 @@ use crate::localization::{Fix, LocateOptions, RawLocator, channel_map_by_id};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
-use crate::rig::{AdcChain, Rig};
+use crate::rig::{Readout, Rig};
 use magcal_core::toml_error::truncate_chars;
 
 /// Locate the magnet (position and direction) in every frame of a file. Readings at the rails
@@ -151,9 +151,9 @@ fn read_recording(text: &str, origin: &str) -> anyhow::Result<FrameRows> {
 /// The array to locate with, as `magcal locate` and `magcal track` load it.
 pub struct LoadedArray {
     pub model: ArrayModel,
-    /// The ADC whose rails mark clipped readings (`None` when the rig behind a bundle is
+    /// The readout whose rails mark clipped readings (`None` when the rig behind a bundle is
     /// unknown, so the rails are unknown).
-    pub adc: Option<AdcChain>,
+    pub readout: Option<Readout>,
     /// The bundle's noise per channel (model order), when it has one.
     pub channel_noise_counts: Option<Vec<f64>>,
 }
@@ -166,25 +166,28 @@ pub fn load_array(bundle: Option<&Path>, rig: Option<&Path>) -> anyhow::Result<L
         (Some(path), rig) => {
             let bundle = CalibrationBundle::load(path)?;
             let origin = path.display().to_string();
-            let adc = match rig {
+            let readout = match rig {
                 Some(rig) => {
                     let rig = Rig::load_or_default(Some(rig))?;
                     bundle.check_rig(&rig, &origin)?;
-                    Some(rig.adc)
+                    Some(rig.readout)
                 }
                 None => {
                     let rig = Rig::default_rig();
                     if bundle.rig_name == rig.name {
                         bundle.check_rig(&rig, &origin)?;
-                        Some(rig.adc)
+                        Some(rig.readout)
                     } else {
-                        bundle.check_rig(&rig, &origin).is_ok().then_some(rig.adc)
+                        bundle
+                            .check_rig(&rig, &origin)
+                            .is_ok()
+                            .then_some(rig.readout)
                     }
                 }
             };
             Ok(LoadedArray {
                 model: bundle.to_array_model(),
-                adc,
+                readout,
                 channel_noise_counts: bundle.channel_noise_counts(),
             })
         }
@@ -192,7 +195,7 @@ pub fn load_array(bundle: Option<&Path>, rig: Option<&Path>) -> anyhow::Result<L
             let rig = Rig::load_or_default(rig)?;
             Ok(LoadedArray {
                 model: ArrayModel::nominal(&rig),
-                adc: Some(rig.adc),
+                readout: Some(rig.readout),
                 channel_noise_counts: None,
             })
         }
@@ -236,7 +239,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let LoadedArray {
         model,
-        adc,
+        readout,
         channel_noise_counts: noise,
     } = load_array(args.bundle.as_deref(), args.rig.as_deref())?;
     let frames = read_frames(&args.frames)?;
@@ -258,7 +261,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .collect(),
     };
     let mut locator =
-        RawLocator::with_channel_noise(&model, &LocateOptions::default(), adc, noise)?;
+        RawLocator::with_channel_noise(&model, &LocateOptions::default(), readout, noise)?;
     // `--out` is written whole at the end through the atomic path (a few kB per hundred rows):
     // a failure leaves the previous file, never half of one.
     let mut buffer: Vec<u8> = Vec::new();

@@ -265,7 +265,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     let array = load_array(Some(&args.bundle), args.rig.as_deref())?;
     let sensors = array.model.sensors.len();
-    let mut tracker = LiveTracker::new(&array.model, array.adc, array.channel_noise_counts)
+    let mut tracker = LiveTracker::new(&array.model, array.readout, array.channel_noise_counts)
         .with_context(|| format!("cannot track with {}", args.bundle.display()))?;
     let mut sink = match args.udp {
         Some(to) => {

@@ -19,7 +19,7 @@ use crate::acquisition::frame::Frame;
 use crate::localization::{Fix, WorkingVolume};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
-use crate::rig::AdcChain;
+use crate::rig::Readout;
 use crate::tracking::{FixState, LiveFix, LiveTracker};
 
 /// Positions kept for the trail in the track view.
@@ -79,16 +79,16 @@ pub struct Tracker {
 }
 
 impl Tracker {
-    /// `adc` gives the rails of the frames' ADC (`None`: every reading is used);
+    /// `readout` gives the rails of the frames (`None`: every reading is used);
     /// `channel_noise_counts` (the bundle's) weights the channels and sets the no-magnet test.
     pub fn start(
         label: String,
         model: &ArrayModel,
-        adc: Option<AdcChain>,
+        readout: Option<Readout>,
         channel_noise_counts: Option<Vec<f64>>,
         repaint: impl Fn() + Send + 'static,
     ) -> anyhow::Result<Tracker> {
-        let mut live = LiveTracker::new(model, adc, channel_noise_counts)
+        let mut live = LiveTracker::new(model, readout, channel_noise_counts)
             .with_context(|| format!("cannot track with {label}"))?;
         let working_volume = *live.working_volume();
         let channel_count = live.channel_count();
@@ -341,12 +341,12 @@ mod tests {
         let rig = Rig::default_rig();
         let model = ArrayModel::nominal(&rig);
         let mut tracker =
-            Tracker::start("test".into(), &model, Some(rig.adc), None, || {}).unwrap();
+            Tracker::start("test".into(), &model, Some(rig.readout), None, || {}).unwrap();
         let pose = MagnetPose::new(Vector3::new(0.03, 0.12, -0.02), Vector3::x());
         let counts: Vec<u16> = model
             .predict_raw_counts(Some(&pose))
             .iter()
-            .map(|&c| c.round().clamp(0.0, rig.adc.max_counts()) as u16)
+            .map(|&c| c.round().clamp(0.0, rig.readout.max_counts()) as u16)
             .collect();
         // What one UI frame may hand over after a stall: 50 link frames at once.
         let now = Instant::now();

@@ -40,7 +40,7 @@ fn frames(vr: &mut VirtualRig, n: usize) -> Vec<Frame> {
 
 fn bench(c: &mut Criterion) {
     let rig = Rig::default_rig();
-    let adc = rig.adc;
+    let readout = rig.readout;
     let mut vr = VirtualRig::new(rig, SimConfig::default());
     let model = vr.truth().array_model();
     let noise = vec![1.5; model.channel_count()];
@@ -51,7 +51,7 @@ fn bench(c: &mut Criterion) {
         device_time_us: 0,
         counts: vr.frame_counts(),
     };
-    let mut tracker = LiveTracker::new(&model, Some(adc), Some(noise)).expect("tracker");
+    let mut tracker = LiveTracker::new(&model, Some(readout), Some(noise)).expect("tracker");
     // Warm up the loop once: every frame of it must be a fix, or the figure means nothing.
     for (i, f) in moving.iter().enumerate() {
         let fix = tracker.locate_frame(f, i as f64 * 0.01).expect("locate");

@@ -331,7 +331,7 @@ impl CalibrationBundle {
             moment_am2: result.moment_am2,
             moment_source: MOMENT_FROM_RIG.to_string(),
             readout: Some(BundleReadout {
-                max_counts: input.nominal.adc.max_counts(),
+                max_counts: input.nominal.readout.max_counts(),
                 rail_margin_counts: crate::rig::RAIL_MARGIN_COUNTS,
             }),
             excluded: result.exclusions.clone(),

@@ -32,7 +32,7 @@ use nalgebra::{DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, U5, Vector2, 
 use crate::captures::channel_name;
 use crate::model::ArrayModel;
 use crate::physics::{self, MagnetPose};
-use crate::rig::{AdcChain, MIN_SENSORS};
+use crate::rig::{MIN_SENSORS, Readout};
 
 /// Vertical margin of the derived working volume below the lowest and above the highest
 /// sensor: half the default rig's layer spacing.
@@ -997,20 +997,20 @@ pub struct RawFix {
 #[derive(Debug, Clone)]
 pub struct RawLocator {
     model: ArrayModel,
-    adc: Option<AdcChain>,
+    readout: Option<Readout>,
     channel_noise_counts: Option<Vec<f64>>,
     full: Locator,
     reduced: Option<(Vec<usize>, Locator)>,
 }
 
 impl RawLocator {
-    /// `adc` gives the rails; `None` (an unknown ADC) uses every reading as it is.
+    /// `readout` gives the rails; `None` (an unknown readout) uses every reading as it is.
     pub fn new(
         model: &ArrayModel,
         options: &LocateOptions,
-        adc: Option<AdcChain>,
+        readout: Option<Readout>,
     ) -> Result<RawLocator, LocateError> {
-        RawLocator::with_channel_noise(model, options, adc, None)
+        RawLocator::with_channel_noise(model, options, readout, None)
     }
 
     /// Like [`RawLocator::new`], weighting each channel by its noise
@@ -1018,21 +1018,21 @@ impl RawLocator {
     pub fn with_channel_noise(
         model: &ArrayModel,
         options: &LocateOptions,
-        adc: Option<AdcChain>,
+        readout: Option<Readout>,
         channel_noise_counts: Option<Vec<f64>>,
     ) -> Result<RawLocator, LocateError> {
         Ok(RawLocator {
             model: model.clone(),
-            adc,
+            readout,
             full: Locator::with_channel_noise(model, options, channel_noise_counts.as_deref())?,
             channel_noise_counts,
             reduced: None,
         })
     }
 
-    /// The ADC whose rails mark clipped readings (`None`: unknown, nothing is clipped).
-    pub fn adc(&self) -> Option<&AdcChain> {
-        self.adc.as_ref()
+    /// The readout whose rails mark clipped readings (`None`: unknown, nothing is clipped).
+    pub fn readout(&self) -> Option<&Readout> {
+        self.readout.as_ref()
     }
 
     /// The locator for frames without clipped readings.
@@ -1057,9 +1057,9 @@ impl RawLocator {
             });
         }
         let signal = signal_counts(raw_counts, offsets_counts)?;
-        let clipped: Vec<usize> = match &self.adc {
-            Some(adc) => (0..expected)
-                .filter(|&c| self.model.is_channel_used(c) && adc.is_at_rail(raw_counts[c]))
+        let clipped: Vec<usize> = match &self.readout {
+            Some(readout) => (0..expected)
+                .filter(|&c| self.model.is_channel_used(c) && readout.is_at_rail(raw_counts[c]))
                 .collect(),
             None => Vec::new(),
         };

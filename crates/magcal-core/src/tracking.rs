@@ -27,7 +27,7 @@ use crate::localization::{
 };
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
-use crate::rig::AdcChain;
+use crate::rig::Readout;
 
 /// Reduced χ² of the signal against the noise below which a frame has no magnet: 4 means the
 /// signal's RMS is under twice the noise. Noise alone gives 1 ± √(2/n) (± 0.14 for 96
@@ -170,11 +170,11 @@ pub struct LiveTracker {
 }
 
 impl LiveTracker {
-    /// A tracker for `model` whose frames come from `adc` (`None`: rails unknown, every reading
-    /// is used), weighting by `channel_noise_counts` (3 per sensor, model order) when given.
+    /// A tracker for `model` whose frames come through `readout` (`None`: rails unknown, every
+    /// reading is used), weighting by `channel_noise_counts` (3 per sensor, model order) when given.
     pub fn new(
         model: &ArrayModel,
-        adc: Option<AdcChain>,
+        readout: Option<Readout>,
         channel_noise_counts: Option<Vec<f64>>,
     ) -> Result<LiveTracker, TrackingError> {
         let noise_counts = match &channel_noise_counts {
@@ -184,7 +184,7 @@ impl LiveTracker {
         let locator = RawLocator::with_channel_noise(
             model,
             &LocateOptions::default(),
-            adc,
+            readout,
             channel_noise_counts,
         )?;
         let offsets_counts = model
@@ -206,9 +206,13 @@ impl LiveTracker {
     /// A tracker for a bundle: its array, excluded channels and noise per channel.
     pub fn from_bundle(
         bundle: &CalibrationBundle,
-        adc: Option<AdcChain>,
+        readout: Option<Readout>,
     ) -> Result<LiveTracker, TrackingError> {
-        LiveTracker::new(&bundle.to_array_model(), adc, bundle.channel_noise_counts())
+        LiveTracker::new(
+            &bundle.to_array_model(),
+            readout,
+            bundle.channel_noise_counts(),
+        )
     }
 
     /// Channels a frame must have (3 per sensor of the array).
@@ -269,7 +273,7 @@ impl LiveTracker {
                 ),
             });
         }
-        let adc = self.locator.adc();
+        let readout = self.locator.readout();
         let mut chi2 = 0.0;
         let mut n = 0usize;
         let mut clipped = Vec::new();
@@ -277,7 +281,7 @@ impl LiveTracker {
             if !self.model.is_channel_used(c) {
                 continue;
             }
-            if adc.is_some_and(|a| a.is_at_rail(raw)) {
+            if readout.is_some_and(|r| r.is_at_rail(raw)) {
                 clipped.push(c);
                 continue;
             }

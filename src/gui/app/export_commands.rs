@@ -197,14 +197,14 @@ impl Workbench {
         let s = &mut self.state;
         s.tracker = None;
         // The rails of the ADC the frames come from: the session's rig, else the default one.
-        let adc = s
-            .session
-            .as_ref()
-            .map_or_else(|| crate::rig::Rig::default_rig().adc, |a| a.session.rig.adc);
+        let readout = s.session.as_ref().map_or_else(
+            || crate::rig::Rig::default_rig().readout,
+            |a| a.session.rig.readout,
+        );
         match Tracker::start(
             label.clone(),
             model,
-            Some(adc),
+            Some(readout),
             channel_noise_counts,
             move || wake(),
         ) {

@@ -60,7 +60,7 @@ fn a_bundle_tracks_the_virtual_rig_and_says_when_the_magnet_is_gone() {
     assert_eq!(back.channel_noise_counts(), Some(noise));
     assert!(back.readout.is_some());
 
-    let adc = Rig::default_rig().adc;
+    let adc = Rig::default_rig().readout;
     let mut tracker = LiveTracker::from_bundle(&bundle, Some(adc)).unwrap();
     vr.set_true_pose(None);
     for seq in 0..20 {
@@ -105,12 +105,12 @@ fn a_bundle_tracks_the_virtual_rig_and_says_when_the_magnet_is_gone() {
 fn readings_at_a_rail_are_left_out_of_the_fix_and_the_no_magnet_test() {
     let rig = Rig::default_rig();
     let model = nominal();
-    let mut tracker = LiveTracker::new(&model, Some(rig.adc), None).unwrap();
+    let mut tracker = LiveTracker::new(&model, Some(rig.readout), None).unwrap();
     let pose = MagnetPose::new(Vector3::new(0.03, 0.12, -0.02), Vector3::x());
     let mut counts: Vec<u16> = model
         .predict_raw_counts(Some(&pose))
         .iter()
-        .map(|&c| c.round().clamp(0.0, rig.adc.max_counts()) as u16)
+        .map(|&c| c.round().clamp(0.0, rig.readout.max_counts()) as u16)
         .collect();
     counts[18..21].fill(u16::MAX);
     let fix = tracker.locate_frame(&frame(1, counts), 0.0).unwrap();
