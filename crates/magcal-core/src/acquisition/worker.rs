@@ -11,10 +11,13 @@ use crossbeam_channel::{Receiver, RecvTimeoutError, SendTimeoutError, Sender, Tr
 
 use crate::acquisition::codec::DecoderStats;
 use crate::acquisition::frame::Frame;
+use crate::acquisition::link_decoder::LinkDecoder;
+use crate::acquisition::link_probe::FIRST_BYTES_MAX;
 use crate::acquisition::raw::RawRecorder;
 use crate::acquisition::source::{
     FRAME_CHANNEL_CAPACITY, LinkState, RawLogStatus, SourceRequest, SourceStats, SourceStatus,
 };
+use crate::acquisition::text::TextStats;
 
 /// State shared between a source's owner and its thread.
 pub(crate) struct Shared {
@@ -64,6 +67,7 @@ impl SourceHandle {
             rate: RateMeter::new(Instant::now()),
             recorder: None,
             requests_closed: false,
+            held_raw_log: None,
         };
         let thread = std::thread::Builder::new()
             .name(thread_name.to_string())
@@ -116,6 +120,9 @@ pub(crate) struct SourceContext {
     rate: RateMeter,
     recorder: Option<RawRecorder>,
     requests_closed: bool,
+    /// Set by a source whose byte stream is not open yet (a serial port): a raw log asked
+    /// for meanwhile starts when it opens, so a port that never opens leaves no file.
+    held_raw_log: Option<Option<PathBuf>>,
 }
 
 impl SourceContext {
@@ -155,6 +162,38 @@ impl SourceContext {
             s.duplicate_frames = d.duplicate_frames;
             s.sequence_restarts = d.sequence_restarts;
         });
+    }
+
+    /// Copies the text decoder's counters into the status (frames are counted on delivery).
+    pub(crate) fn publish_text_stats(&self, t: &TextStats) {
+        self.update_stats(|s| {
+            s.bytes = t.bytes;
+            s.discarded_bytes = t.discarded_bytes;
+            s.discarded_lines = t.discarded.total();
+            s.discarded_by_reason = t.discarded;
+            s.values_at_rail = t.values_at_rail;
+        });
+    }
+
+    /// Copies whichever decoder's counters into the status.
+    pub(crate) fn publish_link_stats(&self, decoder: &LinkDecoder) {
+        match decoder {
+            LinkDecoder::V1(d) => self.publish_decoder_stats(d.stats()),
+            LinkDecoder::Text(d) => self.publish_text_stats(d.stats()),
+        }
+    }
+
+    /// Keeps the start of a connection's bytes (bounded) for the link probe.
+    pub(crate) fn keep_first_bytes(&self, bytes: &[u8]) {
+        let mut status = self.shared.lock();
+        let kept = &mut status.stats.first_bytes;
+        let room = FIRST_BYTES_MAX.saturating_sub(kept.len());
+        kept.extend_from_slice(&bytes[..room.min(bytes.len())]);
+    }
+
+    /// A new connection: the probe looks at its bytes afresh.
+    pub(crate) fn clear_first_bytes(&self) {
+        self.update_stats(|s| s.first_bytes.clear());
     }
 
     /// Hands a frame to the consumer without ever blocking; a full channel drops it.
@@ -311,8 +350,28 @@ impl SourceContext {
         rest
     }
 
+    /// Raw-log requests wait (the latest one wins) until [`SourceContext::release_raw_log`].
+    pub(crate) fn hold_raw_log(&mut self) {
+        self.held_raw_log.get_or_insert(None);
+    }
+
+    /// Asks for a raw log that starts when the stream opens (after [`Self::hold_raw_log`]).
+    pub(crate) fn request_held_raw_log(&mut self, path: PathBuf) {
+        self.held_raw_log = Some(Some(path));
+    }
+
+    /// The byte stream is open: start the raw log asked for while it was held, if any.
+    pub(crate) fn release_raw_log(&mut self) {
+        if let Some(Some(path)) = self.held_raw_log.take() {
+            self.start_raw_log(Some(&path));
+        }
+    }
+
     fn handle_one(&mut self, request: SourceRequest, rest: &mut Vec<SourceRequest>) {
         match request {
+            SourceRequest::RecordRaw(path) if self.held_raw_log.is_some() => {
+                self.held_raw_log = Some(path)
+            }
             SourceRequest::RecordRaw(path) => self.start_raw_log(path.as_deref()),
             other => rest.push(other),
         }
