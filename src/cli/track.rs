@@ -16,11 +16,12 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, anyhow, bail};
 
 use crate::acquisition::frame::Frame;
-use crate::acquisition::serial::{DEFAULT_BAUD_RATE, SerialConfig, SerialSource, open_port};
+use crate::acquisition::serial::{SerialConfig, SerialSource, open_port};
 use crate::acquisition::source::{FRAME_CHANNEL_CAPACITY, FrameSource, LinkState, SourceStats};
 use crate::cli::bounds;
 use crate::cli::locate::load_array;
 use crate::cli::record::{INTERRUPTED, catch_interrupts};
+use crate::rig::Rig;
 use crate::tracking::{CSV_HEADER, FixState, LiveTracker};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -43,15 +44,15 @@ pub struct Args {
     /// Serial port (e.g. /dev/ttyUSB0, or the path `magcal device --pty` printed).
     #[arg(long)]
     pub port: String,
-    /// Baud rate (50 … 12000000).
-    #[arg(long, default_value_t = DEFAULT_BAUD_RATE,
-          value_parser = clap::value_parser!(u32).range(bounds::MIN_BAUD..=bounds::MAX_BAUD))]
-    pub baud: u32,
+    /// Baud rate (50 … 12000000; default: the rig's [link] baud, 921600 without --rig).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(bounds::MIN_BAUD..=bounds::MAX_BAUD))]
+    pub baud: Option<u32>,
     /// The calibration bundle to locate with.
     #[arg(long)]
     pub bundle: PathBuf,
-    /// The rig the bundle must match (its ADC marks clipped readings); default: the built-in
-    /// rig when the bundle matches it.
+    /// The rig the bundle must match (its readout marks clipped readings) and whose [link]
+    /// says what the port sends (v1 frames or text lines, counts or µT); default: the
+    /// built-in rig when the bundle matches it, and v1 frames.
     #[arg(long)]
     pub rig: Option<PathBuf>,
     /// Output format (a CSV datagram carries one row, no header).
@@ -281,10 +282,13 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     };
     catch_interrupts();
     // A port that cannot be opened is a clear error now, not a retry loop.
-    drop(open_port(&args.port, args.baud)?);
-    let mut config = SerialConfig::new(&args.port);
-    config.baud_rate = args.baud;
+    let mut config = match &args.rig {
+        Some(path) => SerialConfig::for_rig(&args.port, &Rig::load(path)?),
+        None => SerialConfig::new(&args.port),
+    };
+    config.baud_rate = args.baud.unwrap_or(config.baud_rate);
     config.sensor_count = Some(sensors);
+    drop(open_port(&args.port, config.baud_rate)?);
     let source = SerialSource::open(config).map_err(|e| anyhow!("{e}"))?;
     let arrivals = stamp_arrivals(source.frames().clone())?;
     if args.udp.is_none() && args.format == Format::Csv {

@@ -249,3 +249,68 @@ fn a_port_that_vanishes_is_an_error() {
     assert!(!out.status.success(), "{stderr}");
     assert!(stderr.contains("no frame for 1 s after"), "{stderr}");
 }
+
+/// With `--rig`, `magcal track` reads the port as the rig's `[link]` says: a firmware that
+/// prints text lines (with garbage every 50th line) is tracked frame by frame, and the
+/// garbage lines are not frames.
+#[test]
+fn track_reads_the_rigs_text_link() {
+    bundle();
+    let rig = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/rigs/wearable32-text.toml"
+    );
+    let mut cmd = Command::new(BIN);
+    cmd.args(["device", "--pty", "--rate", "100", "--seed", SEED])
+        .args([
+            "--rig",
+            rig,
+            "--bad-lines",
+            "50",
+            "--seconds",
+            "8",
+            "--pose",
+            POSE,
+        ]);
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut first_line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut first_line)
+        .unwrap();
+    let port = first_line
+        .split_whitespace()
+        .find(|w| w.starts_with("/dev/"))
+        .unwrap_or_else(|| panic!("no port in {first_line:?}"))
+        .to_string();
+    let out = track(&port, &["--rig", rig, "--seconds", "3"]);
+    let _ = child.kill();
+    let _ = child.wait();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let fixes: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect();
+    // 3 s at 100 lines/s, less the damaged ones.
+    assert!(fixes.len() > 250, "{} fixes; {stderr}", fixes.len());
+    let truth = Vector3::new(0.02, 0.14, -0.03);
+    for fix in &fixes {
+        assert_eq!(fix["converged"], true, "{fix}");
+        let p: Vec<f64> = fix["position_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert!(
+            (Vector3::new(p[0], p[1], p[2]) - truth).norm() < 3e-3,
+            "{fix}"
+        );
+    }
+    assert_eq!(summary_count(&stderr, "dropped"), 0, "{stderr}");
+}
