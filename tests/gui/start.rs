@@ -96,3 +96,51 @@ fn create_a_session_from_the_start_screen_and_reopen_it() {
         Some(session_dir)
     );
 }
+
+/// At 1024×700 with Help open the Start screen stacks its columns: no two of its controls
+/// overlap and none runs under the Help panel.
+#[test]
+fn the_start_screen_holds_its_layout_small_and_with_help_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut persisted = persisted_in(dir.path());
+    persisted.settings.show_help = true;
+    persisted.new_session.source = magcal::gui::state::SourceChoice::Serial {
+        port: "/dev/ttyUSB0".into(),
+        baud: 921_600,
+    };
+    let wb =
+        magcal::gui::app::Workbench::new(persisted, magcal::gui::dialog::DialogProvider::stub());
+    let mut h = egui_kittest::Harness::builder()
+        .with_size(egui::vec2(1024.0, 700.0))
+        .with_max_steps(10_000)
+        .with_context_setup(magcal::gui::setup_context)
+        .build_ui_state(|ui, wb: &mut magcal::gui::app::Workbench| wb.frame(ui), wb);
+    h.run_steps(3);
+    let labels = [
+        "Session name",
+        "Operator",
+        "Create session",
+        "Open session folder…",
+        "Port path",
+        "460800",
+        "1000000",
+        "Change…",
+    ];
+    let mut rects: Vec<(&str, egui::Rect)> = labels
+        .iter()
+        .map(|l| (*l, h.get_by_label(l).rect()))
+        .collect();
+    for node in h.get_all_by_label("Choose…") {
+        rects.push(("Choose…", node.rect()));
+    }
+    let help_left = h.get_by_label("Keyboard shortcuts").rect().left();
+    for (i, (a, ra)) in rects.iter().enumerate() {
+        assert!(
+            ra.right() <= help_left + 0.5,
+            "{a} ({ra:?}) runs under the Help panel (from x = {help_left})"
+        );
+        for (b, rb) in &rects[i + 1..] {
+            assert!(!ra.intersects(*rb), "{a} {ra:?} overlaps {b} {rb:?}");
+        }
+    }
+}

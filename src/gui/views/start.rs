@@ -13,14 +13,25 @@ use crate::rig::{LinkConfig, LinkFormat, LinkUnit, Rig, ValueOrder};
 /// Baud rates offered in the picker; any other can be typed.
 pub const COMMON_BAUDS: [u32; 5] = [115_200, 230_400, 460_800, 921_600, 1_000_000];
 
+/// Narrower than this (a small window, or Help open beside it), the two columns are stacked:
+/// the new-session form needs about 520 points to lay out without running into its neighbour.
+const TWO_COLUMNS_MIN_WIDTH: f32 = 1100.0;
+
 pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     egui::ScrollArea::vertical()
         .auto_shrink([false, false])
         .show(ui, |ui| {
-            ui.columns(2, |columns| {
-                new_session_column(&mut columns[0], state, commands);
-                open_column(&mut columns[1], state, commands);
-            });
+            if ui.available_width() >= TWO_COLUMNS_MIN_WIDTH {
+                ui.columns(2, |columns| {
+                    new_session_column(&mut columns[0], state, commands);
+                    open_column(&mut columns[1], state, commands);
+                });
+            } else {
+                new_session_column(ui, state, commands);
+                ui.add_space(12.0);
+                ui.separator();
+                open_column(ui, state, commands);
+            }
         });
 }
 
@@ -91,7 +102,7 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 let text = builtin.map_or(form.protocol_path.as_str(), |(_, title)| title);
                 egui::ComboBox::from_id_salt("protocol-builtin")
                     .selected_text(text)
-                    .width(360.0)
+                    .width(320.0)
                     .show_ui(ui, |ui| {
                         for (name, title) in BUILTIN_PROTOCOLS {
                             let selected = builtin.is_some_and(|(n, _)| *n == name);
@@ -288,7 +299,7 @@ fn source_picker(
                 );
                 ui.end_row();
                 let l = ui.label("Baud");
-                ui.horizontal(|ui| {
+                ui.horizontal_wrapped(|ui| {
                     changed |= ui
                         .add(egui::DragValue::new(baud).range(1200..=4_000_000))
                         .labelled_by(l.id)
