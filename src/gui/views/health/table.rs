@@ -10,12 +10,13 @@ use super::*;
 /// The finding kinds a metric column stands for (to colour its cells).
 pub(super) fn metric_kinds(metric: Metric) -> &'static [FindingKind] {
     match metric {
-        Metric::Status | Metric::PositionShiftMm => &[],
+        Metric::Status => &[],
+        Metric::PositionShiftMm => &[FindingKind::Moved],
         Metric::NoiseCounts => &[FindingKind::Noisy],
         Metric::OffsetCounts => &[FindingKind::Offset],
-        Metric::ResponseRatio => &[FindingKind::Dead, FindingKind::Stuck],
+        Metric::SpanRatio => &[FindingKind::Dead, FindingKind::Stuck],
         Metric::HeadroomCounts => &[FindingKind::Saturated],
-        Metric::GainErrorPercent => &[FindingKind::Gain],
+        Metric::GainRatio => &[FindingKind::Gain],
         Metric::AxisErrorDeg => &[FindingKind::Axes],
         Metric::ResidualRmsCounts | Metric::ResidualRatio => &[FindingKind::Residual],
     }
@@ -25,7 +26,8 @@ pub(super) fn metric_digits(metric: Metric) -> usize {
     match metric {
         Metric::Status => 0,
         Metric::OffsetCounts | Metric::HeadroomCounts => 0,
-        Metric::ResponseRatio | Metric::ResidualRatio => 2,
+        Metric::SpanRatio | Metric::ResidualRatio => 2,
+        Metric::GainRatio => 3,
         _ => 1,
     }
 }
@@ -56,6 +58,11 @@ pub fn table_order(report: &HealthReport, state: &HealthViewState) -> Vec<usize>
         let s = &report.sensors[i];
         match state.sort {
             SortKey::Id => Some(f64::from(s.id)),
+            // A gain is as bad below nominal as above it.
+            SortKey::Metric(Metric::GainRatio) => s
+                .metric(Metric::GainRatio)
+                .filter(|v| v.is_finite())
+                .map(|g| (g - 1.0).abs()),
             SortKey::Metric(m) => s.metric(m).filter(|v| v.is_finite()),
         }
     };
@@ -82,10 +89,12 @@ pub(super) fn sensor_table(
     state: &mut HealthViewState,
     report: &HealthReport,
     extras: &HealthExtras,
+    scroll_vertically: bool,
     actions: &mut Vec<HealthAction>,
-) {
+) -> egui::Rect {
     let rows = table_order(report, state);
-    ui.horizontal(|ui| {
+    let top = ui.cursor().top();
+    ui.horizontal_wrapped(|ui| {
         ui.label(RichText::new("Sensors").strong());
         let l = ui.label("Filter");
         ui.add(
@@ -105,7 +114,8 @@ pub(super) fn sensor_table(
     let columns: Vec<SortKey> = std::iter::once(SortKey::Id)
         .chain(Metric::ALL.iter().map(|&m| SortKey::Metric(m)))
         .collect();
-    egui::ScrollArea::both()
+    // In a scrolling column the table scrolls only sideways; the column scrolls it down.
+    let out = egui::ScrollArea::new([true, scroll_vertically])
         .id_salt("health-table-scroll")
         .auto_shrink(false)
         .show(ui, |ui| {
@@ -125,9 +135,13 @@ pub(super) fn sensor_table(
                             ui.selectable_label(sorted, format!("{}{arrow}", key.label()));
                         let response =
                             accessible(response, &format!("Sort by {}", key.label()), Some(sorted))
-                                .on_hover_text(
-                                    "Sort by this column (worst first); click again to reverse",
-                                );
+                                .on_hover_text(match key {
+                                    SortKey::Id => "Sort by sensor id".to_string(),
+                                    SortKey::Metric(m) => format!(
+                                        "{}\nClick to sort by it (worst first); again to reverse.",
+                                        m.description()
+                                    ),
+                                });
                         if response.clicked() {
                             state.sort_by(key);
                         }
@@ -193,6 +207,7 @@ pub(super) fn sensor_table(
                     }
                 });
         });
+    egui::Rect::from_min_max(egui::pos2(out.inner_rect.left(), top), out.inner_rect.max)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -277,7 +292,9 @@ pub(super) fn flagged_poses(
             numbers.push(format!("tilt {v:.1}°"));
         }
         if let Some(v) = p.residual_rms_counts {
-            numbers.push(format!("residual {v:.1} counts rms"));
+            numbers.push(format!(
+                "pose residual {v:.1} counts rms (all its used channels)"
+            ));
         }
         if let Some(v) = p.value {
             numbers.push(format!("{v:.1} × the median"));
