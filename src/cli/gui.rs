@@ -4,6 +4,9 @@ use std::path::PathBuf;
 
 use anyhow::bail;
 
+use crate::calibration::Method;
+use crate::gui::app::Startup;
+use crate::gui::state::{SourceChoice, View};
 use crate::session::Session;
 
 /// Open the workbench window; with a session folder, open that session in it.
@@ -11,6 +14,37 @@ use crate::session::Session;
 pub struct Args {
     /// A session folder (with session.toml) to open instead of the last one.
     pub session: Option<PathBuf>,
+    /// Screen to show first: start, protocol, live, fit, error-maps, track, export, health.
+    #[arg(long, value_parser = parse_view)]
+    pub view: Option<View>,
+    /// Connect the simulator at this many frames/s (1 … 2000) once the window opens.
+    #[arg(long, value_name = "FRAMES_PER_S",
+          value_parser = |t: &str| crate::cli::bounds::positive_up_to(t, 2000.0))]
+    pub simulate: Option<f64>,
+    /// Run a fit of SESSION by this method (joint, paper, bundle) once the window opens.
+    #[arg(long, requires = "session", value_parser = parse_method)]
+    pub fit: Option<Method>,
+    /// Iterations of a paper fit started with --fit (1 … 5000).
+    #[arg(long, default_value_t = 200, requires = "fit",
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=5000))]
+    pub iterations: usize,
+}
+
+fn parse_method(text: &str) -> Result<Method, String> {
+    Method::parse(text.trim())
+        .ok_or_else(|| format!("no fit method {text:?}; one of joint, paper, bundle"))
+}
+
+/// A screen by its title, lower case with dashes ("error-maps").
+fn parse_view(text: &str) -> Result<View, String> {
+    let key = |v: View| v.title().to_lowercase().replace(' ', "-");
+    View::ALL
+        .into_iter()
+        .find(|&v| key(v) == text.trim().to_lowercase())
+        .ok_or_else(|| {
+            let names: Vec<String> = View::ALL.into_iter().map(key).collect();
+            format!("no screen {text:?}; one of {}", names.join(", "))
+        })
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -22,5 +56,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             dir.display()
         );
     }
-    crate::gui::run(args.session)
+    crate::gui::run_with(Startup {
+        session: args.session,
+        connect: args
+            .simulate
+            .map(|rate_hz| SourceChoice::Simulator { seed: 1, rate_hz }),
+        view: args.view,
+        fit: args.fit.map(|method| (method, args.iterations)),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn screens_parse_by_title() {
+        assert_eq!(parse_view("error-maps"), Ok(View::ErrorMaps));
+        assert_eq!(parse_view("Protocol"), Ok(View::Protocol));
+        let e = parse_view("nowhere").unwrap_err();
+        assert!(e.contains("error-maps"), "{e}");
+    }
 }

@@ -10,6 +10,7 @@ pub mod geometry;
 pub mod heap;
 pub mod offscreen;
 pub mod priority;
+pub mod repaint;
 pub mod results;
 pub mod screenshots;
 pub mod settings;
@@ -50,6 +51,14 @@ fn renderer() -> eframe::Renderer {
 /// Opens the workbench window and runs until it is closed; `session` (a session folder) is
 /// opened instead of the last one.
 pub fn run(session: Option<std::path::PathBuf>) -> anyhow::Result<()> {
+    run_with(app::Startup {
+        session,
+        ..Default::default()
+    })
+}
+
+/// [`run`] with the start-up options of `magcal gui` (a source, a screen, a fit).
+pub fn run_with(startup: app::Startup) -> anyhow::Result<()> {
     heap::keep_freed_memory();
     let options = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default()
@@ -63,7 +72,7 @@ pub fn run(session: Option<std::path::PathBuf>) -> anyhow::Result<()> {
     eframe::run_native(
         "magcal",
         options,
-        Box::new(|cc| Ok(Box::new(app::MagcalApp::new(cc, session)))),
+        Box::new(|cc| Ok(Box::new(app::MagcalApp::new(cc, startup)))),
     )
     .map_err(|e| anyhow::anyhow!("cannot open the workbench window: {e}"))
 }

@@ -229,6 +229,11 @@ impl ActiveSession {
             .count()
     }
 
+    /// Whether every step of the protocol is captured or skipped (none is pending).
+    pub fn protocol_complete(&self) -> bool {
+        !self.step_states.is_empty() && !self.step_states.contains(&StepState::Pending)
+    }
+
     pub fn step_count(&self) -> usize {
         self.step_states.len()
     }

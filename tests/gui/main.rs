@@ -2,10 +2,13 @@
 //! links that go away, health, validation, one session's one truth (auto-capture, stale
 //! results, the command table, the rails rule), and the snapshot images.
 
+mod fit_history;
 mod health;
 mod health_screen;
 mod link;
 mod one_truth;
+mod protocol;
+mod quiet;
 mod repair;
 mod session;
 mod snapshots;

@@ -313,7 +313,7 @@ fn capture_every_step_resume_fit_and_cancel() {
         .is_some_and(|job| job.history.len() > 3)));
     h.run_steps(1);
     h.get_by_label_contains("paper fit running:");
-    h.get_by_label("Position (mm)");
+    h.get_by_label_contains("Position change from the start (mm");
     {
         let wb = h.state();
         let job = wb.state.tasks().and_then(|t| t.fit.as_ref()).unwrap();

@@ -29,6 +29,43 @@ fn main_screens_match_their_snapshots() {
     ] {
         h.state_mut().push(Command::Navigate(view));
         h.run_steps(4);
+        mask_fit_times(&mut h);
         h.snapshot_options(name, &options);
+    }
+}
+
+/// Covers the text that names a fit by its time (the fit history, the "Showing fit …" lines,
+/// the export picker): the fit is made when the test runs, so its minute changes.
+fn mask_fit_times(h: &mut egui_kittest::Harness<'_, Workbench>) {
+    use egui_kittest::kittest::Queryable;
+    let times: Vec<String> = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .map(|a| {
+            a.session
+                .fits()
+                .fits
+                .iter()
+                .map(|f| f.created.get(..16).unwrap_or(&f.created).replace('T', " "))
+                .collect()
+        })
+        .unwrap_or_default();
+    let rects: Vec<egui::Rect> = times
+        .iter()
+        .flat_map(|t| {
+            h.query_all_by(|node| {
+                [node.label(), node.value()]
+                    .into_iter()
+                    .flatten()
+                    .any(|text| text.contains(t.as_str()))
+            })
+            .map(|n| n.rect())
+            .collect::<Vec<_>>()
+        })
+        .collect();
+    for rect in rects {
+        h.mask(rect);
     }
 }

@@ -224,7 +224,7 @@ fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         }
         if let Some(running) = state.tasks().map(|t| t.running()).filter(|r| !r.is_empty()) {
             ui.separator();
-            ui.spinner();
+            crate::gui::repaint::busy_indicator(ui);
             ui.label(RichText::new(format!("running: {}", running.join(", "))).color(colors::MUTED))
                 .on_hover_text("Background tasks of this session (each can be cancelled or is dropped with the session)");
         }
@@ -243,7 +243,11 @@ fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 .iter()
                 .filter(|e| e.severity == Severity::Error)
                 .count();
-            let text = format!("{} messages, {errors} errors", state.messages.log.len());
+            let text = format!(
+                "{}, {}",
+                count_of(state.messages.log.len(), "message"),
+                count_of(errors, "error")
+            );
             if ui
                 .add(egui::Label::new(text).sense(egui::Sense::click()))
                 .on_hover_text(format!("Show the log ({})", UiCommand::ToggleLog.keys_text()))
@@ -253,6 +257,15 @@ fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             }
         });
     });
+}
+
+/// "1 error", "2 errors", "0 errors".
+pub(super) fn count_of(n: usize, noun: &str) -> String {
+    if n == 1 {
+        format!("1 {noun}")
+    } else {
+        format!("{n} {noun}s")
+    }
 }
 
 fn log_panel(ui: &mut Ui, state: &AppState) {

@@ -90,9 +90,20 @@ impl Workbench {
                     result: Some(Arc::new(*result)),
                     input: Some(run.fit_input.input),
                     options: run.options,
-                    summary,
+                    summary: summary.clone(),
                 };
                 active.results.set_fit(record, run.basis);
+                // Said on screen: every fit replaces the active one, and the result screens
+                // switch with it.
+                active.results.fit_summary = Some(match id {
+                    Some(id) => format!(
+                        "Fit {id} ({method}) is now the active fit: Error maps, Track, Health and \
+                         Export use it. {summary}"
+                    ),
+                    None => {
+                        format!("This {method} fit is now the active fit (not saved). {summary}")
+                    }
+                });
                 self.new_active_fit();
             }
             FitOutcome::Cancelled => {
@@ -142,6 +153,10 @@ impl Workbench {
         };
         match restored {
             Ok(Some(summary)) => {
+                active.results.fit_summary = Some(format!(
+                    "Fit {id} is the active fit again: Error maps, Track, Health and Export use \
+                     it. {summary}"
+                ));
                 s.messages.info(format!("active fit again: {summary}"));
                 self.new_active_fit();
             }

@@ -62,13 +62,40 @@ pub struct Workbench {
     pub source_opener: SourceOpener,
     /// For waking the UI from worker threads.
     repaint_ctx: Option<egui::Context>,
+    /// How often worker threads may wake the UI (the current screen's pace).
+    wake_pace: crate::gui::repaint::WakePace,
+    /// Commands applied on the first frame, after the last session is reopened.
+    pub startup_commands: Vec<Command>,
+}
+
+/// How the window starts (`magcal gui` options): a session to open, then optionally a source
+/// to connect, a screen to show and a fit to run, so a scripted run (`tools/window-cpu.sh`)
+/// puts the window in a state without clicking.
+#[derive(Debug, Clone, Default)]
+pub struct Startup {
+    pub session: Option<PathBuf>,
+    pub connect: Option<SourceChoice>,
+    pub view: Option<View>,
+    /// A fit to start: its method and (paper) iterations.
+    pub fit: Option<(crate::calibration::Method, usize)>,
+}
+
+impl Startup {
+    /// The commands that bring the window there, in order (after the session opens).
+    pub fn commands(&self) -> Vec<Command> {
+        let mut commands = Vec::new();
+        commands.extend(self.connect.clone().map(Command::Connect));
+        commands.extend(self.view.map(Command::Navigate));
+        if let Some((method, iterations)) = self.fit {
+            commands.push(Command::SetFitOptions { method, iterations });
+            commands.push(Command::StartFit);
+        }
+        commands
+    }
 }
 
 /// Opens the source a [`SourceChoice`] describes, for the given rig.
 pub type SourceOpener = Box<dyn Fn(&SourceChoice, &Rig) -> anyhow::Result<Box<dyn FrameSource>>>;
-
-/// How often the window redraws while live data arrives or background work runs (60 frames/s).
-pub const LIVE_FRAME_INTERVAL: Duration = Duration::from_millis(16);
 
 /// Frames that arrive this soon after the virtual magnet moved may predate the move.
 pub const SETTLE_AFTER_MOVE: Duration = Duration::from_millis(60);
@@ -91,6 +118,8 @@ impl Workbench {
             last_capture_mean: None,
             source_opener: Box::new(crate::gui::sources::open_source),
             repaint_ctx: None,
+            wake_pace: Default::default(),
+            startup_commands: Vec::new(),
         }
     }
 
@@ -107,12 +136,15 @@ impl Workbench {
         self.apply_all(&ctx);
     }
 
-    /// A wake-up for worker threads: asks the UI for a frame.
+    /// A wake-up for worker threads: asks the UI for a frame within the current screen's
+    /// pace ([`crate::gui::repaint::WakePace`]), so a worker that reports often (a fit, the
+    /// tracker) does not make the window draw at its rate on a screen that does not show it.
     fn wake(&self) -> Wake {
         let ctx = self.repaint_ctx.clone();
+        let pace = self.wake_pace.clone();
         Arc::new(move || {
             if let Some(ctx) = &ctx {
-                ctx.request_repaint();
+                ctx.request_repaint_after(pace.interval());
             }
         })
     }
@@ -144,6 +176,9 @@ impl Workbench {
             {
                 self.commands.push(Command::OpenSession(dir));
             }
+            for command in std::mem::take(&mut self.startup_commands) {
+                self.commands.push(command);
+            }
         }
         for answer in self.dialogs.poll() {
             self.commands.push(Command::DialogAnswered(answer));
@@ -153,11 +188,11 @@ impl Workbench {
         self.poll_tracker();
         self.auto_capture();
         self.shortcuts(ctx);
-        let busy = self.state.tasks().is_some_and(|t| t.is_busy());
-        if self.state.source.is_some() || busy {
-            // Live data: keep drawing while frames arrive or work runs. Aim at 60 frames/s so
-            // that a loaded machine still draws at least 30.
-            ctx.request_repaint_after(LIVE_FRAME_INTERVAL);
+        // Draw again only as often as what this screen shows live needs (repaint.rs).
+        let live = crate::gui::repaint::live(&self.state, Instant::now());
+        self.wake_pace.set(live);
+        if let Some(interval) = live.interval() {
+            ctx.request_repaint_after(interval);
         }
     }
 
@@ -400,17 +435,18 @@ pub struct MagcalApp {
 }
 
 impl MagcalApp {
-    /// `session`, when given, is opened instead of the last session.
-    pub fn new(cc: &eframe::CreationContext<'_>, session: Option<PathBuf>) -> Self {
+    /// `startup.session`, when given, is opened instead of the last session.
+    pub fn new(cc: &eframe::CreationContext<'_>, startup: Startup) -> Self {
         crate::gui::setup_context(&cc.egui_ctx);
         let mut persisted: Persisted = cc
             .storage
             .and_then(|s| eframe::get_value(s, STORAGE_KEY))
             .unwrap_or_default();
-        if session.is_some() {
-            persisted.last_session = session;
+        if startup.session.is_some() {
+            persisted.last_session = startup.session.clone();
         }
         let mut workbench = Workbench::new(persisted, DialogProvider::Native);
+        workbench.startup_commands = startup.commands();
         workbench.state.messages.echo_to_stderr = true;
         Self { workbench }
     }

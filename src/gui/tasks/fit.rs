@@ -68,7 +68,7 @@ impl FitRun {
                 if let Err(update) = ctx.report(update) {
                     pending = update.records;
                 }
-                if last_wake.elapsed() > crate::gui::app::LIVE_FRAME_INTERVAL {
+                if last_wake.elapsed() > crate::gui::repaint::FAST_INTERVAL {
                     ctx.wake();
                     last_wake = Instant::now();
                 }

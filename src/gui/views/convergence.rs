@@ -89,19 +89,33 @@ pub fn convergence_plots(
                     );
                 }
             });
-        let position_title = match style.position_from {
-            Some(_) => "position − nominal (mm)",
-            None => "Position (mm)",
+        // Relative per axis: x sits near 200 mm and y, z near 30–70 mm, so on one absolute
+        // axis the changes of a few millimetres would be flat lines.
+        let start = params.first().map(|(_, p)| p.position_m);
+        let (position_title, origin) = match (style.position_from, start) {
+            (Some(nominal), _) => ("position − nominal (mm)".to_string(), nominal),
+            (None, Some(start)) => (
+                format!(
+                    "Position change from the start (mm; start x {:.1}, y {:.1}, z {:.1})",
+                    start.x * MM_PER_M,
+                    start.y * MM_PER_M,
+                    start.z * MM_PER_M
+                ),
+                start,
+            ),
+            (None, None) => (
+                "Position change from the start (mm)".to_string(),
+                Vector3::zeros(),
+            ),
         };
-        title(&mut cols[1], position_title, style.strong_titles);
-        let origin = style.position_from.unwrap_or_else(Vector3::zeros);
+        title(&mut cols[1], &position_title, style.strong_titles);
         plot("position")
             .legend(Legend::default())
             .show(&mut cols[1], |plot_ui| {
                 for (a, name) in axis_names.iter().enumerate() {
                     plot_ui.line(
                         Line::new(
-                            *name,
+                            format!("Δ{name}"),
                             PlotPoints::new(series(&|p| (p.position_m[a] - origin[a]) * MM_PER_M)),
                         )
                         .color(colors::AXES[a]),

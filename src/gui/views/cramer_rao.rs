@@ -67,7 +67,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut CramerRaoViewState, comman
             }
         }
         if task.is_some() {
-            ui.spinner();
+            crate::gui::repaint::busy_indicator(ui);
             ui.label("computing…");
         }
     });

@@ -152,7 +152,7 @@ fn point(m: &ModelEvaluation, capture_index: usize) -> Option<&PointError> {
     m.points.iter().find(|p| p.capture_index == capture_index)
 }
 
-/// Green below 1 mm, through yellow, to red at `max_mm` and above.
+/// Green at 0, through yellow at half the scale, to red at `max_mm` and above.
 pub fn error_color(error_mm: f64, max_mm: f64) -> Color32 {
     let t = ((error_mm / max_mm.max(1e-6)) as f32).clamp(0.0, 1.0);
     let lerp = |a: Color32, b: Color32, t: f32| {
@@ -176,6 +176,9 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, comman
                 .on_hover_text(tab.tooltip());
         }
     });
+    if let Some(active) = &state.session {
+        widgets::active_fit_line(ui, active);
+    }
     ui.separator();
     match view.tab {
         ErrorMapsTab::BeforeAfter => before_after(ui, state, view, commands),
@@ -228,7 +231,7 @@ fn before_after(
             commands.push(Command::Evaluate);
         }
         if let Some(job) = task {
-            ui.spinner();
+            crate::gui::repaint::busy_indicator(ui);
             ui.label(format!("locating… {:.1} s", job.task.seconds()));
         }
     });
@@ -342,6 +345,43 @@ fn before_after(
     );
 }
 
+/// The colour scale of one map: 0 to the largest 3-D error among the points it shows. Each map
+/// (before, after) has its own scale, named in its legend: on a shared scale the calibrated
+/// errors (tenths of a millimetre) would all be the same green next to nominal ones of
+/// millimetres.
+pub fn map_scale_mm(model: &ModelEvaluation, group: &PointGroup) -> f64 {
+    group
+        .capture_indices
+        .iter()
+        .filter_map(|&i| point(model, i))
+        .map(|p| p.position_error_3d_mm)
+        .filter(|e| e.is_finite())
+        .fold(0.0, f64::max)
+        .max(0.01)
+}
+
+/// The legend of a map's colour scale: a gradient bar from 0 to `max_mm`.
+fn color_legend(ui: &mut Ui, max_mm: f64) {
+    ui.horizontal(|ui| {
+        ui.label("3-D error  0 mm");
+        let (rect, _) = ui.allocate_exact_size(egui::vec2(160.0, 12.0), egui::Sense::hover());
+        let steps = 32;
+        for k in 0..steps {
+            let x0 = rect.left() + rect.width() * k as f32 / steps as f32;
+            let x1 = rect.left() + rect.width() * (k + 1) as f32 / steps as f32;
+            let color = error_color(max_mm * (k as f64 + 0.5) / steps as f64, max_mm);
+            ui.painter().rect_filled(
+                egui::Rect::from_min_max(egui::pos2(x0, rect.top()), egui::pos2(x1, rect.bottom())),
+                0.0,
+                color,
+            );
+        }
+        ui.label(format!("{max_mm:.2} mm (this map's largest)"));
+    })
+    .response
+    .on_hover_text("Each map has its own colour scale, from 0 to its largest error");
+}
+
 /// The top view and the bars of one group of points.
 pub fn draw_group(
     ui: &mut Ui,
@@ -353,23 +393,18 @@ pub fn draw_group(
     height: f32,
 ) {
     let model = if after { &e.after } else { &e.before };
-    let max_mm = group
-        .capture_indices
-        .iter()
-        .flat_map(|&i| [point(&e.before, i), point(&e.after, i)])
-        .flatten()
-        .map(|p| p.position_error_3d_mm)
-        .fold(1.0, f64::max);
+    let max_mm = map_scale_mm(model, group);
     ui.columns(2, |cols| {
         cols[0].label(
             RichText::new(format!(
-                "Top view, {} {} — colour: 3-D error 0 … {max_mm:.1} mm; vectors ×{:.0}",
+                "Top view, {} {} — vectors ×{:.0}",
                 group.title,
                 if after { "after" } else { "before" },
                 arrow_scale
             ))
             .strong(),
         );
+        color_legend(&mut cols[0], max_mm);
         geometry::rig_view(
             &mut cols[0],
             "error-map-top",

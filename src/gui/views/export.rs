@@ -16,6 +16,15 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     let has_fit = state.has_fit();
     let report_task = state.tasks().and_then(|t| t.report.as_ref());
     widgets::section_heading(ui, "Calibration bundle");
+    if let Some(active) = &state.session {
+        widgets::active_fit_line(ui, active);
+        fit_to_export(
+            ui,
+            active,
+            state.tasks().is_some_and(|t| t.fit.is_some()),
+            commands,
+        );
+    }
     widgets::stale_note(ui, state.results(), Stage::Fit);
     match state.calibration() {
         Some(c) => {
@@ -117,7 +126,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             }));
         }
         if let Some(job) = report_task {
-            ui.spinner();
+            crate::gui::repaint::busy_indicator(ui);
             ui.label(format!("writing… {:.1} s", job.task.seconds()));
         }
     });
@@ -144,6 +153,48 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     }
                 });
         });
+}
+
+/// Which of the session's fits the bundle and report are written for: the active one unless
+/// the operator picks another, which then becomes the active fit (one active fit, so the
+/// report's tables, the error maps and the exported bundle are always of the same fit).
+fn fit_to_export(
+    ui: &mut Ui,
+    active: &crate::gui::state::ActiveSession,
+    fitting: bool,
+    commands: &mut Commands,
+) {
+    let history = active.session.fits();
+    if history.fits.is_empty() {
+        return;
+    }
+    ui.horizontal(|ui| {
+        let l = ui.label("Fit to export");
+        let shown = history
+            .active()
+            .map_or_else(|| "none active".to_string(), |f| f.summary());
+        egui::ComboBox::from_id_salt("export-fit")
+            .selected_text(shown)
+            .width(520.0)
+            .show_ui(ui, |ui| {
+                for fit in history.fits.iter().rev() {
+                    let is_active = history.active == Some(fit.id);
+                    if ui
+                        .add_enabled(!fitting, egui::Button::selectable(is_active, fit.summary()))
+                        .clicked()
+                        && !is_active
+                    {
+                        commands.push(Command::ActivateFit(fit.id));
+                    }
+                }
+            })
+            .response
+            .labelled_by(l.id)
+            .on_hover_text(
+                "The active fit is exported. Choosing another makes it the active fit (Error \
+                 maps, Track and Health switch to it too)",
+            );
+    });
 }
 
 /// `dir/{stem}{ext}`, or with a timestamp when that exists, so nothing earlier is overwritten.

@@ -132,14 +132,16 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
         } else {
             text
         };
-        ui.add(egui::ProgressBar::new(fraction).text(text).animate(true));
+        // Not animated: an animated bar asks for every frame; the screen redraws at the fit
+        // pace anyway (repaint.rs).
+        ui.add(egui::ProgressBar::new(fraction).text(text));
     }
 
     if let Some(summary) = state.results().and_then(|r| r.fit_summary.as_ref()) {
-        ui.label(RichText::new(summary).color(colors::MUTED));
+        ui.label(RichText::new(summary).strong());
     }
     widgets::stale_note(ui, state.results(), Stage::Fit);
-    earlier_fits(ui, state, running, commands);
+    fit_history(ui, state, running, commands);
     ui.add_space(4.0);
 
     // While a fit runs its live history is drawn (not the previous result's).
@@ -167,7 +169,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
         }
         (None, None) => {
             ui.add_space(20.0);
-            ui.label("No calibration yet. Capture the protocol, then run the fit.");
+            ui.label(empty_state_text(state));
         }
     }
 }
@@ -257,41 +259,75 @@ fn method_tooltip(m: Method) -> &'static str {
     }
 }
 
-/// The session's fits (its `fits/`, also those of earlier runs), any of which can be made
-/// active again; shown once there is more than one.
-fn earlier_fits(ui: &mut Ui, state: &AppState, running: bool, commands: &mut Commands) {
+/// What the Fit screen says with no calibration: how far the protocol is, and what to do.
+pub fn empty_state_text(state: &AppState) -> String {
+    let Some(active) = &state.session else {
+        return "No session is open: create or open one on the Start screen.".into();
+    };
+    let (captured, total) = (active.captured_count(), active.step_count());
+    if active.protocol_complete() {
+        format!(
+            "The protocol is complete ({captured} of {total} steps captured{}). No calibration \
+             yet: run the fit (Run fit, above).",
+            match total - captured {
+                0 => String::new(),
+                skipped => format!(", {skipped} skipped"),
+            }
+        )
+    } else {
+        format!(
+            "No calibration yet. Capture the protocol ({captured} of {total} steps captured so \
+             far), then run the fit."
+        )
+    }
+}
+
+/// Every fit of the session (its `fits/`, also those of earlier runs), newest first: method,
+/// time, rms, held-out error once evaluated; the active one marked, any other made active by
+/// the operator.
+fn fit_history(ui: &mut Ui, state: &AppState, running: bool, commands: &mut Commands) {
     let Some(active) = &state.session else {
         return;
     };
     let history = active.session.fits();
-    if history.fits.len() < 2 {
+    if history.fits.is_empty() {
         return;
     }
-    ui.horizontal(|ui| {
-        ui.label(format!("Fits of this session ({})", history.fits.len()));
-        let shown = history
-            .active()
-            .map_or_else(|| "none active".to_string(), |f| f.summary());
-        egui::ComboBox::from_id_salt("fit-history")
-            .selected_text(shown)
-            .show_ui(ui, |ui| {
-                for fit in history.fits.iter().rev() {
-                    let is_active = history.active == Some(fit.id);
-                    if ui
-                        .add_enabled(!running, egui::Button::selectable(is_active, fit.summary()))
-                        .clicked()
-                        && !is_active
-                    {
-                        commands.push(Command::ActivateFit(fit.id));
+    egui::CollapsingHeader::new(format!("Fits of this session ({})", history.fits.len()))
+        .id_salt("fit-history")
+        .default_open(true)
+        .show(ui, |ui| {
+            egui::ScrollArea::vertical()
+                .id_salt("fit-history-scroll")
+                .max_height(110.0)
+                .show(ui, |ui| {
+                    for fit in history.fits.iter().rev() {
+                        let is_active = history.active == Some(fit.id);
+                        ui.horizontal(|ui| {
+                            if is_active {
+                                ui.label(RichText::new("● active").strong().color(colors::OK));
+                            } else if ui
+                                .add_enabled(!running, egui::Button::new("Make active"))
+                                .on_hover_text(format!(
+                                    "Make fit {} the active fit: Error maps, Track, Health and \
+                                     Export then use it; what was made from the current one \
+                                     goes stale",
+                                    fit.id
+                                ))
+                                .on_disabled_hover_text("A fit is running")
+                                .clicked()
+                            {
+                                commands.push(Command::ActivateFit(fit.id));
+                            }
+                            let mut line = fit.summary();
+                            if fit.held_out_error_mm.is_none() {
+                                line.push_str(" · held-out: not evaluated");
+                            }
+                            ui.label(RichText::new(line).monospace());
+                        });
                     }
-                }
-            })
-            .response
-            .on_hover_text(
-                "Make an earlier fit active again (tracking, export, health and the error maps \
-                 then use it; what was made from the current one goes stale)",
-            );
-    });
+                });
+        });
 }
 
 fn live_cost(ui: &mut Ui, job: &FitRun) {

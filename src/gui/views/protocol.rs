@@ -215,6 +215,62 @@ fn direction_name(d: &nalgebra::Vector3<f64>) -> String {
     format!("({:.2}, {:.2}, {:.2})", d.x, d.y, d.z)
 }
 
+/// Shown once no step is pending: the protocol is done, and what to do next.
+fn completion_banner(
+    ui: &mut Ui,
+    active: &ActiveSession,
+    state: &AppState,
+    commands: &mut Commands,
+) {
+    use crate::gui::state::View;
+    use crate::gui::ui_command::UiCommand;
+    let (captured, total) = (active.captured_count(), active.step_count());
+    let fitted = state
+        .results()
+        .is_some_and(|r| r.has_fit() && !r.is_stale(crate::gui::results::Stage::Fit));
+    let (next, view) = if fitted {
+        ("check the error maps", View::ErrorMaps)
+    } else {
+        ("run the fit", View::Fit)
+    };
+    egui::Frame::new()
+        .fill(colors::OK.gamma_multiply(0.25))
+        .stroke(egui::Stroke::new(1.0, colors::OK))
+        .inner_margin(8.0)
+        .corner_radius(4.0)
+        .show(ui, |ui| {
+            ui.set_width(ui.available_width());
+            ui.horizontal(|ui| {
+                let skipped = total - captured;
+                ui.label(
+                    RichText::new(format!(
+                        "Protocol complete: {captured} of {total} steps captured{}. Next: {next}.",
+                        if skipped > 0 {
+                            format!(", {skipped} skipped")
+                        } else {
+                            String::new()
+                        }
+                    ))
+                    .size(16.0)
+                    .strong(),
+                );
+                let button = format!("Go to {} ▶", view.title());
+                if ui
+                    .button(RichText::new(button).strong())
+                    .on_hover_text(format!(
+                        "Open the {} screen ({})",
+                        view.title(),
+                        UiCommand::Show(view).keys_text()
+                    ))
+                    .clicked()
+                {
+                    commands.push(Command::Navigate(view));
+                }
+            });
+        });
+    ui.add_space(6.0);
+}
+
 fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands: &mut Commands) {
     let protocol = &active.session.protocol;
     let i = active
@@ -272,15 +328,20 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
 
     capture_controls(ui, active, state, step, i, commands);
     ui.add_space(8.0);
+    // Below the controls, so its arrival after the last capture moves nothing under the
+    // pointer.
+    if active.protocol_complete() {
+        completion_banner(ui, active, state, commands);
+    }
 
-    // Top view of this height's points and side view of the heights.
-    let same_height: Vec<[f64; 2]> = protocol
-        .steps
-        .iter()
-        .filter(|s| s.height_index.is_some() && s.height_index == step.height_index)
-        .filter_map(|s| s.pose.as_ref())
-        .map(|p| Projection::Top.project(&p.position_m))
-        .collect();
+    // Top view of this height's points and side view of the heights; captured points filled.
+    let marks = |projection: Projection, same_height_only: bool| {
+        point_marks(active, projection, |s: &Step| {
+            !same_height_only || (s.height_index.is_some() && s.height_index == step.height_index)
+        })
+    };
+    let (top_captured, top_pending) = marks(Projection::Top, true);
+    let (side_captured, side_pending) = marks(Projection::Side, false);
     let rig = &active.session.rig;
     let available = ui.available_width();
     let view_height = 320.0f32.min(available * 0.45);
@@ -293,13 +354,7 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
             Projection::Top,
             view_height,
             |plot| {
-                plot.points(
-                    Points::new("platform holes", PlotPoints::new(same_height))
-                        .shape(MarkerShape::Circle)
-                        .filled(false)
-                        .radius(4.0)
-                        .color(colors::MUTED),
-                );
+                point_series(plot, top_captured, top_pending);
                 if let Some(p) = &step.pose {
                     let at = Projection::Top.project(&p.position_m);
                     plot.points(
@@ -339,6 +394,7 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
                             .width(if current { 2.0 } else { 1.0 }),
                     );
                 }
+                point_series(plot, side_captured, side_pending);
                 if let Some(p) = &step.pose {
                     let at = Projection::Side.project(&p.position_m);
                     plot.points(
@@ -359,6 +415,53 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
             },
         );
     });
+}
+
+/// The protocol's magnet positions among the steps `keep` selects, projected: those whose
+/// every step there is captured, and the rest (a point holds one step per orientation).
+pub fn point_marks(
+    active: &ActiveSession,
+    projection: Projection,
+    keep: impl Fn(&Step) -> bool,
+) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
+    let mut points: Vec<([f64; 2], bool)> = Vec::new();
+    for (i, s) in active.session.protocol.steps.iter().enumerate() {
+        let Some(pose) = s.pose.as_ref().filter(|_| keep(s)) else {
+            continue;
+        };
+        let at = projection.project(&pose.position_m);
+        let captured = matches!(active.step_states.get(i), Some(StepState::Captured { .. }));
+        match points
+            .iter_mut()
+            .find(|(p, _)| (p[0] - at[0]).abs() < 1e-6 && (p[1] - at[1]).abs() < 1e-6)
+        {
+            Some((_, all)) => *all &= captured,
+            None => points.push((at, captured)),
+        }
+    }
+    let (captured, pending): (Vec<_>, Vec<_>) = points.into_iter().partition(|(_, c)| *c);
+    (
+        captured.into_iter().map(|(p, _)| p).collect(),
+        pending.into_iter().map(|(p, _)| p).collect(),
+    )
+}
+
+/// Captured points filled green, pending ones as open circles.
+fn point_series(plot: &mut egui_plot::PlotUi<'_>, captured: Vec<[f64; 2]>, pending: Vec<[f64; 2]>) {
+    plot.points(
+        Points::new("pending points", PlotPoints::new(pending))
+            .shape(MarkerShape::Circle)
+            .filled(false)
+            .radius(4.0)
+            .color(colors::MUTED),
+    );
+    plot.points(
+        Points::new("captured points", PlotPoints::new(captured))
+            .shape(MarkerShape::Circle)
+            .filled(true)
+            .radius(4.0)
+            .color(colors::OK),
+    );
 }
 
 fn capture_controls(
@@ -399,11 +502,13 @@ fn capture_controls(
         if capture.clicked() {
             commands.push(Command::StartCapture);
         }
-        if busy
-            && ui
-                .add(egui::Button::new("Cancel").min_size(egui::vec2(80.0, 44.0)))
-                .on_hover_text(format!("Stop averaging; nothing is saved ({})", crate::gui::ui_command::UiCommand::CancelOrDismiss.keys_text()))
-                .clicked()
+        // Always there (disabled when idle) so nothing moves under the pointer when a
+        // capture starts: a click meant for the checkbox must not land on Cancel.
+        if ui
+            .add_enabled(busy, egui::Button::new("Cancel").min_size(egui::vec2(80.0, 44.0)))
+            .on_hover_text(format!("Stop averaging; nothing is saved ({})", crate::gui::ui_command::UiCommand::CancelOrDismiss.keys_text()))
+            .on_disabled_hover_text("Cancels a capture while it runs")
+            .clicked()
         {
             commands.push(Command::CancelCapture);
         }
@@ -445,6 +550,22 @@ fn capture_controls(
             }
         });
     });
+    // One fixed-height row for the progress bar or the stability chip, so what is below does
+    // not jump when a capture starts or ends.
+    ui.allocate_ui_with_layout(
+        egui::vec2(ui.available_width(), STATUS_ROW_HEIGHT),
+        egui::Layout::left_to_right(egui::Align::Center),
+        |ui| {
+            ui.set_min_height(STATUS_ROW_HEIGHT);
+            capture_status(ui, state, link.as_ref(), connected);
+        },
+    );
+}
+
+/// Height of the row under the capture buttons (progress bar or stability).
+const STATUS_ROW_HEIGHT: f32 = 24.0;
+
+fn capture_status(ui: &mut Ui, state: &AppState, link: Option<&LinkState>, connected: bool) {
     match state.capture_progress() {
         Some(progress) => {
             let text = if progress.settling {
@@ -463,7 +584,7 @@ fn capture_controls(
         }
         None => {
             let (color, text) = match (state.stability(), connected) {
-                (_, false) => match &link {
+                (_, false) => match link {
                     Some(l) => (
                         crate::gui::views::live::link_color(l),
                         format!(

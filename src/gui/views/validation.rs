@@ -69,7 +69,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             commands.push(Command::RunCrossValidation);
         }
         if let Some(run) = running {
-            ui.spinner();
+            crate::gui::repaint::busy_indicator(ui);
             let (fraction, text) = match &run.progress {
                 Some(p) => (
                     p.fraction() as f32,

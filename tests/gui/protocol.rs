@@ -1,0 +1,173 @@
+//! Issue 12 item 6, the Protocol screen: the end of the protocol is announced on screen with
+//! the next action (and the Fit screen knows it), captured points are marked in the views, and
+//! nothing moves under the pointer when a capture starts.
+
+use std::path::Path;
+
+use super::quiet::{ScriptedSource, protocol_with_scripted_source, send};
+use super::support::harness;
+use egui_kittest::kittest::{NodeT, Queryable};
+use magcal::gui::command::Command;
+use magcal::gui::geometry::Projection;
+use magcal::gui::state::{Persisted, SourceChoice, View};
+use magcal::gui::views::protocol::point_marks;
+use magcal::protocol::Protocol;
+use magcal::rig::Rig;
+use magcal::session::{Session, SessionMeta};
+use magcal::simulator::{SimConfig, simulate_session};
+
+/// A simulated session with the protocol's first `captured` steps captured.
+fn session_with_steps(dir: &Path, captured: usize) -> Persisted {
+    let rig = Rig::default_rig();
+    let protocol = Protocol::default_protocol();
+    let config = SimConfig {
+        seed: 3,
+        frames_per_step: Some(5),
+        test_poses: 0,
+        ..SimConfig::default()
+    };
+    let simulated = simulate_session(&rig, &protocol, &config);
+    let meta = SessionMeta {
+        name: "partial".into(),
+        operator: String::new(),
+        notes: String::new(),
+        created: String::new(),
+        source: "simulator".into(),
+    };
+    let session_dir = dir.join("partial");
+    let mut session = Session::create(&session_dir, meta, &rig, &protocol).unwrap();
+    for (step, capture) in simulated
+        .captures
+        .captures
+        .into_iter()
+        .enumerate()
+        .take(captured)
+    {
+        session.append_capture(Some(step), capture).unwrap();
+    }
+    let mut persisted = Persisted::default();
+    persisted.settings.sessions_dir = dir.to_path_buf();
+    persisted.last_session = Some(session_dir);
+    persisted
+}
+
+#[test]
+fn the_last_capture_brings_a_completion_banner_with_the_next_action() {
+    let dir = tempfile::tempdir().unwrap();
+    let steps = Protocol::default_protocol().steps.len();
+    let mut h = harness(session_with_steps(dir.path(), steps - 1));
+    h.run_steps(3);
+    assert_eq!(h.state().state.view, View::Protocol);
+    assert_eq!(
+        h.state().state.session.as_ref().map(|a| a.current_step),
+        Some(steps - 1)
+    );
+    assert!(h.query_by_label_contains("Protocol complete").is_none());
+    // The Fit screen knows the protocol is not done yet.
+    h.state_mut().push(Command::Navigate(View::Fit));
+    h.run_steps(2);
+    h.get_by_label_contains(&format!("{} of {steps} steps captured so far", steps - 1));
+    h.state_mut().push(Command::Navigate(View::Protocol));
+    h.run_steps(2);
+
+    let (tx, rx) = crossbeam_channel::bounded(1024);
+    h.state_mut().attach_source(
+        SourceChoice::Serial {
+            port: "/dev/scripted".into(),
+            baud: 921_600,
+        },
+        Box::new(ScriptedSource { frames: rx }),
+    );
+    for seq in 0..10 {
+        send(&tx, seq);
+    }
+    h.run_steps(2);
+    h.state_mut().push(Command::StartCapture);
+    h.run_steps(1);
+    for seq in 10..1010 {
+        send(&tx, seq);
+    }
+    h.run_steps(3);
+    assert!(
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.protocol_complete()),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    h.get_by_label_contains(&format!(
+        "Protocol complete: {steps} of {steps} steps captured. Next: run the fit."
+    ));
+    h.get_by_label("Go to Fit ▶").click();
+    h.run_steps(2);
+    assert_eq!(h.state().state.view, View::Fit);
+    // The Fit screen's empty state says the protocol is complete, not "capture the protocol".
+    h.get_by_label_contains(&format!(
+        "The protocol is complete ({steps} of {steps} steps captured)"
+    ));
+    assert!(h.query_by_label_contains("Capture the protocol").is_none());
+}
+
+#[test]
+fn captured_points_are_told_apart_from_pending_ones_in_both_views() {
+    let dir = tempfile::tempdir().unwrap();
+    let protocol = Protocol::default_protocol();
+    // Everything up to and including the first height's points.
+    let last_of_height_0 = protocol
+        .steps
+        .iter()
+        .rposition(|s| s.height_index == Some(0))
+        .unwrap();
+    let mut h = harness(session_with_steps(dir.path(), last_of_height_0 + 1));
+    h.run_steps(3);
+    let active = h.state().state.session.as_ref().unwrap();
+    let height = |h: usize| move |s: &magcal::protocol::Step| s.height_index == Some(h);
+    let (captured, pending) = point_marks(active, Projection::Top, height(0));
+    assert_eq!(
+        (captured.len(), pending.len()),
+        (11, 0),
+        "height 1: all captured"
+    );
+    let (captured, pending) = point_marks(active, Projection::Top, height(1));
+    assert_eq!(
+        (captured.len(), pending.len()),
+        (0, 11),
+        "height 2: none yet"
+    );
+    // Side view (x against height): every height's points, captured where all are.
+    let (captured, pending) = point_marks(active, Projection::Side, |_| true);
+    assert!(!captured.is_empty() && !pending.is_empty());
+    assert!(
+        captured.iter().all(|p| (p[1] - 100.0).abs() < 1e-6),
+        "only the first height (y = 100 mm) is captured: {captured:?}"
+    );
+}
+
+#[test]
+fn the_auto_capture_checkbox_stays_put_when_a_capture_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut h, tx) = protocol_with_scripted_source(dir.path());
+    let checkbox = h.get_by_label("Auto-capture when stable").rect();
+    let cancel = h.get_by_label("Cancel").rect();
+    assert!(
+        h.get_by_label("Cancel").accesskit_node().is_disabled(),
+        "no capture to cancel yet"
+    );
+    h.state_mut().push(Command::StartCapture);
+    h.run_steps(1);
+    send(&tx, 500);
+    h.run_steps(2);
+    assert!(
+        h.state().state.capture_progress().is_some(),
+        "a capture runs"
+    );
+    assert_eq!(h.get_by_label("Auto-capture when stable").rect(), checkbox);
+    assert_eq!(h.get_by_label("Cancel").rect(), cancel);
+    assert!(!h.get_by_label("Cancel").accesskit_node().is_disabled());
+    h.get_by_label("Cancel").click();
+    h.run_steps(2);
+    assert!(h.state().state.capture_progress().is_none());
+    assert_eq!(h.get_by_label("Auto-capture when stable").rect(), checkbox);
+}
