@@ -115,7 +115,10 @@ pub fn convergence_plots(
                 for (a, name) in axis_names.iter().enumerate() {
                     plot_ui.line(
                         Line::new(
-                            format!("Δ{name}"),
+                            match style.position_from {
+                                Some(_) => name.to_string(),
+                                None => format!("Δ{name}"),
+                            },
                             PlotPoints::new(series(&|p| (p.position_m[a] - origin[a]) * MM_PER_M)),
                         )
                         .color(colors::AXES[a]),
