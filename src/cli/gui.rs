@@ -17,7 +17,8 @@ pub struct Args {
     /// Screen to show first: start, protocol, live, fit, error-maps, track, export, health.
     #[arg(long, value_parser = parse_view)]
     pub view: Option<View>,
-    /// Connect the simulator at this many frames/s (1 … 2000) once the window opens.
+    /// Connect the simulator at this many frames/s (more than 0, at most 2000) once the window
+    /// opens.
     #[arg(long, value_name = "FRAMES_PER_S",
           value_parser = |t: &str| crate::cli::bounds::positive_up_to(t, 2000.0))]
     pub simulate: Option<f64>,

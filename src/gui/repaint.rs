@@ -6,7 +6,7 @@
 //! window draw at their rate.
 //!
 //! Frames are drained from the source on every frame drawn (in `Workbench::logic`), so at
-//! the slowest pace with a source (10 Hz) a 100 frames/s link leaves about 10 frames waiting,
+//! the slowest pace with a source (4 Hz) a 100 frames/s link leaves about 25 frames waiting,
 //! far below the source channel's capacity (`FRAME_CHANNEL_CAPACITY`, 1024).
 
 use std::sync::Arc;
@@ -15,9 +15,16 @@ use std::time::{Duration, Instant};
 
 use crate::gui::state::{AppState, View};
 
-/// Indicators (the stability dot, a capture's progress, the link's frame rate, a task's
+/// Indicators that move while the operator watches them (a capture's progress, a task's
 /// progress): at most 10 frames/s.
 pub const INDICATOR_INTERVAL: Duration = Duration::from_millis(100);
+
+/// The link's state and rate and the stability dot, with nothing else moving: 4 frames/s.
+/// Every frame is a full repaint, on a software renderer about 25–30 ms of CPU under load
+/// (measured with tools/window-cpu.sh: 32 % of a core at 10 frames/s on the Protocol
+/// screen), so a screen that only shows the link's state draws less often; auto-capture
+/// still sees every frame (they are drained at each repaint) and reacts within 250 ms.
+pub const STATUS_INTERVAL: Duration = Duration::from_millis(250);
 
 /// Live plots (strip charts, the tracked magnet): at most 30 frames/s.
 pub const PLOT_INTERVAL: Duration = Duration::from_millis(33);
@@ -35,8 +42,10 @@ pub enum Live {
     Fast,
     /// Live plots on a screen that draws them.
     Plots,
-    /// Indicators only: the link's state and rate, a capture's progress, a task running.
+    /// Indicators that move: a capture's progress, a task's progress.
     Indicators,
+    /// Only the link's state and rate and the stability dot.
+    Status,
     /// Nothing changes unless the operator does something or a worker finishes.
     Nothing,
 }
@@ -48,6 +57,7 @@ impl Live {
             Live::Fast => Some(FAST_INTERVAL),
             Live::Plots => Some(PLOT_INTERVAL),
             Live::Indicators => Some(INDICATOR_INTERVAL),
+            Live::Status => Some(STATUS_INTERVAL),
             Live::Nothing => None,
         }
     }
@@ -74,8 +84,12 @@ pub fn live(state: &AppState, now: Instant) -> Live {
         return Live::Plots;
     }
     let busy = tasks.is_some_and(|t| t.is_busy());
-    if state.source.is_some() || state.tracker.is_some() || busy {
+    let capturing = state.source.as_ref().is_some_and(|a| a.run.is_some());
+    if capturing || busy {
         return Live::Indicators;
+    }
+    if state.source.is_some() || state.tracker.is_some() {
+        return Live::Status;
     }
     Live::Nothing
 }
@@ -138,6 +152,7 @@ mod tests {
     fn paces_are_ordered_and_nothing_has_none() {
         assert!(Live::Fast.interval() < Live::Plots.interval());
         assert!(Live::Plots.interval() < Live::Indicators.interval());
+        assert!(Live::Indicators.interval() < Live::Status.interval());
         assert_eq!(Live::Nothing.interval(), None);
         let pace = WakePace::default();
         pace.set(Live::Nothing);

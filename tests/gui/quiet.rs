@@ -1,6 +1,7 @@
 //! Issue 12 item 2, a quiet window: the workbench asks for a frame only as often as what the
 //! current screen shows live needs (src/gui/repaint.rs): nothing with no source and no work,
-//! indicators at 10 Hz (Protocol), plots at 30 Hz (Live), a fit's curves at 60 Hz (Fit);
+//! the link's status at 4 Hz (Protocol), a capture's progress at 10 Hz, plots at 30 Hz (Live),
+//! a fit's curves at 60 Hz (Fit);
 //! frames are still drained on every frame drawn, so captures complete.
 
 use std::time::Duration;
@@ -15,7 +16,7 @@ use magcal::acquisition::source::{
 };
 use magcal::gui::app::Workbench;
 use magcal::gui::command::Command;
-use magcal::gui::repaint::{FAST_INTERVAL, INDICATOR_INTERVAL, PLOT_INTERVAL};
+use magcal::gui::repaint::{FAST_INTERVAL, INDICATOR_INTERVAL, PLOT_INTERVAL, STATUS_INTERVAL};
 use magcal::gui::screenshots::demo_session;
 use magcal::gui::state::{SourceChoice, View};
 
@@ -105,7 +106,7 @@ fn with_no_source_and_no_work_the_window_asks_for_no_frame() {
 }
 
 #[test]
-fn a_streaming_source_redraws_indicators_at_10_hz_and_plots_at_30() {
+fn a_streaming_source_redraws_its_status_at_4_hz_and_plots_at_30() {
     let dir = tempfile::tempdir().unwrap();
     let (mut h, tx) = protocol_with_scripted_source(dir.path());
     // Protocol: the stability dot and the status bar's rate only.
@@ -114,11 +115,11 @@ fn a_streaming_source_redraws_indicators_at_10_hz_and_plots_at_30() {
         h.step();
         assert_eq!(
             requested_repaint(&h),
-            INDICATOR_INTERVAL,
+            STATUS_INTERVAL,
             "Protocol, frame {seq}"
         );
     }
-    assert!(INDICATOR_INTERVAL >= Duration::from_millis(100));
+    assert!(STATUS_INTERVAL >= Duration::from_millis(100));
     // Live: the strip chart.
     h.state_mut().push(Command::Navigate(View::Live));
     settle(&mut h);
@@ -166,6 +167,13 @@ fn a_capture_completes_on_frames_drained_in_one_slow_frame() {
         .state
         .capture_progress()
         .is_some_and(|p| !p.settling)));
+    // The capture's progress bar moves: indicators at 10 Hz.
+    h.step();
+    assert_eq!(
+        requested_repaint(&h),
+        INDICATOR_INTERVAL,
+        "during a capture"
+    );
     for seq in 0..needed {
         send(&tx, 100 + seq);
     }
