@@ -167,8 +167,8 @@ fn a_capture_completes_on_frames_drained_in_one_slow_frame() {
         .state
         .capture_progress()
         .is_some_and(|p| !p.settling)));
-    // The capture's progress bar moves: indicators at 10 Hz.
-    h.step();
+    // The capture's progress bar moves: indicators at 10 Hz (once the bar is laid out).
+    settle(&mut h);
     assert_eq!(
         requested_repaint(&h),
         INDICATOR_INTERVAL,
