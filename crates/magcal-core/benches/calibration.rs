@@ -90,6 +90,7 @@ fn input_for(rig: Rig) -> CalibrationInput {
         nominal: rig.clone(),
         moment_am2: rig.magnet.moment_am2,
         baseline_counts,
+        baseline_noise_counts: None,
         poses,
         excluded_channels: Vec::new(),
         excluded_sensors: Vec::new(),
