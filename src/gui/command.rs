@@ -16,6 +16,8 @@ pub enum Command {
     ToggleLog,
     SetDarkMode(bool),
     DismissBanner,
+    /// Close the typed-path prompt shown when no file dialog could open.
+    DismissPathPrompt,
 
     /// Remember edits to the new-session form (so they persist).
     UpdateNewSessionForm(NewSessionForm),

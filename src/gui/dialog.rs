@@ -43,6 +43,17 @@ impl DialogPurpose {
         }
     }
 
+    /// What else the operator can do when no dialog opens, beside typing the path.
+    pub fn alternative(self) -> &'static str {
+        match self {
+            DialogPurpose::SaveBundle | DialogPurpose::SaveReport => {
+                ", or use \"into the session folder\" on this screen"
+            }
+            DialogPurpose::OpenSession => ", or pick it from the recent sessions",
+            _ => "",
+        }
+    }
+
     fn is_folder(self) -> bool {
         matches!(
             self,
@@ -80,7 +91,24 @@ pub struct DialogRequest {
 pub struct DialogAnswer {
     pub purpose: DialogPurpose,
     pub path: Option<PathBuf>,
+    /// No dialog could open (no desktop portal, GTK or zenity): the app asks for a typed path.
+    pub could_not_open: bool,
 }
+
+impl DialogAnswer {
+    /// A path the operator chose (or one the app chose for them, like a session-folder file).
+    pub fn chosen(purpose: DialogPurpose, path: PathBuf) -> DialogAnswer {
+        DialogAnswer {
+            purpose,
+            path: Some(path),
+            could_not_open: false,
+        }
+    }
+}
+
+/// A native dialog answering "nothing" faster than this could not have been shown: no
+/// operator cancels a dialog within a quarter of a second. rfd does not tell the two apart.
+const NO_DIALOG_WITHIN: std::time::Duration = std::time::Duration::from_millis(250);
 
 /// Native dialogs (rfd) or canned answers for tests.
 pub enum DialogProvider {
@@ -89,6 +117,8 @@ pub enum DialogProvider {
     Stub {
         answers: HashMap<DialogPurpose, PathBuf>,
         requests: Vec<DialogRequest>,
+        /// Behave like a desktop where no dialog can open.
+        unavailable: bool,
     },
 }
 
@@ -97,6 +127,15 @@ impl DialogProvider {
         DialogProvider::Stub {
             answers: HashMap::new(),
             requests: Vec::new(),
+            unavailable: false,
+        }
+    }
+
+    /// Stub only: from now on no dialog can open, as on a desktop without a portal (tests).
+    #[cfg(any(test, feature = "testing"))]
+    pub fn set_unavailable(&mut self, no_dialogs: bool) {
+        if let DialogProvider::Stub { unavailable, .. } = self {
+            *unavailable = no_dialogs;
         }
     }
 
@@ -149,12 +188,20 @@ impl Dialogs {
         repaint: impl Fn() + Send + 'static,
     ) -> anyhow::Result<()> {
         match &mut self.provider {
-            DialogProvider::Stub { answers, requests } => {
+            DialogProvider::Stub {
+                answers,
+                requests,
+                unavailable,
+            } => {
                 let path = answers.get(&request.purpose).cloned();
                 let purpose = request.purpose;
                 requests.push(request);
                 self.tx
-                    .try_send(DialogAnswer { purpose, path })
+                    .try_send(DialogAnswer {
+                        purpose,
+                        path: path.filter(|_| !*unavailable),
+                        could_not_open: *unavailable,
+                    })
                     .map_err(|e| anyhow::anyhow!("stub dialog: {e}"))
             }
             DialogProvider::Native => {
@@ -165,11 +212,14 @@ impl Dialogs {
                 let spawned = std::thread::Builder::new()
                     .name("file-dialog".into())
                     .spawn(move || {
+                        let started = std::time::Instant::now();
                         let path = run_native(&request);
+                        let could_not_open = path.is_none() && started.elapsed() < NO_DIALOG_WITHIN;
                         // The app may have closed meanwhile; nothing to do then.
                         let _ = tx.send(DialogAnswer {
                             purpose: request.purpose,
                             path,
+                            could_not_open,
                         });
                         repaint();
                     });

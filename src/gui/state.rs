@@ -365,6 +365,8 @@ pub struct AppState {
     pub tracker: Option<Tracker>,
     /// Ask the step list to scroll the current step into view (after it changed).
     pub scroll_to_current: bool,
+    /// No file dialog could open for this purpose: the frame asks for a typed path instead.
+    pub path_prompt: Option<crate::gui::dialog::DialogPurpose>,
 }
 
 /// The capture in progress as the views show it.

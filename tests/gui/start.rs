@@ -144,3 +144,40 @@ fn the_start_screen_holds_its_layout_small_and_with_help_open() {
         }
     }
 }
+
+/// Where no file dialog can open (no portal, GTK or zenity), choosing a file says so on screen
+/// and offers a typed path, which goes where the dialog's answer would have gone.
+#[test]
+fn without_file_dialogs_the_path_is_typed_instead() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = super::support::harness(super::support::persisted_in(dir.path()));
+    h.state_mut().dialogs.provider.set_unavailable(true);
+    h.run_steps(2);
+    // The rig's "Choose…" is the first of its name on the new-session form.
+    h.get_all_by_label("Choose…").next().unwrap().click();
+    h.run_steps(3);
+    let wb = h.state();
+    assert_eq!(
+        wb.state.path_prompt,
+        Some(magcal::gui::dialog::DialogPurpose::RigFile)
+    );
+    let banner = wb.state.messages.banner.as_ref().expect("a banner says so");
+    assert!(
+        banner.message.contains("No file dialog could open"),
+        "{}",
+        banner.message
+    );
+    assert!(h.query_by_label("Use this path").is_some());
+    let rig = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/rigs/wearable32-text.toml"
+    );
+    h.state_mut().views.typed_path = rig.to_string();
+    h.run_steps(1);
+    h.get_by_label("Use this path").click();
+    h.run_steps(3);
+    let wb = h.state();
+    assert_eq!(wb.state.persisted.new_session.rig_path, rig);
+    assert_eq!(wb.state.path_prompt, None);
+    assert!(h.query_by_label("Use this path").is_none());
+}

@@ -60,6 +60,17 @@ pub(super) fn draw(
             )
             .show(ui, |ui| repair_strip(ui, &active.session.torn, commands));
     }
+    if let Some(purpose) = state.path_prompt {
+        egui::Panel::top("path-prompt")
+            .frame(
+                egui::Frame::new()
+                    .fill(banner_fill(Severity::Warning))
+                    .inner_margin(6.0),
+            )
+            .show(ui, |ui| {
+                path_prompt(ui, purpose, &mut view_states.typed_path, commands)
+            });
+    }
     egui::Panel::bottom("status-bar").show(ui, |ui| status_bar(ui, state, commands));
     if state.persisted.settings.show_log {
         egui::Panel::bottom("log-panel")
@@ -123,6 +134,43 @@ fn repair_strip(ui: &mut Ui, torn: &[crate::session::TornLine], commands: &mut C
             .clicked()
         {
             commands.push(Command::RepairSession);
+        }
+    });
+}
+
+/// Where no file dialog can open (no desktop portal, GTK or zenity), the path is typed here
+/// and goes where the dialog's answer would have gone.
+fn path_prompt(
+    ui: &mut Ui,
+    purpose: crate::gui::dialog::DialogPurpose,
+    text: &mut String,
+    commands: &mut Commands,
+) {
+    ui.horizontal_wrapped(|ui| {
+        ui.label(
+            RichText::new(format!("No file dialog could open. {}:", purpose.title()))
+                .color(egui::Color32::WHITE)
+                .strong(),
+        );
+        let edit = ui.add(
+            egui::TextEdit::singleline(text)
+                .hint_text("a path, e.g. sessions/demo")
+                .desired_width(360.0),
+        );
+        let entered = edit.lost_focus() && ui.input(|i| i.key_pressed(egui::Key::Enter));
+        let path = text.trim();
+        if (ui
+            .add_enabled(!path.is_empty(), egui::Button::new("Use this path"))
+            .clicked()
+            || entered)
+            && !path.is_empty()
+        {
+            commands.push(Command::DialogAnswered(
+                crate::gui::dialog::DialogAnswer::chosen(purpose, path.into()),
+            ));
+        }
+        if ui.button("Cancel").clicked() {
+            commands.push(Command::DismissPathPrompt);
         }
     });
 }

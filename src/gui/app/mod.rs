@@ -44,6 +44,8 @@ pub struct ViewStates {
     pub fit: views::fit::FitViewState,
     pub error_maps: views::error_maps::ErrorMapsViewState,
     pub health: views::health::HealthViewState,
+    /// The text of the typed-path prompt (when no file dialog could open).
+    pub typed_path: String,
 }
 
 /// The whole workbench, independent of how it is hosted.
@@ -322,6 +324,7 @@ impl Workbench {
                 });
             }
             Command::DismissBanner => s.messages.banner = None,
+            Command::DismissPathPrompt => s.path_prompt = None,
             Command::RepairSession => self.repair_session(),
             Command::OpenDialog(request) => {
                 if let Err(e) = self.dialogs.request(request, {
@@ -386,13 +389,26 @@ impl Workbench {
 
     fn dialog_answered(&mut self, answer: DialogAnswer) {
         let Some(path) = answer.path else {
-            // Cancelled, or no dialog could open (no portal or zenity): say so either way.
-            self.state.messages.info(format!(
-                "no file chosen ({}): cancelled, or no file dialog could open",
-                answer.purpose.title().to_lowercase()
-            ));
+            if answer.could_not_open {
+                // Say so on screen and ask for the path instead (the frame's prompt).
+                self.state.messages.warn(format!(
+                    "No file dialog could open here ({}): type the path in the strip above{}",
+                    answer.purpose.title().to_lowercase(),
+                    answer.purpose.alternative()
+                ));
+                self.state.path_prompt = Some(answer.purpose);
+            } else {
+                self.state.messages.info(format!(
+                    "no file chosen ({}): cancelled",
+                    answer.purpose.title().to_lowercase()
+                ));
+            }
             return;
         };
+        if self.state.path_prompt == Some(answer.purpose) {
+            self.state.path_prompt = None;
+            self.views.typed_path.clear();
+        }
         let s = &mut self.state;
         let path_text = path.display().to_string();
         match answer.purpose {

@@ -73,10 +73,10 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 .on_disabled_hover_text("Run the fit first")
                 .clicked()
         {
-            commands.push(Command::DialogAnswered(DialogAnswer {
-                purpose: DialogPurpose::SaveBundle,
-                path: Some(free_name(dir, "bundle", ".toml")),
-            }));
+            commands.push(Command::DialogAnswered(DialogAnswer::chosen(
+                DialogPurpose::SaveBundle,
+                free_name(dir, "bundle", ".toml"),
+            )));
         }
     });
 
@@ -120,10 +120,10 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 .on_disabled_hover_text("Run the fit first")
                 .clicked()
         {
-            commands.push(Command::DialogAnswered(DialogAnswer {
-                purpose: DialogPurpose::SaveReport,
-                path: Some(free_name(dir, "report", ".html")),
-            }));
+            commands.push(Command::DialogAnswered(DialogAnswer::chosen(
+                DialogPurpose::SaveReport,
+                free_name(dir, "report", ".html"),
+            )));
         }
         if let Some(job) = report_task {
             crate::gui::repaint::busy_indicator(ui);
