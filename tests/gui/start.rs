@@ -148,10 +148,14 @@ fn the_start_screen_holds_its_layout_small_and_with_help_open() {
 /// Where no file dialog can open (no portal, GTK or zenity), choosing a file says so on screen
 /// and offers a typed path, which goes where the dialog's answer would have gone.
 #[test]
-fn without_file_dialogs_the_path_is_typed_instead() {
+fn without_file_dialogs_the_path_is_typed_instead_and_the_rig_sets_the_baud() {
     let dir = tempfile::tempdir().unwrap();
     let mut h = super::support::harness(super::support::persisted_in(dir.path()));
     h.state_mut().dialogs.provider.set_unavailable(true);
+    h.state_mut().state.persisted.new_session.source = magcal::gui::state::SourceChoice::Serial {
+        port: "/dev/ttyUSB9".into(),
+        baud: 921_600,
+    };
     h.run_steps(2);
     // The rig's "Choose…" is the first of its name on the new-session form.
     h.get_all_by_label("Choose…").next().unwrap().click();
@@ -178,6 +182,11 @@ fn without_file_dialogs_the_path_is_typed_instead() {
     h.run_steps(3);
     let wb = h.state();
     assert_eq!(wb.state.persisted.new_session.rig_path, rig);
+    // The serial source takes the chosen rig's link baud (its text firmware runs at 115200).
+    assert!(matches!(
+        wb.state.persisted.new_session.source,
+        magcal::gui::state::SourceChoice::Serial { baud: 115_200, .. }
+    ));
     assert_eq!(wb.state.path_prompt, None);
     assert!(h.query_by_label("Use this path").is_none());
 }

@@ -421,6 +421,10 @@ impl Workbench {
                         rig.name,
                         rig.sensor_count()
                     ));
+                    // A serial source reads at the rig's link baud unless typed otherwise.
+                    if let SourceChoice::Serial { baud, .. } = &mut s.persisted.new_session.source {
+                        *baud = rig.link.baud;
+                    }
                     s.persisted.new_session.rig_path = path_text;
                 }
                 Err(e) => s.messages.error(format!("{:#}", anyhow::Error::new(e))),

@@ -212,7 +212,13 @@ fn source_picker(
                         .first()
                         .map(|(path, _)| path.clone())
                         .unwrap_or_else(|| "/dev/ttyUSB0".into()),
-                    baud: 921_600,
+                    // The open session's rig says its link's baud; v1's default otherwise.
+                    baud: state
+                        .session
+                        .as_ref()
+                        .map_or(crate::acquisition::serial::DEFAULT_BAUD_RATE, |a| {
+                            a.session.rig.link.baud
+                        }),
                 },
             ),
             (
