@@ -367,6 +367,9 @@ pub struct AppState {
     pub scroll_to_current: bool,
     /// No file dialog could open for this purpose: the frame asks for a typed path instead.
     pub path_prompt: Option<crate::gui::dialog::DialogPurpose>,
+    /// The rig last chosen for the new-session form, with the path it came from (the Start
+    /// screen describes its link while the form still names that path).
+    pub form_rig: Option<(String, crate::rig::Rig)>,
 }
 
 /// The capture in progress as the views show it.

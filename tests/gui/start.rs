@@ -189,4 +189,9 @@ fn without_file_dialogs_the_path_is_typed_instead_and_the_rig_sets_the_baud() {
     ));
     assert_eq!(wb.state.path_prompt, None);
     assert!(h.query_by_label("Use this path").is_none());
+    // The Start screen describes the chosen rig's link, not the built-in one's.
+    assert!(
+        h.query_by_label_contains("Link (rig wearable-32-text): text lines")
+            .is_some()
+    );
 }

@@ -154,7 +154,7 @@ fn path_prompt(
         );
         let edit = ui.add(
             egui::TextEdit::singleline(text)
-                .hint_text("a path, e.g. sessions/demo")
+                .hint_text("a path, absolute or from the folder magcal runs in; Enter")
                 .desired_width(360.0),
         );
         let entered = edit.lost_focus() && ui.input(|i| i.key_pressed(egui::Key::Enter));

@@ -392,7 +392,7 @@ impl Workbench {
             if answer.could_not_open {
                 // Say so on screen and ask for the path instead (the frame's prompt).
                 self.state.messages.warn(format!(
-                    "No file dialog could open here ({}): type the path in the strip above{}",
+                    "No file dialog could open here ({}): type the path in the strip below{}",
                     answer.purpose.title().to_lowercase(),
                     answer.purpose.alternative()
                 ));
@@ -425,7 +425,8 @@ impl Workbench {
                     if let SourceChoice::Serial { baud, .. } = &mut s.persisted.new_session.source {
                         *baud = rig.link.baud;
                     }
-                    s.persisted.new_session.rig_path = path_text;
+                    s.persisted.new_session.rig_path = path_text.clone();
+                    s.form_rig = Some((path_text, rig));
                 }
                 Err(e) => s.messages.error(format!("{:#}", anyhow::Error::new(e))),
             },

@@ -350,11 +350,19 @@ fn source_picker(
 /// The rig's link and, once a serial port sends something, its first lines with what they
 /// look like: the mapping a rig file's `[link]` needs (SPEC §11).
 fn link_panel(ui: &mut Ui, state: &AppState) {
-    let rig = state
-        .session
+    // The rig the form names (a new session's), else the open session's, else the built-in.
+    let form_rig = state
+        .form_rig
         .as_ref()
-        .map(|a| a.session.rig.clone())
-        .unwrap_or_else(Rig::default_rig);
+        .filter(|(path, _)| !path.is_empty() && *path == state.persisted.new_session.rig_path);
+    let rig = match form_rig {
+        Some((_, rig)) => rig.clone(),
+        None => state
+            .session
+            .as_ref()
+            .map(|a| a.session.rig.clone())
+            .unwrap_or_else(Rig::default_rig),
+    };
     ui.label(
         RichText::new(format!(
             "Link (rig {}): {}",
