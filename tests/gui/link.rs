@@ -226,3 +226,61 @@ fn a_second_session_gets_a_name_of_its_own() {
     assert_ne!(first, second, "{:?}", wb.state.messages.log);
     assert!(!logged(wb, "already exists"), "{:?}", wb.state.messages.log);
 }
+
+/// A serial port that does not exist: one error message (the banner; the Live screen and the
+/// status bar say "error" without repeating it), no "connected", and no raw file made.
+#[test]
+fn a_port_that_does_not_exist_is_one_error_and_leaves_no_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    h.get_by_label("Create session").click();
+    h.run_steps(3);
+    let port = "/dev/magcal-no-such-port";
+    // The session's simulator recorded its own raw file; the port must add none.
+    let raw = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .session
+        .dir()
+        .join("raw");
+    let count_raw = || std::fs::read_dir(&raw).map_or(0, |d| d.count());
+    let raw_before = count_raw();
+    h.state_mut().push(Command::Connect(SourceChoice::Serial {
+        port: port.into(),
+        baud: 921_600,
+    }));
+    assert!(step_until(&mut h, Duration::from_secs(10), |wb| wb
+        .state
+        .source
+        .as_ref()
+        .is_some_and(|a| matches!(a.status.state, LinkState::Error(_)))));
+    h.state_mut().state.view = View::Live;
+    h.run_steps(3);
+    let shown = h.query_all_by_label_contains(port).count();
+    let wb = h.state();
+    let banner = wb
+        .state
+        .messages
+        .banner
+        .as_ref()
+        .expect("the error is on screen");
+    assert!(banner.message.contains(port), "{}", banner.message);
+    // The banner, and the connection row naming the port (not the error) on Live.
+    assert!(shown <= 2, "{shown} widgets name {port}");
+    assert_eq!(
+        h.query_all_by_label_contains("no such port").count()
+            + h.query_all_by_label_contains("not found").count(),
+        1,
+        "the error is said once"
+    );
+    assert!(!logged(wb, &format!("connected: {port}")));
+    assert_eq!(
+        count_raw(),
+        raw_before,
+        "a raw file made for a port that never opened"
+    );
+}

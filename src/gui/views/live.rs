@@ -40,7 +40,8 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut LiveViewState, commands: &
     };
     ui.add_space(4.0);
     status_row(ui, acq, now);
-    warnings(ui, acq, now);
+    let banner = state.messages.banner.as_ref().map(|b| b.message.as_str());
+    warnings(ui, acq, banner, now);
     ui.add_space(4.0);
     let baseline_text = if acq.baseline_counts.is_some() {
         "baseline: the session's captured baseline"
@@ -165,7 +166,8 @@ pub fn link_text(state: &LinkState) -> String {
         LinkState::Connecting => "connecting".into(),
         LinkState::Stalled => "stalled".into(),
         LinkState::Disconnected => "disconnected".into(),
-        LinkState::Error(e) => format!("error: {e}"),
+        // The message itself is said once, in the banner (or Live's warning when dismissed).
+        LinkState::Error(_) => "error".into(),
         LinkState::Finished => "replay finished".into(),
     }
 }
@@ -225,7 +227,7 @@ fn status_row(ui: &mut Ui, acq: &Acquisition, now: Instant) {
     });
 }
 
-fn warnings(ui: &mut Ui, acq: &Acquisition, now: Instant) {
+fn warnings(ui: &mut Ui, acq: &Acquisition, banner: Option<&str>, now: Instant) {
     let link = acq.link_state(now);
     if link == LinkState::Stalled {
         let since = acq
@@ -240,7 +242,10 @@ fn warnings(ui: &mut Ui, acq: &Acquisition, now: Instant) {
             ),
         );
     }
-    if let LinkState::Error(e) = &link {
+    // Said once: here only when the banner does not already say it (it was dismissed).
+    if let LinkState::Error(e) = &link
+        && !banner.is_some_and(|b| b.contains(e.as_str()))
+    {
         warning_box(ui, &format!("▲ Source error: {e}"));
     }
     if !acq.live.saturated_channels.is_empty() {
