@@ -55,6 +55,8 @@ pub enum Command {
         loss: RobustLoss,
         prior_position_mm: f64,
         prior_angle_deg: f64,
+        /// Estimate the placement tolerance from the poses (the two values are its start).
+        estimate_placement: bool,
     },
     StartFit,
     CancelFit,

@@ -164,3 +164,26 @@ fn two_fits_are_listed_and_the_chosen_one_is_named_everywhere() {
     );
     h.get_by_label_contains("Showing fit 2 · paper");
 }
+
+/// The Fit screen's pose tolerance is where the placement estimate starts, unless the
+/// operator turns the estimate off: then the values are the prior, as set.
+#[test]
+fn the_pose_tolerance_is_estimated_unless_the_operator_sets_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = super::support::harness(super::support::persisted_in(dir.path()));
+    h.run_steps(2);
+    h.get_by_label("Create session").click();
+    h.run_steps(3);
+    h.state_mut().state.view = magcal::gui::state::View::Fit;
+    h.run_steps(2);
+    let options = |h: &egui_kittest::Harness<'_, magcal::gui::app::Workbench>| {
+        h.state().state.persisted.settings.fit_options().bundle
+    };
+    assert!(options(&h).estimate_placement);
+    h.get_by_label("estimate from the poses").click();
+    h.run_steps(2);
+    assert!(!options(&h).estimate_placement);
+    h.get_by_label("estimate from the poses").click();
+    h.run_steps(2);
+    assert!(options(&h).estimate_placement);
+}

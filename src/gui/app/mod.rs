@@ -361,11 +361,13 @@ impl Workbench {
                 loss,
                 prior_position_mm,
                 prior_angle_deg,
+                estimate_placement,
             } => {
                 let settings = &mut s.persisted.settings;
                 settings.robust_loss = loss;
                 settings.prior_position_mm = prior_position_mm;
                 settings.prior_angle_deg = prior_angle_deg;
+                settings.estimate_placement = estimate_placement;
             }
             Command::StartFit => self.start_fit(),
             Command::CancelFit => self.cancel_fit(),

@@ -184,6 +184,7 @@ fn bundle_options(
     let mut loss = settings.robust_loss;
     let mut position_mm = settings.prior_position_mm;
     let mut angle_deg = settings.prior_angle_deg;
+    let mut estimate_placement = settings.estimate_placement;
     let mut changed = false;
     ui.add_enabled_ui(!running, |ui| {
         ui.horizontal(|ui| {
@@ -226,6 +227,14 @@ fn bundle_options(
                 )
                 .on_hover_text("1 σ of the platform's placement in direction")
                 .changed();
+            changed |= ui
+                .checkbox(&mut estimate_placement, "estimate from the poses")
+                .on_hover_text(
+                    "On: the fit estimates the fixture's placement scatter from the poses and \
+                     uses it as the prior (the values beside it are where it starts; the fit \
+                     reports what it found). Off: the values are used as set.",
+                )
+                .changed();
         });
     });
     if changed {
@@ -233,6 +242,7 @@ fn bundle_options(
             loss,
             prior_position_mm: position_mm,
             prior_angle_deg: angle_deg,
+            estimate_placement,
         });
     }
 }
