@@ -47,12 +47,18 @@ fn bundle() -> &'static PathBuf {
 
 /// Starts `magcal device --pty` at 100 frames/s; returns it and the port's path.
 fn device(seconds: f64, pose: Option<&str>) -> (Child, String) {
+    let mut extra = vec!["--seconds".to_string(), seconds.to_string()];
+    if let Some(p) = pose {
+        extra.extend(["--pose".to_string(), p.to_string()]);
+    }
+    device_with(&extra)
+}
+
+/// [`device`] with any further arguments.
+fn device_with(extra: &[String]) -> (Child, String) {
     let mut cmd = Command::new(BIN);
     cmd.args(["device", "--pty", "--rate", "100", "--seed", SEED])
-        .args(["--seconds", &seconds.to_string()]);
-    if let Some(p) = pose {
-        cmd.args(["--pose", p]);
-    }
+        .args(extra);
     let mut child = cmd
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -260,32 +266,17 @@ fn track_reads_the_rigs_text_link() {
         env!("CARGO_MANIFEST_DIR"),
         "/assets/rigs/wearable32-text.toml"
     );
-    let mut cmd = Command::new(BIN);
-    cmd.args(["device", "--pty", "--rate", "100", "--seed", SEED])
-        .args([
-            "--rig",
-            rig,
-            "--bad-lines",
-            "50",
-            "--seconds",
-            "8",
-            "--pose",
-            POSE,
-        ]);
-    let mut child = cmd
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut first_line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut first_line)
-        .unwrap();
-    let port = first_line
-        .split_whitespace()
-        .find(|w| w.starts_with("/dev/"))
-        .unwrap_or_else(|| panic!("no port in {first_line:?}"))
-        .to_string();
+    let extra = [
+        "--rig",
+        rig,
+        "--bad-lines",
+        "50",
+        "--seconds",
+        "8",
+        "--pose",
+        POSE,
+    ];
+    let (mut child, port) = device_with(&extra.map(String::from));
     let out = track(&port, &["--rig", rig, "--seconds", "3"]);
     let _ = child.kill();
     let _ = child.wait();
