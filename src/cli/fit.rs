@@ -212,7 +212,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         fitted.len(),
         result.sensors.len()
     );
-    println!("residual    {:.3} counts rms overall", result.rms_counts());
+    println!(
+        "misfit      {:.3} counts rms overall (the solver's at its solution; `magcal health` shows the residual)",
+        result.rms_counts()
+    );
     if let Some(w) = worst {
         println!(
             "worst       sensor {} at {:.3} counts rms",

@@ -50,7 +50,8 @@ pub struct FitRecord {
     pub method: String,
     /// RFC 3339 time the fit was made (the bundle's `created`).
     pub created: String,
-    /// Overall residual, counts rms over the fitted sensors.
+    /// Overall solver misfit, counts rms over the fitted sensors (the bundle's own figure, not
+    /// the residual against the poses as placed that health shows).
     pub rms_counts: f64,
     pub sensors_fitted: usize,
     pub sensors_total: usize,
@@ -100,7 +101,7 @@ impl FitRecord {
             .unwrap_or(&self.created)
             .replace('T', " ");
         let mut line = format!(
-            "fit {} · {} · {} · {:.3} counts rms",
+            "fit {} · {} · {} · misfit {:.3} counts rms",
             self.id, self.method, time, self.rms_counts
         );
         if let Some(e) = self.held_out_error_mm {

@@ -58,7 +58,7 @@ impl Workbench {
         match outcome {
             FitOutcome::Done(result) => {
                 let summary = format!(
-                    "{method} fit done in {seconds:.1} s: rms residual {:.2} counts{}",
+                    "{method} fit done in {seconds:.1} s: solver misfit {:.2} counts rms{}",
                     result.rms_counts(),
                     run.ui_frames.describe()
                 );

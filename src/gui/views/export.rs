@@ -29,7 +29,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     match state.calibration() {
         Some(c) => {
             ui.label(format!(
-                "{} fit of {} sensors, rms residual {:.2} counts",
+                "{} fit of {} sensors, solver misfit {:.2} counts rms",
                 c.method,
                 c.sensors.iter().filter(|s| s.fitted).count(),
                 c.rms_counts()

@@ -368,7 +368,7 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
         .collect();
     ui.label(
         RichText::new(format!(
-            "{} fit: {} sensors, rms residual {:.2} counts over {} residuals",
+            "{} fit: {} sensors, solver misfit {:.2} counts rms over {} readings",
             result.method,
             fitted.len(),
             result.rms_counts(),
@@ -446,7 +446,7 @@ fn convergence_view(
                 .map(|n| (sensor.position_m - n.position_m).norm() * MM_PER_M)
                 .unwrap_or(0.0);
             ui.label(format!(
-                "residual {:.2} counts rms · moved {:.1} mm from nominal · k = ({:.3}, {:.3}, {:.3}) counts/µT",
+                "solver misfit {:.2} counts rms · moved {:.1} mm from nominal · k = ({:.3}, {:.3}, {:.3}) counts/µT",
                 sensor.residual_rms_counts,
                 moved,
                 sensor.k.x * 1e-6,
