@@ -4,6 +4,8 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
+use super::support::start_device;
+
 use magcal::acquisition::replay::read_raw_log;
 
 const BIN: &str = env!("CARGO_BIN_EXE_magcal");
@@ -138,27 +140,6 @@ fn device_refuses_bad_arguments() {
     // One of --pty / --port is required.
     let out = Command::new(BIN).args(["device"]).output().unwrap();
     assert!(!out.status.success());
-}
-
-/// Starts `magcal device --pty` with `args` and returns it with the port path it printed.
-fn start_device(args: &[&str]) -> (std::process::Child, String) {
-    let mut device = Command::new(BIN)
-        .args(["device", "--pty"])
-        .args(args)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut first_line = String::new();
-    BufReader::new(device.stdout.take().unwrap())
-        .read_line(&mut first_line)
-        .unwrap();
-    let path = first_line
-        .split_whitespace()
-        .find(|w| w.starts_with("/dev/"))
-        .unwrap_or_else(|| panic!("no port in {first_line:?}"))
-        .to_string();
-    (device, path)
 }
 
 fn stop(mut device: std::process::Child) {

@@ -2,15 +2,14 @@
 //! and `magcal track` locates every frame with a bundle fitted on the same virtual rig.
 #![cfg(unix)]
 
-use std::io::{BufRead, BufReader};
 use std::net::UdpSocket;
 use std::path::PathBuf;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Command, Output};
 use std::time::{Duration, Instant};
 
 use nalgebra::Vector3;
 
-use super::support::magcal;
+use super::support::{magcal, start_device};
 
 const BIN: &str = env!("CARGO_BIN_EXE_magcal");
 /// The device's seed: the bundle is fitted on a session simulated with the same one.
@@ -56,24 +55,9 @@ fn device(seconds: f64, pose: Option<&str>) -> (Child, String) {
 
 /// [`device`] with any further arguments.
 fn device_with(extra: &[String]) -> (Child, String) {
-    let mut cmd = Command::new(BIN);
-    cmd.args(["device", "--pty", "--rate", "100", "--seed", SEED])
-        .args(extra);
-    let mut child = cmd
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut first_line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut first_line)
-        .unwrap();
-    let path = first_line
-        .split_whitespace()
-        .find(|w| w.starts_with("/dev/"))
-        .unwrap_or_else(|| panic!("no port in {first_line:?}"))
-        .to_string();
-    (child, path)
+    let mut args = vec!["--rate", "100", "--seed", SEED];
+    args.extend(extra.iter().map(String::as_str));
+    start_device(&args)
 }
 
 fn track(port: &str, extra: &[&str]) -> Output {

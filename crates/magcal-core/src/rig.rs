@@ -276,9 +276,18 @@ struct SensorFile {
 impl Rig {
     /// The compiled-in default rig (`assets/rigs/wearable32.toml`).
     pub fn default_rig() -> Rig {
-        // The asset is part of the binary and covered by tests, so failure is a build defect.
-        Rig::from_toml_str(DEFAULT_RIG_TOML, "built-in wearable-32")
-            .unwrap_or_else(|e| panic!("built-in rig is invalid: {e}"))
+        Rig::built_in().clone()
+    }
+
+    /// The compiled-in default rig, parsed once (views that draw it every frame borrow it).
+    pub fn built_in() -> &'static Rig {
+        static BUILT_IN: std::sync::OnceLock<Rig> = std::sync::OnceLock::new();
+        BUILT_IN.get_or_init(|| {
+            // The asset is part of the binary and covered by tests, so failure is a build
+            // defect.
+            Rig::from_toml_str(DEFAULT_RIG_TOML, "built-in wearable-32")
+                .unwrap_or_else(|e| panic!("built-in rig is invalid: {e}"))
+        })
     }
 
     pub fn sensor_count(&self) -> usize {

@@ -356,12 +356,11 @@ fn link_panel(ui: &mut Ui, state: &AppState) {
         .as_ref()
         .filter(|(path, _)| !path.is_empty() && *path == state.persisted.new_session.rig_path);
     let rig = match form_rig {
-        Some((_, rig)) => rig.clone(),
+        Some((_, rig)) => rig,
         None => state
             .session
             .as_ref()
-            .map(|a| a.session.rig.clone())
-            .unwrap_or_else(Rig::default_rig),
+            .map_or_else(|| Rig::built_in(), |a| &a.session.rig),
     };
     ui.label(
         RichText::new(format!(
@@ -379,7 +378,7 @@ fn link_panel(ui: &mut Ui, state: &AppState) {
     let bytes = &acq.status.stats.first_bytes;
     ui.add_space(6.0);
     ui.label(RichText::new("First lines from the port").strong());
-    let proposal = link_probe::propose(bytes, &rig);
+    let proposal = link_probe::propose(bytes, rig);
     let lines = link_probe::first_lines(bytes);
     egui::ScrollArea::vertical()
         .id_salt("first-lines")

@@ -206,14 +206,10 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         );
     }
 
-    let Some(rig) = state
+    let rig = state
         .session
         .as_ref()
-        .map(|a| a.session.rig.clone())
-        .or_else(|| Some(crate::rig::Rig::default_rig()))
-    else {
-        return;
-    };
+        .map_or_else(|| crate::rig::Rig::built_in(), |a| &a.session.rig);
     let nominal = state.session.as_ref().and_then(|a| {
         a.session
             .protocol
@@ -233,7 +229,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         ] {
             cols[col].label(RichText::new(title).strong());
             let id = format!("track-{col}");
-            geometry::rig_view(&mut cols[col], &id, &rig, projection, height, |plot| {
+            geometry::rig_view(&mut cols[col], &id, rig, projection, height, |plot| {
                 let trail: Vec<[f64; 2]> = tracker
                     .trail
                     .iter()
