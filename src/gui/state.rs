@@ -474,6 +474,7 @@ mod tests {
             n_frames: 100,
             mean_counts: vec![30_000.0; 96],
             std_counts: Some((0..96).map(|c| std(c, moved)).collect()),
+            t_s: None,
         };
         session
             .append_capture(Some(0), capture(StepKind::Baseline, 0, false))

@@ -348,6 +348,7 @@ fn saturation_uses_the_core_rails_rule() {
                 n_frames: 10,
                 mean_counts: counts.clone(),
                 std_counts: Some(vec![1.5; 96]),
+                t_s: None,
             },
         )
         .unwrap();

@@ -84,12 +84,14 @@ fn input_for(rig: Rig) -> CalibrationInput {
                 .map(|c| c + g(noise))
                 .collect(),
             std_counts: None,
+            offset_counts: None,
         })
         .collect();
     CalibrationInput {
         nominal: rig.clone(),
         moment_am2: rig.magnet.moment_am2,
         baseline_counts,
+        drift: None,
         baseline_noise_counts: None,
         poses,
         excluded_channels: Vec::new(),

@@ -1,7 +1,8 @@
 //! Captured poses and the captures CSV of SPEC §10 (the interchange with other tools).
 //!
-//! One row per capture: `kind,x_m,y_m,z_m,hx,hy,hz,n_frames,s01_x,…,sNN_z`, optionally with
-//! `sNN_a_std` columns. Counts are raw means as received, never baseline-subtracted.
+//! One row per capture: `kind,x_m,y_m,z_m,hx,hy,hz,n_frames,s01_x,…,sNN_z`, optionally with a
+//! `t_s` column (when the capture was taken) and `sNN_a_std` columns. Counts are raw means as
+//! received, never baseline-subtracted.
 
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
@@ -48,6 +49,10 @@ pub struct Capture {
     pub mean_counts: Vec<f64>,
     /// Per-channel standard deviation over the frames, when recorded.
     pub std_counts: Option<Vec<f64>>,
+    /// When the capture was taken: seconds from the session's start to the end of the capture
+    /// (SPEC §10). Only differences matter (the offsets' drift is interpolated in it); `None`
+    /// when the file has no `t_s` column or the cell is empty.
+    pub t_s: Option<f64>,
 }
 
 impl Capture {
@@ -72,11 +77,51 @@ pub struct CaptureSet {
     pub captures: Vec<Capture>,
 }
 
-pub fn header_for(sensor_count: usize, with_std: bool) -> String {
+/// Which optional columns a captures CSV has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Columns {
+    /// `sNN_a_std` columns.
+    pub std: bool,
+    /// The `t_s` column.
+    pub time: bool,
+}
+
+impl Columns {
+    /// The optional columns named by a captures file's header (its first non-blank line);
+    /// none when there is no header.
+    pub fn of_file_text(text: &str) -> Columns {
+        let header = text.lines().find(|l| !l.trim().is_empty()).unwrap_or("");
+        let names = header
+            .trim_start_matches('\u{feff}')
+            .split(',')
+            .map(str::trim);
+        let mut columns = Columns {
+            std: false,
+            time: false,
+        };
+        for n in names {
+            columns.time |= n == "t_s";
+            columns.std |= n.ends_with("_std");
+        }
+        columns
+    }
+
+    /// Every optional column (what a session writes).
+    pub const ALL: Columns = Columns {
+        std: true,
+        time: true,
+    };
+}
+
+pub fn header_for(sensor_count: usize, columns: Columns) -> String {
+    let with_std = columns.std;
     let mut cols: Vec<String> = ["kind", "x_m", "y_m", "z_m", "hx", "hy", "hz", "n_frames"]
         .iter()
         .map(|s| s.to_string())
         .collect();
+    if columns.time {
+        cols.push("t_s".into());
+    }
     for s in 1..=sensor_count {
         for a in ["x", "y", "z"] {
             cols.push(format!("s{s:02}_{a}"));
@@ -92,8 +137,9 @@ pub fn header_for(sensor_count: usize, with_std: bool) -> String {
     cols.join(",")
 }
 
-/// Formats one row matching [`header_for`] (`with_std` must agree with the header).
-pub fn format_row(capture: &Capture, with_std: bool) -> String {
+/// Formats one row matching [`header_for`] (`columns` must agree with the header).
+pub fn format_row(capture: &Capture, columns: Columns) -> String {
+    let with_std = columns.std;
     let mut out = String::with_capacity(16 * capture.mean_counts.len() * 2);
     out.push_str(capture.kind.as_str());
     match &capture.pose {
@@ -106,6 +152,12 @@ pub fn format_row(capture: &Capture, with_std: bool) -> String {
         None => out.push_str(",,,,,,"),
     }
     out.push_str(&format!(",{}", capture.n_frames));
+    if columns.time {
+        out.push(',');
+        if let Some(t) = capture.t_s {
+            out.push_str(&format!("{t:.3}"));
+        }
+    }
     for v in &capture.mean_counts {
         out.push_str(&format!(",{v:.4}"));
     }
@@ -157,11 +209,24 @@ impl CaptureSet {
         self.captures.iter().any(|c| c.std_counts.is_some())
     }
 
+    /// True when some capture has its time.
+    pub fn has_time(&self) -> bool {
+        self.captures.iter().any(|c| c.t_s.is_some())
+    }
+
+    /// The optional columns this set needs written.
+    pub fn columns(&self) -> Columns {
+        Columns {
+            std: self.has_std(),
+            time: self.has_time(),
+        }
+    }
+
     pub fn write_csv<W: Write>(&self, mut out: W) -> std::io::Result<()> {
-        let with_std = self.has_std();
-        writeln!(out, "{}", header_for(self.sensor_count, with_std))?;
+        let columns = self.columns();
+        writeln!(out, "{}", header_for(self.sensor_count, columns))?;
         for c in &self.captures {
-            writeln!(out, "{}", format_row(c, with_std))?;
+            writeln!(out, "{}", format_row(c, columns))?;
         }
         Ok(())
     }
@@ -395,6 +460,7 @@ struct Header {
     sensor_count: usize,
     mean_cols: Vec<usize>,
     std_cols: Option<Vec<usize>>,
+    time_col: Option<usize>,
 }
 
 impl Header {
@@ -424,7 +490,7 @@ impl Header {
                 }
             } else if !matches!(
                 n.as_str(),
-                "kind" | "x_m" | "y_m" | "z_m" | "hx" | "hy" | "hz" | "n_frames"
+                "kind" | "x_m" | "y_m" | "z_m" | "hx" | "hy" | "hz" | "n_frames" | "t_s"
             ) {
                 return Err(format!("unknown column `{}`", quote(n)));
             }
@@ -469,6 +535,7 @@ impl Header {
                 )
             })?)
         };
+        let time_col = find("t_s");
         Ok(Header {
             names,
             kind_col,
@@ -476,6 +543,7 @@ impl Header {
             sensor_count,
             mean_cols,
             std_cols,
+            time_col,
         })
     }
 
@@ -597,12 +665,17 @@ impl Header {
             }
             None => None,
         };
+        let t_s = match self.time_col {
+            Some(col) => number(col)?,
+            None => None,
+        };
         Ok(Capture {
             kind,
             pose,
             n_frames,
             mean_counts,
             std_counts,
+            t_s,
         })
     }
 }
@@ -668,6 +741,7 @@ mod tests {
             n_frames: 200,
             mean_counts: (0..3 * n).map(|i| 35000.0 + i as f64 * 1.25).collect(),
             std_counts: with_std.then(|| vec![1.5; 3 * n]),
+            t_s: None,
         };
         let pose = Capture {
             kind: StepKind::Pose,
@@ -675,6 +749,7 @@ mod tests {
             n_frames: 100,
             mean_counts: (0..3 * n).map(|i| 36000.0 - i as f64 * 0.5).collect(),
             std_counts: with_std.then(|| vec![1.25; 3 * n]),
+            t_s: None,
         };
         CaptureSet {
             sensor_count: n,
@@ -694,6 +769,42 @@ mod tests {
     }
 
     #[test]
+    fn capture_times_round_trip_and_files_without_them_still_load() {
+        let mut set = sample(true);
+        set.captures[0].t_s = Some(0.0);
+        set.captures[1].t_s = Some(12.345);
+        let mut buf = Vec::new();
+        set.write_csv(&mut buf).unwrap();
+        let text = String::from_utf8(buf).unwrap();
+        let header = text.lines().next().unwrap();
+        assert!(
+            header.starts_with("kind,x_m,y_m,z_m,hx,hy,hz,n_frames,t_s,s01_x"),
+            "{header}"
+        );
+        assert_eq!(Columns::of_file_text(&text), Columns::ALL);
+        assert_eq!(CaptureSet::read_csv(text.as_bytes(), "mem").unwrap(), set);
+        // Without the column (older files, other tools): no times, nothing else changes.
+        let old = sample(true);
+        let mut buf = Vec::new();
+        old.write_csv(&mut buf).unwrap();
+        let back = CaptureSet::read_csv(buf.as_slice(), "mem").unwrap();
+        assert!(back.captures.iter().all(|c| c.t_s.is_none()));
+        assert!(!Columns::of_file_text(std::str::from_utf8(&buf).unwrap()).time);
+        // An empty cell is no time; a bad one names its column.
+        let e = error_for(
+            "kind,x_m,y_m,z_m,hx,hy,hz,n_frames,t_s,s01_x,s01_y,s01_z\nbaseline,,,,,,,1,soon,1,2,3\n",
+        );
+        assert!(e.contains("column `t_s`") && e.contains("soon"), "{e}");
+        let set = CaptureSet::read_csv(
+            "kind,x_m,y_m,z_m,hx,hy,hz,n_frames,t_s,s01_x,s01_y,s01_z\nbaseline,,,,,,,1,,1,2,3\n"
+                .as_bytes(),
+            "mem",
+        )
+        .unwrap();
+        assert_eq!(set.captures[0].t_s, None);
+    }
+
+    #[test]
     fn sensor_ids_past_999_round_trip() {
         let n = 1000;
         let set = CaptureSet {
@@ -704,6 +815,7 @@ mod tests {
                 n_frames: 2,
                 mean_counts: (0..3 * n).map(|i| i as f64).collect(),
                 std_counts: Some(vec![0.5; 3 * n]),
+                t_s: None,
             }],
         };
         let mut buf = Vec::new();
@@ -791,7 +903,13 @@ mod tests {
 
     #[test]
     fn header_matches_spec() {
-        let h = header_for(32, false);
+        let h = header_for(
+            32,
+            Columns {
+                std: false,
+                time: false,
+            },
+        );
         assert!(h.starts_with("kind,x_m,y_m,z_m,hx,hy,hz,n_frames,s01_x,s01_y,s01_z,s02_x"));
         assert!(h.ends_with("s32_z"));
         assert_eq!(h.split(',').count(), 8 + 96);

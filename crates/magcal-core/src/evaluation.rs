@@ -8,8 +8,9 @@
 //!   the headline set: held out when the file has `test` rows, else the calibration poses.
 //!   Rows without a nominal pose are skipped. [`Evaluation::set`] says which.
 //! - **Offsets.** [`OffsetPolicy::FileBaselineWhenPresent`] (the `locate` semantics) subtracts
-//!   the file's baseline (mean of its baseline rows) when there is one, else the model's own
-//!   offsets; [`OffsetPolicy::ModelOffsets`] always uses the model's.
+//!   the file's baselines when it has any (interpolated in time between them for each
+//!   capture, [`crate::drift`]), else the model's own offsets; [`OffsetPolicy::ModelOffsets`]
+//!   always uses the model's.
 //! - **Errors.** Position error = fix − nominal, per axis in mm. Direction error = the angle
 //!   between the fitted and nominal directions; the per-axis direction error on axis k is
 //!   asin(|ĥₖ − hₖ|) in degrees (the component difference of the two unit vectors read as an
@@ -24,6 +25,7 @@ use nalgebra::Vector3;
 
 use crate::calibration::{self, CalibrationError, CalibrationInput, FitOptions, FitProgress};
 use crate::captures::{Capture, CaptureSet};
+use crate::drift::OffsetTrack;
 use crate::localization::{self, Fix, LocateError, LocateOptions, RawLocator, WorkingVolume};
 use crate::model::ArrayModel;
 use crate::physics::{MagnetPose, angle_between};
@@ -129,7 +131,7 @@ pub enum OffsetSource {
 impl OffsetSource {
     pub fn describe(self) -> &'static str {
         match self {
-            OffsetSource::FileBaseline => "offsets from the file's baseline",
+            OffsetSource::FileBaseline => "offsets from the file's baselines",
             OffsetSource::Model => "offsets from the model",
         }
     }
@@ -154,12 +156,31 @@ impl EvaluateOptions {
     }
 }
 
+/// The offsets subtracted from each capture's raw counts.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CaptureOffsets {
+    /// The file's baselines, interpolated in time for each capture ([`OffsetTrack`]).
+    Baselines(OffsetTrack),
+    /// The same offsets for every capture (the model's).
+    Fixed(Vec<f64>),
+}
+
+impl CaptureOffsets {
+    /// The offsets of capture `index` of the set they were made for.
+    pub fn for_capture(&self, index: usize) -> std::borrow::Cow<'_, [f64]> {
+        match self {
+            CaptureOffsets::Baselines(track) => track.offsets_for_capture(index).into(),
+            CaptureOffsets::Fixed(offsets) => offsets.as_slice().into(),
+        }
+    }
+}
+
 /// The offsets to subtract from raw counts of `captures` for `model` under `policy`.
 pub fn offsets_for(
     model: &ArrayModel,
     captures: &CaptureSet,
     policy: OffsetPolicy,
-) -> Result<(Vec<f64>, OffsetSource), EvaluationError> {
+) -> Result<(CaptureOffsets, OffsetSource), EvaluationError> {
     let expected = model.channel_count();
     if policy == OffsetPolicy::FileBaselineWhenPresent
         && let Some(baseline) = captures.baseline_counts()
@@ -170,14 +191,16 @@ pub fn offsets_for(
                 got: baseline.len(),
             });
         }
-        return Ok((baseline, OffsetSource::FileBaseline));
+        if let Some(track) = OffsetTrack::from_captures(captures) {
+            return Ok((CaptureOffsets::Baselines(track), OffsetSource::FileBaseline));
+        }
     }
     let offsets = model
         .sensors
         .iter()
         .flat_map(|s| s.offset_counts.iter().copied())
         .collect();
-    Ok((offsets, OffsetSource::Model))
+    Ok((CaptureOffsets::Fixed(offsets), OffsetSource::Model))
 }
 
 pub use crate::localization::signal_counts;
@@ -381,7 +404,7 @@ fn build_model_evaluation(
         let Some(nominal) = capture.pose else {
             continue;
         };
-        match locator.locate(&capture.mean_counts, &offsets, None) {
+        match locator.locate(&capture.mean_counts, &offsets.for_capture(index), None) {
             Ok(raw) => points.push(PointError {
                 clipped_channels: raw.clipped_channels,
                 ..PointError::new(index, nominal, raw.fix)

@@ -8,6 +8,7 @@ pub mod atomic_file;
 pub mod bundle;
 pub mod calibration;
 pub mod captures;
+pub mod drift;
 pub mod evaluation;
 pub mod fit_history;
 pub mod health;

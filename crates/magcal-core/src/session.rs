@@ -203,6 +203,11 @@ pub struct Session {
     /// The file's last line has no newline (but is complete): the next append writes one first.
     captures_unterminated: bool,
     journal_unterminated: bool,
+    /// The optional columns of this session's captures file (older sessions have no `t_s`):
+    /// appended rows match its header.
+    captures_columns: captures::Columns,
+    /// When the session was created (`meta.created`), the origin of the captures' `t_s`.
+    created: Option<chrono::DateTime<chrono::FixedOffset>>,
 }
 
 impl Session {
@@ -246,14 +251,16 @@ impl Session {
         write_new(&dir.join(PROTOCOL_FILE), &protocol.to_toml_string())?;
         write_new(
             &dir.join(CAPTURES_FILE),
-            &format!("{}\n", captures::header_for(rig.sensor_count(), true)),
+            &format!(
+                "{}\n",
+                captures::header_for(rig.sensor_count(), captures::Columns::ALL)
+            ),
         )?;
         write_new(&dir.join(JOURNAL_FILE), JOURNAL_HEADER)?;
         // session.toml last: its presence marks a complete session folder.
         write_new(&dir.join(SESSION_FILE), &text)?;
         Ok(Session {
             dir: dir.to_path_buf(),
-            meta,
             rig: rig.clone(),
             protocol: protocol.clone(),
             rows: CaptureSet {
@@ -267,6 +274,9 @@ impl Session {
             torn: Vec::new(),
             captures_unterminated: false,
             journal_unterminated: false,
+            captures_columns: captures::Columns::ALL,
+            created: chrono::DateTime::parse_from_rfc3339(meta.created.trim()).ok(),
+            meta,
         })
     }
 
@@ -368,9 +378,13 @@ impl Session {
         let exclusions = load_exclusions(dir, &mut warnings);
         let fits = FitHistory::load(dir, &mut warnings);
         warnings.extend(torn.iter().map(TornLine::warning));
+        let captures_columns = captures::Columns::of_file_text(&captures_file.text);
+        let created = chrono::DateTime::parse_from_rfc3339(file.meta.created.trim()).ok();
         Ok(Session {
             dir: dir.to_path_buf(),
             meta: file.meta,
+            captures_columns,
+            created,
             rig,
             protocol,
             rows,
@@ -438,12 +452,20 @@ impl Session {
     }
 
     /// Appends a capture for protocol step `step` (or for no step: an extra test capture)
-    /// and forces it to disk before returning.
+    /// and forces it to disk before returning. A capture without a time gets the present one,
+    /// in seconds since the session was created (the end of the capture: it was just taken).
     pub fn append_capture(
         &mut self,
         step: Option<usize>,
-        capture: Capture,
+        mut capture: Capture,
     ) -> Result<usize, SessionError> {
+        if capture.t_s.is_none() {
+            capture.t_s = self.seconds_since_created();
+        }
+        if !self.captures_columns.time {
+            // An older session's file has no `t_s` column: its order stands for time.
+            capture.t_s = None;
+        }
         let path = self.dir.join(CAPTURES_FILE);
         if capture.mean_counts.len() != self.rig.channel_count() {
             return Err(SessionError::Invalid {
@@ -457,7 +479,10 @@ impl Session {
         }
         self.refuse_torn(&path)?;
         self.refuse_torn(&self.dir.join(JOURNAL_FILE))?;
-        let line = format!("{}\n", captures::format_row(&capture, true));
+        let line = format!(
+            "{}\n",
+            captures::format_row(&capture, self.captures_columns)
+        );
         append_synced(&path, &line, &mut self.captures_unterminated)?;
         let row = self.rows.captures.len();
         self.rows.captures.push(capture);
@@ -470,6 +495,14 @@ impl Session {
             })?;
         }
         Ok(row)
+    }
+
+    /// Seconds from the session's creation to now (`None` when its creation time is unreadable).
+    pub fn seconds_since_created(&self) -> Option<f64> {
+        let created = self.created?;
+        let now = chrono::Local::now().fixed_offset();
+        let ms = (now - created).num_milliseconds();
+        Some(ms as f64 / 1e3)
     }
 
     /// Marks a step as skipped (the operator chose not to capture it).
@@ -989,6 +1022,44 @@ mod tests {
         for (a, b) in eff.captures[2].mean_counts.iter().zip(&redo.mean_counts) {
             assert!((a - b).abs() < 1e-4);
         }
+    }
+
+    #[test]
+    fn captures_are_stamped_with_their_time_unless_the_file_predates_it() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, protocol, mut vr) = one_capture(&tmp, "timed");
+        let text = std::fs::read_to_string(dir.join(CAPTURES_FILE)).unwrap();
+        assert!(text.lines().next().unwrap().contains(",t_s,"));
+        let mut s = Session::open(&dir).unwrap();
+        let first = s.all_rows().captures[0].t_s.expect("stamped");
+        assert!((0.0..60.0).contains(&first), "{first}");
+        // A time the capture brings (the simulator's clock) is kept.
+        let st = &protocol.steps[1];
+        let mut c = vr.capture(st.kind, st.pose, 2);
+        c.t_s = Some(1234.5);
+        s.append_capture(Some(1), c).unwrap();
+        let s = Session::open(&dir).unwrap();
+        assert_eq!(s.all_rows().captures[1].t_s, Some(1234.5));
+
+        // A session written before `t_s`: its header has no such column, and appends match it.
+        let old = tmp.path().join("old");
+        let (_, rig, protocol, mut vr) = setup();
+        drop(Session::create(&old, SessionMeta::default(), &rig, &protocol).unwrap());
+        let header = captures::header_for(
+            rig.sensor_count(),
+            captures::Columns {
+                std: true,
+                time: false,
+            },
+        );
+        std::fs::write(old.join(CAPTURES_FILE), format!("{header}\n")).unwrap();
+        let mut s = Session::open(&old).unwrap();
+        s.append_capture(Some(0), vr.capture(StepKind::Baseline, None, 2))
+            .unwrap();
+        let s = Session::open(&old).unwrap();
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+        assert_eq!(s.all_rows().captures.len(), 1);
+        assert_eq!(s.all_rows().captures[0].t_s, None);
     }
 
     fn append_bytes(path: &Path, bytes: &[u8]) {

@@ -432,6 +432,7 @@ impl VirtualRig {
             n_frames: frames,
             mean_counts: mean,
             std_counts: Some(std),
+            t_s: None,
         }
     }
 

@@ -110,6 +110,7 @@ impl PoseCapture {
                     .map(|m2| (m2 / dof).max(0.0).sqrt())
                     .collect(),
             ),
+            t_s: None,
         })
     }
 }

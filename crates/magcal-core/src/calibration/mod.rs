@@ -121,6 +121,9 @@ pub struct PoseObservation {
     pub raw_counts: Vec<f64>,
     /// Per-channel standard deviation over the captured frames, when recorded.
     pub std_counts: Option<Vec<f64>>,
+    /// The channels' offsets when this pose was captured, interpolated between the baselines
+    /// around it ([`crate::drift`]); `None` uses the input's `baseline_counts`.
+    pub offset_counts: Option<Vec<f64>>,
 }
 
 /// Everything a calibration needs, independent of where it came from.
@@ -128,8 +131,11 @@ pub struct PoseObservation {
 pub struct CalibrationInput {
     pub nominal: Rig,
     pub moment_am2: f64,
-    /// Raw counts with the magnet removed, 3 per sensor.
+    /// Raw counts with the magnet removed, 3 per sensor: the mean of the baselines (the
+    /// bundle's offsets).
     pub baseline_counts: Vec<f64>,
+    /// How the offsets drifted between the baselines, when the captures had more than one.
+    pub drift: Option<crate::drift::DriftReport>,
     /// Noise per channel over the baseline frames (RMS of the baselines' `_std` columns), when
     /// the captures recorded it; the bundle carries it for localization's weights.
     pub baseline_noise_counts: Option<Vec<f64>>,
@@ -177,11 +183,16 @@ impl CalibrationInput {
                 return Err(row_err(message));
             }
         }
+        // The offsets of each pose from the baselines around it in time (one rule, in
+        // `drift`); a single baseline is the same offset for every pose.
+        let track = crate::drift::OffsetTrack::from_captures(captures);
+        let drifting = track.as_ref().filter(|t| t.baseline_count() > 1);
         let mut poses = Vec::new();
-        for (index, c) in captures
+        for (index, (row, c)) in captures
             .captures
             .iter()
-            .filter(|c| c.kind == StepKind::Pose)
+            .enumerate()
+            .filter(|(_, c)| c.kind == StepKind::Pose)
             .enumerate()
         {
             let pose = c.pose.ok_or(CalibrationError::PoseMissing { index })?;
@@ -189,6 +200,7 @@ impl CalibrationInput {
                 pose,
                 raw_counts: c.mean_counts.clone(),
                 std_counts: c.std_counts.clone(),
+                offset_counts: drifting.map(|t| t.offsets_for_capture(row)),
             });
         }
         // RMS over the baselines that recorded a spread (a frame's noise, not the mean's).
@@ -208,6 +220,7 @@ impl CalibrationInput {
             nominal: rig.clone(),
             moment_am2: rig.magnet.moment_am2,
             baseline_counts,
+            drift: drifting.map(|t| t.report(&rig.readout)),
             baseline_noise_counts,
             poses,
             excluded_channels: Vec::new(),
@@ -235,6 +248,9 @@ impl CalibrationInput {
         check_counts("baseline_counts", &self.baseline_counts, n)?;
         for (i, p) in self.poses.iter().enumerate() {
             check_counts(&format!("poses[{i}].raw_counts"), &p.raw_counts, n)?;
+            if let Some(o) = &p.offset_counts {
+                check_counts(&format!("poses[{i}].offset_counts"), o, n)?;
+            }
             if let Some(s) = &p.std_counts {
                 check_counts(&format!("poses[{i}].std_counts"), s, n)?;
             }
@@ -311,6 +327,15 @@ impl CalibrationInput {
         Ok(())
     }
 
+    /// The offsets subtracted from pose `index`'s raw counts: its own (drift) or the mean
+    /// baseline.
+    pub fn pose_offsets(&self, index: usize) -> &[f64] {
+        self.poses[index]
+            .offset_counts
+            .as_deref()
+            .unwrap_or(&self.baseline_counts)
+    }
+
     /// Indices of the poses the fit uses.
     pub fn used_pose_indices(&self) -> Vec<usize> {
         (0..self.poses.len())
@@ -345,6 +370,13 @@ impl CalibrationInput {
             for v in &p.raw_counts {
                 h.update(v.to_le_bytes());
             }
+            // Only when present, so digests of inputs without drift stay as they were.
+            if let Some(offsets) = &p.offset_counts {
+                h.update(b"offsets");
+                for v in offsets {
+                    h.update(v.to_le_bytes());
+                }
+            }
         }
         for c in &self.excluded_channels {
             h.update((*c as u64).to_le_bytes());
@@ -374,7 +406,8 @@ impl CalibrationInput {
                     .iter()
                     .map(|&p| {
                         let raw = &self.poses[p].raw_counts;
-                        Vector3::from_fn(|a, _| raw[3 * i + a] - self.baseline_counts[3 * i + a])
+                        let offsets = self.pose_offsets(p);
+                        Vector3::from_fn(|a, _| raw[3 * i + a] - offsets[3 * i + a])
                     })
                     .collect();
                 let baseline_at_rail = [0, 1, 2].map(|a| at_rail(self.baseline_counts[3 * i + a]));

@@ -159,6 +159,7 @@ pub fn synthetic_bench(
             noise_counts / f64::from(protocol.baseline_frames).sqrt(),
         ),
         std_counts: Some(vec![noise_counts; truth.channel_count()]),
+        t_s: None,
     });
     for step in protocol.steps.iter().filter(|s| s.kind == StepKind::Pose) {
         let Some(nominal) = step.pose else { continue };
@@ -183,6 +184,7 @@ pub fn synthetic_bench(
                 noise_counts / f64::from(step.frames).sqrt(),
             ),
             std_counts: Some(vec![noise_counts; truth.channel_count()]),
+            t_s: None,
         });
     }
     (

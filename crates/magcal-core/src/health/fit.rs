@@ -317,6 +317,7 @@ pub(super) fn add_fit_findings(
             .flat_map(|s| s.offset_counts.iter().copied())
             .collect()
     });
+    let track = crate::drift::OffsetTrack::from_captures(captures);
     let baseline_frames = {
         let frames: u32 = captures.baselines().map(|b| b.n_frames).sum();
         (frames > 0).then_some(frames as f64)
@@ -351,7 +352,11 @@ pub(super) fn add_fit_findings(
         let usable: Vec<bool> = (0..usable_channel.len())
             .map(|c| usable_channel[c] && !reading_clipped(capture, c, max_counts, t))
             .collect();
-        let measured = signal(capture, &baseline);
+        // The offsets when this pose was captured (drift between baselines, one rule).
+        let measured = match &track {
+            Some(track) => signal(capture, &track.offsets_for_capture(p.capture_index)),
+            None => signal(capture, &baseline),
+        };
         let predicted = model.predict_signal_counts(&pose);
         let var = expected_variance(
             model,

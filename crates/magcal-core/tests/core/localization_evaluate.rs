@@ -158,7 +158,11 @@ fn offset_policy_decides_what_is_subtracted() {
     let (offsets, source) =
         offsets_for(&truth, &s.captures, OffsetPolicy::FileBaselineWhenPresent).unwrap();
     assert_eq!(source, OffsetSource::FileBaseline);
-    assert_eq!(offsets, s.captures.baseline_counts().unwrap());
+    // At a baseline its own counts; between baselines, between them.
+    let first = &s.captures.captures[0];
+    assert_eq!(first.kind, StepKind::Baseline);
+    assert_eq!(*offsets.for_capture(0), first.mean_counts[..]);
+    let offsets = offsets.for_capture(1).to_vec();
     assert!(signal_counts(&offsets[..10], &offsets).is_err());
 }
 
