@@ -221,12 +221,13 @@ fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
     simulate(&dir, true);
     let session = Session::open(&dir).unwrap();
     let captures = session.effective_captures();
-    // Report pose 40 is the 41st pose step of the protocol (step 0 is the baseline).
+    // Report pose 40 is the 41st pose step of the protocol, at its second height: after the
+    // opening baseline (step 0) and the baseline before that height (step 34).
     let steps = health::pose_steps(&session);
     assert_eq!(steps.len(), 99);
-    assert_eq!(steps[40], Some(41));
+    assert_eq!(steps[40], Some(42));
     assert_eq!(
-        session.protocol.steps[41].pose,
+        session.protocol.steps[42].pose,
         captures.poses().nth(40).unwrap().pose
     );
     let a = health::assess_with_default_fit(

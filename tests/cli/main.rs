@@ -5,6 +5,7 @@ mod acquisition;
 mod commands;
 mod files;
 mod health;
+mod protocol;
 mod report;
 mod results;
 mod session;

@@ -1,6 +1,7 @@
 //! Issue 12 item 6, the Protocol screen: the end of the protocol is announced on screen with
 //! the next action (and the Fit screen knows it), captured points are marked in the views, and
-//! nothing moves under the pointer when a capture starts.
+//! nothing moves under the pointer when a capture starts. Issue 13: a baseline between two
+//! heights tells the operator to remove the magnet and why, and shows in the step list.
 
 use std::path::Path;
 
@@ -10,7 +11,7 @@ use egui_kittest::kittest::{NodeT, Queryable};
 use magcal::gui::command::Command;
 use magcal::gui::geometry::Projection;
 use magcal::gui::state::{Persisted, SourceChoice, View};
-use magcal::gui::views::protocol::point_marks;
+use magcal::gui::views::protocol::{StepDisplay, point_marks};
 use magcal::protocol::Protocol;
 use magcal::rig::Rig;
 use magcal::session::{Session, SessionMeta};
@@ -170,4 +171,122 @@ fn the_auto_capture_checkbox_stays_put_when_a_capture_starts() {
     h.run_steps(2);
     assert!(h.state().state.capture_progress().is_none());
     assert_eq!(h.get_by_label("Auto-capture when stable").rect(), checkbox);
+}
+
+/// Pairs of the named rectangles that overlap by more than a hairline.
+fn overlaps(parts: &[(&str, egui::Rect)]) -> Vec<String> {
+    let mut out = Vec::new();
+    for (i, (a, ra)) in parts.iter().enumerate() {
+        for (b, rb) in &parts[i + 1..] {
+            let both = ra.intersect(*rb);
+            if both.is_positive() && both.width() > 1.0 && both.height() > 1.0 {
+                out.push(format!("{a} {ra:?} and {b} {rb:?}"));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn a_baseline_between_heights_says_to_remove_the_magnet_and_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let protocol = Protocol::default_protocol();
+    // The opening baseline and the first height's poses captured: next is the baseline
+    // before height 2.
+    let between = 1 + 33;
+    assert_eq!(
+        protocol.steps[between].kind,
+        magcal::protocol::StepKind::Baseline
+    );
+    let mut h = harness(session_with_steps(dir.path(), between));
+    h.run_steps(3);
+    assert_eq!(h.state().state.view, View::Protocol);
+    assert_eq!(
+        h.state().state.session.as_ref().map(|a| a.current_step),
+        Some(between)
+    );
+    let steps = protocol.steps.len();
+    h.get_by_label(&format!("Step {} of {steps}", between + 1));
+    h.get_by_label("Remove the magnet — baseline");
+    let instruction = "Take the magnet off the platform before moving on to height 2 (y = 180 mm).";
+    // And why this baseline is there: the protocol's reason, said in full.
+    let reason = protocol.steps[between]
+        .baseline_reason
+        .expect("a baseline knows why it is there");
+    assert!(reason.explanation().contains("warm up"));
+    h.get_by_label(&format!("{instruction} {}", reason.explanation()));
+    let entry = format!("{:>3}  Baseline before height 2 (drift)", between + 1);
+
+    // Nothing overlaps, and nothing leaves the window, in the sizes the workbench is used at.
+    for size in [[1280.0, 800.0], [1024.0, 700.0]] {
+        h.set_size(egui::vec2(size[0], size[1]));
+        h.run_steps(4);
+        let parts = [
+            ("step list entry", h.get_by_label(&entry).rect()),
+            (
+                "headline",
+                h.get_by_label("Remove the magnet — baseline").rect(),
+            ),
+            (
+                "label",
+                h.get_by_label("Baseline before height 2 (drift)").rect(),
+            ),
+            ("instruction", h.get_by_label_contains(instruction).rect()),
+            ("capture", h.get_by_label("Capture").rect()),
+            ("skip", h.get_by_label("Skip ▶").rect()),
+            (
+                "auto-capture",
+                h.get_by_label("Auto-capture when stable").rect(),
+            ),
+            ("top view", h.get_by_label("Top view (from above)").rect()),
+        ];
+        assert_eq!(overlaps(&parts), Vec::<String>::new(), "{size:?}");
+        for (name, rect) in parts {
+            assert!(
+                rect.left() >= 0.0 && rect.right() <= size[0] && rect.bottom() <= size[1],
+                "{size:?}: {name} {rect:?} leaves the window"
+            );
+        }
+        // The instruction wraps in the step's panel instead of running under the list.
+        let list_right = h.get_by_label(&entry).rect().right();
+        assert!(
+            h.get_by_label_contains(instruction).rect().left() > list_right,
+            "{size:?}"
+        );
+    }
+
+    // Captured like any other step, it shows so in the step list and on the screen.
+    let (tx, rx) = crossbeam_channel::bounded(1024);
+    h.state_mut().attach_source(
+        SourceChoice::Serial {
+            port: "/dev/scripted".into(),
+            baud: 921_600,
+        },
+        Box::new(ScriptedSource { frames: rx }),
+    );
+    for seq in 0..10 {
+        send(&tx, seq);
+    }
+    h.run_steps(2);
+    h.get_by_label("Baseline (1/4)");
+    h.state_mut().push(Command::StartCapture);
+    h.run_steps(1);
+    for seq in 10..1010 {
+        send(&tx, seq);
+    }
+    h.run_steps(3);
+    let active = h.state().state.session.as_ref().unwrap();
+    assert_eq!(
+        StepDisplay::of(active, between),
+        StepDisplay::Captured,
+        "{:?}",
+        h.state().state.messages.log
+    );
+    assert_eq!(active.current_step, between + 1, "on to height 2");
+    h.get_by_label("Baseline (2/4)");
+    h.get_by_label(&entry);
+    h.state_mut().push(Command::GotoStep(between));
+    h.run_steps(2);
+    h.get_by_label("● captured");
+    h.get_by_label("Capture again");
 }

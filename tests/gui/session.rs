@@ -50,7 +50,10 @@ fn capture_every_step_resume_fit_and_cancel() {
     let mut h = harness(persisted_in(dir.path()));
     start_session(&mut h, dir.path());
     let steps = h.state().state.session.as_ref().unwrap().step_count();
-    assert_eq!(steps, 101, "baseline, 99 poses, final baseline");
+    assert_eq!(
+        steps, 103,
+        "baseline, 99 poses with a baseline between the heights, final baseline"
+    );
 
     // The first steps with the Capture button, the next ones with Space.
     for k in 0..3 {

@@ -34,7 +34,9 @@ fn test_pass_protocol_from_the_start_screen_captures_test_rows() {
             .expect("test steps");
         (steps.len(), first_test, active.session.dir().to_path_buf())
     };
-    assert_eq!(steps, 1 + 99 + 33 + 1);
+    // 99 + 33 poses; baselines at the start, at the end and at each of the five changes of
+    // height (two in the calibration poses, three in the test pass).
+    assert_eq!(steps, 99 + 33 + 2 + 5);
     h.get_by_label("Test poses (0/33)");
 
     // Capture the first three test poses (Space), as the operator would after the 99 poses.

@@ -2,6 +2,9 @@
 //!
 //! A protocol file either describes the platform grid (heights × points × directions), or
 //! lists its poses explicitly under `[[poses]]`, or both (explicit poses come after the grid).
+//! Baselines are never listed: the expansion adds one at the start, one before each change of
+//! height (`baseline_at_height_change`) and one at the end (`final_baseline`), so that the
+//! offsets' drift over a session is measured (see `drift.rs`).
 
 use std::path::{Path, PathBuf};
 
@@ -19,14 +22,17 @@ pub const PAPER_WITH_TEST_PROTOCOL_TOML: &str =
 /// The compiled-in protocols: the name that selects each (wherever a protocol path is taken)
 /// and what it is.
 pub const BUILTIN_PROTOCOLS: [(&str, &str); 2] = [
-    ("paper", "built-in paper protocol (baseline + 99 poses)"),
+    (
+        "paper",
+        "built-in paper protocol (99 poses, a baseline at each change of height)",
+    ),
     (
         "paper-with-test",
-        "built-in paper protocol + held-out test pass (99 + 33 poses)",
+        "built-in paper protocol + held-out test pass (99 + 33 poses, baselines between heights)",
     ),
 ];
 
-/// Most steps a protocol may have (the paper's has 101): a bigger grid is a typo, and would
+/// Most steps a protocol may have (the paper's has 103): a bigger grid is a typo, and would
 /// take gigabytes to expand.
 pub const MAX_STEPS: usize = 100_000;
 
@@ -67,6 +73,61 @@ impl StepKind {
     }
 }
 
+/// Why a baseline step is where it is (what the operator is told).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BaselineReason {
+    /// The first step: the offsets every pose is measured against.
+    Start,
+    /// Before the poses at another height (`baseline_at_height_change`): the offsets drift as
+    /// the boards warm up, so they are measured again while the platform is changed anyway.
+    HeightChange {
+        /// Index into `heights_m` of the height the next poses are at.
+        next_height_index: usize,
+        /// The next poses are held-out `test` poses.
+        test: bool,
+    },
+    /// After every pose (`final_baseline`): how far the offsets drifted over the session.
+    End,
+}
+
+impl BaselineReason {
+    /// The step's label: short, as the step list is as wide as its longest label (a pose's
+    /// "h1 p05 +x  (x +120, y 100, z +0 mm)"); the Protocol screen says the rest.
+    pub fn label(self) -> String {
+        match self {
+            BaselineReason::Start => "Baseline (magnet removed)".into(),
+            BaselineReason::HeightChange {
+                next_height_index,
+                test,
+            } => format!(
+                "Baseline before {}height {} (drift)",
+                if test { "test " } else { "" },
+                next_height_index + 1
+            ),
+            BaselineReason::End => "Final baseline (drift check)".into(),
+        }
+    }
+
+    /// Why this baseline is taken, in a sentence for the operator.
+    pub fn explanation(self) -> &'static str {
+        match self {
+            BaselineReason::Start => {
+                "This baseline measures every channel's offset with no magnet near the array; \
+                 every pose is measured against it."
+            }
+            BaselineReason::HeightChange { .. } => {
+                "The offsets drift by a few tenths of a µT as the boards warm up, so they are \
+                 measured again at each change of height; the poses in between are corrected \
+                 for the drift."
+            }
+            BaselineReason::End => {
+                "This last baseline shows how far the offsets drifted during the session and \
+                 corrects the last poses for it."
+            }
+        }
+    }
+}
+
 /// One thing the operator does: remove the magnet (baseline) or place it at a pose.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Step {
@@ -74,9 +135,25 @@ pub struct Step {
     /// Nominal magnet pose; `None` for a baseline.
     pub pose: Option<MagnetPose>,
     pub frames: u32,
-    /// Index into `heights_m` for grid poses (the GUI groups by it).
+    /// Index into `heights_m` for poses at one of the platform's heights (the GUI groups by
+    /// it); `None` for a baseline.
     pub height_index: Option<usize>,
     pub label: String,
+    /// Why a baseline is there; `None` for a pose.
+    pub baseline_reason: Option<BaselineReason>,
+}
+
+impl Step {
+    fn baseline(reason: BaselineReason, frames: u32) -> Step {
+        Step {
+            kind: StepKind::Baseline,
+            pose: None,
+            frames,
+            height_index: None,
+            label: reason.label(),
+            baseline_reason: Some(reason),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -85,6 +162,9 @@ pub struct Protocol {
     pub frames_per_pose: u32,
     pub baseline_frames: u32,
     pub heights_m: Vec<f64>,
+    /// A baseline before every pose at another height than the pose before it (the file's
+    /// `baseline_at_height_change`).
+    pub baseline_at_height_change: bool,
     pub steps: Vec<Step>,
 }
 
@@ -97,6 +177,9 @@ struct ProtocolFile {
     baseline_frames: Option<u32>,
     #[serde(default)]
     final_baseline: bool,
+    /// Absent in files (and session copies) from before it: their steps stay as they were.
+    #[serde(default)]
+    baseline_at_height_change: bool,
     #[serde(default)]
     heights_m: Vec<f64>,
     #[serde(default)]
@@ -245,19 +328,21 @@ impl Protocol {
             ));
         }
 
-        let mut steps = vec![Step {
-            kind: StepKind::Baseline,
-            pose: None,
-            frames: baseline_frames,
-            height_index: None,
-            label: "Baseline (magnet removed)".into(),
-        }];
+        if file.baseline_at_height_change && file.heights_m.is_empty() {
+            return Err(invalid(
+                "baseline_at_height_change".into(),
+                "needs heights_m (a pose's height is looked up there)".into(),
+            ));
+        }
+
+        // The poses in order (grid, then explicit); the baselines are added around them below.
+        let mut poses = Vec::new();
         let grid_heights: &[f64] = if grid { &file.heights_m } else { &[] };
         for (hi, &y) in grid_heights.iter().enumerate() {
             for (pi, p) in file.points_xz_m.iter().enumerate() {
                 for d in &directions {
                     let position = Vector3::new(p[0], y, p[1]);
-                    steps.push(Step {
+                    poses.push(Step {
                         kind: StepKind::Pose,
                         pose: Some(MagnetPose::new(position, *d)),
                         frames: file.frames_per_pose,
@@ -271,6 +356,7 @@ impl Protocol {
                             y * 1e3,
                             p[1] * 1e3
                         ),
+                        baseline_reason: None,
                     });
                 }
             }
@@ -302,7 +388,7 @@ impl Protocol {
                 ));
             }
             let direction = crate::physics::unit_direction(direction);
-            steps.push(Step {
+            poses.push(Step {
                 kind: p.kind,
                 pose: Some(MagnetPose::new(position, direction)),
                 frames: p.frames.unwrap_or(file.frames_per_pose),
@@ -321,25 +407,53 @@ impl Protocol {
                         position.z * 1e3
                     )
                 }),
+                baseline_reason: None,
             });
         }
-        if steps.len() == 1 {
+        if poses.is_empty() {
             return Err(invalid("poses".into(), "the protocol has no poses".into()));
         }
+
+        let mut steps = Vec::with_capacity(poses.len() + 2);
+        steps.push(Step::baseline(BaselineReason::Start, baseline_frames));
+        let pose_count = poses.len();
+        let mut previous_height: Option<Option<usize>> = None;
+        for pose in poses {
+            // Not before the first pose: the opening baseline is just before it.
+            if file.baseline_at_height_change
+                && let Some(next_height_index) = pose.height_index
+                && previous_height.is_some_and(|h| h != pose.height_index)
+            {
+                steps.push(Step::baseline(
+                    BaselineReason::HeightChange {
+                        next_height_index,
+                        test: pose.kind == StepKind::Test,
+                    },
+                    baseline_frames,
+                ));
+            }
+            previous_height = Some(pose.height_index);
+            steps.push(pose);
+        }
+        // The poses were counted against MAX_STEPS above; these baselines can double them.
+        let inserted = steps.len() - 1 - pose_count;
+        if pose_count + inserted > MAX_STEPS {
+            return Err(invalid(
+                "baseline_at_height_change".into(),
+                format!(
+                    "{pose_count} poses and {inserted} baselines between them; a protocol has at most {MAX_STEPS} steps"
+                ),
+            ));
+        }
         if file.final_baseline {
-            steps.push(Step {
-                kind: StepKind::Baseline,
-                pose: None,
-                frames: baseline_frames,
-                height_index: None,
-                label: "Final baseline (drift check)".into(),
-            });
+            steps.push(Step::baseline(BaselineReason::End, baseline_frames));
         }
         Ok(Protocol {
             name: file.name,
             frames_per_pose: file.frames_per_pose,
             baseline_frames,
             heights_m: file.heights_m,
+            baseline_at_height_change: file.baseline_at_height_change,
             steps,
         })
     }
@@ -357,6 +471,11 @@ impl Protocol {
         let final_baseline =
             self.steps.len() > 1 && self.steps.last().map(|s| s.kind) == Some(StepKind::Baseline);
         out.push_str(&format!("final_baseline = {final_baseline}\n"));
+        // Re-expanding the copy must put the baselines where they were.
+        out.push_str(&format!(
+            "baseline_at_height_change = {}\n",
+            self.baseline_at_height_change
+        ));
         let heights: Vec<String> = self.heights_m.iter().map(|h| format!("{h:?}")).collect();
         out.push_str(&format!("heights_m = [{}]\n", heights.join(", ")));
         for step in &self.steps {
@@ -391,12 +510,48 @@ impl Protocol {
 mod tests {
     use super::*;
 
+    /// Indices of the baseline steps.
+    fn baselines(p: &Protocol) -> Vec<usize> {
+        (0..p.steps.len())
+            .filter(|&i| p.steps[i].kind == StepKind::Baseline)
+            .collect()
+    }
+
     #[test]
-    fn paper_protocol_has_99_poses_and_two_baselines() {
+    fn paper_protocol_has_99_poses_and_a_baseline_at_each_change_of_height() {
         let p = Protocol::default_protocol();
         assert_eq!(p.pose_count(), 99);
-        assert_eq!(p.steps.first().map(|s| s.kind), Some(StepKind::Baseline));
-        assert_eq!(p.steps.last().map(|s| s.kind), Some(StepKind::Baseline));
+        assert_eq!(p.steps.len(), 103);
+        // Start, before heights 2 and 3 (after 33 poses each), end.
+        assert_eq!(baselines(&p), [0, 34, 68, 102]);
+        let reasons: Vec<_> = p.steps.iter().filter_map(|s| s.baseline_reason).collect();
+        assert_eq!(
+            reasons,
+            [
+                BaselineReason::Start,
+                BaselineReason::HeightChange {
+                    next_height_index: 1,
+                    test: false
+                },
+                BaselineReason::HeightChange {
+                    next_height_index: 2,
+                    test: false
+                },
+                BaselineReason::End,
+            ]
+        );
+        assert_eq!(p.steps[34].label, "Baseline before height 2 (drift)");
+        assert_eq!(p.steps[68].label, "Baseline before height 3 (drift)");
+        assert_eq!(p.steps[102].label, "Final baseline (drift check)");
+        // Every height's poses sit between two baselines, in one run.
+        for (h, run) in [(0, 1..34), (1, 35..68), (2, 69..102)] {
+            assert!(
+                p.steps[run].iter().all(|s| s.kind == StepKind::Pose
+                    && s.height_index == Some(h)
+                    && s.baseline_reason.is_none()),
+                "height {h}"
+            );
+        }
         let heights: Vec<f64> = p
             .steps
             .iter()
@@ -408,13 +563,20 @@ mod tests {
                 33
             );
         }
+        // Step 1 is still the first pose: the opening baseline is enough before it.
         let first = p.steps[1].pose.unwrap();
         assert_eq!(first.position_m, Vector3::new(-0.12, 0.10, 0.0));
         assert_eq!(first.direction, Vector3::x());
-        // A session's copy (explicit poses) keeps everything, the grid's step labels included:
-        // "h1 p01 +x", not "pose 1 +x".
-        let back = Protocol::from_toml_str(&p.to_toml_string(), "explicit").unwrap();
+        // A session's copy (explicit poses) keeps everything, the grid's step labels and the
+        // baselines between the heights included: "h1 p01 +x", not "pose 1 +x".
+        let copy = p.to_toml_string();
+        assert!(
+            copy.contains("baseline_at_height_change = true\n"),
+            "{copy}"
+        );
+        let back = Protocol::from_toml_str(&copy, "explicit").unwrap();
         assert_eq!(back.steps, p.steps);
+        assert_eq!(back, p);
         assert!(
             back.steps[1].label.starts_with("h1 p01 +x"),
             "{}",
@@ -434,13 +596,33 @@ mod tests {
         let kinds = |p: &Protocol, k: StepKind| p.steps.iter().filter(|s| s.kind == k).count();
         assert_eq!(kinds(&p, StepKind::Pose), 99);
         assert_eq!(kinds(&p, StepKind::Test), 33);
-        assert_eq!(p.steps.len(), paper.steps.len() + 33);
-        // Same calibration poses, then the test pass, then the drift baseline.
-        assert_eq!(p.steps[..100], paper.steps[..100]);
-        assert!(p.steps[100..133].iter().all(|s| s.kind == StepKind::Test));
-        assert_eq!(p.steps[133].kind, StepKind::Baseline);
+        assert_eq!(kinds(&p, StepKind::Baseline), 7);
+        assert_eq!(p.steps.len(), 139);
+        // Same calibration poses and baselines up to the last height's poses, then the test
+        // pass (a baseline where it starts again at the first height and before each of its
+        // other heights), then the drift baseline.
+        assert_eq!(p.steps[..102], paper.steps[..102]);
+        assert_eq!(baselines(&p), [0, 34, 68, 102, 114, 126, 138]);
+        for (b, h) in [(102, 0), (114, 1), (126, 2)] {
+            assert_eq!(
+                p.steps[b].baseline_reason,
+                Some(BaselineReason::HeightChange {
+                    next_height_index: h,
+                    test: true
+                })
+            );
+            assert!(
+                p.steps[b + 1..b + 12]
+                    .iter()
+                    .all(|s| s.kind == StepKind::Test && s.height_index == Some(h))
+            );
+        }
+        assert_eq!(p.steps[102].label, "Baseline before test height 1 (drift)");
+        assert_eq!(p.steps[138].baseline_reason, Some(BaselineReason::End));
+        let back = Protocol::from_toml_str(&p.to_toml_string(), "explicit").unwrap();
+        assert_eq!(back.steps, p.steps);
         // The test poses are other poses than the calibration ones.
-        for t in &p.steps[100..133] {
+        for t in p.steps.iter().filter(|s| s.kind == StepKind::Test) {
             let t = t.pose.unwrap();
             assert!(paper.steps.iter().filter_map(|s| s.pose).all(|c| {
                 (c.position_m - t.position_m).norm() > 1e-3
@@ -453,6 +635,99 @@ mod tests {
                 "{name}"
             );
         }
+    }
+
+    #[test]
+    fn a_session_copy_without_the_key_keeps_its_steps() {
+        // Written before `baseline_at_height_change`: explicit poses, no labels, two baselines.
+        let text = include_str!("../../../sessions/demo/protocol.toml");
+        assert!(!text.contains("baseline_at_height_change"));
+        let p = Protocol::from_toml_str(text, "sessions/demo/protocol.toml").unwrap();
+        assert!(!p.baseline_at_height_change);
+        assert_eq!(p.steps.len(), 101);
+        assert_eq!(baselines(&p), [0, 100]);
+        assert_eq!(p.steps[0].baseline_reason, Some(BaselineReason::Start));
+        assert_eq!(p.steps[100].baseline_reason, Some(BaselineReason::End));
+        // Its poses are at the three heights all the same: only the key adds baselines.
+        assert_eq!(p.steps[34].height_index, Some(1));
+        let again = p.to_toml_string();
+        assert!(
+            again.contains("baseline_at_height_change = false\n"),
+            "{again}"
+        );
+        assert_eq!(
+            Protocol::from_toml_str(&again, "again").unwrap().steps,
+            p.steps
+        );
+    }
+
+    #[test]
+    fn baselines_go_where_the_height_changes() {
+        // Heights 0.1 and 0.2; poses at h1, h1, h2, off the heights, h2, h1 (test).
+        let pose = |y: f64, kind: &str| {
+            format!(
+                "[[poses]]\nkind = \"{kind}\"\nposition_m = [0.0, {y}, 0.0]\ndirection = [1.0, 0.0, 0.0]\n"
+            )
+        };
+        let body: String = [
+            pose(0.1, "pose"),
+            pose(0.1, "pose"),
+            pose(0.2, "pose"),
+            pose(0.15, "pose"),
+            pose(0.2, "pose"),
+            pose(0.1, "test"),
+        ]
+        .concat();
+        let head =
+            "name = \"hop\"\nframes_per_pose = 5\nbaseline_frames = 7\nheights_m = [0.1, 0.2]\n";
+        let on = format!("{head}baseline_at_height_change = true\n{body}");
+        let p = Protocol::from_toml_str(&on, "hop.toml").unwrap();
+        let kinds: Vec<&str> = p.steps.iter().map(|s| s.kind.as_str()).collect();
+        // Before the h2 pose, none before the pose off the heights (no height to change to),
+        // one where h2 follows it, one before the test at h1; no final baseline asked.
+        assert_eq!(
+            kinds,
+            [
+                "baseline", "pose", "pose", "baseline", "pose", "pose", "baseline", "pose",
+                "baseline", "test"
+            ]
+        );
+        assert!(
+            p.steps
+                .iter()
+                .filter(|s| s.kind == StepKind::Baseline)
+                .all(|s| s.frames == 7 && s.pose.is_none() && s.height_index.is_none())
+        );
+        assert_eq!(p.steps[3].label, "Baseline before height 2 (drift)");
+        assert_eq!(p.steps[8].label, "Baseline before test height 1 (drift)");
+        let back = Protocol::from_toml_str(&p.to_toml_string(), "again").unwrap();
+        assert_eq!(back.steps, p.steps);
+
+        // Off (the default): the poses follow one another.
+        let off = Protocol::from_toml_str(&format!("{head}{body}"), "hop.toml").unwrap();
+        assert_eq!(baselines(&off), [0]);
+        assert_eq!(off.steps.len(), 7);
+
+        // Errors name the field.
+        let err = Protocol::from_toml_str(
+            &format!("name = \"x\"\nframes_per_pose = 5\nbaseline_at_height_change = true\n{body}"),
+            "noheights.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("noheights.toml")
+                && err.contains("baseline_at_height_change")
+                && err.contains("heights_m"),
+            "{err}"
+        );
+        let err = Protocol::from_toml_str(
+            &format!("{head}baseline_at_height_change = \"yes\"\n{body}"),
+            "yes.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("baseline_at_height_change"), "{err}");
     }
 
     #[test]

@@ -31,7 +31,7 @@ pub fn show(ui: &mut Ui) {
     ui.label(RichText::new("A calibration, step by step").strong());
     for line in [
         "1. Start: create a session (the simulator needs no hardware).",
-        "2. Protocol: remove the magnet and capture the baseline, then place the magnet at each pose and capture it. Every capture is saved at once.",
+        "2. Protocol: remove the magnet and capture the baseline, then place the magnet at each pose and capture it; remove it again for the baselines between the heights and at the end (they measure the offsets' drift). Every capture is saved at once.",
         "3. Fit: run the calibration; watch k, position and M converge.",
         "4. Error maps: compare localization error before and after.",
         "5. Export: save the bundle and a report; Track: check it live.",

@@ -9,7 +9,7 @@ use crate::gui::command::{Command, Commands};
 use crate::gui::geometry::{self, MM_PER_M, Projection};
 use crate::gui::state::{ActiveSession, AppState};
 use crate::gui::widgets::{self, colors};
-use crate::protocol::{Step, StepKind};
+use crate::protocol::{BaselineReason, Step, StepKind};
 use crate::session::StepState;
 
 /// What the list shows for a step.
@@ -199,6 +199,37 @@ pub fn step_groups(steps: &[Step], heights_m: &[f64]) -> Vec<StepGroup> {
     groups
 }
 
+/// What the operator is told on a baseline step: take the magnet away, and why this baseline
+/// is there (the reason comes from the protocol); `None` for a pose.
+pub fn baseline_instruction(step: &Step, heights_m: &[f64]) -> Option<String> {
+    let reason = step.baseline_reason?;
+    let what = match reason {
+        BaselineReason::Start => {
+            "Take the magnet (and anything magnetic) well away from the array.".to_string()
+        }
+        BaselineReason::HeightChange {
+            next_height_index,
+            test,
+        } => {
+            let at = heights_m
+                .get(next_height_index)
+                .map(|y| format!(" (y = {:.0} mm)", y * MM_PER_M))
+                .unwrap_or_default();
+            format!(
+                "Take the magnet off the platform before {} height {}{at}.",
+                if test {
+                    "the test poses at"
+                } else {
+                    "moving on to"
+                },
+                next_height_index + 1
+            )
+        }
+        BaselineReason::End => "Take the magnet well away from the array once more.".to_string(),
+    };
+    Some(format!("{what} {}", reason.explanation()))
+}
+
 fn direction_name(d: &nalgebra::Vector3<f64>) -> String {
     for (v, name) in [
         (nalgebra::Vector3::x(), "+x"),
@@ -312,6 +343,9 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
     };
     ui.label(RichText::new(headline).size(26.0).strong());
     ui.label(RichText::new(&step.label).color(colors::MUTED));
+    if let Some(text) = baseline_instruction(step, &protocol.heights_m) {
+        ui.label(RichText::new(text).size(15.0));
+    }
     if let Some(flags) = active.flags.get(i) {
         for f in flags {
             ui.label(
@@ -335,9 +369,16 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
     }
 
     // Top view of this height's points and side view of the heights; captured points filled.
+    // A baseline between heights shows the height that comes next.
+    let shown_height = step.height_index.or(match step.baseline_reason {
+        Some(BaselineReason::HeightChange {
+            next_height_index, ..
+        }) => Some(next_height_index),
+        _ => None,
+    });
     let marks = |projection: Projection, same_height_only: bool| {
         point_marks(active, projection, |s: &Step| {
-            !same_height_only || (s.height_index.is_some() && s.height_index == step.height_index)
+            !same_height_only || (s.height_index.is_some() && s.height_index == shown_height)
         })
     };
     let (top_captured, top_pending) = marks(Projection::Top, true);
@@ -383,7 +424,7 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
             view_height,
             |plot| {
                 for (h, y) in protocol.heights_m.iter().enumerate() {
-                    let current = step.height_index == Some(h);
+                    let current = shown_height == Some(h);
                     plot.hline(
                         egui_plot::HLine::new(format!("height {}", h + 1), y * MM_PER_M)
                             .color(if current {
@@ -634,5 +675,35 @@ mod tests {
         assert_eq!(&sizes[1..4], &[33, 33, 33]);
         assert_eq!(sizes.iter().sum::<usize>(), p.steps.len());
         assert!(groups[1].title.contains("100 mm"), "{}", groups[1].title);
+        // Every baseline, the ones between the heights included, is in the first group.
+        assert_eq!(groups[0].steps, [0, 34, 68, 102]);
+    }
+
+    #[test]
+    fn each_baseline_says_to_remove_the_magnet_and_why() {
+        let p = Protocol::default_protocol();
+        let text = |i: usize| baseline_instruction(&p.steps[i], &p.heights_m).unwrap();
+        assert!(text(0).contains("away from the array"), "{}", text(0));
+        assert!(text(0).contains("every pose is measured against it"));
+        let between = text(34);
+        assert!(
+            between.contains("off the platform before moving on to height 2 (y = 180 mm)")
+                && between.contains("drift")
+                && between.contains("warm up"),
+            "{between}"
+        );
+        assert!(text(68).contains("height 3 (y = 250 mm)"), "{}", text(68));
+        assert!(
+            text(102).contains("how far the offsets drifted"),
+            "{}",
+            text(102)
+        );
+        assert_eq!(baseline_instruction(&p.steps[1], &p.heights_m), None);
+        let t = Protocol::load_or_default(Some(std::path::Path::new("paper-with-test"))).unwrap();
+        let test_pass = baseline_instruction(&t.steps[102], &t.heights_m).unwrap();
+        assert!(
+            test_pass.contains("before the test poses at height 1 (y = 100 mm)"),
+            "{test_pass}"
+        );
     }
 }

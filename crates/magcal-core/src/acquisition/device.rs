@@ -813,7 +813,7 @@ mod tests {
             assert!(dwelt[i] >= needed, "step {i}: {} < {needed}", dwelt[i]);
         }
         assert_eq!(walk.at(walk.duration_s() + 1.0).phase, WalkPhase::Done);
-        // 99 poses at ≈ 5 s each plus two 4 s baselines and the moves.
+        // 99 poses at ≈ 5 s each plus four 4 s baselines and the moves.
         assert!(
             (500.0..560.0).contains(&walk.duration_s()),
             "{}",

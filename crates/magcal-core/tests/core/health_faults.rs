@@ -356,7 +356,9 @@ fn pose_indices_skip_baselines_and_map_to_calibration_poses() {
     }
     let a = with_default_fit(&rig, &captures);
     assert_eq!(failed_poses(&a.report), vec![53]);
-    assert_eq!(a.report.poses[53].capture_index, 54);
+    // Pose 53 is calibration pose 50, at the second height: after the opening baseline, the
+    // three tests and the baseline before that height.
+    assert_eq!(a.report.poses[53].capture_index, 1 + 3 + 50 + 1);
     let ex = a.report.suggested_exclusions();
     assert_eq!(ex.pose_indices(), vec![53]);
     assert_eq!(ex.calibration_pose_indices(&captures), vec![50]);
