@@ -33,6 +33,23 @@ pub struct Args {
     /// Frames averaged per capture, 1 … 100000 (default: the protocol's).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     pub frames: Option<u32>,
+    /// What a real bench adds to the textbook: offsets that drift (0.3 µT warm-up over 10 min,
+    /// 0.2 µT/h), a magnet magnetised 2° off its axis, a fixture placing it within 1 mm and 1°.
+    /// The flags below override its parts.
+    #[arg(long)]
+    pub real_bench: bool,
+    /// σ of each channel's offset warm-up drift, µT (0 … 100; 0: none).
+    #[arg(long, value_parser = |t: &str| super::bounds::number_in(t, 0.0, 100.0))]
+    pub drift_ut: Option<f64>,
+    /// The magnet's magnetisation offset from its geometric axis, degrees (0 … 20).
+    #[arg(long, value_parser = |t: &str| super::bounds::number_in(t, 0.0, 20.0))]
+    pub magnet_axis_deg: Option<f64>,
+    /// The fixture's placement scatter, mm per axis (0 … 50).
+    #[arg(long, value_parser = |t: &str| super::bounds::number_in(t, 0.0, 50.0))]
+    pub placement_mm: Option<f64>,
+    /// The fixture's placement tilt, degrees RMS (0 … 45).
+    #[arg(long, value_parser = |t: &str| super::bounds::number_in(t, 0.0, 45.0))]
+    pub placement_deg: Option<f64>,
     /// Output session folder (created; must not hold a session or any of its files, e.g.
     /// captures.csv, journal.csv or truth.toml, already).
     #[arg(long)]
@@ -51,6 +68,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.faults {
         config = config.with_standard_faults();
     }
+    if args.real_bench {
+        config = config.real_bench();
+    }
+    if let Some(ut) = args.drift_ut {
+        config.drift.warmup_sigma_ut = ut;
+    }
+    if let Some(deg) = args.magnet_axis_deg {
+        // Along the same holder direction as the real bench's offset (x 0.8, y −0.6).
+        let rad = deg.to_radians().tan();
+        config.magnet_axis_tilt_rad = [0.8 * rad, -0.6 * rad];
+    }
+    if let Some(mm) = args.placement_mm {
+        config.placement_sigma_m = mm * 1e-3;
+    }
+    if let Some(deg) = args.placement_deg {
+        config.placement_sigma_rad = deg.to_radians();
+    }
     let simulated = simulate_session(&rig, &protocol, &config);
     let meta = SessionMeta {
         name: args
@@ -60,10 +94,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .unwrap_or_else(|| "simulated".into()),
         operator: "magcal simulate".into(),
         notes: format!(
-            "Simulated with seed {}{}; {} held-out test poses carry the true pose.",
+            "Simulated with seed {}{}{}; {} held-out test poses carry the true pose.",
             args.seed,
             if args.faults {
                 " and the standard faults"
+            } else {
+                ""
+            },
+            if args.real_bench {
+                ", on a real bench (drift, magnet axis, 1 mm / 1° fixture)"
             } else {
                 ""
             },
@@ -73,11 +112,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..SessionMeta::default()
     };
     let mut session = Session::create(&args.out, meta, &rig, &protocol)?;
-    let step_count = protocol.steps.len();
-    for (i, capture) in simulated.captures.captures.into_iter().enumerate() {
-        let step = (i < step_count).then_some(i);
-        session.append_capture(step, capture)?;
-    }
+    simulated.append_to(&mut session)?;
     // The error messages name the file and carry the OS error once.
     write_atomic_str(
         &args.out.join("truth.toml"),

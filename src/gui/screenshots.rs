@@ -41,11 +41,7 @@ pub fn demo_session(dir: &Path, frames: u32) -> anyhow::Result<Persisted> {
         source: "simulator (seed 1)".into(),
     };
     let mut session = Session::create(&session_dir, meta, &rig, &protocol)?;
-    // simulate_session captures the steps in protocol order (then any test poses).
-    for (step, capture) in simulated.captures.captures.into_iter().enumerate() {
-        let step = (step < protocol.steps.len()).then_some(step);
-        session.append_capture(step, capture)?;
-    }
+    simulated.append_to(&mut session)?;
     let mut persisted = Persisted::default();
     // Shown on the start screen; a fixed name keeps screenshots and snapshots stable.
     persisted.settings.sessions_dir = PathBuf::from("sessions");

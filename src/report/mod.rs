@@ -532,12 +532,7 @@ mod tests {
         };
         let dir = tmp.path().join("s");
         let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
-        let steps = protocol.steps.len();
-        for (i, capture) in simulated.captures.captures.into_iter().enumerate() {
-            session
-                .append_capture((i < steps).then_some(i), capture)
-                .unwrap();
-        }
+        simulated.append_to(&mut session).unwrap();
         let fit_input = session.fit_input(true).unwrap();
         let result = calibration::calibrate(
             &fit_input.input,

@@ -114,8 +114,9 @@ fn truncated_file_names_the_row() {
 fn non_numeric_cell_names_row_and_column() {
     let text = captures_text();
     let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let column = lines[0].split(',').position(|c| c == "s01_z").unwrap();
     let mut cells: Vec<String> = lines[3].split(',').map(String::from).collect();
-    cells[10] = "abc".into();
+    cells[column] = "abc".into();
     lines[3] = cells.join(",");
     assert_rejected(
         "nonnumeric.csv",

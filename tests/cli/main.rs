@@ -5,6 +5,7 @@ mod acquisition;
 mod commands;
 mod files;
 mod health;
+mod real_bench;
 mod report;
 mod results;
 mod session;

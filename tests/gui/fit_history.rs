@@ -36,10 +36,7 @@ fn session_with_held_out_poses(dir: &std::path::Path) -> Persisted {
     };
     let session_dir = dir.join("history");
     let mut session = Session::create(&session_dir, meta, &rig, &protocol).unwrap();
-    for (step, capture) in simulated.captures.captures.into_iter().enumerate() {
-        let step = (step < protocol.steps.len()).then_some(step);
-        session.append_capture(step, capture).unwrap();
-    }
+    simulated.append_to(&mut session).unwrap();
     let mut persisted = Persisted::default();
     persisted.settings.sessions_dir = dir.to_path_buf();
     persisted.settings.fit_method = Method::Joint;

@@ -320,10 +320,7 @@ fn session_with_test_captures(dir: &Path) -> PathBuf {
         source: "simulator (seed 4)".into(),
     };
     let mut session = Session::create(&session_dir, meta, &rig, &protocol).unwrap();
-    for (step, capture) in simulated.captures.captures.into_iter().enumerate() {
-        let step = (step < protocol.steps.len()).then_some(step);
-        session.append_capture(step, capture).unwrap();
-    }
+    simulated.append_to(&mut session).unwrap();
     session_dir
 }
 

@@ -9,6 +9,7 @@
 //! input_digest = "…"                      # SHA-256 hex of the fit's input data
 //! moment_am2 = 0.297
 //! moment_source = "rig"                   # optional: "rig" (nominal) | "calibrated"
+//! magnet_axis_tilt_rad = [tx, ty]         # optional: the magnetisation off the holder's axis
 //! adc_max_counts = 65535                  # optional: the readout's top rail
 //! rail_margin_counts = 10                 # optional: readings this close to a rail are clipped
 //! [units]                                 # what every number means
@@ -47,6 +48,11 @@
 //!
 //! `moment_source` says where `moment_am2` came from: `rig` (the rig's nominal magnet, which
 //! the fit holds fixed) or `calibrated` (estimated for this magnet).
+//!
+//! `magnet_axis_tilt_rad` is the calibrated magnet's magnetisation axis in its holder (SPEC
+//! §6.1: (tx, ty, 1) normalised, holder frame): a fix's direction h is the moment's, and for
+//! the same magnet in a holder whose geometric axis is H0 the expected h is that axis turned
+//! with the holder. Absent: aligned (h = H0).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -57,7 +63,11 @@ use serde::{Deserialize, Serialize};
 use crate::calibration::{
     CalibrationInput, CalibrationResult, ExcludedItem, Exclusion, ParameterStd,
 };
+use crate::holder::MagnetAxis;
 use crate::model::{ArrayModel, SensorModel};
+
+/// Largest magnetisation offset a bundle may record (degrees).
+pub const MAX_MAGNET_AXIS_OFFSET_DEG: f64 = 20.0;
 use crate::rig::Rig;
 
 pub const SCHEMA_VERSION: u32 = 1;
@@ -139,6 +149,8 @@ pub struct CalibrationBundle {
     pub moment_am2: f64,
     /// [`MOMENT_FROM_RIG`] or [`MOMENT_CALIBRATED`].
     pub moment_source: String,
+    /// The magnet's magnetisation axis in its holder, when the fit estimated it.
+    pub magnet_axis: Option<MagnetAxis>,
     /// `None` in bundles made before the range was recorded.
     pub readout: Option<BundleReadout>,
     pub excluded: Vec<Exclusion>,
@@ -161,6 +173,8 @@ struct BundleFile {
     moment_am2: f64,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     moment_source: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    magnet_axis_tilt_rad: Option<Vec<f64>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     adc_max_counts: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -232,6 +246,10 @@ fn units_table() -> BTreeMap<String, String> {
             "ADC counts, RMS noise of one frame per axis (baselines); localization weights by 1/noise",
         ),
         ("moment_source", "rig: the rig's nominal magnet; calibrated: estimated"),
+        (
+            "magnet_axis_tilt_rad",
+            "radians; the magnetisation axis is (tx, ty, 1) normalised in the holder frame (SPEC §6.1)",
+        ),
         ("adc_max_counts", "ADC counts, the top rail (the bottom is 0)"),
         (
             "rail_margin_counts",
@@ -311,6 +329,9 @@ impl CalibrationBundle {
         if let Some(r) = &self.readout {
             v.readout(r.max_counts, r.rail_margin_counts)?;
         }
+        if let Some(a) = &self.magnet_axis {
+            v.magnet_axis(&[a.tilt.x, a.tilt.y])?;
+        }
         for (i, d) in self.downweighted.iter().enumerate() {
             if !(0.0..=1.0).contains(&d.weight) {
                 return Err(v.err(
@@ -330,6 +351,11 @@ impl CalibrationBundle {
             input_digest: input.digest_hex(),
             moment_am2: result.moment_am2,
             moment_source: MOMENT_FROM_RIG.to_string(),
+            magnet_axis: result
+                .robust
+                .as_ref()
+                .and_then(|r| r.magnet_axis)
+                .map(|e| e.axis),
             readout: Some(BundleReadout {
                 max_counts: input.nominal.readout.max_counts(),
                 rail_margin_counts: crate::rig::RAIL_MARGIN_COUNTS,
@@ -430,6 +456,7 @@ impl CalibrationBundle {
                 .collect(),
             moment_am2: self.moment_am2,
             excluded_channels: self.excluded_channels(),
+            magnet_axis: self.magnet_axis.unwrap_or_default(),
         }
     }
 
@@ -519,6 +546,7 @@ impl CalibrationBundle {
             input_digest: self.input_digest.clone(),
             moment_am2: self.moment_am2,
             moment_source: Some(self.moment_source.clone()),
+            magnet_axis_tilt_rad: self.magnet_axis.map(|a| vec![a.tilt.x, a.tilt.y]),
             adc_max_counts: self.readout.map(|r| r.max_counts),
             rail_margin_counts: self.readout.map(|r| r.rail_margin_counts),
             excluded: self
@@ -654,6 +682,29 @@ impl Validator<'_> {
             return Err(self.err(field, format!("{bad} is negative")));
         }
         Ok(n)
+    }
+
+    /// A magnet axis tilt: two finite numbers, the axis less than 20° off (beyond that it is
+    /// not a small magnetisation error but a magnet in the holder the wrong way).
+    fn magnet_axis(&self, tilt: &[f64]) -> Result<MagnetAxis, BundleError> {
+        const FIELD: &str = "magnet_axis_tilt_rad";
+        let [tx, ty] = tilt else {
+            return Err(self.err(FIELD, format!("{} values, expected 2", tilt.len())));
+        };
+        let axis = MagnetAxis {
+            tilt: nalgebra::Vector2::new(self.finite(FIELD, *tx)?, self.finite(FIELD, *ty)?),
+        };
+        let offset_deg = axis.offset_rad().to_degrees();
+        if offset_deg >= MAX_MAGNET_AXIS_OFFSET_DEG {
+            return Err(self.err(
+                FIELD,
+                format!(
+                    "the axis is {offset_deg:.1}° off; at most {MAX_MAGNET_AXIS_OFFSET_DEG}° is a \
+                     magnetisation offset"
+                ),
+            ));
+        }
+        Ok(axis)
     }
 
     /// A positive top rail and a margin in 0 … half of it.
@@ -866,6 +917,10 @@ impl Validator<'_> {
                 ),
             ));
         }
+        let magnet_axis = match &file.magnet_axis_tilt_rad {
+            None => None,
+            Some(t) => Some(self.magnet_axis(t)?),
+        };
         let readout = match (file.adc_max_counts, file.rail_margin_counts) {
             (Some(max_counts), Some(rail_margin_counts)) => {
                 self.readout(max_counts, rail_margin_counts)?;
@@ -889,6 +944,7 @@ impl Validator<'_> {
             input_digest: file.input_digest,
             moment_am2: moment,
             moment_source,
+            magnet_axis,
             readout,
             excluded,
             downweighted,

@@ -12,7 +12,8 @@
 //!   capture, [`crate::drift`]), else the model's own offsets; [`OffsetPolicy::ModelOffsets`]
 //!   always uses the model's.
 //! - **Errors.** Position error = fix − nominal, per axis in mm. Direction error = the angle
-//!   between the fitted and nominal directions; the per-axis direction error on axis k is
+//!   between the fitted and nominal directions (the nominal direction of the magnet's moment:
+//!   the row's holder axis turned by the model's calibrated magnet axis, SPEC §6.1); the per-axis direction error on axis k is
 //!   asin(|ĥₖ − hₖ|) in degrees (the component difference of the two unit vectors read as an
 //!   angle: for a small tilt it is the tilt's share seen along that axis, and it is defined for
 //!   every direction, unlike the angle of a projection).
@@ -401,9 +402,12 @@ fn build_model_evaluation(
         let Some(capture) = captures.captures.get(index) else {
             continue;
         };
-        let Some(nominal) = capture.pose else {
+        let Some(holder) = capture.pose else {
             continue;
         };
+        // The row's pose is the holder's; the fix finds the moment, turned off the holder's
+        // axis by the model's magnet axis (aligned for the nominal model).
+        let nominal = model.expected_pose(&holder);
         match locator.locate(&capture.mean_counts, &offsets.for_capture(index), None) {
             Ok(raw) => points.push(PointError {
                 clipped_channels: raw.clipped_channels,

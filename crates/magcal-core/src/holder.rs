@@ -42,6 +42,10 @@ impl MagnetAxis {
 
     /// The magnetisation direction in the world for a pose with this nominal direction.
     pub fn direction(&self, nominal_direction: &Vector3<f64>) -> Vector3<f64> {
+        if self.tilt == Vector2::zeros() {
+            // Aligned: exactly the nominal direction (no rounding through the holder frame).
+            return *nominal_direction;
+        }
         world_from_holder(nominal_direction) * self.in_holder()
     }
 

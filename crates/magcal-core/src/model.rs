@@ -24,6 +24,9 @@ pub struct ArrayModel {
     pub moment_am2: f64,
     /// Channels (3 · sensor index + axis) to ignore, e.g. a dead axis.
     pub excluded_channels: Vec<usize>,
+    /// The magnet's magnetisation axis in its holder (SPEC §6.1): where a magnet placed with
+    /// geometric direction H0 points its moment. Aligned unless a fit estimated it.
+    pub magnet_axis: crate::holder::MagnetAxis,
 }
 
 impl ArrayModel {
@@ -44,6 +47,16 @@ impl ArrayModel {
                 .collect(),
             moment_am2: rig.magnet.moment_am2,
             excluded_channels: Vec::new(),
+            magnet_axis: crate::holder::MagnetAxis::default(),
+        }
+    }
+
+    /// The pose of the magnet's moment for a magnet whose holder is at `holder` (geometric
+    /// axis along `holder.direction`): what a localization should find there.
+    pub fn expected_pose(&self, holder: &MagnetPose) -> MagnetPose {
+        MagnetPose {
+            position_m: holder.position_m,
+            direction: self.magnet_axis.direction(&holder.direction),
         }
     }
 

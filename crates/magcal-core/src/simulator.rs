@@ -10,6 +10,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::captures::{Capture, CaptureSet};
+use crate::holder::MagnetAxis;
 use crate::model::{ArrayModel, SensorModel};
 use crate::physics::MagnetPose;
 use crate::protocol::{Protocol, StepKind};
@@ -80,8 +81,24 @@ pub struct SimConfig {
     pub noise_counts: f64,
     /// Platform tolerance: per-axis σ of where a placed magnet really is.
     pub placement_sigma_m: f64,
-    /// Platform tolerance: σ of the angle of a placed magnet's direction.
+    /// Platform tolerance: RMS angle of the small rotation that tilts a placed magnet (about a
+    /// random axis). Per component of the direction (what the fit's placement estimate
+    /// reports) that is σ/√3: see [`SimConfig::placement_per_component_rad`].
     pub placement_sigma_rad: f64,
+    /// The magnet's magnetisation axis in its holder ([`crate::holder`]): tilt (x, y) from the
+    /// geometric axis, radians. Zero: aligned.
+    #[serde(default)]
+    pub magnet_axis_tilt_rad: [f64; 2],
+    /// How the channels' offsets drift during the session (off by default).
+    #[serde(default)]
+    pub drift: DriftConfig,
+    /// Seconds the operator takes to set up each step before it is captured (moving the
+    /// magnet, waiting for it to settle), so that a session takes as long as on the bench.
+    #[serde(default = "default_step_setup_s")]
+    pub step_setup_s: f64,
+    /// Frames per second of a capture in [`simulate_session`] (the firmware's rate).
+    #[serde(default = "default_frame_rate_hz")]
+    pub frame_rate_hz: f64,
     /// The magnet's true moment; `None` uses the rig's nominal.
     pub moment_am2: Option<f64>,
     pub faults: Vec<Fault>,
@@ -90,6 +107,44 @@ pub struct SimConfig {
     pub test_poses: usize,
     /// Frames averaged per step in [`simulate_session`]; `None` uses the protocol's numbers.
     pub frames_per_step: Option<u32>,
+}
+
+fn default_step_setup_s() -> f64 {
+    8.0
+}
+
+fn default_frame_rate_hz() -> f64 {
+    100.0
+}
+
+/// Offset drift of every channel over a session: a warm-up, `A·(1 − e^(−t/τ))`, plus a steady
+/// wander `R·t`, with A and R drawn per channel (normal, σ as given). Time runs from the
+/// virtual rig's creation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DriftConfig {
+    /// σ of each channel's warm-up amplitude (µT); 0 turns the warm-up off.
+    pub warmup_sigma_ut: f64,
+    /// Time constant of the warm-up (s).
+    pub warmup_time_constant_s: f64,
+    /// σ of each channel's steady drift rate (µT per hour); 0 turns it off.
+    pub rate_sigma_ut_per_hour: f64,
+}
+
+impl Default for DriftConfig {
+    fn default() -> Self {
+        DriftConfig {
+            warmup_sigma_ut: 0.0,
+            warmup_time_constant_s: 600.0,
+            rate_sigma_ut_per_hour: 0.0,
+        }
+    }
+}
+
+impl DriftConfig {
+    pub fn is_on(&self) -> bool {
+        self.warmup_sigma_ut > 0.0 || self.rate_sigma_ut_per_hour > 0.0
+    }
 }
 
 impl Default for SimConfig {
@@ -111,11 +166,44 @@ impl Default for SimConfig {
             misplaced_pose: None,
             test_poses: 0,
             frames_per_step: None,
+            magnet_axis_tilt_rad: [0.0, 0.0],
+            drift: DriftConfig::default(),
+            step_setup_s: default_step_setup_s(),
+            frame_rate_hz: default_frame_rate_hz(),
         }
     }
 }
 
 impl SimConfig {
+    /// What a real bench adds to the textbook (issue 13): offsets that drift a few tenths of a
+    /// µT as the boards warm up (σ 0.3 µT over a 10-minute warm-up, and 0.2 µT/h after), a
+    /// magnet magnetised 2° off its geometric axis, and a cruder fixture: twice the default
+    /// placement scatter, 1 mm per axis and a 1° RMS tilt (0.58° per direction component).
+    pub fn real_bench(mut self) -> Self {
+        self.drift = DriftConfig {
+            warmup_sigma_ut: 0.3,
+            warmup_time_constant_s: 600.0,
+            rate_sigma_ut_per_hour: 0.2,
+        };
+        // 2.0° in all, along neither holder axis.
+        self.magnet_axis_tilt_rad = [1.6f64.to_radians(), -1.2f64.to_radians()];
+        self.placement_sigma_m = 1e-3;
+        self.placement_sigma_rad = 1f64.to_radians();
+        self
+    }
+
+    /// σ of each component of a placed magnet's direction about its nominal one (rad): the
+    /// convention of the fit's placement estimate.
+    pub fn placement_per_component_rad(&self) -> f64 {
+        self.placement_sigma_rad / 3f64.sqrt()
+    }
+
+    pub fn magnet_axis(&self) -> MagnetAxis {
+        MagnetAxis {
+            tilt: nalgebra::Vector2::from(self.magnet_axis_tilt_rad),
+        }
+    }
+
     /// Default settings plus the standard fault set and one pose misplaced by 2 cm.
     pub fn with_standard_faults(mut self) -> Self {
         self.faults = standard_faults();
@@ -142,9 +230,15 @@ pub struct SensorTruth {
     pub adc_offset_counts: [f64; 3],
     /// Background field at the sensor (Earth plus local distortion), world axes.
     pub background_field_t: [f64; 3],
-    /// What the sensor reads with the magnet removed (noise-free).
+    /// What the sensor reads with the magnet removed (noise-free), at time 0.
     pub offset_counts: [f64; 3],
     pub noise_counts: f64,
+    /// Warm-up amplitude of each channel's offset drift (counts; see [`DriftConfig`]).
+    #[serde(default)]
+    pub drift_warmup_counts: [f64; 3],
+    /// Steady drift rate of each channel's offset (counts per second).
+    #[serde(default)]
+    pub drift_rate_counts_per_s: [f64; 3],
 }
 
 /// Everything the simulator decided; exportable as TOML (`truth.toml`).
@@ -155,6 +249,16 @@ pub struct Truth {
     pub moment_am2: f64,
     pub faults: Vec<Fault>,
     pub sensors: Vec<SensorTruth>,
+    /// The magnet's magnetisation axis in its holder: tilt (x, y), radians.
+    #[serde(default)]
+    pub magnet_axis_tilt_rad: [f64; 2],
+    /// Time constant of the offsets' warm-up drift (s).
+    #[serde(default = "default_warmup_time_constant_s")]
+    pub drift_time_constant_s: f64,
+}
+
+fn default_warmup_time_constant_s() -> f64 {
+    DriftConfig::default().warmup_time_constant_s
 }
 
 fn m3(a: &[[f64; 3]; 3]) -> Matrix3<f64> {
@@ -166,6 +270,24 @@ fn a3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
 }
 
 impl Truth {
+    /// How far every channel's offset has drifted at time `t_s` (counts, 3 per sensor).
+    pub fn offset_drift_counts(&self, t_s: f64) -> Vec<f64> {
+        let warm = 1.0 - (-t_s / self.drift_time_constant_s.max(1e-9)).exp();
+        self.sensors
+            .iter()
+            .flat_map(|s| {
+                [0, 1, 2]
+                    .map(|a| s.drift_warmup_counts[a] * warm + s.drift_rate_counts_per_s[a] * t_s)
+            })
+            .collect()
+    }
+
+    pub fn magnet_axis(&self) -> MagnetAxis {
+        MagnetAxis {
+            tilt: nalgebra::Vector2::from(self.magnet_axis_tilt_rad),
+        }
+    }
+
     /// The true array as the measurement model sees it.
     pub fn array_model(&self) -> ArrayModel {
         ArrayModel {
@@ -181,6 +303,7 @@ impl Truth {
                 .collect(),
             moment_am2: self.moment_am2,
             excluded_channels: Vec::new(),
+            magnet_axis: self.magnet_axis(),
         }
     }
 
@@ -218,6 +341,10 @@ pub struct VirtualRig {
     noise: Vec<f64>,
     stuck: Vec<Option<u16>>,
     max_counts: f64,
+    /// The virtual clock (s since the rig was made): the offsets drift with it.
+    time_s: f64,
+    /// The drift at `time_s`, per channel (counts), cached.
+    drift_counts: Vec<f64>,
 }
 
 impl VirtualRig {
@@ -247,6 +374,9 @@ impl VirtualRig {
             sensors.push((s.id, position, axes, sensitivity, adc_offset, background));
         }
         let mut truth_sensors = Vec::with_capacity(sensors.len());
+        // Drawn from their own stream, so that turning drift on leaves every other draw (the
+        // array's truth, the noise) as it was.
+        let mut drift_rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0xd71f7);
         for (id, position, mut axes, sensitivity, mut adc_offset, background) in sensors {
             let mut noise = config.noise_counts;
             for f in &config.faults {
@@ -285,6 +415,12 @@ impl VirtualRig {
                 adc_offset = parked - Vector3::repeat(adc.zero_field_counts()) - gain * background;
             }
             let offset = Vector3::repeat(adc.zero_field_counts()) + adc_offset + gain * background;
+            let counts_per_ut = counts_per_tesla * 1e-6;
+            let warmup = normal3(&mut drift_rng, config.drift.warmup_sigma_ut * counts_per_ut);
+            let rate = normal3(
+                &mut drift_rng,
+                config.drift.rate_sigma_ut_per_hour * counts_per_ut / 3600.0,
+            );
             truth_sensors.push(SensorTruth {
                 id,
                 position_m: position.into(),
@@ -295,6 +431,8 @@ impl VirtualRig {
                 background_field_t: background.into(),
                 offset_counts: offset.into(),
                 noise_counts: noise,
+                drift_warmup_counts: warmup.into(),
+                drift_rate_counts_per_s: rate.into(),
             });
         }
         let truth = Truth {
@@ -303,6 +441,8 @@ impl VirtualRig {
             moment_am2,
             faults: config.faults.clone(),
             sensors: truth_sensors,
+            magnet_axis_tilt_rad: config.magnet_axis_tilt_rad,
+            drift_time_constant_s: config.drift.warmup_time_constant_s,
         };
         let model = truth.array_model();
         let n = nominal.channel_count();
@@ -325,7 +465,10 @@ impl VirtualRig {
             .flat_map(|s| [s.noise_counts; 3])
             .collect();
         let ideal_counts = model.predict_raw_counts(None);
+        let drift_counts = vec![0.0; n];
         VirtualRig {
+            time_s: 0.0,
+            drift_counts,
             max_counts: adc.max_counts(),
             nominal,
             config,
@@ -361,15 +504,46 @@ impl VirtualRig {
     }
 
     /// Places the magnet at a nominal pose as an operator would, with the platform's placement
-    /// error, and returns where it really is. `None` removes it (for a baseline).
+    /// error, and returns where it really is (its magnetisation: turned off the holder's axis
+    /// by [`SimConfig::magnet_axis_tilt_rad`]). `None` removes it (for a baseline).
     pub fn place_magnet(&mut self, nominal: Option<MagnetPose>) -> Option<MagnetPose> {
+        let axis = self.config.magnet_axis();
         let actual = nominal.map(|p| {
             let position = p.position_m + normal3(&mut self.rng, self.config.placement_sigma_m);
             let tilt = small_rotation(&mut self.rng, self.config.placement_sigma_rad);
-            MagnetPose::new(position, tilt * p.direction)
+            MagnetPose::new(position, tilt * axis.direction(&p.direction))
         });
         self.set_true_pose(actual);
         actual
+    }
+
+    /// Puts the magnet's holder exactly at `holder` (no placement error): the magnetisation
+    /// is the holder's axis turned by the magnet's own offset. Returns the magnetised pose.
+    pub fn set_holder_pose(&mut self, holder: MagnetPose) -> MagnetPose {
+        let pose = MagnetPose::new(
+            holder.position_m,
+            self.config.magnet_axis().direction(&holder.direction),
+        );
+        self.set_true_pose(Some(pose));
+        pose
+    }
+
+    /// The virtual clock (s since the rig was made).
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    /// Sets the virtual clock (a live source follows the wall clock).
+    pub fn set_time_s(&mut self, time_s: f64) {
+        self.time_s = time_s;
+        if self.config.drift.is_on() {
+            self.drift_counts = self.truth.offset_drift_counts(time_s);
+        }
+    }
+
+    /// Moves the virtual clock on by `seconds` (the operator setting up a step).
+    pub fn advance_s(&mut self, seconds: f64) {
+        self.set_time_s(self.time_s + seconds);
     }
 
     /// Puts the magnet exactly at `pose` (no placement error).
@@ -392,7 +566,7 @@ impl VirtualRig {
                 continue;
             }
             let z: f64 = StandardNormal.sample(&mut self.rng);
-            let v = (ideal + z * self.noise[i])
+            let v = (ideal + self.drift_counts[i] + z * self.noise[i])
                 .round()
                 .clamp(0.0, self.max_counts);
             out.push(v as u16);
@@ -400,13 +574,17 @@ impl VirtualRig {
         out
     }
 
-    /// Mean and standard deviation per channel over `frames` frames at the current pose.
+    /// Mean and standard deviation per channel over `frames` frames at the current pose,
+    /// taken at the firmware's rate on the virtual clock; the capture's `t_s` is the clock at
+    /// its end.
     pub fn capture(&mut self, kind: StepKind, nominal: Option<MagnetPose>, frames: u32) -> Capture {
         let frames = frames.max(1);
         let n = self.ideal_counts.len();
         let mut sum = vec![0.0; n];
         let mut sum_sq = vec![0.0; n];
+        let frame_s = 1.0 / self.config.frame_rate_hz.max(1e-3);
         for _ in 0..frames {
+            self.advance_s(frame_s);
             for (i, c) in self.frame_counts().into_iter().enumerate() {
                 let c = c as f64;
                 sum[i] += c;
@@ -432,7 +610,7 @@ impl VirtualRig {
             n_frames: frames,
             mean_counts: mean,
             std_counts: Some(std),
-            t_s: None,
+            t_s: Some(self.time_s),
         }
     }
 
@@ -458,17 +636,49 @@ pub struct SimulatedSession {
     pub truth: Truth,
     /// Where the magnet really was for each capture (`None` for baselines).
     pub true_poses: Vec<Option<MagnetPose>>,
+    /// The protocol step of each capture (`None` for the added held-out tests).
+    pub steps: Vec<Option<usize>>,
 }
 
-/// Runs the whole protocol on a virtual rig: every step captured with placement error, then
-/// `config.test_poses` held-out `test` captures. Test rows carry the true pose, as if measured
-/// by a reference instrument, so they measure the calibration and not the platform.
+impl SimulatedSession {
+    /// Appends every capture to `session` under its protocol step (its journal then matches
+    /// the protocol's steps to the rows, whatever their order in time).
+    pub fn append_to(
+        &self,
+        session: &mut crate::session::Session,
+    ) -> Result<(), crate::session::SessionError> {
+        for (capture, step) in self.captures.captures.iter().zip(&self.steps) {
+            session.append_capture(*step, capture.clone())?;
+        }
+        Ok(())
+    }
+}
+
+/// Runs the whole protocol on a virtual rig: every step captured with placement error (after
+/// `config.step_setup_s` of setting up, on the virtual clock), then `config.test_poses`
+/// held-out `test` captures, before the protocol's closing baseline when it has one (so that
+/// the baselines bracket them in time). Test rows carry the true holder pose, as if measured by
+/// a reference instrument, so they measure the calibration and not the platform.
 pub fn simulate_session(rig: &Rig, protocol: &Protocol, config: &SimConfig) -> SimulatedSession {
     let mut vr = VirtualRig::new(rig.clone(), config.clone());
     let mut captures = Vec::new();
     let mut true_poses = Vec::new();
+    let mut steps = Vec::new();
     let mut pose_index = 0usize;
-    for step in &protocol.steps {
+    let closing_baseline = protocol.steps.len() > 1
+        && protocol.steps.last().map(|s| s.kind) == Some(StepKind::Baseline);
+    let tests_at = if closing_baseline {
+        protocol.steps.len() - 1
+    } else {
+        protocol.steps.len()
+    };
+    let test_frames = config.frames_per_step.unwrap_or(protocol.frames_per_pose);
+    for (i, step) in protocol.steps.iter().enumerate() {
+        if i == tests_at {
+            add_test_captures(&mut vr, config, test_frames, &mut captures, &mut true_poses);
+            steps.resize(captures.len(), None);
+        }
+        vr.advance_s(config.step_setup_s);
         let mut actual = vr.place_magnet(step.pose);
         if step.kind != StepKind::Baseline {
             if let (Some(m), Some(a)) = (config.misplaced_pose, actual.as_mut())
@@ -482,13 +692,11 @@ pub fn simulate_session(rig: &Rig, protocol: &Protocol, config: &SimConfig) -> S
         let frames = config.frames_per_step.unwrap_or(step.frames);
         captures.push(vr.capture(step.kind, step.pose, frames));
         true_poses.push(actual);
+        steps.push(Some(i));
     }
-    let test_frames = config.frames_per_step.unwrap_or(protocol.frames_per_pose);
-    for _ in 0..config.test_poses {
-        let pose = vr.random_working_pose();
-        vr.set_true_pose(Some(pose));
-        captures.push(vr.capture(StepKind::Test, Some(pose), test_frames));
-        true_poses.push(Some(pose));
+    if tests_at == protocol.steps.len() {
+        add_test_captures(&mut vr, config, test_frames, &mut captures, &mut true_poses);
+        steps.resize(captures.len(), None);
     }
     SimulatedSession {
         captures: CaptureSet {
@@ -497,6 +705,23 @@ pub fn simulate_session(rig: &Rig, protocol: &Protocol, config: &SimConfig) -> S
         },
         truth: vr.truth,
         true_poses,
+        steps,
+    }
+}
+
+fn add_test_captures(
+    vr: &mut VirtualRig,
+    config: &SimConfig,
+    frames: u32,
+    captures: &mut Vec<Capture>,
+    true_poses: &mut Vec<Option<MagnetPose>>,
+) {
+    for _ in 0..config.test_poses {
+        vr.advance_s(config.step_setup_s);
+        let holder = vr.random_working_pose();
+        let magnetised = vr.set_holder_pose(holder);
+        captures.push(vr.capture(StepKind::Test, Some(holder), frames));
+        true_poses.push(Some(magnetised));
     }
 }
 
@@ -637,6 +862,55 @@ mod tests {
         );
         let err = (c.pose.unwrap().position_m - t.position_m).norm();
         assert!(err > 0.0 && err < 0.003, "{err}");
+    }
+
+    #[test]
+    fn the_real_bench_effects_show_in_the_data() {
+        let rig = Rig::default_rig();
+        let protocol = Protocol::default_protocol();
+        let config = SimConfig {
+            test_poses: 3,
+            frames_per_step: Some(20),
+            ..SimConfig::default().real_bench()
+        };
+        let session = simulate_session(&rig, &protocol, &config);
+        let captures = &session.captures.captures;
+        // Every capture is timed, in order, about as long apart as setting up a step takes.
+        let times: Vec<f64> = captures.iter().map(|c| c.t_s.unwrap()).collect();
+        assert!(times.windows(2).all(|w| w[1] - w[0] >= config.step_setup_s));
+        // The held-out tests come before the closing baseline.
+        assert_eq!(captures.last().unwrap().kind, StepKind::Baseline);
+        assert_eq!(captures[captures.len() - 2].kind, StepKind::Test);
+        assert_eq!(session.steps.last(), Some(&Some(protocol.steps.len() - 1)));
+        assert_eq!(session.steps[captures.len() - 2], None);
+        // The two baselines differ by the truth's drift between them (± noise of the means).
+        let (first, last) = (&captures[0], captures.last().unwrap());
+        let drift0 = session.truth.offset_drift_counts(first.t_s.unwrap());
+        let drift1 = session.truth.offset_drift_counts(last.t_s.unwrap());
+        let mut err_sq = 0.0;
+        let mut drift_sq = 0.0;
+        for c in 0..rig.channel_count() {
+            let truth = drift1[c] - drift0[c];
+            err_sq += (last.mean_counts[c] - first.mean_counts[c] - truth).powi(2);
+            drift_sq += truth * truth;
+        }
+        assert!(
+            drift_sq.sqrt() > 20.0 * err_sq.sqrt(),
+            "{drift_sq} {err_sq}"
+        );
+        // The magnet's moment is 2° off the holder's axis (and the fixture's tilt).
+        let axis = config.magnet_axis();
+        assert!((axis.offset_rad().to_degrees() - 2.0).abs() < 0.01);
+        for ((c, t), step) in captures.iter().zip(&session.true_poses).zip(&session.steps) {
+            if let (Some(nominal), Some(true_pose), Some(_)) = (c.pose, t, step) {
+                let angle = crate::physics::angle_between(&nominal.direction, &true_pose.direction);
+                assert!(angle.to_degrees() > 0.2 && angle.to_degrees() < 6.0);
+            }
+        }
+        // The truth keeps all of it.
+        let back = Truth::from_toml_str(&session.truth.to_toml_string()).unwrap();
+        assert_eq!(back, session.truth);
+        assert_eq!(back.magnet_axis(), axis);
     }
 
     #[test]

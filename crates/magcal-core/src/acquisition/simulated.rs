@@ -81,6 +81,8 @@ fn run(mut ctx: SourceContext, mut rig: VirtualRig, rate_hz: f64) {
     let period = Duration::from_secs_f64(1.0 / rate_hz);
     let mut firmware = Firmware::new(rate_hz);
     let mut start = Instant::now();
+    // The virtual rig's clock follows the wall clock, so its offsets drift in real time.
+    let clock = Instant::now();
     let mut k: u32 = 0;
     ctx.set_state(LinkState::Streaming);
     while !ctx.stopping() {
@@ -103,6 +105,7 @@ fn run(mut ctx: SourceContext, mut rig: VirtualRig, rate_hz: f64) {
         if ctx.stopping() || Instant::now() < start + period * k {
             continue;
         }
+        rig.set_time_s(clock.elapsed().as_secs_f64());
         let frame = firmware.next_frame(rig.frame_counts());
         ctx.record_frame(&frame);
         ctx.deliver(frame);

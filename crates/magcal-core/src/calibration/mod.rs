@@ -917,7 +917,17 @@ impl CalibrationResult {
                 .collect(),
             moment_am2: self.moment_am2,
             excluded_channels: self.excluded_channels.clone(),
+            magnet_axis: self.magnet_axis(),
         }
+    }
+
+    /// The magnet's axis in its holder as the fit found it (aligned when not estimated).
+    pub fn magnet_axis(&self) -> crate::holder::MagnetAxis {
+        self.robust
+            .as_ref()
+            .and_then(|r| r.magnet_axis)
+            .map(|e| e.axis)
+            .unwrap_or_default()
     }
 }
 

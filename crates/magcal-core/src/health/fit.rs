@@ -345,10 +345,12 @@ pub(super) fn add_fit_findings(
     let mut pose_residuals: Vec<Option<PoseResidual>> = Vec::with_capacity(report.poses.len());
     for p in &report.poses {
         let capture = &captures.captures[p.capture_index];
-        let Some(pose) = p.pose else {
+        let Some(holder) = p.pose else {
             pose_residuals.push(None);
             continue;
         };
+        // Where the magnet's moment points for that holder pose (the calibrated magnet axis).
+        let pose = model.expected_pose(&holder);
         let usable: Vec<bool> = (0..usable_channel.len())
             .map(|c| usable_channel[c] && !reading_clipped(capture, c, max_counts, t))
             .collect();

@@ -216,15 +216,15 @@ fn bundle_uncertainties_match_the_actual_errors() {
     assert!(z_rms > 0.3 && z_rms < 3.0, "{z_rms}");
 }
 
-/// A held-out capture in which the saturating sensor 20 clips (seed 1, 20 frames a capture,
-/// as `magcal simulate --faults --frames 20`): fitted as measurements, the clipped readings
-/// pull that fix by millimetres; left out, it is as good as the rest.
+/// Held-out captures in which the saturating sensor 20 clips (seed 1, 20 frames a capture, 100
+/// random test poses, a few of which come close enough to sensor 20): fitted as measurements,
+/// the clipped readings pull that fix by millimetres; left out, it is as good as the rest.
 #[test]
 fn clipped_readings_in_held_out_captures_are_left_out() {
     let rig = Rig::default_rig();
     let config = SimConfig {
         seed: 1,
-        test_poses: 33,
+        test_poses: 100,
         frames_per_step: Some(20),
         ..SimConfig::default()
     }
@@ -276,7 +276,12 @@ fn clipped_readings_in_held_out_captures_are_left_out() {
         aware.summary.mean_abs_position_mm.as_slice(),
         blind.summary.mean_abs_position_mm.as_slice()
     );
-    assert!(worst(&blind) > 2.0, "the clipped capture should matter");
+    // Fitted as measurements the clipped readings pull a fix by more than a millimetre, many
+    // times its error with them left out.
+    assert!(
+        worst(&blind) > 1.0 && worst(&blind) > 5.0 * worst(&aware),
+        "the clipped capture should matter"
+    );
     assert!(worst(&aware) < 0.6, "worst {:.3} mm", worst(&aware));
     assert!(aware.summary.mean_abs_position_mm.max() <= 0.2);
     assert!(aware.summary.mean_abs_direction_deg.max() <= 0.2);

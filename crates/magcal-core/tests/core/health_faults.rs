@@ -9,7 +9,7 @@ use magcal_core::health::{
     self, Axis, DefaultFitAssessment, ExclusionTarget, FindingKind, HealthReport, Severity,
     Thresholds,
 };
-use magcal_core::protocol::Protocol;
+use magcal_core::protocol::{Protocol, StepKind};
 use magcal_core::rig::Rig;
 use magcal_core::simulator::{Fault, MisplacedPose, SimConfig, simulate_session};
 
@@ -349,8 +349,14 @@ fn pose_indices_skip_baselines_and_map_to_calibration_poses() {
     });
     // Move the test rows to the front (after the first baseline): the report's pose indices
     // count them, a calibration input does not.
-    let n = captures.captures.len();
-    let tests: Vec<_> = captures.captures.drain(n - 3..).collect();
+    let tests: Vec<_> = captures
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Test)
+        .cloned()
+        .collect();
+    captures.captures.retain(|c| c.kind != StepKind::Test);
+    assert_eq!(tests.len(), 3);
     for (k, t) in tests.into_iter().enumerate() {
         captures.captures.insert(1 + k, t);
     }

@@ -16,5 +16,6 @@ mod health_faults;
 mod localization_common;
 mod localization_evaluate;
 mod localization_locate;
+mod real_bench;
 mod session_truth;
 mod tracking;

@@ -26,10 +26,7 @@ fn simulated(dir: &std::path::Path) -> Session {
         ..SessionMeta::default()
     };
     let mut s = Session::create(dir, meta, &rig, &protocol).unwrap();
-    for (i, c) in sim.captures.captures.into_iter().enumerate() {
-        s.append_capture((i < protocol.steps.len()).then_some(i), c)
-            .unwrap();
-    }
+    sim.append_to(&mut s).unwrap();
     s
 }
 
