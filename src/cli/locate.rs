@@ -47,6 +47,8 @@ pub const OUTPUT_HEADER: &str = "x_m,y_m,z_m,hx,hy,hz,residual_rms_counts,conver
 struct FrameRows {
     rows: Vec<FrameRow>,
     baseline: Option<Vec<f64>>,
+    /// The file has more than one baseline: each row's offsets are interpolated between them.
+    drifting: bool,
     sensor_count: usize,
     /// Baseline rows that could not be read (the reason names the line).
     bad_baselines: Vec<String>,
@@ -56,6 +58,9 @@ struct FrameRow {
     /// 1-based line number in the file.
     line: usize,
     counts: Result<Vec<f64>, String>,
+    /// The row's offsets from the file's baselines around it in time (`magcal_core::drift`),
+    /// in the file's sensor order; `None`: the file-wide ones.
+    offsets: Option<Vec<f64>>,
 }
 
 fn read_frames(path: &Path) -> anyhow::Result<FrameRows> {
@@ -66,32 +71,52 @@ fn read_frames(path: &Path) -> anyhow::Result<FrameRows> {
         return read_recording(&text, &origin);
     }
     let csv = CaptureSet::read_csv_rows(text.as_bytes(), &origin)?;
-    let mut baselines = CaptureSet {
+    // Every readable row, in file order: the drift between baselines is interpolated over them.
+    let mut readable = CaptureSet {
         sensor_count: csv.sensor_count,
         captures: Vec::new(),
     };
     let mut rows = Vec::new();
+    // Per row, its index in `readable` (for its offsets).
+    let mut readable_index = Vec::new();
     let mut bad_baselines = Vec::new();
     for row in csv.rows {
         match (row.kind, row.capture) {
-            (_, Ok(c)) if c.kind == StepKind::Baseline => baselines.captures.push(c),
-            (_, Ok(c)) => rows.push(FrameRow {
-                line: row.line,
-                counts: Ok(c.mean_counts),
-            }),
+            (_, Ok(c)) if c.kind == StepKind::Baseline => readable.captures.push(c),
+            (_, Ok(c)) => {
+                readable_index.push(Some(readable.captures.len()));
+                rows.push(FrameRow {
+                    line: row.line,
+                    counts: Ok(c.mean_counts.clone()),
+                    offsets: None,
+                });
+                readable.captures.push(c);
+            }
             (Some(StepKind::Baseline), Err(e)) => bad_baselines.push(e.to_string()),
-            (_, Err(e)) => rows.push(FrameRow {
-                line: row.line,
-                counts: Err(e.to_string()),
-            }),
+            (_, Err(e)) => {
+                readable_index.push(None);
+                rows.push(FrameRow {
+                    line: row.line,
+                    counts: Err(e.to_string()),
+                    offsets: None,
+                });
+            }
         }
     }
     if rows.is_empty() {
         bail!("{origin}: no rows to locate (only baselines, or nothing after the header)");
     }
+    let track = magcal_core::drift::OffsetTrack::from_captures(&readable)
+        .filter(|t| t.baseline_count() > 1);
+    if let Some(track) = &track {
+        for (row, index) in rows.iter_mut().zip(&readable_index) {
+            row.offsets = index.map(|i| track.offsets_for_capture(i));
+        }
+    }
     Ok(FrameRows {
         rows,
-        baseline: baselines.baseline_counts(),
+        baseline: readable.baseline_counts(),
+        drifting: track.is_some(),
         sensor_count: csv.sensor_count,
         bad_baselines,
     })
@@ -135,6 +160,7 @@ fn read_recording(text: &str, origin: &str) -> anyhow::Result<FrameRows> {
         .map(|(i, line)| FrameRow {
             line: i + 1,
             counts: parse_row(line).map_err(|m| format!("{origin}: line {}: {m}", i + 1)),
+            offsets: None,
         })
         .collect();
     if rows.is_empty() {
@@ -143,6 +169,7 @@ fn read_recording(text: &str, origin: &str) -> anyhow::Result<FrameRows> {
     Ok(FrameRows {
         rows,
         baseline: None,
+        drifting: false,
         sensor_count: (columns - 2) / 3,
         bad_baselines: Vec::new(),
     })
@@ -278,8 +305,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for row in &frames.rows {
         let located = row.counts.clone().and_then(|raw| {
             let guess = if args.warm { previous.as_ref() } else { None };
+            let row_offsets = row.offsets.as_deref().map(reorder);
             locator
-                .locate(&reorder(&raw), &offsets, guess)
+                .locate(
+                    &reorder(&raw),
+                    row_offsets.as_ref().unwrap_or(&offsets),
+                    guess,
+                )
                 .map_err(|e| format!("{file}: line {}: {e}", row.line))
         });
         let located = match located {
@@ -314,7 +346,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "located {} rows ({converged} converged; {rows_clipped} with clipped readings left out; \
          {unusable} unusable); offsets from {}",
         frames.rows.len(),
-        if frames.baseline.is_some() {
+        if frames.drifting {
+            "the file's baselines, interpolated in time between them"
+        } else if frames.baseline.is_some() {
             "the file's baseline"
         } else {
             "the array model"

@@ -73,4 +73,51 @@ fn a_real_bench_session_is_timed_and_its_magnet_axis_goes_into_the_bundle() {
         .nth(3)
         .expect("3-D mean");
     assert!(mean_angle_deg < 0.5, "{out}");
+
+    // `locate` takes each row's offsets from the baselines around it in time, as the fit
+    // did: the held-out rows (true poses) are located within a millimetre.
+    let captures = dir.join("captures.csv");
+    let (ok, out, err) = magcal(&[
+        "locate",
+        "--bundle",
+        bundle.to_str().unwrap(),
+        "--frames",
+        captures.to_str().unwrap(),
+    ]);
+    assert!(ok, "{out}{err}");
+    assert!(err.contains("interpolated in time"), "{err}");
+    let text = std::fs::read_to_string(&captures).unwrap();
+    let rows: Vec<Vec<String>> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    let located: Vec<Vec<f64>> = out
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split(',')
+                .take(3)
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    // Located rows are the non-baseline rows, in file order.
+    let poses: Vec<&Vec<String>> = rows.iter().filter(|r| r[0] != "baseline").collect();
+    assert_eq!(poses.len(), located.len());
+    let mut tests = 0;
+    for (row, fix) in poses.iter().zip(&located) {
+        if row[0] != "test" {
+            continue;
+        }
+        tests += 1;
+        let truth: Vec<f64> = row[1..4].iter().map(|v| v.parse().unwrap()).collect();
+        let error_mm = (0..3)
+            .map(|a| (fix[a] - truth[a]).powi(2))
+            .sum::<f64>()
+            .sqrt()
+            * 1e3;
+        assert!(error_mm < 1.0, "{error_mm} mm: {row:?}");
+    }
+    assert_eq!(tests, 10);
 }

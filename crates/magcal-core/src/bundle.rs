@@ -350,7 +350,13 @@ impl CalibrationBundle {
             created: chrono::Utc::now().to_rfc3339(),
             input_digest: input.digest_hex(),
             moment_am2: result.moment_am2,
-            moment_source: MOMENT_FROM_RIG.to_string(),
+            // A fit that moved the moment estimated it (`estimate_moment`); the others hold it.
+            moment_source: if result.moment_am2 == input.moment_am2 {
+                MOMENT_FROM_RIG
+            } else {
+                MOMENT_CALIBRATED
+            }
+            .to_string(),
             magnet_axis: result
                 .robust
                 .as_ref()

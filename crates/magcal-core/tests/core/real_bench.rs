@@ -185,3 +185,38 @@ fn with_every_real_bench_effect_each_is_recovered_and_the_held_out_poses_are_loc
         );
     }
 }
+
+/// The magnet as a calibrated object: a magnet 6 % weaker than the rig says, magnetised 2° off
+/// its axis, is found as such (the moment by the chain's nominal sensitivity on average, which
+/// the simulator's ±10 % gains meet to about 1 %), and the bundle records it.
+#[test]
+fn the_magnet_is_calibrated_and_the_bundle_records_it() {
+    let rig = Rig::default_rig();
+    let true_moment_am2 = 0.94 * rig.magnet.moment_am2;
+    let config = SimConfig {
+        seed: 5,
+        moment_am2: Some(true_moment_am2),
+        frames_per_step: Some(20),
+        ..SimConfig::default().real_bench()
+    };
+    let (rig, s) = session(config.clone());
+    let input = CalibrationInput::from_captures(&rig, &s.captures).expect("valid input");
+    let mut options = FitOptions::with_method(Method::Bundle);
+    options.bundle.estimate_moment = true;
+    let result = calibrate(&input, &options, &mut |_| ControlFlow::Continue(())).expect("fit");
+    let ratio = result.moment_am2 / true_moment_am2;
+    println!(
+        "moment {:.4} A·m² for {true_moment_am2:.4} (ratio {ratio:.4})",
+        result.moment_am2
+    );
+    assert!((ratio - 1.0).abs() < 0.02, "{ratio}");
+    let bundle = magcal_core::bundle::CalibrationBundle::from_result(&result, &input).unwrap();
+    assert_eq!(bundle.moment_source, magcal_core::bundle::MOMENT_CALIBRATED);
+    let back =
+        magcal_core::bundle::CalibrationBundle::from_toml_str(&bundle.to_toml_string(), "mem")
+            .expect("loads back");
+    let axis = back.magnet_axis.expect("recorded");
+    assert!((axis.tilt - config.magnet_axis().tilt).norm() < 0.2f64.to_radians());
+    assert_eq!(back.to_array_model().magnet_axis, axis);
+    assert_eq!(back.moment_am2, result.moment_am2);
+}
