@@ -59,9 +59,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     crate::gui::run_with(Startup {
         session: args.session,
-        connect: args
-            .simulate
-            .map(|rate_hz| SourceChoice::Simulator { seed: 1, rate_hz }),
+        connect: args.simulate.map(|rate_hz| SourceChoice::Simulator {
+            seed: 1,
+            rate_hz,
+            real_bench: false,
+        }),
         view: args.view,
         fit: args.fit.map(|method| (method, args.iterations)),
     })

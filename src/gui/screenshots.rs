@@ -159,6 +159,7 @@ fn render_screens(work: &Path, out_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
         .push(Command::Connect(SourceChoice::Simulator {
             seed: 1,
             rate_hz: 100.0,
+            real_bench: false,
         }));
     h.state_mut().push(Command::GotoStep(12));
     h.state_mut().push(Command::Navigate(View::Protocol));

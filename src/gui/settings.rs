@@ -74,8 +74,15 @@ impl View {
 /// Where frames come from.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum SourceChoice {
-    /// The built-in virtual rig: seeded perturbations, frames at `rate_hz`.
-    Simulator { seed: u64, rate_hz: f64 },
+    /// The built-in virtual rig: seeded perturbations, frames at `rate_hz`; `real_bench` adds
+    /// what a real bench has (offset drift, a magnet off its axis, a cruder fixture:
+    /// [`crate::simulator::SimConfig::real_bench`]).
+    Simulator {
+        seed: u64,
+        rate_hz: f64,
+        #[serde(default)]
+        real_bench: bool,
+    },
     /// The array on a serial port.
     Serial { port: String, baud: u32 },
     /// A recorded byte stream or frame file.
@@ -87,6 +94,7 @@ impl Default for SourceChoice {
         SourceChoice::Simulator {
             seed: 1,
             rate_hz: 100.0,
+            real_bench: false,
         }
     }
 }
@@ -102,9 +110,14 @@ impl SourceChoice {
 
     pub fn describe(&self) -> String {
         match self {
-            SourceChoice::Simulator { seed, rate_hz } => {
-                format!("simulator (seed {seed}, {rate_hz:.0} frames/s)")
-            }
+            SourceChoice::Simulator {
+                seed,
+                rate_hz,
+                real_bench,
+            } => format!(
+                "simulator (seed {seed}, {rate_hz:.0} frames/s{})",
+                if *real_bench { ", real bench" } else { "" }
+            ),
             SourceChoice::Serial { port, baud } => format!("{port} @ {baud} baud"),
             SourceChoice::Replay { path } => format!("replay of {}", path.display()),
         }

@@ -11,11 +11,18 @@ use crate::simulator::SimConfig;
 /// Opens `choice` for `rig`; errors name the port or file.
 pub fn open_source(choice: &SourceChoice, rig: &Rig) -> anyhow::Result<Box<dyn FrameSource>> {
     Ok(match choice {
-        SourceChoice::Simulator { seed, rate_hz } => {
-            let config = SimConfig {
+        SourceChoice::Simulator {
+            seed,
+            rate_hz,
+            real_bench,
+        } => {
+            let mut config = SimConfig {
                 seed: *seed,
                 ..SimConfig::default()
             };
+            if *real_bench {
+                config = config.real_bench();
+            }
             Box::new(SimulatedSource::new(rig.clone(), config, *rate_hz)?)
         }
         SourceChoice::Serial { port, baud } => {

@@ -195,3 +195,30 @@ fn without_file_dialogs_the_path_is_typed_instead_and_the_rig_sets_the_baud() {
             .is_some()
     );
 }
+
+/// "Real bench" on Start: the session's simulator drifts, has a magnet off its axis and a
+/// cruder fixture, and says so where the source is described.
+#[test]
+fn the_simulator_can_be_a_real_bench() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    h.get_by_label("Real bench").click();
+    h.run_steps(2);
+    assert!(matches!(
+        h.state().state.persisted.new_session.source,
+        magcal::gui::settings::SourceChoice::Simulator {
+            real_bench: true,
+            ..
+        }
+    ));
+    h.get_by_label("Create session").click();
+    h.run_steps(3);
+    let wb = h.state();
+    let acq = wb.state.source.as_ref().expect("the simulator is connected");
+    assert!(
+        acq.choice.describe().contains("real bench"),
+        "{}",
+        acq.choice.describe()
+    );
+}

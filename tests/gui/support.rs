@@ -28,6 +28,7 @@ pub fn persisted_in(dir: &Path) -> Persisted {
     p.new_session.source = SourceChoice::Simulator {
         seed: 7,
         rate_hz: 1000.0,
+        real_bench: false,
     };
     p
 }

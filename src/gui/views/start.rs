@@ -248,7 +248,11 @@ fn source_picker(
         .num_columns(2)
         .spacing([12.0, 8.0])
         .show(ui, |ui| match &mut form.source {
-            SourceChoice::Simulator { seed, rate_hz } => {
+            SourceChoice::Simulator {
+                seed,
+                rate_hz,
+                real_bench,
+            } => {
                 let l = ui.label("Seed");
                 changed |= ui
                     .add(egui::DragValue::new(seed).range(0..=u32::MAX as u64))
@@ -265,6 +269,16 @@ fn source_picker(
                     )
                     .labelled_by(l.id)
                     .on_hover_text("The firmware sends 100 frames/s")
+                    .changed();
+                ui.end_row();
+                ui.label("Bench");
+                changed |= ui
+                    .checkbox(real_bench, "Real bench")
+                    .on_hover_text(
+                        "Offsets that drift as the boards warm up, a magnet magnetised 2° off \
+                         its axis and a fixture placing it within 1 mm and 1°: what a real \
+                         bench adds to the textbook",
+                    )
                     .changed();
                 ui.end_row();
             }
