@@ -6,6 +6,7 @@ mod commands;
 mod files;
 mod health;
 mod protocol;
+mod real_bench;
 mod report;
 mod results;
 mod session;
