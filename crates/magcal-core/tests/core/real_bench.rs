@@ -15,32 +15,18 @@ use magcal_core::simulator::{SimConfig, SimulatedSession, simulate_session};
 
 fn session(config: SimConfig) -> (Rig, SimulatedSession) {
     let rig = Rig::default_rig();
-    let s = simulate_session(&rig, &height_baselines(), &config);
+    // The built-in protocol: a baseline at the start, before each new height and at the end.
+    let protocol = Protocol::default_protocol();
+    assert_eq!(
+        protocol
+            .steps
+            .iter()
+            .filter(|s| s.kind == StepKind::Baseline)
+            .count(),
+        4
+    );
+    let s = simulate_session(&rig, &protocol, &config);
     (rig, s)
-}
-
-/// The built-in protocol with a baseline before each new height (as a real bench needs).
-fn height_baselines() -> Protocol {
-    let mut p = Protocol::default_protocol();
-    let mut steps = Vec::new();
-    let mut last = None;
-    for st in p.steps.drain(..) {
-        if st.kind == StepKind::Pose && last.is_some() && st.height_index != last {
-            steps.push(magcal_core::protocol::Step {
-                kind: StepKind::Baseline,
-                pose: None,
-                frames: 200,
-                height_index: None,
-                label: "b".into(),
-            });
-        }
-        if st.kind == StepKind::Pose {
-            last = st.height_index;
-        }
-        steps.push(st);
-    }
-    p.steps = steps;
-    p
 }
 
 fn fit(rig: &Rig, s: &SimulatedSession) -> (CalibrationInput, CalibrationResult) {
