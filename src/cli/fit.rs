@@ -235,6 +235,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for line in result.robustness_lines() {
         println!("robust      {line}");
     }
+    if let Some(drift) = &calibration_input.drift {
+        println!("drift       {}", drift.describe(&input.rig.sensor_ids()));
+    }
     println!("bundle      {}", args.out.display());
     if let (Some(record), Some(session)) = (saved, &input.session) {
         println!(

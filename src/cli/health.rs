@@ -218,6 +218,7 @@ pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) ->
         (Metric::PositionShiftMm, 1, "moved mm"),
         (Metric::ResidualRmsCounts, 1, "residual"),
         (Metric::ResidualRatio, 2, "resid ×med"),
+        (Metric::DriftUt, 3, "drift µT"),
     ];
     let _ = write!(out, "{:>6}  {:<6}", "sensor", "status");
     for (_, _, title) in &columns {
@@ -233,11 +234,13 @@ pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) ->
     }
     let _ = writeln!(
         out,
-        "(noise, |offset|, headroom, residual in counts; per-axis columns show the worst axis)"
+        "(noise, |offset|, headroom, residual in counts; drift in µT; per-axis columns show the worst axis)"
     );
     let _ = writeln!(out, "{}", health::RESIDUAL_DEFINITION);
     let _ = writeln!(out, "{}", health::GAIN_DEFINITION);
     let _ = writeln!(out, "{}", Metric::SpanRatio.description());
+    let _ = writeln!(out, "{}", health::DRIFT_DEFINITION);
+    let _ = writeln!(out, "{}", report.drift.describe());
     let _ = writeln!(
         out,
         "Mounting tolerance: {} mm, {}°.",

@@ -10,6 +10,7 @@ use crate::calibration::{FitOptions, Method, RobustLoss};
 use crate::evaluation::{
     CramerRaoMap, CrossValidation, ErrorSummary, Evaluation, EvaluationSet, ModelEvaluation,
 };
+use crate::health::Severity;
 use crate::rig::Readout;
 
 /// The section headings, in page order (each is an `<h2>` with the id beside it).
@@ -863,7 +864,7 @@ fn sensors(out: &mut String, data: &ReportData) {
         }
     );
     let any_std = data.sensors.iter().any(|s| s.position_std_mm.is_some());
-    out.push_str("<div class=\"table-wrap\"><table><thead><tr><th>sensor</th><th>fitted</th><th>shift x mm</th><th>shift y mm</th><th>shift z mm</th><th>|shift| mm</th><th>k<sub>x</sub> counts/µT</th><th>k<sub>y</sub> counts/µT</th><th>k<sub>z</sub> counts/µT</th><th>residual counts rms</th><th>solver misfit counts rms</th>");
+    out.push_str("<div class=\"table-wrap\"><table><thead><tr><th>sensor</th><th>fitted</th><th>shift x mm</th><th>shift y mm</th><th>shift z mm</th><th>|shift| mm</th><th>k<sub>x</sub> counts/µT</th><th>k<sub>y</sub> counts/µT</th><th>k<sub>z</sub> counts/µT</th><th>residual counts rms</th><th>solver misfit counts rms</th><th>drift µT</th>");
     if any_std {
         out.push_str("<th>σ x mm</th><th>σ y mm</th><th>σ z mm</th><th>max σ gain counts/µT</th>");
     }
@@ -892,6 +893,16 @@ fn sensors(out: &mut String, data: &ReportData) {
                 "—".into()
             }
         );
+        let _ = write!(
+            out,
+            "<td{}>{}</td>",
+            match s.drift_status {
+                Severity::Ok => "",
+                Severity::Warn => " class=\"warn\"",
+                Severity::Fail => " class=\"no\"",
+            },
+            s.drift_ut.map_or("—".into(), |d| f(d, 3))
+        );
         if any_std {
             match (s.position_std_mm, s.gain_std_max_counts_per_ut) {
                 (Some(p), g) => {
@@ -909,7 +920,83 @@ fn sensors(out: &mut String, data: &ReportData) {
         }
         out.push_str("</tr>");
     }
-    out.push_str("</tbody></table></div></section>");
+    out.push_str("</tbody></table></div>");
+    drift(out, data);
+    out.push_str("</section>");
+}
+
+const DRIFT_COLORS: [&str; 3] = ["#3d8bd9", "#d9962b", "#a0282a"];
+
+/// The offsets' drift per sensor: the health check's sentence, its findings and a bar per
+/// sensor with the warning and failure levels.
+fn drift(out: &mut String, data: &ReportData) {
+    let d = &data.drift;
+    let _ = write!(
+        out,
+        "<h3>Offset drift</h3><p>{}</p><p class=\"note\">{}</p>",
+        escape(&d.describe()),
+        escape(crate::health::DRIFT_DEFINITION)
+    );
+    if !data.drift_findings.is_empty() {
+        out.push_str("<ul class=\"lines\">");
+        for (severity, message) in &data.drift_findings {
+            let _ = write!(
+                out,
+                "<li class=\"{}\">{}: {}</li>",
+                if *severity == Severity::Fail {
+                    "no"
+                } else {
+                    "warn"
+                },
+                severity.as_str(),
+                escape(message)
+            );
+        }
+        out.push_str("</ul>");
+    }
+    if !d.checked() {
+        return;
+    }
+    let bars: Vec<svg::Bar> = data
+        .sensors
+        .iter()
+        .map(|s| svg::Bar {
+            label: s.id.to_string(),
+            value: s.drift_ut.unwrap_or(f64::NAN),
+            color: DRIFT_COLORS[s.drift_status as usize].to_string(),
+            tooltip: format!(
+                "sensor {}: drift {} µT ({})",
+                s.id,
+                s.drift_ut.map_or("—".into(), |v| f(v, 3)),
+                s.drift_status.as_str()
+            ),
+        })
+        .collect();
+    let mut levels = Vec::new();
+    for (value, name, color) in [
+        (d.median_ut, "median", "#4a505a"),
+        (d.warn_above_ut, "warn", DRIFT_COLORS[1]),
+        (d.fail_above_ut, "fail", DRIFT_COLORS[2]),
+    ] {
+        if let Some(v) = value {
+            levels.push(svg::Level {
+                value: v,
+                label: format!("{name} {} µT", f(v, 3)),
+                color: color.to_string(),
+            });
+        }
+    }
+    let _ = write!(
+        out,
+        "<div class=\"figs\"><figure style=\"max-width: none; flex-basis: 100%\">{}<figcaption>Each sensor's offset drift from the first baseline to the last (µT); dashed: the array's median and the levels above which a drift is flagged and fails.</figcaption></figure></div>",
+        svg::bar_chart(&svg::BarChart {
+            title: "Offset drift per sensor",
+            x_label: "sensor",
+            y_label: "drift (µT)",
+            bars: &bars,
+            levels: &levels,
+        })
+    );
 }
 
 /// At most this many points per convergence curve.

@@ -164,6 +164,11 @@ pub struct SensorRow {
     /// adjustment at the poses it refined, so it can sit far below the residual): how well the
     /// fit converged, not how well the calibration explains the captures.
     pub solver_misfit_rms_counts: f64,
+    /// The offset's drift over the session, µT, as the health check measured it (`None`:
+    /// fewer than two baselines).
+    pub drift_ut: Option<f64>,
+    /// The drift check's verdict on it (ok, warn, fail).
+    pub drift_status: health::Severity,
     /// 1-σ position, mm, when the fit gave it.
     pub position_std_mm: Option<Vector3<f64>>,
     /// Largest 1-σ gain entry, counts/µT, when the fit gave it.
@@ -199,6 +204,11 @@ pub struct ReportData {
     pub median_residual_rms_counts: Option<f64>,
     /// Why the residuals are missing, when the health check behind them could not run.
     pub residual_failed: Option<String>,
+    /// The health check's drift check: the session's drift and what each sensor's was compared
+    /// against, or why it was skipped.
+    pub drift: health::DriftSummary,
+    /// The drift findings' sentences (warnings and failures), sensor by sensor.
+    pub drift_findings: Vec<(health::Severity, String)>,
     pub evaluation: Outcome<Evaluations>,
     pub cross_validation: Outcome<CrossValidation>,
     pub cramer_rao: Outcome<CramerRaoMap>,
@@ -360,6 +370,32 @@ impl ReportData {
             Ok(r) => (Some(r), None),
             Err(e) => (None, Some(e.to_string())),
         };
+        // The drift needs no fit: when the fit-based check could not run, the capture checks
+        // still measure it.
+        let capture_only = match &health_report {
+            Some(_) => None,
+            None => {
+                health::assess(&source.rig, captures, None, &health::Thresholds::default()).ok()
+            }
+        };
+        let drift_report = health_report.as_ref().or(capture_only.as_ref());
+        let drift = drift_report.map(|r| r.drift.clone()).unwrap_or_default();
+        let drift_findings: Vec<(health::Severity, String)> = drift_report
+            .into_iter()
+            .flat_map(|r| &r.sensors)
+            .flat_map(|s| &s.findings)
+            .filter(|f| f.kind == health::FindingKind::Drift && f.severity > health::Severity::Ok)
+            .map(|f| (f.severity, f.message.clone()))
+            .collect();
+        let drift_of = |id: u32| -> (Option<f64>, health::Severity) {
+            let sensor = drift_report.and_then(|r| r.sensor(id));
+            (
+                sensor.and_then(|s| s.drift).map(|d| d.magnitude_ut),
+                sensor
+                    .and_then(|s| s.worst(health::FindingKind::Drift))
+                    .unwrap_or(health::Severity::Ok),
+            )
+        };
         let residual_of = |id: u32| {
             health_report
                 .as_ref()
@@ -377,6 +413,7 @@ impl ReportData {
             .zip(&source.rig.sensors)
             .map(|(s, nominal)| {
                 let shift_m = s.position_m - nominal.position_m;
+                let (drift_ut, drift_status) = drift_of(s.id);
                 SensorRow {
                     id: s.id,
                     fitted: s.fitted,
@@ -386,6 +423,8 @@ impl ReportData {
                     k_counts_per_ut: s.k * 1e-6,
                     residual_rms_counts: residual_of(s.id).filter(|_| s.fitted),
                     solver_misfit_rms_counts: s.residual_rms_counts,
+                    drift_ut,
+                    drift_status,
                     position_std_mm: s.std.map(|d| d.position_m * MM_PER_M),
                     gain_std_max_counts_per_ut: s
                         .std
@@ -406,6 +445,8 @@ impl ReportData {
             sensors,
             median_residual_rms_counts,
             residual_failed,
+            drift,
+            drift_findings,
             evaluation,
             cross_validation,
             cramer_rao,
@@ -515,6 +556,19 @@ mod tests {
         CalibrationBundle,
         CalibrationResult,
     ) {
+        fitted_session_with(&[0.0; 32])
+    }
+
+    /// The same with the offsets drifting: `drift_counts[sensor index]` on every axis, as a
+    /// ramp over the captures.
+    fn fitted_session_with(
+        drift_counts: &[f64],
+    ) -> (
+        tempfile::TempDir,
+        Session,
+        CalibrationBundle,
+        CalibrationResult,
+    ) {
         let tmp = tempfile::tempdir().unwrap();
         let rig = Rig::default_rig();
         let protocol = Protocol::default_protocol();
@@ -524,7 +578,7 @@ mod tests {
             test_poses: 2,
             ..SimConfig::default()
         };
-        let simulated = simulate_session(&rig, &protocol, &config);
+        let mut simulated = simulate_session(&rig, &protocol, &config);
         let meta = SessionMeta {
             name: "unit <b>".into(),
             operator: "tester".into(),
@@ -532,6 +586,12 @@ mod tests {
         };
         let dir = tmp.path().join("s");
         let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
+        let last = (simulated.captures.captures.len() - 1) as f64;
+        for (i, capture) in simulated.captures.captures.iter_mut().enumerate() {
+            for (ch, v) in capture.mean_counts.iter_mut().enumerate() {
+                *v += drift_counts[ch / 3] * i as f64 / last;
+            }
+        }
         simulated.append_to(&mut session).unwrap();
         let fit_input = session.fit_input(true).unwrap();
         let result = calibration::calibrate(
@@ -588,6 +648,50 @@ mod tests {
         assert!(convergence.contains("this fit"));
         assert!(page.contains("Levenberg–Marquardt per sensor from the nominal values"));
         assert!(!page.contains("not recorded in the bundle"));
+    }
+
+    #[test]
+    fn the_drift_per_sensor_is_the_health_checks() {
+        let mut drift = vec![15.0; 32];
+        drift[6] = 150.0;
+        let (_tmp, session, bundle, _) = fitted_session_with(&drift);
+        let source = ReportSource::new(&session, &bundle, "in memory").unwrap();
+        let options = ReportOptions {
+            cross_validation: false,
+            cramer_rao: false,
+            ..ReportOptions::default()
+        };
+        let data = ReportData::compute(source, options).unwrap();
+        let report = health::assess(
+            &session.rig,
+            &session.effective_captures(),
+            None,
+            &health::Thresholds::default(),
+        )
+        .unwrap();
+        assert_eq!(data.drift, report.drift);
+        for (row, s) in data.sensors.iter().zip(&report.sensors) {
+            assert_eq!(row.drift_ut, s.drift.map(|d| d.magnitude_ut));
+        }
+        assert_eq!(data.sensors[6].drift_status, health::Severity::Fail);
+        assert_eq!(data.drift_findings.len(), 1);
+        assert!(
+            data.drift_findings[0]
+                .1
+                .starts_with("Sensor 7's offset drifted")
+        );
+        let page = html::render(&data);
+        let section = &page[page.find("<h2>Per-sensor results</h2>").unwrap()..];
+        let section = &section[..section.find("</section>").unwrap()];
+        assert!(section.contains("<th>drift µT</th>"));
+        assert!(section.contains("<h3>Offset drift</h3>"));
+        assert!(section.contains(&svg::escape(&data.drift.describe())));
+        assert!(section.contains(&svg::escape(&data.drift_findings[0].1)));
+        assert!(section.contains("Offset drift per sensor"));
+        assert!(section.contains(&format!(
+            "<td class=\"no\">{:.3}</td>",
+            data.sensors[6].drift_ut.unwrap()
+        )));
     }
 
     #[test]

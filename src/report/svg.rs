@@ -687,6 +687,146 @@ pub fn line_chart(c: &LineChart) -> String {
     out
 }
 
+/// One bar of a bar chart.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Bar {
+    /// Under the bar (a sensor id).
+    pub label: String,
+    pub value: f64,
+    /// `#rrggbb`.
+    pub color: String,
+    /// Shown when the pointer rests on the bar (an SVG `<title>`).
+    pub tooltip: String,
+}
+
+/// A horizontal dashed line across a bar chart (a threshold).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Level {
+    pub value: f64,
+    pub label: String,
+    /// `#rrggbb`.
+    pub color: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct BarChart<'a> {
+    pub title: &'a str,
+    pub x_label: &'a str,
+    pub y_label: &'a str,
+    pub bars: &'a [Bar],
+    pub levels: &'a [Level],
+}
+
+const BAR_W: f64 = 1040.0;
+const BAR_H: f64 = 260.0;
+
+/// Draws a bar chart from zero (see [`BarChart`]); non-finite values draw no bar.
+pub fn bar_chart(c: &BarChart) -> String {
+    let mut out = String::new();
+    svg_open(&mut out, BAR_W, BAR_H, c.title);
+    let (left, right, top, bottom) = (62.0, 150.0, 28.0, 44.0);
+    let (pw, ph) = (BAR_W - left - right, BAR_H - top - bottom);
+    let top_value = c
+        .bars
+        .iter()
+        .map(|b| b.value)
+        .chain(c.levels.iter().map(|l| l.value))
+        .filter(|v| v.is_finite())
+        .fold(0.0, f64::max);
+    let y1 = nice_ceil(if top_value > 0.0 {
+        top_value * 1.05
+    } else {
+        1.0
+    });
+    let slot = pw / c.bars.len().max(1) as f64;
+    let py = |y: f64| top + ph - y / y1 * ph;
+    let _ = write!(
+        out,
+        "<text x=\"{}\" y=\"18\" font-weight=\"bold\">{}</text>",
+        n(left),
+        escape(c.title)
+    );
+    let _ = write!(
+        out,
+        "<rect x=\"{}\" y=\"{}\" width=\"{}\" height=\"{}\" fill=\"none\" stroke=\"#666666\"/>",
+        n(left),
+        n(top),
+        n(pw),
+        n(ph)
+    );
+    let yt = nice_ticks(0.0, y1, 5);
+    let ys = if yt.len() > 1 { yt[1] - yt[0] } else { 1.0 };
+    for v in &yt {
+        let _ = write!(
+            out,
+            "<line x1=\"{0}\" y1=\"{1}\" x2=\"{2}\" y2=\"{1}\" stroke=\"#e4e6ea\"/><text x=\"{3}\" y=\"{4}\" text-anchor=\"end\">{5}</text>",
+            n(left),
+            n(py(*v)),
+            n(left + pw),
+            n(left - 5.0),
+            n(py(*v) + 4.0),
+            tick_label(*v, ys)
+        );
+    }
+    let _ = write!(
+        out,
+        "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{}</text>",
+        n(left + pw / 2.0),
+        n(top + ph + 34.0),
+        escape(c.x_label)
+    );
+    let _ = write!(
+        out,
+        "<text x=\"14\" y=\"{0}\" text-anchor=\"middle\" transform=\"rotate(-90 14 {0})\">{1}</text>",
+        n(top + ph / 2.0),
+        escape(c.y_label)
+    );
+    for (i, b) in c.bars.iter().enumerate() {
+        let x = left + slot * i as f64;
+        let _ = write!(
+            out,
+            "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\" font-size=\"10\">{}</text>",
+            n(x + slot / 2.0),
+            n(top + ph + 13.0),
+            escape(&b.label)
+        );
+        if !b.value.is_finite() {
+            continue;
+        }
+        let h = (b.value.max(0.0) / y1 * ph).min(ph);
+        let _ = write!(
+            out,
+            "<rect x=\"{}\" y=\"{}\" width=\"{}\" height=\"{}\" fill=\"{}\"><title>{}</title></rect>",
+            n(x + slot * 0.15),
+            n(top + ph - h),
+            n(slot * 0.7),
+            n(h),
+            b.color,
+            escape(&b.tooltip)
+        );
+    }
+    for l in c
+        .levels
+        .iter()
+        .filter(|l| l.value.is_finite() && l.value <= y1)
+    {
+        let y = py(l.value);
+        let _ = write!(
+            out,
+            "<line x1=\"{0}\" y1=\"{1}\" x2=\"{2}\" y2=\"{1}\" stroke=\"{3}\" stroke-dasharray=\"5 3\"/><text x=\"{4}\" y=\"{5}\" font-size=\"11\" fill=\"{3}\">{6}</text>",
+            n(left),
+            n(y),
+            n(left + pw),
+            l.color,
+            n(left + pw + 6.0),
+            n(y + 4.0),
+            escape(&l.label)
+        );
+    }
+    out.push_str("</svg>");
+    out
+}
+
 /// At most about `buckets` × 2 points of `points` (sorted by x): the first and last point of
 /// each bucket's minimum and maximum, so peaks survive.
 pub fn decimate(points: Vec<[f64; 2]>, buckets: usize) -> Vec<[f64; 2]> {
@@ -884,6 +1024,47 @@ mod tests {
         assert!(d.len() <= 202, "{}", d.len());
         assert!(d.iter().any(|p| p[1] == 96.0) && d.iter().any(|p| p[1] == 0.0));
         assert!(d.windows(2).all(|w| w[0][0] <= w[1][0]));
+    }
+
+    #[test]
+    fn a_bar_chart_draws_finite_bars_and_its_levels() {
+        let bars: Vec<Bar> = [0.3, 3.1, f64::NAN, 0.0]
+            .iter()
+            .enumerate()
+            .map(|(i, &value)| Bar {
+                label: format!("{}", i + 1),
+                value,
+                color: "#3d8bd9".into(),
+                tooltip: format!("sensor {} <x>", i + 1),
+            })
+            .collect();
+        let levels = [Level {
+            value: 1.3,
+            label: "fail 1.3 µT".into(),
+            color: "#a0282a".into(),
+        }];
+        let svg = bar_chart(&BarChart {
+            title: "drift",
+            x_label: "sensor",
+            y_label: "µT",
+            bars: &bars,
+            levels: &levels,
+        });
+        assert_finite_coordinates(&svg);
+        // The frame and three bars (the NaN draws none, the 0 a flat one).
+        assert_eq!(svg.matches("<rect").count(), 1 + 1 + 3);
+        assert!(svg.contains("sensor 2 &lt;x&gt;"));
+        assert!(svg.contains("stroke-dasharray=\"5 3\"") && svg.contains("fail 1.3 µT"));
+        // The tallest bar fits under the top of the frame.
+        let heights: Vec<f64> = svg
+            .split(" height=\"")
+            .skip(2)
+            .map(|p| p.split('"').next().unwrap().parse().unwrap())
+            .collect();
+        assert!(
+            heights.iter().all(|&h| h <= BAR_H - 28.0 - 44.0),
+            "{heights:?}"
+        );
     }
 
     #[test]

@@ -40,7 +40,7 @@ fn health_json(args: &[&str]) -> Value {
 }
 
 const STATUSES: [&str; 3] = ["ok", "warn", "fail"];
-const KINDS: [&str; 9] = [
+const KINDS: [&str; 10] = [
     "dead",
     "stuck",
     "noisy",
@@ -50,6 +50,7 @@ const KINDS: [&str; 9] = [
     "axes",
     "residual",
     "moved",
+    "drift",
 ];
 
 /// Checks the document against issue 5's schema and returns (sensor id, kind, axis, severity)
@@ -465,4 +466,176 @@ fn the_report_shows_the_residual_magcal_health_shows() {
         // Bundle adjustment refines the poses, so its own misfit is not the residual.
         assert!(misfit < residual, "sensor {id}: {misfit} vs {residual}");
     }
+}
+
+/// The captures of the simulated session `dir` with a drift added as a ramp over the rows
+/// (the simulator's offsets hold): `counts[sensor index]` on every axis at the last row.
+fn drifted_csv(dir: &Path, counts: &[f64], out: &Path) {
+    use magcal::captures::CaptureSet;
+    let mut set = CaptureSet::load_csv(&dir.join("captures.csv")).unwrap();
+    let last = (set.captures.len() - 1) as f64;
+    for (i, c) in set.captures.iter_mut().enumerate() {
+        // Ten seconds a capture, as a session at the bench would stamp them.
+        c.t_s = Some(10.0 * i as f64);
+        for (s, d) in counts.iter().enumerate() {
+            for a in 0..3 {
+                c.mean_counts[3 * s + a] += d * i as f64 / last;
+            }
+        }
+    }
+    set.save_csv(out).unwrap();
+}
+
+#[test]
+fn every_sensors_drift_is_in_the_json_and_the_one_that_stands_out_is_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("drift");
+    simulate(&dir, false);
+    // Every sensor drifts 12 counts per axis (0.34 µT), sensor 9 ten times as much.
+    let mut counts = vec![12.0; 32];
+    counts[8] = 120.0;
+    let csv = tmp.path().join("drifted.csv");
+    drifted_csv(&dir, &counts, &csv);
+    let rig = dir.join("rig.toml");
+    let (csv, rig) = (csv.to_str().unwrap(), rig.to_str().unwrap());
+    let doc = health_json(&["health", csv, "--rig", rig, "--json"]);
+    let found = check_schema(&doc, 99);
+    let drifts: Vec<_> = found.iter().filter(|f| f.1 == "drift").collect();
+    assert_eq!(drifts.len(), 1, "{found:?}");
+    assert_eq!((drifts[0].0, drifts[0].2.as_deref()), (9, None));
+    assert_eq!(drifts[0].3, "fail");
+    let per_ut = magcal::rig::Rig::default_rig().readout.counts_per_tesla() * 1e-6;
+    for s in doc["sensors"].as_array().unwrap() {
+        let ut = s["drift"]["magnitude_ut"]
+            .as_f64()
+            .expect("every sensor's drift");
+        let expected = if s["id"] == 9 { 120.0 } else { 12.0 } * 3f64.sqrt() / per_ut;
+        assert!((ut - expected).abs() < 0.02 * expected + 0.01, "{s}");
+    }
+    let median = doc["drift"]["median_ut"].as_f64().unwrap();
+    assert!(
+        (median - 12.0 * 3f64.sqrt() / per_ut).abs() < 0.01,
+        "{}",
+        doc["drift"]
+    );
+    let sensor9 = &doc["sensors"][8];
+    let message = sensor9["findings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|f| f["kind"] == "drift")
+        .unwrap()["message"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert!(
+        message.starts_with("Sensor 9's offset drifted 3.4"),
+        "{message}"
+    );
+    assert!(
+        message.contains(&format!("peers' median is {median:.2} µT")),
+        "{message}"
+    );
+    assert!(
+        doc["drift_definition"]
+            .as_str()
+            .unwrap()
+            .starts_with("Drift:")
+    );
+
+    // The table: the drift column and the check's line.
+    let o = magcal(&["health", csv, "--rig", rig]);
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.contains("drift µT"), "{text}");
+    assert!(text.contains("A sensor's drift is flagged above"), "{text}");
+    assert!(
+        text.contains("drift     Sensor 9's offset drifted"),
+        "{text}"
+    );
+
+    // `magcal fit` says how the offsets drifted, after the fit.
+    let bundle = tmp.path().join("b.toml");
+    let o = magcal(&["fit", csv, "--rig", rig, "--out", bundle.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("drift       "))
+        .unwrap_or_else(|| panic!("no drift line in {text}"));
+    assert!(
+        line.contains("offsets drifted 0.34")
+            && line.contains("(median over 32 sensors, largest 3.4")
+            && line.contains("at sensor 9) over ")
+            && line.contains("between 2 baselines"),
+        "{line}"
+    );
+    let misfit = text.lines().position(|l| l.starts_with("misfit")).unwrap();
+    let drift = text.lines().position(|l| l.starts_with("drift")).unwrap();
+    assert!(
+        misfit < drift,
+        "the drift line comes after the fit's: {text}"
+    );
+
+    // The simulated session itself holds its offsets: checked, nothing flagged.
+    let doc = health_json(&["health", dir.to_str().unwrap(), "--json"]);
+    assert!(doc["drift"]["skipped"].is_null());
+    assert!(check_schema(&doc, 99).iter().all(|f| f.1 != "drift"));
+}
+
+#[test]
+fn with_one_baseline_the_drift_check_says_it_was_skipped() {
+    use magcal::captures::CaptureSet;
+    use magcal::protocol::StepKind;
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("one");
+    simulate(&dir, false);
+    let mut set = CaptureSet::load_csv(&dir.join("captures.csv")).unwrap();
+    let last_baseline = set
+        .captures
+        .iter()
+        .rposition(|c| c.kind == StepKind::Baseline)
+        .unwrap();
+    set.captures.remove(last_baseline);
+    let csv = tmp.path().join("one.csv");
+    set.save_csv(&csv).unwrap();
+    let rig = dir.join("rig.toml");
+    let doc = health_json(&[
+        "health",
+        csv.to_str().unwrap(),
+        "--rig",
+        rig.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(doc["drift"]["baselines"], 1);
+    assert!(
+        doc["drift"]["skipped"]
+            .as_str()
+            .unwrap()
+            .starts_with("one baseline"),
+        "{}",
+        doc["drift"]
+    );
+    assert!(doc["sensors"][0]["drift"].is_null());
+    // No drift information: `magcal fit` prints no drift line.
+    let bundle = tmp.path().join("b.toml");
+    let o = magcal(&[
+        "fit",
+        csv.to_str().unwrap(),
+        "--rig",
+        rig.to_str().unwrap(),
+        "--out",
+        bundle.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.contains("misfit"), "{text}");
+    assert!(!text.lines().any(|l| l.starts_with("drift")), "{text}");
+    assert!(
+        doc["notes"].as_array().unwrap().iter().any(|n| n
+            .as_str()
+            .unwrap()
+            .starts_with("The drift check was skipped")),
+        "{}",
+        doc["notes"]
+    );
 }

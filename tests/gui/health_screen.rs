@@ -409,3 +409,129 @@ fn the_health_screen_holds_at_small_windows_and_with_help_open() {
             .is_some()
     );
 }
+
+#[test]
+fn a_drifting_sensor_is_a_finding_on_the_health_screen_and_the_fit_says_the_drift() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rig = Rig::default_rig();
+    let protocol = Protocol::default_protocol();
+    let config = SimConfig {
+        frames_per_step: Some(20),
+        test_poses: 0,
+        ..SimConfig::default()
+    };
+    let simulated = simulate_session(&rig, &protocol, &config);
+    let dir = tmp.path().join("drifting");
+    let meta = SessionMeta {
+        name: "drifting".into(),
+        ..SessionMeta::default()
+    };
+    let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
+    // The boards warm up: every offset moves 12 counts per axis over the session, sensor 9's
+    // ten times as much; ten seconds a capture.
+    let last = (simulated.captures.captures.len() - 1) as f64;
+    for (i, mut capture) in simulated.captures.captures.into_iter().enumerate() {
+        let f = i as f64 / last;
+        for (ch, v) in capture.mean_counts.iter_mut().enumerate() {
+            *v += f * if ch / 3 == 8 { 120.0 } else { 12.0 };
+        }
+        capture.t_s = Some(10.0 * i as f64);
+        session.append_capture(Some(i), capture).unwrap();
+    }
+    drop(session);
+
+    let mut h = harness(persisted_in(tmp.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(dir.clone()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Health));
+    h.run_steps(2);
+    h.get_by_label("Check health (captures only; fit for gain, axes and residual checks)")
+        .click();
+    assert!(
+        step_until(&mut h, Duration::from_secs(60), |wb| wb
+            .state
+            .results()
+            .is_some_and(|r| r.health.is_some())),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    h.run_steps(2);
+    let report = h
+        .state()
+        .state
+        .results()
+        .and_then(|r| r.health_report())
+        .cloned()
+        .unwrap();
+    let drifting: Vec<u32> = report
+        .sensors
+        .iter()
+        .filter(|s| s.worst(magcal::health::FindingKind::Drift).is_some())
+        .map(|s| s.id)
+        .collect();
+    assert_eq!(drifting, vec![9]);
+    // The check's line under the summary, and the sensor's drift in the table.
+    h.get_by_label(&report.drift.describe());
+    let drift_ut = report.sensor(9).unwrap().drift.unwrap().magnitude_ut;
+    assert!(
+        (drift_ut - 120.0 * 3f64.sqrt() / 60.8).abs() < 0.05,
+        "{drift_ut}"
+    );
+    assert!(h.query_all_by_label(&format!("{drift_ut:.3}")).count() >= 1);
+    assert!(
+        h.query_all_by_label("drift").count() >= 1,
+        "the finding in the table"
+    );
+    // The sensor's details: the finding's sentence and its drift against its peers'.
+    h.get_by_label("Sensor 9").click();
+    h.run_steps(2);
+    let finding = report
+        .sensor(9)
+        .unwrap()
+        .findings
+        .iter()
+        .find(|f| f.kind == magcal::health::FindingKind::Drift)
+        .unwrap();
+    assert!(finding.message.starts_with("Sensor 9's offset drifted"));
+    h.get_by_label(&finding.message);
+    let median = report.drift.median_ut.unwrap();
+    assert!(
+        h.query_all_by_label_contains(&format!("peers' median {median:.3} µT"))
+            .count()
+            >= 1
+    );
+
+    // The Fit screen's result says how the offsets drifted, the line `magcal fit` prints.
+    h.state_mut().apply(&ctx, Command::StartFit);
+    assert!(
+        step_until(&mut h, Duration::from_secs(120), |wb| wb
+            .state
+            .calibration()
+            .is_some()
+            && wb.state.tasks().is_none_or(|t| t.fit.is_none())),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
+    h.run_steps(2);
+    let input = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .fit_input()
+        .unwrap();
+    let line = input
+        .input
+        .drift
+        .as_ref()
+        .expect("two baselines: drift information")
+        .describe(&rig.sensor_ids());
+    assert!(
+        line.contains("largest 3.4") && line.contains("at sensor 9"),
+        "{line}"
+    );
+    h.get_by_label(&line);
+}

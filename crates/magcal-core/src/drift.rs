@@ -87,6 +87,17 @@ impl DriftReport {
         median(&mut v)
     }
 
+    /// The span from the first baseline to the last: "20.4 min", "95 s", "101 captures".
+    pub fn describe_span(&self) -> String {
+        match self.time_source {
+            TimeSource::CaptureTimes if self.span >= 120.0 => {
+                format!("{:.1} min", self.span / 60.0)
+            }
+            TimeSource::CaptureTimes => format!("{:.0} s", self.span),
+            TimeSource::CaptureOrder => format!("{:.0} captures", self.span),
+        }
+    }
+
     /// "offsets drifted 0.31 µT (median over 32 sensors, largest 0.62 µT at sensor 17) over
     /// 20.4 min between 5 baselines, interpolated linearly".
     pub fn describe(&self, sensor_ids: &[u32]) -> String {
@@ -94,13 +105,7 @@ impl DriftReport {
             .sensors
             .iter()
             .max_by(|a, b| a.magnitude_ut().total_cmp(&b.magnitude_ut()));
-        let span = match self.time_source {
-            TimeSource::CaptureTimes if self.span >= 120.0 => {
-                format!("{:.1} min", self.span / 60.0)
-            }
-            TimeSource::CaptureTimes => format!("{:.0} s", self.span),
-            TimeSource::CaptureOrder => format!("{:.0} captures", self.span),
-        };
+        let span = self.describe_span();
         let mut line = format!(
             "offsets drifted {:.3} µT (median over {} sensors",
             self.median_ut(),

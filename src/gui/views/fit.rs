@@ -376,6 +376,16 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
         ))
         .strong(),
     );
+    // The offsets' drift over the session (the same line as `magcal fit`), when the captures
+    // had more than one baseline.
+    let drift = state
+        .results()
+        .and_then(|r| r.fit.as_ref())
+        .and_then(|f| f.value.input.as_ref())
+        .and_then(|i| i.drift.as_ref());
+    if let (Some(drift), Some(active)) = (drift, &state.session) {
+        ui.add(egui::Label::new(drift.describe(&active.session.rig.sensor_ids())).wrap());
+    }
     let robustness = result.robustness_lines();
     if !robustness.is_empty() {
         egui::CollapsingHeader::new(format!(

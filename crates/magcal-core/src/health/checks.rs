@@ -353,6 +353,7 @@ pub(super) fn capture_report(
             findings,
             channels,
             fit: None,
+            drift: None,
         });
     }
 
@@ -383,6 +384,7 @@ pub(super) fn capture_report(
         poses,
         fit: None,
         notes,
+        drift: super::DriftSummary::default(),
         thresholds: *thresholds,
     }
 }

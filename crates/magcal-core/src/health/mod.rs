@@ -14,7 +14,10 @@
 //! [`CaptureSet::poses`] yields them), so `test` captures are indexed too.
 
 mod checks;
+mod drift;
 mod fit;
+
+pub use drift::{DRIFT_DEFINITION, DriftSummary, SensorDriftMetrics};
 
 use std::ops::ControlFlow;
 
@@ -100,6 +103,8 @@ pub enum FindingKind {
     Residual,
     /// Fitted position farther from nominal than the mounting tolerance.
     Moved,
+    /// Offset drift over the session far above the array's median.
+    Drift,
 }
 
 impl FindingKind {
@@ -114,6 +119,7 @@ impl FindingKind {
             FindingKind::Axes => "axes",
             FindingKind::Residual => "residual",
             FindingKind::Moved => "moved",
+            FindingKind::Drift => "drift",
         }
     }
 
@@ -163,7 +169,7 @@ pub struct Finding {
     /// nominal-model span); saturated: smallest distance of a capture mean to a rail, counts;
     /// offset: baseline − zero-field counts; gain: gain × nominal; axes: degrees from nominal;
     /// residual: the sensor's normalised residual / the array median; moved: mm from the
-    /// nominal position.
+    /// nominal position; drift: µT the offset moved from the first baseline to the last.
     pub value: Option<f64>,
     pub message: String,
 }
@@ -223,6 +229,9 @@ pub struct SensorHealth {
     pub findings: Vec<Finding>,
     pub channels: [ChannelMetrics; 3],
     pub fit: Option<SensorFitMetrics>,
+    /// The offset's drift over the session; `None` when the captures have fewer than two
+    /// baselines (see [`HealthReport::drift`]).
+    pub drift: Option<SensorDriftMetrics>,
 }
 
 impl SensorHealth {
@@ -272,6 +281,7 @@ impl SensorHealth {
             Metric::ResidualRmsCounts => self.fit.and_then(|f| f.residual_rms_counts),
             Metric::ResidualRatio => self.fit.and_then(|f| f.residual_ratio),
             Metric::PositionShiftMm => self.fit.and_then(|f| f.position_shift_mm),
+            Metric::DriftUt => self.drift.map(|d| d.magnitude_ut),
         }
     }
 }
@@ -296,10 +306,12 @@ pub enum Metric {
     ResidualRmsCounts,
     ResidualRatio,
     PositionShiftMm,
+    /// The offset's drift over the session (length of the vector).
+    DriftUt,
 }
 
 impl Metric {
-    pub const ALL: [Metric; 10] = [
+    pub const ALL: [Metric; 11] = [
         Metric::Status,
         Metric::NoiseCounts,
         Metric::OffsetCounts,
@@ -310,6 +322,7 @@ impl Metric {
         Metric::ResidualRmsCounts,
         Metric::ResidualRatio,
         Metric::PositionShiftMm,
+        Metric::DriftUt,
     ];
 
     /// Column title, with the unit.
@@ -325,6 +338,7 @@ impl Metric {
             Metric::ResidualRmsCounts => "residual (counts rms)",
             Metric::ResidualRatio => "residual (× median)",
             Metric::PositionShiftMm => "moved (mm)",
+            Metric::DriftUt => "drift (µT)",
         }
     }
 
@@ -360,6 +374,7 @@ impl Metric {
                 "Distance of the fitted from the nominal position, mm (the mounting tolerance \
                  is checked on it)."
             }
+            Metric::DriftUt => DRIFT_DEFINITION,
         }
     }
 }
@@ -503,6 +518,31 @@ pub struct Thresholds {
     /// Platform tolerance used to normalise pose residuals (SPEC §5: ~0.5 mm, 0.5°).
     pub placement_sigma_m: f64,
     pub placement_sigma_rad: f64,
+    /// A sensor's drift magnitude more than this many robust σ (1.4826 × MAD over the array)
+    /// above the array's median is flagged (warn), and more than `drift_fail_sigmas` fails.
+    /// Peers whose drifts are independent and normal per axis have Maxwell-distributed
+    /// magnitudes, the widest spread a healthy array shows. Measured on 20 000 such 32-sensor
+    /// arrays, the largest sensor stands 5 σ above the median in 1.4 % of them, 6 σ in 0.25 %,
+    /// 10 σ in none; with a common warm-up three times the spread, 0.06 % pass 6 σ. The core
+    /// test `health_drift::healthy_drift_spread_rarely_flags` measures the same on simulated
+    /// sessions through the whole check.
+    pub drift_warn_sigmas: f64,
+    pub drift_fail_sigmas: f64,
+    /// And it must exceed the median by at least this much (µT): 0.1 µT ≈ 6 counts, a few
+    /// times one reading's noise and about ten times the noise of a drift measured between
+    /// two 20-frame baselines (1.5 counts / √20 × √2 per axis ≈ 0.008 µT; the largest of 32
+    /// such noise drifts in simulated sessions is 0.023–0.028 µT), so a quiet array whose
+    /// drifts are all noise (MAD near 0) flags nothing.
+    pub drift_warn_floor_ut: f64,
+    /// A failure must exceed the median by at least this much (µT): 1 µT is the magnet's
+    /// field about 30 cm away broadside (SPEC §1: 59 µT on its axis at 10 cm), the far edge
+    /// of the working volume, so an offset error that large hides the magnet there.
+    pub drift_fail_floor_ut: f64,
+    /// And its drift must exceed this many σ of its own measurement noise (per axis: the
+    /// channel's noise at rest × √(2 / baseline frames)), so a noisy channel's baselines are
+    /// not read as drift: the length of a pure-noise 3-D vector passes 5 σ about once in
+    /// 70 000 (χ with 3 degrees of freedom).
+    pub drift_noise_sigmas: f64,
 }
 
 impl Default for Thresholds {
@@ -529,6 +569,11 @@ impl Default for Thresholds {
             pose_suspect_ratio: 2.5,
             placement_sigma_m: 0.0005,
             placement_sigma_rad: 0.5f64.to_radians(),
+            drift_warn_sigmas: 6.0,
+            drift_fail_sigmas: 10.0,
+            drift_warn_floor_ut: 0.1,
+            drift_fail_floor_ut: 1.0,
+            drift_noise_sigmas: 5.0,
         }
     }
 }
@@ -555,6 +600,8 @@ pub struct HealthReport {
     pub fit: Option<FitSummary>,
     /// Things the reader should know (checks skipped and why, what the fit excluded).
     pub notes: Vec<String>,
+    /// The drift check: what each sensor's drift was compared against, or why it was skipped.
+    pub drift: DriftSummary,
     #[serde(skip)]
     pub thresholds: Thresholds,
 }
@@ -909,6 +956,7 @@ impl HealthReport {
             // What the numbers mean and the tolerances they were checked with.
             map.insert("residual_definition".into(), RESIDUAL_DEFINITION.into());
             map.insert("gain_definition".into(), GAIN_DEFINITION.into());
+            map.insert("drift_definition".into(), DRIFT_DEFINITION.into());
             map.insert(
                 "mount_tolerance_mm".into(),
                 self.thresholds.mount_tolerance_mm.into(),
@@ -931,6 +979,7 @@ pub fn assess(
 ) -> Result<HealthReport, HealthError> {
     validate(rig, captures)?;
     let mut report = checks::capture_report(rig, captures, thresholds);
+    drift::add_drift_findings(&mut report, rig, captures, thresholds);
     if let Some(fit) = fit {
         if fit.model.sensors.len() != rig.sensor_count() {
             return Err(HealthError::FitSensorCount {
@@ -1202,6 +1251,7 @@ mod tests {
             findings,
             channels: [ChannelMetrics::default(); 3],
             fit: None,
+            drift: None,
         }
     }
 
@@ -1243,6 +1293,7 @@ mod tests {
             poses: Vec::new(),
             fit: None,
             notes: Vec::new(),
+            drift: DriftSummary::default(),
             thresholds: Thresholds::default(),
         };
         let ex = report.suggested_exclusions();
@@ -1273,6 +1324,7 @@ mod tests {
             poses: Vec::new(),
             fit: None,
             notes: Vec::new(),
+            drift: DriftSummary::default(),
             thresholds: Thresholds::default(),
         };
         let failures = report.strict_failures();

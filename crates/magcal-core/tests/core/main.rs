@@ -12,6 +12,7 @@ mod calibration_simulated;
 mod end_to_end;
 mod firmware_header;
 mod fuzz_findings;
+mod health_drift;
 mod health_faults;
 mod localization_common;
 mod localization_evaluate;

@@ -72,11 +72,11 @@ pub(super) fn sensor_details(
 
     ui.add_space(4.0);
     ui.label(RichText::new("Metrics").strong());
-    metrics_grid(ui, sensor, &report.thresholds);
+    metrics_grid(ui, sensor, report);
 
     ui.add_space(6.0);
     ui.label(RichText::new("Signal across poses (counts, baseline subtracted)").strong())
-        .on_hover_text("Mean of each capture minus the baseline, per axis; dashed: what the fit predicts; vertical lines: flagged poses");
+        .on_hover_text("Mean of each capture minus its offsets (interpolated between the baselines around it), per axis; dashed: what the fit predicts; vertical lines: flagged poses");
     signal_plot(ui, sensor, report, rig, extras);
 
     ui.add_space(6.0);
@@ -160,7 +160,32 @@ pub(super) fn fmt(v: Option<f64>, digits: usize) -> String {
     }
 }
 
-pub(super) fn metrics_grid(ui: &mut Ui, sensor: &SensorHealth, thresholds: &health::Thresholds) {
+/// The sensor's drift against its peers', or why there is none.
+fn drift_line(ui: &mut Ui, sensor: &SensorHealth, check: &health::DriftSummary) {
+    let text = match (sensor.drift, check.median_ut) {
+        (Some(d), Some(median)) => format!(
+            "Drift {:.3} µT ({:.0} counts) over the session; peers' median {median:.3} µT{}",
+            d.magnitude_ut,
+            d.magnitude_counts,
+            match d.robust_sigmas {
+                Some(k) => format!(", {k:+.1} robust σ from it"),
+                None => String::new(),
+            }
+        ),
+        _ => match &check.skipped {
+            Some(why) => format!("Drift not checked: {why}."),
+            None => "Drift not measured for this sensor.".into(),
+        },
+    };
+    ui.add(egui::Label::new(text).wrap()).on_hover_text(format!(
+        "{}\n{}",
+        health::DRIFT_DEFINITION,
+        check.describe()
+    ));
+}
+
+pub(super) fn metrics_grid(ui: &mut Ui, sensor: &SensorHealth, report: &HealthReport) {
+    let thresholds = &report.thresholds;
     type Row = (
         &'static str,
         usize,
@@ -244,7 +269,21 @@ pub(super) fn metrics_grid(ui: &mut Ui, sensor: &SensorHealth, thresholds: &heal
                 }
                 ui.end_row();
             }
+            ui.label("drift (µT)")
+                .on_hover_text(health::DRIFT_DEFINITION);
+            for a in Axis::ALL {
+                ui.label(fmt(sensor.drift.map(|d| d.drift_ut[a.index()]), 3));
+            }
+            ui.end_row();
+            ui.label("drift (counts)").on_hover_text(
+                "The same drift in counts: the offset at the last baseline minus at the first",
+            );
+            for a in Axis::ALL {
+                ui.label(fmt(sensor.drift.map(|d| d.drift_counts[a.index()]), 1));
+            }
+            ui.end_row();
         });
+    drift_line(ui, sensor, &report.drift);
     match sensor.fit {
         Some(fit) if fit.fitted => {
             ui.add(
@@ -296,12 +335,28 @@ pub fn signal_series(
         return None;
     }
     let base = 3 * sensor_index;
-    let baseline: [f64; 3] = match captures.baseline_counts() {
-        Some(b) => [*b.get(base)?, *b.get(base + 1)?, *b.get(base + 2)?],
-        None => [rig.readout.zero_field_counts(); 3],
-    };
+    // Each capture's own offsets, interpolated between the baselines around it (the rule the
+    // fits and the checks use); the nominal zero-field counts without a baseline.
+    let track = magcal_core::drift::OffsetTrack::from_captures(captures);
+    let zero = [rig.readout.zero_field_counts(); 3];
     let mut measured: [Vec<[f64; 2]>; 3] = Default::default();
-    for (i, c) in captures.poses().enumerate() {
+    let poses = captures
+        .captures
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.kind != crate::protocol::StepKind::Baseline);
+    for (i, (row, c)) in poses.enumerate() {
+        let baseline: [f64; 3] = match &track {
+            Some(t) => {
+                let offsets = t.offsets_for_capture(row);
+                [
+                    *offsets.get(base)?,
+                    *offsets.get(base + 1)?,
+                    *offsets.get(base + 2)?,
+                ]
+            }
+            None => zero,
+        };
         for (a, series) in measured.iter_mut().enumerate() {
             if let Some(v) = c.mean_counts.get(base + a) {
                 series.push([i as f64, v - baseline[a]]);

@@ -421,6 +421,9 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
                 .on_hover_text("Gain, axes, residual and pose checks need a fitted array"),
         };
     });
+    // The drift check's one line: the session's drift and what a sensor's is compared with.
+    ui.add(egui::Label::new(RichText::new(report.drift.describe()).color(colors::MUTED)).wrap())
+        .on_hover_text(health::DRIFT_DEFINITION);
     if !report.notes.is_empty() {
         egui::CollapsingHeader::new(format!("Notes ({})", report.notes.len()))
             .id_salt("health-notes")
@@ -459,6 +462,7 @@ mod tests {
             },
             channels: [c; 3],
             fit: None,
+            drift: None,
         }
     }
 
@@ -473,6 +477,7 @@ mod tests {
             poses: Vec::new(),
             fit: None,
             notes: Vec::new(),
+            drift: crate::health::DriftSummary::default(),
             thresholds: Thresholds::default(),
         }
     }

@@ -19,6 +19,7 @@ pub(super) fn metric_kinds(metric: Metric) -> &'static [FindingKind] {
         Metric::GainRatio => &[FindingKind::Gain],
         Metric::AxisErrorDeg => &[FindingKind::Axes],
         Metric::ResidualRmsCounts | Metric::ResidualRatio => &[FindingKind::Residual],
+        Metric::DriftUt => &[FindingKind::Drift],
     }
 }
 
@@ -27,7 +28,7 @@ pub(super) fn metric_digits(metric: Metric) -> usize {
         Metric::Status => 0,
         Metric::OffsetCounts | Metric::HeadroomCounts => 0,
         Metric::SpanRatio | Metric::ResidualRatio => 2,
-        Metric::GainRatio => 3,
+        Metric::GainRatio | Metric::DriftUt => 3,
         _ => 1,
     }
 }
