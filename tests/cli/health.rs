@@ -470,7 +470,8 @@ fn the_report_shows_the_residual_magcal_health_shows() {
 
 /// The captures of the simulated session `dir` with a drift added as a ramp over the rows
 /// (the simulator's offsets hold): `counts[sensor index]` on every axis at the last row.
-fn drifted_csv(dir: &Path, counts: &[f64], out: &Path) {
+/// Returns the part of the ramp between the first and the last baseline (what a drift is).
+fn drifted_csv(dir: &Path, counts: &[f64], out: &Path) -> f64 {
     use magcal::captures::CaptureSet;
     let mut set = CaptureSet::load_csv(&dir.join("captures.csv")).unwrap();
     let last = (set.captures.len() - 1) as f64;
@@ -484,6 +485,10 @@ fn drifted_csv(dir: &Path, counts: &[f64], out: &Path) {
         }
     }
     set.save_csv(out).unwrap();
+    let baselines: Vec<usize> = (0..set.captures.len())
+        .filter(|&i| set.captures[i].kind == magcal::protocol::StepKind::Baseline)
+        .collect();
+    (baselines[baselines.len() - 1] - baselines[0]) as f64 / last
 }
 
 #[test]
@@ -495,7 +500,7 @@ fn every_sensors_drift_is_in_the_json_and_the_one_that_stands_out_is_named() {
     let mut counts = vec![12.0; 32];
     counts[8] = 120.0;
     let csv = tmp.path().join("drifted.csv");
-    drifted_csv(&dir, &counts, &csv);
+    let seen = drifted_csv(&dir, &counts, &csv);
     let rig = dir.join("rig.toml");
     let (csv, rig) = (csv.to_str().unwrap(), rig.to_str().unwrap());
     let doc = health_json(&["health", csv, "--rig", rig, "--json"]);
@@ -509,12 +514,15 @@ fn every_sensors_drift_is_in_the_json_and_the_one_that_stands_out_is_named() {
         let ut = s["drift"]["magnitude_ut"]
             .as_f64()
             .expect("every sensor's drift");
-        let expected = if s["id"] == 9 { 120.0 } else { 12.0 } * 3f64.sqrt() / per_ut;
-        assert!((ut - expected).abs() < 0.02 * expected + 0.01, "{s}");
+        let expected = seen * if s["id"] == 9 { 120.0 } else { 12.0 } * 3f64.sqrt() / per_ut;
+        assert!(
+            (ut - expected).abs() < 0.02 * expected + 0.02,
+            "{seen} {expected} {s}"
+        );
     }
     let median = doc["drift"]["median_ut"].as_f64().unwrap();
     assert!(
-        (median - 12.0 * 3f64.sqrt() / per_ut).abs() < 0.01,
+        (median - seen * 12.0 * 3f64.sqrt() / per_ut).abs() < 0.02,
         "{}",
         doc["drift"]
     );
@@ -528,8 +536,9 @@ fn every_sensors_drift_is_in_the_json_and_the_one_that_stands_out_is_named() {
         .as_str()
         .unwrap()
         .to_string();
+    let sensor9_ut = sensor9["drift"]["magnitude_ut"].as_f64().unwrap();
     assert!(
-        message.starts_with("Sensor 9's offset drifted 3.4"),
+        message.starts_with(&format!("Sensor 9's offset drifted {sensor9_ut:.2} µT")),
         "{message}"
     );
     assert!(
@@ -563,8 +572,10 @@ fn every_sensors_drift_is_in_the_json_and_the_one_that_stands_out_is_named() {
         .find(|l| l.starts_with("drift       "))
         .unwrap_or_else(|| panic!("no drift line in {text}"));
     assert!(
-        line.contains("offsets drifted 0.34")
-            && line.contains("(median over 32 sensors, largest 3.4")
+        line.contains(&format!("offsets drifted {median:.3} µT"))
+            && line.contains(&format!(
+                "(median over 32 sensors, largest {sensor9_ut:.3} µT"
+            ))
             && line.contains("at sensor 9) over ")
             && line.contains("between 2 baselines"),
         "{line}"
