@@ -1058,7 +1058,8 @@ mod tests {
         // The tallest bar fits under the top of the frame.
         let heights: Vec<f64> = svg
             .split(" height=\"")
-            .skip(2)
+            // The <svg>, its background and the frame come first.
+            .skip(3)
             .map(|p| p.split('"').next().unwrap().parse().unwrap())
             .collect();
         assert!(
