@@ -31,8 +31,8 @@ fn with_drift(rig: &Rig, captures: &CaptureSet, drift_ut: &[[f64; 3]]) -> Captur
     for (i, c) in out.captures.iter_mut().enumerate() {
         let f = i as f64 / last;
         for (s, d) in drift_ut.iter().enumerate() {
-            for a in 0..3 {
-                c.mean_counts[3 * s + a] += f * d[a] * counts_per_ut;
+            for (a, d) in d.iter().enumerate() {
+                c.mean_counts[3 * s + a] += f * d * counts_per_ut;
             }
         }
     }
