@@ -215,7 +215,11 @@ fn the_simulator_can_be_a_real_bench() {
     h.get_by_label("Create session").click();
     h.run_steps(3);
     let wb = h.state();
-    let acq = wb.state.source.as_ref().expect("the simulator is connected");
+    let acq = wb
+        .state
+        .source
+        .as_ref()
+        .expect("the simulator is connected");
     assert!(
         acq.choice.describe().contains("real bench"),
         "{}",

@@ -19,28 +19,9 @@ fn session(config: SimConfig) -> (Rig, SimulatedSession) {
     (rig, s)
 }
 
-/// The built-in protocol with a baseline before each new height (as a real bench needs).
+/// The built-in protocol: it takes a baseline before each new height (as a real bench needs).
 fn height_baselines() -> Protocol {
-    let mut p = Protocol::default_protocol();
-    let mut steps = Vec::new();
-    let mut last = None;
-    for st in p.steps.drain(..) {
-        if st.kind == StepKind::Pose && last.is_some() && st.height_index != last {
-            steps.push(magcal_core::protocol::Step {
-                kind: StepKind::Baseline,
-                pose: None,
-                frames: 200,
-                height_index: None,
-                label: "b".into(),
-            });
-        }
-        if st.kind == StepKind::Pose {
-            last = st.height_index;
-        }
-        steps.push(st);
-    }
-    p.steps = steps;
-    p
+    Protocol::default_protocol()
 }
 
 fn fit(rig: &Rig, s: &SimulatedSession) -> (CalibrationInput, CalibrationResult) {
