@@ -190,8 +190,15 @@ fn session(out: &mut String, data: &ReportData) {
         out,
         "Captures used",
         &format!(
-            "{} baseline, {} calibration poses, {} held-out test captures",
-            data.baselines, data.poses, data.tests
+            "{} {}, {} calibration poses, {} held-out test captures",
+            data.baselines,
+            if data.baselines == 1 {
+                "baseline"
+            } else {
+                "baselines"
+            },
+            data.poses,
+            data.tests
         ),
     );
     out.push_str("</table>");

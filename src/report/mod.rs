@@ -617,7 +617,8 @@ mod tests {
             ..ReportOptions::default()
         };
         let data = ReportData::compute(source, options).unwrap();
-        assert_eq!((data.baselines, data.poses, data.tests), (2, 99, 2));
+        // The paper protocol's baselines: start, before heights 2 and 3, end.
+        assert_eq!((data.baselines, data.poses, data.tests), (4, 99, 2));
         assert_eq!(data.fit_is_current, Some(true));
         // The same evaluation as `magcal evaluate` (nominal before, the bundle after).
         let all = data.evaluation.done().unwrap();
