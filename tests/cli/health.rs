@@ -578,7 +578,8 @@ fn every_sensors_drift_is_in_the_json_and_the_one_that_stands_out_is_named() {
                 "(median over 32 sensors, largest {sensor9_ut:.3} µT"
             ))
             && line.contains("at sensor 9) over ")
-            && line.contains("between 2 baselines"),
+            // Start, before heights 2 and 3, end.
+            && line.contains("between 4 baselines"),
         "{line}"
     );
     let misfit = text.lines().position(|l| l.starts_with("misfit")).unwrap();
@@ -602,12 +603,17 @@ fn with_one_baseline_the_drift_check_says_it_was_skipped() {
     let dir = tmp.path().join("one");
     simulate(&dir, false);
     let mut set = CaptureSet::load_csv(&dir.join("captures.csv")).unwrap();
-    let last_baseline = set
+    // Only the opening baseline is kept.
+    let first_baseline = set
         .captures
         .iter()
-        .rposition(|c| c.kind == StepKind::Baseline)
+        .position(|c| c.kind == StepKind::Baseline)
         .unwrap();
-    set.captures.remove(last_baseline);
+    let mut index = 0;
+    set.captures.retain(|c| {
+        index += 1;
+        c.kind != StepKind::Baseline || index - 1 == first_baseline
+    });
     let csv = tmp.path().join("one.csv");
     set.save_csv(&csv).unwrap();
     let rig = dir.join("rig.toml");

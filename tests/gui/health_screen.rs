@@ -134,10 +134,11 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
         })
         .map(|(i, _)| i)
         .collect();
-    assert_eq!(flagged, vec![41]);
+    // Pose 40 is step 42: the baselines at the start and before height 2 come first.
+    assert_eq!(flagged, vec![42]);
     h.state_mut().apply(&ctx, Command::RecapturePose(40));
     assert_eq!(h.state().state.view, View::Protocol);
-    assert_eq!(h.state().state.session.as_ref().unwrap().current_step, 41);
+    assert_eq!(h.state().state.session.as_ref().unwrap().current_step, 42);
 
     // Findings and exclusions belong to this session: closing it forgets them, so another
     // session's pose 40 is not left out of its fit.

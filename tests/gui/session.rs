@@ -178,9 +178,21 @@ fn capture_every_step_resume_fit_and_cancel() {
     assert!(all.held_out.is_none(), "the session has no test captures");
     let (before, after) = (e.before.summary, e.after.summary);
     eprintln!("{}", magcal::evaluation::format_table(e));
+    let baselines = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .session
+        .protocol
+        .steps
+        .iter()
+        .filter(|s| s.kind == magcal::protocol::StepKind::Baseline)
+        .count();
     assert_eq!(
         after.points,
-        steps - 3,
+        steps - baselines - 1,
         "every pose located (baselines and the skip aside)"
     );
     assert!(

@@ -205,6 +205,30 @@ impl CaptureSet {
         Some(mean)
     }
 
+    /// Noise of one frame per channel over the baselines that recorded a spread: their
+    /// variances pooled by degrees of freedom (frames − 1); `None` when none did.
+    pub fn baseline_noise_counts(&self) -> Option<Vec<f64>> {
+        let n = self.sensor_count * 3;
+        let spreads: Vec<(f64, &Vec<f64>)> = self
+            .baselines()
+            .filter_map(|c| {
+                c.std_counts
+                    .as_ref()
+                    .map(|s| (f64::from(c.n_frames.max(2) - 1), s))
+            })
+            .filter(|(_, s)| s.len() == n)
+            .collect();
+        if spreads.is_empty() {
+            return None;
+        }
+        let dof: f64 = spreads.iter().map(|(d, _)| d).sum();
+        Some(
+            (0..n)
+                .map(|c| (spreads.iter().map(|(d, s)| d * s[c] * s[c]).sum::<f64>() / dof).sqrt())
+                .collect(),
+        )
+    }
+
     pub fn has_std(&self) -> bool {
         self.captures.iter().any(|c| c.std_counts.is_some())
     }

@@ -138,9 +138,7 @@ impl Workbench {
             return;
         };
         let mean = capture.mean_counts.clone();
-        let baseline_noise = (capture.kind == crate::protocol::StepKind::Baseline)
-            .then(|| capture.std_counts.clone())
-            .flatten();
+        let is_baseline = capture.kind == crate::protocol::StepKind::Baseline;
         let row = match active.session.append_capture(run.step, capture) {
             Ok(row) => row,
             Err(e) => {
@@ -183,7 +181,10 @@ impl Workbench {
         active.auto_capture.armed = false;
         if let Some(acq) = &mut self.state.source {
             acq.baseline_counts = baseline;
-            if let Some(noise) = baseline_noise {
+            // Every baseline so far, pooled: a short one alone is a poor noise figure.
+            if is_baseline
+                && let Some(noise) = active.session.effective_captures().baseline_noise_counts()
+            {
                 acq.set_channel_noise(noise);
             }
         }

@@ -255,7 +255,22 @@ impl StabilityDetector {
 
     /// Per-channel noise, e.g. a baseline capture's `std_counts`, so a noisy channel does not
     /// keep the magnet from ever counting as still.
-    pub fn with_channel_noise(mut self, noise_counts: Vec<f64>) -> StabilityDetector {
+    /// Each channel's own noise. A channel's figure is taken as at least half the median of
+    /// them: from a short baseline (a few frames) a few of 96 estimates fall far below the
+    /// truth, and a detector trusting one would never call the signal still.
+    pub fn with_channel_noise(mut self, mut noise_counts: Vec<f64>) -> StabilityDetector {
+        let mut finite: Vec<f64> = noise_counts
+            .iter()
+            .copied()
+            .filter(|n| n.is_finite())
+            .collect();
+        if !finite.is_empty() {
+            finite.sort_by(f64::total_cmp);
+            let floor = 0.5 * finite[finite.len() / 2];
+            for n in noise_counts.iter_mut().filter(|n| n.is_finite()) {
+                *n = n.max(floor);
+            }
+        }
         self.channel_noise_counts = Some(noise_counts);
         self
     }

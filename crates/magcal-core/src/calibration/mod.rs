@@ -203,19 +203,8 @@ impl CalibrationInput {
                 offset_counts: drifting.map(|t| t.offsets_for_capture(row)),
             });
         }
-        // RMS over the baselines that recorded a spread (a frame's noise, not the mean's).
-        let spreads: Vec<&Vec<f64>> = captures
-            .baselines()
-            .filter_map(|c| c.std_counts.as_ref())
-            .filter(|s| s.len() == n)
-            .collect();
-        let baseline_noise_counts = (!spreads.is_empty()).then(|| {
-            (0..n)
-                .map(|c| {
-                    (spreads.iter().map(|s| s[c] * s[c]).sum::<f64>() / spreads.len() as f64).sqrt()
-                })
-                .collect()
-        });
+        // Pooled over the baselines that recorded a spread (a frame's noise, not the mean's).
+        let baseline_noise_counts = captures.baseline_noise_counts();
         let input = CalibrationInput {
             nominal: rig.clone(),
             moment_am2: rig.magnet.moment_am2,
