@@ -7,11 +7,12 @@ use std::ops::ControlFlow;
 use magcal_core::calibration::{
     CalibrationInput, CalibrationResult, ExcludedItem, FitOptions, Method, calibrate,
 };
-use magcal_core::evaluation::{self, ErrorSummary, EvaluateOptions};
-use magcal_core::model::ArrayModel;
+use magcal_core::evaluation::{self, EvaluateOptions};
 use magcal_core::protocol::Protocol;
 use magcal_core::rig::Rig;
 use magcal_core::simulator::{SimConfig, SimulatedSession, simulate_session};
+
+use crate::held_out::held_out;
 
 fn session(seed: u64, faults: bool) -> (Rig, SimulatedSession) {
     let rig = Rig::default_rig();
@@ -33,30 +34,6 @@ fn fit(rig: &Rig, s: &SimulatedSession, method: Method) -> CalibrationResult {
         ControlFlow::Continue(())
     })
     .expect("fit")
-}
-
-fn held_out(label: &str, model: &ArrayModel, s: &SimulatedSession) -> ErrorSummary {
-    let (set, indices) = evaluation::select_captures(&s.captures);
-    assert_eq!(set, evaluation::EvaluationSet::HeldOut);
-    let e = evaluation::evaluate_model(
-        "after",
-        model,
-        &s.captures,
-        &indices,
-        &EvaluateOptions::default(),
-    )
-    .expect("evaluate")
-    .summary;
-    println!(
-        "{label}: position {:.3?} mm, direction {:.3?} deg (mean angle {:.3}°), {}/{} converged",
-        e.mean_abs_position_mm.as_slice(),
-        e.mean_abs_direction_deg.as_slice(),
-        e.mean_direction_deg,
-        e.converged,
-        e.points
-    );
-    assert_eq!(e.converged, e.points);
-    e
 }
 
 #[test]

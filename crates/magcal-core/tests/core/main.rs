@@ -14,6 +14,7 @@ mod firmware_header;
 mod fuzz_findings;
 mod health_drift;
 mod health_faults;
+mod held_out;
 mod localization_common;
 mod localization_evaluate;
 mod localization_locate;

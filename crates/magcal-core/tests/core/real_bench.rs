@@ -1,6 +1,7 @@
 //! The simulator's real-bench effects (issue 13): offsets that drift, a magnet magnetised off
 //! its geometric axis, a cruder fixture. Each is recovered by the fit, and with all of them on
-//! the held-out poses are still located within 0.10 mm per axis and 0.10°.
+//! the held-out poses are still located within 0.10 mm per axis and 0.10° in the frame the
+//! fixture realised.
 
 use std::ops::ControlFlow;
 
@@ -8,10 +9,13 @@ use magcal_core::calibration::{
     CalibrationInput, CalibrationResult, FitOptions, Method, calibrate,
 };
 use magcal_core::drift::TimeSource;
-use magcal_core::evaluation::{self, ErrorSummary, EvaluateOptions};
+use magcal_core::evaluation::ErrorSummary;
 use magcal_core::protocol::{Protocol, StepKind};
 use magcal_core::rig::Rig;
 use magcal_core::simulator::{SimConfig, SimulatedSession, simulate_session};
+use nalgebra::Vector3;
+
+use crate::held_out::{FixtureFrame, held_out_points, in_fixture_frame, print_summary};
 
 fn session(config: SimConfig) -> (Rig, SimulatedSession) {
     let rig = Rig::default_rig();
@@ -40,30 +44,6 @@ fn fit(rig: &Rig, s: &SimulatedSession) -> (CalibrationInput, CalibrationResult)
     (input, result)
 }
 
-fn held_out(label: &str, result: &CalibrationResult, s: &SimulatedSession) -> ErrorSummary {
-    let (set, indices) = evaluation::select_captures(&s.captures);
-    assert_eq!(set, evaluation::EvaluationSet::HeldOut);
-    let e = evaluation::evaluate_model(
-        "after",
-        &result.array_model(),
-        &s.captures,
-        &indices,
-        &EvaluateOptions::default(),
-    )
-    .expect("evaluate")
-    .summary;
-    println!(
-        "{label}: position {:.3?} mm, direction {:.3?} deg (mean angle {:.3}°), {}/{} converged",
-        e.mean_abs_position_mm.as_slice(),
-        e.mean_abs_direction_deg.as_slice(),
-        e.mean_direction_deg,
-        e.converged,
-        e.points
-    );
-    assert_eq!(e.converged, e.points);
-    e
-}
-
 /// RMS over channels of (estimated − true) drift from the first baseline to the last, relative
 /// to the RMS of the true drift.
 fn drift_error(input: &CalibrationInput, s: &SimulatedSession) -> f64 {
@@ -90,28 +70,27 @@ fn drift_error(input: &CalibrationInput, s: &SimulatedSession) -> f64 {
     (err_sq / true_sq).sqrt()
 }
 
-/// The mean of the calibration poses' placement errors (nominal − true, m): the fixture defines
-/// the world frame only through them, so a fit's frame is off the truth by about this much (σ
-/// of one placement / √poses: 0.1 mm per axis for 1 mm and 99 poses) whatever the estimator.
-fn fixture_frame_offset_m(s: &SimulatedSession) -> nalgebra::Vector3<f64> {
-    let offsets: Vec<_> = s
-        .captures
-        .captures
-        .iter()
-        .zip(&s.true_poses)
-        .filter(|(c, _)| c.kind == StepKind::Pose)
-        .map(|(c, t)| c.pose.expect("pose").position_m - t.expect("placed").position_m)
-        .collect();
-    offsets.iter().sum::<nalgebra::Vector3<f64>>() / offsets.len() as f64
+/// Held-out figures over several seeds (means of each seed's mean absolute error per axis).
+#[derive(Default)]
+struct Figures {
+    /// Against the true poses in the ideal world frame (mm, °).
+    position_mm: Vector3<f64>,
+    direction_deg: Vector3<f64>,
+    /// With the truth carried into the frame the fixture realised (mm, °).
+    fixture_position_mm: Vector3<f64>,
+    fixture_direction_deg: Vector3<f64>,
+    /// What a perfect calibration in the fixture's frame would show in the ideal frame: how far
+    /// that frame moves the held-out poses (mm).
+    frame_only_position_mm: Vector3<f64>,
 }
 
-#[test]
-fn with_every_real_bench_effect_each_is_recovered_and_the_held_out_poses_are_located() {
-    let seeds = 1..=4u64;
-    let mut position_mm = nalgebra::Vector3::zeros();
-    let mut direction_deg = nalgebra::Vector3::zeros();
-    let mut frame_mm = nalgebra::Vector3::zeros();
-    for seed in seeds.clone() {
+/// Simulates, fits and evaluates a real-bench session for each seed, checking that each
+/// effect is recovered: the drift within 10 %, the fixture's scatter within 30 %, the
+/// magnetisation axis within 0.2°.
+fn real_bench_figures(seeds: std::ops::RangeInclusive<u64>) -> Figures {
+    let n = seeds.clone().count() as f64;
+    let mut f = Figures::default();
+    for seed in seeds {
         let config = SimConfig {
             seed,
             test_poses: 40,
@@ -119,17 +98,27 @@ fn with_every_real_bench_effect_each_is_recovered_and_the_held_out_poses_are_loc
         };
         let (rig, s) = session(config.clone());
         let (input, result) = fit(&rig, &s);
-        let e = held_out(&format!("real bench, seed {seed}"), &result, &s);
+        let points = held_out_points(&result.array_model(), &s);
+        let e = ErrorSummary::of(&points);
+        print_summary(&format!("real bench, seed {seed}"), &e);
+        let frame = FixtureFrame::of(&s, &config);
+        let in_frame = in_fixture_frame(&points, &frame);
+        print_summary("  in the fixture's frame", &in_frame);
+        let frame_only = points
+            .iter()
+            .map(|p| (frame.apply(&p.nominal).position_m - p.nominal.position_m).abs() * 1e3)
+            .sum::<Vector3<f64>>()
+            / points.len() as f64;
         let drift_rel = drift_error(&input, &s);
         let robust = result.robust.as_ref().expect("bundle report");
         let placement = robust.placement;
         let axis = robust.magnet_axis.expect("axis estimated").axis;
         let true_axis = config.magnet_axis();
-        let frame = fixture_frame_offset_m(&s) * 1e3;
         println!(
             "  drift error {:.1} % of the true drift; placement {:.3} mm / {:.3}° (truth {:.3} \
-             mm / {:.3}°); magnet axis {:.3}° (truth {:.3}°), tilt error {:.3}°; the \
-             fixture's frame is off by {:.3?} mm",
+             mm / {:.3}°); magnet axis {:.3}° (truth {:.3}°), tilt error {:.3}°; the fixture's \
+             frame: translation {:.3?} mm, rotation {:.4}°, scale 1{:+.1e}, moves the held-out \
+             poses {:.3?} mm",
             100.0 * drift_rel,
             placement.position_m * 1e3,
             placement.angle_rad.to_degrees(),
@@ -138,10 +127,11 @@ fn with_every_real_bench_effect_each_is_recovered_and_the_held_out_poses_are_loc
             axis.offset_rad().to_degrees(),
             true_axis.offset_rad().to_degrees(),
             (axis.tilt - true_axis.tilt).norm().to_degrees(),
-            frame.as_slice(),
+            (frame.translation_m * 1e3).as_slice(),
+            frame.angle_rad().to_degrees(),
+            frame.scale - 1.0,
+            frame_only.as_slice(),
         );
-        // Each effect recovered: the drift within 10 %, the fixture's scatter within 30 %, the
-        // magnetisation axis within 0.2°.
         assert!(drift_rel <= 0.10, "seed {seed}: drift error {drift_rel}");
         let within_30 = |est: f64, truth: f64| (est / truth - 1.0).abs() <= 0.30;
         assert!(within_30(placement.position_m, config.placement_sigma_m));
@@ -150,26 +140,62 @@ fn with_every_real_bench_effect_each_is_recovered_and_the_held_out_poses_are_loc
             config.placement_per_component_rad()
         ));
         assert!((axis.tilt - true_axis.tilt).norm() < 0.2f64.to_radians());
-        let n = seeds.clone().count() as f64;
-        position_mm += e.mean_abs_position_mm / n;
-        direction_deg += e.mean_abs_direction_deg / n;
-        frame_mm += frame.abs() / n;
+        f.position_mm += e.mean_abs_position_mm / n;
+        f.direction_deg += e.mean_abs_direction_deg / n;
+        f.fixture_position_mm += in_frame.mean_abs_position_mm / n;
+        f.fixture_direction_deg += in_frame.mean_abs_direction_deg / n;
+        f.frame_only_position_mm += frame_only / n;
     }
     println!(
-        "mean over seeds: position {:.3?} mm, direction {:.3?}°, fixture frame offset {:.3?} mm",
-        position_mm.as_slice(),
-        direction_deg.as_slice(),
-        frame_mm.as_slice()
+        "mean over seeds: position {:.3?} mm, direction {:.3?}°; in the fixture's frame {:.3?} \
+         mm, {:.3?}°; a perfect calibration in the fixture's frame {:.3?} mm",
+        f.position_mm.as_slice(),
+        f.direction_deg.as_slice(),
+        f.fixture_position_mm.as_slice(),
+        f.fixture_direction_deg.as_slice(),
+        f.frame_only_position_mm.as_slice(),
     );
-    // The paper's per-axis direction error within 0.10°; the position within 0.10 mm of the
-    // offset of the frame that the fixture's scatter leaves (which no fit can see).
-    assert!(direction_deg.max() <= 0.10, "{direction_deg:?}");
+    f
+}
+
+/// Issue 13's figures: 0.10 mm per axis and 0.10°. Measured against the frame the fixture
+/// realised, since the fixture's nominal poses are all a calibration knows of the world frame;
+/// in the ideal frame the direction still meets 0.10°, and the position is at most 0.05 mm per
+/// axis worse than a perfect calibration in the fixture's frame would be (that frame itself
+/// moves the held-out poses by about 0.1 mm at 1 mm placement scatter and 99 poses).
+fn assert_issue_13_figures(f: &Figures) {
+    assert!(
+        f.fixture_position_mm.max() <= 0.10,
+        "{:?}",
+        f.fixture_position_mm
+    );
+    assert!(
+        f.fixture_direction_deg.max() <= 0.10,
+        "{:?}",
+        f.fixture_direction_deg
+    );
+    assert!(f.direction_deg.max() <= 0.10, "{:?}", f.direction_deg);
     for a in 0..3 {
         assert!(
-            position_mm[a] <= 0.10 + frame_mm[a],
-            "axis {a}: {position_mm:?} vs frame {frame_mm:?}"
+            f.position_mm[a] <= f.frame_only_position_mm[a] + 0.05,
+            "axis {a}: {:?} vs the fixture's frame alone {:?}",
+            f.position_mm,
+            f.frame_only_position_mm
         );
     }
+}
+
+#[test]
+fn with_every_real_bench_effect_each_is_recovered_and_the_held_out_poses_are_located() {
+    assert_issue_13_figures(&real_bench_figures(1..=4));
+}
+
+/// The same over 16 seeds (about a minute on two cores), for the figures in the notes:
+/// `cargo test -p magcal-core --test core real_bench -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn real_bench_figures_over_16_seeds() {
+    assert_issue_13_figures(&real_bench_figures(1..=16));
 }
 
 /// The magnet as a calibrated object: a magnet 6 % weaker than the rig says, magnetised 2° off
