@@ -1,42 +1,29 @@
 //! The Health screen inside the workbench: check a faulty session, see the failed sensors,
 //! exclude what the check suggests, and the next fit leaves it out.
 
+use std::path::Path;
 use std::time::Duration;
 
 use super::support::{harness, persisted_in, step_until};
+use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
+use magcal::gui::app::Workbench;
 use magcal::gui::command::Command;
 use magcal::gui::state::View;
+use magcal::health::HealthReport;
 use magcal::protocol::Protocol;
 use magcal::rig::Rig;
 use magcal::session::{Session, SessionMeta};
 use magcal::simulator::{SimConfig, simulate_session};
 
-#[test]
-fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
-    let tmp = tempfile::tempdir().unwrap();
-    let rig = Rig::default_rig();
-    let protocol = Protocol::default_protocol();
-    let config = SimConfig {
-        frames_per_step: Some(20),
-        ..SimConfig::default().with_standard_faults()
-    };
-    let simulated = simulate_session(&rig, &protocol, &config);
-    let dir = tmp.path().join("faulty");
-    let meta = SessionMeta {
-        name: "faulty".into(),
-        ..SessionMeta::default()
-    };
-    let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
-    for (i, capture) in simulated.captures.captures.into_iter().enumerate() {
-        session.append_capture(Some(i), capture).unwrap();
-    }
-    drop(session);
-
-    let mut h = harness(persisted_in(tmp.path()));
+/// Opens the session at `dir` in a workbench persisted in `home`, runs the Health screen's
+/// captures-only check as an operator would (its button) and waits for the report.
+fn check_health_of(home: &Path, dir: &Path) -> (Harness<'static, Workbench>, HealthReport) {
+    let mut h = harness(persisted_in(home));
     h.run_steps(2);
     let ctx = h.ctx.clone();
-    h.state_mut().apply(&ctx, Command::OpenSession(dir.clone()));
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(dir.to_path_buf()));
     h.state_mut().apply(&ctx, Command::Navigate(View::Health));
     h.run_steps(2);
     h.get_by_label("Check health (captures only; fit for gain, axes and residual checks)")
@@ -57,6 +44,30 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
         .and_then(|r| r.health_report())
         .cloned()
         .unwrap();
+    (h, report)
+}
+
+#[test]
+fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rig = Rig::default_rig();
+    let protocol = Protocol::default_protocol();
+    let config = SimConfig {
+        frames_per_step: Some(20),
+        ..SimConfig::default().with_standard_faults()
+    };
+    let simulated = simulate_session(&rig, &protocol, &config);
+    let dir = tmp.path().join("faulty");
+    let meta = SessionMeta {
+        name: "faulty".into(),
+        ..SessionMeta::default()
+    };
+    let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
+    simulated.append_to(&mut session).unwrap();
+    drop(session);
+
+    let (mut h, report) = check_health_of(tmp.path(), &dir);
+    let ctx = h.ctx.clone();
     let failed: Vec<u32> = report
         .sensors
         .iter()
@@ -249,9 +260,7 @@ fn the_health_screen_holds_at_small_windows_and_with_help_open() {
     let simulated = simulate_session(&rig, &protocol, &config);
     let dir = tmp.path().join("faulty");
     let mut session = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
-    for (i, capture) in simulated.captures.captures.into_iter().enumerate() {
-        session.append_capture(Some(i), capture).unwrap();
-    }
+    simulated.append_to(&mut session).unwrap();
     drop(session);
     let wb = Workbench::new(persisted_in(tmp.path()), DialogProvider::stub());
     let mut h =
@@ -431,40 +440,24 @@ fn a_drifting_sensor_is_a_finding_on_the_health_screen_and_the_fit_says_the_drif
     // The boards warm up: every offset moves 12 counts per axis over the session, sensor 9's
     // ten times as much; ten seconds a capture.
     let last = (simulated.captures.captures.len() - 1) as f64;
-    for (i, mut capture) in simulated.captures.captures.into_iter().enumerate() {
+    for (i, (mut capture, step)) in simulated
+        .captures
+        .captures
+        .into_iter()
+        .zip(simulated.steps)
+        .enumerate()
+    {
         let f = i as f64 / last;
         for (ch, v) in capture.mean_counts.iter_mut().enumerate() {
             *v += f * if ch / 3 == 8 { 120.0 } else { 12.0 };
         }
         capture.t_s = Some(10.0 * i as f64);
-        session.append_capture(Some(i), capture).unwrap();
+        session.append_capture(step, capture).unwrap();
     }
     drop(session);
 
-    let mut h = harness(persisted_in(tmp.path()));
-    h.run_steps(2);
+    let (mut h, report) = check_health_of(tmp.path(), &dir);
     let ctx = h.ctx.clone();
-    h.state_mut().apply(&ctx, Command::OpenSession(dir.clone()));
-    h.state_mut().apply(&ctx, Command::Navigate(View::Health));
-    h.run_steps(2);
-    h.get_by_label("Check health (captures only; fit for gain, axes and residual checks)")
-        .click();
-    assert!(
-        step_until(&mut h, Duration::from_secs(60), |wb| wb
-            .state
-            .results()
-            .is_some_and(|r| r.health.is_some())),
-        "{:?}",
-        h.state().state.messages.log
-    );
-    h.run_steps(2);
-    let report = h
-        .state()
-        .state
-        .results()
-        .and_then(|r| r.health_report())
-        .cloned()
-        .unwrap();
     let drifting: Vec<u32> = report
         .sensors
         .iter()
