@@ -142,7 +142,7 @@ fn header(out: &mut String, data: &ReportData) {
         escape(&data.generated)
     );
     if let Some(e) = data.evaluation.done().and_then(|all| all.headline()) {
-        let (title, _) = set_heading(e.set);
+        let (title, _) = e.set.heading();
         let _ = write!(
             out,
             "<p class=\"headline\"><b>{}</b>: mean 3-D position error {} mm before calibration, <b>{} mm after</b> (max {} mm); direction {}° before, <b>{}° after</b>, over {} poses.</p>",
@@ -461,22 +461,8 @@ fn left_out(out: &mut String, data: &ReportData) {
     out.push_str("</section>");
 }
 
-/// Where the evaluated points come from (as the workbench says it).
-fn set_heading(set: EvaluationSet) -> (&'static str, &'static str) {
-    match set {
-        EvaluationSet::HeldOut => (
-            "Held-out test captures",
-            "test poses captured in a second pass; the fit has not seen them",
-        ),
-        EvaluationSet::CalibrationPoses => (
-            "Calibration poses",
-            "optimistic: the fit has seen these poses (see the cross-validation for held-out heights)",
-        ),
-    }
-}
-
 fn set_title_html(set: EvaluationSet) -> String {
-    let (title, _) = set_heading(set);
+    let (title, _) = set.heading();
     let badge = match set {
         EvaluationSet::HeldOut => "<span class=\"badge honest\">held out</span>",
         EvaluationSet::CalibrationPoses => "<span class=\"badge optimistic\">optimistic</span>",
@@ -570,7 +556,7 @@ fn before_after(out: &mut String, data: &ReportData) {
     }
     out.push_str("<p class=\"note\">Every pose located from a cold start with the nominal rig (before) and the calibrated bundle (after), errors against the nominal poses. Direction per axis: asin |Δh|; 3-D: the angle between the directions.</p>");
     for e in sets_in_order(data) {
-        let (_, detail) = set_heading(e.set);
+        let (_, detail) = e.set.heading();
         let _ = write!(
             out,
             "<h3>{} — {} poses</h3><p class=\"note\">{}</p><table>{TABLE_HEAD}<tbody>",

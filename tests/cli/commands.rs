@@ -253,7 +253,9 @@ fn evaluate_prints_the_held_out_table_cross_validation_and_bound() {
     assert!(out.contains("position after"), "{out}");
     // The held-out table comes first; the calibration poses' follows, labelled optimistic.
     let held_out = out.find("Evaluation on 3 held-out test poses");
-    let poses = out.find("Evaluation on 99 calibration poses (optimistic, the fit has seen them)");
+    let poses = out.find(
+        "Evaluation on 99 calibration poses (optimistic, the fit has seen them; the fixture's",
+    );
     assert!(
         matches!((held_out, poses), (Some(h), Some(p)) if h < p),
         "{out}"

@@ -119,7 +119,7 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
     h.run_steps(2);
     let lines = result.robustness_lines();
     h.get_by_label(&format!(
-        "What the fit left out or down-weighted ({})",
+        "What the fit estimated, left out or down-weighted ({})",
         lines.len()
     ))
     .click();

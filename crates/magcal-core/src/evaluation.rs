@@ -97,8 +97,27 @@ impl EvaluationSet {
         match self {
             EvaluationSet::HeldOut => "held-out test poses",
             EvaluationSet::CalibrationPoses => {
-                "calibration poses (optimistic, the fit has seen them)"
+                "calibration poses (optimistic, the fit has seen them; the fixture's placement \
+                 scatter is in the error)"
             }
+        }
+    }
+
+    /// The set's title and what to make of its figures, as the error maps and the report head
+    /// its table. Calibration poses are measured against their nominal places, so with a
+    /// fixture good to 1 mm their errors stay near 1 mm however good the calibration is.
+    pub fn heading(self) -> (&'static str, &'static str) {
+        match self {
+            EvaluationSet::HeldOut => (
+                "Held-out test captures",
+                "test poses captured in a second pass; the fit has not seen them",
+            ),
+            EvaluationSet::CalibrationPoses => (
+                "Calibration poses",
+                "optimistic, the fit has seen these poses; measured against their nominal \
+                 places, so the fixture's own placement scatter is in the error \
+                 (cross-validation holds whole heights out)",
+            ),
         }
     }
 }

@@ -195,20 +195,6 @@ pub fn shown_evaluation(all: &Evaluations, chosen: EvaluationSet) -> Option<&Eva
     all.get(chosen).or_else(|| all.headline())
 }
 
-/// Where the evaluated points come from, in words an operator reads at a glance.
-pub fn set_heading(set: EvaluationSet) -> (&'static str, &'static str) {
-    match set {
-        EvaluationSet::HeldOut => (
-            "Held-out test captures",
-            "test poses captured in a second pass; the fit has not seen them",
-        ),
-        EvaluationSet::CalibrationPoses => (
-            "Calibration poses",
-            "optimistic: the fit has seen these poses (see Cross-validation for held-out heights)",
-        ),
-    }
-}
-
 fn before_after(
     ui: &mut Ui,
     state: &AppState,
@@ -251,7 +237,7 @@ fn before_after(
         ui.horizontal(|ui| {
             ui.label("Evaluation set");
             for set in all.iter() {
-                let (title, detail) = set_heading(set.set);
+                let (title, detail) = set.set.heading();
                 let r = ui
                     .selectable_label(e.set == set.set, title)
                     .on_hover_text(format!("{} points: {detail}", set.after.summary.points));
@@ -262,8 +248,9 @@ fn before_after(
             }
         });
     }
-    let (title, detail) = set_heading(e.set);
-    ui.horizontal(|ui| {
+    let (title, detail) = e.set.heading();
+    // Wrapped: the calibration poses' caveat is longer than a narrow window.
+    ui.horizontal_wrapped(|ui| {
         let color = match e.set {
             EvaluationSet::HeldOut => colors::OK,
             EvaluationSet::CalibrationPoses => colors::WARN,

@@ -389,7 +389,7 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
     let robustness = result.robustness_lines();
     if !robustness.is_empty() {
         egui::CollapsingHeader::new(format!(
-            "What the fit left out or down-weighted ({})",
+            "What the fit estimated, left out or down-weighted ({})",
             robustness.len()
         ))
         .id_salt("fit-robustness")
@@ -400,8 +400,9 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
         })
         .header_response
         .on_hover_text(
-            "Dead channels excluded, noisy channels and outlying poses down-weighted by the robust \
-             loss, clipped readings left out, and how far the bundle moved the poses",
+            "How far the bundle moved the poses, the fixture's placement scatter and the magnet's \
+             axis it estimated; dead channels excluded, noisy channels and outlying poses \
+             down-weighted by the robust loss, clipped readings left out",
         );
     }
     convergence_view(ui, state, &result.history, &fitted, view, Some(result));

@@ -23,10 +23,7 @@ pub fn fold_label(height_m: f64) -> String {
 /// Row label of the kept calibration's figures on one evaluation set, "after calibration
 /// (calibration poses)".
 pub fn after_row_label(set: EvaluationSet) -> String {
-    format!(
-        "after calibration ({})",
-        super::error_maps::set_heading(set).0.to_lowercase()
-    )
+    format!("after calibration ({})", set.heading().0.to_lowercase())
 }
 
 /// How the table prints a millimetre or degree figure (tests compare against it).
