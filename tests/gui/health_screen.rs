@@ -1,7 +1,7 @@
 //! The Health screen inside the workbench: check a faulty session, see the failed sensors,
 //! exclude what the check suggests, and the next fit leaves it out.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use super::support::{harness, persisted_in, step_until};
@@ -15,6 +15,26 @@ use magcal::protocol::Protocol;
 use magcal::rig::Rig;
 use magcal::session::{Session, SessionMeta};
 use magcal::simulator::{SimConfig, simulate_session};
+
+/// A session named "faulty" in `parent`: the built-in protocol simulated with the standard
+/// faults (sensors 5, 12 and 20, and a pose misplaced by 2 cm).
+fn faulty_session(parent: &Path) -> PathBuf {
+    let rig = Rig::default_rig();
+    let protocol = Protocol::default_protocol();
+    let config = SimConfig {
+        frames_per_step: Some(20),
+        ..SimConfig::default().with_standard_faults()
+    };
+    let simulated = simulate_session(&rig, &protocol, &config);
+    let dir = parent.join("faulty");
+    let meta = SessionMeta {
+        name: "faulty".into(),
+        ..SessionMeta::default()
+    };
+    let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
+    simulated.append_to(&mut session).unwrap();
+    dir
+}
 
 /// Opens the session at `dir` in a workbench persisted in `home`, runs the Health screen's
 /// captures-only check as an operator would (its button) and waits for the report.
@@ -50,21 +70,7 @@ fn check_health_of(home: &Path, dir: &Path) -> (Harness<'static, Workbench>, Hea
 #[test]
 fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
     let tmp = tempfile::tempdir().unwrap();
-    let rig = Rig::default_rig();
-    let protocol = Protocol::default_protocol();
-    let config = SimConfig {
-        frames_per_step: Some(20),
-        ..SimConfig::default().with_standard_faults()
-    };
-    let simulated = simulate_session(&rig, &protocol, &config);
-    let dir = tmp.path().join("faulty");
-    let meta = SessionMeta {
-        name: "faulty".into(),
-        ..SessionMeta::default()
-    };
-    let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
-    simulated.append_to(&mut session).unwrap();
-    drop(session);
+    let dir = faulty_session(tmp.path());
 
     let (mut h, report) = check_health_of(tmp.path(), &dir);
     let ctx = h.ctx.clone();
@@ -246,22 +252,11 @@ fn overlaps(parts: &[(&str, egui::Rect)]) -> Vec<String> {
 /// against. `MAGCAL_HEALTH_PNG=dir` also writes each layout as a PNG to look at.
 #[test]
 fn the_health_screen_holds_at_small_windows_and_with_help_open() {
-    use magcal::gui::app::Workbench;
     use magcal::gui::dialog::DialogProvider;
     use magcal::gui::views::health::{Arrangement, MIN_VIEW_SIZE};
 
     let tmp = tempfile::tempdir().unwrap();
-    let rig = Rig::default_rig();
-    let protocol = Protocol::default_protocol();
-    let config = SimConfig {
-        frames_per_step: Some(20),
-        ..SimConfig::default().with_standard_faults()
-    };
-    let simulated = simulate_session(&rig, &protocol, &config);
-    let dir = tmp.path().join("faulty");
-    let mut session = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
-    simulated.append_to(&mut session).unwrap();
-    drop(session);
+    let dir = faulty_session(tmp.path());
     let wb = Workbench::new(persisted_in(tmp.path()), DialogProvider::stub());
     let mut h =
         magcal::gui::offscreen::harness([1024.0, 700.0], wb, |ui, wb: &mut Workbench| wb.frame(ui))
