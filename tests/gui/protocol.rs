@@ -173,6 +173,29 @@ fn the_auto_capture_checkbox_stays_put_when_a_capture_starts() {
     assert_eq!(h.get_by_label("Auto-capture when stable").rect(), checkbox);
 }
 
+/// The step list opens at the width its widest row needs: going from the first baseline to the
+/// first pose (its height's group opens, with the longest labels) moves nothing on the right.
+#[test]
+fn the_step_list_keeps_its_width_when_a_height_opens() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(session_with_steps(dir.path(), 0));
+    h.run_steps(3);
+    assert_eq!(h.state().state.view, View::Protocol);
+    let capture = h.get_by_label("Capture").rect();
+    let first_pose = format!("  2  {}", Protocol::default_protocol().steps[1].label);
+    assert!(
+        h.query_by_label(&first_pose).is_none(),
+        "the first height is closed at the baseline"
+    );
+    h.state_mut().push(Command::GotoStep(1));
+    h.run_steps(3);
+    let row = h.get_by_label(&first_pose).rect();
+    let moved = h.get_by_label("Capture").rect();
+    // The instruction above it may take another line; sideways it must stay.
+    assert_eq!(moved.left(), capture.left(), "{capture:?} → {moved:?}");
+    assert!(row.right() < moved.left(), "{row:?} vs {moved:?}");
+}
+
 /// Pairs of the named rectangles that overlap by more than a hairline.
 fn overlaps(parts: &[(&str, egui::Rect)]) -> Vec<String> {
     let mut out = Vec::new();

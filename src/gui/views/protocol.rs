@@ -70,15 +70,54 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         });
         return;
     };
+    let width = step_list_width(ui, &active.session.protocol.steps);
     egui::Panel::left("step-list")
         .resizable(true)
-        .default_size(300.0)
+        .default_size(width)
         .show(ui, |ui| step_list(ui, active, state, commands));
     egui::CentralPanel::default().show(ui, |ui| {
         egui::ScrollArea::vertical()
             .auto_shrink([false, false])
             .show(ui, |ui| current_step(ui, active, state, commands));
     });
+}
+
+/// The width the step list needs: its widest row (a status icon, then the step's number and
+/// label on a button, under a group's indent) and a scroll bar. The panel opens at it, instead
+/// of growing under the operator's pointer when the first long row comes into view.
+fn step_list_width(ui: &Ui, steps: &[Step]) -> f32 {
+    let painter = ui.painter();
+    let width_of = |text: String, style: egui::TextStyle| {
+        painter
+            .layout_no_wrap(text, style.resolve(ui.style()), Color32::WHITE)
+            .size()
+            .x
+    };
+    let widest_label = steps
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            width_of(
+                format!("{:>3}  {}", i + 1, s.label),
+                egui::TextStyle::Monospace,
+            )
+        })
+        .fold(0.0, f32::max);
+    let icon = width_of("●".into(), egui::TextStyle::Body);
+    let spacing = ui.spacing();
+    let scroll_bar = if spacing.scroll.floating {
+        spacing.scroll.floating_allocated_width
+    } else {
+        spacing.scroll.bar_width + spacing.scroll.bar_inner_margin + spacing.scroll.bar_outer_margin
+    };
+    let row = icon
+        + widest_label
+        + spacing.indent
+        + 2.0 * spacing.button_padding.x
+        + 2.0 * spacing.item_spacing.x
+        + scroll_bar;
+    // The panel's own margins.
+    (row + 16.0).max(300.0)
 }
 
 fn step_list(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands: &mut Commands) {
