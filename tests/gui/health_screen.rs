@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use super::support::{harness, persisted_in, step_until};
+use super::support::{harness, overlaps, persisted_in, step_until};
 use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
 use magcal::gui::app::Workbench;
@@ -230,20 +230,6 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
                 && e.message.contains("exclusions.toml")),
         "{log:?}"
     );
-}
-
-/// Pairs of parts that overlap by more than a hairline.
-fn overlaps(parts: &[(&str, egui::Rect)]) -> Vec<String> {
-    let mut out = Vec::new();
-    for (i, (a, ra)) in parts.iter().enumerate() {
-        for (b, rb) in &parts[i + 1..] {
-            let both = ra.intersect(*rb);
-            if both.is_positive() && both.width() > 1.0 && both.height() > 1.0 {
-                out.push(format!("{a} {ra:?} and {b} {rb:?}"));
-            }
-        }
-    }
-    out
 }
 
 /// The Health screen of a faulty, fitted session at 1024×700 and 1280×800, with the Help panel

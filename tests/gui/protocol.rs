@@ -5,12 +5,12 @@
 
 use std::path::Path;
 
-use super::quiet::{ScriptedSource, protocol_with_scripted_source, send};
-use super::support::harness;
+use super::quiet::{attach_scripted_source, protocol_with_scripted_source, send};
+use super::support::{harness, overlaps};
 use egui_kittest::kittest::{NodeT, Queryable};
 use magcal::gui::command::Command;
 use magcal::gui::geometry::Projection;
-use magcal::gui::state::{Persisted, SourceChoice, View};
+use magcal::gui::state::{Persisted, View};
 use magcal::gui::views::protocol::{StepDisplay, point_marks};
 use magcal::protocol::Protocol;
 use magcal::rig::Rig;
@@ -71,14 +71,7 @@ fn the_last_capture_brings_a_completion_banner_with_the_next_action() {
     h.state_mut().push(Command::Navigate(View::Protocol));
     h.run_steps(2);
 
-    let (tx, rx) = crossbeam_channel::bounded(1024);
-    h.state_mut().attach_source(
-        SourceChoice::Serial {
-            port: "/dev/scripted".into(),
-            baud: 921_600,
-        },
-        Box::new(ScriptedSource { frames: rx }),
-    );
+    let tx = attach_scripted_source(&mut h);
     for seq in 0..10 {
         send(&tx, seq);
     }
@@ -196,20 +189,6 @@ fn the_step_list_keeps_its_width_when_a_height_opens() {
     assert!(row.right() < moved.left(), "{row:?} vs {moved:?}");
 }
 
-/// Pairs of the named rectangles that overlap by more than a hairline.
-fn overlaps(parts: &[(&str, egui::Rect)]) -> Vec<String> {
-    let mut out = Vec::new();
-    for (i, (a, ra)) in parts.iter().enumerate() {
-        for (b, rb) in &parts[i + 1..] {
-            let both = ra.intersect(*rb);
-            if both.is_positive() && both.width() > 1.0 && both.height() > 1.0 {
-                out.push(format!("{a} {ra:?} and {b} {rb:?}"));
-            }
-        }
-    }
-    out
-}
-
 #[test]
 fn a_baseline_between_heights_says_to_remove_the_magnet_and_why() {
     let dir = tempfile::tempdir().unwrap();
@@ -279,14 +258,7 @@ fn a_baseline_between_heights_says_to_remove_the_magnet_and_why() {
     }
 
     // Captured like any other step, it shows so in the step list and on the screen.
-    let (tx, rx) = crossbeam_channel::bounded(1024);
-    h.state_mut().attach_source(
-        SourceChoice::Serial {
-            port: "/dev/scripted".into(),
-            baud: 921_600,
-        },
-        Box::new(ScriptedSource { frames: rx }),
-    );
+    let tx = attach_scripted_source(&mut h);
     for seq in 0..10 {
         send(&tx, seq);
     }

@@ -66,6 +66,20 @@ pub fn send(tx: &Sender<Frame>, seq: u32) {
     });
 }
 
+/// Attaches a scripted source to the workbench (as a serial port, with the real sources'
+/// frames-channel capacity) and returns the sender its frames come from.
+pub fn attach_scripted_source(h: &mut Harness<'static, Workbench>) -> Sender<Frame> {
+    let (tx, rx) = crossbeam_channel::bounded(magcal::acquisition::source::FRAME_CHANNEL_CAPACITY);
+    h.state_mut().attach_source(
+        SourceChoice::Serial {
+            port: "/dev/scripted".into(),
+            baud: 921_600,
+        },
+        Box::new(ScriptedSource { frames: rx }),
+    );
+    tx
+}
+
 /// A new session on the Protocol screen with a scripted source attached (frames channel of the
 /// sources' capacity).
 pub fn protocol_with_scripted_source(
@@ -76,14 +90,7 @@ pub fn protocol_with_scripted_source(
     h.get_by_label("Create session").click();
     h.run_steps(3);
     assert_eq!(h.state().state.view, View::Protocol);
-    let (tx, rx) = crossbeam_channel::bounded(magcal::acquisition::source::FRAME_CHANNEL_CAPACITY);
-    h.state_mut().attach_source(
-        SourceChoice::Serial {
-            port: "/dev/scripted".into(),
-            baud: 921_600,
-        },
-        Box::new(ScriptedSource { frames: rx }),
-    );
+    let tx = attach_scripted_source(&mut h);
     for seq in 0..20 {
         send(&tx, seq);
     }

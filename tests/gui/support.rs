@@ -60,3 +60,17 @@ pub fn logged(wb: &Workbench, needle: &str) -> bool {
         .iter()
         .any(|e| e.message.contains(needle))
 }
+
+/// Pairs of the named rectangles that overlap by more than a hairline (for layout tests).
+pub fn overlaps(parts: &[(&str, egui::Rect)]) -> Vec<String> {
+    let mut out = Vec::new();
+    for (i, (a, ra)) in parts.iter().enumerate() {
+        for (b, rb) in &parts[i + 1..] {
+            let both = ra.intersect(*rb);
+            if both.is_positive() && both.width() > 1.0 && both.height() > 1.0 {
+                out.push(format!("{a} {ra:?} and {b} {rb:?}"));
+            }
+        }
+    }
+    out
+}
