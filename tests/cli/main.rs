@@ -5,6 +5,7 @@ mod acquisition;
 mod commands;
 mod files;
 mod health;
+mod memory;
 mod protocol;
 mod real_bench;
 mod report;

@@ -1,6 +1,7 @@
 //! Calibration speed: the joint fit, the paper's method (200 iterations) and the bundle
 //! adjustment on 32 sensors × 99 poses of synthetic data, and the bundle adjustment's growth
-//! with the array: 32, 64, 128 and 256 sensors × 99 poses (`cargo bench --bench calibration`).
+//! with the array: 32, 64, 128 and 256 sensors × 99 poses, and with the poses: 32 × 99 and
+//! 16 × 200 on ring rigs (`cargo bench --bench calibration`).
 
 use std::hint::black_box;
 use std::ops::ControlFlow;
@@ -46,6 +47,12 @@ fn ring_rig(layers: usize, per_layer: usize) -> Rig {
 /// `rig` perturbed (positions σ 6 mm, axes σ 4°, gains σ 10 %) and its 99 poses, placed with
 /// the platform's error (0.5 mm, 0.5°).
 fn input_for(rig: Rig) -> CalibrationInput {
+    input_with_poses(rig, 99)
+}
+
+/// [`input_for`] with `poses` poses: the default protocol's poses again and again, each
+/// placed with its own error.
+fn input_with_poses(rig: Rig, poses: usize) -> CalibrationInput {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut g = |sigma: f64| Normal::new(0.0, sigma).map_or(0.0, |n| n.sample(&mut rng));
     let mut truth = ArrayModel::nominal(&rig);
@@ -67,6 +74,8 @@ fn input_for(rig: Rig) -> CalibrationInput {
         .iter()
         .filter(|s| s.kind == StepKind::Pose)
         .filter_map(|s| s.pose)
+        .cycle()
+        .take(poses)
         .map(|pose| {
             let placed = MagnetPose::new(
                 pose.position_m + Vector3::new(g(0.0005), g(0.0005), g(0.0005)),
@@ -149,5 +158,19 @@ fn scaling(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench, scaling);
+/// The bundle adjustment with more poses than sensors' parameters, where its solves
+/// eliminate the poses (issue 25): 32 sensors × 99 poses and 16 × 200.
+fn many_poses(c: &mut Criterion) {
+    let mut group = c.benchmark_group("bundle_poses");
+    group.sample_size(10);
+    let options = FitOptions::with_method(Method::Bundle);
+    for (layers, per_layer, poses) in [(4, 8, 99), (2, 8, 200)] {
+        let input = input_with_poses(ring_rig(layers, per_layer), poses);
+        let name = format!("{}x{poses}", layers * per_layer);
+        bench_fit(&mut group, &name, &input, &options);
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench, scaling, many_poses);
 criterion_main!(benches);

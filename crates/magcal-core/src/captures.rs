@@ -268,11 +268,24 @@ impl CaptureSet {
         })
     }
 
+    /// Reads a captures CSV line by line (never the whole file at once). A file whose
+    /// captures would take more memory than the limit ([`crate::memory`], about twice the
+    /// file's size) is refused before it is read.
     pub fn load_csv(path: &Path) -> Result<CaptureSet, CapturesError> {
         let file = std::fs::File::open(path).map_err(|error| CapturesError::Io {
             path: path.to_path_buf(),
             error,
         })?;
+        if let Ok(meta) = file.metadata() {
+            crate::memory::check_limit(
+                || format!("reading the captures ({} bytes)", meta.len()),
+                meta.len().saturating_mul(2),
+            )
+            .map_err(|e| CapturesError::Content {
+                origin: path.display().to_string(),
+                message: e.to_string(),
+            })?;
+        }
         CaptureSet::read_csv(std::io::BufReader::new(file), &path.display().to_string())
     }
 

@@ -876,13 +876,27 @@ impl AppendedFile {
     /// Reads `path` without changing it. The complete lines must be UTF-8; a last line
     /// without a newline may be anything (it is torn if it is not text).
     fn read(path: &Path) -> Result<AppendedFile, SessionError> {
-        let bytes = std::fs::read(path).map_err(io_err(path))?;
+        // Read whole, then parsed into about as much again: refused up front when that is
+        // over the memory limit (`crate::memory`).
+        if let Ok(meta) = std::fs::metadata(path) {
+            crate::memory::check_limit(
+                || format!("reading {} ({} bytes)", path.display(), meta.len()),
+                meta.len().saturating_mul(2),
+            )
+            .map_err(|e| SessionError::Invalid {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })?;
+        }
+        let mut bytes = std::fs::read(path).map_err(io_err(path))?;
         let head_len = match bytes.last() {
             None | Some(b'\n') => bytes.len(),
             Some(_) => bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1),
         };
-        let head = std::str::from_utf8(&bytes[..head_len]).map_err(|e| {
-            let line = bytes[..e.valid_up_to()]
+        // The text is the bytes themselves, not a copy (the file may be large).
+        let tail_bytes = bytes.split_off(head_len);
+        let mut text = String::from_utf8(bytes).map_err(|e| {
+            let line = e.as_bytes()[..e.utf8_error().valid_up_to()]
                 .iter()
                 .filter(|&&b| b == b'\n')
                 .count()
@@ -892,17 +906,16 @@ impl AppendedFile {
                 message: format!("line {line}: not UTF-8 text"),
             }
         })?;
-        let mut text = head.to_string();
-        let tail = (head_len < bytes.len()).then(|| {
-            let tail_bytes = &bytes[head_len..];
-            let tail_text = std::str::from_utf8(tail_bytes)
+        let tail = (!tail_bytes.is_empty()).then(|| {
+            let tail_text = std::str::from_utf8(&tail_bytes)
                 .map(str::to_string)
                 // Not text: certainly not a complete line; keep it torn.
                 .unwrap_or_else(|_| "\u{fffd}".into());
+            let line = text.matches('\n').count() + 1;
             text.push_str(&tail_text);
             Tail {
                 text: tail_text,
-                line: head.matches('\n').count() + 1,
+                line,
                 offset: head_len,
                 bytes: tail_bytes.len(),
             }

@@ -238,6 +238,8 @@ struct Problem<'a> {
     nominal_tangent: Vec<Matrix3x2<f64>>,
     strength_tm3: f64,
     options: BundleOptions,
+    /// Which unknowns every solve eliminates; `None`: by size ([`Elimination::for_size`]).
+    elimination: Option<Elimination>,
 }
 
 /// Normal equations at one point, in blocks.
@@ -406,20 +408,49 @@ impl Problem<'_> {
         axis: &MagnetAxis,
         weights: &Weights,
     ) -> Linearization {
+        let mut lin = Linearization {
+            u: Vec::new(),
+            g_s: Vec::new(),
+            v: Vec::new(),
+            g_p: Vec::new(),
+            w: Vec::new(),
+            axis: None,
+        };
+        self.linearize_into(&mut lin, sensors, poses, axis, weights);
+        lin
+    }
+
+    /// [`Problem::linearize`] into `lin`, reusing its storage: the sensor–pose blocks are
+    /// the fit's largest allocation (480 bytes per reading), held once.
+    fn linearize_into(
+        &self,
+        lin: &mut Linearization,
+        sensors: &[SensorState],
+        poses: &[PoseState],
+        axis: &MagnetAxis,
+        weights: &Weights,
+    ) {
         let np = self.n_poses();
         let ns = sensors.len();
-        let mut lin = Linearization {
-            u: vec![M12::zeros(); ns],
-            g_s: vec![V12::zeros(); ns],
-            v: vec![M5::zeros(); np],
-            g_p: vec![V5::zeros(); np],
-            w: vec![M12x5::zeros(); ns * np],
-            axis: self.options.estimate_magnet_axis.then(|| AxisBlocks {
+        fn reset<T: Clone>(v: &mut Vec<T>, n: usize, zero: T) {
+            v.clear();
+            v.resize(n, zero);
+        }
+        reset(&mut lin.u, ns, M12::zeros());
+        reset(&mut lin.g_s, ns, V12::zeros());
+        reset(&mut lin.v, np, M5::zeros());
+        reset(&mut lin.g_p, np, V5::zeros());
+        reset(&mut lin.w, ns * np, M12x5::zeros());
+        let axis_w = lin.axis.take().map(|a| a.w).unwrap_or_default();
+        lin.axis = self.options.estimate_magnet_axis.then(|| {
+            let mut w = axis_w;
+            reset(&mut w, np, M5x2::zeros());
+            AxisBlocks {
                 v: M2::zeros(),
                 g: V2::zeros(),
-                w: vec![M5x2::zeros(); np],
-            }),
-        };
+                w,
+            }
+        });
         let tangents: Vec<Matrix3x2<f64>> =
             poses.iter().map(|p| tangent_basis(&p.direction)).collect();
         for (si, (problem, s)) in self.problems.iter().zip(sensors).enumerate() {
@@ -500,7 +531,6 @@ impl Problem<'_> {
                 lin.g_p[p] += weight * zc * j;
             }
         }
-        lin
     }
 
     /// Jacobi scales: 1/√diag, 0 for parameters without data (rows of excluded channels).
@@ -518,14 +548,43 @@ impl Problem<'_> {
         )
     }
 
-    /// The LM step for damping `lambda` (Marquardt: relative to the diagonal), by the Schur
-    /// complement onto the poses: given the poses the sensors are independent, so each
-    /// sensor's 12×12 block is eliminated on its own and the reduced system is the dense
-    /// `5·n_poses` pose system. Its cost grows linearly with the number of sensors (the dense
-    /// solve depends on the poses only), as in Ceres' Schur solvers for bundle adjustment.
-    /// With `lambda == 0` it also returns each sensor's and each pose's marginal covariance
-    /// block (the other unknowns' uncertainty included), in the Jacobi-scaled parameters.
+    /// The LM step for damping `lambda` (Marquardt: relative to the diagonal) by a Schur
+    /// complement, eliminating whichever of the sensors and the poses leaves the smaller
+    /// reduced system ([`Elimination::for_size`]). With `lambda == 0` it also returns each
+    /// sensor's and each pose's marginal covariance block (the other unknowns' uncertainty
+    /// included), in the Jacobi-scaled parameters. Both ways give the same step up to rounding.
     fn solve(&self, lin: &Linearization, lambda: f64) -> Option<(Step, Option<Covariance>)> {
+        let by_size = || Elimination::for_size(lin.u.len(), self.n_poses());
+        match self.elimination.unwrap_or_else(by_size) {
+            Elimination::Sensors => self.solve_eliminating_sensors(lin, lambda),
+            Elimination::Poses => self.solve_eliminating_poses(lin, lambda),
+        }
+    }
+
+    /// The magnet axis's Jacobi scales, when it is estimated.
+    fn axis_scales(lin: &Linearization) -> Option<V2> {
+        lin.axis.as_ref().map(|a| {
+            V2::from_fn(|i, _| {
+                if a.v[(i, i)] > 0.0 {
+                    1.0 / a.v[(i, i)].sqrt()
+                } else {
+                    0.0
+                }
+            })
+        })
+    }
+
+    /// The Schur complement onto the poses: given the poses the sensors are independent, so
+    /// each sensor's 12×12 block is eliminated on its own and the reduced system is the dense
+    /// `5·n_poses` pose system. Its cost grows linearly with the number of sensors (the dense
+    /// solve depends on the poses only), as in Ceres' Schur solvers for bundle adjustment;
+    /// its memory with the square of the poses, so it is used only for fewer poses than
+    /// sensors (in parameters).
+    fn solve_eliminating_sensors(
+        &self,
+        lin: &Linearization,
+        lambda: f64,
+    ) -> Option<(Step, Option<Covariance>)> {
         let ns = lin.u.len();
         let np = self.n_poses();
         let (ds, dp) = Self::scales(lin);
@@ -545,15 +604,7 @@ impl Problem<'_> {
                 rhs[5 * p + r] = -lin.g_p[p][r] * dp[p][r];
             }
         }
-        let da = lin.axis.as_ref().map(|a| {
-            V2::from_fn(|i, _| {
-                if a.v[(i, i)] > 0.0 {
-                    1.0 / a.v[(i, i)].sqrt()
-                } else {
-                    0.0
-                }
-            })
-        });
+        let da = Self::axis_scales(lin);
         if let (Some(blocks), Some(da)) = (&lin.axis, &da) {
             for r in 0..2 {
                 for c in 0..2 {
@@ -659,6 +710,253 @@ impl Problem<'_> {
             covariance,
         ))
     }
+
+    /// The Schur complement onto the sensors (and the magnet axis): given the sensors and the
+    /// axis the poses are independent, so each pose's 5×5 block is eliminated on its own and
+    /// the reduced system is the dense `12·n_sensors (+ 2)` one. Its cost and memory grow
+    /// linearly with the number of poses: the poses' contributions are summed in chunks
+    /// ([`POSE_CHUNK`]), and nothing of size poses × poses (or a full Jacobian) is formed.
+    fn solve_eliminating_poses(
+        &self,
+        lin: &Linearization,
+        lambda: f64,
+    ) -> Option<(Step, Option<Covariance>)> {
+        let ns = lin.u.len();
+        let np = self.n_poses();
+        let (ds, dp) = Self::scales(lin);
+        let da = Self::axis_scales(lin);
+        let n_axis = if lin.axis.is_some() { 2 } else { 0 };
+        let at_axis = 12 * ns;
+        let n_reduced = at_axis + n_axis;
+        // The reduced system starts as the scaled, damped sensor (and axis) blocks.
+        let mut reduced = DMatrix::<f64>::zeros(n_reduced, n_reduced);
+        let mut rhs = DVector::<f64>::zeros(n_reduced);
+        for s in 0..ns {
+            for r in 0..12 {
+                for c in 0..12 {
+                    reduced[(12 * s + r, 12 * s + c)] = lin.u[s][(r, c)] * ds[s][r] * ds[s][c];
+                }
+                // Parameters without data: pin them with a unit diagonal.
+                reduced[(12 * s + r, 12 * s + r)] += if ds[s][r] > 0.0 { lambda } else { 1.0 };
+                rhs[12 * s + r] = -lin.g_s[s][r] * ds[s][r];
+            }
+        }
+        if let (Some(blocks), Some(da)) = (&lin.axis, &da) {
+            for r in 0..2 {
+                for c in 0..2 {
+                    reduced[(at_axis + r, at_axis + c)] = blocks.v[(r, c)] * da[r] * da[c];
+                }
+                reduced[(at_axis + r, at_axis + r)] += if da[r] > 0.0 { lambda } else { 1.0 };
+                rhs[at_axis + r] = -blocks.g[r] * da[r];
+            }
+        }
+        // Per pose: Ṽ_p = L Lᵀ, Y_p = L⁻¹ C̃_pᵀ (5 × n_reduced, C̃_p its scaled coupling to the
+        // sensors and the axis), y_p = L⁻¹ g̃_p; then S −= Σ Y_pᵀ Y_p and rhs += Σ Y_pᵀ y_p
+        // (from δp = Ṽ_p⁻¹(−g̃_p − C̃_pᵀ δx)). A chunk of poses' Y_p is stacked so that its
+        // sum is one matrix product.
+        let chunk_len = POSE_CHUNK.min(np).max(1);
+        let mut y_chunk = DMatrix::<f64>::zeros(5 * chunk_len, n_reduced);
+        let mut g_chunk = DVector::<f64>::zeros(5 * chunk_len);
+        let mut pose_factors = Vec::with_capacity(np);
+        for start in (0..np).step_by(chunk_len) {
+            let end = (start + chunk_len).min(np);
+            let rows = 5 * (end - start);
+            for p in start..end {
+                let mut v = M5::from_fn(|r, c| lin.v[p][(r, c)] * dp[p][r] * dp[p][c]);
+                for i in 0..5 {
+                    v[(i, i)] += lambda;
+                }
+                let chol = v.cholesky()?;
+                let mut yp = y_chunk.fixed_rows_mut::<5>(5 * (p - start));
+                self.pose_coupling(lin, p, (&ds, &dp, &da), &mut yp);
+                if !chol.l_dirty().solve_lower_triangular_mut(&mut yp) {
+                    return None;
+                }
+                let gp = V5::from_fn(|r, _| lin.g_p[p][r] * dp[p][r]);
+                g_chunk
+                    .rows_mut(5 * (p - start), 5)
+                    .copy_from(&chol.l().solve_lower_triangular(&gp)?);
+                pose_factors.push(chol);
+            }
+            let y = y_chunk.rows(0, rows);
+            reduced.gemm_tr(-1.0, &y, &y, 1.0);
+            rhs.gemv_tr(1.0, &y, &g_chunk.rows(0, rows), 1.0);
+        }
+        let reduced_chol = reduced.cholesky()?;
+        let delta_x = reduced_chol.solve(&rhs);
+        let sensors = (0..ns)
+            .map(|s| V12::from_fn(|r, _| delta_x[12 * s + r] * ds[s][r]))
+            .collect();
+        let axis = da.map_or_else(V2::zeros, |da| {
+            V2::from_fn(|r, _| delta_x[at_axis + r] * da[r])
+        });
+        // δp̃ = Ṽ_p⁻¹ (−g̃_p − C̃_pᵀ δx̃), C̃_pᵀ δx̃ summed block by block.
+        let mut poses = Vec::with_capacity(np);
+        for p in 0..np {
+            let mut t = V5::from_fn(|r, _| -lin.g_p[p][r] * dp[p][r]);
+            for s in 0..ns {
+                let w = &lin.w[s * np + p];
+                for c in 0..5 {
+                    let mut sum = 0.0;
+                    for r in 0..12 {
+                        sum += w[(r, c)] * ds[s][r] * delta_x[12 * s + r];
+                    }
+                    t[c] -= sum * dp[p][c];
+                }
+            }
+            if let (Some(blocks), Some(da)) = (&lin.axis, &da) {
+                for c in 0..5 {
+                    for r in 0..2 {
+                        t[c] -= blocks.w[p][(c, r)] * dp[p][c] * da[r] * delta_x[at_axis + r];
+                    }
+                }
+            }
+            let delta = pose_factors[p].solve(&t);
+            poses.push(V5::from_fn(|r, _| delta[r] * dp[p][r]));
+        }
+        let covariance = if lambda == 0.0 {
+            // The sensors' and the axis's blocks are those of S⁻¹. A pose's (Woodbury):
+            // Ṽ⁻¹ + Ṽ⁻¹ C̃ᵀ S⁻¹ C̃ Ṽ⁻¹ = L⁻ᵀ (I + Y S⁻¹ Yᵀ) L⁻¹, Y recomputed chunk by chunk.
+            let reduced_inverse = reduced_chol.inverse();
+            let sensor_blocks = (0..ns)
+                .map(|s| M12::from_fn(|r, c| reduced_inverse[(12 * s + r, 12 * s + c)]))
+                .collect();
+            let axis = da.map(|da| {
+                M2::from_fn(|r, c| reduced_inverse[(at_axis + r, at_axis + c)] * da[r] * da[c])
+            });
+            let mut pose_blocks = Vec::with_capacity(np);
+            let mut k_chunk = DMatrix::<f64>::zeros(5 * chunk_len, n_reduced);
+            for start in (0..np).step_by(chunk_len) {
+                let end = (start + chunk_len).min(np);
+                let rows = 5 * (end - start);
+                for p in start..end {
+                    let mut yp = y_chunk.fixed_rows_mut::<5>(5 * (p - start));
+                    self.pose_coupling(lin, p, (&ds, &dp, &da), &mut yp);
+                    if !pose_factors[p]
+                        .l_dirty()
+                        .solve_lower_triangular_mut(&mut yp)
+                    {
+                        return None;
+                    }
+                }
+                let y = y_chunk.rows(0, rows);
+                let mut k = k_chunk.rows_mut(0, rows);
+                k.gemm(1.0, &y, &reduced_inverse, 0.0);
+                for p in start..end {
+                    let at = 5 * (p - start);
+                    let inner =
+                        M5::identity() + M5::from_fn(|r, c| k.row(at + r).dot(&y.row(at + c)));
+                    let l_inv = pose_factors[p].l().try_inverse()?;
+                    pose_blocks.push(l_inv.transpose() * inner * l_inv);
+                }
+            }
+            Some(Covariance {
+                sensors: sensor_blocks,
+                poses: pose_blocks,
+                axis,
+            })
+        } else {
+            None
+        };
+        Some((
+            Step {
+                sensors,
+                poses,
+                axis,
+            },
+            covariance,
+        ))
+    }
+
+    /// Pose `p`'s scaled coupling to the reduced unknowns, C̃_pᵀ (5 × n_reduced): its sensor
+    /// blocks W̃_spᵀ, then its axis block.
+    fn pose_coupling<S>(
+        &self,
+        lin: &Linearization,
+        p: usize,
+        (ds, dp, da): (&[V12], &[V5], &Option<V2>),
+        out: &mut nalgebra::Matrix<f64, nalgebra::Const<5>, nalgebra::Dyn, S>,
+    ) where
+        S: nalgebra::StorageMut<f64, nalgebra::Const<5>, nalgebra::Dyn>,
+    {
+        let np = self.n_poses();
+        for (s, d) in ds.iter().enumerate() {
+            let w = &lin.w[s * np + p];
+            for r in 0..12 {
+                for c in 0..5 {
+                    out[(c, 12 * s + r)] = w[(r, c)] * d[r] * dp[p][c];
+                }
+            }
+        }
+        if let (Some(blocks), Some(da)) = (&lin.axis, da) {
+            let at_axis = 12 * ds.len();
+            for r in 0..2 {
+                for c in 0..5 {
+                    out[(c, at_axis + r)] = blocks.w[p][(c, r)] * dp[p][c] * da[r];
+                }
+            }
+        }
+    }
+}
+
+/// Which unknowns a solve eliminates (the Schur complement is onto the others).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Elimination {
+    /// The sensors (12 each): the reduced system is over the poses, 5 each.
+    Sensors,
+    /// The poses (5 each): the reduced system is over the sensors.
+    Poses,
+}
+
+impl Elimination {
+    /// The one leaving the smaller reduced system: its dense matrix (memory: its size
+    /// squared) and factorisation (its cube) dominate, and forming it costs about the same
+    /// either way (the other count times the square of the reduced size).
+    fn for_size(sensors: usize, poses: usize) -> Elimination {
+        if 12 * sensors < 5 * poses {
+            Elimination::Poses
+        } else {
+            Elimination::Sensors
+        }
+    }
+
+    /// Parameters in the reduced system (the axis's 2 aside).
+    fn reduced_size(self, sensors: usize, poses: usize) -> usize {
+        match self {
+            Elimination::Sensors => 5 * poses,
+            Elimination::Poses => 12 * sensors,
+        }
+    }
+}
+
+/// Poses whose contributions to the reduced system are summed in one matrix product.
+const POSE_CHUNK: usize = 64;
+
+/// Most history records the bundle stage adds: one per accepted step, in every round.
+pub(crate) fn max_history(options: &BundleOptions) -> usize {
+    options
+        .max_iterations
+        .saturating_mul(MAX_PLACEMENT_ROUNDS + 1)
+}
+
+/// About how much memory (bytes) the bundle stage allocates for `sensors` × `poses`, an
+/// upper estimate: per reading its coupling block in the linearization (480 bytes, held
+/// once) and the IRLS weights (the old and the new while they are re-estimated); per pose
+/// its blocks, states and covariance; and the reduced system, its factor and its inverse
+/// (the square of the smaller side, [`Elimination::for_size`]), with the sensor
+/// elimination's stacked 12·sensors × 5·poses blocks.
+pub(crate) fn working_memory_bytes(sensors: usize, poses: usize) -> u64 {
+    let (s, p) = (sensors as f64, poses as f64);
+    let elimination = Elimination::for_size(sensors, poses);
+    let n = elimination.reduced_size(sensors, poses) as f64 + 2.0;
+    let per_reading = 480.0 + 2.0 * 24.0;
+    let per_pose = 2500.0;
+    let mut bytes = s * p * per_reading + p * per_pose + 3.0 * n * n * 8.0;
+    bytes += match elimination {
+        Elimination::Sensors => 12.0 * s * n * 8.0,
+        Elimination::Poses => 2.0 * 5.0 * POSE_CHUNK as f64 * n * 8.0,
+    };
+    crate::memory::product_bytes(&[bytes])
 }
 
 /// True when no position moves by more than 10 nm and no gain entry by more than 1e-7 of the
@@ -747,6 +1045,25 @@ pub(crate) fn fit(
     options: &BundleOptions,
     progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
 ) -> Result<BundleOutcome, CalibrationError> {
+    fit_eliminating(
+        input,
+        problems,
+        (strength_tm3, counts_per_tesla),
+        options,
+        None,
+        progress,
+    )
+}
+
+/// [`fit`] with every solve eliminating `elimination` (`None`: by size).
+fn fit_eliminating(
+    input: &CalibrationInput,
+    problems: &[SensorProblem],
+    (strength_tm3, counts_per_tesla): (f64, f64),
+    options: &BundleOptions,
+    elimination: Option<Elimination>,
+    progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
+) -> Result<BundleOutcome, CalibrationError> {
     let invalid = |field: &str, message: String| CalibrationError::Invalid {
         field: field.to_string(),
         message,
@@ -802,6 +1119,7 @@ pub(crate) fn fit(
         nominal: nominal.clone(),
         strength_tm3,
         options: *options,
+        elimination,
     };
     let mut poses: Vec<PoseState> = nominal
         .iter()
@@ -875,7 +1193,7 @@ pub(crate) fn fit(
                 } else {
                     cost = trial_cost;
                 }
-                lin = problem.linearize(&sensors, &poses, &axis, &weights);
+                problem.linearize_into(&mut lin, &sensors, &poses, &axis, &weights);
                 lambda = (lambda * 0.1).max(1e-9);
                 let sse = problem.sensor_sse(&sensors, &poses);
                 history.push(record(first_iteration + accepted - 1, &sensors, &sse));
@@ -907,12 +1225,12 @@ pub(crate) fn fit(
         }
         // Empirical Bayes: the placement σ that makes the poses' deviations from nominal
         // (with their posterior uncertainty) most likely; then refit with it as the prior.
-        let undamped = problem.linearize(&sensors, &poses, &axis, &weights);
-        let Some((_, Some(covariance))) = problem.solve(&undamped, 0.0) else {
+        // `lin` is the linearization at the current point (damping is applied in `solve`).
+        let Some((_, Some(covariance))) = problem.solve(&lin, 0.0) else {
             break;
         };
         let Some((position_m, angle_rad)) =
-            placement_estimate(&problem, &poses, &axis, &weights, &undamped, &covariance)
+            placement_estimate(&problem, &poses, &axis, &weights, &lin, &covariance)
         else {
             break;
         };
@@ -929,7 +1247,7 @@ pub(crate) fn fit(
         };
         weights = problem.weights(&sensors, &poses, &axis);
         cost = problem.cost(&sensors, &poses, &axis, &weights);
-        lin = problem.linearize(&sensors, &poses, &axis, &weights);
+        problem.linearize_into(&mut lin, &sensors, &poses, &axis, &weights);
         lambda = 1e-4;
         if change < PLACEMENT_TOLERANCE_CHANGE {
             break;
@@ -938,15 +1256,16 @@ pub(crate) fn fit(
 
     // Covariances (the sensors' with the poses marginalised, the magnet axis's), in real
     // units since the readings are weighted by 1/σ².
-    let final_lin = problem.linearize(&sensors, &poses, &axis, &weights);
+    // `lin` is at the final point and weights.
+    let final_lin = &lin;
     let covariance = if options.covariance || options.estimate_magnet_axis {
-        problem.solve(&final_lin, 0.0).and_then(|(_, c)| c)
+        problem.solve(final_lin, 0.0).and_then(|(_, c)| c)
     } else {
         None
     };
     let stds: Vec<Option<ParameterStd>> = match &covariance {
         Some(covariance) if options.covariance && covariance.sensors.len() == sensors.len() => {
-            let (ds, _) = Problem::scales(&final_lin);
+            let (ds, _) = Problem::scales(final_lin);
             (0..sensors.len())
                 .map(|s| {
                     let sd = V12::from_fn(|r, _| {
@@ -1189,8 +1508,8 @@ mod tests {
     use super::super::test_support::*;
     use super::super::*;
     use super::{
-        AxisBlocks, BundleOptions, Linearization, M2, M5, M5x2, M12, M12x5, Problem, V2, V5, V12,
-        tangent_basis,
+        AxisBlocks, BundleOptions, Elimination, Linearization, M2, M5, M5x2, M12, M12x5,
+        POSE_CHUNK, Problem, V2, V5, V12, tangent_basis,
     };
     use crate::rig::Rig;
     use nalgebra::{DMatrix, DVector, SMatrix, SVector};
@@ -1361,16 +1680,25 @@ mod tests {
         }
     }
 
-    /// The Schur step and covariance equal a dense solve of the whole damped, scaled system.
+    /// The Schur step and covariance equal a dense solve of the whole damped, scaled system,
+    /// whichever unknowns are eliminated.
     #[test]
     fn schur_solve_matches_a_dense_solve() {
-        for with_axis in [false, true] {
-            check_schur_solve(with_axis);
+        // 70 poses: more than one chunk of poses.
+        for (elimination, np) in [
+            (Elimination::Sensors, 6),
+            (Elimination::Poses, 6),
+            (Elimination::Poses, 70),
+        ] {
+            for with_axis in [false, true] {
+                check_schur_solve(with_axis, elimination, np);
+            }
         }
     }
 
-    fn check_schur_solve(with_axis: bool) {
-        let (ns, np) = (4, 6);
+    fn check_schur_solve(with_axis: bool, elimination: Elimination, np: usize) {
+        assert!(np > POSE_CHUNK || np == 6);
+        let ns = 4;
         let mut seed = 12345u64;
         let mut rnd = move || {
             seed = seed
@@ -1434,6 +1762,7 @@ mod tests {
             nominal_tangent: vec![tangent_basis(&pose.direction); np],
             strength_tm3: 1e-7,
             options: BundleOptions::default(),
+            elimination: None,
         };
         let n_axis = if with_axis { 2 } else { 0 };
         let n = 12 * ns + 5 * np + n_axis;
@@ -1479,7 +1808,11 @@ mod tests {
             }
             let inverse = scaled.clone().try_inverse().unwrap();
             let dense = -(&inverse * g.component_mul(&d)).component_mul(&d);
-            let (step, blocks) = problem.solve(&lin, lambda).unwrap();
+            let (step, blocks) = match elimination {
+                Elimination::Sensors => problem.solve_eliminating_sensors(&lin, lambda),
+                Elimination::Poses => problem.solve_eliminating_poses(&lin, lambda),
+            }
+            .unwrap();
             for s in 0..ns {
                 for r in 0..12 {
                     let want = dense[12 * s + r];
@@ -1539,6 +1872,99 @@ mod tests {
                 assert!(blocks.is_none());
             }
         }
+    }
+
+    /// The whole fit gives the same sensors, poses, placement and uncertainties whichever
+    /// unknowns its solves eliminate (the poses are, for 32 sensors × 99 poses; the sensors
+    /// were before issue 25). Measured: 1e-12 or less relative apart.
+    #[test]
+    fn the_fit_is_the_same_whichever_unknowns_are_eliminated() {
+        let rig = Rig::default_rig();
+        let truth = perturbed_truth(&rig, 91);
+        let (set, _) = synthetic_bench(
+            &rig,
+            &truth,
+            &Bench {
+                noise_counts: 1.5,
+                placement_m: 0.5e-3,
+                placement_rad: 0.5f64.to_radians(),
+                magnet_axis: crate::holder::MagnetAxis {
+                    tilt: nalgebra::Vector2::new(0.02, 0.01),
+                },
+            },
+            92,
+        );
+        let input = CalibrationInput::from_captures(&rig, &set).unwrap();
+        let problems = input.sensor_problems();
+        let strength = crate::physics::dipole_strength_tm3(input.moment_am2);
+        let c = rig.readout.counts_per_tesla();
+        assert_eq!(
+            Elimination::for_size(problems.len(), 99),
+            Elimination::Poses
+        );
+        let fit = |elimination| {
+            super::fit_eliminating(
+                &input,
+                &problems,
+                (strength, c),
+                &BundleOptions::default(),
+                Some(elimination),
+                &mut |_| ControlFlow::Continue(()),
+            )
+            .unwrap()
+        };
+        let (a, b) = (fit(Elimination::Sensors), fit(Elimination::Poses));
+        let mut worst: f64 = 0.0;
+        let mut compare = |x: f64, y: f64, scale: f64| {
+            worst = worst.max((x - y).abs() / scale);
+        };
+        assert_eq!(a.fits.len(), b.fits.len());
+        for (fa, fb) in a.fits.iter().zip(&b.fits) {
+            for k in 0..3 {
+                compare(fa.position_m[k], fb.position_m[k], 0.1);
+            }
+            for (ga, gb) in fa.gain.iter().zip(fb.gain.iter()) {
+                compare(*ga, *gb, c);
+            }
+            compare(fa.cost, fb.cost, fa.cost);
+            let (sa, sb) = (fa.std.unwrap(), fb.std.unwrap());
+            for k in 0..3 {
+                compare(sa.position_m[k], sb.position_m[k], sa.position_m[k]);
+            }
+        }
+        for (pa, pb) in a.poses.iter().zip(&b.poses) {
+            for k in 0..3 {
+                compare(pa.pose.position_m[k], pb.pose.position_m[k], 0.1);
+                compare(pa.pose.direction[k], pb.pose.direction[k], 1.0);
+            }
+        }
+        let (ra, rb) = (&a.report, &b.report);
+        compare(
+            ra.placement.position_m,
+            rb.placement.position_m,
+            ra.placement.position_m,
+        );
+        compare(
+            ra.placement.angle_rad,
+            rb.placement.angle_rad,
+            ra.placement.angle_rad,
+        );
+        assert_eq!(ra.placement.rounds, rb.placement.rounds);
+        let (xa, xb) = (ra.magnet_axis.unwrap(), rb.magnet_axis.unwrap());
+        for k in 0..2 {
+            compare(xa.axis.tilt[k], xb.axis.tilt[k], 1.0);
+            compare(
+                xa.std_rad.unwrap()[k],
+                xb.std_rad.unwrap()[k],
+                xa.std_rad.unwrap()[k],
+            );
+        }
+        println!(
+            "largest relative difference {worst:e}; accepted steps {} and {}",
+            a.history.len(),
+            b.history.len()
+        );
+        assert!(worst < 1e-9, "{worst:e}");
     }
 
     #[test]

@@ -21,7 +21,7 @@ type Params = SVector<f64, 12>;
 type Normal = SMatrix<f64, 12, 12>;
 
 /// Iteration cap per sensor; a sensor converges in well under ten accepted steps.
-const MAX_ITERATIONS: usize = 100;
+pub(crate) const MAX_ITERATIONS: usize = 100;
 
 /// One accepted LM iterate of one sensor.
 #[derive(Debug, Clone, Copy)]

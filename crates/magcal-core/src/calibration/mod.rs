@@ -111,6 +111,10 @@ pub enum CalibrationError {
     Unusable(String),
     #[error("calibration cancelled")]
     Cancelled,
+    /// The fit would need more memory than the limit ([`crate::memory`]); refused before
+    /// anything is allocated.
+    #[error(transparent)]
+    Memory(#[from] crate::memory::MemoryError),
 }
 
 /// One calibration pose: the nominal magnet pose and the raw mean counts captured there.
@@ -291,6 +295,11 @@ impl CalibrationInput {
             {
                 distinct.push(*p);
             }
+            // Enough is enough: the lists would otherwise grow with the poses, and the
+            // search over them with the square of the poses.
+            if positions.len() >= MIN_POSITIONS && distinct.len() >= MIN_POSES {
+                return Ok(());
+            }
         }
         if positions.len() < MIN_POSITIONS {
             let at = positions.first().map(|p| p * 1e3).unwrap_or_default();
@@ -327,9 +336,14 @@ impl CalibrationInput {
 
     /// Indices of the poses the fit uses.
     pub fn used_pose_indices(&self) -> Vec<usize> {
-        (0..self.poses.len())
-            .filter(|i| !self.excluded_poses.contains(i))
-            .collect()
+        // A mask, not `excluded_poses.contains` per pose: that is poses × exclusions.
+        let mut used = vec![true; self.poses.len()];
+        for &p in &self.excluded_poses {
+            if let Some(u) = used.get_mut(p) {
+                *u = false;
+            }
+        }
+        (0..self.poses.len()).filter(|&i| used[i]).collect()
     }
 
     pub fn is_sensor_excluded(&self, index: usize) -> bool {
@@ -970,6 +984,7 @@ pub fn calibrate(
 ) -> Result<CalibrationResult, CalibrationError> {
     options.validate()?;
     input.validate()?;
+    check_memory(input, options, crate::memory::limit_bytes()?)?;
     let problems = input.sensor_problems();
     if problems.is_empty() {
         return Err(CalibrationError::Unusable(format!(
@@ -986,6 +1001,61 @@ pub fn calibrate(
     let result = fit_problems(input, &problems, options, progress)?;
     result.check_usable()?;
     Ok(result)
+}
+
+/// Bytes a fit's own data take per reading (one sensor at one pose) in every method: the
+/// per-sensor problems' signal (24), validity (3) and pose (48), with room to spare.
+const PROBLEM_BYTES_PER_READING: f64 = 80.0;
+/// Bytes of one sensor's entry in one history record ([`IterationRecord`]).
+const RECORD_BYTES_PER_SENSOR: f64 = 136.0;
+
+/// About how much memory (bytes) a fit of `sensors` fitted sensors at `poses` used poses
+/// allocates with `options`, beyond its input: an upper estimate, checked against the peak
+/// measured in the tests (crates/magcal-core/tests/fit_memory.rs). The bundle method's
+/// dominates: it grows with sensors × poses and with the square of the smaller of the two
+/// ([`bundle_adjustment`]); the joint fit and the paper's scheme grow with sensors × poses.
+pub fn working_memory_bytes(options: &FitOptions, sensors: usize, poses: usize) -> u64 {
+    let (s, p) = (sensors as f64, poses as f64);
+    let problems = s * p * PROBLEM_BYTES_PER_READING;
+    let history = |records: f64| records * s * RECORD_BYTES_PER_SENSOR;
+    // One sensor's residuals and Jacobian at a time (the paper's position LM: 3 + 9 per pose).
+    let per_sensor = 12.0 * 8.0 * p;
+    let bytes = match options.method {
+        Method::Joint => problems + per_sensor + history(joint::MAX_ITERATIONS as f64 + 1.0),
+        Method::Paper => problems + per_sensor + history(options.iterations as f64 + 1.0),
+        Method::Bundle => {
+            // The bundle's own problems are a copy (dead channels left out).
+            2.0 * problems
+                + history(joint::MAX_ITERATIONS as f64 + 1.0)
+                + history(bundle_adjustment::max_history(&options.bundle) as f64)
+                + bundle_adjustment::working_memory_bytes(sensors, poses) as f64
+        }
+    };
+    crate::memory::product_bytes(&[bytes])
+}
+
+/// Refuses a fit whose [`working_memory_bytes`] exceed `limit_bytes`.
+fn check_memory(
+    input: &CalibrationInput,
+    options: &FitOptions,
+    limit_bytes: u64,
+) -> Result<(), CalibrationError> {
+    let sensors = (0..input.nominal.sensor_count())
+        .filter(|&i| !input.is_sensor_excluded(i))
+        .count();
+    let poses = input.used_pose_indices().len();
+    let needed = working_memory_bytes(options, sensors, poses);
+    crate::memory::check(
+        || {
+            format!(
+                "this {} fit for {poses} poses × {sensors} sensors",
+                options.method
+            )
+        },
+        needed,
+        limit_bytes,
+    )?;
+    Ok(())
 }
 
 fn fit_problems(
