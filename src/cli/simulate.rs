@@ -50,8 +50,8 @@ pub struct Args {
     /// The fixture's placement tilt, degrees RMS (0 … 45).
     #[arg(long, value_parser = |t: &str| super::bounds::number_in(t, 0.0, 45.0))]
     pub placement_deg: Option<f64>,
-    /// Output session folder (created; must not hold a session or any of its files, e.g.
-    /// captures.csv, journal.csv or truth.toml, already).
+    /// Output session folder: new, or an empty folder (built under a temporary name beside it,
+    /// `.NAME.partial-PID`, and renamed to it at the end).
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -111,17 +111,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         source: format!("simulator seed {}", args.seed),
         ..SessionMeta::default()
     };
-    let mut session = Session::create(&args.out, meta, &rig, &protocol)?;
-    simulated.append_to(&mut session)?;
-    // The error messages name the file and carry the OS error once.
-    write_atomic_str(
-        &args.out.join("truth.toml"),
-        &simulated.truth.to_toml_string(),
-    )?;
-    write_atomic_str(
-        &args.out.join("simulator.toml"),
-        &toml::to_string_pretty(&config).context("serialising the simulator settings")?,
-    )?;
+    // Built under a temporary name beside --out and renamed at the end: a run cut short leaves
+    // no half session, and of two runs on one --out the second fails instead of mixing rows.
+    Session::create_whole(&args.out, meta, &rig, &protocol, |session| {
+        simulated.append_to(session)?;
+        // The error messages name the file and carry the OS error once.
+        write_atomic_str(
+            &session.dir().join("truth.toml"),
+            &simulated.truth.to_toml_string(),
+        )?;
+        write_atomic_str(
+            &session.dir().join("simulator.toml"),
+            &toml::to_string_pretty(&config).context("serialising the simulator settings")?,
+        )?;
+        anyhow::Ok(())
+    })?;
     let count = |kind: StepKind| protocol.steps.iter().filter(|s| s.kind == kind).count();
     let protocol_tests = count(StepKind::Test);
     let tests = if protocol_tests > 0 {

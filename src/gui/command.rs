@@ -25,8 +25,10 @@ pub enum Command {
     OpenSession(PathBuf),
     CloseSession,
     ForgetRecent(PathBuf),
-    /// Remove the torn last lines of the open session's files (a backup of each is kept).
+    /// Remove the torn and damaged lines of the open session's files (a backup of each is kept).
     RepairSession,
+    /// Save again the capture whose save failed (a full disk).
+    RetrySave,
 
     OpenDialog(DialogRequest),
     DialogAnswered(DialogAnswer),

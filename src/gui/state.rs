@@ -116,6 +116,19 @@ pub struct ActiveSession {
     pub tasks: Tasks,
     /// What this session has computed, and what of it is stale.
     pub results: Results,
+    /// A capture whose save failed (a full disk): kept to save again, by Retry or the next
+    /// capture.
+    pub unsaved: Option<UnsavedCapture>,
+}
+
+/// A finished capture that could not be saved (the append was undone, the file is intact).
+#[derive(Debug, Clone)]
+pub struct UnsavedCapture {
+    pub step: Option<usize>,
+    pub capture: crate::captures::Capture,
+    pub frames: u32,
+    /// What the operator was told ("disk full: capture kept, not yet saved …").
+    pub reason: String,
 }
 
 /// Capturing by itself once the signal is stable (per session, never persisted).
@@ -214,6 +227,7 @@ impl ActiveSession {
             auto_capture: AutoCapture::default(),
             tasks: Tasks::default(),
             results: Results::default(),
+            unsaved: None,
         }
     }
 

@@ -3,6 +3,7 @@
 
 mod acquisition;
 mod commands;
+mod disk;
 mod files;
 mod health;
 mod protocol;

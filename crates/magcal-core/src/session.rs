@@ -18,13 +18,22 @@
 //! crash loses at most the pose in progress. Whole files (the session's initial files, a
 //! repair) go through [`crate::atomic_file`].
 //!
+//! An append that fails (disk full, file-size limit, I/O error) is undone: the file is cut back
+//! to its length before it and synced, so it still ends in its last complete row, and the
+//! error says so ([`SessionError::AppendFailed`]); the caller keeps the capture to retry. When
+//! the journal entry of a capture cannot be written, the capture's row is cut back too.
+//!
 //! Opening a session never writes. A last line without a newline that still parses as a
 //! complete row (or journal entry) is kept, and the next append writes the missing newline
 //! first. A last line that does not parse (torn by a crash mid-write) is left out in memory,
 //! recorded in [`Session::torn`] and reported in [`Session::warnings`]; the file stays as it
-//! is. Appending to such a session is refused until [`Session::repair`] rewrites the file
-//! without the torn line (keeping a backup): a user interface offers that repair when it
-//! reopens a session whose `torn` is not empty.
+//! is. A complete line before it that does not parse (a disk error, an older torn append that
+//! the next one was glued onto) is left out the same way and recorded in [`Session::damaged`];
+//! journal entries keep pointing at the right rows (they number the file's rows, damaged ones
+//! included, and are mapped onto the rows loaded). Appending to such a session is refused
+//! until [`Session::repair`] rewrites the files without those lines (keeping a backup of each,
+//! and renumbering the journal): a user interface offers that repair when it reopens a session
+//! that [`Session::needs_repair`].
 
 use std::fs::OpenOptions;
 use std::io::Write;
@@ -77,6 +86,35 @@ pub enum SessionError {
     /// The file changed on disk since the session was opened; reopen it before repairing.
     #[error("{path}: changed on disk since the session was opened; reopen the session first")]
     Changed { path: PathBuf },
+    /// Appending to, or fitting, a session with a damaged line (see [`Session::repair`]).
+    #[error(
+        "{path}: line {line} is damaged (it does not parse); repair the session first (the \
+         workbench's Repair sets the line aside in a backup and keeps the rest)"
+    )]
+    Damaged { path: PathBuf, line: usize },
+    /// An append failed and was undone: the file is back to its last complete line.
+    #[error(
+        "{}: {}: nothing was saved, the file is back to its last complete line ({error})",
+        path.display(),
+        failure_text(error)
+    )]
+    AppendFailed {
+        path: PathBuf,
+        error: std::io::Error,
+    },
+    /// An append failed and cutting the file back failed too: it may end in a fragment, which
+    /// reopening the session reports (and repairs on request).
+    #[error(
+        "{}: {} ({error}), and cutting the file back failed too ({undo}); reopen the session \
+         and repair it",
+        path.display(),
+        failure_text(error)
+    )]
+    AppendNotUndone {
+        path: PathBuf,
+        error: std::io::Error,
+        undo: std::io::Error,
+    },
     #[error(transparent)]
     Write(#[from] WriteError),
     #[error("{path}: {message}")]
@@ -95,6 +133,37 @@ pub enum SessionError {
         path: PathBuf,
         error: CalibrationError,
     },
+}
+
+impl SessionError {
+    /// The write failed for want of space (a full disk, a quota, a file-size limit).
+    pub fn is_disk_full(&self) -> bool {
+        match self {
+            SessionError::AppendFailed { error, .. }
+            | SessionError::AppendNotUndone { error, .. }
+            | SessionError::Io { error, .. } => is_out_of_space(error),
+            _ => false,
+        }
+    }
+}
+
+fn is_out_of_space(error: &std::io::Error) -> bool {
+    use std::io::ErrorKind;
+    matches!(
+        error.kind(),
+        ErrorKind::StorageFull | ErrorKind::QuotaExceeded | ErrorKind::FileTooLarge
+    )
+}
+
+/// What went wrong with a write, in the operator's words.
+fn failure_text(error: &std::io::Error) -> &'static str {
+    if error.kind() == std::io::ErrorKind::FileTooLarge {
+        "disk full (the file-size limit is reached)"
+    } else if is_out_of_space(error) {
+        "disk full"
+    } else {
+        "the write failed"
+    }
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SessionError + '_ {
@@ -131,6 +200,38 @@ impl TornLine {
         )
     }
 }
+
+/// A complete line of captures.csv or journal.csv, before its last, that does not parse (a disk
+/// error, or an append torn by a full disk that the next append was glued onto). It is left out
+/// of the session in memory; the file keeps it until [`Session::repair`] sets it aside.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DamagedLine {
+    pub path: PathBuf,
+    /// 1-based line number in the file.
+    pub line: usize,
+    /// Its length in bytes (without the newline).
+    pub bytes: usize,
+    /// Why it does not parse.
+    pub message: String,
+}
+
+impl DamagedLine {
+    /// The warning the session reports for it.
+    pub fn warning(&self) -> String {
+        format!(
+            "{}: line {}: damaged line ({} bytes: {}); left out (the file is not changed; \
+             repairing the session sets it aside in a backup and keeps the other lines)",
+            self.path.display(),
+            self.line,
+            self.bytes,
+            self.message
+        )
+    }
+}
+
+/// Where an interrupted repair left the journal that goes with the repaired captures (see
+/// [`Session::repair`]); renamed over `journal.csv` once the captures are rewritten.
+pub const JOURNAL_REPAIR_FILE: &str = "journal.csv.repair";
 
 /// What the operator wrote about the session.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
@@ -200,6 +301,15 @@ pub struct Session {
     /// Torn last lines left out while opening (at most one per file): appends are refused
     /// until [`Session::repair`] removes them.
     pub torn: Vec<TornLine>,
+    /// Damaged lines before the last, left out while opening: appends and fits are refused
+    /// until [`Session::repair`] sets them aside.
+    pub damaged: Vec<DamagedLine>,
+    /// The journal was read from [`JOURNAL_REPAIR_FILE`] (a repair was cut short after
+    /// rewriting the captures): the repair finishes by renaming it over `journal.csv`.
+    journal_pending: bool,
+    /// An append failed and could not be undone: the file may end in a fragment, so appends
+    /// are refused until the session is reopened (which reports it).
+    undo_failed: Option<PathBuf>,
     /// The file's last line has no newline (but is complete): the next append writes one first.
     captures_unterminated: bool,
     journal_unterminated: bool,
@@ -218,20 +328,7 @@ impl Session {
         rig: &Rig,
         protocol: &Protocol,
     ) -> Result<Session, SessionError> {
-        if dir.join(SESSION_FILE).exists() {
-            return Err(SessionError::AlreadyExists {
-                path: dir.to_path_buf(),
-            });
-        }
-        // Not over the files of another (half-written, or copied) session either.
-        if let Some(name) = atomic_file::SESSION_FILES
-            .iter()
-            .find(|name| dir.join(name).symlink_metadata().is_ok())
-        {
-            return Err(SessionError::WouldOverwrite {
-                path: dir.join(name),
-            });
-        }
+        refuse_session_files(dir)?;
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         let mut meta = meta;
         if meta.created.is_empty() {
@@ -272,12 +369,91 @@ impl Session {
             exclusions: SuggestedExclusions::default(),
             fits: FitHistory::default(),
             torn: Vec::new(),
+            damaged: Vec::new(),
+            journal_pending: false,
+            undo_failed: None,
             captures_unterminated: false,
             journal_unterminated: false,
             captures_columns: captures::Columns::ALL,
             created: chrono::DateTime::parse_from_rfc3339(meta.created.trim()).ok(),
             meta,
         })
+    }
+
+    /// Creates a whole session at `dir` in one step: it is built under a temporary name beside
+    /// it (`.NAME.partial-PID`), filled by `fill` (captures, files beside them in
+    /// [`Session::dir`]), and renamed to `dir` only once `fill` succeeded. A run cut short
+    /// leaves no half session at `dir`, and of two runs on one `dir` the second fails with
+    /// [`SessionError::AlreadyExists`] instead of mixing its rows in. `dir` must not exist or
+    /// be an empty folder. On failure the partial folder is removed; one left by a killed
+    /// process is removed by the next run.
+    pub fn create_whole<E: From<SessionError>>(
+        dir: &Path,
+        meta: SessionMeta,
+        rig: &Rig,
+        protocol: &Protocol,
+        fill: impl FnOnce(&mut Session) -> Result<(), E>,
+    ) -> Result<Session, E> {
+        refuse_session_files(dir)?;
+        let not_empty = || SessionError::Invalid {
+            path: dir.to_path_buf(),
+            message: "not an empty folder; a new session is written into a new or empty folder"
+                .into(),
+        };
+        if dir.symlink_metadata().is_ok_and(|m| !m.is_dir()) {
+            return Err(not_empty().into());
+        }
+        // (A folder that cannot be read: creating it below says what is in the way.)
+        if std::fs::read_dir(dir).is_ok_and(|mut entries| entries.next().is_some()) {
+            return Err(not_empty().into());
+        }
+        let Some(name) = dir.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+            return Err(SessionError::Invalid {
+                path: dir.to_path_buf(),
+                message: "not a folder name".into(),
+            }
+            .into());
+        };
+        let parent = match dir.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        std::fs::create_dir_all(&parent).map_err(io_err(&parent))?;
+        let prefix = format!(".{name}.partial-");
+        remove_stale_partials(&parent, &prefix);
+        let partial = parent.join(format!("{prefix}{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&partial);
+        let built = Session::create(&partial, meta, rig, protocol)
+            .map_err(E::from)
+            .and_then(|mut session| fill(&mut session).map(|()| session));
+        let mut session = match built {
+            Ok(session) => session,
+            Err(e) => {
+                let _ = std::fs::remove_dir_all(&partial);
+                return Err(e);
+            }
+        };
+        // Replaces an empty folder, never one that holds anything (another run's session).
+        if let Err(error) = std::fs::rename(&partial, dir) {
+            let _ = std::fs::remove_dir_all(&partial);
+            let taken = matches!(
+                error.kind(),
+                std::io::ErrorKind::DirectoryNotEmpty | std::io::ErrorKind::AlreadyExists
+            );
+            return Err(if taken {
+                SessionError::AlreadyExists {
+                    path: dir.to_path_buf(),
+                }
+            } else {
+                io_err(dir)(error)
+            }
+            .into());
+        }
+        if let Ok(d) = std::fs::File::open(&parent) {
+            let _ = d.sync_all();
+        }
+        session.dir = dir.to_path_buf();
+        Ok(session)
     }
 
     pub fn is_session_dir(dir: &Path) -> bool {
@@ -308,134 +484,190 @@ impl Session {
         let rig = Rig::load(&dir.join(&file.rig_file))?;
         let protocol = Protocol::load(&dir.join(&file.protocol_file))?;
         let mut warnings = Vec::new();
-        let mut torn = Vec::new();
-
-        let captures_path = dir.join(CAPTURES_FILE);
-        let captures_file = AppendedFile::read(&captures_path)?;
-        let origin = captures_path.display().to_string();
-        let parse = |text: &str| CaptureSet::read_csv_allow_empty(text.as_bytes(), &origin);
-        let mut captures_unterminated = false;
-        let rows = match &captures_file.tail {
-            None => parse(&captures_file.text)?,
-            Some(tail) => match parse(&captures_file.text) {
-                Ok(rows) => {
-                    captures_unterminated = true;
-                    rows
-                }
-                // The last line does not parse: torn if everything before it is fine.
-                Err(full_error) => match parse(captures_file.head()) {
-                    Ok(rows) => {
-                        torn.push(tail.torn(&captures_path));
-                        rows
-                    }
-                    Err(_) => return Err(full_error.into()),
-                },
-            },
-        };
-        if rows.sensor_count != rig.sensor_count() {
+        let files = SessionFiles::scan(dir, &mut warnings)?;
+        if files.captures.rows.sensor_count != rig.sensor_count() {
             return Err(SessionError::Invalid {
-                path: captures_path,
+                path: dir.join(CAPTURES_FILE),
                 message: format!(
                     "{} sensors in the captures, {} in the rig",
-                    rows.sensor_count,
+                    files.captures.rows.sensor_count,
                     rig.sensor_count()
                 ),
             });
         }
-        let journal_path = dir.join(JOURNAL_FILE);
-        let mut journal_unterminated = false;
-        let journal = if journal_path.exists() {
-            let journal_file = AppendedFile::read(&journal_path)?;
-            let row_count = rows.captures.len();
-            let mut journal =
-                parse_journal(journal_file.head(), &journal_path, row_count, &mut warnings);
-            if let Some(tail) = &journal_file.tail {
-                let complete = if tail.line == 1 {
-                    // The header itself.
-                    tail.text.trim() == JOURNAL_HEADER.trim_end()
-                } else {
-                    // A complete entry ends with its RFC 3339 time; a cut one does not parse.
-                    match parse_journal_line(&tail.text, row_count) {
-                        Some(entry)
-                            if chrono::DateTime::parse_from_rfc3339(entry.time.trim()).is_ok() =>
-                        {
-                            journal.push(entry);
-                            true
-                        }
-                        _ => tail.text.trim().is_empty(),
-                    }
-                };
-                if complete {
-                    journal_unterminated = true;
-                } else {
-                    torn.push(tail.torn(&journal_path));
-                }
-            }
-            journal
-        } else {
-            Vec::new()
-        };
         let exclusions = load_exclusions(dir, &mut warnings);
         let fits = FitHistory::load(dir, &mut warnings);
+        let torn: Vec<TornLine> = files.torn().cloned().collect();
+        let damaged: Vec<DamagedLine> = files.damaged().cloned().collect();
         warnings.extend(torn.iter().map(TornLine::warning));
-        let captures_columns = captures::Columns::of_file_text(&captures_file.text);
+        warnings.extend(damaged.iter().map(DamagedLine::warning));
+        if files.journal_pending {
+            warnings.push(pending_journal_warning(dir));
+        }
         let created = chrono::DateTime::parse_from_rfc3339(file.meta.created.trim()).ok();
         Ok(Session {
             dir: dir.to_path_buf(),
             meta: file.meta,
-            captures_columns,
+            captures_columns: files.captures.columns,
             created,
             rig,
             protocol,
-            rows,
-            journal,
+            rows: files.captures.rows,
+            journal: files.journal.entries,
             warnings,
             exclusions,
             fits,
             torn,
-            captures_unterminated,
-            journal_unterminated,
+            damaged,
+            journal_pending: files.journal_pending,
+            undo_failed: None,
+            captures_unterminated: files.captures.unterminated,
+            journal_unterminated: files.journal.unterminated,
         })
     }
 
-    /// Rewrites every file with a torn last line ([`Session::torn`]) without it, through the
-    /// atomic write path, after copying the file as it was to `NAME.bak-YYYYMMDDTHHMMSS`
-    /// beside it. Returns the backups written (none when nothing was torn). Refuses a file
-    /// that changed on disk since the session was opened.
+    /// Whether the session has lines left out that [`Session::repair`] would mend (torn,
+    /// damaged, or a repair cut short); appends wait for it.
+    pub fn needs_repair(&self) -> bool {
+        !self.torn.is_empty() || !self.damaged.is_empty() || self.journal_pending
+    }
+
+    /// Rewrites captures.csv and journal.csv without their torn last lines
+    /// ([`Session::torn`]) and damaged lines ([`Session::damaged`]), through the atomic write
+    /// path, after copying each file as it was to `NAME.bak-YYYYMMDDTHHMMSS` beside it (the
+    /// lines set aside stay there). Journal entries are renumbered onto the rows kept; an entry
+    /// whose row was damaged is dropped (its step is pending again). Returns the backups
+    /// written (none when there was nothing to repair). Refuses a file that changed on disk
+    /// since the session was opened.
+    ///
+    /// When both files change, the journal is written first as [`JOURNAL_REPAIR_FILE`], then
+    /// the captures, then the journal is renamed into place: a repair cut short anywhere
+    /// leaves files that agree with each other (opening reads the pending journal once the
+    /// captures are rewritten), never captures renumbered under an old journal.
     pub fn repair(&mut self) -> Result<Vec<PathBuf>, SessionError> {
-        let mut backups = Vec::new();
-        while let Some(torn) = self.torn.first().cloned() {
-            let bytes = std::fs::read(&torn.path).map_err(io_err(&torn.path))?;
-            let offset = usize::try_from(torn.offset).unwrap_or(usize::MAX);
-            if bytes.len() != offset.saturating_add(torn.bytes) || bytes.last() == Some(&b'\n') {
-                return Err(SessionError::Changed { path: torn.path });
-            }
-            let backup = backup_path(&torn.path);
-            atomic_file::write_atomic(&backup, &bytes)?;
-            let journal_header_torn = offset == 0 && torn.path == self.dir.join(JOURNAL_FILE);
-            let kept = if journal_header_torn {
-                JOURNAL_HEADER.as_bytes()
-            } else {
-                &bytes[..offset]
-            };
-            atomic_file::write_atomic(&torn.path, kept)?;
-            backups.push(backup);
-            let warning = torn.warning();
-            self.warnings.retain(|w| *w != warning);
-            self.torn.remove(0);
+        let mut scan_warnings = Vec::new();
+        let files = SessionFiles::scan(&self.dir, &mut scan_warnings)?;
+        let changed = |path: &Path| SessionError::Changed {
+            path: path.to_path_buf(),
+        };
+        let captures_path = self.dir.join(CAPTURES_FILE);
+        let journal_path = self.dir.join(JOURNAL_FILE);
+        // What opening saw, or someone else wrote since: then cut nothing.
+        if files.torn().ne(self.torn.iter()) || files.damaged().ne(self.damaged.iter()) {
+            let path = files
+                .torn()
+                .map(|t| &t.path)
+                .chain(files.damaged().map(|d| &d.path))
+                .chain(self.torn.iter().map(|t| &t.path))
+                .chain(self.damaged.iter().map(|d| &d.path))
+                .next()
+                .cloned()
+                .unwrap_or_else(|| captures_path.clone());
+            return Err(changed(&path));
         }
+        if files.captures.rows.captures.len() != self.rows.captures.len() {
+            return Err(changed(&captures_path));
+        }
+        if files.journal.entries.len() != self.journal.len()
+            || files.journal_pending != self.journal_pending
+        {
+            return Err(changed(&journal_path));
+        }
+        let captures = &files.captures;
+        let journal = &files.journal;
+        let captures_change = captures.torn.is_some() || !captures.damaged.is_empty();
+        let renumber = !captures.damaged.is_empty();
+        let journal_change = journal.bytes.is_some()
+            && (journal.torn.is_some() || !journal.damaged.is_empty() || renumber);
+        let mut backups = Vec::new();
+        if captures_change {
+            let backup = backup_path(&captures_path);
+            atomic_file::write_atomic(&backup, &captures.bytes)?;
+            backups.push(backup);
+        }
+        let mut new_journal = None;
+        if journal_change && let Some(bytes) = &journal.bytes {
+            let backup = backup_path(&journal_path);
+            atomic_file::write_atomic(&backup, bytes)?;
+            backups.push(backup);
+            new_journal = Some(journal.repaired(bytes, &captures.file_rows));
+        }
+        let pending = self.dir.join(JOURNAL_REPAIR_FILE);
+        match (captures_change, new_journal) {
+            (true, Some(new_journal)) => {
+                atomic_file::write_atomic(&pending, &new_journal)?;
+                atomic_file::write_atomic(&captures_path, &captures.repaired())?;
+                atomic_file::commit_partial(&pending, &journal_path)?;
+            }
+            (true, None) => atomic_file::write_atomic(&captures_path, &captures.repaired())?,
+            (false, Some(new_journal)) => {
+                atomic_file::write_atomic(&journal_path, &new_journal)?;
+                if self.journal_pending {
+                    // The pending journal, cleaned, is now in place.
+                    remove_if_exists(&pending)?;
+                }
+            }
+            (false, None) if self.journal_pending => {
+                // A repair cut short after the captures: finish it.
+                if let Ok(bytes) = std::fs::read(&journal_path) {
+                    let backup = backup_path(&journal_path);
+                    atomic_file::write_atomic(&backup, &bytes)?;
+                    backups.push(backup);
+                }
+                atomic_file::commit_partial(&pending, &journal_path)?;
+            }
+            (false, None) => {}
+        }
+        if !self.journal_pending && pending.exists() {
+            // A stale one, from a repair cut short before the captures were rewritten.
+            remove_if_exists(&pending)?;
+        }
+        remove_stale_temps(&self.dir);
+        // The scan's own warnings (journal entries of damaged rows) are about what is gone too.
+        let gone: Vec<String> = scan_warnings
+            .into_iter()
+            .chain(self.torn.iter().map(TornLine::warning))
+            .chain(self.damaged.iter().map(DamagedLine::warning))
+            .chain(
+                self.journal_pending
+                    .then(|| pending_journal_warning(&self.dir)),
+            )
+            .collect();
+        self.warnings.retain(|w| !gone.contains(w));
+        self.torn.clear();
+        self.damaged.clear();
+        self.journal_pending = false;
         Ok(backups)
     }
 
-    /// Refuses to append to `path` while its torn last line is unrepaired.
-    fn refuse_torn(&self, path: &Path) -> Result<(), SessionError> {
-        match self.torn.iter().find(|t| t.path == path) {
-            Some(t) => Err(SessionError::TornLine {
+    /// Refuses to append to `path` while it has a torn or damaged line, or an append to it
+    /// could not be undone.
+    fn refuse_unrepaired(&self, path: &Path) -> Result<(), SessionError> {
+        if let Some(t) = self.torn.iter().find(|t| t.path == path) {
+            return Err(SessionError::TornLine {
                 path: t.path.clone(),
                 line: t.line,
-            }),
-            None => Ok(()),
+            });
         }
+        if let Some(d) = self.damaged.iter().find(|d| d.path == path) {
+            return Err(SessionError::Damaged {
+                path: d.path.clone(),
+                line: d.line,
+            });
+        }
+        if self.journal_pending && path == self.dir.join(JOURNAL_FILE) {
+            return Err(SessionError::Invalid {
+                path: path.to_path_buf(),
+                message: format!(
+                    "a repair was cut short ({JOURNAL_REPAIR_FILE} is waiting); repair the \
+                     session again to finish it"
+                ),
+            });
+        }
+        if let Some(p) = self.undo_failed.as_ref().filter(|p| *p == path) {
+            return Err(SessionError::Changed { path: p.clone() });
+        }
+        Ok(())
     }
 
     pub fn dir(&self) -> &Path {
@@ -477,24 +709,73 @@ impl Session {
                 ),
             });
         }
-        self.refuse_torn(&path)?;
-        self.refuse_torn(&self.dir.join(JOURNAL_FILE))?;
+        self.refuse_unrepaired(&path)?;
+        self.refuse_unrepaired(&self.dir.join(JOURNAL_FILE))?;
         let line = format!(
             "{}\n",
             captures::format_row(&capture, self.captures_columns)
         );
-        append_synced(&path, &line, &mut self.captures_unterminated)?;
+        let was_unterminated = self.captures_unterminated;
+        let len_before = self.append(&path, &line, was_unterminated)?;
+        self.captures_unterminated = false;
         let row = self.rows.captures.len();
-        self.rows.captures.push(capture);
         if let Some(step) = step {
-            self.journal_append(JournalEntry {
+            let entry = JournalEntry {
                 row: Some(row),
                 step,
                 action: JournalAction::Capture,
                 time: chrono::Local::now().to_rfc3339(),
-            })?;
+            };
+            if let Err(e) = self.journal_append(entry) {
+                // A row without its journal entry would be matched to a step by its pose on
+                // reopening, or to none: take it back so that both files say the same.
+                if let Err(undo) = undo_append(&path, len_before) {
+                    self.undo_failed = Some(path.clone());
+                    let error = match e {
+                        SessionError::AppendFailed { error, .. } => error,
+                        other => std::io::Error::other(other.to_string()),
+                    };
+                    return Err(SessionError::AppendNotUndone { path, error, undo });
+                }
+                self.captures_unterminated = was_unterminated;
+                return Err(e);
+            }
         }
+        self.rows.captures.push(capture);
         Ok(row)
+    }
+
+    /// Appends `line` to `path` and syncs it, writing the missing newline first when the file
+    /// ends without one. A failed append is undone ([`append_or_undo`]). Returns the file's
+    /// length before the append.
+    fn append(&mut self, path: &Path, line: &str, unterminated: bool) -> Result<u64, SessionError> {
+        let text = if unterminated {
+            format!("\n{line}")
+        } else {
+            line.to_string()
+        };
+        let mut f = OpenOptions::new()
+            .append(true)
+            .open(path)
+            .map_err(io_err(path))?;
+        match append_or_undo(&mut f, text.as_bytes()) {
+            Ok(len) => Ok(len),
+            Err(AppendFailure { error, undo: None }) => Err(SessionError::AppendFailed {
+                path: path.to_path_buf(),
+                error,
+            }),
+            Err(AppendFailure {
+                error,
+                undo: Some(undo),
+            }) => {
+                self.undo_failed = Some(path.to_path_buf());
+                Err(SessionError::AppendNotUndone {
+                    path: path.to_path_buf(),
+                    error,
+                    undo,
+                })
+            }
+        }
     }
 
     /// Seconds from the session's creation to now (`None` when its creation time is unreadable).
@@ -517,7 +798,7 @@ impl Session {
 
     fn journal_append(&mut self, entry: JournalEntry) -> Result<(), SessionError> {
         let path = self.dir.join(JOURNAL_FILE);
-        self.refuse_torn(&path)?;
+        self.refuse_unrepaired(&path)?;
         let line = format!(
             "{},{},{},{}\n",
             entry.row.map(|r| r.to_string()).unwrap_or_default(),
@@ -528,7 +809,8 @@ impl Session {
             },
             entry.time
         );
-        append_synced(&path, &line, &mut self.journal_unterminated)?;
+        self.append(&path, &line, self.journal_unterminated)?;
+        self.journal_unterminated = false;
         self.journal.push(entry);
         Ok(())
     }
@@ -720,6 +1002,13 @@ impl Session {
 
     /// The input of a fit of this session (see [`FitInput`]).
     pub fn fit_input(&self, apply_exclusions: bool) -> Result<FitInput, SessionError> {
+        // Which rows a damaged line held is unknown until it is set aside: fit after the repair.
+        if let Some(d) = self.damaged.first() {
+            return Err(SessionError::Damaged {
+                path: d.path.clone(),
+                line: d.line,
+            });
+        }
         let captures = self.effective_captures();
         let mut input = CalibrationInput::from_captures(&self.rig, &captures).map_err(|error| {
             SessionError::Calibration {
@@ -810,22 +1099,165 @@ fn write_new(path: &Path, text: &str) -> Result<(), SessionError> {
     Ok(atomic_file::write_atomic_str(path, text)?)
 }
 
-/// Appends one line and syncs it. When the file's last line had no newline, writes one first
-/// (in the same write) and clears `unterminated`.
-fn append_synced(path: &Path, line: &str, unterminated: &mut bool) -> Result<(), SessionError> {
-    let mut f = OpenOptions::new()
-        .append(true)
-        .open(path)
-        .map_err(io_err(path))?;
-    let text = if *unterminated {
-        format!("\n{line}")
-    } else {
-        line.to_string()
-    };
-    f.write_all(text.as_bytes()).map_err(io_err(path))?;
-    f.sync_data().map_err(io_err(path))?;
-    *unterminated = false;
+/// Refuses a folder that holds a session, or any of a session's files.
+fn refuse_session_files(dir: &Path) -> Result<(), SessionError> {
+    if dir.join(SESSION_FILE).exists() {
+        return Err(SessionError::AlreadyExists {
+            path: dir.to_path_buf(),
+        });
+    }
+    // Not over the files of another (half-written, or copied) session either.
+    if let Some(name) = atomic_file::SESSION_FILES
+        .iter()
+        .find(|name| dir.join(name).symlink_metadata().is_ok())
+    {
+        return Err(SessionError::WouldOverwrite {
+            path: dir.join(name),
+        });
+    }
     Ok(())
+}
+
+/// Removes the folders `PREFIXpid` in `parent` that [`Session::create_whole`] left when its
+/// process was killed (the process is gone); a live process's folder is in use and stays.
+fn remove_stale_partials(parent: &Path, prefix: &str) {
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(pid) = name
+            .strip_prefix(prefix)
+            .and_then(|pid| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if !process_alive(pid) && entry.file_type().is_ok_and(|t| t.is_dir()) {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+/// Where an append goes: the session's file, or in the tests a writer that fails on cue.
+trait AppendTarget {
+    fn len(&self) -> std::io::Result<u64>;
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize>;
+    fn sync(&mut self) -> std::io::Result<()>;
+    /// Cuts the file back to `len` bytes and syncs that.
+    fn truncate(&mut self, len: u64) -> std::io::Result<()>;
+}
+
+impl AppendTarget for std::fs::File {
+    fn len(&self) -> std::io::Result<u64> {
+        Ok(self.metadata()?.len())
+    }
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        Write::write(self, bytes)
+    }
+    fn sync(&mut self) -> std::io::Result<()> {
+        self.sync_data()
+    }
+    fn truncate(&mut self, len: u64) -> std::io::Result<()> {
+        self.set_len(len)?;
+        self.sync_data()
+    }
+}
+
+/// Why an append failed, and why undoing it failed too (if it did).
+#[derive(Debug)]
+struct AppendFailure {
+    error: std::io::Error,
+    undo: Option<std::io::Error>,
+}
+
+/// Writes all of `bytes` at the end of `target` and syncs them. When that fails (a full disk
+/// writes part of a row, then refuses the rest), cuts the target back to its length before,
+/// so it ends in its last complete line again, and syncs that. Returns the length before.
+fn append_or_undo(target: &mut impl AppendTarget, bytes: &[u8]) -> Result<u64, AppendFailure> {
+    let before = target
+        .len()
+        .map_err(|error| AppendFailure { error, undo: None })?;
+    let mut written = 0;
+    let mut write = || {
+        while written < bytes.len() {
+            match target.write(&bytes[written..]) {
+                Ok(0) => return Err(std::io::Error::from(std::io::ErrorKind::WriteZero)),
+                Ok(n) => written += n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(e),
+            }
+        }
+        target.sync()
+    };
+    let Err(error) = write() else {
+        return Ok(before);
+    };
+    // Nothing written: nothing to take back (and a device such as /dev/full has no length).
+    let undo = if written == 0 {
+        None
+    } else {
+        target.truncate(before).err()
+    };
+    Err(AppendFailure { error, undo })
+}
+
+/// Takes back a complete append to `path` whose companion append failed.
+fn undo_append(path: &Path, len: u64) -> std::io::Result<()> {
+    let mut f = OpenOptions::new().write(true).open(path)?;
+    AppendTarget::truncate(&mut f, len)
+}
+
+fn remove_if_exists(path: &Path) -> Result<(), SessionError> {
+    match std::fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(SessionError::Io {
+            path: path.to_path_buf(),
+            error: e,
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// Removes the atomic writes' temporary files (`.NAME.tmp-PID`) in `dir` whose process is
+/// gone (killed mid-write); those of a live process are in use and stay.
+fn remove_stale_temps(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(pid) = name
+            .strip_prefix('.')
+            .and_then(|n| n.rsplit_once(".tmp-"))
+            .and_then(|(_, pid)| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if !process_alive(pid) && entry.file_type().is_ok_and(|t| t.is_file()) {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
+/// Whether process `pid` exists (signal 0 probes without sending anything).
+fn process_alive(pid: u32) -> bool {
+    let Ok(pid) = libc::pid_t::try_from(pid) else {
+        return false;
+    };
+    if pid == 0 {
+        return false;
+    }
+    // SAFETY: kill with signal 0 sends nothing; it only reports whether the process exists.
+    let r = unsafe { libc::kill(pid, 0) };
+    r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
+}
+
+fn pending_journal_warning(dir: &Path) -> String {
+    format!(
+        "{}: a repair of the session was cut short after rewriting captures.csv; the journal \
+         is read from there (journal.csv is not changed; repairing the session again finishes \
+         it)",
+        dir.join(JOURNAL_REPAIR_FILE).display()
+    )
 }
 
 /// `NAME.bak-YYYYMMDDTHHMMSS` beside `path`, with `-2`, `-3` … if that exists.
@@ -845,10 +1277,259 @@ fn backup_path(path: &Path) -> PathBuf {
     candidate
 }
 
-/// A file written by appends, as read: its text and, when it does not end with a newline,
-/// its last line.
+/// captures.csv and journal.csv as read, line by line: what opening and repairing see.
+struct SessionFiles {
+    captures: CapturesScan,
+    journal: JournalScan,
+    /// The journal was read from [`JOURNAL_REPAIR_FILE`].
+    journal_pending: bool,
+}
+
+impl SessionFiles {
+    fn scan(dir: &Path, warnings: &mut Vec<String>) -> Result<SessionFiles, SessionError> {
+        let captures = CapturesScan::read(&dir.join(CAPTURES_FILE))?;
+        // A repair cut short after rewriting the captures left their journal there; one cut
+        // short before that (the captures still damaged) left a stale one, ignored.
+        let pending = dir.join(JOURNAL_REPAIR_FILE);
+        let journal_pending = captures.damaged.is_empty() && pending.is_file();
+        let journal_path = if journal_pending {
+            pending
+        } else {
+            dir.join(JOURNAL_FILE)
+        };
+        let journal = JournalScan::read(&journal_path, &captures.file_rows, warnings)?;
+        Ok(SessionFiles {
+            captures,
+            journal,
+            journal_pending,
+        })
+    }
+
+    fn torn(&self) -> impl Iterator<Item = &TornLine> {
+        self.captures.torn.iter().chain(&self.journal.torn)
+    }
+
+    fn damaged(&self) -> impl Iterator<Item = &DamagedLine> {
+        self.captures.damaged.iter().chain(&self.journal.damaged)
+    }
+}
+
+/// captures.csv as read.
+struct CapturesScan {
+    bytes: Vec<u8>,
+    /// The rows that parse, in file order.
+    rows: CaptureSet,
+    columns: captures::Columns,
+    /// Every data row of the file in order (the numbering the journal uses): its index in
+    /// `rows`, `None` for a damaged one.
+    file_rows: Vec<Option<usize>>,
+    damaged: Vec<DamagedLine>,
+    torn: Option<TornLine>,
+    /// The last line is complete but has no newline.
+    unterminated: bool,
+}
+
+impl CapturesScan {
+    fn read(path: &Path) -> Result<CapturesScan, SessionError> {
+        let file = AppendedFile::read(path)?;
+        let origin = path.display().to_string();
+        let parsed = CaptureSet::read_csv_rows(file.text.as_bytes(), &origin)?;
+        let mut captures = Vec::with_capacity(parsed.rows.len());
+        let mut file_rows = Vec::with_capacity(parsed.rows.len());
+        let mut damaged = Vec::new();
+        let mut torn = None;
+        for row in parsed.rows {
+            let tail = file.tail.as_ref().filter(|t| t.line == row.line);
+            match (row.capture, tail) {
+                (Ok(capture), _) => {
+                    file_rows.push(Some(captures.len()));
+                    captures.push(capture);
+                }
+                // The last line without a newline: cut off mid-write.
+                (Err(_), Some(tail)) => torn = Some(tail.torn(path)),
+                (Err(error), None) => {
+                    file_rows.push(None);
+                    damaged.push(DamagedLine {
+                        path: path.to_path_buf(),
+                        line: row.line,
+                        bytes: file.line_bytes(row.line),
+                        message: match error {
+                            CapturesError::Row { message, .. } => message,
+                            other => other.to_string(),
+                        },
+                    });
+                }
+            }
+        }
+        Ok(CapturesScan {
+            unterminated: file.tail.is_some() && torn.is_none(),
+            columns: captures::Columns::of_file_text(&file.text),
+            rows: CaptureSet {
+                sensor_count: parsed.sensor_count,
+                captures,
+            },
+            file_rows,
+            damaged,
+            torn,
+            bytes: file.bytes,
+        })
+    }
+
+    /// The file without its damaged and torn lines.
+    fn repaired(&self) -> Vec<u8> {
+        let end = self.torn.as_ref().map_or(self.bytes.len(), |t| {
+            usize::try_from(t.offset).unwrap_or(self.bytes.len())
+        });
+        let damaged: Vec<usize> = self.damaged.iter().map(|d| d.line).collect();
+        self.bytes[..end]
+            .split_inclusive(|&b| b == b'\n')
+            .enumerate()
+            .filter(|(i, _)| !damaged.contains(&(i + 1)))
+            .flat_map(|(_, line)| line.iter().copied())
+            .collect()
+    }
+}
+
+/// journal.csv as read.
+#[derive(Default)]
+struct JournalScan {
+    /// `None` when there is no journal.
+    bytes: Option<Vec<u8>>,
+    /// The entries that parse, their rows mapped onto the captures' rows that parse.
+    entries: Vec<JournalEntry>,
+    damaged: Vec<DamagedLine>,
+    torn: Option<TornLine>,
+    unterminated: bool,
+}
+
+impl JournalScan {
+    /// Reads the journal; `file_rows` maps the captures file's rows (which the entries
+    /// number) onto the rows loaded. An entry whose row is damaged is left out, with a warning.
+    fn read(
+        path: &Path,
+        file_rows: &[Option<usize>],
+        warnings: &mut Vec<String>,
+    ) -> Result<JournalScan, SessionError> {
+        if !path.exists() {
+            return Ok(JournalScan::default());
+        }
+        let file = AppendedFile::read(path)?;
+        let row_count = file_rows.len();
+        let mut scan = JournalScan::default();
+        let mut keep = |mut entry: JournalEntry, line: usize, entries: &mut Vec<JournalEntry>| {
+            if let Some(file_row) = entry.row {
+                match file_rows.get(file_row).copied().flatten() {
+                    Some(row) => entry.row = Some(row),
+                    None => {
+                        warnings.push(format!(
+                            "{}: line {line}: the capture of step {} is on a damaged line of \
+                             captures.csv; left out (the step is pending)",
+                            path.display(),
+                            entry.step
+                        ));
+                        return;
+                    }
+                }
+            }
+            entries.push(entry);
+        };
+        for (i, line) in file.head().lines().enumerate().skip(1) {
+            if line.trim().is_empty() {
+                continue;
+            }
+            match parse_journal_line(line, row_count) {
+                Some(entry) => keep(entry, i + 1, &mut scan.entries),
+                None => scan.damaged.push(DamagedLine {
+                    path: path.to_path_buf(),
+                    line: i + 1,
+                    bytes: file.line_bytes(i + 1),
+                    message: format!(
+                        "not an entry `row,step,action,time` for one of the {row_count} rows of \
+                         captures.csv"
+                    ),
+                }),
+            }
+        }
+        if let Some(tail) = &file.tail {
+            let complete = if tail.line == 1 {
+                // The header itself.
+                tail.text.trim() == JOURNAL_HEADER.trim_end()
+            } else {
+                // A complete entry ends with its RFC 3339 time; a cut one does not parse.
+                match parse_journal_line(&tail.text, row_count) {
+                    Some(entry)
+                        if chrono::DateTime::parse_from_rfc3339(entry.time.trim()).is_ok() =>
+                    {
+                        keep(entry, tail.line, &mut scan.entries);
+                        true
+                    }
+                    _ => tail.text.trim().is_empty(),
+                }
+            };
+            if complete {
+                scan.unterminated = true;
+            } else {
+                scan.torn = Some(tail.torn(path));
+            }
+        }
+        scan.bytes = Some(file.bytes);
+        Ok(scan)
+    }
+
+    /// `bytes` (the journal as read) without its damaged and torn lines, its entries
+    /// renumbered onto the captures' rows once their damaged rows are gone (`file_rows`);
+    /// entries of damaged rows are dropped. Every other line is kept byte for byte.
+    fn repaired(&self, bytes: &[u8], file_rows: &[Option<usize>]) -> Vec<u8> {
+        if self.torn.as_ref().is_some_and(|t| t.line == 1) {
+            return JOURNAL_HEADER.as_bytes().to_vec();
+        }
+        let torn_line = self.torn.as_ref().map(|t| t.line);
+        let damaged: Vec<usize> = self.damaged.iter().map(|d| d.line).collect();
+        let mut out = Vec::with_capacity(bytes.len());
+        for (i, line) in bytes.split_inclusive(|&b| b == b'\n').enumerate() {
+            let number = i + 1;
+            if Some(number) == torn_line {
+                break;
+            }
+            if damaged.contains(&number) {
+                continue;
+            }
+            let Ok(text) = std::str::from_utf8(line) else {
+                continue;
+            };
+            let entry_text = text.trim_end_matches(['\n', '\r']);
+            if number == 1 || entry_text.trim().is_empty() {
+                out.extend_from_slice(line);
+                continue;
+            }
+            let Some(entry) = parse_journal_line(entry_text, file_rows.len()) else {
+                continue;
+            };
+            match entry.row {
+                None => out.extend_from_slice(line),
+                Some(file_row) => {
+                    let (Some(row), Some(comma)) =
+                        (file_rows.get(file_row).copied().flatten(), text.find(','))
+                    else {
+                        // Its capture is damaged: set aside with it (in the backup).
+                        continue;
+                    };
+                    out.extend_from_slice(row.to_string().as_bytes());
+                    out.extend_from_slice(&line[comma..]);
+                }
+            }
+        }
+        out
+    }
+}
+
+/// A file written by appends, as read: its bytes, its text (a line that is not UTF-8 reads as
+/// U+FFFD, which no row parses as) and, when it does not end with a newline, its last line.
 struct AppendedFile {
+    bytes: Vec<u8>,
     text: String,
+    /// Where the complete lines end in `text`.
+    head_text_len: usize,
     tail: Option<Tail>,
 }
 
@@ -873,26 +1554,23 @@ impl Tail {
 }
 
 impl AppendedFile {
-    /// Reads `path` without changing it. The complete lines must be UTF-8; a last line
-    /// without a newline may be anything (it is torn if it is not text).
+    /// Reads `path` without changing it.
     fn read(path: &Path) -> Result<AppendedFile, SessionError> {
         let bytes = std::fs::read(path).map_err(io_err(path))?;
         let head_len = match bytes.last() {
             None | Some(b'\n') => bytes.len(),
             Some(_) => bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1),
         };
-        let head = std::str::from_utf8(&bytes[..head_len]).map_err(|e| {
-            let line = bytes[..e.valid_up_to()]
-                .iter()
-                .filter(|&&b| b == b'\n')
-                .count()
-                + 1;
-            SessionError::Invalid {
-                path: path.to_path_buf(),
-                message: format!("line {line}: not UTF-8 text"),
+        let mut text = String::with_capacity(bytes.len());
+        let mut lines = 0;
+        for line in bytes[..head_len].split_inclusive(|&b| b == b'\n') {
+            lines += 1;
+            match std::str::from_utf8(line) {
+                Ok(t) => text.push_str(t),
+                Err(_) => text.push_str("\u{fffd}\n"),
             }
-        })?;
-        let mut text = head.to_string();
+        }
+        let head_text_len = text.len();
         let tail = (head_len < bytes.len()).then(|| {
             let tail_bytes = &bytes[head_len..];
             let tail_text = std::str::from_utf8(tail_bytes)
@@ -902,20 +1580,30 @@ impl AppendedFile {
             text.push_str(&tail_text);
             Tail {
                 text: tail_text,
-                line: head.matches('\n').count() + 1,
+                line: lines + 1,
                 offset: head_len,
                 bytes: tail_bytes.len(),
             }
         });
-        Ok(AppendedFile { text, tail })
+        Ok(AppendedFile {
+            bytes,
+            text,
+            head_text_len,
+            tail,
+        })
     }
 
     /// The complete (newline-terminated) lines.
     fn head(&self) -> &str {
-        match &self.tail {
-            Some(t) => &self.text[..t.offset],
-            None => &self.text,
-        }
+        &self.text[..self.head_text_len]
+    }
+
+    /// The length in bytes of line `line` (1-based), without its newline.
+    fn line_bytes(&self, line: usize) -> usize {
+        self.bytes
+            .split(|&b| b == b'\n')
+            .nth(line.saturating_sub(1))
+            .map_or(0, |l| l.strip_suffix(b"\r").unwrap_or(l).len())
     }
 }
 
@@ -946,29 +1634,6 @@ fn parse_journal_line(line: &str, row_count: usize) -> Option<JournalEntry> {
         action,
         time: cells[3].to_string(),
     })
-}
-
-fn parse_journal(
-    text: &str,
-    path: &Path,
-    row_count: usize,
-    warnings: &mut Vec<String>,
-) -> Vec<JournalEntry> {
-    let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate().skip(1) {
-        if line.trim().is_empty() {
-            continue;
-        }
-        match parse_journal_line(line, row_count) {
-            Some(e) => out.push(e),
-            None => warnings.push(format!(
-                "{}: line {}: ignored unreadable journal entry `{line}`",
-                path.display(),
-                i + 1
-            )),
-        }
-    }
-    out
 }
 
 #[cfg(test)]
@@ -1289,5 +1954,352 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let err = Session::open(tmp.path()).unwrap_err().to_string();
         assert!(err.contains("not a session folder"), "{err}");
+    }
+
+    /// A file that takes `room` more bytes, then fails like a full disk.
+    struct FullDisk {
+        bytes: Vec<u8>,
+        room: usize,
+        fail_sync: bool,
+    }
+
+    impl AppendTarget for FullDisk {
+        fn len(&self) -> std::io::Result<u64> {
+            Ok(self.bytes.len() as u64)
+        }
+        fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+            if self.room == 0 {
+                return Err(std::io::Error::from(std::io::ErrorKind::StorageFull));
+            }
+            let n = bytes.len().min(self.room);
+            self.bytes.extend_from_slice(&bytes[..n]);
+            self.room -= n;
+            Ok(n)
+        }
+        fn sync(&mut self) -> std::io::Result<()> {
+            if self.fail_sync {
+                return Err(std::io::Error::other("EIO"));
+            }
+            Ok(())
+        }
+        fn truncate(&mut self, len: u64) -> std::io::Result<()> {
+            self.bytes.truncate(len as usize);
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_failed_append_is_cut_back_to_the_last_complete_line() {
+        let rows = b"header\nrow 1\n".to_vec();
+        // Part of the row fits, the rest does not: the part is taken back.
+        let mut disk = FullDisk {
+            bytes: rows.clone(),
+            room: 4,
+            fail_sync: false,
+        };
+        let failure = append_or_undo(&mut disk, b"row 2, a long one\n").unwrap_err();
+        assert_eq!(failure.error.kind(), std::io::ErrorKind::StorageFull);
+        assert!(failure.undo.is_none());
+        assert_eq!(disk.bytes, rows);
+        // Written whole but not synced (an I/O error): taken back too.
+        let mut disk = FullDisk {
+            bytes: rows.clone(),
+            room: 100,
+            fail_sync: true,
+        };
+        assert!(append_or_undo(&mut disk, b"row 2\n").is_err());
+        assert_eq!(disk.bytes, rows);
+        // With room, the row is appended and the length before returned.
+        let mut disk = FullDisk {
+            bytes: rows.clone(),
+            room: 100,
+            fail_sync: false,
+        };
+        assert_eq!(append_or_undo(&mut disk, b"row 2\n").unwrap(), 13);
+        assert_eq!(disk.bytes, b"header\nrow 1\nrow 2\n");
+    }
+
+    /// Points `path` at /dev/full (writes fail with ENOSPC, as on a full disk) and returns its
+    /// bytes, to put back with [`restore`].
+    fn make_full(path: &Path) -> Vec<u8> {
+        let bytes = std::fs::read(path).unwrap();
+        std::fs::remove_file(path).unwrap();
+        std::os::unix::fs::symlink("/dev/full", path).unwrap();
+        bytes
+    }
+
+    fn restore(path: &Path, bytes: &[u8]) {
+        std::fs::remove_file(path).unwrap();
+        std::fs::write(path, bytes).unwrap();
+    }
+
+    #[test]
+    fn a_full_disk_saves_nothing_and_keeps_both_files_consistent() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, protocol, mut vr) = one_capture(&tmp, "full");
+        let captures = dir.join(CAPTURES_FILE);
+        let journal = dir.join(JOURNAL_FILE);
+        let captures_before = std::fs::read(&captures).unwrap();
+        let mut s = Session::open(&dir).unwrap();
+        let st = &protocol.steps[1];
+        vr.place_magnet(st.pose);
+        let capture = vr.capture(st.kind, st.pose, 2);
+
+        // The captures file is full.
+        let saved = make_full(&captures);
+        let err = s.append_capture(Some(1), capture.clone()).unwrap_err();
+        restore(&captures, &saved);
+        assert!(err.is_disk_full(), "{err}");
+        assert!(matches!(err, SessionError::AppendFailed { .. }), "{err}");
+        assert!(err.to_string().contains("disk full"), "{err}");
+        assert_eq!(s.all_rows().captures.len(), 1);
+
+        // The row is written, its journal entry is not: the row is taken back.
+        let journal_before = make_full(&journal);
+        let err = s.append_capture(Some(1), capture.clone()).unwrap_err();
+        restore(&journal, &journal_before);
+        assert!(err.is_disk_full(), "{err}");
+        assert!(err.to_string().contains("journal.csv"), "{err}");
+        assert_eq!(std::fs::read(&captures).unwrap(), captures_before);
+        assert_eq!(s.all_rows().captures.len(), 1);
+        assert_eq!(s.journal().len(), 1);
+
+        // Room again: the same capture is saved as the next row, under its step.
+        assert_eq!(s.append_capture(Some(1), capture).unwrap(), 1);
+        let s = Session::open(&dir).unwrap();
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+        assert_eq!(s.all_rows().captures.len(), 2);
+        assert_eq!(s.journal().len(), 2);
+        assert_eq!(s.step_states()[1], StepState::Captured { row: 1 });
+    }
+
+    /// A session with steps 0–4 captured and step 1 redone (rows 0–5; step 1's latest is row 5).
+    fn six_rows(tmp: &tempfile::TempDir) -> (PathBuf, Session) {
+        let (dir, protocol, mut vr) = one_capture(tmp, "six");
+        let mut s = Session::open(&dir).unwrap();
+        for step in [1, 2, 3, 4, 1] {
+            let st = &protocol.steps[step];
+            vr.place_magnet(st.pose);
+            s.append_capture(Some(step), vr.capture(st.kind, st.pose, 2))
+                .unwrap();
+        }
+        (dir, s)
+    }
+
+    /// `text` with line `line` (1-based) replaced by `with`.
+    fn replace_line(text: &str, line: usize, with: &str) -> String {
+        text.lines()
+            .enumerate()
+            .map(|(i, l)| format!("{}\n", if i + 1 == line { with } else { l }))
+            .collect()
+    }
+
+    #[test]
+    fn a_damaged_middle_row_is_left_out_and_the_repair_keeps_the_journal_pointing_right() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, before) = six_rows(&tmp);
+        let captures = dir.join(CAPTURES_FILE);
+        let journal = dir.join(JOURNAL_FILE);
+        let text = std::fs::read_to_string(&captures).unwrap();
+        // Row 2 (step 2, line 4): a fragment with the next row glued on, as a full disk left it.
+        let row2 = text.lines().nth(3).unwrap();
+        let glued = format!("{}{}", &row2[..20], text.lines().nth(4).unwrap());
+        let damaged_text = replace_line(&text, 4, &glued);
+        std::fs::write(&captures, &damaged_text).unwrap();
+        let journal_before = std::fs::read(&journal).unwrap();
+
+        let mut s = Session::open(&dir).unwrap();
+        assert_eq!(std::fs::read_to_string(&captures).unwrap(), damaged_text);
+        assert_eq!(s.damaged.len(), 1, "{:?}", s.damaged);
+        assert_eq!(s.damaged[0].line, 4);
+        assert!(s.needs_repair() && s.torn.is_empty());
+        assert!(
+            s.warnings
+                .iter()
+                .any(|w| w.contains("captures.csv: line 4: damaged")),
+            "{:?}",
+            s.warnings
+        );
+        assert_eq!(s.all_rows().captures.len(), 5);
+        // The journal still points at the right rows: step 3 is file row 3, now row 2; step 1's
+        // redo is file row 5, now row 4; step 2's row is the damaged one: pending.
+        let states = s.step_states();
+        assert_eq!(states[2], StepState::Pending);
+        assert_eq!(states[3], StepState::Captured { row: 2 });
+        assert_eq!(states[1], StepState::Captured { row: 4 });
+        let same = |a: &Capture, b: &Capture| {
+            a.mean_counts
+                .iter()
+                .zip(&b.mean_counts)
+                .all(|(x, y)| (x - y).abs() < 1e-9)
+        };
+        assert!(same(
+            &s.all_rows().captures[2],
+            &before.all_rows().captures[3]
+        ));
+        assert!(same(
+            &s.all_rows().captures[4],
+            &before.all_rows().captures[5]
+        ));
+        // Nothing is appended, and nothing fitted, until the repair.
+        let capture = before.all_rows().captures[2].clone();
+        let err = s.append_capture(Some(2), capture.clone()).unwrap_err();
+        assert!(
+            matches!(err, SessionError::Damaged { line: 4, .. }),
+            "{err}"
+        );
+        let err = s.fit_input(true).unwrap_err().to_string();
+        assert!(
+            err.contains("captures.csv: line 4") && err.contains("repair"),
+            "{err}"
+        );
+
+        let backups = s.repair().unwrap();
+        assert_eq!(backups.len(), 2, "{backups:?}");
+        assert_eq!(std::fs::read_to_string(&backups[0]).unwrap(), damaged_text);
+        assert_eq!(std::fs::read(&backups[1]).unwrap(), journal_before);
+        let kept: String = text
+            .lines()
+            .enumerate()
+            .filter(|(i, _)| *i != 3)
+            .map(|(_, l)| format!("{l}\n"))
+            .collect();
+        assert_eq!(std::fs::read_to_string(&captures).unwrap(), kept);
+        assert!(
+            !s.needs_repair() && s.warnings.is_empty(),
+            "{:?}",
+            s.warnings
+        );
+        assert!(!dir.join(JOURNAL_REPAIR_FILE).exists());
+
+        let reopened = Session::open(&dir).unwrap();
+        assert!(reopened.warnings.is_empty(), "{:?}", reopened.warnings);
+        assert_eq!(reopened.step_states(), states);
+        assert_eq!(reopened.journal(), s.journal());
+        // Step 2 again, as the next row.
+        assert_eq!(s.append_capture(Some(2), capture).unwrap(), 5);
+        let reopened = Session::open(&dir).unwrap();
+        assert!(reopened.warnings.is_empty(), "{:?}", reopened.warnings);
+        assert_eq!(reopened.step_states()[2], StepState::Captured { row: 5 });
+        assert_eq!(reopened.step_states()[3], StepState::Captured { row: 2 });
+        assert_eq!(reopened.next_missing_step(), Some(5));
+    }
+
+    #[test]
+    fn a_repair_cut_short_leaves_files_that_agree() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, _) = six_rows(&tmp);
+        let captures = dir.join(CAPTURES_FILE);
+        let journal = dir.join(JOURNAL_FILE);
+        let text = std::fs::read_to_string(&captures).unwrap();
+        std::fs::write(&captures, replace_line(&text, 3, "pose,not,a,row")).unwrap();
+        let damaged = std::fs::read(&captures).unwrap();
+        let old_journal = std::fs::read(&journal).unwrap();
+        let mut s = Session::open(&dir).unwrap();
+        let states = s.step_states();
+        s.repair().unwrap();
+        let (new_captures, new_journal) = (
+            std::fs::read(&captures).unwrap(),
+            std::fs::read(&journal).unwrap(),
+        );
+        let pending = dir.join(JOURNAL_REPAIR_FILE);
+
+        // Cut after the pending journal: the captures are still damaged, the old journal goes
+        // with them; the pending one is ignored.
+        std::fs::write(&captures, &damaged).unwrap();
+        std::fs::write(&journal, &old_journal).unwrap();
+        std::fs::write(&pending, &new_journal).unwrap();
+        let s = Session::open(&dir).unwrap();
+        assert_eq!(s.step_states(), states);
+        assert_eq!(s.damaged.len(), 1);
+
+        // Cut after the captures: the pending journal goes with them.
+        std::fs::write(&captures, &new_captures).unwrap();
+        let mut s = Session::open(&dir).unwrap();
+        assert_eq!(s.step_states(), states);
+        assert!(s.needs_repair(), "the repair is to be finished");
+        assert!(
+            s.warnings.iter().any(|w| w.contains("cut short")),
+            "{:?}",
+            s.warnings
+        );
+        let err = s.skip_step(9).unwrap_err().to_string();
+        assert!(err.contains("repair"), "{err}");
+        s.repair().unwrap();
+        assert_eq!(std::fs::read(&journal).unwrap(), new_journal);
+        assert!(!pending.exists());
+        let s = Session::open(&dir).unwrap();
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+        assert_eq!(s.step_states(), states);
+    }
+
+    #[test]
+    fn a_damaged_journal_line_is_set_aside_by_the_repair() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, _) = six_rows(&tmp);
+        let journal = dir.join(JOURNAL_FILE);
+        let text = std::fs::read_to_string(&journal).unwrap();
+        std::fs::write(&journal, replace_line(&text, 3, "\u{0}\u{0}\u{0}garbage")).unwrap();
+        let mut s = Session::open(&dir).unwrap();
+        assert_eq!(s.damaged.len(), 1);
+        assert!(
+            s.warnings[0].contains("journal.csv: line 3: damaged"),
+            "{:?}",
+            s.warnings
+        );
+        // Line 3 was step 1's first capture (row 1): row 1 is unjournaled and matched by pose.
+        assert!(s.skip_step(9).is_err());
+        let backups = s.repair().unwrap();
+        assert_eq!(backups.len(), 1);
+        assert_eq!(
+            std::fs::read_to_string(&journal).unwrap(),
+            text.lines()
+                .enumerate()
+                .filter(|(i, _)| *i != 2)
+                .map(|(_, l)| format!("{l}\n"))
+                .collect::<String>()
+        );
+        s.skip_step(9).unwrap();
+        let s = Session::open(&dir).unwrap();
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+    }
+
+    #[test]
+    fn a_whole_session_appears_complete_or_not_at_all() {
+        let (tmp, rig, protocol, mut vr) = setup();
+        let dir = tmp.path().join("whole");
+        // A fill that fails: no session, no partial folder.
+        let failed = Session::create_whole(&dir, SessionMeta::default(), &rig, &protocol, |s| {
+            s.append_capture(Some(0), vr.capture(StepKind::Baseline, None, 2))?;
+            Err::<(), _>(SessionError::Invalid {
+                path: s.dir().to_path_buf(),
+                message: "stop".into(),
+            })
+        });
+        assert!(failed.is_err());
+        assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0);
+        // A partial folder of a process that is gone is cleaned up by the next run.
+        let stale = tmp.path().join(format!(".whole.partial-{}", i32::MAX));
+        std::fs::create_dir(&stale).unwrap();
+        std::fs::write(stale.join(CAPTURES_FILE), "kind\n").unwrap();
+        let s = Session::create_whole(&dir, SessionMeta::default(), &rig, &protocol, |s| {
+            s.append_capture(Some(0), vr.capture(StepKind::Baseline, None, 2))?;
+            Ok::<(), SessionError>(())
+        })
+        .unwrap();
+        assert_eq!(s.dir(), dir);
+        let names: Vec<String> = std::fs::read_dir(tmp.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names, ["whole"]);
+        assert_eq!(Session::open(&dir).unwrap().all_rows().captures.len(), 1);
+        // A second one on the same folder is refused, and the first is left alone.
+        let err = Session::create_whole(&dir, SessionMeta::default(), &rig, &protocol, |_| {
+            Ok::<(), SessionError>(())
+        })
+        .unwrap_err();
+        assert!(err.to_string().contains("already exists"), "{err}");
+        assert_eq!(Session::open(&dir).unwrap().all_rows().captures.len(), 1);
     }
 }

@@ -5,8 +5,9 @@ use std::time::Instant;
 
 use super::{AUTO_ARM_CHANGE_COUNTS, AUTO_ARM_NOISE_SIGMAS, SETTLE_AFTER_MOVE, Workbench};
 use crate::acquisition::source::SourceRequest;
+use crate::captures::Capture;
 use crate::gui::acquire::CaptureRun;
-use crate::gui::state::{ActiveSession, SourceChoice};
+use crate::gui::state::{ActiveSession, SourceChoice, UnsavedCapture};
 use crate::gui::ui_command::UiCommand;
 use crate::gui::views::live::link_text;
 use crate::session::StepState;
@@ -58,6 +59,16 @@ impl Workbench {
     }
 
     pub(super) fn start_capture(&mut self) {
+        // A capture whose save failed is saved first (the operator asked to capture again).
+        if self
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.unsaved.is_some())
+        {
+            self.retry_unsaved();
+            return;
+        }
         let (Some(active), Some(acq)) = (&self.state.session, &mut self.state.source) else {
             self.state
                 .messages
@@ -67,9 +78,9 @@ impl Workbench {
         if acq.run.is_some() {
             return;
         }
-        if !active.session.torn.is_empty() {
+        if active.session.needs_repair() {
             self.state.messages.warn(
-                "not capturing: the session ends in an incomplete line; repair it first (Repair, above)",
+                "not capturing: the session has a torn or damaged line; repair it first (Repair, above)",
             );
             return;
         }
@@ -131,6 +142,20 @@ impl Workbench {
                 return;
             }
         };
+        self.save_capture(run.step, capture, run.frames_done());
+    }
+
+    /// Saves again the capture whose save failed (Retry, or the next capture).
+    pub(super) fn retry_unsaved(&mut self) {
+        let Some(unsaved) = self.state.session.as_mut().and_then(|a| a.unsaved.take()) else {
+            return;
+        };
+        self.save_capture(unsaved.step, unsaved.capture, unsaved.frames);
+    }
+
+    /// Saves a finished capture into the session and moves on to the next pending step. When
+    /// the save fails (the session undid the append), the capture stays in memory to retry.
+    fn save_capture(&mut self, step: Option<usize>, capture: Capture, frames: u32) {
         let Some(active) = &mut self.state.session else {
             self.state
                 .messages
@@ -139,28 +164,42 @@ impl Workbench {
         };
         let mean = capture.mean_counts.clone();
         let is_baseline = capture.kind == crate::protocol::StepKind::Baseline;
-        let row = match active.session.append_capture(run.step, capture) {
+        let row = match active.session.append_capture(step, capture.clone()) {
             Ok(row) => row,
             Err(e) => {
-                let e = anyhow::Error::new(e);
-                self.state
-                    .messages
-                    .error(format!("capture not saved: {e:#}"));
+                let reason = if e.is_disk_full() {
+                    format!(
+                        "disk full: capture kept, not yet saved ({:#})",
+                        anyhow::Error::new(e)
+                    )
+                } else {
+                    format!("capture kept, not yet saved: {:#}", anyhow::Error::new(e))
+                };
+                self.state.messages.error(reason.clone());
+                // Said once, by the strip that offers Retry (the log keeps the line).
+                self.state.messages.banner = None;
+                active.unsaved = Some(UnsavedCapture {
+                    step,
+                    capture,
+                    frames,
+                    reason,
+                });
+                // Not again by itself: the operator retries once there is room.
+                active.auto_capture.armed = false;
                 return;
             }
         };
+        active.unsaved = None;
         active.refresh();
         // A new or redone capture: the fits (and what was made from them) are stale.
         active.results.captures_changed();
-        let label = run
-            .step
+        let label = step
             .and_then(|i| active.session.protocol.steps.get(i))
             .map(|s| s.label.clone())
             .unwrap_or_else(|| "extra capture".into());
         let m = &mut self.state.messages;
         m.info(format!(
-            "captured {label}: {} frames, saved as row {} of {}",
-            run.frames_done(),
+            "captured {label}: {frames} frames, saved as row {} of {}",
             row + 1,
             active
                 .session
@@ -168,14 +207,13 @@ impl Workbench {
                 .join(crate::session::CAPTURES_FILE)
                 .display()
         ));
-        if let Some(flags) = run.step.and_then(|i| active.flags.get(i)) {
+        if let Some(flags) = step.and_then(|i| active.flags.get(i)) {
             for f in flags {
                 m.warn(format!("{label}: {}", f.message()));
             }
         }
         let baseline = active.baseline_counts();
-        let next = run
-            .step
+        let next = step
             .and_then(|i| next_pending_after(active, i))
             .or_else(|| active.session.next_missing_step());
         active.auto_capture.armed = false;
@@ -204,7 +242,7 @@ impl Workbench {
         let (Some(active), Some(acq)) = (&mut self.state.session, &self.state.source) else {
             return;
         };
-        if !active.auto_capture.on || acq.run.is_some() {
+        if !active.auto_capture.on || acq.run.is_some() || active.unsaved.is_some() {
             return;
         }
         if active.step_states.get(active.current_step) != Some(&StepState::Pending) {

@@ -50,7 +50,7 @@ pub(super) fn draw(
             });
     }
     if let Some(active) = &state.session
-        && !active.session.torn.is_empty()
+        && active.session.needs_repair()
     {
         egui::Panel::top("repair")
             .frame(
@@ -58,7 +58,16 @@ pub(super) fn draw(
                     .fill(banner_fill(Severity::Warning))
                     .inner_margin(6.0),
             )
-            .show(ui, |ui| repair_strip(ui, &active.session.torn, commands));
+            .show(ui, |ui| repair_strip(ui, &active.session, commands));
+    }
+    if let Some(unsaved) = state.session.as_ref().and_then(|a| a.unsaved.as_ref()) {
+        egui::Panel::top("unsaved-capture")
+            .frame(
+                egui::Frame::new()
+                    .fill(banner_fill(Severity::Error))
+                    .inner_margin(6.0),
+            )
+            .show(ui, |ui| unsaved_strip(ui, unsaved, commands));
     }
     if let Some(purpose) = state.path_prompt {
         egui::Panel::top("path-prompt")
@@ -101,26 +110,45 @@ pub(super) fn draw(
 }
 
 /// Asks the operator to repair a session whose captures or journal end in a torn line (a
-/// crash mid-write): opening never writes, so the file stays as it is until they say so, and
-/// capturing waits for it.
-fn repair_strip(ui: &mut Ui, torn: &[crate::session::TornLine], commands: &mut Commands) {
+/// crash mid-write) or hold a damaged line: opening never writes, so the file stays as it is
+/// until they say so, and capturing waits for it.
+fn repair_strip(ui: &mut Ui, session: &crate::session::Session, commands: &mut Commands) {
+    let name = |path: &std::path::Path| {
+        path.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
     ui.horizontal_wrapped(|ui| {
-        let files: Vec<String> = torn
+        let torn: Vec<String> = session
+            .torn
             .iter()
-            .map(|t| {
-                let name = t
-                    .path
-                    .file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default();
-                format!("{name} line {} ({} bytes)", t.line, t.bytes)
-            })
+            .map(|t| format!("{} line {} ({} bytes)", name(&t.path), t.line, t.bytes))
             .collect();
+        let damaged: Vec<String> = session
+            .damaged
+            .iter()
+            .map(|d| format!("{} line {} ({} bytes)", name(&d.path), d.line, d.bytes))
+            .collect();
+        let mut text = Vec::new();
+        if !torn.is_empty() {
+            text.push(format!(
+                "This session ends in an incomplete line, probably from a crash mid-write: {}.",
+                torn.join(", ")
+            ));
+        }
+        if !damaged.is_empty() {
+            text.push(format!(
+                "This session has damaged lines that do not parse: {}.",
+                damaged.join(", ")
+            ));
+        }
+        if torn.is_empty() && damaged.is_empty() {
+            text.push("A repair of this session was cut short.".into());
+        }
         ui.label(
             RichText::new(format!(
-                "This session ends in an incomplete line, probably from a crash mid-write: {}. \
-                 It is left out; capturing waits until the session is repaired.",
-                files.join(", ")
+                "{} It is left out; capturing waits until the session is repaired.",
+                text.join(" ")
             ))
             .color(egui::Color32::WHITE)
             .strong(),
@@ -128,12 +156,35 @@ fn repair_strip(ui: &mut Ui, torn: &[crate::session::TornLine], commands: &mut C
         if ui
             .button("Repair (keeps a backup)")
             .on_hover_text(
-                "Copy each file to NAME.bak-TIME beside it, then rewrite it without the \
-                 incomplete line",
+                "Copy each file to NAME.bak-TIME beside it (the lines set aside stay there), \
+                 then rewrite it without the incomplete or damaged lines",
             )
             .clicked()
         {
             commands.push(Command::RepairSession);
+        }
+    });
+}
+
+/// A capture whose save failed (a full disk) is kept in memory: say so, and offer to save it
+/// again once there is room (the next capture does too).
+fn unsaved_strip(
+    ui: &mut Ui,
+    unsaved: &crate::gui::state::UnsavedCapture,
+    commands: &mut Commands,
+) {
+    ui.horizontal_wrapped(|ui| {
+        ui.label(
+            RichText::new(&unsaved.reason)
+                .color(egui::Color32::WHITE)
+                .strong(),
+        );
+        if ui
+            .button("Retry saving")
+            .on_hover_text("Append the kept capture to the session again (make room first)")
+            .clicked()
+        {
+            commands.push(Command::RetrySave);
         }
     });
 }

@@ -326,6 +326,7 @@ impl Workbench {
             Command::DismissBanner => s.messages.banner = None,
             Command::DismissPathPrompt => s.path_prompt = None,
             Command::RepairSession => self.repair_session(),
+            Command::RetrySave => self.retry_unsaved(),
             Command::OpenDialog(request) => {
                 if let Err(e) = self.dialogs.request(request, {
                     let wake = self.wake();
