@@ -32,6 +32,10 @@ pub struct Args {
     /// Grid spacing of the Cramér–Rao map, metres (0.01 to 0.1).
     #[arg(long, default_value_t = 0.03, value_parser = map_spacing_m)]
     pub map_spacing_m: f64,
+    /// A session's evaluation leaves the operator's exclusions (`exclusions.toml`) out of
+    /// localization; this uses every channel instead (and goes on when that file is damaged).
+    #[arg(long)]
+    pub ignore_exclusions: bool,
 }
 
 fn map_spacing_m(text: &str) -> Result<f64, String> {
@@ -44,9 +48,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     bundle.check_rig(&input.rig, &args.bundle.display().to_string())?;
     // A session's rule (`Session::evaluation_models`): the operator's exclusions hold for
     // localization too, before and after alike.
-    let session = input.session.as_ref().filter(|_| args.rig.is_none());
+    if let Some(session) = &input.session {
+        input::check_session_files(session, args.ignore_exclusions || args.rig.is_some())?;
+    }
+    let session = input
+        .session
+        .as_ref()
+        .filter(|_| args.rig.is_none() && !args.ignore_exclusions);
     let (before, after) = match session {
-        Some(session) => session.evaluation_models(bundle.to_array_model()),
+        Some(session) => session.evaluation_models(bundle.to_array_model())?,
         None => (ArrayModel::nominal(&input.rig), bundle.to_array_model()),
     };
     if let Some(session) = session
@@ -87,7 +97,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let fit = FitOptions::with_method(method);
         // A session's folds refit its fit input (exclusions applied), as the workbench does.
         let session_input = match input.session.as_ref().filter(|_| args.rig.is_none()) {
-            Some(session) => Some(session.fit_input(true)?),
+            Some(session) => Some(session.fit_input(!args.ignore_exclusions)?),
             None => None,
         };
         let folds = match &session_input {

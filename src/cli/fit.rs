@@ -113,25 +113,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // exclusions), the same as the workbench's; a CSV has no exclusions.
     let fit_input = match &input.session {
         Some(session) if args.rig.is_none() => {
+            input::check_session_files(session, args.ignore_exclusions)?;
             let fit_input = session
                 .fit_input(!args.ignore_exclusions)
                 .with_context(|| format!("preparing the fit of {}", input.description))?;
-            let file = session.dir().join(crate::session::EXCLUSIONS_FILE);
             if let Some(line) = fit_input.describe_applied() {
                 eprintln!(
                     "magcal: {line} (from {}; --ignore-exclusions to fit everything)",
-                    file.display()
-                );
-            } else if args.ignore_exclusions && !session.exclusions().is_empty() {
-                eprintln!(
-                    "magcal: --ignore-exclusions: the {} exclusions of {} are not applied",
-                    session.exclusions().items.len(),
-                    file.display()
+                    session
+                        .dir()
+                        .join(crate::session::EXCLUSIONS_FILE)
+                        .display()
                 );
             }
             fit_input
         }
         _ => {
+            if let Some(session) = &input.session {
+                // Another rig: no exclusions, but the journal must still match the protocol.
+                session.check_fit_files(false)?;
+            }
             let calibration_input = CalibrationInput::from_captures(&input.rig, &input.captures)
                 .with_context(|| format!("preparing the fit of {}", input.description))?;
             crate::session::FitInput {

@@ -33,6 +33,10 @@ pub struct Args {
     /// the report is printed either way.
     #[arg(long)]
     pub strict: bool,
+    /// A session's check takes the operator's exclusions (`exclusions.toml`) into account;
+    /// this leaves them out (and goes on when that file is damaged).
+    #[arg(long)]
+    pub ignore_exclusions: bool,
     /// Mounting tolerance of a sensor's position, mm: a fitted position farther than this from
     /// nominal is a "moved" warning (a failure beyond twice it).
     #[arg(long, value_name = "MM", default_value_t = Thresholds::default().mount_tolerance_mm,
@@ -67,6 +71,10 @@ fn mount_tolerance_deg(text: &str) -> Result<f64, String> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let input = super::input::load(&args.input, args.rig.as_deref())?;
+    if let Some(session) = &input.session {
+        // With another rig the exclusions do not apply; the journal must match either way.
+        super::input::check_session_files(session, args.ignore_exclusions || args.rig.is_some())?;
+    }
     let thresholds = Thresholds {
         mount_tolerance_mm: args.mount_tolerance_mm,
         mount_tolerance_deg: args.mount_tolerance_deg,
@@ -85,7 +93,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
     };
     let mut report = report;
-    if let Some(session) = input.session.as_ref().filter(|_| args.rig.is_none())
+    if let Some(session) = input
+        .session
+        .as_ref()
+        .filter(|_| args.rig.is_none() && !args.ignore_exclusions)
         && !session.exclusions().is_empty()
     {
         report.notes.push(format!(

@@ -71,6 +71,28 @@ pub fn load(input: &Path, rig_override: Option<&Path>) -> anyhow::Result<Input> 
     }
 }
 
+/// The session's rule for its files ([`Session::check_fit_files`]) for a command that applies
+/// the operator's exclusions unless `ignore_exclusions` (`--ignore-exclusions`): refused,
+/// naming the file, while they disagree; with the flag, says on stderr what is left out.
+pub fn check_session_files(session: &Session, ignore_exclusions: bool) -> anyhow::Result<()> {
+    session.check_fit_files(!ignore_exclusions)?;
+    if ignore_exclusions {
+        if let Some(problem) = session.exclusions_problem() {
+            eprintln!("magcal: --ignore-exclusions: going on without the exclusions ({problem})");
+        } else if !session.exclusions().is_empty() {
+            eprintln!(
+                "magcal: --ignore-exclusions: the {} exclusions of {} are not applied",
+                session.exclusions().items.len(),
+                session
+                    .dir()
+                    .join(crate::session::EXCLUSIONS_FILE)
+                    .display()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// `1, 2, 3 … (32 ids)` for long lists.
 pub fn ids_text(ids: &[u32]) -> String {
     const AT_MOST: usize = 8;

@@ -35,6 +35,10 @@ pub struct Args {
     /// session's fit input with the bundle's method (default settings) to record it.
     #[arg(long)]
     pub convergence: bool,
+    /// The report applies the session's exclusions (`exclusions.toml`); this leaves them out
+    /// (and goes on when that file is damaged).
+    #[arg(long)]
+    pub ignore_exclusions: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -50,6 +54,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for w in &session.warnings {
         eprintln!("magcal: warning: {w}");
     }
+    super::input::check_session_files(&session, args.ignore_exclusions)?;
     let (bundle, bundle_path): (CalibrationBundle, PathBuf) = match &args.bundle {
         Some(path) => (CalibrationBundle::load(path)?, path.clone()),
         None => match session
@@ -78,7 +83,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
 
+    // Named as a kept fit only when it is that fit's file byte for byte.
+    let bytes = std::fs::read(&bundle_path).map_err(|error| crate::bundle::BundleError::Read {
+        path: bundle_path.clone(),
+        error,
+    })?;
+    let label = report::bundle_label(&session, &bundle, Some((&bundle_path, &bytes)));
     let mut options = ReportOptions {
+        apply_exclusions: !args.ignore_exclusions,
         cross_validation: !args.no_cross_validation,
         cramer_rao: !args.no_cramer_rao,
         map_spacing_m: args.map_spacing_m,
@@ -92,7 +104,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             );
         };
         let fit_input = session
-            .fit_input(true)
+            .fit_input(!args.ignore_exclusions)
             .with_context(|| format!("preparing the refit of {}", args.session.display()))?;
         let fit = FitOptions::with_method(method);
         let result =
@@ -113,7 +125,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
 
     let started = std::time::Instant::now();
-    let summary = report::write_html(&session, &bundle, &options, &args.out)?;
+    let never = || false;
+    let summary =
+        report::write_html_labelled(&session, &bundle, &label, &options, &args.out, &never)?
+            .context("the report was cancelled")?;
     for note in &summary.notes {
         eprintln!("magcal: note: {note}");
     }

@@ -128,6 +128,9 @@ struct Outcome {
     /// Frames that could not be located (the message of the first is kept).
     unlocated: u64,
     first_unlocated: Option<String>,
+    /// Frames of another array (another sensor count), refused (the first message is kept).
+    refused: u64,
+    first_refused: Option<String>,
     /// Datagrams the OS refused (no listener, full buffer).
     unsent: u64,
     /// Frames waiting in the source's channel when one was taken, at most: 0–1 means the
@@ -147,6 +150,8 @@ impl Outcome {
             not_converged: 0,
             unlocated: 0,
             first_unlocated: None,
+            refused: 0,
+            first_refused: None,
             unsent: 0,
             max_queued: 0,
             latency: LatencyHistogram::new(),
@@ -183,6 +188,12 @@ impl Outcome {
         );
         if self.unsent > 0 {
             text.push_str(&format!("; {} datagrams not sent", self.unsent));
+        }
+        if let Some(e) = &self.first_refused {
+            text.push_str(&format!(
+                "; {} frames refused, not the array's: {e}",
+                self.refused
+            ));
         }
         if let Some(e) = &self.first_unlocated {
             text.push_str(&format!("; first frame not located: {e}"));
@@ -253,7 +264,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if outcome.frames == 0 {
         bail!("{}: no frame arrived", args.port);
     }
-    let magnet_frames = outcome.frames - outcome.no_magnet;
+    if outcome.refused == outcome.frames
+        && let Some(e) = &outcome.first_refused
+    {
+        bail!("every frame was refused: {e}");
+    }
+    let magnet_frames = outcome.frames - outcome.no_magnet - outcome.refused;
     if magnet_frames > 0 && outcome.fixes == 0 {
         bail!(
             "a magnet was present in {magnet_frames} frames but none was located (the bundle \
@@ -268,6 +284,7 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     let sensors = array.model.sensors.len();
     let mut tracker = LiveTracker::new(&array.model, array.readout, array.channel_noise_counts)
         .with_context(|| format!("cannot track with {}", args.bundle.display()))?;
+    tracker.set_source_name(&args.port);
     let mut sink = match args.udp {
         Some(to) => {
             let local: SocketAddr = if to.is_ipv4() {
@@ -287,7 +304,13 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
         None => SerialConfig::new(&args.port),
     };
     config.baud_rate = args.baud.unwrap_or(config.baud_rate);
-    config.sensor_count = Some(sensors);
+    // v1 frames of any size are taken from the link, so that another array's frames are
+    // refused by name (`tracking::check_frame`) rather than dropped as noise; text lines
+    // carry no size, so their decoder needs the array's count.
+    config.sensor_count = match config.link.format {
+        crate::rig::LinkFormat::V1 => None,
+        crate::rig::LinkFormat::Text => Some(sensors),
+    };
     drop(open_port(&args.port, config.baud_rate)?);
     let source = SerialSource::open(config).map_err(|e| anyhow!("{e}"))?;
     let arrivals = stamp_arrivals(source.frames().clone())?;
@@ -332,6 +355,11 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
         let t_s = arrived.duration_since(start).as_secs_f64();
         let fix = match tracker.locate_frame(&frame, t_s) {
             Ok(fix) => fix,
+            Err(e @ crate::tracking::TrackingError::WrongSensorCount { .. }) => {
+                outcome.refused += 1;
+                outcome.first_refused.get_or_insert_with(|| e.to_string());
+                continue;
+            }
             Err(e) => {
                 outcome.unlocated += 1;
                 outcome.first_unlocated.get_or_insert_with(|| e.to_string());

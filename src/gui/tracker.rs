@@ -48,7 +48,7 @@ pub struct Tracker {
     pub label: String,
     /// Where a cold start searches, for the Track screen's fixed axes.
     pub working_volume: WorkingVolume,
-    channel_count: usize,
+    sensor_count: usize,
     tx: Option<Sender<Frame>>,
     control: Option<Sender<Control>>,
     /// Channels left out of the latest fix because they were clipped (a magnet too close).
@@ -67,6 +67,8 @@ pub struct Tracker {
     pub no_magnet: u64,
     pub not_converged: u64,
     pub skipped_frames: u64,
+    /// Frames refused because they are not the array's (another sensor count).
+    pub refused_frames: u64,
     pub last_compute_s: f64,
     /// The slowest locate of the last second (what decides whether the worker keeps up).
     pub slowest_compute_s: f64,
@@ -91,7 +93,7 @@ impl Tracker {
         let mut live = LiveTracker::new(model, readout, channel_noise_counts)
             .with_context(|| format!("cannot track with {label}"))?;
         let working_volume = *live.working_volume();
-        let channel_count = live.channel_count();
+        let sensor_count = live.sensor_count();
         let (tx, work_rx) = crossbeam_channel::bounded::<Frame>(FRAME_QUEUE);
         let (control_tx, control_rx) = crossbeam_channel::bounded::<Control>(8);
         let (result_tx, rx) = crossbeam_channel::bounded(RESULT_QUEUE);
@@ -145,7 +147,7 @@ impl Tracker {
         Ok(Tracker {
             label,
             working_volume,
-            channel_count,
+            sensor_count,
             tx: Some(tx),
             control: Some(control_tx),
             clipped_channels: Vec::new(),
@@ -159,6 +161,7 @@ impl Tracker {
             no_magnet: 0,
             not_converged: 0,
             skipped_frames: 0,
+            refused_frames: 0,
             last_compute_s: 0.0,
             slowest_compute_s: 0.0,
             publishing: None,
@@ -169,15 +172,13 @@ impl Tracker {
         })
     }
 
-    /// Offers one frame; skipped (and counted) when the worker's queue is full.
-    pub fn offer(&mut self, frame: &Frame, now: Instant) {
-        if frame.counts.len() != self.channel_count {
-            self.last_error = Some(format!(
-                "frame {} has {} channels, the model {}",
-                frame.seq,
-                frame.counts.len(),
-                self.channel_count
-            ));
+    /// Offers one frame from `source_name` (what the Track screen names in a refusal);
+    /// skipped (and counted) when the worker's queue is full. A frame of another array is
+    /// refused with the core's check ([`crate::tracking::check_frame`], as `magcal track`).
+    pub fn offer(&mut self, frame: &Frame, source_name: &str, now: Instant) {
+        if let Err(e) = crate::tracking::check_frame(frame, self.sensor_count, source_name) {
+            self.refused_frames += 1;
+            self.last_error = Some(e.to_string());
             return;
         }
         self.offer_times.push_back(now);
@@ -330,7 +331,7 @@ mod tests {
         while !done(tracker) {
             assert!(start.elapsed() < Duration::from_secs(30), "no such fix");
             seq += 1;
-            tracker.offer(&frame(seq, counts), Instant::now());
+            tracker.offer(&frame(seq, counts), "test", Instant::now());
             std::thread::sleep(Duration::from_millis(5));
             tracker.poll(Instant::now());
         }
@@ -351,7 +352,7 @@ mod tests {
         // What one UI frame may hand over after a stall: 50 link frames at once.
         let now = Instant::now();
         for seq in 0..50 {
-            tracker.offer(&frame(seq, &counts), now);
+            tracker.offer(&frame(seq, &counts), "test", now);
         }
         let start = Instant::now();
         while tracker.fixes < 50 {

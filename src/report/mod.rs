@@ -53,6 +53,8 @@ pub struct ReportOptions {
     /// Where the history came from, said under the convergence figures ("this fit", "a refit
     /// of the session with the bundle's method").
     pub history_note: String,
+    /// Apply the session's exclusions (`magcal report --ignore-exclusions` turns it off).
+    pub apply_exclusions: bool,
 }
 
 impl Default for ReportOptions {
@@ -64,6 +66,7 @@ impl Default for ReportOptions {
             fit_options: None,
             history: Vec::new(),
             history_note: String::new(),
+            apply_exclusions: true,
         }
     }
 }
@@ -102,16 +105,35 @@ pub struct ReportSource {
 }
 
 impl ReportSource {
-    /// The snapshot for `bundle` on `session`; an error when the bundle does not fit the
-    /// session's rig.
+    /// The snapshot for `bundle` on `session`, with the operator's exclusions; an error when
+    /// the bundle does not fit the session's rig, cannot locate (too few calibrated sensors)
+    /// or the session's files cannot make a fit ([`Session::check_fit_files`]).
     pub fn new(
         session: &Session,
         bundle: &CalibrationBundle,
         bundle_label: &str,
     ) -> anyhow::Result<ReportSource> {
+        Self::with_exclusions(session, bundle, bundle_label, true)
+    }
+
+    /// [`ReportSource::new`], leaving the session's exclusions out unless `apply_exclusions`.
+    pub fn with_exclusions(
+        session: &Session,
+        bundle: &CalibrationBundle,
+        bundle_label: &str,
+        apply_exclusions: bool,
+    ) -> anyhow::Result<ReportSource> {
         bundle
             .check_rig(&session.rig, bundle_label)
             .context("the bundle does not belong to this session's rig")?;
+        // A bundle that cannot locate has nothing to report but failures: refused.
+        bundle.check_locatable(bundle_label)?;
+        session.check_fit_files(apply_exclusions)?;
+        let excluded_channels = if apply_exclusions {
+            session.checked_exclusions()?.all_channels(&session.rig)
+        } else {
+            Vec::new()
+        };
         Ok(ReportSource {
             session_dir: session.dir().to_path_buf(),
             meta: session.meta.clone(),
@@ -120,8 +142,10 @@ impl ReportSource {
             protocol_name: session.protocol.name.clone(),
             heights_m: session.protocol.heights_m.clone(),
             captures: session.effective_captures(),
-            fit_input: session.fit_input(true).map_err(|e| e.to_string()),
-            excluded_channels: session.exclusions().all_channels(&session.rig),
+            fit_input: session
+                .fit_input(apply_exclusions)
+                .map_err(|e| e.to_string()),
+            excluded_channels,
             bundle: bundle.clone(),
             bundle_label: bundle_label.to_string(),
         })
@@ -498,8 +522,20 @@ pub fn write_html_until(
     out: &Path,
     stop: &dyn Fn() -> bool,
 ) -> anyhow::Result<Option<ReportSummary>> {
-    let label = bundle_label(session, bundle);
-    let source = ReportSource::new(session, bundle, &label)?;
+    let label = bundle_label(session, bundle, None);
+    write_html_labelled(session, bundle, &label, options, out, stop)
+}
+
+/// [`write_html_until`] with the bundle's heading given (see [`bundle_label`]).
+pub fn write_html_labelled(
+    session: &Session,
+    bundle: &CalibrationBundle,
+    label: &str,
+    options: &ReportOptions,
+    out: &Path,
+    stop: &dyn Fn() -> bool,
+) -> anyhow::Result<Option<ReportSummary>> {
+    let source = ReportSource::with_exclusions(session, bundle, label, options.apply_exclusions)?;
     let Some(data) = ReportData::compute_until(source, options.clone(), stop)? else {
         return Ok(None);
     };
@@ -517,27 +553,47 @@ pub fn write_data(data: &ReportData, out: &Path) -> anyhow::Result<ReportSummary
     })
 }
 
-/// How the report names `bundle`: the session's fit it is, when it is one.
-pub fn bundle_label(session: &Session, bundle: &CalibrationBundle) -> String {
-    let active = session.fits().active.map(|id| id.to_string());
-    session
-        .fits()
-        .fits
-        .iter()
-        .find(|f| f.created == bundle.created && f.input_digest == bundle.input_digest)
-        .map(|f| {
-            format!(
-                "fit {} of the session{} ({})",
-                f.id,
-                if active.as_deref() == Some(f.id.to_string().as_str()) {
-                    ", active"
-                } else {
-                    ""
-                },
-                f.file
-            )
-        })
-        .unwrap_or_else(|| format!("{} bundle made {}", bundle.method, bundle.created))
+/// How the report names `bundle`: as a fit of the session only when its file is
+/// byte-identical to that fit's kept file ([`Session::kept_fit_with_bytes`]); otherwise as an
+/// outside bundle, with its path. `file` is the bundle's path and bytes as read; `None` for
+/// the bundle a caller holds in memory (the workbench's fit), compared as it is written.
+pub fn bundle_label(
+    session: &Session,
+    bundle: &CalibrationBundle,
+    file: Option<(&Path, &[u8])>,
+) -> String {
+    let written;
+    let bytes = match file {
+        Some((_, bytes)) => bytes,
+        None => {
+            written = bundle.to_toml_string();
+            written.as_bytes()
+        }
+    };
+    match session.kept_fit_with_bytes(bytes) {
+        Some(f) => format!(
+            "fit {} of the session{} ({})",
+            f.id,
+            if session.fits().active == Some(f.id) {
+                ", active"
+            } else {
+                ""
+            },
+            f.file
+        ),
+        None => match file {
+            Some((path, _)) => format!(
+                "outside bundle {} ({}, made {}; not a kept fit of the session)",
+                path.display(),
+                bundle.method,
+                bundle.created
+            ),
+            None => format!(
+                "{} bundle made {} (not a kept fit of the session)",
+                bundle.method, bundle.created
+            ),
+        },
+    }
 }
 
 #[cfg(test)]

@@ -12,3 +12,4 @@ mod results;
 mod session;
 mod support;
 mod track;
+mod trust;

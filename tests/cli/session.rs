@@ -1,6 +1,7 @@
 //! The command line honours what the session means, as the workbench does: the operator's
 //! exclusions apply to `fit` (and say so), `--ignore-exclusions` overrides them, a damaged
-//! exclusions file is named, and every fit is kept in the session, the newest active.
+//! exclusions file is named and refused, and every fit is kept in the session, the newest
+//! active.
 
 use std::path::Path;
 
@@ -84,14 +85,30 @@ fn fit_applies_the_sessions_exclusions_and_keeps_every_fit() {
 }
 
 #[test]
-fn a_damaged_exclusions_file_is_named_and_the_fit_uses_everything() {
+fn a_damaged_exclusions_file_is_named_and_nothing_is_fitted_unless_ignored() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
     simulate(&s);
     std::fs::write(s.join("exclusions.toml"), "[[items]\nreason = ").unwrap();
-    let (stdout, stderr) = fit(&s, &tmp.path().join("b.toml"), &[]);
+    let out = tmp.path().join("b.toml");
+    let (ok, _, stderr) = magcal(&[
+        "fit",
+        s.to_str().unwrap(),
+        "--method",
+        "joint",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok, "a damaged exclusions file was fitted as none");
     assert!(
-        stderr.contains("exclusions.toml") && stderr.contains("no exclusions applied"),
+        stderr.contains("exclusions.toml: line 1, column ")
+            && stderr.contains("--ignore-exclusions"),
+        "{stderr}"
+    );
+    assert!(!out.exists());
+    let (stdout, stderr) = fit(&s, &out, &["--ignore-exclusions"]);
+    assert!(
+        stderr.contains("going on without the exclusions"),
         "{stderr}"
     );
     assert!(stdout.contains("32 sensors fitted of 32"), "{stdout}");

@@ -289,3 +289,44 @@ fn track_reads_the_rigs_text_link() {
     }
     assert_eq!(summary_count(&stderr, "dropped"), 0, "{stderr}");
 }
+
+/// Issue 25: frames of another array (16 sensors against a 32-sensor bundle) are refused by
+/// name, with both counts and the port, and the run fails; none is located.
+#[test]
+fn frames_of_another_array_are_refused_naming_the_port_and_both_counts() {
+    bundle();
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/rigs/wearable32.toml"
+    ))
+    .unwrap();
+    let cut = text.match_indices("[[sensors]]").nth(16).unwrap().0;
+    let rig16 = tmp.path().join("rig16.toml");
+    std::fs::write(
+        &rig16,
+        text[..cut].replacen("name = \"wearable-32\"", "name = \"half-16\"", 1),
+    )
+    .unwrap();
+    let extra = [
+        "--rig".to_string(),
+        rig16.display().to_string(),
+        "--seconds".to_string(),
+        "6".to_string(),
+        "--pose".to_string(),
+        POSE.to_string(),
+    ];
+    let (mut child, port) = device_with(&extra);
+    let out = track(&port, &["--seconds", "2"]);
+    let _ = child.kill();
+    let _ = child.wait();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "exit 0: {stdout}");
+    assert!(stdout.trim().is_empty(), "fixes of another array: {stdout}");
+    assert!(
+        stderr.contains(&format!("from {port} has 16 sensors (48 channels)"))
+            && stderr.contains("the calibrated array has 32 (96 channels)"),
+        "{stderr}"
+    );
+}

@@ -16,4 +16,5 @@ mod start;
 mod support;
 mod test_pass;
 mod track;
+mod trust;
 mod validation;

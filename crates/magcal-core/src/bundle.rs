@@ -70,6 +70,29 @@ use crate::model::{ArrayModel, SensorModel};
 pub const MAX_MAGNET_AXIS_OFFSET_DEG: f64 = 20.0;
 use crate::rig::Rig;
 
+// Bounds every number of a bundle keeps, on loading and before writing alike: beyond them a
+// number is damage (an edit, a bad tool), not a calibration of a magnetometer array.
+
+/// The largest count an ADC of a rig can give (`adc.bits` ≤ 24): the range of a bundle without
+/// `adc_max_counts`.
+pub const MAX_ADC_COUNTS: f64 = 16_777_215.0;
+/// Counts (offsets, residuals, noise) lie within this many ADC ranges of zero: |x| ≤ 4 ×
+/// `adc_max_counts` (an offset is a reading, inside the range on a working chain).
+pub const COUNTS_RANGE_MULTIPLE: f64 = 4.0;
+/// Largest gain or `k` entry, counts per tesla: the rig's own limit for its ADC chain.
+pub const MAX_GAIN_COUNTS_PER_TESLA: f64 = 1e15;
+/// Largest sensor coordinate (and position σ), metres from the rig's origin.
+pub const MAX_POSITION_M: f64 = 10.0;
+/// Largest magnet moment, A·m² (a capsule's magnet is about 0.3).
+pub const MAX_MOMENT_AM2: f64 = 1e3;
+/// `m` is dimensionless with rows of about unit length: no entry beyond this.
+pub const MAX_M_ENTRY: f64 = 10.0;
+/// Against the rig it is used with ([`CalibrationBundle::check_rig`]): no sensor farther than
+/// this from its nominal position, metres.
+pub const MAX_POSITION_SHIFT_M: f64 = 0.5;
+/// Against the rig: no gain entry above this many times the rig's nominal counts per tesla.
+pub const MAX_GAIN_FACTOR: f64 = 10.0;
+
 pub const SCHEMA_VERSION: u32 = 1;
 
 #[derive(Debug, thiserror::Error)]
@@ -292,9 +315,11 @@ impl CalibrationBundle {
         Ok(bundle)
     }
 
-    /// Checks what loading checks of the numbers: every number finite, the moment positive,
-    /// at least one sensor fitted, no fitted sensor with a singular gain. `origin` names the
-    /// bundle in the error. Run it before writing a bundle.
+    /// Checks what loading checks of the numbers: every number finite and within its bound
+    /// (the constants above: counts within [`COUNTS_RANGE_MULTIPLE`] ADC ranges, gains,
+    /// positions, the moment), the moment positive, at least one sensor fitted, no fitted
+    /// sensor with a singular gain. `origin` names the bundle in the error, the message the
+    /// key and the sensor. Run it before writing a bundle; loading runs it too.
     pub fn validate(&self, origin: &str) -> Result<(), BundleError> {
         let v = Validator { origin };
         v.finite("moment_am2", self.moment_am2)?;
@@ -329,6 +354,7 @@ impl CalibrationBundle {
         if let Some(r) = &self.readout {
             v.readout(r.max_counts, r.rail_margin_counts)?;
         }
+        self.check_ranges(&v)?;
         if let Some(a) = &self.magnet_axis {
             v.magnet_axis(&[a.tilt.x, a.tilt.y])?;
         }
@@ -341,6 +367,101 @@ impl CalibrationBundle {
             }
         }
         v.some_fitted(self.sensors.iter().map(|s| s.fitted))
+    }
+
+    /// Every number within its physical bound (see the constants above); the message names
+    /// the key and the sensor.
+    fn check_ranges(&self, v: &Validator) -> Result<(), BundleError> {
+        let max_counts = self.readout.map_or(MAX_ADC_COUNTS, |r| r.max_counts);
+        if max_counts > MAX_ADC_COUNTS {
+            return Err(v.err(
+                "adc_max_counts",
+                format!("{max_counts} is beyond a 24-bit ADC's {MAX_ADC_COUNTS}"),
+            ));
+        }
+        if self.moment_am2 > MAX_MOMENT_AM2 {
+            return Err(v.err(
+                "moment_am2",
+                format!("{} A·m² is beyond {MAX_MOMENT_AM2} A·m²", self.moment_am2),
+            ));
+        }
+        let counts_bound = COUNTS_RANGE_MULTIPLE * max_counts;
+        for (i, s) in self.sensors.iter().enumerate() {
+            let f = |name: &str| format!("sensors[{i}] (id {}).{name}", s.id);
+            let mut bounded = vec![
+                (f("position_m"), vec3(&s.position_m), MAX_POSITION_M, "m"),
+                (f("k"), vec3(&s.k), MAX_GAIN_COUNTS_PER_TESLA, "counts/T"),
+                (f("m"), s.m.iter().copied().collect(), MAX_M_ENTRY, ""),
+                (
+                    f("gain_counts_per_tesla"),
+                    s.gain_counts_per_tesla.iter().copied().collect(),
+                    MAX_GAIN_COUNTS_PER_TESLA,
+                    "counts/T",
+                ),
+                (
+                    f("offset_counts"),
+                    vec3(&s.offset_counts),
+                    counts_bound,
+                    "counts",
+                ),
+                (
+                    f("residual_rms_counts"),
+                    vec![s.residual_rms_counts],
+                    counts_bound,
+                    "counts",
+                ),
+            ];
+            if let Some(std) = &s.std {
+                bounded.push((
+                    f("position_std_m"),
+                    vec3(&std.position_m),
+                    MAX_POSITION_M,
+                    "m",
+                ));
+                bounded.push((
+                    f("gain_std_counts_per_tesla"),
+                    std.gain_counts_per_tesla.iter().copied().collect(),
+                    MAX_GAIN_COUNTS_PER_TESLA,
+                    "counts/T",
+                ));
+            }
+            if let Some(noise) = &s.noise_counts {
+                bounded.push((f("noise_counts"), vec3(noise), counts_bound, "counts"));
+            }
+            for (field, values, bound, unit) in bounded {
+                if let Some(bad) = values.iter().find(|x| x.abs() > bound) {
+                    let why = match unit {
+                        "counts" => format!(
+                            " counts ({COUNTS_RANGE_MULTIPLE} × the ADC range of {max_counts})"
+                        ),
+                        "" => String::new(),
+                        unit => format!(" {unit}"),
+                    };
+                    return Err(v.err(&field, format!("{bad:e} is beyond ±{bound:e}{why}")));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Fails unless the bundle can locate the magnet: at least [`crate::rig::MIN_SENSORS`]
+    /// sensors fitted and not excluded (the rule localization applies,
+    /// [`ArrayModel::usable_sensor_count`]). `origin` names the bundle.
+    pub fn check_locatable(&self, origin: &str) -> Result<(), BundleError> {
+        let usable = self.to_array_model().usable_sensor_count();
+        if usable < crate::rig::MIN_SENSORS {
+            return Err(BundleError::Invalid {
+                origin: origin.to_string(),
+                field: "sensors".into(),
+                message: format!(
+                    "only {usable} of {} sensors are fitted and not excluded; localization \
+                     needs at least {}",
+                    self.sensors.len(),
+                    crate::rig::MIN_SENSORS
+                ),
+            });
+        }
+        Ok(())
     }
 
     fn from_result_unchecked(result: &CalibrationResult, input: &CalibrationInput) -> Self {
@@ -525,11 +646,45 @@ impl CalibrationBundle {
                 ids_text(&theirs)
             ));
         }
-        if problems.is_empty() {
-            Ok(())
-        } else {
-            Err(mismatch(problems.join("; ")))
+        if !problems.is_empty() {
+            return Err(mismatch(problems.join("; ")));
         }
+        // Within bounds relative to this rig: near the nominal positions, gains of its order.
+        let invalid = |field: String, message: String| BundleError::Invalid {
+            origin: origin.to_string(),
+            field,
+            message,
+        };
+        let gain_bound = MAX_GAIN_FACTOR * rig.readout.counts_per_tesla();
+        for (i, (s, nominal)) in self.sensors.iter().zip(&rig.sensors).enumerate() {
+            let f = |name: &str| format!("sensors[{i}] (id {}).{name}", s.id);
+            let shift_m = (s.position_m - nominal.position_m).norm();
+            if shift_m > MAX_POSITION_SHIFT_M {
+                return Err(invalid(
+                    f("position_m"),
+                    format!(
+                        "{shift_m:.3} m from the sensor's place in rig {}; at most \
+                         {MAX_POSITION_SHIFT_M} m",
+                        rig.name
+                    ),
+                ));
+            }
+            if let Some(g) = s
+                .gain_counts_per_tesla
+                .iter()
+                .find(|g| g.abs() > gain_bound)
+            {
+                return Err(invalid(
+                    f("gain_counts_per_tesla"),
+                    format!(
+                        "{g:e} counts/T is more than {MAX_GAIN_FACTOR} × rig {}'s nominal {:e}",
+                        rig.name,
+                        rig.readout.counts_per_tesla()
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 
     pub fn to_toml_string(&self) -> String {
@@ -647,7 +802,9 @@ impl CalibrationBundle {
             origin: origin.to_string(),
             message: crate::toml_error::describe(&e, text),
         })?;
-        Validator { origin }.bundle(file)
+        let bundle = Validator { origin }.bundle(file)?;
+        bundle.validate(origin)?;
+        Ok(bundle)
     }
 }
 

@@ -342,7 +342,6 @@ impl SensorSet {
         }
         let mut sensors = Vec::with_capacity(model.sensors.len());
         let mut used_channels = Vec::with_capacity(channel_count);
-        let mut used_sensors = 0;
         for (i, s) in model.sensors.iter().enumerate() {
             if !s.position_m.iter().all(|v| v.is_finite()) {
                 return Err(LocateError::InvalidModel(format!(
@@ -369,9 +368,6 @@ impl SensorSet {
                     );
                 }
             }
-            if used.iter().any(|&u| u) {
-                used_sensors += 1;
-            }
             // Rows weighted: residuals, Jacobian and the grid's moment solve all see W·G.
             let w = Vector3::new(weights[3 * i], weights[3 * i + 1], weights[3 * i + 2]);
             sensors.push(SensorData {
@@ -381,6 +377,8 @@ impl SensorSet {
                 gram: masked.transpose() * masked,
             });
         }
+        // The one rule of how many sensors a fix needs (a fit refuses below it too).
+        let used_sensors = model.usable_sensor_count();
         if used_sensors < MIN_SENSORS {
             return Err(LocateError::TooFewSensors {
                 used: used_sensors,

@@ -72,6 +72,14 @@ impl ArrayModel {
         !self.excluded_channels.contains(&channel)
     }
 
+    /// Sensors with at least one channel not excluded: what a localization counts against
+    /// [`crate::rig::MIN_SENSORS`] (the magnet's 5 unknowns need that many sensors' readings).
+    pub fn usable_sensor_count(&self) -> usize {
+        (0..self.sensors.len())
+            .filter(|i| (0..3).any(|a| self.is_channel_used(3 * i + a)))
+            .count()
+    }
+
     /// Magnet-only counts (offset removed) predicted for every channel.
     pub fn predict_signal_counts(&self, pose: &MagnetPose) -> Vec<f64> {
         let strength = self.strength_tm3();

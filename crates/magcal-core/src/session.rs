@@ -5,14 +5,19 @@
 //! - `journal.csv`: which protocol step each row belongs to (`row,step,action,time`), so a redo
 //!   supersedes the earlier row and a reopened session resumes at the first missing step;
 //! - `exclusions.toml`: what the operator left out of the fits ([`Session::exclusions`],
-//!   [`Session::set_exclusions`], saved atomically; a damaged file is reported and ignored);
+//!   [`Session::set_exclusions`], saved atomically). A damaged file (a typo, a missing field,
+//!   binary content) is never read as "no exclusions": the session opens, but every fit of it
+//!   is refused naming the file, line and column ([`Session::check_fit_files`]) unless the
+//!   exclusions are explicitly left out;
 //! - `fits/`: every fit made in the session as a bundle, one active ([`Session::fits`],
 //!   [`Session::save_fit`], [`Session::set_active_fit`], [`Session::active_fit`]; see
 //!   `fit_history.rs`), restored on reopening.
 //!
 //! What a session means is decided here, once: [`Session::fit_input`] is the input of every fit
 //! of the session (its effective captures with the exclusions applied), for the GUI and every
-//! command alike.
+//! command alike. It is refused while the session's files disagree ([`Session::check_fit_files`]):
+//! a damaged exclusions file, or a journal that files captures under steps `protocol.toml`
+//! does not have (a fit would silently leave those captures out).
 //!
 //! Nothing captured is ever rewritten: every capture is an append followed by `sync_data`, so a
 //! crash loses at most the pose in progress. Whole files (the session's initial files, a
@@ -89,6 +94,16 @@ pub enum SessionError {
     Captures(#[from] CapturesError),
     #[error(transparent)]
     Fits(#[from] FitHistoryError),
+    /// `exclusions.toml` cannot be read; `message` names the file, line and column.
+    #[error(
+        "{message}; the operator's exclusions cannot be read, so nothing is fitted or checked \
+         as if there were none (fix or remove the file; a command's --ignore-exclusions goes \
+         on without them)"
+    )]
+    DamagedExclusions { message: String },
+    /// The journal files captures under steps the session's protocol does not have.
+    #[error("{message}")]
+    ProtocolMismatch { message: String },
     /// The calibration error is part of the message, not chained (printed once).
     #[error("{}: {error}", path.display())]
     Calibration {
@@ -195,6 +210,10 @@ pub struct Session {
     pub warnings: Vec<String>,
     /// What the operator left out of this session's fits (`exclusions.toml`).
     exclusions: SuggestedExclusions,
+    /// Why `exclusions.toml` could not be read (file, line, column): fits are refused.
+    exclusions_damaged: Option<String>,
+    /// Journal entries under steps beyond the protocol, described: fits are refused.
+    protocol_mismatch: Option<String>,
     /// Every fit made in this session, one active (`fits/`).
     fits: FitHistory,
     /// Torn last lines left out while opening (at most one per file): appends are refused
@@ -270,6 +289,8 @@ impl Session {
             journal: Vec::new(),
             warnings: Vec::new(),
             exclusions: SuggestedExclusions::default(),
+            exclusions_damaged: None,
+            protocol_mismatch: None,
             fits: FitHistory::default(),
             torn: Vec::new(),
             captures_unterminated: false,
@@ -375,7 +396,16 @@ impl Session {
         } else {
             Vec::new()
         };
-        let exclusions = load_exclusions(dir, &mut warnings);
+        let (exclusions, exclusions_damaged) = match load_exclusions(dir) {
+            Ok(exclusions) => (exclusions, None),
+            Err(message) => (SuggestedExclusions::default(), Some(message)),
+        };
+        let protocol_mismatch = protocol_mismatch(
+            &dir.join(&file.protocol_file),
+            &protocol,
+            &journal_path,
+            &journal,
+        );
         let fits = FitHistory::load(dir, &mut warnings);
         warnings.extend(torn.iter().map(TornLine::warning));
         let captures_columns = captures::Columns::of_file_text(&captures_file.text);
@@ -391,6 +421,8 @@ impl Session {
             journal,
             warnings,
             exclusions,
+            exclusions_damaged,
+            protocol_mismatch,
             fits,
             torn,
             captures_unterminated,
@@ -673,16 +705,18 @@ impl FitInput {
 impl Session {
     /// The models every evaluation of this session compares: the nominal rig (before) and
     /// `calibrated` (after), both with the operator's exclusions left out. The workbench's
-    /// error maps and `magcal evaluate` both take them from here.
+    /// error maps and `magcal evaluate` both take them from here. Refused while the
+    /// exclusions file is damaged ([`Session::checked_exclusions`]).
     pub fn evaluation_models(
         &self,
         calibrated: crate::model::ArrayModel,
-    ) -> (crate::model::ArrayModel, crate::model::ArrayModel) {
+    ) -> Result<(crate::model::ArrayModel, crate::model::ArrayModel), SessionError> {
+        self.checked_exclusions()?;
         let mut before = crate::model::ArrayModel::nominal(&self.rig);
         let mut after = calibrated;
         self.exclude_from_model(&mut before);
         self.exclude_from_model(&mut after);
-        (before, after)
+        Ok((before, after))
     }
 
     /// `model` with the channels of the operator's excluded sensors and channels left out, so
@@ -695,14 +729,56 @@ impl Session {
         model.excluded_channels.dedup();
     }
 
-    /// What the operator chose to leave out of this session's fits.
+    /// What the operator chose to leave out of this session's fits (empty, not "read", when
+    /// the file is damaged: use [`Session::checked_exclusions`] for anything that applies them).
     pub fn exclusions(&self) -> &SuggestedExclusions {
         &self.exclusions
     }
 
+    /// The exclusions, or the error naming the file, line and column when `exclusions.toml`
+    /// is damaged: a damaged file is never taken as "no exclusions".
+    pub fn checked_exclusions(&self) -> Result<&SuggestedExclusions, SessionError> {
+        match &self.exclusions_damaged {
+            Some(message) => Err(SessionError::DamagedExclusions {
+                message: message.clone(),
+            }),
+            None => Ok(&self.exclusions),
+        }
+    }
+
+    /// Why `exclusions.toml` cannot be read (file, line, column), if it cannot.
+    pub fn exclusions_problem(&self) -> Option<&str> {
+        self.exclusions_damaged.as_deref()
+    }
+
+    /// Why the journal and `protocol.toml` disagree (captures filed under steps the protocol
+    /// does not have), if they do.
+    pub fn protocol_problem(&self) -> Option<&str> {
+        self.protocol_mismatch.as_deref()
+    }
+
+    /// The one rule for whether the session's files can make (or check) a fit: refused while
+    /// the journal files captures under steps beyond the protocol, and, when the exclusions
+    /// are to be applied, while `exclusions.toml` is damaged. Every fit, health check,
+    /// evaluation and report of the session asks here.
+    pub fn check_fit_files(&self, apply_exclusions: bool) -> Result<(), SessionError> {
+        if let Some(message) = &self.protocol_mismatch {
+            return Err(SessionError::ProtocolMismatch {
+                message: message.clone(),
+            });
+        }
+        if apply_exclusions {
+            self.checked_exclusions()?;
+        }
+        Ok(())
+    }
+
     /// Replaces the exclusions and saves them (atomically; the file is removed when there are
     /// none), so they survive a restart and every command sees them.
+    /// Refused while the file on disk is damaged: replacing it would lose what the operator
+    /// wrote there without a word.
     pub fn set_exclusions(&mut self, exclusions: SuggestedExclusions) -> Result<(), SessionError> {
+        self.checked_exclusions()?;
         let path = self.dir.join(EXCLUSIONS_FILE);
         if exclusions.is_empty() {
             match std::fs::remove_file(&path) {
@@ -718,8 +794,10 @@ impl Session {
         Ok(())
     }
 
-    /// The input of a fit of this session (see [`FitInput`]).
+    /// The input of a fit of this session (see [`FitInput`]); refused as
+    /// [`Session::check_fit_files`] says.
     pub fn fit_input(&self, apply_exclusions: bool) -> Result<FitInput, SessionError> {
+        self.check_fit_files(apply_exclusions)?;
         let captures = self.effective_captures();
         let mut input = CalibrationInput::from_captures(&self.rig, &captures).map_err(|error| {
             SessionError::Calibration {
@@ -768,6 +846,14 @@ impl Session {
         Ok(Some((record, bundle)))
     }
 
+    /// The kept fit whose file holds exactly `bytes`: a bundle is named as a fit of this
+    /// session only when it is that fit's file byte for byte (an edited copy is not).
+    pub fn kept_fit_with_bytes(&self, bytes: &[u8]) -> Option<&FitRecord> {
+        self.fits.fits.iter().find(|f| {
+            std::fs::read(self.dir.join(&f.file)).is_ok_and(|kept| kept.as_slice() == bytes)
+        })
+    }
+
     /// Records fit `id`'s held-out error (mean 3-D, mm) once it has been evaluated.
     pub fn set_fit_held_out_error(&mut self, id: u32, error_mm: f64) -> Result<(), SessionError> {
         Ok(self.fits.set_held_out_error(&self.dir, id, error_mm)?)
@@ -782,25 +868,50 @@ impl Session {
     }
 }
 
-/// Reads `exclusions.toml` of the session in `dir`; a damaged file is reported by name and
-/// ignored (the fit then uses everything, and says so).
-fn load_exclusions(dir: &Path, warnings: &mut Vec<String>) -> SuggestedExclusions {
+/// Reads `exclusions.toml` of the session in `dir` (none when there is no file); a damaged
+/// file gives the message naming the file, line and column.
+fn load_exclusions(dir: &Path) -> Result<SuggestedExclusions, String> {
     let path = dir.join(EXCLUSIONS_FILE);
-    let text = match std::fs::read_to_string(&path) {
-        Ok(text) => text,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Default::default(),
-        Err(e) => {
-            warnings.push(format!("{}: {e}; no exclusions applied", path.display()));
-            return Default::default();
-        }
+    let bytes = match std::fs::read(&path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Default::default()),
+        Err(e) => return Err(format!("{}: {e}", path.display())),
     };
-    match SuggestedExclusions::from_toml_str(&text, &path.display().to_string()) {
-        Ok(exclusions) => exclusions,
-        Err(e) => {
-            warnings.push(format!("{e}; no exclusions applied"));
-            Default::default()
-        }
-    }
+    let text = std::str::from_utf8(&bytes).map_err(|e| {
+        let valid = String::from_utf8_lossy(&bytes[..e.valid_up_to()]);
+        let (line, column) = crate::toml_error::line_column(&valid, valid.len());
+        format!(
+            "{}: line {line}, column {column}: not UTF-8 text (a binary or damaged file)",
+            path.display()
+        )
+    })?;
+    SuggestedExclusions::from_toml_str(text, &path.display().to_string()).map_err(|e| e.to_string())
+}
+
+/// A description of the journal entries filed under steps `protocol` does not have (a
+/// `protocol.toml` shorter than the one the session was captured with), or `None`.
+fn protocol_mismatch(
+    protocol_path: &Path,
+    protocol: &Protocol,
+    journal_path: &Path,
+    journal: &[JournalEntry],
+) -> Option<String> {
+    let steps = protocol.steps.len();
+    let beyond: Vec<&JournalEntry> = journal.iter().filter(|e| e.step >= steps).collect();
+    let last = beyond.iter().map(|e| e.step).max()?;
+    let captures = beyond
+        .iter()
+        .filter(|e| e.action == JournalAction::Capture)
+        .count();
+    Some(format!(
+        "{} has {steps} steps but {} files captures under steps up to {} ({} entries beyond \
+         the protocol, {captures} of them captures): a fit would leave those captures out; \
+         restore the protocol the session was captured with",
+        protocol_path.display(),
+        journal_path.display(),
+        last + 1,
+        beyond.len(),
+    ))
 }
 
 const JOURNAL_HEADER: &str = "row,step,action,time\n";

@@ -43,6 +43,47 @@ pub enum TrackingError {
     Locate(#[from] LocateError),
     #[error("frame {seq}: {message}")]
     Frame { seq: u32, message: String },
+    /// A frame of another array: its sensor count is not the calibrated array's.
+    #[error(
+        "frame {seq} from {source_name} has {frame_sensors} sensors ({} channels) but the \
+         calibrated array has {array_sensors} ({} channels): refused, not located (frames of \
+         another array or a link set up for another rig)",
+        3 * frame_sensors,
+        3 * array_sensors
+    )]
+    WrongSensorCount {
+        seq: u32,
+        source_name: String,
+        frame_sensors: usize,
+        array_sensors: usize,
+    },
+}
+
+/// The one check of a frame against the array it is to be located with (`magcal track` and
+/// the Track screen alike): the same number of sensors, 3 counts each. A frame of another
+/// array is refused naming `source_name` (where it came from) and both counts; it is never
+/// matched to a part of the array.
+pub fn check_frame(
+    frame: &Frame,
+    array_sensors: usize,
+    source_name: &str,
+) -> Result<(), TrackingError> {
+    let sensors = frame.sensor_count();
+    if frame.counts.len() != 3 * sensors {
+        return Err(TrackingError::Frame {
+            seq: frame.seq,
+            message: format!("{} counts is not 3 per sensor", frame.counts.len()),
+        });
+    }
+    if sensors != array_sensors {
+        return Err(TrackingError::WrongSensorCount {
+            seq: frame.seq,
+            source_name: source_name.to_string(),
+            frame_sensors: sensors,
+            array_sensors,
+        });
+    }
+    Ok(())
 }
 
 /// What a frame said about the magnet.
@@ -167,6 +208,8 @@ pub struct LiveTracker {
     channel_map: Vec<usize>,
     mapped_sensors: usize,
     last_converged: Option<MagnetPose>,
+    /// Where the frames come from, for refusals ([`LiveTracker::set_source_name`]).
+    source_name: String,
 }
 
 impl LiveTracker {
@@ -200,6 +243,7 @@ impl LiveTracker {
             channel_map: (0..model.channel_count()).collect(),
             mapped_sensors: model.sensors.len(),
             last_converged: None,
+            source_name: "the link".into(),
         })
     }
 
@@ -230,16 +274,22 @@ impl LiveTracker {
         self.last_converged = None;
     }
 
-    /// Locates one frame that arrived at `t_s`. Fails when the frame's sensors are not the
-    /// array's, or too few channels are left to locate with.
+    /// Sensors a frame must have (the array's).
+    pub fn sensor_count(&self) -> usize {
+        self.model.sensors.len()
+    }
+
+    /// Names where the frames come from (a port, "the simulator") in refusals.
+    pub fn set_source_name(&mut self, name: impl Into<String>) {
+        self.source_name = name.into();
+    }
+
+    /// Locates one frame that arrived at `t_s`. Fails when the frame is not the array's
+    /// ([`check_frame`]), its sensors' ids are not the array's, or too few channels are left
+    /// to locate with.
     pub fn locate_frame(&mut self, frame: &Frame, t_s: f64) -> Result<LiveFix, TrackingError> {
+        check_frame(frame, self.sensor_count(), &self.source_name)?;
         let sensors = frame.sensor_count();
-        if frame.counts.len() != 3 * sensors {
-            return Err(TrackingError::Frame {
-                seq: frame.seq,
-                message: format!("{} counts is not 3 per sensor", frame.counts.len()),
-            });
-        }
         if sensors != self.mapped_sensors {
             self.channel_map =
                 channel_map_by_id(&self.model, sensors).map_err(|e| TrackingError::Frame {

@@ -233,12 +233,20 @@ fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     ui.horizontal(|ui| {
         match &state.session {
             Some(active) => {
-                ui.label(format!(
-                    "Session {} — {} / {} steps captured",
-                    active.session.meta.name,
-                    active.captured_count(),
-                    active.step_count()
-                ))
+                ui.label(if active.session.protocol_problem().is_some() {
+                    // The count would be the short protocol's (the Protocol screen says why).
+                    format!(
+                        "Session {} — the journal does not match protocol.toml",
+                        active.session.meta.name
+                    )
+                } else {
+                    format!(
+                        "Session {} — {} / {} steps captured",
+                        active.session.meta.name,
+                        active.captured_count(),
+                        active.step_count()
+                    )
+                })
                 .on_hover_text(active.session.dir().display().to_string());
             }
             None => {

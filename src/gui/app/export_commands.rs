@@ -64,7 +64,7 @@ impl Workbench {
         } else {
             path.with_extension("html")
         };
-        let label = crate::report::bundle_label(&active.session, &fit.value.bundle);
+        let label = crate::report::bundle_label(&active.session, &fit.value.bundle, None);
         let source = match ReportSource::new(&active.session, &fit.value.bundle, &label) {
             Ok(source) => source,
             Err(e) => {
@@ -227,9 +227,12 @@ impl Workbench {
             return;
         };
         let now = Instant::now();
-        if let Some(acq) = &s.source {
+        if let Some(acq) = &s.source
+            && !acq.last_batch.is_empty()
+        {
+            let source_name = acq.choice.describe();
             for frame in &acq.last_batch {
-                tracker.offer(frame, now);
+                tracker.offer(frame, &source_name, now);
             }
         }
         tracker.poll(now);

@@ -24,7 +24,10 @@ impl Workbench {
         let input = match active.fit_input() {
             Ok(input) => input,
             Err(e) => {
-                s.messages.error(format!("cannot fit: {e:#}"));
+                // Said in the Fit screen's status too, not only the log: nothing was fitted.
+                let message = format!("cannot fit: {e:#}");
+                active.results.fit_summary = Some(message.clone());
+                s.messages.error(message);
                 return;
             }
         };

@@ -53,12 +53,23 @@ impl Workbench {
             s.messages.warn(format!("{}: {w}", dir.display()));
         }
         let mut active = ActiveSession::new(session);
-        s.messages.info(format!(
-            "opened {} ({} of {} steps captured)",
-            dir.display(),
-            active.captured_count(),
-            active.step_count()
-        ));
+        match active.session.protocol_problem() {
+            // The step count would be the short protocol's, not what was captured.
+            Some(problem) => s
+                .messages
+                .error(format!("opened {}: {problem}", dir.display())),
+            None => s.messages.info(format!(
+                "opened {} ({} of {} steps captured)",
+                dir.display(),
+                active.captured_count(),
+                active.step_count()
+            )),
+        }
+        if let Some(problem) = active.session.exclusions_problem() {
+            s.messages.error(format!(
+                "{problem}; the session is not fitted until it is fixed"
+            ));
+        }
         s.persisted.remember_session(&dir);
         // Its exclusions came with it (`Session::exclusions`); its active fit comes back too.
         if !active.session.exclusions().is_empty() {

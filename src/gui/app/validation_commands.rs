@@ -28,7 +28,13 @@ impl Workbench {
             return;
         };
         // The session's rule: the operator's exclusions are left out before and after alike.
-        let (before, after) = active.session.evaluation_models(fit.value.array_model());
+        let (before, after) = match active.session.evaluation_models(fit.value.array_model()) {
+            Ok(models) => models,
+            Err(e) => {
+                s.messages.error(format!("cannot evaluate: {e}"));
+                return;
+            }
+        };
         let captures = active.session.effective_captures();
         let options = EvaluateOptions::for_rig(&active.session.rig);
         let basis = active.results.basis();

@@ -274,6 +274,10 @@ pub fn empty_state_text(state: &AppState) -> String {
     let Some(active) = &state.session else {
         return "No session is open: create or open one on the Start screen.".into();
     };
+    // A session whose files disagree is refused, and says why, before any step count.
+    if let Err(e) = active.session.check_fit_files(true) {
+        return format!("This session cannot be fitted: {e}");
+    }
     let (captured, total) = (active.captured_count(), active.step_count());
     if active.protocol_complete() {
         format!(

@@ -294,6 +294,11 @@ fn completion_banner(
 ) {
     use crate::gui::state::View;
     use crate::gui::ui_command::UiCommand;
+    // Captures filed under steps this protocol does not have: "n of n" would be false.
+    if let Some(problem) = active.session.protocol_problem() {
+        ui.add(egui::Label::new(RichText::new(problem).strong().color(colors::FAIL)).wrap());
+        return;
+    }
     let (captured, total) = (active.captured_count(), active.step_count());
     let fitted = state
         .results()

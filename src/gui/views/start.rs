@@ -476,12 +476,15 @@ fn open_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     if let Some(active) = &state.session {
         widgets::section_heading(ui, "Current session");
         ui.label(
-            RichText::new(format!(
-                "{} — {} of {} steps captured",
-                active.session.meta.name,
-                active.captured_count(),
-                active.step_count()
-            ))
+            RichText::new(match active.session.protocol_problem() {
+                Some(problem) => format!("{}: {problem}", active.session.meta.name),
+                None => format!(
+                    "{} — {} of {} steps captured",
+                    active.session.meta.name,
+                    active.captured_count(),
+                    active.step_count()
+                ),
+            })
             .strong(),
         );
         ui.label(RichText::new("folder (hover for the path)").color(colors::MUTED))

@@ -89,6 +89,18 @@ pub enum CalibrationError {
     NotEnoughPoses { got: usize, needed: usize },
     #[error("excluded sensor id {0} is not in the rig")]
     UnknownSensor(u32),
+    /// Fewer sensors left to fit than a localization needs ([`crate::rig::MIN_SENSORS`]):
+    /// such a calibration could never locate the magnet, so it is not made.
+    #[error(
+        "only {left} of {total} sensors are left to fit once the exclusions are applied \
+         ({excluded} excluded); localization needs at least {needed}, so the fit is not run"
+    )]
+    TooFewSensors {
+        left: usize,
+        total: usize,
+        excluded: usize,
+        needed: usize,
+    },
     /// A capture that cannot enter a fit; `row` counts the captures from 1, baselines included
     /// (in a captures CSV without blank lines, file line `row + 1`).
     #[error("capture row {row} ({kind}): {message}")]
@@ -839,22 +851,25 @@ impl CalibrationResult {
         rms(self.total_cost, self.residual_count)
     }
 
-    /// Fails unless the result can be used: at least one sensor fitted, and every number of
+    /// Fails unless the result can be used: at least [`crate::rig::MIN_SENSORS`] sensors
+    /// fitted (what a localization needs), and every number of
     /// every fitted sensor (and the moment and total cost) finite. [`calibrate`] checks this
     /// before returning, so a result from it is usable.
     pub fn check_usable(&self) -> Result<(), CalibrationError> {
         let unusable = |m: String| Err(CalibrationError::Unusable(m));
         let fitted = self.sensors.iter().filter(|s| s.fitted).count();
-        if fitted == 0 {
+        // Fewer than a localization needs is no calibration either (`rig::MIN_SENSORS`).
+        if fitted < crate::rig::MIN_SENSORS {
             let excluded = self
                 .exclusions
                 .iter()
                 .filter(|e| matches!(e.item, ExcludedItem::Sensor { .. }))
                 .count();
             return unusable(format!(
-                "no sensor was fitted (0 of {}; {excluded} excluded, the others had no usable \
-                 readings)",
-                self.sensors.len()
+                "only {fitted} of {} sensors were fitted ({excluded} excluded, the others had \
+                 no usable readings); localization needs at least {}",
+                self.sensors.len(),
+                crate::rig::MIN_SENSORS
             ));
         }
         if !self.moment_am2.is_finite() || self.moment_am2 <= 0.0 {
@@ -971,12 +986,20 @@ pub fn calibrate(
     options.validate()?;
     input.validate()?;
     let problems = input.sensor_problems();
-    if problems.is_empty() {
-        return Err(CalibrationError::Unusable(format!(
-            "every sensor is excluded ({} of {}): nothing to fit",
-            input.excluded_sensors.len(),
-            input.nominal.sensor_count()
-        )));
+    // The localization rule (`ArrayModel::usable_sensor_count` against `MIN_SENSORS`): a
+    // sensor counts when one of its channels is left in.
+    let left = problems
+        .iter()
+        .filter(|p| p.used.iter().any(|&u| u))
+        .count();
+    if left < crate::rig::MIN_SENSORS {
+        let total = input.nominal.sensor_count();
+        return Err(CalibrationError::TooFewSensors {
+            left,
+            total,
+            excluded: total - left,
+            needed: crate::rig::MIN_SENSORS,
+        });
     }
     if problems.iter().all(|p| p.residual_count() == 0) {
         return Err(CalibrationError::NoUsableReadings {
@@ -1297,7 +1320,39 @@ mod tests {
         })
         .unwrap_err()
         .to_string();
-        assert!(err.contains("every sensor is excluded (32 of 32)"), "{err}");
+        assert!(
+            err.contains("only 0 of 32 sensors are left to fit"),
+            "{err}"
+        );
+        // 28 excluded leaves 4: fewer than a localization needs, refused before fitting.
+        let mut four_left = input.clone();
+        four_left.excluded_sensors = rig.sensor_ids()[4..].to_vec();
+        let err = calibrate(&four_left, &FitOptions::default(), &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap_err();
+        assert!(
+            matches!(
+                err,
+                CalibrationError::TooFewSensors {
+                    left: 4,
+                    total: 32,
+                    excluded: 28,
+                    needed: crate::rig::MIN_SENSORS
+                }
+            ),
+            "{err}"
+        );
+        // A sensor whose three channels are all excluded does not count either.
+        let mut channels_out = input.clone();
+        channels_out.excluded_sensors = rig.sensor_ids()[5..].to_vec();
+        channels_out.excluded_channels = vec![0, 1, 2];
+        assert!(matches!(
+            calibrate(&channels_out, &FitOptions::default(), &mut |_| {
+                ControlFlow::Continue(())
+            }),
+            Err(CalibrationError::TooFewSensors { left: 4, .. })
+        ));
         let mut bad = good.clone();
         bad.sensors[4].residual_rms_counts = f64::NAN;
         let err = bad.check_usable().unwrap_err().to_string();
@@ -1305,7 +1360,17 @@ mod tests {
         let mut none = good.clone();
         none.sensors.iter_mut().for_each(|s| s.fitted = false);
         let err = none.check_usable().unwrap_err().to_string();
-        assert!(err.contains("no sensor was fitted (0 of 32"), "{err}");
+        assert!(err.contains("only 0 of 32 sensors were fitted"), "{err}");
+        let mut four = good.clone();
+        four.sensors
+            .iter_mut()
+            .skip(4)
+            .for_each(|s| s.fitted = false);
+        let err = four.check_usable().unwrap_err().to_string();
+        assert!(
+            err.contains("only 4 of 32 sensors were fitted") && err.contains("at least 5"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -105,6 +105,9 @@ pub enum FindingKind {
     Moved,
     /// Offset drift over the session far above the array's median.
     Drift,
+    /// Not calibrated by the fit (not fitted, or every channel excluded): left out of every
+    /// fix. A failure when fewer sensors than a localization needs are calibrated.
+    Uncalibrated,
 }
 
 impl FindingKind {
@@ -120,6 +123,7 @@ impl FindingKind {
             FindingKind::Residual => "residual",
             FindingKind::Moved => "moved",
             FindingKind::Drift => "drift",
+            FindingKind::Uncalibrated => "uncalibrated",
         }
     }
 
@@ -127,7 +131,11 @@ impl FindingKind {
     pub fn is_fit_based(self) -> bool {
         matches!(
             self,
-            FindingKind::Gain | FindingKind::Axes | FindingKind::Residual | FindingKind::Moved
+            FindingKind::Gain
+                | FindingKind::Axes
+                | FindingKind::Residual
+                | FindingKind::Moved
+                | FindingKind::Uncalibrated
         )
     }
 }
@@ -608,7 +616,7 @@ pub struct HealthReport {
 
 /// Something to leave out of the fit and of localization.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(tag = "type", rename_all = "lowercase")]
+#[serde(tag = "type", rename_all = "lowercase", deny_unknown_fields)]
 pub enum ExclusionTarget {
     Sensor {
         id: u32,
@@ -624,13 +632,17 @@ pub enum ExclusionTarget {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SuggestedExclusion {
     pub target: ExclusionTarget,
     pub reason: String,
 }
 
 /// Exclusions derived from failed findings, each with its reason.
+// Unknown keys are refused: a misspelt table or key (`[[item]]`, `reson`) must not silently
+// drop an exclusion.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SuggestedExclusions {
     pub items: Vec<SuggestedExclusion>,
 }
@@ -868,10 +880,11 @@ impl HealthReport {
     pub fn suggested_exclusions(&self) -> SuggestedExclusions {
         let mut items = Vec::new();
         for s in &self.sensors {
+            // An uncalibrated sensor is already out of the fit: nothing to suggest for it.
             let fails: Vec<&Finding> = s
                 .findings
                 .iter()
-                .filter(|f| f.severity == Severity::Fail)
+                .filter(|f| f.severity == Severity::Fail && f.kind != FindingKind::Uncalibrated)
                 .collect();
             if fails.is_empty() {
                 continue;
@@ -999,6 +1012,7 @@ pub fn assess(
             });
         }
         fit::add_fit_findings(&mut report, rig, captures, fit, thresholds);
+        add_uncalibrated_findings(&mut report, fit);
     } else {
         for p in &mut report.poses {
             p.message = "Not checked: the pose check needs a fitted array.".into();
@@ -1016,6 +1030,52 @@ pub fn assess(
             .unwrap_or(Severity::Ok);
     }
     Ok(report)
+}
+
+/// Every sensor the fit does not calibrate (not fitted, or every channel excluded) is a
+/// finding: every fix leaves it out. A failure for each when fewer than
+/// [`crate::rig::MIN_SENSORS`] sensors are calibrated (the fit cannot locate the magnet, the
+/// localization rule [`ArrayModel::usable_sensor_count`]), a warning otherwise.
+fn add_uncalibrated_findings(report: &mut HealthReport, fit: &Fit) {
+    let calibrated = |index: usize, id: u32| {
+        !fit.unfitted_sensors.contains(&id)
+            && (0..3).any(|a| fit.model.is_channel_used(3 * index + a))
+    };
+    let total = report.sensors.len();
+    let left = report
+        .sensors
+        .iter()
+        .filter(|s| calibrated(s.index, s.id))
+        .count();
+    let needed = crate::rig::MIN_SENSORS;
+    let (severity, consequence) = if left < needed {
+        (
+            Severity::Fail,
+            format!("localization needs at least {needed}, so this fit cannot locate the magnet"),
+        )
+    } else {
+        (
+            Severity::Warn,
+            "fixes use the others; refit once the sensor is repaired".to_string(),
+        )
+    };
+    for s in &mut report.sensors {
+        if calibrated(s.index, s.id) {
+            continue;
+        }
+        s.findings.push(Finding {
+            kind: FindingKind::Uncalibrated,
+            axis: None,
+            severity,
+            value: None,
+            message: format!(
+                "Sensor {} is not calibrated by {} (not fitted, or all its channels excluded), \
+                 so every fix leaves it out: {left} of {total} sensors are calibrated; \
+                 {consequence}.",
+                s.id, fit.source
+            ),
+        });
+    }
 }
 
 /// What [`assess_with_default_fit`] returns: the report, and the fit behind its fit-based

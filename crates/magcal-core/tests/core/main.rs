@@ -21,3 +21,4 @@ mod localization_locate;
 mod real_bench;
 mod session_truth;
 mod tracking;
+mod trusted_results;

@@ -78,20 +78,20 @@ fn exclusions_are_saved_applied_and_restored() {
 }
 
 #[test]
-fn a_damaged_exclusions_file_is_named_and_ignored() {
+fn a_damaged_exclusions_file_is_named_and_refuses_the_fit() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("s");
     simulated(&dir);
     std::fs::write(dir.join(EXCLUSIONS_FILE), "items = [[[ not toml").unwrap();
     let s = Session::open(&dir).unwrap();
     assert!(s.exclusions().is_empty());
+    let problem = s.exclusions_problem().expect("the damage is kept");
     assert!(
-        s.warnings
-            .iter()
-            .any(|w| w.contains(EXCLUSIONS_FILE) && w.contains("no exclusions applied")),
-        "{:?}",
-        s.warnings
+        problem.contains(EXCLUSIONS_FILE) && problem.contains("line 1, column "),
+        "{problem}"
     );
+    // Never taken as "no exclusions": the fit input is refused (see trusted_results.rs).
+    assert!(s.fit_input(true).is_err());
 }
 
 #[test]
