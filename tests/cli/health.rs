@@ -40,7 +40,7 @@ fn health_json(args: &[&str]) -> Value {
 }
 
 const STATUSES: [&str; 3] = ["ok", "warn", "fail"];
-const KINDS: [&str; 10] = [
+const KINDS: [&str; 11] = [
     "dead",
     "stuck",
     "noisy",
@@ -51,6 +51,8 @@ const KINDS: [&str; 10] = [
     "residual",
     "moved",
     "drift",
+    // Issue 25: a sensor the fit does not calibrate (excluded or not fitted).
+    "uncalibrated",
 ];
 
 /// Checks the document against issue 5's schema and returns (sensor id, kind, axis, severity)
