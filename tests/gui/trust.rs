@@ -62,7 +62,12 @@ fn a_damaged_exclusions_file_is_shown_on_the_fit_screen_and_nothing_is_fitted() 
         "{summary}"
     );
     h.run_steps(3);
-    h.get_by_label_contains("cannot fit: ");
+    // On the Fit screen (its status) and in the log.
+    assert!(
+        h.query_all_by_label_contains("exclusions.toml: line 5, column ")
+            .count()
+            >= 2
+    );
 }
 
 #[test]
@@ -83,7 +88,11 @@ fn a_protocol_shorter_than_the_journal_is_said_instead_of_a_complete_count() {
             .is_none(),
         "the short protocol's count is shown as complete"
     );
-    h.get_by_label_contains("protocol.toml has ");
+    assert!(
+        h.query_all_by_label_contains("protocol.toml has ")
+            .next()
+            .is_some()
+    );
     h.state_mut().push(Command::StartFit);
     h.run_steps(3);
     let active = h.state().state.session.as_ref().unwrap();
