@@ -213,7 +213,7 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
     );
     h.state_mut().apply(&ctx, Command::ClearExclusions);
     assert!(!file.exists(), "no exclusions, no file");
-    // A damaged file is reported by name and ignored.
+    // A damaged file is reported by name, and the session is not fitted as if it had none.
     std::fs::write(&file, "items = 3\n").unwrap();
     h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
     assert!(
@@ -226,8 +226,8 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
     let log = &h.state().state.messages.log;
     assert!(
         log.iter()
-            .any(|e| e.message.contains("no exclusions applied")
-                && e.message.contains("exclusions.toml")),
+            .any(|e| e.message.contains("exclusions.toml: line 1, column 9")
+                && e.message.contains("not fitted until it is fixed")),
         "{log:?}"
     );
 }
