@@ -14,3 +14,4 @@ mod results;
 mod session;
 mod support;
 mod track;
+mod trust;
