@@ -7,7 +7,7 @@
 
 pub use magcal_core::{
     acquisition, atomic_file, bundle, calibration, captures, evaluation, fit_history, health,
-    localization, model, physics, protocol, rig, session, simulator, tracking,
+    localization, model, physics, protocol, rig, session, session_lock, simulator, tracking,
 };
 
 pub mod cli;

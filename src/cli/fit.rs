@@ -109,6 +109,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     crate::atomic_file::refuse_overwriting_inputs(&args.out, &inputs)?;
     let mut input = input::load(&args.input, args.rig.as_deref())?;
+    // A session keeps the fit: if a window holds the session, say so now rather than after the
+    // fit (the lock is taken again, briefly, around the writes at the end).
+    let keeps_fit = input.session.is_some() && args.rig.is_none();
+    if let Some(session) = input.session.as_mut().filter(|_| keeps_fit) {
+        lock_session(session)?;
+        session.release_lock();
+    }
     // A session's fit input is the session's rule (its effective captures and the operator's
     // exclusions), the same as the workbench's; a CSV has no exclusions.
     let fit_input = match &input.session {
@@ -176,13 +183,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let bundle = fit_input
         .bundle(&result)
         .with_context(|| format!("fitting {}: no bundle written", input.description))?;
+    // One writer at a time: --out (which may be inside the session) and the session's fits/
+    // are written under the session's lock.
+    if let Some(session) = input.session.as_mut().filter(|_| keeps_fit) {
+        lock_session(session)?;
+    }
     bundle.save(&args.out)?;
     let saved = match input.session.as_mut() {
-        Some(session) if args.rig.is_none() => Some(
-            session
+        Some(session) if keeps_fit => {
+            let before = session.warnings.len();
+            let saved = session
                 .save_fit(&bundle, "magcal fit")
-                .with_context(|| format!("keeping the fit in {}", input.description))?,
-        ),
+                .with_context(|| format!("keeping the fit in {}", input.description))?;
+            session.release_lock();
+            for w in &session.warnings[before..] {
+                eprintln!("magcal: warning: {w}");
+            }
+            Some(saved)
+        }
         _ => None,
     };
 
@@ -247,4 +265,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Takes the session's lock for a write, saying on stderr when a brief holder makes it wait.
+fn lock_session(session: &mut crate::session::Session) -> anyhow::Result<()> {
+    let dir = session.dir().to_path_buf();
+    session
+        .take_lock(
+            &crate::session_lock::this_program(),
+            crate::session_lock::Hold::Write,
+            &mut |holder| {
+                let who = holder.map_or_else(|| "another process".to_string(), |h| h.describe());
+                eprintln!(
+                    "magcal: waiting for {} (held by {who})",
+                    dir.join(crate::session_lock::LOCK_FILE).display()
+                );
+            },
+        )
+        .with_context(|| format!("cannot keep the fit in session {}", dir.display()))
 }

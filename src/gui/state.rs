@@ -116,6 +116,9 @@ pub struct ActiveSession {
     pub tasks: Tasks,
     /// What this session has computed, and what of it is stale.
     pub results: Results,
+    /// Why this window has the session read-only ("held by magcal gui, pid 1234, since
+    /// 21:40"): another window or command holds its lock. `None`: this window holds it.
+    pub read_only: Option<String>,
 }
 
 /// Capturing by itself once the signal is stable (per session, never persisted).
@@ -214,6 +217,7 @@ impl ActiveSession {
             auto_capture: AutoCapture::default(),
             tasks: Tasks::default(),
             results: Results::default(),
+            read_only: None,
         }
     }
 

@@ -46,12 +46,14 @@ fn fixture() -> &'static (tempfile::TempDir, PathBuf, PathBuf) {
 }
 
 /// Every file of a folder, by name (not its sub-folders: `fits/` is where `magcal fit`
-/// keeps each fit of a session, by design).
+/// keeps each fit of a session, by design; nor the session's lock file, which a writer like
+/// `fit` takes and which may hold the record of a writer that was killed).
 fn snapshot(dir: &Path) -> BTreeMap<String, Vec<u8>> {
     std::fs::read_dir(dir)
         .unwrap()
         .map(|e| e.unwrap())
         .filter(|e| e.file_type().is_ok_and(|t| t.is_file()))
+        .filter(|e| e.file_name() != magcal::session_lock::LOCK_FILE)
         .map(|e| {
             (
                 e.file_name().to_string_lossy().into_owned(),

@@ -10,5 +10,6 @@ mod real_bench;
 mod report;
 mod results;
 mod session;
+mod session_lock;
 mod support;
 mod track;

@@ -11,6 +11,7 @@ mod protocol;
 mod quiet;
 mod repair;
 mod session;
+mod session_lock;
 mod snapshots;
 mod start;
 mod support;

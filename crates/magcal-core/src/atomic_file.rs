@@ -115,7 +115,8 @@ pub const SESSION_FILES: &[&str] = &[
 ];
 
 fn is_session_owned(name: &str) -> bool {
-    SESSION_FILES.contains(&name)
+    // The lock file too: a file renamed over it would leave its holder locking nothing.
+    SESSION_FILES.contains(&name) || name == crate::session_lock::LOCK_FILE
 }
 
 /// The canonical path of `p`, or of its folder joined with its name when `p` does not exist yet.

@@ -4,17 +4,26 @@
 //! session restores its active fit.
 //!
 //! The bundles are the record; the index only names them, the active one, and what was
-//! learned about each later (its held-out error). A missing or damaged index is rebuilt from
-//! the bundles in the folder (newest active) with a warning, so no fit is ever lost to it. A
-//! session made before fits were kept, with a `bundle.toml` beside its captures, lists that
-//! bundle as its one fit.
+//! learned about each later (its held-out error). A missing, empty or damaged index is rebuilt
+//! from the bundles in the folder (newest active) with a warning, so no fit is ever lost to it.
+//! A session made before fits were kept, with a `bundle.toml` beside its captures, lists that
+//! bundle as its one fit. An index entry naming a file anywhere but `fits/NAME` (or that legacy
+//! `bundle.toml`), or a file that is not a regular file, is dropped with a warning and never read.
+//!
+//! Every change ([`FitHistory::add`], [`FitHistory::set_active`],
+//! [`FitHistory::set_held_out_error`]) is a read–modify–write of the index on disk under the
+//! session's lock ([`SessionLock`], which they take as proof), never a write of what this
+//! handle remembers: another window or command may have added fits since it was loaded. The
+//! handle is then what is on disk. A new fit's file name is claimed with `create_new`, so no fit
+//! replaces another's bundle, even across processes.
 
-use std::path::{Path, PathBuf};
+use std::path::{Component, Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 use crate::atomic_file;
 use crate::bundle::CalibrationBundle;
+use crate::session_lock::SessionLock;
 
 /// The folder inside a session that holds its fits.
 pub const FITS_DIR: &str = "fits";
@@ -37,6 +46,9 @@ pub enum FitHistoryError {
     Bundle(#[from] crate::bundle::BundleError),
     #[error("{}: no fit {id} in this session", dir.display())]
     NoSuchFit { dir: PathBuf, id: u32 },
+    /// An entry naming a file outside the session's `fits/` folder.
+    #[error("{}: fit {id} names `{file}`, which is not a bundle in {FITS_DIR}/; not read", dir.display())]
+    Outside { dir: PathBuf, id: u32, file: String },
 }
 
 /// One fit of a session.
@@ -134,42 +146,88 @@ impl FitHistory {
         self.active.and_then(|id| self.get(id))
     }
 
-    /// Reads the history of the session in `dir`; problems that lose nothing (a damaged
-    /// index, a listed bundle that is gone) are reported in `warnings`.
+    /// Reads the history of the session in `dir`; problems that lose nothing (a damaged or
+    /// empty index, a listed bundle that is gone, an entry naming a file outside `fits/`) are
+    /// reported in `warnings`.
     pub fn load(dir: &Path, warnings: &mut Vec<String>) -> FitHistory {
         let fits_dir = dir.join(FITS_DIR);
         let index_path = fits_dir.join(FITS_INDEX_FILE);
-        let mut history = match std::fs::read_to_string(&index_path) {
+        let rebuilt_note = |why: &str| {
+            format!(
+                "{}: {why}, the fit list was rebuilt from the bundles in {}",
+                index_path.display(),
+                fits_dir.display(),
+            )
+        };
+        let (mut history, empty_text) = match std::fs::read_to_string(&index_path) {
             Ok(text) => match toml::from_str::<FitHistory>(&text) {
-                Ok(h) => h,
+                Ok(h) => (h, text.trim().is_empty()),
                 Err(e) => {
-                    warnings.push(format!(
-                        "{}: damaged, the fit list was rebuilt from the bundles in {} ({})",
-                        index_path.display(),
-                        fits_dir.display(),
-                        e.message()
-                    ));
-                    Self::rebuild(dir, warnings)
+                    warnings.push(rebuilt_note(&format!("damaged ({})", e.message())));
+                    return Self::rebuild(dir, warnings);
                 }
             },
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Self::rebuild(dir, warnings),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Self::rebuild(dir, warnings);
+            }
             Err(e) => {
-                warnings.push(format!("{}: {e}", index_path.display()));
-                Self::rebuild(dir, warnings)
+                warnings.push(rebuilt_note(&e.to_string()));
+                return Self::rebuild(dir, warnings);
             }
         };
         history.fits.retain(|f| {
-            let there = dir.join(&f.file).is_file();
-            if !there {
+            if !is_bundle_path(&f.file) {
                 warnings.push(format!(
-                    "{}: fit {} is listed but its bundle {} is gone",
+                    "{}: fit {} names `{}`, which is not a bundle in {FITS_DIR}/; left out (not \
+                     read)",
                     index_path.display(),
                     f.id,
                     f.file
                 ));
+                return false;
             }
-            there
+            let there = dir
+                .join(&f.file)
+                .symlink_metadata()
+                .map(|m| m.file_type().is_file());
+            match there {
+                Ok(true) => true,
+                Ok(false) => {
+                    warnings.push(format!(
+                        "{}: fit {}: {} is not a regular file; left out (not read)",
+                        index_path.display(),
+                        f.id,
+                        f.file
+                    ));
+                    false
+                }
+                Err(_) => {
+                    warnings.push(format!(
+                        "{}: fit {} is listed but its bundle {} is gone",
+                        index_path.display(),
+                        f.id,
+                        f.file
+                    ));
+                    false
+                }
+            }
         });
+        // An index lists at least the fit that made it: one that lists none (an empty file, a
+        // file cut down to its comments, only refused entries) while there are bundles is
+        // damaged; adding to it as it is would drop the others from the list.
+        if history.fits.is_empty() {
+            let mut rebuild_warnings = Vec::new();
+            let from_bundles = Self::rebuild(dir, &mut rebuild_warnings);
+            if !from_bundles.is_empty() {
+                warnings.push(rebuilt_note(if empty_text {
+                    "empty"
+                } else {
+                    "lists no fit"
+                }));
+                warnings.extend(rebuild_warnings);
+                return from_bundles;
+            }
+        }
         if history.active().is_none() {
             history.active = history.fits.last().map(|f| f.id);
         }
@@ -183,6 +241,8 @@ impl FitHistory {
             .map(|entries| {
                 entries
                     .filter_map(|e| e.ok())
+                    // Bundles only: no symlink (to anything outside) is followed.
+                    .filter(|e| e.file_type().is_ok_and(|t| t.is_file()))
                     .map(|e| e.file_name().to_string_lossy().into_owned())
                     .filter(|n| n.ends_with(".toml") && n != FITS_INDEX_FILE && !n.starts_with('.'))
                     .map(|n| format!("{FITS_DIR}/{n}"))
@@ -213,7 +273,12 @@ impl FitHistory {
     }
 
     fn next_id(&self) -> u32 {
-        self.fits.iter().map(|f| f.id).max().unwrap_or(0) + 1
+        self.fits
+            .iter()
+            .map(|f| f.id)
+            .max()
+            .unwrap_or(0)
+            .saturating_add(1)
     }
 
     fn save_index(&self, dir: &Path) -> Result<(), FitHistoryError> {
@@ -227,55 +292,79 @@ impl FitHistory {
         Ok(())
     }
 
-    /// Saves `bundle` as a new fit of the session in `dir` and makes it active.
+    /// Saves `bundle` as a new fit of the session `lock` is on and makes it active: reads the
+    /// index from disk (rebuilding a damaged one first), claims a new file name, writes the
+    /// bundle and the index. This handle is then the history on disk.
     pub fn add(
         &mut self,
-        dir: &Path,
+        lock: &SessionLock,
         bundle: &CalibrationBundle,
         origin: &str,
+        warnings: &mut Vec<String>,
     ) -> Result<FitRecord, FitHistoryError> {
+        let dir = lock.dir();
         let fits_dir = dir.join(FITS_DIR);
         std::fs::create_dir_all(&fits_dir).map_err(|error| FitHistoryError::Io {
             path: fits_dir.clone(),
             error,
         })?;
-        let id = self.next_id();
-        let file = format!("{FITS_DIR}/fit-{id:03}-{}.toml", bundle.method);
-        bundle.save(&dir.join(&file))?;
+        let mut on_disk = Self::load(dir, warnings);
+        let (id, file) = claim_file(dir, on_disk.next_id(), &bundle.method)?;
+        if let Err(e) = bundle.save(&dir.join(&file)) {
+            // Give the name back: an empty claim is not a fit.
+            let _ = std::fs::remove_file(dir.join(&file));
+            return Err(e.into());
+        }
         let record = FitRecord::for_bundle(id, file, bundle, origin);
-        self.fits.push(record.clone());
-        self.active = Some(id);
-        self.save_index(dir)?;
+        on_disk.fits.push(record.clone());
+        on_disk.active = Some(id);
+        on_disk.save_index(dir)?;
+        *self = on_disk;
         Ok(record)
     }
 
-    /// Makes fit `id` the active one.
-    pub fn set_active(&mut self, dir: &Path, id: u32) -> Result<(), FitHistoryError> {
-        if self.get(id).is_none() {
+    /// Makes fit `id` the active one (read–modify–write of the index on disk, as [`Self::add`]).
+    pub fn set_active(
+        &mut self,
+        lock: &SessionLock,
+        id: u32,
+        warnings: &mut Vec<String>,
+    ) -> Result<(), FitHistoryError> {
+        let dir = lock.dir();
+        let mut on_disk = Self::load(dir, warnings);
+        if on_disk.get(id).is_none() {
             return Err(FitHistoryError::NoSuchFit {
                 dir: dir.to_path_buf(),
                 id,
             });
         }
-        self.active = Some(id);
-        self.save_index(dir)
+        on_disk.active = Some(id);
+        on_disk.save_index(dir)?;
+        *self = on_disk;
+        Ok(())
     }
 
-    /// Records fit `id`'s held-out error once it has been evaluated.
+    /// Records fit `id`'s held-out error once it has been evaluated (read–modify–write of the
+    /// index on disk, as [`Self::add`]).
     pub fn set_held_out_error(
         &mut self,
-        dir: &Path,
+        lock: &SessionLock,
         id: u32,
         error_mm: f64,
+        warnings: &mut Vec<String>,
     ) -> Result<(), FitHistoryError> {
-        let Some(f) = self.fits.iter_mut().find(|f| f.id == id) else {
+        let dir = lock.dir();
+        let mut on_disk = Self::load(dir, warnings);
+        let Some(f) = on_disk.fits.iter_mut().find(|f| f.id == id) else {
             return Err(FitHistoryError::NoSuchFit {
                 dir: dir.to_path_buf(),
                 id,
             });
         };
         f.held_out_error_mm = error_mm.is_finite().then_some(error_mm);
-        self.save_index(dir)
+        on_disk.save_index(dir)?;
+        *self = on_disk;
+        Ok(())
     }
 
     /// Loads fit `id`'s bundle.
@@ -284,6 +373,222 @@ impl FitHistory {
             dir: dir.to_path_buf(),
             id,
         })?;
+        if !is_bundle_path(&f.file) {
+            return Err(FitHistoryError::Outside {
+                dir: dir.to_path_buf(),
+                id,
+                file: f.file.clone(),
+            });
+        }
         Ok(CalibrationBundle::load(&dir.join(&f.file))?)
+    }
+}
+
+/// Whether an index entry's `file` names a bundle the session owns: `fits/NAME` (one plain
+/// name, not the index) or the legacy `bundle.toml` beside the captures. Nothing absolute,
+/// nothing with `..`.
+fn is_bundle_path(file: &str) -> bool {
+    let parts: Vec<Component> = Path::new(file).components().collect();
+    match parts.as_slice() {
+        [Component::Normal(folder), Component::Normal(name)] => {
+            *folder == FITS_DIR && *name != FITS_INDEX_FILE
+        }
+        [Component::Normal(name)] => *name == LEGACY_BUNDLE_FILE,
+        _ => false,
+    }
+}
+
+/// Claims `fits/fit-NNN-METHOD.toml` for a new fit: the first free number from `first_id` on,
+/// created empty with `create_new`, so two writers never get the same file. Returns the id and
+/// the file (relative to the session folder).
+fn claim_file(dir: &Path, first_id: u32, method: &str) -> Result<(u32, String), FitHistoryError> {
+    // The method goes into a file name: only its plain characters.
+    let method: String = method
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric() || *c == '-' || *c == '_')
+        .collect();
+    let mut id = first_id;
+    loop {
+        let file = format!("{FITS_DIR}/fit-{id:03}-{method}.toml");
+        let path = dir.join(&file);
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&path)
+        {
+            Ok(_) => return Ok((id, file)),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && id < u32::MAX => id += 1,
+            Err(error) => return Err(FitHistoryError::Io { path, error }),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::session_lock::{Hold, SessionLock};
+
+    /// A real bundle (the demo session's).
+    fn demo_bundle() -> CalibrationBundle {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../sessions/demo/bundle.toml");
+        CalibrationBundle::load(&path).unwrap()
+    }
+
+    fn lock(dir: &Path) -> SessionLock {
+        SessionLock::acquire(dir, "test", Hold::Write, &mut |_| {}).unwrap()
+    }
+
+    fn listed_files(dir: &Path) -> Vec<String> {
+        let mut warnings = Vec::new();
+        let h = FitHistory::load(dir, &mut warnings);
+        h.fits.iter().map(|f| f.file.clone()).collect()
+    }
+
+    #[test]
+    fn adds_from_two_handles_on_one_session_keep_every_fit() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
+        let bundle = demo_bundle();
+        let mut w = Vec::new();
+        // Two windows or commands that loaded the session before either wrote.
+        let mut a = FitHistory::load(dir, &mut w);
+        let mut b = FitHistory::load(dir, &mut w);
+        assert_eq!(a.add(&lock(dir), &bundle, "a", &mut w).unwrap().id, 1);
+        assert_eq!(b.add(&lock(dir), &bundle, "b", &mut w).unwrap().id, 2);
+        assert_eq!(a.add(&lock(dir), &bundle, "a", &mut w).unwrap().id, 3);
+        // Older handles change one entry and keep the others' fits.
+        b.set_active(&lock(dir), 1, &mut w).unwrap();
+        a.set_held_out_error(&lock(dir), 2, 0.25, &mut w).unwrap();
+        assert!(w.is_empty(), "{w:?}");
+
+        let on_disk = FitHistory::load(dir, &mut w);
+        assert_eq!(on_disk, a, "the handle is what is on disk after its write");
+        let files: Vec<&str> = on_disk.fits.iter().map(|f| f.file.as_str()).collect();
+        assert_eq!(
+            files,
+            [
+                "fits/fit-001-bundle.toml",
+                "fits/fit-002-bundle.toml",
+                "fits/fit-003-bundle.toml"
+            ]
+        );
+        let origins: Vec<&str> = on_disk.fits.iter().map(|f| f.origin.as_str()).collect();
+        assert_eq!(origins, ["a", "b", "a"]);
+        assert_eq!(on_disk.active, Some(1));
+        assert_eq!(on_disk.get(2).unwrap().held_out_error_mm, Some(0.25));
+        for f in &on_disk.fits {
+            assert_eq!(CalibrationBundle::load(&dir.join(&f.file)).unwrap(), bundle);
+        }
+    }
+
+    #[test]
+    fn a_fit_never_replaces_a_file_already_there() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
+        std::fs::create_dir(dir.join(FITS_DIR)).unwrap();
+        // Another writer's bundle, not (yet) in the index.
+        let theirs = dir.join("fits/fit-001-bundle.toml");
+        std::fs::write(&theirs, "someone else's").unwrap();
+        let mut h = FitHistory::default();
+        let record = h
+            .add(&lock(dir), &demo_bundle(), "test", &mut Vec::new())
+            .unwrap();
+        assert_eq!(
+            (record.id, record.file.as_str()),
+            (2, "fits/fit-002-bundle.toml")
+        );
+        assert_eq!(std::fs::read_to_string(&theirs).unwrap(), "someone else's");
+    }
+
+    #[test]
+    fn entries_naming_files_outside_fits_are_dropped_and_never_read() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("s");
+        std::fs::create_dir_all(dir.join(FITS_DIR)).unwrap();
+        let bundle = demo_bundle();
+        // Good bundles outside the fits folder, where the bad entries point.
+        bundle.save(&tmp.path().join("outside.toml")).unwrap();
+        bundle.save(&dir.join("captures-copy.toml")).unwrap();
+        bundle.save(&dir.join("fits/fit-001-bundle.toml")).unwrap();
+        std::os::unix::fs::symlink(tmp.path().join("outside.toml"), dir.join("fits/link.toml"))
+            .unwrap();
+        let outside = tmp.path().join("outside.toml").display().to_string();
+        let bad = [
+            "../outside.toml",
+            outside.as_str(),
+            "fits/../../outside.toml",
+            "fits/../captures-copy.toml",
+            "captures-copy.toml",
+            "./fits/../captures-copy.toml",
+            "fits/link.toml",
+        ];
+        let record = |id: u32, file: &str| FitRecord {
+            file: file.to_string(),
+            ..FitRecord::for_bundle(id, String::new(), &bundle, "test")
+        };
+        let mut index = FitHistory {
+            active: Some(2),
+            fits: vec![record(1, "fits/fit-001-bundle.toml")],
+        };
+        for (i, file) in bad.iter().enumerate() {
+            index.fits.push(record(i as u32 + 2, file));
+        }
+        index.save_index(&dir).unwrap();
+
+        let mut warnings = Vec::new();
+        let h = FitHistory::load(&dir, &mut warnings);
+        assert_eq!(
+            h.fits.iter().map(|f| f.id).collect::<Vec<_>>(),
+            [1],
+            "{warnings:?}"
+        );
+        assert_eq!(h.active, Some(1), "the active entry was refused");
+        assert_eq!(warnings.len(), bad.len(), "{warnings:?}");
+        for (file, warning) in bad.iter().zip(&warnings) {
+            assert!(warning.contains(file), "{warning}");
+            assert!(warning.contains("not read"), "{warning}");
+        }
+        // Handed an entry like that anyway, loading refuses it.
+        let forged = FitHistory {
+            active: Some(9),
+            fits: vec![record(9, "../outside.toml")],
+        };
+        let err = forged.load_bundle(&dir, 9).unwrap_err();
+        assert!(matches!(err, FitHistoryError::Outside { .. }), "{err}");
+    }
+
+    #[test]
+    fn an_empty_or_damaged_index_is_rebuilt_before_a_fit_is_added() {
+        for damage in ["", "\n  \n", "# only a comment\n", "active = \"two\"\n[[["] {
+            let tmp = tempfile::tempdir().unwrap();
+            let dir = tmp.path();
+            let bundle = demo_bundle();
+            let mut h = FitHistory::default();
+            for _ in 0..2 {
+                h.add(&lock(dir), &bundle, "test", &mut Vec::new()).unwrap();
+            }
+            std::fs::write(dir.join(FITS_DIR).join(FITS_INDEX_FILE), damage).unwrap();
+
+            let mut warnings = Vec::new();
+            let mut reopened = FitHistory::load(dir, &mut warnings);
+            assert_eq!(reopened.fits.len(), 2, "{damage:?}: {warnings:?}");
+            assert!(
+                warnings.iter().any(|w| w.contains("rebuilt")),
+                "{damage:?}: {warnings:?}"
+            );
+            let added = reopened
+                .add(&lock(dir), &bundle, "test", &mut Vec::new())
+                .unwrap();
+            assert_eq!(added.id, 3, "{damage:?}");
+            assert_eq!(
+                listed_files(dir),
+                [
+                    "fits/fit-001-bundle.toml",
+                    "fits/fit-002-bundle.toml",
+                    "fits/fit-003-bundle.toml"
+                ],
+                "{damage:?}"
+            );
+        }
     }
 }

@@ -19,6 +19,7 @@ pub mod physics;
 pub mod protocol;
 pub mod rig;
 pub mod session;
+pub mod session_lock;
 pub mod simulator;
 pub mod toml_error;
 pub mod tracking;

@@ -10,6 +10,12 @@
 //!   [`Session::save_fit`], [`Session::set_active_fit`], [`Session::active_fit`]; see
 //!   `fit_history.rs`), restored on reopening.
 //!
+//! One writer at a time ([`crate::session_lock`]): every write here runs under the session's
+//! lock, the one this `Session` holds ([`Session::take_lock`], the window's for as long as it
+//! has the session open) or else one taken just around the write; a write refused because
+//! someone else holds it names the holder. Opening never takes it (a command that reads never
+//! writes, not even the lock file).
+//!
 //! What a session means is decided here, once: [`Session::fit_input`] is the input of every fit
 //! of the session (its effective captures with the exclusions applied), for the GUI and every
 //! command alike.
@@ -40,6 +46,7 @@ use crate::fit_history::{FitHistory, FitHistoryError, FitRecord};
 use crate::health::SuggestedExclusions;
 use crate::protocol::{Protocol, ProtocolError, StepKind};
 use crate::rig::{Rig, RigError};
+use crate::session_lock::{Hold, LockHolder, SessionLock, SessionLockError};
 
 pub const SESSION_FILE: &str = "session.toml";
 pub const CAPTURES_FILE: &str = "captures.csv";
@@ -89,6 +96,9 @@ pub enum SessionError {
     Captures(#[from] CapturesError),
     #[error(transparent)]
     Fits(#[from] FitHistoryError),
+    /// Someone else is writing to the session (or it cannot be locked).
+    #[error(transparent)]
+    Lock(#[from] SessionLockError),
     /// The calibration error is part of the message, not chained (printed once).
     #[error("{}: {error}", path.display())]
     Calibration {
@@ -208,6 +218,9 @@ pub struct Session {
     captures_columns: captures::Columns,
     /// When the session was created (`meta.created`), the origin of the captures' `t_s`.
     created: Option<chrono::DateTime<chrono::FixedOffset>>,
+    /// The session's lock while this handle holds it ([`Session::take_lock`]); without it,
+    /// each write takes the lock just around itself.
+    lock: Option<SessionLock>,
 }
 
 impl Session {
@@ -277,6 +290,7 @@ impl Session {
             captures_columns: captures::Columns::ALL,
             created: chrono::DateTime::parse_from_rfc3339(meta.created.trim()).ok(),
             meta,
+            lock: None,
         })
     }
 
@@ -395,7 +409,71 @@ impl Session {
             torn,
             captures_unterminated,
             journal_unterminated,
+            lock: None,
         })
+    }
+
+    /// Takes the session's lock and keeps it until [`Session::release_lock`] or until this
+    /// handle is dropped: the workbench window holds it ([`Hold::Session`]) for as long as it
+    /// has the session open; a command takes it ([`Hold::Write`]) around a group of writes.
+    /// `on_wait` is told once when a brief holder makes it wait. Refused (naming the holder)
+    /// when a window holds it, or a brief holder still does after
+    /// [`crate::session_lock::BRIEF_WAIT`].
+    pub fn take_lock(
+        &mut self,
+        program: &str,
+        hold: Hold,
+        on_wait: &mut dyn FnMut(Option<&LockHolder>),
+    ) -> Result<(), SessionLockError> {
+        if self.lock.is_none() {
+            self.lock = Some(SessionLock::acquire(&self.dir, program, hold, on_wait)?);
+        }
+        Ok(())
+    }
+
+    /// Lets the session's lock go (no-op when this handle does not hold it).
+    pub fn release_lock(&mut self) {
+        self.lock = None;
+    }
+
+    /// Whether this handle holds the session's lock.
+    pub fn holds_lock(&self) -> bool {
+        self.lock.is_some()
+    }
+
+    /// Runs a write under the session's lock: the one this handle holds, else one taken just
+    /// around it (waiting for a brief holder). `write` must not call another locked method
+    /// (it would wait for itself).
+    fn locked<T>(
+        &mut self,
+        write: impl FnOnce(&mut Session, &SessionLock) -> Result<T, SessionError>,
+    ) -> Result<T, SessionError> {
+        let (lock, held) = match self.lock.take() {
+            Some(lock) => (lock, true),
+            None => (
+                SessionLock::acquire(
+                    &self.dir,
+                    &crate::session_lock::this_program(),
+                    Hold::Write,
+                    &mut |_| {},
+                )?,
+                false,
+            ),
+        };
+        let result = write(self, &lock);
+        if held {
+            self.lock = Some(lock);
+        }
+        result
+    }
+
+    /// Adds the warnings of an update to [`Session::warnings`] (once each).
+    fn note(&mut self, warnings: Vec<String>) {
+        for w in warnings {
+            if !self.warnings.contains(&w) {
+                self.warnings.push(w);
+            }
+        }
     }
 
     /// Rewrites every file with a torn last line ([`Session::torn`]) without it, through the
@@ -403,6 +481,10 @@ impl Session {
     /// beside it. Returns the backups written (none when nothing was torn). Refuses a file
     /// that changed on disk since the session was opened.
     pub fn repair(&mut self) -> Result<Vec<PathBuf>, SessionError> {
+        self.locked(|s, _| s.repair_locked())
+    }
+
+    fn repair_locked(&mut self) -> Result<Vec<PathBuf>, SessionError> {
         let mut backups = Vec::new();
         while let Some(torn) = self.torn.first().cloned() {
             let bytes = std::fs::read(&torn.path).map_err(io_err(&torn.path))?;
@@ -457,6 +539,14 @@ impl Session {
     pub fn append_capture(
         &mut self,
         step: Option<usize>,
+        capture: Capture,
+    ) -> Result<usize, SessionError> {
+        self.locked(|s, _| s.append_capture_locked(step, capture))
+    }
+
+    fn append_capture_locked(
+        &mut self,
+        step: Option<usize>,
         mut capture: Capture,
     ) -> Result<usize, SessionError> {
         if capture.t_s.is_none() {
@@ -507,11 +597,13 @@ impl Session {
 
     /// Marks a step as skipped (the operator chose not to capture it).
     pub fn skip_step(&mut self, step: usize) -> Result<(), SessionError> {
-        self.journal_append(JournalEntry {
-            row: None,
-            step,
-            action: JournalAction::Skip,
-            time: chrono::Local::now().to_rfc3339(),
+        self.locked(|s, _| {
+            s.journal_append(JournalEntry {
+                row: None,
+                step,
+                action: JournalAction::Skip,
+                time: chrono::Local::now().to_rfc3339(),
+            })
         })
     }
 
@@ -703,6 +795,13 @@ impl Session {
     /// Replaces the exclusions and saves them (atomically; the file is removed when there are
     /// none), so they survive a restart and every command sees them.
     pub fn set_exclusions(&mut self, exclusions: SuggestedExclusions) -> Result<(), SessionError> {
+        self.locked(|s, _| s.set_exclusions_locked(exclusions))
+    }
+
+    fn set_exclusions_locked(
+        &mut self,
+        exclusions: SuggestedExclusions,
+    ) -> Result<(), SessionError> {
         let path = self.dir.join(EXCLUSIONS_FILE);
         if exclusions.is_empty() {
             match std::fs::remove_file(&path) {
@@ -745,18 +844,30 @@ impl Session {
         &self.fits
     }
 
-    /// Saves `bundle` as a new fit of this session and makes it the active one.
+    /// Saves `bundle` as a new fit of this session and makes it the active one (under the
+    /// lock, from the index on disk: fits other windows or commands made since are kept; the
+    /// list here is then what is on disk).
     pub fn save_fit(
         &mut self,
         bundle: &CalibrationBundle,
         origin: &str,
     ) -> Result<FitRecord, SessionError> {
-        Ok(self.fits.add(&self.dir, bundle, origin)?)
+        self.locked(|s, lock| {
+            let mut warnings = Vec::new();
+            let saved = s.fits.add(lock, bundle, origin, &mut warnings);
+            s.note(warnings);
+            Ok(saved?)
+        })
     }
 
-    /// Makes fit `id` the active one (the one views and exports use).
+    /// Makes fit `id` the active one (the one views and exports use), as [`Self::save_fit`].
     pub fn set_active_fit(&mut self, id: u32) -> Result<(), SessionError> {
-        Ok(self.fits.set_active(&self.dir, id)?)
+        self.locked(|s, lock| {
+            let mut warnings = Vec::new();
+            let done = s.fits.set_active(lock, id, &mut warnings);
+            s.note(warnings);
+            Ok(done?)
+        })
     }
 
     /// The active fit and its bundle, if the session has a fit.
@@ -770,7 +881,12 @@ impl Session {
 
     /// Records fit `id`'s held-out error (mean 3-D, mm) once it has been evaluated.
     pub fn set_fit_held_out_error(&mut self, id: u32, error_mm: f64) -> Result<(), SessionError> {
-        Ok(self.fits.set_held_out_error(&self.dir, id, error_mm)?)
+        self.locked(|s, lock| {
+            let mut warnings = Vec::new();
+            let done = s.fits.set_held_out_error(lock, id, error_mm, &mut warnings);
+            s.note(warnings);
+            Ok(done?)
+        })
     }
 
     /// Whether fit `id` was made on the session's current captures and exclusions (its input

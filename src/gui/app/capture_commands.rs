@@ -67,6 +67,11 @@ impl Workbench {
         if acq.run.is_some() {
             return;
         }
+        if let Some(why) = &active.read_only {
+            let line = format!("not capturing: this window has the session read-only ({why})");
+            self.state.messages.warn(line);
+            return;
+        }
         if !active.session.torn.is_empty() {
             self.state.messages.warn(
                 "not capturing: the session ends in an incomplete line; repair it first (Repair, above)",

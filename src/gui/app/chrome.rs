@@ -50,6 +50,19 @@ pub(super) fn draw(
             });
     }
     if let Some(active) = &state.session
+        && let Some(why) = &active.read_only
+    {
+        egui::Panel::top("read-only")
+            .frame(
+                egui::Frame::new()
+                    .fill(banner_fill(Severity::Warning))
+                    .inner_margin(6.0),
+            )
+            .show(ui, |ui| {
+                read_only_strip(ui, active.session.dir(), why, commands)
+            });
+    }
+    if let Some(active) = &state.session
         && !active.session.torn.is_empty()
     {
         egui::Panel::top("repair")
@@ -58,7 +71,14 @@ pub(super) fn draw(
                     .fill(banner_fill(Severity::Warning))
                     .inner_margin(6.0),
             )
-            .show(ui, |ui| repair_strip(ui, &active.session.torn, commands));
+            .show(ui, |ui| {
+                repair_strip(
+                    ui,
+                    &active.session.torn,
+                    active.read_only.is_none(),
+                    commands,
+                )
+            });
     }
     if let Some(purpose) = state.path_prompt {
         egui::Panel::top("path-prompt")
@@ -100,10 +120,39 @@ pub(super) fn draw(
     });
 }
 
+/// Says that this window has the session read-only and who holds it (another window, for as
+/// long as it has the session open): nothing here writes into the session until it is
+/// reopened once the other has closed it.
+fn read_only_strip(ui: &mut Ui, dir: &std::path::Path, why: &str, commands: &mut Commands) {
+    ui.horizontal_wrapped(|ui| {
+        ui.label(
+            RichText::new(format!(
+                "Read-only: this session is {why}. This window shows it but writes nothing into \
+                 it: capturing, skips, repairs, exclusion edits and keeping or choosing fits are \
+                 off."
+            ))
+            .color(egui::Color32::WHITE)
+            .strong(),
+        );
+        if ui
+            .button("Reopen")
+            .on_hover_text("Open the session again: once the other holder has closed it, this window can write to it")
+            .clicked()
+        {
+            commands.push(Command::OpenSession(dir.to_path_buf()));
+        }
+    });
+}
+
 /// Asks the operator to repair a session whose captures or journal end in a torn line (a
 /// crash mid-write): opening never writes, so the file stays as it is until they say so, and
-/// capturing waits for it.
-fn repair_strip(ui: &mut Ui, torn: &[crate::session::TornLine], commands: &mut Commands) {
+/// capturing waits for it. A window with the session read-only cannot repair it.
+fn repair_strip(
+    ui: &mut Ui,
+    torn: &[crate::session::TornLine],
+    writable: bool,
+    commands: &mut Commands,
+) {
     ui.horizontal_wrapped(|ui| {
         let files: Vec<String> = torn
             .iter()
@@ -126,11 +175,12 @@ fn repair_strip(ui: &mut Ui, torn: &[crate::session::TornLine], commands: &mut C
             .strong(),
         );
         if ui
-            .button("Repair (keeps a backup)")
+            .add_enabled(writable, egui::Button::new("Repair (keeps a backup)"))
             .on_hover_text(
                 "Copy each file to NAME.bak-TIME beside it, then rewrite it without the \
                  incomplete line",
             )
+            .on_disabled_hover_text("This window has the session read-only: it cannot repair it")
             .clicked()
         {
             commands.push(Command::RepairSession);
@@ -234,8 +284,13 @@ fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         match &state.session {
             Some(active) => {
                 ui.label(format!(
-                    "Session {} — {} / {} steps captured",
+                    "Session {}{} — {} / {} steps captured",
                     active.session.meta.name,
+                    if active.read_only.is_some() {
+                        " (read-only)"
+                    } else {
+                        ""
+                    },
                     active.captured_count(),
                     active.step_count()
                 ))

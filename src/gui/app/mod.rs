@@ -307,6 +307,9 @@ impl Workbench {
         if self.repaint_ctx.is_none() {
             self.repaint_ctx = Some(ctx.clone());
         }
+        if self.refused_read_only(&command) {
+            return;
+        }
         let s = &mut self.state;
         match command {
             Command::Navigate(view) => {

@@ -4,12 +4,17 @@
 //! auto-capture (off) come with it, and whatever the previous session had is dropped with it
 //! (its running tasks are cancelled and detached). The session itself (the core's `Session`)
 //! keeps its exclusions and its fit history on disk; opening it restores its active fit.
+//!
+//! The window holds the session's lock ([`crate::session_lock`]) for as long as it has the
+//! session open. A session someone else holds (another window) opens read-only: the frame says
+//! who holds it, and what would write into the session (capturing, skips, repairs, exclusion
+//! edits, choosing the active fit, keeping a fit) is refused here with that reason.
 
 use std::path::{Path, PathBuf};
 
 use super::Workbench;
 use crate::gui::command::Command;
-use crate::gui::state::{ActiveSession, NewSessionForm, View, folder_name_for};
+use crate::gui::state::{ActiveSession, Messages, NewSessionForm, View, folder_name_for};
 use crate::protocol::Protocol;
 use crate::rig::Rig;
 use crate::session::{Session, SessionMeta};
@@ -19,12 +24,17 @@ impl Workbench {
         let s = &mut self.state;
         s.persisted.new_session = form.clone();
         match create_session(&s.persisted.settings.sessions_dir, &form) {
-            Ok(session) => {
+            Ok(mut session) => {
                 let dir = session.dir().to_path_buf();
                 s.messages
                     .info(format!("created session {}", dir.display()));
                 s.persisted.remember_session(&dir);
+                s.session = None;
+                let read_only = hold_session(&mut session, &mut s.messages);
                 s.session = Some(ActiveSession::new(session));
+                if let Some(active) = &mut s.session {
+                    active.read_only = read_only;
+                }
                 s.tracker = None;
                 // A fresh name for the next session, so Create twice does not collide (the
                 // default name changes once a minute; a folder of that name may exist).
@@ -41,7 +51,7 @@ impl Workbench {
 
     pub(super) fn open_session(&mut self, dir: PathBuf) {
         let s = &mut self.state;
-        let session = match Session::open(&dir) {
+        let mut session = match Session::open(&dir) {
             Ok(session) => session,
             Err(e) => {
                 let e = anyhow::Error::new(e).context(format!("cannot open {}", dir.display()));
@@ -52,7 +62,11 @@ impl Workbench {
         for w in &session.warnings {
             s.messages.warn(format!("{}: {w}", dir.display()));
         }
+        // The previous session (this one, when reopened) lets its lock go first.
+        s.session = None;
+        let read_only = hold_session(&mut session, &mut s.messages);
         let mut active = ActiveSession::new(session);
+        active.read_only = read_only;
         s.messages.info(format!(
             "opened {} ({} of {} steps captured)",
             dir.display(),
@@ -109,6 +123,29 @@ impl Workbench {
         }
     }
 
+    /// Refuses (with the reason, in the log and banner) a command that would write into a
+    /// session this window has read-only; `true` when refused.
+    pub(super) fn refused_read_only(&mut self, command: &Command) -> bool {
+        let s = &mut self.state;
+        let Some(why) = s.session.as_ref().and_then(|a| a.read_only.as_deref()) else {
+            return false;
+        };
+        let what = match command {
+            Command::StartCapture => "capturing",
+            Command::SetAutoCapture(true) => "auto-capture",
+            Command::SkipStep => "recording a skip",
+            Command::RepairSession => "repairing the session",
+            Command::Exclude { .. } | Command::ClearExclusions => "changing the exclusions",
+            Command::ActivateFit(_) => "choosing the active fit",
+            _ => return false,
+        };
+        s.messages.warn(format!(
+            "{what} is off: this window has the session read-only ({why}); reopen it once that \
+             is closed"
+        ));
+        true
+    }
+
     pub(super) fn close_session(&mut self) {
         let s = &mut self.state;
         s.session = None;
@@ -127,6 +164,30 @@ impl Workbench {
             p.last_session = None;
         }
     }
+}
+
+/// What a window calls itself in a session's lock file.
+pub const WINDOW_PROGRAM: &str = "magcal gui";
+
+/// Takes the session's lock for this window, for as long as it has the session open. Returns
+/// why the session is read-only instead (someone else holds it, or it cannot be locked), said
+/// in the log too.
+fn hold_session(session: &mut Session, messages: &mut Messages) -> Option<String> {
+    let lock = session.take_lock(
+        WINDOW_PROGRAM,
+        crate::session_lock::Hold::Session,
+        &mut |_| {},
+    );
+    let e = lock.err()?;
+    let why = match e.holder() {
+        Some(holder) => format!("held by {}", holder.describe()),
+        None => e.to_string(),
+    };
+    messages.warn(format!(
+        "{} is open read-only in this window: {e}",
+        session.dir().display()
+    ));
+    Some(why)
 }
 
 /// Creates `sessions_dir/<name>` from the form.

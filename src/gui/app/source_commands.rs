@@ -54,7 +54,8 @@ impl Workbench {
             .as_ref()
             .and_then(|a| a.baseline_counts());
         match &self.state.session {
-            Some(active) => {
+            // A window with the session read-only writes nothing into it.
+            Some(active) if active.read_only.is_none() => {
                 let dir = active.session.dir().join("raw");
                 match std::fs::create_dir_all(&dir) {
                     Ok(()) => {
@@ -73,7 +74,7 @@ impl Workbench {
                     )),
                 }
             }
-            None => acq.request(SourceRequest::RecordRaw(None)),
+            _ => acq.request(SourceRequest::RecordRaw(None)),
         }
         if let Some(step) = self.state.session.as_ref().map(|a| a.current_step) {
             self.goto_step(step);

@@ -70,7 +70,9 @@ impl Workbench {
                     .info(format!("evaluated in {seconds:.1} s: {}", sets.join("; ")));
                 // The session's fit history records what the active fit does on held-out poses.
                 let fit_id = active.results.fit.as_ref().and_then(|f| f.value.id);
+                // (Not by a window that has the session read-only: it writes nothing.)
                 if basis.fit == active.results.basis().fit
+                    && active.read_only.is_none()
                     && let (Some(id), Some(held_out)) = (fit_id, &e.held_out)
                     && let Err(err) = active
                         .session
