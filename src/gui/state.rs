@@ -119,6 +119,9 @@ pub struct ActiveSession {
     /// A capture whose save failed (a full disk): kept to save again, by Retry or the next
     /// capture.
     pub unsaved: Option<UnsavedCapture>,
+    /// Why this window has the session read-only ("held by magcal gui, pid 1234, since
+    /// 21:40"): another window or command holds its lock. `None`: this window holds it.
+    pub read_only: Option<String>,
 }
 
 /// A finished capture that could not be saved (the append was undone, the file is intact).
@@ -228,6 +231,7 @@ impl ActiveSession {
             tasks: Tasks::default(),
             results: Results::default(),
             unsaved: None,
+            read_only: None,
         }
     }
 

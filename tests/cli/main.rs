@@ -12,6 +12,7 @@ mod real_bench;
 mod report;
 mod results;
 mod session;
+mod session_lock;
 mod support;
 mod track;
 mod trust;

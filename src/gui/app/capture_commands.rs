@@ -78,6 +78,11 @@ impl Workbench {
         if acq.run.is_some() {
             return;
         }
+        if let Some(why) = &active.read_only {
+            let line = format!("not capturing: this window has the session read-only ({why})");
+            self.state.messages.warn(line);
+            return;
+        }
         if active.session.needs_repair() {
             self.state.messages.warn(
                 "not capturing: the session has a torn or damaged line; repair it first (Repair, above)",
