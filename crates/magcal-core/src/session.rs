@@ -2154,7 +2154,14 @@ mod tests {
             "{err}"
         );
 
+        // Temporary files of atomic writes: one of a process that is gone (killed mid-write),
+        // cleaned by the repair, and one in use by this process, left alone.
+        let stale = dir.join(format!(".exclusions.toml.tmp-{}", i32::MAX));
+        let in_use = dir.join(format!(".exclusions.toml.tmp-{}", std::process::id()));
+        std::fs::write(&stale, "x").unwrap();
+        std::fs::write(&in_use, "x").unwrap();
         let backups = s.repair().unwrap();
+        assert!(!stale.exists() && in_use.exists());
         assert_eq!(backups.len(), 2, "{backups:?}");
         assert_eq!(std::fs::read_to_string(&backups[0]).unwrap(), damaged_text);
         assert_eq!(std::fs::read(&backups[1]).unwrap(), journal_before);
