@@ -65,11 +65,25 @@ fn a_second_window_on_a_held_session_is_read_only_and_names_the_holder() {
     // What would write into the session is refused there, with the reason.
     let journal = std::fs::read(dir.join(JOURNAL_FILE)).unwrap();
     let ctx = second.ctx.clone();
-    for command in [Command::StartCapture, Command::SkipStep, exclude_sensor_7()] {
+    for command in [
+        Command::StartCapture,
+        Command::SkipStep,
+        exclude_sensor_7(),
+        Command::StartFit,
+        Command::ActivateFit(1),
+        Command::RepairSession,
+    ] {
         second.state_mut().apply(&ctx, command);
     }
     second.run_steps(2);
-    for what in ["capturing", "recording a skip", "changing the exclusions"] {
+    for what in [
+        "capturing",
+        "recording a skip",
+        "changing the exclusions",
+        "fitting",
+        "choosing the active fit",
+        "repairing the session",
+    ] {
         assert!(
             logged(
                 second.state(),
@@ -83,6 +97,15 @@ fn a_second_window_on_a_held_session_is_read_only_and_names_the_holder() {
         "the exclusion was saved"
     );
     assert_eq!(std::fs::read(dir.join(JOURNAL_FILE)).unwrap(), journal);
+    assert!(
+        second
+            .state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.tasks.fit.is_none()),
+        "a fit started"
+    );
 
     // The first window writes as usual.
     let ctx = first.ctx.clone();

@@ -128,8 +128,8 @@ fn read_only_strip(ui: &mut Ui, dir: &std::path::Path, why: &str, commands: &mut
         ui.label(
             RichText::new(format!(
                 "Read-only: this session is {why}. This window shows it but writes nothing into \
-                 it: capturing, skips, repairs, exclusion edits and keeping or choosing fits are \
-                 off."
+                 it: capturing, skips, repairs, exclusion edits, fitting and choosing the active \
+                 fit are off."
             ))
             .color(egui::Color32::WHITE)
             .strong(),

@@ -8,7 +8,8 @@
 //! The window holds the session's lock ([`crate::session_lock`]) for as long as it has the
 //! session open. A session someone else holds (another window) opens read-only: the frame says
 //! who holds it, and what would write into the session (capturing, skips, repairs, exclusion
-//! edits, choosing the active fit, keeping a fit) is refused here with that reason.
+//! edits, choosing the active fit, fitting: a fit is kept in the session) is refused here with
+//! that reason.
 
 use std::path::{Path, PathBuf};
 
@@ -137,6 +138,8 @@ impl Workbench {
             Command::RepairSession => "repairing the session",
             Command::Exclude { .. } | Command::ClearExclusions => "changing the exclusions",
             Command::ActivateFit(_) => "choosing the active fit",
+            // Every fit of a window is kept in the session.
+            Command::StartFit => "fitting",
             _ => return false,
         };
         s.messages.warn(format!(
