@@ -2,7 +2,7 @@
 
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, bail};
@@ -177,7 +177,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         max_frames: args.frames,
         max_duration: args.seconds.map(Duration::from_secs_f64),
     };
-    let stop = AtomicBool::new(false);
+    // Ctrl-C (or a plain `kill`) ends the stream through the normal path, so the summary of
+    // what was sent is printed as at a normal end.
+    crate::cli::record::catch_interrupts();
+    let stop = &crate::cli::record::INTERRUPTED;
     let mut log = |e: &DeviceEvent| note(&format!("magcal device: {}", describe(e)));
     let what = format!(
         "{} sensors, {}, seed {}, {} Hz{}{}",
@@ -202,14 +205,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .as_ref()
             .map(|r| format!(" --rig {}", r.display()))
             .unwrap_or_default();
-        run_on_pty(&mut device, &stop, limits, &what, &rig_arg, &mut log)?
+        run_on_pty(&mut device, stop, limits, &what, &rig_arg, &mut log)?
     } else {
         let path = args.port.clone().unwrap_or_default();
         let mut port = open_port(&path, baud)?;
         say(&format!(
             "magcal device: streaming on {path} @ {baud} baud ({what})"
         ));
-        run_device(&mut device, &mut port, &path, &stop, limits, &mut log)?
+        run_device(&mut device, &mut port, &path, stop, limits, &mut log)?
     };
     note(&format!(
         "magcal device: sent {} frames ({} bytes; {} bytes not taken by the port, {} frames \
@@ -227,6 +230,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "magcal device: damaged bytes: {} flipped, {} dropped, {} duplicated, {} inserted",
             d.flipped, d.dropped, d.duplicated, d.inserted
         ));
+    }
+    if stop.load(Ordering::Relaxed) {
+        note("magcal device: stopped by a signal");
     }
     Ok(())
 }

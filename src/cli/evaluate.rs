@@ -1,5 +1,6 @@
 //! `magcal evaluate`: the paper's before/after table, cross-validation and the Cramér–Rao map.
 
+use crate::cli::output::{out, outln};
 use std::ops::ControlFlow;
 use std::path::PathBuf;
 
@@ -64,21 +65,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let options = EvaluateOptions::for_rig(&input.rig);
     let evaluations = evaluation::evaluate_sets(&before, &after, &input.captures, &options)
         .with_context(|| format!("evaluating {}", input.description))?;
-    println!("{}", input.description);
-    println!(
+    outln!("{}", input.description)?;
+    outln!(
         "bundle {} (method {})\n",
         args.bundle.display(),
         bundle.method
-    );
+    )?;
     // The honest table first: the held-out poses when there are any; the calibration poses'
     // table follows, labelled optimistic.
     let mut tables: Vec<_> = evaluations.iter().collect();
     tables.reverse();
     for (i, e) in tables.into_iter().enumerate() {
         if i > 0 {
-            println!();
+            outln!()?;
         }
-        print!("{}", evaluation::format_table(e));
+        out!("{}", evaluation::format_table(e))?;
     }
 
     if !args.no_cross_validation {
@@ -107,15 +108,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             ),
         };
         match folds {
-            Ok(cv) => print!("\n{}", evaluation::format_cross_validation(&cv)),
-            Err(e) => println!("\ncross-validation skipped: {e}"),
+            Ok(cv) => out!("\n{}", evaluation::format_cross_validation(&cv))?,
+            Err(e) => outln!("\ncross-validation skipped: {e}")?,
         }
     }
     if !args.no_cramer_rao {
         let noise = evaluation::measured_noise_counts(&input.captures).unwrap_or(1.5);
         let map = evaluation::cramer_rao_map(&after, None, args.map_spacing_m, 0.02, noise)
             .context("computing the Cramér–Rao map")?;
-        print!("\n{}", evaluation::format_cramer_rao(&map));
+        out!("\n{}", evaluation::format_cramer_rao(&map))?;
     }
     Ok(())
 }

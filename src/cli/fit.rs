@@ -1,5 +1,6 @@
 //! `magcal fit`: calibrate the array from a session or a captures CSV and write a bundle.
 
+use crate::cli::output::{self, outln};
 use std::io::Write;
 use std::ops::ControlFlow;
 use std::path::PathBuf;
@@ -43,7 +44,8 @@ pub struct Args {
     /// Health screen); this fits everything instead.
     #[arg(long)]
     pub ignore_exclusions: bool,
-    /// Where to write the bundle (TOML). A session also keeps the fit in its `fits/` folder
+    /// Where to write the bundle (TOML; `-` for standard output, the summary then goes to
+    /// stderr). A session also keeps the fit in its `fits/` folder
     /// and makes it the active one.
     #[arg(long)]
     pub out: PathBuf,
@@ -176,7 +178,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let bundle = fit_input
         .bundle(&result)
         .with_context(|| format!("fitting {}: no bundle written", input.description))?;
-    bundle.save(&args.out)?;
+    // With `--out -` the bundle is standard output and the summary goes to stderr.
+    let summary = output::Printer::beside(&args.out);
+    if output::is_stdout(&args.out) {
+        bundle.validate("the bundle")?;
+        output::write_whole(&args.out, bundle.to_toml_string().as_bytes())?;
+    } else {
+        bundle.save(&args.out)?;
+    }
     let saved = match input.session.as_mut() {
         Some(session) if args.rig.is_none() => Some(
             session
@@ -204,47 +213,47 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &k| {
             (lo.min(k / nominal_k), hi.max(k / nominal_k))
         });
-    println!("input       {}", input.description);
-    println!(
+    outln!(summary; "input       {}", input.description)?;
+    outln!(summary;
         "method      {} ({} poses, {} sensors fitted of {})",
         result.method,
         calibration_input.used_pose_indices().len(),
         fitted.len(),
         result.sensors.len()
-    );
-    println!(
+    )?;
+    outln!(summary;
         "misfit      {:.3} counts rms overall (the solver's at its solution; `magcal health` shows the residual)",
         result.rms_counts()
-    );
+    )?;
     if let Some(w) = worst {
-        println!(
+        outln!(summary;
             "worst       sensor {} at {:.3} counts rms",
             w.id, w.residual_rms_counts
-        );
+        )?;
     }
     if !shifts_mm.is_empty() {
         let mean = shifts_mm.iter().sum::<f64>() / shifts_mm.len() as f64;
         let max = shifts_mm.iter().cloned().fold(0.0, f64::max);
-        println!("positions   moved {mean:.2} mm on average from nominal, {max:.2} mm at most");
-        println!(
+        outln!(summary; "positions   moved {mean:.2} mm on average from nominal, {max:.2} mm at most")?;
+        outln!(summary;
             "gains       k from {:.1} % to {:.1} % of nominal",
             k_min * 100.0,
             k_max * 100.0
-        );
+        )?;
     }
     for line in result.robustness_lines() {
-        println!("robust      {line}");
+        outln!(summary; "robust      {line}")?;
     }
     if let Some(drift) = &calibration_input.drift {
-        println!("drift       {}", drift.describe(&input.rig.sensor_ids()));
+        outln!(summary; "drift       {}", drift.describe(&input.rig.sensor_ids()))?;
     }
-    println!("bundle      {}", args.out.display());
+    outln!(summary; "bundle      {}", output::describe(&args.out))?;
     if let (Some(record), Some(session)) = (saved, &input.session) {
-        println!(
+        outln!(summary;
             "session     kept as fit {} in {} (active)",
             record.id,
             session.dir().join(&record.file).display()
-        );
+        )?;
     }
     Ok(())
 }

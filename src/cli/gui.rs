@@ -17,10 +17,8 @@ pub struct Args {
     /// Screen to show first: start, protocol, live, fit, error-maps, track, export, health.
     #[arg(long, value_parser = parse_view)]
     pub view: Option<View>,
-    /// Connect the simulator at this many frames/s (more than 0, at most 2000) once the window
-    /// opens.
-    #[arg(long, value_name = "FRAMES_PER_S",
-          value_parser = |t: &str| crate::cli::bounds::positive_up_to(t, 2000.0))]
+    /// Connect the simulator at this many frames/s (0.1 … 2000) once the window opens.
+    #[arg(long, value_name = "FRAMES_PER_S", value_parser = simulate_rate)]
     pub simulate: Option<f64>,
     /// Run a fit of SESSION by this method (joint, paper, bundle) once the window opens.
     #[arg(long, requires = "session", value_parser = parse_method)]
@@ -29,6 +27,13 @@ pub struct Args {
     #[arg(long, default_value_t = 200, requires = "fit",
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=5000))]
     pub iterations: usize,
+}
+
+/// `--simulate`: the simulator's own lower limit (a frame every 10 s), at most 2000 frames/s.
+fn simulate_rate(text: &str) -> Result<f64, String> {
+    let min = crate::acquisition::simulated::MIN_RATE_HZ;
+    crate::cli::bounds::number_in(text, min, 2000.0)
+        .map_err(|_| format!("`{text}` is not a frame rate in {min} … 2000 frames/s"))
 }
 
 fn parse_method(text: &str) -> Result<Method, String> {
@@ -79,5 +84,15 @@ mod tests {
         assert_eq!(parse_view("Protocol"), Ok(View::Protocol));
         let e = parse_view("nowhere").unwrap_err();
         assert!(e.contains("error-maps"), "{e}");
+    }
+
+    #[test]
+    fn a_simulator_rate_near_zero_is_refused() {
+        for text in ["1e-300", "0.01", "0", "-1", "nan", "2001"] {
+            let e = simulate_rate(text).unwrap_err();
+            assert!(e.contains("0.1 … 2000 frames/s"), "{e}");
+        }
+        assert_eq!(simulate_rate("0.1"), Ok(0.1));
+        assert_eq!(simulate_rate("200"), Ok(200.0));
     }
 }

@@ -1,5 +1,6 @@
 //! `magcal health`: find broken, noisy or wrongly mounted sensors and misplaced poses.
 
+use crate::cli::output::{out, outln};
 use std::fmt::Write as _;
 use std::ops::ControlFlow;
 use std::path::PathBuf;
@@ -100,9 +101,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.json {
         let text = serde_json::to_string_pretty(&report.to_json())
             .context("serialising the health report")?;
-        println!("{text}");
+        outln!("{text}")?;
     } else {
-        print!("{}", table(&report, &input.rig, &input.description));
+        out!("{}", table(&report, &input.rig, &input.description))?;
     }
     if args.strict {
         let failures = report.strict_failures();

@@ -34,7 +34,7 @@ pub struct Args {
     /// Start each row from the previous fix (for continuous recordings); default cold starts.
     #[arg(long)]
     pub warm: bool,
-    /// Output CSV (default: standard output).
+    /// Output CSV (default, or `-`: standard output).
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -293,7 +293,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // a failure leaves the previous file, never half of one.
     let mut buffer: Vec<u8> = Vec::new();
     let mut stdout = std::io::stdout().lock();
-    let out: &mut dyn Write = match &args.out {
+    let file_out = args
+        .out
+        .as_deref()
+        .filter(|p| !crate::cli::output::is_stdout(p));
+    let out: &mut dyn Write = match file_out {
         Some(_) => &mut buffer,
         None => &mut stdout,
     };
@@ -357,7 +361,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if unusable == frames.rows.len() {
         bail!("{file}: no row could be located ({unusable} unusable rows); nothing written");
     }
-    if let Some(path) = &args.out {
+    if let Some(path) = file_out {
         crate::atomic_file::write_atomic(path, &buffer)?;
     }
     Ok(())

@@ -11,6 +11,7 @@ pub mod gui;
 pub mod health;
 pub mod input;
 pub mod locate;
+pub mod output;
 pub mod record;
 pub mod report;
 pub mod screenshots;
@@ -60,6 +61,8 @@ pub fn main() -> std::process::ExitCode {
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        // A reader that went away (`| head -1`) is the usual quiet end, not an error.
+        Err(e) if output::is_broken_pipe(&e) => output::exit_broken_pipe(),
         Err(e) => {
             eprintln!("magcal: error: {e:#}");
             std::process::ExitCode::FAILURE

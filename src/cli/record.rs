@@ -8,6 +8,7 @@
 //! when the recording failed. After a crash, `NAME.partial-PID` holds what was recorded up to
 //! about a second before.
 
+use crate::cli::output::{self, outln};
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -19,7 +20,9 @@ use anyhow::{Context, anyhow, bail};
 use crate::acquisition::frame::Frame;
 use crate::acquisition::serial::{SerialConfig, SerialError, SerialSource, open_port};
 use crate::acquisition::source::{FrameSource, LinkState, SourceStats, SourceStatus};
-use crate::atomic_file::{PartialFile, commit_partial, refuse_existing, refuse_overwriting_inputs};
+use crate::atomic_file::{
+    PartialFile, Target, commit_partial, refuse_existing, refuse_overwriting_inputs,
+};
 use crate::cli::bounds;
 use crate::rig::{LinkFormat, Rig};
 use crate::session::Session;
@@ -53,7 +56,8 @@ pub struct Args {
     /// Stop after this many seconds (at most a week).
     #[arg(long, value_parser = bounds::seconds)]
     pub seconds: Option<f64>,
-    /// The CSV to write (refused if it exists, unless --force).
+    /// The CSV to write (refused if it exists, unless --force; `-` for standard output, the
+    /// summary then goes to stderr; a FIFO or a character device is written straight through).
     #[arg(long)]
     pub out: PathBuf,
     /// Also keep the raw bytes exactly as they arrived (replayable; refused if it exists,
@@ -169,8 +173,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         record(&args, rig.as_ref(), &mut outcome)
     });
     let error = result.as_ref().err().map(|e| format!("{e:#}"));
-    print_summary(&args, &outcome, error.as_deref());
-    result
+    let printed = print_summary(&args, &outcome, error.as_deref());
+    match (result, printed) {
+        (result, Ok(())) => result,
+        (Ok(()), Err(p)) => Err(p.into()),
+        // Both: the recording's error, and why its summary is missing.
+        (Err(e), Err(p)) => Err(e.context(p.to_string())),
+    }
 }
 
 fn load_rig(args: &Args) -> anyhow::Result<Option<Rig>> {
@@ -207,10 +216,17 @@ fn record(args: &Args, rig: Option<&Rig>, outcome: &mut Outcome) -> anyhow::Resu
     drop(open_port(&args.port, config.baud_rate).map_err(|e| open_error(&args.port, e))?);
 
     let mut csv = CsvOut {
-        file: PartialFile::create(&args.out)?,
+        file: output::partial(&args.out)?,
         line: String::new(),
     };
+    // A FIFO or a device (`--raw /dev/null`) is written straight through by the reader: no
+    // partial file beside it, nothing renamed over it.
+    let raw_stream = match &args.raw {
+        Some(raw) => crate::atomic_file::target_kind(raw)? == Target::Stream,
+        None => false,
+    };
     let raw_partial = match &args.raw {
+        Some(raw) if raw_stream => Some(raw.clone()),
         Some(raw) => match create_raw_partial(raw) {
             Ok(p) => Some(p),
             Err(e) => {
@@ -247,9 +263,17 @@ fn record(args: &Args, rig: Option<&Rig>, outcome: &mut Outcome) -> anyhow::Resu
         errors.push(e.into());
     }
     if let (Some(raw), Some(partial)) = (&args.raw, &raw_partial) {
-        let bytes = std::fs::metadata(partial).map_or(0, |m| m.len());
+        let bytes = if raw_stream {
+            outcome.stats.raw_log.as_ref().map_or(0, |r| r.bytes)
+        } else {
+            std::fs::metadata(partial).map_or(0, |m| m.len())
+        };
         outcome.raw_bytes = bytes;
-        if bytes > 0 {
+        if raw_stream {
+            outcome
+                .written
+                .push((raw.clone(), format!("{bytes} raw bytes")));
+        } else if bytes > 0 {
             match commit_partial(partial, raw) {
                 Ok(()) => outcome
                     .written
@@ -265,6 +289,10 @@ fn record(args: &Args, rig: Option<&Rig>, outcome: &mut Outcome) -> anyhow::Resu
     }
     if errors.is_empty() {
         return Ok(());
+    }
+    // A reader of `--out -` that went away ends the recording quietly (see cli::output).
+    if let Some(i) = errors.iter().position(output::is_broken_pipe) {
+        return Err(errors.swap_remove(i));
     }
     let mut message: Vec<String> = errors.iter().map(|e| format!("{e:#}")).collect();
     if !outcome.written.is_empty() {
@@ -334,6 +362,7 @@ fn receive(
                         &args.port,
                         outcome.text_link,
                         &source.status(),
+                        source.sensor_count(),
                         at_last_frame.as_ref()
                     )
                 ));
@@ -368,6 +397,7 @@ fn receive(
                     &args.port,
                     outcome.text_link,
                     &source.status(),
+                    source.sensor_count(),
                     at_last_frame.as_ref()
                 )
             ));
@@ -382,6 +412,7 @@ fn why_no_frames(
     port: &str,
     text_link: bool,
     status: &SourceStatus,
+    rig_sensors: usize,
     at_last_frame: Option<&SourceStats>,
 ) -> String {
     let now = &status.stats;
@@ -402,6 +433,17 @@ fn why_no_frames(
         let version = now.version_errors.saturating_sub(before.version_errors);
         let size = now.size_errors.saturating_sub(before.size_errors);
         let discarded = now.discarded_bytes.saturating_sub(before.discarded_bytes);
+        let other = now
+            .other_size_frames
+            .saturating_sub(before.other_size_frames);
+        if let (true, Some(frame_sensors)) = (other > 0, now.other_size_sensors) {
+            return format!(
+                "{port}: frames carry {frame_sensors} sensors, the rig has {} ({other} such \
+                 frames, none recorded): the firmware is built for another array, or --rig is \
+                 not its rig file",
+                rig_sensors
+            );
+        }
         let mut text = format!(
             "{port}: {bytes} bytes received but no valid frame ({crc} checksum failures, \
              {version} wrong protocol versions, {size} unusable sensor counts, {discarded} bytes \
@@ -486,49 +528,55 @@ fn same_file(a: &Path, b: &Path) -> bool {
     }
 }
 
-fn print_summary(args: &Args, outcome: &Outcome, error: Option<&str>) {
+/// Prints the counters: to stdout, or to stderr when the CSV is on stdout (`--out -`).
+fn print_summary(
+    args: &Args,
+    outcome: &Outcome,
+    error: Option<&str>,
+) -> Result<(), output::StdoutError> {
+    let p = output::Printer::beside(&args.out);
     let s = &outcome.stats;
     if outcome.started {
-        println!(
+        outln!(p;
             "recorded {} frames in {:.2} s ({:.1} frames/s) to {}",
             outcome.rows,
             outcome.elapsed_s,
             outcome.rows as f64 / outcome.elapsed_s.max(1e-9),
-            args.out.display()
-        );
+            output::describe(&args.out)
+        )?;
         if let Some(raw) = &args.raw {
-            println!("raw bytes: {} to {}", outcome.raw_bytes, raw.display());
+            outln!(p; "raw bytes: {} to {}", outcome.raw_bytes, raw.display())?;
         }
-        println!(
+        outln!(p;
             "link: {} bytes, {} CRC errors, {} version errors, {} size errors, {} resyncs, {} \
              discarded bytes",
             s.bytes, s.crc_errors, s.version_errors, s.size_errors, s.resyncs, s.discarded_bytes
-        );
+        )?;
         if outcome.text_link {
-            println!(
+            outln!(p;
                 "lines: {} discarded ({}), {} values beyond the µT range put at the rail",
                 s.discarded_lines,
                 s.discarded_by_reason.describe(),
                 s.values_at_rail
-            );
+            )?;
         }
-        println!(
+        outln!(p;
             "frames: {} lost (sequence gaps), {} duplicates, {} dropped by the host, {} \
              reconnects",
             s.lost_frames, s.duplicate_frames, s.dropped_frames, s.reconnects
-        );
+        )?;
         if !outcome.other_size.is_empty() {
             let sizes: Vec<String> = outcome
                 .other_size
                 .iter()
                 .map(|(n, count)| format!("{count} with {n} sensors"))
                 .collect();
-            println!(
+            outln!(p;
                 "skipped {} frames of another size ({}; the recording has {} sensors)",
                 outcome.other_size_total(),
                 sizes.join(", "),
                 outcome.sensors.unwrap_or(0)
-            );
+            )?;
         }
     }
     if args.json {
@@ -543,8 +591,9 @@ fn print_summary(args: &Args, outcome: &Outcome, error: Option<&str>) {
             error,
         };
         match serde_json::to_string(&summary) {
-            Ok(line) => println!("{line}"),
+            Ok(line) => outln!(p; "{line}")?,
             Err(e) => eprintln!("magcal record: cannot format the JSON summary: {e}"),
         }
     }
+    Ok(())
 }

@@ -1,5 +1,6 @@
 //! `magcal report`: the calibration report as one self-contained HTML file.
 
+use crate::cli::output::{self, outln};
 use std::ops::ControlFlow;
 use std::path::PathBuf;
 
@@ -19,7 +20,8 @@ pub struct Args {
     /// The calibration bundle to report on (default: the session's active fit).
     #[arg(long)]
     pub bundle: Option<PathBuf>,
-    /// Where to write the report (HTML).
+    /// Where to write the report (HTML; `-` for standard output, the summary then goes to
+    /// stderr).
     #[arg(long)]
     pub out: PathBuf,
     /// Skip the leave-one-height-out cross-validation (it refits once per height).
@@ -117,11 +119,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for note in &summary.notes {
         eprintln!("magcal: note: {note}");
     }
-    println!(
+    outln!(
+        output::Printer::beside(&args.out);
         "wrote {} ({} bytes, {:.1} s)",
-        summary.path.display(),
+        output::describe(&summary.path),
         summary.bytes,
         started.elapsed().as_secs_f64()
-    );
+    )?;
     Ok(())
 }

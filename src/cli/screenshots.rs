@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+use crate::cli::output::outln;
+
 /// Render the workbench's main screens (a simulated demo session) to PNG files.
 ///
 /// Needs a GPU or a software renderer: on Linux without a display, Mesa (llvmpipe) works,
@@ -16,7 +18,7 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let written = crate::gui::screenshots::save_all(&args.out)?;
     for path in written {
-        println!("{}", path.display());
+        outln!("{}", path.display())?;
     }
     Ok(())
 }

@@ -1,5 +1,6 @@
 //! `magcal simulate`: a complete session recorded on the virtual rig, plus its truth.
 
+use crate::cli::output::outln;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -132,11 +133,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         format!("{} test poses", args.test_poses)
     };
-    println!(
+    outln!(
         "wrote session {} ({} baselines, {} poses, {tests}) and truth.toml",
         args.out.display(),
         count(StepKind::Baseline),
         count(StepKind::Pose),
-    );
+    )?;
     Ok(())
 }

@@ -8,7 +8,7 @@
 //! stderr says how many, never silently.
 
 use std::io::Write;
-use std::net::{SocketAddr, UdpSocket};
+use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
@@ -58,9 +58,10 @@ pub struct Args {
     /// Output format (a CSV datagram carries one row, no header).
     #[arg(long, value_enum, default_value_t = Format::Jsonl)]
     pub format: Format,
-    /// Send each fix as one UDP datagram to this address (e.g. 127.0.0.1:9870) instead of
-    /// writing it to stdout.
-    #[arg(long)]
+    /// Send each fix as one UDP datagram to this address (HOST:PORT, e.g. 127.0.0.1:9870 or
+    /// localhost:9870; a name is resolved once, to its first IPv4 address if it has one)
+    /// instead of writing it to stdout.
+    #[arg(long, value_name = "HOST:PORT", value_parser = udp_address)]
     pub udp: Option<SocketAddr>,
     /// Stop after this many seconds (at most a week); default: until Ctrl-C.
     #[arg(long, value_parser = bounds::seconds)]
@@ -69,6 +70,22 @@ pub struct Args {
     /// silent).
     #[arg(long, default_value_t = 2.0, value_parser = bounds::seconds)]
     pub timeout: f64,
+}
+
+/// `--udp`: an address or a host name with a port. IPv4 first: `localhost` often resolves to
+/// ::1 before 127.0.0.1, and receivers usually listen on IPv4.
+fn udp_address(text: &str) -> Result<SocketAddr, String> {
+    let addrs: Vec<SocketAddr> = text
+        .trim()
+        .to_socket_addrs()
+        .map_err(|e| format!("`{text}` is not a HOST:PORT that resolves: {e}"))?
+        .collect();
+    addrs
+        .iter()
+        .find(|a| a.is_ipv4())
+        .or(addrs.first())
+        .copied()
+        .ok_or_else(|| format!("`{text}` resolves to no address"))
 }
 
 /// Arrival-to-fix latencies in 10 µs bins up to 100 ms (and one bin above): percentiles
@@ -360,6 +377,20 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_udp_host_name_is_resolved() {
+        let a = udp_address("localhost:9870").unwrap();
+        assert!(a.ip().is_loopback(), "{a}");
+        assert_eq!(a.port(), 9870);
+        assert_eq!(
+            udp_address("127.0.0.1:9870").unwrap(),
+            "127.0.0.1:9870".parse().unwrap()
+        );
+        assert_eq!(udp_address("[::1]:5").unwrap(), "[::1]:5".parse().unwrap());
+        let e = udp_address("localhost").unwrap_err();
+        assert!(e.contains("`localhost` is not a HOST:PORT"), "{e}");
+    }
 
     #[test]
     fn latency_quantiles_come_from_the_histogram() {

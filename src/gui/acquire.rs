@@ -113,6 +113,13 @@ pub struct Acquisition {
     pub last_batch: Vec<Frame>,
     /// The link state last reported to the operator (changes go to the log and banner).
     pub reported_link: Option<LinkState>,
+    /// Keep every raw byte in the session's raw log ([`Settings::keep_all_raw_frames`]);
+    /// otherwise only while a capture runs (and a bounded ring before it).
+    ///
+    /// [`Settings::keep_all_raw_frames`]: crate::gui::settings::Settings::keep_all_raw_frames
+    pub keep_all_raw: bool,
+    /// The raw-log pause last asked of the source.
+    raw_paused: Option<bool>,
 }
 
 impl Acquisition {
@@ -134,6 +141,18 @@ impl Acquisition {
             history_seconds: 10.0,
             last_batch: Vec::new(),
             reported_link: None,
+            keep_all_raw: false,
+            raw_paused: None,
+        }
+    }
+
+    /// Pauses the source's raw log while nothing is being captured (unless every raw byte is
+    /// to be kept), resumes it while a capture runs: an idle connection grows no log.
+    pub fn sync_raw_log_pause(&mut self) {
+        let pause = !(self.keep_all_raw || self.run.is_some());
+        if self.raw_paused != Some(pause) {
+            self.source.request(SourceRequest::PauseRawLog(pause));
+            self.raw_paused = Some(pause);
         }
     }
 
@@ -161,6 +180,8 @@ impl Acquisition {
 
     /// Drains every waiting frame into the live data, the stability window and the capture.
     pub fn poll(&mut self, now: Instant) -> Vec<AcquireEvent> {
+        // A capture started since the last poll: its frames so far are in the raw log's ring.
+        self.sync_raw_log_pause();
         self.status = self.source.status();
         let mut events = Vec::new();
         let frames: Vec<Frame> = self.source.frames().try_iter().collect();
@@ -221,6 +242,7 @@ impl Acquisition {
             self.live.saturated_channels =
                 clipped_channels(latest.counts.iter().map(|&c| f64::from(c)), &self.readout);
         }
+        self.sync_raw_log_pause();
         let oldest = self.latest_time_s() - self.history_seconds;
         while self.live.history.len() > HISTORY_FRAMES
             || self.live.history.front().is_some_and(|(t, _)| *t < oldest)

@@ -15,6 +15,8 @@ pub enum Command {
     ToggleHelp,
     ToggleLog,
     SetDarkMode(bool),
+    /// Keep every raw frame in the session's raw log, or only around captures (the setting).
+    SetKeepAllRawFrames(bool),
     DismissBanner,
     /// Close the typed-path prompt shown when no file dialog could open.
     DismissPathPrompt,

@@ -207,6 +207,9 @@ pub struct Settings {
     /// Bundle method: estimate the placement tolerance from the poses (the two values above
     /// are then only where it starts); off, they are used as set.
     pub estimate_placement: bool,
+    /// Keep every raw byte of a connection in the session's `raw/` log; off (the default),
+    /// only while a step is being captured, with the few seconds before it.
+    pub keep_all_raw_frames: bool,
 }
 
 impl Settings {
@@ -254,6 +257,7 @@ impl Default for Settings {
             prior_position_mm: FitOptions::default().bundle.prior_position_m * 1e3,
             prior_angle_deg: FitOptions::default().bundle.prior_angle_rad.to_degrees(),
             estimate_placement: FitOptions::default().bundle.estimate_placement,
+            keep_all_raw_frames: false,
         }
     }
 }

@@ -21,7 +21,6 @@ use std::path::{Path, PathBuf};
 use anyhow::Context as _;
 use nalgebra::Vector3;
 
-use crate::atomic_file;
 use crate::bundle::CalibrationBundle;
 use crate::calibration::{ExcludedItem, FitOptions, IterationRecord, Method};
 use crate::captures::{self, CaptureSet};
@@ -506,10 +505,10 @@ pub fn write_html_until(
     write_data(&data, out).map(Some)
 }
 
-/// Renders `data` and writes it to `out` atomically.
+/// Renders `data` and writes it to `out` atomically (`-`: standard output).
 pub fn write_data(data: &ReportData, out: &Path) -> anyhow::Result<ReportSummary> {
     let page = html::render(data);
-    atomic_file::write_atomic_str(out, &page)?;
+    crate::cli::output::write_whole(out, page.as_bytes())?;
     Ok(ReportSummary {
         path: out.to_path_buf(),
         bytes: page.len(),

@@ -10,5 +10,6 @@ mod real_bench;
 mod report;
 mod results;
 mod session;
+mod streams;
 mod support;
 mod track;

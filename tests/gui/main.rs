@@ -9,6 +9,7 @@ mod link;
 mod one_truth;
 mod protocol;
 mod quiet;
+mod raw_log;
 mod repair;
 mod session;
 mod snapshots;

@@ -10,7 +10,7 @@ use magcal::gui::state::View;
 use magcal::session::{Session, StepState};
 
 /// Creates a session with the fast protocol through the start screen.
-fn start_session(
+pub(super) fn start_session(
     h: &mut egui_kittest::Harness<'static, magcal::gui::app::Workbench>,
     dir: &std::path::Path,
 ) {

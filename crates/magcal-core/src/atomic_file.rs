@@ -7,6 +7,13 @@
 //! worth keeping (a recording) goes to a [`PartialFile`] beside the target, renamed over it
 //! at the end by [`PartialFile::commit`] or [`commit_partial`].
 //!
+//! A target that is not a regular file is never replaced: a character device (`/dev/null`)
+//! or a FIFO is written straight through (opened for writing; no temporary file, no rename,
+//! so nothing atomic about it), and any other kind (a folder, a block device, a socket, or a
+//! symbolic link to one) is refused. A symbolic link to a regular file (or a dangling one) is
+//! itself replaced by the rename: the link becomes a regular file holding the new content and
+//! the file it pointed to keeps its old content.
+//!
 //! Error messages include the OS error text and do not chain it as a `source` as well, so
 //! `anyhow`'s `{:#}` prints it once.
 
@@ -23,14 +30,109 @@ pub enum WriteError {
     OutputIsInput { path: PathBuf, what: String },
     #[error("{}: already exists (pass --force to replace it)", path.display())]
     Exists { path: PathBuf },
+    #[error(
+        "{}: is {kind}, not a regular file; refusing to write over it (give a file, a FIFO or \
+         a character device such as /dev/null)",
+        path.display()
+    )]
+    NotAFile { path: PathBuf, kind: &'static str },
+}
+
+/// What an output path is now, following symbolic links.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Target {
+    /// Nothing there yet (or a dangling link), or a regular file: written through a
+    /// temporary file and a rename.
+    File,
+    /// A character device or a FIFO: written straight through, never renamed over.
+    Stream,
+}
+
+/// Classifies `path` for writing; refuses a folder, a block device, a socket (also through a
+/// symbolic link).
+pub fn target_kind(path: &Path) -> Result<Target, WriteError> {
+    let meta = match fs::metadata(path) {
+        Ok(m) => m,
+        // Missing, a dangling link, or unreadable: the ordinary path reports what goes wrong.
+        Err(_) => return Ok(Target::File),
+    };
+    let t = meta.file_type();
+    if t.is_file() {
+        return Ok(Target::File);
+    }
+    if is_stream_type(&t) {
+        return Ok(Target::Stream);
+    }
+    Err(WriteError::NotAFile {
+        path: path.to_path_buf(),
+        kind: describe_type(&t),
+    })
+}
+
+#[cfg(unix)]
+fn is_stream_type(t: &fs::FileType) -> bool {
+    use std::os::unix::fs::FileTypeExt;
+    t.is_char_device() || t.is_fifo()
+}
+
+#[cfg(not(unix))]
+fn is_stream_type(_: &fs::FileType) -> bool {
+    false
+}
+
+fn describe_type(t: &fs::FileType) -> &'static str {
+    if t.is_dir() {
+        return "a folder";
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if t.is_block_device() {
+            return "a block device";
+        }
+        if t.is_socket() {
+            return "a socket";
+        }
+    }
+    "not a regular file"
+}
+
+/// Opens a character device or FIFO for writing (no create, no truncate) and checks that the
+/// opened handle is still one: a regular file swapped in since [`target_kind`] looked is
+/// refused rather than overwritten in place.
+fn open_stream(path: &Path) -> Result<File, WriteError> {
+    let io = |error| WriteError::Io {
+        path: path.to_path_buf(),
+        error,
+    };
+    // Blocks on a FIFO until a reader opens it, as a shell redirection does.
+    let f = OpenOptions::new().write(true).open(path).map_err(io)?;
+    let t = f.metadata().map_err(io)?.file_type();
+    if !is_stream_type(&t) {
+        return Err(WriteError::NotAFile {
+            path: path.to_path_buf(),
+            kind: if t.is_file() {
+                "a regular file now (it changed while being opened)"
+            } else {
+                describe_type(&t)
+            },
+        });
+    }
+    Ok(f)
 }
 
 /// Writes `bytes` to `path` atomically: temp file beside it, `sync_all`, rename, folder sync.
+/// A character device or FIFO is written straight through; another kind of non-regular file
+/// is refused (see the module's comment).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
     let io = |error| WriteError::Io {
         path: path.to_path_buf(),
         error,
     };
+    if target_kind(path)? == Target::Stream {
+        let mut f = open_stream(path)?;
+        return f.write_all(bytes).and_then(|()| f.flush()).map_err(io);
+    }
     let dir = parent_dir(path);
     let name = path.file_name().ok_or_else(|| {
         io(io::Error::new(
@@ -133,8 +235,12 @@ fn canonical_or_joined(p: &Path) -> PathBuf {
     }
 }
 
-/// Refuses to replace an existing file unless `force`.
+/// Refuses to replace an existing file unless `force`. A character device or FIFO replaces
+/// nothing (it is written through) and passes; another non-regular file is refused.
 pub fn refuse_existing(path: &Path, force: bool) -> Result<(), WriteError> {
+    if target_kind(path)? == Target::Stream {
+        return Ok(());
+    }
     if !force && path.exists() {
         return Err(WriteError::Exists {
             path: path.to_path_buf(),
@@ -151,12 +257,22 @@ fn parent_dir(path: &Path) -> PathBuf {
     }
 }
 
-/// Renames a finished partial file over `target`: syncs it, renames, syncs the folder.
+/// Renames a finished partial file over `target`: syncs it, renames, syncs the folder. A
+/// target that is a character device or FIFO is not renamed over: the partial file's bytes are
+/// copied into it and the partial file removed.
 pub fn commit_partial(partial: &Path, target: &Path) -> Result<(), WriteError> {
     let io = |error| WriteError::Io {
         path: target.to_path_buf(),
         error,
     };
+    if target_kind(target)? == Target::Stream {
+        let mut out = open_stream(target)?;
+        let mut from = File::open(partial).map_err(io)?;
+        io::copy(&mut from, &mut out)
+            .and_then(|_| out.flush())
+            .map_err(io)?;
+        return fs::remove_file(partial).map_err(io);
+    }
     File::open(partial).and_then(|f| f.sync_all()).map_err(io)?;
     fs::rename(partial, target).map_err(io)?;
     if let Ok(d) = File::open(parent_dir(target)) {
@@ -169,10 +285,16 @@ pub fn commit_partial(partial: &Path, target: &Path) -> Result<(), WriteError> {
 /// the target, which stays untouched until [`PartialFile::commit`] renames the partial file
 /// over it. Dropping it without committing leaves the partial file on disk (after a crash it
 /// holds what was recorded); [`PartialFile::discard`] removes it.
+///
+/// A target that is a character device or FIFO (or a stream given to
+/// [`PartialFile::straight_through`], such as standard output) gets the bytes directly: there
+/// is no partial file, committing only flushes, and discarding cannot take back what was
+/// written.
 pub struct PartialFile {
     target: PathBuf,
-    partial: PathBuf,
-    out: io::BufWriter<File>,
+    /// `None` when writing straight through.
+    partial: Option<PathBuf>,
+    out: io::BufWriter<Box<dyn Write + Send>>,
 }
 
 impl PartialFile {
@@ -185,8 +307,13 @@ impl PartialFile {
         parent_dir(target).join(format!("{name}.partial-{}", std::process::id()))
     }
 
-    /// Creates the partial file (refusing to replace one that exists).
+    /// Creates the partial file (refusing to replace one that exists); opens a character
+    /// device or FIFO directly; refuses another non-regular target.
     pub fn create(target: &Path) -> Result<PartialFile, WriteError> {
+        if target_kind(target)? == Target::Stream {
+            let f = open_stream(target)?;
+            return Ok(Self::straight_through(target, Box::new(f)));
+        }
         let partial = Self::partial_path(target);
         let file = OpenOptions::new()
             .write(true)
@@ -198,52 +325,68 @@ impl PartialFile {
             })?;
         Ok(PartialFile {
             target: target.to_path_buf(),
-            partial,
-            out: io::BufWriter::with_capacity(64 * 1024, file),
+            partial: Some(partial),
+            out: io::BufWriter::with_capacity(64 * 1024, Box::new(file)),
         })
+    }
+
+    /// Writes straight to `out` (standard output, an opened device), named `name` in errors.
+    pub fn straight_through(name: &Path, out: Box<dyn Write + Send>) -> PartialFile {
+        PartialFile {
+            target: name.to_path_buf(),
+            partial: None,
+            out: io::BufWriter::with_capacity(64 * 1024, out),
+        }
     }
 
     pub fn target(&self) -> &Path {
         &self.target
     }
 
+    /// The partial file; the target itself when writing straight through.
     pub fn partial(&self) -> &Path {
-        &self.partial
+        self.partial.as_deref().unwrap_or(&self.target)
+    }
+
+    fn error(&self, error: io::Error) -> WriteError {
+        WriteError::Io {
+            path: self.partial().to_path_buf(),
+            error,
+        }
     }
 
     /// Appends bytes; an error names the partial file.
     pub fn write_all(&mut self, bytes: &[u8]) -> Result<(), WriteError> {
-        self.out.write_all(bytes).map_err(|error| WriteError::Io {
-            path: self.partial.clone(),
-            error,
-        })
+        self.out.write_all(bytes).map_err(|e| self.error(e))
     }
 
     /// Hands the buffered bytes to the OS (the partial file then holds them after a crash).
     pub fn flush(&mut self) -> Result<(), WriteError> {
-        self.out.flush().map_err(|error| WriteError::Io {
-            path: self.partial.clone(),
-            error,
-        })
+        self.out.flush().map_err(|e| self.error(e))
     }
 
-    /// Flushes, syncs and renames the partial file over the target.
+    /// Flushes, syncs and renames the partial file over the target (only flushes when writing
+    /// straight through).
     pub fn commit(mut self) -> Result<(), WriteError> {
-        self.out.flush().map_err(|error| WriteError::Io {
-            path: self.partial.clone(),
-            error,
-        })?;
-        commit_partial(&self.partial, &self.target)
+        self.out.flush().map_err(|e| self.error(e))?;
+        match &self.partial {
+            Some(partial) => commit_partial(partial, &self.target),
+            None => Ok(()),
+        }
     }
 
-    /// Removes the partial file; the target stays as it was.
+    /// Removes the partial file; the target stays as it was (what went straight through stays
+    /// written).
     pub fn discard(self) -> Result<(), WriteError> {
         let PartialFile { partial, out, .. } = self;
         drop(out.into_parts().0);
-        fs::remove_file(&partial).map_err(|error| WriteError::Io {
-            path: partial.clone(),
-            error,
-        })
+        match partial {
+            Some(partial) => fs::remove_file(&partial).map_err(|error| WriteError::Io {
+                path: partial.clone(),
+                error,
+            }),
+            None => Ok(()),
+        }
     }
 }
 
@@ -330,5 +473,152 @@ mod tests {
         let text = e.to_string();
         assert!(text.contains("no/such/x.toml"), "{text}");
         assert_eq!(text.matches("os error").count(), 1, "{text}");
+    }
+    /// A FIFO in `dir` and a thread that reads it to the end.
+    #[cfg(unix)]
+    fn fifo_with_reader(dir: &Path, name: &str) -> (PathBuf, std::thread::JoinHandle<Vec<u8>>) {
+        use std::io::Read;
+        use std::os::unix::ffi::OsStrExt;
+        let path = dir.join(name);
+        let c = std::ffi::CString::new(path.as_os_str().as_bytes()).unwrap();
+        // SAFETY: a valid NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let reader_path = path.clone();
+        let reader = std::thread::Builder::new()
+            .name("fifo-reader".into())
+            .spawn(move || {
+                let mut bytes = Vec::new();
+                File::open(&reader_path)
+                    .unwrap()
+                    .read_to_end(&mut bytes)
+                    .unwrap();
+                bytes
+            })
+            .unwrap();
+        (path, reader)
+    }
+
+    #[cfg(unix)]
+    fn names(dir: &Path) -> Vec<String> {
+        let mut names: Vec<String> = fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        names
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_fifo_is_written_through_and_stays_a_fifo() {
+        use std::os::unix::fs::FileTypeExt;
+        let tmp = tempfile::tempdir().unwrap();
+        let (fifo, reader) = fifo_with_reader(tmp.path(), "pipe");
+        write_atomic_str(&fifo, "through the pipe\n").unwrap();
+        // Checked before joining: a FIFO renamed over would leave the reader waiting.
+        assert!(fs::metadata(&fifo).unwrap().file_type().is_fifo());
+        assert_eq!(reader.join().unwrap(), b"through the pipe\n");
+        assert_eq!(names(tmp.path()), ["pipe"]);
+
+        // A recording's partial file writes straight through too; nothing is renamed over it.
+        let (fifo, reader) = fifo_with_reader(tmp.path(), "rows");
+        refuse_existing(&fifo, false).unwrap();
+        let mut p = PartialFile::create(&fifo).unwrap();
+        p.write_all(b"rows\n").unwrap();
+        p.commit().unwrap();
+        assert!(fs::metadata(&fifo).unwrap().file_type().is_fifo());
+        assert_eq!(reader.join().unwrap(), b"rows\n");
+        assert_eq!(names(tmp.path()), ["pipe", "rows"]);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_partial_file_committed_onto_a_fifo_is_copied_into_it() {
+        use std::os::unix::fs::FileTypeExt;
+        let tmp = tempfile::tempdir().unwrap();
+        let (fifo, reader) = fifo_with_reader(tmp.path(), "pipe");
+        let partial = tmp.path().join("raw.partial");
+        fs::write(&partial, b"raw bytes").unwrap();
+        commit_partial(&partial, &fifo).unwrap();
+        assert!(fs::metadata(&fifo).unwrap().file_type().is_fifo());
+        assert_eq!(reader.join().unwrap(), b"raw bytes");
+        assert_eq!(names(tmp.path()), ["pipe"]);
+    }
+
+    /// A character device node like /dev/null (1, 3), made in a temporary folder: the real
+    /// /dev/null is never the target. Needs root (mknod); skipped otherwise.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_character_device_is_written_through_and_stays_a_device() {
+        use std::os::unix::ffi::OsStrExt;
+        use std::os::unix::fs::FileTypeExt;
+        // SAFETY: geteuid has no preconditions.
+        if unsafe { libc::geteuid() } != 0 {
+            eprintln!("skipped: mknod needs root");
+            return;
+        }
+        let tmp = tempfile::tempdir().unwrap();
+        let node = tmp.path().join("null");
+        let c = std::ffi::CString::new(node.as_os_str().as_bytes()).unwrap();
+        // SAFETY: a valid NUL-terminated path.
+        let made = unsafe { libc::mknod(c.as_ptr(), libc::S_IFCHR | 0o666, libc::makedev(1, 3)) };
+        assert_eq!(made, 0, "mknod: {}", io::Error::last_os_error());
+        write_atomic_str(&node, "thrown away").unwrap();
+        refuse_existing(&node, false).unwrap();
+        let mut p = PartialFile::create(&node).unwrap();
+        p.write_all(b"rows").unwrap();
+        p.commit().unwrap();
+        let partial = tmp.path().join("x.partial");
+        fs::write(&partial, b"raw").unwrap();
+        commit_partial(&partial, &node).unwrap();
+        let t = fs::metadata(&node).unwrap().file_type();
+        assert!(t.is_char_device(), "{t:?}");
+        assert_eq!(names(tmp.path()), ["null"]);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn other_non_regular_targets_are_refused_and_left_alone() {
+        use std::os::unix::fs::FileTypeExt;
+        let tmp = tempfile::tempdir().unwrap();
+        let folder = tmp.path().join("folder");
+        fs::create_dir(&folder).unwrap();
+        let e = write_atomic_str(&folder, "x").unwrap_err().to_string();
+        assert!(e.contains("is a folder, not a regular file"), "{e}");
+        let socket = tmp.path().join("sock");
+        let _listener = std::os::unix::net::UnixListener::bind(&socket).unwrap();
+        let e = write_atomic_str(&socket, "x").unwrap_err().to_string();
+        assert!(e.contains("is a socket"), "{e}");
+        assert!(PartialFile::create(&socket).is_err());
+        assert!(refuse_existing(&socket, true).is_err());
+        assert!(fs::metadata(&socket).unwrap().file_type().is_socket());
+        // Through a symbolic link too: the link and the folder stay.
+        let link = tmp.path().join("link");
+        std::os::unix::fs::symlink(&folder, &link).unwrap();
+        let e = write_atomic_str(&link, "x").unwrap_err().to_string();
+        assert!(e.contains("link: is a folder"), "{e}");
+        assert!(
+            fs::symlink_metadata(&link)
+                .unwrap()
+                .file_type()
+                .is_symlink()
+        );
+        assert_eq!(names(tmp.path()), ["folder", "link", "sock"]);
+    }
+
+    /// The rename replaces a symbolic link to a regular file by the new file; the file it
+    /// pointed to keeps its content (documented in the module's comment).
+    #[cfg(unix)]
+    #[test]
+    fn a_link_to_a_regular_file_is_replaced_by_the_new_file() {
+        let tmp = tempfile::tempdir().unwrap();
+        let real = tmp.path().join("real.toml");
+        fs::write(&real, "old").unwrap();
+        let link = tmp.path().join("link.toml");
+        std::os::unix::fs::symlink(&real, &link).unwrap();
+        write_atomic_str(&link, "new").unwrap();
+        assert!(fs::symlink_metadata(&link).unwrap().is_file());
+        assert_eq!(fs::read_to_string(&link).unwrap(), "new");
+        assert_eq!(fs::read_to_string(&real).unwrap(), "old");
     }
 }

@@ -379,6 +379,9 @@ impl Rig {
                     "must be one line of at most 64 bytes".into(),
                 ));
             }
+            if let Some(why) = crate::acquisition::text::unmatchable_prefix(prefix) {
+                return Err(invalid("link.prefix".into(), why));
+            }
         }
         if link.format == LinkFormat::V1 && link.unit == LinkUnit::Microtesla {
             return Err(invalid(
@@ -700,6 +703,22 @@ mod tests {
             Rig::from_toml_str(&rig.to_toml_string(), "rt").unwrap(),
             rig
         );
+        // A prefix the text decoder could never match is refused, the key named.
+        for (prefix, why) in [
+            ("\\u00b5T:", "'µ'"),
+            ("Raw\\u0000", "'\\0'"),
+            ("Raw\\u001b", "'\\u{1b}'"),
+            (" Raw:", "starts with a space"),
+        ] {
+            let text = text.replace("prefix = \"Raw:\"", &format!("prefix = \"{prefix}\""));
+            let err = Rig::from_toml_str(&text, "text.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains("link.prefix") && err.contains(why),
+                "{prefix:?}: {err}"
+            );
+        }
         assert_eq!(Rig::default_rig().link, LinkConfig::default());
         assert!(!Rig::default_rig().to_toml_string().contains("[link]"));
     }

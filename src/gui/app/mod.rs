@@ -323,6 +323,13 @@ impl Workbench {
                     egui::Theme::Light
                 });
             }
+            Command::SetKeepAllRawFrames(keep) => {
+                s.persisted.settings.keep_all_raw_frames = keep;
+                if let Some(acq) = &mut s.source {
+                    acq.keep_all_raw = keep;
+                    acq.sync_raw_log_pause();
+                }
+            }
             Command::DismissBanner => s.messages.banner = None,
             Command::DismissPathPrompt => s.path_prompt = None,
             Command::RepairSession => self.repair_session(),

@@ -15,6 +15,9 @@ impl Workbench {
         let rig = self.rig();
         let mut acq = Acquisition::new(choice, source, &rig);
         acq.history_seconds = self.state.persisted.settings.strip_chart_seconds;
+        // Before the raw log starts: an idle connection logs nothing.
+        acq.keep_all_raw = self.state.persisted.settings.keep_all_raw_frames;
+        acq.sync_raw_log_pause();
         if acq.sensor_count() != rig.sensor_count() {
             self.state.messages.warn(format!(
                 "the source delivers {} sensors, the rig has {}",
@@ -42,8 +45,9 @@ impl Workbench {
     }
 
     /// Ties the connected source to the open session: its baseline (for the live view), a raw
-    /// log of every frame in the session's folder (one file per connection or session, so a
-    /// replay reproduces the session), and the virtual magnet at the current step.
+    /// log in the session's folder (one file per connection or session; the bytes around each
+    /// capture, or every byte with the keep-all setting, so a replay reproduces the captures),
+    /// and the virtual magnet at the current step.
     pub(super) fn bind_source_to_session(&mut self) {
         let Some(acq) = &mut self.state.source else {
             return;
@@ -63,9 +67,15 @@ impl Workbench {
                         let name = chrono::Local::now().format("frames-%Y%m%d-%H%M%S-%3f.v1");
                         let path = dir.join(name.to_string());
                         acq.request(SourceRequest::RecordRaw(Some(path.clone())));
-                        self.state
-                            .messages
-                            .info(format!("recording raw frames to {}", path.display()));
+                        self.state.messages.info(format!(
+                            "recording raw frames to {} ({})",
+                            path.display(),
+                            if acq.keep_all_raw {
+                                "all of them"
+                            } else {
+                                "while capturing"
+                            }
+                        ));
                     }
                     Err(e) => self.state.messages.warn(format!(
                         "cannot create {}: {e}; frames are not logged",

@@ -49,6 +49,19 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut LiveViewState, commands: &
         "baseline: nominal zero-field counts (capture the baseline step for a true zero)"
     };
     ui.label(RichText::new(baseline_text).color(colors::MUTED));
+    if state.session.is_some() {
+        let mut keep = state.persisted.settings.keep_all_raw_frames;
+        if ui
+            .checkbox(&mut keep, "Log every raw frame")
+            .on_hover_text(
+                "The session's raw/ log keeps the bytes of each capture and the few seconds \
+                 before it; on, it keeps every byte while connected (about 20 KB/s)",
+            )
+            .changed()
+        {
+            commands.push(Command::SetKeepAllRawFrames(keep));
+        }
+    }
 
     let sensor_count = acq.sensor_count();
     let full = ui.available_height();

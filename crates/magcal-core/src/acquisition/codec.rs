@@ -117,6 +117,11 @@ pub struct DecoderStats {
     pub version_errors: u64,
     /// Sync and version followed by a sensor count the decoder does not accept.
     pub size_errors: u64,
+    /// Of those, whole frames with a right CRC: real frames of another array size (skipped,
+    /// not delivered).
+    pub other_size_frames: u64,
+    /// The sensor count of the last such frame.
+    pub other_size_sensors: Option<usize>,
     /// Times the decoder lost sync: the bytes after a good frame were not another good frame.
     /// Hunting at start-up (attached mid-frame) is not a resync.
     pub resyncs: u64,
@@ -167,6 +172,11 @@ impl Decoder {
         let mut d = Self::new();
         d.expected_sensors = Some(u8::try_from(sensor_count).unwrap_or(0));
         d
+    }
+
+    /// The only sensor count accepted, if the decoder was made for one.
+    pub fn expected_sensor_count(&self) -> Option<usize> {
+        self.expected_sensors.map(usize::from)
     }
 
     pub fn stats(&self) -> &DecoderStats {
@@ -225,6 +235,20 @@ impl Decoder {
             };
             if !size_ok {
                 self.stats.size_errors += 1;
+                // A whole frame of that size with a right CRC is real: the firmware streams
+                // another array size, which the operator must be told (not "wrong baud").
+                let other_len = frame_len(usize::from(n));
+                if n != 0
+                    && let Some(other) = rest.get(..other_len)
+                    && crc16_ccitt_false(&other[2..other_len - 2])
+                        == u16::from_le_bytes([other[other_len - 2], other[other_len - 1]])
+                {
+                    self.stats.other_size_frames += 1;
+                    self.stats.other_size_sensors = Some(usize::from(n));
+                    self.discard(other_len);
+                    pos += other_len;
+                    continue;
+                }
                 self.discard(1);
                 pos += 1;
                 continue;
@@ -547,5 +571,21 @@ mod tests {
         assert_eq!(d.stats().discarded_bytes, bytes.len() as u64);
         let mut none = Decoder::with_sensor_count(0);
         assert!(none.feed_collect(&bytes).is_empty());
+    }
+
+    #[test]
+    fn whole_frames_of_another_size_are_told_apart_from_noise() {
+        let mut d = Decoder::with_sensor_count(32);
+        assert!(d.feed_collect(&stream(0..3, 30)).is_empty());
+        assert_eq!(d.stats().other_size_frames, 3);
+        assert_eq!(d.stats().other_size_sensors, Some(30));
+        // A damaged one (or a size byte in noise) is not counted as a frame.
+        let mut bytes = stream(0..1, 30);
+        bytes[50] ^= 0x01;
+        let mut d = Decoder::with_sensor_count(32);
+        assert!(d.feed_collect(&bytes).is_empty());
+        assert_eq!(d.stats().size_errors, 1);
+        assert_eq!(d.stats().other_size_frames, 0);
+        assert_eq!(d.stats().other_size_sensors, None);
     }
 }

@@ -4,7 +4,13 @@
 //! A raw log grows by appends: flushed at least every [`RawRecorder::FLUSH_INTERVAL`] and
 //! synced to disk at least every [`RawRecorder::SYNC_INTERVAL`] and when it is dropped.
 //! Error messages carry the OS error text themselves (it is not chained as a source too).
+//!
+//! A recorder can be paused ([`RawRecorder::set_paused`]): the workbench keeps raw bytes only
+//! while capturing, so an idle connection does not grow the log (about 20 KB/s). While paused
+//! the last [`RawRecorder::RING_BYTES`] bytes are kept in memory and written when recording
+//! resumes, so the log holds what led up to each capture too.
 
+use std::collections::VecDeque;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -38,11 +44,18 @@ pub struct RawRecorder {
     last_flush: Instant,
     last_sync: Instant,
     scratch: Vec<u8>,
+    /// A regular file is synced; a FIFO or device (`/dev/null`) cannot be (EINVAL).
+    syncs: bool,
+    /// Paused: bytes go to `ring` (the most recent [`RawRecorder::RING_BYTES`]), not the file.
+    paused: bool,
+    ring: VecDeque<u8>,
 }
 
 impl RawRecorder {
     pub const FLUSH_INTERVAL: Duration = Duration::from_millis(100);
     pub const SYNC_INTERVAL: Duration = Duration::from_secs(1);
+    /// Bytes kept while paused: about 3 s of a 32-sensor link at 100 frames/s.
+    pub const RING_BYTES: usize = 64 * 1024;
 
     /// Creates (or truncates) the log at `path`.
     pub fn create(path: &Path) -> Result<RawRecorder, RawLogError> {
@@ -50,7 +63,11 @@ impl RawRecorder {
             path: path.to_path_buf(),
             error,
         })?;
+        let syncs = file.metadata().is_ok_and(|m| m.is_file());
         Ok(RawRecorder {
+            syncs,
+            paused: false,
+            ring: VecDeque::new(),
             path: path.to_path_buf(),
             out: BufWriter::with_capacity(64 * 1024, file),
             bytes: 0,
@@ -68,8 +85,33 @@ impl RawRecorder {
         self.bytes
     }
 
-    /// Appends bytes as received.
+    /// Pauses (keep only the last [`RawRecorder::RING_BYTES`] in memory) or resumes (write
+    /// what was kept, then everything).
+    pub fn set_paused(&mut self, paused: bool) -> Result<(), RawLogError> {
+        if self.paused == paused {
+            return Ok(());
+        }
+        self.paused = paused;
+        if paused {
+            return self.flush();
+        }
+        let kept: Vec<u8> = std::mem::take(&mut self.ring).into();
+        self.write_bytes(&kept)
+    }
+
+    pub fn is_paused(&self) -> bool {
+        self.paused
+    }
+
+    /// Appends bytes as received (to the in-memory ring while paused).
     pub fn write_bytes(&mut self, bytes: &[u8]) -> Result<(), RawLogError> {
+        if self.paused {
+            let keep = bytes.len().min(Self::RING_BYTES);
+            let excess = (self.ring.len() + keep).saturating_sub(Self::RING_BYTES);
+            self.ring.drain(..excess);
+            self.ring.extend(&bytes[bytes.len() - keep..]);
+            return Ok(());
+        }
         self.out
             .write_all(bytes)
             .map_err(|error| RawLogError::Write {
@@ -121,7 +163,9 @@ impl RawRecorder {
             error,
         };
         self.out.flush().map_err(write_err)?;
-        self.out.get_ref().sync_data().map_err(write_err)?;
+        if self.syncs {
+            self.out.get_ref().sync_data().map_err(write_err)?;
+        }
         self.last_sync = Instant::now();
         Ok(())
     }
@@ -131,7 +175,7 @@ impl Drop for RawRecorder {
     fn drop(&mut self) {
         // Errors were reported by the writes that preceded; nothing left to tell anyone.
         let _ = self.out.flush();
-        if self.bytes > 0 {
+        if self.bytes > 0 && self.syncs {
             let _ = self.out.get_ref().sync_data();
         }
     }
@@ -162,6 +206,31 @@ mod tests {
         let mut d = Decoder::new();
         assert_eq!(d.feed_collect(&bytes), vec![frame]);
         assert_eq!(d.stats().discarded_bytes, 2);
+    }
+
+    #[test]
+    fn paused_keeps_only_the_latest_bytes_and_writes_them_on_resume() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("idle.raw");
+        let ring = RawRecorder::RING_BYTES;
+        let mut r = RawRecorder::create(&path).unwrap();
+        r.set_paused(true).unwrap();
+        // Far more than the ring while idle: nothing reaches the file.
+        let bytes: Vec<u8> = (0..10 * ring).map(|i| (i % 251) as u8).collect();
+        for chunk in bytes.chunks(1000) {
+            r.write_bytes(chunk).unwrap();
+        }
+        r.sync().unwrap();
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), 0);
+        assert_eq!(r.bytes_written(), 0);
+        // Resuming writes the last RING_BYTES, then what follows.
+        r.set_paused(false).unwrap();
+        r.write_bytes(b"after").unwrap();
+        drop(r);
+        let written = std::fs::read(&path).unwrap();
+        assert_eq!(written.len(), ring + 5);
+        assert_eq!(&written[..ring], &bytes[bytes.len() - ring..]);
+        assert_eq!(&written[ring..], b"after");
     }
 
     #[test]

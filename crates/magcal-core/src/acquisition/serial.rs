@@ -54,6 +54,17 @@ pub enum SerialError {
         bytes: u64,
     },
     #[error(
+        "{path}: frames carry {frame_sensors} sensors, the rig has {rig_sensors} ({frames} \
+         such frames, none used): the firmware is built for another array, or this is not \
+         the rig file for it"
+    )]
+    OtherSensorCount {
+        path: String,
+        frame_sensors: usize,
+        rig_sensors: usize,
+        frames: u64,
+    },
+    #[error(
         "{path}: {bytes} bytes arrived at {baud_rate} baud but no line matched the rig's [link] \
          ({discarded}): wrong baud rate, prefix or sensor count? The Start screen shows the \
          first lines and proposes a [link]"
@@ -418,11 +429,21 @@ fn read_session(
         if bytes_still_arriving && bytes_without_frame >= WRONG_BAUD_MIN_BYTES {
             // The link is alive but speaks nothing the rig expects: reopening would not help.
             let error = match decoder {
-                LinkDecoder::V1(_) => SerialError::WrongBaud {
-                    path: config.path.clone(),
-                    baud_rate: config.baud_rate,
-                    bytes: bytes_without_frame,
-                },
+                LinkDecoder::V1(d) => {
+                    match (d.stats().other_size_sensors, d.expected_sensor_count()) {
+                        (Some(frame_sensors), Some(rig_sensors)) => SerialError::OtherSensorCount {
+                            path: config.path.clone(),
+                            frame_sensors,
+                            rig_sensors,
+                            frames: d.stats().other_size_frames,
+                        },
+                        _ => SerialError::WrongBaud {
+                            path: config.path.clone(),
+                            baud_rate: config.baud_rate,
+                            bytes: bytes_without_frame,
+                        },
+                    }
+                }
                 LinkDecoder::Text(d) => SerialError::NoGoodLine {
                     path: config.path.clone(),
                     baud_rate: config.baud_rate,

@@ -19,21 +19,27 @@ pub const DEFAULT_RATE_HZ: f64 = 100.0;
 /// instead of producing a burst.
 const MAX_LAG_FRAMES: u32 = 10;
 
+/// Frame rates the simulator runs at: a frame every 10 s at the slowest.
+pub const MIN_RATE_HZ: f64 = 0.1;
+pub const MAX_RATE_HZ: f64 = 10_000.0;
+
 pub struct SimulatedSource {
     handle: SourceHandle,
 }
 
 impl SimulatedSource {
-    /// A virtual rig built from `rig` and `config`, sampled at `rate_hz` (0 < rate ≤ 10 kHz).
+    /// A virtual rig built from `rig` and `config`, sampled at `rate_hz` ([`MIN_RATE_HZ`] …
+    /// [`MAX_RATE_HZ`]).
     pub fn new(rig: Rig, config: SimConfig, rate_hz: f64) -> Result<SimulatedSource, SourceError> {
         Self::from_virtual_rig(VirtualRig::new(rig, config), rate_hz)
     }
 
     /// Wraps a virtual rig that already exists (e.g. with the magnet placed).
     pub fn from_virtual_rig(rig: VirtualRig, rate_hz: f64) -> Result<SimulatedSource, SourceError> {
-        if !(rate_hz > 0.0 && rate_hz <= 10_000.0) {
+        // A rate near 0 would make the frame period overflow a Duration (1e-300 Hz).
+        if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&rate_hz) {
             return Err(SourceError::Config(format!(
-                "simulator rate {rate_hz} Hz is outside 0 … 10000 Hz"
+                "simulator rate {rate_hz} Hz is outside {MIN_RATE_HZ} … {MAX_RATE_HZ} Hz"
             )));
         }
         let description = format!(
@@ -78,7 +84,13 @@ impl FrameSource for SimulatedSource {
 }
 
 fn run(mut ctx: SourceContext, mut rig: VirtualRig, rate_hz: f64) {
-    let period = Duration::from_secs_f64(1.0 / rate_hz);
+    // The rate was checked; a period a Duration cannot hold still ends the thread, not panics.
+    let Ok(period) = Duration::try_from_secs_f64(1.0 / rate_hz) else {
+        ctx.set_state(LinkState::Error(format!(
+            "simulator rate {rate_hz} Hz gives no frame period"
+        )));
+        return;
+    };
     let mut firmware = Firmware::new(rate_hz);
     let mut start = Instant::now();
     // The virtual rig's clock follows the wall clock, so its offsets drift in real time.
@@ -161,8 +173,46 @@ mod tests {
     }
 
     #[test]
+    fn a_paused_raw_log_writes_nothing_until_resumed() {
+        use crate::acquisition::codec::frame_len;
+        use crate::acquisition::raw::RawRecorder;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("frames.v1");
+        let source =
+            SimulatedSource::new(Rig::default_rig(), SimConfig::default(), 1000.0).unwrap();
+        // Paused first, so every frame the log sees is paused.
+        source.request(SourceRequest::PauseRawLog(true));
+        source.request(SourceRequest::RecordRaw(Some(path.clone())));
+        let rx = source.frames();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while source.status().stats.raw_log.is_none() && Instant::now() < deadline {
+            rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        }
+        // Frames made before the log started may still wait in the channel.
+        let _ = rx.try_iter().count();
+        // More idle frames than the ring holds (400 × 206 bytes): the file stays empty.
+        for _ in 0..400 {
+            rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        }
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), 0);
+        assert_eq!(source.status().stats.raw_log.unwrap().bytes, 0);
+        // Resumed: the last RING_BYTES (what led up to now), then whole frames.
+        source.request(SourceRequest::PauseRawLog(false));
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while source.status().stats.raw_log.is_some_and(|r| r.bytes == 0)
+            && Instant::now() < deadline
+        {
+            rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        }
+        drop(source);
+        let len = std::fs::metadata(&path).unwrap().len() as usize;
+        assert!(len >= RawRecorder::RING_BYTES, "{len}");
+        assert_eq!((len - RawRecorder::RING_BYTES) % frame_len(32), 0, "{len}");
+    }
+
+    #[test]
     fn a_bad_rate_is_refused() {
-        for rate in [0.0, -1.0, f64::NAN, 1e6] {
+        for rate in [0.0, -1.0, f64::NAN, 1e6, 1e-300, 0.01] {
             assert!(SimulatedSource::new(Rig::default_rig(), SimConfig::default(), rate).is_err());
         }
     }

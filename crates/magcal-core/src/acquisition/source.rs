@@ -57,6 +57,10 @@ pub struct SourceStats {
     pub version_errors: u64,
     /// Sync and version followed by a sensor count the decoder does not accept.
     pub size_errors: u64,
+    /// Of those, whole frames with a right CRC: frames of another array size.
+    pub other_size_frames: u64,
+    /// The sensor count of the last such frame.
+    pub other_size_sensors: Option<usize>,
     /// Sequence numbers that jumped far back: the device restarted.
     pub sequence_restarts: u64,
     /// CPU time the reader thread has used so far, seconds (0 where the OS cannot tell).
@@ -103,6 +107,10 @@ pub enum SourceRequest {
     /// without a byte stream (the simulator) record the v1 encoding of each frame they
     /// produce. A replay of the file with the same rig's link reproduces the session.
     RecordRaw(Option<PathBuf>),
+    /// Pause the raw log (`true`: keep only the latest bytes in memory, write nothing) or
+    /// resume it (`false`: write what was kept, then everything). Applies to the raw log in
+    /// progress and to later ones; a source starts unpaused.
+    PauseRawLog(bool),
 }
 
 pub trait FrameSource: Send {

@@ -68,6 +68,7 @@ impl SourceHandle {
             recorder: None,
             requests_closed: false,
             held_raw_log: None,
+            raw_paused: false,
         };
         let thread = std::thread::Builder::new()
             .name(thread_name.to_string())
@@ -123,6 +124,8 @@ pub(crate) struct SourceContext {
     /// Set by a source whose byte stream is not open yet (a serial port): a raw log asked
     /// for meanwhile starts when it opens, so a port that never opens leaves no file.
     held_raw_log: Option<Option<PathBuf>>,
+    /// [`SourceRequest::PauseRawLog`]: applies to every raw log this source starts.
+    raw_paused: bool,
 }
 
 impl SourceContext {
@@ -156,6 +159,8 @@ impl SourceContext {
             s.crc_errors = d.crc_errors;
             s.version_errors = d.version_errors;
             s.size_errors = d.size_errors;
+            s.other_size_frames = d.other_size_frames;
+            s.other_size_sensors = d.other_size_sensors;
             s.resyncs = d.resyncs;
             s.discarded_bytes = d.discarded_bytes;
             s.lost_frames = d.lost_frames;
@@ -274,7 +279,10 @@ impl SourceContext {
     pub(crate) fn start_raw_log(&mut self, path: Option<&std::path::Path>) {
         self.stop_raw_log();
         let Some(path) = path else { return };
-        match RawRecorder::create(path) {
+        match RawRecorder::create(path).and_then(|mut r| {
+            r.set_paused(self.raw_paused)?;
+            Ok(r)
+        }) {
             Ok(r) => {
                 self.recorder = Some(r);
                 let raw = self.raw_log_status();
@@ -373,6 +381,13 @@ impl SourceContext {
                 self.held_raw_log = Some(path)
             }
             SourceRequest::RecordRaw(path) => self.start_raw_log(path.as_deref()),
+            SourceRequest::PauseRawLog(paused) => {
+                self.raw_paused = paused;
+                if let Some(r) = &mut self.recorder {
+                    let result = r.set_paused(paused);
+                    self.after_raw_write(result);
+                }
+            }
             other => rest.push(other),
         }
     }

@@ -331,6 +331,30 @@ fn bytes_that_never_sync_suggest_a_wrong_baud_rate() {
     assert!(s.stats.discarded_bytes > 500);
 }
 
+#[test]
+fn frames_of_another_sensor_count_say_so_not_wrong_baud() {
+    let (mut master, _slave, path) = pty();
+    let source = SerialSource::open(fast_config(&path)).unwrap();
+    let mut fw = Firmware::new(100.0);
+    let mut frames = Vec::new();
+    let s = wait_for(&source, &mut frames, Duration::from_secs(5), |s, _| {
+        let mut bytes = Vec::new();
+        let thirty: Vec<u16> = counts(1).into_iter().take(90).collect();
+        encode_frame(&fw.next_frame(thirty), &mut bytes).unwrap();
+        let _ = master.write_all(&bytes);
+        matches!(s.state, LinkState::Error(_))
+    });
+    match &s.state {
+        LinkState::Error(m) => {
+            assert!(m.contains("frames carry 30 sensors, the rig has 32"), "{m}");
+            assert!(!m.contains("baud"), "{m}");
+        }
+        other => panic!("expected an error, got {other:?}"),
+    }
+    assert!(frames.is_empty());
+    assert_eq!(s.stats.other_size_sensors, Some(30));
+}
+
 fn send(master: &mut TTYPort, fw: &mut Firmware) {
     let mut b = Vec::new();
     encode_frame(&fw.next_frame(counts(1)), &mut b).unwrap();
