@@ -9,7 +9,10 @@ use magcal::gui::state::View;
 #[test]
 fn create_a_session_from_the_start_screen_and_reopen_it() {
     let dir = tempfile::tempdir().unwrap();
-    let mut h = harness(persisted_in(dir.path()));
+    let mut persisted = persisted_in(dir.path());
+    // Every frame in the raw log, not only around captures (tests/gui/raw_log.rs).
+    persisted.settings.keep_all_raw_frames = true;
+    let mut h = harness(persisted);
     h.run_steps(2);
     assert_eq!(h.state().state.view, View::Start);
 
@@ -50,7 +53,8 @@ fn create_a_session_from_the_start_screen_and_reopen_it() {
         .as_ref()
         .is_some_and(|a| a.live.frames_received > 10)));
 
-    // Every received frame is also in the session's raw log, readable as v1 frames.
+    // With the keep-all setting every received frame is also in the session's raw log,
+    // readable as v1 frames.
     let session_dir = h.state().state.persisted.recent_sessions[0].clone();
     let raw_dir = session_dir.join("raw");
     assert!(
