@@ -13,6 +13,7 @@ mod report;
 mod results;
 mod session;
 mod session_lock;
+mod streams;
 mod support;
 mod track;
 mod trust;
