@@ -72,12 +72,7 @@ pub(super) fn draw(
                     .inner_margin(6.0),
             )
             .show(ui, |ui| {
-                repair_strip(
-                    ui,
-                    &active.session,
-                    active.read_only.is_none(),
-                    commands,
-                )
+                repair_strip(ui, &active.session, active.read_only.is_none(), commands)
             });
     }
     if let Some(unsaved) = state.session.as_ref().and_then(|a| a.unsaved.as_ref()) {
