@@ -136,7 +136,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .with_context(|| format!("preparing the fit of {}", input.description))?;
             crate::session::FitInput {
                 input: calibration_input,
-                captures: input.captures.clone(),
+                // Moved, not copied: a large file is held once.
+                captures: std::mem::take(&mut input.captures),
                 applied: Default::default(),
             }
         }

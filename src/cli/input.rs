@@ -60,7 +60,7 @@ pub fn load(input: &Path, rig_override: Option<&Path>) -> anyhow::Result<Input> 
         let rig = Rig::load_or_default(rig_override)?;
         // Columns `sNN_a` are sensor NN: put them in the rig's order, by id.
         let captures = captures
-            .for_sensor_ids(&rig.sensor_ids(), &input.display().to_string())
+            .into_sensor_ids(&rig.sensor_ids(), &input.display().to_string())
             .with_context(|| format!("matching the captures' sensors to rig `{}`", rig.name))?;
         Ok(Input {
             rig,

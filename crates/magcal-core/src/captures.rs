@@ -269,8 +269,9 @@ impl CaptureSet {
     }
 
     /// Reads a captures CSV line by line (never the whole file at once). A file whose
-    /// captures would take more memory than the limit ([`crate::memory`], about twice the
-    /// file's size) is refused before it is read.
+    /// captures would take more memory than the limit ([`crate::memory`]) is refused before
+    /// it is read: parsed, a row takes about two and a half times its text (measured: a
+    /// 120 MB file of 5-sensor rows, 290 bytes a row), so three times the file's size.
     pub fn load_csv(path: &Path) -> Result<CaptureSet, CapturesError> {
         let file = std::fs::File::open(path).map_err(|error| CapturesError::Io {
             path: path.to_path_buf(),
@@ -279,7 +280,7 @@ impl CaptureSet {
         if let Ok(meta) = file.metadata() {
             crate::memory::check_limit(
                 || format!("reading the captures ({} bytes)", meta.len()),
-                meta.len().saturating_mul(2),
+                meta.len().saturating_mul(3),
             )
             .map_err(|e| CapturesError::Content {
                 origin: path.display().to_string(),
@@ -365,6 +366,17 @@ impl CaptureSet {
             sensor_count: header.sensor_count,
             rows,
         })
+    }
+
+    /// [`CaptureSet::for_sensor_ids`] without a copy when the file's order is already `ids`
+    /// (sensors 1 ..= n in order, the usual case): a large file is then held once.
+    pub fn into_sensor_ids(self, ids: &[u32], origin: &str) -> Result<CaptureSet, CapturesError> {
+        let in_order = ids.len() == self.sensor_count
+            && ids.iter().enumerate().all(|(i, &id)| id as usize == i + 1);
+        if in_order {
+            return Ok(self);
+        }
+        self.for_sensor_ids(ids, origin)
     }
 
     /// The same captures with their counts in the order of `ids` (a rig's or a bundle's
@@ -883,6 +895,18 @@ mod tests {
             a.std_counts.as_ref().unwrap().len()
         );
         assert_eq!(set.for_sensor_ids(&[1, 2, 3, 4, 5], "mem").unwrap(), set);
+        assert_eq!(
+            set.clone()
+                .into_sensor_ids(&[1, 2, 3, 4, 5], "mem")
+                .unwrap(),
+            set
+        );
+        assert_eq!(
+            set.clone()
+                .into_sensor_ids(&[5, 4, 3, 2, 1], "mem")
+                .unwrap(),
+            reversed
+        );
 
         let e = set
             .for_sensor_ids(&[1, 2, 3, 4, 99], "mem")

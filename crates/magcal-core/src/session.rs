@@ -876,12 +876,12 @@ impl AppendedFile {
     /// Reads `path` without changing it. The complete lines must be UTF-8; a last line
     /// without a newline may be anything (it is torn if it is not text).
     fn read(path: &Path) -> Result<AppendedFile, SessionError> {
-        // Read whole, then parsed into about as much again: refused up front when that is
-        // over the memory limit (`crate::memory`).
+        // Read whole, then parsed into about two and a half times as much again (see
+        // `CaptureSet::load_csv`): refused up front when that is over the memory limit.
         if let Ok(meta) = std::fs::metadata(path) {
             crate::memory::check_limit(
                 || format!("reading {} ({} bytes)", path.display(), meta.len()),
-                meta.len().saturating_mul(2),
+                meta.len().saturating_mul(4),
             )
             .map_err(|e| SessionError::Invalid {
                 path: path.to_path_buf(),

@@ -74,8 +74,18 @@ fn long_protocol(poses: usize) -> Protocol {
 
 #[test]
 fn a_bundle_fit_of_2400_poses_stays_within_its_estimate() {
-    let poses = 2400;
-    let rig = small_rig();
+    fit_within_estimate(small_rig(), 2400);
+}
+
+/// The issue's case: 10 000 poses on the built-in 32-sensor rig (about a minute; run with
+/// `--ignored --nocapture` to see the figures).
+#[test]
+#[ignore]
+fn the_issues_10000_poses_of_32_sensors() {
+    fit_within_estimate(Rig::default_rig(), 10_000);
+}
+
+fn fit_within_estimate(rig: Rig, poses: usize) {
     let config = SimConfig {
         seed: 25,
         frames_per_step: Some(4),
@@ -88,14 +98,16 @@ fn a_bundle_fit_of_2400_poses_stays_within_its_estimate() {
     let estimate = calibration::working_memory_bytes(&options, rig.sensor_count(), poses);
     let before = CURRENT.load(Ordering::SeqCst);
     PEAK.store(before, Ordering::SeqCst);
+    let started = std::time::Instant::now();
     let result = calibration::calibrate(&input, &options, &mut |_| ControlFlow::Continue(()))
         .expect("the fit runs within the budget");
     let peak = PEAK.load(Ordering::SeqCst) - before;
     println!(
-        "{poses} poses × {} sensors: peak {:.1} MB above the input, estimate {:.1} MB",
+        "{poses} poses × {} sensors: peak {:.1} MB above the input, estimate {:.1} MB, {:.1} s",
         rig.sensor_count(),
         peak as f64 / 1e6,
-        estimate as f64 / 1e6
+        estimate as f64 / 1e6,
+        started.elapsed().as_secs_f64()
     );
     assert!(
         peak <= estimate as usize,
