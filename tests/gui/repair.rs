@@ -102,7 +102,13 @@ fn a_capture_not_saved_on_a_full_disk_is_kept_and_saved_on_retry() {
     std::os::unix::fs::symlink("/dev/full", &captures).unwrap();
 
     h.state_mut().push(Command::StartCapture);
-    h.run_steps(1);
+    // Frames count once the settling time after the (simulated) magnet last moved is past:
+    // sent earlier, they would all be dropped as settling and the capture would never end.
+    assert!(super::support::step_until(
+        &mut h,
+        std::time::Duration::from_secs(10),
+        |wb| wb.state.capture_progress().is_some_and(|p| !p.settling)
+    ));
     for seq in 20..1020 {
         super::quiet::send(&tx, seq);
     }
