@@ -247,10 +247,16 @@ fn yes() -> bool {
     true
 }
 
-fn units_table() -> BTreeMap<String, String> {
+/// `moment_source` decides what `moment_am2`'s text says: held fixed, or estimated.
+fn units_table(moment_source: &str) -> BTreeMap<String, String> {
+    let moment = if moment_source == MOMENT_CALIBRATED {
+        "magnet moment, A·m² (estimated by the fit, see moment_source)"
+    } else {
+        "magnet moment, A·m² (held fixed by the fit)"
+    };
     [
         ("position_m", "metres, world frame (y up, origin at the frame's base centre)"),
-        ("moment_am2", "magnet moment, A·m² (held fixed by the fit)"),
+        ("moment_am2", moment),
         (
             "gain_counts_per_tesla",
             "ADC counts per tesla, 3×3 row-major; counts = offset + G · B_world, rows = sensor x, y, z",
@@ -700,7 +706,7 @@ impl CalibrationBundle {
         };
         let file = BundleFile {
             schema_version: SCHEMA_VERSION,
-            units: units_table(),
+            units: units_table(&self.moment_source),
             rig: self.rig_name.clone(),
             method: self.method.clone(),
             created: self.created.clone(),
@@ -1158,6 +1164,19 @@ mod tests {
         let text = std::fs::read_to_string(&path).unwrap();
         assert!(text.contains("schema_version = 1") && text.contains("[units]"));
         assert!(text.contains("what = \"sensor\"") && text.contains("position_std_m"));
+        assert!(text.contains("(held fixed by the fit)"), "{text}");
+    }
+
+    #[test]
+    fn units_text_follows_the_moment_source() {
+        let (mut bundle, _) = sample();
+        bundle.moment_source = MOMENT_CALIBRATED.to_string();
+        let text = bundle.to_toml_string();
+        assert!(!text.contains("held fixed"), "{text}");
+        assert!(
+            text.contains("(estimated by the fit, see moment_source)"),
+            "{text}"
+        );
     }
 
     #[test]

@@ -136,6 +136,27 @@ pub struct RobustReport {
     pub placement: PlacementTolerance,
     /// The magnet's magnetisation axis in its holder, when estimated.
     pub magnet_axis: Option<MagnetAxisEstimate>,
+    /// The magnet's moment, when estimated (`estimate_moment`).
+    pub moment: Option<MomentEstimate>,
+}
+
+/// The moment the fit estimated, beside the rig's nominal one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MomentEstimate {
+    pub moment_am2: f64,
+    pub nominal_am2: f64,
+}
+
+impl MomentEstimate {
+    /// "the magnet's moment was estimated at 0.3119 A·m², 105.0 % of the rig's nominal 0.297 A·m²".
+    pub fn describe(&self) -> String {
+        format!(
+            "the magnet's moment was estimated at {:.4} A·m², {:.1} % of the rig's nominal {} A·m²",
+            self.moment_am2,
+            self.moment_am2 / self.nominal_am2 * 100.0,
+            self.nominal_am2
+        )
+    }
 }
 
 /// The magnetisation axis found by the fit, with its 1-σ uncertainty per tilt component.
@@ -1288,28 +1309,8 @@ fn fit_eliminating(
             .map(|c| V2::new(c[(0, 0)].max(0.0).sqrt(), c[(1, 1)].max(0.0).sqrt())),
     });
 
-    let mut moment_am2 = input.moment_am2;
-    if options.estimate_moment {
-        let mut log_sum = 0.0;
-        let mut n = 0usize;
-        for (p, s) in problems.iter().zip(&sensors) {
-            let (k, _) = super::decompose_gain(&p.axes, &s.gain);
-            for v in k.iter().filter(|v| **v > 0.0) {
-                log_sum += v.ln();
-                n += 1;
-            }
-        }
-        if n > 0 {
-            let alpha = (log_sum / n as f64).exp() / counts_per_tesla;
-            moment_am2 *= alpha;
-            for s in &mut sensors {
-                s.gain /= alpha;
-            }
-        }
-    }
-
     let sse = problem.sensor_sse(&sensors, &poses);
-    let fits = problems
+    let mut fits: Vec<SensorFit> = problems
         .iter()
         .zip(&sensors)
         .zip(sse.iter().zip(stds))
@@ -1322,7 +1323,7 @@ fn fit_eliminating(
             std,
         })
         .collect();
-    let report = robust_report(
+    let mut report = robust_report(
         &problem,
         (&sensors, &poses, &axis),
         &used_poses,
@@ -1331,6 +1332,35 @@ fn fit_eliminating(
         magnet_axis,
     );
     let refined = refined_poses(&problem, &sensors, &poses, &axis, &used_poses);
+    // Split the scale only now: the misfit, the robust weights and the refined poses above
+    // are computed by `problem`, whose field strength is the nominal moment's, so they need the
+    // gains that go with it. The readings predicted are the same either way.
+    let mut moment_am2 = input.moment_am2;
+    if options.estimate_moment {
+        let mut log_sum = 0.0;
+        let mut n = 0usize;
+        for (p, s) in problems.iter().zip(&fits) {
+            let (k, _) = super::decompose_gain(&p.axes, &s.gain);
+            for v in k.iter().filter(|v| **v > 0.0) {
+                log_sum += v.ln();
+                n += 1;
+            }
+        }
+        if n > 0 {
+            let alpha = (log_sum / n as f64).exp() / counts_per_tesla;
+            moment_am2 *= alpha;
+            for f in &mut fits {
+                f.gain /= alpha;
+                if let Some(std) = &mut f.std {
+                    std.gain_counts_per_tesla /= alpha;
+                }
+            }
+            report.moment = Some(MomentEstimate {
+                moment_am2,
+                nominal_am2: input.moment_am2,
+            });
+        }
+    }
     Ok(BundleOutcome {
         fits,
         history,
@@ -1500,6 +1530,7 @@ fn robust_report(
         clipped_readings,
         placement,
         magnet_axis,
+        moment: None,
     }
 }
 

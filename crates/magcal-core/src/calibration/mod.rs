@@ -40,7 +40,8 @@ pub mod paper;
 pub mod robust;
 
 pub use bundle_adjustment::{
-    BundleOptions, MagnetAxisEstimate, PlacementTolerance, RefinedPose, RobustReport,
+    BundleOptions, MagnetAxisEstimate, MomentEstimate, PlacementTolerance, RefinedPose,
+    RobustReport,
 };
 pub use robust::RobustLoss;
 
@@ -825,6 +826,9 @@ impl CalibrationResult {
             lines.push(robust.placement.describe());
             if let Some(axis) = &robust.magnet_axis {
                 lines.push(axis.describe());
+            }
+            if let Some(moment) = &robust.moment {
+                lines.push(moment.describe());
             }
             for (channel, weight) in &robust.downweighted_channels {
                 lines.push(format!(

@@ -193,6 +193,28 @@ fn moment_estimate_splits_the_scale_by_the_nominal_chain() {
     for (x, y) in a.iter().zip(&b) {
         assert!((x - y).abs() < 1e-6 * x.abs().max(1.0), "{x} vs {y}");
     }
+    // ... so the misfit and the robust weights are the same (issue 20 item 7: they were
+    // computed with the rescaled gains and the nominal moment, 5 % off on every reading).
+    let (f, e) = (fixed.rms_counts(), estimated.rms_counts());
+    println!("misfit fixed {f:.3} counts rms, estimated {e:.3}");
+    assert!(
+        e < 1.05 * f,
+        "misfit {e} with the moment estimated, {f} without"
+    );
+    let robust = estimated.robust.as_ref().expect("bundle report");
+    assert!(
+        robust.downweighted_channels.is_empty() && robust.downweighted_poses.is_empty(),
+        "clean data down-weighted: {robust:?}"
+    );
+    // The summary (`magcal fit`, the GUI's Fit screen) says what the moment came out as.
+    let said = |r: &CalibrationResult| {
+        r.robustness_lines()
+            .into_iter()
+            .find(|l| l.contains("moment was estimated"))
+    };
+    let line = said(&estimated).expect("the estimated moment is listed");
+    assert!(line.contains(&format!("{:.1} %", ratio * 100.0)), "{line}");
+    assert_eq!(said(&fixed), None);
 }
 
 #[test]
