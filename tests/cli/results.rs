@@ -616,3 +616,78 @@ fn locate_goes_on_past_an_unusable_row_naming_its_file_line() {
             .all(|(i, r)| i == 2 || r.contains(",true,"))
     );
 }
+
+/// Issue 20, item 7: the fixture's bundle with every sensor moved to z = 0 (a flat array in
+/// the x–y plane): the working volume derived from it has no width in z and no grid node.
+/// `evaluate` refuses it, and says why once (the cause was in the message and in the chain).
+#[test]
+fn the_working_volume_error_is_said_once() {
+    let (tmp, session, bundle) = fixture();
+    let mut left = 0;
+    let flat: Vec<String> = std::fs::read_to_string(bundle)
+        .unwrap()
+        .lines()
+        .map(|line| {
+            if line == "position_m = [" {
+                left = 3;
+                return line.to_string();
+            }
+            if left > 0 {
+                left -= 1;
+                if left == 0 {
+                    return "    0.0,".to_string();
+                }
+            }
+            line.to_string()
+        })
+        .collect();
+    let flat = write(tmp.path(), "flat.toml", &(flat.join("\n") + "\n"));
+    let r = magcal(&[
+        "evaluate",
+        "--bundle",
+        flat.to_str().unwrap(),
+        session.to_str().unwrap(),
+        "--no-cross-validation",
+        "--no-cramer-rao",
+    ]);
+    assert!(!r.ok, "{}", r.stdout);
+    assert_eq!(
+        r.stderr.matches("has no grid node").count(),
+        1,
+        "{}",
+        r.stderr
+    );
+}
+
+/// Issue 20, item 7: `fit --estimate-moment` on clean data fits as well as the fixed moment
+/// (nothing down-weighted), says the moment it estimated, and the bundle's `[units]` says it
+/// was estimated.
+#[test]
+fn fit_estimate_moment_says_the_moment_and_down_weights_nothing() {
+    let (tmp, session, _) = fixture();
+    let out = tmp.path().join("moment.toml");
+    // The CSV, not the session: the fit is not kept in the session the other tests share.
+    let csv = session.join("captures.csv");
+    let r = magcal(&[
+        "fit",
+        csv.to_str().unwrap(),
+        "--estimate-moment",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(r.ok, "{}", r.stderr);
+    assert!(!r.stdout.contains("down-weighted"), "{}", r.stdout);
+    assert!(
+        r.stdout.contains("the magnet's moment was estimated at")
+            && r.stdout.contains("% of the rig's nominal 0.297 A·m²"),
+        "{}",
+        r.stdout
+    );
+    let text = std::fs::read_to_string(&out).unwrap();
+    assert!(text.contains("moment_source = \"calibrated\""), "{text}");
+    assert!(
+        text.contains("(estimated by the fit, see moment_source)"),
+        "{text}"
+    );
+    assert!(!text.contains("held fixed"), "{text}");
+}

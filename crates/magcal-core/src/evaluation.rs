@@ -47,8 +47,10 @@ pub enum EvaluationError {
     EmptySet(EvaluationSet),
     #[error("the file's baseline has {got} values, expected {expected}")]
     BaselineLength { expected: usize, got: usize },
-    #[error("{which} model: {source}")]
-    Locate { which: String, source: LocateError },
+    // The cause is in the message, so it is not also a `source` (a field named so would be):
+    // `{:#}` would print it twice.
+    #[error("{which} model: {error}")]
+    Locate { which: String, error: LocateError },
     #[error(
         "no pose located: none of the {captures} captures could be located with either model \
          (first: capture {first_capture}: {first_message})"
@@ -65,10 +67,10 @@ pub enum EvaluationError {
         "cross-validation: the calibration input has {input} poses but the captures have {captures} pose rows"
     )]
     InputMismatch { input: usize, captures: usize },
-    #[error("cross-validation, fold without height {height_m} m: {source}")]
+    #[error("cross-validation, fold without height {height_m} m: {error}")]
     Calibration {
         height_m: f64,
-        source: CalibrationError,
+        error: CalibrationError,
     },
 }
 
@@ -403,10 +405,10 @@ fn build_model_evaluation(
 ) -> Result<(ModelEvaluation, bool), EvaluationError> {
     check_sensor_count(which, model, captures)?;
     let mut locator =
-        RawLocator::new(model, &options.locate, options.readout).map_err(|source| {
+        RawLocator::new(model, &options.locate, options.readout).map_err(|error| {
             EvaluationError::Locate {
                 which: which.to_string(),
-                source,
+                error,
             }
         })?;
     let (offsets, source) = offsets_for(model, captures, options.offsets)?;
@@ -763,10 +765,10 @@ pub fn cross_validate_by_height(
     if heights.len() < 2 {
         return Err(EvaluationError::TooFewHeights(heights.len()));
     }
-    let full = CalibrationInput::from_captures(rig, captures).map_err(|source| {
+    let full = CalibrationInput::from_captures(rig, captures).map_err(|error| {
         EvaluationError::Calibration {
             height_m: heights[0],
-            source,
+            error,
         }
     })?;
     cross_validate_input(&full, captures, fit, options, &mut |p| progress(&p.fit))
@@ -821,7 +823,7 @@ pub fn cross_validate_input(
             })
         };
         let result = calibration::calibrate(&input, fit, &mut on_fit)
-            .map_err(|source| EvaluationError::Calibration { height_m, source })?;
+            .map_err(|error| EvaluationError::Calibration { height_m, error })?;
         let model = result.array_model();
         let indices: Vec<usize> = held_out
             .iter()
