@@ -6,28 +6,12 @@ use std::io::Write;
 use super::support::{harness, persisted_in};
 use egui_kittest::kittest::Queryable;
 use magcal::gui::command::Command;
-use magcal::protocol::Protocol;
-use magcal::rig::Rig;
-use magcal::session::{Session, SessionMeta};
-use magcal::simulator::{SimConfig, simulate_session};
+use magcal::session::Session;
 
 #[test]
 fn a_torn_session_is_shown_left_alone_and_repaired_on_request() {
     let tmp = tempfile::tempdir().unwrap();
-    let rig = Rig::default_rig();
-    let protocol = Protocol::default_protocol();
-    let config = SimConfig {
-        frames_per_step: Some(5),
-        test_poses: 0,
-        ..SimConfig::default()
-    };
-    let simulated = simulate_session(&rig, &protocol, &config);
-    let dir = tmp.path().join("torn");
-    let mut session = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
-    for (i, capture) in simulated.captures.captures.into_iter().take(5).enumerate() {
-        session.append_capture(Some(i), capture).unwrap();
-    }
-    drop(session);
+    let dir = super::support::session_with_captures(&tmp.path().join("torn"), 5);
     let captures = dir.join("captures.csv");
     let good = std::fs::read(&captures).unwrap();
     let mut f = std::fs::OpenOptions::new()
@@ -150,20 +134,7 @@ fn a_capture_not_saved_on_a_full_disk_is_kept_and_saved_on_retry() {
 #[test]
 fn a_damaged_middle_line_is_shown_and_set_aside_on_request() {
     let tmp = tempfile::tempdir().unwrap();
-    let rig = Rig::default_rig();
-    let protocol = Protocol::default_protocol();
-    let config = SimConfig {
-        frames_per_step: Some(5),
-        test_poses: 0,
-        ..SimConfig::default()
-    };
-    let simulated = simulate_session(&rig, &protocol, &config);
-    let dir = tmp.path().join("damaged");
-    let mut session = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
-    for (i, capture) in simulated.captures.captures.into_iter().take(5).enumerate() {
-        session.append_capture(Some(i), capture).unwrap();
-    }
-    drop(session);
+    let dir = super::support::session_with_captures(&tmp.path().join("damaged"), 5);
     let captures = dir.join("captures.csv");
     let good = std::fs::read_to_string(&captures).unwrap();
     let lines: Vec<&str> = good.lines().collect();

@@ -6,10 +6,7 @@ use super::support::{harness, logged, persisted_in};
 use egui_kittest::kittest::Queryable;
 use magcal::gui::command::Command;
 use magcal::health::ExclusionTarget;
-use magcal::protocol::Protocol;
-use magcal::rig::Rig;
-use magcal::session::{EXCLUSIONS_FILE, JOURNAL_FILE, Session, SessionMeta};
-use magcal::simulator::{SimConfig, simulate_session};
+use magcal::session::{EXCLUSIONS_FILE, JOURNAL_FILE};
 
 fn exclude_sensor_7() -> Command {
     Command::Exclude {
@@ -21,20 +18,7 @@ fn exclude_sensor_7() -> Command {
 #[test]
 fn a_second_window_on_a_held_session_is_read_only_and_names_the_holder() {
     let tmp = tempfile::tempdir().unwrap();
-    let rig = Rig::default_rig();
-    let protocol = Protocol::default_protocol();
-    let config = SimConfig {
-        frames_per_step: Some(5),
-        test_poses: 0,
-        ..SimConfig::default()
-    };
-    let simulated = simulate_session(&rig, &protocol, &config);
-    let dir = tmp.path().join("held");
-    let mut session = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
-    for (i, capture) in simulated.captures.captures.into_iter().take(5).enumerate() {
-        session.append_capture(Some(i), capture).unwrap();
-    }
-    drop(session);
+    let dir = super::support::session_with_captures(&tmp.path().join("held"), 5);
 
     let mut first = harness(persisted_in(tmp.path()));
     let mut second = harness(persisted_in(tmp.path()));

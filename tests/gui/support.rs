@@ -74,3 +74,31 @@ pub fn overlaps(parts: &[(&str, egui::Rect)]) -> Vec<String> {
     }
     out
 }
+
+/// A session in `dir` with the default rig and protocol and its first `steps` steps captured
+/// from the simulator (5 frames a step); returns `dir`.
+pub fn session_with_captures(dir: &std::path::Path, steps: usize) -> std::path::PathBuf {
+    use magcal::protocol::Protocol;
+    use magcal::rig::Rig;
+    use magcal::session::{Session, SessionMeta};
+    use magcal::simulator::{SimConfig, simulate_session};
+    let rig = Rig::default_rig();
+    let protocol = Protocol::default_protocol();
+    let config = SimConfig {
+        frames_per_step: Some(5),
+        test_poses: 0,
+        ..SimConfig::default()
+    };
+    let simulated = simulate_session(&rig, &protocol, &config);
+    let mut session = Session::create(dir, SessionMeta::default(), &rig, &protocol).unwrap();
+    for (i, capture) in simulated
+        .captures
+        .captures
+        .into_iter()
+        .take(steps)
+        .enumerate()
+    {
+        session.append_capture(Some(i), capture).unwrap();
+    }
+    dir.to_path_buf()
+}
