@@ -8,6 +8,7 @@
 pub use magcal_core::{
     acquisition, atomic_file, bundle, calibration, captures, evaluation, fit_history, health,
     localization, model, physics, protocol, rig, session, session_lock, simulator, tracking,
+    volume,
 };
 
 pub mod cli;

@@ -72,8 +72,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .display()
         );
     }
-    let options = EvaluateOptions::for_rig(&input.rig);
+    let options = EvaluateOptions::for_bundle(&input.rig, &bundle);
     let evaluations = evaluation::evaluate_sets(&before, &after, &input.captures, &options)
+        .map_err(|e| e.for_rig(&input.rig.name))
         .with_context(|| format!("evaluating {}", input.description))?;
     outln!("{}", input.description)?;
     outln!(
@@ -124,8 +125,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if !args.no_cramer_rao {
         let noise = evaluation::measured_noise_counts(&input.captures).unwrap_or(1.5);
-        let map = evaluation::cramer_rao_map(&after, None, args.map_spacing_m, 0.02, noise)
-            .context("computing the Cramér–Rao map")?;
+        let map = evaluation::cramer_rao_map(
+            &after,
+            options.locate.working_volume.as_ref(),
+            args.map_spacing_m,
+            0.02,
+            noise,
+        )
+        .map_err(|e| e.for_rig(&input.rig.name))
+        .context("computing the Cramér–Rao map")?;
         out!("\n{}", evaluation::format_cramer_rao(&map))?;
     }
     Ok(())

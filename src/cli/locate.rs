@@ -183,6 +183,10 @@ pub struct LoadedArray {
     pub readout: Option<Readout>,
     /// The bundle's noise per channel (model order), when it has one.
     pub channel_noise_counts: Option<Vec<f64>>,
+    /// Where a cold start searches ([`CalibrationBundle::working_volume`] or the rig's).
+    pub volume: crate::localization::WorkingVolume,
+    /// The rig a volume error names.
+    pub rig_name: String,
 }
 
 /// The array of `--bundle` and/or `--rig`. A bundle is checked against the rig it is used
@@ -193,29 +197,28 @@ pub fn load_array(bundle: Option<&Path>, rig: Option<&Path>) -> anyhow::Result<L
         (Some(path), rig) => {
             let bundle = CalibrationBundle::load(path)?;
             let origin = path.display().to_string();
-            let readout = match rig {
+            let matched = match rig {
                 Some(rig) => {
                     let rig = Rig::load_or_default(Some(rig))?;
                     bundle.check_rig(&rig, &origin)?;
-                    Some(rig.readout)
+                    Some(rig)
                 }
                 None => {
                     let rig = Rig::default_rig();
                     if bundle.rig_name == rig.name {
                         bundle.check_rig(&rig, &origin)?;
-                        Some(rig.readout)
+                        Some(rig)
                     } else {
-                        bundle
-                            .check_rig(&rig, &origin)
-                            .is_ok()
-                            .then_some(rig.readout)
+                        bundle.check_rig(&rig, &origin).is_ok().then_some(rig)
                     }
                 }
             };
             Ok(LoadedArray {
                 model: bundle.to_array_model(),
-                readout,
+                readout: matched.as_ref().map(|r| r.readout),
                 channel_noise_counts: bundle.channel_noise_counts(),
+                volume: bundle.working_volume(matched.as_ref()).0,
+                rig_name: bundle.rig_name.clone(),
             })
         }
         (None, rig) => {
@@ -224,6 +227,8 @@ pub fn load_array(bundle: Option<&Path>, rig: Option<&Path>) -> anyhow::Result<L
                 model: ArrayModel::nominal(&rig),
                 readout: Some(rig.readout),
                 channel_noise_counts: None,
+                volume: rig.working_volume(&[]).0,
+                rig_name: rig.name.clone(),
             })
         }
     }
@@ -268,6 +273,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         model,
         readout,
         channel_noise_counts: noise,
+        volume,
+        rig_name,
     } = load_array(args.bundle.as_deref(), args.rig.as_deref())?;
     let frames = read_frames(&args.frames)?;
     let file = args.frames.display().to_string();
@@ -287,8 +294,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .flat_map(|s| s.offset_counts.iter().copied())
             .collect(),
     };
-    let mut locator =
-        RawLocator::with_channel_noise(&model, &LocateOptions::default(), readout, noise)?;
+    let options = LocateOptions {
+        working_volume: Some(volume),
+        ..LocateOptions::default()
+    };
+    let mut locator = RawLocator::with_channel_noise(&model, &options, readout, noise)
+        .map_err(|e| e.for_rig(&rig_name))?;
     // `--out` is written whole at the end through the atomic path (a few kB per hundred rows):
     // a failure leaves the previous file, never half of one.
     let mut buffer: Vec<u8> = Vec::new();

@@ -86,6 +86,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(deg) = args.placement_deg {
         config.placement_sigma_rad = deg.to_radians();
     }
+    // A protocol the rig cannot see would make a session whose fit fails later.
+    crate::volume::check_reach(&rig, &protocol, Some(config.noise_counts))?;
     let simulated = simulate_session(&rig, &protocol, &config);
     let meta = SessionMeta {
         name: args

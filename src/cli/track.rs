@@ -299,8 +299,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     let array = load_array(Some(&args.bundle), args.rig.as_deref())?;
     let sensors = array.model.sensors.len();
-    let mut tracker = LiveTracker::new(&array.model, array.readout, array.channel_noise_counts)
-        .with_context(|| format!("cannot track with {}", args.bundle.display()))?;
+    let mut tracker = LiveTracker::with_volume(
+        &array.model,
+        array.readout,
+        array.channel_noise_counts,
+        Some(array.volume),
+    )
+    .with_context(|| format!("cannot track with {}", args.bundle.display()))?;
     tracker.set_source_name(&args.port);
     let mut sink = match args.udp {
         Some(to) => {

@@ -88,9 +88,10 @@ impl Tracker {
         model: &ArrayModel,
         readout: Option<Readout>,
         channel_noise_counts: Option<Vec<f64>>,
+        volume: Option<WorkingVolume>,
         repaint: impl Fn() + Send + 'static,
     ) -> anyhow::Result<Tracker> {
-        let mut live = LiveTracker::new(model, readout, channel_noise_counts)
+        let mut live = LiveTracker::with_volume(model, readout, channel_noise_counts, volume)
             .with_context(|| format!("cannot track with {label}"))?;
         let working_volume = *live.working_volume();
         let sensor_count = live.sensor_count();
@@ -342,7 +343,7 @@ mod tests {
         let rig = Rig::default_rig();
         let model = ArrayModel::nominal(&rig);
         let mut tracker =
-            Tracker::start("test".into(), &model, Some(rig.readout), None, || {}).unwrap();
+            Tracker::start("test".into(), &model, Some(rig.readout), None, None, || {}).unwrap();
         let pose = MagnetPose::new(Vector3::new(0.03, 0.12, -0.02), Vector3::x());
         let counts: Vec<u16> = model
             .predict_raw_counts(Some(&pose))

@@ -63,7 +63,7 @@ pub fn cross_validate(
         input,
         captures,
         options,
-        &EvaluateOptions::for_rig(&input.nominal),
+        &EvaluateOptions::for_rig(&input.nominal).with_volume(input.working_volume().0),
         &mut on_progress,
     );
     match result {
@@ -119,17 +119,19 @@ pub fn map_noise_counts(captures: &CaptureSet) -> (f64, NoiseSource) {
 /// captures' noise. Tests call this to compare with what the screen shows.
 pub fn compute_cramer_rao(
     model: &ArrayModel,
+    volume: Option<&crate::localization::WorkingVolume>,
     captures: &CaptureSet,
     spacing_m: f64,
     model_label: String,
 ) -> anyhow::Result<CramerRaoOutcome> {
-    compute_cramer_rao_until(model, captures, spacing_m, model_label, &|| false)?
+    compute_cramer_rao_until(model, volume, captures, spacing_m, model_label, &|| false)?
         .context("Cramér–Rao map cancelled")
 }
 
 /// [`compute_cramer_rao`] that gives up (`Ok(None)`) when `stop` returns true.
 pub fn compute_cramer_rao_until(
     model: &ArrayModel,
+    volume: Option<&crate::localization::WorkingVolume>,
     captures: &CaptureSet,
     spacing_m: f64,
     model_label: String,
@@ -139,7 +141,7 @@ pub fn compute_cramer_rao_until(
     let (noise_counts, noise) = map_noise_counts(captures);
     let map = evaluation::cramer_rao_map_until(
         model,
-        None,
+        volume,
         spacing_m,
         MAP_CLEARANCE_M,
         noise_counts,
@@ -211,6 +213,7 @@ mod tests {
         let captures = simulate_session(&rig, &Protocol::default_protocol(), &config).captures;
         let out = compute_cramer_rao(
             &ArrayModel::nominal(&rig),
+            None,
             &captures,
             0.04,
             "nominal".into(),

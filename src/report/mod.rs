@@ -282,7 +282,7 @@ impl ReportData {
             model.excluded_channels.sort_unstable();
             model.excluded_channels.dedup();
         }
-        let eval_options = EvaluateOptions::for_rig(&source.rig);
+        let eval_options = EvaluateOptions::for_bundle(&source.rig, bundle);
         let evaluation =
             match evaluation::evaluate_sets_until(&before, &after, captures, &eval_options, stop) {
                 Ok(Some(e)) => Outcome::Done(e),
@@ -330,7 +330,7 @@ impl ReportData {
         } else {
             match evaluation::cramer_rao_map_until(
                 &after,
-                None,
+                eval_options.locate.working_volume.as_ref(),
                 options.map_spacing_m,
                 0.02,
                 noise_counts,

@@ -180,6 +180,9 @@ pub struct CalibrationBundle {
     pub downweighted: Vec<Downweighted>,
     /// In rig order.
     pub sensors: Vec<BundleSensor>,
+    /// The working volume the bundle was calibrated over (`[volume]`, SPEC §7.4); `None` in
+    /// bundles made before it was recorded (derived from the sensors' layout then).
+    pub volume: Option<crate::volume::WorkingVolume>,
 }
 
 // ---- on-disk layout (loose types so that validation can name the field) ----
@@ -206,6 +209,8 @@ struct BundleFile {
     excluded: Vec<ItemFile>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     downweighted: Vec<ItemFile>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    volume: Option<crate::volume::VolumeFile>,
     sensors: Vec<SensorFile>,
 }
 
@@ -285,6 +290,10 @@ fn units_table(moment_source: &str) -> BTreeMap<String, String> {
             "ADC counts; a reading this close to a rail is clipped and left out",
         ),
         ("channel index", "3 · (sensor position in [[sensors]]) + axis (0 x, 1 y, 2 z)"),
+        (
+            "volume",
+            "the working volume calibrated over, metres, world frame: shape, centre_m, half_extents_m along x_axis, y, axis (SPEC §7.4)",
+        ),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v.to_string()))
@@ -538,7 +547,23 @@ impl CalibrationBundle {
                         .filter(|n| n.iter().all(|v| v.is_finite() && *v >= 0.0)),
                 })
                 .collect(),
+            volume: Some(input.working_volume().0),
         }
+    }
+
+    /// The working volume locate, evaluate, the maps and tracking use with this bundle: the
+    /// recorded one, else `rig`'s `[volume]`, else one derived from the sensors' layout
+    /// ([`crate::volume::resolve`], the one rule).
+    pub fn working_volume(
+        &self,
+        rig: Option<&Rig>,
+    ) -> (crate::volume::WorkingVolume, crate::volume::VolumeSource) {
+        crate::volume::resolve(
+            self.volume.as_ref(),
+            rig.map(|r| &r.volume),
+            &crate::volume::model_placements(&self.to_array_model()),
+            &[],
+        )
     }
 
     /// Noise per channel (3 per sensor, bundle order) when every sensor has it, for
@@ -726,6 +751,7 @@ impl CalibrationBundle {
                 .iter()
                 .map(|d| item(&d.item, None, Some(d.weight)))
                 .collect(),
+            volume: self.volume.map(|v| v.to_file()),
             sensors: self
                 .sensors
                 .iter()
@@ -1118,7 +1144,34 @@ impl Validator<'_> {
             excluded,
             downweighted,
             sensors,
+            volume: match &file.volume {
+                None => None,
+                Some(v) => Some(self.volume(v)?),
+            },
         })
+    }
+
+    /// The recorded working volume: a shape with its centre, size and axes.
+    fn volume(
+        &self,
+        v: &crate::volume::VolumeFile,
+    ) -> Result<crate::volume::WorkingVolume, BundleError> {
+        let Some(shape) = v.shape else {
+            return Err(self.err("volume.shape", "missing: box, cylinder or ellipsoid"));
+        };
+        if v.range_m.is_some() {
+            return Err(self.err(
+                "volume.range_m",
+                "belongs in a rig's [volume], not a bundle's",
+            ));
+        }
+        let volume = v
+            .declared(shape)
+            .map_err(|(field, message)| self.err(&field, message))?;
+        volume
+            .check()
+            .map_err(|message| self.err("volume", message))?;
+        Ok(volume)
     }
 }
 

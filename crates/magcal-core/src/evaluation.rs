@@ -168,6 +168,19 @@ pub struct EvaluateOptions {
     pub readout: Option<Readout>,
 }
 
+impl EvaluationError {
+    /// Names `rig` in a working-volume error ([`LocateError::for_rig`]).
+    pub fn for_rig(self, rig: &str) -> EvaluationError {
+        match self {
+            EvaluationError::Locate { which, error } => EvaluationError::Locate {
+                which,
+                error: error.for_rig(rig),
+            },
+            other => other,
+        }
+    }
+}
+
 impl EvaluateOptions {
     /// The defaults, with the rails of `rig`'s ADC.
     pub fn for_rig(rig: &Rig) -> EvaluateOptions {
@@ -175,6 +188,19 @@ impl EvaluateOptions {
             readout: Some(rig.readout),
             ..EvaluateOptions::default()
         }
+    }
+
+    /// [`EvaluateOptions::for_rig`] searching `bundle`'s working volume
+    /// ([`CalibrationBundle::working_volume`]: recorded, the rig's, or derived), so every
+    /// model evaluated with it (before and after) is located over the same region.
+    pub fn for_bundle(rig: &Rig, bundle: &crate::bundle::CalibrationBundle) -> EvaluateOptions {
+        EvaluateOptions::for_rig(rig).with_volume(bundle.working_volume(Some(rig)).0)
+    }
+
+    /// These options with the cold start over `volume`.
+    pub fn with_volume(mut self, volume: WorkingVolume) -> EvaluateOptions {
+        self.locate.working_volume = Some(volume);
+        self
     }
 }
 
@@ -803,6 +829,11 @@ pub fn cross_validate_input(
             captures: pose_rows.len(),
         });
     }
+    // Every fold searches the volume of the whole calibration, unless the caller gave one.
+    let options = &match options.locate.working_volume {
+        Some(_) => *options,
+        None => options.with_volume(full.working_volume().0),
+    };
     let folds_total = heights.len();
     let mut folds = Vec::with_capacity(folds_total);
     for (fold, &height_m) in heights.iter().enumerate() {
@@ -989,14 +1020,24 @@ fn build_cramer_rao_map(
     let volume = volume
         .copied()
         .unwrap_or_else(|| WorkingVolume::from_model(model));
+    // A small volume (a patch's) gets a finer map than asked, so it has nodes across it.
+    let spacing_m = volume.coarse_spacing_m(spacing_m);
     if !localization::lattice_fits(volume.lattice_size(spacing_m)) {
         return Err(LocateError::InvalidOptions(format!(
-            "map spacing {spacing_m} m over {volume:?} needs more than {} lattice nodes",
+            "map spacing {spacing_m} m over the working volume ({}) needs more than {} lattice nodes",
+            volume.describe(),
             localization::MAX_LATTICE_NODES
         )));
     }
     let sensors: Vec<Vector3<f64>> = model.sensors.iter().map(|s| s.position_m).collect();
-    let nodes = volume.grid(spacing_m, clearance_m, &sensors);
+    let nodes = volume.lattice(spacing_m, clearance_m, &sensors);
+    if nodes.is_empty() {
+        return Err(LocateError::EmptyVolume {
+            volume: volume.describe(),
+            clearance_m,
+            rig: None,
+        });
+    }
     let mut points = Vec::with_capacity(nodes.len());
     let mut complete = true;
     for p in nodes {

@@ -24,3 +24,4 @@ pub mod session_lock;
 pub mod simulator;
 pub mod toml_error;
 pub mod tracking;
+pub mod volume;

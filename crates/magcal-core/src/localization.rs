@@ -27,31 +27,22 @@ use std::cell::Cell;
 
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::storage::Owned;
-use nalgebra::{DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, U5, Vector2, Vector3, Vector5};
+use nalgebra::{DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, U5, Vector3, Vector5};
 
 use crate::captures::channel_name;
 use crate::model::ArrayModel;
 use crate::physics::{self, MagnetPose};
 use crate::rig::{MIN_SENSORS, Readout};
 
-/// Vertical margin of the derived working volume below the lowest and above the highest
-/// sensor: half the default rig's layer spacing.
-const VERTICAL_MARGIN_M: f64 = 0.04;
 /// Re-centre the direction chart when a run ends farther than this from its centre (rad).
 const RECENTRE_RAD: f64 = 0.2;
 /// At most this many chart runs per refinement (each a full LM).
 const MAX_CHART_RUNS: usize = 4;
-/// Finest grid allowed, so a typo cannot ask for millions of nodes.
-const MIN_GRID_SPACING_M: f64 = 0.005;
+// Finest grid allowed, so a typo cannot ask for millions of nodes.
+use crate::volume::MIN_GRID_SPACING_M;
 /// Smallest per-channel noise a weight is made from: the ADC's quantisation noise, 1/√12 counts.
 pub const MIN_CHANNEL_NOISE_COUNTS: f64 = 0.288_675_134_594_812_9;
-/// Largest lattice a grid over the working volume may test.
-pub const MAX_LATTICE_NODES: f64 = 1e6;
-
-/// A lattice of `size` nodes is small enough to build (false for NaN).
-pub fn lattice_fits(size: f64) -> bool {
-    size.is_finite() && size <= MAX_LATTICE_NODES
-}
+pub use crate::volume::{MAX_LATTICE_NODES, lattice_fits};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LocateError {
@@ -69,6 +60,43 @@ pub enum LocateError {
     InvalidOptions(String),
     #[error("the data's sensors do not match the array's: {0}")]
     SensorIds(String),
+    /// The working volume has no grid node a cold start could use.
+    #[error("{}", empty_volume_message(.rig.as_deref(), volume, *clearance_m))]
+    EmptyVolume {
+        /// [`WorkingVolume::describe`] of the volume.
+        volume: String,
+        clearance_m: f64,
+        /// The rig whose `[volume]` to set, when the caller knows it ([`LocateError::for_rig`]).
+        rig: Option<String>,
+    },
+}
+
+fn empty_volume_message(rig: Option<&str>, volume: &str, clearance_m: f64) -> String {
+    let rig = rig.map_or_else(|| "the rig".to_string(), |r| format!("rig {r}"));
+    format!(
+        "the working volume ({volume}) has no grid node at least {:.0} mm from every sensor; \
+         set [volume] in {rig}: shape with centre_m and its size (SPEC §7.4), or range_m to \
+         reach farther from a flat array",
+        clearance_m * 1e3
+    )
+}
+
+impl LocateError {
+    /// Names `rig` in an [`LocateError::EmptyVolume`] (other errors are returned as they are).
+    pub fn for_rig(self, rig: &str) -> LocateError {
+        match self {
+            LocateError::EmptyVolume {
+                volume,
+                clearance_m,
+                ..
+            } => LocateError::EmptyVolume {
+                volume,
+                clearance_m,
+                rig: Some(rig.to_string()),
+            },
+            other => other,
+        }
+    }
 }
 
 /// For data whose sensors come as sensor 1, 2, … `sensor_count` (a frame, SPEC §9; the
@@ -83,140 +111,20 @@ pub fn channel_map_by_id(
     crate::captures::channel_map_by_id(sensor_count, &ids).map_err(LocateError::SensorIds)
 }
 
-/// The region the magnet is searched in from a cold start: an elliptic cylinder with a
-/// vertical axis (world y).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct WorkingVolume {
-    /// Centre of the ellipse in the x–z plane (x, z).
-    pub centre_xz_m: Vector2<f64>,
-    pub semi_axis_x_m: f64,
-    pub semi_axis_z_m: f64,
-    pub y_min_m: f64,
-    pub y_max_m: f64,
-}
-
-impl WorkingVolume {
-    /// The ellipse through the sensors (least squares on x²/a² + z²/b² = 1 about their
-    /// centroid) and their height range widened by 4 cm each way. For the default rig:
-    /// 0.22 × 0.17 m, y ∈ [0, 0.32] m.
-    pub fn from_model(model: &ArrayModel) -> WorkingVolume {
-        let n = model.sensors.len().max(1) as f64;
-        let centre = model.sensors.iter().fold(Vector2::zeros(), |acc, s| {
-            acc + Vector2::new(s.position_m.x, s.position_m.z)
-        }) / n;
-        // Normal equations of min Σ (u x² + v z² − 1)², u = 1/a², v = 1/b².
-        let (mut sxx, mut sxz, mut szz, mut sx, mut sz) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        let (mut max_x, mut max_z) = (0.0f64, 0.0f64);
-        let (mut y_min, mut y_max) = (f64::INFINITY, f64::NEG_INFINITY);
-        for s in &model.sensors {
-            let x2 = (s.position_m.x - centre.x).powi(2);
-            let z2 = (s.position_m.z - centre.y).powi(2);
-            sxx += x2 * x2;
-            sxz += x2 * z2;
-            szz += z2 * z2;
-            sx += x2;
-            sz += z2;
-            max_x = max_x.max(x2.sqrt());
-            max_z = max_z.max(z2.sqrt());
-            y_min = y_min.min(s.position_m.y);
-            y_max = y_max.max(s.position_m.y);
-        }
-        let det = sxx * szz - sxz * sxz;
-        let (mut a, mut b) = (max_x, max_z);
-        if det.abs() > 1e-30 {
-            let u = (sx * szz - sz * sxz) / det;
-            let v = (sz * sxx - sx * sxz) / det;
-            if u > 0.0 && v > 0.0 {
-                a = 1.0 / u.sqrt();
-                b = 1.0 / v.sqrt();
-            }
-        }
-        if !y_min.is_finite() {
-            (y_min, y_max) = (0.0, 0.0);
-        }
-        WorkingVolume {
-            centre_xz_m: centre,
-            semi_axis_x_m: a,
-            semi_axis_z_m: b,
-            y_min_m: y_min - VERTICAL_MARGIN_M,
-            y_max_m: y_max + VERTICAL_MARGIN_M,
-        }
-    }
-
-    /// Inside the ellipse shrunk by `margin_m` and within the height range.
-    pub fn contains(&self, point_m: &Vector3<f64>, margin_m: f64) -> bool {
-        let a = self.semi_axis_x_m - margin_m;
-        let b = self.semi_axis_z_m - margin_m;
-        if a <= 0.0 || b <= 0.0 {
-            return false;
-        }
-        let dx = (point_m.x - self.centre_xz_m.x) / a;
-        let dz = (point_m.z - self.centre_xz_m.y) / b;
-        dx * dx + dz * dz <= 1.0 + 1e-12
-            && point_m.y >= self.y_min_m - 1e-12
-            && point_m.y <= self.y_max_m + 1e-12
-    }
-
-    /// Nodes of the lattice box that [`WorkingVolume::grid`] would test at `spacing_m`.
-    pub fn lattice_size(&self, spacing_m: f64) -> f64 {
-        let steps = |extent: f64| (extent.max(0.0) / spacing_m).floor();
-        (2.0 * steps(self.semi_axis_x_m) + 1.0)
-            * (2.0 * steps(self.semi_axis_z_m) + 1.0)
-            * (steps(self.y_max_m - self.y_min_m) + 1.0)
-    }
-
-    /// Nodes of a cubic lattice with spacing `spacing_m` (centred on the volume) that lie inside
-    /// the ellipse shrunk by `clearance_m` and at least `clearance_m` from every sensor. Empty
-    /// when the lattice would exceed [`MAX_LATTICE_NODES`].
-    pub fn grid(
-        &self,
-        spacing_m: f64,
-        clearance_m: f64,
-        sensors_m: &[Vector3<f64>],
-    ) -> Vec<Vector3<f64>> {
-        let mut out = Vec::new();
-        let size = self.lattice_size(spacing_m);
-        if !(spacing_m.is_finite() && spacing_m > 0.0 && lattice_fits(size)) {
-            return out;
-        }
-        let half_steps = |extent: f64| (extent.max(0.0) / spacing_m).floor() as i64;
-        let nx = half_steps(self.semi_axis_x_m);
-        let nz = half_steps(self.semi_axis_z_m);
-        let height = self.y_max_m - self.y_min_m;
-        let ny = half_steps(height);
-        let y0 = self.y_min_m + 0.5 * (height - ny as f64 * spacing_m);
-        let clearance2 = clearance_m * clearance_m;
-        for iy in 0..=ny {
-            for ix in -nx..=nx {
-                for iz in -nz..=nz {
-                    let p = Vector3::new(
-                        self.centre_xz_m.x + ix as f64 * spacing_m,
-                        y0 + iy as f64 * spacing_m,
-                        self.centre_xz_m.y + iz as f64 * spacing_m,
-                    );
-                    if self.contains(&p, clearance_m)
-                        && sensors_m
-                            .iter()
-                            .all(|s| (s - p).norm_squared() >= clearance2)
-                    {
-                        out.push(p);
-                    }
-                }
-            }
-        }
-        out
-    }
-}
+pub use crate::volume::WorkingVolume;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LocateOptions {
     /// Noise per channel for the uncertainties; `None` estimates it from the residuals.
     pub noise_counts: Option<f64>,
-    /// Cold-start search region; `None` derives it from the model ([`WorkingVolume::from_model`]).
+    /// Cold-start search region; `None` derives it from the model's layout
+    /// ([`WorkingVolume::from_model`]); callers with a bundle or a rig pass
+    /// [`crate::volume::resolve`]'s.
     pub working_volume: Option<WorkingVolume>,
-    /// Spacing of the cold-start grid.
+    /// Coarsest spacing of the cold-start grid (adapted to the volume and refined near the
+    /// sensors, [`WorkingVolume::grid`]).
     pub grid_spacing_m: f64,
-    /// Grid nodes keep this far inside the ellipse and from every sensor.
+    /// Grid nodes keep this far from every sensor (and up to this far inside the volume's sides).
     pub sensor_clearance_m: f64,
     /// At most this many distinct grid minima seed LM on a cold start, best first; the search
     /// stops at the first fix whose residual RMS is below `early_accept_relative_residual` ×
@@ -711,9 +619,10 @@ impl Locator {
         let volume = options
             .working_volume
             .unwrap_or_else(|| WorkingVolume::from_model(model));
-        if !lattice_fits(volume.lattice_size(options.grid_spacing_m)) {
+        if !lattice_fits(volume.grid_lattice_size(options.grid_spacing_m)) {
             return Err(LocateError::InvalidOptions(format!(
-                "working volume {volume:?} at grid_spacing_m {} needs more than {MAX_LATTICE_NODES} lattice nodes",
+                "the working volume ({}) at grid_spacing_m {} needs more than {MAX_LATTICE_NODES} lattice nodes",
+                volume.describe(),
                 options.grid_spacing_m
             )));
         }
@@ -754,10 +663,11 @@ impl Locator {
             }
         }
         if grid.is_empty() {
-            return Err(LocateError::InvalidOptions(format!(
-                "the working volume {volume:?} has no grid node {} m from the sensors at spacing {} m",
-                options.sensor_clearance_m, options.grid_spacing_m
-            )));
+            return Err(LocateError::EmptyVolume {
+                volume: volume.describe(),
+                clearance_m: options.sensor_clearance_m,
+                rig: None,
+            });
         }
         Ok(Locator {
             set,
@@ -1181,24 +1091,10 @@ fn validate_options(o: &LocateOptions) -> Result<(), LocateError> {
             o.max_relative_residual
         ));
     }
-    if let Some(v) = &o.working_volume {
-        let values = [
-            v.centre_xz_m.x,
-            v.centre_xz_m.y,
-            v.semi_axis_x_m,
-            v.semi_axis_z_m,
-            v.y_min_m,
-            v.y_max_m,
-        ];
-        if !values.iter().all(|x| x.is_finite())
-            || v.semi_axis_x_m <= 0.0
-            || v.semi_axis_z_m <= 0.0
-            || v.y_max_m < v.y_min_m
-        {
-            return bad(format!(
-                "working_volume {v:?} must be finite with positive semi-axes and y_min ≤ y_max"
-            ));
-        }
+    if let Some(v) = &o.working_volume
+        && let Err(why) = v.check()
+    {
+        return bad(format!("working volume ({}): {why}", v.describe()));
     }
     Ok(())
 }

@@ -250,6 +250,8 @@ pub struct Rig {
     pub readout: Readout,
     pub link: LinkConfig,
     pub sensors: Vec<Sensor>,
+    /// Where the magnet can be (`[volume]`, SPEC §7.4); empty when the rig does not say.
+    pub volume: crate::volume::RigVolume,
 }
 
 /// On-disk layout; names fixed by the issue because other tools read them.
@@ -262,6 +264,8 @@ struct RigFile {
     adc: Option<AdcChain>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     link: Option<LinkConfig>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    volume: Option<crate::volume::VolumeFile>,
     sensors: Vec<SensorFile>,
 }
 
@@ -455,12 +459,19 @@ impl Rig {
                 axes,
             });
         }
+        let volume = match &file.volume {
+            None => crate::volume::RigVolume::default(),
+            Some(v) => v
+                .to_rig_volume()
+                .map_err(|(field, message)| invalid(field, message))?,
+        };
         Ok(Rig {
             name: file.name,
             magnet: file.magnet,
             readout,
             link,
             sensors,
+            volume,
         })
     }
 
@@ -471,6 +482,7 @@ impl Rig {
             adc: self.readout.adc().copied(),
             // A v1 link at the defaults is written as no section, as rigs were before [link].
             link: (self.link != LinkConfig::default()).then(|| self.link.clone()),
+            volume: self.volume_file(),
             sensors: self
                 .sensors
                 .iter()
@@ -482,6 +494,32 @@ impl Rig {
                 .collect(),
         };
         toml::to_string_pretty(&file).unwrap_or_default()
+    }
+
+    /// The `[volume]` table that reads back as [`Rig::volume`]; `None` when it says nothing.
+    fn volume_file(&self) -> Option<crate::volume::VolumeFile> {
+        let v = &self.volume;
+        if v.declared.is_none() && v.range_m.is_none() {
+            return None;
+        }
+        let mut file = v.declared.map(|d| d.to_file()).unwrap_or_default();
+        file.range_m = v.range_m;
+        Some(file)
+    }
+
+    /// The working volume of this rig without a bundle: its `[volume]`, or one derived from
+    /// `poses_m` (calibration poses, may be empty) or the sensors' layout
+    /// ([`crate::volume::resolve`]).
+    pub fn working_volume(
+        &self,
+        poses_m: &[Vector3<f64>],
+    ) -> (crate::volume::WorkingVolume, crate::volume::VolumeSource) {
+        crate::volume::resolve(
+            None,
+            Some(&self.volume),
+            &crate::volume::rig_placements(self),
+            poses_m,
+        )
     }
 
     /// The sensor ids in the rig's order.

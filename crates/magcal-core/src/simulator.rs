@@ -614,12 +614,19 @@ impl VirtualRig {
         }
     }
 
-    /// A random pose in the working volume, for held-out tests: well inside the frame,
-    /// between the lowest and highest platform heights, any direction.
-    pub fn random_working_pose(&mut self) -> MagnetPose {
-        let x = self.rng.random_range(-0.12..0.12);
-        let y = self.rng.random_range(0.08..0.27);
-        let z = self.rng.random_range(-0.08..0.08);
+    /// A random pose for held-out tests: uniform in the box from `lo_m` to `hi_m` (where the
+    /// protocol's poses are, [`pose_region`]), any direction.
+    pub fn random_pose_in(&mut self, lo_m: &Vector3<f64>, hi_m: &Vector3<f64>) -> MagnetPose {
+        let mut draw = |lo: f64, hi: f64| {
+            if hi > lo {
+                self.rng.random_range(lo..hi)
+            } else {
+                lo
+            }
+        };
+        let x = draw(lo_m.x, hi_m.x);
+        let y = draw(lo_m.y, hi_m.y);
+        let z = draw(lo_m.z, hi_m.z);
         let direction = loop {
             let v = normal3(&mut self.rng, 1.0);
             if v.norm() > 1e-6 {
@@ -661,6 +668,7 @@ impl SimulatedSession {
 /// a reference instrument, so they measure the calibration and not the platform.
 pub fn simulate_session(rig: &Rig, protocol: &Protocol, config: &SimConfig) -> SimulatedSession {
     let mut vr = VirtualRig::new(rig.clone(), config.clone());
+    let region = pose_region(protocol);
     let mut captures = Vec::new();
     let mut true_poses = Vec::new();
     let mut steps = Vec::new();
@@ -675,7 +683,14 @@ pub fn simulate_session(rig: &Rig, protocol: &Protocol, config: &SimConfig) -> S
     let test_frames = config.frames_per_step.unwrap_or(protocol.frames_per_pose);
     for (i, step) in protocol.steps.iter().enumerate() {
         if i == tests_at {
-            add_test_captures(&mut vr, config, test_frames, &mut captures, &mut true_poses);
+            add_test_captures(
+                &mut vr,
+                config,
+                &region,
+                test_frames,
+                &mut captures,
+                &mut true_poses,
+            );
             steps.resize(captures.len(), None);
         }
         vr.advance_s(config.step_setup_s);
@@ -695,7 +710,14 @@ pub fn simulate_session(rig: &Rig, protocol: &Protocol, config: &SimConfig) -> S
         steps.push(Some(i));
     }
     if tests_at == protocol.steps.len() {
-        add_test_captures(&mut vr, config, test_frames, &mut captures, &mut true_poses);
+        add_test_captures(
+            &mut vr,
+            config,
+            &region,
+            test_frames,
+            &mut captures,
+            &mut true_poses,
+        );
         steps.resize(captures.len(), None);
     }
     SimulatedSession {
@@ -709,16 +731,33 @@ pub fn simulate_session(rig: &Rig, protocol: &Protocol, config: &SimConfig) -> S
     }
 }
 
+/// The box around the protocol's poses (world axes): where its held-out tests are drawn, so
+/// they are where the protocol calibrated whatever the rig. A protocol without poses (none
+/// loads) gives the origin.
+pub fn pose_region(protocol: &Protocol) -> (Vector3<f64>, Vector3<f64>) {
+    let mut lo = Vector3::repeat(f64::INFINITY);
+    let mut hi = Vector3::repeat(f64::NEG_INFINITY);
+    for pose in protocol.steps.iter().filter_map(|s| s.pose) {
+        lo = lo.inf(&pose.position_m);
+        hi = hi.sup(&pose.position_m);
+    }
+    if !lo.iter().all(|v| v.is_finite()) {
+        return (Vector3::zeros(), Vector3::zeros());
+    }
+    (lo, hi)
+}
+
 fn add_test_captures(
     vr: &mut VirtualRig,
     config: &SimConfig,
+    region: &(Vector3<f64>, Vector3<f64>),
     frames: u32,
     captures: &mut Vec<Capture>,
     true_poses: &mut Vec<Option<MagnetPose>>,
 ) {
     for _ in 0..config.test_poses {
         vr.advance_s(config.step_setup_s);
-        let holder = vr.random_working_pose();
+        let holder = vr.random_pose_in(&region.0, &region.1);
         let magnetised = vr.set_holder_pose(holder);
         captures.push(vr.capture(StepKind::Test, Some(holder), frames));
         true_poses.push(Some(magnetised));

@@ -220,16 +220,27 @@ impl LiveTracker {
         readout: Option<Readout>,
         channel_noise_counts: Option<Vec<f64>>,
     ) -> Result<LiveTracker, TrackingError> {
+        LiveTracker::with_volume(model, readout, channel_noise_counts, None)
+    }
+
+    /// [`LiveTracker::new`] whose cold starts search `volume` (a bundle's,
+    /// [`CalibrationBundle::working_volume`]); `None` derives it from the model's layout.
+    pub fn with_volume(
+        model: &ArrayModel,
+        readout: Option<Readout>,
+        channel_noise_counts: Option<Vec<f64>>,
+        volume: Option<WorkingVolume>,
+    ) -> Result<LiveTracker, TrackingError> {
         let noise_counts = match &channel_noise_counts {
             Some(n) => n.iter().map(|v| v.max(MIN_CHANNEL_NOISE_COUNTS)).collect(),
             None => vec![DEFAULT_NOISE_COUNTS; model.channel_count()],
         };
-        let locator = RawLocator::with_channel_noise(
-            model,
-            &LocateOptions::default(),
-            readout,
-            channel_noise_counts,
-        )?;
+        let options = LocateOptions {
+            working_volume: volume,
+            ..LocateOptions::default()
+        };
+        let locator =
+            RawLocator::with_channel_noise(model, &options, readout, channel_noise_counts)?;
         let offsets_counts = model
             .sensors
             .iter()
@@ -252,10 +263,11 @@ impl LiveTracker {
         bundle: &CalibrationBundle,
         readout: Option<Readout>,
     ) -> Result<LiveTracker, TrackingError> {
-        LiveTracker::new(
+        LiveTracker::with_volume(
             &bundle.to_array_model(),
             readout,
             bundle.channel_noise_counts(),
+            Some(bundle.working_volume(None).0),
         )
     }
 

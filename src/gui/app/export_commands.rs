@@ -151,7 +151,8 @@ impl Workbench {
         );
         let model = fit.value.array_model();
         let noise = fit.value.bundle.channel_noise_counts();
-        self.start_tracker(label, &model, noise);
+        let volume = fit.value.bundle.working_volume(Some(&active.session.rig)).0;
+        self.start_tracker(label, &model, noise, volume);
     }
 
     pub(super) fn stop_tracking(&mut self) {
@@ -192,6 +193,7 @@ impl Workbench {
         label: String,
         model: &crate::model::ArrayModel,
         channel_noise_counts: Option<Vec<f64>>,
+        volume: crate::localization::WorkingVolume,
     ) {
         let wake = self.wake();
         let s = &mut self.state;
@@ -206,6 +208,7 @@ impl Workbench {
             model,
             Some(readout),
             channel_noise_counts,
+            Some(volume),
             move || wake(),
         ) {
             Ok(t) => {
@@ -249,7 +252,9 @@ impl Workbench {
             Ok(bundle) => {
                 let model = bundle.to_array_model();
                 let noise = bundle.channel_noise_counts();
-                self.start_tracker(format!("bundle {}", path.display()), &model, noise);
+                let rig = self.state.session.as_ref().map(|a| &a.session.rig);
+                let volume = bundle.working_volume(rig).0;
+                self.start_tracker(format!("bundle {}", path.display()), &model, noise, volume);
             }
             Err(e) => self
                 .state

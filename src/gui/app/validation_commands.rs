@@ -36,7 +36,7 @@ impl Workbench {
             }
         };
         let captures = active.session.effective_captures();
-        let options = EvaluateOptions::for_rig(&active.session.rig);
+        let options = EvaluateOptions::for_bundle(&active.session.rig, &fit.value.bundle);
         let basis = active.results.basis();
         // Dropping the task (a new fit, another session) stops it at the next capture.
         let work = move |ctx: &crate::gui::tasks::TaskCtx<()>| {
@@ -205,11 +205,14 @@ impl Workbench {
             return;
         };
         let model = fit.value.array_model();
+        let volume = fit.value.bundle.working_volume(Some(&active.session.rig)).0;
         let label = format!("{} fit", fit.value.method_name());
         let captures = active.session.effective_captures();
         let basis = active.results.basis();
         let work = move |ctx: &crate::gui::tasks::TaskCtx<()>| {
-            compute_cramer_rao_until(&model, &captures, spacing_m, label, &|| ctx.is_cancelled())
+            compute_cramer_rao_until(&model, Some(&volume), &captures, spacing_m, label, &|| {
+                ctx.is_cancelled()
+            })
         };
         match Task::spawn("cramer-rao-map", 1, wake, work) {
             Ok(task) => active.tasks.cramer_rao = Some(Running { task, basis }),

@@ -166,6 +166,14 @@ pub struct CalibrationInput {
 }
 
 impl CalibrationInput {
+    /// The working volume of this calibration: the rig's `[volume]`, or one derived from the
+    /// poses (or the sensors' layout) by [`crate::volume::resolve`]; the bundle records it.
+    pub fn working_volume(&self) -> (crate::volume::WorkingVolume, crate::volume::VolumeSource) {
+        let poses: Vec<nalgebra::Vector3<f64>> =
+            self.poses.iter().map(|p| p.pose.position_m).collect();
+        self.nominal.working_volume(&poses)
+    }
+
     /// Builds the input from a capture set: the mean baseline, and the `pose` rows (the `test`
     /// rows are held out for evaluation and ignored here). The counts must be in the rig's
     /// sensor order: a captures CSV read from another tool is put there by sensor id with

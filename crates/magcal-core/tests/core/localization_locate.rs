@@ -34,14 +34,30 @@ fn assert_found(fix: &Fix, truth: &MagnetPose) {
 
 #[test]
 fn working_volume_of_default_rig_matches_the_frame() {
+    // The elliptic cylinder through the ring of sensors, 4 cm (half a layer spacing) beyond
+    // the outer layers: 0.22 × 0.17 m, y ∈ [0, 0.32] m.
     let v = WorkingVolume::from_model(&nominal());
-    assert!((v.semi_axis_x_m - 0.22).abs() < 1e-9, "{v:?}");
-    assert!((v.semi_axis_z_m - 0.17).abs() < 1e-9, "{v:?}");
+    let inside = |x: f64, y: f64, z: f64| v.contains(&nalgebra::Vector3::new(x, y, z), 0.0);
     assert!(
-        v.y_min_m.abs() < 1e-9 && (v.y_max_m - 0.32).abs() < 1e-9,
-        "{v:?}"
+        inside(0.2199, 0.16, 0.0) && !inside(0.2201, 0.16, 0.0),
+        "{}",
+        v.describe()
     );
-    assert!(v.centre_xz_m.norm() < 1e-9);
+    assert!(
+        inside(0.0, 0.16, 0.1699) && !inside(0.0, 0.16, 0.1701),
+        "{}",
+        v.describe()
+    );
+    assert!(
+        inside(0.0, 0.0001, 0.0) && !inside(0.0, -0.0001, 0.0),
+        "{}",
+        v.describe()
+    );
+    assert!(
+        inside(0.0, 0.3199, 0.0) && !inside(0.0, 0.3201, 0.0),
+        "{}",
+        v.describe()
+    );
     let locator = Locator::new(&nominal(), &LocateOptions::default()).unwrap();
     assert!(locator.grid_len() > 100, "{}", locator.grid_len());
 }
@@ -495,11 +511,10 @@ fn free_function_matches_locator() {
 #[test]
 fn oversized_working_volumes_are_rejected() {
     let huge = WorkingVolume {
-        centre_xz_m: nalgebra::Vector2::zeros(),
-        semi_axis_x_m: 1e6,
-        semi_axis_z_m: 1e6,
-        y_min_m: 0.0,
-        y_max_m: 1.0,
+        shape: magcal_core::volume::VolumeShape::Cylinder,
+        centre_m: nalgebra::Vector3::new(0.0, 0.5, 0.0),
+        world_from_volume: nalgebra::Matrix3::identity(),
+        half_extents_m: nalgebra::Vector3::new(1e6, 1e6, 0.5),
     };
     let options = LocateOptions {
         working_volume: Some(huge),
