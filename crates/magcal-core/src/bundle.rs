@@ -12,6 +12,10 @@
 //! magnet_axis_tilt_rad = [tx, ty]         # optional: the magnetisation off the holder's axis
 //! adc_max_counts = 65535                  # optional: the readout's top rail
 //! rail_margin_counts = 10                 # optional: readings this close to a rail are clipped
+//! [magnet]                                # optional: the magnet model the fit used (SPEC §3.1)
+//! shape = "cylinder"                      # "sphere" | "cylinder" | "cuboid"; absent: dipole
+//! diameter_m = 0.01                       # and length_m (cylinder); length_m, width_m,
+//! length_m = 0.01                         # height_m (cuboid); diameter_m (sphere)
 //! [units]                                 # what every number means
 //! [[excluded]]                            # what = "sensor" (id) | "channel" | "pose" (index)
 //! [[downweighted]]                        # robust fits: what, index/id, weight
@@ -40,7 +44,8 @@
 //!    the rig's ADC);
 //! 3. signal s = r − `offset_counts`;
 //! 4. model: s ≈ G · B(position_m of the sensor; magnet at p with unit direction h and moment
-//!    `moment_am2`), G = `gain_counts_per_tesla`, B the point dipole of SPEC §3;
+//!    `moment_am2`), G = `gain_counts_per_tesla`, B the point dipole of SPEC §3, or the
+//!    finite magnet of `[magnet]` with the same moment (SPEC §3.1);
 //! 5. weight each residual by σ_ref / σ_c, σ_c = `noise_counts` (floored at 1/√12 counts),
 //!    σ_ref = their RMS over the used channels; without `noise_counts` every weight is 1;
 //! 6. minimise the weighted squares over (p, h), |h| = 1, by Levenberg–Marquardt
@@ -176,6 +181,8 @@ pub struct CalibrationBundle {
     pub magnet_axis: Option<MagnetAxis>,
     /// `None` in bundles made before the range was recorded.
     pub readout: Option<BundleReadout>,
+    /// The magnet model the fit used; the dipole in bundles without `[magnet]`.
+    pub magnet: crate::magnet::MagnetShape,
     pub excluded: Vec<Exclusion>,
     pub downweighted: Vec<Downweighted>,
     /// In rig order.
@@ -202,6 +209,8 @@ struct BundleFile {
     adc_max_counts: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     rail_margin_counts: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    magnet: Option<crate::magnet::MagnetShape>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     excluded: Vec<ItemFile>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -285,6 +294,10 @@ fn units_table(moment_source: &str) -> BTreeMap<String, String> {
             "ADC counts; a reading this close to a rail is clipped and left out",
         ),
         ("channel index", "3 · (sensor position in [[sensors]]) + axis (0 x, 1 y, 2 z)"),
+        (
+            "magnet",
+            "the magnet model the fit used: shape, sizes in metres (SPEC §3.1); absent: point dipole",
+        ),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v.to_string()))
@@ -493,6 +506,7 @@ impl CalibrationBundle {
                 max_counts: input.nominal.readout.max_counts(),
                 rail_margin_counts: crate::rig::RAIL_MARGIN_COUNTS,
             }),
+            magnet: result.magnet,
             excluded: result.exclusions.clone(),
             downweighted: result
                 .robust
@@ -590,6 +604,7 @@ impl CalibrationBundle {
             moment_am2: self.moment_am2,
             excluded_channels: self.excluded_channels(),
             magnet_axis: self.magnet_axis.unwrap_or_default(),
+            magnet: self.magnet,
         }
     }
 
@@ -716,6 +731,7 @@ impl CalibrationBundle {
             magnet_axis_tilt_rad: self.magnet_axis.map(|a| vec![a.tilt.x, a.tilt.y]),
             adc_max_counts: self.readout.map(|r| r.max_counts),
             rail_margin_counts: self.readout.map(|r| r.rail_margin_counts),
+            magnet: (!self.magnet.is_dipole()).then_some(self.magnet),
             excluded: self
                 .excluded
                 .iter()
@@ -1106,6 +1122,10 @@ impl Validator<'_> {
                 ));
             }
         };
+        let magnet = file.magnet.unwrap_or_default();
+        magnet
+            .validate(crate::rig::MAX_MAGNET_SIZE_M)
+            .map_err(|(key, message)| self.err(&format!("magnet.{key}"), message))?;
         Ok(CalibrationBundle {
             rig_name: file.rig,
             method: file.method,
@@ -1115,6 +1135,7 @@ impl Validator<'_> {
             moment_source,
             magnet_axis,
             readout,
+            magnet,
             excluded,
             downweighted,
             sensors,
@@ -1377,5 +1398,30 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("31 sensors"), "{err}");
+    }
+
+    #[test]
+    fn the_magnet_model_travels_in_the_bundle_and_old_bundles_are_dipoles() {
+        use crate::magnet::MagnetShape;
+        let (mut bundle, _) = sample();
+        assert_eq!(bundle.magnet, MagnetShape::Dipole);
+        let dipole_text = bundle.to_toml_string();
+        assert!(!dipole_text.contains("[magnet]"), "{dipole_text}");
+        bundle.magnet = MagnetShape::Cylinder {
+            diameter_m: 0.01,
+            length_m: 0.01,
+        };
+        let text = bundle.to_toml_string();
+        assert!(text.contains("[magnet]") && text.contains("shape = \"cylinder\""), "{text}");
+        let back = CalibrationBundle::from_toml_str(&text, "b.toml").unwrap();
+        assert_eq!(back.magnet, bundle.magnet);
+        assert_eq!(back.to_array_model().magnet, bundle.magnet);
+        // Bad sizes and unknown keys are refused naming the key.
+        let bad = text.replacen("diameter_m = 0.01", "diameter_m = -0.01", 1);
+        let err = load_err(&bad);
+        assert!(err.contains("magnet.diameter_m") && !err.contains('\n'), "{err}");
+        let unknown = text.replacen("shape = \"cylinder\"", "shape = \"disc\"", 1);
+        let err = load_err(&unknown);
+        assert!(err.contains("shape") && err.contains("disc"), "{err}");
     }
 }

@@ -14,6 +14,7 @@ pub mod fit_history;
 pub mod health;
 pub mod holder;
 pub mod localization;
+pub mod magnet;
 pub mod memory;
 pub mod model;
 pub mod physics;

@@ -31,7 +31,7 @@ use nalgebra::{DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, U5, Vector2, 
 
 use crate::captures::channel_name;
 use crate::model::ArrayModel;
-use crate::physics::{self, MagnetPose};
+use crate::physics::MagnetPose;
 use crate::rig::{MIN_SENSORS, Readout};
 
 /// Vertical margin of the derived working volume below the lowest and above the highest
@@ -303,6 +303,8 @@ struct SensorData {
 struct SensorSet {
     sensors: Vec<SensorData>,
     strength_tm3: f64,
+    /// The magnet model (SPEC §3.1).
+    magnet: crate::magnet::MagnetShape,
     channel_count: usize,
     used_channels: Vec<usize>,
     /// σ_ref / σ_c per channel (all channels, 1 without noise information).
@@ -388,6 +390,7 @@ impl SensorSet {
         Ok(SensorSet {
             sensors,
             strength_tm3: model.strength_tm3(),
+            magnet: model.magnet,
             channel_count,
             used_channels,
             weights,
@@ -403,7 +406,7 @@ impl SensorSet {
             if !s.used.iter().any(|&u| u) {
                 continue;
             }
-            let counts = s.gain * physics::field_t(self.strength_tm3, pose, &s.position_m);
+            let counts = s.gain * self.magnet.field_t(self.strength_tm3, pose, &s.position_m);
             for axis in 0..3 {
                 if s.used[axis] {
                     out[row] = counts[axis] - measured[row];
@@ -422,7 +425,7 @@ impl SensorSet {
             if !s.used.iter().any(|&u| u) {
                 continue;
             }
-            let fj = physics::field_with_jacobians(self.strength_tm3, pose, &s.position_m);
+            let fj = self.magnet.field_with_jacobians(self.strength_tm3, pose, &s.position_m);
             let d_position = s.gain * fj.d_field_d_magnet_position();
             let d_chart = s.gain * (fj.d_field_d_direction * tangent);
             for axis in 0..3 {

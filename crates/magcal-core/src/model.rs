@@ -27,6 +27,8 @@ pub struct ArrayModel {
     /// The magnet's magnetisation axis in its holder (SPEC §6.1): where a magnet placed with
     /// geometric direction H0 points its moment. Aligned unless a fit estimated it.
     pub magnet_axis: crate::holder::MagnetAxis,
+    /// The magnet's shape (SPEC §3.1): its field, scaled by `moment_am2`.
+    pub magnet: crate::magnet::MagnetShape,
 }
 
 impl ArrayModel {
@@ -48,6 +50,7 @@ impl ArrayModel {
             moment_am2: rig.magnet.moment_am2,
             excluded_channels: Vec::new(),
             magnet_axis: crate::holder::MagnetAxis::default(),
+            magnet: rig.magnet.shape,
         }
     }
 
@@ -85,7 +88,7 @@ impl ArrayModel {
         let strength = self.strength_tm3();
         let mut out = Vec::with_capacity(self.channel_count());
         for s in &self.sensors {
-            let b = physics::field_t(strength, pose, &s.position_m);
+            let b = self.magnet.field_t(strength, pose, &s.position_m);
             out.extend((s.gain_counts_per_tesla * b).iter());
         }
         out

@@ -221,9 +221,192 @@ impl Default for AdcChain {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MagnetSpec {
     pub moment_am2: f64,
+    /// The magnet's shape (SPEC §3.1); the point dipole when the rig names none.
+    pub shape: crate::magnet::MagnetShape,
+}
+
+/// Largest magnet dimension a rig may give, metres.
+pub const MAX_MAGNET_SIZE_M: f64 = 1.0;
+/// Largest remanence a rig may give, tesla (sintered NdFeB reaches about 1.5 T).
+pub const MAX_REMANENCE_T: f64 = 2.5;
+/// A moment and a remanence that are both given must agree this closely (relative).
+pub const MOMENT_REMANENCE_TOLERANCE: f64 = 0.01;
+
+/// `[magnet]` as written: a moment, or a shape with a remanence, or both (consistent).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MagnetFile {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    moment_am2: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    shape: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    diameter_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    length_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    width_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    height_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    remanence_t: Option<f64>,
+}
+
+impl MagnetFile {
+    fn from_spec(spec: &MagnetSpec) -> MagnetFile {
+        use crate::magnet::MagnetShape;
+        let mut file = MagnetFile {
+            moment_am2: Some(spec.moment_am2),
+            ..MagnetFile::default()
+        };
+        match spec.shape {
+            MagnetShape::Dipole => {}
+            MagnetShape::Sphere { diameter_m } => {
+                file.diameter_m = Some(diameter_m);
+            }
+            MagnetShape::Cylinder {
+                diameter_m,
+                length_m,
+            } => {
+                file.diameter_m = Some(diameter_m);
+                file.length_m = Some(length_m);
+            }
+            MagnetShape::Cuboid {
+                length_m,
+                width_m,
+                height_m,
+            } => {
+                file.length_m = Some(length_m);
+                file.width_m = Some(width_m);
+                file.height_m = Some(height_m);
+            }
+        }
+        if spec.shape != MagnetShape::Dipole {
+            file.shape = Some(spec.shape.name().to_string());
+        }
+        file
+    }
+
+    /// The checked magnet; errors name the key (`magnet.…`).
+    fn resolve(&self) -> Result<MagnetSpec, (String, String)> {
+        use crate::magnet::MagnetShape;
+        let key = |k: &str| format!("magnet.{k}");
+        let size = |k: &str, v: Option<f64>| -> Result<f64, (String, String)> {
+            match v {
+                None => Err((key(k), format!("missing: a {} needs it", self.shape_name()))),
+                Some(v) if v.is_finite() && v > 0.0 && v <= MAX_MAGNET_SIZE_M => Ok(v),
+                Some(v) => Err((
+                    key(k),
+                    format!("must be a length in metres in (0, {MAX_MAGNET_SIZE_M}], got {v}"),
+                )),
+            }
+        };
+        let unused = |k: &str, v: Option<f64>| -> Result<(), (String, String)> {
+            match v {
+                Some(_) => Err((
+                    key(k),
+                    format!("does not apply to a {} magnet: remove it", self.shape_name()),
+                )),
+                None => Ok(()),
+            }
+        };
+        let shape = match self.shape_name() {
+            "dipole" => {
+                unused("diameter_m", self.diameter_m)?;
+                unused("length_m", self.length_m)?;
+                unused("width_m", self.width_m)?;
+                unused("height_m", self.height_m)?;
+                MagnetShape::Dipole
+            }
+            "sphere" => {
+                unused("length_m", self.length_m)?;
+                unused("width_m", self.width_m)?;
+                unused("height_m", self.height_m)?;
+                MagnetShape::Sphere {
+                    diameter_m: size("diameter_m", self.diameter_m)?,
+                }
+            }
+            "cylinder" => {
+                unused("width_m", self.width_m)?;
+                unused("height_m", self.height_m)?;
+                MagnetShape::Cylinder {
+                    diameter_m: size("diameter_m", self.diameter_m)?,
+                    length_m: size("length_m", self.length_m)?,
+                }
+            }
+            "cuboid" => {
+                unused("diameter_m", self.diameter_m)?;
+                MagnetShape::Cuboid {
+                    length_m: size("length_m", self.length_m)?,
+                    width_m: size("width_m", self.width_m)?,
+                    height_m: size("height_m", self.height_m)?,
+                }
+            }
+            other => {
+                return Err((
+                    key("shape"),
+                    format!(
+                        "unknown shape {other:?}: use \"dipole\", \"sphere\", \"cylinder\" or \"cuboid\""
+                    ),
+                ));
+            }
+        };
+        if let Some(m) = self.moment_am2
+            && !(m.is_finite() && m > 0.0)
+        {
+            return Err((key("moment_am2"), format!("must be a positive number, got {m}")));
+        }
+        let from_remanence = match self.remanence_t {
+            None => None,
+            Some(br) if !(br.is_finite() && br > 0.0 && br <= MAX_REMANENCE_T) => {
+                return Err((
+                    key("remanence_t"),
+                    format!("must be in (0, {MAX_REMANENCE_T}] T, got {br}"),
+                ));
+            }
+            Some(br) => match shape.moment_from_remanence_am2(br) {
+                Some(m) => Some((br, m)),
+                None => {
+                    return Err((
+                        key("remanence_t"),
+                        "a point dipole has no volume: give moment_am2, or a shape with its size"
+                            .into(),
+                    ));
+                }
+            },
+        };
+        let moment_am2 = match (self.moment_am2, from_remanence) {
+            (Some(m), None) => m,
+            (None, Some((_, m))) => m,
+            (Some(m), Some((br, from_br))) => {
+                if (m - from_br).abs() > MOMENT_REMANENCE_TOLERANCE * m {
+                    return Err((
+                        key("remanence_t"),
+                        format!(
+                            "{br} T gives this {} {from_br:.6} A·m², but moment_am2 = {m}: give one, or make them agree within {}%",
+                            shape.describe(),
+                            MOMENT_REMANENCE_TOLERANCE * 100.0
+                        ),
+                    ));
+                }
+                m
+            }
+            (None, None) => {
+                return Err((
+                    key("moment_am2"),
+                    "missing: give moment_am2, or a shape with its size and remanence_t".into(),
+                ));
+            }
+        };
+        Ok(MagnetSpec { moment_am2, shape })
+    }
+
+    fn shape_name(&self) -> &str {
+        self.shape.as_deref().unwrap_or("dipole")
+    }
 }
 
 /// One three-axis sensor as mounted.
@@ -257,7 +440,7 @@ pub struct Rig {
 #[serde(deny_unknown_fields)]
 struct RigFile {
     name: String,
-    magnet: MagnetSpec,
+    magnet: MagnetFile,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     adc: Option<AdcChain>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -328,12 +511,10 @@ impl Rig {
             field,
             message,
         };
-        if !file.magnet.moment_am2.is_finite() || file.magnet.moment_am2 <= 0.0 {
-            return Err(invalid(
-                "magnet.moment_am2".into(),
-                format!("must be a positive number, got {}", file.magnet.moment_am2),
-            ));
-        }
+        let magnet = file
+            .magnet
+            .resolve()
+            .map_err(|(field, message)| invalid(field, message))?;
         let link = file.link.clone().unwrap_or_default();
         let readout = match (file.adc, link.unit) {
             (Some(adc), LinkUnit::Counts) => Readout::Adc(validate_adc(adc, &invalid)?),
@@ -457,7 +638,7 @@ impl Rig {
         }
         Ok(Rig {
             name: file.name,
-            magnet: file.magnet,
+            magnet,
             readout,
             link,
             sensors,
@@ -467,7 +648,7 @@ impl Rig {
     pub fn to_toml_string(&self) -> String {
         let file = RigFile {
             name: self.name.clone(),
-            magnet: self.magnet,
+            magnet: MagnetFile::from_spec(&self.magnet),
             adc: self.readout.adc().copied(),
             // A v1 link at the defaults is written as no section, as rigs were before [link].
             link: (self.link != LinkConfig::default()).then(|| self.link.clone()),
@@ -721,5 +902,97 @@ mod tests {
         }
         assert_eq!(Rig::default_rig().link, LinkConfig::default());
         assert!(!Rig::default_rig().to_toml_string().contains("[link]"));
+    }
+
+    fn with_magnet(section: &str) -> String {
+        let start = DEFAULT_RIG_TOML.find("[magnet]").unwrap();
+        let end = start + DEFAULT_RIG_TOML[start..].find("\n[").unwrap();
+        format!(
+            "{}[magnet]\n{section}\n{}",
+            &DEFAULT_RIG_TOML[..start],
+            &DEFAULT_RIG_TOML[end..]
+        )
+    }
+
+    #[test]
+    fn a_rig_names_its_magnet_shape_with_a_moment_or_a_remanence() {
+        use crate::magnet::MagnetShape;
+        assert_eq!(Rig::default_rig().magnet.shape, MagnetShape::Dipole);
+        assert!(!Rig::default_rig().to_toml_string().contains("shape"));
+        let cylinder = MagnetShape::Cylinder {
+            diameter_m: 0.01,
+            length_m: 0.01,
+        };
+        let by_remanence = Rig::from_toml_str(
+            &with_magnet("shape = \"cylinder\"\ndiameter_m = 0.01\nlength_m = 0.01\nremanence_t = 1.2"),
+            "cyl.toml",
+        )
+        .unwrap();
+        assert_eq!(by_remanence.magnet.shape, cylinder);
+        // 1.2 T · π/4 · 1e-6 m³ / μ0 = 0.75 A·m².
+        assert!((by_remanence.magnet.moment_am2 - 0.75).abs() < 1e-12);
+        let both = Rig::from_toml_str(
+            &with_magnet(
+                "shape = \"cylinder\"\ndiameter_m = 0.01\nlength_m = 0.01\nremanence_t = 1.2\nmoment_am2 = 0.751",
+            ),
+            "cyl.toml",
+        )
+        .unwrap();
+        assert_eq!(both.magnet.moment_am2, 0.751);
+        let back = Rig::from_toml_str(&both.to_toml_string(), "round trip").unwrap();
+        assert_eq!(back, both);
+        let cuboid = Rig::from_toml_str(
+            &with_magnet(
+                "shape = \"cuboid\"\nlength_m = 0.005\nwidth_m = 0.01\nheight_m = 0.01\nmoment_am2 = 0.4",
+            ),
+            "cub.toml",
+        )
+        .unwrap();
+        assert_eq!(
+            cuboid.magnet.shape,
+            MagnetShape::Cuboid {
+                length_m: 0.005,
+                width_m: 0.01,
+                height_m: 0.01
+            }
+        );
+        assert_eq!(
+            Rig::from_toml_str(&cuboid.to_toml_string(), "rt").unwrap(),
+            cuboid
+        );
+    }
+
+    #[test]
+    fn bad_magnet_keys_are_refused_in_one_line_naming_the_file_and_key() {
+        for (section, key, why) in [
+            ("shape = \"cylinder\"\nlength_m = 0.01\nmoment_am2 = 0.3", "magnet.diameter_m", "missing"),
+            ("shape = \"cylinder\"\ndiameter_m = -0.01\nlength_m = 0.01\nmoment_am2 = 0.3", "magnet.diameter_m", "(0, 1]"),
+            ("shape = \"cylinder\"\ndiameter_m = 0.01\nlength_m = 2.0\nmoment_am2 = 0.3", "magnet.length_m", "(0, 1]"),
+            ("shape = \"sphere\"\ndiameter_m = 0.01\nlength_m = 0.01\nmoment_am2 = 0.3", "magnet.length_m", "does not apply"),
+            ("shape = \"disc\"\nmoment_am2 = 0.3", "magnet.shape", "unknown shape"),
+            ("remanence_t = 1.2", "magnet.remanence_t", "no volume"),
+            ("diameter_m = 0.01\nmoment_am2 = 0.3", "magnet.diameter_m", "dipole"),
+            ("shape = \"sphere\"\ndiameter_m = 0.01\nremanence_t = 9.0", "magnet.remanence_t", "(0, 2.5]"),
+            ("shape = \"sphere\"\ndiameter_m = 0.01", "magnet.moment_am2", "missing"),
+            ("moment_am2 = -1.0", "magnet.moment_am2", "positive"),
+            (
+                "shape = \"cylinder\"\ndiameter_m = 0.01\nlength_m = 0.01\nremanence_t = 1.2\nmoment_am2 = 0.3",
+                "magnet.remanence_t",
+                "0.750000 A·m², but moment_am2 = 0.3",
+            ),
+        ] {
+            let err = Rig::from_toml_str(&with_magnet(section), "bench.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.starts_with("rig bench.toml: ") && err.contains(key) && err.contains(why),
+                "{section:?}: {err}"
+            );
+            assert!(!err.contains('\n'), "{err}");
+        }
+        let err = Rig::from_toml_str(&with_magnet("moment_am2 = 0.3\nsize = 1"), "bench.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("size"), "{err}");
     }
 }

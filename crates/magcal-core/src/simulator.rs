@@ -255,6 +255,9 @@ pub struct Truth {
     /// Time constant of the offsets' warm-up drift (s).
     #[serde(default = "default_warmup_time_constant_s")]
     pub drift_time_constant_s: f64,
+    /// The magnet's shape (the rig's): the captures are its exact field (SPEC §3.1).
+    #[serde(default, skip_serializing_if = "crate::magnet::MagnetShape::is_dipole")]
+    pub magnet: crate::magnet::MagnetShape,
 }
 
 fn default_warmup_time_constant_s() -> f64 {
@@ -304,6 +307,7 @@ impl Truth {
             moment_am2: self.moment_am2,
             excluded_channels: Vec::new(),
             magnet_axis: self.magnet_axis(),
+            magnet: self.magnet,
         }
     }
 
@@ -443,6 +447,7 @@ impl VirtualRig {
             sensors: truth_sensors,
             magnet_axis_tilt_rad: config.magnet_axis_tilt_rad,
             drift_time_constant_s: config.drift.warmup_time_constant_s,
+            magnet: nominal.magnet.shape,
         };
         let model = truth.array_model();
         let n = nominal.channel_count();

@@ -15,7 +15,6 @@ use super::{
     CalibrationError, FitProgress, IterationRecord, Method, ParameterStd, SensorFit, SensorParams,
     SensorProblem, rms,
 };
-use crate::physics;
 
 type Params = SVector<f64, 12>;
 type Normal = SMatrix<f64, 12, 12>;
@@ -61,7 +60,7 @@ fn normal_equations(
     let mut cost = 0.0;
     let readings = problem.poses.iter().zip(&problem.signal_counts);
     for ((pose, v), valid) in readings.zip(&problem.valid) {
-        let fj = physics::field_with_jacobians(strength_tm3, pose, &position_m);
+        let fj = problem.magnet.field_with_jacobians(strength_tm3, pose, &position_m);
         let predicted = gain * fj.field_t;
         let d_position = gain * fj.d_field_d_point;
         for a in (0..3).filter(|&a| valid[a]) {

@@ -376,6 +376,10 @@ impl CalibrationInput {
             }
         }
         h.update(self.moment_am2.to_le_bytes());
+        // A finite magnet changes the model (a dipole adds nothing: old digests stay).
+        if !self.nominal.magnet.shape.is_dipole() {
+            h.update(format!("{:?}", self.nominal.magnet.shape).as_bytes());
+        }
         for v in &self.baseline_counts {
             h.update(v.to_le_bytes());
         }
@@ -444,6 +448,7 @@ impl CalibrationInput {
                     poses: poses.clone(),
                     signal_counts,
                     valid,
+                    magnet: self.nominal.magnet.shape,
                 }
             })
             .collect()
@@ -508,6 +513,8 @@ pub(crate) struct SensorProblem {
     pub signal_counts: Vec<Vector3<f64>>,
     /// Which readings enter the residuals: used channels, not clipped at an ADC rail.
     pub valid: Vec<[bool; 3]>,
+    /// The magnet the rig names (SPEC §3.1).
+    pub magnet: crate::magnet::MagnetShape,
 }
 
 impl SensorProblem {
@@ -521,7 +528,7 @@ impl SensorProblem {
             .iter()
             .zip(&self.signal_counts)
             .map(|(pose, v)| {
-                let r = gain * physics::field_t(strength_tm3, pose, position_m) - v;
+                let r = gain * self.magnet.field_t(strength_tm3, pose, position_m) - v;
                 (0..3)
                     .filter(|&a| self.used[a])
                     .map(|a| r[a] * r[a])
@@ -785,6 +792,8 @@ pub struct CalibrationResult {
     pub refined_poses: Vec<RefinedPose>,
     /// What the robust bundle adjustment trusted less (`None` for other methods).
     pub robust: Option<RobustReport>,
+    /// The magnet model the fit used (the rig's, SPEC §3.1).
+    pub magnet: crate::magnet::MagnetShape,
 }
 
 impl CalibrationResult {
@@ -940,6 +949,7 @@ impl CalibrationResult {
             moment_am2: self.moment_am2,
             excluded_channels: self.excluded_channels.clone(),
             magnet_axis: self.magnet_axis(),
+            magnet: self.magnet,
         }
     }
 
@@ -1204,6 +1214,7 @@ pub(crate) fn assemble(
         residual_count: fits.iter().map(|f| f.residual_count).sum(),
         refined_poses: Vec::new(),
         robust: None,
+        magnet: input.nominal.magnet.shape,
     }
 }
 
