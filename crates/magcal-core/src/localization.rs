@@ -31,7 +31,7 @@ use nalgebra::{DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, U5, Vector3, 
 
 use crate::captures::channel_name;
 use crate::model::ArrayModel;
-use crate::physics::{self, MagnetPose};
+use crate::physics::MagnetPose;
 use crate::rig::{MIN_SENSORS, Readout};
 
 /// Re-centre the direction chart when a run ends farther than this from its centre (rad).
@@ -211,6 +211,8 @@ struct SensorData {
 struct SensorSet {
     sensors: Vec<SensorData>,
     strength_tm3: f64,
+    /// The magnet model (SPEC §3.1).
+    magnet: crate::magnet::MagnetShape,
     channel_count: usize,
     used_channels: Vec<usize>,
     /// σ_ref / σ_c per channel (all channels, 1 without noise information).
@@ -296,6 +298,7 @@ impl SensorSet {
         Ok(SensorSet {
             sensors,
             strength_tm3: model.strength_tm3(),
+            magnet: model.magnet,
             channel_count,
             used_channels,
             weights,
@@ -311,7 +314,7 @@ impl SensorSet {
             if !s.used.iter().any(|&u| u) {
                 continue;
             }
-            let counts = s.gain * physics::field_t(self.strength_tm3, pose, &s.position_m);
+            let counts = s.gain * self.magnet.field_t(self.strength_tm3, pose, &s.position_m);
             for axis in 0..3 {
                 if s.used[axis] {
                     out[row] = counts[axis] - measured[row];
@@ -330,7 +333,7 @@ impl SensorSet {
             if !s.used.iter().any(|&u| u) {
                 continue;
             }
-            let fj = physics::field_with_jacobians(self.strength_tm3, pose, &s.position_m);
+            let fj = self.magnet.field_with_jacobians(self.strength_tm3, pose, &s.position_m);
             let d_position = s.gain * fj.d_field_d_magnet_position();
             let d_chart = s.gain * (fj.d_field_d_direction * tangent);
             for axis in 0..3 {
