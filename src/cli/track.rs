@@ -22,7 +22,7 @@ use crate::cli::bounds;
 use crate::cli::locate::load_array;
 use crate::cli::record::{INTERRUPTED, catch_interrupts};
 use crate::rig::Rig;
-use crate::tracking::{CSV_HEADER, FixState, LiveTracker};
+use crate::tracking::{CSV_HEADER, FixState, LiveTracker, ReZeroOptions};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Format {
@@ -70,6 +70,23 @@ pub struct Args {
     /// silent).
     #[arg(long, default_value_t = 2.0, value_parser = bounds::seconds)]
     pub timeout: f64,
+    /// Re-zero at the start: the first S seconds of frames (the magnet away) are averaged
+    /// into new offsets (they say `baseline`, not located), for a background or offsets that
+    /// changed since calibration (SPEC §12.1).
+    #[arg(long, value_name = "S", value_parser = bounds::seconds)]
+    pub baseline_seconds: Option<f64>,
+    /// Keep re-zeroing: the frames the tracker calls "no magnet" update the offsets (a slow
+    /// average, time constant --rezero-time-constant; the last half second of each such
+    /// stretch is dropped, in case the magnet was coming back).
+    #[arg(long)]
+    pub follow_no_magnet: bool,
+    /// Time constant of --follow-no-magnet's average (s).
+    #[arg(long, value_name = "S", default_value_t = crate::tracking::DEFAULT_REZERO_TIME_CONSTANT_S, value_parser = bounds::seconds)]
+    pub rezero_time_constant: f64,
+    /// Fit a uniform background field (3 more unknowns, world tesla) with every fix: for an
+    /// array that turns in the Earth's field. Each fix gives it as `background_t` (JSON).
+    #[arg(long)]
+    pub estimate_background: bool,
 }
 
 /// `--udp`: an address or a host name with a port. IPv4 first: `localhost` often resolves to
@@ -142,6 +159,9 @@ struct Outcome {
     fixes: u64,
     no_magnet: u64,
     not_converged: u64,
+    /// Frames taken into the start's baseline (--baseline-seconds), and what it did.
+    baseline: u64,
+    baseline_summary: Option<crate::tracking::BaselineSummary>,
     /// Frames that could not be located (the message of the first is kept).
     unlocated: u64,
     first_unlocated: Option<String>,
@@ -165,6 +185,8 @@ impl Outcome {
             fixes: 0,
             no_magnet: 0,
             not_converged: 0,
+            baseline: 0,
+            baseline_summary: None,
             unlocated: 0,
             first_unlocated: None,
             refused: 0,
@@ -203,6 +225,18 @@ impl Outcome {
             self.latency.max_s * 1e3,
             self.max_queued
         );
+        if self.baseline > 0 {
+            match &self.baseline_summary {
+                Some(b) => text.push_str(&format!(
+                    "; baseline of {} frames ({:.1} s) moved the offsets by {:.1} counts rms",
+                    b.frames, b.seconds, b.offset_change_rms_counts
+                )),
+                None => text.push_str(&format!(
+                    "; the baseline was not finished ({} frames)",
+                    self.baseline
+                )),
+            }
+        }
         if self.unsent > 0 {
             text.push_str(&format!("; {} datagrams not sent", self.unsent));
         }
@@ -286,7 +320,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     {
         bail!("every frame was refused: {e}");
     }
-    let magnet_frames = outcome.frames - outcome.no_magnet - outcome.refused;
+    let magnet_frames = outcome.frames - outcome.no_magnet - outcome.refused - outcome.baseline;
     if magnet_frames > 0 && outcome.fixes == 0 {
         bail!(
             "a magnet was present in {magnet_frames} frames but none was located (the bundle \
@@ -302,6 +336,19 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     let mut tracker = LiveTracker::new(&array.model, array.readout, array.channel_noise_counts)
         .with_context(|| format!("cannot track with {}", args.bundle.display()))?;
     tracker.set_source_name(&args.port);
+    tracker
+        .set_rezero(ReZeroOptions {
+            follow_no_magnet: args.follow_no_magnet,
+            time_constant_s: args.rezero_time_constant,
+            estimate_background: args.estimate_background,
+            ..ReZeroOptions::default()
+        })
+        .context("--follow-no-magnet / --estimate-background")?;
+    if let Some(seconds) = args.baseline_seconds {
+        tracker
+            .start_baseline(seconds)
+            .context("--baseline-seconds")?;
+    }
     let mut sink = match args.udp {
         Some(to) => {
             let local: SocketAddr = if to.is_ipv4() {
@@ -387,6 +434,10 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
             FixState::Fix => outcome.fixes += 1,
             FixState::NoMagnet => outcome.no_magnet += 1,
             FixState::NotConverged => outcome.not_converged += 1,
+            FixState::Baseline => outcome.baseline += 1,
+        }
+        if outcome.baseline_summary.is_none() {
+            outcome.baseline_summary = tracker.last_baseline().cloned();
         }
         let line = match args.format {
             Format::Jsonl => fix.to_json_line(),

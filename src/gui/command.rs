@@ -81,6 +81,11 @@ pub enum Command {
     StopTracking,
     /// Publish every fix as a UDP datagram to this `IP:port`, or stop (`None`).
     PublishFixes(Option<String>),
+    /// Re-zero the tracker: the next this-many seconds of frames (the magnet away) become its
+    /// offsets ([`crate::tracking::LiveTracker::start_baseline`]).
+    TrackBaseline(f64),
+    /// How the tracker follows the background ([`crate::tracking::ReZeroOptions`]).
+    TrackReZero(crate::tracking::ReZeroOptions),
 
     /// Run the sensor health check on the session's captures (and the latest fit).
     RunHealthCheck,

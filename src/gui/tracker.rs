@@ -20,7 +20,7 @@ use crate::localization::{Fix, WorkingVolume};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
 use crate::rig::Readout;
-use crate::tracking::{FixState, LiveFix, LiveTracker};
+use crate::tracking::{BaselineSummary, FixState, LiveFix, LiveTracker, ReZeroOptions};
 
 /// Positions kept for the trail in the track view.
 pub const TRAIL_LEN: usize = 300;
@@ -37,10 +37,17 @@ pub struct TrackResult {
     /// Fixes sent as datagrams so far, and the last send error.
     pub published: u64,
     pub publish_error: Option<String>,
+    /// The baseline under way (0 … 1) after this frame, and the last finished one.
+    pub baseline_progress: Option<f64>,
+    pub last_baseline: Option<BaselineSummary>,
+    /// A re-zero request the core refused.
+    pub rezero_error: Option<String>,
 }
 
 enum Control {
     Publish(Option<SocketAddr>),
+    Baseline(f64),
+    ReZero(ReZeroOptions),
 }
 
 pub struct Tracker {
@@ -78,6 +85,14 @@ pub struct Tracker {
     pub publish_error: Option<String>,
     fix_times: VecDeque<(Instant, f64)>,
     offer_times: VecDeque<Instant>,
+    /// Re-zero: how the tracker follows the background (as last asked), the baseline under
+    /// way (0 … 1, `Some(0.0)` from the request until the worker takes its first frame), the
+    /// last finished baseline, frames taken into baselines, and the last refusal.
+    pub rezero: ReZeroOptions,
+    pub baseline_progress: Option<f64>,
+    pub last_baseline: Option<BaselineSummary>,
+    pub baseline_frames: u64,
+    pub rezero_error: Option<String>,
 }
 
 impl Tracker {
@@ -104,16 +119,29 @@ impl Tracker {
                 let mut publisher: Option<(UdpSocket, SocketAddr)> = None;
                 let mut published = 0u64;
                 let mut publish_error: Option<String> = None;
+                let mut rezero_error: Option<String> = None;
                 loop {
-                    for Control::Publish(to) in control_rx.try_iter() {
-                        publish_error = None;
-                        publisher = to.and_then(|to| match open_publisher(to) {
-                            Ok(socket) => Some((socket, to)),
-                            Err(e) => {
-                                publish_error = Some(e);
-                                None
+                    for control in control_rx.try_iter() {
+                        match control {
+                            Control::Publish(to) => {
+                                publish_error = None;
+                                publisher = to.and_then(|to| match open_publisher(to) {
+                                    Ok(socket) => Some((socket, to)),
+                                    Err(e) => {
+                                        publish_error = Some(e);
+                                        None
+                                    }
+                                });
                             }
-                        });
+                            Control::Baseline(seconds) => {
+                                rezero_error =
+                                    live.start_baseline(seconds).err().map(|e| e.to_string());
+                            }
+                            Control::ReZero(options) => {
+                                rezero_error =
+                                    live.set_rezero(options).err().map(|e| e.to_string());
+                            }
+                        }
                     }
                     let frame = match work_rx.recv_timeout(Duration::from_millis(200)) {
                         Ok(frame) => frame,
@@ -137,6 +165,9 @@ impl Tracker {
                         compute_s: t0.elapsed().as_secs_f64(),
                         published,
                         publish_error: publish_error.clone(),
+                        baseline_progress: live.baseline_progress(),
+                        last_baseline: live.last_baseline().cloned(),
+                        rezero_error: rezero_error.clone(),
                     };
                     if result_tx.try_send(result).is_ok() {
                         repaint();
@@ -169,7 +200,33 @@ impl Tracker {
             publish_error: None,
             fix_times: VecDeque::new(),
             offer_times: VecDeque::new(),
+            rezero: ReZeroOptions::default(),
+            baseline_progress: None,
+            last_baseline: None,
+            baseline_frames: 0,
+            rezero_error: None,
         })
+    }
+
+    /// Re-zero: the next `seconds` of frames (the magnet away) become the offsets.
+    pub fn start_baseline(&mut self, seconds: f64) {
+        self.send_control(Control::Baseline(seconds));
+        self.baseline_progress = Some(0.0);
+    }
+
+    /// How the tracker follows the background from now on.
+    pub fn set_rezero(&mut self, options: ReZeroOptions) {
+        self.send_control(Control::ReZero(options));
+        self.rezero = options;
+    }
+
+    fn send_control(&mut self, control: Control) {
+        self.rezero_error = None;
+        if let Some(c) = &self.control
+            && c.try_send(control).is_err()
+        {
+            self.rezero_error = Some("the tracker thread did not take the request".into());
+        }
     }
 
     /// Offers one frame from `source_name` (what the Track screen names in a refusal);
@@ -213,6 +270,11 @@ impl Tracker {
                 self.publish_error = r.publish_error;
             }
             self.fix_times.push_back((now, r.compute_s));
+            self.baseline_progress = r.baseline_progress;
+            self.last_baseline = r.last_baseline;
+            if r.rezero_error.is_some() {
+                self.rezero_error = r.rezero_error;
+            }
             match r.fix {
                 Ok(live) => {
                     self.fixes += 1;
@@ -232,6 +294,10 @@ impl Tracker {
                             self.trail.clear();
                         }
                         FixState::NotConverged => self.not_converged += 1,
+                        FixState::Baseline => {
+                            self.baseline_frames += 1;
+                            self.trail.clear();
+                        }
                     }
                     if let Some(f) = &live.fix {
                         self.latest = Some(f.clone());

@@ -22,12 +22,23 @@
 //!   baseline would otherwise weigh infinitely). Residual and signal RMS, the convergence test
 //!   and the uncertainties (with σ = σ_ref unless a noise is given) are then the weighted ones,
 //!   which makes JᵀJ / σ_ref² the exact Fisher information.
+//! - **Uniform background** ([`LocateOptions::estimate_background`], SPEC §12.1). A field b
+//!   that is the same at every sensor (world tesla; the Earth's field after the array turned,
+//!   another room) is 3 more unknowns: counts = G (B_magnet + b). The magnet's field falls off
+//!   as 1/R³ across the array and b does not, so the array's spread separates them. LM then
+//!   has 8 unknowns (b in µT for conditioning), the cold start's linear solve at each node
+//!   projects the uniform fields out (moment and b solved together), and the uncertainties
+//!   come from the 8 × 8 information: the Cramér–Rao price of not knowing b
+//!   ([`cramer_rao_with_background`]).
 
 use std::cell::Cell;
 
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::storage::Owned;
-use nalgebra::{DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, U5, Vector2, Vector3, Vector5};
+use nalgebra::{
+    DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, SMatrix, SVector, U5, U8, Vector2, Vector3,
+    Vector5,
+};
 
 use crate::captures::channel_name;
 use crate::model::ArrayModel;
@@ -227,6 +238,9 @@ pub struct LocateOptions {
     pub max_relative_residual: f64,
     /// When a warm start does not converge, try a cold start and keep the better fix.
     pub fallback_to_cold: bool,
+    /// Estimate a uniform background field (3 more unknowns, world tesla) with every fix
+    /// (see the module docs); the fix reports it in [`Fix::background_t`].
+    pub estimate_background: bool,
 }
 
 impl Default for LocateOptions {
@@ -240,6 +254,7 @@ impl Default for LocateOptions {
             early_accept_relative_residual: 0.05,
             max_relative_residual: 0.5,
             fallback_to_cold: true,
+            estimate_background: false,
         }
     }
 }
@@ -280,6 +295,10 @@ pub struct Fix {
     pub covariance: Option<Matrix5<f64>>,
     /// Unit vectors e₁, e₂ ⊥ the fitted direction that define a and b.
     pub direction_tangent_basis: [Vector3<f64>; 2],
+    /// The uniform background field estimated with the fix (world tesla), when
+    /// [`LocateOptions::estimate_background`] asked for it; the uncertainties then include
+    /// the cost of not knowing it.
+    pub background_t: Option<Vector3<f64>>,
 }
 
 impl Fix {
@@ -549,6 +568,11 @@ impl LeastSquaresProblem<f64, Dyn, U5> for PoseProblem<'_> {
 #[derive(Debug, Clone, Copy)]
 struct Refined {
     pose: MagnetPose,
+    /// The uniform background fitted with the pose (T); zero when it is not estimated.
+    background_t: Vector3<f64>,
+    /// With the background estimated: RMS of the signal less the background, what the
+    /// magnet explains (the convergence test's yardstick); `None`: the whole signal.
+    magnet_signal_rms: Option<f64>,
     /// Sum of squared residuals.
     cost: f64,
     iterations: usize,
@@ -602,6 +626,8 @@ fn refine(set: &SensorSet, measured: &[f64], start: &MagnetPose) -> Refined {
     let cost = set.residuals(&pose, measured).norm_squared();
     Refined {
         pose,
+        background_t: Vector3::zeros(),
+        magnet_signal_rms: None,
         cost: if cost.is_finite() {
             cost
         } else {
@@ -634,7 +660,11 @@ fn uncertainty(set: &SensorSet, pose: &MagnetPose, noise_counts: f64) -> Uncerta
         .cholesky()
         .map(|c| c.inverse() * (noise_counts * noise_counts))
         .filter(|c| c.iter().all(|v| v.is_finite()));
-    let basis = [chart.e1, chart.e2];
+    uncertainty_from(covariance, [chart.e1, chart.e2])
+}
+
+/// The uncertainties from the pose's 5 × 5 covariance (`None`: singular).
+fn uncertainty_from(covariance: Option<Matrix5<f64>>, basis: [Vector3<f64>; 2]) -> Uncertainty {
     match covariance {
         Some(c) => {
             let t = Matrix3x2::from_columns(&basis);
@@ -691,6 +721,8 @@ pub struct Locator {
     /// Kᵢ = ∂B/∂h at node n for the k-th grid sensor, at `n · grid_sensors.len() + k`.
     grid_moment_maps: Vec<Symmetric3>,
     options: LocateOptions,
+    /// The grid's linear solves with a uniform background, when it is estimated.
+    background_grid: Option<BackgroundGrid>,
 }
 
 impl Locator {
@@ -759,6 +791,9 @@ impl Locator {
                 options.sensor_clearance_m, options.grid_spacing_m
             )));
         }
+        let background_grid = options
+            .estimate_background
+            .then(|| BackgroundGrid::new(&set, &grid_sensors, &grid_moment_maps));
         Ok(Locator {
             set,
             volume,
@@ -766,6 +801,7 @@ impl Locator {
             grid_sensors,
             grid_moment_maps,
             options: *options,
+            background_grid,
         })
     }
 
@@ -794,6 +830,18 @@ impl Locator {
         signal_counts: &[f64],
         guess: Option<&MagnetPose>,
     ) -> Result<Fix, LocateError> {
+        self.locate_with_background(signal_counts, guess, None)
+    }
+
+    /// Like [`Locator::locate`]; with [`LocateOptions::estimate_background`] a warm start also
+    /// starts the background at `background_t` (the last fix's; `None`: zero). Without that
+    /// option `background_t` is ignored.
+    pub fn locate_with_background(
+        &self,
+        signal_counts: &[f64],
+        guess: Option<&MagnetPose>,
+        background_t: Option<&Vector3<f64>>,
+    ) -> Result<Fix, LocateError> {
         let measured = self.set.compact(signal_counts)?;
         let signal_rms =
             (measured.iter().map(|v| v * v).sum::<f64>() / measured.len() as f64).sqrt();
@@ -811,7 +859,7 @@ impl Locator {
                     position_m: g.position_m,
                     direction: g.direction / norm,
                 };
-                let warm = refine(&self.set, &measured, &start);
+                let warm = self.refine_from(&measured, &start, background_t);
                 if self.accepts(&warm, signal_rms, measured.len()) || !self.options.fallback_to_cold
                 {
                     (warm, StartKind::Warm)
@@ -830,6 +878,7 @@ impl Locator {
     }
 
     fn accepts(&self, r: &Refined, signal_rms: f64, m: usize) -> bool {
+        let signal_rms = r.magnet_signal_rms.unwrap_or(signal_rms);
         let residual_rms = (r.cost / m as f64).sqrt();
         r.success
             && r.cost.is_finite()
@@ -837,8 +886,30 @@ impl Locator {
             && residual_rms <= self.options.max_relative_residual * signal_rms
     }
 
+    /// LM from `start` (and, when the background is estimated, from `background_t`).
+    fn refine_from(
+        &self,
+        measured: &[f64],
+        start: &MagnetPose,
+        background_t: Option<&Vector3<f64>>,
+    ) -> Refined {
+        if self.options.estimate_background {
+            refine_background(
+                &self.set,
+                measured,
+                start,
+                &background_t.copied().unwrap_or_else(Vector3::zeros),
+            )
+        } else {
+            refine(&self.set, measured, start)
+        }
+    }
+
     /// Grid search with the moment solved linearly, then LM from the best distinct nodes.
     fn cold(&self, measured: &[f64]) -> Refined {
+        if let Some(grid) = &self.background_grid {
+            return self.cold_background(measured, grid);
+        }
         // uᵢ = Gᵢᵀ Eᵢ sᵢ, so Aᵀs = Σ Kᵢ uᵢ at every node without forming A.
         let mut back_projected = vec![Vector3::zeros(); self.set.sensors.len()];
         let mut row = 0;
@@ -937,6 +1008,8 @@ impl Locator {
                 position_m: Vector3::repeat(f64::NAN),
                 direction: Vector3::y(),
             },
+            background_t: Vector3::zeros(),
+            magnet_signal_rms: None,
             cost: f64::INFINITY,
             iterations: 0,
             success: false,
@@ -947,13 +1020,24 @@ impl Locator {
         let residual_rms = (r.cost / m as f64).sqrt();
         let noise = match (self.options.noise_counts, self.set.reference_noise_counts) {
             (Some(n), _) | (None, Some(n)) => n,
-            (None, None) => (r.cost / (m.saturating_sub(5).max(1)) as f64).sqrt(),
+            (None, None) => {
+                let unknowns = if self.options.estimate_background {
+                    8
+                } else {
+                    5
+                };
+                (r.cost / (m.saturating_sub(unknowns).max(1)) as f64).sqrt()
+            }
         };
-        let u = uncertainty(&self.set, &r.pose, noise);
+        let u = if self.options.estimate_background {
+            uncertainty_background(&self.set, &r.pose, noise)
+        } else {
+            uncertainty(&self.set, &r.pose, noise)
+        };
         Fix {
             pose: r.pose,
             residual_rms_counts: residual_rms,
-            signal_rms_counts: signal_rms,
+            signal_rms_counts: r.magnet_signal_rms.unwrap_or(signal_rms),
             converged: self.accepts(r, signal_rms, m),
             iterations: r.iterations,
             start,
@@ -964,6 +1048,7 @@ impl Locator {
             sigma_direction_components: u.sigma_direction_components,
             covariance: u.covariance,
             direction_tangent_basis: u.basis,
+            background_t: self.options.estimate_background.then_some(r.background_t),
         }
     }
 }
@@ -1047,6 +1132,18 @@ impl RawLocator {
         offsets_counts: &[f64],
         guess: Option<&MagnetPose>,
     ) -> Result<RawFix, LocateError> {
+        self.locate_with_background(raw_counts, offsets_counts, guess, None)
+    }
+
+    /// Like [`RawLocator::locate`], a warm start's background starting at `background_t`
+    /// ([`Locator::locate_with_background`]).
+    pub fn locate_with_background(
+        &mut self,
+        raw_counts: &[f64],
+        offsets_counts: &[f64],
+        guess: Option<&MagnetPose>,
+        background_t: Option<&Vector3<f64>>,
+    ) -> Result<RawFix, LocateError> {
         let expected = self.full.channel_count();
         if offsets_counts.len() != expected {
             return Err(LocateError::WrongLength {
@@ -1062,7 +1159,9 @@ impl RawLocator {
             None => Vec::new(),
         };
         if clipped.is_empty() {
-            let fix = self.full.locate(&signal, guess)?;
+            let fix = self
+                .full
+                .locate_with_background(&signal, guess, background_t)?;
             return Ok(RawFix {
                 fix,
                 clipped_channels: clipped,
@@ -1082,7 +1181,7 @@ impl RawLocator {
             }
         };
         Ok(RawFix {
-            fix: locator.locate(&signal, guess)?,
+            fix: locator.locate_with_background(&signal, guess, background_t)?,
             clipped_channels: clipped,
         })
     }
@@ -1237,6 +1336,399 @@ pub fn cramer_rao(
     }
     let set = SensorSet::new(model)?;
     let u = uncertainty(&set, pose, noise_counts);
+    Ok((u.sigma_position_m, u.sigma_direction_rad))
+}
+
+/// Background unknowns are fitted in µT: their Jacobian columns are then of the size of the
+/// position's (counts per mm), which keeps LM's scaling sane.
+const TESLA_PER_BACKGROUND_UNIT: f64 = 1e-6;
+
+/// The cold start's linear solve with a uniform background b besides the moment m: with
+/// A = ∂counts/∂m at a node and C = ∂counts/∂b (the weighted gains, the same at every node),
+/// minimise |A m + C b − s|² by eliminating b (U = (CᵀC)⁻¹):
+/// m = Q (Aᵀs − X Cᵀs), b = U Cᵀs − Xᵀ m, with X = AᵀC U and Q = (AᵀA − X CᵀA)⁻¹.
+#[derive(Debug, Clone)]
+struct BackgroundGrid {
+    uniform_inverse: Matrix3<f64>,
+    /// Per grid node: (X, Q); `None` where the projected normal matrix is singular.
+    nodes: Vec<Option<(Matrix3<f64>, Matrix3<f64>)>>,
+}
+
+impl BackgroundGrid {
+    fn new(set: &SensorSet, grid_sensors: &[usize], maps: &[Symmetric3]) -> BackgroundGrid {
+        let uniform: Matrix3<f64> = grid_sensors.iter().map(|&i| set.sensors[i].gram).sum();
+        let uniform_inverse = uniform
+            .try_inverse()
+            .filter(|m| m.iter().all(|v| v.is_finite()))
+            .unwrap_or_else(Matrix3::zeros);
+        let k = grid_sensors.len().max(1);
+        let nodes = maps
+            .chunks_exact(k)
+            .map(|node| {
+                let (mut normal, mut cross) = (Matrix3::zeros(), Matrix3::zeros());
+                for (e, &i) in node.iter().zip(grid_sensors) {
+                    let k = from_symmetric(e);
+                    let gram = set.sensors[i].gram;
+                    normal += k * gram * k;
+                    cross += k * gram;
+                }
+                let x = cross * uniform_inverse;
+                (normal - x * cross.transpose())
+                    .try_inverse()
+                    .filter(|q| q.iter().chain(x.iter()).all(|v| v.is_finite()))
+                    .map(|q| (x, q))
+            })
+            .collect();
+        BackgroundGrid {
+            uniform_inverse,
+            nodes,
+        }
+    }
+}
+
+fn from_symmetric(e: &Symmetric3) -> Matrix3<f64> {
+    Matrix3::new(e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5])
+}
+
+impl Locator {
+    /// [`Locator::cold`] with the background: the grid scores each node by the misfit left
+    /// after the best moment and uniform field, and LM starts from the best distinct nodes
+    /// with both.
+    fn cold_background(&self, measured: &[f64], bg: &BackgroundGrid) -> Refined {
+        let mut back_projected = vec![Vector3::zeros(); self.set.sensors.len()];
+        let mut row = 0;
+        for (s, u) in self.set.sensors.iter().zip(back_projected.iter_mut()) {
+            let mut masked = Vector3::zeros();
+            for axis in 0..3 {
+                if s.used[axis] {
+                    masked[axis] = measured[row];
+                    row += 1;
+                }
+            }
+            *u = s.gain.transpose() * masked;
+        }
+        let u: Vec<Vector3<f64>> = self
+            .grid_sensors
+            .iter()
+            .map(|&i| back_projected[i])
+            .collect();
+        // Cᵀs: every sensor's back-projection, summed (the uniform field's right-hand side).
+        let cts: Vector3<f64> = u.iter().sum();
+        let signal2: f64 = measured.iter().map(|v| v * v).sum();
+        let mut scored: Vec<(f64, usize, Vector3<f64>, Vector3<f64>)> = self
+            .grid_moment_maps
+            .chunks_exact(u.len().max(1))
+            .zip(&bg.nodes)
+            .enumerate()
+            .filter_map(|(index, (maps, node))| {
+                let (x, q) = node.as_ref()?;
+                let atb: Vector3<f64> = maps
+                    .iter()
+                    .zip(&u)
+                    .map(|(k, u)| from_symmetric(k) * u)
+                    .sum();
+                let moment = q * (atb - x * cts);
+                let background = bg.uniform_inverse * cts - x.transpose() * moment;
+                let score = signal2 - atb.dot(&moment) - cts.dot(&background);
+                score
+                    .is_finite()
+                    .then_some((score, index, moment, background))
+            })
+            .collect();
+        scored.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        let min_separation2 = (2.0 * self.options.grid_spacing_m).powi(2);
+        let mut seeds: Vec<(MagnetPose, Vector3<f64>)> = Vec::new();
+        for (_, index, moment, background) in &scored {
+            if seeds.len() >= self.options.cold_candidates {
+                break;
+            }
+            let p = self.grid[*index].position_m;
+            if seeds
+                .iter()
+                .any(|(s, _)| (s.position_m - p).norm_squared() < min_separation2)
+            {
+                continue;
+            }
+            let norm = moment.norm();
+            let direction = if norm.is_finite() && norm > 0.0 {
+                moment / norm
+            } else {
+                Vector3::y()
+            };
+            seeds.push((
+                MagnetPose {
+                    position_m: p,
+                    direction,
+                },
+                *background,
+            ));
+        }
+        let mut best: Option<Refined> = None;
+        let m = measured.len() as f64;
+        let signal_rms = (signal2 / m).sqrt();
+        for (seed, background) in &seeds {
+            if let Some(b) = &best
+                && b.success
+                && (b.cost / m).sqrt() <= self.options.early_accept_relative_residual * signal_rms
+            {
+                break;
+            }
+            let r = refine_background(&self.set, measured, seed, background);
+            let better = match &best {
+                None => true,
+                Some(b) => (r.success && !b.success) || (r.success == b.success && r.cost < b.cost),
+            };
+            if better {
+                best = Some(r);
+            }
+        }
+        best.unwrap_or(Refined {
+            pose: MagnetPose {
+                position_m: Vector3::repeat(f64::NAN),
+                direction: Vector3::y(),
+            },
+            background_t: Vector3::zeros(),
+            magnet_signal_rms: None,
+            cost: f64::INFINITY,
+            iterations: 0,
+            success: false,
+        })
+    }
+}
+
+impl SensorSet {
+    /// [`SensorSet::residuals`] with a uniform background `background_t` added to the field.
+    fn residuals_background(
+        &self,
+        pose: &MagnetPose,
+        background_t: &Vector3<f64>,
+        measured: &[f64],
+    ) -> DVector<f64> {
+        let mut out = DVector::zeros(measured.len());
+        let mut row = 0;
+        for s in &self.sensors {
+            if !s.used.iter().any(|&u| u) {
+                continue;
+            }
+            let counts =
+                s.gain * (physics::field_t(self.strength_tm3, pose, &s.position_m) + background_t);
+            for axis in 0..3 {
+                if s.used[axis] {
+                    out[row] = counts[axis] - measured[row];
+                    row += 1;
+                }
+            }
+        }
+        out
+    }
+
+    /// The weighted counts of the background alone minus `measured`: the signal the magnet
+    /// must explain, negated.
+    fn background_minus(&self, background_t: &Vector3<f64>, measured: &[f64]) -> DVector<f64> {
+        let mut out = DVector::zeros(measured.len());
+        let mut row = 0;
+        for s in &self.sensors {
+            let counts = s.gain * background_t;
+            for axis in 0..3 {
+                if s.used[axis] {
+                    out[row] = counts[axis] - measured[row];
+                    row += 1;
+                }
+            }
+        }
+        out
+    }
+
+    /// [`SensorSet::jacobian`] with 3 more columns: ∂(counts)/∂b, b in µT.
+    fn jacobian_background(
+        &self,
+        pose: &MagnetPose,
+        tangent: &Matrix3x2<f64>,
+    ) -> OMatrix<f64, Dyn, U8> {
+        let j5 = self.jacobian(pose, tangent);
+        let mut out = OMatrix::<f64, Dyn, U8>::zeros(j5.nrows());
+        out.fixed_columns_mut::<5>(0).copy_from(&j5);
+        let mut row = 0;
+        for s in &self.sensors {
+            for axis in 0..3 {
+                if s.used[axis] {
+                    for k in 0..3 {
+                        out[(row, 5 + k)] = s.gain[(axis, k)] * TESLA_PER_BACKGROUND_UNIT;
+                    }
+                    row += 1;
+                }
+            }
+        }
+        out
+    }
+}
+
+/// LM over pose and uniform background: (x, y, z, a, b, bx, by, bz), b in µT.
+struct BackgroundProblem<'a> {
+    set: &'a SensorSet,
+    measured: &'a [f64],
+    chart: DirectionChart,
+    params: SVector<f64, 8>,
+    jacobian_evaluations: Cell<usize>,
+}
+
+impl BackgroundProblem<'_> {
+    fn pose(&self) -> (MagnetPose, Matrix3x2<f64>, Vector3<f64>) {
+        let (h, tangent) = self.chart.direction(self.params[3], self.params[4]);
+        let p = &self.params;
+        (
+            MagnetPose {
+                position_m: Vector3::new(p[0], p[1], p[2]),
+                direction: h,
+            },
+            tangent,
+            Vector3::new(p[5], p[6], p[7]) * TESLA_PER_BACKGROUND_UNIT,
+        )
+    }
+}
+
+impl LeastSquaresProblem<f64, Dyn, U8> for BackgroundProblem<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, U8>;
+    type ParameterStorage = Owned<f64, U8>;
+
+    fn set_params(&mut self, x: &SVector<f64, 8>) {
+        self.params = *x;
+    }
+
+    fn params(&self) -> SVector<f64, 8> {
+        self.params
+    }
+
+    fn residuals(&self) -> Option<DVector<f64>> {
+        let (pose, _, background) = self.pose();
+        Some(
+            self.set
+                .residuals_background(&pose, &background, self.measured),
+        )
+    }
+
+    fn jacobian(&self) -> Option<OMatrix<f64, Dyn, U8>> {
+        self.jacobian_evaluations
+            .set(self.jacobian_evaluations.get() + 1);
+        let (pose, tangent, _) = self.pose();
+        Some(self.set.jacobian_background(&pose, &tangent))
+    }
+}
+
+/// [`refine`] with the uniform background as 3 more unknowns, starting at `background_t`.
+fn refine_background(
+    set: &SensorSet,
+    measured: &[f64],
+    start: &MagnetPose,
+    background_t: &Vector3<f64>,
+) -> Refined {
+    let solver = LevenbergMarquardt::new()
+        .with_ftol(1e-12)
+        .with_xtol(1e-12)
+        .with_gtol(1e-12)
+        .with_patience(40);
+    let mut pose = *start;
+    let mut background = if background_t.iter().all(|v| v.is_finite()) {
+        *background_t
+    } else {
+        Vector3::zeros()
+    };
+    let mut iterations = 0;
+    let mut success = false;
+    for _ in 0..MAX_CHART_RUNS {
+        let b = background / TESLA_PER_BACKGROUND_UNIT;
+        let problem = BackgroundProblem {
+            set,
+            measured,
+            chart: DirectionChart::new(&pose.direction),
+            params: SVector::<f64, 8>::from_column_slice(&[
+                pose.position_m.x,
+                pose.position_m.y,
+                pose.position_m.z,
+                0.0,
+                0.0,
+                b.x,
+                b.y,
+                b.z,
+            ]),
+            jacobian_evaluations: Cell::new(0),
+        };
+        let (problem, report) = solver.minimize(problem);
+        iterations += problem.jacobian_evaluations.get();
+        let (next, _, next_background) = problem.pose();
+        if !is_finite_pose(&next) || !next_background.iter().all(|v| v.is_finite()) {
+            success = false;
+            break;
+        }
+        pose = next;
+        background = next_background;
+        success = report.termination.was_successful();
+        let chart_step = problem.params[3].hypot(problem.params[4]);
+        if !success || chart_step < RECENTRE_RAD {
+            break;
+        }
+    }
+    let cost = set
+        .residuals_background(&pose, &background, measured)
+        .norm_squared();
+    // What the magnet has to explain: the signal less the fitted background.
+    let background_only = set.background_minus(&background, measured);
+    let magnet_signal_rms = (background_only.norm_squared() / measured.len().max(1) as f64).sqrt();
+    Refined {
+        pose,
+        background_t: background,
+        magnet_signal_rms: Some(magnet_signal_rms),
+        cost: if cost.is_finite() {
+            cost
+        } else {
+            f64::INFINITY
+        },
+        iterations,
+        success,
+    }
+}
+
+/// [`uncertainty`] with the background unknown: the pose's block of the inverse of the
+/// 8 × 8 information (the Schur complement), never smaller than with the background known.
+fn uncertainty_background(set: &SensorSet, pose: &MagnetPose, noise_counts: f64) -> Uncertainty {
+    let chart = DirectionChart::new(&pose.direction);
+    let (h, tangent) = chart.direction(0.0, 0.0);
+    let centred = MagnetPose {
+        position_m: pose.position_m,
+        direction: h,
+    };
+    let j = set.jacobian_background(&centred, &tangent);
+    let information: SMatrix<f64, 8, 8> = j.tr_mul(&j);
+    let covariance = information
+        .cholesky()
+        .map(|c| c.inverse().fixed_view::<5, 5>(0, 0).into_owned() * (noise_counts * noise_counts))
+        .filter(|c| c.iter().all(|v| v.is_finite()));
+    uncertainty_from(covariance, [chart.e1, chart.e2])
+}
+
+/// [`cramer_rao`] when a uniform background is estimated with the pose
+/// ([`LocateOptions::estimate_background`]): the bound with 3 more unknowns.
+pub fn cramer_rao_with_background(
+    model: &ArrayModel,
+    pose: &MagnetPose,
+    noise_counts: f64,
+) -> Result<(Vector3<f64>, f64), LocateError> {
+    if !(noise_counts.is_finite() && noise_counts > 0.0) {
+        return Err(LocateError::InvalidOptions(format!(
+            "noise_counts {noise_counts} must be a positive number"
+        )));
+    }
+    let norm = pose.direction.norm();
+    if !(is_finite_pose(pose) && norm.is_finite() && norm > 1e-9) {
+        return Err(LocateError::InvalidGuess(format!(
+            "pose {:?} / direction {:?} must be finite with a non-zero direction",
+            pose.position_m.as_slice(),
+            pose.direction.as_slice()
+        )));
+    }
+    let set = SensorSet::new(model)?;
+    let u = uncertainty_background(&set, pose, noise_counts);
     Ok((u.sigma_position_m, u.sigma_direction_rad))
 }
 

@@ -16,7 +16,38 @@
 //!    [`crate::localization::LocateOptions::fallback_to_cold`]), weighting each channel by its
 //!    noise ([`crate::localization::Locator::with_channel_noise`]); the fix is
 //!    [`FixState::Fix`] when it converged, else [`FixState::NotConverged`].
+//!
+//! **Re-zero** (SPEC §12.1): the offsets and the background at the array change after
+//! calibration (temperature, the array turned in the Earth's field, another room), and the
+//! tracker can follow them ([`ReZeroOptions`], [`LiveTracker::start_baseline`]):
+//! - **baseline** ([`LiveTracker::start_baseline`]): the frames of the next S seconds (the
+//!   magnet away) are averaged per channel into new offsets; meanwhile each frame is
+//!   [`FixState::Baseline`], not located;
+//! - **follow no magnet** ([`ReZeroOptions::follow_no_magnet`]): the frames the no-magnet test
+//!   passes move the offsets, a running mean over the first `time_constant_s` of such frames
+//!   and an exponential average with that time constant after. Robust to a magnet that comes
+//!   back: a frame is folded in only once the no-magnet stretch has gone on `guard_s` longer
+//!   (the frames just before a magnet is seen, when it may already be near but under the
+//!   threshold, are dropped with the stretch's tail), clipped readings never count, and a
+//!   single frame moves an offset by at most its weight. A frame folded in whose signal is
+//!   above the noise against the offsets as they are (its plain reduced χ² over the
+//!   threshold: the background stepped, say the array turned, and the uniform-field test
+//!   below called it no magnet) starts the running mean afresh from it, so a step is
+//!   followed within the guard and a few frames, not a time constant;
+//! - **background** ([`ReZeroOptions::estimate_background`]): a uniform field (world tesla)
+//!   is fitted with every fix ([`crate::localization::LocateOptions::estimate_background`]),
+//!   each warm start beginning from the last estimate.
+//!
+//! With either of the last two, the no-magnet test first removes the best uniform field
+//! (3 unknowns) from the signal and divides the χ² left by n − 3: a background that moved
+//! since the offsets were taken is not a magnet, whereas the field of a magnet in the working
+//! volume varies across the array and stays. The calibrated gains are not exact, so a
+//! uniform field b leaves up to [`CALIBRATED_GAIN_TOLERANCE`] × |g_c| |b| in channel c (g_c its
+//! gain row): that is added to σ_c in quadrature (b from a first solve, then solved again).
 
+use std::collections::VecDeque;
+
+use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 
 use crate::acquisition::frame::Frame;
@@ -36,6 +67,84 @@ pub const NO_MAGNET_REDUCED_CHI2: f64 = 4.0;
 /// Per-channel noise assumed for the no-magnet test when the bundle has none (SPEC §1: 1–2
 /// counts rms).
 pub const DEFAULT_NOISE_COUNTS: f64 = 2.0;
+/// Default time constant of [`ReZeroOptions::follow_no_magnet`]: 2 s of frames (200 at the
+/// firmware's 100 frames/s) put an offset within σ/14 of the truth.
+pub const DEFAULT_REZERO_TIME_CONSTANT_S: f64 = 2.0;
+/// Default guard of [`ReZeroOptions::follow_no_magnet`]: a magnet coming back is seen within
+/// a few frames of entering the working volume; half a second of them is dropped.
+pub const DEFAULT_REZERO_GUARD_S: f64 = 0.5;
+/// How well a calibrated channel's response to a field is known, relative: a 0.5° axis error
+/// alone is 0.9 %, and a joint fit's gains are within a few tenths of a per cent. It sizes
+/// what a uniform background leaves in the no-magnet test (module docs): 50 µT on a
+/// 60.8 counts/µT channel leaves up to 30 counts.
+pub const CALIBRATED_GAIN_TOLERANCE: f64 = 0.01;
+/// µT per tesla, for the uniform-field fit of the no-magnet test (solved in µT).
+const UT_PER_T: f64 = 1e6;
+
+/// How the tracker follows offsets and background that changed after calibration (module
+/// docs, SPEC §12.1). The default changes nothing: the bundle's offsets as they are.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReZeroOptions {
+    /// Update the offsets during the stretches the no-magnet test calls "no magnet".
+    pub follow_no_magnet: bool,
+    /// Time constant of that average (s).
+    pub time_constant_s: f64,
+    /// A no-magnet frame is folded in once the stretch has lasted this much longer (s).
+    pub guard_s: f64,
+    /// Fit a uniform background field with every fix (3 more unknowns).
+    pub estimate_background: bool,
+}
+
+impl Default for ReZeroOptions {
+    fn default() -> Self {
+        ReZeroOptions {
+            follow_no_magnet: false,
+            time_constant_s: DEFAULT_REZERO_TIME_CONSTANT_S,
+            guard_s: DEFAULT_REZERO_GUARD_S,
+            estimate_background: false,
+        }
+    }
+}
+
+impl ReZeroOptions {
+    /// The no-magnet test removes the best uniform field first.
+    fn uniform_aware(&self) -> bool {
+        self.follow_no_magnet || self.estimate_background
+    }
+
+    fn validate(&self) -> Result<(), TrackingError> {
+        let ok = |v: f64| v.is_finite() && v >= 0.0;
+        if !(ok(self.time_constant_s) && self.time_constant_s > 0.0 && ok(self.guard_s)) {
+            return Err(TrackingError::Options(format!(
+                "re-zero time constant {} s must be positive and guard {} s ≥ 0",
+                self.time_constant_s, self.guard_s
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// What a finished baseline did ([`LiveTracker::start_baseline`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BaselineSummary {
+    /// Frames averaged.
+    pub frames: usize,
+    /// From the first frame to the last (s).
+    pub seconds: f64,
+    /// RMS over the used channels of new − old offset: how far the background had moved.
+    pub offset_change_rms_counts: f64,
+}
+
+/// A baseline being taken.
+#[derive(Debug, Clone)]
+struct BaselineRun {
+    seconds: f64,
+    first_t_s: Option<f64>,
+    last_t_s: f64,
+    sum_counts: Vec<f64>,
+    samples: Vec<u32>,
+    frames: usize,
+}
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TrackingError {
@@ -43,6 +152,8 @@ pub enum TrackingError {
     Locate(#[from] LocateError),
     #[error("frame {seq}: {message}")]
     Frame { seq: u32, message: String },
+    #[error("{0}")]
+    Options(String),
     /// A frame of another array: its sensor count is not the calibrated array's.
     #[error(
         "frame {seq} from {source_name} has {frame_sensors} sensors ({} channels) but the \
@@ -95,6 +206,8 @@ pub enum FixState {
     Fix,
     /// Located but the model does not explain the frame (or LM did not stop on a tolerance).
     NotConverged,
+    /// Taken into a baseline ([`LiveTracker::start_baseline`]), not located.
+    Baseline,
 }
 
 impl FixState {
@@ -103,6 +216,7 @@ impl FixState {
             FixState::NoMagnet => "no_magnet",
             FixState::Fix => "fix",
             FixState::NotConverged => "not_converged",
+            FixState::Baseline => "baseline",
         }
     }
 }
@@ -117,7 +231,8 @@ pub struct LiveFix {
     pub state: FixState,
     /// The localization; `None` for [`FixState::NoMagnet`].
     pub fix: Option<Fix>,
-    /// The no-magnet test's statistic, Σ (s_c / σ_c)² / n.
+    /// The no-magnet test's statistic, Σ (s_c / σ_c)² / n (after the best uniform field, over
+    /// n − 3, when the tracker re-zeroes: module docs).
     pub reduced_chi2: f64,
     /// Used channels left out because their reading lay at a rail, ascending.
     pub clipped_channels: Vec<usize>,
@@ -138,6 +253,9 @@ struct FixRecord {
     sigma_angle_rad: Option<f64>,
     residual_rms_counts: Option<f64>,
     converged: bool,
+    /// The uniform background fitted with the fix (T), with `estimate_background`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    background_t: Option<[f64; 3]>,
 }
 
 impl LiveFix {
@@ -146,8 +264,9 @@ impl LiveFix {
     }
 
     /// One line of JSON, no newline: `seq`, `t_s`, `state` (`fix`, `not_converged`,
-    /// `no_magnet`), `position_m`, `direction`, `sigma_position_m`, `sigma_angle_rad`,
-    /// `residual_rms_counts`, `converged`. Without a magnet the numbers are `null`, and so is
+    /// `no_magnet`, `baseline`), `position_m`, `direction`, `sigma_position_m`,
+    /// `sigma_angle_rad`, `residual_rms_counts`, `converged`, and `background_t` when the
+    /// background is estimated. Without a magnet the numbers are `null`, and so is
     /// an infinite σ (an unobservable pose).
     pub fn to_json_line(&self) -> String {
         let f = self.fix.as_ref();
@@ -162,6 +281,7 @@ impl LiveFix {
             sigma_angle_rad: f.map(|f| f.sigma_direction_rad),
             residual_rms_counts: f.map(|f| f.residual_rms_counts),
             converged: self.converged(),
+            background_t: f.and_then(|f| f.background_t.as_ref().map(v3)),
         };
         // Plain numbers, strings and options: serialising cannot fail (non-finite → null).
         serde_json::to_string(&record).unwrap_or_default()
@@ -210,6 +330,30 @@ pub struct LiveTracker {
     last_converged: Option<MagnetPose>,
     /// Where the frames come from, for refusals ([`LiveTracker::set_source_name`]).
     source_name: String,
+    /// The noise the locator was built with (to rebuild it for [`LiveTracker::set_rezero`]).
+    channel_noise_counts: Option<Vec<f64>>,
+    rezero: ReZeroOptions,
+    baseline: Option<BaselineRun>,
+    last_baseline: Option<BaselineSummary>,
+    /// No-magnet frames waiting for the guard: (t_s, weight s, raw counts, clipped).
+    pending: VecDeque<PendingFrame>,
+    /// Seconds of no-magnet frames folded into the offsets so far.
+    followed_s: f64,
+    /// The previous frame's time and the latest interval between frames (s).
+    last_frame_t_s: Option<f64>,
+    frame_interval_s: f64,
+    /// The latest uniform background estimate (T), the next warm start's.
+    background_t: Option<Vector3<f64>>,
+}
+
+/// A no-magnet frame waiting for the guard ([`ReZeroOptions::guard_s`]).
+#[derive(Debug, Clone)]
+struct PendingFrame {
+    t_s: f64,
+    /// The time it stands for in the average (the interval between frames).
+    weight_s: f64,
+    raw_counts: Vec<f64>,
+    clipped: Vec<usize>,
 }
 
 impl LiveTracker {
@@ -228,7 +372,7 @@ impl LiveTracker {
             model,
             &LocateOptions::default(),
             readout,
-            channel_noise_counts,
+            channel_noise_counts.clone(),
         )?;
         let offsets_counts = model
             .sensors
@@ -244,6 +388,15 @@ impl LiveTracker {
             mapped_sensors: model.sensors.len(),
             last_converged: None,
             source_name: "the link".into(),
+            channel_noise_counts,
+            rezero: ReZeroOptions::default(),
+            baseline: None,
+            last_baseline: None,
+            pending: VecDeque::new(),
+            followed_s: 0.0,
+            last_frame_t_s: None,
+            frame_interval_s: 0.01,
+            background_t: None,
         })
     }
 
@@ -272,6 +425,204 @@ impl LiveTracker {
     /// Forgets the last fix: the next frame is located cold.
     pub fn reset(&mut self) {
         self.last_converged = None;
+    }
+
+    /// Sets how the tracker re-zeroes (module docs); the locator is rebuilt when the
+    /// background estimate is turned on or off.
+    pub fn set_rezero(&mut self, options: ReZeroOptions) -> Result<(), TrackingError> {
+        options.validate()?;
+        if options.estimate_background != self.rezero.estimate_background {
+            let locate = LocateOptions {
+                estimate_background: options.estimate_background,
+                ..*self.locator.locator().options()
+            };
+            self.locator = RawLocator::with_channel_noise(
+                &self.model,
+                &locate,
+                self.locator.readout().copied(),
+                self.channel_noise_counts.clone(),
+            )?;
+            self.background_t = None;
+        }
+        if !options.follow_no_magnet {
+            self.pending.clear();
+        }
+        self.rezero = options;
+        Ok(())
+    }
+
+    pub fn rezero(&self) -> &ReZeroOptions {
+        &self.rezero
+    }
+
+    /// Takes the frames of the next `seconds` (from the first of them) as a baseline: their
+    /// mean per channel becomes the offsets. The magnet must be away meanwhile; the frames are
+    /// [`FixState::Baseline`]. A baseline under way starts again.
+    pub fn start_baseline(&mut self, seconds: f64) -> Result<(), TrackingError> {
+        if !(seconds.is_finite() && seconds > 0.0) {
+            return Err(TrackingError::Options(format!(
+                "baseline of {seconds} s: it must last a positive number of seconds"
+            )));
+        }
+        let n = self.channel_count();
+        self.baseline = Some(BaselineRun {
+            seconds,
+            first_t_s: None,
+            last_t_s: 0.0,
+            sum_counts: vec![0.0; n],
+            samples: vec![0; n],
+            frames: 0,
+        });
+        Ok(())
+    }
+
+    /// How far the baseline under way is (0 … 1); `None` when none is.
+    pub fn baseline_progress(&self) -> Option<f64> {
+        self.baseline.as_ref().map(|b| match b.first_t_s {
+            Some(t0) => ((b.last_t_s - t0) / b.seconds).clamp(0.0, 1.0),
+            None => 0.0,
+        })
+    }
+
+    /// What the last finished baseline did.
+    pub fn last_baseline(&self) -> Option<&BaselineSummary> {
+        self.last_baseline.as_ref()
+    }
+
+    /// The offsets subtracted from every frame now (3 per sensor, model order).
+    pub fn offsets_counts(&self) -> &[f64] {
+        &self.offsets_counts
+    }
+
+    /// The latest uniform background estimate (T), with `estimate_background`.
+    pub fn background_t(&self) -> Option<Vector3<f64>> {
+        self.background_t
+    }
+
+    /// Adds one frame to the baseline under way; finishes it when its time is up.
+    fn add_to_baseline(&mut self, t_s: f64, raw_counts: &[f64]) {
+        let readout = self.locator.readout().copied();
+        let Some(run) = &mut self.baseline else {
+            return;
+        };
+        let t0 = *run.first_t_s.get_or_insert(t_s);
+        run.last_t_s = t_s;
+        run.frames += 1;
+        for (c, &raw) in raw_counts.iter().enumerate() {
+            if readout.is_some_and(|r| r.is_at_rail(raw)) {
+                continue;
+            }
+            run.sum_counts[c] += raw;
+            run.samples[c] += 1;
+        }
+        if t_s - t0 < run.seconds {
+            return;
+        }
+        let (mut change2, mut used) = (0.0, 0usize);
+        for c in 0..self.offsets_counts.len() {
+            // A channel at a rail throughout keeps its offset.
+            if run.samples[c] == 0 {
+                continue;
+            }
+            let new = run.sum_counts[c] / f64::from(run.samples[c]);
+            if self.model.is_channel_used(c) {
+                change2 += (new - self.offsets_counts[c]).powi(2);
+                used += 1;
+            }
+            self.offsets_counts[c] = new;
+        }
+        self.last_baseline = Some(BaselineSummary {
+            frames: run.frames,
+            seconds: t_s - t0,
+            offset_change_rms_counts: (change2 / used.max(1) as f64).sqrt(),
+        });
+        // The new offsets hold the background: a following average starts from them.
+        self.followed_s = self.followed_s.max(run.seconds);
+        self.baseline = None;
+        self.pending.clear();
+        self.background_t = None;
+        self.last_converged = None;
+    }
+
+    /// Folds the no-magnet frames older than the guard into the offsets.
+    fn follow_offsets(&mut self, now_s: f64) {
+        let tau = self.rezero.time_constant_s;
+        while self
+            .pending
+            .front()
+            .is_some_and(|p| p.t_s <= now_s - self.rezero.guard_s)
+        {
+            let Some(p) = self.pending.pop_front() else {
+                break;
+            };
+            // Offsets off by more than the noise (a step in the background): start afresh.
+            let (mut chi2, mut n) = (0.0, 0usize);
+            for (c, (&r, &offset)) in p.raw_counts.iter().zip(&self.offsets_counts).enumerate() {
+                if self.model.is_channel_used(c) && !p.clipped.contains(&c) {
+                    chi2 += ((r - offset) / self.noise_counts[c]).powi(2);
+                    n += 1;
+                }
+            }
+            if n > 0 && chi2 / n as f64 >= NO_MAGNET_REDUCED_CHI2 {
+                self.followed_s = 0.0;
+            }
+            self.followed_s += p.weight_s;
+            // A running mean over the first τ, an exponential average with time constant τ after.
+            let alpha = if self.followed_s <= tau {
+                p.weight_s / self.followed_s
+            } else {
+                1.0 - (-p.weight_s / tau).exp()
+            };
+            for (c, (offset, &r)) in self
+                .offsets_counts
+                .iter_mut()
+                .zip(&p.raw_counts)
+                .enumerate()
+            {
+                if self.model.is_channel_used(c) && !p.clipped.contains(&c) {
+                    *offset += alpha * (r - *offset);
+                }
+            }
+        }
+    }
+
+    /// The no-magnet statistic after the best uniform field b (µT) is removed from the signal
+    /// s_c (counts): with weights w_c = 1/σ'_c, (Σ z² − rᵀ N⁻¹ r) / (n − 3), z_c = w_c s_c,
+    /// N = Σ g̃ g̃ᵀ, r = Σ g̃ z, g̃_c = w_c g_c (g_c the channel's gain row, counts/µT), and
+    /// σ'_c² = σ_c² + (ε |g_c| |b|)² (ε = [`CALIBRATED_GAIN_TOLERANCE`], b from a first solve
+    /// with σ_c).
+    /// Returns the statistic and b (T); `None` when the uniform field is not determined
+    /// (fewer than 4 channels, or all along one axis).
+    fn uniform_removed_chi2(
+        &self,
+        signal_and_channel: &[(f64, usize)],
+    ) -> Option<(f64, Vector3<f64>)> {
+        let n = signal_and_channel.len();
+        if n <= 3 {
+            return None;
+        }
+        let solve = |previous_ut: Option<Vector3<f64>>| -> Option<(f64, Vector3<f64>)> {
+            let (mut normal, mut rhs, mut chi2) = (Matrix3::zeros(), Vector3::zeros(), 0.0);
+            for &(signal, c) in signal_and_channel {
+                let sensor = &self.model.sensors[c / 3];
+                let g: Vector3<f64> =
+                    sensor.gain_counts_per_tesla.row(c % 3).transpose() / UT_PER_T;
+                // Any direction of the gain row may be off: |g| |b|, not g·b.
+                let model_counts =
+                    previous_ut.map_or(0.0, |b| CALIBRATED_GAIN_TOLERANCE * g.norm() * b.norm());
+                let w = 1.0 / self.noise_counts[c].hypot(model_counts);
+                let (g, z) = (g * w, signal * w);
+                normal += g * g.transpose();
+                rhs += g * z;
+                chi2 += z * z;
+            }
+            let b_ut = normal.try_inverse()? * rhs;
+            let left = (chi2 - rhs.dot(&b_ut)).max(0.0);
+            Some((left / (n - 3) as f64, b_ut))
+        };
+        let (_, first_ut) = solve(None)?;
+        let (value, b_ut) = solve(Some(first_ut))?;
+        (value.is_finite() && b_ut.iter().all(|v| v.is_finite())).then(|| (value, b_ut / UT_PER_T))
     }
 
     /// Sensors a frame must have (the array's).
@@ -323,10 +674,30 @@ impl LiveTracker {
                 ),
             });
         }
+        if let Some(last) = self.last_frame_t_s {
+            let dt = t_s - last;
+            if dt.is_finite() && dt > 0.0 {
+                // A long gap (a stalled link) is not a frame's worth of averaging.
+                self.frame_interval_s = dt.min(1.0);
+            }
+        }
+        self.last_frame_t_s = Some(t_s);
+        if self.baseline.is_some() {
+            self.add_to_baseline(t_s, raw_counts);
+            return Ok(LiveFix {
+                seq,
+                t_s,
+                state: FixState::Baseline,
+                fix: None,
+                reduced_chi2: 0.0,
+                clipped_channels: Vec::new(),
+            });
+        }
         let readout = self.locator.readout();
         let mut chi2 = 0.0;
         let mut n = 0usize;
         let mut clipped = Vec::new();
+        let mut signal_and_channel = Vec::new();
         for (c, (&raw, &offset)) in raw_counts.iter().zip(&self.offsets_counts).enumerate() {
             if !self.model.is_channel_used(c) {
                 continue;
@@ -338,10 +709,32 @@ impl LiveTracker {
             let z = (raw - offset) / self.noise_counts[c];
             chi2 += z * z;
             n += 1;
+            if self.rezero.uniform_aware() {
+                signal_and_channel.push((raw - offset, c));
+            }
         }
-        let reduced_chi2 = if n > 0 { chi2 / n as f64 } else { 0.0 };
+        let mut reduced_chi2 = if n > 0 { chi2 / n as f64 } else { 0.0 };
+        let mut uniform_t = None;
+        if self.rezero.uniform_aware()
+            && let Some((value, b_t)) = self.uniform_removed_chi2(&signal_and_channel)
+        {
+            reduced_chi2 = value;
+            uniform_t = Some(b_t);
+        }
         if n > 0 && reduced_chi2 < NO_MAGNET_REDUCED_CHI2 {
             self.last_converged = None;
+            if self.rezero.estimate_background && uniform_t.is_some() {
+                self.background_t = uniform_t;
+            }
+            if self.rezero.follow_no_magnet {
+                self.pending.push_back(PendingFrame {
+                    t_s,
+                    weight_s: self.frame_interval_s,
+                    raw_counts: raw_counts.to_vec(),
+                    clipped: clipped.clone(),
+                });
+                self.follow_offsets(t_s);
+            }
             return Ok(LiveFix {
                 seq,
                 t_s,
@@ -351,14 +744,20 @@ impl LiveTracker {
                 clipped_channels: clipped,
             });
         }
-        let located = self.locator.locate(
+        // A magnet: the stretch's frames still in the guard may have seen it coming.
+        self.pending.clear();
+        let located = self.locator.locate_with_background(
             raw_counts,
             &self.offsets_counts,
             self.last_converged.as_ref(),
+            self.background_t.as_ref(),
         )?;
         let fix = located.fix;
         let state = if fix.converged {
             self.last_converged = Some(fix.pose);
+            if fix.background_t.is_some() {
+                self.background_t = fix.background_t;
+            }
             FixState::Fix
         } else {
             self.last_converged = None;

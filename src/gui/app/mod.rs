@@ -392,6 +392,16 @@ impl Workbench {
             Command::TrackWithCalibration => self.track_with_calibration(),
             Command::StopTracking => self.stop_tracking(),
             Command::PublishFixes(address) => self.publish_fixes(address.as_deref()),
+            Command::TrackBaseline(seconds) => {
+                if let Some(tracker) = &mut self.state.tracker {
+                    tracker.start_baseline(seconds);
+                }
+            }
+            Command::TrackReZero(options) => {
+                if let Some(tracker) = &mut self.state.tracker {
+                    tracker.set_rezero(options);
+                }
+            }
 
             Command::RunHealthCheck => self.start_health(),
             Command::RecapturePose(pose_index) => self.recapture_pose(pose_index),

@@ -105,6 +105,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     };
     ui.label(RichText::new(format!("Model: {}", tracker.label)).color(colors::MUTED));
     publish_row(ui, tracker, commands);
+    rezero_row(ui, tracker, commands);
 
     let live = tracker.latest_live.as_ref();
     // Only a converged fix is drawn and given as a position.
@@ -119,6 +120,12 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     l.reduced_chi2, NO_MAGNET_REDUCED_CHI2
                 ))
                 .size(16.0),
+            );
+        }
+        Some(l) if l.state == FixState::Baseline => {
+            widgets::status_chip(ui, colors::MUTED, "re-zeroing");
+            ui.label(
+                RichText::new("taking a baseline: keep the magnet away from the array").size(16.0),
             );
         }
         Some(l) if l.state == FixState::NotConverged => {
@@ -297,6 +304,93 @@ const DRAW_MARGIN_M: f64 = 0.02;
 
 /// "Publish" toggle and its address: every fix as a JSON-line UDP datagram (what `magcal
 /// track --udp` sends).
+/// The Re-zero seconds the operator set (kept in egui's memory, not persisted).
+fn baseline_seconds_id() -> egui::Id {
+    egui::Id::unique("track-baseline-seconds")
+}
+
+/// Default length of a Re-zero baseline: 100 frames at the firmware's rate.
+const DEFAULT_BASELINE_S: f64 = 1.0;
+
+/// Re-zero (SPEC §12.1): a baseline now (with its progress), and whether the tracker follows
+/// the background during no-magnet stretches and with every fix.
+fn rezero_row(ui: &mut Ui, tracker: &crate::gui::tracker::Tracker, commands: &mut Commands) {
+    ui.horizontal_wrapped(|ui| {
+        let id = baseline_seconds_id();
+        let mut seconds = ui
+            .data(|d| d.get_temp::<f64>(id))
+            .unwrap_or(DEFAULT_BASELINE_S);
+        match tracker.baseline_progress {
+            Some(p) => {
+                ui.add(
+                    egui::ProgressBar::new(p as f32)
+                        .desired_width(160.0)
+                        .text(format!("baseline {:.0} %", 100.0 * p)),
+                );
+            }
+            None => {
+                if ui
+                    .button("Re-zero")
+                    .on_hover_text(
+                        "Take the next seconds of frames, with the magnet away from the array,                          as the offsets: for a background or offsets that changed since                          calibration (the array moved or turned, another room, warm-up)",
+                    )
+                    .clicked()
+                {
+                    commands.push(Command::TrackBaseline(seconds));
+                }
+                let drag = ui.add(
+                    egui::DragValue::new(&mut seconds)
+                        .range(0.1..=60.0)
+                        .speed(0.1)
+                        .suffix(" s"),
+                );
+                if drag.changed() {
+                    ui.data_mut(|d| d.insert_temp(id, seconds));
+                }
+            }
+        }
+        let mut options = tracker.rezero;
+        let follow = ui
+            .checkbox(&mut options.follow_no_magnet, "Follow when no magnet")
+            .on_hover_text(format!(
+                "The frames without a magnet keep updating the offsets (a slow average, {:.0} s                  time constant; the last {:.1} s before a magnet is seen are dropped)",
+                options.time_constant_s, options.guard_s
+            ))
+            .changed();
+        let background = ui
+            .checkbox(&mut options.estimate_background, "Estimate background")
+            .on_hover_text(
+                "Fit a uniform background field with every fix (3 more unknowns): for an                  array that turns in the Earth's field while the magnet is in it",
+            )
+            .changed();
+        if follow || background {
+            commands.push(Command::TrackReZero(options));
+        }
+        if let Some(b) = &tracker.last_baseline {
+            ui.label(
+                RichText::new(format!(
+                    "last baseline: {} frames, offsets moved {:.1} counts rms",
+                    b.frames, b.offset_change_rms_counts
+                ))
+                .color(colors::MUTED),
+            );
+        }
+        if let Some(f) = tracker.latest.as_ref().and_then(|f| f.background_t) {
+            let b = f * 1e6;
+            ui.label(
+                RichText::new(format!(
+                    "background ({:+.1}, {:+.1}, {:+.1}) µT",
+                    b.x, b.y, b.z
+                ))
+                .monospace(),
+            );
+        }
+        if let Some(e) = &tracker.rezero_error {
+            ui.label(RichText::new(format!("▲ {e}")).color(colors::WARN));
+        }
+    });
+}
+
 fn publish_row(ui: &mut Ui, tracker: &crate::gui::tracker::Tracker, commands: &mut Commands) {
     ui.horizontal(|ui| {
         let id = publish_address_id();

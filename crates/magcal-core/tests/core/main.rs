@@ -21,4 +21,5 @@ mod localization_locate;
 mod real_bench;
 mod session_truth;
 mod tracking;
+mod tracking_rezero;
 mod trusted_results;
