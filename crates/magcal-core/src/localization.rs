@@ -36,8 +36,7 @@ use std::cell::Cell;
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::storage::Owned;
 use nalgebra::{
-    DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, SMatrix, SVector, U5, U8, Vector2, Vector3,
-    Vector5,
+    DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, SMatrix, SVector, U5, U8, Vector3, Vector5,
 };
 
 use crate::captures::channel_name;
@@ -352,7 +351,9 @@ impl SensorSet {
             if !s.used.iter().any(|&u| u) {
                 continue;
             }
-            let fj = self.magnet.field_with_jacobians(self.strength_tm3, pose, &s.position_m);
+            let fj = self
+                .magnet
+                .field_with_jacobians(self.strength_tm3, pose, &s.position_m);
             let d_position = s.gain * fj.d_field_d_magnet_position();
             let d_chart = s.gain * (fj.d_field_d_direction * tangent);
             for axis in 0..3 {
@@ -1409,8 +1410,8 @@ impl SensorSet {
             if !s.used.iter().any(|&u| u) {
                 continue;
             }
-            let counts =
-                s.gain * (physics::field_t(self.strength_tm3, pose, &s.position_m) + background_t);
+            let counts = s.gain
+                * (self.magnet.field_t(self.strength_tm3, pose, &s.position_m) + background_t);
             for axis in 0..3 {
                 if s.used[axis] {
                     out[row] = counts[axis] - measured[row];

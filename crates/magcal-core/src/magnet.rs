@@ -326,15 +326,18 @@ impl MagnetShape {
         point_m: &Vector3<f64>,
     ) -> FieldJacobians {
         let field = self.field_t(strength_tm3, pose, point_m);
-        let step = 1e-5 * (point_m - pose.position_m).norm().max(self.circumradius_m());
+        let step = 1e-5
+            * (point_m - pose.position_m)
+                .norm()
+                .max(self.circumradius_m());
         let mut d_point = Matrix3::zeros();
         for k in 0..3 {
             let mut plus = *point_m;
             let mut minus = *point_m;
             plus[k] += step;
             minus[k] -= step;
-            let diff = self.field_t(strength_tm3, pose, &plus)
-                - self.field_t(strength_tm3, pose, &minus);
+            let diff =
+                self.field_t(strength_tm3, pose, &plus) - self.field_t(strength_tm3, pose, &minus);
             d_point.set_column(k, &(diff / (2.0 * step)));
         }
         let norm = pose.direction.norm();
@@ -593,13 +596,13 @@ fn cuboid_body(half: [f64; 3], q: &Vector3<f64>) -> Vector3<f64> {
         - ((xpa + pmm) * (xma + mpm) * (xma + mmp) * (xpa + ppp)).ln();
     let ff2y = ((-ymb + mmm) * (-ypb + ppm) * (-ymb + pmp) * (-ypb + mpp)).ln()
         - ((-ymb + pmm) * (-ypb + mpm) * (ymb - mmp) * (ypb - ppp)).ln();
-    let ff1z = (xma * ymb).atan2(zmc * mmm) - (xpa * ymb).atan2(zmc * pmm)
-        - (xma * ypb).atan2(zmc * mpm)
-        + (xpa * ypb).atan2(zmc * ppm)
-        - (xma * ymb).atan2(zpc * mmp)
-        + (xpa * ymb).atan2(zpc * pmp)
-        + (xma * ypb).atan2(zpc * mpp)
-        - (xpa * ypb).atan2(zpc * ppp);
+    let ff1z =
+        (xma * ymb).atan2(zmc * mmm) - (xpa * ymb).atan2(zmc * pmm) - (xma * ypb).atan2(zmc * mpm)
+            + (xpa * ypb).atan2(zmc * ppm)
+            - (xma * ymb).atan2(zpc * mmp)
+            + (xpa * ymb).atan2(zpc * pmp)
+            + (xma * ypb).atan2(zpc * mpp)
+            - (xpa * ypb).atan2(zpc * ppp);
     let quarter = 0.25 * std::f64::consts::FRAC_1_PI;
     quarter * Vector3::new(sign[0] * ff2y, -sign[1] * ff2x, sign[2] * ff1z)
 }
@@ -645,7 +648,11 @@ mod tests {
         assert!((k0 - k).abs() < 1e-14, "{k0}");
         // A general p > 0 against the midpoint rule (exponentially accurate: the integrand is
         // smooth and periodic).
-        for (kc, p, c, s) in [(0.3, 2.5, 0.7, -1.2), (0.9, 0.04, 1.0, 0.2), (0.05, 1.0, 1.0, -1.0)] {
+        for (kc, p, c, s) in [
+            (0.3, 2.5, 0.7, -1.2),
+            (0.9, 0.04, 1.0, 0.2),
+            (0.05, 1.0, 1.0, -1.0),
+        ] {
             let n = 20_000;
             let step = std::f64::consts::FRAC_PI_2 / n as f64;
             let quad: f64 = (0..n)
@@ -657,7 +664,10 @@ mod tests {
                 })
                 .sum();
             let [got] = cel(kc, p, [(c, s)]);
-            assert!((got - quad).abs() < 1e-10 * quad.abs().max(1.0), "{got} vs {quad}");
+            assert!(
+                (got - quad).abs() < 1e-10 * quad.abs().max(1.0),
+                "{got} vs {quad}"
+            );
         }
     }
 
@@ -690,8 +700,14 @@ mod tests {
                 let dipole = physics::field_t(STRENGTH, &pose, &p);
                 let rel = (exact - dipole).norm() / dipole.norm();
                 // The first correction is the octupole, (size / R)² relative.
-                assert!(rel < 2.0 / (factor * factor), "{shape:?} at {factor}: {rel}");
-                assert!(rel < last || rel < 1e-9, "{shape:?} at {factor}: {rel} ≥ {last}");
+                assert!(
+                    rel < 2.0 / (factor * factor),
+                    "{shape:?} at {factor}: {rel}"
+                );
+                assert!(
+                    rel < last || rel < 1e-9,
+                    "{shape:?} at {factor}: {rel} ≥ {last}"
+                );
                 last = rel;
             }
         }
@@ -741,7 +757,10 @@ mod tests {
                 };
                 let j = shape.field_with_jacobians(STRENGTH, &pose, &point);
                 let field = shape.field_t(STRENGTH, &pose, &point);
-                assert!((j.field_t - field).norm() <= 1e-14 * field.norm(), "{shape:?}");
+                assert!(
+                    (j.field_t - field).norm() <= 1e-14 * field.norm(),
+                    "{shape:?}"
+                );
                 let by_point = numeric(|p| shape.field_t(STRENGTH, &pose, p), &point, eps);
                 let by_direction = numeric(
                     |d| {
@@ -821,10 +840,7 @@ mod tests {
             let scale = expected.norm();
             let err = (got - expected).norm() / scale;
             worst = worst.max(err);
-            assert!(
-                err < 1e-9,
-                "{line}: got {got:?}, relative error {err:e}"
-            );
+            assert!(err < 1e-9, "{line}: got {got:?}, relative error {err:e}");
             assert!((jac.field_t - got).norm() <= 1e-12 * scale, "{line}");
             for k in 0..3 {
                 if expected[k].abs() > 1e-6 * scale {

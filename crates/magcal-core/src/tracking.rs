@@ -383,12 +383,8 @@ impl LiveTracker {
             working_volume: volume,
             ..LocateOptions::default()
         };
-        let locator = RawLocator::with_channel_noise(
-            model,
-            &options,
-            readout,
-            channel_noise_counts.clone(),
-        )?;
+        let locator =
+            RawLocator::with_channel_noise(model, &options, readout, channel_noise_counts.clone())?;
         let offsets_counts = model
             .sensors
             .iter()
