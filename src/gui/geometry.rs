@@ -1,5 +1,7 @@
-//! Top (x–z, seen from above) and side (x–y, seen from +z) views of the rig in millimetres,
-//! shared by the protocol, error-map and track screens. Callers add their own plot items.
+//! Top (x–z, seen from above), side (x–y, seen from +z) and end (z–y, seen from +x) views of
+//! the rig in millimetres, shared by the protocol, error-map, health and track screens.
+//! Callers add their own plot items. [`views_for`] picks the views that show a layout: a
+//! ring from above and from the side, a plane face-on (then edge-on), a cloud in all three.
 
 use egui::{Color32, Ui};
 use egui_plot::{Arrows, Line, MarkerShape, Plot, PlotPoints, PlotUi, Points};
@@ -17,6 +19,53 @@ pub enum Projection {
     Top,
     /// Looking from +z: x to the right, y up.
     Side,
+    /// Looking from +x: z to the right, y up.
+    End,
+}
+
+/// The views that show `rig`'s layout ([`crate::volume::classify_layout`]): a ring from above
+/// and from the side; a plane face-on first, then edge-on; a cloud in all three projections.
+pub fn views_for(rig: &Rig) -> Vec<Projection> {
+    let placements = crate::volume::rig_placements(rig);
+    match crate::volume::classify_layout(&placements) {
+        crate::volume::Layout::Ring => vec![Projection::Top, Projection::Side],
+        crate::volume::Layout::Cloud => vec![Projection::Top, Projection::Side, Projection::End],
+        crate::volume::Layout::Plane => {
+            let (volume, _) = crate::volume::from_layout(&placements, None);
+            let n = volume.world_from_volume.column(2).abs();
+            // Face-on: the view whose line of sight is closest to the normal.
+            if n.y >= n.x && n.y >= n.z {
+                vec![Projection::Top, Projection::Side]
+            } else if n.z >= n.x {
+                vec![Projection::Side, Projection::Top]
+            } else {
+                vec![Projection::End, Projection::Top]
+            }
+        }
+    }
+}
+
+/// The rig's sensors form a ring (the views then draw its frame).
+pub fn is_ring(rig: &Rig) -> bool {
+    crate::volume::classify_layout(&crate::volume::rig_placements(rig))
+        == crate::volume::Layout::Ring
+}
+
+/// A length for direction arrows that suits the rig's size: a fifth of its largest extent,
+/// 5 … 40 mm.
+pub fn marker_length_mm(rig: &Rig) -> f64 {
+    let mut lo = Vector3::repeat(f64::INFINITY);
+    let mut hi = Vector3::repeat(f64::NEG_INFINITY);
+    for s in &rig.sensors {
+        lo = lo.inf(&s.position_m);
+        hi = hi.sup(&s.position_m);
+    }
+    let extent_mm = (hi - lo).max() * MM_PER_M;
+    if extent_mm.is_finite() {
+        (0.2 * extent_mm).clamp(5.0, 40.0)
+    } else {
+        40.0
+    }
 }
 
 impl Projection {
@@ -25,6 +74,7 @@ impl Projection {
         match self {
             Projection::Top => [p_m.x * MM_PER_M, p_m.z * MM_PER_M],
             Projection::Side => [p_m.x * MM_PER_M, p_m.y * MM_PER_M],
+            Projection::End => [p_m.z * MM_PER_M, p_m.y * MM_PER_M],
         }
     }
 
@@ -33,6 +83,16 @@ impl Projection {
         match self {
             Projection::Top => [d.x, d.z],
             Projection::Side => [d.x, d.y],
+            Projection::End => [d.z, d.y],
+        }
+    }
+
+    /// The view's name for titles.
+    pub fn title(self) -> &'static str {
+        match self {
+            Projection::Top => "Top view (from +y)",
+            Projection::Side => "Side view (from +z)",
+            Projection::End => "End view (from +x)",
         }
     }
 
@@ -40,6 +100,7 @@ impl Projection {
         match self {
             Projection::Top => ("x (mm)", "z (mm)"),
             Projection::Side => ("x (mm)", "y (mm)"),
+            Projection::End => ("z (mm)", "y (mm)"),
         }
     }
 }
@@ -61,16 +122,18 @@ pub fn rig_view(
         .collect();
     let outline = frame_outline(rig, projection);
     let (min, max) = extent(&sensors);
+    // Room around the sensors in proportion to the array (a 2 cm patch is not lost in it).
+    let pad = (0.15 * (max[0] - min[0]).max(max[1] - min[1])).clamp(3.0, 20.0);
     Plot::new(id)
         .height(height)
         .data_aspect(1.0)
         .invert_y(projection == Projection::Top)
         .x_axis_label(x_label)
         .y_axis_label(y_label)
-        .include_x(min[0] - 20.0)
-        .include_x(max[0] + 20.0)
-        .include_y(min[1] - 20.0)
-        .include_y(max[1] + 20.0)
+        .include_x(min[0] - pad)
+        .include_x(max[0] + pad)
+        .include_y(min[1] - pad)
+        .include_y(max[1] + pad)
         .allow_scroll(false)
         .show(ui, |plot_ui| {
             for (i, line) in outline.into_iter().enumerate() {
@@ -91,8 +154,9 @@ pub fn rig_view(
         })
 }
 
-/// The frame's outline: in the top view the ellipse through the sensors, in the side view one
-/// horizontal line per layer.
+/// The frame's outline: for a ring, in the top view the ellipse through the sensors and in the
+/// side view one horizontal line per layer; for any other layout the sensors' bounding
+/// rectangle in the view (the board's edge), when it has an area.
 fn frame_outline(rig: &Rig, projection: Projection) -> Vec<Vec<[f64; 2]>> {
     let pts: Vec<[f64; 2]> = rig
         .sensors
@@ -100,6 +164,18 @@ fn frame_outline(rig: &Rig, projection: Projection) -> Vec<Vec<[f64; 2]>> {
         .map(|s| projection.project(&s.position_m))
         .collect();
     let (min, max) = extent(&pts);
+    if !is_ring(rig) || projection == Projection::End {
+        if max[0] - min[0] < 1e-3 || max[1] - min[1] < 1e-3 {
+            return Vec::new();
+        }
+        return vec![vec![
+            [min[0], min[1]],
+            [max[0], min[1]],
+            [max[0], max[1]],
+            [min[0], max[1]],
+            [min[0], min[1]],
+        ]];
+    }
     match projection {
         Projection::Top => {
             // The nominal frame is an ellipse; fit its semi-axes from the sensors' extent
@@ -126,7 +202,7 @@ fn frame_outline(rig: &Rig, projection: Projection) -> Vec<Vec<[f64; 2]>> {
                     .collect(),
             ]
         }
-        Projection::Side => rig
+        Projection::Side | Projection::End => rig
             .layer_y_values()
             .iter()
             .map(|y| vec![[min[0], y * MM_PER_M], [max[0], y * MM_PER_M]])

@@ -4,6 +4,7 @@
 mod acquisition;
 mod commands;
 mod disk;
+mod example_rigs;
 mod files;
 mod health;
 mod memory;

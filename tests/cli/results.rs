@@ -641,6 +641,19 @@ fn the_working_volume_error_is_said_once() {
             line.to_string()
         })
         .collect();
+    // Its recorded volume would still have nodes: make it a sliver around sensor 1, which no
+    // node 2 cm from every sensor fits in.
+    let mut in_volume = false;
+    let mut flat: Vec<String> = flat
+        .into_iter()
+        .filter(|line| {
+            if line.starts_with('[') {
+                in_volume = line == "[volume]";
+            }
+            !in_volume
+        })
+        .collect();
+    flat.push("[volume]\nshape = \"box\"\ncentre_m = [0.203253497152, 0.04, 0.0]\nsize_m = [0.01, 0.01, 0.01]".into());
     let flat = write(tmp.path(), "flat.toml", &(flat.join("\n") + "\n"));
     let r = magcal(&[
         "evaluate",

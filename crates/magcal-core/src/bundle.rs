@@ -180,7 +180,7 @@ pub struct CalibrationBundle {
     pub downweighted: Vec<Downweighted>,
     /// In rig order.
     pub sensors: Vec<BundleSensor>,
-    /// The working volume the bundle was calibrated over (`[volume]`, SPEC §7.4); `None` in
+    /// The working volume the bundle was calibrated over (`[volume]`, SPEC §7.1); `None` in
     /// bundles made before it was recorded (derived from the sensors' layout then).
     pub volume: Option<crate::volume::WorkingVolume>,
 }
@@ -292,7 +292,7 @@ fn units_table(moment_source: &str) -> BTreeMap<String, String> {
         ("channel index", "3 · (sensor position in [[sensors]]) + axis (0 x, 1 y, 2 z)"),
         (
             "volume",
-            "the working volume calibrated over, metres, world frame: shape, centre_m, half_extents_m along x_axis, y, axis (SPEC §7.4)",
+            "the working volume calibrated over, metres, world frame: shape, centre_m, half_extents_m along x_axis, y, axis (SPEC §7.1)",
         ),
     ]
     .into_iter()

@@ -75,7 +75,7 @@ fn empty_volume_message(rig: Option<&str>, volume: &str, clearance_m: f64) -> St
     let rig = rig.map_or_else(|| "the rig".to_string(), |r| format!("rig {r}"));
     format!(
         "the working volume ({volume}) has no grid node at least {:.0} mm from every sensor; \
-         set [volume] in {rig}: shape with centre_m and its size (SPEC §7.4), or range_m to \
+         set [volume] in {rig}: shape with centre_m and its size (SPEC §7.1), or range_m to \
          reach farther from a flat array",
         clearance_m * 1e3
     )

@@ -250,7 +250,7 @@ pub struct Rig {
     pub readout: Readout,
     pub link: LinkConfig,
     pub sensors: Vec<Sensor>,
-    /// Where the magnet can be (`[volume]`, SPEC §7.4); empty when the rig does not say.
+    /// Where the magnet can be (`[volume]`, SPEC §7.1); empty when the rig does not say.
     pub volume: crate::volume::RigVolume,
 }
 

@@ -1,4 +1,4 @@
-//! The working volume (SPEC §7.4): where the magnet can be. The cold-start grid of
+//! The working volume (SPEC §7.1): where the magnet can be. The cold-start grid of
 //! localization, the Cramér–Rao map, tracking and the protocol's reach check all search or
 //! draw this region, so it belongs to the rig and the data, not to one layout.
 //!
@@ -736,8 +736,9 @@ impl WorkingVolume {
 
     /// One line for messages: shape, centre, size and axis in millimetres.
     pub fn describe(&self) -> String {
-        let mm =
-            |v: &Vector3<f64>| format!("({:.0}, {:.0}, {:.0}) mm", v.x * 1e3, v.y * 1e3, v.z * 1e3);
+        // `+ 0.0` turns −0 into 0, so a centred volume does not print "-0".
+        let r = |x: f64| (x * 1e3).round() + 0.0;
+        let mm = |v: &Vector3<f64>| format!("({:.0}, {:.0}, {:.0}) mm", r(v.x), r(v.y), r(v.z));
         let h = self.half_extents_m * 1e3;
         let axis = self.world_from_volume.column(2).into_owned();
         let size = match self.shape {
@@ -779,7 +780,7 @@ impl WorkingVolume {
     }
 }
 
-/// The `[volume]` table of a rig or a bundle (SPEC §7.4). A shape needs `centre_m` and its
+/// The `[volume]` table of a rig or a bundle (SPEC §7.1). A shape needs `centre_m` and its
 /// size: `half_extents_m`, or `size_m` (box), `radius_m` + `length_m` (cylinder),
 /// `semi_axes_m` (ellipsoid). `axis` is the volume's z (default world z), `x_axis` its x
 /// (made perpendicular). `range_m` alone (a rig only) bounds a derived volume.
@@ -1013,7 +1014,7 @@ pub const REACH_TOLERANCE_FRACTION: f64 = 0.1;
 /// noise a healthy channel has (SPEC §8).
 pub const REACH_DEFAULT_NOISE_COUNTS: f64 = 2.0;
 
-/// A protocol that puts the magnet where the rig cannot see it (one line, SPEC §7.4).
+/// A protocol that puts the magnet where the rig cannot see it (one line, SPEC §7.1).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{0}")]
 pub struct ReachError(pub String);
@@ -1083,7 +1084,7 @@ pub fn check_reach(
         None => Ok(()),
         Some(first) => Err(ReachError(format!(
             "protocol {} is out of the reach of rig {}: {first}{}; use a protocol whose poses \
-             suit this rig, or set the rig's [volume] (shape and size, or range_m; SPEC §7.4)",
+             suit this rig, or set the rig's [volume] (shape and size, or range_m; SPEC §7.1)",
             protocol.name,
             rig.name,
             if failing > 1 {

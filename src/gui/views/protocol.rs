@@ -453,7 +453,7 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
                         Projection::Top,
                         at,
                         &p.direction,
-                        40.0,
+                        geometry::marker_length_mm(rig),
                         colors::ACCENT,
                     );
                 }
@@ -493,7 +493,7 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
                         Projection::Side,
                         at,
                         &p.direction,
-                        40.0,
+                        geometry::marker_length_mm(rig),
                         colors::ACCENT,
                     );
                 }

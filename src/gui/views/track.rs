@@ -220,14 +220,13 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     // Only positions in the working volume (widened a little) are drawn, so the axes stay on
     // the array however wrong a frame is.
     let volume = tracker.working_volume;
-    let shown = |p: &nalgebra::Vector3<f64>| volume.contains(p, -DRAW_MARGIN_M);
+    let shown = |p: &nalgebra::Vector3<f64>| volume.distance_outside_m(p) <= DRAW_MARGIN_M;
     let height = (ui.available_height() - 30.0).max(240.0);
+    // The views that show this layout: a ring from above and the side, a plane face-on.
+    let views = geometry::views_for(rig);
     ui.columns(2, |cols| {
-        for (col, projection, title) in [
-            (0usize, Projection::Top, "Top view"),
-            (1usize, Projection::Side, "Side view"),
-        ] {
-            cols[col].label(RichText::new(title).strong());
+        for (col, &projection) in views.iter().take(2).enumerate() {
+            cols[col].label(RichText::new(projection.title()).strong());
             let id = format!("track-{col}");
             geometry::rig_view(&mut cols[col], &id, rig, projection, height, |plot| {
                 let trail: Vec<[f64; 2]> = tracker
@@ -258,6 +257,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     let (sa, sb) = match projection {
                         Projection::Top => (s.x, s.z),
                         Projection::Side => (s.x, s.y),
+                        Projection::End => (s.z, s.y),
                     };
                     // 2-σ ellipse, at least 1 mm so it stays visible.
                     let (ra, rb) = ((2.0 * sa).max(1.0), (2.0 * sb).max(1.0));
@@ -283,7 +283,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                         projection,
                         at,
                         &f.pose.direction,
-                        40.0,
+                        geometry::marker_length_mm(rig),
                         colors::ACCENT,
                     );
                 }

@@ -364,6 +364,27 @@ fn garbage_does_not_converge_and_bad_input_is_an_error() {
 }
 
 #[test]
+fn a_volume_without_usable_nodes_is_one_line_naming_the_rig_and_the_keys() {
+    let options = LocateOptions {
+        sensor_clearance_m: 1.0,
+        ..Default::default()
+    };
+    let err = Locator::new(&nominal(), &options)
+        .unwrap_err()
+        .for_rig("bench-7");
+    assert!(matches!(err, LocateError::EmptyVolume { .. }), "{err:?}");
+    let text = err.to_string();
+    assert!(
+        !text.contains('\n') && !text.contains("WorkingVolume") && !text.contains('{'),
+        "{text}"
+    );
+    assert!(
+        text.contains("rig bench-7") && text.contains("[volume]") && text.contains("1000 mm"),
+        "{text}"
+    );
+}
+
+#[test]
 fn invalid_models_and_options_are_rejected() {
     let mut model = nominal();
     model.sensors[4].position_m.y = f64::NAN;
@@ -395,10 +416,6 @@ fn invalid_models_and_options_are_rejected() {
         },
         LocateOptions {
             max_relative_residual: 0.0,
-            ..Default::default()
-        },
-        LocateOptions {
-            sensor_clearance_m: 1.0,
             ..Default::default()
         },
     ] {

@@ -113,14 +113,44 @@ pub(super) fn top_view(
     height: f32,
     actions: &mut Vec<HealthAction>,
 ) -> Rect {
-    let response = geometry::rig_view(ui, "health-top", rig, Projection::Top, height, |_| {});
+    let projection = geometry::views_for(rig)[0];
+    projected_view(
+        ui,
+        "health-top",
+        "top",
+        projection,
+        state,
+        report,
+        rig,
+        extras,
+        height,
+        actions,
+    )
+}
+
+/// The array in `projection` with every sensor a dot; sensors that share a spot are fanned
+/// out towards the middle. `view` names the dots ("Sensor 5 (top view)").
+#[allow(clippy::too_many_arguments)]
+pub(super) fn projected_view(
+    ui: &mut Ui,
+    id: &str,
+    view: &str,
+    projection: Projection,
+    state: &mut HealthViewState,
+    report: &HealthReport,
+    rig: &Rig,
+    extras: &HealthExtras,
+    height: f32,
+    actions: &mut Vec<HealthAction>,
+) -> Rect {
+    let response = geometry::rig_view(ui, id, rig, projection, height, |_| {});
     let drawn = response.response.rect;
     let transform = response.transform;
     let clip = transform.frame().intersect(ui.clip_rect());
     let projected: Vec<[f64; 2]> = rig
         .sensors
         .iter()
-        .map(|s| Projection::Top.project(&s.position_m))
+        .map(|s| projection.project(&s.position_m))
         .collect();
     let n = projected.len().max(1) as f64;
     let centre = [
@@ -147,7 +177,7 @@ pub(super) fn top_view(
             let pos = at - radial * ((top - k as f32) * FAN_SPACING);
             let excluded = extras.is_sensor_excluded(sensor.id);
             sensor_dot(
-                ui, clip, "top", pos, tangent, sensor, state, excluded, actions,
+                ui, clip, view, pos, tangent, sensor, state, excluded, actions,
             );
         }
     }
@@ -195,6 +225,22 @@ pub(super) fn side_view(
     height: f32,
     actions: &mut Vec<HealthAction>,
 ) -> Rect {
+    // Unrolled around the frame only for a ring; any other layout in its second projection.
+    if !geometry::is_ring(rig) {
+        let projection = geometry::views_for(rig)[1];
+        return projected_view(
+            ui,
+            "health-side",
+            "side",
+            projection,
+            state,
+            report,
+            rig,
+            extras,
+            height,
+            actions,
+        );
+    }
     let layers: Vec<f64> = rig.layer_y_values().iter().map(|y| y * MM_PER_M).collect();
     let (y_min, y_max) = layers
         .iter()

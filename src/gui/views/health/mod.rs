@@ -354,8 +354,14 @@ fn top_view_titled(
     height: f32,
     actions: &mut Vec<HealthAction>,
 ) -> Rect {
-    ui.label(RichText::new("Top view").strong())
-        .on_hover_text("Seen from above (x–z, mm). Sensors stacked in layers are fanned out along the radius: the top layer on the spot, lower layers stepping inwards.");
+    let projection = geometry::views_for(rig)[0];
+    if geometry::is_ring(rig) {
+        ui.label(RichText::new("Top view").strong())
+            .on_hover_text("Seen from above (x–z, mm). Sensors stacked in layers are fanned out along the radius: the top layer on the spot, lower layers stepping inwards.");
+    } else {
+        ui.label(RichText::new(projection.title()).strong())
+            .on_hover_text("The array face-on (mm). Sensors that share a spot are fanned out towards the middle.");
+    }
     top_view(ui, state, report, rig, extras, height, actions)
 }
 
@@ -369,8 +375,14 @@ fn side_view_titled(
     height: f32,
     actions: &mut Vec<HealthAction>,
 ) -> Rect {
-    ui.label(RichText::new("Side view, unrolled").strong())
-        .on_hover_text("The frame cut open and laid flat: the angle around the frame's vertical axis (degrees, −180° to 180°) against height, so every sensor shows.");
+    if geometry::is_ring(rig) {
+        ui.label(RichText::new("Side view, unrolled").strong())
+            .on_hover_text("The frame cut open and laid flat: the angle around the frame's vertical axis (degrees, −180° to 180°) against height, so every sensor shows.");
+    } else {
+        let projection = geometry::views_for(rig)[1];
+        ui.label(RichText::new(projection.title()).strong())
+            .on_hover_text("The array from the side (mm). Sensors that share a spot are fanned out towards the middle.");
+    }
     side_view(ui, state, report, rig, extras, height, actions)
 }
 

@@ -1,0 +1,110 @@
+//! Issue 20, item 1: the workbench on the flat 4 × 4 patch of `assets/rigs/`: a simulated
+//! session opens, its health check runs and draws the patch face-on with no two sensors on one
+//! spot, and Start refuses the built-in protocol, which is out of the patch's reach.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use super::support::{harness, overlaps, persisted_in, step_until};
+use egui_kittest::kittest::Queryable;
+use magcal::gui::command::Command;
+use magcal::gui::settings::NewSessionForm;
+use magcal::gui::state::View;
+use magcal::protocol::Protocol;
+use magcal::rig::Rig;
+use magcal::session::{Session, SessionMeta};
+use magcal::simulator::{SimConfig, simulate_session};
+
+fn asset(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("assets")
+        .join(path)
+}
+
+fn patch_session(parent: &Path) -> PathBuf {
+    let rig = Rig::load(&asset("rigs/patch-4x4-ut.toml")).unwrap();
+    let protocol = Protocol::load(&asset("protocols/patch-20-60mm.toml")).unwrap();
+    let config = SimConfig {
+        frames_per_step: Some(5),
+        test_poses: 0,
+        ..SimConfig::default()
+    };
+    let simulated = simulate_session(&rig, &protocol, &config);
+    let dir = parent.join("patch");
+    let meta = SessionMeta {
+        name: "patch".into(),
+        ..SessionMeta::default()
+    };
+    let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
+    simulated.append_to(&mut session).unwrap();
+    dir
+}
+
+#[test]
+fn a_patch_session_opens_and_its_health_view_draws_the_patch_face_on() {
+    let home = tempfile::tempdir().unwrap();
+    let dir = patch_session(home.path());
+    let mut h = harness(persisted_in(home.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(dir.clone()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Health));
+    h.run_steps(2);
+    assert_eq!(
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .map(|a| a.session.rig.name.clone()),
+        Some("patch-4x4-ut".to_string())
+    );
+    h.get_by_label("Check health (captures only; fit for gain, axes and residual checks)")
+        .click();
+    assert!(
+        step_until(&mut h, Duration::from_secs(60), |wb| wb
+            .state
+            .results()
+            .is_some_and(|r| r.health.is_some())),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    h.run_steps(2);
+    // The patch lies in x–z: seen from +y it is face-on, and every sensor has its own spot.
+    h.get_by_label("Top view (from +y)");
+    h.get_by_label("Side view (from +z)");
+    let dots: Vec<(String, egui::Rect)> = (1..=16)
+        .map(|id| {
+            let name = format!("Sensor {id} (top view)");
+            let rect = h.get_by_label(&name).rect();
+            (name, rect)
+        })
+        .collect();
+    let parts: Vec<(&str, egui::Rect)> = dots.iter().map(|(n, r)| (n.as_str(), *r)).collect();
+    assert_eq!(overlaps(&parts), Vec::<String>::new());
+    assert!(h.query_by_label("Side view, unrolled").is_none());
+}
+
+#[test]
+fn start_refuses_a_protocol_out_of_the_patchs_reach() {
+    let home = tempfile::tempdir().unwrap();
+    let form = NewSessionForm {
+        name: "too far".into(),
+        rig_path: asset("rigs/patch-4x4-ut.toml").display().to_string(),
+        protocol_path: String::new(),
+        ..NewSessionForm::default()
+    };
+    let err = magcal::gui::app::create_session(home.path(), &form)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("out of the reach of rig patch-4x4-ut")
+            && err.contains("150 mm from the nearest sensor"),
+        "{err}"
+    );
+    // The patch's own protocol is within reach.
+    let form = NewSessionForm {
+        protocol_path: asset("protocols/patch-20-60mm.toml").display().to_string(),
+        ..form
+    };
+    magcal::gui::app::create_session(home.path(), &form).unwrap();
+}
