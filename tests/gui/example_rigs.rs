@@ -72,15 +72,19 @@ fn a_patch_session_opens_and_its_health_view_draws_the_patch_face_on() {
     // The patch lies in x–z: seen from +y it is face-on, and every sensor has its own spot.
     h.get_by_label("Top view (from +y)");
     h.get_by_label("Side view (from +z)");
-    let dots: Vec<(String, egui::Rect)> = (1..=16)
-        .map(|id| {
-            let name = format!("Sensor {id} (top view)");
-            let rect = h.get_by_label(&name).rect();
-            (name, rect)
-        })
-        .collect();
-    let parts: Vec<(&str, egui::Rect)> = dots.iter().map(|(n, r)| (n.as_str(), *r)).collect();
-    assert_eq!(overlaps(&parts), Vec::<String>::new());
+    // Face-on and edge-on (where four sensors share each spot and fan out across the line),
+    // no two sensors' dots on one another.
+    for view in ["top", "side"] {
+        let dots: Vec<(String, egui::Rect)> = (1..=16)
+            .map(|id| {
+                let name = format!("Sensor {id} ({view} view)");
+                let rect = h.get_by_label(&name).rect();
+                (name, rect)
+            })
+            .collect();
+        let parts: Vec<(&str, egui::Rect)> = dots.iter().map(|(n, r)| (n.as_str(), *r)).collect();
+        assert_eq!(overlaps(&parts), Vec::<String>::new(), "{view} view");
+    }
     assert!(h.query_by_label("Side view, unrolled").is_none());
 }
 

@@ -158,9 +158,26 @@ pub(super) fn projected_view(
         projected.iter().map(|p| p[1]).sum::<f64>() / n,
     ];
     let centre_px = to_screen(&transform, centre);
+    // A layout seen edge-on is a line: fan its stacks across the line, not along it (where
+    // they would land on their neighbours).
+    let spread = |k: usize| {
+        let (lo, hi) = projected
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                (lo.min(p[k]), hi.max(p[k]))
+            });
+        hi - lo
+    };
+    let across = if spread(1) < 1.0 {
+        Some(Vec2::Y)
+    } else if spread(0) < 1.0 {
+        Some(-Vec2::X)
+    } else {
+        None
+    };
     for (stack_pos, members) in stacks(rig, &projected) {
         let at = to_screen(&transform, stack_pos);
-        let radial = (at - centre_px).normalized();
+        let radial = across.unwrap_or_else(|| (at - centre_px).normalized());
         let radial = if radial.is_finite() && radial.length() > 0.5 {
             radial
         } else {
