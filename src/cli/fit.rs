@@ -44,6 +44,17 @@ pub struct Args {
     /// Health screen); this fits everything instead.
     #[arg(long)]
     pub ignore_exclusions: bool,
+    /// Where each capture's offsets come from: auto (the baselines when there are some, else
+    /// estimated with the sensors), baselines (refused without one), or estimate (with the
+    /// sensors even when there are baselines; a CSV's `run` column gives each run a uniform
+    /// background of its own). The paper's method needs baselines.
+    #[arg(long, value_enum, default_value_t = OffsetsArg::Auto)]
+    pub offsets: OffsetsArg,
+    /// Bundle method: how the magnet's magnetisation sits in its holder: shared (one tilt for
+    /// every mount, the default) or per-orientation (a tilt per nominal direction of the
+    /// poses, for a fixture whose mounts differ; SPEC §6.1.2).
+    #[arg(long, value_enum, default_value_t = HolderArg::Shared)]
+    pub holder: HolderArg,
     /// Where to write the bundle (TOML; `-` for standard output, the summary then goes to
     /// stderr). A session also keeps the fit in its `fits/` folder
     /// and makes it the active one.
@@ -70,6 +81,31 @@ impl From<MethodArg> for Method {
             MethodArg::Paper => Method::Paper,
         }
     }
+}
+
+/// `--offsets`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OffsetsArg {
+    Auto,
+    Baselines,
+    Estimate,
+}
+
+impl From<OffsetsArg> for calibration::OffsetsMode {
+    fn from(o: OffsetsArg) -> calibration::OffsetsMode {
+        match o {
+            OffsetsArg::Auto => calibration::OffsetsMode::Auto,
+            OffsetsArg::Baselines => calibration::OffsetsMode::Baselines,
+            OffsetsArg::Estimate => calibration::OffsetsMode::Estimate,
+        }
+    }
+}
+
+/// `--holder`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum HolderArg {
+    Shared,
+    PerOrientation,
 }
 
 /// `--loss`: the bundle method's robust loss.
@@ -124,7 +160,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(session) if args.rig.is_none() => {
             input::check_session_files(session, args.ignore_exclusions)?;
             let fit_input = session
-                .fit_input(!args.ignore_exclusions)
+                .fit_input_with(!args.ignore_exclusions, args.offsets.into())
                 .with_context(|| format!("preparing the fit of {}", input.description))?;
             if let Some(line) = fit_input.describe_applied() {
                 eprintln!(
@@ -142,8 +178,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 // Another rig: no exclusions, but the journal must still match the protocol.
                 session.check_fit_files(false)?;
             }
-            let calibration_input = CalibrationInput::from_captures(&input.rig, &input.captures)
-                .with_context(|| format!("preparing the fit of {}", input.description))?;
+            let mut calibration_input = CalibrationInput::from_captures_with(
+                &input.rig,
+                &input.captures,
+                args.offsets.into(),
+            )
+            .with_context(|| format!("preparing the fit of {}", input.description))?;
+            // A CSV may mark its runs (SPEC §10); they matter when the offsets are estimated.
+            if input.session.is_none() && calibration_input.offsets.estimate.is_some() {
+                let file = std::fs::File::open(&args.input)
+                    .with_context(|| format!("reading {}", args.input.display()))?;
+                let origin = args.input.display().to_string();
+                if let Some(runs) =
+                    crate::captures::read_run_column(std::io::BufReader::new(file), &origin)?
+                {
+                    calibration_input
+                        .set_runs(&input.captures, &runs)
+                        .with_context(|| format!("the run column of {origin}"))?;
+                }
+            }
             crate::session::FitInput {
                 input: calibration_input,
                 // Moved, not copied: a large file is held once.
@@ -167,6 +220,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         options.bundle.prior_angle_rad = deg.to_radians();
     }
     options.bundle.estimate_moment = args.estimate_moment;
+    options.bundle.per_orientation_axis = args.holder == HolderArg::PerOrientation;
     let mut stderr = std::io::stderr();
     let mut last_percent = usize::MAX;
     let mut report = |p: &FitProgress| {
@@ -264,6 +318,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for line in result.robustness_lines() {
         outln!(summary; "robust      {line}")?;
     }
+
     if let Some(drift) = &calibration_input.drift {
         outln!(summary; "drift       {}", drift.describe(&input.rig.sensor_ids()))?;
     }

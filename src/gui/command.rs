@@ -61,6 +61,10 @@ pub enum Command {
         prior_angle_deg: f64,
         /// Estimate the placement tolerance from the poses (the two values are its start).
         estimate_placement: bool,
+        /// Estimate the offsets even with baselines (SPEC §6.1.1).
+        estimate_offsets: bool,
+        /// A magnetisation tilt per orientation (SPEC §6.1.2).
+        per_orientation_axis: bool,
     },
     StartFit,
     CancelFit,

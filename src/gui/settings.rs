@@ -207,12 +207,26 @@ pub struct Settings {
     /// Bundle method: estimate the placement tolerance from the poses (the two values above
     /// are then only where it starts); off, they are used as set.
     pub estimate_placement: bool,
+    /// Estimate the offsets with the sensors even when the session has baselines (SPEC
+    /// §6.1.1); off, the baselines are used when there are some.
+    pub estimate_offsets: bool,
+    /// Bundle method: a magnetisation tilt per orientation (SPEC §6.1.2); off, one shared.
+    pub per_orientation_axis: bool,
     /// Keep every raw byte of a connection in the session's `raw/` log; off (the default),
     /// only while a step is being captured, with the few seconds before it.
     pub keep_all_raw_frames: bool,
 }
 
 impl Settings {
+    /// Where the fit takes the offsets from ([`Self::estimate_offsets`]).
+    pub fn offsets_mode(&self) -> crate::calibration::OffsetsMode {
+        if self.estimate_offsets {
+            crate::calibration::OffsetsMode::Estimate
+        } else {
+            crate::calibration::OffsetsMode::Auto
+        }
+    }
+
     /// The options the next fit runs with.
     pub fn fit_options(&self) -> FitOptions {
         let defaults = FitOptions::default();
@@ -237,6 +251,7 @@ impl Settings {
                     defaults.bundle.prior_angle_rad,
                 ),
                 estimate_placement: self.estimate_placement,
+                per_orientation_axis: self.per_orientation_axis,
                 ..defaults.bundle
             },
         }
@@ -257,6 +272,8 @@ impl Default for Settings {
             prior_position_mm: FitOptions::default().bundle.prior_position_m * 1e3,
             prior_angle_deg: FitOptions::default().bundle.prior_angle_rad.to_degrees(),
             estimate_placement: FitOptions::default().bundle.estimate_placement,
+            estimate_offsets: false,
+            per_orientation_axis: false,
             keep_all_raw_frames: false,
         }
     }

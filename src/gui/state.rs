@@ -268,6 +268,14 @@ impl ActiveSession {
         Ok(self.session.fit_input(true)?)
     }
 
+    /// [`Self::fit_input`] with the offsets as `offsets` says (the Fit screen's option).
+    pub fn fit_input_with(
+        &self,
+        offsets: crate::calibration::OffsetsMode,
+    ) -> anyhow::Result<FitInput> {
+        Ok(self.session.fit_input_with(true, offsets)?)
+    }
+
     /// Makes the session's active fit (its `fits/`) the active fit of the results, as it was
     /// when the session was last used; it is stale if the captures or exclusions changed
     /// since. Returns what was restored, for the log.

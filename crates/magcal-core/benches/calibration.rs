@@ -106,6 +106,8 @@ fn input_with_poses(rig: Rig, poses: usize) -> CalibrationInput {
         excluded_channels: Vec::new(),
         excluded_sensors: Vec::new(),
         excluded_poses: Vec::new(),
+        offsets: Default::default(),
+        holder: Default::default(),
     }
 }
 

@@ -27,7 +27,14 @@
 //! position_std_m = [sx, sy, sz]            # optional, 1 σ
 //! gain_std_counts_per_tesla = [[…], …]     # optional, 1 σ
 //! noise_counts = [nx, ny, nz]              # optional: rms noise of one frame (baselines)
+//! offset_std_counts = [sx, sy, sz]         # optional: 1 σ of estimated offsets
 //! ```
+//!
+//! Optional, when the fit estimated the offsets (SPEC §12, "Estimated offsets"):
+//! `offsets_source = "estimated"` (absent: `"baselines"`), `offsets_reason = "no baseline" |
+//! "asked"`, and per run after the first a `[[run_backgrounds]]` table (`run`, `field_t`,
+//! `std_t`: a uniform background in world tesla relative to the first run, whose offsets
+//! `offset_counts` are).
 //!
 //! ## What a tracker that is not magcal needs to reproduce `magcal locate`
 //!
@@ -180,6 +187,51 @@ pub struct CalibrationBundle {
     pub downweighted: Vec<Downweighted>,
     /// In rig order.
     pub sensors: Vec<BundleSensor>,
+    /// Estimated offsets (SPEC §12, "Estimated offsets"); `None`: from the baselines.
+    pub offsets: Option<BundleOffsets>,
+}
+
+/// Where the bundle's offsets came from: [`OFFSETS_FROM_BASELINES`] or [`OFFSETS_ESTIMATED`].
+pub const OFFSETS_FROM_BASELINES: &str = "baselines";
+/// The fit estimated the offsets with the sensors.
+pub const OFFSETS_ESTIMATED: &str = "estimated";
+
+/// What a bundle says of offsets the fit estimated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BundleOffsets {
+    /// "no baseline" or "asked".
+    pub reason: String,
+    /// 1 σ per channel (counts), bundle order; 0 for channels not fitted.
+    pub std_counts: Vec<f64>,
+    /// Per run after the first: (label, background field, its 1 σ), world tesla.
+    pub run_backgrounds: Vec<(String, Vector3<f64>, Vector3<f64>)>,
+}
+
+impl BundleOffsets {
+    fn from_estimate(e: &crate::calibration::OffsetEstimate) -> BundleOffsets {
+        BundleOffsets {
+            reason: match e.reason {
+                crate::calibration::EstimateReason::NoBaseline => "no baseline",
+                crate::calibration::EstimateReason::Asked => "asked",
+            }
+            .to_string(),
+            std_counts: e.std_counts.iter().map(|s| s.unwrap_or(0.0)).collect(),
+            run_backgrounds: e
+                .backgrounds
+                .iter()
+                .skip(1)
+                .map(|b| (b.label.clone(), b.field_t, b.std_t))
+                .collect(),
+        }
+    }
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunBackgroundFile {
+    run: String,
+    field_t: Vec<f64>,
+    std_t: Vec<f64>,
 }
 
 // ---- on-disk layout (loose types so that validation can name the field) ----
@@ -206,6 +258,12 @@ struct BundleFile {
     excluded: Vec<ItemFile>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     downweighted: Vec<ItemFile>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    offsets_source: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    offsets_reason: Option<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    run_backgrounds: Vec<RunBackgroundFile>,
     sensors: Vec<SensorFile>,
 }
 
@@ -241,6 +299,8 @@ struct SensorFile {
     gain_std_counts_per_tesla: Option<Vec<Vec<f64>>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     noise_counts: Option<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    offset_std_counts: Option<Vec<f64>>,
 }
 
 fn yes() -> bool {
@@ -285,6 +345,15 @@ fn units_table(moment_source: &str) -> BTreeMap<String, String> {
             "ADC counts; a reading this close to a rail is clipped and left out",
         ),
         ("channel index", "3 · (sensor position in [[sensors]]) + axis (0 x, 1 y, 2 z)"),
+        (
+            "offsets_source",
+            "baselines: offset_counts are the baselines' mean; estimated: fitted with the sensors",
+        ),
+        ("offset_std_counts", "ADC counts, 1 σ of an estimated offset"),
+        (
+            "run_backgrounds",
+            "tesla, world axes: a uniform background per run relative to the first run",
+        ),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v.to_string()))
@@ -538,6 +607,7 @@ impl CalibrationBundle {
                         .filter(|n| n.iter().all(|v| v.is_finite() && *v >= 0.0)),
                 })
                 .collect(),
+            offsets: result.offsets.as_ref().map(BundleOffsets::from_estimate),
         }
     }
 
@@ -726,10 +796,23 @@ impl CalibrationBundle {
                 .iter()
                 .map(|d| item(&d.item, None, Some(d.weight)))
                 .collect(),
+            offsets_source: self.offsets.as_ref().map(|_| OFFSETS_ESTIMATED.to_string()),
+            offsets_reason: self.offsets.as_ref().map(|o| o.reason.clone()),
+            run_backgrounds: self
+                .offsets
+                .iter()
+                .flat_map(|o| &o.run_backgrounds)
+                .map(|(run, f, sd)| RunBackgroundFile {
+                    run: run.clone(),
+                    field_t: vec3(f),
+                    std_t: vec3(sd),
+                })
+                .collect(),
             sensors: self
                 .sensors
                 .iter()
-                .map(|s| SensorFile {
+                .enumerate()
+                .map(|(i, s)| SensorFile {
                     id: s.id,
                     position_m: vec3(&s.position_m),
                     k: vec3(&s.k),
@@ -741,6 +824,11 @@ impl CalibrationBundle {
                     position_std_m: s.std.map(|d| vec3(&d.position_m)),
                     gain_std_counts_per_tesla: s.std.map(|d| mat3(&d.gain_counts_per_tesla)),
                     noise_counts: s.noise_counts.map(|n| vec3(&n)),
+                    offset_std_counts: self
+                        .offsets
+                        .as_ref()
+                        .and_then(|o| o.std_counts.get(3 * i..3 * i + 3))
+                        .map(<[f64]>::to_vec),
                 })
                 .collect(),
         };
@@ -965,6 +1053,63 @@ impl Validator<'_> {
         }
     }
 
+    /// The optional keys of estimated offsets (SPEC §12); absent: from the baselines.
+    fn offsets(&self, file: &BundleFile) -> Result<Option<BundleOffsets>, BundleError> {
+        match file.offsets_source.as_deref() {
+            None | Some(OFFSETS_FROM_BASELINES) => {
+                if !file.run_backgrounds.is_empty() {
+                    return Err(self.err(
+                        "run_backgrounds",
+                        "run backgrounds need offsets_source = \"estimated\"",
+                    ));
+                }
+                return Ok(None);
+            }
+            Some(OFFSETS_ESTIMATED) => {}
+            Some(other) => {
+                return Err(self.err(
+                    "offsets_source",
+                    format!(
+                        "`{}` is neither `{OFFSETS_FROM_BASELINES}` nor `{OFFSETS_ESTIMATED}`",
+                        crate::toml_error::truncate_chars(
+                            other,
+                            crate::toml_error::MAX_QUOTED_CHARS
+                        )
+                    ),
+                ));
+            }
+        }
+        let mut std_counts = Vec::with_capacity(3 * file.sensors.len());
+        for (i, s) in file.sensors.iter().enumerate() {
+            match &s.offset_std_counts {
+                Some(v) => std_counts.extend(
+                    self.noise(&format!("sensors[{i}].offset_std_counts"), v)?
+                        .iter(),
+                ),
+                None => std_counts.extend([0.0; 3]),
+            }
+        }
+        let mut run_backgrounds = Vec::with_capacity(file.run_backgrounds.len());
+        for (i, b) in file.run_backgrounds.iter().enumerate() {
+            let f = |name: &str| format!("run_backgrounds[{i}].{name}");
+            let field = self.vec3(&f("field_t"), &b.field_t)?;
+            let std = self.vec3(&f("std_t"), &b.std_t)?;
+            // A background is a field at the array: beyond a tesla it is damage.
+            if field.iter().chain(std.iter()).any(|v| v.abs() > 1.0) || std.min() < 0.0 {
+                return Err(self.err(
+                    &f("field_t"),
+                    "a background and its σ lie within ±1 T (σ ≥ 0)",
+                ));
+            }
+            run_backgrounds.push((b.run.clone(), field, std));
+        }
+        Ok(Some(BundleOffsets {
+            reason: file.offsets_reason.clone().unwrap_or_default(),
+            std_counts,
+            run_backgrounds,
+        }))
+    }
+
     fn bundle(&self, file: BundleFile) -> Result<CalibrationBundle, BundleError> {
         if file.rig.trim().is_empty() {
             return Err(self.err("rig", "empty rig name"));
@@ -988,6 +1133,7 @@ impl Validator<'_> {
         if file.sensors.is_empty() {
             return Err(self.err("sensors", "no sensors"));
         }
+        let offsets = self.offsets(&file)?;
         let mut sensors = Vec::with_capacity(file.sensors.len());
         let mut ids = std::collections::BTreeSet::new();
         for (i, s) in file.sensors.iter().enumerate() {
@@ -1118,6 +1264,7 @@ impl Validator<'_> {
             excluded,
             downweighted,
             sensors,
+            offsets,
         })
     }
 }

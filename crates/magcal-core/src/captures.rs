@@ -501,6 +501,53 @@ fn id_list(ids: &[String]) -> String {
     }
 }
 
+/// The optional `run` column of a captures CSV (SPEC §10, "Runs"): one label per capture row,
+/// in the order [`CaptureSet::read_csv`] gives the captures (blank lines skipped); `None` when
+/// the file has no `run` column (one run). A label is the cell's text, trimmed; an empty cell
+/// is `None`. The captures themselves ignore the column; a fit that estimates the offsets
+/// gives each run after the first a background of its own
+/// ([`crate::calibration::CalibrationInput::set_runs`]).
+pub fn read_run_column<R: BufRead>(
+    reader: R,
+    origin: &str,
+) -> Result<Option<Vec<Option<String>>>, CapturesError> {
+    let mut lines = reader.lines();
+    let header = loop {
+        match lines.next() {
+            None => return Ok(None),
+            Some(Err(e)) => {
+                return Err(CapturesError::Header {
+                    origin: origin.to_string(),
+                    message: format!("unreadable: {e}"),
+                });
+            }
+            Some(Ok(l)) if l.trim().is_empty() => continue,
+            Some(Ok(l)) => break l,
+        }
+    };
+    let Some(col) = header
+        .trim_start_matches('\u{feff}')
+        .split(',')
+        .position(|n| n.trim() == "run")
+    else {
+        return Ok(None);
+    };
+    let mut runs = Vec::new();
+    for (index, line) in lines.enumerate() {
+        let line = line.map_err(|e| CapturesError::Row {
+            origin: origin.to_string(),
+            row: index + 2,
+            message: format!("unreadable: {e}"),
+        })?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let cell = line.split(',').nth(col).map(str::trim).unwrap_or("");
+        runs.push((!cell.is_empty()).then(|| cell.to_string()));
+    }
+    Ok(Some(runs))
+}
+
 /// The columns of a captures CSV.
 struct Header {
     names: Vec<String>,
@@ -539,7 +586,7 @@ impl Header {
                 }
             } else if !matches!(
                 n.as_str(),
-                "kind" | "x_m" | "y_m" | "z_m" | "hx" | "hy" | "hz" | "n_frames" | "t_s"
+                "kind" | "x_m" | "y_m" | "z_m" | "hx" | "hy" | "hz" | "n_frames" | "t_s" | "run"
             ) {
                 return Err(format!("unknown column `{}`", quote(n)));
             }

@@ -60,9 +60,202 @@ impl MagnetAxis {
     }
 }
 
+/// The holder frame of a mount that sits with a roll `roll_rad` about the magnet's geometric
+/// axis (SPEC §6.1, "Mounts that differ"): the shortest rotation onto the nominal direction,
+/// after a turn of the holder about its own z axis.
+pub fn world_from_mount(nominal_direction: &Vector3<f64>, roll_rad: f64) -> Rotation3<f64> {
+    world_from_holder(nominal_direction) * Rotation3::from_axis_angle(&Vector3::z_axis(), roll_rad)
+}
+
+impl MagnetAxis {
+    /// The magnetisation direction in the world for a holder whose frame is `world_from_frame`
+    /// (a mount's own frame: [`world_from_mount`], or one that carries an orientation's own
+    /// tilt, [`OrientationTilt::frame`]).
+    pub fn direction_in(&self, world_from_frame: &Rotation3<f64>) -> Vector3<f64> {
+        world_from_frame * self.in_holder()
+    }
+
+    /// d [`Self::direction_in`] / d tilt (3×2).
+    pub fn direction_jacobian_in(&self, world_from_frame: &Rotation3<f64>) -> Matrix3x2<f64> {
+        let v = Vector3::new(self.tilt.x, self.tilt.y, 1.0);
+        let n = v.norm();
+        let a = v / n;
+        let d_axis = (nalgebra::Matrix3::identity() - a * a.transpose()) / n;
+        world_from_frame.matrix() * Matrix3x2::from_columns(&[d_axis.column(0), d_axis.column(1)])
+    }
+}
+
+/// The magnetisation's tilt estimated for one orientation of the protocol (SPEC §6.1,
+/// "Mounts that differ"): from the fitted directions of that orientation's poses, in its
+/// holder frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OrientationTilt {
+    pub nominal_direction: Vector3<f64>,
+    /// The mount's declared roll (rad), 0 when none.
+    pub roll_rad: f64,
+    pub poses: usize,
+    pub tilt: Vector2<f64>,
+    /// 1 σ of each component (rad): the poses' scatter over √poses; `None` with one pose.
+    pub std_rad: Option<Vector2<f64>>,
+}
+
+impl OrientationTilt {
+    /// The frame whose z axis is this orientation's magnetisation.
+    pub fn frame(&self) -> Rotation3<f64> {
+        let axis = MagnetAxis { tilt: self.tilt };
+        let frame = world_from_mount(&self.nominal_direction, self.roll_rad);
+        Rotation3::rotation_between(&Vector3::z(), &axis.in_holder())
+            .map_or(frame, |tilt| frame * tilt)
+    }
+}
+
+/// Each orientation's tilt from `(nominal direction, mount roll, fitted direction)` of every
+/// pose: the mean of the fitted directions' tilts in the mount's frame, in the order the
+/// orientations first appear.
+pub fn orientation_tilts(poses: &[(Vector3<f64>, f64, Vector3<f64>)]) -> Vec<OrientationTilt> {
+    let mut groups: Vec<(Vector3<f64>, f64, Vec<Vector2<f64>>)> = Vec::new();
+    for (nominal, roll, fitted) in poses {
+        let v = world_from_mount(nominal, *roll).inverse() * fitted;
+        if v.z <= 0.0 {
+            continue;
+        }
+        let t = Vector2::new(v.x / v.z, v.y / v.z);
+        match groups
+            .iter_mut()
+            .find(|(n, r, _)| (n - nominal).norm() < 1e-6 && r == roll)
+        {
+            Some(g) => g.2.push(t),
+            None => groups.push((*nominal, *roll, vec![t])),
+        }
+    }
+    groups
+        .into_iter()
+        .map(|(nominal_direction, roll_rad, ts)| {
+            let n = ts.len() as f64;
+            let mean = ts.iter().sum::<Vector2<f64>>() / n;
+            let std_rad = (ts.len() > 1).then(|| {
+                let var = ts
+                    .iter()
+                    .map(|t| (t - mean).component_mul(&(t - mean)))
+                    .sum::<Vector2<f64>>()
+                    / (n - 1.0);
+                var.map(|v| (v / n).sqrt())
+            });
+            OrientationTilt {
+                nominal_direction,
+                roll_rad,
+                poses: ts.len(),
+                tilt: mean,
+                std_rad,
+            }
+        })
+        .collect()
+}
+
+/// How far the orientations' tilts disagree: the largest difference of one orientation's tilt
+/// from the others' weighted mean, in units of its σ (both components), and in radians.
+/// `None` with fewer than two orientations that have a σ.
+pub fn tilt_disagreement(tilts: &[OrientationTilt]) -> Option<(f64, f64)> {
+    let with_sd: Vec<(&OrientationTilt, Vector2<f64>)> = tilts
+        .iter()
+        .filter_map(|t| t.std_rad.map(|s| (t, s.map(|v| v.max(1e-9)))))
+        .collect();
+    if with_sd.len() < 2 {
+        return None;
+    }
+    let mut worst: Option<(f64, f64)> = None;
+    for (i, (t, sd)) in with_sd.iter().enumerate() {
+        // The others' weighted mean and its variance, per component.
+        let (mut sum, mut weight) = (Vector2::zeros(), Vector2::zeros());
+        for (j, (u, su)) in with_sd.iter().enumerate() {
+            if i != j {
+                let w = su.map(|v| 1.0 / (v * v));
+                sum += u.tilt.component_mul(&w);
+                weight += w;
+            }
+        }
+        let others = sum.component_div(&weight);
+        let diff = t.tilt - others;
+        let sigma = Vector2::from_fn(|k, _| (sd[k] * sd[k] + 1.0 / weight[k]).sqrt());
+        let z = diff.component_div(&sigma).norm();
+        if worst.is_none_or(|(w, _)| z > w) {
+            worst = Some((z, diff.norm()));
+        }
+    }
+    worst
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn orientation_tilts_recover_each_mounts_own_offset_and_flag_disagreement() {
+        let axis = MagnetAxis {
+            tilt: Vector2::new(0.02, -0.01),
+        };
+        let mut poses = Vec::new();
+        for (k, h) in [Vector3::x(), Vector3::y(), Vector3::z()]
+            .iter()
+            .enumerate()
+        {
+            // The y mount sits a quarter turn rolled: its offset turns with it.
+            let roll = if k == 1 {
+                std::f64::consts::FRAC_PI_2
+            } else {
+                0.0
+            };
+            for i in 0..10 {
+                let jitter = Vector2::new(
+                    1e-3 * ((i * 7 % 5) as f64 - 2.0),
+                    1e-3 * ((i * 3 % 5) as f64 - 2.0),
+                );
+                let tilted = MagnetAxis {
+                    tilt: axis.tilt + jitter,
+                };
+                poses.push((*h, 0.0, tilted.direction_in(&world_from_mount(h, roll))));
+            }
+        }
+        let tilts = orientation_tilts(&poses);
+        assert_eq!(tilts.len(), 3);
+        assert!((tilts[0].tilt - axis.tilt).norm() < 2e-3, "{:?}", tilts[0]);
+        // The rolled mount's tilt is the offset turned by the roll: (−ty, tx).
+        assert!(
+            (tilts[1].tilt - Vector2::new(0.01, 0.02)).norm() < 2e-3,
+            "{:?}",
+            tilts[1]
+        );
+        let (z, rad) = tilt_disagreement(&tilts).unwrap();
+        assert!(z > 5.0 && rad > 0.02, "{z} {rad}");
+        // Declared, the roll makes them agree.
+        let declared: Vec<_> = poses
+            .iter()
+            .enumerate()
+            .map(|(i, (h, _, d))| {
+                (
+                    *h,
+                    if i / 10 == 1 {
+                        std::f64::consts::FRAC_PI_2
+                    } else {
+                        0.0
+                    },
+                    *d,
+                )
+            })
+            .collect();
+        let tilts = orientation_tilts(&declared);
+        for t in &tilts {
+            assert!((t.tilt - axis.tilt).norm() < 2e-3, "{t:?}");
+            let d = t.frame() * Vector3::z();
+            assert!(
+                (d - MagnetAxis { tilt: t.tilt }
+                    .direction_in(&world_from_mount(&t.nominal_direction, t.roll_rad)))
+                .norm()
+                    < 1e-12
+            );
+        }
+        assert!(tilt_disagreement(&tilts).unwrap().0 < 4.0);
+    }
 
     #[test]
     fn the_holder_turns_z_onto_each_nominal_direction() {

@@ -166,6 +166,35 @@ pub struct Protocol {
     /// `baseline_at_height_change`).
     pub baseline_at_height_change: bool,
     pub steps: Vec<Step>,
+    /// Mounts declared to sit rolled about the magnet's geometric axis (the file's
+    /// `[[mounts]]`, SPEC §6.1 "Mounts that differ"); empty: every mount alike.
+    pub mounts: Vec<Mount>,
+}
+
+/// A mount of the fixture that holds the magnet with a roll about its geometric axis: poses
+/// whose nominal direction is `direction` sit turned by `roll_deg` in their holder.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Mount {
+    pub direction: Vector3<f64>,
+    pub roll_deg: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MountFile {
+    direction: [f64; 3],
+    roll_deg: f64,
+}
+
+impl Protocol {
+    /// The declared roll (rad) of the mount that holds a pose with this nominal direction;
+    /// 0 when none is declared.
+    pub fn mount_roll_rad(&self, nominal_direction: &Vector3<f64>) -> f64 {
+        self.mounts
+            .iter()
+            .find(|m| (m.direction - nominal_direction).norm() < 1e-6)
+            .map_or(0.0, |m| m.roll_deg.to_radians())
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -188,6 +217,8 @@ struct ProtocolFile {
     points_xz_m: Vec<[f64; 2]>,
     #[serde(default)]
     poses: Vec<PoseFile>,
+    #[serde(default)]
+    mounts: Vec<MountFile>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -448,6 +479,36 @@ impl Protocol {
         if file.final_baseline {
             steps.push(Step::baseline(BaselineReason::End, baseline_frames));
         }
+        let mut mounts = Vec::with_capacity(file.mounts.len());
+        for (i, m) in file.mounts.iter().enumerate() {
+            let v = Vector3::from(m.direction);
+            if v.iter().any(|c| !c.is_finite()) || v.norm() < 1e-9 {
+                return Err(invalid(
+                    format!("mounts[{i}].direction"),
+                    "must be a finite, non-zero vector".into(),
+                ));
+            }
+            if !(m.roll_deg.is_finite() && m.roll_deg.abs() <= 360.0) {
+                return Err(invalid(
+                    format!("mounts[{i}].roll_deg"),
+                    format!("{} is not an angle within ±360°", m.roll_deg),
+                ));
+            }
+            let direction = crate::physics::unit_direction(v);
+            if mounts
+                .iter()
+                .any(|o: &Mount| (o.direction - direction).norm() < 1e-6)
+            {
+                return Err(invalid(
+                    format!("mounts[{i}].direction"),
+                    "is declared twice".into(),
+                ));
+            }
+            mounts.push(Mount {
+                direction,
+                roll_deg: m.roll_deg,
+            });
+        }
         Ok(Protocol {
             name: file.name,
             frames_per_pose: file.frames_per_pose,
@@ -455,6 +516,7 @@ impl Protocol {
             heights_m: file.heights_m,
             baseline_at_height_change: file.baseline_at_height_change,
             steps,
+            mounts,
         })
     }
 
@@ -493,6 +555,12 @@ impl Protocol {
                     step.frames
                 ));
             }
+        }
+        for m in &self.mounts {
+            out.push_str(&format!(
+                "\n[[mounts]]\ndirection = [{:?}, {:?}, {:?}]\nroll_deg = {:?}\n",
+                m.direction.x, m.direction.y, m.direction.z, m.roll_deg
+            ));
         }
         out
     }

@@ -1178,6 +1178,16 @@ impl Session {
     /// The input of a fit of this session (see [`FitInput`]); refused as
     /// [`Session::check_fit_files`] says.
     pub fn fit_input(&self, apply_exclusions: bool) -> Result<FitInput, SessionError> {
+        self.fit_input_with(apply_exclusions, crate::calibration::OffsetsMode::Auto)
+    }
+
+    /// [`Session::fit_input`] with the offsets taken as `offsets` says (SPEC §6.1, "Offsets
+    /// without a baseline"; `Auto`: the baselines when the session has some, else estimated).
+    pub fn fit_input_with(
+        &self,
+        apply_exclusions: bool,
+        offsets: crate::calibration::OffsetsMode,
+    ) -> Result<FitInput, SessionError> {
         // Which rows a damaged line held is unknown until it is set aside: fit after the repair.
         if let Some(d) = self.damaged.first() {
             return Err(SessionError::Damaged {
@@ -1187,18 +1197,23 @@ impl Session {
         }
         self.check_fit_files(apply_exclusions)?;
         let captures = self.effective_captures();
-        let mut input = CalibrationInput::from_captures(&self.rig, &captures).map_err(|error| {
-            SessionError::Calibration {
+        let mut input = CalibrationInput::from_captures_with(&self.rig, &captures, offsets)
+            .map_err(|error| SessionError::Calibration {
                 path: self.dir.clone(),
                 error,
-            }
-        })?;
+            })?;
         let applied = if apply_exclusions {
             self.exclusions.clone()
         } else {
             SuggestedExclusions::default()
         };
         applied.apply_to(&mut input, &captures);
+        // Mounts the protocol declares rolled (SPEC §6.1, "Mounts that differ").
+        if !self.protocol.mounts.is_empty() {
+            input.holder = crate::calibration::HolderPlan::with_rolls(&input.poses, |d| {
+                self.protocol.mount_roll_rad(d)
+            });
+        }
         Ok(FitInput {
             input,
             captures,

@@ -89,6 +89,11 @@ pub struct SimConfig {
     /// geometric axis, radians. Zero: aligned.
     #[serde(default)]
     pub magnet_axis_tilt_rad: [f64; 2],
+    /// Mounts that sit rolled about the magnet's geometric axis (a holder keyed another way in
+    /// one of the fixture's mounts, SPEC §6.1 "Mounts that differ"): the magnetisation's
+    /// offset turns with the roll. Empty: every mount alike.
+    #[serde(default)]
+    pub mount_rolls: Vec<MountRoll>,
     /// How the channels' offsets drift during the session (off by default).
     #[serde(default)]
     pub drift: DriftConfig,
@@ -107,6 +112,34 @@ pub struct SimConfig {
     pub test_poses: usize,
     /// Frames averaged per step in [`simulate_session`]; `None` uses the protocol's numbers.
     pub frames_per_step: Option<u32>,
+}
+
+/// One mount's roll: poses whose nominal direction is `direction` sit rolled by `roll_deg`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MountRoll {
+    pub direction: [f64; 3],
+    pub roll_deg: f64,
+}
+
+impl SimConfig {
+    /// The roll (rad) of the mount of a pose with this nominal direction.
+    pub fn mount_roll_rad(&self, nominal_direction: &Vector3<f64>) -> f64 {
+        self.mount_rolls
+            .iter()
+            .find(|m| (Vector3::from(m.direction).normalize() - nominal_direction).norm() < 1e-6)
+            .map_or(0.0, |m| m.roll_deg.to_radians())
+    }
+
+    /// The magnetisation direction of a magnet held at this nominal direction.
+    pub fn held_direction(&self, nominal_direction: &Vector3<f64>) -> Vector3<f64> {
+        let roll = self.mount_roll_rad(nominal_direction);
+        if roll == 0.0 {
+            self.magnet_axis().direction(nominal_direction)
+        } else {
+            self.magnet_axis()
+                .direction_in(&crate::holder::world_from_mount(nominal_direction, roll))
+        }
+    }
 }
 
 fn default_step_setup_s() -> f64 {
@@ -167,6 +200,7 @@ impl Default for SimConfig {
             test_poses: 0,
             frames_per_step: None,
             magnet_axis_tilt_rad: [0.0, 0.0],
+            mount_rolls: Vec::new(),
             drift: DriftConfig::default(),
             step_setup_s: default_step_setup_s(),
             frame_rate_hz: default_frame_rate_hz(),
@@ -507,11 +541,10 @@ impl VirtualRig {
     /// error, and returns where it really is (its magnetisation: turned off the holder's axis
     /// by [`SimConfig::magnet_axis_tilt_rad`]). `None` removes it (for a baseline).
     pub fn place_magnet(&mut self, nominal: Option<MagnetPose>) -> Option<MagnetPose> {
-        let axis = self.config.magnet_axis();
         let actual = nominal.map(|p| {
             let position = p.position_m + normal3(&mut self.rng, self.config.placement_sigma_m);
             let tilt = small_rotation(&mut self.rng, self.config.placement_sigma_rad);
-            MagnetPose::new(position, tilt * axis.direction(&p.direction))
+            MagnetPose::new(position, tilt * self.config.held_direction(&p.direction))
         });
         self.set_true_pose(actual);
         actual
@@ -522,7 +555,7 @@ impl VirtualRig {
     pub fn set_holder_pose(&mut self, holder: MagnetPose) -> MagnetPose {
         let pose = MagnetPose::new(
             holder.position_m,
-            self.config.magnet_axis().direction(&holder.direction),
+            self.config.held_direction(&holder.direction),
         );
         self.set_true_pose(Some(pose));
         pose

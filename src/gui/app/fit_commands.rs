@@ -21,7 +21,7 @@ impl Workbench {
         if active.tasks.fit.is_some() {
             return;
         }
-        let input = match active.fit_input() {
+        let input = match active.fit_input_with(s.persisted.settings.offsets_mode()) {
             Ok(input) => input,
             Err(e) => {
                 // Said in the Fit screen's status too, not only the log: nothing was fitted.

@@ -373,8 +373,12 @@ impl Workbench {
                 prior_position_mm,
                 prior_angle_deg,
                 estimate_placement,
+                estimate_offsets,
+                per_orientation_axis,
             } => {
                 let settings = &mut s.persisted.settings;
+                settings.estimate_offsets = estimate_offsets;
+                settings.per_orientation_axis = per_orientation_axis;
                 settings.robust_loss = loss;
                 settings.prior_position_mm = prior_position_mm;
                 settings.prior_angle_deg = prior_angle_deg;

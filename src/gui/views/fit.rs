@@ -185,6 +185,8 @@ fn bundle_options(
     let mut position_mm = settings.prior_position_mm;
     let mut angle_deg = settings.prior_angle_deg;
     let mut estimate_placement = settings.estimate_placement;
+    let mut estimate_offsets = settings.estimate_offsets;
+    let mut per_orientation_axis = settings.per_orientation_axis;
     let mut changed = false;
     ui.add_enabled_ui(!running, |ui| {
         ui.horizontal(|ui| {
@@ -236,6 +238,24 @@ fn bundle_options(
                 )
                 .changed();
         });
+        ui.horizontal(|ui| {
+            changed |= ui
+                .checkbox(&mut estimate_offsets, "estimate the offsets")
+                .on_hover_text(
+                    "On: the fit estimates every channel's offset with the sensors even when \
+                     the session has baselines. Off: the baselines are used, and the offsets \
+                     are estimated only when there is none.",
+                )
+                .changed();
+            changed |= ui
+                .checkbox(&mut per_orientation_axis, "magnet tilt per orientation")
+                .on_hover_text(
+                    "On: the magnetisation's offset from the holder's axis is estimated for \
+                     each orientation of the protocol (a fixture whose mounts differ). Off: one \
+                     offset shared by every mount.",
+                )
+                .changed();
+        });
     });
     if changed {
         commands.push(Command::SetBundleOptions {
@@ -243,6 +263,8 @@ fn bundle_options(
             prior_position_mm: position_mm,
             prior_angle_deg: angle_deg,
             estimate_placement,
+            estimate_offsets,
+            per_orientation_axis,
         });
     }
 }

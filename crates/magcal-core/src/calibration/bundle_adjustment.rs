@@ -85,6 +85,9 @@ pub struct BundleOptions {
     /// Estimate how far the magnet's magnetisation is off its geometric axis in the holder
     /// ([`crate::holder`]), a rotation common to every pose; off, it is taken as aligned.
     pub estimate_magnet_axis: bool,
+    /// Estimate the magnetisation's tilt per orientation of the protocol (2 unknowns each)
+    /// instead of one shared by every mount (SPEC §6.1, "Mounts that differ"); off: shared.
+    pub per_orientation_axis: bool,
 }
 
 impl Default for BundleOptions {
@@ -98,6 +101,7 @@ impl Default for BundleOptions {
             covariance: true,
             estimate_placement: true,
             estimate_magnet_axis: true,
+            per_orientation_axis: false,
         }
     }
 }
@@ -257,6 +261,9 @@ struct Problem<'a> {
     problems: &'a [SensorProblem],
     nominal: Vec<MagnetPose>,
     nominal_tangent: Vec<Matrix3x2<f64>>,
+    /// Each pose's holder frame when the input gives one (a mount's roll, an orientation's
+    /// own tilt: [`super::HolderPlan`]); empty or `None`: the shortest rotation, as before.
+    frames: Vec<Option<nalgebra::Rotation3<f64>>>,
     strength_tm3: f64,
     options: BundleOptions,
     /// Which unknowns every solve eliminates; `None`: by size ([`Elimination::for_size`]).
@@ -308,6 +315,21 @@ impl Problem<'_> {
         self.nominal.len()
     }
 
+    /// The direction pose `p` is expected along: the magnetisation axis turned with its holder.
+    fn expected_direction(&self, p: usize, axis: &MagnetAxis) -> Vector3<f64> {
+        match self.frames.get(p).copied().flatten() {
+            Some(frame) => axis.direction_in(&frame),
+            None => axis.direction(&self.nominal[p].direction),
+        }
+    }
+
+    fn expected_direction_jacobian(&self, p: usize, axis: &MagnetAxis) -> Matrix3x2<f64> {
+        match self.frames.get(p).copied().flatten() {
+            Some(frame) => axis.direction_jacobian_in(&frame),
+            None => axis.direction_jacobian(&self.nominal[p].direction),
+        }
+    }
+
     fn pose(&self, p: &PoseState) -> MagnetPose {
         MagnetPose {
             position_m: p.position_m,
@@ -319,7 +341,7 @@ impl Problem<'_> {
     /// The direction is expected along the magnetisation axis `axis` turned with the holder.
     fn prior_residuals(&self, p: usize, pose: &PoseState, axis: &MagnetAxis) -> [f64; 5] {
         let dp = (pose.position_m - self.nominal[p].position_m) / self.options.prior_position_m;
-        let expected = axis.direction(&self.nominal[p].direction);
+        let expected = self.expected_direction(p, axis);
         let dh = self.nominal_tangent[p].transpose() * (pose.direction - expected)
             / self.options.prior_angle_rad;
         [dp.x, dp.y, dp.z, dh.x, dh.y]
@@ -531,7 +553,7 @@ impl Problem<'_> {
             let d_dir = self.nominal_tangent[p].transpose() * tangents[p] / sa;
             // The expected direction moves with the magnet axis: d residual / d tilt.
             let d_axis = -self.nominal_tangent[p].transpose()
-                * axis.direction_jacobian(&self.nominal[p].direction)
+                * self.expected_direction_jacobian(p, axis)
                 / sa;
             for (c, &zc) in z.iter().enumerate() {
                 let weight = weights.prior[p][c];
@@ -1137,6 +1159,10 @@ fn fit_eliminating(
             .iter()
             .map(|p| tangent_basis(&p.direction))
             .collect(),
+        frames: used_poses
+            .iter()
+            .map(|&i| input.holder.pose_frames.get(i).copied().flatten())
+            .collect(),
         nominal: nominal.clone(),
         strength_tm3,
         options: *options,
@@ -1391,7 +1417,7 @@ fn placement_estimate(
             continue;
         }
         let deviation = pose.position_m - problem.nominal[p].position_m;
-        let expected = axis.direction(&problem.nominal[p].direction);
+        let expected = problem.expected_direction(p, axis);
         let turn = problem.nominal_tangent[p].transpose() * (pose.direction - expected);
         let block = &covariance.poses[p];
         let variance = |r: usize| block[(r, r)].max(0.0) * dp[p][r] * dp[p][r];
@@ -1791,6 +1817,7 @@ mod tests {
             problems: &[],
             nominal: vec![pose; np],
             nominal_tangent: vec![tangent_basis(&pose.direction); np],
+            frames: Vec::new(),
             strength_tm3: 1e-7,
             options: BundleOptions::default(),
             elimination: None,

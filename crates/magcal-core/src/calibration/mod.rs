@@ -36,6 +36,8 @@
 
 pub mod bundle_adjustment;
 pub mod joint;
+pub mod mounts;
+pub mod offsets;
 pub mod paper;
 pub mod robust;
 
@@ -43,6 +45,7 @@ pub use bundle_adjustment::{
     BundleOptions, MagnetAxisEstimate, MomentEstimate, PlacementTolerance, RefinedPose,
     RobustReport,
 };
+pub use offsets::{EstimateReason, OffsetEstimate, OffsetsMode, OffsetsPlan, RunBackground};
 pub use robust::RobustLoss;
 
 use std::ops::ControlFlow;
@@ -163,6 +166,43 @@ pub struct CalibrationInput {
     pub excluded_sensors: Vec<u32>,
     /// Indices into `poses` not to use.
     pub excluded_poses: Vec<usize>,
+    /// Whether the fit estimates the offsets (and per-run backgrounds) instead of taking them
+    /// from the baselines ([`offsets`]); the default takes the baselines, as before.
+    pub offsets: OffsetsPlan,
+    /// How each pose's holder sits (declared mount rolls); the default: every mount alike.
+    pub holder: HolderPlan,
+}
+
+/// How the magnet sits in each pose's holder (SPEC §6.1, "Mounts that differ").
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct HolderPlan {
+    /// Each pose's holder frame, index as `CalibrationInput::poses`; empty, or `None` for a
+    /// pose: the shortest rotation onto its nominal direction ([`crate::holder`]).
+    pub pose_frames: Vec<Option<nalgebra::Rotation3<f64>>>,
+    /// Each pose's declared mount roll (rad), as `pose_frames`; empty: none.
+    pub pose_rolls_rad: Vec<f64>,
+}
+
+impl HolderPlan {
+    /// The plan for mounts that sit rolled by `roll_of(nominal direction)` (rad, 0: as today).
+    pub fn with_rolls(poses: &[PoseObservation], roll_of: impl Fn(&Vector3<f64>) -> f64) -> Self {
+        let pose_rolls_rad: Vec<f64> = poses.iter().map(|p| roll_of(&p.pose.direction)).collect();
+        HolderPlan {
+            pose_frames: poses
+                .iter()
+                .zip(&pose_rolls_rad)
+                .map(|(p, &r)| {
+                    (r != 0.0).then(|| crate::holder::world_from_mount(&p.pose.direction, r))
+                })
+                .collect(),
+            pose_rolls_rad,
+        }
+    }
+
+    /// The declared roll of pose `index` (rad).
+    pub fn roll_rad(&self, index: usize) -> f64 {
+        self.pose_rolls_rad.get(index).copied().unwrap_or(0.0)
+    }
 }
 
 impl CalibrationInput {
@@ -173,6 +213,26 @@ impl CalibrationInput {
     /// off the platform) are refused naming the row, and so are poses that cannot determine
     /// a calibration ([`MIN_POSES`] distinct poses at [`MIN_POSITIONS`] positions).
     pub fn from_captures(rig: &Rig, captures: &CaptureSet) -> Result<Self, CalibrationError> {
+        Self::from_captures_with(rig, captures, OffsetsMode::Baselines)
+    }
+
+    /// [`Self::from_captures`] with the offsets taken as `mode` says: one rule for every
+    /// caller ([`OffsetsMode::Auto`]: the baselines when there are some, else estimated). An
+    /// input that estimates starts from the baselines' mean when there is one, else from the
+    /// chain's zero-field counts, and uses no drift.
+    pub fn from_captures_with(
+        rig: &Rig,
+        captures: &CaptureSet,
+        mode: OffsetsMode,
+    ) -> Result<Self, CalibrationError> {
+        let has_baseline = captures.baseline_counts().is_some();
+        let estimate = match mode {
+            OffsetsMode::Baselines => None,
+            OffsetsMode::Auto if has_baseline => None,
+            OffsetsMode::Auto => Some(EstimateReason::NoBaseline),
+            OffsetsMode::Estimate if has_baseline => Some(EstimateReason::Asked),
+            OffsetsMode::Estimate => Some(EstimateReason::NoBaseline),
+        };
         if captures.sensor_count != rig.sensor_count() {
             return Err(CalibrationError::SensorCountMismatch {
                 rig_name: rig.name.clone(),
@@ -180,9 +240,11 @@ impl CalibrationInput {
                 captures: captures.sensor_count,
             });
         }
-        let baseline_counts = captures
-            .baseline_counts()
-            .ok_or(CalibrationError::NoBaseline)?;
+        let baseline_counts = match (captures.baseline_counts(), estimate) {
+            (Some(b), _) => b,
+            (None, Some(_)) => vec![rig.readout.zero_field_counts(); rig.channel_count()],
+            (None, None) => return Err(CalibrationError::NoBaseline),
+        };
         let n = rig.channel_count();
         for (i, c) in captures.captures.iter().enumerate() {
             if c.kind == StepKind::Test {
@@ -203,7 +265,9 @@ impl CalibrationInput {
         // The offsets of each pose from the baselines around it in time (one rule, in
         // `drift`); a single baseline is the same offset for every pose.
         let track = crate::drift::OffsetTrack::from_captures(captures);
-        let drifting = track.as_ref().filter(|t| t.baseline_count() > 1);
+        let drifting = track
+            .as_ref()
+            .filter(|t| t.baseline_count() > 1 && estimate.is_none());
         let mut poses = Vec::new();
         for (index, (row, c)) in captures
             .captures
@@ -232,6 +296,11 @@ impl CalibrationInput {
             excluded_channels: Vec::new(),
             excluded_sensors: Vec::new(),
             excluded_poses: Vec::new(),
+            offsets: OffsetsPlan {
+                estimate,
+                ..OffsetsPlan::default()
+            },
+            holder: HolderPlan::default(),
         };
         input.validate()?;
         Ok(input)
@@ -281,6 +350,7 @@ impl CalibrationInput {
                 return Err(CalibrationError::UnknownSensor(id));
             }
         }
+        self.offsets.check(self.poses.len())?;
         let used = self.used_pose_indices();
         if used.len() < MIN_POSES {
             return Err(CalibrationError::NotEnoughPoses {
@@ -402,6 +472,17 @@ impl CalibrationInput {
         }
         for p in &self.excluded_poses {
             h.update((*p as u64).to_le_bytes());
+        }
+        // Only when estimating, so digests of inputs that take the baselines stay as they were.
+        if self.offsets.estimate.is_some() {
+            h.update(b"estimated offsets");
+            for r in &self.offsets.pose_runs {
+                h.update((*r as u64).to_le_bytes());
+            }
+            for l in &self.offsets.run_labels {
+                h.update(l.as_bytes());
+                h.update([0]);
+            }
         }
         h.finalize().iter().map(|b| format!("{b:02x}")).collect()
     }
@@ -785,6 +866,14 @@ pub struct CalibrationResult {
     pub refined_poses: Vec<RefinedPose>,
     /// What the robust bundle adjustment trusted less (`None` for other methods).
     pub robust: Option<RobustReport>,
+    /// The offsets the fit estimated, when it did ([`offsets`]); `None`: from the baselines.
+    pub offsets: Option<OffsetEstimate>,
+    /// The magnetisation's tilt per orientation, from the refined poses (bundle method;
+    /// empty for the others): health compares them ([`mounts`]).
+    pub orientation_tilts: Vec<crate::holder::OrientationTilt>,
+    /// Refits of the per-orientation model ([`BundleOptions::per_orientation_axis`]); 0: the
+    /// tilt was shared by every mount.
+    pub per_orientation_rounds: usize,
 }
 
 impl CalibrationResult {
@@ -862,6 +951,12 @@ impl CalibrationResult {
                 ));
             }
         }
+        // Estimated offsets (SPEC §6.1.1) and the mounts (§6.1.2).
+        if let Some(offsets) = &self.offsets {
+            lines.push(offsets.describe());
+            lines.extend(offsets.background_lines());
+        }
+        lines.extend(mounts::summary_lines(self));
         lines
     }
 
@@ -1091,6 +1186,9 @@ fn fit_problems(
     options: &FitOptions,
     progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
 ) -> Result<CalibrationResult, CalibrationError> {
+    if input.offsets.estimate.is_some() {
+        return offsets::fit(input, problems, options, progress);
+    }
     let strength = physics::dipole_strength_tm3(input.moment_am2);
     let counts_per_tesla = input.nominal.readout.counts_per_tesla();
     let (fits, history) = match options.method {
@@ -1102,6 +1200,9 @@ fn fit_problems(
             options.iterations,
             progress,
         )?,
+        Method::Bundle if options.bundle.per_orientation_axis => {
+            return mounts::fit(input, options, progress);
+        }
         Method::Bundle => {
             let outcome = bundle_adjustment::fit(
                 input,
@@ -1121,6 +1222,7 @@ fn fit_problems(
             result.moment_am2 = outcome.moment_am2;
             result.refined_poses = outcome.poses;
             result.robust = Some(outcome.report);
+            result.orientation_tilts = mounts::tilts_of(input, &result);
             return Ok(result);
         }
     };
@@ -1204,6 +1306,9 @@ pub(crate) fn assemble(
         residual_count: fits.iter().map(|f| f.residual_count).sum(),
         refined_poses: Vec::new(),
         robust: None,
+        offsets: None,
+        orientation_tilts: Vec::new(),
+        per_orientation_rounds: 0,
     }
 }
 

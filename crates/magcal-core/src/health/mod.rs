@@ -15,6 +15,7 @@
 
 mod checks;
 mod drift;
+pub mod estimates;
 mod fit;
 
 pub use drift::{DRIFT_DEFINITION, DriftSummary, SensorDriftMetrics};
@@ -1107,7 +1108,9 @@ pub fn assess_with_default_fit(
 ) -> Result<DefaultFitAssessment, HealthError> {
     let pre = assess(rig, captures, None, thresholds)?;
     let capture_exclusions = pre.suggested_exclusions();
-    let mut input = CalibrationInput::from_captures(rig, captures)?;
+    // Without a baseline the fit estimates the offsets (the one rule: `OffsetsMode::Auto`).
+    let mut input =
+        CalibrationInput::from_captures_with(rig, captures, calibration::OffsetsMode::Auto)?;
     capture_exclusions.apply_to(&mut input, captures);
     let source = format!("the default fit ({}) of these captures", options.method);
     let mut fit_and_check = |input: &CalibrationInput| -> Result<_, HealthError> {
@@ -1173,6 +1176,9 @@ pub fn assess_with_default_fit(
             }),
     );
     used.record_reasons(&mut calibration, captures);
+    report
+        .notes
+        .extend(estimates::calibration_notes(&calibration));
     let mut left_out: Vec<String> = capture_exclusions
         .items
         .iter()

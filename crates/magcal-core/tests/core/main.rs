@@ -18,6 +18,8 @@ mod held_out;
 mod localization_common;
 mod localization_evaluate;
 mod localization_locate;
+mod mounts_differ;
+mod offsets_estimated;
 mod real_bench;
 mod session_truth;
 mod tracking;
