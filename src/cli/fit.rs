@@ -241,6 +241,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         fitted.len(),
         result.sensors.len()
     )?;
+    if !result.magnet.is_dipole() {
+        outln!(summary; "magnet      {} (the rig's; its exact field)", result.magnet.describe())?;
+    }
     outln!(summary;
         "misfit      {:.3} counts rms overall (the solver's at its solution; `magcal health` shows the residual)",
         result.rms_counts()

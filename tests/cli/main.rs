@@ -6,6 +6,7 @@ mod commands;
 mod disk;
 mod files;
 mod health;
+mod magnet;
 mod memory;
 mod protocol;
 mod real_bench;

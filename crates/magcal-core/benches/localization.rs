@@ -1,10 +1,12 @@
 //! Localization speed on the default rig: warm (from a guess 1 mm / 1° off, as when tracking)
-//! and cold (grid search + LM), over 32 poses spread through the working volume.
+//! and cold (grid search + LM), over 32 poses spread through the working volume; and a warm fix
+//! with the exact cylinder field against one with the point dipole (`-- cylinder`).
 
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use magcal_core::localization::{LocateOptions, Locator, locate};
+use magcal_core::magnet::MagnetShape;
 use magcal_core::model::ArrayModel;
 use magcal_core::physics::MagnetPose;
 use magcal_core::rig::Rig;
@@ -77,5 +79,36 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench);
+/// Issue 20: a warm fix with the exact cylinder field (the default rig's 6 × 10 mm magnet)
+/// against the same fix with the point dipole, each on signals its own model made.
+fn bench_cylinder(c: &mut Criterion) {
+    let dipole = ArrayModel::nominal(&Rig::default_rig());
+    let cylinder = ArrayModel {
+        magnet: MagnetShape::Cylinder {
+            diameter_m: 0.006,
+            length_m: 0.010,
+        },
+        ..dipole.clone()
+    };
+    let options = LocateOptions::default();
+    let mut group = c.benchmark_group("cylinder");
+    for (name, model) in [
+        ("dipole_warm_fix", &dipole),
+        ("cylinder_warm_fix", &cylinder),
+    ] {
+        let locator = Locator::new(model, &options).expect("default rig is valid");
+        let cases = cases(model);
+        let mut i = 0;
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                i = (i + 1) % cases.len();
+                let case = &cases[i];
+                black_box(locator.locate(black_box(&case.signal), Some(&case.guess)))
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench, bench_cylinder);
 criterion_main!(benches);

@@ -1412,14 +1412,20 @@ mod tests {
             length_m: 0.01,
         };
         let text = bundle.to_toml_string();
-        assert!(text.contains("[magnet]") && text.contains("shape = \"cylinder\""), "{text}");
+        assert!(
+            text.contains("[magnet]") && text.contains("shape = \"cylinder\""),
+            "{text}"
+        );
         let back = CalibrationBundle::from_toml_str(&text, "b.toml").unwrap();
         assert_eq!(back.magnet, bundle.magnet);
         assert_eq!(back.to_array_model().magnet, bundle.magnet);
         // Bad sizes and unknown keys are refused naming the key.
         let bad = text.replacen("diameter_m = 0.01", "diameter_m = -0.01", 1);
         let err = load_err(&bad);
-        assert!(err.contains("magnet.diameter_m") && !err.contains('\n'), "{err}");
+        assert!(
+            err.contains("magnet.diameter_m") && !err.contains('\n'),
+            "{err}"
+        );
         let unknown = text.replacen("shape = \"cylinder\"", "shape = \"disc\"", 1);
         let err = load_err(&unknown);
         assert!(err.contains("shape") && err.contains("disc"), "{err}");

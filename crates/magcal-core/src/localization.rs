@@ -31,7 +31,7 @@ use nalgebra::{DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, U5, Vector2, 
 
 use crate::captures::channel_name;
 use crate::model::ArrayModel;
-use crate::physics::MagnetPose;
+use crate::physics::{self, MagnetPose};
 use crate::rig::{MIN_SENSORS, Readout};
 
 /// Vertical margin of the derived working volume below the lowest and above the highest
@@ -398,6 +398,19 @@ impl SensorSet {
         })
     }
 
+    fn field_t(&self, strength_tm3: f64, pose: &MagnetPose, point: &Vector3<f64>) -> Vector3<f64> {
+        self.magnet.field_t(strength_tm3, pose, point)
+    }
+
+    fn field_with_jacobians(
+        &self,
+        strength_tm3: f64,
+        pose: &MagnetPose,
+        point: &Vector3<f64>,
+    ) -> physics::FieldJacobians {
+        self.magnet.field_with_jacobians(strength_tm3, pose, point)
+    }
+
     /// Predicted minus measured, over the used channels; `measured` is already compacted.
     fn residuals(&self, pose: &MagnetPose, measured: &[f64]) -> DVector<f64> {
         let mut out = DVector::zeros(measured.len());
@@ -406,7 +419,7 @@ impl SensorSet {
             if !s.used.iter().any(|&u| u) {
                 continue;
             }
-            let counts = s.gain * self.magnet.field_t(self.strength_tm3, pose, &s.position_m);
+            let counts = s.gain * self.field_t(self.strength_tm3, pose, &s.position_m);
             for axis in 0..3 {
                 if s.used[axis] {
                     out[row] = counts[axis] - measured[row];
@@ -425,7 +438,7 @@ impl SensorSet {
             if !s.used.iter().any(|&u| u) {
                 continue;
             }
-            let fj = self.magnet.field_with_jacobians(self.strength_tm3, pose, &s.position_m);
+            let fj = self.field_with_jacobians(self.strength_tm3, pose, &s.position_m);
             let d_position = s.gain * fj.d_field_d_magnet_position();
             let d_chart = s.gain * (fj.d_field_d_direction * tangent);
             for axis in 0..3 {

@@ -29,7 +29,9 @@
 //!   does, so points on the extensions of edges stay finite. Its width and height axes are not
 //!   fixed by a 5-DOF direction: the body frame is the holder's (the shortest rotation that
 //!   takes z to the direction, [`crate::holder::world_from_holder`]). Its Jacobians are central
-//!   differences (documented as such: about 1e-9 relative).
+//!   differences (checked to 1e-5 relative; the closed form's logarithms cancel to ~1e-12),
+//!   10 evaluations each. Beyond 1000 circumradii it is its dipole (the octupole there is
+//!   below 2e-6 of the field, less than the closed form's rounding).
 
 use nalgebra::{Matrix3, Vector3};
 
@@ -43,6 +45,11 @@ pub const MU0: f64 = 4.0 * std::f64::consts::PI * 1e-7;
 const CEL_TOLERANCE: f64 = 1e-8;
 /// ρ² below this fraction of the nearer face's (a² + z²) uses the near-axis series.
 const NEAR_AXIS: f64 = 1e-10;
+/// Beyond this many circumradii a cuboid is its dipole: the octupole there is below
+/// 2 (a/R)² = 2e-6 of the field (the bound `finite_shapes_tend_to_the_dipole_far_away`
+/// checks), while the closed form's logarithms cancel to about ε (R/a)³ = 1e-7 and worse
+/// farther out.
+const CUBOID_DIPOLE_RADII: f64 = 1000.0;
 
 /// The magnet's shape (`[magnet] shape` of a rig, SPEC §3.1). Lengths in metres; the length of
 /// a cylinder or cuboid is along the magnetisation.
@@ -239,6 +246,9 @@ impl MagnetShape {
                 let f = cylinder_rz(diameter_m / 2.0, length_m / 2.0, rho, z, false);
                 norm * br * (f.b_rho * rho_hat + f.b_z * h)
             }
+            MagnetShape::Cuboid { .. } if self.cuboid_is_far(pose, point_m) => {
+                physics::field_t(strength_tm3, pose, point_m)
+            }
             MagnetShape::Cuboid {
                 length_m,
                 width_m,
@@ -305,8 +315,15 @@ impl MagnetShape {
                     ),
                 }
             }
+            MagnetShape::Cuboid { .. } if self.cuboid_is_far(pose, point_m) => {
+                physics::field_with_jacobians(strength_tm3, pose, point_m)
+            }
             MagnetShape::Cuboid { .. } => self.numeric_jacobians(strength_tm3, pose, point_m),
         }
+    }
+
+    fn cuboid_is_far(&self, pose: &MagnetPose, point_m: &Vector3<f64>) -> bool {
+        (point_m - pose.position_m).norm() > CUBOID_DIPOLE_RADII * self.circumradius_m()
     }
 
     /// B_r = 4π B_T / V (the dipole's strength spread over the volume).
@@ -326,15 +343,18 @@ impl MagnetShape {
         point_m: &Vector3<f64>,
     ) -> FieldJacobians {
         let field = self.field_t(strength_tm3, pose, point_m);
-        let step = 1e-5 * (point_m - pose.position_m).norm().max(self.circumradius_m());
+        let step = 1e-5
+            * (point_m - pose.position_m)
+                .norm()
+                .max(self.circumradius_m());
         let mut d_point = Matrix3::zeros();
         for k in 0..3 {
             let mut plus = *point_m;
             let mut minus = *point_m;
             plus[k] += step;
             minus[k] -= step;
-            let diff = self.field_t(strength_tm3, pose, &plus)
-                - self.field_t(strength_tm3, pose, &minus);
+            let diff =
+                self.field_t(strength_tm3, pose, &plus) - self.field_t(strength_tm3, pose, &minus);
             d_point.set_column(k, &(diff / (2.0 * step)));
         }
         let norm = pose.direction.norm();
@@ -567,15 +587,16 @@ fn cuboid_body(half: [f64; 3], q: &Vector3<f64>) -> Vector3<f64> {
     let mut sign = [1.0, 1.0, 1.0];
     if x < 0.0 {
         x = -x;
-        sign = [sign[0] * -1.0, sign[1], sign[2]];
+        sign[0] = -sign[0];
     }
     if y > 0.0 {
         y = -y;
-        sign = [sign[0], sign[1] * -1.0, sign[2]];
+        sign[1] = -sign[1];
     }
     if z > 0.0 {
         z = -z;
-        sign = [sign[0] * -1.0, sign[1] * -1.0, sign[2]];
+        sign[0] = -sign[0];
+        sign[1] = -sign[1];
     }
     let (xma, xpa) = (x - a, x + a);
     let (ymb, ypb) = (y - b, y + b);
@@ -593,13 +614,13 @@ fn cuboid_body(half: [f64; 3], q: &Vector3<f64>) -> Vector3<f64> {
         - ((xpa + pmm) * (xma + mpm) * (xma + mmp) * (xpa + ppp)).ln();
     let ff2y = ((-ymb + mmm) * (-ypb + ppm) * (-ymb + pmp) * (-ypb + mpp)).ln()
         - ((-ymb + pmm) * (-ypb + mpm) * (ymb - mmp) * (ypb - ppp)).ln();
-    let ff1z = (xma * ymb).atan2(zmc * mmm) - (xpa * ymb).atan2(zmc * pmm)
-        - (xma * ypb).atan2(zmc * mpm)
-        + (xpa * ypb).atan2(zmc * ppm)
-        - (xma * ymb).atan2(zpc * mmp)
-        + (xpa * ymb).atan2(zpc * pmp)
-        + (xma * ypb).atan2(zpc * mpp)
-        - (xpa * ypb).atan2(zpc * ppp);
+    let ff1z =
+        (xma * ymb).atan2(zmc * mmm) - (xpa * ymb).atan2(zmc * pmm) - (xma * ypb).atan2(zmc * mpm)
+            + (xpa * ypb).atan2(zmc * ppm)
+            - (xma * ymb).atan2(zpc * mmp)
+            + (xpa * ymb).atan2(zpc * pmp)
+            + (xma * ypb).atan2(zpc * mpp)
+            - (xpa * ypb).atan2(zpc * ppp);
     let quarter = 0.25 * std::f64::consts::FRAC_1_PI;
     quarter * Vector3::new(sign[0] * ff2y, -sign[1] * ff2x, sign[2] * ff1z)
 }
@@ -645,7 +666,11 @@ mod tests {
         assert!((k0 - k).abs() < 1e-14, "{k0}");
         // A general p > 0 against the midpoint rule (exponentially accurate: the integrand is
         // smooth and periodic).
-        for (kc, p, c, s) in [(0.3, 2.5, 0.7, -1.2), (0.9, 0.04, 1.0, 0.2), (0.05, 1.0, 1.0, -1.0)] {
+        for (kc, p, c, s) in [
+            (0.3, 2.5, 0.7, -1.2),
+            (0.9, 0.04, 1.0, 0.2),
+            (0.05, 1.0, 1.0, -1.0),
+        ] {
             let n = 20_000;
             let step = std::f64::consts::FRAC_PI_2 / n as f64;
             let quad: f64 = (0..n)
@@ -657,7 +682,10 @@ mod tests {
                 })
                 .sum();
             let [got] = cel(kc, p, [(c, s)]);
-            assert!((got - quad).abs() < 1e-10 * quad.abs().max(1.0), "{got} vs {quad}");
+            assert!(
+                (got - quad).abs() < 1e-10 * quad.abs().max(1.0),
+                "{got} vs {quad}"
+            );
         }
     }
 
@@ -690,11 +718,36 @@ mod tests {
                 let dipole = physics::field_t(STRENGTH, &pose, &p);
                 let rel = (exact - dipole).norm() / dipole.norm();
                 // The first correction is the octupole, (size / R)² relative.
-                assert!(rel < 2.0 / (factor * factor), "{shape:?} at {factor}: {rel}");
-                assert!(rel < last || rel < 1e-9, "{shape:?} at {factor}: {rel} ≥ {last}");
+                assert!(
+                    rel < 2.0 / (factor * factor),
+                    "{shape:?} at {factor}: {rel}"
+                );
+                assert!(
+                    rel < last || rel < 1e-9,
+                    "{shape:?} at {factor}: {rel} ≥ {last}"
+                );
                 last = rel;
             }
         }
+    }
+
+    #[test]
+    fn a_far_cuboid_hands_over_to_its_dipole_without_a_jump() {
+        let shape = MagnetShape::Cuboid {
+            length_m: 0.01,
+            width_m: 0.006,
+            height_m: 0.004,
+        };
+        let pose = MagnetPose::new(Vector3::zeros(), Vector3::new(0.3, -0.5, 0.8));
+        let off = Vector3::new(0.4, 0.7, -0.2).normalize();
+        let edge = CUBOID_DIPOLE_RADII * shape.circumradius_m();
+        let inside = shape.field_t(STRENGTH, &pose, &(off * edge * (1.0 - 1e-9)));
+        let outside = shape.field_t(STRENGTH, &pose, &(off * edge * (1.0 + 1e-9)));
+        assert!((inside - outside).norm() < 3e-6 * outside.norm());
+        assert_eq!(
+            outside,
+            physics::field_t(STRENGTH, &pose, &(off * edge * (1.0 + 1e-9)))
+        );
     }
 
     fn numeric<F: Fn(&Vector3<f64>) -> Vector3<f64>>(
@@ -741,7 +794,10 @@ mod tests {
                 };
                 let j = shape.field_with_jacobians(STRENGTH, &pose, &point);
                 let field = shape.field_t(STRENGTH, &pose, &point);
-                assert!((j.field_t - field).norm() <= 1e-14 * field.norm(), "{shape:?}");
+                assert!(
+                    (j.field_t - field).norm() <= 1e-14 * field.norm(),
+                    "{shape:?}"
+                );
                 let by_point = numeric(|p| shape.field_t(STRENGTH, &pose, p), &point, eps);
                 let by_direction = numeric(
                     |d| {
@@ -821,10 +877,7 @@ mod tests {
             let scale = expected.norm();
             let err = (got - expected).norm() / scale;
             worst = worst.max(err);
-            assert!(
-                err < 1e-9,
-                "{line}: got {got:?}, relative error {err:e}"
-            );
+            assert!(err < 1e-9, "{line}: got {got:?}, relative error {err:e}");
             assert!((jac.field_t - got).norm() <= 1e-12 * scale, "{line}");
             for k in 0..3 {
                 if expected[k].abs() > 1e-6 * scale {

@@ -63,6 +63,28 @@ impl ArrayModel {
         }
     }
 
+    /// The field of this model's magnet with strength `strength_tm3` (SPEC §3.1): what
+    /// [`physics::field_t`] is for the point dipole.
+    pub fn field_t(
+        &self,
+        strength_tm3: f64,
+        pose: &MagnetPose,
+        point_m: &nalgebra::Vector3<f64>,
+    ) -> nalgebra::Vector3<f64> {
+        self.magnet.field_t(strength_tm3, pose, point_m)
+    }
+
+    /// The field of this model's magnet and its Jacobians.
+    pub fn field_with_jacobians(
+        &self,
+        strength_tm3: f64,
+        pose: &MagnetPose,
+        point_m: &nalgebra::Vector3<f64>,
+    ) -> physics::FieldJacobians {
+        self.magnet
+            .field_with_jacobians(strength_tm3, pose, point_m)
+    }
+
     pub fn strength_tm3(&self) -> f64 {
         physics::dipole_strength_tm3(self.moment_am2)
     }
@@ -88,7 +110,7 @@ impl ArrayModel {
         let strength = self.strength_tm3();
         let mut out = Vec::with_capacity(self.channel_count());
         for s in &self.sensors {
-            let b = self.magnet.field_t(strength, pose, &s.position_m);
+            let b = self.field_t(strength, pose, &s.position_m);
             out.extend((s.gain_counts_per_tesla * b).iter());
         }
         out

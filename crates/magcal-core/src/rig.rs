@@ -308,7 +308,10 @@ impl MagnetFile {
             match v {
                 Some(_) => Err((
                     key(k),
-                    format!("does not apply to a {} magnet: remove it", self.shape_name()),
+                    format!(
+                        "does not apply to a {} magnet: remove it",
+                        self.shape_name()
+                    ),
                 )),
                 None => Ok(()),
             }
@@ -357,7 +360,10 @@ impl MagnetFile {
         if let Some(m) = self.moment_am2
             && !(m.is_finite() && m > 0.0)
         {
-            return Err((key("moment_am2"), format!("must be a positive number, got {m}")));
+            return Err((
+                key("moment_am2"),
+                format!("must be a positive number, got {m}"),
+            ));
         }
         let from_remanence = match self.remanence_t {
             None => None,
@@ -924,7 +930,9 @@ mod tests {
             length_m: 0.01,
         };
         let by_remanence = Rig::from_toml_str(
-            &with_magnet("shape = \"cylinder\"\ndiameter_m = 0.01\nlength_m = 0.01\nremanence_t = 1.2"),
+            &with_magnet(
+                "shape = \"cylinder\"\ndiameter_m = 0.01\nlength_m = 0.01\nremanence_t = 1.2",
+            ),
             "cyl.toml",
         )
         .unwrap();
@@ -965,15 +973,47 @@ mod tests {
     #[test]
     fn bad_magnet_keys_are_refused_in_one_line_naming_the_file_and_key() {
         for (section, key, why) in [
-            ("shape = \"cylinder\"\nlength_m = 0.01\nmoment_am2 = 0.3", "magnet.diameter_m", "missing"),
-            ("shape = \"cylinder\"\ndiameter_m = -0.01\nlength_m = 0.01\nmoment_am2 = 0.3", "magnet.diameter_m", "(0, 1]"),
-            ("shape = \"cylinder\"\ndiameter_m = 0.01\nlength_m = 2.0\nmoment_am2 = 0.3", "magnet.length_m", "(0, 1]"),
-            ("shape = \"sphere\"\ndiameter_m = 0.01\nlength_m = 0.01\nmoment_am2 = 0.3", "magnet.length_m", "does not apply"),
-            ("shape = \"disc\"\nmoment_am2 = 0.3", "magnet.shape", "unknown shape"),
+            (
+                "shape = \"cylinder\"\nlength_m = 0.01\nmoment_am2 = 0.3",
+                "magnet.diameter_m",
+                "missing",
+            ),
+            (
+                "shape = \"cylinder\"\ndiameter_m = -0.01\nlength_m = 0.01\nmoment_am2 = 0.3",
+                "magnet.diameter_m",
+                "(0, 1]",
+            ),
+            (
+                "shape = \"cylinder\"\ndiameter_m = 0.01\nlength_m = 2.0\nmoment_am2 = 0.3",
+                "magnet.length_m",
+                "(0, 1]",
+            ),
+            (
+                "shape = \"sphere\"\ndiameter_m = 0.01\nlength_m = 0.01\nmoment_am2 = 0.3",
+                "magnet.length_m",
+                "does not apply",
+            ),
+            (
+                "shape = \"disc\"\nmoment_am2 = 0.3",
+                "magnet.shape",
+                "unknown shape",
+            ),
             ("remanence_t = 1.2", "magnet.remanence_t", "no volume"),
-            ("diameter_m = 0.01\nmoment_am2 = 0.3", "magnet.diameter_m", "dipole"),
-            ("shape = \"sphere\"\ndiameter_m = 0.01\nremanence_t = 9.0", "magnet.remanence_t", "(0, 2.5]"),
-            ("shape = \"sphere\"\ndiameter_m = 0.01", "magnet.moment_am2", "missing"),
+            (
+                "diameter_m = 0.01\nmoment_am2 = 0.3",
+                "magnet.diameter_m",
+                "dipole",
+            ),
+            (
+                "shape = \"sphere\"\ndiameter_m = 0.01\nremanence_t = 9.0",
+                "magnet.remanence_t",
+                "(0, 2.5]",
+            ),
+            (
+                "shape = \"sphere\"\ndiameter_m = 0.01",
+                "magnet.moment_am2",
+                "missing",
+            ),
             ("moment_am2 = -1.0", "magnet.moment_am2", "positive"),
             (
                 "shape = \"cylinder\"\ndiameter_m = 0.01\nlength_m = 0.01\nremanence_t = 1.2\nmoment_am2 = 0.3",

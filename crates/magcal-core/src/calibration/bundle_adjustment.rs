@@ -334,7 +334,7 @@ impl Problem<'_> {
         for (si, (problem, s)) in self.problems.iter().zip(sensors).enumerate() {
             let inv_sigma2 = 1.0 / (s.sigma * s.sigma);
             for (p, pose) in poses.iter().enumerate() {
-                let b = problem.magnet.field_t(self.strength_tm3, &self.pose(pose), &s.position_m);
+                let b = problem.field_t(self.strength_tm3, &self.pose(pose), &s.position_m);
                 let r = s.gain * b - problem.signal_counts[p];
                 for a in (0..3).filter(|&a| problem.valid[p][a]) {
                     data[si * np + p][a] = loss.weight(r[a] * r[a] * inv_sigma2) * inv_sigma2;
@@ -364,7 +364,7 @@ impl Problem<'_> {
         let mut cost = 0.0;
         for (si, (problem, s)) in self.problems.iter().zip(sensors).enumerate() {
             for (p, pose) in poses.iter().enumerate() {
-                let b = problem.magnet.field_t(self.strength_tm3, &self.pose(pose), &s.position_m);
+                let b = problem.field_t(self.strength_tm3, &self.pose(pose), &s.position_m);
                 let r = s.gain * b - problem.signal_counts[p];
                 let w = &weights.data[si * np + p];
                 for a in 0..3 {
@@ -393,7 +393,7 @@ impl Problem<'_> {
             .map(|(problem, s)| {
                 let mut sse = 0.0;
                 for (p, pose) in posed.iter().enumerate() {
-                    let r = s.gain * problem.magnet.field_t(self.strength_tm3, pose, &s.position_m)
+                    let r = s.gain * problem.field_t(self.strength_tm3, pose, &s.position_m)
                         - problem.signal_counts[p];
                     for a in (0..3).filter(|&a| problem.valid[p][a]) {
                         sse += r[a] * r[a];
@@ -413,7 +413,7 @@ impl Problem<'_> {
             .map(|(problem, s)| {
                 let mut residuals = Vec::with_capacity(3 * posed.len());
                 for (p, pose) in posed.iter().enumerate() {
-                    let r = s.gain * problem.magnet.field_t(self.strength_tm3, pose, &s.position_m)
+                    let r = s.gain * problem.field_t(self.strength_tm3, pose, &s.position_m)
                         - problem.signal_counts[p];
                     residuals.extend((0..3).filter(|&a| problem.valid[p][a]).map(|a| r[a]));
                 }
@@ -480,7 +480,7 @@ impl Problem<'_> {
                 if !valid.contains(&true) {
                     continue;
                 }
-                let fj = problem.magnet.field_with_jacobians(
+                let fj = problem.field_with_jacobians(
                     self.strength_tm3,
                     &self.pose(pose),
                     &s.position_m,
@@ -1041,7 +1041,7 @@ fn dead_channels(
             let mut n = 0usize;
             for (p, pose) in problem.poses.iter().enumerate() {
                 if problem.valid[p][a] {
-                    let b = problem.magnet.field_t(strength_tm3, pose, &problem.nominal_position_m);
+                    let b = problem.field_t(strength_tm3, pose, &problem.nominal_position_m);
                     measured += problem.signal_counts[p][a].powi(2);
                     predicted += (gain.row(a) * b)[0].powi(2);
                     n += 1;
@@ -1427,8 +1427,7 @@ fn reading_weights(
     for (si, (sp, s)) in problem.problems.iter().zip(sensors).enumerate() {
         let mut count = [0usize; 3];
         for (p, pose) in poses.iter().enumerate() {
-            let r = s.gain
-                * sp.magnet.field_t(problem.strength_tm3, &problem.pose(pose), &s.position_m)
+            let r = s.gain * sp.field_t(problem.strength_tm3, &problem.pose(pose), &s.position_m)
                 - sp.signal_counts[p];
             for a in (0..3).filter(|&a| sp.valid[p][a]) {
                 let w = loss.weight((r[a] / s.sigma).powi(2));

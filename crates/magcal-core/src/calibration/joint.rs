@@ -60,7 +60,7 @@ fn normal_equations(
     let mut cost = 0.0;
     let readings = problem.poses.iter().zip(&problem.signal_counts);
     for ((pose, v), valid) in readings.zip(&problem.valid) {
-        let fj = problem.magnet.field_with_jacobians(strength_tm3, pose, &position_m);
+        let fj = problem.field_with_jacobians(strength_tm3, pose, &position_m);
         let predicted = gain * fj.field_t;
         let d_position = gain * fj.d_field_d_point;
         for a in (0..3).filter(|&a| valid[a]) {

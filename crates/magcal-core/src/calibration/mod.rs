@@ -518,6 +518,27 @@ pub(crate) struct SensorProblem {
 }
 
 impl SensorProblem {
+    /// The field of the rig's magnet ([`crate::magnet::MagnetShape::field_t`]).
+    pub fn field_t(
+        &self,
+        strength_tm3: f64,
+        pose: &MagnetPose,
+        point_m: &Vector3<f64>,
+    ) -> Vector3<f64> {
+        self.magnet.field_t(strength_tm3, pose, point_m)
+    }
+
+    /// The field of the rig's magnet and its Jacobians.
+    pub fn field_with_jacobians(
+        &self,
+        strength_tm3: f64,
+        pose: &MagnetPose,
+        point_m: &Vector3<f64>,
+    ) -> crate::physics::FieldJacobians {
+        self.magnet
+            .field_with_jacobians(strength_tm3, pose, point_m)
+    }
+
     pub fn residual_count(&self) -> usize {
         self.valid.iter().flatten().filter(|&&v| v).count()
     }
@@ -528,7 +549,7 @@ impl SensorProblem {
             .iter()
             .zip(&self.signal_counts)
             .map(|(pose, v)| {
-                let r = gain * self.magnet.field_t(strength_tm3, pose, position_m) - v;
+                let r = gain * self.field_t(strength_tm3, pose, position_m) - v;
                 (0..3)
                     .filter(|&a| self.used[a])
                     .map(|a| r[a] * r[a])

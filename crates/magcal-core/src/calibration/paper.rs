@@ -83,7 +83,10 @@ impl LeastSquaresProblem<f64, Dyn, U3> for PositionProblem<'_> {
         let mut r = DVector::zeros(nc * self.problem.poses.len());
         let readings = self.problem.poses.iter().zip(&self.problem.signal_counts);
         for (p, ((pose, v), valid)) in readings.zip(&self.problem.valid).enumerate() {
-            let predicted = self.gain * self.problem.magnet.field_t(self.strength_tm3, pose, &self.position_m);
+            let predicted = self.gain
+                * self
+                    .problem
+                    .field_t(self.strength_tm3, pose, &self.position_m);
             for (c, &a) in self.channels.iter().enumerate() {
                 if valid[a] {
                     r[p * nc + c] = predicted[a] - v[a];
@@ -97,7 +100,9 @@ impl LeastSquaresProblem<f64, Dyn, U3> for PositionProblem<'_> {
         let nc = self.channels.len();
         let mut j = OMatrix::<f64, Dyn, U3>::zeros(nc * self.problem.poses.len());
         for (p, pose) in self.problem.poses.iter().enumerate() {
-            let fj = self.problem.magnet.field_with_jacobians(self.strength_tm3, pose, &self.position_m);
+            let fj = self
+                .problem
+                .field_with_jacobians(self.strength_tm3, pose, &self.position_m);
             let d = self.gain * fj.d_field_d_point;
             let valid = &self.problem.valid[p];
             for (c, &a) in self.channels.iter().enumerate().filter(|(_, a)| valid[**a]) {
@@ -128,7 +133,7 @@ fn iterate(
         .map(|((pose, v), valid)| {
             let mut v = *v;
             if valid.contains(&false) {
-                let predicted = gain * problem.magnet.field_t(strength_tm3, pose, &state.position_m);
+                let predicted = gain * problem.field_t(strength_tm3, pose, &state.position_m);
                 for a in (0..3).filter(|&a| !valid[a]) {
                     v[a] = predicted[a];
                 }
@@ -141,7 +146,7 @@ fn iterate(
     let mut num = Vector3::zeros();
     let mut den = Vector3::zeros();
     for (pose, v) in problem.poses.iter().zip(&world_counts) {
-        let b_corrected = state.m_inv * problem.magnet.field_t(strength_tm3, pose, &state.position_m);
+        let b_corrected = state.m_inv * problem.field_t(strength_tm3, pose, &state.position_m);
         num += v.component_mul(&b_corrected);
         den += b_corrected.component_mul(&b_corrected);
     }
@@ -168,7 +173,7 @@ fn iterate(
     let mut b_vt = Matrix3::zeros();
     let mut v_vt = Matrix3::zeros();
     for (pose, v) in problem.poses.iter().zip(&world_counts) {
-        let b = problem.magnet.field_t(strength_tm3, pose, &state.position_m);
+        let b = problem.field_t(strength_tm3, pose, &state.position_m);
         let v_scaled = v.component_div(&state.k);
         b_vt += b * v_scaled.transpose();
         v_vt += v_scaled * v_scaled.transpose();

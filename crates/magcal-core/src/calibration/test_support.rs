@@ -231,7 +231,7 @@ pub fn locate_from(model: &ArrayModel, signal: &[f64], start: &MagnetPose) -> Ma
         let mut jtj = SMatrix::<f64, 5, 5>::zeros();
         let mut jtr = SVector::<f64, 5>::zeros();
         for (i, s) in model.sensors.iter().enumerate() {
-            let fj = model.magnet.field_with_jacobians(strength, &pose, &s.position_m);
+            let fj = model.field_with_jacobians(strength, &pose, &s.position_m);
             let g = s.gain_counts_per_tesla;
             let r = g * fj.field_t;
             let dd = -(g * fj.d_field_d_point);

@@ -57,7 +57,7 @@ fn expected_variance(
     let (e1, e2) = tangent_basis(&pose.direction);
     let mut out = Vec::with_capacity(model.channel_count());
     for (i, s) in model.sensors.iter().enumerate() {
-        let j = model.magnet.field_with_jacobians(strength, pose, &s.position_m);
+        let j = model.field_with_jacobians(strength, pose, &s.position_m);
         let d_pos = s.gain_counts_per_tesla * j.d_field_d_magnet_position();
         let d_dir = s.gain_counts_per_tesla * j.d_field_d_direction;
         for a in 0..3 {
@@ -117,7 +117,7 @@ fn relocate(
         let mut jtj = Matrix5::<f64>::zeros();
         let mut jtr = Vector5::<f64>::zeros();
         for (i, s) in model.sensors.iter().enumerate() {
-            let j = model.magnet.field_with_jacobians(strength, &pose, &s.position_m);
+            let j = model.field_with_jacobians(strength, &pose, &s.position_m);
             let d_pos = s.gain_counts_per_tesla * j.d_field_d_magnet_position();
             let d_dir = s.gain_counts_per_tesla * j.d_field_d_direction;
             let predicted = s.gain_counts_per_tesla * j.field_t;

@@ -18,6 +18,7 @@ mod held_out;
 mod localization_common;
 mod localization_evaluate;
 mod localization_locate;
+mod magnet_cylinder;
 mod real_bench;
 mod session_truth;
 mod tracking;

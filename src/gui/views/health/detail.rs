@@ -372,7 +372,8 @@ pub fn signal_series(
         let mut out: [Vec<[f64; 2]>; 3] = Default::default();
         for (i, c) in captures.poses().enumerate() {
             let Some(pose) = &c.pose else { continue };
-            let counts = s.gain_counts_per_tesla * cal.magnet.field_t(strength, pose, &s.position_m);
+            let counts =
+                s.gain_counts_per_tesla * cal.magnet.field_t(strength, pose, &s.position_m);
             for (a, series) in out.iter_mut().enumerate() {
                 series.push([i as f64, counts[a]]);
             }
