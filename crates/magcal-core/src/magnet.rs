@@ -92,26 +92,31 @@ impl MagnetShape {
         *self == MagnetShape::Dipole
     }
 
-    /// Every size finite, positive and at most `max_size_m`; the error names the key.
-    pub fn validate(&self, max_size_m: f64) -> Result<(), (&'static str, String)> {
-        let sizes: &[(&'static str, f64)] = match self {
-            MagnetShape::Dipole => &[],
-            MagnetShape::Sphere { diameter_m } => &[("diameter_m", *diameter_m)],
+    /// The shape's sizes with their keys (metres), in the order the rig lists them.
+    pub fn sizes_m(&self) -> Vec<(&'static str, f64)> {
+        match *self {
+            MagnetShape::Dipole => Vec::new(),
+            MagnetShape::Sphere { diameter_m } => vec![("diameter_m", diameter_m)],
             MagnetShape::Cylinder {
                 diameter_m,
                 length_m,
-            } => &[("diameter_m", *diameter_m), ("length_m", *length_m)],
+            } => vec![("diameter_m", diameter_m), ("length_m", length_m)],
             MagnetShape::Cuboid {
                 length_m,
                 width_m,
                 height_m,
-            } => &[
-                ("length_m", *length_m),
-                ("width_m", *width_m),
-                ("height_m", *height_m),
+            } => vec![
+                ("length_m", length_m),
+                ("width_m", width_m),
+                ("height_m", height_m),
             ],
-        };
-        for &(key, v) in sizes {
+        }
+    }
+
+    /// Every size finite, positive and at most `max_size_m`; the error names the key.
+    pub fn validate(&self, max_size_m: f64) -> Result<(), (&'static str, String)> {
+        let sizes = self.sizes_m();
+        for &(key, v) in &sizes {
             if !(v.is_finite() && v > 0.0 && v <= max_size_m) {
                 return Err((
                     key,

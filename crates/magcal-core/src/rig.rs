@@ -237,8 +237,11 @@ pub const MOMENT_REMANENCE_TOLERANCE: f64 = 0.01;
 
 /// `[magnet]` as written: a moment, or a shape with a remanence, or both (consistent).
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 struct MagnetFile {
+    /// Keys magcal does not know: ignored in a rig that uses none of the shape keys (as such
+    /// rigs always loaded), refused beside them (a misspelt size would be silently lost).
+    #[serde(flatten, skip_serializing)]
+    unknown: std::collections::BTreeMap<String, toml::Value>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     moment_am2: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -316,6 +319,19 @@ impl MagnetFile {
                 None => Ok(()),
             }
         };
+        let describes_a_shape = self.shape.is_some()
+            || self.remanence_t.is_some()
+            || [self.diameter_m, self.length_m, self.width_m, self.height_m]
+                .iter()
+                .any(Option::is_some);
+        if describes_a_shape && let Some(name) = self.unknown.keys().next() {
+            return Err((
+                key(name),
+                "unknown key: a magnet takes shape, diameter_m, length_m, width_m, height_m, \
+                 remanence_t and moment_am2"
+                    .into(),
+            ));
+        }
         let shape = match self.shape_name() {
             "dipole" => {
                 unused("diameter_m", self.diameter_m)?;
@@ -1030,9 +1046,22 @@ mod tests {
             );
             assert!(!err.contains('\n'), "{err}");
         }
-        let err = Rig::from_toml_str(&with_magnet("moment_am2 = 0.3\nsize = 1"), "bench.toml")
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("size"), "{err}");
+        let err = Rig::from_toml_str(
+            &with_magnet("shape = \"sphere\"\ndiameter = 0.01\nmoment_am2 = 0.3"),
+            "bench.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("magnet.diameter") && err.contains("unknown key"),
+            "{err}"
+        );
+        // A rig of before shapes keeps loading with whatever else its [magnet] noted.
+        let old = Rig::from_toml_str(
+            &with_magnet("moment_am2 = 0.3\ngrade = \"N45\""),
+            "old.toml",
+        )
+        .unwrap();
+        assert_eq!(old.magnet.moment_am2, 0.3);
     }
 }

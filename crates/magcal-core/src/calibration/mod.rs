@@ -377,8 +377,12 @@ impl CalibrationInput {
         }
         h.update(self.moment_am2.to_le_bytes());
         // A finite magnet changes the model (a dipole adds nothing: old digests stay).
-        if !self.nominal.magnet.shape.is_dipole() {
-            h.update(format!("{:?}", self.nominal.magnet.shape).as_bytes());
+        let shape = &self.nominal.magnet.shape;
+        if !shape.is_dipole() {
+            h.update(shape.name().as_bytes());
+            for (_, v) in shape.sizes_m() {
+                h.update(v.to_le_bytes());
+            }
         }
         for v in &self.baseline_counts {
             h.update(v.to_le_bytes());
