@@ -245,6 +245,14 @@ fn rig(out: &mut String, data: &ReportData) {
             f(data.source.bundle.moment_am2, 4)
         ),
     );
+    kv(
+        out,
+        "Magnet model",
+        &escape(&format!(
+            "{} (SPEC §3.1; the bundle was fitted with it)",
+            data.source.bundle.magnet.describe()
+        )),
+    );
     let readout = match &rig.readout {
         Readout::Adc(adc) => format!(
             "ADC: {} bits, V<sub>ref</sub> {} V, zero {} V, amplifier gain {}, bridge {} V, {} mV/V/G",

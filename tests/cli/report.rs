@@ -100,6 +100,11 @@ fn the_report_is_one_file_with_every_section_and_inline_figures() {
     assert!(fx.stdout.contains("R.html"), "{}", fx.stdout);
     assert!(html.starts_with("<!DOCTYPE html>"));
     assert!(html.trim_end().ends_with("</html>"));
+    // The rig section names the magnet model the bundle was fitted with (SPEC §3.1).
+    assert!(
+        html.contains("<th>Magnet model</th><td>point dipole"),
+        "no magnet model"
+    );
     for heading in [
         "Session",
         "Rig",
