@@ -7,6 +7,7 @@ mod disk;
 mod example_rigs;
 mod files;
 mod health;
+mod magnet;
 mod memory;
 mod protocol;
 mod real_bench;

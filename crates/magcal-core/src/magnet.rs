@@ -29,7 +29,9 @@
 //!   does, so points on the extensions of edges stay finite. Its width and height axes are not
 //!   fixed by a 5-DOF direction: the body frame is the holder's (the shortest rotation that
 //!   takes z to the direction, [`crate::holder::world_from_holder`]). Its Jacobians are central
-//!   differences (documented as such: about 1e-9 relative).
+//!   differences (checked to 1e-5 relative; the closed form's logarithms cancel to ~1e-12),
+//!   10 evaluations each. Beyond 1000 circumradii it is its dipole (the octupole there is
+//!   below 2e-6 of the field, less than the closed form's rounding).
 
 use nalgebra::{Matrix3, Vector3};
 
@@ -43,6 +45,11 @@ pub const MU0: f64 = 4.0 * std::f64::consts::PI * 1e-7;
 const CEL_TOLERANCE: f64 = 1e-8;
 /// ρ² below this fraction of the nearer face's (a² + z²) uses the near-axis series.
 const NEAR_AXIS: f64 = 1e-10;
+/// Beyond this many circumradii a cuboid is its dipole: the octupole there is below
+/// 2 (a/R)² = 2e-6 of the field (the bound `finite_shapes_tend_to_the_dipole_far_away`
+/// checks), while the closed form's logarithms cancel to about ε (R/a)³ = 1e-7 and worse
+/// farther out.
+const CUBOID_DIPOLE_RADII: f64 = 1000.0;
 
 /// The magnet's shape (`[magnet] shape` of a rig, SPEC §3.1). Lengths in metres; the length of
 /// a cylinder or cuboid is along the magnetisation.
@@ -85,26 +92,31 @@ impl MagnetShape {
         *self == MagnetShape::Dipole
     }
 
-    /// Every size finite, positive and at most `max_size_m`; the error names the key.
-    pub fn validate(&self, max_size_m: f64) -> Result<(), (&'static str, String)> {
-        let sizes: &[(&'static str, f64)] = match self {
-            MagnetShape::Dipole => &[],
-            MagnetShape::Sphere { diameter_m } => &[("diameter_m", *diameter_m)],
+    /// The shape's sizes with their keys (metres), in the order the rig lists them.
+    pub fn sizes_m(&self) -> Vec<(&'static str, f64)> {
+        match *self {
+            MagnetShape::Dipole => Vec::new(),
+            MagnetShape::Sphere { diameter_m } => vec![("diameter_m", diameter_m)],
             MagnetShape::Cylinder {
                 diameter_m,
                 length_m,
-            } => &[("diameter_m", *diameter_m), ("length_m", *length_m)],
+            } => vec![("diameter_m", diameter_m), ("length_m", length_m)],
             MagnetShape::Cuboid {
                 length_m,
                 width_m,
                 height_m,
-            } => &[
-                ("length_m", *length_m),
-                ("width_m", *width_m),
-                ("height_m", *height_m),
+            } => vec![
+                ("length_m", length_m),
+                ("width_m", width_m),
+                ("height_m", height_m),
             ],
-        };
-        for &(key, v) in sizes {
+        }
+    }
+
+    /// Every size finite, positive and at most `max_size_m`; the error names the key.
+    pub fn validate(&self, max_size_m: f64) -> Result<(), (&'static str, String)> {
+        let sizes = self.sizes_m();
+        for &(key, v) in &sizes {
             if !(v.is_finite() && v > 0.0 && v <= max_size_m) {
                 return Err((
                     key,
@@ -239,6 +251,9 @@ impl MagnetShape {
                 let f = cylinder_rz(diameter_m / 2.0, length_m / 2.0, rho, z, false);
                 norm * br * (f.b_rho * rho_hat + f.b_z * h)
             }
+            MagnetShape::Cuboid { .. } if self.cuboid_is_far(pose, point_m) => {
+                physics::field_t(strength_tm3, pose, point_m)
+            }
             MagnetShape::Cuboid {
                 length_m,
                 width_m,
@@ -305,8 +320,15 @@ impl MagnetShape {
                     ),
                 }
             }
+            MagnetShape::Cuboid { .. } if self.cuboid_is_far(pose, point_m) => {
+                physics::field_with_jacobians(strength_tm3, pose, point_m)
+            }
             MagnetShape::Cuboid { .. } => self.numeric_jacobians(strength_tm3, pose, point_m),
         }
+    }
+
+    fn cuboid_is_far(&self, pose: &MagnetPose, point_m: &Vector3<f64>) -> bool {
+        (point_m - pose.position_m).norm() > CUBOID_DIPOLE_RADII * self.circumradius_m()
     }
 
     /// B_r = 4π B_T / V (the dipole's strength spread over the volume).
@@ -570,15 +592,16 @@ fn cuboid_body(half: [f64; 3], q: &Vector3<f64>) -> Vector3<f64> {
     let mut sign = [1.0, 1.0, 1.0];
     if x < 0.0 {
         x = -x;
-        sign = [sign[0] * -1.0, sign[1], sign[2]];
+        sign[0] = -sign[0];
     }
     if y > 0.0 {
         y = -y;
-        sign = [sign[0], sign[1] * -1.0, sign[2]];
+        sign[1] = -sign[1];
     }
     if z > 0.0 {
         z = -z;
-        sign = [sign[0] * -1.0, sign[1] * -1.0, sign[2]];
+        sign[0] = -sign[0];
+        sign[1] = -sign[1];
     }
     let (xma, xpa) = (x - a, x + a);
     let (ymb, ypb) = (y - b, y + b);
@@ -711,6 +734,25 @@ mod tests {
                 last = rel;
             }
         }
+    }
+
+    #[test]
+    fn a_far_cuboid_hands_over_to_its_dipole_without_a_jump() {
+        let shape = MagnetShape::Cuboid {
+            length_m: 0.01,
+            width_m: 0.006,
+            height_m: 0.004,
+        };
+        let pose = MagnetPose::new(Vector3::zeros(), Vector3::new(0.3, -0.5, 0.8));
+        let off = Vector3::new(0.4, 0.7, -0.2).normalize();
+        let edge = CUBOID_DIPOLE_RADII * shape.circumradius_m();
+        let inside = shape.field_t(STRENGTH, &pose, &(off * edge * (1.0 - 1e-9)));
+        let outside = shape.field_t(STRENGTH, &pose, &(off * edge * (1.0 + 1e-9)));
+        assert!((inside - outside).norm() < 3e-6 * outside.norm());
+        assert_eq!(
+            outside,
+            physics::field_t(STRENGTH, &pose, &(off * edge * (1.0 + 1e-9)))
+        );
     }
 
     fn numeric<F: Fn(&Vector3<f64>) -> Vector3<f64>>(

@@ -455,8 +455,12 @@ impl CalibrationInput {
         }
         h.update(self.moment_am2.to_le_bytes());
         // A finite magnet changes the model (a dipole adds nothing: old digests stay).
-        if !self.nominal.magnet.shape.is_dipole() {
-            h.update(format!("{:?}", self.nominal.magnet.shape).as_bytes());
+        let shape = &self.nominal.magnet.shape;
+        if !shape.is_dipole() {
+            h.update(shape.name().as_bytes());
+            for (_, v) in shape.sizes_m() {
+                h.update(v.to_le_bytes());
+            }
         }
         for v in &self.baseline_counts {
             h.update(v.to_le_bytes());
@@ -607,6 +611,27 @@ pub(crate) struct SensorProblem {
 }
 
 impl SensorProblem {
+    /// The field of the rig's magnet ([`crate::magnet::MagnetShape::field_t`]).
+    pub fn field_t(
+        &self,
+        strength_tm3: f64,
+        pose: &MagnetPose,
+        point_m: &Vector3<f64>,
+    ) -> Vector3<f64> {
+        self.magnet.field_t(strength_tm3, pose, point_m)
+    }
+
+    /// The field of the rig's magnet and its Jacobians.
+    pub fn field_with_jacobians(
+        &self,
+        strength_tm3: f64,
+        pose: &MagnetPose,
+        point_m: &Vector3<f64>,
+    ) -> crate::physics::FieldJacobians {
+        self.magnet
+            .field_with_jacobians(strength_tm3, pose, point_m)
+    }
+
     pub fn residual_count(&self) -> usize {
         self.valid.iter().flatten().filter(|&&v| v).count()
     }
@@ -617,7 +642,7 @@ impl SensorProblem {
             .iter()
             .zip(&self.signal_counts)
             .map(|(pose, v)| {
-                let r = gain * self.magnet.field_t(strength_tm3, pose, position_m) - v;
+                let r = gain * self.field_t(strength_tm3, pose, position_m) - v;
                 (0..3)
                     .filter(|&a| self.used[a])
                     .map(|a| r[a] * r[a])
