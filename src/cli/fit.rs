@@ -241,14 +241,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         fitted.len(),
         result.sensors.len()
     )?;
+    // In the rig's unit: µT for a link that sends µT (SPEC §11.1).
+    let unit = magcal_core::display_unit::DisplayUnit::of_rig(&input.rig);
     outln!(summary;
-        "misfit      {:.3} counts rms overall (the solver's at its solution; `magcal health` shows the residual)",
-        result.rms_counts()
+        "misfit      {} rms overall (the solver's at its solution; `magcal health` shows the residual)",
+        unit.format(result.rms_counts(), 3)
     )?;
     if let Some(w) = worst {
         outln!(summary;
-            "worst       sensor {} at {:.3} counts rms",
-            w.id, w.residual_rms_counts
+            "worst       sensor {} at {} rms",
+            w.id, unit.format(w.residual_rms_counts, 3)
         )?;
     }
     if !shifts_mm.is_empty() {

@@ -94,6 +94,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
     };
     let mut report = report;
+    if let Some(session) = &input.session {
+        // The protocol's words for its fixture (neutral ones without a [fixture]).
+        report.use_fixture_words(&session.protocol.fixture);
+    }
     if let Some(session) = input
         .session
         .as_ref()

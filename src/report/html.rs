@@ -284,7 +284,7 @@ fn method_description(method: &str) -> &'static str {
             "paper: the paper's alternating scheme (k in closed form, position by LM, M by linear least squares) for a fixed number of iterations"
         }
         Some(Method::Bundle) => {
-            "bundle: the sensors and the magnet poses refined together under the platform's tolerance, with a robust loss, started from the joint fit"
+            "bundle: the sensors and the magnet poses refined together under the fixture's placement tolerance, with a robust loss, started from the joint fit"
         }
         None => "a method this version of magcal does not know",
     }
@@ -367,6 +367,8 @@ fn fit(out: &mut String, data: &ReportData) {
         ),
     );
     kv(out, "Fitted", &escape(&b.created));
+    // Residuals in the rig's unit: µT for a link that sends µT (SPEC §11.1).
+    let unit = magcal_core::display_unit::DisplayUnit::of_rig(&data.source.rig);
     kv(
         out,
         "Sensors fitted",
@@ -376,7 +378,10 @@ fn fit(out: &mut String, data: &ReportData) {
         out,
         "Residual",
         &match (data.median_residual_rms_counts, &data.residual_failed) {
-            (Some(m), _) => format!("median {} counts rms over the fitted sensors", f(m, 3)),
+            (Some(m), _) => format!(
+                "median {} rms over the fitted sensors",
+                escape(&unit.format(m, 3))
+            ),
             (None, Some(why)) => format!("not computed: {}", escape(why)),
             (None, None) => "not computed".into(),
         },
@@ -385,8 +390,8 @@ fn fit(out: &mut String, data: &ReportData) {
         out,
         "Solver misfit",
         &format!(
-            "{} counts rms over the fitted sensors (the solver's own, at its solution)",
-            f(misfit, 3)
+            "{} rms over the fitted sensors (the solver's own, at its solution)",
+            escape(&unit.format(misfit, 3))
         ),
     );
     kv(

@@ -471,6 +471,7 @@ impl CalibrationBundle {
     }
 
     fn from_result_unchecked(result: &CalibrationResult, input: &CalibrationInput) -> Self {
+        let estimated_noise = crate::estimated_noise::from_calibration(result, input);
         CalibrationBundle {
             rig_name: input.nominal.name.clone(),
             method: result.method.as_str().to_string(),
@@ -530,9 +531,11 @@ impl CalibrationBundle {
                     fitted: s.fitted,
                     std: s.std,
                     // A spread that is not a number ≥ 0 (a foreign CSV) is no noise estimate.
+                    // Without one, the noise estimated from the fit's residuals (SPEC §11.1).
                     noise_counts: input
                         .baseline_noise_counts
                         .as_ref()
+                        .or(estimated_noise.as_ref())
                         .and_then(|n| n.get(3 * i..3 * i + 3))
                         .map(|n| Vector3::new(n[0], n[1], n[2]))
                         .filter(|n| n.iter().all(|v| v.is_finite() && *v >= 0.0)),

@@ -166,6 +166,27 @@ pub struct Protocol {
     /// `baseline_at_height_change`).
     pub baseline_at_height_change: bool,
     pub steps: Vec<Step>,
+    /// What the protocol says about its fixture (`[fixture]`, optional; SPEC §11.1).
+    pub fixture: Fixture,
+}
+
+/// The protocol's description of its fixture, in the words its operators use. Without it the
+/// messages are neutral (they do not assume holes, rods or any platform).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Fixture {
+    /// How a magnet is misplaced on this fixture, ending "The magnet was …: recapture this
+    /// pose" (e.g. "put in the wrong hole, on the wrong rod or turned over").
+    pub misplacement_hint: Option<String>,
+}
+
+/// Longest `[fixture]` text accepted (one sentence's part, not a manual).
+pub const MAX_FIXTURE_TEXT_CHARS: usize = 200;
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FixtureFile {
+    #[serde(default)]
+    misplacement_hint: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -188,6 +209,8 @@ struct ProtocolFile {
     points_xz_m: Vec<[f64; 2]>,
     #[serde(default)]
     poses: Vec<PoseFile>,
+    #[serde(default)]
+    fixture: Option<FixtureFile>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -265,6 +288,24 @@ impl Protocol {
             field,
             message,
         };
+        let mut fixture = Fixture::default();
+        if let Some(hint) = file.fixture.and_then(|f| f.misplacement_hint) {
+            let hint = hint.trim().to_string();
+            if hint.is_empty()
+                || hint.chars().count() > MAX_FIXTURE_TEXT_CHARS
+                || hint.chars().any(char::is_control)
+            {
+                return Err(invalid(
+                    "fixture.misplacement_hint".into(),
+                    format!(
+                        "must be one line of 1 to {MAX_FIXTURE_TEXT_CHARS} characters, got {} \
+                         characters",
+                        hint.chars().count()
+                    ),
+                ));
+            }
+            fixture.misplacement_hint = Some(hint);
+        }
         if file.frames_per_pose == 0 {
             return Err(invalid(
                 "frames_per_pose".into(),
@@ -455,6 +496,7 @@ impl Protocol {
             heights_m: file.heights_m,
             baseline_at_height_change: file.baseline_at_height_change,
             steps,
+            fixture,
         })
     }
 
@@ -493,6 +535,12 @@ impl Protocol {
                     step.frames
                 ));
             }
+        }
+        if let Some(hint) = &self.fixture.misplacement_hint {
+            out.push_str(&format!(
+                "\n[fixture]\nmisplacement_hint = {}\n",
+                toml::Value::String(hint.clone())
+            ));
         }
         out
     }

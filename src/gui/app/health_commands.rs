@@ -22,6 +22,7 @@ impl Workbench {
             return;
         }
         let rig = active.session.rig.clone();
+        let fixture = active.session.protocol.fixture.clone();
         let captures = active.session.effective_captures();
         let fit = active.results.fit.as_ref().map(|f| f.value.clone());
         // The report names the fit, so the screen can tell when a later fit became active.
@@ -30,13 +31,14 @@ impl Workbench {
         // The check itself cannot be stopped part-way; a dropped task's result is discarded.
         let work = move |_: &crate::gui::tasks::TaskCtx<()>| {
             let checked = fit.as_ref().map(|f| f.health_fit(&fit_name));
-            let report = crate::health::assess(
+            let mut report = crate::health::assess(
                 &rig,
                 &captures,
                 checked.as_ref(),
                 &crate::health::Thresholds::default(),
             )
             .map_err(|e| anyhow::Error::new(e).context("health check"))?;
+            report.use_fixture_words(&fixture);
             Ok(HealthRecord {
                 report,
                 calibration: fit.and_then(|f| f.result.as_ref().map(Arc::clone)),

@@ -216,7 +216,7 @@ fn bundle_options(
                         .suffix(" mm"),
                 )
                 .labelled_by(l.id)
-                .on_hover_text("1 σ of the platform's placement per coordinate: how far the bundle may move a pose")
+                .on_hover_text("1 σ of the fixture's placement per coordinate: how far the bundle may move a pose")
                 .changed();
             changed |= ui
                 .add(
@@ -225,7 +225,7 @@ fn bundle_options(
                         .speed(0.05)
                         .suffix(" °"),
                 )
-                .on_hover_text("1 σ of the platform's placement in direction")
+                .on_hover_text("1 σ of the fixture's placement in direction")
                 .changed();
             changed |= ui
                 .checkbox(&mut estimate_placement, "estimate from the poses")
@@ -264,7 +264,7 @@ fn method_tooltip(m: Method) -> &'static str {
             "The paper's alternating scheme: sensitivities in closed form, position by LM, M by least squares"
         }
         Method::Bundle => {
-            "Bundle adjustment: sensors and the 99 magnet poses refined together under the platform's tolerance, with a robust loss"
+            "Bundle adjustment: sensors and the 99 magnet poses refined together under the fixture's placement tolerance, with a robust loss"
         }
     }
 }

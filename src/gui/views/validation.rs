@@ -39,7 +39,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         .map_or(0, |a| a.session.protocol.heights_m.len());
     ui.label(
         RichText::new(format!(
-            "Each fold refits the calibration without the poses of one platform height and locates \
+            "Each fold refits the calibration without the poses of one height and locates \
              that height's poses with the fold's fit: the error to expect at poses the calibration \
              has not seen. {heights} heights: {heights} fits with the kept fit's method and exclusions."
         ))

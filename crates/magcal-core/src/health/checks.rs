@@ -115,13 +115,25 @@ fn grade(value: f64, warn: f64, fail: f64) -> Severity {
     }
 }
 
-/// The capture-based part of the report; poses are listed but not yet checked.
-pub(super) fn capture_report(
+/// The capture-based part of the report (poses are listed but not yet checked), with a noise per channel estimated from a fit's residuals
+/// ([`crate::estimated_noise`]) for captures that carry no spread: the noise check runs on
+/// it and says that it was estimated.
+pub(super) fn capture_report_with_noise(
     rig: &Rig,
     captures: &CaptureSet,
     thresholds: &Thresholds,
+    estimated_noise_counts: Option<&[f64]>,
 ) -> HealthReport {
     let t = thresholds;
+    let unit = crate::display_unit::DisplayUnit::of_rig(rig);
+    let estimated_noise_counts =
+        estimated_noise_counts.filter(|n| !captures.has_std() && n.len() == 3 * rig.sensor_count());
+    // Said wherever a noise comes from the fit's residuals rather than the captures' spread.
+    let estimated_note = if estimated_noise_counts.is_some() {
+        " (estimated from the fit's residuals: the captures carry no spread)"
+    } else {
+        ""
+    };
     let max_counts = rig.readout.max_counts();
     let zero = rig.readout.zero_field_counts();
     let nominal = ArrayModel::nominal(rig);
@@ -141,7 +153,18 @@ pub(super) fn capture_report(
             "No baseline capture: the offset check was skipped, and a fit needs one.".to_string(),
         );
     }
-    if !captures.has_std() {
+    if let Some(noise) = estimated_noise_counts {
+        let mut sorted = noise.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        notes.push(format!(
+            "The captures carry no per-channel spread (sNN_a_std columns): the noise was \
+             estimated from the fit's residuals (residual rms × √(n / (n − {})), median {} \
+             per reading), an upper bound since the residuals also hold placement scatter; \
+             the zero-spread part of the stuck check was skipped.",
+            crate::estimated_noise::PARAMETERS_PER_CHANNEL,
+            unit.format(sorted[sorted.len() / 2], 2)
+        ));
+    } else if !captures.has_std() {
         notes.push(
             "The captures carry no per-channel spread (sNN_a_std columns): the noise check and \
              the zero-spread part of the stuck check were skipped."
@@ -163,7 +186,7 @@ pub(super) fn capture_report(
         let mut noise_findings: Vec<Finding> = Vec::new();
         for axis in Axis::ALL {
             let a = axis.index();
-            let st = channel_stats(
+            let mut st = channel_stats(
                 3 * i + a,
                 captures,
                 baseline.as_deref(),
@@ -171,6 +194,9 @@ pub(super) fn capture_report(
                 max_counts,
                 t,
             );
+            if st.noise_counts.is_none() {
+                st.noise_counts = estimated_noise_counts.map(|n| n[3 * i + a]);
+            }
             let name = channel_label(id, axis);
             let response_ratio = match (st.signal_range_counts, st.predicted_range_counts) {
                 (Some(m), Some(p)) if p >= t.min_predicted_range_counts => Some(m / p),
@@ -210,7 +236,8 @@ pub(super) fn capture_report(
             if let Some(noise) = st.noise_counts
                 && !stuck
             {
-                let severity = grade(noise, t.noise_warn_counts, t.noise_fail_counts);
+                let (warn, fail) = t.noise_limits_counts(unit);
+                let severity = grade(noise, warn, fail);
                 if severity > Severity::Ok {
                     let what = if severity == Severity::Fail {
                         "Check its cable, connector and solder joints; exclude it until fixed."
@@ -223,8 +250,11 @@ pub(super) fn capture_report(
                         severity,
                         value: Some(noise),
                         message: format!(
-                            "{name} is noisy: {noise:.1} counts rms at rest where a healthy \
-                             channel shows 1–2. {what}"
+                            "{name} is noisy: {} rms at rest{} where a healthy channel shows \
+                             {}. {what}",
+                            unit.format(noise, 1),
+                            estimated_note,
+                            t.healthy_noise_text(unit)
                         ),
                     });
                 }
@@ -339,8 +369,11 @@ pub(super) fn capture_report(
                 severity,
                 value: Some(mean),
                 message: format!(
-                    "Sensor {id} is noisy on every axis: {mean:.1} counts rms at rest where a \
-                     healthy sensor shows 1–2. {what}"
+                    "Sensor {id} is noisy on every axis: {} rms at rest{} where a healthy \
+                     sensor shows {}. {what}",
+                    unit.format(mean, 1),
+                    estimated_note,
+                    t.healthy_noise_text(unit)
                 ),
             });
         } else {

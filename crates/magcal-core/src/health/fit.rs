@@ -13,6 +13,11 @@ use crate::physics::{self, MagnetPose};
 use crate::protocol::StepKind;
 use crate::rig::Rig;
 
+/// How a failed pose's magnet was misplaced, in words that fit any fixture; a protocol's
+/// `[fixture] misplacement_hint` replaces it ([`HealthReport::use_fixture_words`]).
+pub const NEUTRAL_MISPLACEMENT_HINT: &str =
+    "not where the protocol puts it (another position, mount or orientation)";
+
 /// Which readings may enter residuals: channels the model uses, of fitted sensors, without a
 /// failed capture finding.
 fn usable_channels(report: &HealthReport, fit: &Fit) -> Vec<bool> {
@@ -180,6 +185,7 @@ pub(super) fn add_fit_findings(
 ) {
     let t = thresholds;
     let model = &fit.model;
+    let unit = crate::display_unit::DisplayUnit::of_rig(rig);
     let counts_per_tesla = rig.readout.counts_per_tesla();
     let max_counts = rig.readout.max_counts();
 
@@ -434,8 +440,8 @@ pub(super) fn add_fit_findings(
                 "{what}. The magnet may have been disturbed; consider recapturing this pose."
             ),
             Severity::Fail => format!(
-                "{what}. The magnet was misplaced (wrong hole, rod or orientation): recapture \
-                 this pose, or exclude it."
+                "{what}. The magnet was {NEUTRAL_MISPLACEMENT_HINT}: recapture this pose, or \
+                 exclude it."
             ),
         };
     }
@@ -490,10 +496,12 @@ pub(super) fn add_fit_findings(
                 severity,
                 value: Some(ratio),
                 message: format!(
-                    "Sensor {}'s calibration residual is {rms:.1} counts rms, {ratio:.1}× the \
-                     array median once the platform tolerance is allowed for (median sensor: \
-                     {median_rms:.1} counts rms). {todo}",
-                    s.id
+                    "Sensor {}'s calibration residual is {} rms, {ratio:.1}× the array median \
+                     once the placement tolerance is allowed for (median sensor: {} rms). \
+                     {todo}",
+                    s.id,
+                    unit.format(rms, 1),
+                    unit.format(median_rms, 1)
                 ),
             });
         }

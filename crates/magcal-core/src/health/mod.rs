@@ -16,6 +16,7 @@
 mod checks;
 mod drift;
 mod fit;
+pub use fit::NEUTRAL_MISPLACEMENT_HINT;
 
 pub use drift::{DRIFT_DEFINITION, DriftSummary, SensorDriftMetrics};
 
@@ -375,7 +376,7 @@ impl Metric {
             }
             Metric::ResidualRmsCounts => RESIDUAL_DEFINITION,
             Metric::ResidualRatio => {
-                "The residual normalised by what noise and the platform tolerance explain, over \
+                "The residual normalised by what noise and the placement tolerance explain, over \
                  the median of the same over the fitted sensors (1 = typical)."
             }
             Metric::PositionShiftMm => {
@@ -474,6 +475,12 @@ pub struct Thresholds {
     /// (SPEC §1), so 3 is unusual and 6 (3–6× healthy) degrades every fix near the sensor.
     pub noise_warn_counts: f64,
     pub noise_fail_counts: f64,
+    /// The same for a rig whose link sends µT (SPEC §11.1), where a count is whatever
+    /// `ut_per_count` says: digital magnetometers show 0.03–0.5 µT rms (MMC5983 0.04,
+    /// LIS3MDL 0.3, BMM150 0.3–0.6 at their usual rates), so 1 µT is unusual and 2 µT
+    /// degrades every fix near the sensor ([`Thresholds::noise_limits_counts`]).
+    pub noise_warn_ut: f64,
+    pub noise_fail_ut: f64,
     /// Measured / nominal signal range across poses below which a channel is flagged as not
     /// responding. Healthy channels stay within ~0.6–1.6 (gains ±25 %, positions ±6 mm, axes
     /// a few degrees); a dead axis shows only noise (≪ 0.05).
@@ -558,6 +565,8 @@ impl Default for Thresholds {
         Self {
             noise_warn_counts: 3.0,
             noise_fail_counts: 6.0,
+            noise_warn_ut: 1.0,
+            noise_fail_ut: 2.0,
             response_warn_ratio: 0.3,
             response_fail_ratio: 0.1,
             min_predicted_range_counts: 50.0,
@@ -582,6 +591,66 @@ impl Default for Thresholds {
             drift_warn_floor_ut: 0.1,
             drift_fail_floor_ut: 1.0,
             drift_noise_sigmas: 5.0,
+        }
+    }
+}
+
+impl HealthReport {
+    /// Puts the protocol's words for its fixture in the messages (a failed pose's "the magnet
+    /// was …"); without a `[fixture]` the neutral words stay.
+    pub fn use_fixture_words(&mut self, fixture: &crate::protocol::Fixture) {
+        let Some(hint) = &fixture.misplacement_hint else {
+            return;
+        };
+        for p in &mut self.poses {
+            p.message = p.message.replace(fit::NEUTRAL_MISPLACEMENT_HINT, hint);
+        }
+    }
+}
+
+/// The noise per channel from `fit`'s residuals on the captures' poses (the model's offsets,
+/// or the session's drift-interpolated baselines when it has them).
+fn estimated_noise_of(fit: &Fit, captures: &CaptureSet, rig: &Rig) -> Option<Vec<f64>> {
+    let offsets = fit.model.predict_raw_counts(None);
+    let posed: Vec<(MagnetPose, &crate::captures::Capture)> = captures
+        .captures
+        .iter()
+        .filter(|c| c.kind != crate::protocol::StepKind::Baseline)
+        .filter_map(|c| c.pose.map(|p| (p, c)))
+        .collect();
+    let readings: Vec<crate::estimated_noise::Reading> = posed
+        .iter()
+        .map(|(pose, c)| crate::estimated_noise::Reading {
+            pose,
+            raw_counts: &c.mean_counts,
+            offset_counts: &offsets,
+            frames: c.n_frames,
+        })
+        .collect();
+    crate::estimated_noise::noise_from_residuals(&fit.model, &readings, Some(&rig.readout))
+}
+
+impl Thresholds {
+    /// The noise limits (warn, fail) in counts for a rig shown in `unit`: the counts limits
+    /// for a link that sends counts, the µT limits turned into counts for a µT link.
+    pub fn noise_limits_counts(&self, unit: crate::display_unit::DisplayUnit) -> (f64, f64) {
+        if unit.is_counts() {
+            (self.noise_warn_counts, self.noise_fail_counts)
+        } else {
+            (
+                unit.to_counts(self.noise_warn_ut),
+                unit.to_counts(self.noise_fail_ut),
+            )
+        }
+    }
+
+    /// What a healthy channel's noise is, in the rig's words ("1–2" counts as ever; "under
+    /// 1.00 µT" for a µT link).
+    pub fn healthy_noise_text(&self, unit: crate::display_unit::DisplayUnit) -> String {
+        if unit.is_counts() {
+            "1–2".to_string()
+        } else {
+            format!("under {}", unit.format(self.noise_limits_counts(unit).0, 1))
         }
     }
 }
@@ -991,7 +1060,12 @@ pub fn assess(
     thresholds: &Thresholds,
 ) -> Result<HealthReport, HealthError> {
     validate(rig, captures)?;
-    let mut report = checks::capture_report(rig, captures, thresholds);
+    // Captures without a spread (one reading per pose): the noise from the fit's residuals.
+    let estimated_noise = fit
+        .filter(|f| !captures.has_std() && f.model.sensors.len() == rig.sensor_count())
+        .and_then(|f| estimated_noise_of(f, captures, rig));
+    let mut report =
+        checks::capture_report_with_noise(rig, captures, thresholds, estimated_noise.as_deref());
     drift::add_drift_findings(&mut report, rig, captures, thresholds);
     if let Some(fit) = fit {
         if fit.model.sensors.len() != rig.sensor_count() {

@@ -23,3 +23,4 @@ mod session_truth;
 mod tracking;
 mod tracking_rezero;
 mod trusted_results;
+mod units_words;

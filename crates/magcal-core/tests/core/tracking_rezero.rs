@@ -76,7 +76,13 @@ struct Stretch {
 
 /// A measured case: its name, the run, the background change, the re-zero options and the
 /// baseline asked at the start.
-type Case<'a> = (&'a str, &'a [Stretch], &'a Vector3<f64>, ReZeroOptions, Option<f64>);
+type Case<'a> = (
+    &'a str,
+    &'a [Stretch],
+    &'a Vector3<f64>,
+    ReZeroOptions,
+    Option<f64>,
+);
 
 #[derive(Debug, Default, Clone, Copy)]
 struct Outcome {
