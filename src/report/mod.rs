@@ -707,6 +707,61 @@ mod tests {
     }
 
     #[test]
+    fn a_microtesla_session_reports_its_residuals_in_microtesla() {
+        let text = std::fs::read_to_string(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/rigs/mmc5983-32.toml"),
+        )
+        .unwrap()
+        .replace("ut_per_count = 0.05", "ut_per_count = 0.02");
+        let rig = Rig::from_toml_str(&text, "µT rig").unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let protocol = Protocol::default_protocol();
+        let config = SimConfig {
+            seed: 4,
+            frames_per_step: Some(5),
+            test_poses: 2,
+            noise_counts: 5.0,
+            ..SimConfig::default()
+        };
+        let simulated = simulate_session(&rig, &protocol, &config);
+        let dir = tmp.path().join("s");
+        let mut session = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
+        simulated.append_to(&mut session).unwrap();
+        let fit_input = session.fit_input(true).unwrap();
+        let result = calibration::calibrate(
+            &fit_input.input,
+            &FitOptions::with_method(Method::Joint),
+            &mut |_| ControlFlow::Continue(()),
+        )
+        .unwrap();
+        let bundle = fit_input.bundle(&result).unwrap();
+        let source = ReportSource::new(&session, &bundle, "in memory").unwrap();
+        let options = ReportOptions {
+            cross_validation: false,
+            cramer_rao: false,
+            ..ReportOptions::default()
+        };
+        let page = html::render(&ReportData::compute(source, options).unwrap());
+        assert!(
+            page.contains("µT rms over the fitted sensors"),
+            "µT residual"
+        );
+        assert!(!page.contains("counts rms over the fitted sensors"));
+
+        // The counts rig's report says counts, as before.
+        let (_tmp, session, bundle, _) = fitted_session();
+        let source = ReportSource::new(&session, &bundle, "in memory").unwrap();
+        let options = ReportOptions {
+            cross_validation: false,
+            cramer_rao: false,
+            ..ReportOptions::default()
+        };
+        let page = html::render(&ReportData::compute(source, options).unwrap());
+        assert!(page.contains("counts rms over the fitted sensors"));
+        assert!(!page.contains("µT rms over the fitted sensors"));
+    }
+
+    #[test]
     fn the_drift_per_sensor_is_the_health_checks() {
         let mut drift = vec![15.0; 32];
         drift[6] = 150.0;

@@ -330,3 +330,45 @@ fn frames_of_another_array_are_refused_naming_the_port_and_both_counts() {
         "{stderr}"
     );
 }
+
+#[test]
+fn track_takes_a_baseline_at_the_start_and_says_what_it_did() {
+    bundle();
+    let (mut dev, port) = device(6.0, None);
+    let out = track(
+        &port,
+        &[
+            "--seconds",
+            "2",
+            "--baseline-seconds",
+            "0.5",
+            "--follow-no-magnet",
+            "--estimate-background",
+        ],
+    );
+    let _ = dev.kill();
+    let _ = dev.wait();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let states: Vec<String> = stdout
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v["state"].as_str().unwrap().to_string()
+        })
+        .collect();
+    // The first half second is the baseline, then the array (magnet away) has no magnet.
+    let baseline = states.iter().take_while(|s| *s == "baseline").count();
+    assert!(
+        (30..=80).contains(&baseline),
+        "{baseline} baseline frames; {stderr}"
+    );
+    assert!(states[baseline..].len() >= 50, "{states:?}");
+    assert!(
+        states[baseline..].iter().all(|s| s == "no_magnet"),
+        "{states:?}"
+    );
+    assert!(stderr.contains("baseline of"), "{stderr}");
+    assert!(stderr.contains("moved the offsets by"), "{stderr}");
+}
