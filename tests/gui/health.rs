@@ -47,10 +47,13 @@ fn fixture() -> &'static Fixture {
         .expect("the default fit runs on the simulated session");
         let captures_only = magcal::health::assess(&rig, &sim.captures, None, &thresholds)
             .expect("the capture checks run");
+        // As the Health screen's check does: the protocol's words for its fixture.
+        let mut report = assessment.report;
+        report.use_fixture_words(&Protocol::default_protocol().fixture);
         Fixture {
             rig,
             captures: sim.captures,
-            report: assessment.report,
+            report,
             calibration: assessment.calibration,
             captures_only,
         }
