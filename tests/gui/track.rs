@@ -78,6 +78,36 @@ fn track_says_no_magnet_draws_converged_fixes_and_publishes_them() {
         assert_eq!(t.not_converged, 0, "fits to noise were attempted");
     }
 
+    // Re-zero with the magnet away: the next second of frames becomes the offsets, with the
+    // baseline's progress shown meanwhile and what it did after.
+    h.get_by_label("Re-zero").click();
+    h.run_steps(1);
+    assert!(
+        step_until(&mut h, Duration::from_secs(30), |wb| wb
+            .state
+            .tracker
+            .as_ref()
+            .is_some_and(|t| t.last_baseline.is_some())),
+        "the baseline did not finish"
+    );
+    h.run_steps(2);
+    {
+        let t = h.state().state.tracker.as_ref().unwrap();
+        assert!(
+            t.baseline_frames >= 50,
+            "{} baseline frames",
+            t.baseline_frames
+        );
+        let b = t.last_baseline.as_ref().unwrap();
+        // The simulator's background has not changed: the offsets barely moved.
+        assert!(b.offset_change_rms_counts < 2.0, "{b:?}");
+    }
+    assert!(h.query_by_label_contains("last baseline:").is_some());
+    assert!(step_until(&mut h, Duration::from_secs(10), |wb| state_is(
+        wb,
+        FixState::NoMagnet
+    )));
+
     // The control says what it does, then the magnet goes to the next protocol pose.
     assert!(
         h.query_by_label_contains("steps through the protocol poses")
