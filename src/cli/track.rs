@@ -72,7 +72,7 @@ pub struct Args {
     pub timeout: f64,
     /// Re-zero at the start: the first S seconds of frames (the magnet away) are averaged
     /// into new offsets (they say `baseline`, not located), for a background or offsets that
-    /// changed since calibration (SPEC §12.1).
+    /// changed since calibration (SPEC §12.3).
     #[arg(long, value_name = "S", value_parser = bounds::seconds)]
     pub baseline_seconds: Option<f64>,
     /// Keep re-zeroing: the frames the tracker calls "no magnet" update the offsets (a slow

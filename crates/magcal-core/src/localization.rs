@@ -22,7 +22,7 @@
 //!   baseline would otherwise weigh infinitely). Residual and signal RMS, the convergence test
 //!   and the uncertainties (with σ = σ_ref unless a noise is given) are then the weighted ones,
 //!   which makes JᵀJ / σ_ref² the exact Fisher information.
-//! - **Uniform background** ([`LocateOptions::estimate_background`], SPEC §12.1). A field b
+//! - **Uniform background** ([`LocateOptions::estimate_background`], SPEC §12.3). A field b
 //!   that is the same at every sensor (world tesla; the Earth's field after the array turned,
 //!   another room) is 3 more unknowns: counts = G (B_magnet + b). The magnet's field falls off
 //!   as 1/R³ across the array and b does not, so the array's spread separates them. LM then

@@ -169,6 +169,8 @@ pub struct Protocol {
     /// Mounts declared to sit rolled about the magnet's geometric axis (the file's
     /// `[[mounts]]`, SPEC §6.1 "Mounts that differ"); empty: every mount alike.
     pub mounts: Vec<Mount>,
+    /// What the protocol says about its fixture (`[fixture]`, optional; SPEC §11.1).
+    pub fixture: Fixture,
 }
 
 /// A mount of the fixture that holds the magnet with a roll about its geometric axis: poses
@@ -197,6 +199,25 @@ impl Protocol {
     }
 }
 
+/// The protocol's description of its fixture, in the words its operators use. Without it the
+/// messages are neutral (they do not assume holes, rods or any platform).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Fixture {
+    /// How a magnet is misplaced on this fixture, ending "The magnet was …: recapture this
+    /// pose" (e.g. "put in the wrong hole, on the wrong rod or turned over").
+    pub misplacement_hint: Option<String>,
+}
+
+/// Longest `[fixture]` text accepted (one sentence's part, not a manual).
+pub const MAX_FIXTURE_TEXT_CHARS: usize = 200;
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FixtureFile {
+    #[serde(default)]
+    misplacement_hint: Option<String>,
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ProtocolFile {
@@ -219,6 +240,8 @@ struct ProtocolFile {
     poses: Vec<PoseFile>,
     #[serde(default)]
     mounts: Vec<MountFile>,
+    #[serde(default)]
+    fixture: Option<FixtureFile>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -296,6 +319,24 @@ impl Protocol {
             field,
             message,
         };
+        let mut fixture = Fixture::default();
+        if let Some(hint) = file.fixture.and_then(|f| f.misplacement_hint) {
+            let hint = hint.trim().to_string();
+            if hint.is_empty()
+                || hint.chars().count() > MAX_FIXTURE_TEXT_CHARS
+                || hint.chars().any(char::is_control)
+            {
+                return Err(invalid(
+                    "fixture.misplacement_hint".into(),
+                    format!(
+                        "must be one line of 1 to {MAX_FIXTURE_TEXT_CHARS} characters, got {} \
+                         characters",
+                        hint.chars().count()
+                    ),
+                ));
+            }
+            fixture.misplacement_hint = Some(hint);
+        }
         if file.frames_per_pose == 0 {
             return Err(invalid(
                 "frames_per_pose".into(),
@@ -517,6 +558,7 @@ impl Protocol {
             baseline_at_height_change: file.baseline_at_height_change,
             steps,
             mounts,
+            fixture,
         })
     }
 
@@ -560,6 +602,12 @@ impl Protocol {
             out.push_str(&format!(
                 "\n[[mounts]]\ndirection = [{:?}, {:?}, {:?}]\nroll_deg = {:?}\n",
                 m.direction.x, m.direction.y, m.direction.z, m.roll_deg
+            ));
+        }
+        if let Some(hint) = &self.fixture.misplacement_hint {
+            out.push_str(&format!(
+                "\n[fixture]\nmisplacement_hint = {}\n",
+                toml::Value::String(hint.clone())
             ));
         }
         out

@@ -17,7 +17,7 @@
 //!    noise ([`crate::localization::Locator::with_channel_noise`]); the fix is
 //!    [`FixState::Fix`] when it converged, else [`FixState::NotConverged`].
 //!
-//! **Re-zero** (SPEC §12.1): the offsets and the background at the array change after
+//! **Re-zero** (SPEC §12.3): the offsets and the background at the array change after
 //! calibration (temperature, the array turned in the Earth's field, another room), and the
 //! tracker can follow them ([`ReZeroOptions`], [`LiveTracker::start_baseline`]):
 //! - **baseline** ([`LiveTracker::start_baseline`]): the frames of the next S seconds (the
@@ -82,7 +82,7 @@ pub const CALIBRATED_GAIN_TOLERANCE: f64 = 0.01;
 const UT_PER_T: f64 = 1e6;
 
 /// How the tracker follows offsets and background that changed after calibration (module
-/// docs, SPEC §12.1). The default changes nothing: the bundle's offsets as they are.
+/// docs, SPEC §12.3). The default changes nothing: the bundle's offsets as they are.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ReZeroOptions {
     /// Update the offsets during the stretches the no-magnet test calls "no magnet".

@@ -312,7 +312,7 @@ fn baseline_seconds_id() -> egui::Id {
 /// Default length of a Re-zero baseline: 100 frames at the firmware's rate.
 const DEFAULT_BASELINE_S: f64 = 1.0;
 
-/// Re-zero (SPEC §12.1): a baseline now (with its progress), and whether the tracker follows
+/// Re-zero (SPEC §12.3): a baseline now (with its progress), and whether the tracker follows
 /// the background during no-magnet stretches and with every fix.
 fn rezero_row(ui: &mut Ui, tracker: &crate::gui::tracker::Tracker, commands: &mut Commands) {
     ui.horizontal_wrapped(|ui| {

@@ -26,3 +26,4 @@ mod session_truth;
 mod tracking;
 mod tracking_rezero;
 mod trusted_results;
+mod units_words;
