@@ -454,6 +454,14 @@ pub fn from_poses(sensors: &[SensorPlacement], poses_m: &[Vector3<f64>]) -> Opti
     })
 }
 
+/// Grid nodes being collected over the levels: each lattice point once.
+#[derive(Default)]
+struct Nodes {
+    /// Lattice indices in units of the finest level's spacing.
+    seen: HashSet<[i64; 3]>,
+    points: Vec<Vector3<f64>>,
+}
+
 /// A lattice of `size` nodes is small enough to build (false for NaN).
 pub fn lattice_fits(size: f64) -> bool {
     size.is_finite() && size <= MAX_LATTICE_NODES
@@ -576,9 +584,8 @@ impl WorkingVolume {
         index_range: [(i64, i64); 3],
         lateral_margin_m: f64,
         keep: &mut dyn FnMut(&Vector3<f64>) -> bool,
-        seen: &mut HashSet<[i64; 3]>,
         scale: i64,
-        out: &mut Vec<Vector3<f64>>,
+        nodes: &mut Nodes,
     ) {
         let [(x0, x1), (y0, y1), (z0, z1)] = index_range;
         for iz in z0..=z1 {
@@ -588,12 +595,12 @@ impl WorkingVolume {
                     let p = self.centre_m + self.world_from_volume * local;
                     // One key per point over all levels: indices in units of the finest step.
                     let key = [ix * scale, iy * scale, iz * scale];
-                    if seen.contains(&key) {
+                    if nodes.seen.contains(&key) {
                         continue;
                     }
                     if self.contains(&p, lateral_margin_m) && keep(&p) {
-                        seen.insert(key);
-                        out.push(p);
+                        nodes.seen.insert(key);
+                        nodes.points.push(p);
                     }
                 }
             }
@@ -617,13 +624,12 @@ impl WorkingVolume {
         clearance_m: f64,
         sensors_m: &[Vector3<f64>],
     ) -> Vec<Vector3<f64>> {
-        let mut out = Vec::new();
         if !(spacing_m.is_finite() && spacing_m > 0.0 && self.check().is_ok()) {
-            return out;
+            return Vec::new();
         }
         let coarse = self.coarse_spacing_m(spacing_m);
         if !lattice_fits(self.lattice_size(coarse)) {
-            return out;
+            return Vec::new();
         }
         let nearest = |p: &Vector3<f64>| {
             sensors_m
@@ -640,7 +646,7 @@ impl WorkingVolume {
             levels.push(next);
         }
         let finest_scale = 1i64 << (levels.len() - 1);
-        let mut seen = HashSet::new();
+        let mut nodes = Nodes::default();
         let n = self.half_extents_m.map(|h| steps(h, coarse) as i64);
         for (level, &s) in levels.iter().enumerate() {
             let last = level + 1 == levels.len();
@@ -675,7 +681,7 @@ impl WorkingVolume {
                     (-limit.y, limit.y),
                     (-limit.z, limit.z),
                 ];
-                self.lattice_nodes(s, range, margin, &mut keep, &mut seen, scale, &mut out);
+                self.lattice_nodes(s, range, margin, &mut keep, scale, &mut nodes);
                 continue;
             }
             // Finer levels only near the sensors: the box of indices within `upper` of each.
@@ -692,10 +698,10 @@ impl WorkingVolume {
                     bound(q.y, limit.y),
                     bound(q.z, limit.z),
                 ];
-                self.lattice_nodes(s, range, margin, &mut keep, &mut seen, scale, &mut out);
+                self.lattice_nodes(s, range, margin, &mut keep, scale, &mut nodes);
             }
         }
-        out
+        nodes.points
     }
 
     /// A uniform lattice at `spacing_m` (as given) over the volume: the nodes at least
@@ -707,11 +713,12 @@ impl WorkingVolume {
         clearance_m: f64,
         sensors_m: &[Vector3<f64>],
     ) -> Vec<Vector3<f64>> {
-        let mut out = Vec::new();
-        if !(spacing_m.is_finite() && spacing_m > 0.0 && self.check().is_ok())
-            || !lattice_fits(self.lattice_size(spacing_m))
+        if !(spacing_m.is_finite()
+            && spacing_m > 0.0
+            && self.check().is_ok()
+            && lattice_fits(self.lattice_size(spacing_m)))
         {
-            return out;
+            return Vec::new();
         }
         let n = self.half_extents_m.map(|h| steps(h, spacing_m) as i64);
         let clearance2 = clearance_m * clearance_m;
@@ -721,17 +728,16 @@ impl WorkingVolume {
                 .all(|s| (s - p).norm_squared() >= clearance2)
         };
         let range = [(-n.x, n.x), (-n.y, n.y), (-n.z, n.z)];
-        let mut seen = HashSet::new();
+        let mut nodes = Nodes::default();
         self.lattice_nodes(
             spacing_m,
             range,
             self.side_margin_m(clearance_m),
             &mut keep,
-            &mut seen,
             1,
-            &mut out,
+            &mut nodes,
         );
-        out
+        nodes.points
     }
 
     /// One line for messages: shape, centre, size and axis in millimetres.
@@ -1060,7 +1066,7 @@ pub fn check_reach(
                 volume.describe(),
                 source.describe()
             ))
-        } else if !(strongest >= REACH_MIN_SIGNAL_TO_NOISE * noise) {
+        } else if strongest.is_nan() || strongest < REACH_MIN_SIGNAL_TO_NOISE * noise {
             Some(format!(
                 "where its strongest field at a sensor, {strongest:.1} counts, is below \
                  {REACH_MIN_SIGNAL_TO_NOISE:.0} × the noise of {noise:.1} counts"
