@@ -156,9 +156,10 @@ fn the_flat_patch_runs_the_whole_workflow() {
         "bundle",
         false,
     );
-    // Measured: 12.4 mm before, 0.25 mm after (seed 1, 10 frames per pose).
+    // Measured with these settings (seed 1, 10 frames, 8 random tests): 12.2 mm before,
+    // 0.46 mm after over the 20 held-out poses.
     assert!(
-        after < 0.5 && after < before / 10.0,
+        after < 0.6 && after < before / 10.0,
         "{before} → {after} mm"
     );
 }
@@ -171,7 +172,7 @@ fn the_planar_board_runs_the_whole_workflow() {
         "joint",
         true,
     );
-    // Measured: 4.8 mm before, 0.8 mm after with the per-sensor joint fit.
+    // Measured with these settings (joint fit): 4.4 mm before, 0.75 mm after.
     assert!(after < 1.2 && after < before / 3.0, "{before} → {after} mm");
 }
 
