@@ -675,13 +675,14 @@ mod tests {
         // The paper protocol's baselines: start, before heights 2 and 3, end.
         assert_eq!((data.baselines, data.poses, data.tests), (4, 99, 2));
         assert_eq!(data.fit_is_current, Some(true));
-        // The same evaluation as `magcal evaluate` (nominal before, the bundle after).
+        // The same evaluation as `magcal evaluate` (nominal before, the bundle after, both
+        // over the bundle's working volume).
         let all = data.evaluation.done().unwrap();
         let expected = evaluation::evaluate_sets(
             &ArrayModel::nominal(&session.rig),
             &bundle.to_array_model(),
             &session.effective_captures(),
-            &EvaluateOptions::for_rig(&session.rig),
+            &EvaluateOptions::for_bundle(&session.rig, &bundle),
         )
         .unwrap();
         assert_eq!(all, &expected);

@@ -233,7 +233,15 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
     h.run_steps(2);
     let model = h.state().state.calibration().unwrap().array_model();
     let noise = evaluation::measured_noise_counts(&captures).unwrap();
-    let map = evaluation::cramer_rao_map(&model, None, 0.03, 0.02, noise).unwrap();
+    // Over the volume the screen uses: the bundle's (SPEC §7.1).
+    let volume = {
+        let state = &h.state().state;
+        let bundle = &state.results().unwrap().fit.as_ref().unwrap().value.bundle;
+        bundle
+            .working_volume(Some(&state.session.as_ref().unwrap().session.rig))
+            .0
+    };
+    let map = evaluation::cramer_rao_map(&model, Some(&volume), 0.03, 0.02, noise).unwrap();
     let ((median_m, max_m), _) = map.median_and_max();
     assert_eq!(
         h.state()
@@ -265,7 +273,7 @@ fn cross_validation_and_cramer_rao_map_through_the_error_maps() {
         .results()
         .and_then(|r| r.current_cramer_rao())
         .is_some_and(|c| (c.map.spacing_m - 0.04).abs() < 1e-12)));
-    let coarse = evaluation::cramer_rao_map(&model, None, 0.04, 0.02, noise).unwrap();
+    let coarse = evaluation::cramer_rao_map(&model, Some(&volume), 0.04, 0.02, noise).unwrap();
     h.run_steps(2);
     h.get_by_label(&format!(
         "median σ3D {:.4} mm",
@@ -408,7 +416,18 @@ fn held_out_test_captures_are_labelled_as_held_out() {
     let before = magcal::model::ArrayModel::nominal(&active.session.rig);
     let after = wb.state.calibration().unwrap().array_model();
     let heights = active.session.protocol.heights_m.clone();
-    let options = EvaluateOptions::default();
+    // Located over the bundle's working volume, as the screen does (SPEC §7.1).
+    let bundle = &wb
+        .state
+        .results()
+        .unwrap()
+        .fit
+        .as_ref()
+        .unwrap()
+        .value
+        .bundle;
+    let options =
+        EvaluateOptions::default().with_volume(bundle.working_volume(Some(&active.session.rig)).0);
     let held_out = evaluation::evaluate_set(&before, &after, &captures, HeldOut, &options).unwrap();
     let poses =
         evaluation::evaluate_set(&before, &after, &captures, CalibrationPoses, &options).unwrap();
