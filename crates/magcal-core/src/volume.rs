@@ -1295,4 +1295,66 @@ mod tests {
         assert!(parse("shape = \"cone\"").is_err());
         assert!(parse("radius = 1").is_err());
     }
+
+    const PATCH: &str = include_str!("../../../assets/rigs/patch-4x4-ut.toml");
+    const PATCH_PROTOCOL: &str = include_str!("../../../assets/protocols/patch-20-60mm.toml");
+
+    #[test]
+    fn the_reach_check_refuses_a_protocol_the_rig_cannot_see() {
+        use crate::protocol::Protocol;
+        use crate::rig::Rig;
+        let patch = Rig::from_toml_str(PATCH, "patch.toml").unwrap();
+        let own = Protocol::from_toml_str(PATCH_PROTOCOL, "patch protocol").unwrap();
+        let paper = Protocol::default_protocol();
+        check_reach(&Rig::default_rig(), &paper, Some(1.5)).unwrap();
+        check_reach(&patch, &own, Some(1.5)).unwrap();
+        let err = check_reach(&patch, &paper, Some(1.5))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("150 mm from the nearest sensor")
+                && err.contains("outside the rig's working volume")
+                && err.contains("(and 98 more steps)")
+                && !err.contains('\n'),
+            "{err}"
+        );
+        // Within the volume but too weak to see: a magnet ten thousand times weaker.
+        let mut weak = patch.clone();
+        weak.magnet.moment_am2 *= 1e-4;
+        let err = check_reach(&weak, &own, Some(1.5)).unwrap_err().to_string();
+        assert!(err.contains("below 20 × the noise of 1.5 counts"), "{err}");
+    }
+
+    #[test]
+    fn a_rigs_volume_keys_are_checked_and_named_with_the_rig_file() {
+        use crate::rig::Rig;
+        let with = |table: &str| PATCH.replace("[volume]\nrange_m = 0.08", table);
+        let rig = Rig::from_toml_str(
+            &with("[volume]\nshape = \"ellipsoid\"\ncentre_m = [0, 0.04, 0]\nsemi_axes_m = [0.03, 0.04, 0.03]\naxis = [0, 1, 0]"),
+            "p.toml",
+        )
+        .unwrap();
+        let (v, source) = rig.working_volume(&[]);
+        assert_eq!(source, VolumeSource::Rig);
+        assert_eq!(v.shape, VolumeShape::Ellipsoid);
+        // It round-trips through the rig's TOML (a session keeps a copy).
+        let again = Rig::from_toml_str(&rig.to_toml_string(), "copy").unwrap();
+        assert_eq!(again.volume, rig.volume);
+        for (table, key) in [
+            ("[volume]\nrange = 1", "unknown field `range`"),
+            ("[volume]\nrange_m = 0", "volume.range_m"),
+            (
+                "[volume]\nshape = \"box\"\ncentre_m = [0, 0, 0]\nradius_m = 0.1",
+                "volume.radius_m",
+            ),
+        ] {
+            let err = Rig::from_toml_str(&with(table), "p.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.starts_with("rig p.toml") && err.contains(key) && !err.contains('\n'),
+                "{err}"
+            );
+        }
+    }
 }
