@@ -44,6 +44,11 @@ const RING_MAX_GAP_RAD: f64 = 2.0 * std::f64::consts::FRAC_PI_3;
 const POSE_MARGIN_FRACTION: f64 = 0.25;
 /// …and at least this fraction of the poses' smallest distance from a sensor.
 const POSE_MARGIN_DISTANCE_FRACTION: f64 = 0.5;
+/// A derived ring's axes within this angle of a world axis are taken as that axis (rad).
+const SNAP_RAD: f64 = 0.087_266_462_599_716_48; // 5°
+/// Axial positions of a ring's sensors closer than this fraction of its smaller semi-axis are
+/// one layer (calibrated positions scatter by millimetres about their layer).
+const LAYER_GAP_FRACTION: f64 = 0.1;
 /// A plane faces one side when the sensors' mean z axis has at least this component along
 /// the normal; otherwise the slab extends to both sides.
 const FACING_THRESHOLD: f64 = 0.5;
@@ -223,6 +228,20 @@ fn principal_axes(points: &[Vector3<f64>]) -> (Vector3<f64>, Matrix3<f64>, Vecto
     (centroid, axes, spreads)
 }
 
+/// A ring's axis (or its cross-section's) fitted to calibrated positions is off the designed
+/// one by their scatter; within [`SNAP_RAD`] of a world axis it is taken as that axis, so the
+/// grid's layers stay level with the sensors' and the maps' heights are the layers'.
+fn snap_to_world_axis(v: &Vector3<f64>) -> Vector3<f64> {
+    let i = v.iamax();
+    let mut axis = Vector3::zeros();
+    axis[i] = v[i].signum();
+    if v.normalize().dot(&axis) >= SNAP_RAD.cos() {
+        axis
+    } else {
+        *v
+    }
+}
+
 /// A right-handed frame whose z is `axis` and whose x is `x_hint` made perpendicular (or the
 /// world axis least aligned with `axis`).
 fn frame_with_z(axis: &Vector3<f64>, x_hint: Option<&Vector3<f64>>) -> Matrix3<f64> {
@@ -302,12 +321,21 @@ fn ring_about(
     // Beyond the outer layers by half the spacing between layers (one layer: half the
     // smaller semi-axis), as far as a layer's sensors reach.
     levels.sort_by(f64::total_cmp);
-    let resolution = 1e-3 * a.min(b);
-    let mut gaps: Vec<f64> = levels
-        .windows(2)
-        .map(|w| w[1] - w[0])
-        .filter(|g| *g > resolution)
+    // Layers: runs of axial positions without a gap of LAYER_GAP_FRACTION of the smaller
+    // semi-axis; the gaps between the layers' means.
+    let resolution = LAYER_GAP_FRACTION * a.min(b);
+    let mut layers: Vec<Vec<f64>> = Vec::new();
+    for t in &levels {
+        match layers.last_mut() {
+            Some(layer) if t - layer[layer.len() - 1] <= resolution => layer.push(*t),
+            _ => layers.push(vec![*t]),
+        }
+    }
+    let means: Vec<f64> = layers
+        .iter()
+        .map(|l| l.iter().sum::<f64>() / l.len() as f64)
         .collect();
+    let mut gaps: Vec<f64> = means.windows(2).map(|w| w[1] - w[0]).collect();
     gaps.sort_by(f64::total_cmp);
     let margin = if gaps.is_empty() {
         0.5 * a.min(b)
@@ -342,7 +370,8 @@ pub fn from_layout(sensors: &[SensorPlacement], range_m: Option<f64>) -> (Workin
             if axis[axis.iamax()] < 0.0 {
                 axis = -axis;
             }
-            let x = axes.column((k + 1) % 3).into_owned();
+            let axis = snap_to_world_axis(&axis);
+            let x = snap_to_world_axis(&axes.column((k + 1) % 3).into_owned());
             let frame = frame_with_z(&axis, Some(&x));
             if let Some((v, worst)) = ring_about(&points, &centroid, &frame)
                 && best.as_ref().is_none_or(|b| worst < b.1)
@@ -1140,6 +1169,30 @@ mod tests {
             v.describe()
         );
         assert!((v.half_extents_m.z - 0.16).abs() < 1e-9, "{}", v.describe());
+    }
+
+    #[test]
+    fn a_ring_of_calibrated_positions_keeps_its_level_axis_and_layers() {
+        // Positions scattered by up to 5 mm, as a calibration leaves them.
+        let mut rig = crate::rig::Rig::default_rig();
+        for (i, s) in rig.sensors.iter_mut().enumerate() {
+            let k = i as f64;
+            s.position_m += Vector3::new((1.3 * k).sin(), (2.1 * k).cos(), (0.7 * k).sin()) * 0.005;
+        }
+        let (v, layout) = from_layout(&rig_placements(&rig), None);
+        assert_eq!(layout, Layout::Ring);
+        assert_eq!(
+            v.world_from_volume.column(2).into_owned(),
+            Vector3::y(),
+            "{}",
+            v.describe()
+        );
+        // Half the layers' 8 cm spacing beyond the outer layers, as for the nominal ring.
+        assert!(
+            (v.half_extents_m.z - 0.16).abs() < 0.006,
+            "{}",
+            v.describe()
+        );
     }
 
     #[test]
