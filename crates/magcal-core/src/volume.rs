@@ -44,6 +44,11 @@ const RING_MAX_GAP_RAD: f64 = 2.0 * std::f64::consts::FRAC_PI_3;
 const POSE_MARGIN_FRACTION: f64 = 0.25;
 /// …and at least this fraction of the poses' smallest distance from a sensor.
 const POSE_MARGIN_DISTANCE_FRACTION: f64 = 0.5;
+/// A derived ring's axes within this angle of a world axis are taken as that axis (rad).
+const SNAP_RAD: f64 = 0.087_266_462_599_716_48; // 5°
+/// Axial positions of a ring's sensors closer than this fraction of its smaller semi-axis are
+/// one layer (calibrated positions scatter by millimetres about their layer).
+const LAYER_GAP_FRACTION: f64 = 0.1;
 /// A plane faces one side when the sensors' mean z axis has at least this component along
 /// the normal; otherwise the slab extends to both sides.
 const FACING_THRESHOLD: f64 = 0.5;
@@ -223,6 +228,20 @@ fn principal_axes(points: &[Vector3<f64>]) -> (Vector3<f64>, Matrix3<f64>, Vecto
     (centroid, axes, spreads)
 }
 
+/// A ring's axis (or its cross-section's) fitted to calibrated positions is off the designed
+/// one by their scatter; within [`SNAP_RAD`] of a world axis it is taken as that axis, so the
+/// grid's layers stay level with the sensors' and the maps' heights are the layers'.
+fn snap_to_world_axis(v: &Vector3<f64>) -> Vector3<f64> {
+    let i = v.iamax();
+    let mut axis = Vector3::zeros();
+    axis[i] = v[i].signum();
+    if v.normalize().dot(&axis) >= SNAP_RAD.cos() {
+        axis
+    } else {
+        *v
+    }
+}
+
 /// A right-handed frame whose z is `axis` and whose x is `x_hint` made perpendicular (or the
 /// world axis least aligned with `axis`).
 fn frame_with_z(axis: &Vector3<f64>, x_hint: Option<&Vector3<f64>>) -> Matrix3<f64> {
@@ -302,12 +321,21 @@ fn ring_about(
     // Beyond the outer layers by half the spacing between layers (one layer: half the
     // smaller semi-axis), as far as a layer's sensors reach.
     levels.sort_by(f64::total_cmp);
-    let resolution = 1e-3 * a.min(b);
-    let mut gaps: Vec<f64> = levels
-        .windows(2)
-        .map(|w| w[1] - w[0])
-        .filter(|g| *g > resolution)
+    // Layers: runs of axial positions without a gap of LAYER_GAP_FRACTION of the smaller
+    // semi-axis; the gaps between the layers' means.
+    let resolution = LAYER_GAP_FRACTION * a.min(b);
+    let mut layers: Vec<Vec<f64>> = Vec::new();
+    for t in &levels {
+        match layers.last_mut() {
+            Some(layer) if t - layer[layer.len() - 1] <= resolution => layer.push(*t),
+            _ => layers.push(vec![*t]),
+        }
+    }
+    let means: Vec<f64> = layers
+        .iter()
+        .map(|l| l.iter().sum::<f64>() / l.len() as f64)
         .collect();
+    let mut gaps: Vec<f64> = means.windows(2).map(|w| w[1] - w[0]).collect();
     gaps.sort_by(f64::total_cmp);
     let margin = if gaps.is_empty() {
         0.5 * a.min(b)
@@ -342,7 +370,8 @@ pub fn from_layout(sensors: &[SensorPlacement], range_m: Option<f64>) -> (Workin
             if axis[axis.iamax()] < 0.0 {
                 axis = -axis;
             }
-            let x = axes.column((k + 1) % 3).into_owned();
+            let axis = snap_to_world_axis(&axis);
+            let x = snap_to_world_axis(&axes.column((k + 1) % 3).into_owned());
             let frame = frame_with_z(&axis, Some(&x));
             if let Some((v, worst)) = ring_about(&points, &centroid, &frame)
                 && best.as_ref().is_none_or(|b| worst < b.1)
@@ -452,6 +481,14 @@ pub fn from_poses(sensors: &[SensorPlacement], poses_m: &[Vector3<f64>]) -> Opti
         world_from_volume: axes,
         half_extents_m: 0.5 * (hi - lo) + Vector3::repeat(margin),
     })
+}
+
+/// Grid nodes being collected over the levels: each lattice point once.
+#[derive(Default)]
+struct Nodes {
+    /// Lattice indices in units of the finest level's spacing.
+    seen: HashSet<[i64; 3]>,
+    points: Vec<Vector3<f64>>,
 }
 
 /// A lattice of `size` nodes is small enough to build (false for NaN).
@@ -576,9 +613,8 @@ impl WorkingVolume {
         index_range: [(i64, i64); 3],
         lateral_margin_m: f64,
         keep: &mut dyn FnMut(&Vector3<f64>) -> bool,
-        seen: &mut HashSet<[i64; 3]>,
         scale: i64,
-        out: &mut Vec<Vector3<f64>>,
+        nodes: &mut Nodes,
     ) {
         let [(x0, x1), (y0, y1), (z0, z1)] = index_range;
         for iz in z0..=z1 {
@@ -588,12 +624,12 @@ impl WorkingVolume {
                     let p = self.centre_m + self.world_from_volume * local;
                     // One key per point over all levels: indices in units of the finest step.
                     let key = [ix * scale, iy * scale, iz * scale];
-                    if seen.contains(&key) {
+                    if nodes.seen.contains(&key) {
                         continue;
                     }
                     if self.contains(&p, lateral_margin_m) && keep(&p) {
-                        seen.insert(key);
-                        out.push(p);
+                        nodes.seen.insert(key);
+                        nodes.points.push(p);
                     }
                 }
             }
@@ -617,13 +653,12 @@ impl WorkingVolume {
         clearance_m: f64,
         sensors_m: &[Vector3<f64>],
     ) -> Vec<Vector3<f64>> {
-        let mut out = Vec::new();
         if !(spacing_m.is_finite() && spacing_m > 0.0 && self.check().is_ok()) {
-            return out;
+            return Vec::new();
         }
         let coarse = self.coarse_spacing_m(spacing_m);
         if !lattice_fits(self.lattice_size(coarse)) {
-            return out;
+            return Vec::new();
         }
         let nearest = |p: &Vector3<f64>| {
             sensors_m
@@ -640,7 +675,7 @@ impl WorkingVolume {
             levels.push(next);
         }
         let finest_scale = 1i64 << (levels.len() - 1);
-        let mut seen = HashSet::new();
+        let mut nodes = Nodes::default();
         let n = self.half_extents_m.map(|h| steps(h, coarse) as i64);
         for (level, &s) in levels.iter().enumerate() {
             let last = level + 1 == levels.len();
@@ -675,7 +710,7 @@ impl WorkingVolume {
                     (-limit.y, limit.y),
                     (-limit.z, limit.z),
                 ];
-                self.lattice_nodes(s, range, margin, &mut keep, &mut seen, scale, &mut out);
+                self.lattice_nodes(s, range, margin, &mut keep, scale, &mut nodes);
                 continue;
             }
             // Finer levels only near the sensors: the box of indices within `upper` of each.
@@ -692,10 +727,10 @@ impl WorkingVolume {
                     bound(q.y, limit.y),
                     bound(q.z, limit.z),
                 ];
-                self.lattice_nodes(s, range, margin, &mut keep, &mut seen, scale, &mut out);
+                self.lattice_nodes(s, range, margin, &mut keep, scale, &mut nodes);
             }
         }
-        out
+        nodes.points
     }
 
     /// A uniform lattice at `spacing_m` (as given) over the volume: the nodes at least
@@ -707,11 +742,12 @@ impl WorkingVolume {
         clearance_m: f64,
         sensors_m: &[Vector3<f64>],
     ) -> Vec<Vector3<f64>> {
-        let mut out = Vec::new();
-        if !(spacing_m.is_finite() && spacing_m > 0.0 && self.check().is_ok())
-            || !lattice_fits(self.lattice_size(spacing_m))
+        if !(spacing_m.is_finite()
+            && spacing_m > 0.0
+            && self.check().is_ok()
+            && lattice_fits(self.lattice_size(spacing_m)))
         {
-            return out;
+            return Vec::new();
         }
         let n = self.half_extents_m.map(|h| steps(h, spacing_m) as i64);
         let clearance2 = clearance_m * clearance_m;
@@ -721,17 +757,16 @@ impl WorkingVolume {
                 .all(|s| (s - p).norm_squared() >= clearance2)
         };
         let range = [(-n.x, n.x), (-n.y, n.y), (-n.z, n.z)];
-        let mut seen = HashSet::new();
+        let mut nodes = Nodes::default();
         self.lattice_nodes(
             spacing_m,
             range,
             self.side_margin_m(clearance_m),
             &mut keep,
-            &mut seen,
             1,
-            &mut out,
+            &mut nodes,
         );
-        out
+        nodes.points
     }
 
     /// One line for messages: shape, centre, size and axis in millimetres.
@@ -1060,7 +1095,7 @@ pub fn check_reach(
                 volume.describe(),
                 source.describe()
             ))
-        } else if !(strongest >= REACH_MIN_SIGNAL_TO_NOISE * noise) {
+        } else if strongest.is_nan() || strongest < REACH_MIN_SIGNAL_TO_NOISE * noise {
             Some(format!(
                 "where its strongest field at a sensor, {strongest:.1} counts, is below \
                  {REACH_MIN_SIGNAL_TO_NOISE:.0} × the noise of {noise:.1} counts"
@@ -1134,6 +1169,30 @@ mod tests {
             v.describe()
         );
         assert!((v.half_extents_m.z - 0.16).abs() < 1e-9, "{}", v.describe());
+    }
+
+    #[test]
+    fn a_ring_of_calibrated_positions_keeps_its_level_axis_and_layers() {
+        // Positions scattered by up to 5 mm, as a calibration leaves them.
+        let mut rig = crate::rig::Rig::default_rig();
+        for (i, s) in rig.sensors.iter_mut().enumerate() {
+            let k = i as f64;
+            s.position_m += Vector3::new((1.3 * k).sin(), (2.1 * k).cos(), (0.7 * k).sin()) * 0.005;
+        }
+        let (v, layout) = from_layout(&rig_placements(&rig), None);
+        assert_eq!(layout, Layout::Ring);
+        assert_eq!(
+            v.world_from_volume.column(2).into_owned(),
+            Vector3::y(),
+            "{}",
+            v.describe()
+        );
+        // Half the layers' 8 cm spacing beyond the outer layers, as for the nominal ring.
+        assert!(
+            (v.half_extents_m.z - 0.16).abs() < 0.006,
+            "{}",
+            v.describe()
+        );
     }
 
     #[test]
@@ -1288,5 +1347,67 @@ mod tests {
         }
         assert!(parse("shape = \"cone\"").is_err());
         assert!(parse("radius = 1").is_err());
+    }
+
+    const PATCH: &str = include_str!("../../../assets/rigs/patch-4x4-ut.toml");
+    const PATCH_PROTOCOL: &str = include_str!("../../../assets/protocols/patch-20-60mm.toml");
+
+    #[test]
+    fn the_reach_check_refuses_a_protocol_the_rig_cannot_see() {
+        use crate::protocol::Protocol;
+        use crate::rig::Rig;
+        let patch = Rig::from_toml_str(PATCH, "patch.toml").unwrap();
+        let own = Protocol::from_toml_str(PATCH_PROTOCOL, "patch protocol").unwrap();
+        let paper = Protocol::default_protocol();
+        check_reach(&Rig::default_rig(), &paper, Some(1.5)).unwrap();
+        check_reach(&patch, &own, Some(1.5)).unwrap();
+        let err = check_reach(&patch, &paper, Some(1.5))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("150 mm from the nearest sensor")
+                && err.contains("outside the rig's working volume")
+                && err.contains("(and 98 more steps)")
+                && !err.contains('\n'),
+            "{err}"
+        );
+        // Within the volume but too weak to see: a magnet ten thousand times weaker.
+        let mut weak = patch.clone();
+        weak.magnet.moment_am2 *= 1e-4;
+        let err = check_reach(&weak, &own, Some(1.5)).unwrap_err().to_string();
+        assert!(err.contains("below 20 × the noise of 1.5 counts"), "{err}");
+    }
+
+    #[test]
+    fn a_rigs_volume_keys_are_checked_and_named_with_the_rig_file() {
+        use crate::rig::Rig;
+        let with = |table: &str| PATCH.replace("[volume]\nrange_m = 0.08", table);
+        let rig = Rig::from_toml_str(
+            &with("[volume]\nshape = \"ellipsoid\"\ncentre_m = [0, 0.04, 0]\nsemi_axes_m = [0.03, 0.04, 0.03]\naxis = [0, 1, 0]"),
+            "p.toml",
+        )
+        .unwrap();
+        let (v, source) = rig.working_volume(&[]);
+        assert_eq!(source, VolumeSource::Rig);
+        assert_eq!(v.shape, VolumeShape::Ellipsoid);
+        // It round-trips through the rig's TOML (a session keeps a copy).
+        let again = Rig::from_toml_str(&rig.to_toml_string(), "copy").unwrap();
+        assert_eq!(again.volume, rig.volume);
+        for (table, key) in [
+            ("[volume]\nrange = 1", "unknown field `range`"),
+            ("[volume]\nrange_m = 0", "volume.range_m"),
+            (
+                "[volume]\nshape = \"box\"\ncentre_m = [0, 0, 0]\nradius_m = 0.1",
+                "volume.radius_m",
+            ),
+        ] {
+            let err = Rig::from_toml_str(&with(table), "p.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.starts_with("rig p.toml") && err.contains(key) && !err.contains('\n'),
+                "{err}"
+            );
+        }
     }
 }
