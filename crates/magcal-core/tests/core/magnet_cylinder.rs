@@ -11,6 +11,8 @@
 use std::ops::ControlFlow;
 
 use magcal_core::bundle::CalibrationBundle;
+
+use crate::held_out::FixtureFrame;
 use magcal_core::calibration::{CalibrationInput, CalibrationResult, FitOptions, calibrate};
 use magcal_core::evaluation::{self, EvaluateOptions, EvaluationSet};
 use magcal_core::localization::LocateOptions;
@@ -109,12 +111,33 @@ struct Outcome {
     sensor_position_error_mm: f64,
     held_out_position_mm: f64,
     held_out_direction_deg: f64,
+    /// The same against the truth in the ideal frame (equal to the above without a frame).
+    held_out_ideal_position_mm: f64,
+    held_out_ideal_direction_deg: f64,
     model: ArrayModel,
 }
 
 /// Fits the session with `rig` (the same array; its magnet is the model) and locates the
-/// held-out poses against where the magnet truly was.
+/// held-out poses against where the magnet truly was, on a grid for the test patch.
 fn fit_and_hold_out(rig: &Rig, s: &SimulatedSession) -> Outcome {
+    fit_and_hold_out_in(rig, s, None, |_| EvaluateOptions {
+        locate: LocateOptions {
+            grid_spacing_m: 0.005,
+            sensor_clearance_m: 0.005,
+            ..LocateOptions::default()
+        },
+        ..EvaluateOptions::for_rig(rig)
+    })
+}
+
+/// [`fit_and_hold_out`] evaluating with the options `options` makes of the fitted bundle, and
+/// comparing with the truth carried into `frame` (when given) as well as in the ideal frame.
+fn fit_and_hold_out_in(
+    rig: &Rig,
+    s: &SimulatedSession,
+    frame: Option<&FixtureFrame>,
+    options: impl Fn(&CalibrationBundle) -> EvaluateOptions,
+) -> Outcome {
     let input = CalibrationInput::from_captures(rig, &s.captures).expect("fit input");
     let result: CalibrationResult = calibrate(&input, &FitOptions::default(), &mut |_| {
         ControlFlow::Continue(())
@@ -140,24 +163,21 @@ fn fit_and_hold_out(rig: &Rig, s: &SimulatedSession) -> Outcome {
 
     let (set, indices) = evaluation::select_captures(&s.captures);
     assert_eq!(set, EvaluationSet::HeldOut);
-    let options = EvaluateOptions {
-        locate: LocateOptions {
-            grid_spacing_m: 0.005,
-            sensor_clearance_m: 0.005,
-            ..LocateOptions::default()
-        },
-        ..EvaluateOptions::for_rig(rig)
-    };
-    let e = evaluation::evaluate_model("after", &model, &s.captures, &indices, &options)
+    let e = evaluation::evaluate_model("after", &model, &s.captures, &indices, &options(&back))
         .expect("the held-out poses locate");
     assert!(e.failures.is_empty(), "{:?}", e.failures);
-    assert_eq!(e.points.len(), 16);
+    assert_eq!(e.points.len(), indices.len());
     let (mut position_mm, mut direction_deg) = (0.0, 0.0);
+    let (mut ideal_position_mm, mut ideal_direction_deg) = (0.0, 0.0);
     for p in &e.points {
-        let truth = s.true_poses[p.capture_index].expect("a placed magnet");
+        let ideal = s.true_poses[p.capture_index].expect("a placed magnet");
+        let truth = frame.map_or(ideal, |f| f.apply(&ideal));
         position_mm += (p.fix.pose.position_m - truth.position_m).norm() * 1e3;
         direction_deg +=
             physics::angle_between(&p.fix.pose.direction, &truth.direction).to_degrees();
+        ideal_position_mm += (p.fix.pose.position_m - ideal.position_m).norm() * 1e3;
+        ideal_direction_deg +=
+            physics::angle_between(&p.fix.pose.direction, &ideal.direction).to_degrees();
     }
     let n = e.points.len() as f64;
     Outcome {
@@ -165,6 +185,8 @@ fn fit_and_hold_out(rig: &Rig, s: &SimulatedSession) -> Outcome {
         sensor_position_error_mm,
         held_out_position_mm: position_mm / n,
         held_out_direction_deg: direction_deg / n,
+        held_out_ideal_position_mm: ideal_position_mm / n,
+        held_out_ideal_direction_deg: ideal_direction_deg / n,
         model,
     }
 }
@@ -221,4 +243,55 @@ fn a_patch_with_the_issues_10_by_10_mm_cylinder_calibrates_to_the_issues_figures
     assert!(as_cylinder.held_out_position_mm <= 0.10);
     assert!(as_cylinder.held_out_direction_deg <= 0.3);
     assert!(as_dipole.held_out_position_mm > 2.0 * as_cylinder.held_out_position_mm);
+}
+
+/// The "done means" on the example rig itself: `assets/rigs/patch-4x4-ut.toml` (its 10 × 10 mm
+/// cylinder, 1 µT per count) with `assets/protocols/patch-20-60mm.toml`, the simulator's
+/// default errors (sensors 6 mm and 4° off, 1.5 counts of noise, the magnet placed within
+/// 0.5 mm), and the volume the fit records, as `magcal evaluate` locates. The held-out fixes
+/// are compared with where the magnet truly was, carried into the frame the fixture realised
+/// (SPEC §6.1 "What the fixture leaves unknown": with 0.5 mm placement and 108 poses no fit
+/// can place its frame better than about 0.05 mm per axis, which is not the calibration's
+/// error): ≤ 0.10 mm / 0.3° on every seed tried.
+#[test]
+fn the_example_patch_rig_with_its_cylinder_calibrates_to_the_issues_figures() {
+    let assets = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets");
+    let rig = Rig::load(&assets.join("rigs/patch-4x4-ut.toml")).expect("the example rig");
+    assert!(
+        matches!(rig.magnet.shape, MagnetShape::Cylinder { .. }),
+        "the example patch names its cylinder: {:?}",
+        rig.magnet.shape
+    );
+    let protocol =
+        Protocol::load(&assets.join("protocols/patch-20-60mm.toml")).expect("its protocol");
+    for seed in [1, 2, 3, 20] {
+        let config = SimConfig {
+            seed,
+            ..SimConfig::default()
+        };
+        let s = simulate_session(&rig, &protocol, &config);
+        let frame = FixtureFrame::of(&s, &config);
+        let o = fit_and_hold_out_in(&rig, &s, Some(&frame), |bundle| {
+            EvaluateOptions::for_bundle(&rig, bundle)
+        });
+        println!(
+            "example patch, seed {seed}, cylinder model: misfit {:.2} µT rms, sensor positions off by {:.3} mm (mean), held out {:.3} mm / {:.3}° (mean) in the fixture's frame, {:.3} mm / {:.3}° against the ideal frame",
+            o.misfit_rms_ut,
+            o.sensor_position_error_mm,
+            o.held_out_position_mm,
+            o.held_out_direction_deg,
+            o.held_out_ideal_position_mm,
+            o.held_out_ideal_direction_deg
+        );
+        assert!(
+            o.held_out_position_mm <= 0.10,
+            "seed {seed}: {}",
+            o.held_out_position_mm
+        );
+        assert!(
+            o.held_out_direction_deg <= 0.3,
+            "seed {seed}: {}",
+            o.held_out_direction_deg
+        );
+    }
 }
