@@ -146,7 +146,7 @@ fn nan_and_infinite_numbers_are_rejected() {
 }
 
 #[test]
-fn missing_baseline_is_named_by_fit() {
+fn missing_baseline_is_named_by_fit_when_baselines_are_asked_for() {
     let text = captures_text();
     let kept: Vec<&str> = text
         .lines()
@@ -158,6 +158,8 @@ fn missing_baseline_is_named_by_fit() {
     let (ok, _, err) = magcal(&[
         "fit",
         path.to_str().unwrap(),
+        "--offsets",
+        "baselines",
         "--out",
         out.to_str().unwrap(),
     ]);
@@ -167,6 +169,67 @@ fn missing_baseline_is_named_by_fit() {
         "{err}"
     );
     assert!(!err.contains("panicked"));
+}
+
+/// A robot logger's file: no baseline, a `run` column. The fit estimates the offsets and a
+/// background per run, says so, and the bundle records it; evaluate and locate use the
+/// fitted offsets.
+#[test]
+fn without_a_baseline_fit_estimates_the_offsets_and_evaluate_uses_them() {
+    let text = captures_text();
+    let mut lines = text.lines();
+    let header = lines.next().unwrap();
+    let mut kept = vec![format!("{header},run")];
+    let mut pose = 0;
+    for l in lines.filter(|l| !l.starts_with("baseline")) {
+        // Two runs, no background between them (the simulator's field is the same).
+        let run = if l.starts_with("pose") {
+            pose += 1;
+            if pose <= 50 { "a" } else { "b" }
+        } else {
+            "a"
+        };
+        kept.push(format!("{l},{run}"));
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let path = write(tmp.path(), "robot.csv", &kept.join("\n"));
+    let out = tmp.path().join("b.toml");
+    let (ok, stdout, err) = magcal(&[
+        "fit",
+        path.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains("offsets estimated from the poses: no baseline"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("run b: background"), "{stdout}");
+    let bundle = std::fs::read_to_string(&out).unwrap();
+    assert!(
+        bundle.contains("offsets_source = \"estimated\""),
+        "{bundle}"
+    );
+    assert!(bundle.contains("[[run_backgrounds]]") && bundle.contains("offset_std_counts"));
+    let (ok, stdout, err) = magcal(&[
+        "evaluate",
+        "--bundle",
+        out.to_str().unwrap(),
+        path.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("3 held-out test poses"), "{stdout}");
+    // A paper fit cannot estimate them: refused in one line.
+    let (ok, _, err) = magcal(&[
+        "fit",
+        path.to_str().unwrap(),
+        "--method",
+        "paper",
+        "--out",
+        tmp.path().join("p.toml").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("paper's method"), "{err}");
 }
 
 #[test]

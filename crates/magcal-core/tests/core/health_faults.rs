@@ -384,15 +384,24 @@ fn without_a_baseline_the_offset_check_is_skipped_and_said() {
             .iter()
             .all(|s| s.channels[0].offset_counts.is_none())
     );
-    // The default fit cannot run without a baseline.
-    let err = health::assess_with_default_fit(
+    // Without a baseline the default fit estimates the offsets with the sensors (issue 20,
+    // SPEC §6.1.1) and the report says so and how well.
+    let a = health::assess_with_default_fit(
         &rig,
         &captures,
         &Thresholds::default(),
         &FitOptions::default(),
         &mut |_| ControlFlow::Continue(()),
+    )
+    .expect("the default fit estimates the offsets");
+    assert!(
+        a.report.notes.iter().any(
+            |n| n.contains("Offsets estimated from the poses: no baseline") && n.contains("µT")
+        ),
+        "{:?}",
+        a.report.notes
     );
-    assert!(matches!(err, Err(health::HealthError::Calibration(_))));
+    assert!(a.calibration.offsets.is_some());
 }
 
 /// Distance of each sensor's true position from the rig's nominal one, mm.
