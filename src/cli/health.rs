@@ -86,7 +86,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let bundle = CalibrationBundle::load(path)?;
             bundle.check_rig(&input.rig, &path.display().to_string())?;
             let fit = Fit::from_bundle(&bundle, format!("bundle {}", path.display()));
-            health::assess(&input.rig, &input.captures, Some(&fit), &thresholds)?
+            let mut report = health::assess(&input.rig, &input.captures, Some(&fit), &thresholds)?;
+            // How well estimated offsets were determined (SPEC §6.1.1).
+            if bundle.offsets.is_some() {
+                report.notes.push(format!(
+                    "The bundle's offsets were {}.",
+                    crate::bundle::describe_offsets(
+                        &bundle,
+                        input.rig.readout.counts_per_tesla() * 1e-6
+                    )
+                ));
+            }
+            report
         }
         None => match session_fit(&input, args.rig.is_some())? {
             Some(fit) => health::assess(&input.rig, &input.captures, Some(&fit), &thresholds)?,

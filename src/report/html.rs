@@ -264,6 +264,14 @@ fn rig(out: &mut String, data: &ReportData) {
     kv(out, "Readout", &readout);
     kv(
         out,
+        "Offsets",
+        &escape(&crate::bundle::describe_offsets(
+            &data.source.bundle,
+            rig.readout.counts_per_tesla() * 1e-6,
+        )),
+    );
+    kv(
+        out,
         "Nominal gain k",
         &format!("{} counts/µT", f(rig.readout.counts_per_tesla() * 1e-6, 3)),
     );

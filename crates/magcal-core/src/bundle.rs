@@ -226,6 +226,56 @@ impl BundleOffsets {
     }
 }
 
+/// Where a bundle's offsets came from and, when estimated, how well they were determined
+/// (SPEC §12.1): "from the baselines (the mean of the magnet-removed captures)", or
+/// "estimated from the poses (no baseline): 1 σ median 0.50 counts = 0.008 µT, largest …;
+/// run 2 background (…) µT". `counts_per_ut`: the chain's nominal sensitivity.
+pub fn describe_offsets(bundle: &CalibrationBundle, counts_per_ut: f64) -> String {
+    let Some(o) = &bundle.offsets else {
+        return "from the baselines (the mean of the magnet-removed captures)".to_string();
+    };
+    let mut sd: Vec<(usize, f64)> = o
+        .std_counts
+        .iter()
+        .copied()
+        .enumerate()
+        .filter(|&(_, v)| v > 0.0)
+        .collect();
+    sd.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let mut text = format!("estimated from the poses ({})", o.reason);
+    if let (Some(&(_, median)), Some(&(c, largest))) = (sd.get(sd.len() / 2), sd.last()) {
+        text.push_str(&format!(
+            ": 1 σ median {median:.2} counts = {:.4} µT, largest {largest:.2} counts = {:.4} µT at {}",
+            median / counts_per_ut,
+            largest / counts_per_ut,
+            crate::captures::channel_name(c)
+        ));
+        let poor = sd
+            .iter()
+            .filter(|&&(_, v)| {
+                v / counts_per_ut > crate::calibration::offsets::POORLY_DETERMINED_UT
+            })
+            .count();
+        if poor > 0 {
+            text.push_str(&format!(
+                "; {poor} poorly determined (above {} µT)",
+                crate::calibration::offsets::POORLY_DETERMINED_UT
+            ));
+        }
+    }
+    for (run, field, std) in &o.run_backgrounds {
+        let f = field * 1e6;
+        text.push_str(&format!(
+            "; run {run} background ({:+.3}, {:+.3}, {:+.3}) µT ± {:.3} µT",
+            f.x,
+            f.y,
+            f.z,
+            std.norm() * 1e6
+        ));
+    }
+    text
+}
+
 #[derive(Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RunBackgroundFile {
@@ -1312,6 +1362,52 @@ mod tests {
         assert!(text.contains("schema_version = 1") && text.contains("[units]"));
         assert!(text.contains("what = \"sensor\"") && text.contains("position_std_m"));
         assert!(text.contains("(held fixed by the fit)"), "{text}");
+    }
+
+    #[test]
+    fn estimated_offsets_round_trip_and_old_bundles_have_none() {
+        let (mut bundle, _) = sample();
+        assert!(bundle.offsets.is_none());
+        let plain: toml::Table = toml::from_str(&bundle.to_toml_string()).unwrap();
+        assert!(!plain.contains_key("offsets_source") && !plain.contains_key("run_backgrounds"));
+        let n = 3 * bundle.sensors.len();
+        bundle.offsets = Some(BundleOffsets {
+            reason: "no baseline".into(),
+            std_counts: (0..n).map(|c| 0.1 + c as f64 * 0.01).collect(),
+            run_backgrounds: vec![(
+                "2".into(),
+                Vector3::new(1e-5, -2e-6, 3e-7),
+                Vector3::new(1e-8, 1e-8, 2e-8),
+            )],
+        });
+        let text = bundle.to_toml_string();
+        assert!(text.contains("offsets_source = \"estimated\""), "{text}");
+        let back = CalibrationBundle::from_toml_str(&text, "t").unwrap();
+        assert_eq!(back.offsets, bundle.offsets);
+        let bad = text.replace(
+            "offsets_source = \"estimated\"",
+            "offsets_source = \"guessed\"",
+        );
+        let err = CalibrationBundle::from_toml_str(&bad, "t")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("offsets_source") && err.contains("guessed"),
+            "{err}"
+        );
+        let mut file: toml::Table = toml::from_str(&text).unwrap();
+        file["run_backgrounds"].as_array_mut().unwrap()[0]
+            .as_table_mut()
+            .unwrap()
+            .insert(
+                "field_t".into(),
+                toml::Value::try_from(vec![5.0, 0.0, 0.0]).unwrap(),
+            );
+        let huge = toml::to_string(&file).unwrap();
+        let err = CalibrationBundle::from_toml_str(&huge, "t")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("run_backgrounds[0].field_t"), "{err}");
     }
 
     #[test]

@@ -578,6 +578,35 @@ impl Protocol {
 mod tests {
     use super::*;
 
+    #[test]
+    fn mount_rolls_are_declared_kept_in_the_copy_and_checked() {
+        let text = format!(
+            "{DEFAULT_PROTOCOL_TOML}\n[[mounts]]\ndirection = [0.0, 2.0, 0.0]\nroll_deg = 90.0\n"
+        );
+        let p = Protocol::from_toml_str(&text, "keyed.toml").unwrap();
+        assert_eq!(p.mounts.len(), 1);
+        assert!((p.mount_roll_rad(&Vector3::y()) - std::f64::consts::FRAC_PI_2).abs() < 1e-15);
+        assert_eq!(p.mount_roll_rad(&Vector3::x()), 0.0);
+        let back = Protocol::from_toml_str(&p.to_toml_string(), "copy").unwrap();
+        assert_eq!(back.mounts, p.mounts);
+        assert_eq!(back.steps, p.steps);
+        // Without the key: no mounts, as before.
+        assert!(Protocol::default_protocol().mounts.is_empty());
+        let bad = text.replace("roll_deg = 90.0", "roll_deg = 1000.0");
+        let err = Protocol::from_toml_str(&bad, "keyed.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("mounts[0].roll_deg"), "{err}");
+        let twice = format!("{text}\n[[mounts]]\ndirection = [0.0, 1.0, 0.0]\nroll_deg = 5.0\n");
+        let err = Protocol::from_toml_str(&twice, "keyed.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("mounts[1].direction") && err.contains("twice"),
+            "{err}"
+        );
+    }
+
     /// Indices of the baseline steps.
     fn baselines(p: &Protocol) -> Vec<usize> {
         (0..p.steps.len())
