@@ -34,7 +34,9 @@
 //! `offsets_source = "estimated"` (absent: `"baselines"`), `offsets_reason = "no baseline" |
 //! "asked"`, and per run after the first a `[[run_backgrounds]]` table (`run`, `field_t`,
 //! `std_t`: a uniform background in world tesla relative to the first run, whose offsets
-//! `offset_counts` are).
+//! `offset_counts` are). With a tilt per orientation (or declared mount rolls):
+//! `holder_model = "per-orientation"` and `[[orientation_tilts]]` (`direction`, `roll_rad`,
+//! `poses`, `tilt_rad`, `std_rad`).
 //!
 //! ## What a tracker that is not magcal needs to reproduce `magcal locate`
 //!
@@ -189,6 +191,24 @@ pub struct CalibrationBundle {
     pub sensors: Vec<BundleSensor>,
     /// Estimated offsets (SPEC §12, "Estimated offsets"); `None`: from the baselines.
     pub offsets: Option<BundleOffsets>,
+    /// The magnetisation's tilt per orientation, when the fit estimated it per orientation or
+    /// the protocol declared mount rolls (SPEC §12.1); empty otherwise.
+    pub orientation_tilts: Vec<crate::holder::OrientationTilt>,
+    /// The tilts above are the fitted model (`holder_model = "per-orientation"`), not only
+    /// a diagnostic of a shared fit.
+    pub per_orientation: bool,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OrientationTiltFile {
+    direction: Vec<f64>,
+    #[serde(default)]
+    roll_rad: f64,
+    poses: usize,
+    tilt_rad: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    std_rad: Option<Vec<f64>>,
 }
 
 /// Where the bundle's offsets came from: [`OFFSETS_FROM_BASELINES`] or [`OFFSETS_ESTIMATED`].
@@ -314,6 +334,10 @@ struct BundleFile {
     offsets_reason: Option<String>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     run_backgrounds: Vec<RunBackgroundFile>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    holder_model: Option<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    orientation_tilts: Vec<OrientationTiltFile>,
     sensors: Vec<SensorFile>,
 }
 
@@ -658,6 +682,15 @@ impl CalibrationBundle {
                 })
                 .collect(),
             offsets: result.offsets.as_ref().map(BundleOffsets::from_estimate),
+            // Kept when they are the model (per orientation) or in rolled mounts' frames.
+            orientation_tilts: if result.per_orientation_rounds > 0
+                || result.orientation_tilts.iter().any(|t| t.roll_rad != 0.0)
+            {
+                result.orientation_tilts.clone()
+            } else {
+                Vec::new()
+            },
+            per_orientation: result.per_orientation_rounds > 0,
         }
     }
 
@@ -856,6 +889,18 @@ impl CalibrationBundle {
                     run: run.clone(),
                     field_t: vec3(f),
                     std_t: vec3(sd),
+                })
+                .collect(),
+            holder_model: self.per_orientation.then(|| "per-orientation".to_string()),
+            orientation_tilts: self
+                .orientation_tilts
+                .iter()
+                .map(|t| OrientationTiltFile {
+                    direction: vec3(&t.nominal_direction),
+                    roll_rad: t.roll_rad,
+                    poses: t.poses,
+                    tilt_rad: vec![t.tilt.x, t.tilt.y],
+                    std_rad: t.std_rad.map(|s| vec![s.x, s.y]),
                 })
                 .collect(),
             sensors: self
@@ -1103,6 +1148,66 @@ impl Validator<'_> {
         }
     }
 
+    /// The optional per-orientation tilts (SPEC §12.1).
+    #[allow(clippy::type_complexity)]
+    fn orientation_tilts(
+        &self,
+        file: &BundleFile,
+    ) -> Result<(Vec<crate::holder::OrientationTilt>, bool), BundleError> {
+        let per_orientation = match file.holder_model.as_deref() {
+            None | Some("shared") => false,
+            Some("per-orientation") => true,
+            Some(other) => {
+                return Err(self.err(
+                    "holder_model",
+                    format!(
+                        "`{}` is neither `shared` nor `per-orientation`",
+                        crate::toml_error::truncate_chars(
+                            other,
+                            crate::toml_error::MAX_QUOTED_CHARS
+                        )
+                    ),
+                ));
+            }
+        };
+        let mut tilts = Vec::with_capacity(file.orientation_tilts.len());
+        for (i, t) in file.orientation_tilts.iter().enumerate() {
+            let f = |name: &str| format!("orientation_tilts[{i}].{name}");
+            let d = self.vec3(&f("direction"), &t.direction)?;
+            if (d.norm() - 1.0).abs() > 1e-6 {
+                return Err(self.err(&f("direction"), "is not a unit vector"));
+            }
+            let roll = self.finite(&f("roll_rad"), t.roll_rad)?;
+            let tilt = self.magnet_axis(&t.tilt_rad).map_err(|_| {
+                self.err(
+                    &f("tilt_rad"),
+                    format!("needs 2 finite tilts within {MAX_MAGNET_AXIS_OFFSET_DEG}°"),
+                )
+            })?;
+            let std_rad = match &t.std_rad {
+                Some(s) if s.len() == 2 && s.iter().all(|v| v.is_finite() && *v >= 0.0) => {
+                    Some(nalgebra::Vector2::new(s[0], s[1]))
+                }
+                Some(_) => return Err(self.err(&f("std_rad"), "needs 2 numbers ≥ 0")),
+                None => None,
+            };
+            tilts.push(crate::holder::OrientationTilt {
+                nominal_direction: d,
+                roll_rad: roll,
+                poses: t.poses,
+                tilt: tilt.tilt,
+                std_rad,
+            });
+        }
+        if per_orientation && tilts.is_empty() {
+            return Err(self.err(
+                "orientation_tilts",
+                "holder_model = \"per-orientation\" needs the tilts",
+            ));
+        }
+        Ok((tilts, per_orientation))
+    }
+
     /// The optional keys of estimated offsets (SPEC §12); absent: from the baselines.
     fn offsets(&self, file: &BundleFile) -> Result<Option<BundleOffsets>, BundleError> {
         match file.offsets_source.as_deref() {
@@ -1184,6 +1289,7 @@ impl Validator<'_> {
             return Err(self.err("sensors", "no sensors"));
         }
         let offsets = self.offsets(&file)?;
+        let (orientation_tilts, per_orientation) = self.orientation_tilts(&file)?;
         let mut sensors = Vec::with_capacity(file.sensors.len());
         let mut ids = std::collections::BTreeSet::new();
         for (i, s) in file.sensors.iter().enumerate() {
@@ -1315,6 +1421,8 @@ impl Validator<'_> {
             downweighted,
             sensors,
             offsets,
+            orientation_tilts,
+            per_orientation,
         })
     }
 }
@@ -1380,10 +1488,24 @@ mod tests {
                 Vector3::new(1e-8, 1e-8, 2e-8),
             )],
         });
+        bundle.per_orientation = true;
+        bundle.orientation_tilts = vec![crate::holder::OrientationTilt {
+            nominal_direction: Vector3::y(),
+            roll_rad: 0.5,
+            poses: 33,
+            tilt: nalgebra::Vector2::new(0.02, -0.01),
+            std_rad: Some(nalgebra::Vector2::new(1e-3, 2e-3)),
+        }];
         let text = bundle.to_toml_string();
         assert!(text.contains("offsets_source = \"estimated\""), "{text}");
+        assert!(
+            text.contains("holder_model = \"per-orientation\""),
+            "{text}"
+        );
         let back = CalibrationBundle::from_toml_str(&text, "t").unwrap();
         assert_eq!(back.offsets, bundle.offsets);
+        assert_eq!(back.orientation_tilts, bundle.orientation_tilts);
+        assert!(back.per_orientation);
         let bad = text.replace(
             "offsets_source = \"estimated\"",
             "offsets_source = \"guessed\"",
