@@ -38,7 +38,9 @@
 //! `offsets_source = "estimated"` (absent: `"baselines"`), `offsets_reason = "no baseline" |
 //! "asked"`, and per run after the first a `[[run_backgrounds]]` table (`run`, `field_t`,
 //! `std_t`: a uniform background in world tesla relative to the first run, whose offsets
-//! `offset_counts` are).
+//! `offset_counts` are). With a tilt per orientation (or declared mount rolls):
+//! `holder_model = "per-orientation"` and `[[orientation_tilts]]` (`direction`, `roll_rad`,
+//! `poses`, `tilt_rad`, `std_rad`).
 //!
 //! ## What a tracker that is not magcal needs to reproduce `magcal locate`
 //!
@@ -199,6 +201,24 @@ pub struct CalibrationBundle {
     pub volume: Option<crate::volume::WorkingVolume>,
     /// Estimated offsets (SPEC §12, "Estimated offsets"); `None`: from the baselines.
     pub offsets: Option<BundleOffsets>,
+    /// The magnetisation's tilt per orientation, when the fit estimated it per orientation or
+    /// the protocol declared mount rolls (SPEC §12.2); empty otherwise.
+    pub orientation_tilts: Vec<crate::holder::OrientationTilt>,
+    /// The tilts above are the fitted model (`holder_model = "per-orientation"`), not only
+    /// a diagnostic of a shared fit.
+    pub per_orientation: bool,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OrientationTiltFile {
+    direction: Vec<f64>,
+    #[serde(default)]
+    roll_rad: f64,
+    poses: usize,
+    tilt_rad: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    std_rad: Option<Vec<f64>>,
 }
 
 /// Where the bundle's offsets came from: [`OFFSETS_FROM_BASELINES`] or [`OFFSETS_ESTIMATED`].
@@ -234,6 +254,56 @@ impl BundleOffsets {
                 .collect(),
         }
     }
+}
+
+/// Where a bundle's offsets came from and, when estimated, how well they were determined
+/// (SPEC §12.2): "from the baselines (the mean of the magnet-removed captures)", or
+/// "estimated from the poses (no baseline): 1 σ median 0.50 counts = 0.008 µT, largest …;
+/// run 2 background (…) µT". `counts_per_ut`: the chain's nominal sensitivity.
+pub fn describe_offsets(bundle: &CalibrationBundle, counts_per_ut: f64) -> String {
+    let Some(o) = &bundle.offsets else {
+        return "from the baselines (the mean of the magnet-removed captures)".to_string();
+    };
+    let mut sd: Vec<(usize, f64)> = o
+        .std_counts
+        .iter()
+        .copied()
+        .enumerate()
+        .filter(|&(_, v)| v > 0.0)
+        .collect();
+    sd.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let mut text = format!("estimated from the poses ({})", o.reason);
+    if let (Some(&(_, median)), Some(&(c, largest))) = (sd.get(sd.len() / 2), sd.last()) {
+        text.push_str(&format!(
+            ": 1 σ median {median:.2} counts = {:.4} µT, largest {largest:.2} counts = {:.4} µT at {}",
+            median / counts_per_ut,
+            largest / counts_per_ut,
+            crate::captures::channel_name(c)
+        ));
+        let poor = sd
+            .iter()
+            .filter(|&&(_, v)| {
+                v / counts_per_ut > crate::calibration::offsets::POORLY_DETERMINED_UT
+            })
+            .count();
+        if poor > 0 {
+            text.push_str(&format!(
+                "; {poor} poorly determined (above {} µT)",
+                crate::calibration::offsets::POORLY_DETERMINED_UT
+            ));
+        }
+    }
+    for (run, field, std) in &o.run_backgrounds {
+        let f = field * 1e6;
+        text.push_str(&format!(
+            "; run {run} background ({:+.3}, {:+.3}, {:+.3}) µT ± {:.3} µT",
+            f.x,
+            f.y,
+            f.z,
+            std.norm() * 1e6
+        ));
+    }
+    text
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -278,6 +348,10 @@ struct BundleFile {
     offsets_reason: Option<String>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     run_backgrounds: Vec<RunBackgroundFile>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    holder_model: Option<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    orientation_tilts: Vec<OrientationTiltFile>,
     sensors: Vec<SensorFile>,
 }
 
@@ -635,6 +709,15 @@ impl CalibrationBundle {
                 .collect(),
             volume: Some(input.working_volume().0),
             offsets: result.offsets.as_ref().map(BundleOffsets::from_estimate),
+            // Kept when they are the model (per orientation) or in rolled mounts' frames.
+            orientation_tilts: if result.per_orientation_rounds > 0
+                || result.orientation_tilts.iter().any(|t| t.roll_rad != 0.0)
+            {
+                result.orientation_tilts.clone()
+            } else {
+                Vec::new()
+            },
+            per_orientation: result.per_orientation_rounds > 0,
         }
     }
 
@@ -851,6 +934,18 @@ impl CalibrationBundle {
                     run: run.clone(),
                     field_t: vec3(f),
                     std_t: vec3(sd),
+                })
+                .collect(),
+            holder_model: self.per_orientation.then(|| "per-orientation".to_string()),
+            orientation_tilts: self
+                .orientation_tilts
+                .iter()
+                .map(|t| OrientationTiltFile {
+                    direction: vec3(&t.nominal_direction),
+                    roll_rad: t.roll_rad,
+                    poses: t.poses,
+                    tilt_rad: vec![t.tilt.x, t.tilt.y],
+                    std_rad: t.std_rad.map(|s| vec![s.x, s.y]),
                 })
                 .collect(),
             sensors: self
@@ -1098,6 +1193,66 @@ impl Validator<'_> {
         }
     }
 
+    /// The optional per-orientation tilts (SPEC §12.2).
+    #[allow(clippy::type_complexity)]
+    fn orientation_tilts(
+        &self,
+        file: &BundleFile,
+    ) -> Result<(Vec<crate::holder::OrientationTilt>, bool), BundleError> {
+        let per_orientation = match file.holder_model.as_deref() {
+            None | Some("shared") => false,
+            Some("per-orientation") => true,
+            Some(other) => {
+                return Err(self.err(
+                    "holder_model",
+                    format!(
+                        "`{}` is neither `shared` nor `per-orientation`",
+                        crate::toml_error::truncate_chars(
+                            other,
+                            crate::toml_error::MAX_QUOTED_CHARS
+                        )
+                    ),
+                ));
+            }
+        };
+        let mut tilts = Vec::with_capacity(file.orientation_tilts.len());
+        for (i, t) in file.orientation_tilts.iter().enumerate() {
+            let f = |name: &str| format!("orientation_tilts[{i}].{name}");
+            let d = self.vec3(&f("direction"), &t.direction)?;
+            if (d.norm() - 1.0).abs() > 1e-6 {
+                return Err(self.err(&f("direction"), "is not a unit vector"));
+            }
+            let roll = self.finite(&f("roll_rad"), t.roll_rad)?;
+            let tilt = self.magnet_axis(&t.tilt_rad).map_err(|_| {
+                self.err(
+                    &f("tilt_rad"),
+                    format!("needs 2 finite tilts within {MAX_MAGNET_AXIS_OFFSET_DEG}°"),
+                )
+            })?;
+            let std_rad = match &t.std_rad {
+                Some(s) if s.len() == 2 && s.iter().all(|v| v.is_finite() && *v >= 0.0) => {
+                    Some(nalgebra::Vector2::new(s[0], s[1]))
+                }
+                Some(_) => return Err(self.err(&f("std_rad"), "needs 2 numbers ≥ 0")),
+                None => None,
+            };
+            tilts.push(crate::holder::OrientationTilt {
+                nominal_direction: d,
+                roll_rad: roll,
+                poses: t.poses,
+                tilt: tilt.tilt,
+                std_rad,
+            });
+        }
+        if per_orientation && tilts.is_empty() {
+            return Err(self.err(
+                "orientation_tilts",
+                "holder_model = \"per-orientation\" needs the tilts",
+            ));
+        }
+        Ok((tilts, per_orientation))
+    }
+
     /// The optional keys of estimated offsets (SPEC §12); absent: from the baselines.
     fn offsets(&self, file: &BundleFile) -> Result<Option<BundleOffsets>, BundleError> {
         match file.offsets_source.as_deref() {
@@ -1179,6 +1334,7 @@ impl Validator<'_> {
             return Err(self.err("sensors", "no sensors"));
         }
         let offsets = self.offsets(&file)?;
+        let (orientation_tilts, per_orientation) = self.orientation_tilts(&file)?;
         let mut sensors = Vec::with_capacity(file.sensors.len());
         let mut ids = std::collections::BTreeSet::new();
         for (i, s) in file.sensors.iter().enumerate() {
@@ -1319,6 +1475,8 @@ impl Validator<'_> {
                 Some(v) => Some(self.volume(v)?),
             },
             offsets,
+            orientation_tilts,
+            per_orientation,
         })
     }
 
@@ -1389,6 +1547,66 @@ mod tests {
         assert!(text.contains("schema_version = 1") && text.contains("[units]"));
         assert!(text.contains("what = \"sensor\"") && text.contains("position_std_m"));
         assert!(text.contains("(held fixed by the fit)"), "{text}");
+    }
+
+    #[test]
+    fn estimated_offsets_round_trip_and_old_bundles_have_none() {
+        let (mut bundle, _) = sample();
+        assert!(bundle.offsets.is_none());
+        let plain: toml::Table = toml::from_str(&bundle.to_toml_string()).unwrap();
+        assert!(!plain.contains_key("offsets_source") && !plain.contains_key("run_backgrounds"));
+        let n = 3 * bundle.sensors.len();
+        bundle.offsets = Some(BundleOffsets {
+            reason: "no baseline".into(),
+            std_counts: (0..n).map(|c| 0.1 + c as f64 * 0.01).collect(),
+            run_backgrounds: vec![(
+                "2".into(),
+                Vector3::new(1e-5, -2e-6, 3e-7),
+                Vector3::new(1e-8, 1e-8, 2e-8),
+            )],
+        });
+        bundle.per_orientation = true;
+        bundle.orientation_tilts = vec![crate::holder::OrientationTilt {
+            nominal_direction: Vector3::y(),
+            roll_rad: 0.5,
+            poses: 33,
+            tilt: nalgebra::Vector2::new(0.02, -0.01),
+            std_rad: Some(nalgebra::Vector2::new(1e-3, 2e-3)),
+        }];
+        let text = bundle.to_toml_string();
+        assert!(text.contains("offsets_source = \"estimated\""), "{text}");
+        assert!(
+            text.contains("holder_model = \"per-orientation\""),
+            "{text}"
+        );
+        let back = CalibrationBundle::from_toml_str(&text, "t").unwrap();
+        assert_eq!(back.offsets, bundle.offsets);
+        assert_eq!(back.orientation_tilts, bundle.orientation_tilts);
+        assert!(back.per_orientation);
+        let bad = text.replace(
+            "offsets_source = \"estimated\"",
+            "offsets_source = \"guessed\"",
+        );
+        let err = CalibrationBundle::from_toml_str(&bad, "t")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("offsets_source") && err.contains("guessed"),
+            "{err}"
+        );
+        let mut file: toml::Table = toml::from_str(&text).unwrap();
+        file["run_backgrounds"].as_array_mut().unwrap()[0]
+            .as_table_mut()
+            .unwrap()
+            .insert(
+                "field_t".into(),
+                toml::Value::try_from(vec![5.0, 0.0, 0.0]).unwrap(),
+            );
+        let huge = toml::to_string(&file).unwrap();
+        let err = CalibrationBundle::from_toml_str(&huge, "t")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("run_backgrounds[0].field_t"), "{err}");
     }
 
     #[test]

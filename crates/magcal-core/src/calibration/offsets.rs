@@ -299,7 +299,9 @@ fn normal_equations(
                 continue;
             }
             let run = sensor.runs[k];
-            let fj = physics::field_with_jacobians(strength_tm3, pose, &unknowns.position_m);
+            let fj = sensor
+                .problem
+                .field_with_jacobians(strength_tm3, pose, &unknowns.position_m);
             let field = fj.field_t + backgrounds_t[run];
             let predicted = unknowns.offset_counts + unknowns.gain * field;
             let d_position = unknowns.gain * fj.d_field_d_point;
