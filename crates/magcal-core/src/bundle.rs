@@ -710,14 +710,8 @@ impl CalibrationBundle {
             volume: Some(input.working_volume().0),
             offsets: result.offsets.as_ref().map(BundleOffsets::from_estimate),
             // Kept when they are the model (per orientation) or in rolled mounts' frames.
-            orientation_tilts: if result.per_orientation_rounds > 0
-                || result.orientation_tilts.iter().any(|t| t.roll_rad != 0.0)
-            {
-                result.orientation_tilts.clone()
-            } else {
-                Vec::new()
-            },
-            per_orientation: result.per_orientation_rounds > 0,
+            orientation_tilts: result.mounts().tilts,
+            per_orientation: result.mounts().per_orientation,
         }
     }
 
@@ -785,6 +779,10 @@ impl CalibrationBundle {
             moment_am2: self.moment_am2,
             excluded_channels: self.excluded_channels(),
             magnet_axis: self.magnet_axis.unwrap_or_default(),
+            mounts: crate::holder::MountModel {
+                tilts: self.orientation_tilts.clone(),
+                per_orientation: self.per_orientation,
+            },
             magnet: self.magnet,
         }
     }

@@ -109,6 +109,35 @@ impl OrientationTilt {
     }
 }
 
+/// How the magnet sits in each mount, beyond the one [`MagnetAxis`] (SPEC §6.1.2): the tilt
+/// fitted per orientation, or the mounts' declared rolls. Empty: every mount holds the magnet
+/// alike, the shared axis turned by the shortest rotation ([`world_from_holder`]).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct MountModel {
+    /// Each orientation's tilt (and its mount's declared roll).
+    pub tilts: Vec<OrientationTilt>,
+    /// The fit estimated the tilt per orientation: a pose's expected direction is its
+    /// orientation's own tilt; otherwise the shared axis turned by the mount's roll.
+    pub per_orientation: bool,
+}
+
+impl MountModel {
+    /// Where a magnet whose holder has nominal direction `nominal_direction` points its moment,
+    /// for a magnetisation axis `axis` shared by the mounts.
+    pub fn direction(&self, axis: &MagnetAxis, nominal_direction: &Vector3<f64>) -> Vector3<f64> {
+        // The same 1e-6 match as the protocol's declared mounts (`Protocol::mount_roll_rad`).
+        match self
+            .tilts
+            .iter()
+            .find(|t| (t.nominal_direction - nominal_direction).norm() < 1e-6)
+        {
+            Some(t) if self.per_orientation => t.frame() * Vector3::z(),
+            Some(t) => axis.direction_in(&world_from_mount(nominal_direction, t.roll_rad)),
+            None => axis.direction(nominal_direction),
+        }
+    }
+}
+
 /// Each orientation's tilt from `(nominal direction, mount roll, fitted direction)` of every
 /// pose: the mean of the fitted directions' tilts in the mount's frame, in the order the
 /// orientations first appear.

@@ -27,6 +27,9 @@ pub struct ArrayModel {
     /// The magnet's magnetisation axis in its holder (SPEC §6.1): where a magnet placed with
     /// geometric direction H0 points its moment. Aligned unless a fit estimated it.
     pub magnet_axis: crate::holder::MagnetAxis,
+    /// Per-orientation tilts or declared mount rolls (SPEC §6.1.2); empty: `magnet_axis` in
+    /// every mount.
+    pub mounts: crate::holder::MountModel,
     /// The magnet's shape (SPEC §3.1): its field, scaled by `moment_am2`.
     pub magnet: crate::magnet::MagnetShape,
 }
@@ -50,6 +53,7 @@ impl ArrayModel {
             moment_am2: rig.magnet.moment_am2,
             excluded_channels: Vec::new(),
             magnet_axis: crate::holder::MagnetAxis::default(),
+            mounts: crate::holder::MountModel::default(),
             magnet: rig.magnet.shape,
         }
     }
@@ -59,7 +63,7 @@ impl ArrayModel {
     pub fn expected_pose(&self, holder: &MagnetPose) -> MagnetPose {
         MagnetPose {
             position_m: holder.position_m,
-            direction: self.magnet_axis.direction(&holder.direction),
+            direction: self.mounts.direction(&self.magnet_axis, &holder.direction),
         }
     }
 

@@ -341,6 +341,7 @@ impl Truth {
             moment_am2: self.moment_am2,
             excluded_channels: Vec::new(),
             magnet_axis: self.magnet_axis(),
+            mounts: crate::holder::MountModel::default(),
             magnet: self.magnet,
         }
     }

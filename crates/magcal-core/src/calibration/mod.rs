@@ -1077,7 +1077,25 @@ impl CalibrationResult {
             moment_am2: self.moment_am2,
             excluded_channels: self.excluded_channels.clone(),
             magnet_axis: self.magnet_axis(),
+            mounts: self.mounts(),
             magnet: self.magnet,
+        }
+    }
+
+    /// How the magnet sat in each mount, as the fit modelled it (SPEC §6.1.2): the
+    /// per-orientation tilts when it estimated them, the declared mount rolls with the shared
+    /// axis, or nothing (every mount alike). The bundle records the same
+    /// ([`crate::bundle::CalibrationBundle::orientation_tilts`]).
+    pub fn mounts(&self) -> crate::holder::MountModel {
+        let per_orientation = self.per_orientation_rounds > 0;
+        let rolled = self.orientation_tilts.iter().any(|t| t.roll_rad != 0.0);
+        crate::holder::MountModel {
+            tilts: if per_orientation || rolled {
+                self.orientation_tilts.clone()
+            } else {
+                Vec::new()
+            },
+            per_orientation,
         }
     }
 

@@ -6,6 +6,7 @@
 
 use std::ops::ControlFlow;
 
+use magcal_core::bundle::CalibrationBundle;
 use magcal_core::calibration::{
     CalibrationInput, CalibrationResult, FitOptions, HolderPlan, calibrate,
 };
@@ -182,6 +183,34 @@ fn a_rolled_mount_is_recovered_per_orientation_or_by_declaring_its_roll() {
             .iter()
             .any(|n| n.contains("disagree")),
     );
+    // evaluate (and with it the error maps and health) expects what each fit modelled, from
+    // its bundle: its own direction errors are the ones scored above.
+    for (name, result, input, err) in [
+        ("shared", &shared, &input, shared_err),
+        ("per orientation", &own, &input, own_err),
+        ("declared", &declared, &declared_input, declared_err),
+    ] {
+        let bundle = CalibrationBundle::from_result(result, input).expect("bundle");
+        let back = CalibrationBundle::from_toml_str(&bundle.to_toml_string(), "bundle").unwrap();
+        assert_eq!(back.to_array_model().mounts, result.mounts(), "{name}");
+        let (_, indices) = evaluation::select_captures(&s.captures);
+        let e = evaluation::evaluate_model(
+            "after",
+            &back.to_array_model(),
+            &s.captures,
+            &indices,
+            &EvaluateOptions::default(),
+        )
+        .expect("evaluate");
+        let evaluated =
+            e.points.iter().map(|p| p.direction_error_deg).sum::<f64>() / e.points.len() as f64;
+        println!("{name}: evaluate's held-out direction {evaluated:.3}°");
+        assert!(
+            (evaluated - err).abs() < 1e-6,
+            "{name}: {evaluated} vs {err}"
+        );
+    }
+
     // Both recover the held-out direction error the shared model loses.
     assert!(shared_err > 1.5 * own_err, "{shared_err} vs {own_err}");
     assert!(
