@@ -1224,14 +1224,12 @@ pub fn locate(
     Locator::new(model, options)?.locate(signal_counts, guess)
 }
 
-/// Cramér–Rao bound at a known pose: 1-σ position (m) and angular direction error (rad,
-/// √trace of the tangent covariance) for per-channel noise `noise_counts`. Infinite when the
-/// pose is unobservable.
-pub fn cramer_rao(
+/// The sensors of a Cramér–Rao bound, once its noise and pose are checked.
+fn bound_problem(
     model: &ArrayModel,
     pose: &MagnetPose,
     noise_counts: f64,
-) -> Result<(Vector3<f64>, f64), LocateError> {
+) -> Result<SensorSet, LocateError> {
     if !(noise_counts.is_finite() && noise_counts > 0.0) {
         return Err(LocateError::InvalidOptions(format!(
             "noise_counts {noise_counts} must be a positive number"
@@ -1246,6 +1244,18 @@ pub fn cramer_rao(
         )));
     }
     let set = SensorSet::new(model)?;
+    Ok(set)
+}
+
+/// Cramér–Rao bound at a known pose: 1-σ position (m) and angular direction error (rad,
+/// √trace of the tangent covariance) for per-channel noise `noise_counts`. Infinite when the
+/// pose is unobservable.
+pub fn cramer_rao(
+    model: &ArrayModel,
+    pose: &MagnetPose,
+    noise_counts: f64,
+) -> Result<(Vector3<f64>, f64), LocateError> {
+    let set = bound_problem(model, pose, noise_counts)?;
     let u = uncertainty(&set, pose, noise_counts);
     Ok((u.sigma_position_m, u.sigma_direction_rad))
 }
@@ -1625,20 +1635,7 @@ pub fn cramer_rao_with_background(
     pose: &MagnetPose,
     noise_counts: f64,
 ) -> Result<(Vector3<f64>, f64), LocateError> {
-    if !(noise_counts.is_finite() && noise_counts > 0.0) {
-        return Err(LocateError::InvalidOptions(format!(
-            "noise_counts {noise_counts} must be a positive number"
-        )));
-    }
-    let norm = pose.direction.norm();
-    if !(is_finite_pose(pose) && norm.is_finite() && norm > 1e-9) {
-        return Err(LocateError::InvalidGuess(format!(
-            "pose {:?} / direction {:?} must be finite with a non-zero direction",
-            pose.position_m.as_slice(),
-            pose.direction.as_slice()
-        )));
-    }
-    let set = SensorSet::new(model)?;
+    let set = bound_problem(model, pose, noise_counts)?;
     let u = uncertainty_background(&set, pose, noise_counts);
     Ok((u.sigma_position_m, u.sigma_direction_rad))
 }
