@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use super::support::{harness, overlaps, persisted_in, step_until};
 use egui_kittest::kittest::Queryable;
+use magcal::calibration::Method;
 use magcal::gui::command::Command;
 use magcal::gui::settings::NewSessionForm;
 use magcal::gui::state::View;
@@ -22,17 +23,28 @@ fn asset(path: &str) -> PathBuf {
 }
 
 fn patch_session(parent: &Path) -> PathBuf {
-    let rig = Rig::load(&asset("rigs/patch-4x4-ut.toml")).unwrap();
-    let protocol = Protocol::load(&asset("protocols/patch-20-60mm.toml")).unwrap();
+    example_session(
+        parent,
+        "rigs/patch-4x4-ut.toml",
+        "protocols/patch-20-60mm.toml",
+        0,
+    )
+}
+
+/// A simulated session of an example rig with its protocol (5 frames a step), and
+/// `test_poses` random held-out poses after the protocol's own.
+fn example_session(parent: &Path, rig: &str, protocol: &str, test_poses: usize) -> PathBuf {
+    let rig = Rig::load(&asset(rig)).unwrap();
+    let protocol = Protocol::load(&asset(protocol)).unwrap();
     let config = SimConfig {
         frames_per_step: Some(5),
-        test_poses: 0,
+        test_poses,
         ..SimConfig::default()
     };
     let simulated = simulate_session(&rig, &protocol, &config);
-    let dir = parent.join("patch");
+    let dir = parent.join(&rig.name);
     let meta = SessionMeta {
-        name: "patch".into(),
+        name: rig.name.clone(),
         ..SessionMeta::default()
     };
     let mut session = Session::create(&dir, meta, &rig, &protocol).unwrap();
@@ -111,4 +123,77 @@ fn start_refuses_a_protocol_out_of_the_patchs_reach() {
         ..form
     };
     magcal::gui::app::create_session(home.path(), &form).unwrap();
+}
+
+/// The workbench's whole workflow on each example rig: open a simulated session, fit, and the
+/// evaluation that follows the fit locates the held-out poses over the rig's own volume, far
+/// better after calibration than before; the error maps screen draws it.
+#[test]
+fn each_example_rig_fits_and_evaluates_in_the_workbench() {
+    for (rig, protocol) in [
+        ("rigs/patch-4x4-ut.toml", "protocols/patch-20-60mm.toml"),
+        ("rigs/board-8x8.toml", "protocols/board-50-160mm.toml"),
+    ] {
+        let home = tempfile::tempdir().unwrap();
+        let dir = example_session(home.path(), rig, protocol, 4);
+        let mut h = harness(persisted_in(home.path()));
+        h.run_steps(2);
+        let ctx = h.ctx.clone();
+        h.state_mut().apply(&ctx, Command::OpenSession(dir.clone()));
+        // The joint method: the bundle method's fit of the board is minutes in a debug build.
+        h.state_mut().apply(
+            &ctx,
+            Command::SetFitOptions {
+                method: Method::Joint,
+                iterations: 50,
+            },
+        );
+        h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
+        h.state_mut().apply(&ctx, Command::StartFit);
+        assert!(
+            step_until(&mut h, Duration::from_secs(300), |wb| wb
+                .state
+                .results()
+                .is_some_and(|r| r.current_evaluation().is_some())),
+            "{rig}: {:?}",
+            h.state().state.messages.log
+        );
+        let evaluations = h
+            .state()
+            .state
+            .results()
+            .unwrap()
+            .current_evaluation()
+            .unwrap()
+            .clone();
+        let e = evaluations.headline().expect("an evaluation");
+        let (before, after) = (&e.before.summary, &e.after.summary);
+        println!(
+            "{rig}: {} held out, before {:.2} mm / {:.2}°, after {:.2} mm / {:.2}° (3-D mean)",
+            after.points,
+            before.mean_position_3d_mm,
+            before.mean_direction_deg,
+            after.mean_position_3d_mm,
+            after.mean_direction_deg
+        );
+        assert!(
+            after.points > 0 && e.after.failures.is_empty(),
+            "{rig}: {:?}",
+            e.after.failures
+        );
+        assert!(
+            after.mean_position_3d_mm < 0.5 * before.mean_position_3d_mm,
+            "{rig}: {} vs {}",
+            after.mean_position_3d_mm,
+            before.mean_position_3d_mm
+        );
+        assert!(
+            h.state().state.messages.last_error().is_none(),
+            "{rig}: {:?}",
+            h.state().state.messages.log
+        );
+        h.state_mut()
+            .apply(&ctx, Command::Navigate(View::ErrorMaps));
+        h.run_steps(3);
+    }
 }
