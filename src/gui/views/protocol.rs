@@ -255,7 +255,7 @@ pub fn baseline_instruction(step: &Step, heights_m: &[f64]) -> Option<String> {
                 .map(|y| format!(" (y = {:.0} mm)", y * MM_PER_M))
                 .unwrap_or_default();
             format!(
-                "Take the magnet off the platform before {} height {}{at}.",
+                "Take the magnet away from the array before {} height {}{at}.",
                 if test {
                     "the test poses at"
                 } else {
@@ -731,7 +731,7 @@ mod tests {
         assert!(text(0).contains("every pose is measured against it"));
         let between = text(34);
         assert!(
-            between.contains("off the platform before moving on to height 2 (y = 180 mm)")
+            between.contains("away from the array before moving on to height 2 (y = 180 mm)")
                 && between.contains("drift")
                 && between.contains("warm up"),
             "{between}"
