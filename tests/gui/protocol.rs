@@ -210,7 +210,8 @@ fn a_baseline_between_heights_says_to_remove_the_magnet_and_why() {
     let steps = protocol.steps.len();
     h.get_by_label(&format!("Step {} of {steps}", between + 1));
     h.get_by_label("Remove the magnet — baseline");
-    let instruction = "Take the magnet away from the array before moving on to height 2 (y = 180 mm).";
+    let instruction =
+        "Take the magnet away from the array before moving on to height 2 (y = 180 mm).";
     // And why this baseline is there: the protocol's reason, said in full.
     let reason = protocol.steps[between]
         .baseline_reason

@@ -188,9 +188,14 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         ));
         if let Some(f) = live.and_then(|l| l.fix.as_ref()) {
             ui.separator();
+            // In the rig's unit: µT for a link that sends µT (SPEC §11.1).
+            let unit = state.session.as_ref().map_or(
+                magcal_core::display_unit::DisplayUnit::Counts,
+                |a| magcal_core::display_unit::DisplayUnit::of_rig(&a.session.rig),
+            );
             ui.label(format!(
-                "residual {:.2} counts rms ({:.1} % of the signal), {} channels",
-                f.residual_rms_counts,
+                "residual {} rms ({:.1} % of the signal), {} channels",
+                unit.format(f.residual_rms_counts, 2),
                 100.0 * f.relative_residual(),
                 f.channels_used
             ))
@@ -353,14 +358,14 @@ fn rezero_row(ui: &mut Ui, tracker: &crate::gui::tracker::Tracker, commands: &mu
         let follow = ui
             .checkbox(&mut options.follow_no_magnet, "Follow when no magnet")
             .on_hover_text(format!(
-                "The frames without a magnet keep updating the offsets (a slow average, {:.0} s                  time constant; the last {:.1} s before a magnet is seen are dropped)",
+                "The frames without a magnet keep updating the offsets (a slow average, {:.0} s time constant; the last {:.1} s before a magnet is seen are dropped)",
                 options.time_constant_s, options.guard_s
             ))
             .changed();
         let background = ui
             .checkbox(&mut options.estimate_background, "Estimate background")
             .on_hover_text(
-                "Fit a uniform background field with every fix (3 more unknowns): for an                  array that turns in the Earth's field while the magnet is in it",
+                "Fit a uniform background field with every fix (3 more unknowns): for an array that turns in the Earth's field while the magnet is in it",
             )
             .changed();
         if follow || background {
