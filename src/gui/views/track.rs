@@ -337,7 +337,7 @@ fn rezero_row(ui: &mut Ui, tracker: &crate::gui::tracker::Tracker, commands: &mu
                 if ui
                     .button("Re-zero")
                     .on_hover_text(
-                        "Take the next seconds of frames, with the magnet away from the array,                          as the offsets: for a background or offsets that changed since                          calibration (the array moved or turned, another room, warm-up)",
+                        "Take the next seconds of frames, with the magnet away from the array, as the offsets: for a background or offsets that changed since calibration (the array moved or turned, another room, warm-up)",
                     )
                     .clicked()
                 {
