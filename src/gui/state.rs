@@ -217,6 +217,13 @@ fn step_flags(session: &Session, states: &[StepState]) -> Vec<Vec<StepFlag>> {
 }
 
 impl ActiveSession {
+    /// The unit the session's counts quantities are shown in: its rig's (SPEC §11.1).
+    pub fn display_unit(&self) -> magcal_core::display_unit::DisplayUnit {
+        magcal_core::display_unit::DisplayUnit::of_rig(&self.session.rig)
+    }
+}
+
+impl ActiveSession {
     /// A session just opened or created: nothing computed yet, auto-capture off.
     pub fn new(session: Session) -> Self {
         let step_states = session.step_states();
@@ -288,7 +295,10 @@ impl ActiveSession {
             .fit_input(true)
             .is_ok_and(|f| f.input.digest_hex() == record.input_digest);
         let method = crate::calibration::Method::parse(&record.method).unwrap_or_default();
-        let summary = format!("{} (restored from the session)", record.summary());
+        let summary = format!(
+            "{} (restored from the session)",
+            record.summary_in(self.display_unit())
+        );
         self.results.set_restored_fit(
             crate::gui::results::FitRecord {
                 id: Some(record.id),

@@ -170,7 +170,7 @@ pub fn active_fit_text(active: &crate::gui::state::ActiveSession) -> String {
     };
     let record = fit.value.id.and_then(|id| active.session.fits().get(id));
     match record {
-        Some(record) => format!("Showing {}", record.summary()),
+        Some(record) => format!("Showing {}", record.summary_in(active.display_unit())),
         None => format!(
             "Showing the {} fit of this window (not saved)",
             fit.value.method_name()

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use super::support::{harness, overlaps, persisted_in, step_until};
+use super::support::{harness, logged, overlaps, persisted_in, step_until};
 use egui_kittest::kittest::Queryable;
 use magcal::calibration::Method;
 use magcal::gui::command::Command;
@@ -192,8 +192,16 @@ fn each_example_rig_fits_and_evaluates_in_the_workbench() {
             "{rig}: {:?}",
             h.state().state.messages.log
         );
+        // Both rigs' links send µT: the fit is said in µT, on the log and on the screens.
+        assert!(
+            logged(h.state(), "µT rms") && !logged(h.state(), "counts rms"),
+            "{rig}: {:?}",
+            h.state().state.messages.log
+        );
         h.state_mut()
             .apply(&ctx, Command::Navigate(View::ErrorMaps));
         h.run_steps(3);
+        h.get_by_label_contains("µT rms");
+        assert!(h.query_by_label_contains("counts rms").is_none(), "{rig}");
     }
 }

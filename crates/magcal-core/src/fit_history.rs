@@ -107,14 +107,22 @@ impl FitRecord {
 
     /// One line for lists: "fit 2 · bundle · 2026-12-16 09:12 · 0.158 counts rms".
     pub fn summary(&self) -> String {
+        self.summary_in(crate::display_unit::DisplayUnit::Counts)
+    }
+
+    /// [`FitRecord::summary`] with the misfit in `unit` (the rig's: µT for a µT link).
+    pub fn summary_in(&self, unit: crate::display_unit::DisplayUnit) -> String {
         let time = self
             .created
             .get(..16)
             .unwrap_or(&self.created)
             .replace('T', " ");
         let mut line = format!(
-            "fit {} · {} · {} · misfit {:.3} counts rms",
-            self.id, self.method, time, self.rms_counts
+            "fit {} · {} · {} · misfit {} rms",
+            self.id,
+            self.method,
+            time,
+            unit.format(self.rms_counts, 3)
         );
         if let Some(e) = self.held_out_error_mm {
             line.push_str(&format!(" · held-out {e:.3} mm"));

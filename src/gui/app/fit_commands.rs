@@ -61,8 +61,8 @@ impl Workbench {
         match outcome {
             FitOutcome::Done(result) => {
                 let summary = format!(
-                    "{method} fit done in {seconds:.1} s: solver misfit {:.2} counts rms{}",
-                    result.rms_counts(),
+                    "{method} fit done in {seconds:.1} s: solver misfit {} rms{}",
+                    active.display_unit().format(result.rms_counts(), 2),
                     run.ui_frames.describe()
                 );
                 // A result that would not load back as a bundle (a non-finite number, no

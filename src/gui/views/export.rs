@@ -29,10 +29,15 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     match state.calibration() {
         Some(c) => {
             ui.label(format!(
-                "{} fit of {} sensors, solver misfit {:.2} counts rms",
+                "{} fit of {} sensors, solver misfit {} rms",
                 c.method,
                 c.sensors.iter().filter(|s| s.fitted).count(),
-                c.rms_counts()
+                state
+                    .session
+                    .as_ref()
+                    .map_or(magcal_core::display_unit::DisplayUnit::Counts, |a| a
+                        .display_unit(),)
+                    .format(c.rms_counts(), 2)
             ));
         }
         None => match state.results().and_then(|r| r.fit.as_ref()) {
@@ -170,9 +175,10 @@ fn fit_to_export(
     }
     ui.horizontal(|ui| {
         let l = ui.label("Fit to export");
-        let shown = history
-            .active()
-            .map_or_else(|| "none active".to_string(), |f| f.summary());
+        let shown = history.active().map_or_else(
+            || "none active".to_string(),
+            |f| f.summary_in(active.display_unit()),
+        );
         egui::ComboBox::from_id_salt("export-fit")
             .selected_text(shown)
             .width(520.0)
@@ -180,7 +186,13 @@ fn fit_to_export(
                 for fit in history.fits.iter().rev() {
                     let is_active = history.active == Some(fit.id);
                     if ui
-                        .add_enabled(!fitting, egui::Button::selectable(is_active, fit.summary()))
+                        .add_enabled(
+                            !fitting,
+                            egui::Button::selectable(
+                                is_active,
+                                fit.summary_in(active.display_unit()),
+                            ),
+                        )
                         .clicked()
                         && !is_active
                     {

@@ -355,7 +355,7 @@ fn fit_history(ui: &mut Ui, state: &AppState, running: bool, commands: &mut Comm
                             {
                                 commands.push(Command::ActivateFit(fit.id));
                             }
-                            let mut line = fit.summary();
+                            let mut line = fit.summary_in(active.display_unit());
                             if fit.held_out_error_mm.is_none() {
                                 line.push_str(" · held-out: not evaluated");
                             }
@@ -385,6 +385,12 @@ fn live_cost(ui: &mut Ui, job: &FitRun) {
 }
 
 fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: &mut FitViewState) {
+    let unit = state
+        .session
+        .as_ref()
+        .map_or(magcal_core::display_unit::DisplayUnit::Counts, |a| {
+            a.display_unit()
+        });
     let fitted: Vec<usize> = result
         .sensors
         .iter()
@@ -394,10 +400,10 @@ fn result_view(ui: &mut Ui, state: &AppState, result: &CalibrationResult, view: 
         .collect();
     ui.label(
         RichText::new(format!(
-            "{} fit: {} sensors, solver misfit {:.2} counts rms over {} readings",
+            "{} fit: {} sensors, solver misfit {} rms over {} readings",
             result.method,
             fitted.len(),
-            result.rms_counts(),
+            unit.format(result.rms_counts(), 2),
             result.residual_count
         ))
         .strong(),
@@ -449,6 +455,11 @@ fn convergence_view(
         return;
     }
     let rig = state.session.as_ref().map(|a| &a.session.rig);
+    // In the rig's unit: µT for a link that sends µT (SPEC §11.1).
+    let unit = rig.map_or(
+        magcal_core::display_unit::DisplayUnit::Counts,
+        magcal_core::display_unit::DisplayUnit::of_rig,
+    );
     let id_of = |i: usize| {
         rig.and_then(|r| r.sensors.get(i))
             .map_or(i as u32, |s| s.id)
@@ -483,8 +494,8 @@ fn convergence_view(
                 .map(|n| (sensor.position_m - n.position_m).norm() * MM_PER_M)
                 .unwrap_or(0.0);
             ui.label(format!(
-                "solver misfit {:.2} counts rms · moved {:.1} mm from nominal · k = ({:.3}, {:.3}, {:.3}) counts/µT",
-                sensor.residual_rms_counts,
+                "solver misfit {} rms · moved {:.1} mm from nominal · k = ({:.3}, {:.3}, {:.3}) counts/µT",
+                unit.format(sensor.residual_rms_counts, 2),
                 moved,
                 sensor.k.x * 1e-6,
                 sensor.k.y * 1e-6,
