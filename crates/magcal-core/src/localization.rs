@@ -414,17 +414,7 @@ struct DirectionChart {
 impl DirectionChart {
     fn new(centre: &Vector3<f64>) -> DirectionChart {
         let c = centre.normalize();
-        // The world axis least aligned with c gives a well-conditioned e₁.
-        let abs = c.abs();
-        let axis = if abs.x <= abs.y && abs.x <= abs.z {
-            Vector3::x()
-        } else if abs.y <= abs.z {
-            Vector3::y()
-        } else {
-            Vector3::z()
-        };
-        let e1 = (axis - c * c.dot(&axis)).normalize();
-        let e2 = c.cross(&e1);
+        let (e1, e2) = crate::physics::tangent_basis(&c);
         DirectionChart { centre: c, e1, e2 }
     }
 
@@ -884,42 +874,75 @@ impl Locator {
         scored.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
 
         // Distinct seeds: skip nodes next to an already chosen one (same basin).
+        let seeds = self.distinct_seeds(
+            scored
+                .iter()
+                .map(|(_, index, moment)| (*index, *moment, ())),
+        );
+        let signal_rms = (signal2 / measured.len() as f64).sqrt();
+        self.best_refined(&seeds, measured.len(), signal_rms, |(seed, ())| {
+            refine(&self.set, measured, seed)
+        })
+    }
+
+    /// Up to `cold_candidates` seeds from grid nodes scored best first, `(node index, moment,
+    /// extra)`, skipping nodes within two grid spacings of one already chosen (the same
+    /// basin); each seed points along its node's moment.
+    fn distinct_seeds<T>(
+        &self,
+        scored: impl Iterator<Item = (usize, Vector3<f64>, T)>,
+    ) -> Vec<(MagnetPose, T)> {
         let min_separation2 = (2.0 * self.options.grid_spacing_m).powi(2);
-        let mut seeds: Vec<MagnetPose> = Vec::with_capacity(self.options.cold_candidates);
-        for (_, index, moment) in &scored {
+        let mut seeds: Vec<(MagnetPose, T)> = Vec::with_capacity(self.options.cold_candidates);
+        for (index, moment, extra) in scored {
             if seeds.len() >= self.options.cold_candidates {
                 break;
             }
-            let p = self.grid[*index].position_m;
+            let p = self.grid[index].position_m;
             if seeds
                 .iter()
-                .any(|s| (s.position_m - p).norm_squared() < min_separation2)
+                .any(|(s, _)| (s.position_m - p).norm_squared() < min_separation2)
             {
                 continue;
             }
             let norm = moment.norm();
+            // A node with no moment has no preferred direction: any unit vector starts LM.
             let direction = if norm.is_finite() && norm > 0.0 {
                 moment / norm
             } else {
                 Vector3::y()
             };
-            seeds.push(MagnetPose {
-                position_m: p,
-                direction,
-            });
+            seeds.push((
+                MagnetPose {
+                    position_m: p,
+                    direction,
+                },
+                extra,
+            ));
         }
+        seeds
+    }
+
+    /// The best of `refine` over `seeds` (a success beats a failure, then the lower cost),
+    /// stopping early once a fit explains the signal to `early_accept_relative_residual`:
+    /// no other basin can do much better. A failed, infinite-cost result when there is none.
+    fn best_refined<S>(
+        &self,
+        seeds: &[S],
+        readings: usize,
+        signal_rms: f64,
+        mut refine: impl FnMut(&S) -> Refined,
+    ) -> Refined {
+        let m = readings as f64;
         let mut best: Option<Refined> = None;
-        let m = measured.len() as f64;
-        let signal_rms = (signal2 / m).sqrt();
-        for seed in &seeds {
+        for seed in seeds {
             if let Some(b) = &best
                 && b.success
                 && (b.cost / m).sqrt() <= self.options.early_accept_relative_residual * signal_rms
             {
-                // The fit explains the signal to a few per cent: no other basin can do much better.
                 break;
             }
-            let r = refine(&self.set, measured, seed);
+            let r = refine(seed);
             let better = match &best {
                 None => true,
                 Some(b) => (r.success && !b.success) || (r.success == b.success && r.cost < b.cost),
@@ -1357,62 +1380,14 @@ impl Locator {
             })
             .collect();
         scored.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-        let min_separation2 = (2.0 * self.options.grid_spacing_m).powi(2);
-        let mut seeds: Vec<(MagnetPose, Vector3<f64>)> = Vec::new();
-        for (_, index, moment, background) in &scored {
-            if seeds.len() >= self.options.cold_candidates {
-                break;
-            }
-            let p = self.grid[*index].position_m;
-            if seeds
+        let seeds = self.distinct_seeds(
+            scored
                 .iter()
-                .any(|(s, _)| (s.position_m - p).norm_squared() < min_separation2)
-            {
-                continue;
-            }
-            let norm = moment.norm();
-            let direction = if norm.is_finite() && norm > 0.0 {
-                moment / norm
-            } else {
-                Vector3::y()
-            };
-            seeds.push((
-                MagnetPose {
-                    position_m: p,
-                    direction,
-                },
-                *background,
-            ));
-        }
-        let mut best: Option<Refined> = None;
-        let m = measured.len() as f64;
-        let signal_rms = (signal2 / m).sqrt();
-        for (seed, background) in &seeds {
-            if let Some(b) = &best
-                && b.success
-                && (b.cost / m).sqrt() <= self.options.early_accept_relative_residual * signal_rms
-            {
-                break;
-            }
-            let r = refine_background(&self.set, measured, seed, background);
-            let better = match &best {
-                None => true,
-                Some(b) => (r.success && !b.success) || (r.success == b.success && r.cost < b.cost),
-            };
-            if better {
-                best = Some(r);
-            }
-        }
-        best.unwrap_or(Refined {
-            pose: MagnetPose {
-                position_m: Vector3::repeat(f64::NAN),
-                direction: Vector3::y(),
-            },
-            background_t: Vector3::zeros(),
-            magnet_signal_rms: None,
-            cost: f64::INFINITY,
-            iterations: 0,
-            success: false,
+                .map(|(_, index, moment, background)| (*index, *moment, *background)),
+        );
+        let signal_rms = (signal2 / measured.len() as f64).sqrt();
+        self.best_refined(&seeds, measured.len(), signal_rms, |(seed, background)| {
+            refine_background(&self.set, measured, seed, background)
         })
     }
 }

@@ -365,7 +365,7 @@ impl MagnetShape {
         let norm = pose.direction.norm();
         let h = pose.direction / norm;
         let unit = self.field_t(strength_tm3, &MagnetPose::new(pose.position_m, h), point_m);
-        let (t1, t2) = tangents(&h);
+        let (t1, t2) = crate::physics::tangent_basis(&h);
         let angle = 1e-5;
         let mut d_direction = unit * h.transpose();
         for t in [t1, t2] {
@@ -385,20 +385,6 @@ impl MagnetShape {
             d_field_d_direction: d_direction,
         }
     }
-}
-
-/// Two unit vectors completing `h` to an orthonormal frame.
-fn tangents(h: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-    let abs = h.abs();
-    let axis = if abs.x <= abs.y && abs.x <= abs.z {
-        Vector3::x()
-    } else if abs.y <= abs.z {
-        Vector3::y()
-    } else {
-        Vector3::z()
-    };
-    let t1 = (axis - h * h.dot(&axis)).normalize();
-    (t1, h.cross(&t1))
 }
 
 fn cross_matrix(v: &Vector3<f64>) -> Matrix3<f64> {
@@ -435,7 +421,7 @@ fn axial_frame(
     let rho_hat = if rho > 0.0 {
         radial / rho
     } else {
-        tangents(&h).0
+        crate::physics::tangent_basis(&h).0
     };
     (norm, h, rho_hat, rho, z)
 }
@@ -776,7 +762,7 @@ mod tests {
         let dir = Vector3::new(0.3, -0.5, 0.8);
         let pose = MagnetPose::new(Vector3::new(0.01, 0.02, -0.01), dir);
         let h = pose.direction;
-        let (t1, _) = tangents(&h);
+        let (t1, _) = crate::physics::tangent_basis(&h);
         for shape in shapes() {
             let size = shape.circumradius_m();
             // Off axis near the magnet, near the rim, far, and on the axis itself.

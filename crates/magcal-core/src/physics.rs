@@ -101,6 +101,21 @@ pub fn direction_from_angles(theta: f64, phi: f64) -> Vector3<f64> {
     )
 }
 
+/// Two unit vectors completing the unit vector `h` to a right-handed orthonormal frame
+/// (e₁, e₂, h): e₁ from the world axis least aligned with `h`, so it is well conditioned.
+pub fn tangent_basis(h: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let abs = h.abs();
+    let axis = if abs.x <= abs.y && abs.x <= abs.z {
+        Vector3::x()
+    } else if abs.y <= abs.z {
+        Vector3::y()
+    } else {
+        Vector3::z()
+    };
+    let e1 = (axis - h * h.dot(&axis)).normalize();
+    (e1, h.cross(&e1))
+}
+
 /// Angle in radians between two directions.
 pub fn angle_between(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
     let c = a.normalize().dot(&b.normalize()).clamp(-1.0, 1.0);
