@@ -34,6 +34,9 @@ pub struct LiveData {
     pub frames_received: u64,
     /// Channels at an ADC rail in the latest frame ([`Readout::is_at_rail`]).
     pub saturated_channels: Vec<usize>,
+    /// When (on the history's clock) a new baseline began to be subtracted while frames were
+    /// shown: the strip chart's lines step there by the change of the offsets, and says so.
+    pub baseline_applied_s: VecDeque<f64>,
 }
 
 impl LiveData {
@@ -120,6 +123,8 @@ pub struct Acquisition {
     pub keep_all_raw: bool,
     /// The raw-log pause last asked of the source.
     raw_paused: Option<bool>,
+    /// The baseline the history's latest frames were subtracted with (to see it change).
+    applied_baseline: Option<Vec<f64>>,
 }
 
 impl Acquisition {
@@ -143,6 +148,7 @@ impl Acquisition {
             reported_link: None,
             keep_all_raw: false,
             raw_paused: None,
+            applied_baseline: None,
         }
     }
 
@@ -184,6 +190,14 @@ impl Acquisition {
         self.sync_raw_log_pause();
         self.status = self.source.status();
         let mut events = Vec::new();
+        if self.baseline_counts != self.applied_baseline {
+            // Frames already shown were subtracted with the old one: mark the step. The first
+            // baseline of a connection (before any frame) is no step.
+            if !self.live.history.is_empty() {
+                self.live.baseline_applied_s.push_back(self.latest_time_s());
+            }
+            self.applied_baseline = self.baseline_counts.clone();
+        }
         let frames: Vec<Frame> = self.source.frames().try_iter().collect();
         for frame in &frames {
             self.live.frames_received += 1;
@@ -248,6 +262,15 @@ impl Acquisition {
             || self.live.history.front().is_some_and(|(t, _)| *t < oldest)
         {
             self.live.history.pop_front();
+        }
+        let first_shown = self.live.history.front().map_or(f64::INFINITY, |(t, _)| *t);
+        while self
+            .live
+            .baseline_applied_s
+            .front()
+            .is_some_and(|t| *t < first_shown)
+        {
+            self.live.baseline_applied_s.pop_front();
         }
         events
     }

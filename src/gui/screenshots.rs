@@ -43,8 +43,9 @@ pub fn demo_session(dir: &Path, frames: u32) -> anyhow::Result<Persisted> {
     let mut session = Session::create(&session_dir, meta, &rig, &protocol)?;
     simulated.append_to(&mut session)?;
     let mut persisted = Persisted::default();
-    // Shown on the start screen; a fixed name keeps screenshots and snapshots stable.
-    persisted.settings.sessions_dir = PathBuf::from("sessions");
+    // Shown on the start screen (absolute, as every path there is); a fixed name keeps
+    // screenshots and snapshots stable wherever they are made.
+    persisted.settings.sessions_dir = PathBuf::from("/sessions");
     persisted.last_session = Some(session_dir.clone());
     persisted.recent_sessions = vec![session_dir];
     persisted.new_session.name = "session-demo".into();

@@ -351,12 +351,69 @@ impl Persisted {
             .map(|(_, c)| c)
     }
 
-    /// Moves `dir` to the front of the recent list.
+    /// Moves `dir` to the front of the recent list, stored absolute (canonical when it
+    /// exists): a path relative to the folder the workbench ran in is another folder, or none,
+    /// once it is launched from elsewhere.
     pub fn remember_session(&mut self, dir: &Path) {
-        self.recent_sessions.retain(|p| p != dir);
-        self.recent_sessions.insert(0, dir.to_path_buf());
+        let dir = crate::gui::widgets::absolute_path(dir);
+        self.recent_sessions.retain(|p| p != &dir);
+        self.recent_sessions.insert(0, dir.clone());
         self.recent_sessions.truncate(MAX_RECENT);
-        self.last_session = Some(dir.to_path_buf());
+        self.last_session = Some(dir);
+    }
+
+    /// Entries an older version stored relative to the folder it ran in: each is resolved
+    /// against `base` (that folder, if the workbench runs there again) when a session is found
+    /// there, and dropped otherwise. Returns one line per entry dropped, for the log.
+    pub fn resolve_relative_sessions(&mut self, base: Option<&Path>) -> Vec<String> {
+        let mut dropped = Vec::new();
+        let mut resolve = |p: &Path| -> Option<PathBuf> {
+            if p.is_absolute() {
+                return Some(p.to_path_buf());
+            }
+            let found = base
+                .map(|b| b.join(p))
+                .filter(|d| crate::session::Session::is_session_dir(d));
+            match found {
+                Some(d) => Some(crate::gui::widgets::absolute_path(&d)),
+                None => {
+                    let line = format!(
+                        "recent session {} was stored relative to the folder magcal ran in, and \
+                         there is no session at {}: dropped from the list (Open session folder… \
+                         opens it)",
+                        p.display(),
+                        base.map_or_else(
+                            || "(no current folder)".into(),
+                            |b| b.join(p).display().to_string()
+                        )
+                    );
+                    if !dropped.contains(&line) {
+                        dropped.push(line);
+                    }
+                    None
+                }
+            }
+        };
+        let mut recent: Vec<PathBuf> = Vec::new();
+        for p in std::mem::take(&mut self.recent_sessions) {
+            if let Some(d) = resolve(&p)
+                && !recent.contains(&d)
+            {
+                recent.push(d);
+            }
+        }
+        self.recent_sessions = recent;
+        self.last_session = self.last_session.take().and_then(|p| resolve(&p));
+        let mut sources: Vec<(PathBuf, SourceChoice)> = Vec::new();
+        for (p, choice) in std::mem::take(&mut self.session_sources) {
+            if let Some(d) = resolve(&p)
+                && !sources.iter().any(|(s, _)| s == &d)
+            {
+                sources.push((d, choice));
+            }
+        }
+        self.session_sources = sources;
+        dropped
     }
 }
 
@@ -426,10 +483,66 @@ mod tests {
             p.remember_session(Path::new(&format!("s{i}")));
         }
         p.remember_session(Path::new("s3"));
+        let here = std::path::absolute(".").unwrap();
         assert_eq!(p.recent_sessions.len(), MAX_RECENT);
-        assert_eq!(p.recent_sessions[0], PathBuf::from("s3"));
-        assert_eq!(p.recent_sessions[1], PathBuf::from("s14"));
-        assert_eq!(p.last_session, Some(PathBuf::from("s3")));
+        assert_eq!(p.recent_sessions[0], here.join("s3"));
+        assert_eq!(p.recent_sessions[1], here.join("s14"));
+        assert_eq!(p.last_session, Some(here.join("s3")));
+    }
+
+    /// A session opened by a relative path is remembered absolute, so a workbench launched
+    /// from another folder finds it; one an older version stored relative is resolved where
+    /// it is found and dropped, with a line saying so, where it is not.
+    #[test]
+    fn sessions_are_remembered_absolute_and_old_relative_ones_resolved_or_dropped() {
+        let root = tempfile::tempdir().unwrap();
+        let root_path = std::fs::canonicalize(root.path()).unwrap();
+        let dir = root_path.join("s1");
+        crate::session::Session::create(
+            &dir,
+            crate::session::SessionMeta::default(),
+            &crate::rig::Rig::default_rig(),
+            &crate::protocol::Protocol::default_protocol(),
+        )
+        .unwrap();
+        let mut p = Persisted::default();
+        p.remember_session(&root_path.join("s1/../s1"));
+        assert_eq!(p.recent_sessions, vec![dir.clone()]);
+        assert_eq!(p.last_session, Some(dir.clone()));
+
+        let mut old = Persisted {
+            recent_sessions: vec![PathBuf::from("s1"), PathBuf::from("gone/s2"), dir.clone()],
+            last_session: Some(PathBuf::from("s1")),
+            session_sources: vec![
+                (PathBuf::from("s1"), SourceChoice::default()),
+                (PathBuf::from("gone/s2"), SourceChoice::default()),
+            ],
+            ..Persisted::default()
+        };
+        let dropped = old.resolve_relative_sessions(Some(&root_path));
+        assert_eq!(
+            old.recent_sessions,
+            vec![dir.clone()],
+            "resolved and deduplicated"
+        );
+        assert_eq!(old.last_session, Some(dir.clone()));
+        assert_eq!(old.session_sources.len(), 1);
+        assert_eq!(old.source_for(&dir), Some(&SourceChoice::default()));
+        assert_eq!(dropped.len(), 1, "{dropped:?}");
+        assert!(
+            dropped[0].contains("gone/s2") && dropped[0].contains("relative"),
+            "{}",
+            dropped[0]
+        );
+        // From another folder the relative entries are found nowhere: all dropped.
+        let mut elsewhere = Persisted {
+            recent_sessions: vec![PathBuf::from("s1")],
+            last_session: Some(PathBuf::from("s1")),
+            ..Persisted::default()
+        };
+        let dropped = elsewhere.resolve_relative_sessions(Some(&root_path.join("x")));
+        assert!(elsewhere.recent_sessions.is_empty() && elsewhere.last_session.is_none());
+        assert_eq!(dropped.len(), 1, "said once: {dropped:?}");
     }
 
     #[test]

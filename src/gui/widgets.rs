@@ -184,6 +184,116 @@ pub fn active_fit_line(ui: &mut Ui, active: &crate::gui::state::ActiveSession) {
         .on_hover_text("The session's active fit. Choose another in the Fit screen's history.");
 }
 
+/// A plot's legend as a row of coloured swatches above it: egui_plot's own legend sits inside
+/// the plot, over the bars it names.
+pub fn legend_row(ui: &mut Ui, entries: &[(&str, Color32)]) {
+    ui.horizontal_wrapped(|ui| {
+        for (name, color) in entries {
+            let (rect, _) = ui.allocate_exact_size(egui::vec2(12.0, 12.0), egui::Sense::hover());
+            ui.painter().rect_filled(rect, 2.0, *color);
+            ui.label(*name);
+            ui.add_space(8.0);
+        }
+    });
+}
+
+/// Grid marks at whole numbers for a plot whose x is a count (a point, a sensor): every
+/// number, with every 5th and 10th marked stronger, so egui_plot labels each one when there
+/// is room and thins them (keeping 5, 10…) when there is not. Its default log-10 grid labels
+/// only 0, 10, 20… on a chart of a dozen bars.
+pub fn whole_number_marks(input: egui_plot::GridInput) -> Vec<egui_plot::GridMark> {
+    let (lo, hi) = input.bounds;
+    if !(lo.is_finite() && hi.is_finite()) || hi < lo {
+        return Vec::new();
+    }
+    // Coarser numbers only when every whole number would be more marks than pixels.
+    let first = lo.ceil() as i64;
+    let last = hi.floor() as i64;
+    let every = if last - first > 4000 { 10 } else { 1 };
+    (first..=last)
+        .filter(|v| v % every == 0)
+        .map(|v| egui_plot::GridMark {
+            value: v as f64,
+            step_size: if v % 10 == 0 {
+                10.0
+            } else if v % 5 == 0 {
+                5.0
+            } else {
+                1.0
+            },
+        })
+        .collect()
+}
+
+/// The x axis of a plot whose x is a count, labelled `label`: whole-number ticks
+/// ([`whole_number_marks`]) printed as integers, a label wherever one fits.
+pub fn whole_number_x_axis(label: &str) -> egui_plot::AxisHints<'static> {
+    egui_plot::AxisHints::new_x()
+        .label(label.to_string())
+        .label_spacing(16.0..=24.0)
+        .formatter(|mark, _| format!("{}", mark.value.round() as i64))
+}
+
+/// Grid marks at a 1-2-5 step that puts three to six labelled lines across the axis: the
+/// default log-10 grid labels only the powers of ten that fit, so an axis spanning 12 mm
+/// showed a lone "0".
+pub fn nice_marks(input: egui_plot::GridInput) -> Vec<egui_plot::GridMark> {
+    let (lo, hi) = input.bounds;
+    let range = hi - lo;
+    if !(lo.is_finite() && hi.is_finite()) || range <= 0.0 {
+        return Vec::new();
+    }
+    let step = nice_step((range / 6.0).max(input.base_step_size));
+    let first = (lo / step).ceil() as i64;
+    let last = (hi / step).floor() as i64;
+    (first..=last)
+        .map(|k| egui_plot::GridMark {
+            value: k as f64 * step,
+            step_size: step,
+        })
+        .collect()
+}
+
+/// The smallest 1, 2 or 5 × 10ⁿ at least `v` (positive).
+pub fn nice_step(v: f64) -> f64 {
+    if !(v.is_finite() && v > 0.0) {
+        return 1.0;
+    }
+    let e = 10f64.powf(v.log10().floor());
+    [1.0, 2.0, 5.0, 10.0]
+        .into_iter()
+        .map(|m| m * e)
+        .find(|s| *s >= v * (1.0 - 1e-12))
+        .unwrap_or(10.0 * e)
+}
+
+/// A tick label with as many decimals as its step needs (0.5 → "0.5", 2 → "2").
+pub fn step_label(mark: egui_plot::GridMark, _range: &std::ops::RangeInclusive<f64>) -> String {
+    let decimals = (-(mark.step_size.log10().floor())).clamp(0.0, 9.0) as usize;
+    // -0.0 prints as "-0".
+    let value = if mark.value.abs() < mark.step_size * 1e-9 {
+        0.0
+    } else {
+        mark.value
+    };
+    format!("{value:.decimals$}")
+}
+
+/// Names a plot for screen readers and tests (egui_plot leaves its area unlabelled).
+pub fn name_plot(response: &egui::Response, name: &str) {
+    let name = name.to_string();
+    response.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Image, true, &name));
+}
+
+/// A path as the operator should read it: absolute (from the folder magcal runs in when it
+/// was relative) and, when it exists, with symbolic links and `..` resolved. A relative path
+/// on screen says nothing once the window is launched from elsewhere.
+pub fn absolute_path(path: &std::path::Path) -> std::path::PathBuf {
+    std::fs::canonicalize(path)
+        .or_else(|_| std::path::absolute(path))
+        .unwrap_or_else(|_| path.to_path_buf())
+}
+
 pub fn section_heading(ui: &mut Ui, text: &str) {
     ui.add_space(4.0);
     ui.label(RichText::new(text).size(18.0).strong());
@@ -193,6 +303,70 @@ pub fn section_heading(ui: &mut Ui, text: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A chart of 11 points gets a mark at every point (the default grid's were 0 and 10),
+    /// the 5th and 10th stronger; bounds with fractions and reversed or infinite ones work.
+    #[test]
+    fn a_count_axis_has_a_mark_at_every_whole_number() {
+        let marks = whole_number_marks(egui_plot::GridInput {
+            bounds: (0.3, 11.6),
+            base_step_size: 0.05,
+        });
+        let values: Vec<f64> = marks.iter().map(|m| m.value).collect();
+        assert_eq!(values, (1..=11).map(f64::from).collect::<Vec<_>>());
+        let step = |v: f64| marks.iter().find(|m| m.value == v).map(|m| m.step_size);
+        assert_eq!(step(3.0), Some(1.0));
+        assert_eq!(step(5.0), Some(5.0));
+        assert_eq!(step(10.0), Some(10.0));
+        assert!(
+            whole_number_marks(egui_plot::GridInput {
+                bounds: (f64::NEG_INFINITY, 2.0),
+                base_step_size: 1.0
+            })
+            .is_empty()
+        );
+        let wide = whole_number_marks(egui_plot::GridInput {
+            bounds: (0.0, 100_000.0),
+            base_step_size: 100.0,
+        });
+        assert!(wide.len() <= 10_001, "{}", wide.len());
+    }
+
+    /// An axis from −9.7 to 2.1 mm gets lines every 2 mm, labelled "-8" … "2" (the default
+    /// grid labelled only "0"); half steps keep their decimal, and zero is never "-0".
+    #[test]
+    fn a_value_axis_gets_about_five_labelled_lines() {
+        let marks = nice_marks(egui_plot::GridInput {
+            bounds: (-9.7, 2.1),
+            base_step_size: 0.01,
+        });
+        let labels: Vec<String> = marks.iter().map(|m| step_label(*m, &(0.0..=1.0))).collect();
+        assert_eq!(labels, ["-8", "-6", "-4", "-2", "0", "2"]);
+        let half = nice_marks(egui_plot::GridInput {
+            bounds: (-1.2, 1.3),
+            base_step_size: 0.001,
+        });
+        let labels: Vec<String> = half.iter().map(|m| step_label(*m, &(0.0..=1.0))).collect();
+        assert_eq!(labels, ["-1.0", "-0.5", "0.0", "0.5", "1.0"]);
+        assert_eq!(nice_step(0.3), 0.5);
+        assert_eq!(nice_step(7.0), 10.0);
+        assert!(
+            nice_marks(egui_plot::GridInput {
+                bounds: (1.0, 1.0),
+                base_step_size: 0.1
+            })
+            .is_empty()
+        );
+    }
+
+    #[test]
+    fn paths_are_shown_absolute() {
+        let shown = absolute_path(std::path::Path::new("no-such-folder/bundle.toml"));
+        assert!(shown.is_absolute(), "{}", shown.display());
+        assert!(shown.ends_with("no-such-folder/bundle.toml"));
+        let here = absolute_path(std::path::Path::new("."));
+        assert_eq!(here, std::fs::canonicalize(".").unwrap());
+    }
 
     #[test]
     fn decimation_keeps_the_ends_and_every_bucket_extreme() {

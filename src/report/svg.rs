@@ -726,18 +726,29 @@ pub fn bar_chart(c: &BarChart) -> String {
     svg_open(&mut out, BAR_W, BAR_H, c.title);
     let (left, right, top, bottom) = (62.0, 150.0, 28.0, 44.0);
     let (pw, ph) = (BAR_W - left - right, BAR_H - top - bottom);
-    let top_value = c
+    // Scaled to the bars, not to the levels: drifts a hundred times under the warning level
+    // were flat lines on a scale drawn to the level. The scale goes down to a twentieth of the
+    // lowest level (smaller bars are noise against it) and the levels above it are named at
+    // its top.
+    let top_bar = c
         .bars
         .iter()
         .map(|b| b.value)
-        .chain(c.levels.iter().map(|l| l.value))
         .filter(|v| v.is_finite())
         .fold(0.0, f64::max);
-    let y1 = nice_ceil(if top_value > 0.0 {
-        top_value * 1.05
+    let lowest_level = c
+        .levels
+        .iter()
+        .map(|l| l.value)
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    let floor = if lowest_level.is_finite() {
+        lowest_level / 20.0
     } else {
-        1.0
-    });
+        0.0
+    };
+    let top_value = (top_bar * 1.05).max(floor);
+    let y1 = nice_ceil(if top_value > 0.0 { top_value } else { 1.0 });
     let slot = pw / c.bars.len().max(1) as f64;
     let py = |y: f64| top + ph - y / y1 * ph;
     let _ = write!(
@@ -803,6 +814,31 @@ pub fn bar_chart(c: &BarChart) -> String {
             n(h),
             b.color,
             escape(&b.tooltip)
+        );
+        // Each bar's value over it, where a label fits: a bar of a pixel still says its size.
+        if slot >= 22.0 {
+            let _ = write!(
+                out,
+                "<text class=\"bar-value\" x=\"{}\" y=\"{}\" text-anchor=\"middle\" font-size=\"9\" fill=\"#4a505a\">{}</text>",
+                n(x + slot / 2.0),
+                n((top + ph - h - 3.0).max(top + 9.0)),
+                tick_label(b.value, ys / 10.0)
+            );
+        }
+    }
+    let above: Vec<String> = c
+        .levels
+        .iter()
+        .filter(|l| l.value.is_finite() && l.value > y1)
+        .map(|l| escape(&l.label))
+        .collect();
+    if !above.is_empty() {
+        let _ = write!(
+            out,
+            "<text class=\"levels-above\" x=\"{}\" y=\"{}\" font-size=\"11\" fill=\"#4a505a\">above the scale: {}</text>",
+            n(left + pw + 6.0),
+            n(top + 10.0),
+            above.join(", ")
         );
     }
     for l in c
@@ -1066,6 +1102,89 @@ mod tests {
             heights.iter().all(|&h| h <= BAR_H - 28.0 - 44.0),
             "{heights:?}"
         );
+    }
+
+    /// Drifts ten times under the warning level are drawn to a scale that shows them
+    /// (they were flat on one drawn to the levels), with their values, and the levels above
+    /// the scale are named at its top.
+    #[test]
+    fn small_bars_get_a_scale_of_their_own_and_the_levels_above_it_are_named() {
+        let bars: Vec<Bar> = [0.03, 0.09, 0.05]
+            .iter()
+            .enumerate()
+            .map(|(i, &value)| Bar {
+                label: format!("{}", i + 1),
+                value,
+                color: "#3d8bd9".into(),
+                tooltip: String::new(),
+            })
+            .collect();
+        let levels = [
+            Level {
+                value: 1.0,
+                label: "warn 1.000 µT".into(),
+                color: "#d9962b".into(),
+            },
+            Level {
+                value: 2.0,
+                label: "fail 2.000 µT".into(),
+                color: "#a0282a".into(),
+            },
+        ];
+        let svg = bar_chart(&BarChart {
+            title: "drift",
+            x_label: "sensor",
+            y_label: "µT",
+            bars: &bars,
+            levels: &levels,
+        });
+        assert_finite_coordinates(&svg);
+        let heights: Vec<f64> = svg
+            .split(" height=\"")
+            // What comes before the <svg>, the <svg>, its background and the frame.
+            .skip(4)
+            .map(|p| p.split('"').next().unwrap().parse().unwrap())
+            .collect();
+        let plot_h = BAR_H - 28.0 - 44.0;
+        // The tallest bar takes most of the plot's height.
+        assert!(
+            heights.iter().cloned().fold(0.0, f64::max) > 0.5 * plot_h,
+            "{heights:?}"
+        );
+        assert!(
+            svg.contains("above the scale: warn 1.000 µT, fail 2.000 µT"),
+            "{svg}"
+        );
+        assert!(
+            !svg.contains("stroke-dasharray"),
+            "no level line inside the scale"
+        );
+        assert!(svg.contains(">0.030<") && svg.contains(">0.090<"), "{svg}");
+        // The scale has a minimum: bars of nothing are not blown up to the full height.
+        let zero: Vec<Bar> = bars
+            .iter()
+            .map(|b| Bar {
+                value: 1e-6,
+                ..b.clone()
+            })
+            .collect();
+        let svg = bar_chart(&BarChart {
+            bars: &zero,
+            ..BarChart {
+                title: "drift",
+                x_label: "sensor",
+                y_label: "µT",
+                bars: &[],
+                levels: &levels,
+            }
+        });
+        let heights: Vec<f64> = svg
+            .split(" height=\"")
+            // What comes before the <svg>, the <svg>, its background and the frame.
+            .skip(4)
+            .map(|p| p.split('"').next().unwrap().parse().unwrap())
+            .collect();
+        assert!(heights.iter().all(|&h| h < 1.0), "{heights:?}");
     }
 
     #[test]

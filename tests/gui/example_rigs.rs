@@ -203,5 +203,8 @@ fn each_example_rig_fits_and_evaluates_in_the_workbench() {
         h.run_steps(3);
         h.get_by_label_contains("µT rms");
         assert!(h.query_by_label_contains("counts rms").is_none(), "{rig}");
+        // The paper's figures are of its own array: not beside this rig's as if comparable.
+        assert!(h.query_by_label_contains("paper (§4.2)").is_none(), "{rig}");
+        h.get_by_label_contains("do not compare with this rig's");
     }
 }

@@ -8,6 +8,7 @@ mod health;
 mod health_screen;
 mod link;
 mod one_truth;
+mod operator;
 mod protocol;
 mod quiet;
 mod raw_log;

@@ -28,23 +28,28 @@ pub(super) fn draw(
                     .inner_margin(6.0),
             )
             .show(ui, |ui| {
-                ui.horizontal(|ui| {
-                    ui.label(
-                        RichText::new(&banner.message)
-                            .color(egui::Color32::WHITE)
-                            .strong(),
-                    );
-                    ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
-                        if ui
-                            .button("Dismiss")
-                            .on_hover_text(format!(
-                                "Hide this message (it stays in the log, {})",
-                                UiCommand::ToggleLog.keys_text()
-                            ))
-                            .clicked()
-                        {
-                            commands.push(Command::DismissBanner);
-                        }
+                // Dismiss at the right, the message wrapped in what is left: on one line a
+                // long message ran past a 1024-point window and took the button with it.
+                ui.with_layout(egui::Layout::right_to_left(egui::Align::Min), |ui| {
+                    if ui
+                        .button("Dismiss")
+                        .on_hover_text(format!(
+                            "Hide this message (it stays in the log, {})",
+                            UiCommand::ToggleLog.keys_text()
+                        ))
+                        .clicked()
+                    {
+                        commands.push(Command::DismissBanner);
+                    }
+                    ui.with_layout(egui::Layout::top_down(egui::Align::Min), |ui| {
+                        ui.add(
+                            egui::Label::new(
+                                RichText::new(&banner.message)
+                                    .color(egui::Color32::WHITE)
+                                    .strong(),
+                            )
+                            .wrap(),
+                        );
                     });
                 });
             });

@@ -173,6 +173,15 @@ impl Workbench {
             } else {
                 egui::Theme::Light
             });
+            // An older version stored sessions relative to the folder it ran in.
+            let here = std::env::current_dir().ok();
+            for line in self
+                .state
+                .persisted
+                .resolve_relative_sessions(here.as_deref())
+            {
+                self.state.messages.warn(line);
+            }
             if let Some(dir) = self.state.persisted.last_session.clone()
                 && Session::is_session_dir(&dir)
             {
@@ -419,7 +428,7 @@ impl Workbench {
             if answer.could_not_open {
                 // Say so on screen and ask for the path instead (the frame's prompt).
                 self.state.messages.warn(format!(
-                    "No file dialog could open here ({}): type the path in the strip below{}",
+                    "{NO_DIALOG_MESSAGE} ({}): type the path in the strip below{}",
                     answer.purpose.title().to_lowercase(),
                     answer.purpose.alternative()
                 ));
@@ -435,7 +444,21 @@ impl Workbench {
         if self.state.path_prompt == Some(answer.purpose) {
             self.state.path_prompt = None;
             self.views.typed_path.clear();
+            // The path came: "no file dialog could open" is answered (what the path is used
+            // for says its own success or failure).
+            if self
+                .state
+                .messages
+                .banner
+                .as_ref()
+                .is_some_and(|b| b.message.starts_with(NO_DIALOG_MESSAGE))
+            {
+                self.state.messages.banner = None;
+            }
         }
+        // Absolute from here on: what is written, logged and remembered says where it is
+        // wherever the workbench is launched from next.
+        let path = crate::gui::widgets::absolute_path(&path);
         let s = &mut self.state;
         let path_text = path.display().to_string();
         match answer.purpose {
@@ -477,6 +500,9 @@ impl Workbench {
         }
     }
 }
+
+/// How the warning that no file dialog could open begins (the banner goes once a path came).
+const NO_DIALOG_MESSAGE: &str = "No file dialog could open here";
 
 /// Adapts [`Workbench`] to eframe: persistence through eframe storage.
 pub struct MagcalApp {

@@ -24,7 +24,8 @@ impl Workbench {
     pub(super) fn create_session_from(&mut self, form: NewSessionForm) {
         let s = &mut self.state;
         s.persisted.new_session = form.clone();
-        match create_session(&s.persisted.settings.sessions_dir, &form) {
+        let sessions_dir = crate::gui::widgets::absolute_path(&s.persisted.settings.sessions_dir);
+        match create_session(&sessions_dir, &form) {
             Ok(mut session) => {
                 let dir = session.dir().to_path_buf();
                 s.messages
@@ -51,6 +52,8 @@ impl Workbench {
     }
 
     pub(super) fn open_session(&mut self, dir: PathBuf) {
+        // Absolute, so the log, the recent list and the session's own paths say where it is.
+        let dir = crate::gui::widgets::absolute_path(&dir);
         let s = &mut self.state;
         let mut session = match Session::open(&dir) {
             Ok(session) => session,

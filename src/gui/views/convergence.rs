@@ -44,6 +44,18 @@ pub struct ConvergenceStyle<'a> {
     pub allow_scroll: bool,
 }
 
+/// The unit a position change of at most `largest_m` is plotted in, and its size per metre:
+/// mm from a millimetre up, else µm, else nm (tick labels of a few digits then say something).
+pub fn position_change_unit(largest_m: f64) -> (&'static str, f64) {
+    if largest_m >= 1e-3 {
+        ("mm", 1e3)
+    } else if largest_m >= 1e-6 || largest_m == 0.0 {
+        ("µm", 1e6)
+    } else {
+        ("nm", 1e9)
+    }
+}
+
 fn title(ui: &mut Ui, text: &str, strong: bool) {
     if strong {
         ui.label(RichText::new(text).strong());
@@ -92,25 +104,31 @@ pub fn convergence_plots(
         // Relative per axis: x sits near 200 mm and y, z near 30–70 mm, so on one absolute
         // axis the changes of a few millimetres would be flat lines.
         let start = params.first().map(|(_, p)| p.position_m);
-        let (position_title, origin) = match (style.position_from, start) {
-            (Some(nominal), _) => ("position − nominal (mm)".to_string(), nominal),
-            (None, Some(start)) => (
-                format!(
-                    "Position change from the start (mm; start x {:.1}, y {:.1}, z {:.1})",
-                    start.x * MM_PER_M,
-                    start.y * MM_PER_M,
-                    start.z * MM_PER_M
-                ),
-                start,
+        let origin = style.position_from.or(start).unwrap_or_else(Vector3::zeros);
+        // In a unit the changes read in: a fit that starts near its answer moves a sensor by
+        // micrometres, which on a millimetre axis print as a row of "0".
+        let largest_m = params
+            .iter()
+            .flat_map(|(_, p)| (0..3).map(move |a| (p.position_m[a] - origin[a]).abs()))
+            .filter(|d| d.is_finite())
+            .fold(0.0, f64::max);
+        let (unit, per_m) = position_change_unit(largest_m);
+        let position_title = match (style.position_from, start) {
+            (Some(_), _) => format!("position − nominal ({unit})"),
+            (None, Some(start)) => format!(
+                "Position change from the start ({unit}; start x {:.1}, y {:.1}, z {:.1} mm)",
+                start.x * MM_PER_M,
+                start.y * MM_PER_M,
+                start.z * MM_PER_M
             ),
-            (None, None) => (
-                "Position change from the start (mm)".to_string(),
-                Vector3::zeros(),
-            ),
+            (None, None) => format!("Position change from the start ({unit})"),
         };
         title(&mut cols[1], &position_title, style.strong_titles);
         plot("position")
             .legend(Legend::default())
+            .y_axis_label(unit)
+            .y_grid_spacer(widgets::nice_marks)
+            .y_axis_formatter(widgets::step_label)
             .show(&mut cols[1], |plot_ui| {
                 for (a, name) in axis_names.iter().enumerate() {
                     plot_ui.line(
@@ -119,7 +137,7 @@ pub fn convergence_plots(
                                 Some(_) => name.to_string(),
                                 None => format!("Δ{name}"),
                             },
-                            PlotPoints::new(series(&|p| (p.position_m[a] - origin[a]) * MM_PER_M)),
+                            PlotPoints::new(series(&|p| (p.position_m[a] - origin[a]) * per_m)),
                         )
                         .color(colors::AXES[a]),
                     );
@@ -160,4 +178,23 @@ pub fn convergence_plots(
             plot_ui.line(Line::new("total cost", PlotPoints::new(cost)).color(colors::ACCENT));
         });
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::position_change_unit;
+
+    /// Changes of a few micrometres are plotted in µm (in mm their ticks all read "0"), a
+    /// few millimetres in mm, less than a micrometre in nm.
+    #[test]
+    fn a_position_change_is_plotted_in_a_unit_it_reads_in() {
+        assert_eq!(position_change_unit(3.2e-3), ("mm", 1e3));
+        assert_eq!(position_change_unit(1e-3), ("mm", 1e3));
+        assert_eq!(position_change_unit(4e-6), ("µm", 1e6));
+        assert_eq!(position_change_unit(0.0), ("µm", 1e6));
+        assert_eq!(position_change_unit(2e-8), ("nm", 1e9));
+        // 4 µm in µm has ticks of whole units: 4 digits at most.
+        let (_, per_m) = position_change_unit(4e-6);
+        assert!((4e-6 * per_m - 4.0).abs() < 1e-9);
+    }
 }

@@ -6,7 +6,7 @@
 //! cross-validation ([`super::validation`]) and the Cramér–Rao map ([`super::cramer_rao`]).
 
 use egui::{Color32, RichText, Ui};
-use egui_plot::{Arrows, Bar, BarChart, Legend, MarkerShape, Plot, PlotPoints, Points};
+use egui_plot::{Arrows, Bar, BarChart, MarkerShape, Plot, PlotPoints, Points};
 
 use crate::evaluation::{
     ErrorSummary, Evaluation, EvaluationSet, Evaluations, ModelEvaluation, PointError,
@@ -17,11 +17,35 @@ use crate::gui::results::Stage;
 use crate::gui::state::AppState;
 use crate::gui::widgets::{self, colors};
 
-/// The paper's figures (SPEC §8): mean absolute error per axis.
+/// The published paper's figures (SPEC §8, from the paper's §4.2 and figs. 17–20): mean
+/// absolute error per axis over its 33 evaluation points, on its own 32-sensor array. They are
+/// the paper's measurements, not this session's: shown only beside a rig like the paper's.
 pub const PAPER_POSITION_BEFORE_MM: [f64; 3] = [4.14, 3.31, 4.29];
 pub const PAPER_POSITION_AFTER_MM: [f64; 3] = [1.76, 1.42, 1.52];
 pub const PAPER_DIRECTION_BEFORE_DEG: [f64; 3] = [2.99, 2.73, 3.18];
 pub const PAPER_DIRECTION_AFTER_DEG: [f64; 3] = [1.74, 1.48, 1.89];
+
+/// Where the paper rows come from, said beside them.
+pub const PAPER_SOURCE: &str = "Hu, Ren et al., \"A Calibration Method for the Magnetic Target \
+     Tracking System\", §4.2 and figs. 17–20 (restated in SPEC §8)";
+
+/// A sensor of a rig like the paper's sits this close to one of the built-in (paper's) rig's
+/// nominal positions.
+pub const PAPER_RIG_TOLERANCE_M: f64 = 0.01;
+
+/// Whether `rig` is laid out like the paper's array (the built-in rig, SPEC §4): as many
+/// sensors, each within [`PAPER_RIG_TOLERANCE_M`] of one of the built-in rig's. Only then do the
+/// paper's figures compare with this session's; for any other rig they are left out.
+pub fn rig_like_papers(rig: &crate::rig::Rig) -> bool {
+    let paper = crate::rig::Rig::built_in();
+    rig.sensor_count() == paper.sensor_count()
+        && rig.sensors.iter().all(|s| {
+            paper
+                .sensors
+                .iter()
+                .any(|p| (p.position_m - s.position_m).norm() <= PAPER_RIG_TOLERANCE_M)
+        })
+}
 
 /// The tabs of the error-maps screen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -268,7 +292,11 @@ fn before_after(
         .filter(|r| !r.is_stale(Stage::Evaluation))
         .and_then(|r| r.current_cross_validation())
         .map(|c| &c.result.summary);
-    summary_table(ui, e, cv);
+    let paper = state
+        .session
+        .as_ref()
+        .is_some_and(|a| rig_like_papers(&a.session.rig));
+    summary_table(ui, e, cv, paper);
     for (label, m) in [("before", &e.before), ("after", &e.after)] {
         let mut text = format!(
             "{label}: {}/{} converged, {}",
@@ -294,7 +322,8 @@ fn before_after(
         return;
     }
     view.group = view.group.min(groups.len() - 1);
-    ui.horizontal(|ui| {
+    // Wrapped: at 1024 points the heights and the slider run past the window's edge.
+    ui.horizontal_wrapped(|ui| {
         ui.label("Show");
         ui.selectable_value(&mut view.after, false, "Before (nominal)")
             .on_hover_text("Errors with the technician's nominal parameters");
@@ -447,10 +476,18 @@ pub fn draw_group(
                 );
             }
         }
-        Plot::new("error-bars")
-            .height(height)
-            .legend(Legend::default())
-            .x_axis_label("point")
+        // The legend above the plot: inside, it sat over the first bars.
+        widgets::legend_row(
+            &mut cols[1],
+            &[
+                ("before (nominal)", colors::MUTED),
+                ("after (calibrated)", colors::ACCENT),
+            ],
+        );
+        let plot = Plot::new("error-bars")
+            .height(height - 24.0)
+            .custom_x_axes(vec![widgets::whole_number_x_axis("point")])
+            .x_grid_spacer(widgets::whole_number_marks)
             .y_axis_label("mm")
             .include_y(0.0)
             .allow_scroll(false)
@@ -458,12 +495,15 @@ pub fn draw_group(
                 plot.bar_chart(BarChart::new("before", before_bars).color(colors::MUTED));
                 plot.bar_chart(BarChart::new("after", after_bars).color(colors::ACCENT));
             });
+        widgets::name_plot(&plot.response, "error bars plot");
     });
 }
 
 /// The paper's table: mean absolute error per axis, before and after, with 3-D mean and max;
-/// with `cv`, the cross-validation's figures (held-out heights) under the "after" rows.
-pub fn summary_table(ui: &mut Ui, e: &Evaluation, cv: Option<&ErrorSummary>) {
+/// with `cv`, the cross-validation's figures (held-out heights) under the "after" rows; with
+/// `paper` (a rig like the paper's), the published paper's figures under them, named as such
+/// and with their source. For another rig a line says why they are not shown.
+pub fn summary_table(ui: &mut Ui, e: &Evaluation, cv: Option<&ErrorSummary>, paper: bool) {
     widgets::section_heading(ui, "Mean absolute error");
     egui::Grid::new("error-summary")
         .num_columns(6)
@@ -553,37 +593,73 @@ pub fn summary_table(ui: &mut Ui, e: &Evaluation, cv: Option<&ErrorSummary>) {
                     false,
                 );
             }
-            row(
-                ui,
-                "paper: position before",
-                PAPER_POSITION_BEFORE_MM,
-                None,
-                None,
-                true,
-            );
-            row(
-                ui,
-                "paper: position after",
-                PAPER_POSITION_AFTER_MM,
-                None,
-                None,
-                true,
-            );
-            row(
-                ui,
-                "paper: direction before",
-                PAPER_DIRECTION_BEFORE_DEG,
-                None,
-                None,
-                true,
-            );
-            row(
-                ui,
-                "paper: direction after",
-                PAPER_DIRECTION_AFTER_DEG,
-                None,
-                None,
-                true,
-            );
+            if paper {
+                for (label, values) in [
+                    (
+                        "paper (§4.2): position before, mm",
+                        PAPER_POSITION_BEFORE_MM,
+                    ),
+                    ("paper (§4.2): position after, mm", PAPER_POSITION_AFTER_MM),
+                    (
+                        "paper (§4.2): direction before, °",
+                        PAPER_DIRECTION_BEFORE_DEG,
+                    ),
+                    (
+                        "paper (§4.2): direction after, °",
+                        PAPER_DIRECTION_AFTER_DEG,
+                    ),
+                ] {
+                    row(ui, label, values, None, None, true);
+                }
+            }
         });
+    ui.add(
+        egui::Label::new(
+            RichText::new(paper_note(paper))
+                .small()
+                .color(colors::MUTED),
+        )
+        .wrap(),
+    );
+}
+
+/// The line under the summary table about the paper's figures: where the "paper:" rows come
+/// from, or why there are none.
+pub fn paper_note(shown: bool) -> String {
+    if shown {
+        format!(
+            "paper (§4.2): the published paper's figures, not this session's: {PAPER_SOURCE}; mean \
+             absolute error over its 33 points on its own array"
+        )
+    } else {
+        format!(
+            "The published paper's figures ({PAPER_SOURCE}) are not shown: they were measured \
+             on its 32-sensor wearable array and do not compare with this rig's."
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rig::Rig;
+
+    fn asset(path: &str) -> Rig {
+        Rig::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path)).unwrap()
+    }
+
+    /// The paper's rows go beside the built-in rig and its text-link twin (the paper's
+    /// frame), not beside the patch or the board, nor a frame with a sensor moved 5 cm.
+    #[test]
+    fn only_a_rig_like_the_papers_is_compared_with_the_paper() {
+        assert!(rig_like_papers(Rig::built_in()));
+        assert!(rig_like_papers(&asset("assets/rigs/wearable32-text.toml")));
+        assert!(!rig_like_papers(&asset("assets/rigs/patch-4x4-ut.toml")));
+        assert!(!rig_like_papers(&asset("assets/rigs/board-8x8.toml")));
+        let mut moved = Rig::default_rig();
+        moved.sensors[3].position_m.z += 0.05;
+        assert!(!rig_like_papers(&moved));
+        assert!(paper_note(true).contains(PAPER_SOURCE));
+        assert!(paper_note(false).contains("not shown"));
+    }
 }

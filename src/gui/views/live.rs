@@ -5,7 +5,7 @@ use std::collections::BTreeSet;
 use std::time::Instant;
 
 use egui::{RichText, Ui};
-use egui_plot::{Bar, BarChart, Legend, Line, Plot, PlotPoints};
+use egui_plot::{Bar, BarChart, Legend, Line, Plot, PlotPoint, PlotPoints, Text, VLine};
 
 use crate::acquisition::source::LinkState;
 use crate::gui::acquire::Acquisition;
@@ -119,7 +119,41 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut LiveViewState, commands: &
             view.chosen = BTreeSet::from([(first + 1) % sensor_count.max(1)]);
         }
     });
-    strip_chart(ui, acq, &view.chosen);
+    let baseline_name = state.session.as_ref().and_then(latest_baseline_label);
+    strip_chart(ui, acq, &view.chosen, baseline_name.as_deref());
+}
+
+/// The label of the session's latest captured baseline step (the one the live view subtracts
+/// once it lands), e.g. "Baseline before height 2 (drift)".
+pub fn latest_baseline_label(active: &crate::gui::state::ActiveSession) -> Option<String> {
+    let steps = &active.session.protocol.steps;
+    active
+        .step_states
+        .iter()
+        .enumerate()
+        .filter_map(|(i, state)| match state {
+            crate::session::StepState::Captured { row }
+                if steps
+                    .get(i)
+                    .is_some_and(|s| s.kind == crate::protocol::StepKind::Baseline) =>
+            {
+                Some((*row, i))
+            }
+            _ => None,
+        })
+        .max()
+        .and_then(|(_, i)| steps.get(i))
+        .map(|s| s.label.clone())
+}
+
+/// What the strip chart says where a new baseline began to be subtracted `ago_s` seconds
+/// ago: the lines step there by the change of each channel's offset, not of the field.
+pub fn baseline_step_note(name: Option<&str>, ago_s: f64) -> String {
+    format!(
+        "▲ {ago_s:.1} s ago the baseline {} was applied: from there each line is shown against \
+         it, so it steps by the change of that channel's offset (not of the field).",
+        name.map_or_else(|| "just captured".to_string(), |n| format!("\"{n}\""))
+    )
 }
 
 fn connection_row(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
@@ -307,10 +341,19 @@ fn channel_bars(ui: &mut Ui, acq: &Acquisition, sensor_count: usize, height: f32
             BarChart::new(format!("{} axis", AXIS_NAMES[axis]), bars).color(colors::AXES[axis])
         })
         .collect();
-    Plot::new("live-bars")
-        .height(height)
-        .legend(Legend::default())
-        .x_axis_label("sensor")
+    // The legend above the plot: inside, it sat over the first sensors' bars.
+    widgets::legend_row(
+        ui,
+        &[
+            ("x axis", colors::AXES[0]),
+            ("y axis", colors::AXES[1]),
+            ("z axis", colors::AXES[2]),
+        ],
+    );
+    let plot = Plot::new("live-bars")
+        .height(height - 24.0)
+        .custom_x_axes(vec![widgets::whole_number_x_axis("sensor")])
+        .x_grid_spacer(widgets::whole_number_marks)
         .y_axis_label("µT")
         .include_y(-5.0)
         .include_y(5.0)
@@ -321,14 +364,32 @@ fn channel_bars(ui: &mut Ui, acq: &Acquisition, sensor_count: usize, height: f32
                 plot_ui.bar_chart(chart);
             }
         });
+    widgets::name_plot(&plot.response, "channel bars plot");
 }
 
-fn strip_chart(ui: &mut Ui, acq: &Acquisition, chosen: &BTreeSet<usize>) {
+fn strip_chart(
+    ui: &mut Ui,
+    acq: &Acquisition,
+    chosen: &BTreeSet<usize>,
+    baseline_name: Option<&str>,
+) {
     let t_now = acq.latest_time_s();
+    let baseline_steps: Vec<f64> = acq
+        .live
+        .baseline_applied_s
+        .iter()
+        .map(|t| t - t_now)
+        .collect();
+    if let Some(latest) = baseline_steps.last() {
+        ui.label(RichText::new(baseline_step_note(baseline_name, -latest)).color(colors::ACCENT));
+    }
     let history = &acq.live.history;
     // Draw at most ~1500 points per line so a long window stays cheap.
     let stride = (history.len() / 1500).max(1);
     let mut lines = Vec::new();
+    // The highest point drawn: the marker's label goes there (a label at the plot's top edge
+    // would widen the bounds it is placed by, frame after frame).
+    let mut y_top = f64::NEG_INFINITY;
     for &s in chosen {
         for (axis, axis_name) in AXIS_NAMES.iter().enumerate() {
             let c = 3 * s + axis;
@@ -337,6 +398,7 @@ fn strip_chart(ui: &mut Ui, acq: &Acquisition, chosen: &BTreeSet<usize>) {
                 .step_by(stride)
                 .filter_map(|(t, v)| Some([t - t_now, f64::from(*v.get(c)?)]))
                 .collect();
+            y_top = pts.iter().map(|p| p[1]).fold(y_top, f64::max);
             let color = if chosen.len() == 1 {
                 colors::AXES[axis]
             } else {
@@ -361,6 +423,23 @@ fn strip_chart(ui: &mut Ui, acq: &Acquisition, chosen: &BTreeSet<usize>) {
         .show(ui, |plot_ui| {
             for line in lines {
                 plot_ui.line(line);
+            }
+            let y_top = if y_top.is_finite() { y_top } else { 0.0 };
+            for &x in &baseline_steps {
+                plot_ui.vline(
+                    VLine::new("baseline applied", x)
+                        .color(colors::ACCENT)
+                        .style(egui_plot::LineStyle::dashed_loose())
+                        .width(1.5),
+                );
+                plot_ui.text(
+                    Text::new(
+                        "baseline applied",
+                        PlotPoint::new(x, y_top),
+                        RichText::new(" baseline applied").color(colors::ACCENT),
+                    )
+                    .anchor(egui::Align2::LEFT_TOP),
+                );
             }
         });
 }

@@ -432,7 +432,7 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
     let view_height = 320.0f32.min(available * 0.45);
     ui.columns(2, |cols| {
         cols[0].label(RichText::new("Top view (from above)").strong());
-        geometry::rig_view(
+        let top = geometry::rig_view(
             &mut cols[0],
             "protocol-top",
             rig,
@@ -459,8 +459,9 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
                 }
             },
         );
+        widgets::name_plot(&top.response, "protocol top view");
         cols[1].label(RichText::new("Side view (height)").strong());
-        geometry::rig_view(
+        let side = geometry::rig_view(
             &mut cols[1],
             "protocol-side",
             rig,
@@ -499,6 +500,7 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
                 }
             },
         );
+        widgets::name_plot(&side.response, "protocol side view");
     });
 }
 

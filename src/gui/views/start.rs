@@ -39,6 +39,9 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     widgets::section_heading(ui, "New session");
     let mut form = state.persisted.new_session.clone();
     let mut changed = false;
+    // The column's right edge: a grid cell's own width is last frame's, so a long name would
+    // widen it and run into the next column.
+    let right = ui.max_rect().right();
     egui::Grid::new("new-session-grid")
         .num_columns(2)
         .spacing([12.0, 8.0])
@@ -61,12 +64,24 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             ui.end_row();
             ui.label("Rig");
             ui.horizontal(|ui| {
-                let text = if form.rig_path.is_empty() {
-                    "built-in wearable-32".to_string()
+                // The file's name, the whole path on hover: a long path would push the
+                // buttons into the next column.
+                let (text, hover) = if form.rig_path.is_empty() {
+                    ("built-in wearable-32".to_string(), "the compiled-in rig".to_string())
                 } else {
-                    form.rig_path.clone()
+                    (file_name_of(&form.rig_path), form.rig_path.clone())
                 };
-                ui.label(RichText::new(text).monospace());
+                let room = if form.rig_path.is_empty() {
+                    CHOOSE_BUTTON_ROOM
+                } else {
+                    // "Built-in" too.
+                    2.0 * CHOOSE_BUTTON_ROOM
+                };
+                let width = (right - ui.cursor().left() - room).max(80.0);
+                ui.allocate_ui(egui::vec2(width, ui.spacing().interact_size.y), |ui| {
+                    ui.add(egui::Label::new(RichText::new(text).monospace()).truncate())
+                        .on_hover_text(hover);
+                });
                 if ui
                     .button("Choose…")
                     .on_hover_text("Pick a rig TOML (nominal sensor positions and axes)")
@@ -99,28 +114,37 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                             .is_empty()
                             .then_some(&BUILTIN_PROTOCOLS[0])
                     });
-                let text = builtin.map_or(form.protocol_path.as_str(), |(_, title)| title);
-                egui::ComboBox::from_id_salt("protocol-builtin")
-                    .selected_text(text)
-                    .width(320.0)
-                    .show_ui(ui, |ui| {
-                        for (name, title) in BUILTIN_PROTOCOLS {
-                            let selected = builtin.is_some_and(|(n, _)| *n == name);
-                            if ui.selectable_label(selected, title).clicked() && !selected {
-                                form.protocol_path = if name == BUILTIN_PROTOCOLS[0].0 {
-                                    String::new()
-                                } else {
-                                    name.to_string()
-                                };
-                                changed = true;
+                let text = builtin.map_or_else(|| file_name_of(&form.protocol_path), |(_, title)| title.to_string());
+                // As wide as leaves room for "Choose…" in this column, truncated beyond: a
+                // long protocol name pushed the button over the next column.
+                let width = (right - ui.cursor().left() - CHOOSE_BUTTON_ROOM).clamp(120.0, 480.0);
+                ui.allocate_ui(egui::vec2(width, ui.spacing().interact_size.y), |ui| {
+                    egui::ComboBox::from_id_salt("protocol-builtin")
+                        .selected_text(text)
+                        .width(width)
+                        .wrap_mode(egui::TextWrapMode::Truncate)
+                        .show_ui(ui, |ui| {
+                            for (name, title) in BUILTIN_PROTOCOLS {
+                                let selected = builtin.is_some_and(|(n, _)| *n == name);
+                                if ui.selectable_label(selected, title).clicked() && !selected {
+                                    form.protocol_path = if name == BUILTIN_PROTOCOLS[0].0 {
+                                        String::new()
+                                    } else {
+                                        name.to_string()
+                                    };
+                                    changed = true;
+                                }
                             }
-                        }
-                    })
-                    .response
-                    .on_hover_text(
-                        "The compiled-in protocols; the test pass adds 33 held-out poses that the \
-                         error maps evaluate but the fit never uses",
-                    );
+                        })
+                        .response
+                        .on_hover_text(if builtin.is_some() {
+                            "The compiled-in protocols; the test pass adds 33 held-out poses that the \
+                             error maps evaluate but the fit never uses"
+                                .to_string()
+                        } else {
+                            format!("Protocol file {}", form.protocol_path)
+                        });
+                });
                 if ui
                     .button("Choose…")
                     .on_hover_text("Pick a protocol TOML (heights, points, directions, test poses)")
@@ -155,9 +179,9 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         .settings
         .sessions_dir
         .join(crate::gui::state::folder_name_for(&form.name));
-    ui.horizontal(|ui| {
+    ui.horizontal_wrapped(|ui| {
         ui.label("Folder:");
-        ui.label(RichText::new(folder.display().to_string()).monospace());
+        ui.label(RichText::new(widgets::absolute_path(&folder).display().to_string()).monospace());
         if ui
             .small_button("Change…")
             .on_hover_text("Choose the folder new sessions are created in")
@@ -190,6 +214,16 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     if changed {
         commands.push(Command::UpdateNewSessionForm(form));
     }
+}
+
+/// Room a "Choose…" button needs beside a field in the new-session form.
+const CHOOSE_BUTTON_ROOM: f32 = 90.0;
+
+/// The last part of a path typed or chosen on the form (the whole of it when it has none).
+pub fn file_name_of(path: &str) -> String {
+    std::path::Path::new(path)
+        .file_name()
+        .map_or_else(|| path.to_string(), |n| n.to_string_lossy().into_owned())
 }
 
 /// Radio buttons for the source kind plus the kind's own settings; returns whether it changed.
@@ -398,9 +432,7 @@ fn link_panel(ui: &mut Ui, state: &AppState) {
         .id_salt("first-lines")
         .max_height(120.0)
         .show(ui, |ui| {
-            if lines.is_empty() {
-                ui.label(RichText::new("nothing received yet").color(colors::MUTED));
-            }
+            // Nothing yet: the summary under it says so (once).
             for line in &lines {
                 ui.label(RichText::new(line).monospace().size(11.0));
             }

@@ -2,7 +2,7 @@
 //! calibration, the per-fold table and the overall figures next to the after-calibration ones.
 
 use egui::{RichText, Ui};
-use egui_plot::{Bar, BarChart, Legend, Plot};
+use egui_plot::{Bar, BarChart, Plot};
 
 use crate::evaluation::{ErrorSummary, EvaluationSet};
 use crate::gui::command::{Command, Commands};
@@ -248,9 +248,16 @@ fn per_height_chart(ui: &mut Ui, state: &AppState, cv: &CrossValidationOutcome, 
         .iter()
         .map(|f| fold_label(f.height_m))
         .collect();
-    Plot::new("cross-validation-bars")
-        .height(height)
-        .legend(Legend::default())
+    // The legend above the plot: inside, it sat over the bars.
+    widgets::legend_row(
+        ui,
+        &[
+            ("left out (cross-validated)", colors::ACCENT),
+            ("fitted (after calibration)", colors::MUTED),
+        ],
+    );
+    let plot = Plot::new("cross-validation-bars")
+        .height(height - 24.0)
         .y_axis_label("mm")
         .include_y(0.0)
         .allow_scroll(false)
@@ -273,6 +280,7 @@ fn per_height_chart(ui: &mut Ui, state: &AppState, cv: &CrossValidationOutcome, 
                 BarChart::new("fitted (after calibration)", fitted).color(colors::MUTED),
             );
         });
+    widgets::name_plot(&plot.response, "cross-validation bars plot");
 }
 
 fn summary_row(ui: &mut Ui, label: &str, fitted: &str, s: &ErrorSummary, muted: bool) {
