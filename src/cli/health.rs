@@ -48,6 +48,18 @@ pub struct Args {
     #[arg(long, value_name = "DEG", default_value_t = Thresholds::default().mount_tolerance_deg,
           value_parser = mount_tolerance_deg)]
     pub mount_tolerance_deg: f64,
+    /// Pose tolerance, mm: a pose whose readings put the magnet farther than this from its
+    /// nominal pose fails (the same rule `magcal record --session` and the workbench hold a
+    /// capture to before it is filed).
+    #[arg(long, value_name = "MM",
+          default_value_t = crate::capture_check::PoseTolerance::default().position_mm,
+          value_parser = super::bounds::pose_tolerance_mm)]
+    pub pose_tolerance_mm: f64,
+    /// Pose tolerance, degrees: the same for the magnet's direction.
+    #[arg(long, value_name = "DEG",
+          default_value_t = crate::capture_check::PoseTolerance::default().angle_deg,
+          value_parser = super::bounds::pose_tolerance_deg)]
+    pub pose_tolerance_deg: f64,
 }
 
 /// What the numbers mean, under `--help` (the same sentences the table prints).
@@ -79,6 +91,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let thresholds = Thresholds {
         mount_tolerance_mm: args.mount_tolerance_mm,
         mount_tolerance_deg: args.mount_tolerance_deg,
+        pose_tolerance: crate::capture_check::PoseTolerance::new(
+            args.pose_tolerance_mm,
+            args.pose_tolerance_deg,
+        )?,
         ..Thresholds::default()
     };
     let report = match &args.bundle {

@@ -7,6 +7,11 @@
 //! for was recorded; the `--json` summary is printed on every exit path, with an `error` field
 //! when the recording failed. After a crash, `NAME.partial-PID` holds what was recorded up to
 //! about a second before.
+//!
+//! With `--session DIR --step N` the recorded frames are also the capture of step N: the
+//! capture check of the workbench (`magcal_core::capture_check`, issue 21) decides whether they
+//! are that step's, and they are filed into the session only then, or with `--accept-mismatch`
+//! (the session notes it in `capture_checks.csv`).
 
 use crate::cli::output::{self, outln};
 use std::collections::BTreeMap;
@@ -73,6 +78,31 @@ pub struct Args {
     /// Give up when no frame has arrived for this many seconds (at most a week).
     #[arg(long, default_value_t = 5.0, value_parser = bounds::seconds)]
     pub timeout: f64,
+    /// A session folder: the recorded frames are also filed there as the capture of --step,
+    /// once the capture check says they are that step's (a baseline without a magnet's field,
+    /// a pose with the magnet where the step puts it: the workbench's rule). The port is read
+    /// as the session's rig says.
+    #[arg(long, requires = "step", conflicts_with = "rig")]
+    pub session: Option<PathBuf>,
+    /// The step of --session to file the frames under, numbered as on the Protocol screen
+    /// (1 is the first).
+    #[arg(long, requires = "session", value_parser = clap::value_parser!(u32).range(1..))]
+    pub step: Option<u32>,
+    /// File the capture even when the check says the frames are not the step's; the session
+    /// notes it (capture_checks.csv).
+    #[arg(long, requires = "session")]
+    pub accept_mismatch: bool,
+    /// The check's pose tolerance, mm: a magnet located farther than this from the step's
+    /// pose is not the step's.
+    #[arg(long, value_name = "MM",
+          default_value_t = crate::capture_check::PoseTolerance::default().position_mm,
+          value_parser = bounds::pose_tolerance_mm)]
+    pub pose_tolerance_mm: f64,
+    /// The same for the magnet's direction, degrees.
+    #[arg(long, value_name = "DEG",
+          default_value_t = crate::capture_check::PoseTolerance::default().angle_deg,
+          value_parser = bounds::pose_tolerance_deg)]
+    pub pose_tolerance_deg: f64,
 }
 
 /// The `--json` line. Field order is part of the interface; `other_size` and `error` appear
@@ -116,6 +146,12 @@ struct Outcome {
     raw_bytes: u64,
     /// The rig's link is text: lines are counted, not frames' bytes.
     text_link: bool,
+    /// With --session: the frames averaged for the step's capture.
+    capture: Option<crate::acquisition::capture::PoseCapture>,
+    /// With --session: what the capture check said.
+    check: Option<String>,
+    /// With --session: where the capture was filed.
+    filed: Option<String>,
 }
 
 impl Outcome {
@@ -166,11 +202,28 @@ impl CsvOut {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let mut outcome = Outcome::default();
-    let result = load_rig(&args).and_then(|rig| {
+    let result = open_session(&args).and_then(|target| {
+        let rig = match &target {
+            Some((session, _)) => Some(session.rig.clone()),
+            None => load_rig(&args)?,
+        };
         outcome.text_link = rig
             .as_ref()
             .is_some_and(|r| r.link.format == LinkFormat::Text);
-        record(&args, rig.as_ref(), &mut outcome)
+        if let Some((session, step)) = &target {
+            let s = &session.protocol.steps[*step];
+            outcome.capture = Some(crate::acquisition::capture::PoseCapture::new(
+                s.kind,
+                s.pose,
+                u32::MAX,
+                session.rig.sensor_count(),
+            ));
+        }
+        record(&args, rig.as_ref(), &mut outcome)?;
+        match target {
+            Some((session, step)) => file_capture(&args, session, step, &mut outcome),
+            None => Ok(()),
+        }
     });
     let error = result.as_ref().err().map(|e| format!("{e:#}"));
     let printed = print_summary(&args, &outcome, error.as_deref());
@@ -180,6 +233,83 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         // Both: the recording's error, and why its summary is missing.
         (Err(e), Err(p)) => Err(e.context(p.to_string())),
     }
+}
+
+/// With --session: the session and the step (from 0), refused before the port is touched when
+/// the step is not in its protocol or the session needs a repair.
+fn open_session(args: &Args) -> anyhow::Result<Option<(Session, usize)>> {
+    let (Some(dir), Some(step)) = (&args.session, args.step) else {
+        return Ok(None);
+    };
+    let session = Session::open(dir).context("--session")?;
+    let count = session.protocol.steps.len();
+    let index = step as usize - 1;
+    if index >= count {
+        bail!(
+            "--step {step}: the session {} has {count} steps (1 … {count})",
+            dir.display()
+        );
+    }
+    if session.needs_repair() {
+        bail!(
+            "--session {}: it has a torn or damaged line; repair it first (open it in the \
+             workbench, Repair)",
+            dir.display()
+        );
+    }
+    Ok(Some((session, index)))
+}
+
+/// Checks the recorded frames against the step (the workbench's rule) and files them as its
+/// capture, or refuses naming what the check saw (`--accept-mismatch` files them anyway, noted
+/// in the session).
+fn file_capture(
+    args: &Args,
+    mut session: Session,
+    step: usize,
+    outcome: &mut Outcome,
+) -> anyhow::Result<()> {
+    use crate::capture_check::{CaptureChecker, PoseTolerance, Reading, Verdict};
+    let Some(capture) = outcome.capture.take() else {
+        return Ok(());
+    };
+    let capture = capture.finish().context("the step's capture")?;
+    let tolerance = PoseTolerance::new(args.pose_tolerance_mm, args.pose_tolerance_deg)?;
+    let mut checker = CaptureChecker::for_session(&session, tolerance)?;
+    let result = checker.check_session_step(&session, step, &Reading::of_capture(&capture));
+    outcome.check = Some(result.verdict.message().to_string());
+    let label = session.protocol.steps[step].label.clone();
+    let against = match &result.verdict {
+        Verdict::Mismatch(message) if !args.accept_mismatch => bail!(
+            "not filed under step {} ({label}) of {}: {message} (--accept-mismatch files it \
+             anyway)",
+            step + 1,
+            session.dir().display()
+        ),
+        Verdict::Mismatch(message) => Some(message.clone()),
+        _ => None,
+    };
+    let frames = capture.n_frames;
+    let row = session
+        .append_capture(Some(step), capture)
+        .with_context(|| format!("--session {}", session.dir().display()))?;
+    if let Some(message) = &against {
+        session
+            .note_capture_override(row, step, message)
+            .with_context(|| format!("--session {}", session.dir().display()))?;
+    }
+    outcome.filed = Some(format!(
+        "filed {frames} frames as row {} of {} under step {} ({label}){}",
+        row + 1,
+        session.dir().join(crate::session::CAPTURES_FILE).display(),
+        step + 1,
+        if against.is_some() {
+            ", against the capture check (noted in capture_checks.csv)"
+        } else {
+            ""
+        }
+    ));
+    Ok(())
 }
 
 fn load_rig(args: &Args) -> anyhow::Result<Option<Rig>> {
@@ -378,6 +508,15 @@ fn receive(
                 if outcome.rows > rows_before {
                     last_frame = Instant::now();
                     at_last_frame = Some(source.status().stats);
+                    // The step's capture (--session) averages the frames recorded.
+                    if let Some(capture) = &mut outcome.capture
+                        && let Err(e) = capture.push(&frame)
+                    {
+                        break Err(anyhow!(
+                            "{}: {e}; the session's rig does not fit",
+                            args.port
+                        ));
+                    }
                 }
                 if args.frames.is_some_and(|n| outcome.rows >= n) {
                     break Ok(());
@@ -578,6 +717,12 @@ fn print_summary(
                 outcome.sensors.unwrap_or(0)
             )?;
         }
+    }
+    if let Some(check) = &outcome.check {
+        outln!(p; "capture check: {check}")?;
+    }
+    if let Some(filed) = &outcome.filed {
+        outln!(p; "{filed}")?;
     }
     if args.json {
         let summary = JsonSummary {

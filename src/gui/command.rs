@@ -47,6 +47,14 @@ pub enum Command {
     /// Average the current step's frames and save the capture (also redo).
     StartCapture,
     CancelCapture,
+    /// Capture the current step although the capture check says the frames are not the
+    /// step's (the session notes it).
+    CaptureAnyway,
+    /// The capture check's pose tolerance (persisted).
+    SetPoseTolerance {
+        position_mm: f64,
+        angle_deg: f64,
+    },
     /// Auto-capture of the open session (never persisted; off whenever a session opens).
     SetAutoCapture(bool),
 

@@ -4,6 +4,7 @@
 
 pub mod acquire;
 pub mod app;
+pub mod capture_check;
 pub mod command;
 pub mod dialog;
 pub mod geometry;

@@ -215,6 +215,11 @@ pub struct Settings {
     /// Keep every raw byte of a connection in the session's `raw/` log; off (the default),
     /// only while a step is being captured, with the few seconds before it.
     pub keep_all_raw_frames: bool,
+    /// The capture check's pose tolerance (issue 21): beyond this distance (mm) or angle
+    /// (degrees) from the step's pose, auto-capture waits and a capture asks for "Capture
+    /// anyway" ([`crate::capture_check::PoseTolerance`]).
+    pub pose_tolerance_mm: f64,
+    pub pose_tolerance_deg: f64,
 }
 
 impl Settings {
@@ -225,6 +230,13 @@ impl Settings {
         } else {
             crate::calibration::OffsetsMode::Auto
         }
+    }
+
+    /// The capture check's tolerance; a stored value that is not a valid tolerance gives the
+    /// default.
+    pub fn pose_tolerance(&self) -> crate::capture_check::PoseTolerance {
+        crate::capture_check::PoseTolerance::new(self.pose_tolerance_mm, self.pose_tolerance_deg)
+            .unwrap_or_default()
     }
 
     /// The options the next fit runs with.
@@ -275,6 +287,8 @@ impl Default for Settings {
             estimate_offsets: false,
             per_orientation_axis: false,
             keep_all_raw_frames: false,
+            pose_tolerance_mm: crate::capture_check::PoseTolerance::default().position_mm,
+            pose_tolerance_deg: crate::capture_check::PoseTolerance::default().angle_deg,
         }
     }
 }

@@ -122,6 +122,8 @@ pub struct ActiveSession {
     /// Why this window has the session read-only ("held by magcal gui, pid 1234, since
     /// 21:40"): another window or command holds its lock. `None`: this window holds it.
     pub read_only: Option<String>,
+    /// The capture check of the current step (issue 21): what it said, and a "Capture anyway".
+    pub capture_check: crate::gui::capture_check::LiveCheck,
 }
 
 /// A finished capture that could not be saved (the append was undone, the file is intact).
@@ -239,6 +241,7 @@ impl ActiveSession {
             results: Results::default(),
             unsaved: None,
             read_only: None,
+            capture_check: Default::default(),
         }
     }
 

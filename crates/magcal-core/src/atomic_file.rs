@@ -211,6 +211,7 @@ pub const SESSION_FILES: &[&str] = &[
     "rig.toml",
     "protocol.toml",
     "exclusions.toml",
+    "capture_checks.csv",
     "truth.toml",
     "simulator.toml",
     "raw",

@@ -7,6 +7,7 @@ pub mod acquisition;
 pub mod atomic_file;
 pub mod bundle;
 pub mod calibration;
+pub mod capture_check;
 pub mod captures;
 pub mod display_unit;
 pub mod drift;

@@ -1890,6 +1890,81 @@ fn parse_journal_line(line: &str, row_count: usize) -> Option<JournalEntry> {
     })
 }
 
+/// Captures filed against the capture check (issue 21, SPEC §10.2): one line per capture the
+/// operator took although [`crate::capture_check`] said it did not match its step
+/// (`row,step,time,message`). A separate file, so the journal and the captures keep their
+/// format and older readers read the session as before.
+pub const CAPTURE_CHECKS_FILE: &str = "capture_checks.csv";
+const CAPTURE_CHECKS_HEADER: &str = "row,step,time,message\n";
+
+/// One capture taken against the check (a line of [`CAPTURE_CHECKS_FILE`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CaptureOverride {
+    /// Row of captures.csv (as the journal numbers them).
+    pub row: usize,
+    /// Protocol step, from 0.
+    pub step: usize,
+    pub time: String,
+    /// What the check said.
+    pub message: String,
+}
+
+impl Session {
+    /// Records that the capture in `row`, filed under `step`, was taken although the capture
+    /// check said `message` (the operator chose Capture anyway / `--accept-mismatch`).
+    pub fn note_capture_override(
+        &mut self,
+        row: usize,
+        step: usize,
+        message: &str,
+    ) -> Result<(), SessionError> {
+        self.locked(|s, _| {
+            let path = s.dir.join(CAPTURE_CHECKS_FILE);
+            if !path.exists() {
+                write_new(&path, CAPTURE_CHECKS_HEADER)?;
+            }
+            // A last line cut off by a crash gets its newline first.
+            let unterminated = std::fs::read(&path)
+                .map_err(io_err(&path))?
+                .last()
+                .is_some_and(|b| *b != b'\n');
+            let one_line: String = message
+                .chars()
+                .map(|c| if c == '\n' || c == '\r' { ' ' } else { c })
+                .collect();
+            let line = format!(
+                "{row},{step},{},{one_line}\n",
+                chrono::Local::now().to_rfc3339()
+            );
+            s.append(&path, &line, unterminated)?;
+            Ok(())
+        })
+    }
+
+    /// The captures taken against the check ([`CAPTURE_CHECKS_FILE`]; empty without the file).
+    /// Lines that do not parse are left out.
+    pub fn capture_overrides(&self) -> Vec<CaptureOverride> {
+        let Ok(text) = std::fs::read_to_string(self.dir.join(CAPTURE_CHECKS_FILE)) else {
+            return Vec::new();
+        };
+        text.lines()
+            .skip(1)
+            .filter_map(|line| {
+                let cells: Vec<&str> = line.splitn(4, ',').collect();
+                let [row, step, time, message] = cells.as_slice() else {
+                    return None;
+                };
+                Some(CaptureOverride {
+                    row: row.parse().ok()?,
+                    step: step.parse().ok()?,
+                    time: time.to_string(),
+                    message: message.to_string(),
+                })
+            })
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -22,6 +22,10 @@ impl Workbench {
             return;
         };
         active.current_step = step;
+        // Checks and a "Capture anyway" were for the step and the magnet as they were.
+        active
+            .capture_check
+            .moved(Instant::now() + SETTLE_AFTER_MOVE);
         self.state.scroll_to_current = true;
         if let Some(acq) = &mut self.state.source {
             if matches!(acq.choice, SourceChoice::Simulator { .. }) {
@@ -69,7 +73,8 @@ impl Workbench {
             self.retry_unsaved();
             return;
         }
-        let (Some(active), Some(acq)) = (&self.state.session, &mut self.state.source) else {
+        let tolerance = self.state.persisted.settings.pose_tolerance();
+        let (Some(active), Some(acq)) = (&mut self.state.session, &mut self.state.source) else {
             self.state
                 .messages
                 .warn("open a session and connect a frame source before capturing");
@@ -98,6 +103,20 @@ impl Workbench {
             return;
         }
         let i = active.current_step;
+        // The frames must be the step's (issue 21), unless the operator said otherwise.
+        if !active.capture_check.is_accepted(i) {
+            active
+                .capture_check
+                .update(&active.session, acq, i, tolerance, Instant::now(), true);
+            if let Some(why) = active.capture_check.blocking(i) {
+                let line = format!(
+                    "not capturing step {}: {why} (Capture anyway files it)",
+                    i + 1
+                );
+                self.state.messages.warn(line);
+                return;
+            }
+        }
         let Some(step) = active.session.protocol.steps.get(i) else {
             return;
         };
@@ -113,6 +132,45 @@ impl Workbench {
             active.session.rig.sensor_count(),
             settle_until,
         ));
+    }
+
+    /// Captures the current step although the check says its frames are not the step's; the
+    /// session notes it once the capture is filed.
+    pub(super) fn capture_anyway(&mut self) {
+        let Some(active) = &mut self.state.session else {
+            return;
+        };
+        let i = active.current_step;
+        if let Some(message) = active.capture_check.blocking(i).map(str::to_string) {
+            self.state.messages.warn(format!(
+                "capturing step {} anyway, against the check: {message}",
+                i + 1
+            ));
+            active.capture_check.accepted = Some((i, message));
+        }
+        self.start_capture();
+    }
+
+    /// Runs the capture check of the current step when its last one is old (see
+    /// [`crate::gui::capture_check::LiveCheck::update`]); `need_still`: auto-capture is about to
+    /// start and needs a check of still frames.
+    fn update_capture_check(&mut self, need_still: bool) {
+        let tolerance = self.state.persisted.settings.pose_tolerance();
+        let (Some(active), Some(acq)) = (&mut self.state.session, &mut self.state.source) else {
+            return;
+        };
+        if acq.run.is_some() {
+            return;
+        }
+        let step = active.current_step;
+        active.capture_check.update(
+            &active.session,
+            acq,
+            step,
+            tolerance,
+            Instant::now(),
+            need_still,
+        );
     }
 
     pub(super) fn cancel_capture(&mut self) {
@@ -195,6 +253,27 @@ impl Workbench {
             }
         };
         active.unsaved = None;
+        // Taken against the check: the session says so (capture_checks.csv).
+        if let (Some(i), Some((accepted, message))) = (step, active.capture_check.accepted.take())
+            && accepted == i
+        {
+            match active.session.note_capture_override(row, i, &message) {
+                Ok(()) => self.state.messages.warn(format!(
+                    "step {} was filed against the capture check (noted in {})",
+                    i + 1,
+                    active
+                        .session
+                        .dir()
+                        .join(crate::session::CAPTURE_CHECKS_FILE)
+                        .display()
+                )),
+                Err(e) => self.state.messages.error(format!(
+                    "step {} was filed against the capture check, but the note failed: {:#}",
+                    i + 1,
+                    anyhow::Error::new(e)
+                )),
+            }
+        }
         active.refresh();
         // A new or redone capture: the fits (and what was made from them) are stale.
         active.results.captures_changed();
@@ -244,6 +323,8 @@ impl Workbench {
     /// Starts a capture by itself when the session has auto-capture on and the signal
     /// changed since the last capture and is stable.
     pub(super) fn auto_capture(&mut self) {
+        // The check runs (at its pace) whether or not auto-capture is on: the panel shows it.
+        self.update_capture_check(false);
         let (Some(active), Some(acq)) = (&mut self.state.session, &self.state.source) else {
             return;
         };
@@ -269,6 +350,20 @@ impl Workbench {
             };
         }
         if active.auto_capture.armed && acq.stability().still {
+            let step = active.current_step;
+            // Waits while the check says the frames are not the step's (the panel says why).
+            self.update_capture_check(true);
+            let Some(active) = &mut self.state.session else {
+                return;
+            };
+            if let Some(why) = active.capture_check.blocking(step) {
+                if active.capture_check.waiting_logged != Some(step) {
+                    let line = format!("auto-capture waits at step {}: {why}", step + 1);
+                    active.capture_check.waiting_logged = Some(step);
+                    self.state.messages.warn(line);
+                }
+                return;
+            }
             self.start_capture();
         }
     }

@@ -362,6 +362,14 @@ impl Workbench {
             Command::SkipStep => self.skip_step(),
             Command::StartCapture => self.start_capture(),
             Command::CancelCapture => self.cancel_capture(),
+            Command::CaptureAnyway => self.capture_anyway(),
+            Command::SetPoseTolerance {
+                position_mm,
+                angle_deg,
+            } => {
+                s.persisted.settings.pose_tolerance_mm = position_mm;
+                s.persisted.settings.pose_tolerance_deg = angle_deg;
+            }
             Command::SetAutoCapture(on) => self.set_auto_capture(on),
 
             Command::SetFitOptions { method, iterations } => {

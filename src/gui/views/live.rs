@@ -40,6 +40,10 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut LiveViewState, commands: &
     };
     ui.add_space(4.0);
     status_row(ui, acq, now);
+    // The capture check of the session's current step (issue 21), as on the Protocol screen.
+    if let Some(active) = &state.session {
+        crate::gui::views::capture_check::show(ui, active, state, active.current_step, commands);
+    }
     let banner = state.messages.banner.as_ref().map(|b| b.message.as_str());
     warnings(ui, acq, banner, now);
     ui.add_space(4.0);

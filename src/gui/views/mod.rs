@@ -1,6 +1,7 @@
 //! One file per screen. Each `show` reads the state, keeps its own widget state, and pushes
 //! commands.
 
+pub mod capture_check;
 pub mod convergence;
 pub mod cramer_rao;
 pub mod error_maps;

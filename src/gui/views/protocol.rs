@@ -645,6 +645,8 @@ fn capture_controls(
             capture_status(ui, state, link.as_ref(), connected);
         },
     );
+    // Whether the frames are the step's (issue 21), with "Capture anyway" when they are not.
+    crate::gui::views::capture_check::show(ui, active, state, i, commands);
 }
 
 /// Height of the row under the capture buttons (progress bar or stability).

@@ -342,8 +342,8 @@ pub(super) fn add_fit_findings(
     struct PoseResidual {
         z: f64,
         rms: f64,
-        shift_mm: f64,
-        tilt_deg: f64,
+        offset: crate::capture_check::PoseOffset,
+        tolerance: crate::capture_check::PoseTolerance,
         /// Per channel (model − measured)² / expected variance; `None` for unusable channels.
         normalised_sq: Vec<Option<f64>>,
         residual_sq: Vec<Option<f64>>,
@@ -388,11 +388,24 @@ pub(super) fn add_fit_findings(
             continue;
         }
         let apparent = relocate(model, &pose, &measured, &usable);
+        // What the model leaves unexplained at the apparent pose: how far it can tell a magnet
+        // from its pose at all (the capture check's rule, `PoseTolerance::resolvable`).
+        let signal_sq: f64 = (0..usable.len())
+            .filter(|&c| usable[c])
+            .map(|c| measured[c] * measured[c])
+            .sum();
+        let relative_residual = (cost(model, &apparent, &measured, &usable) / signal_sq).sqrt();
         pose_residuals.push(Some(PoseResidual {
             z: (normalised_sq.iter().flatten().sum::<f64>() / n as f64).sqrt(),
             rms: (residual_sq.iter().flatten().sum::<f64>() / n as f64).sqrt(),
-            shift_mm: (apparent.position_m - pose.position_m).norm() * 1e3,
-            tilt_deg: physics::angle_between(&apparent.direction, &pose.direction).to_degrees(),
+            // The one offset definition the capture check holds a capture to before the fact.
+            offset: crate::capture_check::pose_offset(&apparent, &pose),
+            tolerance: t.pose_tolerance.resolvable(
+                relative_residual,
+                crate::capture_check::nearest_sensor_m(model, &apparent.position_m),
+                0.0,
+                0.0,
+            ),
             normalised_sq,
             residual_sq,
         }));
@@ -422,17 +435,28 @@ pub(super) fn add_fit_findings(
         let ratio = r.z / median_z;
         p.value = Some(ratio);
         p.residual_rms_counts = Some(r.rms);
-        p.apparent_shift_mm = Some(r.shift_mm);
-        p.apparent_tilt_deg = Some(r.tilt_deg);
+        p.apparent_shift_mm = Some(r.offset.shift_mm);
+        p.apparent_tilt_deg = Some(r.offset.tilt_deg);
+        // Beyond the capture check's tolerance the magnet was not at the pose, however well
+        // the fit absorbed it (the same rule the workbench holds a capture to before the fact).
+        let misplaced = r.tolerance.is_exceeded_by(&r.offset);
         p.status = grade(ratio, t.pose_warn_ratio, t.pose_fail_ratio);
+        if misplaced {
+            p.status = Severity::Fail;
+        }
         p.recapture = p.status > Severity::Ok;
         let what = format!(
             "Pose {} ({}) fits {ratio:.1}× worse than the median pose; the readings match the \
-             magnet {:.1} mm and {:.1}° away from the nominal pose",
+             magnet {:.1} mm and {:.1}° away from the nominal pose{}",
             p.index,
             p.capture_kind.as_str(),
-            r.shift_mm,
-            r.tilt_deg
+            r.offset.shift_mm,
+            r.offset.tilt_deg,
+            if misplaced {
+                format!(", beyond the pose tolerance of {}", r.tolerance.describe())
+            } else {
+                String::new()
+            }
         );
         p.message = match p.status {
             Severity::Ok => format!("Pose {} fits as well as the others.", p.index),

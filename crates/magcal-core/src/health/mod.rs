@@ -527,6 +527,10 @@ pub struct Thresholds {
     /// (and recapture advised).
     pub pose_warn_ratio: f64,
     pub pose_fail_ratio: f64,
+    /// A pose whose readings put the magnet farther than this from its nominal pose fails
+    /// whatever its ratio: the capture check's tolerance ([`crate::capture_check`], one rule
+    /// before and after the fact; `magcal health --pose-tolerance-mm/-deg`).
+    pub pose_tolerance: crate::capture_check::PoseTolerance,
     /// [`assess_with_default_fit`] refits without the calibration poses above this ratio to
     /// see whether they are outliers the first fit partly absorbed (healthy poses stay under
     /// ~2).
@@ -584,6 +588,7 @@ impl Default for Thresholds {
             residual_fail_ratio: 6.0,
             pose_warn_ratio: 3.0,
             pose_fail_ratio: 6.0,
+            pose_tolerance: crate::capture_check::PoseTolerance::default(),
             pose_suspect_ratio: 2.5,
             placement_sigma_m: 0.0005,
             placement_sigma_rad: 0.5f64.to_radians(),
