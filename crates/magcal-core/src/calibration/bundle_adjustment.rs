@@ -32,6 +32,8 @@
 // Block-matrix code reads best with explicit sensor and pose indices.
 #![allow(clippy::needless_range_loop)]
 
+mod dense;
+
 use std::ops::ControlFlow;
 
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix3x2, SMatrix, SVector, Vector3};
@@ -667,8 +669,11 @@ impl Problem<'_> {
         // Per sensor: U_s = L Lᵀ, Z_s = L⁻¹ W̃_s (12 × 5np), y_s = L⁻¹ g̃_s; then
         // S −= Σ Z_sᵀ Z_s and rhs += Σ Z_sᵀ y_s (from δs = U⁻¹(−g_s − W δp)). The Z_s are
         // stacked so that the sum is one matrix product (far faster than ns thin ones).
+        // Stored transposed, Z_sᵀ in columns 12s.., so that each sensor's block is contiguous
+        // and the sum is a product with a transposed view of the same storage.
         let mut sensor_factors = Vec::with_capacity(ns);
-        let mut z = DMatrix::<f64>::zeros(12 * ns, n_reduced);
+        let mut zt = DMatrix::<f64>::zeros(n_reduced, 12 * ns);
+        let mut zs = nalgebra::OMatrix::<f64, nalgebra::U12, nalgebra::Dyn>::zeros(n_reduced);
         let mut y = DVector::<f64>::zeros(12 * ns);
         for s in 0..ns {
             let mut u = M12::from_fn(|r, c| lin.u[s][(r, c)] * ds[s][r] * ds[s][c]);
@@ -678,7 +683,6 @@ impl Problem<'_> {
             }
             let chol = u.cholesky()?;
             let l = chol.l();
-            let mut zs = z.rows_mut(12 * s, 12);
             for p in 0..np {
                 let w = &lin.w[s * np + p];
                 for r in 0..12 {
@@ -690,15 +694,19 @@ impl Problem<'_> {
             if !l.solve_lower_triangular_mut(&mut zs) {
                 return None;
             }
+            zs.transpose_to(&mut zt.columns_mut(12 * s, 12));
             let gs = V12::from_fn(|r, _| lin.g_s[s][r] * ds[s][r]);
             y.rows_mut(12 * s, 12)
                 .copy_from(&l.solve_lower_triangular(&gs)?);
             sensor_factors.push(chol);
         }
-        reduced.gemm_tr(-1.0, &z, &z, 1.0);
-        rhs.gemv_tr(1.0, &z, &y, 1.0);
-        let reduced_chol = reduced.cholesky()?;
-        let delta_p = reduced_chol.solve(&rhs);
+        dense::sub_lower_gram(&mut reduced, zt.as_slice(), 12 * ns);
+        rhs.gemv(1.0, &zt, &y, 1.0);
+        // `reduced` becomes its lower Cholesky factor.
+        if !dense::cholesky_in_place(&mut reduced) {
+            return None;
+        }
+        let delta_p = dense::cholesky_solve(&reduced, &rhs)?;
         let poses = (0..np)
             .map(|p| V5::from_fn(|r, _| delta_p[5 * p + r] * dp[p][r]))
             .collect();
@@ -708,7 +716,7 @@ impl Problem<'_> {
         let mut sensors = Vec::with_capacity(ns);
         for s in 0..ns {
             // δs̃ = L⁻ᵀ (−y_s − Z_s δp̃).
-            let zd = z.rows(12 * s, 12) * &delta_p;
+            let zd = zt.columns(12 * s, 12).tr_mul(&delta_p);
             let t = V12::from_fn(|r, _| -y[12 * s + r] - zd[r]);
             let delta = sensor_factors[s].l().tr_solve_lower_triangular(&t)?;
             sensors.push(V12::from_fn(|r, _| delta[r] * ds[s][r]));
@@ -716,25 +724,27 @@ impl Problem<'_> {
         let covariance = if lambda == 0.0 {
             // Marginal block of sensor s in the full inverse (Woodbury):
             // U⁻¹ + U⁻¹ W S⁻¹ Wᵀ U⁻¹ = L⁻ᵀ (I + Z S⁻¹ Zᵀ) L⁻¹, with Q = L_S⁻¹ Zᵀ. A pose's
-            // block is the one of S⁻¹.
-            let l_reduced = reduced_chol.l();
+            // block is the one of S⁻¹ = L_S⁻ᵀ L_S⁻¹.
+            let l_reduced_inv = dense::lower_inverse(&reduced)?;
+            let q_all = dense::lower_times(&l_reduced_inv, zt.as_view());
             let mut sensor_blocks = Vec::with_capacity(ns);
             for s in 0..ns {
-                let mut q = z.rows(12 * s, 12).transpose();
-                if !l_reduced.solve_lower_triangular_mut(&mut q) {
-                    return None;
-                }
+                let q = q_all.columns(12 * s, 12);
                 let inner = M12::identity() + M12::from_fn(|r, c| q.column(r).dot(&q.column(c)));
                 let l_inv = sensor_factors[s].l().try_inverse()?;
                 sensor_blocks.push(l_inv.transpose() * inner * l_inv);
             }
-            let reduced_inverse = reduced_chol.inverse();
             let pose_blocks = (0..np)
-                .map(|p| M5::from_fn(|r, c| reduced_inverse[(5 * p + r, 5 * p + c)]))
+                .map(|p| {
+                    M5::from(
+                        dense::inverse_block(&l_reduced_inv, 5 * p, 5).fixed_view::<5, 5>(0, 0),
+                    )
+                })
                 .collect();
             // The axis's block, back in radians of tilt.
             let axis = da.map(|da| {
-                M2::from_fn(|r, c| reduced_inverse[(at_axis + r, at_axis + c)] * da[r] * da[c])
+                let block = dense::inverse_block(&l_reduced_inv, at_axis, 2);
+                M2::from_fn(|r, c| block[(r, c)] * da[r] * da[c])
             });
             Some(Covariance {
                 sensors: sensor_blocks,
@@ -799,6 +809,7 @@ impl Problem<'_> {
         // sum is one matrix product.
         let chunk_len = POSE_CHUNK.min(np).max(1);
         let mut y_chunk = DMatrix::<f64>::zeros(5 * chunk_len, n_reduced);
+        let mut yt_chunk = DMatrix::<f64>::zeros(n_reduced, 5 * chunk_len);
         let mut g_chunk = DVector::<f64>::zeros(5 * chunk_len);
         let mut pose_factors = Vec::with_capacity(np);
         for start in (0..np).step_by(chunk_len) {
@@ -822,11 +833,15 @@ impl Problem<'_> {
                 pose_factors.push(chol);
             }
             let y = y_chunk.rows(0, rows);
-            reduced.gemm_tr(-1.0, &y, &y, 1.0);
+            y.transpose_to(&mut yt_chunk.columns_mut(0, rows));
+            dense::sub_lower_gram(&mut reduced, yt_chunk.as_slice(), rows);
             rhs.gemv_tr(1.0, &y, &g_chunk.rows(0, rows), 1.0);
         }
-        let reduced_chol = reduced.cholesky()?;
-        let delta_x = reduced_chol.solve(&rhs);
+        // `reduced` becomes its lower Cholesky factor.
+        if !dense::cholesky_in_place(&mut reduced) {
+            return None;
+        }
+        let delta_x = dense::cholesky_solve(&reduced, &rhs)?;
         let sensors = (0..ns)
             .map(|s| V12::from_fn(|r, _| delta_x[12 * s + r] * ds[s][r]))
             .collect();
@@ -859,16 +874,21 @@ impl Problem<'_> {
         }
         let covariance = if lambda == 0.0 {
             // The sensors' and the axis's blocks are those of S⁻¹. A pose's (Woodbury):
-            // Ṽ⁻¹ + Ṽ⁻¹ C̃ᵀ S⁻¹ C̃ Ṽ⁻¹ = L⁻ᵀ (I + Y S⁻¹ Yᵀ) L⁻¹, Y recomputed chunk by chunk.
-            let reduced_inverse = reduced_chol.inverse();
+            // Ṽ⁻¹ + Ṽ⁻¹ C̃ᵀ S⁻¹ C̃ Ṽ⁻¹ = L⁻ᵀ (I + Y S⁻¹ Yᵀ) L⁻¹, Y recomputed chunk by chunk;
+            // with S = L_S L_Sᵀ, Y S⁻¹ Yᵀ = QᵀQ for Q = L_S⁻¹ Yᵀ.
+            let l_reduced_inv = dense::lower_inverse(&reduced)?;
             let sensor_blocks = (0..ns)
-                .map(|s| M12::from_fn(|r, c| reduced_inverse[(12 * s + r, 12 * s + c)]))
+                .map(|s| {
+                    M12::from(
+                        dense::inverse_block(&l_reduced_inv, 12 * s, 12).fixed_view::<12, 12>(0, 0),
+                    )
+                })
                 .collect();
             let axis = da.map(|da| {
-                M2::from_fn(|r, c| reduced_inverse[(at_axis + r, at_axis + c)] * da[r] * da[c])
+                let block = dense::inverse_block(&l_reduced_inv, at_axis, 2);
+                M2::from_fn(|r, c| block[(r, c)] * da[r] * da[c])
             });
             let mut pose_blocks = Vec::with_capacity(np);
-            let mut k_chunk = DMatrix::<f64>::zeros(5 * chunk_len, n_reduced);
             for start in (0..np).step_by(chunk_len) {
                 let end = (start + chunk_len).min(np);
                 let rows = 5 * (end - start);
@@ -883,12 +903,12 @@ impl Problem<'_> {
                     }
                 }
                 let y = y_chunk.rows(0, rows);
-                let mut k = k_chunk.rows_mut(0, rows);
-                k.gemm(1.0, &y, &reduced_inverse, 0.0);
+                y.transpose_to(&mut yt_chunk.columns_mut(0, rows));
+                let q = dense::lower_times(&l_reduced_inv, yt_chunk.columns(0, rows));
                 for p in start..end {
                     let at = 5 * (p - start);
-                    let inner =
-                        M5::identity() + M5::from_fn(|r, c| k.row(at + r).dot(&y.row(at + c)));
+                    let inner = M5::identity()
+                        + M5::from_fn(|r, c| q.column(at + r).dot(&q.column(at + c)));
                     let l_inv = pose_factors[p].l().try_inverse()?;
                     pose_blocks.push(l_inv.transpose() * inner * l_inv);
                 }
