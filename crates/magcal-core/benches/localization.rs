@@ -1,11 +1,17 @@
-//! Localization speed on the default rig: warm (from a guess 1 mm / 1° off, as when tracking)
-//! and cold (grid search + LM), over 32 poses spread through the working volume; and a warm fix
-//! with the exact cylinder field against one with the point dipole (`-- cylinder`).
+//! Localization speed (issue 23, item 2), per fix, on two rigs: the default rig (32 sensors,
+//! point dipole) and `assets/rigs/patch-4x4-ut.toml` (16 µT sensors, its 10 × 10 mm cylinder
+//! magnet with the exact field). For each: a warm fix (from a guess 1 mm / 1° off, as when
+//! tracking), a cold fix (grid search + LM) and the grid search alone (the start grid scored
+//! with the linear moment solve, [`Locator::cold_seeds`]), over 32 poses spread through the
+//! rig's working volume (the one `magcal locate` uses). Also the grid's construction, a
+//! one-shot cold fix (grid included), and a warm fix with the default rig's 6 × 10 mm
+//! cylinder against the point dipole (`-- cylinder`).
 
 use std::hint::black_box;
+use std::path::Path;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use magcal_core::localization::{LocateOptions, Locator, locate};
+use magcal_core::localization::{LocateOptions, Locator, WorkingVolume, locate};
 use magcal_core::magnet::MagnetShape;
 use magcal_core::model::ArrayModel;
 use magcal_core::physics::MagnetPose;
@@ -15,24 +21,36 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
+/// Noise added to every channel of the benches' signals (counts; 1.5 µT on the µT patch).
+const NOISE_COUNTS: f64 = 1.5;
+/// Poses per bench, visited in turn.
+const CASES: usize = 32;
+
 struct Case {
     signal: Vec<f64>,
     guess: MagnetPose,
 }
 
-fn cases(model: &ArrayModel) -> Vec<Case> {
+/// `CASES` poses drawn uniformly in `volume`, each at least twice the grid's clearance (and
+/// the magnet's own size) from every sensor, random directions, with noise.
+fn cases(model: &ArrayModel, volume: &WorkingVolume, options: &LocateOptions) -> Vec<Case> {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let noise = Normal::new(0.0, 1.5).expect("valid σ");
+    let noise = Normal::new(0.0, NOISE_COUNTS).expect("valid σ");
+    let min_distance_m = 2.0 * options.sensor_clearance_m + model.magnet.circumradius_m();
     let mut out = Vec::new();
-    while out.len() < 32 {
-        let x: f64 = rng.random_range(-0.18..0.18);
-        let z: f64 = rng.random_range(-0.13..0.13);
-        if (x / 0.18).powi(2) + (z / 0.13).powi(2) > 1.0 {
+    while out.len() < CASES {
+        let unit = Vector3::from_fn(|_, _| rng.random_range(-1.0..1.0));
+        let p =
+            volume.centre_m + volume.world_from_volume * unit.component_mul(&volume.half_extents_m);
+        let clear = model
+            .sensors
+            .iter()
+            .all(|s| (s.position_m - p).norm() >= min_distance_m);
+        if !(volume.contains(&p, options.sensor_clearance_m) && clear) {
             continue;
         }
-        let y = rng.random_range(0.02..0.30);
         let direction = Vector3::from_fn(|_, _| noise.sample(&mut rng));
-        let truth = MagnetPose::new(Vector3::new(x, y, z), direction);
+        let truth = MagnetPose::new(p, direction);
         let signal = model
             .predict_signal_counts(&truth)
             .into_iter()
@@ -47,30 +65,51 @@ fn cases(model: &ArrayModel) -> Vec<Case> {
     out
 }
 
-fn bench(c: &mut Criterion) {
-    let model = ArrayModel::nominal(&Rig::default_rig());
-    let options = LocateOptions::default();
-    let locator = Locator::new(&model, &options).expect("default rig is valid");
-    let cases = cases(&model);
-    let mut group = c.benchmark_group("localization");
+/// A rig's nominal model and the options `magcal locate` uses with it (the rig's volume).
+fn setup(rig: &Rig) -> (ArrayModel, LocateOptions) {
+    let options = LocateOptions {
+        working_volume: Some(rig.working_volume(&[]).0),
+        ..LocateOptions::default()
+    };
+    (ArrayModel::nominal(rig), options)
+}
+
+fn patch_rig() -> Rig {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/rigs/patch-4x4-ut.toml");
+    Rig::load(&path).expect("the patch rig loads")
+}
+
+/// Warm, cold and grid-only fixes on one rig, in group `group`.
+fn bench_rig(c: &mut Criterion, group: &str, rig: &Rig) {
+    let (model, options) = setup(rig);
+    let locator = Locator::new(&model, &options).expect("rig is valid");
+    let volume = locator.working_volume();
+    let cases = cases(&model, volume, &options);
+    let mut group = c.benchmark_group(group);
     let mut i = 0;
-    group.bench_function("warm_32_sensors", |b| {
+    group.bench_function("warm_fix", |b| {
         b.iter(|| {
             i = (i + 1) % cases.len();
             let case = &cases[i];
             black_box(locator.locate(black_box(&case.signal), Some(&case.guess)))
         })
     });
-    group.bench_function("cold_32_sensors", |b| {
+    group.bench_function("cold_fix", |b| {
         b.iter(|| {
             i = (i + 1) % cases.len();
             black_box(locator.locate(black_box(&cases[i].signal), None))
         })
     });
-    group.bench_function("locator_new_grid", |b| {
+    group.bench_function("grid_search", |b| {
+        b.iter(|| {
+            i = (i + 1) % cases.len();
+            black_box(locator.cold_seeds(black_box(&cases[i].signal)))
+        })
+    });
+    group.bench_function("locator_new", |b| {
         b.iter(|| black_box(Locator::new(black_box(&model), &options)))
     });
-    group.bench_function("one_shot_cold_32_sensors", |b| {
+    group.bench_function("one_shot_cold_fix", |b| {
         b.iter(|| {
             i = (i + 1) % cases.len();
             black_box(locate(&model, black_box(&cases[i].signal), None, &options))
@@ -79,10 +118,15 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
+fn bench(c: &mut Criterion) {
+    bench_rig(c, "localization_default_rig", &Rig::default_rig());
+    bench_rig(c, "localization_patch_4x4_ut", &patch_rig());
+}
+
 /// Issue 20: a warm fix with the exact cylinder field (the default rig's 6 × 10 mm magnet)
 /// against the same fix with the point dipole, each on signals its own model made.
 fn bench_cylinder(c: &mut Criterion) {
-    let dipole = ArrayModel::nominal(&Rig::default_rig());
+    let (dipole, options) = setup(&Rig::default_rig());
     let cylinder = ArrayModel {
         magnet: MagnetShape::Cylinder {
             diameter_m: 0.006,
@@ -90,14 +134,13 @@ fn bench_cylinder(c: &mut Criterion) {
         },
         ..dipole.clone()
     };
-    let options = LocateOptions::default();
     let mut group = c.benchmark_group("cylinder");
     for (name, model) in [
         ("dipole_warm_fix", &dipole),
         ("cylinder_warm_fix", &cylinder),
     ] {
         let locator = Locator::new(model, &options).expect("default rig is valid");
-        let cases = cases(model);
+        let cases = cases(model, locator.working_volume(), &options);
         let mut i = 0;
         group.bench_function(name, |b| {
             b.iter(|| {

@@ -820,11 +820,33 @@ impl Locator {
         }
     }
 
+    /// The cold start's seeds, best first: the distinct grid nodes whose linear moment solve
+    /// explains `signal_counts` best, each pointing along its moment (what LM starts from on
+    /// a cold start, up to [`LocateOptions::cold_candidates`] of them; without a background).
+    pub fn cold_seeds(&self, signal_counts: &[f64]) -> Result<Vec<MagnetPose>, LocateError> {
+        let measured = self.set.compact(signal_counts)?;
+        Ok(self
+            .grid_seeds(&measured)
+            .into_iter()
+            .map(|(seed, ())| seed)
+            .collect())
+    }
+
     /// Grid search with the moment solved linearly, then LM from the best distinct nodes.
     fn cold(&self, measured: &[f64]) -> Refined {
         if let Some(grid) = &self.background_grid {
             return self.cold_background(measured, grid);
         }
+        let seeds = self.grid_seeds(measured);
+        let signal2: f64 = measured.iter().map(|v| v * v).sum();
+        let signal_rms = (signal2 / measured.len() as f64).sqrt();
+        self.best_refined(&seeds, measured.len(), signal_rms, |(seed, ())| {
+            refine(&self.set, measured, seed)
+        })
+    }
+
+    /// The grid's distinct best nodes as seeds (see [`Locator::cold_seeds`]).
+    fn grid_seeds(&self, measured: &[f64]) -> Vec<(MagnetPose, ())> {
         // uᵢ = Gᵢᵀ Eᵢ sᵢ, so Aᵀs = Σ Kᵢ uᵢ at every node without forming A.
         let mut back_projected = vec![Vector3::zeros(); self.set.sensors.len()];
         let mut row = 0;
@@ -874,15 +896,11 @@ impl Locator {
         scored.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
 
         // Distinct seeds: skip nodes next to an already chosen one (same basin).
-        let seeds = self.distinct_seeds(
+        self.distinct_seeds(
             scored
                 .iter()
                 .map(|(_, index, moment)| (*index, *moment, ())),
-        );
-        let signal_rms = (signal2 / measured.len() as f64).sqrt();
-        self.best_refined(&seeds, measured.len(), signal_rms, |(seed, ())| {
-            refine(&self.set, measured, seed)
-        })
+        )
     }
 
     /// Up to `cold_candidates` seeds from grid nodes scored best first, `(node index, moment,

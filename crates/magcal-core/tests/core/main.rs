@@ -18,6 +18,7 @@ mod held_out;
 mod localization_common;
 mod localization_evaluate;
 mod localization_locate;
+mod localization_same_fixes;
 mod magnet_cylinder;
 mod mounts_differ;
 mod offsets_estimated;
