@@ -144,7 +144,7 @@ impl LiveCheck {
 /// The line the capture panel shows for a check: its words and whether it holds the capture.
 pub fn describe(check: &StepCheck, auto_capture: bool) -> (String, bool) {
     match &check.result.verdict {
-        Verdict::Matches(m) => (format!("✔ {m}"), false),
+        Verdict::Matches(m) => (format!("● {m}"), false),
         Verdict::NotChecked(m) => (m.clone(), false),
         Verdict::Mismatch(m) => {
             let waits = if auto_capture {

@@ -2,6 +2,7 @@
 //! links that go away, health, validation, one session's one truth (auto-capture, stale
 //! results, the command table, the rails rule), and the snapshot images.
 
+mod capture_check;
 mod example_rigs;
 mod fit_history;
 mod health;
