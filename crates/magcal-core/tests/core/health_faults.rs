@@ -497,3 +497,47 @@ fn a_sensor_moved_beyond_the_mounting_tolerance_is_a_finding() {
         Some(Severity::Fail)
     );
 }
+
+/// Issue 21: health's misplaced-pose finding and the workbench's capture check are one rule
+/// (`capture_check::PoseTolerance`): a pose whose readings put the magnet beyond the pose
+/// tolerance fails even when its residual ratio would not, and a wider tolerance lets it be.
+#[test]
+fn a_pose_beyond_the_capture_checks_tolerance_fails_whatever_its_ratio() {
+    use magcal_core::capture_check::PoseTolerance;
+    let (rig, captures) = session(SimConfig {
+        seed: 9,
+        misplaced_pose: Some(MisplacedPose {
+            pose_index: 17,
+            offset_m: [0.0, 0.0, -0.02],
+        }),
+        ..SimConfig::default()
+    });
+    let assess = |tolerance: PoseTolerance| {
+        let thresholds = Thresholds {
+            // The ratio rule out of the way: only the tolerance can fail a pose.
+            pose_warn_ratio: f64::INFINITY,
+            pose_fail_ratio: f64::INFINITY,
+            pose_tolerance: tolerance,
+            ..Thresholds::default()
+        };
+        health::assess_with_default_fit(
+            &rig,
+            &captures,
+            &thresholds,
+            &FitOptions::default(),
+            &mut |_| ControlFlow::Continue(()),
+        )
+        .unwrap()
+    };
+    let a = assess(PoseTolerance::default());
+    assert_eq!(failed_poses(&a.report), vec![17]);
+    let p = a.report.pose(17).unwrap();
+    assert!(
+        p.message
+            .contains("beyond the pose tolerance of 10 mm or 10°"),
+        "{}",
+        p.message
+    );
+    let a = assess(PoseTolerance::new(50.0, 10.0).unwrap());
+    assert_eq!(failed_poses(&a.report), Vec::<usize>::new());
+}
