@@ -49,34 +49,53 @@ fn unpack(x: &Params) -> (Vector3<f64>, Matrix3<f64>) {
 }
 
 /// Gauss–Newton normal equations `JᵀJ`, `Jᵀr` and the cost at `x` (residual = model − data).
+///
+/// A reading of channel `a` depends on the position (3) and on row `a` of the gain only, with
+/// `∂r/∂G_a = B`: so `JᵀJ` is summed in its blocks (position², position × row `a`, and
+/// `B Bᵀ` for row `a`) instead of as a dense 12 × 12 outer product per reading, a sixth of
+/// the work.
 fn normal_equations(
     problem: &SensorProblem,
     strength_tm3: f64,
     x: &Params,
 ) -> (Normal, Params, f64) {
     let (position_m, gain) = unpack(x);
-    let mut jtj = Normal::zeros();
+    let mut position_block = Matrix3::<f64>::zeros();
+    // Per channel a: Σ B ∂r/∂positionᵀ (rows: gain row a, columns: position) and Σ B Bᵀ.
+    let mut cross = [Matrix3::<f64>::zeros(); 3];
+    let mut field_blocks = [Matrix3::<f64>::zeros(); 3];
     let mut jtr = Params::zeros();
     let mut cost = 0.0;
     let readings = problem.poses.iter().zip(&problem.signal_counts);
     for ((pose, v), valid) in readings.zip(&problem.valid) {
         let fj = problem.field_with_jacobians(strength_tm3, pose, &position_m);
-        let predicted = gain * fj.field_t;
+        let b = fj.field_t;
+        let predicted = gain * b;
         let d_position = gain * fj.d_field_d_point;
+        let outer = b * b.transpose();
         for a in (0..3).filter(|&a| valid[a]) {
             let r = predicted[a] - v[a];
-            let mut j = Params::zeros();
+            let dp = d_position.row(a).transpose();
+            position_block += dp * dp.transpose();
+            cross[a] += b * dp.transpose();
+            field_blocks[a] += outer;
             for k in 0..3 {
-                j[k] = d_position[(a, k)];
-                j[3 + 3 * a + k] = fj.field_t[k];
+                jtr[k] += r * dp[k];
+                jtr[3 + 3 * a + k] += r * b[k];
             }
-            jtj.syger(1.0, &j, &j, 1.0);
-            jtr.axpy(r, &j, 1.0);
             cost += r * r;
         }
     }
-    // syger fills the lower triangle only.
-    jtj.fill_upper_triangle_with_lower_triangle();
+    let mut jtj = Normal::zeros();
+    jtj.fixed_view_mut::<3, 3>(0, 0).copy_from(&position_block);
+    for a in 0..3 {
+        let at = 3 + 3 * a;
+        jtj.fixed_view_mut::<3, 3>(at, 0).copy_from(&cross[a]);
+        jtj.fixed_view_mut::<3, 3>(0, at)
+            .copy_from(&cross[a].transpose());
+        jtj.fixed_view_mut::<3, 3>(at, at)
+            .copy_from(&field_blocks[a]);
+    }
     (jtj, jtr, cost)
 }
 
