@@ -30,18 +30,20 @@
 //!   projects the uniform fields out (moment and b solved together), and the uncertainties
 //!   come from the 8 × 8 information: the Cramér–Rao price of not knowing b
 //!   ([`cramer_rao_with_background`]).
+//! - **Speed** (issue 23). LM is [`lm`]'s MINPACK trust region on the 5 × 5 (8 × 8) normal
+//!   equations, summed sensor by sensor from the analytic Jacobian; the grid's moment maps are
+//!   stored node by node as runs over the sensors, scored in one pass over 4-wide lanes; the
+//!   buffers of a fix live in the `Locator` and are reused, so a fix allocates nothing.
 
-use std::cell::Cell;
+mod lm;
 
-use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
-use nalgebra::storage::Owned;
-use nalgebra::{
-    DVector, Dyn, Matrix3, Matrix3x2, Matrix5, OMatrix, SMatrix, SVector, U5, U8, Vector3, Vector5,
-};
+use std::sync::{Mutex, TryLockError};
+
+use nalgebra::{Matrix3, Matrix3x2, Matrix5, SMatrix, SVector, Vector3, Vector5};
 
 use crate::captures::channel_name;
 use crate::model::ArrayModel;
-use crate::physics::{self, MagnetPose};
+use crate::physics::MagnetPose;
 use crate::rig::{MIN_SENSORS, Readout};
 
 /// Re-centre the direction chart when a run ends farther than this from its centre (rad).
@@ -218,6 +220,8 @@ impl Fix {
 #[derive(Debug, Clone)]
 struct SensorData {
     position_m: Vector3<f64>,
+    /// E W G: the weighted gain with the rows of unused axes zero, so a model reading, a
+    /// Jacobian row and a residual of an unused axis are 0 without a test.
     gain: Matrix3<f64>,
     used: [bool; 3],
     /// Gᵀ E G, E masking excluded axes: the sensor's share of the moment normal matrix.
@@ -233,6 +237,8 @@ struct SensorSet {
     magnet: crate::magnet::MagnetShape,
     channel_count: usize,
     used_channels: Vec<usize>,
+    /// The sensors with a used channel, the only ones a fix visits.
+    active: Vec<usize>,
     /// σ_ref / σ_c per channel (all channels, 1 without noise information).
     weights: Vec<f64>,
     /// σ_ref: the RMS noise over the used channels, when the noise per channel is known.
@@ -296,11 +302,10 @@ impl SensorSet {
                     );
                 }
             }
-            // Rows weighted: residuals, Jacobian and the grid's moment solve all see W·G.
-            let w = Vector3::new(weights[3 * i], weights[3 * i + 1], weights[3 * i + 2]);
+            // Rows weighted: residuals, Jacobian and the grid's moment solve all see E·W·G.
             sensors.push(SensorData {
                 position_m: s.position_m,
-                gain: Matrix3::from_diagonal(&w) * s.gain_counts_per_tesla,
+                gain: masked,
                 used,
                 gram: masked.transpose() * masked,
             });
@@ -313,93 +318,97 @@ impl SensorSet {
                 required: MIN_SENSORS,
             });
         }
+        let active = (0..sensors.len())
+            .filter(|&i| sensors[i].used.iter().any(|&u| u))
+            .collect();
         Ok(SensorSet {
             sensors,
             strength_tm3: model.strength_tm3(),
             magnet: model.magnet,
             channel_count,
             used_channels,
+            active,
             weights,
             reference_noise_counts,
         })
     }
 
-    fn field_t(&self, strength_tm3: f64, pose: &MagnetPose, point: &Vector3<f64>) -> Vector3<f64> {
-        self.magnet.field_t(strength_tm3, pose, point)
-    }
-
-    fn field_with_jacobians(
+    /// Sensor `s`'s model counts at `pose` and ∂(counts)/∂(x, y, z, a, b), `tangent` =
+    /// ∂h/∂(a, b) (rows of unused axes 0).
+    fn block(
         &self,
-        strength_tm3: f64,
+        s: &SensorData,
         pose: &MagnetPose,
-        point: &Vector3<f64>,
-    ) -> physics::FieldJacobians {
-        self.magnet.field_with_jacobians(strength_tm3, pose, point)
+        tangent: &Matrix3x2<f64>,
+    ) -> (Vector3<f64>, SMatrix<f64, 3, 5>) {
+        let fj = self
+            .magnet
+            .field_with_jacobians(self.strength_tm3, pose, &s.position_m);
+        let mut j = SMatrix::<f64, 3, 5>::zeros();
+        j.fixed_columns_mut::<3>(0)
+            .copy_from(&(s.gain * fj.d_field_d_magnet_position()));
+        j.fixed_columns_mut::<2>(3)
+            .copy_from(&(s.gain * (fj.d_field_d_direction * tangent)));
+        (s.gain * fj.field_t, j)
     }
 
-    /// Predicted minus measured, over the used channels; `measured` is already compacted.
-    fn residuals(&self, pose: &MagnetPose, measured: &[f64]) -> DVector<f64> {
-        let mut out = DVector::zeros(measured.len());
-        let mut row = 0;
-        for s in &self.sensors {
-            if !s.used.iter().any(|&u| u) {
-                continue;
-            }
-            let counts = s.gain * self.field_t(self.strength_tm3, pose, &s.position_m);
-            for axis in 0..3 {
-                if s.used[axis] {
-                    out[row] = counts[axis] - measured[row];
-                    row += 1;
-                }
-            }
+    /// The normal equations of the pose at `pose` for `measured` (per sensor, weighted, 0 on
+    /// unused axes): rᵀr, JᵀJ and Jᵀr with r = model − measured.
+    fn normal(
+        &self,
+        pose: &MagnetPose,
+        tangent: &Matrix3x2<f64>,
+        measured: &[Vector3<f64>],
+    ) -> lm::Normal<5> {
+        let mut out = lm::Normal {
+            cost: 0.0,
+            jtj: Matrix5::zeros(),
+            jtr: Vector5::zeros(),
+        };
+        for &i in &self.active {
+            let (counts, j) = self.block(&self.sensors[i], pose, tangent);
+            let r = counts - measured[i];
+            out.cost += r.norm_squared();
+            out.jtj += j.tr_mul(&j);
+            out.jtr += j.tr_mul(&r);
         }
         out
     }
 
-    /// ∂(counts)/∂(x, y, z, a, b) over the used channels, `tangent` = ∂h/∂(a, b).
-    fn jacobian(&self, pose: &MagnetPose, tangent: &Matrix3x2<f64>) -> OMatrix<f64, Dyn, U5> {
-        let mut out = OMatrix::<f64, Dyn, U5>::zeros(self.used_channels.len());
-        let mut row = 0;
-        for s in &self.sensors {
-            if !s.used.iter().any(|&u| u) {
-                continue;
-            }
-            let fj = self.field_with_jacobians(self.strength_tm3, pose, &s.position_m);
-            let d_position = s.gain * fj.d_field_d_magnet_position();
-            let d_chart = s.gain * (fj.d_field_d_direction * tangent);
-            for axis in 0..3 {
-                if s.used[axis] {
-                    for k in 0..3 {
-                        out[(row, k)] = d_position[(axis, k)];
-                    }
-                    out[(row, 3)] = d_chart[(axis, 0)];
-                    out[(row, 4)] = d_chart[(axis, 1)];
-                    row += 1;
-                }
-            }
-        }
-        out
+    /// rᵀr at `pose` (model − measured over the used channels).
+    fn cost(&self, pose: &MagnetPose, measured: &[Vector3<f64>]) -> f64 {
+        self.active
+            .iter()
+            .map(|&i| {
+                let s = &self.sensors[i];
+                let counts = s.gain * self.magnet.field_t(self.strength_tm3, pose, &s.position_m);
+                (counts - measured[i]).norm_squared()
+            })
+            .sum()
     }
 
-    /// Checks the length and finiteness of the counts and keeps the used channels, weighted.
-    fn compact(&self, signal_counts: &[f64]) -> Result<Vec<f64>, LocateError> {
+    /// Checks the length and finiteness of the counts and writes the used channels, weighted,
+    /// per sensor into `out` (0 on unused axes). Returns their sum of squares.
+    fn load(&self, signal_counts: &[f64], out: &mut Vec<Vector3<f64>>) -> Result<f64, LocateError> {
         if signal_counts.len() != self.channel_count {
             return Err(LocateError::WrongLength {
                 expected: self.channel_count,
                 got: signal_counts.len(),
             });
         }
-        self.used_channels
-            .iter()
-            .map(|&c| {
-                let value = signal_counts[c];
-                if value.is_finite() {
-                    Ok(value * self.weights[c])
-                } else {
-                    Err(LocateError::NonFinite { channel: c, value })
-                }
-            })
-            .collect()
+        out.clear();
+        out.resize(self.sensors.len(), Vector3::zeros());
+        let mut signal2 = 0.0;
+        for &c in &self.used_channels {
+            let value = signal_counts[c];
+            if !value.is_finite() {
+                return Err(LocateError::NonFinite { channel: c, value });
+            }
+            let v = value * self.weights[c];
+            out[c / 3][c % 3] = v;
+            signal2 += v * v;
+        }
+        Ok(signal2)
     }
 }
 
@@ -429,21 +438,13 @@ impl DirectionChart {
     }
 }
 
-struct PoseProblem<'a> {
-    set: &'a SensorSet,
-    measured: &'a [f64],
-    chart: DirectionChart,
-    params: Vector5<f64>,
-    jacobian_evaluations: Cell<usize>,
-}
-
-impl PoseProblem<'_> {
-    fn pose(&self) -> (MagnetPose, Matrix3x2<f64>) {
-        let (h, tangent) = self.chart.direction(self.params[3], self.params[4]);
-        let position = Vector3::new(self.params[0], self.params[1], self.params[2]);
+impl DirectionChart {
+    /// The pose at LM's unknowns (x, y, z, a, b, …) and ∂h/∂(a, b).
+    fn pose<const N: usize>(&self, x: &SVector<f64, N>) -> (MagnetPose, Matrix3x2<f64>) {
+        let (h, tangent) = self.direction(x[3], x[4]);
         (
             MagnetPose {
-                position_m: position,
+                position_m: Vector3::new(x[0], x[1], x[2]),
                 direction: h,
             },
             tangent,
@@ -451,31 +452,14 @@ impl PoseProblem<'_> {
     }
 }
 
-impl LeastSquaresProblem<f64, Dyn, U5> for PoseProblem<'_> {
-    type ResidualStorage = Owned<f64, Dyn>;
-    type JacobianStorage = Owned<f64, Dyn, U5>;
-    type ParameterStorage = Owned<f64, U5>;
-
-    fn set_params(&mut self, x: &Vector5<f64>) {
-        self.params = *x;
-    }
-
-    fn params(&self) -> Vector5<f64> {
-        self.params
-    }
-
-    fn residuals(&self) -> Option<DVector<f64>> {
-        let (pose, _) = self.pose();
-        Some(self.set.residuals(&pose, self.measured))
-    }
-
-    fn jacobian(&self) -> Option<OMatrix<f64, Dyn, U5>> {
-        self.jacobian_evaluations
-            .set(self.jacobian_evaluations.get() + 1);
-        let (pose, tangent) = self.pose();
-        Some(self.set.jacobian(&pose, &tangent))
-    }
-}
+/// LM's tolerances for a fix: converged to rounding (the fit is cheap; the last digits are
+/// what a tracker differentiates).
+const LM_CONFIG: lm::Config = lm::Config {
+    ftol: 1e-12,
+    xtol: 1e-12,
+    gtol: 1e-12,
+    patience: 40,
+};
 
 /// Outcome of LM from one start.
 #[derive(Debug, Clone, Copy)]
@@ -499,44 +483,40 @@ fn is_finite_pose(pose: &MagnetPose) -> bool {
         .all(|v| v.is_finite())
 }
 
-fn refine(set: &SensorSet, measured: &[f64], start: &MagnetPose) -> Refined {
-    let solver = LevenbergMarquardt::new()
-        .with_ftol(1e-12)
-        .with_xtol(1e-12)
-        .with_gtol(1e-12)
-        .with_patience(40);
+fn refine(set: &SensorSet, measured: &[Vector3<f64>], start: &MagnetPose) -> Refined {
     let mut pose = *start;
     let mut iterations = 0;
     let mut success = false;
+    // rᵀr at `pose`, when LM left it there.
+    let mut cost = None;
     for _ in 0..MAX_CHART_RUNS {
-        let problem = PoseProblem {
-            set,
-            measured,
-            chart: DirectionChart::new(&pose.direction),
-            params: Vector5::new(
-                pose.position_m.x,
-                pose.position_m.y,
-                pose.position_m.z,
-                0.0,
-                0.0,
-            ),
-            jacobian_evaluations: Cell::new(0),
-        };
-        let (problem, report) = solver.minimize(problem);
-        iterations += problem.jacobian_evaluations.get();
-        let (next, _) = problem.pose();
+        let chart = DirectionChart::new(&pose.direction);
+        let start = Vector5::new(
+            pose.position_m.x,
+            pose.position_m.y,
+            pose.position_m.z,
+            0.0,
+            0.0,
+        );
+        let outcome = lm::minimize(&LM_CONFIG, start, |x| {
+            let (pose, tangent) = chart.pose(x);
+            set.normal(&pose, &tangent, measured)
+        });
+        iterations += outcome.jacobian_evaluations;
+        let (next, _) = chart.pose(&outcome.x);
         if !is_finite_pose(&next) {
             success = false;
             break;
         }
         pose = next;
-        success = report.termination.was_successful();
-        let chart_step = problem.params[3].hypot(problem.params[4]);
+        cost = Some(outcome.cost);
+        success = outcome.success;
+        let chart_step = outcome.x[3].hypot(outcome.x[4]);
         if !success || chart_step < RECENTRE_RAD {
             break;
         }
     }
-    let cost = set.residuals(&pose, measured).norm_squared();
+    let cost = cost.unwrap_or_else(|| set.cost(&pose, measured));
     Refined {
         pose,
         background_t: Vector3::zeros(),
@@ -567,8 +547,14 @@ fn uncertainty(set: &SensorSet, pose: &MagnetPose, noise_counts: f64) -> Uncerta
         position_m: pose.position_m,
         direction: h,
     };
-    let j = set.jacobian(&centred, &tangent);
-    let information = j.tr_mul(&j);
+    let information: Matrix5<f64> = set
+        .active
+        .iter()
+        .map(|&i| {
+            let (_, j) = set.block(&set.sensors[i], &centred, &tangent);
+            j.tr_mul(&j)
+        })
+        .sum();
     let covariance = information
         .cholesky()
         .map(|c| c.inverse() * (noise_counts * noise_counts))
@@ -623,6 +609,108 @@ fn symmetric_entries(m: &Matrix3<f64>) -> Symmetric3 {
     ]
 }
 
+/// Lanes of the grid's inner loop: the sensors are summed 4 at a time (two SSE2 or one AVX
+/// register), so the runs over the sensors are padded to a multiple of it.
+const LANES: usize = 4;
+
+/// The grid's moment maps in the layout its scoring reads in one pass: for node n, the six
+/// entries of Kᵢ = ∂B/∂h (xx, xy, xz, yy, yz, zz), each a run over the grid sensors padded
+/// with zeros to `stride`, at `n · 6 · stride`.
+#[derive(Debug, Clone, Default)]
+struct PackedMaps {
+    stride: usize,
+    values: Vec<f64>,
+}
+
+impl PackedMaps {
+    fn new(sensors: usize) -> PackedMaps {
+        PackedMaps {
+            stride: sensors.div_ceil(LANES) * LANES,
+            values: Vec::new(),
+        }
+    }
+
+    fn push(&mut self, maps: &[Symmetric3]) {
+        let start = self.values.len();
+        self.values.resize(start + 6 * self.stride, 0.0);
+        for (k, m) in maps.iter().enumerate() {
+            for (e, v) in m.iter().enumerate() {
+                self.values[start + e * self.stride + k] = *v;
+            }
+        }
+    }
+
+    /// Aᵀs = Σᵢ Kᵢ uᵢ at node `n`, for the back-projections `u` laid out as three runs
+    /// (x, y, z) of `stride` ([`Locator::back_project`]).
+    #[inline]
+    fn atb(&self, n: usize, u: &[f64]) -> Vector3<f64> {
+        let block = 6 * self.stride;
+        atb_kernel(&self.values[n * block..(n + 1) * block], u, self.stride)
+    }
+}
+
+/// Σᵢ Kᵢ uᵢ over `stride` sensors, in `LANES` partial sums (which the compiler keeps in
+/// vector registers; the summation order is fixed, so the result does not depend on them).
+#[inline(always)]
+fn atb_kernel(maps: &[f64], u: &[f64], stride: usize) -> Vector3<f64> {
+    fn run(slice: &[f64], i: usize, stride: usize) -> &[[f64; LANES]] {
+        slice[i * stride..(i + 1) * stride].as_chunks::<LANES>().0
+    }
+    let (k0, k1, k2) = (
+        run(maps, 0, stride),
+        run(maps, 1, stride),
+        run(maps, 2, stride),
+    );
+    let (k3, k4, k5) = (
+        run(maps, 3, stride),
+        run(maps, 4, stride),
+        run(maps, 5, stride),
+    );
+    let (ux, uy, uz) = (run(u, 0, stride), run(u, 1, stride), run(u, 2, stride));
+    let n = k0.len();
+    let (k1, k2, k3, k4, k5) = (&k1[..n], &k2[..n], &k3[..n], &k4[..n], &k5[..n]);
+    let (ux, uy, uz) = (&ux[..n], &uy[..n], &uz[..n]);
+    let mut ax = [0.0; LANES];
+    let mut ay = [0.0; LANES];
+    let mut az = [0.0; LANES];
+    for c in 0..n {
+        for l in 0..LANES {
+            let (x, y, z) = (ux[c][l], uy[c][l], uz[c][l]);
+            ax[l] += k0[c][l] * x + k1[c][l] * y + k2[c][l] * z;
+            ay[l] += k1[c][l] * x + k3[c][l] * y + k4[c][l] * z;
+            az[l] += k2[c][l] * x + k4[c][l] * y + k5[c][l] * z;
+        }
+    }
+    let sum = |a: [f64; LANES]| (a[0] + a[1]) + (a[2] + a[3]);
+    Vector3::new(sum(ax), sum(ay), sum(az))
+}
+
+/// The buffers of one fix, kept by the [`Locator`] between fixes.
+#[derive(Debug, Default)]
+struct Scratch {
+    /// The weighted signal per sensor (0 on unused axes).
+    measured: Vec<Vector3<f64>>,
+    /// The grid sensors' back-projections uᵢ = (EWG)ᵀ(EWs), runs of x, y, z ([`PackedMaps`]).
+    back_projected: Vec<f64>,
+    /// Each grid node's score (misfit left by its best moment).
+    scores: Vec<f64>,
+    /// Cᵀs = Σ uᵢ: the uniform field's right-hand side.
+    uniform_rhs: Vector3<f64>,
+    /// Where the seeds chosen so far are.
+    chosen_m: Vec<Vector3<f64>>,
+}
+
+/// The locator's [`Scratch`]: a fix takes it when it is free (a fix on another thread at the
+/// same time uses buffers of its own); a clone starts with empty buffers.
+#[derive(Debug, Default)]
+struct ScratchSlot(Mutex<Scratch>);
+
+impl Clone for ScratchSlot {
+    fn clone(&self) -> Self {
+        ScratchSlot::default()
+    }
+}
+
 /// A model prepared for repeated localization (the cold-start grid is built once).
 #[derive(Debug, Clone)]
 pub struct Locator {
@@ -631,11 +719,12 @@ pub struct Locator {
     grid: Vec<GridNode>,
     /// Indices of the sensors with a used channel (the only ones the grid search visits).
     grid_sensors: Vec<usize>,
-    /// Kᵢ = ∂B/∂h at node n for the k-th grid sensor, at `n · grid_sensors.len() + k`.
-    grid_moment_maps: Vec<Symmetric3>,
+    /// Kᵢ = ∂B/∂h at every node for every grid sensor.
+    maps: PackedMaps,
     options: LocateOptions,
     /// The grid's linear solves with a uniform background, when it is estimated.
     background_grid: Option<BackgroundGrid>,
+    scratch: ScratchSlot,
 }
 
 impl Locator {
@@ -670,11 +759,15 @@ impl Locator {
             options.sensor_clearance_m,
             &sensor_positions,
         );
-        let grid_sensors: Vec<usize> = (0..set.sensors.len())
-            .filter(|&i| set.sensors[i].used.iter().any(|&u| u))
-            .collect();
+        let grid_sensors = set.active.clone();
         let mut grid = Vec::with_capacity(nodes.len());
-        let mut grid_moment_maps = Vec::with_capacity(nodes.len() * grid_sensors.len());
+        let mut packed = PackedMaps::new(grid_sensors.len());
+        packed
+            .values
+            .reserve(nodes.len() * 6 * packed.stride.max(1));
+        let mut background = options
+            .estimate_background
+            .then(|| BackgroundGrid::new(&set, &grid_sensors));
         let mut maps = Vec::with_capacity(grid_sensors.len());
         for p in nodes {
             // AᵀA = Σ Kᵢ Gᵢᵀ Eᵢ Gᵢ Kᵢ with Kᵢ = ∂B/∂h (symmetric) at sensor i.
@@ -696,7 +789,10 @@ impl Locator {
                     position_m: p,
                     normal_inverse,
                 });
-                grid_moment_maps.extend_from_slice(&maps);
+                packed.push(&maps);
+                if let Some(bg) = &mut background {
+                    bg.push_node(&set, &grid_sensors, &maps);
+                }
             }
         }
         if grid.is_empty() {
@@ -706,17 +802,15 @@ impl Locator {
                 rig: None,
             });
         }
-        let background_grid = options
-            .estimate_background
-            .then(|| BackgroundGrid::new(&set, &grid_sensors, &grid_moment_maps));
         Ok(Locator {
             set,
             volume,
             grid,
             grid_sensors,
-            grid_moment_maps,
+            maps: packed,
             options: *options,
-            background_grid,
+            background_grid: background,
+            scratch: ScratchSlot::default(),
         })
     }
 
@@ -748,6 +842,17 @@ impl Locator {
         self.locate_with_background(signal_counts, guess, None)
     }
 
+    /// Runs `f` with the locator's buffers, or fresh ones when another thread has them.
+    fn with_scratch<T>(&self, f: impl FnOnce(&mut Scratch) -> T) -> T {
+        match self.scratch.0.try_lock() {
+            Ok(mut guard) => f(&mut guard),
+            // The buffers are rewritten before every use: a panic that poisoned them left
+            // nothing that matters.
+            Err(TryLockError::Poisoned(poisoned)) => f(&mut poisoned.into_inner()),
+            Err(TryLockError::WouldBlock) => f(&mut Scratch::default()),
+        }
+    }
+
     /// Like [`Locator::locate`]; with [`LocateOptions::estimate_background`] a warm start also
     /// starts the background at `background_t` (the last fix's; `None`: zero). Without that
     /// option `background_t` is ignored.
@@ -757,39 +862,40 @@ impl Locator {
         guess: Option<&MagnetPose>,
         background_t: Option<&Vector3<f64>>,
     ) -> Result<Fix, LocateError> {
-        let measured = self.set.compact(signal_counts)?;
-        let signal_rms =
-            (measured.iter().map(|v| v * v).sum::<f64>() / measured.len() as f64).sqrt();
-        let (refined, start) = match guess {
-            Some(g) => {
-                let norm = g.direction.norm();
-                if !is_finite_pose(g) || !norm.is_finite() || norm < 1e-9 {
-                    return Err(LocateError::InvalidGuess(format!(
-                        "pose {:?} / direction {:?} must be finite with a non-zero direction",
-                        g.position_m.as_slice(),
-                        g.direction.as_slice()
-                    )));
-                }
-                let start = MagnetPose {
-                    position_m: g.position_m,
-                    direction: g.direction / norm,
-                };
-                let warm = self.refine_from(&measured, &start, background_t);
-                if self.accepts(&warm, signal_rms, measured.len()) || !self.options.fallback_to_cold
-                {
-                    (warm, StartKind::Warm)
-                } else {
-                    let cold = self.cold(&measured);
-                    if cold.cost < warm.cost {
-                        (cold, StartKind::ColdAfterWarm)
-                    } else {
+        self.with_scratch(|scratch| {
+            let signal2 = self.set.load(signal_counts, &mut scratch.measured)?;
+            let m = self.set.used_channels.len();
+            let signal_rms = (signal2 / m as f64).sqrt();
+            let (refined, start) = match guess {
+                Some(g) => {
+                    let norm = g.direction.norm();
+                    if !is_finite_pose(g) || !norm.is_finite() || norm < 1e-9 {
+                        return Err(LocateError::InvalidGuess(format!(
+                            "pose {:?} / direction {:?} must be finite with a non-zero direction",
+                            g.position_m.as_slice(),
+                            g.direction.as_slice()
+                        )));
+                    }
+                    let start = MagnetPose {
+                        position_m: g.position_m,
+                        direction: g.direction / norm,
+                    };
+                    let warm = self.refine_from(&scratch.measured, &start, background_t);
+                    if self.accepts(&warm, signal_rms, m) || !self.options.fallback_to_cold {
                         (warm, StartKind::Warm)
+                    } else {
+                        let cold = self.cold(scratch, signal2);
+                        if cold.cost < warm.cost {
+                            (cold, StartKind::ColdAfterWarm)
+                        } else {
+                            (warm, StartKind::Warm)
+                        }
                     }
                 }
-            }
-            None => (self.cold(&measured), StartKind::Cold),
-        };
-        Ok(self.make_fix(&refined, start, signal_rms, measured.len()))
+                None => (self.cold(scratch, signal2), StartKind::Cold),
+            };
+            Ok(self.make_fix(&refined, start, signal_rms, m))
+        })
     }
 
     fn accepts(&self, r: &Refined, signal_rms: f64, m: usize) -> bool {
@@ -804,7 +910,7 @@ impl Locator {
     /// LM from `start` (and, when the background is estimated, from `background_t`).
     fn refine_from(
         &self,
-        measured: &[f64],
+        measured: &[Vector3<f64>],
         start: &MagnetPose,
         background_t: Option<&Vector3<f64>>,
     ) -> Refined {
@@ -821,152 +927,164 @@ impl Locator {
     }
 
     /// The cold start's seeds, best first: the distinct grid nodes whose linear moment solve
-    /// explains `signal_counts` best, each pointing along its moment (what LM starts from on
-    /// a cold start, up to [`LocateOptions::cold_candidates`] of them; without a background).
+    /// (with the background, when it is estimated) explains `signal_counts` best, each
+    /// pointing along its moment: what LM starts from on a cold start, up to
+    /// [`LocateOptions::cold_candidates`] of them.
     pub fn cold_seeds(&self, signal_counts: &[f64]) -> Result<Vec<MagnetPose>, LocateError> {
-        let measured = self.set.compact(signal_counts)?;
-        Ok(self
-            .grid_seeds(&measured)
-            .into_iter()
-            .map(|(seed, ())| seed)
-            .collect())
-    }
-
-    /// Grid search with the moment solved linearly, then LM from the best distinct nodes.
-    fn cold(&self, measured: &[f64]) -> Refined {
-        if let Some(grid) = &self.background_grid {
-            return self.cold_background(measured, grid);
-        }
-        let seeds = self.grid_seeds(measured);
-        let signal2: f64 = measured.iter().map(|v| v * v).sum();
-        let signal_rms = (signal2 / measured.len() as f64).sqrt();
-        self.best_refined(&seeds, measured.len(), signal_rms, |(seed, ())| {
-            refine(&self.set, measured, seed)
+        self.with_scratch(|scratch| {
+            let signal2 = self.set.load(signal_counts, &mut scratch.measured)?;
+            let mut seeds = Vec::with_capacity(self.options.cold_candidates);
+            self.score_grid(scratch, signal2);
+            scratch.chosen_m.clear();
+            while let Some(n) = self.next_seed(&scratch.scores, &mut scratch.chosen_m) {
+                seeds.push(self.seed(n, scratch).0);
+            }
+            Ok(seeds)
         })
     }
 
-    /// The grid's distinct best nodes as seeds (see [`Locator::cold_seeds`]).
-    fn grid_seeds(&self, measured: &[f64]) -> Vec<(MagnetPose, ())> {
-        // uᵢ = Gᵢᵀ Eᵢ sᵢ, so Aᵀs = Σ Kᵢ uᵢ at every node without forming A.
-        let mut back_projected = vec![Vector3::zeros(); self.set.sensors.len()];
-        let mut row = 0;
-        for (s, u) in self.set.sensors.iter().zip(back_projected.iter_mut()) {
-            let mut masked = Vector3::zeros();
+    /// uᵢ = Gᵢᵀ Eᵢ sᵢ for the grid sensors into `scratch.back_projected` (so that Aᵀs = Σ Kᵢ uᵢ
+    /// at every node without forming A) and Cᵀs = Σ uᵢ into `scratch.uniform_rhs`.
+    fn back_project(&self, scratch: &mut Scratch) {
+        let stride = self.maps.stride;
+        let u = &mut scratch.back_projected;
+        u.clear();
+        u.resize(3 * stride, 0.0);
+        let mut cts = Vector3::zeros();
+        for (k, &i) in self.grid_sensors.iter().enumerate() {
+            // `gain` and `measured` are both weighted and masked: uᵢ = (EWG)ᵀ (EWs).
+            let ui = self.set.sensors[i].gain.tr_mul(&scratch.measured[i]);
             for axis in 0..3 {
-                if s.used[axis] {
-                    masked[axis] = measured[row];
-                    row += 1;
-                }
+                u[axis * stride + k] = ui[axis];
             }
-            // `gain` and `measured` are both weighted: uᵢ = (WG)ᵀ E (W s).
-            *u = s.gain.transpose() * masked;
+            cts += ui;
         }
-        let u: Vec<Vector3<f64>> = self
-            .grid_sensors
-            .iter()
-            .map(|&i| back_projected[i])
-            .collect();
-        let signal2: f64 = measured.iter().map(|v| v * v).sum();
-        let mut scored: Vec<(f64, usize, Vector3<f64>)> = self
-            .grid
-            .iter()
-            .zip(self.grid_moment_maps.chunks_exact(u.len()))
-            .enumerate()
-            .map(|(index, (node, maps))| {
-                let (mut bx, mut by, mut bz) = (0.0, 0.0, 0.0);
-                for (k, u) in maps.iter().zip(&u) {
-                    bx += k[0] * u.x + k[1] * u.y + k[2] * u.z;
-                    by += k[1] * u.x + k[3] * u.y + k[4] * u.z;
-                    bz += k[2] * u.x + k[4] * u.y + k[5] * u.z;
-                }
-                let atb = Vector3::new(bx, by, bz);
-                let moment = node.normal_inverse * atb;
-                let score = signal2 - atb.dot(&moment);
-                (
-                    if score.is_finite() {
-                        score
-                    } else {
-                        f64::INFINITY
-                    },
-                    index,
-                    moment,
-                )
-            })
-            .collect();
-        scored.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-
-        // Distinct seeds: skip nodes next to an already chosen one (same basin).
-        self.distinct_seeds(
-            scored
-                .iter()
-                .map(|(_, index, moment)| (*index, *moment, ())),
-        )
+        scratch.uniform_rhs = cts;
     }
 
-    /// Up to `cold_candidates` seeds from grid nodes scored best first, `(node index, moment,
-    /// extra)`, skipping nodes within two grid spacings of one already chosen (the same
-    /// basin); each seed points along its node's moment.
-    fn distinct_seeds<T>(
-        &self,
-        scored: impl Iterator<Item = (usize, Vector3<f64>, T)>,
-    ) -> Vec<(MagnetPose, T)> {
+    /// Scores every grid node in one pass into `scratch.scores`: the misfit left by the best
+    /// moment there (and the best uniform field, when it is estimated); ∞ where not finite.
+    fn score_grid(&self, scratch: &mut Scratch, signal2: f64) {
+        self.back_project(scratch);
+        let cts = scratch.uniform_rhs;
+        let u = &scratch.back_projected;
+        let scores = &mut scratch.scores;
+        scores.clear();
+        match &self.background_grid {
+            None => scores.extend(self.grid.iter().enumerate().map(|(n, node)| {
+                let atb = self.maps.atb(n, u);
+                let score = signal2 - atb.dot(&(node.normal_inverse * atb));
+                if score.is_finite() {
+                    score
+                } else {
+                    f64::INFINITY
+                }
+            })),
+            Some(bg) => scores.extend(bg.nodes.iter().enumerate().map(|(n, node)| {
+                let Some((x, q)) = node else {
+                    return f64::INFINITY;
+                };
+                let atb = self.maps.atb(n, u);
+                let moment = q * (atb - x * cts);
+                let background = bg.uniform_inverse * cts - x.transpose() * moment;
+                let score = signal2 - atb.dot(&moment) - cts.dot(&background);
+                if score.is_finite() {
+                    score
+                } else {
+                    f64::INFINITY
+                }
+            })),
+        }
+    }
+
+    /// The best-scored node not within two grid spacings of a seed already chosen (the same
+    /// basin), appended to `chosen_m`; `None` after `cold_candidates` seeds or when every
+    /// node is taken. Called seed by seed, so a cold start that the first seed settles never
+    /// looks for the second.
+    fn next_seed(&self, scores: &[f64], chosen_m: &mut Vec<Vector3<f64>>) -> Option<usize> {
+        if chosen_m.len() >= self.options.cold_candidates {
+            return None;
+        }
         let min_separation2 = (2.0 * self.options.grid_spacing_m).powi(2);
-        let mut seeds: Vec<(MagnetPose, T)> = Vec::with_capacity(self.options.cold_candidates);
-        for (index, moment, extra) in scored {
-            if seeds.len() >= self.options.cold_candidates {
-                break;
+        let mut best: Option<(f64, usize)> = None;
+        for (n, &score) in scores.iter().enumerate() {
+            if best.is_some_and(|(b, _)| score.total_cmp(&b).is_ge()) {
+                continue;
             }
-            let p = self.grid[index].position_m;
-            if seeds
+            let p = self.grid[n].position_m;
+            if chosen_m
                 .iter()
-                .any(|(s, _)| (s.position_m - p).norm_squared() < min_separation2)
+                .any(|c| (c - p).norm_squared() < min_separation2)
             {
                 continue;
             }
-            let norm = moment.norm();
-            // A node with no moment has no preferred direction: any unit vector starts LM.
-            let direction = if norm.is_finite() && norm > 0.0 {
-                moment / norm
-            } else {
-                Vector3::y()
-            };
-            seeds.push((
-                MagnetPose {
-                    position_m: p,
-                    direction,
-                },
-                extra,
-            ));
+            best = Some((score, n));
         }
-        seeds
+        let (_, n) = best?;
+        chosen_m.push(self.grid[n].position_m);
+        Some(n)
     }
 
-    /// The best of `refine` over `seeds` (a success beats a failure, then the lower cost),
-    /// stopping early once a fit explains the signal to `early_accept_relative_residual`:
-    /// no other basin can do much better. A failed, infinite-cost result when there is none.
-    fn best_refined<S>(
-        &self,
-        seeds: &[S],
-        readings: usize,
-        signal_rms: f64,
-        mut refine: impl FnMut(&S) -> Refined,
-    ) -> Refined {
-        let m = readings as f64;
+    /// The seed at node `n`: its position, pointing along its best moment, and the best
+    /// uniform field with it (zero without the background).
+    fn seed(&self, n: usize, scratch: &Scratch) -> (MagnetPose, Vector3<f64>) {
+        let atb = self.maps.atb(n, &scratch.back_projected);
+        let cts = scratch.uniform_rhs;
+        let (moment, background) = match &self.background_grid {
+            None => (self.grid[n].normal_inverse * atb, Vector3::zeros()),
+            Some(bg) => match &bg.nodes[n] {
+                Some((x, q)) => {
+                    let moment = q * (atb - x * cts);
+                    (moment, bg.uniform_inverse * cts - x.transpose() * moment)
+                }
+                None => (Vector3::zeros(), Vector3::zeros()),
+            },
+        };
+        let norm = moment.norm();
+        // A node with no moment has no preferred direction: any unit vector starts LM.
+        let direction = if norm.is_finite() && norm > 0.0 {
+            moment / norm
+        } else {
+            Vector3::y()
+        };
+        (
+            MagnetPose {
+                position_m: self.grid[n].position_m,
+                direction,
+            },
+            background,
+        )
+    }
+
+    /// Grid search with the moment solved linearly, then LM from the best distinct nodes in
+    /// turn (a success beats a failure, then the lower cost), stopping early once a fit
+    /// explains the signal to `early_accept_relative_residual`: no other basin can do much
+    /// better. A failed, infinite-cost result when there is none.
+    fn cold(&self, scratch: &mut Scratch, signal2: f64) -> Refined {
+        self.score_grid(scratch, signal2);
+        let m = self.set.used_channels.len() as f64;
+        let signal_rms = (signal2 / m).sqrt();
+        scratch.chosen_m.clear();
         let mut best: Option<Refined> = None;
-        for seed in seeds {
-            if let Some(b) = &best
-                && b.success
-                && (b.cost / m).sqrt() <= self.options.early_accept_relative_residual * signal_rms
-            {
-                break;
-            }
-            let r = refine(seed);
+        while let Some(n) = self.next_seed(&scratch.scores, &mut scratch.chosen_m) {
+            let (seed, background) = self.seed(n, scratch);
+            let r = if self.background_grid.is_some() {
+                refine_background(&self.set, &scratch.measured, &seed, &background)
+            } else {
+                refine(&self.set, &scratch.measured, &seed)
+            };
             let better = match &best {
                 None => true,
                 Some(b) => (r.success && !b.success) || (r.success == b.success && r.cost < b.cost),
             };
             if better {
                 best = Some(r);
+            }
+            if let Some(b) = &best
+                && b.success
+                && (b.cost / m).sqrt() <= self.options.early_accept_relative_residual * signal_rms
+            {
+                break;
             }
         }
         best.unwrap_or(Refined {
@@ -1050,6 +1168,8 @@ pub struct RawLocator {
     channel_noise_counts: Option<Vec<f64>>,
     full: Locator,
     reduced: Option<(Vec<usize>, Locator)>,
+    /// The last frame's signal (raw − offsets), reused frame after frame.
+    signal: Vec<f64>,
 }
 
 impl RawLocator {
@@ -1076,6 +1196,7 @@ impl RawLocator {
             full: Locator::with_channel_noise(model, options, channel_noise_counts.as_deref())?,
             channel_noise_counts,
             reduced: None,
+            signal: Vec::new(),
         })
     }
 
@@ -1117,7 +1238,16 @@ impl RawLocator {
                 got: offsets_counts.len(),
             });
         }
-        let signal = signal_counts(raw_counts, offsets_counts)?;
+        if raw_counts.len() != expected {
+            return Err(LocateError::WrongLength {
+                expected,
+                got: raw_counts.len(),
+            });
+        }
+        let signal = &mut self.signal;
+        signal.clear();
+        signal.extend(raw_counts.iter().zip(offsets_counts).map(|(r, o)| r - o));
+        let signal = &self.signal;
         let clipped: Vec<usize> = match &self.readout {
             Some(readout) => (0..expected)
                 .filter(|&c| self.model.is_channel_used(c) && readout.is_at_rail(raw_counts[c]))
@@ -1127,7 +1257,7 @@ impl RawLocator {
         if clipped.is_empty() {
             let fix = self
                 .full
-                .locate_with_background(&signal, guess, background_t)?;
+                .locate_with_background(signal, guess, background_t)?;
             return Ok(RawFix {
                 fix,
                 clipped_channels: clipped,
@@ -1147,7 +1277,7 @@ impl RawLocator {
             }
         };
         Ok(RawFix {
-            fix: locator.locate_with_background(&signal, guess, background_t)?,
+            fix: locator.locate_with_background(signal, guess, background_t)?,
             clipped_channels: clipped,
         })
     }
@@ -1317,34 +1447,34 @@ struct BackgroundGrid {
 }
 
 impl BackgroundGrid {
-    fn new(set: &SensorSet, grid_sensors: &[usize], maps: &[Symmetric3]) -> BackgroundGrid {
+    /// No nodes yet ([`BackgroundGrid::push_node`] adds each grid node's).
+    fn new(set: &SensorSet, grid_sensors: &[usize]) -> BackgroundGrid {
         let uniform: Matrix3<f64> = grid_sensors.iter().map(|&i| set.sensors[i].gram).sum();
         let uniform_inverse = uniform
             .try_inverse()
             .filter(|m| m.iter().all(|v| v.is_finite()))
             .unwrap_or_else(Matrix3::zeros);
-        let k = grid_sensors.len().max(1);
-        let nodes = maps
-            .chunks_exact(k)
-            .map(|node| {
-                let (mut normal, mut cross) = (Matrix3::zeros(), Matrix3::zeros());
-                for (e, &i) in node.iter().zip(grid_sensors) {
-                    let k = from_symmetric(e);
-                    let gram = set.sensors[i].gram;
-                    normal += k * gram * k;
-                    cross += k * gram;
-                }
-                let x = cross * uniform_inverse;
-                (normal - x * cross.transpose())
-                    .try_inverse()
-                    .filter(|q| q.iter().chain(x.iter()).all(|v| v.is_finite()))
-                    .map(|q| (x, q))
-            })
-            .collect();
         BackgroundGrid {
             uniform_inverse,
-            nodes,
+            nodes: Vec::new(),
         }
+    }
+
+    /// The (X, Q) of the node whose moment maps (per grid sensor) are `maps`.
+    fn push_node(&mut self, set: &SensorSet, grid_sensors: &[usize], maps: &[Symmetric3]) {
+        let (mut normal, mut cross) = (Matrix3::zeros(), Matrix3::zeros());
+        for (e, &i) in maps.iter().zip(grid_sensors) {
+            let k = from_symmetric(e);
+            let gram = set.sensors[i].gram;
+            normal += k * gram * k;
+            cross += k * gram;
+        }
+        let x = cross * self.uniform_inverse;
+        let node = (normal - x * cross.transpose())
+            .try_inverse()
+            .filter(|q| q.iter().chain(x.iter()).all(|v| v.is_finite()))
+            .map(|q| (x, q));
+        self.nodes.push(node);
     }
 }
 
@@ -1352,196 +1482,80 @@ fn from_symmetric(e: &Symmetric3) -> Matrix3<f64> {
     Matrix3::new(e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5])
 }
 
-impl Locator {
-    /// [`Locator::cold`] with the background: the grid scores each node by the misfit left
-    /// after the best moment and uniform field, and LM starts from the best distinct nodes
-    /// with both.
-    fn cold_background(&self, measured: &[f64], bg: &BackgroundGrid) -> Refined {
-        let mut back_projected = vec![Vector3::zeros(); self.set.sensors.len()];
-        let mut row = 0;
-        for (s, u) in self.set.sensors.iter().zip(back_projected.iter_mut()) {
-            let mut masked = Vector3::zeros();
-            for axis in 0..3 {
-                if s.used[axis] {
-                    masked[axis] = measured[row];
-                    row += 1;
-                }
-            }
-            *u = s.gain.transpose() * masked;
-        }
-        let u: Vec<Vector3<f64>> = self
-            .grid_sensors
-            .iter()
-            .map(|&i| back_projected[i])
-            .collect();
-        // Cᵀs: every sensor's back-projection, summed (the uniform field's right-hand side).
-        let cts: Vector3<f64> = u.iter().sum();
-        let signal2: f64 = measured.iter().map(|v| v * v).sum();
-        let mut scored: Vec<(f64, usize, Vector3<f64>, Vector3<f64>)> = self
-            .grid_moment_maps
-            .chunks_exact(u.len().max(1))
-            .zip(&bg.nodes)
-            .enumerate()
-            .filter_map(|(index, (maps, node))| {
-                let (x, q) = node.as_ref()?;
-                let atb: Vector3<f64> = maps
-                    .iter()
-                    .zip(&u)
-                    .map(|(k, u)| from_symmetric(k) * u)
-                    .sum();
-                let moment = q * (atb - x * cts);
-                let background = bg.uniform_inverse * cts - x.transpose() * moment;
-                let score = signal2 - atb.dot(&moment) - cts.dot(&background);
-                score
-                    .is_finite()
-                    .then_some((score, index, moment, background))
-            })
-            .collect();
-        scored.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-        let seeds = self.distinct_seeds(
-            scored
-                .iter()
-                .map(|(_, index, moment, background)| (*index, *moment, *background)),
-        );
-        let signal_rms = (signal2 / measured.len() as f64).sqrt();
-        self.best_refined(&seeds, measured.len(), signal_rms, |(seed, background)| {
-            refine_background(&self.set, measured, seed, background)
-        })
-    }
-}
-
 impl SensorSet {
-    /// [`SensorSet::residuals`] with a uniform background `background_t` added to the field.
-    fn residuals_background(
-        &self,
-        pose: &MagnetPose,
-        background_t: &Vector3<f64>,
-        measured: &[f64],
-    ) -> DVector<f64> {
-        let mut out = DVector::zeros(measured.len());
-        let mut row = 0;
-        for s in &self.sensors {
-            if !s.used.iter().any(|&u| u) {
-                continue;
-            }
-            let counts = s.gain
-                * (self.magnet.field_t(self.strength_tm3, pose, &s.position_m) + background_t);
-            for axis in 0..3 {
-                if s.used[axis] {
-                    out[row] = counts[axis] - measured[row];
-                    row += 1;
-                }
-            }
-        }
-        out
-    }
-
-    /// The weighted counts of the background alone minus `measured`: the signal the magnet
-    /// must explain, negated.
-    fn background_minus(&self, background_t: &Vector3<f64>, measured: &[f64]) -> DVector<f64> {
-        let mut out = DVector::zeros(measured.len());
-        let mut row = 0;
-        for s in &self.sensors {
-            let counts = s.gain * background_t;
-            for axis in 0..3 {
-                if s.used[axis] {
-                    out[row] = counts[axis] - measured[row];
-                    row += 1;
-                }
-            }
-        }
-        out
-    }
-
-    /// [`SensorSet::jacobian`] with 3 more columns: ∂(counts)/∂b, b in µT.
-    fn jacobian_background(
+    /// [`SensorSet::normal`] over pose and background (x, y, z, a, b, bx, by, bz), b in µT:
+    /// the field is the magnet's plus `background_t` at every sensor.
+    fn normal_background(
         &self,
         pose: &MagnetPose,
         tangent: &Matrix3x2<f64>,
-    ) -> OMatrix<f64, Dyn, U8> {
-        let j5 = self.jacobian(pose, tangent);
-        let mut out = OMatrix::<f64, Dyn, U8>::zeros(j5.nrows());
-        out.fixed_columns_mut::<5>(0).copy_from(&j5);
-        let mut row = 0;
-        for s in &self.sensors {
-            for axis in 0..3 {
-                if s.used[axis] {
-                    for k in 0..3 {
-                        out[(row, 5 + k)] = s.gain[(axis, k)] * TESLA_PER_BACKGROUND_UNIT;
-                    }
-                    row += 1;
-                }
-            }
+        background_t: &Vector3<f64>,
+        measured: &[Vector3<f64>],
+    ) -> lm::Normal<8> {
+        let mut out = lm::Normal {
+            cost: 0.0,
+            jtj: SMatrix::<f64, 8, 8>::zeros(),
+            jtr: SVector::<f64, 8>::zeros(),
+        };
+        for &i in &self.active {
+            let s = &self.sensors[i];
+            let (counts, j) = self.block_background(s, pose, tangent);
+            let r = counts + s.gain * background_t - measured[i];
+            out.cost += r.norm_squared();
+            out.jtj += j.tr_mul(&j);
+            out.jtr += j.tr_mul(&r);
         }
         out
     }
-}
 
-/// LM over pose and uniform background: (x, y, z, a, b, bx, by, bz), b in µT.
-struct BackgroundProblem<'a> {
-    set: &'a SensorSet,
-    measured: &'a [f64],
-    chart: DirectionChart,
-    params: SVector<f64, 8>,
-    jacobian_evaluations: Cell<usize>,
-}
-
-impl BackgroundProblem<'_> {
-    fn pose(&self) -> (MagnetPose, Matrix3x2<f64>, Vector3<f64>) {
-        let (h, tangent) = self.chart.direction(self.params[3], self.params[4]);
-        let p = &self.params;
-        (
-            MagnetPose {
-                position_m: Vector3::new(p[0], p[1], p[2]),
-                direction: h,
-            },
-            tangent,
-            Vector3::new(p[5], p[6], p[7]) * TESLA_PER_BACKGROUND_UNIT,
-        )
-    }
-}
-
-impl LeastSquaresProblem<f64, Dyn, U8> for BackgroundProblem<'_> {
-    type ResidualStorage = Owned<f64, Dyn>;
-    type JacobianStorage = Owned<f64, Dyn, U8>;
-    type ParameterStorage = Owned<f64, U8>;
-
-    fn set_params(&mut self, x: &SVector<f64, 8>) {
-        self.params = *x;
+    /// [`SensorSet::block`] with the 3 columns ∂(counts)/∂b, b in µT.
+    fn block_background(
+        &self,
+        s: &SensorData,
+        pose: &MagnetPose,
+        tangent: &Matrix3x2<f64>,
+    ) -> (Vector3<f64>, SMatrix<f64, 3, 8>) {
+        let (counts, j5) = self.block(s, pose, tangent);
+        let mut j = SMatrix::<f64, 3, 8>::zeros();
+        j.fixed_columns_mut::<5>(0).copy_from(&j5);
+        j.fixed_columns_mut::<3>(5)
+            .copy_from(&(s.gain * TESLA_PER_BACKGROUND_UNIT));
+        (counts, j)
     }
 
-    fn params(&self) -> SVector<f64, 8> {
-        self.params
+    /// |C b − s|²: what is left of the signal for the magnet to explain, squared.
+    fn background_misfit(&self, background_t: &Vector3<f64>, measured: &[Vector3<f64>]) -> f64 {
+        self.active
+            .iter()
+            .map(|&i| (self.sensors[i].gain * background_t - measured[i]).norm_squared())
+            .sum()
     }
 
-    fn residuals(&self) -> Option<DVector<f64>> {
-        let (pose, _, background) = self.pose();
-        Some(
-            self.set
-                .residuals_background(&pose, &background, self.measured),
-        )
-    }
-
-    fn jacobian(&self) -> Option<OMatrix<f64, Dyn, U8>> {
-        self.jacobian_evaluations
-            .set(self.jacobian_evaluations.get() + 1);
-        let (pose, tangent, _) = self.pose();
-        Some(self.set.jacobian_background(&pose, &tangent))
+    /// rᵀr at `pose` with the background.
+    fn cost_background(
+        &self,
+        pose: &MagnetPose,
+        background_t: &Vector3<f64>,
+        measured: &[Vector3<f64>],
+    ) -> f64 {
+        self.active
+            .iter()
+            .map(|&i| {
+                let s = &self.sensors[i];
+                let field = self.magnet.field_t(self.strength_tm3, pose, &s.position_m);
+                (s.gain * (field + background_t) - measured[i]).norm_squared()
+            })
+            .sum()
     }
 }
 
 /// [`refine`] with the uniform background as 3 more unknowns, starting at `background_t`.
 fn refine_background(
     set: &SensorSet,
-    measured: &[f64],
+    measured: &[Vector3<f64>],
     start: &MagnetPose,
     background_t: &Vector3<f64>,
 ) -> Refined {
-    let solver = LevenbergMarquardt::new()
-        .with_ftol(1e-12)
-        .with_xtol(1e-12)
-        .with_gtol(1e-12)
-        .with_patience(40);
     let mut pose = *start;
     let mut background = if background_t.iter().all(|v| v.is_finite()) {
         *background_t
@@ -1550,45 +1564,47 @@ fn refine_background(
     };
     let mut iterations = 0;
     let mut success = false;
+    let mut cost = None;
     for _ in 0..MAX_CHART_RUNS {
+        let chart = DirectionChart::new(&pose.direction);
         let b = background / TESLA_PER_BACKGROUND_UNIT;
-        let problem = BackgroundProblem {
-            set,
-            measured,
-            chart: DirectionChart::new(&pose.direction),
-            params: SVector::<f64, 8>::from_column_slice(&[
-                pose.position_m.x,
-                pose.position_m.y,
-                pose.position_m.z,
-                0.0,
-                0.0,
-                b.x,
-                b.y,
-                b.z,
-            ]),
-            jacobian_evaluations: Cell::new(0),
-        };
-        let (problem, report) = solver.minimize(problem);
-        iterations += problem.jacobian_evaluations.get();
-        let (next, _, next_background) = problem.pose();
+        let start = SVector::<f64, 8>::from_column_slice(&[
+            pose.position_m.x,
+            pose.position_m.y,
+            pose.position_m.z,
+            0.0,
+            0.0,
+            b.x,
+            b.y,
+            b.z,
+        ]);
+        let outcome = lm::minimize(&LM_CONFIG, start, |x| {
+            let (pose, tangent) = chart.pose(x);
+            let background = Vector3::new(x[5], x[6], x[7]) * TESLA_PER_BACKGROUND_UNIT;
+            set.normal_background(&pose, &tangent, &background, measured)
+        });
+        iterations += outcome.jacobian_evaluations;
+        let (next, _) = chart.pose(&outcome.x);
+        let x = &outcome.x;
+        let next_background = Vector3::new(x[5], x[6], x[7]) * TESLA_PER_BACKGROUND_UNIT;
         if !is_finite_pose(&next) || !next_background.iter().all(|v| v.is_finite()) {
             success = false;
             break;
         }
         pose = next;
         background = next_background;
-        success = report.termination.was_successful();
-        let chart_step = problem.params[3].hypot(problem.params[4]);
+        cost = Some(outcome.cost);
+        success = outcome.success;
+        let chart_step = x[3].hypot(x[4]);
         if !success || chart_step < RECENTRE_RAD {
             break;
         }
     }
-    let cost = set
-        .residuals_background(&pose, &background, measured)
-        .norm_squared();
+    let cost = cost.unwrap_or_else(|| set.cost_background(&pose, &background, measured));
     // What the magnet has to explain: the signal less the fitted background.
-    let background_only = set.background_minus(&background, measured);
-    let magnet_signal_rms = (background_only.norm_squared() / measured.len().max(1) as f64).sqrt();
+    let magnet_signal_rms = (set.background_misfit(&background, measured)
+        / set.used_channels.len().max(1) as f64)
+        .sqrt();
     Refined {
         pose,
         background_t: background,
@@ -1612,8 +1628,14 @@ fn uncertainty_background(set: &SensorSet, pose: &MagnetPose, noise_counts: f64)
         position_m: pose.position_m,
         direction: h,
     };
-    let j = set.jacobian_background(&centred, &tangent);
-    let information: SMatrix<f64, 8, 8> = j.tr_mul(&j);
+    let information: SMatrix<f64, 8, 8> = set
+        .active
+        .iter()
+        .map(|&i| {
+            let (_, j) = set.block_background(&set.sensors[i], &centred, &tangent);
+            j.tr_mul(&j)
+        })
+        .sum();
     let covariance = information
         .cholesky()
         .map(|c| c.inverse().fixed_view::<5, 5>(0, 0).into_owned() * (noise_counts * noise_counts))
