@@ -85,6 +85,7 @@ fn bench_rig(c: &mut Criterion, group: &str, rig: &Rig) {
     let locator = Locator::new(&model, &options).expect("rig is valid");
     let volume = locator.working_volume();
     let cases = cases(&model, volume, &options);
+    eprintln!("{group}: {} grid nodes", locator.grid_len());
     let mut group = c.benchmark_group(group);
     let mut i = 0;
     group.bench_function("warm_fix", |b| {

@@ -642,7 +642,7 @@ impl PackedMaps {
 
     /// Aᵀs = Σᵢ Kᵢ uᵢ at node `n`, for the back-projections `u` laid out as three runs
     /// (x, y, z) of `stride` ([`Locator::back_project`]).
-    #[inline]
+    #[inline(always)]
     fn atb(&self, n: usize, u: &[f64]) -> Vector3<f64> {
         let block = 6 * self.stride;
         atb_kernel(&self.values[n * block..(n + 1) * block], u, self.stride)
@@ -683,6 +683,55 @@ fn atb_kernel(maps: &[f64], u: &[f64], stride: usize) -> Vector3<f64> {
     }
     let sum = |a: [f64; LANES]| (a[0] + a[1]) + (a[2] + a[3]);
     Vector3::new(sum(ax), sum(ay), sum(az))
+}
+
+/// The score of every node without the background into `scores`: |s|² − (Aᵀs)ᵀ(AᵀA)⁻¹(Aᵀs),
+/// ∞ where not finite. On x86-64 with AVX2 the same code compiled for its 4-wide registers
+/// (no fused multiply-add, so the same rounding, the same scores).
+fn score_moment_nodes(
+    grid: &[GridNode],
+    maps: &PackedMaps,
+    u: &[f64],
+    signal2: f64,
+    scores: &mut Vec<f64>,
+) {
+    #[inline(always)]
+    fn scalar(
+        grid: &[GridNode],
+        maps: &PackedMaps,
+        u: &[f64],
+        signal2: f64,
+        scores: &mut Vec<f64>,
+    ) {
+        scores.extend(grid.iter().enumerate().map(|(n, node)| {
+            let atb = maps.atb(n, u);
+            let score = signal2 - atb.dot(&(node.normal_inverse * atb));
+            if score.is_finite() {
+                score
+            } else {
+                f64::INFINITY
+            }
+        }));
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        fn avx2(
+            grid: &[GridNode],
+            maps: &PackedMaps,
+            u: &[f64],
+            signal2: f64,
+            scores: &mut Vec<f64>,
+        ) {
+            scalar(grid, maps, u, signal2, scores)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked on the line above), all `avx2` enables.
+            unsafe { avx2(grid, maps, u, signal2, scores) };
+            return;
+        }
+    }
+    scalar(grid, maps, u, signal2, scores)
 }
 
 /// The buffers of one fix, kept by the [`Locator`] between fixes.
@@ -971,15 +1020,7 @@ impl Locator {
         let scores = &mut scratch.scores;
         scores.clear();
         match &self.background_grid {
-            None => scores.extend(self.grid.iter().enumerate().map(|(n, node)| {
-                let atb = self.maps.atb(n, u);
-                let score = signal2 - atb.dot(&(node.normal_inverse * atb));
-                if score.is_finite() {
-                    score
-                } else {
-                    f64::INFINITY
-                }
-            })),
+            None => score_moment_nodes(&self.grid, &self.maps, u, signal2, scores),
             Some(bg) => scores.extend(bg.nodes.iter().enumerate().map(|(n, node)| {
                 let Some((x, q)) = node else {
                     return f64::INFINITY;
