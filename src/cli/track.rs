@@ -158,6 +158,8 @@ struct Outcome {
     frames: u64,
     fixes: u64,
     no_magnet: u64,
+    /// The no-magnet test's threshold (χ²/n), once the tracker is made.
+    no_magnet_threshold: Option<f64>,
     not_converged: u64,
     /// Frames taken into the start's baseline (--baseline-seconds), and what it did.
     baseline: u64,
@@ -184,6 +186,7 @@ impl Outcome {
             frames: 0,
             fixes: 0,
             no_magnet: 0,
+            no_magnet_threshold: None,
             not_converged: 0,
             baseline: 0,
             baseline_summary: None,
@@ -225,6 +228,12 @@ impl Outcome {
             self.latency.max_s * 1e3,
             self.max_queued
         );
+        if let Some(threshold) = self.no_magnet_threshold {
+            text.push_str(&format!(
+                "; \"no magnet\" below χ²/n {threshold:.0} (the noise level, or far below the \
+                 weakest magnet in the working volume)"
+            ));
+        }
         if self.baseline > 0 {
             match &self.baseline_summary {
                 Some(b) => text.push_str(&format!(
@@ -349,6 +358,7 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
             ..ReZeroOptions::default()
         })
         .context("--follow-no-magnet / --estimate-background")?;
+    outcome.no_magnet_threshold = Some(tracker.no_magnet_threshold());
     if let Some(seconds) = args.baseline_seconds {
         tracker
             .start_baseline(seconds)

@@ -8,14 +8,23 @@
 //!    ([`RawLocator`]);
 //! 3. **no magnet**: with σ_c the channel's noise (the bundle's `noise_counts`, floored at
 //!    [`MIN_CHANNEL_NOISE_COUNTS`]; [`DEFAULT_NOISE_COUNTS`] when the bundle has none), the
-//!    reduced χ² of the signal, Σ (s_c / σ_c)² / n over the n channels left, is below
-//!    [`NO_MAGNET_REDUCED_CHI2`]: the signal is not above the noise (RMS under 2 σ). The frame
-//!    is not located (a fit to noise lands anywhere) and the next magnet is found cold;
+//!    reduced χ² of the signal, Σ (s_c / σ_c)² / n over the n channels left, is below the
+//!    tracker's threshold ([`LiveTracker::no_magnet_threshold`]): the larger of
+//!    [`NO_MAGNET_REDUCED_CHI2`] (the signal is not above the noise, RMS under 2 σ) and
+//!    [`WEAKEST_MAGNET_FRACTION`] of the statistic of the weakest magnet anywhere in the
+//!    working volume ([`weakest_magnet_reduced_chi2`]: the magnet at its nominal moment, at
+//!    the grid node and in the direction the array sees least). A signal above the noise but
+//!    far below anything the magnet gives in the volume is offsets that drifted since they
+//!    were taken (warm boards, a background that moved), not a magnet: a fit to it lands
+//!    anywhere or nowhere. The frame is not located, which is also what keeps it cheap (no
+//!    grid search), and the next magnet is found cold;
 //! 4. otherwise the magnet is located, warm from the last converged fix or cold from the grid
-//!    over the working volume when there is none (or the warm start fails,
-//!    [`crate::localization::LocateOptions::fallback_to_cold`]), weighting each channel by its
-//!    noise ([`crate::localization::Locator::with_channel_noise`]); the fix is
-//!    [`FixState::Fix`] when it converged, else [`FixState::NotConverged`].
+//!    over the working volume when there is none (or the warm start fails), weighting each
+//!    channel by its noise ([`crate::localization::Locator::with_channel_noise`]); the fix is
+//!    [`FixState::Fix`] when it converged, else [`FixState::NotConverged`]. Cold starts are
+//!    bounded to one per [`COLD_RETRY_S`] while none converges (a magnet outside the working
+//!    volume, or moving in): in between a frame is refined from the last attempt's pose
+//!    only, so a stretch the model cannot explain costs an LM, not a grid search, per frame.
 //!
 //! **Re-zero** (SPEC §12.3): the offsets and the background at the array change after
 //! calibration (temperature, the array turned in the Earth's field, another room), and the
@@ -53,8 +62,8 @@ use serde::Serialize;
 use crate::acquisition::frame::Frame;
 use crate::bundle::CalibrationBundle;
 use crate::localization::{
-    Fix, LocateError, LocateOptions, MIN_CHANNEL_NOISE_COUNTS, RawLocator, WorkingVolume,
-    channel_map_by_id,
+    Fix, LocateError, LocateOptions, MIN_CHANNEL_NOISE_COUNTS, RawFix, RawLocator, StartKind,
+    WorkingVolume, channel_map_by_id,
 };
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
@@ -80,6 +89,14 @@ pub const DEFAULT_REZERO_GUARD_S: f64 = 0.5;
 pub const CALIBRATED_GAIN_TOLERANCE: f64 = 0.01;
 /// µT per tesla, for the uniform-field fit of the no-magnet test (solved in µT).
 const UT_PER_T: f64 = 1e6;
+/// A frame whose no-magnet statistic is below this fraction of the weakest magnet's in the
+/// working volume ([`weakest_magnet_reduced_chi2`]) has no magnet in the volume: a quarter of
+/// that magnet's signal RMS, which the dipole's 1/r³ gives some 60 % further out than the
+/// volume's weakest point. Offsets drifted by a few tenths of a µT stay well under it.
+pub const WEAKEST_MAGNET_FRACTION: f64 = 1.0 / 16.0;
+/// While no cold start converges, at most one per this many seconds (frames in between are
+/// refined from the last attempt's pose only; module docs).
+pub const COLD_RETRY_S: f64 = 0.1;
 
 /// How the tracker follows offsets and background that changed after calibration (module
 /// docs, SPEC §12.3). The default changes nothing: the bundle's offsets as they are.
@@ -234,6 +251,8 @@ pub struct LiveFix {
     /// The no-magnet test's statistic, Σ (s_c / σ_c)² / n (after the best uniform field, over
     /// n − 3, when the tracker re-zeroes: module docs).
     pub reduced_chi2: f64,
+    /// Below this the frame has no magnet ([`LiveTracker::no_magnet_threshold`]).
+    pub no_magnet_threshold: f64,
     /// Used channels left out because their reading lay at a rail, ascending.
     pub clipped_channels: Vec<usize>,
 }
@@ -344,6 +363,97 @@ pub struct LiveTracker {
     frame_interval_s: f64,
     /// The latest uniform background estimate (T), the next warm start's.
     background_t: Option<Vector3<f64>>,
+    /// The weakest magnet in the working volume as the no-magnet test sees it, without and
+    /// with the uniform field removed ([`weakest_magnet_reduced_chi2`]); 0 when unknown.
+    weakest_magnet_chi2: [f64; 2],
+    /// When the last cold start ran that did not converge (cleared by a converged fix).
+    failed_cold_t_s: Option<f64>,
+    /// The pose of the last located frame that did not converge: where the frames between
+    /// two cold starts are refined from.
+    last_attempt: Option<MagnetPose>,
+}
+
+/// The weakest magnet anywhere in `volume` as the no-magnet test sees it: the smallest
+/// noise-free statistic Σ (s_c / σ_c)² / n over the used channels (σ_c = `noise_counts`) of
+/// the model's magnet at its moment, over the nodes of `volume`'s cold-start grid
+/// ([`WorkingVolume::grid`] at `spacing_m`, `clearance_m`) and every direction of the moment. With `remove_uniform`, the best uniform field is
+/// taken out of the signal first and the sum divided by n − 3 (the test of a re-zeroing
+/// tracker). `None` when no node gives a finite value (an empty volume, a magnet of no moment).
+///
+/// Why an eigenvalue: a dipole's signal is linear in its moment, s = J h for a unit direction
+/// h (J the n × 3 map, its columns the weighted signals of moments along x, y, z), so the
+/// statistic is hᵀ JᵀJ h / n and its least value over directions the least eigenvalue of
+/// JᵀJ / n. For a finite magnet (SPEC §3.1) J is built the same way from its field along the
+/// three axes: at the distances of the weakest node its field is the dipole's within a
+/// fraction of a per cent, far inside the margin [`WEAKEST_MAGNET_FRACTION`] leaves.
+pub fn weakest_magnet_reduced_chi2(
+    model: &ArrayModel,
+    noise_counts: &[f64],
+    volume: &WorkingVolume,
+    spacing_m: f64,
+    clearance_m: f64,
+    remove_uniform: bool,
+) -> Option<f64> {
+    let used: Vec<usize> = (0..model.channel_count())
+        .filter(|&c| model.is_channel_used(c) && c < noise_counts.len())
+        .collect();
+    let n = used.len();
+    if n <= 3 {
+        return None;
+    }
+    let weight = |c: usize| 1.0 / noise_counts[c].max(MIN_CHANNEL_NOISE_COUNTS);
+    // The uniform field's columns (µT), weighted: G, and (GᵀG)⁻¹.
+    let uniform_rows: Vec<Vector3<f64>> = used
+        .iter()
+        .map(|&c| {
+            model.sensors[c / 3]
+                .gain_counts_per_tesla
+                .row(c % 3)
+                .transpose()
+                / UT_PER_T
+                * weight(c)
+        })
+        .collect();
+    let uniform_normal_inverse = remove_uniform
+        .then(|| {
+            uniform_rows
+                .iter()
+                .map(|g| g * g.transpose())
+                .sum::<Matrix3<f64>>()
+                .try_inverse()
+        })
+        .flatten();
+    if remove_uniform && uniform_normal_inverse.is_none() {
+        return None;
+    }
+    let dof = if remove_uniform { n - 3 } else { n } as f64;
+    let mut weakest: Option<f64> = None;
+    let sensors_m: Vec<Vector3<f64>> = model.sensors.iter().map(|s| s.position_m).collect();
+    // The cold start's grid; the nodes refined near the sensors see strong signals and never
+    // decide the least.
+    for p in volume.grid(spacing_m, clearance_m, &sensors_m) {
+        let columns = [Vector3::x(), Vector3::y(), Vector3::z()].map(|axis| {
+            model.predict_signal_counts(&MagnetPose {
+                position_m: p,
+                direction: axis,
+            })
+        });
+        let (mut normal, mut cross) = (Matrix3::zeros(), Matrix3::zeros());
+        for (row, &c) in used.iter().enumerate() {
+            let j = Vector3::new(columns[0][c], columns[1][c], columns[2][c]) * weight(c);
+            normal += j * j.transpose();
+            // GᵀJ, row by row.
+            cross += uniform_rows[row] * j.transpose();
+        }
+        if let Some(inverse) = &uniform_normal_inverse {
+            normal -= cross.transpose() * inverse * cross;
+        }
+        let least = normal.symmetric_eigenvalues().min() / dof;
+        if least.is_finite() {
+            weakest = Some(weakest.map_or(least, |w: f64| w.min(least)));
+        }
+    }
+    weakest.map(|w| w.max(0.0))
 }
 
 /// A no-magnet frame waiting for the guard ([`ReZeroOptions::guard_s`]).
@@ -381,10 +491,24 @@ impl LiveTracker {
         };
         let options = LocateOptions {
             working_volume: volume,
+            // The tracker decides when to search cold ([`COLD_RETRY_S`]).
+            fallback_to_cold: false,
             ..LocateOptions::default()
         };
         let locator =
             RawLocator::with_channel_noise(model, &options, readout, channel_noise_counts.clone())?;
+        let search_volume = *locator.locator().working_volume();
+        let weakest_magnet_chi2 = [false, true].map(|remove_uniform| {
+            weakest_magnet_reduced_chi2(
+                model,
+                &noise_counts,
+                &search_volume,
+                options.grid_spacing_m,
+                options.sensor_clearance_m,
+                remove_uniform,
+            )
+            .unwrap_or(0.0)
+        });
         let offsets_counts = model
             .sensors
             .iter()
@@ -408,6 +532,9 @@ impl LiveTracker {
             last_frame_t_s: None,
             frame_interval_s: 0.01,
             background_t: None,
+            weakest_magnet_chi2,
+            failed_cold_t_s: None,
+            last_attempt: None,
         })
     }
 
@@ -437,6 +564,24 @@ impl LiveTracker {
     /// Forgets the last fix: the next frame is located cold.
     pub fn reset(&mut self) {
         self.last_converged = None;
+        self.failed_cold_t_s = None;
+        self.last_attempt = None;
+    }
+
+    /// The no-magnet test's statistic of the weakest magnet in the working volume, as the
+    /// test is made now (with the uniform field removed when re-zeroing;
+    /// [`weakest_magnet_reduced_chi2`]); 0 when it could not be computed.
+    pub fn weakest_magnet_chi2(&self) -> f64 {
+        self.weakest_magnet_chi2[usize::from(self.rezero.uniform_aware())]
+    }
+
+    /// Below this statistic a frame has no magnet (module docs): the noise level
+    /// [`NO_MAGNET_REDUCED_CHI2`], or [`WEAKEST_MAGNET_FRACTION`] of the weakest magnet in the
+    /// working volume when that is more. With the uniform field removed, a frame's threshold
+    /// ([`LiveFix::no_magnet_threshold`]) is lower when its uniform field is large: the gain
+    /// tolerance widens every σ_c, which shrinks the weakest magnet's statistic too.
+    pub fn no_magnet_threshold(&self) -> f64 {
+        NO_MAGNET_REDUCED_CHI2.max(WEAKEST_MAGNET_FRACTION * self.weakest_magnet_chi2())
     }
 
     /// Sets how the tracker re-zeroes (module docs); the locator is rebuilt when the
@@ -603,18 +748,21 @@ impl LiveTracker {
     /// N = Σ g̃ g̃ᵀ, r = Σ g̃ z, g̃_c = w_c g_c (g_c the channel's gain row, counts/µT), and
     /// σ'_c² = σ_c² + (ε |g_c| |b|)² (ε = [`CALIBRATED_GAIN_TOLERANCE`], b from a first solve
     /// with σ_c).
-    /// Returns the statistic and b (T); `None` when the uniform field is not determined
-    /// (fewer than 4 channels, or all along one axis).
+    /// Returns the statistic, b (T) and the least σ_c² / σ'_c² over the channels (what the
+    /// inflation does at least to any signal's statistic, the weakest magnet's included);
+    /// `None` when the uniform field is not determined (fewer than 4 channels, or all along
+    /// one axis).
     fn uniform_removed_chi2(
         &self,
         signal_and_channel: &[(f64, usize)],
-    ) -> Option<(f64, Vector3<f64>)> {
+    ) -> Option<(f64, Vector3<f64>, f64)> {
         let n = signal_and_channel.len();
         if n <= 3 {
             return None;
         }
-        let solve = |previous_ut: Option<Vector3<f64>>| -> Option<(f64, Vector3<f64>)> {
+        let solve = |previous_ut: Option<Vector3<f64>>| -> Option<(f64, Vector3<f64>, f64)> {
             let (mut normal, mut rhs, mut chi2) = (Matrix3::zeros(), Vector3::zeros(), 0.0);
+            let mut least_scale: f64 = 1.0;
             for &(signal, c) in signal_and_channel {
                 let sensor = &self.model.sensors[c / 3];
                 let g: Vector3<f64> =
@@ -622,7 +770,9 @@ impl LiveTracker {
                 // Any direction of the gain row may be off: |g| |b|, not g·b.
                 let model_counts =
                     previous_ut.map_or(0.0, |b| CALIBRATED_GAIN_TOLERANCE * g.norm() * b.norm());
-                let w = 1.0 / self.noise_counts[c].hypot(model_counts);
+                let sigma = self.noise_counts[c];
+                let w = 1.0 / sigma.hypot(model_counts);
+                least_scale = least_scale.min((sigma * w).powi(2));
                 let (g, z) = (g * w, signal * w);
                 normal += g * g.transpose();
                 rhs += g * z;
@@ -630,11 +780,12 @@ impl LiveTracker {
             }
             let b_ut = normal.try_inverse()? * rhs;
             let left = (chi2 - rhs.dot(&b_ut)).max(0.0);
-            Some((left / (n - 3) as f64, b_ut))
+            Some((left / (n - 3) as f64, b_ut, least_scale))
         };
-        let (_, first_ut) = solve(None)?;
-        let (value, b_ut) = solve(Some(first_ut))?;
-        (value.is_finite() && b_ut.iter().all(|v| v.is_finite())).then(|| (value, b_ut / UT_PER_T))
+        let (_, first_ut, _) = solve(None)?;
+        let (value, b_ut, scale) = solve(Some(first_ut))?;
+        (value.is_finite() && b_ut.iter().all(|v| v.is_finite()))
+            .then(|| (value, b_ut / UT_PER_T, scale))
     }
 
     /// Sensors a frame must have (the array's).
@@ -702,6 +853,7 @@ impl LiveTracker {
                 state: FixState::Baseline,
                 fix: None,
                 reduced_chi2: 0.0,
+                no_magnet_threshold: self.no_magnet_threshold(),
                 clipped_channels: Vec::new(),
             });
         }
@@ -727,14 +879,19 @@ impl LiveTracker {
         }
         let mut reduced_chi2 = if n > 0 { chi2 / n as f64 } else { 0.0 };
         let mut uniform_t = None;
+        // The weakest magnet as this frame's statistic would see it.
+        let mut weakest = self.weakest_magnet_chi2[0];
         if self.rezero.uniform_aware()
-            && let Some((value, b_t)) = self.uniform_removed_chi2(&signal_and_channel)
+            && let Some((value, b_t, scale)) = self.uniform_removed_chi2(&signal_and_channel)
         {
             reduced_chi2 = value;
             uniform_t = Some(b_t);
+            weakest = self.weakest_magnet_chi2[1] * scale;
         }
-        if n > 0 && reduced_chi2 < NO_MAGNET_REDUCED_CHI2 {
+        let no_magnet_threshold = NO_MAGNET_REDUCED_CHI2.max(WEAKEST_MAGNET_FRACTION * weakest);
+        if n > 0 && reduced_chi2 < no_magnet_threshold {
             self.last_converged = None;
+            self.last_attempt = None;
             if self.rezero.estimate_background && uniform_t.is_some() {
                 self.background_t = uniform_t;
             }
@@ -753,26 +910,33 @@ impl LiveTracker {
                 state: FixState::NoMagnet,
                 fix: None,
                 reduced_chi2,
+                no_magnet_threshold,
                 clipped_channels: clipped,
             });
         }
         // A magnet: the stretch's frames still in the guard may have seen it coming.
         self.pending.clear();
-        let located = self.locator.locate_with_background(
-            raw_counts,
-            &self.offsets_counts,
-            self.last_converged.as_ref(),
-            self.background_t.as_ref(),
-        )?;
+        let located = self.locate_magnet(t_s, raw_counts)?;
         let fix = located.fix;
         let state = if fix.converged {
             self.last_converged = Some(fix.pose);
+            self.failed_cold_t_s = None;
+            self.last_attempt = None;
             if fix.background_t.is_some() {
                 self.background_t = fix.background_t;
             }
             FixState::Fix
         } else {
             self.last_converged = None;
+            let p = &fix.pose;
+            if p.position_m
+                .iter()
+                .chain(p.direction.iter())
+                .all(|v| v.is_finite())
+                && p.direction.norm() > 0.0
+            {
+                self.last_attempt = Some(fix.pose);
+            }
             FixState::NotConverged
         };
         Ok(LiveFix {
@@ -781,7 +945,60 @@ impl LiveTracker {
             state,
             fix: Some(fix),
             reduced_chi2,
+            no_magnet_threshold,
             clipped_channels: located.clipped_channels,
+        })
+    }
+
+    /// Warm from the last converged fix (else from the last attempt), cold when there is
+    /// neither or the warm start did not converge, but at most one cold start per
+    /// [`COLD_RETRY_S`] while none converges (module docs). Of a warm and a cold result the
+    /// converged one, else the smaller residual.
+    fn locate_magnet(&mut self, t_s: f64, raw_counts: &[f64]) -> Result<RawFix, TrackingError> {
+        let warm_from = self.last_converged.or(self.last_attempt);
+        let warm = match &warm_from {
+            Some(pose) => Some(self.locator.locate_with_background(
+                raw_counts,
+                &self.offsets_counts,
+                Some(pose),
+                self.background_t.as_ref(),
+            )?),
+            None => None,
+        };
+        let warm = match warm {
+            Some(w) if w.fix.converged => return Ok(w),
+            other => other,
+        };
+        // A converged fix just lost (the magnet moved fast) searches at once; a clock that
+        // went back does not hold the search off.
+        let cold_due = self.last_converged.is_some()
+            || self
+                .failed_cold_t_s
+                .is_none_or(|t| t_s - t >= COLD_RETRY_S || t_s < t);
+        if !cold_due && let Some(w) = warm {
+            return Ok(w);
+        }
+        let mut cold = self.locator.locate_with_background(
+            raw_counts,
+            &self.offsets_counts,
+            None,
+            self.background_t.as_ref(),
+        )?;
+        if !cold.fix.converged {
+            self.failed_cold_t_s = Some(t_s);
+        }
+        Ok(match warm {
+            Some(w)
+                if !cold.fix.converged
+                    && w.fix.residual_rms_counts <= cold.fix.residual_rms_counts =>
+            {
+                w
+            }
+            Some(_) => {
+                cold.fix.start = StartKind::ColdAfterWarm;
+                cold
+            }
+            None => cold,
         })
     }
 }

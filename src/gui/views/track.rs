@@ -113,14 +113,23 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     ui.horizontal_wrapped(|ui| match live {
         Some(l) if l.state == FixState::NoMagnet => {
             widgets::status_chip(ui, colors::MUTED, "no magnet");
-            ui.label(
-                RichText::new(format!(
-                    "the signal is at the noise level (χ²/n = {:.1}, a magnet gives ≥ {:.0}): \
-                     place the magnet in the array",
-                    l.reduced_chi2, NO_MAGNET_REDUCED_CHI2
-                ))
-                .size(16.0),
-            );
+            // The core's rule (tracking.rs): at the noise level, or above it but far below
+            // anything the magnet gives in the working volume (offsets that drifted).
+            let text = if l.reduced_chi2 < NO_MAGNET_REDUCED_CHI2 {
+                format!(
+                    "the signal is at the noise level (χ²/n = {:.1}; no magnet in the working \
+                     volume below {:.0}): place the magnet in the array",
+                    l.reduced_chi2, l.no_magnet_threshold
+                )
+            } else {
+                format!(
+                    "the signal is above the noise but far below any magnet in the working \
+                     volume (χ²/n = {:.1}; no magnet below {:.0}): the offsets have drifted \
+                     since calibration. Re-zero, or Follow when no magnet",
+                    l.reduced_chi2, l.no_magnet_threshold
+                )
+            };
+            ui.label(RichText::new(text).size(16.0));
         }
         Some(l) if l.state == FixState::Baseline => {
             widgets::status_chip(ui, colors::MUTED, "re-zeroing");

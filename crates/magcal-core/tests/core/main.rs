@@ -24,6 +24,7 @@ mod offsets_estimated;
 mod real_bench;
 mod session_truth;
 mod tracking;
+mod tracking_real_bench;
 mod tracking_rezero;
 mod trusted_results;
 mod units_words;
