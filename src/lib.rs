@@ -6,9 +6,9 @@
 //! See `docs/ARCHITECTURE.md`.
 
 pub use magcal_core::{
-    acquisition, atomic_file, bundle, calibration, captures, evaluation, fit_history, health,
-    localization, model, physics, protocol, rig, session, session_lock, simulator, tracking,
-    volume,
+    acquisition, atomic_file, bundle, calibration, captures, evaluation, fit_choice, fit_history,
+    health, localization, model, physics, protocol, rig, session, session_lock, simulator,
+    tracking, volume,
 };
 
 pub mod cli;

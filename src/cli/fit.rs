@@ -56,10 +56,14 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = HolderArg::Shared)]
     pub holder: HolderArg,
     /// Where to write the bundle (TOML; `-` for standard output, the summary then goes to
-    /// stderr). A session also keeps the fit in its `fits/` folder
-    /// and makes it the active one.
+    /// stderr). A session also keeps the fit in its `fits/` folder and makes it the active
+    /// one unless it is worse than the active fit on the same input (SPEC §13.1).
     #[arg(long)]
     pub out: PathBuf,
+    /// A session's fit becomes its active fit even when it is worse than the active one on
+    /// the same input (by default it is then kept, not made active; SPEC §13.1).
+    #[arg(long)]
+    pub make_active: bool,
 }
 
 /// Most iterations `--iterations` accepts (the core's limit).
@@ -257,9 +261,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let saved = match input.session.as_mut() {
         Some(session) if keeps_fit => {
             let before = session.warnings.len();
+            let activation = if args.make_active {
+                crate::fit_choice::Activation::Operator
+            } else {
+                crate::fit_choice::Activation::ByRule
+            };
             let saved = session
-                .save_fit(&bundle, "magcal fit")
+                .save_fit_chosen(&bundle, "magcal fit", activation)
                 .with_context(|| format!("keeping the fit in {}", input.description))?;
+            // Its curves beside the bundle, as the workbench keeps them (SPEC §13.1).
+            session
+                .save_fit_history(saved.0.id, &result.history)
+                .with_context(|| format!("keeping the fit's history in {}", input.description))?;
             session.release_lock();
             for w in &session.warnings[before..] {
                 eprintln!("magcal: warning: {w}");
@@ -328,9 +341,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         outln!(summary; "drift       {}", drift.describe(&input.rig.sensor_ids()))?;
     }
     outln!(summary; "bundle      {}", output::describe(&args.out))?;
-    if let (Some(record), Some(session)) = (saved, &input.session) {
+    if let (Some((record, choice)), Some(session)) = (saved, &input.session) {
+        let status = match &choice {
+            crate::fit_choice::Choice::Active { why } => format!("active: {why}"),
+            crate::fit_choice::Choice::Kept { reason } => {
+                format!("{reason}; --make-active makes it the active fit")
+            }
+        };
         outln!(summary;
-            "session     kept as fit {} in {} (active)",
+            "session     kept as fit {} in {} ({status})",
             record.id,
             session.dir().join(&record.file).display()
         )?;

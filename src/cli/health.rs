@@ -129,7 +129,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .context("serialising the health report")?;
         outln!("{text}")?;
     } else {
-        out!("{}", table(&report, &input.rig, &input.description))?;
+        // A session's exclusions (when they apply) are said per excluded sensor.
+        let exclusions = input
+            .session
+            .as_ref()
+            .filter(|_| args.rig.is_none() && !args.ignore_exclusions)
+            .map(|s| s.exclusions());
+        out!(
+            "{}",
+            table_with_exclusions(&report, &input.rig, &input.description, exclusions)
+        )?;
     }
     if args.strict {
         let failures = report.strict_failures();
@@ -152,14 +161,26 @@ fn session_fit(input: &super::input::Input, rig_override: bool) -> anyhow::Resul
     else {
         return Ok(None);
     };
+    // What changed, as the Health screen says it: "sensor 12 excluded since fit 3".
     let stale = if session.fit_is_current(record.id) == Some(false) {
-        " (stale: the captures or exclusions changed since)"
+        let changes = crate::health::exclusion_changes_since(
+            record.id,
+            &bundle,
+            session.exclusions(),
+            &session.effective_captures(),
+            &session.rig,
+        );
+        if changes.is_empty() {
+            format!(" (stale: the captures changed since fit {})", record.id)
+        } else {
+            format!(" (stale: {})", changes.join("; "))
+        }
     } else {
-        ""
+        String::new()
     };
     eprintln!(
         "magcal: checking against the session's active fit: {}{stale}",
-        record.summary()
+        record.summary_in(magcal_core::display_unit::DisplayUnit::of_rig(&session.rig))
     );
     // Named without the solver's misfit, which is not the residual the table shows.
     Ok(Some(Fit::from_bundle(
@@ -216,6 +237,19 @@ fn where_(s: &SensorHealth, axis: Option<Axis>) -> String {
 
 /// The human-readable report.
 pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) -> String {
+    table_with_exclusions(report, rig, description, None)
+}
+
+/// [`table`], with the operator's `exclusions`: an excluded sensor's status is "excl" and
+/// what it was excluded for is listed (the core's words, as the Health screen shows them).
+pub fn table_with_exclusions(
+    report: &HealthReport,
+    rig: &crate::rig::Rig,
+    description: &str,
+    exclusions: Option<&crate::health::SuggestedExclusions>,
+) -> String {
+    let excluded_line =
+        |id: u32| exclusions.and_then(|e| crate::health::excluded_sensor_line(id, e));
     let mut out = String::new();
     let ((s_ok, s_warn, s_fail), (p_ok, p_warn, p_fail)) = report.counts();
     let _ = writeln!(out, "Health of {description} (rig {})", rig.name);
@@ -253,7 +287,12 @@ pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) ->
     }
     let _ = writeln!(out);
     for s in &report.sensors {
-        let _ = write!(out, "{:>6}  {:<6}", s.id, tag(s.status));
+        let status = if excluded_line(s.id).is_some() {
+            "excl"
+        } else {
+            tag(s.status)
+        };
+        let _ = write!(out, "{:>6}  {:<6}", s.id, status);
         for (metric, digits, _) in &columns {
             let _ = write!(out, " {:>10}", cell(s.metric(*metric), *digits));
         }
@@ -293,6 +332,17 @@ pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) ->
                 f.kind.as_str(),
                 f.message
             );
+        }
+    }
+    let excluded: Vec<(u32, String)> = report
+        .sensors
+        .iter()
+        .filter_map(|s| excluded_line(s.id).map(|line| (s.id, line)))
+        .collect();
+    if !excluded.is_empty() {
+        let _ = writeln!(out, "Excluded by the operator:");
+        for (id, line) in excluded {
+            let _ = writeln!(out, "  sensor {id:<4} {line}");
         }
     }
     let poses: Vec<_> = report

@@ -66,6 +66,10 @@ pub struct FitRecord {
     pub options: FitOptions,
     /// One line about how it ended and how long it took.
     pub summary: String,
+    /// The convergence history kept beside a fit restored from the session (`fits/`), so its
+    /// curves are drawn again; `None` for a fit of this window (its `result` has it) or one
+    /// kept without it.
+    pub restored_history: Option<Arc<Vec<crate::calibration::IterationRecord>>>,
 }
 
 impl FitRecord {
@@ -112,6 +116,10 @@ pub struct Results {
     pub cross_validation: Option<Stamped<CrossValidationOutcome>>,
     pub cramer_rao: Option<Stamped<CramerRaoOutcome>>,
     pub health: Option<Stamped<HealthRecord>>,
+    /// What the operator changed since the active fit, when it is the exclusions ("sensor 12
+    /// excluded since fit 3", [`crate::health::exclusion_changes_since`]): the stale notes say
+    /// it. Cleared by a new or re-activated fit.
+    pub fit_changes: Vec<String>,
     /// What the export screen wrote, and where.
     pub exported: Vec<Stamped<(String, PathBuf)>>,
 }
@@ -147,6 +155,7 @@ impl Results {
 
     fn activate(&mut self, record: FitRecord, captures: u64) {
         self.now.fit += 1;
+        self.fit_changes.clear();
         if let Some(previous) = self.fit.take().map(|f| f.value)
             && previous.result.is_some()
         {
@@ -162,6 +171,16 @@ impl Results {
                 fit: self.now.fit,
             },
         });
+    }
+
+    /// Keeps `record`, a fit of this window not made active (the session's rule kept it), with
+    /// its full result for a later Make active; the active fit and everything made from it
+    /// stay as they are.
+    pub fn keep_earlier_fit(&mut self, record: FitRecord) {
+        self.earlier_fits
+            .retain(|f| f.id != record.id || f.id.is_none());
+        self.earlier_fits.insert(0, record);
+        self.earlier_fits.truncate(MAX_EARLIER_FITS);
     }
 
     /// Takes this window's earlier fit with session id `id`, if it is kept.
@@ -191,8 +210,34 @@ impl Results {
         }
     }
 
+    /// [`Self::staleness`], saying what changed when the exclusions did: "stale: sensor 12
+    /// excluded since fit 3 — refit".
+    pub fn staleness_text(&self, stage: Stage) -> Option<String> {
+        let reason = self.staleness(stage)?;
+        if self.fit_changes.is_empty() {
+            return Some(reason.to_string());
+        }
+        let changes = self.fit_changes.join("; ");
+        Some(match reason {
+            STALE_AFTER_CAPTURES_REFIT => format!("stale: {changes} — refit"),
+            STALE_AFTER_CAPTURES => format!("stale: {changes} — refit, then check again"),
+            other => other.to_string(),
+        })
+    }
+
     pub fn is_stale(&self, stage: Stage) -> bool {
         self.staleness(stage).is_some()
+    }
+
+    /// The active fit's convergence history: its full result's, or the one kept beside a fit
+    /// restored from the session.
+    pub fn convergence_history(&self) -> Option<&[crate::calibration::IterationRecord]> {
+        let fit = &self.fit.as_ref()?.value;
+        match (&fit.result, &fit.restored_history) {
+            (Some(r), _) => Some(&r.history),
+            (None, Some(h)) => Some(h.as_slice()),
+            (None, None) => None,
+        }
     }
 
     /// The active fit's full result (current or not; `None` for a fit restored from disk).
@@ -259,6 +304,7 @@ mod tests {
             input: Some(input),
             options,
             summary: format!("fit {id}"),
+            restored_history: None,
         };
         (record, report)
     }

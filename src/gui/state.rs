@@ -290,13 +290,18 @@ impl ActiveSession {
         let Some((record, bundle)) = self.session.active_fit()? else {
             return Ok(None);
         };
-        let current = self
-            .session
-            .fit_input(true)
-            .is_ok_and(|f| f.input.digest_hex() == record.input_digest);
+        let current = self.session.fit_is_current(record.id) == Some(true);
+        // Its convergence curves, kept beside the bundle (none for an older or imported fit;
+        // a damaged file loses only the curves, said in the log by the caller's summary).
+        let history = self.session.fit_history_records(record.id);
+        let history_note = match &history {
+            Err(e) => format!(" (its convergence history is not shown: {e})"),
+            Ok(_) => String::new(),
+        };
+        let restored_history = history.ok().flatten().map(std::sync::Arc::new);
         let method = crate::calibration::Method::parse(&record.method).unwrap_or_default();
         let summary = format!(
-            "{} (restored from the session)",
+            "{} (restored from the session){history_note}",
             record.summary_in(self.display_unit())
         );
         self.results.set_restored_fit(
@@ -307,6 +312,7 @@ impl ActiveSession {
                 input: None,
                 options: crate::calibration::FitOptions::with_method(method),
                 summary: summary.clone(),
+                restored_history,
             },
             current,
         );

@@ -149,7 +149,7 @@ pub fn stale_note(
     results: Option<&crate::gui::results::Results>,
     stage: crate::gui::results::Stage,
 ) -> bool {
-    match results.and_then(|r| r.staleness(stage)) {
+    match results.and_then(|r| r.staleness_text(stage)) {
         Some(reason) => {
             ui.label(
                 RichText::new(format!("▲ {reason}"))

@@ -570,14 +570,17 @@ pub fn bundle_label(
         }
     };
     match session.kept_fit_with_bytes(bytes) {
+        // Named as the fit list names it (method, time, misfit, exclusions), so the report
+        // says which fit it is of.
         Some(f) => format!(
-            "fit {} of the session{} ({})",
+            "fit {} of the session{} ({}; {})",
             f.id,
             if session.fits().active == Some(f.id) {
                 ", active"
             } else {
                 ""
             },
+            f.summary_in(magcal_core::display_unit::DisplayUnit::of_rig(&session.rig)),
             f.file
         ),
         None => match file {

@@ -2,6 +2,7 @@
 //! malformed inputs, the device/record pair through a pseudo-terminal, and `magcal health`.
 
 mod acquisition;
+mod active_fit;
 mod commands;
 mod disk;
 mod example_rigs;

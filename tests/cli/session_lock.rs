@@ -39,12 +39,12 @@ fn kept(session: &Path) -> FitHistory {
     h
 }
 
-/// Bundle files in `fits/` (not the index).
+/// Bundle files in `fits/` (not the index, nor the histories kept beside them).
 fn bundle_files(session: &Path) -> Vec<String> {
     let mut names: Vec<String> = std::fs::read_dir(session.join("fits"))
         .map(|d| {
             d.map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-                .filter(|n| n != "index.toml")
+                .filter(|n| n != "index.toml" && n.ends_with(".toml"))
                 .collect()
         })
         .unwrap_or_default();

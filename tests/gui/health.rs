@@ -213,7 +213,12 @@ fn failed_sensors_are_listed_first_and_clicking_one_shows_its_findings() {
     });
     let (id, reason) = excluded.expect("an ExcludeSensor action");
     assert_eq!(id, 20);
-    assert!(reason.contains("Sensor 20"), "{reason}");
+    // What it is excluded for, and its findings as they were (issue 21 item 4).
+    assert!(
+        reason.starts_with("saturated ")
+            && reason.contains("(findings before exclusion: fail saturated"),
+        "{reason}"
+    );
 }
 
 #[test]

@@ -9,8 +9,9 @@ use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
 use magcal::gui::app::Workbench;
 use magcal::gui::command::Command;
+use magcal::gui::results::Stage;
 use magcal::gui::state::View;
-use magcal::health::HealthReport;
+use magcal::health::{FindingKind, HealthReport};
 use magcal::protocol::Protocol;
 use magcal::rig::Rig;
 use magcal::session::{Session, SessionMeta};
@@ -509,4 +510,119 @@ fn a_drifting_sensor_is_a_finding_on_the_health_screen_and_the_fit_says_the_drif
         "{line}"
     );
     h.get_by_label(&line);
+}
+
+/// Issue 21 item 4: a sensor whose mount moved beyond the tolerance, excluded and refitted
+/// without it, is shown as "excluded: moved … (findings before exclusion: …)", never as "ok";
+/// the stale note after the exclusion says what changed, and the check names the active fit.
+#[test]
+fn an_excluded_moved_sensor_says_why_and_the_stale_note_says_what_changed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let truth_rig = Rig::default_rig();
+    let protocol = Protocol::default_protocol();
+    let config = SimConfig {
+        frames_per_step: Some(10),
+        test_poses: 0,
+        // Mounts close to nominal, but for the one below.
+        position_sigma_m: 0.001,
+        ..SimConfig::default()
+    };
+    let simulated = simulate_session(&truth_rig, &protocol, &config);
+    // The rig file puts sensor 12 30 mm from where it sits, beyond the 20 mm mounting
+    // tolerance: the fit finds it moved.
+    let mut rig = truth_rig.clone();
+    let index = rig.sensors.iter().position(|s| s.id == 12).unwrap();
+    rig.sensors[index].position_m.x += 0.030;
+    let dir = tmp.path().join("moved");
+    let mut session = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
+    simulated.append_to(&mut session).unwrap();
+    drop(session);
+
+    let (mut h, _) = check_health_of(tmp.path(), &dir);
+    let ctx = h.ctx.clone();
+    let fitted = |wb: &Workbench, n: usize| {
+        wb.state
+            .tasks()
+            .is_none_or(|t| t.fit.is_none() && t.health.is_none())
+            && wb
+                .state
+                .session
+                .as_ref()
+                .is_some_and(|a| a.session.fits().fits.len() == n)
+    };
+    h.state_mut().apply(&ctx, Command::StartFit);
+    assert!(step_until(&mut h, Duration::from_secs(120), |wb| fitted(
+        wb, 1
+    )));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Health));
+    h.run_steps(2);
+    h.get_by_label_contains("Check against the active fit (fit 1, ")
+        .click();
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .results()
+        .is_some_and(
+            |r| r.health.is_some() && !r.is_stale(Stage::Health)
+        )));
+    h.run_steps(2);
+    let moved = |wb: &Workbench| {
+        wb.state
+            .results()
+            .and_then(|r| r.health_report())
+            .and_then(|r| r.sensor(12))
+            .is_some_and(|s| s.worst(FindingKind::Moved).is_some())
+    };
+    assert!(moved(h.state()), "the check finds sensor 12 moved");
+    h.get_by_label("Sensor 12").click();
+    h.run_steps(2);
+    h.get_by_label("Exclude sensor 12").click();
+    h.run_steps(3);
+    // The stale note says what changed.
+    h.get_by_label("▲ stale: sensor 12 excluded since fit 1 — refit, then check again");
+    let reason = h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .session
+        .exclusions()
+        .items[0]
+        .reason
+        .clone();
+    assert!(
+        reason.starts_with("moved ")
+            && reason.contains("mm beyond the 20 mm tolerance (findings before exclusion: ")
+            && reason.contains(" moved "),
+        "{reason}"
+    );
+
+    // Refit without it and check again: it is "excluded", with what it was found to be.
+    h.state_mut().apply(&ctx, Command::StartFit);
+    assert!(step_until(&mut h, Duration::from_secs(120), |wb| fitted(
+        wb, 2
+    )));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Health));
+    h.run_steps(2);
+    h.get_by_label_contains("Check against the active fit (fit 2, ")
+        .click();
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .results()
+        .is_some_and(
+            |r| r.health.is_some() && !r.is_stale(Stage::Health)
+        )));
+    h.run_steps(2);
+    assert!(
+        !moved(h.state()),
+        "the fit without it finds nothing of its own"
+    );
+    h.get_by_label("Sensor 12").click();
+    h.run_steps(2);
+    h.get_by_label(&format!("excluded: {reason}"));
+    assert!(
+        h.query_by_label("No findings: this sensor looks healthy.")
+            .is_none()
+    );
+    assert!(h.query_by_label("ok (excl.)").is_none());
 }

@@ -23,6 +23,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::atomic_file;
 use crate::bundle::CalibrationBundle;
+use crate::calibration::{IterationRecord, SensorParams};
+use crate::fit_choice::{Activation, Choice};
 use crate::session_lock::SessionLock;
 
 /// The folder inside a session that holds its fits.
@@ -46,6 +48,13 @@ pub enum FitHistoryError {
     Bundle(#[from] crate::bundle::BundleError),
     #[error("{}: no fit {id} in this session", dir.display())]
     NoSuchFit { dir: PathBuf, id: u32 },
+    /// A damaged convergence history beside a bundle.
+    #[error("{}: line {line}: {message}", path.display())]
+    History {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
     /// An entry naming a file outside the session's `fits/` folder.
     #[error("{}: fit {id} names `{file}`, which is not a bundle in {FITS_DIR}/; not read", dir.display())]
     Outside { dir: PathBuf, id: u32, file: String },
@@ -76,6 +85,14 @@ pub struct FitRecord {
     /// Where the fit came from: "gui", "cli", "imported" (a legacy bundle.toml).
     #[serde(default)]
     pub origin: String,
+    /// What the fit left out ("sensor 12, pose 4"); empty when nothing (or in an index
+    /// written before this was recorded).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub excluded: String,
+    /// Why this fit was not made active when it was made ([`crate::fit_choice`]: "not made
+    /// active: worse than fit 3 by …"); cleared once the operator makes it active.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub not_made_active: Option<String>,
 }
 
 impl FitRecord {
@@ -102,7 +119,26 @@ impl FitRecord {
             input_digest: bundle.input_digest.clone(),
             held_out_error_mm: None,
             origin: origin.to_string(),
+            excluded: describe_excluded(bundle),
+            not_made_active: None,
         }
+    }
+
+    /// The first 8 hex digits of the input digest: enough to tell inputs apart in a list.
+    pub fn short_digest(&self) -> &str {
+        self.input_digest
+            .get(..8)
+            .unwrap_or(self.input_digest.as_str())
+    }
+
+    /// The fit list's line: [`FitRecord::summary_in`], then the input's short digest and,
+    /// for a fit kept but not made active, why.
+    pub fn list_line_in(&self, unit: crate::display_unit::DisplayUnit) -> String {
+        let mut line = format!("{} · input {}", self.summary_in(unit), self.short_digest());
+        if let Some(why) = &self.not_made_active {
+            line.push_str(&format!(" · {why}"));
+        }
+        line
     }
 
     /// One line for lists: "fit 2 · bundle · 2026-12-16 09:12 · 0.158 counts rms".
@@ -127,8 +163,42 @@ impl FitRecord {
         if let Some(e) = self.held_out_error_mm {
             line.push_str(&format!(" · held-out {e:.3} mm"));
         }
+        if !self.excluded.is_empty() {
+            line.push_str(&format!(" · excluded {}", self.excluded));
+        }
         line
     }
+}
+
+/// "sensor 12, channel s03_y, pose 4": what a bundle's fit left out, in its words.
+fn describe_excluded(bundle: &CalibrationBundle) -> String {
+    use crate::calibration::ExcludedItem;
+    let items: Vec<String> = bundle
+        .excluded
+        .iter()
+        .map(|e| match e.item {
+            ExcludedItem::Sensor { id } => format!("sensor {id}"),
+            ExcludedItem::Channel { index } => {
+                // Named by the sensor's id, as everywhere else.
+                match bundle.sensors.get(index / 3) {
+                    Some(s) => format!("sensor {} {}", s.id, ["x", "y", "z"][index % 3]),
+                    None => format!("channel {index}"),
+                }
+            }
+            ExcludedItem::Pose { index } => format!("pose {index}"),
+        })
+        .collect();
+    const SHOWN: usize = 4;
+    let mut text = items
+        .iter()
+        .take(SHOWN)
+        .cloned()
+        .collect::<Vec<_>>()
+        .join(", ");
+    if items.len() > SHOWN {
+        text.push_str(&format!(" and {} more", items.len() - SHOWN));
+    }
+    text
 }
 
 /// Every fit of a session, and which is active.
@@ -310,6 +380,23 @@ impl FitHistory {
         origin: &str,
         warnings: &mut Vec<String>,
     ) -> Result<FitRecord, FitHistoryError> {
+        let unit = crate::display_unit::DisplayUnit::Counts;
+        self.add_chosen(lock, bundle, origin, Activation::Operator, unit, warnings)
+            .map(|(record, _)| record)
+    }
+
+    /// [`Self::add`], the new fit made active only as [`crate::fit_choice::choose`] decides
+    /// against the active fit on disk (`activation`: by the rule or because the operator said
+    /// so; misfits said in `unit`). A fit not made active is kept with the reason.
+    pub fn add_chosen(
+        &mut self,
+        lock: &SessionLock,
+        bundle: &CalibrationBundle,
+        origin: &str,
+        activation: Activation,
+        unit: crate::display_unit::DisplayUnit,
+        warnings: &mut Vec<String>,
+    ) -> Result<(FitRecord, Choice), FitHistoryError> {
         let dir = lock.dir();
         let fits_dir = dir.join(FITS_DIR);
         std::fs::create_dir_all(&fits_dir).map_err(|error| FitHistoryError::Io {
@@ -323,12 +410,16 @@ impl FitHistory {
             let _ = std::fs::remove_file(dir.join(&file));
             return Err(e.into());
         }
-        let record = FitRecord::for_bundle(id, file, bundle, origin);
+        let mut record = FitRecord::for_bundle(id, file, bundle, origin);
+        let choice = crate::fit_choice::choose(&record, on_disk.active(), activation, unit);
+        match &choice {
+            Choice::Active { .. } => on_disk.active = Some(id),
+            Choice::Kept { reason } => record.not_made_active = Some(reason.clone()),
+        }
         on_disk.fits.push(record.clone());
-        on_disk.active = Some(id);
         on_disk.save_index(dir)?;
         *self = on_disk;
-        Ok(record)
+        Ok((record, choice))
     }
 
     /// Makes fit `id` the active one (read–modify–write of the index on disk, as [`Self::add`]).
@@ -347,6 +438,10 @@ impl FitHistory {
             });
         }
         on_disk.active = Some(id);
+        // The operator chose it: what the rule said when it was made no longer holds.
+        if let Some(f) = on_disk.fits.iter_mut().find(|f| f.id == id) {
+            f.not_made_active = None;
+        }
         on_disk.save_index(dir)?;
         *self = on_disk;
         Ok(())
@@ -390,6 +485,175 @@ impl FitHistory {
         }
         Ok(CalibrationBundle::load(&dir.join(&f.file))?)
     }
+}
+
+/// At most this many iteration records are kept beside a fit (evenly spaced, first and last
+/// kept): the plots draw a few hundred points per curve anyway, and a 5000-iteration paper fit
+/// would otherwise keep megabytes.
+pub const MAX_KEPT_RECORDS: usize = 256;
+
+/// The file beside fit `file`'s bundle holding its convergence history
+/// (`fits/fit-003-bundle.history.csv`; SPEC §13.1). Not a `.toml`, so rebuilding the index
+/// from the bundles never takes it for one.
+pub fn history_file(file: &str) -> String {
+    let stem = file.strip_suffix(".toml").unwrap_or(file);
+    format!("{stem}.history.csv")
+}
+
+const HISTORY_HEADER: &str = "iteration,total_cost_counts2,sensor_index,k_x,k_y,k_z,\
+     position_x_m,position_y_m,position_z_m,m_xx,m_xy,m_xz,m_yx,m_yy,m_yz,m_zx,m_zy,m_zz";
+
+/// The records of `history` kept beside a fit: every one up to [`MAX_KEPT_RECORDS`], else
+/// that many evenly spaced with the first and the last.
+fn kept_records(history: &[IterationRecord]) -> Vec<&IterationRecord> {
+    let n = history.len();
+    if n <= MAX_KEPT_RECORDS {
+        return history.iter().collect();
+    }
+    let mut picked: Vec<usize> = (0..MAX_KEPT_RECORDS)
+        .map(|i| i * (n - 1) / (MAX_KEPT_RECORDS - 1))
+        .collect();
+    picked.dedup();
+    picked.iter().map(|&i| &history[i]).collect()
+}
+
+impl FitHistory {
+    /// Keeps fit `id`'s convergence history beside its bundle (written whole, atomically,
+    /// under the session's lock), so a reopened session draws its curves.
+    pub fn save_history(
+        &self,
+        lock: &SessionLock,
+        id: u32,
+        history: &[IterationRecord],
+    ) -> Result<(), FitHistoryError> {
+        let dir = lock.dir();
+        let f = self.get(id).ok_or_else(|| FitHistoryError::NoSuchFit {
+            dir: dir.to_path_buf(),
+            id,
+        })?;
+        let mut text = format!(
+            "# The convergence history of {} (magcal): one row per iteration and fitted sensor.\n\
+             {HISTORY_HEADER}\n",
+            f.file
+        );
+        for r in kept_records(history) {
+            for (index, p) in r.sensor_indices.iter().zip(&r.sensors) {
+                text.push_str(&format!("{},{:e},{index}", r.iteration, r.total_cost));
+                for v in p.k.iter().chain(p.position_m.iter()) {
+                    text.push_str(&format!(",{v:e}"));
+                }
+                // Row by row, as the header says.
+                for row in 0..3 {
+                    for col in 0..3 {
+                        text.push_str(&format!(",{:e}", p.m[(row, col)]));
+                    }
+                }
+                text.push('\n');
+            }
+        }
+        atomic_file::write_atomic_str(&dir.join(history_file(&f.file)), &text)?;
+        Ok(())
+    }
+
+    /// Fit `id`'s convergence history as kept beside its bundle; `Ok(None)` when none was kept
+    /// (a fit of an older version, an imported bundle). A damaged file is an error naming
+    /// its line.
+    pub fn load_history(
+        &self,
+        dir: &Path,
+        id: u32,
+    ) -> Result<Option<Vec<IterationRecord>>, FitHistoryError> {
+        let f = self.get(id).ok_or_else(|| FitHistoryError::NoSuchFit {
+            dir: dir.to_path_buf(),
+            id,
+        })?;
+        if !is_bundle_path(&f.file) {
+            return Err(FitHistoryError::Outside {
+                dir: dir.to_path_buf(),
+                id,
+                file: f.file.clone(),
+            });
+        }
+        let path = dir.join(history_file(&f.file));
+        let text = match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(error) => return Err(FitHistoryError::Io { path, error }),
+        };
+        parse_history(&text)
+            .map(Some)
+            .map_err(|(line, message)| FitHistoryError::History {
+                path,
+                line,
+                message,
+            })
+    }
+}
+
+/// The records of a history file; the error is (line, what is wrong).
+fn parse_history(text: &str) -> Result<Vec<IterationRecord>, (usize, String)> {
+    let mut records: Vec<IterationRecord> = Vec::new();
+    let mut header_seen = false;
+    for (i, line) in text.lines().enumerate() {
+        let line_no = i + 1;
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        if !header_seen {
+            if line != HISTORY_HEADER {
+                return Err((line_no, "not the history header".into()));
+            }
+            header_seen = true;
+            continue;
+        }
+        let cells: Vec<&str> = line.split(',').collect();
+        if cells.len() != 18 {
+            return Err((line_no, format!("{} fields, 18 expected", cells.len())));
+        }
+        let number = |k: usize| -> Result<f64, (usize, String)> {
+            cells[k]
+                .parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| {
+                    (
+                        line_no,
+                        format!("field {} `{}` is not a number", k + 1, cells[k]),
+                    )
+                })
+        };
+        let whole = |k: usize| -> Result<usize, (usize, String)> {
+            cells[k].parse::<usize>().map_err(|_| {
+                (
+                    line_no,
+                    format!("field {} `{}` is not a count", k + 1, cells[k]),
+                )
+            })
+        };
+        let iteration = whole(0)?;
+        let total_cost = number(1)?;
+        let sensor_index = whole(2)?;
+        let v: Vec<f64> = (3..18).map(number).collect::<Result<_, _>>()?;
+        let params = SensorParams {
+            k: nalgebra::Vector3::new(v[0], v[1], v[2]),
+            position_m: nalgebra::Vector3::new(v[3], v[4], v[5]),
+            m: nalgebra::Matrix3::from_row_slice(&v[6..15]),
+        };
+        match records.last_mut() {
+            Some(r) if r.iteration == iteration => {
+                r.sensors.push(params);
+                r.sensor_indices.push(sensor_index);
+            }
+            _ => records.push(IterationRecord {
+                iteration,
+                total_cost,
+                sensors: vec![params],
+                sensor_indices: vec![sensor_index],
+            }),
+        }
+    }
+    Ok(records)
 }
 
 /// Whether an index entry's `file` names a bundle the session owns: `fits/NAME` (one plain
@@ -487,6 +751,57 @@ mod tests {
         for f in &on_disk.fits {
             assert_eq!(CalibrationBundle::load(&dir.join(&f.file)).unwrap(), bundle);
         }
+    }
+
+    /// Issue 21 item 3: a fit's convergence history is kept beside its bundle and read back
+    /// as it was (a long one thinned to [`MAX_KEPT_RECORDS`], first and last kept).
+    #[test]
+    fn a_fits_history_is_kept_beside_its_bundle() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
+        let mut h = FitHistory::default();
+        let record = h
+            .add(&lock(dir), &demo_bundle(), "test", &mut Vec::new())
+            .unwrap();
+        assert_eq!(
+            h.load_history(dir, record.id).unwrap(),
+            None,
+            "none kept yet"
+        );
+        let params = |i: usize| SensorParams {
+            k: nalgebra::Vector3::new(1.0e6 + i as f64, 2.0e6 / 3.0, 3.0),
+            position_m: nalgebra::Vector3::new(0.1 / 3.0, -0.2, i as f64 * 1e-3),
+            m: nalgebra::Matrix3::new(1.0, 0.1, 0.2, 0.3, 1.0, 0.4, 0.5, 0.6, 1.0 / 7.0),
+        };
+        let history: Vec<IterationRecord> = (0..600)
+            .map(|i| IterationRecord {
+                iteration: i,
+                total_cost: 1.0 / (i as f64 + 1.0),
+                sensors: vec![params(i), params(i + 1)],
+                sensor_indices: vec![0, 2],
+            })
+            .collect();
+        h.save_history(&lock(dir), record.id, &history[..3])
+            .unwrap();
+        assert_eq!(
+            h.load_history(dir, record.id).unwrap().unwrap(),
+            history[..3],
+            "read back bit for bit"
+        );
+        h.save_history(&lock(dir), record.id, &history).unwrap();
+        let back = h.load_history(dir, record.id).unwrap().unwrap();
+        assert_eq!(back.len(), MAX_KEPT_RECORDS);
+        assert_eq!(back.first(), history.first());
+        assert_eq!(back.last(), history.last());
+        // Rebuilding the index from the bundles never lists it as a fit.
+        std::fs::remove_file(dir.join(FITS_DIR).join(FITS_INDEX_FILE)).unwrap();
+        assert_eq!(FitHistory::load(dir, &mut Vec::new()).fits.len(), 1);
+        // A damaged file names its line.
+        let path = dir.join(history_file(&record.file));
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, text.replacen("\n0,1e0,0,", "\n0,1e0,x,", 1)).unwrap();
+        let err = h.load_history(dir, record.id).unwrap_err().to_string();
+        assert!(err.contains("line 3") && err.contains("`x`"), "{err}");
     }
 
     #[test]

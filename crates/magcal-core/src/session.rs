@@ -378,6 +378,10 @@ impl Session {
         })?;
         write_new(&dir.join(RIG_FILE), &rig.to_toml_string())?;
         write_new(&dir.join(PROTOCOL_FILE), &protocol.to_toml_string())?;
+        // The session holds the rig and protocol as its files say (SPEC §13.1): a reopen, a
+        // command and this handle then build the same fit input, bit for bit.
+        let rig = &Rig::load(&dir.join(RIG_FILE))?;
+        let protocol = &Protocol::load(&dir.join(PROTOCOL_FILE))?;
         write_new(
             &dir.join(CAPTURES_FILE),
             &format!(
@@ -841,6 +845,9 @@ impl Session {
         let len_before = self.append(&path, &line, was_unterminated)?;
         self.captures_unterminated = false;
         let row = self.rows.captures.len();
+        // Kept as the file holds it (rounded as written), not as measured: the fit input of
+        // this handle is then the one a reopen or another process reads (SPEC §13.1).
+        let capture = as_written(&capture, self.captures_columns).unwrap_or(capture);
         if let Some(step) = step {
             let entry = JournalEntry {
                 row: Some(row),
@@ -1171,7 +1178,8 @@ impl Session {
         } else {
             crate::atomic_file::write_atomic_str(&path, &exclusions.to_toml_string())?;
         }
-        self.exclusions = exclusions;
+        // As a reopen reads them back (SPEC §13.1).
+        self.exclusions = load_exclusions(&self.dir).unwrap_or(exclusions);
         Ok(())
     }
 
@@ -1242,6 +1250,45 @@ impl Session {
         })
     }
 
+    /// Saves `bundle` as a new fit of this session, made active as the one rule says
+    /// ([`crate::fit_choice::choose`]: not worse than the active fit on the same input, or
+    /// the operator says so); otherwise kept with the reason. The workbench and `magcal fit`
+    /// both save here. Returns the record and the choice (for the message).
+    pub fn save_fit_chosen(
+        &mut self,
+        bundle: &CalibrationBundle,
+        origin: &str,
+        activation: crate::fit_choice::Activation,
+    ) -> Result<(FitRecord, crate::fit_choice::Choice), SessionError> {
+        let unit = crate::display_unit::DisplayUnit::of_rig(&self.rig);
+        self.locked(|s, lock| {
+            let mut warnings = Vec::new();
+            let saved = s
+                .fits
+                .add_chosen(lock, bundle, origin, activation, unit, &mut warnings);
+            s.note(warnings);
+            Ok(saved?)
+        })
+    }
+
+    /// Keeps fit `id`'s convergence history beside its bundle (SPEC §13.1), so reopening the
+    /// session draws its curves; the workbench and `magcal fit` both keep it.
+    pub fn save_fit_history(
+        &mut self,
+        id: u32,
+        history: &[crate::calibration::IterationRecord],
+    ) -> Result<(), SessionError> {
+        self.locked(|s, lock| Ok(s.fits.save_history(lock, id, history)?))
+    }
+
+    /// Fit `id`'s convergence history as kept beside its bundle; `None` when none was kept.
+    pub fn fit_history_records(
+        &self,
+        id: u32,
+    ) -> Result<Option<Vec<crate::calibration::IterationRecord>>, SessionError> {
+        Ok(self.fits.load_history(&self.dir, id)?)
+    }
+
     /// Makes fit `id` the active one (the one views and exports use), as [`Self::save_fit`].
     pub fn set_active_fit(&mut self, id: u32) -> Result<(), SessionError> {
         self.locked(|s, lock| {
@@ -1283,9 +1330,30 @@ impl Session {
     /// digest matches); `None` when the current input cannot be built.
     pub fn fit_is_current(&self, id: u32) -> Option<bool> {
         let record = self.fits.get(id)?;
-        let now = self.fit_input(true).ok()?;
-        Some(now.input.digest_hex() == record.input_digest)
+        Some(self.input_digest().ok()? == record.input_digest)
     }
+
+    /// The digest of this session's fit input (captures and exclusions applied, offsets as
+    /// `Auto`): the one staleness rule (SPEC §13.1). It is a function of the session's files
+    /// alone: this handle keeps what it writes as a reopen reads it back (captures as
+    /// rounded in `captures.csv`, the rig, protocol and exclusions as parsed from their
+    /// files), so the window that captured, a reopen and every command agree.
+    pub fn input_digest(&self) -> Result<String, SessionError> {
+        Ok(self.fit_input(true)?.input.digest_hex())
+    }
+}
+
+/// `capture` as `captures.csv` holds it once written with `columns`: its row formatted and
+/// parsed back, so what a session keeps in memory is what a reopen reads. `None` only if the
+/// row would not parse (it was just formatted by the same code).
+fn as_written(capture: &Capture, columns: captures::Columns) -> Option<Capture> {
+    let text = format!(
+        "{}\n{}\n",
+        captures::header_for(capture.sensor_count(), columns),
+        captures::format_row(capture, columns)
+    );
+    let mut parsed = CaptureSet::read_csv_rows(text.as_bytes(), "a capture").ok()?;
+    parsed.rows.pop()?.capture.ok()
 }
 
 /// Reads `exclusions.toml` of the session in `dir` (none when there is no file); a damaged
@@ -1941,6 +2009,53 @@ mod tests {
         for (a, b) in eff.captures[2].mean_counts.iter().zip(&redo.mean_counts) {
             assert!((a - b).abs() < 1e-4);
         }
+    }
+
+    /// Issue 21 item 3: the handle that captured (means as measured, unrounded), a reopen and
+    /// another process's open all build the same fit input, so they agree on its digest.
+    #[test]
+    fn the_input_digest_is_the_files_whoever_computes_it() {
+        let (tmp, rig, protocol, _) = setup();
+        let dir = tmp.path().join("digest");
+        let config = SimConfig {
+            seed: 4,
+            // Means of 7 frames of whole counts: sevenths, which 4 decimals round.
+            frames_per_step: Some(7),
+            test_poses: 2,
+            ..SimConfig::default()
+        };
+        let simulated = crate::simulator::simulate_session(&rig, &protocol, &config);
+        let mut s = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
+        simulated.append_to(&mut s).unwrap();
+        // Means of frames are not what 4 decimals hold: the file rounds them.
+        let measured = &simulated.captures.captures[0].mean_counts;
+        assert!(
+            measured
+                .iter()
+                .any(|v| format!("{v:.4}").parse::<f64>().unwrap() != *v),
+            "the test needs means the file rounds"
+        );
+        let mut exclusions = SuggestedExclusions::default();
+        exclusions.items.push(crate::health::SuggestedExclusion {
+            target: crate::health::ExclusionTarget::Sensor {
+                id: rig.sensors[3].id,
+            },
+            reason: "moved".into(),
+        });
+        s.set_exclusions(exclusions).unwrap();
+        let here = s.input_digest().unwrap();
+        let reopened = Session::open(&dir).unwrap();
+        assert_eq!(reopened.input_digest().unwrap(), here);
+        assert_eq!(
+            reopened.fit_input(true).unwrap().input.digest_hex(),
+            here,
+            "the one digest is the fit input's"
+        );
+        assert_eq!(
+            s.effective_captures().captures,
+            reopened.effective_captures().captures,
+            "kept as written"
+        );
     }
 
     #[test]

@@ -77,14 +77,20 @@ impl Workbench {
                     }
                 };
                 s.messages.info(summary.clone());
-                // Kept in the session's fits/ as its active fit, so reopening restores it.
-                let id = match active.session.save_fit(&bundle, "workbench") {
-                    Ok(saved) => Some(saved.id),
+                // Kept in the session's fits/; made active as the session's rule says (the one
+                // `magcal fit` follows), so reopening restores the chosen one.
+                let saved = active.session.save_fit_chosen(
+                    &bundle,
+                    "workbench",
+                    crate::fit_choice::Activation::ByRule,
+                );
+                let (id, choice) = match saved {
+                    Ok((record, choice)) => (Some(record.id), Some(choice)),
                     Err(e) => {
                         let e = anyhow::Error::new(e);
                         s.messages
                             .error(format!("the fit is not kept in the session: {e:#}"));
-                        None
+                        (None, None)
                     }
                 };
                 let record = FitRecord {
@@ -94,16 +100,39 @@ impl Workbench {
                     input: Some(run.fit_input.input),
                     options: run.options,
                     summary: summary.clone(),
+                    restored_history: None,
                 };
+                // Its curves are kept beside the bundle, so a reopened session draws them.
+                if let (Some(id), Some(result)) = (id, &record.result)
+                    && let Err(e) = active.session.save_fit_history(id, &result.history)
+                {
+                    let e = anyhow::Error::new(e);
+                    s.messages.warn(format!(
+                        "fit {id}'s convergence history is not kept in the session: {e:#}"
+                    ));
+                }
+                if let (Some(id), Some(crate::fit_choice::Choice::Kept { reason })) = (id, &choice)
+                {
+                    // Kept with its full result: Make active brings it back as it ran.
+                    active.results.keep_earlier_fit(record);
+                    let line = format!(
+                        "Fit {id} ({method}) is kept, {reason}. Fit {} stays active; Make active \
+                         in the list below chooses fit {id}. {summary}",
+                        active.session.fits().active.unwrap_or_default()
+                    );
+                    s.messages.warn(line.clone());
+                    active.results.fit_summary = Some(line);
+                    return;
+                }
                 active.results.set_fit(record, run.basis);
-                // Said on screen: every fit replaces the active one, and the result screens
+                // Said on screen: the new fit is the active one, why, and the result screens
                 // switch with it.
-                active.results.fit_summary = Some(match id {
-                    Some(id) => format!(
-                        "Fit {id} ({method}) is now the active fit: Error maps, Track, Health and \
-                         Export use it. {summary}"
+                active.results.fit_summary = Some(match (id, &choice) {
+                    (Some(id), Some(crate::fit_choice::Choice::Active { why })) => format!(
+                        "Fit {id} ({method}) is now the active fit ({why}): Error maps, Track, \
+                         Health and Export use it. {summary}"
                     ),
-                    None => {
+                    _ => {
                         format!("This {method} fit is now the active fit (not saved). {summary}")
                     }
                 });
@@ -141,12 +170,22 @@ impl Workbench {
                 .error(format!("cannot make fit {id} active: {e:#}"));
             return;
         }
+        // The Method box shows the active fit's method: the next fit is of the method in use.
+        if let Some(method) = active
+            .session
+            .fits()
+            .get(id)
+            .and_then(|f| crate::calibration::Method::parse(&f.method))
+        {
+            s.persisted.settings.fit_method = method;
+        }
         // A fit of this window keeps its full result; an older one comes back as its bundle.
         let restored = match active.results.take_earlier_fit(id) {
             Some(record) => {
                 let current = active
-                    .fit_input()
-                    .is_ok_and(|f| f.input.digest_hex() == record.bundle.input_digest);
+                    .session
+                    .input_digest()
+                    .is_ok_and(|d| d == record.bundle.input_digest);
                 let summary = record.summary.clone();
                 active.results.set_restored_fit(record, current);
                 active.results.fit_summary = Some(summary.clone());
@@ -180,4 +219,25 @@ impl Workbench {
             spacing_m: crate::gui::validation::DEFAULT_MAP_SPACING_M,
         });
     }
+}
+
+/// Says in the stale notes what the operator changed since the active fit when the exclusions
+/// changed ("sensor 12 excluded since fit 3"): the core compares the fit's bundle with the
+/// session's exclusions.
+pub(super) fn note_fit_changes(active: &mut crate::gui::state::ActiveSession) {
+    let changes = match active.results.fit.as_ref().map(|f| &f.value) {
+        Some(FitRecord {
+            id: Some(id),
+            bundle,
+            ..
+        }) => crate::health::exclusion_changes_since(
+            *id,
+            bundle,
+            active.session.exclusions(),
+            &active.session.effective_captures(),
+            &active.session.rig,
+        ),
+        _ => Vec::new(),
+    };
+    active.results.fit_changes = changes;
 }

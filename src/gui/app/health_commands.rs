@@ -153,4 +153,5 @@ fn set_exclusions(
         messages.error(format!("cannot save the exclusions: {e:#}"));
     }
     active.results.captures_changed();
+    super::fit_commands::note_fit_changes(active);
 }

@@ -95,7 +95,13 @@ impl Workbench {
             ));
         }
         match active.restore_active_fit() {
-            Ok(Some(summary)) => s.messages.info(format!("active fit: {summary}")),
+            Ok(Some(summary)) => {
+                s.messages.info(format!("active fit: {summary}"));
+                super::fit_commands::note_fit_changes(&mut active);
+                // Its evaluation is recomputed in the background (the Error maps show it
+                // again without a click); the window does not wait for it.
+                self.commands.push(Command::Evaluate);
+            }
             Ok(None) => {}
             Err(e) => s
                 .messages

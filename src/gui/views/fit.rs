@@ -160,6 +160,31 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
         }
         (Some(job), _) => live_cost(ui, job),
         (None, Some(result)) => result_view(ui, state, result, view),
+        (None, None)
+            if state
+                .results()
+                .and_then(|r| r.convergence_history())
+                .is_some() =>
+        {
+            // A fit restored from the session with its kept history: its curves again.
+            let history = state
+                .results()
+                .and_then(|r| r.convergence_history())
+                .unwrap_or_default();
+            let sensors = history
+                .last()
+                .map(|r| r.sensor_indices.clone())
+                .unwrap_or_default();
+            ui.label(
+                RichText::new(format!(
+                    "Convergence of the active fit, as kept in the session ({} iterations \
+                     shown)",
+                    history.len()
+                ))
+                .strong(),
+            );
+            convergence_view(ui, state, history, &sensors, view, None);
+        }
         (None, None) if state.has_fit() => {
             ui.add_space(20.0);
             ui.label(
@@ -355,11 +380,17 @@ fn fit_history(ui: &mut Ui, state: &AppState, running: bool, commands: &mut Comm
                             {
                                 commands.push(Command::ActivateFit(fit.id));
                             }
+                            // Method, time, misfit, held-out error, what was excluded, the
+                            // input's digest and, for a fit kept but not made active, why.
                             let mut line = fit.summary_in(active.display_unit());
                             if fit.held_out_error_mm.is_none() {
                                 line.push_str(" · held-out: not evaluated");
                             }
+                            line.push_str(&format!(" · input {}", fit.short_digest()));
                             ui.label(RichText::new(line).monospace());
+                            if let Some(why) = &fit.not_made_active {
+                                ui.label(RichText::new(why).color(colors::WARN));
+                            }
                         });
                     }
                 });

@@ -60,10 +60,13 @@ pub fn show(
     };
     ui.horizontal(|ui| {
         let running = active.tasks.health.is_some();
-        let label = if state.has_fit() {
-            "Check health (captures and the latest fit)"
-        } else {
-            "Check health (captures only; fit for gain, axes and residual checks)"
+        // The check is against the active fit, named (the one Track and Export use too).
+        let label = match active.results.fit.as_ref().map(|f| &f.value) {
+            Some(fit) => match fit.id {
+                Some(id) => format!("Check against the active fit (fit {id}, {})", fit.method_name()),
+                None => format!("Check against the active fit ({}, not saved)", fit.method_name()),
+            },
+            None => "Check health (captures only; fit for gain, axes and residual checks)".into(),
         };
         if ui
             .add_enabled(!running, egui::Button::new(label))
@@ -116,6 +119,7 @@ pub fn show(
         captures: Some(&captures),
         calibration: record.calibration.as_deref(),
         excluded: &excluded,
+        exclusions: Some(active.session.exclusions()),
         recapture_unavailable: None,
     };
     for action in health::show(ui, view_state, report, &active.session.rig, &extras) {

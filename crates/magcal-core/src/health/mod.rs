@@ -16,6 +16,10 @@
 mod checks;
 mod drift;
 pub mod estimates;
+mod exclusion;
+pub use exclusion::{
+    excluded_sensor_line, exclusion_changes_since, exclusion_reason, finding_brief,
+};
 mod fit;
 pub use fit::NEUTRAL_MISPLACEMENT_HINT;
 
@@ -983,8 +987,12 @@ impl HealthReport {
                         kinds.push(entry);
                     }
                 }
+                // What it is excluded for, and its findings as they were (the refit without
+                // it has none of its own): the reason the Health screen and `magcal health`
+                // show for an excluded sensor.
                 let reason = format!(
-                    "Sensor {} failed the {} check{}. {}",
+                    "{}. Sensor {} failed the {} check{}. {}",
+                    exclusion_reason(s, &self.thresholds),
                     s.id,
                     kinds.join(", "),
                     if kinds.len() > 1 { "s" } else { "" },
@@ -1439,10 +1447,12 @@ mod tests {
         let ex = report.suggested_exclusions();
         assert_eq!(ex.channels(), vec![1]);
         assert_eq!(ex.sensor_ids(), vec![2, 3]);
+        // What it is excluded for and its findings then (shown once it is excluded), then
+        // the checks' sentence.
+        let reason = &ex.items[1].reason;
         assert!(
-            ex.items[1]
-                .reason
-                .starts_with("Sensor 2 failed the saturated (x), offset (z) checks.")
+            reason.starts_with("saturated x (findings before exclusion: fail saturated x, fail offset z). Sensor 2 failed the saturated (x), offset (z) checks."),
+            "{reason}"
         );
         assert_eq!(report.status(), Severity::Fail);
         assert_eq!(report.counts().0, (0, 1, 3));

@@ -34,6 +34,10 @@ pub(super) fn sensor_details(
                 .on_hover_text("Left out of the fit and of localization");
         }
     });
+    // Why it is out, and what it was found to be before (a fit without it finds nothing).
+    if let Some(line) = extras.excluded_line(sensor.id) {
+        ui.add(egui::Label::new(RichText::new(line).strong().color(colors::WARN)).wrap());
+    }
     if let Some(nominal) = rig.sensors.get(sensor.index) {
         let p = nominal.position_m * MM_PER_M;
         ui.label(
@@ -48,12 +52,17 @@ pub(super) fn sensor_details(
             .color(colors::MUTED),
         );
     }
-    exclusion_buttons(ui, sensor, rig, extras, excluded, actions);
+    exclusion_buttons(ui, sensor, report, rig, extras, excluded, actions);
 
     ui.add_space(4.0);
     ui.label(RichText::new("Findings").strong());
     if sensor.findings.is_empty() {
-        ui.label("No findings: this sensor looks healthy.");
+        ui.label(if excluded {
+            "No findings now: the fit left it out, so none of its fit checks ran (its findings \
+             before the exclusion are above)."
+        } else {
+            "No findings: this sensor looks healthy."
+        });
     }
     for f in &sensor.findings {
         ui.horizontal(|ui| {
@@ -88,6 +97,7 @@ pub(super) fn sensor_details(
 pub(super) fn exclusion_buttons(
     ui: &mut Ui,
     sensor: &SensorHealth,
+    report: &HealthReport,
     rig: &Rig,
     extras: &HealthExtras,
     excluded: bool,
@@ -97,7 +107,7 @@ pub(super) fn exclusion_buttons(
         return;
     }
     ui.horizontal_wrapped(|ui| {
-        let reason = sensor_reason(sensor);
+        let reason = crate::health::exclusion_reason(sensor, &report.thresholds);
         if ui
             .button(format!("Exclude sensor {}", sensor.id))
             .on_hover_text(
@@ -136,21 +146,6 @@ pub(super) fn exclusion_buttons(
             }
         }
     });
-}
-
-/// Why a sensor is excluded by hand: its flagged findings, or that it was a choice.
-pub(super) fn sensor_reason(sensor: &SensorHealth) -> String {
-    let flagged: Vec<&str> = sensor
-        .findings
-        .iter()
-        .filter(|f| f.severity > Severity::Ok)
-        .map(|f| f.message.as_str())
-        .collect();
-    if flagged.is_empty() {
-        format!("Sensor {} excluded by hand in the health view.", sensor.id)
-    } else {
-        flagged.join(" ")
-    }
 }
 
 pub(super) fn fmt(v: Option<f64>, digits: usize) -> String {

@@ -128,6 +128,9 @@ pub struct HealthExtras<'a> {
     pub calibration: Option<&'a CalibrationResult>,
     /// What is already excluded (shown as such instead of offering to exclude it again).
     pub excluded: &'a [ExclusionTarget],
+    /// The session's exclusions with their reasons: an excluded sensor is shown with what it
+    /// was excluded for ([`crate::health::excluded_sensor_line`]).
+    pub exclusions: Option<&'a crate::health::SuggestedExclusions>,
     /// When set, the Recapture buttons are disabled and this says why ("connect a source").
     pub recapture_unavailable: Option<&'a str>,
 }
@@ -135,6 +138,19 @@ pub struct HealthExtras<'a> {
 impl HealthExtras<'_> {
     fn is_sensor_excluded(&self, id: u32) -> bool {
         self.excluded.contains(&ExclusionTarget::Sensor { id })
+    }
+
+    /// "excluded: moved 4.1 mm beyond … (findings before exclusion: …)" for an excluded
+    /// sensor (the core's words); "excluded" when the reasons are not at hand.
+    fn excluded_line(&self, id: u32) -> Option<String> {
+        if !self.is_sensor_excluded(id) {
+            return None;
+        }
+        Some(
+            self.exclusions
+                .and_then(|e| crate::health::excluded_sensor_line(id, e))
+                .unwrap_or_else(|| "excluded".into()),
+        )
     }
 
     fn is_excluded(&self, target: &ExclusionTarget, rig: &Rig) -> bool {

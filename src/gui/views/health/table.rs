@@ -161,12 +161,20 @@ pub(super) fn sensor_table(
                         }
                         for &m in &Metric::ALL {
                             if m == Metric::Status {
-                                let text = if extras.is_sensor_excluded(s.id) {
-                                    format!("{} (excl.)", s.status.as_str())
-                                } else {
-                                    s.status.as_str().to_string()
-                                };
-                                ui.label(RichText::new(text).color(severity_color(s.status)));
+                                // An excluded sensor is "excluded", with why on hover, never
+                                // "ok": the fit without it found nothing to say.
+                                match extras.excluded_line(s.id) {
+                                    Some(line) => {
+                                        ui.label(RichText::new("excluded").color(colors::WARN))
+                                            .on_hover_text(line);
+                                    }
+                                    None => {
+                                        ui.label(
+                                            RichText::new(s.status.as_str())
+                                                .color(severity_color(s.status)),
+                                        );
+                                    }
+                                }
                                 continue;
                             }
                             let worst = metric_kinds(m)
