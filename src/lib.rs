@@ -6,7 +6,7 @@
 //! See `docs/ARCHITECTURE.md`.
 
 pub use magcal_core::{
-    acquisition, atomic_file, bundle, calibration, capture_check, captures, evaluation,
+    acquisition, atomic_file, bundle, calibration, capture_check, captures, evaluation, fit_choice,
     fit_history, health, localization, model, physics, protocol, rig, session, session_lock,
     simulator, tracking, volume,
 };
