@@ -2,9 +2,11 @@
 //!
 //! On a machine without a GPU the window is rasterised on the CPU, and a fit that keeps a core
 //! busy competes with the renderer's threads for it. A fit that yields to them finishes a little
-//! later; a renderer that yields to the fit drops frames. So compute threads (fit, evaluation,
-//! maps, health) lower their own priority; the acquisition reader does not, because it must keep
-//! up with the serial link.
+//! later; a renderer that yields to the fit drops frames. So compute threads (evaluation,
+//! maps, health, reports) lower their own priority; the acquisition reader does not, because it
+//! must keep up with the serial link, and neither does the fit, which the operator waits for:
+//! niced, it lost its core to the renderer's own threads and to every other program (see
+//! [`crate::gui::tasks::Priority`]); the window keeps its frame rate by its pace instead.
 
 /// How much nicer than the UI a background thread is (Linux nice steps: at 10 the scheduler
 /// gives a contended core to a normal thread about nine times in ten).

@@ -29,17 +29,24 @@ pub const STATUS_INTERVAL: Duration = Duration::from_millis(250);
 /// Live plots (strip charts, the tracked magnet): at most 30 frames/s.
 pub const PLOT_INTERVAL: Duration = Duration::from_millis(33);
 
-/// A fit's live curves on the Fit screen, and the short settling time of a capture (frames
-/// that arrive while the magnet settles are drained and dropped promptly, so the capture
-/// starts on frames that came after the move). Aims at 60 frames/s so that a loaded machine
-/// still draws at least 30.
+/// The short settling time of a capture (frames that arrive while the magnet settles are
+/// drained and dropped promptly, so the capture starts on frames that came after the move):
+/// 60 frames/s.
 pub const FAST_INTERVAL: Duration = Duration::from_millis(16);
+
+/// A fit's live curves on the Fit screen: 36 frames/s at most (the pace is asked at the start
+/// of each frame, so a frame shorter than it keeps it), above the 30 the curves need. Not 60:
+/// on a software renderer (llvmpipe, on two cores) a window drawing at 60 kept its threads
+/// runnable and took the CPU the fit needed, whose own thread the operator waits for.
+pub const FIT_INTERVAL: Duration = Duration::from_millis(28);
 
 /// What the window shows that changes by itself, from the fastest to nothing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Live {
-    /// A fit's curves on the Fit screen, or a capture settling after the magnet moved.
+    /// A capture settling after the magnet moved.
     Fast,
+    /// A fit's curves on the Fit screen.
+    Fit,
     /// Live plots on a screen that draws them.
     Plots,
     /// Indicators that move: a capture's progress, a task's progress.
@@ -55,6 +62,7 @@ impl Live {
     pub fn interval(self) -> Option<Duration> {
         match self {
             Live::Fast => Some(FAST_INTERVAL),
+            Live::Fit => Some(FIT_INTERVAL),
             Live::Plots => Some(PLOT_INTERVAL),
             Live::Indicators => Some(INDICATOR_INTERVAL),
             Live::Status => Some(STATUS_INTERVAL),
@@ -72,8 +80,11 @@ pub fn live(state: &AppState, now: Instant) -> Live {
         .as_ref()
         .and_then(|a| a.run.as_ref())
         .is_some_and(|run| run.is_settling(now));
-    if settling || (fitting && state.view == View::Fit) {
+    if settling {
         return Live::Fast;
+    }
+    if fitting && state.view == View::Fit {
+        return Live::Fit;
     }
     let plots = match state.view {
         View::Live => state.source.is_some(),
@@ -150,7 +161,12 @@ mod tests {
 
     #[test]
     fn paces_are_ordered_and_nothing_has_none() {
-        assert!(Live::Fast.interval() < Live::Plots.interval());
+        assert!(Live::Fast.interval() < Live::Fit.interval());
+        assert!(Live::Fit.interval() < Live::Plots.interval());
+        // A fit's curves: above 30 frames/s, well below 60 (the fit needs the CPU).
+        assert!(
+            FIT_INTERVAL < Duration::from_millis(33) && FIT_INTERVAL > Duration::from_millis(20)
+        );
         assert!(Live::Plots.interval() < Live::Indicators.interval());
         assert!(Live::Indicators.interval() < Live::Status.interval());
         assert_eq!(Live::Nothing.interval(), None);

@@ -16,7 +16,7 @@ use magcal::acquisition::source::{
 };
 use magcal::gui::app::Workbench;
 use magcal::gui::command::Command;
-use magcal::gui::repaint::{FAST_INTERVAL, INDICATOR_INTERVAL, PLOT_INTERVAL, STATUS_INTERVAL};
+use magcal::gui::repaint::{FIT_INTERVAL, INDICATOR_INTERVAL, PLOT_INTERVAL, STATUS_INTERVAL};
 use magcal::gui::screenshots::demo_session;
 use magcal::gui::state::{SourceChoice, View};
 
@@ -211,7 +211,7 @@ fn the_fit_screen_draws_fast_while_a_fit_runs() {
     settle(&mut h);
     assert_eq!(
         requested_repaint(&h),
-        FAST_INTERVAL,
+        FIT_INTERVAL,
         "Fit screen during a fit: {:?}",
         h.ctx.repaint_causes()
     );

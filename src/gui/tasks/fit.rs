@@ -5,13 +5,16 @@
 use std::ops::ControlFlow;
 use std::time::Instant;
 
-use super::{Task, Wake};
+use super::{Priority, Task, Wake};
 use crate::calibration::{
     self, CalibrationError, CalibrationResult, FitOptions, FitProgress, IterationRecord,
 };
 use crate::gui::results::Basis;
 use crate::gui::state::FitFrameStats;
 use crate::session::FitInput;
+
+/// The fit's thread priority: the command line's (see [`super`]).
+pub const FIT_PRIORITY: Priority = Priority::Normal;
 
 /// One message from the worker: its latest report and the history records completed since the
 /// previous message that got through.
@@ -56,7 +59,7 @@ impl FitRun {
         let worker_options = options.clone();
         // Bounded: when the UI lags, reports are dropped (records are kept and sent with the
         // next message that fits), so the worker never waits on the UI.
-        let task = Task::spawn("fit-worker", 256, wake, move |ctx| {
+        let task = Task::spawn_at("fit-worker", FIT_PRIORITY, 256, wake, move |ctx| {
             let mut last_wake = Instant::now();
             let mut pending: Vec<IterationRecord> = Vec::new();
             let mut on_progress = |p: &FitProgress<'_>| {
@@ -68,7 +71,7 @@ impl FitRun {
                 if let Err(update) = ctx.report(update) {
                     pending = update.records;
                 }
-                if last_wake.elapsed() > crate::gui::repaint::FAST_INTERVAL {
+                if last_wake.elapsed() > crate::gui::repaint::FIT_INTERVAL {
                     ctx.wake();
                     last_wake = Instant::now();
                 }

@@ -1,5 +1,8 @@
 //! The one registry of background work (after rerun's `background_tasks.rs`). Every task is
-//! named, runs on its own named thread at background priority (see [`super::priority`]),
+//! named, runs on its own named thread at background priority (see [`super::priority`]) except
+//! the fit, which the operator waits for and which runs at the priority `magcal fit` has
+//! ([`Priority::Normal`]: niced, it lost its core to the window's renderer threads and to any
+//! other program, 5.5 s in the window against 0.6 s for the command on the same files),
 //! can be cancelled (a flag the work watches; set by [`Task::cancel`] and on drop), may stream
 //! progress over a bounded channel, and hands back a typed completion that the app polls once
 //! per frame ([`Tasks::poll`]). Dropping a task never waits for its thread: the flag is set
@@ -22,7 +25,7 @@ use crate::evaluation::{Evaluations, FoldProgress};
 use crate::gui::results::{Basis, HealthRecord};
 use crate::gui::validation::{CramerRaoOutcome, CrossValidationOutcome};
 
-pub use fit::{FitOutcome, FitRun};
+pub use fit::{FIT_PRIORITY, FitOutcome, FitRun};
 
 /// Wakes the UI from a worker thread (egui's `request_repaint`).
 pub type Wake = Arc<dyn Fn() + Send + Sync>;
@@ -60,6 +63,17 @@ impl<P> TaskCtx<P> {
     }
 }
 
+/// The scheduling priority a task's thread runs at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Priority {
+    /// Below the UI ([`super::priority::lower_this_thread`]): work the operator does not wait
+    /// on (evaluation, maps, health, reports) yields to the window and to the fit.
+    Background,
+    /// The spawning thread's, as the command line's: the fit. The window keeps its frames by
+    /// its own pace ([`crate::gui::repaint`]), not by starving the fit.
+    Normal,
+}
+
 /// One piece of background work with a result of type `T` and progress reports of type `P`.
 pub struct Task<T, P = ()> {
     name: &'static str,
@@ -70,10 +84,21 @@ pub struct Task<T, P = ()> {
 }
 
 impl<T: Send + 'static, P: Send + 'static> Task<T, P> {
-    /// Runs `work` on a thread called `name`; up to `progress_capacity` reports wait for the
-    /// UI. `wake` is called when the work is done.
+    /// Runs `work` on a thread called `name` at [`Priority::Background`]; up to
+    /// `progress_capacity` reports wait for the UI. `wake` is called when the work is done.
     pub fn spawn(
         name: &'static str,
+        progress_capacity: usize,
+        wake: Wake,
+        work: impl FnOnce(&TaskCtx<P>) -> T + Send + 'static,
+    ) -> anyhow::Result<Self> {
+        Self::spawn_at(name, Priority::Background, progress_capacity, wake, work)
+    }
+
+    /// [`Task::spawn`] at `priority`.
+    pub fn spawn_at(
+        name: &'static str,
+        priority: Priority,
         progress_capacity: usize,
         wake: Wake,
         work: impl FnOnce(&TaskCtx<P>) -> T + Send + 'static,
@@ -91,7 +116,9 @@ impl<T: Send + 'static, P: Send + 'static> Task<T, P> {
         std::thread::Builder::new()
             .name(name.to_string())
             .spawn(move || {
-                super::priority::lower_this_thread();
+                if priority == Priority::Background {
+                    super::priority::lower_this_thread();
+                }
                 let out = work(&ctx);
                 let _ = result_tx.send(out);
                 ctx.wake();
@@ -358,6 +385,29 @@ mod tests {
             Ok(true),
             "the detached work saw the cancel flag"
         );
+    }
+
+    /// The fit runs at the command line's priority, the rest below it: a niced fit lost its
+    /// core to the renderer's threads (issue 21 item 6).
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn the_fit_runs_at_normal_priority_and_other_work_below_it() {
+        use crate::gui::priority::{BACKGROUND_NICE_STEPS, this_thread_nice};
+        let here = this_thread_nice().unwrap();
+        let nice_of = |priority| {
+            let mut task: Task<Option<i32>> =
+                Task::spawn_at("test-priority", priority, 1, no_wake(), |_| {
+                    this_thread_nice()
+                })
+                .unwrap();
+            wait(&mut task).unwrap().unwrap()
+        };
+        assert_eq!(nice_of(Priority::Normal), here);
+        assert_eq!(
+            nice_of(Priority::Background),
+            (here + BACKGROUND_NICE_STEPS).min(19)
+        );
+        assert_eq!(super::fit::FIT_PRIORITY, Priority::Normal);
     }
 
     #[test]
