@@ -130,6 +130,12 @@ pub fn rig_view(
         .invert_y(projection == Projection::Top)
         .x_axis_label(x_label)
         .y_axis_label(y_label)
+        // 1-2-5 steps: the default log-10 grid labelled a 500 mm axis with a lone "0" when the
+        // view is narrow.
+        .x_grid_spacer(crate::gui::widgets::nice_marks_x)
+        .y_grid_spacer(crate::gui::widgets::nice_marks_y)
+        .x_axis_formatter(crate::gui::widgets::step_label)
+        .y_axis_formatter(crate::gui::widgets::step_label)
         .include_x(min[0] - pad)
         .include_x(max[0] + pad)
         .include_y(min[1] - pad)

@@ -225,25 +225,48 @@ pub fn whole_number_marks(input: egui_plot::GridInput) -> Vec<egui_plot::GridMar
         .collect()
 }
 
-/// The x axis of a plot whose x is a count, labelled `label`: whole-number ticks
-/// ([`whole_number_marks`]) printed as integers, a label wherever one fits.
-pub fn whole_number_x_axis(label: &str) -> egui_plot::AxisHints<'static> {
+/// The x axis of a plot whose x counts 1 … `last` (points, sensors), labelled `label`:
+/// whole-number ticks ([`whole_number_marks`]) printed as integers wherever one fits, none
+/// outside 1 … `last` (no point 0 or 34 on a chart of 33).
+pub fn whole_number_x_axis(label: &str, last: usize) -> egui_plot::AxisHints<'static> {
     egui_plot::AxisHints::new_x()
         .label(label.to_string())
         .label_spacing(16.0..=24.0)
-        .formatter(|mark, _| format!("{}", mark.value.round() as i64))
+        .formatter(move |mark, _| {
+            let k = mark.value.round();
+            if k >= 1.0 && k <= last as f64 {
+                format!("{k}")
+            } else {
+                String::new()
+            }
+        })
 }
 
-/// Grid marks at a 1-2-5 step that puts three to six labelled lines across the axis: the
-/// default log-10 grid labels only the powers of ten that fit, so an axis spanning 12 mm
-/// showed a lone "0".
-pub fn nice_marks(input: egui_plot::GridInput) -> Vec<egui_plot::GridMark> {
+/// Grid marks for an x axis at a 1-2-5 step that puts three to six labelled lines across
+/// it: the default log-10 grid labels only the powers of ten that fit, so an axis spanning
+/// 500 mm in a narrow view showed a lone "0".
+pub fn nice_marks_x(input: egui_plot::GridInput) -> Vec<egui_plot::GridMark> {
+    nice_marks(input, X_LABEL_ROOM_STEPS, 0.0)
+}
+
+/// [`nice_marks_x`] for a y axis (its labels need less room than an x axis's).
+pub fn nice_marks_y(input: egui_plot::GridInput) -> Vec<egui_plot::GridMark> {
+    nice_marks(input, Y_LABEL_ROOM_STEPS, 0.0)
+}
+
+/// [`nice_marks_x`] for an axis of whole numbers (iterations): steps of at least 1.
+pub fn nice_whole_marks(input: egui_plot::GridInput) -> Vec<egui_plot::GridMark> {
+    nice_marks(input, X_LABEL_ROOM_STEPS, 1.0)
+}
+
+/// Marks `room` of egui_plot's smallest grid steps apart at least, and at least `min_step`.
+fn nice_marks(input: egui_plot::GridInput, room: f64, min_step: f64) -> Vec<egui_plot::GridMark> {
     let (lo, hi) = input.bounds;
     let range = hi - lo;
     if !(lo.is_finite() && hi.is_finite()) || range <= 0.0 {
         return Vec::new();
     }
-    let step = nice_step((range / 6.0).max(input.base_step_size));
+    let step = nice_step((range / 6.0).max(room * input.base_step_size)).max(min_step);
     let first = (lo / step).ceil() as i64;
     let last = (hi / step).floor() as i64;
     (first..=last)
@@ -253,6 +276,12 @@ pub fn nice_marks(input: egui_plot::GridInput) -> Vec<egui_plot::GridMark> {
         })
         .collect()
 }
+
+/// x marks are at least this many of egui_plot's smallest grid steps (8 points each) apart:
+/// 64 points, over the 60 it needs to print an x tick label (else a narrow view had none).
+const X_LABEL_ROOM_STEPS: f64 = 8.0;
+/// y marks: 24 points, over the 20 a y tick label needs.
+const Y_LABEL_ROOM_STEPS: f64 = 3.0;
 
 /// The smallest 1, 2 or 5 × 10ⁿ at least `v` (positive).
 pub fn nice_step(v: f64) -> f64 {
@@ -336,13 +365,13 @@ mod tests {
     /// grid labelled only "0"); half steps keep their decimal, and zero is never "-0".
     #[test]
     fn a_value_axis_gets_about_five_labelled_lines() {
-        let marks = nice_marks(egui_plot::GridInput {
+        let marks = nice_marks_y(egui_plot::GridInput {
             bounds: (-9.7, 2.1),
             base_step_size: 0.01,
         });
         let labels: Vec<String> = marks.iter().map(|m| step_label(*m, &(0.0..=1.0))).collect();
         assert_eq!(labels, ["-8", "-6", "-4", "-2", "0", "2"]);
-        let half = nice_marks(egui_plot::GridInput {
+        let half = nice_marks_y(egui_plot::GridInput {
             bounds: (-1.2, 1.3),
             base_step_size: 0.001,
         });
@@ -351,11 +380,32 @@ mod tests {
         assert_eq!(nice_step(0.3), 0.5);
         assert_eq!(nice_step(7.0), 10.0);
         assert!(
-            nice_marks(egui_plot::GridInput {
+            nice_marks_x(egui_plot::GridInput {
                 bounds: (1.0, 1.0),
                 base_step_size: 0.1
             })
             .is_empty()
+        );
+    }
+
+    /// Iterations 0 … 7 get a label every 2 (the default grid labelled only 0), never at
+    /// fractions of an iteration.
+    #[test]
+    fn an_iteration_axis_is_labelled_in_whole_steps() {
+        let marks = nice_whole_marks(egui_plot::GridInput {
+            bounds: (-0.3, 7.3),
+            base_step_size: 0.01,
+        });
+        let values: Vec<f64> = marks.iter().map(|m| m.value).collect();
+        assert_eq!(values, [0.0, 2.0, 4.0, 6.0]);
+        let short = nice_whole_marks(egui_plot::GridInput {
+            bounds: (0.0, 2.0),
+            base_step_size: 0.01,
+        });
+        assert!(
+            short
+                .iter()
+                .all(|m| m.value.fract() == 0.0 && m.step_size >= 1.0)
         );
     }
 

@@ -833,13 +833,21 @@ pub fn bar_chart(c: &BarChart) -> String {
         .map(|l| escape(&l.label))
         .collect();
     if !above.is_empty() {
+        // One line each: the margin right of the plot holds about 20 characters.
         let _ = write!(
             out,
-            "<text class=\"levels-above\" x=\"{}\" y=\"{}\" font-size=\"11\" fill=\"#4a505a\">above the scale: {}</text>",
+            "<text class=\"levels-above\" x=\"{}\" y=\"{}\" font-size=\"11\" fill=\"#4a505a\">above the scale:",
             n(left + pw + 6.0),
-            n(top + 10.0),
-            above.join(", ")
+            n(top + 10.0)
         );
+        for label in &above {
+            let _ = write!(
+                out,
+                "<tspan x=\"{}\" dy=\"14\">{label}</tspan>",
+                n(left + pw + 6.0)
+            );
+        }
+        out.push_str("</text>");
     }
     for l in c
         .levels
@@ -1152,7 +1160,9 @@ mod tests {
             "{heights:?}"
         );
         assert!(
-            svg.contains("above the scale: warn 1.000 µT, fail 2.000 µT"),
+            svg.contains("above the scale:<tspan")
+                && svg.contains(">warn 1.000 µT</tspan>")
+                && svg.contains(">fail 2.000 µT</tspan>"),
             "{svg}"
         );
         assert!(

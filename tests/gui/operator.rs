@@ -136,6 +136,22 @@ fn the_protocol_views_fit_a_small_window() {
         assert!(inside(r, SMALL), "the {name} view {r:?} is cut");
     }
     assert!(!top.intersects(side), "{top:?} and {side:?}");
+
+    // With Help open beside it the step list gives way: the views and the capture button
+    // stay left of the Help panel instead of running under it.
+    h.state_mut().push(Command::ToggleHelp);
+    h.run_steps(4);
+    let help_left = h.get_by_label("Keyboard shortcuts").rect().left();
+    let top = h.get_by_label("protocol top view").rect();
+    let side = h.get_by_label("protocol side view").rect();
+    let capture = h.get_by_label("Capture").rect();
+    for (name, r) in [("top view", top), ("side view", side), ("Capture", capture)] {
+        assert!(
+            inside(r, SMALL) && r.right() <= help_left + 0.5,
+            "{name} {r:?} runs under the Help panel (from x = {help_left})"
+        );
+    }
+    assert!(!top.intersects(side), "{top:?} and {side:?}");
 }
 
 /// A protocol file with a long name keeps the new-session form's "Choose…" buttons in their

@@ -191,7 +191,14 @@ impl Workbench {
                 self.commands.push(command);
             }
         }
-        for answer in self.dialogs.poll() {
+        let answers = self.dialogs.poll();
+        if !answers.is_empty() {
+            // The answer is applied after this frame is drawn: draw once more to show what it
+            // did (a path chosen, or the "no file dialog" banner and its strip), else the
+            // window shows it only at the next input.
+            ctx.request_repaint();
+        }
+        for answer in answers {
             self.commands.push(Command::DialogAnswered(answer));
         }
         self.poll_source();

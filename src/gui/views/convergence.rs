@@ -79,6 +79,9 @@ pub fn convergence_plots(
         Plot::new((style.id, name, style.id_part))
             .height(style.plot_height)
             .x_axis_label("iteration")
+            // Whole 1-2-5 steps: the default grid labelled 8 iterations with a lone "0".
+            .x_grid_spacer(widgets::nice_whole_marks)
+            .x_axis_formatter(widgets::step_label)
             .allow_scroll(style.allow_scroll)
     };
     ui.columns(2, |cols| {
@@ -127,7 +130,7 @@ pub fn convergence_plots(
         plot("position")
             .legend(Legend::default())
             .y_axis_label(unit)
-            .y_grid_spacer(widgets::nice_marks)
+            .y_grid_spacer(widgets::nice_marks_y)
             .y_axis_formatter(widgets::step_label)
             .show(&mut cols[1], |plot_ui| {
                 for (a, name) in axis_names.iter().enumerate() {

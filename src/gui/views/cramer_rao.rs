@@ -83,7 +83,8 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut CramerRaoViewState, comman
     };
     let map = &out.map;
     let ((median_m, max_m), (median_dir_rad, max_dir_rad)) = map.median_and_max();
-    ui.horizontal(|ui| {
+    // Wrapped: four figures in large type are wider than a 1024-point window.
+    ui.horizontal_wrapped(|ui| {
         for text in [
             format!("median σ3D {} mm", sigma_mm(median_m)),
             format!("max σ3D {} mm", sigma_mm(max_m)),

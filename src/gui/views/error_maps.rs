@@ -205,7 +205,13 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, comman
     }
     ui.separator();
     match view.tab {
-        ErrorMapsTab::BeforeAfter => before_after(ui, state, view, commands),
+        // Scrolled: at 1024 × 700 the table leaves the maps less than their least height.
+        ErrorMapsTab::BeforeAfter => {
+            egui::ScrollArea::vertical()
+                .id_salt("before-after")
+                .auto_shrink([false, false])
+                .show(ui, |ui| before_after(ui, state, view, commands));
+        }
         ErrorMapsTab::CrossValidation => super::validation::show(ui, state, commands),
         ErrorMapsTab::CramerRao => {
             super::cramer_rao::show(ui, state, &mut view.cramer_rao, commands)
@@ -349,7 +355,8 @@ fn before_after(
     let Some(active) = &state.session else {
         return;
     };
-    let height = (ui.available_height() - 30.0).max(220.0);
+    // Room for the maps' titles and colour legend above them.
+    let height = (ui.available_height() - 56.0).max(220.0);
     draw_group(
         ui,
         &active.session.rig,
@@ -486,8 +493,13 @@ pub fn draw_group(
         );
         let plot = Plot::new("error-bars")
             .height(height - 24.0)
-            .custom_x_axes(vec![widgets::whole_number_x_axis("point")])
+            .custom_x_axes(vec![widgets::whole_number_x_axis(
+                "point",
+                group.capture_indices.len(),
+            )])
             .x_grid_spacer(widgets::whole_number_marks)
+            .y_grid_spacer(widgets::nice_marks_y)
+            .y_axis_formatter(widgets::step_label)
             .y_axis_label("mm")
             .include_y(0.0)
             .allow_scroll(false)

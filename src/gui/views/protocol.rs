@@ -71,9 +71,13 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         return;
     };
     let width = step_list_width(ui, &active.session.protocol.steps);
+    // The current step keeps the room its controls and views need (a small window, or Help
+    // open beside it): the list gives way, else the side view ran under the Help panel.
+    let max_list = (ui.available_width() - STEP_PANEL_MIN_WIDTH).max(STEP_LIST_MIN_WIDTH);
     egui::Panel::left("step-list")
         .resizable(true)
-        .default_size(width)
+        .default_size(width.min(max_list))
+        .max_size(max_list)
         .show(ui, |ui| step_list(ui, active, state, commands));
     egui::CentralPanel::default().show(ui, |ui| {
         egui::ScrollArea::vertical()
@@ -81,6 +85,13 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             .show(ui, |ui| current_step(ui, active, state, commands));
     });
 }
+
+/// The current step's panel is at least this wide while the step list can give way.
+const STEP_PANEL_MIN_WIDTH: f32 = 520.0;
+/// The step list is never narrower than this.
+const STEP_LIST_MIN_WIDTH: f32 = 160.0;
+/// Narrower than twice this, the top and side views are stacked instead of side by side.
+const VIEW_MIN_WIDTH: f32 = 220.0;
 
 /// The width the step list needs: its widest row (a status icon, then the step's number and
 /// label on a button, under a group's indent) and a scroll bar. The panel opens at it, instead
@@ -429,8 +440,16 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
     let (side_captured, side_pending) = marks(Projection::Side, false);
     let rig = &active.session.rig;
     let available = ui.available_width();
-    let view_height = 320.0f32.min(available * 0.45);
-    ui.columns(2, |cols| {
+    let stacked = available < 2.0 * VIEW_MIN_WIDTH;
+    let view_height = if stacked {
+        320.0f32.min(available * 0.9)
+    } else {
+        320.0f32.min(available * 0.45)
+    };
+    let columns = if stacked { 1 } else { 2 };
+    ui.columns(columns, |cols| {
+        // One column: the side view goes under the top view.
+        let side_column = cols.len() - 1;
         cols[0].label(RichText::new("Top view (from above)").strong());
         let top = geometry::rig_view(
             &mut cols[0],
@@ -460,24 +479,42 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
             },
         );
         widgets::name_plot(&top.response, "protocol top view");
-        cols[1].label(RichText::new("Side view (height)").strong());
+        cols[side_column].label(RichText::new("Side view (height)").strong());
         let side = geometry::rig_view(
-            &mut cols[1],
+            &mut cols[side_column],
             "protocol-side",
             rig,
             Projection::Side,
             view_height,
             |plot| {
+                // Each height as a segment across the rig, not an HLine: those run on through
+                // the axis and over its tick labels.
+                let (x_min, x_max) = rig
+                    .sensors
+                    .iter()
+                    .map(|s| Projection::Side.project(&s.position_m)[0])
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+                        (lo.min(x), hi.max(x))
+                    });
+                let (x_min, x_max) = if x_min.is_finite() {
+                    (x_min, x_max)
+                } else {
+                    (-100.0, 100.0)
+                };
                 for (h, y) in protocol.heights_m.iter().enumerate() {
                     let current = shown_height == Some(h);
-                    plot.hline(
-                        egui_plot::HLine::new(format!("height {}", h + 1), y * MM_PER_M)
-                            .color(if current {
-                                colors::ACCENT
-                            } else {
-                                colors::MUTED.gamma_multiply(0.5)
-                            })
-                            .width(if current { 2.0 } else { 1.0 }),
+                    let y_mm = y * MM_PER_M;
+                    plot.line(
+                        egui_plot::Line::new(
+                            format!("height {}", h + 1),
+                            PlotPoints::new(vec![[x_min, y_mm], [x_max, y_mm]]),
+                        )
+                        .color(if current {
+                            colors::ACCENT
+                        } else {
+                            colors::MUTED.gamma_multiply(0.5)
+                        })
+                        .width(if current { 2.0 } else { 1.0 }),
                     );
                 }
                 point_series(plot, side_captured, side_pending);
