@@ -598,11 +598,29 @@ impl Problem<'_> {
     /// reduced system ([`Elimination::for_size`]). With `lambda == 0` it also returns each
     /// sensor's and each pose's marginal covariance block (the other unknowns' uncertainty
     /// included), in the Jacobi-scaled parameters. Both ways give the same step up to rounding.
-    fn solve(&self, lin: &Linearization, lambda: f64) -> Option<(Step, Option<Covariance>)> {
+    fn solve(
+        &self,
+        lin: &Linearization,
+        lambda: f64,
+        ws: &mut Workspace,
+    ) -> Option<(Step, Option<Covariance>)> {
+        self.solve_for(lin, lambda, Marginals::ALL, ws)
+    }
+
+    /// [`Problem::solve`] computing only the `wanted` marginal blocks when `lambda == 0`
+    /// (the others are left empty): the placement estimate needs the poses', the final
+    /// uncertainties the sensors'. The axis's block is always there.
+    fn solve_for(
+        &self,
+        lin: &Linearization,
+        lambda: f64,
+        wanted: Marginals,
+        ws: &mut Workspace,
+    ) -> Option<(Step, Option<Covariance>)> {
         let by_size = || Elimination::for_size(lin.u.len(), self.n_poses());
         match self.elimination.unwrap_or_else(by_size) {
-            Elimination::Sensors => self.solve_eliminating_sensors(lin, lambda),
-            Elimination::Poses => self.solve_eliminating_poses(lin, lambda),
+            Elimination::Sensors => self.solve_eliminating_sensors_for(lin, lambda, wanted),
+            Elimination::Poses => self.solve_eliminating_poses_for(lin, lambda, wanted, ws),
         }
     }
 
@@ -625,10 +643,20 @@ impl Problem<'_> {
     /// solve depends on the poses only), as in Ceres' Schur solvers for bundle adjustment;
     /// its memory with the square of the poses, so it is used only for fewer poses than
     /// sensors (in parameters).
+    #[cfg(test)]
     fn solve_eliminating_sensors(
         &self,
         lin: &Linearization,
         lambda: f64,
+    ) -> Option<(Step, Option<Covariance>)> {
+        self.solve_eliminating_sensors_for(lin, lambda, Marginals::ALL)
+    }
+
+    fn solve_eliminating_sensors_for(
+        &self,
+        lin: &Linearization,
+        lambda: f64,
+        wanted: Marginals,
     ) -> Option<(Step, Option<Covariance>)> {
         let ns = lin.u.len();
         let np = self.n_poses();
@@ -726,9 +754,13 @@ impl Problem<'_> {
             // U⁻¹ + U⁻¹ W S⁻¹ Wᵀ U⁻¹ = L⁻ᵀ (I + Z S⁻¹ Zᵀ) L⁻¹, with Q = L_S⁻¹ Zᵀ. A pose's
             // block is the one of S⁻¹ = L_S⁻ᵀ L_S⁻¹.
             let l_reduced_inv = dense::lower_inverse(&reduced)?;
-            let q_all = dense::lower_times(&l_reduced_inv, zt.as_view());
             let mut sensor_blocks = Vec::with_capacity(ns);
-            for s in 0..ns {
+            let q_all = if wanted.sensors {
+                dense::lower_times(&l_reduced_inv, zt.as_view())
+            } else {
+                DMatrix::zeros(0, 0)
+            };
+            for s in (0..ns).filter(|_| wanted.sensors) {
                 let q = q_all.columns(12 * s, 12);
                 let inner = M12::identity() + M12::from_fn(|r, c| q.column(r).dot(&q.column(c)));
                 let l_inv = sensor_factors[s].l().try_inverse()?;
@@ -769,10 +801,21 @@ impl Problem<'_> {
     /// the reduced system is the dense `12·n_sensors (+ 2)` one. Its cost and memory grow
     /// linearly with the number of poses: the poses' contributions are summed in chunks
     /// ([`POSE_CHUNK`]), and nothing of size poses × poses (or a full Jacobian) is formed.
+    #[cfg(test)]
     fn solve_eliminating_poses(
         &self,
         lin: &Linearization,
         lambda: f64,
+    ) -> Option<(Step, Option<Covariance>)> {
+        self.solve_eliminating_poses_for(lin, lambda, Marginals::ALL, &mut Workspace::new())
+    }
+
+    fn solve_eliminating_poses_for(
+        &self,
+        lin: &Linearization,
+        lambda: f64,
+        wanted: Marginals,
+        ws: &mut Workspace,
     ) -> Option<(Step, Option<Covariance>)> {
         let ns = lin.u.len();
         let np = self.n_poses();
@@ -782,7 +825,8 @@ impl Problem<'_> {
         let at_axis = 12 * ns;
         let n_reduced = at_axis + n_axis;
         // The reduced system starts as the scaled, damped sensor (and axis) blocks.
-        let mut reduced = DMatrix::<f64>::zeros(n_reduced, n_reduced);
+        let mut reduced = std::mem::replace(&mut ws.reduced, DMatrix::zeros(0, 0));
+        dense::zeroed(&mut reduced, n_reduced, n_reduced);
         let mut rhs = DVector::<f64>::zeros(n_reduced);
         for s in 0..ns {
             for r in 0..12 {
@@ -808,8 +852,11 @@ impl Problem<'_> {
         // (from δp = Ṽ_p⁻¹(−g̃_p − C̃_pᵀ δx)). A chunk of poses' Y_p is stacked so that its
         // sum is one matrix product.
         let chunk_len = POSE_CHUNK.min(np).max(1);
-        let mut y_chunk = DMatrix::<f64>::zeros(5 * chunk_len, n_reduced);
-        let mut yt_chunk = DMatrix::<f64>::zeros(n_reduced, 5 * chunk_len);
+        // Every entry of the chunks is written before it is read.
+        let mut y_chunk = std::mem::replace(&mut ws.chunk, DMatrix::zeros(0, 0));
+        dense::sized(&mut y_chunk, 5 * chunk_len, n_reduced);
+        let mut yt_chunk = std::mem::replace(&mut ws.chunk_t, DMatrix::zeros(0, 0));
+        dense::sized(&mut yt_chunk, n_reduced, 5 * chunk_len);
         let mut g_chunk = DVector::<f64>::zeros(5 * chunk_len);
         let mut pose_factors = Vec::with_capacity(np);
         for start in (0..np).step_by(chunk_len) {
@@ -876,20 +923,23 @@ impl Problem<'_> {
             // The sensors' and the axis's blocks are those of S⁻¹. A pose's (Woodbury):
             // Ṽ⁻¹ + Ṽ⁻¹ C̃ᵀ S⁻¹ C̃ Ṽ⁻¹ = L⁻ᵀ (I + Y S⁻¹ Yᵀ) L⁻¹, Y recomputed chunk by chunk;
             // with S = L_S L_Sᵀ, Y S⁻¹ Yᵀ = QᵀQ for Q = L_S⁻¹ Yᵀ.
-            let l_reduced_inv = dense::lower_inverse(&reduced)?;
+            if !dense::lower_inverse_into(&reduced, &mut ws.l_inv) {
+                return None;
+            }
+            let l_reduced_inv = &ws.l_inv;
             let sensor_blocks = (0..ns)
                 .map(|s| {
                     M12::from(
-                        dense::inverse_block(&l_reduced_inv, 12 * s, 12).fixed_view::<12, 12>(0, 0),
+                        dense::inverse_block(l_reduced_inv, 12 * s, 12).fixed_view::<12, 12>(0, 0),
                     )
                 })
                 .collect();
             let axis = da.map(|da| {
-                let block = dense::inverse_block(&l_reduced_inv, at_axis, 2);
+                let block = dense::inverse_block(l_reduced_inv, at_axis, 2);
                 M2::from_fn(|r, c| block[(r, c)] * da[r] * da[c])
             });
             let mut pose_blocks = Vec::with_capacity(np);
-            for start in (0..np).step_by(chunk_len) {
+            for start in (0..np).step_by(chunk_len).filter(|_| wanted.poses) {
                 let end = (start + chunk_len).min(np);
                 let rows = 5 * (end - start);
                 for p in start..end {
@@ -904,7 +954,8 @@ impl Problem<'_> {
                 }
                 let y = y_chunk.rows(0, rows);
                 y.transpose_to(&mut yt_chunk.columns_mut(0, rows));
-                let q = dense::lower_times(&l_reduced_inv, yt_chunk.columns(0, rows));
+                dense::lower_times_into(l_reduced_inv, yt_chunk.columns(0, rows), &mut ws.product);
+                let q = &ws.product;
                 for p in start..end {
                     let at = 5 * (p - start);
                     let inner = M5::identity()
@@ -921,6 +972,9 @@ impl Problem<'_> {
         } else {
             None
         };
+        ws.reduced = reduced;
+        ws.chunk = y_chunk;
+        ws.chunk_t = yt_chunk;
         Some((
             Step {
                 sensors,
@@ -960,6 +1014,44 @@ impl Problem<'_> {
             }
         }
     }
+}
+
+/// Buffers of the reduced system kept from one solve to the next: a fit solves systems of
+/// one shape a few dozen times, and fresh zeroed matrices of a megabyte each cost page faults
+/// and clearing every time (an eighth of the fit).
+struct Workspace {
+    reduced: DMatrix<f64>,
+    chunk: DMatrix<f64>,
+    chunk_t: DMatrix<f64>,
+    l_inv: DMatrix<f64>,
+    product: DMatrix<f64>,
+}
+
+impl Workspace {
+    fn new() -> Workspace {
+        let empty = || DMatrix::zeros(0, 0);
+        Workspace {
+            reduced: empty(),
+            chunk: empty(),
+            chunk_t: empty(),
+            l_inv: empty(),
+            product: empty(),
+        }
+    }
+}
+
+/// Which marginal covariance blocks an undamped solve computes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Marginals {
+    sensors: bool,
+    poses: bool,
+}
+
+impl Marginals {
+    const ALL: Marginals = Marginals {
+        sensors: true,
+        poses: true,
+    };
 }
 
 /// Which unknowns a solve eliminates (the Schur complement is onto the others).
@@ -1228,6 +1320,7 @@ fn fit_eliminating(
     let mut cost = problem.cost(&sensors, &poses, &axis, &weights);
     let mut lin = problem.linearize(&sensors, &poses, &axis, &weights);
     let mut lambda = 1e-4;
+    let mut workspace = Workspace::new();
     let mut accepted = 0;
     let mut iteration = 0;
     let mut placement = PlacementTolerance {
@@ -1239,7 +1332,7 @@ fn fit_eliminating(
     for round in 0..=MAX_PLACEMENT_ROUNDS {
         for _ in 0..options.max_iterations {
             iteration += 1;
-            let Some((step, _)) = problem.solve(&lin, lambda) else {
+            let Some((step, _)) = problem.solve(&lin, lambda, &mut workspace) else {
                 lambda *= 10.0;
                 continue;
             };
@@ -1293,7 +1386,12 @@ fn fit_eliminating(
         // Empirical Bayes: the placement σ that makes the poses' deviations from nominal
         // (with their posterior uncertainty) most likely; then refit with it as the prior.
         // `lin` is the linearization at the current point (damping is applied in `solve`).
-        let Some((_, Some(covariance))) = problem.solve(&lin, 0.0) else {
+        let poses_only = Marginals {
+            sensors: false,
+            poses: true,
+        };
+        let Some((_, Some(covariance))) = problem.solve_for(&lin, 0.0, poses_only, &mut workspace)
+        else {
             break;
         };
         let Some((position_m, angle_rad)) =
@@ -1326,7 +1424,13 @@ fn fit_eliminating(
     // `lin` is at the final point and weights.
     let final_lin = &lin;
     let covariance = if options.covariance || options.estimate_magnet_axis {
-        problem.solve(final_lin, 0.0).and_then(|(_, c)| c)
+        let sensors_only = Marginals {
+            sensors: true,
+            poses: false,
+        };
+        problem
+            .solve_for(final_lin, 0.0, sensors_only, &mut workspace)
+            .and_then(|(_, c)| c)
     } else {
         None
     };

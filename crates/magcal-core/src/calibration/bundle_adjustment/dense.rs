@@ -90,12 +90,28 @@ pub(super) fn cholesky_in_place(a: &mut DMatrix<f64>) -> bool {
 /// `L⁻¹` of a lower-triangular `l` (its upper triangle ignored), by block rows: row block
 /// `I` of `L X = I` is `X_I = L_II⁻¹ (E_I − L_I,<I X_<I)`, the sum a product.
 pub(super) fn lower_inverse(l: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+    let mut x = DMatrix::zeros(0, 0);
+    lower_inverse_into(l, &mut x).then_some(x)
+}
+
+/// `l_inv · b` for a lower-triangular `l_inv` (its upper triangle zero), by block rows so
+/// that the zeros above the diagonal are not multiplied.
+pub(super) fn lower_times(l_inv: &DMatrix<f64>, b: DMatrixView<'_, f64>) -> DMatrix<f64> {
+    let mut out = DMatrix::zeros(0, 0);
+    lower_times_into(l_inv, b, &mut out);
+    out
+}
+
+/// [`lower_inverse`] into `x` (resized; its storage reused when the size is the same).
+/// `false` when `l` is singular.
+pub(super) fn lower_inverse_into(l: &DMatrix<f64>, x: &mut DMatrix<f64>) -> bool {
     let n = l.nrows();
-    let mut x = DMatrix::<f64>::zeros(n, n);
+    zeroed(x, n, n);
+    let mut rows = DMatrix::<f64>::zeros(0, 0);
     let mut i0 = 0;
     while i0 < n {
         let ib = BLOCK.min(n - i0);
-        let mut rows = DMatrix::<f64>::zeros(ib, i0 + ib);
+        zeroed(&mut rows, ib, i0 + ib);
         for r in 0..ib {
             rows[(r, i0 + r)] = 1.0;
         }
@@ -109,19 +125,22 @@ pub(super) fn lower_inverse(l: &DMatrix<f64>) -> Option<DMatrix<f64>> {
         }
         let diag = l.view((i0, i0), (ib, ib)).lower_triangle();
         if !diag.solve_lower_triangular_mut(&mut rows) {
-            return None;
+            return false;
         }
         x.view_mut((i0, 0), (ib, i0 + ib)).copy_from(&rows);
         i0 += ib;
     }
-    Some(x)
+    true
 }
 
-/// `l_inv · b` for a lower-triangular `l_inv` (its upper triangle zero), by block rows so
-/// that the zeros above the diagonal are not multiplied.
-pub(super) fn lower_times(l_inv: &DMatrix<f64>, b: DMatrixView<'_, f64>) -> DMatrix<f64> {
+/// [`lower_times`] into `out` (resized; its storage reused when the size is the same).
+pub(super) fn lower_times_into(
+    l_inv: &DMatrix<f64>,
+    b: DMatrixView<'_, f64>,
+    out: &mut DMatrix<f64>,
+) {
     let n = l_inv.nrows();
-    let mut out = DMatrix::<f64>::zeros(n, b.ncols());
+    sized(out, n, b.ncols());
     let mut i0 = 0;
     while i0 < n {
         let ib = BLOCK.min(n - i0);
@@ -133,7 +152,23 @@ pub(super) fn lower_times(l_inv: &DMatrix<f64>, b: DMatrixView<'_, f64>) -> DMat
         );
         i0 += ib;
     }
-    out
+}
+
+/// `m` as an `r × c` matrix of zeros, its storage reused when it has that size already.
+pub(super) fn zeroed(m: &mut DMatrix<f64>, r: usize, c: usize) {
+    if m.shape() == (r, c) {
+        m.fill(0.0);
+    } else {
+        *m = DMatrix::zeros(r, c);
+    }
+}
+
+/// `m` as an `r × c` matrix whose entries the caller overwrites, its storage reused when it
+/// has that size already.
+pub(super) fn sized(m: &mut DMatrix<f64>, r: usize, c: usize) {
+    if m.shape() != (r, c) {
+        *m = DMatrix::zeros(r, c);
+    }
 }
 
 /// `x` solving `L Lᵀ x = b` for the lower factor `l`.
