@@ -1,7 +1,14 @@
 //! Calibration speed: the joint fit, the paper's method (200 iterations) and the bundle
 //! adjustment on 32 sensors × 99 poses of synthetic data, and the bundle adjustment's growth
 //! with the array: 32, 64, 128 and 256 sensors × 99 poses, and with the poses: 32 × 99 and
-//! 16 × 200 on ring rigs (`cargo bench --bench calibration`).
+//! 16 × 200 on ring rigs; and the default fit of a simulated real-bench session (drift, a
+//! magnet off its axis, a 1 mm / 1° fixture: what `magcal fit` runs on one)
+//! (`cargo bench -p magcal-core --bench calibration`).
+//!
+//! Benchmark IDs (stable, for the README's table): `calibration/joint_32x99`,
+//! `calibration/paper_200_iterations_32x99`, `calibration/bundle_32x99`,
+//! `calibration/bundle_real_bench_32x99`, `bundle_scaling/{32,64,128,256}x99`,
+//! `bundle_poses/{32x99,16x200}`.
 
 use std::hint::black_box;
 use std::ops::ControlFlow;
@@ -12,6 +19,7 @@ use magcal_core::model::ArrayModel;
 use magcal_core::physics::MagnetPose;
 use magcal_core::protocol::{Protocol, StepKind};
 use magcal_core::rig::Rig;
+use magcal_core::simulator::{SimConfig, simulate_session};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -143,6 +151,20 @@ fn bench(c: &mut Criterion) {
         let options = FitOptions::with_method(method);
         bench_fit(&mut group, name, &input, &options);
     }
+    // A simulated real-bench session of the default rig and protocol (seed 1), fitted from
+    // its captures as `magcal fit` does: offsets interpolated between its baselines, the
+    // placement and the magnet axis estimated.
+    let rig = Rig::default_rig();
+    let config = SimConfig {
+        seed: 1,
+        test_poses: 40,
+        ..SimConfig::default().real_bench()
+    };
+    let session = simulate_session(&rig, &Protocol::default_protocol(), &config);
+    let real_bench = CalibrationInput::from_captures(&rig, &session.captures)
+        .expect("a simulated session is a valid fit input");
+    let options = FitOptions::with_method(Method::Bundle);
+    bench_fit(&mut group, "bundle_real_bench_32x99", &real_bench, &options);
     group.finish();
 }
 
