@@ -1099,7 +1099,8 @@ pub(crate) fn max_history(options: &BundleOptions) -> usize {
 /// once) and the IRLS weights (the old and the new while they are re-estimated); per pose
 /// its blocks, states and covariance; and the reduced system, its factor and its inverse
 /// (the square of the smaller side, [`Elimination::for_size`]), with the sensor
-/// elimination's stacked 12·sensors × 5·poses blocks.
+/// elimination's stacked 12·sensors × 5·poses blocks (twice) or the pose elimination's
+/// chunks (three).
 pub(crate) fn working_memory_bytes(sensors: usize, poses: usize) -> u64 {
     let (s, p) = (sensors as f64, poses as f64);
     let elimination = Elimination::for_size(sensors, poses);
@@ -1107,9 +1108,11 @@ pub(crate) fn working_memory_bytes(sensors: usize, poses: usize) -> u64 {
     let per_reading = 480.0 + 2.0 * 24.0;
     let per_pose = 2500.0;
     let mut bytes = s * p * per_reading + p * per_pose + 3.0 * n * n * 8.0;
+    // The sensor elimination's stacked Zᵀ and, for the final uncertainties, L⁻¹ Zᵀ; the pose
+    // elimination's chunk, its transpose and L⁻¹ times it (kept in the solves' workspace).
     bytes += match elimination {
-        Elimination::Sensors => 12.0 * s * n * 8.0,
-        Elimination::Poses => 2.0 * 5.0 * POSE_CHUNK as f64 * n * 8.0,
+        Elimination::Sensors => 2.0 * 12.0 * s * n * 8.0,
+        Elimination::Poses => 3.0 * 5.0 * POSE_CHUNK as f64 * n * 8.0,
     };
     crate::memory::product_bytes(&[bytes])
 }
