@@ -83,6 +83,17 @@ pub fn positive_up_to(text: &str, max: f64) -> Result<f64, String> {
     Ok(v)
 }
 
+/// The capture check's position tolerance (`--pose-tolerance-mm` of `magcal record` and
+/// `magcal health`): up to a metre, beyond any working volume's scale of a misplacement.
+pub fn pose_tolerance_mm(text: &str) -> Result<f64, String> {
+    positive_up_to(text, 1000.0)
+}
+
+/// The capture check's angle tolerance (`--pose-tolerance-deg`): up to 180°.
+pub fn pose_tolerance_deg(text: &str) -> Result<f64, String> {
+    positive_up_to(text, 180.0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -108,15 +119,4 @@ mod tests {
         assert!(probability("2").unwrap_err().contains("between 0 and 1"));
         assert!(probability("-0.1").is_err());
     }
-}
-
-/// The capture check's position tolerance (`--pose-tolerance-mm` of `magcal record` and
-/// `magcal health`): up to a metre, beyond any working volume's scale of a misplacement.
-pub fn pose_tolerance_mm(text: &str) -> Result<f64, String> {
-    positive_up_to(text, 1000.0)
-}
-
-/// The capture check's angle tolerance (`--pose-tolerance-deg`): up to 180°.
-pub fn pose_tolerance_deg(text: &str) -> Result<f64, String> {
-    positive_up_to(text, 180.0)
 }

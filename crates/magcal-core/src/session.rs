@@ -2638,4 +2638,32 @@ mod tests {
         assert!(err.to_string().contains("already exists"), "{err}");
         assert_eq!(Session::open(&dir).unwrap().all_rows().captures.len(), 1);
     }
+
+    #[test]
+    fn a_capture_against_the_check_is_noted_beside_the_journal_and_read_back() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (dir, _, _) = one_capture(&tmp, "noted");
+        let journal = std::fs::read(dir.join(JOURNAL_FILE)).unwrap();
+        let mut s = Session::open(&dir).unwrap();
+        assert!(s.capture_overrides().is_empty(), "no file, no note");
+        s.note_capture_override(0, 0, "the field is 340 counts rms above, the magnet\nnear")
+            .unwrap();
+        // A line cut off by a crash gets its newline first; it is left out when read.
+        append_bytes(&dir.join(CAPTURE_CHECKS_FILE), b"3,7,2026");
+        s.note_capture_override(0, 0, "again").unwrap();
+        let notes = Session::open(&dir).unwrap().capture_overrides();
+        assert_eq!(notes.len(), 2, "{notes:?}");
+        assert_eq!((notes[0].row, notes[0].step), (0, 0));
+        assert_eq!(
+            notes[0].message,
+            "the field is 340 counts rms above, the magnet near"
+        );
+        assert_eq!(notes[1].message, "again");
+        // The journal and the captures keep their format.
+        assert_eq!(std::fs::read(dir.join(JOURNAL_FILE)).unwrap(), journal);
+        assert_eq!(
+            Session::open(&dir).unwrap().step_states()[0],
+            StepState::Captured { row: 0 }
+        );
+    }
 }
