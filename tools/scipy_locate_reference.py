@@ -20,7 +20,8 @@ pointing along its moment. Only the point dipole is modelled (a bundle with a fi
 several).
 
 Writes one row per located row (x_m,y_m,z_m,hx,hy,hz,residual_rms_counts,converged) and, on
-stderr, the time spent locating (per fix) and in the whole process; with --compare, the
+stderr, the time spent locating (wall and CPU, per fix) and in the whole process (`time` it
+for the process's CPU, as for `magcal locate`); with --compare, the
 largest position and direction differences from magcal's fixes of the same rows.
 Needs numpy and scipy (pip install numpy scipy).
 """
@@ -281,9 +282,10 @@ def main():
         3.0 * (inv_r3 / r2)[:, :, None, None] * np.einsum("gsi,gsj->gsij", r, r)
         - inv_r3[:, :, None, None] * np.eye(3)
     )
-    located_from = time.perf_counter()
+    located_from, located_cpu_from = time.perf_counter(), time.process_time()
     fixes = [locate(bundle, grid, grid_maps, raw, offsets) for _, raw in rows]
     located_s = time.perf_counter() - located_from
+    located_cpu_s = time.process_time() - located_cpu_from
     lines = ["x_m,y_m,z_m,hx,hy,hz,residual_rms_counts,converged"]
     for p, h, rms, ok in fixes:
         lines.append(",".join(f"{v:.6f}" for v in [*p, *h]) + f",{rms:.4f},{str(ok).lower()}")
@@ -296,8 +298,9 @@ def main():
     converged = sum(1 for f in fixes if f[3])
     print(
         f"scipy reference: {len(fixes)} rows ({converged} converged) from a {len(grid)}-point "
-        f"start grid; locating {located_s:.3f} s ({1e3 * located_s / max(len(fixes), 1):.3f} ms "
-        f"a fix); whole process {time.perf_counter() - START:.3f} s (imports included)",
+        f"start grid; locating {located_s:.3f} s wall, {located_cpu_s:.3f} s CPU "
+        f"({1e3 * located_cpu_s / max(len(fixes), 1):.3f} ms of CPU a fix); whole process "
+        f"{time.perf_counter() - START:.3f} s wall (imports included)",
         file=sys.stderr,
     )
     if args.compare:

@@ -695,35 +695,29 @@ fn score_moment_nodes(
     signal2: f64,
     scores: &mut Vec<f64>,
 ) {
+    // A plain loop: an iterator adapter would be a function of its own, compiled without the
+    // target feature.
     #[inline(always)]
-    fn scalar(
-        grid: &[GridNode],
-        maps: &PackedMaps,
-        u: &[f64],
-        signal2: f64,
-        scores: &mut Vec<f64>,
-    ) {
-        scores.extend(grid.iter().enumerate().map(|(n, node)| {
+    fn scalar(grid: &[GridNode], maps: &PackedMaps, u: &[f64], signal2: f64, scores: &mut [f64]) {
+        for (n, (node, score)) in grid.iter().zip(scores.iter_mut()).enumerate() {
             let atb = maps.atb(n, u);
-            let score = signal2 - atb.dot(&(node.normal_inverse * atb));
-            if score.is_finite() {
-                score
-            } else {
-                f64::INFINITY
-            }
-        }));
+            let s = signal2 - atb.dot(&(node.normal_inverse * atb));
+            *score = if s.is_finite() { s } else { f64::INFINITY };
+        }
     }
+    scores.clear();
+    scores.resize(grid.len(), 0.0);
+    let scores = scores.as_mut_slice();
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2")]
-        fn avx2(
-            grid: &[GridNode],
-            maps: &PackedMaps,
-            u: &[f64],
-            signal2: f64,
-            scores: &mut Vec<f64>,
-        ) {
-            scalar(grid, maps, u, signal2, scores)
+        fn avx2(grid: &[GridNode], maps: &PackedMaps, u: &[f64], signal2: f64, scores: &mut [f64]) {
+            let block = 6 * maps.stride;
+            for (n, (node, score)) in grid.iter().zip(scores.iter_mut()).enumerate() {
+                let atb = atb_avx2(&maps.values[n * block..(n + 1) * block], u, maps.stride);
+                let s = signal2 - atb.dot(&(node.normal_inverse * atb));
+                *score = if s.is_finite() { s } else { f64::INFINITY };
+            }
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked on the line above), all `avx2` enables.
@@ -732,6 +726,46 @@ fn score_moment_nodes(
         }
     }
     scalar(grid, maps, u, signal2, scores)
+}
+
+/// [`atb_kernel`] in AVX registers, one lane per `LANES` partial sum, each summed in the same
+/// order with the same operations (no fused multiply-add): the same result to the bit.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn atb_avx2(maps: &[f64], u: &[f64], stride: usize) -> Vector3<f64> {
+    use std::arch::x86_64::{__m256d, _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd};
+    use std::arch::x86_64::{_mm256_setzero_pd, _mm256_storeu_pd};
+    let load = |slice: &[f64], run: usize, c: usize| -> __m256d {
+        let four = &slice[run * stride + c..run * stride + c + LANES];
+        // SAFETY: `four` holds LANES = 4 f64 (the slice above is bounds-checked).
+        unsafe { _mm256_loadu_pd(four.as_ptr()) }
+    };
+    let (mut ax, mut ay, mut az) = (
+        _mm256_setzero_pd(),
+        _mm256_setzero_pd(),
+        _mm256_setzero_pd(),
+    );
+    for c in (0..stride).step_by(LANES) {
+        let (x, y, z) = (load(u, 0, c), load(u, 1, c), load(u, 2, c));
+        let (k0, k1, k2) = (load(maps, 0, c), load(maps, 1, c), load(maps, 2, c));
+        let (k3, k4, k5) = (load(maps, 3, c), load(maps, 4, c), load(maps, 5, c));
+        let row = |a: __m256d, b: __m256d, c: __m256d| {
+            _mm256_add_pd(
+                _mm256_add_pd(_mm256_mul_pd(a, x), _mm256_mul_pd(b, y)),
+                _mm256_mul_pd(c, z),
+            )
+        };
+        ax = _mm256_add_pd(ax, row(k0, k1, k2));
+        ay = _mm256_add_pd(ay, row(k1, k3, k4));
+        az = _mm256_add_pd(az, row(k2, k4, k5));
+    }
+    let sum = |v: __m256d| {
+        let mut a = [0.0; LANES];
+        // SAFETY: `a` holds LANES = 4 f64.
+        unsafe { _mm256_storeu_pd(a.as_mut_ptr(), v) };
+        (a[0] + a[1]) + (a[2] + a[3])
+    };
+    Vector3::new(sum(ax), sum(ay), sum(az))
 }
 
 /// The buffers of one fix, kept by the [`Locator`] between fixes.
@@ -1700,6 +1734,30 @@ pub fn cramer_rao_with_background(
 mod tests {
     use super::*;
     use crate::rig::Rig;
+
+    /// The grid's AVX pass gives the portable pass's sums to the bit (the scores, and so the
+    /// cold start's seeds, do not depend on the CPU).
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx_and_portable_grid_sums_are_identical() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let stride = 12;
+        let value = |i: usize| ((i * 7919 % 1000) as f64 - 500.0) * 1.37e-3 + 1.0 / (i + 3) as f64;
+        let maps: Vec<f64> = (0..6 * stride).map(value).collect();
+        let u: Vec<f64> = (0..3 * stride).map(|i| value(i + 4000) * 1e4).collect();
+        let portable = atb_kernel(&maps, &u, stride);
+        // SAFETY: AVX2 is there (checked above).
+        let avx = unsafe { atb_avx2(&maps, &u, stride) };
+        for k in 0..3 {
+            assert_eq!(
+                portable[k].to_bits(),
+                avx[k].to_bits(),
+                "{portable} vs {avx}"
+            );
+        }
+    }
 
     #[test]
     fn data_channels_are_matched_to_the_model_by_id() {
