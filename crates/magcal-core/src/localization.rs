@@ -616,10 +616,13 @@ const LANES: usize = 4;
 /// The grid's moment maps in the layout its scoring reads in one pass: for node n, the six
 /// entries of Kᵢ = ∂B/∂h (xx, xy, xz, yy, yz, zz), each a run over the grid sensors padded
 /// with zeros to `stride`, at `n · 6 · stride`.
+/// Stored in single precision: the pass reads them once per cold fix and half the bytes keep a
+/// grid of a few hundred nodes in the core's own cache; the sums are in double precision, and
+/// a score only ranks nodes centimetres apart (their seeds are refined by LM in double).
 #[derive(Debug, Clone, Default)]
 struct PackedMaps {
     stride: usize,
-    values: Vec<f64>,
+    values: Vec<f32>,
 }
 
 impl PackedMaps {
@@ -635,7 +638,7 @@ impl PackedMaps {
         self.values.resize(start + 6 * self.stride, 0.0);
         for (k, m) in maps.iter().enumerate() {
             for (e, v) in m.iter().enumerate() {
-                self.values[start + e * self.stride + k] = *v;
+                self.values[start + e * self.stride + k] = *v as f32;
             }
         }
     }
@@ -652,8 +655,8 @@ impl PackedMaps {
 /// Σᵢ Kᵢ uᵢ over `stride` sensors, in `LANES` partial sums (which the compiler keeps in
 /// vector registers; the summation order is fixed, so the result does not depend on them).
 #[inline(always)]
-fn atb_kernel(maps: &[f64], u: &[f64], stride: usize) -> Vector3<f64> {
-    fn run(slice: &[f64], i: usize, stride: usize) -> &[[f64; LANES]] {
+fn atb_kernel(maps: &[f32], u: &[f64], stride: usize) -> Vector3<f64> {
+    fn run<T>(slice: &[T], i: usize, stride: usize) -> &[[T; LANES]] {
         slice[i * stride..(i + 1) * stride].as_chunks::<LANES>().0
     }
     let (k0, k1, k2) = (
@@ -676,9 +679,19 @@ fn atb_kernel(maps: &[f64], u: &[f64], stride: usize) -> Vector3<f64> {
     for c in 0..n {
         for l in 0..LANES {
             let (x, y, z) = (ux[c][l], uy[c][l], uz[c][l]);
-            ax[l] += k0[c][l] * x + k1[c][l] * y + k2[c][l] * z;
-            ay[l] += k1[c][l] * x + k3[c][l] * y + k4[c][l] * z;
-            az[l] += k2[c][l] * x + k4[c][l] * y + k5[c][l] * z;
+            let (m0, m1, m2) = (
+                f64::from(k0[c][l]),
+                f64::from(k1[c][l]),
+                f64::from(k2[c][l]),
+            );
+            let (m3, m4, m5) = (
+                f64::from(k3[c][l]),
+                f64::from(k4[c][l]),
+                f64::from(k5[c][l]),
+            );
+            ax[l] += m0 * x + m1 * y + m2 * z;
+            ay[l] += m1 * x + m3 * y + m4 * z;
+            az[l] += m2 * x + m4 * y + m5 * z;
         }
     }
     let sum = |a: [f64; LANES]| (a[0] + a[1]) + (a[2] + a[3]);
@@ -732,13 +745,19 @@ fn score_moment_nodes(
 /// order with the same operations (no fused multiply-add): the same result to the bit.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn atb_avx2(maps: &[f64], u: &[f64], stride: usize) -> Vector3<f64> {
-    use std::arch::x86_64::{__m256d, _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd};
-    use std::arch::x86_64::{_mm256_setzero_pd, _mm256_storeu_pd};
+fn atb_avx2(maps: &[f32], u: &[f64], stride: usize) -> Vector3<f64> {
+    use std::arch::x86_64::{__m256d, _mm_loadu_ps, _mm256_add_pd, _mm256_cvtps_pd};
+    use std::arch::x86_64::{_mm256_loadu_pd, _mm256_mul_pd, _mm256_setzero_pd, _mm256_storeu_pd};
     let load = |slice: &[f64], run: usize, c: usize| -> __m256d {
         let four = &slice[run * stride + c..run * stride + c + LANES];
         // SAFETY: `four` holds LANES = 4 f64 (the slice above is bounds-checked).
         unsafe { _mm256_loadu_pd(four.as_ptr()) }
+    };
+    // Single to double precision is exact, as `f64::from` in the portable pass.
+    let load_map = |run: usize, c: usize| -> __m256d {
+        let four = &maps[run * stride + c..run * stride + c + LANES];
+        // SAFETY: `four` holds LANES = 4 f32 (the slice above is bounds-checked).
+        _mm256_cvtps_pd(unsafe { _mm_loadu_ps(four.as_ptr()) })
     };
     let (mut ax, mut ay, mut az) = (
         _mm256_setzero_pd(),
@@ -747,8 +766,8 @@ fn atb_avx2(maps: &[f64], u: &[f64], stride: usize) -> Vector3<f64> {
     );
     for c in (0..stride).step_by(LANES) {
         let (x, y, z) = (load(u, 0, c), load(u, 1, c), load(u, 2, c));
-        let (k0, k1, k2) = (load(maps, 0, c), load(maps, 1, c), load(maps, 2, c));
-        let (k3, k4, k5) = (load(maps, 3, c), load(maps, 4, c), load(maps, 5, c));
+        let (k0, k1, k2) = (load_map(0, c), load_map(1, c), load_map(2, c));
+        let (k3, k4, k5) = (load_map(3, c), load_map(4, c), load_map(5, c));
         let row = |a: __m256d, b: __m256d, c: __m256d| {
             _mm256_add_pd(
                 _mm256_add_pd(_mm256_mul_pd(a, x), _mm256_mul_pd(b, y)),
@@ -1745,7 +1764,7 @@ mod tests {
         }
         let stride = 12;
         let value = |i: usize| ((i * 7919 % 1000) as f64 - 500.0) * 1.37e-3 + 1.0 / (i + 3) as f64;
-        let maps: Vec<f64> = (0..6 * stride).map(value).collect();
+        let maps: Vec<f32> = (0..6 * stride).map(|i| value(i) as f32).collect();
         let u: Vec<f64> = (0..3 * stride).map(|i| value(i + 4000) * 1e4).collect();
         let portable = atb_kernel(&maps, &u, stride);
         // SAFETY: AVX2 is there (checked above).
