@@ -131,6 +131,23 @@ fn two_fits_are_listed_and_the_chosen_one_is_named_everywhere() {
     h.get_by_label_contains(&format!("fit 2 · paper · {}", &second.created[..10]));
     h.get_by_label(&why);
     h.get_by_label("● active");
+    // The kept fit's long line and reason stay in a 1024-point window: they once widened
+    // the screen and pushed the right-hand plots out of it.
+    h.set_size(egui::vec2(1024.0, 700.0));
+    h.run_steps(3);
+    let plots = h
+        .get_all_by_label("position change plot")
+        .collect::<Vec<_>>();
+    assert!(!plots.is_empty());
+    for plot in plots {
+        let r = plot.rect();
+        assert!(
+            r.right() <= 1024.5,
+            "the position change plot ends at {r:?}"
+        );
+    }
+    h.set_size(egui::vec2(1280.0, 800.0));
+    h.run_steps(2);
 
     // The operator makes it active anyway; the Method box then shows its method.
     h.state_mut().push(Command::SetFitOptions {

@@ -127,7 +127,7 @@ pub fn convergence_plots(
             (None, None) => format!("Position change from the start ({unit})"),
         };
         title(&mut cols[1], &position_title, style.strong_titles);
-        plot("position")
+        let position_plot = plot("position")
             .legend(Legend::default())
             .y_axis_label(unit)
             .y_grid_spacer(widgets::nice_marks_y)
@@ -146,6 +146,7 @@ pub fn convergence_plots(
                     );
                 }
             });
+        widgets::name_plot(&position_plot.response, "position change plot");
         if !style.full {
             return;
         }

@@ -387,11 +387,18 @@ fn fit_history(ui: &mut Ui, state: &AppState, running: bool, commands: &mut Comm
                                 line.push_str(" · held-out: not evaluated");
                             }
                             line.push_str(&format!(" · input {}", fit.short_digest()));
-                            ui.label(RichText::new(line).monospace());
-                            if let Some(why) = &fit.not_made_active {
-                                ui.label(RichText::new(why).color(colors::WARN));
-                            }
+                            // Truncated to the window (the whole line on hover): a line
+                            // wider than the window widened the screen and cut the plots.
+                            ui.add(egui::Label::new(RichText::new(&line).monospace()).truncate())
+                                .on_hover_text(&line);
                         });
+                        if let Some(why) = &fit.not_made_active {
+                            ui.indent(("fit-not-active", fit.id), |ui| {
+                                ui.add(
+                                    egui::Label::new(RichText::new(why).color(colors::WARN)).wrap(),
+                                );
+                            });
+                        }
                     }
                 });
         });
