@@ -626,3 +626,18 @@ fn an_excluded_moved_sensor_says_why_and_the_stale_note_says_what_changed() {
     );
     assert!(h.query_by_label("ok (excl.)").is_none());
 }
+
+/// Before the first check the screen points at the button that is there: its label names the
+/// active fit ("Check against the active fit (fit N, …)"), so a hint naming "Check health"
+/// sent the operator looking for a button that does not exist.
+#[test]
+fn before_a_check_the_hint_points_at_the_button_that_is_there() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(magcal::gui::screenshots::demo_session(dir.path(), 10).unwrap());
+    magcal::gui::screenshots::fitted_demo(&mut h).unwrap();
+    h.state_mut().push(Command::Navigate(View::Health));
+    h.run_steps(3);
+    h.get_by_label_contains("Check against the active fit (fit ");
+    h.get_by_label("No health report yet: press the Check button above.");
+    assert!(h.query_by_label_contains("press Check health").is_none());
+}

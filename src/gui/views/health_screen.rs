@@ -76,7 +76,8 @@ pub fn show(
             commands.push(Command::RunHealthCheck);
         }
         if running {
-            ui.spinner();
+            // Not egui's spinner: it asks for a frame every frame (see repaint.rs).
+            crate::gui::repaint::busy_indicator(ui);
             ui.label("checking…");
         }
         if !active.session.exclusions().is_empty() {
@@ -97,7 +98,8 @@ pub fn show(
     crate::gui::widgets::active_fit_line(ui, active);
     ui.separator();
     let Some(record) = active.results.health.as_ref().map(|h| &h.value) else {
-        ui.label("No health report yet: press Check health.");
+        // The button's label names the fit it checks against; point at it, not at a name.
+        ui.label("No health report yet: press the Check button above.");
         return;
     };
     // A report of an earlier fit or captures stays readable, marked; it is drawn with the fit
