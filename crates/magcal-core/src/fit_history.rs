@@ -470,8 +470,9 @@ impl FitHistory {
         Ok(())
     }
 
-    /// Loads fit `id`'s bundle.
-    pub fn load_bundle(&self, dir: &Path, id: u32) -> Result<CalibrationBundle, FitHistoryError> {
+    /// Fit `id`'s entry, if its file is one of `fits/`'s (an index naming a file elsewhere is
+    /// refused before anything is read).
+    fn kept_in_fits(&self, dir: &Path, id: u32) -> Result<&FitRecord, FitHistoryError> {
         let f = self.get(id).ok_or_else(|| FitHistoryError::NoSuchFit {
             dir: dir.to_path_buf(),
             id,
@@ -483,6 +484,12 @@ impl FitHistory {
                 file: f.file.clone(),
             });
         }
+        Ok(f)
+    }
+
+    /// Loads fit `id`'s bundle.
+    pub fn load_bundle(&self, dir: &Path, id: u32) -> Result<CalibrationBundle, FitHistoryError> {
+        let f = self.kept_in_fits(dir, id)?;
         Ok(CalibrationBundle::load(&dir.join(&f.file))?)
     }
 }
@@ -563,17 +570,7 @@ impl FitHistory {
         dir: &Path,
         id: u32,
     ) -> Result<Option<Vec<IterationRecord>>, FitHistoryError> {
-        let f = self.get(id).ok_or_else(|| FitHistoryError::NoSuchFit {
-            dir: dir.to_path_buf(),
-            id,
-        })?;
-        if !is_bundle_path(&f.file) {
-            return Err(FitHistoryError::Outside {
-                dir: dir.to_path_buf(),
-                id,
-                file: f.file.clone(),
-            });
-        }
+        let f = self.kept_in_fits(dir, id)?;
         let path = dir.join(history_file(&f.file));
         let text = match std::fs::read_to_string(&path) {
             Ok(text) => text,
