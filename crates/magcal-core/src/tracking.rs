@@ -376,9 +376,11 @@ pub struct LiveTracker {
 /// The weakest magnet anywhere in `volume` as the no-magnet test sees it: the smallest
 /// noise-free statistic Σ (s_c / σ_c)² / n over the used channels (σ_c = `noise_counts`) of
 /// the model's magnet at its moment, over the nodes of `volume`'s cold-start grid
-/// ([`WorkingVolume::grid`] at `spacing_m`, `clearance_m`) and every direction of the moment. With `remove_uniform`, the best uniform field is
-/// taken out of the signal first and the sum divided by n − 3 (the test of a re-zeroing
-/// tracker). `None` when no node gives a finite value (an empty volume, a magnet of no moment).
+/// ([`WorkingVolume::grid`] at `spacing_m`, `clearance_m`) and every direction of the moment:
+/// `[as it is, with the uniform field removed]`. Removed, the best uniform field is taken out
+/// of the signal first and the sum divided by n − 3 (the test of a re-zeroing tracker). Both
+/// in one walk of the grid: the signals at a node are the expensive part and the same for
+/// both. `None` when no node gives a finite value (an empty volume, a magnet of no moment).
 ///
 /// Why an eigenvalue: a dipole's signal is linear in its moment, s = J h for a unit direction
 /// h (J the n × 3 map, its columns the weighted signals of moments along x, y, z), so the
@@ -392,14 +394,13 @@ pub fn weakest_magnet_reduced_chi2(
     volume: &WorkingVolume,
     spacing_m: f64,
     clearance_m: f64,
-    remove_uniform: bool,
-) -> Option<f64> {
+) -> [Option<f64>; 2] {
     let used: Vec<usize> = (0..model.channel_count())
         .filter(|&c| model.is_channel_used(c) && c < noise_counts.len())
         .collect();
     let n = used.len();
     if n <= 3 {
-        return None;
+        return [None, None];
     }
     let weight = |c: usize| 1.0 / noise_counts[c].max(MIN_CHANNEL_NOISE_COUNTS);
     // The uniform field's columns (µT), weighted: G, and (GᵀG)⁻¹.
@@ -414,20 +415,13 @@ pub fn weakest_magnet_reduced_chi2(
                 * weight(c)
         })
         .collect();
-    let uniform_normal_inverse = remove_uniform
-        .then(|| {
-            uniform_rows
-                .iter()
-                .map(|g| g * g.transpose())
-                .sum::<Matrix3<f64>>()
-                .try_inverse()
-        })
-        .flatten();
-    if remove_uniform && uniform_normal_inverse.is_none() {
-        return None;
-    }
-    let dof = if remove_uniform { n - 3 } else { n } as f64;
-    let mut weakest: Option<f64> = None;
+    let uniform_normal_inverse = uniform_rows
+        .iter()
+        .map(|g| g * g.transpose())
+        .sum::<Matrix3<f64>>()
+        .try_inverse();
+    let dof = [n as f64, (n - 3) as f64];
+    let mut weakest: [Option<f64>; 2] = [None, None];
     let sensors_m: Vec<Vector3<f64>> = model.sensors.iter().map(|s| s.position_m).collect();
     // The cold start's grid; the nodes refined near the sensors see strong signals and never
     // decide the least.
@@ -445,15 +439,18 @@ pub fn weakest_magnet_reduced_chi2(
             // GᵀJ, row by row.
             cross += uniform_rows[row] * j.transpose();
         }
-        if let Some(inverse) = &uniform_normal_inverse {
-            normal -= cross.transpose() * inverse * cross;
-        }
-        let least = normal.symmetric_eigenvalues().min() / dof;
-        if least.is_finite() {
-            weakest = Some(weakest.map_or(least, |w: f64| w.min(least)));
+        let removed = uniform_normal_inverse
+            .as_ref()
+            .map(|inverse| normal - cross.transpose() * inverse * cross);
+        for (k, normal) in [Some(normal), removed].into_iter().enumerate() {
+            let Some(normal) = normal else { continue };
+            let least = normal.symmetric_eigenvalues().min() / dof[k];
+            if least.is_finite() {
+                weakest[k] = Some(weakest[k].map_or(least, |w: f64| w.min(least)));
+            }
         }
     }
-    weakest.map(|w| w.max(0.0))
+    weakest.map(|w| w.map(|w| w.max(0.0)))
 }
 
 /// A no-magnet frame waiting for the guard ([`ReZeroOptions::guard_s`]).
@@ -498,17 +495,14 @@ impl LiveTracker {
         let locator =
             RawLocator::with_channel_noise(model, &options, readout, channel_noise_counts.clone())?;
         let search_volume = *locator.locator().working_volume();
-        let weakest_magnet_chi2 = [false, true].map(|remove_uniform| {
-            weakest_magnet_reduced_chi2(
-                model,
-                &noise_counts,
-                &search_volume,
-                options.grid_spacing_m,
-                options.sensor_clearance_m,
-                remove_uniform,
-            )
-            .unwrap_or(0.0)
-        });
+        let weakest_magnet_chi2 = weakest_magnet_reduced_chi2(
+            model,
+            &noise_counts,
+            &search_volume,
+            options.grid_spacing_m,
+            options.sensor_clearance_m,
+        )
+        .map(|w| w.unwrap_or(0.0));
         let offsets_counts = model
             .sensors
             .iter()
