@@ -1,16 +1,10 @@
-//! magcal: calibration workbench for the magnetometer array of a magnetic capsule tracker.
+//! magcal: the command line of the calibration workbench for the magnetometer array of a
+//! magnetic capsule tracker.
 //!
-//! This crate is the command line (`cli`) and the workbench (`gui`). Everything they share
-//! with tracking software lives in the GUI-free `magcal-core` crate; its modules are
-//! re-exported here so `magcal::rig`, `magcal::session`, … name the same items.
-//! See `docs/ARCHITECTURE.md`.
-
-pub use magcal_core::{
-    acquisition, atomic_file, bundle, calibration, capture_check, captures, evaluation, fit_choice,
-    fit_history, health, localization, model, physics, protocol, rig, session, session_lock,
-    simulator, tracking, volume,
-};
+//! The command line (`cli`) is a library too, so its parsing can be tested beside it; the
+//! binary (`main.rs`) only calls [`cli::main`]. What it shares with tracking software is the
+//! GUI-free `magcal-core` crate, named as `magcal_core::…`; the report is `magcal-report` and
+//! the workbench window `magcal-gui`, linked only with the default `gui` feature. See
+//! `docs/ARCHITECTURE.md`.
 
 pub mod cli;
-pub mod gui;
-pub mod report;

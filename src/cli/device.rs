@@ -8,16 +8,16 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use nalgebra::Vector3;
 
-use crate::acquisition::device::{
+use crate::cli::bounds;
+use magcal_core::acquisition::device::{
     BadLines, DeviceEvent, LinkDamage, MagnetScript, OperatorTiming, ProtocolWalk, RunLimits,
     VirtualDevice, run_device,
 };
-use crate::acquisition::serial::open_port;
-use crate::cli::bounds;
-use crate::physics::MagnetPose;
-use crate::protocol::Protocol;
-use crate::rig::Rig;
-use crate::simulator::{SimConfig, VirtualRig};
+use magcal_core::acquisition::serial::open_port;
+use magcal_core::physics::MagnetPose;
+use magcal_core::protocol::Protocol;
+use magcal_core::rig::Rig;
+use magcal_core::simulator::{SimConfig, VirtualRig};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Script {
@@ -245,7 +245,7 @@ fn run_on_pty(
     what: &str,
     rig_arg: &str,
     log: &mut dyn FnMut(&DeviceEvent),
-) -> anyhow::Result<crate::acquisition::device::DeviceRunStats> {
+) -> anyhow::Result<magcal_core::acquisition::device::DeviceRunStats> {
     use serialport::SerialPort;
     let (mut master, slave) =
         serialport::TTYPort::pair().context("cannot open a pseudo-terminal pair")?;
@@ -276,7 +276,7 @@ fn run_on_pty(
     _what: &str,
     _rig_arg: &str,
     _log: &mut dyn FnMut(&DeviceEvent),
-) -> anyhow::Result<crate::acquisition::device::DeviceRunStats> {
+) -> anyhow::Result<magcal_core::acquisition::device::DeviceRunStats> {
     bail!("--pty needs a Unix system; use --port with a virtual COM-port pair instead")
 }
 

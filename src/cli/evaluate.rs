@@ -6,11 +6,11 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::bundle::CalibrationBundle;
-use crate::calibration::{FitOptions, Method};
 use crate::cli::input;
-use crate::evaluation::{self, EvaluateOptions};
-use crate::model::ArrayModel;
+use magcal_core::bundle::CalibrationBundle;
+use magcal_core::calibration::{FitOptions, Method};
+use magcal_core::evaluation::{self, EvaluateOptions};
+use magcal_core::model::ArrayModel;
 
 /// Localization error before (nominal rig) and after (bundle) calibration.
 #[derive(Debug, clap::Args)]
@@ -68,7 +68,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             session.exclusions().items.len(),
             session
                 .dir()
-                .join(crate::session::EXCLUSIONS_FILE)
+                .join(magcal_core::session::EXCLUSIONS_FILE)
                 .display()
         );
     }

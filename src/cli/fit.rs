@@ -7,8 +7,10 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::calibration::{self, CalibrationInput, FitOptions, FitProgress, Method, RobustLoss};
 use crate::cli::input;
+use magcal_core::calibration::{
+    self, CalibrationInput, FitOptions, FitProgress, Method, RobustLoss,
+};
 
 /// Fit every sensor's position, gains and axes; write the calibration bundle.
 #[derive(Debug, clap::Args)]
@@ -149,7 +151,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(rig) = &args.rig {
         inputs.push((rig.as_path(), "the --rig file"));
     }
-    crate::atomic_file::refuse_overwriting_inputs(&args.out, &inputs)?;
+    magcal_core::atomic_file::refuse_overwriting_inputs(&args.out, &inputs)?;
     let mut input = input::load(&args.input, args.rig.as_deref())?;
     // A session keeps the fit: if a window holds the session, say so now rather than after the
     // fit (the lock is taken again, briefly, around the writes at the end).
@@ -171,7 +173,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     "magcal: {line} (from {}; --ignore-exclusions to fit everything)",
                     session
                         .dir()
-                        .join(crate::session::EXCLUSIONS_FILE)
+                        .join(magcal_core::session::EXCLUSIONS_FILE)
                         .display()
                 );
             }
@@ -194,14 +196,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .with_context(|| format!("reading {}", args.input.display()))?;
                 let origin = args.input.display().to_string();
                 if let Some(runs) =
-                    crate::captures::read_run_column(std::io::BufReader::new(file), &origin)?
+                    magcal_core::captures::read_run_column(std::io::BufReader::new(file), &origin)?
                 {
                     calibration_input
                         .set_runs(&input.captures, &runs)
                         .with_context(|| format!("the run column of {origin}"))?;
                 }
             }
-            crate::session::FitInput {
+            magcal_core::session::FitInput {
                 input: calibration_input,
                 // Moved, not copied: a large file is held once.
                 captures: std::mem::take(&mut input.captures),
@@ -262,9 +264,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(session) if keeps_fit => {
             let before = session.warnings.len();
             let activation = if args.make_active {
-                crate::fit_choice::Activation::Operator
+                magcal_core::fit_choice::Activation::Operator
             } else {
-                crate::fit_choice::Activation::ByRule
+                magcal_core::fit_choice::Activation::ByRule
             };
             let saved = session
                 .save_fit_chosen(&bundle, "magcal fit", activation)
@@ -343,8 +345,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     outln!(summary; "bundle      {}", output::describe(&args.out))?;
     if let (Some((record, choice)), Some(session)) = (saved, &input.session) {
         let status = match &choice {
-            crate::fit_choice::Choice::Active { why } => format!("active: {why}"),
-            crate::fit_choice::Choice::Kept { reason } => {
+            magcal_core::fit_choice::Choice::Active { why } => format!("active: {why}"),
+            magcal_core::fit_choice::Choice::Kept { reason } => {
                 format!("{reason}; --make-active makes it the active fit")
             }
         };
@@ -358,17 +360,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 /// Takes the session's lock for a write, saying on stderr when a brief holder makes it wait.
-fn lock_session(session: &mut crate::session::Session) -> anyhow::Result<()> {
+fn lock_session(session: &mut magcal_core::session::Session) -> anyhow::Result<()> {
     let dir = session.dir().to_path_buf();
     session
         .take_lock(
-            &crate::session_lock::this_program(),
-            crate::session_lock::Hold::Write,
+            &magcal_core::session_lock::this_program(),
+            magcal_core::session_lock::Hold::Write,
             &mut |holder| {
                 let who = holder.map_or_else(|| "another process".to_string(), |h| h.describe());
                 eprintln!(
                     "magcal: waiting for {} (held by {who})",
-                    dir.join(crate::session_lock::LOCK_FILE).display()
+                    dir.join(magcal_core::session_lock::LOCK_FILE).display()
                 );
             },
         )

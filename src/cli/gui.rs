@@ -4,10 +4,10 @@ use std::path::PathBuf;
 
 use anyhow::bail;
 
-use crate::calibration::Method;
-use crate::gui::app::Startup;
-use crate::gui::state::{SourceChoice, View};
-use crate::session::Session;
+use magcal_core::calibration::Method;
+use magcal_core::session::Session;
+use magcal_gui::app::Startup;
+use magcal_gui::state::{SourceChoice, View};
 
 /// Open the workbench window; with a session folder, open that session in it.
 #[derive(Debug, clap::Args)]
@@ -31,7 +31,7 @@ pub struct Args {
 
 /// `--simulate`: the simulator's own lower limit (a frame every 10 s), at most 2000 frames/s.
 fn simulate_rate(text: &str) -> Result<f64, String> {
-    let min = crate::acquisition::simulated::MIN_RATE_HZ;
+    let min = magcal_core::acquisition::simulated::MIN_RATE_HZ;
     crate::cli::bounds::number_in(text, min, 2000.0)
         .map_err(|_| format!("`{text}` is not a frame rate in {min} … 2000 frames/s"))
 }
@@ -62,7 +62,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             dir.display()
         );
     }
-    crate::gui::run_with(Startup {
+    magcal_gui::run_with(Startup {
         session: args.session,
         connect: args.simulate.map(|rate_hz| SourceChoice::Simulator {
             seed: 1,

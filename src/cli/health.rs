@@ -7,9 +7,9 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::bundle::CalibrationBundle;
-use crate::calibration::FitOptions;
-use crate::health::{
+use magcal_core::bundle::CalibrationBundle;
+use magcal_core::calibration::FitOptions;
+use magcal_core::health::{
     self, Axis, Fit, HealthError, HealthReport, Metric, SensorHealth, Severity, Thresholds,
 };
 
@@ -52,12 +52,12 @@ pub struct Args {
     /// nominal pose fails (the same rule `magcal record --session` and the workbench hold a
     /// capture to before it is filed).
     #[arg(long, value_name = "MM",
-          default_value_t = crate::capture_check::PoseTolerance::default().position_mm,
+          default_value_t = magcal_core::capture_check::PoseTolerance::default().position_mm,
           value_parser = super::bounds::pose_tolerance_mm)]
     pub pose_tolerance_mm: f64,
     /// Pose tolerance, degrees: the same for the magnet's direction.
     #[arg(long, value_name = "DEG",
-          default_value_t = crate::capture_check::PoseTolerance::default().angle_deg,
+          default_value_t = magcal_core::capture_check::PoseTolerance::default().angle_deg,
           value_parser = super::bounds::pose_tolerance_deg)]
     pub pose_tolerance_deg: f64,
 }
@@ -91,7 +91,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let thresholds = Thresholds {
         mount_tolerance_mm: args.mount_tolerance_mm,
         mount_tolerance_deg: args.mount_tolerance_deg,
-        pose_tolerance: crate::capture_check::PoseTolerance::new(
+        pose_tolerance: magcal_core::capture_check::PoseTolerance::new(
             args.pose_tolerance_mm,
             args.pose_tolerance_deg,
         )?,
@@ -107,7 +107,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             if bundle.offsets.is_some() {
                 report.notes.push(format!(
                     "The bundle's offsets were {}.",
-                    crate::bundle::describe_offsets(
+                    magcal_core::bundle::describe_offsets(
                         &bundle,
                         input.rig.readout.counts_per_tesla() * 1e-6
                     )
@@ -136,7 +136,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             session.exclusions().items.len(),
             session
                 .dir()
-                .join(crate::session::EXCLUSIONS_FILE)
+                .join(magcal_core::session::EXCLUSIONS_FILE)
                 .display()
         ));
     }
@@ -179,7 +179,7 @@ fn session_fit(input: &super::input::Input, rig_override: bool) -> anyhow::Resul
     };
     // What changed, as the Health screen says it: "sensor 12 excluded since fit 3".
     let stale = if session.fit_is_current(record.id) == Some(false) {
-        let changes = crate::health::exclusion_changes_since(
+        let changes = magcal_core::health::exclusion_changes_since(
             record.id,
             &bundle,
             session.exclusions(),
@@ -208,8 +208,8 @@ fn session_fit(input: &super::input::Input, rig_override: bool) -> anyhow::Resul
 /// Runs the default fit so the fit-based checks appear; when the fit cannot run (no baseline,
 /// too few poses), falls back to the capture checks and says why.
 fn default_fit_report(
-    rig: &crate::rig::Rig,
-    captures: &crate::captures::CaptureSet,
+    rig: &magcal_core::rig::Rig,
+    captures: &magcal_core::captures::CaptureSet,
     thresholds: &Thresholds,
 ) -> anyhow::Result<HealthReport> {
     eprintln!("magcal: no bundle given: running the default fit for the fit-based checks");
@@ -252,7 +252,7 @@ fn where_(s: &SensorHealth, axis: Option<Axis>) -> String {
 }
 
 /// The human-readable report.
-pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) -> String {
+pub fn table(report: &HealthReport, rig: &magcal_core::rig::Rig, description: &str) -> String {
     table_with_exclusions(report, rig, description, None)
 }
 
@@ -260,12 +260,12 @@ pub fn table(report: &HealthReport, rig: &crate::rig::Rig, description: &str) ->
 /// what it was excluded for is listed (the core's words, as the Health screen shows them).
 pub fn table_with_exclusions(
     report: &HealthReport,
-    rig: &crate::rig::Rig,
+    rig: &magcal_core::rig::Rig,
     description: &str,
-    exclusions: Option<&crate::health::SuggestedExclusions>,
+    exclusions: Option<&magcal_core::health::SuggestedExclusions>,
 ) -> String {
     let excluded_line =
-        |id: u32| exclusions.and_then(|e| crate::health::excluded_sensor_line(id, e));
+        |id: u32| exclusions.and_then(|e| magcal_core::health::excluded_sensor_line(id, e));
     let mut out = String::new();
     let ((s_ok, s_warn, s_fail), (p_ok, p_warn, p_fail)) = report.counts();
     let _ = writeln!(out, "Health of {description} (rig {})", rig.name);

@@ -4,9 +4,9 @@ use std::path::Path;
 
 use anyhow::{Context, bail};
 
-use crate::captures::CaptureSet;
-use crate::rig::Rig;
-use crate::session::Session;
+use magcal_core::captures::CaptureSet;
+use magcal_core::rig::Rig;
+use magcal_core::session::Session;
 
 /// What a command works on: the rig and the captures.
 pub struct Input {
@@ -85,7 +85,7 @@ pub fn check_session_files(session: &Session, ignore_exclusions: bool) -> anyhow
                 session.exclusions().items.len(),
                 session
                     .dir()
-                    .join(crate::session::EXCLUSIONS_FILE)
+                    .join(magcal_core::session::EXCLUSIONS_FILE)
                     .display()
             );
         }

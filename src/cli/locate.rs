@@ -5,13 +5,13 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
-use crate::bundle::CalibrationBundle;
-use crate::captures::{CaptureSet, MAX_QUOTED_CHARS};
-use crate::localization::{Fix, LocateOptions, RawLocator, channel_map_by_id};
-use crate::model::ArrayModel;
-use crate::physics::MagnetPose;
-use crate::protocol::StepKind;
-use crate::rig::{Readout, Rig};
+use magcal_core::bundle::CalibrationBundle;
+use magcal_core::captures::{CaptureSet, MAX_QUOTED_CHARS};
+use magcal_core::localization::{Fix, LocateOptions, RawLocator, channel_map_by_id};
+use magcal_core::model::ArrayModel;
+use magcal_core::physics::MagnetPose;
+use magcal_core::protocol::StepKind;
+use magcal_core::rig::{Readout, Rig};
 use magcal_core::toml_error::truncate_chars;
 
 /// Locate the magnet (position and direction) in every frame of a file. Readings at the rails
@@ -184,7 +184,7 @@ pub struct LoadedArray {
     /// The bundle's noise per channel (model order), when it has one.
     pub channel_noise_counts: Option<Vec<f64>>,
     /// Where a cold start searches ([`CalibrationBundle::working_volume`] or the rig's).
-    pub volume: crate::localization::WorkingVolume,
+    pub volume: magcal_core::localization::WorkingVolume,
     /// The rig a volume error names.
     pub rig_name: String,
 }
@@ -267,7 +267,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 inputs.push((p.as_path(), what));
             }
         }
-        crate::atomic_file::refuse_overwriting_inputs(out, &inputs)?;
+        magcal_core::atomic_file::refuse_overwriting_inputs(out, &inputs)?;
     }
     let LoadedArray {
         model,
@@ -373,7 +373,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bail!("{file}: no row could be located ({unusable} unusable rows); nothing written");
     }
     if let Some(path) = file_out {
-        crate::atomic_file::write_atomic(path, &buffer)?;
+        magcal_core::atomic_file::write_atomic(path, &buffer)?;
     }
     Ok(())
 }

@@ -12,7 +12,7 @@ use std::fmt;
 use std::io::{self, Write};
 use std::path::Path;
 
-use crate::atomic_file::{self, PartialFile, WriteError};
+use magcal_core::atomic_file::{self, PartialFile, WriteError};
 
 /// The output file name that means standard output.
 pub const STDOUT: &str = "-";

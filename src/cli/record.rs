@@ -22,15 +22,15 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow, bail};
 
-use crate::acquisition::frame::Frame;
-use crate::acquisition::serial::{SerialConfig, SerialError, SerialSource, open_port};
-use crate::acquisition::source::{FrameSource, LinkState, SourceStats, SourceStatus};
-use crate::atomic_file::{
+use crate::cli::bounds;
+use magcal_core::acquisition::frame::Frame;
+use magcal_core::acquisition::serial::{SerialConfig, SerialError, SerialSource, open_port};
+use magcal_core::acquisition::source::{FrameSource, LinkState, SourceStats, SourceStatus};
+use magcal_core::atomic_file::{
     PartialFile, Target, commit_partial, refuse_existing, refuse_overwriting_inputs,
 };
-use crate::cli::bounds;
-use crate::rig::{LinkFormat, Rig};
-use crate::session::Session;
+use magcal_core::rig::{LinkFormat, Rig};
+use magcal_core::session::Session;
 
 /// Record frames from the array's serial port: one CSV row per good frame
 /// (`seq,t_us,` then the 3n counts in SPEC order), and a summary of the link's health.
@@ -95,12 +95,12 @@ pub struct Args {
     /// The check's pose tolerance, mm: a magnet located farther than this from the step's
     /// pose is not the step's.
     #[arg(long, value_name = "MM",
-          default_value_t = crate::capture_check::PoseTolerance::default().position_mm,
+          default_value_t = magcal_core::capture_check::PoseTolerance::default().position_mm,
           value_parser = bounds::pose_tolerance_mm)]
     pub pose_tolerance_mm: f64,
     /// The same for the magnet's direction, degrees.
     #[arg(long, value_name = "DEG",
-          default_value_t = crate::capture_check::PoseTolerance::default().angle_deg,
+          default_value_t = magcal_core::capture_check::PoseTolerance::default().angle_deg,
           value_parser = bounds::pose_tolerance_deg)]
     pub pose_tolerance_deg: f64,
 }
@@ -147,7 +147,7 @@ struct Outcome {
     /// The rig's link is text: lines are counted, not frames' bytes.
     text_link: bool,
     /// With --session: the frames averaged for the step's capture.
-    capture: Option<crate::acquisition::capture::PoseCapture>,
+    capture: Option<magcal_core::acquisition::capture::PoseCapture>,
     /// With --session: what the capture check said.
     check: Option<String>,
     /// With --session: where the capture was filed.
@@ -212,7 +212,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .is_some_and(|r| r.link.format == LinkFormat::Text);
         if let Some((session, step)) = &target {
             let s = &session.protocol.steps[*step];
-            outcome.capture = Some(crate::acquisition::capture::PoseCapture::new(
+            outcome.capture = Some(magcal_core::acquisition::capture::PoseCapture::new(
                 s.kind,
                 s.pose,
                 u32::MAX,
@@ -269,7 +269,7 @@ fn file_capture(
     step: usize,
     outcome: &mut Outcome,
 ) -> anyhow::Result<()> {
-    use crate::capture_check::{CaptureChecker, PoseTolerance, Reading, Verdict};
+    use magcal_core::capture_check::{CaptureChecker, PoseTolerance, Reading, Verdict};
     let Some(capture) = outcome.capture.take() else {
         return Ok(());
     };
@@ -301,7 +301,10 @@ fn file_capture(
     outcome.filed = Some(format!(
         "filed {frames} frames as row {} of {} under step {} ({label}){}",
         row + 1,
-        session.dir().join(crate::session::CAPTURES_FILE).display(),
+        session
+            .dir()
+            .join(magcal_core::session::CAPTURES_FILE)
+            .display(),
         step + 1,
         if against.is_some() {
             ", against the capture check (noted in capture_checks.csv)"
@@ -352,7 +355,7 @@ fn record(args: &Args, rig: Option<&Rig>, outcome: &mut Outcome) -> anyhow::Resu
     // A FIFO or a device (`--raw /dev/null`) is written straight through by the reader: no
     // partial file beside it, nothing renamed over it.
     let raw_stream = match &args.raw {
-        Some(raw) => crate::atomic_file::target_kind(raw)? == Target::Stream,
+        Some(raw) => magcal_core::atomic_file::target_kind(raw)? == Target::Stream,
         None => false,
     };
     let raw_partial = match &args.raw {

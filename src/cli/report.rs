@@ -6,11 +6,11 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 
-use crate::atomic_file;
-use crate::bundle::CalibrationBundle;
-use crate::calibration::{self, FitOptions, Method};
-use crate::report::{self, ReportOptions};
-use crate::session::Session;
+use magcal_core::atomic_file;
+use magcal_core::bundle::CalibrationBundle;
+use magcal_core::calibration::{self, FitOptions, Method};
+use magcal_core::session::Session;
+use magcal_report::{self as report, ReportOptions};
 
 /// Write the calibration report (tables and SVG figures in one HTML file, printable to PDF).
 #[derive(Debug, clap::Args)]
@@ -48,7 +48,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bail!(
             "{}: not a session folder (no {})",
             args.session.display(),
-            crate::session::SESSION_FILE
+            magcal_core::session::SESSION_FILE
         );
     }
     let session = Session::open(&args.session)
@@ -86,10 +86,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
 
     // Named as a kept fit only when it is that fit's file byte for byte.
-    let bytes = std::fs::read(&bundle_path).map_err(|error| crate::bundle::BundleError::Read {
-        path: bundle_path.clone(),
-        error,
-    })?;
+    let bytes =
+        std::fs::read(&bundle_path).map_err(|error| magcal_core::bundle::BundleError::Read {
+            path: bundle_path.clone(),
+            error,
+        })?;
     let label = report::bundle_label(&session, &bundle, Some((&bundle_path, &bytes)));
     let mut options = ReportOptions {
         apply_exclusions: !args.ignore_exclusions,
@@ -128,9 +129,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     let started = std::time::Instant::now();
     let never = || false;
-    let summary =
-        report::write_html_labelled(&session, &bundle, &label, &options, &args.out, &never)?
-            .context("the report was cancelled")?;
+    let summary = report::write_html_labelled(
+        &session,
+        &bundle,
+        &label,
+        &options,
+        &args.out,
+        &never,
+        &output::write_whole,
+    )?
+    .context("the report was cancelled")?;
     for note in &summary.notes {
         eprintln!("magcal: note: {note}");
     }

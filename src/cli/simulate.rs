@@ -5,11 +5,11 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::atomic_file::write_atomic_str;
-use crate::protocol::{Protocol, StepKind};
-use crate::rig::Rig;
-use crate::session::{Session, SessionMeta};
-use crate::simulator::{SimConfig, simulate_session};
+use magcal_core::atomic_file::write_atomic_str;
+use magcal_core::protocol::{Protocol, StepKind};
+use magcal_core::rig::Rig;
+use magcal_core::session::{Session, SessionMeta};
+use magcal_core::simulator::{SimConfig, simulate_session};
 
 /// Simulate a whole calibration session (baseline, every protocol pose, held-out tests).
 #[derive(Debug, clap::Args)]
@@ -87,7 +87,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         config.placement_sigma_rad = deg.to_radians();
     }
     // A protocol the rig cannot see would make a session whose fit fails later.
-    crate::volume::check_reach(&rig, &protocol, Some(config.noise_counts))?;
+    magcal_core::volume::check_reach(&rig, &protocol, Some(config.noise_counts))?;
     let simulated = simulate_session(&rig, &protocol, &config);
     let meta = SessionMeta {
         name: args

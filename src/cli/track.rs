@@ -1,5 +1,5 @@
 //! `magcal track`: live fixes out. Every frame from the port is located with a bundle
-//! ([`crate::tracking::LiveTracker`], the rule the workbench's Track screen uses too) and one
+//! ([`magcal_core::tracking::LiveTracker`], the rule the workbench's Track screen uses too) and one
 //! fix per frame goes to stdout (JSON lines or CSV) or, with `--udp`, one per datagram.
 //!
 //! Frames are read by the serial source's reader thread, stamped as they leave it (the
@@ -15,14 +15,16 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow, bail};
 
-use crate::acquisition::frame::Frame;
-use crate::acquisition::serial::{SerialConfig, SerialSource, open_port};
-use crate::acquisition::source::{FRAME_CHANNEL_CAPACITY, FrameSource, LinkState, SourceStats};
 use crate::cli::bounds;
 use crate::cli::locate::load_array;
 use crate::cli::record::{INTERRUPTED, catch_interrupts};
-use crate::rig::Rig;
-use crate::tracking::{CSV_HEADER, FixState, LiveTracker, ReZeroOptions};
+use magcal_core::acquisition::frame::Frame;
+use magcal_core::acquisition::serial::{SerialConfig, SerialSource, open_port};
+use magcal_core::acquisition::source::{
+    FRAME_CHANNEL_CAPACITY, FrameSource, LinkState, SourceStats,
+};
+use magcal_core::rig::Rig;
+use magcal_core::tracking::{CSV_HEADER, FixState, LiveTracker, ReZeroOptions};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Format {
@@ -81,7 +83,7 @@ pub struct Args {
     #[arg(long)]
     pub follow_no_magnet: bool,
     /// Time constant of --follow-no-magnet's average (s).
-    #[arg(long, value_name = "S", default_value_t = crate::tracking::DEFAULT_REZERO_TIME_CONSTANT_S, value_parser = bounds::seconds)]
+    #[arg(long, value_name = "S", default_value_t = magcal_core::tracking::DEFAULT_REZERO_TIME_CONSTANT_S, value_parser = bounds::seconds)]
     pub rezero_time_constant: f64,
     /// Fit a uniform background field (3 more unknowns, world tesla) with every fix: for an
     /// array that turns in the Earth's field. Each fix gives it as `background_t` (JSON).
@@ -163,7 +165,7 @@ struct Outcome {
     not_converged: u64,
     /// Frames taken into the start's baseline (--baseline-seconds), and what it did.
     baseline: u64,
-    baseline_summary: Option<crate::tracking::BaselineSummary>,
+    baseline_summary: Option<magcal_core::tracking::BaselineSummary>,
     /// Frames that could not be located (the message of the first is kept).
     unlocated: u64,
     first_unlocated: Option<String>,
@@ -387,8 +389,8 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     // refused by name (`tracking::check_frame`) rather than dropped as noise; text lines
     // carry no size, so their decoder needs the array's count.
     config.sensor_count = match config.link.format {
-        crate::rig::LinkFormat::V1 => None,
-        crate::rig::LinkFormat::Text => Some(sensors),
+        magcal_core::rig::LinkFormat::V1 => None,
+        magcal_core::rig::LinkFormat::Text => Some(sensors),
     };
     drop(open_port(&args.port, config.baud_rate)?);
     let source = SerialSource::open(config).map_err(|e| anyhow!("{e}"))?;
@@ -434,7 +436,7 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
         let t_s = arrived.duration_since(start).as_secs_f64();
         let fix = match tracker.locate_frame(&frame, t_s) {
             Ok(fix) => fix,
-            Err(e @ crate::tracking::TrackingError::WrongSensorCount { .. }) => {
+            Err(e @ magcal_core::tracking::TrackingError::WrongSensorCount { .. }) => {
                 outcome.refused += 1;
                 outcome.first_refused.get_or_insert_with(|| e.to_string());
                 continue;

@@ -6,7 +6,7 @@ use std::process::{Command, Stdio};
 
 use super::support::start_device;
 
-use magcal::acquisition::replay::read_raw_log;
+use magcal_core::acquisition::replay::read_raw_log;
 
 const BIN: &str = env!("CARGO_BIN_EXE_magcal");
 
@@ -332,7 +332,7 @@ fn record_from_a_busy_port_says_so() {
     let dir = tempfile::tempdir().unwrap();
     let (device, path) = start_device(&["--seconds", "10"]);
     // Held open (exclusively) by someone else.
-    let held = magcal::acquisition::serial::open_port(&path, 921_600).unwrap();
+    let held = magcal_core::acquisition::serial::open_port(&path, 921_600).unwrap();
     let out = Command::new(BIN)
         .args([
             "record",
@@ -427,8 +427,8 @@ fn record_interrupted_mid_way_keeps_what_it_recorded_and_fails() {
 
 #[test]
 fn record_skips_frames_of_another_size_and_goes_on() {
-    use magcal::acquisition::codec::encode_frame;
-    use magcal::acquisition::frame::Frame;
+    use magcal_core::acquisition::codec::encode_frame;
+    use magcal_core::acquisition::frame::Frame;
     use serialport::SerialPort;
     use std::io::Write;
 

@@ -5,8 +5,8 @@
 use std::path::Path;
 
 use super::support::magcal;
-use magcal::fit_history::FitHistory;
-use magcal::session::Session;
+use magcal_core::fit_history::FitHistory;
+use magcal_core::session::Session;
 
 fn simulated(dir: &Path) -> String {
     let session = dir.join("s");
@@ -121,13 +121,15 @@ fn every_process_agrees_on_the_digest_and_health_says_what_an_exclusion_means() 
     assert!(!curves.is_empty());
 
     // The operator excludes sensor 5 for a moved mount, as the Health screen writes it.
-    let mut exclusions = magcal::health::SuggestedExclusions::default();
-    exclusions.items.push(magcal::health::SuggestedExclusion {
-        target: magcal::health::ExclusionTarget::Sensor { id: 5 },
-        reason: "moved 4.1 mm beyond the 2 mm tolerance (findings before exclusion: fail \
+    let mut exclusions = magcal_core::health::SuggestedExclusions::default();
+    exclusions
+        .items
+        .push(magcal_core::health::SuggestedExclusion {
+            target: magcal_core::health::ExclusionTarget::Sensor { id: 5 },
+            reason: "moved 4.1 mm beyond the 2 mm tolerance (findings before exclusion: fail \
                  moved 4.1 mm beyond the 2 mm tolerance)"
-            .into(),
-    });
+                .into(),
+        });
     let mut session = session;
     session.set_exclusions(exclusions).unwrap();
     drop(session);

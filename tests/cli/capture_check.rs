@@ -7,9 +7,9 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 use super::support::start_device;
-use magcal::protocol::Protocol;
-use magcal::rig::Rig;
-use magcal::session::{Session, SessionMeta};
+use magcal_core::protocol::Protocol;
+use magcal_core::rig::Rig;
+use magcal_core::session::{Session, SessionMeta};
 
 const BIN: &str = env!("CARGO_BIN_EXE_magcal");
 
@@ -62,7 +62,7 @@ fn record_into_a_session_files_a_step_only_when_the_frames_are_the_steps() {
     .unwrap();
     let first_pose = protocol.steps[1].pose.unwrap();
     assert!(first_pose.direction.x > 0.99, "step 2 is h1 p01 +x");
-    let at = |p: &magcal::physics::MagnetPose, d: [f64; 3]| {
+    let at = |p: &magcal_core::physics::MagnetPose, d: [f64; 3]| {
         format!(
             "{},{},{},{},{},{}",
             p.position_m.x, p.position_m.y, p.position_m.z, d[0], d[1], d[2]
@@ -80,7 +80,9 @@ fn record_into_a_session_files_a_step_only_when_the_frames_are_the_steps() {
         .iter()
         .filter_map(|s| s.pose)
         .max_by(|a, b| {
-            let d = |p: &magcal::physics::MagnetPose| (p.position_m - first_pose.position_m).norm();
+            let d = |p: &magcal_core::physics::MagnetPose| {
+                (p.position_m - first_pose.position_m).norm()
+            };
             d(a).total_cmp(&d(b))
         })
         .unwrap();

@@ -5,10 +5,10 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
-use magcal::protocol::Protocol;
-use magcal::rig::Rig;
-use magcal::session::{Session, SessionMeta};
-use magcal::simulator::{SimConfig, SimulatedSession, simulate_session};
+use magcal_core::protocol::Protocol;
+use magcal_core::rig::Rig;
+use magcal_core::session::{Session, SessionMeta};
+use magcal_core::simulator::{SimConfig, SimulatedSession, simulate_session};
 
 const BIN: &str = env!("CARGO_BIN_EXE_magcal");
 

@@ -5,7 +5,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use magcal::bundle::CalibrationBundle;
+use magcal_core::bundle::CalibrationBundle;
 
 const BIN: &str = env!("CARGO_BIN_EXE_magcal");
 
@@ -53,7 +53,7 @@ fn snapshot(dir: &Path) -> BTreeMap<String, Vec<u8>> {
         .unwrap()
         .map(|e| e.unwrap())
         .filter(|e| e.file_type().is_ok_and(|t| t.is_file()))
-        .filter(|e| e.file_name() != magcal::session_lock::LOCK_FILE)
+        .filter(|e| e.file_name() != magcal_core::session_lock::LOCK_FILE)
         .map(|e| {
             (
                 e.file_name().to_string_lossy().into_owned(),

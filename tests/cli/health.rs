@@ -214,10 +214,10 @@ fn healthy_session_table_and_errors() {
 
 #[test]
 fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
-    use magcal::bundle::CalibrationBundle;
-    use magcal::calibration::{ExcludedItem, FitOptions};
-    use magcal::health::{self, Thresholds};
-    use magcal::session::Session;
+    use magcal_core::bundle::CalibrationBundle;
+    use magcal_core::calibration::{ExcludedItem, FitOptions};
+    use magcal_core::health::{self, Thresholds};
+    use magcal_core::session::Session;
 
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("faulty");
@@ -345,7 +345,7 @@ fn the_mounting_tolerance_is_an_option_and_a_moved_sensor_a_finding() {
     assert_eq!(default["mount_tolerance_mm"], 20.0);
     assert_eq!(
         default["residual_definition"],
-        magcal::health::RESIDUAL_DEFINITION
+        magcal_core::health::RESIDUAL_DEFINITION
     );
     for (id, value, message) in &found {
         assert!(*value > 8.0, "sensor {id}: {value}");
@@ -374,8 +374,14 @@ fn the_mounting_tolerance_is_an_option_and_a_moved_sensor_a_finding() {
     ]);
     assert!(o.status.success());
     let text = String::from_utf8(o.stdout).unwrap();
-    assert!(text.contains(magcal::health::RESIDUAL_DEFINITION), "{text}");
-    assert!(text.contains(magcal::health::GAIN_DEFINITION), "{text}");
+    assert!(
+        text.contains(magcal_core::health::RESIDUAL_DEFINITION),
+        "{text}"
+    );
+    assert!(
+        text.contains(magcal_core::health::GAIN_DEFINITION),
+        "{text}"
+    );
     assert!(text.contains("Mounting tolerance: 8 mm, 5°."), "{text}");
     assert!(
         text.contains("moved mm") && text.contains("gain ×nom"),
@@ -402,7 +408,10 @@ fn the_mounting_tolerance_is_an_option_and_a_moved_sensor_a_finding() {
     // --help states what the residual and the gain are.
     let o = magcal(&["health", "--help"]);
     let help = String::from_utf8(o.stdout).unwrap();
-    assert!(help.contains(magcal::health::RESIDUAL_DEFINITION), "{help}");
+    assert!(
+        help.contains(magcal_core::health::RESIDUAL_DEFINITION),
+        "{help}"
+    );
     assert!(
         help.contains("--mount-tolerance-mm") && help.contains("[default: 20]"),
         "{help}"
@@ -446,10 +455,10 @@ fn the_report_shows_the_residual_magcal_health_shows() {
     ]);
     let section = &html[html.find("<h2>Per-sensor results</h2>").unwrap()..];
     // The same sentence, HTML-escaped.
-    let definition = magcal::health::RESIDUAL_DEFINITION.replace('\'', "&#39;");
+    let definition = magcal_core::health::RESIDUAL_DEFINITION.replace('\'', "&#39;");
     assert!(section.contains(&definition), "{section}");
     let text = std::fs::read_to_string(&bundle).unwrap();
-    let back = magcal::bundle::CalibrationBundle::load(&bundle).unwrap();
+    let back = magcal_core::bundle::CalibrationBundle::load(&bundle).unwrap();
     assert!(text.contains("method = \"bundle\""));
     for (i, s) in doc["sensors"].as_array().unwrap().iter().enumerate() {
         let id = i + 1;
@@ -475,7 +484,7 @@ fn the_report_shows_the_residual_magcal_health_shows() {
 /// (the simulator's offsets hold): `counts[sensor index]` on every axis at the last row.
 /// Returns the part of the ramp between the first and the last baseline (what a drift is).
 fn drifted_csv(dir: &Path, counts: &[f64], out: &Path) -> f64 {
-    use magcal::captures::CaptureSet;
+    use magcal_core::captures::CaptureSet;
     let mut set = CaptureSet::load_csv(&dir.join("captures.csv")).unwrap();
     let last = (set.captures.len() - 1) as f64;
     for (i, c) in set.captures.iter_mut().enumerate() {
@@ -489,7 +498,7 @@ fn drifted_csv(dir: &Path, counts: &[f64], out: &Path) -> f64 {
     }
     set.save_csv(out).unwrap();
     let baselines: Vec<usize> = (0..set.captures.len())
-        .filter(|&i| set.captures[i].kind == magcal::protocol::StepKind::Baseline)
+        .filter(|&i| set.captures[i].kind == magcal_core::protocol::StepKind::Baseline)
         .collect();
     (baselines[baselines.len() - 1] - baselines[0]) as f64 / last
 }
@@ -512,7 +521,10 @@ fn every_sensors_drift_is_in_the_json_and_the_one_that_stands_out_is_named() {
     assert_eq!(drifts.len(), 1, "{found:?}");
     assert_eq!((drifts[0].0, drifts[0].2.as_deref()), (9, None));
     assert_eq!(drifts[0].3, "fail");
-    let per_ut = magcal::rig::Rig::default_rig().readout.counts_per_tesla() * 1e-6;
+    let per_ut = magcal_core::rig::Rig::default_rig()
+        .readout
+        .counts_per_tesla()
+        * 1e-6;
     for s in doc["sensors"].as_array().unwrap() {
         let ut = s["drift"]["magnitude_ut"]
             .as_f64()
@@ -599,8 +611,8 @@ fn every_sensors_drift_is_in_the_json_and_the_one_that_stands_out_is_named() {
 
 #[test]
 fn with_one_baseline_the_drift_check_says_it_was_skipped() {
-    use magcal::captures::CaptureSet;
-    use magcal::protocol::StepKind;
+    use magcal_core::captures::CaptureSet;
+    use magcal_core::protocol::StepKind;
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("one");
     simulate(&dir, false);

@@ -7,8 +7,8 @@ use std::io::Read;
 use std::path::Path;
 use std::process::{Command, Stdio};
 
-use magcal::fit_history::FitHistory;
-use magcal::session_lock::{Hold, LOCK_FILE, SessionLock};
+use magcal_core::fit_history::FitHistory;
+use magcal_core::session_lock::{Hold, LOCK_FILE, SessionLock};
 
 use super::support::magcal;
 

@@ -9,7 +9,7 @@ use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
-use magcal::bundle::CalibrationBundle;
+use magcal_core::bundle::CalibrationBundle;
 
 const BIN: &str = env!("CARGO_BIN_EXE_magcal");
 
@@ -297,12 +297,16 @@ fn device_prints_its_summary_when_interrupted() {
 #[test]
 fn frames_of_another_sensor_count_are_named_as_such() {
     let tmp = tempfile::tempdir().unwrap();
-    let mut rig = magcal::rig::Rig::default_rig();
+    let mut rig = magcal_core::rig::Rig::default_rig();
     rig.sensors.truncate(30);
     let rig30 = tmp.path().join("rig30.toml");
     std::fs::write(&rig30, rig.to_toml_string()).unwrap();
     let rig32 = tmp.path().join("rig32.toml");
-    std::fs::write(&rig32, magcal::rig::Rig::default_rig().to_toml_string()).unwrap();
+    std::fs::write(
+        &rig32,
+        magcal_core::rig::Rig::default_rig().to_toml_string(),
+    )
+    .unwrap();
     let (mut device, port) = super::support::start_device(&["--rate", "100", "--rig", s(&rig30)]);
     let o = Command::new(BIN)
         .args([

@@ -206,12 +206,15 @@ fn without_a_magnet_track_says_no_magnet_in_csv() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     let mut lines = stdout.lines();
-    assert_eq!(lines.next(), Some(magcal::tracking::CSV_HEADER));
+    assert_eq!(lines.next(), Some(magcal_core::tracking::CSV_HEADER));
     let rows: Vec<&str> = lines.collect();
     assert!(rows.len() >= 150, "{} rows; {stderr}", rows.len());
     for row in &rows {
         let cells: Vec<&str> = row.split(',').collect();
-        assert_eq!(cells.len(), magcal::tracking::CSV_HEADER.split(',').count());
+        assert_eq!(
+            cells.len(),
+            magcal_core::tracking::CSV_HEADER.split(',').count()
+        );
         assert_eq!(cells[2], "no_magnet", "{row}");
         assert_eq!(cells[3], "", "a position without a magnet: {row}");
     }

@@ -1,0 +1,238 @@
+//! Validation work for the error-maps screen, run as [`crate::tasks`]: the
+//! leave-one-height-out cross-validation (three refits; progress and cancel) and the
+//! Cramér–Rao map of the working volume for the calibrated array.
+
+use std::ops::ControlFlow;
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+
+use crate::tasks::TaskCtx;
+use magcal_core::calibration::{CalibrationInput, FitOptions, Method};
+use magcal_core::captures::CaptureSet;
+use magcal_core::evaluation::{self, CramerRaoMap, CrossValidation, EvaluateOptions, FoldProgress};
+use magcal_core::model::ArrayModel;
+
+/// Noise assumed for the Cramér–Rao map when the captures carry no spreads (as `magcal
+/// evaluate` does).
+pub const ASSUMED_NOISE_COUNTS: f64 = 1.5;
+/// Default grid spacing of the map (the `magcal evaluate` default).
+pub const DEFAULT_MAP_SPACING_M: f64 = 0.03;
+/// Spacings the screen offers.
+pub const MAP_SPACINGS_M: [f64; 3] = [0.02, 0.03, 0.04];
+/// Grid nodes keep this distance from the frame and from every sensor.
+pub const MAP_CLEARANCE_M: f64 = 0.02;
+
+/// A finished cross-validation and what it was run with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CrossValidationOutcome {
+    pub result: CrossValidation,
+    pub method: Method,
+    pub seconds: f64,
+    /// The session's captures or exclusions changed after the kept fit, so the folds were
+    /// fitted on data the kept calibration has not seen.
+    pub data_changed: bool,
+}
+
+/// The leave-one-height-out cross-validation as a task's work: the folds on `input` (the
+/// kept fit's input rebuilt from the session, with its exclusions) with the kept fit's
+/// `options`, each fold's progress reported; `Ok(None)` once cancelled.
+pub fn cross_validate(
+    ctx: &TaskCtx<FoldProgress>,
+    input: &CalibrationInput,
+    captures: &CaptureSet,
+    options: &FitOptions,
+    data_changed: bool,
+) -> anyhow::Result<Option<CrossValidationOutcome>> {
+    let started = Instant::now();
+    let mut last_wake = Instant::now();
+    let mut on_progress = |p: &FoldProgress| {
+        // Only the latest report is shown, so dropping some is fine.
+        let _ = ctx.report(*p);
+        if last_wake.elapsed() > Duration::from_millis(50) {
+            ctx.wake();
+            last_wake = Instant::now();
+        }
+        if ctx.is_cancelled() {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    };
+    let result = evaluation::cross_validate_input(
+        input,
+        captures,
+        options,
+        &EvaluateOptions::for_rig(&input.nominal).with_volume(input.working_volume().0),
+        &mut on_progress,
+    );
+    match result {
+        Ok(result) => Ok(Some(CrossValidationOutcome {
+            result,
+            method: options.method,
+            seconds: started.elapsed().as_secs_f64(),
+            data_changed,
+        })),
+        Err(_) if ctx.is_cancelled() => Ok(None),
+        Err(e) => Err(anyhow::Error::new(e).context("cross-validation")),
+    }
+}
+
+/// Where the map's noise level comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoiseSource {
+    /// RMS of the captures' per-channel spreads (baselines when they have them).
+    Measured,
+    /// The captures carry no spreads: [`ASSUMED_NOISE_COUNTS`].
+    Assumed,
+}
+
+impl NoiseSource {
+    pub fn describe(self) -> &'static str {
+        match self {
+            NoiseSource::Measured => "measured in the captures (RMS per-channel spread)",
+            NoiseSource::Assumed => "assumed: the captures record no spread",
+        }
+    }
+}
+
+/// A finished Cramér–Rao map and how it was made.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CramerRaoOutcome {
+    pub map: CramerRaoMap,
+    pub noise: NoiseSource,
+    /// What the map is for ("joint fit", …).
+    pub model_label: String,
+    /// Time spent computing it on the worker.
+    pub seconds: f64,
+}
+
+/// The noise the map uses for `captures`.
+pub fn map_noise_counts(captures: &CaptureSet) -> (f64, NoiseSource) {
+    match evaluation::measured_noise_counts(captures) {
+        Some(n) => (n, NoiseSource::Measured),
+        None => (ASSUMED_NOISE_COUNTS, NoiseSource::Assumed),
+    }
+}
+
+/// The map as the screen computes it: derived working volume, [`MAP_CLEARANCE_M`], the
+/// captures' noise. Tests call this to compare with what the screen shows.
+pub fn compute_cramer_rao(
+    model: &ArrayModel,
+    volume: Option<&magcal_core::localization::WorkingVolume>,
+    captures: &CaptureSet,
+    spacing_m: f64,
+    model_label: String,
+) -> anyhow::Result<CramerRaoOutcome> {
+    compute_cramer_rao_until(model, volume, captures, spacing_m, model_label, &|| false)?
+        .context("Cramér–Rao map cancelled")
+}
+
+/// [`compute_cramer_rao`] that gives up (`Ok(None)`) when `stop` returns true.
+pub fn compute_cramer_rao_until(
+    model: &ArrayModel,
+    volume: Option<&magcal_core::localization::WorkingVolume>,
+    captures: &CaptureSet,
+    spacing_m: f64,
+    model_label: String,
+    stop: &dyn Fn() -> bool,
+) -> anyhow::Result<Option<CramerRaoOutcome>> {
+    let started = Instant::now();
+    let (noise_counts, noise) = map_noise_counts(captures);
+    let map = evaluation::cramer_rao_map_until(
+        model,
+        volume,
+        spacing_m,
+        MAP_CLEARANCE_M,
+        noise_counts,
+        stop,
+    )
+    .context("Cramér–Rao map")?;
+    Ok(map.map(|map| CramerRaoOutcome {
+        map,
+        noise,
+        model_label,
+        seconds: started.elapsed().as_secs_f64(),
+    }))
+}
+
+/// One horizontal layer (a grid height) of the map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapLayer {
+    pub height_m: f64,
+    /// Indices into `CramerRaoMap::points`.
+    pub points: Vec<usize>,
+    pub median_sigma_3d_m: f64,
+    pub max_sigma_3d_m: f64,
+    pub median_sigma_direction_rad: f64,
+}
+
+/// The map's nodes grouped by height (to the millimetre), lowest first.
+pub fn map_layers(map: &CramerRaoMap) -> Vec<MapLayer> {
+    let key = |y_m: f64| (y_m * 1e3).round() as i64;
+    let mut keys: Vec<i64> = map.points.iter().map(|p| key(p.position_m.y)).collect();
+    keys.sort_unstable();
+    keys.dedup();
+    keys.into_iter()
+        .map(|k| {
+            let points: Vec<usize> = (0..map.points.len())
+                .filter(|&i| key(map.points[i].position_m.y) == k)
+                .collect();
+            let layer = CramerRaoMap {
+                noise_counts: map.noise_counts,
+                spacing_m: map.spacing_m,
+                points: points.iter().map(|&i| map.points[i]).collect(),
+            };
+            let ((median, max), (median_dir, _)) = layer.median_and_max();
+            MapLayer {
+                height_m: k as f64 * 1e-3,
+                points,
+                median_sigma_3d_m: median,
+                max_sigma_3d_m: max,
+                median_sigma_direction_rad: median_dir,
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use magcal_core::protocol::Protocol;
+    use magcal_core::rig::Rig;
+    use magcal_core::simulator::{SimConfig, simulate_session};
+
+    #[test]
+    fn map_layers_partition_the_map_by_height() {
+        let rig = Rig::default_rig();
+        let config = SimConfig {
+            seed: 2,
+            frames_per_step: Some(10),
+            ..SimConfig::default()
+        };
+        let captures = simulate_session(&rig, &Protocol::default_protocol(), &config).captures;
+        let out = compute_cramer_rao(
+            &ArrayModel::nominal(&rig),
+            None,
+            &captures,
+            0.04,
+            "nominal".into(),
+        )
+        .unwrap();
+        assert_eq!(out.noise, NoiseSource::Measured);
+        let layers = map_layers(&out.map);
+        assert!(layers.len() > 2);
+        let total: usize = layers.iter().map(|l| l.points.len()).sum();
+        assert_eq!(total, out.map.points.len());
+        for pair in layers.windows(2) {
+            assert!(pair[0].height_m < pair[1].height_m);
+        }
+        for l in &layers {
+            assert!(l.median_sigma_3d_m <= l.max_sigma_3d_m);
+            for &i in &l.points {
+                assert!((out.map.points[i].position_m.y - l.height_m).abs() < 5e-4);
+                assert!(out.map.points[i].sigma_position_3d_m <= l.max_sigma_3d_m);
+            }
+        }
+    }
+}

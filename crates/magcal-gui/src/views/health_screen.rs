@@ -1,0 +1,155 @@
+//! The Health screen: runs the sensor health check off the UI thread and shows
+//! [`super::health`]'s view over its report, turning the view's actions into commands.
+
+use egui::RichText;
+
+use crate::command::{Command, Commands};
+use crate::results::Stage;
+use crate::state::{ActiveSession, AppState};
+use crate::views::health::{self, HealthAction, HealthExtras, HealthViewState};
+use crate::widgets::colors;
+use magcal_core::health::ExclusionTarget;
+
+/// The name a health report gives the active fit it was checked against ("fit 3 (joint)").
+pub fn fit_name(active: &ActiveSession) -> Option<String> {
+    let fit = active.results.fit.as_ref()?;
+    Some(
+        match fit.value.id.and_then(|id| active.session.fits().get(id)) {
+            Some(record) => format!("fit {} ({})", record.id, record.method),
+            None => format!(
+                "the {} fit of this window (not saved)",
+                fit.value.method_name()
+            ),
+        },
+    )
+}
+
+/// Says so when the report was checked against another fit than the active one (or none).
+pub fn checked_fit_note(
+    report: &magcal_core::health::HealthReport,
+    active: &ActiveSession,
+) -> Option<String> {
+    let current = fit_name(active);
+    match (&report.fit, current) {
+        (Some(checked), Some(current)) if checked.source != current => Some(format!(
+            "This report was checked against {}, an earlier fit, not the active {current}: \
+             check again for findings of the active fit.",
+            checked.source
+        )),
+        (Some(checked), None) => Some(format!(
+            "This report was checked against {}, which is no longer active.",
+            checked.source
+        )),
+        (None, Some(current)) => Some(format!(
+            "This report has the capture checks only: it was made before {current}. Check \
+             again for the gain, axes, residual and moved checks."
+        )),
+        _ => None,
+    }
+}
+
+pub fn show(
+    ui: &mut egui::Ui,
+    state: &AppState,
+    view_state: &mut HealthViewState,
+    commands: &mut Commands,
+) {
+    let Some(active) = &state.session else {
+        ui.label("Open or create a session first: the health check reads its captures.");
+        return;
+    };
+    ui.horizontal(|ui| {
+        let running = active.tasks.health.is_some();
+        // The check is against the active fit, named (the one Track and Export use too).
+        let label = match active.results.fit.as_ref().map(|f| &f.value) {
+            Some(fit) => match fit.id {
+                Some(id) => format!("Check against the active fit (fit {id}, {})", fit.method_name()),
+                None => format!("Check against the active fit ({}, not saved)", fit.method_name()),
+            },
+            None => "Check health (captures only; fit for gain, axes and residual checks)".into(),
+        };
+        if ui
+            .add_enabled(!running, egui::Button::new(label))
+            .on_hover_text("Look for dead, stuck, noisy, saturated or wrongly mounted sensors and misplaced poses")
+            .clicked()
+        {
+            commands.push(Command::RunHealthCheck);
+        }
+        if running {
+            // Not egui's spinner: it asks for a frame every frame (see repaint.rs).
+            crate::repaint::busy_indicator(ui);
+            ui.label("checking…");
+        }
+        if !active.session.exclusions().is_empty() {
+            ui.separator();
+            ui.label(format!(
+                "{} exclusion(s) will apply to the next fit",
+                active.session.exclusions().items.len()
+            ));
+            if ui
+                .button("Clear exclusions")
+                .on_hover_text("Fit with every sensor, channel and pose again")
+                .clicked()
+            {
+                commands.push(Command::ClearExclusions);
+            }
+        }
+    });
+    crate::widgets::active_fit_line(ui, active);
+    ui.separator();
+    let Some(record) = active.results.health.as_ref().map(|h| &h.value) else {
+        // The button's label names the fit it checks against; point at it, not at a name.
+        ui.label("No health report yet: press the Check button above.");
+        return;
+    };
+    // A report of an earlier fit or captures stays readable, marked; it is drawn with the fit
+    // it was checked against, never with a later one.
+    crate::widgets::stale_note(ui, Some(&active.results), Stage::Health);
+    let report = &record.report;
+    if let Some(note) = checked_fit_note(report, active) {
+        ui.add(egui::Label::new(RichText::new(note).strong().color(colors::WARN)).wrap());
+    }
+    let excluded: Vec<ExclusionTarget> = active
+        .session
+        .exclusions()
+        .items
+        .iter()
+        .map(|e| e.target)
+        .collect();
+    let captures = active.session.effective_captures();
+    let extras = HealthExtras {
+        captures: Some(&captures),
+        calibration: record.calibration.as_deref(),
+        excluded: &excluded,
+        exclusions: Some(active.session.exclusions()),
+        recapture_unavailable: None,
+    };
+    for action in health::show(ui, view_state, report, &active.session.rig, &extras) {
+        match action {
+            HealthAction::SelectSensor(_) | HealthAction::ShowPose { .. } => {}
+            HealthAction::Recapture { pose_index } => {
+                commands.push(Command::RecapturePose(pose_index))
+            }
+            HealthAction::ExcludeSensor { id, reason } => commands.push(Command::Exclude {
+                target: ExclusionTarget::Sensor { id },
+                reason,
+            }),
+            HealthAction::ExcludeChannel { channel, reason } => commands.push(Command::Exclude {
+                target: ExclusionTarget::Channel { index: channel },
+                reason,
+            }),
+            HealthAction::ExcludePose { pose_index, reason } => commands.push(Command::Exclude {
+                target: ExclusionTarget::Pose { index: pose_index },
+                reason,
+            }),
+            HealthAction::ApplySuggestedExclusions => {
+                for item in report.suggested_exclusions().items {
+                    commands.push(Command::Exclude {
+                        target: item.target,
+                        reason: item.reason,
+                    });
+                }
+            }
+        }
+    }
+}
