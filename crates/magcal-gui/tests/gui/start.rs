@@ -175,11 +175,15 @@ fn without_file_dialogs_the_path_is_typed_instead_and_the_rig_sets_the_baud() {
         banner.message
     );
     assert!(h.query_by_label("Use this path").is_some());
-    let rig = concat!(
+    // The repository's asset, as an absolute path without `..` (what the field keeps).
+    let rig = std::fs::canonicalize(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../../assets/rigs/wearable32-text.toml"
-    );
-    h.state_mut().views.typed_path = rig.to_string();
+    ))
+    .unwrap()
+    .to_string_lossy()
+    .into_owned();
+    h.state_mut().views.typed_path = rig.clone();
     h.run_steps(1);
     h.get_by_label("Use this path").click();
     h.run_steps(3);
