@@ -9,7 +9,7 @@
 //! about a second before.
 //!
 //! With `--session DIR --step N` the recorded frames are also the capture of step N: the
-//! capture check of the workbench (`magcal_core::capture_check`, issue 21) decides whether they
+//! capture check of the workbench (`magcal_core::capture_check`, SPEC §5.1) decides whether they
 //! are that step's, and they are filed into the session only then, or with `--accept-mismatch`
 //! (the session notes it in `capture_checks.csv`).
 

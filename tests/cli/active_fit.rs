@@ -1,4 +1,4 @@
-//! Issue 21 items 2–4 on the command line: `magcal fit` makes a new fit active only as the
+//! SPEC §13.1 on the command line: `magcal fit` makes a new fit active only as the
 //! session's rule says (or `--make-active`), keeps the others with why, and every process
 //! agrees on the input digest; `magcal health` says what an exclusion means.
 

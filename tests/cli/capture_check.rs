@@ -1,4 +1,4 @@
-//! Issue 21 item 1: `magcal record --session DIR --step N` files the recorded frames as step
+//! SPEC §5.1: `magcal record --session DIR --step N` files the recorded frames as step
 //! N's capture only when the capture check (the workbench's rule) says they are that step's;
 //! `--accept-mismatch` files them anyway and the session notes it.
 #![cfg(unix)]

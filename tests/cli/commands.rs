@@ -412,6 +412,7 @@ fn every_method_writes_a_bundle_and_bad_options_are_named() {
     assert!(!ok && err.contains("--prior-position-mm"), "{err}");
 }
 
+#[cfg(feature = "gui")]
 #[test]
 fn gui_refuses_a_folder_that_is_not_a_session() {
     let tmp = tempfile::tempdir().unwrap();
@@ -421,6 +422,22 @@ fn gui_refuses_a_folder_that_is_not_a_session() {
         err.contains("is not a session folder") && err.contains(&*tmp.path().to_string_lossy()),
         "{err}"
     );
+}
+
+/// A build without the `gui` feature (`cargo build --no-default-features`) is the command line
+/// alone: `magcal gui` and `magcal` without a subcommand say so and fail.
+#[cfg(not(feature = "gui"))]
+#[test]
+fn without_the_gui_feature_there_is_no_workbench() {
+    for args in [&["gui", "sessions/demo", "--view", "fit"][..], &[][..]] {
+        let (ok, _, err) = magcal(args);
+        assert!(!ok, "{args:?}");
+        assert!(
+            err.contains("this build of magcal has no workbench window")
+                && err.contains("`gui` feature"),
+            "{args:?}: {err}"
+        );
+    }
 }
 
 /// A row whose sensor 7 is pinned at the ADC rails is still located near its pose: `locate`

@@ -1,4 +1,4 @@
-//! Issue 25 item 2: a full disk never tears a file in the middle (a failed append is undone, the
+//! A full disk never tears a file in the middle (a failed append is undone, the
 //! next one is a clean row), a damaged line is named with what to do, and `magcal simulate`
 //! leaves no half session when killed and never mixes the rows of two runs on one folder.
 

@@ -1,4 +1,4 @@
-//! Issue 20, item 1: the example rigs of `assets/rigs/` (a flat 4 × 4 µT patch and a planar
+//! Rigs that are not ours (SPEC §3.1, §7.1): the example rigs of `assets/rigs/` (a flat 4 × 4 µT patch and a planar
 //! 8 × 8 board) run the whole workflow on a simulated session (simulate, fit, locate,
 //! evaluate, report), and a protocol out of a rig's reach is refused by `simulate`.
 

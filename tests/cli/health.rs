@@ -1,5 +1,5 @@
 //! `magcal health` end to end: a simulated session written by `magcal simulate`, checked with
-//! `--json` (the schema of issue 5) and as a table, from the session folder and from its CSV.
+//! `--json` (the schema `check_schema` below spells out) and as a table, from the session folder and from its CSV.
 
 use std::path::Path;
 use std::process::Command;
@@ -51,12 +51,12 @@ const KINDS: [&str; 11] = [
     "residual",
     "moved",
     "drift",
-    // Issue 25: a sensor the fit does not calibrate (excluded or not fitted).
+    // A sensor the fit does not calibrate (excluded or not fitted).
     "uncalibrated",
 ];
 
-/// Checks the document against issue 5's schema and returns (sensor id, kind, axis, severity)
-/// of every finding.
+/// Checks the document against `magcal health --json`'s schema and returns (sensor id, kind,
+/// axis, severity) of every finding.
 fn check_schema(doc: &Value, poses: usize) -> Vec<(u64, String, Option<String>, String)> {
     let sensors = doc["sensors"].as_array().expect("sensors array");
     assert_eq!(sensors.len(), 32);

@@ -1,4 +1,4 @@
-//! Issue 20, item 2 on the command line: a rig that names a cylinder magnet simulates its exact
+//! Finite magnets (SPEC §3.1) on the command line: a rig that names a cylinder magnet simulates its exact
 //! field, `magcal fit` says which model it fitted with and the bundle carries it; a bad
 //! `[magnet]` key is one line naming the rig file and the key.
 

@@ -1,4 +1,4 @@
-//! Bounded memory (issue 25, item 5): a fit too large for the memory limit is refused before
+//! Bounded memory (SPEC §6.1, Memory): a fit too large for the memory limit is refused before
 //! it allocates, saying how much it needs.
 
 use std::io::Write;

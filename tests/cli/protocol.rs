@@ -1,4 +1,4 @@
-//! The built-in protocols re-measure the offsets at each change of height (issue 13): a session
+//! The built-in protocols re-measure the offsets at each change of height (SPEC §5): a session
 //! written by `magcal simulate` has a baseline at the start, before every height and at the
 //! end, in time order.
 

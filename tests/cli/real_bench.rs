@@ -1,5 +1,5 @@
 //! `magcal simulate --real-bench`: a session with drift, a magnet off its axis and a cruder
-//! fixture, fitted and evaluated by the commands (issue 13).
+//! fixture, fitted and evaluated by the commands (SPEC §6.1, §12.4).
 
 use crate::support::magcal;
 

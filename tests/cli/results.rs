@@ -1,6 +1,6 @@
 //! Results and inputs: unusable results exit non-zero, sensors matched by id, bounded arguments, short messages.
 //!
-//! Issue 11, "nothing lost, nothing silently wrong": every reproduction of the issue as a
+//! Nothing lost, nothing silently wrong: every reproduction of a reported failure as a
 //! command, with the exit status and the message it must give now.
 
 use std::path::{Path, PathBuf};
@@ -617,8 +617,8 @@ fn locate_goes_on_past_an_unusable_row_naming_its_file_line() {
     );
 }
 
-/// Issue 20, item 7: the fixture's bundle with every sensor moved to z = 0 (a flat array in
-/// the x–y plane): the working volume derived from it has no width in z and no grid node.
+/// The working volume (SPEC §7.1) of the fixture's bundle with every sensor moved to z = 0
+/// (a flat array in the x–y plane): the working volume derived from it has no width in z and no grid node.
 /// `evaluate` refuses it, and says why once (the cause was in the message and in the chain).
 #[test]
 fn the_working_volume_error_is_said_once() {
@@ -672,7 +672,7 @@ fn the_working_volume_error_is_said_once() {
     );
 }
 
-/// Issue 20, item 7: `fit --estimate-moment` on clean data fits as well as the fixed moment
+/// SPEC §3.1: `fit --estimate-moment` on clean data fits as well as the fixed moment
 /// (nothing down-weighted), says the moment it estimated, and the bundle's `[units]` says it
 /// was estimated.
 #[test]

@@ -1,4 +1,4 @@
-//! Issue 25 item 1, one session, one writer at a time, with real processes on one session
+//! One session, one writer at a time (SPEC §13), with real processes on one session
 //! folder: fits started together each keep their own bundle, listed; a fit while a window
 //! holds the session is refused naming the holder and writes nothing; a fit waits for another
 //! command's brief hold; a lock file left by a dead process does not block.

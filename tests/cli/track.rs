@@ -138,7 +138,7 @@ fn track_emits_one_fix_per_frame_for_10_s_at_100_frames_per_s() {
 }
 
 #[test]
-#[ignore = "60 s: the issue's acceptance run; cargo test --test cli track -- --ignored"]
+#[ignore = "60 s: the acceptance run; cargo test --test cli track -- --ignored"]
 fn track_emits_one_fix_per_frame_for_60_s_at_100_frames_per_s() {
     one_fix_per_frame(60.0);
 }
@@ -293,7 +293,7 @@ fn track_reads_the_rigs_text_link() {
     assert_eq!(summary_count(&stderr, "dropped"), 0, "{stderr}");
 }
 
-/// Issue 25: frames of another array (16 sensors against a 32-sensor bundle) are refused by
+/// Frames of another array (16 sensors against a 32-sensor bundle) are refused by
 /// name, with both counts and the port, and the run fails; none is located.
 #[test]
 fn frames_of_another_array_are_refused_naming_the_port_and_both_counts() {

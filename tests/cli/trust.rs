@@ -1,4 +1,4 @@
-//! Issue 25, items 3 and 4: a damaged file never silently changes the result, and results that
+//! A damaged file never silently changes the result, and results that
 //! cannot be used are not "ok". Each command on a session whose exclusions file is damaged or
 //! whose protocol is shorter than its journal refuses naming the file; a bundle is named as a
 //! kept fit only when it is that fit's file byte for byte; a bundle too thin to locate with,

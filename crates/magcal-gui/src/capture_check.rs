@@ -1,4 +1,4 @@
-//! The capture check as the workbench runs it (issue 21): the core's
+//! The capture check as the workbench runs it (SPEC §5.1): the core's
 //! [`magcal_core::capture_check::CaptureChecker`] (the same one `magcal record --session` uses) on the
 //! stability window's mean, for the current step, at most every [`CHECK_INTERVAL`] so that
 //! locating never holds up a frame. Auto-capture waits while the check says the frames are not

@@ -215,7 +215,7 @@ pub struct Settings {
     /// Keep every raw byte of a connection in the session's `raw/` log; off (the default),
     /// only while a step is being captured, with the few seconds before it.
     pub keep_all_raw_frames: bool,
-    /// The capture check's pose tolerance (issue 21): beyond this distance (mm) or angle
+    /// The capture check's pose tolerance (SPEC §5.1): beyond this distance (mm) or angle
     /// (degrees) from the step's pose, auto-capture waits and a capture asks for "Capture
     /// anyway" ([`magcal_core::capture_check::PoseTolerance`]).
     pub pose_tolerance_mm: f64,

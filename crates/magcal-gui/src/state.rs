@@ -122,7 +122,7 @@ pub struct ActiveSession {
     /// Why this window has the session read-only ("held by magcal gui, pid 1234, since
     /// 21:40"): another window or command holds its lock. `None`: this window holds it.
     pub read_only: Option<String>,
-    /// The capture check of the current step (issue 21): what it said, and a "Capture anyway".
+    /// The capture check of the current step (SPEC §5.1): what it said, and a "Capture anyway".
     pub capture_check: crate::capture_check::LiveCheck,
 }
 

@@ -103,7 +103,7 @@ impl Workbench {
             return;
         }
         let i = active.current_step;
-        // The frames must be the step's (issue 21), unless the operator said otherwise.
+        // The frames must be the step's (SPEC §5.1), unless the operator said otherwise.
         if !active.capture_check.is_accepted(i) {
             active
                 .capture_check

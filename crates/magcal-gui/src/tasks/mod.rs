@@ -388,7 +388,7 @@ mod tests {
     }
 
     /// The fit runs at the command line's priority, the rest below it: a niced fit lost its
-    /// core to the renderer's threads (issue 21 item 6).
+    /// core to the renderer's threads.
     #[cfg(target_os = "linux")]
     #[test]
     fn the_fit_runs_at_normal_priority_and_other_work_below_it() {

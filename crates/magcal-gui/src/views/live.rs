@@ -40,7 +40,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut LiveViewState, commands: &
     };
     ui.add_space(4.0);
     status_row(ui, acq, now);
-    // The capture check of the session's current step (issue 21), as on the Protocol screen.
+    // The capture check of the session's current step (SPEC §5.1), as on the Protocol screen.
     if let Some(active) = &state.session {
         crate::views::capture_check::show(ui, active, state, active.current_step, commands);
     }

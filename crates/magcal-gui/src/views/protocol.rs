@@ -684,7 +684,7 @@ fn capture_controls(
             capture_status(ui, state, link.as_ref(), connected);
         },
     );
-    // Whether the frames are the step's (issue 21), with "Capture anyway" when they are not.
+    // Whether the frames are the step's (SPEC §5.1), with "Capture anyway" when they are not.
     crate::views::capture_check::show(ui, active, state, i, commands);
 }
 

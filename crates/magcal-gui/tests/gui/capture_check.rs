@@ -1,4 +1,4 @@
-//! Issue 21 item 1: a capture is checked against the step it is filed under. With the virtual
+//! SPEC §5.1: a capture is checked against the step it is filed under. With the virtual
 //! magnet somewhere else than the step's pose, auto-capture waits and the panel says where the
 //! magnet looks to be; "Capture anyway" files it and the session notes it.
 

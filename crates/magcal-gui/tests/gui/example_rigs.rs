@@ -1,4 +1,4 @@
-//! Issue 20, item 1: the workbench on the flat 4 × 4 patch of `assets/rigs/`: a simulated
+//! Rigs that are not ours (SPEC §3.1, §7.1): the workbench on the flat 4 × 4 patch of `assets/rigs/`: a simulated
 //! session opens, its health check runs and draws the patch face-on with no two sensors on one
 //! spot, and Start refuses the built-in protocol, which is out of the patch's reach.
 

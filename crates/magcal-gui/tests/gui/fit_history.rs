@@ -1,4 +1,4 @@
-//! Issue 12 item 3, which calibration: every fit of the session is listed on the Fit screen
+//! Which calibration (SPEC §13.1): every fit of the session is listed on the Fit screen
 //! (method, time, rms, held-out error once evaluated), a new fit becoming active is said on
 //! screen, the operator chooses the active one, and Error maps and Export name the fit they
 //! show; Export lets the operator choose the fit it exports.
@@ -90,7 +90,7 @@ fn two_fits_are_listed_and_the_chosen_one_is_named_everywhere() {
         .len()
         == 2));
     h.run_steps(2);
-    // Issue 21 item 2: five iterations of the paper's scheme fit the same input worse than
+    // SPEC §13.1: five iterations of the paper's scheme fit the same input worse than
     // the joint fit: it is kept, not made active, and the screen says why.
     // (On the Fit screen and in the banner.)
     assert!(
@@ -260,7 +260,7 @@ fn the_pose_tolerance_is_estimated_unless_the_operator_sets_it() {
     assert!(options(&h).estimate_placement);
 }
 
-/// Issue 21 item 3: a fit made right after capturing in the window (the means as measured,
+/// SPEC §13.1, the digest: a fit made right after capturing in the window (the means as measured,
 /// not yet as the file rounds them), a reopen and `magcal fit` on the same files agree on the
 /// input digest: nobody calls the fit stale, and `magcal report` says "current". Reopening
 /// brings back the active fit's evaluation (in the background) and its convergence curves.

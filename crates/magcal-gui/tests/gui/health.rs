@@ -213,7 +213,7 @@ fn failed_sensors_are_listed_first_and_clicking_one_shows_its_findings() {
     });
     let (id, reason) = excluded.expect("an ExcludeSensor action");
     assert_eq!(id, 20);
-    // What it is excluded for, and its findings as they were (issue 21 item 4).
+    // What it is excluded for, and its findings as they were (SPEC §13.1).
     assert!(
         reason.starts_with("saturated ")
             && reason.contains("(findings before exclusion: fail saturated"),

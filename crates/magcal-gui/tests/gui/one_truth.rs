@@ -1,4 +1,4 @@
-//! Issue 10, "one session, one truth": auto-capture belongs to the open session, results go
+//! One session, one truth: auto-capture belongs to the open session, results go
 //! stale by stage and say so, every shortcut comes from the one command table that Help shows,
 //! and the GUI flags saturation by the core's rails rule.
 

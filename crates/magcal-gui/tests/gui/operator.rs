@@ -1,4 +1,4 @@
-//! Issue 21 item 7, what an operator misreads: the paper's rows named as the paper's, legends
+//! What an operator misreads: the paper's rows named as the paper's, legends
 //! beside the bars they name, screens that fit 1024 × 700, one "nothing received yet", a "no
 //! dialog" banner that goes once the path came, the Live strip chart's step at a new baseline
 //! explained, and paths shown and remembered absolute.

@@ -1,6 +1,6 @@
-//! Issue 12 item 6, the Protocol screen: the end of the protocol is announced on screen with
+//! The Protocol screen: the end of the protocol is announced on screen with
 //! the next action (and the Fit screen knows it), captured points are marked in the views, and
-//! nothing moves under the pointer when a capture starts. Issue 13: a baseline between two
+//! nothing moves under the pointer when a capture starts. A baseline between two (SPEC §5)
 //! heights tells the operator to remove the magnet and why, and shows in the step list.
 
 use std::path::Path;

@@ -1,5 +1,5 @@
-//! Issue 12 item 2, a quiet window: the workbench asks for a frame only as often as what the
-//! current screen shows live needs (src/gui/repaint.rs): nothing with no source and no work,
+//! A quiet window: the workbench asks for a frame only as often as what the
+//! current screen shows live needs (`repaint.rs`): nothing with no source and no work,
 //! the link's status at 4 Hz (Protocol), a capture's progress at 10 Hz, plots at 30 Hz (Live),
 //! a fit's curves at 60 Hz (Fit);
 //! frames are still drained on every frame drawn, so captures complete.

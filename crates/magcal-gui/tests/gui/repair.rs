@@ -66,7 +66,7 @@ fn a_torn_session_is_shown_left_alone_and_repaired_on_request() {
     assert!(reopened.torn.is_empty());
 }
 
-/// Issue 25 item 2: a capture whose save fails on a full disk stays in memory, the operator is
+/// A capture whose save fails on a full disk stays in memory, the operator is
 /// told so, and Retry saves it once there is room; the file is never left with a fragment.
 #[test]
 fn a_capture_not_saved_on_a_full_disk_is_kept_and_saved_on_retry() {
@@ -129,7 +129,7 @@ fn a_capture_not_saved_on_a_full_disk_is_kept_and_saved_on_retry() {
     assert_eq!(reopened.journal().len(), 1);
 }
 
-/// Issue 25 item 2: a damaged line in the middle of captures.csv gets the same strip; the repair
+/// A damaged line in the middle of captures.csv gets the same strip; the repair
 /// sets it aside in a backup and keeps every other row.
 #[test]
 fn a_damaged_middle_line_is_shown_and_set_aside_on_request() {

@@ -1,4 +1,4 @@
-//! Issue 25 item 1: a window holds its session's lock while it has the session open; a
+//! One writer at a time (SPEC §13): a window holds its session's lock while it has the session open; a
 //! second window on the same session opens it read-only, says who holds it, and refuses what
 //! would write into the session until it is reopened after the first has closed it.
 

@@ -1,4 +1,4 @@
-//! Issue 25 item 3 in the workbench: a session whose `exclusions.toml` is damaged is not
+//! In the workbench, a session whose `exclusions.toml` is damaged is not
 //! fitted as if it had none (the Fit screen says why, naming the line), and a session whose
 //! protocol is shorter than its journal says so instead of "n of n steps captured".
 

@@ -1,4 +1,4 @@
-//! Sensor health (issue 5): the array from above and unrolled from the side with every sensor
+//! Sensor health: the array from above and unrolled from the side with every sensor
 //! coloured by its status, the selected sensor's metrics, findings, raw signal across poses and
 //! convergence, a table of all sensors sortable by any metric, and the flagged poses and the
 //! suggested exclusions with one-click actions.
