@@ -2,7 +2,7 @@
 //! README's screenshots):
 //!
 //! ```sh
-//! cargo run --release -p magcal-gui --features testing --example screenshots -- docs/screenshots
+//! cargo run --release -p magcal-gui --example screenshots -- docs/screenshots
 //! ```
 //!
 //! `OUT` (default `docs/screenshots`) is created if missing; each file written is printed. Needs
