@@ -120,11 +120,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         simulated.append_to(session)?;
         // The error messages name the file and carry the OS error once.
         write_atomic_str(
-            &session.dir().join("truth.toml"),
+            &session.dir().join(magcal_core::session_files::TRUTH_FILE),
             &simulated.truth.to_toml_string(),
         )?;
         write_atomic_str(
-            &session.dir().join("simulator.toml"),
+            &session
+                .dir()
+                .join(magcal_core::session_files::SIMULATOR_FILE),
             &toml::to_string_pretty(&config).context("serialising the simulator settings")?,
         )?;
         anyhow::Ok(())

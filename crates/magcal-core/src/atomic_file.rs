@@ -140,31 +140,38 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
             "not a file name",
         ))
     })?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
+    // `.NAME.tmp-PID-RANDOM`: unique per write, so two threads writing one file do not share
+    // a temporary file; the process id lets a session remove the ones a killed process left.
+    let prefix = format!(
+        ".{}{TEMP_MARK}{}-",
         name.to_string_lossy(),
         std::process::id()
-    ));
-    let result = (|| {
-        let mut f = OpenOptions::new()
-            .write(true)
-            .create(true)
-            .truncate(true)
-            .open(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        fs::rename(&tmp, path)?;
-        // The rename is durable only once the folder's entry is on disk.
-        if let Ok(d) = File::open(&dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
+    );
+    let mut builder = tempfile::Builder::new();
+    builder.prefix(&prefix);
+    // Like a file created by `File::create` (0666 less the umask), not tempfile's 0600.
+    #[cfg(unix)]
+    builder.permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666));
+    // A failure drops the temporary file, which removes it.
+    let mut tmp = builder.tempfile_in(&dir).map_err(io)?;
+    tmp.write_all(bytes).map_err(io)?;
+    tmp.as_file().sync_all().map_err(io)?;
+    tmp.persist(path).map_err(|e| io(e.error))?;
+    // The rename is durable only once the folder's entry is on disk.
+    if let Ok(d) = File::open(&dir) {
+        let _ = d.sync_all();
     }
-    result.map_err(io)
+    Ok(())
+}
+
+/// What names a temporary file of [`write_atomic`]: `.NAME` + this + `PID-RANDOM`.
+pub const TEMP_MARK: &str = ".tmp-";
+
+/// The process that made `name` if it is a temporary file of [`write_atomic`] (also one left
+/// by a version that named them `.NAME.tmp-PID`).
+pub fn temp_file_pid(name: &str) -> Option<u32> {
+    let (_, rest) = name.strip_prefix('.')?.rsplit_once(TEMP_MARK)?;
+    rest.split('-').next()?.parse().ok()
 }
 
 /// Writes text atomically (see [`write_atomic`]).
@@ -175,7 +182,7 @@ pub fn write_atomic_str(path: &Path, text: &str) -> Result<(), WriteError> {
 /// Refuses an output path that names one of the inputs (the same file, through any path).
 /// `inputs` pairs each input path with what it is ("the captures", "the rig"); an input that
 /// is a folder (a session) refuses every file inside it that the session owns
-/// (`session_files`), so `--out SESSION/captures.csv` is refused too.
+/// ([`crate::session_files::OWNED`]), so `--out SESSION/captures.csv` is refused too.
 pub fn refuse_overwriting_inputs(out: &Path, inputs: &[(&Path, &str)]) -> Result<(), WriteError> {
     let out_canonical = canonical_or_joined(out);
     for (input, what) in inputs {
@@ -186,7 +193,7 @@ pub fn refuse_overwriting_inputs(out: &Path, inputs: &[(&Path, &str)]) -> Result
             out_canonical.parent() == Some(input_canonical.as_path())
                 && out_canonical
                     .file_name()
-                    .is_some_and(|n| is_session_owned(&n.to_string_lossy()))
+                    .is_some_and(|n| crate::session_files::is_owned(&n.to_string_lossy()))
                 || out_canonical == input_canonical
         } else {
             out_canonical == input_canonical
@@ -199,27 +206,6 @@ pub fn refuse_overwriting_inputs(out: &Path, inputs: &[(&Path, &str)]) -> Result
         }
     }
     Ok(())
-}
-
-/// Files (and the raw-log folder) a session folder owns: captures, journal, rig, protocol, its
-/// own metadata, and what `magcal simulate` writes beside them. Creating a session refuses a
-/// folder that holds any of them.
-pub const SESSION_FILES: &[&str] = &[
-    "session.toml",
-    "captures.csv",
-    "journal.csv",
-    "rig.toml",
-    "protocol.toml",
-    "exclusions.toml",
-    "capture_checks.csv",
-    "truth.toml",
-    "simulator.toml",
-    "raw",
-];
-
-fn is_session_owned(name: &str) -> bool {
-    // The lock file too: a file renamed over it would leave its holder locking nothing.
-    SESSION_FILES.contains(&name) || name == crate::session_lock::LOCK_FILE
 }
 
 /// The canonical path of `p`, or of its folder joined with its name when `p` does not exist yet.
@@ -410,6 +396,60 @@ mod tests {
         assert_eq!(names.len(), 1, "{names:?}");
     }
 
+    /// Threads of one process writing one file at once: every write succeeds, none sees
+    /// another's temporary file, and the file ends as exactly one writer's content.
+    #[test]
+    fn threads_writing_one_file_at_once_all_succeed() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("exclusions.toml");
+        const WRITERS: usize = 8;
+        let contents: Vec<String> = (0..WRITERS)
+            .map(|w| format!("writer {w}\n").repeat(20_000))
+            .collect();
+        let barrier = std::sync::Barrier::new(WRITERS);
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = contents
+                .iter()
+                .enumerate()
+                .map(|(w, text)| {
+                    let (p, barrier) = (&p, &barrier);
+                    std::thread::Builder::new()
+                        .name(format!("writer-{w}"))
+                        .spawn_scoped(scope, move || {
+                            barrier.wait();
+                            (0..5).try_for_each(|_| write_atomic_str(p, text))
+                        })
+                        .unwrap()
+                })
+                .collect();
+            for h in handles {
+                h.join().unwrap().unwrap();
+            }
+        });
+        let now = fs::read_to_string(&p).unwrap();
+        assert!(contents.contains(&now), "{} bytes, a mix", now.len());
+        assert_eq!(names_in(tmp.path()), ["exclusions.toml"]);
+    }
+
+    fn names_in(dir: &Path) -> Vec<String> {
+        fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect()
+    }
+
+    #[test]
+    fn temporary_files_name_their_process() {
+        let pid = std::process::id();
+        assert_eq!(
+            temp_file_pid(&format!(".a.toml.tmp-{pid}-x1Y2z3")),
+            Some(pid)
+        );
+        assert_eq!(temp_file_pid(".journal.csv.tmp-42"), Some(42));
+        assert_eq!(temp_file_pid("journal.csv"), None);
+        assert_eq!(temp_file_pid(".a.tmp-x"), None);
+    }
+
     #[test]
     fn failed_write_keeps_the_old_file() {
         let tmp = tempfile::tempdir().unwrap();
@@ -441,6 +481,14 @@ mod tests {
         // A bundle beside the captures is fine.
         let bundle = session.join("bundle.toml");
         refuse_overwriting_inputs(&bundle, &[(&session, "the session")]).unwrap();
+        // Every file and folder the session owns, from the one list (the lock, fits/ too).
+        for name in crate::session_files::OWNED {
+            let out = session.join(name);
+            assert!(
+                refuse_overwriting_inputs(&out, &[(&session, "the session")]).is_err(),
+                "{name}"
+            );
+        }
     }
 
     #[test]

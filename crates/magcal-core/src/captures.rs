@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Vector3;
 
+use crate::csv_line::LineSplitter;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
 
@@ -91,10 +92,8 @@ impl Columns {
     /// none when there is no header.
     pub fn of_file_text(text: &str) -> Columns {
         let header = text.lines().find(|l| !l.trim().is_empty()).unwrap_or("");
-        let names = header
-            .trim_start_matches('\u{feff}')
-            .split(',')
-            .map(str::trim);
+        let mut splitter = LineSplitter::new();
+        let names = splitter.split(header.trim_start_matches('\u{feff}'));
         let mut columns = Columns {
             std: false,
             time: false,
@@ -343,14 +342,15 @@ impl CaptureSet {
                 Some((_, Ok(l))) => break l,
             }
         };
-        let header = Header::parse(&header).map_err(header_err)?;
+        let mut splitter = LineSplitter::new();
+        let header = Header::parse(&splitter.split(&header)).map_err(header_err)?;
         let mut rows = Vec::new();
         for (line_index, line) in lines {
             let line_number = line_index + 1;
             let (kind, capture) = match line {
                 Err(e) => (None, Err(format!("unreadable: {e}"))),
                 Ok(l) if l.trim().is_empty() => continue,
-                Ok(l) => header.row(&l),
+                Ok(l) => header.row(&splitter.split(&l)),
             };
             rows.push(CsvRow {
                 line: line_number,
@@ -525,10 +525,11 @@ pub fn read_run_column<R: BufRead>(
             Some(Ok(l)) => break l,
         }
     };
-    let Some(col) = header
-        .trim_start_matches('\u{feff}')
-        .split(',')
-        .position(|n| n.trim() == "run")
+    let mut splitter = LineSplitter::new();
+    let Some(col) = splitter
+        .split(header.trim_start_matches('\u{feff}'))
+        .iter()
+        .position(|&n| n == "run")
     else {
         return Ok(None);
     };
@@ -542,7 +543,7 @@ pub fn read_run_column<R: BufRead>(
         if line.trim().is_empty() {
             continue;
         }
-        let cell = line.split(',').nth(col).map(str::trim).unwrap_or("");
+        let cell = splitter.split(&line).get(col).copied().unwrap_or("");
         runs.push((!cell.is_empty()).then(|| cell.to_string()));
     }
     Ok(Some(runs))
@@ -560,11 +561,18 @@ struct Header {
 }
 
 impl Header {
-    fn parse(header: &str) -> Result<Header, String> {
-        let names: Vec<String> = header
-            .trim_start_matches('\u{feff}')
-            .split(',')
-            .map(|s| s.trim().to_string())
+    /// `names`: the header's cells (a byte-order mark before the first is ignored).
+    fn parse(names: &[&str]) -> Result<Header, String> {
+        let names: Vec<String> = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| {
+                if i == 0 {
+                    n.trim_start_matches('\u{feff}').trim().to_string()
+                } else {
+                    n.to_string()
+                }
+            })
             .collect();
         let find = |name: &str| names.iter().position(|n| n == name);
         let kind_col = find("kind").ok_or("no `kind` column")?;
@@ -643,14 +651,15 @@ impl Header {
         })
     }
 
-    /// The row's kind (when readable) and the capture or what is wrong with the row.
-    fn row(&self, line: &str) -> (Option<StepKind>, Result<Capture, String>) {
-        let kind = self.kind_of(line);
-        (kind, self.capture(line))
+    /// The row's kind (when readable) and the capture or what is wrong with the row, from
+    /// its cells.
+    fn row(&self, cells: &[&str]) -> (Option<StepKind>, Result<Capture, String>) {
+        let kind = self.kind_of(cells);
+        (kind, self.capture(cells))
     }
 
-    fn kind_of(&self, line: &str) -> Option<StepKind> {
-        match line.split(',').nth(self.kind_col).map(str::trim)? {
+    fn kind_of(&self, cells: &[&str]) -> Option<StepKind> {
+        match *cells.get(self.kind_col)? {
             "baseline" => Some(StepKind::Baseline),
             "pose" => Some(StepKind::Pose),
             "test" => Some(StepKind::Test),
@@ -658,9 +667,8 @@ impl Header {
         }
     }
 
-    fn capture(&self, line: &str) -> Result<Capture, String> {
+    fn capture(&self, cells: &[&str]) -> Result<Capture, String> {
         let names = &self.names;
-        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
         if cells.len() != names.len() {
             return Err(format!(
                 "{} cells, the header has {} columns",
@@ -1058,5 +1066,66 @@ mod tests {
 
         let bad = good.replacen("pose,", "posed,", 1);
         assert!(error_for(&bad).contains("kind `posed`"));
+
+        // Quoted the way a spreadsheet writes them, the errors still name file, line, column.
+        let quoted = quote_every_cell(&good);
+        let bad = quoted.replacen("\"36000.0000\"", "\"abc\"", 1);
+        let e = error_for(&bad);
+        assert!(
+            e.contains("caps.csv") && e.contains("line 3") && e.contains("s01_x"),
+            "{e}"
+        );
+        let e = error_for(&quoted.replacen("\"kind\"", "\"kind\",\"x m\"", 1));
+        assert!(
+            e.contains("header") && e.contains("unknown column `x m`"),
+            "{e}"
+        );
+    }
+
+    /// `text` as a spreadsheet saves it: every cell in quotes, lines ending in CRLF.
+    fn quote_every_cell(text: &str) -> String {
+        text.lines()
+            .map(|l| {
+                let cells: Vec<String> = l.split(',').map(|c| format!("\"{c}\"")).collect();
+                format!("{}\r\n", cells.join(","))
+            })
+            .collect()
+    }
+
+    /// SPEC §10: a captures file from a spreadsheet (quoted header and cells, a cell with a
+    /// comma or an escaped quote in a column the parser ignores) reads as the bare file does.
+    #[test]
+    fn a_spreadsheets_quoted_header_and_cells_load() {
+        for with_std in [false, true] {
+            let set = sample(with_std);
+            let mut buf = Vec::new();
+            set.write_csv(&mut buf).unwrap();
+            let bare = String::from_utf8(buf).unwrap();
+            let quoted = quote_every_cell(&bare);
+            assert!(quoted.starts_with("\"kind\",\"x_m\""), "{quoted}");
+            let read = CaptureSet::read_csv(quoted.as_bytes(), "sheet.csv").unwrap();
+            assert_eq!(
+                read,
+                CaptureSet::read_csv(bare.as_bytes(), "bare.csv").unwrap()
+            );
+            assert_eq!(Columns::of_file_text(&quoted), set.columns());
+        }
+        // The `run` column, quoted, with a label holding a comma and a quote.
+        let mut buf = Vec::new();
+        sample(false).write_csv(&mut buf).unwrap();
+        let bare = String::from_utf8(buf).unwrap();
+        let mut lines = bare.lines();
+        let mut with_runs = format!("\"run\",{}\n", lines.next().unwrap());
+        for (i, l) in lines.enumerate() {
+            with_runs.push_str(&format!("\"bench, \"\"{i}\"\"\",{l}\n"));
+        }
+        let runs = read_run_column(with_runs.as_bytes(), "runs.csv")
+            .unwrap()
+            .unwrap();
+        assert_eq!(runs[1].as_deref(), Some("bench, \"1\""));
+        assert_eq!(
+            CaptureSet::read_csv(with_runs.as_bytes(), "runs.csv").unwrap(),
+            sample(false)
+        );
     }
 }

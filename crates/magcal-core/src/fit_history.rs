@@ -27,8 +27,7 @@ use crate::calibration::{IterationRecord, SensorParams};
 use crate::fit_choice::{Activation, Choice};
 use crate::session_lock::SessionLock;
 
-/// The folder inside a session that holds its fits.
-pub const FITS_DIR: &str = "fits";
+pub use crate::session_files::FITS_DIR;
 /// The index of the fits folder.
 pub const FITS_INDEX_FILE: &str = "index.toml";
 /// A session's bundle from before fit histories (written by `magcal simulate` or an export).

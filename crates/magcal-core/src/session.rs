@@ -62,13 +62,10 @@ use crate::protocol::{Protocol, ProtocolError, StepKind};
 use crate::rig::{Rig, RigError};
 use crate::session_lock::{Hold, LockHolder, SessionLock, SessionLockError};
 
-pub const SESSION_FILE: &str = "session.toml";
-pub const CAPTURES_FILE: &str = "captures.csv";
-pub const JOURNAL_FILE: &str = "journal.csv";
-pub const RIG_FILE: &str = "rig.toml";
-pub const PROTOCOL_FILE: &str = "protocol.toml";
-/// Sensors, channels and poses the operator left out of this session's fits.
-pub const EXCLUSIONS_FILE: &str = "exclusions.toml";
+pub use crate::session_files::{
+    CAPTURE_CHECKS_FILE, CAPTURES_FILE, EXCLUSIONS_FILE, JOURNAL_FILE, JOURNAL_REPAIR_FILE,
+    PROTOCOL_FILE, RIG_FILE, SESSION_FILE,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SessionError {
@@ -253,10 +250,6 @@ impl DamagedLine {
         )
     }
 }
-
-/// Where an interrupted repair left the journal that goes with the repaired captures (see
-/// [`Session::repair`]); renamed over `journal.csv` once the captures are rewritten.
-pub const JOURNAL_REPAIR_FILE: &str = "journal.csv.repair";
 
 /// What the operator wrote about the session.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
@@ -1417,7 +1410,7 @@ fn refuse_session_files(dir: &Path) -> Result<(), SessionError> {
         });
     }
     // Not over the files of another (half-written, or copied) session either.
-    if let Some(name) = atomic_file::SESSION_FILES
+    if let Some(name) = crate::session_files::OWNED
         .iter()
         .find(|name| dir.join(name).symlink_metadata().is_ok())
     {
@@ -1527,7 +1520,7 @@ fn remove_if_exists(path: &Path) -> Result<(), SessionError> {
     }
 }
 
-/// Removes the atomic writes' temporary files (`.NAME.tmp-PID`) in `dir` whose process is
+/// Removes the atomic writes' temporary files (`.NAME.tmp-PID-…`) in `dir` whose process is
 /// gone (killed mid-write); those of a live process are in use and stay.
 fn remove_stale_temps(dir: &Path) {
     let Ok(entries) = std::fs::read_dir(dir) else {
@@ -1535,11 +1528,7 @@ fn remove_stale_temps(dir: &Path) {
     };
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
-        let Some(pid) = name
-            .strip_prefix('.')
-            .and_then(|n| n.rsplit_once(".tmp-"))
-            .and_then(|(_, pid)| pid.parse::<u32>().ok())
-        else {
+        let Some(pid) = atomic_file::temp_file_pid(&name) else {
             continue;
         };
         if !process_alive(pid) && entry.file_type().is_ok_and(|t| t.is_file()) {
@@ -1932,7 +1921,8 @@ impl AppendedFile {
 /// One journal line (`row,step,action,time`), or `None` if it does not parse or names a row
 /// the captures do not have.
 fn parse_journal_line(line: &str, row_count: usize) -> Option<JournalEntry> {
-    let cells: Vec<&str> = line.splitn(4, ',').collect();
+    let mut splitter = crate::csv_line::LineSplitter::new();
+    let cells = splitter.split(line);
     if cells.len() != 4 {
         return None;
     }
@@ -1958,11 +1948,9 @@ fn parse_journal_line(line: &str, row_count: usize) -> Option<JournalEntry> {
     })
 }
 
-/// Captures filed against the capture check (issue 21, SPEC §10.2): one line per capture the
-/// operator took although [`crate::capture_check`] said it did not match its step
-/// (`row,step,time,message`). A separate file, so the journal and the captures keep their
-/// format and older readers read the session as before.
-pub const CAPTURE_CHECKS_FILE: &str = "capture_checks.csv";
+/// The header of [`CAPTURE_CHECKS_FILE`] (SPEC §5.1): one line per capture the operator took
+/// although [`crate::capture_check`] said it did not match its step. A separate file, so the
+/// journal and the captures keep their format and older readers read the session as before.
 const CAPTURE_CHECKS_HEADER: &str = "row,step,time,message\n";
 
 /// One capture taken against the check (a line of [`CAPTURE_CHECKS_FILE`]).
@@ -2600,12 +2588,18 @@ mod tests {
 
         // Temporary files of atomic writes: one of a process that is gone (killed mid-write),
         // cleaned by the repair, and one in use by this process, left alone.
-        let stale = dir.join(format!(".exclusions.toml.tmp-{}", i32::MAX));
-        let in_use = dir.join(format!(".exclusions.toml.tmp-{}", std::process::id()));
+        // Named as today (`-RANDOM` after the process id) and as an older version did.
+        let stale = dir.join(format!(".exclusions.toml.tmp-{}-Ab3xYz", i32::MAX));
+        let stale_old = dir.join(format!(".journal.csv.tmp-{}", i32::MAX));
+        let in_use = dir.join(format!(
+            ".exclusions.toml.tmp-{}-Qw9rTy",
+            std::process::id()
+        ));
         std::fs::write(&stale, "x").unwrap();
+        std::fs::write(&stale_old, "x").unwrap();
         std::fs::write(&in_use, "x").unwrap();
         let backups = s.repair().unwrap();
-        assert!(!stale.exists() && in_use.exists());
+        assert!(!stale.exists() && !stale_old.exists() && in_use.exists());
         assert_eq!(backups.len(), 2, "{backups:?}");
         assert_eq!(std::fs::read_to_string(&backups[0]).unwrap(), damaged_text);
         assert_eq!(std::fs::read(&backups[1]).unwrap(), journal_before);

@@ -23,8 +23,7 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-/// The lock file inside a session folder.
-pub const LOCK_FILE: &str = ".lock";
+pub use crate::session_files::LOCK_FILE;
 
 /// How long a writer waits for a brief holder before refusing. A write of the fit index and a
 /// bundle takes milliseconds; this covers a slow disk and a handful of commands in a queue.

@@ -60,7 +60,10 @@ impl Workbench {
         match &self.state.session {
             // A window with the session read-only writes nothing into it.
             Some(active) if active.read_only.is_none() => {
-                let dir = active.session.dir().join("raw");
+                let dir = active
+                    .session
+                    .dir()
+                    .join(magcal_core::session_files::RAW_DIR);
                 match std::fs::create_dir_all(&dir) {
                     Ok(()) => {
                         // Milliseconds: a reconnect within the same second must not reuse
