@@ -5,7 +5,7 @@
 
 use libfuzzer_sys::fuzz_target;
 use magcal_core::bundle::CalibrationBundle;
-use magcal_core::calibration::ExcludedItem;
+use magcal_core::exclusions::ExclusionTarget;
 use magcal_core::rig::Rig;
 use magcal_fuzz::check_error_message;
 
@@ -42,9 +42,9 @@ fn check_bundle(b: &CalibrationBundle) {
     }
     for e in &b.excluded {
         match e.item {
-            ExcludedItem::Sensor { id } => assert!(ids.binary_search(&id).is_ok()),
-            ExcludedItem::Channel { index } => assert!(index < channels),
-            ExcludedItem::Pose { .. } => {}
+            ExclusionTarget::Sensor { id } => assert!(ids.binary_search(&id).is_ok()),
+            ExclusionTarget::Channel { index } => assert!(index < channels),
+            ExclusionTarget::Pose { .. } => {}
         }
     }
     for d in &b.downweighted {

@@ -22,7 +22,7 @@ use anyhow::Context as _;
 use nalgebra::Vector3;
 
 use crate::bundle::CalibrationBundle;
-use crate::calibration::{ExcludedItem, FitOptions, IterationRecord, Method};
+use crate::calibration::{FitOptions, IterationRecord, Method};
 use crate::captures::{self, CaptureSet};
 use crate::evaluation::{self, CramerRaoMap, CrossValidation, EvaluateOptions, Evaluations};
 use crate::health;
@@ -30,6 +30,7 @@ use crate::model::ArrayModel;
 use crate::protocol::StepKind;
 use crate::rig::Rig;
 use crate::session::{FitInput, Session, SessionMeta};
+use magcal_core::exclusions::ExclusionTarget;
 
 /// Millimetres per metre.
 pub const MM_PER_M: f64 = 1000.0;
@@ -357,12 +358,12 @@ impl ReportData {
                 None => format!("pose {index}"),
             }
         };
-        let what = |item: &ExcludedItem| match *item {
-            ExcludedItem::Sensor { id } => format!("sensor {id}"),
-            ExcludedItem::Channel { index } => {
+        let what = |item: &ExclusionTarget| match *item {
+            ExclusionTarget::Sensor { id } => format!("sensor {id}"),
+            ExclusionTarget::Channel { index } => {
                 format!("channel {}", captures::channel_name(index))
             }
-            ExcludedItem::Pose { index } => pose_label(index),
+            ExclusionTarget::Pose { index } => pose_label(index),
         };
         let excluded = bundle
             .excluded

@@ -215,7 +215,8 @@ fn healthy_session_table_and_errors() {
 #[test]
 fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
     use magcal::bundle::CalibrationBundle;
-    use magcal::calibration::{ExcludedItem, FitOptions};
+    use magcal::calibration::FitOptions;
+    use magcal_core::exclusions::ExclusionTarget;
     use magcal::health::{self, Thresholds};
     use magcal::session::Session;
 
@@ -226,7 +227,7 @@ fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
     let captures = session.effective_captures();
     // Report pose 40 is the 41st pose step of the protocol, at its second height: after the
     // opening baseline (step 0) and the baseline before that height (step 34).
-    let steps = health::pose_steps(&session);
+    let steps = session.pose_steps();
     assert_eq!(steps.len(), 99);
     assert_eq!(steps[40], Some(42));
     assert_eq!(
@@ -245,12 +246,12 @@ fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
     let path = tmp.path().join("bundle.toml");
     bundle.save(&path).unwrap();
     let back = CalibrationBundle::load(&path).unwrap();
-    let items: Vec<ExcludedItem> = back.excluded.iter().map(|e| e.item).collect();
+    let items: Vec<ExclusionTarget> = back.excluded.iter().map(|e| e.item).collect();
     for expected in [
-        ExcludedItem::Sensor { id: 12 },
-        ExcludedItem::Sensor { id: 20 },
-        ExcludedItem::Channel { index: 13 },
-        ExcludedItem::Pose { index: 40 },
+        ExclusionTarget::Sensor { id: 12 },
+        ExclusionTarget::Sensor { id: 20 },
+        ExclusionTarget::Channel { index: 13 },
+        ExclusionTarget::Pose { index: 40 },
     ] {
         assert!(items.contains(&expected), "{expected:?} in {items:?}");
     }

@@ -75,7 +75,7 @@ use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::calibration::{
-    CalibrationInput, CalibrationResult, ExcludedItem, Exclusion, ParameterStd,
+    CalibrationInput, CalibrationResult, Exclusion, ExclusionTarget, ParameterStd,
 };
 use crate::holder::MagnetAxis;
 use crate::model::{ArrayModel, SensorModel};
@@ -171,7 +171,7 @@ pub struct BundleReadout {
 /// A pose or channel the robust loss trusted less (weight in 0…1).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Downweighted {
-    pub item: ExcludedItem,
+    pub item: ExclusionTarget,
     pub weight: f64,
 }
 
@@ -466,11 +466,12 @@ fn mat3(m: &Matrix3<f64>) -> Vec<Vec<f64>> {
         .collect()
 }
 
-fn item_what(item: &ExcludedItem) -> (&'static str, Option<u32>, Option<usize>) {
+fn item_what(item: &ExclusionTarget) -> (&'static str, Option<u32>, Option<usize>) {
     match *item {
-        ExcludedItem::Sensor { id } => ("sensor", Some(id), None),
-        ExcludedItem::Channel { index } => ("channel", None, Some(index)),
-        ExcludedItem::Pose { index } => ("pose", None, Some(index)),
+        ExclusionTarget::Sensor { id } => (item.word(), Some(id), None),
+        ExclusionTarget::Channel { index } | ExclusionTarget::Pose { index } => {
+            (item.word(), None, Some(index))
+        }
     }
 }
 
@@ -669,14 +670,14 @@ impl CalibrationBundle {
                         r.downweighted_channels
                             .iter()
                             .map(|&(index, weight)| Downweighted {
-                                item: ExcludedItem::Channel { index },
+                                item: ExclusionTarget::Channel { index },
                                 weight,
                             });
                     let poses = r
                         .downweighted_poses
                         .iter()
                         .map(|&(index, weight)| Downweighted {
-                            item: ExcludedItem::Pose { index },
+                            item: ExclusionTarget::Pose { index },
                             weight,
                         });
                     channels.chain(poses).collect()
@@ -745,13 +746,13 @@ impl CalibrationBundle {
         let mut out = Vec::new();
         for e in &self.excluded {
             match e.item {
-                ExcludedItem::Channel { index } => out.push(index),
-                ExcludedItem::Sensor { id } => {
+                ExclusionTarget::Channel { index } => out.push(index),
+                ExclusionTarget::Sensor { id } => {
                     if let Some(i) = self.sensors.iter().position(|s| s.id == id) {
                         out.extend(3 * i..3 * i + 3);
                     }
                 }
-                ExcludedItem::Pose { .. } => {}
+                ExclusionTarget::Pose { .. } => {}
             }
         }
         for (i, s) in self.sensors.iter().enumerate() {
@@ -888,7 +889,7 @@ impl CalibrationBundle {
     }
 
     pub fn to_toml_string(&self) -> String {
-        let item = |e: &ExcludedItem, reason: Option<String>, weight: Option<f64>| {
+        let item = |e: &ExclusionTarget, reason: Option<String>, weight: Option<f64>| {
             let (what, id, index) = item_what(e);
             ItemFile {
                 what: what.to_string(),
@@ -1168,27 +1169,16 @@ impl Validator<'_> {
         Ok(())
     }
 
-    fn item(&self, field: &str, f: &ItemFile) -> Result<ExcludedItem, BundleError> {
-        let need_index = || {
-            f.index
-                .ok_or_else(|| self.err(field, format!("`what = \"{}\"` needs an `index`", f.what)))
-        };
-        match f.what.as_str() {
-            "sensor" => {
-                f.id.map(|id| ExcludedItem::Sensor { id })
-                    .ok_or_else(|| self.err(field, "`what = \"sensor\"` needs an `id`"))
-            }
-            "channel" => Ok(ExcludedItem::Channel {
-                index: need_index()?,
-            }),
-            "pose" => Ok(ExcludedItem::Pose {
-                index: need_index()?,
-            }),
-            other => Err(self.err(
-                &format!("{field}.what"),
-                format!("`{other}` is not one of sensor, channel, pose"),
-            )),
-        }
+    fn item(&self, field: &str, f: &ItemFile) -> Result<ExclusionTarget, BundleError> {
+        ExclusionTarget::from_word(&f.what, f.id, f.index).map_err(|message| {
+            let unknown = !ExclusionTarget::WORDS.contains(&f.what.as_str());
+            let field = if unknown {
+                format!("{field}.what")
+            } else {
+                field.to_string()
+            };
+            self.err(&field, message)
+        })
     }
 
     /// The optional per-orientation tilts (SPEC §12.2).
@@ -1385,10 +1375,10 @@ impl Validator<'_> {
             let field = format!("excluded[{i}]");
             let item = self.item(&field, e)?;
             match item {
-                ExcludedItem::Sensor { id } if !ids.contains(&id) => {
+                ExclusionTarget::Sensor { id } if !ids.contains(&id) => {
                     return Err(self.err(&format!("{field}.id"), format!("no sensor with id {id}")));
                 }
-                ExcludedItem::Channel { index } if index >= channels => {
+                ExclusionTarget::Channel { index } if index >= channels => {
                     return Err(self.err(
                         &format!("{field}.index"),
                         format!("channel {index} is out of range ({channels} channels)"),

@@ -171,21 +171,10 @@ impl FitRecord {
 
 /// "sensor 12, channel s03_y, pose 4": what a bundle's fit left out, in its words.
 fn describe_excluded(bundle: &CalibrationBundle) -> String {
-    use crate::calibration::ExcludedItem;
     let items: Vec<String> = bundle
         .excluded
         .iter()
-        .map(|e| match e.item {
-            ExcludedItem::Sensor { id } => format!("sensor {id}"),
-            ExcludedItem::Channel { index } => {
-                // Named by the sensor's id, as everywhere else.
-                match bundle.sensors.get(index / 3) {
-                    Some(s) => format!("sensor {} {}", s.id, ["x", "y", "z"][index % 3]),
-                    None => format!("channel {index}"),
-                }
-            }
-            ExcludedItem::Pose { index } => format!("pose {index}"),
-        })
+        .map(|e| e.item.describe(|i| bundle.sensors.get(i).map(|s| s.id)))
         .collect();
     const SHOWN: usize = 4;
     let mut text = items

@@ -14,6 +14,7 @@ pub mod display_unit;
 pub mod drift;
 pub mod estimated_noise;
 pub mod evaluation;
+pub mod exclusions;
 pub mod fit_choice;
 pub mod fit_history;
 pub mod health;

@@ -56,8 +56,8 @@ use crate::atomic_file::{self, WriteError};
 use crate::bundle::CalibrationBundle;
 use crate::calibration::{CalibrationError, CalibrationInput, CalibrationResult};
 use crate::captures::{self, Capture, CaptureSet, CapturesError};
+use crate::exclusions::SuggestedExclusions;
 use crate::fit_history::{FitHistory, FitHistoryError, FitRecord};
-use crate::health::SuggestedExclusions;
 use crate::protocol::{Protocol, ProtocolError, StepKind};
 use crate::rig::{Rig, RigError};
 use crate::session_lock::{Hold, LockHolder, SessionLock, SessionLockError};
@@ -986,6 +986,33 @@ impl Session {
         states
     }
 
+    /// For each pose index of a report on [`Session::effective_captures`], the protocol step the
+    /// capture belongs to (`None` for an extra `test` capture outside the protocol): what a
+    /// "recapture" button re-runs.
+    pub fn pose_steps(&self) -> Vec<Option<usize>> {
+        let rows = &self.all_rows().captures;
+        // Same order as `Session::effective_captures`: captured steps, then the extra test rows.
+        let mut out: Vec<Option<usize>> = self
+            .step_states()
+            .iter()
+            .enumerate()
+            .filter_map(|(step, state)| match *state {
+                StepState::Captured { row } => rows
+                    .get(row)
+                    .filter(|c| c.kind != StepKind::Baseline)
+                    .map(|_| Some(step)),
+                _ => None,
+            })
+            .collect();
+        let extras = self
+            .effective_captures()
+            .poses()
+            .count()
+            .saturating_sub(out.len());
+        out.extend(std::iter::repeat_n(None, extras));
+        out
+    }
+
     /// The first step neither captured nor skipped: where a reopened session resumes.
     pub fn next_missing_step(&self) -> Option<usize> {
         self.step_states()
@@ -1042,7 +1069,8 @@ impl FitInput {
         result: &CalibrationResult,
     ) -> Result<CalibrationBundle, crate::bundle::BundleError> {
         let mut result = result.clone();
-        self.applied.record_reasons(&mut result, &self.captures);
+        self.applied
+            .record_reasons(&mut result.exclusions, &self.captures);
         CalibrationBundle::from_result(&result, &self.input)
     }
 
@@ -1056,7 +1084,7 @@ impl FitInput {
             .items
             .iter()
             .map(|e| {
-                let what = crate::health::describe_target(&e.target, &self.input.nominal);
+                let what = crate::exclusions::describe_target(&e.target, &self.input.nominal);
                 format!("{what} ({})", e.reason)
             })
             .collect();
@@ -1208,7 +1236,7 @@ impl Session {
         } else {
             SuggestedExclusions::default()
         };
-        applied.apply_to(&mut input, &captures);
+        input.apply_exclusions(&applied, &captures);
         // Mounts the protocol declares rolled (SPEC §6.1, "Mounts that differ").
         if !self.protocol.mounts.is_empty() {
             input.holder = crate::calibration::HolderPlan::with_rolls(&input.poses, |d| {
@@ -1349,24 +1377,10 @@ fn as_written(capture: &Capture, columns: captures::Columns) -> Option<Capture> 
     parsed.rows.pop()?.capture.ok()
 }
 
-/// Reads `exclusions.toml` of the session in `dir` (none when there is no file); a damaged
+/// Reads `exclusions.toml` of the session in `dir` ([`SuggestedExclusions::read`]); a damaged
 /// file gives the message naming the file, line and column.
 fn load_exclusions(dir: &Path) -> Result<SuggestedExclusions, String> {
-    let path = dir.join(EXCLUSIONS_FILE);
-    let bytes = match std::fs::read(&path) {
-        Ok(bytes) => bytes,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Default::default()),
-        Err(e) => return Err(format!("{}: {e}", path.display())),
-    };
-    let text = std::str::from_utf8(&bytes).map_err(|e| {
-        let valid = String::from_utf8_lossy(&bytes[..e.valid_up_to()]);
-        let (line, column) = crate::toml_error::line_column(&valid, valid.len());
-        format!(
-            "{}: line {line}, column {column}: not UTF-8 text (a binary or damaged file)",
-            path.display()
-        )
-    })?;
-    SuggestedExclusions::from_toml_str(text, &path.display().to_string()).map_err(|e| e.to_string())
+    SuggestedExclusions::read(&dir.join(EXCLUSIONS_FILE)).map_err(|e| e.to_string())
 }
 
 /// A description of the journal entries filed under steps `protocol` does not have (a
@@ -2099,12 +2113,14 @@ mod tests {
             "the test needs means the file rounds"
         );
         let mut exclusions = SuggestedExclusions::default();
-        exclusions.items.push(crate::health::SuggestedExclusion {
-            target: crate::health::ExclusionTarget::Sensor {
-                id: rig.sensors[3].id,
-            },
-            reason: "moved".into(),
-        });
+        exclusions
+            .items
+            .push(crate::exclusions::SuggestedExclusion {
+                target: crate::exclusions::ExclusionTarget::Sensor {
+                    id: rig.sensors[3].id,
+                },
+                reason: "moved".into(),
+            });
         s.set_exclusions(exclusions).unwrap();
         let here = s.input_digest().unwrap();
         let reopened = Session::open(&dir).unwrap();

@@ -69,7 +69,7 @@ impl Workbench {
             pose_warn + pose_fail
         ));
         // Mark flagged poses in the protocol list; recapturing the step clears the mark.
-        let steps = crate::health::pose_steps(&active.session);
+        let steps = active.session.pose_steps();
         for pose in report
             .poses
             .iter()
@@ -97,11 +97,7 @@ impl Workbench {
         let step = s
             .session
             .as_ref()
-            .and_then(|a| {
-                crate::health::pose_steps(&a.session)
-                    .get(pose_index)
-                    .copied()
-            })
+            .and_then(|a| a.session.pose_steps().get(pose_index).copied())
             .flatten();
         match step {
             Some(step) => {

@@ -206,6 +206,26 @@ impl HolderPlan {
 }
 
 impl CalibrationInput {
+    /// Adds a session's exclusions to this input built from `captures`: what they leave out
+    /// is decided by [`crate::exclusions::SuggestedExclusions::fit_lists`]; each list stays
+    /// sorted, once.
+    pub fn apply_exclusions(
+        &mut self,
+        exclusions: &crate::exclusions::SuggestedExclusions,
+        captures: &crate::captures::CaptureSet,
+    ) {
+        let lists = exclusions.fit_lists(&self.nominal, captures);
+        self.excluded_sensors.extend(lists.sensors);
+        self.excluded_channels.extend(lists.channels);
+        self.excluded_poses.extend(lists.poses);
+        for list in [&mut self.excluded_channels, &mut self.excluded_poses] {
+            list.sort_unstable();
+            list.dedup();
+        }
+        self.excluded_sensors.sort_unstable();
+        self.excluded_sensors.dedup();
+    }
+
     /// The working volume of this calibration: the rig's `[volume]`, or one derived from the
     /// poses (or the sensors' layout) by [`crate::volume::resolve`]; the bundle records it.
     pub fn working_volume(&self) -> (crate::volume::WorkingVolume, crate::volume::VolumeSource) {
@@ -865,27 +885,9 @@ pub struct ParameterStd {
     pub gain_counts_per_tesla: Matrix3<f64>,
 }
 
-/// Something left out of a fit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ExcludedItem {
-    Sensor {
-        id: u32,
-    },
-    /// Channel index, 3 · sensor index + axis.
-    Channel {
-        index: usize,
-    },
-    /// Index into [`CalibrationInput::poses`].
-    Pose {
-        index: usize,
-    },
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct Exclusion {
-    pub item: ExcludedItem,
-    pub reason: String,
-}
+/// [`ExclusionTarget`] under the name bundle adjustment's code uses (one type).
+pub use crate::exclusions::ExclusionTarget as ExcludedItem;
+pub use crate::exclusions::{Exclusion, ExclusionTarget};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct CalibrationResult {
@@ -927,11 +929,11 @@ impl CalibrationResult {
         let mut lines = Vec::new();
         for e in &self.exclusions {
             let what = match e.item {
-                ExcludedItem::Sensor { id } => format!("sensor {id}"),
-                ExcludedItem::Channel { index } => {
+                ExclusionTarget::Sensor { id } => format!("sensor {id}"),
+                ExclusionTarget::Channel { index } => {
                     format!("channel {}", crate::captures::channel_name(index))
                 }
-                ExcludedItem::Pose { index } => format!("pose {index}"),
+                ExclusionTarget::Pose { index } => format!("pose {index}"),
             };
             lines.push(format!("excluded {what}: {}", e.reason));
         }
@@ -1018,7 +1020,7 @@ impl CalibrationResult {
             let excluded = self
                 .exclusions
                 .iter()
-                .filter(|e| matches!(e.item, ExcludedItem::Sensor { .. }))
+                .filter(|e| matches!(e.item, ExclusionTarget::Sensor { .. }))
                 .count();
             return unusable(format!(
                 "only {fitted} of {} sensors were fitted ({excluded} excluded, the others had \
@@ -1301,7 +1303,7 @@ pub(crate) fn assemble(
     let rig = &input.nominal;
     let mut excluded_channels = input.excluded_channels.clone();
     excluded_channels.extend(found.iter().filter_map(|e| match e.item {
-        ExcludedItem::Channel { index } => Some(index),
+        ExclusionTarget::Channel { index } => Some(index),
         _ => None,
     }));
     let sensors = rig
@@ -1341,18 +1343,18 @@ pub(crate) fn assemble(
     let exclusions = input
         .excluded_sensors
         .iter()
-        .map(|&id| given(ExcludedItem::Sensor { id }))
+        .map(|&id| given(ExclusionTarget::Sensor { id }))
         .chain(
             input
                 .excluded_channels
                 .iter()
-                .map(|&index| given(ExcludedItem::Channel { index })),
+                .map(|&index| given(ExclusionTarget::Channel { index })),
         )
         .chain(
             input
                 .excluded_poses
                 .iter()
-                .map(|&index| given(ExcludedItem::Pose { index })),
+                .map(|&index| given(ExclusionTarget::Pose { index })),
         )
         .chain(found)
         .collect();

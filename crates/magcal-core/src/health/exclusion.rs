@@ -10,7 +10,6 @@ use super::{
     ExclusionTarget, Finding, FindingKind, SensorHealth, Severity, SuggestedExclusions, Thresholds,
 };
 use crate::bundle::CalibrationBundle;
-use crate::calibration::ExcludedItem;
 use crate::captures::CaptureSet;
 use crate::rig::Rig;
 
@@ -94,20 +93,13 @@ pub fn exclusion_changes_since(
     captures: &CaptureSet,
     rig: &Rig,
 ) -> Vec<String> {
-    let then: Vec<ExcludedItem> = bundle.excluded.iter().map(|e| e.item).collect();
-    let now: Vec<ExcludedItem> = now
+    let then: Vec<ExclusionTarget> = bundle.excluded.iter().map(|e| e.item).collect();
+    let now: Vec<ExclusionTarget> = now
         .to_calibration_exclusions(captures)
         .into_iter()
         .map(|e| e.item)
         .collect();
-    let name = |item: &ExcludedItem| match *item {
-        ExcludedItem::Sensor { id } => format!("sensor {id}"),
-        ExcludedItem::Channel { index } => match rig.sensors.get(index / 3) {
-            Some(s) => format!("sensor {} {}", s.id, ["x", "y", "z"][index % 3]),
-            None => format!("channel {index}"),
-        },
-        ExcludedItem::Pose { index } => format!("pose {index}"),
-    };
+    let name = |item: &ExclusionTarget| super::describe_target(item, rig);
     let mut changes: Vec<String> = now
         .iter()
         .filter(|i| !then.contains(i))
@@ -118,10 +110,10 @@ pub fn exclusion_changes_since(
             .filter(|i| !now.contains(i))
             // A channel of a sensor excluded now is in the sensor's exclusion.
             .filter(|i| match i {
-                ExcludedItem::Channel { index } => rig
+                ExclusionTarget::Channel { index } => rig
                     .sensors
                     .get(index / 3)
-                    .is_none_or(|s| !now.contains(&ExcludedItem::Sensor { id: s.id })),
+                    .is_none_or(|s| !now.contains(&ExclusionTarget::Sensor { id: s.id })),
                 _ => true,
             })
             .map(|i| format!("{} no longer excluded since fit {fit_id}", name(i))),

@@ -27,19 +27,23 @@ pub use drift::{DRIFT_DEFINITION, DriftSummary, SensorDriftMetrics};
 
 use std::ops::ControlFlow;
 
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use crate::bundle::CalibrationBundle;
 use crate::calibration::{
-    self, CalibrationError, CalibrationInput, CalibrationResult, ExcludedItem, Exclusion,
-    FitOptions, FitProgress,
+    self, CalibrationError, CalibrationInput, CalibrationResult, FitOptions, FitProgress,
 };
 use crate::captures::CaptureSet;
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
 use crate::rig::Rig;
-use crate::session::{Session, StepState};
+// The operator's exclusions are the exclusions module's; named here too for the screens and
+// commands that show them beside a report.
+pub use crate::exclusions::{
+    ExclusionTarget, SuggestedExclusion, SuggestedExclusions, calibration_pose_index_map,
+    describe_target,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum HealthError {
@@ -62,8 +66,6 @@ pub enum HealthError {
     FitSensorCount { got: usize, expected: usize },
     #[error("the default fit failed: {0}")]
     Calibration(#[from] CalibrationError),
-    #[error("{origin}: {message}")]
-    Exclusions { origin: String, message: String },
     #[error("{fit}: no sensor is fitted (0 of {sensors}), so nothing can be checked against it")]
     NothingFitted { fit: String, sensors: usize },
 }
@@ -693,189 +695,6 @@ pub struct HealthReport {
     pub thresholds: Thresholds,
 }
 
-/// Something to leave out of the fit and of localization.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(tag = "type", rename_all = "lowercase", deny_unknown_fields)]
-pub enum ExclusionTarget {
-    Sensor {
-        id: u32,
-    },
-    /// Channel index, 3 · sensor index + axis.
-    Channel {
-        index: usize,
-    },
-    /// Pose index as in the report (non-baseline captures in file order).
-    Pose {
-        index: usize,
-    },
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SuggestedExclusion {
-    pub target: ExclusionTarget,
-    pub reason: String,
-}
-
-/// Exclusions derived from failed findings, each with its reason.
-// Unknown keys are refused: a misspelt table or key (`[[item]]`, `reson`) must not silently
-// drop an exclusion.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SuggestedExclusions {
-    pub items: Vec<SuggestedExclusion>,
-}
-
-impl SuggestedExclusions {
-    /// The exclusions as a session's `exclusions.toml`.
-    pub fn to_toml_string(&self) -> String {
-        let body = toml::to_string_pretty(self).unwrap_or_default();
-        format!(
-            "# What the operator chose to leave out of this session's fits (magcal health).\n\
-             # Poses are counted over the non-baseline captures in file order, from 0.\n{body}"
-        )
-    }
-
-    /// Parses an `exclusions.toml`; `origin` names the file in the error.
-    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, HealthError> {
-        toml::from_str(text).map_err(|e| HealthError::Exclusions {
-            origin: origin.to_string(),
-            message: crate::toml_error::describe(&e, text),
-        })
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.items.is_empty()
-    }
-
-    pub fn sensor_ids(&self) -> Vec<u32> {
-        self.items
-            .iter()
-            .filter_map(|e| match e.target {
-                ExclusionTarget::Sensor { id } => Some(id),
-                _ => None,
-            })
-            .collect()
-    }
-
-    pub fn channels(&self) -> Vec<usize> {
-        self.items
-            .iter()
-            .filter_map(|e| match e.target {
-                ExclusionTarget::Channel { index } => Some(index),
-                _ => None,
-            })
-            .collect()
-    }
-
-    /// Pose indices as in the report.
-    pub fn pose_indices(&self) -> Vec<usize> {
-        self.items
-            .iter()
-            .filter_map(|e| match e.target {
-                ExclusionTarget::Pose { index } => Some(index),
-                _ => None,
-            })
-            .collect()
-    }
-
-    /// The excluded poses as indices among the `pose`-kind captures only (what a calibration
-    /// input counts); excluded `test` captures have no such index and are dropped.
-    pub fn calibration_pose_indices(&self, captures: &CaptureSet) -> Vec<usize> {
-        let map = calibration_pose_index_map(captures);
-        self.pose_indices()
-            .into_iter()
-            .filter_map(|i| map.get(i).copied().flatten())
-            .collect()
-    }
-
-    /// Channels a localization must ignore: the excluded channels plus every channel of an
-    /// excluded sensor, given the rig's sensor order.
-    pub fn all_channels(&self, rig: &Rig) -> Vec<usize> {
-        let mut out = self.channels();
-        for id in self.sensor_ids() {
-            if let Some(i) = rig.sensor_index(id) {
-                out.extend(3 * i..3 * i + 3);
-            }
-        }
-        out.sort_unstable();
-        out.dedup();
-        out
-    }
-
-    /// Adds these exclusions to a calibration input built from `captures` (pose indices are
-    /// mapped to the input's `pose`-only indexing; channels of excluded sensors are left to the
-    /// sensor exclusion).
-    pub fn apply_to(&self, input: &mut CalibrationInput, captures: &CaptureSet) {
-        let sensors = self.sensor_ids();
-        input.excluded_sensors.extend(&sensors);
-        let rig = &input.nominal;
-        input
-            .excluded_channels
-            .extend(self.channels().into_iter().filter(|&c| {
-                rig.sensors
-                    .get(c / 3)
-                    .is_some_and(|s| !sensors.contains(&s.id))
-            }));
-        input
-            .excluded_poses
-            .extend(self.calibration_pose_indices(captures));
-        for list in [&mut input.excluded_channels, &mut input.excluded_poses] {
-            list.sort_unstable();
-            list.dedup();
-        }
-        input.excluded_sensors.sort_unstable();
-        input.excluded_sensors.dedup();
-    }
-
-    /// The exclusions as a calibration result and a bundle record them, with the reasons.
-    /// Poses are mapped to the calibration input's `pose`-only indexing; `test` poses, which a
-    /// fit does not use, are dropped.
-    pub fn to_calibration_exclusions(&self, captures: &CaptureSet) -> Vec<Exclusion> {
-        let map = calibration_pose_index_map(captures);
-        self.items
-            .iter()
-            .filter_map(|e| {
-                let item = match e.target {
-                    ExclusionTarget::Sensor { id } => ExcludedItem::Sensor { id },
-                    ExclusionTarget::Channel { index } => ExcludedItem::Channel { index },
-                    ExclusionTarget::Pose { index } => ExcludedItem::Pose {
-                        index: map.get(index).copied().flatten()?,
-                    },
-                };
-                Some(Exclusion {
-                    item,
-                    reason: e.reason.clone(),
-                })
-            })
-            .collect()
-    }
-
-    /// Puts these reasons on the matching exclusions of a calibration result (so a bundle
-    /// written from it says why each item was left out); other exclusions keep theirs.
-    pub fn record_reasons(&self, result: &mut CalibrationResult, captures: &CaptureSet) {
-        for ours in self.to_calibration_exclusions(captures) {
-            for theirs in result.exclusions.iter_mut().filter(|e| e.item == ours.item) {
-                theirs.reason = ours.reason.clone();
-            }
-        }
-    }
-}
-
-/// For each report pose index, its index among the `pose`-kind captures (None for `test`).
-pub fn calibration_pose_index_map(captures: &CaptureSet) -> Vec<Option<usize>> {
-    let mut next = 0usize;
-    captures
-        .poses()
-        .map(|c| {
-            (c.kind == StepKind::Pose).then(|| {
-                next += 1;
-                next - 1
-            })
-        })
-        .collect()
-}
-
 impl HealthReport {
     /// The worst status over sensors and poses.
     pub fn status(&self) -> Severity {
@@ -1198,7 +1017,7 @@ pub fn assess_with_default_fit(
     // Without a baseline the fit estimates the offsets (the one rule: `OffsetsMode::Auto`).
     let mut input =
         CalibrationInput::from_captures_with(rig, captures, calibration::OffsetsMode::Auto)?;
-    capture_exclusions.apply_to(&mut input, captures);
+    input.apply_exclusions(&capture_exclusions, captures);
     let source = format!("the default fit ({}) of these captures", options.method);
     let mut fit_and_check = |input: &CalibrationInput| -> Result<_, HealthError> {
         let calibration = calibration::calibrate(input, options, progress)?;
@@ -1262,7 +1081,7 @@ pub fn assess_with_default_fit(
                 reason: p.message.clone(),
             }),
     );
-    used.record_reasons(&mut calibration, captures);
+    used.record_reasons(&mut calibration.exclusions, captures);
     report
         .notes
         .extend(estimates::calibration_notes(&calibration));
@@ -1287,45 +1106,6 @@ pub fn assess_with_default_fit(
         input,
         calibration,
     })
-}
-
-/// For each pose index of a report on `session.effective_captures()`, the protocol step the
-/// capture belongs to (`None` for an extra `test` capture outside the protocol): what a
-/// "recapture" button re-runs.
-pub fn pose_steps(session: &Session) -> Vec<Option<usize>> {
-    let rows = &session.all_rows().captures;
-    // Same order as `Session::effective_captures`: captured steps, then the extra test rows.
-    let mut out: Vec<Option<usize>> = session
-        .step_states()
-        .iter()
-        .enumerate()
-        .filter_map(|(step, state)| match *state {
-            StepState::Captured { row } => rows
-                .get(row)
-                .filter(|c| c.kind != StepKind::Baseline)
-                .map(|_| Some(step)),
-            _ => None,
-        })
-        .collect();
-    let extras = session
-        .effective_captures()
-        .poses()
-        .count()
-        .saturating_sub(out.len());
-    out.extend(std::iter::repeat_n(None, extras));
-    out
-}
-
-/// "sensor 12", "sensor 5 y", "pose 40".
-pub fn describe_target(target: &ExclusionTarget, rig: &Rig) -> String {
-    match *target {
-        ExclusionTarget::Sensor { id } => format!("sensor {id}"),
-        ExclusionTarget::Channel { index } => match rig.sensors.get(index / 3) {
-            Some(s) => format!("sensor {} {}", s.id, ["x", "y", "z"][index % 3]),
-            None => format!("channel {index}"),
-        },
-        ExclusionTarget::Pose { index } => format!("pose {index}"),
-    }
 }
 
 fn validate(rig: &Rig, captures: &CaptureSet) -> Result<(), HealthError> {

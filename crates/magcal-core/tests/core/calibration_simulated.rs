@@ -5,7 +5,7 @@
 use std::ops::ControlFlow;
 
 use magcal_core::calibration::{
-    CalibrationInput, CalibrationResult, ExcludedItem, FitOptions, Method, calibrate,
+    CalibrationInput, CalibrationResult, ExclusionTarget, FitOptions, Method, calibrate,
 };
 use magcal_core::evaluation::{self, EvaluateOptions};
 use magcal_core::protocol::Protocol;
@@ -91,7 +91,7 @@ fn bundle_with_faults_meets_issue_6_figures_and_reports_them() {
             result
                 .exclusions
                 .iter()
-                .any(|x| x.item == ExcludedItem::Channel { index: dead }
+                .any(|x| x.item == ExclusionTarget::Channel { index: dead }
                     && x.reason.contains("dead")),
             "{:?}",
             result.exclusions

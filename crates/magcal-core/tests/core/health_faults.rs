@@ -319,7 +319,7 @@ fn standard_faults_are_all_found() {
     }
     // Applying the suggestions to a calibration input.
     let mut input = CalibrationInput::from_captures(&rig, &captures).unwrap();
-    ex.apply_to(&mut input, &captures);
+    input.apply_exclusions(&ex, &captures);
     assert_eq!(input.excluded_sensors, vec![12, 20]);
     assert_eq!(input.excluded_channels, vec![13]);
     assert_eq!(input.excluded_poses, vec![40]);
