@@ -1,7 +1,6 @@
 //! `magcal device --pty` and `magcal record` end to end, as separate processes.
 #![cfg(unix)]
 
-use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
 use super::support::start_device;
@@ -13,31 +12,16 @@ const BIN: &str = env!("CARGO_BIN_EXE_magcal");
 #[test]
 fn record_from_a_virtual_device_writes_csv_raw_and_json() {
     let dir = tempfile::tempdir().unwrap();
-    let mut device = Command::new(BIN)
-        .args([
-            "device",
-            "--pty",
-            "--rate",
-            "200",
-            "--seconds",
-            "20",
-            "--seed",
-            "3",
-        ])
-        .args(["--pose", "0.02,0.12,-0.03,0,0,1"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut first_line = String::new();
-    BufReader::new(device.stdout.take().unwrap())
-        .read_line(&mut first_line)
-        .unwrap();
-    let path = first_line
-        .split_whitespace()
-        .find(|w| w.starts_with("/dev/"))
-        .unwrap_or_else(|| panic!("no port in {first_line:?}"))
-        .to_string();
+    let (mut device, path) = start_device(&[
+        "--rate",
+        "200",
+        "--seconds",
+        "20",
+        "--seed",
+        "3",
+        "--pose",
+        "0.02,0.12,-0.03,0,0,1",
+    ]);
 
     let csv = dir.path().join("frames.csv");
     let raw = dir.path().join("frames.raw");

@@ -6,6 +6,8 @@ use std::process::Command;
 
 use serde_json::Value;
 
+use super::support::simulate;
+
 fn magcal(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_magcal"))
         .args(args)
@@ -13,23 +15,8 @@ fn magcal(args: &[&str]) -> std::process::Output {
         .expect("the magcal binary runs")
 }
 
-fn simulate(dir: &Path, faults: bool) {
-    let out = dir.to_str().unwrap();
-    let mut args = vec![
-        "simulate",
-        "--frames",
-        "20",
-        "--test-poses",
-        "0",
-        "--out",
-        out,
-    ];
-    if faults {
-        args.push("--faults");
-    }
-    let o = magcal(&args);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-}
+/// A small session for `magcal health`: 20 frames a capture, no held-out test pose.
+const FEW: &[&str] = &["--frames", "20", "--test-poses", "0"];
 
 fn health_json(args: &[&str]) -> Value {
     let o = magcal(args);
@@ -107,7 +94,7 @@ fn check_schema(doc: &Value, poses: usize) -> Vec<(u64, String, Option<String>, 
 fn json_report_follows_the_schema_and_finds_the_standard_faults() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("faulty");
-    simulate(&dir, true);
+    simulate(&dir, &[FEW, &["--faults"]].concat());
     let doc = health_json(&["health", dir.to_str().unwrap(), "--json"]);
     // 99 calibration poses; the two baselines are not counted.
     let found = check_schema(&doc, 99);
@@ -182,7 +169,7 @@ fn json_report_follows_the_schema_and_finds_the_standard_faults() {
 fn healthy_session_table_and_errors() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("healthy");
-    simulate(&dir, false);
+    simulate(&dir, FEW);
     let doc = health_json(&["health", dir.to_str().unwrap(), "--json"]);
     let found = check_schema(&doc, 99);
     assert!(found.iter().all(|f| f.3 != "fail"), "{found:?}");
@@ -216,13 +203,13 @@ fn healthy_session_table_and_errors() {
 fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
     use magcal::bundle::CalibrationBundle;
     use magcal::calibration::FitOptions;
-    use magcal_core::exclusions::ExclusionTarget;
     use magcal::health::{self, Thresholds};
     use magcal::session::Session;
+    use magcal_core::exclusions::ExclusionTarget;
 
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("faulty");
-    simulate(&dir, true);
+    simulate(&dir, &[FEW, &["--faults"]].concat());
     let session = Session::open(&dir).unwrap();
     let captures = session.effective_captures();
     // Report pose 40 is the 41st pose step of the protocol, at its second height: after the
@@ -307,7 +294,7 @@ fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
 fn the_mounting_tolerance_is_an_option_and_a_moved_sensor_a_finding() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("healthy");
-    simulate(&dir, false);
+    simulate(&dir, FEW);
     let session = dir.to_str().unwrap();
     let moved = |doc: &Value| -> Vec<(u64, f64, String)> {
         doc["sensors"]
@@ -414,7 +401,7 @@ fn the_mounting_tolerance_is_an_option_and_a_moved_sensor_a_finding() {
 fn the_report_shows_the_residual_magcal_health_shows() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("s");
-    simulate(&dir, false);
+    simulate(&dir, FEW);
     let bundle = tmp.path().join("b.toml");
     let o = magcal(&[
         "fit",
@@ -499,7 +486,7 @@ fn drifted_csv(dir: &Path, counts: &[f64], out: &Path) -> f64 {
 fn every_sensors_drift_is_in_the_json_and_the_one_that_stands_out_is_named() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("drift");
-    simulate(&dir, false);
+    simulate(&dir, FEW);
     // Every sensor drifts 12 counts per axis (0.34 µT), sensor 9 ten times as much.
     let mut counts = vec![12.0; 32];
     counts[8] = 120.0;
@@ -604,7 +591,7 @@ fn with_one_baseline_the_drift_check_says_it_was_skipped() {
     use magcal::protocol::StepKind;
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("one");
-    simulate(&dir, false);
+    simulate(&dir, FEW);
     let mut set = CaptureSet::load_csv(&dir.join("captures.csv")).unwrap();
     // Only the opening baseline is kept.
     let first_baseline = set

@@ -5,20 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use super::support::magcal;
-
-fn simulate(dir: &Path) {
-    let (ok, _, err) = magcal(&[
-        "simulate",
-        "--frames",
-        "8",
-        "--test-poses",
-        "3",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
-}
+use super::support::{SMALL, magcal, simulate};
 
 fn fit(session: &Path, bundle: &Path) {
     let (ok, _, err) = magcal(&[
@@ -68,7 +55,7 @@ fn fixture() -> &'static Fixture {
         let tmp = tempfile::tempdir().unwrap();
         let session = tmp.path().join("S");
         let bundle = tmp.path().join("B.toml");
-        simulate(&session);
+        simulate(&session, SMALL);
         fit(&session, &bundle);
         let before = snapshot(&session);
         let out = tmp.path().join("R.html");
@@ -228,7 +215,7 @@ fn the_report_leaves_the_session_byte_identical() {
 fn the_operators_text_is_escaped() {
     let tmp = tempfile::tempdir().unwrap();
     let session = tmp.path().join("S");
-    simulate(&session);
+    simulate(&session, SMALL);
     let toml_path = session.join("session.toml");
     let text = std::fs::read_to_string(&toml_path).unwrap();
     let notes_line = text.lines().find(|l| l.starts_with("notes")).unwrap();
@@ -274,7 +261,7 @@ fn the_operators_text_is_escaped() {
 fn a_session_without_a_fit_is_a_clean_error() {
     let tmp = tempfile::tempdir().unwrap();
     let session = tmp.path().join("S");
-    simulate(&session);
+    simulate(&session, SMALL);
     let out = tmp.path().join("R.html");
     let (ok, _, err) = magcal(&[
         "report",
@@ -336,7 +323,7 @@ fn outputs_over_the_inputs_are_refused() {
 fn convergence_is_drawn_from_a_refit_when_asked() {
     let tmp = tempfile::tempdir().unwrap();
     let session = tmp.path().join("S");
-    simulate(&session);
+    simulate(&session, SMALL);
     let bundle = tmp.path().join("P.toml");
     let (ok, _, err) = magcal(&[
         "fit",
@@ -388,7 +375,7 @@ fn convergence_is_drawn_from_a_refit_when_asked() {
 fn a_torn_session_is_reported_and_left_alone() {
     let tmp = tempfile::tempdir().unwrap();
     let session = tmp.path().join("S");
-    simulate(&session);
+    simulate(&session, SMALL);
     fit(&session, &tmp.path().join("B.toml"));
     let captures = session.join("captures.csv");
     let mut text = std::fs::read(&captures).unwrap();
@@ -420,7 +407,7 @@ fn a_torn_session_is_reported_and_left_alone() {
 fn what_the_fit_left_out_is_listed_with_its_reason() {
     let tmp = tempfile::tempdir().unwrap();
     let session = tmp.path().join("S");
-    simulate(&session);
+    simulate(&session, SMALL);
     std::fs::write(
         session.join("exclusions.toml"),
         "[[items]]\nreason = \"cracked <solder> joint\"\n\n[items.target]\ntype = \"sensor\"\nid = 7\n",

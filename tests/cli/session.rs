@@ -5,20 +5,7 @@
 
 use std::path::Path;
 
-use super::support::magcal;
-
-fn simulate(dir: &Path) {
-    let (ok, _, err) = magcal(&[
-        "simulate",
-        "--frames",
-        "8",
-        "--test-poses",
-        "3",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
-}
+use super::support::{SMALL, magcal, simulate};
 
 fn fit(session: &Path, out: &Path, extra: &[&str]) -> (String, String) {
     let mut args = vec![
@@ -41,7 +28,7 @@ const SENSOR_7: &str = "# by the operator\n[[items]]\nreason = \"cracked solder 
 fn fit_applies_the_sessions_exclusions_and_keeps_every_fit() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
-    simulate(&s);
+    simulate(&s, SMALL);
     let plain = tmp.path().join("plain.toml");
     let (stdout, _) = fit(&s, &plain, &[]);
     assert!(stdout.contains("32 sensors fitted of 32"), "{stdout}");
@@ -88,7 +75,7 @@ fn fit_applies_the_sessions_exclusions_and_keeps_every_fit() {
 fn a_damaged_exclusions_file_is_named_and_nothing_is_fitted_unless_ignored() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
-    simulate(&s);
+    simulate(&s, SMALL);
     std::fs::write(s.join("exclusions.toml"), "[[items]\nreason = ").unwrap();
     let out = tmp.path().join("b.toml");
     let (ok, _, stderr) = magcal(&[
@@ -118,7 +105,7 @@ fn a_damaged_exclusions_file_is_named_and_nothing_is_fitted_unless_ignored() {
 fn evaluate_leaves_the_excluded_sensors_out_of_localization() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
-    simulate(&s);
+    simulate(&s, SMALL);
     std::fs::write(s.join("exclusions.toml"), SENSOR_7).unwrap();
     let b = tmp.path().join("b.toml");
     fit(&s, &b, &[]);

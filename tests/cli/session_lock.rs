@@ -10,12 +10,7 @@ use std::process::{Command, Stdio};
 use magcal::fit_history::FitHistory;
 use magcal::session_lock::{Hold, LOCK_FILE, SessionLock};
 
-use super::support::magcal;
-
-fn simulate(dir: &Path) {
-    let (ok, _, err) = magcal(&["simulate", "--frames", "8", "--out", dir.to_str().unwrap()]);
-    assert!(ok, "{err}");
-}
+use super::support::{magcal, simulate};
 
 fn fit_command(session: &Path, out: &Path, iterations: u32) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_magcal"));
@@ -56,7 +51,7 @@ fn bundle_files(session: &Path) -> Vec<String> {
 fn five_fits_started_together_each_keep_their_own_bundle_listed() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
-    simulate(&s);
+    simulate(&s, &["--frames", "8"]);
     // Different iteration counts: five different bundles, so an overwritten one shows.
     let outs: Vec<_> = (1..=5u32)
         .map(|k| (k, tmp.path().join(format!("out-{k}.toml"))))
@@ -114,7 +109,7 @@ fn five_fits_started_together_each_keep_their_own_bundle_listed() {
 fn a_fit_while_a_window_holds_the_session_is_refused_naming_it_and_writes_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
-    simulate(&s);
+    simulate(&s, &["--frames", "8"]);
     let out = tmp.path().join("b.toml");
     // This test process plays the window: it holds the lock for as long as it has the
     // session open.
@@ -153,7 +148,7 @@ fn a_fit_while_a_window_holds_the_session_is_refused_naming_it_and_writes_nothin
 fn a_fit_waits_for_another_commands_brief_hold() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
-    simulate(&s);
+    simulate(&s, &["--frames", "8"]);
     let out = tmp.path().join("b.toml");
     let brief = SessionLock::acquire(&s, "magcal fit", Hold::Write, &mut |_| {}).unwrap();
     let mut child = fit_command(&s, &out, 2)
@@ -199,7 +194,7 @@ fn a_fit_waits_for_another_commands_brief_hold() {
 fn a_lock_file_left_by_a_dead_process_does_not_block() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
-    simulate(&s);
+    simulate(&s, &["--frames", "8"]);
     // A window that died: its process is gone, its record stays.
     let mut gone = Command::new("true").spawn().unwrap();
     let pid = gone.id();

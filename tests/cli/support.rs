@@ -1,6 +1,7 @@
 //! What the CLI tests share.
 
 use std::io::{BufRead, BufReader};
+use std::path::Path;
 use std::process::{Command, Stdio};
 
 /// Runs the `magcal` binary: (exit 0, stdout, stderr).
@@ -35,4 +36,14 @@ pub fn start_device(args: &[&str]) -> (std::process::Child, String) {
         .unwrap_or_else(|| panic!("no port in {first_line:?}"))
         .to_string();
     (device, path)
+}
+
+/// The arguments of a small simulated session: 8 frames a capture, 3 held-out test poses.
+pub const SMALL: &[&str] = &["--frames", "8", "--test-poses", "3"];
+
+/// Runs `magcal simulate ARGS --out DIR`, which must succeed.
+pub fn simulate(dir: &Path, args: &[&str]) {
+    let out = dir.to_str().unwrap();
+    let (ok, _, err) = magcal(&[&["simulate"], args, &["--out", out]].concat());
+    assert!(ok, "{err}");
 }

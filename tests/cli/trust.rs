@@ -6,20 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::support::magcal;
-
-fn simulate(dir: &Path) {
-    let (ok, _, err) = magcal(&[
-        "simulate",
-        "--frames",
-        "8",
-        "--test-poses",
-        "3",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
-}
+use super::support::{SMALL, magcal, simulate};
 
 /// `magcal fit S --method joint --out OUT EXTRA…`: (exit 0, stdout, stderr).
 fn fit(session: &Path, out: &Path, extra: &[&str]) -> (bool, String, String) {
@@ -39,7 +26,7 @@ fn fit(session: &Path, out: &Path, extra: &[&str]) -> (bool, String, String) {
 fn fitted() -> (tempfile::TempDir, PathBuf, PathBuf) {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
-    simulate(&s);
+    simulate(&s, SMALL);
     let b = tmp.path().join("b.toml");
     let (ok, _, err) = fit(&s, &b, &[]);
     assert!(ok, "{err}");
@@ -151,7 +138,7 @@ fn shorten_protocol(session: &Path, keep: usize) {
 fn a_protocol_shorter_than_the_journal_is_refused_naming_both_counts() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
-    simulate(&s);
+    simulate(&s, SMALL);
     shorten_protocol(&s, 50);
     let out = tmp.path().join("b.toml");
     let (ok, stdout, stderr) = fit(&s, &out, &[]);
@@ -260,7 +247,7 @@ fn health_strict_fails_a_bundle_with_too_few_calibrated_sensors() {
 fn a_fit_that_would_leave_fewer_sensors_than_localization_needs_is_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("s");
-    simulate(&s);
+    simulate(&s, SMALL);
     let mut text = String::new();
     for id in 5..=32 {
         text.push_str(&format!(

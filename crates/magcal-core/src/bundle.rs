@@ -766,26 +766,23 @@ impl CalibrationBundle {
     }
 
     pub fn to_array_model(&self) -> ArrayModel {
-        ArrayModel {
-            sensors: self
-                .sensors
-                .iter()
-                .map(|s| SensorModel {
-                    id: s.id,
-                    position_m: s.position_m,
-                    gain_counts_per_tesla: s.gain_counts_per_tesla,
-                    offset_counts: s.offset_counts,
-                })
-                .collect(),
-            moment_am2: self.moment_am2,
-            excluded_channels: self.excluded_channels(),
-            magnet_axis: self.magnet_axis.unwrap_or_default(),
-            mounts: crate::holder::MountModel {
-                tilts: self.orientation_tilts.clone(),
-                per_orientation: self.per_orientation,
-            },
-            magnet: self.magnet,
-        }
+        let sensors = self
+            .sensors
+            .iter()
+            .map(|s| SensorModel {
+                id: s.id,
+                position_m: s.position_m,
+                gain_counts_per_tesla: s.gain_counts_per_tesla,
+                offset_counts: s.offset_counts,
+            })
+            .collect();
+        let mounts = crate::holder::MountModel {
+            tilts: self.orientation_tilts.clone(),
+            per_orientation: self.per_orientation,
+        };
+        ArrayModel::new(sensors, self.moment_am2, self.magnet)
+            .excluding(self.excluded_channels())
+            .with_holder(self.magnet_axis.unwrap_or_default(), mounts)
     }
 
     /// The sensor ids, in the bundle's order (which is its channels' order).

@@ -81,10 +81,10 @@ pub struct DriftReport {
 }
 
 impl DriftReport {
-    /// Median drift magnitude over the sensors (µT).
-    pub fn median_ut(&self) -> f64 {
+    /// Median drift magnitude over the sensors (µT); `None` for a report of no sensor.
+    pub fn median_ut(&self) -> Option<f64> {
         let mut v: Vec<f64> = self.sensors.iter().map(SensorDrift::magnitude_ut).collect();
-        median(&mut v)
+        crate::stats::median(&mut v)
     }
 
     /// The span from the first baseline to the last: "20.4 min", "95 s", "101 captures".
@@ -106,9 +106,11 @@ impl DriftReport {
             .iter()
             .max_by(|a, b| a.magnitude_ut().total_cmp(&b.magnitude_ut()));
         let span = self.describe_span();
+        let median = self
+            .median_ut()
+            .map_or_else(|| "by no measure".to_string(), |m| format!("{m:.3} µT"));
         let mut line = format!(
-            "offsets drifted {:.3} µT (median over {} sensors",
-            self.median_ut(),
+            "offsets drifted {median} (median over {} sensors",
             self.sensors.len()
         );
         if let Some(s) = largest {
@@ -127,19 +129,6 @@ impl DriftReport {
             self.baselines
         ));
         line
-    }
-}
-
-fn median(v: &mut [f64]) -> f64 {
-    if v.is_empty() {
-        return 0.0;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
     }
 }
 

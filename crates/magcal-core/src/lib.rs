@@ -30,6 +30,7 @@ pub mod session;
 pub mod session_files;
 pub mod session_lock;
 pub mod simulator;
+pub mod stats;
 pub mod toml_error;
 pub mod tracking;
 pub mod volume;

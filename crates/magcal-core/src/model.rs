@@ -35,27 +35,56 @@ pub struct ArrayModel {
 }
 
 impl ArrayModel {
-    /// The technician's nominal array: nominal positions, axes × nominal gain, zero-field offsets.
-    pub fn nominal(rig: &Rig) -> ArrayModel {
-        let zero = rig.readout.zero_field_counts();
+    /// The one way an array model is put together (the nominal rig's, a fit's, a bundle's, a
+    /// simulated truth's): `sensors` and the magnet, every channel used, the magnet aligned in
+    /// every mount; [`ArrayModel::excluding`] and [`ArrayModel::with_holder`] add the rest.
+    pub fn new(
+        sensors: Vec<SensorModel>,
+        moment_am2: f64,
+        magnet: crate::magnet::MagnetShape,
+    ) -> ArrayModel {
         ArrayModel {
-            sensors: rig
-                .sensors
-                .iter()
-                .enumerate()
-                .map(|(i, s)| SensorModel {
-                    id: s.id,
-                    position_m: s.position_m,
-                    gain_counts_per_tesla: rig.nominal_gain_counts_per_tesla(i),
-                    offset_counts: Vector3::repeat(zero),
-                })
-                .collect(),
-            moment_am2: rig.magnet.moment_am2,
+            sensors,
+            moment_am2,
             excluded_channels: Vec::new(),
             magnet_axis: crate::holder::MagnetAxis::default(),
             mounts: crate::holder::MountModel::default(),
-            magnet: rig.magnet.shape,
+            magnet,
         }
+    }
+
+    /// The same model ignoring `channels`.
+    pub fn excluding(mut self, channels: Vec<usize>) -> ArrayModel {
+        self.excluded_channels = channels;
+        self
+    }
+
+    /// The same model with the magnet sitting in its holder as `axis` and `mounts` say.
+    pub fn with_holder(
+        mut self,
+        axis: crate::holder::MagnetAxis,
+        mounts: crate::holder::MountModel,
+    ) -> ArrayModel {
+        self.magnet_axis = axis;
+        self.mounts = mounts;
+        self
+    }
+
+    /// The technician's nominal array: nominal positions, axes × nominal gain, zero-field offsets.
+    pub fn nominal(rig: &Rig) -> ArrayModel {
+        let zero = rig.readout.zero_field_counts();
+        let sensors = rig
+            .sensors
+            .iter()
+            .enumerate()
+            .map(|(i, s)| SensorModel {
+                id: s.id,
+                position_m: s.position_m,
+                gain_counts_per_tesla: rig.nominal_gain_counts_per_tesla(i),
+                offset_counts: Vector3::repeat(zero),
+            })
+            .collect();
+        ArrayModel::new(sensors, rig.magnet.moment_am2, rig.magnet.shape)
     }
 
     /// The pose of the magnet's moment for a magnet whose holder is at `holder` (geometric

@@ -327,23 +327,18 @@ impl Truth {
 
     /// The true array as the measurement model sees it.
     pub fn array_model(&self) -> ArrayModel {
-        ArrayModel {
-            sensors: self
-                .sensors
-                .iter()
-                .map(|s| SensorModel {
-                    id: s.id,
-                    position_m: Vector3::from(s.position_m),
-                    gain_counts_per_tesla: m3(&s.gain_counts_per_tesla),
-                    offset_counts: Vector3::from(s.offset_counts),
-                })
-                .collect(),
-            moment_am2: self.moment_am2,
-            excluded_channels: Vec::new(),
-            magnet_axis: self.magnet_axis(),
-            mounts: crate::holder::MountModel::default(),
-            magnet: self.magnet,
-        }
+        let sensors = self
+            .sensors
+            .iter()
+            .map(|s| SensorModel {
+                id: s.id,
+                position_m: Vector3::from(s.position_m),
+                gain_counts_per_tesla: m3(&s.gain_counts_per_tesla),
+                offset_counts: Vector3::from(s.offset_counts),
+            })
+            .collect();
+        ArrayModel::new(sensors, self.moment_am2, self.magnet)
+            .with_holder(self.magnet_axis(), crate::holder::MountModel::default())
     }
 
     pub fn to_toml_string(&self) -> String {

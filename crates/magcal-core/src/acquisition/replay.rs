@@ -1,4 +1,4 @@
-//! Replay of a raw log ([`crate::acquisition::raw`]) as a [`FrameSource`].
+//! Replay of a raw log ([`crate::acquisition::raw`]) as a [`FrameSource`](crate::acquisition::source::FrameSource).
 //!
 //! The bytes go through the same decoder as a live link, so a replay reproduces the session's
 //! frames and counters. At recorded speed frames are paced by their device time; as fast as
@@ -15,13 +15,11 @@ use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::Receiver;
-
 use crate::acquisition::SourceError;
 use crate::acquisition::codec::{Decoder, MAX_SENSORS_PER_FRAME};
 use crate::acquisition::frame::Frame;
 use crate::acquisition::link_decoder::LinkDecoder;
-use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
+use crate::acquisition::source::LinkState;
 use crate::acquisition::worker::{SourceContext, SourceHandle};
 use crate::rig::{LinkConfig, Rig};
 
@@ -116,20 +114,7 @@ impl ReplaySource {
     }
 }
 
-impl FrameSource for ReplaySource {
-    fn frames(&self) -> &Receiver<Frame> {
-        self.handle.frames()
-    }
-    fn status(&self) -> SourceStatus {
-        self.handle.status()
-    }
-    fn request(&self, request: SourceRequest) {
-        self.handle.request(request)
-    }
-    fn sensor_count(&self) -> usize {
-        self.handle.sensor_count()
-    }
-}
+crate::acquisition::worker::frame_source_of_handle!(ReplaySource);
 
 fn decoder_for(config: &ReplayConfig) -> Result<LinkDecoder, SourceError> {
     LinkDecoder::new(&config.link, config.sensor_count).map_err(|e| SourceError::Content {

@@ -1,4 +1,4 @@
-//! The array's serial link (a UART/USB bridge) as a [`FrameSource`].
+//! The array's serial link (a UART/USB bridge) as a [`FrameSource`](crate::acquisition::source::FrameSource).
 //!
 //! The reader thread opens the port, decodes v1 frames, and keeps going through everything a
 //! serial link does: no frame for [`SerialConfig::stall_timeout`] is reported as stalled and
@@ -10,14 +10,13 @@ use std::io::Read;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::Receiver;
 use serialport::SerialPort;
 
 use crate::acquisition::SourceError;
 use crate::acquisition::codec::MAX_SENSORS_PER_FRAME;
 use crate::acquisition::frame::Frame;
 use crate::acquisition::link_decoder::LinkDecoder;
-use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
+use crate::acquisition::source::LinkState;
 use crate::acquisition::worker::{SourceContext, SourceHandle};
 use crate::rig::{LinkConfig, LinkFormat, Rig};
 
@@ -241,7 +240,7 @@ impl SerialConfig {
 }
 
 /// Frames from a serial port. Connecting happens on the reader thread: `open` returns at
-/// once and [`FrameSource::status`] tells how the link is doing.
+/// once and [`FrameSource::status`](crate::acquisition::source::FrameSource::status) tells how the link is doing.
 pub struct SerialSource {
     handle: SourceHandle,
 }
@@ -283,21 +282,7 @@ impl SerialSource {
     }
 }
 
-impl FrameSource for SerialSource {
-    fn frames(&self) -> &Receiver<Frame> {
-        self.handle.frames()
-    }
-    fn status(&self) -> SourceStatus {
-        self.handle.status()
-    }
-    fn request(&self, request: SourceRequest) {
-        self.handle.request(request)
-    }
-    /// The configured count, or that of the first frame received (0 before it).
-    fn sensor_count(&self) -> usize {
-        self.handle.sensor_count()
-    }
-}
+crate::acquisition::worker::frame_source_of_handle!(SerialSource);
 
 enum SessionEnd {
     Stopped,

@@ -1,14 +1,11 @@
-//! The in-process simulator as a [`FrameSource`]: the virtual rig sampled at a steady rate,
+//! The in-process simulator as a [`FrameSource`](crate::acquisition::source::FrameSource): the virtual rig sampled at a steady rate,
 //! with the magnet wherever the app puts it ([`SourceRequest::PlaceMagnet`]).
 
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::Receiver;
-
 use crate::acquisition::SourceError;
 use crate::acquisition::device::Firmware;
-use crate::acquisition::frame::Frame;
-use crate::acquisition::source::{FrameSource, LinkState, SourceRequest, SourceStatus};
+use crate::acquisition::source::{LinkState, SourceRequest};
 use crate::acquisition::worker::{SourceContext, SourceHandle};
 use crate::rig::Rig;
 use crate::simulator::{SimConfig, VirtualRig};
@@ -68,20 +65,7 @@ fn format_rate(rate_hz: f64) -> String {
     }
 }
 
-impl FrameSource for SimulatedSource {
-    fn frames(&self) -> &Receiver<Frame> {
-        self.handle.frames()
-    }
-    fn status(&self) -> SourceStatus {
-        self.handle.status()
-    }
-    fn request(&self, request: SourceRequest) {
-        self.handle.request(request)
-    }
-    fn sensor_count(&self) -> usize {
-        self.handle.sensor_count()
-    }
-}
+crate::acquisition::worker::frame_source_of_handle!(SimulatedSource);
 
 fn run(mut ctx: SourceContext, mut rig: VirtualRig, rate_hz: f64) {
     // The rate was checked; a period a Duration cannot hold still ends the thread, not panics.
@@ -128,6 +112,8 @@ fn run(mut ctx: SourceContext, mut rig: VirtualRig, rate_hz: f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::acquisition::frame::Frame;
+    use crate::acquisition::source::FrameSource;
     use crate::physics::MagnetPose;
     use nalgebra::Vector3;
 

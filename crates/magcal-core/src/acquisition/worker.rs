@@ -102,6 +102,30 @@ impl SourceHandle {
     }
 }
 
+/// The one [`FrameSource`](crate::acquisition::source::FrameSource) of a source that is a
+/// worker thread: `$source` (serial, simulated, replay) forwards everything to its
+/// `handle: SourceHandle`.
+macro_rules! frame_source_of_handle {
+    ($source:ty) => {
+        impl $crate::acquisition::source::FrameSource for $source {
+            fn frames(&self) -> &crossbeam_channel::Receiver<$crate::acquisition::frame::Frame> {
+                self.handle.frames()
+            }
+            fn status(&self) -> $crate::acquisition::source::SourceStatus {
+                self.handle.status()
+            }
+            fn request(&self, request: $crate::acquisition::source::SourceRequest) {
+                self.handle.request(request)
+            }
+            /// The configured count, or that of the first frame received (0 before it).
+            fn sensor_count(&self) -> usize {
+                self.handle.sensor_count()
+            }
+        }
+    };
+}
+pub(crate) use frame_source_of_handle;
+
 impl Drop for SourceHandle {
     fn drop(&mut self) {
         self.shared.stop.store(true, Ordering::Relaxed);

@@ -247,15 +247,10 @@ struct PoseState {
     direction: Vector3<f64>,
 }
 
-/// Two unit vectors spanning the plane orthogonal to `h`.
+/// Two unit vectors spanning the plane orthogonal to `h`: [`crate::physics::tangent_basis`]
+/// as the columns of a matrix.
 fn tangent_basis(h: &Vector3<f64>) -> Matrix3x2<f64> {
-    let helper = if h.x.abs() < 0.9 {
-        Vector3::x()
-    } else {
-        Vector3::y()
-    };
-    let t1 = h.cross(&helper).normalize();
-    let t2 = h.cross(&t1);
+    let (t1, t2) = crate::physics::tangent_basis(h);
     Matrix3x2::from_columns(&[t1, t2])
 }
 

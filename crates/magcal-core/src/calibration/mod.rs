@@ -1065,23 +1065,19 @@ impl CalibrationResult {
 
     /// The calibrated array as the localization and the simulator consume it.
     pub fn array_model(&self) -> ArrayModel {
-        ArrayModel {
-            sensors: self
-                .sensors
-                .iter()
-                .map(|s| SensorModel {
-                    id: s.id,
-                    position_m: s.position_m,
-                    gain_counts_per_tesla: s.gain_counts_per_tesla,
-                    offset_counts: s.offset_counts,
-                })
-                .collect(),
-            moment_am2: self.moment_am2,
-            excluded_channels: self.excluded_channels.clone(),
-            magnet_axis: self.magnet_axis(),
-            mounts: self.mounts(),
-            magnet: self.magnet,
-        }
+        let sensors = self
+            .sensors
+            .iter()
+            .map(|s| SensorModel {
+                id: s.id,
+                position_m: s.position_m,
+                gain_counts_per_tesla: s.gain_counts_per_tesla,
+                offset_counts: s.offset_counts,
+            })
+            .collect();
+        ArrayModel::new(sensors, self.moment_am2, self.magnet)
+            .excluding(self.excluded_channels.clone())
+            .with_holder(self.magnet_axis(), self.mounts())
     }
 
     /// How the magnet sat in each mount, as the fit modelled it (SPEC §6.1.2): the

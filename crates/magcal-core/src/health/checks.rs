@@ -3,11 +3,12 @@
 
 use super::{
     Axis, ChannelMetrics, Finding, FindingKind, HealthReport, PoseHealth, SensorHealth, Severity,
-    Thresholds, channel_label, median,
+    Thresholds, channel_label,
 };
 use crate::captures::{Capture, CaptureSet};
 use crate::model::ArrayModel;
 use crate::rig::Rig;
+use crate::stats::median;
 
 /// Per-channel statistics over the captures, gathered once.
 struct ChannelStats {
@@ -115,271 +116,132 @@ fn grade(value: f64, warn: f64, fail: f64) -> Severity {
     }
 }
 
-/// The capture-based part of the report (poses are listed but not yet checked), with a noise per channel estimated from a fit's residuals
-/// ([`crate::estimated_noise`]) for captures that carry no spread: the noise check runs on
-/// it and says that it was estimated.
+/// The capture-based part of the report (poses are listed but not yet checked), with a noise
+/// per channel estimated from a fit's residuals ([`crate::estimated_noise`]) for captures that
+/// carry no spread: the noise check runs on it and says that it was estimated.
 pub(super) fn capture_report_with_noise(
     rig: &Rig,
     captures: &CaptureSet,
     thresholds: &Thresholds,
     estimated_noise_counts: Option<&[f64]>,
 ) -> HealthReport {
-    let t = thresholds;
-    let unit = crate::display_unit::DisplayUnit::of_rig(rig);
-    let estimated_noise_counts =
-        estimated_noise_counts.filter(|n| !captures.has_std() && n.len() == 3 * rig.sensor_count());
-    // Said wherever a noise comes from the fit's residuals rather than the captures' spread.
-    let estimated_note = if estimated_noise_counts.is_some() {
-        " (estimated from the fit's residuals: the captures carry no spread)"
-    } else {
-        ""
-    };
-    let max_counts = rig.readout.max_counts();
-    let zero = rig.readout.zero_field_counts();
-    let nominal = ArrayModel::nominal(rig);
-    let predicted: Vec<Option<Vec<f64>>> = captures
-        .captures
+    let checks = CaptureChecks::new(rig, captures, thresholds, estimated_noise_counts);
+    let sensors = rig
+        .sensors
         .iter()
-        .map(|c| {
-            c.pose
-                .filter(|_| c.kind != crate::protocol::StepKind::Baseline)
-                .map(|p| nominal.predict_signal_counts(&p))
-        })
+        .enumerate()
+        .map(|(i, sensor)| checks.sensor(i, sensor.id))
         .collect();
-    let baseline = captures.baseline_counts();
-    let mut notes = Vec::new();
-    if baseline.is_none() {
-        notes.push(
-            "No baseline capture: the offset check was skipped, and a fit needs one.".to_string(),
-        );
+    HealthReport {
+        sensors,
+        poses: unchecked_poses(captures),
+        fit: None,
+        notes: checks.notes(),
+        drift: super::DriftSummary::default(),
+        thresholds: *thresholds,
     }
-    if let Some(noise) = estimated_noise_counts {
-        let mut sorted = noise.to_vec();
-        sorted.sort_by(f64::total_cmp);
-        notes.push(format!(
-            "The captures carry no per-channel spread (sNN_a_std columns): the noise was \
-             estimated from the fit's residuals (residual rms × √(n / (n − {})), median {} \
-             per reading), an upper bound since the residuals also hold placement scatter; \
-             the zero-spread part of the stuck check was skipped.",
-            crate::estimated_noise::PARAMETERS_PER_CHANNEL,
-            unit.format(sorted[sorted.len() / 2], 2)
-        ));
-    } else if !captures.has_std() {
-        notes.push(
-            "The captures carry no per-channel spread (sNN_a_std columns): the noise check and \
-             the zero-spread part of the stuck check were skipped."
-                .to_string(),
-        );
-    }
-    if predicted.iter().filter(|p| p.is_some()).count() < 2 {
-        notes.push(
-            "Fewer than two captures with a magnet pose: the dead-channel check was skipped."
-                .to_string(),
-        );
+}
+
+/// What the capture checks of one report share: the rig's readout, the nominal model's
+/// predicted signal per capture, the baseline and the noise estimated from a fit.
+struct CaptureChecks<'a> {
+    rig: &'a Rig,
+    captures: &'a CaptureSet,
+    t: &'a Thresholds,
+    unit: crate::display_unit::DisplayUnit,
+    estimated_noise_counts: Option<&'a [f64]>,
+    /// Said wherever a noise comes from the fit's residuals rather than the captures' spread.
+    estimated_note: &'static str,
+    max_counts: f64,
+    zero: f64,
+    predicted: Vec<Option<Vec<f64>>>,
+    baseline: Option<Vec<f64>>,
+}
+
+impl<'a> CaptureChecks<'a> {
+    fn new(
+        rig: &'a Rig,
+        captures: &'a CaptureSet,
+        t: &'a Thresholds,
+        estimated_noise_counts: Option<&'a [f64]>,
+    ) -> CaptureChecks<'a> {
+        let estimated_noise_counts = estimated_noise_counts
+            .filter(|n| !captures.has_std() && n.len() == 3 * rig.sensor_count());
+        let estimated_note = if estimated_noise_counts.is_some() {
+            " (estimated from the fit's residuals: the captures carry no spread)"
+        } else {
+            ""
+        };
+        let nominal = ArrayModel::nominal(rig);
+        let predicted = captures
+            .captures
+            .iter()
+            .map(|c| {
+                c.pose
+                    .filter(|_| c.kind != crate::protocol::StepKind::Baseline)
+                    .map(|p| nominal.predict_signal_counts(&p))
+            })
+            .collect();
+        CaptureChecks {
+            rig,
+            captures,
+            t,
+            unit: crate::display_unit::DisplayUnit::of_rig(rig),
+            estimated_noise_counts,
+            estimated_note,
+            max_counts: rig.readout.max_counts(),
+            zero: rig.readout.zero_field_counts(),
+            predicted,
+            baseline: captures.baseline_counts(),
+        }
     }
 
-    let mut sensors = Vec::with_capacity(rig.sensor_count());
-    for (i, sensor) in rig.sensors.iter().enumerate() {
-        let id = sensor.id;
+    /// The checks skipped and why, and where the noise came from.
+    fn notes(&self) -> Vec<String> {
+        let mut notes = Vec::new();
+        if self.baseline.is_none() {
+            notes.push(
+                "No baseline capture: the offset check was skipped, and a fit needs one."
+                    .to_string(),
+            );
+        }
+        if let Some(noise) = self.estimated_noise_counts {
+            let mut sorted = noise.to_vec();
+            sorted.sort_by(f64::total_cmp);
+            notes.push(format!(
+                "The captures carry no per-channel spread (sNN_a_std columns): the noise was \
+                 estimated from the fit's residuals (residual rms × √(n / (n − {})), median {} \
+                 per reading), an upper bound since the residuals also hold placement scatter; \
+                 the zero-spread part of the stuck check was skipped.",
+                crate::estimated_noise::PARAMETERS_PER_CHANNEL,
+                self.unit.format(sorted[sorted.len() / 2], 2)
+            ));
+        } else if !self.captures.has_std() {
+            notes.push(
+                "The captures carry no per-channel spread (sNN_a_std columns): the noise check \
+                 and the zero-spread part of the stuck check were skipped."
+                    .to_string(),
+            );
+        }
+        if self.predicted.iter().filter(|p| p.is_some()).count() < 2 {
+            notes.push(
+                "Fewer than two captures with a magnet pose: the dead-channel check was skipped."
+                    .to_string(),
+            );
+        }
+        notes
+    }
+
+    /// Sensor `i` (id `id`): its three channels checked, a noise on every axis said once.
+    fn sensor(&self, i: usize, id: u32) -> SensorHealth {
         let mut findings = Vec::new();
         let mut channels = [ChannelMetrics::default(); 3];
         let mut noise_findings: Vec<Finding> = Vec::new();
         for axis in Axis::ALL {
-            let a = axis.index();
-            let mut st = channel_stats(
-                3 * i + a,
-                captures,
-                baseline.as_deref(),
-                &predicted,
-                max_counts,
-                t,
-            );
-            if st.noise_counts.is_none() {
-                st.noise_counts = estimated_noise_counts.map(|n| n[3 * i + a]);
-            }
-            let name = channel_label(id, axis);
-            let response_ratio = match (st.signal_range_counts, st.predicted_range_counts) {
-                (Some(m), Some(p)) if p >= t.min_predicted_range_counts => Some(m / p),
-                _ => None,
-            };
-            channels[a] = ChannelMetrics {
-                noise_counts: st.noise_counts,
-                baseline_counts: st.baseline_counts,
-                offset_counts: st.baseline_counts.map(|b| b - zero),
-                signal_range_counts: st.signal_range_counts,
-                predicted_range_counts: st.predicted_range_counts,
-                span_ratio: response_ratio,
-                headroom_counts: st.headroom_counts,
-                clipped_captures: st.clipped_captures,
-                gain_ratio: None,
-                axis_error_deg: None,
-            };
-            let stuck = st.zero_spread || st.identical_means;
-            if stuck {
-                let why = match (st.zero_spread, st.identical_means) {
-                    (true, true) => "with no spread in any capture",
-                    (true, false) => "with no frame-to-frame spread at all",
-                    _ => "identically in every capture",
-                };
-                findings.push(Finding {
-                    kind: FindingKind::Stuck,
-                    axis: Some(axis),
-                    severity: Severity::Fail,
-                    value: Some(st.first_mean),
-                    message: format!(
-                        "{name} reads {:.0} counts {why}: the channel is stuck (a multiplexer, \
-                         ADC input or wiring fault). Exclude it and check its connection.",
-                        st.first_mean
-                    ),
-                });
-            }
-            if let Some(noise) = st.noise_counts
-                && !stuck
-            {
-                let (warn, fail) = t.noise_limits_counts(unit);
-                let severity = grade(noise, warn, fail);
-                if severity > Severity::Ok {
-                    let what = if severity == Severity::Fail {
-                        "Check its cable, connector and solder joints; exclude it until fixed."
-                    } else {
-                        "Watch it; check the cable and the supply if it grows."
-                    };
-                    noise_findings.push(Finding {
-                        kind: FindingKind::Noisy,
-                        axis: Some(axis),
-                        severity,
-                        value: Some(noise),
-                        message: format!(
-                            "{name} is noisy: {} rms at rest{} where a healthy channel shows \
-                             {}. {what}",
-                            unit.format(noise, 1),
-                            estimated_note,
-                            t.healthy_noise_text(unit)
-                        ),
-                    });
-                }
-            }
-            if let (Some(ratio), Some(range), Some(expected)) = (
-                response_ratio,
-                st.signal_range_counts,
-                st.predicted_range_counts,
-            ) && !stuck
-            {
-                let severity = if ratio < t.response_fail_ratio {
-                    Severity::Fail
-                } else if ratio < t.response_warn_ratio {
-                    Severity::Warn
-                } else {
-                    Severity::Ok
-                };
-                if severity > Severity::Ok {
-                    let (what, todo) = if severity == Severity::Fail {
-                        (
-                            "does not respond to the magnet",
-                            "The axis is dead (bridge, set/reset or amplifier); exclude it.",
-                        )
-                    } else {
-                        (
-                            "responds much less than expected",
-                            "Check the bridge supply and the amplifier gain of this axis.",
-                        )
-                    };
-                    findings.push(Finding {
-                        kind: FindingKind::Dead,
-                        axis: Some(axis),
-                        severity,
-                        value: Some(ratio),
-                        message: format!(
-                            "{name} {what}: its reading spans {range:.0} counts across the poses \
-                             where the nominal model expects {expected:.0}. {todo}"
-                        ),
-                    });
-                }
-            }
-            if let Some(headroom) = st.headroom_counts {
-                let n = captures.captures.len();
-                if st.clipped_captures > 0 {
-                    findings.push(Finding {
-                        kind: FindingKind::Saturated,
-                        axis: Some(axis),
-                        severity: Severity::Fail,
-                        value: Some(headroom),
-                        message: format!(
-                            "{name} reaches an ADC rail in {} of {n} captures, so those readings \
-                             are clipped. Fix its offset (it should sit near {zero:.0} counts) \
-                             or exclude it.",
-                            st.clipped_captures
-                        ),
-                    });
-                } else if headroom < t.headroom_warn_counts {
-                    findings.push(Finding {
-                        kind: FindingKind::Saturated,
-                        axis: Some(axis),
-                        severity: Severity::Warn,
-                        value: Some(headroom),
-                        message: format!(
-                            "{name} comes within {headroom:.0} counts of an ADC rail: a magnet \
-                             close by will clip it. Check its offset."
-                        ),
-                    });
-                }
-            }
-            if let Some(base) = st.baseline_counts {
-                let offset = base - zero;
-                let severity = grade(offset.abs(), t.offset_warn_counts, t.offset_fail_counts);
-                if severity > Severity::Ok {
-                    let micro_tesla = offset / rig.readout.counts_per_tesla() * 1e6;
-                    let todo = if severity == Severity::Fail {
-                        "more than any background field explains: check its reference voltage \
-                         and amplifier, and exclude it until fixed."
-                    } else {
-                        "more than the Earth's field explains: look for magnetised steel nearby \
-                         or a drifting reference."
-                    };
-                    findings.push(Finding {
-                        kind: FindingKind::Offset,
-                        axis: Some(axis),
-                        severity,
-                        value: Some(offset),
-                        message: format!(
-                            "{name} rests at {base:.0} counts, {offset:+.0} from the zero-field \
-                             {zero:.0} (≈ {micro_tesla:+.0} µT), {todo}"
-                        ),
-                    });
-                }
-            }
+            channels[axis.index()] = self.channel(i, id, axis, &mut findings, &mut noise_findings);
         }
-        // A noisy sensor is one finding, not three.
-        let same = noise_findings.len() == 3
-            && noise_findings
-                .iter()
-                .all(|f| f.severity == noise_findings[0].severity);
-        if same {
-            let severity = noise_findings[0].severity;
-            let values: Vec<f64> = noise_findings.iter().filter_map(|f| f.value).collect();
-            let mean = values.iter().sum::<f64>() / values.len() as f64;
-            let what = if severity == Severity::Fail {
-                "Check its cable, connector and supply; exclude it until fixed."
-            } else {
-                "Watch it; check the cable and the supply if it grows."
-            };
-            findings.push(Finding {
-                kind: FindingKind::Noisy,
-                axis: None,
-                severity,
-                value: Some(mean),
-                message: format!(
-                    "Sensor {id} is noisy on every axis: {} rms at rest{} where a healthy \
-                     sensor shows {}. {what}",
-                    unit.format(mean, 1),
-                    estimated_note,
-                    t.healthy_noise_text(unit)
-                ),
-            });
-        } else {
-            findings.extend(noise_findings);
-        }
-        sensors.push(SensorHealth {
+        findings.extend(self.merged_noise(id, noise_findings));
+        SensorHealth {
             id,
             index: i,
             status: Severity::Ok,
@@ -387,10 +249,246 @@ pub(super) fn capture_report_with_noise(
             channels,
             fit: None,
             drift: None,
-        });
+        }
     }
 
-    let poses = captures
+    /// One channel's metrics; its stuck, dead, saturation and offset findings go to
+    /// `findings`, a noise finding to `noise_findings` (merged per sensor).
+    fn channel(
+        &self,
+        i: usize,
+        id: u32,
+        axis: Axis,
+        findings: &mut Vec<Finding>,
+        noise_findings: &mut Vec<Finding>,
+    ) -> ChannelMetrics {
+        let a = axis.index();
+        let t = self.t;
+        let mut st = channel_stats(
+            3 * i + a,
+            self.captures,
+            self.baseline.as_deref(),
+            &self.predicted,
+            self.max_counts,
+            t,
+        );
+        if st.noise_counts.is_none() {
+            st.noise_counts = self.estimated_noise_counts.map(|n| n[3 * i + a]);
+        }
+        let name = channel_label(id, axis);
+        let response_ratio = match (st.signal_range_counts, st.predicted_range_counts) {
+            (Some(m), Some(p)) if p >= t.min_predicted_range_counts => Some(m / p),
+            _ => None,
+        };
+        let stuck = st.zero_spread || st.identical_means;
+        if stuck {
+            findings.push(stuck_finding(&name, axis, &st));
+        } else {
+            noise_findings.extend(self.noise_finding(&name, axis, &st));
+            findings.extend(self.dead_finding(&name, axis, &st, response_ratio));
+        }
+        findings.extend(self.saturation_finding(&name, axis, &st));
+        findings.extend(self.offset_finding(&name, axis, &st));
+        ChannelMetrics {
+            noise_counts: st.noise_counts,
+            baseline_counts: st.baseline_counts,
+            offset_counts: st.baseline_counts.map(|b| b - self.zero),
+            signal_range_counts: st.signal_range_counts,
+            predicted_range_counts: st.predicted_range_counts,
+            span_ratio: response_ratio,
+            headroom_counts: st.headroom_counts,
+            clipped_captures: st.clipped_captures,
+            gain_ratio: None,
+            axis_error_deg: None,
+        }
+    }
+
+    fn noise_finding(&self, name: &str, axis: Axis, st: &ChannelStats) -> Option<Finding> {
+        let (t, unit) = (self.t, self.unit);
+        let noise = st.noise_counts?;
+        let (warn, fail) = t.noise_limits_counts(unit);
+        let severity = grade(noise, warn, fail);
+        if severity == Severity::Ok {
+            return None;
+        }
+        let what = if severity == Severity::Fail {
+            "Check its cable, connector and solder joints; exclude it until fixed."
+        } else {
+            "Watch it; check the cable and the supply if it grows."
+        };
+        Some(Finding {
+            kind: FindingKind::Noisy,
+            axis: Some(axis),
+            severity,
+            value: Some(noise),
+            message: format!(
+                "{name} is noisy: {} rms at rest{} where a healthy channel shows {}. {what}",
+                unit.format(noise, 1),
+                self.estimated_note,
+                t.healthy_noise_text(unit)
+            ),
+        })
+    }
+
+    fn dead_finding(
+        &self,
+        name: &str,
+        axis: Axis,
+        st: &ChannelStats,
+        response_ratio: Option<f64>,
+    ) -> Option<Finding> {
+        let t = self.t;
+        let (ratio, range, expected) = (
+            response_ratio?,
+            st.signal_range_counts?,
+            st.predicted_range_counts?,
+        );
+        let severity = if ratio < t.response_fail_ratio {
+            Severity::Fail
+        } else if ratio < t.response_warn_ratio {
+            Severity::Warn
+        } else {
+            return None;
+        };
+        let (what, todo) = if severity == Severity::Fail {
+            (
+                "does not respond to the magnet",
+                "The axis is dead (bridge, set/reset or amplifier); exclude it.",
+            )
+        } else {
+            (
+                "responds much less than expected",
+                "Check the bridge supply and the amplifier gain of this axis.",
+            )
+        };
+        Some(Finding {
+            kind: FindingKind::Dead,
+            axis: Some(axis),
+            severity,
+            value: Some(ratio),
+            message: format!(
+                "{name} {what}: its reading spans {range:.0} counts across the poses where the \
+                 nominal model expects {expected:.0}. {todo}"
+            ),
+        })
+    }
+
+    fn saturation_finding(&self, name: &str, axis: Axis, st: &ChannelStats) -> Option<Finding> {
+        let headroom = st.headroom_counts?;
+        let (n, zero) = (self.captures.captures.len(), self.zero);
+        if st.clipped_captures > 0 {
+            Some(Finding {
+                kind: FindingKind::Saturated,
+                axis: Some(axis),
+                severity: Severity::Fail,
+                value: Some(headroom),
+                message: format!(
+                    "{name} reaches an ADC rail in {} of {n} captures, so those readings are \
+                     clipped. Fix its offset (it should sit near {zero:.0} counts) or exclude it.",
+                    st.clipped_captures
+                ),
+            })
+        } else if headroom < self.t.headroom_warn_counts {
+            Some(Finding {
+                kind: FindingKind::Saturated,
+                axis: Some(axis),
+                severity: Severity::Warn,
+                value: Some(headroom),
+                message: format!(
+                    "{name} comes within {headroom:.0} counts of an ADC rail: a magnet close by \
+                     will clip it. Check its offset."
+                ),
+            })
+        } else {
+            None
+        }
+    }
+
+    fn offset_finding(&self, name: &str, axis: Axis, st: &ChannelStats) -> Option<Finding> {
+        let (t, zero) = (self.t, self.zero);
+        let base = st.baseline_counts?;
+        let offset = base - zero;
+        let severity = grade(offset.abs(), t.offset_warn_counts, t.offset_fail_counts);
+        if severity == Severity::Ok {
+            return None;
+        }
+        let micro_tesla = offset / self.rig.readout.counts_per_tesla() * 1e6;
+        let todo = if severity == Severity::Fail {
+            "more than any background field explains: check its reference voltage and \
+             amplifier, and exclude it until fixed."
+        } else {
+            "more than the Earth's field explains: look for magnetised steel nearby or a \
+             drifting reference."
+        };
+        Some(Finding {
+            kind: FindingKind::Offset,
+            axis: Some(axis),
+            severity,
+            value: Some(offset),
+            message: format!(
+                "{name} rests at {base:.0} counts, {offset:+.0} from the zero-field {zero:.0} \
+                 (≈ {micro_tesla:+.0} µT), {todo}"
+            ),
+        })
+    }
+
+    /// A noisy sensor is one finding, not three: the channels' noise findings, or one for the
+    /// sensor when all three are noisy alike.
+    fn merged_noise(&self, id: u32, noise_findings: Vec<Finding>) -> Vec<Finding> {
+        let (t, unit) = (self.t, self.unit);
+        let same = noise_findings.len() == 3
+            && noise_findings
+                .iter()
+                .all(|f| f.severity == noise_findings[0].severity);
+        if !same {
+            return noise_findings;
+        }
+        let severity = noise_findings[0].severity;
+        let values: Vec<f64> = noise_findings.iter().filter_map(|f| f.value).collect();
+        let mean = values.iter().sum::<f64>() / values.len() as f64;
+        let what = if severity == Severity::Fail {
+            "Check its cable, connector and supply; exclude it until fixed."
+        } else {
+            "Watch it; check the cable and the supply if it grows."
+        };
+        vec![Finding {
+            kind: FindingKind::Noisy,
+            axis: None,
+            severity,
+            value: Some(mean),
+            message: format!(
+                "Sensor {id} is noisy on every axis: {} rms at rest{} where a healthy sensor \
+                 shows {}. {what}",
+                unit.format(mean, 1),
+                self.estimated_note,
+                t.healthy_noise_text(unit)
+            ),
+        }]
+    }
+}
+
+fn stuck_finding(name: &str, axis: Axis, st: &ChannelStats) -> Finding {
+    let why = match (st.zero_spread, st.identical_means) {
+        (true, true) => "with no spread in any capture",
+        (true, false) => "with no frame-to-frame spread at all",
+        _ => "identically in every capture",
+    };
+    Finding {
+        kind: FindingKind::Stuck,
+        axis: Some(axis),
+        severity: Severity::Fail,
+        value: Some(st.first_mean),
+        message: format!(
+            "{name} reads {:.0} counts {why}: the channel is stuck (a multiplexer, ADC input or \
+             wiring fault). Exclude it and check its connection.",
+            st.first_mean
+        ),
+    }
+}
+
+/// Every non-baseline capture as a pose of the report, not yet checked.
+fn unchecked_poses(captures: &CaptureSet) -> Vec<PoseHealth> {
+    captures
         .captures
         .iter()
         .enumerate()
@@ -410,16 +508,7 @@ pub(super) fn capture_report_with_noise(
             recapture: false,
             message: String::new(),
         })
-        .collect();
-
-    HealthReport {
-        sensors,
-        poses,
-        fit: None,
-        notes,
-        drift: super::DriftSummary::default(),
-        thresholds: *thresholds,
-    }
+        .collect()
 }
 
 /// Whether the reading of `channel` in `capture` is clipped (used by the fit checks to leave

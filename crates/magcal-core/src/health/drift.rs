@@ -13,10 +13,11 @@
 
 use serde::Serialize;
 
-use super::{Finding, FindingKind, HealthReport, Severity, Thresholds, median};
+use super::{Finding, FindingKind, HealthReport, Severity, Thresholds};
 use crate::captures::CaptureSet;
 use crate::drift::{DriftReport, OffsetTrack, TimeSource};
 use crate::rig::Rig;
+use crate::stats::median;
 
 /// MAD × this = σ for normally distributed values.
 const MAD_TO_SIGMA: f64 = 1.4826;

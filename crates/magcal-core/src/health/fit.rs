@@ -1,17 +1,17 @@
 //! Checks that need a fitted array: gain, axes, calibration residual, pose outliers.
 
-use nalgebra::{Matrix5, RowVector3, Vector3, Vector5};
-
 use super::checks::reading_clipped;
 use super::{
-    Axis, Finding, FindingKind, Fit, FitSummary, HealthReport, Severity, Thresholds, channel_label,
-    median,
+    Axis, Finding, FindingKind, Fit, FitSummary, HealthReport, SensorHealth, Severity, Thresholds,
+    channel_label,
 };
 use crate::captures::{Capture, CaptureSet};
+use crate::localization::{LocateOptions, Locator};
 use crate::model::ArrayModel;
 use crate::physics::{self, MagnetPose};
 use crate::protocol::StepKind;
 use crate::rig::Rig;
+use crate::stats::median;
 
 /// How a failed pose's magnet was misplaced, in words that fit any fixture; a protocol's
 /// `[fixture] misplacement_hint` replaces it ([`HealthReport::use_fixture_words`]).
@@ -59,7 +59,7 @@ fn expected_variance(
     thresholds: &Thresholds,
 ) -> Vec<f64> {
     let strength = model.strength_tm3();
-    let (e1, e2) = tangent_basis(&pose.direction);
+    let (e1, e2) = physics::tangent_basis(&pose.direction);
     let mut out = Vec::with_capacity(model.channel_count());
     for (i, s) in model.sensors.iter().enumerate() {
         let j = model.field_with_jacobians(strength, pose, &s.position_m);
@@ -82,17 +82,6 @@ fn expected_variance(
     out
 }
 
-fn tangent_basis(h: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-    let helper = if h.x.abs() < 0.9 {
-        Vector3::x()
-    } else {
-        Vector3::y()
-    };
-    let e1 = h.cross(&helper).normalize();
-    let e2 = h.cross(&e1);
-    (e1, e2)
-}
-
 /// Sum of squared residuals (model − measured) over the usable channels.
 fn cost(model: &ArrayModel, pose: &MagnetPose, measured: &[f64], usable: &[bool]) -> f64 {
     model
@@ -105,75 +94,50 @@ fn cost(model: &ArrayModel, pose: &MagnetPose, measured: &[f64], usable: &[bool]
         .sum()
 }
 
-/// Where the magnet best explains the reading, starting at the nominal pose (a small
-/// Levenberg–Marquardt over position and the two tilt angles).
-fn relocate(
-    model: &ArrayModel,
-    start: &MagnetPose,
-    measured: &[f64],
-    usable: &[bool],
-) -> MagnetPose {
-    let strength = model.strength_tm3();
-    let mut pose = *start;
-    let mut current = cost(model, &pose, measured, usable);
-    let mut lambda = 1e-3;
-    for _ in 0..30 {
-        let (e1, e2) = tangent_basis(&pose.direction);
-        let mut jtj = Matrix5::<f64>::zeros();
-        let mut jtr = Vector5::<f64>::zeros();
-        for (i, s) in model.sensors.iter().enumerate() {
-            let j = model.field_with_jacobians(strength, &pose, &s.position_m);
-            let d_pos = s.gain_counts_per_tesla * j.d_field_d_magnet_position();
-            let d_dir = s.gain_counts_per_tesla * j.d_field_d_direction;
-            let predicted = s.gain_counts_per_tesla * j.field_t;
-            for a in 0..3 {
-                let c = 3 * i + a;
-                if !usable[c] {
-                    continue;
-                }
-                let row_dir: RowVector3<f64> = d_dir.row(a).into();
-                let row = Vector5::new(
-                    d_pos[(a, 0)],
-                    d_pos[(a, 1)],
-                    d_pos[(a, 2)],
-                    row_dir.dot(&e1.transpose()),
-                    row_dir.dot(&e2.transpose()),
-                );
-                let r = predicted[a] - measured[c];
-                jtj += row * row.transpose();
-                jtr += row * r;
-            }
-        }
-        let mut improved = false;
-        for _ in 0..10 {
-            let mut damped = jtj;
-            for k in 0..5 {
-                damped[(k, k)] += lambda * jtj[(k, k)].max(1e-12);
-            }
-            let Some(step) = damped.lu().solve(&(-jtr)) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let trial = MagnetPose::new(
-                pose.position_m + Vector3::new(step[0], step[1], step[2]),
-                pose.direction + step[3] * e1 + step[4] * e2,
-            );
-            let c = cost(model, &trial, measured, usable);
-            if c < current {
-                let gain = (current - c) / current.max(f64::MIN_POSITIVE);
-                pose = trial;
-                current = c;
-                lambda = (lambda * 0.3).max(1e-9);
-                improved = gain > 1e-10;
-                break;
-            }
-            lambda *= 10.0;
-        }
-        if !improved {
-            break;
+/// Where the magnet best explains a pose's reading: the core [`Locator`]'s warm start from
+/// the nominal pose (no cold start: the question is how far the magnet sat from where it was
+/// meant to be), over the channels the pose can use. One locator per set of unusable
+/// channels (usually one: those the fit left out), built on first use.
+struct Relocator<'a> {
+    model: &'a ArrayModel,
+    locators: Vec<(Vec<usize>, Option<Locator>)>,
+}
+
+impl<'a> Relocator<'a> {
+    fn new(model: &'a ArrayModel) -> Relocator<'a> {
+        Relocator {
+            model,
+            locators: Vec::new(),
         }
     }
-    pose
+
+    /// The apparent pose; `start` itself when the locator cannot be built or refuses the
+    /// reading (too few usable sensors).
+    fn relocate(&mut self, start: &MagnetPose, measured: &[f64], usable: &[bool]) -> MagnetPose {
+        let unusable: Vec<usize> = (0..usable.len()).filter(|&c| !usable[c]).collect();
+        let index = match self.locators.iter().position(|(u, _)| *u == unusable) {
+            Some(i) => i,
+            None => {
+                let mut model = self.model.clone();
+                model.excluded_channels.extend(&unusable);
+                model.excluded_channels.sort_unstable();
+                model.excluded_channels.dedup();
+                let options = LocateOptions {
+                    fallback_to_cold: false,
+                    ..LocateOptions::default()
+                };
+                self.locators
+                    .push((unusable, Locator::new(&model, &options).ok()));
+                self.locators.len() - 1
+            }
+        };
+        match &self.locators[index].1 {
+            Some(locator) => locator
+                .locate(measured, Some(start))
+                .map_or(*start, |fix| fix.pose),
+            None => *start,
+        }
+    }
 }
 
 pub(super) fn add_fit_findings(
@@ -184,137 +148,170 @@ pub(super) fn add_fit_findings(
     thresholds: &Thresholds,
 ) {
     let t = thresholds;
-    let model = &fit.model;
     let unit = crate::display_unit::DisplayUnit::of_rig(rig);
-    let counts_per_tesla = rig.readout.counts_per_tesla();
-    let max_counts = rig.readout.max_counts();
-
     // Gain and axes, per fitted axis.
     for s in &mut report.sensors {
-        let i = s.index;
-        let fitted = !fit.unfitted_sensors.contains(&s.id);
-        let nominal = &rig.sensors[i];
-        let sm = &model.sensors[i];
-        s.fit = Some(super::SensorFitMetrics {
-            fitted,
-            residual_rms_counts: None,
-            residual_ratio: None,
-            position_shift_mm: fitted.then(|| (sm.position_m - nominal.position_m).norm() * 1e3),
+        check_sensor_fit(s, rig, fit, t);
+    }
+    let pose_residuals = pose_residuals(report, captures, fit, t, rig.readout.max_counts());
+    grade_poses(report, &pose_residuals, t);
+    let median_rms = check_sensor_residuals(report, &pose_residuals, t, unit);
+    report.fit = Some(FitSummary {
+        source: fit.source.clone(),
+        median_residual_rms_counts: median_rms,
+    });
+}
+
+/// The fit's metrics of sensor `s` and its moved, gain and axes findings.
+fn check_sensor_fit(s: &mut SensorHealth, rig: &Rig, fit: &Fit, t: &Thresholds) {
+    let model = &fit.model;
+    let counts_per_tesla = rig.readout.counts_per_tesla();
+    let i = s.index;
+    let fitted = !fit.unfitted_sensors.contains(&s.id);
+    let nominal = &rig.sensors[i];
+    let sm = &model.sensors[i];
+    s.fit = Some(super::SensorFitMetrics {
+        fitted,
+        residual_rms_counts: None,
+        residual_ratio: None,
+        position_shift_mm: fitted.then(|| (sm.position_m - nominal.position_m).norm() * 1e3),
+    });
+    if !fitted {
+        return;
+    }
+    let moved_mm = (sm.position_m - nominal.position_m).norm() * 1e3;
+    let severity = grade(
+        moved_mm,
+        t.mount_tolerance_mm,
+        super::MOVED_FAIL_FACTOR * t.mount_tolerance_mm,
+    );
+    if severity > Severity::Ok {
+        let todo = if severity == Severity::Fail {
+            "It is not where the rig file says (wrong slot, swapped id or a board that came \
+             loose): check it against the rig file; exclude it until then."
+        } else {
+            "The mount has moved or is loose: check it. The calibration uses the fitted \
+             position, so tracking stays right only while the sensor stays there."
+        };
+        s.findings.push(Finding {
+            kind: FindingKind::Moved,
+            axis: None,
+            severity,
+            value: Some(moved_mm),
+            message: format!(
+                "Sensor {} sits {moved_mm:.1} mm from its nominal position, beyond the \
+                 mounting tolerance of {} mm. {todo}",
+                s.id, t.mount_tolerance_mm
+            ),
         });
-        if !fitted {
+    }
+    let mut axes_findings = Vec::new();
+    for axis in Axis::ALL {
+        let a = axis.index();
+        if !model.is_channel_used(3 * i + a) {
             continue;
         }
-        let moved_mm = (sm.position_m - nominal.position_m).norm() * 1e3;
-        let severity = grade(
-            moved_mm,
-            t.mount_tolerance_mm,
-            super::MOVED_FAIL_FACTOR * t.mount_tolerance_mm,
-        );
+        let g = sm.gain_counts_per_tesla.row(a).transpose();
+        let ratio = g.norm() / counts_per_tesla;
+        let nominal_axis = nominal.axes.row(a).transpose();
+        let name = channel_label(s.id, axis);
+        s.channels[a].gain_ratio = Some(ratio);
+        let deviation = (ratio - 1.0).abs();
+        let severity = if deviation > t.gain_fail_fraction {
+            Severity::Fail
+        } else if deviation > t.gain_warn_fraction {
+            Severity::Warn
+        } else {
+            Severity::Ok
+        };
         if severity > Severity::Ok {
+            let direction = if ratio < 1.0 { "below" } else { "above" };
             let todo = if severity == Severity::Fail {
-                "It is not where the rig file says (wrong slot, swapped id or a board that came \
-                 loose): check it against the rig file; exclude it until then."
+                "The bridge or its amplifier is faulty; exclude the axis and repair it."
             } else {
-                "The mount has moved or is loose: check it. The calibration uses the fitted \
-                 position, so tracking stays right only while the sensor stays there."
+                "Check the bridge supply and the amplifier gain of this axis."
             };
             s.findings.push(Finding {
-                kind: FindingKind::Moved,
-                axis: None,
-                severity,
-                value: Some(moved_mm),
-                message: format!(
-                    "Sensor {} sits {moved_mm:.1} mm from its nominal position, beyond the \
-                     mounting tolerance of {} mm. {todo}",
-                    s.id, t.mount_tolerance_mm
-                ),
-            });
-        }
-        let mut axes_findings = Vec::new();
-        for axis in Axis::ALL {
-            let a = axis.index();
-            if !model.is_channel_used(3 * i + a) {
-                continue;
-            }
-            let g = sm.gain_counts_per_tesla.row(a).transpose();
-            let ratio = g.norm() / counts_per_tesla;
-            let nominal_axis = nominal.axes.row(a).transpose();
-            let name = channel_label(s.id, axis);
-            s.channels[a].gain_ratio = Some(ratio);
-            let deviation = (ratio - 1.0).abs();
-            let severity = if deviation > t.gain_fail_fraction {
-                Severity::Fail
-            } else if deviation > t.gain_warn_fraction {
-                Severity::Warn
-            } else {
-                Severity::Ok
-            };
-            if severity > Severity::Ok {
-                let direction = if ratio < 1.0 { "below" } else { "above" };
-                let todo = if severity == Severity::Fail {
-                    "The bridge or its amplifier is faulty; exclude the axis and repair it."
-                } else {
-                    "Check the bridge supply and the amplifier gain of this axis."
-                };
-                s.findings.push(Finding {
-                    kind: FindingKind::Gain,
-                    axis: Some(axis),
-                    severity,
-                    value: Some(ratio),
-                    message: format!(
-                        "{name}'s fitted gain is {:.0} % {direction} nominal ({ratio:.2} × {:.1} \
-                         counts/µT). {todo}",
-                        100.0 * deviation,
-                        counts_per_tesla * 1e-6
-                    ),
-                });
-            }
-            // The direction of a near-zero gain row is noise, not a mounting error.
-            if ratio < 1.0 - t.gain_fail_fraction {
-                continue;
-            }
-            let angle_deg = physics::angle_between(&g, &nominal_axis).to_degrees();
-            s.channels[a].axis_error_deg = Some(angle_deg);
-            let severity = grade(angle_deg, t.mount_tolerance_deg, t.axis_fail_deg);
-            if severity > Severity::Ok {
-                axes_findings.push((axis, angle_deg, severity));
-            }
-        }
-        let reversed: Vec<Axis> = axes_findings
-            .iter()
-            .filter(|(_, angle, _)| *angle > 150.0)
-            .map(|(axis, _, _)| *axis)
-            .collect();
-        let backwards = reversed == [Axis::X, Axis::Z];
-        for (axis, angle_deg, severity) in axes_findings {
-            let name = channel_label(s.id, axis);
-            let meaning = if backwards && reversed.contains(&axis) {
-                "its x and z axes are both reversed, so the sensor is mounted turned 180° about \
-                 the vertical. Turn it round or correct the rig file; exclude it until then."
-            } else if angle_deg > 150.0 {
-                "the axis is reversed (sensor mounted the wrong way or its bridge wired \
-                 backwards). Fix the mount or the rig file; exclude it until then."
-            } else if severity == Severity::Fail {
-                "the sensor is mounted wrongly (axes swapped or turned). Check the mount against \
-                 the rig file; exclude it until then."
-            } else {
-                "the mount is bent or tilted. Check it; the calibration corrects it, the nominal \
-                 rig file does not."
-            };
-            s.findings.push(Finding {
-                kind: FindingKind::Axes,
+                kind: FindingKind::Gain,
                 axis: Some(axis),
                 severity,
-                value: Some(angle_deg),
+                value: Some(ratio),
                 message: format!(
-                    "{name}'s fitted axis is {angle_deg:.0}° from nominal (mounting tolerance \
-                     {}°): {meaning}",
-                    t.mount_tolerance_deg
+                    "{name}'s fitted gain is {:.0} % {direction} nominal ({ratio:.2} × {:.1} \
+                     counts/µT). {todo}",
+                    100.0 * deviation,
+                    counts_per_tesla * 1e-6
                 ),
             });
         }
+        // The direction of a near-zero gain row is noise, not a mounting error.
+        if ratio < 1.0 - t.gain_fail_fraction {
+            continue;
+        }
+        let angle_deg = physics::angle_between(&g, &nominal_axis).to_degrees();
+        s.channels[a].axis_error_deg = Some(angle_deg);
+        let severity = grade(angle_deg, t.mount_tolerance_deg, t.axis_fail_deg);
+        if severity > Severity::Ok {
+            axes_findings.push((axis, angle_deg, severity));
+        }
     }
+    let reversed: Vec<Axis> = axes_findings
+        .iter()
+        .filter(|(_, angle, _)| *angle > 150.0)
+        .map(|(axis, _, _)| *axis)
+        .collect();
+    let backwards = reversed == [Axis::X, Axis::Z];
+    for (axis, angle_deg, severity) in axes_findings {
+        let name = channel_label(s.id, axis);
+        let meaning = if backwards && reversed.contains(&axis) {
+            "its x and z axes are both reversed, so the sensor is mounted turned 180° about \
+             the vertical. Turn it round or correct the rig file; exclude it until then."
+        } else if angle_deg > 150.0 {
+            "the axis is reversed (sensor mounted the wrong way or its bridge wired \
+             backwards). Fix the mount or the rig file; exclude it until then."
+        } else if severity == Severity::Fail {
+            "the sensor is mounted wrongly (axes swapped or turned). Check the mount against \
+             the rig file; exclude it until then."
+        } else {
+            "the mount is bent or tilted. Check it; the calibration corrects it, the nominal \
+             rig file does not."
+        };
+        s.findings.push(Finding {
+            kind: FindingKind::Axes,
+            axis: Some(axis),
+            severity,
+            value: Some(angle_deg),
+            message: format!(
+                "{name}'s fitted axis is {angle_deg:.0}° from nominal (mounting tolerance \
+                 {}°): {meaning}",
+                t.mount_tolerance_deg
+            ),
+        });
+    }
+}
 
+/// A pose's residual, normalised by what noise and the platform tolerance explain.
+struct PoseResidual {
+    z: f64,
+    rms: f64,
+    offset: crate::capture_check::PoseOffset,
+    tolerance: crate::capture_check::PoseTolerance,
+    /// Per channel (model − measured)² / expected variance; `None` for unusable channels.
+    normalised_sq: Vec<Option<f64>>,
+    residual_sq: Vec<Option<f64>>,
+}
+
+/// Per pose, its residual normalised by what noise and the platform tolerance explain, and
+/// where the magnet appears to have been; `None` for a pose without a magnet pose or with too
+/// few usable channels.
+fn pose_residuals(
+    report: &HealthReport,
+    captures: &CaptureSet,
+    fit: &Fit,
+    t: &Thresholds,
+    max_counts: f64,
+) -> Vec<Option<PoseResidual>> {
+    let model = &fit.model;
     let usable_channel = usable_channels(report, fit);
     let baseline = captures.baseline_counts().unwrap_or_else(|| {
         model
@@ -338,17 +335,8 @@ pub(super) fn add_fit_findings(
         })
         .collect();
 
-    // Per pose: residual normalised by what noise and the platform tolerance explain.
-    struct PoseResidual {
-        z: f64,
-        rms: f64,
-        offset: crate::capture_check::PoseOffset,
-        tolerance: crate::capture_check::PoseTolerance,
-        /// Per channel (model − measured)² / expected variance; `None` for unusable channels.
-        normalised_sq: Vec<Option<f64>>,
-        residual_sq: Vec<Option<f64>>,
-    }
     let mut pose_residuals: Vec<Option<PoseResidual>> = Vec::with_capacity(report.poses.len());
+    let mut relocator = Relocator::new(model);
     for p in &report.poses {
         let capture = &captures.captures[p.capture_index];
         let Some(holder) = p.pose else {
@@ -387,7 +375,7 @@ pub(super) fn add_fit_findings(
             pose_residuals.push(None);
             continue;
         }
-        let apparent = relocate(model, &pose, &measured, &usable);
+        let apparent = relocator.relocate(&pose, &measured, &usable);
         // What the model leaves unexplained at the apparent pose: how far it can tell a magnet
         // from its pose at all (the capture check's rule, `PoseTolerance::resolvable`).
         let signal_sq: f64 = (0..usable.len())
@@ -410,12 +398,17 @@ pub(super) fn add_fit_findings(
             residual_sq,
         }));
     }
+    pose_residuals
+}
+
+/// Each pose graded against the median pose, and against the capture check's tolerance.
+fn grade_poses(report: &mut HealthReport, pose_residuals: &[Option<PoseResidual>], t: &Thresholds) {
     // The median over calibration poses (held-out `test` rows may carry reference poses and so
     // sit lower); over all poses when there is no calibration pose.
     let mut zs: Vec<f64> = report
         .poses
         .iter()
-        .zip(&pose_residuals)
+        .zip(pose_residuals)
         .filter(|(p, _)| p.capture_kind == StepKind::Pose)
         .filter_map(|(_, r)| r.as_ref().map(|r| r.z))
         .collect();
@@ -423,7 +416,7 @@ pub(super) fn add_fit_findings(
         zs = pose_residuals.iter().flatten().map(|r| r.z).collect();
     }
     let median_z = median(&mut zs).filter(|m| *m > 0.0);
-    for (p, r) in report.poses.iter_mut().zip(&pose_residuals) {
+    for (p, r) in report.poses.iter_mut().zip(pose_residuals) {
         let (Some(r), Some(median_z)) = (r, median_z) else {
             p.message = if p.pose.is_none() {
                 "Not checked: the capture has no magnet pose.".into()
@@ -469,13 +462,22 @@ pub(super) fn add_fit_findings(
             ),
         };
     }
+}
 
+/// Each sensor's residual over the calibration poses that are not outliers, graded against
+/// the array's median; returns that median residual rms (counts).
+fn check_sensor_residuals(
+    report: &mut HealthReport,
+    pose_residuals: &[Option<PoseResidual>],
+    t: &Thresholds,
+    unit: crate::display_unit::DisplayUnit,
+) -> Option<f64> {
     // Per sensor, over the calibration poses that are not outliers: the residual rms, and the
     // residual normalised like the poses' (so sensors close to the poses, which see the
     // platform tolerance most, are not penalised for it).
     let n_sensors = report.sensors.len();
     let mut sums = vec![(0.0f64, 0.0f64, 0usize); n_sensors];
-    for (p, r) in report.poses.iter().zip(&pose_residuals) {
+    for (p, r) in report.poses.iter().zip(pose_residuals) {
         let Some(r) = r else { continue };
         if p.capture_kind != StepKind::Pose || p.status == Severity::Fail {
             continue;
@@ -530,11 +532,7 @@ pub(super) fn add_fit_findings(
             });
         }
     }
-
-    report.fit = Some(FitSummary {
-        source: fit.source.clone(),
-        median_residual_rms_counts: median_rms,
-    });
+    median_rms
 }
 
 fn grade(value: f64, warn: f64, fail: f64) -> Severity {

@@ -1145,19 +1145,6 @@ pub(crate) fn channel_label(id: u32, axis: Axis) -> String {
     format!("Sensor {id} {}", axis.as_str())
 }
 
-pub(crate) fn median(values: &mut [f64]) -> Option<f64> {
-    if values.is_empty() {
-        return None;
-    }
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    Some(if n % 2 == 1 {
-        values[n / 2]
-    } else {
-        0.5 * (values[n / 2 - 1] + values[n / 2])
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1350,11 +1337,8 @@ mod tests {
     }
 
     #[test]
-    fn severities_order_and_median() {
+    fn severities_order() {
         assert!(Severity::Ok < Severity::Warn && Severity::Warn < Severity::Fail);
-        assert_eq!(median(&mut [3.0, 1.0, 2.0]), Some(2.0));
-        assert_eq!(median(&mut [4.0, 1.0, 2.0, 3.0]), Some(2.5));
-        assert_eq!(median(&mut []), None);
         let json = serde_json::to_value(finding(FindingKind::Noisy, None, Severity::Warn)).unwrap();
         assert_eq!(json["kind"], "noisy");
         assert_eq!(json["axis"], serde_json::Value::Null);
