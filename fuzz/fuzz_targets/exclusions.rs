@@ -4,7 +4,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use magcal_core::health::SuggestedExclusions;
+use magcal_core::exclusions::SuggestedExclusions;
 use magcal_core::rig::Rig;
 use magcal_fuzz::check_error_message;
 

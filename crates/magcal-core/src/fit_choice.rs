@@ -12,7 +12,6 @@
 //! compares the misfit alone and says so.
 
 use crate::display_unit::DisplayUnit;
-use crate::fit_history::FitRecord;
 
 /// How much larger (relative) a new fit's misfit may be than the active fit's on the same
 /// input and still be "not worse": 1 %. A refit of the same input by the same method lands
@@ -51,11 +50,21 @@ impl Choice {
     }
 }
 
+/// What the rule compares of a fit (a kept fit's record,
+/// [`crate::fit_history::FitRecord::figures`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Figures<'a> {
+    pub id: u32,
+    pub input_digest: &'a str,
+    pub rms_counts: f64,
+    pub held_out_error_mm: Option<f64>,
+}
+
 /// The rule: whether `new` becomes active over `active` (the session's active fit, if any),
 /// misfits said in `unit`.
 pub fn choose(
-    new: &FitRecord,
-    active: Option<&FitRecord>,
+    new: Figures<'_>,
+    active: Option<Figures<'_>>,
     activation: Activation,
     unit: DisplayUnit,
 ) -> Choice {
@@ -132,20 +141,12 @@ pub fn choose(
 mod tests {
     use super::*;
 
-    fn record(id: u32, digest: &str, rms: f64, held_out: Option<f64>) -> FitRecord {
-        FitRecord {
+    fn record(id: u32, digest: &str, rms: f64, held_out: Option<f64>) -> Figures<'_> {
+        Figures {
             id,
-            file: format!("fits/fit-{id:03}-joint.toml"),
-            method: "joint".into(),
-            created: "2026-12-22T12:00:00+00:00".into(),
+            input_digest: digest,
             rms_counts: rms,
-            sensors_fitted: 4,
-            sensors_total: 4,
-            input_digest: digest.into(),
             held_out_error_mm: held_out,
-            origin: "test".into(),
-            excluded: String::new(),
-            not_made_active: None,
         }
     }
 
@@ -155,7 +156,7 @@ mod tests {
     fn a_worse_fit_on_the_same_input_is_kept_not_made_active() {
         let active = record(3, "aa", 0.160, Some(1.0));
         let worse = record(4, "aa", 0.180, None);
-        match choose(&worse, Some(&active), Activation::ByRule, UNIT) {
+        match choose(worse, Some(active), Activation::ByRule, UNIT) {
             Choice::Kept { reason } => {
                 assert!(reason.starts_with("not made active: worse than fit 3 by 12.5 %"));
                 assert!(
@@ -166,18 +167,18 @@ mod tests {
             other => panic!("{other:?}"),
         }
         // The operator decides otherwise.
-        assert!(choose(&worse, Some(&active), Activation::Operator, UNIT).is_active());
+        assert!(choose(worse, Some(active), Activation::Operator, UNIT).is_active());
         // Within the margin: not worse.
         let close = record(4, "aa", 0.160 * (1.0 + MISFIT_MARGIN * 0.9), None);
-        match choose(&close, Some(&active), Activation::ByRule, UNIT) {
+        match choose(close, Some(active), Activation::ByRule, UNIT) {
             Choice::Active { why } => assert!(why.contains("held-out error not compared"), "{why}"),
             other => panic!("{other:?}"),
         }
         // A NaN misfit is never better.
         assert!(
             !choose(
-                &record(4, "aa", f64::NAN, None),
-                Some(&active),
+                record(4, "aa", f64::NAN, None),
+                Some(active),
                 Activation::ByRule,
                 UNIT
             )
@@ -189,24 +190,24 @@ mod tests {
     fn held_out_error_counts_when_both_are_known() {
         let active = record(1, "aa", 0.160, Some(1.00));
         let worse = record(2, "aa", 0.150, Some(1.20));
-        match choose(&worse, Some(&active), Activation::ByRule, UNIT) {
+        match choose(worse, Some(active), Activation::ByRule, UNIT) {
             Choice::Kept { reason } => {
                 assert!(reason.contains("by 0.200 mm in held-out error"), "{reason}")
             }
             other => panic!("{other:?}"),
         }
         let better = record(2, "aa", 0.150, Some(1.04));
-        assert!(choose(&better, Some(&active), Activation::ByRule, UNIT).is_active());
+        assert!(choose(better, Some(active), Activation::ByRule, UNIT).is_active());
     }
 
     #[test]
     fn a_fit_of_other_input_or_the_first_fit_becomes_active() {
         let active = record(1, "aa", 0.100, None);
         let other_input = record(2, "bb", 0.500, None);
-        match choose(&other_input, Some(&active), Activation::ByRule, UNIT) {
+        match choose(other_input, Some(active), Activation::ByRule, UNIT) {
             Choice::Active { why } => assert!(why.contains("other captures or exclusions")),
             other => panic!("{other:?}"),
         }
-        assert!(choose(&other_input, None, Activation::ByRule, UNIT).is_active());
+        assert!(choose(other_input, None, Activation::ByRule, UNIT).is_active());
     }
 }

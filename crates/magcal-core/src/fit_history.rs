@@ -95,6 +95,16 @@ pub struct FitRecord {
 }
 
 impl FitRecord {
+    /// What the active-fit rule compares of this fit ([`crate::fit_choice::choose`]).
+    pub fn figures(&self) -> crate::fit_choice::Figures<'_> {
+        crate::fit_choice::Figures {
+            id: self.id,
+            input_digest: &self.input_digest,
+            rms_counts: self.rms_counts,
+            held_out_error_mm: self.held_out_error_mm,
+        }
+    }
+
     fn for_bundle(id: u32, file: String, bundle: &CalibrationBundle, origin: &str) -> FitRecord {
         let fitted: Vec<f64> = bundle
             .sensors
@@ -399,7 +409,12 @@ impl FitHistory {
             return Err(e.into());
         }
         let mut record = FitRecord::for_bundle(id, file, bundle, origin);
-        let choice = crate::fit_choice::choose(&record, on_disk.active(), activation, unit);
+        let choice = crate::fit_choice::choose(
+            record.figures(),
+            on_disk.active().map(FitRecord::figures),
+            activation,
+            unit,
+        );
         match &choice {
             Choice::Active { .. } => on_disk.active = Some(id),
             Choice::Kept { reason } => record.not_made_active = Some(reason.clone()),

@@ -214,6 +214,66 @@ pub fn tilt_disagreement(tilts: &[OrientationTilt]) -> Option<(f64, f64)> {
     worst
 }
 
+/// Orientations whose tilts differ by more than this many σ (their own and the others'
+/// mean's, combined) disagree: the shared model does not fit these mounts.
+pub const TILT_DISAGREEMENT_SIGMA: f64 = 4.0;
+/// ... and by more than this (rad): a difference below it does not matter to a fix.
+pub const TILT_DISAGREEMENT_MIN_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
+
+/// The per-orientation tilts and whether they agree; `per_orientation`: the fit used them.
+pub fn orientation_notes(tilts: &[OrientationTilt], per_orientation: bool) -> Vec<String> {
+    if tilts.len() < 2 {
+        return Vec::new();
+    }
+    let list: Vec<String> = tilts
+        .iter()
+        .map(|t| {
+            let d = t.nominal_direction;
+            let sd = t
+                .std_rad
+                .map(|s| format!(" ± {:.2}°", s.norm().to_degrees()))
+                .unwrap_or_default();
+            format!(
+                "({:.2}, {:.2}, {:.2}): {:.2}°{sd}",
+                d.x,
+                d.y,
+                d.z,
+                t.tilt.norm().atan().to_degrees()
+            )
+        })
+        .collect();
+    let mut notes = vec![format!(
+        "Magnetisation off the holder's axis per orientation ({}): {}.",
+        if per_orientation {
+            "fitted per orientation"
+        } else {
+            "from the refined poses of a fit that shares one tilt"
+        },
+        list.join("; ")
+    )];
+    if let Some((z, rad)) = tilt_disagreement(tilts)
+        && z > TILT_DISAGREEMENT_SIGMA
+        && rad > TILT_DISAGREEMENT_MIN_RAD
+    {
+        notes.push(if per_orientation {
+            format!(
+                "The orientations' tilts differ by up to {:.2}° ({z:.0} σ): the mounts hold \
+                 the magnet differently, and the fit estimated each one's own.",
+                rad.to_degrees()
+            )
+        } else {
+            format!(
+                "Warning: the orientations' tilts disagree by up to {:.2}° ({z:.0} σ): one \
+                 tilt shared by every mount does not fit this fixture. Fit with a tilt per \
+                 orientation (`magcal fit --holder per-orientation`), or declare the mount's \
+                 roll in the protocol (`[[mounts]]`, `roll_deg`).",
+                rad.to_degrees()
+            )
+        });
+    }
+    notes
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -459,7 +459,32 @@ pub struct Rig {
     pub volume: crate::volume::RigVolume,
 }
 
-/// On-disk layout; names fixed by the issue because other tools read them.
+/// A byte a text line may hold: printable ASCII, a space or a tab.
+pub fn is_text_byte(b: u8) -> bool {
+    b.is_ascii_graphic() || b == b' ' || b == b'\t'
+}
+
+/// Why a `[link]` prefix could never match a line, if it could not: the decoder takes only
+/// printable ASCII (with spaces and tabs) and trims the line before matching the prefix.
+pub fn unmatchable_prefix(prefix: &str) -> Option<String> {
+    if let Some(c) = prefix
+        .chars()
+        .find(|&c| !(c.is_ascii() && is_text_byte(c as u8)))
+    {
+        return Some(format!(
+            "holds {c:?}, which no line can match: text lines are printable ASCII (with spaces \
+             and tabs)"
+        ));
+    }
+    if prefix.starts_with([' ', '\t']) {
+        return Some(
+            "starts with a space or tab, which no line can match: lines are trimmed first".into(),
+        );
+    }
+    None
+}
+
+/// On-disk layout; names fixed (SPEC §4, §11) because other tools read them.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RigFile {
@@ -586,7 +611,7 @@ impl Rig {
                     "must be one line of at most 64 bytes".into(),
                 ));
             }
-            if let Some(why) = crate::acquisition::text::unmatchable_prefix(prefix) {
+            if let Some(why) = unmatchable_prefix(prefix) {
                 return Err(invalid("link.prefix".into(), why));
             }
         }

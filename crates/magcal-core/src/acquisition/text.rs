@@ -15,30 +15,10 @@ use crate::rig::{LinkConfig, LinkUnit, MICROTESLA_ZERO_COUNTS, Separator, ValueO
 /// Longest line kept (without its newline). 96 values of up to 12 characters need ~1.2 KiB.
 pub const MAX_LINE_BYTES: usize = 4096;
 
-/// A byte a text line may hold: printable ASCII, a space or a tab.
-fn is_text_byte(b: u8) -> bool {
-    b.is_ascii_graphic() || b == b' ' || b == b'\t'
-}
-
-/// Why a `[link]` prefix could never match a line, if it could not: the decoder takes only
-/// printable ASCII (with spaces and tabs) and trims the line before matching the prefix.
-pub fn unmatchable_prefix(prefix: &str) -> Option<String> {
-    if let Some(c) = prefix
-        .chars()
-        .find(|&c| !(c.is_ascii() && is_text_byte(c as u8)))
-    {
-        return Some(format!(
-            "holds {c:?}, which no line can match: text lines are printable ASCII (with spaces \
-             and tabs)"
-        ));
-    }
-    if prefix.starts_with([' ', '\t']) {
-        return Some(
-            "starts with a space or tab, which no line can match: lines are trimmed first".into(),
-        );
-    }
-    None
-}
+// What a text line may hold is the rig's link rule (a prefix is checked against it when the
+// rig is read).
+use crate::rig::is_text_byte;
+pub use crate::rig::unmatchable_prefix;
 
 /// Why lines were discarded. Every line that is not a frame lands in exactly one counter.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]

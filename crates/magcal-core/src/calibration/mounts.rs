@@ -83,11 +83,10 @@ pub(crate) fn fit(
 
 /// The fit summary's lines on the holder: each orientation's tilt when fitted per
 /// orientation, or a warning when the shared model's orientations disagree (the health note's
-/// words, [`crate::health::estimates::orientation_notes`]).
+/// words, [`crate::holder::orientation_notes`]).
 pub fn summary_lines(result: &CalibrationResult) -> Vec<String> {
     let per_orientation = result.per_orientation_rounds > 0;
-    let notes =
-        crate::health::estimates::orientation_notes(&result.orientation_tilts, per_orientation);
+    let notes = crate::holder::orientation_notes(&result.orientation_tilts, per_orientation);
     if per_orientation {
         notes
     } else {
