@@ -1,4 +1,4 @@
-//! Whether a capture is what the step it is filed under says (issue 21): a baseline (magnet
+//! Whether a capture is what the step it is filed under says (SPEC §5.1): a baseline (magnet
 //! removed) must not carry a magnet's field, and a pose's magnet must be where the step puts
 //! it. The one rule the workbench's capture (before and while it captures), `magcal record
 //! --session` and `magcal health`'s misplaced-pose finding (after the fact) share
@@ -43,7 +43,7 @@ pub struct PoseTolerance {
 }
 
 impl Default for PoseTolerance {
-    /// 10 mm or 10° (issue 21): twenty times the platform tolerance (SPEC §5, 0.5 mm and
+    /// 10 mm or 10° (SPEC §5.1): twenty times the platform tolerance (SPEC §5, 0.5 mm and
     /// 0.5°) and more than the nominal model's own localization error, yet less than one hole
     /// of any fixture's pattern or a wrong orientation (90°).
     fn default() -> Self {

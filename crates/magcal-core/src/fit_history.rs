@@ -753,7 +753,7 @@ mod tests {
         }
     }
 
-    /// Issue 21 item 3: a fit's convergence history is kept beside its bundle and read back
+    /// SPEC §13.1, convergence history: a fit's convergence history is kept beside its bundle and read back
     /// as it was (a long one thinned to [`MAX_KEPT_RECORDS`], first and last kept).
     #[test]
     fn a_fits_history_is_kept_beside_its_bundle() {

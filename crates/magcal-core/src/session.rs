@@ -2088,7 +2088,7 @@ mod tests {
         }
     }
 
-    /// Issue 21 item 3: the handle that captured (means as measured, unrounded), a reopen and
+    /// SPEC §13.1, digest: the handle that captured (means as measured, unrounded), a reopen and
     /// another process's open all build the same fit input, so they agree on its digest.
     #[test]
     fn the_input_digest_is_the_files_whoever_computes_it() {

@@ -16,7 +16,7 @@ use crate::physics::MagnetPose;
 use crate::protocol::{Protocol, StepKind};
 use crate::rig::Rig;
 
-/// A fault to inject into the virtual array (SPEC: dead sensor; issue 5: the health checks).
+/// A fault to inject into the virtual array (SPEC §6: a dead sensor; what the health checks find).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Fault {
@@ -36,7 +36,7 @@ pub enum Fault {
     BackwardsSensor { sensor_id: u32 },
 }
 
-/// The standard fault set of `--faults` (issue 6's robustness figure): a dead channel, a noisy
+/// The standard fault set of `--faults` (what the robust fit of SPEC §6.1 must withstand): a dead channel, a noisy
 /// sensor, a saturated sensor; plus one pose misplaced by 2 cm (see [`SimConfig::misplaced_pose`]).
 pub fn standard_faults() -> Vec<Fault> {
     vec![
@@ -209,7 +209,7 @@ impl Default for SimConfig {
 }
 
 impl SimConfig {
-    /// What a real bench adds to the textbook (issue 13): offsets that drift a few tenths of a
+    /// What a real bench adds to the textbook (SPEC §6.1, §12.3): offsets that drift a few tenths of a
     /// µT as the boards warm up (σ 0.3 µT over a 10-minute warm-up, and 0.2 µT/h after), a
     /// magnet magnetised 2° off its geometric axis, and a cruder fixture: twice the default
     /// placement scatter, 1 mm per axis and a 1° RMS tilt (0.58° per direction component).

@@ -1,4 +1,4 @@
-//! The bundle fit's memory on many poses (issue 25, item 5): a 2400-pose session on an
+//! The bundle fit's memory on many poses (a session far larger than a protocol's): a 2400-pose session on an
 //! 8-sensor rig is fitted within a budget that the fit's old reduced pose system (a dense
 //! 12 000 × 12 000 matrix, 1.15 GB, and as much again for its inverse) cannot fit in, and its
 //! measured peak stays under the core's own estimate, the figure the fit refuses by
@@ -77,7 +77,7 @@ fn a_bundle_fit_of_2400_poses_stays_within_its_estimate() {
     fit_within_estimate(small_rig(), 2400);
 }
 
-/// The issue's case: 10 000 poses on the built-in 32-sensor rig (about a minute; run with
+/// The large case: 10 000 poses on the built-in 32-sensor rig (about a minute; run with
 /// `--ignored --nocapture` to see the figures).
 #[test]
 #[ignore]

@@ -26,7 +26,7 @@ fn small_rotation(rng: &mut ChaCha8Rng, sigma_rad: f64) -> Matrix3<f64> {
     Rotation3::new(v).into_inner()
 }
 
-/// The nominal array perturbed like SPEC/issue 2: positions σ 6 mm, axes σ 4°, skew ~1°,
+/// The nominal array perturbed as SPEC §4 and §6 describe a real one: positions σ 6 mm, axes σ 4°, skew ~1°,
 /// gains σ 10 %, offsets including an Earth field.
 pub fn perturbed_truth(rig: &Rig, seed: u64) -> ArrayModel {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);

@@ -1,4 +1,4 @@
-//! Sensor health (issue 5): find broken, noisy or wrongly mounted sensors, and misplaced
+//! Sensor health (the checks `magcal health` and the Health screen run): find broken, noisy or wrongly mounted sensors, and misplaced
 //! poses, before trusting a calibration.
 //!
 //! [`assess`] builds a [`HealthReport`] from a capture set and, optionally, a fitted array
@@ -508,11 +508,11 @@ pub struct Thresholds {
     pub offset_warn_counts: f64,
     pub offset_fail_counts: f64,
     /// |fitted / nominal gain − 1| above which a gain is flagged. Units vary ±10 % (SPEC §1);
-    /// beyond 30 % (issue 5) something is wrong; beyond 60 % the bridge or amplifier is broken.
+    /// beyond 30 % something is wrong; beyond 60 % the bridge or amplifier is broken.
     pub gain_warn_fraction: f64,
     pub gain_fail_fraction: f64,
     /// The angular mounting tolerance: a fitted axis farther than this from nominal is
-    /// flagged (warn). SPEC §4 puts true axes "a few degrees" off nominal, so 10° (issue 5) is
+    /// flagged (warn). SPEC §4 puts true axes "a few degrees" off nominal, so 10° is
     /// a bent mount, not the spread of a good one (`magcal health --mount-tolerance-deg`).
     pub mount_tolerance_deg: f64,
     /// Beyond this the axis is a wrong mount (backwards, swapped axes): fail.
@@ -854,8 +854,8 @@ impl HealthReport {
         SuggestedExclusions { items }
     }
 
-    /// The JSON document of `magcal health --json` (issue 5's schema, plus metrics, notes and
-    /// the suggested exclusions).
+    /// The JSON document of `magcal health --json` (its findings per sensor and pose, plus
+    /// metrics, notes and the suggested exclusions).
     pub fn to_json(&self) -> serde_json::Value {
         let mut value = serde_json::to_value(self).unwrap_or(serde_json::Value::Null);
         if let serde_json::Value::Object(map) = &mut value {

@@ -1,6 +1,6 @@
 //! End to end on the simulator: calibrate the virtual rig, then locate held-out `test` poses
 //! (true poses, random in the working volume) from a cold start with the calibrated model
-//! (issue 2's and issue 6's figures).
+//! (the accuracy figures SPEC §6 and §8 hold a calibration to).
 
 use std::ops::ControlFlow;
 
@@ -193,7 +193,7 @@ fn moment_estimate_splits_the_scale_by_the_nominal_chain() {
     for (x, y) in a.iter().zip(&b) {
         assert!((x - y).abs() < 1e-6 * x.abs().max(1.0), "{x} vs {y}");
     }
-    // ... so the misfit and the robust weights are the same (issue 20 item 7: they were
+    // ... so the misfit and the robust weights are the same (SPEC §3.1: they were
     // computed with the rescaled gains and the nominal moment, 5 % off on every reading).
     let (f, e) = (fixed.rms_counts(), estimated.rms_counts());
     println!("misfit fixed {f:.3} counts rms, estimated {e:.3}");

@@ -1,4 +1,4 @@
-//! Simulate → fit → locate held-out poses: the figures of issue 2, checked on several seeds.
+//! Simulate → fit → locate held-out poses: the accuracy figures of SPEC §8, checked on several seeds.
 
 use std::ops::ControlFlow;
 

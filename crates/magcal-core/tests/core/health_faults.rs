@@ -384,8 +384,8 @@ fn without_a_baseline_the_offset_check_is_skipped_and_said() {
             .iter()
             .all(|s| s.channels[0].offset_counts.is_none())
     );
-    // Without a baseline the default fit estimates the offsets with the sensors (issue 20,
-    // SPEC §6.1.1) and the report says so and how well.
+    // Without a baseline the default fit estimates the offsets with the sensors (SPEC
+    // §6.1.1) and the report says so and how well.
     let a = health::assess_with_default_fit(
         &rig,
         &captures,
@@ -498,7 +498,7 @@ fn a_sensor_moved_beyond_the_mounting_tolerance_is_a_finding() {
     );
 }
 
-/// Issue 21: health's misplaced-pose finding and the workbench's capture check are one rule
+/// SPEC §5.1: health's misplaced-pose finding and the workbench's capture check are one rule
 /// (`capture_check::PoseTolerance`): a pose whose readings put the magnet beyond the pose
 /// tolerance fails even when its residual ratio would not, and a wider tolerance lets it be.
 #[test]

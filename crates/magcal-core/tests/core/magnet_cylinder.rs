@@ -1,11 +1,11 @@
-//! Issue 20 item 2 end to end: a flat 4 × 4 patch of µT sensors (6 × 12 mm pitch) with a
+//! Finite magnets end to end (SPEC §3.1): a flat 4 × 4 patch of µT sensors (6 × 12 mm pitch) with a
 //! 10 × 10 mm cylinder magnet 20–50 mm above it, simulated with the exact cylinder field.
 //! Fitted as a point dipole the session keeps a clear misfit and biased sensor positions;
 //! fitted as the cylinder the rig names, it recovers the truth and the held-out poses locate
 //! to ≤ 0.10 mm / 0.3°.
 //!
 //! The rig and protocol are built here (the example patch rig of `assets/rigs/` and the
-//! working volume for planes are other work of issue 20): the locator's derived volume around
+//! working volume for planes are covered elsewhere, SPEC §7.1): the locator's derived volume around
 //! a plane is used with a grid fine enough for a patch.
 
 use std::ops::ControlFlow;
@@ -28,7 +28,7 @@ use nalgebra::Vector3;
 /// octupole.
 const CYLINDER_6X10: &str =
     "shape = \"cylinder\"\ndiameter_m = 0.006\nlength_m = 0.010\nremanence_t = 1.3";
-/// The issue's 10 × 10 mm magnet: length / diameter 1 is near the 0.866 where a cylinder's
+/// A 10 × 10 mm magnet: length / diameter 1 is near the 0.866 where a cylinder's
 /// octupole vanishes, so the dipole is closer for it.
 const CYLINDER_10X10: &str =
     "shape = \"cylinder\"\ndiameter_m = 0.010\nlength_m = 0.010\nremanence_t = 1.3";
@@ -226,7 +226,7 @@ fn a_patch_with_a_long_cylinder_is_biased_as_a_dipole_and_exact_as_the_cylinder(
     assert!(as_dipole.sensor_position_error_mm > 4.0 * as_cylinder.sensor_position_error_mm);
     assert!(as_dipole.held_out_position_mm > 4.0 * as_cylinder.held_out_position_mm);
     assert!(as_dipole.held_out_direction_deg > 4.0 * as_cylinder.held_out_direction_deg);
-    // Issue 20's "done means": ≤ 0.10 mm / 0.3° held out with the exact model.
+    // The figure SPEC §3.1's exact model is held to: ≤ 0.10 mm / 0.3° held out with the exact model.
     assert!(as_cylinder.held_out_position_mm <= 0.10);
     assert!(as_cylinder.held_out_direction_deg <= 0.3);
 }

@@ -1,4 +1,4 @@
-//! A fixture whose mounts differ (issue 20, item 5; SPEC §6.1.2): the y mount holds the
+//! A fixture whose mounts differ (SPEC §6.1.2): the y mount holds the
 //! magnet rolled a quarter turn, so its magnetisation offset points elsewhere than the other
 //! mounts'. The shared model reports a wrong offset and the held-out direction error grows;
 //! a tilt per orientation, or the roll declared, recovers both. Figures:

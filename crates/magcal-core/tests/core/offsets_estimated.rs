@@ -1,4 +1,4 @@
-//! Offsets estimated with the sensors (issue 20, item 3; SPEC §6.1 "Offsets without a
+//! Offsets estimated with the sensors (SPEC §6.1 "Offsets without a
 //! baseline"): a simulated session without its baselines calibrates and localizes as well as
 //! with them, each offset within its stated σ of the truth, and per-run backgrounds are
 //! recovered. Figures: `cargo test -p magcal-core --test core offsets_estimated -- --nocapture`.

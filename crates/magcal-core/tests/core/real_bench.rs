@@ -1,4 +1,4 @@
-//! The simulator's real-bench effects (issue 13): offsets that drift, a magnet magnetised off
+//! The simulator's real-bench effects (SPEC §6.1, §12.3): offsets that drift, a magnet magnetised off
 //! its geometric axis, a cruder fixture. Each is recovered by the fit, and with all of them on
 //! the held-out poses are still located within 0.10 mm per axis and 0.10° in the frame the
 //! fixture realised.
@@ -158,7 +158,7 @@ fn real_bench_figures(seeds: std::ops::RangeInclusive<u64>) -> Figures {
     f
 }
 
-/// Issue 13's figures: 0.10 mm per axis and 0.10°. Measured against the frame the fixture
+/// The real-bench figures: 0.10 mm per axis and 0.10°. Measured against the frame the fixture
 /// realised, since the fixture's nominal poses are all a calibration knows of the world frame;
 /// in the ideal frame the direction still meets 0.10°, and the position is at most 0.05 mm per
 /// axis worse than a perfect calibration in the fixture's frame would be (that frame itself

@@ -1,4 +1,4 @@
-//! Track on a real bench (issue 21 item 5): the offsets keep drifting after calibration (the
+//! Track on a real bench (SPEC §12.3, §12.4): the offsets keep drifting after calibration (the
 //! real-bench simulator's warm-up and wander), so with no magnet the signal against the
 //! bundle's offsets (the baselines' mean) climbs above the noise. It must still say "no
 //! magnet" for as long as no magnet is there (not "not converged" from a fit to the drift),

@@ -1,4 +1,4 @@
-//! Tracking on another day (issue 20 item 4, SPEC §12.3): after calibration the background at
+//! Tracking on another day (SPEC §12.3): after calibration the background at
 //! the array changes by 50 µT (the array turned 60° in the Earth's field) and the tracker
 //! re-zeroes with a baseline, by following the no-magnet stretches, or by estimating the
 //! background with every fix. Each must track within 1.5× of the error with the background

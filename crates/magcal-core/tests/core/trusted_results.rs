@@ -1,4 +1,4 @@
-//! Issue 25, items 3 and 4, the core's rules: a damaged `exclusions.toml` or a protocol shorter
+//! The core's rules for results to trust (SPEC §13, §13.1): a damaged `exclusions.toml` or a protocol shorter
 //! than the journal refuses the session's fit input (naming file, line and column, or both
 //! counts); a bundle is a kept fit only byte for byte; a bundle's numbers are bounded; too few
 //! calibrated sensors is a health failure; a frame of another array is refused.

@@ -1,4 +1,4 @@
-//! Units and words that fit any rig (issue 20 item 6, SPEC §11.1): a µT rig's health is
+//! Units and words that fit any rig (SPEC §11.1): a µT rig's health is
 //! judged and worded in µT, a counts rig's as before; the protocol's fixture gives the words
 //! for a misplaced magnet; captures without a spread get a noise estimated from the fit's
 //! residuals, and health says so.
