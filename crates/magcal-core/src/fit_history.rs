@@ -27,8 +27,7 @@ use crate::calibration::{IterationRecord, SensorParams};
 use crate::fit_choice::{Activation, Choice};
 use crate::session_lock::SessionLock;
 
-/// The folder inside a session that holds its fits.
-pub const FITS_DIR: &str = "fits";
+pub use crate::session_files::FITS_DIR;
 /// The index of the fits folder.
 pub const FITS_INDEX_FILE: &str = "index.toml";
 /// A session's bundle from before fit histories (written by `magcal simulate` or an export).
@@ -96,6 +95,16 @@ pub struct FitRecord {
 }
 
 impl FitRecord {
+    /// What the active-fit rule compares of this fit ([`crate::fit_choice::choose`]).
+    pub fn figures(&self) -> crate::fit_choice::Figures<'_> {
+        crate::fit_choice::Figures {
+            id: self.id,
+            input_digest: &self.input_digest,
+            rms_counts: self.rms_counts,
+            held_out_error_mm: self.held_out_error_mm,
+        }
+    }
+
     fn for_bundle(id: u32, file: String, bundle: &CalibrationBundle, origin: &str) -> FitRecord {
         let fitted: Vec<f64> = bundle
             .sensors
@@ -172,21 +181,10 @@ impl FitRecord {
 
 /// "sensor 12, channel s03_y, pose 4": what a bundle's fit left out, in its words.
 fn describe_excluded(bundle: &CalibrationBundle) -> String {
-    use crate::calibration::ExcludedItem;
     let items: Vec<String> = bundle
         .excluded
         .iter()
-        .map(|e| match e.item {
-            ExcludedItem::Sensor { id } => format!("sensor {id}"),
-            ExcludedItem::Channel { index } => {
-                // Named by the sensor's id, as everywhere else.
-                match bundle.sensors.get(index / 3) {
-                    Some(s) => format!("sensor {} {}", s.id, ["x", "y", "z"][index % 3]),
-                    None => format!("channel {index}"),
-                }
-            }
-            ExcludedItem::Pose { index } => format!("pose {index}"),
-        })
+        .map(|e| e.item.describe(|i| bundle.sensors.get(i).map(|s| s.id)))
         .collect();
     const SHOWN: usize = 4;
     let mut text = items
@@ -411,7 +409,12 @@ impl FitHistory {
             return Err(e.into());
         }
         let mut record = FitRecord::for_bundle(id, file, bundle, origin);
-        let choice = crate::fit_choice::choose(&record, on_disk.active(), activation, unit);
+        let choice = crate::fit_choice::choose(
+            record.figures(),
+            on_disk.active().map(FitRecord::figures),
+            activation,
+            unit,
+        );
         match &choice {
             Choice::Active { .. } => on_disk.active = Some(id),
             Choice::Kept { reason } => record.not_made_active = Some(reason.clone()),
@@ -750,7 +753,7 @@ mod tests {
         }
     }
 
-    /// Issue 21 item 3: a fit's convergence history is kept beside its bundle and read back
+    /// SPEC §13.1, convergence history: a fit's convergence history is kept beside its bundle and read back
     /// as it was (a long one thinned to [`MAX_KEPT_RECORDS`], first and last kept).
     #[test]
     fn a_fits_history_is_kept_beside_its_bundle() {

@@ -56,19 +56,16 @@ use crate::atomic_file::{self, WriteError};
 use crate::bundle::CalibrationBundle;
 use crate::calibration::{CalibrationError, CalibrationInput, CalibrationResult};
 use crate::captures::{self, Capture, CaptureSet, CapturesError};
+use crate::exclusions::SuggestedExclusions;
 use crate::fit_history::{FitHistory, FitHistoryError, FitRecord};
-use crate::health::SuggestedExclusions;
 use crate::protocol::{Protocol, ProtocolError, StepKind};
 use crate::rig::{Rig, RigError};
 use crate::session_lock::{Hold, LockHolder, SessionLock, SessionLockError};
 
-pub const SESSION_FILE: &str = "session.toml";
-pub const CAPTURES_FILE: &str = "captures.csv";
-pub const JOURNAL_FILE: &str = "journal.csv";
-pub const RIG_FILE: &str = "rig.toml";
-pub const PROTOCOL_FILE: &str = "protocol.toml";
-/// Sensors, channels and poses the operator left out of this session's fits.
-pub const EXCLUSIONS_FILE: &str = "exclusions.toml";
+pub use crate::session_files::{
+    CAPTURE_CHECKS_FILE, CAPTURES_FILE, EXCLUSIONS_FILE, JOURNAL_FILE, JOURNAL_REPAIR_FILE,
+    PROTOCOL_FILE, RIG_FILE, SESSION_FILE,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SessionError {
@@ -253,10 +250,6 @@ impl DamagedLine {
         )
     }
 }
-
-/// Where an interrupted repair left the journal that goes with the repaired captures (see
-/// [`Session::repair`]); renamed over `journal.csv` once the captures are rewritten.
-pub const JOURNAL_REPAIR_FILE: &str = "journal.csv.repair";
 
 /// What the operator wrote about the session.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
@@ -993,6 +986,33 @@ impl Session {
         states
     }
 
+    /// For each pose index of a report on [`Session::effective_captures`], the protocol step the
+    /// capture belongs to (`None` for an extra `test` capture outside the protocol): what a
+    /// "recapture" button re-runs.
+    pub fn pose_steps(&self) -> Vec<Option<usize>> {
+        let rows = &self.all_rows().captures;
+        // Same order as `Session::effective_captures`: captured steps, then the extra test rows.
+        let mut out: Vec<Option<usize>> = self
+            .step_states()
+            .iter()
+            .enumerate()
+            .filter_map(|(step, state)| match *state {
+                StepState::Captured { row } => rows
+                    .get(row)
+                    .filter(|c| c.kind != StepKind::Baseline)
+                    .map(|_| Some(step)),
+                _ => None,
+            })
+            .collect();
+        let extras = self
+            .effective_captures()
+            .poses()
+            .count()
+            .saturating_sub(out.len());
+        out.extend(std::iter::repeat_n(None, extras));
+        out
+    }
+
     /// The first step neither captured nor skipped: where a reopened session resumes.
     pub fn next_missing_step(&self) -> Option<usize> {
         self.step_states()
@@ -1049,7 +1069,8 @@ impl FitInput {
         result: &CalibrationResult,
     ) -> Result<CalibrationBundle, crate::bundle::BundleError> {
         let mut result = result.clone();
-        self.applied.record_reasons(&mut result, &self.captures);
+        self.applied
+            .record_reasons(&mut result.exclusions, &self.captures);
         CalibrationBundle::from_result(&result, &self.input)
     }
 
@@ -1063,7 +1084,7 @@ impl FitInput {
             .items
             .iter()
             .map(|e| {
-                let what = crate::health::describe_target(&e.target, &self.input.nominal);
+                let what = crate::exclusions::describe_target(&e.target, &self.input.nominal);
                 format!("{what} ({})", e.reason)
             })
             .collect();
@@ -1215,7 +1236,7 @@ impl Session {
         } else {
             SuggestedExclusions::default()
         };
-        applied.apply_to(&mut input, &captures);
+        input.apply_exclusions(&applied, &captures);
         // Mounts the protocol declares rolled (SPEC §6.1, "Mounts that differ").
         if !self.protocol.mounts.is_empty() {
             input.holder = crate::calibration::HolderPlan::with_rolls(&input.poses, |d| {
@@ -1356,24 +1377,10 @@ fn as_written(capture: &Capture, columns: captures::Columns) -> Option<Capture> 
     parsed.rows.pop()?.capture.ok()
 }
 
-/// Reads `exclusions.toml` of the session in `dir` (none when there is no file); a damaged
+/// Reads `exclusions.toml` of the session in `dir` ([`SuggestedExclusions::read`]); a damaged
 /// file gives the message naming the file, line and column.
 fn load_exclusions(dir: &Path) -> Result<SuggestedExclusions, String> {
-    let path = dir.join(EXCLUSIONS_FILE);
-    let bytes = match std::fs::read(&path) {
-        Ok(bytes) => bytes,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Default::default()),
-        Err(e) => return Err(format!("{}: {e}", path.display())),
-    };
-    let text = std::str::from_utf8(&bytes).map_err(|e| {
-        let valid = String::from_utf8_lossy(&bytes[..e.valid_up_to()]);
-        let (line, column) = crate::toml_error::line_column(&valid, valid.len());
-        format!(
-            "{}: line {line}, column {column}: not UTF-8 text (a binary or damaged file)",
-            path.display()
-        )
-    })?;
-    SuggestedExclusions::from_toml_str(text, &path.display().to_string()).map_err(|e| e.to_string())
+    SuggestedExclusions::read(&dir.join(EXCLUSIONS_FILE)).map_err(|e| e.to_string())
 }
 
 /// A description of the journal entries filed under steps `protocol` does not have (a
@@ -1417,7 +1424,7 @@ fn refuse_session_files(dir: &Path) -> Result<(), SessionError> {
         });
     }
     // Not over the files of another (half-written, or copied) session either.
-    if let Some(name) = atomic_file::SESSION_FILES
+    if let Some(name) = crate::session_files::OWNED
         .iter()
         .find(|name| dir.join(name).symlink_metadata().is_ok())
     {
@@ -1527,7 +1534,7 @@ fn remove_if_exists(path: &Path) -> Result<(), SessionError> {
     }
 }
 
-/// Removes the atomic writes' temporary files (`.NAME.tmp-PID`) in `dir` whose process is
+/// Removes the atomic writes' temporary files (`.NAME.tmp-PID-…`) in `dir` whose process is
 /// gone (killed mid-write); those of a live process are in use and stay.
 fn remove_stale_temps(dir: &Path) {
     let Ok(entries) = std::fs::read_dir(dir) else {
@@ -1535,11 +1542,7 @@ fn remove_stale_temps(dir: &Path) {
     };
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
-        let Some(pid) = name
-            .strip_prefix('.')
-            .and_then(|n| n.rsplit_once(".tmp-"))
-            .and_then(|(_, pid)| pid.parse::<u32>().ok())
-        else {
+        let Some(pid) = atomic_file::temp_file_pid(&name) else {
             continue;
         };
         if !process_alive(pid) && entry.file_type().is_ok_and(|t| t.is_file()) {
@@ -1932,7 +1935,8 @@ impl AppendedFile {
 /// One journal line (`row,step,action,time`), or `None` if it does not parse or names a row
 /// the captures do not have.
 fn parse_journal_line(line: &str, row_count: usize) -> Option<JournalEntry> {
-    let cells: Vec<&str> = line.splitn(4, ',').collect();
+    let mut splitter = crate::csv_line::LineSplitter::new();
+    let cells = splitter.split(line);
     if cells.len() != 4 {
         return None;
     }
@@ -1958,11 +1962,9 @@ fn parse_journal_line(line: &str, row_count: usize) -> Option<JournalEntry> {
     })
 }
 
-/// Captures filed against the capture check (issue 21, SPEC §10.2): one line per capture the
-/// operator took although [`crate::capture_check`] said it did not match its step
-/// (`row,step,time,message`). A separate file, so the journal and the captures keep their
-/// format and older readers read the session as before.
-pub const CAPTURE_CHECKS_FILE: &str = "capture_checks.csv";
+/// The header of [`CAPTURE_CHECKS_FILE`] (SPEC §5.1): one line per capture the operator took
+/// although [`crate::capture_check`] said it did not match its step. A separate file, so the
+/// journal and the captures keep their format and older readers read the session as before.
 const CAPTURE_CHECKS_HEADER: &str = "row,step,time,message\n";
 
 /// One capture taken against the check (a line of [`CAPTURE_CHECKS_FILE`]).
@@ -2086,7 +2088,7 @@ mod tests {
         }
     }
 
-    /// Issue 21 item 3: the handle that captured (means as measured, unrounded), a reopen and
+    /// SPEC §13.1, digest: the handle that captured (means as measured, unrounded), a reopen and
     /// another process's open all build the same fit input, so they agree on its digest.
     #[test]
     fn the_input_digest_is_the_files_whoever_computes_it() {
@@ -2111,12 +2113,14 @@ mod tests {
             "the test needs means the file rounds"
         );
         let mut exclusions = SuggestedExclusions::default();
-        exclusions.items.push(crate::health::SuggestedExclusion {
-            target: crate::health::ExclusionTarget::Sensor {
-                id: rig.sensors[3].id,
-            },
-            reason: "moved".into(),
-        });
+        exclusions
+            .items
+            .push(crate::exclusions::SuggestedExclusion {
+                target: crate::exclusions::ExclusionTarget::Sensor {
+                    id: rig.sensors[3].id,
+                },
+                reason: "moved".into(),
+            });
         s.set_exclusions(exclusions).unwrap();
         let here = s.input_digest().unwrap();
         let reopened = Session::open(&dir).unwrap();
@@ -2600,12 +2604,18 @@ mod tests {
 
         // Temporary files of atomic writes: one of a process that is gone (killed mid-write),
         // cleaned by the repair, and one in use by this process, left alone.
-        let stale = dir.join(format!(".exclusions.toml.tmp-{}", i32::MAX));
-        let in_use = dir.join(format!(".exclusions.toml.tmp-{}", std::process::id()));
+        // Named as today (`-RANDOM` after the process id) and as an older version did.
+        let stale = dir.join(format!(".exclusions.toml.tmp-{}-Ab3xYz", i32::MAX));
+        let stale_old = dir.join(format!(".journal.csv.tmp-{}", i32::MAX));
+        let in_use = dir.join(format!(
+            ".exclusions.toml.tmp-{}-Qw9rTy",
+            std::process::id()
+        ));
         std::fs::write(&stale, "x").unwrap();
+        std::fs::write(&stale_old, "x").unwrap();
         std::fs::write(&in_use, "x").unwrap();
         let backups = s.repair().unwrap();
-        assert!(!stale.exists() && in_use.exists());
+        assert!(!stale.exists() && !stale_old.exists() && in_use.exists());
         assert_eq!(backups.len(), 2, "{backups:?}");
         assert_eq!(std::fs::read_to_string(&backups[0]).unwrap(), damaged_text);
         assert_eq!(std::fs::read(&backups[1]).unwrap(), journal_before);

@@ -22,7 +22,7 @@ use anyhow::Context as _;
 use nalgebra::Vector3;
 
 use magcal_core::bundle::CalibrationBundle;
-use magcal_core::calibration::{ExcludedItem, FitOptions, IterationRecord, Method};
+use magcal_core::calibration::{FitOptions, IterationRecord, Method};
 use magcal_core::captures::{self, CaptureSet};
 use magcal_core::evaluation::{self, CramerRaoMap, CrossValidation, EvaluateOptions, Evaluations};
 use magcal_core::health;
@@ -30,6 +30,7 @@ use magcal_core::model::ArrayModel;
 use magcal_core::protocol::StepKind;
 use magcal_core::rig::Rig;
 use magcal_core::session::{FitInput, Session, SessionMeta};
+use magcal_core::exclusions::ExclusionTarget;
 
 /// Millimetres per metre.
 pub const MM_PER_M: f64 = 1000.0;
@@ -357,12 +358,12 @@ impl ReportData {
                 None => format!("pose {index}"),
             }
         };
-        let what = |item: &ExcludedItem| match *item {
-            ExcludedItem::Sensor { id } => format!("sensor {id}"),
-            ExcludedItem::Channel { index } => {
+        let what = |item: &ExclusionTarget| match *item {
+            ExclusionTarget::Sensor { id } => format!("sensor {id}"),
+            ExclusionTarget::Channel { index } => {
                 format!("channel {}", captures::channel_name(index))
             }
-            ExcludedItem::Pose { index } => pose_label(index),
+            ExclusionTarget::Pose { index } => pose_label(index),
         };
         let excluded = bundle
             .excluded
