@@ -7,11 +7,11 @@ use anyhow::{Context, bail};
 
 use crate::bundle::CalibrationBundle;
 use crate::captures::{CaptureSet, MAX_QUOTED_CHARS};
-use crate::localization::{Fix, LocateOptions, RawLocator, channel_map_by_id};
-use crate::model::ArrayModel;
+use crate::localization::{Fix, channel_map_by_id};
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
-use crate::rig::{Readout, Rig};
+use crate::rig::Rig;
+use magcal_core::locating_array::LocatingArray;
 use magcal_core::toml_error::truncate_chars;
 
 /// Locate the magnet (position and direction) in every frame of a file. Readings at the rails
@@ -34,6 +34,10 @@ pub struct Args {
     /// Start each row from the previous fix (for continuous recordings); default cold starts.
     #[arg(long)]
     pub warm: bool,
+    /// Write every number in full (the shortest decimal that reads back as the same double)
+    /// instead of rounded to micrometres: for comparing with another program's fixes.
+    #[arg(long)]
+    pub exact: bool,
     /// Output CSV (default, or `-`: standard output).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -175,67 +179,45 @@ fn read_recording(text: &str, origin: &str) -> anyhow::Result<FrameRows> {
     })
 }
 
-/// The array to locate with, as `magcal locate` and `magcal track` load it.
-pub struct LoadedArray {
-    pub model: ArrayModel,
-    /// The readout whose rails mark clipped readings (`None` when the rig behind a bundle is
-    /// unknown, so the rails are unknown).
-    pub readout: Option<Readout>,
-    /// The bundle's noise per channel (model order), when it has one.
-    pub channel_noise_counts: Option<Vec<f64>>,
-    /// Where a cold start searches ([`CalibrationBundle::working_volume`] or the rig's).
-    pub volume: crate::localization::WorkingVolume,
-    /// The rig a volume error names.
-    pub rig_name: String,
-}
-
-/// The array of `--bundle` and/or `--rig`. A bundle is checked against the rig it is used
+/// The array of `--bundle` and/or `--rig` ([`magcal_core::locating_array::LocatingArray`],
+/// the rule the Python package follows too): a bundle is checked against the rig it is used
 /// with (`--rig`, or the built-in rig when the bundle names it) and refused, naming the ids,
 /// when its sensors are not that rig's.
-pub fn load_array(bundle: Option<&Path>, rig: Option<&Path>) -> anyhow::Result<LoadedArray> {
+pub fn load_array(bundle: Option<&Path>, rig: Option<&Path>) -> anyhow::Result<LocatingArray> {
     match (bundle, rig) {
         (Some(path), rig) => {
             let bundle = CalibrationBundle::load(path)?;
-            let origin = path.display().to_string();
-            let matched = match rig {
-                Some(rig) => {
-                    let rig = Rig::load_or_default(Some(rig))?;
-                    bundle.check_rig(&rig, &origin)?;
-                    Some(rig)
-                }
-                None => {
-                    let rig = Rig::default_rig();
-                    if bundle.rig_name == rig.name {
-                        bundle.check_rig(&rig, &origin)?;
-                        Some(rig)
-                    } else {
-                        bundle.check_rig(&rig, &origin).is_ok().then_some(rig)
-                    }
-                }
-            };
-            Ok(LoadedArray {
-                model: bundle.to_array_model(),
-                readout: matched.as_ref().map(|r| r.readout),
-                channel_noise_counts: bundle.channel_noise_counts(),
-                volume: bundle.working_volume(matched.as_ref()).0,
-                rig_name: bundle.rig_name.clone(),
-            })
+            let rig = rig.map(|r| Rig::load_or_default(Some(r))).transpose()?;
+            Ok(LocatingArray::from_bundle(
+                &bundle,
+                rig.as_ref(),
+                &path.display().to_string(),
+            )?)
         }
-        (None, rig) => {
-            let rig = Rig::load_or_default(rig)?;
-            Ok(LoadedArray {
-                model: ArrayModel::nominal(&rig),
-                readout: Some(rig.readout),
-                channel_noise_counts: None,
-                volume: rig.working_volume(&[]).0,
-                rig_name: rig.name.clone(),
-            })
-        }
+        (None, rig) => Ok(LocatingArray::nominal(&Rig::load_or_default(rig)?)),
     }
 }
 
-pub fn format_fix(fix: &Fix) -> String {
+/// One output row; `exact` writes each number in full ([`Args::exact`]).
+pub fn format_fix(fix: &Fix, exact: bool) -> String {
     let p = &fix.pose;
+    if exact {
+        return format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            p.position_m.x,
+            p.position_m.y,
+            p.position_m.z,
+            p.direction.x,
+            p.direction.y,
+            p.direction.z,
+            fix.residual_rms_counts,
+            fix.converged,
+            fix.sigma_position_m.x,
+            fix.sigma_position_m.y,
+            fix.sigma_position_m.z,
+            fix.sigma_direction_rad
+        );
+    }
     format!(
         "{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{},{:.3e},{:.3e},{:.3e},{:.3e}",
         p.position_m.x,
@@ -269,18 +251,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         crate::atomic_file::refuse_overwriting_inputs(out, &inputs)?;
     }
-    let LoadedArray {
-        model,
-        readout,
-        channel_noise_counts: noise,
-        volume,
-        rig_name,
-    } = load_array(args.bundle.as_deref(), args.rig.as_deref())?;
+    let array = load_array(args.bundle.as_deref(), args.rig.as_deref())?;
+    let model = &array.model;
     let frames = read_frames(&args.frames)?;
     let file = args.frames.display().to_string();
     // Sensor NN of the file (column sNN, or the NNth sensor of a recording) goes to the
     // array's sensor with id NN, wherever it is in the array's list.
-    let map = channel_map_by_id(&model, frames.sensor_count).with_context(|| file.clone())?;
+    let map = channel_map_by_id(model, frames.sensor_count).with_context(|| file.clone())?;
     let reorder = |counts: &[f64]| -> Vec<f64> { map.iter().map(|&c| counts[c]).collect() };
     for b in &frames.bad_baselines {
         eprintln!("magcal: warning: {b}; baseline row left out");
@@ -288,18 +265,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // The file's own baseline is the better offset: it was taken with this setup.
     let offsets: Vec<f64> = match &frames.baseline {
         Some(b) => reorder(b),
-        None => model
-            .sensors
-            .iter()
-            .flat_map(|s| s.offset_counts.iter().copied())
-            .collect(),
+        None => array.offsets_counts(),
     };
-    let options = LocateOptions {
-        working_volume: Some(volume),
-        ..LocateOptions::default()
-    };
-    let mut locator = RawLocator::with_channel_noise(&model, &options, readout, noise)
-        .map_err(|e| e.for_rig(&rig_name))?;
+    let mut locator = array.locator()?;
     // `--out` is written whole at the end through the atomic path (a few kB per hundred rows):
     // a failure leaves the previous file, never half of one.
     let mut buffer: Vec<u8> = Vec::new();
@@ -348,7 +316,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             converged += 1;
             previous = Some(fix.pose);
         }
-        writeln!(out, "{}", format_fix(&fix))?;
+        writeln!(out, "{}", format_fix(&fix, args.exact))?;
     }
     out.flush()?;
     if unusable > MAX_ROW_MESSAGES {

@@ -3,13 +3,10 @@
 use crate::cli::output::outln;
 use std::path::PathBuf;
 
-use anyhow::Context;
-
-use crate::atomic_file::write_atomic_str;
 use crate::protocol::{Protocol, StepKind};
 use crate::rig::Rig;
-use crate::session::{Session, SessionMeta};
-use crate::simulator::{SimConfig, simulate_session};
+use crate::session::SessionMeta;
+use crate::simulator::SimConfig;
 
 /// Simulate a whole calibration session (baseline, every protocol pose, held-out tests).
 #[derive(Debug, clap::Args)]
@@ -86,9 +83,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(deg) = args.placement_deg {
         config.placement_sigma_rad = deg.to_radians();
     }
-    // A protocol the rig cannot see would make a session whose fit fails later.
-    crate::volume::check_reach(&rig, &protocol, Some(config.noise_counts))?;
-    let simulated = simulate_session(&rig, &protocol, &config);
     let meta = SessionMeta {
         name: args
             .out
@@ -116,19 +110,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     // Built under a temporary name beside --out and renamed at the end: a run cut short leaves
     // no half session, and of two runs on one --out the second fails instead of mixing rows.
-    Session::create_whole(&args.out, meta, &rig, &protocol, |session| {
-        simulated.append_to(session)?;
-        // The error messages name the file and carry the OS error once.
-        write_atomic_str(
-            &session.dir().join("truth.toml"),
-            &simulated.truth.to_toml_string(),
-        )?;
-        write_atomic_str(
-            &session.dir().join("simulator.toml"),
-            &toml::to_string_pretty(&config).context("serialising the simulator settings")?,
-        )?;
-        anyhow::Ok(())
-    })?;
+    magcal_core::simulator::write_session(&args.out, &rig, &protocol, &config, meta)?;
     let count = |kind: StepKind| protocol.steps.iter().filter(|s| s.kind == kind).count();
     let protocol_tests = count(StepKind::Test);
     let tests = if protocol_tests > 0 {

@@ -22,7 +22,7 @@ use crate::cli::bounds;
 use crate::cli::locate::load_array;
 use crate::cli::record::{INTERRUPTED, catch_interrupts};
 use crate::rig::Rig;
-use crate::tracking::{CSV_HEADER, FixState, LiveTracker, ReZeroOptions};
+use crate::tracking::{CSV_HEADER, FixState, ReZeroOptions};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Format {
@@ -342,28 +342,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
     let array = load_array(Some(&args.bundle), args.rig.as_deref())?;
     let sensors = array.model.sensors.len();
-    let mut tracker = LiveTracker::with_volume(
-        &array.model,
-        array.readout,
-        array.channel_noise_counts,
-        Some(array.volume),
-    )
-    .with_context(|| format!("cannot track with {}", args.bundle.display()))?;
+    let rezero = ReZeroOptions {
+        follow_no_magnet: args.follow_no_magnet,
+        time_constant_s: args.rezero_time_constant,
+        estimate_background: args.estimate_background,
+        ..ReZeroOptions::default()
+    };
+    let mut tracker = array
+        .tracker(rezero, args.baseline_seconds)
+        .with_context(|| format!("cannot track with {}", args.bundle.display()))?;
     tracker.set_source_name(&args.port);
-    tracker
-        .set_rezero(ReZeroOptions {
-            follow_no_magnet: args.follow_no_magnet,
-            time_constant_s: args.rezero_time_constant,
-            estimate_background: args.estimate_background,
-            ..ReZeroOptions::default()
-        })
-        .context("--follow-no-magnet / --estimate-background")?;
     outcome.no_magnet_threshold = Some(tracker.no_magnet_threshold());
-    if let Some(seconds) = args.baseline_seconds {
-        tracker
-            .start_baseline(seconds)
-            .context("--baseline-seconds")?;
-    }
     let mut sink = match args.udp {
         Some(to) => {
             let local: SocketAddr = if to.is_ipv4() {
@@ -383,13 +372,8 @@ fn track(args: &Args, outcome: &mut Outcome) -> anyhow::Result<()> {
         None => SerialConfig::new(&args.port),
     };
     config.baud_rate = args.baud.unwrap_or(config.baud_rate);
-    // v1 frames of any size are taken from the link, so that another array's frames are
-    // refused by name (`tracking::check_frame`) rather than dropped as noise; text lines
-    // carry no size, so their decoder needs the array's count.
-    config.sensor_count = match config.link.format {
-        crate::rig::LinkFormat::V1 => None,
-        crate::rig::LinkFormat::Text => Some(sensors),
-    };
+    config.sensor_count =
+        magcal_core::acquisition::link_decoder::sensor_count_for_array(&config.link, sensors);
     drop(open_port(&args.port, config.baud_rate)?);
     let source = SerialSource::open(config).map_err(|e| anyhow!("{e}"))?;
     let arrivals = stamp_arrivals(source.frames().clone())?;

@@ -511,3 +511,54 @@ fn fit_estimates_the_placement_tolerance_unless_it_is_given() {
         "{stdout}"
     );
 }
+
+/// `--exact` writes the same fixes in full: each number reads back within the rounding of
+/// the default output, and the positions carry more than micrometres.
+#[test]
+fn exact_fixes_are_the_rounded_ones_in_full() {
+    let (_, session, bundle) = fixture();
+    let frames = session.join("captures.csv");
+    let locate = |extra: &[&str]| {
+        let mut args = vec![
+            "locate",
+            "--bundle",
+            bundle.to_str().unwrap(),
+            "--frames",
+            frames.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let (ok, out, err) = magcal(&args);
+        assert!(ok, "{err}");
+        out
+    };
+    let rounded = locate(&[]);
+    let exact = locate(&["--exact"]);
+    let numbers = |line: &str| -> Vec<f64> {
+        line.split(',')
+            .filter(|c| *c != "true" && *c != "false")
+            .map(|c| c.parse().unwrap())
+            .collect()
+    };
+    let (rounded, exact): (Vec<&str>, Vec<&str>) =
+        (rounded.lines().collect(), exact.lines().collect());
+    assert_eq!(rounded.len(), exact.len());
+    assert_eq!(rounded[0], exact[0], "the same header");
+    let mut finer = false;
+    for (r, e) in rounded[1..].iter().zip(&exact[1..]) {
+        let (r, e) = (numbers(r), numbers(e));
+        assert_eq!(r.len(), e.len());
+        // x..hz at 6 decimals, the residual at 4, the σ at 4 significant digits.
+        for (i, (r, e)) in r.iter().zip(&e).enumerate() {
+            let tolerance = match i {
+                0..=5 => 5e-7,
+                6 => 5e-5,
+                _ => 5e-4 * e.abs(),
+            };
+            assert!((r - e).abs() <= tolerance, "column {i}: {r} vs {e}");
+        }
+        finer |= e[..3]
+            .iter()
+            .any(|v| (v * 1e6 - (v * 1e6).round()).abs() > 1e-3);
+    }
+    assert!(finer, "--exact wrote no digit beyond micrometres");
+}

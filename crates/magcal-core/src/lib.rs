@@ -18,6 +18,7 @@ pub mod fit_history;
 pub mod health;
 pub mod holder;
 pub mod localization;
+pub mod locating_array;
 pub mod magnet;
 pub mod memory;
 pub mod model;

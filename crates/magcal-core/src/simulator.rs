@@ -803,6 +803,53 @@ fn add_test_captures(
     }
 }
 
+/// Why a simulated session was not written ([`write_session`]).
+#[derive(Debug, thiserror::Error)]
+pub enum SimulateError {
+    /// The rig cannot see the protocol's poses (a session whose fit would fail later).
+    #[error(transparent)]
+    Reach(#[from] crate::volume::ReachError),
+    #[error(transparent)]
+    Session(#[from] crate::session::SessionError),
+    #[error("serialising the simulator settings: {0}")]
+    Settings(String),
+}
+
+/// The file beside a simulated session's captures holding its truth ([`Truth`]).
+pub const TRUTH_FILE: &str = "truth.toml";
+/// The file holding the [`SimConfig`] it was simulated with.
+pub const SIMULATOR_FILE: &str = "simulator.toml";
+
+/// Simulates `protocol` on `rig` ([`simulate_session`]) and writes it as a session folder
+/// `out` (new or empty; built under a temporary name beside it and renamed at the end, so a
+/// run cut short leaves no half session) with its truth ([`TRUTH_FILE`]) and settings
+/// ([`SIMULATOR_FILE`]): what `magcal simulate` and the Python package's `simulate` write.
+/// A protocol the rig cannot see is refused first ([`crate::volume::check_reach`]).
+pub fn write_session(
+    out: &std::path::Path,
+    rig: &Rig,
+    protocol: &Protocol,
+    config: &SimConfig,
+    meta: crate::session::SessionMeta,
+) -> Result<(crate::session::Session, SimulatedSession), SimulateError> {
+    crate::volume::check_reach(rig, protocol, Some(config.noise_counts))?;
+    let simulated = simulate_session(rig, protocol, config);
+    let settings =
+        toml::to_string_pretty(config).map_err(|e| SimulateError::Settings(e.to_string()))?;
+    let session = crate::session::Session::create_whole(out, meta, rig, protocol, |session| {
+        simulated.append_to(session)?;
+        crate::atomic_file::write_atomic_str(
+            &session.dir().join(TRUTH_FILE),
+            &simulated.truth.to_toml_string(),
+        )
+        .map_err(crate::session::SessionError::from)?;
+        crate::atomic_file::write_atomic_str(&session.dir().join(SIMULATOR_FILE), &settings)
+            .map_err(crate::session::SessionError::from)?;
+        Ok::<(), SimulateError>(())
+    })?;
+    Ok((session, simulated))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,6 +8,17 @@ use crate::acquisition::frame::Frame;
 use crate::acquisition::text::{TextDecoder, TextFormat};
 use crate::rig::{LinkConfig, LinkFormat};
 
+/// The sensor count a decoder of frames to be located with an array of `array_sensors` is
+/// given: none for v1 frames, whose size is in each frame, so that another array's frames are
+/// delivered and refused by name ([`crate::tracking::check_frame`]) rather than dropped as
+/// noise; the array's for text lines, which carry no size.
+pub fn sensor_count_for_array(link: &LinkConfig, array_sensors: usize) -> Option<usize> {
+    match link.format {
+        LinkFormat::V1 => None,
+        LinkFormat::Text => Some(array_sensors),
+    }
+}
+
 #[derive(Debug, Clone)]
 pub enum LinkDecoder {
     V1(Decoder),
@@ -37,6 +48,12 @@ impl LinkDecoder {
                 ));
             }
         })
+    }
+
+    /// The decoder for frames to be located with an array of `array_sensors`
+    /// ([`sensor_count_for_array`]): what `magcal track` reads its port with.
+    pub fn for_array(link: &LinkConfig, array_sensors: usize) -> Result<LinkDecoder, SourceError> {
+        LinkDecoder::new(link, sensor_count_for_array(link, array_sensors))
     }
 
     pub fn feed(&mut self, bytes: &[u8], sink: impl FnMut(Frame)) {
