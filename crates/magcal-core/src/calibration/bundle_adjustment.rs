@@ -1213,7 +1213,10 @@ pub(crate) fn fit(
     )
 }
 
-/// [`fit`] with every solve eliminating `elimination` (`None`: by size).
+/// [`fit`] with every solve eliminating `elimination` (`None`: by size). Its steps: the
+/// options checked, dead channels left out, the start from the joint fit at the nominal
+/// poses, LM rounds with the placement prior re-estimated between them, then the
+/// uncertainties, the report and the moment's split.
 fn fit_eliminating(
     input: &CalibrationInput,
     problems: &[SensorProblem],
@@ -1222,21 +1225,89 @@ fn fit_eliminating(
     elimination: Option<Elimination>,
     progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
 ) -> Result<BundleOutcome, CalibrationError> {
-    let invalid = |field: &str, message: String| CalibrationError::Invalid {
+    check_options(options)?;
+    let (problems, exclusions, clipped_readings) =
+        leave_out_dead_channels(problems, strength_tm3, counts_per_tesla);
+    let (start, history) = joint::fit(&problems, strength_tm3, counts_per_tesla, progress)?;
+    let used_poses = input.used_pose_indices();
+    let mut problem = Problem::new(
+        input,
+        &problems,
+        &used_poses,
+        (strength_tm3, *options),
+        elimination,
+    );
+    let mut fit = Iterate::start(&problem, &start);
+    let mut recorder = Recorder::new(&problems, history);
+    let placement = run_rounds(&mut problem, &mut fit, &mut recorder, progress)?;
+    let (stds, magnet_axis) = final_uncertainties(&problem, &mut fit);
+
+    let sse = problem.sensor_sse(&fit.sensors, &fit.poses);
+    let mut fits: Vec<SensorFit> = problems
+        .iter()
+        .zip(&fit.sensors)
+        .zip(sse.iter().zip(stds))
+        .map(|((p, s), (&cost, std))| SensorFit {
+            index: p.index,
+            position_m: s.position_m,
+            gain: s.gain,
+            cost,
+            residual_count: p.residual_count(),
+            std,
+        })
+        .collect();
+    let mut report = robust_report(
+        &problem,
+        (&fit.sensors, &fit.poses, &fit.axis),
+        &used_poses,
+        clipped_readings,
+        placement,
+        magnet_axis,
+    );
+    let refined = refined_poses(&problem, &fit.sensors, &fit.poses, &fit.axis, &used_poses);
+    // Split the scale only now: the misfit, the robust weights and the refined poses above
+    // are computed by `problem`, whose field strength is the nominal moment's, so they need the
+    // gains that go with it. The readings predicted are the same either way.
+    let mut moment_am2 = input.moment_am2;
+    if options.estimate_moment {
+        report.moment = split_moment(&problems, &mut fits, counts_per_tesla, input.moment_am2);
+        if let Some(moment) = &report.moment {
+            moment_am2 = moment.moment_am2;
+        }
+    }
+    Ok(BundleOutcome {
+        fits,
+        history: recorder.history,
+        poses: refined,
+        report,
+        exclusions,
+        moment_am2,
+    })
+}
+
+/// The placement prior's σ must be positive numbers.
+fn check_options(options: &BundleOptions) -> Result<(), CalibrationError> {
+    let invalid = |field: &str| CalibrationError::Invalid {
         field: field.to_string(),
-        message,
+        message: "must be positive".into(),
     };
     if !(options.prior_position_m.is_finite() && options.prior_position_m > 0.0) {
-        return Err(invalid(
-            "bundle.prior_position_m",
-            "must be positive".into(),
-        ));
+        return Err(invalid("bundle.prior_position_m"));
     }
     if !(options.prior_angle_rad.is_finite() && options.prior_angle_rad > 0.0) {
-        return Err(invalid("bundle.prior_angle_rad", "must be positive".into()));
+        return Err(invalid("bundle.prior_angle_rad"));
     }
+    Ok(())
+}
 
-    // Leave out dead channels before anything else.
+/// `problems` without their dead or stuck channels (left out before anything else, each an
+/// exclusion with its reason) and without the sensors that have no reading left; with the
+/// readings clipped at an ADC rail counted per used channel.
+fn leave_out_dead_channels(
+    problems: &[SensorProblem],
+    strength_tm3: f64,
+    counts_per_tesla: f64,
+) -> (Vec<SensorProblem>, Vec<Exclusion>, Vec<(usize, usize)>) {
     let mut problems = problems.to_vec();
     let mut exclusions = Vec::new();
     for (channel, measured, predicted) in dead_channels(&problems, strength_tm3, counts_per_tesla) {
@@ -1263,184 +1334,319 @@ fn fit_eliminating(
         })
         .collect();
     problems.retain(|p| p.residual_count() > 0);
+    (problems, exclusions, clipped_readings)
+}
 
-    // Start: the joint fit at the nominal poses.
-    let (start, mut history) = joint::fit(&problems, strength_tm3, counts_per_tesla, progress)?;
-    let used_poses = input.used_pose_indices();
-    let nominal: Vec<MagnetPose> = used_poses.iter().map(|&i| input.poses[i].pose).collect();
-    let mut problem = Problem {
-        problems: &problems,
-        nominal_tangent: nominal
-            .iter()
-            .map(|p| tangent_basis(&p.direction))
-            .collect(),
-        frames: used_poses
-            .iter()
-            .map(|&i| input.holder.pose_frames.get(i).copied().flatten())
-            .collect(),
-        nominal: nominal.clone(),
-        strength_tm3,
-        options: *options,
-        elimination,
-    };
-    let mut poses: Vec<PoseState> = nominal
-        .iter()
-        .map(|p| PoseState {
-            position_m: p.position_m,
-            direction: p.direction,
-        })
-        .collect();
-    let mut sensors: Vec<SensorState> = start
-        .iter()
-        .map(|f| SensorState {
-            position_m: f.position_m,
-            gain: f.gain,
-            sigma: 1.0,
-        })
-        .collect();
-    let rescale = |problem: &Problem, sensors: &mut Vec<SensorState>, poses: &[PoseState]| {
-        let sigmas = problem.noise_scales(sensors, poses);
+impl<'a> Problem<'a> {
+    /// The bundle problem of `problems` over the input's used poses `used_poses`.
+    fn new(
+        input: &CalibrationInput,
+        problems: &'a [SensorProblem],
+        used_poses: &[usize],
+        (strength_tm3, options): (f64, BundleOptions),
+        elimination: Option<Elimination>,
+    ) -> Problem<'a> {
+        let nominal: Vec<MagnetPose> = used_poses.iter().map(|&i| input.poses[i].pose).collect();
+        Problem {
+            problems,
+            nominal_tangent: nominal
+                .iter()
+                .map(|p| tangent_basis(&p.direction))
+                .collect(),
+            frames: used_poses
+                .iter()
+                .map(|&i| input.holder.pose_frames.get(i).copied().flatten())
+                .collect(),
+            nominal,
+            strength_tm3,
+            options,
+            elimination,
+        }
+    }
+
+    /// Sets each sensor's noise scale from its residuals at `sensors`, `poses`.
+    fn rescale(&self, sensors: &mut [SensorState], poses: &[PoseState]) {
+        let sigmas = self.noise_scales(sensors, poses);
         for (s, sigma) in sensors.iter_mut().zip(sigmas) {
             s.sigma = sigma;
         }
-    };
-    rescale(&problem, &mut sensors, &poses);
+    }
+}
 
-    let residual_count: usize = problems.iter().map(SensorProblem::residual_count).sum();
-    let record = |iteration: usize, sensors: &[SensorState], sse: &[f64]| IterationRecord {
-        iteration,
-        total_cost: sse.iter().sum(),
-        sensors: problems
+/// The bundle's unknowns and LM's state from one step to the next.
+struct Iterate {
+    sensors: Vec<SensorState>,
+    poses: Vec<PoseState>,
+    axis: MagnetAxis,
+    /// The IRLS weights LM holds fixed, and the cost at the current point with them.
+    weights: Weights,
+    cost: f64,
+    /// The normal equations at the current point (damping is applied in `solve`).
+    lin: Linearization,
+    lambda: f64,
+    workspace: Workspace,
+    /// Steps kept and LM iterations so far, over every round.
+    accepted: usize,
+    iteration: usize,
+}
+
+impl Iterate {
+    /// The sensors of the joint fit `start` at the nominal poses, the magnet on its axis.
+    fn start(problem: &Problem, start: &[SensorFit]) -> Iterate {
+        let poses: Vec<PoseState> = problem
+            .nominal
             .iter()
-            .zip(sensors)
-            .map(|(p, s)| SensorParams::from_gain(&p.axes, s.position_m, &s.gain))
-            .collect(),
-        sensor_indices: problems.iter().map(|p| p.index).collect(),
-    };
-    let first_iteration = history.len();
-    let mut axis = MagnetAxis::default();
-    let mut weights = problem.weights(&sensors, &poses, &axis);
-    let mut cost = problem.cost(&sensors, &poses, &axis, &weights);
-    let mut lin = problem.linearize(&sensors, &poses, &axis, &weights);
-    let mut lambda = 1e-4;
-    let mut workspace = Workspace::new();
-    let mut accepted = 0;
-    let mut iteration = 0;
+            .map(|p| PoseState {
+                position_m: p.position_m,
+                direction: p.direction,
+            })
+            .collect();
+        let mut sensors: Vec<SensorState> = start
+            .iter()
+            .map(|f| SensorState {
+                position_m: f.position_m,
+                gain: f.gain,
+                sigma: 1.0,
+            })
+            .collect();
+        problem.rescale(&mut sensors, &poses);
+        let axis = MagnetAxis::default();
+        let weights = problem.weights(&sensors, &poses, &axis);
+        let cost = problem.cost(&sensors, &poses, &axis, &weights);
+        let lin = problem.linearize(&sensors, &poses, &axis, &weights);
+        Iterate {
+            sensors,
+            poses,
+            axis,
+            weights,
+            cost,
+            lin,
+            lambda: 1e-4,
+            workspace: Workspace::new(),
+            accepted: 0,
+            iteration: 0,
+        }
+    }
+
+    /// The weights re-estimated at the current point, and the cost with them.
+    fn reweight(&mut self, problem: &Problem) {
+        self.weights = problem.weights(&self.sensors, &self.poses, &self.axis);
+        self.cost = problem.cost(&self.sensors, &self.poses, &self.axis, &self.weights);
+    }
+
+    /// Moves to the trial point `(sensors, poses, axis)` whose cost is `trial_cost`.
+    /// Re-weights (noise scales and robust weights) during the first steps, then holds the
+    /// weights so the last steps are plain Gauss–Newton and converge fast.
+    fn accept(
+        &mut self,
+        problem: &Problem,
+        (sensors, poses, axis): (Vec<SensorState>, Vec<PoseState>, MagnetAxis),
+        trial_cost: f64,
+    ) {
+        self.sensors = sensors;
+        self.poses = poses;
+        self.axis = axis;
+        self.accepted += 1;
+        if self.accepted <= RESCALE_STEPS {
+            problem.rescale(&mut self.sensors, &self.poses);
+            self.reweight(problem);
+        } else {
+            self.cost = trial_cost;
+        }
+        problem.linearize_into(
+            &mut self.lin,
+            &self.sensors,
+            &self.poses,
+            &self.axis,
+            &self.weights,
+        );
+        self.lambda = (self.lambda * 0.1).max(1e-9);
+    }
+}
+
+/// The bundle stage's history (after the joint start's records): one record per kept step,
+/// each reported to the caller as it is made.
+struct Recorder<'a> {
+    problems: &'a [SensorProblem],
+    residual_count: usize,
+    first_iteration: usize,
+    history: Vec<IterationRecord>,
+}
+
+impl<'a> Recorder<'a> {
+    fn new(problems: &'a [SensorProblem], history: Vec<IterationRecord>) -> Recorder<'a> {
+        Recorder {
+            problems,
+            residual_count: problems.iter().map(SensorProblem::residual_count).sum(),
+            first_iteration: history.len(),
+            history,
+        }
+    }
+
+    /// Records the kept step that brought `fit` where it is and reports it; `Cancelled` when
+    /// the caller asks to stop.
+    fn record(
+        &mut self,
+        problem: &Problem,
+        fit: &Iterate,
+        progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
+    ) -> Result<(), CalibrationError> {
+        let sse = problem.sensor_sse(&fit.sensors, &fit.poses);
+        self.history.push(IterationRecord {
+            iteration: self.first_iteration + fit.accepted - 1,
+            total_cost: sse.iter().sum(),
+            sensors: self
+                .problems
+                .iter()
+                .zip(&fit.sensors)
+                .map(|(p, s)| SensorParams::from_gain(&p.axes, s.position_m, &s.gain))
+                .collect(),
+            sensor_indices: self.problems.iter().map(|p| p.index).collect(),
+        });
+        let new_records = &self.history[self.history.len() - 1..];
+        let report = FitProgress {
+            method: Method::Bundle,
+            iteration: fit.iteration,
+            // Re-estimating the placement prior runs more rounds than one budget.
+            total: problem.options.max_iterations.max(fit.iteration),
+            cost: new_records[0].total_cost,
+            rms_counts: rms(new_records[0].total_cost, self.residual_count),
+            new_records,
+        };
+        if progress(&report).is_break() {
+            return Err(CalibrationError::Cancelled);
+        }
+        Ok(())
+    }
+}
+
+/// LM rounds, the placement prior re-estimated from the poses between them (when
+/// `estimate_placement`) until it settles; the placement prior the fit ended with.
+fn run_rounds(
+    problem: &mut Problem,
+    fit: &mut Iterate,
+    recorder: &mut Recorder,
+    progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
+) -> Result<PlacementTolerance, CalibrationError> {
     let mut placement = PlacementTolerance {
-        position_m: options.prior_position_m,
-        angle_rad: options.prior_angle_rad,
+        position_m: problem.options.prior_position_m,
+        angle_rad: problem.options.prior_angle_rad,
         estimated: false,
         rounds: 0,
     };
     for round in 0..=MAX_PLACEMENT_ROUNDS {
-        for _ in 0..options.max_iterations {
-            iteration += 1;
-            let Some((step, _)) = problem.solve(&lin, lambda, &mut workspace) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let (trial_sensors, trial_poses, trial_axis) = apply(&sensors, &poses, &axis, &step);
-            let trial_cost = problem.cost(&trial_sensors, &trial_poses, &trial_axis, &weights);
-            if trial_cost.is_finite() && trial_cost < cost {
-                let decrease = (cost - trial_cost) / cost;
-                sensors = trial_sensors;
-                poses = trial_poses;
-                axis = trial_axis;
-                accepted += 1;
-                // Re-weight (noise scales and robust weights) during the first steps, then hold
-                // the weights so the last steps are plain Gauss–Newton and converge fast.
-                if accepted <= RESCALE_STEPS {
-                    rescale(&problem, &mut sensors, &poses);
-                    weights = problem.weights(&sensors, &poses, &axis);
-                    cost = problem.cost(&sensors, &poses, &axis, &weights);
-                } else {
-                    cost = trial_cost;
-                }
-                problem.linearize_into(&mut lin, &sensors, &poses, &axis, &weights);
-                lambda = (lambda * 0.1).max(1e-9);
-                let sse = problem.sensor_sse(&sensors, &poses);
-                history.push(record(first_iteration + accepted - 1, &sensors, &sse));
-                let new_records = &history[history.len() - 1..];
-                let report = FitProgress {
-                    method: Method::Bundle,
-                    iteration,
-                    // Re-estimating the placement prior runs more rounds than one budget.
-                    total: options.max_iterations.max(iteration),
-                    cost: new_records[0].total_cost,
-                    rms_counts: rms(new_records[0].total_cost, residual_count),
-                    new_records,
-                };
-                if progress(&report).is_break() {
-                    return Err(CalibrationError::Cancelled);
-                }
-                if accepted > RESCALE_STEPS && (decrease < 1e-10 || step_is_tiny(&step)) {
-                    break;
-                }
-            } else {
-                lambda *= 10.0;
-                if lambda > 1e10 {
-                    break;
-                }
-            }
-        }
-        if !options.estimate_placement || round == MAX_PLACEMENT_ROUNDS {
+        lm_round(problem, fit, recorder, progress)?;
+        if !problem.options.estimate_placement || round == MAX_PLACEMENT_ROUNDS {
             break;
         }
-        // Empirical Bayes: the placement σ that makes the poses' deviations from nominal
-        // (with their posterior uncertainty) most likely; then refit with it as the prior.
-        // `lin` is the linearization at the current point (damping is applied in `solve`).
-        let poses_only = Marginals {
-            sensors: false,
-            poses: true,
-        };
-        let Some((_, Some(covariance))) = problem.solve_for(&lin, 0.0, poses_only, &mut workspace)
-        else {
+        let Some(change) = reestimate_placement(problem, fit) else {
             break;
         };
-        let Some((position_m, angle_rad)) =
-            placement_estimate(&problem, &poses, &axis, &weights, &lin, &covariance)
-        else {
-            break;
-        };
-        let change = (position_m / problem.options.prior_position_m - 1.0)
-            .abs()
-            .max((angle_rad / problem.options.prior_angle_rad - 1.0).abs());
-        problem.options.prior_position_m = position_m;
-        problem.options.prior_angle_rad = angle_rad;
         placement = PlacementTolerance {
-            position_m,
-            angle_rad,
+            position_m: problem.options.prior_position_m,
+            angle_rad: problem.options.prior_angle_rad,
             estimated: true,
             rounds: round + 1,
         };
-        weights = problem.weights(&sensors, &poses, &axis);
-        cost = problem.cost(&sensors, &poses, &axis, &weights);
-        problem.linearize_into(&mut lin, &sensors, &poses, &axis, &weights);
-        lambda = 1e-4;
         if change < PLACEMENT_TOLERANCE_CHANGE {
             break;
         }
     }
+    Ok(placement)
+}
 
-    // Covariances (the sensors' with the poses marginalised, the magnet axis's), in real
-    // units since the readings are weighted by 1/σ².
-    // `lin` is at the final point and weights.
-    let final_lin = &lin;
+/// One LM run at the current prior, until it converges, its damping runs away or the
+/// iteration cap: a step is kept when it lowers the cost, and each kept step is recorded.
+fn lm_round(
+    problem: &Problem,
+    fit: &mut Iterate,
+    recorder: &mut Recorder,
+    progress: &mut dyn FnMut(&FitProgress<'_>) -> ControlFlow<()>,
+) -> Result<(), CalibrationError> {
+    for _ in 0..problem.options.max_iterations {
+        fit.iteration += 1;
+        let Some((step, _)) = problem.solve(&fit.lin, fit.lambda, &mut fit.workspace) else {
+            fit.lambda *= 10.0;
+            continue;
+        };
+        let trial = apply(&fit.sensors, &fit.poses, &fit.axis, &step);
+        let trial_cost = problem.cost(&trial.0, &trial.1, &trial.2, &fit.weights);
+        if !(trial_cost.is_finite() && trial_cost < fit.cost) {
+            fit.lambda *= 10.0;
+            if fit.lambda > 1e10 {
+                break;
+            }
+            continue;
+        }
+        let decrease = (fit.cost - trial_cost) / fit.cost;
+        fit.accept(problem, trial, trial_cost);
+        recorder.record(problem, fit, progress)?;
+        if fit.accepted > RESCALE_STEPS && (decrease < 1e-10 || step_is_tiny(&step)) {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// Empirical Bayes: the placement σ that makes the poses' deviations from nominal (with
+/// their posterior uncertainty) most likely becomes the prior, and `fit` is re-weighted and
+/// re-linearized for the next round with it. The largest relative change of the two σ;
+/// `None` when there is no estimate (the prior is left as it was).
+fn reestimate_placement(problem: &mut Problem, fit: &mut Iterate) -> Option<f64> {
+    let poses_only = Marginals {
+        sensors: false,
+        poses: true,
+    };
+    let (_, covariance) = problem.solve_for(&fit.lin, 0.0, poses_only, &mut fit.workspace)?;
+    let (position_m, angle_rad) = placement_estimate(
+        problem,
+        &fit.poses,
+        &fit.axis,
+        &fit.weights,
+        &fit.lin,
+        &covariance?,
+    )?;
+    let change = (position_m / problem.options.prior_position_m - 1.0)
+        .abs()
+        .max((angle_rad / problem.options.prior_angle_rad - 1.0).abs());
+    problem.options.prior_position_m = position_m;
+    problem.options.prior_angle_rad = angle_rad;
+    fit.reweight(problem);
+    problem.linearize_into(
+        &mut fit.lin,
+        &fit.sensors,
+        &fit.poses,
+        &fit.axis,
+        &fit.weights,
+    );
+    fit.lambda = 1e-4;
+    Some(change)
+}
+
+/// Each sensor's parameter σ (the poses marginalised, when `covariance`) and the magnet
+/// axis's estimate with its σ (when `estimate_magnet_axis`), from the undamped system at the
+/// final point and weights: real units, since the readings are weighted by 1/σ².
+fn final_uncertainties(
+    problem: &Problem,
+    fit: &mut Iterate,
+) -> (Vec<Option<ParameterStd>>, Option<MagnetAxisEstimate>) {
+    let options = &problem.options;
     let covariance = if options.covariance || options.estimate_magnet_axis {
         let sensors_only = Marginals {
             sensors: true,
             poses: false,
         };
         problem
-            .solve_for(final_lin, 0.0, sensors_only, &mut workspace)
+            .solve_for(&fit.lin, 0.0, sensors_only, &mut fit.workspace)
             .and_then(|(_, c)| c)
     } else {
         None
     };
+    let n_sensors = fit.sensors.len();
     let stds: Vec<Option<ParameterStd>> = match &covariance {
-        Some(covariance) if options.covariance && covariance.sensors.len() == sensors.len() => {
-            let (ds, _) = Problem::scales(final_lin);
-            (0..sensors.len())
+        Some(covariance) if options.covariance && covariance.sensors.len() == n_sensors => {
+            let (ds, _) = Problem::scales(&fit.lin);
+            (0..n_sensors)
                 .map(|s| {
                     let sd = V12::from_fn(|r, _| {
                         (covariance.sensors[s][(r, r)].max(0.0)).sqrt() * ds[s][r]
@@ -1452,75 +1658,49 @@ fn fit_eliminating(
                 })
                 .collect()
         }
-        _ => vec![None; sensors.len()],
+        _ => vec![None; n_sensors],
     };
     let magnet_axis = options.estimate_magnet_axis.then(|| MagnetAxisEstimate {
-        axis,
+        axis: fit.axis,
         std_rad: covariance
             .as_ref()
             .and_then(|c| c.axis)
             .map(|c| V2::new(c[(0, 0)].max(0.0).sqrt(), c[(1, 1)].max(0.0).sqrt())),
     });
+    (stds, magnet_axis)
+}
 
-    let sse = problem.sensor_sse(&sensors, &poses);
-    let mut fits: Vec<SensorFit> = problems
-        .iter()
-        .zip(&sensors)
-        .zip(sse.iter().zip(stds))
-        .map(|((p, s), (&cost, std))| SensorFit {
-            index: p.index,
-            position_m: s.position_m,
-            gain: s.gain,
-            cost,
-            residual_count: p.residual_count(),
-            std,
-        })
-        .collect();
-    let mut report = robust_report(
-        &problem,
-        (&sensors, &poses, &axis),
-        &used_poses,
-        clipped_readings,
-        placement,
-        magnet_axis,
-    );
-    let refined = refined_poses(&problem, &sensors, &poses, &axis, &used_poses);
-    // Split the scale only now: the misfit, the robust weights and the refined poses above
-    // are computed by `problem`, whose field strength is the nominal moment's, so they need the
-    // gains that go with it. The readings predicted are the same either way.
-    let mut moment_am2 = input.moment_am2;
-    if options.estimate_moment {
-        let mut log_sum = 0.0;
-        let mut n = 0usize;
-        for (p, s) in problems.iter().zip(&fits) {
-            let (k, _) = super::decompose_gain(&p.axes, &s.gain);
-            for v in k.iter().filter(|v| **v > 0.0) {
-                log_sum += v.ln();
-                n += 1;
-            }
-        }
-        if n > 0 {
-            let alpha = (log_sum / n as f64).exp() / counts_per_tesla;
-            moment_am2 *= alpha;
-            for f in &mut fits {
-                f.gain /= alpha;
-                if let Some(std) = &mut f.std {
-                    std.gain_counts_per_tesla /= alpha;
-                }
-            }
-            report.moment = Some(MomentEstimate {
-                moment_am2,
-                nominal_am2: input.moment_am2,
-            });
+/// Splits the moment × gain scale by assuming the chain's nominal sensitivity is right on
+/// average (module docs): the gains of `fits` are divided by the common factor and the
+/// moment multiplied by it. `None` (nothing changed) when no gain is positive.
+fn split_moment(
+    problems: &[SensorProblem],
+    fits: &mut [SensorFit],
+    counts_per_tesla: f64,
+    nominal_am2: f64,
+) -> Option<MomentEstimate> {
+    let mut log_sum = 0.0;
+    let mut n = 0usize;
+    for (p, s) in problems.iter().zip(fits.iter()) {
+        let (k, _) = super::decompose_gain(&p.axes, &s.gain);
+        for v in k.iter().filter(|v| **v > 0.0) {
+            log_sum += v.ln();
+            n += 1;
         }
     }
-    Ok(BundleOutcome {
-        fits,
-        history,
-        poses: refined,
-        report,
-        exclusions,
-        moment_am2,
+    if n == 0 {
+        return None;
+    }
+    let alpha = (log_sum / n as f64).exp() / counts_per_tesla;
+    for f in fits.iter_mut() {
+        f.gain /= alpha;
+        if let Some(std) = &mut f.std {
+            std.gain_counts_per_tesla /= alpha;
+        }
+    }
+    Some(MomentEstimate {
+        moment_am2: nominal_am2 * alpha,
+        nominal_am2,
     })
 }
 
