@@ -619,7 +619,7 @@ impl Problem<'_> {
     ) -> Option<(Step, Option<Covariance>)> {
         let by_size = || Elimination::for_size(lin.u.len(), self.n_poses());
         match self.elimination.unwrap_or_else(by_size) {
-            Elimination::Sensors => self.solve_eliminating_sensors_for(lin, lambda, wanted),
+            Elimination::Sensors => self.solve_eliminating_sensors_for(lin, lambda, wanted, ws),
             Elimination::Poses => self.solve_eliminating_poses_for(lin, lambda, wanted, ws),
         }
     }
@@ -649,7 +649,7 @@ impl Problem<'_> {
         lin: &Linearization,
         lambda: f64,
     ) -> Option<(Step, Option<Covariance>)> {
-        self.solve_eliminating_sensors_for(lin, lambda, Marginals::ALL)
+        self.solve_eliminating_sensors_for(lin, lambda, Marginals::ALL, &mut Workspace::new())
     }
 
     fn solve_eliminating_sensors_for(
@@ -657,6 +657,7 @@ impl Problem<'_> {
         lin: &Linearization,
         lambda: f64,
         wanted: Marginals,
+        ws: &mut Workspace,
     ) -> Option<(Step, Option<Covariance>)> {
         let ns = lin.u.len();
         let np = self.n_poses();
@@ -666,7 +667,8 @@ impl Problem<'_> {
         let n_reduced = 5 * np + n_axis;
         let at_axis = 5 * np;
         // The reduced system starts as the scaled, damped pose (and axis) blocks.
-        let mut reduced = DMatrix::<f64>::zeros(n_reduced, n_reduced);
+        let mut reduced = std::mem::replace(&mut ws.reduced, DMatrix::zeros(0, 0));
+        dense::zeroed(&mut reduced, n_reduced, n_reduced);
         let mut rhs = DVector::<f64>::zeros(n_reduced);
         for p in 0..np {
             for r in 0..5 {
@@ -700,7 +702,9 @@ impl Problem<'_> {
         // Stored transposed, Z_sᵀ in columns 12s.., so that each sensor's block is contiguous
         // and the sum is a product with a transposed view of the same storage.
         let mut sensor_factors = Vec::with_capacity(ns);
-        let mut zt = DMatrix::<f64>::zeros(n_reduced, 12 * ns);
+        // Every entry is written before it is read (each sensor's 12 columns below).
+        let mut zt = std::mem::replace(&mut ws.chunk_t, DMatrix::zeros(0, 0));
+        dense::sized(&mut zt, n_reduced, 12 * ns);
         let mut zs = nalgebra::OMatrix::<f64, nalgebra::U12, nalgebra::Dyn>::zeros(n_reduced);
         let mut y = DVector::<f64>::zeros(12 * ns);
         for s in 0..ns {
@@ -753,13 +757,15 @@ impl Problem<'_> {
             // Marginal block of sensor s in the full inverse (Woodbury):
             // U⁻¹ + U⁻¹ W S⁻¹ Wᵀ U⁻¹ = L⁻ᵀ (I + Z S⁻¹ Zᵀ) L⁻¹, with Q = L_S⁻¹ Zᵀ. A pose's
             // block is the one of S⁻¹ = L_S⁻ᵀ L_S⁻¹.
-            let l_reduced_inv = dense::lower_inverse(&reduced)?;
+            if !dense::lower_inverse_into(&reduced, &mut ws.l_inv) {
+                return None;
+            }
+            let l_reduced_inv = &ws.l_inv;
             let mut sensor_blocks = Vec::with_capacity(ns);
-            let q_all = if wanted.sensors {
-                dense::lower_times(&l_reduced_inv, zt.as_view())
-            } else {
-                DMatrix::zeros(0, 0)
-            };
+            if wanted.sensors {
+                dense::lower_times_into(l_reduced_inv, zt.as_view(), &mut ws.product);
+            }
+            let q_all = &ws.product;
             for s in (0..ns).filter(|_| wanted.sensors) {
                 let q = q_all.columns(12 * s, 12);
                 let inner = M12::identity() + M12::from_fn(|r, c| q.column(r).dot(&q.column(c)));
@@ -768,14 +774,12 @@ impl Problem<'_> {
             }
             let pose_blocks = (0..np)
                 .map(|p| {
-                    M5::from(
-                        dense::inverse_block(&l_reduced_inv, 5 * p, 5).fixed_view::<5, 5>(0, 0),
-                    )
+                    M5::from(dense::inverse_block(l_reduced_inv, 5 * p, 5).fixed_view::<5, 5>(0, 0))
                 })
                 .collect();
             // The axis's block, back in radians of tilt.
             let axis = da.map(|da| {
-                let block = dense::inverse_block(&l_reduced_inv, at_axis, 2);
+                let block = dense::inverse_block(l_reduced_inv, at_axis, 2);
                 M2::from_fn(|r, c| block[(r, c)] * da[r] * da[c])
             });
             Some(Covariance {
@@ -786,6 +790,8 @@ impl Problem<'_> {
         } else {
             None
         };
+        ws.reduced = reduced;
+        ws.chunk_t = zt;
         Some((
             Step {
                 sensors,

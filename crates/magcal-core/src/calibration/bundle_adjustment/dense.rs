@@ -89,6 +89,7 @@ pub(super) fn cholesky_in_place(a: &mut DMatrix<f64>) -> bool {
 
 /// `L⁻¹` of a lower-triangular `l` (its upper triangle ignored), by block rows: row block
 /// `I` of `L X = I` is `X_I = L_II⁻¹ (E_I − L_I,<I X_<I)`, the sum a product.
+#[cfg(test)]
 pub(super) fn lower_inverse(l: &DMatrix<f64>) -> Option<DMatrix<f64>> {
     let mut x = DMatrix::zeros(0, 0);
     lower_inverse_into(l, &mut x).then_some(x)
@@ -96,6 +97,7 @@ pub(super) fn lower_inverse(l: &DMatrix<f64>) -> Option<DMatrix<f64>> {
 
 /// `l_inv · b` for a lower-triangular `l_inv` (its upper triangle zero), by block rows so
 /// that the zeros above the diagonal are not multiplied.
+#[cfg(test)]
 pub(super) fn lower_times(l_inv: &DMatrix<f64>, b: DMatrixView<'_, f64>) -> DMatrix<f64> {
     let mut out = DMatrix::zeros(0, 0);
     lower_times_into(l_inv, b, &mut out);
