@@ -226,6 +226,8 @@ struct SensorData {
     used: [bool; 3],
     /// Gᵀ E G, E masking excluded axes: the sensor's share of the moment normal matrix.
     gram: Matrix3<f64>,
+    /// `gain`'s columns, each padded to 4 lanes with a zero ([`SensorSet::normal_dipole`]).
+    gain_columns: [[f64; 4]; 3],
 }
 
 /// The validated sensors of a model.
@@ -308,6 +310,9 @@ impl SensorSet {
                 gain: masked,
                 used,
                 gram: masked.transpose() * masked,
+                gain_columns: std::array::from_fn(|k| {
+                    [masked[(0, k)], masked[(1, k)], masked[(2, k)], 0.0]
+                }),
             });
         }
         // The one rule of how many sensors a fix needs (a fit refuses below it too).
@@ -360,6 +365,19 @@ impl SensorSet {
         tangent: &Matrix3x2<f64>,
         measured: &[Vector3<f64>],
     ) -> lm::Normal<5> {
+        if matches!(self.magnet, crate::magnet::MagnetShape::Dipole) {
+            return self.normal_dipole(pose, tangent, Some(measured));
+        }
+        self.normal_general(pose, tangent, measured)
+    }
+
+    /// [`SensorSet::normal`] for any magnet model, from its field and Jacobians.
+    fn normal_general(
+        &self,
+        pose: &MagnetPose,
+        tangent: &Matrix3x2<f64>,
+        measured: &[Vector3<f64>],
+    ) -> lm::Normal<5> {
         let mut out = lm::Normal {
             cost: 0.0,
             jtj: Matrix5::zeros(),
@@ -371,6 +389,120 @@ impl SensorSet {
             out.cost += r.norm_squared();
             out.jtj += j.tr_mul(&j);
             out.jtr += j.tr_mul(&r);
+        }
+        out
+    }
+
+    /// [`SensorSet::normal`] for the point dipole (SPEC §3), its Jacobian written out from
+    /// G r, G h and G t (G the weighted gain, r from the magnet to the sensor, t the chart's
+    /// tangents) instead of forming ∂B/∂P and ∂B/∂h and multiplying them by G, a sensor's
+    /// three rows side by side in 4-wide lanes (the fourth is zero) and JᵀJ summed on its
+    /// lower triangle. The same numbers as the general path up to rounding. Without
+    /// `measured` only JᵀJ is meaningful (the information at `pose`). On x86-64 with AVX2
+    /// the same code compiled for its registers (no fused multiply-add: the same numbers).
+    fn normal_dipole(
+        &self,
+        pose: &MagnetPose,
+        tangent: &Matrix3x2<f64>,
+        measured: Option<&[Vector3<f64>]>,
+    ) -> lm::Normal<5> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2")]
+            fn avx2(
+                set: &SensorSet,
+                pose: &MagnetPose,
+                tangent: &Matrix3x2<f64>,
+                measured: Option<&[Vector3<f64>]>,
+            ) -> lm::Normal<5> {
+                set.normal_dipole_lanes(pose, tangent, measured)
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 (checked on the line above), all `avx2` enables.
+                return unsafe { avx2(self, pose, tangent, measured) };
+            }
+        }
+        self.normal_dipole_lanes(pose, tangent, measured)
+    }
+
+    #[inline(always)]
+    fn normal_dipole_lanes(
+        &self,
+        pose: &MagnetPose,
+        tangent: &Matrix3x2<f64>,
+        measured: Option<&[Vector3<f64>]>,
+    ) -> lm::Normal<5> {
+        type Lanes = [f64; 4];
+        let strength = self.strength_tm3;
+        let h = pose.direction;
+        let (t1, t2) = (
+            tangent.column(0).into_owned(),
+            tangent.column(1).into_owned(),
+        );
+        // Lower triangle of JᵀJ, row by row (00, 10, 11, 20, …), each entry per lane.
+        let mut jtj = [[0.0; 4]; 15];
+        let mut jtr = [[0.0; 4]; 5];
+        let mut cost: Lanes = [0.0; 4];
+        for &i in &self.active {
+            let sensor = &self.sensors[i];
+            let g = &sensor.gain_columns;
+            let r = sensor.position_m - pose.position_m;
+            let inv_r2 = 1.0 / r.norm_squared();
+            let inv_r = inv_r2.sqrt();
+            let inv_r3 = inv_r * inv_r2;
+            let hr = h.dot(&r);
+            // B = s (3 (h·r) r / r⁵ − h / r³); ∂B/∂P = s (3 (r hᵀ + (h·r) I + h rᵀ) / r⁵
+            // − 15 (h·r) r rᵀ / r⁷) (P the sensor; the magnet's is its negative);
+            // ∂B/∂h = s (3 r rᵀ / r⁵ − I / r³).
+            let a = 3.0 * strength * inv_r3 * inv_r2;
+            let b = strength * inv_r3;
+            let c = 5.0 * a * hr * inv_r2;
+            let (rt1, rt2) = (r.dot(&t1), r.dot(&t2));
+            let m = measured.map_or([0.0; 4], |m| [m[i].x, m[i].y, m[i].z, 0.0]);
+            let mut col = [[0.0; 4]; 5];
+            let mut residual: Lanes = [0.0; 4];
+            for l in 0..4 {
+                let (g0, g1, g2) = (g[0][l], g[1][l], g[2][l]);
+                let gr = g0 * r.x + g1 * r.y + g2 * r.z;
+                let gh = g0 * h.x + g1 * h.y + g2 * h.z;
+                let gt1 = g0 * t1.x + g1 * t1.y + g2 * t1.z;
+                let gt2 = g0 * t2.x + g1 * t2.y + g2 * t2.z;
+                col[0][l] = c * gr * r.x - a * (gr * h.x + hr * g0 + gh * r.x);
+                col[1][l] = c * gr * r.y - a * (gr * h.y + hr * g1 + gh * r.y);
+                col[2][l] = c * gr * r.z - a * (gr * h.z + hr * g2 + gh * r.z);
+                col[3][l] = a * gr * rt1 - b * gt1;
+                col[4][l] = a * gr * rt2 - b * gt2;
+                residual[l] = (a * hr) * gr - b * gh - m[l];
+            }
+            for l in 0..4 {
+                cost[l] += residual[l] * residual[l];
+            }
+            let mut k = 0;
+            for p in 0..5 {
+                for l in 0..4 {
+                    jtr[p][l] += col[p][l] * residual[l];
+                }
+                for q in 0..=p {
+                    for l in 0..4 {
+                        jtj[k][l] += col[p][l] * col[q][l];
+                    }
+                    k += 1;
+                }
+            }
+        }
+        let sum = |v: Lanes| (v[0] + v[1]) + (v[2] + v[3]);
+        let mut out = lm::Normal {
+            cost: sum(cost),
+            jtj: Matrix5::zeros(),
+            jtr: Vector5::from_fn(|p, _| sum(jtr[p])),
+        };
+        let mut k = 0;
+        for p in 0..5 {
+            for q in 0..=p {
+                out.jtj[(p, q)] = sum(jtj[k]);
+                out.jtj[(q, p)] = out.jtj[(p, q)];
+                k += 1;
+            }
         }
         out
     }
@@ -547,14 +679,17 @@ fn uncertainty(set: &SensorSet, pose: &MagnetPose, noise_counts: f64) -> Uncerta
         position_m: pose.position_m,
         direction: h,
     };
-    let information: Matrix5<f64> = set
-        .active
-        .iter()
-        .map(|&i| {
-            let (_, j) = set.block(&set.sensors[i], &centred, &tangent);
-            j.tr_mul(&j)
-        })
-        .sum();
+    let information: Matrix5<f64> = if matches!(set.magnet, crate::magnet::MagnetShape::Dipole) {
+        set.normal_dipole(&centred, &tangent, None).jtj
+    } else {
+        set.active
+            .iter()
+            .map(|&i| {
+                let (_, j) = set.block(&set.sensors[i], &centred, &tangent);
+                j.tr_mul(&j)
+            })
+            .sum()
+    };
     let covariance = information
         .cholesky()
         .map(|c| c.inverse() * (noise_counts * noise_counts))
@@ -748,24 +883,27 @@ fn score_moment_nodes(
 fn atb_avx2(maps: &[f32], u: &[f64], stride: usize) -> Vector3<f64> {
     use std::arch::x86_64::{__m256d, _mm_loadu_ps, _mm256_add_pd, _mm256_cvtps_pd};
     use std::arch::x86_64::{_mm256_loadu_pd, _mm256_mul_pd, _mm256_setzero_pd, _mm256_storeu_pd};
-    let load = |slice: &[f64], run: usize, c: usize| -> __m256d {
-        let four = &slice[run * stride + c..run * stride + c + LANES];
-        // SAFETY: `four` holds LANES = 4 f64 (the slice above is bounds-checked).
-        unsafe { _mm256_loadu_pd(four.as_ptr()) }
+    // One check for every load below: `c + LANES <= stride` in the loop.
+    assert!(stride.is_multiple_of(LANES) && maps.len() >= 6 * stride && u.len() >= 3 * stride);
+    let (maps, u) = (maps.as_ptr(), u.as_ptr());
+    let load = |run: usize, c: usize| -> __m256d {
+        // SAFETY: `run < 3` and `c + LANES <= stride`: the 4 values are in `u` (asserted above).
+        unsafe { _mm256_loadu_pd(u.add(run * stride + c)) }
     };
     // Single to double precision is exact, as `f64::from` in the portable pass.
     let load_map = |run: usize, c: usize| -> __m256d {
-        let four = &maps[run * stride + c..run * stride + c + LANES];
-        // SAFETY: `four` holds LANES = 4 f32 (the slice above is bounds-checked).
-        _mm256_cvtps_pd(unsafe { _mm_loadu_ps(four.as_ptr()) })
+        // SAFETY: `run < 6` and `c + LANES <= stride`: the 4 values are in `maps` (asserted
+        // above).
+        _mm256_cvtps_pd(unsafe { _mm_loadu_ps(maps.add(run * stride + c)) })
     };
     let (mut ax, mut ay, mut az) = (
         _mm256_setzero_pd(),
         _mm256_setzero_pd(),
         _mm256_setzero_pd(),
     );
-    for c in (0..stride).step_by(LANES) {
-        let (x, y, z) = (load(u, 0, c), load(u, 1, c), load(u, 2, c));
+    let mut c = 0;
+    while c < stride {
+        let (x, y, z) = (load(0, c), load(1, c), load(2, c));
         let (k0, k1, k2) = (load_map(0, c), load_map(1, c), load_map(2, c));
         let (k3, k4, k5) = (load_map(3, c), load_map(4, c), load_map(5, c));
         let row = |a: __m256d, b: __m256d, c: __m256d| {
@@ -777,6 +915,7 @@ fn atb_avx2(maps: &[f32], u: &[f64], stride: usize) -> Vector3<f64> {
         ax = _mm256_add_pd(ax, row(k0, k1, k2));
         ay = _mm256_add_pd(ay, row(k1, k3, k4));
         az = _mm256_add_pd(az, row(k2, k4, k5));
+        c += LANES;
     }
     let sum = |v: __m256d| {
         let mut a = [0.0; LANES];
@@ -1753,6 +1892,67 @@ pub fn cramer_rao_with_background(
 mod tests {
     use super::*;
     use crate::rig::Rig;
+
+    #[test]
+    fn the_dipole_normal_equations_are_the_general_ones() {
+        // Noise weights and an excluded channel, so the weighted and masked gains are used.
+        let mut model = ArrayModel::nominal(&Rig::default_rig());
+        model.excluded_channels = vec![4];
+        let noise: Vec<f64> = (0..model.channel_count())
+            .map(|c| 1.0 + (c % 5) as f64 * 0.5)
+            .collect();
+        let set = SensorSet::weighted(&model, Some(&noise)).unwrap();
+        let pose = MagnetPose::new(
+            Vector3::new(0.03, 0.15, -0.02),
+            Vector3::new(0.3, 0.8, -0.5),
+        );
+        let truth = MagnetPose::new(
+            Vector3::new(0.031, 0.149, -0.02),
+            Vector3::new(0.3, 0.8, -0.4),
+        );
+        let mut measured = Vec::new();
+        let signal = model.predict_signal_counts(&truth);
+        set.load(&signal, &mut measured).unwrap();
+        let chart = DirectionChart::new(&Vector3::new(0.3, 0.75, -0.5));
+        let (h, tangent) = chart.direction(0.02, -0.05);
+        let pose = MagnetPose {
+            direction: h,
+            ..pose
+        };
+        let general = set.normal_general(&pose, &tangent, &measured);
+        let portable = set.normal_dipole_lanes(&pose, &tangent, Some(&measured));
+        let dispatched = set.normal_dipole(&pose, &tangent, Some(&measured));
+        let close = |a: f64, b: f64, scale: f64| (a - b).abs() <= 1e-12 * scale;
+        assert!(general.cost > 1.0);
+        assert!(close(portable.cost, general.cost, general.cost));
+        let jtj_scale = general.jtj.amax();
+        let jtr_scale = general.jtr.amax();
+        for k in 0..25 {
+            assert!(close(portable.jtj[k], general.jtj[k], jtj_scale), "JᵀJ {k}");
+        }
+        for k in 0..5 {
+            assert!(close(portable.jtr[k], general.jtr[k], jtr_scale), "Jᵀr {k}");
+        }
+        // The AVX2 build of the same code gives the same numbers to the bit.
+        assert_eq!(dispatched.cost.to_bits(), portable.cost.to_bits());
+        assert!(
+            dispatched
+                .jtj
+                .iter()
+                .zip(portable.jtj.iter())
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+        );
+        assert!(
+            dispatched
+                .jtr
+                .iter()
+                .zip(portable.jtr.iter())
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+        );
+        // Without the measured counts only JᵀJ, the information, is asked for.
+        let information = set.normal_dipole(&pose, &tangent, None).jtj;
+        assert_eq!(information, dispatched.jtj);
+    }
 
     /// The grid's AVX pass gives the portable pass's sums to the bit (the scores, and so the
     /// cold start's seeds, do not depend on the CPU).
