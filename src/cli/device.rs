@@ -23,6 +23,9 @@ use crate::simulator::{SimConfig, VirtualRig};
 pub enum Script {
     /// Walk the baseline and every protocol pose, dwelling and moving like an operator.
     Protocol,
+    /// The magnet away for --away-seconds (a baseline), then moved by hand along a smooth
+    /// random path through the rig's working volume for --freehand-seconds, then away.
+    Freehand,
 }
 
 /// Run the virtual array as firmware: stream what the rig's [link] says (protocol v1 frames by
@@ -71,6 +74,12 @@ pub struct Args {
     /// the magnet is removed.
     #[arg(long, allow_hyphen_values = true)]
     pub pose: Option<String>,
+    /// --script freehand: seconds the magnet is moved by hand (at most a week).
+    #[arg(long, default_value_t = 120.0, value_parser = bounds::seconds)]
+    pub freehand_seconds: f64,
+    /// --script freehand: seconds the magnet is away before and after (at most a week).
+    #[arg(long, default_value_t = 5.0, value_parser = bounds::seconds)]
+    pub away_seconds: f64,
     /// Stop after this many frames.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..=bounds::MAX_FRAMES))]
     pub frames: Option<u64>,
@@ -155,6 +164,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 OperatorTiming::default(),
             ))
         }
+        (Some(Script::Freehand), _) => MagnetScript::Freehand {
+            path: Box::new(magcal_core::freehand_path::FreehandPath::random(
+                &rig.working_volume(&[]).0,
+                args.seed,
+                magcal_core::freehand_path::HAND_FREQUENCY_HZ,
+            )),
+            away_s: args.away_seconds,
+            duration_s: args.freehand_seconds,
+        },
         (None, Some(text)) => MagnetScript::Hold(Some(parse_pose(text)?)),
         (None, None) => MagnetScript::Hold(None),
     };

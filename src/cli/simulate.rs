@@ -51,6 +51,12 @@ pub struct Args {
     /// The fixture's placement tilt, degrees RMS (0 … 45).
     #[arg(long, value_parser = |t: &str| super::bounds::number_in(t, 0.0, 45.0))]
     pub placement_deg: Option<f64>,
+    /// Record a freehand session instead (SPEC §5.2): a baseline, S seconds of the magnet moved
+    /// by hand along a smooth random path through the rig's working volume (the frames kept as
+    /// the built-in freehand protocol keeps them), the held-out tests, a closing baseline.
+    #[arg(long, value_name = "S", conflicts_with_all = ["protocol", "frames"],
+          value_parser = |t: &str| super::bounds::number_in(t, 1.0, 86_400.0))]
+    pub freehand: Option<f64>,
     /// Output session folder: new, or an empty folder (built under a temporary name beside it,
     /// `.NAME.partial-PID`, and renamed to it at the end).
     #[arg(long)]
@@ -85,6 +91,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(deg) = args.placement_deg {
         config.placement_sigma_rad = deg.to_radians();
+    }
+    if let Some(seconds) = args.freehand {
+        return run_freehand(&args, &rig, &config, seconds);
     }
     // A protocol the rig cannot see would make a session whose fit fails later.
     crate::volume::check_reach(&rig, &protocol, Some(config.noise_counts))?;
@@ -144,6 +153,75 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.display(),
         count(StepKind::Baseline),
         count(StepKind::Pose),
+    )?;
+    Ok(())
+}
+
+/// `--freehand S`: the session of a freehand recording on the virtual rig.
+fn run_freehand(args: &Args, rig: &Rig, config: &SimConfig, seconds: f64) -> anyhow::Result<()> {
+    use magcal_core::freehand_path::{FreehandPath, HAND_FREQUENCY_HZ, simulate_freehand};
+    let protocol =
+        magcal_core::protocol::Protocol::freehand(magcal_core::protocol::FreehandSettings {
+            duration_s: seconds,
+            ..magcal_core::protocol::FreehandSettings::default()
+        })?;
+    let settings = protocol
+        .freehand
+        .context("the freehand protocol has no freehand settings")?;
+    let path = FreehandPath::random(&rig.working_volume(&[]).0, args.seed, HAND_FREQUENCY_HZ);
+    let simulated = simulate_freehand(
+        rig,
+        config,
+        &settings,
+        protocol.baseline_frames,
+        &path,
+        None,
+    )?;
+    let meta = SessionMeta {
+        name: args
+            .out
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "simulated freehand".into()),
+        operator: "magcal simulate".into(),
+        notes: format!(
+            "Simulated freehand recording of {seconds} s with seed {}; {} held-out test poses \
+             carry the true pose.",
+            args.seed, config.test_poses
+        ),
+        source: format!("simulator seed {}", args.seed),
+        ..SessionMeta::default()
+    };
+    let freehand_step = protocol
+        .steps
+        .iter()
+        .position(|s| s.kind == StepKind::Freehand);
+    let last = simulated.captures.captures.len().saturating_sub(1);
+    Session::create_whole(&args.out, meta, rig, &protocol, |session| {
+        for (i, capture) in simulated.captures.captures.iter().enumerate() {
+            // The first baseline is step 0 and the last the closing one; tests belong to no step.
+            let step = match capture.kind {
+                StepKind::Baseline if i == 0 => Some(0),
+                StepKind::Baseline if i == last => Some(protocol.steps.len() - 1),
+                StepKind::Freehand => freehand_step,
+                _ => None,
+            };
+            session.append_capture(step, capture.clone())?;
+        }
+        write_atomic_str(
+            &session.dir().join("truth.toml"),
+            &simulated.truth.to_toml_string(),
+        )?;
+        anyhow::Ok(())
+    })?;
+    outln!(
+        "wrote session {} (freehand {seconds} s: {} frames kept of {}, {} blurred; {} test poses) \
+         and truth.toml",
+        args.out.display(),
+        simulated.stats.kept,
+        simulated.stats.frames,
+        simulated.stats.blurred,
+        config.test_poses
     )?;
     Ok(())
 }

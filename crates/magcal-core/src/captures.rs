@@ -650,12 +650,7 @@ impl Header {
     }
 
     fn kind_of(&self, line: &str) -> Option<StepKind> {
-        match line.split(',').nth(self.kind_col).map(str::trim)? {
-            "baseline" => Some(StepKind::Baseline),
-            "pose" => Some(StepKind::Pose),
-            "test" => Some(StepKind::Test),
-            _ => None,
-        }
+        StepKind::parse(line.split(',').nth(self.kind_col).map(str::trim)?)
     }
 
     fn capture(&self, line: &str) -> Result<Capture, String> {
@@ -668,17 +663,12 @@ impl Header {
                 names.len()
             ));
         }
-        let kind = match cells[self.kind_col] {
-            "baseline" => StepKind::Baseline,
-            "pose" => StepKind::Pose,
-            "test" => StepKind::Test,
-            other => {
-                return Err(format!(
-                    "kind `{}` is not baseline, pose or test",
-                    quote(other)
-                ));
-            }
-        };
+        let kind = StepKind::parse(cells[self.kind_col]).ok_or_else(|| {
+            format!(
+                "kind `{}` is not baseline, pose, test or freehand",
+                quote(cells[self.kind_col])
+            )
+        })?;
         let number = |col: usize| -> Result<Option<f64>, String> {
             let cell = cells[col];
             if cell.is_empty() {
@@ -727,6 +717,10 @@ impl Header {
         } else {
             None
         };
+        if kind == StepKind::Freehand && pose.is_some() {
+            // Freehand frames have no known pose (SPEC §10): a pose here is another kind's row.
+            return Err("a freehand row has no pose: its columns x_m … hz must be empty".into());
+        }
         let n_frames = match number(self.pose_cols[6])? {
             None => 1,
             Some(v) if v >= 1.0 && v.fract() == 0.0 && v <= u32::MAX as f64 => v as u32,
@@ -862,6 +856,44 @@ mod tests {
             let back = CaptureSet::read_csv(buf.as_slice(), "mem").unwrap();
             assert_eq!(back, set);
         }
+    }
+
+    #[test]
+    fn freehand_rows_have_no_pose_and_round_trip() {
+        let mut set = sample(true);
+        set.captures.push(Capture {
+            kind: StepKind::Freehand,
+            pose: None,
+            n_frames: 1,
+            mean_counts: (0..15).map(|i| 36100.0 + i as f64).collect(),
+            std_counts: None,
+            t_s: Some(12.5),
+        });
+        let mut buf = Vec::new();
+        set.write_csv(&mut buf).unwrap();
+        let text = String::from_utf8(buf).unwrap();
+        let row = text.lines().last().unwrap();
+        assert!(row.starts_with("freehand,,,,,,,1,12.500,"), "{row}");
+        let back = CaptureSet::read_csv(text.as_bytes(), "mem").unwrap();
+        assert_eq!(back.captures[2], set.captures[2]);
+        // Not a calibration pose: the poses are still those of the platform.
+        assert_eq!(back.poses().count(), 2);
+        // A freehand row with a pose is another kind's row.
+        let bad = text.replace("freehand,,,,,,,1", "freehand,0.1,0.1,0,1,0,0,1");
+        let err = CaptureSet::read_csv(bad.as_bytes(), "bad.csv")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("bad.csv")
+                && err.contains("line 4")
+                && err.contains("freehand row has no pose"),
+            "{err}"
+        );
+        let unknown = text.replace("freehand,,,,,,,1", "wave,,,,,,,1");
+        let err = CaptureSet::read_csv(unknown.as_bytes(), "u.csv")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("baseline, pose, test or freehand"), "{err}");
     }
 
     #[test]

@@ -15,6 +15,8 @@ pub mod estimated_noise;
 pub mod evaluation;
 pub mod fit_choice;
 pub mod fit_history;
+pub mod freehand;
+pub mod freehand_path;
 pub mod health;
 pub mod holder;
 pub mod localization;

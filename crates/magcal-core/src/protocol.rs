@@ -21,7 +21,7 @@ pub const PAPER_WITH_TEST_PROTOCOL_TOML: &str =
 
 /// The compiled-in protocols: the name that selects each (wherever a protocol path is taken)
 /// and what it is.
-pub const BUILTIN_PROTOCOLS: [(&str, &str); 2] = [
+pub const BUILTIN_PROTOCOLS: [(&str, &str); 3] = [
     (
         "paper",
         "built-in paper protocol (99 poses, a baseline at each change of height)",
@@ -29,6 +29,10 @@ pub const BUILTIN_PROTOCOLS: [(&str, &str); 2] = [
     (
         "paper-with-test",
         "built-in paper protocol + held-out test pass (99 + 33 poses, baselines between heights)",
+    ),
+    (
+        "freehand",
+        "built-in freehand recording (2 minutes by hand, 10 frames a second, no platform)",
     ),
 ];
 
@@ -61,6 +65,8 @@ pub enum StepKind {
     Pose,
     /// A held-out pose, for evaluation only.
     Test,
+    /// A frame kept while the magnet moved freely (SPEC §5.2): no known pose.
+    Freehand,
 }
 
 impl StepKind {
@@ -69,7 +75,20 @@ impl StepKind {
             StepKind::Baseline => "baseline",
             StepKind::Pose => "pose",
             StepKind::Test => "test",
+            StepKind::Freehand => "freehand",
         }
+    }
+
+    /// The kind a captures row or a protocol names (`as_str`'s words).
+    pub fn parse(word: &str) -> Option<StepKind> {
+        [
+            StepKind::Baseline,
+            StepKind::Pose,
+            StepKind::Test,
+            StepKind::Freehand,
+        ]
+        .into_iter()
+        .find(|k| k.as_str() == word)
     }
 }
 
@@ -154,6 +173,22 @@ impl Step {
             baseline_reason: Some(reason),
         }
     }
+
+    /// The one step of a freehand protocol: its captures are the frames kept while the
+    /// magnet moves (SPEC §5.2), each the mean of `frames` consecutive frames.
+    fn freehand(settings: &FreehandSettings, frames: u32) -> Step {
+        Step {
+            kind: StepKind::Freehand,
+            pose: None,
+            frames,
+            height_index: None,
+            label: format!(
+                "Freehand: move the magnet slowly through the volume ({:.0} s)",
+                settings.duration_s
+            ),
+            baseline_reason: None,
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -171,6 +206,52 @@ pub struct Protocol {
     pub mounts: Vec<Mount>,
     /// What the protocol says about its fixture (`[fixture]`, optional; SPEC §11.1).
     pub fixture: Fixture,
+    /// A freehand protocol's settings (`kind = "freehand"`, SPEC §5.2); `None`: the platform.
+    pub freehand: Option<FreehandSettings>,
+}
+
+/// How a freehand recording keeps its frames (SPEC §5.2).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FreehandSettings {
+    /// How long the operator moves the magnet.
+    pub duration_s: f64,
+    /// Captures kept per second, at most (a steady rate, whatever the link's).
+    pub keep_rate_hz: f64,
+    /// A frame blurs when the change from the frame before, RMS over the channels in units of
+    /// each channel's noise (√2 σ, so a still magnet gives about 1), is above this.
+    pub max_change_noise: f64,
+}
+
+impl Default for FreehandSettings {
+    fn default() -> Self {
+        FreehandSettings {
+            duration_s: 120.0,
+            keep_rate_hz: 10.0,
+            max_change_noise: 30.0,
+        }
+    }
+}
+
+/// What a protocol file describes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum ProtocolKind {
+    /// Poses placed on the platform (the default).
+    #[default]
+    Platform,
+    /// The magnet moved by hand, no poses (SPEC §5.2).
+    Freehand,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FreehandFile {
+    #[serde(default)]
+    duration_s: Option<f64>,
+    #[serde(default)]
+    keep_rate_hz: Option<f64>,
+    #[serde(default)]
+    max_change_noise: Option<f64>,
 }
 
 /// A mount of the fixture that holds the magnet with a roll about its geometric axis: poses
@@ -222,6 +303,10 @@ struct FixtureFile {
 #[serde(deny_unknown_fields)]
 struct ProtocolFile {
     name: String,
+    #[serde(default)]
+    kind: ProtocolKind,
+    #[serde(default)]
+    freehand: Option<FreehandFile>,
     frames_per_pose: u32,
     #[serde(default)]
     baseline_frames: Option<u32>,
@@ -285,6 +370,21 @@ impl Protocol {
             .unwrap_or_else(|e| panic!("built-in protocol is invalid: {e}"))
     }
 
+    /// A freehand protocol (SPEC §5.2): a baseline, the freehand recording with `settings`
+    /// (one frame per capture), a closing baseline; refused when a setting is out of range.
+    pub fn freehand(settings: FreehandSettings) -> Result<Protocol, ProtocolError> {
+        let text = format!(
+            "name = \"freehand {:.0} s\"\nkind = \"freehand\"\nframes_per_pose = 1\n\
+             baseline_frames = 100\nfinal_baseline = true\n\n[freehand]\nduration_s = {:?}\n\
+             keep_rate_hz = {:?}\nmax_change_noise = {:?}\n",
+            settings.duration_s,
+            settings.duration_s,
+            settings.keep_rate_hz,
+            settings.max_change_noise
+        );
+        Protocol::from_toml_str(&text, "built-in freehand")
+    }
+
     pub fn load(path: &Path) -> Result<Protocol, ProtocolError> {
         let text = std::fs::read_to_string(path).map_err(|source| ProtocolError::Io {
             path: path.to_path_buf(),
@@ -302,6 +402,9 @@ impl Protocol {
             Some(p) if p.as_os_str() == "paper" || p.as_os_str() == "default" => {
                 Ok(Protocol::default_protocol())
             }
+            Some(p) if p.as_os_str() == "freehand" => {
+                Protocol::freehand(FreehandSettings::default())
+            }
             Some(p) if p.as_os_str() == "paper-with-test" => {
                 Protocol::from_toml_str(PAPER_WITH_TEST_PROTOCOL_TOML, "built-in paper-with-test")
             }
@@ -309,247 +412,31 @@ impl Protocol {
         }
     }
 
+    /// Parses and expands a protocol file, one step after another: the `[fixture]` text, the
+    /// frame counts, the poses (the grid's, then the explicit ones; or the one freehand step),
+    /// the baselines around them, the mounts.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Protocol, ProtocolError> {
         let file: ProtocolFile = toml::from_str(text).map_err(|e| ProtocolError::Parse {
             origin: origin.to_string(),
             message: crate::toml_error::describe(&e, text),
         })?;
-        let invalid = |field: String, message: String| ProtocolError::Invalid {
-            origin: origin.to_string(),
-            field,
-            message,
+        let at = Origin(origin);
+        let fixture = parse_fixture(file.fixture.as_ref(), &at)?;
+        let baseline_frames = parse_frames(&file, &at)?;
+        let freehand = parse_freehand(&file, &at)?;
+        let poses = match &freehand {
+            Some(settings) => vec![Step::freehand(settings, file.frames_per_pose)],
+            None => {
+                let mut poses = grid_poses(&file, &at)?;
+                poses.extend(explicit_poses(&file, &at)?);
+                poses
+            }
         };
-        let mut fixture = Fixture::default();
-        if let Some(hint) = file.fixture.and_then(|f| f.misplacement_hint) {
-            let hint = hint.trim().to_string();
-            if hint.is_empty()
-                || hint.chars().count() > MAX_FIXTURE_TEXT_CHARS
-                || hint.chars().any(char::is_control)
-            {
-                return Err(invalid(
-                    "fixture.misplacement_hint".into(),
-                    format!(
-                        "must be one line of 1 to {MAX_FIXTURE_TEXT_CHARS} characters, got {} \
-                         characters",
-                        hint.chars().count()
-                    ),
-                ));
-            }
-            fixture.misplacement_hint = Some(hint);
-        }
-        if file.frames_per_pose == 0 {
-            return Err(invalid(
-                "frames_per_pose".into(),
-                "must be at least 1".into(),
-            ));
-        }
-        let baseline_frames = file.baseline_frames.unwrap_or(file.frames_per_pose);
-        if baseline_frames == 0 {
-            return Err(invalid(
-                "baseline_frames".into(),
-                "must be at least 1".into(),
-            ));
-        }
-        let grid_steps = file
-            .heights_m
-            .len()
-            .saturating_mul(file.points_xz_m.len())
-            .saturating_mul(file.directions.len().max(1));
-        let steps_total = grid_steps.saturating_add(file.poses.len());
-        if steps_total > MAX_STEPS {
-            return Err(invalid(
-                "heights_m/points_xz_m/directions/poses".into(),
-                format!("{steps_total} steps; a protocol has at most {MAX_STEPS}"),
-            ));
-        }
-        for (i, h) in file.heights_m.iter().enumerate() {
-            if !h.is_finite() {
-                return Err(invalid(format!("heights_m[{i}]"), "not finite".into()));
-            }
-            // A pose's height index is found by value, so two equal heights would regroup.
-            if file.heights_m[..i].contains(h) {
-                return Err(invalid(
-                    format!("heights_m[{i}]"),
-                    format!("{h} m is listed twice"),
-                ));
-            }
-        }
-        for (i, p) in file.points_xz_m.iter().enumerate() {
-            if p.iter().any(|v| !v.is_finite()) {
-                return Err(invalid(format!("points_xz_m[{i}]"), "not finite".into()));
-            }
-        }
-        let mut directions = Vec::new();
-        for (i, d) in file.directions.iter().enumerate() {
-            let v = Vector3::from(*d);
-            if !v.iter().all(|x| x.is_finite()) || !(1e-9..1e9).contains(&v.norm()) {
-                return Err(invalid(
-                    format!("directions[{i}]"),
-                    "must be a finite non-zero vector".into(),
-                ));
-            }
-            directions.push(crate::physics::unit_direction(v));
-        }
-        let grid = !file.points_xz_m.is_empty() || !file.directions.is_empty();
-        if grid
-            && (file.heights_m.is_empty() || file.points_xz_m.is_empty() || directions.is_empty())
-        {
-            return Err(invalid(
-                "heights_m/points_xz_m/directions".into(),
-                "a grid needs all three lists non-empty".into(),
-            ));
-        }
-
-        if file.baseline_at_height_change && file.heights_m.is_empty() {
-            return Err(invalid(
-                "baseline_at_height_change".into(),
-                "needs heights_m (a pose's height is looked up there)".into(),
-            ));
-        }
-
-        // The poses in order (grid, then explicit); the baselines are added around them below.
-        let mut poses = Vec::new();
-        let grid_heights: &[f64] = if grid { &file.heights_m } else { &[] };
-        for (hi, &y) in grid_heights.iter().enumerate() {
-            for (pi, p) in file.points_xz_m.iter().enumerate() {
-                for d in &directions {
-                    let position = Vector3::new(p[0], y, p[1]);
-                    poses.push(Step {
-                        kind: StepKind::Pose,
-                        pose: Some(MagnetPose::new(position, *d)),
-                        frames: file.frames_per_pose,
-                        height_index: Some(hi),
-                        label: format!(
-                            "h{} p{:02} {}  (x {:+.0}, y {:.0}, z {:+.0} mm)",
-                            hi + 1,
-                            pi + 1,
-                            axis_name(d),
-                            p[0] * 1e3,
-                            y * 1e3,
-                            p[1] * 1e3
-                        ),
-                        baseline_reason: None,
-                    });
-                }
-            }
-        }
-        for (i, p) in file.poses.iter().enumerate() {
-            let position = Vector3::from(p.position_m);
-            let direction = Vector3::from(p.direction);
-            if !position
-                .iter()
-                .chain(direction.iter())
-                .all(|v| v.is_finite())
-                || !(1e-9..1e9).contains(&direction.norm())
-            {
-                return Err(invalid(
-                    format!("poses[{i}]"),
-                    "position and direction must be finite, direction non-zero (and shorter than 1e9)".into(),
-                ));
-            }
-            if p.kind == StepKind::Baseline {
-                return Err(invalid(
-                    format!("poses[{i}].kind"),
-                    "baselines are added automatically".into(),
-                ));
-            }
-            if p.frames == Some(0) {
-                return Err(invalid(
-                    format!("poses[{i}].frames"),
-                    "must be at least 1".into(),
-                ));
-            }
-            let direction = crate::physics::unit_direction(direction);
-            poses.push(Step {
-                kind: p.kind,
-                pose: Some(MagnetPose::new(position, direction)),
-                frames: p.frames.unwrap_or(file.frames_per_pose),
-                height_index: file
-                    .heights_m
-                    .iter()
-                    .position(|h| (h - position.y).abs() < 1e-9),
-                label: p.label.clone().unwrap_or_else(|| {
-                    format!(
-                        "{} {} {}  (x {:+.0}, y {:.0}, z {:+.0} mm)",
-                        p.kind.as_str(),
-                        i + 1,
-                        axis_name(&direction),
-                        position.x * 1e3,
-                        position.y * 1e3,
-                        position.z * 1e3
-                    )
-                }),
-                baseline_reason: None,
-            });
-        }
         if poses.is_empty() {
-            return Err(invalid("poses".into(), "the protocol has no poses".into()));
+            return Err(at.invalid("poses", "the protocol has no poses".into()));
         }
-
-        let mut steps = Vec::with_capacity(poses.len() + 2);
-        steps.push(Step::baseline(BaselineReason::Start, baseline_frames));
-        let pose_count = poses.len();
-        let mut previous_height: Option<Option<usize>> = None;
-        for pose in poses {
-            // Not before the first pose: the opening baseline is just before it.
-            if file.baseline_at_height_change
-                && let Some(next_height_index) = pose.height_index
-                && previous_height.is_some_and(|h| h != pose.height_index)
-            {
-                steps.push(Step::baseline(
-                    BaselineReason::HeightChange {
-                        next_height_index,
-                        test: pose.kind == StepKind::Test,
-                    },
-                    baseline_frames,
-                ));
-            }
-            previous_height = Some(pose.height_index);
-            steps.push(pose);
-        }
-        // The poses were counted against MAX_STEPS above; these baselines can double them.
-        let inserted = steps.len() - 1 - pose_count;
-        if pose_count + inserted > MAX_STEPS {
-            return Err(invalid(
-                "baseline_at_height_change".into(),
-                format!(
-                    "{pose_count} poses and {inserted} baselines between them; a protocol has at most {MAX_STEPS} steps"
-                ),
-            ));
-        }
-        if file.final_baseline {
-            steps.push(Step::baseline(BaselineReason::End, baseline_frames));
-        }
-        let mut mounts = Vec::with_capacity(file.mounts.len());
-        for (i, m) in file.mounts.iter().enumerate() {
-            let v = Vector3::from(m.direction);
-            if v.iter().any(|c| !c.is_finite()) || v.norm() < 1e-9 {
-                return Err(invalid(
-                    format!("mounts[{i}].direction"),
-                    "must be a finite, non-zero vector".into(),
-                ));
-            }
-            if !(m.roll_deg.is_finite() && m.roll_deg.abs() <= 360.0) {
-                return Err(invalid(
-                    format!("mounts[{i}].roll_deg"),
-                    format!("{} is not an angle within ±360°", m.roll_deg),
-                ));
-            }
-            let direction = crate::physics::unit_direction(v);
-            if mounts
-                .iter()
-                .any(|o: &Mount| (o.direction - direction).norm() < 1e-6)
-            {
-                return Err(invalid(
-                    format!("mounts[{i}].direction"),
-                    "is declared twice".into(),
-                ));
-            }
-            mounts.push(Mount {
-                direction,
-                roll_deg: m.roll_deg,
-            });
-        }
+        let steps = with_baselines(poses, &file, baseline_frames, &at)?;
+        let mounts = parse_mounts(&file.mounts, &at)?;
         Ok(Protocol {
             name: file.name,
             frames_per_pose: file.frames_per_pose,
@@ -559,6 +446,7 @@ impl Protocol {
             steps,
             mounts,
             fixture,
+            freehand,
         })
     }
 
@@ -580,6 +468,9 @@ impl Protocol {
             "baseline_at_height_change = {}\n",
             self.baseline_at_height_change
         ));
+        if self.freehand.is_some() {
+            out.push_str("kind = \"freehand\"\n");
+        }
         let heights: Vec<String> = self.heights_m.iter().map(|h| format!("{h:?}")).collect();
         out.push_str(&format!("heights_m = [{}]\n", heights.join(", ")));
         for step in &self.steps {
@@ -610,6 +501,12 @@ impl Protocol {
                 toml::Value::String(hint.clone())
             ));
         }
+        if let Some(f) = &self.freehand {
+            out.push_str(&format!(
+                "\n[freehand]\nduration_s = {:?}\nkeep_rate_hz = {:?}\nmax_change_noise = {:?}\n",
+                f.duration_s, f.keep_rate_hz, f.max_change_noise
+            ));
+        }
         out
     }
 
@@ -620,6 +517,323 @@ impl Protocol {
             .filter(|s| s.kind != StepKind::Baseline)
             .count()
     }
+}
+
+/// Where a protocol came from, for its errors.
+struct Origin<'a>(&'a str);
+
+impl Origin<'_> {
+    fn invalid(&self, field: impl Into<String>, message: String) -> ProtocolError {
+        ProtocolError::Invalid {
+            origin: self.0.to_string(),
+            field: field.into(),
+            message,
+        }
+    }
+}
+
+fn parse_fixture(file: Option<&FixtureFile>, at: &Origin) -> Result<Fixture, ProtocolError> {
+    let mut fixture = Fixture::default();
+    if let Some(hint) = file.and_then(|f| f.misplacement_hint.as_ref()) {
+        let hint = hint.trim().to_string();
+        if hint.is_empty()
+            || hint.chars().count() > MAX_FIXTURE_TEXT_CHARS
+            || hint.chars().any(char::is_control)
+        {
+            return Err(at.invalid(
+                "fixture.misplacement_hint",
+                format!(
+                    "must be one line of 1 to {MAX_FIXTURE_TEXT_CHARS} characters, got {} \
+                     characters",
+                    hint.chars().count()
+                ),
+            ));
+        }
+        fixture.misplacement_hint = Some(hint);
+    }
+    Ok(fixture)
+}
+
+/// Checks the frame counts; returns the baseline's (the poses' when not given).
+fn parse_frames(file: &ProtocolFile, at: &Origin) -> Result<u32, ProtocolError> {
+    if file.frames_per_pose == 0 {
+        return Err(at.invalid("frames_per_pose", "must be at least 1".into()));
+    }
+    let baseline_frames = file.baseline_frames.unwrap_or(file.frames_per_pose);
+    if baseline_frames == 0 {
+        return Err(at.invalid("baseline_frames", "must be at least 1".into()));
+    }
+    Ok(baseline_frames)
+}
+
+/// The freehand settings of a `kind = "freehand"` protocol (SPEC §5.2); `None` for a
+/// platform protocol. A freehand protocol places no poses, so the grid's and the explicit
+/// poses' keys are refused there.
+fn parse_freehand(
+    file: &ProtocolFile,
+    at: &Origin,
+) -> Result<Option<FreehandSettings>, ProtocolError> {
+    match (file.kind, &file.freehand) {
+        (ProtocolKind::Platform, None) => Ok(None),
+        (ProtocolKind::Platform, Some(_)) => Err(at.invalid(
+            "freehand",
+            "a [freehand] table needs kind = \"freehand\"".into(),
+        )),
+        (ProtocolKind::Freehand, settings) => {
+            if !file.points_xz_m.is_empty()
+                || !file.directions.is_empty()
+                || !file.poses.is_empty()
+                || file.baseline_at_height_change
+            {
+                return Err(at.invalid(
+                    "kind",
+                    "a freehand protocol places no poses: points_xz_m, directions, [[poses]] \
+                     and baseline_at_height_change are for kind = \"platform\""
+                        .into(),
+                ));
+            }
+            let f = settings
+                .as_ref()
+                .map_or_else(FreehandSettings::default, |s| {
+                    let d = FreehandSettings::default();
+                    FreehandSettings {
+                        duration_s: s.duration_s.unwrap_or(d.duration_s),
+                        keep_rate_hz: s.keep_rate_hz.unwrap_or(d.keep_rate_hz),
+                        max_change_noise: s.max_change_noise.unwrap_or(d.max_change_noise),
+                    }
+                });
+            for (field, value, range) in [
+                ("freehand.duration_s", f.duration_s, 1.0..=86_400.0),
+                ("freehand.keep_rate_hz", f.keep_rate_hz, 0.01..=10_000.0),
+                ("freehand.max_change_noise", f.max_change_noise, 1.0..=1e6),
+            ] {
+                if !range.contains(&value) {
+                    return Err(at.invalid(
+                        field,
+                        format!("{value} is not within {} … {}", range.start(), range.end()),
+                    ));
+                }
+            }
+            Ok(Some(f))
+        }
+    }
+}
+
+/// The platform grid's poses (heights × points × directions), in that order.
+fn grid_poses(file: &ProtocolFile, at: &Origin) -> Result<Vec<Step>, ProtocolError> {
+    let grid_steps = file
+        .heights_m
+        .len()
+        .saturating_mul(file.points_xz_m.len())
+        .saturating_mul(file.directions.len().max(1));
+    let steps_total = grid_steps.saturating_add(file.poses.len());
+    if steps_total > MAX_STEPS {
+        return Err(at.invalid(
+            "heights_m/points_xz_m/directions/poses",
+            format!("{steps_total} steps; a protocol has at most {MAX_STEPS}"),
+        ));
+    }
+    for (i, h) in file.heights_m.iter().enumerate() {
+        if !h.is_finite() {
+            return Err(at.invalid(format!("heights_m[{i}]"), "not finite".into()));
+        }
+        // A pose's height index is found by value, so two equal heights would regroup.
+        if file.heights_m[..i].contains(h) {
+            return Err(at.invalid(format!("heights_m[{i}]"), format!("{h} m is listed twice")));
+        }
+    }
+    for (i, p) in file.points_xz_m.iter().enumerate() {
+        if p.iter().any(|v| !v.is_finite()) {
+            return Err(at.invalid(format!("points_xz_m[{i}]"), "not finite".into()));
+        }
+    }
+    let mut directions = Vec::new();
+    for (i, d) in file.directions.iter().enumerate() {
+        let v = Vector3::from(*d);
+        if !v.iter().all(|x| x.is_finite()) || !(1e-9..1e9).contains(&v.norm()) {
+            return Err(at.invalid(
+                format!("directions[{i}]"),
+                "must be a finite non-zero vector".into(),
+            ));
+        }
+        directions.push(crate::physics::unit_direction(v));
+    }
+    let grid = !file.points_xz_m.is_empty() || !file.directions.is_empty();
+    if grid && (file.heights_m.is_empty() || file.points_xz_m.is_empty() || directions.is_empty()) {
+        return Err(at.invalid(
+            "heights_m/points_xz_m/directions",
+            "a grid needs all three lists non-empty".into(),
+        ));
+    }
+    if file.baseline_at_height_change && file.heights_m.is_empty() {
+        return Err(at.invalid(
+            "baseline_at_height_change",
+            "needs heights_m (a pose's height is looked up there)".into(),
+        ));
+    }
+    let mut poses = Vec::new();
+    let grid_heights: &[f64] = if grid { &file.heights_m } else { &[] };
+    for (hi, &y) in grid_heights.iter().enumerate() {
+        for (pi, p) in file.points_xz_m.iter().enumerate() {
+            for d in &directions {
+                let position = Vector3::new(p[0], y, p[1]);
+                poses.push(Step {
+                    kind: StepKind::Pose,
+                    pose: Some(MagnetPose::new(position, *d)),
+                    frames: file.frames_per_pose,
+                    height_index: Some(hi),
+                    label: format!(
+                        "h{} p{:02} {}  (x {:+.0}, y {:.0}, z {:+.0} mm)",
+                        hi + 1,
+                        pi + 1,
+                        axis_name(d),
+                        p[0] * 1e3,
+                        y * 1e3,
+                        p[1] * 1e3
+                    ),
+                    baseline_reason: None,
+                });
+            }
+        }
+    }
+    Ok(poses)
+}
+
+/// The `[[poses]]` listed one by one, after the grid's.
+fn explicit_poses(file: &ProtocolFile, at: &Origin) -> Result<Vec<Step>, ProtocolError> {
+    let mut poses = Vec::with_capacity(file.poses.len());
+    for (i, p) in file.poses.iter().enumerate() {
+        let position = Vector3::from(p.position_m);
+        let direction = Vector3::from(p.direction);
+        if !position
+            .iter()
+            .chain(direction.iter())
+            .all(|v| v.is_finite())
+            || !(1e-9..1e9).contains(&direction.norm())
+        {
+            return Err(at.invalid(
+                format!("poses[{i}]"),
+                "position and direction must be finite, direction non-zero (and shorter than 1e9)"
+                    .into(),
+            ));
+        }
+        if matches!(p.kind, StepKind::Baseline | StepKind::Freehand) {
+            return Err(at.invalid(
+                format!("poses[{i}].kind"),
+                format!(
+                    "{} steps are not listed as poses ({})",
+                    p.kind.as_str(),
+                    if p.kind == StepKind::Baseline {
+                        "baselines are added automatically"
+                    } else {
+                        "a freehand protocol says kind = \"freehand\" at the top"
+                    }
+                ),
+            ));
+        }
+        if p.frames == Some(0) {
+            return Err(at.invalid(format!("poses[{i}].frames"), "must be at least 1".into()));
+        }
+        let direction = crate::physics::unit_direction(direction);
+        poses.push(Step {
+            kind: p.kind,
+            pose: Some(MagnetPose::new(position, direction)),
+            frames: p.frames.unwrap_or(file.frames_per_pose),
+            height_index: file
+                .heights_m
+                .iter()
+                .position(|h| (h - position.y).abs() < 1e-9),
+            label: p.label.clone().unwrap_or_else(|| {
+                format!(
+                    "{} {} {}  (x {:+.0}, y {:.0}, z {:+.0} mm)",
+                    p.kind.as_str(),
+                    i + 1,
+                    axis_name(&direction),
+                    position.x * 1e3,
+                    position.y * 1e3,
+                    position.z * 1e3
+                )
+            }),
+            baseline_reason: None,
+        });
+    }
+    Ok(poses)
+}
+
+/// The poses with the baselines around them: one at the start, one before each change of
+/// height (`baseline_at_height_change`), one at the end (`final_baseline`).
+fn with_baselines(
+    poses: Vec<Step>,
+    file: &ProtocolFile,
+    baseline_frames: u32,
+    at: &Origin,
+) -> Result<Vec<Step>, ProtocolError> {
+    let mut steps = Vec::with_capacity(poses.len() + 2);
+    steps.push(Step::baseline(BaselineReason::Start, baseline_frames));
+    let pose_count = poses.len();
+    let mut previous_height: Option<Option<usize>> = None;
+    for pose in poses {
+        // Not before the first pose: the opening baseline is just before it.
+        if file.baseline_at_height_change
+            && let Some(next_height_index) = pose.height_index
+            && previous_height.is_some_and(|h| h != pose.height_index)
+        {
+            steps.push(Step::baseline(
+                BaselineReason::HeightChange {
+                    next_height_index,
+                    test: pose.kind == StepKind::Test,
+                },
+                baseline_frames,
+            ));
+        }
+        previous_height = Some(pose.height_index);
+        steps.push(pose);
+    }
+    // The poses were counted against MAX_STEPS before; these baselines can double them.
+    let inserted = steps.len() - 1 - pose_count;
+    if pose_count + inserted > MAX_STEPS {
+        return Err(at.invalid(
+            "baseline_at_height_change",
+            format!(
+                "{pose_count} poses and {inserted} baselines between them; a protocol has at most {MAX_STEPS} steps"
+            ),
+        ));
+    }
+    if file.final_baseline {
+        steps.push(Step::baseline(BaselineReason::End, baseline_frames));
+    }
+    Ok(steps)
+}
+
+fn parse_mounts(files: &[MountFile], at: &Origin) -> Result<Vec<Mount>, ProtocolError> {
+    let mut mounts: Vec<Mount> = Vec::with_capacity(files.len());
+    for (i, m) in files.iter().enumerate() {
+        let v = Vector3::from(m.direction);
+        if v.iter().any(|c| !c.is_finite()) || v.norm() < 1e-9 {
+            return Err(at.invalid(
+                format!("mounts[{i}].direction"),
+                "must be a finite, non-zero vector".into(),
+            ));
+        }
+        if !(m.roll_deg.is_finite() && m.roll_deg.abs() <= 360.0) {
+            return Err(at.invalid(
+                format!("mounts[{i}].roll_deg"),
+                format!("{} is not an angle within ±360°", m.roll_deg),
+            ));
+        }
+        let direction = crate::physics::unit_direction(v);
+        if mounts
+            .iter()
+            .any(|o| (o.direction - direction).norm() < 1e-6)
+        {
+            return Err(at.invalid(format!("mounts[{i}].direction"), "is declared twice".into()));
+        }
+        mounts.push(Mount {
+            direction,
+            roll_deg: m.roll_deg,
+        });
+    }
+    Ok(mounts)
 }
 
 #[cfg(test)]
@@ -873,6 +1087,57 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(err.contains("baseline_at_height_change"), "{err}");
+    }
+
+    #[test]
+    fn a_freehand_protocol_is_one_step_between_baselines_and_round_trips() {
+        let text = "name = \"hand\"\nkind = \"freehand\"\nframes_per_pose = 2\n\
+                    baseline_frames = 50\nfinal_baseline = true\n[freehand]\nduration_s = 60.0\n";
+        let p = Protocol::from_toml_str(text, "hand.toml").unwrap();
+        let kinds: Vec<StepKind> = p.steps.iter().map(|s| s.kind).collect();
+        assert_eq!(
+            kinds,
+            [StepKind::Baseline, StepKind::Freehand, StepKind::Baseline]
+        );
+        assert!(p.steps[1].pose.is_none() && p.steps[1].frames == 2);
+        assert!(p.steps[1].label.contains("60 s"), "{}", p.steps[1].label);
+        let f = p.freehand.unwrap();
+        assert_eq!(f.duration_s, 60.0);
+        // Unset keys take the defaults.
+        assert_eq!(f.keep_rate_hz, FreehandSettings::default().keep_rate_hz);
+        let back = Protocol::from_toml_str(&p.to_toml_string(), "copy").unwrap();
+        assert_eq!(back, p);
+        // The built-in one, by name.
+        let builtin = Protocol::load_or_default(Some(Path::new("freehand"))).unwrap();
+        assert_eq!(builtin.freehand, Some(FreehandSettings::default()));
+        assert_eq!(builtin.pose_count(), 1);
+        // Errors name the field.
+        for (bad, field) in [
+            (text.replace("60.0", "0.0"), "freehand.duration_s"),
+            (
+                format!("{text}keep_rate_hz = -1.0\n"),
+                "freehand.keep_rate_hz",
+            ),
+            (
+                text.replace("kind = \"freehand\"\n", ""),
+                "a [freehand] table needs kind",
+            ),
+            (
+                text.replace("final_baseline = true\n", "final_baseline = true\nheights_m = [0.1]\npoints_xz_m = [[0.0, 0.0]]\ndirections = [[1.0, 0.0, 0.0]]\n"),
+                "places no poses",
+            ),
+        ] {
+            let err = Protocol::from_toml_str(&bad, "hand.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("hand.toml") && err.contains(field), "{err}");
+        }
+        let listed = "name = \"x\"\nframes_per_pose = 3\n[[poses]]\nkind = \"freehand\"\n\
+                      position_m = [0.0, 0.1, 0.0]\ndirection = [1.0, 0.0, 0.0]\n";
+        let err = Protocol::from_toml_str(listed, "listed.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("poses[0].kind"), "{err}");
     }
 
     #[test]

@@ -1007,7 +1007,9 @@ impl Session {
         let mut used = vec![false; self.rows.captures.len()];
         let mut captures = Vec::new();
         for state in &states {
-            if let StepState::Captured { row } = state {
+            if let StepState::Captured { row } = state
+                && self.rows.captures[*row].kind != StepKind::Freehand
+            {
                 used[*row] = true;
                 captures.push(self.rows.captures[*row].clone());
             }
@@ -1021,6 +1023,13 @@ impl Session {
         }
         for (row, capture) in self.rows.captures.iter().enumerate() {
             if !used[row] && !journaled[row] && capture.kind == StepKind::Test {
+                captures.push(capture.clone());
+            }
+        }
+        // A freehand step's captures are every frame kept (SPEC §5.2), not its latest row:
+        // all of them are used, in file order, after the steps'.
+        for (row, capture) in self.rows.captures.iter().enumerate() {
+            if !used[row] && capture.kind == StepKind::Freehand {
                 captures.push(capture.clone());
             }
         }
@@ -2083,6 +2092,41 @@ mod tests {
         // Loads back exactly what was written (4-decimal CSV precision).
         for (a, b) in eff.captures[2].mean_counts.iter().zip(&redo.mean_counts) {
             assert!((a - b).abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn a_freehand_step_keeps_every_frame_filed_under_it() {
+        let (tmp, rig, _, mut vr) = setup();
+        let protocol = Protocol::freehand(crate::protocol::FreehandSettings::default()).unwrap();
+        let dir = tmp.path().join("hand");
+        let mut s = Session::create(&dir, SessionMeta::default(), &rig, &protocol).unwrap();
+        vr.place_magnet(None);
+        s.append_capture(Some(0), vr.capture(StepKind::Baseline, None, 3))
+            .unwrap();
+        let mut frames = Vec::new();
+        for i in 0..5 {
+            vr.set_true_pose(Some(crate::physics::MagnetPose::new(
+                nalgebra::Vector3::new(0.01 * i as f64, 0.15, 0.0),
+                nalgebra::Vector3::x(),
+            )));
+            let mut c = vr.capture(StepKind::Freehand, None, 1);
+            c.std_counts = None;
+            frames.push(c.clone());
+            // Filed as it is kept: a crash loses at most the frame in progress.
+            s.append_capture(Some(1), c).unwrap();
+        }
+        drop(s);
+        let s = Session::open(&dir).unwrap();
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+        assert_eq!(s.next_missing_step(), Some(2));
+        let eff = s.effective_captures();
+        let kinds: Vec<StepKind> = eff.captures.iter().map(|c| c.kind).collect();
+        assert_eq!(kinds[0], StepKind::Baseline);
+        assert_eq!(kinds[1..], [StepKind::Freehand; 5]);
+        for (a, b) in eff.captures[1..].iter().zip(&frames) {
+            assert!(a.pose.is_none());
+            assert!((a.mean_counts[0] - b.mean_counts[0]).abs() < 1e-4);
         }
     }
 

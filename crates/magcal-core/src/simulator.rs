@@ -538,6 +538,15 @@ impl VirtualRig {
         self.nominal.sensor_count()
     }
 
+    /// Changes the truth after the rig was made (a sensor knocked, a gain that drifted: what
+    /// a later check must notice, `change_check`) and reads the magnet with the changed array
+    /// from then on. The offsets stay those in `offset_counts`.
+    pub fn change_truth(&mut self, change: impl FnOnce(&mut Truth)) {
+        change(&mut self.truth);
+        self.model = self.truth.array_model();
+        self.ideal_counts = self.model.predict_raw_counts(self.true_pose.as_ref());
+    }
+
     /// Where the magnet really is (`None`: removed).
     pub fn true_pose(&self) -> Option<MagnetPose> {
         self.true_pose

@@ -407,6 +407,13 @@ pub enum MagnetScript {
     Hold(Option<MagnetPose>),
     /// An operator walks the protocol.
     Walk(ProtocolWalk),
+    /// The magnet away for `away_s` (a baseline), then moved by hand along `path` for
+    /// `duration_s` (SPEC §5.2), then away again.
+    Freehand {
+        path: Box<crate::freehand_path::FreehandPath>,
+        away_s: f64,
+        duration_s: f64,
+    },
 }
 
 /// Something the virtual operator did, for the device's log.
@@ -501,6 +508,9 @@ impl VirtualDevice {
         match &self.script {
             MagnetScript::Hold(_) => 0.0,
             MagnetScript::Walk(w) => w.duration_s(),
+            MagnetScript::Freehand {
+                away_s, duration_s, ..
+            } => 2.0 * away_s + duration_s,
         }
     }
 
@@ -550,6 +560,35 @@ impl VirtualDevice {
                 };
                 self.phase = Some(point.phase);
                 event
+            }
+            MagnetScript::Freehand {
+                path,
+                away_s,
+                duration_s,
+            } => {
+                let moving = t_s >= *away_s && t_s < away_s + duration_s;
+                let pose = moving.then(|| path.pose_at(t_s - away_s));
+                self.rig.set_true_pose(pose);
+                // The phases say when the hand came and went: one event each.
+                let phase = if moving {
+                    WalkPhase::Moving { to_step: 1 }
+                } else if t_s < *away_s {
+                    WalkPhase::Dwell { step: 0 }
+                } else {
+                    WalkPhase::Done
+                };
+                let changed = self.phase.as_ref() != Some(&phase);
+                self.phase = Some(phase.clone());
+                match (phase, changed) {
+                    (_, false) => None,
+                    (WalkPhase::Dwell { .. }, true) => Some(DeviceEvent::Placed {
+                        step: 0,
+                        label: "magnet away (baseline)".into(),
+                        true_pose: None,
+                    }),
+                    (WalkPhase::Moving { to_step }, true) => Some(DeviceEvent::Moving { to_step }),
+                    (_, true) => Some(DeviceEvent::Finished),
+                }
             }
         }
     }
