@@ -35,6 +35,7 @@
 //! Costs are sums of squared residuals in counts², residual = model − measured signal.
 
 pub mod bundle_adjustment;
+pub mod freehand;
 pub mod joint;
 pub mod mounts;
 pub mod offsets;

@@ -11,6 +11,7 @@ mod calibration_microtesla;
 mod calibration_simulated;
 mod end_to_end;
 mod firmware_header;
+mod freehand;
 mod fuzz_findings;
 mod health_drift;
 mod health_faults;

@@ -1,0 +1,486 @@
+//! The fit with unknown poses (SPEC §6.2): a freehand recording calibrates the array without
+//! the platform.
+//!
+//! Every kept frame is first located with the rig's nominal model (the initial pose); the
+//! bundle adjustment then estimates every pose (5 unknowns) with the sensors, under a weak
+//! prior about the initial poses. The data cannot see where the whole picture sits: turning,
+//! shifting or (for a point dipole, whose field falls as 1/R³, with the gains free) scaling
+//! every sensor and pose together explains the readings as well. That frame is fixed
+//! explicitly afterwards, by the similarity transform that puts the fit onto a reference:
+//! the rig's nominal layout, the anchor poses placed on the platform, or an earlier bundle's
+//! sensors. The magnet's known moment fixes the gains' scale only together with that frame.
+
+use std::ops::ControlFlow;
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::calibration::{
+    BundleOptions, CalibrationError, CalibrationInput, CalibrationResult, FitOptions, Method,
+    ParameterStd, SensorParams, calibrate,
+};
+use crate::captures::{Capture, CaptureSet};
+use crate::localization::{LocateOptions, RawLocator};
+use crate::model::ArrayModel;
+use crate::physics::MagnetPose;
+use crate::protocol::StepKind;
+use crate::rig::Rig;
+
+#[derive(Debug, thiserror::Error)]
+pub enum FreehandFitError {
+    #[error("freehand fit: no baseline capture (the frames are located against it)")]
+    NoBaseline,
+    #[error(
+        "freehand fit: {located} of {frames} freehand frames located with the nominal model; \
+         at least {needed} are needed"
+    )]
+    TooFewLocated {
+        frames: usize,
+        located: usize,
+        needed: usize,
+    },
+    #[error("freehand fit: the frame by {frame} needs {needed}, got {got}")]
+    Frame {
+        frame: &'static str,
+        needed: &'static str,
+        got: usize,
+    },
+    #[error("freehand fit: the reference has {reference} sensors, the rig {rig}")]
+    ReferenceSensors { reference: usize, rig: usize },
+    #[error("freehand fit: locating with the nominal model: {0}")]
+    Locate(#[from] crate::localization::LocateError),
+    #[error("freehand fit: {0}")]
+    Calibration(#[from] CalibrationError),
+}
+
+/// How the frame the data cannot see is fixed.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameChoice {
+    /// The sensors' fitted positions put as near as a similarity can to the rig's nominal
+    /// ones (the technician's drawing, its scatter averaged over the array).
+    NominalLayout,
+    /// The `pose` rows of the captures (the magnet placed on the platform at known poses, at
+    /// least 3 not on one line) put as near as a similarity can to their nominal positions.
+    Anchors,
+    /// The sensors put as near as a similarity can to these (an earlier bundle's), rig order.
+    HeldSensors {
+        positions_m: Vec<Vector3<f64>>,
+        name: String,
+    },
+}
+
+impl FrameChoice {
+    /// What the bundle records and the summary says: "nominal layout", "3 anchor poses", ….
+    pub fn describe(&self, anchors: usize) -> String {
+        match self {
+            FrameChoice::NominalLayout => "nominal layout".into(),
+            FrameChoice::Anchors => format!("{anchors} anchor poses"),
+            FrameChoice::HeldSensors { name, .. } => format!("sensors of {name}"),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct FreehandOptions {
+    pub frame: FrameChoice,
+    /// Prior σ of each coordinate of a pose about where the nominal model located it: weak,
+    /// the nominal model is off by millimetres and the data see the pose far better.
+    pub prior_position_m: f64,
+    /// Prior σ of a pose's direction about the located one.
+    pub prior_angle_rad: f64,
+    /// Frames whose nominal fix leaves more than this share of the signal unexplained are not
+    /// used (a blur the recorder let through, a second magnet).
+    pub max_relative_residual: f64,
+    /// LM iterations of the bundle stage.
+    pub max_iterations: usize,
+}
+
+impl Default for FreehandOptions {
+    fn default() -> Self {
+        FreehandOptions {
+            frame: FrameChoice::NominalLayout,
+            prior_position_m: 0.05,
+            prior_angle_rad: 30f64.to_radians(),
+            max_relative_residual: 0.5,
+            max_iterations: 50,
+        }
+    }
+}
+
+/// The similarity x ↦ s R x + t that fixed the frame, and how well the reference fitted.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameTransform {
+    pub rotation: Matrix3<f64>,
+    pub translation_m: Vector3<f64>,
+    pub scale: f64,
+    /// RMS distance of the reference points from the transformed fitted ones.
+    pub residual_rms_m: f64,
+    pub points: usize,
+}
+
+impl FrameTransform {
+    pub fn apply(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        self.scale * self.rotation * x + self.translation_m
+    }
+
+    /// The rotation's angle (rad).
+    pub fn angle_rad(&self) -> f64 {
+        ((self.rotation.trace() - 1.0) / 2.0)
+            .clamp(-1.0, 1.0)
+            .acos()
+    }
+}
+
+/// How the used poses are spread.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseSpread {
+    /// Standard deviation of the poses' positions per world axis.
+    pub position_std_m: Vector3<f64>,
+    /// Length of the mean direction (0: directions all round, 1: all alike).
+    pub direction_mean_length: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct FreehandFit {
+    /// The fit in the chosen frame (sensors, refined poses: freehand frames then anchors).
+    pub result: CalibrationResult,
+    /// The input the bundle adjustment ran on (the located poses as its nominal poses).
+    pub input: CalibrationInput,
+    pub frames: usize,
+    /// Frames located with the nominal model and used.
+    pub poses_used: usize,
+    pub anchors: usize,
+    pub spread: PoseSpread,
+    pub frame: FrameChoice,
+    pub transform: FrameTransform,
+}
+
+impl FreehandFit {
+    /// "frame: nominal layout (similarity: 0.42°, 1.3 mm, scale 1.0021; sensors 2.9 mm rms
+    /// from it)".
+    pub fn frame_description(&self) -> String {
+        let t = &self.transform;
+        format!(
+            "frame: {} (similarity {:.2}°, {:.1} mm, scale {:.4}; its {} points {:.2} mm rms \
+             from the fit)",
+            self.frame.describe(self.anchors),
+            t.angle_rad().to_degrees(),
+            t.translation_m.norm() * 1e3,
+            t.scale,
+            t.points,
+            t.residual_rms_m * 1e3
+        )
+    }
+
+    /// One line per finding for the summary: poses, spread, frame.
+    pub fn summary_lines(&self) -> Vec<String> {
+        let s = self.spread.position_std_m * 1e3;
+        vec![
+            format!(
+                "poses: {} of {} freehand frames used{}",
+                self.poses_used,
+                self.frames,
+                if self.anchors > 0 {
+                    format!(", {} anchor poses", self.anchors)
+                } else {
+                    String::new()
+                }
+            ),
+            format!(
+                "spread: ±{:.0}, ±{:.0}, ±{:.0} mm (x, y, z, 1 σ); directions' mean length {:.2} \
+                 (0: all round)",
+                s.x, s.y, s.z, self.spread.direction_mean_length
+            ),
+            self.frame_description(),
+        ]
+    }
+}
+
+/// Fewest located frames a freehand fit runs on.
+pub const MIN_FREEHAND_POSES: usize = 20;
+
+/// Locates each freehand capture of `captures` with `model` (offsets: `offsets_counts`), warm
+/// from the previous fix; `None` where it did not converge or explains too little.
+pub fn locate_frames(
+    rig: &Rig,
+    model: &ArrayModel,
+    offsets_counts: &[f64],
+    frames: &[&Capture],
+    max_relative_residual: f64,
+) -> Result<Vec<Option<MagnetPose>>, crate::localization::LocateError> {
+    let options = LocateOptions {
+        working_volume: Some(rig.working_volume(&[]).0),
+        ..LocateOptions::default()
+    };
+    let mut locator = RawLocator::new(model, &options, Some(rig.readout))?;
+    let mut guess: Option<MagnetPose> = None;
+    let mut poses = Vec::with_capacity(frames.len());
+    for c in frames {
+        let pose = match locator.locate(&c.mean_counts, offsets_counts, guess.as_ref()) {
+            Ok(f) if f.fix.converged && f.fix.relative_residual() <= max_relative_residual => {
+                Some(f.fix.pose)
+            }
+            _ => None,
+        };
+        if pose.is_some() {
+            guess = pose;
+        }
+        poses.push(pose);
+    }
+    Ok(poses)
+}
+
+/// The freehand fit of `captures` (baselines, `freehand` rows, and for [`FrameChoice::Anchors`]
+/// `pose` rows at known poses) on `rig`.
+pub fn calibrate_freehand(
+    rig: &Rig,
+    captures: &CaptureSet,
+    options: &FreehandOptions,
+) -> Result<FreehandFit, FreehandFitError> {
+    let baseline = captures
+        .baseline_counts()
+        .ok_or(FreehandFitError::NoBaseline)?;
+    let mut nominal = ArrayModel::nominal(rig);
+    for (i, s) in nominal.sensors.iter_mut().enumerate() {
+        s.offset_counts = Vector3::new(baseline[3 * i], baseline[3 * i + 1], baseline[3 * i + 2]);
+    }
+    let frames: Vec<&Capture> = captures
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Freehand)
+        .collect();
+    let located = locate_frames(
+        rig,
+        &nominal,
+        &baseline,
+        &frames,
+        options.max_relative_residual,
+    )?;
+    let poses_used = located.iter().flatten().count();
+    if poses_used < MIN_FREEHAND_POSES {
+        return Err(FreehandFitError::TooFewLocated {
+            frames: frames.len(),
+            located: poses_used,
+            needed: MIN_FREEHAND_POSES,
+        });
+    }
+    // The fit's input: the located frames as poses, then the anchors (`pose` rows), the
+    // baselines as they are; `test` rows are not used by a fit.
+    let mut rows = Vec::with_capacity(captures.captures.len());
+    let mut located_iter = located.iter();
+    let mut anchors = Vec::new();
+    // Per pose of the fit's input (its `pose` rows in order): whether it is an anchor.
+    let mut is_anchor = Vec::new();
+    for c in &captures.captures {
+        match c.kind {
+            StepKind::Freehand => {
+                if let Some(Some(pose)) = located_iter.next() {
+                    rows.push(Capture {
+                        kind: StepKind::Pose,
+                        pose: Some(*pose),
+                        ..c.clone()
+                    });
+                    is_anchor.push(false);
+                }
+            }
+            StepKind::Pose => {
+                if let Some(p) = c.pose {
+                    anchors.push(p);
+                    is_anchor.push(true);
+                }
+                rows.push(c.clone());
+            }
+            StepKind::Baseline | StepKind::Test => rows.push(c.clone()),
+        }
+    }
+    let set = CaptureSet {
+        sensor_count: captures.sensor_count,
+        captures: rows,
+    };
+    // Reference points of the frame, checked before the fit runs.
+    match &options.frame {
+        FrameChoice::Anchors if anchors.len() < 3 => {
+            return Err(FreehandFitError::Frame {
+                frame: "anchor poses",
+                needed: "at least 3 pose rows",
+                got: anchors.len(),
+            });
+        }
+        FrameChoice::HeldSensors { positions_m, .. } if positions_m.len() != rig.sensor_count() => {
+            return Err(FreehandFitError::ReferenceSensors {
+                reference: positions_m.len(),
+                rig: rig.sensor_count(),
+            });
+        }
+        _ => {}
+    }
+    let input = CalibrationInput::from_captures(rig, &set)?;
+    let fit_options = FitOptions {
+        method: Method::Bundle,
+        bundle: BundleOptions {
+            prior_position_m: options.prior_position_m,
+            prior_angle_rad: options.prior_angle_rad,
+            estimate_placement: false,
+            estimate_magnet_axis: false,
+            max_iterations: options.max_iterations,
+            ..BundleOptions::default()
+        },
+        ..FitOptions::default()
+    };
+    let mut result = calibrate(&input, &fit_options, &mut |_| ControlFlow::Continue(()))?;
+    let (from, to): (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = match &options.frame {
+        FrameChoice::NominalLayout => result
+            .sensors
+            .iter()
+            .zip(&rig.sensors)
+            .filter(|(s, _)| s.fitted)
+            .map(|(s, n)| (s.position_m, n.position_m))
+            .unzip(),
+        FrameChoice::HeldSensors { positions_m, .. } => result
+            .sensors
+            .iter()
+            .zip(positions_m)
+            .filter(|(s, _)| s.fitted)
+            .map(|(s, p)| (s.position_m, *p))
+            .unzip(),
+        FrameChoice::Anchors => result
+            .refined_poses
+            .iter()
+            .filter(|p| is_anchor.get(p.index).copied().unwrap_or(false))
+            .map(|p| (p.pose.position_m, p.nominal.position_m))
+            .unzip(),
+    };
+    if from.len() < 3 {
+        return Err(FreehandFitError::Frame {
+            frame: "reference points",
+            needed: "at least 3",
+            got: from.len(),
+        });
+    }
+    let transform = similarity(&from, &to);
+    apply_frame(&mut result, rig, &transform);
+    let used: Vec<MagnetPose> = located.iter().flatten().copied().collect();
+    Ok(FreehandFit {
+        spread: spread_of(&used),
+        result,
+        input,
+        frames: frames.len(),
+        poses_used,
+        anchors: anchors.len(),
+        frame: options.frame.clone(),
+        transform,
+    })
+}
+
+/// The similarity s R x + t nearest (least squares) to taking `from` onto `to` (Umeyama 1991).
+pub fn similarity(from: &[Vector3<f64>], to: &[Vector3<f64>]) -> FrameTransform {
+    let n = from.len().max(1) as f64;
+    let mx = from.iter().sum::<Vector3<f64>>() / n;
+    let my = to.iter().sum::<Vector3<f64>>() / n;
+    let mut cov = Matrix3::zeros();
+    let mut var_x = 0.0;
+    for (x, y) in from.iter().zip(to) {
+        cov += (y - my) * (x - mx).transpose();
+        var_x += (x - mx).norm_squared();
+    }
+    cov /= n;
+    var_x /= n;
+    let svd = cov.svd(true, true);
+    let (u, v_t) = match (svd.u, svd.v_t) {
+        (Some(u), Some(v_t)) => (u, v_t),
+        _ => (Matrix3::identity(), Matrix3::identity()),
+    };
+    let d = (u.determinant() * v_t.determinant()).signum();
+    let s_mat = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d));
+    let rotation = u * s_mat * v_t;
+    let trace = (Matrix3::from_diagonal(&svd.singular_values) * s_mat).trace();
+    let scale = if var_x > 0.0 { trace / var_x } else { 1.0 };
+    let translation_m = my - scale * rotation * mx;
+    let mut t = FrameTransform {
+        rotation,
+        translation_m,
+        scale,
+        residual_rms_m: 0.0,
+        points: from.len(),
+    };
+    t.residual_rms_m = (from
+        .iter()
+        .zip(to)
+        .map(|(x, y)| (t.apply(x) - y).norm_squared())
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    t
+}
+
+/// Puts a fit into the frame of `t`: positions x ↦ s R x + t, directions turned by R, gains
+/// G ↦ s³ G Rᵀ (the field at the moved sensor of the moved magnet is R B / s³), the
+/// uncertainties turned with them (their covariances taken as diagonal).
+pub fn apply_frame(result: &mut CalibrationResult, rig: &Rig, t: &FrameTransform) {
+    let r = t.rotation;
+    let s3 = t.scale.powi(3);
+    let r2 = r.map(|v| v * v);
+    for (s, nominal) in result.sensors.iter_mut().zip(&rig.sensors) {
+        if !s.fitted {
+            continue;
+        }
+        s.position_m = t.apply(&s.position_m);
+        s.gain_counts_per_tesla = s3 * s.gain_counts_per_tesla * r.transpose();
+        let params = SensorParams::from_gain(&nominal.axes, s.position_m, &s.gain_counts_per_tesla);
+        s.k = params.k;
+        s.m = params.m;
+        if let Some(std) = &mut s.std {
+            let pos_var = std.position_m.map(|v| v * v);
+            let gain_var = std.gain_counts_per_tesla.map(|v| v * v);
+            *std = ParameterStd {
+                position_m: (t.scale * t.scale * r2 * pos_var).map(f64::sqrt),
+                gain_counts_per_tesla: (s3 * s3 * gain_var * r2.transpose()).map(f64::sqrt),
+            };
+        }
+    }
+    for p in &mut result.refined_poses {
+        p.pose = MagnetPose::new(t.apply(&p.pose.position_m), r * p.pose.direction);
+    }
+}
+
+fn spread_of(poses: &[MagnetPose]) -> PoseSpread {
+    let n = poses.len().max(1) as f64;
+    let mean = poses.iter().map(|p| p.position_m).sum::<Vector3<f64>>() / n;
+    let var = poses
+        .iter()
+        .map(|p| (p.position_m - mean).map(|v| v * v))
+        .sum::<Vector3<f64>>()
+        / n;
+    let mean_direction = poses.iter().map(|p| p.direction).sum::<Vector3<f64>>() / n;
+    PoseSpread {
+        position_std_m: var.map(f64::sqrt),
+        direction_mean_length: mean_direction.norm(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Rotation3;
+
+    #[test]
+    fn similarity_recovers_a_known_transform() {
+        let from: Vec<Vector3<f64>> = (0..6)
+            .map(|i| Vector3::new(i as f64 * 0.1, (i * i) as f64 * 0.01, (i % 3) as f64 * 0.05))
+            .collect();
+        let rotation = *Rotation3::from_euler_angles(0.1, -0.2, 0.3).matrix();
+        let truth = FrameTransform {
+            rotation,
+            translation_m: Vector3::new(0.01, -0.02, 0.03),
+            scale: 1.05,
+            residual_rms_m: 0.0,
+            points: 6,
+        };
+        let to: Vec<Vector3<f64>> = from.iter().map(|x| truth.apply(x)).collect();
+        let t = similarity(&from, &to);
+        assert!((t.rotation - rotation).norm() < 1e-12);
+        assert!((t.scale - 1.05).abs() < 1e-12);
+        assert!((t.translation_m - truth.translation_m).norm() < 1e-12);
+        assert!(t.residual_rms_m < 1e-12);
+        assert!((t.angle_rad() - truth.angle_rad()).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,180 @@
+//! Freehand recordings on the simulator (SPEC §5.2, §5.3, §6.2): the fit with unknown poses,
+//! small versions (the figures: `cargo run --release -p magcal-core
+//! --example freehand_figures`).
+
+use magcal_core::calibration::freehand::{FrameChoice, FreehandOptions, calibrate_freehand};
+use magcal_core::captures::{Capture, CaptureSet};
+use magcal_core::evaluation::{EvaluateOptions, EvaluationSet, evaluate_model, set_captures};
+use magcal_core::freehand_path::{FreehandPath, HAND_FREQUENCY_HZ, simulate_freehand};
+use magcal_core::model::ArrayModel;
+use magcal_core::protocol::{FreehandSettings, StepKind};
+use magcal_core::rig::{DEFAULT_RIG_TOML, Rig};
+use magcal_core::simulator::{SimConfig, Truth};
+use nalgebra::Vector3;
+
+/// The built-in ring with its magnet as what it is: the 6 × 10 mm cylinder (SPEC §3.1).
+fn cylinder_rig() -> Rig {
+    let text = DEFAULT_RIG_TOML.replacen(
+        "moment_am2 = 0.297",
+        "shape = \"cylinder\"\ndiameter_m = 0.006\nlength_m = 0.010\nmoment_am2 = 0.297",
+        1,
+    );
+    assert_ne!(text, DEFAULT_RIG_TOML);
+    Rig::from_toml_str(&text, "cylinder ring").unwrap()
+}
+
+fn recording(
+    rig: &Rig,
+    seed: u64,
+    seconds: f64,
+    tests: usize,
+    change: Option<&dyn Fn(&mut Truth)>,
+) -> CaptureSet {
+    let config = SimConfig {
+        seed,
+        test_poses: tests,
+        ..SimConfig::default()
+    };
+    let settings = FreehandSettings {
+        duration_s: seconds,
+        ..FreehandSettings::default()
+    };
+    let path = FreehandPath::random(&rig.working_volume(&[]).0, seed + 100, HAND_FREQUENCY_HZ);
+    simulate_freehand(rig, &config, &settings, 50, &path, change)
+        .unwrap()
+        .captures
+}
+
+fn held_out_mm(rig: &Rig, model: &ArrayModel, captures: &CaptureSet) -> f64 {
+    let tests = set_captures(captures, EvaluationSet::HeldOut);
+    evaluate_model(
+        "after",
+        model,
+        captures,
+        &tests,
+        &EvaluateOptions::for_rig(rig),
+    )
+    .unwrap()
+    .summary
+    .mean_position_3d_mm
+}
+
+fn position_error_rms_mm(model: &ArrayModel, truth: &ArrayModel) -> f64 {
+    let n = model.sensors.len() as f64;
+    (model
+        .sensors
+        .iter()
+        .zip(&truth.sensors)
+        .map(|(a, b)| (a.position_m - b.position_m).norm_squared())
+        .sum::<f64>()
+        / n)
+        .sqrt()
+        * 1e3
+}
+
+#[test]
+fn a_freehand_recording_calibrates_in_the_nominal_frame_and_by_anchors() {
+    let rig = cylinder_rig();
+    let seed = 3;
+    let captures = recording(&rig, seed, 25.0, 15, None);
+    let freehand = captures
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Freehand)
+        .count();
+    assert!(freehand >= 240, "{freehand} frames kept");
+    let truth = magcal_core::simulator::VirtualRig::new(
+        rig.clone(),
+        SimConfig {
+            seed,
+            ..SimConfig::default()
+        },
+    )
+    .truth()
+    .array_model();
+    let fit = calibrate_freehand(&rig, &captures, &FreehandOptions::default()).unwrap();
+    assert!(
+        fit.poses_used * 10 >= freehand * 9,
+        "{}",
+        fit.summary_lines().join("\n")
+    );
+    assert_eq!(fit.frame, FrameChoice::NominalLayout);
+    assert!(fit.frame_description().contains("nominal layout"));
+    let model = fit.result.array_model();
+    let nominal = {
+        let mut m = ArrayModel::nominal(&rig);
+        let b = captures.baseline_counts().unwrap();
+        for (i, s) in m.sensors.iter_mut().enumerate() {
+            s.offset_counts = Vector3::new(b[3 * i], b[3 * i + 1], b[3 * i + 2]);
+        }
+        m
+    };
+    // Every sensor's uncertainty is reported.
+    assert!(fit.result.sensors.iter().all(|s| s.std.is_some()));
+    let before = held_out_mm(&rig, &nominal, &captures);
+    let after = held_out_mm(&rig, &model, &captures);
+    assert!(
+        after < before / 3.0,
+        "held out: nominal {before} mm, freehand {after} mm"
+    );
+    // The sensors are put where the nominal layout says on average: nearer the truth than the
+    // drawing (the truth is the drawing plus scatter, so the frame is the drawing's).
+    let fitted = position_error_rms_mm(&model, &truth);
+    let drawn = position_error_rms_mm(&nominal, &truth);
+    assert!(
+        fitted < drawn,
+        "sensors {fitted} mm from the truth, the drawing {drawn} mm"
+    );
+
+    // Three anchors placed on the platform fix the frame instead.
+    let mut with_anchors = captures.clone();
+    let anchors = [
+        Vector3::new(-0.06, 0.12, 0.0),
+        Vector3::new(0.06, 0.12, 0.03),
+        Vector3::new(0.0, 0.2, -0.05),
+    ];
+    let mut vr = magcal_core::simulator::VirtualRig::new(
+        rig.clone(),
+        SimConfig {
+            seed,
+            ..SimConfig::default()
+        },
+    );
+    for (i, p) in anchors.iter().enumerate() {
+        let pose = magcal_core::physics::MagnetPose::new(
+            *p,
+            [Vector3::x(), Vector3::y(), Vector3::z()][i],
+        );
+        vr.place_magnet(Some(pose));
+        let c: Capture = vr.capture(StepKind::Pose, Some(pose), 20);
+        with_anchors.captures.insert(1, c);
+    }
+    let by_anchors = calibrate_freehand(
+        &rig,
+        &with_anchors,
+        &FreehandOptions {
+            frame: FrameChoice::Anchors,
+            ..FreehandOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(by_anchors.anchors, 3);
+    assert!(by_anchors.frame_description().contains("3 anchor poses"));
+    let anchored = held_out_mm(&rig, &by_anchors.result.array_model(), &captures);
+    assert!(anchored < before / 3.0, "held out by anchors {anchored} mm");
+    // Anchors are required for that frame.
+    let err = calibrate_freehand(
+        &rig,
+        &captures,
+        &FreehandOptions {
+            frame: FrameChoice::Anchors,
+            ..FreehandOptions::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("anchor poses") && err.contains("got 0"),
+        "{err}"
+    );
+}
