@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 
 pub mod bounds;
+pub mod check;
 pub mod device;
 pub mod evaluate;
 pub mod fit;
@@ -32,6 +33,7 @@ pub enum Command {
     Locate(locate::Args),
     Evaluate(evaluate::Args),
     Health(health::Args),
+    Check(check::Args),
     Device(device::Args),
     Record(record::Args),
     Track(track::Args),
@@ -51,6 +53,11 @@ pub fn main() -> std::process::ExitCode {
             Command::Locate(args) => locate::run(args),
             Command::Evaluate(args) => evaluate::run(args),
             Command::Health(args) => health::run(args),
+            // Its exit status says what it found (SPEC §5.3), not only success.
+            Command::Check(args) => match check::run(args) {
+                Ok(code) => return code,
+                Err(e) => Err(e),
+            },
             Command::Device(args) => device::run(args),
             Command::Record(args) => record::run(args),
             Command::Track(args) => track::run(args),

@@ -8,6 +8,7 @@ mod commands;
 mod disk;
 mod example_rigs;
 mod files;
+mod freehand;
 mod health;
 mod magnet;
 mod memory;

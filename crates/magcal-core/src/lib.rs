@@ -9,6 +9,7 @@ pub mod bundle;
 pub mod calibration;
 pub mod capture_check;
 pub mod captures;
+pub mod change_check;
 pub mod display_unit;
 pub mod drift;
 pub mod estimated_noise;

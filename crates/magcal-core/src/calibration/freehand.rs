@@ -92,6 +92,9 @@ pub struct FreehandOptions {
     pub max_relative_residual: f64,
     /// LM iterations of the bundle stage.
     pub max_iterations: usize,
+    /// The model the frames are first located with (its offsets are replaced by the
+    /// recording's baselines); `None`: the rig's nominal model.
+    pub initial_model: Option<ArrayModel>,
 }
 
 impl Default for FreehandOptions {
@@ -102,6 +105,7 @@ impl Default for FreehandOptions {
             prior_angle_rad: 30f64.to_radians(),
             max_relative_residual: 0.5,
             max_iterations: 50,
+            initial_model: None,
         }
     }
 }
@@ -239,7 +243,10 @@ pub fn calibrate_freehand(
     let baseline = captures
         .baseline_counts()
         .ok_or(FreehandFitError::NoBaseline)?;
-    let mut nominal = ArrayModel::nominal(rig);
+    let mut nominal = options
+        .initial_model
+        .clone()
+        .unwrap_or_else(|| ArrayModel::nominal(rig));
     for (i, s) in nominal.sensors.iter_mut().enumerate() {
         s.offset_counts = Vector3::new(baseline[3 * i], baseline[3 * i + 1], baseline[3 * i + 2]);
     }

@@ -1,16 +1,20 @@
-//! Freehand recordings on the simulator (SPEC §5.2, §5.3, §6.2): the fit with unknown poses,
-//! small versions (the figures: `cargo run --release -p magcal-core
+//! Freehand recordings on the simulator (SPEC §5.2, §5.3, §6.2): the fit with unknown poses and
+//! the change check, small versions (the figures: `cargo run --release -p magcal-core
 //! --example freehand_figures`).
 
+use magcal_core::bundle::CalibrationBundle;
 use magcal_core::calibration::freehand::{FrameChoice, FreehandOptions, calibrate_freehand};
+use magcal_core::calibration::{CalibrationInput, FitOptions, calibrate};
 use magcal_core::captures::{Capture, CaptureSet};
+use magcal_core::change_check::{ArrayVerdict, CheckOptions, Verdict, check_against_bundle};
 use magcal_core::evaluation::{EvaluateOptions, EvaluationSet, evaluate_model, set_captures};
 use magcal_core::freehand_path::{FreehandPath, HAND_FREQUENCY_HZ, simulate_freehand};
 use magcal_core::model::ArrayModel;
-use magcal_core::protocol::{FreehandSettings, StepKind};
+use magcal_core::protocol::{FreehandSettings, Protocol, StepKind};
 use magcal_core::rig::{DEFAULT_RIG_TOML, Rig};
-use magcal_core::simulator::{SimConfig, Truth};
+use magcal_core::simulator::{SimConfig, Truth, simulate_session};
 use nalgebra::Vector3;
+use std::ops::ControlFlow;
 
 /// The built-in ring with its magnet as what it is: the 6 × 10 mm cylinder (SPEC §3.1).
 fn cylinder_rig() -> Rig {
@@ -176,5 +180,89 @@ fn a_freehand_recording_calibrates_in_the_nominal_frame_and_by_anchors() {
     assert!(
         err.contains("anchor poses") && err.contains("got 0"),
         "{err}"
+    );
+}
+
+/// The bundle of a platform calibration of the array with `seed` (the default method).
+fn platform_bundle(rig: &Rig, seed: u64) -> CalibrationBundle {
+    let protocol = Protocol::default_protocol();
+    let sim = simulate_session(
+        rig,
+        &protocol,
+        &SimConfig {
+            seed,
+            test_poses: 0,
+            frames_per_step: Some(10),
+            ..SimConfig::default()
+        },
+    );
+    let input = CalibrationInput::from_captures(rig, &sim.captures).unwrap();
+    let result = calibrate(&input, &FitOptions::default(), &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap();
+    CalibrationBundle::from_result(&result, &input).unwrap()
+}
+
+#[test]
+fn the_change_check_names_a_moved_sensor_and_a_changed_gain_and_passes_an_unchanged_array() {
+    let rig = cylinder_rig();
+    let seed = 5;
+    let bundle = platform_bundle(&rig, seed);
+    let options = CheckOptions::default();
+    let unchanged = recording(&rig, seed, 60.0, 0, None);
+    let report = check_against_bundle(&rig, &bundle, &unchanged, &options).unwrap();
+    let all: Vec<String> = report.sensors.iter().map(|s| s.describe()).collect();
+    assert_eq!(
+        report.verdict,
+        ArrayVerdict::StillTracks,
+        "{}\n{}",
+        report.headline(),
+        all.join("\n")
+    );
+    assert!(report.changed_ids().is_empty());
+
+    let moved = |t: &mut Truth| t.sensors[6].position_m[0] += 0.003;
+    let captures = recording(&rig, seed, 60.0, 0, Some(&moved));
+    let report = check_against_bundle(&rig, &bundle, &captures, &options).unwrap();
+    assert_eq!(report.verdict, ArrayVerdict::NeedsRecalibration);
+    assert_eq!(
+        report.changed_ids(),
+        [rig.sensors[6].id],
+        "{}",
+        report.headline()
+    );
+    let s = &report.sensors[6];
+    assert_eq!(s.position.verdict, Verdict::Changed);
+    assert!(
+        (s.position.value - 0.003).abs() < 0.5e-3,
+        "{}",
+        s.describe()
+    );
+    assert!(
+        report.headline().contains("changed: sensor 7"),
+        "{}",
+        report.headline()
+    );
+
+    let gain = |t: &mut Truth| {
+        for v in &mut t.sensors[11].gain_counts_per_tesla[1] {
+            *v *= 1.05;
+        }
+    };
+    let captures = recording(&rig, seed, 60.0, 0, Some(&gain));
+    let report = check_against_bundle(&rig, &bundle, &captures, &options).unwrap();
+    assert_eq!(
+        report.changed_ids(),
+        [rig.sensors[11].id],
+        "{}",
+        report.headline()
+    );
+    let g = &report.sensors[11].gain[1];
+    assert_eq!(g.verdict, Verdict::Changed);
+    assert!(
+        (g.value - 0.05).abs() < 0.01,
+        "{}",
+        report.sensors[11].describe()
     );
 }

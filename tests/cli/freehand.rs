@@ -1,0 +1,132 @@
+//! `magcal simulate --freehand` and `magcal check` (SPEC §5.2, §5.3).
+
+use std::process::Command;
+
+use crate::support::magcal;
+
+fn listing(dir: &std::path::Path) -> Vec<(String, u64)> {
+    let mut out: Vec<(String, u64)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            (
+                e.file_name().to_string_lossy().into_owned(),
+                e.metadata().unwrap().len(),
+            )
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+#[test]
+fn a_freehand_session_is_checked_against_the_bundle_of_its_array_and_of_another() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("hand");
+    let (ok, out, err) = magcal(&[
+        "simulate",
+        "--freehand",
+        "60",
+        "--seed",
+        "4",
+        "--test-poses",
+        "0",
+        "--out",
+        session.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("frames kept"), "{out}");
+    let captures = std::fs::read_to_string(session.join("captures.csv")).unwrap();
+    let freehand = captures
+        .lines()
+        .filter(|l| l.starts_with("freehand,"))
+        .count();
+    assert!(freehand >= 590, "{freehand} freehand rows");
+    assert!(
+        std::fs::read_to_string(session.join("protocol.toml"))
+            .unwrap()
+            .contains("kind = \"freehand\"")
+    );
+
+    // The platform calibration of the same array (seed 4), and of another (seed 9).
+    let bundle = |seed: &str| {
+        let platform = tmp.path().join(format!("platform-{seed}"));
+        let (ok, _, err) = magcal(&[
+            "simulate",
+            "--seed",
+            seed,
+            "--test-poses",
+            "0",
+            "--frames",
+            "10",
+            "--out",
+            platform.to_str().unwrap(),
+        ]);
+        assert!(ok, "{err}");
+        let out = tmp.path().join(format!("bundle-{seed}.toml"));
+        let (ok, _, err) = magcal(&[
+            "fit",
+            platform.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(ok, "{err}");
+        out
+    };
+    let same = bundle("4");
+    let before = listing(&session);
+    let run = |bundle: &std::path::Path, json: bool| {
+        let mut args = vec![
+            "check",
+            session.to_str().unwrap(),
+            "--bundle",
+            bundle.to_str().unwrap(),
+        ];
+        if json {
+            args.push("--json");
+        }
+        Command::new(env!("CARGO_BIN_EXE_magcal"))
+            .args(&args)
+            .output()
+            .unwrap()
+    };
+    let out = run(&same, false);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("still tracks with the bundle"), "{text}");
+    assert!(text.contains("sensor 32: unchanged"), "{text}");
+    let out = run(&same, true);
+    assert_eq!(out.status.code(), Some(0));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["verdict"], "still tracks");
+    assert_eq!(json["sensors"].as_array().unwrap().len(), 32);
+    assert!(json["changed"].as_array().unwrap().is_empty());
+    // Another array's bundle: its sensors sit millimetres elsewhere, with other gains.
+    let other = bundle("9");
+    let out = run(&other, true);
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["verdict"], "needs recalibration");
+    assert!(json["changed"].as_array().unwrap().len() > 10, "{json}");
+    // A command that reads never writes.
+    assert_eq!(listing(&session), before);
+    // No freehand frames: an error (exit 1) naming it.
+    let platform = tmp.path().join("platform-4");
+    let (ok, _, err) = magcal(&[
+        "check",
+        platform.to_str().unwrap(),
+        "--bundle",
+        same.to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("no freehand frames"), "{err}");
+}
