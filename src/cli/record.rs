@@ -11,7 +11,8 @@
 //! With `--session DIR --step N` the recorded frames are also the capture of step N: the
 //! capture check of the workbench (`magcal_core::capture_check`, issue 21) decides whether they
 //! are that step's, and they are filed into the session only then, or with `--accept-mismatch`
-//! (the session notes it in `capture_checks.csv`).
+//! (the session notes it in `capture_checks.csv`). A freehand step (SPEC §5.2) is kept by the
+//! freehand recorder's rule instead, each kept capture filed as it is kept.
 
 use crate::cli::output::{self, outln};
 use std::collections::BTreeMap;
@@ -152,6 +153,79 @@ struct Outcome {
     check: Option<String>,
     /// With --session: where the capture was filed.
     filed: Option<String>,
+    /// With --session and a freehand step: the captures kept and filed as they come.
+    freehand: Option<FreehandFiling>,
+}
+
+/// A freehand step recorded headlessly (SPEC §5.2): each kept capture is filed into the
+/// session as it is kept, so a crash loses at most the capture in progress.
+struct FreehandFiling {
+    session: Session,
+    step: usize,
+    recorder: magcal_core::freehand::FreehandRecorder,
+    start: Instant,
+    filed: usize,
+}
+
+impl FreehandFiling {
+    fn new(session: Session, step: usize) -> anyhow::Result<FreehandFiling> {
+        let settings = session.protocol.freehand.with_context(|| {
+            format!(
+                "--step {}: the session's protocol has no freehand settings",
+                step + 1
+            )
+        })?;
+        // The blur rule weighs the change between frames against each channel's noise: the
+        // latest baseline's spread.
+        let captures = session.effective_captures();
+        let noise = captures
+            .baselines()
+            .filter_map(|b| b.std_counts.clone())
+            .last()
+            .with_context(|| {
+                format!(
+                    "--step {}: capture the baseline (with its spread) before the freehand step: \
+                     the blur rule needs each channel's noise",
+                    step + 1
+                )
+            })?;
+        let frames = session.protocol.steps[step].frames;
+        Ok(FreehandFiling {
+            recorder: magcal_core::freehand::FreehandRecorder::new(settings, frames, &noise)?,
+            session,
+            step,
+            start: Instant::now(),
+            filed: 0,
+        })
+    }
+
+    fn push(&mut self, frame: &Frame) -> anyhow::Result<()> {
+        let counts: Vec<f64> = frame.counts.iter().map(|&c| f64::from(c)).collect();
+        let t_s = self.start.elapsed().as_secs_f64();
+        if let magcal_core::freehand::FrameVerdict::Kept(mut capture) =
+            self.recorder.push(&counts, t_s)?
+        {
+            // The session stamps it with its own clock.
+            capture.t_s = None;
+            self.session
+                .append_capture(Some(self.step), capture)
+                .with_context(|| format!("--session {}", self.session.dir().display()))?;
+            self.filed += 1;
+        }
+        Ok(())
+    }
+
+    fn summary(&self) -> String {
+        let stats = self.recorder.stats();
+        format!(
+            "filed {} freehand captures under step {} of {} ({} of {} frames blurred)",
+            self.filed,
+            self.step + 1,
+            self.session.dir().display(),
+            stats.blurred,
+            stats.frames
+        )
+    }
 }
 
 impl Outcome {
@@ -210,6 +284,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         outcome.text_link = rig
             .as_ref()
             .is_some_and(|r| r.link.format == LinkFormat::Text);
+        let mut target = target;
+        let freehand_step = target.as_ref().is_some_and(|(session, step)| {
+            session.protocol.steps[*step].kind == magcal_core::protocol::StepKind::Freehand
+        });
+        if freehand_step && let Some((session, step)) = target.take() {
+            outcome.freehand = Some(FreehandFiling::new(session, step)?);
+        }
         if let Some((session, step)) = &target {
             let s = &session.protocol.steps[*step];
             outcome.capture = Some(crate::acquisition::capture::PoseCapture::new(
@@ -219,7 +300,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 session.rig.sensor_count(),
             ));
         }
-        record(&args, rig.as_ref(), &mut outcome)?;
+        let recorded = record(&args, rig.as_ref(), &mut outcome);
+        if let Some(f) = &outcome.freehand {
+            outcome.filed = Some(f.summary());
+        }
+        recorded?;
         match target {
             Some((session, step)) => file_capture(&args, session, step, &mut outcome),
             None => Ok(()),
@@ -516,6 +601,12 @@ fn receive(
                             "{}: {e}; the session's rig does not fit",
                             args.port
                         ));
+                    }
+                    // A freehand step keeps and files its captures as they come.
+                    if let Some(filing) = &mut outcome.freehand
+                        && let Err(e) = filing.push(&frame)
+                    {
+                        break Err(e);
                     }
                 }
                 if args.frames.is_some_and(|n| outcome.rows >= n) {

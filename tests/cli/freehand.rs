@@ -130,3 +130,59 @@ fn a_freehand_session_is_checked_against_the_bundle_of_its_array_and_of_another(
     ]);
     assert!(!ok && err.contains("no freehand frames"), "{err}");
 }
+
+#[test]
+fn record_keeps_a_freehand_step_headlessly_and_files_each_capture() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("hand");
+    // A freehand session whose baseline is captured (the simulator's, 5 s of motion).
+    let (ok, _, err) = magcal(&[
+        "simulate",
+        "--freehand",
+        "5",
+        "--test-poses",
+        "0",
+        "--out",
+        session.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let rows = |dir: &std::path::Path| {
+        std::fs::read_to_string(dir.join("captures.csv"))
+            .unwrap()
+            .lines()
+            .filter(|l| l.starts_with("freehand,"))
+            .count()
+    };
+    let before = rows(&session);
+    // The device: the magnet moved by hand from the start, 100 frames a second.
+    let (mut device, port) = crate::support::start_device(&[
+        "--script",
+        "freehand",
+        "--away-seconds",
+        "0.01",
+        "--freehand-seconds",
+        "60",
+        "--rate",
+        "100",
+    ]);
+    let out = Command::new(env!("CARGO_BIN_EXE_magcal"))
+        .args(["record", "--port", &port, "--seconds", "3", "--step", "2"])
+        .arg("--session")
+        .arg(&session)
+        .arg("--out")
+        .arg(tmp.path().join("frames.csv"))
+        .output()
+        .unwrap();
+    let _ = device.kill();
+    let _ = device.wait();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "{text}");
+    assert!(text.contains("freehand captures under step 2"), "{text}");
+    // About 10 a second for 3 s (the first frame has nothing to compare with).
+    let added = rows(&session) - before;
+    assert!((20..=31).contains(&added), "{added} rows added: {text}");
+}
