@@ -21,7 +21,7 @@ pub const PAPER_WITH_TEST_PROTOCOL_TOML: &str =
 
 /// The compiled-in protocols: the name that selects each (wherever a protocol path is taken)
 /// and what it is.
-pub const BUILTIN_PROTOCOLS: [(&str, &str); 3] = [
+pub const BUILTIN_PROTOCOLS: [(&str, &str); 2] = [
     (
         "paper",
         "built-in paper protocol (99 poses, a baseline at each change of height)",
@@ -30,11 +30,12 @@ pub const BUILTIN_PROTOCOLS: [(&str, &str); 3] = [
         "paper-with-test",
         "built-in paper protocol + held-out test pass (99 + 33 poses, baselines between heights)",
     ),
-    (
-        "freehand",
-        "built-in freehand recording (2 minutes by hand, 10 frames a second, no platform)",
-    ),
 ];
+
+/// The name that selects the built-in freehand protocol (SPEC §5.2) where a protocol path is
+/// taken on the command line; not in [`BUILTIN_PROTOCOLS`], whose list the workbench offers:
+/// it does not record freehand steps yet.
+pub const FREEHAND_PROTOCOL_NAME: &str = "freehand";
 
 /// Most steps a protocol may have (the paper's has 103): a bigger grid is a typo, and would
 /// take gigabytes to expand.
@@ -402,7 +403,7 @@ impl Protocol {
             Some(p) if p.as_os_str() == "paper" || p.as_os_str() == "default" => {
                 Ok(Protocol::default_protocol())
             }
-            Some(p) if p.as_os_str() == "freehand" => {
+            Some(p) if p.as_os_str() == FREEHAND_PROTOCOL_NAME => {
                 Protocol::freehand(FreehandSettings::default())
             }
             Some(p) if p.as_os_str() == "paper-with-test" => {
