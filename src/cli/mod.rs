@@ -5,6 +5,7 @@
 use clap::{Parser, Subcommand};
 
 pub mod bounds;
+pub mod check;
 pub mod device;
 pub mod evaluate;
 pub mod fit;
@@ -33,6 +34,7 @@ pub enum Command {
     Locate(locate::Args),
     Evaluate(evaluate::Args),
     Health(health::Args),
+    Check(check::Args),
     Device(device::Args),
     Record(record::Args),
     Track(track::Args),
@@ -66,7 +68,15 @@ fn open_workbench() -> anyhow::Result<()> {
 
 /// Entry point used by `main.rs`; returns the process exit code.
 pub fn main() -> std::process::ExitCode {
-    let result = run(Cli::parse());
+    let cli = Cli::parse();
+    let result = match cli.command {
+        // Its exit status says what it found (SPEC §5.3), not only success.
+        Some(Command::Check(args)) => match check::run(args) {
+            Ok(code) => return code,
+            Err(e) => Err(e),
+        },
+        command => run(Cli { command }),
+    };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         // A reader that went away (`| head -1`) is the usual quiet end, not an error.
@@ -89,6 +99,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Command::Locate(args) => locate::run(args),
             Command::Evaluate(args) => evaluate::run(args),
             Command::Health(args) => health::run(args),
+            // `main` turns its verdict into the exit status; in-process, only errors count.
+            Command::Check(args) => check::run(args).map(|_| ()),
             Command::Device(args) => device::run(args),
             Command::Record(args) => record::run(args),
             Command::Track(args) => track::run(args),
