@@ -10,7 +10,7 @@ use egui_kittest::Harness;
 use magcal_gui::app::Workbench;
 use magcal_gui::command::Command;
 use magcal_gui::dialog::DialogProvider;
-use magcal_gui::state::View;
+use magcal_gui::settings::View;
 
 #[path = "../tests/shared/mod.rs"]
 mod shared;

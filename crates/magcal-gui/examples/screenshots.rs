@@ -18,7 +18,7 @@ use egui_kittest::Harness;
 use magcal_gui::app::Workbench;
 use magcal_gui::command::Command;
 use magcal_gui::dialog::DialogProvider;
-use magcal_gui::state::{SourceChoice, View};
+use magcal_gui::settings::{SourceChoice, View};
 use magcal_gui::views::error_maps::ErrorMapsTab;
 
 #[path = "../tests/shared/mod.rs"]

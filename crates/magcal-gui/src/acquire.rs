@@ -13,7 +13,7 @@ use magcal_core::physics::MagnetPose;
 use magcal_core::protocol::StepKind;
 use magcal_core::rig::{Readout, Rig};
 
-use crate::state::SourceChoice;
+use crate::settings::SourceChoice;
 
 /// Frames kept for the live view's strip chart (at most; also bounded by time).
 pub const HISTORY_FRAMES: usize = 4000;

@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use crate::dialog::{DialogAnswer, DialogRequest};
-use crate::state::{NewSessionForm, SourceChoice, View};
+use crate::settings::{NewSessionForm, SourceChoice, View};
 use magcal_core::calibration::{Method, RobustLoss};
 use magcal_core::health::ExclusionTarget;
 

@@ -7,6 +7,7 @@ pub mod app;
 pub mod capture_check;
 pub mod command;
 pub mod dialog;
+pub mod frame_rate;
 pub mod geometry;
 pub mod heap;
 pub mod priority;

@@ -13,7 +13,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use crate::state::{AppState, View};
+use crate::state::AppState;
+
+use crate::settings::View;
 
 /// Indicators that move while the operator watches them (a capture's progress, a task's
 /// progress): at most 10 frames/s.

@@ -372,7 +372,7 @@ impl Persisted {
     /// exists): a path relative to the folder the workbench ran in is another folder, or none,
     /// once it is launched from elsewhere.
     pub fn remember_session(&mut self, dir: &Path) {
-        let dir = crate::widgets::absolute_path(dir);
+        let dir = absolute_path(dir);
         self.recent_sessions.retain(|p| p != &dir);
         self.recent_sessions.insert(0, dir.clone());
         self.recent_sessions.truncate(MAX_RECENT);
@@ -392,7 +392,7 @@ impl Persisted {
                 .map(|b| b.join(p))
                 .filter(|d| magcal_core::session::Session::is_session_dir(d));
             match found {
-                Some(d) => Some(crate::widgets::absolute_path(&d)),
+                Some(d) => Some(absolute_path(&d)),
                 None => {
                     let line = format!(
                         "recent session {} was stored relative to the folder magcal ran in, and \
@@ -432,6 +432,15 @@ impl Persisted {
         self.session_sources = sources;
         dropped
     }
+}
+
+/// A path as the operator should read it: absolute (from the folder magcal runs in when it
+/// was relative) and, when it exists, with symbolic links and `..` resolved. A relative path
+/// on screen says nothing once the window is launched from elsewhere.
+pub fn absolute_path(path: &Path) -> PathBuf {
+    std::fs::canonicalize(path)
+        .or_else(|_| std::path::absolute(path))
+        .unwrap_or_else(|_| path.to_path_buf())
 }
 
 #[cfg(test)]
@@ -605,5 +614,14 @@ mod tests {
         let numeric: Persisted =
             serde_json::from_str(r#"{"settings": {"fit_method": 3}}"#).unwrap();
         assert_eq!(numeric.settings.fit_method, Method::default());
+    }
+
+    #[test]
+    fn paths_are_shown_absolute() {
+        let shown = absolute_path(std::path::Path::new("no-such-folder/bundle.toml"));
+        assert!(shown.is_absolute(), "{}", shown.display());
+        assert!(shown.ends_with("no-such-folder/bundle.toml"));
+        let here = absolute_path(std::path::Path::new("."));
+        assert_eq!(here, std::fs::canonicalize(".").unwrap());
     }
 }

@@ -1,6 +1,6 @@
 //! Opens the frame source a [`SourceChoice`] names, and lists serial ports for the picker.
 
-use crate::state::SourceChoice;
+use crate::settings::SourceChoice;
 use magcal_core::acquisition::replay::{ReplayConfig, ReplaySource, ReplaySpeed};
 use magcal_core::acquisition::serial::{SerialConfig, SerialSource};
 use magcal_core::acquisition::simulated::SimulatedSource;

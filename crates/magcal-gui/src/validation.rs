@@ -1,16 +1,15 @@
-//! Validation work for the error-maps screen, run as [`crate::tasks`]: the
-//! leave-one-height-out cross-validation (three refits; progress and cancel) and the
-//! Cramér–Rao map of the working volume for the calibrated array.
+//! Validation work for the error-maps screen: what the leave-one-height-out cross-validation
+//! hands back (it runs as [`crate::tasks::cross_validation`]) and the Cramér–Rao map of the
+//! working volume for the calibrated array. Nothing here knows about tasks, so the results
+//! store and the task registry can both name these outcomes.
 
-use std::ops::ControlFlow;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::Context as _;
 
-use crate::tasks::TaskCtx;
-use magcal_core::calibration::{CalibrationInput, FitOptions, Method};
+use magcal_core::calibration::Method;
 use magcal_core::captures::CaptureSet;
-use magcal_core::evaluation::{self, CramerRaoMap, CrossValidation, EvaluateOptions, FoldProgress};
+use magcal_core::evaluation::{self, CramerRaoMap, CrossValidation};
 use magcal_core::model::ArrayModel;
 
 /// Noise assumed for the Cramér–Rao map when the captures carry no spreads (as `magcal
@@ -32,50 +31,6 @@ pub struct CrossValidationOutcome {
     /// The session's captures or exclusions changed after the kept fit, so the folds were
     /// fitted on data the kept calibration has not seen.
     pub data_changed: bool,
-}
-
-/// The leave-one-height-out cross-validation as a task's work: the folds on `input` (the
-/// kept fit's input rebuilt from the session, with its exclusions) with the kept fit's
-/// `options`, each fold's progress reported; `Ok(None)` once cancelled.
-pub fn cross_validate(
-    ctx: &TaskCtx<FoldProgress>,
-    input: &CalibrationInput,
-    captures: &CaptureSet,
-    options: &FitOptions,
-    data_changed: bool,
-) -> anyhow::Result<Option<CrossValidationOutcome>> {
-    let started = Instant::now();
-    let mut last_wake = Instant::now();
-    let mut on_progress = |p: &FoldProgress| {
-        // Only the latest report is shown, so dropping some is fine.
-        let _ = ctx.report(*p);
-        if last_wake.elapsed() > Duration::from_millis(50) {
-            ctx.wake();
-            last_wake = Instant::now();
-        }
-        if ctx.is_cancelled() {
-            ControlFlow::Break(())
-        } else {
-            ControlFlow::Continue(())
-        }
-    };
-    let result = evaluation::cross_validate_input(
-        input,
-        captures,
-        options,
-        &EvaluateOptions::for_rig(&input.nominal).with_volume(input.working_volume().0),
-        &mut on_progress,
-    );
-    match result {
-        Ok(result) => Ok(Some(CrossValidationOutcome {
-            result,
-            method: options.method,
-            seconds: started.elapsed().as_secs_f64(),
-            data_changed,
-        })),
-        Err(_) if ctx.is_cancelled() => Ok(None),
-        Err(e) => Err(anyhow::Error::new(e).context("cross-validation")),
-    }
 }
 
 /// Where the map's noise level comes from.

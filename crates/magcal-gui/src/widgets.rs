@@ -91,6 +91,23 @@ pub mod colors {
     ];
 }
 
+/// Green at 0, through yellow at half the scale, to red at `max_mm` and above.
+pub fn error_color(error_mm: f64, max_mm: f64) -> Color32 {
+    let t = ((error_mm / max_mm.max(1e-6)) as f32).clamp(0.0, 1.0);
+    let lerp = |a: Color32, b: Color32, t: f32| {
+        Color32::from_rgb(
+            (a.r() as f32 + (b.r() as f32 - a.r() as f32) * t) as u8,
+            (a.g() as f32 + (b.g() as f32 - a.g() as f32) * t) as u8,
+            (a.b() as f32 + (b.b() as f32 - a.b() as f32) * t) as u8,
+        )
+    };
+    if t < 0.5 {
+        lerp(colors::OK, colors::WARN, t * 2.0)
+    } else {
+        lerp(colors::WARN, colors::FAIL, (t - 0.5) * 2.0)
+    }
+}
+
 /// A single-line text input with a label on its left; returns whether it changed.
 pub fn labelled_text(
     ui: &mut Ui,
@@ -314,15 +331,6 @@ pub fn name_plot(response: &egui::Response, name: &str) {
     response.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Image, true, &name));
 }
 
-/// A path as the operator should read it: absolute (from the folder magcal runs in when it
-/// was relative) and, when it exists, with symbolic links and `..` resolved. A relative path
-/// on screen says nothing once the window is launched from elsewhere.
-pub fn absolute_path(path: &std::path::Path) -> std::path::PathBuf {
-    std::fs::canonicalize(path)
-        .or_else(|_| std::path::absolute(path))
-        .unwrap_or_else(|_| path.to_path_buf())
-}
-
 pub fn section_heading(ui: &mut Ui, text: &str) {
     ui.add_space(4.0);
     ui.label(RichText::new(text).size(18.0).strong());
@@ -407,15 +415,6 @@ mod tests {
                 .iter()
                 .all(|m| m.value.fract() == 0.0 && m.step_size >= 1.0)
         );
-    }
-
-    #[test]
-    fn paths_are_shown_absolute() {
-        let shown = absolute_path(std::path::Path::new("no-such-folder/bundle.toml"));
-        assert!(shown.is_absolute(), "{}", shown.display());
-        assert!(shown.ends_with("no-such-folder/bundle.toml"));
-        let here = absolute_path(std::path::Path::new("."));
-        assert_eq!(here, std::fs::canonicalize(".").unwrap());
     }
 
     #[test]

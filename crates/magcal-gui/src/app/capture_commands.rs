@@ -5,7 +5,8 @@ use std::time::Instant;
 
 use super::{AUTO_ARM_CHANGE_COUNTS, AUTO_ARM_NOISE_SIGMAS, SETTLE_AFTER_MOVE, Workbench};
 use crate::acquire::CaptureRun;
-use crate::state::{ActiveSession, SourceChoice, UnsavedCapture};
+use crate::settings::SourceChoice;
+use crate::state::{ActiveSession, UnsavedCapture};
 use crate::ui_command::UiCommand;
 use crate::views::live::link_text;
 use magcal_core::acquisition::source::SourceRequest;
@@ -315,7 +316,7 @@ impl Workbench {
             Some(n) => self.goto_step(n),
             None => self.state.messages.info(format!(
                 "every step is captured or skipped: run the fit ({})",
-                UiCommand::Show(crate::state::View::Fit).keys_text()
+                UiCommand::Show(crate::settings::View::Fit).keys_text()
             )),
         }
     }

@@ -7,7 +7,8 @@ use egui::{RichText, Ui};
 
 use super::ViewStates;
 use crate::command::{Command, Commands};
-use crate::state::{AppState, Severity, View};
+use crate::settings::View;
+use crate::state::{AppState, Severity};
 use crate::ui_command::UiCommand;
 use crate::views;
 use crate::widgets::colors;

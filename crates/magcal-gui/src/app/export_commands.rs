@@ -7,7 +7,7 @@ use std::time::Instant;
 use super::Workbench;
 use crate::command::Command;
 use crate::results::{Basis, Stamped};
-use crate::state::View;
+use crate::settings::View;
 use crate::tasks::{ReportOutcome, Running, Task};
 use crate::tracker::Tracker;
 use magcal_core::bundle::CalibrationBundle;

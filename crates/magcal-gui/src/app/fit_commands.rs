@@ -37,7 +37,13 @@ impl Workbench {
             options.method,
             input.input.poses.len()
         ));
-        match FitRun::start(input, options, active.results.basis(), wake) {
+        match FitRun::start(
+            input,
+            options,
+            active.results.basis(),
+            wake,
+            crate::repaint::FIT_INTERVAL,
+        ) {
             Ok(run) => active.tasks.fit = Some(run),
             Err(e) => s.messages.error(format!("{e:#}")),
         }

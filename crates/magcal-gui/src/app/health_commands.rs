@@ -6,7 +6,8 @@ use std::sync::Arc;
 
 use super::Workbench;
 use crate::results::{Basis, HealthRecord, Stamped};
-use crate::state::{StepFlag, View};
+use crate::settings::View;
+use crate::state::StepFlag;
 use crate::tasks::{Running, Task};
 use magcal_core::health::{ExclusionTarget, SuggestedExclusion};
 

@@ -26,7 +26,8 @@ use egui::Ui;
 
 use crate::command::{Command, Commands};
 use crate::dialog::{DialogAnswer, DialogProvider, DialogPurpose, DialogRequest, Dialogs};
-use crate::state::{AppState, Persisted, STORAGE_KEY, SourceChoice, View};
+use crate::settings::{Persisted, STORAGE_KEY, SourceChoice, View};
+use crate::state::AppState;
 use crate::tasks::{Completion, Wake};
 use crate::ui_command::{Scope, UiCommand};
 use crate::views;
@@ -473,7 +474,7 @@ impl Workbench {
         }
         // Absolute from here on: what is written, logged and remembered says where it is
         // wherever the workbench is launched from next.
-        let path = crate::widgets::absolute_path(&path);
+        let path = crate::settings::absolute_path(&path);
         let s = &mut self.state;
         let path_text = path.display().to_string();
         match answer.purpose {

@@ -15,7 +15,8 @@ use std::path::{Path, PathBuf};
 
 use super::Workbench;
 use crate::command::Command;
-use crate::state::{ActiveSession, Messages, NewSessionForm, View, folder_name_for};
+use crate::settings::{NewSessionForm, View, folder_name_for};
+use crate::state::{ActiveSession, Messages};
 use magcal_core::protocol::Protocol;
 use magcal_core::rig::Rig;
 use magcal_core::session::{Session, SessionMeta};
@@ -24,7 +25,7 @@ impl Workbench {
     pub(super) fn create_session_from(&mut self, form: NewSessionForm) {
         let s = &mut self.state;
         s.persisted.new_session = form.clone();
-        let sessions_dir = crate::widgets::absolute_path(&s.persisted.settings.sessions_dir);
+        let sessions_dir = crate::settings::absolute_path(&s.persisted.settings.sessions_dir);
         match create_session(&sessions_dir, &form) {
             Ok(mut session) => {
                 let dir = session.dir().to_path_buf();
@@ -53,7 +54,7 @@ impl Workbench {
 
     pub(super) fn open_session(&mut self, dir: PathBuf) {
         // Absolute, so the log, the recent list and the session's own paths say where it is.
-        let dir = crate::widgets::absolute_path(&dir);
+        let dir = crate::settings::absolute_path(&dir);
         let s = &mut self.state;
         let mut session = match Session::open(&dir) {
             Ok(session) => session,
@@ -217,7 +218,7 @@ fn hold_session(session: &mut Session, messages: &mut Messages) -> Option<String
 /// Creates `sessions_dir/<name>` from the form.
 /// The default session name, with `-2`, `-3`, … added while a folder of that name exists.
 pub fn unique_session_name(sessions_dir: &Path) -> String {
-    let base = crate::state::default_session_name();
+    let base = crate::settings::default_session_name();
     let taken = |name: &str| sessions_dir.join(folder_name_for(name)).exists();
     if !taken(&base) {
         return base;

@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use super::Workbench;
 use crate::acquire::{AcquireEvent, Acquisition};
-use crate::state::SourceChoice;
+use crate::settings::SourceChoice;
 use magcal_core::acquisition::source::{FrameSource, LinkState, SourceRequest};
 use magcal_core::rig::Rig;
 

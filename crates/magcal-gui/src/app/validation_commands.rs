@@ -6,10 +6,9 @@ use anyhow::Context as _;
 
 use super::Workbench;
 use crate::results::{Basis, Stamped};
+use crate::tasks::cross_validation::cross_validate;
 use crate::tasks::{CrossValidationRun, Running, Task};
-use crate::validation::{
-    CramerRaoOutcome, CrossValidationOutcome, compute_cramer_rao_until, cross_validate,
-};
+use crate::validation::{CramerRaoOutcome, CrossValidationOutcome, compute_cramer_rao_until};
 use magcal_core::evaluation::{EvaluateOptions, Evaluations};
 
 impl Workbench {

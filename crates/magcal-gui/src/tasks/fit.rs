@@ -3,11 +3,11 @@
 //! while it runs) and can be cancelled.
 
 use std::ops::ControlFlow;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use super::{Priority, Task, Wake};
+use crate::frame_rate::FitFrameStats;
 use crate::results::Basis;
-use crate::state::FitFrameStats;
 use magcal_core::calibration::{
     self, CalibrationError, CalibrationResult, FitOptions, FitProgress, IterationRecord,
 };
@@ -48,12 +48,14 @@ pub struct FitRun {
 }
 
 impl FitRun {
-    /// Starts the fit on a thread called `fit-worker`.
+    /// Starts the fit on a thread called `fit-worker`, which wakes the UI at most once per
+    /// `wake_every` (the pace of the Fit screen's curves, which the caller knows).
     pub fn start(
         fit_input: FitInput,
         options: FitOptions,
         basis: Basis,
         wake: Wake,
+        wake_every: Duration,
     ) -> anyhow::Result<FitRun> {
         let worker_input = fit_input.input.clone();
         let worker_options = options.clone();
@@ -71,7 +73,7 @@ impl FitRun {
                 if let Err(update) = ctx.report(update) {
                     pending = update.records;
                 }
-                if last_wake.elapsed() > crate::repaint::FIT_INTERVAL {
+                if last_wake.elapsed() > wake_every {
                     ctx.wake();
                     last_wake = Instant::now();
                 }
@@ -146,7 +148,14 @@ mod tests {
             iterations: 30,
             ..FitOptions::default()
         };
-        let mut run = FitRun::start(input, options, Basis::default(), Arc::new(|| {})).unwrap();
+        let mut run = FitRun::start(
+            input,
+            options,
+            Basis::default(),
+            Arc::new(|| {}),
+            Duration::from_millis(28),
+        )
+        .unwrap();
         let deadline = Instant::now() + Duration::from_secs(120);
         loop {
             match run.poll() {

@@ -12,6 +12,7 @@
 //! or replacing the session drops every task with it. Each task records the [`Basis`] its
 //! inputs were taken at, so its result lands in [`crate::results`] already stamped.
 
+pub mod cross_validation;
 pub mod fit;
 
 use std::sync::Arc;

@@ -30,7 +30,7 @@ pub fn log_scale_color(value: f64, low: f64, high: f64) -> Color32 {
     } else {
         0.0
     };
-    super::error_maps::error_color(t.clamp(0.0, 1.0), 1.0)
+    widgets::error_color(t.clamp(0.0, 1.0), 1.0)
 }
 
 pub fn show(ui: &mut Ui, state: &AppState, view: &mut CramerRaoViewState, commands: &mut Commands) {

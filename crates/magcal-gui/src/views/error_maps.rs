@@ -5,7 +5,7 @@
 //! them) and the held-out test captures, each with its own table. Two more tabs validate the calibration: leave-one-height-out
 //! cross-validation ([`super::validation`]) and the Cramér–Rao map ([`super::cramer_rao`]).
 
-use egui::{Color32, RichText, Ui};
+use egui::{RichText, Ui};
 use egui_plot::{Arrows, Bar, BarChart, MarkerShape, Plot, PlotPoints, Points};
 
 use crate::command::{Command, Commands};
@@ -174,23 +174,6 @@ pub fn point_groups(e: &Evaluation, heights_m: &[f64]) -> Vec<PointGroup> {
 
 fn point(m: &ModelEvaluation, capture_index: usize) -> Option<&PointError> {
     m.points.iter().find(|p| p.capture_index == capture_index)
-}
-
-/// Green at 0, through yellow at half the scale, to red at `max_mm` and above.
-pub fn error_color(error_mm: f64, max_mm: f64) -> Color32 {
-    let t = ((error_mm / max_mm.max(1e-6)) as f32).clamp(0.0, 1.0);
-    let lerp = |a: Color32, b: Color32, t: f32| {
-        Color32::from_rgb(
-            (a.r() as f32 + (b.r() as f32 - a.r() as f32) * t) as u8,
-            (a.g() as f32 + (b.g() as f32 - a.g() as f32) * t) as u8,
-            (a.b() as f32 + (b.b() as f32 - a.b() as f32) * t) as u8,
-        )
-    };
-    if t < 0.5 {
-        lerp(colors::OK, colors::WARN, t * 2.0)
-    } else {
-        lerp(colors::WARN, colors::FAIL, (t - 0.5) * 2.0)
-    }
 }
 
 pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, commands: &mut Commands) {
@@ -392,7 +375,7 @@ fn color_legend(ui: &mut Ui, max_mm: f64) {
         for k in 0..steps {
             let x0 = rect.left() + rect.width() * k as f32 / steps as f32;
             let x1 = rect.left() + rect.width() * (k + 1) as f32 / steps as f32;
-            let color = error_color(max_mm * (k as f64 + 0.5) / steps as f64, max_mm);
+            let color = widgets::error_color(max_mm * (k as f64 + 0.5) / steps as f64, max_mm);
             ui.painter().rect_filled(
                 egui::Rect::from_min_max(egui::pos2(x0, rect.top()), egui::pos2(x1, rect.bottom())),
                 0.0,
@@ -446,7 +429,7 @@ pub fn draw_group(
                         Points::new(format!("capture {}", i + 1), PlotPoints::new(vec![at]))
                             .radius(6.0)
                             .shape(MarkerShape::Circle)
-                            .color(error_color(p.position_error_3d_mm, max_mm)),
+                            .color(widgets::error_color(p.position_error_3d_mm, max_mm)),
                     );
                     let d = p.position_error_mm;
                     origins.push(at);

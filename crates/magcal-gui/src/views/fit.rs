@@ -202,7 +202,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &m
 /// The bundle method's robust loss and the platform tolerance its pose prior uses.
 fn bundle_options(
     ui: &mut Ui,
-    settings: &crate::state::Settings,
+    settings: &crate::settings::Settings,
     running: bool,
     commands: &mut Commands,
 ) {

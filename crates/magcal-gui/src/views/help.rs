@@ -3,7 +3,7 @@
 
 use egui::{RichText, Ui};
 
-use crate::state::View;
+use crate::settings::View;
 use crate::ui_command::UiCommand;
 
 pub fn show(ui: &mut Ui) {

@@ -195,7 +195,7 @@ fn connection_row(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     .on_hover_text("Choose the source on the Start screen")
                     .clicked()
                 {
-                    commands.push(Command::Navigate(crate::state::View::Start));
+                    commands.push(Command::Navigate(crate::settings::View::Start));
                 }
             }
         }

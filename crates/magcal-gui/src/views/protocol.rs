@@ -65,7 +65,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 .on_hover_text("Create a new session or open one")
                 .clicked()
             {
-                commands.push(Command::Navigate(crate::state::View::Start));
+                commands.push(Command::Navigate(crate::settings::View::Start));
             }
         });
         return;
@@ -303,7 +303,7 @@ fn completion_banner(
     state: &AppState,
     commands: &mut Commands,
 ) {
-    use crate::state::View;
+    use crate::settings::View;
     use crate::ui_command::UiCommand;
     // Captures filed under steps this protocol does not have: "n of n" would be false.
     if let Some(problem) = active.session.protocol_problem() {

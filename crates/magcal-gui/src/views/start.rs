@@ -4,7 +4,8 @@ use egui::{RichText, Ui};
 
 use crate::command::{Command, Commands};
 use crate::dialog::{DialogPurpose, DialogRequest};
-use crate::state::{AppState, NewSessionForm, SourceChoice};
+use crate::settings::{NewSessionForm, SourceChoice};
+use crate::state::AppState;
 use crate::widgets::{self, colors};
 use magcal_core::acquisition::link_probe::{self, LinkGuess};
 use magcal_core::protocol::BUILTIN_PROTOCOLS;
@@ -178,10 +179,17 @@ fn new_session_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         .persisted
         .settings
         .sessions_dir
-        .join(crate::state::folder_name_for(&form.name));
+        .join(crate::settings::folder_name_for(&form.name));
     ui.horizontal_wrapped(|ui| {
         ui.label("Folder:");
-        ui.label(RichText::new(widgets::absolute_path(&folder).display().to_string()).monospace());
+        ui.label(
+            RichText::new(
+                crate::settings::absolute_path(&folder)
+                    .display()
+                    .to_string(),
+            )
+            .monospace(),
+        );
         if ui
             .small_button("Change…")
             .on_hover_text("Choose the folder new sessions are created in")
@@ -527,7 +535,7 @@ fn open_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 .on_hover_text("Back to the guided protocol at the current step")
                 .clicked()
             {
-                commands.push(Command::Navigate(crate::state::View::Protocol));
+                commands.push(Command::Navigate(crate::settings::View::Protocol));
             }
             if ui
                 .button("Close session")

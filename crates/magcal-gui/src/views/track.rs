@@ -9,7 +9,8 @@ use egui_plot::{Line, MarkerShape, PlotPoints, Points, Polygon};
 use crate::command::{Command, Commands};
 use crate::dialog::{DialogPurpose, DialogRequest};
 use crate::geometry::{self, MM_PER_M, Projection};
-use crate::state::{AppState, SourceChoice};
+use crate::settings::SourceChoice;
+use crate::state::AppState;
 use crate::widgets::{self, colors};
 use magcal_core::tracking::{FixState, NO_MAGNET_REDUCED_CHI2};
 

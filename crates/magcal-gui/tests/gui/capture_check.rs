@@ -9,7 +9,7 @@ use egui_kittest::kittest::Queryable;
 use magcal_core::acquisition::source::SourceRequest;
 use magcal_core::physics::MagnetPose;
 use magcal_gui::command::Command;
-use magcal_gui::state::View;
+use magcal_gui::settings::View;
 
 fn captured(wb: &magcal_gui::app::Workbench) -> usize {
     wb.state.session.as_ref().map_or(0, |a| a.captured_count())

@@ -14,7 +14,7 @@ use magcal_core::session::{Session, SessionMeta};
 use magcal_core::simulator::{SimConfig, simulate_session};
 use magcal_gui::command::Command;
 use magcal_gui::settings::NewSessionForm;
-use magcal_gui::state::View;
+use magcal_gui::settings::View;
 
 fn asset(path: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

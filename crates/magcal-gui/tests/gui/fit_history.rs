@@ -15,7 +15,7 @@ use magcal_core::session::{Session, SessionMeta};
 use magcal_core::simulator::{SimConfig, simulate_session};
 use magcal_gui::command::Command;
 use magcal_gui::results::Stage;
-use magcal_gui::state::{Persisted, View};
+use magcal_gui::settings::{Persisted, View};
 
 /// A simulated session with every protocol step and a few held-out test captures.
 fn session_with_held_out_poses(dir: &std::path::Path) -> Persisted {
@@ -246,7 +246,7 @@ fn the_pose_tolerance_is_estimated_unless_the_operator_sets_it() {
     h.run_steps(2);
     h.get_by_label("Create session").click();
     h.run_steps(3);
-    h.state_mut().state.view = magcal_gui::state::View::Fit;
+    h.state_mut().state.view = magcal_gui::settings::View::Fit;
     h.run_steps(2);
     let options = |h: &egui_kittest::Harness<'_, magcal_gui::app::Workbench>| {
         h.state().state.persisted.settings.fit_options().bundle

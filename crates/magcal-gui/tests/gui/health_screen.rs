@@ -15,7 +15,7 @@ use magcal_core::simulator::{SimConfig, simulate_session};
 use magcal_gui::app::Workbench;
 use magcal_gui::command::Command;
 use magcal_gui::results::Stage;
-use magcal_gui::state::View;
+use magcal_gui::settings::View;
 
 /// A session named "faulty" in `parent`: the built-in protocol simulated with the standard
 /// faults (sensors 5, 12 and 20, and a pose misplaced by 2 cm).

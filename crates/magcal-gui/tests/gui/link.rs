@@ -13,7 +13,7 @@ use magcal_core::acquisition::source::{
     FrameSource, LinkState, SourceRequest, SourceStats, SourceStatus,
 };
 use magcal_gui::command::Command;
-use magcal_gui::state::{SourceChoice, View};
+use magcal_gui::settings::{SourceChoice, View};
 
 /// A source whose frames and link state the test drives.
 struct ScriptedSource {

@@ -20,7 +20,8 @@ use magcal_core::rig::{RAIL_MARGIN_COUNTS, Rig};
 use magcal_core::session::{Session, SessionMeta};
 use magcal_gui::command::Command;
 use magcal_gui::results::{STALE_AFTER_FIT, Stage};
-use magcal_gui::state::{ActiveSession, Persisted, SourceChoice, StepFlag, View};
+use magcal_gui::settings::{Persisted, SourceChoice, View};
+use magcal_gui::state::{ActiveSession, StepFlag};
 use magcal_gui::ui_command::UiCommand;
 
 fn auto_capture_on(wb: &magcal_gui::app::Workbench) -> bool {

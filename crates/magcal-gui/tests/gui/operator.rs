@@ -10,7 +10,7 @@ use super::support::{harness, logged, persisted_in, session_with_captures};
 use crate::shared::demo::{demo_session, fitted_demo};
 use egui_kittest::kittest::{NodeT, Queryable};
 use magcal_gui::command::Command;
-use magcal_gui::state::View;
+use magcal_gui::settings::View;
 use magcal_gui::views::error_maps::PAPER_SOURCE;
 
 const SMALL: egui::Vec2 = egui::vec2(1024.0, 700.0);

@@ -14,7 +14,7 @@ use magcal_core::session::{Session, SessionMeta};
 use magcal_core::simulator::{SimConfig, simulate_session};
 use magcal_gui::command::Command;
 use magcal_gui::geometry::Projection;
-use magcal_gui::state::{Persisted, View};
+use magcal_gui::settings::{Persisted, View};
 use magcal_gui::views::protocol::{StepDisplay, point_marks};
 
 /// A simulated session with the protocol's first `captured` steps captured.

@@ -18,7 +18,7 @@ use magcal_core::acquisition::source::{
 use magcal_gui::app::Workbench;
 use magcal_gui::command::Command;
 use magcal_gui::repaint::{FIT_INTERVAL, INDICATOR_INTERVAL, PLOT_INTERVAL, STATUS_INTERVAL};
-use magcal_gui::state::{SourceChoice, View};
+use magcal_gui::settings::{SourceChoice, View};
 
 /// The repaint the last frame asked for (`Duration::MAX`: none).
 fn requested_repaint(h: &Harness<'_, Workbench>) -> Duration {

@@ -7,7 +7,7 @@ use super::support::{harness, persisted_in, step_until, write_fast_protocol};
 use egui_kittest::kittest::Queryable;
 use magcal_core::session::{Session, StepState};
 use magcal_gui::dialog::DialogPurpose;
-use magcal_gui::state::View;
+use magcal_gui::settings::View;
 
 /// Creates a session with the fast protocol through the start screen.
 pub(super) fn start_session(

@@ -7,7 +7,7 @@ use egui_kittest::SnapshotOptions;
 use magcal_gui::app::Workbench;
 use magcal_gui::command::Command;
 use magcal_gui::dialog::DialogProvider;
-use magcal_gui::state::View;
+use magcal_gui::settings::View;
 
 #[test]
 fn main_screens_match_their_snapshots() {

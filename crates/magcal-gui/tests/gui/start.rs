@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use super::support::{harness, persisted_in, step_until};
 use egui_kittest::kittest::Queryable;
-use magcal_gui::state::View;
+use magcal_gui::settings::View;
 
 #[test]
 fn create_a_session_from_the_start_screen_and_reopen_it() {
@@ -108,7 +108,7 @@ fn the_start_screen_holds_its_layout_small_and_with_help_open() {
     let dir = tempfile::tempdir().unwrap();
     let mut persisted = persisted_in(dir.path());
     persisted.settings.show_help = true;
-    persisted.new_session.source = magcal_gui::state::SourceChoice::Serial {
+    persisted.new_session.source = magcal_gui::settings::SourceChoice::Serial {
         port: "/dev/ttyUSB0".into(),
         baud: 921_600,
     };
@@ -155,7 +155,7 @@ fn without_file_dialogs_the_path_is_typed_instead_and_the_rig_sets_the_baud() {
     let dir = tempfile::tempdir().unwrap();
     let mut h = super::support::harness(super::support::persisted_in(dir.path()));
     h.state_mut().dialogs.provider.set_unavailable(true);
-    h.state_mut().state.persisted.new_session.source = magcal_gui::state::SourceChoice::Serial {
+    h.state_mut().state.persisted.new_session.source = magcal_gui::settings::SourceChoice::Serial {
         port: "/dev/ttyUSB9".into(),
         baud: 921_600,
     };
@@ -188,7 +188,7 @@ fn without_file_dialogs_the_path_is_typed_instead_and_the_rig_sets_the_baud() {
     // The serial source takes the chosen rig's link baud (its text firmware runs at 115200).
     assert!(matches!(
         wb.state.persisted.new_session.source,
-        magcal_gui::state::SourceChoice::Serial { baud: 115_200, .. }
+        magcal_gui::settings::SourceChoice::Serial { baud: 115_200, .. }
     ));
     assert_eq!(wb.state.path_prompt, None);
     assert!(h.query_by_label("Use this path").is_none());

@@ -7,7 +7,7 @@ use std::path::Path;
 use egui_kittest::Harness;
 use magcal_gui::app::Workbench;
 use magcal_gui::dialog::DialogProvider;
-use magcal_gui::state::{Persisted, SourceChoice};
+use magcal_gui::settings::{Persisted, SourceChoice};
 
 pub const SIZE: [f32; 2] = [1280.0, 800.0];
 

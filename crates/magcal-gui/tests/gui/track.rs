@@ -11,7 +11,7 @@ use egui_kittest::kittest::Queryable;
 use magcal_core::tracking::FixState;
 use magcal_gui::app::Workbench;
 use magcal_gui::command::Command;
-use magcal_gui::state::View;
+use magcal_gui::settings::View;
 
 use super::support::{harness, step_until};
 

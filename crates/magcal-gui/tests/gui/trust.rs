@@ -12,7 +12,7 @@ use magcal_core::rig::Rig;
 use magcal_core::session::{Session, SessionMeta};
 use magcal_core::simulator::{SimConfig, simulate_session};
 use magcal_gui::command::Command;
-use magcal_gui::state::{Persisted, View};
+use magcal_gui::settings::{Persisted, View};
 
 /// A complete simulated session in `dir/s`, opened by the workbench at start.
 fn simulated(dir: &std::path::Path) -> (Persisted, std::path::PathBuf) {

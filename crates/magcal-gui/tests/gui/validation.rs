@@ -20,7 +20,7 @@ use magcal_core::simulator::{SimConfig, simulate_session};
 use magcal_gui::app::Workbench;
 use magcal_gui::command::Command;
 use magcal_gui::results::Stage;
-use magcal_gui::state::Persisted;
+use magcal_gui::settings::Persisted;
 
 /// The text of every label and button, in the order the UI laid them out (a grid row's cells
 /// are consecutive).

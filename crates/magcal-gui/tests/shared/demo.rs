@@ -12,7 +12,7 @@ use magcal_core::session::{Session, SessionMeta};
 use magcal_core::simulator::{SimConfig, simulate_session};
 use magcal_gui::app::Workbench;
 use magcal_gui::command::Command;
-use magcal_gui::state::Persisted;
+use magcal_gui::settings::Persisted;
 
 /// Window size of the screenshots (the smallest the layout is designed for).
 pub const SCREEN_SIZE: [f32; 2] = magcal_gui::MIN_WINDOW_SIZE;
