@@ -11,16 +11,12 @@ use magcal_core::calibration::Method;
 use magcal_core::captures::CaptureSet;
 use magcal_core::evaluation::{self, CramerRaoMap, CrossValidation};
 use magcal_core::model::ArrayModel;
+use magcal_report::map_noise::{MAP_CLEARANCE_M, NoiseSource, map_noise_counts};
 
-/// Noise assumed for the Cramér–Rao map when the captures carry no spreads (as `magcal
-/// evaluate` does).
-pub const ASSUMED_NOISE_COUNTS: f64 = 1.5;
 /// Default grid spacing of the map (the `magcal evaluate` default).
 pub const DEFAULT_MAP_SPACING_M: f64 = 0.03;
 /// Spacings the screen offers.
 pub const MAP_SPACINGS_M: [f64; 3] = [0.02, 0.03, 0.04];
-/// Grid nodes keep this distance from the frame and from every sensor.
-pub const MAP_CLEARANCE_M: f64 = 0.02;
 
 /// A finished cross-validation and what it was run with.
 #[derive(Debug, Clone, PartialEq)]
@@ -31,24 +27,6 @@ pub struct CrossValidationOutcome {
     /// The session's captures or exclusions changed after the kept fit, so the folds were
     /// fitted on data the kept calibration has not seen.
     pub data_changed: bool,
-}
-
-/// Where the map's noise level comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum NoiseSource {
-    /// RMS of the captures' per-channel spreads (baselines when they have them).
-    Measured,
-    /// The captures carry no spreads: [`ASSUMED_NOISE_COUNTS`].
-    Assumed,
-}
-
-impl NoiseSource {
-    pub fn describe(self) -> &'static str {
-        match self {
-            NoiseSource::Measured => "measured in the captures (RMS per-channel spread)",
-            NoiseSource::Assumed => "assumed: the captures record no spread",
-        }
-    }
 }
 
 /// A finished Cramér–Rao map and how it was made.
@@ -62,16 +40,8 @@ pub struct CramerRaoOutcome {
     pub seconds: f64,
 }
 
-/// The noise the map uses for `captures`.
-pub fn map_noise_counts(captures: &CaptureSet) -> (f64, NoiseSource) {
-    match evaluation::measured_noise_counts(captures) {
-        Some(n) => (n, NoiseSource::Measured),
-        None => (ASSUMED_NOISE_COUNTS, NoiseSource::Assumed),
-    }
-}
-
 /// The map as the screen computes it: derived working volume, [`MAP_CLEARANCE_M`], the
-/// captures' noise. Tests call this to compare with what the screen shows.
+/// captures' noise ([`magcal_report::map_noise`], as the report). Tests call this to compare with what the screen shows.
 pub fn compute_cramer_rao(
     model: &ArrayModel,
     volume: Option<&magcal_core::localization::WorkingVolume>,

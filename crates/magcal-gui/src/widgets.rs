@@ -3,84 +3,19 @@
 
 use egui::{Color32, RichText, Ui};
 
-/// Buckets a long plotted curve is reduced to (about two points per pixel of a plot).
+/// Buckets a long plotted curve is reduced to (about two points per pixel of a plot) by
+/// [`magcal_report::curve::decimate`], the rule the report's figures use too.
 pub const PLOT_BUCKETS: usize = 400;
-
-/// A curve of at most `2 · buckets + 2` points that looks the same at plot resolution: per
-/// bucket of consecutive points its minimum and maximum (in order), plus the exact first and
-/// last points; then every flat run (points within [`FLAT_FRACTION`] of the curve's range of
-/// the run's first point) is reduced to its two ends. Long fits record thousands of iterations
-/// and most of a converged curve is flat; drawing every point costs frame time (on a software
-/// renderer, most of it) without showing more.
-pub fn decimate_min_max(points: Vec<[f64; 2]>, buckets: usize) -> Vec<[f64; 2]> {
-    let n = points.len();
-    if buckets == 0 || n <= 2 * buckets + 2 {
-        return merge_flat_runs(points);
-    }
-    let mut out = Vec::with_capacity(2 * buckets + 2);
-    out.push(points[0]);
-    for b in 0..buckets {
-        let chunk = &points[b * n / buckets..(b + 1) * n / buckets];
-        let (mut lo, mut hi) = (0, 0);
-        for (i, p) in chunk.iter().enumerate() {
-            if p[1] < chunk[lo][1] {
-                lo = i;
-            }
-            if p[1] > chunk[hi][1] {
-                hi = i;
-            }
-        }
-        let (first, second) = (lo.min(hi), lo.max(hi));
-        out.push(chunk[first]);
-        if second != first {
-            out.push(chunk[second]);
-        }
-    }
-    out.push(points[n - 1]);
-    merge_flat_runs(out)
-}
-
-/// Points of a flat run stay within this fraction of the curve's y range of the run's first
-/// point, so the straight line drawn instead strays at most twice that: under a pixel on a
-/// plot up to 1000 pixels tall.
-pub const FLAT_FRACTION: f64 = 5e-4;
-
-/// Drops the inner points of runs that stay within `FLAT_FRACTION` × range of the run's first
-/// point; the ends of each run, spikes and every point off a run are kept.
-fn merge_flat_runs(points: Vec<[f64; 2]>) -> Vec<[f64; 2]> {
-    let n = points.len();
-    if n <= 2 {
-        return points;
-    }
-    let (lo, hi) = points
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-            (lo.min(p[1]), hi.max(p[1]))
-        });
-    let tolerance = FLAT_FRACTION * (hi - lo);
-    if !tolerance.is_finite() {
-        return points;
-    }
-    let mut out = Vec::with_capacity(n);
-    out.push(points[0]);
-    let mut anchor = points[0][1];
-    for i in 1..n - 1 {
-        let on_run = |y: f64| (y - anchor).abs() <= tolerance;
-        if !(on_run(points[i][1]) && on_run(points[i + 1][1])) {
-            out.push(points[i]);
-            anchor = points[i][1];
-        }
-    }
-    out.push(points[n - 1]);
-    out
-}
 
 /// Colours with a meaning, readable on both themes.
 pub mod colors {
     use egui::Color32;
-    pub const OK: Color32 = Color32::from_rgb(0x3c, 0xb3, 0x71);
-    pub const WARN: Color32 = Color32::from_rgb(0xe6, 0xa2, 0x17);
-    pub const FAIL: Color32 = Color32::from_rgb(0xd9, 0x48, 0x3b);
+    use magcal_report::color_ramp::{FAIL_RGB, OK_RGB, WARN_RGB};
+    /// The three error colours are the ends and middle of the report's ramp
+    /// ([`magcal_report::color_ramp`]), so the window and the report agree.
+    pub const OK: Color32 = Color32::from_rgb(OK_RGB[0], OK_RGB[1], OK_RGB[2]);
+    pub const WARN: Color32 = Color32::from_rgb(WARN_RGB[0], WARN_RGB[1], WARN_RGB[2]);
+    pub const FAIL: Color32 = Color32::from_rgb(FAIL_RGB[0], FAIL_RGB[1], FAIL_RGB[2]);
     pub const ACCENT: Color32 = Color32::from_rgb(0x3d, 0x8b, 0xd9);
     pub const MUTED: Color32 = Color32::from_rgb(0x8a, 0x8f, 0x98);
     /// x, y, z axis colours for plots.
@@ -91,21 +26,11 @@ pub mod colors {
     ];
 }
 
-/// Green at 0, through yellow at half the scale, to red at `max_mm` and above.
+/// Green at 0, through yellow at half the scale, to red at `max_mm` and above: the report's
+/// ramp ([`magcal_report::color_ramp::ramp_rgb`]).
 pub fn error_color(error_mm: f64, max_mm: f64) -> Color32 {
-    let t = ((error_mm / max_mm.max(1e-6)) as f32).clamp(0.0, 1.0);
-    let lerp = |a: Color32, b: Color32, t: f32| {
-        Color32::from_rgb(
-            (a.r() as f32 + (b.r() as f32 - a.r() as f32) * t) as u8,
-            (a.g() as f32 + (b.g() as f32 - a.g() as f32) * t) as u8,
-            (a.b() as f32 + (b.b() as f32 - a.b() as f32) * t) as u8,
-        )
-    };
-    if t < 0.5 {
-        lerp(colors::OK, colors::WARN, t * 2.0)
-    } else {
-        lerp(colors::WARN, colors::FAIL, (t - 0.5) * 2.0)
-    }
+    let [r, g, b] = magcal_report::color_ramp::ramp_rgb(error_mm / max_mm.max(1e-6));
+    Color32::from_rgb(r, g, b)
 }
 
 /// A single-line text input with a label on its left; returns whether it changed.
@@ -414,69 +339,6 @@ mod tests {
             short
                 .iter()
                 .all(|m| m.value.fract() == 0.0 && m.step_size >= 1.0)
-        );
-    }
-
-    #[test]
-    fn decimation_keeps_the_ends_and_every_bucket_extreme() {
-        let short: Vec<[f64; 2]> = (0..10).map(|i| [i as f64, (i * i) as f64]).collect();
-        assert_eq!(decimate_min_max(short.clone(), 4), short);
-
-        // A spike in the middle of a long flat curve must survive.
-        let mut long: Vec<[f64; 2]> = (0..5000).map(|i| [i as f64, 1.0]).collect();
-        long[2345][1] = 9.0;
-        long[17][1] = -3.0;
-        let out = decimate_min_max(long.clone(), 100);
-        assert!(out.len() <= 2 * 100 + 2, "{}", out.len());
-        assert_eq!(out.first(), long.first());
-        assert_eq!(out.last(), long.last());
-        assert!(out.contains(&[2345.0, 9.0]) && out.contains(&[17.0, -3.0]));
-        assert!(
-            out.windows(2).all(|w| w[0][0] <= w[1][0]),
-            "x stays ordered"
-        );
-        // The flat stretches between them are drawn as straight segments: a handful of points.
-        assert!(out.len() <= 10, "{out:?}");
-    }
-
-    /// A converging curve keeps its shape: between kept points, the dropped ones lie within
-    /// twice the flat tolerance of the straight line drawn instead, and the flat tail costs
-    /// almost nothing.
-    #[test]
-    fn flat_runs_shrink_but_the_curve_keeps_its_shape() {
-        let curve: Vec<[f64; 2]> = (0..5000)
-            .map(|i| [i as f64, 70.0 + 5.0 * (-(i as f64) / 40.0).exp()])
-            .collect();
-        let out = decimate_min_max(curve.clone(), 400);
-        assert!(out.len() < 150, "{} points", out.len());
-        let tolerance = 2.0 * FLAT_FRACTION * 5.0 + 1e-12;
-        for w in out.windows(2) {
-            let ([x0, y0], [x1, y1]) = (w[0], w[1]);
-            for p in curve.iter().filter(|p| p[0] > x0 && p[0] < x1) {
-                let on_line = y0 + (y1 - y0) * (p[0] - x0) / (x1 - x0);
-                // The bucket reduction itself may skip points inside one bucket: compare with
-                // the envelope of the bucket as well as the line.
-                let bucket = 5000.0 / 400.0;
-                if x1 - x0 > bucket {
-                    assert!(
-                        (p[1] - on_line).abs() <= tolerance,
-                        "x {}: {} vs line {on_line}",
-                        p[0],
-                        p[1]
-                    );
-                }
-            }
-        }
-        // Noisy data is not flattened away.
-        let noisy: Vec<[f64; 2]> = (0..300)
-            .map(|i| [i as f64, if i % 2 == 0 { 1.0 } else { -1.0 }])
-            .collect();
-        assert_eq!(decimate_min_max(noisy.clone(), 400), noisy);
-        // A constant curve is its two ends; NaN-free short curves pass through.
-        let constant: Vec<[f64; 2]> = (0..50).map(|i| [i as f64, 3.0]).collect();
-        assert_eq!(
-            decimate_min_max(constant, 400),
-            vec![[0.0, 3.0], [49.0, 3.0]]
         );
     }
 }

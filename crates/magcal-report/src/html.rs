@@ -526,15 +526,7 @@ fn summary_rows(out: &mut String, label: &str, class: &str, s: &ErrorSummary) {
 }
 
 fn model_notes(out: &mut String, label: &str, m: &ModelEvaluation) {
-    let mut line = format!(
-        "{label}: {}/{} fixes converged, {}",
-        m.summary.converged,
-        m.summary.points,
-        m.offsets.describe()
-    );
-    if !m.failures.is_empty() {
-        line.push_str(&format!(", {} not located", m.failures.len()));
-    }
+    let line = crate::evaluation_text::fixes_line(label, m);
     let _ = write!(out, "<li>{}</li>", escape(&line));
     for p in m.points.iter().filter(|p| !p.clipped_channels.is_empty()) {
         let _ = write!(
@@ -766,8 +758,9 @@ fn cramer_rao(out: &mut String, data: &ReportData) {
     };
     let _ = write!(
         out,
-        "<p class=\"note\">Expected 1-σ localization error of one frame with the calibrated array at {} counts noise per channel (measured in the captures), on a {} mm grid of the working volume ({} points); per axis the RMS over the magnet pointing along x, y and z. One map per height, coloured by σ<sub>3-D</sub> on a <b>logarithmic colour scale shared by every height</b>.</p>",
+        "<p class=\"note\">Expected 1-σ localization error of one frame with the calibrated array at {} counts noise per channel ({}), on a {} mm grid of the working volume ({} points); per axis the RMS over the magnet pointing along x, y and z. One map per height, coloured by σ<sub>3-D</sub> on a <b>logarithmic colour scale shared by every height</b>.</p>",
         f(map.noise_counts, 2),
+        escape(data.noise.describe()),
         f(map.spacing_m * MM_PER_M, 0),
         map.points.len()
     );
@@ -1041,7 +1034,7 @@ fn convergence(out: &mut String, data: &ReportData) {
     let cost_series = [Series {
         name: "total cost".into(),
         color: "#3d8bd9".into(),
-        points: svg::decimate(cost, CURVE_BUCKETS),
+        points: crate::curve::decimate(cost, CURVE_BUCKETS),
     }];
     let nominal: Vec<_> = data
         .source
@@ -1064,7 +1057,7 @@ fn convergence(out: &mut String, data: &ReportData) {
             .map(|(n, &i)| Series {
                 name: format!("sensor {}", id_of(i)),
                 color: svg::palette(n, indices.len()),
-                points: svg::decimate(
+                points: crate::curve::decimate(
                     history
                         .iter()
                         .filter_map(|r| r.params_of(i).map(|p| [r.iteration as f64, value(i, p)]))

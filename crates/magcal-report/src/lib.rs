@@ -12,7 +12,11 @@
 //!
 //! [`write_html`] and [`write_html_until`] do all three and write the file atomically.
 
+pub mod color_ramp;
+pub mod curve;
+pub mod evaluation_text;
 pub mod html;
+pub mod map_noise;
 pub mod svg;
 
 use std::ops::ControlFlow;
@@ -219,7 +223,10 @@ pub struct ReportData {
     pub baselines: usize,
     pub poses: usize,
     pub tests: usize,
+    /// The noise the Cramér–Rao map is computed at, counts per channel and frame, and where it
+    /// came from ([`map_noise::map_noise_counts`], as the workbench's map).
     pub noise_counts: f64,
+    pub noise: map_noise::NoiseSource,
     pub excluded: Vec<ItemRow>,
     pub downweighted: Vec<ItemRow>,
     pub sensors: Vec<SensorRow>,
@@ -236,10 +243,6 @@ pub struct ReportData {
     pub cross_validation: Outcome<CrossValidation>,
     pub cramer_rao: Outcome<CramerRaoMap>,
 }
-
-/// Fallback noise (counts per channel, one frame) when the captures carry no spreads, as in
-/// `magcal evaluate`.
-pub const DEFAULT_NOISE_COUNTS: f64 = 1.5;
 
 impl ReportData {
     /// [`ReportData::compute_until`] without a stop.
@@ -323,8 +326,7 @@ impl ReportData {
             }
         };
 
-        let noise_counts =
-            evaluation::measured_noise_counts(captures).unwrap_or(DEFAULT_NOISE_COUNTS);
+        let (noise_counts, noise) = map_noise::map_noise_counts(captures);
         let cramer_rao = if !options.cramer_rao {
             Outcome::Skipped("not computed for this report".into())
         } else {
@@ -332,7 +334,7 @@ impl ReportData {
                 &after,
                 eval_options.locate.working_volume.as_ref(),
                 options.map_spacing_m,
-                0.02,
+                map_noise::MAP_CLEARANCE_M,
                 noise_counts,
                 stop,
             ) {
@@ -463,6 +465,7 @@ impl ReportData {
             poses,
             tests,
             noise_counts,
+            noise,
             excluded,
             downweighted,
             sensors,
@@ -724,6 +727,16 @@ mod tests {
         assert!(convergence.contains("this fit"));
         assert!(page.contains("Levenberg–Marquardt per sensor from the nominal values"));
         assert!(!page.contains("not recorded in the bundle"));
+        // The sentences the error-map screen writes too, and the map's noise as the
+        // workbench's map takes it (the simulated captures record their spreads).
+        let held_out = all.headline().unwrap();
+        for (label, m) in [("before", &held_out.before), ("after", &held_out.after)] {
+            let line = evaluation_text::fixes_line(label, m);
+            assert!(line.contains(" converged, "), "{line}");
+            assert!(page.contains(&svg::escape(&line)), "{line}");
+        }
+        assert_eq!(data.noise, map_noise::NoiseSource::Measured);
+        assert!(page.contains(map_noise::NoiseSource::Measured.describe()));
     }
 
     #[test]

@@ -135,23 +135,10 @@ impl ColorScale {
     }
 }
 
-/// Green (0) through yellow (0.5) to red (1), the workbench's error colours.
+/// Green (0) through yellow (0.5) to red (1): the workbench's error colours
+/// ([`crate::color_ramp`]), `#rrggbb`.
 pub fn ramp(t: f64) -> String {
-    const OK: [f64; 3] = [60.0, 179.0, 113.0];
-    const WARN: [f64; 3] = [230.0, 162.0, 23.0];
-    const FAIL: [f64; 3] = [217.0, 72.0, 59.0];
-    let t = if t.is_finite() {
-        t.clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    let (a, b, u) = if t < 0.5 {
-        (OK, WARN, t * 2.0)
-    } else {
-        (WARN, FAIL, (t - 0.5) * 2.0)
-    };
-    let c = |i: usize| (a[i] + (b[i] - a[i]) * u).round() as u8;
-    format!("#{:02x}{:02x}{:02x}", c(0), c(1), c(2))
+    crate::color_ramp::ramp_hex(t)
 }
 
 /// Colours for many series (one per sensor): hues around the wheel.
@@ -871,37 +858,6 @@ pub fn bar_chart(c: &BarChart) -> String {
     out
 }
 
-/// At most about `buckets` × 2 points of `points` (sorted by x): the first and last point of
-/// each bucket's minimum and maximum, so peaks survive.
-pub fn decimate(points: Vec<[f64; 2]>, buckets: usize) -> Vec<[f64; 2]> {
-    if points.len() <= 2 * buckets.max(1) {
-        return points;
-    }
-    let size = points.len().div_ceil(buckets.max(1));
-    let mut out = Vec::with_capacity(2 * buckets + 2);
-    for chunk in points.chunks(size) {
-        let finite = || chunk.iter().filter(|p| p[1].is_finite());
-        let lo = finite().min_by(|a, b| a[1].total_cmp(&b[1]));
-        let hi = finite().max_by(|a, b| a[1].total_cmp(&b[1]));
-        match (lo, hi) {
-            (Some(lo), Some(hi)) => {
-                if lo[0] <= hi[0] {
-                    out.push(*lo);
-                    if hi != lo {
-                        out.push(*hi);
-                    }
-                } else {
-                    out.push(*hi);
-                    out.push(*lo);
-                }
-            }
-            // A bucket of non-finite values keeps the break in the line.
-            _ => out.push([chunk[0][0], f64::NAN]),
-        }
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1064,7 +1020,7 @@ mod tests {
         assert_eq!(tick_label(2.5, 0.5), "2.5");
         assert_eq!(tick_label(-100.0, 50.0), "-100");
         let points: Vec<[f64; 2]> = (0..10_000).map(|i| [i as f64, (i % 97) as f64]).collect();
-        let d = decimate(points, 100);
+        let d = crate::curve::decimate(points, 100);
         assert!(d.len() <= 202, "{}", d.len());
         assert!(d.iter().any(|p| p[1] == 96.0) && d.iter().any(|p| p[1] == 0.0));
         assert!(d.windows(2).all(|w| w[0][0] <= w[1][0]));

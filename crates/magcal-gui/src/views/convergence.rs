@@ -25,7 +25,7 @@ pub fn sensor_iterates(
 /// One plotted curve of `f` over the iterates, decimated to plot resolution.
 pub fn curve(iterates: &[(f64, &SensorParams)], f: &dyn Fn(&SensorParams) -> f64) -> Vec<[f64; 2]> {
     let points = iterates.iter().map(|&(x, p)| [x, f(p)]).collect();
-    widgets::decimate_min_max(points, widgets::PLOT_BUCKETS)
+    magcal_report::curve::decimate(points, widgets::PLOT_BUCKETS)
 }
 
 /// Which plots, how large, and how they are titled.
@@ -177,7 +177,7 @@ pub fn convergence_plots(
             .filter(|r| r.total_cost > 0.0)
             .map(|r| [r.iteration as f64, r.total_cost.log10()])
             .collect();
-        let cost = widgets::decimate_min_max(cost, widgets::PLOT_BUCKETS);
+        let cost = magcal_report::curve::decimate(cost, widgets::PLOT_BUCKETS);
         plot("cost").show(&mut cols[1], |plot_ui| {
             plot_ui.line(Line::new("total cost", PlotPoints::new(cost)).color(colors::ACCENT));
         });

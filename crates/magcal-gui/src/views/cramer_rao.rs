@@ -104,7 +104,7 @@ pub fn show(ui: &mut Ui, state: &AppState, view: &mut CramerRaoViewState, comman
             out.noise.describe(),
             map.points.len(),
             map.spacing_m * MM_PER_M,
-            validation::MAP_CLEARANCE_M * MM_PER_M,
+            magcal_report::map_noise::MAP_CLEARANCE_M * MM_PER_M,
             out.seconds * 1e3
         ))
         .color(colors::MUTED),

@@ -287,15 +287,7 @@ fn before_after(
         .is_some_and(|a| rig_like_papers(&a.session.rig));
     summary_table(ui, e, cv, paper);
     for (label, m) in [("before", &e.before), ("after", &e.after)] {
-        let mut text = format!(
-            "{label}: {}/{} converged, {}",
-            m.summary.converged,
-            m.summary.points,
-            m.offsets.describe()
-        );
-        if !m.failures.is_empty() {
-            text.push_str(&format!(", {} not located", m.failures.len()));
-        }
+        let text = magcal_report::evaluation_text::fixes_line(label, m);
         ui.label(RichText::new(text).color(colors::MUTED));
     }
     ui.add_space(4.0);

@@ -411,7 +411,7 @@ fn live_cost(ui: &mut Ui, job: &FitRun) {
         .filter(|p| p.cost > 0.0)
         .map(|p| [p.iteration as f64, p.cost.log10()])
         .collect();
-    let pts = widgets::decimate_min_max(pts, widgets::PLOT_BUCKETS);
+    let pts = magcal_report::curve::decimate(pts, widgets::PLOT_BUCKETS);
     widgets::section_heading(ui, "Total cost so far");
     Plot::new("fit-live-cost")
         .height(ui.available_height().max(200.0))
