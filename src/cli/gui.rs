@@ -7,7 +7,7 @@ use anyhow::bail;
 use magcal_core::calibration::Method;
 use magcal_core::session::Session;
 use magcal_gui::app::Startup;
-use magcal_gui::state::{SourceChoice, View};
+use magcal_gui::settings::{SourceChoice, View};
 
 /// Open the workbench window; with a session folder, open that session in it.
 #[derive(Debug, clap::Args)]
