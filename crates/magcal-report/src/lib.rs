@@ -276,15 +276,7 @@ impl ReportData {
             .ok()
             .map(|fi| fi.input.digest_hex() == bundle.input_digest);
 
-        let mut before = ArrayModel::nominal(&source.rig);
-        let mut after = bundle.to_array_model();
-        for model in [&mut before, &mut after] {
-            model
-                .excluded_channels
-                .extend(source.excluded_channels.iter().copied());
-            model.excluded_channels.sort_unstable();
-            model.excluded_channels.dedup();
-        }
+        let (before, after) = evaluated_models(&source);
         let eval_options = EvaluateOptions::for_bundle(&source.rig, bundle);
         let evaluation =
             match evaluation::evaluate_sets_until(&before, &after, captures, &eval_options, stop) {
@@ -292,40 +284,10 @@ impl ReportData {
                 Ok(None) => return Ok(None),
                 Err(e) => Outcome::Failed(e.to_string()),
             };
-
-        let cross_validation = if !options.cross_validation {
-            Outcome::Skipped("not run for this report (--no-cross-validation)".into())
-        } else {
-            match &source.fit_input {
-                Err(e) => Outcome::Failed(format!("the session's fit input: {e}")),
-                Ok(fi) => {
-                    let fit = options.fit_options.clone().unwrap_or_else(|| {
-                        FitOptions::with_method(Method::parse(&bundle.method).unwrap_or_default())
-                    });
-                    let result = evaluation::cross_validate_input(
-                        &fi.input,
-                        &fi.captures,
-                        &fit,
-                        &eval_options,
-                        &mut |_| {
-                            if stop() {
-                                ControlFlow::Break(())
-                            } else {
-                                ControlFlow::Continue(())
-                            }
-                        },
-                    );
-                    if stop() {
-                        return Ok(None);
-                    }
-                    match result {
-                        Ok(cv) => Outcome::Done(cv),
-                        Err(e) => Outcome::Failed(e.to_string()),
-                    }
-                }
-            }
+        let Some(cross_validation) = cross_validation_until(&source, &options, &eval_options, stop)
+        else {
+            return Ok(None);
         };
-
         let (noise_counts, noise) = map_noise::map_noise_counts(captures);
         let cramer_rao = if !options.cramer_rao {
             Outcome::Skipped("not computed for this report".into())
@@ -343,120 +305,9 @@ impl ReportData {
                 Err(e) => Outcome::Failed(e.to_string()),
             }
         };
-
-        let pose_label = |index: usize| -> String {
-            let nominal = source
-                .fit_input
-                .as_ref()
-                .ok()
-                .and_then(|fi| fi.input.poses.get(index))
-                .map(|p| p.pose.position_m * MM_PER_M);
-            match nominal {
-                Some(p) => format!(
-                    "pose {index} (x {:+.0}, y {:.0}, z {:+.0} mm)",
-                    p.x, p.y, p.z
-                ),
-                None => format!("pose {index}"),
-            }
-        };
-        let what = |item: &ExcludedItem| match *item {
-            ExcludedItem::Sensor { id } => format!("sensor {id}"),
-            ExcludedItem::Channel { index } => {
-                format!("channel {}", captures::channel_name(index))
-            }
-            ExcludedItem::Pose { index } => pose_label(index),
-        };
-        let excluded = bundle
-            .excluded
-            .iter()
-            .map(|e| ItemRow {
-                what: what(&e.item),
-                detail: e.reason.clone(),
-            })
-            .collect();
-        let downweighted = bundle
-            .downweighted
-            .iter()
-            .map(|d| ItemRow {
-                what: what(&d.item),
-                detail: format!("weight {:.2}", d.weight),
-            })
-            .collect();
-
-        // The residual is the health check's (one definition): the same function on the same
-        // captures and fit as the Health screen.
-        let health_fit = health::Fit::from_bundle(bundle, source.bundle_label.clone());
-        let (health_report, residual_failed) = match health::assess(
-            &source.rig,
-            captures,
-            Some(&health_fit),
-            &health::Thresholds::default(),
-        ) {
-            Ok(r) => (Some(r), None),
-            Err(e) => (None, Some(e.to_string())),
-        };
-        // The drift needs no fit: when the fit-based check could not run, the capture checks
-        // still measure it.
-        let capture_only = match &health_report {
-            Some(_) => None,
-            None => {
-                health::assess(&source.rig, captures, None, &health::Thresholds::default()).ok()
-            }
-        };
-        let drift_report = health_report.as_ref().or(capture_only.as_ref());
-        let drift = drift_report.map(|r| r.drift.clone()).unwrap_or_default();
-        let drift_findings: Vec<(health::Severity, String)> = drift_report
-            .into_iter()
-            .flat_map(|r| &r.sensors)
-            .flat_map(|s| &s.findings)
-            .filter(|f| f.kind == health::FindingKind::Drift && f.severity > health::Severity::Ok)
-            .map(|f| (f.severity, f.message.clone()))
-            .collect();
-        let drift_of = |id: u32| -> (Option<f64>, health::Severity) {
-            let sensor = drift_report.and_then(|r| r.sensor(id));
-            (
-                sensor.and_then(|s| s.drift).map(|d| d.magnitude_ut),
-                sensor
-                    .and_then(|s| s.worst(health::FindingKind::Drift))
-                    .unwrap_or(health::Severity::Ok),
-            )
-        };
-        let residual_of = |id: u32| {
-            health_report
-                .as_ref()
-                .and_then(|r| r.sensor(id))
-                .and_then(|s| s.fit)
-                .and_then(|f| f.residual_rms_counts)
-        };
-        let median_residual_rms_counts = health_report
-            .as_ref()
-            .and_then(|r| r.fit.as_ref())
-            .and_then(|f| f.median_residual_rms_counts);
-        let sensors = bundle
-            .sensors
-            .iter()
-            .zip(&source.rig.sensors)
-            .map(|(s, nominal)| {
-                let shift_m = s.position_m - nominal.position_m;
-                let (drift_ut, drift_status) = drift_of(s.id);
-                SensorRow {
-                    id: s.id,
-                    fitted: s.fitted,
-                    nominal_mm: nominal.position_m * MM_PER_M,
-                    shift_mm: shift_m * MM_PER_M,
-                    shift_3d_mm: shift_m.norm() * MM_PER_M,
-                    k_counts_per_ut: s.k * 1e-6,
-                    residual_rms_counts: residual_of(s.id).filter(|_| s.fitted),
-                    solver_misfit_rms_counts: s.residual_rms_counts,
-                    drift_ut,
-                    drift_status,
-                    position_std_mm: s.std.map(|d| d.position_m * MM_PER_M),
-                    gain_std_max_counts_per_ut: s
-                        .std
-                        .map(|d| d.gain_counts_per_tesla.abs().max() * 1e-6),
-                }
-            })
-            .collect();
+        let (excluded, downweighted) = item_rows(&source);
+        let health = SensorHealth::of(&source);
+        let sensors = health.sensor_rows(&source);
 
         Ok(Some(ReportData {
             generated: chrono::Local::now().to_rfc3339(),
@@ -469,10 +320,10 @@ impl ReportData {
             excluded,
             downweighted,
             sensors,
-            median_residual_rms_counts,
-            residual_failed,
-            drift,
-            drift_findings,
+            median_residual_rms_counts: health.median_residual_rms_counts(),
+            residual_failed: health.residual_failed,
+            drift: health.drift,
+            drift_findings: health.drift_findings,
             evaluation,
             cross_validation,
             cramer_rao,
@@ -494,6 +345,212 @@ impl ReportData {
             }
         }
         notes
+    }
+}
+
+/// The nominal model (before) and the bundle's (after), both without the session's excluded
+/// channels.
+fn evaluated_models(source: &ReportSource) -> (ArrayModel, ArrayModel) {
+    let mut before = ArrayModel::nominal(&source.rig);
+    let mut after = source.bundle.to_array_model();
+    for model in [&mut before, &mut after] {
+        model
+            .excluded_channels
+            .extend(source.excluded_channels.iter().copied());
+        model.excluded_channels.sort_unstable();
+        model.excluded_channels.dedup();
+    }
+    (before, after)
+}
+
+/// The leave-one-height-out cross-validation with the bundle's method (or the report's fit
+/// options); `None` once `stop` says so.
+fn cross_validation_until(
+    source: &ReportSource,
+    options: &ReportOptions,
+    eval_options: &EvaluateOptions,
+    stop: &dyn Fn() -> bool,
+) -> Option<Outcome<CrossValidation>> {
+    if !options.cross_validation {
+        return Some(Outcome::Skipped(
+            "not run for this report (--no-cross-validation)".into(),
+        ));
+    }
+    let fi = match &source.fit_input {
+        Err(e) => return Some(Outcome::Failed(format!("the session's fit input: {e}"))),
+        Ok(fi) => fi,
+    };
+    let fit = options.fit_options.clone().unwrap_or_else(|| {
+        FitOptions::with_method(Method::parse(&source.bundle.method).unwrap_or_default())
+    });
+    let result =
+        evaluation::cross_validate_input(&fi.input, &fi.captures, &fit, eval_options, &mut |_| {
+            if stop() {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        });
+    if stop() {
+        return None;
+    }
+    Some(match result {
+        Ok(cv) => Outcome::Done(cv),
+        Err(e) => Outcome::Failed(e.to_string()),
+    })
+}
+
+/// The bundle's excluded and down-weighted items, each named as the operator knows it (a pose
+/// by its nominal place).
+fn item_rows(source: &ReportSource) -> (Vec<ItemRow>, Vec<ItemRow>) {
+    let pose_label = |index: usize| -> String {
+        let nominal = source
+            .fit_input
+            .as_ref()
+            .ok()
+            .and_then(|fi| fi.input.poses.get(index))
+            .map(|p| p.pose.position_m * MM_PER_M);
+        match nominal {
+            Some(p) => format!(
+                "pose {index} (x {:+.0}, y {:.0}, z {:+.0} mm)",
+                p.x, p.y, p.z
+            ),
+            None => format!("pose {index}"),
+        }
+    };
+    let what = |item: &ExcludedItem| match *item {
+        ExcludedItem::Sensor { id } => format!("sensor {id}"),
+        ExcludedItem::Channel { index } => {
+            format!("channel {}", captures::channel_name(index))
+        }
+        ExcludedItem::Pose { index } => pose_label(index),
+    };
+    let bundle = &source.bundle;
+    let excluded = bundle
+        .excluded
+        .iter()
+        .map(|e| ItemRow {
+            what: what(&e.item),
+            detail: e.reason.clone(),
+        })
+        .collect();
+    let downweighted = bundle
+        .downweighted
+        .iter()
+        .map(|d| ItemRow {
+            what: what(&d.item),
+            detail: format!("weight {:.2}", d.weight),
+        })
+        .collect();
+    (excluded, downweighted)
+}
+
+/// What the health check says of each sensor: its residual (the check with the fit) and its
+/// drift (which needs no fit).
+struct SensorHealth {
+    report: Option<health::HealthReport>,
+    residual_failed: Option<String>,
+    /// The capture checks alone, when the fit-based check could not run.
+    capture_only: Option<health::HealthReport>,
+    drift: health::DriftSummary,
+    drift_findings: Vec<(health::Severity, String)>,
+}
+
+impl SensorHealth {
+    fn of(source: &ReportSource) -> SensorHealth {
+        // The residual is the health check's (one definition): the same function on the same
+        // captures and fit as the Health screen.
+        let captures = &source.captures;
+        let health_fit = health::Fit::from_bundle(&source.bundle, source.bundle_label.clone());
+        let (report, residual_failed) = match health::assess(
+            &source.rig,
+            captures,
+            Some(&health_fit),
+            &health::Thresholds::default(),
+        ) {
+            Ok(r) => (Some(r), None),
+            Err(e) => (None, Some(e.to_string())),
+        };
+        // The drift needs no fit: when the fit-based check could not run, the capture checks
+        // still measure it.
+        let capture_only = match &report {
+            Some(_) => None,
+            None => {
+                health::assess(&source.rig, captures, None, &health::Thresholds::default()).ok()
+            }
+        };
+        let drift_report = report.as_ref().or(capture_only.as_ref());
+        let drift = drift_report.map(|r| r.drift.clone()).unwrap_or_default();
+        let drift_findings = drift_report
+            .into_iter()
+            .flat_map(|r| &r.sensors)
+            .flat_map(|s| &s.findings)
+            .filter(|f| f.kind == health::FindingKind::Drift && f.severity > health::Severity::Ok)
+            .map(|f| (f.severity, f.message.clone()))
+            .collect();
+        SensorHealth {
+            report,
+            residual_failed,
+            capture_only,
+            drift,
+            drift_findings,
+        }
+    }
+
+    fn drift_of(&self, id: u32) -> (Option<f64>, health::Severity) {
+        let drift_report = self.report.as_ref().or(self.capture_only.as_ref());
+        let sensor = drift_report.and_then(|r| r.sensor(id));
+        (
+            sensor.and_then(|s| s.drift).map(|d| d.magnitude_ut),
+            sensor
+                .and_then(|s| s.worst(health::FindingKind::Drift))
+                .unwrap_or(health::Severity::Ok),
+        )
+    }
+
+    fn residual_of(&self, id: u32) -> Option<f64> {
+        self.report
+            .as_ref()
+            .and_then(|r| r.sensor(id))
+            .and_then(|s| s.fit)
+            .and_then(|f| f.residual_rms_counts)
+    }
+
+    fn median_residual_rms_counts(&self) -> Option<f64> {
+        self.report
+            .as_ref()
+            .and_then(|r| r.fit.as_ref())
+            .and_then(|f| f.median_residual_rms_counts)
+    }
+
+    /// One row per sensor of the bundle: its shift from nominal, k, residual and drift.
+    fn sensor_rows(&self, source: &ReportSource) -> Vec<SensorRow> {
+        source
+            .bundle
+            .sensors
+            .iter()
+            .zip(&source.rig.sensors)
+            .map(|(s, nominal)| {
+                let shift_m = s.position_m - nominal.position_m;
+                let (drift_ut, drift_status) = self.drift_of(s.id);
+                SensorRow {
+                    id: s.id,
+                    fitted: s.fitted,
+                    nominal_mm: nominal.position_m * MM_PER_M,
+                    shift_mm: shift_m * MM_PER_M,
+                    shift_3d_mm: shift_m.norm() * MM_PER_M,
+                    k_counts_per_ut: s.k * 1e-6,
+                    residual_rms_counts: self.residual_of(s.id).filter(|_| s.fitted),
+                    solver_misfit_rms_counts: s.residual_rms_counts,
+                    drift_ut,
+                    drift_status,
+                    position_std_mm: s.std.map(|d| d.position_m * MM_PER_M),
+                    gain_std_max_counts_per_ut: s
+                        .std
+                        .map(|d| d.gain_counts_per_tesla.abs().max() * 1e-6),
+                }
+            })
+            .collect()
     }
 }
 
