@@ -11,8 +11,10 @@ use crate::dialog::{DialogPurpose, DialogRequest};
 use crate::geometry::{self, MM_PER_M, Projection};
 use crate::settings::SourceChoice;
 use crate::state::AppState;
+use crate::tracker::Tracker;
 use crate::widgets::{self, colors};
-use magcal_core::tracking::{FixState, NO_MAGNET_REDUCED_CHI2};
+use magcal_core::localization::Fix;
+use magcal_core::tracking::{FixState, LiveFix, NO_MAGNET_REDUCED_CHI2};
 
 /// The Publish address the operator typed (kept in egui's memory, not persisted).
 fn publish_address_id() -> egui::Id {
@@ -28,6 +30,27 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     if let Some(active) = &state.session {
         widgets::active_fit_line(ui, active);
     }
+    controls_row(ui, state, commands);
+    let Some(tracker) = &state.tracker else {
+        ui.add_space(20.0);
+        ui.label("Not tracking. Start with this session's calibration or load a bundle; frames come from the connected source.");
+        return;
+    };
+    ui.label(RichText::new(format!("Model: {}", tracker.label)).color(colors::MUTED));
+    publish_row(ui, tracker, commands);
+    rezero_row(ui, tracker, commands);
+
+    let live = tracker.latest_live.as_ref();
+    // Only a converged fix is drawn and given as a position.
+    let fix = live.and_then(|l| l.fix.as_ref().filter(|_| l.converged()));
+    fix_line(ui, live, fix);
+    rates_line(ui, state, tracker, live);
+    warnings(ui, tracker);
+    fix_views(ui, state, tracker, fix);
+}
+
+/// Track with the session's fit or a bundle, or stop; connect; move the simulator's magnet.
+fn controls_row(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     ui.horizontal(|ui| {
         let tracking = state.tracker.is_some();
         if !tracking {
@@ -99,18 +122,11 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             );
         }
     });
-    let Some(tracker) = &state.tracker else {
-        ui.add_space(20.0);
-        ui.label("Not tracking. Start with this session's calibration or load a bundle; frames come from the connected source.");
-        return;
-    };
-    ui.label(RichText::new(format!("Model: {}", tracker.label)).color(colors::MUTED));
-    publish_row(ui, tracker, commands);
-    rezero_row(ui, tracker, commands);
+}
 
-    let live = tracker.latest_live.as_ref();
-    // Only a converged fix is drawn and given as a position.
-    let fix = live.and_then(|l| l.fix.as_ref().filter(|_| l.converged()));
+/// What the latest frame gave: the converged fix's position and direction, or why there is
+/// none.
+fn fix_line(ui: &mut Ui, live: Option<&LiveFix>, fix: Option<&Fix>) {
     ui.horizontal_wrapped(|ui| match live {
         Some(l) if l.state == FixState::NoMagnet => {
             widgets::status_chip(ui, colors::MUTED, "no magnet");
@@ -179,6 +195,10 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             ui.label("Waiting for the first frame…");
         }
     });
+}
+
+/// How fast the tracker keeps up, and the latest fix's residual in the rig's unit.
+fn rates_line(ui: &mut Ui, state: &AppState, tracker: &Tracker, live: Option<&LiveFix>) {
     ui.horizontal_wrapped(|ui| {
         ui.label(format!(
             "{:.0} fixes/s of {:.0} frames/s",
@@ -212,6 +232,10 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             .on_hover_text("Model − measured over the used channels, weighted by each channel's noise; far above the noise means the model does not explain the frame");
         }
     });
+}
+
+/// The tracker falling behind, its last error, the channels left out as clipped.
+fn warnings(ui: &mut Ui, tracker: &Tracker) {
     if let Some(why) = tracker.falling_behind() {
         ui.label(RichText::new(format!("▲ {why}")).color(colors::WARN));
     }
@@ -227,7 +251,10 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             .color(colors::WARN),
         );
     }
+}
 
+/// The rig's views with the trail, the placed pose and the fix with its 2-σ ellipse.
+fn fix_views(ui: &mut Ui, state: &AppState, tracker: &Tracker, fix: Option<&Fix>) {
     let rig = state
         .session
         .as_ref()
