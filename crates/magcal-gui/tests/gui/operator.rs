@@ -215,8 +215,8 @@ fn the_no_dialog_banner_goes_once_the_typed_path_is_used() {
             .as_ref()
             .is_some_and(|b| b.message.starts_with("No file dialog could open"))
     );
-    // Tests run in the package's folder.
-    h.state_mut().views.typed_path = "assets/rigs/wearable32-text.toml".into();
+    // Tests run in the package's folder, crates/magcal-gui.
+    h.state_mut().views.typed_path = "../../assets/rigs/wearable32-text.toml".into();
     h.run_steps(1);
     h.get_by_label("Use this path").click();
     h.run_steps(3);
@@ -234,7 +234,7 @@ fn the_no_dialog_banner_goes_once_the_typed_path_is_used() {
     assert!(rig_path.is_absolute(), "{}", rig_path.display());
     assert_eq!(
         rig_path,
-        std::fs::canonicalize("assets/rigs/wearable32-text.toml").unwrap()
+        std::fs::canonicalize("../../assets/rigs/wearable32-text.toml").unwrap()
     );
     assert!(logged(wb, &rig_path.display().to_string()));
 }

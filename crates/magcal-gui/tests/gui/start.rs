@@ -184,7 +184,12 @@ fn without_file_dialogs_the_path_is_typed_instead_and_the_rig_sets_the_baud() {
     h.get_by_label("Use this path").click();
     h.run_steps(3);
     let wb = h.state();
-    assert_eq!(wb.state.persisted.new_session.rig_path, rig);
+    // Stored absolute with `..` resolved (the package sits two folders below the assets).
+    let canonical = std::fs::canonicalize(rig).unwrap();
+    assert_eq!(
+        std::path::Path::new(&wb.state.persisted.new_session.rig_path),
+        canonical
+    );
     // The serial source takes the chosen rig's link baud (its text firmware runs at 115200).
     assert!(matches!(
         wb.state.persisted.new_session.source,
