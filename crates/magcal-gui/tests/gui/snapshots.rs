@@ -1,4 +1,4 @@
-//! Image snapshots of the main screens, rendered on the CPU (wgpu on Mesa; `WGPU_BACKEND=gl`).
+//! Image snapshots of every screen of the view list, rendered on the CPU (wgpu on Mesa; `WGPU_BACKEND=gl`).
 //! A demo session with every step captured is fitted; no live source is connected, so every
 //! pixel is deterministic. Update with `UPDATE_SNAPSHOTS=1 cargo test --test gui snapshots`.
 
@@ -20,17 +20,13 @@ fn main_screens_match_their_snapshots() {
     fitted_demo(&mut h).unwrap();
     // Small differences between software rasterisers are tolerated, layout changes are not.
     let options = SnapshotOptions::new().threshold(1.0).max_failed_pixels(200);
-    for (view, name) in [
-        (View::Start, "start"),
-        (View::Protocol, "protocol"),
-        (View::Fit, "fit"),
-        (View::ErrorMaps, "error_maps"),
-        (View::Export, "export"),
-    ] {
+    // Every screen of the view list, named after its title ("Error maps" → error_maps.png).
+    for view in View::ALL {
+        let name = view.title().to_lowercase().replace(' ', "_");
         h.state_mut().push(Command::Navigate(view));
         h.run_steps(4);
         mask_fit_times(&mut h);
-        h.snapshot_options(name, &options);
+        h.snapshot_options(&name, &options);
     }
 }
 
