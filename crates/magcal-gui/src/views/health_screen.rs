@@ -6,7 +6,7 @@ use egui::RichText;
 use crate::command::{Command, Commands};
 use crate::results::Stage;
 use crate::state::{ActiveSession, AppState};
-use crate::views::health::{self, HealthAction, HealthExtras, HealthViewState};
+use crate::views::health::{self, HealthExtras, HealthViewState};
 use crate::widgets::colors;
 use magcal_core::health::ExclusionTarget;
 
@@ -124,32 +124,12 @@ pub fn show(
         exclusions: Some(active.session.exclusions()),
         recapture_unavailable: None,
     };
-    for action in health::show(ui, view_state, report, &active.session.rig, &extras) {
-        match action {
-            HealthAction::SelectSensor(_) | HealthAction::ShowPose { .. } => {}
-            HealthAction::Recapture { pose_index } => {
-                commands.push(Command::RecapturePose(pose_index))
-            }
-            HealthAction::ExcludeSensor { id, reason } => commands.push(Command::Exclude {
-                target: ExclusionTarget::Sensor { id },
-                reason,
-            }),
-            HealthAction::ExcludeChannel { channel, reason } => commands.push(Command::Exclude {
-                target: ExclusionTarget::Channel { index: channel },
-                reason,
-            }),
-            HealthAction::ExcludePose { pose_index, reason } => commands.push(Command::Exclude {
-                target: ExclusionTarget::Pose { index: pose_index },
-                reason,
-            }),
-            HealthAction::ApplySuggestedExclusions => {
-                for item in report.suggested_exclusions().items {
-                    commands.push(Command::Exclude {
-                        target: item.target,
-                        reason: item.reason,
-                    });
-                }
-            }
-        }
-    }
+    health::show(
+        ui,
+        view_state,
+        report,
+        &active.session.rig,
+        &extras,
+        commands,
+    );
 }

@@ -9,11 +9,13 @@ use egui_kittest::Harness;
 use egui_kittest::kittest::{NodeT, Queryable};
 use magcal_core::calibration::{CalibrationResult, FitOptions};
 use magcal_core::captures::CaptureSet;
+use magcal_core::health::ExclusionTarget;
 use magcal_core::health::{HealthReport, Metric, Severity, Thresholds};
 use magcal_core::protocol::Protocol;
 use magcal_core::rig::Rig;
 use magcal_core::simulator::{SimConfig, simulate_session};
-use magcal_gui::views::health::{self, HealthAction, HealthExtras, HealthViewState};
+use magcal_gui::command::{Command, Commands};
+use magcal_gui::views::health::{self, HealthExtras, HealthViewState};
 
 const SIZE: [f32; 2] = [1400.0, 1000.0];
 
@@ -62,7 +64,8 @@ fn fixture() -> &'static Fixture {
 
 struct Host {
     view: HealthViewState,
-    actions: Vec<HealthAction>,
+    /// Every command the view pushed, in order.
+    commands: Vec<Command>,
     /// Give the view the captures and the fit, or only the report.
     extras: bool,
     /// Show the capture-only report instead of the default-fit one.
@@ -90,12 +93,13 @@ fn harness(extras: bool, captures_only: bool) -> Harness<'static, Host> {
                 } else {
                     &f.report
                 };
-                let actions = health::show(ui, &mut host.view, report, &f.rig, &extras);
-                host.actions.extend(actions);
+                let mut commands = Commands::default();
+                health::show(ui, &mut host.view, report, &f.rig, &extras, &mut commands);
+                host.commands.extend(commands.take());
             },
             Host {
                 view: HealthViewState::default(),
-                actions: Vec::new(),
+                commands: Vec::new(),
                 extras,
                 captures_only,
             },
@@ -179,7 +183,8 @@ fn failed_sensors_are_listed_first_and_clicking_one_shows_its_findings() {
     h.get_by_label("Sensor 12").click();
     h.run();
     assert_eq!(h.state().view.selected, Some(12));
-    assert!(h.state().actions.contains(&HealthAction::SelectSensor(12)));
+    // Selecting is the view's own state: nothing for the app to do.
+    assert!(h.state().commands.is_empty(), "{:?}", h.state().commands);
     h.get_by_label("Sensor 12 · fail");
     assert_eq!(
         h.query_all_by_label(noisy).count(),
@@ -207,11 +212,14 @@ fn failed_sensors_are_listed_first_and_clicking_one_shows_its_findings() {
     // Excluding from the details returns the sensor with its reasons.
     h.get_by_label("Exclude sensor 20").click();
     h.run();
-    let excluded = h.state().actions.iter().find_map(|a| match a {
-        HealthAction::ExcludeSensor { id, reason } => Some((*id, reason.clone())),
+    let excluded = h.state().commands.iter().find_map(|a| match a {
+        Command::Exclude {
+            target: ExclusionTarget::Sensor { id },
+            reason,
+        } => Some((*id, reason.clone())),
         _ => None,
     });
-    let (id, reason) = excluded.expect("an ExcludeSensor action");
+    let (id, reason) = excluded.expect("an Exclude command for a sensor");
     assert_eq!(id, 20);
     // What it is excluded for, and its findings as they were (issue 21 item 4).
     assert!(
@@ -276,22 +284,32 @@ fn recapture_on_the_misplaced_pose_returns_its_index() {
     h.run();
     h.get_by_label("Recapture pose 40").click();
     h.run();
-    assert_eq!(
-        h.state().actions,
-        vec![HealthAction::Recapture { pose_index: 40 }]
-    );
+    assert_eq!(h.state().commands, vec![Command::RecapturePose(40)]);
 
+    // "Apply all": one Exclude per suggested exclusion, with its reason.
+    let before = h.state().commands.len();
     h.get_by_label("Apply all").click();
     h.run();
-    assert_eq!(
-        h.state().actions.last(),
-        Some(&HealthAction::ApplySuggestedExclusions)
-    );
+    let suggested: Vec<Command> = f
+        .report
+        .suggested_exclusions()
+        .items
+        .into_iter()
+        .map(|e| Command::Exclude {
+            target: e.target,
+            reason: e.reason,
+        })
+        .collect();
+    assert!(!suggested.is_empty());
+    assert_eq!(h.state().commands[before..], suggested[..]);
     h.get_by_label("Apply exclusion of sensor 5 y").click();
     h.run();
-    match h.state().actions.last() {
-        Some(HealthAction::ExcludeChannel { channel, reason }) => {
-            assert_eq!(*channel, 13);
+    match h.state().commands.last() {
+        Some(Command::Exclude {
+            target: ExclusionTarget::Channel { index },
+            reason,
+        }) => {
+            assert_eq!(*index, 13);
             assert!(reason.contains("Sensor 5 y"), "{reason}");
         }
         other => panic!("expected ExcludeChannel, got {other:?}"),
@@ -299,8 +317,11 @@ fn recapture_on_the_misplaced_pose_returns_its_index() {
     h.get_by_label("Exclude pose 40").click();
     h.run();
     assert!(matches!(
-        h.state().actions.last(),
-        Some(HealthAction::ExcludePose { pose_index: 40, .. })
+        h.state().commands.last(),
+        Some(Command::Exclude {
+            target: ExclusionTarget::Pose { index: 40 },
+            ..
+        })
     ));
 }
 

@@ -13,9 +13,8 @@ pub(super) const DOT_RADIUS: f32 = 5.0;
 /// Screen distance between the dots of sensors stacked at one spot of the top view.
 pub(super) const FAN_SPACING: f32 = 15.0;
 
-pub(super) fn select(state: &mut HealthViewState, id: u32, actions: &mut Vec<HealthAction>) {
+pub(super) fn select(state: &mut HealthViewState, id: u32) {
     state.selected = Some(id);
-    actions.push(HealthAction::SelectSensor(id));
 }
 
 /// One sensor's dot: clickable, with a tooltip and the accessible label
@@ -30,7 +29,6 @@ pub(super) fn sensor_dot(
     sensor: &SensorHealth,
     state: &mut HealthViewState,
     excluded: bool,
-    actions: &mut Vec<HealthAction>,
 ) {
     if !clip.contains(pos) {
         return;
@@ -45,7 +43,7 @@ pub(super) fn sensor_dot(
     )
     .on_hover_text(dot_tooltip(sensor, excluded));
     if response.clicked() {
-        select(state, sensor.id, actions);
+        select(state, sensor.id);
     }
     let painter = ui.painter().with_clip_rect(clip);
     let color = severity_color(sensor.status);
@@ -111,7 +109,6 @@ pub(super) fn top_view(
     rig: &Rig,
     extras: &HealthExtras,
     height: f32,
-    actions: &mut Vec<HealthAction>,
 ) -> Rect {
     let projection = geometry::views_for(rig)[0];
     projected_view(
@@ -124,7 +121,6 @@ pub(super) fn top_view(
         rig,
         extras,
         height,
-        actions,
     )
 }
 
@@ -141,7 +137,6 @@ pub(super) fn projected_view(
     rig: &Rig,
     extras: &HealthExtras,
     height: f32,
-    actions: &mut Vec<HealthAction>,
 ) -> Rect {
     let response = geometry::rig_view(ui, id, rig, projection, height, |_| {});
     let drawn = response.response.rect;
@@ -193,9 +188,7 @@ pub(super) fn projected_view(
             };
             let pos = at - radial * ((top - k as f32) * FAN_SPACING);
             let excluded = extras.is_sensor_excluded(sensor.id);
-            sensor_dot(
-                ui, clip, view, pos, tangent, sensor, state, excluded, actions,
-            );
+            sensor_dot(ui, clip, view, pos, tangent, sensor, state, excluded);
         }
     }
     drawn
@@ -240,7 +233,6 @@ pub(super) fn side_view(
     rig: &Rig,
     extras: &HealthExtras,
     height: f32,
-    actions: &mut Vec<HealthAction>,
 ) -> Rect {
     // Unrolled around the frame only for a ring; any other layout in its second projection.
     if !geometry::is_ring(rig) {
@@ -255,7 +247,6 @@ pub(super) fn side_view(
             rig,
             extras,
             height,
-            actions,
         );
     }
     let layers: Vec<f64> = rig.layer_y_values().iter().map(|y| y * MM_PER_M).collect();
@@ -313,9 +304,7 @@ pub(super) fn side_view(
         } else {
             Vec2::new(0.7, -0.7)
         };
-        sensor_dot(
-            ui, clip, "side", pos, label_dir, sensor, state, excluded, actions,
-        );
+        sensor_dot(ui, clip, "side", pos, label_dir, sensor, state, excluded);
     }
     response.response.rect
 }

@@ -14,7 +14,7 @@ pub(super) fn sensor_details(
     report: &HealthReport,
     rig: &Rig,
     extras: &HealthExtras,
-    actions: &mut Vec<HealthAction>,
+    commands: &mut Commands,
 ) {
     let Some(sensor) = state.selected.and_then(|id| report.sensor(id)) else {
         widgets::section_heading(ui, "Sensor details");
@@ -52,7 +52,7 @@ pub(super) fn sensor_details(
             .color(colors::MUTED),
         );
     }
-    exclusion_buttons(ui, sensor, report, rig, extras, excluded, actions);
+    exclusion_buttons(ui, sensor, report, rig, extras, excluded, commands);
 
     ui.add_space(4.0);
     ui.label(RichText::new("Findings").strong());
@@ -101,7 +101,7 @@ pub(super) fn exclusion_buttons(
     rig: &Rig,
     extras: &HealthExtras,
     excluded: bool,
-    actions: &mut Vec<HealthAction>,
+    commands: &mut Commands,
 ) {
     if excluded {
         return;
@@ -115,8 +115,8 @@ pub(super) fn exclusion_buttons(
             )
             .clicked()
         {
-            actions.push(HealthAction::ExcludeSensor {
-                id: sensor.id,
+            commands.push(Command::Exclude {
+                target: ExclusionTarget::Sensor { id: sensor.id },
                 reason,
             });
         }
@@ -139,8 +139,8 @@ pub(super) fn exclusion_buttons(
                 )
                 .clicked()
             {
-                actions.push(HealthAction::ExcludeChannel {
-                    channel,
+                commands.push(Command::Exclude {
+                    target: ExclusionTarget::Channel { index: channel },
                     reason: fails.join(" "),
                 });
             }

@@ -4,8 +4,8 @@
 //! suggested exclusions with one-click actions.
 //!
 //! Self-contained: [`show`] reads a [`HealthReport`] (and whatever [`HealthExtras`] it gets),
-//! keeps its widget state in [`HealthViewState`], and returns what it asks the app to do as
-//! [`HealthAction`]s; it never changes the session itself. The parts: `array` (top and side
+//! keeps its widget state in [`HealthViewState`], and pushes what it asks the app to do as
+//! [`Command`]s, like every screen; it never changes the session itself. The parts: `array` (top and side
 //! views), `detail` (the selected sensor: metrics, signal, convergence), `table` (the sensor
 //! table, flagged poses, exclusions).
 
@@ -15,6 +15,7 @@ mod table;
 
 use egui::{Color32, Rect, Response, RichText, Role, Ui};
 
+use crate::command::{Command, Commands};
 use crate::geometry::{self, MM_PER_M, Projection};
 use crate::widgets::{self, colors};
 use array::*;
@@ -95,26 +96,6 @@ impl HealthViewState {
             self.descending = key.worst_first_descending();
         }
     }
-}
-
-/// What the view asks the app to do. Pose indices are the report's (non-baseline captures in
-/// file order, see [`PoseHealth::index`]; [`PoseHealth::capture_index`] maps to the captures).
-#[derive(Debug, Clone, PartialEq)]
-pub enum HealthAction {
-    /// The user picked a sensor (the view already shows it; other views may follow).
-    SelectSensor(u32),
-    /// Capture this pose again.
-    Recapture { pose_index: usize },
-    /// Show this pose's step in the protocol.
-    ShowPose { pose_index: usize },
-    /// Leave the sensor out of the fit and of localization.
-    ExcludeSensor { id: u32, reason: String },
-    /// Leave the channel (3 · sensor index + axis) out of the fit and of localization.
-    ExcludeChannel { channel: usize, reason: String },
-    /// Leave the pose out of the fit.
-    ExcludePose { pose_index: usize, reason: String },
-    /// Apply every item of [`HealthReport::suggested_exclusions`].
-    ApplySuggestedExclusions,
 }
 
 /// Optional data that makes the view richer; [`HealthExtras::default`] shows the report alone.
@@ -214,15 +195,15 @@ pub const COLUMN_MIN_WIDTH: f32 = 640.0;
 pub const MIN_VIEW_SIZE: [f32; 2] = [240.0, 180.0];
 const GAP: f32 = 8.0;
 
-/// Draws the view; returns what the user asked for this frame.
+/// Draws the view; what the user asks for is pushed onto `commands`, as every screen does.
 pub fn show(
     ui: &mut Ui,
     state: &mut HealthViewState,
     report: &HealthReport,
     rig: &Rig,
     extras: &HealthExtras,
-) -> Vec<HealthAction> {
-    let mut actions = Vec::new();
+    commands: &mut Commands,
+) {
     if state.selected.is_some_and(|id| report.sensor(id).is_none()) {
         state.selected = None;
     }
@@ -258,7 +239,7 @@ pub fn show(
                 .id_salt("health-details-scroll")
                 .auto_shrink(false)
                 .show(ui, |ui| {
-                    sensor_details(ui, state, report, rig, extras, &mut actions);
+                    sensor_details(ui, state, report, rig, extras, commands);
                 });
             layout.details = out.inner_rect;
         });
@@ -274,12 +255,10 @@ pub fn show(
                 egui::vec2(half, views_h),
             );
             in_rect(ui, top, |ui| {
-                layout.top_view =
-                    top_view_titled(ui, state, report, rig, extras, views_h - 22.0, &mut actions);
+                layout.top_view = top_view_titled(ui, state, report, rig, extras, views_h - 22.0);
             });
             in_rect(ui, side, |ui| {
-                layout.side_view =
-                    side_view_titled(ui, state, report, rig, extras, views_h - 22.0, &mut actions);
+                layout.side_view = side_view_titled(ui, state, report, rig, extras, views_h - 22.0);
             });
             let bottom = Rect::from_min_max(egui::pos2(main.left(), top.bottom() + GAP), main.max);
             let actions_w = (bottom.width() * 0.36).clamp(260.0, 380.0);
@@ -294,15 +273,15 @@ pub fn show(
                     .id_salt("health-actions-scroll")
                     .auto_shrink(false)
                     .show(ui, |ui| {
-                        flagged_poses(ui, report, extras, &mut actions);
+                        flagged_poses(ui, report, extras, commands);
                         ui.add_space(8.0);
-                        exclusions(ui, report, rig, extras, &mut actions);
+                        exclusions(ui, report, rig, extras, commands);
                     });
                 layout.actions = out.inner_rect;
             });
             separator_line(ui, poses.left() - GAP / 2.0, poses.y_range());
             in_rect(ui, table, |ui| {
-                layout.table = sensor_table(ui, state, report, extras, true, &mut actions);
+                layout.table = sensor_table(ui, state, report, extras, true);
             });
         }
         Arrangement::Column | Arrangement::Stacked => {
@@ -312,15 +291,13 @@ pub fn show(
                     .auto_shrink(false)
                     .show(ui, |ui| {
                         let height = 240.0;
-                        layout.top_view =
-                            top_view_titled(ui, state, report, rig, extras, height, &mut actions);
+                        layout.top_view = top_view_titled(ui, state, report, rig, extras, height);
                         ui.add_space(GAP);
-                        layout.side_view =
-                            side_view_titled(ui, state, report, rig, extras, height, &mut actions);
+                        layout.side_view = side_view_titled(ui, state, report, rig, extras, height);
                         ui.add_space(GAP);
                         if arrangement == Arrangement::Stacked {
                             let top = ui.cursor().top();
-                            sensor_details(ui, state, report, rig, extras, &mut actions);
+                            sensor_details(ui, state, report, rig, extras, commands);
                             layout.details = Rect::from_min_max(
                                 egui::pos2(main.left(), top),
                                 egui::pos2(main.right(), ui.min_rect().bottom()),
@@ -328,22 +305,21 @@ pub fn show(
                             ui.add_space(GAP);
                         }
                         let top = ui.cursor().top();
-                        flagged_poses(ui, report, extras, &mut actions);
+                        flagged_poses(ui, report, extras, commands);
                         ui.add_space(8.0);
-                        exclusions(ui, report, rig, extras, &mut actions);
+                        exclusions(ui, report, rig, extras, commands);
                         layout.actions = Rect::from_min_max(
                             egui::pos2(ui.min_rect().left(), top),
                             egui::pos2(ui.min_rect().right(), ui.min_rect().bottom()),
                         );
                         ui.add_space(GAP);
-                        layout.table = sensor_table(ui, state, report, extras, false, &mut actions);
+                        layout.table = sensor_table(ui, state, report, extras, false);
                     });
             });
         }
     }
     ui.allocate_rect(full, egui::Sense::hover());
     state.layout = layout;
-    actions
 }
 
 /// Runs `add` in a child ui confined (and clipped) to `rect`.
@@ -368,7 +344,6 @@ fn top_view_titled(
     rig: &Rig,
     extras: &HealthExtras,
     height: f32,
-    actions: &mut Vec<HealthAction>,
 ) -> Rect {
     let projection = geometry::views_for(rig)[0];
     if geometry::is_ring(rig) {
@@ -378,7 +353,7 @@ fn top_view_titled(
         ui.label(RichText::new(projection.title()).strong())
             .on_hover_text("The array face-on (mm). Sensors that share a spot are fanned out towards the middle.");
     }
-    top_view(ui, state, report, rig, extras, height, actions)
+    top_view(ui, state, report, rig, extras, height)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -389,7 +364,6 @@ fn side_view_titled(
     rig: &Rig,
     extras: &HealthExtras,
     height: f32,
-    actions: &mut Vec<HealthAction>,
 ) -> Rect {
     if geometry::is_ring(rig) {
         ui.label(RichText::new("Side view, unrolled").strong())
@@ -399,7 +373,7 @@ fn side_view_titled(
         ui.label(RichText::new(projection.title()).strong())
             .on_hover_text("The array from the side (mm). Sensors that share a spot are fanned out towards the middle.");
     }
-    side_view(ui, state, report, rig, extras, height, actions)
+    side_view(ui, state, report, rig, extras, height)
 }
 
 pub fn severity_color(s: Severity) -> Color32 {

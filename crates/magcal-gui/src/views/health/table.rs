@@ -91,7 +91,6 @@ pub(super) fn sensor_table(
     report: &HealthReport,
     extras: &HealthExtras,
     scroll_vertically: bool,
-    actions: &mut Vec<HealthAction>,
 ) -> egui::Rect {
     let rows = table_order(report, state);
     let top = ui.cursor().top();
@@ -157,7 +156,7 @@ pub(super) fn sensor_table(
                             accessible(response, &format!("Sensor {}", s.id), Some(selected))
                                 .on_hover_text("Show this sensor's metrics, findings and signal");
                         if response.clicked() {
-                            select(state, s.id, actions);
+                            select(state, s.id);
                         }
                         for &m in &Metric::ALL {
                             if m == Metric::Status {
@@ -226,7 +225,7 @@ pub(super) fn flagged_poses(
     ui: &mut Ui,
     report: &HealthReport,
     extras: &HealthExtras,
-    actions: &mut Vec<HealthAction>,
+    commands: &mut Commands,
 ) {
     widgets::section_heading(ui, "Flagged poses");
     let checked = report.poses.iter().filter(|p| p.value.is_some()).count();
@@ -263,18 +262,15 @@ pub(super) fn flagged_poses(
                 .on_hover_text("Go to this pose's step and capture it again (the magnet was probably misplaced)")
                 .on_disabled_hover_text(extras.recapture_unavailable.unwrap_or(""));
             if response.clicked() {
-                actions.push(HealthAction::Recapture {
-                    pose_index: p.index,
-                });
+                commands.push(Command::RecapturePose(p.index));
             }
             let response = ui.button("Show");
             if accessible(response, &format!("Show pose {}", p.index), None)
                 .on_hover_text("Show this pose's step in the protocol")
                 .clicked()
             {
-                actions.push(HealthAction::ShowPose {
-                    pose_index: p.index,
-                });
+                // The pose's step in the protocol: what recapturing starts with.
+                commands.push(Command::RecapturePose(p.index));
             }
             let target = ExclusionTarget::Pose { index: p.index };
             if extras.excluded.contains(&target) {
@@ -285,8 +281,8 @@ pub(super) fn flagged_poses(
                     .on_hover_text("Leave this pose out of the fit; the bundle records why")
                     .clicked()
                 {
-                    actions.push(HealthAction::ExcludePose {
-                        pose_index: p.index,
+                    commands.push(Command::Exclude {
+                        target,
                         reason: p.message.clone(),
                     });
                 }
@@ -320,7 +316,7 @@ pub(super) fn exclusions(
     report: &HealthReport,
     rig: &Rig,
     extras: &HealthExtras,
-    actions: &mut Vec<HealthAction>,
+    commands: &mut Commands,
 ) {
     widgets::section_heading(ui, "Suggested exclusions");
     let suggested = report.suggested_exclusions();
@@ -339,7 +335,12 @@ pub(super) fn exclusions(
         .on_disabled_hover_text("All of them are excluded already")
         .clicked()
     {
-        actions.push(HealthAction::ApplySuggestedExclusions);
+        for item in &suggested.items {
+            commands.push(Command::Exclude {
+                target: item.target,
+                reason: item.reason.clone(),
+            });
+        }
     }
     for e in &suggested.items {
         let name = health::describe_target(&e.target, rig);
@@ -353,19 +354,9 @@ pub(super) fn exclusions(
                     .on_hover_text("Leave this out of the fit and of localization")
                     .clicked()
                 {
-                    let reason = e.reason.clone();
-                    actions.push(match e.target {
-                        ExclusionTarget::Sensor { id } => {
-                            HealthAction::ExcludeSensor { id, reason }
-                        }
-                        ExclusionTarget::Channel { index } => HealthAction::ExcludeChannel {
-                            channel: index,
-                            reason,
-                        },
-                        ExclusionTarget::Pose { index } => HealthAction::ExcludePose {
-                            pose_index: index,
-                            reason,
-                        },
+                    commands.push(Command::Exclude {
+                        target: e.target,
+                        reason: e.reason.clone(),
                     });
                 }
             }
