@@ -1,6 +1,7 @@
-//! Image snapshots of every screen of the view list, rendered on the CPU (wgpu on Mesa; `WGPU_BACKEND=gl`).
-//! A demo session with every step captured is fitted; no live source is connected, so every
-//! pixel is deterministic. Update with `UPDATE_SNAPSHOTS=1 cargo test --test gui snapshots`.
+//! Image snapshots of every screen of the view list, rendered on the CPU (wgpu on Mesa;
+//! `WGPU_BACKEND=gl`). A demo session with every step captured is fitted; no live source is
+//! connected, so every pixel is deterministic. Update with
+//! `UPDATE_SNAPSHOTS=1 cargo test -p magcal-gui --test gui snapshots`.
 
 use crate::shared::demo::{SCREEN_SIZE, demo_session, fitted_demo};
 use egui_kittest::SnapshotOptions;
