@@ -1,8 +1,9 @@
-//! Image snapshots of the main screens, rendered on the CPU (wgpu on Mesa; `WGPU_BACKEND=gl`
-//! from the repository's `.cargo/config.toml`). Without a renderer they fail naming the
-//! packages to install, or skip with `MAGCAL_SKIP_RENDER_TESTS=1`.
+//! Image snapshots of every screen of the view list, rendered on the CPU (wgpu on Mesa;
+//! `WGPU_BACKEND=gl` from the repository's `.cargo/config.toml`). Without a renderer they fail
+//! naming the packages to install, or skip with `MAGCAL_SKIP_RENDER_TESTS=1`.
 //! A demo session with every step captured is fitted; no live source is connected, so every
-//! pixel is deterministic. Update with `UPDATE_SNAPSHOTS=1 cargo test --test gui snapshots`.
+//! pixel is deterministic. Update with
+//! `UPDATE_SNAPSHOTS=1 cargo test -p magcal-gui --test gui snapshots`.
 
 use crate::shared::demo::{SCREEN_SIZE, demo_session, fitted_demo};
 use crate::shared::offscreen::{self, MESA_PACKAGES, SKIP_RENDER_TESTS};
@@ -10,7 +11,7 @@ use egui_kittest::SnapshotOptions;
 use magcal_gui::app::Workbench;
 use magcal_gui::command::Command;
 use magcal_gui::dialog::DialogProvider;
-use magcal_gui::state::View;
+use magcal_gui::settings::View;
 
 #[test]
 fn main_screens_match_their_snapshots() {
@@ -25,17 +26,13 @@ fn main_screens_match_their_snapshots() {
     fitted_demo(&mut h).unwrap();
     // Small differences between software rasterisers are tolerated, layout changes are not.
     let options = SnapshotOptions::new().threshold(1.0).max_failed_pixels(200);
-    for (view, name) in [
-        (View::Start, "start"),
-        (View::Protocol, "protocol"),
-        (View::Fit, "fit"),
-        (View::ErrorMaps, "error_maps"),
-        (View::Export, "export"),
-    ] {
+    // Every screen of the view list, named after its title ("Error maps" → error_maps.png).
+    for view in View::ALL {
+        let name = view.title().to_lowercase().replace(' ', "_");
         h.state_mut().push(Command::Navigate(view));
         h.run_steps(4);
         mask_fit_times(&mut h);
-        h.snapshot_options(name, &options);
+        h.snapshot_options(&name, &options);
     }
 }
 
