@@ -8,10 +8,10 @@ use anyhow::{Context, bail};
 use magcal_core::bundle::CalibrationBundle;
 use magcal_core::captures::{CaptureSet, MAX_QUOTED_CHARS};
 use magcal_core::localization::{Fix, channel_map_by_id};
+use magcal_core::locating_array::LocatingArray;
 use magcal_core::physics::MagnetPose;
 use magcal_core::protocol::StepKind;
 use magcal_core::rig::Rig;
-use magcal_core::locating_array::LocatingArray;
 use magcal_core::toml_error::truncate_chars;
 
 /// Locate the magnet (position and direction) in every frame of a file. Readings at the rails

@@ -3,10 +3,10 @@
 use crate::cli::output::outln;
 use std::path::PathBuf;
 
-use magcal_core::protocol::{Protocol, StepKind};
-use magcal_core::rig::Rig;
 use anyhow::Context as _;
 use magcal_core::atomic_file::write_atomic_str;
+use magcal_core::protocol::{Protocol, StepKind};
+use magcal_core::rig::Rig;
 use magcal_core::session::{Session, SessionMeta};
 use magcal_core::simulator::SimConfig;
 

@@ -203,9 +203,9 @@ fn healthy_session_table_and_errors() {
 fn bundle_records_the_health_exclusions_and_health_reads_it_back() {
     use magcal_core::bundle::CalibrationBundle;
     use magcal_core::calibration::FitOptions;
+    use magcal_core::exclusions::ExclusionTarget;
     use magcal_core::health::{self, Thresholds};
     use magcal_core::session::Session;
-    use magcal_core::exclusions::ExclusionTarget;
 
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("faulty");

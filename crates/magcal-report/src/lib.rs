@@ -29,12 +29,12 @@ use magcal_core::bundle::CalibrationBundle;
 use magcal_core::calibration::{FitOptions, IterationRecord, Method};
 use magcal_core::captures::{self, CaptureSet};
 use magcal_core::evaluation::{self, CramerRaoMap, CrossValidation, EvaluateOptions, Evaluations};
+use magcal_core::exclusions::ExclusionTarget;
 use magcal_core::health;
 use magcal_core::model::ArrayModel;
 use magcal_core::protocol::StepKind;
 use magcal_core::rig::Rig;
 use magcal_core::session::{FitInput, Session, SessionMeta};
-use magcal_core::exclusions::ExclusionTarget;
 
 /// Millimetres per metre.
 pub const MM_PER_M: f64 = 1000.0;
