@@ -4,10 +4,9 @@ use crate::cli::output::outln;
 use std::path::PathBuf;
 
 use anyhow::Context as _;
-use magcal_core::atomic_file::write_atomic_str;
 use magcal_core::protocol::{Protocol, StepKind};
 use magcal_core::rig::Rig;
-use magcal_core::session::{Session, SessionMeta};
+use magcal_core::session::SessionMeta;
 use magcal_core::simulator::SimConfig;
 
 /// Simulate a whole calibration session (baseline, every protocol pose, held-out tests).
@@ -176,28 +175,16 @@ fn run_freehand(args: &Args, rig: &Rig, config: &SimConfig, seconds: f64) -> any
         source: format!("simulator seed {}", args.seed),
         ..SessionMeta::default()
     };
-    let freehand_step = protocol
-        .steps
-        .iter()
-        .position(|s| s.kind == StepKind::Freehand);
-    let last = simulated.captures.captures.len().saturating_sub(1);
-    Session::create_whole(&args.out, meta, rig, &protocol, |session| {
-        for (i, capture) in simulated.captures.captures.iter().enumerate() {
-            // The first baseline is step 0 and the last the closing one; tests belong to no step.
-            let step = match capture.kind {
-                StepKind::Baseline if i == 0 => Some(0),
-                StepKind::Baseline if i == last => Some(protocol.steps.len() - 1),
-                StepKind::Freehand => freehand_step,
-                _ => None,
-            };
-            session.append_capture(step, capture.clone())?;
-        }
-        write_atomic_str(
-            &session.dir().join(magcal_core::session_files::TRUTH_FILE),
-            &simulated.truth.to_toml_string(),
-        )?;
-        anyhow::Ok(())
-    })?;
+    magcal_core::simulator::write_simulated(
+        &args.out,
+        meta,
+        rig,
+        &protocol,
+        config,
+        &simulated.captures,
+        &simulated.steps(&protocol),
+        &simulated.truth,
+    )?;
     outln!(
         "wrote session {} (freehand {seconds} s: {} frames kept of {}, {} blurred; {} test poses) \
          and truth.toml",

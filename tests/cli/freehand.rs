@@ -47,6 +47,11 @@ fn a_freehand_session_is_checked_against_the_bundle_of_its_array_and_of_another(
             .unwrap()
             .contains("kind = \"freehand\"")
     );
+    // Written by the one writer of simulated sessions, as a platform simulation is: the truth
+    // and the simulator's settings beside the captures.
+    for file in ["truth.toml", "simulator.toml"] {
+        assert!(session.join(file).is_file(), "{file} missing");
+    }
 
     // The platform calibration of the same array (seed 4), and of another (seed 9).
     let bundle = |seed: &str| {

@@ -116,6 +116,30 @@ pub struct SimulatedFreehand {
     pub truth: Truth,
 }
 
+impl SimulatedFreehand {
+    /// The protocol step each capture is filed under: the opening baseline is step 0, the
+    /// closing one the last step, every kept frame the freehand step; the held-out tests
+    /// belong to no step.
+    pub fn steps(&self, protocol: &crate::protocol::Protocol) -> Vec<Option<usize>> {
+        let freehand_step = protocol
+            .steps
+            .iter()
+            .position(|s| s.kind == StepKind::Freehand);
+        let last = self.captures.captures.len().saturating_sub(1);
+        self.captures
+            .captures
+            .iter()
+            .enumerate()
+            .map(|(i, capture)| match capture.kind {
+                StepKind::Baseline if i == 0 => Some(0),
+                StepKind::Baseline if i == last => protocol.steps.len().checked_sub(1),
+                StepKind::Freehand => freehand_step,
+                _ => None,
+            })
+            .collect()
+    }
+}
+
 /// Records `duration_s` of freehand motion along `path` on a virtual rig: a baseline of
 /// `baseline_frames` (the recorder's noise comes from its spread), the frames at the rig's
 /// frame rate kept by a [`FreehandRecorder`] with `settings`, then a closing baseline.

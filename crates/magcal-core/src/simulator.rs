@@ -836,20 +836,50 @@ pub fn write_session(
 ) -> Result<(crate::session::Session, SimulatedSession), SimulateError> {
     crate::volume::check_reach(rig, protocol, Some(config.noise_counts))?;
     let simulated = simulate_session(rig, protocol, config);
+    let session = write_simulated(
+        out,
+        meta,
+        rig,
+        protocol,
+        config,
+        &simulated.captures,
+        &simulated.steps,
+        &simulated.truth,
+    )?;
+    Ok((session, simulated))
+}
+
+/// Writes simulated captures (each filed under its protocol step, `None` for held-out tests) as
+/// a session folder `out`, built under a temporary name and renamed at the end, with its truth
+/// ([`TRUTH_FILE`]) and the simulator's settings ([`SIMULATOR_FILE`]): the one writer of a
+/// simulated session, platform ([`write_session`]) or freehand alike.
+#[allow(clippy::too_many_arguments)]
+pub fn write_simulated(
+    out: &std::path::Path,
+    meta: crate::session::SessionMeta,
+    rig: &Rig,
+    protocol: &Protocol,
+    config: &SimConfig,
+    captures: &CaptureSet,
+    steps: &[Option<usize>],
+    truth: &Truth,
+) -> Result<crate::session::Session, SimulateError> {
     let settings =
         toml::to_string_pretty(config).map_err(|e| SimulateError::Settings(e.to_string()))?;
     let session = crate::session::Session::create_whole(out, meta, rig, protocol, |session| {
-        simulated.append_to(session)?;
+        for (capture, step) in captures.captures.iter().zip(steps) {
+            session.append_capture(*step, capture.clone())?;
+        }
         crate::atomic_file::write_atomic_str(
             &session.dir().join(TRUTH_FILE),
-            &simulated.truth.to_toml_string(),
+            &truth.to_toml_string(),
         )
         .map_err(crate::session::SessionError::from)?;
         crate::atomic_file::write_atomic_str(&session.dir().join(SIMULATOR_FILE), &settings)
             .map_err(crate::session::SessionError::from)?;
         Ok::<(), SimulateError>(())
     })?;
-    Ok((session, simulated))
+    Ok(session)
 }
 
 #[cfg(test)]
