@@ -1,11 +1,16 @@
-//! Commands the operator gives with a key or a button, each owning its shortcut, label and
-//! tooltip (after rerun's `re_ui/src/command/ui_command.rs`). The one table
-//! [`UiCommand::all`] feeds the key handling (`app/mod.rs`), the Help panel and the top bar's
-//! tooltips, so they cannot disagree.
+//! Commands the operator gives with a key or a button, each owning its shortcut, label,
+//! tooltip and whether it can run now (after rerun's `re_ui/src/command/ui_command.rs`). The
+//! one table [`UiCommand::all`] feeds the key handling (`app/mod.rs`), the Help panel, the
+//! top bar and the buttons the screens draw with [`UiCommand::button`], so a command's text,
+//! keys and enabled state are written once.
 
-use egui::{Key, KeyboardShortcut, Modifiers};
+use egui::{Key, KeyboardShortcut, Modifiers, Response, RichText, Ui};
 
+use crate::command::{Command, Commands};
+use crate::dialog::{DialogPurpose, DialogRequest};
 use crate::settings::View;
+use crate::state::AppState;
+use magcal_core::session::StepState;
 
 /// Where a shortcut works.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -22,8 +27,10 @@ pub enum Scope {
 pub enum UiCommand {
     ToggleHelp,
     ToggleLog,
+    ToggleDarkMode,
     NewSession,
     OpenSession,
+    CloseSession,
     Show(View),
     /// Cancel a running capture; otherwise dismiss the banner.
     CancelOrDismiss,
@@ -32,6 +39,20 @@ pub enum UiCommand {
     PreviousStep,
     RedoStep,
     ToggleAutoCapture,
+    /// Open the source chosen on the Start screen.
+    Connect,
+    /// Close the connected source and open it again.
+    Reconnect,
+    Disconnect,
+    StartFit,
+    CancelFit,
+    Evaluate,
+    RunCrossValidation,
+    CancelCrossValidation,
+    RunHealthCheck,
+    ClearExclusions,
+    TrackWithCalibration,
+    StopTracking,
 }
 
 const fn ctrl(key: Key) -> KeyboardShortcut {
@@ -54,8 +75,11 @@ const SCREEN_KEYS: [Key; View::ALL.len()] = [
     Key::Num8,
 ];
 
+/// Why a command cannot run now, as its button says on hover.
+pub type Unavailable = String;
+
 impl UiCommand {
-    /// Every command, in the order Help lists them.
+    /// Every command: those with keys in the order Help lists them, then the buttons' own.
     pub fn all() -> Vec<UiCommand> {
         let mut all = vec![UiCommand::ToggleHelp];
         all.extend(View::ALL.map(UiCommand::Show));
@@ -69,11 +93,33 @@ impl UiCommand {
             UiCommand::PreviousStep,
             UiCommand::RedoStep,
             UiCommand::ToggleAutoCapture,
+            UiCommand::ToggleDarkMode,
+            UiCommand::CloseSession,
+            UiCommand::Connect,
+            UiCommand::Reconnect,
+            UiCommand::Disconnect,
+            UiCommand::StartFit,
+            UiCommand::CancelFit,
+            UiCommand::Evaluate,
+            UiCommand::RunCrossValidation,
+            UiCommand::CancelCrossValidation,
+            UiCommand::RunHealthCheck,
+            UiCommand::ClearExclusions,
+            UiCommand::TrackWithCalibration,
+            UiCommand::StopTracking,
         ]);
         all
     }
 
-    /// The keys, main one first.
+    /// The commands that have keys, in the order Help lists them.
+    pub fn with_keys() -> Vec<UiCommand> {
+        Self::all()
+            .into_iter()
+            .filter(|c| !c.shortcuts().is_empty())
+            .collect()
+    }
+
+    /// The keys, main one first (none: a button's own command).
     pub fn shortcuts(self) -> Vec<KeyboardShortcut> {
         match self {
             UiCommand::ToggleHelp => vec![plain(Key::F1)],
@@ -90,35 +136,49 @@ impl UiCommand {
             UiCommand::PreviousStep => vec![plain(Key::ArrowLeft), plain(Key::B)],
             UiCommand::RedoStep => vec![plain(Key::R)],
             UiCommand::ToggleAutoCapture => vec![plain(Key::A)],
+            UiCommand::ToggleDarkMode
+            | UiCommand::CloseSession
+            | UiCommand::Connect
+            | UiCommand::Reconnect
+            | UiCommand::Disconnect
+            | UiCommand::StartFit
+            | UiCommand::CancelFit
+            | UiCommand::Evaluate
+            | UiCommand::RunCrossValidation
+            | UiCommand::CancelCrossValidation
+            | UiCommand::RunHealthCheck
+            | UiCommand::ClearExclusions
+            | UiCommand::TrackWithCalibration
+            | UiCommand::StopTracking => Vec::new(),
         }
     }
 
-    pub fn shortcut(self) -> KeyboardShortcut {
-        self.shortcuts()[0]
+    /// The main key, if the command has one.
+    pub fn shortcut(self) -> Option<KeyboardShortcut> {
+        self.shortcuts().first().copied()
     }
 
     pub fn scope(self) -> Scope {
         match self {
-            UiCommand::ToggleHelp
-            | UiCommand::ToggleLog
-            | UiCommand::NewSession
-            | UiCommand::OpenSession
-            | UiCommand::Show(_) => Scope::Global,
             UiCommand::CancelOrDismiss => Scope::NoTextFocus,
             UiCommand::Capture
             | UiCommand::SkipStep
             | UiCommand::PreviousStep
             | UiCommand::RedoStep
             | UiCommand::ToggleAutoCapture => Scope::Protocol,
+            _ => Scope::Global,
         }
     }
 
+    /// What Help says the command does.
     pub fn label(self) -> String {
         match self {
             UiCommand::ToggleHelp => "Show or hide this help".into(),
             UiCommand::ToggleLog => "Show or hide the log".into(),
+            UiCommand::ToggleDarkMode => "Switch between the light and dark theme".into(),
             UiCommand::NewSession => "New session (Start screen)".into(),
             UiCommand::OpenSession => "Open a session folder".into(),
+            UiCommand::CloseSession => "Close the session".into(),
             UiCommand::Show(view) => format!("{} screen", view.title()),
             UiCommand::CancelOrDismiss => {
                 "Cancel a running capture; otherwise dismiss the banner".into()
@@ -128,26 +188,478 @@ impl UiCommand {
             UiCommand::PreviousStep => "Protocol: previous step".into(),
             UiCommand::RedoStep => "Protocol: redo the current step".into(),
             UiCommand::ToggleAutoCapture => "Protocol: toggle auto-capture".into(),
+            UiCommand::Connect => "Connect the source chosen on the Start screen".into(),
+            UiCommand::Reconnect => "Reconnect the source".into(),
+            UiCommand::Disconnect => "Disconnect the source".into(),
+            UiCommand::StartFit => "Fit: run the calibration".into(),
+            UiCommand::CancelFit => "Fit: cancel the running fit".into(),
+            UiCommand::Evaluate => "Error maps: evaluate before and after".into(),
+            UiCommand::RunCrossValidation => "Error maps: run the cross-validation".into(),
+            UiCommand::CancelCrossValidation => "Error maps: cancel the cross-validation".into(),
+            UiCommand::RunHealthCheck => "Health: run the sensor health check".into(),
+            UiCommand::ClearExclusions => "Health: clear the exclusions".into(),
+            UiCommand::TrackWithCalibration => "Track with the session's active fit".into(),
+            UiCommand::StopTracking => "Stop tracking".into(),
         }
     }
 
-    pub fn tooltip(self) -> String {
-        let what = match self {
-            UiCommand::Show(view) => view.tooltip().to_string(),
-            UiCommand::ToggleHelp => "Shortcuts and a walk-through".into(),
-            UiCommand::ToggleLog => "Every message of this run".into(),
-            other => other.label(),
-        };
-        format!("{what} ({})", self.keys_text())
+    /// The text on the command's button (or tab, or checkbox), as the state makes it.
+    pub fn text(self, state: &AppState) -> String {
+        match self {
+            UiCommand::ToggleHelp => "Help".into(),
+            UiCommand::ToggleLog => "Log".into(),
+            UiCommand::ToggleDarkMode if state.persisted.settings.dark_mode => "Light".into(),
+            UiCommand::ToggleDarkMode => "Dark".into(),
+            UiCommand::NewSession => "Go to Start".into(),
+            UiCommand::OpenSession => "Open session folder…".into(),
+            UiCommand::CloseSession => "Close session".into(),
+            UiCommand::Show(view) => format!("Go to {} ▶", view.title()),
+            UiCommand::CancelOrDismiss => "Cancel".into(),
+            UiCommand::Capture if current_step_state(state).is_some_and(captured) => {
+                "Capture again".into()
+            }
+            UiCommand::Capture => "Capture".into(),
+            UiCommand::SkipStep => "Skip ▶".into(),
+            UiCommand::PreviousStep => "◀ Back".into(),
+            UiCommand::RedoStep => "↺ Redo".into(),
+            UiCommand::ToggleAutoCapture => "Auto-capture when stable".into(),
+            UiCommand::Connect => "Connect".into(),
+            UiCommand::Reconnect => "Reconnect".into(),
+            UiCommand::Disconnect => "Disconnect".into(),
+            UiCommand::StartFit => "Run fit".into(),
+            UiCommand::CancelFit => "Cancel fit".into(),
+            UiCommand::Evaluate => "Evaluate".into(),
+            UiCommand::RunCrossValidation => "Run cross-validation".into(),
+            UiCommand::CancelCrossValidation => "Cancel cross-validation".into(),
+            UiCommand::RunHealthCheck => {
+                // The check is against the active fit, named (the one Track and Export use).
+                match state
+                    .results()
+                    .and_then(|r| r.fit.as_ref())
+                    .map(|f| &f.value)
+                {
+                    Some(fit) => match fit.id {
+                        Some(id) => format!(
+                            "Check against the active fit (fit {id}, {})",
+                            fit.method_name()
+                        ),
+                        None => format!(
+                            "Check against the active fit ({}, not saved)",
+                            fit.method_name()
+                        ),
+                    },
+                    None => "Check health (captures only; fit for gain, axes and residual checks)"
+                        .into(),
+                }
+            }
+            UiCommand::ClearExclusions => "Clear exclusions".into(),
+            UiCommand::TrackWithCalibration => "Track with this calibration".into(),
+            UiCommand::StopTracking => "Stop tracking".into(),
+        }
     }
 
-    /// The keys as Help shows them ("Ctrl+4", "→ / N").
+    /// The text of the command as a tab of the top bar: a screen's title, else [`Self::text`].
+    pub fn tab_text(self, state: &AppState) -> String {
+        match self {
+            UiCommand::Show(view) => view.title().into(),
+            other => other.text(state),
+        }
+    }
+
+    /// What the command does, as its button says on hover (before the keys).
+    fn description(self, state: &AppState) -> String {
+        match self {
+            UiCommand::Show(view) => view.tooltip().into(),
+            UiCommand::ToggleHelp => "Shortcuts and a walk-through".into(),
+            UiCommand::ToggleLog => "Every message of this run".into(),
+            UiCommand::ToggleDarkMode if state.persisted.settings.dark_mode => "Light theme".into(),
+            UiCommand::ToggleDarkMode => "Dark theme".into(),
+            UiCommand::NewSession => "Create a new session or open one".into(),
+            UiCommand::OpenSession => "Open any session folder (one with a session.toml); \
+                                       resumes at the first missing step"
+                .into(),
+            UiCommand::CloseSession => "Close it (everything captured is already on disk)".into(),
+            UiCommand::CancelOrDismiss => "Stop averaging; nothing is saved".into(),
+            UiCommand::Capture => match current_step(state) {
+                Some(step) => format!(
+                    "Average {} frames at this step and save them at once",
+                    step.frames
+                ),
+                None => "Average the step's frames and save them at once".into(),
+            },
+            UiCommand::SkipStep => "Leave this step out and go to the next".into(),
+            UiCommand::PreviousStep => "Previous step".into(),
+            UiCommand::RedoStep => {
+                "Capture this step again; the new capture replaces the old one".into()
+            }
+            UiCommand::ToggleAutoCapture => {
+                "Start the capture by itself once the signal has changed and then held still; \
+                 for this session only, off whenever a session opens"
+                    .into()
+            }
+            UiCommand::Connect => "Open the source chosen on the Start screen".into(),
+            UiCommand::Reconnect => "Close and open the same source again".into(),
+            UiCommand::Disconnect => "Close the source (its reader thread stops)".into(),
+            UiCommand::StartFit => {
+                "Calibrate from this session's captures on a worker thread".into()
+            }
+            UiCommand::CancelFit => "Stop the worker; the previous result is kept".into(),
+            UiCommand::Evaluate => "Locate every evaluated capture with the nominal and the \
+                                    calibrated parameters (cold start)"
+                .into(),
+            UiCommand::RunCrossValidation => {
+                let heights = state
+                    .session
+                    .as_ref()
+                    .map_or(0, |a| a.session.protocol.heights_m.len());
+                format!(
+                    "Leave-one-height-out: {heights} fits, each leaves one height out and is \
+                     evaluated on it (cold-start localization of the left-out poses against \
+                     their nominal poses)"
+                )
+            }
+            UiCommand::CancelCrossValidation => "Stop the running fold; nothing is kept".into(),
+            UiCommand::RunHealthCheck => "Look for dead, stuck, noisy, saturated or wrongly \
+                                          mounted sensors and misplaced poses"
+                .into(),
+            UiCommand::ClearExclusions => "Fit with every sensor, channel and pose again".into(),
+            UiCommand::TrackWithCalibration => {
+                "Localize every frame with the session's active fit".into()
+            }
+            UiCommand::StopTracking => "Stop the tracker thread".into(),
+        }
+    }
+
+    /// What the button says on hover: what it does, then its keys ("… (Ctrl+4)").
+    pub fn tooltip(self, state: &AppState) -> String {
+        let what = self.description(state);
+        if self.shortcuts().is_empty() {
+            what
+        } else {
+            format!("{what} ({})", self.keys_text())
+        }
+    }
+
+    /// The keys as Help shows them ("Ctrl+4", "→ / N"; empty without keys).
     pub fn keys_text(self) -> String {
         self.shortcuts()
             .iter()
             .map(format_shortcut)
             .collect::<Vec<_>>()
             .join(" / ")
+    }
+
+    /// Whether the command's button is on (a toggle or the shown screen); `None` for one that
+    /// is not a toggle.
+    pub fn selected(self, state: &AppState) -> Option<bool> {
+        let settings = &state.persisted.settings;
+        match self {
+            UiCommand::ToggleHelp => Some(settings.show_help),
+            UiCommand::ToggleLog => Some(settings.show_log),
+            UiCommand::Show(view) => Some(state.view == view),
+            UiCommand::ToggleAutoCapture => Some(state.auto_capture()),
+            _ => None,
+        }
+    }
+
+    /// Whether the command's button can be pressed now, or why not (what its disabled button
+    /// says on hover). Keys do not ask: what they do when a command cannot run is the app's
+    /// (a message in the banner, or nothing).
+    pub fn availability(self, state: &AppState) -> Result<(), Unavailable> {
+        let capturing = state.source.as_ref().is_some_and(|a| a.run.is_some());
+        let not_capturing = || {
+            if capturing {
+                Err("A capture is running".to_string())
+            } else {
+                Ok(())
+            }
+        };
+        let needs_fit = |running: bool, running_text: &str| {
+            if running {
+                Err(running_text.to_string())
+            } else if !state.has_fit() {
+                Err("Run the fit first".to_string())
+            } else {
+                Ok(())
+            }
+        };
+        let tasks = state.tasks();
+        match self {
+            UiCommand::Capture => {
+                not_capturing()?;
+                frames_arriving(state)
+            }
+            UiCommand::RedoStep => {
+                not_capturing()?;
+                frames_arriving(state)?;
+                match current_step_state(state) {
+                    Some(StepState::Captured { .. } | StepState::Skipped) => Ok(()),
+                    _ => Err("This step has not been captured or skipped yet".into()),
+                }
+            }
+            UiCommand::SkipStep => not_capturing(),
+            UiCommand::PreviousStep => {
+                not_capturing()?;
+                match state.session.as_ref() {
+                    Some(a) if a.current_step > 0 => Ok(()),
+                    _ => Err("This is the first step".into()),
+                }
+            }
+            UiCommand::CancelOrDismiss if !capturing => {
+                Err("Cancels a capture while it runs".into())
+            }
+            UiCommand::CloseSession if state.session.is_none() => Err("No session is open".into()),
+            UiCommand::Connect if state.source.is_some() => {
+                Err("A source is connected already".into())
+            }
+            UiCommand::Reconnect | UiCommand::Disconnect if state.source.is_none() => {
+                Err("No source is connected".into())
+            }
+            UiCommand::StartFit => {
+                if tasks.is_some_and(|t| t.fit.is_some()) {
+                    Err("A fit is running".into())
+                } else if state
+                    .session
+                    .as_ref()
+                    .is_none_or(|a| a.captured_count() <= 1)
+                {
+                    Err("Open a session with a baseline and poses captured".into())
+                } else {
+                    Ok(())
+                }
+            }
+            UiCommand::CancelFit if tasks.is_none_or(|t| t.fit.is_none()) => {
+                Err("No fit is running".into())
+            }
+            UiCommand::Evaluate => {
+                needs_fit(tasks.is_some_and(|t| t.evaluation.is_some()), "Evaluating…")
+            }
+            UiCommand::RunCrossValidation => needs_fit(
+                tasks.is_some_and(|t| t.cross_validation.is_some()),
+                "Cross-validating…",
+            ),
+            UiCommand::CancelCrossValidation => {
+                match tasks.and_then(|t| t.cross_validation.as_ref()) {
+                    None => Err("No cross-validation is running".into()),
+                    Some(run) if run.run.task.is_cancelling() => Err("Cancelling…".into()),
+                    Some(_) => Ok(()),
+                }
+            }
+            UiCommand::RunHealthCheck => match state.session.as_ref() {
+                None => Err("Open or create a session first".into()),
+                Some(a) if a.tasks.health.is_some() => Err("The health check is running".into()),
+                Some(_) => Ok(()),
+            },
+            UiCommand::ClearExclusions
+                if state
+                    .session
+                    .as_ref()
+                    .is_none_or(|a| a.session.exclusions().is_empty()) =>
+            {
+                Err("Nothing is excluded".into())
+            }
+            UiCommand::TrackWithCalibration if !state.has_fit() => {
+                Err("Fit the session first, or load a bundle".into())
+            }
+            UiCommand::StopTracking if state.tracker.is_none() => Err("Not tracking".into()),
+            _ => Ok(()),
+        }
+    }
+
+    /// What the command does now (`None`: nothing, e.g. Space while capturing).
+    pub fn command(self, state: &AppState) -> Option<Command> {
+        let capturing = state.source.as_ref().is_some_and(|a| a.run.is_some());
+        Some(match self {
+            UiCommand::ToggleHelp => Command::ToggleHelp,
+            UiCommand::ToggleLog => Command::ToggleLog,
+            UiCommand::ToggleDarkMode => Command::SetDarkMode(!state.persisted.settings.dark_mode),
+            UiCommand::NewSession => Command::Navigate(View::Start),
+            UiCommand::OpenSession => Command::OpenDialog(DialogRequest {
+                purpose: DialogPurpose::OpenSession,
+                directory: Some(state.persisted.settings.sessions_dir.clone()),
+                file_name: None,
+            }),
+            UiCommand::CloseSession => Command::CloseSession,
+            UiCommand::Show(view) => Command::Navigate(view),
+            UiCommand::CancelOrDismiss if capturing => Command::CancelCapture,
+            UiCommand::CancelOrDismiss => Command::DismissBanner,
+            UiCommand::Capture | UiCommand::RedoStep if !capturing => Command::StartCapture,
+            UiCommand::SkipStep if !capturing => Command::SkipStep,
+            UiCommand::PreviousStep if !capturing => Command::PreviousStep,
+            UiCommand::ToggleAutoCapture => Command::SetAutoCapture(!state.auto_capture()),
+            UiCommand::Capture
+            | UiCommand::RedoStep
+            | UiCommand::SkipStep
+            | UiCommand::PreviousStep => return None,
+            UiCommand::Connect => Command::Connect(state.persisted.new_session.source.clone()),
+            UiCommand::Reconnect => Command::Connect(state.source.as_ref()?.choice.clone()),
+            UiCommand::Disconnect => Command::Disconnect,
+            UiCommand::StartFit => Command::StartFit,
+            UiCommand::CancelFit => Command::CancelFit,
+            UiCommand::Evaluate => Command::Evaluate,
+            UiCommand::RunCrossValidation => Command::RunCrossValidation,
+            UiCommand::CancelCrossValidation => Command::CancelCrossValidation,
+            UiCommand::RunHealthCheck => Command::RunHealthCheck,
+            UiCommand::ClearExclusions => Command::ClearExclusions,
+            UiCommand::TrackWithCalibration => Command::TrackWithCalibration,
+            UiCommand::StopTracking => Command::StopTracking,
+        })
+    }
+
+    /// The command as a plain button: see [`CommandButton`].
+    pub fn button(self, ui: &mut Ui, state: &AppState, commands: &mut Commands) -> Response {
+        CommandButton::new(self).show(ui, state, commands)
+    }
+
+    /// The command as a button the caller sizes or styles (the text stays the table's).
+    pub fn styled(self) -> CommandButton {
+        CommandButton::new(self)
+    }
+}
+
+/// The current protocol step of the open session.
+fn current_step(state: &AppState) -> Option<&magcal_core::protocol::Step> {
+    let active = state.session.as_ref()?;
+    let steps = &active.session.protocol.steps;
+    steps.get(active.current_step.min(steps.len().saturating_sub(1)))
+}
+
+fn current_step_state(state: &AppState) -> Option<&StepState> {
+    let active = state.session.as_ref()?;
+    active.step_states.get(active.current_step)
+}
+
+fn captured(state: &StepState) -> bool {
+    matches!(state, StepState::Captured { .. })
+}
+
+/// Capturing needs frames arriving, not just a source object: a stalled or unplugged link says
+/// so instead of a stale "still".
+fn frames_arriving(state: &AppState) -> Result<(), Unavailable> {
+    match state
+        .source
+        .as_ref()
+        .map(|a| a.link_state(std::time::Instant::now()))
+    {
+        Some(link) if link.can_capture() => Ok(()),
+        Some(_) => {
+            Err("No frames are arriving: see the link state below and on the Live screen".into())
+        }
+        None => Err("Connect a frame source first (Start screen or Live)".into()),
+    }
+}
+
+/// How a command's button looks; what it says, its tooltip and keys, whether it is enabled
+/// and what it pushes are the table's.
+#[derive(Debug, Clone, Copy)]
+pub enum Look {
+    Button,
+    /// A tab of the top bar: selected while on (the screen shown, a panel open).
+    Tab,
+    /// A checkbox (for a toggle).
+    Checkbox,
+    /// A menu entry: the keys at the right.
+    MenuEntry,
+}
+
+/// A command drawn as a button, checkbox or menu entry.
+#[derive(Debug, Clone, Copy)]
+pub struct CommandButton {
+    command: UiCommand,
+    look: Look,
+    text_size: Option<f32>,
+    strong: bool,
+    min_size: egui::Vec2,
+}
+
+impl CommandButton {
+    pub fn new(command: UiCommand) -> Self {
+        Self {
+            command,
+            look: Look::Button,
+            text_size: None,
+            strong: false,
+            min_size: egui::Vec2::ZERO,
+        }
+    }
+
+    pub fn tab(mut self) -> Self {
+        self.look = Look::Tab;
+        self
+    }
+
+    pub fn checkbox(mut self) -> Self {
+        self.look = Look::Checkbox;
+        self
+    }
+
+    pub fn menu_entry(mut self) -> Self {
+        self.look = Look::MenuEntry;
+        self
+    }
+
+    pub fn text_size(mut self, size: f32) -> Self {
+        self.text_size = Some(size);
+        self
+    }
+
+    pub fn strong(mut self) -> Self {
+        self.strong = true;
+        self
+    }
+
+    pub fn min_size(mut self, size: egui::Vec2) -> Self {
+        self.min_size = size;
+        self
+    }
+
+    /// Draws it and pushes the command's [`Command`] when clicked (only while enabled: a
+    /// disabled widget reports no click).
+    pub fn show(self, ui: &mut Ui, state: &AppState, commands: &mut Commands) -> Response {
+        let command = self.command;
+        let mut text = RichText::new(match self.look {
+            Look::Tab => command.tab_text(state),
+            _ => command.text(state),
+        });
+        if let Some(size) = self.text_size {
+            text = text.size(size);
+        }
+        if self.strong {
+            text = text.strong();
+        }
+        let available = command.availability(state);
+        let enabled = available.is_ok();
+        let selected = command.selected(state);
+        let response = match self.look {
+            Look::Checkbox => {
+                let mut on = selected.unwrap_or(false);
+                ui.add_enabled(enabled, egui::Checkbox::new(&mut on, text))
+            }
+            Look::Button => {
+                ui.add_enabled(enabled, egui::Button::new(text).min_size(self.min_size))
+            }
+            Look::Tab => ui.add_enabled(
+                enabled,
+                egui::Button::selectable(selected.unwrap_or(false), text).min_size(self.min_size),
+            ),
+            Look::MenuEntry => ui.add_enabled(
+                enabled,
+                egui::Button::new(text)
+                    .shortcut_text(command.keys_text())
+                    .min_size(self.min_size),
+            ),
+        };
+        let response = response.on_hover_text(command.tooltip(state));
+        let response = match available {
+            Err(why) => response.on_disabled_hover_text(why),
+            Ok(()) => response,
+        };
+        if response.clicked()
+            && let Some(c) = command.command(state)
+        {
+            commands.push(c);
+        }
+        response
     }
 }
 
@@ -188,5 +700,13 @@ mod tests {
         assert_eq!(UiCommand::Show(View::Health).keys_text(), "Ctrl+8");
         assert_eq!(UiCommand::Show(View::Start).keys_text(), "Ctrl+1");
         assert_eq!(UiCommand::SkipStep.keys_text(), "→ / N");
+    }
+
+    #[test]
+    fn every_command_is_listed_once() {
+        let all = UiCommand::all();
+        for (i, c) in all.iter().enumerate() {
+            assert!(!all[i + 1..].contains(c), "{c:?} is listed twice");
+        }
     }
 }

@@ -5,22 +5,17 @@ use std::time::Instant;
 
 use egui::{RichText, Ui};
 
-use super::ViewStates;
 use crate::command::{Command, Commands};
 use crate::settings::View;
 use crate::state::{AppState, Severity};
 use crate::ui_command::UiCommand;
-use crate::views;
+use crate::views::{self, ScreenContext};
 use crate::widgets::colors;
 
 /// The frame around the current view, and the view.
-pub(super) fn draw(
-    ui: &mut Ui,
-    state: &AppState,
-    view_states: &mut ViewStates,
-    commands: &mut Commands,
-) {
-    egui::Panel::top("top-bar").show(ui, |ui| top_bar(ui, state, commands));
+pub(super) fn draw(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
+    let state = cx.state;
+    egui::Panel::top("top-bar").show(ui, |ui| top_bar(ui, state, cx.commands));
     if let Some(banner) = &state.messages.banner {
         egui::Panel::top("banner")
             .frame(
@@ -40,7 +35,7 @@ pub(super) fn draw(
                         ))
                         .clicked()
                     {
-                        commands.push(Command::DismissBanner);
+                        cx.commands.push(Command::DismissBanner);
                     }
                     ui.with_layout(egui::Layout::top_down(egui::Align::Min), |ui| {
                         ui.add(
@@ -65,7 +60,7 @@ pub(super) fn draw(
                     .inner_margin(6.0),
             )
             .show(ui, |ui| {
-                read_only_strip(ui, active.session.dir(), why, commands)
+                read_only_strip(ui, active.session.dir(), why, cx.commands)
             });
     }
     if let Some(active) = &state.session
@@ -78,7 +73,7 @@ pub(super) fn draw(
                     .inner_margin(6.0),
             )
             .show(ui, |ui| {
-                repair_strip(ui, &active.session, active.read_only.is_none(), commands)
+                repair_strip(ui, &active.session, active.read_only.is_none(), cx.commands)
             });
     }
     if let Some(unsaved) = state.session.as_ref().and_then(|a| a.unsaved.as_ref()) {
@@ -88,7 +83,7 @@ pub(super) fn draw(
                     .fill(banner_fill(Severity::Error))
                     .inner_margin(6.0),
             )
-            .show(ui, |ui| unsaved_strip(ui, unsaved, commands));
+            .show(ui, |ui| unsaved_strip(ui, unsaved, cx.commands));
     }
     if let Some(purpose) = state.path_prompt {
         egui::Panel::top("path-prompt")
@@ -98,10 +93,10 @@ pub(super) fn draw(
                     .inner_margin(6.0),
             )
             .show(ui, |ui| {
-                path_prompt(ui, purpose, &mut view_states.typed_path, commands)
+                path_prompt(ui, purpose, &mut cx.views.typed_path, cx.commands)
             });
     }
-    egui::Panel::bottom("status-bar").show(ui, |ui| status_bar(ui, state, commands));
+    egui::Panel::bottom("status-bar").show(ui, |ui| status_bar(ui, state, cx.commands));
     if state.persisted.settings.show_log {
         egui::Panel::bottom("log-panel")
             .resizable(true)
@@ -116,18 +111,7 @@ pub(super) fn draw(
                 egui::ScrollArea::vertical().show(ui, views::help::show);
             });
     }
-    egui::CentralPanel::default().show(ui, |ui| match state.view {
-        View::Start => views::start::show(ui, state, commands),
-        View::Protocol => views::protocol::show(ui, state, commands),
-        View::Live => views::live::show(ui, state, &mut view_states.live, commands),
-        View::Fit => views::fit::show(ui, state, &mut view_states.fit, commands),
-        View::ErrorMaps => {
-            views::error_maps::show(ui, state, &mut view_states.error_maps, commands)
-        }
-        View::Track => views::track::show(ui, state, commands),
-        View::Export => views::export::show(ui, state, commands),
-        View::Health => views::health_screen::show(ui, state, &mut view_states.health, commands),
-    });
+    egui::CentralPanel::default().show(ui, |ui| views::show(state.view, ui, cx));
 }
 
 /// Says that this window has the session read-only and who holds it (another window, for as
@@ -292,38 +276,22 @@ fn top_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         );
         ui.separator();
         for view in View::ALL {
-            let tip = UiCommand::Show(view).tooltip();
-            if ui
-                .selectable_label(state.view == view, RichText::new(view.title()).size(15.0))
-                .on_hover_text(tip)
-                .clicked()
-            {
-                commands.push(Command::Navigate(view));
-            }
+            UiCommand::Show(view)
+                .styled()
+                .tab()
+                .text_size(15.0)
+                .show(ui, state, commands);
         }
         ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
-            if ui
-                .selectable_label(state.persisted.settings.show_help, "Help")
-                .on_hover_text(UiCommand::ToggleHelp.tooltip())
-                .clicked()
-            {
-                commands.push(Command::ToggleHelp);
-            }
-            if ui
-                .selectable_label(state.persisted.settings.show_log, "Log")
-                .on_hover_text(UiCommand::ToggleLog.tooltip())
-                .clicked()
-            {
-                commands.push(Command::ToggleLog);
-            }
-            let dark = state.persisted.settings.dark_mode;
-            if ui
-                .button(if dark { "Light" } else { "Dark" })
-                .on_hover_text(if dark { "Light theme" } else { "Dark theme" })
-                .clicked()
-            {
-                commands.push(Command::SetDarkMode(!dark));
-            }
+            UiCommand::ToggleHelp
+                .styled()
+                .tab()
+                .show(ui, state, commands);
+            UiCommand::ToggleLog
+                .styled()
+                .tab()
+                .show(ui, state, commands);
+            UiCommand::ToggleDarkMode.button(ui, state, commands);
         });
     });
 }

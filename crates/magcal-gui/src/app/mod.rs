@@ -25,29 +25,18 @@ use std::time::{Duration, Instant};
 use egui::Ui;
 
 use crate::command::{Command, Commands};
-use crate::dialog::{DialogAnswer, DialogProvider, DialogPurpose, DialogRequest, Dialogs};
+use crate::dialog::{DialogAnswer, DialogProvider, DialogPurpose, Dialogs};
 use crate::settings::{Persisted, STORAGE_KEY, SourceChoice, View};
 use crate::state::AppState;
 use crate::tasks::{Completion, Wake};
 use crate::ui_command::{Scope, UiCommand};
-use crate::views;
+use crate::views::{ScreenContext, ViewStates};
 use magcal_core::acquisition::source::FrameSource;
 use magcal_core::protocol::Protocol;
 use magcal_core::rig::Rig;
 use magcal_core::session::Session;
 
 pub use session_commands::create_session;
-
-/// Per-view ephemeral widget state (selections…), never persisted.
-#[derive(Default)]
-pub struct ViewStates {
-    pub live: views::live::LiveViewState,
-    pub fit: views::fit::FitViewState,
-    pub error_maps: views::error_maps::ErrorMapsViewState,
-    pub health: views::health::HealthViewState,
-    /// The text of the typed-path prompt (when no file dialog could open).
-    pub typed_path: String,
-}
 
 /// The whole workbench, independent of how it is hosted.
 pub struct Workbench {
@@ -267,41 +256,20 @@ impl Workbench {
             }
         });
         for command in fired {
-            if let Some(c) = self.command_for(command) {
+            if let Some(c) = command.command(&self.state) {
                 self.commands.push(c);
             }
         }
     }
 
-    /// What a [`UiCommand`] does now (`None`: nothing, e.g. Space while capturing).
-    pub fn command_for(&self, command: UiCommand) -> Option<Command> {
-        let capturing = self.state.source.as_ref().is_some_and(|a| a.run.is_some());
-        Some(match command {
-            UiCommand::ToggleHelp => Command::ToggleHelp,
-            UiCommand::ToggleLog => Command::ToggleLog,
-            UiCommand::NewSession => Command::Navigate(View::Start),
-            UiCommand::OpenSession => Command::OpenDialog(DialogRequest {
-                purpose: DialogPurpose::OpenSession,
-                directory: Some(self.state.persisted.settings.sessions_dir.clone()),
-                file_name: None,
-            }),
-            UiCommand::Show(view) => Command::Navigate(view),
-            UiCommand::CancelOrDismiss if capturing => Command::CancelCapture,
-            UiCommand::CancelOrDismiss => Command::DismissBanner,
-            UiCommand::Capture | UiCommand::RedoStep if !capturing => Command::StartCapture,
-            UiCommand::SkipStep if !capturing => Command::SkipStep,
-            UiCommand::PreviousStep if !capturing => Command::PreviousStep,
-            UiCommand::ToggleAutoCapture => Command::SetAutoCapture(!self.state.auto_capture()),
-            UiCommand::Capture
-            | UiCommand::RedoStep
-            | UiCommand::SkipStep
-            | UiCommand::PreviousStep => return None,
-        })
-    }
-
     /// Draws the top bar, banner, status bar, side panels and the current view.
     pub fn ui(&mut self, ui: &mut Ui) {
-        chrome::draw(ui, &self.state, &mut self.views, &mut self.commands);
+        let mut cx = ScreenContext {
+            state: &self.state,
+            views: &mut self.views,
+            commands: &mut self.commands,
+        };
+        chrome::draw(ui, &mut cx);
         self.state.scroll_to_current = false;
     }
 

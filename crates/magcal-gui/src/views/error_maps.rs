@@ -12,6 +12,7 @@ use crate::command::{Command, Commands};
 use crate::geometry::{self, MM_PER_M, Projection};
 use crate::results::Stage;
 use crate::state::AppState;
+use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 use magcal_core::evaluation::{
     ErrorSummary, Evaluation, EvaluationSet, Evaluations, ModelEvaluation, PointError,
@@ -176,7 +177,8 @@ fn point(m: &ModelEvaluation, capture_index: usize) -> Option<&PointError> {
     m.points.iter().find(|p| p.capture_index == capture_index)
 }
 
-pub fn show(ui: &mut Ui, state: &AppState, view: &mut ErrorMapsViewState, commands: &mut Commands) {
+pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
+    let (state, view, commands) = (cx.state, &mut cx.views.error_maps, &mut *cx.commands);
     ui.horizontal(|ui| {
         for tab in ErrorMapsTab::ALL {
             ui.selectable_value(&mut view.tab, tab, RichText::new(tab.title()).size(15.0))

@@ -5,10 +5,11 @@ use egui::{RichText, Ui};
 use crate::command::{Command, Commands};
 use crate::dialog::{DialogAnswer, DialogPurpose, DialogRequest};
 use crate::results::Stage;
-use crate::state::AppState;
+use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 
-pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
+    let (state, commands) = (cx.state, &mut *cx.commands);
     let session_dir = state
         .session
         .as_ref()

@@ -9,6 +9,7 @@ use crate::geometry::MM_PER_M;
 use crate::results::Stage;
 use crate::state::AppState;
 use crate::tasks::FitRun;
+use crate::views::ScreenContext;
 use crate::views::convergence::{ConvergenceStyle, convergence_plots};
 use crate::widgets::{self, colors};
 use magcal_core::calibration::{CalibrationResult, IterationRecord, Method, RobustLoss};
@@ -33,7 +34,8 @@ pub struct FitViewState {
     pub sensor: usize,
 }
 
-pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &mut Commands) {
+pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
+    let (state, view, commands) = (cx.state, &mut cx.views.fit, &mut *cx.commands);
     let settings = &state.persisted.settings;
     let fit_run = state.tasks().and_then(|t| t.fit.as_ref());
     let running = fit_run.is_some();

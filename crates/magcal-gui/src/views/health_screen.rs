@@ -3,10 +3,11 @@
 
 use egui::RichText;
 
-use crate::command::{Command, Commands};
+use crate::command::Command;
 use crate::results::Stage;
-use crate::state::{ActiveSession, AppState};
-use crate::views::health::{self, HealthExtras, HealthViewState};
+use crate::state::ActiveSession;
+use crate::views::ScreenContext;
+use crate::views::health::{self, HealthExtras};
 use crate::widgets::colors;
 use magcal_core::health::ExclusionTarget;
 
@@ -48,12 +49,8 @@ pub fn checked_fit_note(
     }
 }
 
-pub fn show(
-    ui: &mut egui::Ui,
-    state: &AppState,
-    view_state: &mut HealthViewState,
-    commands: &mut Commands,
-) {
+pub fn show(ui: &mut egui::Ui, cx: &mut ScreenContext<'_>) {
+    let (state, view_state, commands) = (cx.state, &mut cx.views.health, &mut *cx.commands);
     let Some(active) = &state.session else {
         ui.label("Open or create a session first: the health check reads its captures.");
         return;

@@ -1,5 +1,5 @@
 //! Help side panel: what each screen is for and every keyboard shortcut, read from the one
-//! command table ([`UiCommand::all`]) the key handling also uses.
+//! command table the key handling also uses ([`UiCommand::with_keys`]).
 
 use egui::{RichText, Ui};
 
@@ -15,7 +15,7 @@ pub fn show(ui: &mut Ui) {
         .striped(true)
         .spacing([10.0, 4.0])
         .show(ui, |ui| {
-            for command in UiCommand::all() {
+            for command in UiCommand::with_keys() {
                 ui.label(RichText::new(command.keys_text()).monospace());
                 // Wrapped, so a long line does not widen the panel over the screen it helps with.
                 ui.add(egui::Label::new(command.label()).wrap());

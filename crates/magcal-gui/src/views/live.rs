@@ -10,6 +10,7 @@ use egui_plot::{Bar, BarChart, Legend, Line, Plot, PlotPoint, PlotPoints, Text, 
 use crate::acquire::Acquisition;
 use crate::command::{Command, Commands};
 use crate::state::AppState;
+use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 use magcal_core::acquisition::source::LinkState;
 
@@ -30,7 +31,8 @@ impl Default for LiveViewState {
 
 const AXIS_NAMES: [&str; 3] = ["x", "y", "z"];
 
-pub fn show(ui: &mut Ui, state: &AppState, view: &mut LiveViewState, commands: &mut Commands) {
+pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
+    let (state, view, commands) = (cx.state, &mut cx.views.live, &mut *cx.commands);
     let now = Instant::now();
     connection_row(ui, state, commands);
     let Some(acq) = &state.source else {

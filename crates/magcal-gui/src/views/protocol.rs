@@ -8,6 +8,8 @@ use magcal_core::acquisition::source::LinkState;
 use crate::command::{Command, Commands};
 use crate::geometry::{self, MM_PER_M, Projection};
 use crate::state::{ActiveSession, AppState};
+use crate::ui_command::UiCommand;
+use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 use magcal_core::protocol::{BaselineReason, Step, StepKind};
 use magcal_core::session::StepState;
@@ -55,18 +57,13 @@ impl StepDisplay {
     }
 }
 
-pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
+    let (state, commands) = (cx.state, &mut *cx.commands);
     let Some(active) = &state.session else {
         ui.vertical_centered(|ui| {
             ui.add_space(40.0);
             ui.label(RichText::new("No session is open.").size(18.0));
-            if ui
-                .button("Go to Start")
-                .on_hover_text("Create a new session or open one")
-                .clicked()
-            {
-                commands.push(Command::Navigate(crate::settings::View::Start));
-            }
+            UiCommand::NewSession.button(ui, state, commands);
         });
         return;
     };
@@ -304,7 +301,6 @@ fn completion_banner(
     commands: &mut Commands,
 ) {
     use crate::settings::View;
-    use crate::ui_command::UiCommand;
     // Captures filed under steps this protocol does not have: "n of n" would be false.
     if let Some(problem) = active.session.protocol_problem() {
         ui.add(egui::Label::new(RichText::new(problem).strong().color(colors::FAIL)).wrap());
@@ -340,18 +336,10 @@ fn completion_banner(
                     .size(16.0)
                     .strong(),
                 );
-                let button = format!("Go to {} ▶", view.title());
-                if ui
-                    .button(RichText::new(button).strong())
-                    .on_hover_text(format!(
-                        "Open the {} screen ({})",
-                        view.title(),
-                        UiCommand::Show(view).keys_text()
-                    ))
-                    .clicked()
-                {
-                    commands.push(Command::Navigate(view));
-                }
+                UiCommand::Show(view)
+                    .styled()
+                    .strong()
+                    .show(ui, state, commands);
             });
         });
     ui.add_space(6.0);
@@ -407,7 +395,7 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
                 RichText::new(format!(
                     "▲ {} — redo this step ({}) if it was not intended.",
                     f.message(),
-                    crate::ui_command::UiCommand::RedoStep.keys_text()
+                    UiCommand::RedoStep.keys_text()
                 ))
                 .color(colors::WARN),
             );
@@ -415,7 +403,7 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
     }
     ui.add_space(6.0);
 
-    capture_controls(ui, active, state, step, i, commands);
+    capture_controls(ui, active, state, i, commands);
     ui.add_space(8.0);
     // Below the controls, so its arrival after the last capture moves nothing under the
     // pointer.
@@ -592,7 +580,6 @@ fn capture_controls(
     ui: &mut Ui,
     active: &ActiveSession,
     state: &AppState,
-    step: &Step,
     i: usize,
     commands: &mut Commands,
 ) {
@@ -603,75 +590,30 @@ fn capture_controls(
         .as_ref()
         .map(|a| a.link_state(std::time::Instant::now()));
     let connected = link.as_ref().is_some_and(LinkState::can_capture);
-    let busy = state.source.as_ref().is_some_and(|a| a.run.is_some());
     ui.horizontal(|ui| {
-        let label = if matches!(active.step_states.get(i), Some(StepState::Captured { .. })) {
-            "Capture again"
-        } else {
-            "Capture"
-        };
-        let capture = ui
-            .add_enabled(
-                connected && !busy,
-                egui::Button::new(RichText::new(label).size(20.0).strong()).min_size(egui::vec2(180.0, 44.0)),
-            )
-            .on_hover_text(format!("Average {} frames at this step and save them at once ({})", step.frames, crate::ui_command::UiCommand::Capture.keys_text()))
-            .on_disabled_hover_text(if connected {
-                "A capture is running"
-            } else if link.is_some() {
-                "No frames are arriving: see the link state below and on the Live screen"
-            } else {
-                "Connect a frame source first (Start screen or Live)"
-            });
-        if capture.clicked() {
-            commands.push(Command::StartCapture);
-        }
+        UiCommand::Capture
+            .styled()
+            .text_size(20.0)
+            .strong()
+            .min_size(egui::vec2(180.0, 44.0))
+            .show(ui, state, commands);
         // Always there (disabled when idle) so nothing moves under the pointer when a
         // capture starts: a click meant for the checkbox must not land on Cancel.
-        if ui
-            .add_enabled(busy, egui::Button::new("Cancel").min_size(egui::vec2(80.0, 44.0)))
-            .on_hover_text(format!("Stop averaging; nothing is saved ({})", crate::ui_command::UiCommand::CancelOrDismiss.keys_text()))
-            .on_disabled_hover_text("Cancels a capture while it runs")
-            .clicked()
-        {
-            commands.push(Command::CancelCapture);
-        }
+        UiCommand::CancelOrDismiss
+            .styled()
+            .min_size(egui::vec2(80.0, 44.0))
+            .show(ui, state, commands);
         ui.add_space(12.0);
         ui.vertical(|ui| {
             ui.horizontal(|ui| {
-                if ui
-                    .add_enabled(!busy && i > 0, egui::Button::new("◀ Back"))
-                    .on_hover_text(format!("Previous step ({})", crate::ui_command::UiCommand::PreviousStep.keys_text()))
-                    .clicked()
-                {
-                    commands.push(Command::PreviousStep);
-                }
-                if ui
-                    .add_enabled(!busy, egui::Button::new("Skip ▶"))
-                    .on_hover_text(format!("Leave this step out and go to the next ({})", crate::ui_command::UiCommand::SkipStep.keys_text()))
-                    .clicked()
-                {
-                    commands.push(Command::SkipStep);
-                }
-                if ui
-                    .add_enabled(
-                        !busy && connected && StepDisplay::of(active, i) != StepDisplay::Pending,
-                        egui::Button::new("↺ Redo"),
-                    )
-                    .on_hover_text(format!("Capture this step again; the new capture replaces the old one ({})", crate::ui_command::UiCommand::RedoStep.keys_text()))
-                    .clicked()
-                {
-                    commands.push(Command::StartCapture);
-                }
+                UiCommand::PreviousStep.button(ui, state, commands);
+                UiCommand::SkipStep.button(ui, state, commands);
+                UiCommand::RedoStep.button(ui, state, commands);
             });
-            let mut auto = state.auto_capture();
-            if ui
-                .checkbox(&mut auto, "Auto-capture when stable")
-                .on_hover_text(format!("Start the capture by itself once the signal has changed and then held still; for this session only, off whenever a session opens ({})", crate::ui_command::UiCommand::ToggleAutoCapture.keys_text()))
-                .changed()
-            {
-                commands.push(Command::SetAutoCapture(auto));
-            }
+            UiCommand::ToggleAutoCapture
+                .styled()
+                .checkbox()
+                .show(ui, state, commands);
         });
     });
     // One fixed-height row for the progress bar or the stability chip, so what is below does

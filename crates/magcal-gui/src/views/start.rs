@@ -6,6 +6,7 @@ use crate::command::{Command, Commands};
 use crate::dialog::{DialogPurpose, DialogRequest};
 use crate::settings::{NewSessionForm, SourceChoice};
 use crate::state::AppState;
+use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 use magcal_core::acquisition::link_probe::{self, LinkGuess};
 use magcal_core::protocol::BUILTIN_PROTOCOLS;
@@ -18,7 +19,8 @@ pub const COMMON_BAUDS: [u32; 5] = [115_200, 230_400, 460_800, 921_600, 1_000_00
 /// the new-session form needs about 520 points to lay out without running into its neighbour.
 const TWO_COLUMNS_MIN_WIDTH: f32 = 1100.0;
 
-pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
+    let (state, commands) = (cx.state, &mut *cx.commands);
     egui::ScrollArea::vertical()
         .auto_shrink([false, false])
         .show(ui, |ui| {

@@ -12,6 +12,7 @@ use crate::geometry::{self, MM_PER_M, Projection};
 use crate::settings::SourceChoice;
 use crate::state::AppState;
 use crate::tracker::Tracker;
+use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 use magcal_core::localization::Fix;
 use magcal_core::tracking::{FixState, LiveFix, NO_MAGNET_REDUCED_CHI2};
@@ -24,7 +25,8 @@ fn publish_address_id() -> egui::Id {
 /// Default address a fix stream is published to.
 const DEFAULT_PUBLISH_ADDRESS: &str = "127.0.0.1:9870";
 
-pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
+    let (state, commands) = (cx.state, &mut *cx.commands);
     // The session's fit, when it predates the latest captures (a bundle's tracker is its own).
     widgets::stale_note(ui, state.results(), crate::results::Stage::Fit);
     if let Some(active) = &state.session {

@@ -47,7 +47,7 @@ fn auto_capture_is_off_whenever_a_session_opens() {
     let first = h.state().state.persisted.recent_sessions[0].clone();
 
     // On for this session (the A key of the command table)…
-    let a = UiCommand::ToggleAutoCapture.shortcut();
+    let a = UiCommand::ToggleAutoCapture.shortcut().unwrap();
     h.key_press_modifiers(a.modifiers, a.logical_key);
     h.run_steps(2);
     assert!(auto_capture_on(h.state()));
@@ -237,7 +237,7 @@ fn every_screen_shortcut_comes_from_the_table_help_shows() {
     h.run_steps(2);
     // Backwards so each press changes the screen (the harness starts on Start).
     for view in View::ALL.into_iter().rev() {
-        let key = UiCommand::Show(view).shortcut();
+        let key = UiCommand::Show(view).shortcut().unwrap();
         h.key_press_modifiers(key.modifiers, key.logical_key);
         h.run_steps(2);
         assert_eq!(
@@ -250,11 +250,11 @@ fn every_screen_shortcut_comes_from_the_table_help_shows() {
     assert_eq!(UiCommand::Show(View::Health).keys_text(), "Ctrl+8");
 
     // Help (its own key) lists every command of the same table, keys and label.
-    let f1 = UiCommand::ToggleHelp.shortcut();
+    let f1 = UiCommand::ToggleHelp.shortcut().unwrap();
     h.key_press_modifiers(f1.modifiers, f1.logical_key);
     h.run_steps(3);
     assert!(h.state().state.persisted.settings.show_help);
-    for command in UiCommand::all() {
+    for command in UiCommand::with_keys() {
         assert!(
             h.query_all_by_label(&command.keys_text()).next().is_some(),
             "Help does not list {}",
@@ -267,7 +267,7 @@ fn every_screen_shortcut_comes_from_the_table_help_shows() {
         );
     }
     // The shortcuts only Help used to list, and the eighth screen, are handled.
-    let log = UiCommand::ToggleLog.shortcut();
+    let log = UiCommand::ToggleLog.shortcut().unwrap();
     h.key_press_modifiers(log.modifiers, log.logical_key);
     h.run_steps(2);
     assert!(h.state().state.persisted.settings.show_log);
