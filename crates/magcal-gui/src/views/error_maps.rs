@@ -8,10 +8,11 @@
 use egui::{RichText, Ui};
 use egui_plot::{Arrows, Bar, BarChart, MarkerShape, Plot, PlotPoints, Points};
 
-use crate::command::{Command, Commands};
+use crate::command::Commands;
 use crate::geometry::{self, MM_PER_M, Projection};
 use crate::results::Stage;
 use crate::state::AppState;
+use crate::ui_command::UiCommand;
 use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 use magcal_core::evaluation::{
@@ -218,19 +219,7 @@ fn before_after(
 ) {
     ui.horizontal(|ui| {
         let task = state.tasks().and_then(|t| t.evaluation.as_ref());
-        let can = state.has_fit() && task.is_none();
-        if ui
-            .add_enabled(can, egui::Button::new("Evaluate"))
-            .on_hover_text("Locate every evaluated capture with the nominal and the calibrated parameters (cold start)")
-            .on_disabled_hover_text(if task.is_some() {
-                "Evaluating…"
-            } else {
-                "Run the fit first"
-            })
-            .clicked()
-        {
-            commands.push(Command::Evaluate);
-        }
+        UiCommand::Evaluate.button(ui, state, commands);
         if let Some(job) = task {
             crate::repaint::busy_indicator(ui);
             ui.label(format!("locating… {:.1} s", job.task.seconds()));

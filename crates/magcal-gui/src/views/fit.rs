@@ -9,6 +9,7 @@ use crate::geometry::MM_PER_M;
 use crate::results::Stage;
 use crate::state::AppState;
 use crate::tasks::FitRun;
+use crate::ui_command::UiCommand;
 use crate::views::ScreenContext;
 use crate::views::convergence::{ConvergenceStyle, convergence_plots};
 use crate::widgets::{self, colors};
@@ -75,33 +76,16 @@ pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
             commands.push(Command::SetFitOptions { method, iterations });
         }
         ui.separator();
-        let input_ready = state
-            .session
-            .as_ref()
-            .is_some_and(|a| a.captured_count() > 1);
-        if ui
-            .add_enabled(
-                !running && input_ready,
-                egui::Button::new(RichText::new("Run fit").strong())
-                    .min_size(egui::vec2(110.0, 30.0)),
-            )
-            .on_hover_text("Calibrate from this session's captures on a worker thread")
-            .on_disabled_hover_text(if running {
-                "A fit is running"
-            } else {
-                "Open a session with a baseline and poses captured"
-            })
-            .clicked()
-        {
-            commands.push(Command::StartFit);
-        }
-        if running
-            && ui
-                .add(egui::Button::new("Cancel fit").min_size(egui::vec2(100.0, 30.0)))
-                .on_hover_text("Stop the worker; the previous result is kept")
-                .clicked()
-        {
-            commands.push(Command::CancelFit);
+        UiCommand::StartFit
+            .styled()
+            .strong()
+            .min_size(egui::vec2(110.0, 30.0))
+            .show(ui, state, commands);
+        if running {
+            UiCommand::CancelFit
+                .styled()
+                .min_size(egui::vec2(100.0, 30.0))
+                .show(ui, state, commands);
         }
     });
 

@@ -3,9 +3,9 @@
 
 use egui::RichText;
 
-use crate::command::Command;
 use crate::results::Stage;
 use crate::state::ActiveSession;
+use crate::ui_command::UiCommand;
 use crate::views::ScreenContext;
 use crate::views::health::{self, HealthExtras};
 use crate::widgets::colors;
@@ -57,21 +57,7 @@ pub fn show(ui: &mut egui::Ui, cx: &mut ScreenContext<'_>) {
     };
     ui.horizontal(|ui| {
         let running = active.tasks.health.is_some();
-        // The check is against the active fit, named (the one Track and Export use too).
-        let label = match active.results.fit.as_ref().map(|f| &f.value) {
-            Some(fit) => match fit.id {
-                Some(id) => format!("Check against the active fit (fit {id}, {})", fit.method_name()),
-                None => format!("Check against the active fit ({}, not saved)", fit.method_name()),
-            },
-            None => "Check health (captures only; fit for gain, axes and residual checks)".into(),
-        };
-        if ui
-            .add_enabled(!running, egui::Button::new(label))
-            .on_hover_text("Look for dead, stuck, noisy, saturated or wrongly mounted sensors and misplaced poses")
-            .clicked()
-        {
-            commands.push(Command::RunHealthCheck);
-        }
+        UiCommand::RunHealthCheck.button(ui, state, commands);
         if running {
             // Not egui's spinner: it asks for a frame every frame (see repaint.rs).
             crate::repaint::busy_indicator(ui);
@@ -83,13 +69,7 @@ pub fn show(ui: &mut egui::Ui, cx: &mut ScreenContext<'_>) {
                 "{} exclusion(s) will apply to the next fit",
                 active.session.exclusions().items.len()
             ));
-            if ui
-                .button("Clear exclusions")
-                .on_hover_text("Fit with every sensor, channel and pose again")
-                .clicked()
-            {
-                commands.push(Command::ClearExclusions);
-            }
+            UiCommand::ClearExclusions.button(ui, state, commands);
         }
     });
     crate::widgets::active_fit_line(ui, active);

@@ -10,6 +10,7 @@ use egui_plot::{Bar, BarChart, Legend, Line, Plot, PlotPoint, PlotPoints, Text, 
 use crate::acquire::Acquisition;
 use crate::command::{Command, Commands};
 use crate::state::AppState;
+use crate::ui_command::UiCommand;
 use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 use magcal_core::acquisition::source::LinkState;
@@ -168,30 +169,12 @@ fn connection_row(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         match &state.source {
             Some(acq) => {
                 ui.label(RichText::new(acq.choice.describe()).strong());
-                if ui
-                    .button("Disconnect")
-                    .on_hover_text("Close the source (its reader thread stops)")
-                    .clicked()
-                {
-                    commands.push(Command::Disconnect);
-                }
-                if ui
-                    .button("Reconnect")
-                    .on_hover_text("Close and open the same source again")
-                    .clicked()
-                {
-                    commands.push(Command::Connect(acq.choice.clone()));
-                }
+                UiCommand::Disconnect.button(ui, state, commands);
+                UiCommand::Reconnect.button(ui, state, commands);
             }
             None => {
                 ui.label(format!("Source: {}", choice.describe()));
-                if ui
-                    .button("Connect")
-                    .on_hover_text("Open the source chosen on the Start screen")
-                    .clicked()
-                {
-                    commands.push(Command::Connect(choice.clone()));
-                }
+                UiCommand::Connect.button(ui, state, commands);
                 if ui
                     .button("Change…")
                     .on_hover_text("Choose the source on the Start screen")

@@ -6,6 +6,7 @@ use crate::command::{Command, Commands};
 use crate::dialog::{DialogPurpose, DialogRequest};
 use crate::settings::{NewSessionForm, SourceChoice};
 use crate::state::AppState;
+use crate::ui_command::UiCommand;
 use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 use magcal_core::acquisition::link_probe::{self, LinkGuess};
@@ -539,30 +540,17 @@ fn open_column(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             {
                 commands.push(Command::Navigate(crate::settings::View::Protocol));
             }
-            if ui
-                .button("Close session")
-                .on_hover_text("Close it (everything captured is already on disk)")
-                .clicked()
-            {
-                commands.push(Command::CloseSession);
-            }
+            UiCommand::CloseSession.button(ui, state, commands);
         });
         ui.add_space(12.0);
     }
     widgets::section_heading(ui, "Open or resume");
-    let open = ui
-        .horizontal(|ui| {
-            ui.add(egui::Button::new("Open session folder…").min_size(egui::vec2(160.0, 28.0)))
-                .on_hover_text(format!("Open any session folder (one with a session.toml); resumes at the first missing step ({})", crate::ui_command::UiCommand::OpenSession.keys_text()))
-        })
-        .inner;
-    if open.clicked() {
-        commands.push(Command::OpenDialog(DialogRequest {
-            purpose: DialogPurpose::OpenSession,
-            directory: Some(state.persisted.settings.sessions_dir.clone()),
-            file_name: None,
-        }));
-    }
+    ui.horizontal(|ui| {
+        UiCommand::OpenSession
+            .styled()
+            .min_size(egui::vec2(160.0, 28.0))
+            .show(ui, state, commands);
+    });
     ui.add_space(8.0);
     ui.label(RichText::new("Recent sessions").strong());
     if state.persisted.recent_sessions.is_empty() {

@@ -12,6 +12,7 @@ use crate::geometry::{self, MM_PER_M, Projection};
 use crate::settings::SourceChoice;
 use crate::state::AppState;
 use crate::tracker::Tracker;
+use crate::ui_command::UiCommand;
 use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 use magcal_core::localization::Fix;
@@ -56,17 +57,7 @@ fn controls_row(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     ui.horizontal(|ui| {
         let tracking = state.tracker.is_some();
         if !tracking {
-            if ui
-                .add_enabled(
-                    state.has_fit(),
-                    egui::Button::new("Track with this calibration"),
-                )
-                .on_hover_text("Localize every frame with the session's active fit")
-                .on_disabled_hover_text("Fit the session first, or load a bundle")
-                .clicked()
-            {
-                commands.push(Command::TrackWithCalibration);
-            }
+            UiCommand::TrackWithCalibration.button(ui, state, commands);
             if ui
                 .button("Load bundle…")
                 .on_hover_text("Track with a saved calibration bundle")
@@ -81,20 +72,11 @@ fn controls_row(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     file_name: None,
                 }));
             }
-        } else if ui
-            .button("Stop tracking")
-            .on_hover_text("Stop the tracker thread")
-            .clicked()
-        {
-            commands.push(Command::StopTracking);
+        } else {
+            UiCommand::StopTracking.button(ui, state, commands);
         }
-        if state.source.is_none()
-            && ui
-                .button("Connect")
-                .on_hover_text("Open the source chosen on the Start screen")
-                .clicked()
-        {
-            commands.push(Command::Connect(state.persisted.new_session.source.clone()));
+        if state.source.is_none() {
+            UiCommand::Connect.button(ui, state, commands);
         }
         if let (Some(acq), Some(active)) = (&state.source, &state.session)
             && matches!(acq.choice, SourceChoice::Simulator { .. })

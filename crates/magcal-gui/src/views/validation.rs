@@ -4,16 +4,14 @@
 use egui::{RichText, Ui};
 use egui_plot::{Bar, BarChart, Plot};
 
-use crate::command::{Command, Commands};
+use crate::command::Commands;
 use crate::geometry::MM_PER_M;
 use crate::results::Stage;
 use crate::state::AppState;
+use crate::ui_command::UiCommand;
 use crate::validation::CrossValidationOutcome;
 use crate::widgets::{self, colors};
 use magcal_core::evaluation::{ErrorSummary, EvaluationSet};
-
-pub const RUN_LABEL: &str = "Run cross-validation";
-pub const CANCEL_LABEL: &str = "Cancel cross-validation";
 
 /// Row label of a fold, "y = 100 mm".
 pub fn fold_label(height_m: f64) -> String {
@@ -48,23 +46,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     ui.add_space(4.0);
     ui.horizontal(|ui| {
         let running = state.tasks().and_then(|t| t.cross_validation.as_ref());
-        let can = state.has_fit() && running.is_none();
-        let tip = format!(
-            "Leave-one-height-out: {heights} fits, each leaves one height out and is evaluated \
-             on it (cold-start localization of the left-out poses against their nominal poses)"
-        );
-        if ui
-            .add_enabled(can, egui::Button::new(RUN_LABEL))
-            .on_hover_text(tip)
-            .on_disabled_hover_text(if running.is_some() {
-                "Cross-validating…"
-            } else {
-                "Run the fit first"
-            })
-            .clicked()
-        {
-            commands.push(Command::RunCrossValidation);
-        }
+        UiCommand::RunCrossValidation.button(ui, state, commands);
         if let Some(run) = running {
             crate::repaint::busy_indicator(ui);
             let (fraction, text) = match &run.progress {
@@ -88,16 +70,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     .text(text),
             );
             ui.label(format!("{:.1} s", run.run.task.seconds()));
-            if ui
-                .add_enabled(
-                    !run.run.task.is_cancelling(),
-                    egui::Button::new(CANCEL_LABEL),
-                )
-                .on_hover_text("Stop the running fold; nothing is kept")
-                .clicked()
-            {
-                commands.push(Command::CancelCrossValidation);
-            }
+            UiCommand::CancelCrossValidation.button(ui, state, commands);
         }
     });
 

@@ -3,6 +3,7 @@
 //! results, the command table, the rails rule), and the snapshot images.
 
 mod capture_check;
+mod commands;
 mod example_rigs;
 mod fit_history;
 mod health;
