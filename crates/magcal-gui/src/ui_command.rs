@@ -7,7 +7,7 @@
 use egui::{Key, KeyboardShortcut, Modifiers, Response, RichText, Ui};
 
 use crate::command::{Command, Commands};
-use crate::dialog::{DialogPurpose, DialogRequest};
+use crate::dialog::{DialogAnswer, DialogPurpose, DialogRequest};
 use crate::settings::View;
 use crate::state::AppState;
 use magcal_core::session::StepState;
@@ -53,6 +53,16 @@ pub enum UiCommand {
     ClearExclusions,
     TrackWithCalibration,
     StopTracking,
+    /// Save the bundle where a file dialog says.
+    SaveBundle,
+    /// Save the bundle into the session folder (no dialog: works where none can open).
+    SaveBundleInSession,
+    WriteReport,
+    WriteReportInSession,
+    /// Open the session again (a read-only window, once the other holder has closed it).
+    ReopenSession,
+    RepairSession,
+    RetrySave,
 }
 
 const fn ctrl(key: Key) -> KeyboardShortcut {
@@ -107,6 +117,13 @@ impl UiCommand {
             UiCommand::ClearExclusions,
             UiCommand::TrackWithCalibration,
             UiCommand::StopTracking,
+            UiCommand::SaveBundle,
+            UiCommand::SaveBundleInSession,
+            UiCommand::WriteReport,
+            UiCommand::WriteReportInSession,
+            UiCommand::ReopenSession,
+            UiCommand::RepairSession,
+            UiCommand::RetrySave,
         ]);
         all
     }
@@ -149,7 +166,14 @@ impl UiCommand {
             | UiCommand::RunHealthCheck
             | UiCommand::ClearExclusions
             | UiCommand::TrackWithCalibration
-            | UiCommand::StopTracking => Vec::new(),
+            | UiCommand::StopTracking
+            | UiCommand::SaveBundle
+            | UiCommand::SaveBundleInSession
+            | UiCommand::WriteReport
+            | UiCommand::WriteReportInSession
+            | UiCommand::ReopenSession
+            | UiCommand::RepairSession
+            | UiCommand::RetrySave => Vec::new(),
         }
     }
 
@@ -200,6 +224,13 @@ impl UiCommand {
             UiCommand::ClearExclusions => "Health: clear the exclusions".into(),
             UiCommand::TrackWithCalibration => "Track with the session's active fit".into(),
             UiCommand::StopTracking => "Stop tracking".into(),
+            UiCommand::SaveBundle => "Export: save the bundle".into(),
+            UiCommand::SaveBundleInSession => "Export: save the bundle into the session".into(),
+            UiCommand::WriteReport => "Export: write the report".into(),
+            UiCommand::WriteReportInSession => "Export: write the report into the session".into(),
+            UiCommand::ReopenSession => "Reopen the session".into(),
+            UiCommand::RepairSession => "Repair the session's torn or damaged lines".into(),
+            UiCommand::RetrySave => "Save the kept capture again".into(),
         }
     }
 
@@ -255,6 +286,13 @@ impl UiCommand {
             UiCommand::ClearExclusions => "Clear exclusions".into(),
             UiCommand::TrackWithCalibration => "Track with this calibration".into(),
             UiCommand::StopTracking => "Stop tracking".into(),
+            UiCommand::SaveBundle => "Save bundle…".into(),
+            UiCommand::SaveBundleInSession => "Save into the session folder".into(),
+            UiCommand::WriteReport => "Write report…".into(),
+            UiCommand::WriteReportInSession => "Write into the session folder".into(),
+            UiCommand::ReopenSession => "Reopen".into(),
+            UiCommand::RepairSession => "Repair (keeps a backup)".into(),
+            UiCommand::RetrySave => "Retry saving".into(),
         }
     }
 
@@ -327,6 +365,28 @@ impl UiCommand {
                 "Localize every frame with the session's active fit".into()
             }
             UiCommand::StopTracking => "Stop the tracker thread".into(),
+            UiCommand::SaveBundle => {
+                "Write the calibrated array (TOML) that localization and tracking load".into()
+            }
+            UiCommand::SaveBundleInSession => "Write bundle.toml into the session folder (a \
+                                               timestamped name if one exists)"
+                .into(),
+            UiCommand::WriteReport => {
+                "Choose where to save report.html; it is written on a worker thread".into()
+            }
+            UiCommand::WriteReportInSession => "Write report.html into the session folder (a \
+                                                timestamped name if it exists)"
+                .into(),
+            UiCommand::ReopenSession => "Open the session again: once the other holder has \
+                                         closed it, this window can write to it"
+                .into(),
+            UiCommand::RepairSession => "Copy each file to NAME.bak-TIME beside it (the lines \
+                                         set aside stay there), then rewrite it without the \
+                                         incomplete or damaged lines"
+                .into(),
+            UiCommand::RetrySave => {
+                "Append the kept capture to the session again (make room first)".into()
+            }
         }
     }
 
@@ -462,6 +522,28 @@ impl UiCommand {
                 Err("Fit the session first, or load a bundle".into())
             }
             UiCommand::StopTracking if state.tracker.is_none() => Err("Not tracking".into()),
+            UiCommand::SaveBundle | UiCommand::SaveBundleInSession if !state.has_fit() => {
+                Err("Run the fit first".into())
+            }
+            UiCommand::WriteReport | UiCommand::WriteReportInSession => {
+                if tasks.is_some_and(|t| t.report.is_some()) {
+                    Err("A report is being written".into())
+                } else if !state.has_fit() {
+                    Err("Run the fit first".into())
+                } else {
+                    Ok(())
+                }
+            }
+            UiCommand::ReopenSession | UiCommand::RetrySave if state.session.is_none() => {
+                Err("No session is open".into())
+            }
+            UiCommand::RepairSession => match state.session.as_ref() {
+                None => Err("No session is open".into()),
+                Some(a) if a.read_only.is_some() => {
+                    Err("This window has the session read-only: it cannot repair it".into())
+                }
+                Some(_) => Ok(()),
+            },
             _ => Ok(()),
         }
     }
@@ -503,6 +585,27 @@ impl UiCommand {
             UiCommand::ClearExclusions => Command::ClearExclusions,
             UiCommand::TrackWithCalibration => Command::TrackWithCalibration,
             UiCommand::StopTracking => Command::StopTracking,
+            UiCommand::SaveBundle => Command::OpenDialog(DialogRequest {
+                purpose: DialogPurpose::SaveBundle,
+                directory: session_dir(state),
+                file_name: Some("bundle.toml".into()),
+            }),
+            UiCommand::SaveBundleInSession => Command::DialogAnswered(DialogAnswer::chosen(
+                DialogPurpose::SaveBundle,
+                free_name(&session_dir(state)?, "bundle", ".toml"),
+            )),
+            UiCommand::WriteReport => Command::OpenDialog(DialogRequest {
+                purpose: DialogPurpose::SaveReport,
+                directory: session_dir(state),
+                file_name: Some("report.html".into()),
+            }),
+            UiCommand::WriteReportInSession => Command::DialogAnswered(DialogAnswer::chosen(
+                DialogPurpose::SaveReport,
+                free_name(&session_dir(state)?, "report", ".html"),
+            )),
+            UiCommand::ReopenSession => Command::OpenSession(session_dir(state)?),
+            UiCommand::RepairSession => Command::RepairSession,
+            UiCommand::RetrySave => Command::RetrySave,
         })
     }
 
@@ -515,6 +618,20 @@ impl UiCommand {
     pub fn styled(self) -> CommandButton {
         CommandButton::new(self)
     }
+}
+
+fn session_dir(state: &AppState) -> Option<std::path::PathBuf> {
+    Some(state.session.as_ref()?.session.dir().to_path_buf())
+}
+
+/// `dir/{stem}{ext}`, or with a timestamp when that exists, so nothing earlier is overwritten.
+fn free_name(dir: &std::path::Path, stem: &str, ext: &str) -> std::path::PathBuf {
+    let plain = dir.join(format!("{stem}{ext}"));
+    if !plain.exists() {
+        return plain;
+    }
+    let stamp = chrono::Local::now().format("%Y%m%d-%H%M%S");
+    dir.join(format!("{stem}-{stamp}{ext}"))
 }
 
 /// The current protocol step of the open session.

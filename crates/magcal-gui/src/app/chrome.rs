@@ -59,9 +59,7 @@ pub(super) fn draw(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
                     .fill(banner_fill(Severity::Warning))
                     .inner_margin(6.0),
             )
-            .show(ui, |ui| {
-                read_only_strip(ui, active.session.dir(), why, cx.commands)
-            });
+            .show(ui, |ui| read_only_strip(ui, why, state, cx.commands));
     }
     if let Some(active) = &state.session
         && active.session.needs_repair()
@@ -73,7 +71,7 @@ pub(super) fn draw(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
                     .inner_margin(6.0),
             )
             .show(ui, |ui| {
-                repair_strip(ui, &active.session, active.read_only.is_none(), cx.commands)
+                repair_strip(ui, &active.session, state, cx.commands)
             });
     }
     if let Some(unsaved) = state.session.as_ref().and_then(|a| a.unsaved.as_ref()) {
@@ -83,7 +81,7 @@ pub(super) fn draw(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
                     .fill(banner_fill(Severity::Error))
                     .inner_margin(6.0),
             )
-            .show(ui, |ui| unsaved_strip(ui, unsaved, cx.commands));
+            .show(ui, |ui| unsaved_strip(ui, unsaved, state, cx.commands));
     }
     if let Some(purpose) = state.path_prompt {
         egui::Panel::top("path-prompt")
@@ -117,7 +115,7 @@ pub(super) fn draw(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
 /// Says that this window has the session read-only and who holds it (another window, for as
 /// long as it has the session open): nothing here writes into the session until it is
 /// reopened once the other has closed it.
-fn read_only_strip(ui: &mut Ui, dir: &std::path::Path, why: &str, commands: &mut Commands) {
+fn read_only_strip(ui: &mut Ui, why: &str, state: &AppState, commands: &mut Commands) {
     ui.horizontal_wrapped(|ui| {
         ui.label(
             RichText::new(format!(
@@ -128,13 +126,7 @@ fn read_only_strip(ui: &mut Ui, dir: &std::path::Path, why: &str, commands: &mut
             .color(egui::Color32::WHITE)
             .strong(),
         );
-        if ui
-            .button("Reopen")
-            .on_hover_text("Open the session again: once the other holder has closed it, this window can write to it")
-            .clicked()
-        {
-            commands.push(Command::OpenSession(dir.to_path_buf()));
-        }
+        UiCommand::ReopenSession.button(ui, state, commands);
     });
 }
 
@@ -145,7 +137,7 @@ fn read_only_strip(ui: &mut Ui, dir: &std::path::Path, why: &str, commands: &mut
 fn repair_strip(
     ui: &mut Ui,
     session: &magcal_core::session::Session,
-    writable: bool,
+    state: &AppState,
     commands: &mut Commands,
 ) {
     let name = |path: &std::path::Path| {
@@ -188,36 +180,25 @@ fn repair_strip(
             .color(egui::Color32::WHITE)
             .strong(),
         );
-        if ui
-            .add_enabled(writable, egui::Button::new("Repair (keeps a backup)"))
-            .on_hover_text(
-                "Copy each file to NAME.bak-TIME beside it (the lines set aside stay there), \
-                 then rewrite it without the incomplete or damaged lines",
-            )
-            .on_disabled_hover_text("This window has the session read-only: it cannot repair it")
-            .clicked()
-        {
-            commands.push(Command::RepairSession);
-        }
+        UiCommand::RepairSession.button(ui, state, commands);
     });
 }
 
 /// A capture whose save failed (a full disk) is kept in memory: say so, and offer to save it
 /// again once there is room (the next capture does too).
-fn unsaved_strip(ui: &mut Ui, unsaved: &crate::state::UnsavedCapture, commands: &mut Commands) {
+fn unsaved_strip(
+    ui: &mut Ui,
+    unsaved: &crate::state::UnsavedCapture,
+    state: &AppState,
+    commands: &mut Commands,
+) {
     ui.horizontal_wrapped(|ui| {
         ui.label(
             RichText::new(&unsaved.reason)
                 .color(egui::Color32::WHITE)
                 .strong(),
         );
-        if ui
-            .button("Retry saving")
-            .on_hover_text("Append the kept capture to the session again (make room first)")
-            .clicked()
-        {
-            commands.push(Command::RetrySave);
-        }
+        UiCommand::RetrySave.button(ui, state, commands);
     });
 }
 

@@ -3,8 +3,8 @@
 use egui::{RichText, Ui};
 
 use crate::command::{Command, Commands};
-use crate::dialog::{DialogAnswer, DialogPurpose, DialogRequest};
 use crate::results::Stage;
+use crate::ui_command::UiCommand;
 use crate::views::ScreenContext;
 use crate::widgets::{self, colors};
 
@@ -14,7 +14,6 @@ pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
         .session
         .as_ref()
         .map(|a| a.session.dir().to_path_buf());
-    let has_fit = state.has_fit();
     let report_task = state.tasks().and_then(|t| t.report.as_ref());
     widgets::section_heading(ui, "Calibration bundle");
     if let Some(active) = &state.session {
@@ -54,35 +53,13 @@ pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
         },
     }
     ui.horizontal(|ui| {
-        if ui
-            .add_enabled(
-                has_fit,
-                egui::Button::new("Save bundle…").min_size(egui::vec2(140.0, 28.0)),
-            )
-            .on_hover_text("Write the calibrated array (TOML) that localization and tracking load")
-            .on_disabled_hover_text("Run the fit first")
-            .clicked()
-        {
-            commands.push(Command::OpenDialog(DialogRequest {
-                purpose: DialogPurpose::SaveBundle,
-                directory: session_dir.clone(),
-                file_name: Some("bundle.toml".into()),
-            }));
-        }
+        UiCommand::SaveBundle
+            .styled()
+            .min_size(egui::vec2(140.0, 28.0))
+            .show(ui, state, commands);
         // No dialog needed (and works where no file dialog can open, e.g. a bare X server).
-        if let Some(dir) = &session_dir
-            && ui
-                .add_enabled(has_fit, egui::Button::new("Save into the session folder"))
-                .on_hover_text(
-                    "Write bundle.toml into the session folder (a timestamped name if one exists)",
-                )
-                .on_disabled_hover_text("Run the fit first")
-                .clicked()
-        {
-            commands.push(Command::DialogAnswered(DialogAnswer::chosen(
-                DialogPurpose::SaveBundle,
-                free_name(dir, "bundle", ".toml"),
-            )));
+        if session_dir.is_some() {
+            UiCommand::SaveBundleInSession.button(ui, state, commands);
         }
     });
 
@@ -95,41 +72,12 @@ pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
          Written for the active fit, as `magcal report` writes it.",
     );
     ui.horizontal(|ui| {
-        if ui
-            .add_enabled(
-                has_fit && report_task.is_none(),
-                egui::Button::new("Write report…").min_size(egui::vec2(140.0, 28.0)),
-            )
-            .on_hover_text("Choose where to save report.html; it is written on a worker thread")
-            .on_disabled_hover_text(if report_task.is_some() {
-                "A report is being written"
-            } else {
-                "Run the fit first"
-            })
-            .clicked()
-        {
-            commands.push(Command::OpenDialog(DialogRequest {
-                purpose: DialogPurpose::SaveReport,
-                directory: session_dir.clone(),
-                file_name: Some("report.html".into()),
-            }));
-        }
-        if let Some(dir) = &session_dir
-            && ui
-                .add_enabled(
-                    has_fit && report_task.is_none(),
-                    egui::Button::new("Write into the session folder"),
-                )
-                .on_hover_text(
-                    "Write report.html into the session folder (a timestamped name if it exists)",
-                )
-                .on_disabled_hover_text("Run the fit first")
-                .clicked()
-        {
-            commands.push(Command::DialogAnswered(DialogAnswer::chosen(
-                DialogPurpose::SaveReport,
-                free_name(dir, "report", ".html"),
-            )));
+        UiCommand::WriteReport
+            .styled()
+            .min_size(egui::vec2(140.0, 28.0))
+            .show(ui, state, commands);
+        if session_dir.is_some() {
+            UiCommand::WriteReportInSession.button(ui, state, commands);
         }
         if let Some(job) = report_task {
             crate::repaint::busy_indicator(ui);
@@ -208,14 +156,4 @@ fn fit_to_export(
                  maps, Track and Health switch to it too)",
             );
     });
-}
-
-/// `dir/{stem}{ext}`, or with a timestamp when that exists, so nothing earlier is overwritten.
-fn free_name(dir: &std::path::Path, stem: &str, ext: &str) -> std::path::PathBuf {
-    let plain = dir.join(format!("{stem}{ext}"));
-    if !plain.exists() {
-        return plain;
-    }
-    let stamp = chrono::Local::now().format("%Y%m%d-%H%M%S");
-    dir.join(format!("{stem}-{stamp}{ext}"))
 }

@@ -148,7 +148,12 @@ fn the_screens_draw_the_tables_commands_with_the_tables_text() {
             View::Fit => vec![UiCommand::StartFit],
             View::ErrorMaps => vec![UiCommand::Evaluate],
             View::Track => vec![UiCommand::TrackWithCalibration, UiCommand::Connect],
-            View::Export => vec![],
+            View::Export => vec![
+                UiCommand::SaveBundle,
+                UiCommand::SaveBundleInSession,
+                UiCommand::WriteReport,
+                UiCommand::WriteReportInSession,
+            ],
             View::Health => vec![UiCommand::RunHealthCheck],
         };
         h.state_mut().push(Command::Navigate(view));
@@ -182,5 +187,5 @@ fn the_screens_draw_the_tables_commands_with_the_tables_text() {
     h.run_steps(4);
     let text = UiCommand::RunCrossValidation.text(&h.state().state);
     assert!(h.query_all_by_label(&text).next().is_some(), "{text:?}");
-    assert!(on_screens.len() >= 14, "{on_screens:?}");
+    assert!(on_screens.len() >= 18, "{on_screens:?}");
 }
