@@ -675,7 +675,7 @@ pub enum Look {
     Tab,
     /// A checkbox (for a toggle).
     Checkbox,
-    /// A menu entry: the keys at the right.
+    /// A menu entry: what the command does (its Help label), its keys at the right.
     MenuEntry,
 }
 
@@ -736,7 +736,8 @@ impl CommandButton {
         let command = self.command;
         let mut text = RichText::new(match self.look {
             Look::Tab => command.tab_text(state),
-            _ => command.text(state),
+            Look::MenuEntry => command.label(),
+            Look::Button | Look::Checkbox => command.text(state),
         });
         if let Some(size) = self.text_size {
             text = text.size(size);

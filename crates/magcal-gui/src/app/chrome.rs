@@ -286,7 +286,7 @@ fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 } else {
                     ""
                 };
-                ui.label(if active.session.protocol_problem().is_some() {
+                let text = if active.session.protocol_problem().is_some() {
                     // The count would be the short protocol's (the Protocol screen says why).
                     format!(
                         "Session {}{read_only} — the journal does not match protocol.toml",
@@ -299,11 +299,19 @@ fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                         active.captured_count(),
                         active.step_count()
                     )
-                })
-                .on_hover_text(active.session.dir().display().to_string());
+                };
+                session_label(ui, text.into(), state, commands).on_hover_text(format!(
+                    "{}\nRight-click: new, open or close a session",
+                    active.session.dir().display()
+                ));
             }
             None => {
-                ui.label(RichText::new("No session").color(colors::MUTED));
+                session_label(
+                    ui,
+                    RichText::new("No session").color(colors::MUTED),
+                    state,
+                    commands,
+                );
             }
         }
         ui.separator();
@@ -366,6 +374,29 @@ fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             }
         });
     });
+}
+
+/// The status bar's session name, whose context menu holds the session's commands.
+fn session_label(
+    ui: &mut Ui,
+    text: RichText,
+    state: &AppState,
+    commands: &mut Commands,
+) -> egui::Response {
+    // Clicks sensed over the label, not by it: a clickable label is drawn in the colour of a
+    // button's text, and the status bar would change.
+    let label = ui.label(text);
+    let response = ui.interact(label.rect, label.id.with("menu"), egui::Sense::click());
+    response.context_menu(|ui| {
+        for command in [
+            UiCommand::NewSession,
+            UiCommand::OpenSession,
+            UiCommand::CloseSession,
+        ] {
+            command.styled().menu_entry().show(ui, state, commands);
+        }
+    });
+    response
 }
 
 /// "1 error", "2 errors", "0 errors".

@@ -189,3 +189,37 @@ fn the_screens_draw_the_tables_commands_with_the_tables_text() {
     assert!(h.query_all_by_label(&text).next().is_some(), "{text:?}");
     assert!(on_screens.len() >= 18, "{on_screens:?}");
 }
+
+/// The status bar's session name has the session's commands as menu entries: each says its
+/// Help label with its keys, and choosing one does it (here: closes the session).
+#[test]
+fn the_session_menu_draws_the_tables_entries_and_runs_the_chosen_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(demo_session(dir.path(), 10).unwrap());
+    h.run_steps(3);
+    assert!(h.state().state.session.is_some());
+    h.get_by_label_contains("Session demo-session")
+        .click_secondary();
+    h.run_steps(3);
+    for command in [
+        UiCommand::NewSession,
+        UiCommand::OpenSession,
+        UiCommand::CloseSession,
+    ] {
+        let label = command.label();
+        let entry = h.get_by_label_contains(&label);
+        // The entry reads its label, then its keys.
+        let read = entry.accesskit_node().label().unwrap_or_default();
+        let expected = format!("{label} {}", command.keys_text());
+        assert_eq!(read.trim_end(), expected.trim_end(), "{command:?}");
+    }
+    h.get_by_label_contains(&UiCommand::CloseSession.label())
+        .click();
+    h.run_steps(3);
+    assert!(h.state().state.session.is_none());
+    // The menu closed with the choice.
+    assert!(
+        h.query_by_label_contains(&UiCommand::OpenSession.label())
+            .is_none()
+    );
+}
