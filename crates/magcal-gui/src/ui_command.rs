@@ -63,6 +63,12 @@ pub enum UiCommand {
     ReopenSession,
     RepairSession,
     RetrySave,
+    /// Hide the banner's message (it stays in the log).
+    DismissBanner,
+    /// Capture the current step although the capture check holds it (SPEC §5.1).
+    CaptureAnyway,
+    /// Track with a saved bundle a file dialog picks.
+    LoadBundle,
 }
 
 const fn ctrl(key: Key) -> KeyboardShortcut {
@@ -124,6 +130,9 @@ impl UiCommand {
             UiCommand::ReopenSession,
             UiCommand::RepairSession,
             UiCommand::RetrySave,
+            UiCommand::DismissBanner,
+            UiCommand::CaptureAnyway,
+            UiCommand::LoadBundle,
         ]);
         all
     }
@@ -173,7 +182,10 @@ impl UiCommand {
             | UiCommand::WriteReportInSession
             | UiCommand::ReopenSession
             | UiCommand::RepairSession
-            | UiCommand::RetrySave => Vec::new(),
+            | UiCommand::RetrySave
+            | UiCommand::DismissBanner
+            | UiCommand::CaptureAnyway
+            | UiCommand::LoadBundle => Vec::new(),
         }
     }
 
@@ -231,6 +243,11 @@ impl UiCommand {
             UiCommand::ReopenSession => "Reopen the session".into(),
             UiCommand::RepairSession => "Repair the session's torn or damaged lines".into(),
             UiCommand::RetrySave => "Save the kept capture again".into(),
+            UiCommand::DismissBanner => "Dismiss the banner".into(),
+            UiCommand::CaptureAnyway => {
+                "Protocol: capture the step although the check holds it".into()
+            }
+            UiCommand::LoadBundle => "Track: load a calibration bundle".into(),
         }
     }
 
@@ -293,6 +310,9 @@ impl UiCommand {
             UiCommand::ReopenSession => "Reopen".into(),
             UiCommand::RepairSession => "Repair (keeps a backup)".into(),
             UiCommand::RetrySave => "Retry saving".into(),
+            UiCommand::DismissBanner => "Dismiss".into(),
+            UiCommand::CaptureAnyway => "Capture anyway".into(),
+            UiCommand::LoadBundle => "Load bundle…".into(),
         }
     }
 
@@ -387,6 +407,17 @@ impl UiCommand {
             UiCommand::RetrySave => {
                 "Append the kept capture to the session again (make room first)".into()
             }
+            UiCommand::DismissBanner => format!(
+                "Hide this message (it stays in the log, {})",
+                UiCommand::ToggleLog.keys_text()
+            ),
+            UiCommand::CaptureAnyway => format!(
+                "File these frames under step {} although the check says they are not the \
+                 step's; the session notes it ({})",
+                state.session.as_ref().map_or(0, |a| a.current_step) + 1,
+                magcal_core::session::CAPTURE_CHECKS_FILE
+            ),
+            UiCommand::LoadBundle => "Track with a saved calibration bundle".into(),
         }
     }
 
@@ -522,6 +553,17 @@ impl UiCommand {
                 Err("Fit the session first, or load a bundle".into())
             }
             UiCommand::StopTracking if state.tracker.is_none() => Err("Not tracking".into()),
+            UiCommand::DismissBanner if state.messages.banner.is_none() => {
+                Err("No message is shown".into())
+            }
+            UiCommand::CaptureAnyway => {
+                not_capturing()?;
+                if state.source.is_none() {
+                    Err("Connect a frame source first (Start screen or Live)".into())
+                } else {
+                    Ok(())
+                }
+            }
             UiCommand::SaveBundle | UiCommand::SaveBundleInSession if !state.has_fit() => {
                 Err("Run the fit first".into())
             }
@@ -606,6 +648,13 @@ impl UiCommand {
             UiCommand::ReopenSession => Command::OpenSession(session_dir(state)?),
             UiCommand::RepairSession => Command::RepairSession,
             UiCommand::RetrySave => Command::RetrySave,
+            UiCommand::DismissBanner => Command::DismissBanner,
+            UiCommand::CaptureAnyway => Command::CaptureAnyway,
+            UiCommand::LoadBundle => Command::OpenDialog(DialogRequest {
+                purpose: DialogPurpose::OpenBundle,
+                directory: session_dir(state),
+                file_name: None,
+            }),
         })
     }
 

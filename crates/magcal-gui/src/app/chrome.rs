@@ -27,16 +27,7 @@ pub(super) fn draw(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
                 // Dismiss at the right, the message wrapped in what is left: on one line a
                 // long message ran past a 1024-point window and took the button with it.
                 ui.with_layout(egui::Layout::right_to_left(egui::Align::Min), |ui| {
-                    if ui
-                        .button("Dismiss")
-                        .on_hover_text(format!(
-                            "Hide this message (it stays in the log, {})",
-                            UiCommand::ToggleLog.keys_text()
-                        ))
-                        .clicked()
-                    {
-                        cx.commands.push(Command::DismissBanner);
-                    }
+                    UiCommand::DismissBanner.button(ui, state, cx.commands);
                     ui.with_layout(egui::Layout::top_down(egui::Align::Min), |ui| {
                         ui.add(
                             egui::Label::new(

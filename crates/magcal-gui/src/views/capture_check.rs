@@ -7,6 +7,7 @@ use egui::{RichText, Ui};
 use crate::capture_check::describe;
 use crate::command::{Command, Commands};
 use crate::state::{ActiveSession, AppState};
+use crate::ui_command::UiCommand;
 use crate::widgets::colors;
 
 /// The check row of step `step`; nothing without a frame source (nothing to check).
@@ -17,10 +18,9 @@ pub fn show(
     step: usize,
     commands: &mut Commands,
 ) {
-    let Some(acq) = &state.source else {
+    if state.source.is_none() {
         return;
-    };
-    let busy = acq.run.is_some();
+    }
     let check = &active.capture_check;
     if let Some(why) = &check.unavailable {
         ui.label(RichText::new(why).color(colors::MUTED));
@@ -39,18 +39,7 @@ pub fn show(
         if holds {
             ui.horizontal_wrapped(|ui| {
                 ui.label(RichText::new(text).color(colors::WARN));
-                if ui
-                    .add_enabled(!busy, egui::Button::new("Capture anyway"))
-                    .on_hover_text(format!(
-                        "File these frames under step {} although the check says they are not \
-                         the step's; the session notes it ({})",
-                        step + 1,
-                        magcal_core::session::CAPTURE_CHECKS_FILE
-                    ))
-                    .clicked()
-                {
-                    commands.push(Command::CaptureAnyway);
-                }
+                UiCommand::CaptureAnyway.button(ui, state, commands);
             });
         } else {
             ui.label(RichText::new(text).color(colors::MUTED));

@@ -7,7 +7,6 @@ use egui::{RichText, Ui};
 use egui_plot::{Line, MarkerShape, PlotPoints, Points, Polygon};
 
 use crate::command::{Command, Commands};
-use crate::dialog::{DialogPurpose, DialogRequest};
 use crate::geometry::{self, MM_PER_M, Projection};
 use crate::settings::SourceChoice;
 use crate::state::AppState;
@@ -58,20 +57,7 @@ fn controls_row(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         let tracking = state.tracker.is_some();
         if !tracking {
             UiCommand::TrackWithCalibration.button(ui, state, commands);
-            if ui
-                .button("Load bundle…")
-                .on_hover_text("Track with a saved calibration bundle")
-                .clicked()
-            {
-                commands.push(Command::OpenDialog(DialogRequest {
-                    purpose: DialogPurpose::OpenBundle,
-                    directory: state
-                        .session
-                        .as_ref()
-                        .map(|a| a.session.dir().to_path_buf()),
-                    file_name: None,
-                }));
-            }
+            UiCommand::LoadBundle.button(ui, state, commands);
         } else {
             UiCommand::StopTracking.button(ui, state, commands);
         }

@@ -147,7 +147,11 @@ fn the_screens_draw_the_tables_commands_with_the_tables_text() {
             View::Live => vec![UiCommand::Connect],
             View::Fit => vec![UiCommand::StartFit],
             View::ErrorMaps => vec![UiCommand::Evaluate],
-            View::Track => vec![UiCommand::TrackWithCalibration, UiCommand::Connect],
+            View::Track => vec![
+                UiCommand::TrackWithCalibration,
+                UiCommand::LoadBundle,
+                UiCommand::Connect,
+            ],
             View::Export => vec![
                 UiCommand::SaveBundle,
                 UiCommand::SaveBundleInSession,
