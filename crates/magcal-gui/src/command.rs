@@ -111,6 +111,35 @@ pub enum Command {
     ClearExclusions,
 }
 
+impl Command {
+    /// What this command would write into the session, named for the operator ("capturing");
+    /// `None` if it writes nothing there. A window that has the session read-only (SPEC §13)
+    /// refuses these, and their buttons are off.
+    pub fn writes_session(&self) -> Option<&'static str> {
+        Some(match self {
+            Command::StartCapture => "capturing",
+            Command::CaptureAnyway => "capturing",
+            Command::RetrySave => "saving the kept capture",
+            Command::SetAutoCapture(true) => "auto-capture",
+            Command::SkipStep => "recording a skip",
+            Command::RepairSession => "repairing the session",
+            Command::Exclude { .. } | Command::ClearExclusions => "changing the exclusions",
+            Command::ActivateFit(_) => "choosing the active fit",
+            // Every fit of a window is kept in the session.
+            Command::StartFit => "fitting",
+            _ => return None,
+        })
+    }
+
+    /// The refusal of a command that writes into a read-only session (`why`: who holds it).
+    pub fn read_only_refusal(what: &str, why: &str) -> String {
+        format!(
+            "{what} is off: this window has the session read-only ({why}); reopen it once that \
+             is closed"
+        )
+    }
+}
+
 /// The queue views push into.
 #[derive(Debug, Default)]
 pub struct Commands {

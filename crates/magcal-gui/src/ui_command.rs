@@ -475,6 +475,16 @@ impl UiCommand {
             }
         };
         let tasks = state.tasks();
+        // What would write into a session this window has read-only is off (the app refuses
+        // it too, for keys).
+        if let Some(why) = state.session.as_ref().and_then(|a| a.read_only.as_deref())
+            && let Some(what) = self
+                .command(state)
+                .as_ref()
+                .and_then(Command::writes_session)
+        {
+            return Err(Command::read_only_refusal(what, why));
+        }
         match self {
             UiCommand::Capture => {
                 not_capturing()?;
@@ -579,13 +589,7 @@ impl UiCommand {
             UiCommand::ReopenSession | UiCommand::RetrySave if state.session.is_none() => {
                 Err("No session is open".into())
             }
-            UiCommand::RepairSession => match state.session.as_ref() {
-                None => Err("No session is open".into()),
-                Some(a) if a.read_only.is_some() => {
-                    Err("This window has the session read-only: it cannot repair it".into())
-                }
-                Some(_) => Ok(()),
-            },
+            UiCommand::RepairSession if state.session.is_none() => Err("No session is open".into()),
             _ => Ok(()),
         }
     }

@@ -152,22 +152,10 @@ impl Workbench {
         let Some(why) = s.session.as_ref().and_then(|a| a.read_only.as_deref()) else {
             return false;
         };
-        let what = match command {
-            Command::StartCapture => "capturing",
-            Command::RetrySave => "saving the kept capture",
-            Command::SetAutoCapture(true) => "auto-capture",
-            Command::SkipStep => "recording a skip",
-            Command::RepairSession => "repairing the session",
-            Command::Exclude { .. } | Command::ClearExclusions => "changing the exclusions",
-            Command::ActivateFit(_) => "choosing the active fit",
-            // Every fit of a window is kept in the session.
-            Command::StartFit => "fitting",
-            _ => return false,
+        let Some(what) = command.writes_session() else {
+            return false;
         };
-        s.messages.warn(format!(
-            "{what} is off: this window has the session read-only ({why}); reopen it once that \
-             is closed"
-        ));
+        s.messages.warn(Command::read_only_refusal(what, why));
         true
     }
 

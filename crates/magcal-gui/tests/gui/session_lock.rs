@@ -3,10 +3,12 @@
 //! would write into the session until it is reopened after the first has closed it.
 
 use super::support::{harness, logged, persisted_in};
-use egui_kittest::kittest::Queryable;
+use egui_kittest::kittest::{NodeT, Queryable};
 use magcal_core::health::ExclusionTarget;
 use magcal_core::session::{EXCLUSIONS_FILE, JOURNAL_FILE};
 use magcal_gui::command::Command;
+use magcal_gui::settings::View;
+use magcal_gui::ui_command::UiCommand;
 
 fn exclude_sensor_7() -> Command {
     Command::Exclude {
@@ -45,6 +47,35 @@ fn a_second_window_on_a_held_session_is_read_only_and_names_the_holder() {
     let holder = format!("held by magcal gui, pid {}", std::process::id());
     assert!(why.contains(&holder), "{why}");
     second.get_by_label_contains(&format!("Read-only: this session is {holder}"));
+
+    // Its buttons for what would write are off and say why (the table asks the app's rule).
+    for command in [
+        UiCommand::Capture,
+        UiCommand::SkipStep,
+        UiCommand::StartFit,
+        UiCommand::RepairSession,
+        UiCommand::ClearExclusions,
+    ] {
+        let off = command.availability(&second.state().state);
+        assert!(
+            off.as_ref().is_err_and(|why| why.contains(&format!(
+                "is off: this window has the session read-only ({holder}"
+            ))),
+            "{command:?}: {off:?}"
+        );
+    }
+    // What does not write is not.
+    assert_eq!(
+        UiCommand::PreviousStep.availability(&second.state().state),
+        Ok(())
+    );
+    second.state_mut().push(Command::Navigate(View::Fit));
+    second.run_steps(3);
+    let run_fit = UiCommand::StartFit.text(&second.state().state);
+    assert!(second.get_by_label(&run_fit).accesskit_node().is_disabled());
+    first.state_mut().push(Command::Navigate(View::Fit));
+    first.run_steps(3);
+    assert!(!first.get_by_label(&run_fit).accesskit_node().is_disabled());
 
     // What would write into the session is refused there, with the reason.
     let journal = std::fs::read(dir.join(JOURNAL_FILE)).unwrap();
