@@ -75,6 +75,8 @@ impl Workbench {
             return;
         }
         let tolerance = self.state.persisted.settings.pose_tolerance();
+        // The button the refusal names, as the table draws it.
+        let anyway = UiCommand::CaptureAnyway.text(&self.state);
         let (Some(active), Some(acq)) = (&mut self.state.session, &mut self.state.source) else {
             self.state
                 .messages
@@ -110,10 +112,7 @@ impl Workbench {
                 .capture_check
                 .update(&active.session, acq, i, tolerance, Instant::now(), true);
             if let Some(why) = active.capture_check.blocking(i) {
-                let line = format!(
-                    "not capturing step {}: {why} (Capture anyway files it)",
-                    i + 1
-                );
+                let line = format!("not capturing step {}: {why} ({anyway} files it)", i + 1);
                 self.state.messages.warn(line);
                 return;
             }

@@ -315,11 +315,12 @@ pub fn empty_state_text(state: &AppState) -> String {
     if active.protocol_complete() {
         format!(
             "The protocol is complete ({captured} of {total} steps captured{}). No calibration \
-             yet: run the fit (Run fit, above).",
+             yet: run the fit ({}, above).",
             match total - captured {
                 0 => String::new(),
                 skipped => format!(", {skipped} skipped"),
-            }
+            },
+            UiCommand::StartFit.text(state)
         )
     } else {
         format!(
