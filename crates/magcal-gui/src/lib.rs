@@ -6,6 +6,7 @@ pub mod acquire;
 pub mod app;
 pub mod capture_check;
 pub mod command;
+pub mod command_button;
 pub mod dialog;
 pub mod frame_rate;
 pub mod geometry;
