@@ -215,7 +215,7 @@ def scan_file(crate: Crate, path: str, module: tuple[str, ...], with_tests: bool
     with open(path, encoding="utf-8") as f:
         toks = tokens(strip(f.read()))
     rel = os.path.relpath(path)
-    # (module path, brace depth at which its block opened, is test-only)
+    # (module path, brace depth outside its block, is test-only)
     stack: list[tuple[tuple[str, ...], int, bool]] = [(module, 0, False)]
     depth = 0
     i = 0
@@ -231,8 +231,10 @@ def scan_file(crate: Crate, path: str, module: tuple[str, ...], with_tests: bool
             test_only = stack[-1][2] or cfg_test_before(toks, i)
             child = stack[-1][0] + (toks[i + 1].text,)
             crate.modules.add(child)
-            depth += 1
+            # Recorded at the depth outside its block: the module ends at the `}` that brings
+            # the depth back there, not at the end of its first inner block.
             stack.append((child, depth, test_only))
+            depth += 1
             i += 3
             continue
         elif t == "mod" and i + 2 < len(toks) and IDENT.fullmatch(toks[i + 1].text) and toks[i + 2].text == ";":
@@ -504,7 +506,8 @@ FIXTURE = {
         "// crate::a::A\n/* crate::b::Thing /* nested crate::a */ */\n"
         "pub const S: &str = \"crate::a::A\";\npub const R: &str = r#\"crate::b\"#;\n"
         "pub const Q: char = '\"';\npub fn g<'a>(x: &'a str) -> &'a str { x }\n"
-        "#[cfg(test)]\nmod tests {\n    use crate::a::A;\n    #[test]\n    fn t() { let _ = super::super::b::Thing; }\n}\n"
+        "#[cfg(test)]\nmod tests {\n    use crate::a::A;\n    fn setup() {}\n"
+        "    #[test]\n    fn t() { setup(); let _ = crate::b::Thing; }\n}\n"
     ),
     # v::x ↔ v::y one level down, through super:: and self:: from v's own file; v::x also
     # names an item of v's own file (an ancestor: not a sibling edge).
@@ -525,6 +528,7 @@ def self_test() -> int:
     import io
 
     failures = []
+    script = os.path.abspath(__file__)
 
     def check(what: str, ok: bool, detail: str = "") -> None:
         if not ok:
@@ -559,6 +563,13 @@ def self_test() -> int:
             check("nested loop reported", "loop: fix::v::x → fix::v::y → fix::v::x" in text, text)
             check("two loops", "2 import loop(s) in 2 group(s)" in text, text)
             check("no loop in the other crate", "other_crate" not in text, text)
+            # The command itself fails on a loop, as CI relies on.
+            import subprocess
+
+            run = subprocess.run(
+                [sys.executable, script, "--root", root], capture_output=True, text=True
+            )
+            check("command exits 1 on a loop", run.returncode == 1, f"{run.returncode}: {run.stdout}{run.stderr}")
             # With the test module counted, c → a and c → b appear (still no loop through c).
             with_tests = sibling_graphs(workspace_crates(".", with_tests=True)[0])
             check("test imports with --with-tests", sorted(with_tests[()]["c"]) == ["a", "b"], str(with_tests[()].get("c")))
