@@ -726,7 +726,7 @@ impl CalibrationBundle {
         crate::volume::resolve(
             self.volume.as_ref(),
             rig.map(|r| &r.volume),
-            &crate::volume::model_placements(&self.to_array_model()),
+            &self.to_array_model().sensor_placements(),
             &[],
         )
     }

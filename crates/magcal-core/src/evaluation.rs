@@ -1017,9 +1017,7 @@ fn build_cramer_rao_map(
             "map spacing {spacing_m} m must be at least 0.005 m"
         )));
     }
-    let volume = volume
-        .copied()
-        .unwrap_or_else(|| WorkingVolume::from_model(model));
+    let volume = volume.copied().unwrap_or_else(|| model.working_volume());
     // A small volume (a patch's) gets a finer map than asked, so it has nodes across it.
     let spacing_m = volume.coarse_spacing_m(spacing_m);
     if !localization::lattice_fits(volume.lattice_size(spacing_m)) {

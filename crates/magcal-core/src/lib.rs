@@ -29,6 +29,7 @@ pub mod memory;
 pub mod model;
 pub mod physics;
 pub mod protocol;
+pub mod reach;
 pub mod rig;
 pub mod session;
 pub mod session_files;

@@ -130,7 +130,7 @@ pub struct LocateOptions {
     /// Noise per channel for the uncertainties; `None` estimates it from the residuals.
     pub noise_counts: Option<f64>,
     /// Cold-start search region; `None` derives it from the model's layout
-    /// ([`WorkingVolume::from_model`]); callers with a bundle or a rig pass
+    /// ([`ArrayModel::working_volume`]); callers with a bundle or a rig pass
     /// [`crate::volume::resolve`]'s.
     pub working_volume: Option<WorkingVolume>,
     /// Coarsest spacing of the cold-start grid (adapted to the volume and refined near the
@@ -985,7 +985,7 @@ impl Locator {
         let set = SensorSet::weighted(model, channel_noise_counts)?;
         let volume = options
             .working_volume
-            .unwrap_or_else(|| WorkingVolume::from_model(model));
+            .unwrap_or_else(|| model.working_volume());
         if !lattice_fits(volume.grid_lattice_size(options.grid_spacing_m)) {
             return Err(LocateError::InvalidOptions(format!(
                 "the working volume ({}) at grid_spacing_m {} needs more than {MAX_LATTICE_NODES} lattice nodes",

@@ -53,6 +53,28 @@ impl ArrayModel {
         }
     }
 
+    /// The sensors as the working volume's derivation sees them (the face from the gain's z
+    /// row, none when that row is degenerate).
+    pub fn sensor_placements(&self) -> Vec<crate::volume::SensorPlacement> {
+        self.sensors
+            .iter()
+            .map(|s| {
+                let z = s.gain_counts_per_tesla.row(2).transpose();
+                let n = z.norm();
+                crate::volume::SensorPlacement {
+                    position_m: s.position_m,
+                    normal: (n.is_finite() && n > 0.0).then(|| z / n),
+                }
+            })
+            .collect()
+    }
+
+    /// The working volume this model's sensor layout implies (no rig, no poses): what a bundle
+    /// without a recorded volume uses.
+    pub fn working_volume(&self) -> crate::volume::WorkingVolume {
+        crate::volume::resolve(None, None, &self.sensor_placements(), &[]).0
+    }
+
     /// The same model ignoring `channels`.
     pub fn excluding(mut self, channels: Vec<usize>) -> ArrayModel {
         self.excluded_channels = channels;

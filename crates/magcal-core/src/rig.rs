@@ -742,12 +742,19 @@ impl Rig {
         &self,
         poses_m: &[Vector3<f64>],
     ) -> (crate::volume::WorkingVolume, crate::volume::VolumeSource) {
-        crate::volume::resolve(
-            None,
-            Some(&self.volume),
-            &crate::volume::rig_placements(self),
-            poses_m,
-        )
+        crate::volume::resolve(None, Some(&self.volume), &self.sensor_placements(), poses_m)
+    }
+
+    /// The sensors as the working volume's derivation sees them: positions and faces (the
+    /// rows of `axes` are the sensor's axes in the world, its z row the face).
+    pub fn sensor_placements(&self) -> Vec<crate::volume::SensorPlacement> {
+        self.sensors
+            .iter()
+            .map(|s| crate::volume::SensorPlacement {
+                position_m: s.position_m,
+                normal: Some(s.axes.row(2).transpose()),
+            })
+            .collect()
     }
 
     /// The sensor ids in the rig's order.
@@ -1126,5 +1133,99 @@ mod tests {
         )
         .unwrap();
         assert_eq!(old.magnet.moment_am2, 0.3);
+    }
+
+    // The working volume of a rig (SPEC §7.1), from its sensors or its `[volume]` table.
+    use crate::volume::{Layout, VolumeShape, VolumeSource};
+
+    const PATCH: &str = include_str!("../../../assets/rigs/patch-4x4-ut.toml");
+
+    #[test]
+    fn the_default_rig_is_a_ring_with_the_old_cylinder() {
+        let rig = Rig::default_rig();
+        let (v, source) = rig.working_volume(&[]);
+        assert_eq!(source, VolumeSource::Layout(Layout::Ring));
+        assert_eq!(v.shape, VolumeShape::Cylinder);
+        let axis = v.world_from_volume.column(2).into_owned();
+        assert!((axis - Vector3::y()).norm() < 1e-9, "{}", v.describe());
+        let mut semi = [v.half_extents_m.x, v.half_extents_m.y];
+        semi.sort_by(f64::total_cmp);
+        assert!(
+            (semi[0] - 0.17).abs() < 1e-9 && (semi[1] - 0.22).abs() < 1e-9,
+            "{}",
+            v.describe()
+        );
+        assert!(
+            (v.centre_m - Vector3::new(0.0, 0.16, 0.0)).norm() < 1e-9,
+            "{}",
+            v.describe()
+        );
+        assert!((v.half_extents_m.z - 0.16).abs() < 1e-9, "{}", v.describe());
+    }
+
+    #[test]
+    fn a_ring_of_calibrated_positions_keeps_its_level_axis_and_layers() {
+        // Positions scattered by up to 5 mm, as a calibration leaves them.
+        let mut rig = Rig::default_rig();
+        for (i, s) in rig.sensors.iter_mut().enumerate() {
+            let k = i as f64;
+            s.position_m += Vector3::new((1.3 * k).sin(), (2.1 * k).cos(), (0.7 * k).sin()) * 0.005;
+        }
+        let (v, source) = rig.working_volume(&[]);
+        assert_eq!(source, VolumeSource::Layout(Layout::Ring));
+        assert_eq!(
+            v.world_from_volume.column(2).into_owned(),
+            Vector3::y(),
+            "{}",
+            v.describe()
+        );
+        // Half the layers' 8 cm spacing beyond the outer layers, as for the nominal ring.
+        assert!(
+            (v.half_extents_m.z - 0.16).abs() < 0.006,
+            "{}",
+            v.describe()
+        );
+    }
+
+    #[test]
+    fn poses_do_not_replace_a_rings_own_interior() {
+        let poses: Vec<Vector3<f64>> = [0.02, 0.04, 0.06]
+            .iter()
+            .map(|h| Vector3::new(0.009, *h, 0.018))
+            .collect();
+        let (_, source) = Rig::default_rig().working_volume(&poses);
+        assert_eq!(source, VolumeSource::Layout(Layout::Ring));
+    }
+
+    #[test]
+    fn a_rigs_volume_keys_are_checked_and_named_with_the_rig_file() {
+        let with = |table: &str| PATCH.replace("[volume]\nrange_m = 0.08", table);
+        let rig = Rig::from_toml_str(
+            &with("[volume]\nshape = \"ellipsoid\"\ncentre_m = [0, 0.04, 0]\nsemi_axes_m = [0.03, 0.04, 0.03]\naxis = [0, 1, 0]"),
+            "p.toml",
+        )
+        .unwrap();
+        let (v, source) = rig.working_volume(&[]);
+        assert_eq!(source, VolumeSource::Rig);
+        assert_eq!(v.shape, VolumeShape::Ellipsoid);
+        // It round-trips through the rig's TOML (a session keeps a copy).
+        let again = Rig::from_toml_str(&rig.to_toml_string(), "copy").unwrap();
+        assert_eq!(again.volume, rig.volume);
+        for (table, key) in [
+            ("[volume]\nrange = 1", "unknown field `range`"),
+            ("[volume]\nrange_m = 0", "volume.range_m"),
+            (
+                "[volume]\nshape = \"box\"\ncentre_m = [0, 0, 0]\nradius_m = 0.1",
+                "volume.radius_m",
+            ),
+        ] {
+            let err = Rig::from_toml_str(&with(table), "p.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.starts_with("rig p.toml") && err.contains(key) && !err.contains('\n'),
+                "{err}"
+            );
+        }
     }
 }

@@ -812,7 +812,7 @@ fn add_test_captures(
 pub enum SimulateError {
     /// The rig cannot see the protocol's poses (a session whose fit would fail later).
     #[error(transparent)]
-    Reach(#[from] crate::volume::ReachError),
+    Reach(#[from] crate::reach::ReachError),
     #[error(transparent)]
     Session(#[from] crate::session::SessionError),
     #[error("serialising the simulator settings: {0}")]
@@ -826,7 +826,7 @@ pub use crate::session_files::{SIMULATOR_FILE, TRUTH_FILE};
 /// `out` (new or empty; built under a temporary name beside it and renamed at the end, so a
 /// run cut short leaves no half session) with its truth ([`TRUTH_FILE`]) and settings
 /// ([`SIMULATOR_FILE`]): what `magcal simulate` and the Python package's `simulate` write.
-/// A protocol the rig cannot see is refused first ([`crate::volume::check_reach`]).
+/// A protocol the rig cannot see is refused first ([`crate::reach::check_reach`]).
 pub fn write_session(
     out: &std::path::Path,
     rig: &Rig,
@@ -834,7 +834,7 @@ pub fn write_session(
     config: &SimConfig,
     meta: crate::session::SessionMeta,
 ) -> Result<(crate::session::Session, SimulatedSession), SimulateError> {
-    crate::volume::check_reach(rig, protocol, Some(config.noise_counts))?;
+    crate::reach::check_reach(rig, protocol, Some(config.noise_counts))?;
     let simulated = simulate_session(rig, protocol, config);
     let session = write_simulated(
         out,

@@ -148,33 +148,6 @@ pub struct SensorPlacement {
     pub normal: Option<Vector3<f64>>,
 }
 
-/// The sensors of `rig` as placements.
-pub fn rig_placements(rig: &crate::rig::Rig) -> Vec<SensorPlacement> {
-    rig.sensors
-        .iter()
-        .map(|s| SensorPlacement {
-            position_m: s.position_m,
-            normal: Some(s.axes.row(2).transpose()),
-        })
-        .collect()
-}
-
-/// The sensors of `model` as placements (the face from the gain's z row).
-pub fn model_placements(model: &crate::model::ArrayModel) -> Vec<SensorPlacement> {
-    model
-        .sensors
-        .iter()
-        .map(|s| {
-            let z = s.gain_counts_per_tesla.row(2).transpose();
-            let n = z.norm();
-            SensorPlacement {
-                position_m: s.position_m,
-                normal: (n.is_finite() && n > 0.0).then(|| z / n),
-            }
-        })
-        .collect()
-}
-
 /// The one rule of which volume applies: the bundle's, else the rig's declared one, else one
 /// derived from the calibration poses (for a plane or a cloud, when there are some) or from the
 /// sensors' layout with the rig's `range_m`.
@@ -502,12 +475,6 @@ fn steps(extent: f64, spacing: f64) -> f64 {
 }
 
 impl WorkingVolume {
-    /// The volume `model`'s sensor layout implies (no rig, no poses): what a bundle without a
-    /// recorded volume uses.
-    pub fn from_model(model: &crate::model::ArrayModel) -> WorkingVolume {
-        resolve(None, None, &model_placements(model), &[]).0
-    }
-
     /// Checks the numbers: finite, positive half-extents, a rotation. `Err` names the problem.
     pub fn check(&self) -> Result<(), String> {
         if !self
@@ -1039,98 +1006,6 @@ impl VolumeFile {
     }
 }
 
-/// A protocol pose is within reach when the strongest field it puts on a sensor is at least
-/// this many times the noise of one reading…
-pub const REACH_MIN_SIGNAL_TO_NOISE: f64 = 20.0;
-/// …and it lies in the rig's working volume, or outside it by at most this fraction of the
-/// volume's largest half-extent (a pose at the edge is still calibrated well).
-pub const REACH_TOLERANCE_FRACTION: f64 = 0.1;
-/// The noise of one reading the reach check assumes when the caller knows none (counts): the
-/// noise a healthy channel has (SPEC §8).
-pub const REACH_DEFAULT_NOISE_COUNTS: f64 = 2.0;
-
-/// A protocol that puts the magnet where the rig cannot see it (one line, SPEC §7.1).
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{0}")]
-pub struct ReachError(pub String);
-
-/// Refuses a protocol out of `rig`'s reach: a pose outside the rig's working volume (its
-/// `[volume]`, or the one its sensors' layout implies; never the protocol's own poses) by more
-/// than [`REACH_TOLERANCE_FRACTION`], or whose strongest field at a sensor is below
-/// [`REACH_MIN_SIGNAL_TO_NOISE`] × `noise_counts` (`None`: [`REACH_DEFAULT_NOISE_COUNTS`]).
-/// The message names the first such step, its distance from the nearest sensor and what to
-/// change. `simulate` and the workbench's Start call it before a session is made.
-pub fn check_reach(
-    rig: &crate::rig::Rig,
-    protocol: &crate::protocol::Protocol,
-    noise_counts: Option<f64>,
-) -> Result<(), ReachError> {
-    let (volume, source) = rig.working_volume(&[]);
-    let model = crate::model::ArrayModel::nominal(rig);
-    let noise = noise_counts
-        .filter(|n| n.is_finite() && *n > 0.0)
-        .unwrap_or(REACH_DEFAULT_NOISE_COUNTS);
-    let tolerance = REACH_TOLERANCE_FRACTION * volume.half_extents_m.max();
-    let mut first: Option<String> = None;
-    let mut failing = 0usize;
-    for (index, step) in protocol.steps.iter().enumerate() {
-        let Some(pose) = step.pose else {
-            continue;
-        };
-        let nearest_m = rig
-            .sensors
-            .iter()
-            .map(|s| (s.position_m - pose.position_m).norm())
-            .fold(f64::INFINITY, f64::min);
-        let outside_m = volume.distance_outside_m(&pose.position_m);
-        let signal = model.predict_signal_counts(&pose);
-        let strongest = signal
-            .chunks_exact(3)
-            .map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt())
-            .fold(0.0f64, f64::max);
-        let why = if outside_m > tolerance {
-            Some(format!(
-                "{:.0} mm outside the rig's working volume ({}, {})",
-                outside_m * 1e3,
-                volume.describe(),
-                source.describe()
-            ))
-        } else if strongest.is_nan() || strongest < REACH_MIN_SIGNAL_TO_NOISE * noise {
-            Some(format!(
-                "where its strongest field at a sensor, {strongest:.1} counts, is below \
-                 {REACH_MIN_SIGNAL_TO_NOISE:.0} × the noise of {noise:.1} counts"
-            ))
-        } else {
-            None
-        };
-        if let Some(why) = why {
-            failing += 1;
-            if first.is_none() {
-                first = Some(format!(
-                    "step {} ({}) puts the magnet {:.0} mm from the nearest sensor, {why}",
-                    index + 1,
-                    step.label.trim(),
-                    nearest_m * 1e3
-                ));
-            }
-        }
-    }
-    match first {
-        None => Ok(()),
-        Some(first) => Err(ReachError(format!(
-            "protocol {} is out of the reach of rig {}: {first}{}; use a protocol whose poses \
-             suit this rig, or set the rig's [volume] (shape and size, or range_m; SPEC §7.1)",
-            protocol.name,
-            rig.name,
-            if failing > 1 {
-                format!(" (and {} more steps)", failing - 1)
-            } else {
-                String::new()
-            }
-        ))),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1146,53 +1021,6 @@ mod tests {
             }
         }
         out
-    }
-
-    #[test]
-    fn the_default_rig_is_a_ring_with_the_old_cylinder() {
-        let rig = crate::rig::Rig::default_rig();
-        let (v, layout) = from_layout(&rig_placements(&rig), None);
-        assert_eq!(layout, Layout::Ring);
-        assert_eq!(v.shape, VolumeShape::Cylinder);
-        let axis = v.world_from_volume.column(2).into_owned();
-        assert!((axis - Vector3::y()).norm() < 1e-9, "{}", v.describe());
-        let mut semi = [v.half_extents_m.x, v.half_extents_m.y];
-        semi.sort_by(f64::total_cmp);
-        assert!(
-            (semi[0] - 0.17).abs() < 1e-9 && (semi[1] - 0.22).abs() < 1e-9,
-            "{}",
-            v.describe()
-        );
-        assert!(
-            (v.centre_m - Vector3::new(0.0, 0.16, 0.0)).norm() < 1e-9,
-            "{}",
-            v.describe()
-        );
-        assert!((v.half_extents_m.z - 0.16).abs() < 1e-9, "{}", v.describe());
-    }
-
-    #[test]
-    fn a_ring_of_calibrated_positions_keeps_its_level_axis_and_layers() {
-        // Positions scattered by up to 5 mm, as a calibration leaves them.
-        let mut rig = crate::rig::Rig::default_rig();
-        for (i, s) in rig.sensors.iter_mut().enumerate() {
-            let k = i as f64;
-            s.position_m += Vector3::new((1.3 * k).sin(), (2.1 * k).cos(), (0.7 * k).sin()) * 0.005;
-        }
-        let (v, layout) = from_layout(&rig_placements(&rig), None);
-        assert_eq!(layout, Layout::Ring);
-        assert_eq!(
-            v.world_from_volume.column(2).into_owned(),
-            Vector3::y(),
-            "{}",
-            v.describe()
-        );
-        // Half the layers' 8 cm spacing beyond the outer layers, as for the nominal ring.
-        assert!(
-            (v.half_extents_m.z - 0.16).abs() < 0.006,
-            "{}",
-            v.describe()
-        );
     }
 
     #[test]
@@ -1240,7 +1068,7 @@ mod tests {
     }
 
     #[test]
-    fn poses_give_their_box_grown_and_a_ring_keeps_its_interior() {
+    fn poses_give_their_box_grown_and_a_declared_volume_wins() {
         let sensors = grid_points(4, 4, (0.006, 0.012));
         let poses: Vec<Vector3<f64>> = [0.02, 0.04, 0.06]
             .iter()
@@ -1251,9 +1079,6 @@ mod tests {
         // 40 mm of heights grown by 10 mm each way.
         assert!(v.contains(&Vector3::new(0.009, 0.069, 0.018), 0.0));
         assert!(!v.contains(&Vector3::new(0.009, 0.072, 0.018), 0.0));
-        let rig = crate::rig::Rig::default_rig();
-        let (_, source) = resolve(None, None, &rig_placements(&rig), &poses);
-        assert_eq!(source, VolumeSource::Layout(Layout::Ring));
         let declared = from_layout(&sensors, None).0;
         let rig_volume = RigVolume {
             declared: Some(declared),
@@ -1347,67 +1172,5 @@ mod tests {
         }
         assert!(parse("shape = \"cone\"").is_err());
         assert!(parse("radius = 1").is_err());
-    }
-
-    const PATCH: &str = include_str!("../../../assets/rigs/patch-4x4-ut.toml");
-    const PATCH_PROTOCOL: &str = include_str!("../../../assets/protocols/patch-20-60mm.toml");
-
-    #[test]
-    fn the_reach_check_refuses_a_protocol_the_rig_cannot_see() {
-        use crate::protocol::Protocol;
-        use crate::rig::Rig;
-        let patch = Rig::from_toml_str(PATCH, "patch.toml").unwrap();
-        let own = Protocol::from_toml_str(PATCH_PROTOCOL, "patch protocol").unwrap();
-        let paper = Protocol::default_protocol();
-        check_reach(&Rig::default_rig(), &paper, Some(1.5)).unwrap();
-        check_reach(&patch, &own, Some(1.5)).unwrap();
-        let err = check_reach(&patch, &paper, Some(1.5))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("150 mm from the nearest sensor")
-                && err.contains("outside the rig's working volume")
-                && err.contains("(and 98 more steps)")
-                && !err.contains('\n'),
-            "{err}"
-        );
-        // Within the volume but too weak to see: a magnet ten thousand times weaker.
-        let mut weak = patch.clone();
-        weak.magnet.moment_am2 *= 1e-4;
-        let err = check_reach(&weak, &own, Some(1.5)).unwrap_err().to_string();
-        assert!(err.contains("below 20 × the noise of 1.5 counts"), "{err}");
-    }
-
-    #[test]
-    fn a_rigs_volume_keys_are_checked_and_named_with_the_rig_file() {
-        use crate::rig::Rig;
-        let with = |table: &str| PATCH.replace("[volume]\nrange_m = 0.08", table);
-        let rig = Rig::from_toml_str(
-            &with("[volume]\nshape = \"ellipsoid\"\ncentre_m = [0, 0.04, 0]\nsemi_axes_m = [0.03, 0.04, 0.03]\naxis = [0, 1, 0]"),
-            "p.toml",
-        )
-        .unwrap();
-        let (v, source) = rig.working_volume(&[]);
-        assert_eq!(source, VolumeSource::Rig);
-        assert_eq!(v.shape, VolumeShape::Ellipsoid);
-        // It round-trips through the rig's TOML (a session keeps a copy).
-        let again = Rig::from_toml_str(&rig.to_toml_string(), "copy").unwrap();
-        assert_eq!(again.volume, rig.volume);
-        for (table, key) in [
-            ("[volume]\nrange = 1", "unknown field `range`"),
-            ("[volume]\nrange_m = 0", "volume.range_m"),
-            (
-                "[volume]\nshape = \"box\"\ncentre_m = [0, 0, 0]\nradius_m = 0.1",
-                "volume.radius_m",
-            ),
-        ] {
-            let err = Rig::from_toml_str(&with(table), "p.toml")
-                .unwrap_err()
-                .to_string();
-            assert!(
-                err.starts_with("rig p.toml") && err.contains(key) && !err.contains('\n'),
-                "{err}"
-            );
-        }
     }
 }

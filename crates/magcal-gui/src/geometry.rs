@@ -26,7 +26,7 @@ pub enum Projection {
 /// The views that show `rig`'s layout ([`magcal_core::volume::classify_layout`]): a ring from above
 /// and from the side; a plane face-on first, then edge-on; a cloud in all three projections.
 pub fn views_for(rig: &Rig) -> Vec<Projection> {
-    let placements = magcal_core::volume::rig_placements(rig);
+    let placements = rig.sensor_placements();
     match magcal_core::volume::classify_layout(&placements) {
         magcal_core::volume::Layout::Ring => vec![Projection::Top, Projection::Side],
         magcal_core::volume::Layout::Cloud => {
@@ -49,7 +49,7 @@ pub fn views_for(rig: &Rig) -> Vec<Projection> {
 
 /// The rig's sensors form a ring (the views then draw its frame).
 pub fn is_ring(rig: &Rig) -> bool {
-    magcal_core::volume::classify_layout(&magcal_core::volume::rig_placements(rig))
+    magcal_core::volume::classify_layout(&rig.sensor_placements())
         == magcal_core::volume::Layout::Ring
 }
 

@@ -36,7 +36,7 @@ fn assert_found(fix: &Fix, truth: &MagnetPose) {
 fn working_volume_of_default_rig_matches_the_frame() {
     // The elliptic cylinder through the ring of sensors, 4 cm (half a layer spacing) beyond
     // the outer layers: 0.22 × 0.17 m, y ∈ [0, 0.32] m.
-    let v = WorkingVolume::from_model(&nominal());
+    let v = nominal().working_volume();
     let inside = |x: f64, y: f64, z: f64| v.contains(&nalgebra::Vector3::new(x, y, z), 0.0);
     assert!(
         inside(0.2199, 0.16, 0.0) && !inside(0.2201, 0.16, 0.0),

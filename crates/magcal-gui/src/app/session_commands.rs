@@ -236,7 +236,7 @@ pub fn create_session(sessions_dir: &Path, form: &NewSessionForm) -> anyhow::Res
         (!form.protocol_path.trim().is_empty()).then(|| PathBuf::from(form.protocol_path.trim()));
     let protocol = Protocol::load_or_default(protocol_path.as_deref())?;
     // The same refusal as `magcal simulate`: a protocol out of the rig's reach.
-    magcal_core::volume::check_reach(&rig, &protocol, None)?;
+    magcal_core::reach::check_reach(&rig, &protocol, None)?;
     let dir = sessions_dir.join(folder_name_for(&form.name));
     let meta = SessionMeta {
         name: form.name.trim().to_string(),
