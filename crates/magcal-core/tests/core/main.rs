@@ -24,6 +24,7 @@ mod magnet_cylinder;
 mod mounts_differ;
 mod offsets_estimated;
 mod real_bench;
+mod session;
 mod session_truth;
 mod tracking;
 mod tracking_real_bench;
