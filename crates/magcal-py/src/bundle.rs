@@ -17,7 +17,7 @@ use crate::arrays::{
     ChannelMap, Counts1, Counts2, array1, array2, array3, matrix, vector, vector3,
 };
 use crate::core_error;
-use crate::session::Rig;
+use crate::rig::Rig;
 
 /// A calibration bundle: the calibrated array that tracking software locates with.
 #[pyclass(module = "magcal", frozen)]

@@ -12,7 +12,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyBytes;
 
 use crate::core_error;
-use crate::session::Rig;
+use crate::rig::Rig;
 
 /// One sample of every channel as the firmware sends it: 3 counts per sensor, sensor 1
 /// first.

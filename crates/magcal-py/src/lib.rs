@@ -9,14 +9,15 @@
 //! message; arrays of the wrong shape raise `ValueError`.
 //!
 //! One concept per file: `bundle.rs` (a bundle, its fixes and the batch), `tracker.rs` (live
-//! tracking), `frames.rs` (wire frames), `session.rs` (rigs, sessions read-only, the
-//! simulator).
+//! tracking), `frames.rs` (wire frames), `rig.rs` (rigs), `session.rs` (sessions read-only,
+//! the simulator).
 
 use pyo3::prelude::*;
 
 mod arrays;
 mod bundle;
 mod frames;
+mod rig;
 mod session;
 mod tracker;
 
@@ -44,7 +45,7 @@ fn magcal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<tracker::TrackFix>()?;
     m.add_class::<frames::Frame>()?;
     m.add_class::<frames::FrameDecoder>()?;
-    m.add_class::<session::Rig>()?;
+    m.add_class::<rig::Rig>()?;
     m.add_class::<session::Session>()?;
     m.add_class::<session::Captures>()?;
     m.add_function(wrap_pyfunction!(session::simulate, m)?)?;
