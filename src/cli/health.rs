@@ -262,7 +262,7 @@ pub fn table_with_exclusions(
     report: &HealthReport,
     rig: &magcal_core::rig::Rig,
     description: &str,
-    exclusions: Option<&magcal_core::health::SuggestedExclusions>,
+    exclusions: Option<&magcal_core::exclusions::SuggestedExclusions>,
 ) -> String {
     let excluded_line =
         |id: u32| exclusions.and_then(|e| magcal_core::health::excluded_sensor_line(id, e));
@@ -390,7 +390,11 @@ pub fn table_with_exclusions(
     if !exclusions.is_empty() {
         let _ = writeln!(out, "Suggested exclusions (from the failed checks):");
         for e in &exclusions.items {
-            let _ = writeln!(out, "  {}", health::describe_target(&e.target, rig));
+            let _ = writeln!(
+                out,
+                "  {}",
+                magcal_core::exclusions::describe_target(&e.target, rig)
+            );
         }
     }
     if !report.notes.is_empty() {

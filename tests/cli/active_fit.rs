@@ -121,11 +121,11 @@ fn every_process_agrees_on_the_digest_and_health_says_what_an_exclusion_means() 
     assert!(!curves.is_empty());
 
     // The operator excludes sensor 5 for a moved mount, as the Health screen writes it.
-    let mut exclusions = magcal_core::health::SuggestedExclusions::default();
+    let mut exclusions = magcal_core::exclusions::SuggestedExclusions::default();
     exclusions
         .items
-        .push(magcal_core::health::SuggestedExclusion {
-            target: magcal_core::health::ExclusionTarget::Sensor { id: 5 },
+        .push(magcal_core::exclusions::SuggestedExclusion {
+            target: magcal_core::exclusions::ExclusionTarget::Sensor { id: 5 },
             reason: "moved 4.1 mm beyond the 2 mm tolerance (findings before exclusion: fail \
                  moved 4.1 mm beyond the 2 mm tolerance)"
                 .into(),

@@ -74,9 +74,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::calibration::{
-    CalibrationInput, CalibrationResult, Exclusion, ExclusionTarget, ParameterStd,
-};
+use crate::calibration::{CalibrationInput, CalibrationResult, ParameterStd};
+use crate::exclusions::{Exclusion, ExclusionTarget};
 use crate::holder::MagnetAxis;
 use crate::model::{ArrayModel, SensorModel};
 

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use crate::dialog::{DialogAnswer, DialogRequest};
 use crate::settings::{NewSessionForm, SourceChoice, View};
 use magcal_core::calibration::{Method, RobustLoss};
-use magcal_core::health::ExclusionTarget;
+use magcal_core::exclusions::ExclusionTarget;
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum Command {

@@ -40,9 +40,10 @@ use nalgebra::{DMatrix, DVector, Matrix3, Matrix3x2, SMatrix, SVector, Vector3};
 
 use super::robust::{RobustLoss, mad_scale};
 use super::{
-    CalibrationError, CalibrationInput, ExcludedItem, Exclusion, FitProgress, IterationRecord,
-    Method, ParameterStd, SensorFit, SensorParams, SensorProblem, joint, rms,
+    CalibrationError, CalibrationInput, FitProgress, IterationRecord, Method, ParameterStd,
+    SensorFit, SensorParams, SensorProblem, joint, rms,
 };
+use crate::exclusions::{Exclusion, ExclusionTarget};
 use crate::holder::MagnetAxis;
 use crate::physics::{self, MagnetPose};
 
@@ -1313,7 +1314,7 @@ fn leave_out_dead_channels(
     let mut exclusions = Vec::new();
     for (channel, measured, predicted) in dead_channels(&problems, strength_tm3, counts_per_tesla) {
         exclusions.push(Exclusion {
-            item: ExcludedItem::Channel { index: channel },
+            item: ExclusionTarget::Channel { index: channel },
             reason: format!(
                 "dead or stuck: signal RMS {measured:.2} counts where about {predicted:.0} is expected"
             ),

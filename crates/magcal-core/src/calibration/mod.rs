@@ -886,9 +886,7 @@ pub struct ParameterStd {
     pub gain_counts_per_tesla: Matrix3<f64>,
 }
 
-/// [`ExclusionTarget`] under the name bundle adjustment's code uses (one type).
-pub use crate::exclusions::ExclusionTarget as ExcludedItem;
-pub use crate::exclusions::{Exclusion, ExclusionTarget};
+use crate::exclusions::{Exclusion, ExclusionTarget};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct CalibrationResult {

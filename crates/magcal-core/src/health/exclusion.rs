@@ -124,7 +124,8 @@ pub fn exclusion_changes_since(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::health::{Axis, SuggestedExclusion};
+    use crate::exclusions::SuggestedExclusion;
+    use crate::health::Axis;
 
     fn finding(kind: FindingKind, axis: Option<Axis>, severity: Severity, value: f64) -> Finding {
         Finding {

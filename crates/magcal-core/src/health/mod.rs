@@ -34,16 +34,14 @@ use crate::calibration::{
     self, CalibrationError, CalibrationInput, CalibrationResult, FitOptions, FitProgress,
 };
 use crate::captures::CaptureSet;
+use crate::exclusions::{
+    ExclusionTarget, SuggestedExclusion, SuggestedExclusions, calibration_pose_index_map,
+    describe_target,
+};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
 use crate::protocol::StepKind;
 use crate::rig::Rig;
-// The operator's exclusions are the exclusions module's; named here too for the screens and
-// commands that show them beside a report.
-pub use crate::exclusions::{
-    ExclusionTarget, SuggestedExclusion, SuggestedExclusions, calibration_pose_index_map,
-    describe_target,
-};
 
 #[derive(Debug, thiserror::Error)]
 pub enum HealthError {

@@ -5,9 +5,10 @@
 use std::ops::ControlFlow;
 
 use magcal_core::calibration::{
-    CalibrationInput, CalibrationResult, ExclusionTarget, FitOptions, Method, calibrate,
+    CalibrationInput, CalibrationResult, FitOptions, Method, calibrate,
 };
 use magcal_core::evaluation::{self, EvaluateOptions};
+use magcal_core::exclusions::ExclusionTarget;
 use magcal_core::protocol::Protocol;
 use magcal_core::rig::Rig;
 use magcal_core::simulator::{SimConfig, SimulatedSession, simulate_session};

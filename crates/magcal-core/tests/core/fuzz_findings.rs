@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use magcal_core::bundle::CalibrationBundle;
 use magcal_core::captures::CaptureSet;
-use magcal_core::health::SuggestedExclusions;
+use magcal_core::exclusions::SuggestedExclusions;
 use magcal_core::protocol::Protocol;
 use magcal_core::rig::Rig;
 

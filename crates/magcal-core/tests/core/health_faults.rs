@@ -5,9 +5,9 @@ use std::ops::ControlFlow;
 
 use magcal_core::calibration::{CalibrationInput, FitOptions};
 use magcal_core::captures::CaptureSet;
+use magcal_core::exclusions::{ExclusionTarget, describe_target};
 use magcal_core::health::{
-    self, Axis, DefaultFitAssessment, ExclusionTarget, FindingKind, HealthReport, Severity,
-    Thresholds,
+    self, Axis, DefaultFitAssessment, FindingKind, HealthReport, Severity, Thresholds,
 };
 use magcal_core::protocol::{Protocol, StepKind};
 use magcal_core::rig::Rig;
@@ -326,7 +326,7 @@ fn standard_faults_are_all_found() {
     assert_eq!(
         ex.items
             .iter()
-            .map(|e| health::describe_target(&e.target, &rig))
+            .map(|e| describe_target(&e.target, &rig))
             .collect::<Vec<_>>(),
         ["sensor 5 y", "sensor 12", "sensor 20", "pose 40"]
     );

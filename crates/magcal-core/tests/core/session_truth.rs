@@ -5,7 +5,7 @@ use std::ops::ControlFlow;
 
 use magcal_core::bundle::CalibrationBundle;
 use magcal_core::calibration::{self, FitOptions, Method};
-use magcal_core::health::{ExclusionTarget, SuggestedExclusion, SuggestedExclusions};
+use magcal_core::exclusions::{ExclusionTarget, SuggestedExclusion, SuggestedExclusions};
 use magcal_core::protocol::Protocol;
 use magcal_core::rig::Rig;
 use magcal_core::session::{EXCLUSIONS_FILE, Session, SessionMeta};

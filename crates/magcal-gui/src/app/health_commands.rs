@@ -9,7 +9,7 @@ use crate::results::{Basis, HealthRecord, Stamped};
 use crate::settings::View;
 use crate::state::StepFlag;
 use crate::tasks::{Running, Task};
-use magcal_core::health::{ExclusionTarget, SuggestedExclusion};
+use magcal_core::exclusions::{ExclusionTarget, SuggestedExclusion};
 
 impl Workbench {
     pub(super) fn start_health(&mut self) {
@@ -121,7 +121,7 @@ impl Workbench {
         if exclusions.items.iter().any(|e| e.target == target) {
             return;
         }
-        let what = magcal_core::health::describe_target(&target, &active.session.rig);
+        let what = magcal_core::exclusions::describe_target(&target, &active.session.rig);
         s.messages
             .info(format!("{what} will be left out of the next fit: {reason}"));
         exclusions.items.push(SuggestedExclusion { target, reason });
@@ -142,7 +142,7 @@ impl Workbench {
 /// The session keeps (and saves) its exclusions; the fit is stale once they change.
 fn set_exclusions(
     active: &mut crate::state::ActiveSession,
-    exclusions: magcal_core::health::SuggestedExclusions,
+    exclusions: magcal_core::exclusions::SuggestedExclusions,
     messages: &mut crate::state::Messages,
 ) {
     if let Err(e) = active.session.set_exclusions(exclusions) {

@@ -8,7 +8,7 @@ use crate::results::Stage;
 use crate::state::{ActiveSession, AppState};
 use crate::views::health::{self, HealthExtras, HealthViewState};
 use crate::widgets::colors;
-use magcal_core::health::ExclusionTarget;
+use magcal_core::exclusions::ExclusionTarget;
 
 /// The name a health report gives the active fit it was checked against ("fit 3 (joint)").
 pub fn fit_name(active: &ActiveSession) -> Option<String> {

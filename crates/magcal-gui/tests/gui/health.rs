@@ -9,7 +9,7 @@ use egui_kittest::Harness;
 use egui_kittest::kittest::{NodeT, Queryable};
 use magcal_core::calibration::{CalibrationResult, FitOptions};
 use magcal_core::captures::CaptureSet;
-use magcal_core::health::ExclusionTarget;
+use magcal_core::exclusions::ExclusionTarget;
 use magcal_core::health::{HealthReport, Metric, Severity, Thresholds};
 use magcal_core::protocol::Protocol;
 use magcal_core::rig::Rig;

@@ -187,7 +187,8 @@ fn health_check_finds_the_faults_and_its_exclusions_reach_the_fit() {
     let file = session_dir.join(magcal_core::session::EXCLUSIONS_FILE);
     let text = std::fs::read_to_string(&file).expect("exclusions saved with the session");
     assert_eq!(
-        magcal_core::health::SuggestedExclusions::from_toml_str(&text, "exclusions.toml").unwrap(),
+        magcal_core::exclusions::SuggestedExclusions::from_toml_str(&text, "exclusions.toml")
+            .unwrap(),
         kept
     );
     h.state_mut().apply(&ctx, Command::CloseSession);

@@ -4,7 +4,7 @@
 
 use super::support::{harness, logged, persisted_in};
 use egui_kittest::kittest::Queryable;
-use magcal_core::health::ExclusionTarget;
+use magcal_core::exclusions::ExclusionTarget;
 use magcal_core::session::{EXCLUSIONS_FILE, JOURNAL_FILE};
 use magcal_gui::command::Command;
 

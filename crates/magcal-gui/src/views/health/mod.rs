@@ -23,9 +23,9 @@ pub use detail::signal_series;
 use detail::*;
 use magcal_core::calibration::CalibrationResult;
 use magcal_core::captures::CaptureSet;
+use magcal_core::exclusions::ExclusionTarget;
 use magcal_core::health::{
-    self, Axis, ExclusionTarget, FindingKind, HealthReport, Metric, PoseHealth, SensorHealth,
-    Severity,
+    self, Axis, FindingKind, HealthReport, Metric, PoseHealth, SensorHealth, Severity,
 };
 use magcal_core::physics;
 use magcal_core::rig::Rig;
@@ -111,7 +111,7 @@ pub struct HealthExtras<'a> {
     pub excluded: &'a [ExclusionTarget],
     /// The session's exclusions with their reasons: an excluded sensor is shown with what it
     /// was excluded for ([`magcal_core::health::excluded_sensor_line`]).
-    pub exclusions: Option<&'a magcal_core::health::SuggestedExclusions>,
+    pub exclusions: Option<&'a magcal_core::exclusions::SuggestedExclusions>,
     /// When set, the Recapture buttons are disabled and this says why ("connect a source").
     pub recapture_unavailable: Option<&'a str>,
 }

@@ -343,7 +343,7 @@ pub(super) fn exclusions(
         }
     }
     for e in &suggested.items {
-        let name = health::describe_target(&e.target, rig);
+        let name = magcal_core::exclusions::describe_target(&e.target, rig);
         ui.horizontal(|ui| {
             ui.label(RichText::new(&name).strong());
             if extras.is_excluded(&e.target, rig) {
