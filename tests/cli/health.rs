@@ -442,9 +442,10 @@ fn the_report_shows_the_residual_magcal_health_shows() {
         "--json",
     ]);
     let section = &html[html.find("<h2>Per-sensor results</h2>").unwrap()..];
-    // The same sentence, HTML-escaped.
-    let definition = magcal_core::health::RESIDUAL_DEFINITION.replace('\'', "&#39;");
-    assert!(section.contains(&definition), "{section}");
+    // The same sentence (it holds none of the characters HTML escapes: `&`, `<`, `>`, `"`).
+    let definition = magcal_core::health::RESIDUAL_DEFINITION;
+    assert!(!definition.contains(['&', '<', '>', '"']));
+    assert!(section.contains(definition), "{section}");
     let text = std::fs::read_to_string(&bundle).unwrap();
     let back = magcal_core::bundle::CalibrationBundle::load(&bundle).unwrap();
     assert!(text.contains("method = \"bundle\""));

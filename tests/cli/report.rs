@@ -246,11 +246,7 @@ fn the_operators_text_is_escaped() {
     assert!(!html.contains("<script"), "script not escaped");
     assert!(!html.contains("<img"), "tag not escaped");
     assert!(!html.contains("<b>bold</b>"));
-    assert!(
-        html.contains(
-            "&lt;script&gt;alert(&#39;x&#39;)&lt;/script&gt; &amp; &lt;b&gt;bold&lt;/b&gt;"
-        )
-    );
+    assert!(html.contains("&lt;script&gt;alert('x')&lt;/script&gt; &amp; &lt;b&gt;bold&lt;/b&gt;"));
     assert!(html.contains("A &lt;img src=x onerror=alert(1)&gt;"));
     // What was not computed says so.
     assert!(html.contains("Skipped: not run for this report (--no-cross-validation)."));
@@ -356,7 +352,7 @@ fn convergence_is_drawn_from_a_refit_when_asked() {
     assert!(without.contains("No iteration history"), "{without}");
     assert!(!without.contains("<svg"));
     let with = report(&["--convergence"]);
-    assert!(with.contains("a refit of the session&#39;s fit input with the bundle&#39;s method (paper, default settings); the input is the bundle&#39;s"), "{with}");
+    assert!(with.contains("a refit of the session's fit input with the bundle's method (paper, default settings); the input is the bundle's"), "{with}");
     assert_eq!(with.matches("<svg").count(), 3);
     for title in [
         "Total cost",

@@ -1,10 +1,12 @@
-//! The report page: one HTML document with its style sheet, tables and SVG figures inline. All
-//! text from the session, the rig and the bundle is HTML-escaped. No script, no external file;
-//! printing puts each section on its own page and keeps figures whole.
+//! The report page: one HTML document with its style sheet, tables and SVG figures inline. The
+//! markup is maud's `html!`, which escapes every spliced value, so all text from the session,
+//! the rig and the bundle is HTML-escaped unless it is marked `PreEscaped` (only the style
+//! sheet and the SVG figures, which `svg.rs` writes and escapes itself). No script, no external
+//! file; printing puts each section on its own page and keeps figures whole.
 
-use std::fmt::Write as _;
+use maud::{Markup, PreEscaped, Render, html};
 
-use super::svg::{self, ColorScale, LineChart, Scatter, ScatterPoint, Series, escape};
+use super::svg::{self, ColorScale, LineChart, Scatter, ScatterPoint, Series};
 use super::{MM_PER_M, Outcome, ReportData};
 use magcal_core::calibration::{FitOptions, Method, RobustLoss};
 use magcal_core::evaluation::{
@@ -89,206 +91,170 @@ fn f(v: f64, d: usize) -> String {
     }
 }
 
-fn kv(out: &mut String, key: &str, value_html: &str) {
-    let _ = write!(
-        out,
-        "<tr><th>{}</th><td>{value_html}</td></tr>",
-        escape(key)
-    );
+/// A row of a key–value table; `value` is escaped unless it is already markup.
+fn kv(key: &str, value: impl Render) -> Markup {
+    html! { tr { th { (key) } td { (value) } } }
 }
 
-fn section_open(out: &mut String, index: usize) {
+/// Section `index` of [`SECTIONS`] around `body`.
+fn section(index: usize, body: Markup) -> Markup {
     let (id, title) = SECTIONS[index];
-    let _ = write!(
-        out,
-        "<section id=\"{id}\"{}><h2>{}</h2>",
-        if index == 0 { " class=\"first\"" } else { "" },
-        escape(title)
-    );
+    html! {
+        section id=(id) class=[(index == 0).then_some("first")] {
+            h2 { (title) }
+            (body)
+        }
+    }
+}
+
+/// A figure drawn by `svg.rs`, which escapes its own text.
+fn figure_svg(svg: String) -> PreEscaped<String> {
+    PreEscaped(svg)
 }
 
 /// The report page for `data`.
 pub fn render(data: &ReportData) -> String {
-    let mut out = String::with_capacity(256 * 1024);
-    let name = &data.source.meta.name;
-    let _ = write!(
-        out,
-        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><meta name=\"viewport\" content=\"width=device-width, initial-scale=1\"><title>magcal report — {}</title><style>{STYLE}</style></head><body>",
-        escape(name)
-    );
-    header(&mut out, data);
-    session(&mut out, data);
-    rig(&mut out, data);
-    fit(&mut out, data);
-    left_out(&mut out, data);
-    before_after(&mut out, data);
-    error_maps(&mut out, data);
-    cross_validation(&mut out, data);
-    cramer_rao(&mut out, data);
-    sensors(&mut out, data);
-    convergence(&mut out, data);
-    out.push_str("</body></html>\n");
+    let page = html! {
+        // The doctype on its own line, as the page has always begun.
+        (PreEscaped("<!DOCTYPE html>\n"))
+        html lang="en" {
+            head {
+                meta charset="utf-8";
+                meta name="viewport" content="width=device-width, initial-scale=1";
+                title { "magcal report — " (data.source.meta.name) }
+                // Style sheet text, not markup: written as it is.
+                style { (PreEscaped(STYLE)) }
+            }
+            body {
+                (header(data))
+                (session(data))
+                (rig(data))
+                (fit(data))
+                (left_out(data))
+                (before_after(data))
+                (error_maps(data))
+                (cross_validation(data))
+                (cramer_rao(data))
+                (sensors(data))
+                (convergence(data))
+            }
+        }
+    };
+    let mut out = page.into_string();
+    out.push('\n');
     out
 }
 
-fn header(out: &mut String, data: &ReportData) {
-    let _ = write!(
-        out,
-        "<header><h1>Calibration report — {}</h1><p class=\"meta\">{} · rig {} · {} · report made {}</p>",
-        escape(&data.source.meta.name),
-        escape(&data.source.bundle_label),
-        escape(&data.source.rig.name),
-        escape(&data.source.bundle.method),
-        escape(&data.generated)
-    );
-    if let Some(e) = data.evaluation.done().and_then(|all| all.headline()) {
-        let (title, _) = e.set.heading();
-        let _ = write!(
-            out,
-            "<p class=\"headline\"><b>{}</b>: mean 3-D position error {} mm before calibration, <b>{} mm after</b> (max {} mm); direction {}° before, <b>{}° after</b>, over {} poses.</p>",
-            escape(title),
-            f(e.before.summary.mean_position_3d_mm, 2),
-            f(e.after.summary.mean_position_3d_mm, 2),
-            f(e.after.summary.max_position_3d_mm, 2),
-            f(e.before.summary.mean_direction_deg, 2),
-            f(e.after.summary.mean_direction_deg, 2),
-            e.after.summary.points
-        );
-    }
-    out.push_str("<nav class=\"toc\">");
-    for (i, (id, title)) in SECTIONS.iter().enumerate() {
-        let _ = write!(
-            out,
-            "<div>{}. <a href=\"#{id}\">{}</a></div>",
-            i + 1,
-            escape(title)
-        );
-    }
-    out.push_str("</nav></header>");
-}
-
-fn session(out: &mut String, data: &ReportData) {
-    section_open(out, 0);
-    let m = &data.source.meta;
-    out.push_str("<table class=\"kv\">");
-    kv(out, "Name", &escape(&m.name));
-    kv(out, "Operator", &escape(&m.operator));
-    let _ = write!(
-        out,
-        "<tr><th>Notes</th><td class=\"notes\">{}</td></tr>",
-        escape(&m.notes)
-    );
-    kv(out, "Created", &escape(&m.created));
-    kv(out, "Source", &escape(&m.source));
-    kv(
-        out,
-        "Folder",
-        &escape(&data.source.session_dir.display().to_string()),
-    );
-    kv(out, "Protocol", &escape(&data.source.protocol_name));
-    kv(
-        out,
-        "Captures used",
-        &format!(
-            "{} {}, {} calibration poses, {} held-out test captures",
-            data.baselines,
-            if data.baselines == 1 {
-                "baseline"
-            } else {
-                "baselines"
-            },
-            data.poses,
-            data.tests
-        ),
-    );
-    out.push_str("</table>");
-    if !data.source.session_warnings.is_empty() {
-        out.push_str(
-            "<p class=\"warn\">Found when the session was opened:</p><ul class=\"lines\">",
-        );
-        for w in &data.source.session_warnings {
-            let _ = write!(out, "<li>{}</li>", escape(w));
+fn header(data: &ReportData) -> Markup {
+    let headline = data.evaluation.done().and_then(|all| all.headline());
+    html! {
+        header {
+            h1 { "Calibration report — " (data.source.meta.name) }
+            p.meta {
+                (data.source.bundle_label) " · rig " (data.source.rig.name) " · "
+                (data.source.bundle.method) " · report made " (data.generated)
+            }
+            @if let Some(e) = headline {
+                p.headline {
+                    b { (e.set.heading().0) }
+                    ": mean 3-D position error " (f(e.before.summary.mean_position_3d_mm, 2))
+                    " mm before calibration, "
+                    b { (f(e.after.summary.mean_position_3d_mm, 2)) " mm after" }
+                    " (max " (f(e.after.summary.max_position_3d_mm, 2)) " mm); direction "
+                    (f(e.before.summary.mean_direction_deg, 2)) "° before, "
+                    b { (f(e.after.summary.mean_direction_deg, 2)) "° after" }
+                    ", over " (e.after.summary.points) " poses."
+                }
+            }
+            nav.toc {
+                @for (i, (id, title)) in SECTIONS.iter().enumerate() {
+                    div { (i + 1) ". " a href={ "#" (id) } { (title) } }
+                }
+            }
         }
-        out.push_str("</ul>");
     }
-    out.push_str("</section>");
 }
 
-fn rig(out: &mut String, data: &ReportData) {
-    section_open(out, 1);
-    let rig = &data.source.rig;
-    let layers: Vec<String> = rig
-        .layer_y_values()
-        .iter()
-        .map(|y| f(y * MM_PER_M, 1))
-        .collect();
-    let heights: Vec<String> = data
-        .source
-        .heights_m
-        .iter()
-        .map(|y| f(y * MM_PER_M, 1))
-        .collect();
-    out.push_str("<table class=\"kv\">");
-    kv(out, "Name", &escape(&rig.name));
-    kv(out, "Sensors", &rig.sensor_count().to_string());
-    kv(
-        out,
-        "Sensor layers (y)",
-        &format!("{} mm", escape(&layers.join(", "))),
-    );
-    kv(
-        out,
-        "Magnet moment",
-        &format!(
-            "{} A·m² (nominal; the fit holds the bundle's {} A·m² fixed)",
-            f(rig.magnet.moment_am2, 4),
-            f(data.source.bundle.moment_am2, 4)
-        ),
-    );
-    kv(
-        out,
-        "Magnet model",
-        &escape(&format!(
-            "{} (SPEC §3.1; the bundle was fitted with it)",
-            data.source.bundle.magnet.describe()
-        )),
-    );
-    let readout = match &rig.readout {
-        Readout::Adc(adc) => format!(
-            "ADC: {} bits, V<sub>ref</sub> {} V, zero {} V, amplifier gain {}, bridge {} V, {} mV/V/G",
-            adc.bits,
-            f(adc.vref_v, 2),
-            f(adc.zero_v, 2),
-            f(adc.gain, 1),
-            f(adc.bridge_v, 2),
-            f(adc.sensitivity_mv_per_v_per_gauss, 3)
-        ),
-        Readout::Microtesla { ut_per_count } => format!(
-            "sensors report µT, carried as {} µT per count around {} counts",
-            f(*ut_per_count, 4),
-            magcal_core::rig::MICROTESLA_ZERO_COUNTS
-        ),
+fn session(data: &ReportData) -> Markup {
+    let m = &data.source.meta;
+    let baselines = if data.baselines == 1 {
+        "baseline"
+    } else {
+        "baselines"
     };
-    kv(out, "Readout", &readout);
-    kv(
-        out,
-        "Offsets",
-        &escape(&magcal_core::bundle::describe_offsets(
-            &data.source.bundle,
-            rig.readout.counts_per_tesla() * 1e-6,
-        )),
-    );
-    kv(
-        out,
-        "Nominal gain k",
-        &format!("{} counts/µT", f(rig.readout.counts_per_tesla() * 1e-6, 3)),
-    );
-    kv(
-        out,
-        "Protocol heights (y)",
-        &format!("{} mm", escape(&heights.join(", "))),
-    );
-    out.push_str("</table></section>");
+    section(
+        0,
+        html! {
+            table.kv {
+                (kv("Name", &m.name))
+                (kv("Operator", &m.operator))
+                tr { th { "Notes" } td.notes { (m.notes) } }
+                (kv("Created", &m.created))
+                (kv("Source", &m.source))
+                (kv("Folder", data.source.session_dir.display().to_string()))
+                (kv("Protocol", &data.source.protocol_name))
+                (kv("Captures used", format!(
+                    "{} {baselines}, {} calibration poses, {} held-out test captures",
+                    data.baselines, data.poses, data.tests
+                )))
+            }
+            @if !data.source.session_warnings.is_empty() {
+                p.warn { "Found when the session was opened:" }
+                ul.lines {
+                    @for w in &data.source.session_warnings { li { (w) } }
+                }
+            }
+        },
+    )
+}
+
+fn readout(readout: &Readout) -> Markup {
+    match readout {
+        Readout::Adc(adc) => html! {
+            "ADC: " (adc.bits) " bits, V" sub { "ref" } " " (f(adc.vref_v, 2)) " V, zero "
+            (f(adc.zero_v, 2)) " V, amplifier gain " (f(adc.gain, 1)) ", bridge "
+            (f(adc.bridge_v, 2)) " V, " (f(adc.sensitivity_mv_per_v_per_gauss, 3)) " mV/V/G"
+        },
+        Readout::Microtesla { ut_per_count } => html! {
+            "sensors report µT, carried as " (f(*ut_per_count, 4)) " µT per count around "
+            (magcal_core::rig::MICROTESLA_ZERO_COUNTS) " counts"
+        },
+    }
+}
+
+fn rig(data: &ReportData) -> Markup {
+    let rig = &data.source.rig;
+    let millimetres = |values: &[f64]| {
+        let list: Vec<String> = values.iter().map(|y| f(y * MM_PER_M, 1)).collect();
+        format!("{} mm", list.join(", "))
+    };
+    let counts_per_ut = rig.readout.counts_per_tesla() * 1e-6;
+    section(
+        1,
+        html! {
+            table.kv {
+                (kv("Name", &rig.name))
+                (kv("Sensors", rig.sensor_count()))
+                (kv("Sensor layers (y)", millimetres(&rig.layer_y_values())))
+                (kv("Magnet moment", format!(
+                    "{} A·m² (nominal; the fit holds the bundle's {} A·m² fixed)",
+                    f(rig.magnet.moment_am2, 4),
+                    f(data.source.bundle.moment_am2, 4)
+                )))
+                (kv("Magnet model", format!(
+                    "{} (SPEC §3.1; the bundle was fitted with it)",
+                    data.source.bundle.magnet.describe()
+                )))
+                (kv("Readout", readout(&rig.readout)))
+                (kv("Offsets", magcal_core::bundle::describe_offsets(
+                    &data.source.bundle,
+                    counts_per_ut,
+                )))
+                (kv("Nominal gain k", format!("{} counts/µT", f(counts_per_ut, 3))))
+                (kv("Protocol heights (y)", millimetres(&data.source.heights_m)))
+            }
+        },
+    )
 }
 
 fn method_description(method: &str) -> &'static str {
@@ -314,51 +280,31 @@ fn loss_name(loss: &RobustLoss) -> String {
     }
 }
 
-fn settings_rows(out: &mut String, options: &FitOptions) {
+fn settings_rows(options: &FitOptions) -> Markup {
     match options.method {
-        Method::Paper => kv(out, "Iterations", &options.iterations.to_string()),
+        Method::Paper => kv("Iterations", options.iterations),
         Method::Joint => kv(
-            out,
             "Solver",
             "Levenberg–Marquardt per sensor from the nominal values",
         ),
         Method::Bundle => {
             let b = &options.bundle;
-            kv(
-                out,
-                "Pose prior",
-                &format!(
+            html! {
+                (kv("Pose prior", format!(
                     "{} mm per axis, {}°",
                     f(b.prior_position_m * MM_PER_M, 2),
                     f(b.prior_angle_rad.to_degrees(), 2)
-                ),
-            );
-            kv(out, "Robust loss", &escape(&loss_name(&b.loss)));
-            kv(
-                out,
-                "Moment",
-                if b.estimate_moment {
-                    "estimated"
-                } else {
-                    "held at the rig's"
-                },
-            );
-            kv(out, "Max iterations", &b.max_iterations.to_string());
-            kv(
-                out,
-                "Parameter σ",
-                if b.covariance {
-                    "computed"
-                } else {
-                    "not computed"
-                },
-            );
+                )))
+                (kv("Robust loss", loss_name(&b.loss)))
+                (kv("Moment", if b.estimate_moment { "estimated" } else { "held at the rig's" }))
+                (kv("Max iterations", b.max_iterations))
+                (kv("Parameter σ", if b.covariance { "computed" } else { "not computed" }))
+            }
         }
     }
 }
 
-fn fit(out: &mut String, data: &ReportData) {
-    section_open(out, 2);
+fn fit(data: &ReportData) -> Markup {
     let b = &data.source.bundle;
     let fitted: Vec<f64> = b
         .sensors
@@ -371,124 +317,99 @@ fn fit(out: &mut String, data: &ReportData) {
     } else {
         (fitted.iter().map(|r| r * r).sum::<f64>() / fitted.len() as f64).sqrt()
     };
-    out.push_str("<table class=\"kv\">");
-    kv(out, "Bundle", &escape(&data.source.bundle_label));
-    kv(
-        out,
-        "Method",
-        &format!(
-            "<b>{}</b> — {}",
-            escape(&b.method),
-            escape(method_description(&b.method))
-        ),
-    );
-    kv(out, "Fitted", &escape(&b.created));
     // Residuals in the rig's unit: µT for a link that sends µT (SPEC §11.1).
     let unit = magcal_core::display_unit::DisplayUnit::of_rig(&data.source.rig);
-    kv(
-        out,
-        "Sensors fitted",
-        &format!("{} of {}", fitted.len(), b.sensors.len()),
-    );
-    kv(
-        out,
-        "Residual",
-        &match (data.median_residual_rms_counts, &data.residual_failed) {
-            (Some(m), _) => format!(
-                "median {} rms over the fitted sensors",
-                escape(&unit.format(m, 3))
-            ),
-            (None, Some(why)) => format!("not computed: {}", escape(why)),
-            (None, None) => "not computed".into(),
-        },
-    );
-    kv(
-        out,
-        "Solver misfit",
-        &format!(
-            "{} rms over the fitted sensors (the solver's own, at its solution)",
-            escape(&unit.format(misfit, 3))
-        ),
-    );
-    kv(
-        out,
-        "Input",
-        &format!(
-            "{} · {}",
-            escape(b.input_digest.get(..16).unwrap_or(&b.input_digest)),
-            match data.fit_is_current {
-                Some(true) => "made on the session's current captures and exclusions".to_string(),
-                Some(false) => "<span class=\"warn\">stale: the session's captures or exclusions changed since this fit</span>".to_string(),
-                None => "the session's current fit input could not be built".to_string(),
+    let residual = match (data.median_residual_rms_counts, &data.residual_failed) {
+        (Some(m), _) => format!("median {} rms over the fitted sensors", unit.format(m, 3)),
+        (None, Some(why)) => format!("not computed: {why}"),
+        (None, None) => "not computed".into(),
+    };
+    let input = html! {
+        (b.input_digest.get(..16).unwrap_or(&b.input_digest)) " · "
+        @match data.fit_is_current {
+            Some(true) => "made on the session's current captures and exclusions",
+            Some(false) => span.warn { "stale: the session's captures or exclusions changed since this fit" },
+            None => "the session's current fit input could not be built",
+        }
+    };
+    section(
+        2,
+        html! {
+            table.kv {
+                (kv("Bundle", &data.source.bundle_label))
+                (kv("Method", html! { b { (b.method) } " — " (method_description(&b.method)) }))
+                (kv("Fitted", &b.created))
+                (kv("Sensors fitted", format!("{} of {}", fitted.len(), b.sensors.len())))
+                (kv("Residual", residual))
+                (kv("Solver misfit", format!(
+                    "{} rms over the fitted sensors (the solver's own, at its solution)",
+                    unit.format(misfit, 3)
+                )))
+                (kv("Input", input))
+                @match &data.options.fit_options {
+                    Some(options) => (settings_rows(options)),
+                    None => {
+                        tr {
+                            th { "Settings" }
+                            td { "not recorded in the bundle; the cross-validation refits with the method's defaults:" }
+                        }
+                        (settings_rows(&FitOptions::with_method(
+                            Method::parse(&b.method).unwrap_or_default(),
+                        )))
+                    }
+                }
             }
-        ),
-    );
-    match &data.options.fit_options {
-        Some(options) => settings_rows(out, options),
-        None => {
-            let defaults = FitOptions::with_method(Method::parse(&b.method).unwrap_or_default());
-            out.push_str("<tr><th>Settings</th><td>not recorded in the bundle; the cross-validation refits with the method's defaults:</td></tr>");
-            settings_rows(out, &defaults);
+        },
+    )
+}
+
+fn item_table(rows: &[super::ItemRow], detail: &str) -> Markup {
+    html! {
+        table {
+            thead { tr { th.l { "What" } th.l { (detail) } } }
+            tbody {
+                @for r in rows { tr { td.l { (r.what) } td.l { (r.detail) } } }
+            }
         }
     }
-    out.push_str("</table></section>");
 }
 
-fn item_table(out: &mut String, rows: &[super::ItemRow], detail: &str) {
-    let _ = write!(
-        out,
-        "<table><thead><tr><th class=\"l\">What</th><th class=\"l\">{}</th></tr></thead><tbody>",
-        escape(detail)
-    );
-    for r in rows {
-        let _ = write!(
-            out,
-            "<tr><td class=\"l\">{}</td><td class=\"l\">{}</td></tr>",
-            escape(&r.what),
-            escape(&r.detail)
-        );
-    }
-    out.push_str("</tbody></table>");
+fn left_out(data: &ReportData) -> Markup {
+    section(
+        3,
+        html! {
+            @if data.excluded.is_empty() && data.downweighted.is_empty() {
+                p { "The fit used every sensor, channel and pose at full weight." }
+            }
+            @if !data.excluded.is_empty() {
+                h3 { "Excluded (" (data.excluded.len()) ")" }
+                p.note { "Left out of the fit; excluded sensors keep their nominal values." }
+                (item_table(&data.excluded, "Reason"))
+            }
+            @if !data.downweighted.is_empty() {
+                h3 { "Down-weighted (" (data.downweighted.len()) ")" }
+                p.note { "Trusted less by the robust loss (weight 1 = full)." }
+                (item_table(&data.downweighted, "Weight"))
+            }
+            @if !data.source.excluded_channels.is_empty() {
+                p.note {
+                    "The operator's exclusions (" (data.source.excluded_channels.len())
+                    " channels) are also left out of localization, before and after alike."
+                }
+            }
+        },
+    )
 }
 
-fn left_out(out: &mut String, data: &ReportData) {
-    section_open(out, 3);
-    if data.excluded.is_empty() && data.downweighted.is_empty() {
-        out.push_str("<p>The fit used every sensor, channel and pose at full weight.</p>");
-    }
-    if !data.excluded.is_empty() {
-        let _ = write!(
-            out,
-            "<h3>Excluded ({})</h3><p class=\"note\">Left out of the fit; excluded sensors keep their nominal values.</p>",
-            data.excluded.len()
-        );
-        item_table(out, &data.excluded, "Reason");
-    }
-    if !data.downweighted.is_empty() {
-        let _ = write!(
-            out,
-            "<h3>Down-weighted ({})</h3><p class=\"note\">Trusted less by the robust loss (weight 1 = full).</p>",
-            data.downweighted.len()
-        );
-        item_table(out, &data.downweighted, "Weight");
-    }
-    if !data.source.excluded_channels.is_empty() {
-        let _ = write!(
-            out,
-            "<p class=\"note\">The operator's exclusions ({} channels) are also left out of localization, before and after alike.</p>",
-            data.source.excluded_channels.len()
-        );
-    }
-    out.push_str("</section>");
-}
-
-fn set_title_html(set: EvaluationSet) -> String {
+fn set_title(set: EvaluationSet) -> Markup {
     let (title, _) = set.heading();
-    let badge = match set {
-        EvaluationSet::HeldOut => "<span class=\"badge honest\">held out</span>",
-        EvaluationSet::CalibrationPoses => "<span class=\"badge optimistic\">optimistic</span>",
-    };
-    format!("{}{badge}", escape(title))
+    html! {
+        (title)
+        @match set {
+            EvaluationSet::HeldOut => span.badge.honest { "held out" },
+            EvaluationSet::CalibrationPoses => span.badge.optimistic { "optimistic" },
+        }
+    }
 }
 
 /// Held-out first, then the calibration poses.
@@ -502,89 +423,86 @@ fn sets_in_order(data: &ReportData) -> Vec<&Evaluation> {
     sets
 }
 
-fn summary_rows(out: &mut String, label: &str, class: &str, s: &ErrorSummary) {
+fn summary_rows(label: &str, class: &str, s: &ErrorSummary) -> Markup {
     let p = s.mean_abs_position_mm;
     let d = s.mean_abs_direction_deg;
-    let _ = write!(
-        out,
-        "<tr class=\"{class}\"><td class=\"l\">position (mm)</td><td class=\"l\">{label}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-        f(p.x, 3),
-        f(p.y, 3),
-        f(p.z, 3),
-        f(s.mean_position_3d_mm, 3),
-        f(s.max_position_3d_mm, 3)
-    );
-    let _ = write!(
-        out,
-        "<tr class=\"{class}\"><td class=\"l\">direction (°)</td><td class=\"l\">{label}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-        f(d.x, 3),
-        f(d.y, 3),
-        f(d.z, 3),
-        f(s.mean_direction_deg, 3),
-        f(s.max_direction_deg, 3)
-    );
-}
-
-fn model_notes(out: &mut String, label: &str, m: &ModelEvaluation) {
-    let line = crate::evaluation_text::fixes_line(label, m);
-    let _ = write!(out, "<li>{}</li>", escape(&line));
-    for p in m.points.iter().filter(|p| !p.clipped_channels.is_empty()) {
-        let _ = write!(
-            out,
-            "<li>{label}, capture {}: left out clipped {}</li>",
-            p.capture_index + 1,
-            escape(&magcal_core::captures::channel_list(
-                &p.clipped_channels,
-                p.clipped_channels.len()
-            ))
-        );
-    }
-    for fail in &m.failures {
-        let _ = write!(
-            out,
-            "<li>{label}, capture {}: {}</li>",
-            fail.capture_index + 1,
-            escape(&fail.message)
-        );
+    html! {
+        tr class=(class) {
+            td.l { "position (mm)" } td.l { (label) }
+            td { (f(p.x, 3)) } td { (f(p.y, 3)) } td { (f(p.z, 3)) }
+            td { (f(s.mean_position_3d_mm, 3)) } td { (f(s.max_position_3d_mm, 3)) }
+        }
+        tr class=(class) {
+            td.l { "direction (°)" } td.l { (label) }
+            td { (f(d.x, 3)) } td { (f(d.y, 3)) } td { (f(d.z, 3)) }
+            td { (f(s.mean_direction_deg, 3)) } td { (f(s.max_direction_deg, 3)) }
+        }
     }
 }
 
-const TABLE_HEAD: &str = "<thead><tr><th class=\"l\">mean absolute error</th><th class=\"l\">model</th><th>x</th><th>y</th><th>z</th><th>3-D mean</th><th>3-D max</th></tr></thead>";
+fn model_notes(label: &str, m: &ModelEvaluation) -> Markup {
+    html! {
+        li { (crate::evaluation_text::fixes_line(label, m)) }
+        @for p in m.points.iter().filter(|p| !p.clipped_channels.is_empty()) {
+            li {
+                (label) ", capture " (p.capture_index + 1) ": left out clipped "
+                (magcal_core::captures::channel_list(&p.clipped_channels, p.clipped_channels.len()))
+            }
+        }
+        @for fail in &m.failures {
+            li { (label) ", capture " (fail.capture_index + 1) ": " (fail.message) }
+        }
+    }
+}
 
-fn failure_html<T>(o: &Outcome<T>) -> Option<String> {
+fn table_head() -> Markup {
+    html! {
+        thead {
+            tr {
+                th.l { "mean absolute error" } th.l { "model" } th { "x" } th { "y" } th { "z" }
+                th { "3-D mean" } th { "3-D max" }
+            }
+        }
+    }
+}
+
+/// What a section says when its computation was skipped or failed.
+fn failure<T>(o: &Outcome<T>) -> Option<Markup> {
     match o {
         Outcome::Done(_) => None,
-        Outcome::Skipped(why) => Some(format!("<p class=\"note\">Skipped: {}.</p>", escape(why))),
-        Outcome::Failed(why) => Some(format!(
-            "<p class=\"warn\">Could not be computed: {}.</p>",
-            escape(why)
-        )),
+        Outcome::Skipped(why) => Some(html! { p.note { "Skipped: " (why) "." } }),
+        Outcome::Failed(why) => Some(html! { p.warn { "Could not be computed: " (why) "." } }),
     }
 }
 
-fn before_after(out: &mut String, data: &ReportData) {
-    section_open(out, 4);
-    if let Some(html) = failure_html(&data.evaluation) {
-        out.push_str(&html);
-    }
-    out.push_str("<p class=\"note\">Every pose located from a cold start with the nominal rig (before) and the calibrated bundle (after), errors against the nominal poses. Direction per axis: asin |Δh|; 3-D: the angle between the directions.</p>");
-    for e in sets_in_order(data) {
-        let (_, detail) = e.set.heading();
-        let _ = write!(
-            out,
-            "<h3>{} — {} poses</h3><p class=\"note\">{}</p><table>{TABLE_HEAD}<tbody>",
-            set_title_html(e.set),
-            e.before.summary.points.max(e.after.summary.points),
-            escape(detail)
-        );
-        summary_rows(out, "before", "before", &e.before.summary);
-        summary_rows(out, "after", "after", &e.after.summary);
-        out.push_str("</tbody></table><ul class=\"lines\">");
-        model_notes(out, "before", &e.before);
-        model_notes(out, "after", &e.after);
-        out.push_str("</ul>");
-    }
-    out.push_str("</section>");
+fn before_after(data: &ReportData) -> Markup {
+    section(
+        4,
+        html! {
+            (failure(&data.evaluation).unwrap_or_default())
+            p.note {
+                "Every pose located from a cold start with the nominal rig (before) and the calibrated bundle (after), errors against the nominal poses. Direction per axis: asin |Δh|; 3-D: the angle between the directions."
+            }
+            @for e in sets_in_order(data) {
+                h3 {
+                    (set_title(e.set)) " — "
+                    (e.before.summary.points.max(e.after.summary.points)) " poses"
+                }
+                p.note { (e.set.heading().1) }
+                table {
+                    (table_head())
+                    tbody {
+                        (summary_rows("before", "before", &e.before.summary))
+                        (summary_rows("after", "after", &e.after.summary))
+                    }
+                }
+                ul.lines {
+                    (model_notes("before", &e.before))
+                    (model_notes("after", &e.after))
+                }
+            }
+        },
+    )
 }
 
 /// The evaluated captures of `e` grouped by protocol height (within 1 mm), in evaluation
@@ -649,121 +567,190 @@ fn map_points(m: &ModelEvaluation, captures: &[usize]) -> Vec<ScatterPoint> {
         .collect()
 }
 
-fn error_maps(out: &mut String, data: &ReportData) {
-    section_open(out, 5);
-    if let Some(html) = failure_html(&data.evaluation) {
-        out.push_str(&html);
-    }
-    out.push_str("<p class=\"note\">Top view (x to the right, +z down, as in the workbench), one point per pose coloured by its 3-D position error; grey squares are the sensors' nominal positions. <b>Before and after have their own linear colour scales</b> (each from 0 to its own largest error, see the legend beside each map), so the after map shows its structure; compare the numbers, not the colours. Rest the pointer on a point for its values.</p>");
-    let sensors: Vec<[f64; 2]> = data
-        .source
+/// The rig's sensors in the maps' top view (x, z in mm).
+fn sensors_top_view_mm(data: &ReportData) -> Vec<[f64; 2]> {
+    data.source
         .rig
         .sensors
         .iter()
         .map(|s| [s.position_m.x * MM_PER_M, s.position_m.z * MM_PER_M])
-        .collect();
-    for e in sets_in_order(data) {
-        let _ = write!(out, "<h3>{}</h3>", set_title_html(e.set));
-        for (title, captures) in point_groups(e, &data.source.heights_m) {
-            out.push_str("<div class=\"figs\">");
-            for (label, m) in [("before", &e.before), ("after", &e.after)] {
-                let points = map_points(m, &captures);
-                let scale =
-                    ColorScale::linear_from_zero(points.iter().map(|p| p.value), "3-D error, mm");
-                let heading = format!("{title} — {label}");
-                let svg = svg::scatter(&Scatter {
-                    title: &heading,
-                    x_label: "x (mm)",
-                    y_label: "z (mm)",
-                    y_down: true,
-                    points: &points,
-                    context: &sensors,
-                    context_label: "sensor",
-                    scale: &scale,
-                    radius: 5.0,
-                });
-                let mean = points.iter().map(|p| p.value).filter(|v| v.is_finite());
-                let (sum, count) = mean.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
-                let _ = write!(
-                    out,
-                    "<figure>{svg}<figcaption>{} — {} poses located, mean {} mm; colour scale 0–{} mm.</figcaption></figure>",
-                    escape(&heading),
-                    count,
-                    f(sum / count.max(1) as f64, 2),
-                    f(scale.max, 2)
-                );
+        .collect()
+}
+
+/// One error map (a group's poses before or after) with its caption.
+fn error_map(heading: &str, points: &[ScatterPoint], sensors: &[[f64; 2]]) -> Markup {
+    let scale = ColorScale::linear_from_zero(points.iter().map(|p| p.value), "3-D error, mm");
+    let svg = svg::scatter(&Scatter {
+        title: heading,
+        x_label: "x (mm)",
+        y_label: "z (mm)",
+        y_down: true,
+        points,
+        context: sensors,
+        context_label: "sensor",
+        scale: &scale,
+        radius: 5.0,
+    });
+    let located = points.iter().map(|p| p.value).filter(|v| v.is_finite());
+    let (sum, count) = located.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    html! {
+        figure {
+            (figure_svg(svg))
+            figcaption {
+                (heading) " — " (count) " poses located, mean " (f(sum / count.max(1) as f64, 2))
+                " mm; colour scale 0–" (f(scale.max, 2)) " mm."
             }
-            out.push_str("</div>");
         }
     }
-    out.push_str("</section>");
 }
 
-fn cv_table(out: &mut String, cv: &CrossValidation) {
-    out.push_str("<table><thead><tr><th class=\"l\">held-out height</th><th>poses located</th><th>poses fitted</th><th>pos x mm</th><th>pos y mm</th><th>pos z mm</th><th>3-D mean mm</th><th>3-D max mm</th><th>dir mean °</th><th>converged</th></tr></thead><tbody>");
-    let row = |out: &mut String, label: String, fitted: String, s: &ErrorSummary| {
-        let p = s.mean_abs_position_mm;
-        let _ = write!(
-            out,
-            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}/{}</td></tr>",
-            escape(&label),
-            s.points,
-            fitted,
-            f(p.x, 3),
-            f(p.y, 3),
-            f(p.z, 3),
-            f(s.mean_position_3d_mm, 3),
-            f(s.max_position_3d_mm, 3),
-            f(s.mean_direction_deg, 3),
-            s.converged,
-            s.points
-        );
-    };
-    for fold in &cv.folds {
-        row(
-            out,
-            format!("y = {:.0} mm", fold.height_m * MM_PER_M),
-            fold.poses_fitted.to_string(),
-            &fold.evaluation.summary,
-        );
-    }
-    let _ = write!(out, "<tr><td colspan=\"10\" class=\"l\"></td></tr>");
-    row(out, "all heights".into(), String::new(), &cv.summary);
-    out.push_str("</tbody></table>");
+fn error_maps(data: &ReportData) -> Markup {
+    let sensors = sensors_top_view_mm(data);
+    section(
+        5,
+        html! {
+            (failure(&data.evaluation).unwrap_or_default())
+            p.note {
+                "Top view (x to the right, +z down, as in the workbench), one point per pose coloured by its 3-D position error; grey squares are the sensors' nominal positions. "
+                b { "Before and after have their own linear colour scales" }
+                " (each from 0 to its own largest error, see the legend beside each map), so the after map shows its structure; compare the numbers, not the colours. Rest the pointer on a point for its values."
+            }
+            @for e in sets_in_order(data) {
+                h3 { (set_title(e.set)) }
+                @for (title, captures) in point_groups(e, &data.source.heights_m) {
+                    div.figs {
+                        @for (label, m) in [("before", &e.before), ("after", &e.after)] {
+                            (error_map(&format!("{title} — {label}"), &map_points(m, &captures), &sensors))
+                        }
+                    }
+                }
+            }
+        },
+    )
 }
 
-fn cross_validation(out: &mut String, data: &ReportData) {
-    section_open(out, 6);
-    out.push_str("<p class=\"note\">For every calibration height: fit on the other heights' poses (the session's fit input, exclusions applied, the bundle's method) and locate that height's poses with that fit, so every error here is on poses the fit has not seen.</p>");
-    match &data.cross_validation {
-        Outcome::Done(cv) => cv_table(out, cv),
-        other => out.push_str(&failure_html(other).unwrap_or_default()),
+fn cv_row(label: &str, fitted: &str, s: &ErrorSummary) -> Markup {
+    let p = s.mean_abs_position_mm;
+    html! {
+        tr {
+            td.l { (label) } td { (s.points) } td { (fitted) }
+            td { (f(p.x, 3)) } td { (f(p.y, 3)) } td { (f(p.z, 3)) }
+            td { (f(s.mean_position_3d_mm, 3)) } td { (f(s.max_position_3d_mm, 3)) }
+            td { (f(s.mean_direction_deg, 3)) } td { (s.converged) "/" (s.points) }
+        }
     }
-    out.push_str("</section>");
+}
+
+fn cv_table(cv: &CrossValidation) -> Markup {
+    html! {
+        table {
+            thead {
+                tr {
+                    th.l { "held-out height" } th { "poses located" } th { "poses fitted" }
+                    th { "pos x mm" } th { "pos y mm" } th { "pos z mm" } th { "3-D mean mm" }
+                    th { "3-D max mm" } th { "dir mean °" } th { "converged" }
+                }
+            }
+            tbody {
+                @for fold in &cv.folds {
+                    (cv_row(
+                        &format!("y = {:.0} mm", fold.height_m * MM_PER_M),
+                        &fold.poses_fitted.to_string(),
+                        &fold.evaluation.summary,
+                    ))
+                }
+                tr { td colspan="10" class="l" {} }
+                (cv_row("all heights", "", &cv.summary))
+            }
+        }
+    }
+}
+
+fn cross_validation(data: &ReportData) -> Markup {
+    section(
+        6,
+        html! {
+            p.note {
+                "For every calibration height: fit on the other heights' poses (the session's fit input, exclusions applied, the bundle's method) and locate that height's poses with that fit, so every error here is on poses the fit has not seen."
+            }
+            @match &data.cross_validation {
+                Outcome::Done(cv) => (cv_table(cv)),
+                other => (failure(other).unwrap_or_default()),
+            }
+        },
+    )
 }
 
 fn layer_key(y_m: f64) -> i64 {
     (y_m * MM_PER_M).round() as i64
 }
 
-fn cramer_rao(out: &mut String, data: &ReportData) {
-    section_open(out, 7);
+fn cramer_rao_row(label: &str, m: &CramerRaoMap) -> Markup {
+    let ((pm, px), (dm, dx)) = m.median_and_max();
+    html! {
+        tr {
+            td.l { (label) } td { (m.points.len()) }
+            td { (f(pm * MM_PER_M, 4)) } td { (f(px * MM_PER_M, 4)) }
+            td { (f(dm.to_degrees(), 4)) } td { (f(dx.to_degrees(), 4)) }
+        }
+    }
+}
+
+/// One height's Cramér–Rao map with its caption, on the scale shared by every height.
+fn cramer_rao_figure(
+    key: i64,
+    layer: &CramerRaoMap,
+    scale: &ColorScale,
+    sensors: &[[f64; 2]],
+) -> Markup {
+    let points: Vec<ScatterPoint> = layer
+        .points
+        .iter()
+        .map(|p| {
+            let at = p.position_m * MM_PER_M;
+            ScatterPoint {
+                x: at.x,
+                y: at.z,
+                value: p.sigma_position_3d_m * MM_PER_M,
+                label: format!(
+                    "x {:.0}, y {:.0}, z {:.0} mm: σ3-D {} mm, σdir {}°",
+                    at.x,
+                    at.y,
+                    at.z,
+                    f(p.sigma_position_3d_m * MM_PER_M, 3),
+                    f(p.sigma_direction_rad.to_degrees(), 3)
+                ),
+            }
+        })
+        .collect();
+    let title = format!("Cramér–Rao σ3-D at y = {key} mm");
+    let svg = svg::scatter(&Scatter {
+        title: &title,
+        x_label: "x (mm)",
+        y_label: "z (mm)",
+        y_down: true,
+        points: &points,
+        context: sensors,
+        context_label: "sensor",
+        scale,
+        radius: 4.0,
+    });
+    html! {
+        figure.small {
+            (figure_svg(svg))
+            figcaption {
+                (title) " — " (points.len()) " grid points; log colour scale "
+                (f(scale.min, 3)) "–" (f(scale.max, 3)) " mm."
+            }
+        }
+    }
+}
+
+fn cramer_rao(data: &ReportData) -> Markup {
     let map: &CramerRaoMap = match &data.cramer_rao {
         Outcome::Done(map) => map,
-        other => {
-            out.push_str(&failure_html(other).unwrap_or_default());
-            out.push_str("</section>");
-            return;
-        }
+        other => return section(7, failure(other).unwrap_or_default()),
     };
-    let _ = write!(
-        out,
-        "<p class=\"note\">Expected 1-σ localization error of one frame with the calibrated array at {} counts noise per channel ({}), on a {} mm grid of the working volume ({} points); per axis the RMS over the magnet pointing along x, y and z. One map per height, coloured by σ<sub>3-D</sub> on a <b>logarithmic colour scale shared by every height</b>.</p>",
-        f(map.noise_counts, 2),
-        escape(data.noise.describe()),
-        f(map.spacing_m * MM_PER_M, 0),
-        map.points.len()
-    );
     let mut keys: Vec<i64> = map
         .points
         .iter()
@@ -781,221 +768,159 @@ fn cramer_rao(out: &mut String, data: &ReportData) {
             .copied()
             .collect(),
     };
-    out.push_str("<table><thead><tr><th class=\"l\">height</th><th>points</th><th>σ<sub>3-D</sub> median mm</th><th>σ<sub>3-D</sub> max mm</th><th>σ<sub>dir</sub> median °</th><th>σ<sub>dir</sub> max °</th></tr></thead><tbody>");
-    let row = |out: &mut String, label: String, m: &CramerRaoMap| {
-        let ((pm, px), (dm, dx)) = m.median_and_max();
-        let _ = write!(
-            out,
-            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-            escape(&label),
-            m.points.len(),
-            f(pm * MM_PER_M, 4),
-            f(px * MM_PER_M, 4),
-            f(dm.to_degrees(), 4),
-            f(dx.to_degrees(), 4)
-        );
-    };
-    for &key in &keys {
-        row(out, format!("y = {key} mm"), &layer(key));
-    }
-    row(out, "all".into(), map);
-    out.push_str("</tbody></table>");
     let scale = ColorScale::log_range(
         map.points.iter().map(|p| p.sigma_position_3d_m * MM_PER_M),
         "σ3-D, mm",
     );
-    let sensors: Vec<[f64; 2]> = data
-        .source
-        .rig
-        .sensors
-        .iter()
-        .map(|s| [s.position_m.x * MM_PER_M, s.position_m.z * MM_PER_M])
-        .collect();
-    out.push_str("<div class=\"figs\">");
-    for &key in &keys {
-        let points: Vec<ScatterPoint> = layer(key)
-            .points
-            .iter()
-            .map(|p| {
-                let at = p.position_m * MM_PER_M;
-                ScatterPoint {
-                    x: at.x,
-                    y: at.z,
-                    value: p.sigma_position_3d_m * MM_PER_M,
-                    label: format!(
-                        "x {:.0}, y {:.0}, z {:.0} mm: σ3-D {} mm, σdir {}°",
-                        at.x,
-                        at.y,
-                        at.z,
-                        f(p.sigma_position_3d_m * MM_PER_M, 3),
-                        f(p.sigma_direction_rad.to_degrees(), 3)
-                    ),
+    let sensors = sensors_top_view_mm(data);
+    section(
+        7,
+        html! {
+            p.note {
+                "Expected 1-σ localization error of one frame with the calibrated array at "
+                (f(map.noise_counts, 2)) " counts noise per channel (" (data.noise.describe())
+                "), on a " (f(map.spacing_m * MM_PER_M, 0)) " mm grid of the working volume ("
+                (map.points.len()) " points); per axis the RMS over the magnet pointing along x, y and z. One map per height, coloured by σ"
+                sub { "3-D" } " on a " b { "logarithmic colour scale shared by every height" } "."
+            }
+            table {
+                thead {
+                    tr {
+                        th.l { "height" } th { "points" }
+                        th { "σ" sub { "3-D" } " median mm" } th { "σ" sub { "3-D" } " max mm" }
+                        th { "σ" sub { "dir" } " median °" } th { "σ" sub { "dir" } " max °" }
+                    }
                 }
-            })
-            .collect();
-        let title = format!("Cramér–Rao σ3-D at y = {key} mm");
-        let svg = svg::scatter(&Scatter {
-            title: &title,
-            x_label: "x (mm)",
-            y_label: "z (mm)",
-            y_down: true,
-            points: &points,
-            context: &sensors,
-            context_label: "sensor",
-            scale: &scale,
-            radius: 4.0,
-        });
-        let _ = write!(
-            out,
-            "<figure class=\"small\">{svg}<figcaption>{} — {} grid points; log colour scale {}–{} mm.</figcaption></figure>",
-            escape(&title),
-            points.len(),
-            f(scale.min, 3),
-            f(scale.max, 3)
-        );
-    }
-    out.push_str("</div></section>");
+                tbody {
+                    @for &key in &keys { (cramer_rao_row(&format!("y = {key} mm"), &layer(key))) }
+                    (cramer_rao_row("all", map))
+                }
+            }
+            div.figs {
+                @for &key in &keys { (cramer_rao_figure(key, &layer(key), &scale, &sensors)) }
+            }
+        },
+    )
 }
 
-fn sensors(out: &mut String, data: &ReportData) {
-    section_open(out, 8);
-    let nominal_k = data.source.rig.readout.counts_per_tesla() * 1e-6;
-    let _ = write!(
-        out,
-        "<p class=\"note\">Position shift = calibrated − nominal position (mm, world axes); k = the paper's sensitivity along the corrected world axes (counts/µT; nominal {} counts/µT). {} It is the number the Health screen and <code>magcal health</code> show. Solver misfit = the fit's own RMS misfit at its solution, as the bundle records it (for bundle adjustment at the poses it refined, so it can sit far below the residual): how well the fit converged, not how well the calibration explains the captures. σ = 1-σ uncertainties from the fit, when the method gives them. Sensors not fitted keep their nominal values.{}</p>",
-        f(nominal_k, 3),
-        escape(magcal_core::health::RESIDUAL_DEFINITION),
-        match &data.residual_failed {
-            Some(why) => format!(" The residuals could not be computed: {}.", escape(why)),
-            None => String::new(),
-        }
-    );
-    let any_std = data.sensors.iter().any(|s| s.position_std_mm.is_some());
-    out.push_str("<div class=\"table-wrap\"><table><thead><tr><th>sensor</th><th>fitted</th><th>shift x mm</th><th>shift y mm</th><th>shift z mm</th><th>|shift| mm</th><th>k<sub>x</sub> counts/µT</th><th>k<sub>y</sub> counts/µT</th><th>k<sub>z</sub> counts/µT</th><th>residual counts rms</th><th>solver misfit counts rms</th><th>drift µT</th>");
-    if any_std {
-        out.push_str("<th>σ x mm</th><th>σ y mm</th><th>σ z mm</th><th>max σ gain counts/µT</th>");
-    }
-    out.push_str("</tr></thead><tbody>");
-    for s in &data.sensors {
-        let _ = write!(
-            out,
-            "<tr><td>{}</td><td{}>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>",
-            s.id,
-            if s.fitted { "" } else { " class=\"no\"" },
-            if s.fitted { "yes" } else { "no" },
-            f(s.shift_mm.x, 2),
-            f(s.shift_mm.y, 2),
-            f(s.shift_mm.z, 2),
-            f(s.shift_3d_mm, 2),
-            f(s.k_counts_per_ut.x, 3),
-            f(s.k_counts_per_ut.y, 3),
-            f(s.k_counts_per_ut.z, 3),
-            match s.residual_rms_counts {
-                Some(r) if s.fitted => f(r, 3),
-                _ => "—".into(),
-            },
-            if s.fitted {
-                f(s.solver_misfit_rms_counts, 3)
-            } else {
-                "—".into()
-            }
-        );
-        let _ = write!(
-            out,
-            "<td{}>{}</td>",
-            match s.drift_status {
-                Severity::Ok => "",
-                Severity::Warn => " class=\"warn\"",
-                Severity::Fail => " class=\"no\"",
-            },
-            s.drift_ut.map_or("—".into(), |d| f(d, 3))
-        );
-        if any_std {
-            match (s.position_std_mm, s.gain_std_max_counts_per_ut) {
-                (Some(p), g) => {
-                    let _ = write!(
-                        out,
-                        "<td>{}</td><td>{}</td><td>{}</td><td>{}</td>",
-                        f(p.x, 3),
-                        f(p.y, 3),
-                        f(p.z, 3),
-                        g.map_or("—".into(), |g| f(g, 4))
-                    );
+fn sensors_head(any_std: bool) -> Markup {
+    html! {
+        thead {
+            tr {
+                th { "sensor" } th { "fitted" } th { "shift x mm" } th { "shift y mm" }
+                th { "shift z mm" } th { "|shift| mm" }
+                th { "k" sub { "x" } " counts/µT" } th { "k" sub { "y" } " counts/µT" }
+                th { "k" sub { "z" } " counts/µT" }
+                th { "residual counts rms" } th { "solver misfit counts rms" } th { "drift µT" }
+                @if any_std {
+                    th { "σ x mm" } th { "σ y mm" } th { "σ z mm" } th { "max σ gain counts/µT" }
                 }
-                (None, _) => out.push_str("<td>—</td><td>—</td><td>—</td><td>—</td>"),
             }
         }
-        out.push_str("</tr>");
     }
-    out.push_str("</tbody></table></div>");
-    drift(out, data);
-    out.push_str("</section>");
+}
+
+fn sensor_row(s: &super::SensorRow, any_std: bool) -> Markup {
+    let dash = || "—".to_string();
+    let residual = match s.residual_rms_counts {
+        Some(r) if s.fitted => f(r, 3),
+        _ => dash(),
+    };
+    let misfit = if s.fitted {
+        f(s.solver_misfit_rms_counts, 3)
+    } else {
+        dash()
+    };
+    let drift_class = match s.drift_status {
+        Severity::Ok => None,
+        Severity::Warn => Some("warn"),
+        Severity::Fail => Some("no"),
+    };
+    html! {
+        tr {
+            td { (s.id) }
+            td class=[(!s.fitted).then_some("no")] { @if s.fitted { "yes" } @else { "no" } }
+            td { (f(s.shift_mm.x, 2)) } td { (f(s.shift_mm.y, 2)) } td { (f(s.shift_mm.z, 2)) }
+            td { (f(s.shift_3d_mm, 2)) }
+            td { (f(s.k_counts_per_ut.x, 3)) } td { (f(s.k_counts_per_ut.y, 3)) }
+            td { (f(s.k_counts_per_ut.z, 3)) }
+            td { (residual) } td { (misfit) }
+            td class=[drift_class] { (s.drift_ut.map_or_else(dash, |d| f(d, 3))) }
+            @if any_std {
+                @match s.position_std_mm {
+                    Some(p) => {
+                        td { (f(p.x, 3)) } td { (f(p.y, 3)) } td { (f(p.z, 3)) }
+                        td { (s.gain_std_max_counts_per_ut.map_or_else(dash, |g| f(g, 4))) }
+                    }
+                    None => { td { "—" } td { "—" } td { "—" } td { "—" } }
+                }
+            }
+        }
+    }
+}
+
+fn sensors(data: &ReportData) -> Markup {
+    let nominal_k = data.source.rig.readout.counts_per_tesla() * 1e-6;
+    let any_std = data.sensors.iter().any(|s| s.position_std_mm.is_some());
+    section(
+        8,
+        html! {
+            p.note {
+                "Position shift = calibrated − nominal position (mm, world axes); k = the paper's sensitivity along the corrected world axes (counts/µT; nominal "
+                (f(nominal_k, 3)) " counts/µT). " (magcal_core::health::RESIDUAL_DEFINITION)
+                " It is the number the Health screen and " code { "magcal health" }
+                " show. Solver misfit = the fit's own RMS misfit at its solution, as the bundle records it (for bundle adjustment at the poses it refined, so it can sit far below the residual): how well the fit converged, not how well the calibration explains the captures. σ = 1-σ uncertainties from the fit, when the method gives them. Sensors not fitted keep their nominal values."
+                @if let Some(why) = &data.residual_failed {
+                    " The residuals could not be computed: " (why) "."
+                }
+            }
+            div.table-wrap {
+                table {
+                    (sensors_head(any_std))
+                    tbody { @for s in &data.sensors { (sensor_row(s, any_std)) } }
+                }
+            }
+            (drift(data))
+        },
+    )
 }
 
 const DRIFT_COLORS: [&str; 3] = ["#3d8bd9", "#d9962b", "#a0282a"];
 
 /// The offsets' drift per sensor: the health check's sentence, its findings and a bar per
 /// sensor with the warning and failure levels.
-fn drift(out: &mut String, data: &ReportData) {
+fn drift(data: &ReportData) -> Markup {
     let d = &data.drift;
-    let _ = write!(
-        out,
-        "<h3>Offset drift</h3><p>{}</p><p class=\"note\">{}</p>",
-        escape(&d.describe()),
-        escape(magcal_core::health::DRIFT_DEFINITION)
-    );
-    if !data.drift_findings.is_empty() {
-        out.push_str("<ul class=\"lines\">");
-        for (severity, message) in &data.drift_findings {
-            let _ = write!(
-                out,
-                "<li class=\"{}\">{}: {}</li>",
-                if *severity == Severity::Fail {
-                    "no"
-                } else {
-                    "warn"
-                },
-                severity.as_str(),
-                escape(message)
-            );
+    let chart = d.checked().then(|| {
+        let bars: Vec<svg::Bar> = data
+            .sensors
+            .iter()
+            .map(|s| svg::Bar {
+                label: s.id.to_string(),
+                value: s.drift_ut.unwrap_or(f64::NAN),
+                color: DRIFT_COLORS[s.drift_status as usize].to_string(),
+                tooltip: format!(
+                    "sensor {}: drift {} µT ({})",
+                    s.id,
+                    s.drift_ut.map_or("—".into(), |v| f(v, 3)),
+                    s.drift_status.as_str()
+                ),
+            })
+            .collect();
+        let mut levels = Vec::new();
+        for (value, name, color) in [
+            (d.median_ut, "median", "#4a505a"),
+            (d.warn_above_ut, "warn", DRIFT_COLORS[1]),
+            (d.fail_above_ut, "fail", DRIFT_COLORS[2]),
+        ] {
+            if let Some(v) = value {
+                levels.push(svg::Level {
+                    value: v,
+                    label: format!("{name} {} µT", f(v, 3)),
+                    color: color.to_string(),
+                });
+            }
         }
-        out.push_str("</ul>");
-    }
-    if !d.checked() {
-        return;
-    }
-    let bars: Vec<svg::Bar> = data
-        .sensors
-        .iter()
-        .map(|s| svg::Bar {
-            label: s.id.to_string(),
-            value: s.drift_ut.unwrap_or(f64::NAN),
-            color: DRIFT_COLORS[s.drift_status as usize].to_string(),
-            tooltip: format!(
-                "sensor {}: drift {} µT ({})",
-                s.id,
-                s.drift_ut.map_or("—".into(), |v| f(v, 3)),
-                s.drift_status.as_str()
-            ),
-        })
-        .collect();
-    let mut levels = Vec::new();
-    for (value, name, color) in [
-        (d.median_ut, "median", "#4a505a"),
-        (d.warn_above_ut, "warn", DRIFT_COLORS[1]),
-        (d.fail_above_ut, "fail", DRIFT_COLORS[2]),
-    ] {
-        if let Some(v) = value {
-            levels.push(svg::Level {
-                value: v,
-                label: format!("{name} {} µT", f(v, 3)),
-                color: color.to_string(),
-            });
-        }
-    }
-    let _ = write!(
-        out,
-        "<div class=\"figs\"><figure style=\"max-width: none; flex-basis: 100%\">{}<figcaption>Each sensor's offset drift from the first baseline to the last (µT); dashed: the array's median and the levels above which a drift is flagged and fails.</figcaption></figure></div>",
         svg::bar_chart(&svg::BarChart {
             title: "Offset drift per sensor",
             x_label: "sensor",
@@ -1003,28 +928,49 @@ fn drift(out: &mut String, data: &ReportData) {
             bars: &bars,
             levels: &levels,
         })
-    );
+    });
+    html! {
+        h3 { "Offset drift" }
+        p { (d.describe()) }
+        p.note { (magcal_core::health::DRIFT_DEFINITION) }
+        @if !data.drift_findings.is_empty() {
+            ul.lines {
+                @for (severity, message) in &data.drift_findings {
+                    li class=(if *severity == Severity::Fail { "no" } else { "warn" }) {
+                        (severity.as_str()) ": " (message)
+                    }
+                }
+            }
+        }
+        @if let Some(chart) = chart {
+            div.figs {
+                figure style="max-width: none; flex-basis: 100%" {
+                    (figure_svg(chart))
+                    figcaption {
+                        "Each sensor's offset drift from the first baseline to the last (µT); dashed: the array's median and the levels above which a drift is flagged and fails."
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// At most this many points per convergence curve.
 const CURVE_BUCKETS: usize = 300;
 
-fn convergence(out: &mut String, data: &ReportData) {
-    section_open(out, 9);
+fn convergence(data: &ReportData) -> Markup {
     let history = &data.options.history;
     if history.is_empty() {
-        let _ = write!(
-            out,
-            "<p class=\"note\">No iteration history: a bundle does not keep it. The workbench's report includes it right after a fit; <code>magcal report --convergence</code> refits the session with the bundle's method ({}) to draw it.</p></section>",
-            escape(&data.source.bundle.method)
-        );
-        return;
-    }
-    if !data.options.history_note.is_empty() {
-        let _ = write!(
-            out,
-            "<p class=\"note\">{}</p>",
-            escape(&data.options.history_note)
+        return section(
+            9,
+            html! {
+                p.note {
+                    "No iteration history: a bundle does not keep it. The workbench's report includes it right after a fit; "
+                    code { "magcal report --convergence" }
+                    " refits the session with the bundle's method (" (data.source.bundle.method)
+                    ") to draw it."
+                }
+            },
         );
     }
     let cost: Vec<[f64; 2]> = history
@@ -1100,25 +1046,28 @@ fn convergence(out: &mut String, data: &ReportData) {
             "Distance of each sensor's estimate from its nominal position (mm), one line per fitted sensor.".to_string(),
         ),
     ];
-    out.push_str("<div class=\"figs\">");
-    for (title, unit, series, log_y, legend, caption) in charts {
-        let svg = svg::line_chart(&LineChart {
-            title,
-            x_label: "iteration",
-            y_label: unit,
-            series,
-            log_y,
-            legend,
-        });
-        let _ = write!(
-            out,
-            "<figure>{svg}<figcaption>{}</figcaption></figure>",
-            escape(&caption)
-        );
-    }
-    let _ = write!(
-        out,
-        "</div><p class=\"note\">{} iterations recorded.</p></section>",
-        history.len()
-    );
+    section(
+        9,
+        html! {
+            @if !data.options.history_note.is_empty() {
+                p.note { (data.options.history_note) }
+            }
+            div.figs {
+                @for (title, unit, series, log_y, legend, caption) in charts {
+                    figure {
+                        (figure_svg(svg::line_chart(&LineChart {
+                            title,
+                            x_label: "iteration",
+                            y_label: unit,
+                            series,
+                            log_y,
+                            legend,
+                        })))
+                        figcaption { (caption) }
+                    }
+                }
+            }
+            p.note { (history.len()) " iterations recorded." }
+        },
+    )
 }

@@ -791,10 +791,61 @@ mod tests {
         for (label, m) in [("before", &held_out.before), ("after", &held_out.after)] {
             let line = evaluation_text::fixes_line(label, m);
             assert!(line.contains(" converged, "), "{line}");
-            assert!(page.contains(&svg::escape(&line)), "{line}");
+            assert!(
+                page.contains(&maud::html! { (line) }.into_string()),
+                "{line}"
+            );
         }
         assert_eq!(data.noise, map_noise::NoiseSource::Measured);
         assert!(page.contains(map_noise::NoiseSource::Measured.describe()));
+    }
+
+    /// Text from the session, the rig and the bundle is written as text, never as markup:
+    /// a name holding a tag, an ampersand and quotes comes out escaped wherever it appears.
+    #[test]
+    fn names_from_the_session_the_rig_and_the_fit_are_escaped() {
+        let (_tmp, session, bundle, _) = fitted_session();
+        let source = ReportSource::new(&session, &bundle, "in memory").unwrap();
+        let options = ReportOptions {
+            cross_validation: false,
+            cramer_rao: false,
+            ..ReportOptions::default()
+        };
+        let mut data = ReportData::compute(source, options).unwrap();
+        let hostile = "<script>alert(\"x & 'y'\")</script>";
+        let s = &mut data.source;
+        s.meta.name = hostile.into();
+        s.meta.operator = hostile.into();
+        s.meta.notes = hostile.into();
+        s.rig.name = hostile.into();
+        s.protocol_name = hostile.into();
+        s.bundle_label = hostile.into();
+        s.session_warnings = vec![hostile.into()];
+        data.excluded = vec![ItemRow {
+            what: hostile.into(),
+            detail: hostile.into(),
+        }];
+        let page = html::render(&data);
+        assert!(!page.contains("<script"), "a name written as markup");
+        let text = "&lt;script&gt;alert(&quot;x &amp; 'y'&quot;)&lt;/script&gt;";
+        for (place, count) in [
+            (format!("<title>magcal report — {text}</title>"), 1),
+            (format!("<h1>Calibration report — {text}</h1>"), 1),
+            (format!("<p class=\"meta\">{text} · rig {text} · "), 1),
+            // The session's and the rig's names.
+            (format!("<tr><th>Name</th><td>{text}</td></tr>"), 2),
+            (format!("<tr><th>Operator</th><td>{text}</td></tr>"), 1),
+            (format!("<td class=\"notes\">{text}</td>"), 1),
+            (format!("<tr><th>Protocol</th><td>{text}</td></tr>"), 1),
+            (format!("<tr><th>Bundle</th><td>{text}</td></tr>"), 1),
+            (format!("<li>{text}</li>"), 1),
+            (
+                format!("<tr><td class=\"l\">{text}</td><td class=\"l\">{text}</td></tr>"),
+                1,
+            ),
+        ] {
+            assert_eq!(page.matches(&place).count(), count, "{place}");
+        }
     }
 
     #[test]
@@ -888,8 +939,8 @@ mod tests {
         let section = &section[..section.find("</section>").unwrap()];
         assert!(section.contains("<th>drift µT</th>"));
         assert!(section.contains("<h3>Offset drift</h3>"));
-        assert!(section.contains(&svg::escape(&data.drift.describe())));
-        assert!(section.contains(&svg::escape(&data.drift_findings[0].1)));
+        assert!(section.contains(&maud::html! { (data.drift.describe()) }.into_string()));
+        assert!(section.contains(&maud::html! { (data.drift_findings[0].1) }.into_string()));
         assert!(section.contains("Offset drift per sensor"));
         assert!(section.contains(&format!(
             "<td class=\"no\">{:.3}</td>",

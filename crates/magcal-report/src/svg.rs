@@ -8,7 +8,8 @@
 
 use std::fmt::Write as _;
 
-/// Escapes text for HTML and SVG content and attribute values.
+/// Escapes text for the SVG figures' content and attribute values (the page around them is maud's
+/// markup, which escapes what it splices).
 pub fn escape(text: &str) -> String {
     let mut out = String::with_capacity(text.len());
     for c in text.chars() {
