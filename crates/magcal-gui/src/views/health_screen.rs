@@ -9,7 +9,7 @@ use crate::ui_command::UiCommand;
 use crate::views::ScreenContext;
 use crate::views::health::{self, HealthExtras};
 use crate::widgets::colors;
-use magcal_core::health::ExclusionTarget;
+use magcal_core::exclusions::ExclusionTarget;
 
 /// The name a health report gives the active fit it was checked against ("fit 3 (joint)").
 pub fn fit_name(active: &ActiveSession) -> Option<String> {
