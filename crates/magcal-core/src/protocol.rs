@@ -21,7 +21,7 @@ pub const PAPER_WITH_TEST_PROTOCOL_TOML: &str =
 
 /// The compiled-in protocols: the name that selects each (wherever a protocol path is taken)
 /// and what it is.
-pub const BUILTIN_PROTOCOLS: [(&str, &str); 2] = [
+pub const BUILTIN_PROTOCOLS: [(&str, &str); 3] = [
     (
         "paper",
         "built-in paper protocol (99 poses, a baseline at each change of height)",
@@ -30,11 +30,14 @@ pub const BUILTIN_PROTOCOLS: [(&str, &str); 2] = [
         "paper-with-test",
         "built-in paper protocol + held-out test pass (99 + 33 poses, baselines between heights)",
     ),
+    (
+        FREEHAND_PROTOCOL_NAME,
+        "built-in freehand protocol (the magnet moved by hand for 2 minutes, no platform)",
+    ),
 ];
 
-/// The name that selects the built-in freehand protocol (SPEC §5.2) where a protocol path is
-/// taken on the command line; not in [`BUILTIN_PROTOCOLS`], whose list the workbench offers:
-/// it does not record freehand steps yet.
+/// The name that selects the built-in freehand protocol (SPEC §5.2) wherever a protocol path
+/// is taken (one of [`BUILTIN_PROTOCOLS`]).
 pub const FREEHAND_PROTOCOL_NAME: &str = "freehand";
 
 /// Most steps a protocol may have (the paper's has 103): a bigger grid is a typo, and would

@@ -109,6 +109,8 @@ pub enum Command {
         reason: String,
     },
     ClearExclusions,
+    /// Freehand recording, fit and change check (SPEC §5.2, §5.3).
+    Freehand(crate::freehand::FreehandCommand),
 }
 
 /// The queue views push into.

@@ -8,6 +8,7 @@ pub mod capture_check;
 pub mod command;
 pub mod dialog;
 pub mod frame_rate;
+pub mod freehand;
 pub mod geometry;
 pub mod heap;
 pub mod priority;

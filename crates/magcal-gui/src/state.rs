@@ -122,6 +122,8 @@ pub struct ActiveSession {
     pub read_only: Option<String>,
     /// The capture check of the current step (SPEC §5.1): what it said, and a "Capture anyway".
     pub capture_check: crate::capture_check::LiveCheck,
+    /// Freehand recording, coverage, fit and change check (SPEC §5.2, §5.3).
+    pub freehand: crate::freehand::FreehandState,
 }
 
 /// A finished capture that could not be saved (the append was undone, the file is intact).
@@ -243,6 +245,7 @@ impl ActiveSession {
             unsaved: None,
             read_only: None,
             capture_check: Default::default(),
+            freehand: Default::default(),
         }
     }
 

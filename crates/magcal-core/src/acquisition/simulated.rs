@@ -1,5 +1,6 @@
 //! The in-process simulator as a [`FrameSource`](crate::acquisition::source::FrameSource): the virtual rig sampled at a steady rate,
-//! with the magnet wherever the app puts it ([`SourceRequest::PlaceMagnet`]).
+//! with the magnet wherever the app puts it ([`SourceRequest::PlaceMagnet`]) or moved by hand
+//! along a freehand path ([`SourceRequest::MoveMagnetFreehand`]).
 
 use std::time::{Duration, Instant};
 
@@ -80,6 +81,8 @@ fn run(mut ctx: SourceContext, mut rig: VirtualRig, rate_hz: f64) {
     // The virtual rig's clock follows the wall clock, so its offsets drift in real time.
     let clock = Instant::now();
     let mut k: u32 = 0;
+    // The freehand path the magnet follows, and when (on `clock`) it started.
+    let mut freehand: Option<(crate::freehand_path::FreehandPath, f64)> = None;
     ctx.set_state(LinkState::Streaming);
     while !ctx.stopping() {
         let due = start + period * k;
@@ -94,14 +97,31 @@ fn run(mut ctx: SourceContext, mut rig: VirtualRig, rate_hz: f64) {
             ctx.handle_requests()
         };
         for r in requests {
-            if let SourceRequest::PlaceMagnet(pose) = r {
-                rig.place_magnet(pose);
+            match r {
+                SourceRequest::PlaceMagnet(pose) => {
+                    freehand = None;
+                    rig.place_magnet(pose);
+                }
+                SourceRequest::MoveMagnetFreehand { seed } => {
+                    let volume = rig.nominal_rig().working_volume(&[]).0;
+                    let path = crate::freehand_path::FreehandPath::random(
+                        &volume,
+                        seed,
+                        crate::freehand_path::HAND_FREQUENCY_HZ,
+                    );
+                    freehand = Some((path, clock.elapsed().as_secs_f64()));
+                }
+                _ => {}
             }
         }
         if ctx.stopping() || Instant::now() < start + period * k {
             continue;
         }
-        rig.set_time_s(clock.elapsed().as_secs_f64());
+        let now_s = clock.elapsed().as_secs_f64();
+        if let Some((path, started_s)) = &freehand {
+            rig.set_true_pose(Some(path.pose_at(now_s - started_s)));
+        }
+        rig.set_time_s(now_s);
         let frame = firmware.next_frame(rig.frame_counts());
         ctx.record_frame(&frame);
         ctx.deliver(frame);
@@ -194,6 +214,38 @@ mod tests {
         let len = std::fs::metadata(&path).unwrap().len() as usize;
         assert!(len >= RawRecorder::RING_BYTES, "{len}");
         assert_eq!((len - RawRecorder::RING_BYTES) % frame_len(32), 0, "{len}");
+    }
+
+    #[test]
+    fn a_freehand_request_moves_the_magnet_until_it_is_placed() {
+        let source = SimulatedSource::new(Rig::default_rig(), SimConfig::default(), 500.0).unwrap();
+        let rx = source.frames();
+        let away = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        source.request(SourceRequest::MoveMagnetFreehand { seed: 3 });
+        // The magnet arrives, then keeps moving: frames half a second apart differ.
+        let mut frames = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while frames.len() < 600 && Instant::now() < deadline {
+            frames.push(rx.recv_timeout(Duration::from_secs(5)).unwrap());
+        }
+        let (first, last) = (&frames[100], &frames[frames.len() - 1]);
+        assert!(mean_abs_change(&away, first) > 50.0, "the magnet is near");
+        assert!(mean_abs_change(first, last) > 5.0, "the magnet moves");
+        // Slowly: consecutive frames differ far less than the magnet's whole signal.
+        let step = mean_abs_change(&frames[300], &frames[301]);
+        assert!(step < mean_abs_change(&away, first) / 20.0, "{step}");
+        // Placing it (away) ends the path.
+        source.request(SourceRequest::PlaceMagnet(None));
+        let deadline = Instant::now() + Duration::from_secs(5);
+        let mut back = false;
+        while Instant::now() < deadline {
+            let f = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+            if mean_abs_change(&away, &f) < 5.0 {
+                back = true;
+                break;
+            }
+        }
+        assert!(back, "the magnet is away again");
     }
 
     #[test]

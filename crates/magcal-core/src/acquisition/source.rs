@@ -102,6 +102,10 @@ pub enum SourceRequest {
     /// Simulator only: put the virtual magnet at this nominal pose (with placement error), or
     /// remove it (`None`).
     PlaceMagnet(Option<MagnetPose>),
+    /// Simulator only: from now on the magnet is moved by hand (SPEC §5.2) along the smooth
+    /// random path through the rig's working volume drawn from `seed`
+    /// ([`crate::freehand_path::FreehandPath::random`]), until the next `PlaceMagnet`.
+    MoveMagnetFreehand { seed: u64 },
     /// Append every byte received from now on, exactly as it arrived (v1 frames or text
     /// lines, including damage), to this file, replacing it; `None` stops recording. Sources
     /// without a byte stream (the simulator) record the v1 encoding of each frame they

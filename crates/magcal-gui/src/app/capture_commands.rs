@@ -104,6 +104,13 @@ impl Workbench {
             return;
         }
         let i = active.current_step;
+        // A freehand step keeps its frames by the recorder's rule, not a pose's capture.
+        if active.session.protocol.steps.get(i).map(|s| s.kind)
+            == Some(magcal_core::protocol::StepKind::Freehand)
+        {
+            self.start_freehand(i);
+            return;
+        }
         // The frames must be the step's (SPEC §5.1), unless the operator said otherwise.
         if !active.capture_check.is_accepted(i) {
             active

@@ -13,6 +13,7 @@ mod capture_commands;
 mod chrome;
 mod export_commands;
 mod fit_commands;
+mod freehand_commands;
 mod health_commands;
 mod session_commands;
 mod source_commands;
@@ -203,6 +204,7 @@ impl Workbench {
             self.commands.push(Command::DialogAnswered(answer));
         }
         self.poll_source();
+        self.poll_freehand();
         self.poll_tasks();
         self.poll_tracker();
         self.auto_capture();
@@ -436,6 +438,7 @@ impl Workbench {
             Command::RecapturePose(pose_index) => self.recapture_pose(pose_index),
             Command::Exclude { target, reason } => self.exclude(target, reason),
             Command::ClearExclusions => self.clear_exclusions(),
+            Command::Freehand(command) => self.apply_freehand(command),
         }
     }
 

@@ -162,6 +162,7 @@ impl Workbench {
             Command::ActivateFit(_) => "choosing the active fit",
             // Every fit of a window is kept in the session.
             Command::StartFit => "fitting",
+            Command::Freehand(crate::freehand::FreehandCommand::StartFit) => "fitting",
             _ => return false,
         };
         s.messages.warn(format!(

@@ -34,6 +34,10 @@ pub struct FitViewState {
 }
 
 pub fn show(ui: &mut Ui, state: &AppState, view: &mut FitViewState, commands: &mut Commands) {
+    // A freehand session is fitted with the freehand fit (its own controls).
+    if crate::views::freehand_fit::show(ui, state, commands) {
+        return;
+    }
     let settings = &state.persisted.settings;
     let fit_run = state.tasks().and_then(|t| t.fit.as_ref());
     let running = fit_run.is_some();

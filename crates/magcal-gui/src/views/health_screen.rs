@@ -58,6 +58,10 @@ pub fn show(
         ui.label("Open or create a session first: the health check reads its captures.");
         return;
     };
+    if health::check::tabs(ui) == health::check::HealthTab::Check {
+        health::check::show(ui, state, commands);
+        return;
+    }
     ui.horizontal(|ui| {
         let running = active.tasks.health.is_some();
         // The check is against the active fit, named (the one Track and Export use too).

@@ -3,10 +3,12 @@
 
 pub mod capture_check;
 pub mod convergence;
+pub mod coverage;
 pub mod cramer_rao;
 pub mod error_maps;
 pub mod export;
 pub mod fit;
+pub mod freehand_fit;
 pub mod health;
 pub mod health_screen;
 pub mod help;

@@ -381,6 +381,10 @@ fn current_step(ui: &mut Ui, active: &ActiveSession, state: &AppState, commands:
                 .color(color),
         );
     });
+    if step.kind == StepKind::Freehand {
+        crate::views::coverage::freehand_step(ui, active, state, step, commands);
+        return;
+    }
     let headline = match (&step.pose, step.kind) {
         (None, _) => "Remove the magnet — baseline".to_string(),
         (Some(p), kind) => format!(

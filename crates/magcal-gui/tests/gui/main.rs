@@ -5,6 +5,7 @@
 mod capture_check;
 mod example_rigs;
 mod fit_history;
+mod freehand;
 mod health;
 mod health_screen;
 mod link;

@@ -10,6 +10,7 @@
 //! table, flagged poses, exclusions).
 
 mod array;
+pub mod check;
 mod detail;
 mod table;
 

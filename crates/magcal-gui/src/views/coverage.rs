@@ -1,0 +1,286 @@
+//! The freehand step (SPEC §5.2): its controls (record, stop, kept and blurred counts) and the
+//! coverage as it goes: the working volume's cells shaded by visits in three projections, the
+//! magnet's directions on two hemispheres, and the core's quality figure with whether it is
+//! enough. Every figure is the core's [`magcal_core::freehand::Coverage`]'s; the view only
+//! draws them.
+
+use egui::{Color32, Pos2, Rect, RichText, Sense, Stroke, Ui, Vec2};
+use nalgebra::Vector3;
+
+use crate::command::{Command, Commands};
+use crate::freehand::{CoverageSnapshot, FreehandCommand};
+use crate::state::{ActiveSession, AppState};
+use crate::widgets::colors;
+use magcal_core::freehand::ENOUGH_QUALITY;
+use magcal_core::protocol::Step;
+use magcal_core::session::StepState;
+
+/// Side of one projection's square (points).
+const PANEL_SIZE: f32 = 170.0;
+
+/// The current step's panel when the step is a freehand one.
+pub fn freehand_step(
+    ui: &mut Ui,
+    active: &ActiveSession,
+    state: &AppState,
+    step: &Step,
+    commands: &mut Commands,
+) {
+    let fh = &active.freehand;
+    ui.label(
+        RichText::new("Freehand: move the magnet slowly through the volume")
+            .size(26.0)
+            .strong(),
+    );
+    ui.label(RichText::new(&step.label).color(colors::MUTED));
+    ui.label(
+        "Turn it as you go, so that every direction is visited; frames that blur (the magnet \
+         moved too fast) are rejected.",
+    );
+    ui.add_space(6.0);
+    let filed = active
+        .session
+        .effective_captures()
+        .captures
+        .iter()
+        .filter(|c| c.kind == magcal_core::protocol::StepKind::Freehand)
+        .count();
+    ui.horizontal(|ui| match &fh.recording {
+        Some(rec) => {
+            if ui
+                .button("■ Stop recording")
+                .on_hover_text("Stop here: what was kept stays filed in the session")
+                .clicked()
+            {
+                commands.push(Command::Freehand(FreehandCommand::StopRecording));
+            }
+            ui.add(
+                egui::ProgressBar::new((rec.elapsed_s() / rec.duration_s.max(1e-9)) as f32)
+                    .desired_width(240.0)
+                    .text(format!("{:.0} of {:.0} s", rec.elapsed_s(), rec.duration_s)),
+            );
+            let stats = rec.stats();
+            ui.label(
+                RichText::new(format!(
+                    "kept {}   rejected (blurred) {}   of {} frames",
+                    stats.kept, stats.blurred, stats.frames
+                ))
+                .strong(),
+            );
+            if let Some(c) = rec.last_change_noise {
+                ui.label(
+                    RichText::new(format!("last blur: change {c:.1} × noise")).color(colors::WARN),
+                );
+            }
+        }
+        None => {
+            let connected = state.source.is_some();
+            let label = if filed > 0 {
+                "● Record more"
+            } else {
+                "● Start recording"
+            };
+            if ui
+                .add_enabled(connected, egui::Button::new(label))
+                .on_hover_text("Keep frames at a steady rate while the magnet moves")
+                .on_disabled_hover_text("Connect a frame source first (Live)")
+                .clicked()
+            {
+                commands.push(Command::StartCapture);
+            }
+            let done = matches!(
+                active.step_states.get(active.current_step),
+                Some(StepState::Captured { .. })
+            );
+            ui.label(format!(
+                "{filed} freehand captures filed{}",
+                if done { "" } else { " so far" }
+            ));
+        }
+    });
+    ui.add_space(8.0);
+    match (&fh.coverage, &fh.coverage_unavailable) {
+        (Some(worker), _) => {
+            let pending = worker.pending();
+            match &worker.latest {
+                Some(snapshot) => coverage_view(ui, snapshot),
+                None => {
+                    ui.label("locating the kept captures…");
+                }
+            }
+            if pending > 0 {
+                ui.label(
+                    RichText::new(format!("{pending} kept captures still being located"))
+                        .color(colors::MUTED),
+                );
+            }
+            if worker.dropped > 0 {
+                ui.label(
+                    RichText::new(format!(
+                        "{} kept captures are filed but not counted here (the locator fell behind)",
+                        worker.dropped
+                    ))
+                    .color(colors::WARN),
+                );
+            }
+        }
+        (None, Some(why)) => {
+            ui.label(RichText::new(format!("Coverage: {why}")).color(colors::MUTED));
+        }
+        (None, None) => {}
+    }
+}
+
+/// The quality line, the volume's three projections and the direction hemispheres.
+pub fn coverage_view(ui: &mut Ui, snapshot: &CoverageSnapshot) {
+    let c = &snapshot.coverage;
+    let enough = c.is_enough();
+    ui.horizontal(|ui| {
+        ui.label(
+            RichText::new(format!("Coverage quality {:.2}", c.quality()))
+                .size(20.0)
+                .strong(),
+        );
+        let (text, color) = if enough {
+            ("✔ enough to calibrate", colors::OK)
+        } else {
+            ("keep moving the magnet", colors::WARN)
+        };
+        crate::widgets::status_chip(ui, color, text);
+    });
+    ui.label(format!(
+        "volume {:.0} % of cells, directions {:.0} % of bins (enough at {:.0} % of both); {} \
+         kept captures located, {} not, {} outside the volume",
+        c.volume_fraction() * 100.0,
+        c.direction_fraction() * 100.0,
+        ENOUGH_QUALITY * 100.0,
+        snapshot.located,
+        snapshot.not_located,
+        c.outside()
+    ));
+    ui.add(
+        egui::ProgressBar::new(c.quality() as f32)
+            .desired_width(PANEL_SIZE * 3.0 + 16.0)
+            .fill(if enough { colors::OK } else { colors::ACCENT }),
+    );
+    ui.add_space(4.0);
+    let cells = c.cell_visits();
+    let max_cell = cells.iter().map(|(_, v)| *v).max().unwrap_or(0);
+    ui.label(RichText::new("Volume: visits per cell (summed along the hidden axis)").strong());
+    ui.horizontal(|ui| {
+        // The rig's height is y: from above (x, z), from the front (x, y), from the side (z, y).
+        for (title, a, b) in [
+            ("from above (x, z)", 0, 2),
+            ("from the front (x, y)", 0, 1),
+            ("from the side (z, y)", 2, 1),
+        ] {
+            ui.vertical(|ui| {
+                ui.label(RichText::new(title).color(colors::MUTED));
+                projection(ui, &cells, a, b, max_cell);
+            });
+        }
+    });
+    ui.add_space(4.0);
+    let dirs = c.direction_visits();
+    ui.label(RichText::new("Directions of the magnet: visits per bin").strong());
+    ui.horizontal(|ui| {
+        for (title, up) in [("pointing up (+y)", true), ("pointing down (−y)", false)] {
+            ui.vertical(|ui| {
+                ui.label(RichText::new(title).color(colors::MUTED));
+                hemisphere(ui, &dirs, up);
+            });
+        }
+    });
+}
+
+/// Faint for no visit, deeper green the more visits (relative to the most visited).
+fn shade(visits: u32, max: u32) -> Color32 {
+    if visits == 0 {
+        return Color32::from_gray(70).gamma_multiply(0.35);
+    }
+    let t = (f64::from(visits) / f64::from(max.max(1))).sqrt() as f32;
+    colors::OK.gamma_multiply(0.25 + 0.75 * t)
+}
+
+/// The cells projected on world axes `a` (right) and `b` (up), visits summed along the third.
+fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, max_cell: u32) {
+    let (rect, _) = ui.allocate_exact_size(Vec2::splat(PANEL_SIZE), Sense::hover());
+    let painter = ui.painter_at(rect);
+    painter.rect_stroke(
+        rect,
+        2.0,
+        Stroke::new(1.0, colors::MUTED),
+        egui::StrokeKind::Inside,
+    );
+    // Cells sharing a projected centre (to 0.1 mm) are one square.
+    let key = |v: f64| (v * 1e4).round() as i64;
+    let mut columns: std::collections::BTreeMap<(i64, i64), (f64, f64, u32, u32)> =
+        Default::default();
+    for (p, v) in cells {
+        let e = columns
+            .entry((key(p[a]), key(p[b])))
+            .or_insert((p[a], p[b], 0, 0));
+        e.2 += v;
+        e.3 += 1;
+    }
+    if columns.is_empty() {
+        return;
+    }
+    let spacing = |values: Vec<f64>| {
+        let mut v = values;
+        v.sort_by(f64::total_cmp);
+        v.dedup_by(|x, y| (*x - *y).abs() < 1e-4);
+        let step = v
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .fold(f64::INFINITY, f64::min);
+        let lo = v.first().copied().unwrap_or(0.0);
+        let hi = v.last().copied().unwrap_or(0.0);
+        let step = if step.is_finite() { step } else { 1.0 };
+        (lo - step / 2.0, hi + step / 2.0, step)
+    };
+    let (a_lo, a_hi, a_step) = spacing(columns.values().map(|c| c.0).collect());
+    let (b_lo, b_hi, b_step) = spacing(columns.values().map(|c| c.1).collect());
+    let scale = (f64::from(PANEL_SIZE) - 12.0) / (a_hi - a_lo).max(b_hi - b_lo).max(1e-9);
+    let centre = rect.center();
+    let to_screen = |x: f64, y: f64| {
+        Pos2::new(
+            centre.x + ((x - (a_lo + a_hi) / 2.0) * scale) as f32,
+            centre.y - ((y - (b_lo + b_hi) / 2.0) * scale) as f32,
+        )
+    };
+    let max_column = columns.values().map(|c| c.2).max().unwrap_or(max_cell);
+    for (x, y, visits, _) in columns.values() {
+        let half = Vec2::new(
+            (a_step * scale / 2.0) as f32 - 1.0,
+            (b_step * scale / 2.0) as f32 - 1.0,
+        );
+        let r = Rect::from_center_size(to_screen(*x, *y), half * 2.0);
+        painter.rect_filled(r, 1.0, shade(*visits, max_column));
+    }
+}
+
+/// The direction bins of one hemisphere in an equal-area azimuthal map (Lambert): the pole
+/// in the middle, the horizon on the rim; `up`: the +y half.
+fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], up: bool) {
+    let (rect, _) = ui.allocate_exact_size(Vec2::splat(PANEL_SIZE), Sense::hover());
+    let painter = ui.painter_at(rect);
+    let radius = PANEL_SIZE / 2.0 - 6.0;
+    let centre = rect.center();
+    painter.circle_stroke(centre, radius, Stroke::new(1.0, colors::MUTED));
+    let max = dirs.iter().map(|(_, v)| *v).max().unwrap_or(0);
+    // Bins as big as their share of the sphere: n bins of equal area on two discs.
+    let n = dirs.len().max(1) as f32;
+    let dot = (radius * (2.0 / n).sqrt()).clamp(4.0, 24.0);
+    for (d, v) in dirs {
+        let height = if up { d.y } else { -d.y };
+        if height < 0.0 {
+            continue;
+        }
+        let r = (1.0 - height).max(0.0).sqrt() as f32 * radius;
+        let angle = d.z.atan2(d.x) as f32;
+        let p = centre + Vec2::new(angle.cos(), -angle.sin()) * r;
+        painter.circle_filled(p, dot, shade(*v, max));
+        painter.circle_stroke(p, dot, Stroke::new(0.5, colors::MUTED));
+    }
+}

@@ -1,0 +1,69 @@
+//! The Fit screen of a freehand session (SPEC §6.2): the freehand fit, every pose estimated
+//! with the sensors, in the frame the operator chooses (the rig's nominal layout, anchor poses,
+//! or the sensors of the active bundle); it runs as a background task and becomes a fit of the
+//! session like any other.
+
+use egui::{RichText, Ui};
+
+use crate::command::{Command, Commands};
+use crate::freehand::{FrameKind, FreehandCommand, is_freehand};
+use crate::state::AppState;
+use crate::widgets::colors;
+
+/// Draws the freehand fit's controls when the open session is a freehand one; false otherwise
+/// (the platform fit's screen is drawn instead).
+pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) -> bool {
+    let Some(active) = &state.session else {
+        return false;
+    };
+    if !is_freehand(&active.session.protocol) {
+        return false;
+    }
+    let fh = &active.freehand;
+    let running = fh.fit.is_some();
+    ui.label(RichText::new("Freehand fit: every pose estimated with the sensors").size(18.0));
+    ui.label(
+        RichText::new(
+            "The data cannot see where the whole array sits: the frame is fixed by the \
+             reference chosen here, the scale by the magnet's known moment.",
+        )
+        .color(colors::MUTED),
+    );
+    ui.horizontal(|ui| {
+        ui.label("Frame by");
+        let has_bundle = active.results.fit.is_some();
+        egui::ComboBox::from_id_salt("freehand-frame")
+            .selected_text(fh.frame.label())
+            .show_ui(ui, |ui| {
+                for kind in FrameKind::ALL {
+                    let enabled = kind != FrameKind::ActiveBundle || has_bundle;
+                    if ui
+                        .add_enabled(
+                            enabled,
+                            egui::Button::selectable(fh.frame == kind, kind.label()),
+                        )
+                        .on_disabled_hover_text("There is no active bundle yet")
+                        .clicked()
+                    {
+                        commands.push(Command::Freehand(FreehandCommand::SetFrame(kind)));
+                    }
+                }
+            });
+        if ui
+            .add_enabled(!running, egui::Button::new("Fit freehand"))
+            .on_hover_text("Locate every kept frame with the nominal model, then fit the sensors and every pose together")
+            .clicked()
+        {
+            commands.push(Command::Freehand(FreehandCommand::StartFit));
+        }
+        if running {
+            crate::repaint::busy_indicator(ui);
+            ui.label("fitting…");
+        }
+    });
+    for line in &fh.fit_summary {
+        ui.label(line);
+    }
+    crate::widgets::active_fit_line(ui, active);
+    true
+}

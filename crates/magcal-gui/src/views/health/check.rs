@@ -1,0 +1,170 @@
+//! The Check tab of Health (SPEC §5.3): has anything changed since calibration? The session's
+//! freehand frames checked against the active bundle by the core
+//! ([`magcal_core::change_check`]) in a background task: per sensor the change in position,
+//! gains and axes with its uncertainty and verdict, the changed sensors named, the array's
+//! verdict.
+
+use egui::{RichText, Ui};
+
+use crate::command::{Command, Commands};
+use crate::freehand::FreehandCommand;
+use crate::state::AppState;
+use crate::widgets::colors;
+use magcal_core::change_check::{ArrayVerdict, Change, Verdict};
+
+/// Which tab of Health is shown.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum HealthTab {
+    #[default]
+    Sensors,
+    Check,
+}
+
+/// The tab strip; the tab chosen is kept in egui's memory (per window).
+pub fn tabs(ui: &mut Ui) -> HealthTab {
+    let id = egui::Id::unique("health-tab");
+    let mut tab: HealthTab = ui.data(|d| d.get_temp(id)).unwrap_or_default();
+    ui.horizontal(|ui| {
+        ui.selectable_value(&mut tab, HealthTab::Sensors, "Sensor health");
+        ui.selectable_value(&mut tab, HealthTab::Check, "Check: has anything changed?");
+    });
+    ui.data_mut(|d| d.insert_temp(id, tab));
+    ui.separator();
+    tab
+}
+
+fn verdict_color(v: Verdict) -> egui::Color32 {
+    match v {
+        Verdict::Unchanged => colors::OK,
+        Verdict::Changed => colors::FAIL,
+        Verdict::CannotTell => colors::WARN,
+    }
+}
+
+fn change_text(c: &Change, scale: f64, unit: &str, digits: usize) -> RichText {
+    RichText::new(format!(
+        "{:.*} ± {:.*} {unit}",
+        digits,
+        c.value * scale,
+        digits,
+        c.std * scale
+    ))
+    .color(verdict_color(c.verdict))
+}
+
+pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
+    let Some(active) = &state.session else {
+        ui.label("Open a session with a freehand recording first.");
+        return;
+    };
+    let fh = &active.freehand;
+    let running = fh.check.is_some();
+    ui.label(
+        "A minute of freehand frames (the magnet moved through the volume) checked against the \
+         active bundle: each sensor's change in position, gains and axes since it, with its \
+         uncertainty.",
+    );
+    ui.horizontal(|ui| {
+        let label = match crate::views::health_screen::fit_name(active) {
+            Some(name) => format!("Check against {name}"),
+            None => "Check (needs an active bundle)".into(),
+        };
+        if ui
+            .add_enabled(
+                !running && active.results.fit.is_some(),
+                egui::Button::new(label),
+            )
+            .on_hover_text(
+                "Fit the freehand frames with the bundle's sensors held as the frame and compare",
+            )
+            .on_disabled_hover_text("Fit first: the check compares with the active bundle")
+            .clicked()
+        {
+            commands.push(Command::Freehand(FreehandCommand::RunCheck));
+        }
+        if running {
+            crate::repaint::busy_indicator(ui);
+            ui.label("checking…");
+        }
+    });
+    if let Some(e) = &fh.check_error {
+        ui.label(RichText::new(e).color(colors::FAIL));
+    }
+    let Some(record) = &fh.check_result else {
+        ui.label("No check yet.");
+        return;
+    };
+    let report = &record.report;
+    let color = match report.verdict {
+        ArrayVerdict::StillTracks => colors::OK,
+        ArrayVerdict::NeedsRecalibration => colors::FAIL,
+        ArrayVerdict::CannotTell => colors::WARN,
+    };
+    ui.label(
+        RichText::new(format!("The array {}", report.verdict.as_str()))
+            .size(20.0)
+            .strong()
+            .color(color),
+    );
+    ui.label(report.headline());
+    let changed = report.changed_ids();
+    if !changed.is_empty() {
+        let names: Vec<String> = changed.iter().map(|id| format!("sensor {id}")).collect();
+        ui.label(
+            RichText::new(format!("Changed: {}", names.join(", ")))
+                .strong()
+                .color(colors::FAIL),
+        );
+    }
+    ui.label(
+        RichText::new(format!(
+            "against {} ({:.1} s); changed beyond the tolerance (moved {:.1} mm, gain {:.1} %, \
+             axis {:.1}°) and {} σ",
+            record.against,
+            record.seconds,
+            report.options.position_tolerance_m * 1e3,
+            report.options.gain_tolerance * 100.0,
+            report.options.axis_tolerance_rad.to_degrees(),
+            report.options.sigmas
+        ))
+        .color(colors::MUTED),
+    );
+    ui.add_space(4.0);
+    egui::ScrollArea::vertical()
+        .auto_shrink([false, false])
+        .show(ui, |ui| {
+            egui::Grid::new("change-check")
+                .striped(true)
+                .num_columns(9)
+                .show(ui, |ui| {
+                    for h in [
+                        "sensor", "verdict", "moved", "gain x", "gain y", "gain z", "axis x",
+                        "axis y", "axis z",
+                    ] {
+                        ui.label(RichText::new(h).strong());
+                    }
+                    ui.end_row();
+                    for s in &report.sensors {
+                        ui.label(format!("sensor {}", s.id));
+                        if !s.checked {
+                            ui.label(RichText::new("not checked").color(colors::MUTED));
+                            ui.end_row();
+                            continue;
+                        }
+                        ui.label(
+                            RichText::new(s.verdict.as_str())
+                                .strong()
+                                .color(verdict_color(s.verdict)),
+                        );
+                        ui.label(change_text(&s.position, 1e3, "mm", 2));
+                        for g in &s.gain {
+                            ui.label(change_text(g, 100.0, "%", 2));
+                        }
+                        for a in &s.axis {
+                            ui.label(change_text(a, 180.0 / std::f64::consts::PI, "°", 2));
+                        }
+                        ui.end_row();
+                    }
+                });
+        });
+}

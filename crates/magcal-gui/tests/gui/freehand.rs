@@ -1,0 +1,368 @@
+//! Freehand in the workbench (SPEC §5.2, §5.3, §6.2): the protocol offered on Start, a
+//! freehand step recorded live from the simulator (frames kept and filed as they come), the
+//! coverage view with the core's quality figure, the freehand fit from the Fit screen, and
+//! the Check tab on Health naming a sensor of a changed array. Sessions are made with the core
+//! simulator's freehand recording.
+
+use std::time::Duration;
+
+use egui_kittest::kittest::Queryable;
+use magcal_core::bundle::CalibrationBundle;
+use magcal_core::calibration::freehand::{FreehandOptions, locate_frames};
+use magcal_core::calibration::{CalibrationInput, FitOptions, calibrate};
+use magcal_core::freehand::Coverage;
+use magcal_core::freehand_path::{FreehandPath, HAND_FREQUENCY_HZ, simulate_freehand};
+use magcal_core::model::ArrayModel;
+use magcal_core::protocol::{BUILTIN_PROTOCOLS, FreehandSettings, Protocol, StepKind};
+use magcal_core::rig::{DEFAULT_RIG_TOML, Rig};
+use magcal_core::session::{Session, SessionMeta};
+use magcal_core::simulator::{SimConfig, Truth, simulate_session, write_simulated};
+use magcal_gui::command::Command;
+use magcal_gui::settings::{SourceChoice, View};
+
+use super::support::{harness, persisted_in, step_until};
+
+/// The built-in ring with its magnet as the 6 × 10 mm cylinder it is (as the core's tests).
+fn cylinder_rig() -> Rig {
+    let text = DEFAULT_RIG_TOML.replacen(
+        "moment_am2 = 0.297",
+        "shape = \"cylinder\"\ndiameter_m = 0.006\nlength_m = 0.010\nmoment_am2 = 0.297",
+        1,
+    );
+    assert_ne!(text, DEFAULT_RIG_TOML);
+    Rig::from_toml_str(&text, "cylinder ring").unwrap()
+}
+
+/// A freehand session of `seconds` on the simulator with `seed`, the truth changed by `change`.
+fn freehand_session(
+    dir: &std::path::Path,
+    rig: &Rig,
+    seed: u64,
+    seconds: f64,
+    change: Option<&dyn Fn(&mut Truth)>,
+) -> Session {
+    let settings = FreehandSettings {
+        duration_s: seconds,
+        ..FreehandSettings::default()
+    };
+    let protocol = Protocol::freehand(settings).unwrap();
+    let config = SimConfig {
+        seed,
+        test_poses: 0,
+        ..SimConfig::default()
+    };
+    let path = FreehandPath::random(&rig.working_volume(&[]).0, seed + 100, HAND_FREQUENCY_HZ);
+    let sim = simulate_freehand(rig, &config, &settings, 50, &path, change).unwrap();
+    let steps = sim.steps(&protocol);
+    write_simulated(
+        dir,
+        SessionMeta::default(),
+        rig,
+        &protocol,
+        &config,
+        &sim.captures,
+        &steps,
+        &sim.truth,
+    )
+    .unwrap()
+}
+
+fn simulator() -> SourceChoice {
+    SourceChoice::Simulator {
+        seed: 7,
+        rate_hz: 1000.0,
+        real_bench: false,
+    }
+}
+
+#[test]
+fn start_offers_the_freehand_protocol_and_creates_a_freehand_session() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let freehand = BUILTIN_PROTOCOLS
+        .iter()
+        .find(|(name, _)| *name == magcal_core::protocol::FREEHAND_PROTOCOL_NAME)
+        .expect("the freehand protocol is built in");
+    h.get_by_value(BUILTIN_PROTOCOLS[0].1).click();
+    h.run_steps(2);
+    h.get_by_label(freehand.1).click();
+    h.run_steps(2);
+    assert_eq!(
+        h.state().state.persisted.new_session.protocol_path,
+        freehand.0
+    );
+    h.get_by_label("Create session").click();
+    h.run_steps(3);
+    let active = h.state().state.session.as_ref().expect("a session is open");
+    assert!(active.session.protocol.freehand.is_some());
+    let kinds: Vec<StepKind> = active
+        .session
+        .protocol
+        .steps
+        .iter()
+        .map(|s| s.kind)
+        .collect();
+    assert_eq!(
+        kinds,
+        [StepKind::Baseline, StepKind::Freehand, StepKind::Baseline]
+    );
+}
+
+#[test]
+fn a_freehand_step_records_live_from_the_simulator_and_files_each_kept_capture() {
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let settings = FreehandSettings {
+        duration_s: 3.0,
+        keep_rate_hz: 20.0,
+        ..FreehandSettings::default()
+    };
+    let protocol = Protocol::freehand(settings).unwrap();
+    drop(
+        Session::create(
+            &session_dir,
+            SessionMeta::default(),
+            &Rig::default_rig(),
+            &protocol,
+        )
+        .unwrap(),
+    );
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Connect(simulator()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Protocol));
+    // The baseline (magnet away), then the freehand step.
+    h.state_mut().push(Command::StartCapture);
+    assert!(step_until(&mut h, Duration::from_secs(20), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.current_step == 1)));
+    h.get_by_label("● Start recording").click();
+    assert!(step_until(&mut h, Duration::from_secs(5), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.freehand.recording.is_some())));
+    h.run_steps(3);
+    // Counts shown while it records.
+    assert!(h.query_by_label_contains("rejected (blurred)").is_some());
+    assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.freehand.recording.is_none())));
+    let wb = h.state();
+    let active = wb.state.session.as_ref().unwrap();
+    // Done: the closing baseline is next.
+    assert_eq!(active.current_step, 2, "{:?}", wb.state.messages.log);
+    // Every kept capture is in the session's file: a reopen (another process) sees them.
+    let reopened = Session::open(&session_dir).unwrap();
+    let kept = reopened
+        .effective_captures()
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Freehand)
+        .count();
+    // 20 a second for 3 s, less the few the magnet's arrival blurred.
+    assert!((40..=61).contains(&kept), "{kept} kept");
+    assert!(
+        super::support::logged(wb, &format!("{kept} captures kept and filed")),
+        "{:?}",
+        wb.state.messages.log
+    );
+}
+
+#[test]
+fn a_freehand_session_shows_its_coverage_with_the_cores_quality_figure() {
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let rig = Rig::default_rig();
+    let session = freehand_session(&session_dir, &rig, 3, 40.0, None);
+    // What the core says of these captures: located with the nominal model, counted.
+    let captures = session.effective_captures();
+    drop(session);
+    let frames: Vec<_> = captures
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Freehand)
+        .collect();
+    let poses = locate_frames(
+        &rig,
+        &ArrayModel::nominal(&rig),
+        &captures.baseline_counts().unwrap(),
+        &frames,
+        FreehandOptions::default().max_relative_residual,
+    )
+    .unwrap();
+    let mut coverage = Coverage::for_volume(&rig.working_volume(&[]).0);
+    for p in poses.iter().flatten() {
+        coverage.add(p);
+    }
+    assert!(coverage.quality() > 0.0);
+
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Protocol));
+    h.state_mut().apply(&ctx, Command::GotoStep(1));
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .and_then(|a| a.freehand.coverage.as_ref())
+        .is_some_and(|w| w.latest.is_some() && w.pending() == 0)));
+    h.run_steps(3);
+    let figure = format!("Coverage quality {:.2}", coverage.quality());
+    assert!(h.query_by_label(&figure).is_some(), "no {figure:?}");
+    let enough = if coverage.is_enough() {
+        "✔ enough to calibrate"
+    } else {
+        "keep moving the magnet"
+    };
+    assert!(h.query_by_label_contains(enough).is_some(), "no {enough:?}");
+    assert!(h.query_by_label("from above (x, z)").is_some());
+    assert!(h.query_by_label("pointing up (+y)").is_some());
+}
+
+#[test]
+fn the_fit_screen_fits_a_freehand_session_with_the_freehand_fit_in_the_chosen_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    drop(freehand_session(
+        &session_dir,
+        &Rig::default_rig(),
+        4,
+        40.0,
+        None,
+    ));
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
+    h.run_steps(2);
+    // The frame choice is shown, the nominal layout first.
+    assert!(h.query_by_label("Frame by").is_some());
+    assert!(h.query_by_value("the rig's nominal layout").is_some());
+    h.get_by_label("Fit freehand").click();
+    h.run_steps(1);
+    assert!(
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.freehand.fit.is_some()),
+        "the fit runs as a task"
+    );
+    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.freehand.fit.is_none())));
+    h.run_steps(2);
+    let wb = h.state();
+    let active = wb.state.session.as_ref().unwrap();
+    let summary = active.freehand.fit_summary.join("\n");
+    assert!(summary.contains("frame: nominal layout"), "{summary}");
+    assert!(summary.contains("freehand frames used"), "{summary}");
+    // It is the session's active fit, kept in its fits/ like any other.
+    let fit = active.results.fit.as_ref().expect("an active fit");
+    assert_eq!(fit.value.id, Some(1), "{summary}");
+    assert!(Session::open(&session_dir).unwrap().fits().active.is_some());
+    assert!(h.query_by_label_contains("frame: nominal layout").is_some());
+}
+
+/// The bundle of a platform calibration of the array with `seed`.
+fn platform_bundle(rig: &Rig, seed: u64) -> CalibrationBundle {
+    let sim = simulate_session(
+        rig,
+        &Protocol::default_protocol(),
+        &SimConfig {
+            seed,
+            test_poses: 0,
+            frames_per_step: Some(10),
+            ..SimConfig::default()
+        },
+    );
+    let input = CalibrationInput::from_captures(rig, &sim.captures).unwrap();
+    let result = calibrate(&input, &FitOptions::default(), &mut |_| {
+        std::ops::ControlFlow::Continue(())
+    })
+    .unwrap();
+    CalibrationBundle::from_result(&result, &input).unwrap()
+}
+
+#[test]
+fn the_check_tab_names_the_sensor_of_a_changed_array() {
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("moved");
+    let rig = cylinder_rig();
+    let seed = 5;
+    let bundle = platform_bundle(&rig, seed);
+    // Sensor 7 (index 6) moved 3 mm since the bundle.
+    let moved = |t: &mut Truth| t.sensors[6].position_m[0] += 0.003;
+    let mut session = freehand_session(&session_dir, &rig, seed, 60.0, Some(&moved));
+    session
+        .save_fit_chosen(
+            &bundle,
+            "test",
+            magcal_core::fit_choice::Activation::Operator,
+        )
+        .unwrap();
+    drop(session);
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Health));
+    h.run_steps(2);
+    h.get_by_label("Check: has anything changed?").click();
+    h.run_steps(2);
+    h.get_by_label_contains("Check against fit 1").click();
+    h.run_steps(1);
+    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.freehand.check.is_none())));
+    h.run_steps(2);
+    let wb = h.state();
+    let active = wb.state.session.as_ref().unwrap();
+    assert!(
+        active.freehand.check_error.is_none(),
+        "{:?}",
+        active.freehand.check_error
+    );
+    let report = &active
+        .freehand
+        .check_result
+        .as_ref()
+        .expect("a report")
+        .report;
+    assert_eq!(
+        report.changed_ids(),
+        [rig.sensors[6].id],
+        "{}",
+        report.headline()
+    );
+    assert!(
+        h.query_by_label("The array needs a new calibration")
+            .is_some()
+    );
+    assert!(h.query_by_label("Changed: sensor 7").is_some());
+    // The moved sensor's row: its verdict and its change of about 3 mm with its σ.
+    let moved_mm = report.sensors[6].position.value * 1e3;
+    assert!((moved_mm - 3.0).abs() < 0.5, "{moved_mm}");
+    assert!(
+        h.query_by_label_contains(&format!("{moved_mm:.2} ± "))
+            .is_some(),
+        "no {moved_mm:.2} mm row"
+    );
+}
