@@ -123,6 +123,8 @@ pub struct Acquisition {
     pub keep_all_raw: bool,
     /// The raw-log pause last asked of the source.
     raw_paused: Option<bool>,
+    /// A freehand step is being recorded from these frames (the raw log runs as in a capture).
+    pub recording_freehand: bool,
     /// The baseline the history's latest frames were subtracted with (to see it change).
     applied_baseline: Option<Vec<f64>>,
 }
@@ -148,6 +150,7 @@ impl Acquisition {
             reported_link: None,
             keep_all_raw: false,
             raw_paused: None,
+            recording_freehand: false,
             applied_baseline: None,
         }
     }
@@ -155,11 +158,16 @@ impl Acquisition {
     /// Pauses the source's raw log while nothing is being captured (unless every raw byte is
     /// to be kept), resumes it while a capture runs: an idle connection grows no log.
     pub fn sync_raw_log_pause(&mut self) {
-        let pause = !(self.keep_all_raw || self.run.is_some());
+        let pause = !(self.keep_all_raw || self.run.is_some() || self.recording_freehand);
         if self.raw_paused != Some(pause) {
             self.source.request(SourceRequest::PauseRawLog(pause));
             self.raw_paused = Some(pause);
         }
+    }
+
+    /// The raw-log pause last asked of the source (`None`: not asked yet).
+    pub fn raw_log_paused(&self) -> Option<bool> {
+        self.raw_paused
     }
 
     pub fn request(&self, request: SourceRequest) {

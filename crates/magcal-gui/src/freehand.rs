@@ -32,6 +32,17 @@ pub fn is_freehand(protocol: &magcal_core::protocol::Protocol) -> bool {
     protocol.steps.iter().any(|s| s.kind == StepKind::Freehand)
 }
 
+/// The freehand captures filed in `session` (every one is used: SPEC §5.2), counted without
+/// copying them.
+pub fn filed_count(session: &magcal_core::session::Session) -> usize {
+    session
+        .all_rows()
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Freehand)
+        .count()
+}
+
 /// What the coverage worker has counted so far.
 #[derive(Debug, Clone)]
 pub struct CoverageSnapshot {

@@ -65,6 +65,8 @@ impl Workbench {
                 return;
             }
         };
+        acq.recording_freehand = true;
+        acq.sync_raw_log_pause();
         if let SourceChoice::Simulator { seed, .. } = acq.choice {
             // The virtual hand moves the magnet along a smooth random path (SPEC §5.2).
             acq.request(SourceRequest::MoveMagnetFreehand { seed });
@@ -87,6 +89,10 @@ impl Workbench {
         let Some(recording) = active.freehand.recording.take() else {
             return;
         };
+        if let Some(acq) = &mut s.source {
+            acq.recording_freehand = false;
+            acq.sync_raw_log_pause();
+        }
         active.refresh();
         active.results.captures_changed();
         let stats = recording.stats();

@@ -38,13 +38,7 @@ pub fn freehand_step(
          moved too fast) are rejected.",
     );
     ui.add_space(6.0);
-    let filed = active
-        .session
-        .effective_captures()
-        .captures
-        .iter()
-        .filter(|c| c.kind == magcal_core::protocol::StepKind::Freehand)
-        .count();
+    let filed = crate::freehand::filed_count(&active.session);
     ui.horizontal(|ui| match &fh.recording {
         Some(rec) => {
             if ui
@@ -265,13 +259,14 @@ fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, ma
 fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], up: bool) {
     let (rect, _) = ui.allocate_exact_size(Vec2::splat(PANEL_SIZE), Sense::hover());
     let painter = ui.painter_at(rect);
-    let radius = PANEL_SIZE / 2.0 - 6.0;
+    // Bins of equal area, n on two discs: a dot of radius R √(2/n) would fill its share;
+    // 0.6 of that leaves the bins apart.
+    let n = dirs.len().max(1) as f32;
+    let dot = (0.6 * (PANEL_SIZE / 2.0) * (2.0 / n).sqrt()).clamp(3.0, 18.0);
+    let radius = PANEL_SIZE / 2.0 - dot - 2.0;
     let centre = rect.center();
     painter.circle_stroke(centre, radius, Stroke::new(1.0, colors::MUTED));
     let max = dirs.iter().map(|(_, v)| *v).max().unwrap_or(0);
-    // Bins as big as their share of the sphere: n bins of equal area on two discs.
-    let n = dirs.len().max(1) as f32;
-    let dot = (radius * (2.0 / n).sqrt()).clamp(4.0, 24.0);
     for (d, v) in dirs {
         let height = if up { d.y } else { -d.y };
         if height < 0.0 {

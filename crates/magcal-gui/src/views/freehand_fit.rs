@@ -29,6 +29,16 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) -> bool {
         )
         .color(colors::MUTED),
     );
+    let coverage = fh
+        .coverage
+        .as_ref()
+        .and_then(|w| w.latest.as_ref())
+        .map(|s| format!("; {}", s.coverage.describe()))
+        .unwrap_or_default();
+    ui.label(format!(
+        "{} freehand captures filed{coverage}",
+        crate::freehand::filed_count(&active.session)
+    ));
     ui.horizontal(|ui| {
         ui.label("Frame by");
         let has_bundle = active.results.fit.is_some();

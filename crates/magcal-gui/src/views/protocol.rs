@@ -214,9 +214,11 @@ pub fn step_groups(steps: &[Step], heights_m: &[f64]) -> Vec<StepGroup> {
     let mut by_height: Vec<Vec<usize>> = vec![Vec::new(); heights_m.len()];
     let mut others = Vec::new();
     let mut tests = Vec::new();
+    let mut freehand = Vec::new();
     for (i, s) in steps.iter().enumerate() {
         match (s.kind, s.height_index) {
             (StepKind::Baseline, _) => baselines.push(i),
+            (StepKind::Freehand, _) => freehand.push(i),
             // The held-out pass is its own group even at the platform's heights.
             (StepKind::Test, _) => tests.push(i),
             (_, Some(h)) if h < by_height.len() => by_height[h].push(i),
@@ -238,7 +240,11 @@ pub fn step_groups(steps: &[Step], heights_m: &[f64]) -> Vec<StepGroup> {
             });
         }
     }
-    for (title, steps) in [("Other poses", others), ("Test poses", tests)] {
+    for (title, steps) in [
+        ("Freehand recording", freehand),
+        ("Other poses", others),
+        ("Test poses", tests),
+    ] {
         if !steps.is_empty() {
             groups.push(StepGroup {
                 title: title.into(),

@@ -67,6 +67,25 @@ fn freehand_session(
     .unwrap()
 }
 
+/// Clicks the widget labelled `label` until `done` holds (a click on a loaded machine can take
+/// longer than egui's click, and is then not one); false when it never did.
+fn click_until(
+    h: &mut egui_kittest::Harness<'static, magcal_gui::app::Workbench>,
+    label: &str,
+    mut done: impl FnMut(&egui_kittest::Harness<'static, magcal_gui::app::Workbench>) -> bool,
+) -> bool {
+    for _ in 0..5 {
+        if let Some(node) = h.query_by_label_contains(label) {
+            node.click();
+        }
+        h.run_steps(2);
+        if done(h) {
+            return true;
+        }
+    }
+    false
+}
+
 fn simulator() -> SourceChoice {
     SourceChoice::Simulator {
         seed: 7,
@@ -142,15 +161,21 @@ fn a_freehand_step_records_live_from_the_simulator_and_files_each_kept_capture()
         .session
         .as_ref()
         .is_some_and(|a| a.current_step == 1)));
-    h.get_by_label("● Start recording").click();
-    assert!(step_until(&mut h, Duration::from_secs(5), |wb| wb
+    assert!(click_until(&mut h, "● Start recording", |h| h
+        .state()
         .state
         .session
         .as_ref()
         .is_some_and(|a| a.freehand.recording.is_some())));
     h.run_steps(3);
-    // Counts shown while it records.
+    // Counts shown while it records; the step is listed as the freehand recording.
     assert!(h.query_by_label_contains("rejected (blurred)").is_some());
+    assert!(h.query_by_label_contains("Freehand recording").is_some());
+    // The bytes it records are kept in the raw log, as around any capture.
+    assert_eq!(
+        h.state().state.source.as_ref().map(|a| a.raw_log_paused()),
+        Some(Some(false))
+    );
     assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
         .state
         .session
@@ -251,14 +276,15 @@ fn the_fit_screen_fits_a_freehand_session_with_the_freehand_fit_in_the_chosen_fr
     // The frame choice is shown, the nominal layout first.
     assert!(h.query_by_label("Frame by").is_some());
     assert!(h.query_by_value("the rig's nominal layout").is_some());
-    h.get_by_label("Fit freehand").click();
-    h.run_steps(1);
     assert!(
-        h.state()
+        click_until(&mut h, "Fit freehand", |h| h
+            .state()
             .state
             .session
             .as_ref()
-            .is_some_and(|a| a.freehand.fit.is_some()),
+            .is_some_and(
+                |a| a.freehand.fit.is_some() || !a.freehand.fit_summary.is_empty()
+            )),
         "the fit runs as a task"
     );
     assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
@@ -323,10 +349,20 @@ fn the_check_tab_names_the_sensor_of_a_changed_array() {
     h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
     h.state_mut().apply(&ctx, Command::Navigate(View::Health));
     h.run_steps(2);
-    h.get_by_label("Check: has anything changed?").click();
-    h.run_steps(2);
-    h.get_by_label_contains("Check against fit 1").click();
-    h.run_steps(1);
+    assert!(
+        click_until(&mut h, "Check: has anything changed?", |h| h
+            .query_by_label_contains("Check against fit 1")
+            .is_some()),
+        "no check button; log: {:?}",
+        h.state().state.messages.log
+    );
+    assert!(click_until(&mut h, "Check against fit 1", |h| {
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.freehand.check.is_some() || a.freehand.check_result.is_some())
+    }));
     assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
         .state
         .session
@@ -352,10 +388,7 @@ fn the_check_tab_names_the_sensor_of_a_changed_array() {
         "{}",
         report.headline()
     );
-    assert!(
-        h.query_by_label("The array needs a new calibration")
-            .is_some()
-    );
+    assert!(h.query_by_label("Array: needs a new calibration").is_some());
     assert!(h.query_by_label("Changed: sensor 7").is_some());
     // The moved sensor's row: its verdict and its change of about 3 mm with its σ.
     let moved_mm = report.sensors[6].position.value * 1e3;
@@ -365,4 +398,46 @@ fn the_check_tab_names_the_sensor_of_a_changed_array() {
             .is_some(),
         "no {moved_mm:.2} mm row"
     );
+}
+
+/// The freehand step's coverage, rendered (see `snapshots.rs`; update with `UPDATE_SNAPSHOTS=1`).
+#[test]
+fn the_freehand_coverage_matches_its_snapshot() {
+    use crate::shared::offscreen;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    drop(freehand_session(
+        &session_dir,
+        &Rig::default_rig(),
+        3,
+        40.0,
+        None,
+    ));
+    let wb = magcal_gui::app::Workbench::new(
+        persisted_in(dir.path()),
+        magcal_gui::dialog::DialogProvider::stub(),
+    );
+    let Some(mut h) = offscreen::test_harness(
+        crate::shared::demo::SCREEN_SIZE,
+        wb,
+        |ui, wb: &mut magcal_gui::app::Workbench| wb.frame(ui),
+    ) else {
+        return;
+    };
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Protocol));
+    h.state_mut().apply(&ctx, Command::GotoStep(1));
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .and_then(|a| a.freehand.coverage.as_ref())
+        .is_some_and(|w| w.latest.is_some() && w.pending() == 0)));
+    h.run_steps(4);
+    let options = egui_kittest::SnapshotOptions::new()
+        .threshold(1.0)
+        .max_failed_pixels(200);
+    h.snapshot_options("freehand_coverage", &options);
 }

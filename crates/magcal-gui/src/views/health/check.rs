@@ -101,7 +101,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
         ArrayVerdict::CannotTell => colors::WARN,
     };
     ui.label(
-        RichText::new(format!("The array {}", report.verdict.as_str()))
+        RichText::new(format!("Array: {}", report.verdict.as_str()))
             .size(20.0)
             .strong()
             .color(color),
