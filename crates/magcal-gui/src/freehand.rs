@@ -358,6 +358,19 @@ pub struct FreehandState {
     pub check_result: Option<CheckRecord>,
     /// The last check's error.
     pub check_error: Option<String>,
+    /// Rows of the session when its baseline was last read for the coverage (the baseline
+    /// is read again only when rows were added).
+    pub rows_seen: Option<usize>,
+}
+
+impl FreehandState {
+    /// Something freehand is under way: a recording, a task, captures still being located.
+    pub fn is_busy(&self) -> bool {
+        self.recording.is_some()
+            || self.fit.is_some()
+            || self.check.is_some()
+            || self.coverage.as_ref().is_some_and(|w| w.pending() > 0)
+    }
 }
 
 /// What the freehand panels ask of the workbench.

@@ -97,7 +97,8 @@ pub fn live(state: &AppState, now: Instant) -> Live {
         return Live::Plots;
     }
     let busy = tasks.is_some_and(|t| t.is_busy());
-    let capturing = state.source.as_ref().is_some_and(|a| a.run.is_some());
+    let capturing = state.source.as_ref().is_some_and(|a| a.run.is_some())
+        || state.session.as_ref().is_some_and(|a| a.freehand.is_busy());
     if capturing || busy {
         return Live::Indicators;
     }

@@ -120,7 +120,27 @@ impl Workbench {
         if !is_freehand(&active.session.protocol) {
             return;
         }
-        // The coverage of what is filed, located against the latest baseline.
+        // The coverage of what is filed, located against the latest baseline (read again
+        // only when rows were added: it copies the captures).
+        let rows = active.session.all_rows().captures.len();
+        if active.freehand.rows_seen == Some(rows) && active.freehand.coverage.is_some() {
+            if let Some(worker) = &mut active.freehand.coverage {
+                worker.poll();
+            }
+        } else {
+            active.freehand.rows_seen = Some(rows);
+            self.refresh_coverage(wake);
+        }
+        self.record_frames();
+        self.poll_freehand_tasks();
+    }
+
+    /// Starts the coverage worker on the filed freehand captures when there is none yet or
+    /// the latest baseline changed.
+    fn refresh_coverage(&mut self, wake: crate::tasks::Wake) {
+        let Some(active) = &mut self.state.session else {
+            return;
+        };
         let baseline = active.baseline_counts();
         let restart = match (&active.freehand.coverage, &baseline) {
             (None, Some(_)) => true,
@@ -148,7 +168,14 @@ impl Workbench {
         if let Some(worker) = &mut active.freehand.coverage {
             worker.poll();
         }
-        // The recording: the frames the source's poll drained this frame.
+    }
+
+    /// The recording takes the frames the source's poll drained this frame.
+    fn record_frames(&mut self) {
+        let s = &mut self.state;
+        let Some(active) = &mut s.session else {
+            return;
+        };
         let mut failed = None;
         if let (Some(recording), Some(acq)) = (&mut active.freehand.recording, &s.source) {
             for frame in &acq.last_batch {
@@ -194,7 +221,6 @@ impl Workbench {
         } else if done {
             self.finish_freehand("done");
         }
-        self.poll_freehand_tasks();
     }
 
     fn start_freehand_fit(&mut self) {

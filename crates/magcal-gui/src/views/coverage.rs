@@ -136,7 +136,7 @@ pub fn coverage_view(ui: &mut Ui, snapshot: &CoverageSnapshot) {
                 .strong(),
         );
         let (text, color) = if enough {
-            ("✔ enough to calibrate", colors::OK)
+            ("enough to calibrate", colors::OK)
         } else {
             ("keep moving the magnet", colors::WARN)
         };

@@ -200,6 +200,67 @@ fn a_freehand_step_records_live_from_the_simulator_and_files_each_kept_capture()
         "{:?}",
         wb.state.messages.log
     );
+    // Each kept capture went to the coverage as it was kept: all of them are counted.
+    assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .and_then(|a| a.freehand.coverage.as_ref())
+        .and_then(|w| w.latest.as_ref())
+        .is_some_and(|s| s.located + s.not_located == kept)));
+    let wb = h.state();
+    let worker = wb
+        .state
+        .session
+        .as_ref()
+        .unwrap()
+        .freehand
+        .coverage
+        .as_ref()
+        .unwrap();
+    let snapshot = worker.latest.as_ref().unwrap();
+    assert!(
+        snapshot.located > kept / 2,
+        "{} of {kept} located",
+        snapshot.located
+    );
+    assert!(snapshot.coverage.quality() >= 0.0 && snapshot.coverage.volume_fraction() > 0.0);
+}
+
+/// The coverage view says "enough" exactly when the core's coverage is, with its figure.
+#[test]
+fn the_coverage_view_says_enough_when_the_core_does() {
+    use magcal_gui::freehand::CoverageSnapshot;
+    let rig = Rig::default_rig();
+    let volume = rig.working_volume(&[]).0;
+    let empty = Coverage::for_volume(&volume);
+    let mut full = empty.clone();
+    let cells: Vec<_> = full.cell_visits().iter().map(|(p, _)| *p).collect();
+    let bins: Vec<_> = full.direction_visits().iter().map(|(d, _)| *d).collect();
+    for _ in 0..3 {
+        for p in &cells {
+            for d in &bins {
+                full.add(&magcal_core::physics::MagnetPose::new(*p, *d));
+            }
+        }
+    }
+    assert!(full.is_enough() && !empty.is_enough());
+    for (coverage, figure, words) in [
+        (full, "Coverage quality 1.00", "enough to calibrate"),
+        (empty, "Coverage quality 0.00", "keep moving the magnet"),
+    ] {
+        let snapshot = CoverageSnapshot {
+            coverage,
+            located: 0,
+            not_located: 0,
+        };
+        let mut h = egui_kittest::Harness::builder()
+            .with_context_setup(magcal_gui::setup_context)
+            .build_ui(move |ui| magcal_gui::views::coverage::coverage_view(ui, &snapshot));
+        h.run();
+        assert!(h.query_by_label(figure).is_some(), "no {figure:?}");
+        assert!(h.query_by_label(words).is_some(), "no {words:?}");
+    }
 }
 
 #[test]
@@ -246,7 +307,7 @@ fn a_freehand_session_shows_its_coverage_with_the_cores_quality_figure() {
     let figure = format!("Coverage quality {:.2}", coverage.quality());
     assert!(h.query_by_label(&figure).is_some(), "no {figure:?}");
     let enough = if coverage.is_enough() {
-        "✔ enough to calibrate"
+        "enough to calibrate"
     } else {
         "keep moving the magnet"
     };
