@@ -309,6 +309,14 @@ pub struct CheckRecord {
     pub seconds: f64,
 }
 
+/// The bundle a change check compares with.
+pub enum CheckBundle {
+    /// The session's active fit.
+    Active(std::sync::Arc<CalibrationBundle>),
+    /// A bundle file (an earlier calibration), read on the check's thread.
+    File(std::path::PathBuf),
+}
+
 /// A change check running.
 pub struct CheckRun {
     pub task: Task<anyhow::Result<CheckReport>>,
@@ -319,7 +327,7 @@ pub struct CheckRun {
 impl CheckRun {
     pub fn start(
         rig: &Rig,
-        bundle: std::sync::Arc<CalibrationBundle>,
+        bundle: CheckBundle,
         captures: CaptureSet,
         against: String,
         basis: Basis,
@@ -327,6 +335,16 @@ impl CheckRun {
     ) -> anyhow::Result<Self> {
         let rig = rig.clone();
         let task = Task::spawn("change-check", 1, wake, move |_| {
+            let bundle = match bundle {
+                CheckBundle::Active(b) => b,
+                CheckBundle::File(path) => {
+                    let name = path.display().to_string();
+                    let b = CalibrationBundle::load(&path)
+                        .map_err(|e| anyhow::Error::new(e).context(format!("bundle {name}")))?;
+                    b.check_rig(&rig, &name)?;
+                    std::sync::Arc::new(b)
+                }
+            };
             Ok(check_against_bundle(
                 &rig,
                 &bundle,
@@ -384,4 +402,6 @@ pub enum FreehandCommand {
     StartFit,
     /// Check the session's freehand frames against the active bundle.
     RunCheck,
+    /// Check them against this bundle file (an earlier calibration).
+    RunCheckAgainstFile(std::path::PathBuf),
 }

@@ -7,7 +7,8 @@ use std::sync::Arc;
 use super::Workbench;
 use crate::command::Command;
 use crate::freehand::{
-    CheckRecord, CheckRun, CoverageWorker, FreehandCommand, FreehandFitRun, Recording, is_freehand,
+    CheckBundle, CheckRecord, CheckRun, CoverageWorker, FreehandCommand, FreehandFitRun, Recording,
+    is_freehand,
 };
 use crate::results::FitRecord;
 use crate::settings::SourceChoice;
@@ -25,7 +26,8 @@ impl Workbench {
                 }
             }
             FreehandCommand::StartFit => self.start_freehand_fit(),
-            FreehandCommand::RunCheck => self.start_change_check(),
+            FreehandCommand::RunCheck => self.start_change_check(None),
+            FreehandCommand::RunCheckAgainstFile(path) => self.start_change_check(Some(path)),
         }
     }
 
@@ -270,7 +272,8 @@ impl Workbench {
         }
     }
 
-    fn start_change_check(&mut self) {
+    /// The change check against `file`, or the active fit's bundle when `None`.
+    fn start_change_check(&mut self, file: Option<std::path::PathBuf>) {
         let wake = self.wake();
         let s = &mut self.state;
         let Some(active) = &mut s.session else {
@@ -279,16 +282,27 @@ impl Workbench {
         if active.freehand.check.is_some() {
             return;
         }
-        let Some(fit) = active.results.fit.as_ref() else {
-            let line = "no active bundle to check against: fit first, or load a bundle".to_string();
-            active.freehand.check_error = Some(line.clone());
-            s.messages.warn(line);
-            return;
+        let (bundle, against) = match (file, active.results.fit.as_ref()) {
+            (Some(path), _) => {
+                let path = crate::settings::absolute_path(&path);
+                let name = path.display().to_string();
+                (CheckBundle::File(path), name)
+            }
+            (None, Some(fit)) => (
+                CheckBundle::Active(Arc::clone(&fit.value.bundle)),
+                crate::views::health_screen::fit_name(active).unwrap_or_default(),
+            ),
+            (None, None) => {
+                let line = "no active bundle to check against: fit first, or give a bundle file"
+                    .to_string();
+                active.freehand.check_error = Some(line.clone());
+                s.messages.warn(line);
+                return;
+            }
         };
-        let against = crate::views::health_screen::fit_name(active).unwrap_or_default();
         match CheckRun::start(
             &active.session.rig,
-            Arc::clone(&fit.value.bundle),
+            bundle,
             active.session.effective_captures(),
             against,
             active.results.basis(),

@@ -502,3 +502,70 @@ fn the_freehand_coverage_matches_its_snapshot() {
         .max_failed_pixels(200);
     h.snapshot_options("freehand_coverage", &options);
 }
+
+/// A session made only to check (no fit of its own) is checked against an earlier bundle's
+/// file: the unchanged array still tracks with it.
+#[test]
+fn the_check_tab_checks_against_a_bundle_file_and_passes_an_unchanged_array() {
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("unchanged");
+    let rig = cylinder_rig();
+    let seed = 5;
+    let bundle_path = dir.path().join("earlier.toml");
+    platform_bundle(&rig, seed).save(&bundle_path).unwrap();
+    drop(freehand_session(&session_dir, &rig, seed, 60.0, None));
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Health));
+    h.run_steps(2);
+    assert!(click_until(&mut h, "Check: has anything changed?", |h| h
+        .query_by_label("or against the bundle file")
+        .is_some()));
+    // No fit of its own: only the file can be checked against.
+    assert!(
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .unwrap()
+            .results
+            .fit
+            .is_none()
+    );
+    let field = h.get_by_label("or against the bundle file");
+    field.focus();
+    field.type_text(bundle_path.to_str().unwrap());
+    h.run_steps(2);
+    assert!(click_until(&mut h, "Check against the file", |h| {
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.freehand.check.is_some() || a.freehand.check_result.is_some())
+    }));
+    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.freehand.check.is_none())));
+    h.run_steps(2);
+    let active = h.state().state.session.as_ref().unwrap();
+    let record = active
+        .freehand
+        .check_result
+        .as_ref()
+        .unwrap_or_else(|| panic!("{:?}", active.freehand.check_error));
+    assert!(
+        record.report.changed_ids().is_empty(),
+        "{}",
+        record.report.headline()
+    );
+    assert_eq!(record.against, bundle_path.display().to_string());
+    assert!(
+        h.query_by_label("Array: still tracks with the bundle")
+            .is_some()
+    );
+    assert!(h.query_by_label_contains("Changed: sensor").is_none());
+}

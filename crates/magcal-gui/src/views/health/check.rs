@@ -87,6 +87,30 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             ui.label("checking…");
         }
     });
+    // An earlier calibration's bundle (a session made only to check has no fit of its own).
+    ui.horizontal(|ui| {
+        let id = egui::Id::unique("check-bundle-path");
+        let mut path: String = ui.data(|d| d.get_temp(id)).unwrap_or_default();
+        let l = ui.label("or against the bundle file");
+        ui.add(
+            egui::TextEdit::singleline(&mut path)
+                .hint_text("fits/fit-001-bundle.toml of an earlier session")
+                .desired_width(420.0),
+        )
+        .labelled_by(l.id);
+        if ui
+            .add_enabled(
+                !running && !path.trim().is_empty(),
+                egui::Button::new("Check against the file"),
+            )
+            .clicked()
+        {
+            commands.push(Command::Freehand(FreehandCommand::RunCheckAgainstFile(
+                path.trim().into(),
+            )));
+        }
+        ui.data_mut(|d| d.insert_temp(id, path));
+    });
     if let Some(e) = &fh.check_error {
         ui.label(RichText::new(e).color(colors::FAIL));
     }
