@@ -283,7 +283,11 @@ impl FreehandFitRun {
     ) -> anyhow::Result<Self> {
         let rig = rig.clone();
         let worker_captures = captures.clone();
-        let frame = options.frame.describe(0);
+        // The anchors are counted by the fit; before it, the kind is named.
+        let frame = match &options.frame {
+            FrameChoice::Anchors => "anchor poses".to_string(),
+            other => other.describe(0),
+        };
         let task = Task::spawn_at(
             "freehand-fit",
             crate::tasks::FIT_PRIORITY,

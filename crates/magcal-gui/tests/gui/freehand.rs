@@ -6,7 +6,7 @@
 
 use std::time::Duration;
 
-use egui_kittest::kittest::Queryable;
+use egui_kittest::kittest::{NodeT, Queryable};
 use magcal_core::bundle::CalibrationBundle;
 use magcal_core::calibration::freehand::{FreehandOptions, locate_frames};
 use magcal_core::calibration::{CalibrationInput, FitOptions, calibrate};
@@ -568,4 +568,68 @@ fn the_check_tab_checks_against_a_bundle_file_and_passes_an_unchanged_array() {
             .is_some()
     );
     assert!(h.query_by_label_contains("Changed: sensor").is_none());
+}
+
+/// The frame chosen on the Fit screen is the one the fit uses: anchor poses, which a
+/// recording without `pose` rows lacks, are refused by the core with its reason, shown.
+#[test]
+fn the_frame_chosen_on_the_fit_screen_is_the_fits() {
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    drop(freehand_session(
+        &session_dir,
+        &Rig::default_rig(),
+        6,
+        30.0,
+        None,
+    ));
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
+    h.run_steps(2);
+    // Without an active fit there are no bundle sensors to hold.
+    h.get_by_value("the rig's nominal layout").click();
+    h.run_steps(2);
+    assert!(
+        h.get_by_label("the sensors of the active bundle")
+            .accesskit_node()
+            .is_disabled()
+    );
+    assert!(click_until(
+        &mut h,
+        "anchor poses (pose rows placed on the platform)",
+        |h| h
+            .state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.freehand.frame == magcal_gui::freehand::FrameKind::Anchors)
+    ));
+    assert!(click_until(&mut h, "Fit freehand", |h| h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .is_some_and(
+            |a| a.freehand.fit.is_some() || !a.freehand.fit_summary.is_empty()
+        )));
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.freehand.fit.is_none())));
+    h.run_steps(2);
+    let active = h.state().state.session.as_ref().unwrap();
+    let summary = active.freehand.fit_summary.join("\n");
+    assert!(
+        summary.contains("freehand fit failed") && summary.contains("anchor poses"),
+        "{summary}"
+    );
+    assert!(active.results.fit.is_none());
+    assert!(super::support::logged(
+        h.state(),
+        "freehand fit started (frame: anchor poses)"
+    ));
 }
