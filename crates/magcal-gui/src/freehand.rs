@@ -386,6 +386,17 @@ pub struct FreehandState {
 }
 
 impl FreehandState {
+    /// The names of the freehand tasks running now (the status bar lists them with the rest).
+    pub fn running(&self) -> Vec<&'static str> {
+        [
+            self.fit.as_ref().map(|r| r.task.name()),
+            self.check.as_ref().map(|r| r.task.name()),
+        ]
+        .into_iter()
+        .flatten()
+        .collect()
+    }
+
     /// Something freehand is under way: a recording, a task, captures still being located.
     pub fn is_busy(&self) -> bool {
         self.recording.is_some()

@@ -382,7 +382,12 @@ fn status_bar(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                 ui.label(RichText::new("No source").color(colors::MUTED));
             }
         }
-        if let Some(running) = state.tasks().map(|t| t.running()).filter(|r| !r.is_empty()) {
+        if let Some(running) = state
+            .session
+            .as_ref()
+            .map(|a| [a.tasks.running(), a.freehand.running()].concat())
+            .filter(|r| !r.is_empty())
+        {
             ui.separator();
             crate::repaint::busy_indicator(ui);
             ui.label(RichText::new(format!("running: {}", running.join(", "))).color(colors::MUTED))

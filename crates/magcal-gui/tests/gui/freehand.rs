@@ -348,6 +348,15 @@ fn the_fit_screen_fits_a_freehand_session_with_the_freehand_fit_in_the_chosen_fr
             )),
         "the fit runs as a task"
     );
+    // The status bar lists it with the session's other tasks while it runs.
+    if h.state()
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.freehand.fit.is_some())
+    {
+        assert!(h.query_by_label_contains("running: freehand-fit").is_some());
+    }
     assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
         .state
         .session
