@@ -104,7 +104,7 @@ pub fn freehand_step(
             }
             if pending > 0 {
                 ui.label(
-                    RichText::new(format!("{pending} kept captures still being located"))
+                    RichText::new(format!("still locating {pending} of the kept captures"))
                         .color(colors::MUTED),
                 );
             }
