@@ -19,7 +19,7 @@ use magcal_core::freehand::FreehandRecorder;
 impl Workbench {
     pub(super) fn apply_freehand(&mut self, command: FreehandCommand) {
         match command {
-            FreehandCommand::StopRecording => self.finish_freehand("stopped"),
+            FreehandCommand::StopRecording => self.finish_freehand("stopped", true),
             FreehandCommand::SetFrame(kind) => {
                 if let Some(active) = &mut self.state.session {
                     active.freehand.frame = kind;
@@ -81,9 +81,9 @@ impl Workbench {
         ));
     }
 
-    /// Ends the recording ("stopped", "done"): what was kept stays filed; the next pending
-    /// step (the closing baseline) becomes current.
-    fn finish_freehand(&mut self, why: &str) {
+    /// Ends the recording ("stopped", "done"): what was kept stays filed; with `move_on` the
+    /// next pending step (the closing baseline) becomes current.
+    fn finish_freehand(&mut self, why: &str, move_on: bool) {
         let s = &mut self.state;
         let Some(active) = &mut s.session else {
             return;
@@ -107,8 +107,10 @@ impl Workbench {
             stats.blurred,
             stats.frames
         ));
-        let next = active.session.next_missing_step().unwrap_or(recording.step);
-        self.goto_step(next);
+        if move_on {
+            let next = active.session.next_missing_step().unwrap_or(recording.step);
+            self.goto_step(next);
+        }
     }
 
     /// Each frame: the recording takes the frames just drained, the coverage worker starts
@@ -178,6 +180,17 @@ impl Workbench {
         let Some(active) = &mut s.session else {
             return;
         };
+        // The operator went to another step: the magnet is no longer moved for this one, so
+        // its frames are not the freehand step's.
+        if active
+            .freehand
+            .recording
+            .as_ref()
+            .is_some_and(|r| r.step != active.current_step)
+        {
+            self.finish_freehand("stopped (another step was chosen)", false);
+            return;
+        }
         let mut failed = None;
         if let (Some(recording), Some(acq)) = (&mut active.freehand.recording, &s.source) {
             for frame in &acq.last_batch {
@@ -219,9 +232,9 @@ impl Workbench {
             .is_some_and(Recording::is_done);
         if let Some(line) = failed {
             s.messages.error(line);
-            self.finish_freehand("stopped by an error");
+            self.finish_freehand("stopped by an error", true);
         } else if done {
-            self.finish_freehand("done");
+            self.finish_freehand("done", true);
         }
     }
 

@@ -227,6 +227,59 @@ fn a_freehand_step_records_live_from_the_simulator_and_files_each_kept_capture()
     assert!(snapshot.coverage.quality() >= 0.0 && snapshot.coverage.volume_fraction() > 0.0);
 }
 
+/// Going to another step while recording stops the recording there (the magnet is no
+/// longer moved for it): nothing more is filed under the freehand step.
+#[test]
+fn choosing_another_step_stops_the_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let protocol = Protocol::freehand(FreehandSettings::default()).unwrap();
+    drop(
+        Session::create(
+            &session_dir,
+            SessionMeta::default(),
+            &Rig::default_rig(),
+            &protocol,
+        )
+        .unwrap(),
+    );
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Connect(simulator()));
+    h.state_mut().push(Command::StartCapture);
+    assert!(step_until(&mut h, Duration::from_secs(20), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.current_step == 1)));
+    h.state_mut().push(Command::StartCapture);
+    assert!(step_until(&mut h, Duration::from_secs(10), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .and_then(|a| a.freehand.recording.as_ref())
+        .is_some_and(|r| r.filed >= 3)));
+    h.state_mut().push(Command::GotoStep(2));
+    h.run_steps(2);
+    let wb = h.state();
+    let active = wb.state.session.as_ref().unwrap();
+    assert!(active.freehand.recording.is_none());
+    assert_eq!(active.current_step, 2, "the operator's choice stands");
+    assert!(super::support::logged(
+        wb,
+        "stopped (another step was chosen)"
+    ));
+    let filed = magcal_gui::freehand::filed_count(&active.session);
+    h.run_steps(20);
+    std::thread::sleep(Duration::from_millis(200));
+    h.run_steps(2);
+    let active = h.state().state.session.as_ref().unwrap();
+    assert_eq!(magcal_gui::freehand::filed_count(&active.session), filed);
+}
+
 /// The coverage view says "enough" exactly when the core's coverage is, with its figure.
 #[test]
 fn the_coverage_view_says_enough_when_the_core_does() {
