@@ -162,9 +162,6 @@ pub struct Recording {
     pub last_change_noise: Option<f64>,
 }
 
-/// A step between two frames above this (s) is a gap (a device restart), not recording time.
-const MAX_FRAME_GAP_S: f64 = 2.0;
-
 impl Recording {
     pub fn new(step: usize, recorder: FreehandRecorder) -> Self {
         let duration_s = recorder.settings().duration_s;
@@ -198,7 +195,9 @@ impl Recording {
     ) -> anyhow::Result<Option<Capture>> {
         if let Some(last) = self.last_device_us {
             let step_s = f64::from(frame.device_time_us.wrapping_sub(last)) * 1e-6;
-            if step_s <= MAX_FRAME_GAP_S {
+            // A longer step is a gap (a device restart), not recording time: the live
+            // history's rule.
+            if step_s <= crate::acquire::MAX_DEVICE_STEP_S {
                 self.elapsed_s += step_s;
             }
         }
