@@ -333,6 +333,7 @@ impl CheckRun {
         bundle: CheckBundle,
         captures: CaptureSet,
         against: String,
+        options: CheckOptions,
         basis: Basis,
         wake: Wake,
     ) -> anyhow::Result<Self> {
@@ -348,12 +349,7 @@ impl CheckRun {
                     std::sync::Arc::new(b)
                 }
             };
-            Ok(check_against_bundle(
-                &rig,
-                &bundle,
-                &captures,
-                &CheckOptions::default(),
-            )?)
+            Ok(check_against_bundle(&rig, &bundle, &captures, &options)?)
         })?;
         Ok(Self {
             task,
@@ -362,6 +358,11 @@ impl CheckRun {
         })
     }
 }
+
+/// The ranges of the check's tolerances, as `magcal check` takes them: moved (mm), gain (%),
+/// axis (°).
+pub const TOLERANCE_RANGES: ((f64, f64), (f64, f64), (f64, f64)) =
+    ((0.001, 1000.0), (0.001, 100.0), (0.001, 90.0));
 
 /// The open session's freehand work (dropped with the session: its tasks are cancelled).
 #[derive(Default)]
@@ -379,6 +380,8 @@ pub struct FreehandState {
     pub check_result: Option<CheckRecord>,
     /// The last check's error.
     pub check_error: Option<String>,
+    /// What counts as a change for the next check (the core's defaults until set).
+    pub check_options: CheckOptions,
     /// Rows of the session when its baseline was last read for the coverage (the baseline
     /// is read again only when rows were added).
     pub rows_seen: Option<usize>,
@@ -418,4 +421,11 @@ pub enum FreehandCommand {
     RunCheck,
     /// Check them against this bundle file (an earlier calibration).
     RunCheckAgainstFile(std::path::PathBuf),
+    /// The tolerances of the next check: moved (mm), gain (%), axis (°); clamped to the
+    /// command line's ranges.
+    SetCheckTolerances {
+        position_mm: f64,
+        gain_percent: f64,
+        axis_deg: f64,
+    },
 }

@@ -28,6 +28,19 @@ impl Workbench {
             FreehandCommand::StartFit => self.start_freehand_fit(),
             FreehandCommand::RunCheck => self.start_change_check(None),
             FreehandCommand::RunCheckAgainstFile(path) => self.start_change_check(Some(path)),
+            FreehandCommand::SetCheckTolerances {
+                position_mm,
+                gain_percent,
+                axis_deg,
+            } => {
+                if let Some(active) = &mut self.state.session {
+                    let o = &mut active.freehand.check_options;
+                    let (p, g, a) = crate::freehand::TOLERANCE_RANGES;
+                    o.position_tolerance_m = position_mm.clamp(p.0, p.1) * 1e-3;
+                    o.gain_tolerance = gain_percent.clamp(g.0, g.1) / 100.0;
+                    o.axis_tolerance_rad = axis_deg.clamp(a.0, a.1).to_radians();
+                }
+            }
         }
     }
 
@@ -318,6 +331,7 @@ impl Workbench {
             bundle,
             active.session.effective_captures(),
             against,
+            active.freehand.check_options,
             active.results.basis(),
             wake,
         ) {

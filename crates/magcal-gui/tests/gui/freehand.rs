@@ -18,6 +18,7 @@ use magcal_core::rig::{DEFAULT_RIG_TOML, Rig};
 use magcal_core::session::{Session, SessionMeta};
 use magcal_core::simulator::{SimConfig, Truth, simulate_session, write_simulated};
 use magcal_gui::command::Command;
+use magcal_gui::freehand::FreehandCommand;
 use magcal_gui::settings::{SourceChoice, View};
 
 use super::support::{harness, persisted_in, step_until};
@@ -585,6 +586,14 @@ fn the_check_tab_checks_against_a_bundle_file_and_passes_an_unchanged_array() {
     assert!(click_until(&mut h, "Check: has anything changed?", |h| h
         .query_by_label("or against the bundle file")
         .is_some()));
+    // Tolerances as the operator sets them (clamped to the command line's ranges).
+    h.state_mut()
+        .push(Command::Freehand(FreehandCommand::SetCheckTolerances {
+            position_mm: 2.0,
+            gain_percent: 500.0,
+            axis_deg: 3.0,
+        }));
+    h.run_steps(2);
     // No fit of its own: only the file can be checked against.
     assert!(
         h.state()
@@ -625,6 +634,17 @@ fn the_check_tab_checks_against_a_bundle_file_and_passes_an_unchanged_array() {
         record.report.headline()
     );
     assert_eq!(record.against, bundle_path.display().to_string());
+    let o = record.report.options;
+    assert!((o.position_tolerance_m - 2e-3).abs() < 1e-12, "{o:?}");
+    assert!((o.gain_tolerance - 1.0).abs() < 1e-12, "{o:?}");
+    assert!(
+        (o.axis_tolerance_rad - 3f64.to_radians()).abs() < 1e-12,
+        "{o:?}"
+    );
+    assert!(
+        h.query_by_label_contains("moved 2.0 mm, gain 100.0 %, axis 3.0°")
+            .is_some()
+    );
     assert!(
         h.query_by_label("Array: still tracks with the bundle")
             .is_some()

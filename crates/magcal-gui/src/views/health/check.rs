@@ -87,6 +87,50 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
             ui.label("checking…");
         }
     });
+    // What counts as a change (the command line's --…-tolerance options).
+    ui.horizontal(|ui| {
+        let o = &fh.check_options;
+        let (p, g, a) = crate::freehand::TOLERANCE_RANGES;
+        let mut position_mm = o.position_tolerance_m * 1e3;
+        let mut gain_percent = o.gain_tolerance * 100.0;
+        let mut axis_deg = o.axis_tolerance_rad.to_degrees();
+        let mut changed = false;
+        ui.label("Changed beyond: moved");
+        changed |= ui
+            .add(
+                egui::DragValue::new(&mut position_mm)
+                    .range(p.0..=p.1)
+                    .speed(0.05)
+                    .suffix(" mm"),
+            )
+            .changed();
+        ui.label("gain");
+        changed |= ui
+            .add(
+                egui::DragValue::new(&mut gain_percent)
+                    .range(g.0..=g.1)
+                    .speed(0.05)
+                    .suffix(" %"),
+            )
+            .changed();
+        ui.label("axis");
+        changed |= ui
+            .add(
+                egui::DragValue::new(&mut axis_deg)
+                    .range(a.0..=a.1)
+                    .speed(0.05)
+                    .suffix("°"),
+            )
+            .changed();
+        ui.label(format!("and {} σ", o.sigmas));
+        if changed {
+            commands.push(Command::Freehand(FreehandCommand::SetCheckTolerances {
+                position_mm,
+                gain_percent,
+                axis_deg,
+            }));
+        }
+    });
     // An earlier calibration's bundle (a session made only to check has no fit of its own).
     ui.horizontal(|ui| {
         let id = egui::Id::unique("check-bundle-path");
