@@ -109,6 +109,8 @@ pub enum Command {
         reason: String,
     },
     ClearExclusions,
+    /// Freehand recording, fit and change check (SPEC §5.2, §5.3).
+    Freehand(crate::freehand::FreehandCommand),
 }
 
 impl Command {
@@ -127,6 +129,7 @@ impl Command {
             Command::ActivateFit(_) => "choosing the active fit",
             // Every fit of a window is kept in the session.
             Command::StartFit => "fitting",
+            Command::Freehand(crate::freehand::FreehandCommand::StartFit) => "fitting",
             _ => return None,
         })
     }

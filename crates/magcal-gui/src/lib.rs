@@ -9,6 +9,7 @@ pub mod command;
 pub mod command_button;
 pub mod dialog;
 pub mod frame_rate;
+pub mod freehand;
 pub mod geometry;
 pub mod heap;
 pub mod priority;

@@ -37,6 +37,10 @@ pub struct FitViewState {
 
 pub fn show(ui: &mut Ui, cx: &mut ScreenContext<'_>) {
     let (state, view, commands) = (cx.state, &mut cx.views.fit, &mut *cx.commands);
+    // A freehand session is fitted with the freehand fit (its own controls).
+    if crate::views::freehand_fit::show(ui, state, commands) {
+        return;
+    }
     let settings = &state.persisted.settings;
     let fit_run = state.tasks().and_then(|t| t.fit.as_ref());
     let running = fit_run.is_some();

@@ -55,6 +55,10 @@ pub fn show(ui: &mut egui::Ui, cx: &mut ScreenContext<'_>) {
         ui.label("Open or create a session first: the health check reads its captures.");
         return;
     };
+    if health::check::tabs(ui) == health::check::HealthTab::Check {
+        health::check::show(ui, state, commands);
+        return;
+    }
     ui.horizontal(|ui| {
         let running = active.tasks.health.is_some();
         UiCommand::RunHealthCheck.button(ui, state, commands);

@@ -6,6 +6,7 @@ mod capture_check;
 mod commands;
 mod example_rigs;
 mod fit_history;
+mod freehand;
 mod health;
 mod health_screen;
 mod link;
