@@ -116,6 +116,7 @@ fn input_with_poses(rig: Rig, poses: usize) -> CalibrationInput {
         excluded_poses: Vec::new(),
         offsets: Default::default(),
         holder: Default::default(),
+        pose_tolerances: Vec::new(),
     }
 }
 

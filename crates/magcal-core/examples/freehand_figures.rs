@@ -108,7 +108,7 @@ fn main() {
 
     println!("# calibration: 2-minute freehand vs the platform protocol (paper, 99 poses, bundle)");
     println!(
-        "seed  kept  platform_mm  nominal_frame_mm  anchors_mm  true_frame_mm  | volume-wide: platform_mm  nominal_frame_mm  anchors_mm  true_frame_mm"
+        "seed  kept  platform_mm  nominal_frame_mm  nominal_similarity_mm  anchors_mm  exact_anchors_mm  true_frame_mm  | volume-wide: platform_mm  nominal_frame_mm  anchors_mm  true_frame_mm"
     );
     let mut ratios = Vec::new();
     for seed in 1..=calib_arrays as u64 {
@@ -116,7 +116,9 @@ fn main() {
         let (mut captures, kept) = freehand(&rig, seed, 120.0, 60, None);
         let fit =
             calibrate_freehand(&rig, &captures, &FreehandOptions::default()).expect("freehand fit");
-        // Three anchors placed on the platform (with its placement error), same array.
+        // Three anchors placed on the platform (with its placement error), same array; and the
+        // same three logged where they really were (no placement error: the anchors' floor).
+        let mut exact = captures.clone();
         let mut vr = VirtualRig::new(rig.clone(), config(seed, 0));
         for (i, (p, d)) in [
             (Vector3::new(-0.06, 0.10, 0.0), Vector3::x()),
@@ -127,10 +129,13 @@ fn main() {
         .enumerate()
         {
             let pose = MagnetPose::new(p, d);
-            vr.place_magnet(Some(pose));
-            captures
-                .captures
-                .insert(1 + i, vr.capture(StepKind::Pose, Some(pose), 100));
+            let actual = vr.place_magnet(Some(pose));
+            let capture = vr.capture(StepKind::Pose, Some(pose), 100);
+            exact.captures.insert(
+                1 + i,
+                magcal_core::freehand_path::with_true_pose(&capture, actual.unwrap_or(pose)),
+            );
+            captures.captures.insert(1 + i, capture);
         }
         let anchored = calibrate_freehand(
             &rig,
@@ -142,6 +147,26 @@ fn main() {
             },
         )
         .expect("anchored fit");
+        let exactly_anchored = calibrate_freehand(
+            &rig,
+            &exact,
+            &FreehandOptions {
+                frame: FrameChoice::Anchors,
+                max_iterations: iterations,
+                ..FreehandOptions::default()
+            },
+        )
+        .expect("exactly anchored fit");
+        // The nominal frame with its scale free too (a similarity onto the layout instead of
+        // the rigid motion), to show what freeing the scale does.
+        let mut scaled = fit.result.clone();
+        let (from, to): (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = scaled
+            .sensors
+            .iter()
+            .zip(&rig.sensors)
+            .map(|(s, n)| (s.position_m, n.position_m))
+            .unzip();
+        apply_frame(&mut scaled, &rig, &similarity(&from, &to));
         // The same fit in the best frame there is, the similarity onto the true sensors: what
         // the fit resolves apart from where its frame sits.
         let truth = VirtualRig::new(rig.clone(), config(seed, 0))
@@ -160,12 +185,14 @@ fn main() {
             fit.result.array_model(),
             anchored.result.array_model(),
             best.array_model(),
+            scaled.array_model(),
+            exactly_anchored.result.array_model(),
         ];
         let on_platform: Vec<f64> = models
             .iter()
             .map(|m| held_out_mm(&rig, m, &platform_captures))
             .collect();
-        let on_volume: Vec<f64> = models
+        let on_volume: Vec<f64> = models[..4]
             .iter()
             .map(|m| held_out_mm(&rig, m, &captures))
             .collect();
@@ -173,25 +200,30 @@ fn main() {
             on_platform[1] / on_platform[0],
             on_platform[2] / on_platform[0],
             on_platform[3] / on_platform[0],
+            on_platform[5] / on_platform[0],
         ));
         println!(
-            "{seed:4}  {kept:4}  {:11.3}  {:16.3}  {:10.3}  {:13.3}  | {:24.3}  {:16.3}  {:10.3}  {:13.3}   {}",
+            "{seed:4}  {kept:4}  {:11.3}  {:16.3}  {:21.3}  {:10.3}  {:16.3}  {:13.3}  | {:24.3}  {:16.3}  {:10.3}  {:13.3}   {}; {}",
             on_platform[0],
             on_platform[1],
+            on_platform[4],
             on_platform[2],
+            on_platform[5],
             on_platform[3],
             on_volume[0],
             on_volume[1],
             on_volume[2],
             on_volume[3],
-            fit.frame_description()
+            fit.frame_description(),
+            anchored.frame_description()
         );
     }
     let worst_nominal = ratios.iter().map(|r| r.0).fold(0.0, f64::max);
     let worst_anchor = ratios.iter().map(|r| r.1).fold(0.0, f64::max);
     let worst_true = ratios.iter().map(|r| r.2).fold(0.0, f64::max);
+    let worst_exact = ratios.iter().map(|r| r.3).fold(0.0, f64::max);
     println!(
-        "worst ratio freehand / platform on the platform's held-out poses: nominal frame {worst_nominal:.2}, anchors {worst_anchor:.2}, true frame {worst_true:.2} (target ≤ 2)"
+        "worst ratio freehand / platform on the platform's held-out poses: nominal frame {worst_nominal:.2}, anchors {worst_anchor:.2}, anchors logged exactly {worst_exact:.2}, true frame {worst_true:.2} (target ≤ 2)"
     );
 
     println!(

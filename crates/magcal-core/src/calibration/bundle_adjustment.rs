@@ -261,6 +261,9 @@ struct Problem<'a> {
     /// Each pose's holder frame when the input gives one (a mount's roll, an orientation's
     /// own tilt: [`super::HolderPlan`]); empty or `None`: the shortest rotation, as before.
     frames: Vec<Option<nalgebra::Rotation3<f64>>>,
+    /// Each pose's own prior tolerance when the input gives one ([`super::PoseTolerance`]);
+    /// empty or `None`: the options' placement tolerance.
+    tolerances: Vec<Option<super::PoseTolerance>>,
     strength_tm3: f64,
     options: BundleOptions,
     /// Which unknowns every solve eliminates; `None`: by size ([`Elimination::for_size`]).
@@ -334,13 +337,26 @@ impl Problem<'_> {
         }
     }
 
+    /// Pose `p`'s prior σ: its own tolerance, else the placement tolerance (position, angle).
+    fn prior_sigmas(&self, p: usize) -> (f64, f64) {
+        match self.tolerances.get(p).copied().flatten() {
+            Some(t) => (t.position_m, t.angle_rad),
+            None => (self.options.prior_position_m, self.options.prior_angle_rad),
+        }
+    }
+
+    /// Whether pose `p` was placed on the fixture (its prior is the placement tolerance).
+    fn placed(&self, p: usize) -> bool {
+        self.tolerances.get(p).copied().flatten().is_none()
+    }
+
     /// Prior residuals of one pose, already divided by their σ: position (3), direction (2).
     /// The direction is expected along the magnetisation axis `axis` turned with the holder.
     fn prior_residuals(&self, p: usize, pose: &PoseState, axis: &MagnetAxis) -> [f64; 5] {
-        let dp = (pose.position_m - self.nominal[p].position_m) / self.options.prior_position_m;
+        let (sp, sa) = self.prior_sigmas(p);
+        let dp = (pose.position_m - self.nominal[p].position_m) / sp;
         let expected = self.expected_direction(p, axis);
-        let dh = self.nominal_tangent[p].transpose() * (pose.direction - expected)
-            / self.options.prior_angle_rad;
+        let dh = self.nominal_tangent[p].transpose() * (pose.direction - expected) / sa;
         [dp.x, dp.y, dp.z, dh.x, dh.y]
     }
 
@@ -543,9 +559,8 @@ impl Problem<'_> {
             v.fill_upper_triangle_with_lower_triangle();
         }
         // The prior.
-        let sp = self.options.prior_position_m;
-        let sa = self.options.prior_angle_rad;
         for (p, pose) in poses.iter().enumerate() {
+            let (sp, sa) = self.prior_sigmas(p);
             let z = self.prior_residuals(p, pose, axis);
             let d_dir = self.nominal_tangent[p].transpose() * tangents[p] / sa;
             // The expected direction moves with the magnet axis: d residual / d tilt.
@@ -1358,6 +1373,10 @@ impl<'a> Problem<'a> {
                 .iter()
                 .map(|&i| input.holder.pose_frames.get(i).copied().flatten())
                 .collect(),
+            tolerances: used_poses
+                .iter()
+                .map(|&i| input.pose_tolerances.get(i).copied().flatten())
+                .collect(),
             nominal,
             strength_tm3,
             options,
@@ -1720,8 +1739,9 @@ fn placement_estimate(
     let (_, dp) = Problem::scales(lin);
     let (mut position_sum, mut angle_sum, mut n) = (0.0, 0.0, 0usize);
     for (p, pose) in poses.iter().enumerate() {
+        // A pose with its own tolerance says nothing of the fixture's.
         let trusted = weights.prior[p].iter().all(|&w| w >= REPORT_PRIOR_WEIGHT);
-        if !trusted {
+        if !trusted || !problem.placed(p) {
             continue;
         }
         let deviation = pose.position_m - problem.nominal[p].position_m;
@@ -2125,6 +2145,7 @@ mod tests {
             nominal: vec![pose; np],
             nominal_tangent: vec![tangent_basis(&pose.direction); np],
             frames: Vec::new(),
+            tolerances: Vec::new(),
             strength_tm3: 1e-7,
             options: BundleOptions::default(),
             elimination: None,

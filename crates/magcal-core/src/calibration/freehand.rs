@@ -6,17 +6,21 @@
 //! prior about the initial poses. The data cannot see where the whole picture sits: turning,
 //! shifting or (for a point dipole, whose field falls as 1/R³, with the gains free) scaling
 //! every sensor and pose together explains the readings as well. That frame is fixed
-//! explicitly afterwards, by the similarity transform that puts the fit onto a reference:
-//! the rig's nominal layout, the anchor poses placed on the platform, or an earlier bundle's
-//! sensors. The magnet's known moment fixes the gains' scale only together with that frame.
-
+//! explicitly, and said:
+//!
+//! - by anchor poses, the magnet placed on the platform at a few known poses: inside the fit,
+//!   each anchor held to its placed pose by the platform's tolerance exactly as a platform
+//!   pose is, the freehand poses free; nothing is transformed afterwards;
+//! - by the rig's nominal layout: after the fit, the rigid motion that puts the fitted sensors'
+//!   positions nearest the nominal ones (their mean place and turn), the shape left as fitted;
+//! - by an earlier bundle's sensors (held): after the fit, the similarity onto them.
 use std::ops::ControlFlow;
 
 use nalgebra::{Matrix3, Vector3};
 
 use crate::calibration::{
     BundleOptions, CalibrationError, CalibrationInput, CalibrationResult, FitOptions, Method,
-    ParameterStd, SensorParams, calibrate,
+    ParameterStd, PoseTolerance, SensorParams, calibrate,
 };
 use crate::captures::{Capture, CaptureSet};
 use crate::localization::{LocateOptions, RawLocator};
@@ -55,11 +59,13 @@ pub enum FreehandFitError {
 /// How the frame the data cannot see is fixed.
 #[derive(Debug, Clone, PartialEq)]
 pub enum FrameChoice {
-    /// The sensors' fitted positions put as near as a similarity can to the rig's nominal
-    /// ones (the technician's drawing, its scatter averaged over the array).
+    /// The sensors' fitted positions put as near as a rigid motion can to the rig's nominal
+    /// ones (the technician's drawing, its scatter averaged over the array: the frame carries
+    /// the mean of the mounting errors).
     NominalLayout,
     /// The `pose` rows of the captures (the magnet placed on the platform at known poses, at
-    /// least 3 not on one line) put as near as a similarity can to their nominal positions.
+    /// least 3 not on one line) held in the fit at their placed poses by the platform's
+    /// tolerance ([`FreehandOptions::anchor_tolerance`]).
     Anchors,
     /// The sensors put as near as a similarity can to these (an earlier bundle's), rig order.
     HeldSensors {
@@ -87,6 +93,9 @@ pub struct FreehandOptions {
     pub prior_position_m: f64,
     /// Prior σ of a pose's direction about the located one.
     pub prior_angle_rad: f64,
+    /// Prior σ of an anchor about its placed pose: the platform's tolerance, as a platform
+    /// pose has in the bundle adjustment (its default, [`BundleOptions`]).
+    pub anchor_tolerance: PoseTolerance,
     /// Frames whose nominal fix leaves more than this share of the signal unexplained are not
     /// used (a blur the recorder let through, a second magnet).
     pub max_relative_residual: f64,
@@ -103,6 +112,10 @@ impl Default for FreehandOptions {
             frame: FrameChoice::NominalLayout,
             prior_position_m: 0.05,
             prior_angle_rad: 30f64.to_radians(),
+            anchor_tolerance: PoseTolerance {
+                position_m: BundleOptions::default().prior_position_m,
+                angle_rad: BundleOptions::default().prior_angle_rad,
+            },
             max_relative_residual: 0.5,
             max_iterations: 50,
             initial_model: None,
@@ -110,7 +123,8 @@ impl Default for FreehandOptions {
     }
 }
 
-/// The similarity x ↦ s R x + t that fixed the frame, and how well the reference fitted.
+/// The similarity x ↦ s R x + t (s = 1: a rigid motion) that fixed the frame after the fit,
+/// and how well the reference fitted.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameTransform {
     pub rotation: Matrix3<f64>,
@@ -143,6 +157,16 @@ pub struct PoseSpread {
     pub direction_mean_length: f64,
 }
 
+/// How the frame was fixed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FrameFix {
+    /// Inside the fit, by the anchors' priors; how far the fitted anchors sit from where they
+    /// were placed (the check that they agree with the rest of the data).
+    InFit { residual_rms_m: f64, points: usize },
+    /// After the fit, by this transform.
+    Transform(FrameTransform),
+}
+
 #[derive(Debug, Clone)]
 pub struct FreehandFit {
     /// The fit in the chosen frame (sensors, refined poses: freehand frames then anchors).
@@ -155,24 +179,42 @@ pub struct FreehandFit {
     pub anchors: usize,
     pub spread: PoseSpread,
     pub frame: FrameChoice,
-    pub transform: FrameTransform,
+    pub fix: FrameFix,
 }
 
 impl FreehandFit {
-    /// "frame: nominal layout (similarity: 0.42°, 1.3 mm, scale 1.0021; sensors 2.9 mm rms
-    /// from it)".
+    /// "frame: nominal layout (rigid motion 0.42°, 1.3 mm; its 32 points 10.4 mm rms from
+    /// the fit)" or "frame: 3 anchor poses (held in the fit at the platform's tolerance; they
+    /// sit 0.31 mm rms from where they were placed)".
     pub fn frame_description(&self) -> String {
-        let t = &self.transform;
-        format!(
-            "frame: {} (similarity {:.2}°, {:.1} mm, scale {:.4}; its {} points {:.2} mm rms \
-             from the fit)",
-            self.frame.describe(self.anchors),
-            t.angle_rad().to_degrees(),
-            t.translation_m.norm() * 1e3,
-            t.scale,
-            t.points,
-            t.residual_rms_m * 1e3
-        )
+        let name = self.frame.describe(self.anchors);
+        match &self.fix {
+            FrameFix::InFit {
+                residual_rms_m,
+                points,
+            } => format!(
+                "frame: {name} (held in the fit at the platform's tolerance; the {points} sit \
+                 {:.2} mm rms from where they were placed)",
+                residual_rms_m * 1e3
+            ),
+            FrameFix::Transform(t) => format!(
+                "frame: {name} ({} {:.2}°, {:.1} mm{}; its {} points {:.2} mm rms from the fit)",
+                if t.scale == 1.0 {
+                    "rigid motion"
+                } else {
+                    "similarity"
+                },
+                t.angle_rad().to_degrees(),
+                t.translation_m.norm() * 1e3,
+                if t.scale == 1.0 {
+                    String::new()
+                } else {
+                    format!(", scale {:.4}", t.scale)
+                },
+                t.points,
+                t.residual_rms_m * 1e3
+            ),
+        }
     }
 
     /// One line per finding for the summary: poses, spread, frame.
@@ -320,12 +362,21 @@ pub fn calibrate_freehand(
         }
         _ => {}
     }
-    let input = CalibrationInput::from_captures(rig, &set)?;
+    let mut input = CalibrationInput::from_captures(rig, &set)?;
+    // The freehand poses' own loose prior about where the nominal model located them; the
+    // anchors keep the bundle options' prior, the platform's tolerance.
+    let loose = PoseTolerance {
+        position_m: options.prior_position_m,
+        angle_rad: options.prior_angle_rad,
+    };
+    let anchored = options.frame == FrameChoice::Anchors;
+    input.pose_tolerances = vec![Some(loose); is_anchor.len()];
     let fit_options = FitOptions {
         method: Method::Bundle,
         bundle: BundleOptions {
-            prior_position_m: options.prior_position_m,
-            prior_angle_rad: options.prior_angle_rad,
+            prior_position_m: options.anchor_tolerance.position_m,
+            prior_angle_rad: options.anchor_tolerance.angle_rad,
+            // A few anchors cannot tell the platform's scatter; its tolerance is given.
             estimate_placement: false,
             estimate_magnet_axis: false,
             max_iterations: options.max_iterations,
@@ -334,27 +385,75 @@ pub fn calibrate_freehand(
         ..FitOptions::default()
     };
     let mut result = calibrate(&input, &fit_options, &mut |_| ControlFlow::Continue(()))?;
-    let (from, to): (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = match &options.frame {
-        FrameChoice::NominalLayout => result
-            .sensors
-            .iter()
-            .zip(&rig.sensors)
-            .filter(|(s, _)| s.fitted)
-            .map(|(s, n)| (s.position_m, n.position_m))
-            .unzip(),
-        FrameChoice::HeldSensors { positions_m, .. } => result
-            .sensors
-            .iter()
-            .zip(positions_m)
-            .filter(|(s, _)| s.fitted)
-            .map(|(s, p)| (s.position_m, *p))
-            .unzip(),
-        FrameChoice::Anchors => result
+    if anchored {
+        // The fit with every pose free settles the shape; the similarity that takes its
+        // anchors onto where they were placed brings its poses near the anchors' frame, and
+        // the fit runs again from there with the anchors held at the platform's tolerance
+        // (the frame's slow gauge modes are not left for the iterations to walk).
+        let (from, to): (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = result
             .refined_poses
             .iter()
             .filter(|p| is_anchor.get(p.index).copied().unwrap_or(false))
             .map(|p| (p.pose.position_m, p.nominal.position_m))
-            .unzip(),
+            .unzip();
+        if from.len() < 3 {
+            return Err(FreehandFitError::Frame {
+                frame: "anchor poses",
+                needed: "at least 3 used in the fit",
+                got: from.len(),
+            });
+        }
+        let start = similarity(&from, &to);
+        for p in &result.refined_poses {
+            if !is_anchor.get(p.index).copied().unwrap_or(false)
+                && let Some(obs) = input.poses.get_mut(p.index)
+            {
+                obs.pose = MagnetPose::new(
+                    start.apply(&p.pose.position_m),
+                    start.rotation * p.pose.direction,
+                );
+            }
+        }
+        input.pose_tolerances = is_anchor
+            .iter()
+            .map(|&anchor| (!anchor).then_some(loose))
+            .collect();
+        result = calibrate(&input, &fit_options, &mut |_| ControlFlow::Continue(()))?;
+    }
+    let anchor_pairs = || -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
+        result
+            .refined_poses
+            .iter()
+            .filter(|p| is_anchor.get(p.index).copied().unwrap_or(false))
+            .map(|p| (p.pose.position_m, p.nominal.position_m))
+            .unzip()
+    };
+    let (from, to, with_scale): (Vec<Vector3<f64>>, Vec<Vector3<f64>>, bool) = match &options.frame
+    {
+        FrameChoice::NominalLayout => {
+            let (from, to) = result
+                .sensors
+                .iter()
+                .zip(&rig.sensors)
+                .filter(|(s, _)| s.fitted)
+                .map(|(s, n)| (s.position_m, n.position_m))
+                .unzip();
+            (from, to, true)
+        }
+        FrameChoice::HeldSensors { positions_m, .. } => {
+            let (from, to) = result
+                .sensors
+                .iter()
+                .zip(positions_m)
+                .filter(|(s, _)| s.fitted)
+                .map(|(s, p)| (s.position_m, *p))
+                .unzip();
+            (from, to, true)
+        }
+        FrameChoice::Anchors => {
+            let (from, to) = anchor_pairs();
+            (from, to, false)
+        }
     };
     if from.len() < 3 {
         return Err(FreehandFitError::Frame {
@@ -363,8 +462,28 @@ pub fn calibrate_freehand(
             got: from.len(),
         });
     }
-    let transform = similarity(&from, &to);
-    apply_frame(&mut result, rig, &transform);
+    let fix = if options.frame == FrameChoice::Anchors {
+        let n = from.len() as f64;
+        let rms = (from
+            .iter()
+            .zip(&to)
+            .map(|(a, b)| (a - b).norm_squared())
+            .sum::<f64>()
+            / n)
+            .sqrt();
+        FrameFix::InFit {
+            residual_rms_m: rms,
+            points: from.len(),
+        }
+    } else {
+        let transform = if with_scale {
+            similarity(&from, &to)
+        } else {
+            rigid(&from, &to)
+        };
+        apply_frame(&mut result, rig, &transform);
+        FrameFix::Transform(transform)
+    };
     let used: Vec<MagnetPose> = located.iter().flatten().copied().collect();
     Ok(FreehandFit {
         spread: spread_of(&used),
@@ -374,12 +493,21 @@ pub fn calibrate_freehand(
         poses_used,
         anchors: anchors.len(),
         frame: options.frame.clone(),
-        transform,
+        fix,
     })
+}
+
+/// The rigid motion R x + t nearest (least squares) to taking `from` onto `to`.
+pub fn rigid(from: &[Vector3<f64>], to: &[Vector3<f64>]) -> FrameTransform {
+    umeyama(from, to, false)
 }
 
 /// The similarity s R x + t nearest (least squares) to taking `from` onto `to` (Umeyama 1991).
 pub fn similarity(from: &[Vector3<f64>], to: &[Vector3<f64>]) -> FrameTransform {
+    umeyama(from, to, true)
+}
+
+fn umeyama(from: &[Vector3<f64>], to: &[Vector3<f64>], with_scale: bool) -> FrameTransform {
     let n = from.len().max(1) as f64;
     let mx = from.iter().sum::<Vector3<f64>>() / n;
     let my = to.iter().sum::<Vector3<f64>>() / n;
@@ -400,7 +528,11 @@ pub fn similarity(from: &[Vector3<f64>], to: &[Vector3<f64>]) -> FrameTransform 
     let s_mat = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d));
     let rotation = u * s_mat * v_t;
     let trace = (Matrix3::from_diagonal(&svd.singular_values) * s_mat).trace();
-    let scale = if var_x > 0.0 { trace / var_x } else { 1.0 };
+    let scale = if with_scale && var_x > 0.0 {
+        trace / var_x
+    } else {
+        1.0
+    };
     let translation_m = my - scale * rotation * mx;
     let mut t = FrameTransform {
         rotation,

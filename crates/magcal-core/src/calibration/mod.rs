@@ -172,6 +172,19 @@ pub struct CalibrationInput {
     pub offsets: OffsetsPlan,
     /// How each pose's holder sits (declared mount rolls); the default: every mount alike.
     pub holder: HolderPlan,
+    /// Each pose's own prior tolerance about its nominal pose, index as `poses`; empty, or
+    /// `None` for a pose: the fixture's placement tolerance (the bundle options'). A pose not
+    /// placed on the platform (a freehand frame, its nominal pose only where the nominal model
+    /// located it) has its own, loose one (SPEC §6.2).
+    pub pose_tolerances: Vec<Option<PoseTolerance>>,
+}
+
+/// A prior σ about a pose's nominal place: per position coordinate and per direction
+/// component.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseTolerance {
+    pub position_m: f64,
+    pub angle_rad: f64,
 }
 
 /// How the magnet sits in each pose's holder (SPEC §6.1, "Mounts that differ").
@@ -330,6 +343,7 @@ impl CalibrationInput {
                 ..OffsetsPlan::default()
             },
             holder: HolderPlan::default(),
+            pose_tolerances: Vec::new(),
         };
         input.validate()?;
         Ok(input)
@@ -377,6 +391,20 @@ impl CalibrationInput {
         for &id in &self.excluded_sensors {
             if self.nominal.sensor_index(id).is_none() {
                 return Err(CalibrationError::UnknownSensor(id));
+            }
+        }
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        for (i, t) in self.pose_tolerances.iter().enumerate() {
+            if let Some(t) = t
+                && !(positive(t.position_m) && positive(t.angle_rad))
+            {
+                return Err(invalid(
+                    format!("pose_tolerances[{i}]"),
+                    format!(
+                        "must be positive numbers, got {} m and {} rad",
+                        t.position_m, t.angle_rad
+                    ),
+                ));
             }
         }
         self.offsets.check(self.poses.len())?;

@@ -3,7 +3,9 @@
 //! --example freehand_figures`).
 
 use magcal_core::bundle::CalibrationBundle;
-use magcal_core::calibration::freehand::{FrameChoice, FreehandOptions, calibrate_freehand};
+use magcal_core::calibration::freehand::{
+    FrameChoice, FrameFix, FreehandOptions, calibrate_freehand,
+};
 use magcal_core::calibration::{CalibrationInput, FitOptions, calibrate};
 use magcal_core::captures::{Capture, CaptureSet};
 use magcal_core::change_check::{ArrayVerdict, CheckOptions, Verdict, check_against_bundle};
@@ -265,4 +267,84 @@ fn the_change_check_names_a_moved_sensor_and_a_changed_gain_and_passes_an_unchan
         "{}",
         report.sensors[11].describe()
     );
+}
+
+/// Anchors logged where they really are hold the frame inside the fit: the sensors come out
+/// where the truth has them with no transform after the fit, and the fit says it was held so.
+#[test]
+fn anchors_hold_the_frame_inside_the_fit() {
+    let rig = cylinder_rig();
+    let seed = 4;
+    let config = SimConfig {
+        seed,
+        ..SimConfig::default()
+    };
+    let mut captures = recording(&rig, seed, 25.0, 0, None);
+    let mut vr = magcal_core::simulator::VirtualRig::new(rig.clone(), config.clone());
+    for (p, d) in [
+        (Vector3::new(-0.06, 0.10, 0.0), Vector3::x()),
+        (Vector3::new(0.06, 0.18, 0.06), Vector3::y()),
+        (Vector3::new(0.0, 0.25, -0.06), Vector3::z()),
+    ] {
+        let placed = magcal_core::physics::MagnetPose::new(p, d);
+        let actual = vr.place_magnet(Some(placed)).unwrap();
+        let c = vr.capture(StepKind::Pose, Some(placed), 50);
+        captures
+            .captures
+            .insert(1, magcal_core::freehand_path::with_true_pose(&c, actual));
+    }
+    let truth = vr.truth().array_model();
+    let fit = calibrate_freehand(
+        &rig,
+        &captures,
+        &FreehandOptions {
+            frame: FrameChoice::Anchors,
+            ..FreehandOptions::default()
+        },
+    )
+    .unwrap();
+    let description = fit.frame_description();
+    assert!(
+        matches!(fit.fix, FrameFix::InFit { points: 3, .. }),
+        "{description}"
+    );
+    assert!(description.contains("held in the fit"), "{description}");
+    let error = position_error_rms_mm(&fit.result.array_model(), &truth);
+    assert!(
+        error < 0.3,
+        "sensors {error} mm rms from the truth; {description}"
+    );
+    // The same anchors loose (the nominal layout's frame) leave the sensors millimetres off.
+    let loose = calibrate_freehand(&rig, &captures, &FreehandOptions::default()).unwrap();
+    let loose_error = position_error_rms_mm(&loose.result.array_model(), &truth);
+    assert!(
+        loose_error > 3.0 * error,
+        "{loose_error} mm by the nominal layout"
+    );
+}
+
+/// A pose's own tolerance must be a positive number; the error names which pose.
+#[test]
+fn a_pose_tolerance_that_is_not_positive_is_refused() {
+    let rig = cylinder_rig();
+    let sim = simulate_session(
+        &rig,
+        &Protocol::default_protocol(),
+        &SimConfig {
+            frames_per_step: Some(5),
+            ..SimConfig::default()
+        },
+    );
+    let mut input = CalibrationInput::from_captures(&rig, &sim.captures).unwrap();
+    input.pose_tolerances = vec![None; input.poses.len()];
+    input.pose_tolerances[7] = Some(magcal_core::calibration::PoseTolerance {
+        position_m: 0.0,
+        angle_rad: 0.1,
+    });
+    let err = calibrate(&input, &FitOptions::default(), &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("pose_tolerances[7]"), "{err}");
 }
