@@ -66,6 +66,30 @@ pub struct Args {
     /// the same input (by default it is then kept, not made active; SPEC §13.1).
     #[arg(long)]
     pub make_active: bool,
+    /// A freehand session's frame (SPEC §6.2): nominal (the rig's layout), anchors (its `pose`
+    /// rows, placed on the platform) or bundle:PATH (that bundle's sensors held). Default:
+    /// anchors when the recording has at least 3, else nominal. Only for freehand sessions.
+    #[arg(long, value_parser = frame_arg)]
+    pub frame: Option<FrameArg>,
+}
+
+/// `--frame`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameArg {
+    Nominal,
+    Anchors,
+    Bundle(PathBuf),
+}
+
+fn frame_arg(text: &str) -> Result<FrameArg, String> {
+    match text {
+        "nominal" => Ok(FrameArg::Nominal),
+        "anchors" => Ok(FrameArg::Anchors),
+        _ => match text.strip_prefix("bundle:") {
+            Some(path) if !path.is_empty() => Ok(FrameArg::Bundle(PathBuf::from(path))),
+            _ => Err("expected nominal, anchors or bundle:PATH".into()),
+        },
+    }
 }
 
 /// Most iterations `--iterations` accepts (the core's limit).
@@ -153,6 +177,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     magcal_core::atomic_file::refuse_overwriting_inputs(&args.out, &inputs)?;
     let mut input = input::load(&args.input, args.rig.as_deref())?;
+    let freehand = input
+        .session
+        .as_ref()
+        .is_some_and(|s| s.protocol.freehand.is_some());
+    if freehand {
+        return run_freehand(&args, input);
+    }
+    if args.frame.is_some() {
+        anyhow::bail!(
+            "--frame is for freehand sessions; {} has its poses from the platform",
+            input.description
+        );
+    }
     // A session keeps the fit: if a window holds the session, say so now rather than after the
     // fit (the lock is taken again, briefly, around the writes at the end).
     let keeps_fit = input.session.is_some() && args.rig.is_none();
@@ -356,6 +393,104 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             session.dir().join(&record.file).display()
         )?;
     }
+    Ok(())
+}
+
+/// `magcal fit` of a freehand session (SPEC §6.2): the poses estimated with the sensors, the
+/// frame fixed as `--frame` says; the bundle kept in the session's fits like any fit.
+fn run_freehand(args: &Args, mut input: input::Input) -> anyhow::Result<()> {
+    use magcal_core::calibration::freehand::{self, FrameChoice, FreehandOptions};
+    if args.rig.is_some() {
+        anyhow::bail!("--rig: a freehand session is fitted with its own rig");
+    }
+    let Some(session) = input.session.as_mut() else {
+        anyhow::bail!("{}: a freehand fit needs a session", input.description);
+    };
+    input::check_session_files(session, true)?;
+    lock_session(session)?;
+    session.release_lock();
+    let captures = session.effective_captures();
+    let frame = match &args.frame {
+        None => freehand::default_frame(&captures),
+        Some(FrameArg::Nominal) => FrameChoice::NominalLayout,
+        Some(FrameArg::Anchors) => FrameChoice::Anchors,
+        Some(FrameArg::Bundle(path)) => {
+            let held = magcal_core::bundle::CalibrationBundle::load(path)?;
+            held.check_rig(&session.rig, &path.display().to_string())?;
+            FrameChoice::HeldSensors {
+                positions_m: held.sensors.iter().map(|s| s.position_m).collect(),
+                name: path.display().to_string(),
+            }
+        }
+    };
+    let options = FreehandOptions {
+        frame,
+        ..FreehandOptions::default()
+    };
+    eprintln!(
+        "magcal: freehand fit of {}: locating the frames, then the bundle adjustment",
+        input.description
+    );
+    let fit = freehand::calibrate_freehand(&session.rig, &captures, &options)
+        .with_context(|| format!("fitting {}", input.description))?;
+    let bundle = fit
+        .bundle(&session.rig, &captures)
+        .with_context(|| format!("fitting {}: no bundle written", input.description))?;
+    lock_session(session)?;
+    let summary = output::Printer::beside(&args.out);
+    if output::is_stdout(&args.out) {
+        bundle.validate("the bundle")?;
+        output::write_whole(&args.out, bundle.to_toml_string().as_bytes())?;
+    } else {
+        bundle.save(&args.out)?;
+    }
+    let activation = if args.make_active {
+        magcal_core::fit_choice::Activation::Operator
+    } else {
+        magcal_core::fit_choice::Activation::ByRule
+    };
+    let before = session.warnings.len();
+    let (record, choice) = session
+        .save_fit_chosen(&bundle, "magcal fit", activation)
+        .with_context(|| format!("keeping the fit in {}", input.description))?;
+    session
+        .save_fit_history(record.id, &fit.result.history)
+        .with_context(|| format!("keeping the fit's history in {}", input.description))?;
+    session.release_lock();
+    for w in &session.warnings[before..] {
+        eprintln!("magcal: warning: {w}");
+    }
+    let unit = magcal_core::display_unit::DisplayUnit::of_rig(&session.rig);
+    let fitted = fit.result.sensors.iter().filter(|s| s.fitted).count();
+    outln!(summary; "input       {}", input.description)?;
+    outln!(summary;
+        "method      freehand ({}, poses estimated; {fitted} sensors fitted of {})",
+        fit.result.method,
+        fit.result.sensors.len()
+    )?;
+    outln!(summary;
+        "misfit      {} rms overall (the solver's at its solution)",
+        unit.format(fit.result.rms_counts(), 3)
+    )?;
+    for line in fit.summary_lines() {
+        let (head, rest) = line.split_once(": ").unwrap_or(("", line.as_str()));
+        outln!(summary; "{head:<11} {rest}")?;
+    }
+    for line in fit.sensor_uncertainty_lines() {
+        outln!(summary; "            {line}")?;
+    }
+    outln!(summary; "bundle      {}", output::describe(&args.out))?;
+    let status = match &choice {
+        magcal_core::fit_choice::Choice::Active { why } => format!("active: {why}"),
+        magcal_core::fit_choice::Choice::Kept { reason } => {
+            format!("{reason}; --make-active makes it the active fit")
+        }
+    };
+    outln!(summary;
+        "session     kept as fit {} in {} ({status})",
+        record.id,
+        session.dir().join(&record.file).display()
+    )?;
     Ok(())
 }
 

@@ -191,3 +191,95 @@ fn record_keeps_a_freehand_step_headlessly_and_files_each_capture() {
     let added = rows(&session) - before;
     assert!((20..=31).contains(&added), "{added} rows added: {text}");
 }
+
+#[test]
+fn fit_of_a_freehand_session_keeps_a_bundle_that_names_its_frame_and_health_names_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("hand");
+    let (ok, _, err) = magcal(&[
+        "simulate",
+        "--freehand",
+        "15",
+        "--seed",
+        "4",
+        "--test-poses",
+        "0",
+        "--out",
+        session.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    // The simulated recording has no anchors: asking for them is refused, naming them.
+    let refused = tmp.path().join("refused.toml");
+    let (ok, _, err) = magcal(&[
+        "fit",
+        session.to_str().unwrap(),
+        "--frame",
+        "anchors",
+        "--out",
+        refused.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("anchor poses") && err.contains("got 0"),
+        "{err}"
+    );
+    assert!(!refused.exists());
+    // Without anchors the default frame is the nominal layout.
+    let out = tmp.path().join("hand.toml");
+    let (ok, text, err) = magcal(&[
+        "fit",
+        session.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    for line in [
+        "method      freehand",
+        "poses       ",
+        "spread      ",
+        "uncertainty 32 sensors",
+        "sensor 32: position ±",
+        "frame       nominal layout (similarity",
+        "session     kept as fit 1",
+    ] {
+        assert!(text.contains(line), "{line:?} missing:\n{text}");
+    }
+    let bundle = magcal_core::bundle::CalibrationBundle::load(&out).unwrap();
+    assert_eq!(bundle.frame.as_deref(), Some("nominal layout"));
+    assert!(bundle.sensors.iter().all(|s| s.std.is_some()));
+    let index = std::fs::read_to_string(session.join("fits/index.toml")).unwrap();
+    assert!(index.contains("frame = \"nominal layout\""), "{index}");
+    // The fit is the session's current one (its digest is the recording's).
+    let opened = magcal_core::session::Session::open(&session).unwrap();
+    assert_eq!(opened.fit_is_current(1), Some(true));
+    // Health checks the captures against it and names its frame.
+    let (ok, text, err) = magcal(&["health", session.to_str().unwrap()]);
+    assert!(
+        ok && text.contains("Checked against: the session's fit 1")
+            && text.contains("(freehand, frame: nominal layout)"),
+        "{ok} {text}\n{err}"
+    );
+    // --frame is a freehand session's: a platform session refuses it.
+    let platform = tmp.path().join("platform");
+    let (ok, _, err) = magcal(&[
+        "simulate",
+        "--frames",
+        "5",
+        "--test-poses",
+        "0",
+        "--out",
+        platform.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = magcal(&[
+        "fit",
+        platform.to_str().unwrap(),
+        "--frame",
+        "nominal",
+        "--out",
+        tmp.path().join("p.toml").to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("--frame is for freehand sessions"),
+        "{err}"
+    );
+}

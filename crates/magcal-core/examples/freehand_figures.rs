@@ -7,8 +7,8 @@
 //!   simulated arrays.
 //!
 //! `cargo run --release -p magcal-core --example freehand_figures -- [ARRAYS_CALIB] [ARRAYS_CHECK]
-//!
-//! [ITERATIONS]` (defaults 5, 100 and the fit's own).
+//! [ITERATIONS] [ANCHORS]` (defaults 5, 100, the fit's own and 3: three anchors at fixed poses;
+//! more are taken evenly from the platform protocol's poses).
 
 use std::ops::ControlFlow;
 
@@ -104,7 +104,26 @@ fn main() {
         .get(2)
         .copied()
         .unwrap_or(FreehandOptions::default().max_iterations);
+    let anchor_count = args.get(3).copied().unwrap_or(3);
     let rig = cylinder_rig();
+    let anchor_poses: Vec<(Vector3<f64>, Vector3<f64>)> = if anchor_count == 3 {
+        vec![
+            (Vector3::new(-0.06, 0.10, 0.0), Vector3::x()),
+            (Vector3::new(0.06, 0.18, 0.06), Vector3::y()),
+            (Vector3::new(0.0, 0.25, -0.06), Vector3::z()),
+        ]
+    } else {
+        let poses: Vec<MagnetPose> = Protocol::default_protocol()
+            .steps
+            .iter()
+            .filter_map(|s| s.pose)
+            .collect();
+        (0..anchor_count.min(poses.len()))
+            .map(|i| poses[i * poses.len() / anchor_count.max(1)])
+            .map(|p| (p.position_m, p.direction))
+            .collect()
+    };
+    println!("# anchors: {}", anchor_poses.len());
 
     println!("# calibration: 2-minute freehand vs the platform protocol (paper, 99 poses, bundle)");
     println!(
@@ -120,14 +139,7 @@ fn main() {
         // same three logged where they really were (no placement error: the anchors' floor).
         let mut exact = captures.clone();
         let mut vr = VirtualRig::new(rig.clone(), config(seed, 0));
-        for (i, (p, d)) in [
-            (Vector3::new(-0.06, 0.10, 0.0), Vector3::x()),
-            (Vector3::new(0.06, 0.18, 0.06), Vector3::y()),
-            (Vector3::new(0.0, 0.25, -0.06), Vector3::z()),
-        ]
-        .into_iter()
-        .enumerate()
-        {
+        for (i, &(p, d)) in anchor_poses.iter().enumerate() {
             let pose = MagnetPose::new(p, d);
             let actual = vr.place_magnet(Some(pose));
             let capture = vr.capture(StepKind::Pose, Some(pose), 100);

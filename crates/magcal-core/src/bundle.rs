@@ -12,6 +12,8 @@
 //! magnet_axis_tilt_rad = [tx, ty]         # optional: the magnetisation off the holder's axis
 //! adc_max_counts = 65535                  # optional: the readout's top rail
 //! rail_margin_counts = 10                 # optional: readings this close to a rail are clipped
+//! frame = "3 anchor poses"                # optional: a freehand fit (poses unknown, SPEC §6.2):
+//!                                         # what fixed the frame; absent: a platform fit
 //! [magnet]                                # optional: the magnet model the fit used (SPEC §3.1)
 //! shape = "cylinder"                      # "sphere" | "cylinder" | "cuboid"; absent: dipole
 //! diameter_m = 0.01                       # and length_m (cylinder); length_m, width_m,
@@ -207,6 +209,9 @@ pub struct CalibrationBundle {
     /// The tilts above are the fitted model (`holder_model = "per-orientation"`), not only
     /// a diagnostic of a shared fit.
     pub per_orientation: bool,
+    /// A freehand fit's frame, what fixed what the data cannot see ("3 anchor poses",
+    /// "nominal layout", "sensors of B"; SPEC §6.2); `None`: the poses were the platform's.
+    pub frame: Option<String>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -334,6 +339,8 @@ struct BundleFile {
     adc_max_counts: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     rail_margin_counts: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    frame: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     magnet: Option<crate::magnet::MagnetShape>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -713,6 +720,7 @@ impl CalibrationBundle {
             // Kept when they are the model (per orientation) or in rolled mounts' frames.
             orientation_tilts: result.mounts().tilts,
             per_orientation: result.mounts().per_orientation,
+            frame: None,
         }
     }
 
@@ -908,6 +916,7 @@ impl CalibrationBundle {
             magnet_axis_tilt_rad: self.magnet_axis.map(|a| vec![a.tilt.x, a.tilt.y]),
             adc_max_counts: self.readout.map(|r| r.max_counts),
             rail_margin_counts: self.readout.map(|r| r.rail_margin_counts),
+            frame: self.frame.clone(),
             magnet: (!self.magnet.is_dipole()).then_some(self.magnet),
             excluded: self
                 .excluded
@@ -1462,6 +1471,12 @@ impl Validator<'_> {
             offsets,
             orientation_tilts,
             per_orientation,
+            frame: match file.frame {
+                Some(f) if f.trim().is_empty() => {
+                    return Err(self.err("frame", "must name what fixed the frame"));
+                }
+                other => other,
+            },
         })
     }
 
@@ -1532,6 +1547,27 @@ mod tests {
         assert!(text.contains("schema_version = 1") && text.contains("[units]"));
         assert!(text.contains("what = \"sensor\"") && text.contains("position_std_m"));
         assert!(text.contains("(held fixed by the fit)"), "{text}");
+    }
+
+    #[test]
+    fn a_freehand_fits_frame_round_trips_and_old_bundles_have_none() {
+        let (mut bundle, _) = sample();
+        let plain = bundle.to_toml_string();
+        assert!(!plain.contains("frame ="), "{plain}");
+        // A bundle written before the frame was recorded loads as a platform fit.
+        let old = CalibrationBundle::from_toml_str(&plain, "old").unwrap();
+        assert_eq!(old.frame, None);
+        bundle.frame = Some("3 anchor poses".into());
+        let text = bundle.to_toml_string();
+        assert!(text.contains("frame = \"3 anchor poses\""), "{text}");
+        let back = CalibrationBundle::from_toml_str(&text, "b").unwrap();
+        assert_eq!(back.frame.as_deref(), Some("3 anchor poses"));
+        assert_eq!(back, bundle);
+        let blank = text.replace("frame = \"3 anchor poses\"", "frame = \" \"");
+        let err = CalibrationBundle::from_toml_str(&blank, "b.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("b.toml") && err.contains("frame"), "{err}");
     }
 
     #[test]

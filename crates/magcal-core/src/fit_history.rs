@@ -92,6 +92,10 @@ pub struct FitRecord {
     /// active: worse than fit 3 by …"); cleared once the operator makes it active.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub not_made_active: Option<String>,
+    /// A freehand fit's frame, the bundle's `frame` ("3 anchor poses", SPEC §6.2); `None`: a
+    /// fit on the platform's poses (or an index written before this was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame: Option<String>,
 }
 
 impl FitRecord {
@@ -130,7 +134,14 @@ impl FitRecord {
             origin: origin.to_string(),
             excluded: describe_excluded(bundle),
             not_made_active: None,
+            frame: bundle.frame.clone(),
         }
+    }
+
+    /// What fixed the fit's frame, for every screen and report that names a fit: "freehand,
+    /// frame: 3 anchor poses" ([`frame_words`]); `None` for a fit on the platform's poses.
+    pub fn frame_description(&self) -> Option<String> {
+        self.frame.as_deref().map(frame_words)
     }
 
     /// The first 8 hex digits of the input digest: enough to tell inputs apart in a list.
@@ -169,6 +180,9 @@ impl FitRecord {
             time,
             unit.format(self.rms_counts, 3)
         );
+        if let Some(frame) = self.frame_description() {
+            line.push_str(&format!(" · {frame}"));
+        }
         if let Some(e) = self.held_out_error_mm {
             line.push_str(&format!(" · held-out {e:.3} mm"));
         }
@@ -177,6 +191,12 @@ impl FitRecord {
         }
         line
     }
+}
+
+/// "freehand, frame: 3 anchor poses": a freehand fit's frame ([`CalibrationBundle::frame`]) in
+/// the words every fit list, health check and report uses.
+pub fn frame_words(frame: &str) -> String {
+    format!("freehand, frame: {frame}")
 }
 
 /// "sensor 12, channel s03_y, pose 4": what a bundle's fit left out, in its words.

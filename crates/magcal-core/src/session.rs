@@ -1368,7 +1368,21 @@ impl Session {
     /// alone: this handle keeps what it writes as a reopen reads it back (captures as
     /// rounded in `captures.csv`, the rig, protocol and exclusions as parsed from their
     /// files), so the window that captured, a reopen and every command agree.
+    /// A freehand session's is its recording's ([`crate::calibration::freehand::
+    /// recording_digest_hex`]): its poses are estimated, not part of a fit input.
     pub fn input_digest(&self) -> Result<String, SessionError> {
+        if self.protocol.freehand.is_some() {
+            if let Some(d) = self.damaged.first() {
+                return Err(SessionError::Damaged {
+                    path: d.path.clone(),
+                    line: d.line,
+                });
+            }
+            return Ok(crate::calibration::freehand::recording_digest_hex(
+                &self.rig,
+                &self.effective_captures(),
+            ));
+        }
         Ok(self.fit_input(true)?.input.digest_hex())
     }
 }

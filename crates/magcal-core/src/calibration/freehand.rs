@@ -167,6 +167,9 @@ pub enum FrameFix {
     Transform(FrameTransform),
 }
 
+/// A sensor's 1 σ: per position axis (mm), and its largest gain row's relative to the row.
+pub type SensorUncertainty = (Vector3<f64>, f64);
+
 #[derive(Debug, Clone)]
 pub struct FreehandFit {
     /// The fit in the chosen frame (sensors, refined poses: freehand frames then anchors).
@@ -217,9 +220,84 @@ impl FreehandFit {
         }
     }
 
-    /// One line per finding for the summary: poses, spread, frame.
+    /// Each fitted sensor's 1 σ, from the bundle adjustment's covariance (the poses' and, for
+    /// anchors, the frame's uncertainty included): (id, position σ per axis in mm, the largest
+    /// gain row's σ relative to the row). `None` for a sensor not fitted or without one.
+    pub fn sensor_uncertainties(&self) -> Vec<(u32, Option<SensorUncertainty>)> {
+        self.result
+            .sensors
+            .iter()
+            .map(|s| {
+                let std = s.std.filter(|_| s.fitted).map(|d| {
+                    let gain = (0..3)
+                        .map(|a| {
+                            let row = s.gain_counts_per_tesla.row(a).norm();
+                            if row > 0.0 {
+                                d.gain_counts_per_tesla.row(a).norm() / row
+                            } else {
+                                0.0
+                            }
+                        })
+                        .fold(0.0, f64::max);
+                    (d.position_m * 1e3, gain)
+                });
+                (s.id, std)
+            })
+            .collect()
+    }
+
+    /// "sensor 3: position ±0.021, ±0.018, ±0.030 mm; gain ±0.08 %", one per sensor.
+    pub fn sensor_uncertainty_lines(&self) -> Vec<String> {
+        self.sensor_uncertainties()
+            .into_iter()
+            .map(|(id, std)| match std {
+                Some((p, g)) => format!(
+                    "sensor {id}: position ±{:.3}, ±{:.3}, ±{:.3} mm; gain ±{:.2} % (1 σ)",
+                    p.x,
+                    p.y,
+                    p.z,
+                    g * 100.0
+                ),
+                None => format!("sensor {id}: no uncertainty (not fitted)"),
+            })
+            .collect()
+    }
+
+    /// One line per finding for the summary: poses, spread, the sensors' uncertainty, frame.
     pub fn summary_lines(&self) -> Vec<String> {
         let s = self.spread.position_std_m * 1e3;
+        let known: Vec<SensorUncertainty> = self
+            .sensor_uncertainties()
+            .into_iter()
+            .filter_map(|(_, std)| std)
+            .collect();
+        let uncertainty = if known.is_empty() {
+            "uncertainty: none computed".to_string()
+        } else {
+            let position_mm: Vec<f64> = known.iter().map(|(p, _)| p.norm()).collect();
+            let gain: Vec<f64> = known.iter().map(|(_, g)| *g * 100.0).collect();
+            let range = |v: &[f64]| {
+                (
+                    v.iter().cloned().fold(f64::INFINITY, f64::min),
+                    v.iter().cloned().fold(0.0, f64::max),
+                )
+            };
+            let (p_lo, p_hi) = range(&position_mm);
+            let (g_lo, g_hi) = range(&gain);
+            format!(
+                "uncertainty: {} sensors, position {p_lo:.3}–{p_hi:.3} mm, gain {g_lo:.2}–{g_hi:.2} % \
+                 (1 σ, each sensor's below; {})",
+                known.len(),
+                match self.fix {
+                    FrameFix::InFit { .. } => "the frame's own uncertainty included",
+                    // The covariance is the fit's before the transform: the freedom of the
+                    // frame the poses' weak prior leaves is in it.
+                    FrameFix::Transform(_) => {
+                        "with the frame free, as the fit had it before the transform fixed it"
+                    }
+                }
+            )
+        };
         vec![
             format!(
                 "poses: {} of {} freehand frames used{}",
@@ -236,9 +314,75 @@ impl FreehandFit {
                  (0: all round)",
                 s.x, s.y, s.z, self.spread.direction_mean_length
             ),
+            uncertainty,
             self.frame_description(),
         ]
     }
+
+    /// The bundle of this fit of `captures` (the recording it ran on): the fit's, with its
+    /// frame named and the recording's digest as its input's ([`recording_digest_hex`], what
+    /// a session's staleness rule computes of a freehand session).
+    pub fn bundle(
+        &self,
+        rig: &Rig,
+        captures: &CaptureSet,
+    ) -> Result<crate::bundle::CalibrationBundle, crate::bundle::BundleError> {
+        let mut bundle = crate::bundle::CalibrationBundle::from_result(&self.result, &self.input)?;
+        bundle.frame = Some(self.frame.describe(self.anchors));
+        bundle.input_digest = recording_digest_hex(rig, captures);
+        Ok(bundle)
+    }
+}
+
+/// The frame a freehand fit of `captures` takes unless asked (SPEC §6.2): its anchors when it
+/// has at least 3 `pose` rows, else the rig's nominal layout.
+pub fn default_frame(captures: &CaptureSet) -> FrameChoice {
+    let anchors = captures
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Pose && c.pose.is_some())
+        .count();
+    if anchors >= 3 {
+        FrameChoice::Anchors
+    } else {
+        FrameChoice::NominalLayout
+    }
+}
+
+/// SHA-256 (hex) of what a freehand fit depends on: the rig (name, sensors, moment, magnet)
+/// and every capture (kind, pose when logged, counts), in order. The located poses are not in
+/// it: they follow from these.
+pub fn recording_digest_hex(rig: &Rig, captures: &CaptureSet) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(b"magcal-freehand-input-v1");
+    h.update(rig.name.as_bytes());
+    for s in &rig.sensors {
+        h.update(s.id.to_le_bytes());
+        for v in s.position_m.iter().chain(s.axes.iter()) {
+            h.update(v.to_le_bytes());
+        }
+    }
+    h.update(rig.magnet.moment_am2.to_le_bytes());
+    let shape = &rig.magnet.shape;
+    if !shape.is_dipole() {
+        h.update(shape.name().as_bytes());
+        for (_, v) in shape.sizes_m() {
+            h.update(v.to_le_bytes());
+        }
+    }
+    for c in &captures.captures {
+        h.update(c.kind.as_str().as_bytes());
+        if let Some(p) = &c.pose {
+            for v in p.position_m.iter().chain(p.direction.iter()) {
+                h.update(v.to_le_bytes());
+            }
+        }
+        for v in &c.mean_counts {
+            h.update(v.to_le_bytes());
+        }
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Fewest located frames a freehand fit runs on.
@@ -297,6 +441,18 @@ pub fn calibrate_freehand(
         .iter()
         .filter(|c| c.kind == StepKind::Freehand)
         .collect();
+    let placed = captures
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Pose && c.pose.is_some())
+        .count();
+    if options.frame == FrameChoice::Anchors && placed < 3 {
+        return Err(FreehandFitError::Frame {
+            frame: "anchor poses",
+            needed: "at least 3 pose rows",
+            got: placed,
+        });
+    }
     let located = locate_frames(
         rig,
         &nominal,

@@ -460,8 +460,13 @@ impl Fit {
     }
 
     /// The fit stored in a calibration bundle (checked against the rig by the caller with
-    /// [`CalibrationBundle::check_rig`]).
+    /// [`CalibrationBundle::check_rig`]). A freehand fit's source names its frame (SPEC §6.2):
+    /// "bundle x.toml (freehand, frame: 3 anchor poses)".
     pub fn from_bundle(bundle: &CalibrationBundle, source: impl Into<String>) -> Fit {
+        let mut source = source.into();
+        if let Some(frame) = &bundle.frame {
+            source.push_str(&format!(" ({})", crate::fit_history::frame_words(frame)));
+        }
         Fit {
             model: bundle.to_array_model(),
             unfitted_sensors: bundle
@@ -470,7 +475,7 @@ impl Fit {
                 .filter(|s| !s.fitted)
                 .map(|s| s.id)
                 .collect(),
-            source: source.into(),
+            source,
         }
     }
 }
