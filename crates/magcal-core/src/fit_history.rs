@@ -737,6 +737,38 @@ mod tests {
     }
 
     #[test]
+    fn a_freehand_fit_is_listed_with_its_frame_and_a_platform_fit_without() {
+        let mut bundle = demo_bundle();
+        let platform = FitRecord::for_bundle(1, "fits/a.toml".into(), &bundle, "test");
+        assert_eq!(platform.frame_description(), None);
+        assert!(
+            !platform.summary().contains("frame"),
+            "{}",
+            platform.summary()
+        );
+        bundle.frame = Some("3 anchor poses".into());
+        let record = FitRecord::for_bundle(2, "fits/b.toml".into(), &bundle, "test");
+        assert_eq!(
+            record.frame_description().as_deref(),
+            Some("freehand, frame: 3 anchor poses")
+        );
+        assert!(
+            record
+                .summary()
+                .contains("· freehand, frame: 3 anchor poses"),
+            "{}",
+            record.summary()
+        );
+        // The index keeps it; an index written before it was recorded reads as a platform fit.
+        let text = toml::to_string(&record).unwrap();
+        let back: FitRecord = toml::from_str(&text).unwrap();
+        assert_eq!(back, record);
+        let old: FitRecord =
+            toml::from_str(&text.replace("frame = \"3 anchor poses\"\n", "")).unwrap();
+        assert_eq!(old.frame, None);
+    }
+
+    #[test]
     fn adds_from_two_handles_on_one_session_keep_every_fit() {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path();
