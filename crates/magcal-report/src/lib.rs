@@ -660,18 +660,28 @@ pub fn bundle_label(
             f.summary_in(magcal_core::display_unit::DisplayUnit::of_rig(&session.rig)),
             f.file
         ),
-        None => match file {
-            Some((path, _)) => format!(
-                "outside bundle {} ({}, made {}; not a kept fit of the session)",
-                path.display(),
-                bundle.method,
-                bundle.created
-            ),
-            None => format!(
-                "{} bundle made {} (not a kept fit of the session)",
-                bundle.method, bundle.created
-            ),
-        },
+        None => {
+            // A freehand fit's frame, in the words the fit list uses.
+            let method = match bundle.frame.as_deref() {
+                Some(frame) => format!(
+                    "{}, {}",
+                    bundle.method,
+                    magcal_core::fit_history::frame_words(frame)
+                ),
+                None => bundle.method.to_string(),
+            };
+            match file {
+                Some((path, _)) => format!(
+                    "outside bundle {} ({method}, made {}; not a kept fit of the session)",
+                    path.display(),
+                    bundle.created
+                ),
+                None => format!(
+                    "{method} bundle made {} (not a kept fit of the session)",
+                    bundle.created
+                ),
+            }
+        }
     }
 }
 
@@ -971,6 +981,20 @@ mod tests {
         );
         assert!(checks.get() > 250);
         assert!(!out.exists());
+    }
+
+    #[test]
+    fn a_freehand_bundles_label_names_its_frame() {
+        let (_tmp, session, mut bundle, _) = fitted_session();
+        // Not a kept fit of the session: the label is the bundle's own.
+        assert!(!bundle_label(&session, &bundle, None).contains("frame"));
+        bundle.frame = Some("3 anchor poses".into());
+        let label = bundle_label(&session, &bundle, Some((Path::new("hand.toml"), b"x")));
+        assert!(
+            label.contains("freehand, frame: 3 anchor poses") && label.contains("hand.toml"),
+            "{label}"
+        );
+        assert!(bundle_label(&session, &bundle, None).contains("freehand, frame: 3 anchor poses"));
     }
 
     #[test]

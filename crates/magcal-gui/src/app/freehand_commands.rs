@@ -382,7 +382,9 @@ impl Workbench {
         };
         let seconds = run.task.seconds();
         let basis = run.basis;
-        active.freehand.fit = None;
+        let Some(run) = active.freehand.fit.take() else {
+            return;
+        };
         let fit = match result.and_then(|r| r) {
             Ok(fit) => fit,
             Err(e) => {
@@ -392,16 +394,17 @@ impl Workbench {
                 return;
             }
         };
-        let bundle =
-            match magcal_core::bundle::CalibrationBundle::from_result(&fit.result, &fit.input) {
-                Ok(b) => b,
-                Err(e) => {
-                    let line = format!("freehand fit unusable: {:#}", anyhow::Error::new(e));
-                    s.messages.error(line.clone());
-                    active.freehand.fit_summary = vec![line];
-                    return;
-                }
-            };
+        // The core's bundle of a freehand fit: its frame named, the recording's digest (the
+        // command line's `magcal fit` writes the same).
+        let bundle = match fit.bundle(&active.session.rig, &run.captures) {
+            Ok(b) => b,
+            Err(e) => {
+                let line = format!("freehand fit unusable: {:#}", anyhow::Error::new(e));
+                s.messages.error(line.clone());
+                active.freehand.fit_summary = vec![line];
+                return;
+            }
+        };
         let mut lines = vec![format!(
             "freehand fit done in {seconds:.1} s: solver misfit {} rms",
             active.display_unit().format(fit.result.rms_counts(), 2)

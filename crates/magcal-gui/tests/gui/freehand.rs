@@ -425,8 +425,19 @@ fn the_fit_screen_fits_a_freehand_session_with_the_freehand_fit_in_the_chosen_fr
     // It is the session's active fit, kept in its fits/ like any other.
     let fit = active.results.fit.as_ref().expect("an active fit");
     assert_eq!(fit.value.id, Some(1), "{summary}");
+    // Its bundle is the core's bundle of a freehand fit: the frame named, as `magcal fit` writes.
+    assert_eq!(
+        fit.value.bundle.frame.as_deref(),
+        Some("nominal layout"),
+        "{summary}"
+    );
     assert!(Session::open(&session_dir).unwrap().fits().active.is_some());
-    assert!(h.query_by_label_contains("frame: nominal layout").is_some());
+    // Named on the summary and on the fit list's line.
+    assert!(
+        h.query_all_by_label_contains("frame: nominal layout")
+            .count()
+            >= 2
+    );
 }
 
 /// The bundle of a platform calibration of the array with `seed`.
