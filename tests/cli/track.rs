@@ -81,11 +81,27 @@ fn summary_count(stderr: &str, label: &str) -> u64 {
         .unwrap_or_else(|| panic!("no count after {label} in {stderr}"))
 }
 
+/// How long the run took, from the summary ("… frames in 10.0 s: …").
+fn summary_seconds(stderr: &str) -> f64 {
+    let at = stderr
+        .find(" frames in ")
+        .unwrap_or_else(|| panic!("no run length in {stderr}"));
+    stderr[at + " frames in ".len()..]
+        .split(' ')
+        .next()
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no seconds after `frames in` in {stderr}"))
+}
+
 /// Every frame of `seconds` at 100 frames/s gives one fix, in sequence, near the truth.
 fn one_fix_per_frame(seconds: f64) {
     bundle();
-    let (mut dev, port) = device(seconds + 4.0, Some(POSE));
+    // The device outlives the run however slowly `magcal track` starts on a loaded machine
+    // (it is killed at the end).
+    let launched = Instant::now();
+    let (mut dev, port) = device(seconds + 120.0, Some(POSE));
     let out = track(&port, &["--seconds", &seconds.to_string()]);
+    let device_s = launched.elapsed().as_secs_f64();
     let _ = dev.kill();
     let _ = dev.wait();
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -109,11 +125,25 @@ fn one_fix_per_frame(seconds: f64) {
         assert!(error_m < 3e-3, "{error_m} m off: {line}");
         seqs.push(fix["seq"].as_u64().unwrap());
     }
+    // Every frame of the run located: at least the run's 100 frames/s. Frames the device sent
+    // before `magcal track` opened the port wait in the pseudo-terminal and come on top, so
+    // the upper bounds are what the device sent at all and the run's own length.
     let expected = (seconds * 100.0) as usize;
     assert!(
-        seqs.len() + 10 >= expected && seqs.len() <= expected + 10,
+        seqs.len() + 10 >= expected,
         "{} fixes in {seconds} s at 100 frames/s; {stderr}",
         seqs.len()
+    );
+    let sent_at_most = (device_s * 100.0).ceil() as u64 + 1;
+    assert!(
+        seqs.last().is_some_and(|&last| last < sent_at_most),
+        "fixes up to seq {:?}, but the device sent at most {sent_at_most} frames in {device_s:.1} s",
+        seqs.last()
+    );
+    let ran_s = summary_seconds(&stderr);
+    assert!(
+        ran_s >= seconds && ran_s < seconds + 1.0,
+        "ran {ran_s} s for --seconds {seconds}; {stderr}"
     );
     // One fix per frame: consecutive sequence numbers, nothing dropped or lost.
     let gaps: Vec<(u64, u64)> = seqs
@@ -151,7 +181,8 @@ fn track_sends_one_datagram_per_fix() {
         .set_read_timeout(Some(Duration::from_millis(200)))
         .unwrap();
     let addr = socket.local_addr().unwrap().to_string();
-    let (mut dev, port) = device(8.0, Some(POSE));
+    let launched = Instant::now();
+    let (mut dev, port) = device(120.0, Some(POSE));
     let receiver = std::thread::Builder::new()
         .name("udp-receiver".into())
         .spawn(move || {
@@ -173,17 +204,22 @@ fn track_sends_one_datagram_per_fix() {
         })
         .unwrap();
     let out = track(&port, &["--seconds", "3", "--udp", &addr]);
+    let device_s = launched.elapsed().as_secs_f64();
     let _ = dev.kill();
     let _ = dev.wait();
     let datagrams = receiver.join().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(out.stdout.is_empty(), "fixes went to stdout too");
+    // As in `one_fix_per_frame`: frames waiting in the pseudo-terminal from before the run
+    // come on top of the run's 100 frames/s.
     assert!(
-        datagrams.len() >= 280 && datagrams.len() <= 310,
-        "{} datagrams in 3 s; {stderr}",
+        datagrams.len() >= 280 && (datagrams.len() as f64) <= device_s * 100.0 + 1.0,
+        "{} datagrams in 3 s, the device ran {device_s:.1} s; {stderr}",
         datagrams.len()
     );
+    let ran_s = summary_seconds(&stderr);
+    assert!((3.0..4.0).contains(&ran_s), "ran {ran_s} s; {stderr}");
     for d in &datagrams {
         let fix: serde_json::Value = serde_json::from_str(d).unwrap_or_else(|e| panic!("{e}: {d}"));
         assert_eq!(fix["state"], "fix", "{d}");

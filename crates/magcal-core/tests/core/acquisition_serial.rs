@@ -229,25 +229,43 @@ fn unplug_mid_stream_is_reported_and_the_source_reconnects() {
     let link = dir.path().join("ttyMAGCAL");
     let (master, slave, path) = pty();
     std::os::unix::fs::symlink(&path, &link).unwrap();
-    let source = SerialSource::open(fast_config(link.to_str().unwrap())).unwrap();
+    let mut config = fast_config(link.to_str().unwrap());
+    // Only the unplug may end a connection here: a loaded machine can pause the device thread
+    // for longer than the fast configuration's stall, and a stall reopens the port (another
+    // reconnect), which is the stall test's business.
+    config.stall_timeout = Duration::from_secs(60);
+    let source = SerialSource::open(config).unwrap();
 
     let stop = Arc::new(AtomicBool::new(false));
     let device = stream_frames(master, Firmware::new(200.0), 200.0, stop.clone());
     let mut frames = Vec::new();
-    let s = wait_for(&source, &mut frames, Duration::from_secs(10), |_, f| {
+    let s = wait_for(&source, &mut frames, Duration::from_secs(30), |_, f| {
         f.len() >= 50
     });
-    assert_eq!(s.state, LinkState::Streaming);
+    assert_eq!(s.state, LinkState::Streaming, "{} frames", frames.len());
 
-    // Unplug: the device node disappears, then the device goes away between two frames.
-    // (Removing the name first keeps the reader from opening a pseudo-terminal another test
-    // may get under the recycled number.)
-    std::fs::remove_file(&link).unwrap();
+    // Unplug: the device goes away between two frames, once the reader has every frame it
+    // sent (bytes still in the pseudo-terminal when it closes are discarded, which would be
+    // loss on the link, not the outage), then the device node disappears. (Removing the name
+    // before closing keeps the reader from opening a pseudo-terminal another test may get
+    // under the recycled number.)
     stop.store(true, Ordering::Relaxed);
     let (master, fw) = device.join().unwrap();
+    let sent = fw.frames_made();
+    let last_seq = |f: &[Frame]| f.last().map(|l| u64::from(l.seq));
+    let s = wait_for(&source, &mut frames, Duration::from_secs(30), |_, f| {
+        last_seq(f) == Some(sent - 1)
+    });
+    assert_eq!(
+        last_seq(&frames),
+        Some(sent - 1),
+        "the reader did not get the last frame sent before the unplug in 30 s: {:?}",
+        s.state
+    );
+    std::fs::remove_file(&link).unwrap();
     drop(master);
     drop(slave);
-    let s = wait_for(&source, &mut frames, Duration::from_secs(10), |s, _| {
+    let s = wait_for(&source, &mut frames, Duration::from_secs(30), |s, _| {
         s.state == LinkState::Disconnected
     });
     assert_eq!(s.state, LinkState::Disconnected);
@@ -264,7 +282,7 @@ fn unplug_mid_stream_is_reported_and_the_source_reconnects() {
     }
     let stop2 = Arc::new(AtomicBool::new(false));
     let device = stream_frames(master, fw, 200.0, stop2.clone());
-    let s = wait_for(&source, &mut frames, Duration::from_secs(10), |s, f| {
+    let s = wait_for(&source, &mut frames, Duration::from_secs(30), |s, f| {
         s.state == LinkState::Streaming && f.len() as u64 >= before_unplug + 50
     });
     stop2.store(true, Ordering::Relaxed);

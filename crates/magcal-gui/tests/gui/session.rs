@@ -40,6 +40,9 @@ pub(super) fn start_session(
     assert_eq!(h.state().state.view, View::Protocol);
 }
 
+/// How long a condition may take on a loaded 2-core machine; one that holds returns at once.
+const DEADLINE: Duration = Duration::from_secs(300);
+
 fn captured(wb: &magcal_gui::app::Workbench) -> usize {
     wb.state.session.as_ref().map_or(0, |a| a.captured_count())
 }
@@ -59,16 +62,14 @@ fn capture_every_step_resume_fit_and_cancel() {
     for k in 0..3 {
         h.get_by_label("Capture").click();
         assert!(
-            step_until(&mut h, Duration::from_secs(10), |wb| captured(wb) == k + 1),
+            step_until(&mut h, DEADLINE, |wb| captured(wb) == k + 1),
             "capture {k}: {:?}",
             h.state().state.messages.log
         );
     }
     for k in 3..10 {
         h.key_press(egui::Key::Space);
-        assert!(step_until(&mut h, Duration::from_secs(10), |wb| captured(
-            wb
-        ) == k + 1));
+        assert!(step_until(&mut h, DEADLINE, |wb| captured(wb) == k + 1));
     }
     let session_dir = h
         .state()
@@ -108,8 +109,14 @@ fn capture_every_step_resume_fit_and_cancel() {
         "{:?}",
         h.state().state.messages.log
     );
-    let raw_logs = std::fs::read_dir(session_dir.join("raw")).unwrap().count();
-    assert!(raw_logs >= 2, "one raw log per connection, got {raw_logs}");
+    // The source's thread opens its raw log when it starts, so the reconnection's log appears
+    // some time after the UI reconnected it.
+    let raw_logs = || std::fs::read_dir(session_dir.join("raw")).map_or(0, |d| d.count());
+    assert!(
+        step_until(&mut h, DEADLINE, |_| raw_logs() >= 2),
+        "one raw log per connection, got {} after {DEADLINE:?}",
+        raw_logs()
+    );
 
     // Skip one step, then capture the rest with auto-capture.
     h.get_by_label("Skip ▶").click();
@@ -121,14 +128,19 @@ fn capture_every_step_resume_fit_and_cancel() {
     h.get_by_label("Auto-capture when stable").click();
     h.run_steps(2);
     assert!(h.state().state.auto_capture());
-    assert!(
-        step_until(&mut h, Duration::from_secs(60), |wb| captured(wb)
-            == steps - 1),
-        "auto-capture stalled at {} of {}: {:?}",
-        captured(h.state()),
-        steps - 1,
-        h.state().state.messages.log
-    );
+    // However slow a loaded machine makes the captures, each one comes: a stall is a minute
+    // without a new capture.
+    let mut done = captured(h.state());
+    while done < steps - 1 {
+        assert!(
+            step_until(&mut h, Duration::from_secs(60), |wb| captured(wb) != done),
+            "auto-capture stalled at {done} of {}: {:?}",
+            steps - 1,
+            h.state().state.messages.log
+        );
+        done = captured(h.state());
+    }
+    assert_eq!(done, steps - 1);
     let reopened = Session::open(&session_dir).unwrap();
     assert_eq!(reopened.next_missing_step(), None);
     assert_eq!(reopened.effective_captures().captures.len(), steps - 1);
@@ -146,7 +158,7 @@ fn capture_every_step_resume_fit_and_cancel() {
         "cauchy"
     );
     h.get_by_label("Run fit").click();
-    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+    assert!(step_until(&mut h, DEADLINE, |wb| wb
         .state
         .calibration()
         .is_some()));
@@ -157,7 +169,7 @@ fn capture_every_step_resume_fit_and_cancel() {
 
     // The evaluation runs after the fit; the error maps show the paper's table.
     assert!(
-        step_until(&mut h, Duration::from_secs(120), |wb| wb
+        step_until(&mut h, DEADLINE, |wb| wb
             .state
             .results()
             .is_some_and(|r| r.current_evaluation().is_some())),
@@ -224,13 +236,13 @@ fn capture_every_step_resume_fit_and_cancel() {
         magcal_core::bundle::CalibrationBundle::load(&bundle_path).expect("bundle written");
     assert_eq!(bundle.sensors.len(), 32);
     // The Cramér–Rao map is computed after every fit; the report includes it.
-    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+    assert!(step_until(&mut h, DEADLINE, |wb| wb
         .state
         .results()
         .is_some_and(|r| r.current_cramer_rao().is_some())));
     h.get_by_label("Write report…").click();
     assert!(
-        step_until(&mut h, Duration::from_secs(120), |wb| wb
+        step_until(&mut h, DEADLINE, |wb| wb
             .state
             .tasks()
             .is_none_or(|t| t.report.is_none())
@@ -289,15 +301,23 @@ fn capture_every_step_resume_fit_and_cancel() {
             .pose
             .expect("a pose step")
     };
-    std::thread::sleep(Duration::from_millis(100));
-    h.state_mut().state.tracker.as_mut().unwrap().trail.clear();
-    assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
-        .state
-        .tracker
-        .as_ref()
-        .is_some_and(|t| t.fixes > 20)));
+    // Frames from before the move (no magnet) may still be queued for the tracker; the trail
+    // holds the converged fixes since the magnet was last seen away, so 20 of them are fixes
+    // of the placed magnet however long the queue took to drain.
+    let tracked = step_until(&mut h, DEADLINE, |wb| {
+        wb.state
+            .tracker
+            .as_ref()
+            .is_some_and(|t| t.trail.len() > 20)
+    });
     {
-        let t = h.state().state.tracker.as_ref().unwrap();
+        let t = h.state().state.tracker.as_ref().expect("still tracking");
+        assert!(
+            tracked,
+            "no 20 converged fixes in a row in {DEADLINE:?}: {} frames located, {} without a magnet, \
+             {} not converged, {} skipped, last error {:?}",
+            t.fixes, t.no_magnet, t.not_converged, t.skipped_frames, t.last_error
+        );
         let fix = t.latest.as_ref().unwrap();
         assert!(fix.converged, "{fix:?}");
         let error_mm = (fix.pose.position_m - placed.position_m).norm() * 1e3;
@@ -322,7 +342,7 @@ fn capture_every_step_resume_fit_and_cancel() {
         "the paper fit runs"
     );
     // While it runs the convergence plots follow the worker's history, not the old result.
-    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
+    assert!(step_until(&mut h, DEADLINE, |wb| wb
         .state
         .tasks()
         .and_then(|t| t.fit.as_ref())
@@ -350,7 +370,7 @@ fn capture_every_step_resume_fit_and_cancel() {
         );
     }
     h.get_by_label("Cancel fit").click();
-    assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
+    assert!(step_until(&mut h, DEADLINE, |wb| wb
         .state
         .tasks()
         .is_none_or(|t| t.fit.is_none())));
