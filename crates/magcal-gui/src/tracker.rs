@@ -1,5 +1,6 @@
-//! Live localization on a named worker thread with the core's tracker
-//! ([`magcal_core::tracking::LiveTracker`], the rule `magcal track` uses): every frame goes in
+//! Live localization on a named worker thread with the core's tracker, made by the core's one
+//! rule ([`magcal_core::locating_array::LocatingArray::tracker`], as `magcal track` and the
+//! Python package make it): every frame goes in
 //! through a bounded channel deep enough for the bursts the UI hands over (a UI frame drains
 //! several link frames at once), one fix per frame comes out. A frame offered while the queue
 //! is full is skipped and counted, and the Track screen says why (locating slower than the
@@ -17,10 +18,9 @@ use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
 
 use magcal_core::acquisition::frame::Frame;
 use magcal_core::localization::{Fix, WorkingVolume};
-use magcal_core::model::ArrayModel;
+use magcal_core::locating_array::LocatingArray;
 use magcal_core::physics::MagnetPose;
-use magcal_core::rig::Readout;
-use magcal_core::tracking::{BaselineSummary, FixState, LiveFix, LiveTracker, ReZeroOptions};
+use magcal_core::tracking::{BaselineSummary, FixState, LiveFix, ReZeroOptions};
 
 /// Positions kept for the trail in the track view.
 pub const TRAIL_LEN: usize = 300;
@@ -96,17 +96,16 @@ pub struct Tracker {
 }
 
 impl Tracker {
-    /// `readout` gives the rails of the frames (`None`: every reading is used);
-    /// `channel_noise_counts` (the bundle's) weights the channels and sets the no-magnet test.
+    /// Tracks with `array` (its readout's rails, its channels' noise, its working volume) as
+    /// `magcal track` does by default: the default re-zero and no baseline at the start.
     pub fn start(
         label: String,
-        model: &ArrayModel,
-        readout: Option<Readout>,
-        channel_noise_counts: Option<Vec<f64>>,
-        volume: Option<WorkingVolume>,
+        array: &LocatingArray,
         repaint: impl Fn() + Send + 'static,
     ) -> anyhow::Result<Tracker> {
-        let mut live = LiveTracker::with_volume(model, readout, channel_noise_counts, volume)
+        let rezero = ReZeroOptions::default();
+        let mut live = array
+            .tracker(rezero, None)
             .with_context(|| format!("cannot track with {label}"))?;
         let working_volume = *live.working_volume();
         let sensor_count = live.sensor_count();
@@ -201,7 +200,7 @@ impl Tracker {
             publish_error: None,
             fix_times: VecDeque::new(),
             offer_times: VecDeque::new(),
-            rezero: ReZeroOptions::default(),
+            rezero,
             baseline_progress: None,
             last_baseline: None,
             baseline_frames: 0,
@@ -407,9 +406,9 @@ mod tests {
     #[test]
     fn a_burst_of_frames_is_located_frame_by_frame() {
         let rig = Rig::default_rig();
-        let model = ArrayModel::nominal(&rig);
-        let mut tracker =
-            Tracker::start("test".into(), &model, Some(rig.readout), None, None, || {}).unwrap();
+        let array = LocatingArray::nominal(&rig);
+        let model = array.model.clone();
+        let mut tracker = Tracker::start("test".into(), &array, || {}).unwrap();
         let pose = MagnetPose::new(Vector3::new(0.03, 0.12, -0.02), Vector3::x());
         let counts: Vec<u16> = model
             .predict_raw_counts(Some(&pose))
@@ -459,5 +458,97 @@ mod tests {
                 .is_some_and(|l| l.state == FixState::NoMagnet)
         });
         assert!(tracker.trail.is_empty());
+    }
+
+    /// The workbench's tracker against `magcal track`'s (the core's
+    /// [`LocatingArray::tracker`] with the command's default options), frame by frame on the
+    /// same noisy frames: with channels of unequal noise (the weighting and the no-magnet test
+    /// depend on it), readings at the rail (the readout decides what is left out) and frames
+    /// without a magnet. A tracker made otherwise moves the fixes or changes their state.
+    #[test]
+    fn the_workbench_locates_every_frame_as_magcal_track_does() {
+        let rig = Rig::default_rig();
+        let mut array = LocatingArray::nominal(&rig);
+        let channels = 3 * rig.sensor_count();
+        array.channel_noise_counts = Some((0..channels).map(|c| 1.0 + (c % 5) as f64).collect());
+        let mut noise_state: u32 = 0x1234_5678;
+        let mut noisy = |pose: Option<&MagnetPose>| -> Vec<u16> {
+            array
+                .model
+                .predict_raw_counts(pose)
+                .iter()
+                .map(|&c| {
+                    noise_state = noise_state.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                    let noise_counts = f64::from((noise_state >> 16) % 9) - 4.0;
+                    (c + noise_counts)
+                        .round()
+                        .clamp(0.0, rig.readout.max_counts()) as u16
+                })
+                .collect()
+        };
+        let a = MagnetPose::new(Vector3::new(0.03, 0.12, -0.02), Vector3::x());
+        let b = MagnetPose::new(Vector3::new(-0.02, 0.15, 0.01), Vector3::new(0.0, 0.6, 0.8));
+        let mut frames: Vec<Vec<u16>> = Vec::new();
+        frames.extend((0..8).map(|_| noisy(Some(&a))));
+        frames.extend((0..4).map(|_| {
+            let mut f = noisy(Some(&a));
+            f[18..21].fill(u16::MAX);
+            f
+        }));
+        frames.extend((0..4).map(|_| noisy(None)));
+        frames.extend((0..8).map(|_| noisy(Some(&b))));
+
+        let mut command = array.tracker(ReZeroOptions::default(), None).unwrap();
+        let mut workbench = Tracker::start("test".into(), &array, || {}).unwrap();
+        let mut states = Vec::new();
+        for (i, counts) in frames.iter().enumerate() {
+            let f = frame(i as u32, counts);
+            let expected = command.locate_frame(&f, i as f64 * 0.01).unwrap();
+            workbench.offer(&f, "test", Instant::now());
+            let start = Instant::now();
+            while workbench.fixes < i as u64 + 1 {
+                assert!(
+                    start.elapsed() < Duration::from_secs(60),
+                    "frame {i} not located in 60 s: {:?}",
+                    workbench.last_error
+                );
+                std::thread::sleep(Duration::from_millis(2));
+                workbench.poll(Instant::now());
+            }
+            let got = workbench.latest_live.as_ref().unwrap();
+            assert_eq!(got.seq, expected.seq);
+            assert_eq!(got.state, expected.state, "frame {i}");
+            assert_eq!(got.clipped_channels, expected.clipped_channels, "frame {i}");
+            let relative = (got.reduced_chi2 - expected.reduced_chi2).abs()
+                / expected.reduced_chi2.abs().max(1e-300);
+            assert!(
+                relative < 1e-9,
+                "frame {i}: no-magnet statistic {} against {}",
+                got.reduced_chi2,
+                expected.reduced_chi2
+            );
+            match (&got.fix, &expected.fix) {
+                (Some(g), Some(e)) => {
+                    let moved_m = (g.pose.position_m - e.pose.position_m).norm();
+                    assert!(moved_m < 1e-12, "frame {i}: fixes {moved_m} m apart");
+                    assert_eq!(g.converged, e.converged, "frame {i}");
+                    assert_eq!(g.channels_used, e.channels_used, "frame {i}");
+                }
+                (None, None) => {}
+                (g, e) => panic!(
+                    "frame {i}: a fix {:?} against {:?}",
+                    g.is_some(),
+                    e.is_some()
+                ),
+            }
+            states.push(got.state);
+        }
+        // The frames did exercise what the test is for.
+        assert!(
+            states[..12].iter().all(|s| *s == FixState::Fix),
+            "{states:?}"
+        );
+        assert!(states[12..16].contains(&FixState::NoMagnet), "{states:?}");
+        assert_eq!(workbench.skipped_frames, 0);
     }
 }

@@ -11,6 +11,7 @@ use crate::settings::View;
 use crate::tasks::{ReportOutcome, Running, Task};
 use crate::tracker::Tracker;
 use magcal_core::bundle::CalibrationBundle;
+use magcal_core::locating_array::LocatingArray;
 use magcal_report::{ReportData, ReportOptions, ReportSource, write_data};
 
 impl Workbench {
@@ -149,10 +150,17 @@ impl Workbench {
             fit.value.method_name(),
             active.session.meta.name
         );
-        let model = fit.value.array_model();
-        let noise = fit.value.bundle.channel_noise_counts();
-        let volume = fit.value.bundle.working_volume(Some(&active.session.rig)).0;
-        self.start_tracker(label, &model, noise, volume);
+        // The fit's bundle on the session's rig: what `magcal track --bundle` would use once the
+        // bundle is saved.
+        let array =
+            LocatingArray::from_bundle(&fit.value.bundle, Some(&active.session.rig), &label);
+        match array {
+            Ok(array) => self.start_tracker(label, &array),
+            Err(e) => self
+                .state
+                .messages
+                .error(format!("{:#}", anyhow::Error::new(e))),
+        }
     }
 
     pub(super) fn stop_tracking(&mut self) {
@@ -188,29 +196,13 @@ impl Workbench {
         }
     }
 
-    fn start_tracker(
-        &mut self,
-        label: String,
-        model: &magcal_core::model::ArrayModel,
-        channel_noise_counts: Option<Vec<f64>>,
-        volume: magcal_core::localization::WorkingVolume,
-    ) {
+    /// Tracks with `array`, made as `magcal track` makes its tracker
+    /// ([`magcal_core::locating_array::LocatingArray::tracker`]).
+    fn start_tracker(&mut self, label: String, array: &LocatingArray) {
         let wake = self.wake();
         let s = &mut self.state;
         s.tracker = None;
-        // The rails of the ADC the frames come from: the session's rig, else the default one.
-        let readout = s.session.as_ref().map_or_else(
-            || magcal_core::rig::Rig::default_rig().readout,
-            |a| a.session.rig.readout,
-        );
-        match Tracker::start(
-            label.clone(),
-            model,
-            Some(readout),
-            channel_noise_counts,
-            Some(volume),
-            move || wake(),
-        ) {
+        match Tracker::start(label.clone(), array, move || wake()) {
             Ok(t) => {
                 s.messages.info(format!("tracking with {label}"));
                 s.tracker = Some(t);
@@ -242,20 +234,13 @@ impl Workbench {
     }
 
     pub(super) fn load_bundle(&mut self, path: &Path) {
-        let loaded = CalibrationBundle::load(path).and_then(|b| {
-            if let Some(a) = &self.state.session {
-                b.check_rig(&a.session.rig, &path.display().to_string())?;
-            }
-            Ok(b)
-        });
+        // The array of `magcal track --bundle PATH [--rig R]`, R being the open session's rig:
+        // a bundle of another rig is refused, naming the ids.
+        let rig = self.state.session.as_ref().map(|a| &a.session.rig);
+        let loaded = CalibrationBundle::load(path)
+            .and_then(|b| LocatingArray::from_bundle(&b, rig, &path.display().to_string()));
         match loaded {
-            Ok(bundle) => {
-                let model = bundle.to_array_model();
-                let noise = bundle.channel_noise_counts();
-                let rig = self.state.session.as_ref().map(|a| &a.session.rig);
-                let volume = bundle.working_volume(rig).0;
-                self.start_tracker(format!("bundle {}", path.display()), &model, noise, volume);
-            }
+            Ok(array) => self.start_tracker(format!("bundle {}", path.display()), &array),
             Err(e) => self
                 .state
                 .messages
