@@ -131,6 +131,16 @@ impl Command {
         })
     }
 
+    /// Why this command is off in a window that has its session read-only (`read_only`: who
+    /// holds the session, `None` when this window may write), or `None` when it may run: the
+    /// one rule the app's refusal, the table's availability and the buttons of commands
+    /// outside the table ask.
+    pub fn refusal_in(&self, read_only: Option<&str>) -> Option<String> {
+        let why = read_only?;
+        let what = self.writes_session()?;
+        Some(Command::read_only_refusal(what, why))
+    }
+
     /// The refusal of a command that writes into a read-only session (`why`: who holds it).
     pub fn read_only_refusal(what: &str, why: &str) -> String {
         format!(

@@ -4,7 +4,7 @@
 
 use egui::{Response, RichText, Ui};
 
-use crate::command::Commands;
+use crate::command::{Command, Commands};
 use crate::state::AppState;
 use crate::ui_command::UiCommand;
 
@@ -132,5 +132,23 @@ impl CommandButton {
             commands.push(c);
         }
         response
+    }
+}
+
+/// A button for a command outside the table (one with arguments, such as an exclusion): off,
+/// saying why on hover, where this window may not run it ([`Command::refusal_in`]: a session
+/// it has read-only, `read_only` saying who holds it). The caller pushes the command on a
+/// click (a disabled button reports none).
+pub fn refusable_button(
+    ui: &mut Ui,
+    text: impl Into<egui::WidgetText>,
+    command: &Command,
+    read_only: Option<&str>,
+) -> Response {
+    let refusal = command.refusal_in(read_only);
+    let response = ui.add_enabled(refusal.is_none(), egui::Button::new(text));
+    match refusal {
+        Some(why) => response.on_disabled_hover_text(why),
+        None => response,
     }
 }

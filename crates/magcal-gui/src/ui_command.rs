@@ -477,13 +477,9 @@ impl UiCommand {
         let tasks = state.tasks();
         // What would write into a session this window has read-only is off (the app refuses
         // it too, for keys).
-        if let Some(why) = state.session.as_ref().and_then(|a| a.read_only.as_deref())
-            && let Some(what) = self
-                .command(state)
-                .as_ref()
-                .and_then(Command::writes_session)
-        {
-            return Err(Command::read_only_refusal(what, why));
+        let read_only = state.session.as_ref().and_then(|a| a.read_only.as_deref());
+        if let Some(refusal) = self.command(state).and_then(|c| c.refusal_in(read_only)) {
+            return Err(refusal);
         }
         match self {
             UiCommand::Capture => {

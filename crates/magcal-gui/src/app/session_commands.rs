@@ -149,13 +149,11 @@ impl Workbench {
     /// session this window has read-only; `true` when refused.
     pub(super) fn refused_read_only(&mut self, command: &Command) -> bool {
         let s = &mut self.state;
-        let Some(why) = s.session.as_ref().and_then(|a| a.read_only.as_deref()) else {
+        let read_only = s.session.as_ref().and_then(|a| a.read_only.as_deref());
+        let Some(refusal) = command.refusal_in(read_only) else {
             return false;
         };
-        let Some(what) = command.writes_session() else {
-            return false;
-        };
-        s.messages.warn(Command::read_only_refusal(what, why));
+        s.messages.warn(refusal);
         true
     }
 

@@ -134,18 +134,21 @@ fn fit_to_export(
             .show_ui(ui, |ui| {
                 for fit in history.fits.iter().rev() {
                     let is_active = history.active == Some(fit.id);
+                    let activate = Command::ActivateFit(fit.id);
+                    let refusal = activate.refusal_in(active.read_only.as_deref());
                     if ui
                         .add_enabled(
-                            !fitting,
+                            !fitting && refusal.is_none(),
                             egui::Button::selectable(
                                 is_active,
                                 fit.summary_in(active.display_unit()),
                             ),
                         )
+                        .on_disabled_hover_text(refusal.unwrap_or_default())
                         .clicked()
                         && !is_active
                     {
-                        commands.push(Command::ActivateFit(fit.id));
+                        commands.push(activate);
                     }
                 }
             })

@@ -352,20 +352,26 @@ fn fit_history(ui: &mut Ui, state: &AppState, running: bool, commands: &mut Comm
                     for fit in history.fits.iter().rev() {
                         let is_active = history.active == Some(fit.id);
                         ui.horizontal(|ui| {
+                            let activate = Command::ActivateFit(fit.id);
+                            // Off while a fit runs, and in a window that may not write the
+                            // session's choice of fit.
+                            let refusal = activate
+                                .refusal_in(active.read_only.as_deref())
+                                .or_else(|| running.then(|| "A fit is running".to_string()));
                             if is_active {
                                 ui.label(RichText::new("● active").strong().color(colors::OK));
                             } else if ui
-                                .add_enabled(!running, egui::Button::new("Make active"))
+                                .add_enabled(refusal.is_none(), egui::Button::new("Make active"))
                                 .on_hover_text(format!(
                                     "Make fit {} the active fit: Error maps, Track, Health and \
                                      Export then use it; what was made from the current one \
                                      goes stale",
                                     fit.id
                                 ))
-                                .on_disabled_hover_text("A fit is running")
+                                .on_disabled_hover_text(refusal.unwrap_or_default())
                                 .clicked()
                             {
-                                commands.push(Command::ActivateFit(fit.id));
+                                commands.push(activate);
                             }
                             // Method, time, misfit, held-out error, what was excluded, the
                             // input's digest and, for a fit kept but not made active, why.

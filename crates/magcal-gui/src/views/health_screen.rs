@@ -107,6 +107,7 @@ pub fn show(ui: &mut egui::Ui, cx: &mut ScreenContext<'_>) {
         report,
         &active.session.rig,
         &extras,
+        active.read_only.as_deref(),
         commands,
     );
 }

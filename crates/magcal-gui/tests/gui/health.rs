@@ -94,7 +94,15 @@ fn harness(extras: bool, captures_only: bool) -> Harness<'static, Host> {
                     &f.report
                 };
                 let mut commands = Commands::default();
-                health::show(ui, &mut host.view, report, &f.rig, &extras, &mut commands);
+                health::show(
+                    ui,
+                    &mut host.view,
+                    report,
+                    &f.rig,
+                    &extras,
+                    None,
+                    &mut commands,
+                );
                 host.commands.extend(commands.take());
             },
             Host {

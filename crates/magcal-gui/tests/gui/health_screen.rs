@@ -19,7 +19,7 @@ use magcal_gui::settings::View;
 
 /// A session named "faulty" in `parent`: the built-in protocol simulated with the standard
 /// faults (sensors 5, 12 and 20, and a pose misplaced by 2 cm).
-fn faulty_session(parent: &Path) -> PathBuf {
+pub(super) fn faulty_session(parent: &Path) -> PathBuf {
     let rig = Rig::default_rig();
     let protocol = Protocol::default_protocol();
     let config = SimConfig {

@@ -14,6 +14,7 @@ pub(super) fn sensor_details(
     report: &HealthReport,
     rig: &Rig,
     extras: &HealthExtras,
+    read_only: Option<&str>,
     commands: &mut Commands,
 ) {
     let Some(sensor) = state.selected.and_then(|id| report.sensor(id)) else {
@@ -52,7 +53,7 @@ pub(super) fn sensor_details(
             .color(colors::MUTED),
         );
     }
-    exclusion_buttons(ui, sensor, report, rig, extras, excluded, commands);
+    exclusion_buttons(ui, sensor, report, rig, extras, read_only, commands);
 
     ui.add_space(4.0);
     ui.label(RichText::new("Findings").strong());
@@ -100,25 +101,29 @@ pub(super) fn exclusion_buttons(
     report: &HealthReport,
     rig: &Rig,
     extras: &HealthExtras,
-    excluded: bool,
+    read_only: Option<&str>,
     commands: &mut Commands,
 ) {
-    if excluded {
+    if extras.is_sensor_excluded(sensor.id) {
         return;
     }
     ui.horizontal_wrapped(|ui| {
-        let reason = magcal_core::health::exclusion_reason(sensor, &report.thresholds);
-        if ui
-            .button(format!("Exclude sensor {}", sensor.id))
-            .on_hover_text(
-                "Leave this sensor out of the fit and of localization; the bundle records why",
-            )
-            .clicked()
+        let exclude = Command::Exclude {
+            target: ExclusionTarget::Sensor { id: sensor.id },
+            reason: magcal_core::health::exclusion_reason(sensor, &report.thresholds),
+        };
+        if refusable_button(
+            ui,
+            format!("Exclude sensor {}", sensor.id),
+            &exclude,
+            read_only,
+        )
+        .on_hover_text(
+            "Leave this sensor out of the fit and of localization; the bundle records why",
+        )
+        .clicked()
         {
-            commands.push(Command::Exclude {
-                target: ExclusionTarget::Sensor { id: sensor.id },
-                reason,
-            });
+            commands.push(exclude);
         }
         for axis in Axis::ALL {
             let fails: Vec<&str> = sensor
@@ -132,17 +137,18 @@ pub(super) fn exclusion_buttons(
             {
                 continue;
             }
-            if ui
-                .button(format!("Exclude {} {}", sensor.id, axis.as_str()))
+            let exclude = Command::Exclude {
+                target: ExclusionTarget::Channel { index: channel },
+                reason: fails.join(" "),
+            };
+            let text = format!("Exclude {} {}", sensor.id, axis.as_str());
+            if refusable_button(ui, text, &exclude, read_only)
                 .on_hover_text(
                     "Leave only this axis out of the fit and of localization; the other two stay",
                 )
                 .clicked()
             {
-                commands.push(Command::Exclude {
-                    target: ExclusionTarget::Channel { index: channel },
-                    reason: fails.join(" "),
-                });
+                commands.push(exclude);
             }
         }
     });

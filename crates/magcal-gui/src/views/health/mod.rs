@@ -16,6 +16,7 @@ mod table;
 use egui::{Color32, Rect, Response, RichText, Role, Ui};
 
 use crate::command::{Command, Commands};
+use crate::command_button::refusable_button;
 use crate::geometry::{self, MM_PER_M, Projection};
 use crate::widgets::{self, colors};
 use array::*;
@@ -196,12 +197,15 @@ pub const MIN_VIEW_SIZE: [f32; 2] = [240.0, 180.0];
 const GAP: f32 = 8.0;
 
 /// Draws the view; what the user asks for is pushed onto `commands`, as every screen does.
+/// `read_only` (who holds the session, when this window has it read-only) turns off, with
+/// that reason, the buttons that would change the session's exclusions.
 pub fn show(
     ui: &mut Ui,
     state: &mut HealthViewState,
     report: &HealthReport,
     rig: &Rig,
     extras: &HealthExtras,
+    read_only: Option<&str>,
     commands: &mut Commands,
 ) {
     if state.selected.is_some_and(|id| report.sensor(id).is_none()) {
@@ -239,7 +243,7 @@ pub fn show(
                 .id_salt("health-details-scroll")
                 .auto_shrink(false)
                 .show(ui, |ui| {
-                    sensor_details(ui, state, report, rig, extras, commands);
+                    sensor_details(ui, state, report, rig, extras, read_only, commands);
                 });
             layout.details = out.inner_rect;
         });
@@ -273,9 +277,9 @@ pub fn show(
                     .id_salt("health-actions-scroll")
                     .auto_shrink(false)
                     .show(ui, |ui| {
-                        flagged_poses(ui, report, extras, commands);
+                        flagged_poses(ui, report, extras, read_only, commands);
                         ui.add_space(8.0);
-                        exclusions(ui, report, rig, extras, commands);
+                        exclusions(ui, report, rig, extras, read_only, commands);
                     });
                 layout.actions = out.inner_rect;
             });
@@ -297,7 +301,7 @@ pub fn show(
                         ui.add_space(GAP);
                         if arrangement == Arrangement::Stacked {
                             let top = ui.cursor().top();
-                            sensor_details(ui, state, report, rig, extras, commands);
+                            sensor_details(ui, state, report, rig, extras, read_only, commands);
                             layout.details = Rect::from_min_max(
                                 egui::pos2(main.left(), top),
                                 egui::pos2(main.right(), ui.min_rect().bottom()),
@@ -305,9 +309,9 @@ pub fn show(
                             ui.add_space(GAP);
                         }
                         let top = ui.cursor().top();
-                        flagged_poses(ui, report, extras, commands);
+                        flagged_poses(ui, report, extras, read_only, commands);
                         ui.add_space(8.0);
-                        exclusions(ui, report, rig, extras, commands);
+                        exclusions(ui, report, rig, extras, read_only, commands);
                         layout.actions = Rect::from_min_max(
                             egui::pos2(ui.min_rect().left(), top),
                             egui::pos2(ui.min_rect().right(), ui.min_rect().bottom()),

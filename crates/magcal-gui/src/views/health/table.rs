@@ -225,6 +225,7 @@ pub(super) fn flagged_poses(
     ui: &mut Ui,
     report: &HealthReport,
     extras: &HealthExtras,
+    read_only: Option<&str>,
     commands: &mut Commands,
 ) {
     widgets::section_heading(ui, "Flagged poses");
@@ -276,15 +277,16 @@ pub(super) fn flagged_poses(
             if extras.excluded.contains(&target) {
                 ui.label(RichText::new("excluded").color(colors::MUTED));
             } else {
-                let response = ui.button("Exclude");
+                let exclude = Command::Exclude {
+                    target,
+                    reason: p.message.clone(),
+                };
+                let response = refusable_button(ui, "Exclude", &exclude, read_only);
                 if accessible(response, &format!("Exclude pose {}", p.index), None)
                     .on_hover_text("Leave this pose out of the fit; the bundle records why")
                     .clicked()
                 {
-                    commands.push(Command::Exclude {
-                        target,
-                        reason: p.message.clone(),
-                    });
+                    commands.push(exclude);
                 }
             }
         });
@@ -316,6 +318,7 @@ pub(super) fn exclusions(
     report: &HealthReport,
     rig: &Rig,
     extras: &HealthExtras,
+    read_only: Option<&str>,
     commands: &mut Commands,
 ) {
     widgets::section_heading(ui, "Suggested exclusions");
@@ -329,17 +332,25 @@ pub(super) fn exclusions(
         .iter()
         .filter(|e| !extras.is_excluded(&e.target, rig))
         .count();
+    let apply = |item: &magcal_core::exclusions::SuggestedExclusion| Command::Exclude {
+        target: item.target,
+        reason: item.reason.clone(),
+    };
+    // Every item is the same kind of change: the first one's refusal is all of theirs.
+    let refusal = suggested
+        .items
+        .first()
+        .and_then(|item| apply(item).refusal_in(read_only));
+    let all_excluded = (pending == 0).then(|| "All of them are excluded already".to_string());
+    let off = refusal.or(all_excluded);
     if ui
-        .add_enabled(pending > 0, egui::Button::new(RichText::new("Apply all").strong()))
+        .add_enabled(off.is_none(), egui::Button::new(RichText::new("Apply all").strong()))
         .on_hover_text("Leave all of these out of the fit and of localization; the bundle records each with its reason")
-        .on_disabled_hover_text("All of them are excluded already")
+        .on_disabled_hover_text(off.unwrap_or_default())
         .clicked()
     {
         for item in &suggested.items {
-            commands.push(Command::Exclude {
-                target: item.target,
-                reason: item.reason.clone(),
-            });
+            commands.push(apply(item));
         }
     }
     for e in &suggested.items {
@@ -349,15 +360,13 @@ pub(super) fn exclusions(
             if extras.is_excluded(&e.target, rig) {
                 ui.label(RichText::new("excluded").color(colors::MUTED));
             } else {
-                let response = ui.button("Apply");
+                let exclude = apply(e);
+                let response = refusable_button(ui, "Apply", &exclude, read_only);
                 if accessible(response, &format!("Apply exclusion of {name}"), None)
                     .on_hover_text("Leave this out of the fit and of localization")
                     .clicked()
                 {
-                    commands.push(Command::Exclude {
-                        target: e.target,
-                        reason: e.reason.clone(),
-                    });
+                    commands.push(exclude);
                 }
             }
         });
