@@ -7,7 +7,9 @@
 Reads target/criterion/<group>/<function>/new/estimates.json (the last run of each bench;
 CARGO_TARGET_DIR or --target for another target directory) and writes, between the lines
 `<!-- perf-table:begin -->` and `<!-- perf-table:end -->` of the README, one row per bench:
-group, function, the mean and its 95 % confidence interval, and when the bench was run.
+group, function, what was measured (the benchmarking thread's CPU time when the bench file
+configures criterion with benches/cpu_time, else wall time), the mean and its 95 %
+confidence interval, and when the bench was run.
 Benches are found, not listed here: whatever crates/magcal-core/benches defines and
 criterion has run appears. --check exits 1 when the README's table differs from what would
 be written (for CI or a pre-commit check); --machine names the machine the figures were
@@ -38,6 +40,17 @@ def human(ns):
         if ns >= scale:
             return f"{ns / scale:.3g} {unit}"
     return f"{ns:.3g} ns"
+
+
+def measurements_of_sources():
+    """Per bench file, what its criterion measures: "CPU time" when it is configured with the
+    thread CPU clock of benches/cpu_time (`config = cpu_time::criterion()`), else "wall time"
+    (criterion's default)."""
+    return {
+        path.stem: "CPU time" if "cpu_time::criterion()" in path.read_text(encoding="utf-8")
+        else "wall time"
+        for path in sorted(BENCH_SOURCES.glob("*.rs"))
+    }
 
 
 def groups_of_sources():
@@ -98,6 +111,7 @@ def machine_text():
 
 
 def table(rows, machine, owners):
+    measured = measurements_of_sources()
     lines = [
         BEGIN,
         "<!-- written by tools/perf_table.py from target/criterion; edit that, not this -->",
@@ -105,15 +119,15 @@ def table(rows, machine, owners):
         f"Criterion means (95 % interval) on {machine}, bench runs of "
         f"{min(r[5] for r in rows):%Y-%m-%d %H:%M}–{max(r[5] for r in rows):%H:%M} UTC.",
         "",
-        "| bench file | group | function | mean | 95 % interval |",
-        "|---|---|---|---|---|",
+        "| bench file | group | function | measured | mean | 95 % interval |",
+        "|---|---|---|---|---|---|",
     ]
     for group, function, mean, low, high, _ in sorted(
         rows, key=lambda r: (owners.get(r[0], "~"), r[0], r[1])
     ):
         source = owners.get(group, "?")
         lines.append(
-            f"| `{source}` | {group} | {function} | **{human(mean)}** | "
+            f"| `{source}` | {group} | {function} | {measured.get(source, '?')} | **{human(mean)}** | "
             f"{human(low)} – {human(high)} |"
         )
     lines.append(END)

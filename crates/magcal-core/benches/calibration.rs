@@ -9,10 +9,15 @@
 //! `calibration/paper_200_iterations_32x99`, `calibration/bundle_32x99`,
 //! `calibration/bundle_real_bench_32x99`, `bundle_scaling/{32,64,128,256}x99`,
 //! `bundle_poses/{32x99,16x200}`.
+//!
+//! Measured in the benchmarking thread's CPU time ([`cpu_time`]), not wall time.
+
+mod cpu_time;
 
 use std::hint::black_box;
 use std::ops::ControlFlow;
 
+use cpu_time::ThreadCpuTime;
 use criterion::{Criterion, criterion_group, criterion_main};
 use magcal_core::calibration::{CalibrationInput, FitOptions, Method, PoseObservation, calibrate};
 use magcal_core::model::ArrayModel;
@@ -121,7 +126,7 @@ fn input_with_poses(rig: Rig, poses: usize) -> CalibrationInput {
 
 /// One benchmark: `calibrate` on `input` with `options`, to the end.
 fn bench_fit(
-    group: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
+    group: &mut criterion::BenchmarkGroup<'_, ThreadCpuTime>,
     name: &str,
     input: &CalibrationInput,
     options: &FitOptions,
@@ -138,7 +143,7 @@ fn bench_fit(
     });
 }
 
-fn bench(c: &mut Criterion) {
+fn bench(c: &mut Criterion<ThreadCpuTime>) {
     let input = input_for(Rig::default_rig());
     assert_eq!(input.poses.len(), 99);
     let mut group = c.benchmark_group("calibration");
@@ -170,7 +175,7 @@ fn bench(c: &mut Criterion) {
 
 /// The bundle adjustment's cost against the number of sensors: the Schur complement onto the
 /// poses keeps it linear (the target: 256 sensors in at most 10× the time of 32).
-fn scaling(c: &mut Criterion) {
+fn scaling(c: &mut Criterion<ThreadCpuTime>) {
     let mut group = c.benchmark_group("bundle_scaling");
     group.sample_size(10);
     let options = FitOptions::with_method(Method::Bundle);
@@ -183,8 +188,8 @@ fn scaling(c: &mut Criterion) {
 }
 
 /// The bundle adjustment with more poses than sensors' parameters, where its solves
-/// eliminate the poses (issue 25): 32 sensors × 99 poses and 16 × 200.
-fn many_poses(c: &mut Criterion) {
+/// eliminate the poses: 32 sensors × 99 poses and 16 × 200.
+fn many_poses(c: &mut Criterion<ThreadCpuTime>) {
     let mut group = c.benchmark_group("bundle_poses");
     group.sample_size(10);
     let options = FitOptions::with_method(Method::Bundle);
@@ -196,5 +201,9 @@ fn many_poses(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench, scaling, many_poses);
+criterion_group! {
+    name = benches;
+    config = cpu_time::criterion();
+    targets = bench, scaling, many_poses
+}
 criterion_main!(benches);

@@ -3,16 +3,21 @@
 //! of frames (25) averaged. A pose at its step (a warm locate, and a cold one when the warm fix
 //! leaves more than 5 % unexplained, as the nominal model does), a magnet at another place (warm
 //! and cold), and a baseline.
+//!
+//! Measured in the benchmarking thread's CPU time ([`cpu_time`]), not wall time.
+
+mod cpu_time;
 
 use std::hint::black_box;
 
+use cpu_time::ThreadCpuTime;
 use criterion::{Criterion, criterion_group, criterion_main};
 use magcal_core::capture_check::{CaptureChecker, PoseTolerance, Reading};
 use magcal_core::protocol::{Protocol, StepKind};
 use magcal_core::rig::Rig;
 use magcal_core::simulator::{SimConfig, VirtualRig};
 
-fn bench(c: &mut Criterion) {
+fn bench(c: &mut Criterion<ThreadCpuTime>) {
     let rig = Rig::default_rig();
     let protocol = Protocol::default_protocol();
     let mut sim = VirtualRig::new(rig.clone(), SimConfig::default());
@@ -79,5 +84,9 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench);
+criterion_group! {
+    name = benches;
+    config = cpu_time::criterion();
+    targets = bench
+}
 criterion_main!(benches);

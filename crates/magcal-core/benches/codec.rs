@@ -1,5 +1,10 @@
 //! Decoder throughput on a 32-sensor stream (target ≥ 200 MB/s), clean and damaged.
+//!
+//! Measured in the benchmarking thread's CPU time ([`cpu_time`]), not wall time.
 
+mod cpu_time;
+
+use cpu_time::ThreadCpuTime;
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use magcal_core::acquisition::codec::{Decoder, crc16_ccitt_false, encode_frame, frame_len};
 use magcal_core::acquisition::device::{Firmware, LinkDamage};
@@ -19,7 +24,7 @@ fn stream(frames: u32) -> Vec<u8> {
     out
 }
 
-fn decode(c: &mut Criterion) {
+fn decode(c: &mut Criterion<ThreadCpuTime>) {
     let clean = stream(5000);
     let mut damaged = Vec::new();
     let mut damage = match LinkDamage::new(1e-3, 1) {
@@ -114,7 +119,7 @@ fn hand_slicing8(data: &[u8]) -> u16 {
 
 /// The hand-written slicing-by-8 CRC against the `crc` crate's table-driven one, on one
 /// 32-sensor frame's CRC span (202 bytes) and on 1 MB.
-fn crc(c: &mut Criterion) {
+fn crc(c: &mut Criterion<ThreadCpuTime>) {
     const CCITT_FALSE: crc::Crc<u16> = crc::Crc::<u16>::new(&crc::CRC_16_IBM_3740);
     let crate_crc = crc::Crc::<u16, crc::Table<16>>::new(&crc::CRC_16_IBM_3740);
     let stream = stream(5000);
@@ -144,5 +149,9 @@ fn crc(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, decode, crc);
+criterion_group! {
+    name = benches;
+    config = cpu_time::criterion();
+    targets = decode, crc
+}
 criterion_main!(benches);

@@ -1,4 +1,4 @@
-//! Localization speed (issue 23, item 2), per fix, on two rigs: the default rig (32 sensors,
+//! Localization speed, per fix, on two rigs: the default rig (32 sensors,
 //! point dipole) and `assets/rigs/patch-4x4-ut.toml` (16 µT sensors, its 10 × 10 mm cylinder
 //! magnet with the exact field). For each: a warm fix (from a guess 1 mm / 1° off, as when
 //! tracking), a cold fix (grid search + LM) and the grid search alone (the start grid scored
@@ -6,10 +6,15 @@
 //! rig's working volume (the one `magcal locate` uses). Also the grid's construction, a
 //! one-shot cold fix (grid included), and a warm fix with the default rig's 6 × 10 mm
 //! cylinder against the point dipole (`-- cylinder`).
+//!
+//! Measured in the benchmarking thread's CPU time ([`cpu_time`]), not wall time.
+
+mod cpu_time;
 
 use std::hint::black_box;
 use std::path::Path;
 
+use cpu_time::ThreadCpuTime;
 use criterion::{Criterion, criterion_group, criterion_main};
 use magcal_core::localization::{LocateOptions, Locator, WorkingVolume, locate};
 use magcal_core::magnet::MagnetShape;
@@ -80,7 +85,7 @@ fn patch_rig() -> Rig {
 }
 
 /// Warm, cold and grid-only fixes on one rig, in group `group`.
-fn bench_rig(c: &mut Criterion, group: &str, rig: &Rig) {
+fn bench_rig(c: &mut Criterion<ThreadCpuTime>, group: &str, rig: &Rig) {
     let (model, options) = setup(rig);
     let locator = Locator::new(&model, &options).expect("rig is valid");
     let volume = locator.working_volume();
@@ -119,14 +124,14 @@ fn bench_rig(c: &mut Criterion, group: &str, rig: &Rig) {
     group.finish();
 }
 
-fn bench(c: &mut Criterion) {
+fn bench(c: &mut Criterion<ThreadCpuTime>) {
     bench_rig(c, "localization_default_rig", &Rig::default_rig());
     bench_rig(c, "localization_patch_4x4_ut", &patch_rig());
 }
 
-/// Issue 20: a warm fix with the exact cylinder field (the default rig's 6 × 10 mm magnet)
+/// A warm fix with the exact cylinder field (the default rig's 6 × 10 mm magnet)
 /// against the same fix with the point dipole, each on signals its own model made.
-fn bench_cylinder(c: &mut Criterion) {
+fn bench_cylinder(c: &mut Criterion<ThreadCpuTime>) {
     let (dipole, options) = setup(&Rig::default_rig());
     let cylinder = ArrayModel {
         magnet: MagnetShape::Cylinder {
@@ -154,5 +159,9 @@ fn bench_cylinder(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench, bench_cylinder);
+criterion_group! {
+    name = benches;
+    config = cpu_time::criterion();
+    targets = bench, bench_cylinder
+}
 criterion_main!(benches);

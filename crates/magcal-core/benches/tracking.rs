@@ -4,9 +4,14 @@
 //! quantisation), located with its true array and the noise per channel. Also a frame without
 //! a magnet (the no-magnet test only). And a stream without a magnet on a real bench
 //! ([`real_bench_no_magnet`]): offsets drifted since calibration.
+//!
+//! Measured in the benchmarking thread's CPU time ([`cpu_time`]), not wall time.
+
+mod cpu_time;
 
 use std::hint::black_box;
 
+use cpu_time::ThreadCpuTime;
 use criterion::{Criterion, criterion_group, criterion_main};
 use magcal_core::acquisition::frame::Frame;
 use magcal_core::physics::MagnetPose;
@@ -39,7 +44,7 @@ fn frames(vr: &mut VirtualRig, n: usize) -> Vec<Frame> {
         .collect()
 }
 
-fn bench(c: &mut Criterion) {
+fn bench(c: &mut Criterion<ThreadCpuTime>) {
     let rig = Rig::default_rig();
     let readout = rig.readout;
     let mut vr = VirtualRig::new(rig, SimConfig::default());
@@ -72,13 +77,13 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-/// A real bench without a magnet (issue 21 item 5): the virtual rig's offsets have drifted
+/// A real bench without a magnet: the virtual rig's offsets have drifted
 /// for 25 minutes of warm-up since its true array's offsets were taken, so the signal is above
 /// the noise (a reduced χ² of a few tens) but far below any magnet in the working volume. A
 /// stream of 3000 frames (30 s at 100 frames/s) goes through the tracker in order, its clock
 /// advancing 10 ms a frame, as `magcal track` and the Track screen feed it; the figure is one
 /// frame's cost averaged over the stream.
-fn real_bench_no_magnet(c: &mut Criterion) {
+fn real_bench_no_magnet(c: &mut Criterion<ThreadCpuTime>) {
     let rig = Rig::default_rig();
     let readout = rig.readout;
     let mut vr = VirtualRig::new(rig, SimConfig::default().real_bench());
@@ -119,5 +124,9 @@ fn real_bench_no_magnet(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench, real_bench_no_magnet);
+criterion_group! {
+    name = benches;
+    config = cpu_time::criterion();
+    targets = bench, real_bench_no_magnet
+}
 criterion_main!(benches);
