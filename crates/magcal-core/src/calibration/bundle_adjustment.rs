@@ -718,7 +718,7 @@ impl Problem<'_> {
                     }
                 }
             }
-            if !l.solve_lower_triangular_mut(&mut zs) {
+            if !dense::solve_lower_fixed(&l, &mut zs) {
                 return None;
             }
             zs.transpose_to(&mut zt.columns_mut(12 * s, 12));
@@ -871,7 +871,7 @@ impl Problem<'_> {
                 let chol = v.cholesky()?;
                 let mut yp = y_chunk.fixed_rows_mut::<5>(5 * (p - start));
                 self.pose_coupling(lin, p, (&ds, &dp, &da), &mut yp);
-                if !chol.l_dirty().solve_lower_triangular_mut(&mut yp) {
+                if !dense::solve_lower_fixed(chol.l_dirty(), &mut yp) {
                     return None;
                 }
                 let gp = V5::from_fn(|r, _| lin.g_p[p][r] * dp[p][r]);
@@ -946,10 +946,7 @@ impl Problem<'_> {
                 for p in start..end {
                     let mut yp = y_chunk.fixed_rows_mut::<5>(5 * (p - start));
                     self.pose_coupling(lin, p, (&ds, &dp, &da), &mut yp);
-                    if !pose_factors[p]
-                        .l_dirty()
-                        .solve_lower_triangular_mut(&mut yp)
-                    {
+                    if !dense::solve_lower_fixed(pose_factors[p].l_dirty(), &mut yp) {
                         return None;
                     }
                 }

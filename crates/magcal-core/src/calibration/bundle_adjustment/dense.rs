@@ -3,7 +3,7 @@
 //! Cholesky and `gemm_tr` work a column or a dot product at a time, several times slower at
 //! the reduced system's few hundred unknowns).
 
-use nalgebra::{DMatrix, DMatrixView, DVector};
+use nalgebra::{Const, DMatrix, DMatrixView, DVector, Dyn, Matrix, SMatrix, StorageMut};
 
 /// Columns per block: a block column of a few hundred rows stays in the L2 cache.
 const BLOCK: usize = 64;
@@ -156,6 +156,41 @@ pub(super) fn lower_times_into(
     }
 }
 
+/// Solves `L X = B` in place for a small fixed-size lower-triangular `l` (its upper triangle
+/// not read) and a `D × n` block `b`: a pose's 5 × n or a sensor's 12 × n coupling in the
+/// Schur complement. The same operations in the same order as nalgebra's
+/// `solve_lower_triangular_mut` (so the same results to the bit), without its dynamic view
+/// and `axpy` per column and row, which at n of a few hundred were a fifth of a fit's time.
+/// `false` when `l` has a zero on its diagonal (`b` is then left as it was).
+pub(super) fn solve_lower_fixed<const D: usize, S>(
+    l: &SMatrix<f64, D, D>,
+    b: &mut Matrix<f64, Const<D>, Dyn, S>,
+) -> bool
+where
+    S: StorageMut<f64, Const<D>, Dyn>,
+{
+    if (0..D).any(|i| l[(i, i)] == 0.0) {
+        return false;
+    }
+    for j in 0..b.ncols() {
+        let mut x = [0.0; D];
+        for (i, v) in x.iter_mut().enumerate() {
+            *v = b[(i, j)];
+        }
+        for i in 0..D {
+            let coeff = x[i] / l[(i, i)];
+            x[i] = coeff;
+            for k in i + 1..D {
+                x[k] -= coeff * l[(k, i)];
+            }
+        }
+        for (i, v) in x.iter().enumerate() {
+            b[(i, j)] = *v;
+        }
+    }
+    true
+}
+
 /// `m` as an `r × c` matrix of zeros, its storage reused when it has that size already.
 pub(super) fn zeroed(m: &mut DMatrix<f64>, r: usize, c: usize) {
     if m.shape() == (r, c) {
@@ -251,5 +286,36 @@ mod tests {
         }
         let mut not_definite = -DMatrix::<f64>::identity(70, 70);
         assert!(!cholesky_in_place(&mut not_definite));
+    }
+
+    /// The fixed-size triangular solve gives nalgebra's results to the bit, and refuses a
+    /// singular factor as it does.
+    #[test]
+    fn fixed_triangular_solve_is_nalgebras() {
+        fn check<const D: usize>(seed: u64) {
+            let a = spd(D, seed);
+            let l = SMatrix::<f64, D, D>::from_fn(|r, c| a[(r, c)])
+                .cholesky()
+                .unwrap()
+                .l();
+            // A dirty upper triangle is not read.
+            let mut dirty = l;
+            dirty.fill_upper_triangle(f64::NAN, 1);
+            let b = nalgebra::OMatrix::<f64, Const<D>, Dyn>::from_fn(37, |r, c| {
+                ((r * 13 + c * 7) % 17) as f64 - 8.5
+            });
+            let mut want = b.clone();
+            assert!(l.solve_lower_triangular_mut(&mut want));
+            let mut got = b.clone();
+            assert!(solve_lower_fixed(&dirty, &mut got));
+            assert_eq!(got, want, "D {D}");
+            let mut singular = l;
+            singular[(D - 1, D - 1)] = 0.0;
+            let mut untouched = b.clone();
+            assert!(!solve_lower_fixed(&singular, &mut untouched));
+            assert_eq!(untouched, b);
+        }
+        check::<5>(3);
+        check::<12>(4);
     }
 }
