@@ -33,7 +33,27 @@ impl LineSplitter {
     /// The cells of `line` (one line, without its newline), unquoted and trimmed. A line
     /// without text gives one empty cell. A line ending (`\r`, `\n`) inside it that is not
     /// quoted separates cells as a comma does (no row of these files has one).
-    pub fn split(&mut self, line: &str) -> Vec<&str> {
+    pub fn split<'a>(&'a mut self, line: &'a str) -> Vec<&'a str> {
+        // A line without quotes, line endings or a byte-order mark (every row magcal writes)
+        // is its text cut at the commas: the tokeniser would give the same cells, at several
+        // times the cost (the bulk of reading a large captures file).
+        let bytes = line.as_bytes();
+        if !bytes
+            .iter()
+            .any(|b| matches!(b, b'"' | b'\r' | b'\n' | 0xEF))
+        {
+            let mut cells = Vec::with_capacity(bytes.iter().filter(|&&b| b == b',').count() + 1);
+            let mut start = 0;
+            for (i, &b) in bytes.iter().enumerate() {
+                if b == b',' {
+                    // A comma is ASCII: both sides of it are on character boundaries.
+                    cells.push(line[start..i].trim());
+                    start = i + 1;
+                }
+            }
+            cells.push(line[start..].trim());
+            return cells;
+        }
         self.reader.reset();
         self.ends.clear();
         // Unquoting only removes bytes: the cells never need more room than the line.
@@ -94,6 +114,30 @@ mod tests {
         assert_eq!(s.split(""), [""]);
         assert_eq!(s.split("   "), [""]);
         assert_eq!(s.split("é,ü"), ["é", "ü"]);
+    }
+
+    /// The shortcut for lines without quotes gives the tokeniser's cells.
+    #[test]
+    fn plain_lines_split_as_the_tokeniser_splits_them() {
+        let mut s = LineSplitter::new();
+        for line in ["pose,0.1, -2e-3 ,,7,\t8\t", ",", "a", "é , ü,", "  ,  ,  "] {
+            let fast = s
+                .split(line)
+                .iter()
+                .map(|c| c.to_string())
+                .collect::<Vec<_>>();
+            // The same line through the tokeniser (a quoted first cell forces it).
+            let quoted = format!("\"\"{line}");
+            let slow = s
+                .split(&quoted)
+                .iter()
+                .map(|c| c.to_string())
+                .collect::<Vec<_>>();
+            assert_eq!(fast, slow, "{line:?}");
+        }
+        // Line endings and a byte-order mark still go through the tokeniser.
+        assert_eq!(s.split("a\rb,c"), ["a", "b", "c"]);
+        assert_eq!(s.split("\u{feff}kind,t_s"), ["kind", "t_s"]);
     }
 
     #[test]
