@@ -433,9 +433,9 @@ fn run_freehand(args: &Args, mut input: input::Input) -> anyhow::Result<()> {
     );
     let fit = freehand::calibrate_freehand(&session.rig, &captures, &options)
         .with_context(|| format!("fitting {}", input.description))?;
-    let bundle = fit
-        .bundle(&session.rig, &captures)
-        .with_context(|| format!("fitting {}: no bundle written", input.description))?;
+    let bundle =
+        magcal_core::bundle::CalibrationBundle::from_freehand_fit(&fit, &session.rig, &captures)
+            .with_context(|| format!("fitting {}: no bundle written", input.description))?;
     lock_session(session)?;
     let summary = output::Printer::beside(&args.out);
     if output::is_stdout(&args.out) {

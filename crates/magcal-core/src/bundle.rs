@@ -482,6 +482,21 @@ fn item_what(item: &ExclusionTarget) -> (&'static str, Option<u32>, Option<usize
 }
 
 impl CalibrationBundle {
+    /// The bundle of a freehand fit of `captures` (the recording it ran on): the fit's, with
+    /// its frame named and the recording's digest as its input's
+    /// ([`crate::calibration::freehand::recording_digest_hex`], what a session's staleness rule
+    /// computes of a freehand session).
+    pub fn from_freehand_fit(
+        fit: &crate::calibration::freehand::FreehandFit,
+        rig: &crate::rig::Rig,
+        captures: &crate::captures::CaptureSet,
+    ) -> Result<Self, BundleError> {
+        let mut bundle = Self::from_result(&fit.result, &fit.input)?;
+        bundle.frame = Some(fit.frame.describe(fit.anchors));
+        bundle.input_digest = crate::calibration::freehand::recording_digest_hex(rig, captures);
+        Ok(bundle)
+    }
+
     /// A bundle for `result`, fitted on `input`, stamped with the current time; refused (with
     /// the field named) when it would not load back: a non-finite number, no fitted sensor.
     pub fn from_result(

@@ -318,20 +318,6 @@ impl FreehandFit {
             self.frame_description(),
         ]
     }
-
-    /// The bundle of this fit of `captures` (the recording it ran on): the fit's, with its
-    /// frame named and the recording's digest as its input's ([`recording_digest_hex`], what
-    /// a session's staleness rule computes of a freehand session).
-    pub fn bundle(
-        &self,
-        rig: &Rig,
-        captures: &CaptureSet,
-    ) -> Result<crate::bundle::CalibrationBundle, crate::bundle::BundleError> {
-        let mut bundle = crate::bundle::CalibrationBundle::from_result(&self.result, &self.input)?;
-        bundle.frame = Some(self.frame.describe(self.anchors));
-        bundle.input_digest = recording_digest_hex(rig, captures);
-        Ok(bundle)
-    }
 }
 
 /// The frame a freehand fit of `captures` takes unless asked (SPEC §6.2): its anchors when it

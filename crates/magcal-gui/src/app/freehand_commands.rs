@@ -263,7 +263,7 @@ impl Workbench {
         let bundle = active.results.fit.as_ref().map(|f| {
             (
                 f.value.bundle.as_ref(),
-                crate::views::health_screen::fit_name(active).unwrap_or_default(),
+                crate::views::health::fit_name(active).unwrap_or_default(),
             )
         });
         let frame = match active.freehand.frame.choice(bundle) {
@@ -316,7 +316,7 @@ impl Workbench {
             }
             (None, Some(fit)) => (
                 CheckBundle::Active(Arc::clone(&fit.value.bundle)),
-                crate::views::health_screen::fit_name(active).unwrap_or_default(),
+                crate::views::health::fit_name(active).unwrap_or_default(),
             ),
             (None, None) => {
                 let line = "no active bundle to check against: fit first, or give a bundle file"
@@ -396,7 +396,11 @@ impl Workbench {
         };
         // The core's bundle of a freehand fit: its frame named, the recording's digest (the
         // command line's `magcal fit` writes the same).
-        let bundle = match fit.bundle(&active.session.rig, &run.captures) {
+        let bundle = match magcal_core::bundle::CalibrationBundle::from_freehand_fit(
+            &fit,
+            &active.session.rig,
+            &run.captures,
+        ) {
             Ok(b) => b,
             Err(e) => {
                 let line = format!("freehand fit unusable: {:#}", anyhow::Error::new(e));

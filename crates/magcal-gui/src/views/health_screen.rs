@@ -11,26 +11,12 @@ use crate::views::health::{self, HealthExtras};
 use crate::widgets::colors;
 use magcal_core::exclusions::ExclusionTarget;
 
-/// The name a health report gives the active fit it was checked against ("fit 3 (joint)").
-pub fn fit_name(active: &ActiveSession) -> Option<String> {
-    let fit = active.results.fit.as_ref()?;
-    Some(
-        match fit.value.id.and_then(|id| active.session.fits().get(id)) {
-            Some(record) => format!("fit {} ({})", record.id, record.method),
-            None => format!(
-                "the {} fit of this window (not saved)",
-                fit.value.method_name()
-            ),
-        },
-    )
-}
-
 /// Says so when the report was checked against another fit than the active one (or none).
 pub fn checked_fit_note(
     report: &magcal_core::health::HealthReport,
     active: &ActiveSession,
 ) -> Option<String> {
-    let current = fit_name(active);
+    let current = crate::views::health::fit_name(active);
     match (&report.fit, current) {
         (Some(checked), Some(current)) if checked.source != current => Some(format!(
             "This report was checked against {}, an earlier fit, not the active {current}: \

@@ -65,7 +65,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
          uncertainty.",
     );
     ui.horizontal(|ui| {
-        let label = match crate::views::health_screen::fit_name(active) {
+        let label = match crate::views::health::fit_name(active) {
             Some(name) => format!("Check against {name}"),
             None => "Check (needs an active bundle)".into(),
         };
