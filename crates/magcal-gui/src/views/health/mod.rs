@@ -442,6 +442,20 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
     }
 }
 
+/// The name a health report gives the active fit it was checked against ("fit 3 (joint)").
+pub fn fit_name(active: &crate::state::ActiveSession) -> Option<String> {
+    let fit = active.results.fit.as_ref()?;
+    Some(
+        match fit.value.id.and_then(|id| active.session.fits().get(id)) {
+            Some(record) => format!("fit {} ({})", record.id, record.method),
+            None => format!(
+                "the {} fit of this window (not saved)",
+                fit.value.method_name()
+            ),
+        },
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -564,18 +578,4 @@ mod tests {
             assert!(ys.windows(2).all(|w| w[0] < w[1]), "{ys:?}");
         }
     }
-}
-
-/// The name a health report gives the active fit it was checked against ("fit 3 (joint)").
-pub fn fit_name(active: &crate::state::ActiveSession) -> Option<String> {
-    let fit = active.results.fit.as_ref()?;
-    Some(
-        match fit.value.id.and_then(|id| active.session.fits().get(id)) {
-            Some(record) => format!("fit {} ({})", record.id, record.method),
-            None => format!(
-                "the {} fit of this window (not saved)",
-                fit.value.method_name()
-            ),
-        },
-    )
 }
