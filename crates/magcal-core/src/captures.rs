@@ -328,29 +328,51 @@ impl CaptureSet {
     /// Parses a captures CSV row by row: a bad header fails the whole file, a bad row only
     /// itself (for tools that go on past an unusable row, such as `magcal locate`). Every row
     /// comes with its 1-based line number in the file.
-    pub fn read_csv_rows<R: BufRead>(reader: R, origin: &str) -> Result<CsvRows, CapturesError> {
+    pub fn read_csv_rows<R: BufRead>(
+        mut reader: R,
+        origin: &str,
+    ) -> Result<CsvRows, CapturesError> {
         let header_err = |message: String| CapturesError::Header {
             origin: origin.to_string(),
             message,
         };
-        let mut lines = reader.lines().enumerate();
+        // `BufRead::lines` into one buffer for the whole file, instead of a String per line.
+        let mut line = String::new();
+        let mut line_index = 0usize;
+        let mut next_line = |line: &mut String| -> Option<std::io::Result<()>> {
+            line.clear();
+            let read = match reader.read_line(line) {
+                Ok(0) => return None,
+                Ok(_) => Ok(()),
+                Err(e) => Err(e),
+            };
+            if line.ends_with('\n') {
+                line.pop();
+                if line.ends_with('\r') {
+                    line.pop();
+                }
+            }
+            Some(read)
+        };
         let header = loop {
-            match lines.next() {
+            line_index += 1;
+            match next_line(&mut line) {
                 None => return Err(header_err("the file is empty".into())),
-                Some((_, Err(e))) => return Err(header_err(format!("unreadable: {e}"))),
-                Some((_, Ok(l))) if l.trim().is_empty() => continue,
-                Some((_, Ok(l))) => break l,
+                Some(Err(e)) => return Err(header_err(format!("unreadable: {e}"))),
+                Some(Ok(())) if line.trim().is_empty() => continue,
+                Some(Ok(())) => break line.clone(),
             }
         };
         let mut splitter = LineSplitter::new();
         let header = Header::parse(&splitter.split(&header)).map_err(header_err)?;
         let mut rows = Vec::new();
-        for (line_index, line) in lines {
-            let line_number = line_index + 1;
-            let (kind, capture) = match line {
+        while let Some(read) = next_line(&mut line) {
+            line_index += 1;
+            let line_number = line_index;
+            let (kind, capture) = match read {
                 Err(e) => (None, Err(format!("unreadable: {e}"))),
-                Ok(l) if l.trim().is_empty() => continue,
-                Ok(l) => header.row(&splitter.split(&l)),
+                Ok(()) if line.trim().is_empty() => continue,
+                Ok(()) => header.row(&splitter.split(&line)),
             };
             rows.push(CsvRow {
                 line: line_number,
@@ -682,7 +704,7 @@ impl Header {
             if cell.is_empty() {
                 return Ok(None);
             }
-            let v: f64 = cell.parse().map_err(|_| {
+            let v: f64 = crate::csv_line::parse_f64(cell).map_err(|_| {
                 format!("column `{}`: `{}` is not a number", names[col], quote(cell))
             })?;
             if !v.is_finite() {

@@ -13,6 +13,8 @@ pub struct LineSplitter {
     out: Vec<u8>,
     /// Where each cell ends in `out`.
     ends: Vec<usize>,
+    /// Cells of the last plain line: room for the next one (the rows of a file are alike).
+    last_cell_count: usize,
 }
 
 impl Default for LineSplitter {
@@ -27,6 +29,7 @@ impl LineSplitter {
             reader: csv_core::Reader::new(),
             out: Vec::new(),
             ends: Vec::new(),
+            last_cell_count: 0,
         }
     }
 
@@ -38,20 +41,22 @@ impl LineSplitter {
         // is its text cut at the commas: the tokeniser would give the same cells, at several
         // times the cost (the bulk of reading a large captures file).
         let bytes = line.as_bytes();
-        if !bytes
-            .iter()
-            .any(|b| matches!(b, b'"' | b'\r' | b'\n' | 0xEF))
-        {
-            let mut cells = Vec::with_capacity(bytes.iter().filter(|&&b| b == b',').count() + 1);
+        // Without an early exit the scan is a plain loop over the bytes (vectorised).
+        let special = bytes.iter().fold(false, |any, b| {
+            any | matches!(b, b'"' | b'\r' | b'\n' | 0xEF)
+        });
+        if !special {
+            let mut cells = Vec::with_capacity(self.last_cell_count);
             let mut start = 0;
             for (i, &b) in bytes.iter().enumerate() {
                 if b == b',' {
                     // A comma is ASCII: both sides of it are on character boundaries.
-                    cells.push(line[start..i].trim());
+                    cells.push(trim_cell(&line[start..i]));
                     start = i + 1;
                 }
             }
-            cells.push(line[start..].trim());
+            cells.push(trim_cell(&line[start..]));
+            self.last_cell_count = cells.len();
             return cells;
         }
         self.reader.reset();
@@ -96,6 +101,58 @@ impl LineSplitter {
     }
 }
 
+/// `cell.trim()`, without its search when the cell starts and ends with a visible ASCII
+/// character (a number's text), which is never whitespace.
+fn trim_cell(cell: &str) -> &str {
+    match cell.as_bytes() {
+        [first, .., last] if first.is_ascii_graphic() && last.is_ascii_graphic() => cell,
+        [only] if only.is_ascii_graphic() => cell,
+        _ => cell.trim(),
+    }
+}
+
+/// The number a cell's text reads as, the same double and the same error as `str::parse`.
+/// A plain decimal (`-36560.0500`: an optional minus, at most 15 digits, at most one point
+/// with digits on both sides) is its digits as an integer divided by a power of ten: both are
+/// exact doubles (below 2^53 and at most 10^15), so the one correctly rounded division gives
+/// the correctly rounded value `str::parse` gives (its own fast path for such numbers).
+/// Anything else goes through `str::parse`.
+pub fn parse_f64(cell: &str) -> Result<f64, std::num::ParseFloatError> {
+    const POW10: [f64; 16] = [
+        1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15,
+    ];
+    let bytes = cell.as_bytes();
+    let (negative, digits) = match bytes {
+        [b'-', rest @ ..] => (true, rest),
+        _ => (false, bytes),
+    };
+    let mut mantissa: u64 = 0;
+    let mut count = 0usize;
+    let mut point: Option<usize> = None;
+    let mut plain = !digits.is_empty() && digits.len() <= 16;
+    if plain {
+        for (i, &b) in digits.iter().enumerate() {
+            match b {
+                b'0'..=b'9' => {
+                    mantissa = mantissa * 10 + u64::from(b - b'0');
+                    count += 1;
+                }
+                b'.' if point.is_none() && i > 0 && i + 1 < digits.len() => point = Some(i),
+                _ => {
+                    plain = false;
+                    break;
+                }
+            }
+        }
+    }
+    if !plain || count > 15 {
+        return cell.parse();
+    }
+    let fraction_digits = point.map_or(0, |p| digits.len() - p - 1);
+    let magnitude = mantissa as f64 / POW10[fraction_digits];
+    Ok(if negative { -magnitude } else { magnitude })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -138,6 +195,78 @@ mod tests {
         // Line endings and a byte-order mark still go through the tokeniser.
         assert_eq!(s.split("a\rb,c"), ["a", "b", "c"]);
         assert_eq!(s.split("\u{feff}kind,t_s"), ["kind", "t_s"]);
+    }
+
+    /// Cells that a number's text is cut to (trimmed or not) read as `str::trim` leaves them.
+    #[test]
+    fn trimming_a_cell_is_str_trim() {
+        for cell in [
+            "", "1", " ", "a", " 1", "1 ", "\t8\t", "1.5", "é", " é", "é ", "\u{a0}1",
+        ] {
+            assert_eq!(trim_cell(cell), cell.trim(), "{cell:?}");
+        }
+    }
+
+    /// The plain-decimal path gives `str::parse`'s double to the bit, and its errors.
+    #[test]
+    fn parsing_a_number_is_str_parse() {
+        let mut cells: Vec<String> = [
+            "0",
+            "-0",
+            "-0.0",
+            "36560.0500",
+            "1.4521",
+            "930.000",
+            "100",
+            "-2e-3",
+            "1e308",
+            "0.09925185578470638",
+            "123456789012345",
+            "1234567890123456",
+            "0.123456789012345",
+            "9007199254740993",
+            "1.",
+            ".5",
+            "-",
+            "",
+            "+1.5",
+            "1..2",
+            "1.2.3",
+            "nan",
+            "inf",
+            "-.5",
+            "00012.50",
+            "0.1",
+            "0.3",
+            "x",
+            "1,5",
+            " 1",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        // Decimals of every length the plain path takes, from a fixed sequence.
+        let mut state: u64 = 0x9e37_79b9_7f4a_7c15;
+        for _ in 0..20_000 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let digits = (state % 10u64.pow(15)).to_string();
+            let cut = (state >> 50) as usize % (digits.len() + 1);
+            let sign = if state & 1 == 0 { "" } else { "-" };
+            cells.push(match cut {
+                0 => format!("{sign}{digits}"),
+                _ if cut == digits.len() => format!("{sign}0.{digits}"),
+                _ => format!("{sign}{}.{}", &digits[..cut], &digits[cut..]),
+            });
+        }
+        for cell in &cells {
+            match (parse_f64(cell), cell.parse::<f64>()) {
+                (Ok(a), Ok(b)) => assert_eq!(a.to_bits(), b.to_bits(), "{cell:?}"),
+                (Err(a), Err(b)) => assert_eq!(a, b, "{cell:?}"),
+                (a, b) => panic!("{cell:?}: {a:?} against {b:?}"),
+            }
+        }
     }
 
     #[test]
