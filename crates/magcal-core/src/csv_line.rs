@@ -126,26 +126,23 @@ pub fn parse_f64(cell: &str) -> Result<f64, std::num::ParseFloatError> {
         [b'-', rest @ ..] => (true, rest),
         _ => (false, bytes),
     };
+    if digits.is_empty() || digits.len() > 16 {
+        return cell.parse();
+    }
     let mut mantissa: u64 = 0;
-    let mut count = 0usize;
     let mut point: Option<usize> = None;
-    let mut plain = !digits.is_empty() && digits.len() <= 16;
-    if plain {
-        for (i, &b) in digits.iter().enumerate() {
-            match b {
-                b'0'..=b'9' => {
-                    mantissa = mantissa * 10 + u64::from(b - b'0');
-                    count += 1;
-                }
-                b'.' if point.is_none() && i > 0 && i + 1 < digits.len() => point = Some(i),
-                _ => {
-                    plain = false;
-                    break;
-                }
-            }
+    for (i, &b) in digits.iter().enumerate() {
+        let digit = b.wrapping_sub(b'0');
+        if digit < 10 {
+            mantissa = mantissa * 10 + u64::from(digit);
+        } else if b == b'.' && point.is_none() {
+            point = Some(i);
+        } else {
+            return cell.parse();
         }
     }
-    if !plain || count > 15 {
+    let count = digits.len() - usize::from(point.is_some());
+    if count > 15 || point.is_some_and(|p| p == 0 || p + 1 == digits.len()) {
         return cell.parse();
     }
     let fraction_digits = point.map_or(0, |p| digits.len() - p - 1);
