@@ -198,11 +198,13 @@ pub fn load_array(bundle: Option<&Path>, rig: Option<&Path>) -> anyhow::Result<L
     }
 }
 
-/// One output row; `exact` writes each number in full ([`Args::exact`]).
-pub fn format_fix(fix: &Fix, exact: bool) -> String {
+/// One output row and its newline, written straight into `out` (no String per row); `exact`
+/// writes each number in full ([`Args::exact`]).
+pub fn write_fix(out: &mut dyn Write, fix: &Fix, exact: bool) -> std::io::Result<()> {
     let p = &fix.pose;
     if exact {
-        return format!(
+        return writeln!(
+            out,
             "{},{},{},{},{},{},{},{},{},{},{},{}",
             p.position_m.x,
             p.position_m.y,
@@ -218,7 +220,8 @@ pub fn format_fix(fix: &Fix, exact: bool) -> String {
             fix.sigma_direction_rad
         );
     }
-    format!(
+    writeln!(
+        out,
         "{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{},{:.3e},{:.3e},{:.3e},{:.3e}",
         p.position_m.x,
         p.position_m.y,
@@ -286,12 +289,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut rows_clipped = 0usize;
     let mut unusable = 0usize;
     for row in &frames.rows {
-        let located = row.counts.clone().and_then(|raw| {
+        let located = row.counts.as_ref().map_err(Clone::clone).and_then(|raw| {
             let guess = if args.warm { previous.as_ref() } else { None };
             let row_offsets = row.offsets.as_deref().map(reorder);
             locator
                 .locate(
-                    &reorder(&raw),
+                    &reorder(raw),
                     row_offsets.as_ref().unwrap_or(&offsets),
                     guess,
                 )
@@ -316,7 +319,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             converged += 1;
             previous = Some(fix.pose);
         }
-        writeln!(out, "{}", format_fix(&fix, args.exact))?;
+        write_fix(out, &fix, args.exact)?;
     }
     out.flush()?;
     if unusable > MAX_ROW_MESSAGES {
