@@ -258,6 +258,31 @@ fn fit_of_a_freehand_session_keeps_a_bundle_that_names_its_frame_and_health_name
             && text.contains("(freehand, frame: nominal layout)"),
         "{ok} {text}\n{err}"
     );
+    // The report treats it like any fit: its frame named, made on the current recording, the
+    // freehand frames counted.
+    let report = tmp.path().join("report.html");
+    let (ok, _, err) = magcal(&[
+        "report",
+        session.to_str().unwrap(),
+        "--out",
+        report.to_str().unwrap(),
+        "--no-cross-validation",
+        "--no-cramer-rao",
+    ]);
+    assert!(ok, "{err}");
+    let html = std::fs::read_to_string(&report).unwrap();
+    assert!(
+        html.contains("freehand, frame: nominal layout"),
+        "no frame named"
+    );
+    assert!(
+        html.contains("made on the session's current captures and exclusions"),
+        "the freehand fit is not seen as current"
+    );
+    assert!(
+        html.contains(" freehand frames,"),
+        "freehand frames not counted"
+    );
     // --frame is a freehand session's: a platform session refuses it.
     let platform = tmp.path().join("platform");
     let (ok, _, err) = magcal(&[

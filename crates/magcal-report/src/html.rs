@@ -194,8 +194,15 @@ fn session(data: &ReportData) -> Markup {
                 (kv("Folder", data.source.session_dir.display().to_string()))
                 (kv("Protocol", &data.source.protocol_name))
                 (kv("Captures used", format!(
-                    "{} {baselines}, {} calibration poses, {} held-out test captures",
-                    data.baselines, data.poses, data.tests
+                    "{} {baselines}, {} calibration poses{}, {} held-out test captures",
+                    data.baselines,
+                    data.poses,
+                    if data.freehand > 0 {
+                        format!(", {} freehand frames", data.freehand)
+                    } else {
+                        String::new()
+                    },
+                    data.tests
                 )))
             }
             @if !data.source.session_warnings.is_empty() {

@@ -100,6 +100,9 @@ pub struct ReportSource {
     pub captures: CaptureSet,
     /// The session's fit input with the operator's exclusions (what its fits run on).
     pub fit_input: Result<FitInput, String>,
+    /// The digest a fit of the session's current captures carries (the one staleness rule,
+    /// [`Session::input_digest`]: a freehand session's is its recording's).
+    pub input_digest: Result<String, String>,
     /// Channels the operator excluded (sensors and channels), left out of localization before
     /// and after alike, as `magcal evaluate` does.
     pub excluded_channels: Vec<usize>,
@@ -149,6 +152,14 @@ impl ReportSource {
             fit_input: session
                 .fit_input(apply_exclusions)
                 .map_err(|e| e.to_string()),
+            input_digest: if apply_exclusions {
+                session.input_digest().map_err(|e| e.to_string())
+            } else {
+                session
+                    .fit_input(false)
+                    .map(|fi| fi.input.digest_hex())
+                    .map_err(|e| e.to_string())
+            },
             excluded_channels,
             bundle: bundle.clone(),
             bundle_label: bundle_label.to_string(),
@@ -224,6 +235,8 @@ pub struct ReportData {
     pub baselines: usize,
     pub poses: usize,
     pub tests: usize,
+    /// Frames kept while the magnet moved freely (a freehand recording, SPEC §5.2).
+    pub freehand: usize,
     /// The noise the Cramér–Rao map is computed at, counts per channel and frame, and where it
     /// came from ([`map_noise::map_noise_counts`], as the workbench's map).
     pub noise_counts: f64,
@@ -265,17 +278,18 @@ impl ReportData {
     ) -> anyhow::Result<Option<ReportData>> {
         let captures = &source.captures;
         let count = |kind: StepKind| captures.captures.iter().filter(|c| c.kind == kind).count();
-        let (baselines, poses, tests) = (
+        let (baselines, poses, tests, freehand) = (
             count(StepKind::Baseline),
             count(StepKind::Pose),
             count(StepKind::Test),
+            count(StepKind::Freehand),
         );
         let bundle = &source.bundle;
         let fit_is_current = source
-            .fit_input
+            .input_digest
             .as_ref()
             .ok()
-            .map(|fi| fi.input.digest_hex() == bundle.input_digest);
+            .map(|d| *d == bundle.input_digest);
 
         let (before, after) = evaluated_models(&source);
         let eval_options = EvaluateOptions::for_bundle(&source.rig, bundle);
@@ -316,6 +330,7 @@ impl ReportData {
             baselines,
             poses,
             tests,
+            freehand,
             noise_counts,
             noise,
             excluded,
