@@ -381,19 +381,29 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     outln!(summary; "bundle      {}", output::describe(&args.out))?;
     if let (Some((record, choice)), Some(session)) = (saved, &input.session) {
-        let status = match &choice {
-            magcal_core::fit_choice::Choice::Active { why } => format!("active: {why}"),
-            magcal_core::fit_choice::Choice::Kept { reason } => {
-                format!("{reason}; --make-active makes it the active fit")
-            }
-        };
-        outln!(summary;
-            "session     kept as fit {} in {} ({status})",
-            record.id,
-            session.dir().join(&record.file).display()
-        )?;
+        outln!(summary; "{}", kept_line(session, &record, &choice))?;
     }
     Ok(())
+}
+
+/// "session     kept as fit 3 in …/fits/fit-003-bundle.toml (active: …)": where a fit was
+/// kept and whether it became the active one (every `magcal fit` path says it so).
+fn kept_line(
+    session: &magcal_core::session::Session,
+    record: &magcal_core::fit_history::FitRecord,
+    choice: &magcal_core::fit_choice::Choice,
+) -> String {
+    let status = match choice {
+        magcal_core::fit_choice::Choice::Active { why } => format!("active: {why}"),
+        magcal_core::fit_choice::Choice::Kept { reason } => {
+            format!("{reason}; --make-active makes it the active fit")
+        }
+    };
+    format!(
+        "session     kept as fit {} in {} ({status})",
+        record.id,
+        session.dir().join(&record.file).display()
+    )
 }
 
 /// `magcal fit` of a freehand session (SPEC §6.2): the poses estimated with the sensors, the
@@ -480,17 +490,7 @@ fn run_freehand(args: &Args, mut input: input::Input) -> anyhow::Result<()> {
         outln!(summary; "            {line}")?;
     }
     outln!(summary; "bundle      {}", output::describe(&args.out))?;
-    let status = match &choice {
-        magcal_core::fit_choice::Choice::Active { why } => format!("active: {why}"),
-        magcal_core::fit_choice::Choice::Kept { reason } => {
-            format!("{reason}; --make-active makes it the active fit")
-        }
-    };
-    outln!(summary;
-        "session     kept as fit {} in {} ({status})",
-        record.id,
-        session.dir().join(&record.file).display()
-    )?;
+    outln!(summary; "{}", kept_line(session, &record, &choice))?;
     Ok(())
 }
 
