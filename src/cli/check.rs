@@ -8,6 +8,9 @@ use anyhow::Context;
 
 use crate::cli::bounds;
 use crate::cli::output::outln;
+use magcal_core::change_check::{
+    AXIS_TOLERANCE_RANGE_DEG, GAIN_TOLERANCE_RANGE_PERCENT, POSITION_TOLERANCE_RANGE_MM,
+};
 
 /// Exit status when a sensor changed: the array needs a new calibration.
 pub const EXIT_CHANGED: u8 = 3;
@@ -35,17 +38,17 @@ pub struct Args {
     /// A sensor moved farther than this (mm) has changed.
     #[arg(long, value_name = "MM",
           default_value_t = magcal_core::change_check::CheckOptions::default().position_tolerance_m * 1e3,
-          value_parser = |t: &str| bounds::number_in(t, 0.001, 1000.0))]
+          value_parser = |t: &str| bounds::number_in(t, POSITION_TOLERANCE_RANGE_MM.0, POSITION_TOLERANCE_RANGE_MM.1))]
     pub position_tolerance_mm: f64,
     /// An axis's gain changed by more than this (%) has changed.
     #[arg(long, value_name = "PERCENT",
           default_value_t = magcal_core::change_check::CheckOptions::default().gain_tolerance * 100.0,
-          value_parser = |t: &str| bounds::number_in(t, 0.001, 100.0))]
+          value_parser = |t: &str| bounds::number_in(t, GAIN_TOLERANCE_RANGE_PERCENT.0, GAIN_TOLERANCE_RANGE_PERCENT.1))]
     pub gain_tolerance_percent: f64,
     /// An axis turned by more than this (degrees) has changed.
     #[arg(long, value_name = "DEG",
           default_value_t = magcal_core::change_check::CheckOptions::default().axis_tolerance_rad.to_degrees(),
-          value_parser = |t: &str| bounds::number_in(t, 0.001, 90.0))]
+          value_parser = |t: &str| bounds::number_in(t, AXIS_TOLERANCE_RANGE_DEG.0, AXIS_TOLERANCE_RANGE_DEG.1))]
     pub axis_tolerance_deg: f64,
     /// Print the report as one JSON object.
     #[arg(long)]

@@ -54,6 +54,12 @@ pub struct CheckOptions {
     pub max_relative_residual: f64,
 }
 
+/// The ranges an operator may set the tolerances in, inclusive: moved (mm), gain change (%),
+/// axis turn (°); `magcal check`'s options and the workbench's Check tab both take them.
+pub const POSITION_TOLERANCE_RANGE_MM: (f64, f64) = (0.001, 1000.0);
+pub const GAIN_TOLERANCE_RANGE_PERCENT: (f64, f64) = (0.001, 100.0);
+pub const AXIS_TOLERANCE_RANGE_DEG: (f64, f64) = (0.001, 90.0);
+
 impl Default for CheckOptions {
     fn default() -> Self {
         CheckOptions {

@@ -359,10 +359,13 @@ impl CheckRun {
     }
 }
 
-/// The ranges of the check's tolerances, as `magcal check` takes them: moved (mm), gain (%),
-/// axis (°).
-pub const TOLERANCE_RANGES: ((f64, f64), (f64, f64), (f64, f64)) =
-    ((0.001, 1000.0), (0.001, 100.0), (0.001, 90.0));
+/// The ranges of the check's tolerances, the core's (as `magcal check` takes them): moved
+/// (mm), gain (%), axis (°).
+pub const TOLERANCE_RANGES: ((f64, f64), (f64, f64), (f64, f64)) = (
+    magcal_core::change_check::POSITION_TOLERANCE_RANGE_MM,
+    magcal_core::change_check::GAIN_TOLERANCE_RANGE_PERCENT,
+    magcal_core::change_check::AXIS_TOLERANCE_RANGE_DEG,
+);
 
 /// The open session's freehand work (dropped with the session: its tasks are cancelled).
 #[derive(Default)]
