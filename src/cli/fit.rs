@@ -409,14 +409,14 @@ fn kept_line(
 /// `magcal fit` of a freehand session (SPEC §6.2): the poses estimated with the sensors, the
 /// frame fixed as `--frame` says; the bundle kept in the session's fits like any fit.
 fn run_freehand(args: &Args, mut input: input::Input) -> anyhow::Result<()> {
-    use magcal_core::calibration::freehand::{self, FrameChoice, FreehandOptions};
+    use magcal_core::calibration::freehand::{self, FrameChoice};
     if args.rig.is_some() {
         anyhow::bail!("--rig: a freehand session is fitted with its own rig");
     }
     let Some(session) = input.session.as_mut() else {
         anyhow::bail!("{}: a freehand fit needs a session", input.description);
     };
-    input::check_session_files(session, true)?;
+    input::check_session_files(session, args.ignore_exclusions)?;
     lock_session(session)?;
     session.release_lock();
     let captures = session.effective_captures();
@@ -433,10 +433,19 @@ fn run_freehand(args: &Args, mut input: input::Input) -> anyhow::Result<()> {
             }
         }
     };
-    let options = FreehandOptions {
-        frame,
-        ..FreehandOptions::default()
-    };
+    // The session's rule, the workbench's too: its exclusions applied unless told not to.
+    let options = session
+        .freehand_options(frame, !args.ignore_exclusions)
+        .with_context(|| format!("preparing the fit of {}", input.description))?;
+    if let Some(line) = options.exclusions.describe_applied(&session.rig) {
+        eprintln!(
+            "magcal: {line} (from {}; --ignore-exclusions to fit everything)",
+            session
+                .dir()
+                .join(magcal_core::session::EXCLUSIONS_FILE)
+                .display()
+        );
+    }
     eprintln!(
         "magcal: freehand fit of {}: locating the frames, then the bundle adjustment",
         input.description

@@ -308,3 +308,124 @@ fn fit_of_a_freehand_session_keeps_a_bundle_that_names_its_frame_and_health_name
         "{err}"
     );
 }
+
+/// What `magcal simulate --freehand 15 --seed 4` writes, with `tests` held-out poses.
+fn freehand_session(dir: &std::path::Path, tests: &str) -> std::path::PathBuf {
+    let session = dir.join("hand");
+    let (ok, _, err) = magcal(&[
+        "simulate",
+        "--freehand",
+        "15",
+        "--seed",
+        "4",
+        "--test-poses",
+        tests,
+        "--out",
+        session.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    session
+}
+
+/// "148 of 148 freehand frames used" of a freehand fit's summary.
+fn poses_line(summary: &str) -> String {
+    summary
+        .lines()
+        .find(|l| l.starts_with("poses "))
+        .unwrap_or_else(|| panic!("no poses line:\n{summary}"))
+        .to_string()
+}
+
+#[test]
+fn a_freehand_fit_honours_the_operators_exclusions_and_goes_stale_with_them() {
+    use magcal_core::calibration::freehand::FrameChoice;
+    use magcal_core::exclusions::{ExclusionTarget, SuggestedExclusion, SuggestedExclusions};
+    let tmp = tempfile::tempdir().unwrap();
+    // Two held-out tests: the freehand rows are the non-baseline captures from index 2 on.
+    let session = freehand_session(tmp.path(), "2");
+    let fit = |name: &str, extra: &[&str]| {
+        let out = tmp.path().join(name);
+        let mut args = vec![
+            "fit",
+            session.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let (ok, text, err) = magcal(&args);
+        assert!(ok, "{err}");
+        (
+            magcal_core::bundle::CalibrationBundle::load(&out).unwrap(),
+            text,
+            err,
+        )
+    };
+    let (all, all_text, _) = fit("all.toml", &[]);
+    assert!(all.sensors.iter().all(|s| s.fitted));
+    let frames: usize = poses_line(&all_text)
+        .split_whitespace()
+        .nth(3)
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{all_text}"));
+
+    // The operator leaves out sensor 7 and two frames that blurred.
+    let item = |target, reason: &str| SuggestedExclusion {
+        target,
+        reason: reason.into(),
+    };
+    let exclusions = SuggestedExclusions {
+        items: vec![
+            item(ExclusionTarget::Sensor { id: 7 }, "dead"),
+            item(ExclusionTarget::Pose { index: 2 }, "blurred"),
+            item(ExclusionTarget::Pose { index: 3 }, "blurred"),
+        ],
+    };
+    std::fs::write(
+        session.join(magcal_core::session::EXCLUSIONS_FILE),
+        exclusions.to_toml_string(),
+    )
+    .unwrap();
+    let (excluded, text, err) = fit("excluded.toml", &[]);
+    assert!(
+        err.contains("3 operator exclusions applied: sensor 7 (dead)"),
+        "{err}"
+    );
+    assert!(text.contains("31 sensors fitted of 32"), "{text}");
+    // The two frames are not used at all: two fewer frames of the recording.
+    assert!(
+        poses_line(&text).contains(&format!("of {} freehand frames", frames - 2)),
+        "{text}"
+    );
+    let seven = excluded.sensors.iter().find(|s| s.id == 7).unwrap();
+    assert!(!seven.fitted);
+    assert!(
+        excluded
+            .excluded
+            .iter()
+            .any(|e| e.item == ExclusionTarget::Sensor { id: 7 } && e.reason == "dead"),
+        "{:?}",
+        excluded.excluded
+    );
+    // Staleness follows the exclusions: the fit without them is no longer current.
+    assert_ne!(excluded.input_digest, all.input_digest);
+    let opened = magcal_core::session::Session::open(&session).unwrap();
+    assert_eq!(opened.fit_is_current(2), Some(true));
+    assert_eq!(opened.fit_is_current(1), Some(false));
+    // The session offers the workbench the same options as `magcal fit` used.
+    let options = opened
+        .freehand_options(FrameChoice::NominalLayout, true)
+        .unwrap();
+    assert_eq!(&options.exclusions, opened.exclusions());
+    assert!(
+        opened
+            .freehand_options(FrameChoice::NominalLayout, false)
+            .unwrap()
+            .exclusions
+            .is_empty()
+    );
+    // --ignore-exclusions fits everything: the first fit's input again.
+    let (ignored, text, _) = fit("ignored.toml", &["--ignore-exclusions"]);
+    assert_eq!(ignored.input_digest, all.input_digest);
+    assert!(ignored.sensors.iter().all(|s| s.fitted));
+    assert_eq!(poses_line(&text), poses_line(&all_text));
+}

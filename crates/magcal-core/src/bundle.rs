@@ -483,17 +483,24 @@ fn item_what(item: &ExclusionTarget) -> (&'static str, Option<u32>, Option<usize
 
 impl CalibrationBundle {
     /// The bundle of a freehand fit of `captures` (the recording it ran on): the fit's, with
-    /// its frame named and the recording's digest as its input's
-    /// ([`crate::calibration::freehand::recording_digest_hex`], what a session's staleness rule
+    /// its frame named, the operator's reasons on the sensors and channels it left out, and as
+    /// its input's digest the recording's with the exclusions it applied
+    /// ([`crate::calibration::freehand::input_digest_hex`], what a session's staleness rule
     /// computes of a freehand session).
     pub fn from_freehand_fit(
         fit: &crate::calibration::freehand::FreehandFit,
         rig: &crate::rig::Rig,
         captures: &crate::captures::CaptureSet,
     ) -> Result<Self, BundleError> {
-        let mut bundle = Self::from_result(&fit.result, &fit.input)?;
+        let mut result = fit.result.clone();
+        // The excluded rows are not in the fit's input (no pose index of it names them).
+        fit.applied
+            .without_poses()
+            .record_reasons(&mut result.exclusions, captures);
+        let mut bundle = Self::from_result(&result, &fit.input)?;
         bundle.frame = Some(fit.frame.describe(fit.anchors));
-        bundle.input_digest = crate::calibration::freehand::recording_digest_hex(rig, captures);
+        bundle.input_digest =
+            crate::calibration::freehand::input_digest_hex(rig, captures, &fit.applied);
         Ok(bundle)
     }
 

@@ -272,6 +272,92 @@ impl SuggestedExclusions {
         }
     }
 
+    /// Which rows of `captures` these exclusions leave out as poses, one flag per capture
+    /// (index as `captures.captures`): a pose index counts the non-baseline captures in file
+    /// order, as everywhere in a session's exclusions. A freehand fit drops such a row
+    /// entirely (SPEC §6.2, §13.1).
+    pub fn excluded_rows(&self, captures: &CaptureSet) -> Vec<bool> {
+        let mut excluded = vec![false; captures.captures.len()];
+        let rows: Vec<usize> = captures
+            .captures
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.kind != StepKind::Baseline)
+            .map(|(row, _)| row)
+            .collect();
+        for index in self.pose_indices() {
+            if let Some(&row) = rows.get(index) {
+                excluded[row] = true;
+            }
+        }
+        excluded
+    }
+
+    /// These exclusions without their poses: the sensors and channels only.
+    pub fn without_poses(&self) -> SuggestedExclusions {
+        SuggestedExclusions {
+            items: self
+                .items
+                .iter()
+                .filter(|e| !matches!(e.target, ExclusionTarget::Pose { .. }))
+                .cloned()
+                .collect(),
+        }
+    }
+
+    /// The digest of a fit input whose data digest is `data_hex` with these exclusions
+    /// applied (SPEC §13.1, a freehand session's staleness): `data_hex` itself when there are
+    /// none (digests made before exclusions applied stay), else SHA-256 (hex) of it and the
+    /// excluded targets, sorted, once (their reasons do not change a fit).
+    pub fn digest_over(&self, data_hex: &str) -> String {
+        use sha2::{Digest, Sha256};
+        if self.is_empty() {
+            return data_hex.to_string();
+        }
+        let mut targets: Vec<ExclusionTarget> = self.items.iter().map(|e| e.target).collect();
+        targets.sort_unstable();
+        targets.dedup();
+        let mut h = Sha256::new();
+        h.update(b"magcal-exclusions-v1");
+        h.update(data_hex.as_bytes());
+        for t in &targets {
+            let (kind, value) = match *t {
+                ExclusionTarget::Sensor { id } => (0u8, u64::from(id)),
+                ExclusionTarget::Channel { index } => (1, index as u64),
+                ExclusionTarget::Pose { index } => (2, index as u64),
+            };
+            h.update([kind]);
+            h.update(value.to_le_bytes());
+        }
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// One line about these exclusions applied to a fit over `rig`, for logs and stderr
+    /// ("2 operator exclusions applied: sensor 7 (dead), pose 40 (blurred)"); `None` when
+    /// there are none.
+    pub fn describe_applied(&self, rig: &Rig) -> Option<String> {
+        if self.is_empty() {
+            return None;
+        }
+        let items: Vec<String> = self
+            .items
+            .iter()
+            .map(|e| format!("{} ({})", describe_target(&e.target, rig), e.reason))
+            .collect();
+        let shown = items.iter().take(6).cloned().collect::<Vec<_>>().join(", ");
+        let more = items.len().saturating_sub(6);
+        Some(format!(
+            "{} operator exclusion{} applied: {shown}{}",
+            items.len(),
+            if items.len() == 1 { "" } else { "s" },
+            if more > 0 {
+                format!(" and {more} more")
+            } else {
+                String::new()
+            }
+        ))
+    }
+
     /// The exclusions as a calibration result and a bundle record them, with the reasons.
     /// Poses are mapped to the calibration input's `pose`-only indexing; `test` poses, which a
     /// fit does not use, are dropped.
@@ -360,6 +446,66 @@ mod tests {
         let ch = ExclusionTarget::Channel { index: 13 };
         assert_eq!(ch.describe(|i| (i == 4).then_some(20)), "sensor 20 y");
         assert_eq!(ch.describe(|_| None), "channel 13");
+    }
+
+    fn item(target: ExclusionTarget, reason: &str) -> SuggestedExclusion {
+        SuggestedExclusion {
+            target,
+            reason: reason.into(),
+        }
+    }
+
+    /// A pose index counts the non-baseline rows in file order, whatever their kind; the
+    /// digest over them changes with the targets, not with their order or reasons.
+    #[test]
+    fn excluded_rows_count_non_baseline_rows_and_the_digest_follows_the_targets() {
+        use crate::captures::Capture;
+        let row = |kind: StepKind| Capture {
+            kind,
+            pose: None,
+            n_frames: 1,
+            mean_counts: vec![0.0; 3],
+            std_counts: None,
+            t_s: None,
+        };
+        let captures = CaptureSet {
+            sensor_count: 1,
+            captures: [
+                StepKind::Baseline,
+                StepKind::Test,
+                StepKind::Freehand,
+                StepKind::Baseline,
+                StepKind::Freehand,
+            ]
+            .map(row)
+            .to_vec(),
+        };
+        let ex = SuggestedExclusions {
+            items: vec![
+                item(ExclusionTarget::Pose { index: 2 }, "blurred"),
+                item(ExclusionTarget::Sensor { id: 3 }, "dead"),
+                item(ExclusionTarget::Pose { index: 9 }, "not there"),
+            ],
+        };
+        assert_eq!(
+            ex.excluded_rows(&captures),
+            vec![false, false, false, false, true]
+        );
+        assert_eq!(
+            ex.without_poses().items,
+            vec![item(ExclusionTarget::Sensor { id: 3 }, "dead")]
+        );
+        let data = "ab".repeat(32);
+        assert_eq!(SuggestedExclusions::default().digest_over(&data), data);
+        let d = ex.digest_over(&data);
+        assert_ne!(d, data);
+        assert_eq!(d.len(), 64);
+        let mut reordered = ex.clone();
+        reordered.items.reverse();
+        reordered.items[0].reason = "other words".into();
+        assert_eq!(reordered.digest_over(&data), d);
+        assert_ne!(ex.without_poses().digest_over(&data), d);
+        assert_ne!(ex.digest_over(&"cd".repeat(32)), d);
     }
 
     #[test]

@@ -1085,30 +1085,7 @@ impl FitInput {
 
     /// One line about the exclusions applied, for logs and stderr; `None` when none were.
     pub fn describe_applied(&self) -> Option<String> {
-        if self.applied.is_empty() {
-            return None;
-        }
-        let items: Vec<String> = self
-            .applied
-            .items
-            .iter()
-            .map(|e| {
-                let what = crate::exclusions::describe_target(&e.target, &self.input.nominal);
-                format!("{what} ({})", e.reason)
-            })
-            .collect();
-        let shown = items.iter().take(6).cloned().collect::<Vec<_>>().join(", ");
-        let more = items.len().saturating_sub(6);
-        Some(format!(
-            "{} operator exclusion{} applied: {shown}{}",
-            items.len(),
-            if items.len() == 1 { "" } else { "s" },
-            if more > 0 {
-                format!(" and {more} more")
-            } else {
-                String::new()
-            }
-        ))
+        self.applied.describe_applied(&self.input.nominal)
     }
 }
 
@@ -1371,19 +1348,55 @@ impl Session {
     /// A freehand session's is its recording's ([`crate::calibration::freehand::
     /// recording_digest_hex`]): its poses are estimated, not part of a fit input.
     pub fn input_digest(&self) -> Result<String, SessionError> {
+        self.input_digest_with(true)
+    }
+
+    /// [`Session::input_digest`] of a fit made with the operator's exclusions applied or not
+    /// (`magcal report --ignore-exclusions` compares against the latter). A freehand
+    /// session's is its recording's with the exclusions applied over it
+    /// ([`crate::calibration::freehand::input_digest_hex`]).
+    pub fn input_digest_with(&self, apply_exclusions: bool) -> Result<String, SessionError> {
         if self.protocol.freehand.is_some() {
-            if let Some(d) = self.damaged.first() {
-                return Err(SessionError::Damaged {
-                    path: d.path.clone(),
-                    line: d.line,
-                });
-            }
-            return Ok(crate::calibration::freehand::recording_digest_hex(
+            let options = self.freehand_options(
+                crate::calibration::freehand::FrameChoice::NominalLayout,
+                apply_exclusions,
+            )?;
+            return Ok(crate::calibration::freehand::input_digest_hex(
                 &self.rig,
                 &self.effective_captures(),
+                &options.exclusions,
             ));
         }
-        Ok(self.fit_input(true)?.input.digest_hex())
+        Ok(self.fit_input(apply_exclusions)?.input.digest_hex())
+    }
+
+    /// The options of a freehand fit of this session (SPEC §6.2) with its frame fixed as
+    /// `frame` says: the operator's exclusions (`exclusions.toml`) applied unless
+    /// `apply_exclusions` is false, so `magcal fit` and the workbench fit the same input.
+    /// Refused while a damaged line is not yet set aside and as [`Session::check_fit_files`]
+    /// says. The fit runs on [`Session::effective_captures`].
+    pub fn freehand_options(
+        &self,
+        frame: crate::calibration::freehand::FrameChoice,
+        apply_exclusions: bool,
+    ) -> Result<crate::calibration::freehand::FreehandOptions, SessionError> {
+        // Which rows a damaged line held is unknown until it is set aside: fit after the repair.
+        if let Some(d) = self.damaged.first() {
+            return Err(SessionError::Damaged {
+                path: d.path.clone(),
+                line: d.line,
+            });
+        }
+        self.check_fit_files(apply_exclusions)?;
+        Ok(crate::calibration::freehand::FreehandOptions {
+            frame,
+            exclusions: if apply_exclusions {
+                self.exclusions.clone()
+            } else {
+                SuggestedExclusions::default()
+            },
+            ..Default::default()
+        })
     }
 }
 

@@ -152,14 +152,9 @@ impl ReportSource {
             fit_input: session
                 .fit_input(apply_exclusions)
                 .map_err(|e| e.to_string()),
-            input_digest: if apply_exclusions {
-                session.input_digest().map_err(|e| e.to_string())
-            } else {
-                session
-                    .fit_input(false)
-                    .map(|fi| fi.input.digest_hex())
-                    .map_err(|e| e.to_string())
-            },
+            input_digest: session
+                .input_digest_with(apply_exclusions)
+                .map_err(|e| e.to_string()),
             excluded_channels,
             bundle: bundle.clone(),
             bundle_label: bundle_label.to_string(),

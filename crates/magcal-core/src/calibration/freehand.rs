@@ -23,6 +23,7 @@ use crate::calibration::{
     ParameterStd, PoseTolerance, SensorParams, calibrate,
 };
 use crate::captures::{Capture, CaptureSet};
+use crate::exclusions::SuggestedExclusions;
 use crate::localization::{LocateOptions, RawLocator};
 use crate::model::ArrayModel;
 use crate::physics::MagnetPose;
@@ -104,6 +105,10 @@ pub struct FreehandOptions {
     /// The model the frames are first located with (its offsets are replaced by the
     /// recording's baselines); `None`: the rig's nominal model.
     pub initial_model: Option<ArrayModel>,
+    /// The operator's exclusions (SPEC §6.2, §13.1; a session gives them,
+    /// `Session::freehand_options`): excluded sensors and channels are left out of locating
+    /// and of the fit; an excluded `freehand` or `pose` row is not used at all.
+    pub exclusions: SuggestedExclusions,
 }
 
 impl Default for FreehandOptions {
@@ -119,6 +124,7 @@ impl Default for FreehandOptions {
             max_relative_residual: 0.5,
             max_iterations: 50,
             initial_model: None,
+            exclusions: SuggestedExclusions::default(),
         }
     }
 }
@@ -183,6 +189,8 @@ pub struct FreehandFit {
     pub spread: PoseSpread,
     pub frame: FrameChoice,
     pub fix: FrameFix,
+    /// The operator's exclusions the fit applied (its options').
+    pub applied: SuggestedExclusions,
 }
 
 impl FreehandFit {
@@ -371,6 +379,18 @@ pub fn recording_digest_hex(rig: &Rig, captures: &CaptureSet) -> String {
     h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// The input digest of a freehand fit of `captures` with the operator's `exclusions` applied
+/// (SPEC §13.1): the recording's ([`recording_digest_hex`]) with the exclusions over it
+/// ([`SuggestedExclusions::digest_over`]; none: the recording's). A freehand fit's bundle
+/// carries it and a session's staleness rule computes it.
+pub fn input_digest_hex(
+    rig: &Rig,
+    captures: &CaptureSet,
+    exclusions: &SuggestedExclusions,
+) -> String {
+    exclusions.digest_over(&recording_digest_hex(rig, captures))
+}
+
 /// Fewest located frames a freehand fit runs on.
 pub const MIN_FREEHAND_POSES: usize = 20;
 
@@ -422,15 +442,28 @@ pub fn calibrate_freehand(
     for (i, s) in nominal.sensors.iter_mut().enumerate() {
         s.offset_counts = Vector3::new(baseline[3 * i], baseline[3 * i + 1], baseline[3 * i + 2]);
     }
+    // The operator's exclusions: their channels are not located with, their rows not used.
+    nominal
+        .excluded_channels
+        .extend(options.exclusions.all_channels(rig));
+    nominal.excluded_channels.sort_unstable();
+    nominal.excluded_channels.dedup();
+    let excluded_rows = options.exclusions.excluded_rows(captures);
+    let kept = |row: &(usize, &Capture)| !excluded_rows.get(row.0).copied().unwrap_or(false);
     let frames: Vec<&Capture> = captures
         .captures
         .iter()
+        .enumerate()
+        .filter(kept)
+        .map(|(_, c)| c)
         .filter(|c| c.kind == StepKind::Freehand)
         .collect();
     let placed = captures
         .captures
         .iter()
-        .filter(|c| c.kind == StepKind::Pose && c.pose.is_some())
+        .enumerate()
+        .filter(kept)
+        .filter(|(_, c)| c.kind == StepKind::Pose && c.pose.is_some())
         .count();
     if options.frame == FrameChoice::Anchors && placed < 3 {
         return Err(FreehandFitError::Frame {
@@ -461,7 +494,7 @@ pub fn calibrate_freehand(
     let mut anchors = Vec::new();
     // Per pose of the fit's input (its `pose` rows in order): whether it is an anchor.
     let mut is_anchor = Vec::new();
-    for c in &captures.captures {
+    for (_, c) in captures.captures.iter().enumerate().filter(kept) {
         match c.kind {
             StepKind::Freehand => {
                 if let Some(Some(pose)) = located_iter.next() {
@@ -505,6 +538,8 @@ pub fn calibrate_freehand(
         _ => {}
     }
     let mut input = CalibrationInput::from_captures(rig, &set)?;
+    // Their rows are gone from `set`; the sensors and channels are left out as in any fit.
+    input.apply_exclusions(&options.exclusions.without_poses(), &set);
     // The freehand poses' own loose prior about where the nominal model located them; the
     // anchors keep the bundle options' prior, the platform's tolerance.
     let loose = PoseTolerance {
@@ -636,6 +671,7 @@ pub fn calibrate_freehand(
         anchors: anchors.len(),
         frame: options.frame.clone(),
         fix,
+        applied: options.exclusions.clone(),
     })
 }
 
