@@ -11,6 +11,7 @@ use crate::cli::input;
 use magcal_core::calibration::{
     self, CalibrationInput, FitOptions, FitProgress, Method, RobustLoss,
 };
+use magcal_core::session::BundleOut;
 
 /// Fit every sensor's position, gains and axes; write the calibration bundle.
 #[derive(Debug, clap::Args)]
@@ -193,7 +194,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // A session keeps the fit: if a window holds the session, say so now rather than after the
     // fit (the lock is taken again, briefly, around the writes at the end).
     let keeps_fit = input.session.is_some() && args.rig.is_none();
+    let mut out_place = BundleOut::Elsewhere;
     if let Some(session) = input.session.as_mut().filter(|_| keeps_fit) {
+        out_place = bundle_out(session, &args.out)?;
         lock_session(session)?;
         session.release_lock();
     }
@@ -291,11 +294,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     // With `--out -` the bundle is standard output and the summary goes to stderr.
     let summary = output::Printer::beside(&args.out);
-    if output::is_stdout(&args.out) {
-        bundle.validate("the bundle")?;
-        output::write_whole(&args.out, bundle.to_toml_string().as_bytes())?;
-    } else {
-        bundle.save(&args.out)?;
+    if out_place == BundleOut::Elsewhere {
+        write_bundle(&args.out, &bundle)?;
     }
     let saved = match input.session.as_mut() {
         Some(session) if keeps_fit => {
@@ -312,6 +312,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             session
                 .save_fit_history(saved.0.id, &result.history)
                 .with_context(|| format!("keeping the fit's history in {}", input.description))?;
+            if out_place == BundleOut::InSessionFolder {
+                write_bundle(&args.out, &bundle)?;
+            }
             session.release_lock();
             for w in &session.warnings[before..] {
                 eprintln!("magcal: warning: {w}");
@@ -417,6 +420,7 @@ fn run_freehand(args: &Args, mut input: input::Input) -> anyhow::Result<()> {
         anyhow::bail!("{}: a freehand fit needs a session", input.description);
     };
     input::check_session_files(session, args.ignore_exclusions)?;
+    let out_place = bundle_out(session, &args.out)?;
     lock_session(session)?;
     session.release_lock();
     let captures = session.effective_captures();
@@ -457,11 +461,8 @@ fn run_freehand(args: &Args, mut input: input::Input) -> anyhow::Result<()> {
             .with_context(|| format!("fitting {}: no bundle written", input.description))?;
     lock_session(session)?;
     let summary = output::Printer::beside(&args.out);
-    if output::is_stdout(&args.out) {
-        bundle.validate("the bundle")?;
-        output::write_whole(&args.out, bundle.to_toml_string().as_bytes())?;
-    } else {
-        bundle.save(&args.out)?;
+    if out_place == BundleOut::Elsewhere {
+        write_bundle(&args.out, &bundle)?;
     }
     let activation = if args.make_active {
         magcal_core::fit_choice::Activation::Operator
@@ -475,6 +476,9 @@ fn run_freehand(args: &Args, mut input: input::Input) -> anyhow::Result<()> {
     session
         .save_fit_history(record.id, &fit.result.history)
         .with_context(|| format!("keeping the fit's history in {}", input.description))?;
+    if out_place == BundleOut::InSessionFolder {
+        write_bundle(&args.out, &bundle)?;
+    }
     session.release_lock();
     for w in &session.warnings[before..] {
         eprintln!("magcal: warning: {w}");
@@ -500,6 +504,32 @@ fn run_freehand(args: &Args, mut input: input::Input) -> anyhow::Result<()> {
     }
     outln!(summary; "bundle      {}", output::describe(&args.out))?;
     outln!(summary; "{}", kept_line(session, &record, &choice))?;
+    Ok(())
+}
+
+/// Where `--out` sits for the session's fits (the session's rule, `Session::bundle_out`);
+/// standard output is elsewhere.
+fn bundle_out(
+    session: &magcal_core::session::Session,
+    out: &std::path::Path,
+) -> anyhow::Result<BundleOut> {
+    if output::is_stdout(out) {
+        return Ok(BundleOut::Elsewhere);
+    }
+    Ok(session.bundle_out(out)?)
+}
+
+/// Writes the bundle to `--out` (standard output for `-`), whole.
+fn write_bundle(
+    out: &std::path::Path,
+    bundle: &magcal_core::bundle::CalibrationBundle,
+) -> anyhow::Result<()> {
+    if output::is_stdout(out) {
+        bundle.validate("the bundle")?;
+        output::write_whole(out, bundle.to_toml_string().as_bytes())?;
+    } else {
+        bundle.save(out)?;
+    }
     Ok(())
 }
 

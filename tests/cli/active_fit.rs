@@ -156,3 +156,66 @@ fn every_process_agrees_on_the_digest_and_health_says_what_an_exclusion_means() 
         .unwrap();
     assert!(row.contains("excl"), "{row}");
 }
+
+/// `magcal fit S --out S/bundle.toml`: the bundle beside the captures is the fit's copy, not
+/// a second (imported) fit; `fits/` and a kept fit's own file are refused as `--out`.
+#[test]
+fn a_bundle_written_into_the_session_folder_is_not_listed_as_another_fit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = simulated(tmp.path());
+    let session = Path::new(&s);
+    let inside = session.join("bundle.toml");
+    for round in 1..=2u32 {
+        let text = fit(&s, &inside, &[]);
+        assert!(
+            text.contains(&format!("kept as fit {round} in")),
+            "round {round}: {text}"
+        );
+        let fits = history(&s).fits;
+        assert_eq!(fits.len(), round as usize, "{fits:?}");
+        assert!(
+            fits.iter()
+                .all(|f| f.origin == "magcal fit" && f.file.starts_with("fits/")),
+            "{fits:?}"
+        );
+        // The file written is the new fit's, byte for byte.
+        let kept = std::fs::read(session.join(&fits[round as usize - 1].file)).unwrap();
+        assert_eq!(std::fs::read(&inside).unwrap(), kept);
+    }
+    // Inside fits/: the session's own folder, refused before anything is fitted.
+    let (ok, _, err) = magcal(&[
+        "fit",
+        &s,
+        "--out",
+        session.join("fits/mine.toml").to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("inside the session's fits/ folder"),
+        "{err}"
+    );
+    assert!(!session.join("fits/mine.toml").exists());
+    assert_eq!(history(&s).fits.len(), 2);
+
+    // An older session's bundle.toml is its one fit: writing over it is refused.
+    let old = tmp.path().join("old");
+    let (ok, _, err) = magcal(&[
+        "simulate",
+        "--frames",
+        "5",
+        "--test-poses",
+        "0",
+        "--out",
+        old.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    std::fs::copy(&inside, old.join("bundle.toml")).unwrap();
+    let before = std::fs::read(old.join("bundle.toml")).unwrap();
+    let (ok, _, err) = magcal(&[
+        "fit",
+        old.to_str().unwrap(),
+        "--out",
+        old.join("bundle.toml").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("the session's fit 1"), "{err}");
+    assert_eq!(std::fs::read(old.join("bundle.toml")).unwrap(), before);
+}

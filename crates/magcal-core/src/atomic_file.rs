@@ -209,7 +209,7 @@ pub fn refuse_overwriting_inputs(out: &Path, inputs: &[(&Path, &str)]) -> Result
 }
 
 /// The canonical path of `p`, or of its folder joined with its name when `p` does not exist yet.
-fn canonical_or_joined(p: &Path) -> PathBuf {
+pub fn canonical_or_joined(p: &Path) -> PathBuf {
     if let Ok(c) = p.canonicalize() {
         return c;
     }

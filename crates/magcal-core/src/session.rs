@@ -60,6 +60,7 @@ use crate::exclusions::SuggestedExclusions;
 use crate::fit_history::{FitHistory, FitHistoryError, FitRecord};
 use crate::protocol::{Protocol, ProtocolError, StepKind};
 use crate::rig::{Rig, RigError};
+use crate::session_files::FITS_DIR;
 use crate::session_lock::{Hold, LockHolder, SessionLock, SessionLockError};
 
 pub use crate::session_files::{
@@ -155,6 +156,30 @@ pub enum SessionError {
         path: PathBuf,
         error: CalibrationError,
     },
+    /// A bundle to be written where the session keeps its fits (SPEC §13.1).
+    #[error(
+        "{}: inside the session's {FITS_DIR}/ folder, which the session writes itself (the fit \
+         is kept there anyway); give --out elsewhere",
+        path.display()
+    )]
+    OutInFits { path: PathBuf },
+    /// A bundle to be written over a kept fit's file.
+    #[error(
+        "{}: the session's fit {id}; writing over it would change a kept fit (give --out \
+         elsewhere)",
+        path.display()
+    )]
+    OutIsKeptFit { path: PathBuf, id: u32 },
+}
+
+/// Where a bundle written to a path sits for a session's fits ([`Session::bundle_out`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BundleOut {
+    /// Outside the session's folder.
+    Elsewhere,
+    /// Directly in the session's folder (`SESSION/bundle.toml`): written after the fit is
+    /// kept, so that keeping it never takes the file for a bundle of an older session's.
+    InSessionFolder,
 }
 
 impl SessionError {
@@ -1233,6 +1258,38 @@ impl Session {
             input,
             captures,
             applied,
+        })
+    }
+
+    /// Where a bundle a command writes to `out` besides keeping its fit sits for this
+    /// session's fits (SPEC §13.1): refused inside `fits/` (the session's own) and over a kept
+    /// fit's file (an older session's `bundle.toml` listed as its fit); directly in the
+    /// session's folder it must be written after the fit is kept: a session without fits
+    /// lists a `bundle.toml` beside its captures as its one (imported) fit, and the new fit
+    /// would be listed twice.
+    pub fn bundle_out(&self, out: &Path) -> Result<BundleOut, SessionError> {
+        let out_canonical = crate::atomic_file::canonical_or_joined(out);
+        let Ok(dir) = self.dir.canonicalize() else {
+            return Ok(BundleOut::Elsewhere);
+        };
+        if out_canonical.starts_with(dir.join(FITS_DIR)) {
+            return Err(SessionError::OutInFits {
+                path: out.to_path_buf(),
+            });
+        }
+        let on_disk = self.fits.fits.iter().find(|f| {
+            crate::atomic_file::canonical_or_joined(&self.dir.join(&f.file)) == out_canonical
+        });
+        if let Some(f) = on_disk {
+            return Err(SessionError::OutIsKeptFit {
+                path: out.to_path_buf(),
+                id: f.id,
+            });
+        }
+        Ok(if out_canonical.parent() == Some(dir.as_path()) {
+            BundleOut::InSessionFolder
+        } else {
+            BundleOut::Elsewhere
         })
     }
 
