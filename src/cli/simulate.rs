@@ -55,6 +55,12 @@ pub struct Args {
     #[arg(long, value_name = "S", conflicts_with_all = ["protocol", "frames"],
           value_parser = |t: &str| super::bounds::number_in(t, 1.0, 86_400.0))]
     pub freehand: Option<f64>,
+    /// With --freehand: N anchor poses (0 … 100) placed on the platform after the opening
+    /// baseline, with the placement scatter, spread over the rig's working volume; at least 3
+    /// fix a freehand fit's frame (`magcal fit --frame anchors`, SPEC §6.2).
+    #[arg(long, value_name = "N", requires = "freehand", default_value_t = 0,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(0..=100))]
+    pub anchors: usize,
     /// Output session folder: new, or an empty folder (built under a temporary name beside it,
     /// `.NAME.partial-PID`, and renamed to it at the end).
     #[arg(long)]
@@ -142,22 +148,32 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// `--freehand S`: the session of a freehand recording on the virtual rig.
 fn run_freehand(args: &Args, rig: &Rig, config: &SimConfig, seconds: f64) -> anyhow::Result<()> {
-    use magcal_core::freehand_path::{FreehandPath, HAND_FREQUENCY_HZ, simulate_freehand};
-    let protocol =
-        magcal_core::protocol::Protocol::freehand(magcal_core::protocol::FreehandSettings {
-            duration_s: seconds,
-            ..magcal_core::protocol::FreehandSettings::default()
-        })?;
+    use magcal_core::freehand_path::{
+        FreehandPath, HAND_FREQUENCY_HZ, anchor_poses, simulate_freehand_with_anchors,
+    };
+    let volume = rig.working_volume(&[]).0;
+    let settings = magcal_core::protocol::FreehandSettings {
+        duration_s: seconds,
+        ..magcal_core::protocol::FreehandSettings::default()
+    };
+    // Anchors: placed like the baselines are captured, with their frames.
+    let baseline_frames = magcal_core::protocol::Protocol::freehand(settings)?.baseline_frames;
+    let protocol = magcal_core::protocol::Protocol::freehand_with_anchors(
+        settings,
+        &anchor_poses(&volume, args.anchors),
+        baseline_frames,
+    )?;
     let settings = protocol
         .freehand
         .context("the freehand protocol has no freehand settings")?;
-    let path = FreehandPath::random(&rig.working_volume(&[]).0, args.seed, HAND_FREQUENCY_HZ);
-    let simulated = simulate_freehand(
+    let path = FreehandPath::random(&volume, args.seed, HAND_FREQUENCY_HZ);
+    let simulated = simulate_freehand_with_anchors(
         rig,
         config,
         &settings,
         protocol.baseline_frames,
         &path,
+        &protocol.steps,
         None,
     )?;
     let meta = SessionMeta {
@@ -186,12 +202,13 @@ fn run_freehand(args: &Args, rig: &Rig, config: &SimConfig, seconds: f64) -> any
         &simulated.truth,
     )?;
     outln!(
-        "wrote session {} (freehand {seconds} s: {} frames kept of {}, {} blurred; {} test poses) \
-         and truth.toml",
+        "wrote session {} (freehand {seconds} s: {} frames kept of {}, {} blurred; {} anchor \
+         poses; {} test poses) and truth.toml",
         args.out.display(),
         simulated.stats.kept,
         simulated.stats.frames,
         simulated.stats.blurred,
+        args.anchors,
         config.test_poses
     )?;
     Ok(())

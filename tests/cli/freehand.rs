@@ -429,3 +429,75 @@ fn a_freehand_fit_honours_the_operators_exclusions_and_goes_stale_with_them() {
     assert!(ignored.sensors.iter().all(|s| s.fitted));
     assert_eq!(poses_line(&text), poses_line(&all_text));
 }
+
+/// `magcal simulate --freehand S --anchors N`: N anchor poses on the platform, so the frame
+/// by anchors can be tried from the command line.
+#[test]
+fn simulated_anchors_let_a_freehand_fit_take_its_frame_from_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("anchored");
+    let (ok, out, err) = magcal(&[
+        "simulate",
+        "--freehand",
+        "15",
+        "--seed",
+        "4",
+        "--anchors",
+        "3",
+        "--test-poses",
+        "0",
+        "--out",
+        session.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("3 anchor poses"), "{out}");
+    let opened = magcal_core::session::Session::open(&session).unwrap();
+    let anchors: Vec<_> = opened
+        .protocol
+        .steps
+        .iter()
+        .filter(|s| s.kind == magcal_core::protocol::StepKind::Pose)
+        .collect();
+    assert_eq!(anchors.len(), 3);
+    let (volume, _) = opened.rig.working_volume(&[]);
+    for a in &anchors {
+        assert!(volume.contains(&a.pose.unwrap().position_m, 0.0), "{a:?}");
+    }
+    // Filed under their steps: the session's captures have them, at their nominal poses.
+    let captures = opened.effective_captures();
+    let rows: Vec<_> = captures
+        .captures
+        .iter()
+        .filter(|c| c.kind == magcal_core::protocol::StepKind::Pose)
+        .collect();
+    assert_eq!(rows.len(), 3);
+    for (row, step) in rows.iter().zip(&anchors) {
+        let (a, b) = (row.pose.unwrap(), step.pose.unwrap());
+        assert!((a.position_m - b.position_m).norm() < 1e-6, "{a:?} {b:?}");
+    }
+    // The default frame is then the anchors'.
+    let bundle = tmp.path().join("anchored.toml");
+    let (ok, text, err) = magcal(&[
+        "fit",
+        session.to_str().unwrap(),
+        "--out",
+        bundle.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(text.contains("3 anchor poses"), "{text}");
+    assert!(
+        text.contains("frame       3 anchor poses (held in the fit"),
+        "{text}"
+    );
+    let b = magcal_core::bundle::CalibrationBundle::load(&bundle).unwrap();
+    assert_eq!(b.frame.as_deref(), Some("3 anchor poses"));
+    // Anchors belong to a freehand recording.
+    let (ok, _, err) = magcal(&[
+        "simulate",
+        "--anchors",
+        "3",
+        "--out",
+        tmp.path().join("platform").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("--freehand"), "{err}");
+}

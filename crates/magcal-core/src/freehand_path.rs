@@ -106,6 +106,30 @@ impl FreehandPath {
     }
 }
 
+/// Where anchors sit: this share of the volume's half extents from its centre, inside every
+/// shape (the unit sphere of the volume's frame is within its box, cylinder and ellipsoid)
+/// and clear of its sides, as a platform reaches.
+const ANCHOR_REACH: f64 = 0.6;
+
+/// `n` anchor poses (SPEC §5.2) spread over `volume`: on the sphere of [`ANCHOR_REACH`] of its
+/// half extents in its own frame, at Fibonacci points (evenly spread, no three on a line), the
+/// magnet along the volume's axes in turn (as a platform holds it).
+pub fn anchor_poses(volume: &WorkingVolume, n: usize) -> Vec<MagnetPose> {
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    (0..n)
+        .map(|i| {
+            // Heights from near one pole to near the other, turning by the golden angle.
+            let z = 1.0 - (2.0 * i as f64 + 1.0) / n as f64;
+            let r = (1.0 - z * z).max(0.0).sqrt();
+            let turn = golden * i as f64;
+            let u = Vector3::new(r * turn.cos(), r * turn.sin(), z);
+            let local = (u * ANCHOR_REACH).component_mul(&volume.half_extents_m);
+            let axis = volume.world_from_volume.column(i % 3).into_owned();
+            MagnetPose::new(volume.centre_m + volume.world_from_volume * local, axis)
+        })
+        .collect()
+}
+
 /// A simulated freehand recording.
 pub struct SimulatedFreehand {
     /// A baseline, the kept freehand captures, a closing baseline.
@@ -126,6 +150,12 @@ impl SimulatedFreehand {
             .iter()
             .position(|s| s.kind == StepKind::Freehand);
         let last = self.captures.captures.len().saturating_sub(1);
+        let mut anchor_steps = protocol
+            .steps
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.kind == StepKind::Pose)
+            .map(|(i, _)| i);
         self.captures
             .captures
             .iter()
@@ -134,6 +164,8 @@ impl SimulatedFreehand {
                 StepKind::Baseline if i == 0 => Some(0),
                 StepKind::Baseline if i == last => protocol.steps.len().checked_sub(1),
                 StepKind::Freehand => freehand_step,
+                // Anchors, in the order of the protocol's pose steps.
+                StepKind::Pose => anchor_steps.next(),
                 _ => None,
             })
             .collect()
@@ -154,6 +186,22 @@ pub fn simulate_freehand(
     path: &FreehandPath,
     change: Option<&dyn Fn(&mut Truth)>,
 ) -> Result<SimulatedFreehand, crate::freehand::FreehandError> {
+    simulate_freehand_with_anchors(rig, config, settings, baseline_frames, path, &[], change)
+}
+
+/// [`simulate_freehand`] with anchor poses (SPEC §5.2): after the opening baseline, the
+/// magnet is placed on the platform at each of `anchors` (`Step`s of kind `pose`, with the
+/// simulator's placement scatter, as a platform protocol's poses are) and captured with the
+/// step's frames, before the freehand motion; each `pose` capture carries its nominal pose.
+pub fn simulate_freehand_with_anchors(
+    rig: &Rig,
+    config: &SimConfig,
+    settings: &FreehandSettings,
+    baseline_frames: u32,
+    path: &FreehandPath,
+    anchors: &[crate::protocol::Step],
+    change: Option<&dyn Fn(&mut Truth)>,
+) -> Result<SimulatedFreehand, crate::freehand::FreehandError> {
     let mut vr = VirtualRig::new(rig.clone(), config.clone());
     if let Some(change) = change {
         vr.change_truth(change);
@@ -167,6 +215,11 @@ pub fn simulate_freehand(
     let mut recorder = FreehandRecorder::new(*settings, 1, &noise)?;
     let mut captures = vec![baseline];
     let mut true_poses = vec![None];
+    for step in anchors.iter().filter(|s| s.kind == StepKind::Pose) {
+        vr.place_magnet(step.pose);
+        captures.push(vr.capture(StepKind::Pose, step.pose, step.frames));
+        true_poses.push(vr.true_pose());
+    }
     let frame_s = 1.0 / config.frame_rate_hz.max(1e-3);
     let start_s = vr.time_s();
     let frames = (settings.duration_s / frame_s).round() as usize;
@@ -213,6 +266,88 @@ pub fn with_true_pose(capture: &Capture, pose: MagnetPose) -> Capture {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Anchors spread over any volume (no constant of a rig): inside it, not on one line,
+    /// along its axes; placed with the platform's scatter and filed under the pose steps.
+    #[test]
+    fn anchors_spread_over_the_volume_and_are_placed_with_the_scatter() {
+        use crate::volume::VolumeShape;
+        let rig = Rig::default_rig();
+        let (ring, _) = rig.working_volume(&[]);
+        let tilted = WorkingVolume {
+            shape: VolumeShape::Box,
+            centre_m: Vector3::new(0.3, -0.1, 0.05),
+            world_from_volume: *nalgebra::Rotation3::from_euler_angles(0.3, 0.2, -0.4).matrix(),
+            half_extents_m: Vector3::new(0.02, 0.3, 0.1),
+        };
+        for volume in [ring, tilted] {
+            let anchors = anchor_poses(&volume, 5);
+            assert_eq!(anchors.len(), 5);
+            for (i, a) in anchors.iter().enumerate() {
+                assert!(
+                    volume.contains(&a.position_m, 0.0),
+                    "{a:?} outside {volume:?}"
+                );
+                let axis = volume.world_from_volume.column(i % 3).into_owned();
+                assert!((a.direction - axis).norm() < 1e-12);
+            }
+            // Every three span a triangle, of a size the volume's extents set.
+            let smallest = volume.half_extents_m.min();
+            for i in 0..5 {
+                for j in i + 1..5 {
+                    for k in j + 1..5 {
+                        let (a, b, c) = (
+                            anchors[i].position_m,
+                            anchors[j].position_m,
+                            anchors[k].position_m,
+                        );
+                        let area = (b - a).cross(&(c - a)).norm() / 2.0;
+                        assert!(area > 1e-3 * smallest * smallest, "{i} {j} {k}: {area}");
+                    }
+                }
+            }
+        }
+        let settings = FreehandSettings {
+            duration_s: 3.0,
+            ..FreehandSettings::default()
+        };
+        let protocol =
+            crate::protocol::Protocol::freehand_with_anchors(settings, &anchor_poses(&ring, 3), 20)
+                .unwrap();
+        let config = SimConfig::default();
+        let path = FreehandPath::random(&ring, 3, HAND_FREQUENCY_HZ);
+        let sim = simulate_freehand_with_anchors(
+            &rig,
+            &config,
+            &settings,
+            20,
+            &path,
+            &protocol.steps,
+            None,
+        )
+        .unwrap();
+        let steps = sim.steps(&protocol);
+        let rows = sim
+            .captures
+            .captures
+            .iter()
+            .zip(&sim.true_poses)
+            .zip(&steps);
+        for (i, ((c, truth), step)) in rows.enumerate().skip(1).take(3) {
+            assert_eq!(c.kind, StepKind::Pose);
+            assert_eq!(c.n_frames, 20);
+            assert_eq!(c.pose, protocol.steps[i].pose);
+            assert_eq!(*step, Some(i));
+            // Where the magnet really was: off the nominal pose by the placement scatter.
+            let off = (truth.unwrap().position_m - c.pose.unwrap().position_m).norm();
+            assert!(
+                off > 0.0 && off < 6.0 * config.placement_sigma_m,
+                "{off} m off"
+            );
+        }
+        assert_eq!(sim.captures.captures[4].kind, StepKind::Freehand);
+        assert_eq!(steps[4], Some(4));
+    }
 
     #[test]
     fn the_path_is_smooth_stays_inside_and_the_recording_keeps_frames() {

@@ -377,15 +377,48 @@ impl Protocol {
     /// A freehand protocol (SPEC §5.2): a baseline, the freehand recording with `settings`
     /// (one frame per capture), a closing baseline; refused when a setting is out of range.
     pub fn freehand(settings: FreehandSettings) -> Result<Protocol, ProtocolError> {
-        let text = format!(
-            "name = \"freehand {:.0} s\"\nkind = \"freehand\"\nframes_per_pose = 1\n\
+        Protocol::freehand_with_anchors(settings, &[], 1)
+    }
+
+    /// [`Protocol::freehand`] with `anchors` (SPEC §5.2): poses placed on the platform, each
+    /// the mean of `anchor_frames` frames, after the opening baseline and before the
+    /// recording; they can fix a freehand fit's frame (§6.2).
+    pub fn freehand_with_anchors(
+        settings: FreehandSettings,
+        anchors: &[MagnetPose],
+        anchor_frames: u32,
+    ) -> Result<Protocol, ProtocolError> {
+        let mut text = format!(
+            "name = \"freehand {:.0} s{}\"\nkind = \"freehand\"\nframes_per_pose = 1\n\
              baseline_frames = 100\nfinal_baseline = true\n\n[freehand]\nduration_s = {:?}\n\
              keep_rate_hz = {:?}\nmax_change_noise = {:?}\n",
             settings.duration_s,
+            if anchors.is_empty() {
+                String::new()
+            } else {
+                format!(", {} anchors", anchors.len())
+            },
             settings.duration_s,
             settings.keep_rate_hz,
             settings.max_change_noise
         );
+        for (i, a) in anchors.iter().enumerate() {
+            let (p, d) = (a.position_m, a.direction);
+            text.push_str(&format!(
+                "\n[[poses]]\nkind = \"pose\"\nlabel = \"anchor {}  (x {:+.0}, y {:.0}, z {:+.0} mm)\"\n\
+                 position_m = [{:?}, {:?}, {:?}]\ndirection = [{:?}, {:?}, {:?}]\nframes = {anchor_frames}\n",
+                i + 1,
+                p.x * 1e3,
+                p.y * 1e3,
+                p.z * 1e3,
+                p.x,
+                p.y,
+                p.z,
+                d.x,
+                d.y,
+                d.z
+            ));
+        }
         Protocol::from_toml_str(&text, "built-in freehand")
     }
 
@@ -429,7 +462,12 @@ impl Protocol {
         let baseline_frames = parse_frames(&file, &at)?;
         let freehand = parse_freehand(&file, &at)?;
         let poses = match &freehand {
-            Some(settings) => vec![Step::freehand(settings, file.frames_per_pose)],
+            // Anchors (`[[poses]]` placed on the platform, SPEC §5.2) before the recording.
+            Some(settings) => {
+                let mut poses = explicit_poses(&file, &at)?;
+                poses.push(Step::freehand(settings, file.frames_per_pose));
+                poses
+            }
             None => {
                 let mut poses = grid_poses(&file, &at)?;
                 poses.extend(explicit_poses(&file, &at)?);
@@ -586,13 +624,13 @@ fn parse_freehand(
         (ProtocolKind::Freehand, settings) => {
             if !file.points_xz_m.is_empty()
                 || !file.directions.is_empty()
-                || !file.poses.is_empty()
                 || file.baseline_at_height_change
             {
                 return Err(at.invalid(
                     "kind",
-                    "a freehand protocol places no poses: points_xz_m, directions, [[poses]] \
-                     and baseline_at_height_change are for kind = \"platform\""
+                    "a freehand protocol has no platform grid: points_xz_m, directions and \
+                     baseline_at_height_change are for kind = \"platform\" ([[poses]] are its \
+                     anchors)"
                         .into(),
                 ));
             }
@@ -1128,7 +1166,7 @@ mod tests {
             ),
             (
                 text.replace("final_baseline = true\n", "final_baseline = true\nheights_m = [0.1]\npoints_xz_m = [[0.0, 0.0]]\ndirections = [[1.0, 0.0, 0.0]]\n"),
-                "places no poses",
+                "has no platform grid",
             ),
         ] {
             let err = Protocol::from_toml_str(&bad, "hand.toml")
@@ -1142,6 +1180,44 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("poses[0].kind"), "{err}");
+    }
+
+    /// Anchors placed on the platform come after the opening baseline, before the recording,
+    /// and survive the session's copy.
+    #[test]
+    fn a_freehand_protocol_with_anchors_places_them_before_the_recording() {
+        let anchors = [
+            MagnetPose::new(Vector3::new(0.01, 0.1, -0.02), Vector3::x()),
+            MagnetPose::new(Vector3::new(-0.03, 0.12, 0.0), Vector3::y()),
+        ];
+        let p = Protocol::freehand_with_anchors(FreehandSettings::default(), &anchors, 40).unwrap();
+        let kinds: Vec<StepKind> = p.steps.iter().map(|s| s.kind).collect();
+        assert_eq!(
+            kinds,
+            [
+                StepKind::Baseline,
+                StepKind::Pose,
+                StepKind::Pose,
+                StepKind::Freehand,
+                StepKind::Baseline
+            ]
+        );
+        assert_eq!(p.steps[2].pose, Some(anchors[1]));
+        assert_eq!(p.steps[1].frames, 40);
+        assert!(
+            p.steps[1].label.starts_with("anchor 1"),
+            "{}",
+            p.steps[1].label
+        );
+        assert!(p.name.contains("2 anchors"), "{}", p.name);
+        let back = Protocol::from_toml_str(&p.to_toml_string(), "copy").unwrap();
+        assert_eq!(back, p);
+        // Without anchors: the plain freehand protocol.
+        let plain = Protocol::freehand_with_anchors(FreehandSettings::default(), &[], 40).unwrap();
+        assert_eq!(
+            plain,
+            Protocol::freehand(FreehandSettings::default()).unwrap()
+        );
     }
 
     #[test]
