@@ -437,3 +437,78 @@ fn what_the_fit_left_out_is_listed_with_its_reason() {
     ));
     assert!(html.contains("<td>31 of 32</td>"));
 }
+
+/// The report on a freehand fit says what that fit has (its frame, the poses it used, their
+/// spread, the anchors, the sensors' uncertainty), not the platform protocol's items (a pose
+/// prior, the protocol's heights, leave-one-height-out).
+#[test]
+fn a_report_on_a_freehand_fit_describes_the_freehand_fit_not_the_platforms() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("hand");
+    simulate(
+        &session,
+        &[
+            "--freehand",
+            "15",
+            "--seed",
+            "4",
+            "--anchors",
+            "3",
+            "--test-poses",
+            "3",
+        ],
+    );
+    let (ok, summary, err) = magcal(&[
+        "fit",
+        session.to_str().unwrap(),
+        "--out",
+        tmp.path().join("hand.toml").to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let uncertainty = summary
+        .lines()
+        .find_map(|l| l.strip_prefix("uncertainty "))
+        .unwrap_or_else(|| panic!("{summary}"))
+        .to_string();
+    let before = snapshot(&session);
+    let out = tmp.path().join("report.html");
+    // With the cross-validation asked for: a freehand fit has no heights to leave out.
+    let (ok, _, err) = magcal(&[
+        "report",
+        session.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-cramer-rao",
+    ]);
+    assert!(ok, "{err}");
+    let html = std::fs::read_to_string(&out).unwrap();
+    for text in [
+        "Fit method and frame",
+        "<b>freehand</b>",
+        "<th>Frame</th><td>3 anchor poses (held in the fit at the platform",
+        "freehand frames located with the nominal model and used, 3 anchor poses placed on the platform",
+        "<th>Spread</th>",
+        "x, y, z, 1 σ of the poses",
+        uncertainty.as_str(),
+        "freehand frames, 3 anchor poses, 3 held-out test captures",
+        "not run for a freehand fit",
+    ] {
+        assert!(html.contains(text), "{text:?} missing");
+    }
+    for platform in [
+        "Pose prior",
+        "Protocol heights",
+        "Robust loss",
+        "leave one height out",
+        "calibration poses,",
+        "not recorded in the bundle",
+        "Error maps per height",
+    ] {
+        assert!(
+            !html.contains(platform),
+            "{platform:?} in a freehand report"
+        );
+    }
+    // A report reads, never writes.
+    assert_eq!(snapshot(&session), before);
+}

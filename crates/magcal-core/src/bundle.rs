@@ -14,6 +14,14 @@
 //! rail_margin_counts = 10                 # optional: readings this close to a rail are clipped
 //! frame = "3 anchor poses"                # optional: a freehand fit (poses unknown, SPEC §6.2):
 //!                                         # what fixed the frame; absent: a platform fit
+//! [freehand]                              # optional, a freehand fit: what it said of its poses
+//! frames = 1200                           # freehand frames of the recording (exclusions out)
+//! poses_used = 1180                       # of them located and used as poses
+//! anchors = 3                             # anchor poses in the fit
+//! spread_std_m = [sx, sy, sz]             # 1 σ of the used poses' positions, world axes
+//! direction_mean_length = 0.12            # their mean direction's length (0: all round)
+//! frame_fix = "3 anchor poses (held …)"   # how the frame was fixed, the fit's words
+//! uncertainty = "32 sensors, position …"  # the sensors' 1 σ, the fit's words
 //! [magnet]                                # optional: the magnet model the fit used (SPEC §3.1)
 //! shape = "cylinder"                      # "sphere" | "cylinder" | "cuboid"; absent: dipole
 //! diameter_m = 0.01                       # and length_m (cylinder); length_m, width_m,
@@ -211,6 +219,41 @@ pub struct CalibrationBundle {
     /// A freehand fit's frame, what fixed what the data cannot see ("3 anchor poses",
     /// "nominal layout", "sensors of B"; SPEC §6.2); `None`: the poses were the platform's.
     pub frame: Option<String>,
+    /// What a freehand fit said of its poses and frame (`[freehand]`, SPEC §12); `None` for a
+    /// platform fit and in freehand bundles made before it was recorded.
+    pub freehand: Option<FreehandPoses>,
+}
+
+/// What a freehand fit reports of its poses (SPEC §6.2), kept in its bundle so a report of
+/// it can say it without fitting again.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FreehandPoses {
+    /// Freehand frames of the recording the fit ran on (the operator's excluded rows left out).
+    pub frames: usize,
+    /// Of them, located with the nominal model and used as poses.
+    pub poses_used: usize,
+    /// Anchor poses (`pose` rows placed on the platform) in the fit.
+    pub anchors: usize,
+    /// 1 σ of the used poses' positions per world axis.
+    pub spread_std_m: Vector3<f64>,
+    /// Length of their mean direction (0: all round, 1: all alike).
+    pub direction_mean_length: f64,
+    /// How the frame was fixed, in the fit's words ("nominal layout (similarity 0.42°, …)").
+    pub frame_fix: String,
+    /// The sensors' uncertainty, in the fit's words ("32 sensors, position 0.99–1.54 mm, …").
+    pub uncertainty: String,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FreehandFile {
+    frames: usize,
+    poses_used: usize,
+    anchors: usize,
+    spread_std_m: Vec<f64>,
+    direction_mean_length: f64,
+    frame_fix: String,
+    uncertainty: String,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -340,6 +383,8 @@ struct BundleFile {
     rail_margin_counts: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     frame: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    freehand: Option<FreehandFile>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     magnet: Option<crate::magnet::MagnetShape>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -499,6 +544,25 @@ impl CalibrationBundle {
             .record_reasons(&mut result.exclusions, captures);
         let mut bundle = Self::from_result(&result, &fit.input)?;
         bundle.frame = Some(fit.frame.describe(fit.anchors));
+        let description = fit.frame_description();
+        bundle.freehand = Some(FreehandPoses {
+            frames: fit.frames,
+            poses_used: fit.poses_used,
+            anchors: fit.anchors,
+            spread_std_m: fit.spread.position_std_m,
+            direction_mean_length: fit.spread.direction_mean_length,
+            frame_fix: description
+                .strip_prefix("frame: ")
+                .unwrap_or(&description)
+                .to_string(),
+            uncertainty: fit
+                .summary_lines()
+                .iter()
+                .find_map(|l| l.strip_prefix("uncertainty: "))
+                .unwrap_or("none computed")
+                .to_string(),
+        });
+        bundle.validate("the freehand fit's result")?;
         bundle.input_digest =
             crate::calibration::freehand::input_digest_hex(rig, captures, &fit.applied);
         Ok(bundle)
@@ -557,6 +621,9 @@ impl CalibrationBundle {
         self.check_ranges(&v)?;
         if let Some(a) = &self.magnet_axis {
             v.magnet_axis(&[a.tilt.x, a.tilt.y])?;
+        }
+        if let Some(f) = &self.freehand {
+            v.freehand(f)?;
         }
         for (i, d) in self.downweighted.iter().enumerate() {
             if !(0.0..=1.0).contains(&d.weight) {
@@ -742,6 +809,7 @@ impl CalibrationBundle {
             orientation_tilts: result.mounts().tilts,
             per_orientation: result.mounts().per_orientation,
             frame: None,
+            freehand: None,
         }
     }
 
@@ -938,6 +1006,15 @@ impl CalibrationBundle {
             adc_max_counts: self.readout.map(|r| r.max_counts),
             rail_margin_counts: self.readout.map(|r| r.rail_margin_counts),
             frame: self.frame.clone(),
+            freehand: self.freehand.as_ref().map(|f| FreehandFile {
+                frames: f.frames,
+                poses_used: f.poses_used,
+                anchors: f.anchors,
+                spread_std_m: vec3(&f.spread_std_m),
+                direction_mean_length: f.direction_mean_length,
+                frame_fix: f.frame_fix.clone(),
+                uncertainty: f.uncertainty.clone(),
+            }),
             magnet: (!self.magnet.is_dipole()).then_some(self.magnet),
             excluded: self
                 .excluded
@@ -1128,6 +1205,30 @@ impl Validator<'_> {
             ));
         }
         Ok(axis)
+    }
+
+    /// A freehand fit's poses: no more used than recorded, a spread of finite numbers ≥ 0, a
+    /// mean direction's length in 0 … 1, the frame said.
+    fn freehand(&self, f: &FreehandPoses) -> Result<(), BundleError> {
+        if f.poses_used > f.frames {
+            return Err(self.err(
+                "freehand.poses_used",
+                format!("{} is more than the {} frames", f.poses_used, f.frames),
+            ));
+        }
+        self.noise("freehand.spread_std_m", &vec3(&f.spread_std_m))?;
+        let length = self.finite("freehand.direction_mean_length", f.direction_mean_length)?;
+        // A mean of unit vectors, rounded: at most 1 up to the last digits.
+        if !(0.0..=1.0 + 1e-9).contains(&length) {
+            return Err(self.err(
+                "freehand.direction_mean_length",
+                format!("{length} is not in 0 … 1"),
+            ));
+        }
+        if f.frame_fix.trim().is_empty() {
+            return Err(self.err("freehand.frame_fix", "must say how the frame was fixed"));
+        }
+        Ok(())
     }
 
     /// A positive top rail and a margin in 0 … half of it.
@@ -1498,6 +1599,18 @@ impl Validator<'_> {
                 }
                 other => other,
             },
+            freehand: match &file.freehand {
+                None => None,
+                Some(f) => Some(FreehandPoses {
+                    frames: f.frames,
+                    poses_used: f.poses_used,
+                    anchors: f.anchors,
+                    spread_std_m: self.vec3("freehand.spread_std_m", &f.spread_std_m)?,
+                    direction_mean_length: f.direction_mean_length,
+                    frame_fix: f.frame_fix.clone(),
+                    uncertainty: f.uncertainty.clone(),
+                }),
+            },
         })
     }
 
@@ -1589,6 +1702,61 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("b.toml") && err.contains("frame"), "{err}");
+    }
+
+    /// A freehand fit's poses round-trip; a bundle without them loads with none; a count or
+    /// length that cannot be is refused naming the key.
+    #[test]
+    fn a_freehand_fits_poses_round_trip_and_are_checked() {
+        let (mut bundle, _) = sample();
+        let plain = bundle.to_toml_string();
+        assert!(!plain.contains("[freehand]"), "{plain}");
+        assert_eq!(
+            CalibrationBundle::from_toml_str(&plain, "old")
+                .unwrap()
+                .freehand,
+            None
+        );
+        bundle.frame = Some("3 anchor poses".into());
+        bundle.freehand = Some(FreehandPoses {
+            frames: 1200,
+            poses_used: 1180,
+            anchors: 3,
+            spread_std_m: Vector3::new(0.06, 0.02, 0.015),
+            direction_mean_length: 0.12,
+            frame_fix: "3 anchor poses (held in the fit)".into(),
+            uncertainty: "32 sensors, position 0.9–1.5 mm".into(),
+        });
+        let text = bundle.to_toml_string();
+        assert!(
+            text.contains("[freehand]") && text.contains("poses_used = 1180"),
+            "{text}"
+        );
+        let back = CalibrationBundle::from_toml_str(&text, "b").unwrap();
+        assert_eq!(back, bundle);
+        for (from, to, key) in [
+            (
+                "poses_used = 1180",
+                "poses_used = 1201",
+                "freehand.poses_used",
+            ),
+            (
+                "direction_mean_length = 0.12",
+                "direction_mean_length = 1.5",
+                "freehand.direction_mean_length",
+            ),
+            (
+                "frame_fix = \"3 anchor poses (held in the fit)\"",
+                "frame_fix = \"\"",
+                "freehand.frame_fix",
+            ),
+        ] {
+            assert!(text.contains(from), "{from} not in {text}");
+            let err = CalibrationBundle::from_toml_str(&text.replace(from, to), "b.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("b.toml") && err.contains(key), "{err}");
+        }
     }
 
     #[test]

@@ -96,9 +96,31 @@ fn kv(key: &str, value: impl Render) -> Markup {
     html! { tr { th { (key) } td { (value) } } }
 }
 
-/// Section `index` of [`SECTIONS`] around `body`.
-fn section(index: usize, body: Markup) -> Markup {
-    let (id, title) = SECTIONS[index];
+/// Whether the report is on a freehand fit (SPEC §6.2): poses estimated, no platform.
+fn freehand(data: &ReportData) -> bool {
+    data.source.bundle.frame.is_some()
+}
+
+/// The section headings of this report: [`SECTIONS`], a freehand fit's without the
+/// platform's heights (a freehand recording has none) and with its frame.
+fn sections(data: &ReportData) -> [(&'static str, &'static str); 10] {
+    let mut out = SECTIONS;
+    if freehand(data) {
+        for (id, title) in out.iter_mut() {
+            *title = match *id {
+                "fit" => "Fit method and frame",
+                "error-maps" => "Error maps",
+                "cross-validation" => "Cross-validation",
+                _ => *title,
+            };
+        }
+    }
+    out
+}
+
+/// Section `index` of [`sections`] around `body`.
+fn section(data: &ReportData, index: usize, body: Markup) -> Markup {
+    let (id, title) = sections(data)[index];
     html! {
         section id=(id) class=[(index == 0).then_some("first")] {
             h2 { (title) }
@@ -167,7 +189,7 @@ fn header(data: &ReportData) -> Markup {
                 }
             }
             nav.toc {
-                @for (i, (id, title)) in SECTIONS.iter().enumerate() {
+                @for (i, (id, title)) in sections(data).iter().enumerate() {
                     div { (i + 1) ". " a href={ "#" (id) } { (title) } }
                 }
             }
@@ -183,6 +205,7 @@ fn session(data: &ReportData) -> Markup {
         "baselines"
     };
     section(
+        data,
         0,
         html! {
             table.kv {
@@ -193,17 +216,25 @@ fn session(data: &ReportData) -> Markup {
                 (kv("Source", &m.source))
                 (kv("Folder", data.source.session_dir.display().to_string()))
                 (kv("Protocol", &data.source.protocol_name))
-                (kv("Captures used", format!(
-                    "{} {baselines}, {} calibration poses{}, {} held-out test captures",
-                    data.baselines,
-                    data.poses,
-                    if data.freehand > 0 {
-                        format!(", {} freehand frames", data.freehand)
-                    } else {
-                        String::new()
-                    },
-                    data.tests
-                )))
+                (kv("Captures used", if freehand(data) {
+                    // A freehand fit's `pose` rows are its anchors, placed on the platform.
+                    format!(
+                        "{} {baselines}, {} freehand frames, {} anchor poses, {} held-out test captures",
+                        data.baselines, data.freehand, data.poses, data.tests
+                    )
+                } else {
+                    format!(
+                        "{} {baselines}, {} calibration poses{}, {} held-out test captures",
+                        data.baselines,
+                        data.poses,
+                        if data.freehand > 0 {
+                            format!(", {} freehand frames", data.freehand)
+                        } else {
+                            String::new()
+                        },
+                        data.tests
+                    )
+                }))
             }
             @if !data.source.session_warnings.is_empty() {
                 p.warn { "Found when the session was opened:" }
@@ -237,6 +268,7 @@ fn rig(data: &ReportData) -> Markup {
     };
     let counts_per_ut = rig.readout.counts_per_tesla() * 1e-6;
     section(
+        data,
         1,
         html! {
             table.kv {
@@ -258,7 +290,9 @@ fn rig(data: &ReportData) -> Markup {
                     counts_per_ut,
                 )))
                 (kv("Nominal gain k", format!("{} counts/µT", f(counts_per_ut, 3))))
-                (kv("Protocol heights (y)", millimetres(&data.source.heights_m)))
+                @if !freehand(data) {
+                    (kv("Protocol heights (y)", millimetres(&data.source.heights_m)))
+                }
             }
         },
     )
@@ -331,6 +365,14 @@ fn fit(data: &ReportData) -> Markup {
         (None, Some(why)) => format!("not computed: {why}"),
         (None, None) => "not computed".into(),
     };
+    let method = if freehand(data) {
+        html! {
+            b { "freehand" } " — every magnet pose estimated with the sensors ("
+            (b.method) ": the bundle adjustment, each pose under a loose prior about where the nominal model located its frame), the frame the data cannot see fixed explicitly (SPEC §6.2)"
+        }
+    } else {
+        html! { b { (b.method) } " — " (method_description(&b.method)) }
+    };
     let input = html! {
         (b.input_digest.get(..16).unwrap_or(&b.input_digest)) " · "
         @match data.fit_is_current {
@@ -340,11 +382,12 @@ fn fit(data: &ReportData) -> Markup {
         }
     };
     section(
+        data,
         2,
         html! {
             table.kv {
                 (kv("Bundle", &data.source.bundle_label))
-                (kv("Method", html! { b { (b.method) } " — " (method_description(&b.method)) }))
+                (kv("Method", method))
                 (kv("Fitted", &b.created))
                 (kv("Sensors fitted", format!("{} of {}", fitted.len(), b.sensors.len())))
                 (kv("Residual", residual))
@@ -353,6 +396,9 @@ fn fit(data: &ReportData) -> Markup {
                     unit.format(misfit, 3)
                 )))
                 (kv("Input", input))
+                @if let Some(frame) = &b.frame {
+                    (freehand_rows(frame, b.freehand.as_ref()))
+                } @else {
                 @match &data.options.fit_options {
                     Some(options) => (settings_rows(options)),
                     None => {
@@ -365,9 +411,44 @@ fn fit(data: &ReportData) -> Markup {
                         )))
                     }
                 }
+                }
             }
         },
     )
+}
+
+/// A freehand fit's rows (SPEC §6.2): its frame, the poses it used, their spread and the
+/// sensors' uncertainty, as the fit said them, in place of a platform fit's settings (a pose
+/// prior, a placement estimate), which it does not have.
+fn freehand_rows(frame: &str, poses: Option<&magcal_core::bundle::FreehandPoses>) -> Markup {
+    let Some(p) = poses else {
+        return html! {
+            (kv("Frame", frame))
+            (kv("Poses", "not recorded in this bundle (made before freehand bundles kept them); `magcal fit` on the session says them"))
+        };
+    };
+    let s = p.spread_std_m * MM_PER_M;
+    html! {
+        (kv("Frame", &p.frame_fix))
+        (kv("Poses", format!(
+            "{} of {} freehand frames located with the nominal model and used{}; every pose estimated with the sensors",
+            p.poses_used,
+            p.frames,
+            if p.anchors > 0 {
+                format!(", {} anchor poses placed on the platform", p.anchors)
+            } else {
+                String::new()
+            }
+        )))
+        (kv("Spread", format!(
+            "±{}, ±{}, ±{} mm (x, y, z, 1 σ of the poses' positions); directions' mean length {} (0: all round, 1: all alike)",
+            f(s.x, 0),
+            f(s.y, 0),
+            f(s.z, 0),
+            f(p.direction_mean_length, 2)
+        )))
+        (kv("Uncertainty", &p.uncertainty))
+    }
 }
 
 fn item_table(rows: &[super::ItemRow], detail: &str) -> Markup {
@@ -383,6 +464,7 @@ fn item_table(rows: &[super::ItemRow], detail: &str) -> Markup {
 
 fn left_out(data: &ReportData) -> Markup {
     section(
+        data,
         3,
         html! {
             @if data.excluded.is_empty() && data.downweighted.is_empty() {
@@ -484,6 +566,7 @@ fn failure<T>(o: &Outcome<T>) -> Option<Markup> {
 
 fn before_after(data: &ReportData) -> Markup {
     section(
+        data,
         4,
         html! {
             (failure(&data.evaluation).unwrap_or_default())
@@ -614,6 +697,7 @@ fn error_map(heading: &str, points: &[ScatterPoint], sensors: &[[f64; 2]]) -> Ma
 fn error_maps(data: &ReportData) -> Markup {
     let sensors = sensors_top_view_mm(data);
     section(
+        data,
         5,
         html! {
             (failure(&data.evaluation).unwrap_or_default())
@@ -675,10 +759,17 @@ fn cv_table(cv: &CrossValidation) -> Markup {
 
 fn cross_validation(data: &ReportData) -> Markup {
     section(
+        data,
         6,
         html! {
-            p.note {
-                "For every calibration height: fit on the other heights' poses (the session's fit input, exclusions applied, the bundle's method) and locate that height's poses with that fit, so every error here is on poses the fit has not seen."
+            @if freehand(data) {
+                p.note {
+                    "A freehand recording has no platform heights to leave out: its held-out test captures (section 5, when the session has them) are the poses the fit has not seen."
+                }
+            } @else {
+                p.note {
+                    "For every calibration height: fit on the other heights' poses (the session's fit input, exclusions applied, the bundle's method) and locate that height's poses with that fit, so every error here is on poses the fit has not seen."
+                }
             }
             @match &data.cross_validation {
                 Outcome::Done(cv) => (cv_table(cv)),
@@ -756,7 +847,7 @@ fn cramer_rao_figure(
 fn cramer_rao(data: &ReportData) -> Markup {
     let map: &CramerRaoMap = match &data.cramer_rao {
         Outcome::Done(map) => map,
-        other => return section(7, failure(other).unwrap_or_default()),
+        other => return section(data, 7, failure(other).unwrap_or_default()),
     };
     let mut keys: Vec<i64> = map
         .points
@@ -781,6 +872,7 @@ fn cramer_rao(data: &ReportData) -> Markup {
     );
     let sensors = sensors_top_view_mm(data);
     section(
+        data,
         7,
         html! {
             p.note {
@@ -870,6 +962,7 @@ fn sensors(data: &ReportData) -> Markup {
     let nominal_k = data.source.rig.readout.counts_per_tesla() * 1e-6;
     let any_std = data.sensors.iter().any(|s| s.position_std_mm.is_some());
     section(
+        data,
         8,
         html! {
             p.note {
@@ -969,6 +1062,7 @@ fn convergence(data: &ReportData) -> Markup {
     let history = &data.options.history;
     if history.is_empty() {
         return section(
+            data,
             9,
             html! {
                 p.note {
@@ -1054,6 +1148,7 @@ fn convergence(data: &ReportData) -> Markup {
         ),
     ];
     section(
+        data,
         9,
         html! {
             @if !data.options.history_note.is_empty() {

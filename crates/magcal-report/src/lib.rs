@@ -387,6 +387,10 @@ fn cross_validation_until(
             "not run for this report (--no-cross-validation)".into(),
         ));
     }
+    // Leaving out a height needs the platform's heights; a freehand fit has none.
+    if source.bundle.frame.is_some() {
+        return Some(Outcome::Skipped("not run for a freehand fit".into()));
+    }
     let fi = match &source.fit_input {
         Err(e) => return Some(Outcome::Failed(format!("the session's fit input: {e}"))),
         Ok(fi) => fi,
