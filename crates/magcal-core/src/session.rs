@@ -64,8 +64,8 @@ use crate::session_files::FITS_DIR;
 use crate::session_lock::{Hold, LockHolder, SessionLock, SessionLockError};
 
 pub use crate::session_files::{
-    CAPTURE_CHECKS_FILE, CAPTURES_FILE, EXCLUSIONS_FILE, JOURNAL_FILE, JOURNAL_REPAIR_FILE,
-    PROTOCOL_FILE, RIG_FILE, SESSION_FILE,
+    CAPTURE_CHECKS_FILE, CAPTURE_CHECKS_REPAIR_FILE, CAPTURES_FILE, EXCLUSIONS_FILE, JOURNAL_FILE,
+    JOURNAL_REPAIR_FILE, PROTOCOL_FILE, RIG_FILE, SESSION_FILE,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -728,14 +728,39 @@ impl Session {
             backups.push(backup);
             new_journal = Some(journal.repaired(bytes, &captures.file_rows));
         }
+        // The capture checks number captures.csv's rows as the journal does (SPEC §5.1):
+        // renumbered with it, the lines of rows set aside kept only in the backup.
+        let checks_path = self.dir.join(CAPTURE_CHECKS_FILE);
+        let checks_pending = self.dir.join(CAPTURE_CHECKS_REPAIR_FILE);
+        let mut new_checks = None;
+        if renumber && let Ok(bytes) = std::fs::read(&checks_path) {
+            let backup = backup_path(&checks_path);
+            atomic_file::write_atomic(&backup, &bytes)?;
+            backups.push(backup);
+            new_checks = Some(renumbered_checks(&bytes, &captures.file_rows));
+        }
         let pending = self.dir.join(JOURNAL_REPAIR_FILE);
         match (captures_change, new_journal) {
             (true, Some(new_journal)) => {
+                // Both renumbered files wait beside their originals until the captures are
+                // rewritten; the checks are put in place first, so a cut leaves the journal
+                // pending whenever the checks are (a later repair finishes both).
+                if let Some(checks) = &new_checks {
+                    atomic_file::write_atomic(&checks_pending, checks)?;
+                }
                 atomic_file::write_atomic(&pending, &new_journal)?;
                 atomic_file::write_atomic(&captures_path, &captures.repaired())?;
+                if new_checks.is_some() {
+                    atomic_file::commit_partial(&checks_pending, &checks_path)?;
+                }
                 atomic_file::commit_partial(&pending, &journal_path)?;
             }
-            (true, None) => atomic_file::write_atomic(&captures_path, &captures.repaired())?,
+            (true, None) => {
+                atomic_file::write_atomic(&captures_path, &captures.repaired())?;
+                if let Some(checks) = &new_checks {
+                    atomic_file::write_atomic(&checks_path, checks)?;
+                }
+            }
             (false, Some(new_journal)) => {
                 atomic_file::write_atomic(&journal_path, &new_journal)?;
                 if self.journal_pending {
@@ -750,6 +775,9 @@ impl Session {
                     atomic_file::write_atomic(&backup, &bytes)?;
                     backups.push(backup);
                 }
+                if checks_pending.is_file() {
+                    atomic_file::commit_partial(&checks_pending, &checks_path)?;
+                }
                 atomic_file::commit_partial(&pending, &journal_path)?;
             }
             (false, None) => {}
@@ -757,6 +785,10 @@ impl Session {
         if !self.journal_pending && pending.exists() {
             // A stale one, from a repair cut short before the captures were rewritten.
             remove_if_exists(&pending)?;
+        }
+        if checks_pending.exists() && !pending.exists() {
+            // Likewise (or left by a repair whose journal was then put in place).
+            remove_if_exists(&checks_pending)?;
         }
         remove_stale_temps(&self.dir);
         // The scan's own warnings (journal entries of damaged rows) are about what is gone too.
@@ -2055,6 +2087,34 @@ fn parse_journal_line(line: &str, row_count: usize) -> Option<JournalEntry> {
     })
 }
 
+/// `bytes` (a [`CAPTURE_CHECKS_FILE`] as read) with each line's row renumbered onto the
+/// captures' rows once their damaged rows are gone (`file_rows`, as the journal's); a line of
+/// a damaged row is dropped (it stays in the backup), every other line kept byte for byte.
+fn renumbered_checks(bytes: &[u8], file_rows: &[Option<usize>]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(bytes.len());
+    for (i, line) in bytes.split_inclusive(|&b| b == b'\n').enumerate() {
+        let row = std::str::from_utf8(line)
+            .ok()
+            .and_then(|t| t.split_once(','))
+            .and_then(|(row, _)| row.parse::<usize>().ok());
+        match row {
+            // The header, and lines that do not parse (readers leave them out): as they are.
+            None => out.extend_from_slice(line),
+            Some(_) if i == 0 => out.extend_from_slice(line),
+            Some(file_row) => {
+                if let (Some(new_row), Some(comma)) = (
+                    file_rows.get(file_row).copied().flatten(),
+                    line.iter().position(|&b| b == b','),
+                ) {
+                    out.extend_from_slice(new_row.to_string().as_bytes());
+                    out.extend_from_slice(&line[comma..]);
+                }
+            }
+        }
+    }
+    out
+}
+
 /// The header of [`CAPTURE_CHECKS_FILE`] (SPEC §5.1): one line per capture the operator took
 /// although [`crate::capture_check`] said it did not match its step. A separate file, so the
 /// journal and the captures keep their format and older readers read the session as before.
@@ -2107,7 +2167,14 @@ impl Session {
     /// The captures taken against the check ([`CAPTURE_CHECKS_FILE`]; empty without the file).
     /// Lines that do not parse are left out.
     pub fn capture_overrides(&self) -> Vec<CaptureOverride> {
-        let Ok(text) = std::fs::read_to_string(self.dir.join(CAPTURE_CHECKS_FILE)) else {
+        // While a repair cut short waits, its renumbered checks go with its captures.
+        let pending = self.dir.join(CAPTURE_CHECKS_REPAIR_FILE);
+        let path = if self.journal_pending && pending.is_file() {
+            pending
+        } else {
+            self.dir.join(CAPTURE_CHECKS_FILE)
+        };
+        let Ok(text) = std::fs::read_to_string(path) else {
             return Vec::new();
         };
         text.lines()

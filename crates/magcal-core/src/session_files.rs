@@ -19,6 +19,9 @@ pub const PROTOCOL_FILE: &str = "protocol.toml";
 pub const EXCLUSIONS_FILE: &str = "exclusions.toml";
 /// Captures taken although the capture check said they did not match their step (SPEC §5.1).
 pub const CAPTURE_CHECKS_FILE: &str = "capture_checks.csv";
+/// The capture checks a repair cut short had renumbered (read instead of
+/// [`CAPTURE_CHECKS_FILE`] while [`JOURNAL_REPAIR_FILE`] is waiting).
+pub const CAPTURE_CHECKS_REPAIR_FILE: &str = "capture_checks.csv.repair";
 /// What `magcal simulate` writes beside the captures: the simulated truth and its settings.
 pub const TRUTH_FILE: &str = "truth.toml";
 pub const SIMULATOR_FILE: &str = "simulator.toml";
@@ -39,6 +42,7 @@ pub const OWNED: &[&str] = &[
     PROTOCOL_FILE,
     EXCLUSIONS_FILE,
     CAPTURE_CHECKS_FILE,
+    CAPTURE_CHECKS_REPAIR_FILE,
     TRUTH_FILE,
     SIMULATOR_FILE,
     FITS_DIR,

@@ -740,3 +740,66 @@ fn a_capture_against_the_check_is_noted_beside_the_journal_and_read_back() {
         StepState::Captured { row: 0 }
     );
 }
+
+/// The capture checks number captures.csv's rows as the journal does: a repair that sets a
+/// damaged row aside renumbers them with it (the damaged row's line kept in the backup), and a
+/// repair cut short after the captures reads and finishes the renumbered checks.
+#[test]
+fn a_repair_renumbers_the_capture_checks_with_the_journal() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, mut before) = six_rows(&tmp);
+    for (row, step, words) in [(2, 2, "row two"), (3, 3, "row three"), (5, 1, "row five")] {
+        before.note_capture_override(row, step, words).unwrap();
+    }
+    let checks = dir.join(CAPTURE_CHECKS_FILE);
+    let checks_before = std::fs::read(&checks).unwrap();
+    let captures = dir.join(CAPTURES_FILE);
+    let journal = dir.join(JOURNAL_FILE);
+    let text = std::fs::read_to_string(&captures).unwrap();
+    // Row 2 (line 4) damaged.
+    let damaged = replace_line(&text, 4, "pose,not,a,row");
+    std::fs::write(&captures, &damaged).unwrap();
+    let old_journal = std::fs::read(&journal).unwrap();
+    let mut s = Session::open(&dir).unwrap();
+    let backups = s.repair().unwrap();
+    let renumbered = |s: &Session| -> Vec<(usize, usize, String)> {
+        s.capture_overrides()
+            .into_iter()
+            .map(|o| (o.row, o.step, o.message))
+            .collect()
+    };
+    let expected = vec![
+        (2, 3, "row three".to_string()),
+        (4, 1, "row five".to_string()),
+    ];
+    assert_eq!(renumbered(&s), expected);
+    // Each still names the row its step has.
+    let states = s.step_states();
+    assert_eq!(states[3], StepState::Captured { row: 2 });
+    assert_eq!(states[1], StepState::Captured { row: 4 });
+    let checks_backup = backups
+        .iter()
+        .find(|b| b.to_string_lossy().contains("capture_checks"))
+        .unwrap_or_else(|| panic!("no backup of the checks: {backups:?}"));
+    assert_eq!(std::fs::read(checks_backup).unwrap(), checks_before);
+    assert_eq!(renumbered(&Session::open(&dir).unwrap()), expected);
+    let (new_captures, new_journal, new_checks) = (
+        std::fs::read(&captures).unwrap(),
+        std::fs::read(&journal).unwrap(),
+        std::fs::read(&checks).unwrap(),
+    );
+
+    // Cut short after the captures were rewritten: both renumbered files wait.
+    std::fs::write(&journal, &old_journal).unwrap();
+    std::fs::write(&checks, &checks_before).unwrap();
+    std::fs::write(dir.join(JOURNAL_REPAIR_FILE), &new_journal).unwrap();
+    std::fs::write(dir.join(CAPTURE_CHECKS_REPAIR_FILE), &new_checks).unwrap();
+    assert_eq!(std::fs::read(&captures).unwrap(), new_captures);
+    let mut s = Session::open(&dir).unwrap();
+    assert!(s.needs_repair());
+    assert_eq!(renumbered(&s), expected);
+    s.repair().unwrap();
+    assert_eq!(std::fs::read(&checks).unwrap(), new_checks);
+    assert!(!dir.join(CAPTURE_CHECKS_REPAIR_FILE).exists());
+    assert_eq!(renumbered(&Session::open(&dir).unwrap()), expected);
+}
