@@ -423,6 +423,26 @@ fn a_freehand_fit_honours_the_operators_exclusions_and_goes_stale_with_them() {
             .exclusions
             .is_empty()
     );
+    let poses = excluded.freehand.as_ref().unwrap();
+    assert_eq!((poses.frames, poses.excluded_rows), (frames - 2, 2));
+    // The report on it says what was left out, the excluded frames too.
+    let report = tmp.path().join("report.html");
+    let (ok, _, err) = magcal(&[
+        "report",
+        session.to_str().unwrap(),
+        "--out",
+        report.to_str().unwrap(),
+        "--no-cross-validation",
+        "--no-cramer-rao",
+    ]);
+    assert!(ok, "{err}");
+    let html = std::fs::read_to_string(&report).unwrap();
+    assert!(
+        html.contains("2 rows of the freehand recording (frames or anchors) excluded"),
+        "excluded frames not said"
+    );
+    assert!(html.contains("<td class=\"l\">sensor 7</td><td class=\"l\">dead</td>"));
+    assert!(!html.contains("The fit used every sensor"));
     // --ignore-exclusions fits everything: the first fit's input again.
     let (ignored, text, _) = fit("ignored.toml", &["--ignore-exclusions"]);
     assert_eq!(ignored.input_digest, all.input_digest);

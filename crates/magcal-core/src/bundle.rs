@@ -22,6 +22,7 @@
 //! direction_mean_length = 0.12            # their mean direction's length (0: all round)
 //! frame_fix = "3 anchor poses (held …)"   # how the frame was fixed, the fit's words
 //! uncertainty = "32 sensors, position …"  # the sensors' 1 σ, the fit's words
+//! excluded_rows = 2                       # optional: rows the operator excluded (not used)
 //! [magnet]                                # optional: the magnet model the fit used (SPEC §3.1)
 //! shape = "cylinder"                      # "sphere" | "cylinder" | "cuboid"; absent: dipole
 //! diameter_m = 0.01                       # and length_m (cylinder); length_m, width_m,
@@ -242,6 +243,8 @@ pub struct FreehandPoses {
     pub frame_fix: String,
     /// The sensors' uncertainty, in the fit's words ("32 sensors, position 0.99–1.54 mm, …").
     pub uncertainty: String,
+    /// Rows of the recording (freehand frames, anchors) the operator excluded: not used.
+    pub excluded_rows: usize,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -254,6 +257,12 @@ struct FreehandFile {
     direction_mean_length: f64,
     frame_fix: String,
     uncertainty: String,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    excluded_rows: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -561,6 +570,19 @@ impl CalibrationBundle {
                 .find_map(|l| l.strip_prefix("uncertainty: "))
                 .unwrap_or("none computed")
                 .to_string(),
+            excluded_rows: fit
+                .applied
+                .excluded_rows(captures)
+                .iter()
+                .zip(&captures.captures)
+                .filter(|(excluded, c)| {
+                    **excluded
+                        && matches!(
+                            c.kind,
+                            crate::protocol::StepKind::Freehand | crate::protocol::StepKind::Pose
+                        )
+                })
+                .count(),
         });
         bundle.validate("the freehand fit's result")?;
         bundle.input_digest =
@@ -1014,6 +1036,7 @@ impl CalibrationBundle {
                 direction_mean_length: f.direction_mean_length,
                 frame_fix: f.frame_fix.clone(),
                 uncertainty: f.uncertainty.clone(),
+                excluded_rows: f.excluded_rows,
             }),
             magnet: (!self.magnet.is_dipole()).then_some(self.magnet),
             excluded: self
@@ -1609,6 +1632,7 @@ impl Validator<'_> {
                     direction_mean_length: f.direction_mean_length,
                     frame_fix: f.frame_fix.clone(),
                     uncertainty: f.uncertainty.clone(),
+                    excluded_rows: f.excluded_rows,
                 }),
             },
         })
@@ -1726,6 +1750,7 @@ mod tests {
             direction_mean_length: 0.12,
             frame_fix: "3 anchor poses (held in the fit)".into(),
             uncertainty: "32 sensors, position 0.9–1.5 mm".into(),
+            excluded_rows: 2,
         });
         let text = bundle.to_toml_string();
         assert!(

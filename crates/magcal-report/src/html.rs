@@ -467,8 +467,14 @@ fn left_out(data: &ReportData) -> Markup {
         data,
         3,
         html! {
-            @if data.excluded.is_empty() && data.downweighted.is_empty() {
+            @let excluded_rows = data.source.bundle.freehand.as_ref().map_or(0, |f| f.excluded_rows);
+            @if data.excluded.is_empty() && data.downweighted.is_empty() && excluded_rows == 0 {
                 p { "The fit used every sensor, channel and pose at full weight." }
+            }
+            @if excluded_rows > 0 {
+                p {
+                    (excluded_rows) " rows of the freehand recording (frames or anchors) excluded by the operator: not located, not used (SPEC §6.2)."
+                }
             }
             @if !data.excluded.is_empty() {
                 h3 { "Excluded (" (data.excluded.len()) ")" }
