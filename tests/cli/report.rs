@@ -509,6 +509,30 @@ fn a_report_on_a_freehand_fit_describes_the_freehand_fit_not_the_platforms() {
             "{platform:?} in a freehand report"
         );
     }
+    // A freehand bundle made before its poses were kept: said so, still no platform items.
+    let mut old =
+        magcal_core::bundle::CalibrationBundle::load(&tmp.path().join("hand.toml")).unwrap();
+    old.freehand = None;
+    let old_path = tmp.path().join("old.toml");
+    old.save(&old_path).unwrap();
+    let (ok, _, err) = magcal(&[
+        "report",
+        session.to_str().unwrap(),
+        "--bundle",
+        old_path.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-cross-validation",
+        "--no-cramer-rao",
+    ]);
+    assert!(ok, "{err}");
+    let html = std::fs::read_to_string(&out).unwrap();
+    assert!(
+        html.contains("<th>Frame</th><td>3 anchor poses</td>"),
+        "frame not named"
+    );
+    assert!(html.contains("not recorded in this bundle (made before freehand bundles kept them)"));
+    assert!(!html.contains("Pose prior"));
     // A report reads, never writes.
     assert_eq!(snapshot(&session), before);
 }
