@@ -32,7 +32,7 @@ pub enum UiCommand {
     OpenSession,
     CloseSession,
     Show(View),
-    /// Cancel a running capture; otherwise dismiss the banner.
+    /// Cancel a running capture or stop a freehand recording; otherwise dismiss the banner.
     CancelOrDismiss,
     Capture,
     SkipStep,
@@ -217,7 +217,9 @@ impl UiCommand {
             UiCommand::CloseSession => "Close the session".into(),
             UiCommand::Show(view) => format!("{} screen", view.title()),
             UiCommand::CancelOrDismiss => {
-                "Cancel a running capture; otherwise dismiss the banner".into()
+                "Cancel a running capture or stop a freehand recording; otherwise dismiss the \
+                 banner"
+                    .into()
             }
             UiCommand::Capture => "Protocol: capture the current step".into(),
             UiCommand::SkipStep => "Protocol: next step (skip)".into(),
@@ -262,7 +264,24 @@ impl UiCommand {
             UiCommand::OpenSession => "Open session folder…".into(),
             UiCommand::CloseSession => "Close session".into(),
             UiCommand::Show(view) => format!("Go to {} ▶", view.title()),
+            UiCommand::CancelOrDismiss
+                if recording_freehand(state) || current_step_is_freehand(state) =>
+            {
+                "■ Stop recording".into()
+            }
             UiCommand::CancelOrDismiss => "Cancel".into(),
+            // A freehand step records (SPEC §5.2): more of it is added to what is filed.
+            UiCommand::Capture if current_step_is_freehand(state) => {
+                let filed = state
+                    .session
+                    .as_ref()
+                    .map_or(0, |a| crate::freehand::filed_count(&a.session));
+                if filed > 0 {
+                    "● Record more".into()
+                } else {
+                    "● Start recording".into()
+                }
+            }
             UiCommand::Capture if current_step_state(state).is_some_and(captured) => {
                 "Capture again".into()
             }
@@ -274,6 +293,7 @@ impl UiCommand {
             UiCommand::Connect => "Connect".into(),
             UiCommand::Reconnect => "Reconnect".into(),
             UiCommand::Disconnect => "Disconnect".into(),
+            UiCommand::StartFit if session_is_freehand(state) => "Fit freehand".into(),
             UiCommand::StartFit => "Run fit".into(),
             UiCommand::CancelFit => "Cancel fit".into(),
             UiCommand::Evaluate => "Evaluate".into(),
@@ -337,7 +357,22 @@ impl UiCommand {
                                        resumes at the first missing step"
                 .into(),
             UiCommand::CloseSession => "Close it (everything captured is already on disk)".into(),
+            UiCommand::CancelOrDismiss if recording_freehand(state) => {
+                "Stop here: what was kept stays filed in the session".into()
+            }
             UiCommand::CancelOrDismiss => "Stop averaging; nothing is saved".into(),
+            UiCommand::Capture if current_step_is_freehand(state) => {
+                let seconds = state
+                    .session
+                    .as_ref()
+                    .and_then(|a| a.session.protocol.freehand)
+                    .map_or(0.0, |f| f.duration_s);
+                format!(
+                    "Keep frames at a steady rate while the magnet moves, for {seconds:.0} s or \
+                     until stopped ({}); each kept capture is filed at once",
+                    UiCommand::CancelOrDismiss.keys_text()
+                )
+            }
             UiCommand::Capture => match current_step(state) {
                 Some(step) => format!(
                     "Average {} frames at this step and save them at once",
@@ -358,6 +393,11 @@ impl UiCommand {
             UiCommand::Connect => "Open the source chosen on the Start screen".into(),
             UiCommand::Reconnect => "Close and open the same source again".into(),
             UiCommand::Disconnect => "Close the source (its reader thread stops)".into(),
+            UiCommand::StartFit if session_is_freehand(state) => {
+                "Locate every kept frame with the nominal model, then fit the sensors and every \
+                 pose together in the frame chosen here, on a worker thread"
+                    .into()
+            }
             UiCommand::StartFit => {
                 "Calibrate from this session's captures on a worker thread".into()
             }
@@ -458,9 +498,15 @@ impl UiCommand {
     /// (a message in the banner, or nothing).
     pub fn availability(self, state: &AppState) -> Result<(), Unavailable> {
         let capturing = state.source.as_ref().is_some_and(|a| a.run.is_some());
+        let recording = recording_freehand(state);
         let not_capturing = || {
             if capturing {
                 Err("A capture is running".to_string())
+            } else if recording {
+                Err(format!(
+                    "A freehand recording is running: stop it first ({})",
+                    UiCommand::CancelOrDismiss.keys_text()
+                ))
             } else {
                 Ok(())
             }
@@ -502,8 +548,8 @@ impl UiCommand {
                     _ => Err("This is the first step".into()),
                 }
             }
-            UiCommand::CancelOrDismiss if !capturing => {
-                Err("Cancels a capture while it runs".into())
+            UiCommand::CancelOrDismiss if !capturing && !recording => {
+                Err("Cancels a capture or stops a freehand recording while it runs".into())
             }
             UiCommand::CloseSession if state.session.is_none() => Err("No session is open".into()),
             UiCommand::Connect if state.source.is_some() => {
@@ -513,7 +559,11 @@ impl UiCommand {
                 Err("No source is connected".into())
             }
             UiCommand::StartFit => {
-                if tasks.is_some_and(|t| t.fit.is_some()) {
+                let freehand_fit = state
+                    .session
+                    .as_ref()
+                    .is_some_and(|a| a.freehand.fit.is_some());
+                if tasks.is_some_and(|t| t.fit.is_some()) || freehand_fit {
                     Err("A fit is running".into())
                 } else if state
                     .session
@@ -593,6 +643,9 @@ impl UiCommand {
     /// What the command does now (`None`: nothing, e.g. Space while capturing).
     pub fn command(self, state: &AppState) -> Option<Command> {
         let capturing = state.source.as_ref().is_some_and(|a| a.run.is_some());
+        // A freehand recording is a capture too: the step keys wait for it, Esc stops it.
+        let recording = recording_freehand(state);
+        let busy = capturing || recording;
         Some(match self {
             UiCommand::ToggleHelp => Command::ToggleHelp,
             UiCommand::ToggleLog => Command::ToggleLog,
@@ -606,10 +659,13 @@ impl UiCommand {
             UiCommand::CloseSession => Command::CloseSession,
             UiCommand::Show(view) => Command::Navigate(view),
             UiCommand::CancelOrDismiss if capturing => Command::CancelCapture,
+            UiCommand::CancelOrDismiss if recording => {
+                Command::Freehand(crate::freehand::FreehandCommand::StopRecording)
+            }
             UiCommand::CancelOrDismiss => Command::DismissBanner,
-            UiCommand::Capture | UiCommand::RedoStep if !capturing => Command::StartCapture,
-            UiCommand::SkipStep if !capturing => Command::SkipStep,
-            UiCommand::PreviousStep if !capturing => Command::PreviousStep,
+            UiCommand::Capture | UiCommand::RedoStep if !busy => Command::StartCapture,
+            UiCommand::SkipStep if !busy => Command::SkipStep,
+            UiCommand::PreviousStep if !busy => Command::PreviousStep,
             UiCommand::ToggleAutoCapture => Command::SetAutoCapture(!state.auto_capture()),
             UiCommand::Capture
             | UiCommand::RedoStep
@@ -683,6 +739,26 @@ fn current_step(state: &AppState) -> Option<&magcal_core::protocol::Step> {
 fn current_step_state(state: &AppState) -> Option<&StepState> {
     let active = state.session.as_ref()?;
     active.step_states.get(active.current_step)
+}
+
+/// The open session records its current step freehand now.
+fn recording_freehand(state: &AppState) -> bool {
+    state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.freehand.recording.is_some())
+}
+
+/// The open session's protocol records freehand (its fit is the freehand fit).
+fn session_is_freehand(state: &AppState) -> bool {
+    state
+        .session
+        .as_ref()
+        .is_some_and(|a| crate::freehand::is_freehand(&a.session.protocol))
+}
+
+fn current_step_is_freehand(state: &AppState) -> bool {
+    current_step(state).is_some_and(|s| s.kind == magcal_core::protocol::StepKind::Freehand)
 }
 
 fn captured(state: &StepState) -> bool {

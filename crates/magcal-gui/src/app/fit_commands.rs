@@ -12,6 +12,17 @@ use crate::tasks::{FitOutcome, FitRun};
 
 impl Workbench {
     pub(super) fn start_fit(&mut self) {
+        // A freehand session has no poses to fit with: its fit is the freehand fit (SPEC §6.2),
+        // whichever button or key asked.
+        if self
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| crate::freehand::is_freehand(&a.session.protocol))
+        {
+            self.apply_freehand(crate::freehand::FreehandCommand::StartFit);
+            return;
+        }
         let wake = self.wake();
         let s = &mut self.state;
         let Some(active) = &mut s.session else {

@@ -7,9 +7,10 @@
 use egui::{Color32, Pos2, Rect, RichText, Sense, Stroke, Ui, Vec2};
 use nalgebra::Vector3;
 
-use crate::command::{Command, Commands};
-use crate::freehand::{CoverageSnapshot, FreehandCommand};
+use crate::command::Commands;
+use crate::freehand::CoverageSnapshot;
 use crate::state::{ActiveSession, AppState};
+use crate::ui_command::UiCommand;
 use crate::widgets::colors;
 use magcal_core::freehand::ENOUGH_QUALITY;
 use magcal_core::protocol::Step;
@@ -39,15 +40,26 @@ pub fn freehand_step(
     );
     ui.add_space(6.0);
     let filed = crate::freehand::filed_count(&active.session);
+    // Start, stop and the step keys are the command table's (Space records, Esc stops), so
+    // the keys, the buttons and their tooltips say the same. Stop is always there (off when
+    // idle) so nothing moves under the pointer when the recording starts.
+    ui.horizontal(|ui| {
+        UiCommand::Capture
+            .styled()
+            .text_size(18.0)
+            .strong()
+            .min_size(egui::vec2(180.0, 36.0))
+            .show(ui, state, commands);
+        UiCommand::CancelOrDismiss
+            .styled()
+            .min_size(egui::vec2(80.0, 36.0))
+            .show(ui, state, commands);
+        ui.add_space(12.0);
+        UiCommand::PreviousStep.button(ui, state, commands);
+        UiCommand::SkipStep.button(ui, state, commands);
+    });
     ui.horizontal(|ui| match &fh.recording {
         Some(rec) => {
-            if ui
-                .button("■ Stop recording")
-                .on_hover_text("Stop here: what was kept stays filed in the session")
-                .clicked()
-            {
-                commands.push(Command::Freehand(FreehandCommand::StopRecording));
-            }
             ui.add(
                 egui::ProgressBar::new((rec.elapsed_s() / rec.duration_s.max(1e-9)) as f32)
                     .desired_width(240.0)
@@ -68,20 +80,6 @@ pub fn freehand_step(
             }
         }
         None => {
-            let connected = state.source.is_some();
-            let label = if filed > 0 {
-                "● Record more"
-            } else {
-                "● Start recording"
-            };
-            if ui
-                .add_enabled(connected, egui::Button::new(label))
-                .on_hover_text("Keep frames at a steady rate while the magnet moves")
-                .on_disabled_hover_text("Connect a frame source first (Live)")
-                .clicked()
-            {
-                commands.push(Command::StartCapture);
-            }
             let done = matches!(
                 active.step_states.get(active.current_step),
                 Some(StepState::Captured { .. })

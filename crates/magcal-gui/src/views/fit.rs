@@ -337,7 +337,7 @@ pub fn empty_state_text(state: &AppState) -> String {
 /// Every fit of the session (its `fits/`, also those of earlier runs), newest first: method,
 /// time, rms, held-out error once evaluated; the active one marked, any other made active by
 /// the operator.
-fn fit_history(ui: &mut Ui, state: &AppState, running: bool, commands: &mut Commands) {
+pub(crate) fn fit_history(ui: &mut Ui, state: &AppState, running: bool, commands: &mut Commands) {
     let Some(active) = &state.session else {
         return;
     };

@@ -8,6 +8,7 @@ use egui::{RichText, Ui};
 use crate::command::{Command, Commands};
 use crate::freehand::{FrameKind, FreehandCommand, is_freehand};
 use crate::state::AppState;
+use crate::ui_command::UiCommand;
 use crate::widgets::colors;
 
 /// Draws the freehand fit's controls when the open session is a freehand one; false otherwise
@@ -59,13 +60,12 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) -> bool {
                     }
                 }
             });
-        if ui
-            .add_enabled(!running, egui::Button::new("Fit freehand"))
-            .on_hover_text("Locate every kept frame with the nominal model, then fit the sensors and every pose together")
-            .clicked()
-        {
-            commands.push(Command::Freehand(FreehandCommand::StartFit));
-        }
+        // The table's StartFit: for a freehand session it runs the freehand fit.
+        UiCommand::StartFit
+            .styled()
+            .strong()
+            .min_size(egui::vec2(110.0, 30.0))
+            .show(ui, state, commands);
         if running {
             crate::repaint::busy_indicator(ui);
             ui.label("fitting…");
@@ -75,5 +75,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) -> bool {
         ui.label(line);
     }
     crate::widgets::active_fit_line(ui, active);
+    // The session's fits, as on a platform session's screen (the core's history and choice).
+    crate::views::fit::fit_history(ui, state, running, commands);
     true
 }

@@ -726,3 +726,172 @@ fn the_frame_chosen_on_the_fit_screen_is_the_fits() {
         "freehand fit started (frame: anchor poses)"
     ));
 }
+
+/// The recording's keys are the command table's: Space starts it, Esc stops it (its button's
+/// tooltip says so), and what was kept until then stays filed; the step keys wait for it.
+#[test]
+fn esc_stops_a_freehand_recording_and_keeps_what_was_filed() {
+    use magcal_gui::ui_command::UiCommand;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let settings = FreehandSettings {
+        duration_s: 60.0,
+        keep_rate_hz: 20.0,
+        ..FreehandSettings::default()
+    };
+    let protocol = Protocol::freehand(settings).unwrap();
+    drop(
+        Session::create(
+            &session_dir,
+            SessionMeta::default(),
+            &Rig::default_rig(),
+            &protocol,
+        )
+        .unwrap(),
+    );
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Connect(simulator()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Protocol));
+    h.state_mut().push(Command::StartCapture);
+    assert!(step_until(&mut h, Duration::from_secs(20), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.current_step == 1)));
+    h.run_steps(2);
+    // The freehand step's buttons are the table's, with their keys on hover.
+    let start = UiCommand::Capture.shortcut().unwrap();
+    let stop = UiCommand::CancelOrDismiss.shortcut().unwrap();
+    assert!(h.query_by_label("● Start recording").is_some());
+    assert!(
+        UiCommand::Capture
+            .tooltip(&h.state().state)
+            .ends_with(&format!("({})", UiCommand::Capture.keys_text()))
+    );
+    // Space starts the recording (the frames must be arriving: a few tries).
+    let mut recording = false;
+    for _ in 0..50 {
+        h.key_press_modifiers(start.modifiers, start.logical_key);
+        h.run_steps(2);
+        recording = h
+            .state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.freehand.recording.is_some());
+        if recording {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(recording, "{:?}", h.state().state.messages.log);
+    assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .and_then(|a| a.freehand.recording.as_ref())
+        .is_some_and(|r| r.filed >= 3)));
+    h.run_steps(2);
+    let tip = UiCommand::CancelOrDismiss.tooltip(&h.state().state);
+    assert!(
+        tip.contains("stays filed") && tip.ends_with("(Esc)"),
+        "{tip}"
+    );
+    assert!(
+        !h.get_by_label("■ Stop recording")
+            .accesskit_node()
+            .is_disabled()
+    );
+    // The step keys wait for the recording (as for a capture): off, and the key does nothing.
+    assert!(h.get_by_label("Skip ▶").accesskit_node().is_disabled());
+    let skip = UiCommand::SkipStep.shortcut().unwrap();
+    h.key_press_modifiers(skip.modifiers, skip.logical_key);
+    h.run_steps(2);
+    let active = h.state().state.session.as_ref().unwrap();
+    assert!(active.freehand.recording.is_some() && active.current_step == 1);
+
+    // Esc stops it.
+    h.key_press_modifiers(stop.modifiers, stop.logical_key);
+    h.run_steps(2);
+    let wb = h.state();
+    let active = wb.state.session.as_ref().unwrap();
+    assert!(
+        active.freehand.recording.is_none(),
+        "{:?}",
+        wb.state.messages.log
+    );
+    assert!(super::support::logged(wb, "freehand step 2 stopped"));
+    let filed = magcal_gui::freehand::filed_count(&active.session);
+    assert!(filed >= 3, "{filed}");
+    // What was kept is in the session's file (another process sees it), and nothing more is
+    // filed after the stop.
+    h.run_steps(10);
+    std::thread::sleep(Duration::from_millis(200));
+    h.run_steps(2);
+    let reopened = Session::open(&session_dir).unwrap();
+    let kept = reopened
+        .effective_captures()
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Freehand)
+        .count();
+    assert_eq!(kept, filed);
+    assert!(
+        super::support::logged(h.state(), &format!("{filed} captures kept and filed")),
+        "{:?}",
+        h.state().state.messages.log
+    );
+}
+
+/// A freehand session's Fit screen lists the session's fits and makes another one active,
+/// as a platform session's does, and its fit button is the table's StartFit.
+#[test]
+fn the_freehand_fit_screen_lists_the_fits_and_makes_another_active() {
+    use magcal_core::calibration::freehand::calibrate_freehand;
+    use magcal_core::fit_choice::Activation;
+    use magcal_gui::ui_command::UiCommand;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let rig = Rig::default_rig();
+    let mut session = freehand_session(&session_dir, &rig, 4, 30.0, None);
+    let captures = session.effective_captures();
+    let fit = calibrate_freehand(&rig, &captures, &FreehandOptions::default()).unwrap();
+    let bundle = CalibrationBundle::from_freehand_fit(&fit, &rig, &captures).unwrap();
+    for _ in 0..2 {
+        session
+            .save_fit_chosen(&bundle, "test", Activation::Operator)
+            .unwrap();
+    }
+    assert_eq!(session.fits().active, Some(2));
+    drop(session);
+
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
+    h.run_steps(3);
+    assert!(h.query_by_label("Fit freehand").is_some());
+    assert_eq!(UiCommand::StartFit.text(&h.state().state), "Fit freehand");
+    assert!(h.query_by_label("Fits of this session (2)").is_some());
+    assert!(h.query_by_label("● active").is_some());
+    assert!(click_until(&mut h, "Make active", |h| h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.session.fits().active == Some(1))));
+    // The choice is the session's (another process sees it) and the window uses that fit.
+    assert_eq!(Session::open(&session_dir).unwrap().fits().active, Some(1));
+    h.run_steps(2);
+    let active = h.state().state.session.as_ref().unwrap();
+    assert_eq!(
+        active.results.fit.as_ref().and_then(|f| f.value.id),
+        Some(1)
+    );
+}
