@@ -22,6 +22,7 @@ use magcal_core::freehand::{Coverage, FrameVerdict, FreehandRecorder, RecorderSt
 use magcal_core::model::ArrayModel;
 use magcal_core::protocol::StepKind;
 use magcal_core::rig::Rig;
+use magcal_core::volume::WorkingVolume;
 
 /// Kept captures waiting to be located (a 2-minute recording at 10 Hz is 1200): more than
 /// that and the coverage counts fewer than were kept (it says how many it could not place).
@@ -47,6 +48,8 @@ pub fn filed_count(session: &magcal_core::session::Session) -> usize {
 #[derive(Debug, Clone)]
 pub struct CoverageSnapshot {
     pub coverage: Coverage,
+    /// The volume the coverage cuts into cells (its own axes orient the views).
+    pub volume: WorkingVolume,
     /// Kept captures located (counted, inside the volume or not).
     pub located: usize,
     /// Kept captures the nominal model could not locate.
@@ -80,8 +83,10 @@ impl CoverageWorker {
         let max_relative_residual = FreehandOptions::default().max_relative_residual;
         let task = Task::spawn("freehand-coverage", 4, wake, move |ctx| {
             let model = ArrayModel::nominal(&rig);
+            let volume = rig.working_volume(&[]).0;
             let mut snapshot = CoverageSnapshot {
-                coverage: Coverage::for_volume(&rig.working_volume(&[]).0),
+                coverage: Coverage::for_volume(&volume),
+                volume,
                 located: 0,
                 not_located: 0,
             };

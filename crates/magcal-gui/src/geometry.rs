@@ -47,6 +47,31 @@ pub fn views_for(rig: &Rig) -> Vec<Projection> {
     }
 }
 
+/// A direction in world words: "+x", "+y (up)", "−z" when it lies within `tolerance` (the
+/// length of the difference of unit vectors) of a world axis (y is up, SPEC §2), otherwise
+/// its components "(0.87, 0.00, −0.50)".
+pub fn world_direction_name(d: &Vector3<f64>, tolerance: f64) -> String {
+    let d = d.normalize();
+    for (v, name) in [
+        (Vector3::x(), "+x"),
+        (Vector3::y(), "+y (up)"),
+        (Vector3::z(), "+z"),
+        (-Vector3::x(), "−x"),
+        (-Vector3::y(), "−y (down)"),
+        (-Vector3::z(), "−z"),
+    ] {
+        if (d - v).norm() < tolerance {
+            return name.to_string();
+        }
+    }
+    let c = |v: f64| {
+        // No "−0.00": a component that rounds to zero reads as 0.
+        let v = if v.abs() < 0.005 { 0.0 } else { v };
+        format!("{v:.2}").replace('-', "−")
+    };
+    format!("({}, {}, {})", c(d.x), c(d.y), c(d.z))
+}
+
 /// The rig's sensors form a ring (the views then draw its frame).
 pub fn is_ring(rig: &Rig) -> bool {
     magcal_core::volume::classify_layout(&rig.sensor_placements())
@@ -317,6 +342,15 @@ mod tests {
             (a - 220.0).abs() < 0.5 && (b - 170.0).abs() < 0.5,
             "{a} {b}"
         );
+    }
+
+    #[test]
+    fn world_directions_are_named_by_axis_or_components() {
+        assert_eq!(world_direction_name(&Vector3::y(), 1e-6), "+y (up)");
+        assert_eq!(world_direction_name(&-Vector3::z(), 1e-6), "−z");
+        let tilted = Vector3::new(30f64.to_radians().sin(), 0.0, 30f64.to_radians().cos());
+        assert_eq!(world_direction_name(&tilted, 1e-3), "(0.50, 0.00, 0.87)");
+        assert_eq!(world_direction_name(&-tilted, 1e-3), "(−0.50, 0.00, −0.87)");
     }
 
     #[test]

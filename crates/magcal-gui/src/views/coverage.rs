@@ -15,6 +15,7 @@ use crate::widgets::colors;
 use magcal_core::freehand::ENOUGH_QUALITY;
 use magcal_core::protocol::Step;
 use magcal_core::session::StepState;
+use magcal_core::volume::WorkingVolume;
 
 /// Side of one projection's square (points).
 const PANEL_SIZE: f32 = 170.0;
@@ -156,33 +157,130 @@ pub fn coverage_view(ui: &mut Ui, snapshot: &CoverageSnapshot) {
             .fill(if enough { colors::OK } else { colors::ACCENT }),
     );
     ui.add_space(4.0);
-    let cells = c.cell_visits();
+    let frame = VolumeFrame::of(&snapshot.volume);
+    let cells: Vec<(Vector3<f64>, u32)> = c
+        .cell_visits()
+        .into_iter()
+        .map(|(p, v)| (frame.local(&p), v))
+        .collect();
     let max_cell = cells.iter().map(|(_, v)| *v).max().unwrap_or(0);
     ui.label(RichText::new("Volume: visits per cell (summed along the hidden axis)").strong());
+    // The cells are cut along the volume's own axes (SPEC §5.2), which need not be the
+    // world's: each projection looks along one of them and names the world direction of each.
     ui.horizontal(|ui| {
-        // The rig's height is y: from above (x, z), from the front (x, y), from the side (z, y).
-        for (title, a, b) in [
-            ("from above (x, z)", 0, 2),
-            ("from the front (x, y)", 0, 1),
-            ("from the side (z, y)", 2, 1),
-        ] {
+        for panel in frame.panels() {
             ui.vertical(|ui| {
-                ui.label(RichText::new(title).color(colors::MUTED));
-                projection(ui, &cells, a, b, max_cell);
+                // As wide as the panel: a long direction wraps instead of pushing the next.
+                ui.set_width(PANEL_SIZE);
+                ui.add(egui::Label::new(RichText::new(&panel.title).color(colors::MUTED)).wrap());
+                ui.add(egui::Label::new(RichText::new(&panel.axes).color(colors::MUTED)).wrap());
+                projection(ui, &cells, panel.right, panel.up, max_cell);
             });
         }
     });
     ui.add_space(4.0);
-    let dirs = c.direction_visits();
+    let dirs: Vec<(Vector3<f64>, u32)> = c
+        .direction_visits()
+        .into_iter()
+        .map(|(d, v)| (frame.local_direction(&d), v))
+        .collect();
     ui.label(RichText::new("Directions of the magnet: visits per bin").strong());
     ui.horizontal(|ui| {
-        for (title, up) in [("pointing up (+y)", true), ("pointing down (−y)", false)] {
+        for (title, along) in frame.hemisphere_titles().into_iter().zip([true, false]) {
             ui.vertical(|ui| {
-                ui.label(RichText::new(title).color(colors::MUTED));
-                hemisphere(ui, &dirs, up);
+                ui.set_width(PANEL_SIZE);
+                ui.add(egui::Label::new(RichText::new(title).color(colors::MUTED)).wrap());
+                hemisphere(ui, &dirs, along);
             });
         }
     });
+}
+
+/// Within this (length of the difference of unit vectors, ≈ 0.06°) a volume axis is named by
+/// the world axis it lies on; further off, by its components.
+const AXIS_NAME_TOLERANCE: f64 = 1e-3;
+
+/// One projection of the volume's cells: looking along one of its axes, with `right` and `up`
+/// the volume axes (0 x, 1 y, 2 z) drawn to the right and up.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CoveragePanel {
+    /// "along the volume's z = +y (up)".
+    pub title: String,
+    /// "→ x = +x   ↑ y = −z".
+    pub axes: String,
+    pub right: usize,
+    pub up: usize,
+}
+
+/// The working volume's own frame, in which the coverage's cells lie on a grid.
+#[derive(Debug, Clone, Copy)]
+pub struct VolumeFrame {
+    centre_m: Vector3<f64>,
+    world_from_volume: nalgebra::Matrix3<f64>,
+}
+
+impl VolumeFrame {
+    pub fn of(volume: &WorkingVolume) -> Self {
+        Self {
+            centre_m: volume.centre_m,
+            world_from_volume: volume.world_from_volume,
+        }
+    }
+
+    /// A world point in the volume's coordinates (m).
+    pub fn local(&self, point_m: &Vector3<f64>) -> Vector3<f64> {
+        self.world_from_volume.transpose() * (point_m - self.centre_m)
+    }
+
+    pub fn local_direction(&self, d: &Vector3<f64>) -> Vector3<f64> {
+        self.world_from_volume.transpose() * d
+    }
+
+    /// "x = +x": a volume axis and its world direction.
+    fn axis(&self, k: usize) -> String {
+        let name = ["x", "y", "z"][k];
+        let world = crate::geometry::world_direction_name(
+            &self.world_from_volume.column(k).into_owned(),
+            AXIS_NAME_TOLERANCE,
+        );
+        format!("{name} = {world}")
+    }
+
+    /// Face-on first (along z: a ring's axis, a slab's normal, SPEC §7.1), then along y
+    /// and along x, each with z (or y) up.
+    pub fn panels(&self) -> [CoveragePanel; 3] {
+        let panel = |hidden: usize, right: usize, up: usize| CoveragePanel {
+            title: format!("along the volume's {}", self.axis(hidden)),
+            axes: format!("→ {}   ↑ {}", self.axis(right), self.axis(up)),
+            right,
+            up,
+        };
+        [panel(2, 0, 1), panel(1, 0, 2), panel(0, 1, 2)]
+    }
+
+    /// The two hemispheres of directions: along the volume's +z and against it.
+    pub fn hemisphere_titles(&self) -> [String; 2] {
+        let z = self.world_from_volume.column(2).into_owned();
+        let name = |d: Vector3<f64>| crate::geometry::world_direction_name(&d, AXIS_NAME_TOLERANCE);
+        [
+            format!("pointing along the volume's +z = {}", name(z)),
+            format!("pointing along its −z = {}", name(-z)),
+        ]
+    }
+}
+
+/// Cells sharing a projected centre (to 0.1 mm) are one column: (right, up, summed visits)
+/// for volume axes `a` (right) and `b` (up) of cells in the volume's coordinates.
+pub fn columns(cells: &[(Vector3<f64>, u32)], a: usize, b: usize) -> Vec<(f64, f64, u32)> {
+    let key = |v: f64| (v * 1e4).round() as i64;
+    let mut columns: std::collections::BTreeMap<(i64, i64), (f64, f64, u32)> = Default::default();
+    for (p, v) in cells {
+        let e = columns
+            .entry((key(p[a]), key(p[b])))
+            .or_insert((p[a], p[b], 0));
+        e.2 += v;
+    }
+    columns.into_values().collect()
 }
 
 /// Faint for no visit, deeper green the more visits (relative to the most visited).
@@ -194,7 +292,8 @@ fn shade(visits: u32, max: u32) -> Color32 {
     colors::OK.gamma_multiply(0.25 + 0.75 * t)
 }
 
-/// The cells projected on world axes `a` (right) and `b` (up), visits summed along the third.
+/// The cells (volume coordinates) projected on volume axes `a` (right) and `b` (up), visits
+/// summed along the third.
 fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, max_cell: u32) {
     let (rect, _) = ui.allocate_exact_size(Vec2::splat(PANEL_SIZE), Sense::hover());
     let painter = ui.painter_at(rect);
@@ -204,17 +303,7 @@ fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, ma
         Stroke::new(1.0, colors::MUTED),
         egui::StrokeKind::Inside,
     );
-    // Cells sharing a projected centre (to 0.1 mm) are one square.
-    let key = |v: f64| (v * 1e4).round() as i64;
-    let mut columns: std::collections::BTreeMap<(i64, i64), (f64, f64, u32, u32)> =
-        Default::default();
-    for (p, v) in cells {
-        let e = columns
-            .entry((key(p[a]), key(p[b])))
-            .or_insert((p[a], p[b], 0, 0));
-        e.2 += v;
-        e.3 += 1;
-    }
+    let columns = columns(cells, a, b);
     if columns.is_empty() {
         return;
     }
@@ -231,8 +320,8 @@ fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, ma
         let step = if step.is_finite() { step } else { 1.0 };
         (lo - step / 2.0, hi + step / 2.0, step)
     };
-    let (a_lo, a_hi, a_step) = spacing(columns.values().map(|c| c.0).collect());
-    let (b_lo, b_hi, b_step) = spacing(columns.values().map(|c| c.1).collect());
+    let (a_lo, a_hi, a_step) = spacing(columns.iter().map(|c| c.0).collect());
+    let (b_lo, b_hi, b_step) = spacing(columns.iter().map(|c| c.1).collect());
     let scale = (f64::from(PANEL_SIZE) - 12.0) / (a_hi - a_lo).max(b_hi - b_lo).max(1e-9);
     let centre = rect.center();
     let to_screen = |x: f64, y: f64| {
@@ -241,8 +330,8 @@ fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, ma
             centre.y - ((y - (b_lo + b_hi) / 2.0) * scale) as f32,
         )
     };
-    let max_column = columns.values().map(|c| c.2).max().unwrap_or(max_cell);
-    for (x, y, visits, _) in columns.values() {
+    let max_column = columns.iter().map(|c| c.2).max().unwrap_or(max_cell);
+    for (x, y, visits) in &columns {
         let half = Vec2::new(
             (a_step * scale / 2.0) as f32 - 1.0,
             (b_step * scale / 2.0) as f32 - 1.0,
@@ -252,9 +341,10 @@ fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, ma
     }
 }
 
-/// The direction bins of one hemisphere in an equal-area azimuthal map (Lambert): the pole
-/// in the middle, the horizon on the rim; `up`: the +y half.
-fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], up: bool) {
+/// The direction bins (volume coordinates) of one hemisphere in an equal-area azimuthal map
+/// (Lambert): the volume's z in the middle, its xy plane on the rim, x to the right and y up
+/// as in the face-on projection; `along`: the +z half.
+fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], along: bool) {
     let (rect, _) = ui.allocate_exact_size(Vec2::splat(PANEL_SIZE), Sense::hover());
     let painter = ui.painter_at(rect);
     // Bins of equal area, n on two discs: a dot of radius R √(2/n) would fill its share;
@@ -266,12 +356,12 @@ fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], up: bool) {
     painter.circle_stroke(centre, radius, Stroke::new(1.0, colors::MUTED));
     let max = dirs.iter().map(|(_, v)| *v).max().unwrap_or(0);
     for (d, v) in dirs {
-        let height = if up { d.y } else { -d.y };
+        let height = if along { d.z } else { -d.z };
         if height < 0.0 {
             continue;
         }
         let r = (1.0 - height).max(0.0).sqrt() as f32 * radius;
-        let angle = d.z.atan2(d.x) as f32;
+        let angle = d.y.atan2(d.x) as f32;
         let p = centre + Vec2::new(angle.cos(), -angle.sin()) * r;
         painter.circle_filled(p, dot, shade(*v, max));
         painter.circle_stroke(p, dot, Stroke::new(0.5, colors::MUTED));

@@ -284,19 +284,8 @@ pub fn baseline_instruction(step: &Step, heights_m: &[f64]) -> Option<String> {
 }
 
 fn direction_name(d: &nalgebra::Vector3<f64>) -> String {
-    for (v, name) in [
-        (nalgebra::Vector3::x(), "+x"),
-        (nalgebra::Vector3::y(), "+y (up)"),
-        (nalgebra::Vector3::z(), "+z"),
-        (-nalgebra::Vector3::x(), "−x"),
-        (-nalgebra::Vector3::y(), "−y (down)"),
-        (-nalgebra::Vector3::z(), "−z"),
-    ] {
-        if (d - v).norm() < 1e-6 {
-            return name.to_string();
-        }
-    }
-    format!("({:.2}, {:.2}, {:.2})", d.x, d.y, d.z)
+    // A protocol's directions are exact: only an exact world axis is named by it.
+    crate::geometry::world_direction_name(d, 1e-6)
 }
 
 /// Shown once no step is pending: the protocol is done, and what to do next.

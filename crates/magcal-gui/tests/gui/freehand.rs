@@ -305,6 +305,7 @@ fn the_coverage_view_says_enough_when_the_core_does() {
     ] {
         let snapshot = CoverageSnapshot {
             coverage,
+            volume,
             located: 0,
             not_located: 0,
         };
@@ -366,8 +367,104 @@ fn a_freehand_session_shows_its_coverage_with_the_cores_quality_figure() {
         "keep moving the magnet"
     };
     assert!(h.query_by_label_contains(enough).is_some(), "no {enough:?}");
-    assert!(h.query_by_label("from above (x, z)").is_some());
-    assert!(h.query_by_label("pointing up (+y)").is_some());
+    // The built-in ring's volume has its axis (its z) up: the face-on view is from above.
+    assert!(h.query_by_label("along the volume's z = +y (up)").is_some());
+    assert!(
+        h.query_by_label("pointing along the volume's +z = +y (up)")
+            .is_some()
+    );
+}
+
+/// The coverage's cells lie along the working volume's own axes: a volume that is not
+/// world-aligned (its axis along world z, or tilted off every world axis) is drawn face-on
+/// along its axis, the cells on their grid, and the labels name the world directions of the
+/// axes drawn, not a world y that is not up in that volume.
+#[test]
+fn the_coverage_views_follow_a_volume_that_is_not_world_aligned() {
+    use magcal_core::volume::{VolumeShape, WorkingVolume};
+    use magcal_gui::freehand::CoverageSnapshot;
+    use magcal_gui::views::coverage::{VolumeFrame, columns, coverage_view};
+    use nalgebra::{Matrix3, Rotation3, Vector3};
+    // A ring's cylinder (its axis the volume's z) turned so that the axis is world +z, then
+    // the same turned 30° about world y: the axis (0.50, 0.00, 0.87).
+    let upright = Matrix3::from_columns(&[Vector3::x(), -Vector3::z(), Vector3::y()]);
+    let about_x =
+        *Rotation3::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2).matrix();
+    let about_y = *Rotation3::from_axis_angle(&Vector3::y_axis(), 30f64.to_radians()).matrix();
+    for (world_from_volume, along, right, up) in [
+        (
+            about_x * upright,
+            "along the volume's z = +z",
+            "x = +x",
+            "y = +y (up)",
+        ),
+        (
+            about_y * about_x * upright,
+            "along the volume's z = (0.50, 0.00, 0.87)",
+            "x = (0.87, 0.00, −0.50)",
+            "y = +y (up)",
+        ),
+    ] {
+        let volume = WorkingVolume {
+            shape: VolumeShape::Cylinder,
+            centre_m: Vector3::new(0.01, 0.12, -0.02),
+            world_from_volume,
+            half_extents_m: Vector3::new(0.15, 0.1, 0.12),
+        };
+        let mut coverage = Coverage::for_volume(&volume);
+        // A visit in every cell.
+        for (p, _) in coverage.clone().cell_visits() {
+            coverage.add(&magcal_core::physics::MagnetPose::new(p, Vector3::y()));
+        }
+        // On the volume's axes the 4 × 4 × 4 cells stand in columns: face-on the 12 of the
+        // cylinder's cross-section (the corners are outside it), from the sides 4 × 4, each
+        // the sum of the cells behind it.
+        let frame = VolumeFrame::of(&volume);
+        let local: Vec<(Vector3<f64>, u32)> = coverage
+            .cell_visits()
+            .into_iter()
+            .map(|(p, v)| (frame.local(&p), v))
+            .collect();
+        let panels = frame.panels();
+        let counts: Vec<(usize, Vec<u32>)> = panels
+            .iter()
+            .map(|p| {
+                let c = columns(&local, p.right, p.up);
+                let mut visits: Vec<u32> = c.iter().map(|c| c.2).collect();
+                visits.sort_unstable();
+                visits.dedup();
+                (c.len(), visits)
+            })
+            .collect();
+        assert_eq!(counts[0], (12, vec![4]), "{along}");
+        assert_eq!(counts[1].0, 16, "{along}");
+        assert_eq!(counts[2].0, 16, "{along}");
+        assert_eq!(panels[0].title, along);
+        assert_eq!(panels[0].axes, format!("→ {right}   ↑ {up}"));
+        let snapshot = CoverageSnapshot {
+            coverage,
+            volume,
+            located: 0,
+            not_located: 0,
+        };
+        let mut h = egui_kittest::Harness::builder()
+            .with_context_setup(magcal_gui::setup_context)
+            .build_ui(move |ui| coverage_view(ui, &snapshot));
+        h.run();
+        assert!(h.query_by_label(along).is_some(), "no {along:?}");
+        assert!(
+            h.query_by_label(&format!("→ {right}   ↑ {up}")).is_some(),
+            "no axes of {along:?}"
+        );
+        let pole = along.replace("along the volume's z", "pointing along the volume's +z");
+        assert!(h.query_by_label(&pole).is_some(), "no {pole:?}");
+        // Nothing claims world y is this volume's up.
+        assert!(h.query_by_label_contains("from above").is_none());
+        assert!(
+            h.query_by_label_contains("along the volume's z = +y")
+                .is_none()
+        );
+    }
 }
 
 #[test]
