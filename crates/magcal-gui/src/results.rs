@@ -99,6 +99,10 @@ impl FitRecord {
 pub struct HealthRecord {
     pub report: HealthReport,
     pub calibration: Option<Arc<CalibrationResult>>,
+    /// The window's name of the fit it was checked against ([`crate::views::health::fit_name`]),
+    /// compared with the active fit's: the report's own `fit.source` may say more (the core
+    /// adds a bundle's frame), so it is not the thing to compare.
+    pub fit_name: Option<String>,
 }
 
 /// The results of the open session.
@@ -333,6 +337,7 @@ mod tests {
             HealthRecord {
                 report,
                 calibration: fit.result.clone(),
+                fit_name: Some("fit 1 (joint)".into()),
             },
             after_fit,
         );

@@ -27,11 +27,14 @@ impl Workbench {
         let captures = active.session.effective_captures();
         let fit = active.results.fit.as_ref().map(|f| f.value.clone());
         // The report names the fit, so the screen can tell when a later fit became active.
-        let fit_name = crate::views::health::fit_name(active).unwrap_or_default();
+        let fit_name = crate::views::health::fit_name(active);
+        let checked_name = fit_name.clone();
         let basis = active.results.basis();
         // The check itself cannot be stopped part-way; a dropped task's result is discarded.
         let work = move |_: &crate::tasks::TaskCtx<()>| {
-            let checked = fit.as_ref().map(|f| f.health_fit(&fit_name));
+            let checked = fit
+                .as_ref()
+                .map(|f| f.health_fit(checked_name.as_deref().unwrap_or_default()));
             let mut report = magcal_core::health::assess(
                 &rig,
                 &captures,
@@ -43,6 +46,7 @@ impl Workbench {
             Ok(HealthRecord {
                 report,
                 calibration: fit.and_then(|f| f.result.as_ref().map(Arc::clone)),
+                fit_name,
             })
         };
         match Task::spawn("health-check", 1, wake, work) {

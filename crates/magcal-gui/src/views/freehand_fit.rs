@@ -74,7 +74,13 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) -> bool {
     for line in &fh.fit_summary {
         ui.label(line);
     }
-    crate::widgets::active_fit_line(ui, active);
+    if state.has_fit() {
+        crate::widgets::active_fit_line(ui, active);
+    } else {
+        // What the platform screen says without a fit ("run the fit (Fit freehand, above)"),
+        // not the other screens' "run a fit on the Fit screen".
+        ui.label(RichText::new(crate::views::fit::empty_state_text(state)).color(colors::MUTED));
+    }
     // The session's fits, as on a platform session's screen (the core's history and choice).
     crate::views::fit::fit_history(ui, state, running, commands);
     true

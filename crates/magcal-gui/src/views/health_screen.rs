@@ -13,16 +13,21 @@ use magcal_core::exclusions::ExclusionTarget;
 
 /// Says so when the report was checked against another fit than the active one (or none).
 pub fn checked_fit_note(
-    report: &magcal_core::health::HealthReport,
+    record: &crate::results::HealthRecord,
     active: &ActiveSession,
 ) -> Option<String> {
+    let report = &record.report;
     let current = crate::views::health::fit_name(active);
     match (&report.fit, current) {
-        (Some(checked), Some(current)) if checked.source != current => Some(format!(
-            "This report was checked against {}, an earlier fit, not the active {current}: \
-             check again for findings of the active fit.",
-            checked.source
-        )),
+        // By the window's names of the fits: the report's source may carry more words (a
+        // freehand bundle's frame) than the name it was checked under.
+        (Some(checked), Some(current)) if record.fit_name.as_deref() != Some(current.as_str()) => {
+            Some(format!(
+                "This report was checked against {}, an earlier fit, not the active {current}: \
+                 check again for findings of the active fit.",
+                checked.source
+            ))
+        }
         (Some(checked), None) => Some(format!(
             "This report was checked against {}, which is no longer active.",
             checked.source
@@ -73,7 +78,7 @@ pub fn show(ui: &mut egui::Ui, cx: &mut ScreenContext<'_>) {
     // it was checked against, never with a later one.
     crate::widgets::stale_note(ui, Some(&active.results), Stage::Health);
     let report = &record.report;
-    if let Some(note) = checked_fit_note(report, active) {
+    if let Some(note) = checked_fit_note(record, active) {
         ui.add(egui::Label::new(RichText::new(note).strong().color(colors::WARN)).wrap());
     }
     let excluded: Vec<ExclusionTarget> = active

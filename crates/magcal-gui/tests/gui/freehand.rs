@@ -992,3 +992,94 @@ fn the_freehand_fit_screen_lists_the_fits_and_makes_another_active() {
         Some(1)
     );
 }
+
+/// A freehand fit restored from the session (its bundle names its frame) is checked by Health
+/// in a second, read-only window like any other: the report is not taken for one of an
+/// earlier fit, and what would write (exclusions, fitting, the fit choice) is off there.
+#[test]
+fn health_of_a_restored_freehand_fit_in_a_read_only_window_is_of_the_active_fit() {
+    use magcal_core::calibration::freehand::calibrate_freehand;
+    use magcal_core::fit_choice::Activation;
+    use magcal_gui::ui_command::UiCommand;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let rig = Rig::default_rig();
+    let mut session = freehand_session(&session_dir, &rig, 4, 30.0, None);
+    let captures = session.effective_captures();
+    let fit = calibrate_freehand(&rig, &captures, &FreehandOptions::default()).unwrap();
+    let bundle = CalibrationBundle::from_freehand_fit(&fit, &rig, &captures).unwrap();
+    session
+        .save_fit_chosen(&bundle, "test", Activation::Operator)
+        .unwrap();
+    drop(session);
+
+    let mut first = harness(persisted_in(dir.path()));
+    let mut second = harness(persisted_in(dir.path()));
+    for h in [&mut first, &mut second] {
+        h.run_steps(2);
+        let ctx = h.ctx.clone();
+        h.state_mut()
+            .apply(&ctx, Command::OpenSession(session_dir.clone()));
+        h.state_mut().apply(&ctx, Command::Navigate(View::Health));
+        h.run_steps(3);
+    }
+    let second_state = &second.state().state;
+    assert!(
+        second_state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.read_only.is_some()),
+        "the second window is read-only"
+    );
+    for h in [&mut first, &mut second] {
+        let check = UiCommand::RunHealthCheck.text(&h.state().state);
+        assert!(check.contains("fit 1"), "{check}");
+        assert!(!h.get_by_label(&check).accesskit_node().is_disabled());
+        h.state_mut().push(Command::RunHealthCheck);
+        assert!(step_until(h, Duration::from_secs(120), |wb| wb
+            .state
+            .results()
+            .is_some_and(|r| r.health.is_some())));
+        h.run_steps(2);
+        let record = &h
+            .state()
+            .state
+            .results()
+            .unwrap()
+            .health
+            .as_ref()
+            .unwrap()
+            .value;
+        // The core names the bundle's frame in the report's source; the screen still knows
+        // it for the active fit's.
+        let source = &record.report.fit.as_ref().unwrap().source;
+        assert!(source.contains("frame: nominal layout"), "{source}");
+        assert!(
+            h.query_by_label_contains("an earlier fit").is_none(),
+            "the report of the active fit is taken for an earlier one"
+        );
+        assert!(h.query_by_label_contains("Health: ").is_some());
+    }
+    // The read-only window's buttons that would write are off, with why.
+    let state = &second.state().state;
+    for command in [UiCommand::StartFit, UiCommand::ClearExclusions] {
+        let off = command.availability(state);
+        assert!(
+            off.as_ref().is_err_and(|why| why.contains("read-only")),
+            "{command:?}: {off:?}"
+        );
+    }
+    for label in ["Apply all", "Apply"] {
+        for node in second.query_all_by_label(label) {
+            assert!(node.accesskit_node().is_disabled(), "{label} is on");
+        }
+    }
+    second.state_mut().push(Command::Navigate(View::Fit));
+    second.run_steps(3);
+    assert!(
+        second
+            .get_by_label("Fit freehand")
+            .accesskit_node()
+            .is_disabled()
+    );
+}
