@@ -271,6 +271,7 @@ impl UiCommand {
             }
             UiCommand::CancelOrDismiss => "Cancel".into(),
             // A freehand step records (SPEC §5.2): more of it is added to what is filed.
+            UiCommand::Capture if recording_freehand(state) => "● Recording…".into(),
             UiCommand::Capture if current_step_is_freehand(state) => {
                 let filed = state
                     .session

@@ -76,7 +76,11 @@ fn click_until(
     mut done: impl FnMut(&egui_kittest::Harness<'static, magcal_gui::app::Workbench>) -> bool,
 ) -> bool {
     for _ in 0..5 {
-        if let Some(node) = h.query_by_label_contains(label) {
+        // The widget of that exact label first (a sentence may name a button).
+        if let Some(node) = h
+            .query_by_label(label)
+            .or_else(|| h.query_by_label_contains(label))
+        {
             node.click();
         }
         h.run_steps(2);
@@ -779,6 +783,15 @@ fn the_frame_chosen_on_the_fit_screen_is_the_fits() {
     h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
     h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
     h.run_steps(2);
+    // No fit yet: the screen says to run it here, with the table's button text.
+    assert!(
+        h.query_by_label_contains("No calibration yet: run the fit (Fit freehand, above)")
+            .is_some()
+    );
+    assert!(
+        h.query_by_label_contains("run a fit on the Fit screen")
+            .is_none()
+    );
     // Without an active fit there are no bundle sensors to hold.
     h.get_by_value("the rig's nominal layout").click();
     h.run_steps(2);
@@ -893,6 +906,7 @@ fn esc_stops_a_freehand_recording_and_keeps_what_was_filed() {
         .and_then(|a| a.freehand.recording.as_ref())
         .is_some_and(|r| r.filed >= 3)));
     h.run_steps(2);
+    assert!(h.query_by_label("● Recording…").is_some());
     let tip = UiCommand::CancelOrDismiss.tooltip(&h.state().state);
     assert!(
         tip.contains("stays filed") && tip.ends_with("(Esc)"),
@@ -1059,6 +1073,11 @@ fn health_of_a_restored_freehand_fit_in_a_read_only_window_is_of_the_active_fit(
             "the report of the active fit is taken for an earlier one"
         );
         assert!(h.query_by_label_contains("Health: ").is_some());
+        // No placed pose to take the sensor residual over: said, not a silent column.
+        assert!(
+            h.query_by_label_contains("no sensor residual: it is taken over placed")
+                .is_some()
+        );
     }
     // The read-only window's buttons that would write are off, with why.
     let state = &second.state().state;

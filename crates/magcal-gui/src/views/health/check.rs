@@ -42,14 +42,16 @@ fn verdict_color(v: Verdict) -> egui::Color32 {
 }
 
 fn change_text(c: &Change, scale: f64, unit: &str, digits: usize) -> RichText {
-    RichText::new(format!(
-        "{:.*} ± {:.*} {unit}",
-        digits,
-        c.value * scale,
-        digits,
-        c.std * scale
-    ))
-    .color(verdict_color(c.verdict))
+    RichText::new(change_words(c, scale, unit, digits)).color(verdict_color(c.verdict))
+}
+
+/// "0.00 ± 5.64 mm": a change that rounds to zero reads as 0.00, not "-0.00" (a sign that
+/// says nothing).
+fn change_words(c: &Change, scale: f64, unit: &str, digits: usize) -> String {
+    let p = 10f64.powi(digits as i32);
+    // Adding 0.0 turns a rounded −0.0 into +0.0.
+    let value = (c.value * scale * p).round() / p + 0.0;
+    format!("{value:.digits$} ± {:.digits$} {unit}", c.std * scale)
 }
 
 pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
@@ -235,4 +237,24 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
                     }
                 });
         });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_change_that_rounds_to_zero_has_no_sign() {
+        let change = |value: f64| Change {
+            value,
+            std: 0.0591,
+            verdict: Verdict::CannotTell,
+        };
+        assert_eq!(change_words(&change(-4e-5), 100.0, "%", 2), "0.00 ± 5.91 %");
+        assert_eq!(
+            change_words(&change(-4e-4), 100.0, "%", 2),
+            "-0.04 ± 5.91 %"
+        );
+        assert_eq!(change_words(&change(3e-3), 1e3, "mm", 2), "3.00 ± 59.10 mm");
+    }
 }

@@ -427,6 +427,23 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
                 .label(RichText::new("No fit: capture checks only").color(colors::MUTED))
                 .on_hover_text("Gain, axes, residual and pose checks need a fitted array"),
         };
+        // The core takes the sensor residual over placed calibration poses: a session with
+        // none (a freehand recording) has an empty residual column, said here rather than
+        // left as a column of dashes.
+        let placed = report
+            .poses
+            .iter()
+            .any(|p| p.capture_kind == magcal_core::protocol::StepKind::Pose);
+        if report.fit.is_some() && !placed {
+            ui.separator();
+            ui.label(
+                RichText::new(
+                    "no sensor residual: it is taken over placed calibration poses, and these \
+                     captures have none",
+                )
+                .color(colors::MUTED),
+            );
+        }
     });
     // The drift check's one line: the session's drift and what a sensor's is compared with.
     ui.add(egui::Label::new(RichText::new(report.drift.describe()).color(colors::MUTED)).wrap())
