@@ -167,8 +167,9 @@ pub fn coverage_view(ui: &mut Ui, snapshot: &CoverageSnapshot) {
     ui.label(RichText::new("Volume: visits per cell (summed along the hidden axis)").strong());
     // The cells are cut along the volume's own axes (SPEC §5.2), which need not be the
     // world's: each projection looks along one of them and names the world direction of each.
+    let panels = frame.panels();
     ui.horizontal(|ui| {
-        for panel in frame.panels() {
+        for panel in &panels {
             ui.vertical(|ui| {
                 // As wide as the panel: a long direction wraps instead of pushing the next.
                 ui.set_width(PANEL_SIZE);
@@ -190,27 +191,57 @@ pub fn coverage_view(ui: &mut Ui, snapshot: &CoverageSnapshot) {
             ui.vertical(|ui| {
                 ui.set_width(PANEL_SIZE);
                 ui.add(egui::Label::new(RichText::new(title).color(colors::MUTED)).wrap());
-                hemisphere(ui, &dirs, along);
+                hemisphere(ui, &dirs, along, &panels[0]);
             });
         }
     });
 }
 
-/// Within this (length of the difference of unit vectors, ≈ 0.06°) a volume axis is named by
-/// the world axis it lies on; further off, by its components.
-const AXIS_NAME_TOLERANCE: f64 = 1e-3;
+/// A volume axis drawn along a screen direction: its index (0 x, 1 y, 2 z) and sign.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScreenAxis {
+    pub index: usize,
+    /// +1 or −1.
+    pub sign: f64,
+}
+
+impl ScreenAxis {
+    const fn plus(index: usize) -> Self {
+        Self { index, sign: 1.0 }
+    }
+
+    fn flipped(self) -> Self {
+        Self {
+            index: self.index,
+            sign: -self.sign,
+        }
+    }
+
+    /// The coordinate of a point (volume coordinates) along this screen direction.
+    pub fn of(self, p: &Vector3<f64>) -> f64 {
+        self.sign * p[self.index]
+    }
+}
 
 /// One projection of the volume's cells: looking along one of its axes, with `right` and `up`
-/// the volume axes (0 x, 1 y, 2 z) drawn to the right and up.
+/// the (signed) volume axes drawn to the right and up.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CoveragePanel {
     /// "along the volume's z = +y (up)".
     pub title: String,
     /// "→ x = +x   ↑ y = −z".
     pub axes: String,
-    pub right: usize,
-    pub up: usize,
+    pub right: ScreenAxis,
+    pub up: ScreenAxis,
 }
+
+/// Within this (length of the difference of unit vectors, ≈ 0.06°) a volume axis is named by
+/// the world axis it lies on; further off, by its components.
+const AXIS_NAME_TOLERANCE: f64 = 1e-3;
+
+/// A drawn axis whose world up component (SPEC §2: y) is below this is horizontal: the view
+/// keeps the volume's own order rather than turning for it.
+const VERTICAL_COMPONENT: f64 = 1e-3;
 
 /// The working volume's own frame, in which the coverage's cells lie on a grid.
 #[derive(Debug, Clone, Copy)]
@@ -236,24 +267,47 @@ impl VolumeFrame {
         self.world_from_volume.transpose() * d
     }
 
-    /// "x = +x": a volume axis and its world direction.
-    fn axis(&self, k: usize) -> String {
-        let name = ["x", "y", "z"][k];
-        let world = crate::geometry::world_direction_name(
-            &self.world_from_volume.column(k).into_owned(),
-            AXIS_NAME_TOLERANCE,
-        );
-        format!("{name} = {world}")
+    fn world_of(&self, a: ScreenAxis) -> Vector3<f64> {
+        self.world_from_volume.column(a.index) * a.sign
+    }
+
+    /// "x = +x", "−y = (0.87, 0.00, −0.50)": a signed volume axis and its world direction.
+    fn axis(&self, a: ScreenAxis) -> String {
+        let name = ["x", "y", "z"][a.index];
+        let sign = if a.sign < 0.0 { "−" } else { "" };
+        let world = crate::geometry::world_direction_name(&self.world_of(a), AXIS_NAME_TOLERANCE);
+        format!("{sign}{name} = {world}")
+    }
+
+    /// The view looking along `hidden` with `right` and `up` turned (a quarter or half turn,
+    /// never mirrored) so that the more upright of the two points up on the screen, as the
+    /// operator sees the rig; a view looking down keeps the volume's order.
+    fn upright(&self, right: ScreenAxis, up: ScreenAxis) -> (ScreenAxis, ScreenAxis) {
+        let height = |a: ScreenAxis| self.world_of(a).y;
+        let (right, up) = if height(right).abs() > height(up).abs() + VERTICAL_COMPONENT {
+            // A quarter turn: (r, u) → (−u, r) keeps the side the view is seen from.
+            (up.flipped(), right)
+        } else {
+            (right, up)
+        };
+        if height(up) < -VERTICAL_COMPONENT {
+            (right.flipped(), up.flipped())
+        } else {
+            (right, up)
+        }
     }
 
     /// Face-on first (along z: a ring's axis, a slab's normal, SPEC §7.1), then along y
-    /// and along x, each with z (or y) up.
+    /// and along x; each turned so that what is up in the world is up on the screen.
     pub fn panels(&self) -> [CoveragePanel; 3] {
-        let panel = |hidden: usize, right: usize, up: usize| CoveragePanel {
-            title: format!("along the volume's {}", self.axis(hidden)),
-            axes: format!("→ {}   ↑ {}", self.axis(right), self.axis(up)),
-            right,
-            up,
+        let panel = |hidden: usize, right: usize, up: usize| {
+            let (right, up) = self.upright(ScreenAxis::plus(right), ScreenAxis::plus(up));
+            CoveragePanel {
+                title: format!("along the volume's {}", self.axis(ScreenAxis::plus(hidden))),
+                axes: format!("→ {}   ↑ {}", self.axis(right), self.axis(up)),
+                right,
+                up,
+            }
         };
         [panel(2, 0, 1), panel(1, 0, 2), panel(0, 1, 2)]
     }
@@ -270,14 +324,17 @@ impl VolumeFrame {
 }
 
 /// Cells sharing a projected centre (to 0.1 mm) are one column: (right, up, summed visits)
-/// for volume axes `a` (right) and `b` (up) of cells in the volume's coordinates.
-pub fn columns(cells: &[(Vector3<f64>, u32)], a: usize, b: usize) -> Vec<(f64, f64, u32)> {
+/// for cells in the volume's coordinates drawn with `right` and `up`.
+pub fn columns(
+    cells: &[(Vector3<f64>, u32)],
+    right: ScreenAxis,
+    up: ScreenAxis,
+) -> Vec<(f64, f64, u32)> {
     let key = |v: f64| (v * 1e4).round() as i64;
     let mut columns: std::collections::BTreeMap<(i64, i64), (f64, f64, u32)> = Default::default();
     for (p, v) in cells {
-        let e = columns
-            .entry((key(p[a]), key(p[b])))
-            .or_insert((p[a], p[b], 0));
+        let (x, y) = (right.of(p), up.of(p));
+        let e = columns.entry((key(x), key(y))).or_insert((x, y, 0));
         e.2 += v;
     }
     columns.into_values().collect()
@@ -292,9 +349,15 @@ fn shade(visits: u32, max: u32) -> Color32 {
     colors::OK.gamma_multiply(0.25 + 0.75 * t)
 }
 
-/// The cells (volume coordinates) projected on volume axes `a` (right) and `b` (up), visits
-/// summed along the third.
-fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, max_cell: u32) {
+/// The cells (volume coordinates) projected on signed volume axes `a` (right) and `b` (up),
+/// visits summed along the third.
+fn projection(
+    ui: &mut Ui,
+    cells: &[(Vector3<f64>, u32)],
+    a: ScreenAxis,
+    b: ScreenAxis,
+    max_cell: u32,
+) {
     let (rect, _) = ui.allocate_exact_size(Vec2::splat(PANEL_SIZE), Sense::hover());
     let painter = ui.painter_at(rect);
     painter.rect_stroke(
@@ -342,9 +405,9 @@ fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, ma
 }
 
 /// The direction bins (volume coordinates) of one hemisphere in an equal-area azimuthal map
-/// (Lambert): the volume's z in the middle, its xy plane on the rim, x to the right and y up
-/// as in the face-on projection; `along`: the +z half.
-fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], along: bool) {
+/// (Lambert): the volume's z in the middle, its xy plane on the rim, turned as the face-on
+/// projection is; `along`: the +z half.
+fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], along: bool, face_on: &CoveragePanel) {
     let (rect, _) = ui.allocate_exact_size(Vec2::splat(PANEL_SIZE), Sense::hover());
     let painter = ui.painter_at(rect);
     // Bins of equal area, n on two discs: a dot of radius R √(2/n) would fill its share;
@@ -361,7 +424,7 @@ fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], along: bool) {
             continue;
         }
         let r = (1.0 - height).max(0.0).sqrt() as f32 * radius;
-        let angle = d.y.atan2(d.x) as f32;
+        let angle = face_on.up.of(d).atan2(face_on.right.of(d)) as f32;
         let p = centre + Vec2::new(angle.cos(), -angle.sin()) * r;
         painter.circle_filled(p, dot, shade(*v, max));
         painter.circle_stroke(p, dot, Stroke::new(0.5, colors::MUTED));

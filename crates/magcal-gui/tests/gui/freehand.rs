@@ -395,6 +395,13 @@ fn the_coverage_views_follow_a_volume_that_is_not_world_aligned() {
     let about_x =
         *Rotation3::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2).matrix();
     let about_y = *Rotation3::from_axis_angle(&Vector3::y_axis(), 30f64.to_radians()).matrix();
+    // A patch on a wall facing (0.50, 0, 0.87) whose own x is world up (a plane's principal
+    // axes need not put y up): the face-on view is turned a quarter so up stays up.
+    let wall = Matrix3::from_columns(&[
+        Vector3::y(),
+        Vector3::new(-0.866_025_403_784_438_6, 0.0, 0.5),
+        Vector3::new(0.5, 0.0, 0.866_025_403_784_438_6),
+    ]);
     for (world_from_volume, along, right, up) in [
         (
             about_x * upright,
@@ -407,6 +414,12 @@ fn the_coverage_views_follow_a_volume_that_is_not_world_aligned() {
             "along the volume's z = (0.50, 0.00, 0.87)",
             "x = (0.87, 0.00, −0.50)",
             "y = +y (up)",
+        ),
+        (
+            wall,
+            "along the volume's z = (0.50, 0.00, 0.87)",
+            "−y = (0.87, 0.00, −0.50)",
+            "x = +y (up)",
         ),
     ] {
         let volume = WorkingVolume {
