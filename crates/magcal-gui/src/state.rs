@@ -198,6 +198,12 @@ fn step_flags(session: &Session, states: &[StepState]) -> Vec<Vec<StepFlag>> {
             let Some(capture) = rows.get(*row) else {
                 return Vec::new();
             };
+            // A freehand step's row is only its latest kept capture, one frame of hundreds: a
+            // reading at a rail there is the magnet passing close to a sensor, left out of
+            // the fit like any clipped reading, not a reason to redo the step.
+            if capture.kind == magcal_core::protocol::StepKind::Freehand {
+                return Vec::new();
+            }
             let mut flags = Vec::new();
             let saturated =
                 clipped_channels(capture.mean_counts.iter().copied(), &session.rig.readout);

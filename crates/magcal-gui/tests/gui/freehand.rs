@@ -1115,3 +1115,54 @@ fn health_of_a_restored_freehand_fit_in_a_read_only_window_is_of_the_active_fit(
             .is_disabled()
     );
 }
+
+/// A freehand step is not "flagged" by its latest kept capture: one frame at a rail (the
+/// magnet passing close to a sensor) is left out of the fit like any clipped reading, and the
+/// freehand panel has no "redo this step" for it (nor said why it would be flagged).
+#[test]
+fn a_freehand_step_is_not_flagged_by_one_clipped_capture() {
+    use magcal_core::captures::Capture;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let rig = Rig::default_rig();
+    let protocol = Protocol::freehand(FreehandSettings::default()).unwrap();
+    let mut session =
+        Session::create(&session_dir, SessionMeta::default(), &rig, &protocol).unwrap();
+    let channels = rig.channel_count();
+    let zero = rig.readout.zero_field_counts();
+    let baseline = Capture {
+        kind: StepKind::Baseline,
+        pose: None,
+        n_frames: 50,
+        mean_counts: vec![zero; channels],
+        std_counts: Some(vec![1.5; channels]),
+        t_s: None,
+    };
+    let mut counts = vec![zero + 200.0; channels];
+    counts[4] = rig.readout.max_counts();
+    let clipped = Capture {
+        kind: StepKind::Freehand,
+        pose: None,
+        n_frames: 1,
+        mean_counts: counts,
+        std_counts: None,
+        t_s: None,
+    };
+    session.append_capture(Some(0), baseline).unwrap();
+    session.append_capture(Some(1), clipped).unwrap();
+    drop(session);
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Protocol));
+    h.state_mut().apply(&ctx, Command::GotoStep(1));
+    h.run_steps(3);
+    let active = h.state().state.session.as_ref().unwrap();
+    assert!(matches!(
+        active.step_states[1],
+        magcal_core::session::StepState::Captured { .. }
+    ));
+    assert!(active.flags[1].is_empty(), "{:?}", active.flags[1]);
+    assert!(h.query_by_label_contains("flagged").is_none());
+}
