@@ -94,13 +94,9 @@ pub fn freehand_step(
     ui.add_space(8.0);
     match (&fh.coverage, &fh.coverage_unavailable) {
         (Some(worker), _) => {
+            // What is not counted yet first, then the figures, which scroll in a small window
+            // (the steps and buttons above stay put).
             let pending = worker.pending();
-            match &worker.latest {
-                Some(snapshot) => coverage_view(ui, snapshot),
-                None => {
-                    ui.label("locating the kept captures…");
-                }
-            }
             if pending > 0 {
                 ui.label(
                     RichText::new(format!("still locating {pending} of the kept captures"))
@@ -115,6 +111,17 @@ pub fn freehand_step(
                     ))
                     .color(colors::WARN),
                 );
+            }
+            match &worker.latest {
+                Some(snapshot) => {
+                    egui::ScrollArea::vertical()
+                        .id_salt("freehand-coverage")
+                        .auto_shrink([false, true])
+                        .show(ui, |ui| coverage_view(ui, snapshot));
+                }
+                None => {
+                    ui.label("locating the kept captures…");
+                }
             }
         }
         (None, Some(why)) => {
@@ -229,7 +236,7 @@ impl ScreenAxis {
 pub struct CoveragePanel {
     /// "along the volume's z = +y (up)".
     pub title: String,
-    /// "→ x = +x   ↑ y = −z".
+    /// "→ x = +x" and "↑ y = −z" on two lines.
     pub axes: String,
     pub right: ScreenAxis,
     pub up: ScreenAxis,
@@ -304,7 +311,7 @@ impl VolumeFrame {
             let (right, up) = self.upright(ScreenAxis::plus(right), ScreenAxis::plus(up));
             CoveragePanel {
                 title: format!("along the volume's {}", self.axis(ScreenAxis::plus(hidden))),
-                axes: format!("→ {}   ↑ {}", self.axis(right), self.axis(up)),
+                axes: format!("→ {}\n↑ {}", self.axis(right), self.axis(up)),
                 right,
                 up,
             }

@@ -457,7 +457,7 @@ fn the_coverage_views_follow_a_volume_that_is_not_world_aligned() {
         assert_eq!(counts[1].0, 16, "{along}");
         assert_eq!(counts[2].0, 16, "{along}");
         assert_eq!(panels[0].title, along);
-        assert_eq!(panels[0].axes, format!("→ {right}   ↑ {up}"));
+        assert_eq!(panels[0].axes, format!("→ {right}\n↑ {up}"));
         let snapshot = CoverageSnapshot {
             coverage,
             volume,
@@ -470,7 +470,7 @@ fn the_coverage_views_follow_a_volume_that_is_not_world_aligned() {
         h.run();
         assert!(h.query_by_label(along).is_some(), "no {along:?}");
         assert!(
-            h.query_by_label(&format!("→ {right}   ↑ {up}")).is_some(),
+            h.query_by_label(&format!("→ {right}\n↑ {up}")).is_some(),
             "no axes of {along:?}"
         );
         let pole = along.replace("along the volume's z", "pointing along the volume's +z");
