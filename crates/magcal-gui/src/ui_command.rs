@@ -582,6 +582,20 @@ impl UiCommand {
             UiCommand::Evaluate => {
                 needs_fit(tasks.is_some_and(|t| t.evaluation.is_some()), "Evaluating…")
             }
+            // Leave-one-height-out has nothing to leave out without the protocol's heights
+            // (a freehand recording): said on the button rather than as a failed run.
+            UiCommand::RunCrossValidation
+                if state
+                    .session
+                    .as_ref()
+                    .is_some_and(|a| a.session.protocol.heights_m.is_empty()) =>
+            {
+                Err(
+                    "Leave-one-height-out needs a protocol with heights; this session's has \
+                     none (its held-out test captures are on the Before / after tab)"
+                        .into(),
+                )
+            }
             UiCommand::RunCrossValidation => needs_fit(
                 tasks.is_some_and(|t| t.cross_validation.is_some()),
                 "Cross-validating…",

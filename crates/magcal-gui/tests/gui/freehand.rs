@@ -1166,3 +1166,32 @@ fn a_freehand_step_is_not_flagged_by_one_clipped_capture() {
     assert!(active.flags[1].is_empty(), "{:?}", active.flags[1]);
     assert!(h.query_by_label_contains("flagged").is_none());
 }
+
+/// Leave-one-height-out has no heights to leave out in a freehand session: its button is off
+/// and says why, instead of a run that fails with "only 0 usable calibration poses".
+#[test]
+fn cross_validation_is_off_for_a_freehand_session_and_says_why() {
+    use magcal_gui::ui_command::UiCommand;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    drop(freehand_session(
+        &session_dir,
+        &Rig::default_rig(),
+        6,
+        10.0,
+        None,
+    ));
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
+    h.state_mut()
+        .apply(&ctx, Command::Navigate(View::ErrorMaps));
+    h.run_steps(2);
+    let off = UiCommand::RunCrossValidation.availability(&h.state().state);
+    assert!(
+        off.as_ref()
+            .is_err_and(|why| why.contains("needs a protocol with heights")),
+        "{off:?}"
+    );
+}
