@@ -1086,6 +1086,14 @@ fn health_of_a_restored_freehand_fit_in_a_read_only_window_is_of_the_active_fit(
             "the report of the active fit is taken for an earlier one"
         );
         assert!(h.query_by_label_contains("Health: ").is_some());
+        // The freehand frames are listed, not checked: the summary does not pass them as
+        // checked "ok".
+        let n = record.report.poses.len();
+        assert!(n > 0);
+        assert!(
+            h.query_by_label_contains(&format!("(0 of {n} checked)"))
+                .is_some()
+        );
         // No placed pose to take the sensor residual over: said, not a silent column.
         assert!(
             h.query_by_label_contains("no sensor residual: it is taken over placed")

@@ -411,7 +411,17 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
         ui.separator();
         ui.label(format!("Sensors: {s_ok} ok, {s_warn} warn, {s_fail} fail"));
         ui.separator();
-        ui.label(format!("Poses: {p_ok} ok, {p_warn} warn, {p_fail} fail"));
+        // Captures without a placed pose (freehand frames) are listed but not checked: said,
+        // so "ok" is not read as checked.
+        let checked = report.poses.iter().filter(|p| p.value.is_some()).count();
+        let unchecked = if report.fit.is_some() && checked < report.poses.len() {
+            format!(" ({checked} of {} checked)", report.poses.len())
+        } else {
+            String::new()
+        };
+        ui.label(format!(
+            "Poses: {p_ok} ok, {p_warn} warn, {p_fail} fail{unchecked}"
+        ));
         ui.separator();
         match &report.fit {
             Some(f) => ui
