@@ -96,13 +96,14 @@ pub fn freehand_step(
         (Some(worker), _) => {
             // What is not counted yet first, then the figures, which scroll in a small window
             // (the steps and buttons above stay put).
+            // Always one line, so the figures below do not jump while captures are located.
             let pending = worker.pending();
-            if pending > 0 {
-                ui.label(
-                    RichText::new(format!("still locating {pending} of the kept captures"))
-                        .color(colors::MUTED),
-                );
-            }
+            let line = if pending > 0 {
+                format!("still locating {pending} of the kept captures")
+            } else {
+                "every kept capture counted".to_string()
+            };
+            ui.label(RichText::new(line).color(colors::MUTED));
             if worker.dropped > 0 {
                 ui.label(
                     RichText::new(format!(
