@@ -7,13 +7,15 @@
 use egui::{Color32, Pos2, Rect, RichText, Sense, Stroke, Ui, Vec2};
 use nalgebra::Vector3;
 
-use crate::command::{Command, Commands};
-use crate::freehand::{CoverageSnapshot, FreehandCommand};
+use crate::command::Commands;
+use crate::freehand::CoverageSnapshot;
 use crate::state::{ActiveSession, AppState};
+use crate::ui_command::UiCommand;
 use crate::widgets::colors;
 use magcal_core::freehand::ENOUGH_QUALITY;
 use magcal_core::protocol::Step;
 use magcal_core::session::StepState;
+use magcal_core::volume::WorkingVolume;
 
 /// Side of one projection's square (points).
 const PANEL_SIZE: f32 = 170.0;
@@ -39,15 +41,26 @@ pub fn freehand_step(
     );
     ui.add_space(6.0);
     let filed = crate::freehand::filed_count(&active.session);
+    // Start, stop and the step keys are the command table's (Space records, Esc stops), so
+    // the keys, the buttons and their tooltips say the same. Stop is always there (off when
+    // idle) so nothing moves under the pointer when the recording starts.
+    ui.horizontal(|ui| {
+        UiCommand::Capture
+            .styled()
+            .text_size(18.0)
+            .strong()
+            .min_size(egui::vec2(180.0, 36.0))
+            .show(ui, state, commands);
+        UiCommand::CancelOrDismiss
+            .styled()
+            .min_size(egui::vec2(80.0, 36.0))
+            .show(ui, state, commands);
+        ui.add_space(12.0);
+        UiCommand::PreviousStep.button(ui, state, commands);
+        UiCommand::SkipStep.button(ui, state, commands);
+    });
     ui.horizontal(|ui| match &fh.recording {
         Some(rec) => {
-            if ui
-                .button("■ Stop recording")
-                .on_hover_text("Stop here: what was kept stays filed in the session")
-                .clicked()
-            {
-                commands.push(Command::Freehand(FreehandCommand::StopRecording));
-            }
             ui.add(
                 egui::ProgressBar::new((rec.elapsed_s() / rec.duration_s.max(1e-9)) as f32)
                     .desired_width(240.0)
@@ -68,20 +81,6 @@ pub fn freehand_step(
             }
         }
         None => {
-            let connected = state.source.is_some();
-            let label = if filed > 0 {
-                "● Record more"
-            } else {
-                "● Start recording"
-            };
-            if ui
-                .add_enabled(connected, egui::Button::new(label))
-                .on_hover_text("Keep frames at a steady rate while the magnet moves")
-                .on_disabled_hover_text("Connect a frame source first (Live)")
-                .clicked()
-            {
-                commands.push(Command::StartCapture);
-            }
             let done = matches!(
                 active.step_states.get(active.current_step),
                 Some(StepState::Captured { .. })
@@ -95,19 +94,16 @@ pub fn freehand_step(
     ui.add_space(8.0);
     match (&fh.coverage, &fh.coverage_unavailable) {
         (Some(worker), _) => {
+            // What is not counted yet first, then the figures, which scroll in a small window
+            // (the steps and buttons above stay put).
+            // Always one line, so the figures below do not jump while captures are located.
             let pending = worker.pending();
-            match &worker.latest {
-                Some(snapshot) => coverage_view(ui, snapshot),
-                None => {
-                    ui.label("locating the kept captures…");
-                }
-            }
-            if pending > 0 {
-                ui.label(
-                    RichText::new(format!("still locating {pending} of the kept captures"))
-                        .color(colors::MUTED),
-                );
-            }
+            let line = if pending > 0 {
+                format!("still locating {pending} of the kept captures")
+            } else {
+                "every kept capture counted".to_string()
+            };
+            ui.label(RichText::new(line).color(colors::MUTED));
             if worker.dropped > 0 {
                 ui.label(
                     RichText::new(format!(
@@ -116,6 +112,17 @@ pub fn freehand_step(
                     ))
                     .color(colors::WARN),
                 );
+            }
+            match &worker.latest {
+                Some(snapshot) => {
+                    egui::ScrollArea::vertical()
+                        .id_salt("freehand-coverage")
+                        .auto_shrink([false, true])
+                        .show(ui, |ui| coverage_view(ui, snapshot));
+                }
+                None => {
+                    ui.label("locating the kept captures…");
+                }
             }
         }
         (None, Some(why)) => {
@@ -158,33 +165,187 @@ pub fn coverage_view(ui: &mut Ui, snapshot: &CoverageSnapshot) {
             .fill(if enough { colors::OK } else { colors::ACCENT }),
     );
     ui.add_space(4.0);
-    let cells = c.cell_visits();
+    let frame = VolumeFrame::of(&snapshot.volume);
+    let cells: Vec<(Vector3<f64>, u32)> = c
+        .cell_visits()
+        .into_iter()
+        .map(|(p, v)| (frame.local(&p), v))
+        .collect();
     let max_cell = cells.iter().map(|(_, v)| *v).max().unwrap_or(0);
     ui.label(RichText::new("Volume: visits per cell (summed along the hidden axis)").strong());
+    // The cells are cut along the volume's own axes (SPEC §5.2), which need not be the
+    // world's: each projection looks along one of them and names the world direction of each.
+    let panels = frame.panels();
     ui.horizontal(|ui| {
-        // The rig's height is y: from above (x, z), from the front (x, y), from the side (z, y).
-        for (title, a, b) in [
-            ("from above (x, z)", 0, 2),
-            ("from the front (x, y)", 0, 1),
-            ("from the side (z, y)", 2, 1),
-        ] {
+        for panel in &panels {
             ui.vertical(|ui| {
-                ui.label(RichText::new(title).color(colors::MUTED));
-                projection(ui, &cells, a, b, max_cell);
+                // As wide as the panel: a long direction wraps instead of pushing the next.
+                ui.set_width(PANEL_SIZE);
+                ui.add(egui::Label::new(RichText::new(&panel.title).color(colors::MUTED)).wrap());
+                ui.add(egui::Label::new(RichText::new(&panel.axes).color(colors::MUTED)).wrap());
+                projection(ui, &cells, panel.right, panel.up, max_cell);
             });
         }
     });
     ui.add_space(4.0);
-    let dirs = c.direction_visits();
+    let dirs: Vec<(Vector3<f64>, u32)> = c
+        .direction_visits()
+        .into_iter()
+        .map(|(d, v)| (frame.local_direction(&d), v))
+        .collect();
     ui.label(RichText::new("Directions of the magnet: visits per bin").strong());
     ui.horizontal(|ui| {
-        for (title, up) in [("pointing up (+y)", true), ("pointing down (−y)", false)] {
+        for (title, along) in frame.hemisphere_titles().into_iter().zip([true, false]) {
             ui.vertical(|ui| {
-                ui.label(RichText::new(title).color(colors::MUTED));
-                hemisphere(ui, &dirs, up);
+                ui.set_width(PANEL_SIZE);
+                ui.add(egui::Label::new(RichText::new(title).color(colors::MUTED)).wrap());
+                hemisphere(ui, &dirs, along, &panels[0]);
             });
         }
     });
+}
+
+/// A volume axis drawn along a screen direction: its index (0 x, 1 y, 2 z) and sign.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScreenAxis {
+    pub index: usize,
+    /// +1 or −1.
+    pub sign: f64,
+}
+
+impl ScreenAxis {
+    const fn plus(index: usize) -> Self {
+        Self { index, sign: 1.0 }
+    }
+
+    fn flipped(self) -> Self {
+        Self {
+            index: self.index,
+            sign: -self.sign,
+        }
+    }
+
+    /// The coordinate of a point (volume coordinates) along this screen direction.
+    pub fn of(self, p: &Vector3<f64>) -> f64 {
+        self.sign * p[self.index]
+    }
+}
+
+/// One projection of the volume's cells: looking along one of its axes, with `right` and `up`
+/// the (signed) volume axes drawn to the right and up.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CoveragePanel {
+    /// "along the volume's z = +y (up)".
+    pub title: String,
+    /// "→ x = +x" and "↑ y = −z" on two lines.
+    pub axes: String,
+    pub right: ScreenAxis,
+    pub up: ScreenAxis,
+}
+
+/// Within this (length of the difference of unit vectors, ≈ 0.06°) a volume axis is named by
+/// the world axis it lies on; further off, by its components.
+const AXIS_NAME_TOLERANCE: f64 = 1e-3;
+
+/// A drawn axis whose world up component (SPEC §2: y) is below this is horizontal: the view
+/// keeps the volume's own order rather than turning for it.
+const VERTICAL_COMPONENT: f64 = 1e-3;
+
+/// The working volume's own frame, in which the coverage's cells lie on a grid.
+#[derive(Debug, Clone, Copy)]
+pub struct VolumeFrame {
+    centre_m: Vector3<f64>,
+    world_from_volume: nalgebra::Matrix3<f64>,
+}
+
+impl VolumeFrame {
+    pub fn of(volume: &WorkingVolume) -> Self {
+        Self {
+            centre_m: volume.centre_m,
+            world_from_volume: volume.world_from_volume,
+        }
+    }
+
+    /// A world point in the volume's coordinates (m).
+    pub fn local(&self, point_m: &Vector3<f64>) -> Vector3<f64> {
+        self.world_from_volume.transpose() * (point_m - self.centre_m)
+    }
+
+    pub fn local_direction(&self, d: &Vector3<f64>) -> Vector3<f64> {
+        self.world_from_volume.transpose() * d
+    }
+
+    fn world_of(&self, a: ScreenAxis) -> Vector3<f64> {
+        self.world_from_volume.column(a.index) * a.sign
+    }
+
+    /// "x = +x", "−y = (0.87, 0.00, −0.50)": a signed volume axis and its world direction.
+    fn axis(&self, a: ScreenAxis) -> String {
+        let name = ["x", "y", "z"][a.index];
+        let sign = if a.sign < 0.0 { "−" } else { "" };
+        let world = crate::geometry::world_direction_name(&self.world_of(a), AXIS_NAME_TOLERANCE);
+        format!("{sign}{name} = {world}")
+    }
+
+    /// The view looking along `hidden` with `right` and `up` turned (a quarter or half turn,
+    /// never mirrored) so that the more upright of the two points up on the screen, as the
+    /// operator sees the rig; a view looking down keeps the volume's order.
+    fn upright(&self, right: ScreenAxis, up: ScreenAxis) -> (ScreenAxis, ScreenAxis) {
+        let height = |a: ScreenAxis| self.world_of(a).y;
+        let (right, up) = if height(right).abs() > height(up).abs() + VERTICAL_COMPONENT {
+            // A quarter turn: (r, u) → (−u, r) keeps the side the view is seen from.
+            (up.flipped(), right)
+        } else {
+            (right, up)
+        };
+        if height(up) < -VERTICAL_COMPONENT {
+            (right.flipped(), up.flipped())
+        } else {
+            (right, up)
+        }
+    }
+
+    /// Face-on first (along z: a ring's axis, a slab's normal, SPEC §7.1), then along y
+    /// and along x; each turned so that what is up in the world is up on the screen.
+    pub fn panels(&self) -> [CoveragePanel; 3] {
+        let panel = |hidden: usize, right: usize, up: usize| {
+            let (right, up) = self.upright(ScreenAxis::plus(right), ScreenAxis::plus(up));
+            CoveragePanel {
+                title: format!("along the volume's {}", self.axis(ScreenAxis::plus(hidden))),
+                axes: format!("→ {}\n↑ {}", self.axis(right), self.axis(up)),
+                right,
+                up,
+            }
+        };
+        [panel(2, 0, 1), panel(1, 0, 2), panel(0, 1, 2)]
+    }
+
+    /// The two hemispheres of directions: along the volume's +z and against it.
+    pub fn hemisphere_titles(&self) -> [String; 2] {
+        let z = self.world_from_volume.column(2).into_owned();
+        let name = |d: Vector3<f64>| crate::geometry::world_direction_name(&d, AXIS_NAME_TOLERANCE);
+        [
+            format!("pointing along the volume's +z = {}", name(z)),
+            format!("pointing along its −z = {}", name(-z)),
+        ]
+    }
+}
+
+/// Cells sharing a projected centre (to 0.1 mm) are one column: (right, up, summed visits)
+/// for cells in the volume's coordinates drawn with `right` and `up`.
+pub fn columns(
+    cells: &[(Vector3<f64>, u32)],
+    right: ScreenAxis,
+    up: ScreenAxis,
+) -> Vec<(f64, f64, u32)> {
+    let key = |v: f64| (v * 1e4).round() as i64;
+    let mut columns: std::collections::BTreeMap<(i64, i64), (f64, f64, u32)> = Default::default();
+    for (p, v) in cells {
+        let (x, y) = (right.of(p), up.of(p));
+        let e = columns.entry((key(x), key(y))).or_insert((x, y, 0));
+        e.2 += v;
+    }
+    columns.into_values().collect()
 }
 
 /// Faint for no visit, deeper green the more visits (relative to the most visited).
@@ -196,8 +357,15 @@ fn shade(visits: u32, max: u32) -> Color32 {
     colors::OK.gamma_multiply(0.25 + 0.75 * t)
 }
 
-/// The cells projected on world axes `a` (right) and `b` (up), visits summed along the third.
-fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, max_cell: u32) {
+/// The cells (volume coordinates) projected on signed volume axes `a` (right) and `b` (up),
+/// visits summed along the third.
+fn projection(
+    ui: &mut Ui,
+    cells: &[(Vector3<f64>, u32)],
+    a: ScreenAxis,
+    b: ScreenAxis,
+    max_cell: u32,
+) {
     let (rect, _) = ui.allocate_exact_size(Vec2::splat(PANEL_SIZE), Sense::hover());
     let painter = ui.painter_at(rect);
     painter.rect_stroke(
@@ -206,17 +374,7 @@ fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, ma
         Stroke::new(1.0, colors::MUTED),
         egui::StrokeKind::Inside,
     );
-    // Cells sharing a projected centre (to 0.1 mm) are one square.
-    let key = |v: f64| (v * 1e4).round() as i64;
-    let mut columns: std::collections::BTreeMap<(i64, i64), (f64, f64, u32, u32)> =
-        Default::default();
-    for (p, v) in cells {
-        let e = columns
-            .entry((key(p[a]), key(p[b])))
-            .or_insert((p[a], p[b], 0, 0));
-        e.2 += v;
-        e.3 += 1;
-    }
+    let columns = columns(cells, a, b);
     if columns.is_empty() {
         return;
     }
@@ -233,8 +391,8 @@ fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, ma
         let step = if step.is_finite() { step } else { 1.0 };
         (lo - step / 2.0, hi + step / 2.0, step)
     };
-    let (a_lo, a_hi, a_step) = spacing(columns.values().map(|c| c.0).collect());
-    let (b_lo, b_hi, b_step) = spacing(columns.values().map(|c| c.1).collect());
+    let (a_lo, a_hi, a_step) = spacing(columns.iter().map(|c| c.0).collect());
+    let (b_lo, b_hi, b_step) = spacing(columns.iter().map(|c| c.1).collect());
     let scale = (f64::from(PANEL_SIZE) - 12.0) / (a_hi - a_lo).max(b_hi - b_lo).max(1e-9);
     let centre = rect.center();
     let to_screen = |x: f64, y: f64| {
@@ -243,8 +401,8 @@ fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, ma
             centre.y - ((y - (b_lo + b_hi) / 2.0) * scale) as f32,
         )
     };
-    let max_column = columns.values().map(|c| c.2).max().unwrap_or(max_cell);
-    for (x, y, visits, _) in columns.values() {
+    let max_column = columns.iter().map(|c| c.2).max().unwrap_or(max_cell);
+    for (x, y, visits) in &columns {
         let half = Vec2::new(
             (a_step * scale / 2.0) as f32 - 1.0,
             (b_step * scale / 2.0) as f32 - 1.0,
@@ -254,9 +412,10 @@ fn projection(ui: &mut Ui, cells: &[(Vector3<f64>, u32)], a: usize, b: usize, ma
     }
 }
 
-/// The direction bins of one hemisphere in an equal-area azimuthal map (Lambert): the pole
-/// in the middle, the horizon on the rim; `up`: the +y half.
-fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], up: bool) {
+/// The direction bins (volume coordinates) of one hemisphere in an equal-area azimuthal map
+/// (Lambert): the volume's z in the middle, its xy plane on the rim, turned as the face-on
+/// projection is; `along`: the +z half.
+fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], along: bool, face_on: &CoveragePanel) {
     let (rect, _) = ui.allocate_exact_size(Vec2::splat(PANEL_SIZE), Sense::hover());
     let painter = ui.painter_at(rect);
     // Bins of equal area, n on two discs: a dot of radius R √(2/n) would fill its share;
@@ -268,12 +427,12 @@ fn hemisphere(ui: &mut Ui, dirs: &[(Vector3<f64>, u32)], up: bool) {
     painter.circle_stroke(centre, radius, Stroke::new(1.0, colors::MUTED));
     let max = dirs.iter().map(|(_, v)| *v).max().unwrap_or(0);
     for (d, v) in dirs {
-        let height = if up { d.y } else { -d.y };
+        let height = if along { d.z } else { -d.z };
         if height < 0.0 {
             continue;
         }
         let r = (1.0 - height).max(0.0).sqrt() as f32 * radius;
-        let angle = d.z.atan2(d.x) as f32;
+        let angle = face_on.up.of(d).atan2(face_on.right.of(d)) as f32;
         let p = centre + Vec2::new(angle.cos(), -angle.sin()) * r;
         painter.circle_filled(p, dot, shade(*v, max));
         painter.circle_stroke(p, dot, Stroke::new(0.5, colors::MUTED));

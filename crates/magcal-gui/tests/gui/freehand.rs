@@ -76,7 +76,11 @@ fn click_until(
     mut done: impl FnMut(&egui_kittest::Harness<'static, magcal_gui::app::Workbench>) -> bool,
 ) -> bool {
     for _ in 0..5 {
-        if let Some(node) = h.query_by_label_contains(label) {
+        // The widget of that exact label first (a sentence may name a button).
+        if let Some(node) = h
+            .query_by_label(label)
+            .or_else(|| h.query_by_label_contains(label))
+        {
             node.click();
         }
         h.run_steps(2);
@@ -305,6 +309,7 @@ fn the_coverage_view_says_enough_when_the_core_does() {
     ] {
         let snapshot = CoverageSnapshot {
             coverage,
+            volume,
             located: 0,
             not_located: 0,
         };
@@ -366,8 +371,117 @@ fn a_freehand_session_shows_its_coverage_with_the_cores_quality_figure() {
         "keep moving the magnet"
     };
     assert!(h.query_by_label_contains(enough).is_some(), "no {enough:?}");
-    assert!(h.query_by_label("from above (x, z)").is_some());
-    assert!(h.query_by_label("pointing up (+y)").is_some());
+    // The built-in ring's volume has its axis (its z) up: the face-on view is from above.
+    assert!(h.query_by_label("along the volume's z = +y (up)").is_some());
+    assert!(
+        h.query_by_label("pointing along the volume's +z = +y (up)")
+            .is_some()
+    );
+}
+
+/// The coverage's cells lie along the working volume's own axes: a volume that is not
+/// world-aligned (its axis along world z, or tilted off every world axis) is drawn face-on
+/// along its axis, the cells on their grid, and the labels name the world directions of the
+/// axes drawn, not a world y that is not up in that volume.
+#[test]
+fn the_coverage_views_follow_a_volume_that_is_not_world_aligned() {
+    use magcal_core::volume::{VolumeShape, WorkingVolume};
+    use magcal_gui::freehand::CoverageSnapshot;
+    use magcal_gui::views::coverage::{VolumeFrame, columns, coverage_view};
+    use nalgebra::{Matrix3, Rotation3, Vector3};
+    // A ring's cylinder (its axis the volume's z) turned so that the axis is world +z, then
+    // the same turned 30° about world y: the axis (0.50, 0.00, 0.87).
+    let upright = Matrix3::from_columns(&[Vector3::x(), -Vector3::z(), Vector3::y()]);
+    let about_x =
+        *Rotation3::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2).matrix();
+    let about_y = *Rotation3::from_axis_angle(&Vector3::y_axis(), 30f64.to_radians()).matrix();
+    // A patch on a wall facing (0.50, 0, 0.87) whose own x is world up (a plane's principal
+    // axes need not put y up): the face-on view is turned a quarter so up stays up.
+    let wall = Matrix3::from_columns(&[
+        Vector3::y(),
+        Vector3::new(-0.866_025_403_784_438_6, 0.0, 0.5),
+        Vector3::new(0.5, 0.0, 0.866_025_403_784_438_6),
+    ]);
+    for (world_from_volume, along, right, up) in [
+        (
+            about_x * upright,
+            "along the volume's z = +z",
+            "x = +x",
+            "y = +y (up)",
+        ),
+        (
+            about_y * about_x * upright,
+            "along the volume's z = (0.50, 0.00, 0.87)",
+            "x = (0.87, 0.00, −0.50)",
+            "y = +y (up)",
+        ),
+        (
+            wall,
+            "along the volume's z = (0.50, 0.00, 0.87)",
+            "−y = (0.87, 0.00, −0.50)",
+            "x = +y (up)",
+        ),
+    ] {
+        let volume = WorkingVolume {
+            shape: VolumeShape::Cylinder,
+            centre_m: Vector3::new(0.01, 0.12, -0.02),
+            world_from_volume,
+            half_extents_m: Vector3::new(0.15, 0.1, 0.12),
+        };
+        let mut coverage = Coverage::for_volume(&volume);
+        // A visit in every cell.
+        for (p, _) in coverage.clone().cell_visits() {
+            coverage.add(&magcal_core::physics::MagnetPose::new(p, Vector3::y()));
+        }
+        // On the volume's axes the 4 × 4 × 4 cells stand in columns: face-on the 12 of the
+        // cylinder's cross-section (the corners are outside it), from the sides 4 × 4, each
+        // the sum of the cells behind it.
+        let frame = VolumeFrame::of(&volume);
+        let local: Vec<(Vector3<f64>, u32)> = coverage
+            .cell_visits()
+            .into_iter()
+            .map(|(p, v)| (frame.local(&p), v))
+            .collect();
+        let panels = frame.panels();
+        let counts: Vec<(usize, Vec<u32>)> = panels
+            .iter()
+            .map(|p| {
+                let c = columns(&local, p.right, p.up);
+                let mut visits: Vec<u32> = c.iter().map(|c| c.2).collect();
+                visits.sort_unstable();
+                visits.dedup();
+                (c.len(), visits)
+            })
+            .collect();
+        assert_eq!(counts[0], (12, vec![4]), "{along}");
+        assert_eq!(counts[1].0, 16, "{along}");
+        assert_eq!(counts[2].0, 16, "{along}");
+        assert_eq!(panels[0].title, along);
+        assert_eq!(panels[0].axes, format!("→ {right}\n↑ {up}"));
+        let snapshot = CoverageSnapshot {
+            coverage,
+            volume,
+            located: 0,
+            not_located: 0,
+        };
+        let mut h = egui_kittest::Harness::builder()
+            .with_context_setup(magcal_gui::setup_context)
+            .build_ui(move |ui| coverage_view(ui, &snapshot));
+        h.run();
+        assert!(h.query_by_label(along).is_some(), "no {along:?}");
+        assert!(
+            h.query_by_label(&format!("→ {right}\n↑ {up}")).is_some(),
+            "no axes of {along:?}"
+        );
+        let pole = along.replace("along the volume's z", "pointing along the volume's +z");
+        assert!(h.query_by_label(&pole).is_some(), "no {pole:?}");
+        // Nothing claims world y is this volume's up.
+        assert!(h.query_by_label_contains("from above").is_none());
+        assert!(
+            h.query_by_label_contains("along the volume's z = +y")
+                .is_none()
+        );
+    }
 }
 
 #[test]
@@ -682,6 +796,15 @@ fn the_frame_chosen_on_the_fit_screen_is_the_fits() {
     h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
     h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
     h.run_steps(2);
+    // No fit yet: the screen says to run it here, with the table's button text.
+    assert!(
+        h.query_by_label_contains("No calibration yet: run the fit (Fit freehand, above)")
+            .is_some()
+    );
+    assert!(
+        h.query_by_label_contains("run a fit on the Fit screen")
+            .is_none()
+    );
     // Without an active fit there are no bundle sensors to hold.
     h.get_by_value("the rig's nominal layout").click();
     h.run_steps(2);
@@ -725,4 +848,358 @@ fn the_frame_chosen_on_the_fit_screen_is_the_fits() {
         h.state(),
         "freehand fit started (frame: anchor poses)"
     ));
+}
+
+/// The recording's keys are the command table's: Space starts it, Esc stops it (its button's
+/// tooltip says so), and what was kept until then stays filed; the step keys wait for it.
+#[test]
+fn esc_stops_a_freehand_recording_and_keeps_what_was_filed() {
+    use magcal_gui::ui_command::UiCommand;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let settings = FreehandSettings {
+        duration_s: 60.0,
+        keep_rate_hz: 20.0,
+        ..FreehandSettings::default()
+    };
+    let protocol = Protocol::freehand(settings).unwrap();
+    drop(
+        Session::create(
+            &session_dir,
+            SessionMeta::default(),
+            &Rig::default_rig(),
+            &protocol,
+        )
+        .unwrap(),
+    );
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Connect(simulator()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Protocol));
+    h.state_mut().push(Command::StartCapture);
+    assert!(step_until(&mut h, Duration::from_secs(20), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.current_step == 1)));
+    h.run_steps(2);
+    // The freehand step's buttons are the table's, with their keys on hover.
+    let start = UiCommand::Capture.shortcut().unwrap();
+    let stop = UiCommand::CancelOrDismiss.shortcut().unwrap();
+    assert!(h.query_by_label("● Start recording").is_some());
+    assert!(
+        UiCommand::Capture
+            .tooltip(&h.state().state)
+            .ends_with(&format!("({})", UiCommand::Capture.keys_text()))
+    );
+    // Space starts the recording (the frames must be arriving: a few tries).
+    let mut recording = false;
+    for _ in 0..50 {
+        h.key_press_modifiers(start.modifiers, start.logical_key);
+        h.run_steps(2);
+        recording = h
+            .state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.freehand.recording.is_some());
+        if recording {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(recording, "{:?}", h.state().state.messages.log);
+    assert!(step_until(&mut h, Duration::from_secs(30), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .and_then(|a| a.freehand.recording.as_ref())
+        .is_some_and(|r| r.filed >= 3)));
+    h.run_steps(2);
+    assert!(h.query_by_label("● Recording…").is_some());
+    let tip = UiCommand::CancelOrDismiss.tooltip(&h.state().state);
+    assert!(
+        tip.contains("stays filed") && tip.ends_with("(Esc)"),
+        "{tip}"
+    );
+    assert!(
+        !h.get_by_label("■ Stop recording")
+            .accesskit_node()
+            .is_disabled()
+    );
+    // The step keys wait for the recording (as for a capture): off, and the key does nothing.
+    assert!(h.get_by_label("Skip ▶").accesskit_node().is_disabled());
+    let skip = UiCommand::SkipStep.shortcut().unwrap();
+    h.key_press_modifiers(skip.modifiers, skip.logical_key);
+    h.run_steps(2);
+    let active = h.state().state.session.as_ref().unwrap();
+    assert!(active.freehand.recording.is_some() && active.current_step == 1);
+
+    // Esc stops it.
+    h.key_press_modifiers(stop.modifiers, stop.logical_key);
+    h.run_steps(2);
+    let wb = h.state();
+    let active = wb.state.session.as_ref().unwrap();
+    assert!(
+        active.freehand.recording.is_none(),
+        "{:?}",
+        wb.state.messages.log
+    );
+    assert!(super::support::logged(wb, "freehand step 2 stopped"));
+    let filed = magcal_gui::freehand::filed_count(&active.session);
+    assert!(filed >= 3, "{filed}");
+    // What was kept is in the session's file (another process sees it), and nothing more is
+    // filed after the stop.
+    h.run_steps(10);
+    std::thread::sleep(Duration::from_millis(200));
+    h.run_steps(2);
+    let reopened = Session::open(&session_dir).unwrap();
+    let kept = reopened
+        .effective_captures()
+        .captures
+        .iter()
+        .filter(|c| c.kind == StepKind::Freehand)
+        .count();
+    assert_eq!(kept, filed);
+    assert!(
+        super::support::logged(h.state(), &format!("{filed} captures kept and filed")),
+        "{:?}",
+        h.state().state.messages.log
+    );
+}
+
+/// A freehand session's Fit screen lists the session's fits and makes another one active,
+/// as a platform session's does, and its fit button is the table's StartFit.
+#[test]
+fn the_freehand_fit_screen_lists_the_fits_and_makes_another_active() {
+    use magcal_core::calibration::freehand::calibrate_freehand;
+    use magcal_core::fit_choice::Activation;
+    use magcal_gui::ui_command::UiCommand;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let rig = Rig::default_rig();
+    let mut session = freehand_session(&session_dir, &rig, 4, 30.0, None);
+    let captures = session.effective_captures();
+    let fit = calibrate_freehand(&rig, &captures, &FreehandOptions::default()).unwrap();
+    let bundle = CalibrationBundle::from_freehand_fit(&fit, &rig, &captures).unwrap();
+    for _ in 0..2 {
+        session
+            .save_fit_chosen(&bundle, "test", Activation::Operator)
+            .unwrap();
+    }
+    assert_eq!(session.fits().active, Some(2));
+    drop(session);
+
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
+    h.run_steps(3);
+    assert!(h.query_by_label("Fit freehand").is_some());
+    assert_eq!(UiCommand::StartFit.text(&h.state().state), "Fit freehand");
+    assert!(h.query_by_label("Fits of this session (2)").is_some());
+    assert!(h.query_by_label("● active").is_some());
+    assert!(click_until(&mut h, "Make active", |h| h
+        .state()
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.session.fits().active == Some(1))));
+    // The choice is the session's (another process sees it) and the window uses that fit.
+    assert_eq!(Session::open(&session_dir).unwrap().fits().active, Some(1));
+    h.run_steps(2);
+    let active = h.state().state.session.as_ref().unwrap();
+    assert_eq!(
+        active.results.fit.as_ref().and_then(|f| f.value.id),
+        Some(1)
+    );
+}
+
+/// A freehand fit restored from the session (its bundle names its frame) is checked by Health
+/// in a second, read-only window like any other: the report is not taken for one of an
+/// earlier fit, and what would write (exclusions, fitting, the fit choice) is off there.
+#[test]
+fn health_of_a_restored_freehand_fit_in_a_read_only_window_is_of_the_active_fit() {
+    use magcal_core::calibration::freehand::calibrate_freehand;
+    use magcal_core::fit_choice::Activation;
+    use magcal_gui::ui_command::UiCommand;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let rig = Rig::default_rig();
+    let mut session = freehand_session(&session_dir, &rig, 4, 30.0, None);
+    let captures = session.effective_captures();
+    let fit = calibrate_freehand(&rig, &captures, &FreehandOptions::default()).unwrap();
+    let bundle = CalibrationBundle::from_freehand_fit(&fit, &rig, &captures).unwrap();
+    session
+        .save_fit_chosen(&bundle, "test", Activation::Operator)
+        .unwrap();
+    drop(session);
+
+    let mut first = harness(persisted_in(dir.path()));
+    let mut second = harness(persisted_in(dir.path()));
+    for h in [&mut first, &mut second] {
+        h.run_steps(2);
+        let ctx = h.ctx.clone();
+        h.state_mut()
+            .apply(&ctx, Command::OpenSession(session_dir.clone()));
+        h.state_mut().apply(&ctx, Command::Navigate(View::Health));
+        h.run_steps(3);
+    }
+    let second_state = &second.state().state;
+    assert!(
+        second_state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.read_only.is_some()),
+        "the second window is read-only"
+    );
+    for h in [&mut first, &mut second] {
+        let check = UiCommand::RunHealthCheck.text(&h.state().state);
+        assert!(check.contains("fit 1"), "{check}");
+        assert!(!h.get_by_label(&check).accesskit_node().is_disabled());
+        h.state_mut().push(Command::RunHealthCheck);
+        assert!(step_until(h, Duration::from_secs(120), |wb| wb
+            .state
+            .results()
+            .is_some_and(|r| r.health.is_some())));
+        h.run_steps(2);
+        let record = &h
+            .state()
+            .state
+            .results()
+            .unwrap()
+            .health
+            .as_ref()
+            .unwrap()
+            .value;
+        // The core names the bundle's frame in the report's source; the screen still knows
+        // it for the active fit's.
+        let source = &record.report.fit.as_ref().unwrap().source;
+        assert!(source.contains("frame: nominal layout"), "{source}");
+        assert!(
+            h.query_by_label_contains("an earlier fit").is_none(),
+            "the report of the active fit is taken for an earlier one"
+        );
+        assert!(h.query_by_label_contains("Health: ").is_some());
+        // The freehand frames are listed, not checked: the summary does not pass them as
+        // checked "ok".
+        let n = record.report.poses.len();
+        assert!(n > 0);
+        assert!(
+            h.query_by_label_contains(&format!("(0 of {n} checked)"))
+                .is_some()
+        );
+        // No placed pose to take the sensor residual over: said, not a silent column.
+        assert!(
+            h.query_by_label_contains("no sensor residual: it is taken over placed")
+                .is_some()
+        );
+    }
+    // The read-only window's buttons that would write are off, with why.
+    let state = &second.state().state;
+    for command in [UiCommand::StartFit, UiCommand::ClearExclusions] {
+        let off = command.availability(state);
+        assert!(
+            off.as_ref().is_err_and(|why| why.contains("read-only")),
+            "{command:?}: {off:?}"
+        );
+    }
+    for label in ["Apply all", "Apply"] {
+        for node in second.query_all_by_label(label) {
+            assert!(node.accesskit_node().is_disabled(), "{label} is on");
+        }
+    }
+    second.state_mut().push(Command::Navigate(View::Fit));
+    second.run_steps(3);
+    assert!(
+        second
+            .get_by_label("Fit freehand")
+            .accesskit_node()
+            .is_disabled()
+    );
+}
+
+/// A freehand step is not "flagged" by its latest kept capture: one frame at a rail (the
+/// magnet passing close to a sensor) is left out of the fit like any clipped reading, and the
+/// freehand panel has no "redo this step" for it (nor said why it would be flagged).
+#[test]
+fn a_freehand_step_is_not_flagged_by_one_clipped_capture() {
+    use magcal_core::captures::Capture;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    let rig = Rig::default_rig();
+    let protocol = Protocol::freehand(FreehandSettings::default()).unwrap();
+    let mut session =
+        Session::create(&session_dir, SessionMeta::default(), &rig, &protocol).unwrap();
+    let channels = rig.channel_count();
+    let zero = rig.readout.zero_field_counts();
+    let baseline = Capture {
+        kind: StepKind::Baseline,
+        pose: None,
+        n_frames: 50,
+        mean_counts: vec![zero; channels],
+        std_counts: Some(vec![1.5; channels]),
+        t_s: None,
+    };
+    let mut counts = vec![zero + 200.0; channels];
+    counts[4] = rig.readout.max_counts();
+    let clipped = Capture {
+        kind: StepKind::Freehand,
+        pose: None,
+        n_frames: 1,
+        mean_counts: counts,
+        std_counts: None,
+        t_s: None,
+    };
+    session.append_capture(Some(0), baseline).unwrap();
+    session.append_capture(Some(1), clipped).unwrap();
+    drop(session);
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Protocol));
+    h.state_mut().apply(&ctx, Command::GotoStep(1));
+    h.run_steps(3);
+    let active = h.state().state.session.as_ref().unwrap();
+    assert!(matches!(
+        active.step_states[1],
+        magcal_core::session::StepState::Captured { .. }
+    ));
+    assert!(active.flags[1].is_empty(), "{:?}", active.flags[1]);
+    assert!(h.query_by_label_contains("flagged").is_none());
+}
+
+/// Leave-one-height-out has no heights to leave out in a freehand session: its button is off
+/// and says why, instead of a run that fails with "only 0 usable calibration poses".
+#[test]
+fn cross_validation_is_off_for_a_freehand_session_and_says_why() {
+    use magcal_gui::ui_command::UiCommand;
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    drop(freehand_session(
+        &session_dir,
+        &Rig::default_rig(),
+        6,
+        10.0,
+        None,
+    ));
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
+    h.state_mut()
+        .apply(&ctx, Command::Navigate(View::ErrorMaps));
+    h.run_steps(2);
+    let off = UiCommand::RunCrossValidation.availability(&h.state().state);
+    assert!(
+        off.as_ref()
+            .is_err_and(|why| why.contains("needs a protocol with heights")),
+        "{off:?}"
+    );
 }

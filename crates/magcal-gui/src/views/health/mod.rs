@@ -411,7 +411,17 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
         ui.separator();
         ui.label(format!("Sensors: {s_ok} ok, {s_warn} warn, {s_fail} fail"));
         ui.separator();
-        ui.label(format!("Poses: {p_ok} ok, {p_warn} warn, {p_fail} fail"));
+        // Captures without a placed pose (freehand frames) are listed but not checked: said,
+        // so "ok" is not read as checked.
+        let checked = report.poses.iter().filter(|p| p.value.is_some()).count();
+        let unchecked = if report.fit.is_some() && checked < report.poses.len() {
+            format!(" ({checked} of {} checked)", report.poses.len())
+        } else {
+            String::new()
+        };
+        ui.label(format!(
+            "Poses: {p_ok} ok, {p_warn} warn, {p_fail} fail{unchecked}"
+        ));
         ui.separator();
         match &report.fit {
             Some(f) => ui
@@ -427,6 +437,23 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
                 .label(RichText::new("No fit: capture checks only").color(colors::MUTED))
                 .on_hover_text("Gain, axes, residual and pose checks need a fitted array"),
         };
+        // The core takes the sensor residual over placed calibration poses: a session with
+        // none (a freehand recording) has an empty residual column, said here rather than
+        // left as a column of dashes.
+        let placed = report
+            .poses
+            .iter()
+            .any(|p| p.capture_kind == magcal_core::protocol::StepKind::Pose);
+        if report.fit.is_some() && !placed {
+            ui.separator();
+            ui.label(
+                RichText::new(
+                    "no sensor residual: it is taken over placed calibration poses, and these \
+                     captures have none",
+                )
+                .color(colors::MUTED),
+            );
+        }
     });
     // The drift check's one line: the session's drift and what a sensor's is compared with.
     ui.add(egui::Label::new(RichText::new(report.drift.describe()).color(colors::MUTED)).wrap())
