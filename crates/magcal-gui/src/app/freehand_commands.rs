@@ -13,7 +13,6 @@ use crate::freehand::{
 use crate::results::FitRecord;
 use crate::settings::SourceChoice;
 use magcal_core::acquisition::source::SourceRequest;
-use magcal_core::calibration::freehand::FreehandOptions;
 use magcal_core::freehand::FreehandRecorder;
 
 impl Workbench {
@@ -275,9 +274,15 @@ impl Workbench {
                 return;
             }
         };
-        let options = FreehandOptions {
-            frame,
-            ..FreehandOptions::default()
+        // The session's rule (its exclusions applied), the one `magcal fit` uses.
+        let options = match active.session.freehand_options(frame, true) {
+            Ok(o) => o,
+            Err(e) => {
+                let line = format!("cannot fit: {e:#}");
+                active.freehand.fit_summary = vec![line.clone()];
+                s.messages.warn(line);
+                return;
+            }
         };
         let captures = active.session.effective_captures();
         match FreehandFitRun::start(

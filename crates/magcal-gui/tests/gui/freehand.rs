@@ -1203,3 +1203,74 @@ fn cross_validation_is_off_for_a_freehand_session_and_says_why() {
         "{off:?}"
     );
 }
+
+#[test]
+fn the_workbenchs_freehand_fit_leaves_out_what_the_operator_excluded() {
+    use magcal_core::exclusions::{ExclusionTarget, SuggestedExclusion, SuggestedExclusions};
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    drop(freehand_session(
+        &session_dir,
+        &Rig::default_rig(),
+        4,
+        40.0,
+        None,
+    ));
+    // The operator left sensor 7 out (as the Health screen's Exclude writes it).
+    let exclusions = SuggestedExclusions {
+        items: vec![SuggestedExclusion {
+            target: ExclusionTarget::Sensor { id: 7 },
+            reason: "dead".into(),
+        }],
+    };
+    std::fs::write(
+        session_dir.join(magcal_core::session::EXCLUSIONS_FILE),
+        exclusions.to_toml_string(),
+    )
+    .unwrap();
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
+    h.run_steps(2);
+    assert!(
+        click_until(&mut h, "Fit freehand", |h| h
+            .state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(
+                |a| a.freehand.fit.is_some() || !a.freehand.fit_summary.is_empty()
+            )),
+        "the fit runs as a task"
+    );
+    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.freehand.fit.is_none())));
+    let wb = h.state();
+    let active = wb.state.session.as_ref().unwrap();
+    let summary = active.freehand.fit_summary.join("\n");
+    let fit = active.results.fit.as_ref().expect("an active fit");
+    let seven = fit.value.bundle.sensors.iter().find(|s| s.id == 7).unwrap();
+    assert!(!seven.fitted, "sensor 7 was excluded: {summary}");
+    assert!(
+        fit.value
+            .bundle
+            .sensors
+            .iter()
+            .filter(|s| s.id != 7)
+            .all(|s| s.fitted),
+        "{summary}"
+    );
+    // The fit is of the session's input as the core defines it (exclusions included): not stale.
+    let session = Session::open(&session_dir).unwrap();
+    assert_eq!(
+        fit.value.bundle.input_digest,
+        session.input_digest().unwrap(),
+        "{summary}"
+    );
+}
