@@ -1,22 +1,27 @@
-//! The freehand figures (SPEC §6.2, §5.3), measured on the simulator with the exact cylinder
-//! field as truth and the textbook noise:
+//! The freehand figures (SPEC §6.2, §6.3, §5.3), measured on the simulator with the exact
+//! cylinder field as truth and the textbook noise:
 //!
 //! - calibration: a 2-minute freehand recording against the platform protocol on the same
-//!   array, both located on the same held-out poses;
+//!   array, every model located on the platform run's held-out poses; each figure twice: in
+//!   its own frame (mean 3-D error against the placed poses) and aligned (after the one rigid
+//!   motion that best puts its fixes on the poses, `ModelEvaluation::aligned`: what is left
+//!   apart from where the frame sits). Beside the fits, the floors of each frame: the true
+//!   array itself put in that frame (by the similarity that frame's references imply), what
+//!   no fit can beat;
 //! - the change check: a sensor moved 3 mm, a gain changed 5 %, and nothing changed, on many
 //!   simulated arrays.
 //!
-//! `cargo run --release -p magcal-core --example freehand_figures -- [ARRAYS_CALIB] [ARRAYS_CHECK]
-//! [ITERATIONS] [ANCHORS]` (defaults 5, 100, the fit's own and 3: three anchors at fixed poses;
-//! more are taken evenly from the platform protocol's poses).
+//! `cargo run --release -p magcal-core --example freehand_figures -- [ARRAYS_CALIB]
+//! [ARRAYS_CHECK] [ITERATIONS] [ANCHOR_COUNTS]` (defaults 5, 100, the fit's own, `3,6,10,20,99`:
+//! three anchors at fixed poses, more taken evenly from the platform protocol's poses).
 
 use std::ops::ControlFlow;
 
 use magcal_core::bundle::CalibrationBundle;
 use magcal_core::calibration::freehand::{
-    FrameChoice, FreehandOptions, apply_frame, calibrate_freehand, similarity,
+    FrameChoice, FrameFix, FrameTransform, FreehandOptions, calibrate_freehand, rigid, similarity,
 };
-use magcal_core::calibration::{CalibrationInput, FitOptions, calibrate};
+use magcal_core::calibration::{CalibrationInput, FitOptions, PoseTolerance, calibrate};
 use magcal_core::captures::CaptureSet;
 use magcal_core::change_check::{ArrayVerdict, CheckOptions, check_against_bundle};
 use magcal_core::evaluation::{EvaluateOptions, EvaluationSet, evaluate_model, set_captures};
@@ -26,7 +31,7 @@ use magcal_core::physics::MagnetPose;
 use magcal_core::protocol::{FreehandSettings, Protocol, StepKind};
 use magcal_core::rig::{DEFAULT_RIG_TOML, Rig};
 use magcal_core::simulator::{SimConfig, Truth, VirtualRig, simulate_session};
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 use rand::{Rng, SeedableRng};
 
 fn cylinder_rig() -> Rig {
@@ -67,20 +72,6 @@ fn freehand(
     (sim.captures, sim.stats.kept)
 }
 
-fn held_out_mm(rig: &Rig, model: &ArrayModel, captures: &CaptureSet) -> f64 {
-    let tests = set_captures(captures, EvaluationSet::HeldOut);
-    evaluate_model(
-        "model",
-        model,
-        captures,
-        &tests,
-        &EvaluateOptions::for_rig(rig),
-    )
-    .expect("evaluation")
-    .summary
-    .mean_position_3d_mm
-}
-
 fn platform(rig: &Rig, seed: u64, tests: usize) -> (CalibrationBundle, ArrayModel, CaptureSet) {
     let sim = simulate_session(rig, &Protocol::default_protocol(), &config(seed, tests));
     let input = CalibrationInput::from_captures(rig, &sim.captures).expect("platform input");
@@ -92,151 +83,332 @@ fn platform(rig: &Rig, seed: u64, tests: usize) -> (CalibrationBundle, ArrayMode
     (bundle, result.array_model(), sim.captures)
 }
 
-fn main() {
-    let args: Vec<usize> = std::env::args()
-        .skip(1)
-        .filter_map(|a| a.parse().ok())
-        .collect();
-    let calib_arrays = args.first().copied().unwrap_or(5);
-    let check_arrays = args.get(1).copied().unwrap_or(100);
-    // The bundle stage's LM iterations for the freehand fits (default: the fit's).
-    let iterations = args
-        .get(2)
-        .copied()
-        .unwrap_or(FreehandOptions::default().max_iterations);
-    let anchor_count = args.get(3).copied().unwrap_or(3);
-    let rig = cylinder_rig();
-    let anchor_poses: Vec<(Vector3<f64>, Vector3<f64>)> = if anchor_count == 3 {
-        vec![
-            (Vector3::new(-0.06, 0.10, 0.0), Vector3::x()),
-            (Vector3::new(0.06, 0.18, 0.06), Vector3::y()),
-            (Vector3::new(0.0, 0.25, -0.06), Vector3::z()),
-        ]
-    } else {
-        let poses: Vec<MagnetPose> = Protocol::default_protocol()
-            .steps
-            .iter()
-            .filter_map(|s| s.pose)
-            .collect();
-        (0..anchor_count.min(poses.len()))
-            .map(|i| poses[i * poses.len() / anchor_count.max(1)])
-            .map(|p| (p.position_m, p.direction))
-            .collect()
-    };
-    println!("# anchors: {}", anchor_poses.len());
+/// One model's figure on a set's held-out poses: in its own frame and aligned (mm).
+#[derive(Debug, Clone, Copy)]
+struct Figure {
+    in_frame_mm: f64,
+    aligned_mm: f64,
+}
 
-    println!("# calibration: 2-minute freehand vs the platform protocol (paper, 99 poses, bundle)");
+fn figure(rig: &Rig, model: &ArrayModel, captures: &CaptureSet) -> Figure {
+    let tests = set_captures(captures, EvaluationSet::HeldOut);
+    let e = evaluate_model(
+        "model",
+        model,
+        captures,
+        &tests,
+        &EvaluateOptions::for_rig(rig),
+    )
+    .expect("evaluation");
+    Figure {
+        in_frame_mm: e.summary.mean_position_3d_mm,
+        aligned_mm: e.aligned().expect("aligned").summary.mean_position_3d_mm,
+    }
+}
+
+/// `model` moved by the similarity `t`: positions mapped, gains G ↦ s³ G Rᵀ (the readings of
+/// the moved magnet at the moved sensors are those of the unmoved pair).
+fn moved(model: &ArrayModel, t: &FrameTransform) -> ArrayModel {
+    let mut m = model.clone();
+    for s in &mut m.sensors {
+        s.position_m = t.apply(&s.position_m);
+        s.gain_counts_per_tesla =
+            t.scale.powi(3) * s.gain_counts_per_tesla * t.rotation.transpose();
+    }
+    m
+}
+
+fn inverse(t: &FrameTransform) -> FrameTransform {
+    let rotation = t.rotation.transpose();
+    FrameTransform {
+        rotation,
+        translation_m: -(rotation * t.translation_m) / t.scale,
+        scale: 1.0 / t.scale,
+        residual_rms_m: 0.0,
+        points: t.points,
+    }
+}
+
+fn positions(model: &ArrayModel) -> Vec<Vector3<f64>> {
+    model.sensors.iter().map(|s| s.position_m).collect()
+}
+
+/// How far `model`'s scale is from the true array's (%): the similarity onto it.
+fn scale_error_percent(model: &ArrayModel, truth: &ArrayModel) -> f64 {
+    (similarity(&positions(model), &positions(truth)).scale - 1.0) * 100.0
+}
+
+/// The anchors' poses: three fixed ones spread over the volume, or `n` taken evenly from the
+/// platform protocol's poses.
+fn anchor_poses(n: usize) -> Vec<MagnetPose> {
+    if n == 3 {
+        return vec![
+            MagnetPose::new(Vector3::new(-0.06, 0.10, 0.0), Vector3::x()),
+            MagnetPose::new(Vector3::new(0.06, 0.18, 0.06), Vector3::y()),
+            MagnetPose::new(Vector3::new(0.0, 0.25, -0.06), Vector3::z()),
+        ];
+    }
+    let poses: Vec<MagnetPose> = Protocol::default_protocol()
+        .steps
+        .iter()
+        .filter_map(|s| s.pose)
+        .collect();
+    (0..n.min(poses.len()))
+        .map(|i| poses[i * poses.len() / n.min(poses.len()).max(1)])
+        .collect()
+}
+
+/// The recording with anchors placed on the platform (with its placement error), logged at
+/// their placed poses, and the same anchors logged where they really were; and where they
+/// really were.
+fn with_anchors(
+    rig: &Rig,
+    seed: u64,
+    captures: &CaptureSet,
+    poses: &[MagnetPose],
+) -> (CaptureSet, CaptureSet, Vec<MagnetPose>) {
+    let mut placed = captures.clone();
+    let mut exact = captures.clone();
+    let mut actual_poses = Vec::new();
+    let mut vr = VirtualRig::new(rig.clone(), config(seed, 0));
+    for (i, &pose) in poses.iter().enumerate() {
+        let actual = vr.place_magnet(Some(pose)).unwrap_or(pose);
+        let capture = vr.capture(StepKind::Pose, Some(pose), 100);
+        exact.captures.insert(
+            1 + i,
+            magcal_core::freehand_path::with_true_pose(&capture, actual),
+        );
+        placed.captures.insert(1 + i, capture);
+        actual_poses.push(actual);
+    }
+    (placed, exact, actual_poses)
+}
+
+fn anchored(rig: &Rig, captures: &CaptureSet, options: FreehandOptions) -> ArrayModel {
+    calibrate_freehand(
+        rig,
+        captures,
+        &FreehandOptions {
+            frame: FrameChoice::Anchors,
+            ..options
+        },
+    )
+    .expect("anchored fit")
+    .result
+    .array_model()
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let number = |i: usize| args.get(i).and_then(|a| a.parse::<usize>().ok());
+    let calib_arrays = number(0).unwrap_or(5);
+    let check_arrays = number(1).unwrap_or(100);
+    // The bundle stage's LM iterations for the freehand fits (default: the fit's).
+    let iterations = number(2).unwrap_or(FreehandOptions::default().max_iterations);
+    let anchor_counts: Vec<usize> = args
+        .get(3)
+        .map(|a| a.split(',').filter_map(|n| n.parse().ok()).collect())
+        .unwrap_or_else(|| vec![3, 6, 10, 20, 99]);
+    let rig = cylinder_rig();
+    let options = FreehandOptions {
+        max_iterations: iterations,
+        ..FreehandOptions::default()
+    };
+    let cpt = rig.readout.counts_per_tesla();
+
     println!(
-        "seed  kept  platform_mm  nominal_frame_mm  nominal_similarity_mm  anchors_mm  exact_anchors_mm  true_frame_mm  | volume-wide: platform_mm  nominal_frame_mm  anchors_mm  true_frame_mm"
+        "# calibration: 2-minute freehand vs the platform protocol (paper, 99 poses, bundle), \
+         mean 3-D error on the platform run's 60 held-out poses, mm: in the model's own frame / \
+         aligned (one rigid motion); ratio to the platform's same figure (target ≤ 2)"
     );
-    let mut ratios = Vec::new();
+    // Per row name: (in-frame ratios, aligned ratios) over the arrays.
+    let mut ratios: Vec<(String, Vec<f64>, Vec<f64>)> = Vec::new();
     for seed in 1..=calib_arrays as u64 {
         let (_, platform_model, platform_captures) = platform(&rig, seed, 60);
-        let (mut captures, kept) = freehand(&rig, seed, 120.0, 60, None);
-        let fit =
-            calibrate_freehand(&rig, &captures, &FreehandOptions::default()).expect("freehand fit");
-        // Three anchors placed on the platform (with its placement error), same array; and the
-        // same three logged where they really were (no placement error: the anchors' floor).
-        let mut exact = captures.clone();
-        let mut vr = VirtualRig::new(rig.clone(), config(seed, 0));
-        for (i, &(p, d)) in anchor_poses.iter().enumerate() {
-            let pose = MagnetPose::new(p, d);
-            let actual = vr.place_magnet(Some(pose));
-            let capture = vr.capture(StepKind::Pose, Some(pose), 100);
-            exact.captures.insert(
-                1 + i,
-                magcal_core::freehand_path::with_true_pose(&capture, actual.unwrap_or(pose)),
-            );
-            captures.captures.insert(1 + i, capture);
-        }
-        let anchored = calibrate_freehand(
-            &rig,
-            &captures,
-            &FreehandOptions {
-                frame: FrameChoice::Anchors,
-                max_iterations: iterations,
-                ..FreehandOptions::default()
-            },
-        )
-        .expect("anchored fit");
-        let exactly_anchored = calibrate_freehand(
-            &rig,
-            &exact,
-            &FreehandOptions {
-                frame: FrameChoice::Anchors,
-                max_iterations: iterations,
-                ..FreehandOptions::default()
-            },
-        )
-        .expect("exactly anchored fit");
-        // The nominal frame with its scale free too (a similarity onto the layout instead of
-        // the rigid motion), to show what freeing the scale does.
-        let mut scaled = fit.result.clone();
-        let (from, to): (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = scaled
-            .sensors
-            .iter()
-            .zip(&rig.sensors)
-            .map(|(s, n)| (s.position_m, n.position_m))
-            .unzip();
-        apply_frame(&mut scaled, &rig, &similarity(&from, &to));
-        // The same fit in the best frame there is, the similarity onto the true sensors: what
-        // the fit resolves apart from where its frame sits.
+        let (captures, kept) = freehand(&rig, seed, 120.0, 60, None);
         let truth = VirtualRig::new(rig.clone(), config(seed, 0))
             .truth()
             .array_model();
-        let mut best = fit.result.clone();
-        let (from, to): (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = best
+        let nominal_model = ArrayModel::nominal(&rig);
+        let fit = calibrate_freehand(&rig, &captures, &options).expect("freehand fit");
+        let fit_model = fit.result.array_model();
+        let mut rows: Vec<(String, ArrayModel, String)> = vec![
+            ("platform".into(), platform_model, String::new()),
+            (
+                "true array (noise floor)".into(),
+                truth.clone(),
+                String::new(),
+            ),
+        ];
+        // The nominal frame: its floor, the fit as made (a similarity onto the drawing), the
+        // fit as it came out of the bundle adjustment, a rigid motion onto the drawing, and
+        // the scale taken from the gains (the chain's nominal sensitivity on average, with
+        // the moment: G ↦ s³ G) then a rigid motion.
+        let to_nominal = similarity(&positions(&truth), &positions(&nominal_model));
+        rows.push((
+            "nominal layout: floor (true array, similarity onto the drawing)".into(),
+            moved(&truth, &to_nominal),
+            format!("scale {:+.3} %", (to_nominal.scale - 1.0) * 100.0),
+        ));
+        let FrameFix::Transform(applied) = fit.fix else {
+            panic!("the nominal frame is a transform after the fit");
+        };
+        let raw = moved(&fit_model, &inverse(&applied));
+        let rigid_nominal = moved(&raw, &rigid(&positions(&raw), &positions(&nominal_model)));
+        let log_gain: Vec<f64> = raw
             .sensors
             .iter()
-            .zip(&truth.sensors)
-            .map(|(s, t)| (s.position_m, t.position_m))
-            .unzip();
-        apply_frame(&mut best, &rig, &similarity(&from, &to));
-        let models = [
-            platform_model,
-            fit.result.array_model(),
-            anchored.result.array_model(),
-            best.array_model(),
-            scaled.array_model(),
-            exactly_anchored.result.array_model(),
-        ];
-        let on_platform: Vec<f64> = models
-            .iter()
-            .map(|m| held_out_mm(&rig, m, &platform_captures))
+            .flat_map(|s| (0..3).map(move |a| s.gain_counts_per_tesla.row(a).norm()))
+            .filter(|v| *v > 0.0)
+            .map(|v| (v / cpt).ln())
             .collect();
-        let on_volume: Vec<f64> = models[..4]
-            .iter()
-            .map(|m| held_out_mm(&rig, m, &captures))
-            .collect();
-        ratios.push((
-            on_platform[1] / on_platform[0],
-            on_platform[2] / on_platform[0],
-            on_platform[3] / on_platform[0],
-            on_platform[5] / on_platform[0],
-        ));
+        let gain_scale = (log_gain.iter().sum::<f64>() / log_gain.len() as f64 / 3.0).exp();
+        let by_gains = moved(
+            &raw,
+            &FrameTransform {
+                rotation: Matrix3::identity(),
+                translation_m: Vector3::zeros(),
+                scale: 1.0 / gain_scale,
+                residual_rms_m: 0.0,
+                points: 0,
+            },
+        );
+        let gains_rigid = moved(
+            &by_gains,
+            &rigid(&positions(&by_gains), &positions(&nominal_model)),
+        );
+        for (name, model) in [
+            (
+                "nominal layout: fit, similarity (the default)",
+                fit_model.clone(),
+            ),
+            (
+                "nominal layout: fit, rigid (the fit's own scale)",
+                rigid_nominal,
+            ),
+            (
+                "nominal layout: fit, scale from the gains, rigid",
+                gains_rigid,
+            ),
+        ] {
+            let scale = scale_error_percent(&model, &truth);
+            rows.push((name.into(), model, format!("scale {scale:+.3} %")));
+        }
+        // The fit in the true frame: what it resolves apart from where its frame sits.
+        for (name, t) in [
+            (
+                "true frame: fit, rigid onto the true sensors",
+                rigid(&positions(&fit_model), &positions(&truth)),
+            ),
+            (
+                "true frame: fit, similarity onto the true sensors",
+                similarity(&positions(&fit_model), &positions(&truth)),
+            ),
+        ] {
+            rows.push((name.into(), moved(&fit_model, &t), String::new()));
+        }
+        for &n in &anchor_counts {
+            let poses = anchor_poses(n);
+            let (placed, exact, actual) = with_anchors(&rig, seed, &captures, &poses);
+            let placed_at: Vec<Vector3<f64>> = poses.iter().map(|p| p.position_m).collect();
+            let actual_at: Vec<Vector3<f64>> = actual.iter().map(|p| p.position_m).collect();
+            let to_anchors = similarity(&actual_at, &placed_at);
+            let n = poses.len();
+            rows.push((
+                format!("{n} anchors: floor (true array, similarity actual → placed)"),
+                moved(&truth, &to_anchors),
+                format!(
+                    "{:.2} mrad, {:.3} mm, scale {:+.3} %",
+                    to_anchors.angle_rad() * 1e3,
+                    to_anchors.translation_m.norm() * 1e3,
+                    (to_anchors.scale - 1.0) * 100.0
+                ),
+            ));
+            rows.push((
+                format!("{n} anchors: fit, placed"),
+                anchored(&rig, &placed, options.clone()),
+                String::new(),
+            ));
+            rows.push((
+                format!("{n} anchors: fit, logged where they really were"),
+                anchored(&rig, &exact, options.clone()),
+                String::new(),
+            ));
+            if n == 3 {
+                // Is the exact anchors' figure the fit's convergence or the anchors'
+                // tolerance? The same with 4× the iterations, and with a tolerance of 10 µm.
+                rows.push((
+                    format!("{n} anchors: logged exactly, 4x iterations"),
+                    anchored(
+                        &rig,
+                        &exact,
+                        FreehandOptions {
+                            max_iterations: 4 * iterations,
+                            ..options.clone()
+                        },
+                    ),
+                    String::new(),
+                ));
+                rows.push((
+                    format!("{n} anchors: logged exactly, tolerance 0.01 mm, 0.01°"),
+                    anchored(
+                        &rig,
+                        &exact,
+                        FreehandOptions {
+                            anchor_tolerance: PoseTolerance {
+                                position_m: 1e-5,
+                                angle_rad: 0.01f64.to_radians(),
+                            },
+                            ..options.clone()
+                        },
+                    ),
+                    String::new(),
+                ));
+            }
+        }
         println!(
-            "{seed:4}  {kept:4}  {:11.3}  {:16.3}  {:21.3}  {:10.3}  {:16.3}  {:13.3}  | {:24.3}  {:16.3}  {:10.3}  {:13.3}   {}; {}",
-            on_platform[0],
-            on_platform[1],
-            on_platform[4],
-            on_platform[2],
-            on_platform[5],
-            on_platform[3],
-            on_volume[0],
-            on_volume[1],
-            on_volume[2],
-            on_volume[3],
-            fit.frame_description(),
-            anchored.frame_description()
+            "\nseed {seed}: {kept} kept frames; {}",
+            fit.frame_description()
+        );
+        let mut base: Option<Figure> = None;
+        for (i, (name, model, note)) in rows.iter().enumerate() {
+            let f = figure(&rig, model, &platform_captures);
+            let b = *base.get_or_insert(f);
+            let (r_in, r_al) = (f.in_frame_mm / b.in_frame_mm, f.aligned_mm / b.aligned_mm);
+            println!(
+                "  {name:<66} {:7.3} / {:6.3} mm   ratio {r_in:6.2} / {r_al:5.2}   {note}",
+                f.in_frame_mm, f.aligned_mm
+            );
+            if ratios.len() <= i {
+                ratios.push((name.clone(), Vec::new(), Vec::new()));
+            }
+            ratios[i].1.push(r_in);
+            ratios[i].2.push(r_al);
+        }
+    }
+    println!(
+        "\n# over {calib_arrays} arrays: ratio to the platform, range in its own frame / range \
+         aligned (target ≤ 2)"
+    );
+    let range = |v: &[f64]| {
+        (
+            v.iter().copied().fold(f64::INFINITY, f64::min),
+            v.iter().copied().fold(0.0, f64::max),
+        )
+    };
+    for (name, r_in, r_al) in &ratios[1..] {
+        let ((a, b), (c, d)) = (range(r_in), range(r_al));
+        println!(
+            "  {name:<66} {a:6.2}–{b:6.2} / {c:5.2}–{d:5.2}   {}",
+            if d <= 2.0 && b <= 2.0 {
+                "met in both"
+            } else if d <= 2.0 {
+                "met aligned"
+            } else {
+                "missed"
+            }
         );
     }
-    let worst_nominal = ratios.iter().map(|r| r.0).fold(0.0, f64::max);
-    let worst_anchor = ratios.iter().map(|r| r.1).fold(0.0, f64::max);
-    let worst_true = ratios.iter().map(|r| r.2).fold(0.0, f64::max);
-    let worst_exact = ratios.iter().map(|r| r.3).fold(0.0, f64::max);
-    println!(
-        "worst ratio freehand / platform on the platform's held-out poses: nominal frame {worst_nominal:.2}, anchors {worst_anchor:.2}, anchors logged exactly {worst_exact:.2}, true frame {worst_true:.2} (target ≤ 2)"
-    );
 
     println!(
         "\n# change check: 1-minute freehand against the platform bundle, defaults {:?}",

@@ -61,6 +61,11 @@ pub enum EvaluationError {
         first_capture: usize,
         first_message: String,
     },
+    #[error(
+        "aligned error: {points} located poses, at least 3 not on one line are needed to find \
+         the rigid motion that aligns them"
+    )]
+    TooFewToAlign { points: usize },
     #[error("cross-validation: at least 2 calibration heights are needed, found {0}")]
     TooFewHeights(usize),
     #[error(
@@ -366,6 +371,73 @@ pub struct ModelEvaluation {
     pub points: Vec<PointError>,
     pub failures: Vec<PointFailure>,
     pub summary: ErrorSummary,
+}
+
+/// A model's errors after the one rigid motion that best aligns its fixes with the nominal
+/// poses (SPEC §8, "aligned error"): the trajectory error after alignment of the SLAM
+/// literature (Horn 1987, Umeyama 1991), without scale, since the magnet's moment and the
+/// model's gains together set the scale a tracker reports. What is left is the model's own
+/// error, apart from where its frame sits.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AlignedEvaluation {
+    /// The rigid motion (least squares over the positions) taking the fixes onto the nominal
+    /// poses: how far the model's frame sits from the poses' frame.
+    pub nominal_from_fix: crate::calibration::freehand::FrameTransform,
+    /// Every point with its fix moved by `nominal_from_fix` (position moved, direction turned).
+    pub points: Vec<PointError>,
+    pub summary: ErrorSummary,
+}
+
+impl ModelEvaluation {
+    /// The errors after aligning every fix by the one rigid motion nearest to putting the
+    /// fixes on the nominal poses ([`AlignedEvaluation`]). Fewer than 3 points, or all on one
+    /// line (the turn about it is unknown), is an error.
+    pub fn aligned(&self) -> Result<AlignedEvaluation, EvaluationError> {
+        let from: Vec<Vector3<f64>> = self.points.iter().map(|p| p.fix.pose.position_m).collect();
+        let to: Vec<Vector3<f64>> = self.points.iter().map(|p| p.nominal.position_m).collect();
+        let too_few = EvaluationError::TooFewToAlign {
+            points: self.points.len(),
+        };
+        if from.len() < 3 || !spans_a_plane(&to) {
+            return Err(too_few);
+        }
+        let t = crate::calibration::freehand::rigid(&from, &to);
+        let points: Vec<PointError> = self
+            .points
+            .iter()
+            .map(|p| {
+                let mut fix = p.fix.clone();
+                fix.pose = MagnetPose::new(
+                    t.apply(&fix.pose.position_m),
+                    t.rotation * fix.pose.direction,
+                );
+                PointError {
+                    clipped_channels: p.clipped_channels.clone(),
+                    ..PointError::new(p.capture_index, p.nominal, fix)
+                }
+            })
+            .collect();
+        Ok(AlignedEvaluation {
+            nominal_from_fix: t,
+            summary: ErrorSummary::of(&points),
+            points,
+        })
+    }
+}
+
+/// Whether `points` span at least a plane (their scatter's second largest spread is not
+/// negligible against the largest): on a line, a turn about it is not determined.
+fn spans_a_plane(points: &[Vector3<f64>]) -> bool {
+    let n = points.len().max(1) as f64;
+    let mean = points.iter().sum::<Vector3<f64>>() / n;
+    let scatter = points
+        .iter()
+        .map(|p| (p - mean) * (p - mean).transpose())
+        .sum::<nalgebra::Matrix3<f64>>()
+        / n;
+    let mut eig: Vec<f64> = scatter.symmetric_eigenvalues().iter().copied().collect();
+    eig.sort_by(|a, b| b.total_cmp(a));
+    eig[0] > 0.0 && eig[1] > 1e-9 * eig[0]
 }
 
 /// The paper's table: the same captures located before and after calibration.
@@ -1194,6 +1266,83 @@ mod tests {
             err.to_string(),
             "no held-out test capture with a nominal magnet pose to evaluate on"
         );
+    }
+
+    /// The model moved by a known rigid motion: its fixes are the unmoved model's moved by
+    /// it, so the error is that motion's; aligned, the error is the unmoved model's aligned
+    /// one, and the alignment found is the motion undone.
+    #[test]
+    fn the_aligned_error_takes_out_a_known_rigid_motion_and_nothing_else() {
+        let (captures, _, truth) = short_session(12);
+        let rig = Rig::default_rig();
+        let options = EvaluateOptions::for_rig(&rig);
+        let tests = set_captures(&captures, EvaluationSet::HeldOut);
+        let unmoved = evaluate_model("truth", &truth, &captures, &tests, &options).unwrap();
+        let rotation = *nalgebra::Rotation3::from_euler_angles(0.004, -0.01, 0.007).matrix();
+        let motion = crate::calibration::freehand::FrameTransform {
+            rotation,
+            translation_m: Vector3::new(1.0e-3, -2.0e-3, 0.5e-3),
+            scale: 1.0,
+            residual_rms_m: 0.0,
+            points: 0,
+        };
+        let mut moved_model = truth.clone();
+        for s in &mut moved_model.sensors {
+            s.position_m = motion.apply(&s.position_m);
+            s.gain_counts_per_tesla *= rotation.transpose();
+        }
+        let moved = evaluate_model("moved", &moved_model, &captures, &tests, &options).unwrap();
+        assert_eq!(moved.points.len(), 12);
+        // Unaligned: the motion's own error at each pose.
+        let motion_error_mm = unmoved
+            .points
+            .iter()
+            .map(|p| (motion.apply(&p.fix.pose.position_m) - p.nominal.position_m).norm() * 1e3)
+            .sum::<f64>()
+            / 12.0;
+        assert!(
+            (moved.summary.mean_position_3d_mm - motion_error_mm).abs() < 1e-3,
+            "moved {} mm, the motion's {motion_error_mm} mm",
+            moved.summary.mean_position_3d_mm
+        );
+        assert!(
+            moved.summary.mean_position_3d_mm > 1.5,
+            "{:?}",
+            moved.summary
+        );
+        // Aligned: the unmoved model's error (its own aligned figure; both well under the
+        // motion's), and the motion undone.
+        let (a_moved, a_unmoved) = (moved.aligned().unwrap(), unmoved.aligned().unwrap());
+        assert!(
+            (a_moved.summary.mean_position_3d_mm - a_unmoved.summary.mean_position_3d_mm).abs()
+                < 1e-3,
+            "{:?} vs {:?}",
+            a_moved.summary,
+            a_unmoved.summary
+        );
+        assert!(
+            a_moved.summary.mean_position_3d_mm < 1.2 * unmoved.summary.mean_position_3d_mm,
+            "aligned {:?}, unmoved {:?}",
+            a_moved.summary,
+            unmoved.summary
+        );
+        assert!(
+            (a_moved.summary.mean_direction_deg - a_unmoved.summary.mean_direction_deg).abs()
+                < 1e-3
+        );
+        let undone = a_moved.nominal_from_fix.rotation * rotation;
+        let unmoved_turn = a_unmoved.nominal_from_fix.rotation;
+        assert!(
+            (undone - unmoved_turn).norm() < 1e-6,
+            "{undone} vs {unmoved_turn}"
+        );
+        // Too few points to align is said.
+        let mut two = unmoved.clone();
+        two.points.truncate(2);
+        assert!(matches!(
+            two.aligned(),
+            Err(EvaluationError::TooFewToAlign { points: 2 })
+        ));
     }
 
     #[test]
