@@ -81,6 +81,10 @@ pub struct BundleOptions {
     pub max_iterations: usize,
     /// Compute per-sensor parameter standard deviations (one extra dense inverse).
     pub covariance: bool,
+    /// With `covariance`, also the sensors' joint covariance, every pair of sensors
+    /// ([`super::SensorCovariance`], (12 · sensors)² numbers): what a fit whose frame is fixed
+    /// after it needs to say how well each sensor is known in that frame (SPEC §6.2).
+    pub joint_sensor_covariance: bool,
     /// Estimate the fixture's placement scatter from the poses themselves and use it as the
     /// prior (the two `prior_*` values are then only the starting point); off, the `prior_*`
     /// values are used as given (an operator's override).
@@ -102,6 +106,7 @@ impl Default for BundleOptions {
             estimate_moment: false,
             max_iterations: 30,
             covariance: true,
+            joint_sensor_covariance: false,
             estimate_placement: true,
             estimate_magnet_axis: true,
             per_orientation_axis: false,
@@ -227,6 +232,8 @@ const PLACEMENT_ANGLE_RANGE_RAD: (f64, f64) = (1e-5, 0.35);
 /// What the bundle stage hands back to `calibrate`.
 pub(crate) struct BundleOutcome {
     pub fits: Vec<SensorFit>,
+    /// The fitted sensors' joint covariance, in the order of `fits` (when asked).
+    pub sensor_covariance: Option<DMatrix<f64>>,
     pub history: Vec<IterationRecord>,
     pub poses: Vec<RefinedPose>,
     pub report: RobustReport,
@@ -306,6 +313,8 @@ struct Step {
 /// Marginal covariance blocks of the undamped system, in the Jacobi-scaled parameters.
 struct Covariance {
     sensors: Vec<M12>,
+    /// Every sensor pair's block, 12 per sensor (when [`Marginals::joint_sensors`]).
+    joint_sensors: Option<DMatrix<f64>>,
     poses: Vec<M5>,
     /// The magnet axis's tilt, when estimated.
     axis: Option<M2>,
@@ -777,12 +786,32 @@ impl Problem<'_> {
                 dense::lower_times_into(l_reduced_inv, zt.as_view(), &mut ws.product);
             }
             let q_all = &ws.product;
+            let mut factor_inverses = Vec::with_capacity(ns);
             for s in (0..ns).filter(|_| wanted.sensors) {
                 let q = q_all.columns(12 * s, 12);
                 let inner = M12::identity() + M12::from_fn(|r, c| q.column(r).dot(&q.column(c)));
                 let l_inv = sensor_factors[s].l().try_inverse()?;
                 sensor_blocks.push(l_inv.transpose() * inner * l_inv);
+                factor_inverses.push(l_inv);
             }
+            // Every pair (s, t): L_s⁻ᵀ (δ_st I + Q_sᵀ Q_t) L_t⁻¹.
+            let joint_sensors = (wanted.sensors && wanted.joint_sensors).then(|| {
+                let mut joint = q_all.tr_mul(q_all);
+                for i in 0..12 * ns {
+                    joint[(i, i)] += 1.0;
+                }
+                for s in 0..ns {
+                    for t in 0..ns {
+                        let block = factor_inverses[s].transpose()
+                            * M12::from(joint.fixed_view::<12, 12>(12 * s, 12 * t))
+                            * factor_inverses[t];
+                        joint
+                            .fixed_view_mut::<12, 12>(12 * s, 12 * t)
+                            .copy_from(&block);
+                    }
+                }
+                joint
+            });
             let pose_blocks = (0..np)
                 .map(|p| {
                     M5::from(dense::inverse_block(l_reduced_inv, 5 * p, 5).fixed_view::<5, 5>(0, 0))
@@ -795,6 +824,7 @@ impl Problem<'_> {
             });
             Some(Covariance {
                 sensors: sensor_blocks,
+                joint_sensors,
                 poses: pose_blocks,
                 axis,
             })
@@ -955,6 +985,11 @@ impl Problem<'_> {
                 let block = dense::inverse_block(l_reduced_inv, at_axis, 2);
                 M2::from_fn(|r, c| block[(r, c)] * da[r] * da[c])
             });
+            // The sensors' part of S⁻¹ = L⁻ᵀ L⁻¹, every pair.
+            let joint_sensors = (wanted.sensors && wanted.joint_sensors).then(|| {
+                let cols = l_reduced_inv.columns(0, 12 * ns);
+                cols.tr_mul(&cols)
+            });
             let mut pose_blocks = Vec::with_capacity(np);
             for start in (0..np).step_by(chunk_len).filter(|_| wanted.poses) {
                 let end = (start + chunk_len).min(np);
@@ -980,6 +1015,7 @@ impl Problem<'_> {
             }
             Some(Covariance {
                 sensors: sensor_blocks,
+                joint_sensors,
                 poses: pose_blocks,
                 axis,
             })
@@ -1059,12 +1095,15 @@ impl Workspace {
 struct Marginals {
     sensors: bool,
     poses: bool,
+    /// The sensors' joint covariance too (every pair's block).
+    joint_sensors: bool,
 }
 
 impl Marginals {
     const ALL: Marginals = Marginals {
         sensors: true,
         poses: true,
+        joint_sensors: true,
     };
 }
 
@@ -1254,7 +1293,7 @@ fn fit_eliminating(
     let mut fit = Iterate::start(&problem, &start);
     let mut recorder = Recorder::new(&problems, history);
     let placement = run_rounds(&mut problem, &mut fit, &mut recorder, progress)?;
-    let (stds, magnet_axis) = final_uncertainties(&problem, &mut fit);
+    let (stds, mut sensor_covariance, magnet_axis) = final_uncertainties(&problem, &mut fit);
 
     let sse = problem.sensor_sse(&fit.sensors, &fit.poses);
     let mut fits: Vec<SensorFit> = problems
@@ -1287,9 +1326,20 @@ fn fit_eliminating(
         report.moment = split_moment(&problems, &mut fits, counts_per_tesla, input.moment_am2);
         if let Some(moment) = &report.moment {
             moment_am2 = moment.moment_am2;
+            // The gains were divided by the moment's factor: so are their rows and columns.
+            let alpha = moment.moment_am2 / moment.nominal_am2;
+            if let Some(joint) = &mut sensor_covariance {
+                let factor = |a: usize| if a % 12 < 3 { 1.0 } else { 1.0 / alpha };
+                for b in 0..joint.ncols() {
+                    for a in 0..joint.nrows() {
+                        joint[(a, b)] *= factor(a) * factor(b);
+                    }
+                }
+            }
         }
     }
     Ok(BundleOutcome {
+        sensor_covariance,
         fits,
         history: recorder.history,
         poses: refined,
@@ -1614,6 +1664,7 @@ fn reestimate_placement(problem: &mut Problem, fit: &mut Iterate) -> Option<f64>
     let poses_only = Marginals {
         sensors: false,
         poses: true,
+        joint_sensors: false,
     };
     let (_, covariance) = problem.solve_for(&fit.lin, 0.0, poses_only, &mut fit.workspace)?;
     let (position_m, angle_rad) = placement_estimate(
@@ -1647,12 +1698,17 @@ fn reestimate_placement(problem: &mut Problem, fit: &mut Iterate) -> Option<f64>
 fn final_uncertainties(
     problem: &Problem,
     fit: &mut Iterate,
-) -> (Vec<Option<ParameterStd>>, Option<MagnetAxisEstimate>) {
+) -> (
+    Vec<Option<ParameterStd>>,
+    Option<DMatrix<f64>>,
+    Option<MagnetAxisEstimate>,
+) {
     let options = &problem.options;
     let covariance = if options.covariance || options.estimate_magnet_axis {
         let sensors_only = Marginals {
             sensors: true,
             poses: false,
+            joint_sensors: options.covariance && options.joint_sensor_covariance,
         };
         problem
             .solve_for(&fit.lin, 0.0, sensors_only, &mut fit.workspace)
@@ -1678,6 +1734,17 @@ fn final_uncertainties(
         }
         _ => vec![None; n_sensors],
     };
+    // The joint covariance back in real units: entry (a, b) times both parameters' scales.
+    let joint = covariance
+        .as_ref()
+        .and_then(|c| c.joint_sensors.as_ref())
+        .filter(|j| j.nrows() == 12 * n_sensors)
+        .map(|j| {
+            let (ds, _) = Problem::scales(&fit.lin);
+            DMatrix::from_fn(j.nrows(), j.ncols(), |a, b| {
+                j[(a, b)] * ds[a / 12][a % 12] * ds[b / 12][b % 12]
+            })
+        });
     let magnet_axis = options.estimate_magnet_axis.then(|| MagnetAxisEstimate {
         axis: fit.axis,
         std_rad: covariance
@@ -1685,7 +1752,7 @@ fn final_uncertainties(
             .and_then(|c| c.axis)
             .map(|c| V2::new(c[(0, 0)].max(0.0).sqrt(), c[(1, 1)].max(0.0).sqrt())),
     });
-    (stds, magnet_axis)
+    (stds, joint, magnet_axis)
 }
 
 /// Splits the moment × gain scale by assuming the chain's nominal sensitivity is right on
@@ -2250,6 +2317,18 @@ mod tests {
                                 "{got} {want}"
                             );
                         }
+                    }
+                }
+                // The joint covariance: every sensor pair's block of the dense inverse.
+                let joint = blocks.joint_sensors.unwrap();
+                assert_eq!(joint.shape(), (12 * ns, 12 * ns));
+                for a in 0..12 * ns {
+                    for b in 0..12 * ns {
+                        let (want, got) = (inverse[(a, b)], joint[(a, b)]);
+                        assert!(
+                            (got - want).abs() < 1e-8 * (1.0 + want.abs()),
+                            "joint ({a}, {b}): {got} {want}"
+                        );
                     }
                 }
             } else {

@@ -220,9 +220,11 @@ impl FreehandFit {
         }
     }
 
-    /// Each fitted sensor's 1 σ, from the bundle adjustment's covariance (the poses' and, for
-    /// anchors, the frame's uncertainty included): (id, position σ per axis in mm, the largest
-    /// gain row's σ relative to the row). `None` for a sensor not fitted or without one.
+    /// Each fitted sensor's 1 σ, from the bundle adjustment's covariance (the poses'
+    /// uncertainty included; with anchors the frame's own too, with a frame fixed after the
+    /// fit relative to that frame, [`fix_frame_uncertainty`]): (id, position σ per axis in
+    /// mm, the largest gain row's σ relative to the row). `None` for a sensor not fitted or
+    /// without one.
     pub fn sensor_uncertainties(&self) -> Vec<(u32, Option<SensorUncertainty>)> {
         self.result
             .sensors
@@ -290,8 +292,11 @@ impl FreehandFit {
                 known.len(),
                 match self.fix {
                     FrameFix::InFit { .. } => "the frame's own uncertainty included",
-                    // The covariance is the fit's before the transform: the freedom of the
-                    // frame the poses' weak prior leaves is in it.
+                    // The frame's freedom is taken out ([`fix_frame_uncertainty`]) when the
+                    // fit gave the sensors' joint covariance; without it, it is in them.
+                    FrameFix::Transform(_) if self.result.sensor_covariance.is_some() => {
+                        "relative to the frame as fixed, its own freedom taken out"
+                    }
                     FrameFix::Transform(_) => {
                         "with the frame free, as the fit had it before the transform fixed it"
                     }
@@ -522,6 +527,8 @@ pub fn calibrate_freehand(
             estimate_placement: false,
             estimate_magnet_axis: false,
             max_iterations: options.max_iterations,
+            // The frame's freedom is taken out of the sensors' uncertainty after the fit.
+            joint_sensor_covariance: true,
             ..BundleOptions::default()
         },
         ..FitOptions::default()
@@ -624,6 +631,8 @@ pub fn calibrate_freehand(
             rigid(&from, &to)
         };
         apply_frame(&mut result, rig, &transform);
+        let reference: Vec<bool> = result.sensors.iter().map(|s| s.fitted).collect();
+        fix_frame_uncertainty(&mut result, &reference, with_scale);
         FrameFix::Transform(transform)
     };
     let used: Vec<MagnetPose> = located.iter().flatten().copied().collect();
@@ -695,7 +704,8 @@ fn umeyama(from: &[Vector3<f64>], to: &[Vector3<f64>], with_scale: bool) -> Fram
 
 /// Puts a fit into the frame of `t`: positions x ↦ s R x + t, directions turned by R, gains
 /// G ↦ s³ G Rᵀ (the field at the moved sensor of the moved magnet is R B / s³), the
-/// uncertainties turned with them (their covariances taken as diagonal).
+/// uncertainties turned with them: the joint covariance when the fit has it (exactly, and each
+/// sensor's σ from it), else each σ with its covariance taken as diagonal.
 pub fn apply_frame(result: &mut CalibrationResult, rig: &Rig, t: &FrameTransform) {
     let r = t.rotation;
     let s3 = t.scale.powi(3);
@@ -721,6 +731,114 @@ pub fn apply_frame(result: &mut CalibrationResult, rig: &Rig, t: &FrameTransform
     for p in &mut result.refined_poses {
         p.pose = MagnetPose::new(t.apply(&p.pose.position_m), r * p.pose.direction);
     }
+    if let Some(cov) = &mut result.sensor_covariance {
+        // Per sensor the parameters map by J = diag(s R, s³ R, s³ R, s³ R) (a gain row g ↦
+        // s³ R g); the covariance by J C Jᵀ.
+        let n = cov.matrix.nrows();
+        let mut j = nalgebra::DMatrix::<f64>::zeros(n, n);
+        for b in 0..n / 12 {
+            for k in 0..4 {
+                let f = if k == 0 { t.scale } else { s3 };
+                j.fixed_view_mut::<3, 3>(12 * b + 3 * k, 12 * b + 3 * k)
+                    .copy_from(&(f * r));
+            }
+        }
+        cov.matrix = &j * &cov.matrix * j.transpose();
+        stds_from_covariance(result);
+    }
+}
+
+/// Each sensor's σ from the fit's joint covariance (the square roots of its diagonal).
+fn stds_from_covariance(result: &mut CalibrationResult) {
+    let Some(cov) = &result.sensor_covariance else {
+        return;
+    };
+    for (b, &index) in cov.sensors.iter().enumerate() {
+        let Some(sensor) = result.sensors.get_mut(index) else {
+            continue;
+        };
+        if let Some(std) = &mut sensor.std {
+            let sd = |i: usize| cov.matrix[(12 * b + i, 12 * b + i)].max(0.0).sqrt();
+            std.position_m = Vector3::from_fn(|i, _| sd(i));
+            std.gain_counts_per_tesla = Matrix3::from_fn(|r, c| sd(3 + 3 * r + c));
+        }
+    }
+}
+
+/// Takes the frame's freedom out of a fit's uncertainty (SPEC §6.2): after a fit whose frame
+/// was fixed by a similarity (`with_scale`; else a rigid motion) putting the sensors with
+/// `reference` true as near as it can to reference positions, each sensor's covariance is
+/// expressed relative to that frame. A change δp of the parameters moves the frame by
+/// δθ = −K δp (the least-squares similarity that refits the reference sensors), so the
+/// parameters in the fixed frame change by P δp with P = I − G K (G: the similarity's motion
+/// of every parameter, K: its fit from the reference positions), and their covariance is
+/// P C Pᵀ: the directions that move the whole array are gone, what is left is how well each
+/// sensor is known in this frame. P G = 0 and the projections compose (K G = I), so fixing
+/// the frame again from other references replaces the first. Nothing happens without the
+/// joint covariance or with fewer than 3 reference sensors.
+pub fn fix_frame_uncertainty(result: &mut CalibrationResult, reference: &[bool], with_scale: bool) {
+    let Some(cov) = &result.sensor_covariance else {
+        return;
+    };
+    let blocks = cov.sensors.len();
+    let n = 12 * blocks;
+    let k = if with_scale { 7 } else { 6 };
+    // G: per sensor, its parameters' motion under each generator (3 shifts, 3 turns, scale).
+    let mut g = nalgebra::DMatrix::<f64>::zeros(n, k);
+    let mut m = nalgebra::DMatrix::<f64>::zeros(k, k);
+    let mut used = 0;
+    for (b, &index) in cov.sensors.iter().enumerate() {
+        let Some(sensor) = result.sensors.get(index) else {
+            return;
+        };
+        let x = sensor.position_m;
+        let gain = sensor.gain_counts_per_tesla;
+        for axis in 0..3 {
+            let e = Vector3::ith(axis, 1.0);
+            g.fixed_view_mut::<3, 1>(12 * b, axis).copy_from(&e);
+            g.fixed_view_mut::<3, 1>(12 * b, 3 + axis)
+                .copy_from(&e.cross(&x));
+            for row in 0..3 {
+                let gr = gain.row(row).transpose();
+                g.fixed_view_mut::<3, 1>(12 * b + 3 + 3 * row, 3 + axis)
+                    .copy_from(&e.cross(&gr));
+            }
+        }
+        if with_scale {
+            g.fixed_view_mut::<3, 1>(12 * b, 6).copy_from(&x);
+            for row in 0..3 {
+                let gr = gain.row(row).transpose();
+                g.fixed_view_mut::<3, 1>(12 * b + 3 + 3 * row, 6)
+                    .copy_from(&(3.0 * gr));
+            }
+        }
+        if reference.get(index).copied().unwrap_or(false) {
+            let a = g.view((12 * b, 0), (3, k));
+            m += a.transpose() * a;
+            used += 1;
+        }
+    }
+    if used < 3 {
+        return;
+    }
+    let Some(m_inv) = m.try_inverse() else {
+        return;
+    };
+    // K = M⁻¹ Σ_reference A_bᵀ S_b (S_b: block b's position rows).
+    let mut kmat = nalgebra::DMatrix::<f64>::zeros(k, n);
+    for (b, &index) in cov.sensors.iter().enumerate() {
+        if reference.get(index).copied().unwrap_or(false) {
+            let a = g.view((12 * b, 0), (3, k)).into_owned();
+            kmat.view_mut((0, 12 * b), (k, 3))
+                .copy_from(&(&m_inv * a.transpose()));
+        }
+    }
+    let p = nalgebra::DMatrix::<f64>::identity(n, n) - &g * &kmat;
+    let projected = &p * &cov.matrix * p.transpose();
+    if let Some(cov) = &mut result.sensor_covariance {
+        cov.matrix = projected;
+    }
+    stds_from_covariance(result);
 }
 
 fn spread_of(poses: &[MagnetPose]) -> PoseSpread {

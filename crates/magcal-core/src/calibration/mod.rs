@@ -945,6 +945,20 @@ pub struct CalibrationResult {
     /// Refits of the per-orientation model ([`BundleOptions::per_orientation_axis`]); 0: the
     /// tilt was shared by every mount.
     pub per_orientation_rounds: usize,
+    /// The fitted sensors' joint covariance, when the bundle adjustment was asked for it
+    /// ([`BundleOptions::joint_sensor_covariance`]).
+    pub sensor_covariance: Option<SensorCovariance>,
+}
+
+/// The fitted sensors' joint covariance, the poses marginalised (the bundle adjustment's, in
+/// the frame it fitted in).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SensorCovariance {
+    /// Rig index of each block's sensor, in block order.
+    pub sensors: Vec<usize>,
+    /// 12 rows and columns per sensor: its position x, y, z (m), then its gain matrix row by
+    /// row (counts per tesla).
+    pub matrix: nalgebra::DMatrix<f64>,
 }
 
 impl CalibrationResult {
@@ -1306,6 +1320,10 @@ fn fit_problems(
                 outcome.exclusions,
             );
             result.moment_am2 = outcome.moment_am2;
+            result.sensor_covariance = outcome.sensor_covariance.map(|matrix| SensorCovariance {
+                sensors: outcome.fits.iter().map(|f| f.index).collect(),
+                matrix,
+            });
             result.refined_poses = outcome.poses;
             result.robust = Some(outcome.report);
             result.orientation_tilts = mounts::tilts_of(input, &result);
@@ -1396,6 +1414,7 @@ pub(crate) fn assemble(
         offsets: None,
         orientation_tilts: Vec::new(),
         per_orientation_rounds: 0,
+        sensor_covariance: None,
     }
 }
 

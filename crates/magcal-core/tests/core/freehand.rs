@@ -323,6 +323,94 @@ fn anchors_hold_the_frame_inside_the_fit() {
     );
 }
 
+/// A freehand fit's per-sensor σ is how well each sensor is known in the frame the fit fixed
+/// (the nominal layout), not the frame's own freedom: a bundle made by it checks a new,
+/// unchanged recording of the same array (another path) as unchanged for most sensors, and
+/// names a sensor moved 3 mm.
+#[test]
+fn a_freehand_bundle_checks_a_new_recording_sensor_by_sensor() {
+    let rig = cylinder_rig();
+    let seed = 6;
+    let config = SimConfig {
+        seed,
+        ..SimConfig::default()
+    };
+    let record = |path_seed: u64, change: Option<&dyn Fn(&mut Truth)>| {
+        let settings = FreehandSettings {
+            duration_s: 60.0,
+            ..FreehandSettings::default()
+        };
+        let path = FreehandPath::random(&rig.working_volume(&[]).0, path_seed, HAND_FREQUENCY_HZ);
+        simulate_freehand(&rig, &config, &settings, 50, &path, change)
+            .unwrap()
+            .captures
+    };
+    let calibration = record(1, None);
+    let fit = calibrate_freehand(&rig, &calibration, &FreehandOptions::default()).unwrap();
+    assert!(matches!(fit.fix, FrameFix::Transform(_)));
+    // Each σ is the joint covariance's diagonal, in the fixed frame.
+    let cov = fit.result.sensor_covariance.as_ref().unwrap();
+    for (b, &i) in cov.sensors.iter().enumerate() {
+        let std = fit.result.sensors[i].std.unwrap();
+        for a in 0..3 {
+            let want = cov.matrix[(12 * b + a, 12 * b + a)].sqrt();
+            assert!((std.position_m[a] - want).abs() <= 1e-12 + 1e-9 * want);
+        }
+    }
+    // 3 σ under the check's position tolerance (1.5 mm): the frame's freedom (the array
+    // shifted, turned or scaled as a whole, millimetres) is not in it.
+    let worst_mm = fit
+        .sensor_uncertainties()
+        .iter()
+        .filter_map(|(_, u)| u.map(|(p, _)| p.max()))
+        .fold(0.0, f64::max);
+    assert!(
+        3.0 * worst_mm < CheckOptions::default().position_tolerance_m * 1e3,
+        "largest position σ {worst_mm} mm\n{}",
+        fit.summary_lines().join("\n")
+    );
+    assert!(
+        fit.summary_lines()
+            .iter()
+            .any(|l| l.contains("relative to the frame as fixed")),
+        "{}",
+        fit.summary_lines().join("\n")
+    );
+    let bundle = CalibrationBundle::from_freehand_fit(&fit, &rig, &calibration).unwrap();
+    let options = CheckOptions::default();
+
+    let unchanged = record(2, None);
+    let report = check_against_bundle(&rig, &bundle, &unchanged, &options).unwrap();
+    let all: Vec<String> = report.sensors.iter().map(|s| s.describe()).collect();
+    let unchanged_count = report
+        .sensors
+        .iter()
+        .filter(|s| s.checked && s.verdict == Verdict::Unchanged)
+        .count();
+    assert!(
+        unchanged_count * 10 >= rig.sensor_count() * 9,
+        "{unchanged_count} unchanged: {}\n{}",
+        report.headline(),
+        all.join("\n")
+    );
+    assert!(report.changed_ids().is_empty(), "{}", report.headline());
+
+    let moved = |t: &mut Truth| t.sensors[9].position_m[2] += 0.003;
+    let report = check_against_bundle(&rig, &bundle, &record(3, Some(&moved)), &options).unwrap();
+    assert_eq!(
+        report.changed_ids(),
+        [rig.sensors[9].id],
+        "{}\n{}",
+        report.headline(),
+        report
+            .sensors
+            .iter()
+            .map(|s| s.describe())
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
+}
+
 /// A pose's own tolerance must be a positive number; the error names which pose.
 #[test]
 fn a_pose_tolerance_that_is_not_positive_is_refused() {
