@@ -4,9 +4,10 @@
 //! The recording is fitted as a freehand calibration (SPEC §6.2, every pose estimated with the
 //! sensors), its frames first located with the bundle and its frame the bundle's sensors: the
 //! similarity onto them is taken again from the sensors within the position tolerance, so a
-//! moved sensor does not pull the others. Every sensor is then compared with the bundle: the
-//! change in position, in each axis's gain and in each axis's direction, each with its 1 σ (the
-//! fit's and the bundle's in quadrature). A change is **changed** beyond its tolerance and
+//! moved sensor does not pull the others, and each sensor's uncertainty is taken relative to
+//! that frame. Every sensor is then compared with the bundle: the change in position, in each
+//! axis's gain and in each axis's direction, each with its 1 σ (the fit's and the bundle's in
+//! quadrature). A change is **changed** beyond its tolerance and
 //! beyond `sigmas` × its σ; **cannot tell** when the data cannot resolve the tolerance
 //! (`sigmas` × σ at or above it); else **unchanged**.
 
@@ -16,7 +17,7 @@ use crate::bundle::CalibrationBundle;
 use crate::calibration::ParameterStd;
 use crate::calibration::freehand::{
     FrameChoice, FreehandFit, FreehandFitError, FreehandOptions, apply_frame, calibrate_freehand,
-    similarity,
+    fix_frame_uncertainty, similarity,
 };
 use crate::captures::{Capture, CaptureSet};
 use crate::protocol::StepKind;
@@ -338,15 +339,23 @@ pub fn check_against_bundle(
     // The frame again from the sensors that kept their place: one moved sensor must not
     // pull the others (twice: the first pass names the moved ones).
     for _ in 0..2 {
-        let (from, to): (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = fit
+        let reference: Vec<bool> = fit
             .result
             .sensors
             .iter()
             .zip(&held)
             .zip(&bundle.sensors)
-            .filter(|((s, h), b)| {
+            .map(|((s, h), b)| {
                 s.fitted && b.fitted && (s.position_m - *h).norm() <= options.position_tolerance_m
             })
+            .collect();
+        let (from, to): (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = fit
+            .result
+            .sensors
+            .iter()
+            .zip(&held)
+            .zip(&reference)
+            .filter(|(_, r)| **r)
             .map(|((s, h), _)| (s.position_m, *h))
             .unzip();
         if from.len() < 3 {
@@ -354,6 +363,8 @@ pub fn check_against_bundle(
         }
         let t = similarity(&from, &to);
         apply_frame(&mut fit.result, rig, &t);
+        // Each sensor's σ relative to this frame (the sensors that kept their place).
+        fix_frame_uncertainty(&mut fit.result, &reference, true);
     }
     Ok(compare(bundle, &fit, frames, options))
 }

@@ -859,7 +859,157 @@ fn spread_of(poses: &[MagnetPose]) -> PoseSpread {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::Rotation3;
+    use nalgebra::{DMatrix, Rotation3};
+
+    /// A result of 6 sensors with `covariance` (12 per sensor) and unit σ placeholders.
+    fn result_with(covariance: DMatrix<f64>) -> CalibrationResult {
+        let sensors = (0..6)
+            .map(|i| {
+                let f = i as f64;
+                let gain = Matrix3::new(
+                    1.0 + 0.1 * f,
+                    0.02,
+                    -0.01 * f,
+                    0.03,
+                    0.9,
+                    0.05,
+                    0.01 * f,
+                    -0.04,
+                    1.1,
+                ) * 1e7;
+                crate::calibration::SensorCalibration {
+                    id: i + 1,
+                    position_m: Vector3::new(
+                        0.1 * (f * 1.3).cos(),
+                        0.1 * (f * 1.3).sin(),
+                        0.02 * f,
+                    ),
+                    k: Vector3::zeros(),
+                    m: Matrix3::identity(),
+                    gain_counts_per_tesla: gain,
+                    offset_counts: Vector3::zeros(),
+                    residual_rms_counts: 1.0,
+                    fitted: true,
+                    std: Some(ParameterStd {
+                        position_m: Vector3::repeat(1.0),
+                        gain_counts_per_tesla: Matrix3::repeat(1.0),
+                    }),
+                }
+            })
+            .collect();
+        CalibrationResult {
+            method: Method::Bundle,
+            moment_am2: 0.3,
+            sensors,
+            excluded_channels: Vec::new(),
+            exclusions: Vec::new(),
+            history: Vec::new(),
+            total_cost: 0.0,
+            residual_count: 0,
+            refined_poses: Vec::new(),
+            robust: None,
+            magnet: crate::magnet::MagnetShape::default(),
+            offsets: None,
+            orientation_tilts: Vec::new(),
+            per_orientation_rounds: 0,
+            sensor_covariance: Some(crate::calibration::SensorCovariance {
+                sensors: (0..6).collect(),
+                matrix: covariance,
+            }),
+        }
+    }
+
+    /// The similarity's motion of every parameter of `result` (72 × 7).
+    fn generators(result: &CalibrationResult) -> DMatrix<f64> {
+        let mut g = DMatrix::<f64>::zeros(72, 7);
+        for (b, s) in result.sensors.iter().enumerate() {
+            for axis in 0..3 {
+                let e = Vector3::ith(axis, 1.0);
+                g.fixed_view_mut::<3, 1>(12 * b, axis).copy_from(&e);
+                g.fixed_view_mut::<3, 1>(12 * b, 3 + axis)
+                    .copy_from(&e.cross(&s.position_m));
+                for row in 0..3 {
+                    let gr = s.gain_counts_per_tesla.row(row).transpose();
+                    g.fixed_view_mut::<3, 1>(12 * b + 3 + 3 * row, 3 + axis)
+                        .copy_from(&e.cross(&gr));
+                }
+            }
+            g.fixed_view_mut::<3, 1>(12 * b, 6).copy_from(&s.position_m);
+            for row in 0..3 {
+                let gr = s.gain_counts_per_tesla.row(row).transpose();
+                g.fixed_view_mut::<3, 1>(12 * b + 3 + 3 * row, 6)
+                    .copy_from(&(3.0 * gr));
+            }
+        }
+        g
+    }
+
+    /// However loosely the fit held its frame (the whole array's motions with any variance),
+    /// the σ after fixing the frame are the same; fixing it again from some sensors is the same
+    /// as fixing it from them at once; a rigid fix leaves the scale's freedom in.
+    #[test]
+    fn fixing_the_frame_takes_out_its_freedom_and_nothing_else() {
+        // A well-determined part: 1e-5 of each parameter's own size, correlated a little.
+        let base = result_with(DMatrix::zeros(72, 72));
+        let size: Vec<f64> = (0..72)
+            .map(|a| if a % 12 < 3 { 1e-4 } else { 1e4 })
+            .collect();
+        let shape = DMatrix::from_fn(72, 72, |a, b| {
+            let c = if a == b {
+                1.0
+            } else if a / 12 == b / 12 {
+                0.3
+            } else {
+                0.0
+            };
+            c * size[a] * size[b]
+        });
+        let g = generators(&base);
+        let mut gauge_var = DMatrix::<f64>::zeros(7, 7);
+        for (i, v) in [4e-6, 1e-6, 9e-6, 1e-4, 4e-4, 1e-4, 1e-4]
+            .iter()
+            .enumerate()
+        {
+            gauge_var[(i, i)] = *v;
+        }
+        let loose = &shape + &g * gauge_var * g.transpose();
+        let all = vec![true; 6];
+        let fixed = |cov: &DMatrix<f64>, reference: &[bool], with_scale: bool| {
+            let mut r = result_with(cov.clone());
+            fix_frame_uncertainty(&mut r, reference, with_scale);
+            r
+        };
+        let (tight, free) = (fixed(&shape, &all, true), fixed(&loose, &all, true));
+        let tight_cov = &tight.sensor_covariance.as_ref().unwrap().matrix;
+        let free_cov = &free.sensor_covariance.as_ref().unwrap().matrix;
+        let scale = tight_cov.norm();
+        assert!((tight_cov - free_cov).norm() < 1e-6 * scale);
+        // The σ come from it: millimetre-free (the gauge part alone is ~2 mm per axis).
+        for (a, b) in tight.sensors.iter().zip(&free.sensors) {
+            let (a, b) = (a.std.unwrap(), b.std.unwrap());
+            assert!((a.position_m - b.position_m).norm() < 1e-9);
+            assert!(b.position_m.max() < 2e-4, "{}", b.position_m);
+        }
+        // Unfixed, the gauge part is there.
+        let loose_std = (0..3).map(|a| loose[(a, a)].sqrt()).fold(0.0, f64::max);
+        assert!(loose_std > 1e-3, "{loose_std}");
+        // Fixing again from four sensors replaces the first fix.
+        let some = [true, true, false, true, true, false];
+        let again = fixed(free_cov, &some, true);
+        let once = fixed(&loose, &some, true);
+        let (again, once) = (
+            &again.sensor_covariance.as_ref().unwrap().matrix,
+            &once.sensor_covariance.as_ref().unwrap().matrix,
+        );
+        assert!((again - once).norm() < 1e-6 * once.norm());
+        // A rigid fix leaves the scale's share of the loose fit in.
+        let rigid_fix = fixed(&loose, &all, false);
+        let rigid_cov = &rigid_fix.sensor_covariance.as_ref().unwrap().matrix;
+        assert!((rigid_cov - tight_cov).norm() > 1e-3 * scale);
+        // Fewer than 3 reference sensors: nothing is changed.
+        let two = fixed(&loose, &[true, true, false, false, false, false], true);
+        assert_eq!(&two.sensor_covariance.unwrap().matrix, &loose);
+    }
 
     #[test]
     fn similarity_recovers_a_known_transform() {
