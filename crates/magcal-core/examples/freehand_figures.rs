@@ -88,6 +88,8 @@ fn platform(rig: &Rig, seed: u64, tests: usize) -> (CalibrationBundle, ArrayMode
 struct Figure {
     in_frame_mm: f64,
     aligned_mm: f64,
+    /// Aligned by a similarity (the scale free too).
+    aligned_scaled_mm: f64,
 }
 
 fn figure(rig: &Rig, model: &ArrayModel, captures: &CaptureSet) -> Figure {
@@ -103,6 +105,11 @@ fn figure(rig: &Rig, model: &ArrayModel, captures: &CaptureSet) -> Figure {
     Figure {
         in_frame_mm: e.summary.mean_position_3d_mm,
         aligned_mm: e.aligned().expect("aligned").summary.mean_position_3d_mm,
+        aligned_scaled_mm: e
+            .aligned_with_scale()
+            .expect("aligned")
+            .summary
+            .mean_position_3d_mm,
     }
 }
 
@@ -219,10 +226,11 @@ fn main() {
     println!(
         "# calibration: 2-minute freehand vs the platform protocol (paper, 99 poses, bundle), \
          mean 3-D error on the platform run's 60 held-out poses, mm: in the model's own frame / \
-         aligned (one rigid motion); ratio to the platform's same figure (target ≤ 2)"
+         aligned by one rigid motion / aligned by a similarity; ratio to the platform's same \
+         figure (target ≤ 2)"
     );
-    // Per row name: (in-frame ratios, aligned ratios) over the arrays.
-    let mut ratios: Vec<(String, Vec<f64>, Vec<f64>)> = Vec::new();
+    // Per row name: its ratios over the arrays (in its frame, aligned, aligned with scale).
+    let mut ratios: Vec<(String, [Vec<f64>; 3])> = Vec::new();
     for seed in 1..=calib_arrays as u64 {
         let (_, platform_model, platform_captures) = platform(&rig, seed, 60);
         let (captures, kept) = freehand(&rig, seed, 120.0, 60, None);
@@ -374,21 +382,26 @@ fn main() {
         for (i, (name, model, note)) in rows.iter().enumerate() {
             let f = figure(&rig, model, &platform_captures);
             let b = *base.get_or_insert(f);
-            let (r_in, r_al) = (f.in_frame_mm / b.in_frame_mm, f.aligned_mm / b.aligned_mm);
+            let r = [
+                f.in_frame_mm / b.in_frame_mm,
+                f.aligned_mm / b.aligned_mm,
+                f.aligned_scaled_mm / b.aligned_scaled_mm,
+            ];
             println!(
-                "  {name:<66} {:7.3} / {:6.3} mm   ratio {r_in:6.2} / {r_al:5.2}   {note}",
-                f.in_frame_mm, f.aligned_mm
+                "  {name:<66} {:6.3} / {:6.3} / {:6.3} mm   ratio {:6.2} / {:6.2} / {:5.2}   {note}",
+                f.in_frame_mm, f.aligned_mm, f.aligned_scaled_mm, r[0], r[1], r[2]
             );
             if ratios.len() <= i {
-                ratios.push((name.clone(), Vec::new(), Vec::new()));
+                ratios.push((name.clone(), Default::default()));
             }
-            ratios[i].1.push(r_in);
-            ratios[i].2.push(r_al);
+            for (all, r) in ratios[i].1.iter_mut().zip(r) {
+                all.push(r);
+            }
         }
     }
     println!(
-        "\n# over {calib_arrays} arrays: ratio to the platform, range in its own frame / range \
-         aligned (target ≤ 2)"
+        "\n# over {calib_arrays} arrays: ratio to the platform's same figure, range: in its own \
+         frame / aligned rigidly / aligned with scale (target ≤ 2)"
     );
     let range = |v: &[f64]| {
         (
@@ -396,16 +409,23 @@ fn main() {
             v.iter().copied().fold(0.0, f64::max),
         )
     };
-    for (name, r_in, r_al) in &ratios[1..] {
-        let ((a, b), (c, d)) = (range(r_in), range(r_al));
+    for (name, r) in &ratios[1..] {
+        let [(a, b), (c, d), (e, f)] = [range(&r[0]), range(&r[1]), range(&r[2])];
+        let met: Vec<&str> = [
+            (b, "in its frame"),
+            (d, "aligned"),
+            (f, "aligned with scale"),
+        ]
+        .iter()
+        .filter(|(worst, _)| *worst <= 2.0)
+        .map(|(_, what)| *what)
+        .collect();
         println!(
-            "  {name:<66} {a:6.2}–{b:6.2} / {c:5.2}–{d:5.2}   {}",
-            if d <= 2.0 && b <= 2.0 {
-                "met in both"
-            } else if d <= 2.0 {
-                "met aligned"
+            "  {name:<66} {a:5.2}–{b:6.2} / {c:5.2}–{d:6.2} / {e:5.2}–{f:5.2}   met: {}",
+            if met.is_empty() {
+                "none".to_string()
             } else {
-                "missed"
+                met.join(", ")
             }
         );
     }

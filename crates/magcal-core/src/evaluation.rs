@@ -380,8 +380,8 @@ pub struct ModelEvaluation {
 /// error, apart from where its frame sits.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AlignedEvaluation {
-    /// The rigid motion (least squares over the positions) taking the fixes onto the nominal
-    /// poses: how far the model's frame sits from the poses' frame.
+    /// The rigid motion (or similarity) nearest (least squares over the positions) to taking
+    /// the fixes onto the nominal poses: how far the model's frame sits from the poses' frame.
     pub nominal_from_fix: crate::calibration::freehand::FrameTransform,
     /// Every point with its fix moved by `nominal_from_fix` (position moved, direction turned).
     pub points: Vec<PointError>,
@@ -393,6 +393,17 @@ impl ModelEvaluation {
     /// fixes on the nominal poses ([`AlignedEvaluation`]). Fewer than 3 points, or all on one
     /// line (the turn about it is unknown), is an error.
     pub fn aligned(&self) -> Result<AlignedEvaluation, EvaluationError> {
+        self.aligned_by(false)
+    }
+
+    /// [`ModelEvaluation::aligned`] by a similarity (the scale free too): the figure for a
+    /// model whose scale nothing in its data fixed (a freehand fit with free gains, SPEC §6.2),
+    /// the monocular SLAM literature's Sim(3) alignment.
+    pub fn aligned_with_scale(&self) -> Result<AlignedEvaluation, EvaluationError> {
+        self.aligned_by(true)
+    }
+
+    fn aligned_by(&self, with_scale: bool) -> Result<AlignedEvaluation, EvaluationError> {
         let from: Vec<Vector3<f64>> = self.points.iter().map(|p| p.fix.pose.position_m).collect();
         let to: Vec<Vector3<f64>> = self.points.iter().map(|p| p.nominal.position_m).collect();
         let too_few = EvaluationError::TooFewToAlign {
@@ -401,7 +412,11 @@ impl ModelEvaluation {
         if from.len() < 3 || !spans_a_plane(&to) {
             return Err(too_few);
         }
-        let t = crate::calibration::freehand::rigid(&from, &to);
+        let t = if with_scale {
+            crate::calibration::freehand::similarity(&from, &to)
+        } else {
+            crate::calibration::freehand::rigid(&from, &to)
+        };
         let points: Vec<PointError> = self
             .points
             .iter()
@@ -1335,6 +1350,37 @@ mod tests {
         assert!(
             (undone - unmoved_turn).norm() < 1e-6,
             "{undone} vs {unmoved_turn}"
+        );
+        // Moved by a similarity (scale 1.01 too): rigidly aligned the scale's error is left,
+        // aligned with the scale it is the unmoved model's similarity-aligned error.
+        let scaled = crate::calibration::freehand::FrameTransform {
+            scale: 1.01,
+            ..motion
+        };
+        let mut scaled_model = truth.clone();
+        for s in &mut scaled_model.sensors {
+            s.position_m = scaled.apply(&s.position_m);
+            s.gain_counts_per_tesla *= 1.01f64.powi(3) * rotation.transpose();
+        }
+        let scaled_eval =
+            evaluate_model("scaled", &scaled_model, &captures, &tests, &options).unwrap();
+        let rigidly = scaled_eval.aligned().unwrap().summary.mean_position_3d_mm;
+        let with_scale = scaled_eval.aligned_with_scale().unwrap();
+        let unmoved_with_scale = unmoved.aligned_with_scale().unwrap();
+        assert!(rigidly > 0.3, "{rigidly} mm");
+        assert!(
+            (with_scale.summary.mean_position_3d_mm
+                - unmoved_with_scale.summary.mean_position_3d_mm)
+                .abs()
+                < 1e-3,
+            "{:?} vs {:?}",
+            with_scale.summary,
+            unmoved_with_scale.summary
+        );
+        assert!(
+            (with_scale.nominal_from_fix.scale * 1.01 - unmoved_with_scale.nominal_from_fix.scale)
+                .abs()
+                < 1e-6
         );
         // Too few points to align is said.
         let mut two = unmoved.clone();
