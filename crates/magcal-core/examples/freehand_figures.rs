@@ -191,6 +191,24 @@ fn with_anchors(
     (placed, exact, actual_poses)
 }
 
+/// The frame fixed after the fit instead of inside it: the anchors of `anchored` located with
+/// `model` (the fit in its own frame), then the similarity that puts them where they were
+/// logged applied to the model.
+fn anchors_after(rig: &Rig, model: &ArrayModel, anchored: &CaptureSet) -> ArrayModel {
+    let rows = set_captures(anchored, EvaluationSet::CalibrationPoses);
+    let e = evaluate_model(
+        "fit",
+        model,
+        anchored,
+        &rows,
+        &EvaluateOptions::for_rig(rig),
+    )
+    .expect("anchors located");
+    let from: Vec<Vector3<f64>> = e.points.iter().map(|p| p.fix.pose.position_m).collect();
+    let to: Vec<Vector3<f64>> = e.points.iter().map(|p| p.nominal.position_m).collect();
+    moved(model, &similarity(&from, &to))
+}
+
 fn anchored(rig: &Rig, captures: &CaptureSet, options: FreehandOptions) -> ArrayModel {
     calibrate_freehand(
         rig,
@@ -342,6 +360,16 @@ fn main() {
                 anchored(&rig, &exact, options.clone()),
                 String::new(),
             ));
+            rows.push((
+                format!("{n} anchors: frame after the fit, placed"),
+                anchors_after(&rig, &raw, &placed),
+                String::new(),
+            ));
+            rows.push((
+                format!("{n} anchors: frame after the fit, logged exactly"),
+                anchors_after(&rig, &raw, &exact),
+                String::new(),
+            ));
             if n == 3 {
                 // Is the exact anchors' figure the fit's convergence or the anchors'
                 // tolerance? The same with 4× the iterations, and with a tolerance of 10 µm.
@@ -357,6 +385,26 @@ fn main() {
                     ),
                     String::new(),
                 ));
+                for (what, position_m, angle_rad) in [
+                    ("0.01 mm, 0.5°", 1e-5, 0.5f64.to_radians()),
+                    ("0.5 mm, 0.01°", 0.5e-3, 0.01f64.to_radians()),
+                ] {
+                    rows.push((
+                        format!("{n} anchors: logged exactly, tolerance {what}"),
+                        anchored(
+                            &rig,
+                            &exact,
+                            FreehandOptions {
+                                anchor_tolerance: PoseTolerance {
+                                    position_m,
+                                    angle_rad,
+                                },
+                                ..options.clone()
+                            },
+                        ),
+                        String::new(),
+                    ));
+                }
                 rows.push((
                     format!("{n} anchors: logged exactly, tolerance 0.01 mm, 0.01°"),
                     anchored(
