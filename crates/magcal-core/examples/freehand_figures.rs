@@ -423,8 +423,33 @@ fn main() {
             }
         }
         println!(
-            "\nseed {seed}: {kept} kept frames; {}",
-            fit.frame_description()
+            "\nseed {seed}: {kept} kept frames; {}; {}",
+            fit.frame_description(),
+            fit.summary_lines()
+                .iter()
+                .find(|l| l.starts_with("uncertainty"))
+                .map_or("", String::as_str)
+        );
+        // Are the σ honest? The fit put on the true sensors by the similarity (the frame fixed
+        // from the same sensors with the same weights as the nominal layout's, so the same
+        // projection): each position error over its σ, rms over the sensors and axes.
+        let onto_truth = similarity(&positions(&fit_model), &positions(&truth));
+        let z: Vec<f64> = fit
+            .result
+            .sensors
+            .iter()
+            .zip(&truth.sensors)
+            .filter_map(|(s, t)| {
+                let std = s.std?;
+                let e = onto_truth.apply(&s.position_m) - t.position_m;
+                Some((0..3).map(move |a| e[a] / std.position_m[a]))
+            })
+            .flatten()
+            .collect();
+        let z_rms = (z.iter().map(|v| v * v).sum::<f64>() / z.len().max(1) as f64).sqrt();
+        println!(
+            "  sensor positions against the true ones (similarity onto them) over their σ: rms {z_rms:.2} ({} values; 1: σ honest)",
+            z.len()
         );
         let mut base: Option<Figure> = None;
         for (i, (name, model, note)) in rows.iter().enumerate() {
