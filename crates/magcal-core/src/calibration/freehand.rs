@@ -734,16 +734,18 @@ pub fn apply_frame(result: &mut CalibrationResult, rig: &Rig, t: &FrameTransform
     if let Some(cov) = &mut result.sensor_covariance {
         // Per sensor the parameters map by J = diag(s R, s³ R, s³ R, s³ R) (a gain row g ↦
         // s³ R g); the covariance by J C Jᵀ.
-        let n = cov.matrix.nrows();
-        let mut j = nalgebra::DMatrix::<f64>::zeros(n, n);
-        for b in 0..n / 12 {
-            for k in 0..4 {
-                let f = if k == 0 { t.scale } else { s3 };
-                j.fixed_view_mut::<3, 3>(12 * b + 3 * k, 12 * b + 3 * k)
-                    .copy_from(&(f * r));
+        // J is block diagonal in 3 × 3 blocks f R: each 3 × 3 block of C becomes f_i f_j R C Rᵀ.
+        let blocks = cov.matrix.nrows() / 3;
+        let factor = |i: usize| if i % 4 == 0 { t.scale } else { s3 };
+        for i in 0..blocks {
+            for j in 0..blocks {
+                let block = Matrix3::from(cov.matrix.fixed_view::<3, 3>(3 * i, 3 * j));
+                let turned = factor(i) * factor(j) * r * block * r.transpose();
+                cov.matrix
+                    .fixed_view_mut::<3, 3>(3 * i, 3 * j)
+                    .copy_from(&turned);
             }
         }
-        cov.matrix = &j * &cov.matrix * j.transpose();
         stds_from_covariance(result);
     }
 }
@@ -833,8 +835,12 @@ pub fn fix_frame_uncertainty(result: &mut CalibrationResult, reference: &[bool],
                 .copy_from(&(&m_inv * a.transpose()));
         }
     }
-    let p = nalgebra::DMatrix::<f64>::identity(n, n) - &g * &kmat;
-    let projected = &p * &cov.matrix * p.transpose();
+    // P C Pᵀ with P = I − G K, by its rank-k parts (no n × n product):
+    // C − G (K C) − (K C)ᵀ Gᵀ + G (K C Kᵀ) Gᵀ.
+    let kc = &kmat * &cov.matrix;
+    let kckt = &kc * kmat.transpose();
+    let g_kc = &g * &kc;
+    let projected = &cov.matrix - &g_kc - g_kc.transpose() + &g * kckt * g.transpose();
     if let Some(cov) = &mut result.sensor_covariance {
         cov.matrix = projected;
     }
@@ -942,6 +948,40 @@ mod tests {
             }
         }
         g
+    }
+
+    /// A similarity turns the joint covariance as J C Jᵀ, J = diag(s R, s³ R, s³ R, s³ R) per
+    /// sensor, and each σ is then its diagonal's root.
+    #[test]
+    fn a_frame_turns_the_joint_covariance() {
+        let a = DMatrix::from_fn(72, 72, |i, j| ((i * 7 + j * 3) % 11) as f64 - 5.0);
+        let c = &a * a.transpose();
+        let mut result = result_with(c.clone());
+        let t = FrameTransform {
+            rotation: *Rotation3::from_euler_angles(0.3, -0.2, 0.5).matrix(),
+            translation_m: Vector3::new(0.01, 0.02, -0.03),
+            scale: 1.1,
+            residual_rms_m: 0.0,
+            points: 6,
+        };
+        apply_frame(&mut result, &Rig::default_rig(), &t);
+        let mut j = DMatrix::<f64>::zeros(72, 72);
+        for b in 0..6 {
+            for k in 0..4 {
+                let f = if k == 0 { 1.1 } else { 1.1f64.powi(3) };
+                j.fixed_view_mut::<3, 3>(12 * b + 3 * k, 12 * b + 3 * k)
+                    .copy_from(&(f * t.rotation));
+            }
+        }
+        let want = &j * c * j.transpose();
+        let got = &result.sensor_covariance.as_ref().unwrap().matrix;
+        assert!((got - &want).norm() < 1e-9 * want.norm());
+        let std = result.sensors[4].std.unwrap();
+        assert!((std.position_m.y - want[(49, 49)].sqrt()).abs() < 1e-9 * std.position_m.y);
+        assert!(
+            (std.gain_counts_per_tesla[(2, 1)] - want[(48 + 3 + 7, 48 + 3 + 7)].sqrt()).abs()
+                < 1e-9 * std.gain_counts_per_tesla[(2, 1)]
+        );
     }
 
     /// However loosely the fit held its frame (the whole array's motions with any variance),
