@@ -736,7 +736,7 @@ pub fn apply_frame(result: &mut CalibrationResult, rig: &Rig, t: &FrameTransform
         // s³ R g); the covariance by J C Jᵀ.
         // J is block diagonal in 3 × 3 blocks f R: each 3 × 3 block of C becomes f_i f_j R C Rᵀ.
         let blocks = cov.matrix.nrows() / 3;
-        let factor = |i: usize| if i % 4 == 0 { t.scale } else { s3 };
+        let factor = |i: usize| if i.is_multiple_of(4) { t.scale } else { s3 };
         for i in 0..blocks {
             for j in 0..blocks {
                 let block = Matrix3::from(cov.matrix.fixed_view::<3, 3>(3 * i, 3 * j));
