@@ -228,9 +228,11 @@ impl FreehandFit {
         }
     }
 
-    /// Each fitted sensor's 1 σ, from the bundle adjustment's covariance (the poses' and, for
-    /// anchors, the frame's uncertainty included): (id, position σ per axis in mm, the largest
-    /// gain row's σ relative to the row). `None` for a sensor not fitted or without one.
+    /// Each fitted sensor's 1 σ, from the bundle adjustment's covariance (the poses'
+    /// uncertainty included; with anchors the frame's own too, with a frame fixed after the
+    /// fit relative to that frame, [`fix_frame_uncertainty`]): (id, position σ per axis in
+    /// mm, the largest gain row's σ relative to the row). `None` for a sensor not fitted or
+    /// without one.
     pub fn sensor_uncertainties(&self) -> Vec<(u32, Option<SensorUncertainty>)> {
         self.result
             .sensors
@@ -298,8 +300,11 @@ impl FreehandFit {
                 known.len(),
                 match self.fix {
                     FrameFix::InFit { .. } => "the frame's own uncertainty included",
-                    // The covariance is the fit's before the transform: the freedom of the
-                    // frame the poses' weak prior leaves is in it.
+                    // The frame's freedom is taken out ([`fix_frame_uncertainty`]) when the
+                    // fit gave the sensors' joint covariance; without it, it is in them.
+                    FrameFix::Transform(_) if self.result.sensor_covariance.is_some() => {
+                        "relative to the frame as fixed, its own freedom taken out"
+                    }
                     FrameFix::Transform(_) => {
                         "with the frame free, as the fit had it before the transform fixed it"
                     }
@@ -557,6 +562,8 @@ pub fn calibrate_freehand(
             estimate_placement: false,
             estimate_magnet_axis: false,
             max_iterations: options.max_iterations,
+            // The frame's freedom is taken out of the sensors' uncertainty after the fit.
+            joint_sensor_covariance: true,
             ..BundleOptions::default()
         },
         ..FitOptions::default()
@@ -659,6 +666,8 @@ pub fn calibrate_freehand(
             rigid(&from, &to)
         };
         apply_frame(&mut result, rig, &transform);
+        let reference: Vec<bool> = result.sensors.iter().map(|s| s.fitted).collect();
+        fix_frame_uncertainty(&mut result, &reference, with_scale);
         FrameFix::Transform(transform)
     };
     let used: Vec<MagnetPose> = located.iter().flatten().copied().collect();
@@ -731,7 +740,8 @@ fn umeyama(from: &[Vector3<f64>], to: &[Vector3<f64>], with_scale: bool) -> Fram
 
 /// Puts a fit into the frame of `t`: positions x ↦ s R x + t, directions turned by R, gains
 /// G ↦ s³ G Rᵀ (the field at the moved sensor of the moved magnet is R B / s³), the
-/// uncertainties turned with them (their covariances taken as diagonal).
+/// uncertainties turned with them: the joint covariance when the fit has it (exactly, and each
+/// sensor's σ from it), else each σ with its covariance taken as diagonal.
 pub fn apply_frame(result: &mut CalibrationResult, rig: &Rig, t: &FrameTransform) {
     let r = t.rotation;
     let s3 = t.scale.powi(3);
@@ -757,6 +767,120 @@ pub fn apply_frame(result: &mut CalibrationResult, rig: &Rig, t: &FrameTransform
     for p in &mut result.refined_poses {
         p.pose = MagnetPose::new(t.apply(&p.pose.position_m), r * p.pose.direction);
     }
+    if let Some(cov) = &mut result.sensor_covariance {
+        // Per sensor the parameters map by J = diag(s R, s³ R, s³ R, s³ R) (a gain row g ↦
+        // s³ R g); the covariance by J C Jᵀ.
+        // J is block diagonal in 3 × 3 blocks f R: each 3 × 3 block of C becomes f_i f_j R C Rᵀ.
+        let blocks = cov.matrix.nrows() / 3;
+        let factor = |i: usize| if i.is_multiple_of(4) { t.scale } else { s3 };
+        for i in 0..blocks {
+            for j in 0..blocks {
+                let block = Matrix3::from(cov.matrix.fixed_view::<3, 3>(3 * i, 3 * j));
+                let turned = factor(i) * factor(j) * r * block * r.transpose();
+                cov.matrix
+                    .fixed_view_mut::<3, 3>(3 * i, 3 * j)
+                    .copy_from(&turned);
+            }
+        }
+        stds_from_covariance(result);
+    }
+}
+
+/// Each sensor's σ from the fit's joint covariance (the square roots of its diagonal).
+fn stds_from_covariance(result: &mut CalibrationResult) {
+    let Some(cov) = &result.sensor_covariance else {
+        return;
+    };
+    for (b, &index) in cov.sensors.iter().enumerate() {
+        let Some(sensor) = result.sensors.get_mut(index) else {
+            continue;
+        };
+        if let Some(std) = &mut sensor.std {
+            let sd = |i: usize| cov.matrix[(12 * b + i, 12 * b + i)].max(0.0).sqrt();
+            std.position_m = Vector3::from_fn(|i, _| sd(i));
+            std.gain_counts_per_tesla = Matrix3::from_fn(|r, c| sd(3 + 3 * r + c));
+        }
+    }
+}
+
+/// Takes the frame's freedom out of a fit's uncertainty (SPEC §6.2): after a fit whose frame
+/// was fixed by a similarity (`with_scale`; else a rigid motion) putting the sensors with
+/// `reference` true as near as it can to reference positions, each sensor's covariance is
+/// expressed relative to that frame. A change δp of the parameters moves the frame by
+/// δθ = −K δp (the least-squares similarity that refits the reference sensors), so the
+/// parameters in the fixed frame change by P δp with P = I − G K (G: the similarity's motion
+/// of every parameter, K: its fit from the reference positions), and their covariance is
+/// P C Pᵀ: the directions that move the whole array are gone, what is left is how well each
+/// sensor is known in this frame. P G = 0 and the projections compose (K G = I), so fixing
+/// the frame again from other references replaces the first. Nothing happens without the
+/// joint covariance or with fewer than 3 reference sensors.
+pub fn fix_frame_uncertainty(result: &mut CalibrationResult, reference: &[bool], with_scale: bool) {
+    let Some(cov) = &result.sensor_covariance else {
+        return;
+    };
+    let blocks = cov.sensors.len();
+    let n = 12 * blocks;
+    let k = if with_scale { 7 } else { 6 };
+    // G: per sensor, its parameters' motion under each generator (3 shifts, 3 turns, scale).
+    let mut g = nalgebra::DMatrix::<f64>::zeros(n, k);
+    let mut m = nalgebra::DMatrix::<f64>::zeros(k, k);
+    let mut used = 0;
+    for (b, &index) in cov.sensors.iter().enumerate() {
+        let Some(sensor) = result.sensors.get(index) else {
+            return;
+        };
+        let x = sensor.position_m;
+        let gain = sensor.gain_counts_per_tesla;
+        for axis in 0..3 {
+            let e = Vector3::ith(axis, 1.0);
+            g.fixed_view_mut::<3, 1>(12 * b, axis).copy_from(&e);
+            g.fixed_view_mut::<3, 1>(12 * b, 3 + axis)
+                .copy_from(&e.cross(&x));
+            for row in 0..3 {
+                let gr = gain.row(row).transpose();
+                g.fixed_view_mut::<3, 1>(12 * b + 3 + 3 * row, 3 + axis)
+                    .copy_from(&e.cross(&gr));
+            }
+        }
+        if with_scale {
+            g.fixed_view_mut::<3, 1>(12 * b, 6).copy_from(&x);
+            for row in 0..3 {
+                let gr = gain.row(row).transpose();
+                g.fixed_view_mut::<3, 1>(12 * b + 3 + 3 * row, 6)
+                    .copy_from(&(3.0 * gr));
+            }
+        }
+        if reference.get(index).copied().unwrap_or(false) {
+            let a = g.view((12 * b, 0), (3, k));
+            m += a.transpose() * a;
+            used += 1;
+        }
+    }
+    if used < 3 {
+        return;
+    }
+    let Some(m_inv) = m.try_inverse() else {
+        return;
+    };
+    // K = M⁻¹ Σ_reference A_bᵀ S_b (S_b: block b's position rows).
+    let mut kmat = nalgebra::DMatrix::<f64>::zeros(k, n);
+    for (b, &index) in cov.sensors.iter().enumerate() {
+        if reference.get(index).copied().unwrap_or(false) {
+            let a = g.view((12 * b, 0), (3, k)).into_owned();
+            kmat.view_mut((0, 12 * b), (k, 3))
+                .copy_from(&(&m_inv * a.transpose()));
+        }
+    }
+    // P C Pᵀ with P = I − G K, by its rank-k parts (no n × n product):
+    // C − G (K C) − (K C)ᵀ Gᵀ + G (K C Kᵀ) Gᵀ.
+    let kc = &kmat * &cov.matrix;
+    let kckt = &kc * kmat.transpose();
+    let g_kc = &g * &kc;
+    let projected = &cov.matrix - &g_kc - g_kc.transpose() + &g * kckt * g.transpose();
+    if let Some(cov) = &mut result.sensor_covariance {
+        cov.matrix = projected;
+    }
+    stds_from_covariance(result);
 }
 
 fn spread_of(poses: &[MagnetPose]) -> PoseSpread {
@@ -777,7 +901,191 @@ fn spread_of(poses: &[MagnetPose]) -> PoseSpread {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::Rotation3;
+    use nalgebra::{DMatrix, Rotation3};
+
+    /// A result of 6 sensors with `covariance` (12 per sensor) and unit σ placeholders.
+    fn result_with(covariance: DMatrix<f64>) -> CalibrationResult {
+        let sensors = (0..6)
+            .map(|i| {
+                let f = i as f64;
+                let gain = Matrix3::new(
+                    1.0 + 0.1 * f,
+                    0.02,
+                    -0.01 * f,
+                    0.03,
+                    0.9,
+                    0.05,
+                    0.01 * f,
+                    -0.04,
+                    1.1,
+                ) * 1e7;
+                crate::calibration::SensorCalibration {
+                    id: i + 1,
+                    position_m: Vector3::new(
+                        0.1 * (f * 1.3).cos(),
+                        0.1 * (f * 1.3).sin(),
+                        0.02 * f,
+                    ),
+                    k: Vector3::zeros(),
+                    m: Matrix3::identity(),
+                    gain_counts_per_tesla: gain,
+                    offset_counts: Vector3::zeros(),
+                    residual_rms_counts: 1.0,
+                    fitted: true,
+                    std: Some(ParameterStd {
+                        position_m: Vector3::repeat(1.0),
+                        gain_counts_per_tesla: Matrix3::repeat(1.0),
+                    }),
+                }
+            })
+            .collect();
+        CalibrationResult {
+            method: Method::Bundle,
+            moment_am2: 0.3,
+            sensors,
+            excluded_channels: Vec::new(),
+            exclusions: Vec::new(),
+            history: Vec::new(),
+            total_cost: 0.0,
+            residual_count: 0,
+            refined_poses: Vec::new(),
+            robust: None,
+            magnet: crate::magnet::MagnetShape::default(),
+            offsets: None,
+            orientation_tilts: Vec::new(),
+            per_orientation_rounds: 0,
+            sensor_covariance: Some(crate::calibration::SensorCovariance {
+                sensors: (0..6).collect(),
+                matrix: covariance,
+            }),
+        }
+    }
+
+    /// The similarity's motion of every parameter of `result` (72 × 7).
+    fn generators(result: &CalibrationResult) -> DMatrix<f64> {
+        let mut g = DMatrix::<f64>::zeros(72, 7);
+        for (b, s) in result.sensors.iter().enumerate() {
+            for axis in 0..3 {
+                let e = Vector3::ith(axis, 1.0);
+                g.fixed_view_mut::<3, 1>(12 * b, axis).copy_from(&e);
+                g.fixed_view_mut::<3, 1>(12 * b, 3 + axis)
+                    .copy_from(&e.cross(&s.position_m));
+                for row in 0..3 {
+                    let gr = s.gain_counts_per_tesla.row(row).transpose();
+                    g.fixed_view_mut::<3, 1>(12 * b + 3 + 3 * row, 3 + axis)
+                        .copy_from(&e.cross(&gr));
+                }
+            }
+            g.fixed_view_mut::<3, 1>(12 * b, 6).copy_from(&s.position_m);
+            for row in 0..3 {
+                let gr = s.gain_counts_per_tesla.row(row).transpose();
+                g.fixed_view_mut::<3, 1>(12 * b + 3 + 3 * row, 6)
+                    .copy_from(&(3.0 * gr));
+            }
+        }
+        g
+    }
+
+    /// A similarity turns the joint covariance as J C Jᵀ, J = diag(s R, s³ R, s³ R, s³ R) per
+    /// sensor, and each σ is then its diagonal's root.
+    #[test]
+    fn a_frame_turns_the_joint_covariance() {
+        let a = DMatrix::from_fn(72, 72, |i, j| ((i * 7 + j * 3) % 11) as f64 - 5.0);
+        let c = &a * a.transpose();
+        let mut result = result_with(c.clone());
+        let t = FrameTransform {
+            rotation: *Rotation3::from_euler_angles(0.3, -0.2, 0.5).matrix(),
+            translation_m: Vector3::new(0.01, 0.02, -0.03),
+            scale: 1.1,
+            residual_rms_m: 0.0,
+            points: 6,
+        };
+        apply_frame(&mut result, &Rig::default_rig(), &t);
+        let mut j = DMatrix::<f64>::zeros(72, 72);
+        for b in 0..6 {
+            for k in 0..4 {
+                let f = if k == 0 { 1.1 } else { 1.1f64.powi(3) };
+                j.fixed_view_mut::<3, 3>(12 * b + 3 * k, 12 * b + 3 * k)
+                    .copy_from(&(f * t.rotation));
+            }
+        }
+        let want = &j * c * j.transpose();
+        let got = &result.sensor_covariance.as_ref().unwrap().matrix;
+        assert!((got - &want).norm() < 1e-9 * want.norm());
+        let std = result.sensors[4].std.unwrap();
+        assert!((std.position_m.y - want[(49, 49)].sqrt()).abs() < 1e-9 * std.position_m.y);
+        assert!(
+            (std.gain_counts_per_tesla[(2, 1)] - want[(48 + 3 + 7, 48 + 3 + 7)].sqrt()).abs()
+                < 1e-9 * std.gain_counts_per_tesla[(2, 1)]
+        );
+    }
+
+    /// However loosely the fit held its frame (the whole array's motions with any variance),
+    /// the σ after fixing the frame are the same; fixing it again from some sensors is the same
+    /// as fixing it from them at once; a rigid fix leaves the scale's freedom in.
+    #[test]
+    fn fixing_the_frame_takes_out_its_freedom_and_nothing_else() {
+        // A well-determined part: 1e-5 of each parameter's own size, correlated a little.
+        let base = result_with(DMatrix::zeros(72, 72));
+        let size: Vec<f64> = (0..72)
+            .map(|a| if a % 12 < 3 { 1e-4 } else { 1e4 })
+            .collect();
+        let shape = DMatrix::from_fn(72, 72, |a, b| {
+            let c = if a == b {
+                1.0
+            } else if a / 12 == b / 12 {
+                0.3
+            } else {
+                0.0
+            };
+            c * size[a] * size[b]
+        });
+        let g = generators(&base);
+        let mut gauge_var = DMatrix::<f64>::zeros(7, 7);
+        for (i, v) in [4e-6, 1e-6, 9e-6, 1e-4, 4e-4, 1e-4, 1e-4]
+            .iter()
+            .enumerate()
+        {
+            gauge_var[(i, i)] = *v;
+        }
+        let loose = &shape + &g * gauge_var * g.transpose();
+        let all = vec![true; 6];
+        let fixed = |cov: &DMatrix<f64>, reference: &[bool], with_scale: bool| {
+            let mut r = result_with(cov.clone());
+            fix_frame_uncertainty(&mut r, reference, with_scale);
+            r
+        };
+        let (tight, free) = (fixed(&shape, &all, true), fixed(&loose, &all, true));
+        let tight_cov = &tight.sensor_covariance.as_ref().unwrap().matrix;
+        let free_cov = &free.sensor_covariance.as_ref().unwrap().matrix;
+        let scale = tight_cov.norm();
+        assert!((tight_cov - free_cov).norm() < 1e-6 * scale);
+        // The σ come from it: millimetre-free (the gauge part alone is ~2 mm per axis).
+        for (a, b) in tight.sensors.iter().zip(&free.sensors) {
+            let (a, b) = (a.std.unwrap(), b.std.unwrap());
+            assert!((a.position_m - b.position_m).norm() < 1e-9);
+            assert!(b.position_m.max() < 2e-4, "{}", b.position_m);
+        }
+        // Unfixed, the gauge part is there.
+        let loose_std = (0..3).map(|a| loose[(a, a)].sqrt()).fold(0.0, f64::max);
+        assert!(loose_std > 1e-3, "{loose_std}");
+        // Fixing again from four sensors replaces the first fix.
+        let some = [true, true, false, true, true, false];
+        let again = fixed(free_cov, &some, true);
+        let once = fixed(&loose, &some, true);
+        let (again, once) = (
+            &again.sensor_covariance.as_ref().unwrap().matrix,
+            &once.sensor_covariance.as_ref().unwrap().matrix,
+        );
+        assert!((again - once).norm() < 1e-6 * once.norm());
+        // A rigid fix leaves the scale's share of the loose fit in.
+        let rigid_fix = fixed(&loose, &all, false);
+        let rigid_cov = &rigid_fix.sensor_covariance.as_ref().unwrap().matrix;
+        assert!((rigid_cov - tight_cov).norm() > 1e-3 * scale);
+        // Fewer than 3 reference sensors: nothing is changed.
+        let two = fixed(&loose, &[true, true, false, false, false, false], true);
+        assert_eq!(&two.sensor_covariance.unwrap().matrix, &loose);
+    }
 
     #[test]
     fn similarity_recovers_a_known_transform() {
