@@ -8,13 +8,16 @@
 //! enough ([`Coverage`]), the fit ([`magcal_core::calibration::freehand::calibrate_freehand`])
 //! and the verdicts ([`magcal_core::change_check::check_against_bundle`]).
 
+use std::ops::ControlFlow;
+
 use crossbeam_channel::{Receiver, Sender, TrySendError};
 
 use crate::results::Basis;
 use crate::tasks::{Task, Wake};
 use magcal_core::bundle::CalibrationBundle;
+
 use magcal_core::calibration::freehand::{
-    FrameChoice, FreehandFit, FreehandOptions, calibrate_freehand, locate_frames,
+    FrameChoice, FreehandFit, FreehandOptions, calibrate_freehand_with, locate_frames,
 };
 use magcal_core::captures::{Capture, CaptureSet};
 use magcal_core::change_check::{CheckOptions, CheckReport, check_against_bundle};
@@ -297,7 +300,21 @@ impl FreehandFitRun {
             crate::tasks::FIT_PRIORITY,
             1,
             wake,
-            move |_| Ok(calibrate_freehand(&rig, &worker_captures, &options)?),
+            // Cancel (or the window dropping the task) stops it at the next LM step.
+            move |ctx| {
+                Ok(calibrate_freehand_with(
+                    &rig,
+                    &worker_captures,
+                    &options,
+                    &mut |_| {
+                        if ctx.is_cancelled() {
+                            ControlFlow::Break(())
+                        } else {
+                            ControlFlow::Continue(())
+                        }
+                    },
+                )?)
+            },
         )?;
         Ok(Self {
             task,

@@ -576,7 +576,13 @@ impl UiCommand {
                     Ok(())
                 }
             }
-            UiCommand::CancelFit if tasks.is_none_or(|t| t.fit.is_none()) => {
+            UiCommand::CancelFit
+                if tasks.is_none_or(|t| t.fit.is_none())
+                    && state
+                        .session
+                        .as_ref()
+                        .is_none_or(|a| a.freehand.fit.is_none()) =>
+            {
                 Err("No fit is running".into())
             }
             UiCommand::Evaluate => {

@@ -437,6 +437,18 @@ pub fn calibrate_freehand(
     captures: &CaptureSet,
     options: &FreehandOptions,
 ) -> Result<FreehandFit, FreehandFitError> {
+    calibrate_freehand_with(rig, captures, options, &mut |_| ControlFlow::Continue(()))
+}
+
+/// [`calibrate_freehand`] reporting each step of its bundle adjustments to `progress`;
+/// `ControlFlow::Break(())` stops it with [`CalibrationError::Cancelled`] (a workbench's
+/// Cancel, a dropped task).
+pub fn calibrate_freehand_with(
+    rig: &Rig,
+    captures: &CaptureSet,
+    options: &FreehandOptions,
+    progress: &mut dyn FnMut(&crate::calibration::FitProgress<'_>) -> ControlFlow<()>,
+) -> Result<FreehandFit, FreehandFitError> {
     let baseline = captures
         .baseline_counts()
         .ok_or(FreehandFitError::NoBaseline)?;
@@ -568,7 +580,7 @@ pub fn calibrate_freehand(
         },
         ..FitOptions::default()
     };
-    let mut result = calibrate(&input, &fit_options, &mut |_| ControlFlow::Continue(()))?;
+    let mut result = calibrate(&input, &fit_options, progress)?;
     if anchored {
         // The fit with every pose free settles the shape; the similarity that takes its
         // anchors onto where they were placed brings its poses near the anchors' frame, and
@@ -602,7 +614,7 @@ pub fn calibrate_freehand(
             .iter()
             .map(|&anchor| (!anchor).then_some(loose))
             .collect();
-        result = calibrate(&input, &fit_options, &mut |_| ControlFlow::Continue(()))?;
+        result = calibrate(&input, &fit_options, progress)?;
     }
     let anchor_pairs = || -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
         result

@@ -436,3 +436,37 @@ fn a_pose_tolerance_that_is_not_positive_is_refused() {
     .to_string();
     assert!(err.contains("pose_tolerances[7]"), "{err}");
 }
+
+/// A freehand fit reports its bundle adjustments' steps and stops when told to (the
+/// workbench's Cancel): an error that says so, not a result.
+#[test]
+fn a_freehand_fit_reports_its_steps_and_stops_when_told() {
+    use magcal_core::calibration::CalibrationError;
+    use magcal_core::calibration::freehand::{FreehandFitError, calibrate_freehand_with};
+    let rig = Rig::default_rig();
+    let captures = recording(&rig, 3, 20.0, 0, None);
+    let mut steps = 0;
+    let fit = calibrate_freehand_with(&rig, &captures, &FreehandOptions::default(), &mut |p| {
+        assert!(p.rms_counts.is_finite());
+        steps += 1;
+        ControlFlow::Continue(())
+    })
+    .unwrap();
+    assert!(steps >= 2, "{steps} progress reports");
+    assert!(fit.poses_used > 0);
+    let mut asked = 0;
+    let stopped =
+        calibrate_freehand_with(&rig, &captures, &FreehandOptions::default(), &mut |_| {
+            asked += 1;
+            ControlFlow::Break(())
+        });
+    assert_eq!(asked, 1, "it stops at the first step it is told to");
+    assert!(
+        matches!(
+            stopped,
+            Err(FreehandFitError::Calibration(CalibrationError::Cancelled))
+        ),
+        "{:?}",
+        stopped.map(|f| f.poses_used)
+    );
+}

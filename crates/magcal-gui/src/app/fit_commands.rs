@@ -66,6 +66,10 @@ impl Workbench {
             run.task.cancel();
             s.messages.info("cancelling the fit…");
         }
+        if let Some(run) = s.session.as_ref().and_then(|a| a.freehand.fit.as_ref()) {
+            run.task.cancel();
+            s.messages.info("cancelling the freehand fit…");
+        }
     }
 
     pub(super) fn fit_finished(&mut self, run: FitRun, outcome: FitOutcome) {

@@ -392,6 +392,12 @@ impl Workbench {
         };
         let fit = match result.and_then(|r| r) {
             Ok(fit) => fit,
+            Err(e) if run.task.is_cancelling() => {
+                let line = format!("freehand fit cancelled ({e:#}); the previous result is kept");
+                s.messages.info(line.clone());
+                active.freehand.fit_summary = vec![line];
+                return;
+            }
             Err(e) => {
                 let line = format!("freehand fit failed: {e:#}");
                 s.messages.error(line.clone());

@@ -67,6 +67,10 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) -> bool {
             .min_size(egui::vec2(110.0, 30.0))
             .show(ui, state, commands);
         if running {
+            UiCommand::CancelFit
+                .styled()
+                .min_size(egui::vec2(100.0, 30.0))
+                .show(ui, state, commands);
             crate::repaint::busy_indicator(ui);
             ui.label("fitting…");
         }

@@ -1274,3 +1274,48 @@ fn the_workbenchs_freehand_fit_leaves_out_what_the_operator_excluded() {
         "{summary}"
     );
 }
+
+#[test]
+fn cancel_fit_stops_a_freehand_fit_and_keeps_the_previous_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let session_dir = dir.path().join("hand");
+    drop(freehand_session(
+        &session_dir,
+        &Rig::default_rig(),
+        4,
+        40.0,
+        None,
+    ));
+    let mut h = harness(persisted_in(dir.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
+    // Started and cancelled in one frame: the worker meets the flag at its first LM step.
+    h.state_mut().apply(&ctx, Command::StartFit);
+    assert!(
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.freehand.fit.is_some()),
+        "the freehand fit runs"
+    );
+    h.run_steps(2);
+    // The table's Cancel fit is on the freehand Fit screen while it runs.
+    assert!(h.query_by_label("Cancel fit").is_some());
+    h.state_mut().apply(&ctx, Command::CancelFit);
+    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.freehand.fit.is_none())));
+    h.run_steps(2);
+    let wb = h.state();
+    let active = wb.state.session.as_ref().unwrap();
+    let summary = active.freehand.fit_summary.join("\n");
+    assert!(summary.contains("freehand fit cancelled"), "{summary}");
+    assert!(active.results.fit.is_none(), "no fit was made: {summary}");
+    assert!(Session::open(&session_dir).unwrap().fits().active.is_none());
+}
