@@ -226,9 +226,56 @@ struct SensorData {
     used: [bool; 3],
     /// Gᵀ E G, E masking excluded axes: the sensor's share of the moment normal matrix.
     gram: Matrix3<f64>,
-    /// `gain`'s columns, each padded to 4 lanes with a zero ([`SensorSet::normal_dipole`]).
-    gain_columns: [[f64; 4]; 3],
 }
+
+/// Four sensors side by side, one per lane, as [`SensorSet::normal_dipole`] reads them (a
+/// structure of arrays, so that every operation of the dipole's Jacobian runs on the four at
+/// once).
+#[derive(Debug, Clone, Copy)]
+struct SensorChunk {
+    /// Position x, y, z (m) per lane.
+    position_m: [Lanes; 3],
+    /// `gain[row][column]`: [`SensorData::gain`] (E W G) per lane.
+    gain: [[Lanes; 3]; 3],
+    /// The lanes' sensors (indices into [`SensorSet::sensors`]); a padding lane repeats the
+    /// chunk's first sensor with a zero gain and `real` 0, so it adds exactly nothing.
+    index: [usize; LANES],
+    /// 1 for a lane that holds a sensor, 0 for padding (multiplies the measured counts).
+    real: Lanes,
+}
+
+/// One value per lane of a [`SensorChunk`].
+type Lanes = [f64; LANES];
+
+/// [`Lanes`] with arithmetic lane by lane (each operation one vector instruction once
+/// compiled for AVX; without fused multiply-add, so the same rounding either way).
+#[derive(Debug, Clone, Copy)]
+struct L4(Lanes);
+
+impl L4 {
+    const ZERO: L4 = L4([0.0; LANES]);
+
+    #[inline(always)]
+    fn sqrt(self) -> L4 {
+        L4(self.0.map(f64::sqrt))
+    }
+}
+
+macro_rules! lanewise {
+    ($trait:ident, $method:ident, $op:tt) => {
+        impl std::ops::$trait for L4 {
+            type Output = L4;
+            #[inline(always)]
+            fn $method(self, other: L4) -> L4 {
+                L4(std::array::from_fn(|l| self.0[l] $op other.0[l]))
+            }
+        }
+    };
+}
+lanewise!(Add, add, +);
+lanewise!(Sub, sub, -);
+lanewise!(Mul, mul, *);
+lanewise!(Div, div, /);
 
 /// The validated sensors of a model.
 #[derive(Debug, Clone)]
@@ -241,6 +288,8 @@ struct SensorSet {
     used_channels: Vec<usize>,
     /// The sensors with a used channel, the only ones a fix visits.
     active: Vec<usize>,
+    /// `active`, four to a chunk ([`SensorChunk`]).
+    chunks: Vec<SensorChunk>,
     /// σ_ref / σ_c per channel (all channels, 1 without noise information).
     weights: Vec<f64>,
     /// σ_ref: the RMS noise over the used channels, when the noise per channel is known.
@@ -310,9 +359,6 @@ impl SensorSet {
                 gain: masked,
                 used,
                 gram: masked.transpose() * masked,
-                gain_columns: std::array::from_fn(|k| {
-                    [masked[(0, k)], masked[(1, k)], masked[(2, k)], 0.0]
-                }),
             });
         }
         // The one rule of how many sensors a fix needs (a fit refuses below it too).
@@ -323,8 +369,29 @@ impl SensorSet {
                 required: MIN_SENSORS,
             });
         }
-        let active = (0..sensors.len())
+        let active: Vec<usize> = (0..sensors.len())
             .filter(|&i| sensors[i].used.iter().any(|&u| u))
+            .collect();
+        let chunks = active
+            .chunks(LANES)
+            .map(|lanes| {
+                let index: [usize; LANES] =
+                    std::array::from_fn(|l| lanes.get(l).copied().unwrap_or(lanes[0]));
+                let real: Lanes = std::array::from_fn(|l| f64::from(u8::from(l < lanes.len())));
+                let s = |l: usize| &sensors[index[l]];
+                SensorChunk {
+                    position_m: std::array::from_fn(|k| {
+                        std::array::from_fn(|l| s(l).position_m[k])
+                    }),
+                    gain: std::array::from_fn(|row| {
+                        std::array::from_fn(|col| {
+                            std::array::from_fn(|l| s(l).gain[(row, col)] * real[l])
+                        })
+                    }),
+                    index,
+                    real,
+                }
+            })
             .collect();
         Ok(SensorSet {
             sensors,
@@ -333,6 +400,7 @@ impl SensorSet {
             channel_count,
             used_channels,
             active,
+            chunks,
             weights,
             reference_noise_counts,
         })
@@ -395,9 +463,9 @@ impl SensorSet {
 
     /// [`SensorSet::normal`] for the point dipole (SPEC §3), its Jacobian written out from
     /// G r, G h and G t (G the weighted gain, r from the magnet to the sensor, t the chart's
-    /// tangents) instead of forming ∂B/∂P and ∂B/∂h and multiplying them by G, a sensor's
-    /// three rows side by side in 4-wide lanes (the fourth is zero) and JᵀJ summed on its
-    /// lower triangle. The same numbers as the general path up to rounding. Without
+    /// tangents) instead of forming ∂B/∂P and ∂B/∂h and multiplying them by G, four sensors
+    /// side by side in lanes ([`SensorChunk`]: each operation on the four at once) and JᵀJ
+    /// summed on its lower triangle. The same numbers as the general path up to rounding. Without
     /// `measured` only JᵀJ is meaningful (the information at `pose`). On x86-64 with AVX2
     /// the same code compiled for its registers (no fused multiply-add: the same numbers).
     fn normal_dipole(
@@ -432,64 +500,70 @@ impl SensorSet {
         tangent: &Matrix3x2<f64>,
         measured: Option<&[Vector3<f64>]>,
     ) -> lm::Normal<5> {
-        type Lanes = [f64; 4];
         let strength = self.strength_tm3;
         let h = pose.direction;
         let (t1, t2) = (
             tangent.column(0).into_owned(),
             tangent.column(1).into_owned(),
         );
+        let splat = |v: f64| L4([v; LANES]);
+        let (hx, hy, hz) = (splat(h.x), splat(h.y), splat(h.z));
+        let (t1x, t1y, t1z) = (splat(t1.x), splat(t1.y), splat(t1.z));
+        let (t2x, t2y, t2z) = (splat(t2.x), splat(t2.y), splat(t2.z));
+        let (three_s, s) = (splat(3.0 * strength), splat(strength));
         // Lower triangle of JᵀJ, row by row (00, 10, 11, 20, …), each entry per lane.
-        let mut jtj = [[0.0; 4]; 15];
-        let mut jtr = [[0.0; 4]; 5];
-        let mut cost: Lanes = [0.0; 4];
-        for &i in &self.active {
-            let sensor = &self.sensors[i];
-            let g = &sensor.gain_columns;
-            let r = sensor.position_m - pose.position_m;
-            let inv_r2 = 1.0 / r.norm_squared();
+        let mut jtj = [L4::ZERO; 15];
+        let mut jtr = [L4::ZERO; 5];
+        let mut cost = L4::ZERO;
+        for chunk in &self.chunks {
+            let [px, py, pz] = chunk.position_m.map(L4);
+            let rx = px - splat(pose.position_m.x);
+            let ry = py - splat(pose.position_m.y);
+            let rz = pz - splat(pose.position_m.z);
+            let inv_r2 = splat(1.0) / (rx * rx + ry * ry + rz * rz);
             let inv_r = inv_r2.sqrt();
             let inv_r3 = inv_r * inv_r2;
-            let hr = h.dot(&r);
+            let hr = hx * rx + hy * ry + hz * rz;
             // B = s (3 (h·r) r / r⁵ − h / r³); ∂B/∂P = s (3 (r hᵀ + (h·r) I + h rᵀ) / r⁵
             // − 15 (h·r) r rᵀ / r⁷) (P the sensor; the magnet's is its negative);
             // ∂B/∂h = s (3 r rᵀ / r⁵ − I / r³).
-            let a = 3.0 * strength * inv_r3 * inv_r2;
-            let b = strength * inv_r3;
-            let c = 5.0 * a * hr * inv_r2;
-            let (rt1, rt2) = (r.dot(&t1), r.dot(&t2));
-            let m = measured.map_or([0.0; 4], |m| [m[i].x, m[i].y, m[i].z, 0.0]);
-            let mut col = [[0.0; 4]; 5];
-            let mut residual: Lanes = [0.0; 4];
-            for l in 0..4 {
-                let (g0, g1, g2) = (g[0][l], g[1][l], g[2][l]);
-                let gr = g0 * r.x + g1 * r.y + g2 * r.z;
-                let gh = g0 * h.x + g1 * h.y + g2 * h.z;
-                let gt1 = g0 * t1.x + g1 * t1.y + g2 * t1.z;
-                let gt2 = g0 * t2.x + g1 * t2.y + g2 * t2.z;
-                col[0][l] = c * gr * r.x - a * (gr * h.x + hr * g0 + gh * r.x);
-                col[1][l] = c * gr * r.y - a * (gr * h.y + hr * g1 + gh * r.y);
-                col[2][l] = c * gr * r.z - a * (gr * h.z + hr * g2 + gh * r.z);
-                col[3][l] = a * gr * rt1 - b * gt1;
-                col[4][l] = a * gr * rt2 - b * gt2;
-                residual[l] = (a * hr) * gr - b * gh - m[l];
-            }
-            for l in 0..4 {
-                cost[l] += residual[l] * residual[l];
-            }
-            let mut k = 0;
-            for p in 0..5 {
-                for l in 0..4 {
-                    jtr[p][l] += col[p][l] * residual[l];
-                }
-                for q in 0..=p {
-                    for l in 0..4 {
-                        jtj[k][l] += col[p][l] * col[q][l];
+            let a = three_s * inv_r3 * inv_r2;
+            let b = s * inv_r3;
+            let c = splat(5.0) * a * hr * inv_r2;
+            let rt1 = rx * t1x + ry * t1y + rz * t1z;
+            let rt2 = rx * t2x + ry * t2y + rz * t2z;
+            for (axis, g) in chunk.gain.iter().enumerate() {
+                let [g0, g1, g2] = g.map(L4);
+                let gr = g0 * rx + g1 * ry + g2 * rz;
+                let gh = g0 * hx + g1 * hy + g2 * hz;
+                let gt1 = g0 * t1x + g1 * t1y + g2 * t1z;
+                let gt2 = g0 * t2x + g1 * t2y + g2 * t2z;
+                let col = [
+                    c * gr * rx - a * (gr * hx + hr * g0 + gh * rx),
+                    c * gr * ry - a * (gr * hy + hr * g1 + gh * ry),
+                    c * gr * rz - a * (gr * hz + hr * g2 + gh * rz),
+                    a * gr * rt1 - b * gt1,
+                    a * gr * rt2 - b * gt2,
+                ];
+                let m = match measured {
+                    Some(m) => L4(std::array::from_fn(|l| {
+                        m[chunk.index[l]][axis] * chunk.real[l]
+                    })),
+                    None => L4::ZERO,
+                };
+                let residual = (a * hr) * gr - b * gh - m;
+                cost = cost + residual * residual;
+                let mut k = 0;
+                for p in 0..5 {
+                    jtr[p] = jtr[p] + col[p] * residual;
+                    for q in 0..=p {
+                        jtj[k] = jtj[k] + col[p] * col[q];
+                        k += 1;
                     }
-                    k += 1;
                 }
             }
         }
+        let (jtj, jtr, cost) = (jtj.map(|v| v.0), jtr.map(|v| v.0), cost.0);
         let sum = |v: Lanes| (v[0] + v[1]) + (v[2] + v[3]);
         let mut out = lm::Normal {
             cost: sum(cost),
