@@ -257,7 +257,8 @@ impl L4 {
 
     #[inline(always)]
     fn sqrt(self) -> L4 {
-        L4(self.0.map(f64::sqrt))
+        let a = self.0;
+        L4([a[0].sqrt(), a[1].sqrt(), a[2].sqrt(), a[3].sqrt()])
     }
 }
 
@@ -267,7 +268,10 @@ macro_rules! lanewise {
             type Output = L4;
             #[inline(always)]
             fn $method(self, other: L4) -> L4 {
-                L4(std::array::from_fn(|l| self.0[l] $op other.0[l]))
+                // Written out lane by lane (not `array::from_fn`), which the vectorizer turns
+                // into one 4-wide instruction.
+                let (a, b) = (self.0, other.0);
+                L4([a[0] $op b[0], a[1] $op b[1], a[2] $op b[2], a[3] $op b[3]])
             }
         }
     };
@@ -546,9 +550,10 @@ impl SensorSet {
                     a * gr * rt2 - b * gt2,
                 ];
                 let m = match measured {
-                    Some(m) => L4(std::array::from_fn(|l| {
-                        m[chunk.index[l]][axis] * chunk.real[l]
-                    })),
+                    Some(m) => {
+                        let [i0, i1, i2, i3] = chunk.index;
+                        L4([m[i0][axis], m[i1][axis], m[i2][axis], m[i3][axis]]) * L4(chunk.real)
+                    }
                     None => L4::ZERO,
                 };
                 let residual = (a * hr) * gr - b * gh - m;
@@ -818,16 +823,20 @@ fn symmetric_entries(m: &Matrix3<f64>) -> Symmetric3 {
     ]
 }
 
-/// Lanes of the grid's inner loop: the sensors are summed 4 at a time (two SSE2 or one AVX
-/// register), so the runs over the sensors are padded to a multiple of it.
+/// Lanes of the double-precision loops: 4 sensors at a time (one AVX register).
 const LANES: usize = 4;
+/// Lanes of the grid's scoring pass, in single precision: 8 sensors at a time (one AVX
+/// register); the runs over the sensors are padded to a multiple of it (and so of `LANES`).
+const GRID_LANES: usize = 8;
 
 /// The grid's moment maps in the layout its scoring reads in one pass: for node n, the six
 /// entries of Kᵢ = ∂B/∂h (xx, xy, xz, yy, yz, zz), each a run over the grid sensors padded
 /// with zeros to `stride`, at `n · 6 · stride`.
 /// Stored in single precision: the pass reads them once per cold fix and half the bytes keep a
-/// grid of a few hundred nodes in the core's own cache; the sums are in double precision, and
-/// a score only ranks nodes centimetres apart (their seeds are refined by LM in double).
+/// grid of a few hundred nodes in the core's own cache. The scoring pass sums them in single
+/// precision too, 8 lanes at a time (a score only ranks nodes centimetres apart, whose
+/// relative misfits differ far more than single precision's 1e-7); the seed's moment, its
+/// start direction, and the background's solve sum them in double precision.
 #[derive(Debug, Clone, Default)]
 struct PackedMaps {
     stride: usize,
@@ -837,7 +846,7 @@ struct PackedMaps {
 impl PackedMaps {
     fn new(sensors: usize) -> PackedMaps {
         PackedMaps {
-            stride: sensors.div_ceil(LANES) * LANES,
+            stride: sensors.div_ceil(GRID_LANES) * GRID_LANES,
             values: Vec::new(),
         }
     }
@@ -907,22 +916,60 @@ fn atb_kernel(maps: &[f32], u: &[f64], stride: usize) -> Vector3<f64> {
     Vector3::new(sum(ax), sum(ay), sum(az))
 }
 
+/// [`atb_kernel`] in single precision for the scoring pass: Σᵢ Kᵢ uᵢ over `stride` sensors in
+/// `GRID_LANES` partial sums, added up in double precision in a fixed order.
+#[inline(always)]
+fn atb_kernel_f32(maps: &[f32], u: &[f32], stride: usize) -> Vector3<f64> {
+    fn run(slice: &[f32], i: usize, stride: usize) -> &[[f32; GRID_LANES]] {
+        slice[i * stride..(i + 1) * stride]
+            .as_chunks::<GRID_LANES>()
+            .0
+    }
+    let k: [&[[f32; GRID_LANES]]; 6] = std::array::from_fn(|e| run(maps, e, stride));
+    let (ux, uy, uz) = (run(u, 0, stride), run(u, 1, stride), run(u, 2, stride));
+    let n = k[0].len();
+    let (ux, uy, uz) = (&ux[..n], &uy[..n], &uz[..n]);
+    let mut ax = [0.0f32; GRID_LANES];
+    let mut ay = [0.0f32; GRID_LANES];
+    let mut az = [0.0f32; GRID_LANES];
+    for c in 0..n {
+        for l in 0..GRID_LANES {
+            let (x, y, z) = (ux[c][l], uy[c][l], uz[c][l]);
+            let (m0, m1, m2) = (k[0][c][l], k[1][c][l], k[2][c][l]);
+            let (m3, m4, m5) = (k[3][c][l], k[4][c][l], k[5][c][l]);
+            ax[l] += (m0 * x + m1 * y) + m2 * z;
+            ay[l] += (m1 * x + m3 * y) + m4 * z;
+            az[l] += (m2 * x + m4 * y) + m5 * z;
+        }
+    }
+    Vector3::new(sum_lanes_f32(ax), sum_lanes_f32(ay), sum_lanes_f32(az))
+}
+
+/// The 8 partial sums of a scoring lane, in double precision, in the order the AVX pass adds
+/// its two halves and then its quarters ([`atb_avx2`]).
+#[inline(always)]
+fn sum_lanes_f32(a: [f32; GRID_LANES]) -> f64 {
+    let a = a.map(f64::from);
+    ((a[0] + a[4]) + (a[2] + a[6])) + ((a[1] + a[5]) + (a[3] + a[7]))
+}
+
 /// The score of every node without the background into `scores`: |s|² − (Aᵀs)ᵀ(AᵀA)⁻¹(Aᵀs),
 /// ∞ where not finite. On x86-64 with AVX2 the same code compiled for its 4-wide registers
 /// (no fused multiply-add, so the same rounding, the same scores).
 fn score_moment_nodes(
     grid: &[GridNode],
     maps: &PackedMaps,
-    u: &[f64],
+    u: &[f32],
     signal2: f64,
     scores: &mut Vec<f64>,
 ) {
     // A plain loop: an iterator adapter would be a function of its own, compiled without the
     // target feature.
     #[inline(always)]
-    fn scalar(grid: &[GridNode], maps: &PackedMaps, u: &[f64], signal2: f64, scores: &mut [f64]) {
+    fn scalar(grid: &[GridNode], maps: &PackedMaps, u: &[f32], signal2: f64, scores: &mut [f64]) {
+        let block = 6 * maps.stride;
         for (n, (node, score)) in grid.iter().zip(scores.iter_mut()).enumerate() {
-            let atb = maps.atb(n, u);
+            let atb = atb_kernel_f32(&maps.values[n * block..(n + 1) * block], u, maps.stride);
             let s = signal2 - atb.dot(&(node.normal_inverse * atb));
             *score = if s.is_finite() { s } else { f64::INFINITY };
         }
@@ -933,7 +980,7 @@ fn score_moment_nodes(
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2")]
-        fn avx2(grid: &[GridNode], maps: &PackedMaps, u: &[f64], signal2: f64, scores: &mut [f64]) {
+        fn avx2(grid: &[GridNode], maps: &PackedMaps, u: &[f32], signal2: f64, scores: &mut [f64]) {
             let block = 6 * maps.stride;
             for (n, (node, score)) in grid.iter().zip(scores.iter_mut()).enumerate() {
                 let atb = atb_avx2(&maps.values[n * block..(n + 1) * block], u, maps.stride);
@@ -950,52 +997,61 @@ fn score_moment_nodes(
     scalar(grid, maps, u, signal2, scores)
 }
 
-/// [`atb_kernel`] in AVX registers, one lane per `LANES` partial sum, each summed in the same
-/// order with the same operations (no fused multiply-add): the same result to the bit.
+/// [`atb_kernel_f32`] in AVX registers, one lane per `GRID_LANES` partial sum, each summed in
+/// the same order with the same operations (no fused multiply-add): the same result to the
+/// bit.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn atb_avx2(maps: &[f32], u: &[f64], stride: usize) -> Vector3<f64> {
-    use std::arch::x86_64::{__m256d, _mm_loadu_ps, _mm256_add_pd, _mm256_cvtps_pd};
-    use std::arch::x86_64::{_mm256_loadu_pd, _mm256_mul_pd, _mm256_setzero_pd, _mm256_storeu_pd};
-    // One check for every load below: `c + LANES <= stride` in the loop.
-    assert!(stride.is_multiple_of(LANES) && maps.len() >= 6 * stride && u.len() >= 3 * stride);
+fn atb_avx2(maps: &[f32], u: &[f32], stride: usize) -> Vector3<f64> {
+    use std::arch::x86_64::{__m256, _mm256_add_ps, _mm256_loadu_ps, _mm256_mul_ps};
+    use std::arch::x86_64::{_mm_add_pd, _mm_cvtsd_f64, _mm_unpackhi_pd, _mm256_add_pd};
+    use std::arch::x86_64::{_mm256_castpd256_pd128, _mm256_castps256_ps128, _mm256_cvtps_pd};
+    use std::arch::x86_64::{_mm256_extractf128_pd, _mm256_extractf128_ps, _mm256_setzero_ps};
+    // One check for every load below: `c + GRID_LANES <= stride` in the loop.
+    assert!(stride.is_multiple_of(GRID_LANES) && maps.len() >= 6 * stride && u.len() >= 3 * stride);
     let (maps, u) = (maps.as_ptr(), u.as_ptr());
-    let load = |run: usize, c: usize| -> __m256d {
-        // SAFETY: `run < 3` and `c + LANES <= stride`: the 4 values are in `u` (asserted above).
-        unsafe { _mm256_loadu_pd(u.add(run * stride + c)) }
-    };
-    // Single to double precision is exact, as `f64::from` in the portable pass.
-    let load_map = |run: usize, c: usize| -> __m256d {
-        // SAFETY: `run < 6` and `c + LANES <= stride`: the 4 values are in `maps` (asserted
+    let load = |run: usize, c: usize| -> __m256 {
+        // SAFETY: `run < 3` and `c + GRID_LANES <= stride`: the 8 values are in `u` (asserted
         // above).
-        _mm256_cvtps_pd(unsafe { _mm_loadu_ps(maps.add(run * stride + c)) })
+        unsafe { _mm256_loadu_ps(u.add(run * stride + c)) }
+    };
+    let load_map = |run: usize, c: usize| -> __m256 {
+        // SAFETY: `run < 6` and `c + GRID_LANES <= stride`: the 8 values are in `maps`
+        // (asserted above).
+        unsafe { _mm256_loadu_ps(maps.add(run * stride + c)) }
     };
     let (mut ax, mut ay, mut az) = (
-        _mm256_setzero_pd(),
-        _mm256_setzero_pd(),
-        _mm256_setzero_pd(),
+        _mm256_setzero_ps(),
+        _mm256_setzero_ps(),
+        _mm256_setzero_ps(),
     );
     let mut c = 0;
     while c < stride {
         let (x, y, z) = (load(0, c), load(1, c), load(2, c));
         let (k0, k1, k2) = (load_map(0, c), load_map(1, c), load_map(2, c));
         let (k3, k4, k5) = (load_map(3, c), load_map(4, c), load_map(5, c));
-        let row = |a: __m256d, b: __m256d, c: __m256d| {
-            _mm256_add_pd(
-                _mm256_add_pd(_mm256_mul_pd(a, x), _mm256_mul_pd(b, y)),
-                _mm256_mul_pd(c, z),
+        let row = |a: __m256, b: __m256, c: __m256| {
+            _mm256_add_ps(
+                _mm256_add_ps(_mm256_mul_ps(a, x), _mm256_mul_ps(b, y)),
+                _mm256_mul_ps(c, z),
             )
         };
-        ax = _mm256_add_pd(ax, row(k0, k1, k2));
-        ay = _mm256_add_pd(ay, row(k1, k3, k4));
-        az = _mm256_add_pd(az, row(k2, k4, k5));
-        c += LANES;
+        ax = _mm256_add_ps(ax, row(k0, k1, k2));
+        ay = _mm256_add_ps(ay, row(k1, k3, k4));
+        az = _mm256_add_ps(az, row(k2, k4, k5));
+        c += GRID_LANES;
     }
-    let sum = |v: __m256d| {
-        let mut a = [0.0; LANES];
-        // SAFETY: `a` holds LANES = 4 f64.
-        unsafe { _mm256_storeu_pd(a.as_mut_ptr(), v) };
-        (a[0] + a[1]) + (a[2] + a[3])
+    // [`sum_lanes_f32`]'s order: lanes l and l + 4 in double, then l and l + 2, then the two.
+    let sum = |v: __m256| {
+        let halves = _mm256_add_pd(
+            _mm256_cvtps_pd(_mm256_castps256_ps128(v)),
+            _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(v)),
+        );
+        let quarters = _mm_add_pd(
+            _mm256_castpd256_pd128(halves),
+            _mm256_extractf128_pd::<1>(halves),
+        );
+        _mm_cvtsd_f64(_mm_add_pd(quarters, _mm_unpackhi_pd(quarters, quarters)))
     };
     Vector3::new(sum(ax), sum(ay), sum(az))
 }
@@ -1007,6 +1063,8 @@ struct Scratch {
     measured: Vec<Vector3<f64>>,
     /// The grid sensors' back-projections uᵢ = (EWG)ᵀ(EWs), runs of x, y, z ([`PackedMaps`]).
     back_projected: Vec<f64>,
+    /// `back_projected` in single precision, for the scoring pass ([`atb_kernel_f32`]).
+    back_projected_f32: Vec<f32>,
     /// Each grid node's score (misfit left by its best moment).
     scores: Vec<f64>,
     /// Cᵀs = Σ uᵢ: the uniform field's right-hand side.
@@ -1275,6 +1333,10 @@ impl Locator {
             cts += ui;
         }
         scratch.uniform_rhs = cts;
+        scratch.back_projected_f32.clear();
+        scratch
+            .back_projected_f32
+            .extend(u.iter().map(|&v| v as f32));
     }
 
     /// Scores every grid node in one pass into `scratch.scores`: the misfit left by the best
@@ -1286,7 +1348,13 @@ impl Locator {
         let scores = &mut scratch.scores;
         scores.clear();
         match &self.background_grid {
-            None => score_moment_nodes(&self.grid, &self.maps, u, signal2, scores),
+            None => score_moment_nodes(
+                &self.grid,
+                &self.maps,
+                &scratch.back_projected_f32,
+                signal2,
+                scores,
+            ),
             Some(bg) => scores.extend(bg.nodes.iter().enumerate().map(|(n, node)| {
                 let Some((x, q)) = node else {
                     return f64::INFINITY;
@@ -2036,11 +2104,13 @@ mod tests {
         if !std::arch::is_x86_feature_detected!("avx2") {
             return;
         }
-        let stride = 12;
+        let stride = 24;
         let value = |i: usize| ((i * 7919 % 1000) as f64 - 500.0) * 1.37e-3 + 1.0 / (i + 3) as f64;
         let maps: Vec<f32> = (0..6 * stride).map(|i| value(i) as f32).collect();
-        let u: Vec<f64> = (0..3 * stride).map(|i| value(i + 4000) * 1e4).collect();
-        let portable = atb_kernel(&maps, &u, stride);
+        let u: Vec<f32> = (0..3 * stride)
+            .map(|i| (value(i + 4000) * 1e4) as f32)
+            .collect();
+        let portable = atb_kernel_f32(&maps, &u, stride);
         // SAFETY: AVX2 is there (checked above).
         let avx = unsafe { atb_avx2(&maps, &u, stride) };
         for k in 0..3 {
