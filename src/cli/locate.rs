@@ -262,6 +262,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // array's sensor with id NN, wherever it is in the array's list.
     let map = channel_map_by_id(model, frames.sensor_count).with_context(|| file.clone())?;
     let reorder = |counts: &[f64]| -> Vec<f64> { map.iter().map(|&c| counts[c]).collect() };
+    // A row's counts and offsets in the array's order, rewritten row after row (no allocation
+    // per row).
+    let reorder_into = |counts: &[f64], out: &mut Vec<f64>| {
+        out.clear();
+        out.extend(map.iter().map(|&c| counts[c]));
+    };
+    let (mut row_counts, mut row_offsets) = (Vec::new(), Vec::new());
     for b in &frames.bad_baselines {
         eprintln!("magcal: warning: {b}; baseline row left out");
     }
@@ -291,13 +298,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for row in &frames.rows {
         let located = row.counts.as_ref().map_err(Clone::clone).and_then(|raw| {
             let guess = if args.warm { previous.as_ref() } else { None };
-            let row_offsets = row.offsets.as_deref().map(reorder);
+            reorder_into(raw, &mut row_counts);
+            let offsets = match row.offsets.as_deref() {
+                Some(o) => {
+                    reorder_into(o, &mut row_offsets);
+                    &row_offsets
+                }
+                None => &offsets,
+            };
             locator
-                .locate(
-                    &reorder(raw),
-                    row_offsets.as_ref().unwrap_or(&offsets),
-                    guess,
-                )
+                .locate(&row_counts, offsets, guess)
                 .map_err(|e| format!("{file}: line {}: {e}", row.line))
         });
         let located = match located {
