@@ -267,13 +267,14 @@ pub fn table_with_exclusions(
     let excluded_line =
         |id: u32| exclusions.and_then(|e| magcal_core::health::excluded_sensor_line(id, e));
     let mut out = String::new();
-    let ((s_ok, s_warn, s_fail), (p_ok, p_warn, p_fail)) = report.counts();
+    let (sensor_counts, pose_counts) = report.counts();
     let _ = writeln!(out, "Health of {description} (rig {})", rig.name);
     let _ = writeln!(
         out,
-        "Overall: {}. Sensors: {s_ok} ok, {s_warn} warn, {s_fail} fail. Poses: {p_ok} ok, \
-         {p_warn} warn, {p_fail} fail.",
-        report.status().as_str()
+        "Overall: {}. Sensors: {}. Poses: {}.",
+        report.status().as_str(),
+        sensor_counts.describe(),
+        pose_counts.describe()
     );
     match &report.fit {
         Some(f) => {

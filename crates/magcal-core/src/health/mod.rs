@@ -683,6 +683,35 @@ pub struct FitSummary {
     pub median_residual_rms_counts: Option<f64>,
 }
 
+/// How many items (sensors or poses) have each status, and how many were not checked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct StatusCounts {
+    pub ok: usize,
+    pub warn: usize,
+    pub fail: usize,
+    pub unchecked: usize,
+}
+
+impl StatusCounts {
+    fn add(&mut self, severity: Severity) {
+        match severity {
+            Severity::Ok => self.ok += 1,
+            Severity::Warn => self.warn += 1,
+            Severity::Fail => self.fail += 1,
+        }
+    }
+
+    /// "12 ok, 1 warn, 0 fail" and ", 3 not checked" when some were not: the one wording of
+    /// `magcal health` and the Health screen.
+    pub fn describe(&self) -> String {
+        let mut text = format!("{} ok, {} warn, {} fail", self.ok, self.warn, self.fail);
+        if self.unchecked > 0 {
+            text.push_str(&format!(", {} not checked", self.unchecked));
+        }
+        text
+    }
+}
+
 /// The health of a whole array and session.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct HealthReport {
@@ -756,23 +785,24 @@ impl HealthReport {
         self.poses.get(index)
     }
 
-    /// Number of sensors and poses at each severity: (ok, warn, fail).
-    pub fn counts(&self) -> ((usize, usize, usize), (usize, usize, usize)) {
-        let count = |it: &mut dyn Iterator<Item = Severity>| {
-            let mut c = (0, 0, 0);
-            for s in it {
-                match s {
-                    Severity::Ok => c.0 += 1,
-                    Severity::Warn => c.1 += 1,
-                    Severity::Fail => c.2 += 1,
-                }
+    /// Number of sensors and poses at each severity, and the poses no check could grade
+    /// (no fit, no magnet pose, too few usable channels): those are "not checked", never
+    /// "ok". A sensor always has a status from the capture checks.
+    pub fn counts(&self) -> (StatusCounts, StatusCounts) {
+        let mut sensors = StatusCounts::default();
+        for s in &self.sensors {
+            sensors.add(s.status);
+        }
+        let mut poses = StatusCounts::default();
+        for p in &self.poses {
+            // A failed pose is graded even without a ratio; an ok one without it is not.
+            if p.value.is_none() && p.status == Severity::Ok {
+                poses.unchecked += 1;
+            } else {
+                poses.add(p.status);
             }
-            c
-        };
-        (
-            count(&mut self.sensors.iter().map(|s| s.status)),
-            count(&mut self.poses.iter().map(|p| p.status)),
-        )
+        }
+        (sensors, poses)
     }
 
     /// What to exclude from the fit and localization: every sensor with a failed finding about
@@ -1230,7 +1260,8 @@ mod tests {
             "{reason}"
         );
         assert_eq!(report.status(), Severity::Fail);
-        assert_eq!(report.counts().0, (0, 1, 3));
+        let (sensors, _) = report.counts();
+        assert_eq!((sensors.ok, sensors.warn, sensors.fail), (0, 1, 3));
         assert_eq!(report.sensors[0].metric(Metric::Status), Some(2.0));
         assert_eq!(report.sensors[0].metric(Metric::NoiseCounts), None);
     }
@@ -1288,6 +1319,59 @@ mod tests {
             report.strict_failures(),
             vec!["0 of 2 poses checked against the fit (bundle b.toml)".to_string()]
         );
+    }
+
+    #[test]
+    fn unchecked_poses_are_counted_as_unchecked_not_ok() {
+        let unchecked = PoseHealth {
+            index: 0,
+            capture_index: 1,
+            capture_kind: StepKind::Freehand,
+            pose: None,
+            status: Severity::Ok,
+            kind: "outlier",
+            value: None,
+            residual_rms_counts: None,
+            apparent_shift_mm: None,
+            apparent_tilt_deg: None,
+            recapture: false,
+            message: "Not checked.".into(),
+        };
+        let checked = |index, status| PoseHealth {
+            index,
+            status,
+            value: Some(1.0),
+            ..unchecked.clone()
+        };
+        let report = HealthReport {
+            sensors: vec![sensor(1, 0, Vec::new())],
+            poses: vec![
+                unchecked.clone(),
+                checked(1, Severity::Ok),
+                checked(2, Severity::Warn),
+                checked(3, Severity::Fail),
+                PoseHealth {
+                    index: 4,
+                    ..unchecked.clone()
+                },
+            ],
+            fit: None,
+            notes: Vec::new(),
+            drift: DriftSummary::default(),
+            thresholds: Thresholds::default(),
+        };
+        let (sensors, poses) = report.counts();
+        assert_eq!(
+            poses,
+            StatusCounts {
+                ok: 1,
+                warn: 1,
+                fail: 1,
+                unchecked: 2
+            }
+        );
+        assert_eq!(poses.describe(), "1 ok, 1 warn, 1 fail, 2 not checked");
+        assert_eq!(sensors.describe(), "1 ok, 0 warn, 0 fail");
     }
 
     #[test]

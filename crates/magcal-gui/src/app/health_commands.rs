@@ -64,10 +64,13 @@ impl Workbench {
             }
         };
         let report = &record.report;
-        let ((ok, warn, fail), (_, pose_warn, pose_fail)) = report.counts();
+        let (sensors, poses) = report.counts();
         s.messages.info(format!(
-            "health: {ok} sensors ok, {warn} warn, {fail} fail; {} poses flagged",
-            pose_warn + pose_fail
+            "health: {} sensors ok, {} warn, {} fail; {} poses flagged",
+            sensors.ok,
+            sensors.warn,
+            sensors.fail,
+            poses.warn + poses.fail
         ));
         // Mark flagged poses in the protocol list; recapturing the step clears the mark.
         let steps = active.session.pose_steps();

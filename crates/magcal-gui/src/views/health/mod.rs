@@ -400,7 +400,7 @@ fn accessible(response: Response, label: &str, selected: Option<bool>) -> Respon
 }
 
 fn summary(ui: &mut Ui, report: &HealthReport) {
-    let ((s_ok, s_warn, s_fail), (p_ok, p_warn, p_fail)) = report.counts();
+    let (sensor_counts, pose_counts) = report.counts();
     ui.horizontal_wrapped(|ui| {
         let status = report.status();
         widgets::status_chip(
@@ -409,9 +409,9 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
             format!("Health: {}", status.as_str()),
         );
         ui.separator();
-        ui.label(format!("Sensors: {s_ok} ok, {s_warn} warn, {s_fail} fail"));
+        ui.label(format!("Sensors: {}", sensor_counts.describe()));
         ui.separator();
-        ui.label(format!("Poses: {p_ok} ok, {p_warn} warn, {p_fail} fail"));
+        ui.label(format!("Poses: {}", pose_counts.describe()));
         ui.separator();
         match &report.fit {
             Some(f) => ui
