@@ -660,3 +660,87 @@ fn with_one_baseline_the_drift_check_says_it_was_skipped() {
         doc["notes"]
     );
 }
+
+#[test]
+fn a_freehand_session_gets_a_residual_column_from_its_fit_and_unchecked_frames_are_not_ok() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("hand");
+    let session_arg = session.to_str().unwrap();
+    let o = magcal(&[
+        "simulate",
+        "--freehand",
+        "12",
+        "--seed",
+        "4",
+        "--test-poses",
+        "0",
+        "--out",
+        session_arg,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Before any fit the frames are not checked, and are counted so, never as "ok".
+    let o = magcal(&["health", session_arg]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(
+        text.contains("Poses: 0 ok, 0 warn, 0 fail, ") && text.contains(" not checked."),
+        "{text}"
+    );
+    let bundle = tmp.path().join("hand.toml");
+    let o = magcal(&["fit", session_arg, "--out", bundle.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Checked against the session's freehand fit: every fitted sensor has a residual, taken
+    // where the fit's model locates each frame (the bundle carries no poses), and says so.
+    let doc = health_json(&["health", session_arg, "--json"]);
+    let sensors = doc["sensors"].as_array().unwrap();
+    let fitted: Vec<&Value> = sensors
+        .iter()
+        .filter(|s| s["fit"]["fitted"] == true)
+        .collect();
+    assert!(!fitted.is_empty());
+    for s in &fitted {
+        let r = s["fit"]["residual_rms_counts"].as_f64();
+        assert!(
+            r.is_some_and(|r| r > 0.0 && r < 10.0),
+            "sensor {}: {r:?}",
+            s["id"]
+        );
+    }
+    let poses = doc["poses"].as_array().unwrap();
+    let checked = poses.iter().filter(|p| p["value"].is_number()).count();
+    assert!(
+        checked * 10 >= poses.len() * 9,
+        "{checked} of {} frames checked",
+        poses.len()
+    );
+    assert!(poses.iter().all(|p| p["capture"] == "freehand"));
+    let notes: Vec<&str> = doc["notes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    assert!(
+        notes.iter().any(|n| n.contains(&format!(
+            "where the fit's model locates the magnet for {checked} freehand frames"
+        )) && n.contains("the fit carries no poses of its own")),
+        "{notes:?}"
+    );
+    // The table shows the residual column filled in, the fit named with its frame.
+    let o = magcal(&["health", session_arg]);
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(
+        text.contains(
+            "Checked against: the session's fit 1 (bundle) (freehand, frame: nominal layout)"
+        ),
+        "{text}"
+    );
+    let header = text.lines().find(|l| l.contains("residual")).unwrap();
+    let column = header.find("  residual").unwrap();
+    let row = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("1  "))
+        .unwrap();
+    let cell = row[column..column + 12].trim();
+    assert!(cell.parse::<f64>().is_ok(), "residual cell {cell:?}: {row}");
+}

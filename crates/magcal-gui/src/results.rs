@@ -85,11 +85,23 @@ impl FitRecord {
         &self.bundle.method
     }
 
-    /// For the health check: the fit its fit-based findings are checked against.
-    pub fn health_fit(&self, source: &str) -> magcal_core::health::Fit {
-        match &self.result {
-            Some(r) => magcal_core::health::Fit::from_calibration(r, source),
-            None => magcal_core::health::Fit::from_bundle(&self.bundle, source),
+    /// For the health check of `captures`: the fit its fit-based findings are checked
+    /// against, with the fit's own poses when it ran in this window (a restored fit has its
+    /// bundle only, which carries none), named with its frame either way (the core's rule).
+    pub fn health_fit(
+        &self,
+        captures: &magcal_core::captures::CaptureSet,
+        source: &str,
+    ) -> magcal_core::health::Fit {
+        match (&self.result, &self.input) {
+            (Some(r), Some(input)) => magcal_core::health::Fit::from_calibration(
+                r,
+                input,
+                captures,
+                self.bundle.frame.as_deref(),
+                source,
+            ),
+            _ => magcal_core::health::Fit::from_bundle(&self.bundle, source),
         }
     }
 }

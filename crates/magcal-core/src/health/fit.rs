@@ -94,26 +94,35 @@ fn cost(model: &ArrayModel, pose: &MagnetPose, measured: &[f64], usable: &[bool]
         .sum()
 }
 
-/// Where the magnet best explains a pose's reading: the core [`Locator`]'s warm start from
-/// the nominal pose (no cold start: the question is how far the magnet sat from where it was
-/// meant to be), over the channels the pose can use. One locator per set of unusable
-/// channels (usually one: those the fit left out), built on first use.
+/// Where the magnet best explains a reading, with the core [`Locator`] over the channels the
+/// reading can use. For a placed pose: a warm start from the nominal pose and no cold start
+/// (the question is how far the magnet sat from where it was meant to be). For a freehand
+/// frame the fit did not estimate: warm from the previous frame, cold when that fails. One
+/// locator per set of unusable channels (usually one: those the fit left out), built on
+/// first use.
 struct Relocator<'a> {
     model: &'a ArrayModel,
+    options: LocateOptions,
     locators: Vec<(Vec<usize>, Option<Locator>)>,
 }
 
 impl<'a> Relocator<'a> {
-    fn new(model: &'a ArrayModel) -> Relocator<'a> {
+    fn new(model: &'a ArrayModel, options: LocateOptions) -> Relocator<'a> {
         Relocator {
             model,
+            options,
             locators: Vec::new(),
         }
     }
 
-    /// The apparent pose; `start` itself when the locator cannot be built or refuses the
-    /// reading (too few usable sensors).
-    fn relocate(&mut self, start: &MagnetPose, measured: &[f64], usable: &[bool]) -> MagnetPose {
+    /// The fix; `None` when the locator cannot be built or refuses the reading (too few
+    /// usable sensors).
+    fn locate(
+        &mut self,
+        start: Option<&MagnetPose>,
+        measured: &[f64],
+        usable: &[bool],
+    ) -> Option<crate::localization::Fix> {
         let unusable: Vec<usize> = (0..usable.len()).filter(|&c| !usable[c]).collect();
         let index = match self.locators.iter().position(|(u, _)| *u == unusable) {
             Some(i) => i,
@@ -122,21 +131,19 @@ impl<'a> Relocator<'a> {
                 model.excluded_channels.extend(&unusable);
                 model.excluded_channels.sort_unstable();
                 model.excluded_channels.dedup();
-                let options = LocateOptions {
-                    fallback_to_cold: false,
-                    ..LocateOptions::default()
-                };
                 self.locators
-                    .push((unusable, Locator::new(&model, &options).ok()));
+                    .push((unusable, Locator::new(&model, &self.options).ok()));
                 self.locators.len() - 1
             }
         };
-        match &self.locators[index].1 {
-            Some(locator) => locator
-                .locate(measured, Some(start))
-                .map_or(*start, |fix| fix.pose),
-            None => *start,
-        }
+        let locator = self.locators[index].1.as_ref()?;
+        locator.locate(measured, start).ok()
+    }
+
+    /// The apparent pose of a placed pose; `start` itself when the locator cannot tell.
+    fn relocate(&mut self, start: &MagnetPose, measured: &[f64], usable: &[bool]) -> MagnetPose {
+        self.locate(Some(start), measured, usable)
+            .map_or(*start, |fix| fix.pose)
     }
 }
 
@@ -153,9 +160,10 @@ pub(super) fn add_fit_findings(
     for s in &mut report.sensors {
         check_sensor_fit(s, rig, fit, t);
     }
-    let pose_residuals = pose_residuals(report, captures, fit, t, rig.readout.max_counts());
+    let pose_residuals = pose_residuals(report, rig, captures, fit, t);
     grade_poses(report, &pose_residuals, t);
     let median_rms = check_sensor_residuals(report, &pose_residuals, t, unit);
+    report.notes.extend(pose_source_note(fit, &pose_residuals));
     report.fit = Some(FitSummary {
         source: fit.source.clone(),
         median_residual_rms_counts: median_rms,
@@ -294,24 +302,45 @@ fn check_sensor_fit(s: &mut SensorHealth, rig: &Rig, fit: &Fit, t: &Thresholds) 
 struct PoseResidual {
     z: f64,
     rms: f64,
-    offset: crate::capture_check::PoseOffset,
-    tolerance: crate::capture_check::PoseTolerance,
+    /// Where the readings put the magnet against its nominal pose, and how far the capture
+    /// check lets it sit from there; `None` for a freehand frame (no nominal pose).
+    placement: Option<(
+        crate::capture_check::PoseOffset,
+        crate::capture_check::PoseTolerance,
+    )>,
     /// Per channel (model − measured)² / expected variance; `None` for unusable channels.
     normalised_sq: Vec<Option<f64>>,
     residual_sq: Vec<Option<f64>>,
 }
 
-/// Per pose, its residual normalised by what noise and the platform tolerance explain, and
-/// where the magnet appears to have been; `None` for a pose without a magnet pose or with too
-/// few usable channels.
+/// Where a capture's residual is taken (SPEC §6.2: health treats a freehand fit like any).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum PoseSource {
+    /// The fit's own estimate of the pose ([`Fit::poses`]).
+    Fit,
+    /// The nominal pose (the fit did not estimate this one, or carries no poses).
+    Nominal,
+    /// A freehand frame the fit did not estimate: where the fit's model locates it.
+    Located,
+}
+
+/// The captures that enter a fit: calibration poses and freehand frames (not `test` rows).
+pub(super) fn enters_fit(kind: StepKind) -> bool {
+    matches!(kind, StepKind::Pose | StepKind::Freehand)
+}
+
+/// Per pose, its residual normalised by what noise (and, at a nominal pose, the platform
+/// tolerance) explain, where it was taken, and where the magnet appears to have been against
+/// its nominal pose; `Err(why)` for a pose that could not be checked.
 fn pose_residuals(
     report: &HealthReport,
+    rig: &Rig,
     captures: &CaptureSet,
     fit: &Fit,
     t: &Thresholds,
-    max_counts: f64,
-) -> Vec<Option<PoseResidual>> {
+) -> Vec<Result<(PoseResidual, PoseSource), &'static str>> {
     let model = &fit.model;
+    let max_counts = rig.readout.max_counts();
     let usable_channel = usable_channels(report, fit);
     let baseline = captures.baseline_counts().unwrap_or_else(|| {
         model
@@ -334,17 +363,33 @@ fn pose_residuals(
                 .map(|c| c.noise_counts.filter(|n| *n > 0.0).unwrap_or(1.5))
         })
         .collect();
+    // At a pose the fit estimated, the placement error is in the pose, not in the residual.
+    let at_estimate = Thresholds {
+        placement_sigma_m: 0.0,
+        placement_sigma_rad: 0.0,
+        ..*t
+    };
 
-    let mut pose_residuals: Vec<Option<PoseResidual>> = Vec::with_capacity(report.poses.len());
-    let mut relocator = Relocator::new(model);
+    let mut pose_residuals = Vec::with_capacity(report.poses.len());
+    let mut relocator = Relocator::new(
+        model,
+        LocateOptions {
+            fallback_to_cold: false,
+            ..LocateOptions::default()
+        },
+    );
+    let mut frame_locator = Relocator::new(
+        model,
+        LocateOptions {
+            working_volume: Some(rig.working_volume(&[]).0),
+            ..LocateOptions::default()
+        },
+    );
+    let mut last_frame: Option<MagnetPose> = None;
     for p in &report.poses {
         let capture = &captures.captures[p.capture_index];
-        let Some(holder) = p.pose else {
-            pose_residuals.push(None);
-            continue;
-        };
         // Where the magnet's moment points for that holder pose (the calibrated magnet axis).
-        let pose = model.expected_pose(&holder);
+        let nominal = p.pose.map(|holder| model.expected_pose(&holder));
         let usable: Vec<bool> = (0..usable_channel.len())
             .map(|c| usable_channel[c] && !reading_clipped(capture, c, max_counts, t))
             .collect();
@@ -353,6 +398,33 @@ fn pose_residuals(
             Some(track) => signal(capture, &track.offsets_for_capture(p.capture_index)),
             None => signal(capture, &baseline),
         };
+        let estimated = fit.poses.get(p.capture_index).copied().flatten();
+        let (pose, source) = match (estimated, nominal) {
+            (Some(pose), _) => (pose, PoseSource::Fit),
+            (None, Some(pose)) => (pose, PoseSource::Nominal),
+            (None, None) if p.capture_kind == StepKind::Freehand => {
+                match frame_locator
+                    .locate(last_frame.as_ref(), &measured, &usable)
+                    .filter(|fix| fix.converged)
+                {
+                    Some(fix) => (fix.pose, PoseSource::Located),
+                    None => {
+                        pose_residuals.push(Err(
+                            "Not checked: the fit's model could not locate the magnet in this \
+                             frame.",
+                        ));
+                        continue;
+                    }
+                }
+            }
+            (None, None) => {
+                pose_residuals.push(Err("Not checked: the capture has no magnet pose."));
+                continue;
+            }
+        };
+        if p.capture_kind == StepKind::Freehand {
+            last_frame = Some(pose);
+        }
         let predicted = model.predict_signal_counts(&pose);
         let var = expected_variance(
             model,
@@ -360,7 +432,11 @@ fn pose_residuals(
             &noise,
             capture.n_frames.max(1) as f64,
             baseline_frames,
-            t,
+            if source == PoseSource::Nominal {
+                t
+            } else {
+                &at_estimate
+            },
         );
         let residual_sq: Vec<Option<f64>> = (0..usable.len())
             .map(|c| usable[c].then(|| (predicted[c] - measured[c]).powi(2)))
@@ -372,83 +448,169 @@ fn pose_residuals(
             .collect();
         let n = residual_sq.iter().flatten().count();
         if n < 6 {
-            pose_residuals.push(None);
+            pose_residuals.push(Err("Not checked: too few usable channels."));
             continue;
         }
-        let apparent = relocator.relocate(&pose, &measured, &usable);
-        // What the model leaves unexplained at the apparent pose: how far it can tell a magnet
-        // from its pose at all (the capture check's rule, `PoseTolerance::resolvable`).
-        let signal_sq: f64 = (0..usable.len())
-            .filter(|&c| usable[c])
-            .map(|c| measured[c] * measured[c])
-            .sum();
-        let relative_residual = (cost(model, &apparent, &measured, &usable) / signal_sq).sqrt();
-        pose_residuals.push(Some(PoseResidual {
-            z: (normalised_sq.iter().flatten().sum::<f64>() / n as f64).sqrt(),
-            rms: (residual_sq.iter().flatten().sum::<f64>() / n as f64).sqrt(),
-            // The one offset definition the capture check holds a capture to before the fact.
-            offset: crate::capture_check::pose_offset(&apparent, &pose),
-            tolerance: t.pose_tolerance.resolvable(
-                relative_residual,
-                crate::capture_check::nearest_sensor_m(model, &apparent.position_m),
-                0.0,
-                0.0,
-            ),
-            normalised_sq,
-            residual_sq,
-        }));
+        // The misplacement check compares the nominal pose with where the readings put the
+        // magnet, whatever pose the residual is taken at: a fit that moved a misplaced pose
+        // to the data explains it, but the magnet was still not where it was meant to be.
+        let placement = nominal.map(|nominal| {
+            let apparent = relocator.relocate(&nominal, &measured, &usable);
+            // What the model leaves unexplained at the apparent pose: how far it can tell a
+            // magnet from its pose at all (the capture check's rule,
+            // `PoseTolerance::resolvable`).
+            let signal_sq: f64 = (0..usable.len())
+                .filter(|&c| usable[c])
+                .map(|c| measured[c] * measured[c])
+                .sum();
+            let relative_residual = (cost(model, &apparent, &measured, &usable) / signal_sq).sqrt();
+            (
+                // The one offset definition the capture check holds a capture to before the
+                // fact.
+                crate::capture_check::pose_offset(&apparent, &nominal),
+                t.pose_tolerance.resolvable(
+                    relative_residual,
+                    crate::capture_check::nearest_sensor_m(model, &apparent.position_m),
+                    0.0,
+                    0.0,
+                ),
+            )
+        });
+        pose_residuals.push(Ok((
+            PoseResidual {
+                z: (normalised_sq.iter().flatten().sum::<f64>() / n as f64).sqrt(),
+                rms: (residual_sq.iter().flatten().sum::<f64>() / n as f64).sqrt(),
+                placement,
+                normalised_sq,
+                residual_sq,
+            },
+            source,
+        )));
     }
     pose_residuals
 }
 
+/// What the residuals were taken at, in one sentence for the report's notes.
+fn pose_source_note(
+    fit: &Fit,
+    residuals: &[Result<(PoseResidual, PoseSource), &'static str>],
+) -> Option<String> {
+    let count = |source| {
+        residuals
+            .iter()
+            .filter(|r| matches!(r, Ok((_, s)) if *s == source))
+            .count()
+    };
+    let (at_fit, at_nominal, located) = (
+        count(PoseSource::Fit),
+        count(PoseSource::Nominal),
+        count(PoseSource::Located),
+    );
+    if at_fit + at_nominal + located == 0 {
+        return None;
+    }
+    let mut parts = Vec::new();
+    if at_fit > 0 {
+        parts.push(format!(
+            "at the fit's own estimate of the pose for {at_fit}"
+        ));
+    }
+    if at_nominal > 0 {
+        parts.push(format!("at the nominal pose for {at_nominal}"));
+    }
+    if located > 0 {
+        parts.push(format!(
+            "where the fit's model locates the magnet for {located} freehand frames"
+        ));
+    }
+    let why = if fit.poses.is_empty() {
+        " (the fit carries no poses of its own, as a bundle loaded from a file)"
+    } else if at_nominal > 0 {
+        " (the poses the fit did not estimate: held out or left out)"
+    } else {
+        ""
+    };
+    Some(format!("Residuals are taken {}{why}.", parts.join(", ")))
+}
+
 /// Each pose graded against the median pose, and against the capture check's tolerance.
-fn grade_poses(report: &mut HealthReport, pose_residuals: &[Option<PoseResidual>], t: &Thresholds) {
-    // The median over calibration poses (held-out `test` rows may carry reference poses and so
-    // sit lower); over all poses when there is no calibration pose.
+fn grade_poses(
+    report: &mut HealthReport,
+    pose_residuals: &[Result<(PoseResidual, PoseSource), &'static str>],
+    t: &Thresholds,
+) {
+    // The median over the poses of the fit (held-out `test` rows may carry reference poses
+    // and so sit lower); over all poses when the fit has none.
     let mut zs: Vec<f64> = report
         .poses
         .iter()
         .zip(pose_residuals)
-        .filter(|(p, _)| p.capture_kind == StepKind::Pose)
-        .filter_map(|(_, r)| r.as_ref().map(|r| r.z))
+        .filter(|(p, _)| enters_fit(p.capture_kind))
+        .filter_map(|(_, r)| r.as_ref().ok().map(|(r, _)| r.z))
         .collect();
     if zs.is_empty() {
-        zs = pose_residuals.iter().flatten().map(|r| r.z).collect();
+        zs = pose_residuals.iter().flatten().map(|(r, _)| r.z).collect();
     }
     let median_z = median(&mut zs).filter(|m| *m > 0.0);
     for (p, r) in report.poses.iter_mut().zip(pose_residuals) {
-        let (Some(r), Some(median_z)) = (r, median_z) else {
-            p.message = if p.pose.is_none() {
-                "Not checked: the capture has no magnet pose.".into()
-            } else {
-                "Not checked: too few usable channels.".into()
-            };
-            continue;
+        let (r, median_z) = match (r, median_z) {
+            (Ok((r, _)), Some(median_z)) => (r, median_z),
+            (Err(why), _) => {
+                p.message = (*why).into();
+                continue;
+            }
+            (Ok(_), None) => {
+                p.message = "Not checked: no pose has a residual to compare with.".into();
+                continue;
+            }
         };
         let ratio = r.z / median_z;
         p.value = Some(ratio);
         p.residual_rms_counts = Some(r.rms);
-        p.apparent_shift_mm = Some(r.offset.shift_mm);
-        p.apparent_tilt_deg = Some(r.offset.tilt_deg);
+        p.apparent_shift_mm = r.placement.as_ref().map(|(o, _)| o.shift_mm);
+        p.apparent_tilt_deg = r.placement.as_ref().map(|(o, _)| o.tilt_deg);
         // Beyond the capture check's tolerance the magnet was not at the pose, however well
         // the fit absorbed it (the same rule the workbench holds a capture to before the fact).
-        let misplaced = r.tolerance.is_exceeded_by(&r.offset);
+        let misplaced = r
+            .placement
+            .as_ref()
+            .filter(|(offset, tolerance)| tolerance.is_exceeded_by(offset));
         p.status = grade(ratio, t.pose_warn_ratio, t.pose_fail_ratio);
-        if misplaced {
+        if misplaced.is_some() {
             p.status = Severity::Fail;
         }
-        p.recapture = p.status > Severity::Ok;
+        // A freehand frame cannot be placed again: it is left out, not recaptured.
+        p.recapture = p.status > Severity::Ok && r.placement.is_some();
+        let Some((offset, _)) = &r.placement else {
+            p.message = match p.status {
+                Severity::Ok => format!("Pose {} fits as well as the others.", p.index),
+                Severity::Warn => format!(
+                    "Pose {} ({}) fits {ratio:.1}× worse than the median pose. The magnet may \
+                     have moved during the frame.",
+                    p.index,
+                    p.capture_kind.as_str()
+                ),
+                Severity::Fail => format!(
+                    "Pose {} ({}) fits {ratio:.1}× worse than the median pose: the magnet moved \
+                     during the frame or something disturbed it; exclude it.",
+                    p.index,
+                    p.capture_kind.as_str()
+                ),
+            };
+            continue;
+        };
         let what = format!(
             "Pose {} ({}) fits {ratio:.1}× worse than the median pose; the readings match the \
              magnet {:.1} mm and {:.1}° away from the nominal pose{}",
             p.index,
             p.capture_kind.as_str(),
-            r.offset.shift_mm,
-            r.offset.tilt_deg,
-            if misplaced {
-                format!(", beyond the pose tolerance of {}", r.tolerance.describe())
-            } else {
-                String::new()
+            offset.shift_mm,
+            offset.tilt_deg,
+            match misplaced {
+                Some((_, tolerance)) => {
+                    format!(", beyond the pose tolerance of {}", tolerance.describe())
+                }
+                None => String::new(),
             }
         );
         p.message = match p.status {
@@ -468,7 +630,7 @@ fn grade_poses(report: &mut HealthReport, pose_residuals: &[Option<PoseResidual>
 /// the array's median; returns that median residual rms (counts).
 fn check_sensor_residuals(
     report: &mut HealthReport,
-    pose_residuals: &[Option<PoseResidual>],
+    pose_residuals: &[Result<(PoseResidual, PoseSource), &'static str>],
     t: &Thresholds,
     unit: crate::display_unit::DisplayUnit,
 ) -> Option<f64> {
@@ -478,8 +640,8 @@ fn check_sensor_residuals(
     let n_sensors = report.sensors.len();
     let mut sums = vec![(0.0f64, 0.0f64, 0usize); n_sensors];
     for (p, r) in report.poses.iter().zip(pose_residuals) {
-        let Some(r) = r else { continue };
-        if p.capture_kind != StepKind::Pose || p.status == Severity::Fail {
+        let Ok((r, _)) = r else { continue };
+        if !enters_fit(p.capture_kind) || p.status == Severity::Fail {
             continue;
         }
         for (c, (sq, z)) in r.residual_sq.iter().zip(&r.normalised_sq).enumerate() {

@@ -395,8 +395,10 @@ impl Metric {
 
 /// The one definition of a sensor's residual, stated wherever it is shown.
 pub const RESIDUAL_DEFINITION: &str = "Residual: RMS over the sensor's used channels and the \
-     calibration poses (outlier poses left out) of measured − predicted counts, baseline \
-     subtracted, with the calibrated model at the poses as placed.";
+     fit's poses and freehand frames (outlier poses left out) of measured − predicted counts, \
+     baseline subtracted, with the calibrated model at the fit's own estimate of each pose \
+     (at the pose as placed when the fit has none; a freehand frame where the model locates \
+     it).";
 
 /// The one gain metric, stated wherever it is shown.
 pub const GAIN_DEFINITION: &str = "Gain × nominal: the fitted counts per tesla along the axis \
@@ -438,13 +440,38 @@ pub struct Fit {
     pub model: ArrayModel,
     /// Sensor ids the fit did not estimate (they keep nominal values).
     pub unfitted_sensors: Vec<u32>,
-    /// Where the fit comes from, for the report ("default fit (joint)", "bundle x.toml").
+    /// Where the fit comes from, for the report ("default fit (joint)", "bundle x.toml"),
+    /// with a freehand fit's frame named ([`Fit::source_name`]).
     pub source: String,
+    /// The fit's own estimate of where the magnet was (the moment's pose), by index into
+    /// `CaptureSet::captures`; `None` for a capture it did not estimate (a baseline, a `test`
+    /// row, a pose or frame it left out). Empty when the fit has no poses of its own (a bundle
+    /// loaded from a file, a method that takes the poses as placed). Residuals are taken at
+    /// these poses; elsewhere at the nominal pose, and a freehand frame where the fit's model
+    /// locates it.
+    pub poses: Vec<Option<MagnetPose>>,
 }
 
 impl Fit {
-    /// The fit of a calibration result.
-    pub fn from_calibration(result: &CalibrationResult, source: impl Into<String>) -> Fit {
+    /// The one name of a fit: `source`, and for a freehand fit its frame (SPEC §6.2):
+    /// "bundle x.toml (freehand, frame: 3 anchor poses)".
+    pub fn source_name(source: &str, frame: Option<&str>) -> String {
+        match frame {
+            Some(frame) => format!("{source} ({})", crate::fit_history::frame_words(frame)),
+            None => source.to_string(),
+        }
+    }
+
+    /// The fit of a calibration `result` run on `input`, made of `captures`, with its poses
+    /// (the bundle adjustment's refined poses; none for the other methods); `frame` is a
+    /// freehand fit's (its bundle's `frame`), `None` for the platform's poses.
+    pub fn from_calibration(
+        result: &CalibrationResult,
+        input: &CalibrationInput,
+        captures: &CaptureSet,
+        frame: Option<&str>,
+        source: impl Into<String>,
+    ) -> Fit {
         Fit {
             model: result.array_model(),
             unfitted_sensors: result
@@ -453,18 +480,30 @@ impl Fit {
                 .filter(|s| !s.fitted)
                 .map(|s| s.id)
                 .collect(),
-            source: source.into(),
+            source: Fit::source_name(&source.into(), frame),
+            poses: poses_by_capture(result, input, captures),
         }
     }
 
+    /// The fit of a freehand fit of `captures` (the recording it ran on), its frame named as
+    /// its bundle names it.
+    pub fn from_freehand(
+        fit: &crate::calibration::freehand::FreehandFit,
+        captures: &CaptureSet,
+        source: impl Into<String>,
+    ) -> Fit {
+        Fit::from_calibration(
+            &fit.result,
+            &fit.input,
+            captures,
+            Some(&fit.frame.describe(fit.anchors)),
+            source,
+        )
+    }
+
     /// The fit stored in a calibration bundle (checked against the rig by the caller with
-    /// [`CalibrationBundle::check_rig`]). A freehand fit's source names its frame (SPEC §6.2):
-    /// "bundle x.toml (freehand, frame: 3 anchor poses)".
+    /// [`CalibrationBundle::check_rig`]); a bundle carries no poses.
     pub fn from_bundle(bundle: &CalibrationBundle, source: impl Into<String>) -> Fit {
-        let mut source = source.into();
-        if let Some(frame) = &bundle.frame {
-            source.push_str(&format!(" ({})", crate::fit_history::frame_words(frame)));
-        }
         Fit {
             model: bundle.to_array_model(),
             unfitted_sensors: bundle
@@ -473,9 +512,42 @@ impl Fit {
                 .filter(|s| !s.fitted)
                 .map(|s| s.id)
                 .collect(),
-            source,
+            source: Fit::source_name(&source.into(), bundle.frame.as_deref()),
+            poses: Vec::new(),
         }
     }
+}
+
+/// `result`'s refined poses by capture index. A fit's input poses are the captures'
+/// calibration rows and freehand frames in file order, some left out, each with its capture's
+/// mean counts: so each input pose is read from the next such capture with the same readings
+/// (a capture changed since the fit matches none, and its pose is not used).
+fn poses_by_capture(
+    result: &CalibrationResult,
+    input: &CalibrationInput,
+    captures: &CaptureSet,
+) -> Vec<Option<MagnetPose>> {
+    if result.refined_poses.is_empty() {
+        return Vec::new();
+    }
+    let mut capture_of_input = vec![None; input.poses.len()];
+    let mut next = 0;
+    for (k, observation) in input.poses.iter().enumerate() {
+        let found = captures.captures[next..]
+            .iter()
+            .position(|c| fit::enters_fit(c.kind) && c.mean_counts == observation.raw_counts);
+        if let Some(offset) = found {
+            capture_of_input[k] = Some(next + offset);
+            next += offset + 1;
+        }
+    }
+    let mut poses = vec![None; captures.captures.len()];
+    for refined in &result.refined_poses {
+        if let Some(Some(c)) = capture_of_input.get(refined.index) {
+            poses[*c] = Some(refined.pose);
+        }
+    }
+    poses
 }
 
 /// The numbers that decide warn and fail. Defaults and why:
@@ -1054,7 +1126,7 @@ pub fn assess_with_default_fit(
     let source = format!("the default fit ({}) of these captures", options.method);
     let mut fit_and_check = |input: &CalibrationInput| -> Result<_, HealthError> {
         let calibration = calibration::calibrate(input, options, progress)?;
-        let fit = Fit::from_calibration(&calibration, source.clone());
+        let fit = Fit::from_calibration(&calibration, input, captures, None, &source);
         let report = assess(rig, captures, Some(&fit), thresholds)?;
         Ok((calibration, report))
     };
@@ -1065,7 +1137,12 @@ pub fn assess_with_default_fit(
         report
             .poses
             .iter()
-            .filter(|p| p.capture_kind == StepKind::Pose && p.value.is_some_and(|v| v > above))
+            // A misplaced pose the bundle adjustment moved to its readings fits well there,
+            // but fails the placement check: a suspect too.
+            .filter(|p| {
+                p.capture_kind == StepKind::Pose
+                    && (p.value.is_some_and(|v| v > above) || p.status == Severity::Fail)
+            })
             .map(|p| p.index)
             .collect()
     };
@@ -1386,7 +1463,7 @@ mod tests {
             std::ops::ControlFlow::Continue(())
         })
         .unwrap();
-        let mut fit = Fit::from_calibration(&result, "bundle b.toml");
+        let mut fit = Fit::from_calibration(&result, &input, &set, None, "bundle b.toml");
         assess(&rig, &set, Some(&fit), &Thresholds::default()).unwrap();
         fit.unfitted_sensors = rig.sensor_ids();
         let err = assess(&rig, &set, Some(&fit), &Thresholds::default())

@@ -490,7 +490,8 @@ fn a_sensor_moved_beyond_the_mounting_tolerance_is_a_finding() {
         mount_tolerance_mm: 10.0,
         ..Thresholds::default()
     };
-    let fit = health::Fit::from_calibration(&a.calibration, "the fit");
+    let fit =
+        health::Fit::from_calibration(&a.calibration, &a.input, &sim.captures, None, "the fit");
     let r = health::assess(&moved_rig, &sim.captures, Some(&fit), &tight).unwrap();
     assert_eq!(
         r.sensor(id).unwrap().worst(FindingKind::Moved),

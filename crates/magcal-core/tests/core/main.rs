@@ -15,6 +15,7 @@ mod freehand;
 mod fuzz_findings;
 mod health_drift;
 mod health_faults;
+mod health_fit_poses;
 mod held_out;
 mod localization_common;
 mod localization_evaluate;

@@ -159,7 +159,7 @@ fn captures_without_a_spread_get_a_noise_from_the_residuals_and_health_says_so()
         "healthy channels {others} counts"
     );
 
-    let fit = health::Fit::from_calibration(&result, "the fit");
+    let fit = health::Fit::from_calibration(&result, &input, &sim.captures, None, "the fit");
     let report = health::assess(&rig, &sim.captures, Some(&fit), &Thresholds::default()).unwrap();
     assert!(
         report

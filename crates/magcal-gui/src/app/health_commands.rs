@@ -27,11 +27,11 @@ impl Workbench {
         let captures = active.session.effective_captures();
         let fit = active.results.fit.as_ref().map(|f| f.value.clone());
         // The report names the fit, so the screen can tell when a later fit became active.
-        let fit_name = crate::views::health::fit_name(active).unwrap_or_default();
+        let fit_name = crate::views::health::fit_base_name(active).unwrap_or_default();
         let basis = active.results.basis();
         // The check itself cannot be stopped part-way; a dropped task's result is discarded.
         let work = move |_: &crate::tasks::TaskCtx<()>| {
-            let checked = fit.as_ref().map(|f| f.health_fit(&fit_name));
+            let checked = fit.as_ref().map(|f| f.health_fit(&captures, &fit_name));
             let mut report = magcal_core::health::assess(
                 &rig,
                 &captures,

@@ -442,8 +442,20 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
     }
 }
 
-/// The name a health report gives the active fit it was checked against ("fit 3 (joint)").
+/// The name a health report gives the active fit it was checked against ("fit 3 (joint)",
+/// "fit 2 (bundle) (freehand, frame: nominal layout)"): the core's one naming rule
+/// ([`magcal_core::health::Fit::source_name`]) over [`fit_base_name`].
 pub fn fit_name(active: &crate::state::ActiveSession) -> Option<String> {
+    let fit = active.results.fit.as_ref()?;
+    let base = fit_base_name(active)?;
+    Some(magcal_core::health::Fit::source_name(
+        &base,
+        fit.value.bundle.frame.as_deref(),
+    ))
+}
+
+/// The active fit's name before its frame: what the health check is given as the source.
+pub fn fit_base_name(active: &crate::state::ActiveSession) -> Option<String> {
     let fit = active.results.fit.as_ref()?;
     Some(
         match fit.value.id.and_then(|id| active.session.fits().get(id)) {
