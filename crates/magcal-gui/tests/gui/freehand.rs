@@ -438,6 +438,75 @@ fn the_fit_screen_fits_a_freehand_session_with_the_freehand_fit_in_the_chosen_fr
             .count()
             >= 2
     );
+    // Health checks the frames at the fit's own poses: a residual for every fitted sensor,
+    // the fit named with its frame as `magcal health` names it, and not taken for an
+    // earlier fit.
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::Navigate(View::Health));
+    h.run_steps(2);
+    assert!(
+        click_until(&mut h, "Check against the active fit (fit 1", |h| h
+            .state()
+            .state
+            .results()
+            .is_some_and(|r| r.health.is_some()
+                || h.state()
+                    .state
+                    .session
+                    .as_ref()
+                    .is_some_and(|a| a.tasks.health.is_some()))),
+        "{:?}",
+        h.state().state.messages.log
+    );
+    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
+        .state
+        .results()
+        .is_some_and(|r| r.health.is_some())));
+    h.run_steps(2);
+    let wb = h.state();
+    let active = wb.state.session.as_ref().unwrap();
+    let report = active.results.health_report().expect("a health report");
+    let source = &report.fit.as_ref().expect("checked against the fit").source;
+    assert_eq!(source, "fit 1 (bundle) (freehand, frame: nominal layout)");
+    assert_eq!(
+        magcal_gui::views::health_screen::checked_fit_note(report, active),
+        None
+    );
+    let fitted = report
+        .sensors
+        .iter()
+        .filter(|s| s.fit.is_some_and(|f| f.fitted))
+        .count();
+    assert!(fitted > 0);
+    // (A sensor that failed a capture check, e.g. clipped where the hand passed close, has
+    // no readings to enter a residual.)
+    let without: Vec<String> = report
+        .sensors
+        .iter()
+        .filter(|s| s.status < magcal_core::health::Severity::Fail)
+        .filter(|s| {
+            s.fit
+                .is_some_and(|f| f.fitted && f.residual_rms_counts.is_none())
+        })
+        .map(|s| format!("{}: {:?}", s.id, s.findings))
+        .collect();
+    assert!(without.is_empty(), "fitted without a residual: {without:?}");
+    assert!(
+        report
+            .notes
+            .iter()
+            .any(|n| n.contains("at the fit's own estimate of the pose")),
+        "{:?}",
+        report.notes
+    );
+    // The summary counts the poses in the core's words (unchecked ones not as "ok").
+    let (_, poses) = report.counts();
+    assert!(
+        h.query_by_label(&format!("Poses: {}", poses.describe()))
+            .is_some(),
+        "Poses: {}",
+        poses.describe()
+    );
 }
 
 /// The bundle of a platform calibration of the array with `seed`.
