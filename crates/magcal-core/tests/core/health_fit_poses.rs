@@ -80,6 +80,10 @@ fn a_platform_bundle_fit_is_checked_at_its_refined_poses_and_a_bundle_file_at_th
         median_sensor_residual(&at_fit),
         median_sensor_residual(&at_nominal),
     );
+    eprintln!(
+        "median sensor residual: {fitted:.2} counts at the fit's poses, {nominal:.2} at the \
+         nominal poses"
+    );
     assert!(
         fitted < 0.7 * nominal,
         "median sensor residual at the fit's poses {fitted} counts, at the nominal ones {nominal}"
@@ -158,6 +162,10 @@ fn a_freehand_fit_is_checked_at_its_own_poses_and_named_by_its_frame_either_way(
     assert_eq!(poses.ok + poses.warn + poses.fail, checked);
     // The residual at the fit's poses is the noise's order (1.5 counts per reading).
     let residual = median_sensor_residual(&report);
+    eprintln!(
+        "freehand: median sensor residual {residual:.2} counts at the fit's poses, {checked} of \
+         {frames} frames checked"
+    );
     assert!(residual < 5.0, "median sensor residual {residual} counts");
     assert!(
         report
