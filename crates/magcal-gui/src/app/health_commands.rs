@@ -27,14 +27,14 @@ impl Workbench {
         let captures = active.session.effective_captures();
         let fit = active.results.fit.as_ref().map(|f| f.value.clone());
         // The report names the fit, so the screen can tell when a later fit became active.
+        // The core names the checked fit from its base name and frame; the record keeps the
+        // whole name, which the screen compares with the active fit's.
+        let base_name = crate::views::health::fit_base_name(active).unwrap_or_default();
         let fit_name = crate::views::health::fit_name(active);
-        let checked_name = fit_name.clone();
         let basis = active.results.basis();
         // The check itself cannot be stopped part-way; a dropped task's result is discarded.
         let work = move |_: &crate::tasks::TaskCtx<()>| {
-            let checked = fit
-                .as_ref()
-                .map(|f| f.health_fit(checked_name.as_deref().unwrap_or_default()));
+            let checked = fit.as_ref().map(|f| f.health_fit(&captures, &base_name));
             let mut report = magcal_core::health::assess(
                 &rig,
                 &captures,
@@ -68,10 +68,13 @@ impl Workbench {
             }
         };
         let report = &record.report;
-        let ((ok, warn, fail), (_, pose_warn, pose_fail)) = report.counts();
+        let (sensors, poses) = report.counts();
         s.messages.info(format!(
-            "health: {ok} sensors ok, {warn} warn, {fail} fail; {} poses flagged",
-            pose_warn + pose_fail
+            "health: {} sensors ok, {} warn, {} fail; {} poses flagged",
+            sensors.ok,
+            sensors.warn,
+            sensors.fail,
+            poses.warn + poses.fail
         ));
         // Mark flagged poses in the protocol list; recapturing the step clears the mark.
         let steps = active.session.pose_steps();

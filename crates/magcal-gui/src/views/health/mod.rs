@@ -400,7 +400,7 @@ fn accessible(response: Response, label: &str, selected: Option<bool>) -> Respon
 }
 
 fn summary(ui: &mut Ui, report: &HealthReport) {
-    let ((s_ok, s_warn, s_fail), (p_ok, p_warn, p_fail)) = report.counts();
+    let (sensor_counts, pose_counts) = report.counts();
     ui.horizontal_wrapped(|ui| {
         let status = report.status();
         widgets::status_chip(
@@ -409,19 +409,9 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
             format!("Health: {}", status.as_str()),
         );
         ui.separator();
-        ui.label(format!("Sensors: {s_ok} ok, {s_warn} warn, {s_fail} fail"));
+        ui.label(format!("Sensors: {}", sensor_counts.describe()));
         ui.separator();
-        // Captures without a placed pose (freehand frames) are listed but not checked: said,
-        // so "ok" is not read as checked.
-        let checked = report.poses.iter().filter(|p| p.value.is_some()).count();
-        let unchecked = if report.fit.is_some() && checked < report.poses.len() {
-            format!(" ({checked} of {} checked)", report.poses.len())
-        } else {
-            String::new()
-        };
-        ui.label(format!(
-            "Poses: {p_ok} ok, {p_warn} warn, {p_fail} fail{unchecked}"
-        ));
+        ui.label(format!("Poses: {}", pose_counts.describe()));
         ui.separator();
         match &report.fit {
             Some(f) => ui
@@ -437,22 +427,16 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
                 .label(RichText::new("No fit: capture checks only").color(colors::MUTED))
                 .on_hover_text("Gain, axes, residual and pose checks need a fitted array"),
         };
-        // The core takes the sensor residual over placed calibration poses: a session with
-        // none (a freehand recording) has an empty residual column, said here rather than
-        // left as a column of dashes.
-        let placed = report
-            .poses
-            .iter()
-            .any(|p| p.capture_kind == magcal_core::protocol::StepKind::Pose);
-        if report.fit.is_some() && !placed {
+        // A fit whose poses entered no residual (every channel left out, say) has an empty
+        // residual column: said here rather than left as a column of dashes.
+        if report
+            .fit
+            .as_ref()
+            .is_some_and(|f| f.median_residual_rms_counts.is_none())
+        {
             ui.separator();
-            ui.label(
-                RichText::new(
-                    "no sensor residual: it is taken over placed calibration poses, and these \
-                     captures have none",
-                )
-                .color(colors::MUTED),
-            );
+            ui.label(RichText::new("no sensor residual").color(colors::MUTED))
+                .on_hover_text(health::RESIDUAL_DEFINITION);
         }
     });
     // The drift check's one line: the session's drift and what a sensor's is compared with.
@@ -469,8 +453,20 @@ fn summary(ui: &mut Ui, report: &HealthReport) {
     }
 }
 
-/// The name a health report gives the active fit it was checked against ("fit 3 (joint)").
+/// The name a health report gives the active fit it was checked against ("fit 3 (joint)",
+/// "fit 2 (bundle) (freehand, frame: nominal layout)"): the core's one naming rule
+/// ([`magcal_core::health::Fit::source_name`]) over [`fit_base_name`].
 pub fn fit_name(active: &crate::state::ActiveSession) -> Option<String> {
+    let fit = active.results.fit.as_ref()?;
+    let base = fit_base_name(active)?;
+    Some(magcal_core::health::Fit::source_name(
+        &base,
+        fit.value.bundle.frame.as_deref(),
+    ))
+}
+
+/// The active fit's name before its frame: what the health check is given as the source.
+pub fn fit_base_name(active: &crate::state::ActiveSession) -> Option<String> {
     let fit = active.results.fit.as_ref()?;
     Some(
         match fit.value.id.and_then(|id| active.session.fits().get(id)) {
