@@ -83,9 +83,11 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) -> bool {
     } else {
         // What the platform screen says without a fit ("run the fit (Fit freehand, above)"),
         // not the other screens' "run a fit on the Fit screen".
-        ui.label(RichText::new(crate::views::fit::empty_state_text(state)).color(colors::MUTED));
+        ui.label(
+            RichText::new(crate::views::fit_history::empty_state_text(state)).color(colors::MUTED),
+        );
     }
     // The session's fits, as on a platform session's screen (the core's history and choice).
-    crate::views::fit::fit_history(ui, state, running, commands);
+    crate::views::fit_history::fit_history(ui, state, running, commands);
     true
 }

@@ -9,6 +9,7 @@ pub mod cramer_rao;
 pub mod error_maps;
 pub mod export;
 pub mod fit;
+pub mod fit_history;
 pub mod freehand_fit;
 pub mod health;
 pub mod health_screen;
