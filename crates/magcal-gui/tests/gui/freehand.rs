@@ -91,6 +91,55 @@ fn click_until(
     false
 }
 
+type Bench = egui_kittest::Harness<'static, magcal_gui::app::Workbench>;
+
+/// A workbench persisted in `dir` with a simulated freehand session of the default rig
+/// (`seed`, `seconds`) written at `dir/hand`, opened on `view`.
+fn opened_freehand_session(
+    dir: &std::path::Path,
+    seed: u64,
+    seconds: f64,
+    view: View,
+) -> (std::path::PathBuf, Bench) {
+    let session_dir = dir.join("hand");
+    drop(freehand_session(
+        &session_dir,
+        &Rig::default_rig(),
+        seed,
+        seconds,
+        None,
+    ));
+    let mut h = harness(persisted_in(dir));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Navigate(view));
+    h.run_steps(2);
+    (session_dir, h)
+}
+
+/// Clicks "Fit freehand" until the freehand fit runs (or has said why not); false if never.
+fn click_fit_freehand(h: &mut Bench) -> bool {
+    click_until(h, "Fit freehand", |h| {
+        h.state()
+            .state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.freehand.fit.is_some() || !a.freehand.fit_summary.is_empty())
+    })
+}
+
+/// Runs the workbench until no freehand fit is running (at most `seconds`).
+fn until_the_freehand_fit_ends(h: &mut Bench, seconds: u64) -> bool {
+    step_until(h, Duration::from_secs(seconds), |wb| {
+        wb.state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.freehand.fit.is_none())
+    })
+}
+
 fn simulator() -> SourceChoice {
     SourceChoice::Simulator {
         seed: 7,
@@ -487,35 +536,11 @@ fn the_coverage_views_follow_a_volume_that_is_not_world_aligned() {
 #[test]
 fn the_fit_screen_fits_a_freehand_session_with_the_freehand_fit_in_the_chosen_frame() {
     let dir = tempfile::tempdir().unwrap();
-    let session_dir = dir.path().join("hand");
-    drop(freehand_session(
-        &session_dir,
-        &Rig::default_rig(),
-        4,
-        40.0,
-        None,
-    ));
-    let mut h = harness(persisted_in(dir.path()));
-    h.run_steps(2);
-    let ctx = h.ctx.clone();
-    h.state_mut()
-        .apply(&ctx, Command::OpenSession(session_dir.clone()));
-    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
-    h.run_steps(2);
+    let (session_dir, mut h) = opened_freehand_session(dir.path(), 4, 40.0, View::Fit);
     // The frame choice is shown, the nominal layout first.
     assert!(h.query_by_label("Frame by").is_some());
     assert!(h.query_by_value("the rig's nominal layout").is_some());
-    assert!(
-        click_until(&mut h, "Fit freehand", |h| h
-            .state()
-            .state
-            .session
-            .as_ref()
-            .is_some_and(
-                |a| a.freehand.fit.is_some() || !a.freehand.fit_summary.is_empty()
-            )),
-        "the fit runs as a task"
-    );
+    assert!(click_fit_freehand(&mut h), "the fit runs as a task");
     // The status bar lists it with the session's other tasks while it runs.
     if h.state()
         .state
@@ -525,11 +550,7 @@ fn the_fit_screen_fits_a_freehand_session_with_the_freehand_fit_in_the_chosen_fr
     {
         assert!(h.query_by_label_contains("running: freehand-fit").is_some());
     }
-    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
-        .state
-        .session
-        .as_ref()
-        .is_some_and(|a| a.freehand.fit.is_none())));
+    assert!(until_the_freehand_fit_ends(&mut h, 120));
     h.run_steps(2);
     let wb = h.state();
     let active = wb.state.session.as_ref().unwrap();
@@ -854,20 +875,7 @@ fn the_check_tab_checks_against_a_bundle_file_and_passes_an_unchanged_array() {
 #[test]
 fn the_frame_chosen_on_the_fit_screen_is_the_fits() {
     let dir = tempfile::tempdir().unwrap();
-    let session_dir = dir.path().join("hand");
-    drop(freehand_session(
-        &session_dir,
-        &Rig::default_rig(),
-        6,
-        30.0,
-        None,
-    ));
-    let mut h = harness(persisted_in(dir.path()));
-    h.run_steps(2);
-    let ctx = h.ctx.clone();
-    h.state_mut().apply(&ctx, Command::OpenSession(session_dir));
-    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
-    h.run_steps(2);
+    let (_, mut h) = opened_freehand_session(dir.path(), 6, 30.0, View::Fit);
     // No fit yet: the screen says to run it here, with the table's button text.
     assert!(
         h.query_by_label_contains("No calibration yet: run the fit (Fit freehand, above)")
@@ -895,19 +903,8 @@ fn the_frame_chosen_on_the_fit_screen_is_the_fits() {
             .as_ref()
             .is_some_and(|a| a.freehand.frame == magcal_gui::freehand::FrameKind::Anchors)
     ));
-    assert!(click_until(&mut h, "Fit freehand", |h| h
-        .state()
-        .state
-        .session
-        .as_ref()
-        .is_some_and(
-            |a| a.freehand.fit.is_some() || !a.freehand.fit_summary.is_empty()
-        )));
-    assert!(step_until(&mut h, Duration::from_secs(60), |wb| wb
-        .state
-        .session
-        .as_ref()
-        .is_some_and(|a| a.freehand.fit.is_none())));
+    assert!(click_fit_freehand(&mut h));
+    assert!(until_the_freehand_fit_ends(&mut h, 60));
     h.run_steps(2);
     let active = h.state().state.session.as_ref().unwrap();
     let summary = active.freehand.fit_summary.join("\n");
@@ -1284,49 +1281,31 @@ fn cross_validation_is_off_for_a_freehand_session_and_says_why() {
 fn the_workbenchs_freehand_fit_leaves_out_what_the_operator_excluded() {
     use magcal_core::exclusions::{ExclusionTarget, SuggestedExclusion, SuggestedExclusions};
     let dir = tempfile::tempdir().unwrap();
+    // The operator left sensor 7 out (as the Health screen's Exclude writes it), before the
+    // session is opened.
     let session_dir = dir.path().join("hand");
-    drop(freehand_session(
-        &session_dir,
-        &Rig::default_rig(),
-        4,
-        40.0,
-        None,
-    ));
-    // The operator left sensor 7 out (as the Health screen's Exclude writes it).
     let exclusions = SuggestedExclusions {
         items: vec![SuggestedExclusion {
             target: ExclusionTarget::Sensor { id: 7 },
             reason: "dead".into(),
         }],
     };
-    std::fs::write(
-        session_dir.join(magcal_core::session::EXCLUSIONS_FILE),
-        exclusions.to_toml_string(),
-    )
-    .unwrap();
-    let mut h = harness(persisted_in(dir.path()));
-    h.run_steps(2);
+    let write_exclusions = || {
+        std::fs::write(
+            session_dir.join(magcal_core::session::EXCLUSIONS_FILE),
+            exclusions.to_toml_string(),
+        )
+        .unwrap()
+    };
+    let (_, mut h) = opened_freehand_session(dir.path(), 4, 40.0, View::Start);
+    write_exclusions();
     let ctx = h.ctx.clone();
     h.state_mut()
         .apply(&ctx, Command::OpenSession(session_dir.clone()));
     h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
     h.run_steps(2);
-    assert!(
-        click_until(&mut h, "Fit freehand", |h| h
-            .state()
-            .state
-            .session
-            .as_ref()
-            .is_some_and(
-                |a| a.freehand.fit.is_some() || !a.freehand.fit_summary.is_empty()
-            )),
-        "the fit runs as a task"
-    );
-    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
-        .state
-        .session
-        .as_ref()
-        .is_some_and(|a| a.freehand.fit.is_none())));
+    assert!(click_fit_freehand(&mut h), "the fit runs as a task");
+    assert!(until_the_freehand_fit_ends(&mut h, 120));
     let wb = h.state();
     let active = wb.state.session.as_ref().unwrap();
     let summary = active.freehand.fit_summary.join("\n");
@@ -1354,20 +1333,8 @@ fn the_workbenchs_freehand_fit_leaves_out_what_the_operator_excluded() {
 #[test]
 fn cancel_fit_stops_a_freehand_fit_and_keeps_the_previous_result() {
     let dir = tempfile::tempdir().unwrap();
-    let session_dir = dir.path().join("hand");
-    drop(freehand_session(
-        &session_dir,
-        &Rig::default_rig(),
-        4,
-        40.0,
-        None,
-    ));
-    let mut h = harness(persisted_in(dir.path()));
-    h.run_steps(2);
+    let (session_dir, mut h) = opened_freehand_session(dir.path(), 4, 40.0, View::Fit);
     let ctx = h.ctx.clone();
-    h.state_mut()
-        .apply(&ctx, Command::OpenSession(session_dir.clone()));
-    h.state_mut().apply(&ctx, Command::Navigate(View::Fit));
     // Started and cancelled in one frame: the worker meets the flag at its first LM step.
     h.state_mut().apply(&ctx, Command::StartFit);
     assert!(
@@ -1382,11 +1349,7 @@ fn cancel_fit_stops_a_freehand_fit_and_keeps_the_previous_result() {
     // The table's Cancel fit is on the freehand Fit screen while it runs.
     assert!(h.query_by_label("Cancel fit").is_some());
     h.state_mut().apply(&ctx, Command::CancelFit);
-    assert!(step_until(&mut h, Duration::from_secs(120), |wb| wb
-        .state
-        .session
-        .as_ref()
-        .is_some_and(|a| a.freehand.fit.is_none())));
+    assert!(until_the_freehand_fit_ends(&mut h, 120));
     h.run_steps(2);
     let wb = h.state();
     let active = wb.state.session.as_ref().unwrap();
