@@ -119,6 +119,43 @@ fn opened_freehand_session(
     (session_dir, h)
 }
 
+/// A workbench persisted in `dir` on a new freehand session (`duration_s`, 20 frames kept a
+/// second) of the default rig at `dir/hand`, connected to the simulator, its baseline
+/// captured: at the freehand step, not yet recording.
+fn at_the_freehand_step(dir: &std::path::Path, duration_s: f64) -> (std::path::PathBuf, Bench) {
+    let session_dir = dir.join("hand");
+    let settings = FreehandSettings {
+        duration_s,
+        keep_rate_hz: 20.0,
+        ..FreehandSettings::default()
+    };
+    let protocol = Protocol::freehand(settings).unwrap();
+    drop(
+        Session::create(
+            &session_dir,
+            SessionMeta::default(),
+            &Rig::default_rig(),
+            &protocol,
+        )
+        .unwrap(),
+    );
+    let mut h = harness(persisted_in(dir));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut()
+        .apply(&ctx, Command::OpenSession(session_dir.clone()));
+    h.state_mut().apply(&ctx, Command::Connect(simulator()));
+    h.state_mut().apply(&ctx, Command::Navigate(View::Protocol));
+    // The baseline (magnet away), then the freehand step.
+    h.state_mut().push(Command::StartCapture);
+    assert!(step_until(&mut h, Duration::from_secs(20), |wb| wb
+        .state
+        .session
+        .as_ref()
+        .is_some_and(|a| a.current_step == 1)));
+    (session_dir, h)
+}
+
 /// Clicks "Fit freehand" until the freehand fit runs (or has said why not); false if never.
 fn click_fit_freehand(h: &mut Bench) -> bool {
     click_until(h, "Fit freehand", |h| {
@@ -185,36 +222,7 @@ fn start_offers_the_freehand_protocol_and_creates_a_freehand_session() {
 #[test]
 fn a_freehand_step_records_live_from_the_simulator_and_files_each_kept_capture() {
     let dir = tempfile::tempdir().unwrap();
-    let session_dir = dir.path().join("hand");
-    let settings = FreehandSettings {
-        duration_s: 3.0,
-        keep_rate_hz: 20.0,
-        ..FreehandSettings::default()
-    };
-    let protocol = Protocol::freehand(settings).unwrap();
-    drop(
-        Session::create(
-            &session_dir,
-            SessionMeta::default(),
-            &Rig::default_rig(),
-            &protocol,
-        )
-        .unwrap(),
-    );
-    let mut h = harness(persisted_in(dir.path()));
-    h.run_steps(2);
-    let ctx = h.ctx.clone();
-    h.state_mut()
-        .apply(&ctx, Command::OpenSession(session_dir.clone()));
-    h.state_mut().apply(&ctx, Command::Connect(simulator()));
-    h.state_mut().apply(&ctx, Command::Navigate(View::Protocol));
-    // The baseline (magnet away), then the freehand step.
-    h.state_mut().push(Command::StartCapture);
-    assert!(step_until(&mut h, Duration::from_secs(20), |wb| wb
-        .state
-        .session
-        .as_ref()
-        .is_some_and(|a| a.current_step == 1)));
+    let (session_dir, mut h) = at_the_freehand_step(dir.path(), 3.0);
     assert!(click_until(&mut h, "● Start recording", |h| h
         .state()
         .state
@@ -925,35 +933,7 @@ fn the_frame_chosen_on_the_fit_screen_is_the_fits() {
 fn esc_stops_a_freehand_recording_and_keeps_what_was_filed() {
     use magcal_gui::ui_command::UiCommand;
     let dir = tempfile::tempdir().unwrap();
-    let session_dir = dir.path().join("hand");
-    let settings = FreehandSettings {
-        duration_s: 60.0,
-        keep_rate_hz: 20.0,
-        ..FreehandSettings::default()
-    };
-    let protocol = Protocol::freehand(settings).unwrap();
-    drop(
-        Session::create(
-            &session_dir,
-            SessionMeta::default(),
-            &Rig::default_rig(),
-            &protocol,
-        )
-        .unwrap(),
-    );
-    let mut h = harness(persisted_in(dir.path()));
-    h.run_steps(2);
-    let ctx = h.ctx.clone();
-    h.state_mut()
-        .apply(&ctx, Command::OpenSession(session_dir.clone()));
-    h.state_mut().apply(&ctx, Command::Connect(simulator()));
-    h.state_mut().apply(&ctx, Command::Navigate(View::Protocol));
-    h.state_mut().push(Command::StartCapture);
-    assert!(step_until(&mut h, Duration::from_secs(20), |wb| wb
-        .state
-        .session
-        .as_ref()
-        .is_some_and(|a| a.current_step == 1)));
+    let (session_dir, mut h) = at_the_freehand_step(dir.path(), 60.0);
     h.run_steps(2);
     // The freehand step's buttons are the table's, with their keys on hover.
     let start = UiCommand::Capture.shortcut().unwrap();
