@@ -261,16 +261,7 @@ fn fit_of_a_freehand_session_keeps_a_bundle_that_names_its_frame_and_health_name
     // The report treats it like any fit: its frame named, made on the current recording, the
     // freehand frames counted.
     let report = tmp.path().join("report.html");
-    let (ok, _, err) = magcal(&[
-        "report",
-        session.to_str().unwrap(),
-        "--out",
-        report.to_str().unwrap(),
-        "--no-cross-validation",
-        "--no-cramer-rao",
-    ]);
-    assert!(ok, "{err}");
-    let html = std::fs::read_to_string(&report).unwrap();
+    let html = super::support::quick_report(&session, None, &report);
     assert!(
         html.contains("freehand, frame: nominal layout"),
         "no frame named"
@@ -427,16 +418,7 @@ fn a_freehand_fit_honours_the_operators_exclusions_and_goes_stale_with_them() {
     assert_eq!((poses.frames, poses.excluded_rows), (frames - 2, 2));
     // The report on it says what was left out, the excluded frames too.
     let report = tmp.path().join("report.html");
-    let (ok, _, err) = magcal(&[
-        "report",
-        session.to_str().unwrap(),
-        "--out",
-        report.to_str().unwrap(),
-        "--no-cross-validation",
-        "--no-cramer-rao",
-    ]);
-    assert!(ok, "{err}");
-    let html = std::fs::read_to_string(&report).unwrap();
+    let html = super::support::quick_report(&session, None, &report);
     assert!(
         html.contains("2 rows of the freehand recording (frames or anchors) excluded"),
         "excluded frames not said"

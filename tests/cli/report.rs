@@ -231,18 +231,7 @@ fn the_operators_text_is_escaped() {
     let bundle = tmp.path().join("B.toml");
     fit(&session, &bundle);
     let out = tmp.path().join("R.html");
-    let (ok, _, err) = magcal(&[
-        "report",
-        session.to_str().unwrap(),
-        "--bundle",
-        bundle.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--no-cross-validation",
-        "--no-cramer-rao",
-    ]);
-    assert!(ok, "{err}");
-    let html = std::fs::read_to_string(&out).unwrap();
+    let html = super::support::quick_report(&session, Some(&bundle), &out);
     assert!(!html.contains("<script"), "script not escaped");
     assert!(!html.contains("<img"), "tag not escaped");
     assert!(!html.contains("<b>bold</b>"));
@@ -515,18 +504,7 @@ fn a_report_on_a_freehand_fit_describes_the_freehand_fit_not_the_platforms() {
     old.freehand = None;
     let old_path = tmp.path().join("old.toml");
     old.save(&old_path).unwrap();
-    let (ok, _, err) = magcal(&[
-        "report",
-        session.to_str().unwrap(),
-        "--bundle",
-        old_path.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--no-cross-validation",
-        "--no-cramer-rao",
-    ]);
-    assert!(ok, "{err}");
-    let html = std::fs::read_to_string(&out).unwrap();
+    let html = super::support::quick_report(&session, Some(&old_path), &out);
     assert!(
         html.contains("<th>Frame</th><td>3 anchor poses</td>"),
         "frame not named"

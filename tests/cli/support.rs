@@ -47,3 +47,21 @@ pub fn simulate(dir: &Path, args: &[&str]) {
     let (ok, _, err) = magcal(&[&["simulate"], args, &["--out", out]].concat());
     assert!(ok, "{err}");
 }
+
+/// `magcal report SESSION [--bundle B] --out OUT` without the slow parts (cross-validation,
+/// the Cramér–Rao map), which must succeed; the page written.
+pub fn quick_report(session: &Path, bundle: Option<&Path>, out: &Path) -> String {
+    let mut args = vec!["report", session.to_str().unwrap()];
+    if let Some(b) = bundle {
+        args.extend(["--bundle", b.to_str().unwrap()]);
+    }
+    args.extend([
+        "--out",
+        out.to_str().unwrap(),
+        "--no-cross-validation",
+        "--no-cramer-rao",
+    ]);
+    let (ok, _, err) = magcal(&args);
+    assert!(ok, "{err}");
+    std::fs::read_to_string(out).unwrap()
+}
