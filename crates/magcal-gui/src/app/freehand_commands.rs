@@ -392,8 +392,9 @@ impl Workbench {
         };
         let fit = match result.and_then(|r| r) {
             Ok(fit) => fit,
-            Err(e) if run.task.is_cancelling() => {
-                let line = format!("freehand fit cancelled ({e:#}); the previous result is kept");
+            Err(_) if run.task.is_cancelling() => {
+                let line = "freehand fit cancelled: no fit was kept, the active one is unchanged"
+                    .to_string();
                 s.messages.info(line.clone());
                 active.freehand.fit_summary = vec![line];
                 return;

@@ -25,8 +25,9 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) -> bool {
     ui.label(RichText::new("Freehand fit: every pose estimated with the sensors").size(18.0));
     ui.label(
         RichText::new(
-            "The data cannot see where the whole array sits: the frame is fixed by the \
-             reference chosen here, the scale by the magnet's known moment.",
+            "The data cannot see where the whole array sits nor its scale (the sensors' \
+             gains trade with it, whatever the magnet's moment): both are fixed by the \
+             reference chosen here.",
         )
         .color(colors::MUTED),
     );

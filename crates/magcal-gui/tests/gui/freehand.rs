@@ -1335,6 +1335,7 @@ fn cancel_fit_stops_a_freehand_fit_and_keeps_the_previous_result() {
     let active = wb.state.session.as_ref().unwrap();
     let summary = active.freehand.fit_summary.join("\n");
     assert!(summary.contains("freehand fit cancelled"), "{summary}");
+    assert!(summary.contains("no fit was kept"), "{summary}");
     assert!(active.results.fit.is_none(), "no fit was made: {summary}");
     assert!(Session::open(&session_dir).unwrap().fits().active.is_none());
 }
