@@ -122,8 +122,7 @@ impl EvaluationSet {
             EvaluationSet::CalibrationPoses => (
                 "Calibration poses",
                 "optimistic, the fit has seen these poses; measured against their nominal \
-                 places, so the fixture's own placement scatter is in the error \
-                 (cross-validation holds whole heights out)",
+                 places, so the fixture's own placement scatter is in the error",
             ),
         }
     }

@@ -376,7 +376,30 @@ impl<'a> CaptureChecks<'a> {
     fn saturation_finding(&self, name: &str, axis: Axis, st: &ChannelStats) -> Option<Finding> {
         let headroom = st.headroom_counts?;
         let (n, zero) = (self.captures.captures.len(), self.zero);
-        if st.clipped_captures > 0 {
+        // A sensor that rests well inside its range but clips while the magnet passes close (a
+        // freehand path, a low platform pose) is working: those readings are left out of every
+        // fit and fix. Only a bad resting point, or most captures clipped, needs a repair.
+        let rests_well = st.baseline_counts.is_some_and(|base| {
+            grade(
+                (base - zero).abs(),
+                self.t.offset_warn_counts,
+                self.t.offset_fail_counts,
+            ) != Severity::Fail
+        });
+        if st.clipped_captures > 0 && rests_well && 2 * st.clipped_captures <= n {
+            Some(Finding {
+                kind: FindingKind::Saturated,
+                axis: Some(axis),
+                severity: Severity::Warn,
+                value: Some(headroom),
+                message: format!(
+                    "{name} reaches an ADC rail in {} of {n} captures with the magnet close; it \
+                     rests within range, so only those readings are lost (left out of the fit \
+                     and of every fix). Keep the magnet farther from it if it recurs.",
+                    st.clipped_captures
+                ),
+            })
+        } else if st.clipped_captures > 0 {
             Some(Finding {
                 kind: FindingKind::Saturated,
                 axis: Some(axis),

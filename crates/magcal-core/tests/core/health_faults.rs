@@ -542,3 +542,40 @@ fn a_pose_beyond_the_capture_checks_tolerance_fails_whatever_its_ratio() {
     let a = assess(PoseTolerance::new(50.0, 10.0).unwrap());
     assert_eq!(failed_poses(&a.report), Vec::<usize>::new());
 }
+
+/// A healthy sensor whose reading hits a rail in a few captures, with the magnet close (a
+/// freehand pass, a low pose), is a warning that says so: those readings are left out and its
+/// resting point is fine. Clipped in most captures it fails.
+#[test]
+fn a_healthy_sensor_clipped_by_a_close_magnet_warns_and_clipped_mostly_fails() {
+    let (rig, mut captures) = session(with_faults(6, vec![]));
+    let top = rig.readout.max_counts();
+    let channel = 3 * 7; // sensor 8, x
+    let posed: Vec<usize> = (0..captures.captures.len())
+        .filter(|&i| captures.captures[i].kind == StepKind::Pose)
+        .collect();
+    for &i in &posed[..3] {
+        captures.captures[i].mean_counts[channel] = top;
+    }
+    let r = captures_only(&rig, &captures);
+    let s = r.sensor(8).unwrap();
+    assert_eq!(s.worst(FindingKind::Saturated), Some(Severity::Warn));
+    let f = s
+        .findings
+        .iter()
+        .find(|f| f.kind == FindingKind::Saturated)
+        .unwrap();
+    assert_eq!(f.axis, Some(Axis::X));
+    assert!(f.message.contains("in 3 of"), "{}", f.message);
+    assert!(f.message.contains("magnet close"), "{}", f.message);
+    assert!(!flagged(&r, Severity::Fail).iter().any(|&(id, ..)| id == 8));
+
+    for &i in &posed {
+        captures.captures[i].mean_counts[channel] = top;
+    }
+    let r = captures_only(&rig, &captures);
+    assert_eq!(
+        r.sensor(8).unwrap().worst(FindingKind::Saturated),
+        Some(Severity::Fail)
+    );
+}
