@@ -212,6 +212,26 @@ fn default_fit_report(
     captures: &magcal_core::captures::CaptureSet,
     thresholds: &Thresholds,
 ) -> anyhow::Result<HealthReport> {
+    // A freehand recording's poses are unknown, so the platform's default fit cannot run on it;
+    // its fit needs a frame the operator chooses (`magcal fit`).
+    if captures
+        .captures
+        .iter()
+        .any(|c| c.kind == magcal_core::protocol::StepKind::Freehand)
+    {
+        eprintln!(
+            "magcal: no bundle given and no fit: a freehand recording has no default fit, so \
+             only the capture checks are made"
+        );
+        let mut report = health::assess(rig, captures, None, thresholds)?;
+        report.notes.push(
+            "A freehand recording has no default fit (its poses are unknown): fit it with \
+             `magcal fit SESSION` (the frame by the nominal layout, anchors or a bundle) and the \
+             fit-based checks run against that fit, or give --bundle."
+                .into(),
+        );
+        return Ok(report);
+    }
     eprintln!("magcal: no bundle given: running the default fit for the fit-based checks");
     let options = FitOptions::default();
     match health::assess_with_default_fit(rig, captures, thresholds, &options, &mut |_| {

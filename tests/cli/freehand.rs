@@ -208,6 +208,15 @@ fn fit_of_a_freehand_session_keeps_a_bundle_that_names_its_frame_and_health_name
         session.to_str().unwrap(),
     ]);
     assert!(ok, "{err}");
+    // Before any fit health makes the capture checks and says why there is no default fit.
+    let (ok, text, err) = magcal(&["health", session.to_str().unwrap()]);
+    assert!(
+        ok && text.contains("Fit: none (capture checks only).")
+            && text.contains("A freehand recording has no default fit")
+            && err.contains("a freehand recording has no default fit")
+            && !err.contains("running the default fit"),
+        "{ok} {text}\n{err}"
+    );
     // The simulated recording has no anchors: asking for them is refused, naming them.
     let refused = tmp.path().join("refused.toml");
     let (ok, _, err) = magcal(&[

@@ -378,13 +378,16 @@ impl<'a> CaptureChecks<'a> {
         let (n, zero) = (self.captures.captures.len(), self.zero);
         // A sensor that rests well inside its range but clips while the magnet passes close (a
         // freehand path, a low platform pose) is working: those readings are left out of every
-        // fit and fix. Only a bad resting point, or most captures clipped, needs a repair.
+        // fit and fix. Only a bad resting point (its offset, or near a rail without the magnet),
+        // or most captures clipped, needs a repair; a close magnet alone is not a warning.
+        let max_counts = self.rig.readout.max_counts();
         let rests_well = st.baseline_counts.is_some_and(|base| {
             grade(
                 (base - zero).abs(),
                 self.t.offset_warn_counts,
                 self.t.offset_fail_counts,
             ) != Severity::Fail
+                && base.min(max_counts - base) >= self.t.headroom_warn_counts
         });
         if st.clipped_captures > 0 && rests_well && 2 * st.clipped_captures <= n {
             Some(Finding {
@@ -411,7 +414,7 @@ impl<'a> CaptureChecks<'a> {
                     st.clipped_captures
                 ),
             })
-        } else if headroom < self.t.headroom_warn_counts {
+        } else if headroom < self.t.headroom_warn_counts && !rests_well {
             Some(Finding {
                 kind: FindingKind::Saturated,
                 axis: Some(axis),

@@ -554,6 +554,10 @@ fn a_healthy_sensor_clipped_by_a_close_magnet_warns_and_clipped_mostly_fails() {
     let posed: Vec<usize> = (0..captures.captures.len())
         .filter(|&i| captures.captures[i].kind == StepKind::Pose)
         .collect();
+    // Near a rail, not at it, with the magnet close: no finding at all.
+    captures.captures[posed[0]].mean_counts[channel] = top - 100.0;
+    let r = captures_only(&rig, &captures);
+    assert_eq!(r.sensor(8).unwrap().worst(FindingKind::Saturated), None);
     for &i in &posed[..3] {
         captures.captures[i].mean_counts[channel] = top;
     }
