@@ -520,19 +520,8 @@ fn unchecked_poses(captures: &CaptureSet) -> Vec<PoseHealth> {
         .enumerate()
         .filter(|(_, c)| c.kind != crate::protocol::StepKind::Baseline)
         .enumerate()
-        .map(|(index, (capture_index, c))| PoseHealth {
-            index,
-            capture_index,
-            capture_kind: c.kind,
-            pose: c.pose,
-            status: Severity::Ok,
-            kind: "outlier",
-            value: None,
-            residual_rms_counts: None,
-            apparent_shift_mm: None,
-            apparent_tilt_deg: None,
-            recapture: false,
-            message: String::new(),
+        .map(|(index, (capture_index, c))| {
+            PoseHealth::unchecked(index, capture_index, c.kind, c.pose, String::new())
         })
         .collect()
 }

@@ -434,6 +434,32 @@ pub struct PoseHealth {
     pub message: String,
 }
 
+impl PoseHealth {
+    /// A capture listed but not yet checked: no figure, status ok until a check grades it.
+    pub fn unchecked(
+        index: usize,
+        capture_index: usize,
+        capture_kind: StepKind,
+        pose: Option<MagnetPose>,
+        message: impl Into<String>,
+    ) -> PoseHealth {
+        PoseHealth {
+            index,
+            capture_index,
+            capture_kind,
+            pose,
+            status: Severity::Ok,
+            kind: "outlier",
+            value: None,
+            residual_rms_counts: None,
+            apparent_shift_mm: None,
+            apparent_tilt_deg: None,
+            recapture: false,
+            message: message.into(),
+        }
+    }
+}
+
 /// A fitted array to check the captures against.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Fit {
@@ -1371,20 +1397,7 @@ mod tests {
         });
         assert_eq!(report.strict_failures(), Vec::<String>::new());
         // A fit that checked none of the poses (NaN residuals) is not a pass either.
-        let unchecked = PoseHealth {
-            index: 0,
-            capture_index: 1,
-            capture_kind: StepKind::Pose,
-            pose: None,
-            status: Severity::Ok,
-            kind: "outlier",
-            value: None,
-            residual_rms_counts: None,
-            apparent_shift_mm: None,
-            apparent_tilt_deg: None,
-            recapture: false,
-            message: "Not checked.".into(),
-        };
+        let unchecked = PoseHealth::unchecked(0, 1, StepKind::Pose, None, "Not checked.");
         report.poses = vec![
             unchecked.clone(),
             PoseHealth {
@@ -1400,20 +1413,7 @@ mod tests {
 
     #[test]
     fn unchecked_poses_are_counted_as_unchecked_not_ok() {
-        let unchecked = PoseHealth {
-            index: 0,
-            capture_index: 1,
-            capture_kind: StepKind::Freehand,
-            pose: None,
-            status: Severity::Ok,
-            kind: "outlier",
-            value: None,
-            residual_rms_counts: None,
-            apparent_shift_mm: None,
-            apparent_tilt_deg: None,
-            recapture: false,
-            message: "Not checked.".into(),
-        };
+        let unchecked = PoseHealth::unchecked(0, 1, StepKind::Freehand, None, "Not checked.");
         let checked = |index, status| PoseHealth {
             index,
             status,
