@@ -262,7 +262,10 @@ impl Workbench {
         let bundle = active.results.fit.as_ref().map(|f| {
             (
                 f.value.bundle.as_ref(),
-                crate::views::health::fit_name(active).unwrap_or_default(),
+                // The fit's own name, not its frame's: the new bundle's frame names it
+                // ("sensors of fit 2 (bundle)"), and a name with the frame in it would grow
+                // with every fit held on the one before.
+                crate::views::health::fit_base_name(active).unwrap_or_default(),
             )
         });
         let frame = match active.freehand.frame.choice(bundle) {

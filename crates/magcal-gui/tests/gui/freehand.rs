@@ -927,6 +927,49 @@ fn the_frame_chosen_on_the_fit_screen_is_the_fits() {
     ));
 }
 
+/// A freehand fit held on the active bundle's sensors names that fit in its frame, without the
+/// active fit's own frame words (which would grow with every fit held on the one before).
+#[test]
+fn a_fit_held_on_the_active_bundle_names_that_fit_in_its_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, mut h) = opened_freehand_session(dir.path(), 6, 30.0, View::Fit);
+    assert!(click_fit_freehand(&mut h));
+    assert!(until_the_freehand_fit_ends(&mut h, 120));
+    // The fit is the active one (its bundle's sensors can be held) once its result landed.
+    assert!(step_until(&mut h, Duration::from_secs(60), |wb| {
+        wb.state
+            .session
+            .as_ref()
+            .is_some_and(|a| a.results.fit.is_some())
+    }));
+    h.run_steps(2);
+    // The active bundle's sensors hold the frame (the menu's command; the menu itself is
+    // tested in the_frame_chosen_on_the_fit_screen_is_the_fits).
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(
+        &ctx,
+        Command::Freehand(magcal_gui::freehand::FreehandCommand::SetFrame(
+            magcal_gui::freehand::FrameKind::ActiveBundle,
+        )),
+    );
+    h.run_steps(2);
+    assert!(click_fit_freehand(&mut h));
+    assert!(until_the_freehand_fit_ends(&mut h, 120));
+    h.run_steps(2);
+    let active = h.state().state.session.as_ref().unwrap();
+    let frame = active
+        .results
+        .fit
+        .as_ref()
+        .and_then(|f| f.value.bundle.frame.clone())
+        .unwrap_or_default();
+    assert_eq!(
+        frame, "sensors of fit 1 (bundle)",
+        "{:?}",
+        active.freehand.fit_summary
+    );
+}
+
 /// The recording's keys are the command table's: Space starts it, Esc stops it (its button's
 /// tooltip says so), and what was kept until then stays filed; the step keys wait for it.
 #[test]
