@@ -580,7 +580,11 @@ pub fn calibrate_freehand_with(
         },
         ..FitOptions::default()
     };
-    let mut result = calibrate(&input, &fit_options, progress)?;
+    // An anchored fit runs twice and keeps only the second: the first needs no joint
+    // covariance (the (12 n)² product over every pose row).
+    let mut first_options = fit_options.clone();
+    first_options.bundle.joint_sensor_covariance = !anchored;
+    let mut result = calibrate(&input, &first_options, progress)?;
     if anchored {
         // The fit with every pose free settles the shape; the similarity that takes its
         // anchors onto where they were placed brings its poses near the anchors' frame, and
