@@ -354,6 +354,8 @@ pub struct Session {
     /// The journal was read from [`JOURNAL_REPAIR_FILE`] (a repair was cut short after
     /// rewriting the captures): the repair finishes by renaming it over `journal.csv`.
     journal_pending: bool,
+    /// Likewise the capture checks, read from [`CAPTURE_CHECKS_REPAIR_FILE`].
+    checks_pending: bool,
     /// An append failed and could not be undone: the file may end in a fragment, so appends
     /// are refused until the session is reopened (which reports it).
     undo_failed: Option<PathBuf>,
@@ -427,6 +429,7 @@ impl Session {
             torn: Vec::new(),
             damaged: Vec::new(),
             journal_pending: false,
+            checks_pending: false,
             undo_failed: None,
             captures_unterminated: false,
             journal_unterminated: false,
@@ -570,6 +573,9 @@ impl Session {
         if files.journal_pending {
             warnings.push(pending_journal_warning(dir));
         }
+        if files.checks_pending {
+            warnings.push(pending_checks_warning(dir));
+        }
         let created = chrono::DateTime::parse_from_rfc3339(file.meta.created.trim()).ok();
         Ok(Session {
             dir: dir.to_path_buf(),
@@ -588,6 +594,7 @@ impl Session {
             torn,
             damaged,
             journal_pending: files.journal_pending,
+            checks_pending: files.checks_pending,
             undo_failed: None,
             captures_unterminated: files.captures.unterminated,
             journal_unterminated: files.journal.unterminated,
@@ -661,7 +668,10 @@ impl Session {
     /// Whether the session has lines left out that [`Session::repair`] would mend (torn,
     /// damaged, or a repair cut short); appends wait for it.
     pub fn needs_repair(&self) -> bool {
-        !self.torn.is_empty() || !self.damaged.is_empty() || self.journal_pending
+        !self.torn.is_empty()
+            || !self.damaged.is_empty()
+            || self.journal_pending
+            || self.checks_pending
     }
 
     /// Rewrites captures.csv and journal.csv without their torn last lines
@@ -672,10 +682,12 @@ impl Session {
     /// written (none when there was nothing to repair). Refuses a file that changed on disk
     /// since the session was opened.
     ///
-    /// When both files change, the journal is written first as [`JOURNAL_REPAIR_FILE`], then
-    /// the captures, then the journal is renamed into place: a repair cut short anywhere
-    /// leaves files that agree with each other (opening reads the pending journal once the
-    /// captures are rewritten), never captures renumbered under an old journal.
+    /// When the captures change, the journal and the capture checks renumbered with them are
+    /// written first as [`JOURNAL_REPAIR_FILE`] and [`CAPTURE_CHECKS_REPAIR_FILE`], then the
+    /// captures, then each is renamed into place: a repair cut short anywhere leaves files that
+    /// agree with each other (opening reads the pending files once the captures are
+    /// rewritten, and the next repair puts them in place), never captures renumbered under an
+    /// old journal or old checks.
     pub fn repair(&mut self) -> Result<Vec<PathBuf>, SessionError> {
         self.locked(|s, _| s.repair_locked())
     }
@@ -706,6 +718,7 @@ impl Session {
         }
         if files.journal.entries.len() != self.journal.len()
             || files.journal_pending != self.journal_pending
+            || files.checks_pending != self.checks_pending
         {
             return Err(changed(&journal_path));
         }
@@ -740,56 +753,39 @@ impl Session {
             new_checks = Some(renumbered_checks(&bytes, &captures.file_rows));
         }
         let pending = self.dir.join(JOURNAL_REPAIR_FILE);
-        match (captures_change, new_journal) {
-            (true, Some(new_journal)) => {
-                // Both renumbered files wait beside their originals until the captures are
-                // rewritten; the checks are put in place first, so a cut leaves the journal
-                // pending whenever the checks are (a later repair finishes both).
-                if let Some(checks) = &new_checks {
-                    atomic_file::write_atomic(&checks_pending, checks)?;
-                }
-                atomic_file::write_atomic(&pending, &new_journal)?;
-                atomic_file::write_atomic(&captures_path, &captures.repaired())?;
-                if new_checks.is_some() {
-                    atomic_file::commit_partial(&checks_pending, &checks_path)?;
-                }
-                atomic_file::commit_partial(&pending, &journal_path)?;
+        // What a repair cut short after the captures left waiting is put in place as it is
+        // (it already goes with the captures), after a backup of the file it replaces.
+        for (waiting, path) in [
+            (self.journal_pending && new_journal.is_none(), &journal_path),
+            (self.checks_pending, &checks_path),
+        ] {
+            if waiting && let Ok(bytes) = std::fs::read(path) {
+                let backup = backup_path(path);
+                atomic_file::write_atomic(&backup, &bytes)?;
+                backups.push(backup);
             }
-            (true, None) => {
-                atomic_file::write_atomic(&captures_path, &captures.repaired())?;
-                if let Some(checks) = &new_checks {
-                    atomic_file::write_atomic(&checks_path, checks)?;
-                }
-            }
-            (false, Some(new_journal)) => {
-                atomic_file::write_atomic(&journal_path, &new_journal)?;
-                if self.journal_pending {
-                    // The pending journal, cleaned, is now in place.
-                    remove_if_exists(&pending)?;
-                }
-            }
-            (false, None) if self.journal_pending => {
-                // A repair cut short after the captures: finish it.
-                if let Ok(bytes) = std::fs::read(&journal_path) {
-                    let backup = backup_path(&journal_path);
-                    atomic_file::write_atomic(&backup, &bytes)?;
-                    backups.push(backup);
-                }
-                if checks_pending.is_file() {
-                    atomic_file::commit_partial(&checks_pending, &checks_path)?;
-                }
-                atomic_file::commit_partial(&pending, &journal_path)?;
-            }
-            (false, None) => {}
         }
-        if !self.journal_pending && pending.exists() {
-            // A stale one, from a repair cut short before the captures were rewritten.
-            remove_if_exists(&pending)?;
+        // Every renumbered file waits beside its original until the captures are rewritten,
+        // then each is renamed over its original (a cut between the two renames leaves one
+        // waiting, which opening reads and the next repair finishes on its own).
+        if let Some(checks) = &new_checks {
+            atomic_file::write_atomic(&checks_pending, checks)?;
         }
-        if checks_pending.exists() && !pending.exists() {
-            // Likewise (or left by a repair whose journal was then put in place).
-            remove_if_exists(&checks_pending)?;
+        if let Some(new_journal) = &new_journal {
+            atomic_file::write_atomic(&pending, new_journal)?;
         }
+        if captures_change {
+            atomic_file::write_atomic(&captures_path, &captures.repaired())?;
+        }
+        if new_checks.is_some() || self.checks_pending {
+            atomic_file::commit_partial(&checks_pending, &checks_path)?;
+        }
+        if new_journal.is_some() || self.journal_pending {
+            atomic_file::commit_partial(&pending, &journal_path)?;
+        }
+        // Stale ones, from a repair cut short before the captures were rewritten.
+        remove_if_exists(&pending)?;
+        remove_if_exists(&checks_pending)?;
         remove_stale_temps(&self.dir);
         // The scan's own warnings (journal entries of damaged rows) are about what is gone too.
         let gone: Vec<String> = scan_warnings
@@ -800,11 +796,16 @@ impl Session {
                 self.journal_pending
                     .then(|| pending_journal_warning(&self.dir)),
             )
+            .chain(
+                self.checks_pending
+                    .then(|| pending_checks_warning(&self.dir)),
+            )
             .collect();
         self.warnings.retain(|w| !gone.contains(w));
         self.torn.clear();
         self.damaged.clear();
         self.journal_pending = false;
+        self.checks_pending = false;
         Ok(backups)
     }
 
@@ -829,6 +830,15 @@ impl Session {
                 message: format!(
                     "a repair was cut short ({JOURNAL_REPAIR_FILE} is waiting); repair the \
                      session again to finish it"
+                ),
+            });
+        }
+        if self.checks_pending && path == self.dir.join(CAPTURE_CHECKS_FILE) {
+            return Err(SessionError::Invalid {
+                path: path.to_path_buf(),
+                message: format!(
+                    "a repair was cut short ({CAPTURE_CHECKS_REPAIR_FILE} is waiting); repair \
+                     the session again to finish it"
                 ),
             });
         }
@@ -1689,6 +1699,15 @@ fn process_alive(pid: u32) -> bool {
     r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
 }
 
+fn pending_checks_warning(dir: &Path) -> String {
+    format!(
+        "{}: a repair of the session was cut short after rewriting captures.csv; the capture \
+         checks are read from there (capture_checks.csv is not changed; repairing the session \
+         again finishes it)",
+        dir.join(CAPTURE_CHECKS_REPAIR_FILE).display()
+    )
+}
+
 fn pending_journal_warning(dir: &Path) -> String {
     format!(
         "{}: a repair of the session was cut short after rewriting captures.csv; the journal \
@@ -1721,6 +1740,8 @@ struct SessionFiles {
     journal: JournalScan,
     /// The journal was read from [`JOURNAL_REPAIR_FILE`].
     journal_pending: bool,
+    /// [`CAPTURE_CHECKS_REPAIR_FILE`] waits to be put in place (the captures were rewritten).
+    checks_pending: bool,
 }
 
 impl SessionFiles {
@@ -1736,10 +1757,13 @@ impl SessionFiles {
             dir.join(JOURNAL_FILE)
         };
         let journal = JournalScan::read(&journal_path, &captures.file_rows, warnings)?;
+        let checks_pending =
+            captures.damaged.is_empty() && dir.join(CAPTURE_CHECKS_REPAIR_FILE).is_file();
         Ok(SessionFiles {
             captures,
             journal,
             journal_pending,
+            checks_pending,
         })
     }
 
@@ -2143,6 +2167,7 @@ impl Session {
     ) -> Result<(), SessionError> {
         self.locked(|s, _| {
             let path = s.dir.join(CAPTURE_CHECKS_FILE);
+            s.refuse_unrepaired(&path)?;
             if !path.exists() {
                 write_new(&path, CAPTURE_CHECKS_HEADER)?;
             }
@@ -2169,7 +2194,7 @@ impl Session {
     pub fn capture_overrides(&self) -> Vec<CaptureOverride> {
         // While a repair cut short waits, its renumbered checks go with its captures.
         let pending = self.dir.join(CAPTURE_CHECKS_REPAIR_FILE);
-        let path = if self.journal_pending && pending.is_file() {
+        let path = if self.checks_pending {
             pending
         } else {
             self.dir.join(CAPTURE_CHECKS_FILE)

@@ -20,7 +20,7 @@ pub const EXCLUSIONS_FILE: &str = "exclusions.toml";
 /// Captures taken although the capture check said they did not match their step (SPEC §5.1).
 pub const CAPTURE_CHECKS_FILE: &str = "capture_checks.csv";
 /// The capture checks a repair cut short had renumbered (read instead of
-/// [`CAPTURE_CHECKS_FILE`] while [`JOURNAL_REPAIR_FILE`] is waiting).
+/// [`CAPTURE_CHECKS_FILE`] while it waits beside rewritten captures).
 pub const CAPTURE_CHECKS_REPAIR_FILE: &str = "capture_checks.csv.repair";
 /// What `magcal simulate` writes beside the captures: the simulated truth and its settings.
 pub const TRUTH_FILE: &str = "truth.toml";

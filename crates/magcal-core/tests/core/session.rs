@@ -803,3 +803,159 @@ fn a_repair_renumbers_the_capture_checks_with_the_journal() {
     assert!(!dir.join(CAPTURE_CHECKS_REPAIR_FILE).exists());
     assert_eq!(renumbered(&Session::open(&dir).unwrap()), expected);
 }
+
+/// A session whose repair (row 2 damaged, with capture checks on rows 2, 3 and 5) was cut short
+/// after rewriting the captures: captures.csv is repaired, journal.csv and capture_checks.csv
+/// are as before, and the renumbered journal and checks wait beside them.
+struct CutRepair {
+    dir: PathBuf,
+    new_journal: Vec<u8>,
+    new_checks: Vec<u8>,
+    /// The renumbered checks, as (row, step, message).
+    expected: Vec<(usize, usize, String)>,
+}
+
+fn overrides(s: &Session) -> Vec<(usize, usize, String)> {
+    s.capture_overrides()
+        .into_iter()
+        .map(|o| (o.row, o.step, o.message))
+        .collect()
+}
+
+fn cut_repair(tmp: &tempfile::TempDir) -> CutRepair {
+    let (dir, mut before) = six_rows(tmp);
+    for (row, step, words) in [(2, 2, "row two"), (3, 3, "row three"), (5, 1, "row five")] {
+        before.note_capture_override(row, step, words).unwrap();
+    }
+    let (captures, journal, checks) = (
+        dir.join(CAPTURES_FILE),
+        dir.join(JOURNAL_FILE),
+        dir.join(CAPTURE_CHECKS_FILE),
+    );
+    let (old_journal, old_checks) = (
+        std::fs::read(&journal).unwrap(),
+        std::fs::read(&checks).unwrap(),
+    );
+    let text = std::fs::read_to_string(&captures).unwrap();
+    std::fs::write(&captures, replace_line(&text, 4, "pose,not,a,row")).unwrap();
+    Session::open(&dir).unwrap().repair().unwrap();
+    let (new_journal, new_checks) = (
+        std::fs::read(&journal).unwrap(),
+        std::fs::read(&checks).unwrap(),
+    );
+    assert_ne!(new_checks, old_checks);
+    std::fs::write(&journal, &old_journal).unwrap();
+    std::fs::write(&checks, &old_checks).unwrap();
+    std::fs::write(dir.join(JOURNAL_REPAIR_FILE), &new_journal).unwrap();
+    std::fs::write(dir.join(CAPTURE_CHECKS_REPAIR_FILE), &new_checks).unwrap();
+    let expected = vec![
+        (2, 3, "row three".to_string()),
+        (4, 1, "row five".to_string()),
+    ];
+    CutRepair {
+        dir,
+        new_journal,
+        new_checks,
+        expected,
+    }
+}
+
+/// After a repair the files agree, nothing waits, and the session takes appends again (a
+/// skip lands in journal.csv and survives reopening).
+fn assert_finished(cut: &CutRepair, journal: &[u8]) {
+    let dir = &cut.dir;
+    assert_eq!(std::fs::read(dir.join(JOURNAL_FILE)).unwrap(), journal);
+    assert_eq!(
+        std::fs::read(dir.join(CAPTURE_CHECKS_FILE)).unwrap(),
+        cut.new_checks
+    );
+    assert!(!dir.join(JOURNAL_REPAIR_FILE).exists());
+    assert!(!dir.join(CAPTURE_CHECKS_REPAIR_FILE).exists());
+    let mut s = Session::open(dir).unwrap();
+    assert!(!s.needs_repair(), "{:?}", s.warnings);
+    assert_eq!(overrides(&s), cut.expected);
+    s.skip_step(9).unwrap();
+    let reopened = Session::open(dir).unwrap();
+    assert_eq!(reopened.journal().len(), s.journal().len());
+    assert_eq!(reopened.step_states()[9], StepState::Skipped);
+}
+
+/// The journal left waiting is itself torn (its last line cut off): the repair cleans it and
+/// still puts the waiting checks in place, not deleting them as stale.
+#[test]
+fn finishing_a_cut_repair_whose_pending_journal_is_torn_keeps_the_renumbered_checks() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cut = cut_repair(&tmp);
+    let pending = cut.dir.join(JOURNAL_REPAIR_FILE);
+    let mut torn = cut.new_journal.clone();
+    torn.extend_from_slice(b"4,2,capt");
+    std::fs::write(&pending, &torn).unwrap();
+    let mut s = Session::open(&cut.dir).unwrap();
+    assert_eq!(s.torn.len(), 1, "{:?}", s.warnings);
+    assert_eq!(overrides(&s), cut.expected);
+    s.repair().unwrap();
+    assert_finished(&cut, &cut.new_journal);
+}
+
+/// The captures themselves gained a torn last line while the repair waited: rewriting them
+/// must still put the waiting journal in place (else a later append goes to the old journal and
+/// is lost under the pending one when the session is next opened).
+#[test]
+fn finishing_a_cut_repair_with_torn_captures_puts_the_waiting_journal_in_place() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cut = cut_repair(&tmp);
+    let mut f = OpenOptions::new()
+        .append(true)
+        .open(cut.dir.join(CAPTURES_FILE))
+        .unwrap();
+    f.write_all(b"1,2,3").unwrap();
+    drop(f);
+    let mut s = Session::open(&cut.dir).unwrap();
+    assert_eq!(s.torn.len(), 1, "{:?}", s.warnings);
+    assert_eq!(overrides(&s), cut.expected);
+    s.repair().unwrap();
+    assert_finished(&cut, &cut.new_journal);
+}
+
+/// A session without a journal (only the checks number its rows): the renumbered checks wait
+/// beside the old ones until the captures are rewritten, so a repair cut short between the two
+/// never leaves the old numbering over the new captures.
+#[test]
+fn a_repair_without_a_journal_renumbers_the_checks_only_after_the_captures() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cut = cut_repair(&tmp);
+    let dir = &cut.dir;
+    std::fs::remove_file(dir.join(JOURNAL_FILE)).unwrap();
+    std::fs::remove_file(dir.join(JOURNAL_REPAIR_FILE)).unwrap();
+    let mut s = Session::open(dir).unwrap();
+    assert!(
+        s.needs_repair(),
+        "the waiting checks are to be put in place"
+    );
+    assert!(
+        s.warnings.iter().any(|w| w.contains("cut short")),
+        "{:?}",
+        s.warnings
+    );
+    assert_eq!(overrides(&s), cut.expected);
+    let err = s
+        .note_capture_override(1, 1, "late")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("repair"), "{err}");
+    let backups = s.repair().unwrap();
+    assert!(
+        backups
+            .iter()
+            .any(|b| b.to_string_lossy().contains("capture_checks")),
+        "{backups:?}"
+    );
+    assert_eq!(
+        std::fs::read(dir.join(CAPTURE_CHECKS_FILE)).unwrap(),
+        cut.new_checks
+    );
+    assert!(!dir.join(CAPTURE_CHECKS_REPAIR_FILE).exists());
+    let s = Session::open(dir).unwrap();
+    assert!(!s.needs_repair(), "{:?}", s.warnings);
+    assert_eq!(overrides(&s), cut.expected);
+}
