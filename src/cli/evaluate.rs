@@ -97,19 +97,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         // Refit with the bundle's own method so the folds measure what the bundle did.
         let method = Method::parse(&bundle.method).unwrap_or_default();
         let fit = FitOptions::with_method(method);
-        // A session's folds refit its fit input (exclusions applied), as the workbench does.
-        let session_input = match input.session.as_ref().filter(|_| args.rig.is_none()) {
-            Some(session) => Some(session.fit_input(!args.ignore_exclusions)?),
-            None => None,
-        };
-        let folds = match &session_input {
-            Some(fi) => evaluation::cross_validate_input(
-                &fi.input,
-                &fi.captures,
-                &fit,
-                &options,
-                &mut |_| ControlFlow::Continue(()),
-            ),
+        // A session's folds refit its fit input (exclusions applied), as the workbench does,
+        // when the session's rule says it has heights to leave out.
+        let folds = match input.session.as_ref().filter(|_| args.rig.is_none()) {
+            Some(session) => {
+                match evaluation::cross_validation_heights(&session.protocol, session.all_rows()) {
+                    Err(e) => Err(e),
+                    Ok(_) => {
+                        let fi = session.fit_input(!args.ignore_exclusions)?;
+                        evaluation::cross_validate_input(
+                            &fi.input,
+                            &fi.captures,
+                            &fit,
+                            &options,
+                            &mut |_| ControlFlow::Continue(()),
+                        )
+                    }
+                }
+            }
             None => evaluation::cross_validate_by_height(
                 &input.rig,
                 &input.captures,

@@ -181,7 +181,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let freehand = input
         .session
         .as_ref()
-        .is_some_and(|s| s.protocol.freehand.is_some());
+        .is_some_and(|s| s.protocol.is_freehand());
     if freehand {
         return run_freehand(&args, input);
     }

@@ -69,6 +69,11 @@ pub enum EvaluationError {
     #[error("cross-validation: at least 2 calibration heights are needed, found {0}")]
     TooFewHeights(usize),
     #[error(
+        "cross-validation: a freehand recording has no heights to leave out (its held-out test \
+         captures are the check)"
+    )]
+    Freehand,
+    #[error(
         "cross-validation: the calibration input has {input} poses but the captures have {captures} pose rows"
     )]
     InputMismatch { input: usize, captures: usize },
@@ -838,6 +843,25 @@ pub fn calibration_heights(captures: &CaptureSet) -> Vec<f64> {
     keys.sort_unstable();
     keys.dedup();
     keys.into_iter().map(|k| k as f64 * 1e-3).collect()
+}
+
+/// The heights a leave-one-height-out cross-validation of a session with `protocol` and
+/// `captures` leaves out, a fold each, or why it cannot run: the one rule the workbench's
+/// button, `magcal evaluate` and the report follow. A freehand protocol has no heights (its
+/// anchors fix the frame, they are not a height to hold out), and fewer than two calibration
+/// heights leave nothing to fit on.
+pub fn cross_validation_heights(
+    protocol: &crate::protocol::Protocol,
+    captures: &CaptureSet,
+) -> Result<Vec<f64>, EvaluationError> {
+    if protocol.is_freehand() {
+        return Err(EvaluationError::Freehand);
+    }
+    let heights = calibration_heights(captures);
+    if heights.len() < 2 {
+        return Err(EvaluationError::TooFewHeights(heights.len()));
+    }
+    Ok(heights)
 }
 
 fn height_key(y_m: f64) -> i64 {

@@ -374,6 +374,12 @@ impl Protocol {
             .unwrap_or_else(|e| panic!("built-in protocol is invalid: {e}"))
     }
 
+    /// Whether this is a freehand protocol (SPEC §5.2: `kind = "freehand"`, its poses unknown):
+    /// the one test the workbench, the commands and the session use.
+    pub fn is_freehand(&self) -> bool {
+        self.freehand.is_some()
+    }
+
     /// A freehand protocol (SPEC §5.2): a baseline, the freehand recording with `settings`
     /// (one frame per capture), a closing baseline; refused when a setting is out of range.
     pub fn freehand(settings: FreehandSettings) -> Result<Protocol, ProtocolError> {

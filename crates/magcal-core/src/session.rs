@@ -1455,7 +1455,7 @@ impl Session {
     /// session's is its recording's with the exclusions applied over it
     /// ([`crate::calibration::freehand::input_digest_hex`]).
     pub fn input_digest_with(&self, apply_exclusions: bool) -> Result<String, SessionError> {
-        if self.protocol.freehand.is_some() {
+        if self.protocol.is_freehand() {
             let options = self.freehand_options(
                 crate::calibration::freehand::FrameChoice::NominalLayout,
                 apply_exclusions,

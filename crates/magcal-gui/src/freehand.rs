@@ -31,11 +31,6 @@ use magcal_core::volume::WorkingVolume;
 /// that and the coverage counts fewer than were kept (it says how many it could not place).
 const COVERAGE_QUEUE: usize = 8192;
 
-/// Whether the session's protocol records freehand (it has a freehand step).
-pub fn is_freehand(protocol: &magcal_core::protocol::Protocol) -> bool {
-    protocol.steps.iter().any(|s| s.kind == StepKind::Freehand)
-}
-
 /// The freehand captures filed in `session` (every one is used: SPEC §5.2), counted without
 /// copying them.
 pub fn filed_count(session: &magcal_core::session::Session) -> usize {

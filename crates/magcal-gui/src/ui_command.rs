@@ -10,6 +10,7 @@ use crate::command::Command;
 use crate::dialog::{DialogAnswer, DialogPurpose, DialogRequest};
 use crate::settings::View;
 use crate::state::AppState;
+use magcal_core::evaluation;
 use magcal_core::session::StepState;
 
 /// Where a shortcut works.
@@ -407,10 +408,7 @@ impl UiCommand {
                                     calibrated parameters (cold start)"
                 .into(),
             UiCommand::RunCrossValidation => {
-                let heights = state
-                    .session
-                    .as_ref()
-                    .map_or(0, |a| a.session.protocol.heights_m.len());
+                let heights = cross_validation_folds(state);
                 format!(
                     "Leave-one-height-out: {heights} fits, each leaves one height out and is \
                      evaluated on it (cold-start localization of the left-out poses against \
@@ -588,24 +586,22 @@ impl UiCommand {
             UiCommand::Evaluate => {
                 needs_fit(tasks.is_some_and(|t| t.evaluation.is_some()), "Evaluating…")
             }
-            // Leave-one-height-out has nothing to leave out without the protocol's heights
-            // (a freehand recording): said on the button rather than as a failed run.
-            UiCommand::RunCrossValidation
-                if state
-                    .session
-                    .as_ref()
-                    .is_some_and(|a| a.session.protocol.heights_m.is_empty()) =>
-            {
-                Err(
-                    "Leave-one-height-out needs a protocol with heights; this session's has \
-                     none (its held-out test captures are on the Before / after tab)"
-                        .into(),
+            // Leave-one-height-out with nothing to leave out (a freehand recording, a single
+            // height captured): the core's reason said on the button rather than a failed run.
+            UiCommand::RunCrossValidation => {
+                if let Some(Err(why)) = state.session.as_ref().map(|a| {
+                    evaluation::cross_validation_heights(&a.session.protocol, a.session.all_rows())
+                }) && (session_is_freehand(state) || state.has_fit())
+                {
+                    return Err(format!(
+                        "{why}; the held-out test captures are on the Before / after tab"
+                    ));
+                }
+                needs_fit(
+                    tasks.is_some_and(|t| t.cross_validation.is_some()),
+                    "Cross-validating…",
                 )
             }
-            UiCommand::RunCrossValidation => needs_fit(
-                tasks.is_some_and(|t| t.cross_validation.is_some()),
-                "Cross-validating…",
-            ),
             UiCommand::CancelCrossValidation => {
                 match tasks.and_then(|t| t.cross_validation.as_ref()) {
                     None => Err("No cross-validation is running".into()),
@@ -771,11 +767,19 @@ fn recording_freehand(state: &AppState) -> bool {
 }
 
 /// The open session's protocol records freehand (its fit is the freehand fit).
+/// The folds a cross-validation of the open session would run (0 when it cannot run).
+pub fn cross_validation_folds(state: &AppState) -> usize {
+    state.session.as_ref().map_or(0, |a| {
+        evaluation::cross_validation_heights(&a.session.protocol, a.session.all_rows())
+            .map_or(0, |h| h.len())
+    })
+}
+
 fn session_is_freehand(state: &AppState) -> bool {
     state
         .session
         .as_ref()
-        .is_some_and(|a| crate::freehand::is_freehand(&a.session.protocol))
+        .is_some_and(|a| a.session.protocol.is_freehand())
 }
 
 fn current_step_is_freehand(state: &AppState) -> bool {

@@ -352,3 +352,45 @@ fn measured_noise_comes_from_the_recorded_spread() {
     }
     assert_eq!(measured_noise_counts(&no_std), None);
 }
+
+/// Whether a session can be cross-validated is one rule (the workbench's button and `magcal
+/// evaluate` ask it): the captured calibration poses' heights, whatever the protocol lists, and
+/// never for a freehand protocol, whose anchors fix a frame rather than make a height to hold out.
+#[test]
+fn cross_validation_heights_follow_the_captures_and_refuse_a_freehand_protocol() {
+    let s = session(13, 0);
+    let platform = Protocol::default_protocol();
+    assert_eq!(
+        cross_validation_heights(&platform, &s.captures).unwrap(),
+        vec![0.10, 0.18, 0.25]
+    );
+    // A protocol that lists its poses one by one (no `heights_m`) still has heights to leave out.
+    let listed = Protocol::from_toml_str(
+        "name = \"listed\"\nframes_per_pose = 5\nbaseline_frames = 5\n\
+         [[poses]]\nposition_m = [0.0, 0.10, 0.0]\ndirection = [1.0, 0.0, 0.0]\n\
+         [[poses]]\nposition_m = [0.0, 0.18, 0.0]\ndirection = [1.0, 0.0, 0.0]\n",
+        "test",
+    )
+    .unwrap();
+    assert!(listed.heights_m.is_empty());
+    assert_eq!(
+        cross_validation_heights(&listed, &s.captures)
+            .unwrap()
+            .len(),
+        3
+    );
+    let freehand = Protocol::freehand(magcal_core::protocol::FreehandSettings::default()).unwrap();
+    assert!(freehand.is_freehand() && !platform.is_freehand());
+    assert!(matches!(
+        cross_validation_heights(&freehand, &s.captures),
+        Err(EvaluationError::Freehand)
+    ));
+    let mut one_height = s.captures.clone();
+    one_height
+        .captures
+        .retain(|c| c.pose.is_none_or(|p| (p.position_m.y - 0.10).abs() < 1e-9));
+    assert!(matches!(
+        cross_validation_heights(&platform, &one_height),
+        Err(EvaluationError::TooFewHeights(1))
+    ));
+}

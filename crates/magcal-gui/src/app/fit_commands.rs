@@ -18,7 +18,7 @@ impl Workbench {
             .state
             .session
             .as_ref()
-            .is_some_and(|a| crate::freehand::is_freehand(&a.session.protocol))
+            .is_some_and(|a| a.session.protocol.is_freehand())
         {
             self.apply_freehand(crate::freehand::FreehandCommand::StartFit);
             return;

@@ -8,7 +8,6 @@ use super::Workbench;
 use crate::command::Command;
 use crate::freehand::{
     CheckBundle, CheckRecord, CheckRun, CoverageWorker, FreehandCommand, FreehandFitRun, Recording,
-    is_freehand,
 };
 use crate::results::FitRecord;
 use crate::settings::SourceChoice;
@@ -133,7 +132,7 @@ impl Workbench {
         let Some(active) = &mut s.session else {
             return;
         };
-        if !is_freehand(&active.session.protocol) {
+        if !active.session.protocol.is_freehand() {
             return;
         }
         // The coverage of what is filed, located against the latest baseline (read again

@@ -6,7 +6,7 @@
 use egui::{RichText, Ui};
 
 use crate::command::{Command, Commands};
-use crate::freehand::{FrameKind, FreehandCommand, is_freehand};
+use crate::freehand::{FrameKind, FreehandCommand};
 use crate::state::AppState;
 use crate::ui_command::UiCommand;
 use crate::widgets::colors;
@@ -17,7 +17,7 @@ pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) -> bool {
     let Some(active) = &state.session else {
         return false;
     };
-    if !is_freehand(&active.session.protocol) {
+    if !active.session.protocol.is_freehand() {
         return false;
     }
     let fh = &active.freehand;

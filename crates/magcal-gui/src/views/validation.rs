@@ -31,10 +31,7 @@ pub fn figure(v: f64) -> String {
 
 pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     widgets::section_heading(ui, "Leave-one-height-out cross-validation");
-    let heights = state
-        .session
-        .as_ref()
-        .map_or(0, |a| a.session.protocol.heights_m.len());
+    let heights = crate::ui_command::cross_validation_folds(state);
     ui.label(
         RichText::new(format!(
             "Each fold refits the calibration without the poses of one height and locates \

@@ -1295,7 +1295,7 @@ fn cross_validation_is_off_for_a_freehand_session_and_says_why() {
     let off = UiCommand::RunCrossValidation.availability(&h.state().state);
     assert!(
         off.as_ref()
-            .is_err_and(|why| why.contains("needs a protocol with heights")),
+            .is_err_and(|why| why.contains("a freehand recording has no heights")),
         "{off:?}"
     );
 }
