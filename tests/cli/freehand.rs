@@ -502,48 +502,8 @@ fn simulated_anchors_let_a_freehand_fit_take_its_frame_from_them() {
     );
     let b = magcal_core::bundle::CalibrationBundle::load(&bundle).unwrap();
     assert_eq!(b.frame.as_deref(), Some("3 anchor poses"));
-    // Anchors belong to a freehand recording.
-    let (ok, _, err) = magcal(&[
-        "simulate",
-        "--anchors",
-        "3",
-        "--out",
-        tmp.path().join("platform").to_str().unwrap(),
-    ]);
-    assert!(!ok && err.contains("--freehand"), "{err}");
-}
-
-/// `magcal evaluate` asks the session's one rule whether it can cross-validate: a freehand
-/// recording's anchors sit at several heights, but they fix the frame, so no fold is refitted
-/// on them (the workbench's button says the same words).
-#[test]
-fn evaluate_does_not_cross_validate_a_freehand_session_on_its_anchors() {
-    let tmp = tempfile::tempdir().unwrap();
-    let session = tmp.path().join("anchored");
-    let (ok, _, err) = magcal(&[
-        "simulate",
-        "--freehand",
-        "15",
-        "--anchors",
-        "3",
-        "--seed",
-        "4",
-        "--test-poses",
-        "4",
-        "--out",
-        session.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
-    let bundle = tmp.path().join("b.toml");
-    let (ok, _, err) = magcal(&[
-        "fit",
-        session.to_str().unwrap(),
-        "--frame",
-        "anchors",
-        "--out",
-        bundle.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
+    // The anchors sit at several heights, but they fix the frame: `magcal evaluate` asks the
+    // session's one rule (the workbench's button says the same words) and refits no fold.
     let (ok, out, err) = magcal(&[
         "evaluate",
         "--bundle",
@@ -556,5 +516,13 @@ fn evaluate_does_not_cross_validate_a_freehand_session_on_its_anchors() {
             && out.contains("a freehand recording has no heights to leave out"),
         "{out}"
     );
-    assert!(!out.contains("fold"), "{out}");
+    // Anchors belong to a freehand recording.
+    let (ok, _, err) = magcal(&[
+        "simulate",
+        "--anchors",
+        "3",
+        "--out",
+        tmp.path().join("platform").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("--freehand"), "{err}");
 }

@@ -885,16 +885,23 @@ fn assert_finished(cut: &CutRepair, journal: &[u8]) {
 #[test]
 fn finishing_a_cut_repair_whose_pending_journal_is_torn_keeps_the_renumbered_checks() {
     let tmp = tempfile::tempdir().unwrap();
-    let cut = cut_repair(&tmp);
-    let pending = cut.dir.join(JOURNAL_REPAIR_FILE);
-    let mut torn = cut.new_journal.clone();
-    torn.extend_from_slice(b"4,2,capt");
-    std::fs::write(&pending, &torn).unwrap();
+    tear_then_finish(&cut_repair(&tmp), JOURNAL_REPAIR_FILE, b"4,2,capt");
+}
+
+/// `file` of `cut` gains a torn last line (`fragment`, no newline) while the repair waits: the
+/// session still reads the waiting files, and one repair cuts the fragment and finishes.
+fn tear_then_finish(cut: &CutRepair, file: &str, fragment: &[u8]) {
+    let mut f = OpenOptions::new()
+        .append(true)
+        .open(cut.dir.join(file))
+        .unwrap();
+    f.write_all(fragment).unwrap();
+    drop(f);
     let mut s = Session::open(&cut.dir).unwrap();
     assert_eq!(s.torn.len(), 1, "{:?}", s.warnings);
     assert_eq!(overrides(&s), cut.expected);
     s.repair().unwrap();
-    assert_finished(&cut, &cut.new_journal);
+    assert_finished(cut, &cut.new_journal);
 }
 
 /// The captures themselves gained a torn last line while the repair waited: rewriting them
@@ -903,18 +910,7 @@ fn finishing_a_cut_repair_whose_pending_journal_is_torn_keeps_the_renumbered_che
 #[test]
 fn finishing_a_cut_repair_with_torn_captures_puts_the_waiting_journal_in_place() {
     let tmp = tempfile::tempdir().unwrap();
-    let cut = cut_repair(&tmp);
-    let mut f = OpenOptions::new()
-        .append(true)
-        .open(cut.dir.join(CAPTURES_FILE))
-        .unwrap();
-    f.write_all(b"1,2,3").unwrap();
-    drop(f);
-    let mut s = Session::open(&cut.dir).unwrap();
-    assert_eq!(s.torn.len(), 1, "{:?}", s.warnings);
-    assert_eq!(overrides(&s), cut.expected);
-    s.repair().unwrap();
-    assert_finished(&cut, &cut.new_journal);
+    tear_then_finish(&cut_repair(&tmp), CAPTURES_FILE, b"1,2,3");
 }
 
 /// A session without a journal (only the checks number its rows): the renumbered checks wait
