@@ -209,13 +209,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .fit_input_with(!args.ignore_exclusions, args.offsets.into())
                 .with_context(|| format!("preparing the fit of {}", input.description))?;
             if let Some(line) = fit_input.describe_applied() {
-                eprintln!(
-                    "magcal: {line} (from {}; --ignore-exclusions to fit everything)",
-                    session
-                        .dir()
-                        .join(magcal_core::session::EXCLUSIONS_FILE)
-                        .display()
-                );
+                say_exclusions_applied(session, &line);
             }
             fit_input
         }
@@ -442,13 +436,7 @@ fn run_freehand(args: &Args, mut input: input::Input) -> anyhow::Result<()> {
         .freehand_options(frame, !args.ignore_exclusions)
         .with_context(|| format!("preparing the fit of {}", input.description))?;
     if let Some(line) = options.exclusions.describe_applied(&session.rig) {
-        eprintln!(
-            "magcal: {line} (from {}; --ignore-exclusions to fit everything)",
-            session
-                .dir()
-                .join(magcal_core::session::EXCLUSIONS_FILE)
-                .display()
-        );
+        say_exclusions_applied(session, &line);
     }
     eprintln!(
         "magcal: freehand fit of {}: locating the frames, then the bundle adjustment",
@@ -549,4 +537,15 @@ fn lock_session(session: &mut magcal_core::session::Session) -> anyhow::Result<(
             },
         )
         .with_context(|| format!("cannot keep the fit in session {}", dir.display()))
+}
+
+/// The operator's exclusions a fit applies, said on stderr with the file they come from.
+fn say_exclusions_applied(session: &magcal_core::session::Session, line: &str) {
+    eprintln!(
+        "magcal: {line} (from {}; --ignore-exclusions to fit everything)",
+        session
+            .dir()
+            .join(magcal_core::session::EXCLUSIONS_FILE)
+            .display()
+    );
 }
