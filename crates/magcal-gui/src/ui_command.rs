@@ -408,7 +408,9 @@ impl UiCommand {
                                     calibrated parameters (cold start)"
                 .into(),
             UiCommand::RunCrossValidation => {
-                let heights = cross_validation_folds(state);
+                let heights = cross_validation_folds(state)
+                    .and_then(Result::ok)
+                    .unwrap_or(0);
                 format!(
                     "Leave-one-height-out: {heights} fits, each leaves one height out and is \
                      evaluated on it (cold-start localization of the left-out poses against \
@@ -589,9 +591,8 @@ impl UiCommand {
             // Leave-one-height-out with nothing to leave out (a freehand recording, a single
             // height captured): the core's reason said on the button rather than a failed run.
             UiCommand::RunCrossValidation => {
-                if let Some(Err(why)) = state.session.as_ref().map(|a| {
-                    evaluation::cross_validation_heights(&a.session.protocol, a.session.all_rows())
-                }) && (session_is_freehand(state) || state.has_fit())
+                if let Some(Err(why)) = cross_validation_folds(state)
+                    && (session_is_freehand(state) || state.has_fit())
                 {
                     return Err(format!(
                         "{why}; the held-out test captures are on the Before / after tab"
@@ -767,11 +768,14 @@ fn recording_freehand(state: &AppState) -> bool {
 }
 
 /// The open session's protocol records freehand (its fit is the freehand fit).
-/// The folds a cross-validation of the open session would run (0 when it cannot run).
-pub fn cross_validation_folds(state: &AppState) -> usize {
-    state.session.as_ref().map_or(0, |a| {
+/// The folds a cross-validation of the open session would run, or the core's reason it
+/// cannot run; `None` without a session.
+pub fn cross_validation_folds(
+    state: &AppState,
+) -> Option<Result<usize, evaluation::EvaluationError>> {
+    state.session.as_ref().map(|a| {
         evaluation::cross_validation_heights(&a.session.protocol, a.session.all_rows())
-            .map_or(0, |h| h.len())
+            .map(|h| h.len())
     })
 }
 

@@ -31,12 +31,17 @@ pub fn figure(v: f64) -> String {
 
 pub fn show(ui: &mut Ui, state: &AppState, commands: &mut Commands) {
     widgets::section_heading(ui, "Leave-one-height-out cross-validation");
-    let heights = crate::ui_command::cross_validation_folds(state);
+    // How many folds, or why there are none (the core's rule, the button's reason too).
+    let plan = match crate::ui_command::cross_validation_folds(state) {
+        Some(Ok(n)) => format!(" {n} heights: {n} fits with the kept fit's method and exclusions."),
+        Some(Err(why)) => format!(" Not available for this session: {why}."),
+        None => String::new(),
+    };
     ui.label(
         RichText::new(format!(
             "Each fold refits the calibration without the poses of one height and locates \
              that height's poses with the fold's fit: the error to expect at poses the calibration \
-             has not seen. {heights} heights: {heights} fits with the kept fit's method and exclusions."
+             has not seen.{plan}"
         ))
         .color(colors::MUTED),
     );

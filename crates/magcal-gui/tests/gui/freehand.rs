@@ -1298,6 +1298,11 @@ fn cross_validation_is_off_for_a_freehand_session_and_says_why() {
             .is_err_and(|why| why.contains("a freehand recording has no heights")),
         "{off:?}"
     );
+    // The tab says it too, instead of "0 heights: 0 fits".
+    h.get_by_label("Cross-validation").click();
+    h.run_steps(2);
+    h.get_by_label_contains("Not available for this session: cross-validation: a freehand");
+    assert!(h.query_by_label_contains("0 heights").is_none());
 }
 
 #[test]
