@@ -594,9 +594,12 @@ impl UiCommand {
                 if let Some(Err(why)) = cross_validation_folds(state)
                     && (session_is_freehand(state) || state.has_fit())
                 {
-                    return Err(format!(
-                        "{why}; the held-out test captures are on the Before / after tab"
-                    ));
+                    return Err(match why {
+                        evaluation::EvaluationError::Freehand => {
+                            format!("{why}; see them on the Before / after tab")
+                        }
+                        _ => why.to_string(),
+                    });
                 }
                 needs_fit(
                     tasks.is_some_and(|t| t.cross_validation.is_some()),
