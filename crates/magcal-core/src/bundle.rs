@@ -553,23 +553,14 @@ impl CalibrationBundle {
             .record_reasons(&mut result.exclusions, captures);
         let mut bundle = Self::from_result(&result, &fit.input)?;
         bundle.frame = Some(fit.frame.describe(fit.anchors));
-        let description = fit.frame_description();
         bundle.freehand = Some(FreehandPoses {
             frames: fit.frames,
             poses_used: fit.poses_used,
             anchors: fit.anchors,
             spread_std_m: fit.spread.position_std_m,
             direction_mean_length: fit.spread.direction_mean_length,
-            frame_fix: description
-                .strip_prefix("frame: ")
-                .unwrap_or(&description)
-                .to_string(),
-            uncertainty: fit
-                .summary_lines()
-                .iter()
-                .find_map(|l| l.strip_prefix("uncertainty: "))
-                .unwrap_or("none computed")
-                .to_string(),
+            frame_fix: fit.frame_fix(),
+            uncertainty: fit.uncertainty_summary(),
             excluded_rows: fit
                 .applied
                 .excluded_rows(captures)

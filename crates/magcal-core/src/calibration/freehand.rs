@@ -194,22 +194,23 @@ pub struct FreehandFit {
 }
 
 impl FreehandFit {
-    /// "frame: nominal layout (rigid motion 0.42°, 1.3 mm; its 32 points 10.4 mm rms from
-    /// the fit)" or "frame: 3 anchor poses (held in the fit at the platform's tolerance; they
-    /// sit 0.31 mm rms from where they were placed)".
-    pub fn frame_description(&self) -> String {
+    /// How the frame was fixed, in the words the summary and the bundle's `[freehand]
+    /// frame_fix` use: "nominal layout (rigid motion 0.42°, 1.3 mm; its 32 points 10.4 mm rms
+    /// from the fit)" or "3 anchor poses (held in the fit at the platform's tolerance; they sit
+    /// 0.31 mm rms from where they were placed)".
+    pub fn frame_fix(&self) -> String {
         let name = self.frame.describe(self.anchors);
         match &self.fix {
             FrameFix::InFit {
                 residual_rms_m,
                 points,
             } => format!(
-                "frame: {name} (held in the fit at the platform's tolerance; the {points} sit \
+                "{name} (held in the fit at the platform's tolerance; the {points} sit \
                  {:.2} mm rms from where they were placed)",
                 residual_rms_m * 1e3
             ),
             FrameFix::Transform(t) => format!(
-                "frame: {name} ({} {:.2}°, {:.1} mm{}; its {} points {:.2} mm rms from the fit)",
+                "{name} ({} {:.2}°, {:.1} mm{}; its {} points {:.2} mm rms from the fit)",
                 if t.scale == 1.0 {
                     "rigid motion"
                 } else {
@@ -226,6 +227,11 @@ impl FreehandFit {
                 t.residual_rms_m * 1e3
             ),
         }
+    }
+
+    /// [`FreehandFit::frame_fix`] as the summary says it, "frame: …".
+    pub fn frame_description(&self) -> String {
+        format!("frame: {}", self.frame_fix())
     }
 
     /// Each fitted sensor's 1 σ, from the bundle adjustment's covariance (the poses'
@@ -273,16 +279,17 @@ impl FreehandFit {
             .collect()
     }
 
-    /// One line per finding for the summary: poses, spread, the sensors' uncertainty, frame.
-    pub fn summary_lines(&self) -> Vec<String> {
-        let s = self.spread.position_std_m * 1e3;
+    /// The sensors' 1 σ in one line, the words the summary and the bundle's `[freehand]
+    /// uncertainty` use ("32 sensors, position 0.027–0.124 mm, gain 0.05–0.19 % (1 σ, …)", or
+    /// "none computed").
+    pub fn uncertainty_summary(&self) -> String {
         let known: Vec<SensorUncertainty> = self
             .sensor_uncertainties()
             .into_iter()
             .filter_map(|(_, std)| std)
             .collect();
-        let uncertainty = if known.is_empty() {
-            "uncertainty: none computed".to_string()
+        if known.is_empty() {
+            "none computed".to_string()
         } else {
             let position_mm: Vec<f64> = known.iter().map(|(p, _)| p.norm()).collect();
             let gain: Vec<f64> = known.iter().map(|(_, g)| *g * 100.0).collect();
@@ -295,7 +302,7 @@ impl FreehandFit {
             let (p_lo, p_hi) = range(&position_mm);
             let (g_lo, g_hi) = range(&gain);
             format!(
-                "uncertainty: {} sensors, position {p_lo:.3}–{p_hi:.3} mm, gain {g_lo:.2}–{g_hi:.2} % \
+                "{} sensors, position {p_lo:.3}–{p_hi:.3} mm, gain {g_lo:.2}–{g_hi:.2} % \
                  (1 σ, each sensor's below; {})",
                 known.len(),
                 match self.fix {
@@ -310,7 +317,13 @@ impl FreehandFit {
                     }
                 }
             )
-        };
+        }
+    }
+
+    /// One line per finding for the summary: poses, spread, the sensors' uncertainty, frame.
+    pub fn summary_lines(&self) -> Vec<String> {
+        let s = self.spread.position_std_m * 1e3;
+        let uncertainty = format!("uncertainty: {}", self.uncertainty_summary());
         vec![
             format!(
                 "poses: {} of {} freehand frames used{}",

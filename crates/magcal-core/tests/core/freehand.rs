@@ -377,6 +377,22 @@ fn a_freehand_bundle_checks_a_new_recording_sensor_by_sensor() {
         fit.summary_lines().join("\n")
     );
     let bundle = CalibrationBundle::from_freehand_fit(&fit, &rig, &calibration).unwrap();
+    // The bundle keeps the fit's own words for its frame and uncertainty, the summary's lines.
+    let kept = bundle.freehand.as_ref().unwrap();
+    let lines = fit.summary_lines();
+    assert!(
+        lines.contains(&format!("frame: {}", kept.frame_fix)),
+        "{lines:?}"
+    );
+    assert!(
+        lines.contains(&format!("uncertainty: {}", kept.uncertainty)),
+        "{lines:?}"
+    );
+    assert!(
+        kept.uncertainty.contains("32 sensors, position"),
+        "{}",
+        kept.uncertainty
+    );
     let options = CheckOptions::default();
 
     let unchanged = record(2, None);
