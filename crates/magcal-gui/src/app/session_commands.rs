@@ -65,7 +65,12 @@ impl Workbench {
             }
         };
         for w in &session.warnings {
-            s.messages.warn(format!("{}: {w}", dir.display()));
+            // Most of the core's warnings name their file by its whole path already.
+            if Path::new(w.split(": ").next().unwrap_or_default()).starts_with(&dir) {
+                s.messages.warn(w.clone());
+            } else {
+                s.messages.warn(format!("{}: {w}", dir.display()));
+            }
         }
         // The previous session (this one, when reopened) lets its lock go first.
         s.session = None;

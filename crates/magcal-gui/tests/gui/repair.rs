@@ -173,3 +173,50 @@ fn a_damaged_middle_line_is_shown_and_set_aside_on_request() {
     // Step 1's row was the damaged one: it is pending again, the others kept their rows.
     assert_eq!(reopened.next_missing_step(), Some(1));
 }
+
+/// A repair cut short left renumbered capture checks waiting (capture_checks.csv.repair): the
+/// window says so once, naming the file by its path (not the folder twice), offers the repair,
+/// and the repair puts the waiting file in place with a backup of the old one.
+#[test]
+fn waiting_capture_checks_are_shown_and_put_in_place_on_request() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = super::support::session_with_captures(&tmp.path().join("waiting"), 5);
+    let header = "row,step,time,message\n";
+    let renumbered = format!("{header}3,3,2026-12-25T12:00:00+00:00,renumbered\n");
+    std::fs::write(dir.join("capture_checks.csv"), header).unwrap();
+    std::fs::write(dir.join("capture_checks.csv.repair"), &renumbered).unwrap();
+
+    let mut h = harness(persisted_in(tmp.path()));
+    h.run_steps(2);
+    let ctx = h.ctx.clone();
+    h.state_mut().apply(&ctx, Command::OpenSession(dir.clone()));
+    h.run_steps(3);
+    let pending = dir.join("capture_checks.csv.repair").display().to_string();
+    let said: Vec<&String> = h
+        .state()
+        .state
+        .messages
+        .log
+        .iter()
+        .map(|m| &m.message)
+        .filter(|t| t.contains("cut short"))
+        .collect();
+    assert_eq!(said.len(), 1, "{said:?}");
+    assert!(said[0].starts_with(&format!("{pending}: ")), "{said:?}");
+    h.get_by_label("Repair (keeps a backup)").click();
+    h.run_steps(3);
+    assert_eq!(
+        std::fs::read_to_string(dir.join("capture_checks.csv")).unwrap(),
+        renumbered
+    );
+    assert!(!dir.join("capture_checks.csv.repair").exists());
+    assert!(
+        std::fs::read_dir(&dir).unwrap().any(|e| e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .starts_with("capture_checks.csv.bak-")),
+        "a backup of the old checks"
+    );
+    assert!(h.query_by_label("Repair (keeps a backup)").is_none());
+}
