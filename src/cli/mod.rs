@@ -16,6 +16,7 @@ pub mod input;
 pub mod locate;
 pub mod output;
 pub mod record;
+pub mod repair;
 pub mod report;
 pub mod simulate;
 pub mod track;
@@ -37,6 +38,7 @@ pub enum Command {
     Check(check::Args),
     Device(device::Args),
     Record(record::Args),
+    Repair(repair::Args),
     Track(track::Args),
     Report(report::Args),
     #[cfg(feature = "gui")]
@@ -103,6 +105,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Command::Check(args) => check::run(args).map(|_| ()),
             Command::Device(args) => device::run(args),
             Command::Record(args) => record::run(args),
+            Command::Repair(args) => repair::run(args),
             Command::Track(args) => track::run(args),
             Command::Report(args) => report::run(args),
             #[cfg(feature = "gui")]

@@ -120,3 +120,64 @@ fn evaluate_leaves_the_excluded_sensors_out_of_localization() {
     assert!(stderr.contains("apply to localization"), "{stderr}");
     assert!(stdout.contains("mm"), "{stdout}");
 }
+
+/// `magcal repair` mends a session headlessly as the workbench's Repair does: a torn last line
+/// is cut (the original kept as a backup), renumbered capture checks left waiting by a repair
+/// cut short are put in place, and a session with nothing to mend is left untouched.
+#[test]
+fn repair_mends_a_session_from_the_command_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = tmp.path().join("s");
+    simulate(&s, SMALL);
+    let captures = s.join("captures.csv");
+    let good = std::fs::read(&captures).unwrap();
+    let mut torn = good.clone();
+    torn.extend_from_slice(b"pose,0.01,0.1");
+    std::fs::write(&captures, &torn).unwrap();
+    let checks = "row,step,time,message\n3,3,2026-12-25T12:00:00+00:00,renumbered\n";
+    std::fs::write(s.join("capture_checks.csv"), "row,step,time,message\n").unwrap();
+    std::fs::write(s.join("capture_checks.csv.repair"), checks).unwrap();
+
+    // A reading command says what is wrong and writes nothing.
+    let (ok, _, err) = magcal(&["health", s.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(err.contains("cut short"), "{err}");
+    assert_eq!(std::fs::read(&captures).unwrap(), torn);
+
+    let (ok, out, err) = magcal(&["repair", s.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("repaired"), "{out}");
+    assert_eq!(std::fs::read(&captures).unwrap(), good);
+    assert_eq!(
+        std::fs::read_to_string(s.join("capture_checks.csv")).unwrap(),
+        checks
+    );
+    assert!(!s.join("capture_checks.csv.repair").exists());
+    let backups: Vec<String> = out
+        .lines()
+        .filter_map(|l| l.strip_prefix("backup      "))
+        .map(str::to_string)
+        .collect();
+    assert_eq!(backups.len(), 2, "{out}");
+    let captures_backup = backups
+        .iter()
+        .find(|b| b.contains("captures.csv.bak-"))
+        .unwrap();
+    assert_eq!(std::fs::read(captures_backup).unwrap(), torn);
+
+    let listing = |dir: &Path| {
+        let mut names: Vec<_> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        names.sort();
+        names
+    };
+    let before = listing(&s);
+    let (ok, out, err) = magcal(&["repair", s.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("nothing to repair"), "{out}");
+    assert_eq!(listing(&s), before);
+    let (ok, _, err) = magcal(&["repair", tmp.path().join("none").to_str().unwrap()]);
+    assert!(!ok && err.contains("cannot open session"), "{err}");
+}
