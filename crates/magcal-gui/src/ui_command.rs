@@ -770,7 +770,6 @@ fn recording_freehand(state: &AppState) -> bool {
         .is_some_and(|a| a.freehand.recording.is_some())
 }
 
-/// The open session's protocol records freehand (its fit is the freehand fit).
 /// The folds a cross-validation of the open session would run, or the core's reason it
 /// cannot run; `None` without a session.
 pub fn cross_validation_folds(
@@ -782,6 +781,7 @@ pub fn cross_validation_folds(
     })
 }
 
+/// The open session's protocol records freehand (its fit is the freehand fit).
 fn session_is_freehand(state: &AppState) -> bool {
     state
         .session

@@ -389,45 +389,43 @@ impl<'a> CaptureChecks<'a> {
             ) != Severity::Fail
                 && base.min(max_counts - base) >= self.t.headroom_warn_counts
         });
-        if st.clipped_captures > 0 && rests_well && 2 * st.clipped_captures <= n {
-            Some(Finding {
-                kind: FindingKind::Saturated,
-                axis: Some(axis),
-                severity: Severity::Warn,
-                value: Some(headroom),
-                message: format!(
-                    "{name} reaches an ADC rail in {} of {n} captures with the magnet close; it \
-                     rests within range, so only those readings are lost (left out of the fit \
-                     and of every fix). Keep the magnet farther from it if it recurs.",
-                    st.clipped_captures
+        let clipped = st.clipped_captures;
+        let (severity, message) = if clipped > 0 && rests_well && 2 * clipped <= n {
+            (
+                Severity::Warn,
+                format!(
+                    "{name} reaches an ADC rail in {clipped} of {n} captures with the magnet \
+                     close; it rests within range, so only those readings are lost (left out of \
+                     the fit and of every fix). Keep the magnet farther from it if it recurs."
                 ),
-            })
-        } else if st.clipped_captures > 0 {
-            Some(Finding {
-                kind: FindingKind::Saturated,
-                axis: Some(axis),
-                severity: Severity::Fail,
-                value: Some(headroom),
-                message: format!(
-                    "{name} reaches an ADC rail in {} of {n} captures, so those readings are \
-                     clipped. Fix its offset (it should sit near {zero:.0} counts) or exclude it.",
-                    st.clipped_captures
+            )
+        } else if clipped > 0 {
+            (
+                Severity::Fail,
+                format!(
+                    "{name} reaches an ADC rail in {clipped} of {n} captures, so those readings \
+                     are clipped. Fix its offset (it should sit near {zero:.0} counts) or exclude \
+                     it."
                 ),
-            })
+            )
         } else if headroom < self.t.headroom_warn_counts && !rests_well {
-            Some(Finding {
-                kind: FindingKind::Saturated,
-                axis: Some(axis),
-                severity: Severity::Warn,
-                value: Some(headroom),
-                message: format!(
+            (
+                Severity::Warn,
+                format!(
                     "{name} comes within {headroom:.0} counts of an ADC rail: a magnet close by \
                      will clip it. Check its offset."
                 ),
-            })
+            )
         } else {
-            None
-        }
+            return None;
+        };
+        Some(Finding {
+            kind: FindingKind::Saturated,
+            axis: Some(axis),
+            severity,
+            value: Some(headroom),
+            message,
+        })
     }
 
     fn offset_finding(&self, name: &str, axis: Axis, st: &ChannelStats) -> Option<Finding> {
